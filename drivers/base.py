@@ -1,0 +1,185 @@
+"""The sensor-link interface: what every driver (live HID link, capture replay) gives the daemon.
+
+Data flows one way: IN reports -> per-sample records (``SAMPLE_DTYPE``) plus per-report display and
+tracking fields (``REPORT_DTYPE``), delivered in ``SampleBatch`` objects by ``SensorSource.read``.
+All units are SI: m/s^2, rad/s, gauss, degC, seconds.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any
+
+import numpy as np
+
+#: One IMU sample. Device times are unwrapped and counted from the stream's first sample.
+SAMPLE_DTYPE = np.dtype(
+    [
+        ("t_device_s", "f8"),  # device clock, seconds since the first sample of the stream
+        ("t_host_s", "f8"),  # host arrival time of the carrying report (the capture's clock in replay)
+        ("sample_count", "i8"),  # unwrapped 16-bit sample counter
+        ("accel", "f8", (3,)),  # m/s^2, IMU frame (+X right, +Y up, +Z toward the wearer)
+        ("gyro", "f8", (3,)),  # rad/s
+        ("mag", "f8", (3,)),  # gauss
+        ("temperature_c", "f8"),
+        ("averaged", "?"),  # True for the averaged slot of a NumSamples > 2 report
+    ]
+)
+
+#: One IN report's non-IMU fields: panel vsync, latency-tester pixel, camera sync.
+REPORT_DTYPE = np.dtype(
+    [
+        ("t_host_s", "f8"),
+        ("t_device_s", "f8"),  # SampleTimestamp (newest sample), same timeline as SAMPLE_DTYPE
+        ("sample_count", "i8"),  # unwrapped counter of the report's first sample
+        ("num_samples", "u1"),
+        ("last_command_id", "u2"),
+        ("frame_count", "i8"),  # unwrapped vsync counter
+        ("frame_t_device_s", "f8"),  # last vsync, device timeline
+        ("frame_id", "u1"),  # green value of the top-left pixel of the last scanned-out frame
+        ("tracking_pattern", "u1"),
+        ("tracking_count", "i8"),
+        ("tracking_t_device_s", "f8"),
+    ]
+)
+
+
+class LinkState(enum.StrEnum):
+    CONNECTED = "connected"
+    DISCONNECTED = "disconnected"
+    RECONNECTING = "reconnecting"
+    ENDED = "ended"
+
+
+class EndOfStream(Exception):
+    """Raised by ``SensorSource.read`` when a replay has played its whole capture (state ENDED)."""
+
+
+class SensorError(Exception):
+    """A link or capture problem the user can act on (permissions, corrupt file): the message says what."""
+
+
+@dataclass
+class SampleBatch:
+    samples: np.ndarray  # SAMPLE_DTYPE, time order
+    reports: np.ndarray  # REPORT_DTYPE, one row per accepted IN report
+
+    @classmethod
+    def empty(cls) -> SampleBatch:
+        return cls(np.zeros(0, SAMPLE_DTYPE), np.zeros(0, REPORT_DTYPE))
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+
+@dataclass
+class StreamStats:
+    """Counters for everything the stream accepted, skipped or repaired. Nothing is dropped uncounted."""
+
+    reports: int = 0
+    samples: int = 0
+    dropped_samples: int = 0  # samples the counter says exist but never arrived (gaps, averaging)
+    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2)
+    duplicate_reports: int = 0
+    out_of_order_reports: int = 0
+    malformed_reports: int = 0
+    malformed_by_kind: dict[str, int] = field(default_factory=dict)
+    gaps: int = 0  # discontinuities in the sample counter
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class DeviceInfo:
+    """What the source knows about the headset; the feature-report fields hold codec dataclasses."""
+
+    vendor_id: int = 0x2833
+    product_id: int = 0x0021
+    manufacturer: str | None = None
+    product: str | None = None
+    serial: str | None = None
+    path: str | None = None
+    uuid: Any = None
+    config: Any = None
+    range: Any = None
+    calibrate: Any = None
+    display_info: Any = None
+    lens_distortion: Any = None
+    temperature: list[Any] = field(default_factory=list)
+    gyro_offset: Any = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly view (dataclasses become dicts, bytes become hex)."""
+
+        def conv(v: Any) -> Any:
+            if is_dataclass(v) and not isinstance(v, type):
+                return {f.name: conv(getattr(v, f.name)) for f in fields(v)}
+            if isinstance(v, bytes | bytearray):
+                return v.hex()
+            if isinstance(v, list | tuple):
+                return [conv(x) for x in v]
+            if isinstance(v, np.generic):
+                return v.item()
+            return v
+
+        return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
+
+
+class SensorSource(abc.ABC):
+    """A stream of IMU samples from a headset or from a capture.
+
+    ``read`` is called from one reader thread; ``state``, ``stats``, ``device`` and ``clock`` may be read
+    from any thread.
+    """
+
+    kind: str = "abstract"  # "hid" or "replay"
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Connect (or open the capture) and read the device's feature reports into ``device``."""
+
+    @abc.abstractmethod
+    def read(self, timeout_s: float = 0.1) -> SampleBatch | None:
+        """Next batch of samples, or None if none arrived within ``timeout_s``.
+
+        Raises ``EndOfStream`` once a replay is over. A live link never raises on unplug: it reports
+        ``state`` DISCONNECTED/RECONNECTING and returns None until the headset is back.
+        """
+
+    @abc.abstractmethod
+    def close(self) -> None: ...
+
+    @property
+    @abc.abstractmethod
+    def state(self) -> LinkState: ...
+
+    @property
+    @abc.abstractmethod
+    def stats(self) -> StreamStats: ...
+
+    @property
+    @abc.abstractmethod
+    def device(self) -> DeviceInfo: ...
+
+    @abc.abstractmethod
+    def clock(self) -> float:
+        """Current host time in seconds on this source's clock: wall clock live, the capture's own
+        (virtual) clock in replay, so that everything timed from it replays deterministically."""
+
+    def get_feature(self, report_id: int) -> bytes:
+        """GET a feature report (replay answers from the capture or DK2 defaults)."""
+        raise NotImplementedError
+
+    def set_feature(self, data: bytes) -> None:
+        """SET a feature report; data[0] is the report id. Replay records it and ignores it."""
+        raise NotImplementedError
+
+    def __enter__(self) -> SensorSource:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

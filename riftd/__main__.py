@@ -1,0 +1,7 @@
+"""``python -m riftd`` is the same as the ``riftd`` console script."""
+
+import sys
+
+from riftd.cli import main
+
+sys.exit(main())
