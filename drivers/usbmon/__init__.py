@@ -1,0 +1,22 @@
+"""Linux usbmon captures (pcapng native; pcap, link types 189/220 and gzip read too).
+
+``read_capture(path, device=None) -> Capture`` selects one DK2's IN reports and feature transfers;
+``CaptureWriter(path)`` records them in the same form as dumpcap, so Wireshark shows the HID data.
+"""
+
+from riftd.drivers.usbmon.header import LINKTYPE_USB_LINUX, LINKTYPE_USB_LINUX_MMAPPED
+from riftd.drivers.usbmon.reader import Capture, CaptureCounts, CaptureError, UsbPacket, read_capture
+from riftd.drivers.usbmon.writer import CaptureWriteError, CaptureWriter, device_descriptor
+
+__all__ = [
+    "LINKTYPE_USB_LINUX",
+    "LINKTYPE_USB_LINUX_MMAPPED",
+    "Capture",
+    "CaptureCounts",
+    "CaptureError",
+    "CaptureWriteError",
+    "CaptureWriter",
+    "UsbPacket",
+    "device_descriptor",
+    "read_capture",
+]

@@ -1,0 +1,327 @@
+"""Walk pcap / pcapng / gzip containers into a columnar table of usbmon packets.
+
+The result keeps the file's bytes and, per packet, where its usbmon header starts, its captured
+length, its interface (link type, byte order) and its timestamp in integer nanoseconds. Runs of
+equal-sized pcapng blocks (what riftd writes) are walked with numpy strides, so a million reports
+parse in well under a second; anything else is walked block by block. A truncated or corrupt file
+stops the walk at the bad block and records the byte offset; what came before stays usable.
+"""
+
+from __future__ import annotations
+
+import gzip
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+PCAPNG_SHB = 0x0A0D0D0A
+PCAPNG_IDB = 1
+PCAPNG_OPB = 2  # obsolete packet block
+PCAPNG_SPB = 3
+PCAPNG_EPB = 6
+PCAPNG_BOM = 0x1A2B3C4D
+PCAP_MAGICS = {
+    b"\xd4\xc3\xb2\xa1": ("<", 1000),  # microsecond, little-endian
+    b"\xa1\xb2\xc3\xd4": (">", 1000),
+    b"\x4d\x3c\xb2\xa1": ("<", 1),  # nanosecond
+    b"\xa1\xb2\x3c\x4d": (">", 1),
+}
+GZIP_MAGIC = b"\x1f\x8b"
+
+
+@dataclass
+class Interface:
+    linktype: int
+    byteorder: str  # "<" or ">"
+    ts_num: int = 1000  # timestamp unit = ts_num / ts_den nanoseconds
+    ts_den: int = 1
+
+
+@dataclass
+class RawPackets:
+    """Columnar packets of one file; ``errors`` holds (byte offset, message) for what stopped the walk."""
+
+    buf: bytes
+    container: str  # "pcapng" | "pcap"
+    compressed: bool
+    interfaces: list[Interface]
+    offset: np.ndarray  # i8: byte offset of the packet data (the usbmon header) in ``buf``
+    caplen: np.ndarray  # i8
+    iface: np.ndarray  # i4: index into ``interfaces``
+    t_ns: np.ndarray  # i8: host timestamp, ns since the epoch
+    block_offset: np.ndarray  # i8: offset of the enclosing block/record (for messages)
+    errors: list[tuple[int, str]] = field(default_factory=list)
+    comments: list[str] = field(default_factory=list)
+
+
+class _Cols:
+    def __init__(self) -> None:
+        self.parts: list[tuple[np.ndarray, ...]] = []
+        self.off: list[int] = []
+        self.cap: list[int] = []
+        self.ifc: list[int] = []
+        self.ts: list[int] = []
+        self.blk: list[int] = []
+
+    def add(self, off: int, cap: int, ifc: int, ts_ns: int, blk: int) -> None:
+        self.off.append(off)
+        self.cap.append(cap)
+        self.ifc.append(ifc)
+        self.ts.append(ts_ns)
+        self.blk.append(blk)
+
+    def flush(self) -> None:
+        if self.off:
+            self.parts.append(
+                (
+                    np.array(self.off, np.int64),
+                    np.array(self.cap, np.int64),
+                    np.array(self.ifc, np.int32),
+                    np.array(self.ts, np.int64),
+                    np.array(self.blk, np.int64),
+                )
+            )
+            self.off, self.cap, self.ifc, self.ts, self.blk = [], [], [], [], []
+
+    def add_arrays(self, *cols: np.ndarray) -> None:
+        self.flush()
+        self.parts.append(cols)
+
+    def result(self) -> tuple[np.ndarray, ...]:
+        self.flush()
+        if not self.parts:
+            return (
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int32),
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int64),
+            )
+        return tuple(np.concatenate([p[i] for p in self.parts]) for i in range(5))
+
+
+def load_bytes(path: str | Path) -> tuple[bytes, bool, list[tuple[int, str]]]:
+    """The file's bytes, gunzipped when it starts with the gzip magic. A truncated gzip stream
+    yields what decompressed, plus an error naming the compressed byte offset."""
+    raw = Path(path).read_bytes()
+    if not raw.startswith(GZIP_MAGIC):
+        return raw, False, []
+    out: list[bytes] = []
+    errors: list[tuple[int, str]] = []
+    pos = 0
+    while pos < len(raw):  # concatenated gzip members are legal
+        d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        try:
+            chunk_size = 1 << 16
+            start = pos
+            while pos < len(raw) and not d.eof:
+                out.append(d.decompress(raw[pos : pos + chunk_size]))
+                pos += chunk_size
+            out.append(d.flush())
+        except zlib.error as exc:
+            errors.append((pos, f"gzip data corrupt near compressed byte offset {pos}: {exc}"))
+            break
+        if not d.eof:
+            errors.append((len(raw), f"gzip stream truncated at compressed byte offset {len(raw)} (member started at {start})"))
+            break
+        pos = len(raw) - len(d.unused_data)
+        if not raw[pos:].startswith(GZIP_MAGIC):
+            break
+    return b"".join(out), True, errors
+
+
+def read_packets(path: str | Path) -> RawPackets:
+    """Parse a pcap or pcapng file (optionally gzip-compressed) into columns. Never raises for a bad
+    file body: problems go to ``errors``; a file that is neither format raises ValueError."""
+    try:
+        buf, compressed, errors = load_bytes(path)
+    except OSError as exc:
+        raise ValueError(f"cannot read capture {path}: {exc.strerror or exc}") from exc
+    except (EOFError, gzip.BadGzipFile) as exc:
+        raise ValueError(f"{path}: not a readable gzip file: {exc}") from exc
+    head = buf[:4]
+    if len(buf) >= 4 and struct.unpack("<I", head)[0] == PCAPNG_SHB:
+        res = _walk_pcapng(buf)
+    elif head in PCAP_MAGICS:
+        res = _walk_pcap(buf)
+    elif not buf and errors:
+        res = RawPackets(buf, "unknown", compressed, [], *_Cols().result())
+    else:
+        raise ValueError(f"{path}: not a pcap or pcapng capture (starts with {buf[:8].hex(' ') or 'nothing'})")
+    res.compressed = compressed
+    # A gzip error explains the pcap-level truncation that follows it, so it goes first.
+    res.errors = errors + res.errors
+    return res
+
+
+def _ts_to_ns(ts: int, ifc: Interface) -> int:
+    return ts * ifc.ts_num // ifc.ts_den
+
+
+def _parse_tsresol(v: int) -> tuple[int, int]:
+    """if_tsresol byte -> (num, den) so that ns = ts * num // den."""
+    if v & 0x80:
+        return 10**9, 1 << (v & 0x7F)
+    exp = v & 0x7F
+    return (10 ** (9 - exp), 1) if exp <= 9 else (1, 10 ** (exp - 9))
+
+
+def _walk_pcap(buf: bytes) -> RawPackets:
+    e, unit_ns = PCAP_MAGICS[buf[:4]]
+    cols = _Cols()
+    errors: list[tuple[int, str]] = []
+    if len(buf) < 24:
+        errors.append((len(buf), f"pcap file header truncated at byte offset {len(buf)}"))
+        return RawPackets(buf, "pcap", False, [], *cols.result(), errors=errors)
+    linktype = struct.unpack_from(e + "I", buf, 20)[0] & 0x0FFFFFFF
+    ifcs = [Interface(linktype & 0xFFFF, e, unit_ns, 1)]
+    rec = struct.Struct(e + "IIII")
+    frac_scale = unit_ns
+    off, end = 24, len(buf)
+    while off < end:
+        if end - off < 16:
+            errors.append((off, f"pcap record header truncated at byte offset {off} ({end - off} of 16 bytes)"))
+            break
+        sec, frac, incl, _orig = rec.unpack_from(buf, off)
+        if incl > 0x4000000:
+            errors.append((off, f"corrupt pcap record at byte offset {off}: captured length {incl} is impossible"))
+            break
+        if off + 16 + incl > end:
+            errors.append((off, f"pcap record truncated at byte offset {off} (needs {16 + incl} bytes, {end - off} left)"))
+            break
+        cols.add(off + 16, incl, 0, sec * 1_000_000_000 + frac * frac_scale, off)
+        off += 16 + incl
+    return RawPackets(buf, "pcap", False, ifcs, *cols.result(), errors=errors)
+
+
+def _walk_pcapng(buf: bytes) -> RawPackets:
+    cols = _Cols()
+    errors: list[tuple[int, str]] = []
+    comments: list[str] = []
+    ifcs: list[Interface] = []
+    section: list[int] = []  # this section's interface ids -> global index
+    e = "<"
+    off, end = 0, len(buf)
+    while off < end:
+        if end - off < 12:
+            errors.append((off, f"pcapng block truncated at byte offset {off} ({end - off} bytes left, 12 needed)"))
+            break
+        btype = struct.unpack_from("<I", buf, off)[0]
+        if btype == PCAPNG_SHB:
+            if end - off < 28:
+                errors.append((off, f"pcapng section header truncated at byte offset {off}"))
+                break
+            bom = buf[off + 8 : off + 12]
+            if bom == b"\x4d\x3c\x2b\x1a":
+                e = "<"
+            elif bom == b"\x1a\x2b\x3c\x4d":
+                e = ">"
+            else:
+                errors.append((off, f"corrupt pcapng section header at byte offset {off}: bad byte-order magic {bom.hex()}"))
+                break
+            section = []
+        blen = struct.unpack_from(e + "I", buf, off + 4)[0]
+        if blen < 12 or blen % 4:
+            errors.append((off, f"corrupt pcapng block at byte offset {off}: length {blen} (type {btype:#x})"))
+            break
+        if off + blen > end:
+            errors.append((off, f"pcapng block truncated at byte offset {off} (type {btype:#x} needs {blen} bytes, {end - off} left)"))
+            break
+        btype = struct.unpack_from(e + "I", buf, off)[0]
+        if struct.unpack_from(e + "I", buf, off + blen - 4)[0] != blen:
+            errors.append((off, f"corrupt pcapng block at byte offset {off}: trailing length does not match {blen}"))
+            break
+        if btype == PCAPNG_EPB:
+            n = _epb_run(buf, off, blen, e, section, ifcs, cols) if blen >= 32 else 0
+            if n:
+                off += n * blen
+                continue
+            if blen < 32:
+                errors.append((off, f"corrupt pcapng packet block at byte offset {off}: length {blen}"))
+                break
+            ifid, tsh, tsl, cap, _orig = struct.unpack_from(e + "IIIII", buf, off + 8)
+            if ifid >= len(section) or 28 + cap > blen - 4:
+                errors.append((off, f"corrupt pcapng packet block at byte offset {off}: interface {ifid}, length {cap}"))
+                break
+            gi = section[ifid]
+            cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), off)
+        elif btype == PCAPNG_IDB:
+            if blen < 20:
+                errors.append((off, f"corrupt pcapng interface block at byte offset {off}"))
+                break
+            linktype = struct.unpack_from(e + "H", buf, off + 8)[0]
+            ifc = Interface(linktype, e)
+            for code, val in _options(buf, off + 16, off + blen - 4, e):
+                if code == 9 and val:
+                    ifc.ts_num, ifc.ts_den = _parse_tsresol(val[0])
+            section.append(len(ifcs))
+            ifcs.append(ifc)
+        elif btype == PCAPNG_SPB:
+            if section:
+                cap = struct.unpack_from(e + "I", buf, off + 8)[0]
+                cols.add(off + 12, min(cap, blen - 16), section[0], 0, off)
+        elif btype == PCAPNG_OPB and blen >= 32:
+            ifid = struct.unpack_from(e + "H", buf, off + 8)[0]
+            tsh, tsl, cap = struct.unpack_from(e + "III", buf, off + 12)
+            if ifid < len(section) and 28 + cap <= blen - 4:
+                gi = section[ifid]
+                cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), off)
+        elif btype == PCAPNG_SHB:
+            for code, val in _options(buf, off + 24, off + blen - 4, e):
+                if code == 1:
+                    comments.append(val.decode("utf-8", "replace"))
+        off += blen
+    return RawPackets(buf, "pcapng", False, ifcs, *cols.result(), errors=errors, comments=comments)
+
+
+def _options(buf: bytes, start: int, stop: int, e: str):
+    pos = start
+    while pos + 4 <= stop:
+        code, length = struct.unpack_from(e + "HH", buf, pos)
+        if code == 0:
+            return
+        val = buf[pos + 4 : pos + 4 + length]
+        yield code, val
+        pos += 4 + length + ((-length) % 4)
+
+
+def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
+    """Number of consecutive, identical-length, well-formed EPBs starting at ``off`` (numpy strides),
+    appended to ``cols``; 0 when the run is too short to be worth it."""
+    avail = (len(buf) - off) // blen
+    if avail < 8:
+        return 0
+    ifid = struct.unpack_from(e + "I", buf, off + 8)[0]
+    if ifid >= len(section):
+        return 0
+    take, n = min(avail, 256), 0
+    while True:
+        base = off + n * blen
+        cnt = take - n
+
+        def col(delta, dt=e + "u4", base=base, cnt=cnt):
+            return np.ndarray((cnt,), dt, buffer=buf, offset=base + delta, strides=(blen,))
+
+        ok = (col(0) == PCAPNG_EPB) & (col(4) == blen) & (col(blen - 4) == blen) & (col(8) == ifid)
+        ok &= 28 + col(20).astype(np.int64) <= blen - 4
+        good = cnt if ok.all() else int(np.argmin(ok))
+        n += good
+        if good < cnt or take == avail:
+            break
+        take = min(avail, take * 8)
+    if n < 8:
+        return 0
+    gi = section[ifid]
+    ifc = ifcs[gi]
+    base = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 12, strides=(blen,)).astype(np.int64)
+    low = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 16, strides=(blen,)).astype(np.int64)
+    ts = (base << 32) | low
+    # Split so a binary resolution (den = 2^v) does not overflow int64.
+    t_ns = (ts // ifc.ts_den) * ifc.ts_num + (ts % ifc.ts_den) * ifc.ts_num // ifc.ts_den
+    caps = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 20, strides=(blen,)).astype(np.int64)
+    blocks = off + np.arange(n, dtype=np.int64) * blen
+    cols.add_arrays(blocks + 28, caps, np.full(n, gi, np.int32), t_ns, blocks)
+    return n
