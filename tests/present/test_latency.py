@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-
 from riftd.drivers.base import REPORT_DTYPE
+
 from riftd.latency import (
     ClockEstimator,
     FrameLogWriter,
@@ -199,7 +199,7 @@ def test_frame_log_round_trip_and_bad_lines(tmp_path):
     from riftd.latency import FrameLogError
 
     (tmp_path / "bad.jsonl").write_text('{"something": 1}\n')
-    with pytest.raises(FrameLogError, match="bad.jsonl:1"):
+    with pytest.raises(FrameLogError, match=r"bad\.jsonl:1"):
         read_frame_log(tmp_path / "bad.jsonl")
     (tmp_path / "empty.jsonl").write_text("")
     with pytest.raises(FrameLogError, match="empty"):
@@ -217,5 +217,5 @@ def test_scan_timing_from_config(tmp_path):
     with pytest.raises(ValueError, match=r"display\.refresh_hz"):
         ScanTiming.from_hmd_config(cfg)
     cfg.write_text("[display\n")
-    with pytest.raises(ValueError, match="dk2.toml"):
+    with pytest.raises(ValueError, match=r"dk2\.toml"):
         ScanTiming.from_hmd_config(cfg)
