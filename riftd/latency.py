@@ -48,9 +48,8 @@ log = logging.getLogger("riftd.latency")
 class ScanTiming:
     """When the DK2 panel lights its rows relative to vsync.
 
-    Defaults from optics-rendering.md 1.1 (SDK DK2 profile; 75 Hz per the real device and Monado).
-    TODO(config): D owns configs/hmd/dk2.toml; ``from_hmd_config`` reads its ``[display]`` section when it
-    has one (requested in /tmp/riftd/requests-D.md) and falls back to these values otherwise.
+    Defaults from optics-rendering.md 1.1 (SDK DK2 profile; 75 Hz per the real device and Monado); the
+    ``[panel]`` section of configs/hmd/dk2.toml (D's file) holds the same values, ``from_hmd_config``.
     """
 
     refresh_hz: float = 75.0
@@ -74,7 +73,7 @@ class ScanTiming:
 
     @classmethod
     def from_hmd_config(cls, path: str | Path | None = None) -> ScanTiming:
-        """Values from the ``[display]`` section of the HMD config, defaults for keys it lacks."""
+        """Values from the ``[panel]`` section of the HMD config, defaults for keys it lacks."""
         if path is None:
             try:
                 from riftd.paths import config_file
@@ -86,19 +85,25 @@ class ScanTiming:
             data = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ValueError(f"{path}: cannot read the display section: {exc}") from exc
-        section = data.get("display", {})
+        section = data.get("panel", {})
         if not isinstance(section, dict):
-            raise ValueError(f"{path}: [display] must be a table")
+            raise ValueError(f"{path}: [panel] must be a table")
+        keys = {  # dk2.toml [panel] key -> field
+            "refresh_hz": "refresh_hz",
+            "vsync_to_first_scanline_s": "vsync_to_first_row_s",
+            "first_to_last_scanline_s": "scan_out_s",
+            "persistence": "persistence",
+        }
         kwargs = {}
-        for key in ("refresh_hz", "vsync_to_first_row_s", "scan_out_s", "persistence"):
+        for key, name in keys.items():
             if key in section:
                 value = section[key]
                 if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
-                    raise ValueError(f"{path}: display.{key} must be a finite number >= 0, got {value!r}")
-                kwargs[key] = float(value)
+                    raise ValueError(f"{path}: panel.{key} must be a finite number >= 0, got {value!r}")
+                kwargs[name] = float(value)
         timing = cls(**kwargs)
         if timing.refresh_hz <= 0:
-            raise ValueError(f"{path}: display.refresh_hz must be > 0")
+            raise ValueError(f"{path}: panel.refresh_hz must be > 0")
         return timing
 
 
