@@ -1,0 +1,287 @@
+"""DK2 optics: published SDK figures, map round trips, config validation, and extreme settings."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from riftd.render.optics import Hmd, HmdConfigError, InverseNotConverged, default_config_path, tan_to_dir
+
+
+@pytest.fixture(scope="module")
+def hmd() -> Hmd:
+    return Hmd.load()
+
+
+def test_default_eye_fov_matches_the_runtime(hmd):
+    left = hmd.eye_fov("left")
+    assert left["up"] == pytest.approx(1.3292863, abs=5e-8)
+    assert left["down"] == pytest.approx(1.3292863, abs=5e-8)
+    assert left["left"] == pytest.approx(1.0586574, abs=5e-8)  # outer
+    assert left["right"] == pytest.approx(1.0923680, abs=5e-8)  # inner
+    right = hmd.eye_fov("right")
+    assert right["left"] == pytest.approx(left["right"], abs=1e-12)
+    assert right["right"] == pytest.approx(left["left"], abs=1e-12)
+
+
+def test_spline_05_variant_only_changes_top_and_bottom(hmd):
+    f = hmd.replace(spline="0.5").eye_fov(0)
+    assert f["up"] == pytest.approx(1.3316032, abs=5e-8)
+    assert f["left"] == pytest.approx(1.0586574, abs=5e-8)
+
+
+def test_render_target_sizes(hmd):
+    assert hmd.render_target_size(1.0) == (1182, 1461)
+    assert hmd.replace(spline="0.5").render_target_size(1.0) == (1182, 1464)
+    w, h = hmd.render_target_size(0.5)
+    assert (abs(w - 591) <= 1, abs(h - 731) <= 1) == (True, True)
+    assert hmd.render_target_size(1.5)[0] * hmd.render_target_size(1.5)[1] == pytest.approx(3.89e6, rel=0.01)
+    for density in (0.1, 3.0):
+        w, h = hmd.render_target_size(density)
+        assert w >= 1 and h >= 1
+    with pytest.raises(ValueError, match="density"):
+        hmd.render_target_size(0.0)
+
+
+def test_lens_centre_is_derived_from_the_panel(hmd):
+    x, y = hmd.lens_centre_px("left")
+    assert (round(x, 2), y) == (475.27, 540.0)
+    xr, yr = hmd.lens_centre_px("right")
+    assert (round(xr, 2), yr) == (1444.73, 540.0)
+    assert x + xr == pytest.approx(1920.0)
+    assert hmd.px_per_tan == pytest.approx(549.618, abs=1e-3)
+
+
+def test_forward_at_lens_centre_is_exactly_the_axis(hmd):
+    for eye in (0, 1):
+        cx, cy = hmd.lens_centre_px(eye)
+        tan = hmd.forward(cx, cy, eye)
+        assert tan.shape == (3, 2)
+        assert np.all(tan == 0.0)
+        np.testing.assert_array_equal(tan_to_dir(tan), np.tile([0.0, 0.0, -1.0], (3, 1)))
+
+
+def test_forward_signs_and_mirroring(hmd):
+    cx, cy = hmd.lens_centre_px(0)
+    up = hmd.forward(cx, cy - 100, 0)[1]  # a row above the centre: smaller row index -> +Y
+    assert up[1] > 0 and up[0] == 0
+    right = hmd.forward(cx + 100, cy, 0)[1]
+    assert right[0] > 0
+    # The right eye mirrors x about the panel centre.
+    tl = hmd.forward(np.array([10.5, 300.5]), np.array([20.5, 700.5]), 0)
+    tr = hmd.forward(1920 - np.array([10.5, 300.5]), np.array([20.5, 700.5]), 1)
+    np.testing.assert_allclose(tr[..., 0], -tl[..., 0], atol=1e-12)
+    np.testing.assert_allclose(tr[..., 1], tl[..., 1], atol=1e-12)
+
+
+def test_channels_are_collinear_and_ordered(hmd):
+    tan = hmd.forward_eye(0)
+    g = tan[:, :, 1]
+    for c in (0, 2):
+        cross = tan[:, :, c, 0] * g[..., 1] - tan[:, :, c, 1] * g[..., 0]
+        assert np.abs(cross).max() < 1e-12
+    rg, rr, rb = (np.hypot(tan[:, :, c, 0], tan[:, :, c, 1]) for c in (1, 0, 2))
+    nz = rg > 0
+    assert np.all(rr[nz] < rg[nz]) and np.all(rb[nz] > rg[nz])
+
+
+def test_ca_coefficients_at_default_relief(hmd):
+    assert hmd.ca == pytest.approx((-0.01234, -0.0165, 0.02059, 0.0165), abs=1e-12)
+    assert hmd.replace(eye_relief_m=0.008).ca == pytest.approx((-0.0112, -0.015, 0.0187, 0.015))
+    assert hmd.replace(eye_relief_m=0.018).ca == pytest.approx((-0.015, -0.02, 0.025, 0.02))
+    # Beyond the calibration ends: clamped (the SDK's choice, the config's out_of_range = "clamp").
+    assert hmd.replace(eye_relief_m=0.002).ca == hmd.replace(eye_relief_m=0.008).ca
+    assert hmd.replace(eye_relief_m=0.030).ca == hmd.replace(eye_relief_m=0.018).ca
+
+
+@pytest.mark.parametrize(
+    ("r", "red", "blue"),
+    [
+        (0.1, -0.7, 1.1),
+        (0.25, -1.8, 2.9),
+        (0.5, -4.1, 6.1),
+        (0.75, -6.6, 9.1),
+        (0.9, -7.4, 9.8),
+        (1.0, -7.9, 10.1),
+    ],
+)
+def test_ca_shift_in_display_pixels(hmd, r, red, blue):
+    """The doc's CA table (5.7, 14, 28, 41, 48, 54 deg = display radius 0.1 ... 1.0)."""
+    shift = hmd.ca_shift_px(np.array(r))
+    assert round(float(shift[0]), 1) == red
+    assert round(float(shift[2]), 1) == blue
+    assert shift[1] == 0.0
+
+
+def test_ca_angle_at_54_degrees(hmd):
+    t, _ = hmd.channel_radius(np.array(1.0))
+    deg = np.degrees(np.arctan(t) - np.arctan(t[1]))
+    assert round(float(deg[0]), 2) == -0.80 and round(float(deg[2]), 2) == 0.99
+
+
+@pytest.mark.parametrize(("t", "r"), [(0.5, 0.47694), (1.0, 0.83307), (1.3292863, 0.98250), (1.7, 1.10627)])
+def test_inverse_radius_examples(hmd, t, r):
+    got, ok, _ = hmd.inverse_radius(np.array([t]))
+    assert ok.all() and got[0] == pytest.approx(r, abs=5e-6)
+
+
+@pytest.mark.parametrize("model", ["sdk", "power", "panotools"])
+@pytest.mark.parametrize("channel", ["r", "g", "b"])
+def test_forward_inverse_round_trip(hmd, model, channel):
+    h = hmd.replace(model=model)
+    rng = np.random.default_rng(1)
+    for eye in (0, 1):
+        x0 = h.viewport_x0(eye)
+        px = x0 + rng.uniform(0, 960, 2000)
+        py = rng.uniform(0, 1080, 2000)
+        px[0], py[0] = h.model_centre_px(eye)  # the centre itself
+        c = "rgb".index(channel)
+        tan = h.forward(px, py, eye)[:, c]
+        inv = h.inverse(tan, eye, channel)
+        assert inv.ok.all()
+        np.testing.assert_allclose(inv.px[:, 0], px, atol=1e-6)
+        np.testing.assert_allclose(inv.px[:, 1], py, atol=1e-6)
+
+
+def test_inverse_reports_non_convergence(hmd):
+    tan = np.array([[0.3, 0.2], [50.0, 0.0], [np.nan, 0.0], [np.inf, 1.0]])
+    inv = hmd.inverse(tan, 0)
+    assert inv.ok.tolist() == [True, False, False, False]
+    assert np.isfinite(inv.px[0]).all() and np.isnan(inv.px[1:]).all()
+    with pytest.raises(InverseNotConverged, match="3 of 4"):
+        hmd.inverse(tan, 0, strict=True)
+    # A starved solver reports instead of returning a half-converged guess.
+    starved = hmd.inverse(np.array([[0.9, 0.9]]), 0, max_iter=1)
+    assert not starved.ok.any() and np.isnan(starved.px).all()
+
+
+def test_spline_extrapolates_linearly_beyond_the_last_knot(hmd):
+    lens = hmd.lens
+    r2 = np.array([1.0, 1.5, 2.0, 4.0])
+    s, ds = lens.scale(r2)
+    k = lens.k
+    np.testing.assert_allclose(s, k[10] + (k[10] - k[9]) * (10 * r2 - 10), rtol=1e-12)
+    np.testing.assert_allclose(ds, 10 * (k[10] - k[9]), rtol=1e-12)
+    s0, _ = lens.scale(np.array([0.0]))
+    assert s0[0] == 1.0  # pinned at the centre
+
+
+def test_spline_04_has_the_kink_and_05_is_c1(hmd):
+    eps = 1e-7
+    for variant, kinked in (("0.4.4", True), ("0.5", False)):
+        lens = hmd.replace(spline=variant).lens
+        _, below = lens.scale(np.array([0.9 - eps]))
+        _, above = lens.scale(np.array([0.9 + eps]))
+        assert bool(abs(below[0] - above[0]) > 1e-3) is kinked
+
+
+EXTREMES = [
+    {"eye_relief_m": 0.008},
+    {"eye_relief_m": 0.018},
+    {"eye_relief_m": 0.001},
+    {"eye_relief_m": 0.05},
+    {"model": "power", "power_p": 0.5},
+    {"model": "power", "power_p": 2.0},
+    {"model": "power", "power_p": 1.0},
+    {"model": "panotools"},
+    {"spline": "0.5"},
+]
+
+
+@pytest.mark.parametrize("settings", EXTREMES, ids=lambda s: ",".join(f"{k}={v}" for k, v in s.items()))
+def test_extreme_settings_stay_finite(hmd, settings):
+    h = hmd.replace(**settings)
+    for eye in (0, 1):
+        d = h.raydir(eye)
+        assert np.isfinite(d).all()
+        np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-12)
+        cx, cy = h.model_centre_px(eye)
+        tan = h.forward(cx, cy, eye)
+        assert np.all(tan == 0.0)
+        fov = h.eye_fov(eye)
+        assert all(math.isfinite(v) and v > 0 for v in fov.values())
+        inv = h.inverse(np.zeros(2), eye)
+        assert inv.ok and inv.px == pytest.approx([cx, cy])
+    for density in (0.1, 3.0):
+        assert min(h.render_target_size(density)) >= 1
+
+
+def test_power_model_centre_and_slope_edges(hmd):
+    h = hmd.replace(model="power", power_p=0.5)
+    t, dt = h.lens.radius(np.array([0.0, 1e-300, 0.5]))
+    assert np.isfinite(t).all() and np.isfinite(dt).all()
+    assert t[0] == 0.0
+
+
+def test_raydir_shape_and_identity(hmd):
+    d = hmd.raydir()
+    assert d.shape == (1080, 1920, 3, 3)
+    assert (d[..., 2] < 0).all()  # everything looks forward (-Z)
+
+
+def test_gl_uniforms_are_plain_and_consistent(hmd):
+    u = hmd.gl_uniforms()
+    assert u["u_model"] == 0 and len(u["u_spline_k"]) == 11 and len(u["u_spline_seg"]) == 11
+    assert u["u_lens_centre_px"][0] == pytest.approx([475.2671756, 540.0])
+    assert u["u_fov"][0] == pytest.approx([1.0586574, 1.0923680, 1.3292863, 1.3292863], abs=5e-8)
+    assert u["u_ca"] == pytest.approx([-0.01234, -0.0165, 0.02059, 0.0165])
+    assert hmd.replace(model="panotools").gl_uniforms()["u_chroma_mode"] == 1
+    import json
+
+    json.dumps(u)  # plain numbers only
+
+
+def test_rt_uv_covers_the_fov(hmd):
+    f = hmd.eye_fov(0)
+    uv = hmd.tan_to_rt_uv(np.array([[-f["left"], f["up"]], [f["right"], -f["down"]], [0.0, 0.0]]), 0)
+    np.testing.assert_allclose(uv[0], [0, 0], atol=1e-12)
+    np.testing.assert_allclose(uv[1], [1, 1], atol=1e-12)
+
+
+# --- config validation ------------------------------------------------------------------------------
+
+
+def _write(tmp_path, old, new):
+    text = default_config_path().read_text()
+    assert old in text
+    p = tmp_path / "hmd.toml"
+    p.write_text(text.replace(old, new, 1))
+    return p
+
+
+def test_unknown_key_is_named_with_file_and_line(tmp_path):
+    p = _write(tmp_path, "ipd_m = 0.064", "ipd_m = 0.064\nipd_mm = 64")
+    with pytest.raises(HmdConfigError) as err:
+        Hmd.load(p)
+    msg = str(err.value)
+    assert str(p) in msg and "eye.ipd_mm" in msg and "line" in msg
+
+
+def test_wrong_type_is_named(tmp_path):
+    p = _write(tmp_path, "max_r = 1.0", 'max_r = "one"')
+    with pytest.raises(HmdConfigError, match=r"model\.sdk\.max_r.*positive number"):
+        Hmd.load(p)
+    p = _write(tmp_path, "k = [1.003, 1.02,", "k = [1.02,")
+    with pytest.raises(HmdConfigError, match=r"model\.sdk\.k.*11"):
+        Hmd.load(p)
+
+
+def test_missing_key_and_syntax_error(tmp_path):
+    p = _write(tmp_path, "relief_m = 0.011", "")
+    with pytest.raises(HmdConfigError, match=r"missing key 'eye\.relief_m'"):
+        Hmd.load(p)
+    p = _write(tmp_path, "relief_m = 0.011", "relief_m = = 0.011")
+    with pytest.raises(HmdConfigError, match="TOML syntax error"):
+        Hmd.load(p)
+    with pytest.raises(HmdConfigError, match="cannot read"):
+        Hmd.load(tmp_path / "missing.toml")
+
+
+def test_bad_overrides_are_rejected(hmd):
+    with pytest.raises(ValueError, match="lens model"):
+        hmd.replace(model="fisheye")
+    with pytest.raises(ValueError, match="eye_relief_m"):
+        hmd.replace(eye_relief_m=-1.0)
+    with pytest.raises(TypeError):
+        hmd.replace(colour="red")
