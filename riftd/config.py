@@ -1,0 +1,294 @@
+"""riftd configuration: one schema, one validator, for files at start and `config.set` at runtime.
+
+Layers, lowest first: the bundled defaults (configs/riftd.toml), then the user file
+($XDG_CONFIG_HOME/riftd/riftd.toml) or the file given with ``--config`` (which replaces the user
+file), then CLI flags. Every layer goes through ``validate``: unknown keys, wrong types and values out
+of range are refused with the file, the line (when found) and the key, so a typo never silently
+falls back to a default (OSVR-Core#563 in daemon-anchors.md).
+
+The bundled defaults hold every key and its value; this module holds only types and bounds.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from riftd import paths
+
+
+class ConfigError(ValueError):
+    """A refused configuration value. ``str()`` names where (file:line), the key and the reason."""
+
+    def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
+        self.key, self.reason, self.source, self.line = key, reason, source, line
+        where = f"{source}:{line}: " if source and line else f"{source}: " if source else ""
+        super().__init__(f"{where}{key}: {reason}")
+
+
+@dataclass(frozen=True)
+class Key:
+    """Type and bounds of one key. ``check`` returns the normalised value or raises ValueError."""
+
+    check: Callable[[Any], Any]
+    runtime: bool = False  # may be changed by `config.set` while running
+
+
+def _type_name(v: Any) -> str:
+    return type(v).__name__
+
+
+def choice(*options: str) -> Callable[[Any], str]:
+    def check(v: Any) -> str:
+        if not isinstance(v, str):
+            raise ValueError(f"expected a string, one of {list(options)}, got {_type_name(v)} {v!r}")
+        if v not in options:
+            raise ValueError(f"{v!r} is not one of {list(options)}")
+        return v
+
+    return check
+
+
+def number(lo: float, hi: float, integer: bool = False) -> Callable[[Any], float | int]:
+    def check(v: Any) -> float | int:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ValueError(f"expected a {'integer' if integer else 'number'}, got {_type_name(v)} {v!r}")
+        if integer and not isinstance(v, int):
+            raise ValueError(f"expected an integer, got {v!r}")
+        if not math.isfinite(v) or not lo <= v <= hi:
+            raise ValueError(f"{v!r} is out of range [{lo}, {hi}]")
+        return int(v) if integer else float(v)
+
+    return check
+
+
+def boolean(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"expected true or false, got {_type_name(v)} {v!r}")
+    return v
+
+
+def string(v: Any) -> str:
+    if not isinstance(v, str):
+        raise ValueError(f"expected a string, got {_type_name(v)} {v!r}")
+    return v
+
+
+def fps(v: Any) -> int | str:
+    """Target frame rate: 1 .. 1000 Hz, or "max" (as fast as the renderer goes)."""
+    if v == "max":
+        return "max"
+    if isinstance(v, str):
+        raise ValueError(f"expected a frame rate in Hz or \"max\", got {v!r}")
+    return number(1, 1000, integer=True)(v)
+
+
+def tiers(v: Any) -> list[float]:
+    """Adaptive ring radii in degrees: strictly increasing, inside the lens's field (0, 90)."""
+    if not isinstance(v, list) or not v or len(v) > 4:
+        raise ValueError(f"expected a list of 1 to 4 ring radii in degrees, got {v!r}")
+    out = [number(0.0, 90.0)(x) for x in v]
+    if any(b <= a for a, b in itertools.pairwise(out)) or out[0] <= 0:
+        raise ValueError(f"ring radii must be positive and strictly increasing, got {out}")
+    return out
+
+
+def gaze(v: Any) -> list[float]:
+    """[] for the lens centre, or [x_deg, y_deg] of eccentricity (within +-60 deg)."""
+    if not isinstance(v, list) or len(v) not in (0, 2):
+        raise ValueError(f"expected [] or [x_deg, y_deg], got {v!r}")
+    return [number(-60.0, 60.0)(x) for x in v]
+
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "tracking": {
+        "mode": Key(choice("6d", "9d")),
+        "prediction": Key(choice("constant_velocity", "constant_acceleration", "off"), runtime=True),
+        "speed_scaled": Key(boolean, runtime=True),
+        "display_delay_s": Key(number(0.0, 0.1), runtime=True),
+        "history_s": Key(number(0.1, 60.0)),
+    },
+    "render": {
+        "enabled": Key(boolean),
+        "scene": Key(string, runtime=True),
+        "mode": Key(choice("full", "adaptive", "foveated", "conventional"), runtime=True),
+        "chroma": Key(choice("off", "rgb"), runtime=True),
+        "fov": Key(choice("panel", "sdk"), runtime=True),
+        "density": Key(number(0.1, 3.0), runtime=True),
+        "model": Key(choice("sdk", "power", "panotools"), runtime=True),
+        "tiers": Key(tiers, runtime=True),
+        "foveation": Key(number(0.05, 10.0), runtime=True),
+        "gaze": Key(gaze, runtime=True),
+        "fps": Key(fps, runtime=True),
+        "ipd_m": Key(number(0.04, 0.09), runtime=True),
+        "snapshot_dir": Key(string),
+        "ring_frames": Key(number(1, 100_000, integer=True)),
+    },
+    "server": {
+        "socket": Key(string),
+        "max_clients": Key(number(32, 4096, integer=True)),
+        "max_line_bytes": Key(number(1024, 16 * 1024 * 1024, integer=True)),
+        "status_rate_hz": Key(number(0.01, 1000.0)),
+    },
+    "display": {
+        "output": Key(string),
+        "vsync": Key(boolean),
+    },
+}
+
+
+def _line_of(text: str | None, section: str, key: str | None) -> int | None:
+    """Line number of ``key`` inside ``[section]`` (or of the section header), found by a light scan."""
+    if not text:
+        return None
+    current = ""
+    header = re.compile(r"^\s*\[\s*([^\]]+?)\s*\]")
+    for n, line in enumerate(text.splitlines(), 1):
+        m = header.match(line)
+        if m:
+            current = m.group(1)
+            if key is None and current == section:
+                return n
+            continue
+        if key is not None and current == section and re.match(rf"^\s*{re.escape(key)}\s*=", line):
+            return n
+    return None
+
+
+def validate(data: Mapping[str, Any], source: str | None = None, text: str | None = None,
+             runtime: bool = False) -> dict[str, dict[str, Any]]:
+    """Check a (partial) nested config against SCHEMA; return it normalised. Raises ConfigError.
+
+    ``runtime`` refuses keys that only take effect at start (the `config.set` path).
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError("(top level)", f"expected a table of sections, got {_type_name(data)}", source)
+    out: dict[str, dict[str, Any]] = {}
+    for section, values in data.items():
+        keys = SCHEMA.get(section)
+        if keys is None:
+            raise ConfigError(section, f"unknown section (known: {', '.join(SCHEMA)})", source,
+                              _line_of(text, section, None))
+        if not isinstance(values, Mapping):
+            raise ConfigError(section, f"expected a table, got {_type_name(values)}", source)
+        for key, value in values.items():
+            name = f"{section}.{key}"
+            spec = keys.get(key)
+            line = _line_of(text, section, key)
+            if spec is None:
+                raise ConfigError(name, f"unknown key (known in [{section}]: {', '.join(keys)})", source, line)
+            if runtime and not spec.runtime:
+                raise ConfigError(name, "can only be set at start (config file or CLI flag), not at runtime",
+                                  source, line)
+            try:
+                out.setdefault(section, {})[key] = spec.check(value)
+            except ValueError as exc:
+                raise ConfigError(name, str(exc), source, line) from None
+    return out
+
+
+def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{"render.mode": "full"}`` or ``{"render": {"mode": "full"}}`` -> nested form (both accepted)."""
+    nested: dict[str, Any] = {}
+    for k, v in params.items():
+        if "." in k:
+            section, _, key = k.partition(".")
+            nested.setdefault(section, {})
+            if not isinstance(nested[section], dict):
+                raise ConfigError(k, "mixes a dotted key with a non-table value for its section")
+            nested[section][key] = v
+        elif isinstance(v, Mapping):
+            nested.setdefault(k, {})
+            nested[k].update(v)
+        else:
+            raise ConfigError(k, "expected \"section.key\" or a section table")
+    return nested
+
+
+def load_file(path: Path) -> dict[str, dict[str, Any]]:
+    """Read and validate one TOML file; TOML syntax errors name the file and line too."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("(file)", f"cannot read: {exc.strerror or exc}", str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("(syntax)", str(exc), str(path)) from None
+    return validate(data, source=str(path), text=text)
+
+
+class Config:
+    """The effective configuration: defaults with the layers merged in. Thread-safe to read: every
+    change builds a new nested dict and swaps the reference."""
+
+    def __init__(self, values: dict[str, dict[str, Any]], sources: list[str]):
+        self._values = values
+        self.sources = sources
+
+    @classmethod
+    def load(cls, config_path: Path | str | None = None, overrides: Mapping[str, Any] | None = None,
+             user_file: Path | None = None) -> Config:
+        """Defaults, then ``config_path`` (or the user file if it exists), then CLI ``overrides``
+        (dotted keys, ``None`` values ignored)."""
+        defaults_path = _defaults_path()
+        values = load_file(defaults_path)
+        missing = [f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys if k not in values.get(s, {})]
+        if missing:
+            raise ConfigError(", ".join(missing), "missing from the bundled defaults", str(defaults_path))
+        sources = [str(defaults_path)]
+        layer_path = Path(config_path) if config_path else (user_file or paths.user_config())
+        if config_path or layer_path.is_file():
+            _merge(values, load_file(layer_path))
+            sources.append(str(layer_path))
+        if overrides:
+            given = {k: v for k, v in overrides.items() if v is not None}
+            if given:
+                _merge(values, validate(from_dotted(given), source="command line"))
+                sources.append("command line")
+        return cls(values, sources)
+
+    def get(self, dotted: str | None = None) -> Any:
+        """A copy of one value (``"render.mode"``), one section (``"render"``) or everything."""
+        if not dotted:
+            return copy.deepcopy(self._values)
+        section, _, key = dotted.partition(".")
+        if section not in self._values or (key and key not in self._values[section]):
+            raise ConfigError(dotted, "unknown key")
+        return copy.deepcopy(self._values[section][key] if key else self._values[section])
+
+    def __getitem__(self, dotted: str) -> Any:
+        section, _, key = dotted.partition(".")
+        return self._values[section][key]
+
+    def set(self, params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+        """Apply a runtime change (same validator, runtime keys only); returns what changed."""
+        changes = validate(from_dotted(params), source="config.set", runtime=True)
+        values = copy.deepcopy(self._values)
+        _merge(values, changes)
+        self._values = values
+        return changes
+
+    def as_dict(self) -> dict[str, dict[str, Any]]:
+        return copy.deepcopy(self._values)
+
+
+def _defaults_path() -> Path:
+    try:
+        return paths.config_file("riftd.toml")
+    except ModuleNotFoundError:
+        # Editable installs may not resolve the data-only riftd.configs package (reported to the lead);
+        # the source tree's configs/ is the same file.
+        return Path(__file__).resolve().parents[1] / "configs" / "riftd.toml"
+
+
+def _merge(into: dict[str, dict[str, Any]], layer: Mapping[str, Mapping[str, Any]]) -> None:
+    for section, values in layer.items():
+        into.setdefault(section, {}).update(values)

@@ -1,0 +1,663 @@
+"""The socket API: JSON-RPC 2.0, one UTF-8 JSON object per ``\\n``-terminated line, on a Unix stream
+socket (docs/api.md is the reference).
+
+Shape (daemon-anchors.md 6): one asyncio loop on its own thread serves every client, so nothing a
+client does can stall the reader or the frame thread; handlers only read snapshots the pipeline
+publishes or take the tracker lock for a few microseconds. Safety: the socket is 0600 in a 0700
+directory, each peer's uid is checked with SO_PEERCRED, a flock on ``<socket>.lock`` proves no other
+instance owns the path before a stale socket is unlinked. Slow clients: responses apply
+backpressure (we stop reading a client whose replies it does not read), and subscriptions keep only
+the latest message per topic while its socket buffer is full (queue of one, with a dropped count),
+so no client can make the daemon's memory grow.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import errno
+import fcntl
+import json
+import logging
+import math
+import os
+import socket
+import stat
+import struct
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from riftd import PROTOCOL_VERSION, __version__, paths
+from riftd.config import ConfigError
+from riftd.logs import RateLimitedLog
+
+log = logging.getLogger("riftd.server")
+
+PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL_ERROR = -32700, -32600, -32601, -32602, -32603
+SERVER_ERROR, PERMISSION_DENIED, TOO_MANY_CLIENTS, LINE_TOO_LONG = -32000, -32001, -32002, -32003
+
+TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> notification method
+DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0}
+MAX_RATE_HZ = 1000.0
+
+
+class ServerError(RuntimeError):
+    """Cannot serve (socket in use, path not a socket, ...): the message says what to do."""
+
+
+class RpcError(Exception):
+    def __init__(self, code: int, message: str, data: Any = None):
+        super().__init__(message)
+        self.code, self.message, self.data = code, message, data
+
+
+def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
+    """(pid, uid, gid) of the process at the other end of a Unix socket (Linux SO_PEERCRED)."""
+    raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    return struct.unpack("3i", raw)
+
+
+def _dumps(obj: Any) -> bytes:
+    try:
+        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # NaN/Inf somewhere: JSON has no such numbers, send null instead
+        text = json.dumps(_no_nan(obj), separators=(",", ":"))
+    return text.encode() + b"\n"
+
+
+def _no_nan(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _no_nan(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_no_nan(x) for x in v]
+    return v
+
+
+def _error(id_: Any, code: int, message: str, data: Any = None) -> dict[str, Any]:
+    err: dict[str, Any] = {"code": code, "message": message}
+    if data is not None:
+        err["data"] = data
+    return {"jsonrpc": "2.0", "id": id_, "error": err}
+
+
+# ----------------------------------------------------------------------------- socket setup
+
+
+def systemd_listen_socket() -> socket.socket | None:
+    """The listening socket systemd passed (sd_listen_fds(3): fd 3, LISTEN_PID is us), or None."""
+    if os.environ.get("LISTEN_PID") != str(os.getpid()):
+        return None
+    try:
+        n = int(os.environ.get("LISTEN_FDS", "0"))
+    except ValueError:
+        return None
+    if n < 1:
+        return None
+    for var in ("LISTEN_PID", "LISTEN_FDS", "LISTEN_FDNAMES"):
+        os.environ.pop(var, None)  # not inherited by children
+    sock = socket.socket(fileno=3)
+    if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_STREAM:
+        raise ServerError(f"systemd passed fd 3 as {sock.family!r}/{sock.type!r}; riftd.socket must be a "
+                          "ListenStream= Unix socket")
+    return sock
+
+
+def sd_notify(message: str) -> bool:
+    """Send a systemd notification (``READY=1``...) when run as Type=notify; no-op otherwise."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(message.encode(), addr)
+        return True
+    except OSError as exc:
+        log.warning("sd_notify failed: %s", exc)
+        return False
+
+
+class SocketPath:
+    """Owns a socket path: the 0700 directory, the instance lock, the 0600 socket, and cleanup."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
+        self._lock_fd: int | None = None
+        self._inode: tuple[int, int] | None = None
+
+    def _prepare_dir(self) -> None:
+        d = self.path.parent
+        if not d.exists():
+            d.mkdir(parents=True, mode=0o700)
+            os.chmod(d, 0o700)  # mkdir's mode is filtered by the umask
+            return
+        st = d.stat()
+        if st.st_uid == os.getuid() and st.st_mode & 0o077 and d == paths.runtime_dir():
+            os.chmod(d, 0o700)
+        elif st.st_mode & 0o077:
+            log.warning("socket directory %s is mode %o (not 0700); the socket itself is 0600 and other "
+                        "users are refused by uid", d, stat.S_IMODE(st.st_mode))
+
+    def bind(self) -> socket.socket:
+        self._prepare_dir()
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise ServerError(f"another riftd (pid {other}) is serving {self.path}; stop it, or use "
+                              "--socket PATH for a second instance") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+        try:
+            if self.path.exists() or self.path.is_symlink():
+                mode = self.path.lstat().st_mode
+                if not stat.S_ISSOCK(mode):
+                    raise ServerError(f"{self.path} exists and is not a socket; refusing to replace it")
+                self.path.unlink()  # stale: the lock says nobody serves it
+                log.info("removed stale socket %s", self.path)
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                sock.bind(str(self.path))
+            except OSError as exc:
+                sock.close()
+                hint = " (path too long for a Unix socket: 107 bytes at most)" if exc.errno == errno.EINVAL \
+                    or len(str(self.path)) > 107 else ""
+                raise ServerError(f"cannot bind {self.path}: {exc.strerror}{hint}") from None
+            os.chmod(self.path, 0o600)  # before listen(): nobody can connect in between
+            st = self.path.stat()
+            self._inode = (st.st_dev, st.st_ino)
+            sock.listen(128)
+            sock.setblocking(False)
+            return sock
+        except BaseException:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        """Remove the socket (if it is still the one we bound) and the lock file."""
+        if self._inode is not None:
+            with contextlib.suppress(OSError):
+                st = self.path.stat()
+                if (st.st_dev, st.st_ino) == self._inode:
+                    self.path.unlink()
+            self._inode = None
+        if self._lock_fd is not None:
+            with contextlib.suppress(OSError):
+                self.lock_path.unlink()
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+
+# ----------------------------------------------------------------------------- connections
+
+
+class _Subscription:
+    __slots__ = ("conn", "delivered", "dropped", "last_key", "next_due", "period", "topic")
+
+    def __init__(self, conn: Connection, topic: str, rate_hz: float, now: float):
+        self.conn, self.topic = conn, topic
+        self.period = 1.0 / rate_hz
+        self.next_due = now
+        self.delivered = 0
+        self.dropped = 0
+        self.last_key: Any = None
+
+
+class Connection(asyncio.Protocol):
+    """One client. Reads lines, answers requests in order, holds one pending message per topic."""
+
+    def __init__(self, server: Server):
+        self.server = server
+        self.transport: asyncio.Transport | None = None
+        self.buf = bytearray()
+        self.paused = False
+        self.closing = False
+        self.pending: dict[str, tuple[bytes, _Subscription]] = {}  # topic -> newest undelivered message
+        self.subs: dict[str, _Subscription] = {}
+        self.peer: tuple[int, int, int] | None = None
+
+    # asyncio.Protocol ---------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        try:
+            self.peer = peer_credentials(sock)
+        except OSError as exc:
+            self._refuse(PERMISSION_DENIED, f"cannot read peer credentials: {exc}")
+            return
+        if self.peer[1] != os.getuid():
+            self.server.faults("foreign_uid", f"refused a connection from uid {self.peer[1]} (pid {self.peer[0]})")
+            self._refuse(PERMISSION_DENIED, "permission denied: riftd serves only its own user")
+            return
+        if len(self.server.connections) >= self.server.max_clients:
+            self.server.faults("too_many_clients", f"refused a client: {self.server.max_clients} connected")
+            self._refuse(TOO_MANY_CLIENTS, f"too many clients ({self.server.max_clients})")
+            return
+        self.server.connections.add(self)
+        transport.set_write_buffer_limits(high=256 * 1024)  # type: ignore[attr-defined]
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.closing = True
+        self.server.connections.discard(self)
+        for sub in self.subs.values():
+            self.server.subscriptions.discard(sub)
+        self.subs.clear()
+        self.pending.clear()
+
+    def pause_writing(self) -> None:
+        # The client is not reading. Stop reading its requests too (their replies would pile up).
+        self.paused = True
+        if self.transport is not None and not self.closing:
+            self.transport.pause_reading()
+
+    def resume_writing(self) -> None:
+        self.paused = False
+        if self.transport is None or self.closing:
+            return
+        pending, self.pending = self.pending, {}
+        for data, sub in pending.values():
+            self.transport.write(data)
+            sub.delivered += 1
+        if not self.paused:
+            self.transport.resume_reading()
+
+    def data_received(self, data: bytes) -> None:
+        if self.closing:
+            return
+        self.buf += data
+        limit = self.server.max_line_bytes
+        while True:
+            nl = self.buf.find(b"\n")
+            if nl < 0:
+                if len(self.buf) > limit:
+                    self._too_long()
+                return
+            if nl > limit:
+                self._too_long()
+                return
+            line = bytes(self.buf[:nl])
+            del self.buf[: nl + 1]
+            self._handle_line(line)
+            if self.closing:
+                return
+
+    def eof_received(self) -> bool | None:
+        if self.buf.strip():  # a last request without its newline: answer it anyway
+            line, self.buf = bytes(self.buf), bytearray()
+            self._handle_line(line)
+        return False
+
+    # ------------------------------------------------------------------------
+    def _refuse(self, code: int, message: str) -> None:
+        self.closing = True
+        assert self.transport is not None
+        self.transport.write(_dumps(_error(None, code, message)))
+        self.transport.close()
+
+    def _too_long(self) -> None:
+        self.server.faults("line_too_long", "a client sent a line over the limit; disconnected")
+        self.buf.clear()
+        self._refuse(LINE_TOO_LONG, f"request line longer than {self.server.max_line_bytes} bytes; closing")
+
+    def send(self, data: bytes) -> None:
+        if self.transport is not None and not self.closing:
+            self.transport.write(data)
+
+    def notify(self, topic: str, data: bytes, sub: _Subscription) -> None:
+        if self.closing:
+            return
+        if self.paused:
+            if topic in self.pending:
+                sub.dropped += 1
+            self.pending[topic] = (data, sub)
+            return
+        self.send(data)
+        sub.delivered += 1
+
+    def _handle_line(self, line: bytes) -> None:
+        if not line.strip():
+            return
+        try:
+            req = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            self.server.faults("parse_error", "a client sent a line that is not UTF-8 JSON", logging.INFO)
+            self.send(_dumps(_error(None, PARSE_ERROR, f"parse error: {exc}")))
+            return
+        if isinstance(req, list):
+            if not req:
+                self.send(_dumps(_error(None, INVALID_REQUEST, "invalid request: empty batch")))
+                return
+            self.server.loop.create_task(self._batch(req))
+            return
+        result = self.server.dispatch(self, req)
+        if asyncio.iscoroutine(result):
+            self.server.loop.create_task(self._finish(result))
+        elif result is not None:
+            self.send(_dumps(result))
+
+    async def _finish(self, coro: Any) -> None:
+        reply = await coro
+        if reply is not None:
+            self.send(_dumps(reply))
+
+    async def _batch(self, reqs: list[Any]) -> None:
+        replies = []
+        for r in reqs:
+            out = self.server.dispatch(self, r)
+            if asyncio.iscoroutine(out):
+                out = await out
+            if out is not None:
+                replies.append(out)
+        if replies:
+            self.send(_dumps(replies))
+
+
+# ----------------------------------------------------------------------------- the server
+
+
+class Server:
+    """Serves a Pipeline on a Unix socket from its own thread (``start``/``stop``)."""
+
+    def __init__(self, pipeline: Any, socket_path: Path | None = None, *, listen_sock: socket.socket | None = None,
+                 max_clients: int | None = None, max_line_bytes: int | None = None,
+                 status_rate_hz: float | None = None, snapshot_dir: Path | None = None):
+        cfg = pipeline.config
+        self.pipeline = pipeline
+        self.socket_path = Path(socket_path) if socket_path else None
+        self._listen_sock = listen_sock
+        self._owned_path: SocketPath | None = None
+        self.max_clients = max_clients or cfg["server.max_clients"]
+        self.max_line_bytes = max_line_bytes or cfg["server.max_line_bytes"]
+        self.status_rate_hz = status_rate_hz or cfg["server.status_rate_hz"]
+        self.snapshot_dir = Path(snapshot_dir) if snapshot_dir else _snapshot_dir(cfg["render.snapshot_dir"])
+        self.faults = RateLimitedLog(log)
+        self.connections: set[Connection] = set()
+        self.subscriptions: set[_Subscription] = set()
+        self.loop: asyncio.AbstractEventLoop = asyncio.new_event_loop()
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._stopped = asyncio.Event()
+        self._wake: asyncio.Event | None = None
+        self._started = time.monotonic()
+        self.requests = 0
+        self.methods: dict[str, Callable[[Connection, dict[str, Any]], Any]] = {
+            "version": self.m_version,
+            "status": self.m_status,
+            "pose": self.m_pose,
+            "stats": self.m_stats,
+            "frames": self.m_frames,
+            "config.get": self.m_config_get,
+            "config.set": self.m_config_set,
+            "recenter": self.m_recenter,
+            "snapshot": self.m_snapshot,
+            "subscribe": self.m_subscribe,
+            "unsubscribe": self.m_unsubscribe,
+        }
+
+    # lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        """Bind (or adopt the systemd socket) in the caller's thread so errors surface here, then serve."""
+        if self._listen_sock is None:
+            if self.socket_path is None:
+                self.socket_path = paths.default_socket()
+            self._owned_path = SocketPath(self.socket_path)
+            self._listen_sock = self._owned_path.bind()
+        self._thread = threading.Thread(target=self._run, name="riftd-server", daemon=True)
+        self._thread.start()
+        self._ready.wait(10)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            self.loop.run_until_complete(self._main())
+        finally:
+            self.loop.close()
+
+    async def _main(self) -> None:
+        self._wake = asyncio.Event()
+        srv = await self.loop.create_unix_server(lambda: Connection(self), sock=self._listen_sock)
+        ticker = self.loop.create_task(self._ticker())
+        self._ready.set()
+        log.info("serving", extra={"fields": {"socket": str(self.socket_path or "systemd fd 3")}})
+        await self._stopped.wait()
+        ticker.cancel()
+        srv.close()
+        for c in list(self.connections):
+            if c.transport is not None:
+                c.transport.close()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(srv.wait_closed(), 1.0)
+
+    def stop(self) -> None:
+        """Stop serving, close clients, remove the socket and the lock (not a systemd-owned socket)."""
+        if self._thread is not None and self._thread.is_alive():
+            self.loop.call_soon_threadsafe(self._stopped.set)
+            self._thread.join(5)
+        if self._owned_path is not None:
+            self._owned_path.release()
+            self._owned_path = None
+
+    # dispatch --------------------------------------------------------------------
+    def dispatch(self, conn: Connection, req: Any) -> Any:
+        """One request object -> a reply dict, None (notification), or a coroutine giving either."""
+        self.requests += 1
+        if not isinstance(req, dict):
+            return _error(None, INVALID_REQUEST, "invalid request: expected a JSON object")
+        id_ = req.get("id")
+        is_notification = "id" not in req
+        if req.get("jsonrpc") != "2.0" or not isinstance(req.get("method"), str):
+            return _error(id_ if isinstance(id_, str | int) else None, INVALID_REQUEST,
+                          'invalid request: needs "jsonrpc": "2.0" and a string "method"')
+        handler = self.methods.get(req["method"])
+        if handler is None:
+            return None if is_notification else _error(id_, METHOD_NOT_FOUND,
+                                                       f"method not found: {req['method']}",
+                                                       {"methods": sorted(self.methods)})
+        params = req.get("params", {})
+        if params is None:
+            params = {}
+        if not isinstance(params, dict):
+            return None if is_notification else _error(id_, INVALID_PARAMS,
+                                                       "invalid params: expected an object (named params)")
+        try:
+            result = handler(conn, params)
+        except RpcError as exc:
+            return None if is_notification else _error(id_, exc.code, exc.message, exc.data)
+        except Exception as exc:
+            log.exception("handler %s failed", req["method"])
+            return None if is_notification else _error(id_, INTERNAL_ERROR, f"internal error: {exc!r}")
+        if asyncio.iscoroutine(result):
+            return self._await_reply(id_, is_notification, result)
+        return None if is_notification else {"jsonrpc": "2.0", "id": id_, "result": result}
+
+    async def _await_reply(self, id_: Any, is_notification: bool, coro: Any) -> Any:
+        try:
+            result = await coro
+        except RpcError as exc:
+            return None if is_notification else _error(id_, exc.code, exc.message, exc.data)
+        except Exception as exc:
+            return None if is_notification else _error(id_, SERVER_ERROR, str(exc))
+        return None if is_notification else {"jsonrpc": "2.0", "id": id_, "result": result}
+
+    # methods ---------------------------------------------------------------------
+    def m_version(self, conn: Connection, params: dict) -> dict:
+        _no_params(params)
+        return {"riftd": __version__, "protocol": PROTOCOL_VERSION}
+
+    def m_status(self, conn: Connection, params: dict) -> dict:
+        _no_params(params)
+        return self._status()
+
+    def _status(self) -> dict:
+        st = self.pipeline.status()
+        st["clients"] = len(self.connections)
+        st["socket"] = str(self.socket_path) if self.socket_path else "systemd"
+        return st
+
+    def m_pose(self, conn: Connection, params: dict) -> dict:
+        _only(params, {"at"})
+        at = params.get("at")
+        if at is not None and (isinstance(at, bool) or not isinstance(at, int | float) or not math.isfinite(at)):
+            raise RpcError(INVALID_PARAMS, "invalid params: at must be a finite number (device seconds)")
+        try:
+            pose = self.pipeline.pose(at)
+        except ValueError as exc:
+            raise RpcError(INVALID_PARAMS, f"invalid params: {exc}") from None
+        if pose is None:
+            raise RpcError(SERVER_ERROR, f"no pose yet: no samples have arrived (state: {self.pipeline.state()})")
+        return pose
+
+    def m_stats(self, conn: Connection, params: dict) -> dict:
+        _no_params(params)
+        return self.pipeline.stats()
+
+    def m_frames(self, conn: Connection, params: dict) -> list:
+        _only(params, {"last"})
+        n = params.get("last", 10)
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise RpcError(INVALID_PARAMS, "invalid params: last must be a non-negative integer")
+        return self.pipeline.recent_frames(n)
+
+    def m_config_get(self, conn: Connection, params: dict) -> Any:
+        _only(params, {"key"})
+        key = params.get("key")
+        if key is not None and not isinstance(key, str):
+            raise RpcError(INVALID_PARAMS, "invalid params: key must be a string like \"render.mode\"")
+        try:
+            return self.pipeline.config.get(key)
+        except ConfigError as exc:
+            raise RpcError(INVALID_PARAMS, f"invalid params: {exc}", {"key": exc.key, "reason": exc.reason}) from None
+
+    def m_config_set(self, conn: Connection, params: dict) -> dict:
+        if not params:
+            raise RpcError(INVALID_PARAMS, "invalid params: nothing to set (e.g. {\"render.mode\": \"full\"})")
+        try:
+            changed = self.pipeline.set_config(params)
+        except ConfigError as exc:
+            raise RpcError(INVALID_PARAMS, f"invalid params: {exc.key}: {exc.reason}",
+                           {"key": exc.key, "reason": exc.reason}) from None
+        return {"changed": changed, "applies_from_frame": self.pipeline.frames}
+
+    def m_recenter(self, conn: Connection, params: dict) -> dict:
+        _no_params(params)
+        if self.pipeline.pose_snapshot is None:
+            raise RpcError(SERVER_ERROR, "cannot recenter: no samples have arrived yet")
+        self.pipeline.recenter()
+        return {"recentered": True, "t": self.pipeline.pose_snapshot["t"]}
+
+    async def m_snapshot(self, conn: Connection, params: dict) -> dict:
+        _only(params, {"path"})
+        frame = self.pipeline.stats()["last_frame"]
+        index = frame["index"] if frame else 0
+        path = params.get("path")
+        if path is not None and not isinstance(path, str):
+            raise RpcError(INVALID_PARAMS, "invalid params: path must be a string")
+        target = Path(path) if path else self.snapshot_dir / f"snapshot_{int(time.time())}_{index:06d}.png"
+        fut = self.pipeline.request_snapshot(target)
+        try:
+            written = await asyncio.wait_for(asyncio.wrap_future(fut), 30.0)
+        except concurrent.futures.CancelledError:
+            raise RpcError(SERVER_ERROR, "snapshot cancelled") from None
+        except TimeoutError:
+            raise RpcError(SERVER_ERROR, "snapshot timed out (frame thread busy)") from None
+        return {"path": written, "frame": index}
+
+    def m_subscribe(self, conn: Connection, params: dict) -> dict:
+        _only(params, {"topic", "rate_hz"})
+        topic = params.get("topic")
+        if topic not in TOPICS:
+            raise RpcError(INVALID_PARAMS, f"invalid params: topic must be one of {sorted(TOPICS)}")
+        rate = params.get("rate_hz", DEFAULT_RATE_HZ[topic] if topic != "status" else self.status_rate_hz)
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate <= MAX_RATE_HZ:
+            raise RpcError(INVALID_PARAMS, f"invalid params: rate_hz must be in (0, {MAX_RATE_HZ:g}]")
+        old = conn.subs.pop(topic, None)
+        if old is not None:
+            self.subscriptions.discard(old)
+        sub = _Subscription(conn, topic, float(rate), self.loop.time())
+        conn.subs[topic] = sub
+        self.subscriptions.add(sub)
+        if self._wake is not None:
+            self._wake.set()
+        return {"topic": topic, "rate_hz": float(rate), "method": TOPICS[topic]}
+
+    def m_unsubscribe(self, conn: Connection, params: dict) -> dict:
+        _only(params, {"topic"})
+        topic = params.get("topic")
+        sub = conn.subs.pop(topic, None) if isinstance(topic, str) else None
+        if sub is None:
+            raise RpcError(INVALID_PARAMS, f"invalid params: not subscribed to {topic!r}")
+        self.subscriptions.discard(sub)
+        conn.pending.pop(topic, None)
+        return {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
+
+    # notifications ---------------------------------------------------------------
+    async def _ticker(self) -> None:
+        """One timer for every subscription: each message is built and serialised once per tick and
+        handed to every due subscriber (latest-only for those whose socket is full)."""
+        assert self._wake is not None
+        while True:
+            if not self.subscriptions:
+                self._wake.clear()
+                await self._wake.wait()
+                continue
+            now = self.loop.time()
+            built: dict[str, tuple[Any, bytes | None]] = {}
+            next_due = math.inf
+            for sub in list(self.subscriptions):
+                if sub.next_due <= now:
+                    if sub.topic not in built:
+                        built[sub.topic] = self._message(sub.topic)
+                    key, data = built[sub.topic]
+                    if data is not None and (sub.topic == "status" or key != sub.last_key):
+                        sub.last_key = key
+                        sub.conn.notify(sub.topic, data, sub)
+                    sub.next_due = max(sub.next_due + sub.period, now)
+                next_due = min(next_due, sub.next_due)
+            self._wake.clear()
+            delay = max(0.0, next_due - self.loop.time())
+            with contextlib.suppress(asyncio.TimeoutError, TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), delay)
+
+    def _message(self, topic: str) -> tuple[Any, bytes | None]:
+        """(a key telling whether it changed, the serialised notification or None if nothing yet)."""
+        if topic == "pose":
+            pose = self.pipeline.pose_snapshot
+            if pose is None:
+                return None, None
+            return pose["t"], _dumps({"jsonrpc": "2.0", "method": "pose", "params": pose})
+        if topic == "frames":
+            frame = self.pipeline.stats()["last_frame"]
+            if frame is None:
+                return None, None
+            return frame["index"], _dumps({"jsonrpc": "2.0", "method": "frame", "params": frame})
+        status = self._status()
+        return None, _dumps({"jsonrpc": "2.0", "method": "status", "params": status})
+
+
+def _no_params(params: dict) -> None:
+    if params:
+        raise RpcError(INVALID_PARAMS, f"invalid params: this method takes none (got {sorted(params)})")
+
+
+def _only(params: dict, allowed: set[str]) -> None:
+    extra = set(params) - allowed
+    if extra:
+        raise RpcError(INVALID_PARAMS, f"invalid params: unknown {sorted(extra)} (allowed: {sorted(allowed)})")
+
+
+def _snapshot_dir(configured: str) -> Path:
+    if configured:
+        return Path(configured).expanduser()
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "riftd" / "snapshots"
