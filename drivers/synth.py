@@ -250,6 +250,7 @@ class SynthResult:
     garbage_kinds: dict[str, int]
     stall_reports: list[int]  # indices of reports with NumSamples > 2
     dropped_by_cap: int  # samples the 254-sample cap threw away
+    cap_events: int  # times the cap struck (each a counter gap)
     features: dict[int, bytes]  # feature GET answers written
     keepalives: int
     serial: str
@@ -331,10 +332,11 @@ def synth_capture(
         stalled[(truth.t >= start) & (truth.t < start + dur)] = True
     groups: list[list[int]] = []
     pending: list[int] = []
-    dropped_by_cap = 0
+    dropped_by_cap = cap_events = 0
     for k in range(n):
         if len(pending) >= codec.MAX_NUM_SAMPLES:  # FW cap: throw the accumulation away, keep the new one
             dropped_by_cap += len(pending)
+            cap_events += 1
             pending = []
         pending.append(k)
         missed = double_every and (k % double_every == double_every - 1) and len(pending) == 1
@@ -458,6 +460,7 @@ def synth_capture(
         garbage_kinds=garbage_kinds,
         stall_reports=[int(i) for i in many],
         dropped_by_cap=dropped_by_cap,
+        cap_events=cap_events,
         features=answers,
         keepalives=n_keep,
         serial=serial,

@@ -49,7 +49,7 @@ class CaptureCounts:
 
     urbs: int = 0
     foreign_urbs: int = 0  # other devices on the bus
-    submit_only: int = 0  # submits and data-less completions with nothing to deliver
+    submit_only: int = 0  # interrupt submits (no data yet: usbmon logs each poll twice)
     in_errors: int = 0  # interrupt IN completions with a non-zero status
     other_control: int = 0  # descriptor requests, SET_IDLE, ...
     unmatched_completions: int = 0
@@ -232,8 +232,14 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
     counts = CaptureCounts(urbs=len(raw.offset))
     c = _decode_headers(raw, counts)
     has_data = c["valid"] & (c["data_len"] > 0)
+    # Successful interrupt IN completions, empty ones included (the stream counts those as malformed);
+    # failed ones (unlinked at close, unplug) carry no report and are counted as in_errors.
     is_in = (
-        c["valid"] & (c["urb_type"] == h.URB_COMPLETE) & (c["xfer"] == h.XFER_INTERRUPT) & (c["ep"] == IN_ENDPOINT) & has_data
+        c["valid"]
+        & (c["urb_type"] == h.URB_COMPLETE)
+        & (c["xfer"] == h.XFER_INTERRUPT)
+        & (c["ep"] == IN_ENDPOINT)
+        & (c["status"] == 0)
     )
     first_byte = np.zeros(len(raw.offset), np.uint8)
     if has_data.any():
