@@ -1,0 +1,466 @@
+"""IN reports -> per-sample records on one unwrapped device timeline, with every anomaly counted.
+
+Rules (dk2-hid.md §2.3, §7):
+
+* Device time. The 32-bit us SampleTimestamp (newest sample of a report) is unwrapped by accumulating the
+  signed 32-bit difference to the previous accepted report. Frame and tracking timestamps share that
+  clock: they are anchored to the sample timestamp once, ``ts + s32(frame_ts - ts)``, then unwrapped the
+  same way. FrameCount and TrackingCount only count up and are unwrapped with unsigned 16-bit deltas.
+  ``t_device_s`` is seconds since the stream's first emitted sample.
+* Sample counter. The 16-bit SampleCount is unwrapped with help from the timestamp: of all values
+  congruent to it mod 2^16, the one that best fits the elapsed microseconds is taken, so that even a stall
+  longer than one counter wrap (65.5 s) counts the right number of lost samples.
+* Expansion. With n <= 2 samples, sample i is at SampleTimestamp - (n-1-i) ms. With n > 2, slot 0 is the
+  firmware's average of the first n-1 samples; it is emitted once, ``averaged=True``, carrying the counter
+  of the first sample it folds in and the *midpoint* time of the samples it averages
+  (SampleTimestamp - n/2 ms): an average over a window estimates the signal at the window centre, and a
+  fusion filter integrating from there sees the full n ms between the reports. Slot 1 is the newest sample.
+  ``averaged_samples`` counts the n-1 samples folded in, ``dropped_samples`` the n-2 that are not delivered
+  individually. The 254 cap (the FW then discards the average and advances SampleCount) shows up as a
+  counter gap and is counted as dropped. DK1-format reports (id 1, 3 slots, ms counter) follow the same
+  rules with slot 0 averaging n-2 samples when n > 3.
+* Anomalies, each counted in ``stats`` and logged through ``log(kind, message)`` (rate limited there):
+  malformed reports (``MalformedReport`` kinds) are skipped; a report with the same counter and
+  timestamp as the last accepted one is a duplicate; one that is older (timestamp or counter going back)
+  is out of order and skipped. A clock jump far back (> 1 s) or 8 out-of-order reports in a row mean the
+  device restarted: the stream *resyncs*, continuing its timeline from the last sample plus the host time
+  elapsed (at least n ms), and counts a gap.
+* Counting identity (without resyncs): samples + dropped_samples == counter span of the accepted reports.
+  A reordered report is counted as out of order and, at its successor, as a gap.
+
+``feed_array`` decodes whole arrays with :mod:`.vectorized` and handles runs of ordinary reports with numpy;
+everything else goes through the same per-report step as ``feed``, so both give identical output and stats.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..base import REPORT_DTYPE, SAMPLE_DTYPE, SampleBatch, StreamStats
+from .codec import Dk1Report, MalformedReport, TrackerReport, decode_report
+from .vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_tracker_array
+
+LogFn = Callable[[str, str], None]
+
+REORDER_WINDOW_US = 1_000_000  # a clock further back than this is a device restart, not a reorder
+RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row also mean a restart
+_RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
+_IN_IDS = (TrackerReport.REPORT_ID, Dk1Report.REPORT_ID)
+
+
+def _s32(v: int) -> int:
+    v &= 0xFFFFFFFF
+    return v - (1 << 32) if v & 0x80000000 else v
+
+
+def _s16(v: int) -> int:
+    v &= 0xFFFF
+    return v - (1 << 16) if v & 0x8000 else v
+
+
+class _RateLimitedLog:
+    """Fallback for ``log``: the first message of each kind at once, then one per ``interval_s``."""
+
+    def __init__(self, interval_s: float = 5.0):
+        self._logger = logging.getLogger("riftd.drivers")
+        self._interval = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, kind: str, message: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(kind)
+        if last is not None and now - last < self._interval:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        self._last[kind] = now
+        more = self._suppressed.pop(kind, 0)
+        self._logger.warning("%s%s", message, f" ({more} more since last report)" if more else "")
+
+
+class _Last:
+    """Raw and unwrapped fields of the last accepted report."""
+
+    __slots__ = ("fc_raw", "fc_u", "fmt", "fts_raw", "fts_u", "n", "sc_raw", "sc_u", "t_host",
+                 "tc_raw", "tc_u", "ts_raw", "ts_u", "tts_raw", "tts_u")  # fmt: skip
+
+    def __init__(self, **kw: int | float) -> None:
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+class SampleStream:
+    """Turns DK2 (and DK1-format) IN reports into ``SampleBatch`` objects; see the module docstring."""
+
+    def __init__(self, log: LogFn | None = None):
+        self._log: LogFn = log if log is not None else _RateLimitedLog()
+        self._stats = StreamStats()
+        self._last: _Last | None = None
+        self._t0_us: int | None = None  # unwrapped device time of the first emitted sample
+        self._end_us = 0  # time of the newest emitted sample
+        self._fc: tuple[int, int] | None = None  # (raw, unwrapped) frame / tracking counters
+        self._tc: tuple[int, int] | None = None
+        self._after_reset = False
+        self._ooo_run = 0
+        self._out_samples: list[tuple] = []
+        self._out_reports: list[tuple] = []
+
+    @property
+    def stats(self) -> StreamStats:
+        return self._stats
+
+    def reset(self) -> None:
+        """Call after a reconnect. Counters and the timeline are kept; the next report continues the
+        timeline if its clock is consistent with the host time elapsed, otherwise the stream resyncs."""
+        self._after_reset = self._last is not None
+        self._ooo_run = 0
+
+    # ------------------------------------------------------------------------------------------- scalar
+
+    def feed(self, data: bytes | bytearray | memoryview, t_host_s: float) -> SampleBatch:
+        """Decode one IN report and return its samples (empty if it was skipped; see ``stats``)."""
+        self._step_bytes(data, float(t_host_s))
+        return self._flush()
+
+    def _step_bytes(self, data: bytes | bytearray | memoryview, t_host: float) -> None:
+        try:
+            if len(data) and data[0] not in _IN_IDS:
+                raise MalformedReport("wrong_id", f"report id {data[0]} is not an IN report (1 or 11)")
+            rep = decode_report(data)
+        except MalformedReport as e:
+            self._malformed(e.kind, e.detail)
+            return
+        if isinstance(rep, TrackerReport):
+            self._step_dk2(rep, t_host)
+        else:
+            self._step_dk1(rep, t_host)
+
+    def _malformed(self, kind: str, detail: str) -> None:
+        st = self._stats
+        st.malformed_reports += 1
+        st.malformed_by_kind[kind] = st.malformed_by_kind.get(kind, 0) + 1
+        self._log(f"malformed:{kind}", f"skipped malformed IN report: {detail}")
+
+    def _host_dt_us(self, t_host: float) -> int:
+        last = self._last
+        dt = t_host - last.t_host if last is not None else 0.0
+        return round(dt * 1e6) if math.isfinite(dt) and dt > 0 else 0
+
+    def _skip_older(self, what: str, t_host: float) -> bool:
+        """Count an out-of-order report; True if the run is long enough to resync on it instead."""
+        if self._ooo_run + 1 >= RESYNC_AFTER_OUT_OF_ORDER:
+            return True
+        self._ooo_run += 1
+        self._stats.out_of_order_reports += 1
+        self._log("out_of_order", f"skipped out-of-order IN report ({what})")
+        return False
+
+    def _resync_log(self, why: str) -> None:
+        self._stats.gaps += 1
+        self._log("resync", f"device clock discontinuity ({why}): timeline continued from host time")
+
+    def _step_dk2(self, r: TrackerReport, t_host: float) -> None:
+        last, n = self._last, r.num_samples
+        resync = ""
+        if last is not None and last.fmt == 11:
+            d_ts = _s32(r.timestamp_us - last.ts_raw)
+            end_sc = last.sc_u + last.n
+            delta0 = (r.sample_count - end_sc) & 0xFFFF
+            m = (d_ts - 1000 * (n + delta0) + 32_768_000) // 65_536_000  # counter wraps the clock implies
+            gap = delta0 + 65536 * m
+            if d_ts == 0 and r.sample_count == last.sc_raw:
+                self._stats.duplicate_reports += 1
+                self._log("duplicate", "skipped duplicate IN report")
+                return
+            if self._after_reset and (d_ts <= 0 or gap < 0 or abs(d_ts - self._host_dt_us(t_host)) > 1e6):
+                resync = "after reconnect"
+            elif d_ts <= 0 or gap < 0:
+                if d_ts < -REORDER_WINDOW_US:
+                    resync = "clock went back"
+                elif self._skip_older("timestamp went back" if d_ts <= 0 else "counter went back", t_host):
+                    resync = "clock went back repeatedly"
+                else:
+                    return
+            if not resync:
+                if gap:
+                    self._stats.dropped_samples += gap
+                    self._stats.gaps += 1
+                    self._log("gap", f"{gap} samples lost before sample {end_sc + gap}")
+                ts_u = last.ts_u + d_ts
+                fts_u = last.fts_u + _s32(r.frame_timestamp_us - last.fts_raw)
+                tts_u = last.tts_u + _s32(r.tracking_timestamp_us - last.tts_raw)
+                self._accept_dk2(r, t_host, end_sc + gap, ts_u, fts_u, tts_u)
+                return
+        elif last is not None:
+            resync = "stream format changed"
+        if last is None:  # the stream's first report
+            ts_u, sc_u = r.timestamp_us, r.sample_count
+            self._t0_us = ts_u - _slot0_offset_us(n)
+        else:
+            self._resync_log(resync)
+            ts_u = self._end_us + max(1000 * n, self._host_dt_us(t_host))
+            end_sc = last.sc_u + last.n
+            sc_u = end_sc + ((r.sample_count - end_sc) & 0xFFFF)
+        fts_u = ts_u + _s32(r.frame_timestamp_us - r.timestamp_us)
+        tts_u = ts_u + _s32(r.tracking_timestamp_us - r.timestamp_us)
+        self._accept_dk2(r, t_host, sc_u, ts_u, fts_u, tts_u)
+
+    def _count_up(self, prev: tuple[int, int] | None, raw: int) -> int:
+        return raw if prev is None else prev[1] + ((raw - prev[0]) & 0xFFFF)
+
+    def _accept_dk2(self, r: TrackerReport, t_host: float, sc_u: int, ts_u: int, fts_u: int, tts_u: int):
+        n, t0 = r.num_samples, self._t0_us
+        fc_u = self._count_up(self._fc, r.frame_count)
+        tc_u = self._count_up(self._tc, r.tracking_count)
+        self._fc, self._tc = (r.frame_count, fc_u), (r.tracking_count, tc_u)
+        self._last = _Last(fmt=11, n=n, sc_raw=r.sample_count, sc_u=sc_u, ts_raw=r.timestamp_us, ts_u=ts_u,
+                           fts_raw=r.frame_timestamp_us, fts_u=fts_u, tts_raw=r.tracking_timestamp_us,
+                           tts_u=tts_u, t_host=t_host)  # fmt: skip
+        self._after_reset, self._ooo_run, self._end_us = False, 0, ts_u
+        rec = self._out_samples.append
+        rec(((ts_u - _slot0_offset_us(n) - t0) / 1e6, t_host, sc_u, r.accel[0], r.gyro[0], r.mag,
+             r.temperature_c, n > 2))  # fmt: skip
+        if n >= 2:
+            rec(((ts_u - t0) / 1e6, t_host, sc_u + n - 1, r.accel[1], r.gyro[1], r.mag, r.temperature_c, False))
+        self._out_reports.append((t_host, (ts_u - t0) / 1e6, sc_u, n, r.command_id, fc_u, (fts_u - t0) / 1e6,
+                                  r.frame_id, r.tracking_pattern, tc_u, (tts_u - t0) / 1e6))  # fmt: skip
+        self._count_accepted(n, 2)
+
+    def _count_accepted(self, n: int, slots: int) -> None:
+        st = self._stats
+        st.reports += 1
+        if n > slots:
+            st.samples += slots
+            st.averaged_samples += n - slots + 1
+            st.dropped_samples += n - slots
+        else:
+            st.samples += n
+
+    def _step_dk1(self, r: Dk1Report, t_host: float) -> None:
+        """DK1 format: the only clock is the 16-bit sample number of the first sample (1 kHz)."""
+        last, n = self._last, r.num_samples
+        resync = ""
+        if last is not None and last.fmt == 1:
+            end_sc = last.sc_u + last.n
+            d = _s16(r.timestamp_ms - last.sc_raw)
+            gap = _s16(r.timestamp_ms - end_sc)
+            if d == 0 and n == last.n:
+                self._stats.duplicate_reports += 1
+                self._log("duplicate", "skipped duplicate IN report")
+                return
+            if self._after_reset and (d <= 0 or gap < 0):
+                resync = "after reconnect"
+            elif d <= 0 or gap < 0:
+                if self._skip_older("DK1 counter went back", t_host):
+                    resync = "DK1 counter went back repeatedly"
+                else:
+                    return
+            if not resync:
+                if gap:
+                    self._stats.dropped_samples += gap
+                    self._stats.gaps += 1
+                    self._log("gap", f"{gap} samples lost before sample {end_sc + gap}")
+                self._accept_dk1(r, t_host, end_sc + gap, last.ts_u + 1000 * (gap + n))
+                return
+        elif last is not None:
+            resync = "stream format changed"
+        if last is None:
+            sc_u = r.timestamp_ms
+            ts_u = 1000 * (sc_u + n - 1)
+            self._t0_us = ts_u - _dk1_slot_offsets_us(n)[0]
+        else:
+            self._resync_log(resync)
+            end_sc = last.sc_u + last.n
+            sc_u = end_sc + ((r.timestamp_ms - end_sc) & 0xFFFF)
+            ts_u = self._end_us + max(1000 * n, self._host_dt_us(t_host))
+        self._accept_dk1(r, t_host, sc_u, ts_u)
+
+    def _accept_dk1(self, r: Dk1Report, t_host: float, sc_u: int, ts_u: int) -> None:
+        n, t0 = r.num_samples, self._t0_us
+        self._last = _Last(fmt=1, n=n, sc_raw=r.timestamp_ms, sc_u=sc_u, ts_u=ts_u, t_host=t_host)
+        self._after_reset, self._ooo_run, self._end_us = False, 0, ts_u
+        offsets = _dk1_slot_offsets_us(n)
+        counts = (sc_u, sc_u + n - 2, sc_u + n - 1) if n > 3 else (sc_u, sc_u + 1, sc_u + 2)
+        for i, off in enumerate(offsets):
+            self._out_samples.append(((ts_u - off - t0) / 1e6, t_host, counts[i], r.accel[i], r.gyro[i], r.mag,
+                                      r.temperature_c, n > 3 and i == 0))  # fmt: skip
+        nan = math.nan
+        self._out_reports.append((t_host, (ts_u - t0) / 1e6, sc_u, n, r.command_id, 0, nan, 0, 0, 0, nan))
+        self._count_accepted(n, 3)
+
+    def _flush(self) -> SampleBatch:
+        batch = SampleBatch(np.array(self._out_samples, SAMPLE_DTYPE), np.array(self._out_reports, REPORT_DTYPE))
+        self._out_samples, self._out_reports = [], []
+        return batch
+
+    # --------------------------------------------------------------------------------------- vectorized
+
+    def feed_array(self, buf: np.ndarray | list[bytes], t_host_s: np.ndarray | list[float]) -> SampleBatch:
+        """Many IN reports at once: ``uint8 [N, 64]`` (or a list of byte strings) with host times ``[N]``.
+
+        Same output and stats as calling ``feed`` on each report in order.
+        """
+        arr, lengths = as_report_array(buf)
+        t_host = np.asarray(t_host_s, np.float64).reshape(-1)
+        if len(t_host) != len(arr):
+            raise ValueError(f"{len(arr)} reports but {len(t_host)} host times")
+        if len(arr) == 0:
+            return SampleBatch.empty()
+        d = decode_tracker_array(arr, lengths)
+        ok = d["error"] == 0
+        sc = d["sample_count"].astype(np.int64)
+        n = d["num_samples"].astype(np.int64)
+        # Each valid row compared with the previous valid row: is it an ordinary successor?
+        idx = np.flatnonzero(ok)
+        run = np.zeros(len(arr), bool)
+        deltas = {k: np.zeros(len(arr), np.int64) for k in ("ts", "fts", "tts")}
+        if len(idx) > 1:
+            cur, prev = idx[1:], idx[:-1]
+            for key, col in (("ts", "timestamp_us"), ("fts", "frame_timestamp_us"), ("tts", "tracking_timestamp_us")):
+                v = d[col].astype(np.int64)
+                deltas[key][cur] = ((v[cur] - v[prev] + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+            dts = deltas["ts"][cur]
+            run[cur] = (dts > 0) & (dts <= _RUN_MAX_DT_US) & (sc[cur] == ((sc[prev] + n[prev]) & 0xFFFF))
+        # Rows that break a run: everything not an ordinary successor (malformed, DK1, anomalies, firsts).
+        breaks = np.flatnonzero(~run)
+        chunks: list[SampleBatch] = []
+        i, total, last_row = 0, len(arr), -1
+        while i < total:
+            if run[i] and last_row == _prev_valid(ok, i):
+                k = np.searchsorted(breaks, i, side="right")
+                j = int(breaks[k]) if k < len(breaks) else total
+                if self._out_samples or self._out_reports:
+                    chunks.append(self._flush())
+                chunks.append(self._run_dk2(d[i:j], t_host[i:j], sc[i:j], n[i:j],
+                                            {key: v[i:j] for key, v in deltas.items()}))  # fmt: skip
+                last_row, i = j - 1, j
+                continue
+            if ok[i]:
+                before = self._stats.reports
+                self._step_dk2(_row_report(d[i]), float(t_host[i]))
+                if self._stats.reports != before:
+                    last_row = i
+            elif d["error"][i] == ERR_WRONG_ID and arr[i, 0] == Dk1Report.REPORT_ID:  # a DK1-format report
+                before = self._stats.reports
+                self._step_bytes(arr[i].tobytes()[: lengths[i]], float(t_host[i]))
+                if self._stats.reports != before:
+                    last_row = -2  # the DK2 state is no longer the previous row's
+            else:
+                kind = ERROR_KINDS[d["error"][i]]
+                self._malformed(kind, _error_detail(kind, arr[i], int(lengths[i])))
+            i += 1
+        chunks.append(self._flush())
+        return SampleBatch(np.concatenate([c.samples for c in chunks]), np.concatenate([c.reports for c in chunks]))
+
+    def _run_dk2(self, d: np.ndarray, t_host: np.ndarray, sc: np.ndarray, n: np.ndarray, deltas: dict) -> SampleBatch:
+        """A run of ordinary DK2 reports, each the exact successor of the one before (no gap, no anomaly)."""
+        last, t0 = self._last, self._t0_us
+        m = len(d)
+        ts_u = last.ts_u + np.cumsum(deltas["ts"])
+        fts_u = last.fts_u + np.cumsum(deltas["fts"])
+        tts_u = last.tts_u + np.cumsum(deltas["tts"])
+        sc_u = np.empty(m, np.int64)
+        sc_u[0] = last.sc_u + last.n
+        np.cumsum(n[:-1], out=sc_u[1:])
+        sc_u[1:] += sc_u[0]
+        fc_u = self._fc[1] + np.cumsum((d["frame_count"].astype(np.int64) - np.r_[self._fc[0], d["frame_count"][:-1]]) & 0xFFFF)
+        tc_u = self._tc[1] + np.cumsum((d["tracking_count"].astype(np.int64) - np.r_[self._tc[0], d["tracking_count"][:-1]]) & 0xFFFF)
+
+        # Two slots per report, then drop slot 1 of single-sample reports: time order is kept.
+        two = n >= 2
+        pair = np.empty((m, 2), SAMPLE_DTYPE)
+        s0, s1 = pair[:, 0], pair[:, 1]
+        s0["t_device_s"] = (ts_u - _slot0_offset_us_array(n) - t0) / 1e6
+        s1["t_device_s"] = (ts_u - t0) / 1e6
+        s0["t_host_s"] = s1["t_host_s"] = t_host
+        s0["sample_count"], s1["sample_count"] = sc_u, sc_u + n - 1
+        s0["accel"], s1["accel"] = d["accel"][:, 0], d["accel"][:, 1]
+        s0["gyro"], s1["gyro"] = d["gyro"][:, 0], d["gyro"][:, 1]
+        s0["mag"] = s1["mag"] = d["mag"]
+        s0["temperature_c"] = s1["temperature_c"] = d["temperature_c"]
+        s0["averaged"], s1["averaged"] = n > 2, False
+        keep = np.empty((m, 2), bool)
+        keep[:, 0], keep[:, 1] = True, two
+        out = pair.reshape(-1)[keep.reshape(-1)]
+
+        rep = np.empty(m, REPORT_DTYPE)
+        rep["t_host_s"] = t_host
+        rep["t_device_s"] = (ts_u - t0) / 1e6
+        rep["sample_count"] = sc_u
+        rep["num_samples"] = n
+        rep["last_command_id"] = d["command_id"]
+        rep["frame_count"] = fc_u
+        rep["frame_t_device_s"] = (fts_u - t0) / 1e6
+        rep["frame_id"] = d["frame_id"]
+        rep["tracking_pattern"] = d["tracking_pattern"]
+        rep["tracking_count"] = tc_u
+        rep["tracking_t_device_s"] = (tts_u - t0) / 1e6
+
+        st = self._stats
+        many = n > 2
+        st.reports += m
+        st.samples += len(out)
+        st.averaged_samples += int((n[many] - 1).sum())
+        st.dropped_samples += int((n[many] - 2).sum())
+        e = d[-1]
+        self._fc, self._tc = (int(e["frame_count"]), int(fc_u[-1])), (int(e["tracking_count"]), int(tc_u[-1]))
+        self._last = _Last(fmt=11, n=int(n[-1]), sc_raw=int(e["sample_count"]), sc_u=int(sc_u[-1]),
+                           ts_raw=int(e["timestamp_us"]), ts_u=int(ts_u[-1]), fts_raw=int(e["frame_timestamp_us"]),
+                           fts_u=int(fts_u[-1]), tts_raw=int(e["tracking_timestamp_us"]), tts_u=int(tts_u[-1]),
+                           t_host=float(t_host[-1]))  # fmt: skip
+        self._ooo_run, self._end_us = 0, int(ts_u[-1])
+        return SampleBatch(out, rep)
+
+
+def _slot0_offset_us(n: int) -> int:
+    """How long before SampleTimestamp slot 0 lies: 0, 1 ms, or the midpoint of the averaged samples."""
+    return 0 if n == 1 else 1000 if n == 2 else 500 * n
+
+
+def _slot0_offset_us_array(n: np.ndarray) -> np.ndarray:
+    return np.where(n == 1, 0, np.where(n == 2, 1000, 500 * n))
+
+
+def _dk1_slot_offsets_us(n: int) -> tuple[int, ...]:
+    """Offsets before the newest sample of DK1 slots 0..n-1; for n > 3 slot 0 averages n-2 samples."""
+    if n <= 3:
+        return tuple(1000 * (n - 1 - i) for i in range(n))
+    return (500 * (n + 1), 1000, 0)  # samples 0..n-3 lie (n-1-k) ms back; their mean is (n+1)/2 ms
+
+
+def _prev_valid(ok: np.ndarray, i: int) -> int:
+    """Index of the last valid row before ``i`` (-1 if none). Only called at run starts."""
+    j = i - 1
+    while j >= 0 and not ok[j]:
+        j -= 1
+    return j
+
+
+def _row_report(row: np.void) -> TrackerReport:
+    """A TrackerReport from one decoded row (same values as the scalar decoder would give)."""
+    return TrackerReport(
+        command_id=int(row["command_id"]), num_samples=int(row["num_samples"]),
+        sample_count=int(row["sample_count"]), temperature_c=float(row["temperature_c"]),
+        timestamp_us=int(row["timestamp_us"]), accel=tuple(map(tuple, row["accel"].tolist())),
+        gyro=tuple(map(tuple, row["gyro"].tolist())), mag=tuple(row["mag"].tolist()),
+        frame_count=int(row["frame_count"]), frame_timestamp_us=int(row["frame_timestamp_us"]),
+        frame_id=int(row["frame_id"]), tracking_pattern=int(row["tracking_pattern"]),
+        tracking_count=int(row["tracking_count"]), tracking_timestamp_us=int(row["tracking_timestamp_us"]),
+    )  # fmt: skip
+
+
+def _error_detail(kind: str, row: np.ndarray, length: int) -> str:
+    """The same message the scalar path would log for this row."""
+    try:
+        data = row.tobytes()[:length]
+        if len(data) and data[0] not in _IN_IDS:
+            return f"report id {data[0]} is not an IN report (1 or 11)"
+        decode_report(data)
+    except MalformedReport as e:
+        return e.detail
+    return kind

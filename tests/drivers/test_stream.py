@@ -1,0 +1,321 @@
+"""SampleStream: device time, counter unwrapping, anomalies, and feed_array == feed one by one."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from riftd.drivers.dk2.codec import Config, Dk1Report, TrackerReport, encode_report
+from riftd.drivers.dk2.stream import SampleStream
+
+
+def value(k: int) -> tuple[float, float, float]:
+    """A distinct, exactly representable vector for sample number k."""
+    return ((k % 50000) / 1e4, -(k % 7) / 1e4, 1.0)
+
+
+def tracker(sc: int, n: int, ts: int, *, frame=(0, 0), tracking=(0, 0), first_value=None) -> bytes:
+    """One report as the firmware builds it: sample numbers sc..sc+n-1, the newest at ts (us)."""
+    newest = sc + n - 1
+    if n == 1:
+        slots = (value(sc), (0.0, 0.0, 0.0))
+    elif n == 2:
+        slots = (value(sc), value(newest))
+    else:
+        slots = (first_value or (9.0, 9.0, 9.0), value(newest))
+    return encode_report(TrackerReport(
+        num_samples=n, sample_count=sc & 0xFFFF, timestamp_us=ts & 0xFFFFFFFF, temperature_c=30.5,
+        accel=slots, gyro=slots, mag=(0.25, -0.5, 0.125), frame_count=frame[0] & 0xFFFF,
+        frame_timestamp_us=frame[1] & 0xFFFFFFFF, tracking_count=tracking[0] & 0xFFFF,
+        tracking_timestamp_us=tracking[1] & 0xFFFFFFFF,
+    ))  # fmt: skip
+
+
+def stream_of(counts, sc0=0, ts0=1_000_000):
+    """Reports for consecutive batches of ``counts`` samples (1 kHz, no loss)."""
+    out, sc = [], sc0
+    for n in counts:
+        out.append(tracker(sc, n, ts0 + 1000 * (sc - sc0 + n - 1)))
+        sc += n
+    return out
+
+
+class Recorder:
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, kind, message):
+        self.calls.append((kind, message))
+
+    def kinds(self):
+        return [k for k, _ in self.calls]
+
+
+def feed_all(reports, log=None, t_host=None):
+    s = SampleStream(log=log or Recorder())
+    t_host = np.arange(len(reports)) * 1e-3 if t_host is None else t_host
+    batches = [s.feed(r, t) for r, t in zip(reports, t_host, strict=True)]
+    samples = np.concatenate([b.samples for b in batches])
+    reps = np.concatenate([b.reports for b in batches])
+    return s, samples, reps
+
+
+def test_single_and_paired_samples_are_one_ms_apart():
+    s, smp, rep = feed_all(stream_of([1, 2, 1, 2, 2, 1]))
+    assert smp["t_device_s"][0] == 0.0
+    assert np.allclose(np.diff(smp["t_device_s"]), 1e-3)
+    assert list(smp["sample_count"]) == list(range(9))
+    assert [tuple(a) for a in smp["accel"]] == [value(k) for k in range(9)]
+    assert not smp["averaged"].any()
+    assert s.stats.reports == 6 and s.stats.samples == 9 and s.stats.dropped_samples == 0
+    assert list(rep["num_samples"]) == [1, 2, 1, 2, 2, 1]
+    assert rep["t_device_s"][1] == smp["t_device_s"][2]  # a report's time is its newest sample's
+    assert smp["mag"][0].tolist() == [0.25, -0.5, 0.125] and smp["temperature_c"][0] == 30.5
+
+
+def test_timestamp_and_counter_wraparound():
+    reports = stream_of([1] * 10 + [2] * 10, sc0=65530, ts0=(1 << 32) - 5000)
+    s, smp, _ = feed_all(reports)
+    assert list(smp["sample_count"]) == list(range(65530, 65530 + 30))
+    assert np.allclose(np.diff(smp["t_device_s"]), 1e-3)
+    assert s.stats.gaps == 0 and s.stats.out_of_order_reports == 0
+
+
+def test_gap_is_counted_as_dropped_samples():
+    reports = stream_of([1] * 20)
+    del reports[5:9]
+    s, smp, _ = feed_all(reports)
+    assert s.stats.dropped_samples == 4 and s.stats.gaps == 1
+    assert smp["sample_count"][5] == 9 and smp["t_device_s"][5] == pytest.approx(9e-3)
+
+
+def test_stall_longer_than_a_counter_wrap_counts_every_lost_sample():
+    lost = 70_000 + 123  # more than 65 536 samples
+    reports = [tracker(0, 1, 5_000_000), tracker(1 + lost, 1, 5_000_000 + 1000 * (1 + lost))]
+    s, smp, _ = feed_all(reports)
+    assert s.stats.dropped_samples == lost
+    assert list(smp["sample_count"]) == [0, 1 + lost]
+    assert smp["t_device_s"][1] == pytest.approx((1 + lost) * 1e-3)
+
+
+def test_duplicates_are_skipped_and_counted():
+    reports = stream_of([1, 2, 1])
+    log = Recorder()
+    s, smp, _ = feed_all([reports[0], reports[1], reports[1], reports[2], reports[2]], log=log)
+    assert s.stats.duplicate_reports == 2 and len(smp) == 4 and s.stats.reports == 3
+    assert log.kinds() == ["duplicate", "duplicate"]
+
+
+def test_out_of_order_report_is_skipped():
+    r = stream_of([1] * 6)
+    s, smp, _ = feed_all([r[0], r[1], r[3], r[2], r[4], r[5]])
+    assert s.stats.out_of_order_reports == 1
+    assert list(smp["sample_count"]) == [0, 1, 3, 4, 5]
+    assert s.stats.dropped_samples == 1  # sample 2 never arrived in order
+    assert np.all(np.diff(smp["t_device_s"]) > 0)
+
+
+def test_averaged_slot_sits_at_the_midpoint_of_what_it_averages():
+    reports = stream_of([1, 5, 1])  # the 5-sample report: samples 1..4 averaged, sample 5 newest
+    s, smp, rep = feed_all(reports)
+    assert list(smp["averaged"]) == [False, True, False, False]
+    assert list(smp["sample_count"]) == [0, 1, 5, 6]
+    # samples 1..4 lie at 1..4 ms: their midpoint is 2.5 ms
+    assert smp["t_device_s"].tolist() == pytest.approx([0.0, 2.5e-3, 5e-3, 6e-3])
+    assert tuple(smp["accel"][1]) == (9.0, 9.0, 9.0)
+    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 3
+    assert s.stats.samples + s.stats.dropped_samples == 7  # the counter span
+    assert rep["num_samples"][1] == 5
+
+
+def test_first_report_may_be_averaged():
+    s, smp, _ = feed_all(stream_of([254, 1]))
+    assert smp["t_device_s"][0] == 0.0 and smp["averaged"][0]
+    assert smp["t_device_s"][1] == pytest.approx(127e-3)  # averaged: midpoint of 0..252 ms = 126; newest 253
+    assert s.stats.samples + s.stats.dropped_samples == 255
+
+
+def test_254_cap_loss_is_revealed_by_the_counter():
+    # 300 samples pile up; at 254 the FW discards the average, restarts with the newest, and goes on
+    # accumulating: the report carries n = 300 - 253 = 47 and a SampleCount advanced past the loss.
+    reports = [tracker(0, 1, 1_000_000), tracker(1 + 253, 47, 1_000_000 + 300_000)]
+    s, smp, _ = feed_all(reports)
+    assert s.stats.dropped_samples == 253 + 45
+    assert s.stats.samples == 3 and s.stats.gaps == 1
+    assert smp["t_device_s"][-1] == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize(("data", "kind"), [
+    (b"", "empty"),
+    (b"\x0b" + bytes(10), "short"),
+    (encode_report(Config()), "wrong_id"),
+    (b"\x0b\x00\x00\x00" + bytes(60), "bad_num_samples"),
+    (b"\x0b\x00\x00\xff" + bytes(60), "bad_num_samples"),
+    (b"\x01" + bytes(20), "short"),
+])  # fmt: skip
+def test_malformed_reports_are_counted_logged_and_skipped(data, kind):
+    log = Recorder()
+    good = stream_of([1, 1])
+    s, smp, _ = feed_all([good[0], data, data, good[1]], log=log)
+    assert s.stats.malformed_reports == 2 and s.stats.malformed_by_kind == {kind: 2}
+    assert len(smp) == 2 and s.stats.gaps == 0
+    assert log.kinds() == [f"malformed:{kind}"] * 2
+
+
+def test_default_log_is_rate_limited(caplog):
+    s = SampleStream()
+    with caplog.at_level(logging.WARNING, logger="riftd.drivers"):
+        for _ in range(50):
+            s.feed(b"\x0b\x01", 0.0)
+    assert s.stats.malformed_by_kind == {"short": 50}
+    assert len(caplog.records) == 1 and "64" in caplog.records[0].getMessage()
+
+
+def test_device_restart_resyncs_the_timeline():
+    before = stream_of([1] * 5, sc0=1000, ts0=900_000_000)
+    after = stream_of([1] * 5, sc0=7, ts0=50_000)  # clock and counter restarted
+    t_host = np.r_[np.arange(5) * 1e-3, 2.0 + np.arange(5) * 1e-3]
+    log = Recorder()
+    s, smp, _ = feed_all(before + after, log=log, t_host=t_host)
+    assert "resync" in log.kinds() and s.stats.gaps == 1
+    t = smp["t_device_s"]
+    assert np.all(np.diff(t) > 0)
+    assert t[5] == pytest.approx(t[4] + (2.0 - 4e-3))  # continued by the host time elapsed
+    assert len(smp) == 10
+
+
+def test_reset_continues_a_consistent_clock():
+    reports = stream_of([1] * 10)
+    s = SampleStream(log=Recorder())
+    for i, r in enumerate(reports[:4]):
+        s.feed(r, i * 1e-3)
+    s.reset()
+    b = s.feed(reports[7], 7e-3)
+    assert b.samples["sample_count"][0] == 7 and s.stats.dropped_samples == 3
+    assert b.samples["t_device_s"][0] == pytest.approx(7e-3)
+
+
+def test_frame_and_tracking_fields_unwrap_onto_the_device_timeline():
+    ts0 = (1 << 32) - 3000
+    reports = [
+        tracker(k, 1, ts0 + 1000 * k, frame=(65535 + k // 2, ts0 - 500 + 1000 * k), tracking=(k, ts0 + 1000 * k))
+        for k in range(8)
+    ]
+    _, _, rep = feed_all(reports)
+    assert list(rep["frame_count"]) == [65535 + k // 2 for k in range(8)]
+    assert rep["frame_t_device_s"] == pytest.approx(rep["t_device_s"] - 0.5e-3)
+    assert rep["tracking_t_device_s"] == pytest.approx(rep["t_device_s"])
+    assert list(rep["tracking_count"]) == list(range(8))
+
+
+def dk1(ts_ms: int, n: int) -> bytes:
+    k = min(n, 3)
+    slots = tuple(value(ts_ms + i) for i in range(k)) + ((0.0, 0.0, 0.0),) * (3 - k)
+    return encode_report(Dk1Report(num_samples=n, timestamp_ms=ts_ms & 0xFFFF, accel=slots, gyro=slots))
+
+
+def test_dk1_reports():
+    s, smp, rep = feed_all([dk1(65534, 2), dk1(0, 3), dk1(3, 6), dk1(9, 1)])
+    assert list(smp["sample_count"]) == [65534, 65535, 65536, 65537, 65538, 65539, 65543, 65544, 65545]
+    assert list(smp["averaged"]) == [False] * 5 + [True, False, False, False]
+    # averaged slot: samples 65539..65542 (at 5..8 ms), midpoint 6.5 ms
+    assert (smp["t_device_s"] * 1e3).tolist() == pytest.approx([0, 1, 2, 3, 4, 6.5, 9, 10, 11])
+    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 3
+    assert np.isnan(rep["frame_t_device_s"]).all()
+
+
+# ------------------------------------------------------------------------------------------------------
+# feed_array must equal feed one by one, on adversarial streams.
+
+ops = st.lists(
+    st.one_of(
+        st.tuples(st.just("ok"), st.sampled_from([1, 1, 1, 2, 2, 3, 7, 254])),
+        st.tuples(st.just("gap"), st.integers(1, 300)),
+        st.tuples(st.just("dup"), st.just(0)),
+        st.tuples(st.just("swap"), st.just(0)),
+        st.tuples(st.just("garbage"), st.integers(0, 4)),
+        st.tuples(st.just("restart"), st.integers(0, 1 << 32)),
+        st.tuples(st.just("stall"), st.integers(60_000, 200_000)),
+        st.tuples(st.just("dk1"), st.integers(1, 6)),
+    ),
+    min_size=1,
+    max_size=60,
+)
+GARBAGE = [b"", b"\x0b\x00\x00", encode_report(Config()), b"\x0b\x00\x00\x00" + bytes(60), bytes(64)]
+
+
+def build(ops_list, sc0, ts0):
+    reports, sc, ts = [], sc0, ts0
+    for op, arg in ops_list:
+        if op == "ok":
+            ts += 1000 * arg
+            reports.append(tracker(sc, arg, ts, frame=(sc // 16, ts - 300), tracking=(sc // 17, ts - 200)))
+            sc += arg
+        elif op in ("gap", "stall"):
+            sc += arg
+            ts += 1000 * arg
+        elif op == "dup" and reports:
+            reports.append(reports[-1])
+        elif op == "swap" and len(reports) >= 2:
+            reports[-1], reports[-2] = reports[-2], reports[-1]
+        elif op == "garbage":
+            reports.append(GARBAGE[arg])
+        elif op == "restart":
+            ts, sc = arg, arg & 0xFFFF
+        elif op == "dk1":
+            reports.append(dk1(sc, arg))
+            sc += arg
+    return reports
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@settings(max_examples=150, deadline=None)
+@given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), st.integers(1, 4), st.booleans())
+def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list):
+    reports = build(ops_list, sc0, ts0)
+    if not reports:
+        return
+    t_host = np.cumsum(np.full(len(reports), 1e-3))
+    log1, log2 = Recorder(), Recorder()
+    s1, smp1, rep1 = feed_all(reports, log=log1, t_host=t_host)
+    s2 = SampleStream(log=log2)
+    cuts = np.linspace(0, len(reports), pieces + 1).astype(int)
+    batches = []
+    for a, b in itertools.pairwise(cuts):
+        chunk = reports[a:b]
+        if not as_list:  # the [N, 64] array form: pad or cut to 64 bytes (short ones stay short in lists)
+            if any(len(r) < 62 for r in chunk):
+                chunk = list(chunk)
+            else:
+                chunk = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(-1, 64)
+        batches.append(s2.feed_array(chunk, t_host[a:b]))
+    smp2 = np.concatenate([x.samples for x in batches])
+    rep2 = np.concatenate([x.reports for x in batches])
+    assert s1.stats == s2.stats
+    assert _same(smp1, smp2)
+    assert _same(rep1, rep2)
+    assert log1.calls == log2.calls
+
+
+def test_feed_array_large_clean_stream_matches_and_counts():
+    reports = stream_of(([1] * 9 + [2]) * 300, sc0=65000, ts0=(1 << 32) - 1_000_000)
+    arr = np.frombuffer(b"".join(reports), np.uint8).reshape(-1, 64)
+    s1, smp1, rep1 = feed_all(reports)
+    s2 = SampleStream(log=Recorder())
+    b = s2.feed_array(arr, np.arange(len(arr)) * 1e-3)
+    assert _same(smp1, b.samples) and _same(rep1, b.reports) and s1.stats == s2.stats
+    assert len(b.samples) == 3300 and s2.stats.gaps == 0
+    assert np.allclose(np.diff(b.samples["t_device_s"]), 1e-3)
+
+
+def test_feed_array_rejects_mismatched_host_times():
+    with pytest.raises(ValueError, match="host times"):
+        SampleStream().feed_array(np.zeros((3, 64), np.uint8), np.zeros(2))
+    assert len(SampleStream().feed_array(np.zeros((0, 64), np.uint8), np.zeros(0))) == 0
