@@ -1,0 +1,58 @@
+"""Xvfb for the window tests: a private X server per test session (GLX through Mesa llvmpipe).
+
+Without Xvfb the window tests skip, and say so on the terminal (in CI too, where .ci/run installs the
+Debian package xvfb, so a skip there is a visible setup fault, not a silent pass).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+
+def _say(msg: str) -> None:
+    # Bypasses pytest's capture on purpose: a skipped window test must be visible in the CI log.
+    print(f"\n[tests/present] {msg}", file=sys.__stderr__, flush=True)
+
+
+@pytest.fixture(scope="session")
+def xvfb_display():
+    """A ':N' display string of a private Xvfb (2048 x 2048 x 24: room for a 1080 x 1920 portrait window)."""
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        reason = "Xvfb not installed (Debian: apt-get install -y xvfb): window presentation tests skipped"
+        _say(reason + (" -- CI is set: this is a CI setup fault" if os.environ.get("CI") else ""))
+        pytest.skip(reason)
+    r, w = os.pipe()
+    proc = subprocess.Popen(
+        [exe, "-displayfd", str(w), "-screen", "0", "2048x2048x24", "-nolisten", "tcp", "-noreset"],
+        pass_fds=(w,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    os.close(w)
+    with os.fdopen(r) as f:
+        number = f.readline().strip()  # Xvfb writes the display number it picked, once it is ready
+    if not number:
+        err = proc.stderr.read().decode(errors="replace")[-500:] if proc.stderr else ""
+        proc.kill()
+        _say(f"Xvfb did not start: {err}")
+        pytest.skip(f"Xvfb did not start: {err}")
+    yield f":{number}"
+    proc.terminate()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@pytest.fixture
+def x_env(xvfb_display, monkeypatch):
+    """$DISPLAY pointed at the private Xvfb for one test (and no Wayland)."""
+    monkeypatch.setenv("DISPLAY", xvfb_display)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    return xvfb_display
