@@ -17,6 +17,7 @@ Conventions (also in docs/render.md, "Optics"):
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import tomllib
@@ -416,6 +417,17 @@ class Hmd:
             if key in changes and not (math.isfinite(changes[key]) and changes[key] > 0):
                 raise ValueError(f"{key} must be a positive finite number, got {changes[key]!r}")
         return replace(self, **changes)
+
+    @property
+    def cache_key(self) -> tuple:
+        """Hashable identity of everything the maps depend on (for caches of per-pixel arrays)."""
+        return (
+            json.dumps(self.config, sort_keys=True),
+            self.model,
+            self.spline,
+            self.eye_relief_m,
+            self.power_p,
+        )
 
     # --- geometry -----------------------------------------------------------------------------------
     @property

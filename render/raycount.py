@@ -1,0 +1,192 @@
+"""Analytic primary-ray counts per sampling mode, and the sampling-tier geometry shared with the GPU.
+
+The definition (docs/render.md, "Sampling tiers") in short: each eye viewport is cut into 4x4-pixel
+blocks aligned to the viewport origin; a block's eccentricity is the angle between the green ray through
+its centre (a pixel corner) and a centre direction (lens axis, or the gaze for ``foveated``); ring radii
+give the tier t (0, 1, 2 = spacing 1, 2, 4 px); inside a block, pixel (x, y) (eye-local) is traced iff
+``x % 2**t == 0 and y % 2**t == 0``; the ``sdk`` FOV mask drops samples whose green tan is outside the
+DefaultEyeFov rectangle. Chroma ``rgb`` traces 3 rays per sample. The GPU's atomic counters must equal
+these numbers; uploading :func:`tier_map` (and :func:`fov_mask` for ``sdk``) as textures makes the GPU's
+per-pixel decisions identical to these, independent of float32 rounding near the ring and FOV borders.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from riftd.render.optics import Hmd, eye_index, tan_to_dir
+
+BLOCK = 4  # pixels; the coarsest tier's spacing
+TIER_NAMES = ("1x1", "2x2", "4x4")
+MODES = ("full", "adaptive", "foveated", "conventional")
+DIRECT_SDK_FOV_PER_EYE = 915_868  # the doc's figure; reproduced in tests, not used here
+
+
+def foveation_radii(fovea_deg: float, falloff_deg: float) -> tuple[float, float]:
+    """Ring radii of the linear acuity falloff: spacing k allowed where 1 + max(0, e - fovea)/falloff >= k."""
+    if not (falloff_deg > 0 and fovea_deg >= 0):
+        raise ValueError(
+            f"foveation needs fovea_deg >= 0 and falloff_deg > 0, got {fovea_deg}, {falloff_deg}"
+        )
+    return fovea_deg + 1.0 * falloff_deg, fovea_deg + 3.0 * falloff_deg
+
+
+def block_eccentricity(hmd: Hmd, eye: int | str, centre_tan=(0.0, 0.0)) -> np.ndarray:
+    """Degrees between each 4x4 block's centre green ray and the centre direction: float64 [270, 240]."""
+    e = eye_index(eye)
+    vw, vh = hmd.viewport_size
+    x0 = hmd.viewport_x0(e)
+    bx = x0 + BLOCK * np.arange(vw // BLOCK) + BLOCK / 2
+    by = BLOCK * np.arange(vh // BLOCK) + BLOCK / 2
+    px, py = np.meshgrid(bx, by)
+    d = tan_to_dir(hmd.forward(px, py, e)[..., 1, :])
+    c = tan_to_dir(np.asarray(centre_tan, dtype=np.float64))
+    # atan2(|a x b|, a . b): accurate at small angles, where arccos(a . b) loses digits.
+    cross = np.linalg.norm(np.cross(d, c), axis=-1)
+    return np.degrees(np.arctan2(cross, d @ c))
+
+
+def tier_map(hmd: Hmd, eye: int | str, radii_deg, centre_tan=(0.0, 0.0)) -> np.ndarray:
+    """Tier per 4x4 block, uint8 [270, 240]: the number of ring radii <= the block's eccentricity."""
+    r = np.asarray(radii_deg, dtype=np.float64)
+    if r.shape != (2,) or not (np.isfinite(r).all() and 0 <= r[0] <= r[1]):
+        raise ValueError(f"ring radii must be 2 ascending finite angles >= 0 (degrees), got {radii_deg!r}")
+    ecc = block_eccentricity(hmd, eye, centre_tan)
+    return np.searchsorted(r, ecc, side="right").astype(np.uint8)
+
+
+_MASKS: dict[tuple, np.ndarray] = {}
+
+
+def fov_mask(hmd: Hmd, eye: int | str) -> np.ndarray:
+    """True per eye pixel [1080, 960] whose green tan lies inside the DefaultEyeFov rectangle (closed).
+
+    Cached per HMD setting (a full-eye forward map is the expensive part of every count); read-only.
+    """
+    key = (hmd.cache_key, eye_index(eye))
+    if key not in _MASKS:
+        if len(_MASKS) >= 8:
+            _MASKS.pop(next(iter(_MASKS)))
+        mask = hmd.inside_fov(hmd.forward_eye(eye)[..., 1, :], eye)
+        mask.setflags(write=False)
+        _MASKS[key] = mask
+    return _MASKS[key]
+
+
+def _radii(hmd: Hmd, mode: str, radii_deg, fovea_deg, falloff_deg):
+    s = hmd.config["sampling"]
+    if mode == "adaptive":
+        return tuple(radii_deg if radii_deg is not None else s["adaptive_radii_deg"])
+    fovea = s["fovea_deg"] if fovea_deg is None else fovea_deg
+    falloff = s["falloff_deg"] if falloff_deg is None else falloff_deg
+    return foveation_radii(fovea, falloff)
+
+
+def sample_tiers(
+    hmd: Hmd,
+    eye: int | str,
+    mode: str,
+    fov: str = "panel",
+    radii_deg=None,
+    fovea_deg: float | None = None,
+    falloff_deg: float | None = None,
+    gaze=None,
+) -> np.ndarray:
+    """Per eye pixel [1080, 960], int8: the tier of the ray traced there, -1 where no ray is traced.
+
+    ``gaze`` (foveated only): the gaze tan-angle (x, y up) for this eye, default the lens axis.
+    """
+    if mode not in ("full", "adaptive", "foveated"):
+        raise ValueError(f"direct sampling mode must be full, adaptive or foveated, got {mode!r}")
+    if fov not in ("panel", "sdk"):
+        raise ValueError(f"fov must be 'panel' or 'sdk', got {fov!r}")
+    vw, vh = hmd.viewport_size
+    if mode == "full":
+        tiers = np.zeros((vh, vw), dtype=np.int8)
+    else:
+        centre = (0.0, 0.0) if mode == "adaptive" or gaze is None else tuple(gaze)
+        blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
+        per_px = np.repeat(np.repeat(blocks, BLOCK, axis=0), BLOCK, axis=1).astype(np.int8)
+        step = (1 << per_px.astype(np.int32)).astype(np.int32)
+        x = np.arange(vw)[None, :]
+        y = np.arange(vh)[:, None]
+        on_lattice = (x % step == 0) & (y % step == 0)
+        tiers = np.where(on_lattice, per_px, np.int8(-1)).astype(np.int8)
+    if fov == "sdk":
+        tiers = np.where(fov_mask(hmd, eye), tiers, np.int8(-1)).astype(np.int8)
+    return tiers
+
+
+def count_rays(
+    hmd: Hmd,
+    mode: str,
+    chroma: str = "off",
+    fov: str = "panel",
+    density: float = 1.0,
+    radii_deg=None,
+    fovea_deg: float | None = None,
+    falloff_deg: float | None = None,
+    gaze=None,
+) -> dict[str, Any]:
+    """Expected primary rays for one stereo frame, with the key names of the raycaster's FrameStats.rays.
+
+    ``gaze``: None or a pair of per-eye gaze tan-angles ((lx, ly), (rx, ry)), foveated only.
+    Conventional: 2 x render-target pixels at ``density``; chroma is done by the warp's three taps, so it
+    does not change the count. Direct modes: traced samples x (3 if chroma == "rgb").
+    """
+    if chroma not in ("off", "rgb"):
+        raise ValueError(f"chroma must be 'off' or 'rgb', got {chroma!r}")
+    if mode == "conventional":
+        w, h = hmd.render_target_size(density)
+        n = w * h
+        return {
+            "primary": 2 * n,
+            "primary_by_eye": [n, n],
+            "primary_by_tier": {"1x1": 2 * n},
+            "primary_by_channel": {"rgb": 2 * n},
+            "pixels_reconstructed": 0,
+            "render_target": [w, h],
+        }
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    per_ray = 3 if chroma == "rgb" else 1
+    by_eye, by_tier, reconstructed, displayed = [], dict.fromkeys(TIER_NAMES, 0), 0, 0
+    for e in (0, 1):
+        g = None if gaze is None else gaze[e]
+        tiers = sample_tiers(hmd, e, mode, fov, radii_deg, fovea_deg, falloff_deg, g)
+        counts = np.bincount(tiers[tiers >= 0].astype(np.intp), minlength=3)
+        for name, c in zip(TIER_NAMES, counts, strict=True):
+            by_tier[name] += int(c) * per_ray
+        traced = int(counts.sum())
+        by_eye.append(traced * per_ray)
+        shown = int(fov_mask(hmd, e).sum()) if fov == "sdk" else tiers.size
+        displayed += shown
+        reconstructed += shown - traced
+    total = sum(by_eye)
+    channels = {c: total // 3 for c in "rgb"} if chroma == "rgb" else {"rgb": total}
+    return {
+        "primary": total,
+        "primary_by_eye": by_eye,
+        "primary_by_tier": by_tier,
+        "primary_by_channel": channels,
+        "pixels_reconstructed": reconstructed,
+        "pixels_displayed": displayed,
+    }
+
+
+def ray_table(hmd: Hmd, density: float = 1.0) -> dict[str, dict[str, int]]:
+    """The seed's table: {conventional, direct_panel, direct_sdk_fov, adaptive, foveated} -> primary, primary_rgb."""
+    rows = {
+        "conventional": ("conventional", "panel"),
+        "direct_panel": ("full", "panel"),
+        "direct_sdk_fov": ("full", "sdk"),
+        "adaptive": ("adaptive", "panel"),
+        "foveated": ("foveated", "panel"),
+    }
+    out = {}
+    for key, (mode, fov) in rows.items():
+        off = count_rays(hmd, mode, "off", fov, density)
+        rgb = count_rays(hmd, mode, "rgb", fov, density)
+        out[key] = {"primary": off["primary"], "primary_rgb": rgb["primary"]}
+    return out

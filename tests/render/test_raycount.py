@@ -1,0 +1,131 @@
+"""Analytic ray counts: the doc's figures, tier geometry, and the invariants the GPU counters must meet."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.render.optics import Hmd
+from riftd.render.raycount import (
+    block_eccentricity,
+    count_rays,
+    fov_mask,
+    foveation_radii,
+    ray_table,
+    sample_tiers,
+    tier_map,
+)
+
+
+@pytest.fixture(scope="module")
+def hmd() -> Hmd:
+    return Hmd.load()
+
+
+def test_seed_table_figures(hmd):
+    t = ray_table(hmd)
+    assert t["conventional"] == {"primary": 2364 * 1461, "primary_rgb": 3_453_804}
+    assert t["direct_panel"] == {"primary": 2_073_600, "primary_rgb": 3 * 2_073_600}
+    assert t["direct_sdk_fov"]["primary"] == 2 * 915_868
+    assert t["direct_sdk_fov"]["primary_rgb"] == 6 * 915_868
+    conv = t["conventional"]["primary"]
+    assert t["direct_panel"]["primary"] / conv == pytest.approx(0.60, abs=0.005)  # "40 % fewer"
+    # The configured defaults keep adaptive and foveated within the issue's 0.35x budget.
+    assert t["adaptive"]["primary"] <= 0.35 * conv
+    assert t["foveated"]["primary"] <= 0.35 * conv
+
+
+def test_sdk_fov_pixels_per_eye(hmd):
+    for eye in (0, 1):
+        assert int(fov_mask(hmd, eye).sum()) == 915_868
+    assert 915_868 / (960 * 1080) == pytest.approx(0.883, abs=5e-4)
+
+
+def test_conventional_scales_with_density(hmd):
+    assert count_rays(hmd, "conventional", density=0.5)["render_target"] == list(hmd.render_target_size(0.5))
+    c = count_rays(hmd, "conventional", "rgb")
+    assert c["primary"] == 3_453_804 and c["primary_by_eye"] == [1182 * 1461] * 2
+
+
+def test_tier_map_geometry(hmd):
+    radii = (20.0, 35.0)
+    tiers = tier_map(hmd, 0, radii)
+    assert tiers.shape == (270, 240) and tiers.dtype == np.uint8
+    ecc = block_eccentricity(hmd, 0)
+    np.testing.assert_array_equal(tiers == 0, ecc < 20.0)
+    np.testing.assert_array_equal(tiers == 2, ecc >= 35.0)
+    # The block holding the lens centre is full rate; the corners are coarsest.
+    cx, cy = hmd.lens_centre_px(0)
+    assert tiers[int(cy // 4), int(cx // 4)] == 0
+    assert tiers[0, 0] == tiers[-1, -1] == 2
+    # Radii are eccentricity: the map is nearly mirror-symmetric between the eyes.
+    right = tier_map(hmd, 1, radii)
+    assert np.mean(right[:, ::-1] != tiers) < 0.01
+
+
+def test_eccentricity_matches_angle_of_the_green_ray(hmd):
+    ecc = block_eccentricity(hmd, 0)
+    tan = hmd.forward(4 * 10 + 2, 4 * 20 + 2, 0)[1]
+    assert ecc[20, 10] == pytest.approx(np.degrees(np.arctan(np.hypot(*tan))), abs=1e-9)
+
+
+def test_sample_lattice_per_tier(hmd):
+    t = sample_tiers(hmd, 0, "adaptive", radii_deg=(20.0, 35.0))
+    blocks = tier_map(hmd, 0, (20.0, 35.0))
+    for tier, per_block in ((0, 16), (1, 4), (2, 1)):
+        n_blocks = int((blocks == tier).sum())
+        assert int((t == tier).sum()) == n_blocks * per_block
+    # Every traced sample is the top-left pixel of its k x k cell.
+    ys, xs = np.nonzero(t == 2)
+    assert np.all(xs % 4 == 0) and np.all(ys % 4 == 0)
+    ys, xs = np.nonzero(t == 1)
+    assert np.all(xs % 2 == 0) and np.all(ys % 2 == 0)
+
+
+def test_counts_obey_channel_and_reconstruction_invariants(hmd):
+    for mode in ("full", "adaptive", "foveated"):
+        for fov in ("panel", "sdk"):
+            off = count_rays(hmd, mode, "off", fov)
+            rgb = count_rays(hmd, mode, "rgb", fov)
+            assert rgb["primary"] == 3 * off["primary"]
+            assert set(rgb["primary_by_channel"]) == {"r", "g", "b"}
+            assert sum(off["primary_by_tier"].values()) == off["primary"] == sum(off["primary_by_eye"])
+            assert off["pixels_displayed"] - off["pixels_reconstructed"] == off["primary"]
+
+
+def test_sdk_mask_applies_to_samples(hmd):
+    panel = count_rays(hmd, "adaptive", fov="panel")
+    sdk = count_rays(hmd, "adaptive", fov="sdk")
+    assert sdk["primary"] < panel["primary"]
+    assert sdk["pixels_displayed"] == 2 * 915_868
+
+
+def test_foveation_follows_the_gaze(hmd):
+    centred = count_rays(hmd, "foveated")
+    # Looking up and outward moves the full-rate region with the gaze, and the count changes.
+    gazed = count_rays(hmd, "foveated", gaze=((-0.6, 0.5), (0.6, 0.5)))
+    assert gazed["primary"] != centred["primary"]
+    t = sample_tiers(hmd, 0, "foveated", gaze=(-0.6, 0.5))
+    ys, xs = np.nonzero(t == 0)
+    cx, cy = hmd.lens_centre_px(0)
+    assert xs.mean() < cx and ys.mean() < cy  # up-left of the lens centre (row 0 is the top)
+    assert foveation_radii(20.0, 8.0) == (28.0, 44.0)
+
+
+def test_more_generous_rings_cost_more_rays(hmd):
+    counts = [
+        count_rays(hmd, "adaptive", radii_deg=r)["primary"] for r in ((0, 0), (15, 30), (30, 45), (90, 90))
+    ]
+    assert counts == sorted(counts)
+    assert counts[0] == 2 * 240 * 270  # everything 4x4
+    assert counts[-1] == 2_073_600  # everything full rate
+
+
+def test_bad_arguments(hmd):
+    with pytest.raises(ValueError, match="ring radii"):
+        tier_map(hmd, 0, (35.0, 20.0))
+    with pytest.raises(ValueError, match="mode"):
+        count_rays(hmd, "stochastic")
+    with pytest.raises(ValueError, match="chroma"):
+        count_rays(hmd, "full", chroma="rb")
+    with pytest.raises(ValueError, match="falloff"):
+        foveation_radii(10.0, 0.0)
