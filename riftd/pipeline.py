@@ -212,8 +212,10 @@ class Pipeline:
         deadline = None if timeout is None else time.monotonic() + timeout
         for t in self._threads:
             t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
-        alive = any(t.is_alive() for t in self._threads)
-        if not alive:
+        alive = [t.name for t in self._threads if t.is_alive()]
+        if alive:
+            log.error("pipeline threads still running after stop: %s", ", ".join(alive))
+        else:
             self.source.close()
         return not alive
 
@@ -291,7 +293,9 @@ class Pipeline:
                     yield sub
                     self._fed(sub)
                     i = j
-                if j < n and not self._stop.is_set():
+                if self._stop.is_set():
+                    return
+                if j < n:
                     self._latch_slot(slot_t)
 
     def _slot_time(self, k: int) -> float:

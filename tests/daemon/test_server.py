@@ -1,0 +1,230 @@
+"""The socket API against a pipeline fed by fakes, through a plain JSON-RPC socket client."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import stat
+import threading
+import time
+
+import pytest
+
+from riftd import server as server_mod
+from riftd.pipeline import Pipeline
+from riftd.server import Server, ServerError
+
+HANG_GUARD_S = 30.0
+
+
+def wait_until(pred, what, timeout=HANG_GUARD_S):
+    """Hang guard only: polls a condition, fails if it never becomes true."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+@pytest.fixture
+def served(fakes, config, sock_path, tmp_path):
+    src = fakes["source"](seconds=120.0, speed=1.0)
+    p = Pipeline(src, config, renderer_factory=fakes["renderer"],
+                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p.start()
+    srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
+    srv.start()
+    wait_until(lambda: p.frames >= 2, "first frames")
+    yield p, srv
+    srv.stop()
+    p.stop()
+    p.join(10)
+
+
+def test_every_method_answers(served, raw_client, sock_path, tmp_path):
+    c = raw_client(sock_path)
+    v = c.call("version")
+    assert v["protocol"] == 1 and isinstance(v["riftd"], str)
+    st = c.call("status")
+    assert st["source"] == "replay" and st["state"] == "connected" and st["samples"] > 0
+    assert {"device", "uptime_s", "dropped_samples", "malformed_reports", "frames"} <= set(st)
+    pose = c.call("pose")
+    assert len(pose["q"]) == 4 and len(pose["angular_velocity"]) == 3 and pose["predicted"] is False
+    past = c.call("pose", {"at": pose["t"] - 0.05})
+    future = c.call("pose", {"at": pose["t"] + 0.05})
+    assert past["predicted"] is False and future["predicted"] is True
+    stats = c.call("stats")
+    assert stats["frames"] >= 2 and stats["rays_total"] > 0
+    lf = stats["last_frame"]
+    for k in ("index", "t", "mode", "chroma", "rays", "pixels_reconstructed", "gpu_ms", "wall_ms", "prediction_s"):
+        assert k in lf
+    assert {"primary", "primary_by_eye", "primary_by_tier", "shadow", "reflection"} <= set(lf["rays"])
+    frames = c.call("frames", {"last": 2})
+    assert len(frames) == 2 and frames[1]["index"] > frames[0]["index"]
+    assert c.call("config.get", {"key": "render.mode"}) == "adaptive"
+    assert c.call("config.get")["render"]["fps"] == 75
+    res = c.call("config.set", {"render.mode": "full"})
+    assert res["changed"] == {"render": {"mode": "full"}}
+    wait_until(lambda: c.call("stats")["last_frame"]["mode"] == "full", "mode change in frames")
+    bad = c.request("config.set", {"render.density": 99})
+    assert bad["error"]["code"] == -32602 and "out of range" in bad["error"]["message"]
+    assert bad["error"]["data"]["key"] == "render.density"
+    bad = c.request("config.set", {"server.socket": "/x"})
+    assert bad["error"]["code"] == -32602
+    assert c.call("recenter")["recentered"] is True
+    q = c.call("pose")["q"]
+    assert abs(q[0]) > 0.999  # yaw zeroed
+    snap = c.call("snapshot")
+    assert os.path.exists(snap["path"]) and snap["path"].startswith(str(tmp_path))
+    sub = c.call("subscribe", {"topic": "pose", "rate_hz": 200})
+    assert sub["method"] == "pose"
+    msg = c.read_msg()
+    assert msg["method"] == "pose" and "id" not in msg and len(msg["params"]["q"]) == 4
+    c.call("subscribe", {"topic": "frames"})
+    c.call("subscribe", {"topic": "status", "rate_hz": 50})
+    seen = set()
+    wait_until(lambda: seen.add(c.read_msg().get("method")) or {"pose", "frame", "status"} <= seen, "all topics")
+    un = c.call("unsubscribe", {"topic": "pose"})
+    assert un["delivered"] >= 1
+    assert c.request("unsubscribe", {"topic": "pose"})["error"]["code"] == -32602
+    assert c.request("nope")["error"]["code"] == -32601
+    assert c.request("pose", {"at": "soon"})["error"]["code"] == -32602
+    assert c.request("frames", {"last": -1})["error"]["code"] == -32602
+    assert c.request("subscribe", {"topic": "pose", "rate_hz": 5000})["error"]["code"] == -32602
+
+
+def test_bad_input_leaves_the_service_answering(served, raw_client, sock_path):
+    p, srv = served
+    probe = raw_client(sock_path)
+    before = probe.call("status")["samples"]
+
+    # malformed JSON: -32700, same connection keeps working
+    c = raw_client(sock_path)
+    c.send_raw(b"{this is not json\n")
+    assert c.read_msg()["error"]["code"] == -32700
+    c.send_raw(b"\xff\xfe\x00garbage\n")
+    assert c.read_msg()["error"]["code"] == -32700
+    c.send_raw(b'[1, "x"]\n')
+    assert all(r["error"]["code"] == -32600 for r in c.read_msg())
+    c.send_raw(b'{"jsonrpc": "2.0", "id": 7}\n')
+    assert c.read_msg()["error"]["code"] == -32600
+    assert c.call("version")["protocol"] == 1
+
+    # a request split over several writes is answered once complete
+    c.send_raw(b'{"jsonrpc": "2.0", "id": 99, ')
+    time.sleep(0.05)
+    c.send_raw(b'"method": "version"}')
+    time.sleep(0.05)
+    c.send_raw(b"\n")
+    assert c.read_msg()["id"] == 99
+
+    # random bytes from several clients
+    rng = random.Random(5)
+    for _ in range(5):
+        r = raw_client(sock_path)
+        r.send_raw(bytes(rng.randrange(256) for _ in range(4096)) + b"\n")
+        r.close()
+
+    # oversized line: an error, then the server hangs up
+    big = raw_client(sock_path)
+    with pytest.raises((BrokenPipeError, ConnectionResetError)):
+        big.send_raw(b"[" + b"1," * 40_000)  # 80 KiB, no newline
+        big.send_raw(b"1" * 100_000)
+    msg = big.read_msg()
+    assert msg["error"]["code"] == -32003
+    with pytest.raises(ConnectionError):
+        big.read_msg()
+
+    # 100 connect/disconnect cycles, half of them mid-request
+    for i in range(100):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(str(sock_path))
+        if i % 2:
+            s.sendall(b'{"jsonrpc": "2.0", "id": 1, "method": "sta')
+        s.close()
+
+    wait_until(lambda: len(srv.connections) <= 3, "closed connections to be dropped")
+    assert probe.call("version")["protocol"] == 1
+    wait_until(lambda: probe.call("status")["samples"] > before, "samples to keep flowing")
+    assert p.continuity()["lost_in_pipeline"] == 0 and p.error is None
+
+
+def test_a_client_that_never_reads_cannot_grow_memory(served, raw_client, sock_path):
+    p, srv = served
+    lazy = raw_client(sock_path)
+    for topic in ("pose", "frames", "status"):
+        lazy.call("subscribe", {"topic": topic, "rate_hz": 1000})
+    lazy.sock.setblocking(False)
+    flood = b"".join(json.dumps({"jsonrpc": "2.0", "id": i, "method": "stats"}).encode() + b"\n"
+                     for i in range(2000))
+    sent = 0
+    try:
+        while sent < len(flood):
+            sent += lazy.sock.send(flood[sent:])
+    except BlockingIOError:
+        pass  # the server stopped reading us: that is the backpressure
+    wait_until(lambda: any(c.paused for c in list(srv.connections)), "server to pause the lazy client")
+    conn = next(c for c in list(srv.connections) if c.paused)
+    frames_then = p.frames
+    wait_until(lambda: conn.subs["pose"].dropped > 10, "latest-only replacement of pose messages")
+    # bounded: at most one pending message per topic, and the socket buffer stays at its limit
+    assert len(conn.pending) <= 3
+    assert conn.transport.get_write_buffer_size() < 2 * 1024 * 1024
+    other = raw_client(sock_path)
+    assert other.call("version")["protocol"] == 1
+    wait_until(lambda: p.frames > frames_then + 3, "frames to keep coming")
+    assert p.continuity()["lost_in_pipeline"] == 0
+
+
+def test_many_clients_at_once(served, raw_client, sock_path):
+    clients = [raw_client(sock_path) for _ in range(40)]
+    results = [None] * len(clients)
+
+    def ask(i):
+        results[i] = clients[i].call("pose")
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(len(clients))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(HANG_GUARD_S)
+    assert all(r is not None and len(r["q"]) == 4 for r in results)
+
+
+def test_socket_file_and_directory_modes(served, sock_path):
+    assert stat.S_IMODE(os.stat(sock_path).st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(sock_path.parent).st_mode) == 0o700
+    assert stat.S_ISSOCK(os.stat(sock_path).st_mode)
+
+
+def test_other_uids_are_refused(served, raw_client, sock_path, monkeypatch):
+    monkeypatch.setattr(server_mod, "peer_credentials", lambda sock: (4242, os.getuid() + 1, 100))
+    c = raw_client(sock_path)
+    msg = c.read_msg()
+    assert msg["error"]["code"] == -32001
+    with pytest.raises(ConnectionError):
+        c.read_msg()
+    monkeypatch.undo()
+    assert raw_client(sock_path).call("version")["protocol"] == 1
+
+
+def test_second_instance_refused_and_stale_socket_replaced(fakes, config, sock_path):
+    sock_path.parent.mkdir(mode=0o700)
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(sock_path))
+    stale.close()  # the file stays: a crashed daemon's leftover
+    p = Pipeline(fakes["source"](seconds=1.0), config, tracker_factory=lambda c, d: fakes["tracker"]())
+    srv = Server(p, sock_path)
+    srv.start()
+    try:
+        with pytest.raises(ServerError, match="another riftd"):
+            Server(p, sock_path).start()
+        assert sock_path.exists()
+    finally:
+        srv.stop()
+    assert not sock_path.exists() and not sock_path.with_name("riftd.sock.lock").exists()
+    sock_path.write_text("not a socket")
+    with pytest.raises(ServerError, match="not a socket"):
+        Server(p, sock_path).start()
