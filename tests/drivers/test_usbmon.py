@@ -1,0 +1,201 @@
+"""usbmon capture I/O: every container variant, damage, other devices, and Wireshark's view."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from riftd.drivers.usbmon import CaptureError, CaptureWriter, read_capture
+from riftd.drivers.usbmon import header as h
+
+T0 = 1_767_225_600_000_000_000
+CONFIG = bytes([2, 0, 0, 0x2C, 0, 0xE8, 3])
+KEEPALIVE = bytes([17, 0, 0, 11, 0x10, 0x27])
+
+
+def _report(i: int) -> bytes:
+    rng = np.random.default_rng(i)
+    return bytes([11]) + rng.integers(0, 256, 63, dtype=np.uint8).tobytes()
+
+
+def _write(path, n=50, **kw) -> list[tuple[int, bytes]]:
+    ins = [(T0 + 5_000_000 + i * 1_000_000 + 123, _report(i)) for i in range(n)]
+    with CaptureWriter(path, **kw) as w:
+        w.write_get(t_ns=T0, report_id=2, data=CONFIG)
+        w.write_set(t_ns=T0 + 1_000_000, data=KEEPALIVE)
+        for t, d in ins:
+            w.write_in(t_ns=t, data=d)
+    return ins
+
+
+def _check(cap, ins, ts_div=1):
+    assert cap.device_address == (1, 2)
+    assert cap.n_in == len(ins)
+    assert [cap.in_payload(i) for i in range(cap.n_in)] == [d for _, d in ins]
+    np.testing.assert_array_equal(cap.in_t_ns, [t // ts_div * ts_div for t, _ in ins])
+    np.testing.assert_array_equal(cap.in_data(), np.frombuffer(b"".join(d for _, d in ins), np.uint8).reshape(-1, 64))
+    kinds = [(p.kind, p.report_id, p.data) for p in cap.features]
+    assert kinds == [("get", 2, CONFIG), ("set", 17, KEEPALIVE)]
+    assert cap.feature_reports() == {2: CONFIG}
+    assert not cap.errors
+
+
+@pytest.mark.parametrize("container", ["pcapng", "pcap"])
+@pytest.mark.parametrize("byteorder", ["<", ">"])
+@pytest.mark.parametrize("ts_resolution", ["ns", "us"])
+@pytest.mark.parametrize("linktype", [220, 189])
+def test_every_container_variant_reads_back(tmp_path, container, byteorder, ts_resolution, linktype):
+    path = tmp_path / "c.pcap"
+    ins = _write(path, container=container, byteorder=byteorder, ts_resolution=ts_resolution, linktype=linktype)
+    cap = read_capture(path)
+    _check(cap, ins, 1 if ts_resolution == "ns" else 1000)
+    assert cap.container == container and cap.linktypes == [linktype]
+
+
+def test_gzip_by_suffix_and_by_magic(tmp_path):
+    ins = _write(tmp_path / "c.pcapng.gz")
+    cap = read_capture(tmp_path / "c.pcapng.gz")
+    assert cap.compressed
+    _check(cap, ins)
+    # A gzip file without the .gz name is recognised by its magic.
+    (tmp_path / "renamed.pcapng").write_bytes((tmp_path / "c.pcapng.gz").read_bytes())
+    _check(read_capture(tmp_path / "renamed.pcapng"), ins)
+
+
+def test_packets_view_is_in_file_order(tmp_path):
+    ins = _write(tmp_path / "c.pcapng", n=5)
+    pk = read_capture(tmp_path / "c.pcapng").packets
+    assert [p.kind for p in pk] == ["get", "set"] + ["in"] * 5
+    assert pk[2].data == ins[0][1] and pk[2].report_id == 11 and pk[2].t_ns == ins[0][0]
+    assert pk[0].setup[:2] == bytes([0xA1, 0x01]) and pk[1].setup[:2] == bytes([0x21, 0x09])
+
+
+@pytest.mark.parametrize("suffix", [".pcapng", ".pcapng.gz", ".pcap"])
+def test_truncated_file_yields_readable_part_and_names_offset(tmp_path, suffix):
+    path = tmp_path / f"c{suffix}"
+    ins = _write(path, n=40, container="pcap" if suffix == ".pcap" else "pcapng")
+    raw = path.read_bytes()
+    if suffix.endswith(".gz"):
+        path.write_bytes(raw[:-30])  # lose the gzip tail: the last deflate block and the trailer
+        cap = read_capture(path)
+        assert cap.errors and "gzip" in cap.errors[0] and "offset" in cap.errors[0]
+        assert 0 < cap.n_in < len(ins)
+        assert [cap.in_payload(i) for i in range(cap.n_in)] == [d for _, d in ins[: cap.n_in]]
+        return
+    cut = len(raw) - 100  # inside the second-to-last IN record
+    path.write_bytes(raw[:cut])
+    cap = read_capture(path)
+    assert cap.n_in == len(ins) - 1
+    assert [cap.in_payload(i) for i in range(cap.n_in)] == [d for _, d in ins[:-1]]
+    assert "truncated" in cap.errors[0] and f"byte offset {cap.error_offsets[0]}" in cap.errors[0]
+    assert cap.error_offsets[0] <= cut
+
+
+def test_corrupt_block_length_stops_with_offset(tmp_path):
+    path = tmp_path / "c.pcapng"
+    ins = _write(path, n=30)
+    raw = bytearray(path.read_bytes())
+    blk = 160  # every IN block is 28 + 64 + 64 + 4 bytes
+    bad = len(raw) - 10 * blk
+    raw[bad + 4 : bad + 8] = (7).to_bytes(4, "little")
+    path.write_bytes(bytes(raw))
+    cap = read_capture(path)
+    assert cap.n_in == len(ins) - 10
+    assert cap.error_offsets == [bad] and f"byte offset {bad}" in cap.errors[0]
+
+
+def test_random_damage_never_raises_or_hangs(tmp_path):
+    path = tmp_path / "c.pcapng"
+    _write(path, n=20)
+    raw = path.read_bytes()
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        b = bytearray(raw[: rng.integers(30, len(raw))])
+        for _ in range(rng.integers(0, 4)):
+            b[rng.integers(0, len(b))] = rng.integers(0, 256)
+        path.write_bytes(bytes(b))
+        try:
+            cap = read_capture(path)
+        except CaptureError as exc:  # header destroyed or no DK2 packet left: a clear error
+            assert str(exc)
+            continue
+        assert cap.n_in <= 20
+
+
+def test_not_a_capture(tmp_path):
+    (tmp_path / "x.pcapng").write_text("hello, this is text")
+    with pytest.raises(CaptureError, match="not a pcap or pcapng"):
+        read_capture(tmp_path / "x.pcapng")
+
+
+def _dumpcap_like(path, *, descriptor: bool):
+    """A bus with a mouse (1:5, 8-byte reports on ep 0x81), a storage device (2:3) and the DK2 (1:2),
+    logged as usbmon does: every interrupt poll as a submit and a completion."""
+    dk2 = []
+    with CaptureWriter(path, descriptor=descriptor) as w:
+        t = T0
+        for i in range(30):
+            t += 1_000_000
+            w.write_urb(t - 900_000, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=64, interval=1)
+            w.write_in(t_ns=t, data=_report(i))
+            dk2.append(_report(i))
+            uid = w.write_urb(t - 500, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=8, devnum=5)
+            w.write_urb(t, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, data=bytes(8), devnum=5, urb_id=uid)
+            w.write_urb(t + 10, urb_type=h.URB_COMPLETE, xfer=h.XFER_BULK, ep=0x82, data=bytes([11]) + bytes(63), bus=2, devnum=3)
+        # The hidraw close unlinks the pending poll: a completion with -ENOENT and no data.
+        w.write_urb(t + 2000, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, status=-2)
+    return dk2
+
+
+@pytest.mark.parametrize("descriptor", [True, False])
+def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path, descriptor):
+    dk2 = _dumpcap_like(tmp_path / "bus.pcapng", descriptor=descriptor)
+    cap = read_capture(tmp_path / "bus.pcapng")
+    assert cap.device_address == (1, 2)
+    assert cap.in_payloads() == dk2
+    assert cap.counts.foreign_urbs == 30 * 3
+    assert cap.counts.submit_only == 30 and cap.counts.in_errors == 1
+    mouse = read_capture(tmp_path / "bus.pcapng", device=(1, 5))
+    assert mouse.n_in == 30 and set(mouse.in_len.tolist()) == {8}
+    with pytest.raises(CaptureError, match="devices seen"):
+        read_capture(tmp_path / "bus.pcapng", device=(4, 4))
+
+
+def test_no_dk2_names_the_devices_seen(tmp_path):
+    with CaptureWriter(tmp_path / "m.pcapng", descriptor=False) as w:
+        w.write_urb(T0, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, data=bytes(8), devnum=5)
+    with pytest.raises(CaptureError, match=r"no DK2.*1:5 \(1 URBs\).*--device"):
+        read_capture(tmp_path / "m.pcapng")
+
+
+needs_editcap = pytest.mark.skipif(shutil.which("editcap") is None, reason="editcap (Wireshark) not installed")
+needs_tshark = pytest.mark.skipif(shutil.which("tshark") is None, reason="tshark not installed")
+
+
+@needs_editcap
+@pytest.mark.parametrize("fmt", ["pcap", "nsecpcap", "pcapng"])
+def test_files_rewritten_by_wiretap_read_the_same(tmp_path, fmt):
+    """editcap (Wireshark's own writer) re-encodes our capture; the reader must not care."""
+    src = tmp_path / "c.pcapng"
+    ins = _write(src)
+    mid = tmp_path / "c.pcap"
+    subprocess.run(["editcap", "-F", "pcap", str(src), str(mid)], check=True, capture_output=True)
+    out = tmp_path / f"out.{fmt}"
+    subprocess.run(["editcap", "-F", fmt, str(src if fmt != "pcapng" else mid), str(out)], check=True, capture_output=True)
+    _check(read_capture(out), ins, 1 if fmt == "nsecpcap" else 1000)
+
+
+@needs_tshark
+def test_tshark_shows_the_hid_data(tmp_path):
+    path = tmp_path / "c.pcapng"
+    ins = _write(path, n=10)
+    res = subprocess.run(
+        ["tshark", "-r", str(path), "-T", "fields", "-e", "usb.device_address", "-e", "usbhid.data", "-e", "usb.capdata"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    hexes = [f.replace(":", "") for line in res.stdout.splitlines() for f in line.split("\t")[1:] if f]
+    assert hexes == [d.hex() for _, d in ins]
+    info = subprocess.run(["tshark", "-r", str(path)], capture_output=True, text=True, check=True).stdout
+    assert "GET_REPORT" in info and "SET_REPORT" in info and "GET DESCRIPTOR Response DEVICE" in info
