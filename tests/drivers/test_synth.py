@@ -1,0 +1,104 @@
+"""The synthetic capture generator: exact physics, firmware packing, determinism, the bundled demo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers import synth
+from riftd.drivers.dk2 import codec
+
+
+def test_packer_matches_the_spec_vector():
+    """dk2-hid.md 2.2: the synthetic 64-byte report."""
+    f = {
+        "num_samples": np.array([2]), "sample_count": np.array([4660]), "temperature": np.array([2512]),
+        "timestamp": np.array([10_000_000]),
+        "accel": np.array([[[0, 98100, 0], [10000, -20000, 30000]]]),
+        "gyro": np.array([[[100, -200, 300], [-40000, 50000, -60000]]]),
+        "mag": np.array([[1234, -2345, 3456]]), "frame_count": np.array([0x0102]),
+        "frame_timestamp": np.array([9_990_000]), "frame_id": np.array([0x2A]), "tracking_pattern": np.array([3]),
+        "tracking_count": np.array([7]), "tracking_timestamp": np.array([9_995_000]),
+    }  # fmt: skip
+    expect = bytes.fromhex(
+        "0b000002341 2d009809698000000005f cd00000000 0327ffce00025801 3887ec 7800ea60fb1e0030d43e2b40d204d7f6"
+        "800d0201706f98002a030700f8829800".replace(" ", "")
+    )
+    assert synth.pack_tracker_reports(f)[0].tobytes() == expect
+
+
+def test_packer_agrees_with_the_codec_on_random_reports():
+    rng = np.random.default_rng(5)
+    n = 200
+    f = {
+        "command_id": rng.integers(0, 1 << 16, n), "num_samples": rng.integers(1, 255, n),
+        "sample_count": rng.integers(0, 1 << 16, n), "temperature": rng.integers(-32768, 32768, n),
+        "timestamp": rng.integers(0, 1 << 32, n), "accel": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)),
+        "gyro": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)), "mag": rng.integers(-32768, 32768, (n, 3)),
+        "frame_count": rng.integers(0, 1 << 16, n), "frame_timestamp": rng.integers(0, 1 << 32, n),
+        "frame_id": rng.integers(0, 256, n), "tracking_pattern": rng.integers(0, 256, n),
+        "tracking_count": rng.integers(0, 1 << 16, n), "tracking_timestamp": rng.integers(0, 1 << 32, n),
+    }  # fmt: skip
+    packed = synth.pack_tracker_reports(f)
+    for i in range(n):
+        r = codec.decode_report(packed[i].tobytes())
+        assert r.num_samples == f["num_samples"][i] and r.timestamp_us == f["timestamp"][i]
+        assert r.accel[1] == tuple(f["accel"][i, 1] / 1e4) and r.gyro[0] == tuple(f["gyro"][i, 0] / 1e4)
+        assert r.mag == tuple(f["mag"][i] / 1e4) and r.tracking_timestamp_us == f["tracking_timestamp"][i]
+        assert codec.encode_report(r) == packed[i].tobytes()
+
+
+@pytest.mark.parametrize("name", sorted(synth.MOTIONS))
+def test_truth_is_self_consistent(name):
+    m = synth.imu_motion(name, 3.0, rate_hz=20_000)  # a fine step keeps the finite difference honest
+    assert np.allclose(np.linalg.norm(m.q, axis=1), 1.0)
+    # Body rate from the quaternion's finite difference: omega = 2 Im(conj(q) dq/dt).
+    dq = (m.q[2:] - m.q[:-2]) / (m.t[2] - m.t[0])
+    conj = m.q[1:-1] * np.array([1, -1, -1, -1])
+    w = 2 * synth._quat_mul(conj, dq)[:, 1:]
+    err = np.abs(w - m.omega[1:-1]).max(axis=1)
+    # Central differences are O(h^2) except at the fade-in edges, where the angles' second derivative jumps.
+    assert np.quantile(err, 0.998) < 1e-5 and err.max() < 2e-3
+    # Gravity and the earth field keep their magnitude in the IMU frame.
+    assert np.allclose(np.linalg.norm(m.mag, axis=1), np.linalg.norm(synth.MAG_EARTH_WORLD))
+    if name != "demo":  # no linear acceleration: |accel| is exactly g
+        assert np.allclose(np.linalg.norm(m.accel, axis=1), synth.GRAVITY)
+
+
+def test_still_headset_reads_gravity_up_in_the_imu_frame():
+    m = synth.imu_motion("still", 0.01)
+    assert np.allclose(m.accel, [0, synth.GRAVITY, 0]) and np.allclose(m.omega, 0)
+
+
+def test_yaw_rotates_about_imu_y():
+    m = synth.imu_motion("spin", 1.0)
+    assert np.allclose(m.omega, [0, 1.0, 0])
+
+
+def test_generation_is_deterministic(tmp_path):
+    kw = {"seed": 4, "stalls": ((0.3, 0.05),), "duplicates": 3, "garbage": 3}
+    a = synth.synth_capture(tmp_path / "a.pcapng", "demo", 1.0, **kw)
+    b = synth.synth_capture(tmp_path / "b.pcapng", "demo", 1.0, **kw)
+    assert (tmp_path / "a.pcapng").read_bytes() == (tmp_path / "b.pcapng").read_bytes()
+    assert np.array_equal(a.encoded, b.encoded)
+    c = synth.synth_capture(None, "demo", 1.0, seed=5)
+    assert not np.array_equal(a.encoded["gyro"], c.encoded["gyro"][: len(a.encoded)])
+
+
+def test_stall_gives_averaged_report_and_cap():
+    r = synth.synth_capture(None, "still", 2.0, noise=False, stalls=((0.5, 0.1), (1.0, 0.3)))
+    nums = r.encoded["num_samples"][r.encoded["slot"] == 0]
+    assert nums[nums > 2].tolist() == [101, 301 - 254]  # stall samples + the first after it; 254 cap
+    assert r.cap_events == 1 and r.dropped_by_cap == 254
+    avg = r.encoded[r.encoded["averaged"]]
+    assert len(avg) == 2 and np.all(avg["accel"][:, 1] == 98067)  # still, no noise: the average is exact
+
+
+def test_bundled_demo_capture_is_small_and_regenerable(repo_root):
+    path = repo_root / "riftd" / "data" / "demo.pcapng"
+    assert path.stat().st_size < 2_000_000
+    from riftd.drivers.usbmon import read_capture
+
+    cap = read_capture(path)
+    args = synth.DEMO_ARGS
+    assert f"motion={args['motion']} seconds={args['seconds']} seed={args['seed']}" in cap.comments[0]
+    assert cap.n_in == round(args["seconds"] * 1000) and not cap.errors
