@@ -90,7 +90,7 @@ def test_stall_gives_averaged_report_and_cap():
     assert nums[nums > 2].tolist() == [101, 301 - 254]  # stall samples + the first after it; 254 cap
     assert r.cap_events == 1 and r.dropped_by_cap == 254
     avg = r.encoded[r.encoded["averaged"]]
-    assert len(avg) == 2 and np.all(avg["accel"][:, 1] == 98067)  # still, no noise: the average is exact
+    assert len(avg) == 2 and np.all(avg["accel"][:, 1] == np.rint(synth.GRAVITY * 1e4))  # no noise: exact
 
 
 def test_bundled_demo_capture_is_small_and_regenerable(repo_root):
