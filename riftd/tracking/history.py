@@ -1,0 +1,77 @@
+"""Pose history: the last few seconds of (t, q, ω) for slerp lookups at any recent time.
+
+A linear buffer of twice the capacity with compaction keeps the valid window contiguous and
+time-ordered, so a lookup is one ``searchsorted`` (no modular index juggling) and appends are amortised
+O(1) per sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from riftd.tracking import quat
+
+
+class PoseHistory:
+    def __init__(self, capacity: int):
+        self.capacity = max(2, int(capacity))
+        size = 2 * self.capacity
+        self._t = np.zeros(size)
+        self._q = np.zeros((size, 4))
+        self._w = np.zeros((size, 3))
+        self._lo = 0
+        self._hi = 0
+
+    def __len__(self) -> int:
+        return self._hi - self._lo
+
+    def clear(self) -> None:
+        self._lo = self._hi = 0
+
+    def extend(self, t: np.ndarray, q: np.ndarray, w: np.ndarray) -> None:
+        """Append samples in time order (the tracker guarantees strictly increasing t)."""
+        n = len(t)
+        if n == 0:
+            return
+        if n >= self.capacity:
+            t, q, w = t[-self.capacity :], q[-self.capacity :], w[-self.capacity :]
+            n = self.capacity
+            self._lo = self._hi = 0
+        elif self._hi + n > len(self._t):
+            keep = min(len(self), self.capacity - n)
+            src = slice(self._hi - keep, self._hi)
+            self._t[:keep], self._q[:keep], self._w[:keep] = self._t[src], self._q[src], self._w[src]
+            self._lo, self._hi = 0, keep
+        end = self._hi + n
+        self._t[self._hi : end], self._q[self._hi : end], self._w[self._hi : end] = t, q, w
+        self._hi = end
+        if len(self) > self.capacity:
+            self._lo = self._hi - self.capacity
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[self._lo : self._hi]
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._q[self._lo : self._hi]
+
+    @property
+    def w(self) -> np.ndarray:
+        return self._w[self._lo : self._hi]
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q, ω) at time t by slerp / linear interpolation; clamped to the oldest/newest entry."""
+        ts = self.t
+        if len(ts) == 0:
+            raise LookupError("pose history is empty")
+        if t <= ts[0]:
+            return self.q[0].copy(), self.w[0].copy()
+        if t >= ts[-1]:
+            return self.q[-1].copy(), self.w[-1].copy()
+        k = int(np.searchsorted(ts, t, side="right")) - 1
+        span = ts[k + 1] - ts[k]
+        u = (t - ts[k]) / span if span > 0 else 0.0
+        q = quat.slerp(self.q[k], self.q[k + 1], u)
+        w = (1.0 - u) * self.w[k] + u * self.w[k + 1]
+        return q, w

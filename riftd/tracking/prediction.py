@@ -1,0 +1,88 @@
+"""Pose prediction to a future display time (vectorised so the benchmark can sweep whole trials).
+
+- Constant angular velocity: q ⊗ exp(ω h), the exact exponential map (LibOVR's predictor, fusion.md §1.2).
+- Constant angular acceleration: ω(τ) = ω + α τ in the head frame, α from a least-squares slope of the
+  recent bias-corrected gyro; integrated with a few exact exp-map midpoint steps (exact when α ∥ ω).
+- Horizon clamped to [0, 0.1] s (LibOVR 0.4.x); optional LibOVR speed scaling h = min(h, 0.2 s·|ω|/rad).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from riftd.tracking import quat
+
+MAX_HORIZON_S = 0.1  # LibOVR 0.4.x Tracking_SensorStateReader.cpp clamp
+SPEED_SCALE_S = 0.2  # LibOVR calcPredictedPose: Δt = min(horizon, 0.2·|ω|)
+METHODS = ("constant_velocity", "constant_acceleration")
+_ACCEL_SUBSTEPS = 4
+
+
+def clamp_horizon(h: np.ndarray | float, omega: np.ndarray | None = None, speed_scaled: bool = False):
+    """Horizon in [0, MAX_HORIZON_S]; NaN becomes 0 (no prediction rather than a NaN pose)."""
+    h = np.nan_to_num(np.asarray(h, dtype=np.float64), nan=0.0, posinf=MAX_HORIZON_S, neginf=0.0)
+    h = np.clip(h, 0.0, MAX_HORIZON_S)
+    if speed_scaled and omega is not None:
+        h = np.minimum(h, SPEED_SCALE_S * np.linalg.norm(omega, axis=-1))
+    return h
+
+
+def delta_constant_velocity(omega: np.ndarray, h: np.ndarray | float) -> np.ndarray:
+    """Body-frame rotation over horizon h at constant rate omega (rad/s)."""
+    h = np.asarray(h, dtype=np.float64)
+    return quat.exp_map(np.asarray(omega, dtype=np.float64) * h[..., None])
+
+
+def delta_constant_acceleration(omega: np.ndarray, alpha: np.ndarray, h: np.ndarray | float) -> np.ndarray:
+    """Body-frame rotation over h with ω(τ) = ω + α τ (midpoint exp-map sub-steps)."""
+    omega = np.asarray(omega, dtype=np.float64)
+    alpha = np.asarray(alpha, dtype=np.float64)
+    h = np.asarray(h, dtype=np.float64)[..., None]
+    step = h / _ACCEL_SUBSTEPS
+    d = np.zeros((*np.broadcast_shapes(omega.shape, alpha.shape, h.shape)[:-1], 4))
+    d[..., 0] = 1.0
+    for k in range(_ACCEL_SUBSTEPS):
+        mid = omega + alpha * (k + 0.5) * step
+        d = quat.mul(d, quat.exp_map(mid * step))
+    return quat.normalize(d)
+
+
+def predict(q, omega, h, method="constant_velocity", alpha=None):
+    if method == "constant_velocity":
+        return quat.normalize(quat.mul(q, delta_constant_velocity(omega, h)))
+    if method == "constant_acceleration":
+        if alpha is None:
+            raise ValueError("constant_acceleration needs alpha")
+        return quat.normalize(quat.mul(q, delta_constant_acceleration(omega, alpha, h)))
+    raise ValueError(f"unknown prediction method {method!r}; expected one of {METHODS}")
+
+
+def slope_weights(n: int, ts: float) -> np.ndarray:
+    """Least-squares slope weights for n equally spaced samples (oldest first): slope = Σ c_k x_k."""
+    n = max(2, int(n))
+    k = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
+    return k / (np.sum(k * k) * ts)
+
+
+def ls_slope(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Least-squares slope dx/dt of samples x[k] at times t[k] (any spacing); zero if degenerate."""
+    t = np.asarray(t, dtype=np.float64)
+    x = np.asarray(x, dtype=np.float64)
+    if len(t) < 2:
+        return np.zeros(x.shape[1:])
+    tc = t - t.mean()
+    den = float(np.sum(tc * tc))
+    if not np.isfinite(den) or den <= 0:
+        return np.zeros(x.shape[1:])
+    return np.tensordot(tc, x - x.mean(axis=0), axes=(0, 0)) / den
+
+
+def rolling_slope(x: np.ndarray, n: int, ts: float) -> np.ndarray:
+    """Causal least-squares slope over the last n samples of each row of x ([N, 3]); the first n-1
+    rows (incomplete window) get zero."""
+    c = slope_weights(n, ts)
+    out = np.zeros_like(x, dtype=np.float64)
+    if len(x) >= n:
+        for axis in range(x.shape[1]):
+            out[n - 1 :, axis] = np.convolve(x[:, axis], c[::-1], mode="valid")
+    return out
