@@ -1,0 +1,121 @@
+"""The conventional pipeline's SDK-style distortion mesh (numpy), and the eye-buffer ray grid it samples.
+
+LibOVR 0.4.x (Util_Render_Stereo.cpp DistortionMeshCreate) builds, per eye, a grid uniform in
+render-target space, inverse-maps every grid point to the display (clamped to the eye's screen
+rectangle) and stores at each vertex the display position plus the three channels' tan-angles. The
+warp pass draws it with one texture tap per channel: tan -> eye-buffer UV, bilinear. The fragment
+stage interpolates linearly across each triangle, the piecewise-linear approximation the direct
+raycaster avoids.
+
+Conventions: display positions are framebuffer pixels (x right, y down, row 0 top); tan-angles are
+y up (render.optics); eye-buffer UVs have u right and **v down** (v = 0 is texel row 0, the top row of
+the eye image, i.e. the +up edge of the FOV). A texture whose texel row 0 holds that top row and a
+target whose row 0 is the framebuffer's top row need no flips: NDC = (2 px / 1920 - 1, 2 py / 1080 - 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from riftd.render.optics import Hmd, eye_index
+
+
+@dataclass(frozen=True)
+class DistortionMesh:
+    """One eye's warp mesh: (n + 1)^2 vertices, 2 n^2 triangles."""
+
+    n: int
+    eye: int
+    rt_size: tuple[int, int]  # eye buffer (width, height) at the requested density
+    grid_uv: np.ndarray  # [V, 2] the render-target grid point each vertex came from
+    pos_px: np.ndarray  # [V, 2] framebuffer pixels (clamped to the eye's viewport)
+    tan: np.ndarray  # [V, 3 (R, G, B), 2] tan-angles (y up) of the display position
+    uv: np.ndarray  # [V, 3, 2] eye-buffer UV per channel (v down); may leave [0, 1]: sample as black
+    valid: np.ndarray  # [V] the inverse converged and needed no clamping
+    indices: np.ndarray  # [2 n^2, 3] uint32 triangle vertex indices (counter-clockwise in y-down pixels)
+
+    def vertex_array(self) -> np.ndarray:
+        """Interleaved float32 [V, 8]: pos_px.xy, uv_r.xy, uv_g.xy, uv_b.xy (for one VBO)."""
+        return np.concatenate([self.pos_px, self.uv.reshape(-1, 6)], axis=1).astype(np.float32)
+
+
+def distortion_mesh(hmd: Hmd, eye: int | str, n: int = 64, density: float = 1.0) -> DistortionMesh:
+    """The SDK-style warp mesh for one eye: n x n quads uniform in render-target UV."""
+    if not (isinstance(n, int) and 1 <= n <= 1024):
+        raise ValueError(f"mesh size n must be an integer in 1..1024, got {n!r}")
+    e = eye_index(eye)
+    rt = hmd.render_target_size(density, e)
+    f = hmd.eye_fov(e)
+    s = np.linspace(0.0, 1.0, n + 1)
+    u, v = np.meshgrid(s, s)  # row-major: vertex index = j * (n + 1) + i, j down
+    grid_uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    tan_g = np.stack(
+        [
+            -f["left"] + grid_uv[:, 0] * (f["left"] + f["right"]),
+            f["up"] - grid_uv[:, 1] * (f["up"] + f["down"]),
+        ],
+        axis=-1,
+    )
+    inv = hmd.inverse(tan_g, e, "g")
+    x0 = hmd.viewport_x0(e)
+    vw, vh = hmd.viewport_size
+    px = np.where(inv.ok[:, None], inv.px, np.nan)
+    # A grid point with no display point (not expected inside the FOV) is pushed to the viewport edge
+    # along its direction, so the mesh stays watertight; `valid` records it.
+    cx, cy = hmd.lens_centre_px(e)
+    far = np.stack([cx + tan_g[:, 0] * 1e4, cy - tan_g[:, 1] * 1e4], axis=-1)
+    px = np.where(inv.ok[:, None], px, far)
+    clamped = np.stack([np.clip(px[:, 0], x0, x0 + vw), np.clip(px[:, 1], 0.0, vh)], axis=-1)
+    valid = inv.ok & np.all(np.abs(clamped - px) <= 1e-6, axis=-1)  # float noise at the edge midpoints
+    tan = hmd.forward(clamped[:, 0], clamped[:, 1], e)
+    uv = hmd.tan_to_rt_uv(tan, e)
+    idx = np.arange((n + 1) * (n + 1), dtype=np.uint32).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    return DistortionMesh(n, e, rt, grid_uv, clamped, tan, uv, valid, tris.astype(np.uint32))
+
+
+def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> np.ndarray:
+    """Tan-angles (y up) of the eye buffer's texel centres [H, W, 2]: the rays the conventional mode traces.
+
+    Texel (i, j) (j = row, 0 at the top) looks along tan = (-L + (i + 0.5)/W (L + R), U - (j + 0.5)/H (U + D)),
+    the SDK's symmetric-in-UV projection of the DefaultEyeFov onto the rounded render-target size.
+    """
+    e = eye_index(eye)
+    w, h = hmd.render_target_size(density, e)
+    f = hmd.eye_fov(e)
+    tx = -f["left"] + (np.arange(w) + 0.5) / w * (f["left"] + f["right"])
+    ty = f["up"] - (np.arange(h) + 0.5) / h * (f["up"] + f["down"])
+    gx, gy = np.meshgrid(tx, ty)
+    return np.stack([gx, gy], axis=-1)
+
+
+def warp_reference(hmd: Hmd, eye: int | str, eye_image: np.ndarray) -> np.ndarray:
+    """CPU reference of the warp: [1080, 960, 3] float image for one eye from an eye buffer [H, W, 3].
+
+    Exact per-pixel UVs (what the mesh approximates), one bilinear tap per channel, black outside [0, 1]^2.
+    For tests of the GL warp; slow-ish (numpy), not for frames.
+    """
+    e = eye_index(eye)
+    img = np.asarray(eye_image, dtype=np.float64)
+    h, w = img.shape[:2]
+    tan = hmd.forward_eye(e)
+    uv = hmd.tan_to_rt_uv(tan, e)  # [1080, 960, 3, 2]
+    out = np.zeros((*uv.shape[:2], 3))
+    for c in range(3):
+        u, v = uv[..., c, 0], uv[..., c, 1]
+        inside = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+        x = np.clip(u * w - 0.5, 0, w - 1)
+        y = np.clip(v * h - 0.5, 0, h - 1)
+        xi, yi = np.minimum(np.floor(x).astype(int), w - 2), np.minimum(np.floor(y).astype(int), h - 2)
+        fx, fy = x - xi, y - yi
+        ch = img[..., c]
+        val = (
+            ch[yi, xi] * (1 - fx) * (1 - fy)
+            + ch[yi, xi + 1] * fx * (1 - fy)
+            + ch[yi + 1, xi] * (1 - fx) * fy
+            + ch[yi + 1, xi + 1] * fx * fy
+        )
+        out[..., c] = np.where(inside, val, 0.0)
+    return out
