@@ -14,9 +14,8 @@ out vec4 colour;
 
 void main() {
     ivec2 px = ivec2(gl_FragCoord.xy);
-    int y_top = fb_size.y - 1 - px.y;  // GL's window origin is bottom-left; the image's is top-left
     bool corner = (px.x == 0 || px.x == fb_size.x - 1) && (px.y == 0 || px.y == fb_size.y - 1);
-    // Continuous position inside the viewport, 0..1, top-left origin.
+    // Continuous position inside the viewport, 0..1, top-left origin (GL's window origin is bottom-left).
     vec2 uv = (vec2(gl_FragCoord.x, float(fb_size.y) - gl_FragCoord.y) - vec2(viewport.xy)) / vec2(viewport.zw);
     vec3 rgb = vec3(0.0);
     if (all(greaterThanEqual(uv, vec2(0.0))) && all(lessThan(uv, vec2(1.0)))) {

@@ -1,0 +1,450 @@
+"""The lens-matched GLSL compute raycaster for the DK2 (moderngl; GL 4.3 compute shaders).
+
+One long-lived object per GL context: ``Raycaster(ctx, hmd, scene, settings)``, then per frame
+``render(head_q, eye_positions, gaze) -> FrameStats`` and ``update_settings()`` between frames. The
+image lands in ``output_texture`` (1920 x 1080 rgba8, texel (x, y) = display pixel (x, y), row 0 at the
+top, left eye in columns 0-959), which the presenter can sample directly; ``read_image()`` copies it out.
+
+Direct modes (full / adaptive / foveated) generate each display pixel's ray through the lens model
+(render/shaders/lens.glsl, uniforms from ``Hmd.gl_uniforms()``): a classify pass picks each 4x4 block's
+tier, trace passes run per lattice spacing (4, 2, 1) so invocations stay coherent, reconstruction passes
+fill untraced lattice points bilinearly (coarse to fine), and a resolve pass tonemaps into the output and
+applies the FOV mask. ``conventional`` is the SDK baseline in the same renderer (render/baseline.py).
+Ray counts come from GPU atomics (shader storage buffer, summed per workgroup), GPU time from timer queries.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import moderngl
+import numpy as np
+from riftd.render.gl_shaders import assemble
+from riftd.render.optics import Hmd
+from riftd.render.scene import Scene
+
+MODES = ("full", "adaptive", "foveated", "conventional")
+CHROMAS = ("off", "rgb")
+FOVS = ("panel", "sdk")
+AOVS = ("raydir", "depth", "id")
+TIER_NAMES = ("1x1", "2x2", "4x4")
+ALL_FEATURES = frozenset({"HAS_SPHERES", "HAS_PLANES", "HAS_BOXES", "HAS_LIGHTING", "HAS_DIR_LIGHTS",
+                          "HAS_POINT_LIGHTS", "HAS_SHADOWS", "HAS_PHONG", "HAS_CHECKER", "HAS_MIRRORS"})
+
+# Counter slots, as in shaders/counters.glsl: per eye 16 uints.
+CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
+_TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to here
+_GROUP = 8
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """What to render. ``None`` fields take the HMD config's ``[sampling]`` defaults.
+
+    - mode: full | adaptive | foveated | conventional; chroma: off | rgb; fov: panel | sdk (black outside
+      the SDK's DefaultEyeFov rectangle).
+    - density: conventional eye-buffer pixel density (1.0 = 1182 x 1461 per eye).
+    - tiers: adaptive ring radii in degrees of eccentricity from the lens axis (ascending pair).
+    - fovea_deg / falloff_deg: foveated rings at fovea + falloff and fovea + 3 falloff around the gaze.
+    - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
+    - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
+      eye_relief_m likewise override the Hmd (None = keep).
+    - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
+    - shader: "scene" (generated for the scene's features) or "all" (every feature compiled in).
+    """
+
+    mode: str = "full"
+    chroma: str = "off"
+    fov: str = "panel"
+    density: float = 1.0
+    tiers: tuple[float, float] | None = None
+    fovea_deg: float | None = None
+    falloff_deg: float | None = None
+    gaze: tuple[tuple[float, float], tuple[float, float]] | None = None
+    model: str | None = None
+    spline: str | None = None
+    power_p: float | None = None
+    eye_relief_m: float | None = None
+    spp: int = 1
+    shader: str = "scene"
+    ipd_m: float = 0.064
+
+    def validate(self) -> RenderSettings:
+        def check(ok, msg):
+            if not ok:
+                raise ValueError(f"RenderSettings: {msg}")
+
+        check(self.mode in MODES, f"mode must be one of {MODES}, got {self.mode!r}")
+        check(self.chroma in CHROMAS, f"chroma must be one of {CHROMAS}, got {self.chroma!r}")
+        check(self.fov in FOVS, f"fov must be one of {FOVS}, got {self.fov!r}")
+        check(math.isfinite(self.density) and 0.05 <= self.density <= 4.0,
+              f"density must be in [0.05, 4], got {self.density!r}")
+        if self.tiers is not None:
+            t = tuple(float(v) for v in self.tiers)
+            check(len(t) == 2 and all(math.isfinite(v) for v in t) and 0 <= t[0] <= t[1],
+                  f"tiers must be 2 ascending angles >= 0, got {self.tiers!r}")
+        for name in ("fovea_deg", "falloff_deg"):
+            v = getattr(self, name)
+            check(v is None or (math.isfinite(v) and v >= 0), f"{name} must be >= 0, got {v!r}")
+        check(self.falloff_deg is None or self.falloff_deg > 0, "falloff_deg must be > 0")
+        check(isinstance(self.spp, int) and 1 <= self.spp <= 8, f"spp must be 1..8, got {self.spp!r}")
+        check(self.spp == 1 or self.mode == "full", "spp > 1 only in full mode")
+        check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
+        check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
+        if self.gaze is not None:
+            g = np.asarray(self.gaze, dtype=np.float64)
+            check(g.shape == (2, 2) and np.isfinite(g).all(), f"gaze must be ((lx, ly), (rx, ry)), got {self.gaze!r}")
+        return self
+
+
+@dataclass
+class FrameStats:
+    """One frame's exact accounting (GPU atomics) and timing."""
+
+    rays: dict
+    pixels_reconstructed: int
+    gpu_ms: float
+    wall_ms: float
+    holes: int = 0
+    frame: int = 0
+    mode: str = ""
+    chroma: str = ""
+    fov: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix for a (w, x, y, z) quaternion; renormalised, identity for a zero/non-finite input."""
+    q = np.asarray(q, dtype=np.float64).reshape(4)
+    n = float(np.linalg.norm(q))
+    if not (math.isfinite(n) and n > 1e-12):
+        return np.eye(3)
+    w, x, y, z = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _groups(n: int, step: int = 1) -> int:
+    """Workgroups covering the lattice points 0, step, 2 step, ... < n."""
+    points = -(-n // step)
+    return max(1, -(-points // _GROUP))
+
+
+class Raycaster:
+    """GLSL compute raycaster; see the module docstring. Not thread-safe: one GL context, one thread."""
+
+    def __init__(self, ctx: moderngl.Context, hmd: Hmd, scene: Scene, settings: RenderSettings | None = None):
+        self.ctx = ctx
+        self.base_hmd = hmd
+        self.scene = scene
+        self._programs: dict[tuple, moderngl.ComputeShader] = {}
+        self._frame = 0
+        self._last_pose: tuple | None = None
+        w, h = hmd.resolution
+        self.width, self.height = w, h
+        self.output_texture = ctx.texture((w, h), 4, dtype="f1")
+        self.output_texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self._hdr = ctx.texture((w, h), 4, dtype="f4")
+        self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
+        self._mask = ctx.texture((w, h), 1, dtype="u1")
+        self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
+        self._query = ctx.query(time=True)
+        self._scene_buffers = {}
+        for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
+            self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
+        self._baseline = None
+        self.settings = RenderSettings()
+        self.update_settings(settings or RenderSettings())
+
+    # ------------------------------------------------------------------------------------ settings
+    def update_settings(self, settings: RenderSettings) -> None:
+        """Switch mode/chroma/fov/... between frames; programs are compiled once per variant and cached."""
+        settings = settings.validate()
+        changes = {k: getattr(settings, k) for k in ("model", "spline", "power_p", "eye_relief_m")
+                   if getattr(settings, k) is not None}
+        self.hmd = self.base_hmd.replace(**changes) if changes else self.base_hmd
+        self.settings = settings
+        self._uniforms = self.hmd.gl_uniforms()
+        samp = self.hmd.config["sampling"]
+        if settings.mode == "adaptive":
+            self.radii = tuple(settings.tiers if settings.tiers is not None else samp["adaptive_radii_deg"])
+        elif settings.mode == "foveated":
+            fovea = samp["fovea_deg"] if settings.fovea_deg is None else settings.fovea_deg
+            falloff = samp["falloff_deg"] if settings.falloff_deg is None else settings.falloff_deg
+            self.radii = (fovea + falloff, fovea + 3.0 * falloff)
+        else:
+            self.radii = None
+        if settings.fov == "sdk" and settings.mode != "conventional":
+            self._upload_fov_mask()
+        if settings.mode == "conventional":
+            from riftd.render.baseline import ConventionalPipeline
+
+            if self._baseline is None or not self._baseline.matches(self.hmd, settings):
+                if self._baseline is not None:
+                    self._baseline.release()
+                self._baseline = ConventionalPipeline(self, self.hmd, settings)
+
+    def _upload_fov_mask(self) -> None:
+        # The SDK FOV mask per pixel from the optics reference, so the GPU's per-pixel decisions equal the
+        # analytic counts exactly (float32 rounding right at the rectangle's edge would otherwise flip a
+        # few pixels).
+        from riftd.render.raycount import fov_mask
+
+        mask = np.concatenate([fov_mask(self.hmd, 0), fov_mask(self.hmd, 1)], axis=1).astype(np.uint8)
+        self._mask.write(np.ascontiguousarray(mask).tobytes())
+
+    def features(self) -> frozenset[str]:
+        return ALL_FEATURES if self.settings.shader == "all" else self.scene.features
+
+    def scene_defines(self) -> dict[str, object]:
+        d: dict[str, object] = dict.fromkeys(self.features())
+        d["MAX_BOUNCES"] = self.scene.max_bounces if self.settings.shader == "scene" else max(
+            self.scene.max_bounces, 1)
+        return d
+
+    def program(self, kernel: str, defines: dict[str, object]) -> moderngl.ComputeShader:
+        key = (kernel, tuple(sorted(defines.items())))
+        if key not in self._programs:
+            self._programs[key] = self.ctx.compute_shader(assemble(kernel, defines))
+        return self._programs[key]
+
+    def source(self, kernel: str = "k_trace.glsl", **extra) -> str:
+        """The generated source of a kernel for the current scene and settings (for tests and docs)."""
+        return assemble(kernel, {**self._direct_defines(), **extra})
+
+    def _direct_defines(self) -> dict[str, object]:
+        s = self.settings
+        d = self.scene_defines()
+        if s.mode in ("adaptive", "foveated"):
+            d["SAMPLED"] = None
+        if s.fov == "sdk":
+            d["FOV_SDK"] = None
+        if s.chroma == "rgb":
+            d["CHROMA_RGB"] = None
+        if s.spp > 1:
+            d["SPP_N"] = s.spp
+        return d
+
+    # ---------------------------------------------------------------------------------- uniforms
+    def set_uniforms(self, prog, values: dict) -> None:
+        for name, value in values.items():
+            if name not in prog:
+                continue  # optimised out of this variant
+            u = prog[name]
+            if isinstance(value, np.ndarray):
+                value = value.tolist()
+            if isinstance(value, list) and value and isinstance(value[0], list | tuple):
+                value = [tuple(v) for v in value]
+            elif isinstance(value, list) and getattr(u, "array_length", 1) == 1:
+                value = tuple(value)
+            u.value = value
+
+    def _lens_uniforms(self) -> dict:
+        g = self._uniforms
+        keys = ("u_model", "u_model_centre_px", "u_px_per_tan", "u_spline_k", "u_spline_variant",
+                "u_spline_max_r2", "u_chroma_mode", "u_ca", "u_aberration", "u_power_p", "u_power_r_ref",
+                "u_power_tan_ref", "u_pano_abcd", "u_pano_m_per_unit", "u_pano_warp_scale_m", "u_pano_m_per_tan")
+        u = {k: g[k] for k in keys}
+        u["u_viewport"] = tuple(int(v) for v in g["u_viewport_size"])
+        u["u_fov"] = [tuple(f) for f in g["u_fov"]]
+        return u
+
+    def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict:
+        sc = self.scene
+        return {
+            "u_n_spheres": len(sc.spheres), "u_n_planes": len(sc.planes), "u_n_boxes": len(sc.boxes),
+            "u_n_lights": len(sc.lights), "u_ambient": sc.ambient, "u_sky_zenith": sc.sky_zenith,
+            "u_sky_horizon": sc.sky_horizon, "u_sky_ground": sc.sky_ground,
+            "u_head": tuple(head.T.reshape(-1).tolist()),  # column-major
+            "u_eye_pos": [tuple(e) for e in eyes],
+        }
+
+    def bind_scene(self) -> None:
+        self._counters.bind_to_storage_buffer(0)
+        for binding, buf in self._scene_buffers.values():
+            buf.bind_to_storage_buffer(binding)
+
+    # ---------------------------------------------------------------------------------- frames
+    def _pose(self, head_q, eye_positions) -> tuple[np.ndarray, np.ndarray]:
+        head = quat_to_matrix(head_q if head_q is not None else (1.0, 0.0, 0.0, 0.0))
+        if eye_positions is None:
+            half = self.settings.ipd_m / 2
+            eye_positions = (head @ [-half, 0.0, 0.0], head @ [half, 0.0, 0.0])
+        eyes = np.asarray(eye_positions, dtype=np.float64).reshape(2, 3)
+        if not np.isfinite(eyes).all():
+            raise ValueError(f"eye positions must be finite, got {eye_positions!r}")
+        return head, eyes + np.asarray(self.scene.viewer)
+
+    def _centre_dirs(self, gaze) -> list[tuple]:
+        if self.settings.mode != "foveated" or gaze is None:
+            return [(0.0, 0.0, -1.0), (0.0, 0.0, -1.0)]
+        g = np.asarray(gaze, dtype=np.float64).reshape(2, 2)
+        if not np.isfinite(g).all():
+            raise ValueError(f"gaze must be finite tan-angles, got {gaze!r}")
+        v = np.concatenate([g, -np.ones((2, 1))], axis=1)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        return [tuple(r) for r in v]
+
+    def render(self, head_q=None, eye_positions=None, gaze=None) -> FrameStats:
+        """Render one stereo frame for a head pose (w, x, y, z; head -> world) and world eye offsets.
+
+        ``eye_positions``: (left, right) eye positions relative to the scene's viewer point, e.g. from
+        tracking's neck model; default +-IPD/2 along the head's x axis. ``gaze``: per-eye tan-angles for
+        foveated mode (default the settings' gaze, else the lens axis).
+        """
+        t0 = time.perf_counter()
+        head, eyes = self._pose(head_q, eye_positions)
+        gaze = gaze if gaze is not None else self.settings.gaze
+        self._last_pose = (head, eyes, gaze)
+        self._frame += 1
+        if self._frame >= _TAG_LIMIT:
+            self._frame = 1
+            self._hdr.write(bytes(self._hdr.width * self._hdr.height * 16))
+        self._counters.write(bytes(2 * CTR_PER_EYE * 4))
+        with self._query:
+            if self.settings.mode == "conventional":
+                self._baseline.render(head, eyes)
+            else:
+                self._render_direct(head, eyes, gaze)
+        counts = np.frombuffer(self._counters.read(), dtype=np.uint32).reshape(2, CTR_PER_EYE).astype(np.int64)
+        gpu_ms = self._query.elapsed / 1e6
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        return self._stats(counts, gpu_ms, wall_ms)
+
+    def _render_direct(self, head, eyes, gaze, aov: bool = False) -> None:
+        s = self.settings
+        vw, vh = self.hmd.viewport_size
+        lens = self._lens_uniforms()
+        common = {**lens, "u_frame_tag": self._frame}
+        self.bind_scene()
+        self._hdr.bind_to_image(0, read=True, write=True)
+        sampled = s.mode in ("adaptive", "foveated")
+        if s.fov == "sdk":
+            self._mask.bind_to_image(3, read=True, write=False)
+        if sampled:
+            cls = self.program("k_classify.glsl", {})
+            self.set_uniforms(cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii})
+            self._tiers.bind_to_image(1, read=False, write=True)
+            cls.run(_groups(vw // 4), _groups(vh // 4), 2)
+            self.ctx.memory_barrier()
+            self._tiers.bind_to_image(1, read=True, write=False)
+        defines = self._direct_defines()
+        if aov:
+            defines["AOV"] = None
+        trace = self.program("k_trace.glsl", defines)
+        self.set_uniforms(trace, {**common, **self.scene_uniforms(head, eyes)})
+        for level in ((4, 2, 1) if sampled else (1,)):
+            trace["u_level"].value = level
+            trace.run(_groups(vw, level), _groups(vh, level), 2)
+        self.ctx.memory_barrier()
+        if sampled:
+            recon = self.program("k_reconstruct.glsl", {k: None for k in ("FOV_SDK",) if s.fov == "sdk"})
+            self.set_uniforms(recon, common)
+            for level in (2, 1):
+                recon["u_level"].value = level
+                recon.run(_groups(vw, level), _groups(vh, level), 2)
+                self.ctx.memory_barrier()
+        rdef = {k: None for k, on in (("SAMPLED", sampled), ("FOV_SDK", s.fov == "sdk")) if on}
+        resolve = self.program("k_resolve.glsl", rdef)
+        self.set_uniforms(resolve, common)
+        self.output_texture.bind_to_image(2, read=False, write=True)
+        resolve.run(_groups(vw), _groups(vh), 2)
+        self.ctx.memory_barrier()
+
+    def _stats(self, counts: np.ndarray, gpu_ms: float, wall_ms: float) -> FrameStats:
+        s = self.settings
+        prim = counts[:, :9].reshape(2, 3, 3)  # eye, tier, channel
+        by_eye = [int(v) for v in prim.sum(axis=(1, 2))]
+        total = sum(by_eye)
+        by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(TIER_NAMES)}
+        if s.mode in ("full", "conventional"):
+            by_tier = {"1x1": by_tier["1x1"]}
+        if s.chroma == "rgb" and s.mode != "conventional":
+            by_channel = {c: int(prim[:, :, i].sum()) for i, c in enumerate("rgb")}
+        else:
+            by_channel = {"rgb": total}
+        rays = {
+            "primary": total,
+            "primary_by_eye": by_eye,
+            "primary_by_tier": by_tier,
+            "primary_by_channel": by_channel,
+            "shadow": int(counts[:, CTR_SHADOW].sum()),
+            "reflection": int(counts[:, CTR_REFLECTION].sum()),
+        }
+        return FrameStats(rays=rays, pixels_reconstructed=int(counts[:, CTR_RECONSTRUCTED].sum()),
+                          gpu_ms=gpu_ms, wall_ms=wall_ms, holes=int(counts[:, CTR_HOLES].sum()),
+                          frame=self._frame, mode=s.mode, chroma=s.chroma, fov=s.fov)
+
+    # ---------------------------------------------------------------------------------- outputs
+    def read_image(self) -> np.ndarray:
+        """The last frame as uint8 [1080, 1920, 3], row 0 at the top."""
+        raw = np.frombuffer(self.output_texture.read(), dtype=np.uint8)
+        return raw.reshape(self.height, self.width, 4)[..., :3].copy()
+
+    def aov(self, name: str) -> np.ndarray:
+        """Re-trace the last frame's primary rays and return an AOV (direct modes only).
+
+        - "raydir": float32 [1080, 1920, 3 (R, G, B), 3 (x, y, z)] unit directions in each eye's frame
+          (+X right, +Y up, -Z forward), NaN where no ray is traced. With chroma off all three channels
+          hold the one (green) ray.
+        - "depth": float32 [1080, 1920, 3] distance along the ray to the first hit (scene units), -1 on a
+          miss (background), NaN where no ray is traced.
+        - "id": int32 [1080, 1920, 3] object index (spheres, planes, boxes in file order), -1 on a miss,
+          -2 where no ray is traced.
+        """
+        if name not in AOVS:
+            raise ValueError(f"aov must be one of {AOVS}, got {name!r}")
+        if self.settings.mode == "conventional":
+            raise ValueError("AOVs are per display-pixel ray: use a direct mode (full, adaptive, foveated)")
+        if self.settings.spp != 1:
+            raise ValueError("AOVs need spp = 1")
+        if self._last_pose is None:
+            self.render()
+        head, eyes, gaze = self._last_pose
+        n = self.width * self.height
+        nan = np.float32(np.nan).tobytes()
+        bufs = {
+            "raydir": self.ctx.buffer(reserve=n * 9 * 4),
+            "depth": self.ctx.buffer(reserve=n * 3 * 4),
+            "id": self.ctx.buffer(reserve=n * 3 * 4),
+        }
+        try:
+            bufs["raydir"].clear(chunk=nan)
+            bufs["depth"].clear(chunk=nan)
+            bufs["id"].clear(chunk=np.int32(-2).tobytes())
+            for binding, key in ((6, "raydir"), (7, "depth"), (8, "id")):
+                bufs[key].bind_to_storage_buffer(binding)
+            self._counters.write(bytes(2 * CTR_PER_EYE * 4))
+            self._frame = self._frame + 1 if self._frame + 1 < _TAG_LIMIT else 1
+            self._render_direct(head, eyes, gaze, aov=True)
+            if name == "raydir":
+                return np.frombuffer(bufs["raydir"].read(), np.float32).reshape(self.height, self.width, 3, 3).copy()
+            if name == "depth":
+                return np.frombuffer(bufs["depth"].read(), np.float32).reshape(self.height, self.width, 3).copy()
+            return np.frombuffer(bufs["id"].read(), np.int32).reshape(self.height, self.width, 3).copy()
+        finally:
+            for b in bufs.values():
+                b.release()
+
+    def release(self) -> None:
+        for p in self._programs.values():
+            p.release()
+        self._programs.clear()
+        for _, buf in self._scene_buffers.values():
+            buf.release()
+        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters):
+            obj.release()
+        if self._baseline is not None:
+            self._baseline.release()
+
+    def replace_settings(self, **changes) -> None:
+        """Convenience: update_settings(replace(self.settings, **changes))."""
+        self.update_settings(replace(self.settings, **changes))

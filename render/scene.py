@@ -1,0 +1,423 @@
+"""Scenes for the raycaster: TOML files (configs/scenes/*.toml) parsed and validated in full.
+
+A scene holds spheres, planes and axis-aligned boxes, named materials (flat colour, Lambert, Phong,
+optional checker, optional mirror reflection), directional and point lights (optionally casting hard
+shadows) and a background gradient. Validation is strict and happens before anything is returned, so the
+renderer never starts with a half-parsed scene: unknown keys, wrong types, negative radii, a lit material
+without lights, ... raise SceneError naming the file, the line and the key.
+
+The scene also reports which shader features it needs (``Scene.features``): the GLSL is assembled
+from those, so a scene without boxes, shadows or mirrors compiles no code for them.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MATERIAL_TYPES = ("flat", "lambert", "phong")
+LIGHT_TYPES = ("directional", "point")
+MAX_BOUNCES_LIMIT = 8
+# Objects per kind: buffers are small and loops are per ray; beyond this a BVH would be needed.
+MAX_OBJECTS = 256
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be used: ``path``, ``line`` (1-based, 0 if unknown) and ``key`` say where."""
+
+    def __init__(self, path: str | Path, line: int, key: str, message: str):
+        self.path = str(path)
+        self.line = line
+        self.key = key
+        where = f"{self.path}:{line}" if line else self.path
+        super().__init__(f"{where}: {key}: {message}" if key else f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class Material:
+    name: str
+    type: str  # flat | lambert | phong
+    color: tuple[float, float, float]
+    checker_color: tuple[float, float, float] | None = None
+    checker_scale: float = 1.0
+    specular: float = 0.0
+    shininess: float = 32.0
+    mirror: float = 0.0
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: tuple[float, float, float]
+    radius: float
+    material: int
+
+
+@dataclass(frozen=True)
+class Plane:
+    normal: tuple[float, float, float]  # unit length after validation
+    offset: float  # plane: dot(normal, p) == offset
+    material: int
+
+
+@dataclass(frozen=True)
+class Box:
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+    material: int
+
+
+@dataclass(frozen=True)
+class Light:
+    type: str  # directional | point
+    vector: tuple[float, float, float]  # directional: unit direction the light travels; point: position
+    color: tuple[float, float, float]  # colour x intensity
+    shadows: bool = False
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    path: str
+    materials: tuple[Material, ...]
+    spheres: tuple[Sphere, ...] = ()
+    planes: tuple[Plane, ...] = ()
+    boxes: tuple[Box, ...] = ()
+    lights: tuple[Light, ...] = ()
+    ambient: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    sky_zenith: tuple[float, float, float] = (0.25, 0.4, 0.75)
+    sky_horizon: tuple[float, float, float] = (0.8, 0.85, 0.9)
+    sky_ground: tuple[float, float, float] = (0.3, 0.28, 0.25)
+    viewer: tuple[float, float, float] = (0.0, 1.6, 0.0)
+    max_bounces: int = 0
+    description: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def features(self) -> frozenset[str]:
+        """Shader feature flags this scene needs (names of GLSL #defines)."""
+        used = {o.material for o in (*self.spheres, *self.planes, *self.boxes)}
+        mats = [self.materials[i] for i in sorted(used)]
+        f = set()
+        if self.spheres:
+            f.add("HAS_SPHERES")
+        if self.planes:
+            f.add("HAS_PLANES")
+        if self.boxes:
+            f.add("HAS_BOXES")
+        if any(m.type != "flat" for m in mats):
+            f.add("HAS_LIGHTING")
+            if any(light.type == "directional" for light in self.lights):
+                f.add("HAS_DIR_LIGHTS")
+            if any(light.type == "point" for light in self.lights):
+                f.add("HAS_POINT_LIGHTS")
+            if any(light.shadows for light in self.lights):
+                f.add("HAS_SHADOWS")
+        if any(m.type == "phong" and m.specular > 0 for m in mats):
+            f.add("HAS_PHONG")
+        if any(m.checker_color is not None for m in mats):
+            f.add("HAS_CHECKER")
+        if self.max_bounces > 0 and any(m.mirror > 0 for m in mats):
+            f.add("HAS_MIRRORS")
+        return frozenset(f)
+
+    def buffers(self) -> dict[str, np.ndarray]:
+        """Object, material and light data packed for std430 SSBOs (vec4-aligned float32 rows)."""
+        def rows(items, fn, width):
+            a = np.zeros((max(len(items), 1), width), np.float32)  # >= 1 row: empty SSBOs are not allowed
+            for i, it in enumerate(items):
+                a[i] = fn(it)
+            return a
+
+        spheres = rows(self.spheres, lambda s: [*s.center, s.radius, s.material, 0, 0, 0], 8)
+        planes = rows(self.planes, lambda p: [*p.normal, p.offset, p.material, 0, 0, 0], 8)
+        boxes = rows(self.boxes, lambda b: [*b.min, b.material, *b.max, 0], 8)
+        type_code = {t: float(i) for i, t in enumerate(MATERIAL_TYPES)}
+
+        def mat_row(m: Material):
+            checker = m.checker_color if m.checker_color is not None else m.color
+            return [*m.color, type_code[m.type], *checker, m.checker_scale if m.checker_color else 0.0,
+                    m.specular, m.shininess, m.mirror, 0.0]
+
+        materials = rows(self.materials, mat_row, 12)
+        lights = rows(self.lights, lambda li: [*li.vector, LIGHT_TYPES.index(li.type), *li.color,
+                                               1.0 if li.shadows else 0.0], 8)
+        return {"spheres": spheres, "planes": planes, "boxes": boxes, "materials": materials, "lights": lights}
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+
+_TOP_KEYS = {"name", "description", "max_bounces", "ambient", "viewer", "background", "materials",
+             "spheres", "planes", "boxes", "lights"}
+_MATERIAL_KEYS = {"type", "color", "checker_color", "checker_scale", "specular", "shininess", "mirror"}
+_BACKGROUND_KEYS = {"zenith", "horizon", "ground"}
+_SPHERE_KEYS = {"center", "radius", "material"}
+_PLANE_KEYS = {"normal", "offset", "material"}
+_BOX_KEYS = {"min", "max", "material"}
+_LIGHT_KEYS = {"type", "direction", "position", "color", "intensity", "shadows"}
+
+
+class _Locator:
+    """Finds the line of a key path in TOML text (tomllib keeps no positions).
+
+    Tracks ``[table]`` / ``[[array]]`` headers and counts array-of-table entries, so
+    ``("spheres", 2, "radius")`` resolves to the ``radius =`` line inside the third ``[[spheres]]``.
+    Falls back to the table's header line, then 0 (unknown).
+    """
+
+    _header = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?")
+    _assign = re.compile(r"^\s*([A-Za-z0-9_\-\"'.]+)\s*=")
+
+    def __init__(self, text: str):
+        self.entries: list[tuple[tuple, str, int]] = []  # (table path, key, line)
+        self.tables: dict[tuple, int] = {}
+        counts: dict[str, int] = {}
+        table: tuple = ()
+        for n, line in enumerate(text.splitlines(), 1):
+            m = self._header.match(line)
+            if m:
+                name = m.group(2).strip().strip('"')
+                parts = tuple(p.strip().strip('"') for p in name.split("."))
+                if m.group(1) == "[[":
+                    i = counts.get(name, 0)
+                    counts[name] = i + 1
+                    table = (*parts, i)
+                else:
+                    table = parts
+                self.tables.setdefault(table, n)
+                continue
+            m = self._assign.match(line)
+            if m:
+                key = m.group(1).strip().strip('"').strip("'")
+                self.entries.append((table, key, n))
+                # inline tables: record their keys too, with the same line
+                for inner in re.findall(r"[{,]\s*([A-Za-z0-9_]+)\s*=", line):
+                    self.entries.append(((*table, *key.split(".")), inner, n))
+
+    def line(self, path: tuple) -> int:
+        if not path:
+            return 0
+        table, key = tuple(path[:-1]), str(path[-1])
+        for t, k, n in self.entries:
+            if t == table and k == key:
+                return n
+        # dotted keys written inline at a parent level, e.g. `materials.red = {...}`
+        for t, k, n in self.entries:
+            if k == key and table[: len(t)] == t:
+                return n
+        for cut in range(len(path), 0, -1):
+            if tuple(path[:cut]) in self.tables:
+                return self.tables[tuple(path[:cut])]
+        return 0
+
+
+class _Parser:
+    def __init__(self, path: Path, text: str):
+        self.path = path
+        self.loc = _Locator(text)
+
+    def fail(self, keypath: tuple, message: str):
+        key = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in keypath).replace(".[", "[")
+        raise SceneError(self.path, self.loc.line(keypath), key, message)
+
+    def table(self, value, keypath: tuple, allowed: set[str]) -> dict:
+        if not isinstance(value, dict):
+            self.fail(keypath, f"must be a table, got {type(value).__name__}")
+        for k in value:
+            if k not in allowed:
+                self.fail((*keypath, k), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        return value
+
+    def number(self, value, keypath, lo=-math.inf, hi=math.inf, lo_open=False) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(keypath, f"must be a number, got {type(value).__name__} {value!r}")
+        v = float(value)
+        if not math.isfinite(v):
+            self.fail(keypath, f"must be finite, got {v}")
+        if v < lo or v > hi or (lo_open and v <= lo):
+            rng = f"{'(' if lo_open else '['}{lo}, {hi}]"
+            self.fail(keypath, f"must be in {rng}, got {v}")
+        return v
+
+    def integer(self, value, keypath, lo, hi) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(keypath, f"must be an integer, got {type(value).__name__} {value!r}")
+        if not lo <= value <= hi:
+            self.fail(keypath, f"must be in [{lo}, {hi}], got {value}")
+        return int(value)
+
+    def vec3(self, value, keypath, lo=-math.inf, hi=math.inf) -> tuple[float, float, float]:
+        if not isinstance(value, list) or len(value) != 3:
+            self.fail(keypath, f"must be an array of 3 numbers, got {value!r}")
+        return tuple(self.number(v, (*keypath, i), lo, hi) for i, v in enumerate(value))  # type: ignore[return-value]
+
+    def color(self, value, keypath) -> tuple[float, float, float]:
+        return self.vec3(value, keypath, 0.0, 1e4)
+
+    def boolean(self, value, keypath) -> bool:
+        if not isinstance(value, bool):
+            self.fail(keypath, f"must be true or false, got {value!r}")
+        return value
+
+    def string(self, value, keypath, choices=None) -> str:
+        if not isinstance(value, str):
+            self.fail(keypath, f"must be a string, got {type(value).__name__} {value!r}")
+        if choices and value not in choices:
+            self.fail(keypath, f"must be one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def array_of_tables(self, doc, name) -> list[dict]:
+        items = doc.get(name, [])
+        if not isinstance(items, list):
+            self.fail((name,), "must be an array of tables ([[" + name + "]])")
+        if len(items) > MAX_OBJECTS:
+            self.fail((name,), f"at most {MAX_OBJECTS} entries, got {len(items)}")
+        return items
+
+    def parse(self, doc: dict) -> Scene:
+        self.table(doc, (), _TOP_KEYS)
+        name = self.string(doc.get("name", self.path.stem), ("name",))
+        description = self.string(doc.get("description", ""), ("description",))
+        max_bounces = self.integer(doc.get("max_bounces", 0), ("max_bounces",), 0, MAX_BOUNCES_LIMIT)
+        ambient_raw = doc.get("ambient", 0.05)
+        if isinstance(ambient_raw, list):
+            ambient = self.color(ambient_raw, ("ambient",))
+        else:
+            a = self.number(ambient_raw, ("ambient",), 0.0, 1e4)
+            ambient = (a, a, a)
+        viewer = self.vec3(doc.get("viewer", [0.0, 1.6, 0.0]), ("viewer",), -1e6, 1e6)
+
+        bg = self.table(doc.get("background", {}), ("background",), _BACKGROUND_KEYS)
+        zenith = self.color(bg.get("zenith", [0.25, 0.4, 0.75]), ("background", "zenith"))
+        horizon = self.color(bg.get("horizon", [0.8, 0.85, 0.9]), ("background", "horizon"))
+        ground = self.color(bg.get("ground", [0.3, 0.28, 0.25]), ("background", "ground"))
+
+        mats_doc = self.table(doc.get("materials", {}), ("materials",), set(doc.get("materials", {}) or {}))
+        materials: list[Material] = []
+        index: dict[str, int] = {}
+        for mname, m in mats_doc.items():
+            kp = ("materials", mname)
+            self.table(m, kp, _MATERIAL_KEYS)
+            mtype = self.string(m.get("type", "lambert"), (*kp, "type"), MATERIAL_TYPES)
+            if "color" not in m:
+                self.fail((*kp, "color"), "missing (an array of 3 numbers)")
+            checker = m.get("checker_color")
+            mat = Material(
+                name=mname,
+                type=mtype,
+                color=self.color(m["color"], (*kp, "color")),
+                checker_color=None if checker is None else self.color(checker, (*kp, "checker_color")),
+                checker_scale=self.number(m.get("checker_scale", 1.0), (*kp, "checker_scale"), 0.0, 1e6,
+                                          lo_open=True),
+                specular=self.number(m.get("specular", 0.0), (*kp, "specular"), 0.0, 1e3),
+                shininess=self.number(m.get("shininess", 32.0), (*kp, "shininess"), 1.0, 1e4),
+                mirror=self.number(m.get("mirror", 0.0), (*kp, "mirror"), 0.0, 1.0),
+            )
+            if mat.type != "phong" and "specular" in m:
+                self.fail((*kp, "specular"), f"only phong materials have a specular term (type is {mtype!r})")
+            index[mname] = len(materials)
+            materials.append(mat)
+
+        def material_ref(obj, kp):
+            if "material" not in obj:
+                self.fail((*kp, "material"), "missing (the name of a [materials.NAME] table)")
+            ref = self.string(obj["material"], (*kp, "material"))
+            if ref not in index:
+                known = ", ".join(index) or "none defined"
+                self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
+            return index[ref]
+
+        def required(obj, kp, key):
+            if key not in obj:
+                self.fail((*kp, key), "missing")
+            return obj[key]
+
+        spheres = []
+        for i, s in enumerate(self.array_of_tables(doc, "spheres")):
+            kp = ("spheres", i)
+            self.table(s, kp, _SPHERE_KEYS)
+            center = self.vec3(required(s, kp, "center"), (*kp, "center"), -1e7, 1e7)
+            radius = self.number(required(s, kp, "radius"), (*kp, "radius"), 0.0, 1e7, lo_open=True)
+            spheres.append(Sphere(center, radius, material_ref(s, kp)))
+
+        planes = []
+        for i, p in enumerate(self.array_of_tables(doc, "planes")):
+            kp = ("planes", i)
+            self.table(p, kp, _PLANE_KEYS)
+            n = np.array(self.vec3(required(p, kp, "normal"), (*kp, "normal"), -1e6, 1e6))
+            norm = float(np.linalg.norm(n))
+            if norm < 1e-9:
+                self.fail((*kp, "normal"), "must not be the zero vector")
+            offset = self.number(p.get("offset", 0.0), (*kp, "offset"), -1e7, 1e7)
+            planes.append(Plane(tuple(float(v) for v in n / norm), offset, material_ref(p, kp)))
+
+        boxes = []
+        for i, b in enumerate(self.array_of_tables(doc, "boxes")):
+            kp = ("boxes", i)
+            self.table(b, kp, _BOX_KEYS)
+            lo = self.vec3(required(b, kp, "min"), (*kp, "min"), -1e7, 1e7)
+            hi = self.vec3(required(b, kp, "max"), (*kp, "max"), -1e7, 1e7)
+            if not all(h > low for low, h in zip(lo, hi, strict=True)):
+                self.fail((*kp, "max"), f"must be greater than min in every axis (min {lo}, max {hi})")
+            boxes.append(Box(lo, hi, material_ref(b, kp)))
+
+        lights = []
+        for i, li in enumerate(self.array_of_tables(doc, "lights")):
+            kp = ("lights", i)
+            self.table(li, kp, _LIGHT_KEYS)
+            ltype = self.string(required(li, kp, "type"), (*kp, "type"), LIGHT_TYPES)
+            if ltype == "directional":
+                if "position" in li:
+                    self.fail((*kp, "position"), "a directional light has a direction, not a position")
+                d = np.array(self.vec3(required(li, kp, "direction"), (*kp, "direction"), -1e6, 1e6))
+                norm = float(np.linalg.norm(d))
+                if norm < 1e-9:
+                    self.fail((*kp, "direction"), "must not be the zero vector")
+                vector = tuple(float(v) for v in d / norm)
+            else:
+                if "direction" in li:
+                    self.fail((*kp, "direction"), "a point light has a position, not a direction")
+                vector = self.vec3(required(li, kp, "position"), (*kp, "position"), -1e7, 1e7)
+            color = self.color(li.get("color", [1.0, 1.0, 1.0]), (*kp, "color"))
+            intensity = self.number(li.get("intensity", 1.0), (*kp, "intensity"), 0.0, 1e6)
+            shadows = self.boolean(li.get("shadows", False), (*kp, "shadows"))
+            lights.append(Light(ltype, vector, tuple(c * intensity for c in color), shadows))
+
+        if not (spheres or planes or boxes):
+            self.fail(("spheres",), "the scene has no objects (spheres, planes or boxes)")
+        used_lit = sorted({materials[o.material].name for o in (*spheres, *planes, *boxes)
+                           if materials[o.material].type != "flat"})
+        if used_lit and not lights:
+            self.fail(("lights",), f"materials {', '.join(used_lit)} are lit (lambert/phong) but the scene "
+                                   "has no [[lights]]")
+        return Scene(name=name, path=str(self.path), materials=tuple(materials), spheres=tuple(spheres),
+                     planes=tuple(planes), boxes=tuple(boxes), lights=tuple(lights), ambient=ambient,
+                     sky_zenith=zenith, sky_horizon=horizon, sky_ground=ground, viewer=viewer,
+                     max_bounces=max_bounces, description=description)
+
+
+def parse_scene(text: str, path: str | Path = "<string>") -> Scene:
+    """Parse and validate scene TOML text; ``path`` is only used in error messages."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        m = re.search(r"line (\d+)", str(exc))
+        raise SceneError(path, int(m.group(1)) if m else 0, "", f"not valid TOML: {exc}") from None
+    return _Parser(path, text).parse(doc)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Load a scene file completely or raise SceneError (file, line, key); never a partial scene."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(path, 0, "", "no such scene file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(path, 0, "", f"cannot read: {exc}") from None
+    return parse_scene(text, path)

@@ -1,0 +1,96 @@
+// Primary rays straight through the lens model, one invocation per lattice point of spacing u_level
+// (full mode: every pixel, u_level = 1). Writes linear radiance into the HDR image; alpha = frame tag.
+// Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
+// AOV (write ray directions / depth / ids), HAS_* scene features.
+layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
+
+#include "lens.glsl"
+#include "sampling.glsl"
+#include "counters.glsl"
+#include "camera.glsl"
+#include "trace.glsl"
+
+layout(rgba32f, binding = 0) uniform image2D u_hdr;
+uniform int u_level;
+
+#ifdef AOV
+layout(std430, binding = 6) buffer RayDirBuf { float aov_raydir[]; };   // [1080][1920][3 ch][3]
+layout(std430, binding = 7) buffer DepthBuf { float aov_depth[]; };     // [1080][1920][3 ch]
+layout(std430, binding = 8) buffer IdBuf { int aov_id[]; };             // [1080][1920][3 ch]
+#endif
+
+#ifndef SPP_N
+#define SPP_N 1
+#endif
+
+vec3 trace_channel(vec2 tan_c, int eye, out Hit first) {
+    vec3 d = u_head * tan_to_dir(tan_c);
+    return radiance(u_eye_pos[eye], normalize(d), first);
+}
+
+void main() {
+    counters_begin();
+    int eye = int(gl_GlobalInvocationID.z);
+    ivec2 q = ivec2(gl_GlobalInvocationID.xy) * u_level;
+    bool work = q.x < u_viewport.x && q.y < u_viewport.y;
+#ifdef SAMPLED
+    if (work && u_level < 4) work = lattice_level(q) == u_level;  // coarser points have their own pass
+#endif
+    if (work) work = traced(q, eye);
+    if (work) {
+        int tier = 0;
+#ifdef SAMPLED
+        tier = block_tier(q, eye);
+#endif
+        vec3 col = vec3(0.0);
+        Hit hit_r, hit_g, hit_b;
+        vec2 t_r, t_g, t_b;
+        for (int sy = 0; sy < SPP_N; ++sy) {
+            for (int sx = 0; sx < SPP_N; ++sx) {
+                vec2 p = vec2(float(q.x + eye * u_viewport.x), float(q.y))
+                       + (vec2(sx, sy) + 0.5) / float(SPP_N);
+                lens_forward(p, eye, t_r, t_g, t_b);
+#ifdef CHROMA_RGB
+                col.r += trace_channel(t_r, eye, hit_r).r;
+                col.g += trace_channel(t_g, eye, hit_g).g;
+                col.b += trace_channel(t_b, eye, hit_b).b;
+#else
+                col += trace_channel(t_g, eye, hit_g);
+                hit_r = hit_g;
+                hit_b = hit_g;
+                t_r = t_g;
+                t_b = t_g;
+#endif
+            }
+        }
+        col /= float(SPP_N * SPP_N);
+        ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
+        imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
+        uint n = uint(SPP_N * SPP_N);
+#ifdef CHROMA_RGB
+        counters_add(eye, ctr_primary(tier, 0), n);
+        counters_add(eye, ctr_primary(tier, 1), n);
+        counters_add(eye, ctr_primary(tier, 2), n);
+#else
+        counters_add(eye, ctr_primary(tier, 1), n);
+#endif
+#ifdef AOV
+        int base = fb.y * 2 * u_viewport.x + fb.x;
+        vec3 dr = tan_to_dir(t_r), dg = tan_to_dir(t_g), db = tan_to_dir(t_b);
+        for (int k = 0; k < 3; ++k) {
+            aov_raydir[base * 9 + k] = dr[k];
+            aov_raydir[base * 9 + 3 + k] = dg[k];
+            aov_raydir[base * 9 + 6 + k] = db[k];
+        }
+        aov_depth[base * 3 + 0] = hit_r.t;
+        aov_depth[base * 3 + 1] = hit_g.t;
+        aov_depth[base * 3 + 2] = hit_b.t;
+        aov_id[base * 3 + 0] = hit_r.id;
+        aov_id[base * 3 + 1] = hit_g.id;
+        aov_id[base * 3 + 2] = hit_b.id;
+#endif
+    }
+    counters_add(eye, CTR_SHADOW, g_shadow_rays);
+    counters_add(eye, CTR_REFLECTION, g_reflection_rays);
+    counters_flush();
+}
