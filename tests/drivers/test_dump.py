@@ -1,0 +1,114 @@
+"""`riftd dump`: the CSV contract, the summary counts, damage handling, and the end-to-end check that a
+synthetic capture with every irregularity dumps exactly the values that were encoded."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+from riftd.drivers.synth import synth_capture
+
+from riftd.cli import main
+
+HEADER = "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
+
+
+@pytest.fixture(scope="module")
+def messy(tmp_path_factory):
+    """Feature transfers, both wraparounds (counter at ~2 s, timestamp at ~3 s), a 100 ms stall
+    (NumSamples 101), a 350 ms stall (254-sample cap), 2-sample reports, duplicates and garbage."""
+    path = tmp_path_factory.mktemp("dump") / "messy.pcapng"
+    res = synth_capture(
+        path, "demo", 6.0, seed=11, stalls=((4.0, 0.1), (5.0, 0.35)), duplicates=6, garbage=10, double_every=9,
+        timestamp_start_us=(1 << 32) - 3_000_000, sample_count_start=65536 - 2000,
+    )  # fmt: skip
+    return path, res
+
+
+def _dump(capsys, *argv) -> tuple[int, str, str]:
+    rc = main(["dump", *map(str, argv)])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_messy_capture_dumps_exactly_what_was_encoded(messy, capsys):
+    path, res = messy
+    rc, out, err = _dump(capsys, path, "--format", "csv")
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert lines[0] == HEADER
+    got = np.loadtxt(io.StringIO(out), delimiter=",", skiprows=1)
+    e = res.encoded
+    assert len(got) == len(e)
+    np.testing.assert_allclose(got[:, 3:6], e["accel"] * 1e-4, atol=1e-9)
+    np.testing.assert_allclose(got[:, 6:9], e["gyro"] * 1e-4, atol=1e-9)
+    np.testing.assert_allclose(got[:, 9:12], e["mag"] * 1e-4, atol=1e-9)
+    np.testing.assert_allclose(got[:, 12], e["temperature"] * 0.01, atol=1e-9)
+    np.testing.assert_array_equal(got[:, 2], e["sample_count"])  # unwrapped across the 16-bit wrap
+    np.testing.assert_allclose(got[:, 1], e["t_host_ns"] * 1e-9, atol=1e-6)
+    # Device time: the slot's sample time, unwrapped across the 32-bit wrap; the averaged slot of a
+    # NumSamples > 2 report sits at the midpoint of the samples it folds in (SampleTimestamp - n/2 ms).
+    expect_t = e["t_device_s"].copy()
+    avg = np.flatnonzero(e["averaged"])
+    assert len(avg) == 2 and res.cap_events == 1
+    expect_t[avg] = e["t_device_s"][avg + 1] - e["num_samples"][avg] * 0.5e-3
+    np.testing.assert_allclose(got[:, 0], expect_t, atol=1e-9)
+    assert got[-1, 2] > 65536 and got[-1, 0] > 3.5  # both wraps are inside
+
+
+def test_messy_capture_summary_counts(messy, capsys):
+    path, res = messy
+    rc, out, _ = _dump(capsys, path, "--summary", "--json")
+    assert rc == 0
+    s = json.loads(out)
+    n = res.encoded["num_samples"][res.encoded["slot"] == 0]
+    assert s["reports"] == res.reports
+    assert s["samples"] == res.samples
+    assert s["dropped_samples"] == int(np.sum(n[n > 2] - 2)) + res.dropped_by_cap
+    assert s["averaged_samples"] == int(np.sum(n[n > 2] - 1))
+    assert s["duplicates"] == res.duplicates == 6
+    assert s["malformed_reports"] == res.garbage == 10
+    assert s["serial"] == res.uuid
+    assert s["duration_s"] == pytest.approx(res.encoded["t_device_s"][-1], abs=1e-6)
+    assert s["error"] is None
+
+
+def test_text_summary_reads_like_a_sentence(messy, capsys):
+    rc, out, _ = _dump(capsys, messy[0], "--summary")
+    assert rc == 0
+    for word in ("Reports", "Samples", "Dropped", "Duplicates", "Malformed", "serial", "Duration"):
+        assert word in out
+
+
+def test_jsonl_has_the_same_columns(messy, capsys):
+    rc, out, _ = _dump(capsys, messy[0], "--format", "jsonl")
+    rows = [json.loads(x) for x in out.splitlines()]
+    assert rc == 0 and list(rows[0]) == HEADER.split(",") and len(rows) == messy[1].samples
+
+
+def test_default_is_the_bundled_demo(capsys):
+    rc, out, _ = _dump(capsys, "--summary")
+    assert rc == 0 and "bundled synthetic demo capture" in out and "10000 IMU samples" in out
+
+
+def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path, capsys):
+    raw = messy[0].read_bytes()
+    cut = tmp_path / "cut.pcapng"
+    cut.write_bytes(raw[: len(raw) // 2 + 77])
+    rc, out, err = _dump(capsys, cut)
+    rows = list(csv.reader(io.StringIO(out)))
+    assert rc == 1
+    assert rows[0] == HEADER.split(",") and 0.4 * messy[1].samples < len(rows) - 1 < 0.6 * messy[1].samples
+    assert "byte offset" in err and "truncated" in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "msg"),
+    [(["/nonexistent.pcapng"], "not found"), (["--device", "x"], "BUS:DEV"), (["--device", "9:9"], "no traffic for device 9:9")],
+)
+def test_user_errors_exit_2_with_a_message(argv, msg, capsys):
+    rc, _, err = _dump(capsys, *argv)
+    assert rc == 2 and msg in err
