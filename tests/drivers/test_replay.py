@@ -1,0 +1,188 @@
+"""ReplaySource: pacing on a virtual clock, loop and offsets, feature answers, damage, stats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers.base import EndOfStream, LinkState, SensorError
+from riftd.drivers.replay import ReplaySource
+from riftd.drivers.synth import synth_capture
+
+
+@pytest.fixture(scope="module")
+def cap2s(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "two.pcapng"
+    return path, synth_capture(path, "demo", 2.0, seed=2)
+
+
+def _drain(src) -> np.ndarray:
+    out = []
+    while True:
+        try:
+            b = src.read()
+        except EndOfStream:
+            break
+        if b is not None:
+            out.append(b.samples)
+    return np.concatenate(out)
+
+
+class FakeWall:
+    """A wall clock that only moves when the replay sleeps."""
+
+    def __init__(self):
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now += s
+
+
+def test_fast_replay_delivers_everything_and_ends(cap2s):
+    path, res = cap2s
+    src = ReplaySource(path, speed=0, max_batch=300)
+    src.open()
+    assert src.state == LinkState.CONNECTED and src.kind == "replay"
+    s = _drain(src)
+    assert len(s) == res.samples and src.stats.samples == res.samples and src.stats.reports == res.reports
+    np.testing.assert_allclose(s["gyro"], res.encoded["gyro"] * 1e-4)
+    assert src.state == LinkState.ENDED
+    assert src.clock() == pytest.approx(res.encoded["t_host_ns"][-1] * 1e-9)
+    with pytest.raises(EndOfStream):
+        src.read()
+
+
+def test_fast_replay_is_deterministic(cap2s):
+    runs = []
+    for _ in range(2):
+        src = ReplaySource(cap2s[0], speed=0, max_batch=777)
+        src.open()
+        clocks, samples = [], []
+        while True:
+            try:
+                samples.append(src.read().samples)
+            except EndOfStream:
+                break
+            clocks.append(src.clock())
+        runs.append((clocks, np.concatenate(samples)))
+    assert runs[0][0] == runs[1][0] and np.array_equal(runs[0][1], runs[1][1])
+
+
+@pytest.mark.parametrize("speed", [1.0, 2.5])
+def test_paced_replay_follows_the_virtual_clock(cap2s, speed):
+    path, res = cap2s
+    wall = FakeWall()
+    src = ReplaySource(path, speed=speed, wall_clock=wall, sleep=wall.sleep)
+    src.open()
+    t0 = src.clock()
+    assert t0 == pytest.approx(res.encoded["t_host_ns"][0] * 1e-9)
+    first = src.read(timeout_s=0.1)
+    assert len(first) == 1  # only the first report is due when the clock starts
+    b = src.read(timeout_s=0.1)  # waits (fake) for the next report, then delivers what is due
+    assert len(b) >= 1 and all(s <= 0.1 for s in wall.sleeps)
+    # After 0.5 s of wall time the virtual clock has advanced speed * 0.5 s, and what was delivered is
+    # exactly the reports up to it.
+    wall.now += 0.5
+    got = 0
+    while True:
+        b = src.read(timeout_s=0.0)
+        if b is None or not len(b):
+            break
+        got += len(b)
+        if src.clock() - t0 >= speed * 0.5 + 0.01:
+            break
+    assert src.clock() - t0 == pytest.approx(speed * (wall.now - 100.0), abs=2e-3)
+    delivered_until = src.clock()
+    assert src.stats.samples == int(np.sum(res.encoded["t_host_ns"] * 1e-9 <= delivered_until + 1e-9))
+
+
+def test_paced_read_times_out_with_none(tmp_path):
+    path = tmp_path / "gap.pcapng"
+    synth_capture(path, "still", 1.0, stalls=((0.3, 0.4),))  # 400 ms without reports
+    wall = FakeWall()
+    src = ReplaySource(path, speed=1.0, wall_clock=wall, sleep=wall.sleep)
+    src.open()
+    nones = 0
+    while src.clock() - 1_767_225_600 < 0.6:
+        if src.read(timeout_s=0.05) is None:
+            nones += 1
+    assert nones >= 5 and max(wall.sleeps) <= 0.05
+
+
+def test_loop_continues_the_timeline(cap2s):
+    path, res = cap2s
+    src = ReplaySource(path, speed=0, loop=True, max_batch=500)
+    src.open()
+    samples = []
+    while src.loops < 2:
+        samples.append(src.read().samples)
+    s = np.concatenate(samples)
+    assert len(s) >= 2 * res.samples
+    assert np.all(np.diff(s["t_device_s"]) > 0) and np.all(np.diff(s["t_host_s"]) > 0)
+    assert src.state == LinkState.CONNECTED
+
+
+def test_start_and_end_offsets(cap2s):
+    path, res = cap2s
+    src = ReplaySource(path, speed=0, start_s=0.5, end_s=1.25)
+    src.open()
+    s = _drain(src)
+    t = res.encoded["t_host_ns"] * 1e-9
+    sel = (t >= t[0] + 0.5 - 1e-9) & (t <= t[0] + 1.25 + 1e-9)
+    assert len(s) == int(sel.sum())
+    np.testing.assert_allclose(s["accel"], res.encoded["accel"][sel] * 1e-4)
+    with pytest.raises(SensorError, match="no IN reports between"):
+        ReplaySource(path, speed=0, start_s=50).open()
+    with pytest.raises(ValueError):
+        ReplaySource(path, speed=-1)
+
+
+def test_features_from_capture_and_defaults(cap2s, tmp_path):
+    from riftd.drivers.dk2 import codec
+
+    path, res = cap2s
+    src = ReplaySource(path, speed=0)
+    src.open()
+    assert src.get_feature(19) == res.features[19] and src.get_feature(2) == res.features[2]
+    dev = src.device
+    assert dev.serial == res.uuid and dev.config.sample_rate == 1000 and dev.display_info.resolution_x == 1920
+    assert dev.lens_distortion is not None and dev.range.gyro_range_dps == 2000
+    src.set_feature(codec.encode_report(codec.KeepAliveMux()))
+    assert len(src.sets) == 1
+    for rid in (6, 8):
+        with pytest.raises(SensorError, match="refusing"):
+            src.set_feature(bytes([rid]) + bytes(4))
+    bare = tmp_path / "bare.pcapng"
+    synth_capture(bare, "still", 0.2, features=False)
+    src = ReplaySource(bare, speed=0)
+    src.open()
+    assert src.get_feature(2) == codec.default_feature_reports()[2] and src.device.serial is None
+
+
+def test_damaged_capture_plays_readable_part_then_errors(cap2s, tmp_path):
+    path, res = cap2s
+    raw = path.read_bytes()
+    cut = tmp_path / "cut.pcapng"
+    cut.write_bytes(raw[: int(len(raw) * 0.7)])
+    src = ReplaySource(cut, speed=0)
+    src.open()
+    got = []
+    with pytest.raises(SensorError, match="byte offset"):
+        while True:
+            got.append(src.read().samples)
+    n = sum(len(g) for g in got)
+    assert 0.6 * res.samples < n < 0.75 * res.samples and src.stats.samples == n
+    with pytest.raises(EndOfStream):
+        src.read()
+
+
+def test_stats_are_a_snapshot(cap2s):
+    src = ReplaySource(cap2s[0], speed=0)
+    src.open()
+    st = src.stats
+    src.read()
+    assert st.samples == 0 and src.stats.samples > 0
