@@ -320,8 +320,11 @@ class SampleStream:
         run = np.zeros(len(arr), bool)
         deltas = {k: np.zeros(len(arr), np.int64) for k in ("ts", "fts", "tts")}
         if len(idx) > 1:
-            cur, prev = idx[1:], idx[:-1]
-            for key, col in (("ts", "timestamp_us"), ("fts", "frame_timestamp_us"), ("tts", "tracking_timestamp_us")):
+            contiguous = len(idx) == len(arr)  # the common case: slices instead of gathers
+            cur = slice(1, None) if contiguous else idx[1:]
+            prev = slice(None, -1) if contiguous else idx[:-1]
+            for key, col in (("ts", "timestamp_us"), ("fts", "frame_timestamp_us"),
+                             ("tts", "tracking_timestamp_us")):  # fmt: skip
                 v = d[col].astype(np.int64)
                 deltas[key][cur] = ((v[cur] - v[prev] + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
             dts = deltas["ts"][cur]
@@ -368,25 +371,30 @@ class SampleStream:
         sc_u[0] = last.sc_u + last.n
         np.cumsum(n[:-1], out=sc_u[1:])
         sc_u[1:] += sc_u[0]
-        fc_u = self._fc[1] + np.cumsum((d["frame_count"].astype(np.int64) - np.r_[self._fc[0], d["frame_count"][:-1]]) & 0xFFFF)
-        tc_u = self._tc[1] + np.cumsum((d["tracking_count"].astype(np.int64) - np.r_[self._tc[0], d["tracking_count"][:-1]]) & 0xFFFF)
+        fc_u = self._fc[1] + np.cumsum(_u16_steps(self._fc[0], d["frame_count"]))
+        tc_u = self._tc[1] + np.cumsum(_u16_steps(self._tc[0], d["tracking_count"]))
 
-        # Two slots per report, then drop slot 1 of single-sample reports: time order is kept.
+        # Slot 0 of every report and slot 1 of those with n >= 2, in time order: (row r, slot).
         two = n >= 2
-        pair = np.empty((m, 2), SAMPLE_DTYPE)
-        s0, s1 = pair[:, 0], pair[:, 1]
-        s0["t_device_s"] = (ts_u - _slot0_offset_us_array(n) - t0) / 1e6
-        s1["t_device_s"] = (ts_u - t0) / 1e6
-        s0["t_host_s"] = s1["t_host_s"] = t_host
-        s0["sample_count"], s1["sample_count"] = sc_u, sc_u + n - 1
-        s0["accel"], s1["accel"] = d["accel"][:, 0], d["accel"][:, 1]
-        s0["gyro"], s1["gyro"] = d["gyro"][:, 0], d["gyro"][:, 1]
-        s0["mag"] = s1["mag"] = d["mag"]
-        s0["temperature_c"] = s1["temperature_c"] = d["temperature_c"]
-        s0["averaged"], s1["averaged"] = n > 2, False
-        keep = np.empty((m, 2), bool)
-        keep[:, 0], keep[:, 1] = True, two
-        out = pair.reshape(-1)[keep.reshape(-1)]
+        if two.any():
+            keep = np.empty((m, 2), bool)
+            keep[:, 0], keep[:, 1] = True, two
+            flat = np.flatnonzero(keep.reshape(-1))
+            r, second = flat >> 1, (flat & 1).astype(bool)
+        else:
+            r, second = np.arange(m), np.zeros(m, bool)
+        nr = n[r]
+        t_us = ts_u[r] - np.where(second, 0, _slot0_offset_us_array(nr))
+        out = np.empty(len(r), SAMPLE_DTYPE)
+        out["t_device_s"] = (t_us - t0) / 1e6
+        out["t_host_s"] = t_host[r]
+        out["sample_count"] = sc_u[r] + np.where(second, nr - 1, 0)
+        slot = second.view(np.uint8)
+        out["accel"] = d["accel"][r, slot]
+        out["gyro"] = d["gyro"][r, slot]
+        out["mag"] = d["mag"][r]
+        out["temperature_c"] = d["temperature_c"][r]
+        out["averaged"] = (nr > 2) & ~second
 
         rep = np.empty(m, REPORT_DTYPE)
         rep["t_host_s"] = t_host
@@ -415,6 +423,15 @@ class SampleStream:
                            t_host=float(t_host[-1]))  # fmt: skip
         self._ooo_run, self._end_us = 0, int(ts_u[-1])
         return SampleBatch(out, rep)
+
+
+def _u16_steps(prev_raw: int, raw: np.ndarray) -> np.ndarray:
+    """Unsigned 16-bit steps of a counter that only counts up, starting from ``prev_raw``."""
+    v = raw.astype(np.int64)
+    steps = np.empty(len(v), np.int64)
+    steps[0] = v[0] - prev_raw
+    steps[1:] = v[1:] - v[:-1]
+    return steps & 0xFFFF
 
 
 def _slot0_offset_us(n: int) -> int:

@@ -57,14 +57,16 @@ _WIRE = np.dtype(
 )  # fmt: skip
 
 
-def _unpack21(words: np.ndarray) -> np.ndarray:
-    """[N] big-endian packed triplets -> [N, 3] int32 (§2.2)."""
-    w = words.astype(np.uint64)
-    out = np.empty((len(w), 3), np.int32)
-    for axis, shift in enumerate((43, 22, 1)):
-        v = ((w >> np.uint64(shift)) & np.uint64(0x1FFFFF)).astype(np.int32)
-        out[:, axis] = (v ^ 0x100000) - 0x100000  # sign-extend 21 bits
-    return out
+def _unpack21(words: np.ndarray, out: np.ndarray) -> None:
+    """[N] big-endian packed triplets -> ``out`` [N, 3] (§2.2).
+
+    Each value sits in the top bits of the signed 64-bit word after a left shift, so an arithmetic right
+    shift by 43 both extracts and sign-extends it.
+    """
+    w = words.astype(np.int64)  # native byte order, same 64 bits
+    out[:, 0] = w >> 43
+    out[:, 1] = (w << 21) >> 43
+    out[:, 2] = (w << 42) >> 43
 
 
 def as_report_array(buf: np.ndarray | list[bytes]) -> tuple[np.ndarray, np.ndarray]:
@@ -103,14 +105,15 @@ def decode_tracker_array(buf: np.ndarray | list[bytes], lengths: np.ndarray | No
                  "tracking_timestamp_us"):  # fmt: skip
         out[name] = wire[name]
     out["temperature_raw"] = wire["temperature"]
-    out["temperature_c"] = wire["temperature"].astype(np.float64) / 100.0
+    np.divide(wire["temperature"], 100.0, out=out["temperature_c"])
     for field, slots in (("accel", ("a0", "a1")), ("gyro", ("g0", "g1"))):
-        raw = out[field + "_raw"]
+        raw = np.empty((len(buf), 2, 3), np.int32)
         for s, col in enumerate(slots):
-            raw[:, s] = _unpack21(wire[col])
-        out[field] = raw.astype(np.float64) / 1e4
+            _unpack21(wire[col], raw[:, s])
+        out[field + "_raw"] = raw
+        np.divide(raw, 1e4, out=out[field])
     out["mag_raw"] = wire["mag"]
-    out["mag"] = wire["mag"].astype(np.float64) / 1e4
+    np.divide(wire["mag"], 1e4, out=out["mag"])
 
     # Error codes in the scalar decoder's order of checks: empty, wrong id, short, NumSamples.
     err = np.zeros(len(buf), np.uint8)
