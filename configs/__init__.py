@@ -1,0 +1,1 @@
+"""Bundled configuration files (HMD optics, scenes, daemon defaults, udev, systemd); data only."""
