@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from riftd.config import Config
+from riftd.config import Config, from_dotted, validate
 from riftd.drivers.base import EndOfStream, LinkState, SampleBatch, SensorError, SensorSource
 from riftd.logs import RateLimitedLog
 
@@ -241,8 +241,10 @@ class Pipeline:
         try:
             batches = self._sub_batches()
             if self._trace_out is not None:
-                from riftd.tracking.trace import write_trace
-
+                try:
+                    from riftd.tracking.trace import write_trace
+                except ModuleNotFoundError:
+                    write_trace = _write_trace
                 write_trace(batches, self.tracker, self._trace_out)
             else:
                 for sub in batches:
@@ -271,6 +273,12 @@ class Pipeline:
                 batch = self.source.read(timeout_s=0.1)
             except EndOfStream:
                 return
+            except SensorError as exc:  # e.g. a damaged capture: its readable part was played
+                self.error = str(exc)
+                self._faults("source_error", str(exc), logging.ERROR)
+                if self.source.kind != "replay":
+                    self._stop.wait(0.5)  # a live link retries by itself; do not spin on its error
+                continue
             if batch is None or len(batch) == 0:
                 continue
             self._account(batch)
@@ -369,8 +377,9 @@ class Pipeline:
             self._cv.notify_all()
         self._next_slot += 1
 
-    def _next_latch(self) -> Latch | None:
-        """Frame thread, replay: the next slot to render (blocking), None when the replay is over."""
+    def _next_latch(self, catch_up: bool) -> Latch | None:
+        """Frame thread, replay: the next slot to render (blocking), None when the replay is over.
+        ``catch_up``: a renderer behind real time jumps to the newest slot (the skipped are counted)."""
         with self._cv:
             while not self._latches:
                 if self._stop.is_set() or self._reader_done:
@@ -378,7 +387,7 @@ class Pipeline:
                 if self._snapshot_requests:
                     return None  # let the caller serve snapshots, then wait again
                 self._cv.wait(0.25)
-            if self.realtime and len(self._latches) > 1:
+            if catch_up and len(self._latches) > 1:
                 self.skipped_frames += len(self._latches) - 1
                 while len(self._latches) > 1:
                     self._latches.popleft()
@@ -424,7 +433,7 @@ class Pipeline:
             else:
                 if free_running:  # back from "max": new slots start at the reader's position
                     free_running = False
-                latch = self._next_latch()
+                latch = self._next_latch(catch_up=self.realtime and renderer is not None)
                 if latch is None:
                     self._serve_snapshots(renderer)
                     with self._cv:
@@ -562,7 +571,12 @@ class Pipeline:
 
     def set_config(self, params: dict[str, Any]) -> dict[str, Any]:
         """Validate and apply a runtime change (raises ConfigError); it takes effect from the next frame."""
-        changes = self.config.set(params)
+        changes = validate(from_dotted(params), source="config.set", runtime=True)
+        scene = changes.get("render", {}).get("scene")
+        check_scene = getattr(self._renderer_factory, "check_scene", None)
+        if scene is not None and check_scene is not None:
+            check_scene(scene)  # raises ConfigError naming the scene file's problem
+        self.config.set(changes)
         self._config_version += 1
         return changes
 
@@ -631,6 +645,16 @@ class Pipeline:
         return {"samples_read": self.samples_read, "samples_fed": self.samples_fed,
                 "lost_in_pipeline": self.samples_read - self.samples_fed, "sample_gaps": self.sample_gaps,
                 "gap_samples": self.gap_samples}
+
+
+def _write_trace(batches: Iterator[SampleBatch], tracker: Any, out: Any) -> None:
+    """Trace CSV (issue 3): ``t_device_s,qw,qx,qy,qz``, the estimate after each sample. Used until
+    riftd.tracking.trace.write_trace is available; the tracker's ``process`` gives per-sample output."""
+    out.write("t_device_s,qw,qx,qy,qz\n")
+    for batch in batches:
+        q = tracker.process(batch.samples, want_output=True)
+        t = batch.samples["t_device_s"]
+        out.writelines(f"{t[i]:.6f},{q[i, 0]:.9f},{q[i, 1]:.9f},{q[i, 2]:.9f},{q[i, 3]:.9f}\n" for i in range(len(t)))
 
 
 def _write_png(image: np.ndarray, path: Path, fut: concurrent.futures.Future | None) -> None:

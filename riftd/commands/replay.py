@@ -1,6 +1,101 @@
-"""`riftd replay`: placeholder until its issue lands."""
+"""`riftd replay CAPTURE`: play a capture through the same pipeline as the headset, on its clock."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from riftd import paths
+from riftd.cli import UserError
+from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
 
 def add_parser(sub):
-    p = sub.add_parser("replay", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("riftd replay: not built yet") or 1)
+    p = sub.add_parser("replay", help="replay a capture through tracking and rendering (optionally serving the API)",
+                       description="Replay a usbmon capture (default: the bundled demo capture) through the "
+                                   "same pipeline as `riftd run`, on the capture's own clock.")
+    p.add_argument("capture", nargs="?", help="capture file (.pcapng, .pcap, .gz); default: the bundled demo")
+    p.add_argument("--speed", type=float, default=1.0, help="1 real time (default), 0 as fast as possible, or a factor")
+    p.add_argument("--loop", action="store_true", help="start again at the end instead of stopping")
+    p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--seconds", type=float, metavar="S", help="replay only S seconds")
+    p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument("--serve", action="store_true", help="serve the socket API while replaying")
+    p.add_argument("--hold", action="store_true", help="with --serve: keep serving after the end until a signal")
+    p.add_argument("--out", metavar="DIR", help="write every rendered frame as a PNG into DIR")
+    p.add_argument("--trace", metavar="FILE", help="write t_device_s,qw,qx,qy,qz per IMU sample (CSV)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
+    g.add_argument("--render", action="store_true", help="render even when only tracing")
+    add_config_flags(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from riftd.drivers.replay import ReplaySource
+    from riftd.pipeline import Pipeline
+
+    config = load_config(args)
+    capture = Path(args.capture) if args.capture else paths.bundled_capture()
+    if not capture.is_file():
+        raise UserError(f"{capture}: no such capture file")
+    if args.speed < 0:
+        raise UserError("--speed must be >= 0 (0 = as fast as possible)")
+    if args.frames is not None and args.frames < 1:
+        raise UserError("--frames must be >= 1")
+    if args.seconds is not None and args.seconds <= 0:
+        raise UserError("--seconds must be > 0")
+    render = config["render.enabled"]
+    if args.no_render:
+        render = False
+    elif args.trace and not (args.render or args.out or args.serve):
+        render = False  # tracing alone needs no rays (issue 3)
+    if args.out and not render:
+        raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
+    end_s = None if args.seconds is None else args.start + args.seconds
+    try:
+        source = ReplaySource(capture, speed=args.speed, loop=args.loop, start_s=args.start, end_s=end_s)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+    trace = None
+    if args.trace:
+        trace = open(args.trace, "w", newline="")
+    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=args.speed > 0,
+                        max_frames=args.frames, out_dir=Path(args.out) if args.out else None, trace_out=trace)
+    progress = _Progress(pipeline, source) if sys.stderr.isatty() else None
+    try:
+        rc = serve(pipeline, serve_socket=args.serve, socket=socket_path(config), hold=args.hold and args.serve,
+                   on_tick=progress)
+    finally:
+        if trace is not None:
+            trace.close()
+    if progress:
+        progress.done()
+    print(f"riftd replay {capture.name}: {summary(pipeline)}")
+    if pipeline.error:
+        print(f"riftd replay: {pipeline.error}", file=sys.stderr)
+    return rc
+
+
+class _Progress:
+    """One status line on stderr, refreshed at most every half second."""
+
+    def __init__(self, pipeline, source):
+        self.pipeline, self.source = pipeline, source
+        self.last = 0.0
+
+    def __call__(self) -> None:
+        now = time.monotonic()
+        if now - self.last < 0.5:
+            return
+        self.last = now
+        frac = getattr(self.source, "progress", 0.0)
+        st = self.pipeline.status()
+        sys.stderr.write(f"\r  {frac * 100:5.1f}%  samples {st['samples']}  frames {st['frames']}  "
+                         f"{self.pipeline.fps():5.1f} fps ")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        sys.stderr.write("\n")

@@ -1,6 +1,83 @@
-"""`riftd run`: placeholder until its issue lands."""
+"""`riftd run`: the daemon with the headset: live HID link -> tracking -> frames, served on the socket."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from riftd.cli import UserError
+from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
+
+log = logging.getLogger("riftd.run")
 
 
 def add_parser(sub):
-    p = sub.add_parser("run", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("riftd run: not built yet") or 1)
+    p = sub.add_parser("run", help="run the daemon with the DK2 attached (serves the socket API)",
+                       description="Read the DK2 over USB HID, track, render and serve the socket API. "
+                                   "Reconnects after an unplug; without a headset it says so and waits.")
+    p.add_argument("--record", metavar="FILE", help="record every HID exchange losslessly (usbmon pcapng)")
+    p.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
+    p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument("--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)")
+    add_config_flags(p)
+    p.set_defaults(func=run)
+
+
+def run(args, hid_module=None) -> int:
+    """``hid_module`` lets tests pass the fake hid module of riftd.drivers.dk2.fake."""
+    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.pipeline import Pipeline
+
+    config = load_config(args)
+    render = config["render.enabled"] and not args.no_render
+    link = Dk2Link(path=args.device, hid_module=hid_module) if hid_module else Dk2Link(path=args.device)
+    writer = None
+    if args.record:
+        from riftd.drivers.usbmon import CaptureWriter
+
+        comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
+        try:
+            writer = CaptureWriter(Path(args.record), clock_offset_s=time.time() - time.monotonic(), comment=comment)
+        except Exception as exc:
+            raise UserError(str(exc)) from None
+        link.record_to(writer)
+    _say_if_absent()
+    pipeline = Pipeline(link, config, renderer_factory=renderer_factory(render), realtime=True,
+                        max_frames=args.frames)
+    state = {"last": None}
+
+    def tick() -> None:
+        now = pipeline.state()
+        if now != state["last"]:
+            state["last"] = now
+            print(f"riftd run: headset {now}", file=sys.stderr)
+
+    def cleanup() -> None:
+        if writer is not None:
+            writer.close()  # flushes: the recording holds every exchange up to the stop
+            print(f"riftd run: recording written to {args.record} ({writer.counts['in']} IN reports)",
+                  file=sys.stderr)
+
+    rc = serve(pipeline, serve_socket=True, socket=socket_path(config), on_tick=tick, cleanup=cleanup,
+               notify_systemd=True)
+    print(f"riftd run: {summary(pipeline)}")
+    return rc
+
+
+def _say_if_absent() -> None:
+    """Tell the user plainly when no DK2 is attached (and keep waiting for one: never invent data)."""
+    try:
+        from riftd.drivers.probe import find_headsets
+    except ModuleNotFoundError:
+        return
+    try:
+        found = find_headsets()
+    except Exception as exc:  # probing is advisory only
+        log.debug("headset probe failed: %s", exc)
+        return
+    if not found:
+        print("riftd run: no Oculus DK2 found (USB 2833:0021). Waiting for one to be plugged in; "
+              "`riftd doctor` checks permissions and cabling. No pose is served until it is.", file=sys.stderr)

@@ -1,6 +1,102 @@
-"""`riftd watch`: placeholder until its issue lands."""
+"""`riftd watch`: a live table of pose, frame rate and ray counts from a running riftd."""
+
+from __future__ import annotations
+
+import math
+import time
+
+from riftd.cli import UserError
 
 
 def add_parser(sub):
-    p = sub.add_parser("watch", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("riftd watch: not built yet") or 1)
+    p = sub.add_parser("watch", help="live table of pose, fps and ray counts",
+                       description="Poll a running riftd over its socket and show pose, fps and rays.")
+    p.add_argument("--socket", metavar="PATH", help="socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
+    p.add_argument("--rate", type=float, default=10.0, help="refreshes per second (default 10)")
+    p.add_argument("--once", action="store_true", help="print one table and exit")
+    p.set_defaults(func=run)
+
+
+def euler_deg(q: list[float]) -> tuple[float, float, float]:
+    """Yaw (about +Y), pitch (about +X), roll (about +Z) in degrees from (w, x, y, z), world +Y up."""
+    w, x, y, z = q
+    yaw = math.degrees(math.atan2(2 * (w * y + x * z), 1 - 2 * (x * x + y * y)))
+    s = max(-1.0, min(1.0, 2 * (w * x - y * z)))
+    pitch = math.degrees(math.asin(s))
+    roll = math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (x * x + z * z)))
+    return yaw, pitch, roll
+
+
+def build_table(status: dict, stats: dict, pose: dict | None):
+    from rich.table import Table
+
+    t = Table(title=f"riftd  {status.get('source')}  {status.get('state')}", show_header=False, expand=False)
+    t.add_column("what", style="bold")
+    t.add_column("value")
+    t.add_row("samples", f"{status['samples']}  (dropped {status['dropped_samples']}, malformed "
+                         f"{status['malformed_reports']})")
+    t.add_row("frames", f"{stats['frames']}  ({stats['fps']:.1f} fps, target {stats['target_fps']}, "
+                        f"skipped {stats.get('skipped_frames', 0)})")
+    if pose:
+        yaw, pitch, roll = euler_deg(pose["q"])
+        t.add_row("pose", f"yaw {yaw:+7.2f}  pitch {pitch:+7.2f}  roll {roll:+7.2f} deg  (t {pose['t']:.3f} s)")
+        w = pose["angular_velocity"]
+        t.add_row("angular velocity", "  ".join(f"{math.degrees(v):+8.2f}" for v in w) + " deg/s")
+    else:
+        t.add_row("pose", "no samples yet")
+    f = stats.get("last_frame")
+    if f:
+        r = f["rays"]
+        t.add_row("mode", f"{f['mode']}  chroma {f['chroma']}")
+        t.add_row("primary rays", f"{r['primary']:,}  (left {r['primary_by_eye'][0]:,}, right {r['primary_by_eye'][1]:,})")
+        if r.get("primary_by_tier"):
+            t.add_row("by tier", "  ".join(f"{k}: {v:,}" for k, v in r["primary_by_tier"].items()))
+        t.add_row("shadow / reflection", f"{r['shadow']:,} / {r['reflection']:,}")
+        t.add_row("reconstructed px", f"{f['pixels_reconstructed']:,}")
+        t.add_row("gpu / wall", f"{f['gpu_ms']:.2f} ms / {f['wall_ms']:.2f} ms")
+        t.add_row("prediction", f"{f['prediction_s'] * 1e3:.1f} ms")
+    t.add_row("rays total", f"{stats['rays_total']:,}")
+    lat = stats.get("latency")
+    if lat:
+        t.add_row("latency", "  ".join(f"{k} {v:.1f}" for k, v in lat.items() if isinstance(v, int | float)))
+    return t
+
+
+def _poll(client):
+    from riftd.client import RpcError
+
+    status = client.call("status")
+    stats = client.call("stats")
+    try:
+        pose = client.call("pose")
+    except RpcError:
+        pose = None
+    return status, stats, pose
+
+
+def run(args) -> int:
+    from rich.console import Console
+    from rich.live import Live
+
+    from riftd.client import Client
+
+    try:
+        client = Client(args.socket)
+    except ConnectionError as exc:
+        raise UserError(str(exc)) from None
+    console = Console()
+    with client:
+        if args.once:
+            console.print(build_table(*_poll(client)))
+            return 0
+        period = 1.0 / max(0.5, min(args.rate, 60.0))
+        try:
+            with Live(build_table(*_poll(client)), console=console, refresh_per_second=max(1, int(1 / period))) as live:
+                while True:
+                    time.sleep(period)
+                    live.update(build_table(*_poll(client)))
+        except ConnectionError:
+            console.print("riftd went away")
+            return 1
+        except KeyboardInterrupt:
+            return 0
