@@ -229,7 +229,8 @@ class Tracker:
             held = np.where((idx >= 0)[:, None], gyro[np.maximum(idx, 0)], self._last_gyro)
             gyro = np.ascontiguousarray(held)
         accel[~a_ok] = 0.0  # VQF's documented "no sample" marker
-        mag = mag * GAUSS_TO_UT
+        with np.errstate(over="ignore", invalid="ignore"):
+            mag = mag * GAUSS_TO_UT
         mag[~m_ok] = 0.0
         # Run boundaries: irregular time, or a saturation edge (recovery acts between samples).
         edge = np.zeros(n, dtype=bool)

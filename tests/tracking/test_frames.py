@@ -65,8 +65,11 @@ def test_9d_heading_points_minus_z_to_magnetic_north():
     q_true = quat.from_axis_angle([0, 1, 0], math.radians(30.0))
     m_world = np.array([0.0, -0.46, -0.18])
     trk = Tracker("9d")
-    trk.update(still(3000, accel=quat.rotate(quat.conj(q_true), [0, G, 0]),
-                     mag=quat.rotate(quat.conj(q_true), m_world)))
+    trk.update(
+        still(
+            3000, accel=quat.rotate(quat.conj(q_true), [0, G, 0]), mag=quat.rotate(quat.conj(q_true), m_world)
+        )
+    )
     assert math.degrees(float(frames.yaw_of(trk.orientation))) == pytest.approx(30.0, abs=0.5)
 
 
@@ -74,7 +77,9 @@ def test_yaw_of_is_continuous_through_gimbal():
     # Approaching straight up from below, the gimbal fallback (head +X) continues the forward-axis yaw.
     # (Past 90° the Y-X-Z yaw flips by 180° with roll: that is the decomposition, not a defect.)
     for pitch in (89.9999, 90.0 - 1e-9, 90.0):
-        q = quat.mul(quat.from_axis_angle([0, 1, 0], 0.5), quat.from_axis_angle([1, 0, 0], math.radians(pitch)))
+        q = quat.mul(
+            quat.from_axis_angle([0, 1, 0], 0.5), quat.from_axis_angle([1, 0, 0], math.radians(pitch))
+        )
         assert float(frames.yaw_of(q)) == pytest.approx(0.5, abs=1e-3)
 
 
