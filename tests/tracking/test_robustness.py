@@ -70,7 +70,7 @@ def test_extreme_case_finite_unit_counted_6d(name):
 
 @pytest.mark.parametrize("name", ["nan_mag", "nan_all", "mag_zero", "clipped_burst", "gap_long", "inf_gyro"])
 def test_extreme_case_9d_recovers_heading_too(name):
-    trk, q, qt, t, s = _run(name, "9d", batch=37)  # odd batch size: fast/slow paths split mid-event
+    _trk, q, qt, t, s = _run(name, "9d", batch=37)  # odd batch size: fast/slow paths split mid-event
     assert np.all(np.isfinite(q))
     assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-9
     assert _err_at(t, sy.inclination_error(q, qt), s.event[1] + 1.0) < 5.0
