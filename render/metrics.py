@@ -1,0 +1,125 @@
+"""Image error in display space: PSNR and SSIM (scikit-image), FLIP (flip-evaluator) at the DK2's ppd.
+
+The metric packages belong to the ``bench`` extra and are imported lazily, inside the functions, so the
+runtime never needs them. Images are H x W x 3, uint8 (0-255) or float in [0, 1], display-referred sRGB.
+
+FLIP needs the viewing condition as pixels per degree. Seen through the DK2's lens the panel is a
+monitor 0.036 m away (MetersPerTanAngleAtCenter) that is 0.12576 m / 1920 px wide, i.e. 9.59 ppd at the
+lens centre, rising to ~11.9 (tangential) at 54 deg; ``ppd=10`` (the default) is the representative single
+value the issue asks for, :func:`dk2_viewing_condition` gives the exact centre figures.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+BENCH_HINT = "install the bench extra: pip install 'riftd[bench]' (or: make test)"
+
+
+class MetricUnavailable(ImportError):
+    """A metric's package is missing; the message names the `bench` extra."""
+
+
+def _require(module: str, package: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise MetricUnavailable(
+            f"{package} is needed for this image metric but is not installed; {BENCH_HINT}"
+        ) from exc
+
+
+def as_float_image(img: Any, name: str = "image") -> np.ndarray:
+    """float32 H x W x 3 in [0, 1] from uint8 or float input; errors name the argument."""
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{name} must be H x W x 3, got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return a.astype(np.float32) / 255.0
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name} must be uint8 or float, got {a.dtype}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} has {int((~np.isfinite(a)).sum())} non-finite values")
+    if a.min() < -1e-6 or a.max() > 1 + 1e-6:
+        raise ValueError(f"{name} must lie in [0, 1] (got {a.min():.4g} .. {a.max():.4g})")
+    return np.clip(a, 0.0, 1.0).astype(np.float32)
+
+
+def _pair(ref, img):
+    r, i = as_float_image(ref, "ref"), as_float_image(img, "img")
+    if r.shape != i.shape:
+        raise ValueError(f"ref and img differ in shape: {r.shape} vs {i.shape}")
+    return r, i
+
+
+def _mask(mask, shape) -> np.ndarray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != shape[:2]:
+        raise ValueError(f"mask must be {shape[:2]}, got {m.shape}")
+    if not m.any():
+        raise ValueError("mask selects no pixels")
+    return m
+
+
+def psnr(ref, img, mask=None) -> float:
+    """Peak signal-to-noise ratio in dB (data range 1); ``inf`` for identical images. Optional pixel mask."""
+    r, i = _pair(ref, img)
+    m = _mask(mask, r.shape)
+    if m is not None:
+        r, i = r[m], i[m]
+    mse = float(np.mean((r.astype(np.float64) - i.astype(np.float64)) ** 2))
+    if mse == 0.0:
+        return math.inf  # skimage would divide by zero here
+    skm = _require("skimage.metrics", "scikit-image")
+    return float(skm.peak_signal_noise_ratio(r, i, data_range=1.0))
+
+
+def ssim(ref, img, mask=None) -> float:
+    """Mean structural similarity (scikit-image, 7x7 window, colour channels); mean over ``mask`` if given."""
+    r, i = _pair(ref, img)
+    m = _mask(mask, r.shape)
+    skm = _require("skimage.metrics", "scikit-image")
+    if m is None:
+        return float(skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0))
+    _, full = skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0, full=True)
+    return float(full.mean(axis=-1)[m].mean())
+
+
+def flip_map(ref, img, ppd: float = 10.0) -> np.ndarray:
+    """Per-pixel LDR FLIP error [H, W] in [0, 1] at ``ppd`` pixels per degree."""
+    if not (math.isfinite(ppd) and ppd > 0):
+        raise ValueError(f"ppd must be a positive number, got {ppd!r}")
+    r, i = _pair(ref, img)
+    fe = _require("flip_evaluator", "flip-evaluator")
+    err, _, params = fe.evaluate(
+        r, i, "LDR", inputsRGB=True, applyMagma=False, parameters={"ppd": float(ppd)}
+    )
+    if abs(float(params.get("ppd", ppd)) - ppd) > 1e-6 * ppd:
+        raise RuntimeError(f"flip-evaluator ignored ppd={ppd} (used {params.get('ppd')})")
+    return np.asarray(err, dtype=np.float32).reshape(r.shape[:2])
+
+
+def flip(ref, img, ppd: float = 10.0, mask=None) -> float:
+    """Mean LDR FLIP error (0 = identical) at the DK2's ~10 pixels per degree; mean over ``mask`` if given."""
+    err = flip_map(ref, img, ppd)
+    m = _mask(mask, err.shape)
+    return float(err.mean() if m is None else err[m].mean())
+
+
+def dk2_viewing_condition(hmd) -> dict[str, Any]:
+    """FLIP's viewing condition for the DK2 seen through its lens, from the HMD config.
+
+    ``vc`` is FLIP's [distance m, display width px, display width m]; ``ppd`` the equivalent figure at the
+    lens centre (9.59): distance x pixels per metre x pi / 180.
+    """
+    dist = float(hmd.config["lens"]["meters_per_tan_angle_at_centre"])
+    width_px = int(hmd.resolution[0])
+    width_m = float(hmd.config["panel"]["size_m"][0])
+    return {"vc": [dist, width_px, width_m], "ppd": dist * width_px / width_m * math.pi / 180.0}
