@@ -101,7 +101,12 @@ class RenderSettings:
 
 @dataclass
 class FrameStats:
-    """One frame's exact accounting (GPU atomics) and timing."""
+    """One frame's exact accounting (GPU atomics) and timing.
+
+    ``gpu_ms`` is the timer-query time (NaN where the driver cannot time compute work, e.g. llvmpipe);
+    ``wall_ms`` the host time of render() including the counter read-back (a full sync).
+    ``holes``: displayed pixels without a value (always 0 unless reconstruction is broken).
+    """
 
     rays: dict
     pixels_reconstructed: int
@@ -115,7 +120,12 @@ class FrameStats:
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """Plain JSON-able dict (NaN times become None)."""
+        d = asdict(self)
+        for k in ("gpu_ms", "wall_ms"):
+            if not math.isfinite(d[k]):
+                d[k] = None
+        return d
 
 
 def quat_to_matrix(q) -> np.ndarray:
@@ -157,6 +167,9 @@ class Raycaster:
         self._mask = ctx.texture((w, h), 1, dtype="u1")
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
+        # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
+        # garbage), so GPU time is only reported where the driver measures it.
+        self.gpu_timer = "llvmpipe" not in str(ctx.info.get("GL_RENDERER", "")).lower()
         self._scene_buffers = {}
         for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
             self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
@@ -315,8 +328,8 @@ class Raycaster:
             else:
                 self._render_direct(head, eyes, gaze)
         counts = np.frombuffer(self._counters.read(), dtype=np.uint32).reshape(2, CTR_PER_EYE).astype(np.int64)
-        gpu_ms = self._query.elapsed / 1e6
         wall_ms = (time.perf_counter() - t0) * 1e3
+        gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         return self._stats(counts, gpu_ms, wall_ms)
 
     def _render_direct(self, head, eyes, gaze, aov: bool = False) -> None:

@@ -1,20 +1,20 @@
-// Conventional baseline, step 2: the SDK-style distortion mesh (render/mesh.py). Each vertex carries its
-// framebuffer position and the three channel tan-angles; tan-angles are interpolated linearly across
-// each triangle, as in the SDK.
+// Conventional baseline, step 2: the SDK-style distortion mesh (render/mesh.py DistortionMesh). Each
+// vertex carries its framebuffer position and the three channels' eye-buffer UVs (v down); the UVs are
+// interpolated linearly across each triangle, as in the SDK.
 in vec2 in_pos_px;     // framebuffer pixels, row 0 at the top
-in vec2 in_tan_r;
-in vec2 in_tan_g;
-in vec2 in_tan_b;
-out vec2 v_tan_r;
-out vec2 v_tan_g;
-out vec2 v_tan_b;
+in vec2 in_uv_r;
+in vec2 in_uv_g;
+in vec2 in_uv_b;
+out vec2 v_uv_r;
+out vec2 v_uv_g;
+out vec2 v_uv_b;
 uniform vec2 u_framebuffer;   // 1920, 1080
 
 void main() {
     // Framebuffer row y lands in texture row y, so the output keeps row 0 at the top.
     vec2 ndc = in_pos_px / u_framebuffer * 2.0 - 1.0;
     gl_Position = vec4(ndc, 0.0, 1.0);
-    v_tan_r = in_tan_r;
-    v_tan_g = in_tan_g;
-    v_tan_b = in_tan_b;
+    v_uv_r = in_uv_r;
+    v_uv_g = in_uv_g;
+    v_uv_b = in_uv_b;
 }

@@ -1,6 +1,125 @@
-"""`riftd render`: placeholder until its issue lands."""
+"""`riftd render`: one stereo frame through the DK2 lens model, as a PNG or as an AOV (.npy).
+
+    riftd render --scene spheres --out frame.png
+    riftd render --scene gallery --mode adaptive --chroma rgb --fov sdk --out frame.png --stats
+    riftd render --scene spheres --aov raydir --out raydir.npy    # float32 [1080, 1920, 3, 3], NaN = no ray
+
+AOVs are rendered for the identity head pose unless --pose is given; their layout is documented in
+``Raycaster.aov`` (docs/render.md, "GL raycaster").
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from riftd.cli import UserError
+
+
+def add_render_options(p) -> None:
+    """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
+    p.add_argument("--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path")
+    p.add_argument("--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)")
+    p.add_argument("--model", choices=("sdk", "power", "panotools"), help="lens model (default: the HMD config's)")
+    p.add_argument("--spline", choices=("0.4.4", "0.5"), help="SDK spline variant (default: the HMD config's)")
 
 
 def add_parser(sub):
-    p = sub.add_parser("render", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("riftd render: not built yet") or 1)
+    p = sub.add_parser(
+        "render",
+        help="render one frame (PNG) or an AOV (.npy) through the DK2 lens model",
+        description="Render one stereo frame with the GLSL compute raycaster (headless EGL; llvmpipe works).",
+    )
+    add_render_options(p)
+    p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
+    p.add_argument("--chroma", choices=("off", "rgb"), default="off", help="rgb: one ray per colour channel")
+    p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
+    p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
+    p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
+    p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
+    p.add_argument("--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing")
+    p.add_argument("--gaze", type=float, nargs=4, metavar=("LX", "LY", "RX", "RY"),
+                   help="foveated: per-eye gaze tan-angles (y up); default the lens axes")
+    p.add_argument("--pose", type=float, nargs=4, metavar=("W", "X", "Y", "Z"),
+                   help="head orientation quaternion (default identity)")
+    p.add_argument("--aov", choices=("raydir", "depth", "id"), help="write this AOV as .npy instead of the image")
+    p.add_argument("--out", required=True, help="output file: .png for the image, .npy for an AOV")
+    p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
+    p.set_defaults(func=run)
+
+
+def settings_from_args(args, **overrides):
+    from riftd.render.raycaster import RenderSettings
+
+    gaze = None
+    if getattr(args, "gaze", None):
+        g = args.gaze
+        gaze = ((g[0], g[1]), (g[2], g[3]))
+    fields = dict(
+        mode=getattr(args, "mode", "full"), chroma=getattr(args, "chroma", "off"), fov=getattr(args, "fov", "panel"),
+        density=getattr(args, "density", 1.0), tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
+        fovea_deg=getattr(args, "fovea", None), falloff_deg=getattr(args, "falloff", None), gaze=gaze,
+        model=args.model, spline=args.spline,
+    )
+    fields.update(overrides)
+    try:
+        return RenderSettings(**fields).validate()
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def load_inputs(args):
+    """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, HMD config, no EGL)."""
+    from riftd.paths import scene_file
+    from riftd.render.context import GLUnavailable, create_context
+    from riftd.render.optics import Hmd, HmdConfigError
+    from riftd.render.scene import SceneError, load_scene
+
+    try:
+        scene = load_scene(scene_file(args.scene))
+    except SceneError as exc:
+        raise UserError(f"scene: {exc}") from None
+    try:
+        hmd = Hmd.load(args.hmd) if args.hmd else Hmd.load()
+    except HmdConfigError as exc:
+        raise UserError(f"hmd: {exc}") from None
+    try:
+        ctx = create_context()
+    except GLUnavailable as exc:
+        raise UserError(str(exc)) from None
+    return ctx, hmd, scene
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    want = ".npy" if args.aov else ".png"
+    if out.suffix.lower() != want:
+        raise UserError(f"--out must end in {want} {'for an AOV' if args.aov else 'for the image'}, got {out}")
+    if args.aov and args.mode == "conventional":
+        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+    settings = settings_from_args(args)
+    ctx, hmd, scene = load_inputs(args)
+    from riftd.render.raycaster import Raycaster
+
+    try:
+        rc = Raycaster(ctx, hmd, scene, settings)
+        stats = rc.render(head_q=args.pose)
+        if args.aov:
+            import numpy as np
+
+            np.save(out, rc.aov(args.aov))
+        else:
+            from PIL import Image
+
+            Image.fromarray(rc.read_image()).save(out)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"cannot write {out}: {exc.strerror or exc}") from None
+    if args.stats:
+        json.dump(stats.as_dict(), sys.stdout, indent=2)
+        print()
+    print(f"wrote {out} ({scene.name}, {settings.mode}, chroma {settings.chroma}, fov {settings.fov}; "
+          f"{stats.rays['primary']:,} primary rays, {stats.wall_ms:.0f} ms)", file=sys.stderr)
+    return 0
