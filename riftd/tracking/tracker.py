@@ -35,6 +35,7 @@ restores the last good state and is counted as ``estimator_resets``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -135,6 +136,10 @@ class Tracker:
         self.rate_hz = rate_hz
         self.ts = 1.0 / rate_hz
         self.params = params or TrackerParams()
+        rng_dps = getattr(getattr(device, "range", None), "gyro_range_dps", None)
+        if isinstance(rng_dps, int | float) and math.isfinite(rng_dps) and rng_dps > 0:
+            # the ramp the headset reports decides where clipping starts (dk2-hid.md §3.4)
+            self.params = dataclasses.replace(self.params, gyro_range_rad_s=math.radians(rng_dps))
         self.neck = neck or NeckModel()
         self.calibration = ImuCalibration.from_device(device)
         self._vqf = VQF(self.ts, **self.params.vqf)
