@@ -166,11 +166,12 @@ class Pipeline:
         self._renderer_version = 0
 
         # counters (written by one thread each; read anywhere)
+        self._count_lock = threading.Lock()  # read/fed/in-flight change together
+        self._in_flight = 0  # read from the source, not yet through the tracker
         self.samples_read = 0  # samples the source delivered
         self.samples_fed = 0  # samples the tracker consumed
-        self.sample_gaps = 0  # sample-counter discontinuities seen by the pipeline
-        self.gap_samples = 0  # samples missing across those discontinuities
-        self._last_count: int | None = None
+        self._source_gaps = _CounterGaps()  # sample_count continuity as the source delivered it
+        self._fed_gaps = _CounterGaps()  # ... and as the tracker received it
         self._t_host_last: float | None = None
         self._t_device_last: float | None = None
         self.pose_snapshot: dict[str, Any] | None = None
@@ -317,24 +318,19 @@ class Pipeline:
         return t_base + (k - k_base) / fps
 
     def _account(self, batch: SampleBatch) -> None:
-        counts = batch.samples["sample_count"]
-        self.samples_read += len(counts)
-        if self._last_count is not None and len(counts):
-            expected = self._last_count + 1
-            if counts[0] != expected:
-                self.sample_gaps += 1
-                self.gap_samples += max(0, int(counts[0]) - expected)
-        steps = np.diff(counts)
-        bad = steps != 1
-        if bad.any():
-            self.sample_gaps += int(bad.sum())
-            self.gap_samples += int(np.clip(steps[bad] - 1, 0, None).sum())
-        if len(counts):
-            self._last_count = int(counts[-1])
+        """Source side of the sample accounting: counter gaps as the source delivered them (link
+        drops, which the stream also counts) are the baseline the tracker side is compared with."""
+        with self._count_lock:
+            self.samples_read += len(batch)
+            self._in_flight += len(batch)
+        self._source_gaps.check(batch.samples["sample_count"])
 
     def _fed(self, sub: SampleBatch) -> None:
-        """After the tracker has consumed ``sub``: counters and the lock-free pose snapshot."""
-        self.samples_fed += len(sub)
+        """After the tracker has consumed ``sub``: tracker-side accounting and the pose snapshot."""
+        with self._count_lock:
+            self.samples_fed += len(sub)
+            self._in_flight -= len(sub)
+        self._fed_gaps.check(sub.samples["sample_count"])
         if len(sub):
             self._t_host_last = float(sub.samples["t_host_s"][-1])
             self._t_device_last = float(sub.samples["t_device_s"][-1])
@@ -642,9 +638,47 @@ class Pipeline:
 
     def continuity(self) -> dict[str, int]:
         """Sample accounting: what the source delivered, what the tracker got, counter gaps."""
-        return {"samples_read": self.samples_read, "samples_fed": self.samples_fed,
-                "lost_in_pipeline": self.samples_read - self.samples_fed, "sample_gaps": self.sample_gaps,
-                "gap_samples": self.gap_samples}
+        """Sample accounting. ``lost_in_pipeline`` counts samples that the source delivered but the
+        tracker never saw in sequence: extra sample_count gaps at the tracker's input over those at
+        the source's output, plus (once the reader is done) samples read but never fed."""
+        with self._count_lock:
+            read, fed, flight = self.samples_read, self.samples_fed, self._in_flight
+        src, trk = self._source_gaps, self._fed_gaps
+        lost = max(0, trk.missing - src.missing) + abs(trk.gaps - src.gaps)
+        if self._reader_done:
+            lost += read - fed
+        return {"samples_read": read, "samples_fed": fed, "in_flight": flight, "lost_in_pipeline": lost,
+                "sample_gaps": src.gaps, "gap_samples": src.missing}
+
+    @property
+    def sample_gaps(self) -> int:
+        return self._source_gaps.gaps
+
+    @property
+    def gap_samples(self) -> int:
+        return self._source_gaps.missing
+
+
+class _CounterGaps:
+    """Discontinuities of the unwrapped sample counter over a sequence of arrays."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.gaps = 0  # places where the counter did not step by exactly 1
+        self.missing = 0  # samples the counter skipped over at those places
+
+    def check(self, counts: np.ndarray) -> None:
+        if not len(counts):
+            return
+        c = counts.astype(np.int64)
+        if self.last is not None:
+            c = np.concatenate(([self.last], c))
+        steps = np.diff(c)
+        bad = steps != 1
+        if bad.any():
+            self.gaps += int(bad.sum())
+            self.missing += int(np.clip(steps[bad] - 1, 0, None).sum())
+        self.last = int(counts[-1])
 
 
 def _write_trace(batches: Iterator[SampleBatch], tracker: Any, out: Any) -> None:

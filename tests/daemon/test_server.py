@@ -129,9 +129,11 @@ def test_bad_input_leaves_the_service_answering(served, raw_client, sock_path):
 
     # oversized line: an error, then the server hangs up
     big = raw_client(sock_path)
-    with pytest.raises((BrokenPipeError, ConnectionResetError)):
+    try:
         big.send_raw(b"[" + b"1," * 40_000)  # 80 KiB, no newline
         big.send_raw(b"1" * 100_000)
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # the server may already have hung up: that is the point
     msg = big.read_msg()
     assert msg["error"]["code"] == -32003
     with pytest.raises(ConnectionError):
