@@ -100,12 +100,12 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
 def test_loss_between_source_and_tracker_is_detected(fakes, config):
     """The accounting the bench relies on: a sample that the source delivered but the tracker
     never saw shows up as lost, even where the source itself had no gap."""
-    from riftd.drivers.base import SampleBatch
+    from riftd.drivers.base import REPORT_DTYPE, SampleBatch
 
     src = fakes["source"](seconds=0.1)
     p = Pipeline(src, config, tracker_factory=lambda c, d: fakes["tracker"]())
     p._tracker = fakes["tracker"]()
-    batch = SampleBatch(src.all[:50], src.all[:0].view(np.ndarray)[:0].astype(np.dtype([("t_host_s", "f8")])))
+    batch = SampleBatch(src.all[:50], np.zeros(0, REPORT_DTYPE))
     p._account(batch)
     p._fed(SampleBatch(src.all[:20], batch.reports))
     p._fed(SampleBatch(src.all[21:50], batch.reports))  # sample 20 went missing inside the pipeline
