@@ -1,0 +1,64 @@
+"""Orientation trace: one CSV line per IMU sample, the filter's estimate after that sample.
+
+Used by ``riftd replay CAPTURE --speed 0 --trace trace.csv`` (wired by the daemon) and by the tests and
+benchmark. Columns: ``t_device_s,qw,qx,qy,qz``; t_device_s is the sample's device time exactly as the
+stream delivers it (as in ``riftd dump``), q is head -> world (recentered frame; see docs/tracking.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+from riftd.drivers.base import EndOfStream, SampleBatch, SensorSource
+
+HEADER = "t_device_s,qw,qx,qy,qz"
+_FMT = "%.6f,%.9f,%.9f,%.9f,%.9f\n"
+
+
+def batches_from(source: SensorSource, timeout_s: float = 0.1) -> Iterator[SampleBatch]:
+    """Every batch of an opened source until EndOfStream (None results, i.e. timeouts, are skipped)."""
+    while True:
+        try:
+            b = source.read(timeout_s)
+        except EndOfStream:
+            return
+        if b is not None:
+            yield b
+
+
+def write_trace(batches: Iterable[SampleBatch | np.ndarray], tracker, out) -> int:
+    """Feed each batch to ``tracker`` and write its per-sample orientation to ``out`` (a path or a text
+    file object). Returns the number of sample lines written."""
+    own = isinstance(out, str | os.PathLike)
+    fh: io.TextIOBase = open(out, "w", newline="") if own else out
+    rows = 0
+    try:
+        fh.write(HEADER + "\n")
+        for batch in batches:
+            samples = batch.samples if isinstance(batch, SampleBatch) else batch
+            if len(samples) == 0:
+                continue
+            q = tracker.process(samples)
+            table = np.column_stack([samples["t_device_s"], q]).tolist()
+            fh.write("".join(map(_FMT.__mod__, map(tuple, table))))  # ~1.4x np.savetxt
+            rows += len(samples)
+    finally:
+        if own:
+            with contextlib.suppress(OSError):
+                fh.close()
+    return rows
+
+
+def read_trace(path) -> np.ndarray:
+    """[N, 5] float array of a trace file (header checked)."""
+    with open(path) as fh:
+        head = fh.readline().strip()
+        if head != HEADER:
+            raise ValueError(f"{path}: not a riftd trace (header {head!r}, expected {HEADER!r})")
+        data = np.loadtxt(fh, delimiter=",", ndmin=2)
+    return data.reshape(-1, 5)
