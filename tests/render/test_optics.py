@@ -285,3 +285,59 @@ def test_bad_overrides_are_rejected(hmd):
         hmd.replace(eye_relief_m=-1.0)
     with pytest.raises(TypeError):
         hmd.replace(colour="red")
+
+
+# --- an independent re-implementation, straight from the SDK's NDC formulation --------------------
+
+
+def _sdk_ndc_raydir(px, py, eye, k, ca, dtype=np.float64):
+    """LibOVR 0.4.4's path, written independently of render.optics: viewport NDC (y down), LensCenter,
+    TanEyeAngleScale, per-segment Catmull-Rom by explicit cases, SDK tan (y down), then flip y."""
+    f = dtype
+    w_m, h_m, sep, f_m = 0.12576, 0.07074, 0.0635, 0.036
+    vp_x = np.where(eye == 0, 0.0, 960.0).astype(f)
+    ndc_x = (-1 + 2 * (px - vp_x) / 960).astype(f)
+    ndc_y = (-1 + 2 * py / 1080).astype(f)
+    lens_ndc = f(2 * ((w_m / 2 - sep / 2) / (w_m / 2)) - 1)  # left eye; the right eye mirrors
+    lc = np.where(eye == 0, lens_ndc, -lens_ndc).astype(f)
+    dx = (ndc_x - lc) * f(0.25 * w_m / f_m)
+    dy = ndc_y * f(0.5 * h_m / f_m)
+    r2 = dx * dx + dy * dy
+    u = r2 * f(10.0)
+    kk = np.clip(np.floor(u), 0, 10).astype(int)
+    t = (u - kk).astype(f)
+    K = np.asarray(k, dtype=f)
+    kp = np.concatenate([K, [K[10] + (K[10] - K[9])] * 2]).astype(f)  # room for k+2 indexing
+    p0 = np.where(kk == 0, f(1.0), kp[kk])
+    p1 = kp[np.minimum(kk + 1, 11)]
+    m0 = np.select(
+        [kk == 0, kk == 9, kk == 10],
+        [K[1] - K[0], 0.5 * (K[10] - K[9]), K[10] - K[9]],
+        0.5 * (kp[np.minimum(kk + 1, 12)] - kp[np.maximum(kk - 1, 0)]),
+    )
+    m1 = np.select(
+        [kk == 0, kk >= 9], [0.5 * (K[2] - K[0]), K[10] - K[9]], 0.5 * (kp[np.minimum(kk + 2, 12)] - kp[kk])
+    )
+    h00, h10, h01, h11 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t, -2 * t**3 + 3 * t**2, t**3 - t**2
+    s = np.where(kk == 10, K[10] + (K[10] - K[9]) * t, h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1).astype(f)
+    out = []
+    for scale in (1 + ca[0] + ca[1] * r2, np.ones_like(r2), 1 + ca[2] + ca[3] * r2):
+        tx, ty_down = dx * s * scale, dy * s * scale
+        v = np.stack([tx, -ty_down, -np.ones_like(tx)], axis=-1).astype(f)
+        out.append(v / np.linalg.norm(v, axis=-1, keepdims=True))
+    return np.stack(out, axis=-2)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_raydir_matches_an_independent_sdk_implementation(hmd, dtype):
+    """Every 5th pixel of both eyes; float32 shows the margin a GPU has against the 0.01 deg target."""
+    d = hmd.raydir()[::5, ::5]
+    py, px = np.mgrid[0:1080:5, 0:1920:5].astype(np.float64) + 0.5
+    eye = (px >= 960).astype(int)
+    ref = _sdk_ndc_raydir(
+        px.astype(dtype), py.astype(dtype), eye, hmd.config["model"]["sdk"]["k"], hmd.ca, dtype
+    )
+    ref = ref.astype(np.float64)
+    err_deg = np.degrees(np.arctan2(np.linalg.norm(np.cross(d, ref), axis=-1), np.sum(d * ref, axis=-1)))
+    limit = 1e-9 if dtype is np.float64 else 1e-4  # measured: 3e-14 and 1.3e-5 deg
+    assert err_deg.max() < limit, err_deg.max()
