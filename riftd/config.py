@@ -12,7 +12,6 @@ The bundled defaults hold every key and its value; this module holds only types 
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 import re
 import tomllib
@@ -90,18 +89,33 @@ def fps(v: Any) -> int | str:
     return number(1, 1000, integer=True)(v)
 
 
+HMD = "hmd"  # "take this from the HMD description" (configs/hmd/dk2.toml), so no constant is copied here
+
+
+def or_hmd(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    def wrapped(v: Any) -> Any:
+        if v == HMD:
+            return HMD
+        try:
+            return check(v)
+        except ValueError as exc:
+            raise ValueError(f"{exc} (or \"hmd\" for the HMD description's value)") from None
+
+    return wrapped
+
+
 def tiers(v: Any) -> list[float]:
-    """Adaptive ring radii in degrees: strictly increasing, inside the lens's field (0, 90)."""
-    if not isinstance(v, list) or not v or len(v) > 4:
-        raise ValueError(f"expected a list of 1 to 4 ring radii in degrees, got {v!r}")
+    """Adaptive ring radii in degrees of eccentricity: [inner, outer], ascending, within (0, 90)."""
+    if not isinstance(v, list) or len(v) != 2:
+        raise ValueError(f"expected [inner_deg, outer_deg], got {v!r}")
     out = [number(0.0, 90.0)(x) for x in v]
-    if any(b <= a for a, b in itertools.pairwise(out)) or out[0] <= 0:
-        raise ValueError(f"ring radii must be positive and strictly increasing, got {out}")
+    if not 0 < out[0] <= out[1]:
+        raise ValueError(f"ring radii must be positive and ascending, got {out}")
     return out
 
 
 def gaze(v: Any) -> list[float]:
-    """[] for the lens centre, or [x_deg, y_deg] of eccentricity (within +-60 deg)."""
+    """[] for the lens axis, or [x_deg, y_deg]: the gaze direction in each eye (within +-60 deg)."""
     if not isinstance(v, list) or len(v) not in (0, 2):
         raise ValueError(f"expected [] or [x_deg, y_deg], got {v!r}")
     return [number(-60.0, 60.0)(x) for x in v]
@@ -122,9 +136,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "chroma": Key(choice("off", "rgb"), runtime=True),
         "fov": Key(choice("panel", "sdk"), runtime=True),
         "density": Key(number(0.1, 3.0), runtime=True),
-        "model": Key(choice("sdk", "power", "panotools"), runtime=True),
-        "tiers": Key(tiers, runtime=True),
-        "foveation": Key(number(0.05, 10.0), runtime=True),
+        "model": Key(or_hmd(choice("sdk", "power", "panotools")), runtime=True),
+        "tiers": Key(or_hmd(tiers), runtime=True),
+        "fovea_deg": Key(or_hmd(number(0.0, 90.0)), runtime=True),
+        "falloff_deg": Key(or_hmd(number(0.1, 90.0)), runtime=True),
         "gaze": Key(gaze, runtime=True),
         "fps": Key(fps, runtime=True),
         "ipd_m": Key(number(0.04, 0.09), runtime=True),

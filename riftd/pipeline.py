@@ -242,10 +242,8 @@ class Pipeline:
         try:
             batches = self._sub_batches()
             if self._trace_out is not None:
-                try:
-                    from riftd.tracking.trace import write_trace
-                except ModuleNotFoundError:
-                    write_trace = _write_trace
+                from riftd.tracking.trace import write_trace
+
                 write_trace(batches, self.tracker, self._trace_out)
             else:
                 for sub in batches:
@@ -303,6 +301,11 @@ class Pipeline:
                     self._fed(sub)
                     i = j
                 if self._stop.is_set():
+                    if i < n:  # finish the batch in hand: a stop never strands samples already read
+                        rest = SampleBatch(batch.samples[i:], batch.reports[r_host >= t_host[i]]
+                                           if len(r_host) else batch.reports)
+                        yield rest
+                        self._fed(rest)
                     return
                 if j < n:
                     self._latch_slot(slot_t)
@@ -500,8 +503,7 @@ class Pipeline:
         else:
             with self._lock:
                 eyes = self._tracker.eye_positions(latch.q, cfg["render.ipd_m"])
-            gaze = cfg["render.gaze"] or None
-            stats = renderer.render(latch.q, eye_positions=eyes, gaze=gaze)
+            stats = renderer.render(latch.q, eye_positions=eyes)  # gaze: from the settings (config)
             rays = empty_rays()
             rays.update(_jsonable(dict(stats.rays)))
             record.update(rays=rays, pixels_reconstructed=int(stats.pixels_reconstructed),
@@ -679,16 +681,6 @@ class _CounterGaps:
             self.gaps += int(bad.sum())
             self.missing += int(np.clip(steps[bad] - 1, 0, None).sum())
         self.last = int(counts[-1])
-
-
-def _write_trace(batches: Iterator[SampleBatch], tracker: Any, out: Any) -> None:
-    """Trace CSV (issue 3): ``t_device_s,qw,qx,qy,qz``, the estimate after each sample. Used until
-    riftd.tracking.trace.write_trace is available; the tracker's ``process`` gives per-sample output."""
-    out.write("t_device_s,qw,qx,qy,qz\n")
-    for batch in batches:
-        q = tracker.process(batch.samples, want_output=True)
-        t = batch.samples["t_device_s"]
-        out.writelines(f"{t[i]:.6f},{q[i, 0]:.9f},{q[i, 1]:.9f},{q[i, 2]:.9f},{q[i, 3]:.9f}\n" for i in range(len(t)))
 
 
 def _write_png(image: np.ndarray, path: Path, fut: concurrent.futures.Future | None) -> None:

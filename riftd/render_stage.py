@@ -7,33 +7,33 @@ raycaster.
 
 from __future__ import annotations
 
-import dataclasses
+import math
 from typing import Any
 
 from riftd import paths
-from riftd.config import Config, ConfigError
+from riftd.config import HMD, Config, ConfigError
 
-#: config [render] key -> RenderSettings field, where the names differ (none today; kept explicit).
-_RENAMES: dict[str, str] = {}
-_SETTING_KEYS = ("mode", "chroma", "fov", "density", "tiers", "foveation", "gaze", "model")
+#: [render] keys that RenderSettings takes as they are ("hmd" becomes None: the HMD config's value).
+_SETTING_KEYS = ("mode", "chroma", "fov", "density", "tiers", "fovea_deg", "falloff_deg", "model", "ipd_m")
 
 
 def render_settings(config: Config) -> Any:
-    """RenderSettings from the [render] section (only the fields RenderSettings has)."""
+    """RenderSettings from the [render] section."""
     from riftd.render.raycaster import RenderSettings
 
-    names = {f.name for f in dataclasses.fields(RenderSettings)}
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     for key in _SETTING_KEYS:
-        field = _RENAMES.get(key, key)
-        if field in names:
-            value = config[f"render.{key}"]
-            if key == "gaze":
-                value = tuple(value) if value else None
-            elif key == "tiers":
-                value = tuple(value)
-            kwargs[field] = value
-    return RenderSettings(**kwargs)
+        value = config[f"render.{key}"]
+        if value == HMD:
+            value = None
+        elif key == "tiers":
+            value = tuple(value)
+        kwargs[key] = value
+    g = config["render.gaze"]
+    if g:
+        tan = (math.tan(math.radians(g[0])), math.tan(math.radians(g[1])))
+        kwargs["gaze"] = (tan, tan)
+    return RenderSettings(**kwargs).validate()
 
 
 def _load_scene(name: str) -> Any:

@@ -33,7 +33,7 @@ def test_defaults_hold_every_key(config):
         ("[render]\ndensity = 9.5\n", "render.density", "out of range", 2),
         ("[render]\ndensity = true\n", "render.density", "expected a number", 2),
         ("[tracking]\nmode = \"12d\"\n", "tracking.mode", "not one of", 2),
-        ("[render]\ntiers = [30.0, 20.0]\n", "render.tiers", "strictly increasing", 2),
+        ("[render]\ntiers = [30.0, 20.0]\n", "render.tiers", "ascending", 2),
         ("[server]\nmax_clients = 4\n", "server.max_clients", "out of range", 2),
         ("render = 3\n", "render", "expected a table", None),
     ],
