@@ -323,8 +323,16 @@ SCHEMA: dict[str, Any] = {
 }
 
 
-def _line_of(text: str, key: str) -> str:
-    m = re.search(rf"^\s*{re.escape(key)}\s*=", text, flags=re.MULTILINE)
+def _line_of(text: str, dotted: str) -> str:
+    """', line N' of a key (searched after its [table] header), or '' if not found."""
+    table, _, key = dotted.rpartition(".")
+    start = 0
+    if table:
+        header = re.search(rf"^\s*\[{re.escape(table)}\]", text, flags=re.MULTILINE)
+        start = header.end() if header else 0
+    m = re.compile(rf"^\s*{re.escape(key)}\s*=", flags=re.MULTILINE).search(text, start)
+    if m is None:  # a table itself: its [header]
+        m = re.search(rf"^\s*\[{re.escape(dotted)}\]", text, flags=re.MULTILINE)
     return f", line {text.count(chr(10), 0, m.start()) + 1}" if m else ""
 
 
@@ -332,16 +340,16 @@ def _validate(data: dict, schema: dict, where: str, text: str, prefix: str = "")
     for key, value in data.items():
         dotted = f"{prefix}{key}"
         if key not in schema:
-            raise HmdConfigError(f"{where}{_line_of(text, key)}: unknown key '{dotted}'")
+            raise HmdConfigError(f"{where}{_line_of(text, dotted)}: unknown key '{dotted}'")
         spec = schema[key]
         if isinstance(spec, dict):
             if not isinstance(value, dict):
-                raise HmdConfigError(f"{where}{_line_of(text, key)}: '{dotted}' must be a table")
+                raise HmdConfigError(f"{where}{_line_of(text, dotted)}: '{dotted}' must be a table")
             _validate(value, spec, where, text, dotted + ".")
         elif not spec(value):
             what = spec.__doc__ or "a valid value"
             raise HmdConfigError(
-                f"{where}{_line_of(text, key)}: key '{dotted}' must be {what}, got {value!r}"
+                f"{where}{_line_of(text, dotted)}: key '{dotted}' must be {what}, got {value!r}"
             )
     for key in schema:
         if key not in data:

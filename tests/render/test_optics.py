@@ -126,10 +126,21 @@ def test_inverse_radius_examples(hmd, t, r):
     assert ok.all() and got[0] == pytest.approx(r, abs=5e-6)
 
 
-@pytest.mark.parametrize("model", ["sdk", "power", "panotools"])
+ROUND_TRIP = [
+    {"model": "sdk"},
+    {"spline": "0.5"},
+    {"model": "power"},
+    {"model": "power", "power_p": 0.5},
+    {"model": "power", "power_p": 2.0},
+    {"model": "panotools"},
+    {"eye_relief_m": 0.05},
+]
+
+
+@pytest.mark.parametrize("settings", ROUND_TRIP, ids=lambda s: ",".join(f"{k}={v}" for k, v in s.items()))
 @pytest.mark.parametrize("channel", ["r", "g", "b"])
-def test_forward_inverse_round_trip(hmd, model, channel):
-    h = hmd.replace(model=model)
+def test_forward_inverse_round_trip(hmd, settings, channel):
+    h = hmd.replace(**settings)
     rng = np.random.default_rng(1)
     for eye in (0, 1):
         x0 = h.viewport_x0(eye)
@@ -341,3 +352,18 @@ def test_raydir_matches_an_independent_sdk_implementation(hmd, dtype):
     err_deg = np.degrees(np.arctan2(np.linalg.norm(np.cross(d, ref), axis=-1), np.sum(d * ref, axis=-1)))
     limit = 1e-9 if dtype is np.float64 else 1e-4  # measured: 3e-14 and 1.3e-5 deg
     assert err_deg.max() < limit, err_deg.max()
+
+
+def test_error_line_points_into_the_right_table(tmp_path):
+    """`chroma` exists in three model tables: the error names the panotools one's line."""
+    text = default_config_path().read_text()
+    p = tmp_path / "hmd.toml"
+    p.write_text(text.replace("chroma = [0.985, 1.0, 1.015]", "chroma = [0.985, 1.0]"))
+    line = next(
+        i for i, s in enumerate(p.read_text().splitlines(), 1) if s.startswith("chroma = [0.985, 1.0]")
+    )
+    with pytest.raises(HmdConfigError, match=rf"line {line}: key 'model\.panotools\.chroma'"):
+        Hmd.load(p)
+    p.write_text(text + "\n[model.fisheye]\nk = 1\n")
+    with pytest.raises(HmdConfigError, match=r"unknown key 'model\.fisheye'"):
+        Hmd.load(p)
