@@ -239,6 +239,7 @@ class PresentTiming:
     missed_vsync: int  # vsync periods skipped before this present (from the interval)
     missed_total: int
     rotation: str
+    first_pixel: tuple[int, int, int] | None = None  # RGB of the framebuffer's top-left, when probed
 
     def as_record(self) -> dict[str, Any]:
         """Keys for the daemon's frame record."""
@@ -397,10 +398,12 @@ class Presenter:
     def should_close(self) -> bool:
         return bool(self._glfw.window_should_close(self.window))
 
-    def present(self, texture: Any, index: int, *, readback: bool = False) -> tuple[PresentTiming, np.ndarray | None]:
+    def present(self, texture: Any, index: int, *, readback: bool = False,
+                probe: bool = False) -> tuple[PresentTiming, np.ndarray | None]:
         """Draw ``texture`` (landscape, moderngl.Texture) rotated into the window, FrameID ``index % 256``
         in the corner pixels, and swap. With ``readback`` also return the framebuffer as presented
-        (uint8 [h, w, 3], rows top first; read before the swap, for tests)."""
+        (uint8 [h, w, 3], rows top first; read before the swap, for tests). ``probe`` reads back only the
+        top-left pixel (``PresentTiming.first_pixel``): what a headset's latency tester would see."""
         glfw = self._glfw
         t0 = self.clock()
         glfw.poll_events()
@@ -425,6 +428,10 @@ class Presenter:
         if readback:
             raw = self.ctx.screen.read(viewport=(0, 0, fb[0], fb[1]), components=3, alignment=1)
             image = np.frombuffer(raw, np.uint8).reshape(fb[1], fb[0], 3)[::-1].copy()
+        first = None
+        if probe:
+            px = self.ctx.screen.read(viewport=(0, fb[1] - 1, 1, 1), components=3, alignment=1)
+            first = (px[0], px[1], px[2])
         sampler.clear(location=0)
         t1 = self.clock()
         glfw.swap_buffers(self.window)
@@ -439,7 +446,7 @@ class Presenter:
         self._last_present = t2
         self.presented += 1
         self.last = PresentTiming(int(index), int(index) % 256, t0, t1, t2, (t2 - t0) * 1e3,
-                                  interval * 1e3, missed, self.missed_total, rotation)
+                                  interval * 1e3, missed, self.missed_total, rotation, first)
         return self.last, image
 
     def next_vsync_estimate(self, now: float | None = None) -> float:

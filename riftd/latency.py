@@ -24,6 +24,7 @@ and ``report`` recomputes the analysis offline from a capture plus its frame log
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import logging
 import math
@@ -123,21 +124,27 @@ class ClockEstimator:
 
     1. min filter: per ``bin_s`` of device time keep only the pair with the smallest host-minus-device
        offset: the report that waited least, whose delay is close to the transport's fixed minimum;
-    2. line fit: a straight line (offset + skew) through the bin minima of the last ``window_s`` seconds,
-       so skew is tracked and old history (before a temperature change) is forgotten;
-    3. robust refit: bins whose minimum still lies far above the line (every report of the bin was
-       delayed, e.g. the process was stalled) are dropped and the line fitted again.
+    2. line fit: the line under all bin minima of the last ``window_s`` seconds that lies as high as
+       possible at their mean time (the linear program of Moon, Skelly & Towsley, "Estimation and
+       removal of clock skew from network delay measurements", INFOCOM 1999): it is an edge of the
+       minima's lower convex hull. A bin whose every report was delayed (the reader stalled) lies above
+       the line and cannot pull it, which a least-squares fit would; skew is tracked and old history
+       (before a temperature change) is forgotten with the window;
+    3. until the minima span ``min_skew_span_s`` the slope is not trusted: offset only.
 
     The fixed minimum transport delay cannot be observed from one-way timing; it stays in the offset
     (host times map to "when a report would have arrived with no queueing"), typically well under 1 ms.
     """
 
-    def __init__(self, window_s: float = 20.0, bin_s: float = 0.25, max_bins: int = 4096):
+    def __init__(self, window_s: float = 20.0, bin_s: float = 0.25, max_bins: int = 4096,
+                 min_skew_span_s: float = 2.0, max_skew: float = 1e-3):
         if not (window_s > 0 and bin_s > 0 and window_s >= bin_s):
             raise ValueError("ClockEstimator needs window_s >= bin_s > 0")
         self.window_s = float(window_s)
         self.bin_s = float(bin_s)
         self.max_bins = int(max_bins)
+        self.min_skew_span_s = float(min_skew_span_s)
+        self.max_skew = float(max_skew)  # crystals differ by ~100 ppm; a fit beyond 1000 ppm is noise
         self._bins: dict[int, tuple[float, float]] = {}  # bin -> (t_device, host - device) at the minimum
         self._fit: tuple[float, float, float] | None = None  # (t_ref, offset at t_ref, skew)
         self._residual_s = math.nan
@@ -191,30 +198,17 @@ class ClockEstimator:
         t, off = pts[:, 0], pts[:, 1]
         t_ref = float(t[-1])  # centre on the newest point: the mapping is used near "now"
         x = t - t_ref
-        keep = np.ones(t.size, dtype=bool)
-        a, s = float(np.min(off)), 0.0
-        for _ in range(2):
-            xs, ys = x[keep], off[keep]
-            span = float(np.ptp(xs)) if xs.size else 0.0
-            if xs.size >= 3 and span >= 2 * self.bin_s:
-                # Least squares on centred data: stable for large device times.
-                xm, ym = float(xs.mean()), float(ys.mean())
-                denom = float(np.sum((xs - xm) ** 2))
-                s = float(np.sum((xs - xm) * (ys - ym)) / denom) if denom > 0 else 0.0
-                a = ym - s * xm
-            else:
-                a, s = float(np.min(ys)) if ys.size else a, 0.0
-            resid = off - (a + s * x)
-            med = float(np.median(resid[keep]))
-            mad = float(np.median(np.abs(resid[keep] - med))) * 1.4826
-            # Only late bins are outliers (delays are one-sided); the floor keeps honest 10 us scatter in.
-            new_keep = resid <= med + max(4.0 * mad, 200e-6)
-            if np.array_equal(new_keep, keep) or np.count_nonzero(new_keep) < 1:
-                break
-            keep = new_keep
-        self.outlier_bins = int(np.count_nonzero(~keep))
-        resid = off[keep] - (a + s * x[keep])
-        self._residual_s = float(np.sqrt(np.mean(resid**2))) if resid.size else math.nan
+        if float(np.ptp(x)) < self.min_skew_span_s:
+            # Too short a baseline for a slope (two minima 0.25 s apart with 0.1 ms of delay noise
+            # between them would say 400 ppm): offset only, the lowest minimum.
+            a, s = float(np.min(off)), 0.0
+        else:
+            a, s = _lower_hull_line(x, off)
+            if abs(s) > self.max_skew:
+                a, s = float(np.min(off)), 0.0
+        resid = off - (a + s * x)
+        self.outlier_bins = int(np.count_nonzero(resid > 200e-6))  # bins whose every report was delayed
+        self._residual_s = float(np.median(resid)) if resid.size else math.nan
         self._fit = (t_ref, a, s)
         return self._fit
 
@@ -256,6 +250,26 @@ class ClockEstimator:
         }
 
 
+def _lower_hull_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(intercept at x=0, slope) of the lower-convex-hull edge of points (x sorted) spanning mean(x)."""
+    hull: list[int] = []
+    for i in range(x.size):  # Andrew's monotone chain, lower half
+        while len(hull) >= 2:
+            j, k = hull[-2], hull[-1]
+            cross = (x[k] - x[j]) * (y[i] - y[j]) - (y[k] - y[j]) * (x[i] - x[j])
+            if cross <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    xm = float(np.mean(x))
+    for j, k in itertools.pairwise(hull):
+        if x[k] >= xm and x[k] > x[j]:
+            s = float((y[k] - y[j]) / (x[k] - x[j]))
+            return float(y[j] - s * x[j]), s
+    return float(np.min(y)), 0.0
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Vsyncs from the report stream
 # ---------------------------------------------------------------------------------------------------------
@@ -266,6 +280,7 @@ VSYNC_DTYPE = np.dtype(
         ("t_vsync_device_s", "f8"),  # FrameTimestamp on the stream's device timeline
         ("frame_id", "u1"),  # FrameID: green of the top-left pixel of the frame that vsync started
         ("t_host_s", "f8"),  # arrival of the last report that carried this vsync
+        ("unreported_before", "i8"),  # vsyncs just before this one that no received report carried
     ]
 )
 
@@ -280,13 +295,14 @@ class VsyncExtractor:
     """
 
     def __init__(self) -> None:
-        self._pending: tuple[int, float, int, float] | None = None
+        self._pending: tuple[int, float, int, float, int] | None = None
+        self._gap = 0
         self.vsyncs = 0
         self.backwards = 0
         self.skipped_counts = 0  # vsyncs the counter says happened but no report showed (reader too slow)
 
     def feed(self, reports: np.ndarray) -> np.ndarray:
-        out: list[tuple[int, float, int, float]] = []
+        out: list[tuple[int, float, int, float, int]] = []
         if len(reports) == 0:
             return np.zeros(0, VSYNC_DTYPE)
         fc = reports["frame_count"].astype(np.int64)
@@ -294,17 +310,18 @@ class VsyncExtractor:
         fid = reports["frame_id"].astype(np.int64)
         th = reports["t_host_s"].astype(float)
         for i in range(len(reports)):
-            cur = (int(fc[i]), float(ft[i]), int(fid[i]), float(th[i]))
-            if not math.isfinite(cur[1]):
+            if not math.isfinite(float(ft[i])):
                 self.backwards += 1
                 continue
             p = self._pending
-            if p is None or cur[0] == p[0]:
-                self._pending = cur
-            elif cur[0] > p[0]:
+            if p is None or int(fc[i]) == p[0]:
+                gap = p[4] if p is not None else 0
+                self._pending = (int(fc[i]), float(ft[i]), int(fid[i]), float(th[i]), gap)
+            elif int(fc[i]) > p[0]:
                 out.append(p)
-                self.skipped_counts += cur[0] - p[0] - 1
-                self._pending = cur
+                gap = int(fc[i]) - p[0] - 1
+                self.skipped_counts += gap
+                self._pending = (int(fc[i]), float(ft[i]), int(fid[i]), float(th[i]), gap)
             else:
                 self.backwards += 1
         self.vsyncs += len(out)
@@ -378,6 +395,7 @@ class MatchCounters:
     unmatched_vsyncs: int = 0  # FrameID of no known frame (ReadPixel off, another program drew, stale)
     frames_not_shown: int = 0  # frames replaced before any vsync scanned them out
     frames_dropped_unmatched: int = 0  # frames waiting too long for a vsync (no FrameID stream)
+    ambiguous_matches: int = 0  # frame first seen right after unreported vsyncs: its start is unknown
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -409,7 +427,7 @@ class FrameMatcher:
         self.slack_s = float(slack_s)
         self._frames: collections.deque[FrameRecord] = collections.deque(maxlen=None)
         self._max_pending_frames = int(max_pending_frames)
-        self._vsyncs: collections.deque[tuple[int, float, int]] = collections.deque()
+        self._vsyncs: collections.deque[tuple[int, float, int, int]] = collections.deque()
         self._max_pending_vsyncs = int(max_pending_vsyncs)
         self._last_vsync_id: int | None = None
         self._last_match_row: np.void | None = None
@@ -428,7 +446,8 @@ class FrameMatcher:
 
     def add_vsyncs(self, vsyncs: np.ndarray) -> np.ndarray:
         for v in vsyncs:
-            self._vsyncs.append((int(v["frame_count"]), float(v["t_vsync_device_s"]), int(v["frame_id"])))
+            gap = int(v["unreported_before"]) if "unreported_before" in vsyncs.dtype.names else 0
+            self._vsyncs.append((int(v["frame_count"]), float(v["t_vsync_device_s"]), int(v["frame_id"]), gap))
         while len(self._vsyncs) > self._max_pending_vsyncs:
             self._vsyncs.popleft()
             self.counters.unmatched_vsyncs += 1
@@ -437,7 +456,7 @@ class FrameMatcher:
     def _process(self) -> list[tuple]:
         out: list[tuple] = []
         while self._vsyncs:
-            count, t_v, fid = self._vsyncs[0]
+            count, t_v, fid, gap = self._vsyncs[0]
             if fid == self._last_vsync_id and self._last_match_row is not None:
                 # The matched frame is still on. (After an unmatched vsync the same id is searched again:
                 # the stale pre-vsync FrameID of a fresh stream must not hide the first real frame.)
@@ -466,6 +485,11 @@ class FrameMatcher:
             row = np.zeros((), MATCH_DTYPE)
             row[()] = self._measure(cand, count, t_v)
             self._last_match_row = row
+            if gap:
+                # The reader lost every report of the vsync(s) before this one: the frame may have started
+                # there, so its latency is unknown (it could be a period too long). Count, do not measure.
+                self.counters.ambiguous_matches += 1
+                continue
             out.append(row)
             self.counters.matched += 1
         return out
@@ -609,6 +633,68 @@ class LatencyTracker:
 
 def _ms(v: float) -> float | None:
     return float(v) * 1e3 if math.isfinite(float(v)) else None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# ReadPixel: the latency tester switch in the Display feature report (13)
+# ---------------------------------------------------------------------------------------------------------
+
+DISPLAY_REPORT_ID = 13
+
+
+class ReadPixelSwitch:
+    """Turns on ReadPixel (Display report 13, flags bit 10) at open and puts the previous report back.
+
+    Read-modify-write (GET, change one bit, SET), as ouvrt does, so brightness, persistence and the
+    other panel settings stay as the user had them. ``restore`` SETs the exact bytes read at ``enable``
+    and only when ``enable`` changed something. Works on any SensorSource (replay records and ignores
+    the SET). Failures are logged and reported, never raised: without ReadPixel riftd still runs, it
+    only cannot measure latency.
+    """
+
+    def __init__(self, source: Any):
+        self.source = source
+        self.previous: bytes | None = None
+        self.changed = False
+        self.error: str | None = None
+
+    def enable(self) -> bool:
+        from riftd.drivers.dk2.codec import Display, MalformedReport, decode_as, encode_report
+
+        try:
+            raw = bytes(self.source.get_feature(DISPLAY_REPORT_ID))
+            display = decode_as(Display, raw)
+            self.previous = raw[: len(encode_report(display))]
+            if display.read_pixel:
+                log.info("ReadPixel already on: FrameID latency measurement active")
+                return True
+            self.source.set_feature(encode_report(display.with_flags(read_pixel=True)))
+            self.changed = True
+            log.info("ReadPixel enabled in the Display report: FrameID latency measurement active")
+            return True
+        except (NotImplementedError, OSError, ValueError, MalformedReport) as exc:
+            self.error = f"could not enable ReadPixel (Display report 13): {exc}"
+        except Exception as exc:  # SensorError and hidapi's plain exceptions
+            self.error = f"could not enable ReadPixel (Display report 13): {exc}"
+        log.warning("%s: latency will not be measured", self.error)
+        return False
+
+    def restore(self) -> None:
+        if not self.changed or self.previous is None:
+            return
+        try:
+            self.source.set_feature(self.previous)
+            self.changed = False
+            log.info("Display report restored (ReadPixel back off)")
+        except Exception as exc:  # the headset may be gone already: say so, do not mask the exit
+            log.warning("could not restore the Display report 13: %s", exc)
+
+    def __enter__(self) -> ReadPixelSwitch:
+        self.enable()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.restore()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -783,7 +869,7 @@ def summary_lines(stats: Mapping[str, Any]) -> list[str]:
     c = stats["counters"]
     lines.append(
         "  vsyncs {vsyncs}, repeated {repeated_vsyncs}, unmatched {unmatched_vsyncs}, "
-        "frames never shown {frames_not_shown}".format(**c)
+        "frames never shown {frames_not_shown}, ambiguous after lost reports {ambiguous_matches}".format(**c)
     )
     clock = stats["clock"]
     if clock.get("ready"):

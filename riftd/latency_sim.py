@@ -81,13 +81,23 @@ class SimulatedPanel:
     _vsync_id: list[int] = field(default_factory=list)
     _vsync_frame: list[int] = field(default_factory=list)  # frame first shown at this vsync, -1: a repeat
     shown: dict[int, float] = field(default_factory=dict)  # frame index -> device time of its first vsync
+    _anonymous: int = 0
 
     def present(self, index: int, t_present_device: float) -> None:
         """A frame was presented at ``t_present_device``; it starts its scan-out ``delay_s`` later."""
+        self._add(index % 256, index, t_present_device)
+
+    def present_id(self, frame_id: int, t_present_device: float) -> None:
+        """Like ``present`` when only the frame's FrameID (its top-left green) is known."""
+        self._anonymous += 1
+        self._add(frame_id, -1 - self._anonymous, t_present_device)  # keys -2, -3, ...: never reused
+
+    def _add(self, frame_id: int, index: int, t_present_device: float) -> None:
         t_v = round((t_present_device + self.delay_s) * 1e6) / 1e6  # FrameTimestamp is whole microseconds
         period = 1.0 / self.refresh_hz
-        # A frame presented within half a period of the previous one replaces it (never scanned out).
-        while self._vsync_t and self._vsync_t[-1] > t_v - 0.5 * period:
+        # A frame whose vsync would come within half a period of a still pending one replaces it (that
+        # frame is never scanned out). A vsync already past is history: reports have carried it.
+        while self._vsync_t and self._vsync_t[-1] > max(t_v - 0.5 * period, t_present_device):
             self._vsync_t.pop()
             self._vsync_id.pop()
             replaced = self._vsync_frame.pop()
@@ -101,7 +111,7 @@ class SimulatedPanel:
                 self._vsync_frame.append(-1)
                 t += period
         self._vsync_t.append(t_v)
-        self._vsync_id.append(index % 256)
+        self._vsync_id.append(frame_id)
         self._vsync_frame.append(index)
         self.shown[index] = t_v
 
@@ -201,3 +211,222 @@ def synthetic_run(
 def truth_present_to_vsync(run: SyntheticRun) -> dict[int, float]:
     """Injected delay per shown frame (exact, from the panel): first vsync minus present, device clock."""
     return {k: run.panel.shown[k] - run.t_present_device[k] for k in run.panel.shown}
+
+
+class FakeHeadset:
+    """A hidapi-``device``-like DK2 that plays the panel's part in the latency loop, live.
+
+    It emits one IN report (id 11, one sample) per millisecond of its own device clock, paced by the host
+    clock it is given, with the (FrameCount, FrameTimestamp, FrameID) of ``SimulatedPanel``. The
+    presentation path tells it what it delivered with ``delivered(green, t_present_host)``: ``green`` is
+    the green value read back from the presented framebuffer's top-left pixel (not riftd's own counter),
+    so the loop checks the pixel that really went out. FrameID reads 0 until ReadPixel is switched on in
+    the Display report, as on the headset. Feature reports are served from the codec's DK2 defaults plus a
+    Display report; every SET is kept in ``feature_sets``. Like hidraw, at most 64 reports wait; older
+    ones are dropped and counted.
+    """
+
+    QUEUE = 64
+
+    def __init__(self, delay_s: float, clock=None, skew: float = 80e-6, min_delay_s: float = 50e-6,
+                 seed: int = 0):
+        import time
+
+        from riftd.drivers.dk2 import codec
+
+        self._codec = codec
+        self.clock = clock or time.monotonic
+        t0 = self.clock()
+        self.device_clock = DeviceClock(host0=t0 - 1.0, skew=skew)  # the device clock is 1 s ahead
+        self.panel = SimulatedPanel(delay_s=delay_s)
+        self.min_delay_s = min_delay_s
+        self._rng = np.random.default_rng(seed)
+        self._next_ms = int(np.ceil(float(self.device_clock.device(t0)) * 1e3))
+        self._sample_count = 0
+        self.features: dict[int, bytes] = dict(codec.default_feature_reports())
+        display = codec.Display(brightness=255, flags=0x43, persistence=345, total_rows=1920 + 0)  # rolling
+        self.features[13] = codec.encode_report(display)
+        self.feature_sets: list[bytes] = []
+        self.dropped = 0
+        self.delivered_frames = 0
+        self._index = 0
+        self.opened = False
+
+    # -- the presentation path's side --------------------------------------------------------------------
+    def delivered(self, green: int, t_present_host: float) -> None:
+        """A frame whose top-left green is ``green`` was presented at ``t_present_host``."""
+        self.panel.present_id(int(green), float(self.device_clock.device(t_present_host)))
+        self.delivered_frames += 1
+
+    @property
+    def read_pixel(self) -> bool:
+        return self._codec.decode_as(self._codec.Display, self.features[13]).read_pixel
+
+    # -- hidapi device methods ---------------------------------------------------------------------------
+    def open_path(self, path: bytes) -> None:
+        self.opened = True
+
+    def open(self, vendor_id: int = 0x2833, product_id: int = 0x0021, serial_number: str | None = None) -> None:
+        self.opened = True
+
+    def close(self) -> None:
+        self.opened = False
+
+    def set_nonblocking(self, on: int) -> int:
+        return 0
+
+    def get_manufacturer_string(self) -> str:
+        return "Oculus VR, Inc."
+
+    def get_product_string(self) -> str:
+        return "Rift DK2 (riftd latency fake)"
+
+    def get_serial_number_string(self) -> str:
+        return "FAKELATENCY0"
+
+    def get_feature_report(self, report_id: int, max_length: int) -> list[int]:
+        data = self.features.get(report_id)
+        if data is None:
+            raise OSError(f"fake headset: no feature report {report_id}")
+        return list(data[:max_length])
+
+    def send_feature_report(self, data) -> int:
+        data = bytes(data)
+        self.feature_sets.append(data)
+        self.features[data[0]] = data
+        return len(data)
+
+    def _due(self, now_host: float) -> list[bytes]:
+        """Reports whose emission (+ the minimum transport delay) is at or before ``now_host``."""
+        t_dev_now = float(self.device_clock.device(now_host - self.min_delay_s))
+        last = int(np.floor(t_dev_now * 1e3))
+        out = []
+        if last - self._next_ms >= self.QUEUE:  # the reader fell behind: hidraw keeps the newest 64
+            skip = last - self._next_ms - self.QUEUE + 1
+            self.dropped += skip
+            self._sample_count += skip
+            self._next_ms += skip
+        read_pixel = self.read_pixel
+        while self._next_ms <= last:
+            t_dev = self._next_ms / 1e3
+            count, ts, fid = self.panel.state_at(t_dev)
+            rep = self._codec.TrackerReport(
+                num_samples=1,
+                sample_count=self._sample_count & 0xFFFF,
+                temperature_c=30.0,
+                timestamp_us=round(t_dev * 1e6) & 0xFFFFFFFF,
+                accel=((0.0, 9.81, 0.0), (0.0, 0.0, 0.0)),
+                gyro=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                frame_count=count & 0xFFFF,
+                frame_timestamp_us=round(ts * 1e6) & 0xFFFFFFFF,
+                frame_id=fid if read_pixel else 0,
+            )
+            out.append(self._codec.encode_report(rep))
+            self._sample_count += 1
+            self._next_ms += 1
+        return out
+
+    def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
+        import time
+
+        if not hasattr(self, "_pending"):
+            self._pending: list[bytes] = []
+        deadline = self.clock() + max(timeout_ms, 0) / 1e3
+        while True:
+            self._pending.extend(self._due(self.clock()))
+            if len(self._pending) > self.QUEUE:
+                self.dropped += len(self._pending) - self.QUEUE
+                del self._pending[: len(self._pending) - self.QUEUE]
+            if self._pending:
+                return list(self._pending.pop(0)[:max_length])
+            if self.clock() >= deadline:
+                return []
+            time.sleep(2e-4)
+
+
+class HidFeatures:
+    """``get_feature``/``set_feature`` of a SensorSource over a hidapi-like device (for ReadPixelSwitch)."""
+
+    def __init__(self, device):
+        self.device = device
+
+    def get_feature(self, report_id: int) -> bytes:
+        from riftd.drivers.dk2.codec import FEATURE_SIZES
+
+        return bytes(self.device.get_feature_report(report_id, FEATURE_SIZES[report_id]))
+
+    def set_feature(self, data: bytes) -> None:
+        self.device.send_feature_report(bytes(data))
+
+
+def latency_loop(presenter, headset: FakeHeadset, texture, seconds: float, fps: float = 75.0,
+                 tracker=None, progress=None):
+    """Run the FrameID loop for ``seconds``: a reader thread decodes the headset's reports with the
+    daemon's SampleStream and feeds a LatencyTracker; this thread presents a frame per slot at ``fps``
+    with the newest IMU sample's device time as its pose sample, and tells the headset the top-left
+    green it read back. ReadPixel is switched on for the run and restored afterwards.
+
+    Returns ``(tracker, delivered)`` where ``delivered`` maps frame index -> green read back.
+    """
+    import threading
+    import time
+
+    from riftd.drivers.dk2.stream import SampleStream
+    from riftd.latency import FrameRecord, LatencyTracker, ReadPixelSwitch
+
+    tracker = tracker or LatencyTracker()
+    stream = SampleStream()
+    newest = {"t": None}
+    stop = threading.Event()
+    lock = threading.Lock()
+
+    def reader() -> None:
+        while not stop.is_set():
+            data = headset.read(64, 50)
+            if not data:
+                continue
+            t_host = headset.clock()
+            batch = stream.feed(bytes(data), t_host)
+            if len(batch.reports):
+                tracker.feed_reports(batch.reports)
+            if len(batch.samples):
+                with lock:
+                    newest["t"] = float(batch.samples["t_device_s"][-1])
+
+    delivered: dict[int, int] = {}
+    clock = headset.clock
+    with ReadPixelSwitch(HidFeatures(headset)) as switch:
+        if not switch.changed and switch.error:
+            raise RuntimeError(switch.error)
+        th = threading.Thread(target=reader, name="latency-loop-reader", daemon=True)
+        th.start()
+        try:
+            t_end = clock() + seconds
+            next_t = clock()
+            index = 0
+            while clock() < t_end:
+                wait = next_t - clock()
+                if wait > 0:
+                    time.sleep(wait)
+                next_t += 1.0 / fps
+                with lock:
+                    t_imu = newest["t"]
+                if t_imu is None:
+                    continue
+                t_pose = clock()
+                t_dispatch = clock()
+                timing, _ = presenter.present(texture, index, probe=True)
+                green = int(timing.first_pixel[1])
+                headset.delivered(green, timing.t_present)
+                delivered[index] = green
+                tracker.add_frame(FrameRecord(index, t_imu, t_pose, t_dispatch, timing.t_present))
+                index += 1
+                if progress is not None:
+                    progress(index)
+            # Let the last frames reach their vsync and be reported.
+            time.sleep(headset.panel.delay_s + 0.05)
+        finally:
+            stop.set()
+            th.join(2.0)
+    tracker.finish()
+    return tracker, delivered

@@ -95,7 +95,19 @@ def test_vsync_extractor_uses_the_settled_frame_id_and_counts_backwards():
     assert ex.backwards == 1
     out = ex.feed(_reports([(0.02, 5, 0.05, 11)]))
     assert list(out["frame_count"]) == [2] and ex.skipped_counts == 2
-    assert list(ex.flush()["frame_count"]) == [5]
+    last = ex.flush()
+    assert list(last["frame_count"]) == [5] and list(last["unreported_before"]) == [2]
+
+
+def test_a_frame_first_seen_after_unreported_vsyncs_is_counted_not_measured():
+    m = FrameMatcher()
+    dt = [("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1"), ("unreported_before", "i8")]
+    for k in range(3):
+        m.add_frame(FrameRecord(k, k / 75))
+    # Frame 1 may have started at vsync 2, which no report carried: seen first at vsync 3.
+    out = m.add_vsyncs(np.array([(1, 0.01, 0, 0), (3, 0.01 + 2 / 75, 1, 1), (4, 0.01 + 3 / 75, 2, 0)], dtype=dt))
+    assert [int(r["index"]) for r in out] == [0, 2]
+    assert m.counters.ambiguous_matches == 1 and m.counters.matched == 2
 
 
 def test_matcher_wraps_repeats_and_unknown_ids():

@@ -1,0 +1,57 @@
+"""The FrameID loop end to end: Xvfb window -> fake headset echoing the presented pixel -> latency.
+
+The fake headset (riftd.latency_sim.FakeHeadset) has its own drifting microsecond clock and starts the
+scan-out of each delivered frame a chosen delay after it was presented; riftd must measure that delay
+through its clock estimate within 1 ms, with ReadPixel switched on for the run and restored after it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers.dk2.codec import Display, decode_as
+from riftd.render.present import open_display
+
+from riftd.latency_sim import FakeHeadset, latency_loop
+
+
+@pytest.fixture
+def presenter(x_env):
+    p = open_display("window", size=(216, 384))  # small: llvmpipe keeps up with 75 Hz
+    yield p
+    p.close()
+
+
+@pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
+def test_measured_latency_matches_the_injected_scan_out_delay(presenter, delay_ms):
+    headset = FakeHeadset(delay_s=delay_ms * 1e-3, skew=120e-6, seed=int(delay_ms))
+    before = headset.features[13]
+    img = np.full((1080, 1920, 3), 90, np.uint8)
+    tex = presenter.ctx.texture((1920, 1080), 3, img.tobytes())
+    try:
+        tracker, delivered = latency_loop(presenter, headset, tex, seconds=2.0)
+    finally:
+        tex.release()
+    # ReadPixel was on during the run and the previous Display report is back.
+    sets = [decode_as(Display, s) for s in headset.feature_sets if s[0] == 13]
+    assert [d.read_pixel for d in sets] == [True, False]
+    assert headset.features[13] == before
+    # The green that went out is the frame counter.
+    assert len(delivered) > 60 and all(g == i % 256 for i, g in delivered.items())
+    m = tracker.matches()
+    stats = tracker.stats()
+    c = stats["counters"]
+    # Every frame the panel showed is matched; frames it replaced before a vsync (presented less than half
+    # a period after the previous one, when the loop caught up after a stall) are counted as not shown.
+    shown = len(headset.panel.shown)
+    # (A frame first seen right after vsyncs whose reports were all lost is counted, not measured.)
+    assert shown - 2 <= stats["matched"] + c["ambiguous_matches"] <= shown, c
+    assert stats["matched"] + c["ambiguous_matches"] + c["frames_not_shown"] >= len(delivered) - 3, c
+    assert stats["matched"] > 0.7 * shown, c
+    assert c["unmatched_vsyncs"] <= 1, c  # only the stream's state before the first vsync
+    settled = m[m["t_vsync_device_s"] > m["t_vsync_device_s"][0] + 0.5]  # after the clock fit settled
+    err = settled["present_to_vsync_s"] - delay_ms * 1e-3
+    assert np.all(np.abs(err) < 1e-3), (err.min(), err.max(), stats["clock"])
+    assert stats["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(delay_ms, abs=1.0)
+    # Motion-to-photon adds the render path and half the scan-out on top of the injected delay.
+    assert stats["p50"] > delay_ms + 6.5
