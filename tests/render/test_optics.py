@@ -367,3 +367,20 @@ def test_error_line_points_into_the_right_table(tmp_path):
     p.write_text(text + "\n[model.fisheye]\nk = 1\n")
     with pytest.raises(HmdConfigError, match=r"unknown key 'model\.fisheye'"):
         Hmd.load(p)
+
+
+def test_model_comparison_against_the_sdk(hmd):
+    """Green-ray angle to the SDK model inside the SDK FOV (every 8th pixel; docs/render.md figures)."""
+    from riftd.render.raycount import fov_mask
+
+    m = fov_mask(hmd, 0)[::8, ::8]
+    ref = hmd.raydir(0)[::8, ::8, 1]
+
+    def worst(**settings):
+        d = hmd.replace(**settings).raydir(0)[::8, ::8, 1]
+        e = np.degrees(np.arctan2(np.linalg.norm(np.cross(ref, d), axis=-1), np.sum(ref * d, axis=-1)))
+        return float(e[m].max())
+
+    assert 0.05 < worst(spline="0.5") < 0.1  # the variants differ only beyond r^2 = 0.9
+    assert 0.5 < worst(model="panotools") < 1.0  # OpenHMD's hand-measured fit: within a degree
+    assert worst(model="power", power_p=1.08) > 4.0  # the seed's power law misses by degrees
