@@ -20,7 +20,7 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP_RUN)
 
 demo: $(STAMP_RUN)
-	$(BIN)/riftd dump --summary
+	$(BIN)/python -m riftd.demo
 
 test: $(STAMP_TEST)
 	$(BIN)/ruff check .

@@ -27,6 +27,10 @@ def euler_deg(q: list[float]) -> tuple[float, float, float]:
     return yaw, pitch, roll
 
 
+def _ms(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.2f} ms"  # None: not measurable here (no GPU timer on llvmpipe)
+
+
 def build_table(status: dict, stats: dict, pose: dict | None):
     from rich.table import Table
 
@@ -53,7 +57,7 @@ def build_table(status: dict, stats: dict, pose: dict | None):
             t.add_row("by tier", "  ".join(f"{k}: {v:,}" for k, v in r["primary_by_tier"].items()))
         t.add_row("shadow / reflection", f"{r['shadow']:,} / {r['reflection']:,}")
         t.add_row("reconstructed px", f"{f['pixels_reconstructed']:,}")
-        t.add_row("gpu / wall", f"{f['gpu_ms']:.2f} ms / {f['wall_ms']:.2f} ms")
+        t.add_row("gpu / wall", f"{_ms(f['gpu_ms'])} / {_ms(f['wall_ms'])}")
         t.add_row("prediction", f"{f['prediction_s'] * 1e3:.1f} ms")
     t.add_row("rays total", f"{stats['rays_total']:,}")
     lat = stats.get("latency")
