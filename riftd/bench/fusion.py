@@ -1,0 +1,648 @@
+"""`riftd bench fusion`: orientation error against CPU time, prediction error against horizon, and the
+extreme-case table, for riftd's tracker (6D, 9D) and the PyPI peers.
+
+Data: the BROAD trials in shared/data/broad (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0; movement
+phase only, BROAD's metric, frames as in riftd.tracking.evaluation) and synthetic 1 kHz head motion with
+exact truth (riftd.tracking.synthetic). Peers (bench extra, imported lazily): vqf used directly,
+imufusion (x-io Fusion), ahrs Madgwick and Mahony, with the settings of fusion.md §5.
+
+Writes to --out (default reports/fusion): fusion.json, fusion.md, accuracy_vs_cpu.png,
+prediction_vs_horizon.png. Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from riftd.drivers.base import SAMPLE_DTYPE
+from riftd.tracking import DEFAULT_MODE, Tracker, frames, prediction, quat
+from riftd.tracking import evaluation as ev
+from riftd.tracking import synthetic as sy
+
+DEFAULT_BROAD = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
+PRED_METHODS = ("none", "constant_velocity", "constant_acceleration", "speed_scaled")
+
+
+def _progress(msg: str) -> None:
+    print(f"[bench fusion] {msg}", file=sys.stderr, flush=True)
+
+
+# ---- estimators: riftd and peers, all returning q(sensor -> ENU) per input sample -------------------
+
+
+@dataclass
+class Estimator:
+    name: str
+    run: Callable  # (gyr, acc, mag_uT, t, rate_hz) -> [N, 4] q sensor->ENU (NaN rows once it failed)
+    heading_free: bool  # 6D: heading offset removed before scoring
+
+
+def _riftd(mode: str) -> Callable:
+    def run(gyr, acc, mag, t, rate_hz):
+        s = np.zeros(len(gyr), SAMPLE_DTYPE)
+        s["t_device_s"], s["gyro"], s["accel"], s["mag"] = t, gyr, acc, mag * ev.UT_TO_GAUSS
+        trk = Tracker(mode, rate_hz=rate_hz)
+        return frames.enu_from_world(trk.process(s))
+
+    return run
+
+
+def _vqf_direct(mode: str) -> Callable:
+    def run(gyr, acc, mag, t, rate_hz):
+        from vqf import VQF
+
+        v = VQF(1.0 / rate_hz)
+        c = np.ascontiguousarray
+        if mode == "9d":
+            return v.updateBatch(c(gyr, dtype=float), c(acc, dtype=float), c(mag, dtype=float))["quat9D"]
+        return v.updateBatch(c(gyr, dtype=float), c(acc, dtype=float))["quat6D"]
+
+    return run
+
+
+def _guarded_loop(n: int, step: Callable[[int], np.ndarray]) -> np.ndarray:
+    """Per-sample peer loop; an exception ends the peer (rows after it are NaN, i.e. 'failed')."""
+    out = np.full((n, 4), np.nan)
+    for k in range(n):
+        try:
+            out[k] = step(k)
+        except Exception:  # a peer crashing on adversarial input is a result, not a bench error
+            break
+    return out
+
+
+def _dts(t: np.ndarray, rate_hz: float) -> np.ndarray:
+    d = np.diff(t, prepend=t[0] - 1.0 / rate_hz)
+    return d
+
+
+def _imufusion(gyr, acc, mag, t, rate_hz):
+    import imufusion
+
+    ahrs = imufusion.Ahrs()
+    s = imufusion.AhrsSettings()
+    s.convention = imufusion.CONVENTION_ENU  # set after construction (fusion.md §4: ctor arg is dropped)
+    s.gain, s.gyroscope_range = 0.5, 2000.0
+    s.acceleration_rejection, s.magnetic_rejection = 10.0, 10.0
+    s.sample_rate = round(rate_hz)
+    s.rejection_timeout = int(5 * rate_hz)
+    ahrs.set_settings(s)
+    g = np.degrees(gyr)
+    a = acc / 9.80665
+    dt = _dts(t, rate_hz)
+
+    def step(k):
+        ahrs.set_sample_period(float(dt[k]))
+        ahrs.update(g[k], a[k], mag[k])
+        return np.asarray(ahrs.get_quaternion(), dtype=float)
+
+    return _guarded_loop(len(gyr), step)
+
+
+_Q_ENU_FROM_NWU = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), math.pi / 2)
+
+
+def _madgwick(gyr, acc, mag, t, rate_hz):
+    from ahrs.common.orientation import ecompass
+    from ahrs.filters import Madgwick
+
+    f = Madgwick(frequency=rate_hz, gain=0.041)
+    dt = _dts(t, rate_hz)
+    state = {"q": None}
+
+    def step(k):
+        if state["q"] is None:
+            state["q"] = ecompass(acc[k], mag[k], frame="NED", representation="quaternion")
+        else:
+            state["q"] = f.updateMARG(state["q"], gyr[k], acc[k], mag[k], dt=float(dt[k]))
+        return quat.mul(_Q_ENU_FROM_NWU, state["q"])
+
+    return _guarded_loop(len(gyr), step)
+
+
+def _mahony(gyr, acc, mag, t, rate_hz):
+    from ahrs.common.orientation import am2q
+    from ahrs.filters import Mahony
+
+    f = Mahony(frequency=rate_hz, k_P=1.0, k_I=0.3)
+    dt = _dts(t, rate_hz)
+    state = {"q": None}
+
+    def step(k):
+        if state["q"] is None:
+            state["q"] = am2q(acc[k], mag[k])
+        else:
+            state["q"] = f.updateMARG(state["q"], gyr[k], acc[k], mag[k], dt=float(dt[k]))
+        return np.asarray(state["q"], dtype=float)
+
+    return _guarded_loop(len(gyr), step)
+
+
+def estimators(with_peers: bool = True) -> list[Estimator]:
+    ests = [
+        Estimator("riftd 6D", _riftd("6d"), True),
+        Estimator("riftd 9D", _riftd("9d"), False),
+        Estimator("vqf 6D (direct)", _vqf_direct("6d"), True),
+        Estimator("vqf 9D (direct)", _vqf_direct("9d"), False),
+    ]
+    if with_peers:
+        for name, fn, mod in (
+            ("imufusion", _imufusion, "imufusion"),
+            ("ahrs Madgwick", _madgwick, "ahrs"),
+            ("ahrs Mahony", _mahony, "ahrs"),
+        ):
+            try:
+                __import__(mod)
+            except ImportError:
+                _progress(f"{name}: not installed (pip install 'riftd[bench]'), skipped")
+                continue
+            ests.append(Estimator(name, fn, False))
+    return ests
+
+
+def _timed(est: Estimator, *args) -> tuple[np.ndarray, float]:
+    c0 = time.process_time()
+    q = est.run(*args)
+    return q, time.process_time() - c0
+
+
+# ---- accuracy ---------------------------------------------------------------------------------------
+
+
+def _broad_inputs(trial: ev.Trial, stop: int | None):
+    """Sensor-frame inputs in the head mounting of riftd.tracking.evaluation (riftd and peers alike get
+    head-frame vectors; outputs are mapped back to sensor -> ENU for BROAD's metric)."""
+    s = ev.to_head_samples(trial, stop)
+    return s["gyro"].copy(), s["accel"].copy(), s["mag"] / ev.UT_TO_GAUSS, s["t_device_s"].copy()
+
+
+def bench_broad(broad_dir: Path, ests: list[Estimator], max_samples: int | None) -> dict:
+    out: dict = {}
+    for name in ev.BROAD_TRIALS:
+        path = broad_dir / f"{name}.hdf5"
+        if not path.exists():
+            _progress(f"{path} missing, trial skipped")
+            continue
+        trial = ev.load_broad(path)
+        gyr, acc, mag, t = _broad_inputs(trial, max_samples)
+        n = len(gyr)
+        q_ref, mv = trial.q_ref[:n], trial.movement[:n]
+        out[name] = {}
+        for est in ests:
+            q_head_enu, cpu = _timed(est, gyr, acc, mag, t, trial.rate_hz)
+            q_sensor = quat.mul(q_head_enu, ev.Q_HEAD_FROM_SENSOR)
+            err = ev.broad_errors(q_sensor, q_ref, mv, est.heading_free)
+            err["cpu_us_per_sample"] = 1e6 * cpu / n
+            out[name][est.name] = err
+            _progress(
+                f"BROAD {name[:2]} {est.name:18s} total {err['total']:.2f}° "
+                f"(heading {err['heading']:.2f}, incl {err['inclination']:.2f}) {err['cpu_us_per_sample']:.2f} µs"
+            )
+    return out
+
+
+def bench_synthetic(ests: list[Estimator], seconds: float) -> dict:
+    st = sy.motion(seconds, 1000.0, seed=7)
+    s = st.samples
+    res = {}
+    for est in ests:
+        q_enu, cpu = _timed(
+            est,
+            s["gyro"].copy(),
+            s["accel"].copy(),
+            s["mag"] / ev.UT_TO_GAUSS,
+            s["t_device_s"].copy(),
+            1000.0,
+        )
+        # BROAD's metric in ENU (truth head->world mapped to head->ENU), after a 3 s start-up
+        q_ref = frames.enu_from_world(st.q_true)
+        err = ev.broad_errors(q_enu, q_ref, st.t_true >= 3.0, est.heading_free)
+        err["cpu_us_per_sample"] = 1e6 * cpu / len(s)
+        res[est.name] = err
+        _progress(f"synthetic {est.name:18s} total {err['total']:.3f}° incl {err['inclination']:.3f}°")
+    return res
+
+
+# ---- prediction -------------------------------------------------------------------------------------
+
+
+def prediction_errors(gyr: np.ndarray, rate_hz: float, mask: np.ndarray, horizons: list[int]) -> dict:
+    """Mean angular error (deg) of each predictor against the strapdown integral of the measured gyro
+    over the horizon (fusion.md §6 set-up: filter- and frame-independent; predictors see samples <= t)."""
+    ts = 1.0 / rate_hz
+    hmax = max(horizons)
+    idx = np.flatnonzero(mask[: len(gyr) - hmax - 1])
+    steps = quat.exp_map(gyr * ts)
+    n_alpha = max(3, round(0.014 * rate_hz) + 1)
+    alpha = prediction.rolling_slope(gyr, n_alpha, ts)[idx]
+    w = gyr[idx]
+    truth = np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1))
+    out = {m: [] for m in PRED_METHODS}
+    for hstep in range(0, hmax + 1):
+        if hstep > 0:
+            truth = quat.mul(truth, steps[idx + hstep])
+        if hstep not in horizons:
+            continue
+        h = hstep * ts
+        hs = prediction.clamp_horizon(np.full(len(idx), h), w, speed_scaled=True)
+        preds = {
+            "none": np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1)),
+            "constant_velocity": prediction.delta_constant_velocity(w, h),
+            "constant_acceleration": prediction.delta_constant_acceleration(w, alpha, h),
+            "speed_scaled": prediction.delta_constant_velocity(w, hs),
+        }
+        for m, p in preds.items():
+            out[m].append(float(np.degrees(np.mean(quat.angle_between(p, truth)))))
+    return {"horizon_ms": [1e3 * k * ts for k in horizons], **out}
+
+
+def bench_prediction(broad_dir: Path, seconds: float, max_samples: int | None) -> dict:
+    res: dict = {"broad": {}, "synthetic": None}
+    for name in ev.BROAD_TRIALS:
+        path = broad_dir / f"{name}.hdf5"
+        if not path.exists():
+            continue
+        trial = ev.load_broad(path)
+        n = len(trial) if max_samples is None else min(max_samples, len(trial))
+        horizons = list(range(0, int(0.1 * trial.rate_hz) + 1))  # 0 .. 98 ms at 285.7 Hz
+        res["broad"][name] = prediction_errors(trial.gyr[:n], trial.rate_hz, trial.movement[:n], horizons)
+        _progress(f"prediction {name[:2]} done")
+    if res["broad"]:
+        trials = list(res["broad"].values())
+        res["broad_mean"] = {"horizon_ms": trials[0]["horizon_ms"]}
+        for m in PRED_METHODS:
+            res["broad_mean"][m] = list(np.mean([tr[m] for tr in trials], axis=0))
+    st = sy.motion(seconds, 1000.0, seed=11, scale_dps=120.0)
+    res["synthetic"] = prediction_errors(st.samples["gyro"], 1000.0, st.t_true >= 1.0, list(range(0, 101, 5)))
+    _progress("prediction synthetic done")
+    return res
+
+
+# ---- extreme cases ----------------------------------------------------------------------------------
+
+
+def _case_metrics(q_world: np.ndarray, stream: sy.Stream) -> dict:
+    idx = stream.samples["sample_count"]
+    t = stream.t_true[idx]
+    qt = stream.q_true[idx]
+    finite = bool(np.all(np.isfinite(q_world)))
+    end = stream.event[1]
+    res = {"finite": finite}
+    with np.errstate(invalid="ignore"):
+        tot = np.degrees(quat.angle_between(q_world, qt))
+        inc = np.degrees(sy.inclination_error(q_world, qt))
+    for lag in (0.1, 1.0, 9.9):
+        k = min(int(np.searchsorted(t, end + lag)), len(t) - 1)
+        res[f"total_{lag:g}s"] = float(tot[k]) if np.isfinite(tot[k]) else None
+    after = t >= end
+    bad = ~(inc[after] < 5.0)  # NaN counts as bad
+    if not np.any(bad):
+        rec = 0.0
+    elif bad[-1]:
+        rec = None  # never recovered
+    else:
+        last_bad = np.flatnonzero(bad)[-1]
+        rec = float(t[after][last_bad + 1] - end)
+    res["recovery_s"] = rec
+    res["survived"] = finite and rec is not None and rec <= 1.0
+    return res
+
+
+def bench_extreme(ests: list[Estimator], cases: tuple[str, ...]) -> dict:
+    res: dict = {}
+    for k, name in enumerate(cases):
+        stream = sy.extreme_case(name)
+        s = stream.samples
+        res[name] = {}
+        for est in ests:
+            with np.errstate(all="ignore"):
+                try:
+                    q_enu, _ = _timed(
+                        est,
+                        s["gyro"].copy(),
+                        s["accel"].copy(),
+                        s["mag"] / ev.UT_TO_GAUSS,
+                        s["t_device_s"].copy(),
+                        1000.0,
+                    )
+                    q_world = frames.world_from_enu(q_enu)
+                except Exception as exc:  # batch peers (vqf) raising is a result too
+                    _progress(f"{est.name} raised on {name}: {exc}")
+                    q_world = np.full((len(s), 4), np.nan)
+            res[name][est.name] = _case_metrics(q_world, stream)
+        _progress(
+            f"extreme case {k + 1}/{len(cases)} {name}: "
+            + ", ".join(f"{e}={'ok' if r['survived'] else 'FAIL'}" for e, r in res[name].items())
+        )
+    return res
+
+
+# ---- throughput -------------------------------------------------------------------------------------
+
+
+def bench_throughput(seconds: float) -> dict:
+    """Replay path as fast as possible: capture decode (ReplaySource, speed 0) + fusion, 6D and 9D."""
+    from riftd.drivers import synth
+    from riftd.drivers.replay import ReplaySource
+    from riftd.tracking.trace import batches_from, write_trace
+
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        cap = Path(d) / "bench.pcapng"
+        synth.synth_capture(cap, "demo", seconds, seed=2)
+        for mode in ("6d", "9d"):
+            src = ReplaySource(cap, speed=0)
+            src.open()
+            trk = Tracker(mode, device=src.device)
+            n = 0
+            w0, c0 = time.perf_counter(), time.process_time()
+            t_fuse = 0.0
+            for b in batches_from(src):
+                f0 = time.perf_counter()
+                trk.update(b.samples)
+                t_fuse += time.perf_counter() - f0
+                n += len(b)
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            src.close()
+            src = ReplaySource(cap, speed=0)
+            src.open()
+            t0 = time.perf_counter()
+            rows = write_trace(batches_from(src), Tracker(mode), os.devnull)
+            t_trace = time.perf_counter() - t0
+            src.close()
+            out[mode] = {
+                "samples": n,
+                "decode_plus_fusion_samples_per_s": n / wall,
+                "decode_plus_fusion_cpu_samples_per_s": n / cpu if cpu > 0 else None,
+                "fusion_only_samples_per_s": n / t_fuse if t_fuse > 0 else None,
+                "with_trace_csv_samples_per_s": rows / t_trace,
+            }
+            _progress(
+                f"throughput {mode}: decode+fusion {n / wall:,.0f} samples/s, "
+                f"fusion alone {n / t_fuse:,.0f}/s, with CSV trace {rows / t_trace:,.0f}/s"
+            )
+    return out
+
+
+# ---- report -----------------------------------------------------------------------------------------
+
+
+def _mean_over(broad: dict, est: str, key: str, trials=None) -> float | None:
+    vals = [broad[t][est][key] for t in broad if (trials is None or t in trials) and est in broad[t]]
+    return float(np.mean(vals)) if vals else None
+
+
+def _fmt(x, nd=2) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "NaN"
+    return f"{x:.{nd}f}"
+
+
+def summarize(results: dict) -> dict:
+    broad = results.get("broad") or {}
+    summary: dict = {}
+    if broad:
+        names = list(next(iter(broad.values())).keys())
+        for e in names:
+            summary[e] = {
+                "mean_total": _mean_over(broad, e, "total"),
+                "mean_heading": _mean_over(broad, e, "heading"),
+                "mean_inclination": _mean_over(broad, e, "inclination"),
+                "mean_total_disturbed": _mean_over(broad, e, "total", ev.DISTURBED),
+                "cpu_us_per_sample": _mean_over(broad, e, "cpu_us_per_sample"),
+            }
+        d6 = summary.get("riftd 6D", {}).get("mean_total_disturbed")
+        d9 = summary.get("riftd 9D", {}).get("mean_total_disturbed")
+        if d6 is not None and d9 is not None:
+            summary["measured_default_mode"] = "6d" if d6 <= d9 else "9d"
+            summary["configured_default_mode"] = DEFAULT_MODE
+    return summary
+
+
+def markdown(results: dict) -> str:
+    lines = [f"# riftd bench fusion\n\nMachine: {results['machine']}\n"]
+    broad = results.get("broad") or {}
+    summ = results.get("summary") or {}
+    if broad:
+        trials = list(broad)
+        names = list(broad[trials[0]])
+        lines.append("## BROAD accuracy (total RMSE °, heading/inclination in brackets; movement phase)\n")
+        lines.append(f"Data: {ev.BROAD_ATTRIBUTION}. 6D rows: constant heading offset removed.\n")
+        lines.append(
+            "| estimator | "
+            + " | ".join(t[:2] + " " + t[3:].split("_")[0] for t in trials)
+            + " | mean | mean disturbed (30, 32) | CPU µs/sample |"
+        )
+        lines.append("|---" * (len(trials) + 4) + "|")
+        for e in names:
+            cells = [
+                f"{_fmt(broad[t][e]['total'])} ({_fmt(broad[t][e]['heading'])}/{_fmt(broad[t][e]['inclination'])})"
+                for t in trials
+            ]
+            s = summ[e]
+            lines.append(
+                f"| {e} | "
+                + " | ".join(cells)
+                + f" | **{_fmt(s['mean_total'])}** ({_fmt(s['mean_heading'])}/{_fmt(s['mean_inclination'])})"
+                + f" | {_fmt(s['mean_total_disturbed'])} | {_fmt(s['cpu_us_per_sample'])} |"
+            )
+        if "measured_default_mode" in summ:
+            lines.append(
+                f"\nLower error on the disturbed trials: **{summ['measured_default_mode']}** "
+                f"(configured default: {summ['configured_default_mode']}).\n"
+            )
+    syn = results.get("synthetic")
+    if syn:
+        lines.append("## Synthetic 1 kHz head motion, exact truth (RMSE °, after 3 s)\n")
+        lines.append("| estimator | total | heading | inclination | CPU µs/sample |\n|---|---|---|---|---|")
+        for e, r in syn.items():
+            lines.append(
+                f"| {e} | {_fmt(r['total'], 3)} | {_fmt(r['heading'], 3)} | {_fmt(r['inclination'], 3)} "
+                f"| {_fmt(r['cpu_us_per_sample'])} |"
+            )
+        lines.append("")
+    pred = results.get("prediction")
+    if pred:
+        lines.append("## Prediction error against horizon (mean °)\n")
+        for label, tab in (
+            ("BROAD mean of trials (285.7 Hz)", pred.get("broad_mean")),
+            ("synthetic 1 kHz head motion", pred.get("synthetic")),
+        ):
+            if not tab:
+                continue
+            lines.append(f"{label}:\n")
+            lines.append(
+                "| horizon ms | "
+                + " | ".join(PRED_METHODS)
+                + " |\n|---" * 1
+                + "|---" * len(PRED_METHODS)
+                + "|"
+            )
+            hs = tab["horizon_ms"]
+            pick = [k for k, h in enumerate(hs) if k % max(1, len(hs) // 8) == 0 or k == len(hs) - 1]
+            for k in pick:
+                lines.append(
+                    f"| {hs[k]:.1f} | " + " | ".join(_fmt(tab[m][k], 2) for m in PRED_METHODS) + " |"
+                )
+            lines.append("")
+    ext = results.get("extreme")
+    if ext:
+        names = list(next(iter(ext.values())).keys())
+        lines.append(
+            "## Extreme cases (total error ° at +0.1/+1/+10 s after the event; survived = finite and "
+            "inclination < 5° within 1 s; recovery s)\n"
+        )
+        lines.append("| case | " + " | ".join(names) + " |\n" + "|---" * (len(names) + 1) + "|")
+        for case, row in ext.items():
+            cells = []
+            for e in names:
+                r = row[e]
+                tot = "/".join(_fmt(r[f"total_{lag}s"], 1) for lag in ("0.1", "1", "9.9"))
+                verdict = "ok" if r["survived"] else "**FAIL**"
+                rec = _fmt(r["recovery_s"], 2) if r["recovery_s"] is not None else "never"
+                cells.append(f"{verdict} {tot} (rec {rec})")
+            lines.append(f"| {case} | " + " | ".join(cells) + " |")
+        lines.append("")
+    thr = results.get("throughput")
+    if thr:
+        lines.append("## Replay-path throughput (synthetic DK2 capture, ReplaySource speed 0)\n")
+        lines.append("| mode | decode+fusion samples/s | fusion only | with CSV trace |\n|---|---|---|---|")
+        for mode, r in thr.items():
+            lines.append(
+                f"| {mode} | {r['decode_plus_fusion_samples_per_s']:,.0f} | "
+                f"{r['fusion_only_samples_per_s']:,.0f} | {r['with_trace_csv_samples_per_s']:,.0f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def plots(results: dict, out: Path) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        _progress("matplotlib not installed: plots skipped (pip install 'riftd[bench]')")
+        return []
+    written = []
+    summ = results.get("summary") or {}
+    pts = [(e, s["cpu_us_per_sample"], s["mean_total"]) for e, s in summ.items() if isinstance(s, dict)]
+    if pts:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for e, cpu, err in pts:
+            if cpu and err is not None and math.isfinite(err):
+                ax.scatter(cpu, err, s=40)
+                ax.annotate(e, (cpu, err), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.set_xscale("log")
+        ax.set_xlabel("CPU time per sample (µs, log)")
+        ax.set_ylabel("mean total RMSE on 4 BROAD trials (°)")
+        ax.set_title("Orientation error against run time")
+        ax.axhline(3.35, ls=":", c="grey", lw=1)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = out / "accuracy_vs_cpu.png"
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(str(p))
+    pred = results.get("prediction")
+    if pred:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+        for ax, (label, tab) in zip(
+            axes,
+            (
+                ("BROAD (mean of 4 trials, 285.7 Hz)", pred.get("broad_mean")),
+                ("synthetic head motion (1 kHz)", pred.get("synthetic")),
+            ),
+            strict=True,
+        ):
+            if not tab:
+                continue
+            for m in PRED_METHODS:
+                ax.plot(tab["horizon_ms"], tab[m], label=m)
+            ax.set_xlabel("prediction horizon (ms)")
+            ax.set_ylabel("mean angular error (°)")
+            ax.set_title(label)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = out / "prediction_vs_horizon.png"
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(str(p))
+    return written
+
+
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, numpy {np.__version__}"
+
+
+def run(args) -> int:
+    from riftd.cli import UserError
+
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot create the report folder ({exc.strerror})") from exc
+    broad_dir = Path(args.broad)
+    quick = args.quick
+    ests = estimators(with_peers=not args.no_peers)
+    max_samples = 12000 if quick else None
+    results: dict = {"machine": _machine(), "quick": quick}
+    have_broad = (broad_dir / f"{ev.BROAD_TRIALS[0]}.hdf5").exists()
+    if not have_broad:
+        _progress(f"BROAD trials not found in {broad_dir}: BROAD sections skipped (--broad DIR)")
+    else:
+        try:
+            import h5py  # noqa: F401
+        except ImportError as exc:
+            raise UserError("reading BROAD needs h5py: pip install 'riftd[bench]'") from exc
+    sections = (
+        set(args.only.split(","))
+        if args.only
+        else {"broad", "synthetic", "prediction", "extreme", "throughput"}
+    )
+    if "broad" in sections and have_broad:
+        results["broad"] = bench_broad(broad_dir, ests, max_samples)
+    if "synthetic" in sections:
+        results["synthetic"] = bench_synthetic(ests, 15.0 if quick else 60.0)
+    if "prediction" in sections and have_broad:
+        results["prediction"] = bench_prediction(broad_dir, 10.0 if quick else 60.0, max_samples)
+    if "extreme" in sections:
+        cases = ("baseline", "nan_gyro", "clipped_burst", "gap_long") if quick else sy.EXTREME_CASES
+        results["extreme"] = bench_extreme(ests, cases)
+    if "throughput" in sections:
+        results["throughput"] = bench_throughput(10.0 if quick else 60.0)
+    results["summary"] = summarize(results)
+    (out / "fusion.json").write_text(json.dumps(results, indent=1, default=float))
+    md = markdown(results)
+    (out / "fusion.md").write_text(md)
+    files = plots(results, out)
+    print(md)
+    print("wrote " + ", ".join([str(out / "fusion.json"), str(out / "fusion.md"), *files]))
+    return 0
+
+
+def add_parser(bsub) -> None:
+    p = bsub.add_parser(
+        "fusion", help="orientation accuracy vs CPU time, prediction vs horizon, extreme cases"
+    )
+    p.add_argument("--out", default="reports/fusion", help="report folder (default reports/fusion)")
+    p.add_argument("--broad", default=str(DEFAULT_BROAD), help="folder with the BROAD .hdf5 trials")
+    p.add_argument("--quick", action="store_true", help="first 12k samples per trial, 4 extreme cases")
+    p.add_argument("--no-peers", action="store_true", help="only riftd and vqf (skip imufusion/ahrs)")
+    p.add_argument(
+        "--only", default="", help="comma list of sections: broad,synthetic,prediction,extreme,throughput"
+    )
+    p.set_defaults(func=run)
