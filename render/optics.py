@@ -532,6 +532,29 @@ class Hmd:
         g, dg = tc[..., 1:2], dtc[..., 1:2]
         return (tc - g) / np.where(dg > 0, dg, np.inf) * self.px_per_tan
 
+    def local_density(self, r, density: float = 1.0) -> dict[str, np.ndarray]:
+        """Sampling density at display radius r (centre-tan units, green, r > 0), in pixels per degree.
+
+        Display: radial ``px_per_tan (1 + T^2) / T'(r)``, tangential ``px_per_tan r / sin(theta)``; a rectilinear
+        eye buffer of ``density``: radial ``px_per_tan density sec^2(theta)``, tangential ``... sec(theta)``;
+        ``rt_per_display`` is the area ratio (1.00 at the centre, 3.84 at 54 deg on the DK2).
+        """
+        r = np.maximum(np.asarray(r, dtype=np.float64), 1e-12)  # the limit r -> 0 is finite; 0/0 is not
+        t, dt = self.channel_radius(r, "g")
+        theta = np.arctan(t)
+        k = self.px_per_tan * math.pi / 180.0
+        out = {
+            "eccentricity_deg": np.degrees(theta),
+            "display_radial": k * (1 + t * t) / np.where(dt > 0, dt, np.inf),
+            "display_tangential": k * r / np.sin(theta),
+            "rt_radial": k * density / np.cos(theta) ** 2,
+            "rt_tangential": k * density / np.cos(theta),
+        }
+        out["rt_per_display"] = (out["rt_radial"] * out["rt_tangential"]) / (
+            out["display_radial"] * out["display_tangential"]
+        )
+        return out
+
     # --- forward map --------------------------------------------------------------------------------
     def display_offset(self, px, py, eye: int | str) -> np.ndarray:
         """Centre-tan offsets d [..., 2] (y up) of framebuffer points from the model centre."""

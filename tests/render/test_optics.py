@@ -384,3 +384,21 @@ def test_model_comparison_against_the_sdk(hmd):
     assert 0.05 < worst(spline="0.5") < 0.1  # the variants differ only beyond r^2 = 0.9
     assert 0.5 < worst(model="panotools") < 1.0  # OpenHMD's hand-measured fit: within a degree
     assert worst(model="power", power_p=1.08) > 4.0  # the seed's power law misses by degrees
+
+
+def test_sampling_density_table(hmd):
+    """The doc's section 3.4 table: display vs render-target ppd and the oversampling ratio."""
+    d = hmd.local_density(np.array([0.0, 0.25, 0.5, 0.75, 0.9, 1.0]))
+    np.testing.assert_allclose(d["eccentricity_deg"], [0, 14.2, 27.8, 40.7, 48.5, 54.1], atol=0.05)
+    np.testing.assert_allclose(d["display_radial"], [9.59, 9.83, 10.45, 10.72, 10.17, 10.02], atol=0.005)
+    np.testing.assert_allclose(d["display_tangential"], [9.59, 9.77, 10.29, 11.03, 11.53, 11.85], atol=0.005)
+    np.testing.assert_allclose(d["rt_radial"], [9.59, 10.21, 12.25, 16.70, 21.84, 27.86], atol=0.005)
+    np.testing.assert_allclose(d["rt_tangential"], [9.59, 9.90, 10.84, 12.66, 14.47, 16.35], atol=0.005)
+    np.testing.assert_allclose(d["rt_per_display"], [1.00, 1.05, 1.24, 1.79, 2.70, 3.84], atol=0.005)
+
+
+def test_fov_in_degrees(hmd):
+    f = hmd.eye_fov(0)
+    horizontal = math.degrees(math.atan(f["left"]) + math.atan(f["right"]))
+    vertical = math.degrees(math.atan(f["up"]) + math.atan(f["down"]))
+    assert (round(horizontal, 1), round(vertical, 1)) == (94.2, 106.1)
