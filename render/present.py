@@ -263,6 +263,25 @@ def _shader(name: str) -> str:
     return resources.files("riftd.render").joinpath("shaders", name).read_text(encoding="utf-8")
 
 
+def egl_context_current() -> bool:
+    """True if this thread has a current EGL context (e.g. ``riftd.render.context.create_context``).
+
+    libglvnd allows one client API per thread: a GLX make-current then fails with BadAccess, and Xlib's
+    default error handler exits the process. The presenter refuses instead, with the reason.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("EGL") or "libEGL.so.1"
+    try:
+        egl = ctypes.CDLL(name)
+    except OSError:
+        return False
+    fn = egl.eglGetCurrentContext
+    fn.restype = ctypes.c_void_p
+    return bool(fn())
+
+
 def _glfw():
     try:
         import glfw
@@ -328,6 +347,11 @@ class Presenter:
         glfw = _glfw()
         if rotation not in ROTATIONS or portrait_rotation not in ("left", "right"):
             raise ValueError(f"rotation {rotation!r} / portrait_rotation {portrait_rotation!r}")
+        if egl_context_current():
+            raise DisplayError(
+                "a headless EGL context is current on this thread; open the presenter on a thread without "
+                "one (the frame thread) and build the raycaster on presenter.ctx"
+            )
         if init and not glfw.init():
             raise DisplayError("glfw could not initialise (no usable display server?)")
         glfw.default_window_hints()

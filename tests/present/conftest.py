@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -56,3 +57,31 @@ def x_env(xvfb_display, monkeypatch):
     monkeypatch.setenv("DISPLAY", xvfb_display)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     return xvfb_display
+
+
+@pytest.fixture
+def fresh_thread():
+    """``fresh_thread(fn, *args)``: run fn on a new thread and return its result (re-raising its error).
+
+    A window's GLX context cannot be made current on a thread that holds an EGL context (libglvnd: one
+    client API per thread), and the session's ``gl_ctx`` fixture leaves one current on the main thread.
+    The daemon presents from its own frame thread for the same reason.
+    """
+
+    def run(fn, *args, **kwargs):
+        box: dict = {}
+
+        def target():
+            try:
+                box["result"] = fn(*args, **kwargs)
+            except BaseException as exc:
+                box["error"] = exc
+
+        t = threading.Thread(target=target, name="present-test")
+        t.start()
+        t.join()
+        if "error" in box:
+            raise box["error"]
+        return box.get("result")
+
+    return run

@@ -15,23 +15,24 @@ from riftd.render.present import open_display
 from riftd.latency_sim import FakeHeadset, latency_loop
 
 
-@pytest.fixture
-def presenter(x_env):
-    p = open_display("window", size=(216, 384))  # small: llvmpipe keeps up with 75 Hz
-    yield p
-    p.close()
+def _run_loop(headset, seconds):
+    presenter = open_display("window", size=(216, 384))  # small: llvmpipe keeps up with 75 Hz
+    try:
+        img = np.full((1080, 1920, 3), 90, np.uint8)
+        tex = presenter.ctx.texture((1920, 1080), 3, img.tobytes())
+        try:
+            return latency_loop(presenter, headset, tex, seconds=seconds)
+        finally:
+            tex.release()
+    finally:
+        presenter.close()
 
 
 @pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
-def test_measured_latency_matches_the_injected_scan_out_delay(presenter, delay_ms):
+def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_thread, delay_ms):
     headset = FakeHeadset(delay_s=delay_ms * 1e-3, skew=120e-6, seed=int(delay_ms))
     before = headset.features[13]
-    img = np.full((1080, 1920, 3), 90, np.uint8)
-    tex = presenter.ctx.texture((1920, 1080), 3, img.tobytes())
-    try:
-        tracker, delivered = latency_loop(presenter, headset, tex, seconds=2.0)
-    finally:
-        tex.release()
+    tracker, delivered = fresh_thread(_run_loop, headset, 2.0)
     # ReadPixel was on during the run and the previous Display report is back.
     sets = [decode_as(Display, s) for s in headset.feature_sets if s[0] == 13]
     assert [d.read_pixel for d in sets] == [True, False]
@@ -45,7 +46,9 @@ def test_measured_latency_matches_the_injected_scan_out_delay(presenter, delay_m
     # a period after the previous one, when the loop caught up after a stall) are counted as not shown.
     shown = len(headset.panel.shown)
     # (A frame first seen right after vsyncs whose reports were all lost is counted, not measured.)
-    assert shown - 2 <= stats["matched"] + c["ambiguous_matches"] <= shown, c
+    # A frame whose only vsync no received report carried (the reader lost >= 13 reports) is invisible.
+    hidden = c["vsyncs_unreported"]
+    assert shown - 2 - hidden <= stats["matched"] + c["ambiguous_matches"] <= shown, c
     assert stats["matched"] + c["ambiguous_matches"] + c["frames_not_shown"] >= len(delivered) - 3, c
     assert stats["matched"] > 0.7 * shown, c
     assert c["unmatched_vsyncs"] <= 1, c  # only the stream's state before the first vsync

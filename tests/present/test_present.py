@@ -111,6 +111,16 @@ def test_open_display_without_a_display_server(caplog):
         open_display("HDMI-1", env=env)
 
 
+def test_presenter_refuses_a_thread_holding_an_egl_context(x_env, gl_ctx):
+    from riftd.render.present import egl_context_current
+
+    if not egl_context_current():
+        gl_ctx.__enter__()  # glcontext makes the EGL context current
+    assert egl_context_current()
+    with pytest.raises(DisplayError, match="EGL context is current"):
+        open_display("window", size=(64, 64))
+
+
 def test_open_display_auto_without_a_dk2_runs_headless(x_env, caplog):
     with caplog.at_level(logging.INFO, logger="riftd.render.present"):
         assert open_display("auto", edids=[]) is None
@@ -134,7 +144,11 @@ def _corners(a):
     ("size", "rotation", "expect"),
     [((1080, 1920), "auto", "left"), ((1080, 1920), "right", "right"), ((1920, 1080), "auto", "none")],
 )
-def test_window_presents_the_rotated_frame_exactly(x_env, size, rotation, expect):
+def test_window_presents_the_rotated_frame_exactly(x_env, fresh_thread, size, rotation, expect):
+    fresh_thread(_present_rotated, size, rotation, expect)
+
+
+def _present_rotated(size, rotation, expect):
     p = open_display("window", size=size, rotation=rotation, portrait_rotation="left")
     try:
         assert p is not None and p.ctx.version_code >= 430
@@ -163,7 +177,11 @@ def test_window_presents_the_rotated_frame_exactly(x_env, size, rotation, expect
         p.close()
 
 
-def test_mirror_window_letterboxes_and_scales(x_env):
+def test_mirror_window_letterboxes_and_scales(x_env, fresh_thread):
+    fresh_thread(_mirror)
+
+
+def _mirror():
     p = open_display("window", size=(960, 700))
     try:
         img = np.zeros((1080, 1920, 3), np.uint8)
@@ -182,7 +200,11 @@ def test_mirror_window_letterboxes_and_scales(x_env):
         p.close()
 
 
-def test_missed_vsync_from_swap_intervals(x_env):
+def test_missed_vsync_from_swap_intervals(x_env, fresh_thread):
+    fresh_thread(_missed_vsync)
+
+
+def _missed_vsync():
     clock_t = [0.0]
     p = Presenter.open(None, size=(64, 64), clock=lambda: clock_t[0])
     try:
@@ -195,3 +217,64 @@ def test_missed_vsync_from_swap_intervals(x_env):
         tex.release()
     finally:
         p.close()
+
+
+CHEAP_SCENE = """
+[materials.floor]
+type = "flat"
+color = [0.6, 0.6, 0.6]
+checker_color = [0.2, 0.2, 0.2]
+checker_scale = 0.5
+[materials.ball]
+type = "flat"
+color = [0.8, 0.2, 0.1]
+[[planes]]
+normal = [0.0, 1.0, 0.0]
+material = "floor"
+[[spheres]]
+center = [0.0, 1.2, -3.0]
+radius = 1.0
+material = "ball"
+"""
+
+
+@pytest.mark.gl
+def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(x_env, gl_ctx, fresh_thread):
+    """No CPU read-back on the way out: the Raycaster is built on the window's own context and its
+    output texture is presented; the panel image equals the headless (EGL) render, rotated."""
+    from riftd.render.optics import Hmd
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.scene import parse_scene
+
+    hmd = Hmd.load()
+    scene = parse_scene(CHEAP_SCENE, "cheap.toml")
+    q = np.array([0.9961947, 0.0, 0.0871557, 0.0])  # 10 deg yaw: an asymmetric image
+    eyes = ((-0.032, 0.0, 0.0), (0.032, 0.0, 0.0))
+    headless = Raycaster(gl_ctx, hmd, scene, RenderSettings())
+    try:
+        headless.render(q, eye_positions=eyes)
+        ref = headless.read_image()
+    finally:
+        headless.release()
+
+    def on_window():
+        p = open_display("window", size=(1080, 1920))
+        try:
+            rc = Raycaster(p.ctx, hmd, scene, RenderSettings())
+            try:
+                rc.render(q, eye_positions=eyes)
+                return p.present(rc.output_texture, 41, readback=True)
+            finally:
+                rc.release()
+        finally:
+            p.close()
+
+    timing, shown = fresh_thread(on_window)
+    assert timing.rotation == "left"
+    expect = rotate_image(ref, "left")
+    mask = np.ones(shown.shape[:2], bool)
+    mask[[0, 0, -1, -1], [0, -1, 0, -1]] = False
+    diff = np.abs(shown.astype(int) - expect.astype(int))[mask]
+    assert ref.std() > 10  # a real picture, not a blank frame
+    assert diff.max() <= 1 and diff.mean() < 0.01, (diff.max(), diff.mean())
+    assert int(shown[0, 0, 1]) == 41
