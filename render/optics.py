@@ -426,6 +426,9 @@ class Hmd:
                 raise ValueError(f"{key} must be a positive finite number, got {changes[key]!r}")
         return replace(self, **changes)
 
+    def __hash__(self) -> int:  # the config dict is not hashable; equal settings hash equal
+        return hash(self.cache_key)
+
     @property
     def cache_key(self) -> tuple:
         """Hashable identity of everything the maps depend on (for caches of per-pixel arrays)."""

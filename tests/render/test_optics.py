@@ -402,3 +402,9 @@ def test_fov_in_degrees(hmd):
     horizontal = math.degrees(math.atan(f["left"]) + math.atan(f["right"]))
     vertical = math.degrees(math.atan(f["up"]) + math.atan(f["down"]))
     assert (round(horizontal, 1), round(vertical, 1)) == (94.2, 106.1)
+
+
+def test_hmd_is_hashable_by_settings(hmd):
+    assert hash(hmd) == hash(Hmd.load()) and hmd == Hmd.load()
+    assert hmd.replace(model="power") != hmd
+    assert len({hmd, Hmd.load(), hmd.replace(spline="0.5")}) == 2
