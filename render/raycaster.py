@@ -413,8 +413,13 @@ class Raycaster:
         - "id": int32 [1080, 1920, 3] object index (spheres, planes, boxes in file order), -1 on a miss,
           -2 where no ray is traced.
         """
-        if name not in AOVS:
-            raise ValueError(f"aov must be one of {AOVS}, got {name!r}")
+        return self.aovs((name,))[name]
+
+    def aovs(self, names=AOVS) -> dict[str, np.ndarray]:
+        """Several AOVs from one re-trace (see aov())."""
+        for name in names:
+            if name not in AOVS:
+                raise ValueError(f"aov must be one of {AOVS}, got {name!r}")
         if self.settings.mode == "conventional":
             raise ValueError("AOVs are per display-pixel ray: use a direct mode (full, adaptive, foveated)")
         if self.settings.spp != 1:
@@ -422,30 +427,49 @@ class Raycaster:
         if self._last_pose is None:
             self.render()
         head, eyes, gaze = self._last_pose
-        n = self.width * self.height
-        nan = np.float32(np.nan).tobytes()
-        bufs = {
-            "raydir": self.ctx.buffer(reserve=n * 9 * 4),
-            "depth": self.ctx.buffer(reserve=n * 3 * 4),
-            "id": self.ctx.buffer(reserve=n * 3 * 4),
-        }
+        h, w = self.height, self.width
+        layout = {"raydir": (np.float32, (h, w, 3, 3), np.float32(np.nan)),
+                  "depth": (np.float32, (h, w, 3), np.float32(np.nan)),
+                  "id": (np.int32, (h, w, 3), np.int32(-2))}
+        bufs = {}
         try:
-            bufs["raydir"].clear(chunk=nan)
-            bufs["depth"].clear(chunk=nan)
-            bufs["id"].clear(chunk=np.int32(-2).tobytes())
             for binding, key in ((6, "raydir"), (7, "depth"), (8, "id")):
+                _, shape, fill = layout[key]
+                bufs[key] = self.ctx.buffer(reserve=int(np.prod(shape)) * 4)
+                bufs[key].clear(chunk=fill.tobytes())
                 bufs[key].bind_to_storage_buffer(binding)
             self._counters.write(bytes(2 * CTR_PER_EYE * 4))
             self._frame = self._frame + 1 if self._frame + 1 < _TAG_LIMIT else 1
             self._render_direct(head, eyes, gaze, aov=True)
-            if name == "raydir":
-                return np.frombuffer(bufs["raydir"].read(), np.float32).reshape(self.height, self.width, 3, 3).copy()
-            if name == "depth":
-                return np.frombuffer(bufs["depth"].read(), np.float32).reshape(self.height, self.width, 3).copy()
-            return np.frombuffer(bufs["id"].read(), np.int32).reshape(self.height, self.width, 3).copy()
+            return {k: np.frombuffer(bufs[k].read(), layout[k][0]).reshape(layout[k][1]).copy() for k in names}
         finally:
             for b in bufs.values():
                 b.release()
+
+    def lens_probe(self, px, py, eye) -> np.ndarray:
+        """The GLSL lens model at framebuffer points: tan-angles [..., 3 (R, G, B), 2], like Hmd.forward."""
+        px, py, eye = np.broadcast_arrays(np.asarray(px, np.float32), np.asarray(py, np.float32),
+                                          np.asarray(eye, np.float32))
+        pts = np.stack([px.ravel(), py.ravel(), eye.ravel(), np.zeros(px.size, np.float32)], axis=1)
+        prog = self.program("k_lens_probe.glsl", {})
+        self.set_uniforms(prog, {**self._lens_uniforms(), "u_n": int(px.size)})
+        src = self.ctx.buffer(np.ascontiguousarray(pts, np.float32).tobytes())
+        dst = self.ctx.buffer(reserve=max(px.size, 1) * 24)
+        try:
+            src.bind_to_storage_buffer(0)
+            dst.bind_to_storage_buffer(1)
+            prog.run(max(1, -(-px.size // 64)))
+            out = np.frombuffer(dst.read(), np.float32)[: px.size * 6]
+        finally:
+            src.release()
+            dst.release()
+        return out.reshape(*px.shape, 3, 2).astype(np.float64)
+
+    def tier_map(self) -> np.ndarray:
+        """The GPU's block tiers of the last sampled frame: uint8 [2 eyes, 270, 240]."""
+        t = np.frombuffer(self._tiers.read(), np.uint8).reshape(self._tiers.height, self._tiers.width)
+        nbx = self._tiers.width // 2
+        return np.stack([t[:, :nbx], t[:, nbx:]])
 
     def release(self) -> None:
         for p in self._programs.values():
