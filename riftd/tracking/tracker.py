@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,8 +113,9 @@ _SKIP, _STEP, _BRIDGE = 0, 1, 2
 
 
 class Tracker:
-    """Orientation of the headset from SAMPLE_DTYPE batches. One thread calls ``update``; the readers
-    (``orientation``, ``pose_at``, ``predict``) must be called from that thread or under the caller's lock."""
+    """Orientation of the headset from SAMPLE_DTYPE batches. Thread-safe: one thread calls ``update``
+    while others read ``orientation``, ``pose_at`` or ``predict`` (an internal lock; each call sees the
+    state between two batches)."""
 
     def __init__(
         self,
@@ -133,6 +135,7 @@ class Tracker:
         if not (math.isfinite(history_s) and history_s >= 0):
             raise ValueError(f"history_s must be a non-negative number, got {history_s!r}")
         self.mode = mode
+        self._lock = threading.RLock()  # update() on the reader thread, predict()/pose_at() from others
         self.rate_hz = rate_hz
         self.ts = 1.0 / rate_hz
         self.params = params or TrackerParams()
@@ -161,11 +164,13 @@ class Tracker:
     # ---- read-only state -------------------------------------------------------------------------
     @property
     def orientation(self) -> np.ndarray:
-        return quat.mul(self._yaw_ref, self._q_raw)
+        with self._lock:
+            return quat.mul(self._yaw_ref, self._q_raw)
 
     @property
     def angular_velocity(self) -> np.ndarray:
-        return self._omega.copy()
+        with self._lock:
+            return self._omega.copy()
 
     @property
     def t(self) -> float:
@@ -173,7 +178,8 @@ class Tracker:
 
     @property
     def counters(self) -> dict:
-        return dict(self._counters)
+        with self._lock:
+            return dict(self._counters)
 
     @property
     def calibration_source(self) -> str:
@@ -195,6 +201,10 @@ class Tracker:
     def process(self, samples: np.ndarray, want_output: bool = True) -> np.ndarray | None:
         """Fuse a batch; with ``want_output`` return the (recentered) orientation after each input
         sample, [N, 4] (a skipped sample repeats the current estimate)."""
+        with self._lock:
+            return self._process(samples, want_output)
+
+    def _process(self, samples: np.ndarray, want_output: bool) -> np.ndarray | None:
         n = len(samples)
         out = np.empty((n, 4)) if want_output else None
         if n == 0:
@@ -391,26 +401,29 @@ class Tracker:
     # ---- outputs ---------------------------------------------------------------------------------
     def recenter(self) -> None:
         """Zero the yaw now: the current forward direction becomes world -Z (pitch and roll kept)."""
-        self._yaw_ref = frames.yaw_quat(-float(frames.yaw_of(self._q_raw)))
+        with self._lock:
+            self._yaw_ref = frames.yaw_quat(-float(frames.yaw_of(self._q_raw)))
 
     def pose_at(self, t: float) -> PoseSample:
         """Pose at device time t: slerp from history for past times (clamped to the oldest entry),
         prediction for future times."""
         t = float(t)
-        if self._t_last is not None and t > self._t_last:
-            return self.predict(t)
-        if len(self._history) == 0:
-            return PoseSample(t, self.orientation, self.angular_velocity, False)
-        q, w = self._history.at(t)
-        return PoseSample(t, quat.mul(self._yaw_ref, q), w, False)
+        with self._lock:
+            if self._t_last is not None and t > self._t_last:
+                return self.predict(t)
+            if len(self._history) == 0:
+                return PoseSample(t, self.orientation, self.angular_velocity, False)
+            q, w = self._history.at(t)
+            return PoseSample(t, quat.mul(self._yaw_ref, q), w, False)
 
     def angular_acceleration(self) -> np.ndarray:
         """Least-squares slope of the bias-corrected rate over the last ``accel_window_s``."""
-        h = self._history
-        m = min(len(h), self._n_alpha)
-        if m < 3:
-            return np.zeros(3)
-        return prediction.ls_slope(h.t[-m:], h.w[-m:])
+        with self._lock:
+            h = self._history
+            m = min(len(h), self._n_alpha)
+            if m < 3:
+                return np.zeros(3)
+            return prediction.ls_slope(h.t[-m:], h.w[-m:])
 
     def predict(
         self, t_display: float, method: str = "constant_velocity", speed_scaled: bool = False
@@ -418,12 +431,13 @@ class Tracker:
         """Pose at a future display time; horizon = t_display - t, clamped to [0, 0.1] s."""
         if method not in prediction.METHODS:
             raise ValueError(f"unknown prediction method {method!r}; expected one of {prediction.METHODS}")
-        t_now = 0.0 if self._t_last is None else self._t_last
-        h = float(prediction.clamp_horizon(float(t_display) - t_now, self._omega, speed_scaled))
-        alpha = self.angular_acceleration() if method == "constant_acceleration" else None
-        q = prediction.predict(self._q_raw, self._omega, h, method, alpha)
-        w = self._omega + (alpha * h if alpha is not None else 0.0)
-        return PoseSample(t_now + h, quat.mul(self._yaw_ref, q), w, h > 0)
+        with self._lock:
+            t_now = 0.0 if self._t_last is None else self._t_last
+            h = float(prediction.clamp_horizon(float(t_display) - t_now, self._omega, speed_scaled))
+            alpha = self.angular_acceleration() if method == "constant_acceleration" else None
+            q = prediction.predict(self._q_raw, self._omega, h, method, alpha)
+            w = self._omega + (alpha * h if alpha is not None else 0.0)
+            return PoseSample(t_now + h, quat.mul(self._yaw_ref, q), w, h > 0)
 
     def eye_positions(self, q: np.ndarray, ipd_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         return self.neck.eye_positions(q, ipd_m)

@@ -184,3 +184,31 @@ def test_constructor_validation():
         Tracker(rate_hz=0.0)
     with pytest.raises(ValueError):
         Tracker(history_s=float("nan"))
+
+
+def test_concurrent_readers_see_consistent_state():
+    import threading
+
+    trk = Tracker("6d")
+    trk.update(still(100))
+    errors = []
+    stop = threading.Event()
+
+    def reader():
+        while not stop.is_set():
+            try:
+                p = trk.pose_at(trk.t - 0.05)
+                f = trk.predict(trk.t + 0.02, method="constant_acceleration")
+                assert np.all(np.isfinite(p.q)) and np.all(np.isfinite(f.q))
+            except Exception as exc:  # surfaced below
+                errors.append(exc)
+                return
+
+    th = threading.Thread(target=reader)
+    th.start()
+    for k in range(300):
+        trk.update(still(2, gyro=(0.0, 2.0, 0.0), t0=0.1 + 0.002 * k))
+    stop.set()
+    th.join()
+    assert not errors
+    assert trk.counters["fused"] == 700
