@@ -483,21 +483,32 @@ class Presenter:
         return self._last_present + n * period
 
     def stats(self) -> dict[str, Any]:
+        """Safe from any thread (no glfw call) and after ``close``."""
         return {
             "presented": self.presented,
             "missed_vsync": self.missed_total,
             "monitor": self.monitor.name if self.monitor else None,
-            "rotation": self.current_rotation(),
+            "rotation": self.last.rotation if self.last else None,
             "refresh_hz": self.refresh_hz,
             "last_present_ms": self.last.present_ms if self.last else None,
         }
+
+    def release_gl(self) -> None:
+        """Free the present pass's GL objects (before whoever owns ``ctx`` releases it). Idempotent."""
+        for name in ("vao", "prog", "_nearest", "_linear"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                try:
+                    obj.release()
+                except Exception:  # the context is gone already: nothing left to free
+                    pass
+                setattr(self, name, None)
 
     def close(self) -> None:
         if self.window is None:
             return
         glfw = self._glfw
-        for obj in (self.vao, self.prog, self._nearest, self._linear):
-            obj.release()
+        self.release_gl()
         glfw.destroy_window(self.window)
         self.window = None
         if getattr(self, "_owns_glfw", False):

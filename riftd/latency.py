@@ -570,6 +570,8 @@ class LatencyTracker:
     clock: ClockEstimator = field(default_factory=ClockEstimator)
 
     def __post_init__(self) -> None:
+        #: ``fn(row)`` for each newly matched frame (MATCH_DTYPE row), called on the feeding thread.
+        self.listeners: list = []
         self._lock = threading.Lock()
         self._vsync = VsyncExtractor()
         self._matcher = FrameMatcher(self.timing, self.clock)
@@ -582,23 +584,36 @@ class LatencyTracker:
             return
         with self._lock:
             self.clock.update(reports["t_device_s"], reports["t_host_s"])
-            self._keep(self._matcher.add_vsyncs(self._vsync.feed(reports)))
+            rows = self._keep(self._matcher.add_vsyncs(self._vsync.feed(reports)))
+        self._notify(rows)
 
     def add_frame(self, frame: FrameRecord) -> None:
         with self._lock:
-            self._keep(self._matcher.add_frame(frame))
+            rows = self._keep(self._matcher.add_frame(frame))
+        self._notify(rows)
 
     def finish(self) -> None:
         """End of stream: match the last vsync too."""
         with self._lock:
-            self._keep(self._matcher.add_vsyncs(self._vsync.flush()))
+            rows = self._keep(self._matcher.add_vsyncs(self._vsync.flush()))
+        self._notify(rows)
 
-    def _keep(self, rows: Iterable[np.void]) -> None:
+    def _keep(self, rows: Iterable[np.void]) -> list[np.void]:
+        rows = list(rows)
         for r in rows:
             self._matches.append(r)
             self.by_index[int(r["index"])] = r
             while len(self.by_index) > self.history:
                 self.by_index.popitem(last=False)
+        return rows
+
+    def _notify(self, rows: list[np.void]) -> None:
+        for r in rows:
+            for fn in self.listeners:
+                try:
+                    fn(r)
+                except Exception:  # a listener must not break the reader thread
+                    log.exception("latency listener failed")
 
     def latency_of(self, index: int) -> dict[str, Any] | None:
         """Per-frame latency (ms) for a frame record, once its vsync was seen; None before."""
@@ -606,9 +621,7 @@ class LatencyTracker:
             r = self.by_index.get(index)
             if r is None:
                 return None
-            out = {name.removesuffix("_s") + "_ms": _ms(r[name]) for name in STAGES}
-            out["vsyncs_shown"] = int(r["vsyncs_shown"])
-            return out
+            return row_ms(r)
 
     def matches(self) -> np.ndarray:
         with self._lock:
@@ -633,6 +646,28 @@ class LatencyTracker:
 
 def _ms(v: float) -> float | None:
     return float(v) * 1e3 if math.isfinite(float(v)) else None
+
+
+def row_ms(row: np.void) -> dict[str, Any]:
+    """A matched frame's latency for its frame record: each stage in ms (None where unknown)."""
+    out: dict[str, Any] = {"motion_to_photon_ms": _ms(row["imu_to_midscan_s"])}
+    out.update({name.removesuffix("_s") + "_ms": _ms(row[name]) for name in STAGES if name != "imu_to_midscan_s"})
+    out["vsyncs_shown"] = int(row["vsyncs_shown"])
+    out["frame_count"] = int(row["frame_count"])
+    return out
+
+
+def format_latency(latency: Mapping[str, Any] | None) -> str:
+    """One line for ``riftd watch``: motion-to-photon p50/p95/p99/last, or why there is none."""
+    if not latency:
+        return "latency: off (no headset display)"
+    if latency.get("p50") is None:
+        c = latency.get("counters", {})
+        why = "waiting for FrameID" if not c.get("vsyncs") else f"no frame matched yet ({c.get('vsyncs')} vsyncs)"
+        return f"latency: {why}"
+    return "latency {p50:.1f} / {p95:.1f} / {p99:.1f} ms p50/p95/p99, last {last:.1f} ms ({matched} frames)".format(
+        **latency
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -1,0 +1,125 @@
+"""The pipeline glue: presenter opened on the frame thread, renderer on its context, frame records filled,
+latency from the fake headset's FrameID, ReadPixel restored, frame log written for --latency-report."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from riftd.drivers.dk2.stream import SampleStream
+
+from riftd.latency import read_frame_log
+from riftd.latency_sim import FakeHeadset, HidFeatures
+from riftd.present_stage import PresentStage
+
+
+class _Source(HidFeatures):
+    kind = "hid"
+
+    def __init__(self, headset):
+        super().__init__(headset)
+        self.clock = headset.clock
+
+
+class _Renderer:
+    def __init__(self, ctx):
+        self.ctx = ctx
+        self.output_texture = ctx.texture((1920, 1080), 4, np.full((1080, 1920, 4), 120, np.uint8).tobytes())
+        self.closed = False
+
+    def close(self):
+        self.output_texture.release()
+        self.closed = True
+
+
+def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, tmp_path):
+    delay = 13e-3
+    headset = FakeHeadset(delay_s=delay)
+    before = headset.features[13]
+    stage = PresentStage("window", _Source(headset), frame_log=tmp_path / "run.frames.jsonl",
+                         window_size=(216, 384))
+    stage.on_open()
+    assert headset.read_pixel
+    stream = SampleStream()
+    newest = {"t": None}
+    stop = threading.Event()
+
+    def reader():
+        while not stop.is_set():
+            data = headset.read(64, 50)
+            if data:
+                batch = stream.feed(bytes(data), headset.clock())
+                stage.on_batch(batch)
+                if len(batch.samples):
+                    newest["t"] = float(batch.samples["t_device_s"][-1])
+
+    def frames():
+        factory = stage.wrap_renderer_factory(lambda config, ctx=None: _Renderer(ctx))
+        renderer = factory(None)
+        p = stage.presenter
+        orig = p.present
+
+        def present(tex, index, **kw):  # the headset sees the pixel that went out
+            timing, img = orig(tex, index, probe=True)
+            headset.delivered(timing.first_pixel[1], timing.t_present)
+            return timing, img
+
+        p.present = present
+        records = []
+        t_next = time.monotonic()
+        while len(records) < 120:
+            t_next += 1 / 75
+            time.sleep(max(0.0, t_next - time.monotonic()))
+            if newest["t"] is None:
+                continue
+            rec = {"index": len(records), "t": headset.clock(), "t_sample": newest["t"], "latch_to_dispatch_ms": 0.2}
+            rec.update(stage(renderer, rec))
+            records.append(rec)
+        time.sleep(0.1)
+        inner = renderer._inner
+        renderer.close()
+        assert inner.closed and p.window is None
+        return records
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    try:
+        records = fresh_thread(frames)
+    finally:
+        stop.set()
+        th.join(2)
+    stage.close()
+    assert headset.features[13] == before  # Display report restored
+    assert all(r["presented"] is True and r["present_ms"] >= 0 and isinstance(r["missed_vsync"], int) for r in records)
+    assert all(r["pose_to_dispatch_ms"] == pytest.approx(0.2) for r in records)
+    with_latency = [r for r in records if r["latency"] is not None]
+    assert len(with_latency) > 60
+    p2v = np.array([r["latency"]["present_to_vsync_ms"] for r in with_latency[20:]])
+    assert np.all(np.abs(p2v - delay * 1e3) < 1.0), p2v
+    stats = stage.stats()
+    assert stats["latency"]["matched"] == len(with_latency) and stats["display"]["presented"] == 120
+    frames_logged, problems = read_frame_log(tmp_path / "run.frames.jsonl")
+    assert len(frames_logged) == 120 and problems["bad_lines"] == 0
+    assert frames_logged[5].t_present_host_s == pytest.approx(records[5]["t_present"])
+
+
+def test_stage_headless_and_replay(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+    class Replay:
+        kind = "replay"
+
+        def clock(self):
+            return 0.0
+
+    stage = PresentStage("auto", Replay())
+    assert stage.tracker is None  # a replay's FrameIDs belong to the recorded run's frames
+    built = stage.wrap_renderer_factory(lambda config, ctx=None: ("renderer", ctx))(None)
+    assert built == ("renderer", None) and stage.presenter is None  # headless: the factory's own context
+    assert stage(None, {"index": 0}) == {"presented": False}
+    assert stage.stats() == {"display": None, "latency": None}
+    stage.on_open()
+    stage.close()
