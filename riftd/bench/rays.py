@@ -1,0 +1,91 @@
+"""`riftd bench rays [--json] [--scene S]`: the seed's ray-count table for one stereo frame, counted by the GPU.
+
+Rows: conventional at density 1.0 (2364 x 1461 = 3,453,804 eye-buffer rays), direct over the full panel
+(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off
+and rgb (one ray per channel), plus the scene's shadow and reflection rays. Every figure is read from the
+GPU's atomic counters and checked against render/raycount.py's analytic count (the `match` column).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from riftd.cli import UserError
+from riftd.commands.render import add_render_options, load_inputs
+
+ROWS = {
+    "conventional": ("conventional", "panel"),
+    "direct_panel": ("full", "panel"),
+    "direct_sdk_fov": ("full", "sdk"),
+    "adaptive": ("adaptive", "panel"),
+    "foveated": ("foveated", "panel"),
+}
+
+
+def add_parser(bsub):
+    p = bsub.add_parser("rays", help="ray counts per sampling mode for one stereo frame (GPU-counted)",
+                        description=__doc__.split("\n\n")[1])
+    add_render_options(p)
+    p.add_argument("--density", type=float, default=1.0, help="conventional pixel density (default 1.0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=run)
+
+
+def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
+    """{row: {primary, primary_rgb, shadow, shadow_rgb, reflection, reflection_rgb, analytic_*, match}}."""
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycount import count_rays
+
+    rc = Raycaster(ctx, hmd, scene, RenderSettings())
+    out: dict[str, dict] = {}
+    try:
+        for key, (mode, fov) in ROWS.items():
+            row: dict = {}
+            for chroma in ("off", "rgb"):
+                rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, density=density))
+                stats = rc.render()
+                suffix = "" if chroma == "off" else "_rgb"
+                expected = count_rays(rc.hmd, mode, chroma, fov, density)["primary"]
+                row[f"primary{suffix}"] = stats.rays["primary"]
+                row[f"shadow{suffix}"] = stats.rays["shadow"]
+                row[f"reflection{suffix}"] = stats.rays["reflection"]
+                row[f"analytic_primary{suffix}"] = expected
+                row[f"wall_ms{suffix}"] = round(stats.wall_ms, 1)
+                if progress:
+                    progress(f"{key} chroma {chroma}: {stats.rays['primary']:,} rays")
+            row["match"] = row["primary"] == row["analytic_primary"] and row["primary_rgb"] == row["analytic_primary_rgb"]
+            out[key] = row
+    finally:
+        rc.release()
+    return out
+
+
+def format_table(table: dict, scene_name: str) -> str:
+    conv = table["conventional"]["primary"]
+    lines = [
+        f"Primary rays for one stereo frame (scene {scene_name}; counted by GPU atomics, checked against the analytic count)",
+        "",
+        f"{'mode':<16}{'primary':>12}{'x conv':>8}{'primary rgb':>14}{'shadow':>12}{'reflection':>12}{'match':>7}",
+    ]
+    for key, r in table.items():
+        lines.append(f"{key:<16}{r['primary']:>12,}{r['primary'] / conv:>8.3f}{r['primary_rgb']:>14,}"
+                     f"{r['shadow']:>12,}{r['reflection']:>12,}{'yes' if r['match'] else 'NO':>7}")
+    lines.append("")
+    lines.append("conventional rgb = off: chromatic aberration is done by the warp's three texture taps.")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    ctx, hmd, scene = load_inputs(args)
+    if args.model or args.spline:
+        hmd = hmd.replace(**{k: v for k, v in (("model", args.model), ("spline", args.spline)) if v})
+    if not (0.05 <= args.density <= 4.0):
+        raise UserError(f"--density must be in [0.05, 4], got {args.density}")
+    table = count_table(ctx, hmd, scene, args.density, progress=lambda m: print(m, file=sys.stderr))
+    if args.json:
+        json.dump(table, sys.stdout, indent=2)
+        print()
+    else:
+        print(format_table(table, scene.name))
+    return 0 if all(r["match"] for r in table.values()) else 1
