@@ -91,3 +91,119 @@ class RaycastRenderer:
         if release:
             release()
         self.ctx.release()
+
+
+RENDER_NICE = 5  # niceness increment of the render process
+
+
+class _Stats:
+    """FrameStats as it comes back from the render process (the fields the pipeline reads)."""
+
+    __slots__ = ("extra", "gpu_ms", "pixels_reconstructed", "present", "rays", "wall_ms")
+
+    def __init__(self, d: dict[str, Any]):
+        self.rays = d["rays"]
+        self.pixels_reconstructed = d["pixels_reconstructed"]
+        self.gpu_ms = d["gpu_ms"]
+        self.wall_ms = d["wall_ms"]
+        self.extra = d.get("extra", {})
+        self.present = d.get("present", {})
+
+
+def _worker(conn: Any, values: dict[str, Any]) -> None:
+    """The render process: one RaycastRenderer, driven by messages from the frame thread."""
+    import os
+
+    import numpy as np
+
+    # When the CPU is short (llvmpipe renders on it), tracking and the socket API come first: a late
+    # frame is skipped and counted, a late sample read could be lost.
+    os.nice(RENDER_NICE)
+    config = Config(values, ["render process"])
+    try:
+        renderer = RaycastRenderer(config)
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        op = msg[0]
+        try:
+            if op == "render":
+                s = renderer.render(np.asarray(msg[1]), eye_positions=msg[2])
+                conn.send(("ok", {"rays": s.rays, "pixels_reconstructed": int(s.pixels_reconstructed),
+                                  "gpu_ms": float(s.gpu_ms), "wall_ms": float(s.wall_ms)}))
+            elif op == "read_image":
+                img = np.ascontiguousarray(renderer.read_image())
+                conn.send(("ok", (img.shape, str(img.dtype))))
+                conn.send_bytes(img)
+            elif op == "apply":
+                renderer.apply(Config(msg[1], ["render process"]))
+                conn.send(("ok", None))
+            elif op == "close":
+                break
+            else:
+                conn.send(("error", f"unknown request {op!r}"))
+        except Exception as exc:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    renderer.close()
+
+
+class RenderProcess:
+    """The raycaster in its own process, behind the same interface as RaycastRenderer.
+
+    Why a process: a GL call that waits for the GPU (on llvmpipe, for the whole frame) holds Python's
+    GIL, which would stall the sensor reader and the socket server for as long as a frame takes.
+    Waiting on a pipe releases the GIL, so the reader and the server keep running while a frame renders.
+    """
+
+    check_scene = staticmethod(RaycastRenderer.check_scene)
+
+    def __init__(self, config: Config):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # never fork a process that has threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker, args=(child, config.as_dict()), name="riftd-render", daemon=True)
+        self._proc.start()
+        child.close()
+        self._call_reply()  # "ready", or the error that kept the raycaster from starting
+
+    def _call_reply(self) -> Any:
+        try:
+            status, value = self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"the render process died (exit code {self._proc.exitcode})") from None
+        if status == "error":
+            raise RuntimeError(f"render process: {value}")
+        return value
+
+    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None) -> _Stats:
+        eyes = None if eye_positions is None else [list(map(float, e)) for e in eye_positions]
+        self._conn.send(("render", [float(x) for x in q], eyes))
+        return _Stats(self._call_reply())
+
+    def read_image(self) -> Any:
+        import numpy as np
+
+        self._conn.send(("read_image",))
+        shape, dtype = self._call_reply()
+        return np.frombuffer(self._conn.recv_bytes(), dtype=dtype).reshape(shape)
+
+    def apply(self, config: Config) -> None:
+        self._conn.send(("apply", config.as_dict()))
+        self._call_reply()
+
+    def close(self) -> None:
+        try:
+            self._conn.send(("close",))
+        except (OSError, ValueError):
+            pass
+        self._proc.join(10)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._conn.close()

@@ -49,6 +49,15 @@ class ServerError(RuntimeError):
     """Cannot serve (socket in use, path not a socket, ...): the message says what to do."""
 
 
+class RawJson:
+    """A result already serialised to JSON bytes."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+
 class RpcError(Exception):
     def __init__(self, code: int, message: str, data: Any = None):
         super().__init__(message)
@@ -343,6 +352,8 @@ class Connection(asyncio.Protocol):
         result = self.server.dispatch(self, req)
         if asyncio.iscoroutine(result):
             self.server.loop.create_task(self._finish(result))
+        elif isinstance(result, bytes):
+            self.send(result)
         elif result is not None:
             self.send(_dumps(result))
 
@@ -357,6 +368,8 @@ class Connection(asyncio.Protocol):
             out = self.server.dispatch(self, r)
             if asyncio.iscoroutine(out):
                 out = await out
+            if isinstance(out, bytes):
+                out = json.loads(out)
             if out is not None:
                 replies.append(out)
         if replies:
@@ -388,7 +401,8 @@ class Server:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._stopped = asyncio.Event()
-        self._wake: asyncio.Event | None = None
+        self._timer: asyncio.Handle | None = None
+        self._pose_cache: tuple[dict, bytes] | None = None
         self._started = time.monotonic()
         self.requests = 0
         self.methods: dict[str, Callable[[Connection, dict[str, Any]], Any]] = {
@@ -425,13 +439,12 @@ class Server:
             self.loop.close()
 
     async def _main(self) -> None:
-        self._wake = asyncio.Event()
         srv = await self.loop.create_unix_server(lambda: Connection(self), sock=self._listen_sock)
-        ticker = self.loop.create_task(self._ticker())
         self._ready.set()
         log.info("serving", extra={"fields": {"socket": str(self.socket_path or "systemd fd 3")}})
         await self._stopped.wait()
-        ticker.cancel()
+        if self._timer is not None:
+            self._timer.cancel()
         srv.close()
         for c in list(self.connections):
             if c.transport is not None:
@@ -479,7 +492,11 @@ class Server:
             return None if is_notification else _error(id_, INTERNAL_ERROR, f"internal error: {exc!r}")
         if asyncio.iscoroutine(result):
             return self._await_reply(id_, is_notification, result)
-        return None if is_notification else {"jsonrpc": "2.0", "id": id_, "result": result}
+        if is_notification:
+            return None
+        if isinstance(result, RawJson):  # pre-serialised (the pose hot path): splice, do not re-encode
+            return b'{"jsonrpc":"2.0","id":%s,"result":%s}\n' % (json.dumps(id_).encode(), result.data)
+        return {"jsonrpc": "2.0", "id": id_, "result": result}
 
     async def _await_reply(self, id_: Any, is_notification: bool, coro: Any) -> Any:
         try:
@@ -516,6 +533,11 @@ class Server:
             raise RpcError(INVALID_PARAMS, f"invalid params: {exc}") from None
         if pose is None:
             raise RpcError(SERVER_ERROR, f"no pose yet: no samples have arrived (state: {self.pipeline.state()})")
+        if at is None:
+            cached = self._pose_cache
+            if cached is None or cached[0] is not pose:  # the pipeline publishes a new dict per update
+                cached = self._pose_cache = (pose, _dumps(pose)[:-1])
+            return RawJson(cached[1])
         return pose
 
     def m_stats(self, conn: Connection, params: dict) -> dict:
@@ -587,8 +609,7 @@ class Server:
         sub = _Subscription(conn, topic, float(rate), self.loop.time())
         conn.subs[topic] = sub
         self.subscriptions.add(sub)
-        if self._wake is not None:
-            self._wake.set()
+        self._reschedule()
         return {"topic": topic, "rate_hz": float(rate), "method": TOPICS[topic]}
 
     def m_unsubscribe(self, conn: Connection, params: dict) -> dict:
@@ -602,32 +623,34 @@ class Server:
         return {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
 
     # notifications ---------------------------------------------------------------
-    async def _ticker(self) -> None:
-        """One timer for every subscription: each message is built and serialised once per tick and
-        handed to every due subscriber (latest-only for those whose socket is full)."""
-        assert self._wake is not None
-        while True:
-            if not self.subscriptions:
-                self._wake.clear()
-                await self._wake.wait()
-                continue
-            now = self.loop.time()
-            built: dict[str, tuple[Any, bytes | None]] = {}
-            next_due = math.inf
-            for sub in list(self.subscriptions):
-                if sub.next_due <= now:
-                    if sub.topic not in built:
-                        built[sub.topic] = self._message(sub.topic)
-                    key, data = built[sub.topic]
-                    if data is not None and (sub.topic == "status" or key != sub.last_key):
-                        sub.last_key = key
-                        sub.conn.notify(sub.topic, data, sub)
-                    sub.next_due = max(sub.next_due + sub.period, now)
-                next_due = min(next_due, sub.next_due)
-            self._wake.clear()
-            delay = max(0.0, next_due - self.loop.time())
-            with contextlib.suppress(asyncio.TimeoutError, TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), delay)
+    def _tick(self) -> None:
+        """One timer for every subscription (a loop callback, rescheduled for the earliest due one):
+        each message is built and serialised once per tick and handed to every due subscriber
+        (latest-only for those whose socket is full)."""
+        self._timer = None
+        if not self.subscriptions:
+            return
+        now = self.loop.time()
+        built: dict[str, tuple[Any, bytes | None]] = {}
+        next_due = math.inf
+        for sub in list(self.subscriptions):
+            if sub.next_due <= now:
+                if sub.topic not in built:
+                    built[sub.topic] = self._message(sub.topic)
+                key, data = built[sub.topic]
+                if data is not None and (sub.topic == "status" or key != sub.last_key):
+                    sub.last_key = key
+                    sub.conn.notify(sub.topic, data, sub)
+                sub.next_due = max(sub.next_due + sub.period, now)
+            next_due = min(next_due, sub.next_due)
+        if next_due < math.inf:
+            self._timer = self.loop.call_at(next_due, self._tick)
+
+    def _reschedule(self) -> None:
+        """A subscription was added: run the ticker now (it reschedules itself)."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = self.loop.call_soon(self._tick)
 
     def _message(self, topic: str) -> tuple[Any, bytes | None]:
         """(a key telling whether it changed, the serialised notification or None if nothing yet)."""

@@ -66,9 +66,9 @@ def socket_path(config: Config) -> Path:
 def renderer_factory(enabled: bool) -> Callable[[Config], Any] | None:
     if not enabled:
         return None
-    from riftd.render_stage import RaycastRenderer
+    from riftd.render_stage import RenderProcess
 
-    return RaycastRenderer
+    return RenderProcess
 
 
 class StopSignals:
