@@ -754,6 +754,8 @@ class FrameLogWriter:
     """Writes riftd's frame records beside a recording, one JSON object per line.
 
     Line 1 is a header ``{"riftd_frame_log": 1, ...}``; every further line is ``FrameRecord.as_dict()``.
+    The header's ``capture_clock_offset_s`` (default 0) is what the recording adds to the link clock
+    (``CaptureWriter(clock_offset_s=...)``), so that the offline analysis can line the two up.
     Host times are on the link's clock (the same clock as the reports' ``t_host_s``), device times on the
     stream's device timeline, which starts at the recording's first sample because ``record_to`` starts
     with the link (so replaying the capture reproduces the same device times).
@@ -934,10 +936,23 @@ def report(capture_path: str | Path, out_dir: str | Path | None = None, frames_p
         raise UserError(str(exc)) from exc
     for line in problems["bad_line_examples"]:
         log.warning("skipped frame log line: %s", line)
+    # The recording's timestamps may be the link clock plus an offset (wall time, for Wireshark); the
+    # frame log's header says which, so the host times of both files line up.
+    offset = problems["header"].get("capture_clock_offset_s", 0.0)
+    if not isinstance(offset, int | float) or not math.isfinite(offset):
+        raise UserError(f"{frames_path}:1: capture_clock_offset_s must be a number, got {offset!r}")
+    if offset:
+        for f in frames:
+            f.t_pose_host_s += offset
+            f.t_dispatch_host_s += offset
+            f.t_present_host_s += offset
+    from riftd.drivers.base import SensorError
+
     try:
         reports, stream_stats = read_capture_reports(capture_path)
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{capture_path}: {exc}") from exc
+    except (OSError, ValueError, SensorError) as exc:
+        msg = str(exc)
+        raise UserError(msg if str(capture_path) in msg else f"{capture_path}: {msg}") from exc
     timing = ScanTiming.from_hmd_config()
     tracker = analyze(reports, frames, timing)
     stats = tracker.stats()

@@ -430,3 +430,29 @@ def latency_loop(presenter, headset: FakeHeadset, texture, seconds: float, fps: 
             th.join(2.0)
     tracker.finish()
     return tracker, delivered
+
+
+def write_run_capture(run: SyntheticRun, path, device_t0_us: int = 4_294_000_000) -> None:
+    """Record a synthetic run like ``riftd run --record``: the IN reports as a usbmon pcapng and the frame
+    records beside it (``frame_log_path``). ``device_t0_us`` near 2^32 makes the device clock wrap."""
+    from riftd.drivers.dk2 import codec
+    from riftd.drivers.usbmon import CaptureWriter
+    from riftd.latency import FrameLogWriter, frame_log_path
+
+    r = run.reports
+    with CaptureWriter(path) as w:
+        for row in r:
+            rep = codec.TrackerReport(
+                num_samples=1,
+                sample_count=int(row["sample_count"]) & 0xFFFF,
+                temperature_c=30.0,
+                timestamp_us=(device_t0_us + round(float(row["t_device_s"]) * 1e6)) & 0xFFFFFFFF,
+                accel=((0.0, 9.81, 0.0), (0.0, 0.0, 0.0)),
+                frame_count=int(row["frame_count"]) & 0xFFFF,
+                frame_timestamp_us=(device_t0_us + round(float(row["frame_t_device_s"]) * 1e6)) & 0xFFFFFFFF,
+                frame_id=int(row["frame_id"]),
+            )
+            w.write_in(float(row["t_host_s"]), codec.encode_report(rep))
+    with FrameLogWriter(frame_log_path(path), {"display": "synthetic", "capture_clock_offset_s": 0.0}) as log:
+        for f in run.frames:
+            log.write(f)

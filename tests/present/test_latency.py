@@ -232,3 +232,38 @@ def test_scan_timing_from_config(tmp_path):
     cfg.write_text("[display\n")
     with pytest.raises(ValueError, match=r"dk2\.toml"):
         ScanTiming.from_hmd_config(cfg)
+
+
+def test_latency_report_from_a_recorded_run(tmp_path, capsys):
+    """`riftd replay CAPTURE --latency-report`: the capture's FrameID stream + the frame log beside it."""
+    from riftd.latency import report
+    from riftd.latency_sim import write_run_capture
+
+    run = synthetic_run(0.013, seconds=6.0, seed=4)
+    cap = tmp_path / "run.pcapng"
+    write_run_capture(run, cap)  # the device clock wraps 2^32 us during the run
+    assert frame_log_path(cap).exists()
+    rc = report(cap, tmp_path / "out")
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "motion-to-photon" in out and "present_to_vsync_ms" in out
+    data = json.loads((tmp_path / "out" / "latency.json").read_text())
+    truth = truth_present_to_vsync(run)
+    assert data["stats"]["matched"] == len(truth)
+    assert data["stats"]["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(13.0, abs=1.0)
+    assert len(data["frames"]) == len(truth)
+    png = tmp_path / "out" / "latency_hist.png"
+    assert png.stat().st_size > 5000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_latency_report_errors_name_the_file(tmp_path):
+    from riftd.cli import UserError
+    from riftd.latency import report
+
+    cap = tmp_path / "run.pcapng"
+    cap.write_bytes(b"")
+    with pytest.raises(UserError, match=r"run\.frames\.jsonl"):
+        report(cap)
+    frame_log_path(cap).write_text('{"riftd_frame_log": 1}\n')
+    with pytest.raises(UserError, match=r"run\.pcapng"):
+        report(cap)
