@@ -253,7 +253,7 @@ class Config:
              user_file: Path | None = None) -> Config:
         """Defaults, then ``config_path`` (or the user file if it exists), then CLI ``overrides``
         (dotted keys, ``None`` values ignored)."""
-        defaults_path = _defaults_path()
+        defaults_path = paths.config_file("riftd.toml")
         values = load_file(defaults_path)
         missing = [f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys if k not in values.get(s, {})]
         if missing:
@@ -293,15 +293,6 @@ class Config:
 
     def as_dict(self) -> dict[str, dict[str, Any]]:
         return copy.deepcopy(self._values)
-
-
-def _defaults_path() -> Path:
-    try:
-        return paths.config_file("riftd.toml")
-    except ModuleNotFoundError:
-        # Editable installs may not resolve the data-only riftd.configs package (reported to the lead);
-        # the source tree's configs/ is the same file.
-        return Path(__file__).resolve().parents[1] / "configs" / "riftd.toml"
 
 
 def _merge(into: dict[str, dict[str, Any]], layer: Mapping[str, Mapping[str, Any]]) -> None:

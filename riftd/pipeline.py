@@ -182,6 +182,7 @@ class Pipeline:
         self.rays_total = 0
         self._fps_window: collections.deque[float] = collections.deque(maxlen=64)
         self._frame_listeners: list[Callable[[dict], None]] = []
+        self._renderer_ready = threading.Event()
 
         self._config_version = 0
         self._snapshot_requests: list[tuple[Path, concurrent.futures.Future]] = []
@@ -267,6 +268,13 @@ class Pipeline:
     def _sub_batches(self) -> Iterator[SampleBatch]:
         """Batches from the source, split at frame-slot boundaries so that each slot is latched with
         exactly the samples that arrived by its time (replay); bookkeeping after each is fed."""
+        if self.source.kind == "replay":
+            # A replay's clock starts with its first read: let the renderer finish starting (process,
+            # context, shader compile) first, or a real-time replay would lose its first seconds of
+            # frames to start-up. Live, samples flow at once; this is the only wait on the renderer.
+            while not self._renderer_ready.wait(0.1):
+                if self._stop.is_set():
+                    return
         while not self._stop.is_set():
             try:
                 batch = self.source.read(timeout_s=0.1)
@@ -397,8 +405,11 @@ class Pipeline:
     def _frame_loop(self) -> None:
         renderer = None
         try:
-            if self._renderer_factory is not None and self.config["render.enabled"]:
-                renderer = self._renderer_factory(self.config)
+            try:
+                if self._renderer_factory is not None and self.config["render.enabled"]:
+                    renderer = self._renderer_factory(self.config)
+            finally:
+                self._renderer_ready.set()
             if self._reader_latches or self.source.kind == "replay":
                 self._replay_frames(renderer)
             else:

@@ -140,7 +140,7 @@ def _worker(conn: Any, values: dict[str, Any]) -> None:
             elif op == "read_image":
                 img = np.ascontiguousarray(renderer.read_image())
                 conn.send(("ok", (img.shape, str(img.dtype))))
-                conn.send_bytes(img)
+                conn.send_bytes(memoryview(img).cast("B"))
             elif op == "apply":
                 renderer.apply(Config(msg[1], ["render process"]))
                 conn.send(("ok", None))
