@@ -1,19 +1,20 @@
-"""``--display`` for the pipeline: the presenter on the frame thread, latency from the DK2's FrameID.
+"""``--display`` for the pipeline: the window where the raycaster renders, latency from the DK2's FrameID.
 
-The pipeline (riftd/pipeline.py, F's) calls into one ``PresentStage``:
+Two halves, because the raycaster may live in its own process (riftd.render_stage.RenderProcess):
 
-* ``wrap_renderer_factory(factory)``: on the frame thread, opens the presenter first and builds the
-  renderer on the window's GL context (``factory(config, ctx=presenter.ctx)``), so the raycaster's
-  output texture is presented without a CPU read-back. The wrapped renderer's ``close`` closes the
-  presenter too, on the same thread.
-* ``stage(renderer, record) -> dict``: the pipeline's ``presenter`` hook after each render: presents,
-  fills ``presented``, ``missed_vsync``, ``present_ms``, ``pose_to_dispatch_ms``,
-  ``dispatch_to_present_ms`` and leaves ``latency`` None until the frame's vsync is seen (then the
-  same record dict gets the frame's latency in ms).
-* ``on_open()`` after the source opened: ReadPixel on (live headset only); ``on_batch(batch)`` from the
-  reader thread; ``close()`` at the end: the Display report restored, the frame log closed.
-* ``stats()`` -> ``{"display": ..., "latency": ...}`` for the socket API's ``stats``.
+* ``WindowPresenter`` lives where the GL context lives (the render process, or the frame thread): it
+  opens the window *first* and the renderer is built on ``window.ctx``, so the raycaster's output
+  texture is presented without a CPU read-back; ``present(renderer, index) -> dict`` after each render
+  returns the present timing (plain values, picklable: it crosses the process pipe).
+* ``PresentStage`` lives in the daemon: the pipeline's ``presenter`` hook ``stage(renderer, record,
+  present)`` turns that timing into the frame record's ``presented``, ``missed_vsync``,
+  ``present_ms``, ``pose_to_dispatch_ms``, ``dispatch_to_present_ms`` and ``latency`` (None until the
+  frame's vsync is seen, then filled in the same record dict); ``on_open()`` after the source opened
+  switches ReadPixel on (live headset only), ``on_batch(batch)`` from the reader thread feeds the
+  FrameID stream, ``close()`` restores the Display report and closes the frame log; ``stats()`` ->
+  ``{"display": ..., "latency": ...}`` for the socket API's ``stats``.
 
+``wrap_renderer_factory`` joins both halves for an in-process renderer (tests, --render-inline).
 Latency is measured live only (``source.kind == "hid"``): a replay's FrameIDs belong to the frames of
 the recorded run, which ``riftd replay CAPTURE --latency-report`` analyses from the frame log.
 """
@@ -46,77 +47,137 @@ def add_display_flag(p: Any) -> None:
     )
 
 
+class WindowPresenter:
+    """The render side: a presenter window per ``--display`` (None inside when headless)."""
+
+    def __init__(self, display: str | None, *, hmd_config: str | Path | None = None,
+                 window_size: tuple[int, int] = (960, 540), clock: Callable[[], float] | None = None):
+        from riftd.render.present import open_display
+
+        self.display = display or "none"
+        rotation, portrait = _rotation_settings(hmd_config)
+        kwargs: dict[str, Any] = {"rotation": rotation, "portrait_rotation": portrait}
+        if clock is not None:
+            kwargs["clock"] = clock  # present times on the reports' host clock (time.monotonic live)
+        if self.display == "window":
+            kwargs["size"] = window_size
+        self.presenter = open_display(self.display, **kwargs)
+
+    @property
+    def ctx(self) -> Any:
+        """The context to build the renderer on (None: headless, the renderer makes its own)."""
+        return self.presenter.ctx if self.presenter is not None else None
+
+    def present(self, renderer: Any, index: int) -> dict[str, Any]:
+        if self.presenter is None:
+            return {"presented": False}
+        timing, _ = self.presenter.present(renderer.output_texture, int(index))
+        return {
+            "presented": True,
+            "index": timing.index,
+            "frame_id": timing.frame_id,
+            "t_start": timing.t_start,
+            "t_swap": timing.t_swap,
+            "t_present": timing.t_present,
+            "present_ms": timing.present_ms,
+            "interval_ms": timing.interval_ms,
+            "missed_vsync": timing.missed_vsync,
+            "missed_total": timing.missed_total,
+            "rotation": timing.rotation,
+            "display": self.presenter.stats(),
+        }
+
+    def release_gl(self) -> None:
+        if self.presenter is not None:
+            self.presenter.release_gl()
+
+    def close(self) -> None:
+        if self.presenter is not None:
+            self.presenter.close()
+
+
 class PresentStage:
     def __init__(
         self,
-        display: str,
+        display: str | None,
         source: Any,
         *,
         frame_log: str | Path | None = None,
+        frame_log_meta: dict[str, Any] | None = None,
         hmd_config: str | Path | None = None,
         measure_latency: bool | None = None,
         window_size: tuple[int, int] = (960, 540),
     ):
-        self.display = display or "auto"
+        self.display = display or "none"
         self.source = source
-        self.presenter: Any = None
-        self.open_error: str | None = None
+        self.hmd_config = hmd_config
+        self.window: WindowPresenter | None = None  # in-process renderers only (wrap_renderer_factory)
+        self.window_size = window_size
         self.measure = (getattr(source, "kind", "") == "hid") if measure_latency is None else measure_latency
         self.tracker = LatencyTracker(timing=ScanTiming.from_hmd_config(hmd_config)) if self.measure else None
         self._switch: ReadPixelSwitch | None = None
-        self._frame_log = FrameLogWriter(frame_log, {"display": self.display}) if frame_log else None
-        self._rotation, self._portrait = _rotation_settings(hmd_config)
-        self._window_size = window_size
+        meta = {"display": self.display} | dict(frame_log_meta or {})
+        self._frame_log = FrameLogWriter(frame_log, meta) if frame_log else None
         self._records: collections.OrderedDict[int, dict] = collections.OrderedDict()
         self._records_lock = threading.Lock()
+        self._last_display: dict[str, Any] | None = None
+        self.presented = 0
         if self.tracker is not None:
             self.tracker.listeners.append(self._on_match)
 
-    # -- frame thread ------------------------------------------------------------------------------------
-    def open_presenter(self) -> Any:
-        """Open the window (frame thread). None for headless; DisplayError for an impossible request."""
-        from riftd.render.present import open_display
+    @property
+    def presenter(self) -> Any:
+        return self.window.presenter if self.window is not None else None
 
-        clock = getattr(self.source, "clock", None)
-        kwargs: dict[str, Any] = {"rotation": self._rotation, "portrait_rotation": self._portrait}
-        if callable(clock):
-            kwargs["clock"] = clock  # present times on the reports' host clock: they line up
-        if self.display == "window":
-            kwargs["size"] = self._window_size
-        self.presenter = open_display(self.display, **kwargs)
-        return self.presenter
-
+    # -- in-process renderer (frame thread) ----------------------------------------------------------------
     def wrap_renderer_factory(self, factory: Callable[..., Any] | None) -> Callable[[Any], Any] | None:
+        """``factory(config, ctx=...)`` built on the window's context, on the calling (frame) thread."""
         if factory is None:
             return None
 
         def build(config: Any) -> Any:
-            presenter = self.open_presenter()
-            if presenter is None:
+            clock = getattr(self.source, "clock", None)
+            self.window = WindowPresenter(self.display, hmd_config=self.hmd_config, window_size=self.window_size,
+                                          clock=clock if callable(clock) else None)
+            if self.window.ctx is None:
                 return factory(config)
             try:
-                inner = factory(config, ctx=presenter.ctx)
+                inner = factory(config, ctx=self.window.ctx)
             except BaseException:
-                presenter.close()
+                self.window.close()
                 raise
-            return _PresentedRenderer(inner, presenter)
+            return _PresentedRenderer(inner, self.window)
 
         return build
 
-    def __call__(self, renderer: Any, record: dict) -> dict:
-        p = self.presenter
-        if p is None:
+    # -- the pipeline's presenter hook (frame thread) ------------------------------------------------------
+    def __call__(self, renderer: Any, record: dict, present: dict[str, Any] | None = None) -> dict:
+        """Frame-record keys for one rendered frame. ``present``: the render side's ``WindowPresenter.present``
+        result (from the render process); without it an in-process window presents now."""
+        if present is None:
+            present = record.get("present") if isinstance(record.get("present"), dict) else None
+        if present is None and self.window is not None and renderer is not None:
+            present = self.window.present(renderer, int(record["index"]))
+        if not present or not present.get("presented"):
             return {"presented": False}
-        timing, _ = p.present(renderer.output_texture, int(record["index"]))
+        self.presented += 1
+        self._last_display = present.get("display")
+        t_present = _num(present.get("t_present"))
         t_pose = _num(record.get("t_latch_host", record.get("t")))
         t_dispatch = _num(record.get("t_dispatch_host"))
         if not math.isfinite(t_dispatch) and math.isfinite(t_pose):
             t_dispatch = t_pose + _num(record.get("latch_to_dispatch_ms", math.nan)) / 1e3
-        out = timing.as_record()
-        out.update(timing.stages_ms(t_pose, t_dispatch))
-        out["latency"] = None
-        frame = FrameRecord(int(record["index"]), _num(record.get("t_sample")), t_pose, t_dispatch,
-                            timing.t_present)
+        out = {
+            "presented": True,
+            "missed_vsync": int(present.get("missed_vsync", 0)),
+            "present_ms": _num(present.get("present_ms")),
+            "t_present": t_present,
+            "frame_id": int(record["index"]) % 256,
+            "pose_to_dispatch_ms": (t_dispatch - t_pose) * 1e3,
+            "dispatch_to_present_ms": (t_present - t_dispatch) * 1e3,
+            "latency": None,
+        }
+        frame = FrameRecord(int(record["index"]), _num(record.get("t_sample")), t_pose, t_dispatch, t_present)
         if self._frame_log is not None:
             self._frame_log.write(frame)
         if self.tracker is not None and math.isfinite(frame.t_imu_device_s):
@@ -126,7 +187,7 @@ class PresentStage:
                     self._records.popitem(last=False)
             try:
                 self.tracker.add_frame(frame)
-            except ValueError as exc:  # a repeated index (replay --loop restarting): counted by the log
+            except ValueError as exc:  # a repeated index (a restarted loop): not a frame to match
                 log.debug("latency: %s", exc)
         return out
 
@@ -142,7 +203,7 @@ class PresentStage:
             self.tracker.feed_reports(batch.reports)
 
     def close(self) -> None:
-        """Restore the Display report and close the frame log (the presenter closes with the renderer)."""
+        """Restore the Display report and close the frame log (the window closes with the renderer)."""
         if self._switch is not None:
             self._switch.restore()
             self._switch = None
@@ -158,28 +219,28 @@ class PresentStage:
             record["latency"] = row_ms(row)  # the key exists already: no resize while serialised
 
     def stats(self) -> dict[str, Any]:
-        return {
-            "display": self.presenter.stats() if self.presenter is not None else None,
-            "latency": self.tracker.stats() if self.tracker is not None else None,
-        }
+        display = self._last_display
+        if display is None and self.presenter is not None:
+            display = self.presenter.stats()
+        return {"display": display, "latency": self.tracker.stats() if self.tracker is not None else None}
 
 
 class _PresentedRenderer:
-    """The pipeline's renderer, built on the presenter's context; closing it closes the window too."""
+    """The pipeline's renderer, built on the window's context; closing it closes the window too."""
 
-    def __init__(self, inner: Any, presenter: Any):
+    def __init__(self, inner: Any, window: WindowPresenter):
         self._inner = inner
-        self.presenter = presenter
+        self.window = window
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
     def close(self) -> None:
         try:
-            self.presenter.release_gl()
+            self.window.release_gl()
             self._inner.close()
         finally:
-            self.presenter.close()
+            self.window.close()
 
 
 def _num(v: Any) -> float:

@@ -123,3 +123,28 @@ def test_stage_headless_and_replay(monkeypatch):
     assert stage.stats() == {"display": None, "latency": None}
     stage.on_open()
     stage.close()
+
+
+def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
+    """With the raycaster in its own process the window lives there; the stage gets its timing dict."""
+
+    class Live:
+        kind = "hid"
+
+        def get_feature(self, rid):
+            raise OSError("unplugged")  # ReadPixel cannot be switched on: logged, latency just stays empty
+
+    stage = PresentStage("auto", Live(), frame_log=tmp_path / "f.frames.jsonl")
+    stage.on_open()
+    rec = {"index": 300, "t": 10.0, "t_sample": 4.2, "latch_to_dispatch_ms": 0.5}
+    out = stage(object(), rec, {"presented": True, "t_present": 10.0125, "present_ms": 3.0, "missed_vsync": 1,
+                                "display": {"presented": 1, "missed_vsync": 1}})
+    assert out["presented"] and out["missed_vsync"] == 1 and out["frame_id"] == 44
+    assert out["pose_to_dispatch_ms"] == pytest.approx(0.5) and out["dispatch_to_present_ms"] == pytest.approx(12.0)
+    assert out["latency"] is None
+    assert stage(object(), {"index": 301}, {"presented": False}) == {"presented": False}
+    stage.close()
+    assert stage.stats()["display"] == {"presented": 1, "missed_vsync": 1}
+    assert stage.stats()["latency"]["matched"] == 0
+    frames, _ = read_frame_log(tmp_path / "f.frames.jsonl")
+    assert [f.index for f in frames] == [300] and frames[0].t_imu_device_s == 4.2
