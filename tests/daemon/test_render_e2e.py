@@ -1,0 +1,64 @@
+"""The pipeline with the real raycaster (in its render process, on llvmpipe here): two replays of
+the same capture and config give the same poses and the same GPU-counted rays, frame for frame;
+config.set reaches the render process; snapshots and --out write the rendered frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers.replay import ReplaySource
+
+from riftd import paths
+from riftd.pipeline import Pipeline
+from riftd.render_stage import RenderProcess
+
+pytestmark = pytest.mark.gl
+
+
+def replay(config, frames, out_dir=None, **cfg):
+    if cfg:
+        config.set(cfg)
+    p = Pipeline(ReplaySource(paths.bundled_capture(), speed=0), config, renderer_factory=RenderProcess,
+                 realtime=False, max_frames=frames, out_dir=out_dir)
+    p.start()
+    assert p.wait(300), "replay did not finish"
+    assert p.join(60)
+    assert p.error is None, p.error
+    return p
+
+
+def test_same_capture_and_config_give_the_same_rays(config, tmp_path):
+    # the gallery scene has shadows and mirrors, so its ray counts depend on the pose
+    a = replay(config, 3, out_dir=tmp_path / "a", **{"render.scene": "gallery"})
+    b = replay(config, 3, **{"render.scene": "gallery"})
+    fa, fb = a.recent_frames(10), b.recent_frames(10)
+    assert [f["index"] for f in fa] == [0, 1, 2]
+    for x, y in zip(fa, fb, strict=True):
+        assert x["q"] == y["q"] and x["rays"] == y["rays"]
+    assert fa[0]["rays"]["shadow"] > 0 and fa[0]["rays"]["reflection"] > 0
+    assert len({f["rays"]["shadow"] for f in fa}) > 1 or len({f["rays"]["reflection"] for f in fa}) > 1
+    from PIL import Image
+
+    img = np.asarray(Image.open(tmp_path / "a" / "frame_000002.png"))
+    assert img.shape == (1080, 1920, 3) and img.std() > 5  # an image, not a blank
+    fut = a.request_snapshot(tmp_path / "snap.png")
+    assert fut.result(60) == str(tmp_path / "snap.png")
+    assert np.array_equal(np.asarray(Image.open(tmp_path / "snap.png")), img)
+
+
+def test_runtime_mode_change_reaches_the_render_process(config):
+    p = Pipeline(ReplaySource(paths.bundled_capture(), speed=0), config, renderer_factory=RenderProcess,
+                 realtime=False, max_frames=4)
+    p.start()
+    try:
+        while p.frames < 1 and not p.finished:
+            p.wait(0.05)
+        p.set_config({"render.mode": "full"})
+        assert p.wait(300)
+    finally:
+        p.stop()
+        p.join(60)
+    recs = p.recent_frames(10)
+    full = [r for r in recs if r["mode"] == "full"]
+    assert full and all(r["rays"]["primary"] == 1920 * 1080 for r in full)
+    assert recs[0]["mode"] == "adaptive" and recs[0]["rays"]["primary"] < 1920 * 1080
