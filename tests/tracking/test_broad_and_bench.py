@@ -68,3 +68,32 @@ def test_extreme_case_metrics_flag_failures():
     bad_q[n // 2 :] = np.nan
     bad = bench._case_metrics(bad_q, stream)
     assert not bad["survived"] and bad["recovery_s"] is None
+
+
+def test_broad_motion_through_dk2_capture_and_replay(broad_dir, tmp_path):
+    """Issue 3's acceptance path on a BROAD subset: real motion as a 1 kHz DK2 capture -> ReplaySource
+    -> Tracker -> trace; inclination < 1.5° and heading (after offset) < 5° against the optical truth."""
+    from riftd.drivers.replay import ReplaySource
+
+    from riftd.tracking.trace import batches_from, read_trace, write_trace
+
+    tr = ev.load_broad(broad_dir / "07_undisturbed_fast_rotation_B.hdf5")
+    stop = 14000
+    tr = ev.Trial(
+        tr.name, tr.rate_hz, tr.gyr[:stop], tr.acc[:stop], tr.mag[:stop], tr.q_ref[:stop], tr.movement[:stop]
+    )
+    cap = tmp_path / "broad07.pcapng"
+    truth = bench.broad_to_capture(tr, cap)
+    src = ReplaySource(cap, speed=0)
+    src.open()
+    trk = Tracker("6d", device=src.device)
+    rows = write_trace(batches_from(src), trk, tmp_path / "t.csv")
+    src.close()
+    data = read_trace(tmp_path / "t.csv")
+    assert rows == len(truth["t"]) and trk.counters["fused"] == rows
+    idx = np.rint(data[:, 0] * 1000).astype(int)
+    e = ev.broad_errors(
+        ev.enu_sensor_from_world_head(data[:, 1:]), truth["q_ref"][idx], truth["movement"][idx], True
+    )
+    assert e["n"] > 10000
+    assert e["inclination"] < 1.5 and e["heading"] < 5.0
