@@ -22,9 +22,10 @@ Rules (dk2-hid.md §2.3, §7):
 * Anomalies, each counted in ``stats`` and logged through ``log(kind, message)`` (rate limited there):
   malformed reports (``MalformedReport`` kinds) are skipped; a report with the same counter and
   timestamp as the last accepted one is a duplicate; one that is older (timestamp or counter going back)
-  is out of order and skipped. A clock jump far back (> 1 s) or 8 out-of-order reports in a row mean the
-  device restarted: the stream *resyncs*, continuing its timeline from the last sample plus the host time
-  elapsed (at least n ms), and counts a gap.
+  is out of order and skipped. 8 out-of-order reports in a row mean the device restarted (a single stale
+  report must not move the timeline, so one report is never enough): the stream *resyncs*, continuing its
+  timeline from the last sample plus the host time elapsed (at least n ms), and counts a gap. After
+  ``reset()`` (a reconnect) the first report resyncs at once unless its clock agrees with the host time.
 * Counting identity (without resyncs): samples + dropped_samples == counter span of the accepted reports.
   A reordered report is counted as out of order and, at its successor, as a gap.
 
@@ -47,8 +48,8 @@ from .vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_track
 
 LogFn = Callable[[str, str], None]
 
-REORDER_WINDOW_US = 1_000_000  # a clock further back than this is a device restart, not a reorder
 RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row also mean a restart
+_MAX_HOST_GAP_S = 3600.0  # cap on the host time a resync may add (host clocks can be garbage)
 _RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
 _IN_IDS = (TrackerReport.REPORT_ID, Dk1Report.REPORT_ID)
 
@@ -147,9 +148,10 @@ class SampleStream:
         self._log(f"malformed:{kind}", f"skipped malformed IN report: {detail}")
 
     def _host_dt_us(self, t_host: float) -> int:
+        """Host time since the last accepted report, in us; 0 if unknown or negative, capped at an hour."""
         last = self._last
         dt = t_host - last.t_host if last is not None else 0.0
-        return round(dt * 1e6) if math.isfinite(dt) and dt > 0 else 0
+        return round(min(dt, _MAX_HOST_GAP_S) * 1e6) if math.isfinite(dt) and dt > 0 else 0
 
     def _skip_older(self, what: str, t_host: float) -> bool:
         """Count an out-of-order report; True if the run is long enough to resync on it instead."""
@@ -173,16 +175,15 @@ class SampleStream:
             delta0 = (r.sample_count - end_sc) & 0xFFFF
             m = (d_ts - 1000 * (n + delta0) + 32_768_000) // 65_536_000  # counter wraps the clock implies
             gap = delta0 + 65536 * m
-            if d_ts == 0 and r.sample_count == last.sc_raw:
+            if d_ts == 0 and r.sample_count == last.sc_raw:  # the old clock is alive: not a restart
+                self._ooo_run = 0
                 self._stats.duplicate_reports += 1
                 self._log("duplicate", "skipped duplicate IN report")
                 return
             if self._after_reset and (d_ts <= 0 or gap < 0 or abs(d_ts - self._host_dt_us(t_host)) > 1e6):
                 resync = "after reconnect"
             elif d_ts <= 0 or gap < 0:
-                if d_ts < -REORDER_WINDOW_US:
-                    resync = "clock went back"
-                elif self._skip_older("timestamp went back" if d_ts <= 0 else "counter went back", t_host):
+                if self._skip_older("timestamp went back" if d_ts <= 0 else "counter went back", t_host):
                     resync = "clock went back repeatedly"
                 else:
                     return
@@ -250,6 +251,7 @@ class SampleStream:
             d = _s16(r.timestamp_ms - last.sc_raw)
             gap = _s16(r.timestamp_ms - end_sc)
             if d == 0 and n == last.n:
+                self._ooo_run = 0
                 self._stats.duplicate_reports += 1
                 self._log("duplicate", "skipped duplicate IN report")
                 return

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from riftd.drivers.base import SampleBatch
 from riftd.drivers.dk2.codec import Config, Dk1Report, TrackerReport, encode_report
 from riftd.drivers.dk2.stream import SampleStream
 
@@ -58,7 +59,7 @@ class Recorder:
 def feed_all(reports, log=None, t_host=None):
     s = SampleStream(log=log or Recorder())
     t_host = np.arange(len(reports)) * 1e-3 if t_host is None else t_host
-    batches = [s.feed(r, t) for r, t in zip(reports, t_host, strict=True)]
+    batches = [SampleBatch.empty()] + [s.feed(r, t) for r, t in zip(reports, t_host, strict=True)]
     samples = np.concatenate([b.samples for b in batches])
     reps = np.concatenate([b.reports for b in batches])
     return s, samples, reps
@@ -177,15 +178,16 @@ def test_default_log_is_rate_limited(caplog):
 
 def test_device_restart_resyncs_the_timeline():
     before = stream_of([1] * 5, sc0=1000, ts0=900_000_000)
-    after = stream_of([1] * 5, sc0=7, ts0=50_000)  # clock and counter restarted
-    t_host = np.r_[np.arange(5) * 1e-3, 2.0 + np.arange(5) * 1e-3]
+    after = stream_of([1] * 12, sc0=7, ts0=50_000)  # clock and counter restarted
+    t_host = np.r_[np.arange(5) * 1e-3, 2.0 + np.arange(12) * 1e-3]
     log = Recorder()
     s, smp, _ = feed_all(before + after, log=log, t_host=t_host)
-    assert "resync" in log.kinds() and s.stats.gaps == 1
+    assert log.kinds() == ["out_of_order"] * 7 + ["resync"] and s.stats.gaps == 1
     t = smp["t_device_s"]
     assert np.all(np.diff(t) > 0)
-    assert t[5] == pytest.approx(t[4] + (2.0 - 4e-3))  # continued by the host time elapsed
-    assert len(smp) == 10
+    assert t[5] == pytest.approx(t[4] + (2.007 - 0.004))  # continued by the host time elapsed
+    assert len(smp) == 5 + 5 and s.stats.out_of_order_reports == 7
+    assert smp["sample_count"][5] % 65536 == 14  # the unwrapped counter keeps the raw low bits
 
 
 def test_reset_continues_a_consistent_clock():
@@ -231,9 +233,12 @@ def test_dk1_reports():
 # ------------------------------------------------------------------------------------------------------
 # feed_array must equal feed one by one, on adversarial streams.
 
+SAMPLE_COUNTS = st.sampled_from([1, 1, 1, 2, 2, 3, 7, 254])
 ops = st.lists(
     st.one_of(
-        st.tuples(st.just("ok"), st.sampled_from([1, 1, 1, 2, 2, 3, 7, 254])),
+        st.tuples(st.just("ok"), SAMPLE_COUNTS),
+        st.tuples(st.just("run"), st.lists(SAMPLE_COUNTS, min_size=2, max_size=12)),
+        st.tuples(st.just("run"), st.lists(SAMPLE_COUNTS, min_size=2, max_size=12)),
         st.tuples(st.just("gap"), st.integers(1, 300)),
         st.tuples(st.just("dup"), st.just(0)),
         st.tuples(st.just("swap"), st.just(0)),
@@ -251,11 +256,11 @@ GARBAGE = [b"", b"\x0b\x00\x00", encode_report(Config()), b"\x0b\x00\x00\x00" + 
 def build(ops_list, sc0, ts0):
     reports, sc, ts = [], sc0, ts0
     for op, arg in ops_list:
-        if op == "ok":
-            ts += 1000 * arg
-            reports.append(tracker(sc, arg, ts, frame=(sc // 16, ts - 300), tracking=(sc // 17, ts - 200)))
-            sc += arg
-        elif op in ("gap", "stall"):
+        for n in arg if op == "run" else [arg] if op == "ok" else []:
+            ts += 1000 * n
+            reports.append(tracker(sc, n, ts, frame=(sc // 16, ts - 300), tracking=(sc // 17, ts - 200)))
+            sc += n
+        if op in ("gap", "stall"):
             sc += arg
             ts += 1000 * arg
         elif op == "dup" and reports:
@@ -319,3 +324,123 @@ def test_feed_array_rejects_mismatched_host_times():
     with pytest.raises(ValueError, match="host times"):
         SampleStream().feed_array(np.zeros((3, 64), np.uint8), np.zeros(2))
     assert len(SampleStream().feed_array(np.zeros((0, 64), np.uint8), np.zeros(0))) == 0
+
+
+def _accounted(s: SampleStream) -> int:
+    st_ = s.stats
+    return st_.reports + st_.duplicate_reports + st_.out_of_order_reports + st_.malformed_reports
+
+
+@settings(max_examples=100, deadline=None)
+@given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF))
+def test_every_report_is_accounted_for_exactly_once(ops_list, sc0, ts0):
+    reports = build(ops_list, sc0, ts0)
+    s, smp, rep = feed_all(reports)
+    assert _accounted(s) == len(reports)
+    assert len(rep) == s.stats.reports and len(smp) == s.stats.samples
+    assert smp["t_device_s"][:1].tolist() in ([], [0.0])
+
+
+clean_ops = st.lists(
+    st.one_of(
+        st.tuples(st.just("ok"), st.sampled_from([1, 1, 2, 3, 17, 254])),
+        st.tuples(st.just("run"), st.lists(st.sampled_from([1, 1, 2, 3, 17, 254]), min_size=2, max_size=12)),
+        st.tuples(st.just("gap"), st.integers(1, 300)),
+        st.tuples(st.just("stall"), st.integers(60_000, 200_000)),
+        st.tuples(st.just("dup"), st.just(0)),
+        st.tuples(st.just("swap"), st.just(0)),
+        st.tuples(st.just("garbage"), st.integers(0, 4)),
+    ),
+    min_size=1,
+    max_size=60,
+)
+
+
+@settings(max_examples=100, deadline=None)
+@given(clean_ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF))
+def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_explained(ops_list, sc0, ts0):
+    reports = build(ops_list, sc0, ts0)
+    s, smp, rep = feed_all(reports)
+    if not len(rep):
+        return
+    assert np.all(np.diff(smp["t_device_s"]) > 0)
+    assert np.all(np.diff(smp["sample_count"]) > 0)
+    span = rep["sample_count"][-1] + rep["num_samples"][-1] - rep["sample_count"][0]
+    assert s.stats.samples + s.stats.dropped_samples == span
+    # Every emitted sample sits where the generator put it: 1 ms per sample number (averaged: midpoint).
+    k = smp["sample_count"] - smp["sample_count"][0]
+    expect_ms = k.astype(float)
+    avg = smp["averaged"]
+    if avg.any():  # an averaged slot's counter is its first sample's; it sits n/2 - 1/2 ms later
+        n_of = np.repeat(rep["num_samples"], np.where(rep["num_samples"] >= 2, 2, 1))
+        expect_ms[avg] += (n_of[avg] - 2) / 2.0
+    if avg[0]:
+        expect_ms -= expect_ms[0]
+    assert np.allclose(smp["t_device_s"] * 1e3, expect_ms, atol=1e-6)
+    assert s.stats.gaps == 0 or s.stats.dropped_samples > 0
+
+
+fuzz_report = st.one_of(
+    st.binary(max_size=80),
+    st.builds(lambda sc, n, ts: tracker(sc, n, ts), st.integers(0, 0xFFFF), st.integers(1, 254),
+              st.integers(0, 0xFFFFFFFF)),
+    st.builds(lambda b, i, v: bytes(b[:i]) + bytes([v]) + bytes(b[i + 1:]),
+              st.just(tracker(100, 2, 5_000_000)), st.integers(0, 63), st.integers(0, 255)),
+    st.builds(lambda ts, n: dk1(ts, n), st.integers(0, 0xFFFF), st.integers(0, 255)),
+)  # fmt: skip
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(fuzz_report, max_size=40), st.lists(st.floats(allow_nan=True), min_size=40, max_size=40))
+def test_arbitrary_bytes_never_crash_and_both_paths_agree(reports, hosts):
+    t_host = np.array(hosts[: len(reports)])
+    s1, smp1, rep1 = feed_all(reports, t_host=t_host)
+    s2 = SampleStream(log=Recorder())
+    b = s2.feed_array(list(reports), t_host)
+    assert s1.stats == s2.stats and _accounted(s1) == len(reports)
+    assert _same(smp1, b.samples) and _same(rep1, b.reports)
+
+
+@pytest.mark.parametrize("back_us", [500_000, 100_000_000])
+def test_a_clock_that_goes_back_for_eight_reports_resyncs(back_us):
+    r = stream_of([1] * 4, ts0=200_000_000)
+    stale = tracker(0, 1, 1_000)  # one stale report: skipped, the timeline does not move
+    after = [tracker(4 + k, 1, 200_000_000 - back_us + 1000 * k) for k in range(10)]  # restarted clock
+    log = Recorder()
+    s, smp, _ = feed_all([*r, stale, r[3], *after], log=log)
+    assert s.stats.duplicate_reports == 1  # r[3] again: the stale report did not become the reference
+    assert s.stats.out_of_order_reports == 1 + 7 and s.stats.gaps == 1
+    assert log.kinds().count("resync") == 1
+    assert len(smp) == 4 + 3  # the 8th restarted report resyncs, the next two follow it
+    assert np.all(np.diff(smp["t_device_s"]) > 0)
+
+
+def test_reset_with_a_restarted_clock_resyncs():
+    r = stream_of([1] * 4, ts0=100_000_000)
+    s = SampleStream(log=Recorder())
+    for i, x in enumerate(r):
+        s.feed(x, i * 1e-3)
+    s.reset()
+    b = s.feed(tracker(0, 1, 2_000_000), 0.5)  # device restarted: clock 98 s behind, host says 0.5 s later
+    assert s.stats.gaps == 1 and s.stats.dropped_samples == 0
+    assert b.samples["t_device_s"][0] == pytest.approx(3e-3 + 0.5 - 3e-3)
+
+
+def test_feed_accepts_bytearray_and_memoryview():
+    r = stream_of([2, 1])
+    s = SampleStream(log=Recorder())
+    assert len(s.feed(bytearray(r[0]), 0.0)) == 2
+    assert len(s.feed(memoryview(r[1]), 0.001)) == 1
+
+
+def test_format_switch_between_ordinary_reports_matches_feed():
+    # A DK1 report between two DK2 reports that look like exact successors: the second must resync.
+    r = stream_of([1, 1, 1, 1])
+    reports = [r[0], r[1], dk1(500, 2), r[2], r[3]]
+    t_host = np.arange(5) * 1e-3
+    s1, smp1, rep1 = feed_all(reports, t_host=t_host)
+    s2 = SampleStream(log=Recorder())
+    b = s2.feed_array(reports, t_host)
+    assert s1.stats == s2.stats and s1.stats.gaps == 2  # DK2 -> DK1 -> DK2: two resyncs
+    assert _same(smp1, b.samples) and _same(rep1, b.reports)
+    assert np.all(np.diff(b.samples["t_device_s"]) > 0)
