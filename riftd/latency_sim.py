@@ -15,6 +15,7 @@ the estimator tests; ``FakePanelHid`` (in ``riftd.latency_loop``) uses ``Simulat
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -213,44 +214,47 @@ def truth_present_to_vsync(run: SyntheticRun) -> dict[int, float]:
     return {k: run.panel.shown[k] - run.t_present_device[k] for k in run.panel.shown}
 
 
-class FakeHeadset:
-    """A hidapi-``device``-like DK2 that plays the panel's part in the latency loop, live.
+def _fake_hid_device_class():
+    from riftd.drivers.dk2.fake import FakeHidDevice
 
-    It emits one IN report (id 11, one sample) per millisecond of its own device clock, paced by the host
-    clock it is given, with the (FrameCount, FrameTimestamp, FrameID) of ``SimulatedPanel``. The
-    presentation path tells it what it delivered with ``delivered(green, t_present_host)``: ``green`` is
-    the green value read back from the presented framebuffer's top-left pixel (not riftd's own counter),
-    so the loop checks the pixel that really went out. FrameID reads 0 until ReadPixel is switched on in
-    the Display report, as on the headset. Feature reports are served from the codec's DK2 defaults plus a
-    Display report; every SET is kept in ``feature_sets``. Like hidraw, at most 64 reports wait; older
-    ones are dropped and counted.
+    return FakeHidDevice
+
+
+class FakeHeadset(_fake_hid_device_class()):
+    """B's ``FakeHidDevice`` (a hidapi ``device`` stand-in) that plays the panel's part in the FrameID loop.
+
+    It keeps the base's feature GET/SET handling (SETs of Display 13 are stored and recorded in
+    ``writes``), plugging and keep-alive, and replaces the served IN reports with live ones: one report
+    (id 11, one still sample) per millisecond of its own drifting device clock, paced by the host clock,
+    carrying the (FrameCount, FrameTimestamp, FrameID) of a ``SimulatedPanel``. The presentation path says
+    what it delivered with ``delivered(green, t_present_host)``: ``green`` is read back from the presented
+    framebuffer's top-left pixel (not riftd's own counter), so the loop checks the pixel that really went
+    out. FrameID reads 0 while ReadPixel is off in the Display report, as on the headset. Like hidraw, at
+    most 64 reports wait; older ones are dropped (``dropped``). Works with ``FakeHidModule`` and Dk2Link.
     """
 
     QUEUE = 64
 
-    def __init__(self, delay_s: float, clock=None, skew: float = 80e-6, min_delay_s: float = 50e-6,
-                 seed: int = 0):
+    def __init__(self, delay_s: float, clock=None, skew: float = 80e-6, min_delay_s: float = 50e-6, **kw):
         import time
 
         from riftd.drivers.dk2 import codec
 
+        features = dict(codec.default_feature_reports())
+        display = codec.Display(brightness=255, flags=0x43, persistence=345, total_rows=1920)  # rolling, RP off
+        features[13] = codec.encode_report(display)
+        clock = clock or time.monotonic
+        super().__init__((), features, clock=clock, **kw)
         self._codec = codec
-        self.clock = clock or time.monotonic
-        t0 = self.clock()
-        self.device_clock = DeviceClock(host0=t0 - 1.0, skew=skew)  # the device clock is 1 s ahead
+        t0 = clock()
+        self.device_clock = DeviceClock(host0=t0 - 1.0, skew=skew)  # the device has been up for 1 s
         self.panel = SimulatedPanel(delay_s=delay_s)
         self.min_delay_s = min_delay_s
-        self._rng = np.random.default_rng(seed)
-        self._next_ms = int(np.ceil(float(self.device_clock.device(t0)) * 1e3))
+        self._next_ms = math.ceil(float(self.device_clock.device(t0)) * 1e3)
         self._sample_count = 0
-        self.features: dict[int, bytes] = dict(codec.default_feature_reports())
-        display = codec.Display(brightness=255, flags=0x43, persistence=345, total_rows=1920 + 0)  # rolling
-        self.features[13] = codec.encode_report(display)
-        self.feature_sets: list[bytes] = []
+        self._pending: list[bytes] = []
         self.dropped = 0
         self.delivered_frames = 0
-        self._index = 0
-        self.opened = False
 
     # -- the presentation path's side --------------------------------------------------------------------
     def delivered(self, green: int, t_present_host: float) -> None:
@@ -262,44 +266,15 @@ class FakeHeadset:
     def read_pixel(self) -> bool:
         return self._codec.decode_as(self._codec.Display, self.features[13]).read_pixel
 
-    # -- hidapi device methods ---------------------------------------------------------------------------
-    def open_path(self, path: bytes) -> None:
-        self.opened = True
+    @property
+    def feature_sets(self) -> list[bytes]:
+        return self.sets
 
-    def open(self, vendor_id: int = 0x2833, product_id: int = 0x0021, serial_number: str | None = None) -> None:
-        self.opened = True
-
-    def close(self) -> None:
-        self.opened = False
-
-    def set_nonblocking(self, on: int) -> int:
-        return 0
-
-    def get_manufacturer_string(self) -> str:
-        return "Oculus VR, Inc."
-
-    def get_product_string(self) -> str:
-        return "Rift DK2 (riftd latency fake)"
-
-    def get_serial_number_string(self) -> str:
-        return "FAKELATENCY0"
-
-    def get_feature_report(self, report_id: int, max_length: int) -> list[int]:
-        data = self.features.get(report_id)
-        if data is None:
-            raise OSError(f"fake headset: no feature report {report_id}")
-        return list(data[:max_length])
-
-    def send_feature_report(self, data) -> int:
-        data = bytes(data)
-        self.feature_sets.append(data)
-        self.features[data[0]] = data
-        return len(data)
-
+    # -- IN reports --------------------------------------------------------------------------------------
     def _due(self, now_host: float) -> list[bytes]:
         """Reports whose emission (+ the minimum transport delay) is at or before ``now_host``."""
         t_dev_now = float(self.device_clock.device(now_host - self.min_delay_s))
-        last = int(np.floor(t_dev_now * 1e3))
+        last = math.floor(t_dev_now * 1e3)
         out = []
         if last - self._next_ms >= self.QUEUE:  # the reader fell behind: hidraw keeps the newest 64
             skip = last - self._next_ms - self.QUEUE + 1
@@ -329,8 +304,9 @@ class FakeHeadset:
     def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
         import time
 
-        if not hasattr(self, "_pending"):
-            self._pending: list[bytes] = []
+        self._alive()
+        if self.enforce_keepalive and self._expired():
+            return []  # FW withholds IN reports after the command keep-alive expired
         deadline = self.clock() + max(timeout_ms, 0) / 1e3
         while True:
             self._pending.extend(self._due(self.clock()))
@@ -338,8 +314,9 @@ class FakeHeadset:
                 self.dropped += len(self._pending) - self.QUEUE
                 del self._pending[: len(self._pending) - self.QUEUE]
             if self._pending:
+                self.reads += 1
                 return list(self._pending.pop(0)[:max_length])
-            if self.clock() >= deadline:
+            if (self.nonblocking and timeout_ms <= 0) or self.clock() >= deadline:
                 return []
             time.sleep(2e-4)
 
@@ -360,11 +337,14 @@ class HidFeatures:
 
 
 def latency_loop(presenter, headset: FakeHeadset, texture, seconds: float, fps: float = 75.0,
-                 tracker=None, progress=None):
+                 tracker=None, progress=None, source=None):
     """Run the FrameID loop for ``seconds``: a reader thread decodes the headset's reports with the
     daemon's SampleStream and feeds a LatencyTracker; this thread presents a frame per slot at ``fps``
     with the newest IMU sample's device time as its pose sample, and tells the headset the top-left
     green it read back. ReadPixel is switched on for the run and restored afterwards.
+
+    ``source``: a SensorSource on the headset (e.g. ``Dk2Link(hid_module=FakeHidModule(headset))``, opened)
+    to read through instead of the raw device.
 
     Returns ``(tracker, delivered)`` where ``delivered`` maps frame index -> green read back.
     """
@@ -380,22 +360,28 @@ def latency_loop(presenter, headset: FakeHeadset, texture, seconds: float, fps: 
     stop = threading.Event()
     lock = threading.Lock()
 
+    def next_batch():
+        if source is not None:
+            return source.read(timeout_s=0.05)
+        data = headset.read(64, 50)
+        return stream.feed(bytes(data), headset.clock()) if data else None
+
     def reader() -> None:
         while not stop.is_set():
-            data = headset.read(64, 50)
-            if not data:
+            batch = next_batch()
+            if batch is None:
                 continue
-            t_host = headset.clock()
-            batch = stream.feed(bytes(data), t_host)
             if len(batch.reports):
                 tracker.feed_reports(batch.reports)
             if len(batch.samples):
                 with lock:
                     newest["t"] = float(batch.samples["t_device_s"][-1])
 
+    if source is None and not headset.opened:
+        headset.open_path(headset.path)
     delivered: dict[int, int] = {}
     clock = headset.clock
-    with ReadPixelSwitch(HidFeatures(headset)) as switch:
+    with ReadPixelSwitch(source if source is not None else HidFeatures(headset)) as switch:
         if not switch.changed and switch.error:
             raise RuntimeError(switch.error)
         th = threading.Thread(target=reader, name="latency-loop-reader", daemon=True)

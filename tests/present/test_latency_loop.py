@@ -15,13 +15,13 @@ from riftd.render.present import open_display
 from riftd.latency_sim import FakeHeadset, latency_loop
 
 
-def _run_loop(headset, seconds):
+def _run_loop(headset, seconds, source=None):
     presenter = open_display("window", size=(216, 384))  # small: llvmpipe keeps up with 75 Hz
     try:
         img = np.full((1080, 1920, 3), 90, np.uint8)
         tex = presenter.ctx.texture((1920, 1080), 3, img.tobytes())
         try:
-            return latency_loop(presenter, headset, tex, seconds=seconds)
+            return latency_loop(presenter, headset, tex, seconds=seconds, source=source)
         finally:
             tex.release()
     finally:
@@ -30,7 +30,7 @@ def _run_loop(headset, seconds):
 
 @pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
 def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_thread, delay_ms):
-    headset = FakeHeadset(delay_s=delay_ms * 1e-3, skew=120e-6, seed=int(delay_ms))
+    headset = FakeHeadset(delay_s=delay_ms * 1e-3, skew=120e-6)
     before = headset.features[13]
     tracker, delivered = fresh_thread(_run_loop, headset, 2.0)
     # ReadPixel was on during the run and the previous Display report is back.
@@ -58,3 +58,26 @@ def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_threa
     assert stats["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(delay_ms, abs=1.0)
     # Motion-to-photon adds the render path and half the scan-out on top of the injected delay.
     assert stats["p50"] > delay_ms + 6.5
+
+
+def test_loop_through_the_live_link(x_env, fresh_thread):
+    """The same loop through B's Dk2Link on a FakeHidModule: keep-alive, feature reads, ReadPixel via
+    the link's get_feature/set_feature, restored before the link closes."""
+    from riftd.drivers.dk2.fake import FakeHidModule
+    from riftd.drivers.dk2.link import Dk2Link
+
+    headset = FakeHeadset(delay_s=0.013)
+    before = headset.features[13]
+    link = Dk2Link(hid_module=FakeHidModule(headset))
+    link.open()
+    try:
+        tracker, _ = fresh_thread(_run_loop, headset, 1.5, link)
+    finally:
+        link.close()
+    assert headset.features[13] == before
+    assert [decode_as(Display, s).read_pixel for s in headset.sets if s[0] == 13] == [True, False]
+    m = tracker.matches()
+    settled = m[m["t_vsync_device_s"] > m["t_vsync_device_s"][0] + 0.5]
+    assert len(settled) > 30
+    err = settled["present_to_vsync_s"] - 0.013
+    assert np.all(np.abs(err) < 1e-3), (err.min(), err.max())

@@ -37,6 +37,7 @@ class _Renderer:
 def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, tmp_path):
     delay = 13e-3
     headset = FakeHeadset(delay_s=delay)
+    headset.open_path(headset.path)
     before = headset.features[13]
     stage = PresentStage("window", _Source(headset), frame_log=tmp_path / "run.frames.jsonl",
                          window_size=(216, 384))
