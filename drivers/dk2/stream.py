@@ -50,6 +50,7 @@ LogFn = Callable[[str, str], None]
 
 RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row also mean a restart
 _MAX_HOST_GAP_S = 3600.0  # cap on the host time a resync may add (host clocks can be garbage)
+_BLOCK = 4096  # feed_array works in blocks this size: the intermediates stay in cache
 _RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
 _IN_IDS = (TrackerReport.REPORT_ID, Dk1Report.REPORT_ID)
 
@@ -311,6 +312,13 @@ class SampleStream:
         t_host = np.asarray(t_host_s, np.float64).reshape(-1)
         if len(t_host) != len(arr):
             raise ValueError(f"{len(arr)} reports but {len(t_host)} host times")
+        if len(arr) <= _BLOCK:
+            return self._feed_block(arr, lengths, t_host)
+        parts = [self._feed_block(arr[i : i + _BLOCK], lengths[i : i + _BLOCK], t_host[i : i + _BLOCK])
+                 for i in range(0, len(arr), _BLOCK)]  # fmt: skip
+        return SampleBatch(np.concatenate([p.samples for p in parts]), np.concatenate([p.reports for p in parts]))
+
+    def _feed_block(self, arr: np.ndarray, lengths: np.ndarray, t_host: np.ndarray) -> SampleBatch:
         if len(arr) == 0:
             return SampleBatch.empty()
         d = decode_tracker_array(arr, lengths)

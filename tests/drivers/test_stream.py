@@ -444,3 +444,18 @@ def test_format_switch_between_ordinary_reports_matches_feed():
     assert s1.stats == s2.stats and s1.stats.gaps == 2  # DK2 -> DK1 -> DK2: two resyncs
     assert _same(smp1, b.samples) and _same(rep1, b.reports)
     assert np.all(np.diff(b.samples["t_device_s"]) > 0)
+
+
+def test_feed_array_in_blocks_matches_feed(monkeypatch):
+    from riftd.drivers.dk2 import stream as stream_mod
+
+    monkeypatch.setattr(stream_mod, "_BLOCK", 5)
+    plan = [("run", [1, 2, 1, 1, 3, 1]), ("dup", 0), ("garbage", 1), ("gap", 9), ("run", [2, 2, 254, 1]),
+            ("swap", 0), ("run", [1] * 13), ("dk1", 2), ("run", [1, 1])]  # fmt: skip
+    reports = build(plan, 65000, (1 << 32) - 20_000)
+    t_host = np.arange(len(reports)) * 1e-3
+    s1, smp1, rep1 = feed_all(reports, t_host=t_host)
+    s2 = SampleStream(log=Recorder())
+    b = s2.feed_array(reports, t_host)
+    assert len(reports) > 5 * 5 and s1.stats == s2.stats
+    assert _same(smp1, b.samples) and _same(rep1, b.reports)
