@@ -1,0 +1,128 @@
+"""`riftd bench latency`: the FrameID loop with injected scan-out delays, measured like a real DK2 run.
+
+For each injected delay a window is presented (a private Xvfb when there is no display and Xvfb is
+installed), a ``FakeHeadset`` echoes the green of the top-left pixel it read back from each presented
+frame with that delay on its own drifting clock, and riftd's estimator recovers the delay through the
+clock mapping. ``--synthetic`` runs the numpy-only simulation (jitter, stalls, wrap) instead.
+Prints a table and writes ``latency_bench.json`` (+ one histogram per delay) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def add_parser(bsub):
+    p = bsub.add_parser("latency", help="FrameID latency loop: injected scan-out delays vs measured")
+    p.add_argument("--delays", default="5,13,30", help="injected scan-out delays in ms (default 5,13,30)")
+    p.add_argument("--seconds", type=float, default=4.0, help="seconds per delay (default 4)")
+    p.add_argument("--synthetic", action="store_true", help="numpy simulation only (no window, no GL)")
+    p.add_argument("--out", metavar="DIR", default="bench-latency", help="report folder (default bench-latency)")
+    p.set_defaults(func=run)
+
+
+@contextlib.contextmanager
+def _display():
+    """$DISPLAY as it is, or a private Xvfb for the duration."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        yield os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        return
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        raise SystemExit("riftd bench latency: no display server and no Xvfb (apt-get install xvfb), or use --synthetic")
+    r, w = os.pipe()
+    proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", "1024x1024x24", "-nolisten", "tcp"],
+                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(w)
+    with os.fdopen(r) as f:
+        number = f.readline().strip()
+    os.environ["DISPLAY"] = f":{number}"
+    try:
+        yield os.environ["DISPLAY"]
+    finally:
+        del os.environ["DISPLAY"]
+        proc.terminate()
+        proc.wait(5)
+
+
+def _row(delay_ms: float, tracker, extra: dict) -> dict:
+    m = tracker.matches()
+    stats = tracker.stats()
+    settled = m[m["t_vsync_device_s"] > (m["t_vsync_device_s"][0] + 0.5 if len(m) else 0)]
+    err = (settled["present_to_vsync_s"] - delay_ms * 1e-3) * 1e3
+    return {
+        "injected_ms": delay_ms,
+        "matched": stats["matched"],
+        "present_to_vsync_p50_ms": stats["stages"]["present_to_vsync_ms"]["p50"],
+        "max_abs_error_ms": float(np.max(np.abs(err))) if err.size else None,
+        "motion_to_photon_p50_ms": stats["p50"],
+        "motion_to_photon_p99_ms": stats["p99"],
+        "skew_ppm": stats["clock"].get("skew_ppm"),
+        "counters": stats["counters"],
+        **extra,
+    }
+
+
+def run(args) -> int:
+    from riftd.latency import plot_histogram
+
+    try:
+        delays = [float(x) for x in args.delays.split(",") if x.strip()]
+    except ValueError:
+        print(f"riftd bench latency: --delays wants numbers in ms, got {args.delays!r}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    if args.synthetic:
+        from riftd.latency import analyze
+        from riftd.latency_sim import synthetic_run
+
+        for i, d in enumerate(delays):
+            print(f"[{i + 1}/{len(delays)}] synthetic {d:g} ms ...", file=sys.stderr)
+            run_ = synthetic_run(d * 1e-3, seconds=max(args.seconds, 3.0), seed=i)
+            tracker = analyze(run_.reports, run_.frames)
+            rows.append(_row(d, tracker, {"mode": "synthetic"}))
+            plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
+    else:
+        from riftd.latency_sim import FakeHeadset, latency_loop
+        from riftd.render.present import open_display
+
+        with _display() as disp:
+            p = open_display("window", size=(216, 384))
+            try:
+                tex = p.ctx.texture((1920, 1080), 3, np.full((1080, 1920, 3), 90, np.uint8).tobytes())
+                for i, d in enumerate(delays):
+                    print(f"[{i + 1}/{len(delays)}] window loop {d:g} ms for {args.seconds:g} s on {disp} ...",
+                          file=sys.stderr)
+                    headset = FakeHeadset(delay_s=d * 1e-3, skew=120e-6)
+                    tracker, delivered = latency_loop(p, headset, tex, seconds=args.seconds)
+                    rows.append(_row(d, tracker, {"mode": "window", "delivered": len(delivered),
+                                                  "reports_dropped": headset.dropped,
+                                                  "renderer": p.ctx.info.get("GL_RENDERER")}))
+                    plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
+                tex.release()
+            finally:
+                p.close()
+    machine = f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+    (out / "latency_bench.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
+    print(f"riftd bench latency ({rows[0]['mode'] if rows else '-'}; {machine})")
+    print(f"{'injected':>9} {'matched':>8} {'measured p50':>13} {'max |err|':>10} {'MTP p50':>8} {'MTP p99':>8} {'skew':>8}")
+    ok = True
+    for r in rows:
+        err = r["max_abs_error_ms"]
+        ok &= err is not None and err < 1.0
+        print(f"{r['injected_ms']:>7.1f}ms {r['matched']:>8} {r['present_to_vsync_p50_ms'] or float('nan'):>11.3f}ms "
+              f"{err if err is not None else float('nan'):>8.3f}ms {r['motion_to_photon_p50_ms'] or float('nan'):>6.1f}ms "
+              f"{r['motion_to_photon_p99_ms'] or float('nan'):>6.1f}ms {r['skew_ppm'] or 0:>+6.0f}ppm")
+    print(f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'}; report in {out}")
+    return 0 if ok else 1
