@@ -46,6 +46,8 @@ log = logging.getLogger("riftd.pipeline")
 
 #: Keys of a frame record that the presentation path (issue 6) fills; None until a presenter runs.
 PRESENT_KEYS = ("presented", "missed_vsync", "present_ms")
+#: Seconds between attempts to open a live headset that was not there at start.
+LIVE_OPEN_RETRY_S = 1.0
 #: Latched-but-unrendered slots kept at most (speed 0 with --loop could otherwise grow forever).
 MAX_PENDING_LATCHES = 100_000
 
@@ -193,9 +195,15 @@ class Pipeline:
 
     def start(self) -> None:
         """Open the source, build the tracker and start the threads. Raises SensorError on open."""
-        self.source.open()
-        self._tracker = self._tracker_factory(self.config, self.source.device)
-        self.tracker = _LockedTracker(self._tracker, self._lock)
+        try:
+            self.source.open()
+            self._make_tracker()
+        except SensorError as exc:
+            if self.source.kind == "replay":
+                raise
+            # No headset (yet): serve that fact and keep trying; never make up a pose meanwhile.
+            self.error = str(exc)
+            log.warning("%s (retrying every %g s)", exc, LIVE_OPEN_RETRY_S)
         self.started_wall = time.monotonic()
         for name, target in (("riftd-reader", self._read_loop), ("riftd-frames", self._frame_loop),
                              ("riftd-writer", self._write_loop)):
@@ -233,7 +241,29 @@ class Pipeline:
         """``fn(record)`` is called on the frame thread after each frame; it must not block."""
         self._frame_listeners.append(fn)
 
+    def _make_tracker(self) -> None:
+        tracker = self._tracker_factory(self.config, self.source.device)
+        self.tracker = _LockedTracker(tracker, self._lock)
+        self._tracker = tracker
+
     # ----------------------------------------------------------------- reader thread
+
+    def _open_live(self) -> bool:
+        """Retry opening a live source that was absent at start; True once it is open."""
+        while self._tracker is None:
+            if self._stop.wait(LIVE_OPEN_RETRY_S):
+                return False
+            try:
+                self.source.open()
+            except SensorError as exc:
+                if str(exc) != self.error:
+                    log.warning("%s", exc)
+                self.error = str(exc)
+                continue
+            self._make_tracker()
+            self.error = None
+            log.info("headset found: %s", getattr(self.source.device, "serial", None) or "DK2")
+        return True
 
     @property
     def _reader_latches(self) -> bool:
@@ -241,6 +271,8 @@ class Pipeline:
 
     def _read_loop(self) -> None:
         try:
+            if not self._open_live():
+                return
             batches = self._sub_batches()
             if self._trace_out is not None:
                 from riftd.tracking.trace import write_trace

@@ -106,7 +106,7 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
     """Start the pipeline (and the server), wait for its end or a signal, stop everything cleanly.
 
     ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
-    Returns the exit code: 0 (also after a clean stop by signal), 1 if the pipeline reported an error.
+    Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
     """
     from riftd.drivers.base import SensorError
     from riftd.server import Server, ServerError, sd_notify, systemd_listen_socket
@@ -146,8 +146,9 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
             if cleanup:
                 cleanup()
             log.info("stopped", extra={"fields": {"seconds": round(time.monotonic() - t0, 3)}})
-    if stop.signum is not None:
+    if stop.signum is not None:  # asked to stop: a clean stop, whatever state the headset was in
         log.info("stopped by signal", extra={"fields": {"signal": signal.Signals(stop.signum).name}})
+        return 0
     return 1 if pipeline.error else 0
 
 
