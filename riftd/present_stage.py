@@ -68,11 +68,19 @@ class WindowPresenter:
         """The context to build the renderer on (None: headless, the renderer makes its own)."""
         return self.presenter.ctx if self.presenter is not None else None
 
-    def present(self, renderer: Any, index: int) -> dict[str, Any]:
+    def now(self) -> float:
+        """The presenter's clock (call it just before dispatching the render, for ``t_dispatch``)."""
+        return self.presenter.clock() if self.presenter is not None else math.nan
+
+    def present(self, renderer: Any, index: int, t_dispatch: float | None = None) -> dict[str, Any]:
+        """Present the renderer's output texture as frame ``index``. ``t_dispatch``: ``now()`` before the
+        render was dispatched, so dispatch-to-present is measured on one clock in one process."""
         if self.presenter is None:
             return {"presented": False}
         timing, _ = self.presenter.present(renderer.output_texture, int(index))
+        d2p = (timing.t_present - t_dispatch) * 1e3 if t_dispatch is not None else None
         return {
+            "dispatch_to_present_ms": d2p,
             "presented": True,
             "index": timing.index,
             "frame_id": timing.frame_id,
@@ -167,14 +175,22 @@ class PresentStage:
         t_dispatch = _num(record.get("t_dispatch_host"))
         if not math.isfinite(t_dispatch) and math.isfinite(t_pose):
             t_dispatch = t_pose + _num(record.get("latch_to_dispatch_ms", math.nan)) / 1e3
+        # Durations from one clock each: latch -> dispatch as the frame loop timed it, dispatch -> present
+        # as the render side timed it (a replay's source clock is the capture's, not the window's).
+        p2d = _num(record.get("latch_to_dispatch_ms"))
+        if not math.isfinite(p2d):
+            p2d = (t_dispatch - t_pose) * 1e3
+        d2p = _num(present.get("dispatch_to_present_ms"))
+        if not math.isfinite(d2p):
+            d2p = (t_present - t_dispatch) * 1e3
         out = {
             "presented": True,
             "missed_vsync": int(present.get("missed_vsync", 0)),
             "present_ms": _num(present.get("present_ms")),
             "t_present": t_present,
             "frame_id": int(record["index"]) % 256,
-            "pose_to_dispatch_ms": (t_dispatch - t_pose) * 1e3,
-            "dispatch_to_present_ms": (t_present - t_dispatch) * 1e3,
+            "pose_to_dispatch_ms": p2d if math.isfinite(p2d) else None,
+            "dispatch_to_present_ms": d2p if math.isfinite(d2p) else None,
             "latency": None,
         }
         frame = FrameRecord(int(record["index"]), _num(record.get("t_sample")), t_pose, t_dispatch, t_present)
