@@ -394,7 +394,7 @@ class MatchCounters:
     repeated_vsyncs: int = 0  # a vsync showed the same FrameID as the one before: no new frame ready
     unmatched_vsyncs: int = 0  # FrameID of no known frame (ReadPixel off, another program drew, stale)
     frames_not_shown: int = 0  # frames replaced before any vsync scanned them out
-    frames_dropped_unmatched: int = 0  # frames waiting too long for a vsync (no FrameID stream)
+    frames_dropped_unmatched: int = 0  # frames no vsync showed within max_age_s (no FrameID stream?)
     ambiguous_matches: int = 0  # frame first seen right after unreported vsyncs: its start is unknown
 
     def as_dict(self) -> dict[str, int]:
@@ -457,6 +457,7 @@ class FrameMatcher:
         out: list[tuple] = []
         while self._vsyncs:
             count, t_v, fid, gap = self._vsyncs[0]
+            self._prune(t_v)
             if fid == self._last_vsync_id and self._last_match_row is not None:
                 # The matched frame is still on. (After an unmatched vsync the same id is searched again:
                 # the stale pre-vsync FrameID of a fresh stream must not hide the first real frame.)
@@ -499,20 +500,25 @@ class FrameMatcher:
         return not self._frames or (self._frames[-1].t_imu_device_s > t_v - self.max_age_s)
 
     def _candidate(self, fid: int, t_v: float) -> FrameRecord | None:
-        present_limit = math.inf
+        # Frames are in time order: the scan stops at the first one older than max_age_s, so it covers
+        # about a second of frames whatever the backlog (a FrameID that never matches costs little).
         for f in reversed(self._frames):
-            if f.frame_id != fid or not f.presented:
-                continue
-            if f.t_imu_device_s >= t_v:
-                continue
             if t_v - f.t_imu_device_s > self.max_age_s:
                 return None
+            if f.frame_id != fid or not f.presented or f.t_imu_device_s >= t_v:
+                continue
             if self.clock.ready and math.isfinite(f.t_present_host_s):
-                present_limit = t_v + self.slack_s
-                if self.clock.to_device(f.t_present_host_s) > present_limit:
+                if self.clock.to_device(f.t_present_host_s) > t_v + self.slack_s:
                     continue
             return f
         return None
+
+    def _prune(self, t_v: float) -> None:
+        """Frames too old for this vsync are too old for every later one: they were never scanned out
+        (or their FrameIDs never came back)."""
+        while self._frames and t_v - self._frames[0].t_imu_device_s > self.max_age_s:
+            self._frames.popleft()
+            self.counters.frames_dropped_unmatched += 1
 
     def _measure(self, f: FrameRecord, count: int, t_v: float) -> tuple:
         to_dev = self.clock.to_device

@@ -267,3 +267,17 @@ def test_latency_report_errors_name_the_file(tmp_path):
     frame_log_path(cap).write_text('{"riftd_frame_log": 1}\n')
     with pytest.raises(UserError, match=r"run\.pcapng"):
         report(cap)
+
+
+def test_readpixel_off_gives_no_false_matches_and_bounded_memory():
+    """FrameID stuck at 0 (ReadPixel off, or another program drawing): at most the first frame with id 0
+    matches; every later vsync is a repeat and the unmatched frames are pruned, not kept."""
+    m = FrameMatcher(max_pending_frames=100_000)
+    dt = [("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1")]
+    out = []
+    for k in range(3000):  # 40 s at 75 Hz: frame ids wrap through 0 eleven times
+        out += m.add_frame(FrameRecord(k, k / 75))
+        out += m.add_vsyncs(np.array([(k + 1, k / 75 + 0.02, 0)], dtype=dt))
+    assert len(out) <= 1
+    assert m.counters.repeated_vsyncs >= 2990
+    assert len(m._frames) <= 80  # about max_age_s worth of frames, not 3000
