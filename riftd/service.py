@@ -114,7 +114,7 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
     server = None
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:
-        server = Server(pipeline, socket, listen_sock=listen)
+        server = Server(pipeline, None if listen else socket, listen_sock=listen)
     with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
         try:
             pipeline.start()
