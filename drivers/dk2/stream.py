@@ -325,20 +325,29 @@ class SampleStream:
         ok = d["error"] == 0
         sc = d["sample_count"].astype(np.int64)
         n = d["num_samples"].astype(np.int64)
-        # Each valid row compared with the previous valid row: is it an ordinary successor?
+        # Each valid row compared with the previous valid row (the first one with the stream's last accepted
+        # report, if that is a DK2 report): is it an ordinary successor?
         idx = np.flatnonzero(ok)
         run = np.zeros(len(arr), bool)
         deltas = {k: np.zeros(len(arr), np.int64) for k in ("ts", "fts", "tts")}
-        if len(idx) > 1:
-            contiguous = len(idx) == len(arr)  # the common case: slices instead of gathers
-            cur = slice(1, None) if contiguous else idx[1:]
-            prev = slice(None, -1) if contiguous else idx[:-1]
+        last = self._last
+        chain = last is not None and last.fmt == 11 and not self._after_reset
+        if len(idx):
+            sel = slice(None) if len(idx) == len(arr) else idx  # the common case: no gathers
             for key, col in (("ts", "timestamp_us"), ("fts", "frame_timestamp_us"),
                              ("tts", "tracking_timestamp_us")):  # fmt: skip
-                v = d[col].astype(np.int64)
-                deltas[key][cur] = ((v[cur] - v[prev] + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
-            dts = deltas["ts"][cur]
-            run[cur] = (dts > 0) & (dts <= _RUN_MAX_DT_US) & (sc[cur] == ((sc[prev] + n[prev]) & 0xFFFF))
+                v = d[col][sel].astype(np.int64)
+                prev = np.empty_like(v)
+                prev[0] = getattr(last, key + "_raw") if chain else 0
+                prev[1:] = v[:-1]
+                deltas[key][sel] = ((v - prev + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+            scv, nv = sc[sel], n[sel]
+            expect = np.empty_like(scv)
+            expect[0] = last.sc_raw + last.n if chain else 0
+            expect[1:] = scv[:-1] + nv[:-1]
+            dts = deltas["ts"][sel]
+            run[sel] = (dts > 0) & (dts <= _RUN_MAX_DT_US) & (scv == (expect & 0xFFFF))
+            run[idx[0]] &= chain
         # Rows that break a run: everything not an ordinary successor (malformed, DK1, anomalies, firsts).
         breaks = np.flatnonzero(~run)
         chunks: list[SampleBatch] = []
@@ -368,6 +377,9 @@ class SampleStream:
                 self._malformed(kind, _error_detail(kind, arr[i], int(lengths[i])))
             i += 1
         chunks.append(self._flush())
+        chunks = [c for c in chunks if len(c.reports)] or chunks[-1:]
+        if len(chunks) == 1:
+            return chunks[0]
         return SampleBatch(np.concatenate([c.samples for c in chunks]), np.concatenate([c.reports for c in chunks]))
 
     def _run_dk2(self, d: np.ndarray, t_host: np.ndarray, sc: np.ndarray, n: np.ndarray, deltas: dict) -> SampleBatch:

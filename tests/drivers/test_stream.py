@@ -459,3 +459,23 @@ def test_feed_array_in_blocks_matches_feed(monkeypatch):
     b = s2.feed_array(reports, t_host)
     assert len(reports) > 5 * 5 and s1.stats == s2.stats
     assert _same(smp1, b.samples) and _same(rep1, b.reports)
+
+
+@pytest.mark.parametrize("host_gap_s", [0.001, 10.0])
+def test_reset_between_arrays_matches_feed(host_gap_s):
+    # After a reconnect the next report looks like an ordinary successor by its counter and clock; it
+    # continues the timeline only if the host time agrees (0.001 s), else it resyncs (10 s).
+    reports = stream_of([1] * 8)
+    t_host = np.arange(8) * 1e-3
+    t_host[4:] += host_gap_s
+    s1, s2 = SampleStream(log=Recorder()), SampleStream(log=Recorder())
+    out1 = [s1.feed(r, t) for r, t in zip(reports[:4], t_host[:4], strict=True)]
+    out2 = [s2.feed_array(reports[:4], t_host[:4])]
+    s1.reset()
+    s2.reset()
+    out1 += [s1.feed(r, t) for r, t in zip(reports[4:], t_host[4:], strict=True)]
+    out2.append(s2.feed_array(reports[4:], t_host[4:]))
+    smp1 = np.concatenate([b.samples for b in out1])
+    smp2 = np.concatenate([b.samples for b in out2])
+    assert s1.stats == s2.stats and _same(smp1, smp2)
+    assert s1.stats.gaps == (0 if host_gap_s < 1 else 1)
