@@ -479,3 +479,18 @@ def test_reset_between_arrays_matches_feed(host_gap_s):
     smp2 = np.concatenate([b.samples for b in out2])
     assert s1.stats == s2.stats and _same(smp1, smp2)
     assert s1.stats.gaps == (0 if host_gap_s < 1 else 1)
+
+
+def test_dk1_duplicates_out_of_order_and_gaps():
+    reports = [dk1(65530, 3), dk1(65530, 3), dk1(65533, 3), dk1(65531, 1), dk1(2, 1), dk1(3, 2)]
+    s, smp, _ = feed_all(reports)
+    assert s.stats.duplicate_reports == 1 and s.stats.out_of_order_reports == 1
+    assert s.stats.dropped_samples == 2 and s.stats.gaps == 1  # 65536 and 65537 (0 and 1) never came
+    assert list(smp["sample_count"]) == [*range(65530, 65536), 65538, 65539, 65540]
+    assert np.allclose(smp["t_device_s"] * 1e3, smp["sample_count"] - 65530)
+
+
+def test_windows_n_plus_one_reports_are_accepted():
+    r = stream_of([1, 2])
+    s, smp, _ = feed_all([r[0] + b"\0", dk1(1, 1).ljust(64, b"\0"), r[1] + b"\0"])
+    assert s.stats.malformed_reports == 0 and s.stats.reports == 3 and len(smp) == 4
