@@ -48,7 +48,7 @@ from .vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_track
 
 LogFn = Callable[[str, str], None]
 
-RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row also mean a restart
+RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row mean the device restarted
 _MAX_HOST_GAP_S = 3600.0  # cap on the host time a resync may add (host clocks can be garbage)
 _BLOCK = 4096  # feed_array works in blocks this size: the intermediates stay in cache
 _RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
@@ -88,8 +88,7 @@ class _RateLimitedLog:
 class _Last:
     """Raw and unwrapped fields of the last accepted report."""
 
-    __slots__ = ("fc_raw", "fc_u", "fmt", "fts_raw", "fts_u", "n", "sc_raw", "sc_u", "t_host",
-                 "tc_raw", "tc_u", "ts_raw", "ts_u", "tts_raw", "tts_u")  # fmt: skip
+    __slots__ = ("fmt", "fts_raw", "fts_u", "n", "sc_raw", "sc_u", "t_host", "ts_raw", "ts_u", "tts_raw", "tts_u")
 
     def __init__(self, **kw: int | float) -> None:
         for k, v in kw.items():
@@ -154,7 +153,7 @@ class SampleStream:
         dt = t_host - last.t_host if last is not None else 0.0
         return round(min(dt, _MAX_HOST_GAP_S) * 1e6) if math.isfinite(dt) and dt > 0 else 0
 
-    def _skip_older(self, what: str, t_host: float) -> bool:
+    def _skip_older(self, what: str) -> bool:
         """Count an out-of-order report; True if the run is long enough to resync on it instead."""
         if self._ooo_run + 1 >= RESYNC_AFTER_OUT_OF_ORDER:
             return True
@@ -184,7 +183,7 @@ class SampleStream:
             if self._after_reset and (d_ts <= 0 or gap < 0 or abs(d_ts - self._host_dt_us(t_host)) > 1e6):
                 resync = "after reconnect"
             elif d_ts <= 0 or gap < 0:
-                if self._skip_older("timestamp went back" if d_ts <= 0 else "counter went back", t_host):
+                if self._skip_older("timestamp went back" if d_ts <= 0 else "counter went back"):
                     resync = "clock went back repeatedly"
                 else:
                     return
@@ -259,7 +258,7 @@ class SampleStream:
             if self._after_reset and (d <= 0 or gap < 0):
                 resync = "after reconnect"
             elif d <= 0 or gap < 0:
-                if self._skip_older("DK1 counter went back", t_host):
+                if self._skip_older("DK1 counter went back"):
                     resync = "DK1 counter went back repeatedly"
                 else:
                     return
