@@ -15,7 +15,8 @@ from riftd.drivers.dk2.stream import SampleStream
 
 
 def value(k: int) -> tuple[float, float, float]:
-    """A distinct, exactly representable vector for sample number k."""
+    """A distinct, exactly representable vector for sample number k (mod 2^16, as the device counts)."""
+    k &= 0xFFFF
     return ((k % 50000) / 1e4, -(k % 7) / 1e4, 1.0)
 
 
@@ -377,6 +378,10 @@ def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_
     if avg[0]:
         expect_ms -= expect_ms[0]
     assert np.allclose(smp["t_device_s"] * 1e3, expect_ms, atol=1e-6)
+    # ... and carries the values the generator encoded for its sample number (exactly).
+    single = ~avg
+    assert [tuple(a) for a in smp["accel"][single]] == [value(int(k)) for k in smp["sample_count"][single]]
+    assert np.array_equal(smp["accel"][avg], np.full((int(avg.sum()), 3), 9.0))
     assert s.stats.gaps == 0 or s.stats.dropped_samples > 0
 
 
