@@ -45,7 +45,7 @@ from riftd.logs import RateLimitedLog
 log = logging.getLogger("riftd.pipeline")
 
 #: Keys of a frame record that the presentation path (issue 6) fills; None until a presenter runs.
-PRESENT_KEYS = ("presented", "missed_vsync", "present_ms")
+PRESENT_KEYS = ("presented", "missed_vsync", "present_ms", "latency")
 #: Seconds between attempts to open a live headset that was not there at start.
 LIVE_OPEN_RETRY_S = 1.0
 #: Latched-but-unrendered slots kept at most (speed 0 with --loop could otherwise grow forever).
@@ -63,6 +63,7 @@ class Latch:
     t_display: float  # device time the pose was predicted to
     samples: int  # samples fed to the tracker when latched
     latched_wall: float  # time.perf_counter() at latch, for pose-to-dispatch timing
+    t_latch_host: float  # source clock at latch
 
 
 class _LockedTracker:
@@ -121,9 +122,14 @@ class Pipeline:
 
     ``renderer_factory(config)`` is called on the frame thread and returns an object with
     ``render(q, eye_positions, gaze) -> FrameStats``, ``read_image()``, ``apply(config)`` and
-    ``close()`` (see :class:`riftd.render_stage.RaycastRenderer`); ``None`` ticks frames without
-    raycasting (``--no-render``). ``presenter`` (issue 6) is called on the frame thread after each
-    render as ``presenter(renderer, record) -> dict`` and its keys are merged into the record.
+    ``close()`` (see :class:`riftd.render_stage.RenderProcess`); ``None`` ticks frames without
+    raycasting (``--no-render``).
+
+    ``stage`` (issue 6, :class:`riftd.present_stage.PresentStage`): ``stage.on_open()`` after the
+    source opened, ``stage.on_batch(batch)`` on the reader thread for every batch, ``stage(renderer,
+    record, present)`` on the frame thread after each render (its keys are merged into the record;
+    ``present`` is the render process's present timing), ``stage.stats()`` merged into ``stats()``,
+    ``stage.close()`` before the source closes.
     """
 
     def __init__(
@@ -137,7 +143,7 @@ class Pipeline:
         max_frames: int | None = None,
         out_dir: Path | None = None,
         trace_out: Any = None,
-        presenter: Callable[[Any, dict], dict] | None = None,
+        stage: Any = None,
     ):
         self.source = source
         self.config = config
@@ -147,7 +153,7 @@ class Pipeline:
         self.max_frames = max_frames
         self.out_dir = Path(out_dir) if out_dir else None
         self._trace_out = trace_out
-        self._presenter = presenter
+        self._stage = stage
         self._faults = RateLimitedLog(log)
 
         self._lock = threading.Lock()  # the tracker
@@ -198,6 +204,7 @@ class Pipeline:
         try:
             self.source.open()
             self._make_tracker()
+            self._stage_opened()
         except SensorError as exc:
             if self.source.kind == "replay":
                 raise
@@ -226,6 +233,11 @@ class Pipeline:
         if alive:
             log.error("pipeline threads still running after stop: %s", ", ".join(alive))
         else:
+            if self._stage is not None:
+                try:
+                    self._stage.close()  # restores the headset's Display report: before the link closes
+                except Exception as exc:
+                    log.error("presentation stage: close failed: %s", exc)
             self.source.close()
         return not alive
 
@@ -240,6 +252,13 @@ class Pipeline:
     def add_frame_listener(self, fn: Callable[[dict], None]) -> None:
         """``fn(record)`` is called on the frame thread after each frame; it must not block."""
         self._frame_listeners.append(fn)
+
+    def _stage_opened(self) -> None:
+        if self._stage is not None:
+            try:
+                self._stage.on_open()
+            except Exception as exc:  # the latency tester is optional; tracking must go on
+                log.error("presentation stage: on_open failed: %s", exc)
 
     def _make_tracker(self) -> None:
         tracker = self._tracker_factory(self.config, self.source.device)
@@ -261,6 +280,7 @@ class Pipeline:
                 self.error = str(exc)
                 continue
             self._make_tracker()
+            self._stage_opened()
             self.error = None
             log.info("headset found: %s", getattr(self.source.device, "serial", None) or "DK2")
         return True
@@ -367,6 +387,8 @@ class Pipeline:
             self.samples_read += len(batch)
             self._in_flight += len(batch)
         self._source_gaps.check(batch.samples["sample_count"])
+        if self._stage is not None:
+            self._stage.on_batch(batch)
 
     def _fed(self, sub: SampleBatch) -> None:
         """After the tracker has consumed ``sub``: tracker-side accounting and the pose snapshot."""
@@ -403,7 +425,8 @@ class Pipeline:
             since = 0.0 if self._t_host_last is None else max(0.0, t_slot - self._t_host_last)
             t_display = t_sample + since + delay
             q, _ = self._predict(t_display)
-        return Latch(index, t_slot, q, t_sample, t_display, self.samples_fed, time.perf_counter())
+        return Latch(index, t_slot, q, t_sample, t_display, self.samples_fed, time.perf_counter(),
+                     self.source.clock())
 
     def _latch_slot(self, slot_t: float) -> None:
         latch = self._make_latch(self._next_slot, slot_t)
@@ -546,15 +569,18 @@ class Pipeline:
         else:
             with self._lock:
                 eyes = self._tracker.eye_positions(latch.q, cfg["render.ipd_m"])
-            stats = renderer.render(latch.q, eye_positions=eyes)  # gaze: from the settings (config)
+            record["t_latch_host"] = latch.t_latch_host
+            record["t_dispatch_host"] = self.source.clock()
+            # gaze comes from the settings (config); index tags what a presentation window shows
+            stats = renderer.render(latch.q, eye_positions=eyes, index=latch.index)
             rays = empty_rays()
             rays.update(_jsonable(dict(stats.rays)))
             record.update(rays=rays, pixels_reconstructed=int(stats.pixels_reconstructed),
                           gpu_ms=float(stats.gpu_ms), wall_ms=float(stats.wall_ms))
         record["latch_to_dispatch_ms"] = latch_ms
         record.update(dict.fromkeys(PRESENT_KEYS))
-        if self._presenter is not None and renderer is not None:
-            record.update(self._presenter(renderer, record))
+        if self._stage is not None and renderer is not None:
+            record.update(self._stage(renderer, record, getattr(stats, "present", None)))
         record["frame_ms"] = (time.perf_counter() - wall0) * 1e3
         self.rays_total += int(record["rays"].get("primary", 0)) + int(record["rays"].get("shadow", 0)) + int(
             record["rays"].get("reflection", 0))
@@ -674,8 +700,11 @@ class Pipeline:
 
     def stats(self) -> dict[str, Any]:
         last = self._frames[-1] if self._frames else None
-        return {"frames": self.frames, "fps": self.fps(), "target_fps": self.config["render.fps"],
-                "skipped_frames": self.skipped_frames, "rays_total": self.rays_total, "last_frame": last}
+        out = {"frames": self.frames, "fps": self.fps(), "target_fps": self.config["render.fps"],
+               "skipped_frames": self.skipped_frames, "rays_total": self.rays_total, "last_frame": last}
+        if self._stage is not None:
+            out.update(self._stage.stats())  # "latency", "display"
+        return out
 
     def recent_frames(self, n: int) -> list[dict[str, Any]]:
         frames = list(self._frames)

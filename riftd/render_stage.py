@@ -45,13 +45,15 @@ def _load_scene(name: str) -> Any:
 class RaycastRenderer:
     """Owns the context, the HMD model, the scene and the Raycaster for one frame thread."""
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, ctx: Any = None):
+        """``ctx``: a context to render on (a presentation window's, which owns it), else a headless one."""
         from riftd.render.context import create_context
         from riftd.render.optics import Hmd
         from riftd.render.raycaster import Raycaster
 
         self._Raycaster = Raycaster
-        self.ctx = create_context()
+        self._own_ctx = ctx is None
+        self.ctx = create_context() if ctx is None else ctx
         self.hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
         self.scene_name = config["render.scene"]
         self.raycaster = Raycaster(self.ctx, self.hmd, _load_scene(self.scene_name), render_settings(config))
@@ -64,7 +66,8 @@ class RaycastRenderer:
         except Exception as exc:
             raise ConfigError("render.scene", str(exc)) from None
 
-    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None) -> Any:
+    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None, index: int = 0) -> Any:
+        """``index``: the frame slot (used by the render process to tag what it presents)."""
         return self.raycaster.render(q, eye_positions=eye_positions, gaze=gaze)
 
     def read_image(self) -> Any:
@@ -90,7 +93,8 @@ class RaycastRenderer:
         release = getattr(self.raycaster, "release", None)
         if release:
             release()
-        self.ctx.release()
+        if self._own_ctx:
+            self.ctx.release()
 
 
 RENDER_NICE = 5  # niceness increment of the render process
@@ -110,8 +114,9 @@ class _Stats:
         self.present = d.get("present", {})
 
 
-def _worker(conn: Any, values: dict[str, Any]) -> None:
-    """The render process: one RaycastRenderer, driven by messages from the frame thread."""
+def _worker(conn: Any, values: dict[str, Any], display: str | None) -> None:
+    """The render process: one RaycastRenderer (on a presentation window's context when ``display``
+    asks for one: glfw then runs on this process's main thread), driven by the frame thread."""
     import os
 
     import numpy as np
@@ -120,9 +125,16 @@ def _worker(conn: Any, values: dict[str, Any]) -> None:
     # frame is skipped and counted, a late sample read could be lost.
     os.nice(RENDER_NICE)
     config = Config(values, ["render process"])
+    window = None
     try:
-        renderer = RaycastRenderer(config)
+        if display not in (None, "none"):
+            from riftd.present_stage import WindowPresenter
+
+            window = WindowPresenter(display)
+        renderer = RaycastRenderer(config, ctx=window.ctx if window is not None else None)
     except Exception as exc:
+        if window is not None:
+            window.close()
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", None))
@@ -134,9 +146,12 @@ def _worker(conn: Any, values: dict[str, Any]) -> None:
         op = msg[0]
         try:
             if op == "render":
-                s = renderer.render(np.asarray(msg[1]), eye_positions=msg[2])
+                _, q, eyes, index = msg
+                t0 = window.now() if window is not None else None  # dispatch, on the window's clock
+                s = renderer.render(np.asarray(q), eye_positions=eyes)
+                present = window.present(renderer, index, t_dispatch=t0) if window is not None else None
                 conn.send(("ok", {"rays": s.rays, "pixels_reconstructed": int(s.pixels_reconstructed),
-                                  "gpu_ms": float(s.gpu_ms), "wall_ms": float(s.wall_ms)}))
+                                  "gpu_ms": float(s.gpu_ms), "wall_ms": float(s.wall_ms), "present": present}))
             elif op == "read_image":
                 img = np.ascontiguousarray(renderer.read_image())
                 conn.send(("ok", (img.shape, str(img.dtype))))
@@ -150,7 +165,11 @@ def _worker(conn: Any, values: dict[str, Any]) -> None:
                 conn.send(("error", f"unknown request {op!r}"))
         except Exception as exc:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    if window is not None:
+        window.release_gl()
     renderer.close()
+    if window is not None:
+        window.close()
 
 
 class RenderProcess:
@@ -163,12 +182,15 @@ class RenderProcess:
 
     check_scene = staticmethod(RaycastRenderer.check_scene)
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, display: str | None = None):
+        """``display``: ``--display`` (issue 6); the window opens in the render process, where the
+        context lives, and each render reply carries its present timing (``stats.present``)."""
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # never fork a process that has threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker, args=(child, config.as_dict()), name="riftd-render", daemon=True)
+        self._proc = ctx.Process(target=_worker, args=(child, config.as_dict(), display), name="riftd-render",
+                                 daemon=True)
         self._proc.start()
         child.close()
         self._call_reply()  # "ready", or the error that kept the raycaster from starting
@@ -182,9 +204,9 @@ class RenderProcess:
             raise RuntimeError(f"render process: {value}")
         return value
 
-    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None) -> _Stats:
+    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None, index: int = 0) -> _Stats:
         eyes = None if eye_positions is None else [list(map(float, e)) for e in eye_positions]
-        self._conn.send(("render", [float(x) for x in q], eyes))
+        self._conn.send(("render", [float(x) for x in q], eyes, int(index)))
         return _Stats(self._call_reply())
 
     def read_image(self) -> Any:

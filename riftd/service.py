@@ -63,12 +63,17 @@ def socket_path(config: Config) -> Path:
     return Path(config["server.socket"]).expanduser() if config["server.socket"] else paths.default_socket()
 
 
-def renderer_factory(enabled: bool) -> Callable[[Config], Any] | None:
+def renderer_factory(enabled: bool, display: str | None = None) -> Callable[[Config], Any] | None:
+    """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``."""
     if not enabled:
         return None
     from riftd.render_stage import RenderProcess
 
-    return RenderProcess
+    def make(config: Config) -> Any:
+        return RenderProcess(config, display=display)
+
+    make.check_scene = RenderProcess.check_scene  # type: ignore[attr-defined]
+    return make
 
 
 class StopSignals:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from riftd import paths
 from riftd.cli import UserError
+from riftd.present_stage import PresentStage, add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
 
@@ -25,10 +26,13 @@ def add_parser(sub):
     p.add_argument("--hold", action="store_true", help="with --serve: keep serving after the end until a signal")
     p.add_argument("--out", metavar="DIR", help="write every rendered frame as a PNG into DIR")
     p.add_argument("--trace", metavar="FILE", help="write t_device_s,qw,qx,qy,qz per IMU sample (CSV)")
+    p.add_argument("--latency-report", action="store_true",
+                   help="analyse the motion-to-photon latency of the recorded run (its frame log) and exit")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     g.add_argument("--render", action="store_true", help="render even when only tracing")
     add_config_flags(p)
+    add_display_flag(p)
     p.set_defaults(func=run)
 
 
@@ -40,6 +44,10 @@ def run(args) -> int:
     capture = Path(args.capture) if args.capture else paths.bundled_capture()
     if not capture.is_file():
         raise UserError(f"{capture}: no such capture file")
+    if args.latency_report:
+        from riftd.latency import report
+
+        return report(capture, args.out)
     if args.speed < 0:
         raise UserError("--speed must be >= 0 (0 = as fast as possible)")
     if args.frames is not None and args.frames < 1:
@@ -62,8 +70,10 @@ def run(args) -> int:
     trace = None
     if args.trace:
         trace = open(args.trace, "w", newline="")
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=args.speed > 0,
-                        max_frames=args.frames, out_dir=Path(args.out) if args.out else None, trace_out=trace)
+    stage = PresentStage(args.display or "none", source)
+    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render, stage.display),
+                        realtime=args.speed > 0, max_frames=args.frames, out_dir=Path(args.out) if args.out else None,
+                        trace_out=trace, stage=stage)
     progress = _Progress(pipeline, source) if sys.stderr.isatty() else None
     try:
         rc = serve(pipeline, serve_socket=args.serve, socket=socket_path(config), hold=args.hold and args.serve,

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from riftd.cli import UserError
+from riftd.present_stage import add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
 log = logging.getLogger("riftd.run")
@@ -23,30 +24,37 @@ def add_parser(sub):
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)")
     add_config_flags(p)
+    add_display_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args, hid_module=None) -> int:
     """``hid_module`` lets tests pass the fake hid module of riftd.drivers.dk2.fake."""
     from riftd.drivers.dk2.link import Dk2Link
+    from riftd.latency import frame_log_path
     from riftd.pipeline import Pipeline
+    from riftd.present_stage import PresentStage
 
     config = load_config(args)
     render = config["render.enabled"] and not args.no_render
     link = Dk2Link(path=args.device, hid_module=hid_module) if hid_module else Dk2Link(path=args.device)
     writer = None
+    offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     if args.record:
         from riftd.drivers.usbmon import CaptureWriter
 
         comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
         try:
-            writer = CaptureWriter(Path(args.record), clock_offset_s=time.time() - time.monotonic(), comment=comment)
+            writer = CaptureWriter(Path(args.record), clock_offset_s=offset, comment=comment)
         except Exception as exc:
             raise UserError(str(exc)) from None
         link.record_to(writer)
     _say_if_absent()
-    pipeline = Pipeline(link, config, renderer_factory=renderer_factory(render), realtime=True,
-                        max_frames=args.frames)
+    stage = PresentStage(args.display or "auto", link,
+                         frame_log=frame_log_path(args.record) if args.record else None,
+                         frame_log_meta={"capture_clock_offset_s": offset})
+    pipeline = Pipeline(link, config, renderer_factory=renderer_factory(render, stage.display), realtime=True,
+                        max_frames=args.frames, stage=stage)
     state = {"last": None}
 
     def tick() -> None:

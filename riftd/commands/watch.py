@@ -60,9 +60,10 @@ def build_table(status: dict, stats: dict, pose: dict | None):
         t.add_row("gpu / wall", f"{_ms(f['gpu_ms'])} / {_ms(f['wall_ms'])}")
         t.add_row("prediction", f"{f['prediction_s'] * 1e3:.1f} ms")
     t.add_row("rays total", f"{stats['rays_total']:,}")
-    lat = stats.get("latency")
-    if lat:
-        t.add_row("latency", "  ".join(f"{k} {v:.1f}" for k, v in lat.items() if isinstance(v, int | float)))
+    if stats.get("latency"):
+        from riftd.latency import format_latency
+
+        t.add_row("latency", format_latency(stats["latency"]))
     return t
 
 

@@ -172,7 +172,7 @@ class FakeRenderer:
         self.q = np.array([1.0, 0, 0, 0])
         self.closed = False
 
-    def render(self, q, eye_positions=None, gaze=None):
+    def render(self, q, eye_positions=None, gaze=None, index=0):
         self.q = np.asarray(q)
         extra = int(abs(self.q[2]) * 10_000)
         return Stats({"primary": 2000 + extra, "primary_by_eye": [1000, 1000 + extra],
