@@ -20,7 +20,6 @@ class ConventionalPipeline:
     def __init__(self, rc, hmd, settings):
         self.rc = rc
         self.hmd = hmd
-        self.key = self._key(hmd, settings)
         ctx = rc.ctx
         self.size = hmd.render_target_size(settings.density)
         self.fovs = [hmd.eye_fov(e) for e in (0, 1)]
@@ -46,11 +45,9 @@ class ConventionalPipeline:
         self.fbo = ctx.framebuffer(color_attachments=[rc.output_texture])
 
     @staticmethod
-    def _key(hmd, settings):
+    def key_for(hmd, settings) -> tuple:
+        """What the pipeline depends on (chroma is a uniform of the warp, not part of the key)."""
         return (hmd.cache_key, settings.density, settings.shader)
-
-    def matches(self, hmd, settings) -> bool:
-        return self.key == self._key(hmd, settings)
 
     def render(self, head: np.ndarray, eyes: np.ndarray) -> None:
         rc, ctx = self.rc, self.rc.ctx
@@ -69,7 +66,7 @@ class ConventionalPipeline:
         ctx.viewport = (0, 0, rc.width, rc.height)
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
         self.fbo.clear(0.0, 0.0, 0.0, 1.0)
-        self.warp["u_chroma_rgb"].value = int(rc.settings.chroma == "rgb")
+        self.warp["u_chroma_rgb"].value = int(rc.settings.chroma != "off")
         for e in (0, 1):
             self.eye_buffers[e].use(location=0)
             self.warp["u_eye_buffer"].value = 0

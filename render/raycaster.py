@@ -26,7 +26,7 @@ from riftd.render.optics import Hmd
 from riftd.render.scene import Scene
 
 MODES = ("full", "adaptive", "foveated", "conventional")
-CHROMAS = ("off", "rgb")
+CHROMAS = ("off", "rgb", "resample")
 FOVS = ("panel", "sdk")
 AOVS = ("raydir", "depth", "id")
 TIER_NAMES = ("1x1", "2x2", "4x4")
@@ -43,8 +43,11 @@ _GROUP = 8
 class RenderSettings:
     """What to render. ``None`` fields take the HMD config's ``[sampling]`` defaults.
 
-    - mode: full | adaptive | foveated | conventional; chroma: off | rgb; fov: panel | sdk (black outside
-      the SDK's DefaultEyeFov rectangle).
+    - mode: full | adaptive | foveated | conventional; fov: panel | sdk (black outside the SDK's
+      DefaultEyeFov rectangle).
+    - chroma: off (one green-tan ray per pixel for all channels) | rgb (one ray per channel, each with its
+      own tan-angle) | resample (one green-tan ray per pixel; R and B read bilinearly from the traced
+      image at the display points whose green ray has that channel's tan: CA corrected without extra rays).
     - density: conventional eye-buffer pixel density (1.0 = 1182 x 1461 per eye).
     - tiers: adaptive ring radii in degrees of eccentricity from the lens axis (ascending pair).
     - fovea_deg / falloff_deg: foveated rings at fovea + falloff and fovea + 3 falloff around the gaze.
@@ -163,8 +166,12 @@ class Raycaster:
         self.output_texture = ctx.texture((w, h), 4, dtype="f1")
         self.output_texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self._hdr = ctx.texture((w, h), 4, dtype="f4")
+        self._hdr.filter = (moderngl.LINEAR, moderngl.LINEAR)  # sampled only by the resample resolve
+        self._hdr.repeat_x = self._hdr.repeat_y = False
         self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
         self._mask = ctx.texture((w, h), 1, dtype="u1")
+        self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
+        self._lut_key = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
@@ -174,6 +181,7 @@ class Raycaster:
         for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
             self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
         self._baseline = None
+        self._baselines: dict = {}
         self.settings = RenderSettings()
         self.update_settings(settings or RenderSettings())
 
@@ -197,13 +205,28 @@ class Raycaster:
             self.radii = None
         if settings.fov == "sdk" and settings.mode != "conventional":
             self._upload_fov_mask()
+        if settings.mode != "conventional" and self._lut_key != self.hmd.cache_key:
+            self._build_lens_lut()
         if settings.mode == "conventional":
             from riftd.render.baseline import ConventionalPipeline
 
-            if self._baseline is None or not self._baseline.matches(self.hmd, settings):
-                if self._baseline is not None:
-                    self._baseline.release()
-                self._baseline = ConventionalPipeline(self, self.hmd, settings)
+            key = ConventionalPipeline.key_for(self.hmd, settings)
+            if key not in self._baselines:
+                if len(self._baselines) >= 8:  # eye buffers are large: keep a few densities only
+                    self._baselines.pop(next(iter(self._baselines))).release()
+                self._baselines[key] = ConventionalPipeline(self, self.hmd, settings)
+            self._baseline = self._baselines[key]
+
+    def _build_lens_lut(self) -> None:
+        """Per-pixel tan-angles (and resample source points) from the GLSL lens model, once per lens setting."""
+        prog = self.program("k_lens_lut.glsl", {})
+        self.set_uniforms(prog, self._lens_uniforms())
+        for unit, tex in enumerate(self._luts, start=4):
+            tex.bind_to_image(unit, read=False, write=True)
+        vw, vh = self.hmd.viewport_size
+        prog.run(_groups(vw), _groups(vh), 2)
+        self.ctx.memory_barrier()
+        self._lut_key = self.hmd.cache_key
 
     def _upload_fov_mask(self) -> None:
         # The SDK FOV mask per pixel from the optics reference, so the GPU's per-pixel decisions equal the
@@ -242,6 +265,8 @@ class Raycaster:
             d["FOV_SDK"] = None
         if s.chroma == "rgb":
             d["CHROMA_RGB"] = None
+        if s.mode == "full" and s.chroma != "resample":
+            d["DIRECT_OUT"] = None
         if s.spp > 1:
             d["SPP_N"] = s.spp
         return d
@@ -339,6 +364,9 @@ class Raycaster:
         common = {**lens, "u_frame_tag": self._frame}
         self.bind_scene()
         self._hdr.bind_to_image(0, read=True, write=True)
+        self._luts[0].bind_to_image(4, read=True, write=False)
+        self._luts[1].bind_to_image(5, read=True, write=False)
+        self.output_texture.bind_to_image(2, read=False, write=True)
         sampled = s.mode in ("adaptive", "foveated")
         if s.fov == "sdk":
             self._mask.bind_to_image(3, read=True, write=False)
@@ -358,6 +386,8 @@ class Raycaster:
             trace["u_level"].value = level
             trace.run(_groups(vw, level), _groups(vh, level), 2)
         self.ctx.memory_barrier()
+        if "DIRECT_OUT" in defines:
+            return  # full mode wrote the output itself
         if sampled:
             recon = self.program("k_reconstruct.glsl", {k: None for k in ("FOV_SDK",) if s.fov == "sdk"})
             self.set_uniforms(recon, common)
@@ -365,10 +395,15 @@ class Raycaster:
                 recon["u_level"].value = level
                 recon.run(_groups(vw, level), _groups(vh, level), 2)
                 self.ctx.memory_barrier()
-        rdef = {k: None for k, on in (("SAMPLED", sampled), ("FOV_SDK", s.fov == "sdk")) if on}
+        all_valid = not sampled and s.fov == "panel"
+        rdef = {k: None for k, on in (("SAMPLED", sampled), ("FOV_SDK", s.fov == "sdk"),
+                                      ("CHROMA_RESAMPLE", s.chroma == "resample"), ("ALL_VALID", all_valid)) if on}
         resolve = self.program("k_resolve.glsl", rdef)
         self.set_uniforms(resolve, common)
-        self.output_texture.bind_to_image(2, read=False, write=True)
+        if all_valid and s.chroma == "resample":
+            self._hdr.use(location=0)
+            resolve["u_hdr_tex"].value = 0
+        self._luts[2].bind_to_image(6, read=True, write=False)
         resolve.run(_groups(vw), _groups(vh), 2)
         self.ctx.memory_barrier()
 
@@ -477,10 +512,11 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters):
+        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters, *self._luts):
             obj.release()
-        if self._baseline is not None:
-            self._baseline.release()
+        for b in self._baselines.values():
+            b.release()
+        self._baselines.clear()
 
     def replace_settings(self, **changes) -> None:
         """Convenience: update_settings(replace(self.settings, **changes))."""

@@ -1,7 +1,9 @@
 // Primary rays straight through the lens model, one invocation per lattice point of spacing u_level
 // (full mode: every pixel, u_level = 1). Writes linear radiance into the HDR image; alpha = frame tag.
 // Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
-// AOV (write ray directions / depth / ids), HAS_* scene features.
+// DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray
+// directions / depth / ids), HAS_* scene features. With one sample per pixel the tan-angles come from the
+// per-pixel lens table (k_lens_lut.glsl, the same lens model); sub-samples evaluate lens.glsl directly.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
 #include "lens.glsl"
@@ -11,7 +13,13 @@ layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 #include "trace.glsl"
 
 layout(rgba32f, binding = 0) uniform image2D u_hdr;
+layout(rgba32f, binding = 4) uniform readonly image2D u_lut0;   // tan_g, tan_r
+layout(rgba32f, binding = 5) uniform readonly image2D u_lut1;   // tan_b
 uniform int u_level;
+#ifdef DIRECT_OUT
+#include "tonemap.glsl"
+layout(rgba8, binding = 2) uniform writeonly image2D u_out;
+#endif
 
 #ifdef AOV
 layout(std430, binding = 6) buffer RayDirBuf { float aov_raydir[]; };   // [1080][1920][3 ch][3]
@@ -36,7 +44,12 @@ void main() {
 #ifdef SAMPLED
     if (work && u_level < 4) work = lattice_level(q) == u_level;  // coarser points have their own pass
 #endif
+    bool in_range = work;
     if (work) work = traced(q, eye);
+    ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
+#ifdef DIRECT_OUT
+    if (in_range && !work) imageStore(u_out, fb, vec4(0.0, 0.0, 0.0, 1.0));  // masked: black
+#endif
     if (work) {
         int tier = 0;
 #ifdef SAMPLED
@@ -47,9 +60,15 @@ void main() {
         vec2 t_r, t_g, t_b;
         for (int sy = 0; sy < SPP_N; ++sy) {
             for (int sx = 0; sx < SPP_N; ++sx) {
-                vec2 p = vec2(float(q.x + eye * u_viewport.x), float(q.y))
-                       + (vec2(sx, sy) + 0.5) / float(SPP_N);
+#if SPP_N == 1
+                vec4 l0 = imageLoad(u_lut0, fb);
+                t_g = l0.xy;
+                t_r = l0.zw;
+                t_b = imageLoad(u_lut1, fb).xy;
+#else
+                vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(SPP_N);
                 lens_forward(p, eye, t_r, t_g, t_b);
+#endif
 #ifdef CHROMA_RGB
                 col.r += trace_channel(t_r, eye, hit_r).r;
                 col.g += trace_channel(t_g, eye, hit_g).g;
@@ -64,8 +83,11 @@ void main() {
             }
         }
         col /= float(SPP_N * SPP_N);
-        ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
+#ifdef DIRECT_OUT
+        imageStore(u_out, fb, vec4(tonemap(col), 1.0));
+#else
         imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
+#endif
         uint n = uint(SPP_N * SPP_N);
 #ifdef CHROMA_RGB
         counters_add(eye, ctr_primary(tier, 0), n);

@@ -104,3 +104,28 @@ vec2 lens_forward_green(vec2 p, int eye) {
 vec3 tan_to_dir(vec2 t) {
     return normalize(vec3(t, -1.0));
 }
+
+// Green tan radius T(r) of the active model (r in centre-tan units).
+float lens_tan_radius(float r) {
+    return r * radial_gain(r, r * r);
+}
+
+// The framebuffer point whose GREEN ray has channel c's tan-angle at p (channel factor f = chroma_c):
+// solves T(r') = f T(r) by Newton with a central-difference slope (T is monotonic over the panel), from
+// r' = f r. Used to resample R and B from a green-ray image ("chroma resample"). p itself at the centre.
+vec2 lens_source_point(vec2 p, int eye, float f) {
+    vec2 c = u_model_centre_px[eye];
+    vec2 d = vec2(p.x - c.x, c.y - p.y) / u_px_per_tan;
+    float r = length(d);
+    if (r <= 0.0) return p;
+    float target = f * lens_tan_radius(r);
+    float x = f * r;
+    for (int i = 0; i < 6; ++i) {
+        float h = max(1e-4 * x, 1e-6);
+        float slope = (lens_tan_radius(x + h) - lens_tan_radius(max(x - h, 0.0))) / (x + h - max(x - h, 0.0));
+        if (!(slope > 1e-6)) break;
+        x = max(x - (lens_tan_radius(x) - target) / slope, 0.0);
+    }
+    vec2 ds = d * (x / r);
+    return vec2(c.x + ds.x * u_px_per_tan, c.y - ds.y * u_px_per_tan);
+}

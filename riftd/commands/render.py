@@ -33,7 +33,8 @@ def add_parser(sub):
     )
     add_render_options(p)
     p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
-    p.add_argument("--chroma", choices=("off", "rgb"), default="off", help="rgb: one ray per colour channel")
+    p.add_argument("--chroma", choices=("off", "rgb", "resample"), default="off",
+                   help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays)")
     p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
     p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")

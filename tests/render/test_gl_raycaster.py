@@ -164,3 +164,18 @@ def test_generic_shader_renders_the_same_image(rc):
     rc.render()
     assert "hit_box" in rc.source()
     assert np.abs(rc.read_image().astype(int) - generated).max() <= 1
+
+
+def test_chroma_resample_costs_no_rays_and_matches_rgb(rc, hmd):
+    images = {}
+    for chroma in ("off", "rgb", "resample"):
+        rc.update_settings(RenderSettings(mode="full", chroma=chroma))
+        stats = rc.render()
+        images[chroma] = rc.read_image().astype(np.int32)
+        if chroma == "resample":
+            _subset(stats, raycount.count_rays(hmd, "full", "off", "panel"))
+    d_resample = np.abs(images["resample"] - images["rgb"]).mean()
+    d_off = np.abs(images["off"] - images["rgb"]).mean()
+    assert d_resample < 0.5 * d_off
+    # green is traced along the same rays in all three
+    assert np.abs(images["resample"][..., 1] - images["rgb"][..., 1]).max() <= 1
