@@ -1,0 +1,375 @@
+"""The live DK2 link over hidapi: find, open, read features, keep alive, stream, survive unplugging.
+
+* Finds the headset with ``probe.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
+* At open reads Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion, the Temperature
+  table and GyroOffset into ``device``; makes sure Config has on-device calibration on and one
+  report per sample (PacketInterval 0).
+* Keep-alive: KeepAliveMux (id 17, IN report 11, 10 000 ms) every 3 s on the link's clock. The
+  firmware stops streaming 10 s after the last SET (dk2-hid.md section 4). Report 8 (which switches a
+  DK2 to the DK1 stream format) and report 6 (bootloader) are refused in ``_guard_set``, the one
+  place every SET passes through.
+* Unplug: a failed read closes the handle, the state goes DISCONNECTED, then RECONNECTING with
+  backoff; when the headset is back the features are re-read and reading resumes (the SampleStream
+  keeps its counters and timeline across the gap).
+* ``record_to(CaptureWriter)``: every IN report read and every feature transfer goes to the capture.
+
+Threads: ``read`` from one reader thread; ``get_feature``/``set_feature`` may come from another
+(they share the hidapi handle under a lock); ``state``, ``stats``, ``device``, ``clock`` from any.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from riftd.drivers import probe
+from riftd.drivers.base import DeviceInfo, LinkState, SampleBatch, SensorError, SensorSource, StreamStats
+from riftd.drivers.device_info import device_info_from_features
+from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2.stream import SampleStream
+from riftd.drivers.usbmon import CaptureWriteError
+
+log = logging.getLogger("riftd.drivers.link")
+
+KEEPALIVE_EVERY_S = 3.0  # well inside the 10 s firmware threshold, as LibOVR/Monado do
+KEEPALIVE_INTERVAL_MS = 10_000
+BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  # reconnect attempts after a loss; the last value repeats
+IN_REPORT_LEN = 64
+OPEN_FEATURES = (10, 19, 9, 2, 4, 3, 22)  # Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion
+CONFIG_WANTED_FLAGS = 0x2C  # UseCalibration | AutoCalibration | CommandKeepAlive (FW power-on default)
+
+
+def _guard_set(data: bytes) -> None:
+    """Every feature SET passes here. Report 8 switches a DK2 to DK1-format IN reports and 6 reboots
+    it into the bootloader (dk2-hid.md 3.6, 3.8): never send them, whoever asks."""
+    if not data:
+        raise SensorError("empty feature report")
+    if data[0] in codec.FORBIDDEN_SET_IDS:
+        name = codec.REPORT_NAMES.get(data[0], "?")
+        raise SensorError(
+            f"refusing to SET feature report {data[0]} ({name}): 6 reboots the DK2 into its bootloader, "
+            "8 switches it to the DK1 stream format; the DK2 keep-alive is report 17"
+        )
+
+
+class Dk2Link(SensorSource):
+    """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching.
+    ``hid_module``: the ``hid`` module or a stand-in (``riftd.drivers.dk2.fake.FakeHidModule``).
+    ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
+
+    kind = "hid"
+
+    def __init__(
+        self,
+        path: bytes | str | None = None,
+        hid_module: Any = None,
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        sleep: Callable[[float], None] = time.sleep,
+        keepalive_every_s: float = KEEPALIVE_EVERY_S,
+        keepalive_interval_ms: int = KEEPALIVE_INTERVAL_MS,
+        backoff_s: Sequence[float] = BACKOFF_S,
+        max_batch: int = 256,
+        stream_log: Callable[[str, str], None] | None = None,
+    ):
+        self._path = path.encode() if isinstance(path, str) else path
+        self._hid_module = hid_module
+        self._clock, self._sleep = clock, sleep
+        self.keepalive_every_s = keepalive_every_s
+        self._keepalive = codec.encode_report(codec.KeepAliveMux(in_report=11, interval_ms=keepalive_interval_ms))
+        self.backoff_s = tuple(backoff_s) or BACKOFF_S
+        self.max_batch = max(1, max_batch)
+        self._stream = SampleStream(stream_log)
+        self._lock = threading.Lock()  # state, device info
+        self._io = threading.RLock()  # the hidapi handle
+        self._slock = threading.Lock()  # the sample stream (stats readable while a read blocks)
+        self._dev: Any = None
+        self._hid: Any = None
+        self._state = LinkState.DISCONNECTED
+        self._device = DeviceInfo()
+        self._writer: Any = None
+        self._transfers: list[tuple[float, str, bytes]] = []  # open-time feature exchanges, for record_to
+        self._last_keepalive: float | None = None
+        self._next_attempt = 0.0
+        self._attempts = 0
+        self.last_error: str | None = None
+        self.reports_read = 0  # IN reports read from hidapi (all of them, malformed ones too)
+        self.keepalives_sent = 0
+        self.disconnects = 0
+        self.reconnects = 0
+        self._dk1_warned = False
+
+    # -- opening ------------------------------------------------------------------------------------
+    def open(self) -> None:
+        self._hid = probe._load_hid(self._hid_module)
+        self._connect()
+
+    def _find_path(self) -> bytes:
+        if self._path is not None:
+            return self._path
+        found = probe.find_headsets(self._hid)
+        if found:
+            return found[0].path
+        rejected = [c for c in probe.enumerate_hid(self._hid) if not c.accepted]
+        extra = "; ".join(f"{c.node or c.path.decode(errors='replace')}: {c.reason}" for c in rejected)
+        raise SensorError(
+            "no Oculus Rift DK2 found (USB 2833:0021, manufacturer 'Oculus VR, Inc.'). Is it plugged in "
+            "(USB and the power box) and switched on? `riftd doctor` lists what is connected."
+            + (f" Ignored: {extra}." if extra else "")
+        )
+
+    def _open_error(self, path: bytes, exc: OSError) -> str:
+        node = probe.hidraw_node(path) or path.decode(errors="replace")
+        problem = probe.node_problem(probe.hidraw_node(path))
+        if isinstance(exc, PermissionError) or (problem and "permission" in problem):
+            why = problem if problem and "permission" in problem else "permission denied"
+            return f"cannot open the DK2 sensor {node}: {why}. Fix: {probe.permission_fix()}"
+        if problem:
+            return f"cannot open the DK2 sensor {node}: {problem} (unplugged?)"
+        return (
+            f"cannot open the DK2 sensor {node}: {exc}. If permissions are fine (`riftd doctor`), another "
+            "program may hold it or it was unplugged while opening."
+        )
+
+    def _connect(self) -> None:
+        path = self._find_path()
+        dev = self._hid.device()
+        try:
+            dev.open_path(path)
+        except OSError as exc:
+            raise SensorError(self._open_error(path, exc)) from exc
+        try:
+            dev.set_nonblocking(1)
+            manufacturer = dev.get_manufacturer_string()
+            if manufacturer != probe.DK2_MANUFACTURER:
+                raise SensorError(f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
+                                  f"{probe.DK2_MANUFACTURER!r}; not treating it as a DK2")  # fmt: skip
+            info = DeviceInfo(manufacturer=manufacturer, product=dev.get_product_string(),
+                              serial=dev.get_serial_number_string() or None,
+                              path=probe.hidraw_node(path) or path.decode(errors="replace"))  # fmt: skip
+            with self._io:
+                self._dev = dev
+                answers = self._read_features()
+                info = device_info_from_features(answers, info)
+                self._ensure_config(info)
+                self._send_keepalive()
+        except (OSError, SensorError) as exc:
+            with self._io:
+                self._dev = None
+            self._close_handle(dev)
+            if isinstance(exc, SensorError):
+                raise
+            raise SensorError(f"the DK2 at {path.decode(errors='replace')} failed while opening: {exc}") from exc
+        with self._lock:
+            self._device = info
+            self._state = LinkState.CONNECTED
+        self._attempts = 0
+        self.last_error = None
+        log.info("DK2 connected", extra={"fields": {"path": info.path, "serial": info.serial}})
+
+    def _read_features(self) -> list[bytes]:
+        answers = []
+        for rid in OPEN_FEATURES:
+            data = self._try_get(rid)
+            if data:
+                answers.append(data)
+        first = self._try_get(20)  # Temperature table: each GET walks to the next entry (3.20)
+        if first:
+            answers.append(first)
+            try:
+                t = codec.decode_report(first)
+                more = t.num_bins * t.num_samples - 1 if t.version else 0
+            except codec.MalformedReport:
+                more = 0
+            for _ in range(max(0, min(more, 64))):
+                data = self._try_get(20)
+                if data:
+                    answers.append(data)
+        data = self._try_get(21)
+        if data:
+            answers.append(data)
+        return answers
+
+    def _try_get(self, rid: int) -> bytes | None:
+        try:
+            return self.get_feature(rid)
+        except SensorError as exc:  # an old firmware may not know a report; the stream still works
+            log.warning("feature report %d (%s) unavailable: %s", rid, codec.REPORT_NAMES.get(rid, "?"), exc)
+            return None
+
+    def _ensure_config(self, info: DeviceInfo) -> None:
+        cfg = info.config
+        if cfg is None or (cfg.flags & CONFIG_WANTED_FLAGS == CONFIG_WANTED_FLAGS and cfg.packet_interval == 0):
+            return
+        new = dataclasses.replace(cfg, flags=cfg.flags | CONFIG_WANTED_FLAGS, packet_interval=0)
+        log.info("setting DK2 Config flags %#x -> %#x, packet interval %d -> 0", cfg.flags, new.flags, cfg.packet_interval)
+        self.set_feature(codec.encode_report(new))
+        info.config = new
+
+    # -- feature transfers --------------------------------------------------------------------------
+    def get_feature(self, report_id: int) -> bytes:
+        size = codec.FEATURE_SIZES.get(report_id)
+        if size is None:
+            raise SensorError(f"unknown feature report {report_id}")
+        with self._io:
+            if self._dev is None:
+                raise SensorError("the DK2 is not connected")
+            try:
+                # One spare byte: hidapi on Windows returns n + 1 bytes (dk2-hid.md 8).
+                data = bytes(self._dev.get_feature_report(report_id, size + 1))
+            except OSError as exc:
+                raise SensorError(f"GET feature report {report_id} failed: {exc}") from exc
+            self._log_transfer("get", data)
+            return data
+
+    def set_feature(self, data: bytes) -> None:
+        data = bytes(data)
+        _guard_set(data)
+        with self._io:
+            if self._dev is None:
+                raise SensorError("the DK2 is not connected")
+            try:
+                self._dev.send_feature_report(data)
+            except OSError as exc:
+                raise SensorError(f"SET feature report {data[0]} failed: {exc}") from exc
+            self._log_transfer("set", data)
+
+    def _log_transfer(self, kind: str, data: bytes) -> None:
+        t = self._clock()
+        if self._writer is not None:
+            (self._writer.write_get(t, data[0], data) if kind == "get" else self._writer.write_set(t, data))
+        elif len(self._transfers) < 256:
+            self._transfers.append((t, kind, data))
+
+    def _send_keepalive(self) -> None:
+        self.set_feature(self._keepalive)
+        self._last_keepalive = self._clock()
+        self.keepalives_sent += 1
+
+    def record_to(self, writer: Any) -> None:
+        """Write everything from now on (and the open-time feature reads) to ``writer``
+        (a ``riftd.drivers.usbmon.CaptureWriter``); ``None`` stops recording."""
+        with self._io:
+            self._writer = writer
+            if writer is not None:
+                for t, kind, data in self._transfers:
+                    writer.write_get(t, data[0], data) if kind == "get" else writer.write_set(t, data)
+                self._transfers = []
+
+    # -- streaming ----------------------------------------------------------------------------------
+    def read(self, timeout_s: float = 0.1) -> SampleBatch | None:
+        if self._hid is None:
+            raise SensorError("Dk2Link.read before open()")
+        if self._dev is None:
+            self._reconnect_step(timeout_s)
+            return None
+        datas: list[bytes] = []
+        times: list[float] = []
+        lost: OSError | None = None
+        with self._io:
+            try:
+                self._keepalive_due()
+                first = self._dev.read(IN_REPORT_LEN, max(1, int(timeout_s * 1000)))
+                while first:
+                    datas.append(bytes(first))
+                    times.append(self._clock())
+                    if len(datas) >= self.max_batch:
+                        break
+                    self._keepalive_due()
+                    first = self._dev.read(IN_REPORT_LEN, 0)
+            except CaptureWriteError:
+                raise  # the recording failed, not the headset
+            except (OSError, SensorError) as exc:
+                lost = exc if isinstance(exc, OSError) else OSError(str(exc))
+            self.reports_read += len(datas)
+            if self._writer is not None:
+                for t, d in zip(times, datas, strict=True):
+                    self._writer.write_in(t, d)
+        if datas and datas[-1][:1] == b"\x01" and not self._dk1_warned:
+            self._dk1_warned = True
+            log.warning("the DK2 streams DK1-format reports (something sent report 8); the keep-alive "
+                        "(report 17, IN report 11) switches it back")  # fmt: skip
+        batch = None
+        if datas:
+            with self._slock:
+                batch = self._stream.feed_array(datas, times)
+        if lost is not None:
+            self._lost(lost)
+        return batch
+
+    def _keepalive_due(self) -> None:
+        if self._last_keepalive is None or self._clock() - self._last_keepalive >= self.keepalive_every_s:
+            self._send_keepalive()
+
+    def _close_handle(self, dev: Any) -> None:
+        try:
+            dev.close()
+        except Exception:  # a vanished device may fail to close; nothing to do about it
+            log.debug("close failed on a lost DK2 handle", exc_info=True)
+
+    def _lost(self, exc: OSError) -> None:
+        with self._io:
+            if self._dev is not None:
+                self._close_handle(self._dev)
+            self._dev = None
+        with self._lock:
+            self._state = LinkState.DISCONNECTED
+        self.disconnects += 1
+        self._attempts = 0
+        self._next_attempt = self._clock() + self.backoff_s[0]
+        self.last_error = f"lost the DK2: {exc}"
+        log.warning("DK2 disconnected (%s); reconnecting with backoff", exc)
+
+    def _reconnect_step(self, timeout_s: float) -> None:
+        now = self._clock()
+        if now < self._next_attempt:
+            self._sleep(min(max(timeout_s, 0.0), self._next_attempt - now))
+            return
+        with self._lock:
+            self._state = LinkState.RECONNECTING
+        try:
+            self._connect()
+        except SensorError as exc:
+            self._attempts += 1
+            delay = self.backoff_s[min(self._attempts, len(self.backoff_s) - 1)]
+            self._next_attempt = self._clock() + delay
+            if str(exc) != self.last_error:
+                log.warning("DK2 reconnect failed (%s); retrying every %.1f s", exc, delay)
+            self.last_error = str(exc)
+            return
+        with self._slock:
+            self._stream.reset()
+        self.reconnects += 1
+        log.warning("DK2 reconnected after %d attempt(s)", self._attempts + 1)
+
+    # -- SensorSource properties ------------------------------------------------------------------------
+    def close(self) -> None:
+        with self._io:
+            if self._dev is not None:
+                self._close_handle(self._dev)
+            self._dev = None
+        with self._lock:
+            self._state = LinkState.DISCONNECTED
+
+    @property
+    def state(self) -> LinkState:
+        with self._lock:
+            return self._state
+
+    @property
+    def stats(self) -> StreamStats:
+        with self._slock:
+            s = self._stream.stats
+            return dataclasses.replace(s, malformed_by_kind=dict(s.malformed_by_kind))
+
+    @property
+    def device(self) -> DeviceInfo:
+        with self._lock:
+            return self._device
+
+    def clock(self) -> float:
+        return self._clock()

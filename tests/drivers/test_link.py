@@ -1,0 +1,153 @@
+"""The live link through the fake hidapi: open-time features, keep-alive timing on a fake clock,
+forbidden reports, unplug/replug with backoff, permission messages, and recording."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers.base import LinkState, SensorError
+from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.drivers.dk2.link import Dk2Link
+from riftd.drivers.synth import synth_capture
+
+T0 = 1000.0
+
+
+@pytest.fixture(scope="module")
+def synth12():
+    return synth_capture(None, "demo", 12.0, seed=8)
+
+
+def _rig(res, **kw):
+    clk = FakeClock(T0)
+    dev = FakeHidDevice([r.tobytes() for r in res.report_bytes], res.features, clock=clk, **kw)
+    link = Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+    return clk, dev, link
+
+
+def _read_until(link, clk, t_end, timeout=0.05):
+    got = []
+    while clk() < t_end:
+        b = link.read(timeout)
+        if b is not None:
+            got.append(b.samples)
+    return np.concatenate(got) if got else np.zeros(0)
+
+
+def test_open_reads_the_features_and_streams(synth12):
+    clk, dev, link = _rig(synth12)
+    link.open()
+    assert link.state == LinkState.CONNECTED and link.kind == "hid"
+    assert dev.gets[:7] == [10, 19, 9, 2, 4, 3, 22] and 20 in dev.gets and dev.gets[-1] == 21
+    d = link.device
+    assert d.serial == synth12.uuid and d.manufacturer == "Oculus VR, Inc." and d.path == "/dev/hidraw7"
+    assert d.display_info.resolution_y == 1080 and d.lens_distortion.num_distortions == 2 and d.range.accel_range_g == 4
+    s = _read_until(link, clk, T0 + 2.0)
+    np.testing.assert_allclose(s["accel"], synth12.encoded["accel"][: len(s)] * 1e-4)
+    assert link.reports_read == link.stats.reports == len(s)
+    assert np.all(np.diff(s["t_host_s"]) > 0) and s["t_host_s"][0] >= T0
+
+
+def test_keepalive_every_3s_on_the_link_clock(synth12):
+    clk, dev, link = _rig(synth12)
+    link.open()
+    _read_until(link, clk, T0 + 11.5)
+    ka = [(t - T0, b) for t, b in dev.writes if b[0] == 17]
+    times = np.array([t for t, _ in ka])
+    assert len(times) == 4 and times[0] == 0.0
+    assert np.all(np.abs(np.diff(times) - 3.0) < 0.01)  # each read checks; one report is 1 ms here
+    assert all(codec.decode_report(b) == codec.KeepAliveMux(in_report=11, interval_ms=10_000) for _, b in ka)
+    # The fake firmware streams on because the keep-alive never lapsed: 11.5 s of samples arrived.
+    assert link.stats.samples > 11_000
+
+
+def test_without_keepalive_the_firmware_stops(synth12):
+    clk, _dev, link = _rig(synth12)
+    link.keepalive_every_s = 1e9
+    link.open()
+    s = _read_until(link, clk, T0 + 11.5)
+    assert 9_500 < len(s) <= 10_001  # the fake FW withholds reports 10 s after the last SET
+
+
+def test_forbidden_reports_are_refused_before_reaching_the_device(synth12):
+    _clk, dev, link = _rig(synth12)
+    link.open()
+    before = len(dev.writes)
+    for rid in (6, 8):
+        with pytest.raises(SensorError, match=f"refusing to SET feature report {rid}"):
+            link.set_feature(bytes([rid]) + bytes(codec.FEATURE_SIZES[rid] - 1))
+    assert len(dev.writes) == before
+    assert all(b[0] not in (6, 8) for _, b in dev.writes)
+
+
+def test_unplug_replug_resumes_with_backoff(synth12):
+    clk, dev, link = _rig(synth12)
+    link.open()
+    a = _read_until(link, clk, T0 + 1.0)
+    dev.unplug()
+    assert link.read(0.05) is None and link.state == LinkState.DISCONNECTED
+    states = set()
+    attempts_t = []
+    for _ in range(40):  # ~4 s unplugged: attempts at 0.5, 1, 2, 5 s spacing, no busy loop
+        link.read(0.1)
+        states.add(link.state)
+        if link.last_error and (not attempts_t or attempts_t[-1][1] != link._attempts):
+            attempts_t.append((clk() - T0, link._attempts))
+    assert LinkState.RECONNECTING in states and link.state != LinkState.CONNECTED
+    assert "no Oculus Rift DK2 found" in link.last_error
+    assert 2 <= link._attempts <= 4
+    dev.replug()
+    b = _read_until(link, clk, clk() + 6.0)
+    assert link.state == LinkState.CONNECTED and link.reconnects == 1 and link.disconnects == 1
+    assert dev.open_count == 2 and len(b) > 1000
+    # The timeline continues across the gap; the samples the headset took while away are counted lost.
+    assert b["t_device_s"][0] > a["t_device_s"][-1]
+    assert link.stats.samples == len(a) + len(b)
+
+
+def test_permission_error_names_the_node_and_the_fix(synth12):
+    _clk, dev, link = _rig(synth12)
+    dev.permission_denied = True
+    with pytest.raises(SensorError) as e:
+        link.open()
+    msg = str(e.value)
+    assert ("/dev/hidraw7" in msg and "Permission denied" in msg) or "permission" in msg
+    assert "70-riftd.rules" in msg and "udevadm control --reload-rules" in msg
+
+
+def test_no_headset_and_lookalikes(synth12):
+    clk = FakeClock()
+    fake = FakeHidDevice([], manufacturer="VR-Tek", path=b"/dev/hidraw2", clock=clk)
+    link = Dk2Link(hid_module=FakeHidModule(fake), clock=clk, sleep=clk.sleep)
+    with pytest.raises(SensorError, match=r"no Oculus Rift DK2 found.*hidraw2: manufacturer 'VR-Tek'"):
+        link.open()
+    with pytest.raises(SensorError, match="no Oculus Rift DK2 found"):
+        Dk2Link(hid_module=FakeHidModule(), clock=clk).open()
+
+
+def test_config_is_fixed_when_calibration_is_off(synth12):
+    feats = dict(synth12.features)
+    feats[2] = codec.encode_report(codec.Config(flags=0x20, packet_interval=3))
+    _clk, dev, link = _rig(synth12)
+    dev.features = feats
+    link.open()
+    sets = [codec.decode_report(b) for _, b in dev.writes if b[0] == 2]
+    assert len(sets) == 1 and sets[0].flags == 0x2C and sets[0].packet_interval == 0
+    assert link.device.config.use_calibration
+
+
+def test_record_to_writes_everything_read(synth12, tmp_path):
+    from riftd.drivers.usbmon import CaptureWriter, read_capture
+
+    clk, _dev, link = _rig(synth12)
+    link.open()
+    w = CaptureWriter(tmp_path / "rec.pcapng")
+    link.record_to(w)
+    s = _read_until(link, clk, T0 + 4.0)
+    w.close()
+    cap = read_capture(tmp_path / "rec.pcapng")
+    assert cap.n_in == w.counts["in"] == link.reports_read == len(s)
+    assert cap.feature_reports()[19] == synth12.features[19]  # open-time reads were written too
+    assert sum(p.kind == "set" and p.report_id == 17 for p in cap.features) == 2  # at 0 s and 3 s
+    np.testing.assert_allclose(cap.in_t_host_s, s["t_host_s"], atol=1e-9)
