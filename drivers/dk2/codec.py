@@ -22,6 +22,7 @@ __all__ = [
     "FEATURE_SIZES",
     "FORBIDDEN_SET_IDS",
     "IN_SIZES",
+    "MAX_NUM_SAMPLES",
     "REPORT_NAMES",
     "Calibrate",
     "Config",
@@ -38,10 +39,12 @@ __all__ = [
     "TrackerReport",
     "Tracking",
     "Uuid",
+    "decode_as",
     "decode_report",
     "default_feature_reports",
     "encode_report",
     "pack21",
+    "report_size",
     "unpack21",
 ]
 
@@ -535,6 +538,7 @@ _TYPES: dict[int, type] = {
 
 
 def report_size(report_id: int) -> int:
+    """Size in bytes (with the ID byte) of an IN or feature report; KeyError for unknown IDs."""
     return IN_SIZES.get(report_id) or FEATURE_SIZES[report_id]
 
 
