@@ -1,0 +1,67 @@
+"""riftd ctl, riftd watch --once and riftd.client against a served pipeline (fakes behind it)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from riftd.cli import main
+from riftd.client import Client, RpcError
+from riftd.pipeline import Pipeline
+from riftd.server import Server
+
+
+@pytest.fixture
+def served(fakes, config, sock_path):
+    p = Pipeline(fakes["source"](seconds=60.0, speed=1.0), config, renderer_factory=fakes["renderer"],
+                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p.start()
+    srv = Server(p, sock_path)
+    srv.start()
+    deadline = time.monotonic() + 30
+    while p.frames < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    yield p
+    srv.stop()
+    p.stop()
+    p.join(10)
+
+
+def test_ctl_prints_results_and_errors(served, sock_path, capsys):
+    assert main(["ctl", "status", "--socket", str(sock_path)]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["source"] == "replay" and st["samples"] > 0
+    assert main(["ctl", "frames", '{"last": 2}', "--socket", str(sock_path)]) == 0
+    assert len(json.loads(capsys.readouterr().out)) == 2
+    assert main(["ctl", "config.set", '{"render.chroma": "blue"}', "--socket", str(sock_path)]) == 1
+    err = capsys.readouterr().err
+    assert "-32602" in err and "render.chroma" in err
+    assert main(["ctl", "subscribe", '{"topic": "pose", "rate_hz": 100}', "--count", "3",
+                 "--socket", str(sock_path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [json.loads(x)["method"] for x in lines[-3:]] == ["pose"] * 3
+    assert main(["ctl", "status", "--socket", str(sock_path) + ".nope"]) == 2
+    assert "cannot connect" in capsys.readouterr().err
+
+
+def test_watch_once_shows_pose_fps_and_rays(served, sock_path, capsys):
+    assert main(["watch", "--once", "--socket", str(sock_path)]) == 0
+    out = capsys.readouterr().out
+    for word in ("samples", "frames", "fps", "yaw", "primary rays", "rays total"):
+        assert word in out
+
+
+def test_client_call_and_subscribe(served, sock_path):
+    with Client(sock_path) as c:
+        assert c.call("version")["protocol"] == 1
+        assert c.call("frames", last=1)[0]["index"] >= 0
+        with pytest.raises(RpcError) as e:
+            c.call("nope")
+        assert e.value.code == -32601
+        it = c.subscribe("frames", rate_hz=50)
+        a, b = next(it), next(it)
+        assert b["index"] > a["index"]
+        assert c.call("unsubscribe", topic="frames")["delivered"] >= 2  # replies still found amid notifications
