@@ -247,6 +247,8 @@ ops = st.lists(
         st.tuples(st.just("restart"), st.integers(0, 1 << 32)),
         st.tuples(st.just("stall"), st.integers(60_000, 200_000)),
         st.tuples(st.just("dk1"), st.integers(1, 6)),
+        st.tuples(st.just("shuffle"), st.permutations(range(4))),
+        st.tuples(st.just("flip"), st.tuples(st.integers(0, 63), st.integers(1, 255))),
     ),
     min_size=1,
     max_size=60,
@@ -275,6 +277,14 @@ def build(ops_list, sc0, ts0):
         elif op == "dk1":
             reports.append(dk1(sc, arg))
             sc += arg
+        elif op == "shuffle" and len(reports) >= 4:  # reordering deeper than a swap
+            reports[-4:] = [reports[-4 + k] for k in arg]
+        elif op == "flip" and reports:  # corrupt one byte of the last report
+            pos, mask = arg
+            last = bytearray(reports[-1])
+            if pos < len(last):
+                last[pos] ^= mask
+            reports[-1] = bytes(last)
     return reports
 
 
@@ -283,11 +293,22 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 @settings(max_examples=150, deadline=None)
-@given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), st.integers(1, 4), st.booleans())
-def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list):
+@given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), st.integers(1, 4), st.booleans(),
+       st.sampled_from([3, 16, 4096]))  # fmt: skip
+def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block):
+    from riftd.drivers.dk2 import stream as stream_mod
+
     reports = build(ops_list, sc0, ts0)
     if not reports:
         return
+    saved, stream_mod._BLOCK = stream_mod._BLOCK, block
+    try:
+        _check_feed_array_equals_feed(reports, pieces, as_list)
+    finally:
+        stream_mod._BLOCK = saved
+
+
+def _check_feed_array_equals_feed(reports, pieces, as_list):
     t_host = np.cumsum(np.full(len(reports), 1e-3))
     log1, log2 = Recorder(), Recorder()
     s1, smp1, rep1 = feed_all(reports, log=log1, t_host=t_host)
@@ -296,8 +317,8 @@ def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list):
     batches = []
     for a, b in itertools.pairwise(cuts):
         chunk = reports[a:b]
-        if not as_list:  # the [N, 64] array form: pad or cut to 64 bytes (short ones stay short in lists)
-            if any(len(r) < 62 for r in chunk):
+        if not as_list:  # the [N, 64] array form (DK1 reports padded); other short reports need a list
+            if any(len(r) < 64 and not (r[:1] == b"\x01" and len(r) >= 62) for r in chunk):
                 chunk = list(chunk)
             else:
                 chunk = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(-1, 64)
