@@ -174,7 +174,9 @@ class Tracker:
 
     @property
     def t(self) -> float:
-        return float("nan") if self._t_last is None else self._t_last
+        """Device time of the last accepted sample, on the caller's (sample) timeline."""
+        with self._lock:
+            return float("nan") if self._t_last is None else self._t_last - self._t_offset
 
     @property
     def counters(self) -> dict:
@@ -405,15 +407,17 @@ class Tracker:
             self._yaw_ref = frames.yaw_quat(-float(frames.yaw_of(self._q_raw)))
 
     def pose_at(self, t: float) -> PoseSample:
-        """Pose at device time t: slerp from history for past times (clamped to the oldest entry),
-        prediction for future times."""
+        """Pose at device time t (the samples' timeline): slerp from history for past times (clamped to
+        the oldest entry), prediction for future times. Internally times are kept monotonic across a
+        wrap or timeline reset; callers always use the times their samples carry."""
         t = float(t)
         with self._lock:
-            if self._t_last is not None and t > self._t_last:
+            ti = t + self._t_offset  # internal (unwrapped, monotonic) timeline
+            if self._t_last is not None and ti > self._t_last:
                 return self.predict(t)
             if len(self._history) == 0:
                 return PoseSample(t, self.orientation, self.angular_velocity, False)
-            q, w = self._history.at(t)
+            q, w = self._history.at(ti)
             return PoseSample(t, quat.mul(self._yaw_ref, q), w, False)
 
     def angular_acceleration(self) -> np.ndarray:
@@ -432,7 +436,7 @@ class Tracker:
         if method not in prediction.METHODS:
             raise ValueError(f"unknown prediction method {method!r}; expected one of {prediction.METHODS}")
         with self._lock:
-            t_now = 0.0 if self._t_last is None else self._t_last
+            t_now = 0.0 if self._t_last is None else self._t_last - self._t_offset  # caller's timeline
             h = float(prediction.clamp_horizon(float(t_display) - t_now, self._omega, speed_scaled))
             alpha = self.angular_acceleration() if method == "constant_acceleration" else None
             q = prediction.predict(self._q_raw, self._omega, h, method, alpha)
