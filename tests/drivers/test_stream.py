@@ -292,7 +292,7 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), st.integers(1, 4), st.booleans(),
        st.sampled_from([3, 16, 4096]))  # fmt: skip
 def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block):
@@ -416,7 +416,7 @@ fuzz_report = st.one_of(
 )  # fmt: skip
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(st.lists(fuzz_report, max_size=40), st.lists(st.floats(allow_nan=True), min_size=40, max_size=40))
 def test_arbitrary_bytes_never_crash_and_both_paths_agree(reports, hosts):
     t_host = np.array(hosts[: len(reports)])
