@@ -1,6 +1,143 @@
-"""`riftd doctor`: placeholder until its issue lands."""
+"""`riftd doctor`: is this machine ready for a live DK2? Lists Oculus devices (hidapi and pyusb),
+checks device-node permissions, the udev rule and an EGL OpenGL context, and says what to fix.
+
+Exit codes: 0 ready (headset usable, GL works); 1 something to fix (permissions, GL, USB library);
+3 no headset connected (nothing else wrong: replaying captures works).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+READY, FIX, NO_HEADSET = 0, 1, 3
+RULE_DIRS = ("/etc/udev/rules.d", "/run/udev/rules.d", "/usr/lib/udev/rules.d", "/lib/udev/rules.d")
 
 
 def add_parser(sub):
-    p = sub.add_parser("doctor", help="(not built yet)")
-    p.set_defaults(func=lambda args: print("riftd doctor: not built yet") or 1)
+    p = sub.add_parser(
+        "doctor",
+        help="check the headset, permissions and OpenGL; say what to fix",
+        description="Check what riftd needs for a live DK2: the headset's USB devices (HMD 2833:0021, "
+        "hub 2833:2021, camera 2833:0201), permission on their /dev nodes, the udev rule, and a "
+        "headless EGL OpenGL context.",
+        epilog="exit status: 0 ready, 1 something to fix, 3 no headset connected (replay still works)",
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable report")
+    p.set_defaults(func=run)
+
+
+def udev_rule_files() -> list[str]:
+    """Installed udev rule files that mention the Oculus vendor id."""
+    hits = []
+    for d in RULE_DIRS:
+        for f in sorted(glob.glob(f"{d}/*.rules")):
+            try:
+                with open(f, encoding="utf-8", errors="replace") as fh:
+                    if "2833" in fh.read():
+                        hits.append(f)
+            except OSError:
+                continue
+    return hits
+
+
+def check_gl() -> dict[str, Any]:
+    try:
+        from riftd.render.context import GLUnavailable, create_context, describe
+    except ImportError as exc:
+        return {"ok": False, "problem": f"cannot import the renderer: {exc}"}
+    try:
+        ctx = create_context()
+    except GLUnavailable as exc:
+        return {"ok": False, "problem": str(exc)}
+    try:
+        return {"ok": True, **describe(ctx)}
+    finally:
+        ctx.release()
+
+
+def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check: Callable = check_gl) -> dict:
+    """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
+    from riftd.drivers import probe
+
+    fixes: list[str] = []
+    report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
+    try:
+        cands = probe.enumerate_hid(hid_module)
+        report["hid"] = [asdict(c) | {"path": c.path.decode(errors="replace"), "problem": probe.node_problem(c.node)} for c in cands]
+    except Exception as exc:  # hidapi missing or its library failing: report, don't crash
+        report["hid_error"] = f"hidapi unavailable: {exc}"
+        fixes.append("install hidapi: pip install hidapi")
+        cands = []
+    try:
+        usb = (usb_lister or probe.list_usb_devices)()
+        report["usb"] = [asdict(u) for u in usb]
+    except probe.UsbUnavailable as exc:
+        report["usb_error"] = str(exc)
+        fixes.append(str(exc))
+        usb = []
+    headsets = [c for c in cands if c.accepted]
+    perm = [h for h in report["hid"] if h["accepted"] and h["problem"]] + [u for u in report["usb"] if u["problem"]]
+    for p in perm:
+        fixes.append(f"{p['problem']}: {probe.permission_fix()}")
+    rules = udev_rule_files()
+    report["udev_rules"] = rules
+    if (headsets or usb) and not rules and not perm:
+        report["udev_note"] = "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
+    elif (headsets or usb) and not rules:
+        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {probe.permission_fix()}")
+    hmd_usb = [u for u in usb if u.product_id == probe.DK2_PID]
+    if hmd_usb and not headsets and not report.get("hid_error"):
+        fixes.append("the DK2 is on USB but no accepted HID interface was found (see the HID list); "
+                     "check that the usbhid driver is bound (dmesg)")  # fmt: skip
+    report["gl"] = gl_check()
+    if not report["gl"]["ok"]:
+        fixes.append(report["gl"]["problem"])
+    report["headset"] = bool(headsets)
+    report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
+    return report
+
+
+def print_report(r: dict) -> None:
+    print("riftd doctor")
+    if r.get("hid_error"):
+        print(f"  HID      {r['hid_error']}")
+    for h in r["hid"]:
+        mark = "ok " if h["accepted"] and not h["problem"] else "-- " if not h["accepted"] else "!! "
+        print(f"  HID  {mark} {h['node'] or h['path']}  {h['vendor_id']:04x}:{h['product_id']:04x} "
+              f"{h['manufacturer'] or '?'} {h['product'] or ''} serial {h['serial'] or '?'}: {h['problem'] or h['reason']}")  # fmt: skip
+    if r.get("usb_error"):
+        print(f"  USB      {r['usb_error']}")
+    for u in r["usb"]:
+        mark = "!! " if u["problem"] else "ok "
+        print(f"  USB  {mark} bus {u['bus']} device {u['address']}  {u['vendor_id']:04x}:{u['product_id']:04x} "
+              f"{u['name']}  {u['problem'] or u['node']}")  # fmt: skip
+    if not r["hid"] and not r["usb"] and not r.get("usb_error"):
+        print("  No Oculus headset is connected (no USB device with vendor id 2833: no HMD 2833:0021, "
+              "hub 2833:2021 or camera 2833:0201).")  # fmt: skip
+        print("  Plug in the DK2's USB cable and its power box, switch it on, then run `riftd doctor` again.")
+        print("  Without a headset riftd still works on captures: `make demo`, `riftd dump`, `riftd replay`.")
+    print(f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
+          + (f" ({r['udev_note']})" if r.get("udev_note") else ""))  # fmt: skip
+    gl = r["gl"]
+    print("  OpenGL   " + (f"ok: {gl.get('GL_RENDERER')} / {gl.get('GL_VERSION')}" if gl["ok"] else f"not available: {gl['problem']}"))
+    if r["fixes"]:
+        print("To fix:")
+        for i, f in enumerate(r["fixes"], 1):
+            print(f"  {i}. {f}")
+    elif r["headset"]:
+        print("Ready: `riftd run` will use the headset.")
+    else:
+        print("Nothing to fix on this machine; connect a headset to use it live.")
+
+
+def run(args) -> int:
+    r = collect()
+    if args.json:
+        print(json.dumps(r, indent=2, default=str))
+    else:
+        print_report(r)
+    return r["status"]

@@ -1,0 +1,69 @@
+"""`riftd doctor` on fake hardware (no headset, ready, permission problem, look-alike, no GL) and for real."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from riftd.drivers import probe
+from riftd.drivers.dk2.fake import FakeHidDevice, FakeHidModule
+
+from riftd.commands import doctor
+
+GL_OK = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
+HUB = probe.UsbDevice(1, 4, 0x2833, 0x2021, probe.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None)
+HMD = probe.UsbDevice(1, 5, 0x2833, 0x0021, probe.KNOWN_PIDS[0x0021], "/dev/bus/usb/001/005", None)
+CAM = probe.UsbDevice(1, 6, 0x2833, 0x0201, probe.KNOWN_PIDS[0x0201], "/dev/bus/usb/001/006", None)
+
+
+@pytest.fixture
+def nodes_ok(monkeypatch):
+    monkeypatch.setattr(probe, "node_problem", lambda node: None)
+    monkeypatch.setattr(doctor, "udev_rule_files", lambda: ["/etc/udev/rules.d/70-riftd.rules"])
+
+
+def test_no_headset_says_so_plainly(capsys):
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
+    assert r["status"] == doctor.NO_HEADSET and not r["fixes"]
+    doctor.print_report(r)
+    out = capsys.readouterr().out
+    assert "No Oculus headset is connected" in out and "make demo" in out
+
+
+def test_ready_headset(nodes_ok, capsys):
+    r = doctor.collect(FakeHidModule(FakeHidDevice()), usb_lister=lambda: [HUB, HMD, CAM], gl_check=lambda: GL_OK)
+    assert r["status"] == doctor.READY and r["headset"]
+    doctor.print_report(r)
+    out = capsys.readouterr().out
+    assert "Rift DK2 internal USB hub" in out and "positional tracker" in out and "Ready" in out
+
+
+def test_permission_problem_names_node_and_fix(monkeypatch, capsys):
+    monkeypatch.setattr(probe, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None)
+    monkeypatch.setattr(doctor, "udev_rule_files", list)
+    usb = [probe.UsbDevice(**{**HMD.__dict__, "problem": "no read/write permission on /dev/bus/usb/001/005 (mode 664)"})]
+    r = doctor.collect(FakeHidModule(FakeHidDevice()), usb_lister=lambda: usb, gl_check=lambda: GL_OK)
+    assert r["status"] == doctor.FIX
+    text = "\n".join(r["fixes"])
+    assert "/dev/hidraw7" in text and "/dev/bus/usb/001/005" in text
+    assert "70-riftd.rules" in text and "udevadm trigger" in text and "no udev rule" in text
+
+
+def test_lookalike_is_listed_but_not_accepted(nodes_ok, capsys):
+    fake = FakeHidDevice(manufacturer="VR-Tek", path=b"/dev/hidraw3")
+    r = doctor.collect(FakeHidModule(fake), usb_lister=list, gl_check=lambda: GL_OK)
+    assert not r["headset"] and r["hid"][0]["accepted"] is False and "VR-Tek" in r["hid"][0]["reason"]
+
+
+def test_missing_gl_is_a_fix(nodes_ok):
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: {"ok": False, "problem": "install libegl1"})
+    assert r["status"] == doctor.FIX and r["fixes"] == ["install libegl1"]
+
+
+def test_real_machine_json():
+    res = subprocess.run([sys.executable, "-m", "riftd", "doctor", "--json"], capture_output=True, text=True, timeout=120)
+    r = json.loads(res.stdout)
+    assert res.returncode == r["status"] in (doctor.READY, doctor.FIX, doctor.NO_HEADSET)
+    assert "gl" in r and "usb" in r

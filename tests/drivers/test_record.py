@@ -1,0 +1,61 @@
+"""`riftd record` through the link on a fake hidapi: nothing lost, clear errors for bad paths,
+a full disk and a missing headset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.drivers.dk2.link import Dk2Link
+from riftd.drivers.synth import synth_capture
+from riftd.drivers.usbmon import read_capture
+
+from riftd.cli import main
+from riftd.commands import record
+
+
+@pytest.fixture
+def fake_link(monkeypatch):
+    res = synth_capture(None, "demo", 4.0, seed=9)
+    clk = FakeClock()
+    dev = FakeHidDevice([r.tobytes() for r in res.report_bytes], res.features, clock=clk)
+    monkeypatch.setattr(record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep))
+    return res, dev
+
+
+def test_record_writes_every_report_read(fake_link, tmp_path, capsys):
+    res, _ = fake_link
+    out = tmp_path / "rec.pcapng"
+    assert main(["record", str(out), "--seconds", "2.5"]) == 0
+    msg = capsys.readouterr().out
+    cap = read_capture(out)
+    assert f"reports read {cap.n_in}, IN packets written {cap.n_in}" in msg
+    assert 2400 < cap.n_in <= 2600
+    assert cap.feature_reports()[19] == res.features[19]
+    # The recording replays to the very samples that were synthesised.
+    from riftd.drivers.replay import ReplaySource
+
+    src = ReplaySource(out, speed=0)
+    src.open()
+    got = np.concatenate([src.read().samples for _ in range(3)])
+    np.testing.assert_allclose(got["gyro"], res.encoded["gyro"][: len(got)] * 1e-4)
+    assert main(["record", str(out), "--seconds", "1"]) == 2  # exists: needs --force
+    assert "--force" in capsys.readouterr().err
+
+
+def test_full_disk_is_a_clear_error(fake_link, capsys):
+    rc = main(["record", "/dev/full", "--force", "--seconds", "2"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "disk full" in err and "No space left" in err and "Traceback" not in err
+
+
+def test_unwritable_folder(fake_link, tmp_path, capsys):
+    assert main(["record", str(tmp_path / "nope" / "x.pcapng")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_no_headset(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule()))
+    assert main(["record", str(tmp_path / "x.pcapng"), "--seconds", "1"]) == 2
+    assert "no Oculus Rift DK2 found" in capsys.readouterr().err
+    assert not (tmp_path / "x.pcapng").exists()
