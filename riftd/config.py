@@ -154,7 +154,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "display": {
         "output": Key(string),
-        "vsync": Key(boolean),
     },
 }
 

@@ -116,6 +116,8 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
     from riftd.drivers.base import SensorError
     from riftd.server import Server, ServerError, sd_notify, systemd_listen_socket
 
+    log.info("effective configuration", extra={"fields": {"sources": " < ".join(pipeline.config.sources),
+                                                          "config": pipeline.config.as_dict()}})
     server = None
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:

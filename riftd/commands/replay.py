@@ -70,7 +70,7 @@ def run(args) -> int:
     trace = None
     if args.trace:
         trace = open(args.trace, "w", newline="")
-    stage = PresentStage(args.display or "none", source)
+    stage = PresentStage(args.display or config["display.output"] or "none", source)
     pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render, stage.display),
                         realtime=args.speed > 0, max_frames=args.frames, out_dir=Path(args.out) if args.out else None,
                         trace_out=trace, stage=stage)

@@ -50,7 +50,7 @@ def run(args, hid_module=None) -> int:
             raise UserError(str(exc)) from None
         link.record_to(writer)
     _say_if_absent()
-    stage = PresentStage(args.display or "auto", link,
+    stage = PresentStage(args.display or config["display.output"] or "auto", link,
                          frame_log=frame_log_path(args.record) if args.record else None,
                          frame_log_meta={"capture_clock_offset_s": offset})
     pipeline = Pipeline(link, config, renderer_factory=renderer_factory(render, stage.display), realtime=True,

@@ -58,3 +58,25 @@ def test_units_are_user_units_with_socket_activation():
     svc.read(paths.config_file("systemd/riftd.service"))
     assert svc["Service"]["Type"] == "notify" and "riftd run" in svc["Service"]["ExecStart"]
     assert svc["Unit"]["Requires"] == "riftd.socket"
+
+
+def test_second_signal_exits_at_once(monkeypatch):
+    """First SIGTERM asks for a clean stop; a second one removes the socket and exits immediately."""
+    from riftd import service
+
+    calls = []
+
+    def fake_exit(code):
+        raise SystemExit(code)
+
+    monkeypatch.setattr(service.os, "_exit", fake_exit)
+    stop = service.StopSignals(on_second=lambda: calls.append("socket removed"))
+    stop._handle(signal.SIGTERM, None)
+    assert stop.event.is_set() and not calls
+    try:
+        stop._handle(signal.SIGTERM, None)
+    except SystemExit as exc:
+        assert exc.code == 128 + signal.SIGTERM
+    else:
+        raise AssertionError("second signal did not exit")
+    assert calls == ["socket removed"]
