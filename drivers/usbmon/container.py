@@ -311,7 +311,7 @@ def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
         n += good
         if good < cnt or take == avail:
             break
-        take = min(avail, take * 8)
+        take = min(avail, take * 2)  # doubling: the last window overshoots the run by at most 2x
     if n < 8:
         return 0
     gi = section[ifid]
@@ -325,3 +325,33 @@ def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
     blocks = off + np.arange(n, dtype=np.int64) * blen
     cols.add_arrays(blocks + 28, caps, np.full(n, gi, np.int32), t_ns, blocks)
     return n
+
+
+def gather_rows(buf: bytes, offsets: np.ndarray, width: int) -> np.ndarray:
+    """``buf[o : o + width]`` for every offset, as uint8 [N, width] (zero-padded past the end).
+
+    Gathers 32-bit words (a quarter of the index work of a byte gather), grouping the offsets by
+    their remainder mod 4 so any offset works.
+    """
+    offsets = np.asarray(offsets, np.int64)
+    n, total = len(offsets), len(buf)
+    out = np.zeros((n, width), np.uint8)
+    if n == 0 or width == 0:
+        return out
+    w4 = (width + 3) // 4
+    safe = offsets + 4 * w4 <= total
+    for r in range(4):
+        sel = np.flatnonzero(safe & (offsets % 4 == r))
+        if not len(sel):
+            continue
+        words = np.frombuffer(buf, np.uint32, count=(total - r) // 4, offset=r)
+        idx = ((offsets[sel] - r) // 4)[:, None] + np.arange(w4)
+        out[sel] = words[idx].view(np.uint8)[:, :width]
+    rest = np.flatnonzero(~safe)
+    if len(rest):
+        raw = np.frombuffer(buf, np.uint8)
+        idx = offsets[rest][:, None] + np.arange(width)
+        ok = idx < total
+        out[rest] = np.where(ok, raw[np.where(ok, idx, 0)], 0)
+    return out
+

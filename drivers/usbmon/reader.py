@@ -15,7 +15,7 @@ from functools import cached_property
 import numpy as np
 from riftd.drivers.base import SensorError
 from riftd.drivers.usbmon import header as h
-from riftd.drivers.usbmon.container import RawPackets, read_packets
+from riftd.drivers.usbmon.container import RawPackets, gather_rows, read_packets
 
 DK2_VID, DK2_PID = 0x2833, 0x0021
 IN_ENDPOINT = 0x81
@@ -103,14 +103,12 @@ class Capture:
 
     def in_data(self, start: int = 0, stop: int | None = None, width: int = DK2_IN_LEN) -> np.ndarray:
         """IN reports [start:stop] as uint8 [N, width] (shorter reports zero-padded; see ``in_len``)."""
-        off = self.in_offset[start:stop]
         lens = self.in_len[start:stop]
-        raw = np.frombuffer(self._buf, np.uint8)
-        cols = np.arange(width, dtype=np.int64)
-        idx = off[:, None] + cols
-        valid = cols[None, :] < lens[:, None]
-        idx = np.where(valid, idx, 0)
-        return np.where(valid, raw[idx], 0).astype(np.uint8)
+        rows = gather_rows(self._buf, self.in_offset[start:stop], width)
+        short = np.flatnonzero(lens < width)
+        if len(short):  # don't show the bytes of the next block as report data
+            rows[short] = np.where(np.arange(width)[None, :] < lens[short, None], rows[short], 0)
+        return rows
 
     def in_payload(self, i: int) -> bytes:
         o = int(self.in_offset[i])
@@ -164,7 +162,6 @@ def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndar
         "data_len": np.zeros(n, np.int64),
         "valid": np.zeros(n, bool),
     }
-    arr = np.frombuffer(raw.buf, np.uint8)
     for gi, ifc in enumerate(raw.interfaces):
         sel = raw.iface == gi
         if not sel.any():
@@ -179,13 +176,18 @@ def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndar
         idx = np.nonzero(sel)[0]
         if not len(idx):
             continue
-        hdr = arr[raw.offset[idx][:, None] + np.arange(hl)].copy().view(h.header_dtype(ifc.byteorder, ifc.linktype)).reshape(-1)
+        hdr = gather_rows(raw.buf, raw.offset[idx], hl).view(h.header_dtype(ifc.byteorder, ifc.linktype)).reshape(-1)
         for name in ("urb_id", "urb_type", "xfer", "ep", "dev", "bus", "flag_setup", "status", "setup"):
             cols[name][idx] = hdr[name]
         cols["data_off"][idx] = raw.offset[idx] + hl
         cols["data_len"][idx] = raw.caplen[idx] - hl
         cols["valid"][idx] = True
     return cols
+
+
+def _count_devices(bus: np.ndarray, dev: np.ndarray) -> dict[tuple[int, int], int]:
+    keys, n = np.unique(bus.astype(np.int64) << 8 | dev.astype(np.int64), return_counts=True)
+    return {(int(k >> 8), int(k & 0xFF)): int(c) for k, c in zip(keys, n, strict=True)}
 
 
 def _pick_device(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, first_byte: np.ndarray):
@@ -209,8 +211,7 @@ def _pick_device(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, f
     dk2_in = is_in & (c["data_len"] == DK2_IN_LEN) & (first_byte == DK2_IN_ID)
     score: dict[tuple[int, int], int] = {}
     if dk2_in.any():
-        pairs, n = np.unique(np.stack([c["bus"][dk2_in], c["dev"][dk2_in]], 1), axis=0, return_counts=True)
-        score = {(int(b), int(d)): int(k) for (b, d), k in zip(pairs, n, strict=True)}
+        score = _count_devices(c["bus"][dk2_in], c["dev"][dk2_in])
     if candidates:
         return max(candidates, key=lambda k: score.get(k, 0))
     if score:
@@ -248,8 +249,7 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
     offsets = [o for o, _ in raw.errors]
     devices: dict[tuple[int, int], int] = {}
     if c["valid"].any():
-        pairs, n = np.unique(np.stack([c["bus"][c["valid"]], c["dev"][c["valid"]]], 1), axis=0, return_counts=True)
-        devices = {(int(b), int(d)): int(k) for (b, d), k in zip(pairs, n, strict=True)}
+        devices = _count_devices(c["bus"][c["valid"]], c["dev"][c["valid"]])
     if device is None:
         device = _pick_device(raw, c, is_in, first_byte)
         if device is None:
