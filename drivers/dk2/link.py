@@ -102,6 +102,10 @@ class Dk2Link(SensorSource):
         self.disconnects = 0
         self.reconnects = 0
         self._dk1_warned = False
+        #: Called with the link after every successful open and reconnect (features read, keep-alive
+        #: sent), outside the I/O lock; e.g. to restore Display settings a power cycle reset.
+        #: Exceptions are logged, not raised.
+        self.on_connect: list[Callable[[Dk2Link], None]] = []
 
     # -- opening ------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -170,6 +174,11 @@ class Dk2Link(SensorSource):
         self._attempts = 0
         self.last_error = None
         log.info("DK2 connected", extra={"fields": {"path": info.path, "serial": info.serial}})
+        for hook in list(self.on_connect):
+            try:
+                hook(self)
+            except Exception:  # a hook's failure must not take the link down
+                log.exception("on_connect hook %r failed", hook)
 
     def _read_features(self) -> list[bytes]:
         answers = []

@@ -83,6 +83,9 @@ def test_forbidden_reports_are_refused_before_reaching_the_device(synth12):
 
 def test_unplug_replug_resumes_with_backoff(synth12):
     clk, dev, link = _rig(synth12)
+    hooks = []
+    link.on_connect.append(lambda lk: hooks.append("connect"))
+    link.on_connect.append(lambda lk: 1 / 0)  # a failing hook is logged, the link carries on
     link.open()
     a = _read_until(link, clk, T0 + 1.0)
     dev.unplug()
@@ -101,6 +104,7 @@ def test_unplug_replug_resumes_with_backoff(synth12):
     b = _read_until(link, clk, clk() + 6.0)
     assert link.state == LinkState.CONNECTED and link.reconnects == 1 and link.disconnects == 1
     assert dev.open_count == 2 and len(b) > 1000
+    assert hooks == ["connect", "connect"]
     # The timeline continues across the gap; the samples the headset took while away are counted lost.
     assert b["t_device_s"][0] > a["t_device_s"][-1]
     assert link.stats.samples == len(a) + len(b)
