@@ -77,10 +77,13 @@ class WindowPresenter:
         render was dispatched, so dispatch-to-present is measured on one clock in one process."""
         if self.presenter is None:
             return {"presented": False}
-        timing, _ = self.presenter.present(renderer.output_texture, int(index))
+        # probe: the top-left pixel as drawn (a 1-pixel read before the swap; the swap waits for the draw
+        # anyway): the green that went out, for the record and for a simulated headset in tests.
+        timing, _ = self.presenter.present(renderer.output_texture, int(index), probe=True)
         d2p = (timing.t_present - t_dispatch) * 1e3 if t_dispatch is not None else None
         return {
             "dispatch_to_present_ms": d2p,
+            "first_pixel": list(timing.first_pixel) if timing.first_pixel else None,
             "presented": True,
             "index": timing.index,
             "frame_id": timing.frame_id,
@@ -130,6 +133,8 @@ class PresentStage:
         self._records_lock = threading.Lock()
         self._last_display: dict[str, Any] | None = None
         self.presented = 0
+        #: ``fn(green, t_present)`` per presented frame: what went out (a simulated headset listens here).
+        self.delivered_listeners: list[Callable[[int, float], None]] = []
         if self.tracker is not None:
             self.tracker.listeners.append(self._on_match)
 
@@ -193,6 +198,11 @@ class PresentStage:
             "dispatch_to_present_ms": d2p if math.isfinite(d2p) else None,
             "latency": None,
         }
+        first = present.get("first_pixel")
+        if first is not None and len(first) == 3:
+            out["first_pixel_green"] = int(first[1])
+            for fn in self.delivered_listeners:
+                fn(int(first[1]), t_present)
         frame = FrameRecord(int(record["index"]), _num(record.get("t_sample")), t_pose, t_dispatch, t_present)
         if self._frame_log is not None:
             self._frame_log.write(frame)

@@ -20,6 +20,18 @@ def _say(msg: str) -> None:
     print(f"\n[tests/present] {msg}", file=sys.__stderr__, flush=True)
 
 
+def _die_with_parent() -> None:
+    """In the Xvfb child: SIGTERM when pytest dies, even if it dies without running teardown (a GL
+    driver abort), so no X server is left behind."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
 @pytest.fixture(scope="session")
 def xvfb_display():
     """A ':N' display string of a private Xvfb (2048 x 2048 x 24: room for a 1080 x 1920 portrait window)."""
@@ -34,6 +46,7 @@ def xvfb_display():
         pass_fds=(w,),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        preexec_fn=_die_with_parent,
     )
     os.close(w)
     with os.fdopen(r) as f:

@@ -41,6 +41,7 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
     before = headset.features[13]
     stage = PresentStage("window", _Source(headset), frame_log=tmp_path / "run.frames.jsonl",
                          window_size=(216, 384))
+    stage.delivered_listeners.append(headset.delivered)  # the headset sees the pixel that went out
     stage.on_open()
     assert headset.read_pixel
     stream = SampleStream()
@@ -60,14 +61,6 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
         factory = stage.wrap_renderer_factory(lambda config, ctx=None: _Renderer(ctx))
         renderer = factory(None)
         p = stage.presenter
-        orig = p.present
-
-        def present(tex, index, **kw):  # the headset sees the pixel that went out
-            timing, img = orig(tex, index, probe=True)
-            headset.delivered(timing.first_pixel[1], timing.t_present)
-            return timing, img
-
-        p.present = present
         records = []
         t_next = time.monotonic()
         while len(records) < 120:
@@ -95,6 +88,7 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
     assert headset.features[13] == before  # Display report restored
     assert all(r["presented"] is True and r["present_ms"] >= 0 and isinstance(r["missed_vsync"], int) for r in records)
     assert all(r["pose_to_dispatch_ms"] == pytest.approx(0.2) for r in records)
+    assert [r["first_pixel_green"] for r in records] == [i % 256 for i in range(120)]
     with_latency = [r for r in records if r["latency"] is not None]
     assert len(with_latency) > 60
     p2v = np.array([r["latency"]["present_to_vsync_ms"] for r in with_latency[20:]])
