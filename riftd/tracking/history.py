@@ -48,6 +48,21 @@ class PoseHistory:
         if len(self) > self.capacity:
             self._lo = self._hi - self.capacity
 
+    def append(self, t: float, q: np.ndarray, w: np.ndarray) -> None:
+        """One sample (the scalar path's cheap twin of ``extend``)."""
+        if self._hi == len(self._t):
+            keep = self.capacity - 1
+            src = slice(self._hi - keep, self._hi)
+            self._t[:keep], self._q[:keep], self._w[:keep] = self._t[src], self._q[src], self._w[src]
+            self._lo, self._hi = 0, keep
+        h = self._hi
+        self._t[h] = t
+        self._q[h] = q
+        self._w[h] = w
+        self._hi = h + 1
+        if self._hi - self._lo > self.capacity:
+            self._lo = self._hi - self.capacity
+
     @property
     def t(self) -> np.ndarray:
         return self._t[self._lo : self._hi]

@@ -45,6 +45,21 @@ def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def mul1(a, b) -> np.ndarray:
+    """a ⊗ b for single quaternions in plain floats: ~10x cheaper than ``mul`` on 4-vectors, for the
+    per-sample path."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vector(s) v by unit quaternion(s) q (v' = q v q*), without building matrices."""
     q = np.asarray(q, dtype=np.float64)

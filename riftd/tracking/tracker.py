@@ -52,6 +52,11 @@ GRAVITY_MS2 = 9.80665
 GAUSS_TO_UT = 100.0  # VQF is unit-agnostic for mag (relative thresholds); µT keeps values O(10)
 WRAP_S = 2.0**32 * 1e-6  # DK2 32-bit µs timestamp period (dk2-hid.md §7)
 MODES = ("6d", "9d")
+#: Batches up to this size take the scalar path: the live link delivers 1-2 samples per read, where the
+#: vectorised path's fixed numpy overhead (~60 small-array calls) would dominate. Both paths give the
+#: same result (tests/tracking/test_robustness.py checks it).
+SMALL_BATCH = 8
+_ZERO3 = np.zeros(3)
 
 COUNTER_NAMES = (
     "samples",  # samples given to update()
@@ -211,6 +216,9 @@ class Tracker:
         out = np.empty((n, 4)) if want_output else None
         if n == 0:
             return out
+        if n <= SMALL_BATCH:
+            self._process_small(samples, out)
+            return out
         p = self.params
         c = self._counters
         c["samples"] += n
@@ -277,6 +285,92 @@ class Tracker:
             self._fuse_run(t, gyro, accel, mag, i, j, out)
             i = j
         return out
+
+    def _process_small(self, samples: np.ndarray, out: np.ndarray | None) -> None:
+        """Scalar twin of the vectorised path (same classification, same VQF calls, one sample each)."""
+        p = self.params
+        c = self._counters
+        n = len(samples)
+        c["samples"] += n
+        gyro_a = samples["gyro"]
+        accel_a = samples["accel"]
+        if self.calibration is not None:
+            with np.errstate(all="ignore"):
+                gyro_a, accel_a = self.calibration.apply(
+                    np.asarray(gyro_a, np.float64), np.asarray(accel_a, np.float64), samples["temperature_c"]
+                )
+        ts = samples["t_device_s"].tolist()
+        gs, as_, ms = gyro_a.tolist(), accel_a.tolist(), samples["mag"].tolist()
+        g_lim, clip = p.implausible_factor * p.gyro_range_rad_s, p.clip_fraction * p.gyro_range_rad_s
+        isfinite, sqrt = math.isfinite, math.sqrt
+        nine = self.mode == "9d"
+        last_valid = self._last_gyro
+        for k in range(n):
+            gx, gy, gz = gs[k]
+            gmax = max(abs(gx), abs(gy), abs(gz))
+            g_ok = isfinite(gx) and isfinite(gy) and isfinite(gz) and gmax <= g_lim
+            clipped = g_ok and gmax >= clip
+            if g_ok:
+                last_valid = gs[k]
+            else:
+                c["gyro_rejected"] += 1
+            if clipped:
+                c["clipped"] += 1
+            ax, ay, az = as_[k]
+            a_fin = isfinite(ax) and isfinite(ay) and isfinite(az)
+            a_ok = a_fin and p.accel_min_ms2 <= sqrt(ax * ax + ay * ay + az * az) <= p.accel_max_ms2
+            if not a_fin:
+                c["accel_rejected"] += 1
+            elif not a_ok:
+                c["accel_gated"] += 1
+            m_ok = False
+            if nine:
+                mx, my, mz = ms[k]
+                m_fin = isfinite(mx) and isfinite(my) and isfinite(mz)
+                m_ok = m_fin and p.mag_min_gauss <= sqrt(mx * mx + my * my + mz * mz) <= p.mag_max_gauss
+                if not m_fin:
+                    c["mag_rejected"] += 1
+                elif not m_ok:
+                    c["mag_gated"] += 1
+            kind, steps = self._admit(ts[k])
+            if kind == _SKIP:
+                if out is not None:
+                    out[k] = self.orientation
+                continue
+            g = np.array(last_valid, dtype=np.float64)
+            if kind == _BRIDGE:
+                self._bridge(g, steps)
+            if clipped and not self._saturated:
+                self._enter_saturation()
+            elif not clipped and self._saturated:
+                self._leave_saturation()
+            if self._pending_reseed:
+                self._reseed()
+            a = np.array(as_[k], dtype=np.float64) if a_ok else _ZERO3
+            if nine:
+                m = np.array(ms[k], dtype=np.float64) * GAUSS_TO_UT if m_ok else _ZERO3
+                self._vqf.update(g, a, m)
+                q_enu = self._vqf.getQuat9D()
+            else:
+                self._vqf.update(g, a)
+                q_enu = self._vqf.getQuat6D()
+            bias = self._vqf.getBiasEstimate()[0]
+            if not all(map(isfinite, q_enu)) or not all(map(isfinite, bias)):
+                self._restore_good_state()
+                q_w, omega = self._q_raw.copy(), self._omega.copy()
+            else:
+                q_w, omega = quat.mul1(frames.Q_WORLD_FROM_ENU, q_enu), g - bias
+            if self._heading_reinit_left > 0:
+                self._heading_reinit_left -= 1
+                if not self._vqf.getMagDistDetected():
+                    self._rearm_heading()
+            te = ts[k] + self._t_offset
+            self._history.append(te, q_w, omega)
+            if out is not None:
+                out[k] = quat.mul1(self._yaw_ref, q_w)
+            self._t_last = te
+            self._q_raw, self._omega, self._last_gyro = q_w, omega, g
+            c["fused"] += 1
 
     def _admit(self, t_raw: float) -> tuple[int, int]:
         """Decide what a sample at device time t_raw (before offset) does; may adjust the offset."""
@@ -386,10 +480,13 @@ class Tracker:
     def _maybe_reinit_heading(self, r: dict, n: int) -> None:
         self._heading_reinit_left -= n
         if not bool(r["magDistDetected"][-1]):
-            s = self._vqf.state
-            s["kMagInit"] = 1.0
-            self._vqf.state = s
-            self._heading_reinit_left = 0
+            self._rearm_heading()
+
+    def _rearm_heading(self) -> None:
+        s = self._vqf.state
+        s["kMagInit"] = 1.0
+        self._vqf.state = s
+        self._heading_reinit_left = 0
 
     def _restore_good_state(self) -> None:
         """Last resort: rebuild VQF at the last good orientation (the guards make this unreachable in

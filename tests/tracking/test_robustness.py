@@ -2,6 +2,7 @@
 counted, and inclination recovers; a property suite feeds random and adversarial streams."""
 
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -247,3 +248,40 @@ def test_times_stay_on_the_callers_timeline_after_a_reset():
         math.degrees(0.05), abs=0.05
     )
     assert trk.predict(s["t_device_s"][-1] + 0.02).t == pytest.approx(s["t_device_s"][-1] + 0.02)
+
+
+def _messy_stream(seed: int, n: int = 3000) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    st_ = sy.motion(n / 1000.0, seed=seed, scale_dps=200.0)
+    s = st_.samples.copy()
+    k = rng.choice(np.arange(50, n - 50), size=12, replace=False)
+    s["gyro"][k[0]] = np.nan
+    s["accel"][k[1]] = np.inf
+    s["mag"][k[2]] = np.nan
+    s["accel"][k[3] : k[3] + 30] = 0.0  # free fall
+    s["gyro"][k[4] : k[4] + 40, 1] = math.radians(2000.0)  # clipped
+    s["t_device_s"][k[5]] = s["t_device_s"][k[5] - 1]  # duplicate time
+    s["t_device_s"][k[6] :] += 0.02  # 20 ms stall: bridged
+    s["t_device_s"][k[7] :] += 0.8  # long stall: held
+    s["t_device_s"][k[8]] = np.nan
+    s["mag"][k[9] : k[9] + 5] = 0.0
+    s["t_device_s"][k[10] :] -= 5.0  # timeline reset
+    return s
+
+
+@pytest.mark.parametrize("mode", ["6d", "9d"])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_scalar_and_vector_paths_agree(mode, seed):
+    """The small-batch scalar path and the vectorised path are twins: same estimates, same counters."""
+    s = _messy_stream(seed)
+    whole = Tracker(mode)
+    q_whole = whole.process(s)
+    rng = np.random.default_rng(seed)
+    parts = Tracker(mode)
+    cuts = np.cumsum(rng.integers(1, 12, size=len(s)))
+    cuts = [0, *[int(c) for c in cuts if c < len(s)], len(s)]
+    q_parts = np.concatenate([parts.process(s[a:b]) for a, b in itertools.pairwise(cuts)])
+    assert whole.counters == parts.counters
+    assert whole.counters["saturation_events"] == 1 and whole.counters["long_gaps"] == 1
+    assert np.max(quat.angle_between(q_whole, q_parts)) < 1e-9
+    assert whole.t == parts.t
