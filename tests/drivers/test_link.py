@@ -155,3 +155,34 @@ def test_record_to_writes_everything_read(synth12, tmp_path):
     assert cap.feature_reports()[19] == synth12.features[19]  # open-time reads were written too
     assert sum(p.kind == "set" and p.report_id == 17 for p in cap.features) == 2  # at 0 s and 3 s
     np.testing.assert_allclose(cap.in_t_host_s, s["t_host_s"], atol=1e-9)
+
+
+def test_reader_thread_and_control_thread_share_the_link(synth12):
+    """read() on one thread; get/set_feature, stats, state, device and clock from another."""
+    import threading
+
+    clk, dev, link = _rig(synth12)
+    link.open()
+    errors, stop = [], threading.Event()
+
+    def control():
+        try:
+            while not stop.is_set():
+                assert link.get_feature(4)[0] == 4
+                link.set_feature(codec.encode_report(codec.Display(brightness=255)))
+                _ = (link.stats.samples, link.state, link.device.serial, link.clock())
+        except Exception as exc:  # surfaced below
+            errors.append(exc)
+
+    t = threading.Thread(target=control)
+    t.start()
+    try:
+        n = 0
+        while n < 3000:
+            b = link.read(0.01)
+            n += len(b) if b is not None else 0
+    finally:
+        stop.set()
+        t.join(5)
+    assert not errors and link.stats.samples >= 3000
+    assert any(b[0] == 13 for _, b in dev.writes)

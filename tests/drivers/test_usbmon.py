@@ -199,3 +199,17 @@ def test_tshark_shows_the_hid_data(tmp_path):
     assert hexes == [d.hex() for _, d in ins]
     info = subprocess.run(["tshark", "-r", str(path)], capture_output=True, text=True, check=True).stdout
     assert "GET_REPORT" in info and "SET_REPORT" in info and "GET DESCRIPTOR Response DEVICE" in info
+
+
+def test_concatenated_sections_with_different_resolutions(tmp_path):
+    """pcapng allows several sections; each has its own interfaces and timestamp resolution."""
+    a = _write(tmp_path / "a.pcapng", n=5)
+    with CaptureWriter(tmp_path / "b.pcapng", ts_resolution="us", byteorder=">", descriptor=False) as w:
+        b = [(T0 + 90_000_000 + i * 1_000_000, _report(100 + i)) for i in range(5)]
+        for t, d in b:
+            w.write_in(t_ns=t, data=d)
+    both = tmp_path / "both.pcapng"
+    both.write_bytes((tmp_path / "a.pcapng").read_bytes() + (tmp_path / "b.pcapng").read_bytes())
+    cap = read_capture(both)
+    assert cap.in_payloads() == [d for _, d in a + b]
+    np.testing.assert_array_equal(cap.in_t_ns, [t for t, _ in a] + [t // 1000 * 1000 for t, _ in b])
