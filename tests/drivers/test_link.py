@@ -161,7 +161,7 @@ def test_reader_thread_and_control_thread_share_the_link(synth12):
     """read() on one thread; get/set_feature, stats, state, device and clock from another."""
     import threading
 
-    clk, dev, link = _rig(synth12)
+    _clk, dev, link = _rig(synth12)
     link.open()
     errors, stop = [], threading.Event()
 
