@@ -65,3 +65,52 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     frames, problems = read_frame_log(log_path)
     # every presented frame is in the log (the log may hold one more: presented after the snapshot above)
     assert {r["index"] for r in shown} <= {f.index for f in frames} and problems["bad_lines"] == 0
+
+
+@pytest.mark.gl
+def test_replay_with_a_window_presents_and_records_present_times(x_env):
+    """`riftd replay CAPTURE --display window`: frames presented from the render process; replay never
+    measures latency (its FrameIDs belong to the recorded run's frames)."""
+    from riftd.drivers.replay import ReplaySource
+
+    from riftd import paths
+    from riftd.config import Config
+    from riftd.pipeline import Pipeline
+    from riftd.present_stage import PresentStage
+    from riftd.service import renderer_factory
+
+    source = ReplaySource(paths.bundled_capture(), speed=0.0)
+    stage = PresentStage("window", source)
+    pipeline = Pipeline(source, Config.load(None, {}), renderer_factory=renderer_factory(True, stage.display),
+                        realtime=False, max_frames=3, stage=stage)
+    pipeline.start()
+    assert pipeline.wait(120)
+    pipeline.stop()
+    pipeline.join(30)
+    assert pipeline.error is None, pipeline.error
+    records = list(pipeline._frames)
+    assert len(records) == 3
+    for r in records:
+        assert r["presented"] is True and r["present_ms"] > 0 and r["t_present"] > 0
+        assert isinstance(r["missed_vsync"], int) and r["latency"] is None
+        assert r["first_pixel_green"] == r["index"] % 256 and r["dispatch_to_present_ms"] > 0
+    stats = pipeline.stats()
+    assert stats["display"]["presented"] == 3 and stats["display"]["rotation"] == "none"
+    assert stats["latency"] is None
+
+
+def test_replay_latency_report_command(tmp_path, capsys):
+    """`riftd replay run.pcapng --latency-report --out DIR` (F's command calling riftd.latency.report)."""
+    import json
+
+    from riftd.cli import main
+    from riftd.latency_sim import synthetic_run, write_run_capture
+
+    run = synthetic_run(0.030, seconds=4.0, seed=9)
+    write_run_capture(run, tmp_path / "run.pcapng")
+    assert main(["replay", str(tmp_path / "run.pcapng"), "--latency-report", "--out", str(tmp_path / "rep")]) == 0
+    assert "motion-to-photon" in capsys.readouterr().out
+    data = json.loads((tmp_path / "rep" / "latency.json").read_text())
+    assert data["stats"]["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(30.0, abs=1.0)
+    assert (tmp_path / "rep" / "latency_hist.png").exists()
+    assert main(["replay", str(tmp_path / "missing.pcapng"), "--latency-report"]) == 2
