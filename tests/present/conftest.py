@@ -6,6 +6,7 @@ Debian package xvfb, so a skip there is a visible setup fault, not a silent pass
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -32,9 +33,9 @@ def _die_with_parent() -> None:
         pass
 
 
-@pytest.fixture(scope="session")
-def xvfb_display():
-    """A ':N' display string of a private Xvfb (2048 x 2048 x 24: room for a 1080 x 1920 portrait window)."""
+@contextlib.contextmanager
+def _xvfb(screen: str):
+    """A private Xvfb with one screen of ``screen`` ("WxHxD"); yields ':N' (skips when Xvfb is missing)."""
     exe = shutil.which("Xvfb")
     if exe is None:
         reason = "Xvfb not installed (Debian: apt-get install -y xvfb): window presentation tests skipped"
@@ -42,7 +43,7 @@ def xvfb_display():
         pytest.skip(reason)
     r, w = os.pipe()
     proc = subprocess.Popen(
-        [exe, "-displayfd", str(w), "-screen", "0", "2048x2048x24", "-nolisten", "tcp", "-noreset"],
+        [exe, "-displayfd", str(w), "-screen", "0", screen, "-nolisten", "tcp", "-noreset"],
         pass_fds=(w,),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -56,12 +57,30 @@ def xvfb_display():
         proc.kill()
         _say(f"Xvfb did not start: {err}")
         pytest.skip(f"Xvfb did not start: {err}")
-    yield f":{number}"
-    proc.terminate()
     try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+        yield f":{number}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="session")
+def xvfb_display():
+    """A ':N' display string of a private Xvfb (2048 x 2048 x 24: room for a 1080 x 1920 portrait window)."""
+    with _xvfb("2048x2048x24") as display:
+        yield display
+
+
+@pytest.fixture
+def dk2_screen_env(monkeypatch):
+    """$DISPLAY on a private Xvfb whose only monitor has the DK2's portrait mode, 1080 x 1920."""
+    with _xvfb("1080x1920x24") as display:
+        monkeypatch.setenv("DISPLAY", display)
+        monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+        yield display
 
 
 @pytest.fixture

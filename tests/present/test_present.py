@@ -278,3 +278,31 @@ def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render
     assert ref.std() > 10  # a real picture, not a blank frame
     assert diff.max() <= 1 and diff.mean() < 0.01, (diff.max(), diff.mean())
     assert int(shown[0, 0, 1]) == 41
+
+
+def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(dk2_screen_env, fresh_thread):
+    """`--display auto` with an Oculus EDID connected and the one monitor in the DK2's mode (Xvfb names
+    its output "screen", so the connector cannot line up): borderless fullscreen there, rotated left."""
+    oculus = [EdidInfo("HDMI-A-1", "OVR", "Rift DK2")]
+
+    def body():
+        p = open_display("auto", edids=oculus)
+        assert p is not None, "auto did not take the DK2-mode monitor"
+        try:
+            assert p.monitor is not None and p.monitor.name == "screen"
+            assert p.framebuffer_size == (1080, 1920)
+            img = _test_image(3)
+            tex = p.ctx.texture((1920, 1080), 3, img.tobytes())
+            timing, shown = p.present(tex, 200, readback=True)
+            tex.release()
+            return timing, shown, img
+        finally:
+            p.close()
+
+    timing, shown, img = fresh_thread(body)
+    assert timing.rotation == "left"
+    ref = rotate_image(img, "left")
+    mask = np.ones(shown.shape[:2], bool)
+    mask[[0, 0, -1, -1], [0, -1, 0, -1]] = False
+    np.testing.assert_array_equal(shown[mask], ref[mask])
+    assert int(shown[0, 0, 1]) == 200
