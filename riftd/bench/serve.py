@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import multiprocessing as mp
+import os
 import platform
 import shutil
 import sys
@@ -164,6 +165,7 @@ def run(args) -> int:
         while pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile, first frames
             time.sleep(0.05)
         mem_before = _rss_kib()
+        load_before = os.getloadavg()[0]  # other work on the machine competes for the same CPUs
         status_before = pipeline.status()
         frames_before = pipeline.frames
         t0 = time.monotonic()
@@ -199,6 +201,7 @@ def run(args) -> int:
     sub_rates = [s["received"] / s["seconds"] for s in subs if s.get("seconds")]
     report = {
         "machine": f"{platform.node()} {platform.machine()}, {mp.cpu_count()} CPUs, Python {platform.python_version()}",
+        "load_average_1m_before": load_before,
         "render": render,
         "capture": capture.name,
         "load_seconds": wall,
@@ -245,7 +248,7 @@ def _pace(hz: float) -> str:
 def _markdown(r: dict[str, Any]) -> str:
     lat = r["pose_latency_ms"]
     rows = [
-        ("machine", r["machine"]),
+        ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
         ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['render'] else 'off'}"),
         ("load", f"{r['clients']} clients looping pose ({_pace(r['pose_hz_per_client'])}), {r['subscribers']} pose "
                  f"subscribers at {r['rate_hz']:g} Hz, "
