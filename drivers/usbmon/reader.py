@@ -8,6 +8,7 @@ that names the byte offset (``Capture.errors``); it never raises for the readabl
 
 from __future__ import annotations
 
+import itertools
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -82,6 +83,10 @@ class Capture:
     counts: CaptureCounts
     errors: list[str] = field(default_factory=list)
     error_offsets: list[int] = field(default_factory=list)
+    device_addresses: list[tuple[int, int]] = field(default_factory=list)  # several if it re-enumerated
+    notes: list[str] = field(default_factory=list)  # device choices worth telling the user
+    in_bus: np.ndarray | None = None
+    in_dev: np.ndarray | None = None
     comments: list[str] = field(default_factory=list)
     _buf: bytes = b""
 
@@ -120,10 +125,11 @@ class Capture:
     @cached_property
     def packets(self) -> list[UsbPacket]:
         """Every DK2 exchange in file order (IN reports and feature transfers)."""
-        bus, dev = self.device_address or (0, 0)
+        bus = self.in_bus if self.in_bus is not None else np.zeros(self.n_in, np.int64)
+        dev = self.in_dev if self.in_dev is not None else np.zeros(self.n_in, np.int64)
         ins = [
-            UsbPacket(int(t) * 1e-9, "in", self.in_payload(i), self._buf[int(o)] if n else None, bus, dev, IN_ENDPOINT,
-                      0, int(b), None, int(t))
+            UsbPacket(int(t) * 1e-9, "in", self.in_payload(i), self._buf[int(o)] if n else None, int(bus[i]), int(dev[i]),
+                      IN_ENDPOINT, 0, int(b), None, int(t))
             for i, (t, o, n, b) in enumerate(zip(self.in_t_ns, self.in_offset, self.in_len, self.in_block, strict=True))
         ]
         merged = ins + self.features
@@ -190,9 +196,10 @@ def _count_devices(bus: np.ndarray, dev: np.ndarray) -> dict[tuple[int, int], in
     return {(int(k >> 8), int(k & 0xFF)): int(c) for k, c in zip(keys, n, strict=True)}
 
 
-def _pick_device(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, first_byte: np.ndarray):
-    """The DK2: named by a GET_DESCRIPTOR(device) answer with 2833:0021, else the device with the most
-    64-byte report-11 IN transfers on ep 0x81."""
+def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, first_byte: np.ndarray):
+    """The DK2's (bus, devnum) addresses and a note: devices named by a GET_DESCRIPTOR(device) answer
+    with 2833:0021, else those sending 64-byte report-11 IN transfers on ep 0x81. Several that
+    streamed one after the other are one headset re-enumerated; at the same time, the busiest wins."""
     candidates: set[tuple[int, int]] = set()
     ctrl = np.nonzero(c["valid"] & (c["xfer"] == h.XFER_CONTROL))[0]
     pending: dict[tuple[int, int, int], np.ndarray] = {}
@@ -212,11 +219,24 @@ def _pick_device(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, f
     score: dict[tuple[int, int], int] = {}
     if dk2_in.any():
         score = _count_devices(c["bus"][dk2_in], c["dev"][dk2_in])
-    if candidates:
-        return max(candidates, key=lambda k: score.get(k, 0))
-    if score:
-        return max(score, key=score.get)
-    return None
+    pool = candidates or set(score)
+    if not pool:
+        return [], None
+    spans = {}
+    for k in pool:
+        m = dk2_in & (c["bus"] == k[0]) & (c["dev"] == k[1])
+        if m.any():
+            spans[k] = (int(raw.t_ns[m].min()), int(raw.t_ns[m].max()))
+    if not spans:
+        return [min(pool)], None
+    order = sorted(spans, key=lambda k: spans[k][0])
+    if all(spans[a][1] < spans[b][0] for a, b in itertools.pairwise(order)):
+        # One headset that re-enumerated (unplug/replug gives it a new device number): keep all of it.
+        note = f"the DK2 re-enumerated during the capture ({', '.join(f'{b}:{d}' for b, d in order)}); all used in time order"
+        return order, note if len(order) > 1 else None
+    best = max(spans, key=lambda k: score.get(k, 0))
+    others = ", ".join(f"{b}:{d}" for b, d in order if (b, d) != best)
+    return [best], f"several DK2s streamed at the same time; using {best[0]}:{best[1]} (also {others}; --device picks one)"
 
 
 def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None) -> Capture:
@@ -250,9 +270,10 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
     devices: dict[tuple[int, int], int] = {}
     if c["valid"].any():
         devices = _count_devices(c["bus"][c["valid"]], c["dev"][c["valid"]])
+    note = None
     if device is None:
-        device = _pick_device(raw, c, is_in, first_byte)
-        if device is None:
+        picked, note = _pick_devices(raw, c, is_in, first_byte)
+        if not picked:
             seen = ", ".join(f"{b}:{d} ({k} URBs)" for (b, d), k in sorted(devices.items())) or "none"
             why = f"; the file is damaged: {errors[0]}" if errors else ""
             raise CaptureError(
@@ -264,17 +285,21 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
         if device not in devices:
             seen = ", ".join(f"{b}:{d}" for b, d in sorted(devices)) or "none"
             raise CaptureError(f"{path}: no traffic for device {device[0]}:{device[1]}; devices seen: {seen}")
-    mine = c["valid"] & (c["bus"] == device[0]) & (c["dev"] == device[1])
+        picked = [device]
+    mine = np.zeros(len(raw.offset), bool)
+    for b, d in picked:
+        mine |= c["valid"] & (c["bus"] == b) & (c["dev"] == d)
     counts.foreign_urbs = int((c["valid"] & ~mine).sum())
     sel_in = mine & is_in
     ins = np.nonzero(sel_in)[0]
     counts.in_errors = int((mine & (c["xfer"] == h.XFER_INTERRUPT) & (c["urb_type"] == h.URB_COMPLETE) & (c["status"] != 0)).sum())
     # Control transfers: pair submits (setup, OUT data) with completions (status, IN data).
     features: list[UsbPacket] = []
-    pending: dict[int, tuple[int, UsbPacket | None, np.ndarray]] = {}
+    pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, np.ndarray]] = {}
     other = 0
     for i in np.nonzero(mine & (c["xfer"] == h.XFER_CONTROL))[0]:
-        uid = int(c["urb_id"][i])
+        bus, dev = int(c["bus"][i]), int(c["dev"][i])
+        uid = (bus, dev, int(c["urb_id"][i]))
         t_ns = int(raw.t_ns[i])
         o, n = int(c["data_off"][i]), int(c["data_len"][i])
         if c["urb_type"][i] == h.URB_SUBMIT and c["flag_setup"][i] == h.SETUP_PRESENT:
@@ -283,7 +308,7 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
             if s[1] in (h.HID_GET_REPORT, h.HID_SET_REPORT) and (w_value >> 8) == h.REPORT_TYPE_FEATURE and s[0] & 0x60 == 0x20:
                 pkt = None
                 if s[1] == h.HID_SET_REPORT:
-                    pkt = UsbPacket(t_ns * 1e-9, "set", raw.buf[o : o + n], w_value & 0xFF, device[0], device[1],
+                    pkt = UsbPacket(t_ns * 1e-9, "set", raw.buf[o : o + n], w_value & 0xFF, bus, dev,
                                     int(c["ep"][i]), 0, int(raw.block_offset[i]), bytes(s), t_ns)
                     features.append(pkt)
                 pending[uid] = (w_value & 0xFF, pkt, s)
@@ -299,7 +324,7 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
             if pkt is not None:  # SET completion: only its status matters
                 pkt.status = status
             elif rid >= 0:
-                features.append(UsbPacket(t_ns * 1e-9, "get", raw.buf[o : o + n], rid, device[0], device[1],
+                features.append(UsbPacket(t_ns * 1e-9, "get", raw.buf[o : o + n], rid, bus, dev,
                                           int(c["ep"][i]), status, int(raw.block_offset[i]), bytes(s), t_ns))
     counts.other_control = other
     counts.submit_only = int((mine & ~sel_in & (c["xfer"] == h.XFER_INTERRUPT)).sum()) - counts.in_errors
@@ -308,7 +333,11 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
         container=raw.container,
         compressed=raw.compressed,
         linktypes=sorted({i.linktype for i in raw.interfaces}),
-        device_address=device,
+        device_address=picked[0],
+        device_addresses=picked,
+        notes=[note] if note else [],
+        in_bus=c["bus"][ins],
+        in_dev=c["dev"][ins],
         devices=devices,
         in_t_ns=raw.t_ns[ins],
         in_offset=c["data_off"][ins],

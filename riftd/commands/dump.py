@@ -135,6 +135,8 @@ def summarize(src, path: Path, first, last, error: str | None) -> dict:
         "link_types": cap.linktypes,
         "size_bytes": path.stat().st_size,
         "device_address": list(cap.device_address) if cap.device_address else None,
+        "device_addresses": [list(a) for a in cap.device_addresses],
+        "notes": cap.notes,
         "serial": dev.serial,
         "reports": st.reports,
         "samples": st.samples,
@@ -192,6 +194,8 @@ def print_summary(i: dict) -> None:
         g = float(np.linalg.norm(s["accel"]))
         print(f"First sample   accel {s['accel']} m/s^2 (|a| = {g:.2f}, gravity), gyro {s['gyro']} rad/s, "
               f"mag {s['mag']} gauss, {s['temperature_c']:.2f} degC")  # fmt: skip
+    for note in i["notes"]:
+        print(f"Note           {note}")
     if i["error"]:
         print(f"Damaged        {i['error']}")
     print("Next           `riftd dump --format csv` prints every sample; `riftd replay` streams it to the tracker")

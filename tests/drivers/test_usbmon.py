@@ -213,3 +213,30 @@ def test_concatenated_sections_with_different_resolutions(tmp_path):
     cap = read_capture(both)
     assert cap.in_payloads() == [d for _, d in a + b]
     np.testing.assert_array_equal(cap.in_t_ns, [t for t, _ in a] + [t // 1000 * 1000 for t, _ in b])
+
+
+def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(tmp_path):
+    """Unplug/replug during a dumpcap capture gives the DK2 a new device number: both halves belong
+    to it. Two DK2s streaming at once are two headsets: the busier one is used and a note says so."""
+    first = [(T0 + i * 1_000_000, _report(i)) for i in range(20)]
+    second = [(T0 + 500_000_000 + i * 1_000_000, _report(50 + i)) for i in range(30)]
+    with CaptureWriter(tmp_path / "re.pcapng", devnum=2) as w:
+        for t, d in first:
+            w.write_in(t_ns=t, data=d)
+    with CaptureWriter(tmp_path / "re2.pcapng", devnum=9) as w:
+        for t, d in second:
+            w.write_in(t_ns=t, data=d)
+    re = tmp_path / "both.pcapng"
+    re.write_bytes((tmp_path / "re.pcapng").read_bytes() + (tmp_path / "re2.pcapng").read_bytes())
+    cap = read_capture(re)
+    assert cap.device_addresses == [(1, 2), (1, 9)] and "re-enumerated" in cap.notes[0]
+    assert cap.in_payloads() == [d for _, d in first + second]
+    assert [p.devnum for p in cap.packets if p.kind == "in"] == [2] * 20 + [9] * 30
+    with CaptureWriter(tmp_path / "two.pcapng", descriptor=False) as w:
+        for i, (t, d) in enumerate(second):
+            w.write_in(t_ns=t, data=d)
+            if i % 2:
+                w.write_urb(t + 10, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, data=d, devnum=4)
+    cap = read_capture(tmp_path / "two.pcapng")
+    assert cap.device_addresses == [(1, 2)] and "several DK2s" in cap.notes[0] and cap.n_in == 30
+    assert read_capture(tmp_path / "two.pcapng", device=(1, 4)).n_in == 15
