@@ -583,6 +583,7 @@ class LatencyTracker:
         self._matcher = FrameMatcher(self.timing, self.clock)
         self._matches: collections.deque[np.void] = collections.deque(maxlen=self.history)
         self.by_index: collections.OrderedDict[int, np.void] = collections.OrderedDict()
+        self.resets = 0
 
     def feed_reports(self, reports: np.ndarray) -> None:
         """REPORT_DTYPE rows (``SampleBatch.reports``) in arrival order."""
@@ -597,6 +598,17 @@ class LatencyTracker:
         with self._lock:
             rows = self._keep(self._matcher.add_frame(frame))
         self._notify(rows)
+
+    def reset_stream(self) -> None:
+        """After a reconnect: the device clock and FrameCount may restart, so the clock fit, the vsync
+        continuity and the pending matches start afresh; the figures gathered so far are kept."""
+        with self._lock:
+            old = self._matcher.counters
+            self.clock = ClockEstimator(self.clock.window_s, self.clock.bin_s)
+            self._vsync = VsyncExtractor()
+            self._matcher = FrameMatcher(self.timing, self.clock)
+            self._matcher.counters = old
+            self.resets += 1
 
     def finish(self) -> None:
         """End of stream: match the last vsync too."""
@@ -705,7 +717,8 @@ class ReadPixelSwitch:
         try:
             raw = bytes(self.source.get_feature(DISPLAY_REPORT_ID))
             display = decode_as(Display, raw)
-            self.previous = raw[: len(encode_report(display))]
+            if self.previous is None:  # what the user had: kept from the first enable (reconnects re-enable)
+                self.previous = raw[: len(encode_report(display))]
             if display.read_pixel:
                 log.info("ReadPixel already on: FrameID latency measurement active")
                 return True

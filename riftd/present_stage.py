@@ -137,6 +137,10 @@ class PresentStage:
         self.delivered_listeners: list[Callable[[int, float], None]] = []
         if self.tracker is not None:
             self.tracker.listeners.append(self._on_match)
+        hooks = getattr(source, "on_connect", None)
+        if self.measure and isinstance(hooks, list):
+            hooks.append(self._on_connect)  # Dk2Link: after every open and reconnect
+        self._connects = 0
 
     @property
     def presenter(self) -> Any:
@@ -219,10 +223,22 @@ class PresentStage:
 
     # -- reader thread / lifecycle -----------------------------------------------------------------------
     def on_open(self) -> None:
-        """After the source opened: switch the latency tester on (live headset only)."""
+        """After the source opened: switch the latency tester on (live headset only). Idempotent."""
         if self.measure:
-            self._switch = ReadPixelSwitch(self.source)
+            if self._switch is None:
+                self._switch = ReadPixelSwitch(self.source)
             self._switch.enable()
+
+    def _on_connect(self, link: Any) -> None:
+        """Dk2Link's hook. A replugged DK2 powers up with ReadPixel off and its clocks restarted."""
+        self._connects += 1
+        if self._connects > 1:
+            log.info("headset reconnected: ReadPixel on again, latency clock fit restarted")
+            if self.tracker is not None:
+                self.tracker.reset_stream()
+            with self._records_lock:
+                self._records.clear()
+        self.on_open()
 
     def on_batch(self, batch: Any) -> None:
         if self.tracker is not None and len(batch.reports):

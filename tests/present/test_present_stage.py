@@ -143,3 +143,43 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
     assert stage.stats()["latency"]["matched"] == 0
     frames, _ = read_frame_log(tmp_path / "f.frames.jsonl")
     assert [f.index for f in frames] == [300] and frames[0].t_imu_device_s == 4.2
+
+
+def test_readpixel_is_switched_on_again_after_a_replug():
+    """A replugged DK2 powers up with its Display defaults: Dk2Link's on_connect hook turns ReadPixel on
+    again, the latency clock fit restarts, and at the end the user's original report is put back."""
+    from riftd.drivers.base import LinkState
+    from riftd.drivers.dk2.fake import FakeHidModule
+    from riftd.drivers.dk2.link import Dk2Link
+
+    headset = FakeHeadset(delay_s=0.01)
+    before = headset.features[13]
+    link = Dk2Link(hid_module=FakeHidModule(headset), backoff_s=(0.05,))
+    stage = PresentStage("none", link)
+    link.open()
+    stage.on_open()  # the pipeline's call after open: idempotent with the hook's
+    assert headset.read_pixel and stage.tracker.resets == 0
+
+    def read_until(state, seconds=5.0):
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            batch = link.read(timeout_s=0.02)
+            if batch is not None:
+                stage.on_batch(batch)
+            if link.state == state:
+                return True
+        return False
+
+    try:
+        assert read_until(LinkState.CONNECTED)
+        headset.unplug()
+        assert read_until(LinkState.RECONNECTING) or link.state == LinkState.DISCONNECTED
+        headset.features[13] = before  # power cycle: ReadPixel off again
+        headset.replug()
+        assert read_until(LinkState.CONNECTED)
+        assert headset.read_pixel, "ReadPixel not switched on after the reconnect"
+        assert stage.tracker.resets == 1
+    finally:
+        stage.close()
+        link.close()
+    assert headset.features[13] == before
