@@ -8,6 +8,8 @@ other vendors reuse Oculus IDs (dk2-hid.md 1.1; OpenHMD and Monado check the str
 from __future__ import annotations
 
 import os
+import re
+import sys
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
@@ -44,12 +46,21 @@ def permission_fix() -> str:
     )
 
 
+_LIBUSB_PATH = re.compile(r"^([0-9a-fA-F]{4}):([0-9a-fA-F]{4}):([0-9a-fA-F]{2})$")
+
+
 def hidraw_node(path: bytes | str | None) -> str | None:
-    """The /dev/hidrawN node of a hidapi path (Linux hidraw backend), else None."""
+    """The device node behind a hidapi path: /dev/hidrawN (hidraw backend), or /dev/bus/usb/BBB/DDD for
+    the libusb backend's "bus:address:interface" paths; None when unknown."""
     if path is None:
         return None
     p = path.decode(errors="replace") if isinstance(path, bytes) else path
-    return p if p.startswith("/dev/") else None
+    if p.startswith("/dev/"):
+        return p
+    m = _LIBUSB_PATH.match(p)
+    if m:
+        return f"/dev/bus/usb/{int(m.group(1), 16):03d}/{int(m.group(2), 16):03d}"
+    return None
 
 
 def node_problem(node: str | None) -> str | None:
@@ -81,8 +92,18 @@ class HidCandidate:
 
 
 def _load_hid(hid_module: Any = None) -> Any:
+    """The hidapi module. On Linux the PyPI ``hidapi`` wheel has two: ``hidraw`` (kernel hidraw nodes:
+    the usbhid driver stays bound, permissions are on /dev/hidrawN) and ``hid`` (libusb: detaches the
+    kernel driver). riftd uses ``hidraw`` when present, as the udev rule and messages assume."""
     if hid_module is not None:
         return hid_module
+    if sys.platform.startswith("linux"):
+        try:
+            import hidraw
+
+            return hidraw
+        except ImportError:
+            pass
     import hid  # the hidapi package; ships its own libhidapi
 
     return hid

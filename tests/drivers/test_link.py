@@ -186,3 +186,11 @@ def test_reader_thread_and_control_thread_share_the_link(synth12):
         t.join(5)
     assert not errors and link.stats.samples >= 3000
     assert any(b[0] == 13 for _, b in dev.writes)
+
+
+def test_device_nodes_for_both_hidapi_backends():
+    from riftd.drivers import probe
+
+    assert probe.hidraw_node(b"/dev/hidraw4") == "/dev/hidraw4"
+    assert probe.hidraw_node(b"0003:000a:00") == "/dev/bus/usb/003/010"  # libusb backend path
+    assert probe.hidraw_node(b"IOService:/AppleACPI") is None
