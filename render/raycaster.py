@@ -171,6 +171,7 @@ class Raycaster:
         self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
         self._mask = ctx.texture((w, h), 1, dtype="u1")
         self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
+        self._recon = None  # sampled modes with chroma resample: the reconstructed HDR image
         self._lut_key = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
@@ -382,28 +383,41 @@ class Raycaster:
             defines["AOV"] = None
         trace = self.program("k_trace.glsl", defines)
         self.set_uniforms(trace, {**common, **self.scene_uniforms(head, eyes)})
-        for level in ((4, 2, 1) if sampled else (1,)):
-            trace["u_level"].value = level
-            trace.run(_groups(vw, level), _groups(vh, level), 2)
+        if sampled:
+            trace.run(_groups(vw // 4), _groups(vh // 4), 2)  # one invocation per 4x4 block
+        else:
+            trace.run(_groups(vw), _groups(vh), 2)
         self.ctx.memory_barrier()
         if "DIRECT_OUT" in defines:
             return  # full mode wrote the output itself
+        source = self._hdr
         if sampled:
-            recon = self.program("k_reconstruct.glsl", {k: None for k in ("FOV_SDK",) if s.fov == "sdk"})
+            resample = s.chroma == "resample"
+            rdef = {k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on}
+            recon = self.program("k_reconstruct.glsl", rdef)
             self.set_uniforms(recon, common)
-            for level in (2, 1):
-                recon["u_level"].value = level
-                recon.run(_groups(vw, level), _groups(vh, level), 2)
-                self.ctx.memory_barrier()
+            if resample:
+                if self._recon is None:
+                    self._recon = self.ctx.texture((self.width, self.height), 4, dtype="f4")
+                    self._recon.filter = (moderngl.LINEAR, moderngl.LINEAR)
+                    self._recon.repeat_x = self._recon.repeat_y = False
+                self._recon.bind_to_image(7, read=False, write=True)
+            recon.run(_groups(vw // 4), _groups(vh // 4), 2)
+            self.ctx.memory_barrier()
+            if not resample:
+                return
+            source = self._recon
+        # chroma resample: R and B taps at the lens table's source points
         all_valid = not sampled and s.fov == "panel"
-        rdef = {k: None for k, on in (("SAMPLED", sampled), ("FOV_SDK", s.fov == "sdk"),
-                                      ("CHROMA_RESAMPLE", s.chroma == "resample"), ("ALL_VALID", all_valid)) if on}
+        rdef = {k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("CHROMA_RESAMPLE", True),
+                                      ("ALL_VALID", all_valid)) if on}
         resolve = self.program("k_resolve.glsl", rdef)
         self.set_uniforms(resolve, common)
-        if all_valid and s.chroma == "resample":
-            self._hdr.use(location=0)
-            resolve["u_hdr_tex"].value = 0
+        source.bind_to_image(0, read=True, write=False)
         self._luts[2].bind_to_image(6, read=True, write=False)
+        if all_valid:
+            source.use(location=0)
+            resolve["u_hdr_tex"].value = 0
         resolve.run(_groups(vw), _groups(vh), 2)
         self.ctx.memory_barrier()
 
@@ -512,7 +526,8 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters, *self._luts):
+        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters, *self._luts,
+                    *([self._recon] if self._recon is not None else [])):
             obj.release()
         for b in self._baselines.values():
             b.release()

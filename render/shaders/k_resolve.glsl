@@ -1,4 +1,5 @@
-// HDR -> rgba8 output (row 0 = top), black outside the FOV mask; counts reconstructed pixels and holes.
+// HDR -> rgba8 output (row 0 = top), black outside the FOV mask; counts holes. Used for chroma resample
+// (full mode: the traced image; sampled modes: k_reconstruct's output).
 // CHROMA_RESAMPLE: the HDR image holds green-tan rays; R and B are read bilinearly at the display points
 // whose green ray has this pixel's R / B tan-angle (k_lens_lut.glsl), so chromatic aberration is
 // corrected without extra rays (a display-resolution version of the SDK warp's per-channel taps).
@@ -70,9 +71,6 @@ void main() {
             } else {
                 counters_add(eye, CTR_HOLES, 1u);
             }
-#ifdef SAMPLED
-            if (!traced(q, eye)) counters_add(eye, CTR_RECONSTRUCTED, 1u);
-#endif
         }
         imageStore(u_out, fb, vec4(c, 1.0));
     }

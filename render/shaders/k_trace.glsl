@@ -1,5 +1,7 @@
-// Primary rays straight through the lens model, one invocation per lattice point of spacing u_level
-// (full mode: every pixel, u_level = 1). Writes linear radiance into the HDR image; alpha = frame tag.
+// Primary rays straight through the lens model. Full mode: one invocation per pixel. SAMPLED (adaptive,
+// foveated): one invocation per 4x4 block, tracing the top-left pixel of each k x k cell of its tier
+// (neighbouring invocations run the same tier, so SIMD lanes stay coherent). Writes linear radiance into
+// the HDR image with alpha = the frame tag (marks "traced this frame" for reconstruction).
 // Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
 // DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray
 // directions / depth / ids), HAS_* scene features. With one sample per pixel the tan-angles come from the
@@ -15,7 +17,6 @@ layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 layout(rgba32f, binding = 0) uniform image2D u_hdr;
 layout(rgba32f, binding = 4) uniform readonly image2D u_lut0;   // tan_g, tan_r
 layout(rgba32f, binding = 5) uniform readonly image2D u_lut1;   // tan_b
-uniform int u_level;
 #ifdef DIRECT_OUT
 #include "tonemap.glsl"
 layout(rgba8, binding = 2) uniform writeonly image2D u_out;
@@ -36,82 +37,94 @@ vec3 trace_channel(vec2 tan_c, int eye, out Hit first) {
     return radiance(u_eye_pos[eye], normalize(d), first);
 }
 
+// One traced point: eye-local pixel q, counted in `tier`.
+void trace_point(ivec2 q, int eye, int tier) {
+    ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
+    vec3 col = vec3(0.0);
+    Hit hit_r, hit_g, hit_b;
+    vec2 t_r, t_g, t_b;
+    for (int sy = 0; sy < SPP_N; ++sy) {
+        for (int sx = 0; sx < SPP_N; ++sx) {
+#if SPP_N == 1
+            vec4 l0 = imageLoad(u_lut0, fb);
+            t_g = l0.xy;
+            t_r = l0.zw;
+            t_b = imageLoad(u_lut1, fb).xy;
+#else
+            vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(SPP_N);
+            lens_forward(p, eye, t_r, t_g, t_b);
+#endif
+#ifdef CHROMA_RGB
+            col.r += trace_channel(t_r, eye, hit_r).r;
+            col.g += trace_channel(t_g, eye, hit_g).g;
+            col.b += trace_channel(t_b, eye, hit_b).b;
+#else
+            col += trace_channel(t_g, eye, hit_g);
+            hit_r = hit_g;
+            hit_b = hit_g;
+            t_r = t_g;
+            t_b = t_g;
+#endif
+        }
+    }
+    col /= float(SPP_N * SPP_N);
+#ifdef DIRECT_OUT
+    imageStore(u_out, fb, vec4(tonemap(col), 1.0));
+#else
+    imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
+#endif
+    uint n = uint(SPP_N * SPP_N);
+#ifdef CHROMA_RGB
+    counters_add(eye, ctr_primary(tier, 0), n);
+    counters_add(eye, ctr_primary(tier, 1), n);
+    counters_add(eye, ctr_primary(tier, 2), n);
+#else
+    counters_add(eye, ctr_primary(tier, 1), n);
+#endif
+#ifdef AOV
+    int base = fb.y * 2 * u_viewport.x + fb.x;
+    vec3 dr = tan_to_dir(t_r), dg = tan_to_dir(t_g), db = tan_to_dir(t_b);
+    for (int k = 0; k < 3; ++k) {
+        aov_raydir[base * 9 + k] = dr[k];
+        aov_raydir[base * 9 + 3 + k] = dg[k];
+        aov_raydir[base * 9 + 6 + k] = db[k];
+    }
+    aov_depth[base * 3 + 0] = hit_r.t;
+    aov_depth[base * 3 + 1] = hit_g.t;
+    aov_depth[base * 3 + 2] = hit_b.t;
+    aov_id[base * 3 + 0] = hit_r.id;
+    aov_id[base * 3 + 1] = hit_g.id;
+    aov_id[base * 3 + 2] = hit_b.id;
+#endif
+}
+
 void main() {
     counters_begin();
     int eye = int(gl_GlobalInvocationID.z);
-    ivec2 q = ivec2(gl_GlobalInvocationID.xy) * u_level;
-    bool work = q.x < u_viewport.x && q.y < u_viewport.y;
 #ifdef SAMPLED
-    if (work && u_level < 4) work = lattice_level(q) == u_level;  // coarser points have their own pass
-#endif
-    bool in_range = work;
-    if (work) work = traced(q, eye);
-    ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
-#ifdef DIRECT_OUT
-    if (in_range && !work) imageStore(u_out, fb, vec4(0.0, 0.0, 0.0, 1.0));  // masked: black
-#endif
-    if (work) {
-        int tier = 0;
-#ifdef SAMPLED
-        tier = block_tier(q, eye);
-#endif
-        vec3 col = vec3(0.0);
-        Hit hit_r, hit_g, hit_b;
-        vec2 t_r, t_g, t_b;
-        for (int sy = 0; sy < SPP_N; ++sy) {
-            for (int sx = 0; sx < SPP_N; ++sx) {
-#if SPP_N == 1
-                vec4 l0 = imageLoad(u_lut0, fb);
-                t_g = l0.xy;
-                t_r = l0.zw;
-                t_b = imageLoad(u_lut1, fb).xy;
-#else
-                vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(SPP_N);
-                lens_forward(p, eye, t_r, t_g, t_b);
-#endif
-#ifdef CHROMA_RGB
-                col.r += trace_channel(t_r, eye, hit_r).r;
-                col.g += trace_channel(t_g, eye, hit_g).g;
-                col.b += trace_channel(t_b, eye, hit_b).b;
-#else
-                col += trace_channel(t_g, eye, hit_g);
-                hit_r = hit_g;
-                hit_b = hit_g;
-                t_r = t_g;
-                t_b = t_g;
-#endif
+    ivec2 b = ivec2(gl_GlobalInvocationID.xy);
+    if (b.x < (u_viewport.x >> 2) && b.y < (u_viewport.y >> 2)) {
+        int tier = block_tier(b * 4, eye);
+        int k = 1 << tier;
+        for (int y = 0; y < 4; y += k) {
+            for (int x = 0; x < 4; x += k) {
+                ivec2 q = b * 4 + ivec2(x, y);
+                if (displayed(q, eye)) trace_point(q, eye, tier);
             }
         }
-        col /= float(SPP_N * SPP_N);
-#ifdef DIRECT_OUT
-        imageStore(u_out, fb, vec4(tonemap(col), 1.0));
-#else
-        imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
-#endif
-        uint n = uint(SPP_N * SPP_N);
-#ifdef CHROMA_RGB
-        counters_add(eye, ctr_primary(tier, 0), n);
-        counters_add(eye, ctr_primary(tier, 1), n);
-        counters_add(eye, ctr_primary(tier, 2), n);
-#else
-        counters_add(eye, ctr_primary(tier, 1), n);
-#endif
-#ifdef AOV
-        int base = fb.y * 2 * u_viewport.x + fb.x;
-        vec3 dr = tan_to_dir(t_r), dg = tan_to_dir(t_g), db = tan_to_dir(t_b);
-        for (int k = 0; k < 3; ++k) {
-            aov_raydir[base * 9 + k] = dr[k];
-            aov_raydir[base * 9 + 3 + k] = dg[k];
-            aov_raydir[base * 9 + 6 + k] = db[k];
-        }
-        aov_depth[base * 3 + 0] = hit_r.t;
-        aov_depth[base * 3 + 1] = hit_g.t;
-        aov_depth[base * 3 + 2] = hit_b.t;
-        aov_id[base * 3 + 0] = hit_r.id;
-        aov_id[base * 3 + 1] = hit_g.id;
-        aov_id[base * 3 + 2] = hit_b.id;
-#endif
     }
+#else
+    ivec2 q = ivec2(gl_GlobalInvocationID.xy);
+    if (q.x < u_viewport.x && q.y < u_viewport.y) {
+        if (displayed(q, eye)) {
+            trace_point(q, eye, 0);
+        } else {
+#ifdef DIRECT_OUT
+            imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, 1.0));  // masked
+#endif
+        }
+    }
+#endif
     counters_add(eye, CTR_SHADOW, g_shadow_rays);
     counters_add(eye, CTR_REFLECTION, g_reflection_rays);
     counters_flush();

@@ -1,5 +1,5 @@
 // Shared sampling geometry (docs/render.md "Sampling tiers"): per-eye viewports, the 4x4-block tier map
-// and the nested lattices. Eye-local pixel q (0..959, 0..1079); framebuffer x = q.x + eye * 960.
+// and the FOV mask. Eye-local pixel q (0..959, 0..1079); framebuffer x = q.x + eye * 960.
 uniform ivec2 u_viewport;           // 960, 1080
 uniform vec4 u_fov[2];              // left, right, up, down tan half-angles per eye
 uniform int u_frame_tag;            // written into HDR alpha: marks values valid for this frame
@@ -11,14 +11,6 @@ int block_tier(ivec2 q, int eye) {
     return int(imageLoad(u_tiers, ivec2(b.x + eye * (u_viewport.x >> 2), b.y)).r);
 }
 #endif
-
-// The largest lattice spacing (1, 2 or 4) that q lies on.
-int lattice_level(ivec2 q) {
-    int m = q.x | q.y;
-    if ((m & 3) == 0) return 4;
-    if ((m & 1) == 0) return 2;
-    return 1;
-}
 
 vec2 fb_point(ivec2 q, int eye) {
     return vec2(float(q.x + eye * u_viewport.x) + 0.5, float(q.y) + 0.5);
@@ -37,12 +29,4 @@ bool displayed(ivec2 q, int eye) {
 #else
     return true;
 #endif
-}
-
-// Is a ray traced at q this frame? (full: every displayed pixel; sampled: q on its block's lattice.)
-bool traced(ivec2 q, int eye) {
-#ifdef SAMPLED
-    if ((1 << block_tier(q, eye)) > lattice_level(q)) return false;
-#endif
-    return displayed(q, eye);
 }
