@@ -87,6 +87,10 @@ class PoseHistory:
         k = int(np.searchsorted(ts, t, side="right")) - 1
         span = ts[k + 1] - ts[k]
         u = (t - ts[k]) / span if span > 0 else 0.0
-        q = quat.slerp(self.q[k], self.q[k + 1], u)
+        a, b = self.q[k], self.q[k + 1]
+        rel = quat.mul1(quat.conj(a), b if float(a @ b) >= 0 else -b)
+        rv = quat.log_map(rel) * u  # shorter arc, fraction u
+        q = quat.mul1(a, quat.exp1(*rv.tolist()))
+        q /= np.sqrt(q @ q)
         w = (1.0 - u) * self.w[k] + u * self.w[k + 1]
         return q, w

@@ -26,9 +26,14 @@ class NeckModel:
         if not np.isfinite(ipd) or ipd < 0:
             raise ValueError(f"IPD must be a finite non-negative length in metres, got {ipd_m!r}")
         q = quat.normalize(q)
+        pivot = np.asarray(self.pivot, dtype=np.float64)
+        if q.ndim == 1:  # the per-frame call: plain floats
+            qf = q.tolist()
+            left = pivot + quat.rotate1(qf, (-0.5 * ipd, self.up_m, -self.forward_m))
+            right = pivot + quat.rotate1(qf, (0.5 * ipd, self.up_m, -self.forward_m))
+            return left, right
         centre = np.array([0.0, self.up_m, -self.forward_m])
         half = np.array([0.5 * ipd, 0.0, 0.0])
-        pivot = np.asarray(self.pivot, dtype=np.float64)
         left = pivot + quat.rotate(q, centre - half)
         right = pivot + quat.rotate(q, centre + half)
         return left, right

@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from riftd.tracking import quat
@@ -20,6 +22,12 @@ _ACCEL_SUBSTEPS = 4
 
 def clamp_horizon(h: np.ndarray | float, omega: np.ndarray | None = None, speed_scaled: bool = False):
     """Horizon in [0, MAX_HORIZON_S]; NaN becomes 0 (no prediction rather than a NaN pose)."""
+    if np.ndim(h) == 0 and (omega is None or np.ndim(omega) == 1):  # the per-frame call
+        x = float(h)
+        x = 0.0 if math.isnan(x) else min(max(x, 0.0), MAX_HORIZON_S)
+        if speed_scaled and omega is not None:
+            x = min(x, SPEED_SCALE_S * math.sqrt(sum(float(v) * float(v) for v in omega)))
+        return x
     h = np.nan_to_num(np.asarray(h, dtype=np.float64), nan=0.0, posinf=MAX_HORIZON_S, neginf=0.0)
     h = np.clip(h, 0.0, MAX_HORIZON_S)
     if speed_scaled and omega is not None:
@@ -47,7 +55,29 @@ def delta_constant_acceleration(omega: np.ndarray, alpha: np.ndarray, h: np.ndar
     return quat.normalize(d)
 
 
+def _predict1(q: np.ndarray, omega: np.ndarray, h: float, alpha: np.ndarray | None) -> np.ndarray:
+    """One pose in plain floats (the per-frame call: ~10x cheaper than the vectorised form)."""
+    wx, wy, wz = (float(x) for x in omega)
+    if alpha is None:
+        d = quat.exp1(wx * h, wy * h, wz * h)
+    else:
+        ax, ay, az = (float(x) for x in alpha)
+        step = h / _ACCEL_SUBSTEPS
+        d = np.array([1.0, 0.0, 0.0, 0.0])
+        for k in range(_ACCEL_SUBSTEPS):
+            u = (k + 0.5) * step
+            d = quat.mul1(d, quat.exp1((wx + ax * u) * step, (wy + ay * u) * step, (wz + az * u) * step))
+    out = quat.mul1(q, d)
+    return out / math.sqrt(float(out @ out))
+
+
 def predict(q, omega, h, method="constant_velocity", alpha=None):
+    if method not in METHODS:
+        raise ValueError(f"unknown prediction method {method!r}; expected one of {METHODS}")
+    if method == "constant_acceleration" and alpha is None:
+        raise ValueError("constant_acceleration needs alpha")
+    if np.ndim(q) == 1 and np.ndim(omega) == 1 and np.ndim(h) == 0:
+        return _predict1(q, omega, float(h), alpha if method == "constant_acceleration" else None)
     if method == "constant_velocity":
         return quat.normalize(quat.mul(q, delta_constant_velocity(omega, h)))
     if method == "constant_acceleration":

@@ -7,6 +7,8 @@ right: ``q(t+h) = q(t) ⊗ exp(ω h)``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: Below this rotation angle (rad) the exponential map uses its Taylor series (no 0/0).
@@ -57,6 +59,23 @@ def mul1(a, b) -> np.ndarray:
             aw * by - ax * bz + ay * bw + az * bx,
             aw * bz + ax * by - ay * bx + az * bw,
         ]
+    )
+
+
+def exp1(rx: float, ry: float, rz: float) -> np.ndarray:
+    """``exp_map`` of one rotation vector in plain floats (same small-angle series)."""
+    theta = math.sqrt(rx * rx + ry * ry + rz * rz)
+    k = 0.5 - theta * theta / 48.0 if theta < _SMALL_ANGLE else math.sin(0.5 * theta) / theta
+    return np.array([math.cos(0.5 * theta), k * rx, k * ry, k * rz])
+
+
+def rotate1(q, v) -> np.ndarray:
+    """``rotate`` for one quaternion and one vector in plain floats."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return np.array(
+        [vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)]
     )
 
 
