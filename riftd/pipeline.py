@@ -698,8 +698,14 @@ class Pipeline:
             return 0.0
         return (len(w) - 1) / (w[-1] - w[0])
 
+    def last_frame(self) -> dict[str, Any] | None:
+        try:
+            return self._frames[-1]
+        except IndexError:
+            return None
+
     def stats(self) -> dict[str, Any]:
-        last = self._frames[-1] if self._frames else None
+        last = self.last_frame()
         out = {"frames": self.frames, "fps": self.fps(), "target_fps": self.config["render.fps"],
                "skipped_frames": self.skipped_frames, "rays_total": self.rays_total, "last_frame": last}
         if self._stage is not None:

@@ -149,6 +149,9 @@ class SocketPath:
             os.chmod(d, 0o700)  # mkdir's mode is filtered by the umask
             return
         st = d.stat()
+        if d == paths.runtime_dir() and st.st_uid != os.getuid():
+            # e.g. a /tmp/riftd-<uid> fallback made by someone else: they could swap our socket for theirs
+            raise ServerError(f"{d} belongs to uid {st.st_uid}, not to you; remove it or set XDG_RUNTIME_DIR")
         if st.st_uid == os.getuid() and st.st_mode & 0o077 and d == paths.runtime_dir():
             os.chmod(d, 0o700)
         elif st.st_mode & 0o077:
@@ -580,7 +583,7 @@ class Server:
 
     async def m_snapshot(self, conn: Connection, params: dict) -> dict:
         _only(params, {"path"})
-        frame = self.pipeline.stats()["last_frame"]
+        frame = self.pipeline.last_frame()
         index = frame["index"] if frame else 0
         path = params.get("path")
         if path is not None and not isinstance(path, str):
@@ -660,7 +663,7 @@ class Server:
                 return None, None
             return pose["t"], _dumps({"jsonrpc": "2.0", "method": "pose", "params": pose})
         if topic == "frames":
-            frame = self.pipeline.stats()["last_frame"]
+            frame = self.pipeline.last_frame()
             if frame is None:
                 return None, None
             return frame["index"], _dumps({"jsonrpc": "2.0", "method": "frame", "params": frame})

@@ -45,3 +45,39 @@ def test_recording_while_serving_is_lossless(config, tmp_path, sock_path, raw_cl
     got = read_capture(tmp_path / "rec.pcapng").in_payloads()
     assert len(got) == len(want)
     assert got == want  # byte for byte, in order
+
+
+def test_unplug_and_replug_while_serving(config, sock_path, raw_client):
+    """The live path through an unplug: status says so, no frames are made while the headset is
+    gone, and samples flow again after the replug."""
+    device = fake.FakeHidDevice.from_synth("yaw_sweep", seconds=1.0, loop=True)
+    link = link_mod.Dk2Link(hid_module=fake.FakeHidModule(device), backoff_s=(0.05, 0.1))
+    p = Pipeline(link, config, realtime=True)
+    p.start()
+    srv = Server(p, sock_path)
+    srv.start()
+
+    def wait(pred, what):
+        deadline = time.monotonic() + 60
+        while not pred():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.01)
+
+    try:
+        c = raw_client(sock_path)
+        wait(lambda: c.call("status")["samples"] > 100 and p.frames > 2, "first samples and frames")
+        device.unplug()
+        wait(lambda: c.call("status")["state"] in ("disconnected", "reconnecting"), "the unplug to show")
+        frames_gone, samples_gone = p.frames, p.samples_fed
+        time.sleep(0.3)  # not an assert on time: just a stretch with the headset away
+        assert p.frames <= frames_gone + 1  # at most the frame that was in flight
+        assert p.samples_fed == samples_gone
+        device.replug()
+        wait(lambda: c.call("status")["state"] == "connected" and p.samples_fed > samples_gone + 100,
+             "samples after the replug")
+        wait(lambda: p.frames > frames_gone + 2, "frames after the replug")
+        assert link.reconnects >= 1 or device.open_count >= 2
+    finally:
+        srv.stop()
+        p.stop()
+        p.join(30)
