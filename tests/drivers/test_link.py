@@ -194,3 +194,22 @@ def test_device_nodes_for_both_hidapi_backends():
     assert probe.hidraw_node(b"/dev/hidraw4") == "/dev/hidraw4"
     assert probe.hidraw_node(b"0003:000a:00") == "/dev/bus/usb/003/010"  # libusb backend path
     assert probe.hidraw_node(b"IOService:/AppleACPI") is None
+
+
+def test_fake_device_serves_a_capture_like_replay_does(repo_root):
+    """The same capture through the live link (fake hidapi) and through replay gives the same samples."""
+    from riftd.drivers.replay import ReplaySource
+
+    demo = repo_root / "riftd" / "data" / "demo.pcapng"
+    clk = FakeClock(T0)
+    dev = FakeHidDevice.from_capture(demo, clock=clk)
+    link = Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+    link.open()
+    live = _read_until(link, clk, T0 + 10.5)
+    src = ReplaySource(demo, speed=0, max_batch=10_000)
+    src.open()
+    rep = src.read().samples
+    assert len(live) == len(rep) == 10_000
+    for k in ("t_device_s", "sample_count", "accel", "gyro", "mag", "temperature_c"):
+        np.testing.assert_array_equal(live[k], rep[k])
+    assert link.device.serial == src.device.serial
