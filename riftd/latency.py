@@ -300,6 +300,7 @@ class VsyncExtractor:
         self.vsyncs = 0
         self.backwards = 0
         self.skipped_counts = 0  # vsyncs the counter says happened but no report showed (reader too slow)
+        self.non_finite = 0  # reports with a NaN/Inf vsync time (skipped)
 
     def feed(self, reports: np.ndarray) -> np.ndarray:
         out: list[tuple[int, float, int, float, int]] = []
@@ -311,7 +312,7 @@ class VsyncExtractor:
         th = reports["t_host_s"].astype(float)
         for i in range(len(reports)):
             if not math.isfinite(float(ft[i])):
-                self.backwards += 1
+                self.non_finite += 1
                 continue
             p = self._pending
             if p is None or int(fc[i]) == p[0]:
@@ -657,6 +658,7 @@ class LatencyTracker:
                 "vsyncs": self._vsync.vsyncs,
                 "vsyncs_unreported": self._vsync.skipped_counts,
                 "frame_count_backwards": self._vsync.backwards,
+                "bad_vsync_times": self._vsync.non_finite,
             }
             out["clock"] = self.clock.as_dict()
             return out

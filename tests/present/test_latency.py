@@ -95,6 +95,9 @@ def test_vsync_extractor_uses_the_settled_frame_id_and_counts_backwards():
     assert ex.backwards == 1
     out = ex.feed(_reports([(0.02, 5, 0.05, 11)]))
     assert list(out["frame_count"]) == [2] and ex.skipped_counts == 2
+    bad = _reports([(0.03, 6, 0.06, 12)])
+    bad["frame_t_device_s"] = np.nan
+    assert len(ex.feed(bad)) == 0 and ex.non_finite == 1
     last = ex.flush()
     assert list(last["frame_count"]) == [5] and list(last["unreported_before"]) == [2]
 
