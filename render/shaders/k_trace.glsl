@@ -33,8 +33,7 @@ layout(std430, binding = 8) buffer IdBuf { int aov_id[]; };             // [1080
 #endif
 
 vec3 trace_channel(vec2 tan_c, int eye, out Hit first) {
-    vec3 d = u_head * tan_to_dir(tan_c);
-    return radiance(u_eye_pos[eye], normalize(d), first);
+    return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first);  // a rotation keeps it unit
 }
 
 // One traced point: eye-local pixel q, counted in `tier`.
@@ -49,7 +48,9 @@ void trace_point(ivec2 q, int eye, int tier) {
             vec4 l0 = imageLoad(u_lut0, fb);
             t_g = l0.xy;
             t_r = l0.zw;
+#ifdef CHROMA_RGB
             t_b = imageLoad(u_lut1, fb).xy;
+#endif
 #else
             vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(SPP_N);
             lens_forward(p, eye, t_r, t_g, t_b);
