@@ -84,6 +84,17 @@ def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path,
         assert c.call("pose", {"at": pose["t"] + 0.02})["predicted"] is True
         assert c.call("config.set", {"tracking.prediction": "constant_acceleration"})["changed"]
         assert c.request("config.set", {"tracking.mode": "9d"})["error"]["code"] == -32602
+        assert c.call("config.get", {"key": "tracking.prediction"}) == "constant_acceleration"
+        assert c.call("config.get")["render"]["fps"] == 75
+        assert c.call("subscribe", {"topic": "pose", "rate_hz": 100})["method"] == "pose"
+        note = c.read_msg()
+        assert note["method"] == "pose" and note["params"]["t"] == pose["t"]  # the replay has ended
+        assert c.call("subscribe", {"topic": "status", "rate_hz": 20})["method"] == "status"
+        while (note := c.read_msg()).get("method") != "status":
+            pass
+        assert note["params"]["state"] == "ended"
+        assert c.call("unsubscribe", {"topic": "pose"})["delivered"] == 1  # an unchanged pose is not resent
+        assert c.call("unsubscribe", {"topic": "status"})["delivered"] >= 1
         assert c.call("recenter")["recentered"]
         assert "rendering is off" in c.request("snapshot")["error"]["message"]
         c.close()
