@@ -420,6 +420,7 @@ class Presenter:
 
     @property
     def should_close(self) -> bool:
+        """The user closed the (mirror) window; presenting goes on until the daemon reacts."""
         return bool(self._glfw.window_should_close(self.window))
 
     def present(self, texture: Any, index: int, *, readback: bool = False,
@@ -524,6 +525,37 @@ def list_monitors() -> list[MonitorInfo]:
         name = glfw.get_monitor_name(h)
         name = name.decode("utf-8", "replace") if isinstance(name, bytes) else str(name)
         out.append(MonitorInfo(name, mode.size.width, mode.size.height, float(mode.refresh_rate), h))
+    return out
+
+
+def probe_displays(env: Mapping[str, str] | None = None, edids: Iterable[EdidInfo] | None = None) -> dict[str, Any]:
+    """What ``--display auto`` would find, for ``riftd doctor``: the display server, the monitors and
+    their modes, the Oculus EDIDs, and the DK2's monitor with the rule that found it (or why none)."""
+    edids = list(read_drm_edids() if edids is None else edids)
+    out: dict[str, Any] = {
+        "display_server": display_server_available(env),
+        "monitors": [],
+        "oculus_edids": [e.__dict__ for e in edids if e.vendor == DK2_EDID_VENDOR or DK2_EDID_NAME.search(e.name)],
+        "dk2_monitor": None,
+        "why": "",
+    }
+    if not out["display_server"]:
+        out["why"] = "no display server ($DISPLAY / $WAYLAND_DISPLAY unset): riftd runs headless"
+        return out
+    glfw = _glfw()
+    if not glfw.init():
+        out["why"] = "glfw could not connect to the display server"
+        return out
+    try:
+        monitors = list_monitors()
+        out["monitors"] = [
+            {"name": m.name, "width": m.width, "height": m.height, "refresh_hz": m.refresh_hz} for m in monitors
+        ]
+        monitor, why = find_dk2_monitor(monitors, edids)
+        out["dk2_monitor"] = monitor.name if monitor else None
+        out["why"] = why
+    finally:
+        glfw.terminate()
     return out
 
 

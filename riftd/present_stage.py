@@ -95,6 +95,7 @@ class WindowPresenter:
             "missed_vsync": timing.missed_vsync,
             "missed_total": timing.missed_total,
             "rotation": timing.rotation,
+            "window_closed": self.presenter.should_close,
             "display": self.presenter.stats(),
         }
 

@@ -16,6 +16,7 @@ from riftd.render.present import (
     open_display,
     parse_edid,
     pick_monitor,
+    probe_displays,
     read_drm_edids,
     resolve_rotation,
     rotate_image,
@@ -306,3 +307,11 @@ def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(dk2_screen_env, fre
     mask[[0, 0, -1, -1], [0, -1, 0, -1]] = False
     np.testing.assert_array_equal(shown[mask], ref[mask])
     assert int(shown[0, 0, 1]) == 200
+
+
+def test_probe_displays_for_doctor(x_env):
+    info = probe_displays(edids=[])
+    assert info["display_server"] and info["monitors"][0]["name"] == "screen"
+    assert info["dk2_monitor"] is None and "no DK2" in info["why"]
+    info = probe_displays(env={}, edids=[EdidInfo("HDMI-A-1", "OVR", "Rift DK2")])
+    assert not info["display_server"] and info["oculus_edids"][0]["vendor"] == "OVR"
