@@ -84,7 +84,9 @@ class ReplaySource(SensorSource):
     # -- SensorSource -----------------------------------------------------------------------------
     def open(self) -> None:
         cap = read_capture(self.path, device=self.address)  # CaptureError is a SensorError
-        t = cap.in_t_ns
+        # Pace on the running maximum: a merged capture may hold slightly out-of-order host times
+        # (the stream still gets the true ones), and searching needs a sorted array.
+        t = np.maximum.accumulate(cap.in_t_ns) if len(cap.in_t_ns) else cap.in_t_ns
         if not len(t):
             raise SensorError(f"{self.path}: the capture holds no IN reports from the DK2" + (f" ({cap.error})" if cap.error else ""))
         t_first = int(t[0])
@@ -95,13 +97,14 @@ class ReplaySource(SensorSource):
         self.capture = cap
         self._lo, self._hi, self._i = lo, hi, lo
         self._t_host = cap.in_t_host_s
+        self._t_pace = t.astype(np.float64) * 1e-9
         self._span_s = (int(t[hi - 1]) - int(t[lo])) * 1e-9 + 1e-3  # one loop's length on the virtual clock
         self._offset_s = 0.0
         self._answers = codec.default_feature_reports() | cap.feature_reports()
         info = device_info_from_features(cap.feature_reports().values(), DeviceInfo(path=self.path))
         with self._lock:
             self._device = info
-            self._vclock = float(self._t_host[lo])
+            self._vclock = float(self._t_pace[lo])
             self._state = LinkState.CONNECTED
         self._pending_error = cap.error
         self._wall_start: float | None = None
@@ -125,7 +128,7 @@ class ReplaySource(SensorSource):
             self._i = self._lo
             self._offset_s += self._span_s
             self.loops += 1
-        t_next = self._t_host[self._i] + self._offset_s
+        t_next = self._t_pace[self._i] + self._offset_s
         if self.speed > 0:
             if self._wall_start is None:  # the clock starts with the first read
                 self._wall_start, self._v_start = self._wall(), float(t_next)
@@ -140,12 +143,12 @@ class ReplaySource(SensorSource):
                 self._sleep(wait)
                 now = max(self._virtual_now(), t_next)
             # Everything due by now, at most max_batch reports.
-            stop = int(np.searchsorted(self._t_host[self._i : self._hi] + self._offset_s, now, "right")) + self._i
+            stop = int(np.searchsorted(self._t_pace, now - self._offset_s, "right"))
             stop = max(self._i + 1, min(stop, self._i + self.max_batch, self._hi))
             vnow = now
         else:
             stop = min(self._i + self.max_batch, self._hi)
-            vnow = float(self._t_host[stop - 1] + self._offset_s)
+            vnow = float(self._t_pace[stop - 1] + self._offset_s)
         batch = self._feed(self._i, stop)
         self._i = stop
         with self._lock:

@@ -186,3 +186,22 @@ def test_stats_are_a_snapshot(cap2s):
     st = src.stats
     src.read()
     assert st.samples == 0 and src.stats.samples > 0
+
+
+def test_out_of_order_host_times_still_pace_and_deliver(tmp_path):
+    """A merged capture can step back in host time; pacing uses the running maximum, the stream the truth."""
+    from riftd.drivers.usbmon import CaptureWriter, read_capture
+
+    res = synth_capture(tmp_path / "src.pcapng", "still", 0.5)
+    cap = read_capture(tmp_path / "src.pcapng")
+    t = cap.in_t_ns.copy()
+    t[200:210] -= 5_000_000  # ten reports logged 5 ms early
+    with CaptureWriter(tmp_path / "ooo.pcapng") as w:
+        for i in range(cap.n_in):
+            w.write_in(t_ns=int(t[i]), data=cap.in_payload(i))
+    wall = FakeWall()
+    src = ReplaySource(tmp_path / "ooo.pcapng", speed=1.0, wall_clock=wall, sleep=wall.sleep)
+    src.open()
+    s = _drain(src)
+    assert len(s) == res.samples and np.all(np.diff(src._t_pace) >= 0)
+    np.testing.assert_allclose(s["t_host_s"][200:210], t[200:210] * 1e-9)
