@@ -325,6 +325,8 @@ class Dk2Link(SensorSource):
             if self._dev is not None:
                 self._close_handle(self._dev)
             self._dev = None
+            if self._writer is not None:  # mark the break in the recording, as usbmon shows an unplug
+                self._writer.write_in_error(self._clock(), status=-19)
         with self._lock:
             self._state = LinkState.DISCONNECTED
         self.disconnects += 1

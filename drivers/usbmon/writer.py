@@ -218,6 +218,13 @@ class CaptureWriter:
         self.write_urb(ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, data=data, interval=1)
         self.counts["in"] += 1
 
+    def write_in_error(self, t: float | None = None, status: int = -19, *, t_ns: int | None = None) -> None:
+        """A failed interrupt IN completion (no data), as usbmon logs an unplug: -19 ENODEV, -71 EPROTO,
+        -108 ESHUTDOWN. Readers count these (``CaptureCounts.in_errors``); they mark where the link broke."""
+        ns = self._ns(t, t_ns)
+        self.write_urb(ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, status=status, interval=1)
+        self.counts["in_errors"] = self.counts.get("in_errors", 0) + 1
+
     def write_get(
         self, t: float | None = None, report_id: int = 0, data: bytes = b"", *, t_ns: int | None = None, status: int = 0
     ) -> None:

@@ -187,6 +187,8 @@ def print_summary(i: dict) -> None:
         print(f"Out of order   {i['out_of_order']} reports, {i['gaps']} gaps in the sample counter")
     if i["feature_gets"]:
         print(f"Feature reads  {', '.join(i['feature_gets'])}; {i['feature_sets']} keep-alive/config writes")
+    if i["usb_errors"]:
+        print(f"USB errors     {i['usb_errors']} failed IN transfers (the headset was unplugged or the link broke there)")
     if i["other_devices_urbs"]:
         print(f"Other devices  {i['other_devices_urbs']} USB packets from other devices ignored")
     s = i["first_sample"]

@@ -157,6 +157,25 @@ def test_record_to_writes_everything_read(synth12, tmp_path):
     np.testing.assert_allclose(cap.in_t_host_s, s["t_host_s"], atol=1e-9)
 
 
+def test_recording_marks_an_unplug(synth12, tmp_path):
+    from riftd.drivers.usbmon import CaptureWriter, read_capture
+
+    clk, dev, link = _rig(synth12)
+    link.open()
+    with CaptureWriter(tmp_path / "rec.pcapng") as w:
+        link.record_to(w)
+        _read_until(link, clk, T0 + 1.0)
+        dev.unplug()
+        _read_until(link, clk, T0 + 2.0)
+        dev.replug()
+        _read_until(link, clk, T0 + 5.0)
+    cap = read_capture(tmp_path / "rec.pcapng")
+    assert cap.counts.in_errors == 1 and link.reconnects == 1
+    assert cap.n_in == link.reports_read
+    # The reconnect re-read the features: two rounds of GETs in the recording.
+    assert sum(p.kind == "get" and p.report_id == 19 for p in cap.features) == 2
+
+
 def test_reader_thread_and_control_thread_share_the_link(synth12):
     """read() on one thread; get/set_feature, stats, state, device and clock from another."""
     import threading
