@@ -43,6 +43,7 @@ SERVER_ERROR, PERMISSION_DENIED, TOO_MANY_CLIENTS, LINE_TOO_LONG = -32000, -3200
 TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> notification method
 DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0}
 MAX_RATE_HZ = 1000.0
+LINES_PER_TURN = 32  # requests answered per client before the loop serves the others
 
 
 class ServerError(RuntimeError):
@@ -233,7 +234,9 @@ class Connection(asyncio.Protocol):
         self.server = server
         self.transport: asyncio.Transport | None = None
         self.buf = bytearray()
-        self.paused = False
+        self.paused = False  # its socket buffer is full (pause_writing)
+        self.fair_paused = False  # reading paused to give other clients a turn
+        self.yielding = False  # a _process continuation is scheduled
         self.closing = False
         self.pending: dict[str, tuple[bytes, _Subscription]] = {}  # topic -> newest undelivered message
         self.subs: dict[str, _Subscription] = {}
@@ -281,19 +284,31 @@ class Connection(asyncio.Protocol):
         for data, sub in pending.values():
             self.transport.write(data)
             sub.delivered += 1
-        if not self.paused:
+        if not self.paused and not self.fair_paused:
             self.transport.resume_reading()
 
     def data_received(self, data: bytes) -> None:
         if self.closing:
             return
         self.buf += data
+        if not self.yielding:
+            self._process()
+
+    def _process(self) -> None:
+        """Answer the complete lines in the buffer, at most LINES_PER_TURN before letting the other
+        clients have the loop (a client pipelining thousands of requests cannot hog it)."""
+        self.yielding = False
         limit = self.server.max_line_bytes
-        while True:
+        for _ in range(LINES_PER_TURN):
+            if self.closing:
+                return
             nl = self.buf.find(b"\n")
             if nl < 0:
                 if len(self.buf) > limit:
                     self._too_long()
+                elif self.fair_paused and not self.paused:
+                    self.fair_paused = False
+                    self.transport.resume_reading()  # type: ignore[union-attr]
                 return
             if nl > limit:
                 self._too_long()
@@ -301,11 +316,18 @@ class Connection(asyncio.Protocol):
             line = bytes(self.buf[:nl])
             del self.buf[: nl + 1]
             self._handle_line(line)
-            if self.closing:
-                return
+        if not self.closing:  # more may be waiting: continue on the next loop turn
+            if not self.fair_paused:
+                self.fair_paused = True
+                self.transport.pause_reading()  # type: ignore[union-attr]
+            self.yielding = True
+            self.server.loop.call_soon(self._process)
 
     def eof_received(self) -> bool | None:
-        if self.buf.strip():  # a last request without its newline: answer it anyway
+        """The client finished sending: answer what it sent (a last line may lack its newline)."""
+        while not self.closing and b"\n" in self.buf:
+            self._process()
+        if self.buf.strip() and not self.closing:
             line, self.buf = bytes(self.buf), bytearray()
             self._handle_line(line)
         return False
@@ -367,7 +389,9 @@ class Connection(asyncio.Protocol):
 
     async def _batch(self, reqs: list[Any]) -> None:
         replies = []
-        for r in reqs:
+        for i, r in enumerate(reqs):
+            if i and i % LINES_PER_TURN == 0:
+                await asyncio.sleep(0)  # let the other clients in
             out = self.server.dispatch(self, r)
             if asyncio.iscoroutine(out):
                 out = await out

@@ -230,3 +230,22 @@ def test_second_instance_refused_and_stale_socket_replaced(fakes, config, sock_p
     sock_path.write_text("not a socket")
     with pytest.raises(ServerError, match="not a socket"):
         Server(p, sock_path).start()
+
+
+def test_pipelined_requests_are_all_answered_in_order(served, raw_client, sock_path):
+    c = raw_client(sock_path)
+    n = 500
+    c.send_raw(b"".join(json.dumps({"jsonrpc": "2.0", "id": i, "method": "version"}).encode() + b"\n"
+                        for i in range(n)))
+    assert [c.read_msg()["id"] for _ in range(n)] == list(range(n))
+    # and a client that sends its last request without a newline, then closes its side, gets it answered
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(HANG_GUARD_S)
+    s.connect(str(sock_path))
+    s.sendall(b'{"jsonrpc":"2.0","id":1,"method":"version"}\n{"jsonrpc":"2.0","id":2,"method":"version"}')
+    s.shutdown(socket.SHUT_WR)
+    data = b""
+    while chunk := s.recv(4096):
+        data += chunk
+    s.close()
+    assert [json.loads(x)["id"] for x in data.splitlines()] == [1, 2]
