@@ -95,7 +95,10 @@ def test_truncated_file_yields_readable_part_and_names_offset(tmp_path, suffix):
 
 def test_corrupt_block_length_stops_with_offset(tmp_path):
     path = tmp_path / "c.pcapng"
-    ins = _write(path, n=30)
+    ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]  # small raw counts: no overflow in any unit
+    with CaptureWriter(path, descriptor=False) as w:
+        for t, d in ins:
+            w.write_in(t_ns=t, data=d)
     raw = bytearray(path.read_bytes())
     blk = 160  # every IN block is 28 + 64 + 64 + 4 bytes
     bad = len(raw) - 10 * blk
@@ -240,3 +243,20 @@ def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(t
     cap = read_capture(tmp_path / "two.pcapng")
     assert cap.device_addresses == [(1, 2)] and "several DK2s" in cap.notes[0] and cap.n_in == 30
     assert read_capture(tmp_path / "two.pcapng", device=(1, 4)).n_in == 15
+
+
+@pytest.mark.parametrize(("code", "unit_ns"), [(0x80 | 10, 1e9 / 1024), (6, 1000.0), (3, 1e6)])
+def test_any_timestamp_resolution(tmp_path, code, unit_ns):
+    """if_tsresol: 10^-v or 2^-v seconds per unit (pcapng spec); re-label the units of a written file."""
+    path = tmp_path / "c.pcapng"
+    ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]  # small raw counts: no overflow in any unit
+    with CaptureWriter(path, descriptor=False) as w:
+        for t, d in ins:
+            w.write_in(t_ns=t, data=d)
+    raw = bytearray(path.read_bytes())
+    opt = raw.index(bytes([9, 0, 1, 0, 9]))  # if_tsresol option: code 9, length 1, value 9
+    raw[opt + 4] = code
+    path.write_bytes(bytes(raw))
+    cap = read_capture(path)
+    expect = [int(t * unit_ns) for t, _ in ins]  # the same raw counts, now in the new unit
+    assert np.max(np.abs(cap.in_t_ns - np.array(expect, dtype=np.float64))) <= 1
