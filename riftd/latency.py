@@ -384,6 +384,7 @@ MATCH_DTYPE = np.dtype(
         ("pose_to_dispatch_s", "f8"),  # host clock only
         ("dispatch_to_present_s", "f8"),  # host clock only
         ("present_to_vsync_s", "f8"),  # mapped: the display's own queue + scan-out delay
+        ("pose_to_midscan_s", "f8"),  # mapped: what the pose prediction must look ahead past the pose read
         ("vsyncs_shown", "i4"),  # how many vsyncs the frame stayed on the panel (> 1: riftd missed one)
     ]
 )
@@ -536,6 +537,7 @@ class FrameMatcher:
             f.t_dispatch_host_s - f.t_pose_host_s,
             f.t_present_host_s - f.t_dispatch_host_s,
             t_v - t_present,
+            t_v + self.timing.mid_scan_s - t_pose,
             1,
         )
 
@@ -560,6 +562,7 @@ STAGES = (
     "pose_to_dispatch_s",
     "dispatch_to_present_s",
     "present_to_vsync_s",
+    "pose_to_midscan_s",
 )
 
 
@@ -654,6 +657,10 @@ class LatencyTracker:
             out["what"] = "IMU sample that fed the pose -> middle of the frame's scan-out (device clock)"
             out["matched"] = len(m)
             out["stages"] = {name.removesuffix("_s") + "_ms": _percentiles_ms(m[name]) for name in STAGES}
+            # The pose is predicted to (pose read + tracking.display_delay_s); photons arrive pose_to_midscan
+            # after the read: its median is the delay the prediction should use.
+            p2m = out["stages"]["pose_to_midscan_ms"]["p50"]
+            out["display_delay_hint_s"] = p2m / 1e3 if p2m is not None else None
             out["counters"] = self._matcher.counters.as_dict() | {
                 "vsyncs": self._vsync.vsyncs,
                 "vsyncs_unreported": self._vsync.skipped_counts,
@@ -929,6 +936,9 @@ def summary_lines(stats: Mapping[str, Any]) -> list[str]:
         "  vsyncs {vsyncs}, repeated {repeated_vsyncs}, unmatched {unmatched_vsyncs}, "
         "frames never shown {frames_not_shown}, ambiguous after lost reports {ambiguous_matches}".format(**c)
     )
+    if stats.get("display_delay_hint_s") is not None:
+        lines.append(f"  prediction: pose read -> mid scan-out {stats['display_delay_hint_s'] * 1e3:.1f} ms "
+                     "(compare tracking.display_delay_s)")
     clock = stats["clock"]
     if clock.get("ready"):
         lines.append(f"  clock: skew {clock['skew_ppm']:+.1f} ppm, fit residual {clock['residual_us']:.0f} us")

@@ -179,6 +179,11 @@ def test_injected_scan_out_delay_is_recovered_within_1ms(delay_ms):
     exact = np.array([run.panel.shown[int(i)] - by_index[int(i)].t_imu_device_s for i in m["index"]])
     np.testing.assert_allclose(m["imu_to_vsync_s"], exact, atol=1e-9)
     assert stats["p50"] == pytest.approx(float(np.median(exact + ScanTiming().mid_scan_s)) * 1e3, abs=1e-6)
+    # Pose read -> mid scan-out: the horizon the prediction needs; the simulation reads the pose 0.4-0.7 ms
+    # after the sample arrives and presents 4-5 ms after the sample.
+    pose_dev = {f.index: run.clock.device(f.t_pose_host_s) for f in run.frames}
+    want = np.median([run.panel.shown[int(i)] + ScanTiming().mid_scan_s - pose_dev[int(i)] for i in m["index"]])
+    assert stats["display_delay_hint_s"] == pytest.approx(float(want), abs=1e-3)
 
 
 def test_tracker_stats_shape_before_and_after_data():
