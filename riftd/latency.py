@@ -991,6 +991,11 @@ def report(capture_path: str | Path, out_dir: str | Path | None = None, frames_p
     stats["capture"] = {"path": str(capture_path), "reports": len(reports), "stream": stream_stats}
     for line in summary_lines(stats):
         print(line)
+    if len(frames) >= 50 and stats["matched"] < 0.1 * len(frames):
+        c = stats["counters"]
+        why = ("the capture carries no FrameID changes (ReadPixel was off?)" if c["vsyncs"] and not c["unmatched_vsyncs"]
+               else "the frame log and the capture may not be from the same run (device timelines differ)")
+        print(f"note: only {stats['matched']} of {len(frames)} logged frames matched a vsync: {why}")
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -289,3 +289,19 @@ def test_readpixel_off_gives_no_false_matches_and_bounded_memory():
     assert len(out) <= 1
     assert m.counters.repeated_vsyncs >= 2990
     assert len(m._frames) <= 80  # about max_age_s worth of frames, not 3000
+
+
+def test_latency_report_says_when_the_log_does_not_fit_the_capture(tmp_path, capsys):
+    from riftd.latency import report
+    from riftd.latency_sim import write_run_capture
+
+    run = synthetic_run(0.013, seconds=3.0, seed=5)
+    write_run_capture(run, tmp_path / "a.pcapng")
+    other = synthetic_run(0.013, seconds=3.0, seed=6)
+    for f in other.frames:  # a frame log of another run: its device times are 100 s off
+        f.t_imu_device_s += 100.0
+    with FrameLogWriter(frame_log_path(tmp_path / "a.pcapng")) as w:
+        for f in other.frames:
+            w.write(f)
+    assert report(tmp_path / "a.pcapng") == 1
+    assert "may not be from the same run" in capsys.readouterr().out
