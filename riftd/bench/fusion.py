@@ -725,11 +725,12 @@ def run(args) -> int:
             import h5py  # noqa: F401
         except ImportError as exc:
             raise UserError("reading BROAD needs h5py: pip install 'riftd[bench]'") from exc
-    sections = (
-        set(args.only.split(","))
-        if args.only
-        else {"broad", "synthetic", "prediction", "capture", "extreme", "throughput"}
-    )
+    all_sections = {"broad", "synthetic", "prediction", "capture", "extreme", "throughput"}
+    sections = {x.strip() for x in args.only.split(",") if x.strip()} if args.only else all_sections
+    if sections - all_sections:
+        raise UserError(
+            f"--only: unknown section(s) {sorted(sections - all_sections)}; choose from {sorted(all_sections)}"
+        )
     if "broad" in sections and have_broad:
         results["broad"] = bench_broad(broad_dir, ests, max_samples)
     if "synthetic" in sections:
