@@ -1000,7 +1000,11 @@ def report(capture_path: str | Path, out_dir: str | Path | None = None, frames_p
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         m = tracker.matches()
-        table = [{k: (_ms(r[k]) if k.endswith("_s") else int(r[k])) for k in MATCH_DTYPE.names} for r in m]
+        table = [
+            {(k.removesuffix("_s") + "_ms" if k.endswith("_s") else k): (_ms(r[k]) if k.endswith("_s") else int(r[k]))
+             for k in MATCH_DTYPE.names}
+            for r in m
+        ]
         (out / "latency.json").write_text(json.dumps({"stats": stats, "frames": table}, indent=1))
         if len(m):
             plot_histogram(m, out / "latency_hist.png", timing)

@@ -17,9 +17,10 @@ from riftd.latency_sim import FakeHeadset
 def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link
+    from riftd.drivers.usbmon import CaptureWriter
 
     from riftd.config import Config
-    from riftd.latency import frame_log_path, read_frame_log
+    from riftd.latency import frame_log_path, read_frame_log, report
     from riftd.pipeline import Pipeline
     from riftd.present_stage import PresentStage
     from riftd.service import renderer_factory
@@ -28,8 +29,12 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     headset = FakeHeadset(delay_s=delay)
     before = headset.features[13]
     link = Dk2Link(hid_module=FakeHidModule(headset))
-    log_path = frame_log_path(tmp_path / "run.pcapng")
-    stage = PresentStage("window", link, frame_log=log_path)
+    capture = tmp_path / "run.pcapng"
+    offset = time.time() - time.monotonic()  # as `riftd run --record`: the capture shows wall-clock dates
+    writer = CaptureWriter(capture, clock_offset_s=offset)
+    link.record_to(writer)
+    log_path = frame_log_path(capture)
+    stage = PresentStage("window", link, frame_log=log_path, frame_log_meta={"capture_clock_offset_s": offset})
     stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
     config = Config.load(None, {"render.fps": 75})
     pipeline = Pipeline(link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True,
@@ -47,6 +52,7 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     finally:
         pipeline.stop()
         pipeline.join(30)
+        writer.close()
     assert pipeline.error is None, pipeline.error
     assert headset.features[13] == before  # ReadPixel restored before the link closed
     lat = stats["latency"]
@@ -65,6 +71,19 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     frames, problems = read_frame_log(log_path)
     # every presented frame is in the log (the log may hold one more: presented after the snapshot above)
     assert {r["index"] for r in shown} <= {f.index for f in frames} and problems["bad_lines"] == 0
+    # Offline, from the recording and its frame log: the same frames, the same figures.
+    import json
+
+    assert report(capture, tmp_path / "report") == 0
+    offline = json.loads((tmp_path / "report" / "latency.json").read_text())
+    live_idx = {r["index"] for r in with_latency}
+    off_rows = {r["index"]: r for r in offline["frames"]}
+    assert live_idx <= set(off_rows), (sorted(live_idx), sorted(off_rows))
+    for r in with_latency:
+        o = off_rows[r["index"]]
+        assert o["imu_to_vsync_ms"] == pytest.approx(r["latency"]["imu_to_vsync_ms"], abs=1e-3)
+        if r["latency"]["present_to_vsync_ms"] is not None:
+            assert abs(o["present_to_vsync_ms"] - delay * 1e3) < 1.0
 
 
 @pytest.mark.gl
