@@ -34,7 +34,7 @@ def add_parser(bsub):
                         description=__doc__.split("\n\n")[1])
     add_render_options(p)
     p.add_argument("--out", default="reports/render", help="report folder (default reports/render)")
-    p.add_argument("--frames", type=int, default=3, help="timing rounds over all configurations (default 3)")
+    p.add_argument("--frames", type=int, help="timing rounds over all configurations (default 3, --quick 1)")
     p.add_argument("--ref-spp", type=int, default=4, help="reference: N x N stratified samples per pixel (default 4)")
     p.add_argument("--quick", action="store_true", help="CI-sized: fewer sweep points, 1 frame, 2 x 2 reference")
     p.set_defaults(func=run)
@@ -234,7 +234,7 @@ def report(res: dict) -> str:
 
 
 def run(args) -> int:
-    if args.frames < 1 or not (1 <= args.ref_spp <= 8):
+    if (args.frames is not None and args.frames < 1) or not (1 <= args.ref_spp <= 8):
         raise UserError("--frames must be >= 1 and --ref-spp in 1..8")
     ctx, hmd, scene = load_inputs(args)
     if args.model or args.spline:
@@ -243,7 +243,7 @@ def run(args) -> int:
         from tqdm import tqdm
     except ImportError:
         raise UserError("riftd bench render needs the bench extra: pip install 'riftd[bench]'") from None
-    frames = 1 if args.quick else args.frames
+    frames = args.frames or (1 if args.quick else 3)
     ref_spp = min(args.ref_spp, 2) if args.quick else args.ref_spp
     out = Path(args.out)
     try:
