@@ -57,6 +57,7 @@ MODES = ("6d", "9d")
 #: same result (tests/tracking/test_robustness.py checks it).
 SMALL_BATCH = 8
 _ZERO3 = np.zeros(3)
+_NEEDED_FIELDS = frozenset(("t_device_s", "gyro", "accel", "mag", "temperature_c"))
 
 COUNTER_NAMES = (
     "samples",  # samples given to update()
@@ -212,6 +213,12 @@ class Tracker:
             return self._process(samples, want_output)
 
     def _process(self, samples: np.ndarray, want_output: bool) -> np.ndarray | None:
+        names = getattr(getattr(samples, "dtype", None), "names", None)
+        if names is None or not _NEEDED_FIELDS.issubset(names):
+            raise TypeError(
+                f"Tracker.update expects a SAMPLE_DTYPE array (fields {sorted(_NEEDED_FIELDS)}), "
+                f"got {type(samples).__name__} with fields {names}"
+            )
         n = len(samples)
         out = np.empty((n, 4)) if want_output else None
         if n == 0:

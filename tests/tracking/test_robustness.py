@@ -285,3 +285,12 @@ def test_scalar_and_vector_paths_agree(mode, seed):
     assert whole.counters["saturation_events"] == 1 and whole.counters["long_gaps"] == 1
     assert np.max(quat.angle_between(q_whole, q_parts)) < 1e-9
     assert whole.t == parts.t
+
+
+def test_wrong_input_type_is_a_clear_error():
+    trk = Tracker()
+    with pytest.raises(TypeError, match="SAMPLE_DTYPE"):
+        trk.update(np.zeros((3, 10)))
+    with pytest.raises(TypeError, match="SAMPLE_DTYPE"):
+        trk.update([1, 2, 3])
+    assert trk.counters["samples"] == 0
