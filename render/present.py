@@ -320,6 +320,7 @@ class Presenter:
         self.vao = ctx.vertex_array(self.prog, [])
         self._nearest = ctx.sampler(filter=(moderngl.NEAREST, moderngl.NEAREST), repeat_x=False, repeat_y=False)
         self._linear = ctx.sampler(filter=(moderngl.LINEAR, moderngl.LINEAR), repeat_x=False, repeat_y=False)
+        self._owns_glfw = False  # set by open(): close() terminates glfw too
         self._last_present: float | None = None
         self.presented = 0
         self.missed_total = 0
@@ -398,8 +399,14 @@ class Presenter:
             if init:
                 glfw.terminate()
             raise DisplayError(f"the window's GL context is below 4.3 or unusable ({exc})") from exc
-        p = cls(window, ctx, monitor=monitor, rotation=rotation, portrait_rotation=portrait_rotation,
-                refresh_hz=refresh, clock=clock, vsync=vsync, finish=finish, row0_top=row0_top)
+        try:
+            p = cls(window, ctx, monitor=monitor, rotation=rotation, portrait_rotation=portrait_rotation,
+                    refresh_hz=refresh, clock=clock, vsync=vsync, finish=finish, row0_top=row0_top)
+        except Exception as exc:  # the present shader did not build: a bug, but no window may leak
+            glfw.destroy_window(window)
+            if init:
+                glfw.terminate()
+            raise DisplayError(f"the present pass could not be built ({exc})") from exc
         p._owns_glfw = init
         where = f"fullscreen on {monitor.name!r}" if monitor else f"window {size[0]}x{size[1]}"
         log.info("presenting %s, GL %s, vsync %s, rotation %s", where, ctx.info.get("GL_VERSION"), vsync,
@@ -512,7 +519,7 @@ class Presenter:
         self.release_gl()
         glfw.destroy_window(self.window)
         self.window = None
-        if getattr(self, "_owns_glfw", False):
+        if self._owns_glfw:
             glfw.terminate()
 
 
