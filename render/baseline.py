@@ -73,8 +73,9 @@ class ConventionalPipeline:
             self.eye_buffers[e].use(location=0)
             self.warp["u_eye_buffer"].value = 0
             self.vaos[e].render(moderngl.TRIANGLES)
-        previous.use()
-        ctx.viewport = previous_viewport
+        if previous is not None:  # a standalone context has no default framebuffer bound
+            previous.use()
+            ctx.viewport = previous_viewport
         ctx.memory_barrier()
 
     def release(self) -> None:
