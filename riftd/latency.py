@@ -3,7 +3,8 @@
 How it works (dk2-hid.md 2.1, 3.13; optics-rendering.md 1.1):
 
 * riftd writes its frame counter ``k mod 256`` into the green channel of the top-left pixel of every frame
-  it presents (``render/present.py`` does it in the present shader).
+  it presents (``render/present.py`` does it in the present shader, in all four corners: which corner is
+  the first pixel of the video signal depends on how the OS rotates the output).
 * With ReadPixel enabled in the Display report (13), every IN report carries FrameCount (vsyncs sent to the
   panel), FrameTimestamp (the last vsync, device microsecond clock) and FrameID (the green value of the
   top-left pixel of the last frame scanned out).
@@ -290,13 +291,12 @@ class VsyncExtractor:
 
     About 13 reports carry the same (FrameCount, FrameTimestamp, FrameID). A vsync is emitted once a report
     with a newer FrameCount arrives, with the FrameID of the *last* report that carried it: the settled
-    value, in case the firmware updates FrameID after the vsync (it reads the pixel during scan-out).
+    value, in case FrameID settles a moment after FrameCount and FrameTimestamp change.
     Reports whose FrameCount goes backwards are counted and ignored.
     """
 
     def __init__(self) -> None:
         self._pending: tuple[int, float, int, float, int] | None = None
-        self._gap = 0
         self.vsyncs = 0
         self.backwards = 0
         self.skipped_counts = 0  # vsyncs the counter says happened but no report showed (reader too slow)
