@@ -305,3 +305,20 @@ def test_latency_report_says_when_the_log_does_not_fit_the_capture(tmp_path, cap
             w.write(f)
     assert report(tmp_path / "a.pcapng") == 1
     assert "may not be from the same run" in capsys.readouterr().out
+
+
+def test_bench_latency_synthetic_writes_its_report(tmp_path, capsys):
+    import argparse
+
+    from riftd.bench import latency as bench
+
+    p = argparse.ArgumentParser()
+    bench.add_parser(p.add_subparsers())
+    args = p.parse_args(["latency", "--synthetic", "--seconds", "3", "--delays", "5,30", "--out", str(tmp_path)])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "target: every frame within 1 ms of the injected delay: met" in out
+    rows = json.loads((tmp_path / "latency_bench.json").read_text())["rows"]
+    assert [r["injected_ms"] for r in rows] == [5.0, 30.0]
+    assert all(r["max_abs_error_ms"] < 1.0 for r in rows)
+    assert (tmp_path / "latency_hist_30ms.png").exists()
