@@ -588,7 +588,7 @@ def open_display(
         return None
     if not display_server_available(env):
         if spec == "auto":
-            log.info("display auto: no display server ($DISPLAY / $WAYLAND_DISPLAY unset): running headless")
+            log.warning("display auto: no display server ($DISPLAY / $WAYLAND_DISPLAY unset): running headless")
             return None
         raise DisplayError(f"--display {spec}: no display server ($DISPLAY / $WAYLAND_DISPLAY unset)")
     glfw = _glfw()
@@ -604,7 +604,7 @@ def open_display(
         if spec == "auto":
             monitor, why = find_dk2_monitor(monitors, read_drm_edids() if edids is None else edids)
             if monitor is None:
-                log.info("display auto: %s: running headless (use --display window for a mirror view)", why)
+                log.warning("display auto: %s: running headless (--display window for a mirror view)", why)
                 glfw.terminate()
                 return None
             log.info("display auto: DK2 found: %s", why)
