@@ -62,8 +62,8 @@ class ConventionalPipeline:
             self.eye_buffers[e].bind_to_image(0, read=False, write=True)
             self.trace.run(-(-w // 8), -(-h // 8), 1)
         ctx.memory_barrier()
-        previous = ctx.fbo  # a presenter sharing the context keeps its framebuffer and viewport
-        previous_viewport = ctx.viewport
+        # Leaves this framebuffer bound: whoever draws next in a shared context binds its own (the
+        # presenter uses ctx.screen each frame); restoring a remembered one could touch a released object.
         self.fbo.use()
         ctx.viewport = (0, 0, rc.width, rc.height)
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
@@ -73,9 +73,6 @@ class ConventionalPipeline:
             self.eye_buffers[e].use(location=0)
             self.warp["u_eye_buffer"].value = 0
             self.vaos[e].render(moderngl.TRIANGLES)
-        if previous is not None:  # a standalone context has no default framebuffer bound
-            previous.use()
-            ctx.viewport = previous_viewport
         ctx.memory_barrier()
 
     def release(self) -> None:
