@@ -321,6 +321,7 @@ class Presenter:
         self._nearest = ctx.sampler(filter=(moderngl.NEAREST, moderngl.NEAREST), repeat_x=False, repeat_y=False)
         self._linear = ctx.sampler(filter=(moderngl.LINEAR, moderngl.LINEAR), repeat_x=False, repeat_y=False)
         self._owns_glfw = False  # set by open(): close() terminates glfw too
+        self.found_by = ""  # how --display chose the monitor (for the user: stats()["found_by"])
         self._last_present: float | None = None
         self.presented = 0
         self.missed_total = 0
@@ -496,6 +497,7 @@ class Presenter:
             "presented": self.presented,
             "missed_vsync": self.missed_total,
             "monitor": self.monitor.name if self.monitor else None,
+            "found_by": self.found_by,
             "rotation": self.last.rotation if self.last else None,
             "refresh_hz": self.refresh_hz,
             "last_present_ms": self.last.present_ms if self.last else None,
@@ -599,7 +601,9 @@ def open_display(
         raise DisplayError(f"--display {spec}: glfw could not connect to the display server")
     try:
         if spec == "window":
-            return _owning(Presenter.open(None, init=False, **presenter_kwargs))
+            p = _owning(Presenter.open(None, init=False, **presenter_kwargs))
+            p.found_by = "--display window (desktop mirror window)"
+            return p
         monitors = list_monitors()
         if spec == "auto":
             monitor, why = find_dk2_monitor(monitors, read_drm_edids() if edids is None else edids)
@@ -610,7 +614,10 @@ def open_display(
             log.info("display auto: DK2 found: %s", why)
         else:
             monitor = pick_monitor(spec, monitors)
-        return _owning(Presenter.open(monitor, init=False, **presenter_kwargs))
+            why = f"--display {spec!r}"
+        p = _owning(Presenter.open(monitor, init=False, **presenter_kwargs))
+        p.found_by = why
+        return p
     except DisplayError as exc:
         glfw.terminate()
         if spec == "auto":

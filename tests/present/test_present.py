@@ -291,6 +291,7 @@ def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(dk2_screen_env, fre
         assert p is not None, "auto did not take the DK2-mode monitor"
         try:
             assert p.monitor is not None and p.monitor.name == "screen"
+            assert "only monitor in the DK2's mode" in p.stats()["found_by"]
             assert p.framebuffer_size == (1080, 1920)
             img = _test_image(3)
             tex = p.ctx.texture((1920, 1080), 3, img.tobytes())
