@@ -107,7 +107,9 @@ def _load_process(kind: str, path: str, n: int, seconds: float, rate: float, q: 
             errors: list[str] = []
             t0 = time.perf_counter()
             await asyncio.gather(*(_pose_client(path, deadline, rate, lat, errors) for _ in range(n)))
-            return {"latencies": lat, "errors": errors[:10], "n_errors": len(errors),
+            # Summarised here: shipping every latency back would grow the daemon's memory being measured.
+            return {"n": len(lat), "p50": _percentile(lat, 50), "p99": _percentile(lat, 99),
+                    "max": max(lat) if lat else float("nan"), "errors": errors[:10], "n_errors": len(errors),
                     "seconds": time.perf_counter() - t0}
         outs: list[dict[str, Any]] = [{} for _ in range(n)]
         await asyncio.gather(*(_subscriber(path, rate, deadline, o) for o in outs))
@@ -196,7 +198,7 @@ def run(args) -> int:
         pipeline.join(30)
         shutil.rmtree(sockdir, ignore_errors=True)
     cont_final = pipeline.continuity()
-    lat = results.get("pose", {}).get("latencies", [])
+    pose = results.get("pose", {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")})
     subs = results.get("sub", {}).get("subscribers", [])
     sub_rates = [s["received"] / s["seconds"] for s in subs if s.get("seconds")]
     report = {
@@ -209,10 +211,9 @@ def run(args) -> int:
         "subscribers": args.subscribers,
         "rate_hz": args.rate,
         "pose_hz_per_client": args.pose_hz,
-        "pose_requests": len(lat),
-        "pose_requests_per_s": len(lat) / wall if wall else 0.0,
-        "pose_latency_ms": {"p50": _percentile(lat, 50) * 1e3, "p99": _percentile(lat, 99) * 1e3,
-                            "max": (max(lat) * 1e3) if lat else float("nan")},
+        "pose_requests": pose["n"],
+        "pose_requests_per_s": pose["n"] / wall if wall else 0.0,
+        "pose_latency_ms": {"p50": pose["p50"] * 1e3, "p99": pose["p99"] * 1e3, "max": pose["max"] * 1e3},
         "pose_errors": results.get("pose", {}).get("n_errors", 0),
         "notifications_per_s_total": sum(sub_rates),
         "notifications_per_s_per_subscriber": (sum(sub_rates) / len(sub_rates)) if sub_rates else 0.0,
@@ -230,7 +231,7 @@ def run(args) -> int:
         "rss_kib_peak": mem_after.get("VmHWM"),
         "targets": {"pose_p99_ms<=2": None, "lost_samples==0": cont_final["lost_in_pipeline"] == 0},
     }
-    report["targets"]["pose_p99_ms<=2"] = bool(lat) and report["pose_latency_ms"]["p99"] <= 2.0
+    report["targets"]["pose_p99_ms<=2"] = bool(pose["n"]) and report["pose_latency_ms"]["p99"] <= 2.0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
