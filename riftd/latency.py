@@ -138,7 +138,7 @@ class ClockEstimator:
     """
 
     def __init__(self, window_s: float = 20.0, bin_s: float = 0.25, max_bins: int = 4096,
-                 min_skew_span_s: float = 2.0, max_skew: float = 1e-3):
+                 min_skew_span_s: float = 2.0, max_skew: float = 1e-3, jump_s: float = 0.25):
         if not (window_s > 0 and bin_s > 0 and window_s >= bin_s):
             raise ValueError("ClockEstimator needs window_s >= bin_s > 0")
         self.window_s = float(window_s)
@@ -146,6 +146,9 @@ class ClockEstimator:
         self.max_bins = int(max_bins)
         self.min_skew_span_s = float(min_skew_span_s)
         self.max_skew = float(max_skew)  # crystals differ by ~100 ppm; a fit beyond 1000 ppm is noise
+        self.jump_s = float(jump_s)  # a bin minimum this far off the line, twice in a row, is a clock jump
+        self._suspects: list[tuple[int, float, float]] = []
+        self.jumps = 0
         self._bins: dict[int, tuple[float, float]] = {}  # bin -> (t_device, host - device) at the minimum
         self._fit: tuple[float, float, float] | None = None  # (t_ref, offset at t_ref, skew)
         self._residual_s = math.nan
@@ -172,10 +175,27 @@ class ClockEstimator:
         first = np.ones(bins_sorted.size, dtype=bool)
         first[1:] = bins_sorted[1:] != bins_sorted[:-1]
         for i in order[first]:
-            b = int(bins[i])
+            b, t_b, off_b = int(bins[i]), float(d[i]), float(off[i])
+            if self._is_jump(t_b, off_b):
+                # Two bins in a row off the line by more than jump_s (or device time gone backwards): the
+                # device clock restarted or jumped. Start the fit afresh from those bins.
+                self._suspects.append((b, t_b, off_b))
+                if len({sb for sb, _, _ in self._suspects}) >= 2:
+                    self._bins = {}
+                    for sb, st, so in self._suspects:
+                        if sb not in self._bins or so < self._bins[sb][1]:
+                            self._bins[sb] = (st, so)
+                    self._suspects = []
+                    self._fit = None
+                    self.jumps += 1
+                    log.warning("device clock jumped (offset or time base changed): clock fit restarted")
+                continue
+            self._suspects = []
             old = self._bins.get(b)
-            if old is None or off[i] < old[1]:
-                self._bins[b] = (float(d[i]), float(off[i]))
+            if old is None or off_b < old[1]:
+                self._bins[b] = (t_b, off_b)
+        if not self._bins:
+            return
         newest = max(self._bins)
         oldest_kept = newest - math.ceil(self.window_s / self.bin_s)
         if len(self._bins) > self.max_bins or min(self._bins) < oldest_kept:
@@ -183,6 +203,18 @@ class ClockEstimator:
                 b: v for b, v in self._bins.items() if b >= max(oldest_kept, newest - self.max_bins + 1)
             }
         self._dirty = True
+
+    def _is_jump(self, t_dev: float, off: float) -> bool:
+        if not self._bins:
+            return False
+        newest_t = max(t for t, _ in self._bins.values())
+        if t_dev < newest_t - self.window_s:
+            return True  # device time went backwards by more than the window: a restarted clock
+        fit = self._solve()  # the fit as of the last update: fine for a 0.25 s threshold
+        if fit is None:
+            return False
+        t_ref, a, s = fit
+        return abs(off - (a + s * (t_dev - t_ref))) > self.jump_s
 
     @property
     def ready(self) -> bool:
@@ -247,6 +279,7 @@ class ClockEstimator:
             "residual_us": self._residual_s * 1e6,
             "bins": len(self._bins),
             "outlier_bins": self.outlier_bins,
+            "jumps": self.jumps,
             "pairs": self.pairs,
         }
 

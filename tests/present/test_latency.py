@@ -322,3 +322,21 @@ def test_bench_latency_synthetic_writes_its_report(tmp_path, capsys):
     assert [r["injected_ms"] for r in rows] == [5.0, 30.0]
     assert all(r["max_abs_error_ms"] < 1.0 for r in rows)
     assert (tmp_path / "latency_hist_30ms.png").exists()
+
+
+def test_clock_estimator_restarts_after_a_device_clock_jump_but_not_for_a_stall():
+    clock = DeviceClock(host0=0.0, skew=50e-6)
+    t_dev, t_host = _pairs(clock, 10.0, TransportJitter(stall_every_s=0))
+    est = ClockEstimator()
+    est.update(t_dev[:5000], t_host[:5000])
+    # A 0.6 s stall: every report of 2 bins arrives late, then the reader catches up. Not a jump.
+    late = t_host[5000:5600].copy()
+    late[:] = np.maximum(late, t_host[5600])
+    est.update(t_dev[5000:5600], late)
+    est.update(t_dev[5600:7000], t_host[5600:7000])
+    assert est.jumps == 0
+    assert abs(est.to_host(6.9) - clock.host(6.9)) < 0.5e-3
+    # The device clock restarts at 0 (firmware reset) while the host goes on.
+    est.update(t_dev[:3000], t_host[7000:10000])
+    assert est.jumps == 1
+    assert abs(est.to_host(t_dev[2900]) - t_host[7000 + 2900]) < 1e-3
