@@ -13,6 +13,7 @@ so no client can make the daemon's memory grow.
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import contextlib
 import json
@@ -239,6 +240,15 @@ class Connection(asyncio.Protocol):
         sub.delivered += 1
 
     def _handle_line(self, line: bytes) -> None:
+        times = self.server.handle_times
+        if times is None:
+            self._answer(line)
+            return
+        t0 = time.perf_counter()
+        self._answer(line)
+        times.append(time.perf_counter() - t0)
+
+    def _answer(self, line: bytes) -> None:
         if not line.strip():
             return
         try:
@@ -311,6 +321,9 @@ class Server:
         self._pose_cache: tuple[dict, bytes] | None = None
         self._started = time.monotonic()
         self.requests = 0
+        #: set to a deque to record each request's handling time (parse, answer, hand to the socket):
+        #: the daemon's own share of a request's latency, for `riftd bench serve`
+        self.handle_times: collections.deque[float] | None = None
         self.methods: dict[str, Callable[[Connection, dict[str, Any]], Any]] = {
             "version": self.m_version,
             "status": self.m_status,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -130,6 +131,33 @@ def _rss_kib() -> dict[str, int]:
     return out
 
 
+class _Histogram:
+    """Fixed memory (log-spaced bins, 2% wide, 100 ns .. 10 s): recording every request's time in
+    the daemon must not grow the memory this benchmark reports."""
+
+    LO, STEP = 1e-7, 1.02
+
+    def __init__(self) -> None:
+        self.bins = [0] * (int(math.log(1e8) / math.log(self.STEP)) + 2)
+        self.n = 0
+
+    def append(self, seconds: float) -> None:
+        k = 0 if seconds <= self.LO else int(math.log(seconds / self.LO) / math.log(self.STEP)) + 1
+        self.bins[min(k, len(self.bins) - 1)] += 1
+        self.n += 1
+
+    def percentile(self, p: float) -> float:
+        """Upper edge of the bin holding the p-th percentile (within 2%), NaN when empty."""
+        if not self.n:
+            return float("nan")
+        want, seen = p / 100 * self.n, 0
+        for k, c in enumerate(self.bins):
+            seen += c
+            if seen >= want and c:
+                return self.LO * self.STEP ** k
+        return float("nan")
+
+
 def _percentile(xs: list[float], p: float) -> float:
     if not xs:
         return float("nan")
@@ -157,6 +185,7 @@ def run(args) -> int:
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-bench-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock)
+    server.handle_times = _Histogram()
     print(f"bench serve: replaying {capture.name} in a loop, rendering {'on' if render else 'off'}; "
           f"{args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for {args.seconds:g} s",
           file=sys.stderr)
@@ -170,6 +199,7 @@ def run(args) -> int:
         load_before = os.getloadavg()[0]  # other work on the machine competes for the same CPUs
         status_before = pipeline.status()
         frames_before = pipeline.frames
+        server.handle_times = _Histogram()
         t0 = time.monotonic()
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
@@ -188,6 +218,7 @@ def run(args) -> int:
         for p in procs:
             p.join(30)
         wall = time.monotonic() - t0
+        handled = server.handle_times
         mem_after = _rss_kib()
         status_after = pipeline.status()
         frames = pipeline.frames - frames_before
@@ -215,6 +246,8 @@ def run(args) -> int:
         "pose_requests_per_s": pose["n"] / wall if wall else 0.0,
         "pose_latency_ms": {"p50": pose["p50"] * 1e3, "p99": pose["p99"] * 1e3, "max": pose["max"] * 1e3},
         "pose_errors": results.get("pose", {}).get("n_errors", 0),
+        "server_handling_ms": {"p50": handled.percentile(50) * 1e3, "p99": handled.percentile(99) * 1e3,
+                               "n": handled.n},
         "notifications_per_s_total": sum(sub_rates),
         "notifications_per_s_per_subscriber": (sum(sub_rates) / len(sub_rates)) if sub_rates else 0.0,
         "notifications_dropped": sum(s.get("dropped", 0) for s in subs),
@@ -257,6 +290,8 @@ def _markdown(r: dict[str, Any]) -> str:
         ("pose requests", f"{r['pose_requests']:,} ({r['pose_requests_per_s']:,.0f}/s), errors {r['pose_errors']}"),
         ("pose latency p50 / p99 / max", f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} ms "
                                          f"(target p99 <= 2 ms: {'met' if r['targets']['pose_p99_ms<=2'] else 'NOT met'})"),
+        ("server handling p50 / p99", f"{r['server_handling_ms']['p50']:.3f} / {r['server_handling_ms']['p99']:.3f} ms "
+                                      "(parse, answer, hand to the socket: the daemon's own share)"),
         ("notifications delivered", f"{r['notifications_per_s_total']:,.0f}/s in total, "
                                     f"{r['notifications_per_s_per_subscriber']:,.0f}/s per subscriber; dropped (latest-only) "
                                     f"{r['notifications_dropped']}, out of order {r['notifications_out_of_order']}"),
