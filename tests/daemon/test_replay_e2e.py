@@ -138,3 +138,21 @@ def test_two_replays_give_the_same_trace(tmp_path):
     n_samples, _ = capture_truth(paths.bundled_capture())
     assert len(lines) == n_samples + 1
     assert outs[0] == outs[1]
+
+
+def test_a_damaged_capture_plays_its_readable_part_and_says_where(tmp_path):
+    bad = tmp_path / "truncated.pcapng"
+    bad.write_bytes(paths.bundled_capture().read_bytes()[:700_000])
+    res = subprocess.run([sys.executable, "-m", "riftd", "replay", str(bad), "--speed", "0", "--no-render"],
+                         capture_output=True, text=True, timeout=HANG_GUARD_S,
+                         env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+    assert res.returncode == 1
+    assert "truncated at byte offset" in res.stderr and str(bad) in res.stderr
+    n = int(res.stdout.split("samples ")[1].split()[0])
+    assert 0 < n < capture_truth(paths.bundled_capture())[0]
+    garbage = tmp_path / "garbage.pcapng"
+    garbage.write_bytes(b"garbage\n")
+    res = subprocess.run([sys.executable, "-m", "riftd", "replay", str(garbage), "--no-render"],
+                         capture_output=True, text=True, timeout=HANG_GUARD_S,
+                         env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+    assert res.returncode == 2 and "not a pcap or pcapng capture" in res.stderr
