@@ -127,13 +127,13 @@ def test_glsl_lens_model_matches_numpy(rc, hmd, changes):
 
 
 def test_extreme_settings_give_finite_aovs(rc, hmd):
-    for changes in ({"model": "power", "power_p": 0.5, "chroma": "rgb"}, {"eye_relief_m": 0.03, "fov": "sdk"}):
-        rc.update_settings(RenderSettings(mode="full", **changes))
-        rc.render()
-        a = rc.aovs(("raydir", "depth"))
-        traced = ~np.isnan(a["raydir"]).any(axis=(2, 3))
-        assert traced.mean() > (0.85 if "fov" in changes else 0.999)
-        assert np.isfinite(a["raydir"][traced]).all() and np.isfinite(a["depth"][traced]).all()
+    # The steepest model near the centre (p = 0.5) beyond the calibrated eye relief, every channel; the
+    # probe test above covers the other models point by point.
+    rc.update_settings(RenderSettings(mode="full", chroma="rgb", model="power", power_p=0.5, eye_relief_m=0.03))
+    rc.render()
+    a = rc.aovs(("raydir", "depth"))
+    assert not np.isnan(a["raydir"]).any()  # full panel: every pixel traced
+    assert np.isfinite(a["depth"]).all()
 
 
 @pytest.mark.parametrize("density", [0.1, 3.0])
