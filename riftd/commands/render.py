@@ -4,6 +4,9 @@
     riftd render --scene gallery --mode adaptive --chroma rgb --fov sdk --out frame.png --stats
     riftd render --scene spheres --aov raydir --out raydir.npy    # float32 [1080, 1920, 3, 3], NaN = no ray
 
+AOVs default to --chroma rgb (each channel's own ray); with --chroma off or resample all three channels
+hold the one green-tan ray that was traced.
+
 AOVs are rendered for the identity head pose unless --pose is given; their layout is documented in
 ``Raycaster.aov`` (docs/render.md, "GL raycaster").
 """
@@ -33,8 +36,9 @@ def add_parser(sub):
     )
     add_render_options(p)
     p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
-    p.add_argument("--chroma", choices=("off", "rgb", "resample"), default="off",
-                   help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays)")
+    p.add_argument("--chroma", choices=("off", "rgb", "resample"),
+                   help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays); "
+                        "default off for images, rgb for AOVs (so each channel holds its own ray)")
     p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
     p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
@@ -99,6 +103,8 @@ def run(args) -> int:
         raise UserError(f"--out must end in {want} {'for an AOV' if args.aov else 'for the image'}, got {out}")
     if args.aov and args.mode == "conventional":
         raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+    if args.chroma is None:
+        args.chroma = "rgb" if args.aov else "off"
     settings = settings_from_args(args)
     ctx, hmd, scene = load_inputs(args)
     from riftd.render.raycaster import Raycaster
