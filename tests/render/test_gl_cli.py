@@ -30,6 +30,7 @@ def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys):
     traced = ~np.isnan(a).any(axis=(2, 3))
     assert 0.1 < traced.mean() < 0.5  # adaptive inside the SDK FOV
     assert np.allclose(np.linalg.norm(a[traced], axis=-1), 1.0, atol=1e-5)
+    assert np.abs(a[traced][:, 0] - a[traced][:, 1]).max() > 1e-3  # AOVs default to chroma rgb: R != G
     png = tmp_path / "frame.png"
     assert main(["render", "--scene", str(scene), "--chroma", "resample", "--out", str(png), "--stats"]) == 0
     from PIL import Image
