@@ -293,7 +293,6 @@ class Raycaster:
                 "u_power_tan_ref", "u_pano_abcd", "u_pano_m_per_unit", "u_pano_warp_scale_m", "u_pano_m_per_tan")
         u = {k: g[k] for k in keys}
         u["u_viewport"] = tuple(int(v) for v in g["u_viewport_size"])
-        u["u_fov"] = [tuple(f) for f in g["u_fov"]]
         return u
 
     def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict:

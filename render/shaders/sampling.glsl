@@ -1,7 +1,6 @@
 // Shared sampling geometry (docs/render.md "Sampling tiers"): per-eye viewports, the 4x4-block tier map
 // and the FOV mask. Eye-local pixel q (0..959, 0..1079); framebuffer x = q.x + eye * 960.
 uniform ivec2 u_viewport;           // 960, 1080
-uniform vec4 u_fov[2];              // left, right, up, down tan half-angles per eye
 uniform int u_frame_tag;            // written into HDR alpha: marks values valid for this frame
 
 #ifdef SAMPLED
@@ -11,10 +10,6 @@ int block_tier(ivec2 q, int eye) {
     return int(imageLoad(u_tiers, ivec2(b.x + eye * (u_viewport.x >> 2), b.y)).r);
 }
 #endif
-
-vec2 fb_point(ivec2 q, int eye) {
-    return vec2(float(q.x + eye * u_viewport.x) + 0.5, float(q.y) + 0.5);
-}
 
 #ifdef FOV_SDK
 // Per-pixel SDK FOV mask (1 = green tan inside the DefaultEyeFov rectangle), uploaded from the optics
