@@ -125,11 +125,18 @@ class PresentStage:
         self.hmd_config = hmd_config
         self.window: WindowPresenter | None = None  # in-process renderers only (wrap_renderer_factory)
         self.window_size = window_size
-        self.measure = (getattr(source, "kind", "") == "hid") if measure_latency is None else measure_latency
+        if measure_latency is None:  # live and presenting: a replay's FrameIDs are the recorded run's
+            measure_latency = getattr(source, "kind", "") == "hid" and self.display != "none"
+        self.measure = bool(measure_latency)
         self.tracker = LatencyTracker(timing=ScanTiming.from_hmd_config(hmd_config)) if self.measure else None
         self._switch: ReadPixelSwitch | None = None
         meta = {"display": self.display} | dict(frame_log_meta or {})
-        self._frame_log = FrameLogWriter(frame_log, meta) if frame_log else None
+        try:
+            self._frame_log = FrameLogWriter(frame_log, meta) if frame_log else None
+        except OSError as exc:
+            from riftd.cli import UserError
+
+            raise UserError(str(exc)) from None
         self._records: collections.OrderedDict[int, dict] = collections.OrderedDict()
         self._records_lock = threading.Lock()
         self._last_display: dict[str, Any] | None = None

@@ -155,7 +155,7 @@ def test_readpixel_is_switched_on_again_after_a_replug():
     headset = FakeHeadset(delay_s=0.01)
     before = headset.features[13]
     link = Dk2Link(hid_module=FakeHidModule(headset), backoff_s=(0.05,))
-    stage = PresentStage("none", link)
+    stage = PresentStage("auto", link, measure_latency=True)
     link.open()
     stage.on_open()  # the pipeline's call after open: idempotent with the hook's
     assert headset.read_pixel and stage.tracker.resets == 0
@@ -183,3 +183,15 @@ def test_readpixel_is_switched_on_again_after_a_replug():
         stage.close()
         link.close()
     assert headset.features[13] == before
+
+
+def test_stage_leaves_the_headset_alone_without_a_display_and_names_a_bad_frame_log(tmp_path):
+    from riftd.cli import UserError
+
+    class Live:
+        kind = "hid"
+
+    assert PresentStage("none", Live()).tracker is None  # --display none: ReadPixel is not touched
+    assert PresentStage("auto", Live()).tracker is not None
+    with pytest.raises(UserError, match="frame log"):
+        PresentStage("auto", Live(), frame_log=tmp_path / "missing-dir" / "run.frames.jsonl")
