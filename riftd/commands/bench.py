@@ -5,11 +5,11 @@ Each benchmark is a module in ``riftd.bench`` exposing ``add_parser(subparsers)`
 
 import importlib
 
-BENCHES = ("ingest", "fusion", "rays", "render", "serve")
+BENCHES = ("ingest", "fusion", "rays", "render", "serve", "latency")
 
 
 def add_parser(sub):
-    p = sub.add_parser("bench", help="benchmarks: ingest, fusion, rays, render, serve")
+    p = sub.add_parser("bench", help="benchmarks: ingest, fusion, rays, render, serve, latency")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     for name in BENCHES:
         try:
