@@ -243,8 +243,7 @@ class Raycaster:
 
     def scene_defines(self) -> dict[str, object]:
         d: dict[str, object] = dict.fromkeys(self.features())
-        d["MAX_BOUNCES"] = self.scene.max_bounces if self.settings.shader == "scene" else max(
-            self.scene.max_bounces, 1)
+        d["MAX_BOUNCES"] = self.scene.max_bounces  # the bounce loop stops there in both variants
         return d
 
     def program(self, kernel: str, defines: dict[str, object]) -> moderngl.ComputeShader:
