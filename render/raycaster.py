@@ -173,6 +173,7 @@ class Raycaster:
         self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
         self._recon = None  # sampled modes with chroma resample: the reconstructed HDR image
         self._lut_key = None
+        self._mask_key = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
@@ -188,8 +189,20 @@ class Raycaster:
 
     # ------------------------------------------------------------------------------------ settings
     def update_settings(self, settings: RenderSettings) -> None:
-        """Switch mode/chroma/fov/... between frames; programs are compiled once per variant and cached."""
+        """Switch mode/chroma/fov/... between frames; programs are compiled once per variant and cached.
+
+        On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
+        """
         settings = settings.validate()
+        saved = (self.__dict__.get("hmd"), self.settings, self.__dict__.get("_uniforms"),
+                 self.__dict__.get("radii"), self._baseline)
+        try:
+            self._apply_settings(settings)
+        except Exception:
+            self.hmd, self.settings, self._uniforms, self.radii, self._baseline = saved
+            raise
+
+    def _apply_settings(self, settings: RenderSettings) -> None:
         changes = {k: getattr(settings, k) for k in ("model", "spline", "power_p", "eye_relief_m")
                    if getattr(settings, k) is not None}
         self.hmd = self.base_hmd.replace(**changes) if changes else self.base_hmd
@@ -204,7 +217,7 @@ class Raycaster:
             self.radii = (fovea + falloff, fovea + 3.0 * falloff)
         else:
             self.radii = None
-        if settings.fov == "sdk" and settings.mode != "conventional":
+        if settings.fov == "sdk" and settings.mode != "conventional" and self._mask_key != self.hmd.cache_key:
             self._upload_fov_mask()
         if settings.mode != "conventional" and self._lut_key != self.hmd.cache_key:
             self._build_lens_lut()
@@ -237,6 +250,7 @@ class Raycaster:
 
         mask = np.concatenate([fov_mask(self.hmd, 0), fov_mask(self.hmd, 1)], axis=1).astype(np.uint8)
         self._mask.write(np.ascontiguousarray(mask).tobytes())
+        self._mask_key = self.hmd.cache_key
 
     def features(self) -> frozenset[str]:
         return ALL_FEATURES if self.settings.shader == "all" else self.scene.features

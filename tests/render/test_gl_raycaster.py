@@ -179,3 +179,13 @@ def test_chroma_resample_costs_no_rays_and_matches_rgb(rc, hmd):
     assert d_resample < 0.5 * d_off
     # green is traced along the same rays in all three
     assert np.abs(images["resample"][..., 1] - images["rgb"][..., 1]).max() <= 1
+
+
+def test_rejected_settings_keep_the_previous_ones(rc):
+    rc.update_settings(RenderSettings(mode="adaptive"))
+    with pytest.raises(ValueError):
+        rc.update_settings(RenderSettings(mode="full", power_p=-1.0, model="power"))
+    with pytest.raises(ValueError):
+        RenderSettings(mode="sideways").validate()
+    assert rc.settings.mode == "adaptive" and rc.hmd.model == "sdk"
+    assert rc.render().rays["primary_by_tier"]["4x4"] > 0
