@@ -342,13 +342,14 @@ class Pipeline:
                 continue
             self._account(batch)
             if not self._reader_latches:
+                self._slot_base = None  # fps "max" (or live): slots restart from here when latching resumes
                 yield batch  # the consumer feeds the tracker before the generator resumes
                 self._fed(batch)
                 continue
             t_host = np.maximum.accumulate(batch.samples["t_host_s"])
             r_host = batch.reports["t_host_s"] if len(batch.reports) else np.zeros(0)
             if self._slot_base is None:
-                self._slot_base = (float(t_host[0]), 0, self.config["render.fps"])
+                self._slot_base = (float(t_host[0]), self._next_slot, self.config["render.fps"])
             i, n = 0, len(t_host)
             while i < n:
                 slot_t = self._slot_time(self._next_slot)

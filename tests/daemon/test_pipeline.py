@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -111,3 +112,31 @@ def test_loss_between_source_and_tracker_is_detected(fakes, config):
     p._fed(SampleBatch(src.all[21:50], batch.reports))  # sample 20 went missing inside the pipeline
     c = p.continuity()
     assert c["sample_gaps"] == 0 and c["lost_in_pipeline"] >= 1
+
+
+def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
+    src = fakes["source"](seconds=3.0, speed=1.0)
+    p = Pipeline(src, config, renderer_factory=fakes["renderer"],
+                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p.start()
+    try:
+        while p.frames < 3:
+            p.wait(0.01)
+        p.set_config({"render.fps": "max"})
+        n = p.frames
+        while p.frames < n + 20:
+            p.wait(0.01)
+        p.set_config({"render.fps": 75})
+        n = p.frames
+        while p.frames < n + 5 and not p.finished:
+            p.wait(0.01)
+    finally:
+        p.stop()
+        p.join(10)
+    recs = p.recent_frames(10_000)
+    latched = [r for r in recs if r["index"] >= 0]
+    # slot times never go back, and after "max" the 75 Hz slots start at the reader's position,
+    # not where they stopped (no burst of stale slots)
+    t = [r["t"] for r in latched]
+    assert all(b >= a - 1e-9 for a, b in itertools.pairwise(t))
+    assert p.skipped_frames < 75
