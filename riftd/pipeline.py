@@ -447,8 +447,8 @@ class Pipeline:
             while not self._latches:
                 if self._stop.is_set() or self._reader_done:
                     return None
-                if self._snapshot_requests:
-                    return None  # let the caller serve snapshots, then wait again
+                if self._snapshot_requests or self.config["render.fps"] == "max":
+                    return None  # let the caller serve snapshots or switch to free-running, then come back
                 self._cv.wait(0.25)
             if catch_up and len(self._latches) > 1:
                 self.skipped_frames += len(self._latches) - 1

@@ -75,7 +75,7 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
     p.start()
     try:
         while p.frames < 3:
-            p.wait(0.02)
+            assert not p.wait(0.02)
         p.set_config({"render.mode": "full", "render.fps": 30})
         applied_from = p.frames
         while p.frames < applied_from + 5 and not p.finished:
@@ -121,11 +121,11 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
     p.start()
     try:
         while p.frames < 3:
-            p.wait(0.01)
+            assert not p.wait(0.01)
         p.set_config({"render.fps": "max"})
         n = p.frames
         while p.frames < n + 20:
-            p.wait(0.01)
+            assert not p.wait(0.01), "frames stopped after switching to fps max"
         p.set_config({"render.fps": 75})
         n = p.frames
         while p.frames < n + 5 and not p.finished:
