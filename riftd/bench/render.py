@@ -170,7 +170,7 @@ def plot(res: dict, path: Path) -> None:
                 ax.annotate(f"d={r['settings']['density']:g}", (r["wall_ms"], r["flip"]), fontsize=7,
                             xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel("frame wall time (ms, fastest of the timed frames)")
-    ax.set_ylabel("FLIP vs 16-spp reference (lower is better)")
+    ax.set_ylabel(f"FLIP vs {res['reference']['spp']}-spp reference (lower is better)")
     ax.set_title(f"Error vs time, scene {res['scene']} ({res['machine']['renderer']})")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
