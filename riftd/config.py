@@ -133,7 +133,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "enabled": Key(boolean),
         "scene": Key(string, runtime=True),
         "mode": Key(choice("full", "adaptive", "foveated", "conventional"), runtime=True),
-        "chroma": Key(choice("off", "rgb"), runtime=True),
+        "chroma": Key(choice("off", "rgb", "resample"), runtime=True),
         "fov": Key(choice("panel", "sdk"), runtime=True),
         "density": Key(number(0.1, 3.0), runtime=True),
         "model": Key(or_hmd(choice("sdk", "power", "panotools")), runtime=True),

@@ -31,7 +31,7 @@ def add_config_flags(p: Any) -> None:
     p.add_argument("--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
-    p.add_argument("--chroma", help="chromatic aberration rays: off, rgb")
+    p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
     p.add_argument("--scene", help="bundled scene name or scene TOML path")
     p.add_argument("--tracking", metavar="MODE", help="fusion mode: 6d or 9d")
 

@@ -65,7 +65,7 @@ def test_layers_cli_over_config_file_over_defaults(tmp_path, monkeypatch):
     other = write(tmp_path, "[render]\nmode = \"foveated\"\n", "other.toml")
     c = Config.load(other, {"render.fps": "max", "render.chroma": None})
     assert c["render.mode"] == "foveated"  # --config replaces the user file...
-    assert c["render.chroma"] == "off"  # ...so its chroma does not apply
+    assert c["render.chroma"] == "resample"  # ...so its chroma does not apply
     assert c["render.fps"] == "max"  # CLI flags beat both
     with pytest.raises(ConfigError, match=r"render\.fps"):
         Config.load(other, {"render.fps": 5000})
@@ -81,6 +81,19 @@ def test_runtime_set_uses_the_same_validator(config):
         config.set({"render.nope": 1})
     assert config.set({"render": {"mode": "full"}, "render.fps": 30}) == {"render": {"mode": "full", "fps": 30}}
     assert config["render.mode"] == "full" and config["render.fps"] == 30
+
+
+def test_every_raycaster_chroma_is_a_config_choice(config):
+    from riftd.render.raycaster import CHROMAS
+
+    from riftd.render_stage import render_settings
+
+    assert config["render.chroma"] == "resample"  # the default: CA corrected at no extra rays
+    for chroma in CHROMAS:
+        config.set({"render.chroma": chroma})
+        assert render_settings(config).chroma == chroma
+    with pytest.raises(ConfigError, match=r"render\.chroma"):
+        config.set({"render.chroma": "blue"})
 
 
 def test_cli_refuses_a_bad_config_at_start(tmp_path):
