@@ -31,3 +31,46 @@ def gl_ctx():
     ctx = create_context()
     yield ctx
     ctx.release()
+
+
+# Small scenes shared by the render and presentation tests. Unlit (flat materials): those tests are
+# about sampling, accounting and presentation, not shading. Line numbers matter to error-message tests.
+CHEAP_SCENE = """
+[materials.floor]
+type = "flat"
+color = [0.6, 0.6, 0.6]
+checker_color = [0.2, 0.2, 0.2]
+checker_scale = 0.5
+[materials.ball]
+type = "flat"
+color = [0.8, 0.2, 0.1]
+[[planes]]
+normal = [0.0, 1.0, 0.0]
+material = "floor"
+[[spheres]]
+center = [0.0, 1.2, -3.0]
+radius = 1.0
+material = "ball"
+"""
+
+FLAT_SCENE = """
+[materials.m]
+type = "flat"
+color = [0.5, 0.5, 0.5]
+[[spheres]]
+center = [0.0, 1.6, -3.0]
+radius = 1.0
+material = "m"
+"""
+
+
+@pytest.fixture(scope="session")
+def cheap_scene_toml() -> str:
+    """A checkered floor and a ball: edges and texture to compare, cheap to trace."""
+    return CHEAP_SCENE
+
+
+@pytest.fixture(scope="session")
+def flat_scene_toml() -> str:
+    """One grey sphere (its radius on line 7): the smallest scene that renders something."""
+    return FLAT_SCENE

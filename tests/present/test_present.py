@@ -220,27 +220,9 @@ def _missed_vsync():
         p.close()
 
 
-CHEAP_SCENE = """
-[materials.floor]
-type = "flat"
-color = [0.6, 0.6, 0.6]
-checker_color = [0.2, 0.2, 0.2]
-checker_scale = 0.5
-[materials.ball]
-type = "flat"
-color = [0.8, 0.2, 0.1]
-[[planes]]
-normal = [0.0, 1.0, 0.0]
-material = "floor"
-[[spheres]]
-center = [0.0, 1.2, -3.0]
-radius = 1.0
-material = "ball"
-"""
-
-
 @pytest.mark.gl
-def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(x_env, gl_ctx, fresh_thread):
+def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(x_env, gl_ctx, fresh_thread,
+                                                                               cheap_scene_toml):
     """No CPU read-back on the way out: the Raycaster is built on the window's own context and its
     output texture is presented; the panel image equals the headless (EGL) render, rotated."""
     from riftd.render.optics import Hmd
@@ -248,7 +230,7 @@ def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render
     from riftd.render.scene import parse_scene
 
     hmd = Hmd.load()
-    scene = parse_scene(CHEAP_SCENE, "cheap.toml")
+    scene = parse_scene(cheap_scene_toml, "cheap.toml")
     q = np.array([0.9961947, 0.0, 0.0871557, 0.0])  # 10 deg yaw: an asymmetric image
     eyes = ((-0.032, 0.0, 0.0), (0.032, 0.0, 0.0))
     headless = Raycaster(gl_ctx, hmd, scene, RenderSettings())

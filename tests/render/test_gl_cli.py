@@ -7,21 +7,11 @@ import pytest
 
 from riftd.cli import main
 
-FLAT = """
-[materials.m]
-type = "flat"
-color = [0.5, 0.5, 0.5]
-[[spheres]]
-center = [0.0, 1.6, -3.0]
-radius = 1.0
-material = "m"
-"""
-
 
 @pytest.mark.gl
-def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys):
+def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys, flat_scene_toml):
     scene = tmp_path / "flat.toml"
-    scene.write_text(FLAT)
+    scene.write_text(flat_scene_toml)
     out = tmp_path / "raydir.npy"
     assert main(["render", "--scene", str(scene), "--aov", "raydir", "--mode", "adaptive", "--fov", "sdk",
                  "--out", str(out)]) == 0
@@ -40,9 +30,9 @@ def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys):
     assert '"primary": 2073600' in capsys.readouterr().out
 
 
-def test_render_reports_bad_input(tmp_path, capsys):
+def test_render_reports_bad_input(tmp_path, capsys, flat_scene_toml):
     bad = tmp_path / "bad.toml"
-    bad.write_text(FLAT.replace("radius = 1.0", "radius = -1.0"))
+    bad.write_text(flat_scene_toml.replace("radius = 1.0", "radius = -1.0"))
     assert main(["render", "--scene", str(bad), "--out", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err
     assert "bad.toml:7" in err and "spheres[0].radius" in err

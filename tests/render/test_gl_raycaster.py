@@ -12,25 +12,6 @@ from riftd.render.scene import parse_scene
 
 pytestmark = pytest.mark.gl
 
-# Unlit and cheap: the tests are about sampling and accounting, not shading.
-CHEAP = """
-[materials.floor]
-type = "flat"
-color = [0.6, 0.6, 0.6]
-checker_color = [0.2, 0.2, 0.2]
-checker_scale = 0.5
-[materials.ball]
-type = "flat"
-color = [0.8, 0.2, 0.1]
-[[planes]]
-normal = [0.0, 1.0, 0.0]
-material = "floor"
-[[spheres]]
-center = [0.0, 1.2, -3.0]
-radius = 1.0
-material = "ball"
-"""
-
 # Smooth everywhere (no edges, no checker): reconstruction error shows up only as seams.
 SMOOTH = """
 [background]
@@ -53,8 +34,8 @@ def hmd():
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd):
-    r = Raycaster(gl_ctx, hmd, parse_scene(CHEAP, "cheap.toml"), RenderSettings())
+def rc(gl_ctx, hmd, cheap_scene_toml):
+    r = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
     yield r
     r.release()
 

@@ -11,16 +11,6 @@ from riftd.render.scene import parse_scene
 
 pytestmark = pytest.mark.gl
 
-FLAT = """
-[materials.m]
-type = "flat"
-color = [0.5, 0.5, 0.5]
-[[spheres]]
-center = [0.0, 1.6, -3.0]
-radius = 1.0
-material = "m"
-"""
-
 # The plane sits exactly at eye height (horizontal rays are parallel to it, numerator 0), another is
 # tilted by 1e-6, a sphere straight ahead is 1e5 units away (the naive quadratic loses it in float32), a
 # tiny sphere far off-axis, mirrors bouncing between them, shadowing lights far away.
@@ -76,8 +66,8 @@ def hmd():
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd):
-    r = Raycaster(gl_ctx, hmd, parse_scene(FLAT, "flat.toml"), RenderSettings())
+def rc(gl_ctx, hmd, flat_scene_toml):
+    r = Raycaster(gl_ctx, hmd, parse_scene(flat_scene_toml, "flat.toml"), RenderSettings())
     yield r
     r.release()
 
