@@ -13,7 +13,6 @@ the byte offset once, then EndOfStream.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import threading
 import time
@@ -178,8 +177,7 @@ class ReplaySource(SensorSource):
     @property
     def stats(self) -> StreamStats:
         with self._lock:
-            s = self._stream.stats
-            return dataclasses.replace(s, malformed_by_kind=dict(s.malformed_by_kind))
+            return self._stream.stats_snapshot()
 
     @property
     def device(self) -> DeviceInfo:

@@ -374,8 +374,7 @@ class Dk2Link(SensorSource):
     @property
     def stats(self) -> StreamStats:
         with self._slock:
-            s = self._stream.stats
-            return dataclasses.replace(s, malformed_by_kind=dict(s.malformed_by_kind))
+            return self._stream.stats_snapshot()
 
     @property
     def device(self) -> DeviceInfo:

@@ -35,6 +35,7 @@ everything else goes through the same per-report step as ``feed``, so both give 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -115,6 +116,11 @@ class SampleStream:
     def stats(self) -> StreamStats:
         return self._stats
 
+    def stats_snapshot(self) -> StreamStats:
+        """A copy of ``stats`` a source can hand out: later reports do not change it (nor its dict)."""
+        s = self._stats
+        return dataclasses.replace(s, malformed_by_kind=dict(s.malformed_by_kind))
+
     def reset(self) -> None:
         """Call after a reconnect. Counters and the timeline are kept; the next report continues the
         timeline if its clock is consistent with the host time elapsed, otherwise the stream resyncs."""
@@ -162,6 +168,19 @@ class SampleStream:
         self._log("out_of_order", f"skipped out-of-order IN report ({what})")
         return False
 
+    def _skip_duplicate(self) -> None:
+        """The same report again (same clock and counter): the device is alive, so not a restart."""
+        self._ooo_run = 0
+        self._stats.duplicate_reports += 1
+        self._log("duplicate", "skipped duplicate IN report")
+
+    def _count_gap(self, gap: int, end_sc: int) -> None:
+        """``gap`` samples the counter says came after sample ``end_sc`` - 1 but never arrived."""
+        if gap:
+            self._stats.dropped_samples += gap
+            self._stats.gaps += 1
+            self._log("gap", f"{gap} samples lost before sample {end_sc + gap}")
+
     def _resync_log(self, why: str) -> None:
         self._stats.gaps += 1
         self._log("resync", f"device clock discontinuity ({why}): timeline continued from host time")
@@ -176,9 +195,7 @@ class SampleStream:
             m = (d_ts - 1000 * (n + delta0) + 32_768_000) // 65_536_000  # counter wraps the clock implies
             gap = delta0 + 65536 * m
             if d_ts == 0 and r.sample_count == last.sc_raw:  # the old clock is alive: not a restart
-                self._ooo_run = 0
-                self._stats.duplicate_reports += 1
-                self._log("duplicate", "skipped duplicate IN report")
+                self._skip_duplicate()
                 return
             if self._after_reset and (d_ts <= 0 or gap < 0 or abs(d_ts - self._host_dt_us(t_host)) > 1e6):
                 resync = "after reconnect"
@@ -188,10 +205,7 @@ class SampleStream:
                 else:
                     return
             if not resync:
-                if gap:
-                    self._stats.dropped_samples += gap
-                    self._stats.gaps += 1
-                    self._log("gap", f"{gap} samples lost before sample {end_sc + gap}")
+                self._count_gap(gap, end_sc)
                 ts_u = last.ts_u + d_ts
                 fts_u = last.fts_u + _s32(r.frame_timestamp_us - last.fts_raw)
                 tts_u = last.tts_u + _s32(r.tracking_timestamp_us - last.tts_raw)
@@ -251,9 +265,7 @@ class SampleStream:
             d = _s16(r.timestamp_ms - last.sc_raw)
             gap = _s16(r.timestamp_ms - end_sc)
             if d == 0 and n == last.n:
-                self._ooo_run = 0
-                self._stats.duplicate_reports += 1
-                self._log("duplicate", "skipped duplicate IN report")
+                self._skip_duplicate()
                 return
             if self._after_reset and (d <= 0 or gap < 0):
                 resync = "after reconnect"
@@ -263,10 +275,7 @@ class SampleStream:
                 else:
                     return
             if not resync:
-                if gap:
-                    self._stats.dropped_samples += gap
-                    self._stats.gaps += 1
-                    self._log("gap", f"{gap} samples lost before sample {end_sc + gap}")
+                self._count_gap(gap, end_sc)
                 self._accept_dk1(r, t_host, end_sc + gap, last.ts_u + 1000 * (gap + n))
                 return
         elif last is not None:

@@ -177,6 +177,15 @@ def test_default_log_is_rate_limited(caplog):
     assert len(caplog.records) == 1 and "64" in caplog.records[0].getMessage()
 
 
+def test_stats_snapshot_is_detached_from_the_live_counters():
+    s = SampleStream(log=Recorder())
+    s.feed(b"\x0b\x01", 0.0)
+    snap = s.stats_snapshot()
+    s.feed(b"\x0b\x01", 0.0)
+    assert snap.malformed_reports == 1 and snap.malformed_by_kind == {"short": 1}
+    assert s.stats.malformed_reports == 2 and s.stats.malformed_by_kind == {"short": 2}
+
+
 def test_device_restart_resyncs_the_timeline():
     before = stream_of([1] * 5, sc0=1000, ts0=900_000_000)
     after = stream_of([1] * 12, sc0=7, ts0=50_000)  # clock and counter restarted
