@@ -19,7 +19,7 @@ import platform
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -532,6 +532,12 @@ def summarize(results: dict) -> dict:
     return summary
 
 
+def _table(header: list[str], rows: Iterable[list[str]]) -> list[str]:
+    """Lines of a markdown table: the header cells, then one list of cells per row."""
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
 def markdown(results: dict) -> str:
     lines = [f"# riftd bench fusion\n\nMachine: {results['machine']}\n"]
     broad = results.get("broad") or {}
@@ -541,24 +547,20 @@ def markdown(results: dict) -> str:
         names = list(broad[trials[0]])
         lines.append("## BROAD accuracy (total RMSE °, heading/inclination in brackets; movement phase)\n")
         lines.append(f"Data: {ev.BROAD_ATTRIBUTION}. 6D rows: constant heading offset removed.\n")
-        lines.append(
-            "| estimator | "
-            + " | ".join(t[:2] + " " + t[3:].split("_")[0] for t in trials)
-            + " | mean | mean disturbed (30, 32) | CPU µs/sample |"
-        )
-        lines.append("|---" * (len(trials) + 4) + "|")
+        header = ["estimator", *(t[:2] + " " + t[3:].split("_")[0] for t in trials), "mean",
+                  "mean disturbed (30, 32)", "CPU µs/sample"]
+        rows = []
         for e in names:
-            cells = [
-                f"{_fmt(broad[t][e]['total'])} ({_fmt(broad[t][e]['heading'])}/{_fmt(broad[t][e]['inclination'])})"
-                for t in trials
-            ]
             s = summ[e]
-            lines.append(
-                f"| {e} | "
-                + " | ".join(cells)
-                + f" | **{_fmt(s['mean_total'])}** ({_fmt(s['mean_heading'])}/{_fmt(s['mean_inclination'])})"
-                + f" | {_fmt(s['mean_total_disturbed'])} | {_fmt(s['cpu_us_per_sample'])} |"
-            )
+            rows.append([
+                e,
+                *(f"{_fmt(broad[t][e]['total'])} ({_fmt(broad[t][e]['heading'])}/{_fmt(broad[t][e]['inclination'])})"
+                  for t in trials),
+                f"**{_fmt(s['mean_total'])}** ({_fmt(s['mean_heading'])}/{_fmt(s['mean_inclination'])})",
+                _fmt(s["mean_total_disturbed"]),
+                _fmt(s["cpu_us_per_sample"]),
+            ])  # fmt: skip
+        lines += _table(header, rows)
         if "measured_default_mode" in summ:
             lines.append(
                 f"\nLower error on the disturbed trials: **{summ['measured_default_mode']}** "
@@ -567,12 +569,11 @@ def markdown(results: dict) -> str:
     syn = results.get("synthetic")
     if syn:
         lines.append("## Synthetic 1 kHz head motion, exact truth (RMSE °, after 3 s)\n")
-        lines.append("| estimator | total | heading | inclination | CPU µs/sample |\n|---|---|---|---|---|")
-        for e, r in syn.items():
-            lines.append(
-                f"| {e} | {_fmt(r['total'], 3)} | {_fmt(r['heading'], 3)} | {_fmt(r['inclination'], 3)} "
-                f"| {_fmt(r['cpu_us_per_sample'])} |"
-            )
+        lines += _table(
+            ["estimator", "total", "heading", "inclination", "CPU µs/sample"],
+            ([e, _fmt(r["total"], 3), _fmt(r["heading"], 3), _fmt(r["inclination"], 3), _fmt(r["cpu_us_per_sample"])]
+             for e, r in syn.items()),
+        )
         lines.append("")
     pred = results.get("prediction")
     if pred:
@@ -584,19 +585,10 @@ def markdown(results: dict) -> str:
             if not tab:
                 continue
             lines.append(f"{label}:\n")
-            lines.append(
-                "| horizon ms | "
-                + " | ".join(PRED_METHODS)
-                + " |\n|---" * 1
-                + "|---" * len(PRED_METHODS)
-                + "|"
-            )
             hs = tab["horizon_ms"]
             pick = [k for k, h in enumerate(hs) if k % max(1, len(hs) // 8) == 0 or k == len(hs) - 1]
-            for k in pick:
-                lines.append(
-                    f"| {hs[k]:.1f} | " + " | ".join(_fmt(tab[m][k], 2) for m in PRED_METHODS) + " |"
-                )
+            lines += _table(["horizon ms", *PRED_METHODS],
+                            ([f"{hs[k]:.1f}", *(_fmt(tab[m][k], 2) for m in PRED_METHODS)] for k in pick))
             lines.append("")
     capr = results.get("broad_capture")
     if capr:
@@ -606,12 +598,11 @@ def markdown(results: dict) -> str:
         lines.append(
             "Heading after removing the constant offset (both modes); target: inclination < 1.5°, heading < 5°.\n"
         )
-        lines.append("| trial | 6D incl | 6D heading | 9D incl | 9D heading |\n|---|---|---|---|---|")
-        for t, r in capr.items():
-            lines.append(
-                f"| {t} | {_fmt(r['6d']['inclination'])} | {_fmt(r['6d']['heading'])} | "
-                f"{_fmt(r['9d']['inclination'])} | {_fmt(r['9d']['heading'])} |"
-            )
+        lines += _table(
+            ["trial", "6D incl", "6D heading", "9D incl", "9D heading"],
+            ([t, *(_fmt(r[mode][k]) for mode in ("6d", "9d") for k in ("inclination", "heading"))]
+             for t, r in capr.items()),
+        )
         lines.append("")
     ext = results.get("extreme")
     if ext:
@@ -620,26 +611,24 @@ def markdown(results: dict) -> str:
             "## Extreme cases (total error ° at +0.1/+1/+10 s after the event; survived = finite and "
             "inclination < 5° within 1 s; recovery s)\n"
         )
-        lines.append("| case | " + " | ".join(names) + " |\n" + "|---" * (len(names) + 1) + "|")
+        rows = []
         for case, row in ext.items():
-            cells = []
+            cells = [case]
             for e in names:
                 r = row[e]
                 tot = "/".join(_fmt(r[f"total_{lag}s"], 1) for lag in ("0.1", "1", "9.9"))
                 verdict = "ok" if r["survived"] else "**FAIL**"
                 rec = _fmt(r["recovery_s"], 2) if r["recovery_s"] is not None else "never"
                 cells.append(f"{verdict} {tot} (rec {rec})")
-            lines.append(f"| {case} | " + " | ".join(cells) + " |")
+            rows.append(cells)
+        lines += _table(["case", *names], rows)
         lines.append("")
     thr = results.get("throughput")
     if thr:
         lines.append("## Replay-path throughput (synthetic DK2 capture, ReplaySource speed 0)\n")
-        lines.append("| mode | decode+fusion samples/s | fusion only | with CSV trace |\n|---|---|---|---|")
-        for mode, r in thr.items():
-            lines.append(
-                f"| {mode} | {r['decode_plus_fusion_samples_per_s']:,.0f} | "
-                f"{r['fusion_only_samples_per_s']:,.0f} | {r['with_trace_csv_samples_per_s']:,.0f} |"
-            )
+        keys = ("decode_plus_fusion_samples_per_s", "fusion_only_samples_per_s", "with_trace_csv_samples_per_s")
+        lines += _table(["mode", "decode+fusion samples/s", "fusion only", "with CSV trace"],
+                        ([mode, *(f"{r[k]:,.0f}" for k in keys)] for mode, r in thr.items()))
     return "\n".join(lines) + "\n"
 
 
