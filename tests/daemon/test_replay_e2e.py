@@ -20,22 +20,14 @@ HANG_GUARD_S = 60.0
 
 def capture_truth(path):
     """Samples and arrival span of a capture, read directly through ReplaySource at speed 0."""
-    from riftd.drivers.base import EndOfStream
     from riftd.drivers.replay import ReplaySource
+
+    from riftd.tracking.trace import batches_from
 
     src = ReplaySource(path, speed=0)
     src.open()
-    n, t = 0, []
-    while True:
-        try:
-            b = src.read()
-        except EndOfStream:
-            break
-        if b is not None:
-            n += len(b)
-            t.append(b.samples["t_host_s"])
-    t = np.concatenate(t)
-    return n, float(t.max() - t.min())
+    t = np.concatenate([b.samples["t_host_s"] for b in batches_from(src)])
+    return len(t), float(t.max() - t.min())
 
 
 def riftd(*args, **kw):

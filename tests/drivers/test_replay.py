@@ -8,6 +8,8 @@ from riftd.drivers.base import EndOfStream, LinkState, SensorError
 from riftd.drivers.replay import ReplaySource
 from riftd.drivers.synth import synth_capture
 
+from riftd.tracking.trace import batches_from
+
 
 @pytest.fixture(scope="module")
 def cap2s(tmp_path_factory):
@@ -16,15 +18,7 @@ def cap2s(tmp_path_factory):
 
 
 def _drain(src) -> np.ndarray:
-    out = []
-    while True:
-        try:
-            b = src.read()
-        except EndOfStream:
-            break
-        if b is not None:
-            out.append(b.samples)
-    return np.concatenate(out)
+    return np.concatenate([b.samples for b in batches_from(src)])
 
 
 class FakeWall:
