@@ -30,6 +30,15 @@ def _write(path, n=50, **kw) -> list[tuple[int, bytes]]:
     return ins
 
 
+def _write_small(path) -> tuple[list[tuple[int, bytes]], bytearray]:
+    """30 IN reports only, at small raw timestamps (no overflow in any unit); returns them and the bytes."""
+    ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]
+    with CaptureWriter(path, descriptor=False) as w:
+        for t, d in ins:
+            w.write_in(t_ns=t, data=d)
+    return ins, bytearray(path.read_bytes())
+
+
 def _check(cap, ins, ts_div=1):
     assert cap.device_address == (1, 2)
     assert cap.n_in == len(ins)
@@ -95,11 +104,7 @@ def test_truncated_file_yields_readable_part_and_names_offset(tmp_path, suffix):
 
 def test_corrupt_block_length_stops_with_offset(tmp_path):
     path = tmp_path / "c.pcapng"
-    ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]  # small raw counts: no overflow in any unit
-    with CaptureWriter(path, descriptor=False) as w:
-        for t, d in ins:
-            w.write_in(t_ns=t, data=d)
-    raw = bytearray(path.read_bytes())
+    ins, raw = _write_small(path)
     blk = 160  # every IN block is 28 + 64 + 64 + 4 bytes
     bad = len(raw) - 10 * blk
     raw[bad + 4 : bad + 8] = (7).to_bytes(4, "little")
@@ -249,11 +254,7 @@ def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(t
 def test_any_timestamp_resolution(tmp_path, code, unit_ns):
     """if_tsresol: 10^-v or 2^-v seconds per unit (pcapng spec); re-label the units of a written file."""
     path = tmp_path / "c.pcapng"
-    ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]  # small raw counts: no overflow in any unit
-    with CaptureWriter(path, descriptor=False) as w:
-        for t, d in ins:
-            w.write_in(t_ns=t, data=d)
-    raw = bytearray(path.read_bytes())
+    ins, raw = _write_small(path)
     opt = raw.index(bytes([9, 0, 1, 0, 9]))  # if_tsresol option: code 9, length 1, value 9
     raw[opt + 4] = code
     path.write_bytes(bytes(raw))
