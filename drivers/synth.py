@@ -37,19 +37,40 @@ HOST_EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: synthetic cap
 TRIPLET_MAX = (1 << 20) - 1
 CROCKFORD = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
 DEMO_ARGS = {"motion": "demo", "seconds": 10.0, "seed": 1}
+DEFAULT_RANGE = codec.Range()  # DK2 firmware defaults: +-4 g, +-2000 deg/s, +-4 gauss (dk2-hid.md 3.4)
 
 
 # ---------------------------------------------------------------------------------------------------
 # Motions
 
 
+def _edge_integrals(s: np.ndarray, e: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raised-cosine step S(s) rising 0 -> 1 over [0, e], and its first and second integrals from 0."""
+    x = np.clip(s, 0.0, e)
+    c = np.cos(np.pi * x / e)
+    step = (1.0 - c) / 2
+    i1 = x / 2 - e / (2 * np.pi) * np.sin(np.pi * x / e)
+    i2 = x * x / 4 + e * e / (2 * np.pi**2) * (c - 1.0)
+    past = np.maximum(s - e, 0.0)  # beyond the edge S = 1: I1 grows linearly, I2 quadratically
+    i1_e = e / 2
+    return step, i1 + past, i2 + i1_e * past + past * past / 2
+
+
 @dataclass(frozen=True)
 class Wave:
-    """Sum of sines, sum(a * sin(2 pi f t + p)), times a smooth fade-in; value and derivatives."""
+    """Sum of sines, sum(a * sin(2 pi f t + p)), times a smooth fade-in; value and derivatives.
+
+    ``pulses`` add events sines cannot express (a spin burst, a drop and catch): each (start_s,
+    duration_s, level) is a flat-top pulse in the SECOND derivative (rad/s^2 for angles, m/s^2 for a
+    position) with raised-cosine edges of ``edge_s``; value and rate are its exact integrals, so truth
+    stays closed-form. Build them with :func:`spin_pulses` and :func:`drop_pulses`.
+    """
 
     terms: tuple[tuple[float, float, float], ...] = ()
     ramp: tuple[float, float] = (0.0, 0.0)  # fade in between these times (s); (0, 0) = always on
     rate: float = 0.0  # constant rate added (rad/s or m/s), not faded
+    pulses: tuple[tuple[float, float, float], ...] = ()
+    edge_s: float = 0.02
 
     def _env(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         a, b = self.ramp
@@ -73,7 +94,29 @@ class Wave:
             dds = dds - amp * w * w * np.sin(w * t + ph)
         e, de, dde = self._env(t)
         val = e * s + self.rate * t
-        return val, de * s + e * ds + self.rate, dde * s + 2 * de * ds + e * dds
+        d1, d2 = de * s + e * ds + self.rate, dde * s + 2 * de * ds + e * dds
+        for start, dur, level in self.pulses:  # level * (S(t - a) - S(t - b)) in the second derivative
+            on, off = _edge_integrals(t - start, self.edge_s), _edge_integrals(t - start - dur, self.edge_s)
+            val = val + level * (on[2] - off[2])
+            d1 = d1 + level * (on[1] - off[1])
+            d2 = d2 + level * (on[0] - off[0])
+        return val, d1, d2
+
+
+def spin_pulses(start_s: float, seconds: float, rate: float, edge_s: float = 0.05) -> tuple[tuple[float, float, float], ...]:
+    """Pulses (for a Wave with ``edge_s``) of a spin: the rate rises from 0 to ``rate`` (rad/s) over
+    [start, start + 2 edge], holds, and falls back to 0 over the 2 edge before start + seconds."""
+    acc = rate / edge_s
+    return ((start_s, edge_s, acc), (start_s + seconds - 2 * edge_s, edge_s, -acc))
+
+
+def drop_pulses(start_s: float, fall_s: float, catch_s: float, g: float | None = None) -> tuple[tuple[float, float, float], ...]:
+    """Pulses (for the vertical position Wave) of a drop and catch: linear acceleration -g for
+    ``fall_s`` (free fall: the accelerometer reads ~0), then the catch brakes the fall back to rest over
+    ``catch_s`` (the specific force peaks at g (1 + fall_s / catch_s)). The areas cancel, so the head
+    ends at rest, ``g fall_s^2 / 2 (1 + catch_s / fall_s)`` lower."""
+    g = GRAVITY if g is None else g
+    return ((start_s, fall_s, -g), (start_s + fall_s, catch_s, g * fall_s / catch_s))
 
 
 @dataclass(frozen=True)
@@ -104,7 +147,34 @@ MOTIONS: dict[str, Motion] = {
     "fast": Motion(  # quick turns up to ~10 rad/s
         yaw=Wave(((1.0, 1.5, 0.0),), (0.2, 0.5)), pitch=Wave(((0.4, 2.1, 0.0),), (0.2, 0.5))
     ),
+    # Issue 3's extreme cases on one timeline (EXTREME_EVENTS): a tilted head (23 deg pitch, 9 deg
+    # roll) looking around; a 1 s yaw spin at 2800 deg/s, beyond the +-2000 deg/s ramp (the tilt splits
+    # it over body Y, clipped, and body Z, not clipped, so clipping bends the rate's direction and costs
+    # inclination, not only heading); a drop: 0.3 s of free fall caught at ~6 g. The 0.5 Hz yaw term
+    # peaks (45 deg/s) as EXTREME_ARGS' 2 s stall starts and has come full circle when it ends, so a
+    # tracker integrating the gap with the stale rate would jump far beyond the true change.
+    "extreme": Motion(
+        yaw=Wave(
+            ((0.3, 0.21, 0.0), (0.25, 0.5, 0.0)), (0.5, 1.5),
+            pulses=spin_pulses(3.0, 1.0, np.radians(2800.0)), edge_s=0.05,
+        ),
+        pitch=Wave(((0.4, 0.0, np.pi / 2), (0.12, 0.33, 0.0)), (0.5, 1.5)),
+        roll=Wave(((0.15, 0.0, np.pi / 2), (0.05, 0.27, 1.0)), (0.5, 1.5)),
+        position=(Wave(), Wave(pulses=drop_pulses(6.0, 0.3, 0.06)), Wave()),
+    ),
 }
+#: When "extreme" does what (device s): spin (rate > 0), fall (a_lin = -g), catch.
+EXTREME_EVENTS = {"spin": (3.0, 4.0), "fall": (6.0, 6.3), "catch": (6.3, 6.38)}
+#: synth_capture arguments that put every capture-level extreme case into one 13 s "extreme" capture:
+#: a 2 s USB stall (the 254-sample cap strikes, the next report is averaged), the 32-bit us timestamp
+#: and the 16-bit sample counter wrapping inside, duplicated reports, garbage packets of each kind,
+#: missed polls (NumSamples 2), and an 8 g accelerometer ramp (set in the Range report) so the catch
+#: is measured in range while free fall reads ~0.
+EXTREME_ARGS = {
+    "motion": "extreme", "seconds": 13.0, "seed": 3, "stalls": ((8.0, 2.0),),
+    "timestamp_start_us": (1 << 32) - 2_500_000, "sample_count_start": 65536 - 5000,
+    "duplicates": 25, "garbage": 25, "double_every": 13, "accel_range_g": 8,
+}  # fmt: skip
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -251,28 +321,40 @@ class SynthResult:
     stall_reports: list[int]  # indices of reports with NumSamples > 2
     dropped_by_cap: int  # samples the 254-sample cap threw away
     cap_events: int  # times the cap struck (each a counter gap)
-    features: dict[int, bytes]  # feature GET answers written
+    features: dict[int, bytes]  # feature GET answers written (Range, id 4, holds the ranges clipped at)
     keepalives: int
     serial: str
     uuid: str
     timestamp_start_us: int
     sample_count_start: int
     host_epoch_ns: int
-    clipped: int = 0
+    clipped: int = 0  # values beyond the report's 21-bit triplet (clipped there too)
     report_bytes: np.ndarray | None = None  # uint8 [R, 64] of the valid reports, in order
     extra: dict = field(default_factory=dict)
+    #: per device sample: some gyro / accel axis sat at the sensor's range limit (None: no range applied)
+    gyro_clipped: np.ndarray | None = None
+    accel_clipped: np.ndarray | None = None
 
     @property
     def samples(self) -> int:
         return len(self.encoded)
+
+    @property
+    def gyro_clipped_samples(self) -> int:
+        return 0 if self.gyro_clipped is None else int(self.gyro_clipped.sum())
+
+    @property
+    def accel_clipped_samples(self) -> int:
+        return 0 if self.accel_clipped is None else int(self.accel_clipped.sum())
 
 
 def _uuid(rng: np.random.Generator) -> str:
     return "".join(CROCKFORD[i] for i in rng.integers(0, 32, 20))
 
 
-def _feature_answers(serial: str, uuid: str) -> dict[int, bytes]:
+def _feature_answers(serial: str, uuid: str, sensor_range: codec.Range) -> dict[int, bytes]:
     rep = codec.default_feature_reports()
+    rep[4] = codec.encode_report(sensor_range)
     rep[10] = codec.encode_report(codec.Serial(serial=serial[:12].ljust(12, "\0")))
     rep[19] = codec.encode_report(codec.Uuid(uuid=uuid[:20].ljust(20, "\0")))
     return rep
@@ -297,6 +379,8 @@ def synth_capture(
     garbage: int = 0,
     host_latency_us: float = 350.0,
     comment: str | None = None,
+    gyro_range_dps: int | None = DEFAULT_RANGE.gyro_range_dps,
+    accel_range_g: int | None = DEFAULT_RANGE.accel_range_g,
 ) -> SynthResult:
     """Write a synthetic DK2 capture of ``motion`` and return its ground truth.
 
@@ -305,6 +389,11 @@ def synth_capture(
     ``double_every``: every n-th poll is missed, so the next report carries 2 samples.
     ``duplicates`` / ``garbage``: that many duplicated reports and malformed packets at random places.
     ``timestamp_start_us`` / ``sample_count_start`` near 2**32 / 2**16 put the wraparounds inside.
+    ``gyro_range_dps`` / ``accel_range_g``: the sensor's full scale (MPU-6500; defaults = the DK2's, as
+    in its Range report). Each measured axis is clipped at +-range before quantising, as the ADC
+    saturates, so a spin faster than the range reads as a plateau at the limit (what the tracker's
+    saturation recovery must handle); the capture's Range report (id 4) states the same values so a
+    driver sees the ramp the data was clipped at. None: no range limit (Range report keeps its default).
     ``path=None`` builds everything without writing a file; a path ending in .gz is gzip-compressed.
     """
     rng = np.random.default_rng(seed)
@@ -313,6 +402,19 @@ def synth_capture(
     # Measured values: truth + bias + white noise, quantised to the report units (1e-4, 0.01 degC).
     gyro_m = truth.omega + np.asarray(gyro_bias) + (rng.normal(0, 0.004, (n, 3)) if noise else 0)
     accel_m = truth.accel + (rng.normal(0, 0.015, (n, 3)) if noise else 0)
+    sensor_range = codec.Range(
+        accel_range_g=DEFAULT_RANGE.accel_range_g if accel_range_g is None else int(accel_range_g),
+        gyro_range_dps=DEFAULT_RANGE.gyro_range_dps if gyro_range_dps is None else int(gyro_range_dps),
+    )
+    gyro_clip = accel_clip = None
+    if gyro_range_dps is not None:
+        lim = sensor_range.gyro_range_rad_s
+        gyro_clip = np.any(np.abs(gyro_m) >= lim, axis=1)
+        gyro_m = np.clip(gyro_m, -lim, lim)  # a no-op (same floats) where the motion stays in range
+    if accel_range_g is not None:
+        lim = sensor_range.accel_range_m_s2
+        accel_clip = np.any(np.abs(accel_m) >= lim, axis=1)
+        accel_m = np.clip(accel_m, -lim, lim)
     mag_idx = np.floor(truth.t * MAG_RATE_HZ).astype(np.int64)
     first_of_mag = np.searchsorted(mag_idx, mag_idx)  # the sample that started each 80 Hz mag period
     mag_m = truth.mag[first_of_mag] + (rng.normal(0, 0.0015, (n, 3))[first_of_mag] if noise else 0)
@@ -421,7 +523,7 @@ def synth_capture(
         events.append((int(host_ns[i]) + 60_000, 3, "in", pkt))
     uuid = _uuid(rng)
     serial = uuid[:12]
-    answers = _feature_answers(serial, uuid) if features else {}
+    answers = _feature_answers(serial, uuid, sensor_range) if features else {}
     t_open = HOST_EPOCH_NS - 80_000_000
     if features:
         for j, rid in enumerate((10, 19, 9, 2, 4, 3, 22, 20, 21)):
@@ -470,6 +572,8 @@ def synth_capture(
         host_epoch_ns=HOST_EPOCH_NS,
         clipped=clipped,
         report_bytes=reports,
+        gyro_clipped=gyro_clip,
+        accel_clipped=accel_clip,
     )
 
 
@@ -487,7 +591,12 @@ def _main(argv: list[str] | None = None) -> int:
     p.add_argument("--duplicates", type=int, default=0)
     p.add_argument("--garbage", type=int, default=0)
     p.add_argument("--near-wrap", action="store_true", help="start the us timestamp and sample counter near wrap")
+    p.add_argument("--extreme", action="store_true", help="the extreme-case capture (EXTREME_ARGS; other flags ignored)")
     a = p.parse_args(argv)
+    if a.extreme:
+        res = synth_capture(a.out, **EXTREME_ARGS)
+        print(f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {res.gyro_clipped_samples} gyro-clipped")
+        return 0
     kw = {}
     if a.near_wrap:
         kw = {"timestamp_start_us": (1 << 32) - round(a.seconds * 5e5), "sample_count_start": 65536 - round(a.seconds * 300)}
@@ -502,4 +611,4 @@ def _main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(_main())
 
-__all__ = ["DEMO_ARGS", "MOTIONS", "ImuMotion", "Motion", "SynthResult", "Wave", "imu_motion", "synth_capture"]
+__all__ = ["DEMO_ARGS", "EXTREME_ARGS", "EXTREME_EVENTS", "MOTIONS", "ImuMotion", "Motion", "SynthResult", "Wave", "drop_pulses", "imu_motion", "spin_pulses", "synth_capture"]
