@@ -5,7 +5,9 @@ the real ReplaySource, Tracker and Raycaster are exercised by the end-to-end tes
 from __future__ import annotations
 
 import json
+import signal
 import socket
+import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -262,6 +264,41 @@ def raw_client():
     yield make
     for c in made:
         c.close()
+
+
+class Daemons:
+    """The riftd subprocesses of one test. ``stop`` is the clean stop under test; whatever is still
+    running at teardown (a test that failed before stopping it) is killed, so none outlives its test."""
+
+    STOP_GUARD_S = 60.0  # a daemon that has not exited this long after SIGTERM has hung
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+
+    def watch(self, proc: subprocess.Popen) -> subprocess.Popen:
+        self.procs.append(proc)
+        return proc
+
+    def stop(self, proc: subprocess.Popen) -> tuple[str, str]:
+        """SIGTERM, wait (hang guard) and require exit code 0; returns (stdout, stderr)."""
+        self.watch(proc)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=self.STOP_GUARD_S)
+        assert proc.returncode == 0, err[-2000:]
+        return out, err
+
+    def kill_left(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(self.STOP_GUARD_S)
+
+
+@pytest.fixture
+def daemons():
+    d = Daemons()
+    yield d
+    d.kill_left()
 
 
 @pytest.fixture

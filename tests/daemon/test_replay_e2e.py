@@ -4,7 +4,6 @@ with the capture, SIGTERM stops cleanly, and replays are deterministic."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -50,68 +49,56 @@ def connect(raw_client, path, proc):
         time.sleep(0.05)
 
 
-def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path, tmp_path):
+def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path, tmp_path, daemons):
     capture = paths.bundled_capture()
     n_samples, span = capture_truth(capture)
     env = dict(os.environ, XDG_STATE_HOME=str(tmp_path / "state"), XDG_CONFIG_HOME=str(tmp_path / "cfg"))
-    proc = riftd("replay", str(capture), "--speed", "0", "--serve", "--hold", "--no-render",
-                 "--socket", str(sock_path), env=env)
-    try:
-        c = connect(raw_client, sock_path, proc)
-        assert c.call("version")["protocol"] == 1
-        deadline = time.monotonic() + HANG_GUARD_S
-        while (st := c.call("status"))["state"] != "ended":
-            assert time.monotonic() < deadline, "replay never ended"
-            time.sleep(0.05)
-        assert st["source"] == "replay" and st["samples"] == n_samples
-        assert st["dropped_samples"] == 0 and st["malformed_reports"] == 0
-        stats = c.call("stats")
-        assert stats["frames"] == st["frames"] == frames_expected(span, 75)
-        frames = c.call("frames", {"last": 5})
-        assert [f["index"] for f in frames] == list(range(stats["frames"] - 5, stats["frames"]))
-        pose = c.call("pose")
-        assert abs(np.linalg.norm(pose["q"]) - 1) < 1e-6
-        hist = c.call("pose", {"at": pose["t"] - 0.5})
-        assert hist["predicted"] is False and hist["q"] != pose["q"]
-        assert c.call("pose", {"at": pose["t"] + 0.02})["predicted"] is True
-        assert c.call("config.set", {"tracking.prediction": "constant_acceleration"})["changed"]
-        assert c.request("config.set", {"tracking.mode": "9d"})["error"]["code"] == -32602
-        assert c.call("config.get", {"key": "tracking.prediction"}) == "constant_acceleration"
-        assert c.call("config.get")["render"]["fps"] == 75
-        assert c.call("subscribe", {"topic": "pose", "rate_hz": 100})["method"] == "pose"
-        note = c.read_msg()
-        assert note["method"] == "pose" and note["params"]["t"] == pose["t"]  # the replay has ended
-        assert c.call("subscribe", {"topic": "status", "rate_hz": 20})["method"] == "status"
-        while (note := c.read_msg()).get("method") != "status":
-            pass
-        assert note["params"]["state"] == "ended"
-        assert c.call("unsubscribe", {"topic": "pose"})["delivered"] == 1  # an unchanged pose is not resent
-        assert c.call("unsubscribe", {"topic": "status"})["delivered"] >= 1
-        assert c.call("recenter")["recentered"]
-        assert "rendering is off" in c.request("snapshot")["error"]["message"]
-        c.close()
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=HANG_GUARD_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err[-2000:]
+    proc = daemons.watch(riftd("replay", str(capture), "--speed", "0", "--serve", "--hold", "--no-render",
+                               "--socket", str(sock_path), env=env))
+    c = connect(raw_client, sock_path, proc)
+    assert c.call("version")["protocol"] == 1
+    deadline = time.monotonic() + HANG_GUARD_S
+    while (st := c.call("status"))["state"] != "ended":
+        assert time.monotonic() < deadline, "replay never ended"
+        time.sleep(0.05)
+    assert st["source"] == "replay" and st["samples"] == n_samples
+    assert st["dropped_samples"] == 0 and st["malformed_reports"] == 0
+    stats = c.call("stats")
+    assert stats["frames"] == st["frames"] == frames_expected(span, 75)
+    frames = c.call("frames", {"last": 5})
+    assert [f["index"] for f in frames] == list(range(stats["frames"] - 5, stats["frames"]))
+    pose = c.call("pose")
+    assert abs(np.linalg.norm(pose["q"]) - 1) < 1e-6
+    hist = c.call("pose", {"at": pose["t"] - 0.5})
+    assert hist["predicted"] is False and hist["q"] != pose["q"]
+    assert c.call("pose", {"at": pose["t"] + 0.02})["predicted"] is True
+    assert c.call("config.set", {"tracking.prediction": "constant_acceleration"})["changed"]
+    assert c.request("config.set", {"tracking.mode": "9d"})["error"]["code"] == -32602
+    assert c.call("config.get", {"key": "tracking.prediction"}) == "constant_acceleration"
+    assert c.call("config.get")["render"]["fps"] == 75
+    assert c.call("subscribe", {"topic": "pose", "rate_hz": 100})["method"] == "pose"
+    note = c.read_msg()
+    assert note["method"] == "pose" and note["params"]["t"] == pose["t"]  # the replay has ended
+    assert c.call("subscribe", {"topic": "status", "rate_hz": 20})["method"] == "status"
+    while (note := c.read_msg()).get("method") != "status":
+        pass
+    assert note["params"]["state"] == "ended"
+    assert c.call("unsubscribe", {"topic": "pose"})["delivered"] == 1  # an unchanged pose is not resent
+    assert c.call("unsubscribe", {"topic": "status"})["delivered"] >= 1
+    assert c.call("recenter")["recentered"]
+    assert "rendering is off" in c.request("snapshot")["error"]["message"]
+    c.close()
+    out, _err = daemons.stop(proc)
     assert not sock_path.exists() and not sock_path.with_name("riftd.sock.lock").exists()
     assert f"samples {n_samples}" in out
 
 
-def test_sigterm_during_realtime_replay_stops_cleanly(raw_client, sock_path, tmp_path):
-    proc = riftd("replay", "--speed", "1", "--serve", "--no-render", "--socket", str(sock_path),
-                 env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
-    try:
-        c = connect(raw_client, sock_path, proc)
-        assert c.call("status")["state"] == "connected"
-        proc.send_signal(signal.SIGTERM)
-        _out, err = proc.communicate(timeout=HANG_GUARD_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err[-2000:]
+def test_sigterm_during_realtime_replay_stops_cleanly(raw_client, sock_path, tmp_path, daemons):
+    proc = daemons.watch(riftd("replay", "--speed", "1", "--serve", "--no-render", "--socket", str(sock_path),
+                               env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path))))
+    c = connect(raw_client, sock_path, proc)
+    assert c.call("status")["state"] == "connected"
+    _out, err = daemons.stop(proc)
     assert "SIGTERM: stopping" in err
     assert not sock_path.exists()
 

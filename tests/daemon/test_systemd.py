@@ -15,7 +15,7 @@ from riftd import paths
 HANG_GUARD_S = 60.0
 
 
-def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_path):
+def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_path, daemons):
     sock_path.parent.mkdir(mode=0o700)
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(str(sock_path))
@@ -29,8 +29,9 @@ def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_pat
     env.pop("LISTEN_PID", None)
     # sh puts its own pid (kept by exec) into LISTEN_PID, as systemd does for the service process
     cmd = f'export LISTEN_PID=$$; exec "{sys.executable}" -m riftd run --no-render'
-    proc = subprocess.Popen(["sh", "-c", cmd], env=env, pass_fds=(fd, 3), preexec_fn=lambda: os.dup2(fd, 3),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = daemons.watch(subprocess.Popen(["sh", "-c", cmd], env=env, pass_fds=(fd, 3),
+                                          preexec_fn=lambda: os.dup2(fd, 3),
+                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     listener.close()  # the daemon holds it now
     try:
         msg = notify.recv(4096).decode()
@@ -39,13 +40,9 @@ def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_pat
         st = c.call("status")
         assert st["socket"] == "systemd" and st["source"] == "hid"
         c.close()
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=HANG_GUARD_S)
+        daemons.stop(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
         notify.close()
-    assert proc.returncode == 0, err[-2000:]
     assert sock_path.exists(), "a systemd-owned socket must be left to systemd (RemoveOnStop=)"
 
 
