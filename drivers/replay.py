@@ -26,15 +26,15 @@ from riftd.drivers.base import (
     SampleBatch,
     SensorError,
     SensorSource,
-    StreamStats,
 )
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.stream import SampleStream
+from riftd.drivers.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, read_capture
 
 
-class ReplaySource(SensorSource):
+class ReplaySource(StreamSourceState, SensorSource):
     """A capture played back through the same SampleStream as the live link.
 
     ``speed``: 1 real time, 0 as fast as possible, any other factor scales time. ``loop`` replays from
@@ -72,6 +72,7 @@ class ReplaySource(SensorSource):
         self._wall, self._sleep = wall_clock, sleep
         self._stream = SampleStream(log)
         self._lock = threading.Lock()
+        self._stream_lock = self._lock  # the replay reads and decodes under one lock
         self._state = LinkState.DISCONNECTED
         self._device = DeviceInfo(path=self.path)
         self.capture: Capture | None = None
@@ -168,21 +169,6 @@ class ReplaySource(SensorSource):
         with self._lock:
             if self._state != LinkState.ENDED:
                 self._state = LinkState.DISCONNECTED
-
-    @property
-    def state(self) -> LinkState:
-        with self._lock:
-            return self._state
-
-    @property
-    def stats(self) -> StreamStats:
-        with self._lock:
-            return self._stream.stats_snapshot()
-
-    @property
-    def device(self) -> DeviceInfo:
-        with self._lock:
-            return self._device
 
     def clock(self) -> float:
         with self._lock:

@@ -27,10 +27,11 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from riftd.drivers import probe
-from riftd.drivers.base import DeviceInfo, LinkState, SampleBatch, SensorError, SensorSource, StreamStats
+from riftd.drivers.base import DeviceInfo, LinkState, SampleBatch, SensorError, SensorSource
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.stream import SampleStream
+from riftd.drivers.stream_source import StreamSourceState
 from riftd.drivers.usbmon import CaptureWriteError
 
 log = logging.getLogger("riftd.drivers.link")
@@ -56,7 +57,7 @@ def _guard_set(data: bytes) -> None:
         )
 
 
-class Dk2Link(SensorSource):
+class Dk2Link(StreamSourceState, SensorSource):
     """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching.
     ``hid_module``: the ``hid`` module or a stand-in (``riftd.drivers.dk2.fake.FakeHidModule``).
     ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
@@ -86,7 +87,7 @@ class Dk2Link(SensorSource):
         self._stream = SampleStream(stream_log)
         self._lock = threading.Lock()  # state, device info
         self._io = threading.RLock()  # the hidapi handle
-        self._slock = threading.Lock()  # the sample stream (stats readable while a read blocks)
+        self._stream_lock = threading.Lock()  # the sample stream (stats readable while a read blocks)
         self._dev: Any = None
         self._hid: Any = None
         self._state = LinkState.DISCONNECTED
@@ -304,7 +305,7 @@ class Dk2Link(SensorSource):
                         "(report 17, IN report 11) switches it back")  # fmt: skip
         batch = None
         if datas:
-            with self._slock:
+            with self._stream_lock:
                 batch = self._stream.feed_array(datas, times)
         if lost is not None:
             self._lost(lost)
@@ -352,7 +353,7 @@ class Dk2Link(SensorSource):
                 log.warning("DK2 reconnect failed (%s); retrying every %.1f s", exc, delay)
             self.last_error = str(exc)
             return
-        with self._slock:
+        with self._stream_lock:
             self._stream.reset()
         self.reconnects += 1
         log.warning("DK2 reconnected after %d attempt(s)", self._attempts + 1)
@@ -365,21 +366,6 @@ class Dk2Link(SensorSource):
             self._dev = None
         with self._lock:
             self._state = LinkState.DISCONNECTED
-
-    @property
-    def state(self) -> LinkState:
-        with self._lock:
-            return self._state
-
-    @property
-    def stats(self) -> StreamStats:
-        with self._slock:
-            return self._stream.stats_snapshot()
-
-    @property
-    def device(self) -> DeviceInfo:
-        with self._lock:
-            return self._device
 
     def clock(self) -> float:
         return self._clock()
