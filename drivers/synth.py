@@ -177,6 +177,7 @@ EXTREME_ARGS = {
 }  # fmt: skip
 
 
+# Deliberately independent of riftd.tracking.quat: this is the ground truth the tracker is tested against.
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
