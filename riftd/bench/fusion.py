@@ -180,11 +180,16 @@ def _timed(est: Estimator, *args) -> tuple[np.ndarray, float]:
 # ---- accuracy ---------------------------------------------------------------------------------------
 
 
+def _estimator_inputs(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An estimator's (gyro, accel, mag, t) from SAMPLE_DTYPE rows: own copies (an estimator may write
+    into them), the magnetometer converted from gauss to the µT the peers take."""
+    return s["gyro"].copy(), s["accel"].copy(), s["mag"] / ev.UT_TO_GAUSS, s["t_device_s"].copy()
+
+
 def _broad_inputs(trial: ev.Trial, stop: int | None):
     """Sensor-frame inputs in the head mounting of riftd.tracking.evaluation (riftd and peers alike get
     head-frame vectors; outputs are mapped back to sensor -> ENU for BROAD's metric)."""
-    s = ev.to_head_samples(trial, stop)
-    return s["gyro"].copy(), s["accel"].copy(), s["mag"] / ev.UT_TO_GAUSS, s["t_device_s"].copy()
+    return _estimator_inputs(ev.to_head_samples(trial, stop))
 
 
 def bench_broad(broad_dir: Path, ests: list[Estimator], max_samples: int | None) -> dict:
@@ -217,14 +222,7 @@ def bench_synthetic(ests: list[Estimator], seconds: float) -> dict:
     s = st.samples
     res = {}
     for est in ests:
-        q_enu, cpu = _timed(
-            est,
-            s["gyro"].copy(),
-            s["accel"].copy(),
-            s["mag"] / ev.UT_TO_GAUSS,
-            s["t_device_s"].copy(),
-            1000.0,
-        )
+        q_enu, cpu = _timed(est, *_estimator_inputs(s), 1000.0)
         # BROAD's metric in ENU (truth head->world mapped to head->ENU), after a 3 s start-up
         q_ref = frames.enu_from_world(st.q_true)
         err = ev.broad_errors(q_enu, q_ref, st.t_true >= 3.0, est.heading_free)
@@ -328,14 +326,7 @@ def bench_extreme(ests: list[Estimator], cases: tuple[str, ...]) -> dict:
         for est in ests:
             with np.errstate(all="ignore"):
                 try:
-                    q_enu, _ = _timed(
-                        est,
-                        s["gyro"].copy(),
-                        s["accel"].copy(),
-                        s["mag"] / ev.UT_TO_GAUSS,
-                        s["t_device_s"].copy(),
-                        1000.0,
-                    )
+                    q_enu, _ = _timed(est, *_estimator_inputs(s), 1000.0)
                     q_world = frames.world_from_enu(q_enu)
                 except Exception as exc:  # batch peers (vqf) raising is a result too
                     _progress(f"{est.name} raised on {name}: {exc}")
