@@ -1,8 +1,10 @@
 """`riftd doctor`: is this machine ready for a live DK2? Lists Oculus devices (hidapi and pyusb),
-checks device-node permissions, the udev rule and an EGL OpenGL context, and says what to fix.
+checks device-node permissions, the udev rule and an EGL OpenGL context, shows the displays frames
+could be presented on (``--display auto``), and says what to fix.
 
 Exit codes: 0 ready (headset usable, GL works); 1 something to fix (permissions, GL, USB library);
-3 no headset connected (nothing else wrong: replaying captures works).
+3 no headset connected (nothing else wrong: replaying captures works). The display section informs
+only: without a display server riftd runs headless, which is not a fault.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ def add_parser(sub):
         help="check the headset, permissions and OpenGL; say what to fix",
         description="Check what riftd needs for a live DK2: the headset's USB devices (HMD 2833:0021, "
         "hub 2833:2021, camera 2833:0201), permission on their /dev nodes, the udev rule, and a "
-        "headless EGL OpenGL context.",
+        "headless EGL OpenGL context; shows the display server and monitors (where the DK2's panel is).",
         epilog="exit status: 0 ready, 1 something to fix, 3 no headset connected (replay still works)",
     )
     p.add_argument("--json", action="store_true", help="machine-readable report")
@@ -59,7 +61,19 @@ def check_gl() -> dict[str, Any]:
         ctx.release()
 
 
-def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check: Callable = check_gl) -> dict:
+def check_displays() -> dict[str, Any]:
+    """``riftd.render.present.probe_displays()``; a probe that fails is reported, not raised."""
+    try:
+        from riftd.render.present import probe_displays
+
+        return probe_displays()
+    except Exception as exc:  # glfw missing or the display server refusing: report, don't crash
+        return {"display_server": None, "monitors": [], "oculus_edids": [], "dk2_monitor": None,
+                "why": f"display probe failed: {exc}"}  # fmt: skip
+
+
+def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check: Callable = check_gl,
+            display_check: Callable = check_displays) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
     from riftd.drivers import probe
 
@@ -96,6 +110,7 @@ def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check
     report["gl"] = gl_check()
     if not report["gl"]["ok"]:
         fixes.append(report["gl"]["problem"])
+    report["displays"] = display_check()
     report["headset"] = bool(headsets)
     report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
     return report
@@ -124,6 +139,7 @@ def print_report(r: dict) -> None:
           + (f" ({r['udev_note']})" if r.get("udev_note") else ""))  # fmt: skip
     gl = r["gl"]
     print("  OpenGL   " + (f"ok: {gl.get('GL_RENDERER')} / {gl.get('GL_VERSION')}" if gl["ok"] else f"not available: {gl['problem']}"))
+    print_displays(r["displays"])
     if r["fixes"]:
         print("To fix:")
         for i, f in enumerate(r["fixes"], 1):
@@ -132,6 +148,21 @@ def print_report(r: dict) -> None:
         print("Ready: `riftd run` will use the headset.")
     else:
         print("Nothing to fix on this machine; connect a headset to use it live.")
+
+
+def print_displays(d: dict) -> None:
+    """The display server, each monitor with its mode, Oculus EDIDs, and the DK2's monitor (or why none)."""
+    if not d["display_server"]:
+        print(f"  Display  {'unknown' if d['display_server'] is None else 'none'}: {d['why']}")
+        return
+    for m in d["monitors"]:
+        mark = "DK2" if m["name"] == d["dk2_monitor"] else "   "
+        hz = f"{m['refresh_hz']:g} Hz" if m["refresh_hz"] else "refresh rate not reported"
+        print(f"  Display  {mark} {m['name']}  {m['width']}x{m['height']}, {hz}")
+    for e in d["oculus_edids"]:
+        print(f"  EDID     {e.get('connector', '?')}: {e.get('vendor', '?')} {e.get('name', '')}")
+    found = f"DK2 monitor {d['dk2_monitor']}" if d["dk2_monitor"] else "no DK2 monitor"
+    print(f"  Display  {found}" + (f": {d['why']}" if d["why"] else ""))
 
 
 def run(args) -> int:

@@ -62,8 +62,54 @@ def test_missing_gl_is_a_fix(nodes_ok):
     assert r["status"] == doctor.FIX and r["fixes"] == ["install libegl1"]
 
 
+HEADLESS = {"display_server": False, "monitors": [], "oculus_edids": [], "dk2_monitor": None,
+            "why": "no display server ($DISPLAY / $WAYLAND_DISPLAY unset): riftd runs headless"}
+
+
+def test_display_section_without_a_display_server(monkeypatch, capsys):
+    from riftd.render import present
+
+    calls = []
+    monkeypatch.setattr(present, "probe_displays", lambda: calls.append(1) or HEADLESS)
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
+    assert calls and r["displays"] == HEADLESS
+    assert r["status"] == doctor.NO_HEADSET and not r["fixes"]  # headless is not a fault
+    doctor.print_report(r)
+    out = capsys.readouterr().out
+    assert "Display  none: no display server ($DISPLAY / $WAYLAND_DISPLAY unset)" in out
+
+
+def test_display_section_lists_monitors_and_the_dk2(monkeypatch, capsys):
+    from riftd.render import present
+
+    found = {"display_server": True, "dk2_monitor": "HDMI-1", "why": "EDID OVR 'Rift DK2' on HDMI-A-1",
+             "monitors": [{"name": "eDP-1", "width": 2560, "height": 1440, "refresh_hz": 60.0},
+                          {"name": "HDMI-1", "width": 1080, "height": 1920, "refresh_hz": 75.0}],
+             "oculus_edids": [{"connector": "HDMI-A-1", "vendor": "OVR", "name": "Rift DK2"}]}  # fmt: skip
+    monkeypatch.setattr(present, "probe_displays", lambda: found)
+    doctor.print_report(doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK))
+    lines = capsys.readouterr().out.splitlines()
+    assert "  Display      eDP-1  2560x1440, 60 Hz" in lines
+    assert "  Display  DK2 HDMI-1  1080x1920, 75 Hz" in lines
+    assert "  EDID     HDMI-A-1: OVR Rift DK2" in lines
+    assert "  Display  DK2 monitor HDMI-1: EDID OVR 'Rift DK2' on HDMI-A-1" in lines
+
+
+def test_a_failing_display_probe_is_reported_not_raised(monkeypatch, capsys):
+    from riftd.render import present
+
+    def broken():
+        raise present.DisplayError("the presenter needs the glfw package (No module named 'glfw')")
+
+    monkeypatch.setattr(present, "probe_displays", broken)
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
+    assert r["status"] == doctor.NO_HEADSET
+    doctor.print_report(r)
+    assert "Display  unknown: display probe failed: the presenter needs the glfw package" in capsys.readouterr().out
+
+
 def test_real_machine_json():
     res = subprocess.run([sys.executable, "-m", "riftd", "doctor", "--json"], capture_output=True, text=True, timeout=120)
     r = json.loads(res.stdout)
     assert res.returncode == r["status"] in (doctor.READY, doctor.FIX, doctor.NO_HEADSET)
-    assert "gl" in r and "usb" in r
+    assert "gl" in r and "usb" in r and "display_server" in r["displays"]
