@@ -24,6 +24,14 @@ def broad_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def hmd():
+    """The bundled DK2 description (configs/hmd/dk2.toml). Hmd is frozen: tests vary it with ``replace``."""
+    from riftd.render.optics import Hmd
+
+    return Hmd.load()
+
+
+@pytest.fixture(scope="session")
 def gl_ctx():
     """A standalone EGL context. Fails (does not skip) with the package hint when EGL is missing."""
     from riftd.render.context import create_context

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.render import raycount
-from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
@@ -26,11 +25,6 @@ center = [0.0, 0.0, 1000.0]
 radius = 1.0
 material = "m"
 """
-
-
-@pytest.fixture(scope="module")
-def hmd():
-    return Hmd.load()
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
@@ -58,11 +57,6 @@ type = "directional"
 direction = [0.0, -1.0, 1e-7]
 shadows = true
 """
-
-
-@pytest.fixture(scope="module")
-def hmd():
-    return Hmd.load()
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.render.mesh import distortion_mesh, rt_texel_tan, warp_reference
-from riftd.render.optics import Hmd
-
-
-@pytest.fixture(scope="module")
-def hmd() -> Hmd:
-    return Hmd.load()
 
 
 @pytest.mark.parametrize("eye", [0, 1])

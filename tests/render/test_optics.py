@@ -9,11 +9,6 @@ import pytest
 from riftd.render.optics import Hmd, HmdConfigError, InverseNotConverged, default_config_path, tan_to_dir
 
 
-@pytest.fixture(scope="module")
-def hmd() -> Hmd:
-    return Hmd.load()
-
-
 def test_default_eye_fov_matches_the_runtime(hmd):
     left = hmd.eye_fov("left")
     assert left["up"] == pytest.approx(1.3292863, abs=5e-8)

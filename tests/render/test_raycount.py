@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.render.optics import Hmd
 from riftd.render.raycount import (
     block_eccentricity,
     count_rays,
@@ -14,11 +13,6 @@ from riftd.render.raycount import (
     sample_tiers,
     tier_map,
 )
-
-
-@pytest.fixture(scope="module")
-def hmd() -> Hmd:
-    return Hmd.load()
 
 
 def test_seed_table_figures(hmd):
