@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from riftd import paths
+from riftd.server import json_safe
 
 DEMO_SECONDS = 9.0
 #: (capture seconds from the start, sampling mode set through the API from then on)
@@ -184,7 +185,7 @@ def _write_report(out: Path, r: dict[str, Any]) -> None:
               "riftd watch", "```", ""]
     (out / "report.md").write_text("\n".join(lines))
     (out / "stats.json").write_text(json.dumps(r, indent=2, default=str, allow_nan=False)
-                                    if _finite(r) else json.dumps(_nan_to_none(r), indent=2, default=str))
+                                    if _finite(r) else json.dumps(json_safe(r), indent=2, default=str))
 
 
 def _finite(v: Any) -> bool:
@@ -195,14 +196,6 @@ def _finite(v: Any) -> bool:
         return False
 
 
-def _nan_to_none(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _nan_to_none(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_nan_to_none(x) for x in v]
-    return v
 
 
 if __name__ == "__main__":

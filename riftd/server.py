@@ -71,17 +71,18 @@ def _dumps(obj: Any) -> bytes:
     try:
         text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
     except ValueError:  # NaN/Inf somewhere: JSON has no such numbers, send null instead
-        text = json.dumps(_no_nan(obj), separators=(",", ":"))
+        text = json.dumps(json_safe(obj), separators=(",", ":"))
     return text.encode() + b"\n"
 
 
-def _no_nan(v: Any) -> Any:
+def json_safe(v: Any) -> Any:
+    """``v`` with every NaN/Inf float replaced by None: strict JSON has no such numbers."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, dict):
-        return {k: _no_nan(x) for k, x in v.items()}
+        return {k: json_safe(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_no_nan(x) for x in v]
+        return [json_safe(x) for x in v]
     return v
 
 

@@ -1,0 +1,32 @@
+"""`make demo` runs `python -m riftd.demo`: a short run must produce the report a newcomer reads."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from PIL import Image
+
+
+def test_demo_writes_frames_ray_table_and_stats(tmp_path):
+    out = tmp_path / "report"
+    res = subprocess.run([sys.executable, "-m", "riftd.demo", "--seconds", "2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"report written to {out}" in res.stdout
+    stats = json.loads((out / "stats.json").read_text())
+    # 2 s of the 1000 Hz capture went through the tracker, none lost between reader and tracker.
+    assert 1900 <= stats["status"]["samples"] <= 2100
+    assert stats["continuity"]["lost_in_pipeline"] == 0
+    assert stats["stats"]["frames"] >= 1 and stats["stats"]["rays_total"] > 0
+    report = (out / "report.md").read_text()
+    assert "## Ray table" in report and "samples lost in the pipeline | 0" in report
+    pngs = sorted((out / "frames").glob("*.png"))
+    assert pngs, "no frame PNGs"
+    img = Image.open(pngs[0])
+    assert img.size == (1920, 1080)
+    # Both eyes rendered: neither half of the frame is a flat fill.
+    px = img.convert("L")
+    left, right = px.crop((0, 0, 960, 1080)), px.crop((960, 0, 1920, 1080))
+    assert left.getextrema()[0] != left.getextrema()[1] and right.getextrema()[0] != right.getextrema()[1]
