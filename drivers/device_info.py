@@ -10,7 +10,14 @@ from riftd.drivers.dk2 import codec
 
 log = logging.getLogger("riftd.drivers")
 
-_FIELDS = {2: "config", 4: "range", 3: "calibrate", 9: "display_info", 22: "lens_distortion", 21: "gyro_offset"}
+_FIELDS = {
+    2: "config",
+    4: "range",
+    3: "calibrate",
+    9: "display_info",
+    22: "lens_distortion",
+    21: "gyro_offset",
+}
 
 
 def device_info_from_features(answers: Iterable[bytes], info: DeviceInfo | None = None) -> DeviceInfo:

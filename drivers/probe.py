@@ -120,7 +120,10 @@ def enumerate_hid(hid_module: Any = None) -> list[HidCandidate]:
         if pid != DK2_PID:
             ok, why = False, f"not a DK2 HMD ({KNOWN_PIDS.get(pid, 'unknown product')})"
         elif manu != DK2_MANUFACTURER:
-            ok, why = False, f"manufacturer {manu!r} is not {DK2_MANUFACTURER!r} (a look-alike reusing Oculus IDs?)"
+            ok, why = (
+                False,
+                f"manufacturer {manu!r} is not {DK2_MANUFACTURER!r} (a look-alike reusing Oculus IDs?)",
+            )
         elif iface not in (0, -1):
             ok, why = False, f"interface {iface}, the DK2 sensor is interface 0"
         else:
@@ -177,7 +180,9 @@ def list_usb_devices(backend: Any = None) -> list[UsbDevice]:
         except ImportError:
             backend = None
         if backend is None:
-            raise UsbUnavailable("no libusb backend for pyusb: pip install libusb-package (or install libusb-1.0)")
+            raise UsbUnavailable(
+                "no libusb backend for pyusb: pip install libusb-package (or install libusb-1.0)"
+            )
     try:
         devs = list(usb.core.find(find_all=True, idVendor=OCULUS_VID, backend=backend))
     except usb.core.NoBackendError as exc:
@@ -186,5 +191,9 @@ def list_usb_devices(backend: Any = None) -> list[UsbDevice]:
     for d in devs:
         node = f"/dev/bus/usb/{int(d.bus):03d}/{int(d.address):03d}"
         name = KNOWN_PIDS.get(int(d.idProduct), "unknown Oculus device")
-        out.append(UsbDevice(int(d.bus), int(d.address), int(d.idVendor), int(d.idProduct), name, node, node_problem(node)))
+        out.append(
+            UsbDevice(
+                int(d.bus), int(d.address), int(d.idVendor), int(d.idProduct), name, node, node_problem(node)
+            )
+        )
     return sorted(out, key=lambda u: (u.bus, u.address))

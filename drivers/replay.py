@@ -88,12 +88,21 @@ class ReplaySource(StreamSourceState, SensorSource):
         # (the stream still gets the true ones), and searching needs a sorted array.
         t = np.maximum.accumulate(cap.in_t_ns) if len(cap.in_t_ns) else cap.in_t_ns
         if not len(t):
-            raise SensorError(f"{self.path}: the capture holds no IN reports from the DK2" + (f" ({cap.error})" if cap.error else ""))
+            raise SensorError(
+                f"{self.path}: the capture holds no IN reports from the DK2"
+                + (f" ({cap.error})" if cap.error else "")
+            )
         t_first = int(t[0])
         lo = int(np.searchsorted(t, t_first + round(self.start_s * 1e9), "left"))
-        hi = len(t) if self.end_s is None else int(np.searchsorted(t, t_first + round(self.end_s * 1e9), "right"))
+        hi = (
+            len(t)
+            if self.end_s is None
+            else int(np.searchsorted(t, t_first + round(self.end_s * 1e9), "right"))
+        )
         if lo >= hi:
-            raise SensorError(f"{self.path}: no IN reports between {self.start_s} s and {self.end_s} s (capture is {cap.duration_s:.3f} s)")
+            raise SensorError(
+                f"{self.path}: no IN reports between {self.start_s} s and {self.end_s} s (capture is {cap.duration_s:.3f} s)"
+            )
         self.capture = cap
         self._lo, self._hi, self._i = lo, hi, lo
         self._t_host = cap.in_t_host_s
@@ -120,7 +129,9 @@ class ReplaySource(StreamSourceState, SensorSource):
         if self._i >= self._hi:
             if self._pending_error and not self._reported_error:
                 self._reported_error = True
-                raise SensorError(f"{self.path}: capture damaged, replayed what was readable: {self._pending_error}")
+                raise SensorError(
+                    f"{self.path}: capture damaged, replayed what was readable: {self._pending_error}"
+                )
             if not self.loop:
                 with self._lock:
                     self._state = LinkState.ENDED
@@ -188,13 +199,17 @@ class ReplaySource(StreamSourceState, SensorSource):
             raise SensorError("ReplaySource.get_feature before open()")
         data = self._answers.get(report_id)
         if data is None:
-            raise SensorError(f"the capture has no answer for feature report {report_id} and there is no DK2 default")
+            raise SensorError(
+                f"the capture has no answer for feature report {report_id} and there is no DK2 default"
+            )
         return data
 
     def set_feature(self, data: bytes) -> None:
         if not data:
             raise ValueError("empty feature report")
         if data[0] in codec.FORBIDDEN_SET_IDS:
-            raise SensorError(f"refusing to SET feature report {data[0]} ({codec.REPORT_NAMES.get(data[0], '?')}): "
-                              "6 reboots into the bootloader, 8 switches a DK2 to the DK1 stream format")  # fmt: skip
+            raise SensorError(
+                f"refusing to SET feature report {data[0]} ({codec.REPORT_NAMES.get(data[0], '?')}): "
+                "6 reboots into the bootloader, 8 switches a DK2 to the DK1 stream format"
+            )
         self.sets.append(bytes(data))

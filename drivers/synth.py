@@ -103,14 +103,18 @@ class Wave:
         return val, d1, d2
 
 
-def spin_pulses(start_s: float, seconds: float, rate: float, edge_s: float = 0.05) -> tuple[tuple[float, float, float], ...]:
+def spin_pulses(
+    start_s: float, seconds: float, rate: float, edge_s: float = 0.05
+) -> tuple[tuple[float, float, float], ...]:
     """Pulses (for a Wave with ``edge_s``) of a spin: the rate rises from 0 to ``rate`` (rad/s) over
     [start, start + 2 edge], holds, and falls back to 0 over the 2 edge before start + seconds."""
     acc = rate / edge_s
     return ((start_s, edge_s, acc), (start_s + seconds - 2 * edge_s, edge_s, -acc))
 
 
-def drop_pulses(start_s: float, fall_s: float, catch_s: float, g: float | None = None) -> tuple[tuple[float, float, float], ...]:
+def drop_pulses(
+    start_s: float, fall_s: float, catch_s: float, g: float | None = None
+) -> tuple[tuple[float, float, float], ...]:
     """Pulses (for the vertical position Wave) of a drop and catch: linear acceleration -g for
     ``fall_s`` (free fall: the accelerometer reads ~0), then the catch brakes the fall back to rest over
     ``catch_s`` (the specific force peaks at g (1 + fall_s / catch_s)). The areas cancel, so the head
@@ -155,8 +159,10 @@ MOTIONS: dict[str, Motion] = {
     # tracker integrating the gap with the stale rate would jump far beyond the true change.
     "extreme": Motion(
         yaw=Wave(
-            ((0.3, 0.21, 0.0), (0.25, 0.5, 0.0)), (0.5, 1.5),
-            pulses=spin_pulses(3.0, 1.0, np.radians(2800.0)), edge_s=0.05,
+            ((0.3, 0.21, 0.0), (0.25, 0.5, 0.0)),
+            (0.5, 1.5),
+            pulses=spin_pulses(3.0, 1.0, np.radians(2800.0)),
+            edge_s=0.05,
         ),
         pitch=Wave(((0.4, 0.0, np.pi / 2), (0.12, 0.33, 0.0)), (0.5, 1.5)),
         roll=Wave(((0.15, 0.0, np.pi / 2), (0.05, 0.27, 1.0)), (0.5, 1.5)),
@@ -171,10 +177,17 @@ EXTREME_EVENTS = {"spin": (3.0, 4.0), "fall": (6.0, 6.3), "catch": (6.3, 6.38)}
 #: missed polls (NumSamples 2), and an 8 g accelerometer ramp (set in the Range report) so the catch
 #: is measured in range while free fall reads ~0.
 EXTREME_ARGS = {
-    "motion": "extreme", "seconds": 13.0, "seed": 3, "stalls": ((8.0, 2.0),),
-    "timestamp_start_us": (1 << 32) - 2_500_000, "sample_count_start": 65536 - 5000,
-    "duplicates": 25, "garbage": 25, "double_every": 13, "accel_range_g": 8,
-}  # fmt: skip
+    "motion": "extreme",
+    "seconds": 13.0,
+    "seed": 3,
+    "stalls": ((8.0, 2.0),),
+    "timestamp_start_us": (1 << 32) - 2_500_000,
+    "sample_count_start": 65536 - 5000,
+    "duplicates": 25,
+    "garbage": 25,
+    "double_every": 13,
+    "accel_range_g": 8,
+}
 
 
 # Deliberately independent of riftd.tracking.quat: this is the ground truth the tracker is tested against.
@@ -228,7 +241,9 @@ class ImuMotion:
         return len(self.t)
 
 
-def imu_motion(motion: str | Motion, seconds: float, rate_hz: int = SAMPLE_RATE_HZ, linear: bool = True) -> ImuMotion:
+def imu_motion(
+    motion: str | Motion, seconds: float, rate_hz: int = SAMPLE_RATE_HZ, linear: bool = True
+) -> ImuMotion:
     m = MOTIONS[motion] if isinstance(motion, str) else motion
     n = max(1, round(seconds * rate_hz))
     t = np.arange(n, dtype=np.float64) / rate_hz
@@ -252,21 +267,35 @@ def imu_motion(motion: str | Motion, seconds: float, rate_hz: int = SAMPLE_RATE_
 
 _REPORT11 = np.dtype(
     [
-        ("id", "u1"), ("command_id", "<u2"), ("num_samples", "u1"), ("sample_count", "<u2"),
-        ("temperature", "<i2"), ("timestamp", "<u4"), ("accel0", ">u8"), ("gyro0", ">u8"),
-        ("accel1", ">u8"), ("gyro1", ">u8"), ("mag", "<i2", (3,)), ("frame_count", "<u2"),
-        ("frame_timestamp", "<u4"), ("frame_id", "u1"), ("tracking_pattern", "u1"),
-        ("tracking_count", "<u2"), ("tracking_timestamp", "<u4"),
+        ("id", "u1"),
+        ("command_id", "<u2"),
+        ("num_samples", "u1"),
+        ("sample_count", "<u2"),
+        ("temperature", "<i2"),
+        ("timestamp", "<u4"),
+        ("accel0", ">u8"),
+        ("gyro0", ">u8"),
+        ("accel1", ">u8"),
+        ("gyro1", ">u8"),
+        ("mag", "<i2", (3,)),
+        ("frame_count", "<u2"),
+        ("frame_timestamp", "<u4"),
+        ("frame_id", "u1"),
+        ("tracking_pattern", "u1"),
+        ("tracking_count", "<u2"),
+        ("tracking_timestamp", "<u4"),
     ]
-)  # fmt: skip
+)
 assert _REPORT11.itemsize == 64
 
 
 def pack21_array(v: np.ndarray) -> np.ndarray:
     """[N, 3] signed ints -> [N] uint64 words (x << 43 | y << 22 | z << 1), 21 bits each (dk2-hid.md 2.2)."""
     u = v.astype(np.int64) & 0x1FFFFF
-    return (u[:, 0].astype(np.uint64) << np.uint64(43)) | (u[:, 1].astype(np.uint64) << np.uint64(22)) | (
-        u[:, 2].astype(np.uint64) << np.uint64(1)
+    return (
+        (u[:, 0].astype(np.uint64) << np.uint64(43))
+        | (u[:, 1].astype(np.uint64) << np.uint64(22))
+        | (u[:, 2].astype(np.uint64) << np.uint64(1))
     )
 
 
@@ -275,8 +304,20 @@ def pack_tracker_reports(fields: dict[str, np.ndarray]) -> np.ndarray:
     n = len(fields["num_samples"])
     rec = np.zeros(n, _REPORT11)
     rec["id"] = 11
-    for name in ("command_id", "num_samples", "sample_count", "temperature", "timestamp", "mag", "frame_count",
-                 "frame_timestamp", "frame_id", "tracking_pattern", "tracking_count", "tracking_timestamp"):  # fmt: skip
+    for name in (
+        "command_id",
+        "num_samples",
+        "sample_count",
+        "temperature",
+        "timestamp",
+        "mag",
+        "frame_count",
+        "frame_timestamp",
+        "frame_id",
+        "tracking_pattern",
+        "tracking_count",
+        "tracking_timestamp",
+    ):
         if name in fields:
             rec[name] = fields[name]
     for slot in (0, 1):
@@ -486,7 +527,11 @@ def synth_capture(
     }
     reports = pack_tracker_reports(fields)
     jitter = rng.uniform(0, 150, r) if noise else np.zeros(r)
-    host_ns = HOST_EPOCH_NS + (t_last_us - timestamp_start_us) * 1000 + np.rint((host_latency_us + jitter) * 1000).astype(np.int64)
+    host_ns = (
+        HOST_EPOCH_NS
+        + (t_last_us - timestamp_start_us) * 1000
+        + np.rint((host_latency_us + jitter) * 1000).astype(np.int64)
+    )
     host_ns = np.maximum.accumulate(host_ns)
 
     # Rows a decoder should output: one per slot that holds a sample.
@@ -495,18 +540,37 @@ def synth_capture(
         g = groups[i]
         slots = [(0, g[0], False)] if len(g) == 1 else [(0, g[0], len(g) > 2), (1, g[-1], False)]
         for slot, k, avg in slots:
-            rows.append((i, slot, avg, len(g), k, sample_count_start + k, g[0], (ts_us[k] - timestamp_start_us) * 1e-6,
-                         host_ns[i], acc[i, slot], gyr[i, slot], q_mag[g[-1]], q_tmp[g[-1]]))  # fmt: skip
+            rows.append(
+                (
+                    i,
+                    slot,
+                    avg,
+                    len(g),
+                    k,
+                    sample_count_start + k,
+                    g[0],
+                    (ts_us[k] - timestamp_start_us) * 1e-6,
+                    host_ns[i],
+                    acc[i, slot],
+                    gyr[i, slot],
+                    q_mag[g[-1]],
+                    q_tmp[g[-1]],
+                )
+            )
     encoded = np.array(rows, ENCODED_DTYPE) if rows else np.zeros(0, ENCODED_DTYPE)
 
     # Event list: (host ns, order, kind, payload).
-    events: list[tuple[int, int, str, bytes]] = [(int(host_ns[i]), 1, "in", reports[i].tobytes()) for i in range(r)]
+    events: list[tuple[int, int, str, bytes]] = [
+        (int(host_ns[i]), 1, "in", reports[i].tobytes()) for i in range(r)
+    ]
     dup_at = sorted(rng.choice(r, size=min(duplicates, r), replace=False).tolist()) if duplicates else []
     for i in dup_at:
         events.append((int(host_ns[i]) + 30_000, 2, "in", reports[i].tobytes()))
     garbage_kinds: dict[str, int] = {}
     kinds = ("wrong_id", "short", "bad_num_samples", "unknown_id", "empty")
-    for j, i in enumerate(sorted(rng.choice(r, size=min(garbage, r), replace=False).tolist()) if garbage else []):
+    for j, i in enumerate(
+        sorted(rng.choice(r, size=min(garbage, r), replace=False).tolist()) if garbage else []
+    ):
         kind = kinds[j % len(kinds)]
         base = bytearray(reports[i].tobytes())
         if kind == "wrong_id":
@@ -588,28 +652,63 @@ def _main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=DEMO_ARGS["seconds"])
     p.add_argument("--seed", type=int, default=DEMO_ARGS["seed"])
     p.add_argument("--no-noise", action="store_true")
-    p.add_argument("--stall", action="append", default=[], metavar="START:DUR", help="USB stall (s), repeatable")
+    p.add_argument(
+        "--stall", action="append", default=[], metavar="START:DUR", help="USB stall (s), repeatable"
+    )
     p.add_argument("--duplicates", type=int, default=0)
     p.add_argument("--garbage", type=int, default=0)
-    p.add_argument("--near-wrap", action="store_true", help="start the us timestamp and sample counter near wrap")
-    p.add_argument("--extreme", action="store_true", help="the extreme-case capture (EXTREME_ARGS; other flags ignored)")
+    p.add_argument(
+        "--near-wrap", action="store_true", help="start the us timestamp and sample counter near wrap"
+    )
+    p.add_argument(
+        "--extreme", action="store_true", help="the extreme-case capture (EXTREME_ARGS; other flags ignored)"
+    )
     a = p.parse_args(argv)
     if a.extreme:
         res = synth_capture(a.out, **EXTREME_ARGS)
-        print(f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {res.gyro_clipped_samples} gyro-clipped")
+        print(
+            f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {res.gyro_clipped_samples} gyro-clipped"
+        )
         return 0
     kw = {}
     if a.near_wrap:
-        kw = {"timestamp_start_us": (1 << 32) - round(a.seconds * 5e5), "sample_count_start": 65536 - round(a.seconds * 300)}
+        kw = {
+            "timestamp_start_us": (1 << 32) - round(a.seconds * 5e5),
+            "sample_count_start": 65536 - round(a.seconds * 300),
+        }
     stalls = tuple(tuple(float(x) for x in s.split(":")) for s in a.stall)
-    res = synth_capture(a.out, a.motion, a.seconds, seed=a.seed, noise=not a.no_noise, stalls=stalls,
-                        duplicates=a.duplicates, garbage=a.garbage, **kw)  # fmt: skip
+    res = synth_capture(
+        a.out,
+        a.motion,
+        a.seconds,
+        seed=a.seed,
+        noise=not a.no_noise,
+        stalls=stalls,
+        duplicates=a.duplicates,
+        garbage=a.garbage,
+        **kw,
+    )
     size = os.path.getsize(a.out)
-    print(f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {size / 1e6:.2f} MB, serial {res.serial}")
+    print(
+        f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {size / 1e6:.2f} MB, serial {res.serial}"
+    )
     return 0
 
 
 if __name__ == "__main__":
     sys.exit(_main())
 
-__all__ = ["DEMO_ARGS", "EXTREME_ARGS", "EXTREME_EVENTS", "MOTIONS", "ImuMotion", "Motion", "SynthResult", "Wave", "drop_pulses", "imu_motion", "spin_pulses", "synth_capture"]
+__all__ = [
+    "DEMO_ARGS",
+    "EXTREME_ARGS",
+    "EXTREME_EVENTS",
+    "MOTIONS",
+    "ImuMotion",
+    "Motion",
+    "SynthResult",
+    "Wave",
+    "drop_pulses",
+    "imu_motion",
+    "spin_pulses",
+    "synth_capture",
+]

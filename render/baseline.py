@@ -30,8 +30,9 @@ class ConventionalPipeline:
             tex.repeat_x = tex.repeat_y = False
             self.eye_buffers.append(tex)
         self.trace = ctx.compute_shader(assemble("k_rect.glsl", rc.scene_defines()))
-        self.warp = ctx.program(vertex_shader=assemble("warp_vert.glsl", {}),
-                                fragment_shader=assemble("warp_frag.glsl", {}))
+        self.warp = ctx.program(
+            vertex_shader=assemble("warp_vert.glsl", {}), fragment_shader=assemble("warp_frag.glsl", {})
+        )
         self.warp["u_framebuffer"].value = (float(rc.width), float(rc.height))
         self.vaos, self._buffers = [], []
         for e in (0, 1):
@@ -39,9 +40,14 @@ class ConventionalPipeline:
             vbo = ctx.buffer(np.ascontiguousarray(mesh.vertex_array(), dtype=np.float32).tobytes())
             ibo = ctx.buffer(np.ascontiguousarray(mesh.indices, dtype=np.uint32).tobytes())
             self._buffers += [vbo, ibo]
-            self.vaos.append(ctx.vertex_array(
-                self.warp, [(vbo, "2f 2f 2f 2f", "in_pos_px", "in_uv_r", "in_uv_g", "in_uv_b")],
-                index_buffer=ibo, index_element_size=4))
+            self.vaos.append(
+                ctx.vertex_array(
+                    self.warp,
+                    [(vbo, "2f 2f 2f 2f", "in_pos_px", "in_uv_r", "in_uv_g", "in_uv_b")],
+                    index_buffer=ibo,
+                    index_element_size=4,
+                )
+            )
         self.fbo = ctx.framebuffer(color_attachments=[rc.output_texture])
 
     @staticmethod

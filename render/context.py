@@ -22,7 +22,9 @@ def create_context(backend: str = "egl") -> moderngl.Context:
     try:
         ctx = moderngl.create_standalone_context(require=REQUIRED_GL, backend=backend)
     except Exception as exc:  # moderngl/glcontext raise plain Exceptions with loader messages
-        raise GLUnavailable(_EGL_HELP.format(req=f"{REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10}", err=exc)) from exc
+        raise GLUnavailable(
+            _EGL_HELP.format(req=f"{REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10}", err=exc)
+        ) from exc
     if ctx.version_code < REQUIRED_GL:
         version = ctx.info.get("GL_VERSION", ctx.version_code)
         ctx.release()

@@ -122,7 +122,9 @@ def _is_dk2_mode(m: MonitorInfo) -> bool:
     )
 
 
-def find_dk2_monitor(monitors: Sequence[MonitorInfo], edids: Iterable[EdidInfo] = ()) -> tuple[MonitorInfo | None, str]:
+def find_dk2_monitor(
+    monitors: Sequence[MonitorInfo], edids: Iterable[EdidInfo] = ()
+) -> tuple[MonitorInfo | None, str]:
     """The DK2's monitor and the rule that found it (for the log), or (None, why not).
 
     In order: a glfw monitor name matching ``DK2_NAME_PATTERN``; an EDID with vendor "OVR" or a "Rift"
@@ -143,7 +145,10 @@ def find_dk2_monitor(monitors: Sequence[MonitorInfo], edids: Iterable[EdidInfo] 
                 return m, f"EDID {e.vendor} {e.name!r} on connector {e.connector} = monitor {m.name!r}"
     sized = [m for m in monitors if _is_dk2_mode(m)]
     if len(sized) == 1:
-        return sized[0], f"EDID {rifts[0].vendor} {rifts[0].name!r} connected; {sized[0].name!r} is the only monitor in the DK2's mode"
+        return (
+            sized[0],
+            f"EDID {rifts[0].vendor} {rifts[0].name!r} connected; {sized[0].name!r} is the only monitor in the DK2's mode",
+        )
     return None, (
         f"an Oculus EDID is connected ({rifts[0].connector}) but no monitor could be matched to it "
         f"({len(sized)} in the DK2's mode); is the DK2 in extended mode and enabled? name it with --display NAME"
@@ -297,9 +302,20 @@ class Presenter:
     context to build the Raycaster on.
     """
 
-    def __init__(self, window: Any, ctx: Any, *, monitor: MonitorInfo | None, rotation: str,
-                 portrait_rotation: str, refresh_hz: float, clock: Callable[[], float], vsync: bool,
-                 finish: bool, row0_top: bool):
+    def __init__(
+        self,
+        window: Any,
+        ctx: Any,
+        *,
+        monitor: MonitorInfo | None,
+        rotation: str,
+        portrait_rotation: str,
+        refresh_hz: float,
+        clock: Callable[[], float],
+        vsync: bool,
+        finish: bool,
+        row0_top: bool,
+    ):
         import moderngl
 
         self._glfw = _glfw()
@@ -318,7 +334,9 @@ class Presenter:
             fragment_shader="#version 430\n" + _shader("present.frag.glsl"),
         )
         self.vao = ctx.vertex_array(self.prog, [])
-        self._nearest = ctx.sampler(filter=(moderngl.NEAREST, moderngl.NEAREST), repeat_x=False, repeat_y=False)
+        self._nearest = ctx.sampler(
+            filter=(moderngl.NEAREST, moderngl.NEAREST), repeat_x=False, repeat_y=False
+        )
         self._linear = ctx.sampler(filter=(moderngl.LINEAR, moderngl.LINEAR), repeat_x=False, repeat_y=False)
         self._owns_glfw = False  # set by open(): close() terminates glfw too
         self.found_by = ""  # how --display chose the monitor (for the user: stats()["found_by"])
@@ -401,8 +419,18 @@ class Presenter:
                 glfw.terminate()
             raise DisplayError(f"the window's GL context is below 4.3 or unusable ({exc})") from exc
         try:
-            p = cls(window, ctx, monitor=monitor, rotation=rotation, portrait_rotation=portrait_rotation,
-                    refresh_hz=refresh, clock=clock, vsync=vsync, finish=finish, row0_top=row0_top)
+            p = cls(
+                window,
+                ctx,
+                monitor=monitor,
+                rotation=rotation,
+                portrait_rotation=portrait_rotation,
+                refresh_hz=refresh,
+                clock=clock,
+                vsync=vsync,
+                finish=finish,
+                row0_top=row0_top,
+            )
         except Exception as exc:  # the present shader did not build: a bug, but no window may leak
             glfw.destroy_window(window)
             if init:
@@ -410,8 +438,13 @@ class Presenter:
             raise DisplayError(f"the present pass could not be built ({exc})") from exc
         p._owns_glfw = init
         where = f"fullscreen on {monitor.name!r}" if monitor else f"window {size[0]}x{size[1]}"
-        log.info("presenting %s, GL %s, vsync %s, rotation %s", where, ctx.info.get("GL_VERSION"), vsync,
-                 p.current_rotation())
+        log.info(
+            "presenting %s, GL %s, vsync %s, rotation %s",
+            where,
+            ctx.info.get("GL_VERSION"),
+            vsync,
+            p.current_rotation(),
+        )
         return p
 
     # -- per frame -------------------------------------------------------------------------------------
@@ -431,8 +464,9 @@ class Presenter:
         """The user closed the (mirror) window; presenting goes on until the daemon reacts."""
         return bool(self._glfw.window_should_close(self.window))
 
-    def present(self, texture: Any, index: int, *, readback: bool = False,
-                probe: bool = False) -> tuple[PresentTiming, np.ndarray | None]:
+    def present(
+        self, texture: Any, index: int, *, readback: bool = False, probe: bool = False
+    ) -> tuple[PresentTiming, np.ndarray | None]:
         """Draw ``texture`` (landscape, moderngl.Texture) rotated into the window, FrameID ``index % 256``
         in the corner pixels, and swap. With ``readback`` also return the framebuffer as presented
         (uint8 [h, w, 3], rows top first; read before the swap, for tests). ``probe`` reads back only the
@@ -478,8 +512,19 @@ class Presenter:
         self.missed_total += missed
         self._last_present = t2
         self.presented += 1
-        self.last = PresentTiming(int(index), int(index) % 256, t0, t1, t2, (t2 - t0) * 1e3,
-                                  interval * 1e3, missed, self.missed_total, rotation, first)
+        self.last = PresentTiming(
+            int(index),
+            int(index) % 256,
+            t0,
+            t1,
+            t2,
+            (t2 - t0) * 1e3,
+            interval * 1e3,
+            missed,
+            self.missed_total,
+            rotation,
+            first,
+        )
         return self.last, image
 
     def next_vsync_estimate(self, now: float | None = None) -> float:
@@ -537,14 +582,18 @@ def list_monitors() -> list[MonitorInfo]:
     return out
 
 
-def probe_displays(env: Mapping[str, str] | None = None, edids: Iterable[EdidInfo] | None = None) -> dict[str, Any]:
+def probe_displays(
+    env: Mapping[str, str] | None = None, edids: Iterable[EdidInfo] | None = None
+) -> dict[str, Any]:
     """What ``--display auto`` would find, for ``riftd doctor``: the display server, the monitors and
     their modes, the Oculus EDIDs, and the DK2's monitor with the rule that found it (or why none)."""
     edids = list(read_drm_edids() if edids is None else edids)
     out: dict[str, Any] = {
         "display_server": display_server_available(env),
         "monitors": [],
-        "oculus_edids": [e.__dict__ for e in edids if e.vendor == DK2_EDID_VENDOR or DK2_EDID_NAME.search(e.name)],
+        "oculus_edids": [
+            e.__dict__ for e in edids if e.vendor == DK2_EDID_VENDOR or DK2_EDID_NAME.search(e.name)
+        ],
         "dk2_monitor": None,
         "why": "",
     }
@@ -558,7 +607,8 @@ def probe_displays(env: Mapping[str, str] | None = None, edids: Iterable[EdidInf
     try:
         monitors = list_monitors()
         out["monitors"] = [
-            {"name": m.name, "width": m.width, "height": m.height, "refresh_hz": m.refresh_hz} for m in monitors
+            {"name": m.name, "width": m.width, "height": m.height, "refresh_hz": m.refresh_hz}
+            for m in monitors
         ]
         monitor, why = find_dk2_monitor(monitors, edids)
         out["dk2_monitor"] = monitor.name if monitor else None
@@ -590,7 +640,9 @@ def open_display(
         return None
     if not display_server_available(env):
         if spec == "auto":
-            log.warning("display auto: no display server ($DISPLAY / $WAYLAND_DISPLAY unset): running headless")
+            log.warning(
+                "display auto: no display server ($DISPLAY / $WAYLAND_DISPLAY unset): running headless"
+            )
             return None
         raise DisplayError(f"--display {spec}: no display server ($DISPLAY / $WAYLAND_DISPLAY unset)")
     glfw = _glfw()

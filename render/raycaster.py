@@ -30,8 +30,20 @@ CHROMAS = ("off", "rgb", "resample")
 FOVS = ("panel", "sdk")
 AOVS = ("raydir", "depth", "id")
 TIER_NAMES = ("1x1", "2x2", "4x4")
-ALL_FEATURES = frozenset({"HAS_SPHERES", "HAS_PLANES", "HAS_BOXES", "HAS_LIGHTING", "HAS_DIR_LIGHTS",
-                          "HAS_POINT_LIGHTS", "HAS_SHADOWS", "HAS_PHONG", "HAS_CHECKER", "HAS_MIRRORS"})
+ALL_FEATURES = frozenset(
+    {
+        "HAS_SPHERES",
+        "HAS_PLANES",
+        "HAS_BOXES",
+        "HAS_LIGHTING",
+        "HAS_DIR_LIGHTS",
+        "HAS_POINT_LIGHTS",
+        "HAS_SHADOWS",
+        "HAS_PHONG",
+        "HAS_CHECKER",
+        "HAS_MIRRORS",
+    }
+)
 
 # Counter slots, as in shaders/counters.glsl: per eye 16 uints.
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
@@ -82,12 +94,16 @@ class RenderSettings:
         check(self.mode in MODES, f"mode must be one of {MODES}, got {self.mode!r}")
         check(self.chroma in CHROMAS, f"chroma must be one of {CHROMAS}, got {self.chroma!r}")
         check(self.fov in FOVS, f"fov must be one of {FOVS}, got {self.fov!r}")
-        check(math.isfinite(self.density) and 0.05 <= self.density <= 4.0,
-              f"density must be in [0.05, 4], got {self.density!r}")
+        check(
+            math.isfinite(self.density) and 0.05 <= self.density <= 4.0,
+            f"density must be in [0.05, 4], got {self.density!r}",
+        )
         if self.tiers is not None:
             t = tuple(float(v) for v in self.tiers)
-            check(len(t) == 2 and all(math.isfinite(v) for v in t) and 0 <= t[0] <= t[1],
-                  f"tiers must be 2 ascending angles >= 0, got {self.tiers!r}")
+            check(
+                len(t) == 2 and all(math.isfinite(v) for v in t) and 0 <= t[0] <= t[1],
+                f"tiers must be 2 ascending angles >= 0, got {self.tiers!r}",
+            )
         for name in ("fovea_deg", "falloff_deg"):
             v = getattr(self, name)
             check(v is None or (math.isfinite(v) and v >= 0), f"{name} must be >= 0, got {v!r}")
@@ -98,7 +114,10 @@ class RenderSettings:
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
         if self.gaze is not None:
             g = np.asarray(self.gaze, dtype=np.float64)
-            check(g.shape == (2, 2) and np.isfinite(g).all(), f"gaze must be ((lx, ly), (rx, ry)), got {self.gaze!r}")
+            check(
+                g.shape == (2, 2) and np.isfinite(g).all(),
+                f"gaze must be ((lx, ly), (rx, ry)), got {self.gaze!r}",
+            )
         return self
 
 
@@ -138,11 +157,13 @@ def quat_to_matrix(q) -> np.ndarray:
     if not (math.isfinite(n) and n > 1e-12):
         return np.eye(3)
     w, x, y, z = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _groups(n: int, step: int = 1) -> int:
@@ -194,8 +215,13 @@ class Raycaster:
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
         settings = settings.validate()
-        saved = (self.__dict__.get("hmd"), self.settings, self.__dict__.get("_uniforms"),
-                 self.__dict__.get("radii"), self._baseline)
+        saved = (
+            self.__dict__.get("hmd"),
+            self.settings,
+            self.__dict__.get("_uniforms"),
+            self.__dict__.get("radii"),
+            self._baseline,
+        )
         try:
             self._apply_settings(settings)
         except Exception:
@@ -203,8 +229,11 @@ class Raycaster:
             raise
 
     def _apply_settings(self, settings: RenderSettings) -> None:
-        changes = {k: getattr(settings, k) for k in ("model", "spline", "power_p", "eye_relief_m")
-                   if getattr(settings, k) is not None}
+        changes = {
+            k: getattr(settings, k)
+            for k in ("model", "spline", "power_p", "eye_relief_m")
+            if getattr(settings, k) is not None
+        }
         self.hmd = self.base_hmd.replace(**changes) if changes else self.base_hmd
         self.settings = settings
         self._uniforms = self.hmd.gl_uniforms()
@@ -301,9 +330,24 @@ class Raycaster:
 
     def _lens_uniforms(self) -> dict:
         g = self._uniforms
-        keys = ("u_model", "u_model_centre_px", "u_px_per_tan", "u_spline_k", "u_spline_variant",
-                "u_spline_max_r2", "u_chroma_mode", "u_ca", "u_aberration", "u_power_p", "u_power_r_ref",
-                "u_power_tan_ref", "u_pano_abcd", "u_pano_m_per_unit", "u_pano_warp_scale_m", "u_pano_m_per_tan")
+        keys = (
+            "u_model",
+            "u_model_centre_px",
+            "u_px_per_tan",
+            "u_spline_k",
+            "u_spline_variant",
+            "u_spline_max_r2",
+            "u_chroma_mode",
+            "u_ca",
+            "u_aberration",
+            "u_power_p",
+            "u_power_r_ref",
+            "u_power_tan_ref",
+            "u_pano_abcd",
+            "u_pano_m_per_unit",
+            "u_pano_warp_scale_m",
+            "u_pano_m_per_tan",
+        )
         u = {k: g[k] for k in keys}
         u["u_viewport"] = tuple(int(v) for v in g["u_viewport_size"])
         return u
@@ -311,9 +355,14 @@ class Raycaster:
     def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict:
         sc = self.scene
         return {
-            "u_n_spheres": len(sc.spheres), "u_n_planes": len(sc.planes), "u_n_boxes": len(sc.boxes),
-            "u_n_lights": len(sc.lights), "u_ambient": sc.ambient, "u_sky_zenith": sc.sky_zenith,
-            "u_sky_horizon": sc.sky_horizon, "u_sky_ground": sc.sky_ground,
+            "u_n_spheres": len(sc.spheres),
+            "u_n_planes": len(sc.planes),
+            "u_n_boxes": len(sc.boxes),
+            "u_n_lights": len(sc.lights),
+            "u_ambient": sc.ambient,
+            "u_sky_zenith": sc.sky_zenith,
+            "u_sky_horizon": sc.sky_horizon,
+            "u_sky_ground": sc.sky_ground,
             "u_head": tuple(head.T.reshape(-1).tolist()),  # column-major
             "u_eye_pos": [tuple(e) for e in eyes],
         }
@@ -365,7 +414,9 @@ class Raycaster:
                 self._baseline.render(head, eyes)
             else:
                 self._render_direct(head, eyes, gaze)
-        counts = np.frombuffer(self._counters.read(), dtype=np.uint32).reshape(2, CTR_PER_EYE).astype(np.int64)
+        counts = (
+            np.frombuffer(self._counters.read(), dtype=np.uint32).reshape(2, CTR_PER_EYE).astype(np.int64)
+        )
         wall_ms = (time.perf_counter() - t0) * 1e3
         gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         return self._stats(counts, gpu_ms, wall_ms)
@@ -385,7 +436,9 @@ class Raycaster:
             self._mask.bind_to_image(3, read=True, write=False)
         if sampled:
             cls = self.program("k_classify.glsl", {})
-            self.set_uniforms(cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii})
+            self.set_uniforms(
+                cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii}
+            )
             self._tiers.bind_to_image(1, read=False, write=True)
             cls.run(_groups(vw // 4), _groups(vh // 4), 2)
             self.ctx.memory_barrier()
@@ -421,8 +474,11 @@ class Raycaster:
             source = self._recon
         # chroma resample: R and B taps at the lens table's source points
         all_valid = not sampled and s.fov == "panel"
-        rdef = {k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("CHROMA_RESAMPLE", True),
-                                      ("ALL_VALID", all_valid)) if on}
+        rdef = {
+            k: None
+            for k, on in (("FOV_SDK", s.fov == "sdk"), ("CHROMA_RESAMPLE", True), ("ALL_VALID", all_valid))
+            if on
+        }
         resolve = self.program("k_resolve.glsl", rdef)
         self.set_uniforms(resolve, common)
         source.bind_to_image(0, read=True, write=False)
@@ -453,9 +509,17 @@ class Raycaster:
             "shadow": int(counts[:, CTR_SHADOW].sum()),
             "reflection": int(counts[:, CTR_REFLECTION].sum()),
         }
-        return FrameStats(rays=rays, pixels_reconstructed=int(counts[:, CTR_RECONSTRUCTED].sum()),
-                          gpu_ms=gpu_ms, wall_ms=wall_ms, holes=int(counts[:, CTR_HOLES].sum()),
-                          frame=self._frame, mode=s.mode, chroma=s.chroma, fov=s.fov)
+        return FrameStats(
+            rays=rays,
+            pixels_reconstructed=int(counts[:, CTR_RECONSTRUCTED].sum()),
+            gpu_ms=gpu_ms,
+            wall_ms=wall_ms,
+            holes=int(counts[:, CTR_HOLES].sum()),
+            frame=self._frame,
+            mode=s.mode,
+            chroma=s.chroma,
+            fov=s.fov,
+        )
 
     # ---------------------------------------------------------------------------------- outputs
     def read_image(self) -> np.ndarray:
@@ -489,9 +553,11 @@ class Raycaster:
             self.render()
         head, eyes, gaze = self._last_pose
         h, w = self.height, self.width
-        layout = {"raydir": (np.float32, (h, w, 3, 3), np.float32(np.nan)),
-                  "depth": (np.float32, (h, w, 3), np.float32(np.nan)),
-                  "id": (np.int32, (h, w, 3), np.int32(-2))}
+        layout = {
+            "raydir": (np.float32, (h, w, 3, 3), np.float32(np.nan)),
+            "depth": (np.float32, (h, w, 3), np.float32(np.nan)),
+            "id": (np.int32, (h, w, 3), np.int32(-2)),
+        }
         bufs = {}
         try:
             for binding, key in ((6, "raydir"), (7, "depth"), (8, "id")):
@@ -502,15 +568,18 @@ class Raycaster:
             self._counters.write(bytes(2 * CTR_PER_EYE * 4))
             self._frame = self._frame + 1 if self._frame + 1 < _TAG_LIMIT else 1
             self._render_direct(head, eyes, gaze, aov=True)
-            return {k: np.frombuffer(bufs[k].read(), layout[k][0]).reshape(layout[k][1]).copy() for k in names}
+            return {
+                k: np.frombuffer(bufs[k].read(), layout[k][0]).reshape(layout[k][1]).copy() for k in names
+            }
         finally:
             for b in bufs.values():
                 b.release()
 
     def lens_probe(self, px, py, eye) -> np.ndarray:
         """The GLSL lens model at framebuffer points: tan-angles [..., 3 (R, G, B), 2], like Hmd.forward."""
-        px, py, eye = np.broadcast_arrays(np.asarray(px, np.float32), np.asarray(py, np.float32),
-                                          np.asarray(eye, np.float32))
+        px, py, eye = np.broadcast_arrays(
+            np.asarray(px, np.float32), np.asarray(py, np.float32), np.asarray(eye, np.float32)
+        )
         pts = np.stack([px.ravel(), py.ravel(), eye.ravel(), np.zeros(px.size, np.float32)], axis=1)
         prog = self.program("k_lens_probe.glsl", {})
         self.set_uniforms(prog, {**self._lens_uniforms(), "u_n": int(px.size)})
@@ -538,8 +607,15 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        for obj in (self.output_texture, self._hdr, self._tiers, self._mask, self._counters, *self._luts,
-                    *([self._recon] if self._recon is not None else [])):
+        for obj in (
+            self.output_texture,
+            self._hdr,
+            self._tiers,
+            self._mask,
+            self._counters,
+            *self._luts,
+            *([self._recon] if self._recon is not None else []),
+        ):
             obj.release()
         for b in self._baselines.values():
             b.release()

@@ -127,6 +127,7 @@ class Scene:
 
     def buffers(self) -> dict[str, np.ndarray]:
         """Object, material and light data packed for std430 SSBOs (vec4-aligned float32 rows)."""
+
         def rows(items, fn, width):
             a = np.zeros((max(len(items), 1), width), np.float32)  # >= 1 row: empty SSBOs are not allowed
             for i, it in enumerate(items):
@@ -140,19 +141,47 @@ class Scene:
 
         def mat_row(m: Material):
             checker = m.checker_color if m.checker_color is not None else m.color
-            return [*m.color, type_code[m.type], *checker, m.checker_scale if m.checker_color else 0.0,
-                    m.specular, m.shininess, m.mirror, 0.0]
+            return [
+                *m.color,
+                type_code[m.type],
+                *checker,
+                m.checker_scale if m.checker_color else 0.0,
+                m.specular,
+                m.shininess,
+                m.mirror,
+                0.0,
+            ]
 
         materials = rows(self.materials, mat_row, 12)
-        lights = rows(self.lights, lambda li: [*li.vector, LIGHT_TYPES.index(li.type), *li.color,
-                                               1.0 if li.shadows else 0.0], 8)
-        return {"spheres": spheres, "planes": planes, "boxes": boxes, "materials": materials, "lights": lights}
+        lights = rows(
+            self.lights,
+            lambda li: [*li.vector, LIGHT_TYPES.index(li.type), *li.color, 1.0 if li.shadows else 0.0],
+            8,
+        )
+        return {
+            "spheres": spheres,
+            "planes": planes,
+            "boxes": boxes,
+            "materials": materials,
+            "lights": lights,
+        }
 
 
 # ---------------------------------------------------------------------------------------------- parsing
 
-_TOP_KEYS = {"name", "description", "max_bounces", "ambient", "viewer", "background", "materials",
-             "spheres", "planes", "boxes", "lights"}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "max_bounces",
+    "ambient",
+    "viewer",
+    "background",
+    "materials",
+    "spheres",
+    "planes",
+    "boxes",
+    "lights",
+}
 _MATERIAL_KEYS = {"type", "color", "checker_color", "checker_scale", "specular", "shininess", "mirror"}
 _BACKGROUND_KEYS = {"zenith", "horizon", "ground"}
 _SPHERE_KEYS = {"center", "radius", "material"}
@@ -311,8 +340,9 @@ class _Parser:
                 type=mtype,
                 color=self.color(m["color"], (*kp, "color")),
                 checker_color=None if checker is None else self.color(checker, (*kp, "checker_color")),
-                checker_scale=self.number(m.get("checker_scale", 1.0), (*kp, "checker_scale"), 0.0, 1e6,
-                                          lo_open=True),
+                checker_scale=self.number(
+                    m.get("checker_scale", 1.0), (*kp, "checker_scale"), 0.0, 1e6, lo_open=True
+                ),
                 specular=self.number(m.get("specular", 0.0), (*kp, "specular"), 0.0, 1e3),
                 shininess=self.number(m.get("shininess", 32.0), (*kp, "shininess"), 1.0, 1e4),
                 mirror=self.number(m.get("mirror", 0.0), (*kp, "mirror"), 0.0, 1.0),
@@ -389,15 +419,34 @@ class _Parser:
 
         if not (spheres or planes or boxes):
             self.fail(("spheres",), "the scene has no objects (spheres, planes or boxes)")
-        used_lit = sorted({materials[o.material].name for o in (*spheres, *planes, *boxes)
-                           if materials[o.material].type != "flat"})
+        used_lit = sorted(
+            {
+                materials[o.material].name
+                for o in (*spheres, *planes, *boxes)
+                if materials[o.material].type != "flat"
+            }
+        )
         if used_lit and not lights:
-            self.fail(("lights",), f"materials {', '.join(used_lit)} are lit (lambert/phong) but the scene "
-                                   "has no [[lights]]")
-        return Scene(name=name, path=str(self.path), materials=tuple(materials), spheres=tuple(spheres),
-                     planes=tuple(planes), boxes=tuple(boxes), lights=tuple(lights), ambient=ambient,
-                     sky_zenith=zenith, sky_horizon=horizon, sky_ground=ground, viewer=viewer,
-                     max_bounces=max_bounces, description=description)
+            self.fail(
+                ("lights",),
+                f"materials {', '.join(used_lit)} are lit (lambert/phong) but the scene has no [[lights]]",
+            )
+        return Scene(
+            name=name,
+            path=str(self.path),
+            materials=tuple(materials),
+            spheres=tuple(spheres),
+            planes=tuple(planes),
+            boxes=tuple(boxes),
+            lights=tuple(lights),
+            ambient=ambient,
+            sky_zenith=zenith,
+            sky_horizon=horizon,
+            sky_ground=ground,
+            viewer=viewer,
+            max_bounces=max_bounces,
+            description=description,
+        )
 
 
 def parse_scene(text: str, path: str | Path = "<string>") -> Scene:

@@ -35,8 +35,10 @@ class Client:
             self.sock.connect(str(self.path))
         except OSError as exc:
             self.sock.close()
-            raise ConnectionError(f"cannot connect to riftd at {self.path}: {exc.strerror or exc} "
-                                  "(is `riftd run` or `riftd replay --serve` running?)") from None
+            raise ConnectionError(
+                f"cannot connect to riftd at {self.path}: {exc.strerror or exc} "
+                "(is `riftd run` or `riftd replay --serve` running?)"
+            ) from None
         self._rfile = self.sock.makefile("rb")
         self._ids = itertools.count(1)
         self._notifications: list[dict[str, Any]] = []

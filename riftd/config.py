@@ -85,7 +85,7 @@ def fps(v: Any) -> int | str:
     if v == "max":
         return "max"
     if isinstance(v, str):
-        raise ValueError(f"expected a frame rate in Hz or \"max\", got {v!r}")
+        raise ValueError(f'expected a frame rate in Hz or "max", got {v!r}')
     return number(1, 1000, integer=True)(v)
 
 
@@ -99,7 +99,7 @@ def or_hmd(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
         try:
             return check(v)
         except ValueError as exc:
-            raise ValueError(f"{exc} (or \"hmd\" for the HMD description's value)") from None
+            raise ValueError(f'{exc} (or "hmd" for the HMD description\'s value)') from None
 
     return wrapped
 
@@ -176,8 +176,9 @@ def _line_of(text: str | None, section: str, key: str | None) -> int | None:
     return None
 
 
-def validate(data: Mapping[str, Any], source: str | None = None, text: str | None = None,
-             runtime: bool = False) -> dict[str, dict[str, Any]]:
+def validate(
+    data: Mapping[str, Any], source: str | None = None, text: str | None = None, runtime: bool = False
+) -> dict[str, dict[str, Any]]:
     """Check a (partial) nested config against SCHEMA; return it normalised. Raises ConfigError.
 
     ``runtime`` refuses keys that only take effect at start (the `config.set` path).
@@ -188,8 +189,12 @@ def validate(data: Mapping[str, Any], source: str | None = None, text: str | Non
     for section, values in data.items():
         keys = SCHEMA.get(section)
         if keys is None:
-            raise ConfigError(section, f"unknown section (known: {', '.join(SCHEMA)})", source,
-                              _line_of(text, section, None))
+            raise ConfigError(
+                section,
+                f"unknown section (known: {', '.join(SCHEMA)})",
+                source,
+                _line_of(text, section, None),
+            )
         if not isinstance(values, Mapping):
             raise ConfigError(section, f"expected a table, got {_type_name(values)}", source)
         for key, value in values.items():
@@ -197,10 +202,13 @@ def validate(data: Mapping[str, Any], source: str | None = None, text: str | Non
             spec = keys.get(key)
             line = _line_of(text, section, key)
             if spec is None:
-                raise ConfigError(name, f"unknown key (known in [{section}]: {', '.join(keys)})", source, line)
+                raise ConfigError(
+                    name, f"unknown key (known in [{section}]: {', '.join(keys)})", source, line
+                )
             if runtime and not spec.runtime:
-                raise ConfigError(name, "can only be set at start (config file or CLI flag), not at runtime",
-                                  source, line)
+                raise ConfigError(
+                    name, "can only be set at start (config file or CLI flag), not at runtime", source, line
+                )
             try:
                 out.setdefault(section, {})[key] = spec.check(value)
             except ValueError as exc:
@@ -222,7 +230,7 @@ def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
             nested.setdefault(k, {})
             nested[k].update(v)
         else:
-            raise ConfigError(k, "expected \"section.key\" or a section table")
+            raise ConfigError(k, 'expected "section.key" or a section table')
     return nested
 
 
@@ -248,8 +256,12 @@ class Config:
         self.sources = sources
 
     @classmethod
-    def load(cls, config_path: Path | str | None = None, overrides: Mapping[str, Any] | None = None,
-             user_file: Path | None = None) -> Config:
+    def load(
+        cls,
+        config_path: Path | str | None = None,
+        overrides: Mapping[str, Any] | None = None,
+        user_file: Path | None = None,
+    ) -> Config:
         """Defaults, then ``config_path`` (or the user file if it exists), then CLI ``overrides``
         (dotted keys, ``None`` values ignored)."""
         defaults_path = paths.config_file("riftd.toml")

@@ -47,8 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     result["gl_renderer"] = gl
     result["demo_wall_s"] = time.monotonic() - t_start
     _write_report(out, result)
-    print(f"\nriftd demo: report written to {out}/ (report.md, frames/*.png, stats.json) "
-          f"in {result['demo_wall_s']:.1f} s")
+    print(
+        f"\nriftd demo: report written to {out}/ (report.md, frames/*.png, stats.json) "
+        f"in {result['demo_wall_s']:.1f} s"
+    )
     return 0 if result["status"]["error"] is None else 1
 
 
@@ -81,14 +83,21 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     config = Config.load(paths.config_file("riftd.toml"))  # the bundled defaults, whatever the user has
     capture = paths.bundled_capture()
     source = ReplaySource(capture, speed=1.0, end_s=seconds)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True,
-                        out_dir=out / "frames" if render else None)
+    pipeline = Pipeline(
+        source,
+        config,
+        renderer_factory=renderer_factory(render),
+        realtime=True,
+        out_dir=out / "frames" if render else None,
+    )
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock, snapshot_dir=out)
     console = Console()
-    console.print(f"[bold]riftd demo[/]: replaying {capture.name} ({seconds:g} s, real time, rendering "
-                  f"{'on' if render else 'off'}), API on {sock}")
+    console.print(
+        f"[bold]riftd demo[/]: replaying {capture.name} ({seconds:g} s, real time, rendering "
+        f"{'on' if render else 'off'}), API on {sock}"
+    )
     pipeline.start()
     server.start()
     calls: list[dict[str, Any]] = []
@@ -109,8 +118,11 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
                     res = client.call("config.set", **{"render.mode": mode})
                     calls.append({"method": "config.set", "params": {"render.mode": mode}, "result": res})
                 time.sleep(0.25)
-            final = {"status": client.call("status"), "stats": client.call("stats"),
-                     "frames": client.call("frames", last=config["render.ring_frames"])}
+            final = {
+                "status": client.call("status"),
+                "stats": client.call("stats"),
+                "frames": client.call("frames", last=config["render.ring_frames"]),
+            }
             if render and final["stats"]["frames"]:
                 snap = client.call("snapshot", path=str(out / "snapshot_last.png"))
                 calls.append({"method": "snapshot", "result": snap})
@@ -120,8 +132,14 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
         pipeline.stop()
         pipeline.join(30)
         shutil.rmtree(sockdir, ignore_errors=True)
-    final.update(calls=calls, render=render, seconds=seconds, capture=str(capture),
-                 continuity=pipeline.continuity(), config=config.as_dict())
+    final.update(
+        calls=calls,
+        render=render,
+        seconds=seconds,
+        capture=str(capture),
+        continuity=pipeline.continuity(),
+        config=config.as_dict(),
+    )
     return final
 
 
@@ -165,27 +183,45 @@ def _write_report(out: Path, r: dict[str, Any]) -> None:
     for f in frames:
         ry = f["rays"]
         tiers = ", ".join(f"{k}: {v:,}" for k, v in ry.get("primary_by_tier", {}).items()) or "-"
-        lines.append(f"| {f['index']} | {f['t'] - t0:.3f} | {f['mode']} | {ry['primary']:,} | {ry['primary_by_eye'][0]:,} | "
-                     f"{ry['primary_by_eye'][1]:,} | {tiers} | {ry['shadow']:,} | {ry['reflection']:,} | "
-                     f"{f['pixels_reconstructed']:,} | {_fmt(f['wall_ms'])} | {f['prediction_s'] * 1e3:.1f} |")
+        lines.append(
+            f"| {f['index']} | {f['t'] - t0:.3f} | {f['mode']} | {ry['primary']:,} | {ry['primary_by_eye'][0]:,} | "
+            f"{ry['primary_by_eye'][1]:,} | {tiers} | {ry['shadow']:,} | {ry['reflection']:,} | "
+            f"{f['pixels_reconstructed']:,} | {_fmt(f['wall_ms'])} | {f['prediction_s'] * 1e3:.1f} |"
+        )
     by_mode: dict[str, list[dict]] = {}
     for f in frames:
         by_mode.setdefault(f["mode"], []).append(f)
-    lines += ["", "## By sampling mode", "", "| mode | frames | primary rays / frame | mean wall ms |", "|---|---:|---:|---:|"]
+    lines += [
+        "",
+        "## By sampling mode",
+        "",
+        "| mode | frames | primary rays / frame | mean wall ms |",
+        "|---|---:|---:|---:|",
+    ]
     for mode, fs in by_mode.items():
         prim = sum(f["rays"]["primary"] for f in fs) / len(fs)
         wall = sum(f["wall_ms"] for f in fs) / len(fs)
         lines.append(f"| {mode} | {len(fs)} | {prim:,.0f} | {wall:.1f} |")
     lines += ["", "## Frames (both eyes, 1920x1080 as on the DK2 panel)", ""]
     lines += [f"![{p}](frames/{p})" for p in pngs[:6]] or ["(rendering was off)"]
-    lines += ["", "## Try the API yourself", "", "```sh",
-              "riftd replay --serve --loop &      # or: riftd run, with the headset",
-              "riftd ctl status",
-              "echo '{\"jsonrpc\":\"2.0\",\"id\":1,\"method\":\"pose\"}' | socat - UNIX-CONNECT:$XDG_RUNTIME_DIR/riftd/riftd.sock",
-              "riftd watch", "```", ""]
+    lines += [
+        "",
+        "## Try the API yourself",
+        "",
+        "```sh",
+        "riftd replay --serve --loop &      # or: riftd run, with the headset",
+        "riftd ctl status",
+        'echo \'{"jsonrpc":"2.0","id":1,"method":"pose"}\' | socat - UNIX-CONNECT:$XDG_RUNTIME_DIR/riftd/riftd.sock',
+        "riftd watch",
+        "```",
+        "",
+    ]
     (out / "report.md").write_text("\n".join(lines))
-    (out / "stats.json").write_text(json.dumps(r, indent=2, default=str, allow_nan=False)
-                                    if _finite(r) else json.dumps(json_safe(r), indent=2, default=str))
+    (out / "stats.json").write_text(
+        json.dumps(r, indent=2, default=str, allow_nan=False)
+        if _finite(r)
+        else json.dumps(json_safe(r), indent=2, default=str)
+    )
 
 
 def _finite(v: Any) -> bool:
@@ -194,8 +230,6 @@ def _finite(v: Any) -> bool:
         return True
     except ValueError:
         return False
-
-
 
 
 if __name__ == "__main__":

@@ -137,8 +137,15 @@ class ClockEstimator:
     (host times map to "when a report would have arrived with no queueing"), typically well under 1 ms.
     """
 
-    def __init__(self, window_s: float = 20.0, bin_s: float = 0.25, max_bins: int = 4096,
-                 min_skew_span_s: float = 2.0, max_skew: float = 1e-3, jump_s: float = 0.25):
+    def __init__(
+        self,
+        window_s: float = 20.0,
+        bin_s: float = 0.25,
+        max_bins: int = 4096,
+        min_skew_span_s: float = 2.0,
+        max_skew: float = 1e-3,
+        jump_s: float = 0.25,
+    ):
         if not (window_s > 0 and bin_s > 0 and window_s >= bin_s):
             raise ValueError("ClockEstimator needs window_s >= bin_s > 0")
         self.window_s = float(window_s)
@@ -482,7 +489,9 @@ class FrameMatcher:
     def add_vsyncs(self, vsyncs: np.ndarray) -> np.ndarray:
         for v in vsyncs:
             gap = int(v["unreported_before"]) if "unreported_before" in vsyncs.dtype.names else 0
-            self._vsyncs.append((int(v["frame_count"]), float(v["t_vsync_device_s"]), int(v["frame_id"]), gap))
+            self._vsyncs.append(
+                (int(v["frame_count"]), float(v["t_vsync_device_s"]), int(v["frame_id"]), gap)
+            )
         while len(self._vsyncs) > self._max_pending_vsyncs:
             self._vsyncs.popleft()
             self.counters.unmatched_vsyncs += 1
@@ -585,7 +594,12 @@ def _percentiles_ms(values: np.ndarray) -> dict[str, float | None]:
     if v.size == 0:
         return {"p50": None, "p95": None, "p99": None, "last": None}
     p50, p95, p99 = np.percentile(v, [50, 95, 99])
-    return {"p50": float(p50) * 1e3, "p95": float(p95) * 1e3, "p99": float(p99) * 1e3, "last": float(v[-1]) * 1e3}
+    return {
+        "p50": float(p50) * 1e3,
+        "p95": float(p95) * 1e3,
+        "p99": float(p99) * 1e3,
+        "last": float(v[-1]) * 1e3,
+    }
 
 
 STAGES = (
@@ -711,7 +725,9 @@ def _ms(v: float) -> float | None:
 def row_ms(row: np.void) -> dict[str, Any]:
     """A matched frame's latency for its frame record: each stage in ms (None where unknown)."""
     out: dict[str, Any] = {"motion_to_photon_ms": _ms(row["imu_to_midscan_s"])}
-    out.update({name.removesuffix("_s") + "_ms": _ms(row[name]) for name in STAGES if name != "imu_to_midscan_s"})
+    out.update(
+        {name.removesuffix("_s") + "_ms": _ms(row[name]) for name in STAGES if name != "imu_to_midscan_s"}
+    )
     out["vsyncs_shown"] = int(row["vsyncs_shown"])
     out["frame_count"] = int(row["frame_count"])
     return out
@@ -723,7 +739,11 @@ def format_latency(latency: Mapping[str, Any] | None) -> str:
         return "latency: off (no headset display)"
     if latency.get("p50") is None:
         c = latency.get("counters", {})
-        why = "waiting for FrameID" if not c.get("vsyncs") else f"no frame matched yet ({c.get('vsyncs')} vsyncs)"
+        why = (
+            "waiting for FrameID"
+            if not c.get("vsyncs")
+            else f"no frame matched yet ({c.get('vsyncs')} vsyncs)"
+        )
         return f"latency: {why}"
     return "latency {p50:.1f} / {p95:.1f} / {p99:.1f} ms p50/p95/p99, last {last:.1f} ms ({matched} frames)".format(
         **latency
@@ -904,8 +924,9 @@ def read_frame_log(path: str | Path) -> tuple[list[FrameRecord], dict[str, Any]]
     return frames, {"bad_lines": len(bad), "bad_line_examples": bad[:5], "header": header}
 
 
-def analyze(reports: np.ndarray, frames: Iterable[FrameRecord], timing: ScanTiming | None = None,
-            chunk_s: float = 0.5) -> LatencyTracker:
+def analyze(
+    reports: np.ndarray, frames: Iterable[FrameRecord], timing: ScanTiming | None = None, chunk_s: float = 0.5
+) -> LatencyTracker:
     """Offline analysis with the same code as live: frames and reports interleaved in time order.
 
     Reports are fed in ``chunk_s`` slices of host time and each frame right after the reports that arrived
@@ -970,15 +991,21 @@ def summary_lines(stats: Mapping[str, Any]) -> list[str]:
         "frames never shown {frames_not_shown}, ambiguous after lost reports {ambiguous_matches}".format(**c)
     )
     if stats.get("display_delay_hint_s") is not None:
-        lines.append(f"  prediction: pose read -> mid scan-out {stats['display_delay_hint_s'] * 1e3:.1f} ms "
-                     "(compare tracking.display_delay_s)")
+        lines.append(
+            f"  prediction: pose read -> mid scan-out {stats['display_delay_hint_s'] * 1e3:.1f} ms "
+            "(compare tracking.display_delay_s)"
+        )
     clock = stats["clock"]
     if clock.get("ready"):
-        lines.append(f"  clock: skew {clock['skew_ppm']:+.1f} ppm, fit residual {clock['residual_us']:.0f} us")
+        lines.append(
+            f"  clock: skew {clock['skew_ppm']:+.1f} ppm, fit residual {clock['residual_us']:.0f} us"
+        )
     return lines
 
 
-def report(capture_path: str | Path, out_dir: str | Path | None = None, frames_path: str | Path | None = None) -> int:
+def report(
+    capture_path: str | Path, out_dir: str | Path | None = None, frames_path: str | Path | None = None
+) -> int:
     """``riftd replay CAPTURE --latency-report [--out DIR]``: recompute a live run's latency offline.
 
     Reads the capture's IN reports (FrameID stream) and the frame log written beside it
@@ -1026,16 +1053,23 @@ def report(capture_path: str | Path, out_dir: str | Path | None = None, frames_p
         print(line)
     if len(frames) >= 50 and stats["matched"] < 0.1 * len(frames):
         c = stats["counters"]
-        why = ("the capture carries no FrameID changes (ReadPixel was off?)" if c["vsyncs"] and not c["unmatched_vsyncs"]
-               else "the frame log and the capture may not be from the same run (device timelines differ)")
+        why = (
+            "the capture carries no FrameID changes (ReadPixel was off?)"
+            if c["vsyncs"] and not c["unmatched_vsyncs"]
+            else "the frame log and the capture may not be from the same run (device timelines differ)"
+        )
         print(f"note: only {stats['matched']} of {len(frames)} logged frames matched a vsync: {why}")
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         m = tracker.matches()
         table = [
-            {(k.removesuffix("_s") + "_ms" if k.endswith("_s") else k): (_ms(r[k]) if k.endswith("_s") else int(r[k]))
-             for k in MATCH_DTYPE.names}
+            {
+                (k.removesuffix("_s") + "_ms" if k.endswith("_s") else k): (
+                    _ms(r[k]) if k.endswith("_s") else int(r[k])
+                )
+                for k in MATCH_DTYPE.names
+            }
             for r in m
         ]
         (out / "latency.json").write_text(json.dumps({"stats": stats, "frames": table}, indent=1))
@@ -1060,8 +1094,12 @@ def plot_histogram(matches: np.ndarray, path: str | Path, timing: ScanTiming | N
         raise RuntimeError("the latency plot needs matplotlib: pip install 'riftd[bench]'") from exc
     panels = (
         (("imu_to_midscan_s", "IMU sample -> mid scan-out"), ("imu_to_vsync_s", "IMU sample -> vsync")),
-        (("present_to_vsync_s", "present -> vsync"), ("dispatch_to_present_s", "dispatch -> present"),
-         ("imu_to_pose_s", "IMU sample -> pose read"), ("pose_to_dispatch_s", "pose read -> dispatch")),
+        (
+            ("present_to_vsync_s", "present -> vsync"),
+            ("dispatch_to_present_s", "dispatch -> present"),
+            ("imu_to_pose_s", "IMU sample -> pose read"),
+            ("pose_to_dispatch_s", "pose read -> dispatch"),
+        ),
     )
     fig, axes = plt.subplots(2, 1, figsize=(8, 6.5))
     for ax, series in zip(axes, panels, strict=True):
@@ -1077,7 +1115,9 @@ def plot_histogram(matches: np.ndarray, path: str | Path, timing: ScanTiming | N
         for label, v in data:
             beyond = int(np.count_nonzero(v > hi))
             extra = f", {beyond} beyond {hi:.0f} ms" if beyond else ""
-            ax.hist(np.clip(v, lo, hi), bins=bins, alpha=0.6, label=f"{label} (p50 {np.median(v):.2f} ms{extra})")
+            ax.hist(
+                np.clip(v, lo, hi), bins=bins, alpha=0.6, label=f"{label} (p50 {np.median(v):.2f} ms{extra})"
+            )
         ax.set_xlabel("ms")
         ax.set_ylabel("frames")
         ax.legend(fontsize=8)

@@ -241,7 +241,9 @@ class FakeHeadset(_fake_hid_device_class()):
         from riftd.drivers.dk2 import codec
 
         features = dict(codec.default_feature_reports())
-        display = codec.Display(brightness=255, flags=0x43, persistence=345, total_rows=1920)  # rolling, RP off
+        display = codec.Display(
+            brightness=255, flags=0x43, persistence=345, total_rows=1920
+        )  # rolling, RP off
         features[13] = codec.encode_report(display)
         clock = clock or time.monotonic
         super().__init__((), features, clock=clock, **kw)
@@ -336,8 +338,16 @@ class HidFeatures:
         self.device.send_feature_report(bytes(data))
 
 
-def latency_loop(presenter, headset: FakeHeadset, texture, seconds: float, fps: float = 75.0,
-                 tracker=None, progress=None, source=None):
+def latency_loop(
+    presenter,
+    headset: FakeHeadset,
+    texture,
+    seconds: float,
+    fps: float = 75.0,
+    tracker=None,
+    progress=None,
+    source=None,
+):
     """Run the FrameID loop for ``seconds``: a reader thread decodes the headset's reports with the
     daemon's SampleStream and feeds a LatencyTracker; this thread presents a frame per slot at ``fps``
     with the newest IMU sample's device time as its pose sample, and tells the headset the top-left

@@ -70,4 +70,6 @@ class RateLimitedLog:
             suppressed = self._suppressed.pop(kind, 0)
             self._last[kind] = now
         suffix = f" ({suppressed} more since last report)" if suppressed else ""
-        self._logger.log(level, f"{message}{suffix}", extra={"fields": {"kind": kind, "count": self.counts[kind]}})
+        self._logger.log(
+            level, f"{message}{suffix}", extra={"fields": {"kind": kind, "count": self.counts[kind]}}
+        )

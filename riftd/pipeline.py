@@ -107,8 +107,14 @@ def _jsonable(v: Any) -> Any:
 
 
 def empty_rays() -> dict[str, Any]:
-    return {"primary": 0, "primary_by_eye": [0, 0], "primary_by_tier": {}, "primary_by_channel": {},
-            "shadow": 0, "reflection": 0}
+    return {
+        "primary": 0,
+        "primary_by_eye": [0, 0],
+        "primary_by_tier": {},
+        "primary_by_channel": {},
+        "shadow": 0,
+        "reflection": 0,
+    }
 
 
 def default_tracker_factory(config: Config, device: Any) -> Any:
@@ -184,7 +190,9 @@ class Pipeline:
         self._t_device_last: float | None = None
         self.pose_snapshot: dict[str, Any] | None = None
 
-        self._frames: collections.deque[dict[str, Any]] = collections.deque(maxlen=config["render.ring_frames"])
+        self._frames: collections.deque[dict[str, Any]] = collections.deque(
+            maxlen=config["render.ring_frames"]
+        )
         self.frames = 0
         self.skipped_frames = 0
         self.rays_total = 0
@@ -212,8 +220,11 @@ class Pipeline:
             self.error = str(exc)
             log.warning("%s (retrying every %g s)", exc, LIVE_OPEN_RETRY_S)
         self.started_wall = time.monotonic()
-        for name, target in (("riftd-reader", self._read_loop), ("riftd-frames", self._frame_loop),
-                             ("riftd-writer", self._write_loop)):
+        for name, target in (
+            ("riftd-reader", self._read_loop),
+            ("riftd-frames", self._frame_loop),
+            ("riftd-writer", self._write_loop),
+        ):
             t = threading.Thread(target=target, name=name, daemon=True)
             self._threads.append(t)
             t.start()
@@ -363,8 +374,10 @@ class Pipeline:
                     i = j
                 if self._stop.is_set():
                     if i < n:  # finish the batch in hand: a stop never strands samples already read
-                        rest = SampleBatch(batch.samples[i:], batch.reports[r_host >= t_host[i]]
-                                           if len(r_host) else batch.reports)
+                        rest = SampleBatch(
+                            batch.samples[i:],
+                            batch.reports[r_host >= t_host[i]] if len(r_host) else batch.reports,
+                        )
                         yield rest
                         self._fed(rest)
                     return
@@ -402,8 +415,12 @@ class Pipeline:
             self._t_device_last = float(sub.samples["t_device_s"][-1])
         with self._lock:
             tr = self._tracker
-            snap = {"t": float(tr.t), "q": [float(x) for x in tr.orientation],
-                    "angular_velocity": [float(x) for x in tr.angular_velocity], "predicted": False}
+            snap = {
+                "t": float(tr.t),
+                "q": [float(x) for x in tr.orientation],
+                "angular_velocity": [float(x) for x in tr.angular_velocity],
+                "predicted": False,
+            }
         self.pose_snapshot = snap
 
     # ----------------------------------------------------------------- latching
@@ -426,8 +443,9 @@ class Pipeline:
             since = 0.0 if self._t_host_last is None else max(0.0, t_slot - self._t_host_last)
             t_display = t_sample + since + delay
             q, _ = self._predict(t_display)
-        return Latch(index, t_slot, q, t_sample, t_display, self.samples_fed, time.perf_counter(),
-                     self.source.clock())
+        return Latch(
+            index, t_slot, q, t_sample, t_display, self.samples_fed, time.perf_counter(), self.source.clock()
+        )
 
     def _latch_slot(self, slot_t: float) -> None:
         latch = self._make_latch(self._next_slot, slot_t)
@@ -435,7 +453,9 @@ class Pipeline:
             if len(self._latches) >= MAX_PENDING_LATCHES:
                 self._latches.popleft()
                 self.skipped_frames += 1
-                self._faults("latch_overflow", "frame thread far behind the reader: oldest latched slot dropped")
+                self._faults(
+                    "latch_overflow", "frame thread far behind the reader: oldest latched slot dropped"
+                )
             self._latches.append(latch)
             self._cv.notify_all()
         self._next_slot += 1
@@ -576,15 +596,22 @@ class Pipeline:
             stats = renderer.render(latch.q, eye_positions=eyes, index=latch.index)
             rays = empty_rays()
             rays.update(_jsonable(dict(stats.rays)))
-            record.update(rays=rays, pixels_reconstructed=int(stats.pixels_reconstructed),
-                          gpu_ms=float(stats.gpu_ms), wall_ms=float(stats.wall_ms))
+            record.update(
+                rays=rays,
+                pixels_reconstructed=int(stats.pixels_reconstructed),
+                gpu_ms=float(stats.gpu_ms),
+                wall_ms=float(stats.wall_ms),
+            )
         record["latch_to_dispatch_ms"] = latch_ms
         record.update(dict.fromkeys(PRESENT_KEYS))
         if self._stage is not None and renderer is not None:
             record.update(self._stage(renderer, record, getattr(stats, "present", None)))
         record["frame_ms"] = (time.perf_counter() - wall0) * 1e3
-        self.rays_total += int(record["rays"].get("primary", 0)) + int(record["rays"].get("shadow", 0)) + int(
-            record["rays"].get("reflection", 0))
+        self.rays_total += (
+            int(record["rays"].get("primary", 0))
+            + int(record["rays"].get("shadow", 0))
+            + int(record["rays"].get("reflection", 0))
+        )
         self._frames.append(record)
         self.frames += 1
         self._fps_window.append(time.monotonic())
@@ -654,9 +681,12 @@ class Pipeline:
                 raise RuntimeError("tracker not started")
             self._tracker.recenter()
             tr = self._tracker
-            self.pose_snapshot = {"t": float(tr.t), "q": [float(x) for x in tr.orientation],
-                                  "angular_velocity": [float(x) for x in tr.angular_velocity],
-                                  "predicted": False}
+            self.pose_snapshot = {
+                "t": float(tr.t),
+                "q": [float(x) for x in tr.orientation],
+                "angular_velocity": [float(x) for x in tr.angular_velocity],
+                "predicted": False,
+            }
 
     def pose(self, at: float | None = None) -> dict[str, Any] | None:
         """Latest pose (lock-free snapshot), or the pose at device time ``at`` (history or prediction)."""
@@ -707,8 +737,14 @@ class Pipeline:
 
     def stats(self) -> dict[str, Any]:
         last = self.last_frame()
-        out = {"frames": self.frames, "fps": self.fps(), "target_fps": self.config["render.fps"],
-               "skipped_frames": self.skipped_frames, "rays_total": self.rays_total, "last_frame": last}
+        out = {
+            "frames": self.frames,
+            "fps": self.fps(),
+            "target_fps": self.config["render.fps"],
+            "skipped_frames": self.skipped_frames,
+            "rays_total": self.rays_total,
+            "last_frame": last,
+        }
         if self._stage is not None:
             out.update(self._stage.stats())  # "latency", "display"
         return out
@@ -728,8 +764,14 @@ class Pipeline:
         lost = max(0, trk.missing - src.missing) + abs(trk.gaps - src.gaps)
         if self._reader_done:
             lost += read - fed
-        return {"samples_read": read, "samples_fed": fed, "in_flight": flight, "lost_in_pipeline": lost,
-                "sample_gaps": src.gaps, "gap_samples": src.missing}
+        return {
+            "samples_read": read,
+            "samples_fed": fed,
+            "in_flight": flight,
+            "lost_in_pipeline": lost,
+            "sample_gaps": src.gaps,
+            "gap_samples": src.missing,
+        }
 
     @property
     def sample_gaps(self) -> int:

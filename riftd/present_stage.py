@@ -50,8 +50,14 @@ def add_display_flag(p: Any) -> None:
 class WindowPresenter:
     """The render side: a presenter window per ``--display`` (None inside when headless)."""
 
-    def __init__(self, display: str | None, *, hmd_config: str | Path | None = None,
-                 window_size: tuple[int, int] = (960, 540), clock: Callable[[], float] | None = None):
+    def __init__(
+        self,
+        display: str | None,
+        *,
+        hmd_config: str | Path | None = None,
+        window_size: tuple[int, int] = (960, 540),
+        clock: Callable[[], float] | None = None,
+    ):
         from riftd.render.present import open_display
 
         self.display = display or "none"
@@ -162,8 +168,12 @@ class PresentStage:
 
         def build(config: Any) -> Any:
             clock = getattr(self.source, "clock", None)
-            self.window = WindowPresenter(self.display, hmd_config=self.hmd_config, window_size=self.window_size,
-                                          clock=clock if callable(clock) else None)
+            self.window = WindowPresenter(
+                self.display,
+                hmd_config=self.hmd_config,
+                window_size=self.window_size,
+                clock=clock if callable(clock) else None,
+            )
             if self.window.ctx is None:
                 return factory(config)
             try:

@@ -81,8 +81,9 @@ class RaycastRenderer:
         if config["render.scene"] != self.scene_name:
             self.scene_name = config["render.scene"]
             old = self.raycaster
-            self.raycaster = self._Raycaster(self.ctx, self.hmd, _load_scene(self.scene_name),
-                                             render_settings(config))
+            self.raycaster = self._Raycaster(
+                self.ctx, self.hmd, _load_scene(self.scene_name), render_settings(config)
+            )
             release = getattr(old, "release", None)
             if release:
                 release()
@@ -150,8 +151,18 @@ def _worker(conn: Any, values: dict[str, Any], display: str | None) -> None:
                 t0 = window.now() if window is not None else None  # dispatch, on the window's clock
                 s = renderer.render(np.asarray(q), eye_positions=eyes)
                 present = window.present(renderer, index, t_dispatch=t0) if window is not None else None
-                conn.send(("ok", {"rays": s.rays, "pixels_reconstructed": int(s.pixels_reconstructed),
-                                  "gpu_ms": float(s.gpu_ms), "wall_ms": float(s.wall_ms), "present": present}))
+                conn.send(
+                    (
+                        "ok",
+                        {
+                            "rays": s.rays,
+                            "pixels_reconstructed": int(s.pixels_reconstructed),
+                            "gpu_ms": float(s.gpu_ms),
+                            "wall_ms": float(s.wall_ms),
+                            "present": present,
+                        },
+                    )
+                )
             elif op == "read_image":
                 img = np.ascontiguousarray(renderer.read_image())
                 conn.send(("ok", (img.shape, str(img.dtype))))
@@ -189,8 +200,9 @@ class RenderProcess:
 
         ctx = mp.get_context("spawn")  # never fork a process that has threads
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker, args=(child, config.as_dict(), display), name="riftd-render",
-                                 daemon=True)
+        self._proc = ctx.Process(
+            target=_worker, args=(child, config.as_dict(), display), name="riftd-render", daemon=True
+        )
         self._proc.start()
         child.close()
         self._call_reply()  # "ready", or the error that kept the raycaster from starting

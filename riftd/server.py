@@ -37,7 +37,13 @@ __all__ = ["RpcError", "Server", "ServerError", "peer_credentials", "sd_notify",
 
 log = logging.getLogger("riftd.server")
 
-PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL_ERROR = -32700, -32600, -32601, -32602, -32603
+PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL_ERROR = (
+    -32700,
+    -32600,
+    -32601,
+    -32602,
+    -32603,
+)
 SERVER_ERROR, PERMISSION_DENIED, TOO_MANY_CLIENTS, LINE_TOO_LONG = -32000, -32001, -32002, -32003
 
 TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> notification method
@@ -133,7 +139,9 @@ class Connection(asyncio.Protocol):
             self._refuse(PERMISSION_DENIED, f"cannot read peer credentials: {exc}")
             return
         if self.peer[1] != os.getuid():
-            self.server.faults("foreign_uid", f"refused a connection from uid {self.peer[1]} (pid {self.peer[0]})")
+            self.server.faults(
+                "foreign_uid", f"refused a connection from uid {self.peer[1]} (pid {self.peer[0]})"
+            )
             self._refuse(PERMISSION_DENIED, "permission denied: riftd serves only its own user")
             return
         if len(self.server.connections) >= self.server.max_clients:
@@ -299,9 +307,17 @@ class Connection(asyncio.Protocol):
 class Server:
     """Serves a Pipeline on a Unix socket from its own thread (``start``/``stop``)."""
 
-    def __init__(self, pipeline: Any, socket_path: Path | None = None, *, listen_sock: socket.socket | None = None,
-                 max_clients: int | None = None, max_line_bytes: int | None = None,
-                 status_rate_hz: float | None = None, snapshot_dir: Path | None = None):
+    def __init__(
+        self,
+        pipeline: Any,
+        socket_path: Path | None = None,
+        *,
+        listen_sock: socket.socket | None = None,
+        max_clients: int | None = None,
+        max_line_bytes: int | None = None,
+        status_rate_hz: float | None = None,
+        snapshot_dir: Path | None = None,
+    ):
         cfg = pipeline.config
         self.pipeline = pipeline
         self.socket_path = Path(socket_path) if socket_path else None
@@ -390,19 +406,32 @@ class Server:
         id_ = req.get("id")
         is_notification = "id" not in req
         if req.get("jsonrpc") != "2.0" or not isinstance(req.get("method"), str):
-            return _error(id_ if isinstance(id_, str | int) else None, INVALID_REQUEST,
-                          'invalid request: needs "jsonrpc": "2.0" and a string "method"')
+            return _error(
+                id_ if isinstance(id_, str | int) else None,
+                INVALID_REQUEST,
+                'invalid request: needs "jsonrpc": "2.0" and a string "method"',
+            )
         handler = self.methods.get(req["method"])
         if handler is None:
-            return None if is_notification else _error(id_, METHOD_NOT_FOUND,
-                                                       f"method not found: {req['method']}",
-                                                       {"methods": sorted(self.methods)})
+            return (
+                None
+                if is_notification
+                else _error(
+                    id_,
+                    METHOD_NOT_FOUND,
+                    f"method not found: {req['method']}",
+                    {"methods": sorted(self.methods)},
+                )
+            )
         params = req.get("params", {})
         if params is None:
             params = {}
         if not isinstance(params, dict):
-            return None if is_notification else _error(id_, INVALID_PARAMS,
-                                                       "invalid params: expected an object (named params)")
+            return (
+                None
+                if is_notification
+                else _error(id_, INVALID_PARAMS, "invalid params: expected an object (named params)")
+            )
         try:
             result = handler(conn, params)
         except RpcError as exc:
@@ -445,14 +474,18 @@ class Server:
     def m_pose(self, conn: Connection, params: dict) -> dict:
         _only(params, {"at"})
         at = params.get("at")
-        if at is not None and (isinstance(at, bool) or not isinstance(at, int | float) or not math.isfinite(at)):
+        if at is not None and (
+            isinstance(at, bool) or not isinstance(at, int | float) or not math.isfinite(at)
+        ):
             raise RpcError(INVALID_PARAMS, "invalid params: at must be a finite number (device seconds)")
         try:
             pose = self.pipeline.pose(at)
         except ValueError as exc:
             raise RpcError(INVALID_PARAMS, f"invalid params: {exc}") from None
         if pose is None:
-            raise RpcError(SERVER_ERROR, f"no pose yet: no samples have arrived (state: {self.pipeline.state()})")
+            raise RpcError(
+                SERVER_ERROR, f"no pose yet: no samples have arrived (state: {self.pipeline.state()})"
+            )
         if at is None:
             cached = self._pose_cache
             if cached is None or cached[0] is not pose:  # the pipeline publishes a new dict per update
@@ -475,20 +508,25 @@ class Server:
         _only(params, {"key"})
         key = params.get("key")
         if key is not None and not isinstance(key, str):
-            raise RpcError(INVALID_PARAMS, "invalid params: key must be a string like \"render.mode\"")
+            raise RpcError(INVALID_PARAMS, 'invalid params: key must be a string like "render.mode"')
         try:
             return self.pipeline.config.get(key)
         except ConfigError as exc:
-            raise RpcError(INVALID_PARAMS, f"invalid params: {exc}", {"key": exc.key, "reason": exc.reason}) from None
+            raise RpcError(
+                INVALID_PARAMS, f"invalid params: {exc}", {"key": exc.key, "reason": exc.reason}
+            ) from None
 
     def m_config_set(self, conn: Connection, params: dict) -> dict:
         if not params:
-            raise RpcError(INVALID_PARAMS, "invalid params: nothing to set (e.g. {\"render.mode\": \"full\"})")
+            raise RpcError(INVALID_PARAMS, 'invalid params: nothing to set (e.g. {"render.mode": "full"})')
         try:
             changed = self.pipeline.set_config(params)
         except ConfigError as exc:
-            raise RpcError(INVALID_PARAMS, f"invalid params: {exc.key}: {exc.reason}",
-                           {"key": exc.key, "reason": exc.reason}) from None
+            raise RpcError(
+                INVALID_PARAMS,
+                f"invalid params: {exc.key}: {exc.reason}",
+                {"key": exc.key, "reason": exc.reason},
+            ) from None
         return {"changed": changed, "applies_from_frame": self.pipeline.frames}
 
     def m_recenter(self, conn: Connection, params: dict) -> dict:
@@ -596,7 +634,9 @@ def _no_params(params: dict) -> None:
 def _only(params: dict, allowed: set[str]) -> None:
     extra = set(params) - allowed
     if extra:
-        raise RpcError(INVALID_PARAMS, f"invalid params: unknown {sorted(extra)} (allowed: {sorted(allowed)})")
+        raise RpcError(
+            INVALID_PARAMS, f"invalid params: unknown {sorted(extra)} (allowed: {sorted(allowed)})"
+        )
 
 
 def _snapshot_dir(configured: str) -> Path:

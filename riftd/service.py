@@ -27,8 +27,12 @@ log = logging.getLogger("riftd.service")
 
 def add_config_flags(p: Any) -> None:
     """Flags shared by run and replay; each maps onto one config key (CLI beats the files)."""
-    p.add_argument("--config", metavar="FILE", help="config file instead of $XDG_CONFIG_HOME/riftd/riftd.toml")
-    p.add_argument("--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
+    p.add_argument(
+        "--config", metavar="FILE", help="config file instead of $XDG_CONFIG_HOME/riftd/riftd.toml"
+    )
+    p.add_argument(
+        "--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
+    )
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
@@ -105,9 +109,16 @@ class StopSignals:
             signal.signal(sig, old)
 
 
-def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool = False,
-          on_tick: Callable[[], None] | None = None, cleanup: Callable[[], None] | None = None,
-          notify_systemd: bool = False) -> int:
+def serve(
+    pipeline: Any,
+    *,
+    serve_socket: bool,
+    socket: Path | None,
+    hold: bool = False,
+    on_tick: Callable[[], None] | None = None,
+    cleanup: Callable[[], None] | None = None,
+    notify_systemd: bool = False,
+) -> int:
     """Start the pipeline (and the server), wait for its end or a signal, stop everything cleanly.
 
     ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
@@ -116,8 +127,12 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
     from riftd.drivers.base import SensorError
     from riftd.server import Server, ServerError, sd_notify, systemd_listen_socket
 
-    log.info("effective configuration", extra={"fields": {"sources": " < ".join(pipeline.config.sources),
-                                                          "config": pipeline.config.as_dict()}})
+    log.info(
+        "effective configuration",
+        extra={
+            "fields": {"sources": " < ".join(pipeline.config.sources), "config": pipeline.config.as_dict()}
+        },
+    )
     server = None
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:
@@ -161,6 +176,8 @@ def serve(pipeline: Any, *, serve_socket: bool, socket: Path | None, hold: bool 
 
 def summary(pipeline: Any) -> str:
     st, stats, cont = pipeline.status(), pipeline.stats(), pipeline.continuity()
-    return (f"samples {st['samples']} (dropped by the device link {st['dropped_samples']}, malformed reports "
-            f"{st['malformed_reports']}, lost in the pipeline {cont['lost_in_pipeline']}), frames {stats['frames']} "
-            f"(skipped {stats['skipped_frames']}), rays {stats['rays_total']}, {stats['fps']:.1f} fps wall")
+    return (
+        f"samples {st['samples']} (dropped by the device link {st['dropped_samples']}, malformed reports "
+        f"{st['malformed_reports']}, lost in the pipeline {cont['lost_in_pipeline']}), frames {stats['frames']} "
+        f"(skipped {stats['skipped_frames']}), rays {stats['rays_total']}, {stats['fps']:.1f} fps wall"
+    )

@@ -39,8 +39,10 @@ def systemd_listen_socket() -> socket.socket | None:
         os.environ.pop(var, None)  # not inherited by children
     sock = socket.socket(fileno=3)
     if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_STREAM:
-        raise ServerError(f"systemd passed fd 3 as {sock.family!r}/{sock.type!r}; riftd.socket must be a "
-                          "ListenStream= Unix socket")
+        raise ServerError(
+            f"systemd passed fd 3 as {sock.family!r}/{sock.type!r}; riftd.socket must be a "
+            "ListenStream= Unix socket"
+        )
     return sock
 
 
@@ -82,8 +84,12 @@ class SocketPath:
         if st.st_uid == os.getuid() and st.st_mode & 0o077 and d == paths.runtime_dir():
             os.chmod(d, 0o700)
         elif st.st_mode & 0o077:
-            log.warning("socket directory %s is mode %o (not 0700); the socket itself is 0600 and other "
-                        "users are refused by uid", d, stat.S_IMODE(st.st_mode))
+            log.warning(
+                "socket directory %s is mode %o (not 0700); the socket itself is 0600 and other "
+                "users are refused by uid",
+                d,
+                stat.S_IMODE(st.st_mode),
+            )
 
     def bind(self) -> socket.socket:
         self._prepare_dir()
@@ -93,8 +99,10 @@ class SocketPath:
         except BlockingIOError:
             other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
-            raise ServerError(f"another riftd (pid {other}) is serving {self.path}; stop it, or use "
-                              "--socket PATH for a second instance") from None
+            raise ServerError(
+                f"another riftd (pid {other}) is serving {self.path}; stop it, or use "
+                "--socket PATH for a second instance"
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
@@ -110,8 +118,11 @@ class SocketPath:
                 sock.bind(str(self.path))
             except OSError as exc:
                 sock.close()
-                hint = " (path too long for a Unix socket: 107 bytes at most)" if exc.errno == errno.EINVAL \
-                    or len(str(self.path)) > 107 else ""
+                hint = (
+                    " (path too long for a Unix socket: 107 bytes at most)"
+                    if exc.errno == errno.EINVAL or len(str(self.path)) > 107
+                    else ""
+                )
                 raise ServerError(f"cannot bind {self.path}: {exc.strerror}{hint}") from None
             os.chmod(self.path, 0o600)  # before listen(): nobody can connect in between
             st = self.path.stat()

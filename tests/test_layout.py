@@ -66,7 +66,17 @@ def test_installed_subpackages_resolve_to_the_source_folders():
 @pytest.mark.slow
 def test_built_wheel_contains_subpackages_and_data(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(REPO)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(REPO),
+        ],
         capture_output=True,
         text=True,
     )
@@ -75,12 +85,22 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "riftd/drivers/base.py" in names
     assert "riftd/render/context.py" in names
-    assert not any(n.startswith(("drivers/", "render/", "configs/")) for n in names), "generic top-level package"
+    assert not any(n.startswith(("drivers/", "render/", "configs/")) for n in names), (
+        "generic top-level package"
+    )
     # Installed into a bare target, the wheel imports without the source tree on the path.
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "-t", str(target), str(wheel)], check=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "-t", str(target), str(wheel)], check=True
+    )
     code = "import riftd.drivers.base, riftd.render.context, riftd.paths as p; print(p.config_file('hmd/dk2.toml').is_file())"
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env={"PYTHONPATH": str(target)}, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(target)},
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() == "True"
 

@@ -51,15 +51,51 @@ __all__ = [
 #: Report sizes in bytes including the ID byte (dk2-hid.md §1.3, Spec/driver column).
 IN_SIZES: dict[int, int] = {1: 62, 11: 64}
 FEATURE_SIZES: dict[int, int] = {
-    2: 7, 3: 69, 4: 8, 5: 6, 6: 4, 7: 5, 8: 5, 9: 56, 10: 15, 12: 13, 13: 16,
-    14: 52, 15: 30, 16: 12, 17: 6, 18: 16, 19: 23, 20: 24, 21: 18, 22: 64,
-}  # fmt: skip
+    2: 7,
+    3: 69,
+    4: 8,
+    5: 6,
+    6: 4,
+    7: 5,
+    8: 5,
+    9: 56,
+    10: 15,
+    12: 13,
+    13: 16,
+    14: 52,
+    15: 30,
+    16: 12,
+    17: 6,
+    18: 16,
+    19: 23,
+    20: 24,
+    21: 18,
+    22: 64,
+}
 REPORT_NAMES: dict[int, str] = {
-    1: "Dk1Sensor", 2: "Config", 3: "Calibrate", 4: "Range", 5: "Register", 6: "Dfu", 7: "Gpio",
-    8: "KeepAlive", 9: "DisplayInfo", 10: "Serial", 11: "TrackerSensor", 12: "Tracking", 13: "Display",
-    14: "MagCalibration", 15: "PositionCalibration", 16: "CustomPattern", 17: "KeepAliveMux",
-    18: "Manufacturing", 19: "Uuid", 20: "Temperature", 21: "GyroOffset", 22: "LensDistortion",
-}  # fmt: skip
+    1: "Dk1Sensor",
+    2: "Config",
+    3: "Calibrate",
+    4: "Range",
+    5: "Register",
+    6: "Dfu",
+    7: "Gpio",
+    8: "KeepAlive",
+    9: "DisplayInfo",
+    10: "Serial",
+    11: "TrackerSensor",
+    12: "Tracking",
+    13: "Display",
+    14: "MagCalibration",
+    15: "PositionCalibration",
+    16: "CustomPattern",
+    17: "KeepAliveMux",
+    18: "Manufacturing",
+    19: "Uuid",
+    20: "Temperature",
+    21: "GyroOffset",
+    22: "LensDistortion",
+}
 #: Never SET these: 6 reboots into the bootloader, 8 switches a DK2 to the DK1 IN format (§3.6, §3.8).
 FORBIDDEN_SET_IDS: frozenset[int] = frozenset({6, 8})
 
@@ -252,13 +288,21 @@ class TrackerReport:
     tracking_count: int = 0
     tracking_timestamp_us: int = 0
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("num_samples", 3, U8), ("sample_count", 4, U16),
-        ("temperature_c", 6, CENTI), ("timestamp_us", 8, U32),
-        ("accel", 12, _Seq(TRIPLET, 2, 16)), ("gyro", 20, _Seq(TRIPLET, 2, 16)),
-        ("mag", 44, _Seq(TENTH_MILLI_S16, 3)), ("frame_count", 50, U16), ("frame_timestamp_us", 52, U32),
-        ("frame_id", 56, U8), ("tracking_pattern", 57, U8), ("tracking_count", 58, U16),
+        ("command_id", 1, U16),
+        ("num_samples", 3, U8),
+        ("sample_count", 4, U16),
+        ("temperature_c", 6, CENTI),
+        ("timestamp_us", 8, U32),
+        ("accel", 12, _Seq(TRIPLET, 2, 16)),
+        ("gyro", 20, _Seq(TRIPLET, 2, 16)),
+        ("mag", 44, _Seq(TENTH_MILLI_S16, 3)),
+        ("frame_count", 50, U16),
+        ("frame_timestamp_us", 52, U32),
+        ("frame_id", 56, U8),
+        ("tracking_pattern", 57, U8),
+        ("tracking_count", 58, U16),
         ("tracking_timestamp_us", 60, U32),
-    )  # fmt: skip
+    )
 
 
 @dataclass(frozen=True)
@@ -275,10 +319,14 @@ class Dk1Report:
     gyro: tuple = ((0.0, 0.0, 0.0),) * 3
     mag: tuple = (0.0, 0.0, 0.0)
     LAYOUT: ClassVar = (
-        ("num_samples", 1, U8), ("timestamp_ms", 2, U16), ("command_id", 4, U16), ("temperature_c", 6, CENTI),
-        ("accel", 8, _Seq(TRIPLET, 3, 16)), ("gyro", 16, _Seq(TRIPLET, 3, 16)),
+        ("num_samples", 1, U8),
+        ("timestamp_ms", 2, U16),
+        ("command_id", 4, U16),
+        ("temperature_c", 6, CENTI),
+        ("accel", 8, _Seq(TRIPLET, 3, 16)),
+        ("gyro", 16, _Seq(TRIPLET, 3, 16)),
         ("mag", 56, _Seq(TENTH_MILLI_S16, 3)),
-    )  # fmt: skip
+    )
 
 
 @dataclass(frozen=True)
@@ -290,8 +338,12 @@ class Config(_Flags):
     flags: int = 0x2C
     packet_interval: int = 0  # one IN report every packet_interval + 1 samples
     sample_rate: int = 1000  # Hz, read-only
-    LAYOUT: ClassVar = (("command_id", 1, U16), ("flags", 3, U8), ("packet_interval", 4, U8),
-                        ("sample_rate", 5, U16))  # fmt: skip
+    LAYOUT: ClassVar = (
+        ("command_id", 1, U16),
+        ("flags", 3, U8),
+        ("packet_interval", 4, U8),
+        ("sample_rate", 5, U16),
+    )
     use_raw = _flag(0)
     internal_calibration = _flag(1)
     use_calibration = _flag(2)
@@ -314,9 +366,13 @@ class Calibrate:
     gyro_matrix: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     temperature_c: float = 0.0  # temperature at which the calibration was recorded
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("accel_offset", 3, TRIPLET), ("gyro_offset", 11, TRIPLET),
-        ("accel_matrix", 19, _CalMatrix()), ("gyro_matrix", 43, _CalMatrix()), ("temperature_c", 67, CENTI),
-    )  # fmt: skip
+        ("command_id", 1, U16),
+        ("accel_offset", 3, TRIPLET),
+        ("gyro_offset", 11, TRIPLET),
+        ("accel_matrix", 19, _CalMatrix()),
+        ("gyro_matrix", 43, _CalMatrix()),
+        ("temperature_c", 67, CENTI),
+    )
 
 
 @dataclass(frozen=True)
@@ -328,8 +384,12 @@ class Range:
     accel_range_g: int = 4
     gyro_range_dps: int = 2000
     mag_range_mgauss: int = 4000
-    LAYOUT: ClassVar = (("command_id", 1, U16), ("accel_range_g", 3, U8), ("gyro_range_dps", 4, U16),
-                        ("mag_range_mgauss", 6, U16))  # fmt: skip
+    LAYOUT: ClassVar = (
+        ("command_id", 1, U16),
+        ("accel_range_g", 3, U8),
+        ("gyro_range_dps", 4, U16),
+        ("mag_range_mgauss", 6, U16),
+    )
 
     @property
     def accel_range_m_s2(self) -> float:
@@ -361,11 +421,18 @@ class DisplayInfo:
     lens_distance_r_m: float = 0.03962
     distortion_k_bits: tuple = (0,) * 6
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("distortion_type", 3, U8), ("resolution_x", 4, U16), ("resolution_y", 6, U16),
-        ("screen_width_m", 8, MICRO_U32), ("screen_height_m", 12, MICRO_U32), ("center_v_m", 16, MICRO_U32),
-        ("lens_separation_m", 20, MICRO_U32), ("lens_distance_l_m", 24, MICRO_U32),
-        ("lens_distance_r_m", 28, MICRO_U32), ("distortion_k_bits", 32, _Seq(U32, 6)),
-    )  # fmt: skip
+        ("command_id", 1, U16),
+        ("distortion_type", 3, U8),
+        ("resolution_x", 4, U16),
+        ("resolution_y", 6, U16),
+        ("screen_width_m", 8, MICRO_U32),
+        ("screen_height_m", 12, MICRO_U32),
+        ("center_v_m", 16, MICRO_U32),
+        ("lens_separation_m", 20, MICRO_U32),
+        ("lens_distance_l_m", 24, MICRO_U32),
+        ("lens_distance_r_m", 28, MICRO_U32),
+        ("distortion_k_bits", 32, _Seq(U32, 6)),
+    )
 
     @property
     def distortion_k(self) -> tuple[float, ...]:
@@ -399,9 +466,14 @@ class Tracking(_Flags):
     vsync_offset_s: float = 0.0
     duty_cycle: int = 0x7F  # 85 kHz carrier duty, 128 = 50 %
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("pattern", 3, U8), ("flags", 4, U16), ("exposure_length_s", 6, MICRO_U16),
-        ("frame_interval_s", 8, MICRO_U16), ("vsync_offset_s", 10, MICRO_U16), ("duty_cycle", 12, U8),
-    )  # fmt: skip
+        ("command_id", 1, U16),
+        ("pattern", 3, U8),
+        ("flags", 4, U16),
+        ("exposure_length_s", 6, MICRO_U16),
+        ("frame_interval_s", 8, MICRO_U16),
+        ("vsync_offset_s", 10, MICRO_U16),
+        ("duty_cycle", 12, U8),
+    )
     enable = _flag(0)
     auto_increment = _flag(1)
     use_carrier = _flag(2)
@@ -423,9 +495,14 @@ class Display(_Flags):
     pixel_settle_s: float = 0.0  # read-only
     total_rows: int = 0  # read-only, incl. blanking
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("brightness", 3, U8), ("flags", 4, U32), ("persistence", 8, U16),
-        ("lighting_offset", 10, U16), ("pixel_settle_s", 12, MICRO_U16), ("total_rows", 14, U16),
-    )  # fmt: skip
+        ("command_id", 1, U16),
+        ("brightness", 3, U8),
+        ("flags", 4, U32),
+        ("persistence", 8, U16),
+        ("lighting_offset", 10, U16),
+        ("pixel_settle_s", 12, MICRO_U16),
+        ("total_rows", 14, U16),
+    )
     use_rolling = _flag(6)
     reverse_rolling = _flag(7)
     high_brightness = _flag(8)
@@ -483,10 +560,17 @@ class Temperature:
     time: int = 0  # Unix time the sample was stored
     offset: tuple = (0.0, 0.0, 0.0)  # rad/s
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("version", 3, U8), ("num_bins", 4, U8), ("bin", 5, U8),
-        ("num_samples", 6, U8), ("sample", 7, U8), ("target_temperature_c", 8, CENTI),
-        ("actual_temperature_c", 10, CENTI), ("time", 12, U32), ("offset", 16, TRIPLET),
-    )  # fmt: skip
+        ("command_id", 1, U16),
+        ("version", 3, U8),
+        ("num_bins", 4, U8),
+        ("bin", 5, U8),
+        ("num_samples", 6, U8),
+        ("sample", 7, U8),
+        ("target_temperature_c", 8, CENTI),
+        ("actual_temperature_c", 10, CENTI),
+        ("time", 12, U32),
+        ("offset", 16, TRIPLET),
+    )
 
 
 @dataclass(frozen=True)
@@ -499,8 +583,13 @@ class GyroOffset:
     offset: tuple = (0.0, 0.0, 0.0)  # rad/s
     timestamp_us: int = 0
     temperature_c: float = 0.0
-    LAYOUT: ClassVar = (("command_id", 1, U16), ("version", 3, U8), ("offset", 4, TRIPLET),
-                        ("timestamp_us", 12, U32), ("temperature_c", 16, CENTI))  # fmt: skip
+    LAYOUT: ClassVar = (
+        ("command_id", 1, U16),
+        ("version", 3, U8),
+        ("offset", 4, TRIPLET),
+        ("timestamp_us", 12, U32),
+        ("temperature_c", 16, CENTI),
+    )
 
 
 @dataclass(frozen=True)
@@ -515,26 +604,48 @@ class LensDistortion:
     lens_type: int = 0
     version: int = 1  # 1 = CatmullRom10 v1
     eye_relief_m: float = 0.017
-    k: tuple = tuple(r / 16384 for r in (16433, 16712, 17072, 17465, 17924, 18448, 19038, 19710,
-                                         20480, 21463, 22610))  # fmt: skip
+    k: tuple = tuple(
+        r / 16384 for r in (16433, 16712, 17072, 17465, 17924, 18448, 19038, 19710, 20480, 21463, 22610)
+    )
     max_r: float = 1.0
     meters_per_tan_angle_at_center: float = 18874 / (1 << 19)
     chromatic_aberration: tuple = tuple((r - 32768) / (1 << 19) for r in (24904, 22282, 45875, 43254))
     reserved: bytes = bytes(18)
     LAYOUT: ClassVar = (
-        ("command_id", 1, U16), ("num_distortions", 3, U8), ("distortion_index", 4, U8), ("bitmask", 5, U8),
-        ("lens_type", 6, U16), ("version", 8, U16), ("eye_relief_m", 10, MICRO_U16),
-        ("k", 12, _Seq(_Int("H", 1 << 14), 11)), ("max_r", 34, _Int("H", 1 << 14)),
+        ("command_id", 1, U16),
+        ("num_distortions", 3, U8),
+        ("distortion_index", 4, U8),
+        ("bitmask", 5, U8),
+        ("lens_type", 6, U16),
+        ("version", 8, U16),
+        ("eye_relief_m", 10, MICRO_U16),
+        ("k", 12, _Seq(_Int("H", 1 << 14), 11)),
+        ("max_r", 34, _Int("H", 1 << 14)),
         ("meters_per_tan_angle_at_center", 36, _Int("H", 1 << 19)),
-        ("chromatic_aberration", 38, _Seq(_Int("H", 1 << 19, bias=32768), 4)), ("reserved", 46, _Bytes(18)),
-    )  # fmt: skip
+        ("chromatic_aberration", 38, _Seq(_Int("H", 1 << 19, bias=32768), 4)),
+        ("reserved", 46, _Bytes(18)),
+    )
 
 
 _TYPES: dict[int, type] = {
     cls.REPORT_ID: cls
-    for cls in (TrackerReport, Dk1Report, Config, Calibrate, Range, DisplayInfo, Serial, Tracking, Display,
-                KeepAliveMux, Uuid, Temperature, GyroOffset, LensDistortion)
-}  # fmt: skip
+    for cls in (
+        TrackerReport,
+        Dk1Report,
+        Config,
+        Calibrate,
+        Range,
+        DisplayInfo,
+        Serial,
+        Tracking,
+        Display,
+        KeepAliveMux,
+        Uuid,
+        Temperature,
+        GyroOffset,
+        LensDistortion,
+    )
+}
 
 
 def report_size(report_id: int) -> int:
@@ -601,6 +712,15 @@ def default_feature_reports() -> dict[int, bytes]:
     (§3.12); Temperature/GyroOffset the empty tables (version 0, §3.20-3.21); Calibrate the neutral
     calibration (zero offsets, identity matrices), which is not a FW value but changes nothing.
     """
-    reports = (Config(), Calibrate(), Range(), DisplayInfo(), Tracking(), KeepAliveMux(), Temperature(),
-               GyroOffset(), LensDistortion())  # fmt: skip
+    reports = (
+        Config(),
+        Calibrate(),
+        Range(),
+        DisplayInfo(),
+        Tracking(),
+        KeepAliveMux(),
+        Temperature(),
+        GyroOffset(),
+        LensDistortion(),
+    )
     return {type(r).REPORT_ID: encode_report(r) for r in reports}

@@ -92,7 +92,9 @@ class FakeHidDevice:
         return cls(cap.in_payloads(), feats, **kw)
 
     @classmethod
-    def from_synth(cls, motion: str = "still", seconds: float = 1.0, seed: int = 0, **kw: Any) -> FakeHidDevice:
+    def from_synth(
+        cls, motion: str = "still", seconds: float = 1.0, seed: int = 0, **kw: Any
+    ) -> FakeHidDevice:
         from riftd.drivers.synth import synth_capture
 
         res = synth_capture(None, motion, seconds, seed=seed)
@@ -117,10 +119,17 @@ class FakeHidDevice:
 
     def enumerate_entry(self) -> dict[str, Any]:
         return {
-            "path": self.path, "vendor_id": self.vendor_id, "product_id": self.product_id,
-            "serial_number": self.serial, "release_number": 0x0212, "manufacturer_string": self.manufacturer,
-            "product_string": self.product, "usage_page": 0xFF00, "usage": 1, "interface_number": self.interface,
-        }  # fmt: skip
+            "path": self.path,
+            "vendor_id": self.vendor_id,
+            "product_id": self.product_id,
+            "serial_number": self.serial,
+            "release_number": 0x0212,
+            "manufacturer_string": self.manufacturer,
+            "product_string": self.product,
+            "usage_page": 0xFF00,
+            "usage": 1,
+            "interface_number": self.interface,
+        }
 
     # -- hid.device methods -----------------------------------------------------------------------
     def open_path(self, path: bytes) -> None:

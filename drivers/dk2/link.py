@@ -40,7 +40,15 @@ KEEPALIVE_EVERY_S = 3.0  # well inside the 10 s firmware threshold, as LibOVR/Mo
 KEEPALIVE_INTERVAL_MS = 10_000
 BACKOFF_S = (0.5, 1.0, 2.0, 5.0)  # reconnect attempts after a loss; the last value repeats
 IN_REPORT_LEN = 64
-OPEN_FEATURES = (10, 19, 9, 2, 4, 3, 22)  # Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion
+OPEN_FEATURES = (
+    10,
+    19,
+    9,
+    2,
+    4,
+    3,
+    22,
+)  # Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion
 CONFIG_WANTED_FLAGS = 0x2C  # UseCalibration | AutoCalibration | CommandKeepAlive (FW power-on default)
 
 
@@ -81,7 +89,9 @@ class Dk2Link(StreamSourceState, SensorSource):
         self._hid_module = hid_module
         self._clock, self._sleep = clock, sleep
         self.keepalive_every_s = keepalive_every_s
-        self._keepalive = codec.encode_report(codec.KeepAliveMux(in_report=11, interval_ms=keepalive_interval_ms))
+        self._keepalive = codec.encode_report(
+            codec.KeepAliveMux(in_report=11, interval_ms=keepalive_interval_ms)
+        )
         self.backoff_s = tuple(backoff_s) or BACKOFF_S
         self.max_batch = max(1, max_batch)
         self._stream = SampleStream(stream_log)
@@ -151,11 +161,16 @@ class Dk2Link(StreamSourceState, SensorSource):
             dev.set_nonblocking(1)
             manufacturer = dev.get_manufacturer_string()
             if manufacturer != probe.DK2_MANUFACTURER:
-                raise SensorError(f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
-                                  f"{probe.DK2_MANUFACTURER!r}; not treating it as a DK2")  # fmt: skip
-            info = DeviceInfo(manufacturer=manufacturer, product=dev.get_product_string(),
-                              serial=dev.get_serial_number_string() or None,
-                              path=probe.hidraw_node(path) or path.decode(errors="replace"))  # fmt: skip
+                raise SensorError(
+                    f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
+                    f"{probe.DK2_MANUFACTURER!r}; not treating it as a DK2"
+                )
+            info = DeviceInfo(
+                manufacturer=manufacturer,
+                product=dev.get_product_string(),
+                serial=dev.get_serial_number_string() or None,
+                path=probe.hidraw_node(path) or path.decode(errors="replace"),
+            )
             with self._io:
                 self._dev = dev
                 answers = self._read_features()
@@ -168,7 +183,9 @@ class Dk2Link(StreamSourceState, SensorSource):
             self._close_handle(dev)
             if isinstance(exc, SensorError):
                 raise
-            raise SensorError(f"the DK2 at {path.decode(errors='replace')} failed while opening: {exc}") from exc
+            raise SensorError(
+                f"the DK2 at {path.decode(errors='replace')} failed while opening: {exc}"
+            ) from exc
         with self._lock:
             self._device = info
             self._state = LinkState.CONNECTED
@@ -213,10 +230,17 @@ class Dk2Link(StreamSourceState, SensorSource):
 
     def _ensure_config(self, info: DeviceInfo) -> None:
         cfg = info.config
-        if cfg is None or (cfg.flags & CONFIG_WANTED_FLAGS == CONFIG_WANTED_FLAGS and cfg.packet_interval == 0):
+        if cfg is None or (
+            cfg.flags & CONFIG_WANTED_FLAGS == CONFIG_WANTED_FLAGS and cfg.packet_interval == 0
+        ):
             return
         new = dataclasses.replace(cfg, flags=cfg.flags | CONFIG_WANTED_FLAGS, packet_interval=0)
-        log.info("setting DK2 Config flags %#x -> %#x, packet interval %d -> 0", cfg.flags, new.flags, cfg.packet_interval)
+        log.info(
+            "setting DK2 Config flags %#x -> %#x, packet interval %d -> 0",
+            cfg.flags,
+            new.flags,
+            cfg.packet_interval,
+        )
         self.set_feature(codec.encode_report(new))
         info.config = new
 
@@ -301,8 +325,10 @@ class Dk2Link(StreamSourceState, SensorSource):
                     self._writer.write_in(t, d)
         if datas and datas[-1][:1] == b"\x01" and not self._dk1_warned:
             self._dk1_warned = True
-            log.warning("the DK2 streams DK1-format reports (something sent report 8); the keep-alive "
-                        "(report 17, IN report 11) switches it back")  # fmt: skip
+            log.warning(
+                "the DK2 streams DK1-format reports (something sent report 8); the keep-alive "
+                "(report 17, IN report 11) switches it back"
+            )
         batch = None
         if datas:
             with self._stream_lock:

@@ -89,7 +89,19 @@ class _RateLimitedLog:
 class _Last:
     """Raw and unwrapped fields of the last accepted report."""
 
-    __slots__ = ("fmt", "fts_raw", "fts_u", "n", "sc_raw", "sc_u", "t_host", "ts_raw", "ts_u", "tts_raw", "tts_u")
+    __slots__ = (
+        "fmt",
+        "fts_raw",
+        "fts_u",
+        "n",
+        "sc_raw",
+        "sc_u",
+        "t_host",
+        "ts_raw",
+        "ts_u",
+        "tts_raw",
+        "tts_u",
+    )
 
     def __init__(self, **kw: int | float) -> None:
         for k, v in kw.items():
@@ -233,17 +245,61 @@ class SampleStream:
         fc_u = self._count_up(self._fc, r.frame_count)
         tc_u = self._count_up(self._tc, r.tracking_count)
         self._fc, self._tc = (r.frame_count, fc_u), (r.tracking_count, tc_u)
-        self._last = _Last(fmt=11, n=n, sc_raw=r.sample_count, sc_u=sc_u, ts_raw=r.timestamp_us, ts_u=ts_u,
-                           fts_raw=r.frame_timestamp_us, fts_u=fts_u, tts_raw=r.tracking_timestamp_us,
-                           tts_u=tts_u, t_host=t_host)  # fmt: skip
+        self._last = _Last(
+            fmt=11,
+            n=n,
+            sc_raw=r.sample_count,
+            sc_u=sc_u,
+            ts_raw=r.timestamp_us,
+            ts_u=ts_u,
+            fts_raw=r.frame_timestamp_us,
+            fts_u=fts_u,
+            tts_raw=r.tracking_timestamp_us,
+            tts_u=tts_u,
+            t_host=t_host,
+        )
         self._after_reset, self._ooo_run, self._end_us = False, 0, ts_u
         rec = self._out_samples.append
-        rec(((ts_u - _slot0_offset_us(n) - t0) / 1e6, t_host, sc_u, r.accel[0], r.gyro[0], r.mag,
-             r.temperature_c, n > 2))  # fmt: skip
+        rec(
+            (
+                (ts_u - _slot0_offset_us(n) - t0) / 1e6,
+                t_host,
+                sc_u,
+                r.accel[0],
+                r.gyro[0],
+                r.mag,
+                r.temperature_c,
+                n > 2,
+            )
+        )
         if n >= 2:
-            rec(((ts_u - t0) / 1e6, t_host, sc_u + n - 1, r.accel[1], r.gyro[1], r.mag, r.temperature_c, False))
-        self._out_reports.append((t_host, (ts_u - t0) / 1e6, sc_u, n, r.command_id, fc_u, (fts_u - t0) / 1e6,
-                                  r.frame_id, r.tracking_pattern, tc_u, (tts_u - t0) / 1e6))  # fmt: skip
+            rec(
+                (
+                    (ts_u - t0) / 1e6,
+                    t_host,
+                    sc_u + n - 1,
+                    r.accel[1],
+                    r.gyro[1],
+                    r.mag,
+                    r.temperature_c,
+                    False,
+                )
+            )
+        self._out_reports.append(
+            (
+                t_host,
+                (ts_u - t0) / 1e6,
+                sc_u,
+                n,
+                r.command_id,
+                fc_u,
+                (fts_u - t0) / 1e6,
+                r.frame_id,
+                r.tracking_pattern,
+                tc_u,
+                (tts_u - t0) / 1e6,
+            )
+        )
         self._count_accepted(n, 2)
 
     def _count_accepted(self, n: int, slots: int) -> None:
@@ -298,14 +354,26 @@ class SampleStream:
         offsets = _dk1_slot_offsets_us(n)
         counts = (sc_u, sc_u + n - 2, sc_u + n - 1) if n > 3 else (sc_u, sc_u + 1, sc_u + 2)
         for i, off in enumerate(offsets):
-            self._out_samples.append(((ts_u - off - t0) / 1e6, t_host, counts[i], r.accel[i], r.gyro[i], r.mag,
-                                      r.temperature_c, n > 3 and i == 0))  # fmt: skip
+            self._out_samples.append(
+                (
+                    (ts_u - off - t0) / 1e6,
+                    t_host,
+                    counts[i],
+                    r.accel[i],
+                    r.gyro[i],
+                    r.mag,
+                    r.temperature_c,
+                    n > 3 and i == 0,
+                )
+            )
         nan = math.nan
         self._out_reports.append((t_host, (ts_u - t0) / 1e6, sc_u, n, r.command_id, 0, nan, 0, 0, 0, nan))
         self._count_accepted(n, 3)
 
     def _flush(self) -> SampleBatch:
-        batch = SampleBatch(np.array(self._out_samples, SAMPLE_DTYPE), np.array(self._out_reports, REPORT_DTYPE))
+        batch = SampleBatch(
+            np.array(self._out_samples, SAMPLE_DTYPE), np.array(self._out_reports, REPORT_DTYPE)
+        )
         self._out_samples, self._out_reports = [], []
         return batch
 
@@ -322,9 +390,13 @@ class SampleStream:
             raise ValueError(f"{len(arr)} reports but {len(t_host)} host times")
         if len(arr) <= _BLOCK:
             return self._feed_block(arr, lengths, t_host)
-        parts = [self._feed_block(arr[i : i + _BLOCK], lengths[i : i + _BLOCK], t_host[i : i + _BLOCK])
-                 for i in range(0, len(arr), _BLOCK)]  # fmt: skip
-        return SampleBatch(np.concatenate([p.samples for p in parts]), np.concatenate([p.reports for p in parts]))
+        parts = [
+            self._feed_block(arr[i : i + _BLOCK], lengths[i : i + _BLOCK], t_host[i : i + _BLOCK])
+            for i in range(0, len(arr), _BLOCK)
+        ]
+        return SampleBatch(
+            np.concatenate([p.samples for p in parts]), np.concatenate([p.reports for p in parts])
+        )
 
     def _feed_block(self, arr: np.ndarray, lengths: np.ndarray, t_host: np.ndarray) -> SampleBatch:
         if len(arr) == 0:
@@ -342,8 +414,11 @@ class SampleStream:
         chain = last is not None and last.fmt == 11 and not self._after_reset
         if len(idx):
             sel = slice(None) if len(idx) == len(arr) else idx  # the common case: no gathers
-            for key, col in (("ts", "timestamp_us"), ("fts", "frame_timestamp_us"),
-                             ("tts", "tracking_timestamp_us")):  # fmt: skip
+            for key, col in (
+                ("ts", "timestamp_us"),
+                ("fts", "frame_timestamp_us"),
+                ("tts", "tracking_timestamp_us"),
+            ):
                 v = d[col][sel].astype(np.int64)
                 prev = np.empty_like(v)
                 prev[0] = getattr(last, key + "_raw") if chain else 0
@@ -366,8 +441,11 @@ class SampleStream:
                 j = int(breaks[k]) if k < len(breaks) else total
                 if self._out_samples or self._out_reports:
                     chunks.append(self._flush())
-                chunks.append(self._run_dk2(d[i:j], t_host[i:j], sc[i:j], n[i:j],
-                                            {key: v[i:j] for key, v in deltas.items()}))  # fmt: skip
+                chunks.append(
+                    self._run_dk2(
+                        d[i:j], t_host[i:j], sc[i:j], n[i:j], {key: v[i:j] for key, v in deltas.items()}
+                    )
+                )
                 last_row, i = j - 1, j
                 continue
             if ok[i]:
@@ -388,9 +466,13 @@ class SampleStream:
         chunks = [c for c in chunks if len(c.reports)] or chunks[-1:]
         if len(chunks) == 1:
             return chunks[0]
-        return SampleBatch(np.concatenate([c.samples for c in chunks]), np.concatenate([c.reports for c in chunks]))
+        return SampleBatch(
+            np.concatenate([c.samples for c in chunks]), np.concatenate([c.reports for c in chunks])
+        )
 
-    def _run_dk2(self, d: np.ndarray, t_host: np.ndarray, sc: np.ndarray, n: np.ndarray, deltas: dict) -> SampleBatch:
+    def _run_dk2(
+        self, d: np.ndarray, t_host: np.ndarray, sc: np.ndarray, n: np.ndarray, deltas: dict
+    ) -> SampleBatch:
         """A run of ordinary DK2 reports, each the exact successor of the one before (no gap, no anomaly)."""
         last, t0 = self._last, self._t0_us
         m = len(d)
@@ -447,10 +529,19 @@ class SampleStream:
         st.dropped_samples += int((n[many] - 2).sum())
         e = d[-1]
         self._fc, self._tc = (int(e["frame_count"]), int(fc_u[-1])), (int(e["tracking_count"]), int(tc_u[-1]))
-        self._last = _Last(fmt=11, n=int(n[-1]), sc_raw=int(e["sample_count"]), sc_u=int(sc_u[-1]),
-                           ts_raw=int(e["timestamp_us"]), ts_u=int(ts_u[-1]), fts_raw=int(e["frame_timestamp_us"]),
-                           fts_u=int(fts_u[-1]), tts_raw=int(e["tracking_timestamp_us"]), tts_u=int(tts_u[-1]),
-                           t_host=float(t_host[-1]))  # fmt: skip
+        self._last = _Last(
+            fmt=11,
+            n=int(n[-1]),
+            sc_raw=int(e["sample_count"]),
+            sc_u=int(sc_u[-1]),
+            ts_raw=int(e["timestamp_us"]),
+            ts_u=int(ts_u[-1]),
+            fts_raw=int(e["frame_timestamp_us"]),
+            fts_u=int(fts_u[-1]),
+            tts_raw=int(e["tracking_timestamp_us"]),
+            tts_u=int(tts_u[-1]),
+            t_host=float(t_host[-1]),
+        )
         self._ooo_run, self._end_us = 0, int(ts_u[-1])
         return SampleBatch(out, rep)
 
@@ -491,14 +582,21 @@ def _prev_valid(ok: np.ndarray, i: int) -> int:
 def _row_report(row: np.void) -> TrackerReport:
     """A TrackerReport from one decoded row (same values as the scalar decoder would give)."""
     return TrackerReport(
-        command_id=int(row["command_id"]), num_samples=int(row["num_samples"]),
-        sample_count=int(row["sample_count"]), temperature_c=float(row["temperature_c"]),
-        timestamp_us=int(row["timestamp_us"]), accel=tuple(map(tuple, row["accel"].tolist())),
-        gyro=tuple(map(tuple, row["gyro"].tolist())), mag=tuple(row["mag"].tolist()),
-        frame_count=int(row["frame_count"]), frame_timestamp_us=int(row["frame_timestamp_us"]),
-        frame_id=int(row["frame_id"]), tracking_pattern=int(row["tracking_pattern"]),
-        tracking_count=int(row["tracking_count"]), tracking_timestamp_us=int(row["tracking_timestamp_us"]),
-    )  # fmt: skip
+        command_id=int(row["command_id"]),
+        num_samples=int(row["num_samples"]),
+        sample_count=int(row["sample_count"]),
+        temperature_c=float(row["temperature_c"]),
+        timestamp_us=int(row["timestamp_us"]),
+        accel=tuple(map(tuple, row["accel"].tolist())),
+        gyro=tuple(map(tuple, row["gyro"].tolist())),
+        mag=tuple(row["mag"].tolist()),
+        frame_count=int(row["frame_count"]),
+        frame_timestamp_us=int(row["frame_timestamp_us"]),
+        frame_id=int(row["frame_id"]),
+        tracking_pattern=int(row["tracking_pattern"]),
+        tracking_count=int(row["tracking_count"]),
+        tracking_timestamp_us=int(row["tracking_timestamp_us"]),
+    )
 
 
 def _error_detail(kind: str, row: np.ndarray, length: int) -> str:

@@ -46,15 +46,48 @@ TRACKER_DTYPE = np.dtype(
 # Byte layout of report 11 (§2.1) as a structured view; triplets as big-endian words.
 _WIRE = np.dtype(
     {
-        "names": ["report_id", "command_id", "num_samples", "sample_count", "temperature", "timestamp_us",
-                  "a0", "g0", "a1", "g1", "mag", "frame_count", "frame_timestamp_us", "frame_id",
-                  "tracking_pattern", "tracking_count", "tracking_timestamp_us"],
-        "formats": ["u1", "<u2", "u1", "<u2", "<i2", "<u4", ">u8", ">u8", ">u8", ">u8", ("<i2", (3,)), "<u2",
-                    "<u4", "u1", "u1", "<u2", "<u4"],
+        "names": [
+            "report_id",
+            "command_id",
+            "num_samples",
+            "sample_count",
+            "temperature",
+            "timestamp_us",
+            "a0",
+            "g0",
+            "a1",
+            "g1",
+            "mag",
+            "frame_count",
+            "frame_timestamp_us",
+            "frame_id",
+            "tracking_pattern",
+            "tracking_count",
+            "tracking_timestamp_us",
+        ],
+        "formats": [
+            "u1",
+            "<u2",
+            "u1",
+            "<u2",
+            "<i2",
+            "<u4",
+            ">u8",
+            ">u8",
+            ">u8",
+            ">u8",
+            ("<i2", (3,)),
+            "<u2",
+            "<u4",
+            "u1",
+            "u1",
+            "<u2",
+            "<u4",
+        ],
         "offsets": [0, 1, 3, 4, 6, 8, 12, 20, 28, 36, 44, 50, 52, 56, 57, 58, 60],
         "itemsize": REPORT_SIZE,
     }
-)  # fmt: skip
+)
 
 
 def _unpack21(words: np.ndarray, out: np.ndarray) -> None:
@@ -100,9 +133,18 @@ def decode_tracker_array(buf: np.ndarray | list[bytes], lengths: np.ndarray | No
         buf = np.ascontiguousarray(buf[:, :REPORT_SIZE])
     wire = buf.view(_WIRE).reshape(len(buf))
     out = np.empty(len(buf), TRACKER_DTYPE)
-    for name in ("command_id", "num_samples", "sample_count", "timestamp_us", "frame_count",
-                 "frame_timestamp_us", "frame_id", "tracking_pattern", "tracking_count",
-                 "tracking_timestamp_us"):  # fmt: skip
+    for name in (
+        "command_id",
+        "num_samples",
+        "sample_count",
+        "timestamp_us",
+        "frame_count",
+        "frame_timestamp_us",
+        "frame_id",
+        "tracking_pattern",
+        "tracking_count",
+        "tracking_timestamp_us",
+    ):
         out[name] = wire[name]
     out["temperature_raw"] = wire["temperature"]
     np.divide(wire["temperature"], 100.0, out=out["temperature_c"])

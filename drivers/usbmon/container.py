@@ -125,7 +125,12 @@ def load_bytes(path: str | Path) -> tuple[bytes, bool, list[tuple[int, str]]]:
             errors.append((pos, f"gzip data corrupt near compressed byte offset {pos}: {exc}"))
             break
         if not d.eof:
-            errors.append((len(raw), f"gzip stream truncated at compressed byte offset {len(raw)} (member started at {start})"))
+            errors.append(
+                (
+                    len(raw),
+                    f"gzip stream truncated at compressed byte offset {len(raw)} (member started at {start})",
+                )
+            )
             break
         pos = len(raw) - len(d.unused_data)
         if not raw[pos:].startswith(GZIP_MAGIC):
@@ -150,7 +155,9 @@ def read_packets(path: str | Path) -> RawPackets:
     elif not buf and errors:
         res = RawPackets(buf, "unknown", compressed, [], *_Cols().result())
     else:
-        raise ValueError(f"{path}: not a pcap or pcapng capture (starts with {buf[:8].hex(' ') or 'nothing'})")
+        raise ValueError(
+            f"{path}: not a pcap or pcapng capture (starts with {buf[:8].hex(' ') or 'nothing'})"
+        )
     res.compressed = compressed
     # A gzip error explains the pcap-level truncation that follows it, so it goes first.
     res.errors = errors + res.errors
@@ -183,14 +190,23 @@ def _walk_pcap(buf: bytes) -> RawPackets:
     off, end = 24, len(buf)
     while off < end:
         if end - off < 16:
-            errors.append((off, f"pcap record header truncated at byte offset {off} ({end - off} of 16 bytes)"))
+            errors.append(
+                (off, f"pcap record header truncated at byte offset {off} ({end - off} of 16 bytes)")
+            )
             break
         sec, frac, incl, _orig = rec.unpack_from(buf, off)
         if incl > 0x4000000:
-            errors.append((off, f"corrupt pcap record at byte offset {off}: captured length {incl} is impossible"))
+            errors.append(
+                (off, f"corrupt pcap record at byte offset {off}: captured length {incl} is impossible")
+            )
             break
         if off + 16 + incl > end:
-            errors.append((off, f"pcap record truncated at byte offset {off} (needs {16 + incl} bytes, {end - off} left)"))
+            errors.append(
+                (
+                    off,
+                    f"pcap record truncated at byte offset {off} (needs {16 + incl} bytes, {end - off} left)",
+                )
+            )
             break
         cols.add(off + 16, incl, 0, sec * 1_000_000_000 + frac * frac_scale, off)
         off += 16 + incl
@@ -207,7 +223,9 @@ def _walk_pcapng(buf: bytes) -> RawPackets:
     off, end = 0, len(buf)
     while off < end:
         if end - off < 12:
-            errors.append((off, f"pcapng block truncated at byte offset {off} ({end - off} bytes left, 12 needed)"))
+            errors.append(
+                (off, f"pcapng block truncated at byte offset {off} ({end - off} bytes left, 12 needed)")
+            )
             break
         btype = struct.unpack_from("<I", buf, off)[0]
         if btype == PCAPNG_SHB:
@@ -220,19 +238,33 @@ def _walk_pcapng(buf: bytes) -> RawPackets:
             elif bom == b"\x1a\x2b\x3c\x4d":
                 e = ">"
             else:
-                errors.append((off, f"corrupt pcapng section header at byte offset {off}: bad byte-order magic {bom.hex()}"))
+                errors.append(
+                    (
+                        off,
+                        f"corrupt pcapng section header at byte offset {off}: bad byte-order magic {bom.hex()}",
+                    )
+                )
                 break
             section = []
         blen = struct.unpack_from(e + "I", buf, off + 4)[0]
         if blen < 12 or blen % 4:
-            errors.append((off, f"corrupt pcapng block at byte offset {off}: length {blen} (type {btype:#x})"))
+            errors.append(
+                (off, f"corrupt pcapng block at byte offset {off}: length {blen} (type {btype:#x})")
+            )
             break
         if off + blen > end:
-            errors.append((off, f"pcapng block truncated at byte offset {off} (type {btype:#x} needs {blen} bytes, {end - off} left)"))
+            errors.append(
+                (
+                    off,
+                    f"pcapng block truncated at byte offset {off} (type {btype:#x} needs {blen} bytes, {end - off} left)",
+                )
+            )
             break
         btype = struct.unpack_from(e + "I", buf, off)[0]
         if struct.unpack_from(e + "I", buf, off + blen - 4)[0] != blen:
-            errors.append((off, f"corrupt pcapng block at byte offset {off}: trailing length does not match {blen}"))
+            errors.append(
+                (off, f"corrupt pcapng block at byte offset {off}: trailing length does not match {blen}")
+            )
             break
         if btype == PCAPNG_EPB:
             n = _epb_run(buf, off, blen, e, section, ifcs, cols) if blen >= 32 else 0
@@ -244,7 +276,9 @@ def _walk_pcapng(buf: bytes) -> RawPackets:
                 break
             ifid, tsh, tsl, cap, _orig = struct.unpack_from(e + "IIIII", buf, off + 8)
             if ifid >= len(section) or 28 + cap > blen - 4:
-                errors.append((off, f"corrupt pcapng packet block at byte offset {off}: interface {ifid}, length {cap}"))
+                errors.append(
+                    (off, f"corrupt pcapng packet block at byte offset {off}: interface {ifid}, length {cap}")
+                )
                 break
             gi = section[ifid]
             cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), off)
@@ -354,4 +388,3 @@ def gather_rows(buf: bytes, offsets: np.ndarray, width: int) -> np.ndarray:
         ok = idx < total
         out[rest] = np.where(ok, raw[np.where(ok, idx, 0)], 0)
     return out
-

@@ -64,7 +64,12 @@ def header_dtype(byteorder: str = "<", linktype: int = LINKTYPE_USB_LINUX_MMAPPE
         ("setup", "u1", (8,)),
     ]
     if linktype == LINKTYPE_USB_LINUX_MMAPPED:
-        fields += [("interval", e + "i4"), ("start_frame", e + "i4"), ("xfer_flags", e + "u4"), ("ndesc", e + "u4")]
+        fields += [
+            ("interval", e + "i4"),
+            ("start_frame", e + "i4"),
+            ("xfer_flags", e + "u4"),
+            ("ndesc", e + "u4"),
+        ]
     dt = np.dtype(fields)
     assert dt.itemsize == HEADER_LEN[linktype]
     return dt

@@ -128,9 +128,22 @@ class Capture:
         bus = self.in_bus if self.in_bus is not None else np.zeros(self.n_in, np.int64)
         dev = self.in_dev if self.in_dev is not None else np.zeros(self.n_in, np.int64)
         ins = [
-            UsbPacket(int(t) * 1e-9, "in", self.in_payload(i), self._buf[int(o)] if n else None, int(bus[i]), int(dev[i]),
-                      IN_ENDPOINT, 0, int(b), None, int(t))
-            for i, (t, o, n, b) in enumerate(zip(self.in_t_ns, self.in_offset, self.in_len, self.in_block, strict=True))
+            UsbPacket(
+                int(t) * 1e-9,
+                "in",
+                self.in_payload(i),
+                self._buf[int(o)] if n else None,
+                int(bus[i]),
+                int(dev[i]),
+                IN_ENDPOINT,
+                0,
+                int(b),
+                None,
+                int(t),
+            )
+            for i, (t, o, n, b) in enumerate(
+                zip(self.in_t_ns, self.in_offset, self.in_len, self.in_block, strict=True)
+            )
         ]
         merged = ins + self.features
         merged.sort(key=lambda p: p.offset)
@@ -182,7 +195,11 @@ def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndar
         idx = np.nonzero(sel)[0]
         if not len(idx):
             continue
-        hdr = gather_rows(raw.buf, raw.offset[idx], hl).view(h.header_dtype(ifc.byteorder, ifc.linktype)).reshape(-1)
+        hdr = (
+            gather_rows(raw.buf, raw.offset[idx], hl)
+            .view(h.header_dtype(ifc.byteorder, ifc.linktype))
+            .reshape(-1)
+        )
         for name in ("urb_id", "urb_type", "xfer", "ep", "dev", "bus", "flag_setup", "status", "setup"):
             cols[name][idx] = hdr[name]
         cols["data_off"][idx] = raw.offset[idx] + hl
@@ -209,7 +226,12 @@ def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, 
             pending[key] = c["setup"][i]
         elif c["urb_type"][i] == h.URB_COMPLETE and key in pending:
             s = pending.pop(key)
-            if s[0] == h.REQTYPE_STD_DEVICE_IN and s[1] == h.GET_DESCRIPTOR and s[3] == h.DESCRIPTOR_DEVICE and c["data_len"][i] >= 12:
+            if (
+                s[0] == h.REQTYPE_STD_DEVICE_IN
+                and s[1] == h.GET_DESCRIPTOR
+                and s[3] == h.DESCRIPTOR_DEVICE
+                and c["data_len"][i] >= 12
+            ):
                 o = int(c["data_off"][i])
                 vid = int.from_bytes(raw.buf[o + 8 : o + 10], "little")
                 pid = int.from_bytes(raw.buf[o + 10 : o + 12], "little")
@@ -236,7 +258,10 @@ def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, 
         return order, note if len(order) > 1 else None
     best = max(spans, key=lambda k: score.get(k, 0))
     others = ", ".join(f"{b}:{d}" for b, d in order if (b, d) != best)
-    return [best], f"several DK2s streamed at the same time; using {best[0]}:{best[1]} (also {others}; --device picks one)"
+    return (
+        [best],
+        f"several DK2s streamed at the same time; using {best[0]}:{best[1]} (also {others}; --device picks one)",
+    )
 
 
 def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None) -> Capture:
@@ -292,7 +317,11 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
     counts.foreign_urbs = int((c["valid"] & ~mine).sum())
     sel_in = mine & is_in
     ins = np.nonzero(sel_in)[0]
-    counts.in_errors = int((mine & (c["xfer"] == h.XFER_INTERRUPT) & (c["urb_type"] == h.URB_COMPLETE) & (c["status"] != 0)).sum())
+    counts.in_errors = int(
+        (
+            mine & (c["xfer"] == h.XFER_INTERRUPT) & (c["urb_type"] == h.URB_COMPLETE) & (c["status"] != 0)
+        ).sum()
+    )
     # Control transfers: pair submits (setup, OUT data) with completions (status, IN data).
     features: list[UsbPacket] = []
     pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, np.ndarray]] = {}
@@ -305,11 +334,26 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
         if c["urb_type"][i] == h.URB_SUBMIT and c["flag_setup"][i] == h.SETUP_PRESENT:
             s = c["setup"][i]
             w_value = int(s[2]) | int(s[3]) << 8
-            if s[1] in (h.HID_GET_REPORT, h.HID_SET_REPORT) and (w_value >> 8) == h.REPORT_TYPE_FEATURE and s[0] & 0x60 == 0x20:
+            if (
+                s[1] in (h.HID_GET_REPORT, h.HID_SET_REPORT)
+                and (w_value >> 8) == h.REPORT_TYPE_FEATURE
+                and s[0] & 0x60 == 0x20
+            ):
                 pkt = None
                 if s[1] == h.HID_SET_REPORT:
-                    pkt = UsbPacket(t_ns * 1e-9, "set", raw.buf[o : o + n], w_value & 0xFF, bus, dev,
-                                    int(c["ep"][i]), 0, int(raw.block_offset[i]), bytes(s), t_ns)
+                    pkt = UsbPacket(
+                        t_ns * 1e-9,
+                        "set",
+                        raw.buf[o : o + n],
+                        w_value & 0xFF,
+                        bus,
+                        dev,
+                        int(c["ep"][i]),
+                        0,
+                        int(raw.block_offset[i]),
+                        bytes(s),
+                        t_ns,
+                    )
                     features.append(pkt)
                 pending[uid] = (w_value & 0xFF, pkt, s)
             else:
@@ -324,8 +368,21 @@ def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None)
             if pkt is not None:  # SET completion: only its status matters
                 pkt.status = status
             elif rid >= 0:
-                features.append(UsbPacket(t_ns * 1e-9, "get", raw.buf[o : o + n], rid, bus, dev,
-                                          int(c["ep"][i]), status, int(raw.block_offset[i]), bytes(s), t_ns))
+                features.append(
+                    UsbPacket(
+                        t_ns * 1e-9,
+                        "get",
+                        raw.buf[o : o + n],
+                        rid,
+                        bus,
+                        dev,
+                        int(c["ep"][i]),
+                        status,
+                        int(raw.block_offset[i]),
+                        bytes(s),
+                        t_ns,
+                    )
+                )
     counts.other_control = other
     counts.submit_only = int((mine & ~sel_in & (c["xfer"] == h.XFER_INTERRUPT)).sum()) - counts.in_errors
     return Capture(

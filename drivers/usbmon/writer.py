@@ -107,7 +107,9 @@ class CaptureWriter:
         self._closed = False
         try:
             raw = open(self.path, "wb")
-            self._fh: io.BufferedIOBase = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if self.path.suffix == ".gz" else raw
+            self._fh: io.BufferedIOBase = (
+                gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if self.path.suffix == ".gz" else raw
+            )
             self._raw = raw
             self._write_file_header(comment)
         except OSError as exc:
@@ -141,7 +143,9 @@ class CaptureWriter:
                 sec, frac = divmod(ts, 1_000_000_000 // self.ts_div)
                 self._fh.write(struct.pack(e + "IIII", sec, frac, len(packet), len(packet)) + packet)
             else:
-                body = struct.pack(e + "IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, len(packet), len(packet)) + packet
+                body = (
+                    struct.pack(e + "IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, len(packet), len(packet)) + packet
+                )
                 self._fh.write(_block(PCAPNG_EPB, body, e))
         except OSError as exc:
             raise CaptureWriteError(f"writing capture {self.path} failed: {exc.strerror or exc}") from exc
@@ -177,7 +181,11 @@ class CaptureWriter:
             self._urb_id += 0x40
             urb_id = self._urb_id
         if flag_data is None:
-            flag_data = h.DATA_PRESENT if data else (h.DATA_IN_PENDING if (ep & 0x80 and urb_type == h.URB_SUBMIT) else h.DATA_OUT_DONE)
+            flag_data = (
+                h.DATA_PRESENT
+                if data
+                else (h.DATA_IN_PENDING if (ep & 0x80 and urb_type == h.URB_SUBMIT) else h.DATA_OUT_DONE)
+            )
         hdr = h.pack_header(
             urb_id=urb_id,
             urb_type=urb_type,
@@ -207,49 +215,84 @@ class CaptureWriter:
         t0 = max(0, t_ns - 4000)
         for kind, desc in ((h.DESCRIPTOR_DEVICE, device_descriptor()), (2, configuration_descriptor())):
             setup = h.setup_packet(h.REQTYPE_STD_DEVICE_IN, h.GET_DESCRIPTOR, kind << 8, 0, len(desc))
-            uid = self.write_urb(t0, urb_type=h.URB_SUBMIT, xfer=h.XFER_CONTROL, ep=0x80, setup=setup, length=len(desc))
-            self.write_urb(t0 + 1000, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x80, data=desc, urb_id=uid)
+            uid = self.write_urb(
+                t0, urb_type=h.URB_SUBMIT, xfer=h.XFER_CONTROL, ep=0x80, setup=setup, length=len(desc)
+            )
+            self.write_urb(
+                t0 + 1000, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x80, data=desc, urb_id=uid
+            )
             t0 += 2000
 
     def write_in(self, t: float | None = None, data: bytes = b"", *, t_ns: int | None = None) -> None:
         """An interrupt IN report (the completion URB on ep 0x81 with its data)."""
         ns = self._ns(t, t_ns)
         self._maybe_descriptor(ns)
-        self.write_urb(ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, data=data, interval=1)
+        self.write_urb(
+            ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, data=data, interval=1
+        )
         self.counts["in"] += 1
 
     def write_in_error(self, t: float | None = None, status: int = -19, *, t_ns: int | None = None) -> None:
         """A failed interrupt IN completion (no data), as usbmon logs an unplug: -19 ENODEV, -71 EPROTO,
         -108 ESHUTDOWN. Readers count these (``CaptureCounts.in_errors``); they mark where the link broke."""
         ns = self._ns(t, t_ns)
-        self.write_urb(ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, status=status, interval=1)
+        self.write_urb(
+            ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=IN_ENDPOINT, status=status, interval=1
+        )
         self.counts["in_errors"] = self.counts.get("in_errors", 0) + 1
 
     def write_get(
-        self, t: float | None = None, report_id: int = 0, data: bytes = b"", *, t_ns: int | None = None, status: int = 0
+        self,
+        t: float | None = None,
+        report_id: int = 0,
+        data: bytes = b"",
+        *,
+        t_ns: int | None = None,
+        status: int = 0,
     ) -> None:
         """A feature GET: submit (setup) and completion (data) 100 us apart, completion at ``t``."""
         ns = self._ns(t, t_ns)
         self._maybe_descriptor(ns - 100_000)
         setup = h.setup_packet(
-            h.REQTYPE_CLASS_IFACE_IN, h.HID_GET_REPORT, (h.REPORT_TYPE_FEATURE << 8) | report_id, 0, max(len(data), 1)
+            h.REQTYPE_CLASS_IFACE_IN,
+            h.HID_GET_REPORT,
+            (h.REPORT_TYPE_FEATURE << 8) | report_id,
+            0,
+            max(len(data), 1),
         )
         uid = self.write_urb(
-            ns - 100_000, urb_type=h.URB_SUBMIT, xfer=h.XFER_CONTROL, ep=0x80, setup=setup, length=max(len(data), 1)
+            ns - 100_000,
+            urb_type=h.URB_SUBMIT,
+            xfer=h.XFER_CONTROL,
+            ep=0x80,
+            setup=setup,
+            length=max(len(data), 1),
         )
-        self.write_urb(ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x80, data=data, urb_id=uid, status=status)
+        self.write_urb(
+            ns, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x80, data=data, urb_id=uid, status=status
+        )
         self.counts["get"] += 1
 
-    def write_set(self, t: float | None = None, data: bytes = b"", *, t_ns: int | None = None, status: int = 0) -> None:
+    def write_set(
+        self, t: float | None = None, data: bytes = b"", *, t_ns: int | None = None, status: int = 0
+    ) -> None:
         """A feature SET: submit with setup + data at ``t``, completion (no data) 100 us later."""
         if not data:
             raise ValueError("a SET needs data (data[0] is the report id)")
         ns = self._ns(t, t_ns)
         self._maybe_descriptor(ns)
-        setup = h.setup_packet(h.REQTYPE_CLASS_IFACE_OUT, h.HID_SET_REPORT, (h.REPORT_TYPE_FEATURE << 8) | data[0], 0, len(data))
+        setup = h.setup_packet(
+            h.REQTYPE_CLASS_IFACE_OUT, h.HID_SET_REPORT, (h.REPORT_TYPE_FEATURE << 8) | data[0], 0, len(data)
+        )
         uid = self.write_urb(ns, urb_type=h.URB_SUBMIT, xfer=h.XFER_CONTROL, ep=0x00, setup=setup, data=data)
         self.write_urb(
-            ns + 100_000, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x00, length=len(data), urb_id=uid, status=status
+            ns + 100_000,
+            urb_type=h.URB_COMPLETE,
+            xfer=h.XFER_CONTROL,
+            ep=0x00,
+            length=len(data),
+            urb_id=uid,
+            status=status,
         )
         self.counts["set"] += 1
 

@@ -538,19 +538,28 @@ def markdown(results: dict) -> str:
         names = list(broad[trials[0]])
         lines.append("## BROAD accuracy (total RMSE °, heading/inclination in brackets; movement phase)\n")
         lines.append(f"Data: {ev.BROAD_ATTRIBUTION}. 6D rows: constant heading offset removed.\n")
-        header = ["estimator", *(t[:2] + " " + t[3:].split("_")[0] for t in trials), "mean",
-                  "mean disturbed (30, 32)", "CPU µs/sample"]
+        header = [
+            "estimator",
+            *(t[:2] + " " + t[3:].split("_")[0] for t in trials),
+            "mean",
+            "mean disturbed (30, 32)",
+            "CPU µs/sample",
+        ]
         rows = []
         for e in names:
             s = summ[e]
-            rows.append([
-                e,
-                *(f"{_fmt(broad[t][e]['total'])} ({_fmt(broad[t][e]['heading'])}/{_fmt(broad[t][e]['inclination'])})"
-                  for t in trials),
-                f"**{_fmt(s['mean_total'])}** ({_fmt(s['mean_heading'])}/{_fmt(s['mean_inclination'])})",
-                _fmt(s["mean_total_disturbed"]),
-                _fmt(s["cpu_us_per_sample"]),
-            ])  # fmt: skip
+            rows.append(
+                [
+                    e,
+                    *(
+                        f"{_fmt(broad[t][e]['total'])} ({_fmt(broad[t][e]['heading'])}/{_fmt(broad[t][e]['inclination'])})"
+                        for t in trials
+                    ),
+                    f"**{_fmt(s['mean_total'])}** ({_fmt(s['mean_heading'])}/{_fmt(s['mean_inclination'])})",
+                    _fmt(s["mean_total_disturbed"]),
+                    _fmt(s["cpu_us_per_sample"]),
+                ]
+            )
         lines += _table(header, rows)
         if "measured_default_mode" in summ:
             lines.append(
@@ -562,8 +571,16 @@ def markdown(results: dict) -> str:
         lines.append("## Synthetic 1 kHz head motion, exact truth (RMSE °, after 3 s)\n")
         lines += _table(
             ["estimator", "total", "heading", "inclination", "CPU µs/sample"],
-            ([e, _fmt(r["total"], 3), _fmt(r["heading"], 3), _fmt(r["inclination"], 3), _fmt(r["cpu_us_per_sample"])]
-             for e, r in syn.items()),
+            (
+                [
+                    e,
+                    _fmt(r["total"], 3),
+                    _fmt(r["heading"], 3),
+                    _fmt(r["inclination"], 3),
+                    _fmt(r["cpu_us_per_sample"]),
+                ]
+                for e, r in syn.items()
+            ),
         )
         lines.append("")
     pred = results.get("prediction")
@@ -578,8 +595,10 @@ def markdown(results: dict) -> str:
             lines.append(f"{label}:\n")
             hs = tab["horizon_ms"]
             pick = [k for k, h in enumerate(hs) if k % max(1, len(hs) // 8) == 0 or k == len(hs) - 1]
-            lines += _table(["horizon ms", *PRED_METHODS],
-                            ([f"{hs[k]:.1f}", *(_fmt(tab[m][k], 2) for m in PRED_METHODS)] for k in pick))
+            lines += _table(
+                ["horizon ms", *PRED_METHODS],
+                ([f"{hs[k]:.1f}", *(_fmt(tab[m][k], 2) for m in PRED_METHODS)] for k in pick),
+            )
             lines.append("")
     capr = results.get("broad_capture")
     if capr:
@@ -591,8 +610,10 @@ def markdown(results: dict) -> str:
         )
         lines += _table(
             ["trial", "6D incl", "6D heading", "9D incl", "9D heading"],
-            ([t, *(_fmt(r[mode][k]) for mode in ("6d", "9d") for k in ("inclination", "heading"))]
-             for t, r in capr.items()),
+            (
+                [t, *(_fmt(r[mode][k]) for mode in ("6d", "9d") for k in ("inclination", "heading"))]
+                for t, r in capr.items()
+            ),
         )
         lines.append("")
     ext = results.get("extreme")
@@ -617,9 +638,15 @@ def markdown(results: dict) -> str:
     thr = results.get("throughput")
     if thr:
         lines.append("## Replay-path throughput (synthetic DK2 capture, ReplaySource speed 0)\n")
-        keys = ("decode_plus_fusion_samples_per_s", "fusion_only_samples_per_s", "with_trace_csv_samples_per_s")
-        lines += _table(["mode", "decode+fusion samples/s", "fusion only", "with CSV trace"],
-                        ([mode, *(f"{r[k]:,.0f}" for k in keys)] for mode, r in thr.items()))
+        keys = (
+            "decode_plus_fusion_samples_per_s",
+            "fusion_only_samples_per_s",
+            "with_trace_csv_samples_per_s",
+        )
+        lines += _table(
+            ["mode", "decode+fusion samples/s", "fusion only", "with CSV trace"],
+            ([mode, *(f"{r[k]:,.0f}" for k in keys)] for mode, r in thr.items()),
+        )
     return "\n".join(lines) + "\n"
 
 

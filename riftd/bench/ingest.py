@@ -29,7 +29,9 @@ def add_parser(bsub):
     p.add_argument("capture", nargs="?", help="pcapng/pcap capture (default: a synthetic 60 s capture)")
     p.add_argument("--seconds", type=float, default=60.0, help="length of the synthetic capture (default 60)")
     p.add_argument("--repeat", type=int, default=5, help="runs per figure; the best is reported (default 5)")
-    p.add_argument("--scalar-reports", type=int, default=20000, help="reports timed on the scalar path (default 20000)")
+    p.add_argument(
+        "--scalar-reports", type=int, default=20000, help="reports timed on the scalar path (default 20000)"
+    )
     p.add_argument("--json", metavar="OUT", help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -96,7 +98,11 @@ def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
         "scalar_reports_timed": k,
         "repeat": repeat,
         "target_samples_per_s": TARGET,
-        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+        },
     }
 
 
@@ -113,7 +119,9 @@ def run(args) -> int:
 
             path = Path(tmp) / "bench.pcapng"
             _progress(f"synthesising a {args.seconds:g} s capture")
-            synth_capture(path, "demo", args.seconds, seed=1, double_every=5, stalls=((args.seconds / 2, 0.05),))
+            synth_capture(
+                path, "demo", args.seconds, seed=1, double_every=5, stalls=((args.seconds / 2, 0.05),)
+            )
         try:
             r = measure(path, args.repeat, args.scalar_reports)
         except Exception as exc:
@@ -125,12 +133,22 @@ def run(args) -> int:
     if not args.capture:
         r["capture"] = f"synthetic {args.seconds:g} s (demo motion, 2-sample reports every 5th, one stall)"
     ok = (r["vectorized_samples_per_s"] or 0) >= TARGET
-    print(f"ingest: {r['reports']} reports, {r['samples']} samples from {r['capture']} ({r['file_bytes'] / 1e6:.1f} MB)")
-    print(f"  vectorized    {r['vectorized_samples_per_s']:>12,.0f} samples/s  (target {TARGET:,.0f}: {'met' if ok else 'NOT met'})")
-    print(f"  end to end    {r['end_to_end_samples_per_s']:>12,.0f} samples/s  (read pcapng + select + decode)")
+    print(
+        f"ingest: {r['reports']} reports, {r['samples']} samples from {r['capture']} ({r['file_bytes'] / 1e6:.1f} MB)"
+    )
+    print(
+        f"  vectorized    {r['vectorized_samples_per_s']:>12,.0f} samples/s  (target {TARGET:,.0f}: {'met' if ok else 'NOT met'})"
+    )
+    print(
+        f"  end to end    {r['end_to_end_samples_per_s']:>12,.0f} samples/s  (read pcapng + select + decode)"
+    )
     print(f"  scalar        {r['scalar_samples_per_s']:>12,.0f} samples/s  (one report at a time)")
-    print(f"  file read     {r['read_reports_per_s']:>12,.0f} reports/s  (pcapng -> report array, no decoding)")
-    print(f"  machine       {r['machine']['platform']}, {r['machine']['cpus']} CPUs, Python {r['machine']['python']}")
+    print(
+        f"  file read     {r['read_reports_per_s']:>12,.0f} reports/s  (pcapng -> report array, no decoding)"
+    )
+    print(
+        f"  machine       {r['machine']['platform']}, {r['machine']['cpus']} CPUs, Python {r['machine']['python']}"
+    )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(r, indent=2))

@@ -26,7 +26,9 @@ def add_parser(bsub):
     p.add_argument("--delays", default="5,13,30", help="injected scan-out delays in ms (default 5,13,30)")
     p.add_argument("--seconds", type=float, default=4.0, help="seconds per delay (default 4)")
     p.add_argument("--synthetic", action="store_true", help="numpy simulation only (no window, no GL)")
-    p.add_argument("--out", metavar="DIR", default="bench-latency", help="report folder (default bench-latency)")
+    p.add_argument(
+        "--out", metavar="DIR", default="bench-latency", help="report folder (default bench-latency)"
+    )
     p.set_defaults(func=run)
 
 
@@ -38,10 +40,16 @@ def _display():
         return
     exe = shutil.which("Xvfb")
     if exe is None:
-        raise SystemExit("riftd bench latency: no display server and no Xvfb (apt-get install xvfb), or use --synthetic")
+        raise SystemExit(
+            "riftd bench latency: no display server and no Xvfb (apt-get install xvfb), or use --synthetic"
+        )
     r, w = os.pipe()
-    proc = subprocess.Popen([exe, "-displayfd", str(w), "-screen", "0", "1024x1024x24", "-nolisten", "tcp"],
-                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [exe, "-displayfd", str(w), "-screen", "0", "1024x1024x24", "-nolisten", "tcp"],
+        pass_fds=(w,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     os.close(w)
     with os.fdopen(r) as f:
         number = f.readline().strip()
@@ -102,27 +110,46 @@ def run(args) -> int:
             try:
                 tex = p.ctx.texture((1920, 1080), 3, np.full((1080, 1920, 3), 90, np.uint8).tobytes())
                 for i, d in enumerate(delays):
-                    print(f"[{i + 1}/{len(delays)}] window loop {d:g} ms for {args.seconds:g} s on {disp} ...",
-                          file=sys.stderr)
+                    print(
+                        f"[{i + 1}/{len(delays)}] window loop {d:g} ms for {args.seconds:g} s on {disp} ...",
+                        file=sys.stderr,
+                    )
                     headset = FakeHeadset(delay_s=d * 1e-3, skew=120e-6)
                     tracker, delivered = latency_loop(p, headset, tex, seconds=args.seconds)
-                    rows.append(_row(d, tracker, {"mode": "window", "delivered": len(delivered),
-                                                  "reports_dropped": headset.dropped,
-                                                  "renderer": p.ctx.info.get("GL_RENDERER")}))
+                    rows.append(
+                        _row(
+                            d,
+                            tracker,
+                            {
+                                "mode": "window",
+                                "delivered": len(delivered),
+                                "reports_dropped": headset.dropped,
+                                "renderer": p.ctx.info.get("GL_RENDERER"),
+                            },
+                        )
+                    )
                     plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
                 tex.release()
             finally:
                 p.close()
-    machine = f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+    machine = (
+        f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+    )
     (out / "latency_bench.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
     print(f"riftd bench latency ({rows[0]['mode'] if rows else '-'}; {machine})")
-    print(f"{'injected':>9} {'matched':>8} {'measured p50':>13} {'max |err|':>10} {'MTP p50':>8} {'MTP p99':>8} {'skew':>8}")
+    print(
+        f"{'injected':>9} {'matched':>8} {'measured p50':>13} {'max |err|':>10} {'MTP p50':>8} {'MTP p99':>8} {'skew':>8}"
+    )
     ok = True
     for r in rows:
         err = r["max_abs_error_ms"]
         ok &= err is not None and err < 1.0
-        print(f"{r['injected_ms']:>7.1f}ms {r['matched']:>8} {r['present_to_vsync_p50_ms'] or float('nan'):>11.3f}ms "
-              f"{err if err is not None else float('nan'):>8.3f}ms {r['motion_to_photon_p50_ms'] or float('nan'):>6.1f}ms "
-              f"{r['motion_to_photon_p99_ms'] or float('nan'):>6.1f}ms {r['skew_ppm'] or 0:>+6.0f}ppm")
-    print(f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'}; report in {out}")
+        print(
+            f"{r['injected_ms']:>7.1f}ms {r['matched']:>8} {r['present_to_vsync_p50_ms'] or float('nan'):>11.3f}ms "
+            f"{err if err is not None else float('nan'):>8.3f}ms {r['motion_to_photon_p50_ms'] or float('nan'):>6.1f}ms "
+            f"{r['motion_to_photon_p99_ms'] or float('nan'):>6.1f}ms {r['skew_ppm'] or 0:>+6.0f}ppm"
+        )
+    print(
+        f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'}; report in {out}"
+    )
     return 0 if ok else 1

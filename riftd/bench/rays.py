@@ -24,8 +24,11 @@ ROWS = {
 
 
 def add_parser(bsub):
-    p = bsub.add_parser("rays", help="ray counts per sampling mode for one stereo frame (GPU-counted)",
-                        description=__doc__.split("\n\n")[1])
+    p = bsub.add_parser(
+        "rays",
+        help="ray counts per sampling mode for one stereo frame (GPU-counted)",
+        description=__doc__.split("\n\n")[1],
+    )
     add_render_options(p)
     p.add_argument("--density", type=float, default=1.0, help="conventional pixel density (default 1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -54,7 +57,10 @@ def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
                 row[f"wall_ms{suffix}"] = round(stats.wall_ms, 1)
                 if progress:
                     progress(f"{key} chroma {chroma}: {stats.rays['primary']:,} rays")
-            row["match"] = row["primary"] == row["analytic_primary"] and row["primary_rgb"] == row["analytic_primary_rgb"]
+            row["match"] = (
+                row["primary"] == row["analytic_primary"]
+                and row["primary_rgb"] == row["analytic_primary_rgb"]
+            )
             out[key] = row
     finally:
         rc.release()
@@ -69,8 +75,10 @@ def format_table(table: dict, scene_name: str) -> str:
         f"{'mode':<16}{'primary':>12}{'x conv':>8}{'primary rgb':>14}{'shadow':>12}{'reflection':>12}{'match':>7}",
     ]
     for key, r in table.items():
-        lines.append(f"{key:<16}{r['primary']:>12,}{r['primary'] / conv:>8.3f}{r['primary_rgb']:>14,}"
-                     f"{r['shadow']:>12,}{r['reflection']:>12,}{'yes' if r['match'] else 'NO':>7}")
+        lines.append(
+            f"{key:<16}{r['primary']:>12,}{r['primary'] / conv:>8.3f}{r['primary_rgb']:>14,}"
+            f"{r['shadow']:>12,}{r['reflection']:>12,}{'yes' if r['match'] else 'NO':>7}"
+        )
     lines.append("")
     lines.append("conventional rgb = off: chromatic aberration is done by the warp's three texture taps.")
     return "\n".join(lines)

@@ -24,19 +24,26 @@ import numpy as np
 from riftd.cli import UserError
 from riftd.commands.render import add_render_options, load_inputs
 
-TARGET_DIRECT_TIME = 0.6   # direct full-panel frame time / conventional at density 1.0
+TARGET_DIRECT_TIME = 0.6  # direct full-panel frame time / conventional at density 1.0
 TARGET_SPARSE_RAYS = 0.35  # adaptive / foveated primary rays / conventional
 TARGET_SPARSE_FLIP = 0.03  # adaptive / foveated FLIP - direct FLIP
 
 
 def add_parser(bsub):
-    p = bsub.add_parser("render", help="error (PSNR/SSIM/FLIP) against run time per sampling mode",
-                        description=__doc__.split("\n\n")[1])
+    p = bsub.add_parser(
+        "render",
+        help="error (PSNR/SSIM/FLIP) against run time per sampling mode",
+        description=__doc__.split("\n\n")[1],
+    )
     add_render_options(p)
     p.add_argument("--out", default="reports/render", help="report folder (default reports/render)")
     p.add_argument("--frames", type=int, help="timing rounds over all configurations (default 3, --quick 1)")
-    p.add_argument("--ref-spp", type=int, default=4, help="reference: N x N stratified samples per pixel (default 4)")
-    p.add_argument("--quick", action="store_true", help="CI-sized: fewer sweep points, 1 frame, 2 x 2 reference")
+    p.add_argument(
+        "--ref-spp", type=int, default=4, help="reference: N x N stratified samples per pixel (default 4)"
+    )
+    p.add_argument(
+        "--quick", action="store_true", help="CI-sized: fewer sweep points, 1 frame, 2 x 2 reference"
+    )
     p.set_defaults(func=run)
 
 
@@ -91,15 +98,18 @@ def measure(ctx, hmd, scene, quick: bool, frames: int, ref_spp: int, progress) -
             rc.update_settings(RenderSettings(**row["settings"]))
             stats = rc.render()
             img = rc.read_image()
-            results.append({
-                **row,
-                "rays": stats.rays,
-                "pixels_reconstructed": stats.pixels_reconstructed,
-                "psnr": round(metrics.psnr(ref, img, mask=mask), 3),
-                "ssim": round(metrics.ssim(ref, img, mask=mask), 4),
-                "flip": round(metrics.flip(ref, img, ppd=10.0, mask=mask), 4),
-                "_wall": [], "_gpu": [],
-            })
+            results.append(
+                {
+                    **row,
+                    "rays": stats.rays,
+                    "pixels_reconstructed": stats.pixels_reconstructed,
+                    "psnr": round(metrics.psnr(ref, img, mask=mask), 3),
+                    "ssim": round(metrics.ssim(ref, img, mask=mask), 4),
+                    "flip": round(metrics.flip(ref, img, ppd=10.0, mask=mask), 4),
+                    "_wall": [],
+                    "_gpu": [],
+                }
+            )
             progress.update(1)
         for i in range(frames):
             progress.set_description(f"timing round {i + 1}/{frames}")
@@ -116,22 +126,34 @@ def measure(ctx, hmd, scene, quick: bool, frames: int, ref_spp: int, progress) -
         r["wall_ms"] = round(min(walls), 2)
         r["wall_ms_median"] = round(statistics.median(walls), 2)
         r["gpu_ms"] = round(min(gpus), 3) if all(math.isfinite(g) for g in gpus) else None
-    return {"reference": {"spp": ref_spp * ref_spp, "chroma": "rgb", "rays": ref_stats.rays,
-                          "wall_ms": round(ref_ms, 1)},
-            "rows": results}
+    return {
+        "reference": {
+            "spp": ref_spp * ref_spp,
+            "chroma": "rgb",
+            "rays": ref_stats.rays,
+            "wall_ms": round(ref_ms, 1),
+        },
+        "rows": results,
+    }
 
 
 def targets(res: dict) -> dict:
     rows = {r["label"]: r for r in res["rows"]}
-    conv = next(r for r in res["rows"] if r["group"] == "conventional" and r["settings"]["density"] == 1.0
-                and r["settings"]["chroma"] == "rgb")
+    conv = next(
+        r
+        for r in res["rows"]
+        if r["group"] == "conventional"
+        and r["settings"]["density"] == 1.0
+        and r["settings"]["chroma"] == "rgb"
+    )
     out = {"baseline": conv["label"]}
     for chroma in ("off", "resample", "rgb"):
         d = rows[f"direct panel {chroma}"]
         out[f"direct_{chroma}_time_ratio"] = round(d["wall_ms"] / conv["wall_ms"], 3)
         out[f"direct_{chroma}_flip_minus_conventional"] = round(d["flip"] - conv["flip"], 4)
-        out[f"direct_{chroma}_meets"] = (d["wall_ms"] / conv["wall_ms"] <= TARGET_DIRECT_TIME
-                                         and d["flip"] < conv["flip"])
+        out[f"direct_{chroma}_meets"] = (
+            d["wall_ms"] / conv["wall_ms"] <= TARGET_DIRECT_TIME and d["flip"] < conv["flip"]
+        )
     for group in ("adaptive", "foveated"):
         for chroma in ("off", "resample", "rgb"):
             r = next(x for x in res["rows"] if x["group"] == group and x["settings"]["chroma"] == chroma)
@@ -139,7 +161,9 @@ def targets(res: dict) -> dict:
             ray_ratio = r["rays"]["primary"] / conv["rays"]["primary"]
             out[f"{group}_{chroma}_ray_ratio"] = round(ray_ratio, 3)
             out[f"{group}_{chroma}_flip_minus_direct"] = round(r["flip"] - d["flip"], 4)
-            out[f"{group}_{chroma}_meets"] = ray_ratio <= TARGET_SPARSE_RAYS and r["flip"] - d["flip"] <= TARGET_SPARSE_FLIP
+            out[f"{group}_{chroma}_meets"] = (
+                ray_ratio <= TARGET_SPARSE_RAYS and r["flip"] - d["flip"] <= TARGET_SPARSE_FLIP
+            )
     gen, allf = rows["direct panel off"], rows["direct panel off, all features compiled"]
     out["generated_vs_all_features_wall_ratio"] = round(gen["wall_ms"] / allf["wall_ms"], 3)
     return out
@@ -152,8 +176,14 @@ def plot(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 5))
-    colours = {"conventional": "tab:red", "direct": "tab:blue", "direct_sdk": "tab:cyan",
-               "adaptive": "tab:green", "foveated": "tab:purple", "shader_all": "tab:gray"}
+    colours = {
+        "conventional": "tab:red",
+        "direct": "tab:blue",
+        "direct_sdk": "tab:cyan",
+        "adaptive": "tab:green",
+        "foveated": "tab:purple",
+        "shader_all": "tab:gray",
+    }
     for group, colour in colours.items():
         rows = [r for r in res["rows"] if r["group"] == group]
         if not rows:
@@ -161,14 +191,24 @@ def plot(res: dict, path: Path) -> None:
         for chroma, marker in (("off", "o"), ("resample", "s"), ("rgb", "^")):
             sel = [r for r in rows if r["settings"].get("chroma", "off") == chroma]
             if sel:
-                ax.scatter([r["wall_ms"] for r in sel], [r["flip"] for r in sel], c=colour, marker=marker,
-                           label=f"{group} ({chroma})")
+                ax.scatter(
+                    [r["wall_ms"] for r in sel],
+                    [r["flip"] for r in sel],
+                    c=colour,
+                    marker=marker,
+                    label=f"{group} ({chroma})",
+                )
         if group == "conventional":
             sel = sorted((r for r in rows if r["settings"]["chroma"] == "rgb"), key=lambda r: r["wall_ms"])
             ax.plot([r["wall_ms"] for r in sel], [r["flip"] for r in sel], c=colour, lw=0.8)
             for r in sel:
-                ax.annotate(f"d={r['settings']['density']:g}", (r["wall_ms"], r["flip"]), fontsize=7,
-                            xytext=(3, 3), textcoords="offset points")
+                ax.annotate(
+                    f"d={r['settings']['density']:g}",
+                    (r["wall_ms"], r["flip"]),
+                    fontsize=7,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                )
     ax.set_xlabel("frame wall time (ms, fastest of the timed frames)")
     ax.set_ylabel(f"FLIP vs {res['reference']['spp']}-spp reference (lower is better)")
     ax.set_title(f"Error vs time, scene {res['scene']} ({res['machine']['renderer']})")
@@ -190,8 +230,11 @@ def report(res: dict) -> str:
         "Errors inside the SDK FOV rectangle (the region every mode displays); FLIP at 10 ppd. "
         f"Times: the fastest of {res['frames']} frame(s) per configuration, taken round-robin after a warm-up "
         "(the machine is shared; medians are in results.json); GPU ms "
-        + ("from timer queries." if res["rows"] and res["rows"][0]["gpu_ms"] is not None
-           else "n/a (the driver's timer queries do not cover compute work)."),
+        + (
+            "from timer queries."
+            if res["rows"] and res["rows"][0]["gpu_ms"] is not None
+            else "n/a (the driver's timer queries do not cover compute work)."
+        ),
         "",
         "| configuration | primary rays | x conv | shadow | reflection | wall ms | GPU ms | PSNR | SSIM | FLIP |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -202,7 +245,8 @@ def report(res: dict) -> str:
         lines.append(
             f"| {r['label']} | {r['rays']['primary']:,} | {r['rays']['primary'] / conv['rays']['primary']:.3f} | "
             f"{r['rays']['shadow']:,} | {r['rays']['reflection']:,} | {r['wall_ms']:.0f} | {gpu} | "
-            f"{r['psnr']:.2f} | {r['ssim']:.4f} | {r['flip']:.4f} |")
+            f"{r['psnr']:.2f} | {r['ssim']:.4f} | {r['flip']:.4f} |"
+        )
     yes = {True: "met", False: "**not met**"}
     lines += [
         "",
@@ -211,18 +255,23 @@ def report(res: dict) -> str:
         f"Baseline: {t['baseline']}.",
         "",
     ]
-    for chroma, what in (("resample", "1 ray per pixel, R/B resampled"), ("off", "no CA correction"),
-                         ("rgb", "3 rays per pixel")):
+    for chroma, what in (
+        ("resample", "1 ray per pixel, R/B resampled"),
+        ("off", "no CA correction"),
+        ("rgb", "3 rays per pixel"),
+    ):
         lines.append(
             f"- Direct full panel, chroma {chroma} ({what}): frame time {t[f'direct_{chroma}_time_ratio']:.3f}x "
             f"conventional (target <= {TARGET_DIRECT_TIME}), FLIP {t[f'direct_{chroma}_flip_minus_conventional']:+.4f} "
-            f"vs conventional (target < 0): {yes[t[f'direct_{chroma}_meets']]}.")
+            f"vs conventional (target < 0): {yes[t[f'direct_{chroma}_meets']]}."
+        )
     for group in ("adaptive", "foveated"):
         for chroma in ("off", "resample", "rgb"):
             lines.append(
                 f"- {group.capitalize()}, chroma {chroma}: {t[f'{group}_{chroma}_ray_ratio']:.3f}x conventional "
                 f"primary rays (target <= {TARGET_SPARSE_RAYS}), FLIP {t[f'{group}_{chroma}_flip_minus_direct']:+.4f} "
-                f"vs direct {chroma} (target <= +{TARGET_SPARSE_FLIP}): {yes[t[f'{group}_{chroma}_meets']]}.")
+                f"vs direct {chroma} (target <= +{TARGET_SPARSE_FLIP}): {yes[t[f'{group}_{chroma}_meets']]}."
+            )
     lines += [
         f"- Scene-generated shader vs every feature compiled in: {t['generated_vs_all_features_wall_ratio']:.3f}x "
         "the frame time.",
@@ -258,9 +307,17 @@ def run(args) -> int:
         res = measure(ctx, hmd, scene, args.quick, frames, ref_spp, bar)
     import os
 
-    res.update(scene=scene.name, frames=frames, quick=args.quick,
-               machine={"renderer": info["GL_RENDERER"], "gl_version": info["GL_VERSION"],
-                        "cpus": os.cpu_count(), "platform": platform.platform()})
+    res.update(
+        scene=scene.name,
+        frames=frames,
+        quick=args.quick,
+        machine={
+            "renderer": info["GL_RENDERER"],
+            "gl_version": info["GL_VERSION"],
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+        },
+    )
     res["targets"] = targets(res)
     (out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     plot(res, out / "error_vs_time.png")

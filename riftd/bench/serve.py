@@ -29,8 +29,12 @@ def add_parser(bsub):
     p.add_argument("--clients", type=int, default=32, help="clients looping pose calls (default 32)")
     p.add_argument("--subscribers", type=int, default=8, help="pose subscribers (default 8)")
     p.add_argument("--rate", type=float, default=1000.0, help="subscription rate in Hz (default 1000)")
-    p.add_argument("--pose-hz", type=float, default=0.0,
-                   help="each client's pose call rate; 0 = back to back, the next as soon as the answer is in (default)")
+    p.add_argument(
+        "--pose-hz",
+        type=float,
+        default=0.0,
+        help="each client's pose call rate; 0 = back to back, the next as soon as the answer is in (default)",
+    )
     p.add_argument("--no-render", action="store_true", help="replay without the raycaster")
     p.add_argument("--capture", help="capture to replay in a loop (default: the bundled demo)")
     p.add_argument("--out", default="reports/bench-serve", help="report folder (default reports/bench-serve)")
@@ -66,8 +70,12 @@ async def _pose_client(path: str, deadline: float, hz: float, lat: list[float], 
 
 async def _subscriber(path: str, rate: float, deadline: float, out: dict[str, Any]) -> None:
     reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
-    writer.write(json.dumps({"jsonrpc": "2.0", "id": 1, "method": "subscribe",
-                             "params": {"topic": "pose", "rate_hz": rate}}).encode() + b"\n")
+    writer.write(
+        json.dumps(
+            {"jsonrpc": "2.0", "id": 1, "method": "subscribe", "params": {"topic": "pose", "rate_hz": rate}}
+        ).encode()
+        + b"\n"
+    )
     first = json.loads(await reader.readline())
     if "error" in first:
         out["error"] = first["error"]
@@ -94,13 +102,17 @@ async def _subscriber(path: str, rate: float, deadline: float, out: dict[str, An
         if msg.get("id") == 2:
             out.update(msg.get("result", {}))
             break
-    out.update(received=n, non_increasing=stale,
-               seconds=(t_last - t_first) if t_first and t_last and t_last > t_first else 0.0)
+    out.update(
+        received=n,
+        non_increasing=stale,
+        seconds=(t_last - t_first) if t_first and t_last and t_last > t_first else 0.0,
+    )
     writer.close()
 
 
 def _load_process(kind: str, path: str, n: int, seconds: float, rate: float, q: Any) -> None:
     """``rate``: the subscription rate for subscribers, the per-client call rate for pose clients."""
+
     async def main() -> dict[str, Any]:
         deadline = time.perf_counter() + seconds
         if kind == "pose":
@@ -109,9 +121,15 @@ def _load_process(kind: str, path: str, n: int, seconds: float, rate: float, q: 
             t0 = time.perf_counter()
             await asyncio.gather(*(_pose_client(path, deadline, rate, lat, errors) for _ in range(n)))
             # Summarised here: shipping every latency back would grow the daemon's memory being measured.
-            return {"n": len(lat), "p50": _percentile(lat, 50), "p99": _percentile(lat, 99),
-                    "max": max(lat) if lat else float("nan"), "errors": errors[:10], "n_errors": len(errors),
-                    "seconds": time.perf_counter() - t0}
+            return {
+                "n": len(lat),
+                "p50": _percentile(lat, 50),
+                "p99": _percentile(lat, 99),
+                "max": max(lat) if lat else float("nan"),
+                "errors": errors[:10],
+                "n_errors": len(errors),
+                "seconds": time.perf_counter() - t0,
+            }
         outs: list[dict[str, Any]] = [{} for _ in range(n)]
         await asyncio.gather(*(_subscriber(path, rate, deadline, o) for o in outs))
         return {"subscribers": outs}
@@ -154,7 +172,7 @@ class _Histogram:
         for k, c in enumerate(self.bins):
             seen += c
             if seen >= want and c:
-                return self.LO * self.STEP ** k
+                return self.LO * self.STEP**k
         return float("nan")
 
 
@@ -186,9 +204,11 @@ def run(args) -> int:
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock)
     server.handle_times = _Histogram()
-    print(f"bench serve: replaying {capture.name} in a loop, rendering {'on' if render else 'off'}; "
-          f"{args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for {args.seconds:g} s",
-          file=sys.stderr)
+    print(
+        f"bench serve: replaying {capture.name} in a loop, rendering {'on' if render else 'off'}; "
+        f"{args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for {args.seconds:g} s",
+        file=sys.stderr,
+    )
     pipeline.start()
     server.start()
     try:
@@ -205,9 +225,19 @@ def run(args) -> int:
         q = ctx.Queue()
         procs = []
         if args.clients:
-            procs.append(ctx.Process(target=_load_process, args=("pose", str(sock), args.clients, args.seconds, args.pose_hz, q)))
+            procs.append(
+                ctx.Process(
+                    target=_load_process,
+                    args=("pose", str(sock), args.clients, args.seconds, args.pose_hz, q),
+                )
+            )
         if args.subscribers:
-            procs.append(ctx.Process(target=_load_process, args=("sub", str(sock), args.subscribers, args.seconds, args.rate, q)))
+            procs.append(
+                ctx.Process(
+                    target=_load_process,
+                    args=("sub", str(sock), args.subscribers, args.seconds, args.rate, q),
+                )
+            )
         for p in procs:
             p.start()
         results = {}
@@ -246,8 +276,11 @@ def run(args) -> int:
         "pose_requests_per_s": pose["n"] / wall if wall else 0.0,
         "pose_latency_ms": {"p50": pose["p50"] * 1e3, "p99": pose["p99"] * 1e3, "max": pose["max"] * 1e3},
         "pose_errors": results.get("pose", {}).get("n_errors", 0),
-        "server_handling_ms": {"p50": handled.percentile(50) * 1e3, "p99": handled.percentile(99) * 1e3,
-                               "n": handled.n},
+        "server_handling_ms": {
+            "p50": handled.percentile(50) * 1e3,
+            "p99": handled.percentile(99) * 1e3,
+            "n": handled.n,
+        },
         "notifications_per_s_total": sum(sub_rates),
         "notifications_per_s_per_subscriber": (sum(sub_rates) / len(sub_rates)) if sub_rates else 0.0,
         "notifications_dropped": sum(s.get("dropped", 0) for s in subs),
@@ -284,22 +317,47 @@ def _markdown(r: dict[str, Any]) -> str:
     rows = [
         ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
         ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['render'] else 'off'}"),
-        ("load", f"{r['clients']} clients looping pose ({_pace(r['pose_hz_per_client'])}), {r['subscribers']} pose "
-                 f"subscribers at {r['rate_hz']:g} Hz, "
-                 f"{r['load_seconds']:.1f} s"),
-        ("pose requests", f"{r['pose_requests']:,} ({r['pose_requests_per_s']:,.0f}/s), errors {r['pose_errors']}"),
-        ("pose latency p50 / p99 / max", f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} ms "
-                                         f"(target p99 <= 2 ms: {'met' if r['targets']['pose_p99_ms<=2'] else 'NOT met'})"),
-        ("server handling p50 / p99", f"{r['server_handling_ms']['p50']:.3f} / {r['server_handling_ms']['p99']:.3f} ms "
-                                      "(parse, answer, hand to the socket: the daemon's own share)"),
-        ("notifications delivered", f"{r['notifications_per_s_total']:,.0f}/s in total, "
-                                    f"{r['notifications_per_s_per_subscriber']:,.0f}/s per subscriber; dropped (latest-only) "
-                                    f"{r['notifications_dropped']}, out of order {r['notifications_out_of_order']}"),
-        ("samples", f"{r['samples_during_load']:,} during the load ({r['sample_rate_hz']:,.0f}/s); lost in the pipeline "
-                    f"{r['samples_lost_in_pipeline']} (target 0: {'met' if r['targets']['lost_samples==0'] else 'NOT met'}), "
-                    f"counter gaps {r['sample_counter_gaps']}"),
+        (
+            "load",
+            f"{r['clients']} clients looping pose ({_pace(r['pose_hz_per_client'])}), {r['subscribers']} pose "
+            f"subscribers at {r['rate_hz']:g} Hz, "
+            f"{r['load_seconds']:.1f} s",
+        ),
+        (
+            "pose requests",
+            f"{r['pose_requests']:,} ({r['pose_requests_per_s']:,.0f}/s), errors {r['pose_errors']}",
+        ),
+        (
+            "pose latency p50 / p99 / max",
+            f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} ms "
+            f"(target p99 <= 2 ms: {'met' if r['targets']['pose_p99_ms<=2'] else 'NOT met'})",
+        ),
+        (
+            "server handling p50 / p99",
+            f"{r['server_handling_ms']['p50']:.3f} / {r['server_handling_ms']['p99']:.3f} ms "
+            "(parse, answer, hand to the socket: the daemon's own share)",
+        ),
+        (
+            "notifications delivered",
+            f"{r['notifications_per_s_total']:,.0f}/s in total, "
+            f"{r['notifications_per_s_per_subscriber']:,.0f}/s per subscriber; dropped (latest-only) "
+            f"{r['notifications_dropped']}, out of order {r['notifications_out_of_order']}",
+        ),
+        (
+            "samples",
+            f"{r['samples_during_load']:,} during the load ({r['sample_rate_hz']:,.0f}/s); lost in the pipeline "
+            f"{r['samples_lost_in_pipeline']} (target 0: {'met' if r['targets']['lost_samples==0'] else 'NOT met'}), "
+            f"counter gaps {r['sample_counter_gaps']}",
+        ),
         ("frames", f"{r['frames_during_load']} during the load ({r['fps_during_load']:.2f} fps)"),
-        ("memory (RSS)", f"{r['rss_kib_before'] / 1024:.1f} MiB before, {r['rss_kib_after'] / 1024:.1f} MiB after, "
-                         f"peak {r['rss_kib_peak'] / 1024:.1f} MiB"),
+        (
+            "memory (RSS)",
+            f"{r['rss_kib_before'] / 1024:.1f} MiB before, {r['rss_kib_after'] / 1024:.1f} MiB after, "
+            f"peak {r['rss_kib_peak'] / 1024:.1f} MiB",
+        ),
     ]
-    return "# riftd bench serve\n\n| what | measured |\n|---|---|\n" + "\n".join(f"| {a} | {b} |" for a, b in rows) + "\n"
+    return (
+        "# riftd bench serve\n\n| what | measured |\n|---|---|\n"
+        + "\n".join(f"| {a} | {b} |" for a, b in rows)
+        + "\n"
+    )

@@ -9,15 +9,26 @@ from riftd.cli import UserError
 
 
 def add_parser(sub):
-    p = sub.add_parser("ctl", help="call a socket API method: riftd ctl pose '{\"at\": 1.5}'",
-                       description="Call one JSON-RPC method of a running riftd and print the result "
-                                   "(docs/api.md lists the methods). With subscribe, print notifications.")
-    p.add_argument("method", help="version, status, pose, stats, frames, config.get, config.set, recenter, "
-                                  "snapshot, subscribe, unsubscribe")
+    p = sub.add_parser(
+        "ctl",
+        help="call a socket API method: riftd ctl pose '{\"at\": 1.5}'",
+        description="Call one JSON-RPC method of a running riftd and print the result "
+        "(docs/api.md lists the methods). With subscribe, print notifications.",
+    )
+    p.add_argument(
+        "method",
+        help="version, status, pose, stats, frames, config.get, config.set, recenter, "
+        "snapshot, subscribe, unsubscribe",
+    )
     p.add_argument("params", nargs="?", help="JSON object of named params, e.g. '{\"last\": 5}'")
     p.add_argument("--socket", metavar="PATH", help="socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
-    p.add_argument("--count", type=int, default=0, metavar="N",
-                   help="with subscribe: stop after N notifications (default: until Ctrl-C)")
+    p.add_argument(
+        "--count",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with subscribe: stop after N notifications (default: until Ctrl-C)",
+    )
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer")
     p.set_defaults(func=run)
 

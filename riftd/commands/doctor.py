@@ -68,12 +68,21 @@ def check_displays() -> dict[str, Any]:
 
         return probe_displays()
     except Exception as exc:  # glfw missing or the display server refusing: report, don't crash
-        return {"display_server": None, "monitors": [], "oculus_edids": [], "dk2_monitor": None,
-                "why": f"display probe failed: {exc}"}  # fmt: skip
+        return {
+            "display_server": None,
+            "monitors": [],
+            "oculus_edids": [],
+            "dk2_monitor": None,
+            "why": f"display probe failed: {exc}",
+        }
 
 
-def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check: Callable = check_gl,
-            display_check: Callable = check_displays) -> dict:
+def collect(
+    hid_module: Any = None,
+    usb_lister: Callable | None = None,
+    gl_check: Callable = check_gl,
+    display_check: Callable = check_displays,
+) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
     from riftd.drivers import probe
 
@@ -81,7 +90,10 @@ def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check
     report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
     try:
         cands = probe.enumerate_hid(hid_module)
-        report["hid"] = [asdict(c) | {"path": c.path.decode(errors="replace"), "problem": probe.node_problem(c.node)} for c in cands]
+        report["hid"] = [
+            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": probe.node_problem(c.node)}
+            for c in cands
+        ]
     except Exception as exc:  # hidapi missing or its library failing: report, don't crash
         report["hid_error"] = f"hidapi unavailable: {exc}"
         fixes.append("install hidapi: pip install hidapi")
@@ -94,19 +106,25 @@ def collect(hid_module: Any = None, usb_lister: Callable | None = None, gl_check
         fixes.append(str(exc))
         usb = []
     headsets = [c for c in cands if c.accepted]
-    perm = [h for h in report["hid"] if h["accepted"] and h["problem"]] + [u for u in report["usb"] if u["problem"]]
+    perm = [h for h in report["hid"] if h["accepted"] and h["problem"]] + [
+        u for u in report["usb"] if u["problem"]
+    ]
     for p in perm:
         fixes.append(f"{p['problem']}: {probe.permission_fix()}")
     rules = udev_rule_files()
     report["udev_rules"] = rules
     if (headsets or usb) and not rules and not perm:
-        report["udev_note"] = "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
+        report["udev_note"] = (
+            "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
+        )
     elif (headsets or usb) and not rules:
         fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {probe.permission_fix()}")
     hmd_usb = [u for u in usb if u.product_id == probe.DK2_PID]
     if hmd_usb and not headsets and not report.get("hid_error"):
-        fixes.append("the DK2 is on USB but no accepted HID interface was found (see the HID list); "
-                     "check that the usbhid driver is bound (dmesg)")  # fmt: skip
+        fixes.append(
+            "the DK2 is on USB but no accepted HID interface was found (see the HID list); "
+            "check that the usbhid driver is bound (dmesg)"
+        )
     report["gl"] = gl_check()
     if not report["gl"]["ok"]:
         fixes.append(report["gl"]["problem"])
@@ -122,23 +140,38 @@ def print_report(r: dict) -> None:
         print(f"  HID      {r['hid_error']}")
     for h in r["hid"]:
         mark = "ok " if h["accepted"] and not h["problem"] else "-- " if not h["accepted"] else "!! "
-        print(f"  HID  {mark} {h['node'] or h['path']}  {h['vendor_id']:04x}:{h['product_id']:04x} "
-              f"{h['manufacturer'] or '?'} {h['product'] or ''} serial {h['serial'] or '?'}: {h['problem'] or h['reason']}")  # fmt: skip
+        print(
+            f"  HID  {mark} {h['node'] or h['path']}  {h['vendor_id']:04x}:{h['product_id']:04x} "
+            f"{h['manufacturer'] or '?'} {h['product'] or ''} serial {h['serial'] or '?'}: {h['problem'] or h['reason']}"
+        )
     if r.get("usb_error"):
         print(f"  USB      {r['usb_error']}")
     for u in r["usb"]:
         mark = "!! " if u["problem"] else "ok "
-        print(f"  USB  {mark} bus {u['bus']} device {u['address']}  {u['vendor_id']:04x}:{u['product_id']:04x} "
-              f"{u['name']}  {u['problem'] or u['node']}")  # fmt: skip
+        print(
+            f"  USB  {mark} bus {u['bus']} device {u['address']}  {u['vendor_id']:04x}:{u['product_id']:04x} "
+            f"{u['name']}  {u['problem'] or u['node']}"
+        )
     if not r["hid"] and not r["usb"] and not r.get("usb_error"):
-        print("  No Oculus headset is connected (no USB device with vendor id 2833: no HMD 2833:0021, "
-              "hub 2833:2021 or camera 2833:0201).")  # fmt: skip
+        print(
+            "  No Oculus headset is connected (no USB device with vendor id 2833: no HMD 2833:0021, "
+            "hub 2833:2021 or camera 2833:0201)."
+        )
         print("  Plug in the DK2's USB cable and its power box, switch it on, then run `riftd doctor` again.")
         print("  Without a headset riftd still works on captures: `make demo`, `riftd dump`, `riftd replay`.")
-    print(f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
-          + (f" ({r['udev_note']})" if r.get("udev_note") else ""))  # fmt: skip
+    print(
+        f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
+        + (f" ({r['udev_note']})" if r.get("udev_note") else "")
+    )
     gl = r["gl"]
-    print("  OpenGL   " + (f"ok: {gl.get('GL_RENDERER')} / {gl.get('GL_VERSION')}" if gl["ok"] else f"not available: {gl['problem']}"))
+    print(
+        "  OpenGL   "
+        + (
+            f"ok: {gl.get('GL_RENDERER')} / {gl.get('GL_VERSION')}"
+            if gl["ok"]
+            else f"not available: {gl['problem']}"
+        )
+    )
     print_displays(r["displays"])
     if r["fixes"]:
         print("To fix:")

@@ -28,8 +28,14 @@ def add_parser(sub):
         "sample, or with --summary what it holds. Without CAPTURE: the bundled demo capture.",
     )
     p.add_argument("capture", nargs="?", help="capture file (default: the bundled demo capture)")
-    p.add_argument("--format", choices=("csv", "jsonl"), default="csv", help="per-sample output format (default csv)")
-    p.add_argument("--summary", action="store_true", help="print counts (reports, samples, drops, ...) instead of samples")
+    p.add_argument(
+        "--format", choices=("csv", "jsonl"), default="csv", help="per-sample output format (default csv)"
+    )
+    p.add_argument(
+        "--summary",
+        action="store_true",
+        help="print counts (reports, samples, drops, ...) instead of samples",
+    )
     p.add_argument("--json", action="store_true", help="with --summary (implied): machine-readable JSON")
     p.add_argument("--device", metavar="BUS:DEV", help="which USB device in a multi-device capture")
     p.set_defaults(func=run)
@@ -57,7 +63,13 @@ def resolve_capture(path: str | None) -> Path:
 
 
 def _rows(samples: np.ndarray) -> np.ndarray:
-    cols = [samples["t_device_s"], samples["t_host_s"], samples["sample_count"], samples["accel"], samples["gyro"]]
+    cols = [
+        samples["t_device_s"],
+        samples["t_host_s"],
+        samples["sample_count"],
+        samples["accel"],
+        samples["gyro"],
+    ]
     return np.column_stack([*cols, samples["mag"], samples["temperature_c"]])
 
 
@@ -68,7 +80,10 @@ def write_csv(samples: np.ndarray, out) -> None:
 
 def write_jsonl(samples: np.ndarray, out) -> None:
     for row in _rows(samples):
-        obj = {k: (float(fmt % v) if fmt != "%d" else int(v)) for k, fmt, v in zip(COLUMNS, _FMT, row, strict=True)}
+        obj = {
+            k: (float(fmt % v) if fmt != "%d" else int(v))
+            for k, fmt, v in zip(COLUMNS, _FMT, row, strict=True)
+        }
         out.write(json.dumps(obj) + "\n")
 
 
@@ -149,7 +164,9 @@ def summarize(src, path: Path, first, last, error: str | None) -> dict:
         "gaps": st.gaps,
         "duration_s": round(duration, 6),
         "sample_rate_hz": round((st.samples - 1) / duration, 3) if duration > 0 else None,
-        "feature_gets": sorted({REPORT_NAMES.get(p.report_id, str(p.report_id)) for p in features if p.kind == "get"}),
+        "feature_gets": sorted(
+            {REPORT_NAMES.get(p.report_id, str(p.report_id)) for p in features if p.kind == "get"}
+        ),
         "feature_sets": sum(1 for p in features if p.kind == "set"),
         "other_devices_urbs": cap.counts.foreign_urbs,
         "usb_errors": cap.counts.in_errors,
@@ -173,31 +190,45 @@ def print_summary(i: dict) -> None:
     what = "the bundled synthetic demo capture" if i["bundled_demo"] else i["container"]
     print(f"Capture        {i['capture']}  ({what}, {i['size_bytes'] / 1e6:.2f} MB)")
     addr = i["device_address"]
-    print(f"Headset        Oculus Rift DK2 at USB {addr[0]}:{addr[1]}" + (f", serial {i['serial']}" if i["serial"] else ", serial unknown"))
+    print(
+        f"Headset        Oculus Rift DK2 at USB {addr[0]}:{addr[1]}"
+        + (f", serial {i['serial']}" if i["serial"] else ", serial unknown")
+    )
     rate = f" at {i['sample_rate_hz']:.0f} Hz" if i["sample_rate_hz"] else ""
     print(f"Duration       {i['duration_s']:.3f} s of head motion (device clock){rate}")
     print(f"Reports        {i['reports']} sensor reports from the headset (USB HID report 11)")
     print(f"Samples        {i['samples']} IMU samples (accelerometer, gyroscope, magnetometer)")
-    print(f"Dropped        {i['dropped_samples']} samples the counter says were never delivered"
-          + (f" ({i['averaged_samples']} folded into averaged slots)" if i["averaged_samples"] else ""))  # fmt: skip
+    print(
+        f"Dropped        {i['dropped_samples']} samples the counter says were never delivered"
+        + (f" ({i['averaged_samples']} folded into averaged slots)" if i["averaged_samples"] else "")
+    )
     print(f"Duplicates     {i['duplicates']} repeated reports (skipped)")
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(i["malformed_by_kind"].items()))
-    print(f"Malformed      {i['malformed_reports']} reports that could not be decoded (skipped)" + (f": {kinds}" if kinds else ""))
+    print(
+        f"Malformed      {i['malformed_reports']} reports that could not be decoded (skipped)"
+        + (f": {kinds}" if kinds else "")
+    )
     if i["out_of_order"] or i["gaps"]:
         print(f"Out of order   {i['out_of_order']} reports, {i['gaps']} gaps in the sample counter")
     if i["feature_gets"]:
         print(f"Feature reads  {', '.join(i['feature_gets'])}; {i['feature_sets']} keep-alive/config writes")
     if i["usb_errors"]:
-        print(f"USB errors     {i['usb_errors']} failed IN transfers (the headset was unplugged or the link broke there)")
+        print(
+            f"USB errors     {i['usb_errors']} failed IN transfers (the headset was unplugged or the link broke there)"
+        )
     if i["other_devices_urbs"]:
         print(f"Other devices  {i['other_devices_urbs']} USB packets from other devices ignored")
     s = i["first_sample"]
     if s:
         g = float(np.linalg.norm(s["accel"]))
-        print(f"First sample   accel {s['accel']} m/s^2 (|a| = {g:.2f}, gravity), gyro {s['gyro']} rad/s, "
-              f"mag {s['mag']} gauss, {s['temperature_c']:.2f} degC")  # fmt: skip
+        print(
+            f"First sample   accel {s['accel']} m/s^2 (|a| = {g:.2f}, gravity), gyro {s['gyro']} rad/s, "
+            f"mag {s['mag']} gauss, {s['temperature_c']:.2f} degC"
+        )
     for note in i["notes"]:
         print(f"Note           {note}")
     if i["error"]:
         print(f"Damaged        {i['error']}")
-    print("Next           `riftd dump --format csv` prints every sample; `riftd replay` streams it to the tracker")
+    print(
+        "Next           `riftd dump --format csv` prints every sample; `riftd replay` streams it to the tracker"
+    )

@@ -23,7 +23,9 @@ def add_parser(sub):
         "capture (Wireshark opens it; `riftd replay`/`riftd dump` read it). Ctrl-C stops early.",
     )
     p.add_argument("out", help="output file (.pcapng, or .pcapng.gz to compress)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)"
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p.set_defaults(func=run)
 
@@ -61,13 +63,18 @@ def run(args) -> int:
     except SensorError as exc:
         raise UserError(str(exc)) from None
     try:
-        writer = CaptureWriter(out, clock_offset_s=time.time() - link.clock(), comment="riftd record: live DK2")
+        writer = CaptureWriter(
+            out, clock_offset_s=time.time() - link.clock(), comment="riftd record: live DK2"
+        )
     except CaptureWriteError as exc:
         link.close()
         raise UserError(str(exc)) from None
     dev = link.device
-    print(f"recording the DK2 {dev.serial or ''} at {dev.path} to {out}" + (f" for {args.seconds:g} s" if args.seconds else
-          " (Ctrl-C stops)"), file=sys.stderr)  # fmt: skip
+    print(
+        f"recording the DK2 {dev.serial or ''} at {dev.path} to {out}"
+        + (f" for {args.seconds:g} s" if args.seconds else " (Ctrl-C stops)"),
+        file=sys.stderr,
+    )
     t0 = link.clock()
     last_note = t0
     error = None
@@ -78,8 +85,12 @@ def run(args) -> int:
             link.read(0.1)
             connected = link.state == LinkState.CONNECTED
             if connected != was_connected:
-                print("\nheadset disconnected, waiting for it..." if not connected else "\nheadset back, recording",
-                      file=sys.stderr)  # fmt: skip
+                print(
+                    "\nheadset disconnected, waiting for it..."
+                    if not connected
+                    else "\nheadset back, recording",
+                    file=sys.stderr,
+                )
                 was_connected = connected
             if link.clock() - last_note >= 1.0:
                 last_note = link.clock()
@@ -98,9 +109,11 @@ def run(args) -> int:
     print(file=sys.stderr)
     read, written = link.reports_read, writer.counts["in"]
     st = link.stats
-    print(f"recorded {out}: reports read {read}, IN packets written {written}, feature transfers "
-          f"{writer.counts['get']} GET / {writer.counts['set']} SET; {st.samples} samples, "
-          f"{st.dropped_samples} dropped, {st.malformed_reports} malformed, {link.disconnects} disconnects")  # fmt: skip
+    print(
+        f"recorded {out}: reports read {read}, IN packets written {written}, feature transfers "
+        f"{writer.counts['get']} GET / {writer.counts['set']} SET; {st.samples} samples, "
+        f"{st.dropped_samples} dropped, {st.malformed_reports} malformed, {link.disconnects} disconnects"
+    )
     if error:
         print(f"riftd record: error: {error}", file=sys.stderr)
         return 1

@@ -22,10 +22,18 @@ from riftd.cli import UserError
 
 def add_render_options(p) -> None:
     """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
-    p.add_argument("--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path")
-    p.add_argument("--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)")
-    p.add_argument("--model", choices=("sdk", "power", "panotools"), help="lens model (default: the HMD config's)")
-    p.add_argument("--spline", choices=("0.4.4", "0.5"), help="SDK spline variant (default: the HMD config's)")
+    p.add_argument(
+        "--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path"
+    )
+    p.add_argument(
+        "--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)"
+    )
+    p.add_argument(
+        "--model", choices=("sdk", "power", "panotools"), help="lens model (default: the HMD config's)"
+    )
+    p.add_argument(
+        "--spline", choices=("0.4.4", "0.5"), help="SDK spline variant (default: the HMD config's)"
+    )
 
 
 def add_parser(sub):
@@ -36,19 +44,36 @@ def add_parser(sub):
     )
     add_render_options(p)
     p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
-    p.add_argument("--chroma", choices=("off", "rgb", "resample"),
-                   help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays); "
-                        "default off for images, rgb for AOVs (so each channel holds its own ray)")
+    p.add_argument(
+        "--chroma",
+        choices=("off", "rgb", "resample"),
+        help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays); "
+        "default off for images, rgb for AOVs (so each channel holds its own ray)",
+    )
     p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
     p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
     p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
-    p.add_argument("--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing")
-    p.add_argument("--gaze", type=float, nargs=4, metavar=("LX", "LY", "RX", "RY"),
-                   help="foveated: per-eye gaze tan-angles (y up); default the lens axes")
-    p.add_argument("--pose", type=float, nargs=4, metavar=("W", "X", "Y", "Z"),
-                   help="head orientation quaternion (default identity)")
-    p.add_argument("--aov", choices=("raydir", "depth", "id"), help="write this AOV as .npy instead of the image")
+    p.add_argument(
+        "--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing"
+    )
+    p.add_argument(
+        "--gaze",
+        type=float,
+        nargs=4,
+        metavar=("LX", "LY", "RX", "RY"),
+        help="foveated: per-eye gaze tan-angles (y up); default the lens axes",
+    )
+    p.add_argument(
+        "--pose",
+        type=float,
+        nargs=4,
+        metavar=("W", "X", "Y", "Z"),
+        help="head orientation quaternion (default identity)",
+    )
+    p.add_argument(
+        "--aov", choices=("raydir", "depth", "id"), help="write this AOV as .npy instead of the image"
+    )
     p.add_argument("--out", required=True, help="output file: .png for the image, .npy for an AOV")
     p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
     p.set_defaults(func=run)
@@ -62,10 +87,16 @@ def settings_from_args(args, **overrides):
         g = args.gaze
         gaze = ((g[0], g[1]), (g[2], g[3]))
     fields = dict(
-        mode=getattr(args, "mode", "full"), chroma=getattr(args, "chroma", "off"), fov=getattr(args, "fov", "panel"),
-        density=getattr(args, "density", 1.0), tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
-        fovea_deg=getattr(args, "fovea", None), falloff_deg=getattr(args, "falloff", None), gaze=gaze,
-        model=args.model, spline=args.spline,
+        mode=getattr(args, "mode", "full"),
+        chroma=getattr(args, "chroma", "off"),
+        fov=getattr(args, "fov", "panel"),
+        density=getattr(args, "density", 1.0),
+        tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
+        fovea_deg=getattr(args, "fovea", None),
+        falloff_deg=getattr(args, "falloff", None),
+        gaze=gaze,
+        model=args.model,
+        spline=args.spline,
     )
     fields.update(overrides)
     try:
@@ -100,7 +131,9 @@ def run(args) -> int:
     out = Path(args.out)
     want = ".npy" if args.aov else ".png"
     if out.suffix.lower() != want:
-        raise UserError(f"--out must end in {want} {'for an AOV' if args.aov else 'for the image'}, got {out}")
+        raise UserError(
+            f"--out must end in {want} {'for an AOV' if args.aov else 'for the image'}, got {out}"
+        )
     if args.aov and args.mode == "conventional":
         raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
     if args.chroma is None:
@@ -127,6 +160,9 @@ def run(args) -> int:
     if args.stats:
         json.dump(stats.as_dict(), sys.stdout, indent=2)
         print()
-    print(f"wrote {out} ({scene.name}, {settings.mode}, chroma {settings.chroma}, fov {settings.fov}; "
-          f"{stats.rays['primary']:,} primary rays, {stats.wall_ms:.0f} ms)", file=sys.stderr)
+    print(
+        f"wrote {out} ({scene.name}, {settings.mode}, chroma {settings.chroma}, fov {settings.fov}; "
+        f"{stats.rays['primary']:,} primary rays, {stats.wall_ms:.0f} ms)",
+        file=sys.stderr,
+    )
     return 0

@@ -13,21 +13,31 @@ from riftd.service import add_config_flags, load_config, renderer_factory, serve
 
 
 def add_parser(sub):
-    p = sub.add_parser("replay", help="replay a capture through tracking and rendering (optionally serving the API)",
-                       description="Replay a usbmon capture (default: the bundled demo capture) through the "
-                                   "same pipeline as `riftd run`, on the capture's own clock.")
+    p = sub.add_parser(
+        "replay",
+        help="replay a capture through tracking and rendering (optionally serving the API)",
+        description="Replay a usbmon capture (default: the bundled demo capture) through the "
+        "same pipeline as `riftd run`, on the capture's own clock.",
+    )
     p.add_argument("capture", nargs="?", help="capture file (.pcapng, .pcap, .gz); default: the bundled demo")
-    p.add_argument("--speed", type=float, default=1.0, help="1 real time (default), 0 as fast as possible, or a factor")
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="1 real time (default), 0 as fast as possible, or a factor"
+    )
     p.add_argument("--loop", action="store_true", help="start again at the end instead of stopping")
     p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("--seconds", type=float, metavar="S", help="replay only S seconds")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--serve", action="store_true", help="serve the socket API while replaying")
-    p.add_argument("--hold", action="store_true", help="with --serve: keep serving after the end until a signal")
+    p.add_argument(
+        "--hold", action="store_true", help="with --serve: keep serving after the end until a signal"
+    )
     p.add_argument("--out", metavar="DIR", help="write every rendered frame as a PNG into DIR")
     p.add_argument("--trace", metavar="FILE", help="write t_device_s,qw,qx,qy,qz per IMU sample (CSV)")
-    p.add_argument("--latency-report", action="store_true",
-                   help="analyse the motion-to-photon latency of the recorded run (its frame log) and exit")
+    p.add_argument(
+        "--latency-report",
+        action="store_true",
+        help="analyse the motion-to-photon latency of the recorded run (its frame log) and exit",
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     g.add_argument("--render", action="store_true", help="render even when only tracing")
@@ -71,13 +81,25 @@ def run(args) -> int:
     if args.trace:
         trace = open(args.trace, "w", newline="")
     stage = PresentStage(args.display or config["display.output"] or "none", source)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render, stage.display),
-                        realtime=args.speed > 0, max_frames=args.frames, out_dir=Path(args.out) if args.out else None,
-                        trace_out=trace, stage=stage)
+    pipeline = Pipeline(
+        source,
+        config,
+        renderer_factory=renderer_factory(render, stage.display),
+        realtime=args.speed > 0,
+        max_frames=args.frames,
+        out_dir=Path(args.out) if args.out else None,
+        trace_out=trace,
+        stage=stage,
+    )
     progress = _Progress(pipeline, source) if sys.stderr.isatty() else None
     try:
-        rc = serve(pipeline, serve_socket=args.serve, socket=socket_path(config), hold=args.hold and args.serve,
-                   on_tick=progress)
+        rc = serve(
+            pipeline,
+            serve_socket=args.serve,
+            socket=socket_path(config),
+            hold=args.hold and args.serve,
+            on_tick=progress,
+        )
     finally:
         if trace is not None:
             trace.close()
@@ -103,8 +125,10 @@ class _Progress:
         self.last = now
         frac = getattr(self.source, "progress", 0.0)
         st = self.pipeline.status()
-        sys.stderr.write(f"\r  {frac * 100:5.1f}%  samples {st['samples']}  frames {st['frames']}  "
-                         f"{self.pipeline.fps():5.1f} fps ")
+        sys.stderr.write(
+            f"\r  {frac * 100:5.1f}%  samples {st['samples']}  frames {st['frames']}  "
+            f"{self.pipeline.fps():5.1f} fps "
+        )
         sys.stderr.flush()
 
     def done(self) -> None:

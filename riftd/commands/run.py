@@ -16,13 +16,18 @@ log = logging.getLogger("riftd.run")
 
 
 def add_parser(sub):
-    p = sub.add_parser("run", help="run the daemon with the DK2 attached (serves the socket API)",
-                       description="Read the DK2 over USB HID, track, render and serve the socket API. "
-                                   "Reconnects after an unplug; without a headset it says so and waits.")
+    p = sub.add_parser(
+        "run",
+        help="run the daemon with the DK2 attached (serves the socket API)",
+        description="Read the DK2 over USB HID, track, render and serve the socket API. "
+        "Reconnects after an unplug; without a headset it says so and waits.",
+    )
     p.add_argument("--record", metavar="FILE", help="record every HID exchange losslessly (usbmon pcapng)")
     p.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
-    p.add_argument("--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)")
+    p.add_argument(
+        "--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)"
+    )
     add_config_flags(p)
     add_display_flag(p)
     p.set_defaults(func=run)
@@ -50,11 +55,20 @@ def run(args, hid_module=None) -> int:
             raise UserError(str(exc)) from None
         link.record_to(writer)
     _say_if_absent()
-    stage = PresentStage(args.display or config["display.output"] or "auto", link,
-                         frame_log=frame_log_path(args.record) if args.record else None,
-                         frame_log_meta={"capture_clock_offset_s": offset})
-    pipeline = Pipeline(link, config, renderer_factory=renderer_factory(render, stage.display), realtime=True,
-                        max_frames=args.frames, stage=stage)
+    stage = PresentStage(
+        args.display or config["display.output"] or "auto",
+        link,
+        frame_log=frame_log_path(args.record) if args.record else None,
+        frame_log_meta={"capture_clock_offset_s": offset},
+    )
+    pipeline = Pipeline(
+        link,
+        config,
+        renderer_factory=renderer_factory(render, stage.display),
+        realtime=True,
+        max_frames=args.frames,
+        stage=stage,
+    )
     state = {"last": None}
 
     def tick() -> None:
@@ -66,11 +80,19 @@ def run(args, hid_module=None) -> int:
     def cleanup() -> None:
         if writer is not None:
             writer.close()  # flushes: the recording holds every exchange up to the stop
-            print(f"riftd run: recording written to {args.record} ({writer.counts['in']} IN reports)",
-                  file=sys.stderr)
+            print(
+                f"riftd run: recording written to {args.record} ({writer.counts['in']} IN reports)",
+                file=sys.stderr,
+            )
 
-    rc = serve(pipeline, serve_socket=True, socket=socket_path(config), on_tick=tick, cleanup=cleanup,
-               notify_systemd=True)
+    rc = serve(
+        pipeline,
+        serve_socket=True,
+        socket=socket_path(config),
+        on_tick=tick,
+        cleanup=cleanup,
+        notify_systemd=True,
+    )
     print(f"riftd run: {summary(pipeline)}")
     return rc
 
@@ -87,5 +109,8 @@ def _say_if_absent() -> None:
         log.debug("headset probe failed: %s", exc)
         return
     if not found:
-        print("riftd run: no Oculus DK2 found (USB 2833:0021). Waiting for one to be plugged in; "
-              "`riftd doctor` checks permissions and cabling. No pose is served until it is.", file=sys.stderr)
+        print(
+            "riftd run: no Oculus DK2 found (USB 2833:0021). Waiting for one to be plugged in; "
+            "`riftd doctor` checks permissions and cabling. No pose is served until it is.",
+            file=sys.stderr,
+        )

@@ -9,8 +9,11 @@ from riftd.cli import UserError
 
 
 def add_parser(sub):
-    p = sub.add_parser("watch", help="live table of pose, fps and ray counts",
-                       description="Poll a running riftd over its socket and show pose, fps and rays.")
+    p = sub.add_parser(
+        "watch",
+        help="live table of pose, fps and ray counts",
+        description="Poll a running riftd over its socket and show pose, fps and rays.",
+    )
     p.add_argument("--socket", metavar="PATH", help="socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
     p.add_argument("--rate", type=float, default=10.0, help="refreshes per second (default 10)")
     p.add_argument("--once", action="store_true", help="print one table and exit")
@@ -37,13 +40,21 @@ def build_table(status: dict, stats: dict, pose: dict | None):
     t = Table(title=f"riftd  {status.get('source')}  {status.get('state')}", show_header=False, expand=False)
     t.add_column("what", style="bold")
     t.add_column("value")
-    t.add_row("samples", f"{status['samples']}  (dropped {status['dropped_samples']}, malformed "
-                         f"{status['malformed_reports']})")
-    t.add_row("frames", f"{stats['frames']}  ({stats['fps']:.1f} fps, target {stats['target_fps']}, "
-                        f"skipped {stats.get('skipped_frames', 0)})")
+    t.add_row(
+        "samples",
+        f"{status['samples']}  (dropped {status['dropped_samples']}, malformed "
+        f"{status['malformed_reports']})",
+    )
+    t.add_row(
+        "frames",
+        f"{stats['frames']}  ({stats['fps']:.1f} fps, target {stats['target_fps']}, "
+        f"skipped {stats.get('skipped_frames', 0)})",
+    )
     if pose:
         yaw, pitch, roll = euler_deg(pose["q"])
-        t.add_row("pose", f"yaw {yaw:+7.2f}  pitch {pitch:+7.2f}  roll {roll:+7.2f} deg  (t {pose['t']:.3f} s)")
+        t.add_row(
+            "pose", f"yaw {yaw:+7.2f}  pitch {pitch:+7.2f}  roll {roll:+7.2f} deg  (t {pose['t']:.3f} s)"
+        )
         w = pose["angular_velocity"]
         t.add_row("angular velocity", "  ".join(f"{math.degrees(v):+8.2f}" for v in w) + " deg/s")
     else:
@@ -52,7 +63,10 @@ def build_table(status: dict, stats: dict, pose: dict | None):
     if f:
         r = f["rays"]
         t.add_row("mode", f"{f['mode']}  chroma {f['chroma']}")
-        t.add_row("primary rays", f"{r['primary']:,}  (left {r['primary_by_eye'][0]:,}, right {r['primary_by_eye'][1]:,})")
+        t.add_row(
+            "primary rays",
+            f"{r['primary']:,}  (left {r['primary_by_eye'][0]:,}, right {r['primary_by_eye'][1]:,})",
+        )
         if r.get("primary_by_tier"):
             t.add_row("by tier", "  ".join(f"{k}: {v:,}" for k, v in r["primary_by_tier"].items()))
         t.add_row("shadow / reflection", f"{r['shadow']:,} / {r['reflection']:,}")
@@ -96,7 +110,9 @@ def run(args) -> int:
             return 0
         period = 1.0 / max(0.5, min(args.rate, 60.0))
         try:
-            with Live(build_table(*_poll(client)), console=console, refresh_per_second=max(1, int(1 / period))) as live:
+            with Live(
+                build_table(*_poll(client)), console=console, refresh_per_second=max(1, int(1 / period))
+            ) as live:
                 while True:
                     time.sleep(period)
                     live.update(build_table(*_poll(client)))

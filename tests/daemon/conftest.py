@@ -32,8 +32,14 @@ class FakeSource(SensorSource):
 
     kind = "replay"
 
-    def __init__(self, seconds: float = 2.0, speed: float = 0.0, yaw_rate: float = 0.5, chunk: int = 40,
-                 drop_every: int = 0):
+    def __init__(
+        self,
+        seconds: float = 2.0,
+        speed: float = 0.0,
+        yaw_rate: float = 0.5,
+        chunk: int = 40,
+        drop_every: int = 0,
+    ):
         n = round(seconds * 1000)
         s = np.zeros(n, SAMPLE_DTYPE)
         s["t_device_s"] = np.arange(n) / 1000.0
@@ -167,7 +173,6 @@ class Stats:
 class FakeRenderer:
     """Ray counts depend on the pose (as shadow/reflection rays do in a real scene)."""
 
-
     def __init__(self, config):
         self.mode = config["render.mode"]
         self.applied = 0
@@ -177,8 +182,18 @@ class FakeRenderer:
     def render(self, q, eye_positions=None, gaze=None, index=0):
         self.q = np.asarray(q)
         extra = int(abs(self.q[2]) * 10_000)
-        return Stats({"primary": 2000 + extra, "primary_by_eye": [1000, 1000 + extra],
-                      "primary_by_tier": {"0": 2000 + extra}, "shadow": extra, "reflection": 0}, 10, 0.5, 1.0)
+        return Stats(
+            {
+                "primary": 2000 + extra,
+                "primary_by_eye": [1000, 1000 + extra],
+                "primary_by_tier": {"0": 2000 + extra},
+                "shadow": extra,
+                "reflection": 0,
+            },
+            10,
+            0.5,
+            1.0,
+        )
 
     def read_image(self):
         img = np.zeros((54, 96, 3), np.uint8)

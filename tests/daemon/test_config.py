@@ -26,13 +26,13 @@ def test_defaults_hold_every_key(config):
 @pytest.mark.parametrize(
     ("text", "key", "reason", "line"),
     [
-        ("[render]\nmode = \"adaptive\"\nmdoe = \"full\"\n", "render.mdoe", "unknown key", 3),
-        ("[rendr]\nmode = \"full\"\n", "rendr", "unknown section", 1),
-        ("[render]\nfps = \"fast\"\n", "render.fps", "expected a frame rate", 2),
+        ('[render]\nmode = "adaptive"\nmdoe = "full"\n', "render.mdoe", "unknown key", 3),
+        ('[rendr]\nmode = "full"\n', "rendr", "unknown section", 1),
+        ('[render]\nfps = "fast"\n', "render.fps", "expected a frame rate", 2),
         ("[render]\nfps = 0\n", "render.fps", "out of range", 2),
         ("[render]\ndensity = 9.5\n", "render.density", "out of range", 2),
         ("[render]\ndensity = true\n", "render.density", "expected a number", 2),
-        ("[tracking]\nmode = \"12d\"\n", "tracking.mode", "not one of", 2),
+        ('[tracking]\nmode = "12d"\n', "tracking.mode", "not one of", 2),
         ("[render]\ntiers = [30.0, 20.0]\n", "render.tiers", "ascending", 2),
         ("[server]\nmax_clients = 4\n", "server.max_clients", "out of range", 2),
         ("render = 3\n", "render", "expected a table", None),
@@ -59,10 +59,10 @@ def test_toml_syntax_error_names_the_file(tmp_path):
 def test_layers_cli_over_config_file_over_defaults(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
     (tmp_path / "xdg" / "riftd").mkdir(parents=True)
-    write(tmp_path / "xdg" / "riftd", "[render]\nmode = \"full\"\nchroma = \"rgb\"\n")
+    write(tmp_path / "xdg" / "riftd", '[render]\nmode = "full"\nchroma = "rgb"\n')
     c = Config.load()
     assert c["render.mode"] == "full" and c["render.chroma"] == "rgb" and c["render.fps"] == 75
-    other = write(tmp_path, "[render]\nmode = \"foveated\"\n", "other.toml")
+    other = write(tmp_path, '[render]\nmode = "foveated"\n', "other.toml")
     c = Config.load(other, {"render.fps": "max", "render.chroma": None})
     assert c["render.mode"] == "foveated"  # --config replaces the user file...
     assert c["render.chroma"] == "resample"  # ...so its chroma does not apply
@@ -79,7 +79,9 @@ def test_runtime_set_uses_the_same_validator(config):
         config.set({"server.socket": "/tmp/x"})
     with pytest.raises(ConfigError, match="unknown key"):
         config.set({"render.nope": 1})
-    assert config.set({"render": {"mode": "full"}, "render.fps": 30}) == {"render": {"mode": "full", "fps": 30}}
+    assert config.set({"render": {"mode": "full"}, "render.fps": 30}) == {
+        "render": {"mode": "full", "fps": 30}
+    }
     assert config["render.mode"] == "full" and config["render.fps"] == 30
 
 
@@ -98,7 +100,11 @@ def test_every_raycaster_chroma_is_a_config_choice(config):
 
 def test_cli_refuses_a_bad_config_at_start(tmp_path):
     path = write(tmp_path, "[render]\nfps = -3\n")
-    res = subprocess.run([sys.executable, "-m", "riftd", "replay", "--config", str(path), "--no-render"],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd", "replay", "--config", str(path), "--no-render"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 2
     assert f"{path}:2: render.fps" in res.stderr and "out of range" in res.stderr

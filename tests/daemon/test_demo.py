@@ -11,8 +11,12 @@ from PIL import Image
 
 def test_demo_writes_frames_ray_table_and_stats(tmp_path):
     out = tmp_path / "report"
-    res = subprocess.run([sys.executable, "-m", "riftd.demo", "--seconds", "2", "--out", str(out)],
-                         capture_output=True, text=True, timeout=240)
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd.demo", "--seconds", "2", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"report written to {out}" in res.stdout
     stats = json.loads((out / "stats.json").read_text())

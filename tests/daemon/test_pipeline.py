@@ -12,8 +12,13 @@ from riftd.pipeline import Pipeline, frames_expected
 
 def run(fakes, config, seconds=1.0, renderer=True, **kw):
     src = fakes["source"](seconds=seconds, **kw)
-    p = Pipeline(src, config, renderer_factory=fakes["renderer"] if renderer else None,
-                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=False)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=fakes["renderer"] if renderer else None,
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=False,
+    )
     p.start()
     assert p.wait(60), "pipeline did not finish"
     assert p.join(10)
@@ -70,8 +75,13 @@ def test_gaps_in_the_sample_counter_are_counted(fakes, config):
 
 def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
     src = fakes["source"](seconds=2.0, speed=1.0)
-    p = Pipeline(src, config, renderer_factory=fakes["renderer"],
-                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=fakes["renderer"],
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
     p.start()
     try:
         while p.frames < 3:
@@ -91,8 +101,10 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
     # after the change, slots are 1/30 s apart
     t = [r["t"] for r in recs if r["mode"] == "full"]
     steps = np.diff(t)
-    assert len(steps) and all(math.isclose(s % (1 / 30), 0, abs_tol=1e-6) or
-                              math.isclose(s % (1 / 30), 1 / 30, abs_tol=1e-6) for s in steps)
+    assert len(steps) and all(
+        math.isclose(s % (1 / 30), 0, abs_tol=1e-6) or math.isclose(s % (1 / 30), 1 / 30, abs_tol=1e-6)
+        for s in steps
+    )
     from PIL import Image
 
     assert Image.open(tmp_path / "snap.png").size == (96, 54)
@@ -116,8 +128,13 @@ def test_loss_between_source_and_tracker_is_detected(fakes, config):
 
 def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
     src = fakes["source"](seconds=3.0, speed=1.0)
-    p = Pipeline(src, config, renderer_factory=fakes["renderer"],
-                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=fakes["renderer"],
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
     p.start()
     try:
         while p.frames < 3:

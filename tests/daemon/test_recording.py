@@ -73,8 +73,10 @@ def test_unplug_and_replug_while_serving(config, sock_path, raw_client):
         assert p.frames <= frames_gone + 1  # at most the frame that was in flight
         assert p.samples_fed == samples_gone
         device.replug()
-        wait(lambda: c.call("status")["state"] == "connected" and p.samples_fed > samples_gone + 100,
-             "samples after the replug")
+        wait(
+            lambda: c.call("status")["state"] == "connected" and p.samples_fed > samples_gone + 100,
+            "samples after the replug",
+        )
         wait(lambda: p.frames > frames_gone + 2, "frames after the replug")
         assert link.reconnects >= 1 or device.open_count >= 2
     finally:

@@ -18,8 +18,14 @@ pytestmark = pytest.mark.gl
 def replay(config, frames, out_dir=None, **cfg):
     if cfg:
         config.set(cfg)
-    p = Pipeline(ReplaySource(paths.bundled_capture(), speed=0), config, renderer_factory=RenderProcess,
-                 realtime=False, max_frames=frames, out_dir=out_dir)
+    p = Pipeline(
+        ReplaySource(paths.bundled_capture(), speed=0),
+        config,
+        renderer_factory=RenderProcess,
+        realtime=False,
+        max_frames=frames,
+        out_dir=out_dir,
+    )
     p.start()
     assert p.wait(300), "replay did not finish"
     assert p.join(60)
@@ -47,8 +53,13 @@ def test_same_capture_and_config_give_the_same_rays(config, tmp_path):
 
 
 def test_runtime_mode_change_reaches_the_render_process(config):
-    p = Pipeline(ReplaySource(paths.bundled_capture(), speed=0), config, renderer_factory=RenderProcess,
-                 realtime=False, max_frames=4)
+    p = Pipeline(
+        ReplaySource(paths.bundled_capture(), speed=0),
+        config,
+        renderer_factory=RenderProcess,
+        realtime=False,
+        max_frames=4,
+    )
     p.start()
     try:
         while p.frames < 1 and not p.finished:

@@ -30,8 +30,13 @@ def capture_truth(path):
 
 
 def riftd(*args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "riftd", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "riftd", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def connect(raw_client, path, proc):
@@ -53,8 +58,20 @@ def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path,
     capture = paths.bundled_capture()
     n_samples, span = capture_truth(capture)
     env = dict(os.environ, XDG_STATE_HOME=str(tmp_path / "state"), XDG_CONFIG_HOME=str(tmp_path / "cfg"))
-    proc = daemons.watch(riftd("replay", str(capture), "--speed", "0", "--serve", "--hold", "--no-render",
-                               "--socket", str(sock_path), env=env))
+    proc = daemons.watch(
+        riftd(
+            "replay",
+            str(capture),
+            "--speed",
+            "0",
+            "--serve",
+            "--hold",
+            "--no-render",
+            "--socket",
+            str(sock_path),
+            env=env,
+        )
+    )
     c = connect(raw_client, sock_path, proc)
     assert c.call("version")["protocol"] == 1
     deadline = time.monotonic() + HANG_GUARD_S
@@ -94,8 +111,18 @@ def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path,
 
 
 def test_sigterm_during_realtime_replay_stops_cleanly(raw_client, sock_path, tmp_path, daemons):
-    proc = daemons.watch(riftd("replay", "--speed", "1", "--serve", "--no-render", "--socket", str(sock_path),
-                               env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path))))
+    proc = daemons.watch(
+        riftd(
+            "replay",
+            "--speed",
+            "1",
+            "--serve",
+            "--no-render",
+            "--socket",
+            str(sock_path),
+            env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)),
+        )
+    )
     c = connect(raw_client, sock_path, proc)
     assert c.call("status")["state"] == "connected"
     _out, err = daemons.stop(proc)
@@ -107,9 +134,13 @@ def test_two_replays_give_the_same_trace(tmp_path):
     outs = []
     for i in range(2):
         trace = tmp_path / f"trace{i}.csv"
-        res = subprocess.run([sys.executable, "-m", "riftd", "replay", "--speed", "0", "--trace", str(trace)],
-                             capture_output=True, text=True, timeout=HANG_GUARD_S,
-                             env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+        res = subprocess.run(
+            [sys.executable, "-m", "riftd", "replay", "--speed", "0", "--trace", str(trace)],
+            capture_output=True,
+            text=True,
+            timeout=HANG_GUARD_S,
+            env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)),
+        )
         assert res.returncode == 0, res.stderr[-2000:]
         outs.append(trace.read_text())
     lines = outs[0].splitlines()
@@ -122,16 +153,24 @@ def test_two_replays_give_the_same_trace(tmp_path):
 def test_a_damaged_capture_plays_its_readable_part_and_says_where(tmp_path):
     bad = tmp_path / "truncated.pcapng"
     bad.write_bytes(paths.bundled_capture().read_bytes()[:700_000])
-    res = subprocess.run([sys.executable, "-m", "riftd", "replay", str(bad), "--speed", "0", "--no-render"],
-                         capture_output=True, text=True, timeout=HANG_GUARD_S,
-                         env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd", "replay", str(bad), "--speed", "0", "--no-render"],
+        capture_output=True,
+        text=True,
+        timeout=HANG_GUARD_S,
+        env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)),
+    )
     assert res.returncode == 1
     assert "truncated at byte offset" in res.stderr and str(bad) in res.stderr
     n = int(res.stdout.split("samples ")[1].split()[0])
     assert 0 < n < capture_truth(paths.bundled_capture())[0]
     garbage = tmp_path / "garbage.pcapng"
     garbage.write_bytes(b"garbage\n")
-    res = subprocess.run([sys.executable, "-m", "riftd", "replay", str(garbage), "--no-render"],
-                         capture_output=True, text=True, timeout=HANG_GUARD_S,
-                         env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)))
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd", "replay", str(garbage), "--no-render"],
+        capture_output=True,
+        text=True,
+        timeout=HANG_GUARD_S,
+        env=dict(os.environ, XDG_CONFIG_HOME=str(tmp_path)),
+    )
     assert res.returncode == 2 and "not a pcap or pcapng capture" in res.stderr

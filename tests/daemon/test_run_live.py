@@ -15,9 +15,15 @@ HANG_GUARD_S = 60.0
 
 def test_run_without_a_headset_serves_the_truth(raw_client, sock_path, tmp_path, daemons):
     env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path), XDG_STATE_HOME=str(tmp_path))
-    proc = daemons.watch(subprocess.Popen([sys.executable, "-m", "riftd", "run", "--no-render", "--socket",
-                                           str(sock_path)],
-                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+    proc = daemons.watch(
+        subprocess.Popen(
+            [sys.executable, "-m", "riftd", "run", "--no-render", "--socket", str(sock_path)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+    )
     deadline = time.monotonic() + HANG_GUARD_S
     while not sock_path.exists():
         if proc.poll() is not None:

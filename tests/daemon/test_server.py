@@ -31,8 +31,13 @@ def wait_until(pred, what, timeout=HANG_GUARD_S):
 @pytest.fixture
 def served(fakes, config, sock_path, tmp_path):
     src = fakes["source"](seconds=120.0, speed=1.0)
-    p = Pipeline(src, config, renderer_factory=fakes["renderer"],
-                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=fakes["renderer"],
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
     p.start()
     srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
     srv.start()
@@ -58,7 +63,17 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     stats = c.call("stats")
     assert stats["frames"] >= 2 and stats["rays_total"] > 0
     lf = stats["last_frame"]
-    for k in ("index", "t", "mode", "chroma", "rays", "pixels_reconstructed", "gpu_ms", "wall_ms", "prediction_s"):
+    for k in (
+        "index",
+        "t",
+        "mode",
+        "chroma",
+        "rays",
+        "pixels_reconstructed",
+        "gpu_ms",
+        "wall_ms",
+        "prediction_s",
+    ):
         assert k in lf
     assert {"primary", "primary_by_eye", "primary_by_tier", "shadow", "reflection"} <= set(lf["rays"])
     frames = c.call("frames", {"last": 2})
@@ -85,7 +100,9 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     c.call("subscribe", {"topic": "frames"})
     c.call("subscribe", {"topic": "status", "rate_hz": 50})
     seen = set()
-    wait_until(lambda: seen.add(c.read_msg().get("method")) or {"pose", "frame", "status"} <= seen, "all topics")
+    wait_until(
+        lambda: seen.add(c.read_msg().get("method")) or {"pose", "frame", "status"} <= seen, "all topics"
+    )
     un = c.call("unsubscribe", {"topic": "pose"})
     assert un["delivered"] >= 1
     assert c.request("unsubscribe", {"topic": "pose"})["error"]["code"] == -32602
@@ -159,8 +176,9 @@ def test_a_client_that_never_reads_cannot_grow_memory(served, raw_client, sock_p
     for topic in ("pose", "frames", "status"):
         lazy.call("subscribe", {"topic": topic, "rate_hz": 1000})
     lazy.sock.setblocking(False)
-    flood = b"".join(json.dumps({"jsonrpc": "2.0", "id": i, "method": "stats"}).encode() + b"\n"
-                     for i in range(2000))
+    flood = b"".join(
+        json.dumps({"jsonrpc": "2.0", "id": i, "method": "stats"}).encode() + b"\n" for i in range(2000)
+    )
     sent = 0
     try:
         while sent < len(flood):
@@ -235,8 +253,11 @@ def test_second_instance_refused_and_stale_socket_replaced(fakes, config, sock_p
 def test_pipelined_requests_are_all_answered_in_order(served, raw_client, sock_path):
     c = raw_client(sock_path)
     n = 500
-    c.send_raw(b"".join(json.dumps({"jsonrpc": "2.0", "id": i, "method": "version"}).encode() + b"\n"
-                        for i in range(n)))
+    c.send_raw(
+        b"".join(
+            json.dumps({"jsonrpc": "2.0", "id": i, "method": "version"}).encode() + b"\n" for i in range(n)
+        )
+    )
     assert [c.read_msg()["id"] for _ in range(n)] == list(range(n))
     # and a client that sends its last request without a newline, then closes its side, gets it answered
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)

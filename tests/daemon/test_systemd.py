@@ -29,9 +29,17 @@ def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_pat
     env.pop("LISTEN_PID", None)
     # sh puts its own pid (kept by exec) into LISTEN_PID, as systemd does for the service process
     cmd = f'export LISTEN_PID=$$; exec "{sys.executable}" -m riftd run --no-render'
-    proc = daemons.watch(subprocess.Popen(["sh", "-c", cmd], env=env, pass_fds=(fd, 3),
-                                          preexec_fn=lambda: os.dup2(fd, 3),
-                                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    proc = daemons.watch(
+        subprocess.Popen(
+            ["sh", "-c", cmd],
+            env=env,
+            pass_fds=(fd, 3),
+            preexec_fn=lambda: os.dup2(fd, 3),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+    )
     listener.close()  # the daemon holds it now
     try:
         msg = notify.recv(4096).decode()

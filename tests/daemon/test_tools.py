@@ -15,8 +15,13 @@ from riftd.server import Server
 
 @pytest.fixture
 def served(fakes, config, sock_path):
-    p = Pipeline(fakes["source"](seconds=60.0, speed=1.0), config, renderer_factory=fakes["renderer"],
-                 tracker_factory=lambda c, d: fakes["tracker"](), realtime=True)
+    p = Pipeline(
+        fakes["source"](seconds=60.0, speed=1.0),
+        config,
+        renderer_factory=fakes["renderer"],
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
     p.start()
     srv = Server(p, sock_path)
     srv.start()
@@ -39,8 +44,20 @@ def test_ctl_prints_results_and_errors(served, sock_path, capsys):
     assert main(["ctl", "config.set", '{"render.chroma": "blue"}', "--socket", str(sock_path)]) == 1
     err = capsys.readouterr().err
     assert "-32602" in err and "render.chroma" in err
-    assert main(["ctl", "subscribe", '{"topic": "pose", "rate_hz": 100}', "--count", "3",
-                 "--socket", str(sock_path)]) == 0
+    assert (
+        main(
+            [
+                "ctl",
+                "subscribe",
+                '{"topic": "pose", "rate_hz": 100}',
+                "--count",
+                "3",
+                "--socket",
+                str(sock_path),
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.strip().splitlines()
     assert [json.loads(x)["method"] for x in lines[-3:]] == ["pose"] * 3
     assert main(["ctl", "status", "--socket", str(sock_path) + ".nope"]) == 2
@@ -64,4 +81,6 @@ def test_client_call_and_subscribe(served, sock_path):
         it = c.subscribe("frames", rate_hz=50)
         a, b = next(it), next(it)
         assert b["index"] > a["index"]
-        assert c.call("unsubscribe", topic="frames")["delivered"] >= 2  # replies still found amid notifications
+        assert (
+            c.call("unsubscribe", topic="frames")["delivered"] >= 2
+        )  # replies still found amid notifications

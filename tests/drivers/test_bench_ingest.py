@@ -9,11 +9,18 @@ from riftd.cli import main
 
 def test_bench_ingest_on_the_demo_capture(tmp_path, capsys):
     out = tmp_path / "ingest.json"
-    rc = main(["bench", "ingest", str(_demo()), "--repeat", "1", "--scalar-reports", "300", "--json", str(out)])
+    rc = main(
+        ["bench", "ingest", str(_demo()), "--repeat", "1", "--scalar-reports", "300", "--json", str(out)]
+    )
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["reports"] == 10000 and r["samples"] == 10000 and r["scalar_reports_timed"] == 300
-    for k in ("vectorized_samples_per_s", "end_to_end_samples_per_s", "scalar_samples_per_s", "read_reports_per_s"):
+    for k in (
+        "vectorized_samples_per_s",
+        "end_to_end_samples_per_s",
+        "scalar_samples_per_s",
+        "read_reports_per_s",
+    ):
         assert r[k] > 0
     assert "samples/s" in capsys.readouterr().out
 

@@ -35,8 +35,13 @@ SYNTHETIC_REPORT = bytes.fromhex(
     "80 0d 02 01 70 6f 98 00 2a 03 07 00 f8 82 98 00"
 )
 # Where each report type holds packed triplets (their last bit is unused and not kept), per the doc.
-TRIPLET_OFFSETS = {11: [12, 20, 28, 36], 1: [8, 16, 24, 32, 40, 48], 3: [3, 11, 19, 27, 35, 43, 51, 59],
-                   20: [16], 21: [4]}  # fmt: skip
+TRIPLET_OFFSETS = {
+    11: [12, 20, 28, 36],
+    1: [8, 16, 24, 32, 40, 48],
+    3: [3, 11, 19, 27, 35, 43, 51, 59],
+    20: [16],
+    21: [4],
+}
 DECODED_IDS = [1, 2, 3, 4, 9, 10, 11, 12, 13, 17, 19, 20, 21, 22]
 
 
@@ -69,11 +74,21 @@ def test_synthetic_report_decodes_to_the_spec_values():
 
 
 def test_synthetic_report_encodes_from_fields():
-    r = TrackerReport(num_samples=2, sample_count=4660, temperature_c=25.12, timestamp_us=10_000_000,
-                      accel=((0, 9.81, 0), (1, -2, 3)), gyro=((0.01, -0.02, 0.03), (-4, 5, -6)),
-                      mag=(0.1234, -0.2345, 0.3456), frame_count=0x0102, frame_timestamp_us=9_990_000,
-                      frame_id=0x2A, tracking_pattern=3, tracking_count=7,
-                      tracking_timestamp_us=9_995_000)  # fmt: skip
+    r = TrackerReport(
+        num_samples=2,
+        sample_count=4660,
+        temperature_c=25.12,
+        timestamp_us=10_000_000,
+        accel=((0, 9.81, 0), (1, -2, 3)),
+        gyro=((0.01, -0.02, 0.03), (-4, 5, -6)),
+        mag=(0.1234, -0.2345, 0.3456),
+        frame_count=0x0102,
+        frame_timestamp_us=9_990_000,
+        frame_id=0x2A,
+        tracking_pattern=3,
+        tracking_count=7,
+        tracking_timestamp_us=9_995_000,
+    )
     assert encode_report(r) == SYNTHETIC_REPORT
 
 
@@ -119,9 +134,14 @@ def test_short_reports_are_malformed(rid):
     assert str(_size(rid)) in e.value.detail
 
 
-@pytest.mark.parametrize(("data", "kind"), [
-    (b"", "empty"), (b"\x00" * 64, "unknown_id"), (b"\x06\x00\x00\x01", "unknown_id"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("data", "kind"),
+    [
+        (b"", "empty"),
+        (b"\x00" * 64, "unknown_id"),
+        (b"\x06\x00\x00\x01", "unknown_id"),
+    ],
+)
 def test_undecodable_ids(data, kind):
     with pytest.raises(MalformedReport) as e:
         decode_report(data)

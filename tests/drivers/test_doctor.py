@@ -33,7 +33,9 @@ def test_no_headset_says_so_plainly(capsys):
 
 
 def test_ready_headset(nodes_ok, capsys):
-    r = doctor.collect(FakeHidModule(FakeHidDevice()), usb_lister=lambda: [HUB, HMD, CAM], gl_check=lambda: GL_OK)
+    r = doctor.collect(
+        FakeHidModule(FakeHidDevice()), usb_lister=lambda: [HUB, HMD, CAM], gl_check=lambda: GL_OK
+    )
     assert r["status"] == doctor.READY and r["headset"]
     doctor.print_report(r)
     out = capsys.readouterr().out
@@ -41,9 +43,15 @@ def test_ready_headset(nodes_ok, capsys):
 
 
 def test_permission_problem_names_node_and_fix(monkeypatch, capsys):
-    monkeypatch.setattr(probe, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None)
+    monkeypatch.setattr(
+        probe, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None
+    )
     monkeypatch.setattr(doctor, "udev_rule_files", list)
-    usb = [probe.UsbDevice(**{**HMD.__dict__, "problem": "no read/write permission on /dev/bus/usb/001/005 (mode 664)"})]
+    usb = [
+        probe.UsbDevice(
+            **{**HMD.__dict__, "problem": "no read/write permission on /dev/bus/usb/001/005 (mode 664)"}
+        )
+    ]
     r = doctor.collect(FakeHidModule(FakeHidDevice()), usb_lister=lambda: usb, gl_check=lambda: GL_OK)
     assert r["status"] == doctor.FIX
     text = "\n".join(r["fixes"])
@@ -58,12 +66,19 @@ def test_lookalike_is_listed_but_not_accepted(nodes_ok, capsys):
 
 
 def test_missing_gl_is_a_fix(nodes_ok):
-    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: {"ok": False, "problem": "install libegl1"})
+    r = doctor.collect(
+        FakeHidModule(), usb_lister=list, gl_check=lambda: {"ok": False, "problem": "install libegl1"}
+    )
     assert r["status"] == doctor.FIX and r["fixes"] == ["install libegl1"]
 
 
-HEADLESS = {"display_server": False, "monitors": [], "oculus_edids": [], "dk2_monitor": None,
-            "why": "no display server ($DISPLAY / $WAYLAND_DISPLAY unset): riftd runs headless"}
+HEADLESS = {
+    "display_server": False,
+    "monitors": [],
+    "oculus_edids": [],
+    "dk2_monitor": None,
+    "why": "no display server ($DISPLAY / $WAYLAND_DISPLAY unset): riftd runs headless",
+}
 
 
 def test_display_section_without_a_display_server(monkeypatch, capsys):
@@ -82,10 +97,16 @@ def test_display_section_without_a_display_server(monkeypatch, capsys):
 def test_display_section_lists_monitors_and_the_dk2(monkeypatch, capsys):
     from riftd.render import present
 
-    found = {"display_server": True, "dk2_monitor": "HDMI-1", "why": "EDID OVR 'Rift DK2' on HDMI-A-1",
-             "monitors": [{"name": "eDP-1", "width": 2560, "height": 1440, "refresh_hz": 60.0},
-                          {"name": "HDMI-1", "width": 1080, "height": 1920, "refresh_hz": 75.0}],
-             "oculus_edids": [{"connector": "HDMI-A-1", "vendor": "OVR", "name": "Rift DK2"}]}  # fmt: skip
+    found = {
+        "display_server": True,
+        "dk2_monitor": "HDMI-1",
+        "why": "EDID OVR 'Rift DK2' on HDMI-A-1",
+        "monitors": [
+            {"name": "eDP-1", "width": 2560, "height": 1440, "refresh_hz": 60.0},
+            {"name": "HDMI-1", "width": 1080, "height": 1920, "refresh_hz": 75.0},
+        ],
+        "oculus_edids": [{"connector": "HDMI-A-1", "vendor": "OVR", "name": "Rift DK2"}],
+    }
     monkeypatch.setattr(present, "probe_displays", lambda: found)
     doctor.print_report(doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK))
     lines = capsys.readouterr().out.splitlines()
@@ -105,11 +126,16 @@ def test_a_failing_display_probe_is_reported_not_raised(monkeypatch, capsys):
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
     assert r["status"] == doctor.NO_HEADSET
     doctor.print_report(r)
-    assert "Display  unknown: display probe failed: the presenter needs the glfw package" in capsys.readouterr().out
+    assert (
+        "Display  unknown: display probe failed: the presenter needs the glfw package"
+        in capsys.readouterr().out
+    )
 
 
 def test_real_machine_json():
-    res = subprocess.run([sys.executable, "-m", "riftd", "doctor", "--json"], capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd", "doctor", "--json"], capture_output=True, text=True, timeout=120
+    )
     r = json.loads(res.stdout)
     assert res.returncode == r["status"] in (doctor.READY, doctor.FIX, doctor.NO_HEADSET)
     assert "gl" in r and "usb" in r and "display_server" in r["displays"]

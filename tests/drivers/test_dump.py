@@ -22,9 +22,17 @@ def messy(tmp_path_factory):
     (NumSamples 101), a 350 ms stall (254-sample cap), 2-sample reports, duplicates and garbage."""
     path = tmp_path_factory.mktemp("dump") / "messy.pcapng"
     res = synth_capture(
-        path, "demo", 6.0, seed=11, stalls=((4.0, 0.1), (5.0, 0.35)), duplicates=6, garbage=10, double_every=9,
-        timestamp_start_us=(1 << 32) - 3_000_000, sample_count_start=65536 - 2000,
-    )  # fmt: skip
+        path,
+        "demo",
+        6.0,
+        seed=11,
+        stalls=((4.0, 0.1), (5.0, 0.35)),
+        duplicates=6,
+        garbage=10,
+        double_every=9,
+        timestamp_start_us=(1 << 32) - 3_000_000,
+        sample_count_start=65536 - 2000,
+    )
     return path, res
 
 
@@ -107,7 +115,11 @@ def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path,
 
 @pytest.mark.parametrize(
     ("argv", "msg"),
-    [(["/nonexistent.pcapng"], "not found"), (["--device", "x"], "BUS:DEV"), (["--device", "9:9"], "no traffic for device 9:9")],
+    [
+        (["/nonexistent.pcapng"], "not found"),
+        (["--device", "x"], "BUS:DEV"),
+        (["--device", "9:9"], "no traffic for device 9:9"),
+    ],
 )
 def test_user_errors_exit_2_with_a_message(argv, msg, capsys):
     rc, _, err = _dump(capsys, *argv)

@@ -42,7 +42,11 @@ def test_open_reads_the_features_and_streams(synth12):
     assert dev.gets[:7] == [10, 19, 9, 2, 4, 3, 22] and 20 in dev.gets and dev.gets[-1] == 21
     d = link.device
     assert d.serial == synth12.uuid and d.manufacturer == "Oculus VR, Inc." and d.path == "/dev/hidraw7"
-    assert d.display_info.resolution_y == 1080 and d.lens_distortion.num_distortions == 2 and d.range.accel_range_g == 4
+    assert (
+        d.display_info.resolution_y == 1080
+        and d.lens_distortion.num_distortions == 2
+        and d.range.accel_range_g == 4
+    )
     s = _read_until(link, clk, T0 + 2.0)
     np.testing.assert_allclose(s["accel"], synth12.encoded["accel"][: len(s)] * 1e-4)
     assert link.reports_read == link.stats.reports == len(s)

@@ -19,7 +19,9 @@ def fake_link(monkeypatch):
     res = synth_capture(None, "demo", 4.0, seed=9)
     clk = FakeClock()
     dev = FakeHidDevice([r.tobytes() for r in res.report_bytes], res.features, clock=clk)
-    monkeypatch.setattr(record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep))
+    monkeypatch.setattr(
+        record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+    )
     return res, dev
 
 

@@ -29,12 +29,21 @@ def tracker(sc: int, n: int, ts: int, *, frame=(0, 0), tracking=(0, 0), first_va
         slots = (value(sc), value(newest))
     else:
         slots = (first_value or (9.0, 9.0, 9.0), value(newest))
-    return encode_report(TrackerReport(
-        num_samples=n, sample_count=sc & 0xFFFF, timestamp_us=ts & 0xFFFFFFFF, temperature_c=30.5,
-        accel=slots, gyro=slots, mag=(0.25, -0.5, 0.125), frame_count=frame[0] & 0xFFFF,
-        frame_timestamp_us=frame[1] & 0xFFFFFFFF, tracking_count=tracking[0] & 0xFFFF,
-        tracking_timestamp_us=tracking[1] & 0xFFFFFFFF,
-    ))  # fmt: skip
+    return encode_report(
+        TrackerReport(
+            num_samples=n,
+            sample_count=sc & 0xFFFF,
+            timestamp_us=ts & 0xFFFFFFFF,
+            temperature_c=30.5,
+            accel=slots,
+            gyro=slots,
+            mag=(0.25, -0.5, 0.125),
+            frame_count=frame[0] & 0xFFFF,
+            frame_timestamp_us=frame[1] & 0xFFFFFFFF,
+            tracking_count=tracking[0] & 0xFFFF,
+            tracking_timestamp_us=tracking[1] & 0xFFFFFFFF,
+        )
+    )
 
 
 def stream_of(counts, sc0=0, ts0=1_000_000):
@@ -151,14 +160,17 @@ def test_254_cap_loss_is_revealed_by_the_counter():
     assert smp["t_device_s"][-1] == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize(("data", "kind"), [
-    (b"", "empty"),
-    (b"\x0b" + bytes(10), "short"),
-    (encode_report(Config()), "wrong_id"),
-    (b"\x0b\x00\x00\x00" + bytes(60), "bad_num_samples"),
-    (b"\x0b\x00\x00\xff" + bytes(60), "bad_num_samples"),
-    (b"\x01" + bytes(20), "short"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("data", "kind"),
+    [
+        (b"", "empty"),
+        (b"\x0b" + bytes(10), "short"),
+        (encode_report(Config()), "wrong_id"),
+        (b"\x0b\x00\x00\x00" + bytes(60), "bad_num_samples"),
+        (b"\x0b\x00\x00\xff" + bytes(60), "bad_num_samples"),
+        (b"\x01" + bytes(20), "short"),
+    ],
+)
 def test_malformed_reports_are_counted_logged_and_skipped(data, kind):
     log = Recorder()
     good = stream_of([1, 1])
@@ -214,7 +226,9 @@ def test_reset_continues_a_consistent_clock():
 def test_frame_and_tracking_fields_unwrap_onto_the_device_timeline():
     ts0 = (1 << 32) - 3000
     reports = [
-        tracker(k, 1, ts0 + 1000 * k, frame=(65535 + k // 2, ts0 - 500 + 1000 * k), tracking=(k, ts0 + 1000 * k))
+        tracker(
+            k, 1, ts0 + 1000 * k, frame=(65535 + k // 2, ts0 - 500 + 1000 * k), tracking=(k, ts0 + 1000 * k)
+        )
         for k in range(8)
     ]
     _, _, rep = feed_all(reports)
@@ -302,8 +316,14 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 @settings(max_examples=400, deadline=None)
-@given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), st.integers(1, 4), st.booleans(),
-       st.sampled_from([3, 16, 4096]))  # fmt: skip
+@given(
+    ops,
+    st.integers(0, 0xFFFF),
+    st.integers(0, 0xFFFFFFFF),
+    st.integers(1, 4),
+    st.booleans(),
+    st.sampled_from([3, 16, 4096]),
+)
 def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block):
     from riftd.drivers.dk2 import stream as stream_mod
 
@@ -330,7 +350,9 @@ def _check_feed_array_equals_feed(reports, pieces, as_list):
             if any(len(r) < 64 and not (r[:1] == b"\x01" and len(r) >= 62) for r in chunk):
                 chunk = list(chunk)
             else:
-                chunk = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(-1, 64)
+                chunk = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(
+                    -1, 64
+                )
         batches.append(s2.feed_array(chunk, t_host[a:b]))
     smp2 = np.concatenate([x.samples for x in batches])
     rep2 = np.concatenate([x.reports for x in batches])
@@ -417,12 +439,20 @@ def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_
 
 fuzz_report = st.one_of(
     st.binary(max_size=80),
-    st.builds(lambda sc, n, ts: tracker(sc, n, ts), st.integers(0, 0xFFFF), st.integers(1, 254),
-              st.integers(0, 0xFFFFFFFF)),
-    st.builds(lambda b, i, v: bytes(b[:i]) + bytes([v]) + bytes(b[i + 1:]),
-              st.just(tracker(100, 2, 5_000_000)), st.integers(0, 63), st.integers(0, 255)),
+    st.builds(
+        lambda sc, n, ts: tracker(sc, n, ts),
+        st.integers(0, 0xFFFF),
+        st.integers(1, 254),
+        st.integers(0, 0xFFFFFFFF),
+    ),
+    st.builds(
+        lambda b, i, v: bytes(b[:i]) + bytes([v]) + bytes(b[i + 1 :]),
+        st.just(tracker(100, 2, 5_000_000)),
+        st.integers(0, 63),
+        st.integers(0, 255),
+    ),
     st.builds(lambda ts, n: dk1(ts, n), st.integers(0, 0xFFFF), st.integers(0, 255)),
-)  # fmt: skip
+)
 
 
 @settings(max_examples=400, deadline=None)
@@ -485,8 +515,17 @@ def test_feed_array_in_blocks_matches_feed(monkeypatch):
     from riftd.drivers.dk2 import stream as stream_mod
 
     monkeypatch.setattr(stream_mod, "_BLOCK", 5)
-    plan = [("run", [1, 2, 1, 1, 3, 1]), ("dup", 0), ("garbage", 1), ("gap", 9), ("run", [2, 2, 254, 1]),
-            ("swap", 0), ("run", [1] * 13), ("dk1", 2), ("run", [1, 1])]  # fmt: skip
+    plan = [
+        ("run", [1, 2, 1, 1, 3, 1]),
+        ("dup", 0),
+        ("garbage", 1),
+        ("gap", 9),
+        ("run", [2, 2, 254, 1]),
+        ("swap", 0),
+        ("run", [1] * 13),
+        ("dk1", 2),
+        ("run", [1, 1]),
+    ]
     reports = build(plan, 65000, (1 << 32) - 20_000)
     t_host = np.arange(len(reports)) * 1e-3
     s1, smp1, rep1 = feed_all(reports, t_host=t_host)

@@ -11,14 +11,20 @@ from riftd.drivers.dk2 import codec
 def test_packer_matches_the_spec_vector():
     """dk2-hid.md 2.2: the synthetic 64-byte report."""
     f = {
-        "num_samples": np.array([2]), "sample_count": np.array([4660]), "temperature": np.array([2512]),
+        "num_samples": np.array([2]),
+        "sample_count": np.array([4660]),
+        "temperature": np.array([2512]),
         "timestamp": np.array([10_000_000]),
         "accel": np.array([[[0, 98100, 0], [10000, -20000, 30000]]]),
         "gyro": np.array([[[100, -200, 300], [-40000, 50000, -60000]]]),
-        "mag": np.array([[1234, -2345, 3456]]), "frame_count": np.array([0x0102]),
-        "frame_timestamp": np.array([9_990_000]), "frame_id": np.array([0x2A]), "tracking_pattern": np.array([3]),
-        "tracking_count": np.array([7]), "tracking_timestamp": np.array([9_995_000]),
-    }  # fmt: skip
+        "mag": np.array([[1234, -2345, 3456]]),
+        "frame_count": np.array([0x0102]),
+        "frame_timestamp": np.array([9_990_000]),
+        "frame_id": np.array([0x2A]),
+        "tracking_pattern": np.array([3]),
+        "tracking_count": np.array([7]),
+        "tracking_timestamp": np.array([9_995_000]),
+    }
     expect = bytes.fromhex(
         "0b000002341 2d009809698000000005f cd00000000 0327ffce00025801 3887ec 7800ea60fb1e0030d43e2b40d204d7f6"
         "800d0201706f98002a030700f8829800".replace(" ", "")
@@ -30,14 +36,21 @@ def test_packer_agrees_with_the_codec_on_random_reports():
     rng = np.random.default_rng(5)
     n = 200
     f = {
-        "command_id": rng.integers(0, 1 << 16, n), "num_samples": rng.integers(1, 255, n),
-        "sample_count": rng.integers(0, 1 << 16, n), "temperature": rng.integers(-32768, 32768, n),
-        "timestamp": rng.integers(0, 1 << 32, n), "accel": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)),
-        "gyro": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)), "mag": rng.integers(-32768, 32768, (n, 3)),
-        "frame_count": rng.integers(0, 1 << 16, n), "frame_timestamp": rng.integers(0, 1 << 32, n),
-        "frame_id": rng.integers(0, 256, n), "tracking_pattern": rng.integers(0, 256, n),
-        "tracking_count": rng.integers(0, 1 << 16, n), "tracking_timestamp": rng.integers(0, 1 << 32, n),
-    }  # fmt: skip
+        "command_id": rng.integers(0, 1 << 16, n),
+        "num_samples": rng.integers(1, 255, n),
+        "sample_count": rng.integers(0, 1 << 16, n),
+        "temperature": rng.integers(-32768, 32768, n),
+        "timestamp": rng.integers(0, 1 << 32, n),
+        "accel": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)),
+        "gyro": rng.integers(-(1 << 20), 1 << 20, (n, 2, 3)),
+        "mag": rng.integers(-32768, 32768, (n, 3)),
+        "frame_count": rng.integers(0, 1 << 16, n),
+        "frame_timestamp": rng.integers(0, 1 << 32, n),
+        "frame_id": rng.integers(0, 256, n),
+        "tracking_pattern": rng.integers(0, 256, n),
+        "tracking_count": rng.integers(0, 1 << 16, n),
+        "tracking_timestamp": rng.integers(0, 1 << 32, n),
+    }
     packed = synth.pack_tracker_reports(f)
     for i in range(n):
         r = codec.decode_report(packed[i].tobytes())

@@ -44,7 +44,9 @@ def _check(cap, ins, ts_div=1):
     assert cap.n_in == len(ins)
     assert [cap.in_payload(i) for i in range(cap.n_in)] == [d for _, d in ins]
     np.testing.assert_array_equal(cap.in_t_ns, [t // ts_div * ts_div for t, _ in ins])
-    np.testing.assert_array_equal(cap.in_data(), np.frombuffer(b"".join(d for _, d in ins), np.uint8).reshape(-1, 64))
+    np.testing.assert_array_equal(
+        cap.in_data(), np.frombuffer(b"".join(d for _, d in ins), np.uint8).reshape(-1, 64)
+    )
     kinds = [(p.kind, p.report_id, p.data) for p in cap.features]
     assert kinds == [("get", 2, CONFIG), ("set", 17, KEEPALIVE)]
     assert cap.feature_reports() == {2: CONFIG}
@@ -57,7 +59,9 @@ def _check(cap, ins, ts_div=1):
 @pytest.mark.parametrize("linktype", [220, 189])
 def test_every_container_variant_reads_back(tmp_path, container, byteorder, ts_resolution, linktype):
     path = tmp_path / "c.pcap"
-    ins = _write(path, container=container, byteorder=byteorder, ts_resolution=ts_resolution, linktype=linktype)
+    ins = _write(
+        path, container=container, byteorder=byteorder, ts_resolution=ts_resolution, linktype=linktype
+    )
     cap = read_capture(path)
     _check(cap, ins, 1 if ts_resolution == "ns" else 1000)
     assert cap.container == container and cap.linktypes == [linktype]
@@ -146,12 +150,32 @@ def _dumpcap_like(path, *, descriptor: bool):
         t = T0
         for i in range(30):
             t += 1_000_000
-            w.write_urb(t - 900_000, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=64, interval=1)
+            w.write_urb(
+                t - 900_000, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=64, interval=1
+            )
             w.write_in(t_ns=t, data=_report(i))
             dk2.append(_report(i))
-            uid = w.write_urb(t - 500, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=8, devnum=5)
-            w.write_urb(t, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, data=bytes(8), devnum=5, urb_id=uid)
-            w.write_urb(t + 10, urb_type=h.URB_COMPLETE, xfer=h.XFER_BULK, ep=0x82, data=bytes([11]) + bytes(63), bus=2, devnum=3)
+            uid = w.write_urb(
+                t - 500, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=8, devnum=5
+            )
+            w.write_urb(
+                t,
+                urb_type=h.URB_COMPLETE,
+                xfer=h.XFER_INTERRUPT,
+                ep=0x81,
+                data=bytes(8),
+                devnum=5,
+                urb_id=uid,
+            )
+            w.write_urb(
+                t + 10,
+                urb_type=h.URB_COMPLETE,
+                xfer=h.XFER_BULK,
+                ep=0x82,
+                data=bytes([11]) + bytes(63),
+                bus=2,
+                devnum=3,
+            )
         # The hidraw close unlinks the pending poll: a completion with -ENOENT and no data.
         w.write_urb(t + 2000, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, status=-2)
     return dk2
@@ -178,7 +202,9 @@ def test_no_dk2_names_the_devices_seen(tmp_path):
         read_capture(tmp_path / "m.pcapng")
 
 
-needs_editcap = pytest.mark.skipif(shutil.which("editcap") is None, reason="editcap (Wireshark) not installed")
+needs_editcap = pytest.mark.skipif(
+    shutil.which("editcap") is None, reason="editcap (Wireshark) not installed"
+)
 needs_tshark = pytest.mark.skipif(shutil.which("tshark") is None, reason="tshark not installed")
 
 
@@ -191,7 +217,11 @@ def test_files_rewritten_by_wiretap_read_the_same(tmp_path, fmt):
     mid = tmp_path / "c.pcap"
     subprocess.run(["editcap", "-F", "pcap", str(src), str(mid)], check=True, capture_output=True)
     out = tmp_path / f"out.{fmt}"
-    subprocess.run(["editcap", "-F", fmt, str(src if fmt != "pcapng" else mid), str(out)], check=True, capture_output=True)
+    subprocess.run(
+        ["editcap", "-F", fmt, str(src if fmt != "pcapng" else mid), str(out)],
+        check=True,
+        capture_output=True,
+    )
     _check(read_capture(out), ins, 1 if fmt == "nsecpcap" else 1000)
 
 
@@ -200,9 +230,23 @@ def test_tshark_shows_the_hid_data(tmp_path):
     path = tmp_path / "c.pcapng"
     ins = _write(path, n=10)
     res = subprocess.run(
-        ["tshark", "-r", str(path), "-T", "fields", "-e", "usb.device_address", "-e", "usbhid.data", "-e", "usb.capdata"],
-        capture_output=True, text=True, check=True,
-    )  # fmt: skip
+        [
+            "tshark",
+            "-r",
+            str(path),
+            "-T",
+            "fields",
+            "-e",
+            "usb.device_address",
+            "-e",
+            "usbhid.data",
+            "-e",
+            "usb.capdata",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     hexes = [f.replace(":", "") for line in res.stdout.splitlines() for f in line.split("\t")[1:] if f]
     assert hexes == [d.hex() for _, d in ins]
     info = subprocess.run(["tshark", "-r", str(path)], capture_output=True, text=True, check=True).stdout

@@ -19,9 +19,18 @@ def _assert_row_matches_scalar(row, data: bytes):
         return
     assert isinstance(ref, TrackerReport)
     assert row["error"] == 0
-    for name in ("command_id", "num_samples", "sample_count", "timestamp_us", "frame_count",
-                 "frame_timestamp_us", "frame_id", "tracking_pattern", "tracking_count",
-                 "tracking_timestamp_us"):  # fmt: skip
+    for name in (
+        "command_id",
+        "num_samples",
+        "sample_count",
+        "timestamp_us",
+        "frame_count",
+        "frame_timestamp_us",
+        "frame_id",
+        "tracking_pattern",
+        "tracking_count",
+        "tracking_timestamp_us",
+    ):
         assert int(row[name]) == getattr(ref, name), name
     # Exact float equality: both paths compute raw / scale in float64.
     assert float(row["temperature_c"]) == ref.temperature_c

@@ -34,11 +34,14 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     writer = CaptureWriter(capture, clock_offset_s=offset)
     link.record_to(writer)
     log_path = frame_log_path(capture)
-    stage = PresentStage("window", link, frame_log=log_path, frame_log_meta={"capture_clock_offset_s": offset})
+    stage = PresentStage(
+        "window", link, frame_log=log_path, frame_log_meta={"capture_clock_offset_s": offset}
+    )
     stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
     config = Config.load(None, {"render.fps": 75})
-    pipeline = Pipeline(link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True,
-                        stage=stage)
+    pipeline = Pipeline(
+        link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True, stage=stage
+    )
     pipeline.start()
     try:
         deadline = time.monotonic() + 120
@@ -100,8 +103,14 @@ def test_replay_with_a_window_presents_and_records_present_times(x_env):
 
     source = ReplaySource(paths.bundled_capture(), speed=0.0)
     stage = PresentStage("window", source)
-    pipeline = Pipeline(source, Config.load(None, {}), renderer_factory=renderer_factory(True, stage.display),
-                        realtime=False, max_frames=3, stage=stage)
+    pipeline = Pipeline(
+        source,
+        Config.load(None, {}),
+        renderer_factory=renderer_factory(True, stage.display),
+        realtime=False,
+        max_frames=3,
+        stage=stage,
+    )
     pipeline.start()
     assert pipeline.wait(120)
     pipeline.stop()
@@ -127,7 +136,10 @@ def test_replay_latency_report_command(tmp_path, capsys):
 
     run = synthetic_run(0.030, seconds=4.0, seed=9)
     write_run_capture(run, tmp_path / "run.pcapng")
-    assert main(["replay", str(tmp_path / "run.pcapng"), "--latency-report", "--out", str(tmp_path / "rep")]) == 0
+    assert (
+        main(["replay", str(tmp_path / "run.pcapng"), "--latency-report", "--out", str(tmp_path / "rep")])
+        == 0
+    )
     assert "motion-to-photon" in capsys.readouterr().out
     data = json.loads((tmp_path / "rep" / "latency.json").read_text())
     assert data["stats"]["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(30.0, abs=1.0)

@@ -90,7 +90,9 @@ def _reports(rows):
 
 def test_vsync_extractor_uses_the_settled_frame_id_and_counts_backwards():
     ex = VsyncExtractor()
-    out = ex.feed(_reports([(0.0, 1, 0.0, 9), (0.001, 1, 0.0, 10), (0.002, 2, 0.013, 10), (0.003, 1, 0.0, 3)]))
+    out = ex.feed(
+        _reports([(0.0, 1, 0.0, 9), (0.001, 1, 0.0, 10), (0.002, 2, 0.013, 10), (0.003, 1, 0.0, 3)])
+    )
     assert list(out["frame_count"]) == [1] and list(out["frame_id"]) == [10]
     assert ex.backwards == 1
     out = ex.feed(_reports([(0.02, 5, 0.05, 11)]))
@@ -108,7 +110,9 @@ def test_a_frame_first_seen_after_unreported_vsyncs_is_counted_not_measured():
     for k in range(3):
         m.add_frame(FrameRecord(k, k / 75))
     # Frame 1 may have started at vsync 2, which no report carried: seen first at vsync 3.
-    out = m.add_vsyncs(np.array([(1, 0.01, 0, 0), (3, 0.01 + 2 / 75, 1, 1), (4, 0.01 + 3 / 75, 2, 0)], dtype=dt))
+    out = m.add_vsyncs(
+        np.array([(1, 0.01, 0, 0), (3, 0.01 + 2 / 75, 1, 1), (4, 0.01 + 3 / 75, 2, 0)], dtype=dt)
+    )
     assert [int(r["index"]) for r in out] == [0, 2]
     assert m.counters.ambiguous_matches == 1 and m.counters.matched == 2
 
@@ -182,7 +186,9 @@ def test_injected_scan_out_delay_is_recovered_within_1ms(delay_ms):
     # Pose read -> mid scan-out: the horizon the prediction needs; the simulation reads the pose 0.4-0.7 ms
     # after the sample arrives and presents 4-5 ms after the sample.
     pose_dev = {f.index: run.clock.device(f.t_pose_host_s) for f in run.frames}
-    want = np.median([run.panel.shown[int(i)] + ScanTiming().mid_scan_s - pose_dev[int(i)] for i in m["index"]])
+    want = np.median(
+        [run.panel.shown[int(i)] + ScanTiming().mid_scan_s - pose_dev[int(i)] for i in m["index"]]
+    )
     assert stats["display_delay_hint_s"] == pytest.approx(float(want), abs=1e-3)
 
 
@@ -213,7 +219,9 @@ def test_frame_log_round_trip_and_bad_lines(tmp_path):
         f.write(json.dumps({"index": 2, "t_imu_device_s": 0.8}) + "\n")
     frames, problems = read_frame_log(path)
     assert [f.index for f in frames] == [0, 1, 2]
-    assert frames[0].t_present_host_s == 1.2 and math.isnan(frames[1].t_pose_host_s) and not frames[1].presented
+    assert (
+        frames[0].t_present_host_s == 1.2 and math.isnan(frames[1].t_pose_host_s) and not frames[1].presented
+    )
     assert problems["bad_lines"] == 2
     assert ":4:" in problems["bad_line_examples"][0] and ":5:" in problems["bad_line_examples"][1]
     from riftd.latency import FrameLogError
@@ -314,7 +322,9 @@ def test_bench_latency_synthetic_writes_its_report(tmp_path, capsys):
 
     p = argparse.ArgumentParser()
     bench.add_parser(p.add_subparsers())
-    args = p.parse_args(["latency", "--synthetic", "--seconds", "3", "--delays", "5,30", "--out", str(tmp_path)])
+    args = p.parse_args(
+        ["latency", "--synthetic", "--seconds", "3", "--delays", "5,30", "--out", str(tmp_path)]
+    )
     assert args.func(args) == 0
     out = capsys.readouterr().out
     assert "target: every frame within 1 ms of the injected delay: met" in out

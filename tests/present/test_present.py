@@ -65,8 +65,9 @@ def test_find_dk2_monitor_rules():
     assert m is not None and m.name == "HDMI-0" and "mode" in why
     # A 75 Hz portrait monitor without an Oculus EDID is not a DK2; two candidates are not guessed.
     assert find_dk2_monitor([DESK, OTHER_PORTRAIT], [EdidInfo("DP-A-2", "DEL", "U2415")])[0] is None
-    m, why = find_dk2_monitor([MonitorInfo("X-0", 1080, 1920, 75.0), MonitorInfo("X-1", 1080, 1920, 75.0)],
-                              [oculus])
+    m, why = find_dk2_monitor(
+        [MonitorInfo("X-0", 1080, 1920, 75.0), MonitorInfo("X-1", 1080, 1920, 75.0)], [oculus]
+    )
     assert m is None and "--display NAME" in why
     m, why = find_dk2_monitor([MonitorInfo("screen", 1280, 1024, 0.0)])
     assert m is None and "'screen'" in why
@@ -84,7 +85,10 @@ def test_pick_monitor_by_name():
 
 def test_rotation_rules():
     assert rotation_from_config({"orientation": "portrait", "portrait_rotation_deg": 90}) == ("auto", "left")
-    assert rotation_from_config({"orientation": "portrait", "portrait_rotation_deg": -90}) == ("auto", "right")
+    assert rotation_from_config({"orientation": "portrait", "portrait_rotation_deg": -90}) == (
+        "auto",
+        "right",
+    )
     assert rotation_from_config({"orientation": "landscape", "portrait_rotation_deg": 270})[0] == "none"
     with pytest.raises(ValueError, match="portrait_rotation_deg"):
         rotation_from_config({"portrait_rotation_deg": 45})
@@ -221,8 +225,9 @@ def _missed_vsync():
 
 
 @pytest.mark.gl
-def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(x_env, gl_ctx, fresh_thread,
-                                                                               cheap_scene_toml):
+def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(
+    x_env, gl_ctx, fresh_thread, cheap_scene_toml
+):
     """No CPU read-back on the way out: the Raycaster is built on the window's own context and its
     output texture is presented; the panel image equals the headless (EGL) render, rotated."""
     from riftd.render.optics import Hmd

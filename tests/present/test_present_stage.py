@@ -39,8 +39,9 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
     headset = FakeHeadset(delay_s=delay)
     headset.open_path(headset.path)
     before = headset.features[13]
-    stage = PresentStage("window", _Source(headset), frame_log=tmp_path / "run.frames.jsonl",
-                         window_size=(216, 384))
+    stage = PresentStage(
+        "window", _Source(headset), frame_log=tmp_path / "run.frames.jsonl", window_size=(216, 384)
+    )
     stage.delivered_listeners.append(headset.delivered)  # the headset sees the pixel that went out
     stage.on_open()
     assert headset.read_pixel
@@ -68,7 +69,12 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
             time.sleep(max(0.0, t_next - time.monotonic()))
             if newest["t"] is None:
                 continue
-            rec = {"index": len(records), "t": headset.clock(), "t_sample": newest["t"], "latch_to_dispatch_ms": 0.2}
+            rec = {
+                "index": len(records),
+                "t": headset.clock(),
+                "t_sample": newest["t"],
+                "latch_to_dispatch_ms": 0.2,
+            }
             rec.update(stage(renderer, rec))
             records.append(rec)
         time.sleep(0.1)
@@ -86,7 +92,10 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
         th.join(2)
     stage.close()
     assert headset.features[13] == before  # Display report restored
-    assert all(r["presented"] is True and r["present_ms"] >= 0 and isinstance(r["missed_vsync"], int) for r in records)
+    assert all(
+        r["presented"] is True and r["present_ms"] >= 0 and isinstance(r["missed_vsync"], int)
+        for r in records
+    )
     assert all(r["pose_to_dispatch_ms"] == pytest.approx(0.2) for r in records)
     assert [r["first_pixel_green"] for r in records] == [i % 256 for i in range(120)]
     with_latency = [r for r in records if r["latency"] is not None]
@@ -132,10 +141,21 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
     stage = PresentStage("auto", Live(), frame_log=tmp_path / "f.frames.jsonl")
     stage.on_open()
     rec = {"index": 300, "t": 10.0, "t_sample": 4.2, "latch_to_dispatch_ms": 0.5}
-    out = stage(object(), rec, {"presented": True, "t_present": 10.0125, "present_ms": 3.0, "missed_vsync": 1,
-                                "display": {"presented": 1, "missed_vsync": 1}})
+    out = stage(
+        object(),
+        rec,
+        {
+            "presented": True,
+            "t_present": 10.0125,
+            "present_ms": 3.0,
+            "missed_vsync": 1,
+            "display": {"presented": 1, "missed_vsync": 1},
+        },
+    )
     assert out["presented"] and out["missed_vsync"] == 1 and out["frame_id"] == 44
-    assert out["pose_to_dispatch_ms"] == pytest.approx(0.5) and out["dispatch_to_present_ms"] == pytest.approx(12.0)
+    assert out["pose_to_dispatch_ms"] == pytest.approx(0.5) and out[
+        "dispatch_to_present_ms"
+    ] == pytest.approx(12.0)
     assert out["latency"] is None
     assert stage(object(), {"index": 301}, {"presented": False}) == {"presented": False}
     stage.close()

@@ -13,8 +13,24 @@ def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys, flat_scene_tom
     scene = tmp_path / "flat.toml"
     scene.write_text(flat_scene_toml)
     out = tmp_path / "raydir.npy"
-    assert main(["render", "--scene", str(scene), "--aov", "raydir", "--mode", "adaptive", "--fov", "sdk",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--scene",
+                str(scene),
+                "--aov",
+                "raydir",
+                "--mode",
+                "adaptive",
+                "--fov",
+                "sdk",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     a = np.load(out)
     assert a.shape == (1080, 1920, 3, 3) and a.dtype == np.float32
     traced = ~np.isnan(a).any(axis=(2, 3))
@@ -49,11 +65,24 @@ def test_bench_render_targets_and_report():
     fake = []
     for i, r in enumerate(rows):
         primary = 3_453_804 if r["group"] == "conventional" else 700_000
-        fake.append({**r, "rays": {"primary": primary, "shadow": 0, "reflection": 0},
-                     "wall_ms": 100.0 + i, "gpu_ms": None, "psnr": 20.0, "ssim": 0.9,
-                     "flip": 0.05 if r["group"] != "conventional" else 0.08})
-    res = {"rows": fake, "scene": "t", "frames": 1, "reference": {"spp": 4, "rays": {"primary": 1}, "wall_ms": 1.0},
-           "machine": {"renderer": "x", "gl_version": "y", "cpus": 2, "platform": "z"}}
+        fake.append(
+            {
+                **r,
+                "rays": {"primary": primary, "shadow": 0, "reflection": 0},
+                "wall_ms": 100.0 + i,
+                "gpu_ms": None,
+                "psnr": 20.0,
+                "ssim": 0.9,
+                "flip": 0.05 if r["group"] != "conventional" else 0.08,
+            }
+        )
+    res = {
+        "rows": fake,
+        "scene": "t",
+        "frames": 1,
+        "reference": {"spp": 4, "rays": {"primary": 1}, "wall_ms": 1.0},
+        "machine": {"renderer": "x", "gl_version": "y", "cpus": 2, "platform": "z"},
+    }
     t = bench.targets(res)
     assert t["baseline"] == "conventional d=1 rgb"
     assert t["adaptive_off_ray_ratio"] == round(700_000 / 3_453_804, 3) and t["adaptive_off_meets"]

@@ -57,8 +57,15 @@ def _subset(stats, expected):
 def test_gpu_counts_equal_the_analytic_counts(rc, hmd, mode, fov, chroma, extra):
     rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, **extra))
     stats = rc.render()
-    expected = raycount.count_rays(hmd, mode, chroma, fov, radii_deg=extra.get("tiers"),
-                                   falloff_deg=extra.get("falloff_deg"), gaze=extra.get("gaze"))
+    expected = raycount.count_rays(
+        hmd,
+        mode,
+        chroma,
+        fov,
+        radii_deg=extra.get("tiers"),
+        falloff_deg=extra.get("falloff_deg"),
+        gaze=extra.get("gaze"),
+    )
     _subset(stats, expected)
     assert stats.rays["shadow"] == 0 and stats.rays["reflection"] == 0
     if mode == "foveated":

@@ -98,8 +98,9 @@ def _probe_points(hmd):
 )
 def test_glsl_lens_model_matches_numpy(rc, hmd, changes):
     h = hmd.replace(**changes)
-    rc.update_settings(RenderSettings(model=h.model, spline=h.spline, eye_relief_m=h.eye_relief_m,
-                                      power_p=h.power_p))
+    rc.update_settings(
+        RenderSettings(model=h.model, spline=h.spline, eye_relief_m=h.eye_relief_m, power_p=h.power_p)
+    )
     pts = _probe_points(h)
     gpu = rc.lens_probe(pts[:, 0], pts[:, 1], pts[:, 2].astype(int))
     ref = np.stack([h.forward(x, y, int(e)) for x, y, e in pts])
@@ -113,7 +114,9 @@ def test_glsl_lens_model_matches_numpy(rc, hmd, changes):
 def test_extreme_settings_give_finite_aovs(rc, hmd):
     # The steepest model near the centre (p = 0.5) beyond the calibrated eye relief, every channel; the
     # probe test above covers the other models point by point.
-    rc.update_settings(RenderSettings(mode="full", chroma="rgb", model="power", power_p=0.5, eye_relief_m=0.03))
+    rc.update_settings(
+        RenderSettings(mode="full", chroma="rgb", model="power", power_p=0.5, eye_relief_m=0.03)
+    )
     rc.render()
     a = rc.aovs(("raydir", "depth"))
     assert not np.isnan(a["raydir"]).any()  # full panel: every pixel traced

@@ -44,8 +44,10 @@ def test_generated_shader_has_no_code_for_unused_features(repo_root):
     src = assemble("k_trace.glsl", {**dict.fromkeys(scene.features), "MAX_BOUNCES": 0})
     for absent in ("hit_box", "scene_occluded", "g_reflection_rays += ", "pow(rv"):
         assert absent not in src
-    full = assemble("k_trace.glsl", {**dict.fromkeys(load_scene(repo_root / "configs/scenes/gallery.toml").features),
-                                     "MAX_BOUNCES": 3})
+    full = assemble(
+        "k_trace.glsl",
+        {**dict.fromkeys(load_scene(repo_root / "configs/scenes/gallery.toml").features), "MAX_BOUNCES": 3},
+    )
     for present in ("hit_box", "scene_occluded", "g_reflection_rays += ", "pow(rv"):
         assert present in full
     assert len(src) < len(full)
@@ -92,8 +94,14 @@ def test_minimal_scene_parses():
         ('type = "lambert"', 'type = "velvet"', 4, "materials.m.type", "one of"),
         ('material = "m"', 'material = "nope"', 10, "spheres[0].material", "unknown material"),
         ("color = [0.5, 0.5, 0.5]", "color = [0.5, 0.5]", 5, "materials.m.color", "3 numbers"),
-        ('direction = [0.0, -1.0, 0.0]', 'direction = [0.0, 0.0, 0.0]', 14, "lights[0].direction", "zero"),
-        ('type = "directional"', 'type = "directional"\nshadows = "yes"', 14, "lights[0].shadows", "true or false"),
+        ("direction = [0.0, -1.0, 0.0]", "direction = [0.0, 0.0, 0.0]", 14, "lights[0].direction", "zero"),
+        (
+            'type = "directional"',
+            'type = "directional"\nshadows = "yes"',
+            14,
+            "lights[0].shadows",
+            "true or false",
+        ),
         ('name = "t"', 'name = "t"\nmax_bounces = 99', 3, "max_bounces", "[0, 8]"),
     ],
 )
@@ -127,4 +135,4 @@ def test_syntax_errors_and_missing_files(tmp_path):
     assert err.line == 2 and "TOML" in str(err)
     with pytest.raises(SceneError, match="no such scene file"):
         load_scene(tmp_path / "missing.toml")
-    assert _error('[[spheres]]\ncenter = [0,0,0]\nradius = 1\n').key == "spheres[0].material"
+    assert _error("[[spheres]]\ncenter = [0,0,0]\nradius = 1\n").key == "spheres[0].material"

@@ -40,7 +40,9 @@ def capture(tmp_path_factory):
 
 def test_pulses_are_exact_integrals():
     """Wave pulses: value and rate are the integrals of the second derivative (spin and drop shapes)."""
-    w = synth.Wave(pulses=synth.spin_pulses(0.2, 1.0, 40.0, 0.05) + synth.drop_pulses(1.5, 0.3, 0.06), edge_s=0.05)
+    w = synth.Wave(
+        pulses=synth.spin_pulses(0.2, 1.0, 40.0, 0.05) + synth.drop_pulses(1.5, 0.3, 0.06), edge_s=0.05
+    )
     t = np.linspace(0.0, 2.5, 250_001)
     v, d1, d2 = w.eval(t)
     h = t[1] - t[0]
