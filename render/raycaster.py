@@ -49,6 +49,8 @@ ALL_FEATURES = frozenset(
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
 _TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to here
 _GROUP = 8
+_NO_RING_DEG = 1e9  # a ring radius no eccentricity reaches
+_MIN_TIER = {1: 0, 2: 1, 4: 2}  # min_spacing -> lowest tier index (TIER_NAMES)
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,9 @@ class RenderSettings:
     - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
     - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
       eye_relief_m likewise override the Hmd (None = keep).
+    - min_spacing: direct modes trace at most one ray per min_spacing x min_spacing pixels (1, 2 or 4:
+      the 1x1 / 2x2 / 4x4 tier lattices; untraced pixels are reconstructed as in adaptive mode). The frame
+      governor lowers it to stay in its time budget (riftd/governor.py). Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every feature compiled in).
     """
@@ -82,6 +87,7 @@ class RenderSettings:
     spline: str | None = None
     power_p: float | None = None
     eye_relief_m: float | None = None
+    min_spacing: int = 1
     spp: int = 1
     shader: str = "scene"
     ipd_m: float = 0.064
@@ -110,6 +116,8 @@ class RenderSettings:
         check(self.falloff_deg is None or self.falloff_deg > 0, "falloff_deg must be > 0")
         check(isinstance(self.spp, int) and 1 <= self.spp <= 8, f"spp must be 1..8, got {self.spp!r}")
         check(self.spp == 1 or self.mode == "full", "spp > 1 only in full mode")
+        check(self.min_spacing in (1, 2, 4), f"min_spacing must be 1, 2 or 4, got {self.min_spacing!r}")
+        check(self.spp == 1 or self.min_spacing == 1, "spp > 1 only with min_spacing 1")
         check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
         if self.gaze is not None:
@@ -244,6 +252,8 @@ class Raycaster:
             fovea = samp["fovea_deg"] if settings.fovea_deg is None else settings.fovea_deg
             falloff = samp["falloff_deg"] if settings.falloff_deg is None else settings.falloff_deg
             self.radii = (fovea + falloff, fovea + 3.0 * falloff)
+        elif settings.mode == "full" and settings.min_spacing > 1:
+            self.radii = (_NO_RING_DEG, _NO_RING_DEG)  # every block on the min_spacing lattice
         else:
             self.radii = None
         if settings.fov == "sdk" and settings.mode != "conventional" and self._mask_key != self.hmd.cache_key:
@@ -299,16 +309,21 @@ class Raycaster:
         """The generated source of a kernel for the current scene and settings (for tests and docs)."""
         return assemble(kernel, {**self._direct_defines(), **extra})
 
+    def _sampled(self) -> bool:
+        """Tiered lattices (classify, trace per block, reconstruct) rather than a ray per pixel."""
+        s = self.settings
+        return s.mode in ("adaptive", "foveated") or (s.mode == "full" and s.min_spacing > 1)
+
     def _direct_defines(self) -> dict[str, object]:
         s = self.settings
         d = self.scene_defines()
-        if s.mode in ("adaptive", "foveated"):
+        if self._sampled():
             d["SAMPLED"] = None
         if s.fov == "sdk":
             d["FOV_SDK"] = None
         if s.chroma == "rgb":
             d["CHROMA_RGB"] = None
-        if s.mode == "full" and s.chroma != "resample":
+        if s.mode == "full" and s.chroma != "resample" and not self._sampled():
             d["DIRECT_OUT"] = None
         if s.spp > 1:
             d["SPP_N"] = s.spp
@@ -431,13 +446,19 @@ class Raycaster:
         self._luts[0].bind_to_image(4, read=True, write=False)
         self._luts[1].bind_to_image(5, read=True, write=False)
         self.output_texture.bind_to_image(2, read=False, write=True)
-        sampled = s.mode in ("adaptive", "foveated")
+        sampled = self._sampled()
         if s.fov == "sdk":
             self._mask.bind_to_image(3, read=True, write=False)
         if sampled:
             cls = self.program("k_classify.glsl", {})
             self.set_uniforms(
-                cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii}
+                cls,
+                {
+                    **lens,
+                    "u_centre_dir": self._centre_dirs(gaze),
+                    "u_radii_deg": self.radii,
+                    "u_min_tier": _MIN_TIER[s.min_spacing],
+                },
             )
             self._tiers.bind_to_image(1, read=False, write=True)
             cls.run(_groups(vw // 4), _groups(vh // 4), 2)
@@ -495,7 +516,7 @@ class Raycaster:
         by_eye = [int(v) for v in prim.sum(axis=(1, 2))]
         total = sum(by_eye)
         by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(TIER_NAMES)}
-        if s.mode in ("full", "conventional"):
+        if s.mode == "conventional" or not self._sampled():
             by_tier = {"1x1": by_tier["1x1"]}
         if s.chroma == "rgb" and s.mode != "conventional":
             by_channel = {c: int(prim[:, :, i].sum()) for i, c in enumerate("rgb")}

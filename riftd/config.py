@@ -89,6 +89,24 @@ def fps(v: Any) -> int | str:
     return number(1, 1000, integer=True)(v)
 
 
+def budget(v: Any) -> str | float:
+    """Frame-time budget in ms, or "display": the display period of the target rate (13.3 ms at 75 Hz)."""
+    if v == "display":
+        return "display"
+    if isinstance(v, str):
+        raise ValueError(f'expected a budget in ms or "display", got {v!r}')
+    return number(1.0, 10_000.0)(v)
+
+
+def lp_threads(v: Any) -> str | int:
+    """llvmpipe rasteriser threads: "auto" (one core left to tracking and the API) or a count."""
+    if v == "auto":
+        return "auto"
+    if isinstance(v, str):
+        raise ValueError(f'expected a thread count or "auto", got {v!r}')
+    return number(0, 64, integer=True)(v)
+
+
 HMD = "hmd"  # "take this from the HMD description" (configs/hmd/dk2.toml), so no constant is copied here
 
 
@@ -145,6 +163,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "ipd_m": Key(number(0.04, 0.09), runtime=True),
         "snapshot_dir": Key(string),
         "ring_frames": Key(number(1, 100_000, integer=True)),
+        "governor": Key(boolean, runtime=True),
+        "budget_ms": Key(budget, runtime=True),
+        "floor_density": Key(number(0.05, 1.0), runtime=True),
+        "floor_chroma": Key(choice("off", "resample", "rgb"), runtime=True),
+        "nice": Key(number(0, 19, integer=True)),
+        "sched": Key(choice("batch", "idle", "other")),
+        "lp_threads": Key(lp_threads),
     },
     "server": {
         "socket": Key(string),

@@ -153,6 +153,9 @@ class Pipeline:
     ):
         self.source = source
         self.config = config
+        if not realtime and config["render.governor"]:
+            # no frame deadline when every slot is rendered: the configured settings, frame for frame
+            config.set({"render": {"governor": False}})
         self._renderer_factory = renderer_factory
         self._tracker_factory = tracker_factory
         self.realtime = realtime

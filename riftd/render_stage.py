@@ -56,7 +56,8 @@ class RaycastRenderer:
         self.ctx = create_context() if ctx is None else ctx
         self.hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
         self.scene_name = config["render.scene"]
-        self.raycaster = Raycaster(self.ctx, self.hmd, _load_scene(self.scene_name), render_settings(config))
+        self.governor: Any = None
+        self.raycaster = Raycaster(self.ctx, self.hmd, _load_scene(self.scene_name), self._governed(config))
 
     @staticmethod
     def check_scene(name: str) -> None:
@@ -68,7 +69,39 @@ class RaycastRenderer:
 
     def render(self, q: Any, eye_positions: Any = None, gaze: Any = None, index: int = 0) -> Any:
         """``index``: the frame slot (used by the render process to tag what it presents)."""
-        return self.raycaster.render(q, eye_positions=eye_positions, gaze=gaze)
+        stats = self.raycaster.render(q, eye_positions=eye_positions, gaze=gaze)
+        self._govern(stats)
+        return stats
+
+    # ---- frame-time governor (riftd/governor.py): the settings each frame is rendered with
+
+    def _governed(self, config: Config) -> Any:
+        """RenderSettings for ``config``, through the governor when ``render.governor`` is on; a new
+        governor only when what it governs (settings, budget, floor) changed."""
+        from riftd.governor import Floor, RenderGovernor, budget_from_config
+
+        base = render_settings(config)
+        if not config["render.governor"]:
+            self.governor = None
+            return base
+        budget = budget_from_config(config["render.budget_ms"], config["render.fps"])
+        floor = Floor(density=config["render.floor_density"], chroma=config["render.floor_chroma"])
+        if self.governor is None or self.governor.key != (base, budget, floor):
+            self.governor = RenderGovernor(base, self.hmd.config["sampling"], budget, floor)
+        return self.governor.settings()
+
+    def _govern(self, stats: Any) -> None:
+        """Judge the frame just rendered (its state goes out with its stats), then switch settings
+        for the next one if the governor chose other ones."""
+        if self.governor is None:
+            return
+        frame = self.governor.state()  # the rung this frame was rendered on
+        changed = self.governor.observe(float(stats.wall_ms))
+        after = self.governor.state()
+        after.update(level=frame["level"], choice=frame["choice"], next_level=after["level"])
+        stats.extra["governor"] = after
+        if changed:
+            self.raycaster.update_settings(self.governor.settings())
 
     def read_image(self) -> Any:
         return self.raycaster.read_image()
@@ -82,13 +115,13 @@ class RaycastRenderer:
             self.scene_name = config["render.scene"]
             old = self.raycaster
             self.raycaster = self._Raycaster(
-                self.ctx, self.hmd, _load_scene(self.scene_name), render_settings(config)
+                self.ctx, self.hmd, _load_scene(self.scene_name), self._governed(config)
             )
             release = getattr(old, "release", None)
             if release:
                 release()
         else:
-            self.raycaster.update_settings(render_settings(config))
+            self.raycaster.update_settings(self._governed(config))
 
     def close(self) -> None:
         release = getattr(self.raycaster, "release", None)
@@ -98,13 +131,10 @@ class RaycastRenderer:
             self.ctx.release()
 
 
-RENDER_NICE = 5  # niceness increment of the render process
-
-
 class _Stats:
     """FrameStats as it comes back from the render process (the fields the pipeline reads)."""
 
-    __slots__ = ("extra", "gpu_ms", "pixels_reconstructed", "present", "rays", "wall_ms")
+    __slots__ = ("extra", "governor", "gpu_ms", "pixels_reconstructed", "present", "rays", "wall_ms")
 
     def __init__(self, d: dict[str, Any]):
         self.rays = d["rays"]
@@ -113,19 +143,26 @@ class _Stats:
         self.wall_ms = d["wall_ms"]
         self.extra = d.get("extra", {})
         self.present = d.get("present", {})
+        self.governor = d.get("governor")  # the frame-time governor's state after this frame, or None
+
+
+def _lower_priority(config: Config) -> dict[str, Any]:
+    """When the CPU is short (llvmpipe renders on it), tracking and the socket API come first: a late
+    frame is skipped and counted, a late sample read could be lost (riftd/priority.py). Runs before
+    any GL library is loaded, so LP_NUM_THREADS takes effect."""
+    from riftd.priority import apply_render_priority
+
+    return apply_render_priority(config["render.nice"], config["render.sched"], config["render.lp_threads"])
 
 
 def _worker(conn: Any, values: dict[str, Any], display: str | None) -> None:
     """The render process: one RaycastRenderer (on a presentation window's context when ``display``
     asks for one: glfw then runs on this process's main thread), driven by the frame thread."""
-    import os
 
     import numpy as np
 
-    # When the CPU is short (llvmpipe renders on it), tracking and the socket API come first: a late
-    # frame is skipped and counted, a late sample read could be lost.
-    os.nice(RENDER_NICE)
     config = Config(values, ["render process"])
+    priority = _lower_priority(config)
     window = None
     try:
         if display not in (None, "none"):
@@ -138,7 +175,7 @@ def _worker(conn: Any, values: dict[str, Any], display: str | None) -> None:
             window.close()
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", None))
+    conn.send(("ready", priority))
     while True:
         try:
             msg = conn.recv()
@@ -160,6 +197,7 @@ def _worker(conn: Any, values: dict[str, Any], display: str | None) -> None:
                             "gpu_ms": float(s.gpu_ms),
                             "wall_ms": float(s.wall_ms),
                             "present": present,
+                            "governor": s.extra.get("governor"),
                         },
                     )
                 )
@@ -205,7 +243,8 @@ class RenderProcess:
         )
         self._proc.start()
         child.close()
-        self._call_reply()  # "ready", or the error that kept the raycaster from starting
+        #: what the render process applied to stay out of tracking's way (riftd/priority.py)
+        self.priority: dict[str, Any] = self._call_reply() or {}  # or the error that kept it from starting
 
     def _call_reply(self) -> Any:
         try:

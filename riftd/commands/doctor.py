@@ -77,11 +77,22 @@ def check_displays() -> dict[str, Any]:
         }
 
 
+def check_priority() -> dict[str, Any]:
+    """CPU priorities the daemon applies with the bundled config (riftd/priority.py)."""
+    from riftd import paths
+    from riftd.config import Config
+    from riftd.priority import probe
+
+    c = Config.load(paths.config_file("riftd.toml"))
+    return probe(c["render.nice"], c["render.sched"], c["render.lp_threads"])
+
+
 def collect(
     hid_module: Any = None,
     usb_lister: Callable | None = None,
     gl_check: Callable = check_gl,
     display_check: Callable = check_displays,
+    priority_check: Callable = check_priority,
 ) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
     from riftd.drivers import probe
@@ -129,6 +140,7 @@ def collect(
     if not report["gl"]["ok"]:
         fixes.append(report["gl"]["problem"])
     report["displays"] = display_check()
+    report["priority"] = priority_check()
     report["headset"] = bool(headsets)
     report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
     return report
@@ -173,6 +185,12 @@ def print_report(r: dict) -> None:
         )
     )
     print_displays(r["displays"])
+    if r.get("priority"):
+        p = r["priority"]
+        print(
+            f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
+            f"LP_NUM_THREADS {p['lp_num_threads']}; sensor reader thread {p['reader_thread']}"
+        )
     if r["fixes"]:
         print("To fix:")
         for i, f in enumerate(r["fixes"], 1):

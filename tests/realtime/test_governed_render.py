@@ -1,0 +1,70 @@
+"""The governor's choices reach the raycaster: fewer rays at a lowered density, the floor's settings
+rendered when the governor is at its floor, frame records carry the governor's state. No timing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.scene import parse_scene
+
+from riftd import paths
+from riftd.config import Config
+
+pytestmark = pytest.mark.gl
+
+
+@pytest.fixture(scope="module")
+def rc(gl_ctx, hmd, cheap_scene_toml):
+    r = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
+    yield r
+    r.release()
+
+
+def test_min_spacing_traces_one_ray_per_block_without_holes(rc):
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    rc.update_settings(RenderSettings(mode="full", chroma="off"))
+    full = rc.render(q)
+    rc.update_settings(RenderSettings(mode="full", chroma="off", min_spacing=4))
+    coarse = rc.render(q)
+    assert coarse.holes == 0
+    assert set(coarse.rays["primary_by_tier"]) == {"1x1", "2x2", "4x4"}
+    assert coarse.rays["primary_by_tier"]["1x1"] == coarse.rays["primary_by_tier"]["2x2"] == 0
+    # a lattice point per 4x4 block (plus the blocks' far edges): about 1/16 of the panel
+    ratio = coarse.rays["primary"] / full.rays["primary"]
+    assert 1 / 20 < ratio < 1 / 10
+    rc.update_settings(RenderSettings(mode="adaptive", chroma="resample", min_spacing=2))
+    mid = rc.render(q)
+    assert mid.rays["primary_by_tier"]["1x1"] == 0 and mid.holes == 0
+    with pytest.raises(ValueError, match="min_spacing"):
+        RenderSettings(min_spacing=3).validate()
+
+
+def _config(**render):
+    c = Config.load(paths.config_file("riftd.toml"))
+    c.set({"render": {"scene": "spheres", **render}})
+    return c
+
+
+def test_renderer_renders_the_governors_rung_and_reports_it(gl_ctx):
+    from riftd.render_stage import RaycastRenderer
+
+    r = RaycastRenderer(_config(mode="adaptive", chroma="resample", budget_ms=50.0), ctx=gl_ctx)
+    try:
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        top = r.render(q)
+        assert top.extra["governor"]["level"] == 0 and top.extra["governor"]["budget_ms"] == 50.0
+        g = r.governor
+        g.governor.level = len(g.governor.ladder) - 1  # as if every frame had been over budget
+        r.raycaster.update_settings(g.settings())
+        low = r.render(q)
+        st = low.extra["governor"]
+        assert st["level"] == st["levels"] - 1
+        assert st["choice"]["chroma"] == "off" and st["choice"]["min_spacing"] == 4
+        assert low.chroma == "off"
+        assert low.rays["primary"] < top.rays["primary"] / 2
+        assert low.rays["primary_by_tier"]["1x1"] == 0 and low.rays["primary_by_tier"]["2x2"] == 0
+        r.apply(_config(mode="adaptive", chroma="resample", governor=False))
+        assert r.governor is None and r.raycaster.settings.chroma == "resample"
+    finally:
+        r.close()

@@ -1,0 +1,153 @@
+"""The frame-time governor's choices against a simulated renderer (no GL, no timing: frame times are
+made up from a cost model, so every assertion is about the governor's logic)."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import random
+from dataclasses import replace
+
+import pytest
+
+from riftd.governor import Floor, Governor, build_ladder
+
+
+def _cost(rung, fixed_ms=20.0, per_ms=300.0):
+    """A renderer whose frame time is a fixed part plus a part proportional to the rays traced."""
+    return fixed_ms + per_ms * rung.rel_cost
+
+
+def _run(gov, frames, cost=_cost, noise=0.0, seed=1):
+    rng = random.Random(seed)
+    levels = []
+    for _ in range(frames):
+        gov.observe(cost(gov.rung) * (1.0 + rng.uniform(-noise, noise)))
+        levels.append(gov.level)
+    return levels
+
+
+def test_ladder_order_tiers_then_density_then_chroma():
+    ladder = build_ladder("adaptive", "rgb", 1.0, Floor(density=0.0625, chroma="off"))
+    kinds = []
+    for a, b in itertools.pairwise(ladder):
+        assert b.rel_cost <= a.rel_cost + 1e-12  # every rung is no dearer than the one before
+        changed = [k for k in ("tier_scale", "density", "chroma") if getattr(a, k) != getattr(b, k)]
+        assert len(changed) == 1
+        kinds.append(changed[0])
+    # all tier steps first, then all density steps, then chroma
+    assert kinds == sorted(kinds, key=("tier_scale", "density", "chroma").index)
+    assert {"tier_scale", "density", "chroma"} == set(kinds)
+    assert ladder[0].tier_scale == 1.0 and ladder[0].density == 1.0 and ladder[0].chroma == "rgb"
+    assert ladder[-1].density == 0.0625 and ladder[-1].chroma == "off" and ladder[-1].tier_scale == 0.0
+
+
+def test_ladder_respects_floor_and_mode():
+    full = build_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="resample"))
+    assert [r.tier_scale for r in full] == [1.0] * len(full)  # full mode has no tiers to shrink
+    assert min(r.density for r in full) == 0.25
+    assert {r.chroma for r in full} == {"resample"}
+    conv = build_ladder("conventional", "off", 1.0, Floor(density=0.3))
+    assert conv[-1].density >= 0.3 and conv[-1].density < 0.3 / 0.8
+    with pytest.raises(ValueError, match="chroma"):
+        build_ladder("full", "purple", 1.0)
+
+
+def test_ample_budget_stays_at_the_configured_settings():
+    gov = Governor(1000.0, build_ladder("adaptive", "resample", 1.0))
+    assert set(_run(gov, 200, noise=0.3)) == {0}
+    assert gov.changes == 0 and not gov.at_floor
+    st = gov.state()
+    assert st.headroom_ms is not None and st.headroom_ms > 0
+
+
+@pytest.mark.parametrize("budget", [60.0, 100.0, 150.0, 250.0])
+def test_converges_to_the_best_rung_that_fits(budget):
+    ladder = build_ladder("adaptive", "rgb", 1.0)
+    gov = Governor(budget, ladder)
+    levels = _run(gov, 1000)
+    tail = levels[-600:]
+    level = max(set(tail), key=tail.count)
+    assert tail.count(level) >= 0.97 * len(tail), "settled on one rung (but for rare probes up)"
+    assert _cost(ladder[level]) <= budget
+    if level > 0:  # and the next better rung would not fit
+        assert _cost(ladder[level - 1]) > gov.up_margin * budget
+
+
+def test_holds_the_floor_and_says_so(caplog):
+    ladder = build_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="off"))
+    gov = Governor(5.0, ladder)  # cheaper than even the fixed part: unreachable
+    with caplog.at_level(logging.WARNING, logger="riftd.governor"):
+        levels = _run(gov, 300)
+    assert max(levels) == len(ladder) - 1  # never past the floor
+    assert gov.at_floor and gov.state().at_floor
+    assert gov.rung.density == 0.25 and gov.rung.chroma == "off"
+    floor_msgs = [r for r in caplog.records if "floor" in r.getMessage()]
+    assert len(floor_msgs) == 1  # said once, not every frame
+
+
+def test_hysteresis_no_oscillation_at_a_rung_boundary():
+    ladder = build_ladder("adaptive", "resample", 1.0)
+    # a budget just above one rung's cost: noise crosses it often
+    gov = Governor(_cost(ladder[3]) * 1.02, ladder, retry_frames=150)
+    levels = [0, *_run(gov, 1500, noise=0.1)]
+    changes = sum(1 for a, b in itertools.pairwise(levels) if a != b)
+    # settling takes a few steps; after that at most one probe up (and back) per retry period
+    assert changes <= 6 + 2 * (1500 // gov.retry_frames)
+    assert gov.changes == changes
+
+
+def test_follows_a_load_change_down_and_back_up():
+    ladder = build_ladder("adaptive", "resample", 1.0)
+    budget = _cost(ladder[0]) * 1.2
+    gov = Governor(budget, ladder, retry_frames=60)
+    loaded = [False]
+
+    def cost(r):
+        return _cost(r) * (3.0 if loaded[0] else 1.0)
+
+    assert set(_run(gov, 100, cost)) == {0}
+    loaded[0] = True
+    _run(gov, 200, cost)
+    assert gov.level > 0 and cost(gov.rung) <= budget
+    loaded[0] = False
+    _run(gov, 600, cost)
+    assert gov.level == 0
+
+
+def test_bad_frame_times_are_counted_not_used():
+    gov = Governor(10.0, build_ladder("full", "off", 1.0))
+    for v in (math.nan, math.inf, -1.0, None, True):
+        assert gov.observe(v) is None  # type: ignore[arg-type]
+    assert gov.ignored == 5 and gov.level == 0 and gov.state().frame_ms is None
+    with pytest.raises(ValueError):
+        Governor(0.0, build_ladder("full", "off", 1.0))
+    with pytest.raises(ValueError):
+        Governor(math.nan, build_ladder("full", "off", 1.0))
+
+
+def test_every_rung_maps_to_valid_render_settings():
+    from riftd.render.raycaster import RenderSettings
+
+    from riftd.governor import RenderGovernor
+
+    sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
+    for mode in ("full", "adaptive", "foveated", "conventional"):
+        base = RenderSettings(mode=mode, chroma="rgb")
+        rg = RenderGovernor(base, sampling, 13.3, Floor(density=0.1, chroma="off"))
+        seen = []
+        for level in range(len(rg.governor.ladder)):
+            rg.governor.level = level
+            s = rg.settings().validate()
+            assert s.mode == mode  # the governor never switches the sampling mode
+            seen.append(s)
+            st = rg.state()
+            assert st["choice"]["chroma"] == s.chroma
+        top = {"adaptive": {"tiers": (30.0, 45.0)}, "foveated": {"fovea_deg": 20.0, "falloff_deg": 8.0}}
+        assert seen[0] == replace(base, **top.get(mode, {}))  # rung 0: the configured settings
+        assert seen[-1].chroma == "off"
+        if mode == "conventional":
+            assert 0.1 <= seen[-1].density < 0.1 / 0.8
+        else:
+            assert seen[-1].min_spacing == 2  # floor 0.1 rays/pixel: 1/16 would be below it
