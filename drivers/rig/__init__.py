@@ -1,0 +1,158 @@
+"""Motion rigs: boards that turn the headset through commanded (yaw, pitch, roll) angles.
+
+A rig is ground truth for tracking: riftd commands moves and records the positions the rig reports back.
+Every dialect (the firmware's wire protocol) is one small class in its own module of this package that
+sets a module attribute ``DIALECT``; ``open_rig("grbl:/dev/ttyUSB0")`` imports ``riftd.drivers.rig.grbl``
+and builds its ``DIALECT``. Adding a dialect is adding one module: nothing else names them.
+
+Angles are degrees, rates deg/s, accelerations deg/s^2, always in rig terms (yaw, pitch, roll); a dialect
+maps them to its axes with ``AxisMap``. Times are host ``time.monotonic()`` seconds.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import pkgutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+AXES = ("yaw", "pitch", "roll")
+
+
+class RigError(Exception):
+    """Anything that must stop a run: the message is the one line the user sees."""
+
+
+class RigTimeout(RigError):
+    """The rig did not answer a command or a status query in time."""
+
+
+class RigAlarm(RigError):
+    """The rig reports an alarm (or is in one when a run would start)."""
+
+
+class RigCommandError(RigError):
+    """The rig refused a command (an error reply)."""
+
+
+class RigLinkError(RigError):
+    """The serial link failed (cable pulled, port closed, I/O error)."""
+
+
+class RigRangeError(RigError):
+    """A target outside the rig's limits: refused before anything is sent."""
+
+
+@dataclass(frozen=True)
+class RigStatus:
+    """One position report: host time it arrived, (yaw, pitch, roll) degrees, the rig's state word."""
+
+    t_host: float
+    pos: tuple[float, float, float]
+    state: str
+
+
+@dataclass(frozen=True)
+class AxisLimits:
+    """What one rig axis can do: max rate (deg/s), acceleration (deg/s^2), travel range (deg), and the
+    setting each figure came from (so a refusal can name it, e.g. "$110")."""
+
+    max_rate_dps: float = math.inf
+    max_accel_dps2: float = math.inf
+    lo_deg: float = -math.inf
+    hi_deg: float = math.inf
+    rate_source: str = "rig config"
+    accel_source: str = "rig config"
+    range_source: str = "rig config"
+
+
+@dataclass(frozen=True)
+class AxisMap:
+    """Rig angle -> controller axis letter and sign (e.g. yaw on X, pitch on Y reversed)."""
+
+    letters: tuple[str, str, str] = ("X", "Y", "Z")
+    signs: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if len(set(self.letters)) != 3:
+            raise ValueError(f"axis letters must be three different letters, got {self.letters}")
+        if any(s not in (1.0, -1.0) for s in self.signs):
+            raise ValueError(f"axis signs must be +1 or -1, got {self.signs}")
+
+    def to_axes(self, ypr: tuple[float, float, float]) -> dict[str, float]:
+        return {letter: s * v for letter, s, v in zip(self.letters, self.signs, ypr, strict=True)}
+
+    def from_axes(self, axes: dict[str, float]) -> tuple[float, float, float]:
+        y, p, r = (s * axes.get(letter, 0.0) for letter, s in zip(self.letters, self.signs, strict=True))
+        return (y, p, r)
+
+
+@dataclass
+class RigCounters:
+    moves: int = 0
+    errors: int = 0
+    status_reports: int = 0
+    missed_status: int = 0
+    messages: list[str] = field(default_factory=list)
+
+
+class Rig(Protocol):
+    """What the HIL runner needs from a rig. Methods raise ``RigError`` subclasses; ``check()`` raises the
+    failure a background thread saw (an alarm push, a dead link, a status timeout)."""
+
+    dialect: str
+    url: str
+    counters: RigCounters
+
+    def connect(self, unlock: bool = False) -> None: ...
+    def zero(self) -> None: ...
+    def home(self) -> None: ...
+    def limits(self) -> tuple[AxisLimits, AxisLimits, AxisLimits]: ...
+    def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None: ...
+    @property
+    def lead_s(self) -> float:
+        """How far ahead of its start time a move should be sent (planner queue depth)."""
+        ...
+
+    def status(self) -> RigStatus | None: ...
+    def add_listener(self, fn: Callable[[RigStatus], None]) -> None: ...
+    def wait_idle(self, timeout_s: float) -> RigStatus: ...
+    def check(self) -> None: ...
+    def stop(self) -> str:
+        """Stop motion at once; returns a short description of what was done."""
+        ...
+
+    def close(self) -> None: ...
+
+
+def dialects() -> list[str]:
+    """The dialect modules in this package (every module with a ``DIALECT``)."""
+    names = []
+    for info in pkgutil.iter_modules(__path__):
+        if info.name.startswith("_") or info.name in ("link",):
+            continue
+        names.append(info.name)
+    return sorted(names)
+
+
+def parse_rig_spec(spec: str) -> tuple[str, str]:
+    """``DIALECT:URL`` -> (dialect, pyserial URL). The URL may itself contain colons (socket://h:p)."""
+    dialect, sep, url = spec.partition(":")
+    if not sep or not dialect or not url:
+        raise ValueError(
+            f"rig spec {spec!r} must be DIALECT:URL, e.g. grbl:/dev/ttyUSB0 (dialects: {dialects()})"
+        )
+    return dialect, url
+
+
+def open_rig(spec: str, axis_map: AxisMap | None = None, **opts: object) -> Rig:
+    """Build (not yet connect) the rig named by ``DIALECT:URL``."""
+    dialect, url = parse_rig_spec(spec)
+    if dialect not in dialects():
+        raise ValueError(f"unknown rig dialect {dialect!r} in {spec!r}; known: {', '.join(dialects())}")
+    module = importlib.import_module(f"{__name__}.{dialect}")
+    cls = module.DIALECT
+    rig: Rig = cls(url, axis_map=axis_map or AxisMap(), **opts)
+    return rig

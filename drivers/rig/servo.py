@@ -1,0 +1,228 @@
+"""The plain servo line protocol for Arduino pan-tilt(-roll) rigs, as specified in docs/rig-protocol.md.
+
+One command at a time, one reply line each (send-response, no buffering):
+``MOVE yaw pitch roll ms`` -> ``OK`` (the board glides from where it is to the target in ``ms``),
+``POS?`` -> ``POS yaw pitch roll STATE`` (STATE IDLE or MOVING), ``STOP`` -> ``OK`` (hold where it is),
+anything wrong -> ``ERR code text``. Lines starting with ``#`` are comments (a sketch's boot message).
+The board has no settings to read: its rate, acceleration and range come from the profile's ``[rig]``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+
+from riftd.drivers.rig import (
+    AxisLimits,
+    AxisMap,
+    RigCommandError,
+    RigCounters,
+    RigError,
+    RigLinkError,
+    RigRangeError,
+    RigStatus,
+    RigTimeout,
+)
+from riftd.drivers.rig.link import LineLink
+
+STATES = {"IDLE": "Idle", "MOVING": "Run"}
+
+
+class ServoRig:
+    dialect = "servo"
+
+    def __init__(
+        self,
+        url: str,
+        axis_map: AxisMap | None = None,
+        *,
+        poll_hz: float = 20.0,
+        command_timeout_s: float = 0.5,
+        status_timeout_s: float = 1.0,
+        boot_s: float = 2.5,
+        baudrate: int = 115200,
+        soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
+        max_rate_dps: float = 300.0,
+        max_accel_dps2: float = 1500.0,
+    ):
+        self.url = url
+        self.axis_map = axis_map or AxisMap()  # letters unused: the wire order is yaw pitch roll
+        self.poll_hz = float(poll_hz)
+        self.command_timeout_s = float(command_timeout_s)
+        self.status_timeout_s = float(status_timeout_s)
+        self.boot_s = float(boot_s)
+        self.soft_limits_deg = soft_limits_deg or ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0))
+        self.max_rate_dps, self.max_accel_dps2 = float(max_rate_dps), float(max_accel_dps2)
+        self.counters = RigCounters()
+        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
+        self._cmd_lock = threading.Lock()  # one command on the wire at a time
+        self._cv = threading.Condition()
+        self._reply: str | None = None
+        self._failure: RigError | None = None
+        self._status: RigStatus | None = None
+        self._listeners: list[Callable[[RigStatus], None]] = []
+        self._poller: threading.Thread | None = None
+        self._closing = False
+
+    def _on_failure(self, why: str) -> None:
+        with self._cv:
+            if self._failure is None:
+                self._failure = RigLinkError(why)
+            self._cv.notify_all()
+
+    def _on_line(self, line: str) -> None:
+        if line.startswith("#"):
+            return
+        with self._cv:
+            self._reply = line
+            self._cv.notify_all()
+
+    def check(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+
+    def _command(self, line: str, expect: str) -> str:
+        with self._cmd_lock:
+            self.check()
+            with self._cv:
+                self._reply = None
+            self._link.write((line + "\n").encode("ascii"))
+            deadline = time.monotonic() + self.command_timeout_s
+            with self._cv:
+                while self._reply is None:
+                    self.check()
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise RigTimeout(
+                            f"servo rig did not answer {line!r} within {self.command_timeout_s:g} s"
+                        )
+                    self._cv.wait(left)
+                reply = self._reply
+        if reply.startswith("ERR"):
+            self.counters.errors += 1
+            raise RigCommandError(f"servo rig refused {line!r}: {reply}")
+        if not reply.startswith(expect):
+            raise RigCommandError(f"servo rig answered {line!r} with {reply!r}, expected {expect}")
+        return reply
+
+    def _query(self) -> RigStatus:
+        reply = self._command("POS?", "POS")
+        parts = reply.split()
+        try:
+            ypr = (float(parts[1]), float(parts[2]), float(parts[3]))
+            state = STATES[parts[4]]
+        except (IndexError, ValueError, KeyError):
+            raise RigCommandError(f"servo rig sent a malformed position {reply!r}") from None
+        if not all(math.isfinite(v) for v in ypr):
+            raise RigCommandError(f"servo rig sent a non-finite position {reply!r}")
+        st = RigStatus(time.monotonic(), ypr, state)
+        self._status = st
+        self.counters.status_reports += 1
+        for fn in list(self._listeners):
+            fn(st)
+        return st
+
+    def _poll_loop(self) -> None:
+        period = 1.0 / self.poll_hz
+        while not self._closing and self._failure is None:
+            t0 = time.monotonic()
+            try:
+                self._query()
+            except RigError as exc:
+                with self._cv:
+                    if self._failure is None:
+                        self._failure = exc
+                    self._cv.notify_all()
+                return
+            time.sleep(max(0.0, period - (time.monotonic() - t0)))
+
+    def connect(self, unlock: bool = False) -> None:
+        self._link.open()
+        deadline = time.monotonic() + self.boot_s
+        while True:  # the board may be booting (DTR reset): ask until it answers
+            try:
+                self._query()
+                break
+            except RigTimeout:
+                if time.monotonic() > deadline:
+                    raise RigTimeout(
+                        f"no servo rig answering POS? on {self.url} in {self.boot_s:g} s"
+                    ) from None
+        self._poller = threading.Thread(target=self._poll_loop, name="rig-poll", daemon=True)
+        self._poller.start()
+
+    def zero(self) -> None:
+        """The servo rig's zero is its calibrated centre: move there."""
+        self.move_to((0.0, 0.0, 0.0), 60.0)
+
+    def home(self) -> None:
+        self.zero()
+
+    def limits(self) -> tuple[AxisLimits, AxisLimits, AxisLimits]:
+        lim = [
+            AxisLimits(
+                self.max_rate_dps,
+                self.max_accel_dps2,
+                lo,
+                hi,
+                "[rig] max_rate_dps",
+                "[rig] max_accel_dps2",
+                "[rig] range_deg",
+            )
+            for lo, hi in self.soft_limits_deg
+        ]
+        return (lim[0], lim[1], lim[2])
+
+    @property
+    def lead_s(self) -> float:
+        return 0.0  # no queue: each MOVE replaces the last, so it is sent when it should start
+
+    def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
+        for name, v, (lo, hi) in zip(("yaw", "pitch", "roll"), target_deg, self.soft_limits_deg, strict=True):
+            if not (lo <= v <= hi):
+                raise RigRangeError(f"target {name} {v:.2f} deg is outside the rig's range [{lo:g}, {hi:g}]")
+        if not (math.isfinite(rate_dps) and rate_dps > 0):
+            raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")
+        cur = self._status.pos if self._status is not None else (0.0, 0.0, 0.0)
+        dist = math.dist(cur, target_deg)
+        ms = max(1, round(1000.0 * dist / rate_dps))
+        self._command(f"MOVE {target_deg[0]:.2f} {target_deg[1]:.2f} {target_deg[2]:.2f} {ms}", "OK")
+        self.counters.moves += 1
+
+    def status(self) -> RigStatus | None:
+        return self._status
+
+    def add_listener(self, fn: Callable[[RigStatus], None]) -> None:
+        self._listeners.append(fn)
+
+    def wait_idle(self, timeout_s: float) -> RigStatus:
+        deadline = time.monotonic() + timeout_s
+        n = self.counters.status_reports
+        while True:
+            self.check()
+            st = self._status
+            if st is not None and st.state == "Idle" and self.counters.status_reports > n:
+                return st
+            if time.monotonic() > deadline:
+                raise RigTimeout(f"servo rig did not come to rest within {timeout_s:g} s")
+            time.sleep(0.02)
+
+    def stop(self) -> str:
+        if self._link._port is None:
+            return "rig port already closed"
+        try:
+            self._link.write(b"STOP\n")  # not through _command: it must go out even if a reply is overdue
+            return "STOP sent"
+        except RigLinkError as exc:
+            return f"could not send STOP: {exc}"
+
+    def close(self) -> None:
+        self._closing = True
+        if self._poller is not None and self._poller is not threading.current_thread():
+            self._poller.join(timeout=1.0)
+        self._link.close()
+
+
+DIALECT = ServoRig
