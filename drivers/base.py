@@ -80,11 +80,14 @@ class StreamStats:
 
     reports: int = 0
     samples: int = 0
-    dropped_samples: int = 0  # samples the counter says exist but never arrived (gaps, averaging)
-    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2)
+    # samples that reached the host neither individually nor inside an averaged slot (counter gaps,
+    # including the firmware's 254 cap)
+    dropped_samples: int = 0
+    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2): delivered, not dropped
     duplicate_reports: int = 0
     out_of_order_reports: int = 0
     malformed_reports: int = 0
+    foreign_format_reports: int = 0  # well-formed reports of the other format (DK1 id 1 in a DK2 stream)
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
 

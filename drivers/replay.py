@@ -13,6 +13,7 @@ the byte offset once, then EndOfStream.
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -33,12 +34,15 @@ from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, read_capture
 
+_log = logging.getLogger(__name__)
+
 
 class ReplaySource(StreamSourceState, SensorSource):
     """A capture played back through the same SampleStream as the live link.
 
     ``speed``: 1 real time, 0 as fast as possible, any other factor scales time. ``loop`` replays from
-    ``start_s`` again at the end (the stream sees a device restart and continues its timeline).
+    ``start_s`` again at the end: the stream is told (``SampleStream.splice``), so the wrap continues the
+    timeline and the sample accounting with no warning, and one info line is logged per wrap.
     ``start_s`` / ``end_s``: offsets in seconds from the first IN report. ``device``: (bus, devnum)
     when the capture holds several headsets. ``max_batch``: reports per ``read`` at most.
     ``wall_clock`` / ``sleep`` are injectable for tests.
@@ -139,6 +143,9 @@ class ReplaySource(StreamSourceState, SensorSource):
             self._i = self._lo
             self._offset_s += self._span_s
             self.loops += 1
+            with self._lock:
+                self._stream.splice()  # the wrap is announced: not a restart, gap or out-of-order run
+            _log.info("%s: loop %d, playing the capture again from the start", self.path, self.loops)
         t_next = self._t_pace[self._i] + self._offset_s
         if self.speed > 0:
             if self._wall_start is None:  # the clock starts with the first read

@@ -15,10 +15,16 @@ Rules (dk2-hid.md §2.3, §7):
   of the first sample it folds in and the *midpoint* time of the samples it averages
   (SampleTimestamp - n/2 ms): an average over a window estimates the signal at the window centre, and a
   fusion filter integrating from there sees the full n ms between the reports. Slot 1 is the newest sample.
-  ``averaged_samples`` counts the n-1 samples folded in, ``dropped_samples`` the n-2 that are not delivered
-  individually. The 254 cap (the FW then discards the average and advances SampleCount) shows up as a
-  counter gap and is counted as dropped. DK1-format reports (id 1, 3 slots, ms counter) follow the same
-  rules with slot 0 averaging n-2 samples when n > 3.
+  ``averaged_samples`` counts the n-1 samples folded in: they reached the host inside the average, so they
+  are not dropped. ``dropped_samples`` counts only samples that reached the host neither individually nor
+  inside an average: counter gaps, including the 254 cap (the FW then discards the average and advances
+  SampleCount). DK1-format reports (id 1, 3 slots, ms counter) follow the same rules with slot 0 averaging
+  n-2 samples when n > 3.
+* Format. A DK2 switches to the DK1 format only when told (feature report 8, which riftd never sends), and
+  then every report changes. So the stream's format is DK2 until ``FORMAT_SWITCH_AFTER`` reports in a row
+  (malformed ones aside) are of the other format: only then does it switch, resync, and deliver the held
+  reports. A shorter run of foreign-format reports is counted (``foreign_format_reports``), logged, and
+  leaves the counters and the device timeline exactly as if it were absent.
 * Anomalies, each counted in ``stats`` and logged through ``log(kind, message)`` (rate limited there):
   malformed reports (``MalformedReport`` kinds) are skipped; a report with the same counter and
   timestamp as the last accepted one is a duplicate; one that is older (timestamp or counter going back)
@@ -26,7 +32,10 @@ Rules (dk2-hid.md §2.3, §7):
   report must not move the timeline, so one report is never enough): the stream *resyncs*, continuing its
   timeline from the last sample plus the host time elapsed (at least n ms), and counts a gap. After
   ``reset()`` (a reconnect) the first report resyncs at once unless its clock agrees with the host time.
-* Counting identity (without resyncs): samples + dropped_samples == counter span of the accepted reports.
+  ``splice()`` (a replay looping back to the start of its capture) is announced, not an anomaly: the next
+  report continues the timeline from the host time and the counter from the last sample, counting nothing.
+* Counting identity (without resyncs): samples - averaged slots + averaged_samples + dropped_samples ==
+  counter span of the accepted reports.
   A reordered report is counted as out of order and, at its successor, as a gap.
 
 ``feed_array`` decodes whole arrays with :mod:`.vectorized` and handles runs of ordinary reports with numpy;
@@ -50,6 +59,7 @@ from .vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_track
 LogFn = Callable[[str, str], None]
 
 RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row mean the device restarted
+FORMAT_SWITCH_AFTER = 8  # this many other-format reports in a row mean the device really switched format
 _MAX_HOST_GAP_S = 3600.0  # cap on the host time a resync may add (host clocks can be garbage)
 _BLOCK = 4096  # feed_array works in blocks this size: the intermediates stay in cache
 _RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
@@ -121,6 +131,9 @@ class SampleStream:
         self._tc: tuple[int, int] | None = None
         self._after_reset = False
         self._ooo_run = 0
+        self._splice = False
+        self._fmt = TrackerReport.REPORT_ID  # the stream's format; see the module docstring
+        self._held: list[tuple[TrackerReport | Dk1Report, float]] = []  # foreign reports in a row
         self._out_samples: list[tuple] = []
         self._out_reports: list[tuple] = []
 
@@ -139,6 +152,14 @@ class SampleStream:
         self._after_reset = self._last is not None
         self._ooo_run = 0
 
+    def splice(self) -> None:
+        """Call when the next report starts the same capture again (replay loop): it is placed right after
+        the last sample (by host time, at least its own length later) with the counter continuing, and
+        nothing is counted as out of order, gap or resync."""
+        self._splice = self._last is not None
+        self._ooo_run = 0
+        self._held.clear()
+
     # ------------------------------------------------------------------------------------------- scalar
 
     def feed(self, data: bytes | bytearray | memoryview, t_host_s: float) -> SampleBatch:
@@ -154,10 +175,54 @@ class SampleStream:
         except MalformedReport as e:
             self._malformed(e.kind, e.detail)
             return
-        if isinstance(rep, TrackerReport):
+        self._step_report(rep, t_host)
+
+    def _step_report(self, rep: TrackerReport | Dk1Report, t_host: float) -> None:
+        fmt = TrackerReport.REPORT_ID if isinstance(rep, TrackerReport) else Dk1Report.REPORT_ID
+        if fmt != self._fmt:
+            self._foreign(rep, t_host)
+            return
+        self._held.clear()  # a report of the stream's own format ends a run of foreign ones
+        self._step_decoded(rep, t_host)
+
+    def _step_decoded(self, rep: TrackerReport | Dk1Report, t_host: float) -> None:
+        if self._splice:
+            self._step_splice(rep, t_host)
+        elif isinstance(rep, TrackerReport):
             self._step_dk2(rep, t_host)
         else:
             self._step_dk1(rep, t_host)
+
+    def _step_splice(self, rep: TrackerReport | Dk1Report, t_host: float) -> None:
+        last = self._last
+        assert last is not None  # splice() arms only once a report was accepted
+        self._splice = self._after_reset = False
+        ts_u = self._end_us + max(1000 * rep.num_samples, self._host_dt_us(t_host))
+        sc_u = last.sc_u + last.n
+        if isinstance(rep, TrackerReport):
+            # vsync and camera counters continue where they were: no frame is claimed across the splice
+            if self._fc is not None and self._tc is not None:
+                self._fc, self._tc = (rep.frame_count, self._fc[1]), (rep.tracking_count, self._tc[1])
+            fts_u = ts_u + _s32(rep.frame_timestamp_us - rep.timestamp_us)
+            tts_u = ts_u + _s32(rep.tracking_timestamp_us - rep.timestamp_us)
+            self._accept_dk2(rep, t_host, sc_u, ts_u, fts_u, tts_u)
+        else:
+            self._accept_dk1(rep, t_host, sc_u, ts_u)
+
+    def _foreign(self, rep: TrackerReport | Dk1Report, t_host: float) -> None:
+        """Hold a report of the other format; at FORMAT_SWITCH_AFTER in a row, switch and deliver them."""
+        st = self._stats
+        st.foreign_format_reports += 1
+        self._held.append((rep, t_host))
+        if len(self._held) < FORMAT_SWITCH_AFTER:
+            name, own = ("DK2", "DK1") if isinstance(rep, TrackerReport) else ("DK1", "DK2")
+            self._log("foreign_format", f"skipped {name}-format IN report in a {own}-format stream")
+            return
+        held, self._held = self._held, []
+        st.foreign_format_reports -= len(held)  # delivered after all
+        self._fmt = TrackerReport.REPORT_ID if isinstance(rep, TrackerReport) else Dk1Report.REPORT_ID
+        for r, t in held:
+            self._step_decoded(r, t)
 
     def _malformed(self, kind: str, detail: str) -> None:
         st = self._stats
@@ -203,7 +268,7 @@ class SampleStream:
         if last is not None and last.fmt == 11:
             d_ts = _s32(r.timestamp_us - last.ts_raw)
             end_sc = last.sc_u + last.n
-            delta0 = (r.sample_count - end_sc) & 0xFFFF
+            delta0 = (r.sample_count - last.sc_raw - last.n) & 0xFFFF  # raw: a splice may shift sc_u
             m = (d_ts - 1000 * (n + delta0) + 32_768_000) // 65_536_000  # counter wraps the clock implies
             gap = delta0 + 65536 * m
             if d_ts == 0 and r.sample_count == last.sc_raw:  # the old clock is alive: not a restart
@@ -308,7 +373,6 @@ class SampleStream:
         if n > slots:
             st.samples += slots
             st.averaged_samples += n - slots + 1
-            st.dropped_samples += n - slots
         else:
             st.samples += n
 
@@ -319,7 +383,7 @@ class SampleStream:
         if last is not None and last.fmt == 1:
             end_sc = last.sc_u + last.n
             d = _s16(r.timestamp_ms - last.sc_raw)
-            gap = _s16(r.timestamp_ms - end_sc)
+            gap = _s16(r.timestamp_ms - last.sc_raw - last.n)
             if d == 0 and n == last.n:
                 self._skip_duplicate()
                 return
@@ -411,7 +475,12 @@ class SampleStream:
         run = np.zeros(len(arr), bool)
         deltas = {k: np.zeros(len(arr), np.int64) for k in ("ts", "fts", "tts")}
         last = self._last
-        chain = last is not None and last.fmt == 11 and not self._after_reset
+        chain = (
+            last is not None
+            and last.fmt == 11
+            and self._fmt == 11
+            and not (self._after_reset or self._splice)
+        )
         if len(idx):
             sel = slice(None) if len(idx) == len(arr) else idx  # the common case: no gathers
             for key, col in (
@@ -450,7 +519,7 @@ class SampleStream:
                 continue
             if ok[i]:
                 before = self._stats.reports
-                self._step_dk2(_row_report(d[i]), float(t_host[i]))
+                self._step_report(_row_report(d[i]), float(t_host[i]))
                 if self._stats.reports != before:
                     last_row = i
             elif d["error"][i] == ERR_WRONG_ID and arr[i, 0] == Dk1Report.REPORT_ID:  # a DK1-format report
@@ -526,7 +595,7 @@ class SampleStream:
         st.reports += m
         st.samples += len(out)
         st.averaged_samples += int((n[many] - 1).sum())
-        st.dropped_samples += int((n[many] - 2).sum())
+        self._held.clear()
         e = d[-1]
         self._fc, self._tc = (int(e["frame_count"]), int(fc_u[-1])), (int(e["tracking_count"]), int(tc_u[-1]))
         self._last = _Last(

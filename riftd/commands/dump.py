@@ -161,6 +161,7 @@ def summarize(src, path: Path, first, last, error: str | None) -> dict:
         "out_of_order": st.out_of_order_reports,
         "malformed_reports": st.malformed_reports,
         "malformed_by_kind": st.malformed_by_kind,
+        "foreign_format_reports": st.foreign_format_reports,
         "gaps": st.gaps,
         "duration_s": round(duration, 6),
         "sample_rate_hz": round((st.samples - 1) / duration, 3) if duration > 0 else None,
@@ -198,16 +199,17 @@ def print_summary(i: dict) -> None:
     print(f"Duration       {i['duration_s']:.3f} s of head motion (device clock){rate}")
     print(f"Reports        {i['reports']} sensor reports from the headset (USB HID report 11)")
     print(f"Samples        {i['samples']} IMU samples (accelerometer, gyroscope, magnetometer)")
-    print(
-        f"Dropped        {i['dropped_samples']} samples the counter says were never delivered"
-        + (f" ({i['averaged_samples']} folded into averaged slots)" if i["averaged_samples"] else "")
-    )
+    print(f"Dropped        {i['dropped_samples']} samples that reached the host neither alone nor averaged")
+    if i["averaged_samples"]:
+        print(f"Averaged       {i['averaged_samples']} samples delivered folded into averaged slots")
     print(f"Duplicates     {i['duplicates']} repeated reports (skipped)")
     kinds = ", ".join(f"{k} {v}" for k, v in sorted(i["malformed_by_kind"].items()))
     print(
         f"Malformed      {i['malformed_reports']} reports that could not be decoded (skipped)"
         + (f": {kinds}" if kinds else "")
     )
+    if i["foreign_format_reports"]:
+        print(f"Foreign format {i['foreign_format_reports']} DK1-format reports in the DK2 stream (skipped)")
     if i["out_of_order"] or i["gaps"]:
         print(f"Out of order   {i['out_of_order']} reports, {i['gaps']} gaps in the sample counter")
     if i["feature_gets"]:

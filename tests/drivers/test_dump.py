@@ -75,7 +75,7 @@ def test_messy_capture_summary_counts(messy, capsys):
     n = res.encoded["num_samples"][res.encoded["slot"] == 0]
     assert s["reports"] == res.reports
     assert s["samples"] == res.samples
-    assert s["dropped_samples"] == int(np.sum(n[n > 2] - 2)) + res.dropped_by_cap
+    assert s["dropped_samples"] == res.dropped_by_cap  # averaged samples reached the host: not dropped
     assert s["averaged_samples"] == int(np.sum(n[n > 2] - 1))
     assert s["duplicates"] == res.duplicates == 6
     assert s["malformed_reports"] == res.garbage == 10

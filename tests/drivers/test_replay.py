@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from riftd.drivers.base import EndOfStream, LinkState, SensorError
@@ -118,6 +120,29 @@ def test_loop_continues_the_timeline(cap2s):
     assert len(s) >= 2 * res.samples
     assert np.all(np.diff(s["t_device_s"]) > 0) and np.all(np.diff(s["t_host_s"]) > 0)
     assert src.state == LinkState.CONNECTED
+
+
+def test_loop_wrap_is_not_an_anomaly(cap2s, caplog):
+    """The wrap is announced, not guessed: no out-of-order run, resync or gap; the counter goes on by one,
+    device time by at least the report's length; no warning, one info line per wrap."""
+    path, res = cap2s
+    caplog.set_level(logging.INFO)
+    src = ReplaySource(path, speed=0, loop=True, max_batch=500)
+    src.open()
+    samples = []
+    while src.loops < 3:
+        samples.append(src.read().samples)
+    s = np.concatenate(samples)
+    st = src.stats
+    assert st.out_of_order_reports == 0 and st.gaps == 0 and st.dropped_samples == 0
+    assert st.samples == len(s) and st.reports > 3 * (res.reports - 1)
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    wraps = [r for r in caplog.records if "loop" in r.getMessage() and r.levelno == logging.INFO]
+    assert len(wraps) == 3
+    first_pass = res.samples
+    k = s["sample_count"]
+    assert k[first_pass] == k[first_pass - 1] + 1  # the counter continues across the wrap
+    assert np.all(np.diff(k) > 0) and np.all(np.diff(s["t_device_s"]) > 0)
 
 
 def test_start_and_end_offsets(cap2s):

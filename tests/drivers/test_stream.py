@@ -138,8 +138,9 @@ def test_averaged_slot_sits_at_the_midpoint_of_what_it_averages():
     # samples 1..4 lie at 1..4 ms: their midpoint is 2.5 ms
     assert smp["t_device_s"].tolist() == pytest.approx([0.0, 2.5e-3, 5e-3, 6e-3])
     assert tuple(smp["accel"][1]) == (9.0, 9.0, 9.0)
-    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 3
-    assert s.stats.samples + s.stats.dropped_samples == 7  # the counter span
+    # folded into the average is delivered, not dropped: 2 individual + 4 averaged + 0 dropped = the span 7
+    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 0
+    assert s.stats.samples - 1 + s.stats.averaged_samples + s.stats.dropped_samples == 7
     assert rep["num_samples"][1] == 5
 
 
@@ -147,7 +148,7 @@ def test_first_report_may_be_averaged():
     s, smp, _ = feed_all(stream_of([254, 1]))
     assert smp["t_device_s"][0] == 0.0 and smp["averaged"][0]
     assert smp["t_device_s"][1] == pytest.approx(127e-3)  # averaged: midpoint of 0..252 ms = 126; newest 253
-    assert s.stats.samples + s.stats.dropped_samples == 255
+    assert s.stats.samples - 1 + s.stats.averaged_samples == 255 and s.stats.dropped_samples == 0
 
 
 def test_254_cap_loss_is_revealed_by_the_counter():
@@ -155,7 +156,8 @@ def test_254_cap_loss_is_revealed_by_the_counter():
     # accumulating: the report carries n = 300 - 253 = 47 and a SampleCount advanced past the loss.
     reports = [tracker(0, 1, 1_000_000), tracker(1 + 253, 47, 1_000_000 + 300_000)]
     s, smp, _ = feed_all(reports)
-    assert s.stats.dropped_samples == 253 + 45
+    assert s.stats.dropped_samples == 253  # the discarded average: never reached the host in any form
+    assert s.stats.averaged_samples == 46  # the 46 oldest of the 47 the report carries
     assert s.stats.samples == 3 and s.stats.gaps == 1
     assert smp["t_device_s"][-1] == pytest.approx(0.3)
 
@@ -245,12 +247,15 @@ def dk1(ts_ms: int, n: int) -> bytes:
 
 
 def test_dk1_reports():
-    s, smp, rep = feed_all([dk1(65534, 2), dk1(0, 3), dk1(3, 6), dk1(9, 1)])
-    assert list(smp["sample_count"]) == [65534, 65535, 65536, 65537, 65538, 65539, 65543, 65544, 65545]
-    assert list(smp["averaged"]) == [False] * 5 + [True, False, False, False]
-    # averaged slot: samples 65539..65542 (at 5..8 ms), midpoint 6.5 ms
-    assert (smp["t_device_s"] * 1e3).tolist() == pytest.approx([0, 1, 2, 3, 4, 6.5, 9, 10, 11])
-    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 3
+    # 8 DK1-format reports in a row: the stream switches format and delivers all of them
+    lead = [dk1(65530 + k, 1) for k in range(4)]
+    s, smp, rep = feed_all([*lead, dk1(65534, 2), dk1(0, 3), dk1(3, 6), dk1(9, 1)])
+    assert s.stats.foreign_format_reports == 0 and s.stats.reports == 8
+    assert list(smp["sample_count"][4:]) == [65534, 65535, 65536, 65537, 65538, 65539, 65543, 65544, 65545]
+    assert list(smp["averaged"][4:]) == [False] * 5 + [True, False, False, False]
+    # averaged slot: samples 65539..65542 (at 9..12 ms), midpoint 10.5 ms
+    assert (smp["t_device_s"] * 1e3).tolist() == pytest.approx([0, 1, 2, 3, 4, 5, 6, 7, 8, 10.5, 13, 14, 15])
+    assert s.stats.averaged_samples == 4 and s.stats.dropped_samples == 0
     assert np.isnan(rep["frame_t_device_s"]).all()
 
 
@@ -381,7 +386,13 @@ def test_feed_array_rejects_mismatched_host_times():
 
 def _accounted(s: SampleStream) -> int:
     st_ = s.stats
-    return st_.reports + st_.duplicate_reports + st_.out_of_order_reports + st_.malformed_reports
+    return (
+        st_.reports
+        + st_.duplicate_reports
+        + st_.out_of_order_reports
+        + st_.malformed_reports
+        + st_.foreign_format_reports
+    )
 
 
 @settings(max_examples=100, deadline=None)
@@ -419,7 +430,8 @@ def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_
     assert np.all(np.diff(smp["t_device_s"]) > 0)
     assert np.all(np.diff(smp["sample_count"]) > 0)
     span = rep["sample_count"][-1] + rep["num_samples"][-1] - rep["sample_count"][0]
-    assert s.stats.samples + s.stats.dropped_samples == span
+    individual = s.stats.samples - int(np.count_nonzero(smp["averaged"]))
+    assert individual + s.stats.averaged_samples + s.stats.dropped_samples == span
     # Every emitted sample sits where the generator put it: 1 ms per sample number (averaged: midpoint).
     k = smp["sample_count"] - smp["sample_count"][0]
     expect_ms = k.astype(float)
@@ -498,17 +510,41 @@ def test_feed_accepts_bytearray_and_memoryview():
     assert len(s.feed(memoryview(r[1]), 0.001)) == 1
 
 
-def test_format_switch_between_ordinary_reports_matches_feed():
-    # A DK1 report between two DK2 reports that look like exact successors: the second must resync.
-    r = stream_of([1, 1, 1, 1])
-    reports = [r[0], r[1], dk1(500, 2), r[2], r[3]]
-    t_host = np.arange(5) * 1e-3
-    s1, smp1, rep1 = feed_all(reports, t_host=t_host)
+def test_stray_dk1_report_changes_nothing_and_is_counted_and_logged():
+    # A DK1-format report carrying no new sample between DK2 reports: not a format change (a DK2 switches
+    # only when told, and then every report changes), so counters and the device timeline go on untouched.
+    r = stream_of([1, 2, 1, 1, 2])
+    reports = [r[0], r[1], dk1(500, 2), r[2], r[3], r[4]]
+    t_host = np.arange(6) * 1e-3
+    log = Recorder()
+    s1, smp1, rep1 = feed_all(reports, log=log, t_host=t_host)
+    _s0, smp0, rep0 = feed_all(r, t_host=np.delete(t_host, 2))
+    assert _same(smp1, smp0) and _same(rep1, rep0)
+    assert s1.stats.foreign_format_reports == 1 and s1.stats.gaps == 0 and s1.stats.malformed_reports == 0
+    assert log.kinds() == ["foreign_format"]
     s2 = SampleStream(log=Recorder())
     b = s2.feed_array(reports, t_host)
-    assert s1.stats == s2.stats and s1.stats.gaps == 2  # DK2 -> DK1 -> DK2: two resyncs
-    assert _same(smp1, b.samples) and _same(rep1, b.reports)
-    assert np.all(np.diff(b.samples["t_device_s"]) > 0)
+    assert s1.stats == s2.stats and _same(smp1, b.samples) and _same(rep1, b.reports)
+
+
+@pytest.mark.parametrize("path", ["feed", "feed_array"])
+def test_a_real_format_switch_delivers_every_report_after_it(path):
+    from riftd.drivers.dk2.stream import FORMAT_SWITCH_AFTER
+
+    r = stream_of([1, 1])
+    d1 = [dk1(3 + k, 1) for k in range(FORMAT_SWITCH_AFTER + 2)]
+    reports = [*r, *d1]
+    t_host = np.arange(len(reports)) * 1e-3
+    if path == "feed":
+        s, smp, _rep = feed_all(reports, t_host=t_host)
+    else:
+        s = SampleStream(log=Recorder())
+        b = s.feed_array(reports, t_host)
+        smp, _rep = b.samples, b.reports
+    assert s.stats.reports == len(reports) and s.stats.foreign_format_reports == 0
+    assert s.stats.gaps == 1  # the switch resyncs once
+    assert list(smp["sample_count"][2:]) == list(range(3, 3 + len(d1)))
+    assert np.all(np.diff(smp["t_device_s"]) > 0)
 
 
 def test_feed_array_in_blocks_matches_feed(monkeypatch):
@@ -556,15 +592,81 @@ def test_reset_between_arrays_matches_feed(host_gap_s):
 
 
 def test_dk1_duplicates_out_of_order_and_gaps():
-    reports = [dk1(65530, 3), dk1(65530, 3), dk1(65533, 3), dk1(65531, 1), dk1(2, 1), dk1(3, 2)]
-    s, smp, _ = feed_all(reports)
+    reports = [dk1(65528, 1), dk1(65529, 1), dk1(65530, 3), dk1(65530, 3), dk1(65533, 3), dk1(65531, 1)]
+    s, smp, _ = feed_all([*reports, dk1(2, 1), dk1(3, 2)])
     assert s.stats.duplicate_reports == 1 and s.stats.out_of_order_reports == 1
     assert s.stats.dropped_samples == 2 and s.stats.gaps == 1  # 65536 and 65537 (0 and 1) never came
-    assert list(smp["sample_count"]) == [*range(65530, 65536), 65538, 65539, 65540]
-    assert np.allclose(smp["t_device_s"] * 1e3, smp["sample_count"] - 65530)
+    assert list(smp["sample_count"]) == [*range(65528, 65536), 65538, 65539, 65540]
+    assert np.allclose(smp["t_device_s"] * 1e3, smp["sample_count"] - 65528)
 
 
 def test_windows_n_plus_one_reports_are_accepted():
     r = stream_of([1, 2])
     s, smp, _ = feed_all([r[0] + b"\0", dk1(1, 1).ljust(64, b"\0"), r[1] + b"\0"])
-    assert s.stats.malformed_reports == 0 and s.stats.reports == 3 and len(smp) == 4
+    assert s.stats.malformed_reports == 0 and s.stats.reports == 2 and len(smp) == 3
+    assert s.stats.foreign_format_reports == 1  # well-formed, read, and held as the other format
+
+
+# ------------------------------------------------------------------------------------------------------
+# One stray report (foreign format or malformed) anywhere leaves every other output row as it was.
+
+dk2_only_ops = st.lists(
+    st.one_of(
+        st.tuples(st.just("ok"), SAMPLE_COUNTS),
+        st.tuples(st.just("run"), st.lists(SAMPLE_COUNTS, min_size=2, max_size=12)),
+        st.tuples(st.just("gap"), st.integers(1, 300)),
+        st.tuples(st.just("dup"), st.just(0)),
+        st.tuples(st.just("swap"), st.just(0)),
+        st.tuples(st.just("restart"), st.integers(0, 1 << 32)),
+        st.tuples(st.just("stall"), st.integers(60_000, 200_000)),
+        st.tuples(st.just("shuffle"), st.permutations(range(4))),
+    ),
+    min_size=1,
+    max_size=40,
+)
+stray_report = st.one_of(
+    st.builds(dk1, st.integers(0, 0xFFFF), st.integers(1, 6)),  # DK1 format, any counter
+    st.sampled_from(GARBAGE),
+    st.binary(min_size=0, max_size=70).map(lambda b: b"\x0b" + b[:40]),  # a truncated DK2 report
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(dk2_only_ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), stray_report, st.floats(0, 1))
+def test_one_stray_report_anywhere_changes_no_other_output_row(ops_list, sc0, ts0, stray, where):
+    reports = build(ops_list, sc0, ts0)
+    t_host = list(np.cumsum(np.full(len(reports), 1e-3)))
+    pos = round(where * len(reports))
+    with_stray = [*reports[:pos], stray, *reports[pos:]]
+    t_stray = [*t_host[:pos], t_host[pos - 1] + 0.0005 if pos else 0.0, *t_host[pos:]]
+    log0, log1 = Recorder(), Recorder()
+    s0, smp0, rep0 = feed_all(reports, log=log0, t_host=np.array(t_host))
+    s1, smp1, rep1 = feed_all(with_stray, log=log1, t_host=np.array(t_stray))
+    assert _same(smp0, smp1) and _same(rep0, rep1)
+    a, b = s0.stats.as_dict(), s1.stats.as_dict()
+    extra = {k for k in a if a[k] != b[k]}
+    assert extra in ({"foreign_format_reports"}, {"malformed_reports", "malformed_by_kind"})
+    assert sum(b[k] - a[k] for k in ("foreign_format_reports", "malformed_reports")) == 1
+    # counted and logged once: the stray adds exactly one log call, every other call is unchanged
+    assert len(log1.calls) == len(log0.calls) + 1
+    s2 = SampleStream(log=Recorder())
+    b2 = s2.feed_array(with_stray, np.array(t_stray))
+    assert s2.stats == s1.stats and _same(b2.samples, smp1) and _same(b2.reports, rep1)
+
+
+def test_splice_continues_counter_and_timeline_without_anomalies():
+    r = stream_of([1, 2, 1, 3, 1], sc0=65530, ts0=(1 << 32) - 3000)
+    log = Recorder()
+    s1, s2 = SampleStream(log=log), SampleStream(log=Recorder())
+    t = np.arange(len(r)) * 1e-3
+    out1 = [s1.feed(x, h) for x, h in zip(r, t, strict=True)]
+    s1.splice()
+    out1 += [s1.feed(x, h + 0.01) for x, h in zip(r, t, strict=True)]
+    smp1 = np.concatenate([b.samples for b in out1])
+    s2.feed_array(r, t)
+    s2.splice()
+    b2 = s2.feed_array(r, t + 0.01)
+    assert _same(b2.samples, smp1[len(smp1) // 2 :]) and s1.stats == s2.stats
+    assert log.calls == [] and s1.stats.gaps == 0 and s1.stats.out_of_order_reports == 0
+    k = smp1["sample_count"]
+    assert k[len(k) // 2] == k[len(k) // 2 - 1] + 1 and np.all(np.diff(smp1["t_device_s"]) > 0)
