@@ -61,6 +61,25 @@ class SensorError(Exception):
     """A link or capture problem the user can act on (permissions, corrupt file): the message says what."""
 
 
+@dataclass(frozen=True)
+class SourceCapabilities:
+    """What a source can do, so that code asks for a capability instead of testing what kind it is.
+
+    ``virtual_clock``: ``clock()`` is the capture's own clock, and frames latch on it (replay).
+    ``feature_reports``: ``get_feature``/``set_feature`` work (a replay answers from its capture).
+    ``latency_tester``: the device echoes the FrameID of the presented frame, so motion-to-photon
+    latency can be measured (the DK2's ReadPixel mode).
+    ``reconnects``: a live device that may drop out and come back; ``read`` never ends on its own.
+    ``finite``: the stream ends: ``read`` raises ``EndOfStream``.
+    """
+
+    virtual_clock: bool = False
+    feature_reports: bool = False
+    latency_tester: bool = False
+    reconnects: bool = False
+    finite: bool = False
+
+
 @dataclass
 class SampleBatch:
     samples: np.ndarray  # SAMPLE_DTYPE, time order
@@ -135,7 +154,10 @@ class SensorSource(abc.ABC):
     from any thread.
     """
 
-    kind: str = "abstract"  # "hid" or "replay"
+    #: What this source can do; subclasses (or instances, where it depends on options) replace it.
+    capabilities: SourceCapabilities = SourceCapabilities()
+    #: A name for status output and logs ("hid", "replay", ...); decide behaviour on ``capabilities``.
+    kind: str = "abstract"
 
     @abc.abstractmethod
     def open(self) -> None:

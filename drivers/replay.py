@@ -17,6 +17,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from riftd.drivers.base import (
@@ -26,12 +27,16 @@ from riftd.drivers.base import (
     SampleBatch,
     SensorError,
     SensorSource,
+    SourceCapabilities,
 )
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, read_capture
+
+if TYPE_CHECKING:
+    from riftd.drivers.registry import SourceSpec
 
 
 class ReplaySource(StreamSourceState, SensorSource):
@@ -45,6 +50,7 @@ class ReplaySource(StreamSourceState, SensorSource):
     """
 
     kind = "replay"
+    capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True, finite=True)
 
     def __init__(
         self,
@@ -66,6 +72,8 @@ class ReplaySource(StreamSourceState, SensorSource):
             raise ValueError(f"need 0 <= start_s < end_s, got start {start_s}, end {end_s}")
         self.path = os.fspath(path)
         self.speed, self.loop = float(speed), loop
+        if loop:  # a looping replay never ends
+            self.capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True)
         self.start_s, self.end_s = float(start_s), end_s
         self.address = device
         self.max_batch = max(1, int(max_batch))
@@ -213,3 +221,46 @@ class ReplaySource(StreamSourceState, SensorSource):
                 "6 reboots into the bootloader, 8 switches a DK2 to the DK1 stream format"
             )
         self.sets.append(bytes(data))
+
+
+def parse_device(text: str) -> tuple[int, int]:
+    """``BUS:DEV`` (e.g. ``3:7``) as the (bus, devnum) pair ``ReplaySource(device=...)`` takes."""
+    try:
+        bus, dev = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"device wants BUS:DEV (e.g. 3:7), got {text!r}") from None
+    return bus, dev
+
+
+def from_spec(spec: SourceSpec, /, **opts: Any) -> ReplaySource:
+    """``replay:PATH?speed=1&loop=1&start=S&seconds=S&end=S&device=BUS:DEV`` (or a bare path).
+
+    ``seconds`` is the length played from ``start`` (``end`` = ``start`` + ``seconds``); ``opts`` are
+    ReplaySource's keyword arguments and override the spec."""
+    from riftd.drivers.registry import SourceSpecError
+
+    spec.check_params(("speed", "loop", "start", "seconds", "end", "device"))
+    if not spec.target:
+        raise SourceSpecError(f"source {spec.text!r}: replay: needs a capture path (replay:PATH)")
+    if "seconds" in spec.params and "end" in spec.params:
+        raise SourceSpecError(f"source {spec.text!r}: give seconds or end, not both")
+    kwargs: dict[str, Any] = {}
+    for name, key in (("speed", "speed"), ("start", "start_s"), ("end", "end_s")):
+        value = spec.get_float(name)
+        if value is not None:
+            kwargs[key] = value
+    if "loop" in spec.params:
+        kwargs["loop"] = spec.get_bool("loop")
+    seconds = spec.get_float("seconds")
+    if seconds is not None:
+        kwargs["end_s"] = kwargs.get("start_s", 0.0) + seconds
+    if spec.params.get("device"):
+        try:
+            kwargs["device"] = parse_device(spec.params["device"])
+        except ValueError as exc:
+            raise SourceSpecError(f"source {spec.text!r}: {exc}") from None
+    kwargs.update(opts)
+    try:
+        return ReplaySource(spec.target, **kwargs)
+    except ValueError as exc:
+        raise SourceSpecError(f"source {spec.text!r}: {exc}") from None

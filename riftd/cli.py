@@ -12,13 +12,10 @@ import logging
 import sys
 
 from riftd import __version__
+from riftd.errors import UserError
 
 # Order is the order shown in --help.
 COMMANDS = ("run", "replay", "record", "dump", "render", "bench", "ctl", "watch", "doctor")
-
-
-class UserError(Exception):
-    """An error caused by the user's input (bad file, bad flag): printed without a traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1012,7 +1012,7 @@ def report(
     (``frame_log_path``), prints a summary, and with ``out_dir`` writes ``latency.json`` (stats plus the
     per-frame table) and ``latency_hist.png``. Returns 0, or 1 when nothing could be matched.
     """
-    from riftd.cli import UserError
+    from riftd.errors import UserError
 
     capture_path = Path(capture_path)
     frames_path = Path(frames_path) if frames_path else frame_log_path(capture_path)

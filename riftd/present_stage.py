@@ -140,7 +140,7 @@ class PresentStage:
         try:
             self._frame_log = FrameLogWriter(frame_log, meta) if frame_log else None
         except OSError as exc:
-            from riftd.cli import UserError
+            from riftd.errors import UserError
 
             raise UserError(str(exc)) from None
         self._records: collections.OrderedDict[int, dict] = collections.OrderedDict()

@@ -19,8 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from riftd.cli import UserError
 from riftd.config import Config, ConfigError
+from riftd.errors import UserError
 
 log = logging.getLogger("riftd.service")
 

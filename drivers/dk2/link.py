@@ -1,6 +1,6 @@
 """The live DK2 link over hidapi: find, open, read features, keep alive, stream, survive unplugging.
 
-* Finds the headset with ``probe.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
+* Finds the headset with ``discovery.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
 * At open reads Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion, the Temperature
   table and GyroOffset into ``device``; makes sure Config has on-device calibration on and one
   report per sample (PacketInterval 0).
@@ -24,15 +24,25 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from riftd.drivers import probe
-from riftd.drivers.base import DeviceInfo, LinkState, SampleBatch, SensorError, SensorSource
+from riftd.drivers import discovery
+from riftd.drivers.base import (
+    DeviceInfo,
+    LinkState,
+    SampleBatch,
+    SensorError,
+    SensorSource,
+    SourceCapabilities,
+)
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.stream_source import StreamSourceState
 from riftd.drivers.usbmon import CaptureWriteError
+
+if TYPE_CHECKING:
+    from riftd.drivers.registry import SourceSpec
 
 log = logging.getLogger("riftd.drivers.link")
 
@@ -66,11 +76,13 @@ def _guard_set(data: bytes) -> None:
 
 
 class Dk2Link(StreamSourceState, SensorSource):
-    """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching.
+    """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching;
+    ``serial``: the headset with this USB serial string (a DK2's UUID) when several are attached.
     ``hid_module``: the ``hid`` module or a stand-in (``riftd.drivers.dk2.fake.FakeHidModule``).
     ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
 
     kind = "hid"
+    capabilities = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
     def __init__(
         self,
@@ -78,6 +90,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         hid_module: Any = None,
         clock: Callable[[], float] = time.monotonic,
         *,
+        serial: str | None = None,
         sleep: Callable[[float], None] = time.sleep,
         keepalive_every_s: float = KEEPALIVE_EVERY_S,
         keepalive_interval_ms: int = KEEPALIVE_INTERVAL_MS,
@@ -86,6 +99,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         stream_log: Callable[[str, str], None] | None = None,
     ):
         self._path = path.encode() if isinstance(path, str) else path
+        self._serial = serial
         self._hid_module = hid_module
         self._clock, self._sleep = clock, sleep
         self.keepalive_every_s = keepalive_every_s
@@ -120,16 +134,24 @@ class Dk2Link(StreamSourceState, SensorSource):
 
     # -- opening ------------------------------------------------------------------------------------
     def open(self) -> None:
-        self._hid = probe._load_hid(self._hid_module)
+        self._hid = discovery._load_hid(self._hid_module)
         self._connect()
 
     def _find_path(self) -> bytes:
         if self._path is not None:
             return self._path
-        found = probe.find_headsets(self._hid)
+        found = discovery.find_headsets(self._hid)
+        if self._serial is not None:
+            matching = [c for c in found if c.serial == self._serial]
+            if matching:
+                return matching[0].path
+            others = ", ".join(repr(c.serial) for c in found) or "none"
+            raise SensorError(
+                f"no DK2 with serial {self._serial!r} is attached (DK2 serials found: {others})"
+            )
         if found:
             return found[0].path
-        rejected = [c for c in probe.enumerate_hid(self._hid) if not c.accepted]
+        rejected = [c for c in discovery.enumerate_hid(self._hid) if not c.accepted]
         extra = "; ".join(f"{c.node or c.path.decode(errors='replace')}: {c.reason}" for c in rejected)
         raise SensorError(
             "no Oculus Rift DK2 found (USB 2833:0021, manufacturer 'Oculus VR, Inc.'). Is it plugged in "
@@ -138,11 +160,11 @@ class Dk2Link(StreamSourceState, SensorSource):
         )
 
     def _open_error(self, path: bytes, exc: OSError) -> str:
-        node = probe.hidraw_node(path) or path.decode(errors="replace")
-        problem = probe.node_problem(probe.hidraw_node(path))
+        node = discovery.hidraw_node(path) or path.decode(errors="replace")
+        problem = discovery.node_problem(discovery.hidraw_node(path))
         if isinstance(exc, PermissionError) or (problem and "permission" in problem):
             why = problem if problem and "permission" in problem else "permission denied"
-            return f"cannot open the DK2 sensor {node}: {why}. Fix: {probe.permission_fix()}"
+            return f"cannot open the DK2 sensor {node}: {why}. Fix: {discovery.permission_fix()}"
         if problem:
             return f"cannot open the DK2 sensor {node}: {problem} (unplugged?)"
         return (
@@ -160,16 +182,16 @@ class Dk2Link(StreamSourceState, SensorSource):
         try:
             dev.set_nonblocking(1)
             manufacturer = dev.get_manufacturer_string()
-            if manufacturer != probe.DK2_MANUFACTURER:
+            if manufacturer != discovery.DK2_MANUFACTURER:
                 raise SensorError(
                     f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
-                    f"{probe.DK2_MANUFACTURER!r}; not treating it as a DK2"
+                    f"{discovery.DK2_MANUFACTURER!r}; not treating it as a DK2"
                 )
             info = DeviceInfo(
                 manufacturer=manufacturer,
                 product=dev.get_product_string(),
                 serial=dev.get_serial_number_string() or None,
-                path=probe.hidraw_node(path) or path.decode(errors="replace"),
+                path=discovery.hidraw_node(path) or path.decode(errors="replace"),
             )
             with self._io:
                 self._dev = dev
@@ -395,3 +417,16 @@ class Dk2Link(StreamSourceState, SensorSource):
 
     def clock(self) -> float:
         return self._clock()
+
+
+def from_spec(spec: SourceSpec, /, **opts: Any) -> Dk2Link:
+    """``dk2:`` (the first DK2), ``dk2:serial=XYZ``, ``dk2:path=/dev/hidraw3``; ``opts`` are Dk2Link's
+    keyword arguments (``hid_module`` for a fake hidapi in tests) and override the spec."""
+    spec.check_params(("serial", "path"))
+    if spec.target:
+        from riftd.drivers.registry import SourceSpecError
+
+        raise SourceSpecError(f"source {spec.text!r}: dk2: takes serial=... or path=..., not {spec.target!r}")
+    kwargs: dict[str, Any] = {k: v for k, v in spec.params.items() if v}
+    kwargs.update(opts)
+    return Dk2Link(**kwargs)

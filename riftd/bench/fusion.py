@@ -712,7 +712,7 @@ def _machine() -> str:
 
 
 def run(args) -> int:
-    from riftd.cli import UserError
+    from riftd.errors import UserError
 
     out = Path(args.out)
     try:

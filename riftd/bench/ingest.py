@@ -107,7 +107,7 @@ def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
 
 
 def run(args) -> int:
-    from riftd.cli import UserError
+    from riftd.errors import UserError
 
     with tempfile.TemporaryDirectory(prefix="riftd-bench-") as tmp:
         if args.capture:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 import sys
 
-from riftd.cli import UserError
 from riftd.commands.render import add_render_options, load_inputs
+from riftd.errors import UserError
 
 ROWS = {
     "conventional": ("conventional", "panel"),

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from riftd.cli import UserError
 from riftd.commands.render import add_render_options, load_inputs
+from riftd.errors import UserError
 
 TARGET_DIRECT_TIME = 0.6  # direct full-panel frame time / conventional at density 1.0
 TARGET_SPARSE_RAYS = 0.35  # adaptive / foveated primary rays / conventional

@@ -84,14 +84,14 @@ def collect(
     display_check: Callable = check_displays,
 ) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
-    from riftd.drivers import probe
+    from riftd.drivers import discovery
 
     fixes: list[str] = []
     report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
     try:
-        cands = probe.enumerate_hid(hid_module)
+        cands = discovery.enumerate_hid(hid_module)
         report["hid"] = [
-            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": probe.node_problem(c.node)}
+            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": discovery.node_problem(c.node)}
             for c in cands
         ]
     except Exception as exc:  # hidapi missing or its library failing: report, don't crash
@@ -99,9 +99,9 @@ def collect(
         fixes.append("install hidapi: pip install hidapi")
         cands = []
     try:
-        usb = (usb_lister or probe.list_usb_devices)()
+        usb = (usb_lister or discovery.list_usb_devices)()
         report["usb"] = [asdict(u) for u in usb]
-    except probe.UsbUnavailable as exc:
+    except discovery.UsbUnavailable as exc:
         report["usb_error"] = str(exc)
         fixes.append(str(exc))
         usb = []
@@ -110,7 +110,7 @@ def collect(
         u for u in report["usb"] if u["problem"]
     ]
     for p in perm:
-        fixes.append(f"{p['problem']}: {probe.permission_fix()}")
+        fixes.append(f"{p['problem']}: {discovery.permission_fix()}")
     rules = udev_rule_files()
     report["udev_rules"] = rules
     if (headsets or usb) and not rules and not perm:
@@ -118,8 +118,8 @@ def collect(
             "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
         )
     elif (headsets or usb) and not rules:
-        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {probe.permission_fix()}")
-    hmd_usb = [u for u in usb if u.product_id == probe.DK2_PID]
+        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
+    hmd_usb = [u for u in usb if u.product_id == discovery.DK2_PID]
     if hmd_usb and not headsets and not report.get("hid_error"):
         fixes.append(
             "the DK2 is on USB but no accepted HID interface was found (see the HID list); "

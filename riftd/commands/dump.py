@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 COLUMNS = (
     "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"

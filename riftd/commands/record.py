@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 
 def add_parser(sub):

@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 
 def add_render_options(p) -> None:

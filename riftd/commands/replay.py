@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from riftd import paths
-from riftd.cli import UserError
+from riftd.errors import UserError
 from riftd.present_stage import PresentStage, add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 

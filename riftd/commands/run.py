@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 from riftd.present_stage import add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
@@ -100,7 +100,7 @@ def run(args, hid_module=None) -> int:
 def _say_if_absent() -> None:
     """Tell the user plainly when no DK2 is attached (and keep waiting for one: never invent data)."""
     try:
-        from riftd.drivers.probe import find_headsets
+        from riftd.drivers.discovery import find_headsets
     except ModuleNotFoundError:
         return
     try:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 
 def add_parser(sub):

@@ -22,6 +22,7 @@ from riftd.drivers.base import (
     LinkState,
     SampleBatch,
     SensorSource,
+    SourceCapabilities,
     StreamStats,
 )
 
@@ -31,6 +32,7 @@ class FakeSource(SensorSource):
     speed 0 delivers as fast as read() is called; speed > 0 paces by the wall clock."""
 
     kind = "replay"
+    capabilities = SourceCapabilities(virtual_clock=True, finite=True)
 
     def __init__(
         self,

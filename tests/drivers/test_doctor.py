@@ -7,20 +7,20 @@ import subprocess
 import sys
 
 import pytest
-from riftd.drivers import probe
+from riftd.drivers import discovery
 from riftd.drivers.dk2.fake import FakeHidDevice, FakeHidModule
 
 from riftd.commands import doctor
 
 GL_OK = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
-HUB = probe.UsbDevice(1, 4, 0x2833, 0x2021, probe.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None)
-HMD = probe.UsbDevice(1, 5, 0x2833, 0x0021, probe.KNOWN_PIDS[0x0021], "/dev/bus/usb/001/005", None)
-CAM = probe.UsbDevice(1, 6, 0x2833, 0x0201, probe.KNOWN_PIDS[0x0201], "/dev/bus/usb/001/006", None)
+HUB = discovery.UsbDevice(1, 4, 0x2833, 0x2021, discovery.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None)
+HMD = discovery.UsbDevice(1, 5, 0x2833, 0x0021, discovery.KNOWN_PIDS[0x0021], "/dev/bus/usb/001/005", None)
+CAM = discovery.UsbDevice(1, 6, 0x2833, 0x0201, discovery.KNOWN_PIDS[0x0201], "/dev/bus/usb/001/006", None)
 
 
 @pytest.fixture
 def nodes_ok(monkeypatch):
-    monkeypatch.setattr(probe, "node_problem", lambda node: None)
+    monkeypatch.setattr(discovery, "node_problem", lambda node: None)
     monkeypatch.setattr(doctor, "udev_rule_files", lambda: ["/etc/udev/rules.d/70-riftd.rules"])
 
 
@@ -44,11 +44,11 @@ def test_ready_headset(nodes_ok, capsys):
 
 def test_permission_problem_names_node_and_fix(monkeypatch, capsys):
     monkeypatch.setattr(
-        probe, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None
+        discovery, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None
     )
     monkeypatch.setattr(doctor, "udev_rule_files", list)
     usb = [
-        probe.UsbDevice(
+        discovery.UsbDevice(
             **{**HMD.__dict__, "problem": "no read/write permission on /dev/bus/usb/001/005 (mode 664)"}
         )
     ]

@@ -212,11 +212,11 @@ def test_reader_thread_and_control_thread_share_the_link(synth12):
 
 
 def test_device_nodes_for_both_hidapi_backends():
-    from riftd.drivers import probe
+    from riftd.drivers import discovery
 
-    assert probe.hidraw_node(b"/dev/hidraw4") == "/dev/hidraw4"
-    assert probe.hidraw_node(b"0003:000a:00") == "/dev/bus/usb/003/010"  # libusb backend path
-    assert probe.hidraw_node(b"IOService:/AppleACPI") is None
+    assert discovery.hidraw_node(b"/dev/hidraw4") == "/dev/hidraw4"
+    assert discovery.hidraw_node(b"0003:000a:00") == "/dev/bus/usb/003/010"  # libusb backend path
+    assert discovery.hidraw_node(b"IOService:/AppleACPI") is None
 
 
 def test_fake_device_serves_a_capture_like_replay_does(repo_root):

@@ -273,7 +273,7 @@ def test_latency_report_from_a_recorded_run(tmp_path, capsys):
 
 
 def test_latency_report_errors_name_the_file(tmp_path):
-    from riftd.cli import UserError
+    from riftd.errors import UserError
     from riftd.latency import report
 
     cap = tmp_path / "run.pcapng"

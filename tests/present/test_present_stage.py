@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from riftd.drivers.base import SourceCapabilities
 from riftd.drivers.dk2.stream import SampleStream
 
 from riftd.latency import read_frame_log
@@ -17,6 +18,7 @@ from riftd.present_stage import PresentStage
 
 class _Source(HidFeatures):
     kind = "hid"
+    capabilities = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
     def __init__(self, headset):
         super().__init__(headset)
@@ -115,6 +117,7 @@ def test_stage_headless_and_replay(monkeypatch):
 
     class Replay:
         kind = "replay"
+        capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True, finite=True)
 
         def clock(self):
             return 0.0
@@ -134,6 +137,7 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
 
     class Live:
         kind = "hid"
+        capabilities = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
         def get_feature(self, rid):
             raise OSError("unplugged")  # ReadPixel cannot be switched on: logged, latency just stays empty
@@ -206,10 +210,11 @@ def test_readpixel_is_switched_on_again_after_a_replug():
 
 
 def test_stage_leaves_the_headset_alone_without_a_display_and_names_a_bad_frame_log(tmp_path):
-    from riftd.cli import UserError
+    from riftd.errors import UserError
 
     class Live:
         kind = "hid"
+        capabilities = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
     assert PresentStage("none", Live()).tracker is None  # --display none: ReadPixel is not touched
     assert PresentStage("auto", Live()).tracker is not None
