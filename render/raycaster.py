@@ -18,12 +18,16 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import moderngl
 import numpy as np
 from riftd.render.gl_shaders import assemble
 from riftd.render.optics import Hmd
 from riftd.render.scene import Scene
+
+if TYPE_CHECKING:
+    from riftd.render.baseline import ConventionalPipeline
 
 MODES = ("full", "adaptive", "foveated", "conventional")
 CHROMAS = ("off", "rgb", "resample")
@@ -87,7 +91,7 @@ class RenderSettings:
     ipd_m: float = 0.064
 
     def validate(self) -> RenderSettings:
-        def check(ok, msg):
+        def check(ok: object, msg: str) -> None:
             if not ok:
                 raise ValueError(f"RenderSettings: {msg}")
 
@@ -150,7 +154,7 @@ class FrameStats:
         return d
 
 
-def quat_to_matrix(q) -> np.ndarray:
+def quat_to_matrix(q: Any) -> np.ndarray:
     """Rotation matrix for a (w, x, y, z) quaternion; renormalised, identity for a zero/non-finite input."""
     q = np.asarray(q, dtype=np.float64).reshape(4)
     n = float(np.linalg.norm(q))
@@ -175,13 +179,18 @@ def _groups(n: int, step: int = 1) -> int:
 class Raycaster:
     """GLSL compute raycaster; see the module docstring. Not thread-safe: one GL context, one thread."""
 
-    def __init__(self, ctx: moderngl.Context, hmd: Hmd, scene: Scene, settings: RenderSettings | None = None):
+    def __init__(
+        self, ctx: moderngl.Context, hmd: Hmd, scene: Scene, settings: RenderSettings | None = None
+    ) -> None:
         self.ctx = ctx
         self.base_hmd = hmd
+        self.hmd: Hmd = hmd
         self.scene = scene
         self._programs: dict[tuple, moderngl.ComputeShader] = {}
         self._frame = 0
-        self._last_pose: tuple | None = None
+        self._last_pose: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._uniforms: dict[str, Any] = {}
+        self.radii: tuple[float, ...] | None = None
         w, h = hmd.resolution
         self.width, self.height = w, h
         self.output_texture = ctx.texture((w, h), 4, dtype="f1")
@@ -192,19 +201,19 @@ class Raycaster:
         self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
         self._mask = ctx.texture((w, h), 1, dtype="u1")
         self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
-        self._recon = None  # sampled modes with chroma resample: the reconstructed HDR image
-        self._lut_key = None
-        self._mask_key = None
+        self._recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
+        self._lut_key: tuple | None = None
+        self._mask_key: tuple | None = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
         # garbage), so GPU time is only reported where the driver measures it.
         self.gpu_timer = "llvmpipe" not in str(ctx.info.get("GL_RENDERER", "")).lower()
-        self._scene_buffers = {}
+        self._scene_buffers: dict[str, tuple[int, moderngl.Buffer]] = {}
         for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
             self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
-        self._baseline = None
-        self._baselines: dict = {}
+        self._baseline: ConventionalPipeline | None = None
+        self._baselines: dict[tuple, ConventionalPipeline] = {}
         self.settings = RenderSettings()
         self.update_settings(settings or RenderSettings())
 
@@ -215,13 +224,7 @@ class Raycaster:
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
         settings = settings.validate()
-        saved = (
-            self.__dict__.get("hmd"),
-            self.settings,
-            self.__dict__.get("_uniforms"),
-            self.__dict__.get("radii"),
-            self._baseline,
-        )
+        saved = (self.hmd, self.settings, self._uniforms, self.radii, self._baseline)
         try:
             self._apply_settings(settings)
         except Exception:
@@ -295,7 +298,7 @@ class Raycaster:
             self._programs[key] = self.ctx.compute_shader(assemble(kernel, defines))
         return self._programs[key]
 
-    def source(self, kernel: str = "k_trace.glsl", **extra) -> str:
+    def source(self, kernel: str = "k_trace.glsl", **extra: object) -> str:
         """The generated source of a kernel for the current scene and settings (for tests and docs)."""
         return assemble(kernel, {**self._direct_defines(), **extra})
 
@@ -315,11 +318,13 @@ class Raycaster:
         return d
 
     # ---------------------------------------------------------------------------------- uniforms
-    def set_uniforms(self, prog, values: dict) -> None:
+    def set_uniforms(self, prog: moderngl.ComputeShader | moderngl.Program, values: dict[str, Any]) -> None:
         for name, value in values.items():
             if name not in prog:
                 continue  # optimised out of this variant
             u = prog[name]
+            if not isinstance(u, moderngl.Uniform):
+                continue  # a block or attribute of that name: not a plain uniform
             if isinstance(value, np.ndarray):
                 value = value.tolist()
             if isinstance(value, list) and value and isinstance(value[0], list | tuple):
@@ -328,7 +333,7 @@ class Raycaster:
                 value = tuple(value)
             u.value = value
 
-    def _lens_uniforms(self) -> dict:
+    def _lens_uniforms(self) -> dict[str, Any]:
         g = self._uniforms
         keys = (
             "u_model",
@@ -352,7 +357,7 @@ class Raycaster:
         u["u_viewport"] = tuple(int(v) for v in g["u_viewport_size"])
         return u
 
-    def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict:
+    def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict[str, Any]:
         sc = self.scene
         return {
             "u_n_spheres": len(sc.spheres),
@@ -373,7 +378,7 @@ class Raycaster:
             buf.bind_to_storage_buffer(binding)
 
     # ---------------------------------------------------------------------------------- frames
-    def _pose(self, head_q, eye_positions) -> tuple[np.ndarray, np.ndarray]:
+    def _pose(self, head_q: Any, eye_positions: Any) -> tuple[np.ndarray, np.ndarray]:
         head = quat_to_matrix(head_q if head_q is not None else (1.0, 0.0, 0.0, 0.0))
         if eye_positions is None:
             half = self.settings.ipd_m / 2
@@ -383,7 +388,7 @@ class Raycaster:
             raise ValueError(f"eye positions must be finite, got {eye_positions!r}")
         return head, eyes + np.asarray(self.scene.viewer)
 
-    def _centre_dirs(self, gaze) -> list[tuple]:
+    def _centre_dirs(self, gaze: Any) -> list[tuple]:
         if self.settings.mode != "foveated" or gaze is None:
             return [(0.0, 0.0, -1.0), (0.0, 0.0, -1.0)]
         g = np.asarray(gaze, dtype=np.float64).reshape(2, 2)
@@ -393,7 +398,7 @@ class Raycaster:
         v /= np.linalg.norm(v, axis=1, keepdims=True)
         return [tuple(r) for r in v]
 
-    def render(self, head_q=None, eye_positions=None, gaze=None) -> FrameStats:
+    def render(self, head_q: Any = None, eye_positions: Any = None, gaze: Any = None) -> FrameStats:
         """Render one stereo frame for a head pose (w, x, y, z; head -> world) and world eye offsets.
 
         ``eye_positions``: (left, right) eye positions relative to the scene's viewer point, e.g. from
@@ -411,6 +416,7 @@ class Raycaster:
         self._counters.write(bytes(2 * CTR_PER_EYE * 4))
         with self._query:
             if self.settings.mode == "conventional":
+                assert self._baseline is not None  # set by _apply_settings for this mode
                 self._baseline.render(head, eyes)
             else:
                 self._render_direct(head, eyes, gaze)
@@ -421,7 +427,7 @@ class Raycaster:
         gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         return self._stats(counts, gpu_ms, wall_ms)
 
-    def _render_direct(self, head, eyes, gaze, aov: bool = False) -> None:
+    def _render_direct(self, head: np.ndarray, eyes: np.ndarray, gaze: Any, aov: bool = False) -> None:
         s = self.settings
         vw, vh = self.hmd.viewport_size
         lens = self._lens_uniforms()
@@ -458,7 +464,9 @@ class Raycaster:
         source = self._hdr
         if sampled:
             resample = s.chroma == "resample"
-            rdef = {k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on}
+            rdef: dict[str, object] = {
+                k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on
+            }
             recon = self.program("k_reconstruct.glsl", rdef)
             self.set_uniforms(recon, common)
             if resample:
@@ -466,12 +474,13 @@ class Raycaster:
                     self._recon = self.ctx.texture((self.width, self.height), 4, dtype="f4")
                     self._recon.filter = (moderngl.LINEAR, moderngl.LINEAR)
                     self._recon.repeat_x = self._recon.repeat_y = False
-                self._recon.bind_to_image(7, read=False, write=True)
+                recon_tex = self._recon
+                recon_tex.bind_to_image(7, read=False, write=True)
             recon.run(_groups(vw // 4), _groups(vh // 4), 2)
             self.ctx.memory_barrier()
             if not resample:
                 return
-            source = self._recon
+            source = recon_tex
         # chroma resample: R and B taps at the lens table's source points
         all_valid = not sampled and s.fov == "panel"
         rdef = {
@@ -495,6 +504,7 @@ class Raycaster:
         by_eye = [int(v) for v in prim.sum(axis=(1, 2))]
         total = sum(by_eye)
         by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(TIER_NAMES)}
+        by_channel: dict[str, int]
         if s.mode in ("full", "conventional"):
             by_tier = {"1x1": by_tier["1x1"]}
         if s.chroma == "rgb" and s.mode != "conventional":
@@ -540,7 +550,7 @@ class Raycaster:
         """
         return self.aovs((name,))[name]
 
-    def aovs(self, names=AOVS) -> dict[str, np.ndarray]:
+    def aovs(self, names: tuple[str, ...] = AOVS) -> dict[str, np.ndarray]:
         """Several AOVs from one re-trace (see aov())."""
         for name in names:
             if name not in AOVS:
@@ -551,6 +561,7 @@ class Raycaster:
             raise ValueError("AOVs need spp = 1")
         if self._last_pose is None:
             self.render()
+        assert self._last_pose is not None  # render() sets it
         head, eyes, gaze = self._last_pose
         h, w = self.height, self.width
         layout = {
@@ -575,7 +586,7 @@ class Raycaster:
             for b in bufs.values():
                 b.release()
 
-    def lens_probe(self, px, py, eye) -> np.ndarray:
+    def lens_probe(self, px: Any, py: Any, eye: Any) -> np.ndarray:
         """The GLSL lens model at framebuffer points: tan-angles [..., 3 (R, G, B), 2], like Hmd.forward."""
         px, py, eye = np.broadcast_arrays(
             np.asarray(px, np.float32), np.asarray(py, np.float32), np.asarray(eye, np.float32)
@@ -607,20 +618,14 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        for obj in (
-            self.output_texture,
-            self._hdr,
-            self._tiers,
-            self._mask,
-            self._counters,
-            *self._luts,
-            *([self._recon] if self._recon is not None else []),
-        ):
-            obj.release()
+        textures = [self.output_texture, self._hdr, self._tiers, self._mask, *self._luts]
+        for tex in textures + ([self._recon] if self._recon is not None else []):
+            tex.release()
+        self._counters.release()
         for b in self._baselines.values():
             b.release()
         self._baselines.clear()
 
-    def replace_settings(self, **changes) -> None:
+    def replace_settings(self, **changes: Any) -> None:
         """Convenience: update_settings(replace(self.settings, **changes))."""
         self.update_settings(replace(self.settings, **changes))
