@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP_RUN := $(VENV)/.stamp-run
 STAMP_TEST := $(VENV)/.stamp-test
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-fast lint install clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -22,12 +22,22 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 demo: $(STAMP_RUN)
 	$(BIN)/python -m riftd.demo
 
-test: $(STAMP_TEST)
-	$(BIN)/ruff check .
-	$(BIN)/python -m pytest; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+# Skip reasons are shown (-rs); pytest's exit code 5 (no tests collected) is not a failure.
+PYTEST = $(BIN)/python -m pytest -rs
+test: lint
+	$(PYTEST); rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+
+# The quick loop while developing: everything but the end-to-end tests marked slow.
+test-fast: $(STAMP_TEST)
+	$(PYTEST) -m "not slow"; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; fi; exit $$rc
 
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+# Puts the riftd command on PATH (user site), for use outside .venv.
+install:
+	$(PY) -m pip install --user .
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info

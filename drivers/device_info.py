@@ -23,7 +23,7 @@ _FIELDS = {
 def device_info_from_features(answers: Iterable[bytes], info: DeviceInfo | None = None) -> DeviceInfo:
     """Decode each GET answer into its DeviceInfo field; undecodable answers are logged and skipped.
 
-    The USB serial string of a DK2 is its 20-character UUID (dk2-hid.md 3.19), so ``serial`` is the
+    The USB serial string of a DK2 is its 20-character UUID (docs/dk2-protocol.md 3.19), so ``serial`` is the
     UUID when known, else the 12-character Serial report.
     """
     info = info or DeviceInfo()

@@ -2,7 +2,7 @@
 for `riftd doctor`, and what stands in the way (node permissions, look-alike devices).
 
 A DK2 is accepted only as VID:PID 2833:0021 with manufacturer "Oculus VR, Inc." on interface 0:
-other vendors reuse Oculus IDs (dk2-hid.md 1.1; OpenHMD and Monado check the string too).
+other vendors reuse Oculus IDs (docs/dk2-protocol.md 1.1; OpenHMD and Monado check the string too).
 """
 
 from __future__ import annotations

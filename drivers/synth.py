@@ -9,7 +9,7 @@ sees, in its own frame (DK2: +X right, +Y up, +Z toward the wearer; world +Y up,
 * mag   = R^T m_earth, held at the magnetometer's 80 Hz output rate (+ noise).
 
 Values are quantised to the report's 1e-4 units and packed into report-11 IN reports the way the
-firmware does it (dk2-hid.md section 2): NumSamples 1 normally, 2 when the host misses a poll, an
+firmware does it (docs/dk2-protocol.md section 2): NumSamples 1 normally, 2 when the host misses a poll, an
 averaged first slot after a USB stall (NumSamples > 2, with the 254-sample cap). The reports, the
 feature GETs a driver makes at open and the keep-alive SETs are written as a usbmon pcapng capture.
 ``SynthResult.encoded`` holds, per sample row a decoder should produce, the exact integers encoded.
@@ -31,13 +31,15 @@ from riftd.drivers.usbmon import CaptureWriter
 
 GRAVITY = 9.80665  # m/s^2, standard gravity (the DK2 FW itself uses 9.7859 only in raw mode)
 MAG_EARTH_WORLD = (0.0, -0.42, -0.21)  # gauss: ~0.47 G, pointing north (-Z) and down, mid-latitude
-MAG_RATE_HZ = 80.0  # LIS3MDL output data rate in the DK2 FW (dk2-hid.md 2.1)
+MAG_RATE_HZ = 80.0  # LIS3MDL output data rate in the DK2 FW (docs/dk2-protocol.md 2.1)
 SAMPLE_RATE_HZ = 1000
 HOST_EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: synthetic captures start here
 TRIPLET_MAX = (1 << 20) - 1
 CROCKFORD = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
 DEMO_ARGS = {"motion": "demo", "seconds": 10.0, "seed": 1}
-DEFAULT_RANGE = codec.Range()  # DK2 firmware defaults: +-4 g, +-2000 deg/s, +-4 gauss (dk2-hid.md 3.4)
+DEFAULT_RANGE = (
+    codec.Range()
+)  # DK2 firmware defaults: +-4 g, +-2000 deg/s, +-4 gauss (docs/dk2-protocol.md 3.4)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -151,7 +153,7 @@ MOTIONS: dict[str, Motion] = {
     "fast": Motion(  # quick turns up to ~10 rad/s
         yaw=Wave(((1.0, 1.5, 0.0),), (0.2, 0.5)), pitch=Wave(((0.4, 2.1, 0.0),), (0.2, 0.5))
     ),
-    # Issue 3's extreme cases on one timeline (EXTREME_EVENTS): a tilted head (23 deg pitch, 9 deg
+    # The tracker's extreme cases on one timeline (EXTREME_EVENTS): a tilted head (23 deg pitch, 9 deg
     # roll) looking around; a 1 s yaw spin at 2800 deg/s, beyond the +-2000 deg/s ramp (the tilt splits
     # it over body Y, clipped, and body Z, not clipped, so clipping bends the rate's direction and costs
     # inclination, not only heading); a drop: 0.3 s of free fall caught at ~6 g. The 0.5 Hz yaw term
@@ -290,7 +292,7 @@ assert _REPORT11.itemsize == 64
 
 
 def pack21_array(v: np.ndarray) -> np.ndarray:
-    """[N, 3] signed ints -> [N] uint64 words (x << 43 | y << 22 | z << 1), 21 bits each (dk2-hid.md 2.2)."""
+    """[N, 3] signed ints -> [N] uint64 words (x << 43 | y << 22 | z << 1), 21 bits each (docs/dk2-protocol.md 2.2)."""
     u = v.astype(np.int64) & 0x1FFFFF
     return (
         (u[:, 0].astype(np.uint64) << np.uint64(43))

@@ -38,7 +38,7 @@ import numpy as np
 
 log = logging.getLogger("riftd.render.present")
 
-#: The panel's native mode and refresh (optics-rendering.md 1.1; dk2.toml [panel]).
+#: The panel's native mode and refresh (LibOVR 0.4.4's DK2 profile; dk2.toml [panel]).
 DK2_NATIVE_SIZE = (1080, 1920)
 DK2_REFRESH_HZ = 75.0
 #: Case-insensitive patterns for a glfw monitor name. Windows and macOS give the EDID product name

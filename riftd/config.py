@@ -4,7 +4,7 @@ Layers, lowest first: the bundled defaults (configs/riftd.toml), then the user f
 ($XDG_CONFIG_HOME/riftd/riftd.toml) or the file given with ``--config`` (which replaces the user
 file), then CLI flags. Every layer goes through ``validate``: unknown keys, wrong types and values out
 of range are refused with the file, the line (when found) and the key, so a typo never silently
-falls back to a default (OSVR-Core#563 in daemon-anchors.md).
+falls back to a default (the failure reported in OSVR-Core issue #563).
 
 The bundled defaults hold every key and its value; this module holds only types and bounds.
 """

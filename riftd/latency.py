@@ -1,6 +1,6 @@
 """Motion-to-photon latency from the DK2's built-in latency tester (FrameID), and host<->device clock mapping.
 
-How it works (dk2-hid.md 2.1, 3.13; optics-rendering.md 1.1):
+How it works (docs/dk2-protocol.md §2.1, §3.13; panel timing from LibOVR 0.4.4's DK2 profile):
 
 * riftd writes its frame counter ``k mod 256`` into the green channel of the top-left pixel of every frame
   it presents (``render/present.py`` does it in the present shader, in all four corners: which corner is
@@ -50,7 +50,7 @@ log = logging.getLogger("riftd.latency")
 class ScanTiming:
     """When the DK2 panel lights its rows relative to vsync.
 
-    Defaults from optics-rendering.md 1.1 (SDK DK2 profile; 75 Hz per the real device and Monado); the
+    Defaults from LibOVR 0.4.4's DK2 profile (`CreateDebugHMDInfo`; 75 Hz per the real device and Monado); the
     ``[panel]`` section of configs/hmd/dk2.toml (D's file) holds the same values, ``from_hmd_config``.
     """
 

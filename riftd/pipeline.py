@@ -44,7 +44,7 @@ from riftd.logs import RateLimitedLog
 
 log = logging.getLogger("riftd.pipeline")
 
-#: Keys of a frame record that the presentation path (issue 6) fills; None until a presenter runs.
+#: Keys of a frame record that the presentation path fills; None until a presenter runs.
 PRESENT_KEYS = ("presented", "missed_vsync", "present_ms", "latency")
 #: Seconds between attempts to open a live headset that was not there at start.
 LIVE_OPEN_RETRY_S = 1.0
@@ -131,7 +131,7 @@ class Pipeline:
     ``close()`` (see :class:`riftd.render_stage.RenderProcess`); ``None`` ticks frames without
     raycasting (``--no-render``).
 
-    ``stage`` (issue 6, :class:`riftd.present_stage.PresentStage`): ``stage.on_open()`` after the
+    ``stage`` (:class:`riftd.present_stage.PresentStage`): ``stage.on_open()`` after the
     source opened, ``stage.on_batch(batch)`` on the reader thread for every batch, ``stage(renderer,
     record, present)`` on the frame thread after each render (its keys are merged into the record;
     ``present`` is the render process's present timing), ``stage.stats()`` merged into ``stats()``,

@@ -194,7 +194,7 @@ class RenderProcess:
     check_scene = staticmethod(RaycastRenderer.check_scene)
 
     def __init__(self, config: Config, display: str | None = None):
-        """``display``: ``--display`` (issue 6); the window opens in the render process, where the
+        """``display``: ``--display``; the window opens in the render process, where the
         context lives, and each render reply carries its present timing (``stats.present``)."""
         import multiprocessing as mp
 

@@ -1,7 +1,7 @@
 """The socket API: JSON-RPC 2.0, one UTF-8 JSON object per ``\\n``-terminated line, on a Unix stream
 socket (docs/api.md is the reference).
 
-Shape (daemon-anchors.md 6): one asyncio loop on its own thread serves every client, so nothing a
+Shape (as in Monado's IPC server): one asyncio loop on its own thread serves every client, so nothing a
 client does can stall the reader or the frame thread; handlers only read snapshots the pipeline
 publishes or take the tracker lock for a few microseconds. Safety: each peer's uid is checked with
 SO_PEERCRED (the socket file itself, its directory and lock: riftd.unix_socket). Slow clients: responses apply

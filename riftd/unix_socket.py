@@ -1,6 +1,6 @@
 """The socket file: a 0700 directory, an instance lock, a 0600 socket, and systemd's hand-over.
 
-Order matters (Monado's, daemon-anchors.md 6): take ``<socket>.lock`` (flock, holding our pid) first,
+Order matters (as in Monado's IPC server): take ``<socket>.lock`` (flock, holding our pid) first,
 and only then remove a stale socket, so a running instance is never robbed of its path. Under
 socket activation systemd owns the socket (fd 3) and removes it itself.
 """

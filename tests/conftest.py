@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-BROAD = SHARED / "data" / "broad"
+BROAD = Path(os.environ.get("RIFTD_BROAD_DIR") or SHARED / "data" / "broad")
 
 
 @pytest.fixture(scope="session")

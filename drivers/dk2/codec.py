@@ -1,6 +1,6 @@
 """DK2 HID report codec: bytes <-> typed dataclasses in SI units. Pure functions, no I/O.
 
-Layouts follow the protocol reference ``shared/docs/dk2-hid.md`` (offsets count the report-ID byte as
+Layouts follow the DK2 firmware specification, summarised in ``docs/dk2-protocol.md`` (offsets count the report-ID byte as
 offset 0, integers little-endian, 21-bit triplets big-endian bit-packed). Each report is described once,
 as a table of ``(field, offset, codec)`` rows; one generic decoder and one generic encoder walk the tables.
 
@@ -48,7 +48,7 @@ __all__ = [
     "unpack21",
 ]
 
-#: Report sizes in bytes including the ID byte (dk2-hid.md §1.3, Spec/driver column).
+#: Report sizes in bytes including the ID byte (docs/dk2-protocol.md §1.3, Spec/driver column).
 IN_SIZES: dict[int, int] = {1: 62, 11: 64}
 FEATURE_SIZES: dict[int, int] = {
     2: 7,
@@ -707,7 +707,7 @@ def encode_report(obj: Any) -> bytes:
 def default_feature_reports() -> dict[int, bytes]:
     """DK2 firmware defaults for an empty EEPROM, for replays of captures that hold no feature GETs.
 
-    Values: Config, Range, DisplayInfo and LensDistortion are the FW defaults (dk2-hid.md §3.2, §3.4,
+    Values: Config, Range, DisplayInfo and LensDistortion are the FW defaults (docs/dk2-protocol.md §3.2, §3.4,
     §3.9, §3.22); KeepAliveMux its default {11, 10 000 ms} (§3.17); Tracking the values drivers send
     (§3.12); Temperature/GyroOffset the empty tables (version 0, §3.20-3.21); Calibrate the neutral
     calibration (zero offsets, identity matrices), which is not a FW value but changes nothing.

@@ -5,7 +5,7 @@
   table and GyroOffset into ``device``; makes sure Config has on-device calibration on and one
   report per sample (PacketInterval 0).
 * Keep-alive: KeepAliveMux (id 17, IN report 11, 10 000 ms) every 3 s on the link's clock. The
-  firmware stops streaming 10 s after the last SET (dk2-hid.md section 4). Report 8 (which switches a
+  firmware stops streaming 10 s after the last SET (docs/dk2-protocol.md section 4). Report 8 (which switches a
   DK2 to the DK1 stream format) and report 6 (bootloader) are refused in ``_guard_set``, the one
   place every SET passes through.
 * Unplug: a failed read closes the handle, the state goes DISCONNECTED, then RECONNECTING with
@@ -54,7 +54,7 @@ CONFIG_WANTED_FLAGS = 0x2C  # UseCalibration | AutoCalibration | CommandKeepAliv
 
 def _guard_set(data: bytes) -> None:
     """Every feature SET passes here. Report 8 switches a DK2 to DK1-format IN reports and 6 reboots
-    it into the bootloader (dk2-hid.md 3.6, 3.8): never send them, whoever asks."""
+    it into the bootloader (docs/dk2-protocol.md 3.6, 3.8): never send them, whoever asks."""
     if not data:
         raise SensorError("empty feature report")
     if data[0] in codec.FORBIDDEN_SET_IDS:
@@ -253,7 +253,7 @@ class Dk2Link(StreamSourceState, SensorSource):
             if self._dev is None:
                 raise SensorError("the DK2 is not connected")
             try:
-                # One spare byte: hidapi on Windows returns n + 1 bytes (dk2-hid.md 8).
+                # One spare byte: hidapi on Windows returns n + 1 bytes (docs/dk2-protocol.md 8).
                 data = bytes(self._dev.get_feature_report(report_id, size + 1))
             except OSError as exc:
                 raise SensorError(f"GET feature report {report_id} failed: {exc}") from exc

@@ -1,6 +1,6 @@
 """IN reports -> per-sample records on one unwrapped device timeline, with every anomaly counted.
 
-Rules (dk2-hid.md §2.3, §7):
+Rules (docs/dk2-protocol.md §2.3, §7):
 
 * Device time. The 32-bit us SampleTimestamp (newest sample of a report) is unwrapped by accumulating the
   signed 32-bit difference to the previous accepted report. Frame and tracking timestamps share that

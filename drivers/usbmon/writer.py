@@ -61,7 +61,7 @@ def device_descriptor(vid: int = DK2_VID, pid: int = DK2_PID, bcd_device: int = 
 
 def configuration_descriptor() -> bytes:
     """The DK2's configuration: one HID interface (number 0) with interrupt IN endpoint 0x81, 64 bytes,
-    bInterval 1 (dk2-hid.md section 1.2). Wireshark learns from it that ep 0x81 carries HID reports."""
+    bInterval 1 (docs/dk2-protocol.md section 1.2). Wireshark learns from it that ep 0x81 carries HID reports."""
     interface = struct.pack("<BBBBBBBBB", 9, 4, 0, 0, 1, 3, 0, 0, 0)
     hid = struct.pack("<BBHBBBH", 9, 0x21, 0x0111, 0, 1, 0x22, 771)
     endpoint = struct.pack("<BBBBHB", 7, 5, IN_ENDPOINT, 3, 64, 1)

@@ -1,10 +1,10 @@
 """`riftd bench fusion`: orientation error against CPU time, prediction error against horizon, and the
 extreme-case table, for riftd's tracker (6D, 9D) and the PyPI peers.
 
-Data: the BROAD trials in shared/data/broad (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0; movement
+Data: the BROAD trials, found in --broad DIR or $RIFTD_BROAD_DIR (Laidig, Caruso, Cereatti, Seel 2021, CC BY 4.0; movement
 phase only, BROAD's metric, frames as in riftd.tracking.evaluation) and synthetic 1 kHz head motion with
 exact truth (riftd.tracking.synthetic). Peers (bench extra, imported lazily): vqf used directly,
-imufusion (x-io Fusion), ahrs Madgwick and Mahony, with the settings of fusion.md §5.
+imufusion (x-io Fusion), ahrs Madgwick and Mahony, with their documented default settings.
 
 Writes to --out (default reports/fusion): fusion.json, fusion.md, accuracy_vs_cpu.png,
 prediction_vs_horizon.png. Progress goes to stderr.
@@ -30,7 +30,12 @@ from riftd.tracking import DEFAULT_MODE, Tracker, frames, prediction, quat
 from riftd.tracking import evaluation as ev
 from riftd.tracking import synthetic as sy
 
-DEFAULT_BROAD = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
+# The BROAD trials are not bundled (licence and size): $RIFTD_BROAD_DIR, else a shared/data/broad
+# folder beside the checkout.
+DEFAULT_BROAD = Path(
+    os.environ.get("RIFTD_BROAD_DIR")
+    or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
+)
 PRED_METHODS = ("none", "constant_velocity", "constant_acceleration", "speed_scaled")
 
 
@@ -92,7 +97,9 @@ def _imufusion(gyr, acc, mag, t, rate_hz):
 
     ahrs = imufusion.Ahrs()
     s = imufusion.AhrsSettings()
-    s.convention = imufusion.CONVENTION_ENU  # set after construction (fusion.md §4: ctor arg is dropped)
+    s.convention = (
+        imufusion.CONVENTION_ENU
+    )  # set after construction (imufusion drops the constructor argument)
     s.gain, s.gyroscope_range = 0.5, 2000.0
     s.acceleration_rejection, s.magnetic_rejection = 10.0, 10.0
     s.sample_rate = round(rate_hz)
@@ -237,7 +244,7 @@ def bench_synthetic(ests: list[Estimator], seconds: float) -> dict:
 
 def prediction_errors(gyr: np.ndarray, rate_hz: float, mask: np.ndarray, horizons: list[int]) -> dict:
     """Mean angular error (deg) of each predictor against the strapdown integral of the measured gyro
-    over the horizon (fusion.md §6 set-up: filter- and frame-independent; predictors see samples <= t)."""
+    over the horizon (filter- and frame-independent; predictors see samples <= t)."""
     ts = 1.0 / rate_hz
     hmax = max(horizons)
     idx = np.flatnonzero(mask[: len(gyr) - hmax - 1])

@@ -8,7 +8,7 @@ Three figures, each the best of ``--repeat`` runs (samples per second of wall ti
 * scalar: ``SampleStream.feed`` one report at a time (the reference path; on a prefix of the reports).
 
 Without CAPTURE it synthesises a 60 s capture (2-sample reports, a stall) in a temporary folder.
-The target (issue 2) is >= 1e6 samples/s vectorized on a 2-core machine.
+The target is >= 1e6 samples/s vectorized on a 2-core machine.
 """
 
 from __future__ import annotations

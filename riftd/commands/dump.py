@@ -1,7 +1,7 @@
 """`riftd dump [CAPTURE]`: a capture's IMU samples as CSV/JSON lines, or a summary of what it holds.
 
 It reads through the replay driver at full speed, so it shows exactly what `riftd replay` feeds the
-tracker. The CSV columns are a contract other tools rely on (issue 2, section 5).
+tracker. The CSV columns are a contract other tools rely on (docs/drivers.md).
 """
 
 from __future__ import annotations

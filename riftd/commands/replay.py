@@ -68,7 +68,7 @@ def run(args) -> int:
     if args.no_render:
         render = False
     elif args.trace and not (args.render or args.out or args.serve):
-        render = False  # tracing alone needs no rays (issue 3)
+        render = False  # tracing alone needs no rays
     if args.out and not render:
         raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
     end_s = None if args.seconds is None else args.start + args.seconds

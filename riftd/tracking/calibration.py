@@ -1,4 +1,4 @@
-"""Host-side application of the DK2's own IMU calibration (dk2-hid.md §3.3, §3.20, §3.21, §6.2).
+"""Host-side application of the DK2's own IMU calibration (docs/dk2-protocol.md §3.3, §3.20, §3.21, §6.2).
 
 The firmware applies ``gyro' = G·(gyro − offset(T))`` and ``accel' = A·(accel − accel_offset)`` itself when
 Config.UseCalibration is set (the power-on default). Only when a device or capture says it is off

@@ -1,7 +1,7 @@
 """Frames: the DK2 head (IMU) frame, riftd's y-up world frame, and VQF's ENU earth frame.
 
 - Head frame = the DK2 IMU report frame: +X right, +Y up, +Z toward the wearer (forward is -Z)
-  (dk2-hid.md §6.1). riftd feeds VQF these vectors unchanged, so VQF's "sensor" frame is the head frame.
+  (docs/dk2-protocol.md §6.1). riftd feeds VQF these vectors unchanged, so VQF's "sensor" frame is the head frame.
 - VQF's earth frame is ENU (x east, y north, z up). riftd's world frame is right-handed, +Y up, -Z
   forward: world = (east, up, south), so -Z points north before any recenter. The fixed rotation
   between them is -90° about X: q_world = Q_WORLD_FROM_ENU ⊗ q_enu.

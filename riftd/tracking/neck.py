@@ -1,6 +1,6 @@
 """Neck model: eye positions from head orientation when position is not tracked.
 
-Defaults are LibOVR 0.4.3's (OVR_CAPI_Keys.h, cited in fusion.md §0): neck pivot to eye centre 0.0805 m
+Defaults are LibOVR 0.4.3's (OVR_CAPI_Keys.h): neck pivot to eye centre 0.0805 m
 forward and 0.075 m up; IPD 0.064 m.
 """
 

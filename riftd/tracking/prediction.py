@@ -1,6 +1,6 @@
 """Pose prediction to a future display time (vectorised so the benchmark can sweep whole trials).
 
-- Constant angular velocity: q ⊗ exp(ω h), the exact exponential map (LibOVR's predictor, fusion.md §1.2).
+- Constant angular velocity: q ⊗ exp(ω h), the exact exponential map (LibOVR 0.3.2 `OVR_SensorFusion.cpp`'s predictor).
 - Constant angular acceleration: ω(τ) = ω + α τ in the head frame, α from a least-squares slope of the
   recent bias-corrected gyro; integrated with a few exact exp-map midpoint steps (exact when α ∥ ω).
 - Horizon clamped to [0, 0.1] s (LibOVR 0.4.x); optional LibOVR speed scaling h = min(h, 0.2 s·|ω|/rad).

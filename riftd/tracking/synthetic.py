@@ -1,9 +1,9 @@
-"""Synthetic IMU streams with exact truth, and the extreme cases of issue 3 / fusion.md §7.
+"""Synthetic IMU streams with exact truth, and the extreme cases of docs/tracking.md ("Reference constants and extreme inputs").
 
 Truth is defined the way an exact strapdown integrator sees the data: sample k carries the rate held
 over (t_{k-1}, t_k], so q_k = q_{k-1} ⊗ exp(ω_k Ts) exactly (float64, renormalised). Accelerometer =
 specific force of a head at rest in translation (R^T (0, g, 0)), magnetometer = R^T m_world. Noise levels
-follow fusion.md §7 (0.003 rad/s gyro, 0.03 m/s² acc, 0.003 gauss = 0.3 µT mag).
+follow docs/tracking.md (0.003 rad/s gyro, 0.03 m/s² acc, 0.003 gauss = 0.3 µT mag).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from riftd.drivers.base import SAMPLE_DTYPE
 from riftd.tracking import frames, quat
 
 G = 9.80665
-#: Earth field in world (east, up, south) gauss: fusion.md §7's (0, 18, −46) µT ENU.
+#: Earth field in world (east, up, south) gauss: the field (0, 18, −46) µT in east-north-up.
 MAG_WORLD_GAUSS = np.array([0.0, -0.46, -0.18])
 DK2_GYRO_RANGE = math.radians(2000.0)
 
@@ -100,7 +100,7 @@ AFTER_S = 10.0
 
 
 def _swings(t: np.ndarray) -> np.ndarray:
-    """±45 °/s yaw swings (fusion.md §7 warm-up: VQF takes a magnetic reference only while turning)."""
+    """±45 °/s yaw swings (warm-up: VQF takes a magnetic reference only while turning)."""
     w = np.zeros((len(t), 3))
     w[:, 1] = math.radians(45.0) * np.sign(np.sin(2 * math.pi * 0.25 * t + 1e-9))
     return w

@@ -3,7 +3,7 @@
 VQF (Laidig & Seel 2023, PyPI ``vqf``) does the estimation: exact exponential-map gyro integration,
 inclination from the accelerometer low-passed in an almost-inertial frame, gyro bias estimation, and
 (9D) heading from the magnetometer with disturbance rejection. It needs a fixed sample time and finite
-input, and some inputs break it (fusion.md §7: one +Inf gyro sample or one NaN magnetometer sample is NaN
+input, and some inputs break it (docs/tracking.md, extreme inputs: one +Inf gyro sample or one NaN magnetometer sample is NaN
 forever, a clipped gyro burst leaves a 150° error for seconds). This module is the guard around it:
 
 Time (VQF steps are a fixed ``Ts = 1/rate_hz``; device time decides how many steps a sample is):
@@ -18,7 +18,7 @@ Time (VQF steps are a fixed ``Ts = 1/rate_hz``; device time decides how many ste
     is the guard.
 Channels (each checked per sample, rejected independently, counted):
   * gyro non-finite or beyond 4x the range: rejected, the last valid rate is held for that step.
-  * gyro at >= 98 % of the range (``clip_fraction``, fusion.md §7): clipped. Clipped samples are integrated
+  * gyro at >= 98 % of the range (``clip_fraction``): clipped. Clipped samples are integrated
     (the best rate there is), the bias estimate is frozen, and when the gyro is back in range the
     inclination is re-seeded from the accelerometer (VQF's accelerometer low-pass restarts its averaging,
     so the next samples pull inclination to gravity at once) and, in 9D with an undisturbed field,
@@ -50,7 +50,7 @@ from riftd.tracking.neck import NeckModel
 
 GRAVITY_MS2 = 9.80665
 GAUSS_TO_UT = 100.0  # VQF is unit-agnostic for mag (relative thresholds); µT keeps values O(10)
-WRAP_S = 2.0**32 * 1e-6  # DK2 32-bit µs timestamp period (dk2-hid.md §7)
+WRAP_S = 2.0**32 * 1e-6  # DK2 32-bit µs timestamp period (docs/dk2-protocol.md §7)
 MODES = ("6d", "9d")
 #: Batches up to this size take the scalar path: the live link delivers 1-2 samples per read, where the
 #: vectorised path's fixed numpy overhead (~60 small-array calls) would dominate. Both paths give the
@@ -87,8 +87,10 @@ COUNTER_NAMES = (
 class TrackerParams:
     """Guard thresholds; VQF's own parameters go in ``vqf`` (VQF defaults otherwise)."""
 
-    gyro_range_rad_s: float = math.radians(2000.0)  # DK2 ramp used by the firmware (fusion.md §0)
-    clip_fraction: float = 0.98  # |ω_axis| >= this x range counts as clipped (fusion.md §7)
+    gyro_range_rad_s: float = math.radians(
+        2000.0
+    )  # the DK2 firmware's default ramp (docs/dk2-protocol.md §3.4)
+    clip_fraction: float = 0.98  # |ω_axis| >= this x range counts as clipped
     implausible_factor: float = 4.0  # |ω_axis| beyond this x range is garbage, not motion
     # Accept |a| in [min, max]. VQF low-passes the vector in an almost-inertial frame, so transient
     # accelerations average out and a narrow band only throws information away (on BROAD's hand-held
@@ -102,7 +104,7 @@ class TrackerParams:
     # constant rate, e.g. a 0.4 s stall while turning); longer ones are held: head motion reverses within
     # about half a second, so extrapolating further is a guess, not a measurement.
     max_bridge_s: float = 0.5
-    accel_window_s: float = 0.014  # angular-acceleration LS window (fusion.md §6: 5 samples at 285.7 Hz)
+    accel_window_s: float = 0.014  # angular-acceleration LS window (5 samples at BROAD's 285.7 Hz)
     recover_heading_9d: bool = True
     vqf: dict = field(default_factory=dict)
 
@@ -147,7 +149,7 @@ class Tracker:
         self.params = params or TrackerParams()
         rng_dps = getattr(getattr(device, "range", None), "gyro_range_dps", None)
         if isinstance(rng_dps, int | float) and math.isfinite(rng_dps) and rng_dps > 0:
-            # the ramp the headset reports decides where clipping starts (dk2-hid.md §3.4)
+            # the ramp the headset reports decides where clipping starts (docs/dk2-protocol.md §3.4)
             self.params = dataclasses.replace(self.params, gyro_range_rad_s=math.radians(rng_dps))
         self.neck = neck or NeckModel()
         self.calibration = ImuCalibration.from_device(device)

@@ -1,4 +1,4 @@
-"""DK2 codec: the spec's test vectors (dk2-hid.md §2.2), every report type's round trip, malformed input."""
+"""DK2 codec: the spec's test vectors (docs/dk2-protocol.md §2.2), every report type's round trip, malformed input."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ from riftd.drivers.dk2 import codec
 
 
 def test_packer_matches_the_spec_vector():
-    """dk2-hid.md 2.2: the synthetic 64-byte report."""
+    """docs/dk2-protocol.md 2.2: the synthetic 64-byte report."""
     f = {
         "num_samples": np.array([2]),
         "sample_count": np.array([4660]),

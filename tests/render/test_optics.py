@@ -407,7 +407,7 @@ def test_hmd_is_hashable_by_settings(hmd):
 
 @pytest.mark.gl
 def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path, hmd):
-    """The issue's acceptance check, end to end: `riftd render --aov raydir` (GLSL, identity pose) against
+    """End to end: `riftd render --aov raydir` (GLSL, identity pose) against
     the independent SDK re-implementation above, within 0.01 deg on every traced pixel and channel.
     Measured on llvmpipe: max 1.9e-5 deg, median 3.6e-6 deg over 1,831,736 pixels x 3 channels."""
     import subprocess

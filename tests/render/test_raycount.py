@@ -23,7 +23,7 @@ def test_seed_table_figures(hmd):
     assert t["direct_sdk_fov"]["primary_rgb"] == 6 * 915_868
     conv = t["conventional"]["primary"]
     assert t["direct_panel"]["primary"] / conv == pytest.approx(0.60, abs=0.005)  # "40 % fewer"
-    # The configured defaults keep adaptive and foveated within the 0.35x budget.
+    # The configured defaults keep adaptive and foveated within a 0.35x-conventional ray budget.
     assert t["adaptive"]["primary"] <= 0.35 * conv
     assert t["foveated"]["primary"] <= 0.35 * conv
 

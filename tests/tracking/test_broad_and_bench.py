@@ -71,7 +71,7 @@ def test_extreme_case_metrics_flag_failures():
 
 
 def test_broad_motion_through_dk2_capture_and_replay(broad_dir, tmp_path):
-    """Issue 3's acceptance path on a BROAD subset: real motion as a 1 kHz DK2 capture -> ReplaySource
+    """The acceptance path on a BROAD subset: real motion as a 1 kHz DK2 capture -> ReplaySource
     -> Tracker -> trace; inclination < 1.5° and heading (after offset) < 5° against the optical truth."""
     from riftd.drivers.replay import ReplaySource
 

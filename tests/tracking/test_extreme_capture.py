@@ -1,4 +1,4 @@
-"""Issue 3 acceptance, end to end: a synthetic DK2 capture full of the extreme cases (gyro saturation,
+"""Acceptance, end to end: a synthetic DK2 capture full of the extreme cases (gyro saturation,
 free fall and a 6 g catch, a 2 s USB stall, timestamp and counter wraparound, duplicates, garbage,
 NumSamples > 2) -> `riftd replay CAPTURE --speed 0 --trace` (the CLI, in a subprocess) -> the trace
 against the capture's ground truth: finite, unit norm, one row per delivered sample, inclination back
@@ -20,9 +20,9 @@ from riftd.tracking import quat
 from riftd.tracking import synthetic as sy
 from riftd.tracking.trace import read_trace
 
-RECOVERY_S = 1.0  # issue 3: inclination error back under 5 deg within 1 s
+RECOVERY_S = 1.0  # inclination error back under 5 deg within 1 s
 INCLINATION_LIMIT_DEG = 5.0
-# The trace prints 9 decimals: rounding moves |q| by at most 5e-10 * sum|q_i| <= 1e-9 (issue 3's bound).
+# The trace prints 9 decimals: rounding moves |q| by at most 5e-10 * sum|q_i| <= 1e-9 (the unit-norm bound).
 NORM_TOL = 1e-9
 
 

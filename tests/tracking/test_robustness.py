@@ -1,4 +1,4 @@
-"""Extreme and stiff input (issue 3, fusion.md §7): every case stays finite and unit-norm, faults are
+"""Extreme and stiff input (docs/tracking.md, extreme inputs): every case stays finite and unit-norm, faults are
 counted, and inclination recovers; a property suite feeds random and adversarial streams."""
 
 import functools
