@@ -103,6 +103,18 @@ class _Last:
         "tts_u",
     )
 
+    fmt: int  # 11 (DK2 format) or 1 (DK1 format)
+    fts_raw: int
+    fts_u: int
+    n: int
+    sc_raw: int
+    sc_u: int
+    t_host: float
+    ts_raw: int
+    ts_u: int
+    tts_raw: int
+    tts_u: int
+
     def __init__(self, **kw: int | float) -> None:
         for k, v in kw.items():
             setattr(self, k, v)
@@ -240,8 +252,11 @@ class SampleStream:
     def _count_up(self, prev: tuple[int, int] | None, raw: int) -> int:
         return raw if prev is None else prev[1] + ((raw - prev[0]) & 0xFFFF)
 
-    def _accept_dk2(self, r: TrackerReport, t_host: float, sc_u: int, ts_u: int, fts_u: int, tts_u: int):
+    def _accept_dk2(
+        self, r: TrackerReport, t_host: float, sc_u: int, ts_u: int, fts_u: int, tts_u: int
+    ) -> None:
         n, t0 = r.num_samples, self._t0_us
+        assert t0 is not None  # set by the stream's first report, before any is accepted
         fc_u = self._count_up(self._fc, r.frame_count)
         tc_u = self._count_up(self._tc, r.tracking_count)
         self._fc, self._tc = (r.frame_count, fc_u), (r.tracking_count, tc_u)
@@ -349,6 +364,7 @@ class SampleStream:
 
     def _accept_dk1(self, r: Dk1Report, t_host: float, sc_u: int, ts_u: int) -> None:
         n, t0 = r.num_samples, self._t0_us
+        assert t0 is not None  # set by the stream's first report, before any is accepted
         self._last = _Last(fmt=1, n=n, sc_raw=r.timestamp_ms, sc_u=sc_u, ts_u=ts_u, t_host=t_host)
         self._after_reset, self._ooo_run, self._end_us = False, 0, ts_u
         offsets = _dk1_slot_offsets_us(n)
@@ -426,7 +442,7 @@ class SampleStream:
                 deltas[key][sel] = ((v - prev + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
             scv, nv = sc[sel], n[sel]
             expect = np.empty_like(scv)
-            expect[0] = last.sc_raw + last.n if chain else 0
+            expect[0] = last.sc_raw + last.n if chain and last is not None else 0
             expect[1:] = scv[:-1] + nv[:-1]
             dts = deltas["ts"][sel]
             run[sel] = (dts > 0) & (dts <= _RUN_MAX_DT_US) & (scv == (expect & 0xFFFF))
@@ -475,6 +491,8 @@ class SampleStream:
     ) -> SampleBatch:
         """A run of ordinary DK2 reports, each the exact successor of the one before (no gap, no anomaly)."""
         last, t0 = self._last, self._t0_us
+        # A run only starts after an accepted DK2 report, which set all four.
+        assert last is not None and t0 is not None and self._fc is not None and self._tc is not None
         m = len(d)
         ts_u = last.ts_u + np.cumsum(deltas["ts"])
         fts_u = last.fts_u + np.cumsum(deltas["fts"])
