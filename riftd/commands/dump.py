@@ -1,7 +1,7 @@
 """`riftd dump [CAPTURE]`: a capture's IMU samples as CSV/JSON lines, or a summary of what it holds.
 
 It reads through the replay driver at full speed, so it shows exactly what `riftd replay` feeds the
-tracker. The CSV columns are a contract other tools rely on (issue 2, section 5).
+tracker. The CSV columns are a contract other tools rely on (docs/drivers.md).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 COLUMNS = (
     "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
