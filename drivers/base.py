@@ -61,6 +61,25 @@ class SensorError(Exception):
     """A link or capture problem the user can act on (permissions, corrupt file): the message says what."""
 
 
+@dataclass(frozen=True)
+class SourceCapabilities:
+    """What a source can do, so that code asks for a capability instead of testing what kind it is.
+
+    ``virtual_clock``: ``clock()`` is the capture's own clock, and frames latch on it (replay).
+    ``feature_reports``: ``get_feature``/``set_feature`` work (a replay answers from its capture).
+    ``latency_tester``: the device echoes the FrameID of the presented frame, so motion-to-photon
+    latency can be measured (the DK2's ReadPixel mode).
+    ``reconnects``: a live device that may drop out and come back; ``read`` never ends on its own.
+    ``finite``: the stream ends: ``read`` raises ``EndOfStream``.
+    """
+
+    virtual_clock: bool = False
+    feature_reports: bool = False
+    latency_tester: bool = False
+    reconnects: bool = False
+    finite: bool = False
+
+
 @dataclass
 class SampleBatch:
     samples: np.ndarray  # SAMPLE_DTYPE, time order
@@ -80,11 +99,14 @@ class StreamStats:
 
     reports: int = 0
     samples: int = 0
-    dropped_samples: int = 0  # samples the counter says exist but never arrived (gaps, averaging)
-    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2)
+    # samples that reached the host neither individually nor inside an averaged slot (counter gaps,
+    # including the firmware's 254 cap)
+    dropped_samples: int = 0
+    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2): delivered, not dropped
     duplicate_reports: int = 0
     out_of_order_reports: int = 0
     malformed_reports: int = 0
+    foreign_format_reports: int = 0  # well-formed reports of the other format (DK1 id 1 in a DK2 stream)
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
 
@@ -135,7 +157,10 @@ class SensorSource(abc.ABC):
     from any thread.
     """
 
-    kind: str = "abstract"  # "hid" or "replay"
+    #: What this source can do; subclasses (or instances, where it depends on options) replace it.
+    capabilities: SourceCapabilities = SourceCapabilities()
+    #: A name for status output and logs ("hid", "replay", ...); decide behaviour on ``capabilities``.
+    kind: str = "abstract"
 
     @abc.abstractmethod
     def open(self) -> None:
