@@ -128,6 +128,17 @@ class DeviceInfo:
         return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
 
 
+@dataclass(frozen=True)
+class SourceCapabilities:
+    """What a source can do, so that callers ask the source instead of switching on what it is."""
+
+    virtual_clock: bool = False  # clock() is the capture's clock: frames latch on it (replay)
+    feature_reports: bool = False  # get_feature / set_feature work
+    latency_tester: bool = False  # echoes the presented FrameID: motion-to-photon can be measured
+    reconnects: bool = False  # a live device that may drop and come back
+    finite: bool = False  # ends: read() raises EndOfStream
+
+
 class SensorSource(abc.ABC):
     """A stream of IMU samples from a headset or from a capture.
 
@@ -135,7 +146,8 @@ class SensorSource(abc.ABC):
     from any thread.
     """
 
-    kind: str = "abstract"  # "hid" or "replay"
+    kind: str = "abstract"  # a label for status output ("hid", "replay"); decisions use ``capabilities``
+    capabilities: SourceCapabilities = SourceCapabilities()
 
     @abc.abstractmethod
     def open(self) -> None:

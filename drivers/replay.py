@@ -26,6 +26,7 @@ from riftd.drivers.base import (
     SampleBatch,
     SensorError,
     SensorSource,
+    SourceCapabilities,
 )
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
@@ -45,6 +46,7 @@ class ReplaySource(StreamSourceState, SensorSource):
     """
 
     kind = "replay"
+    capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True, finite=True)
 
     def __init__(
         self,
@@ -78,6 +80,8 @@ class ReplaySource(StreamSourceState, SensorSource):
         self.capture: Capture | None = None
         self.sets: list[bytes] = []  # feature SETs received (ignored, like a headset that is not there)
         self.loops = 0
+        if loop:  # a looped capture never ends
+            self.capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True)
         self._pending_error: str | None = None
         self._reported_error = False
 

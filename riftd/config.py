@@ -305,6 +305,11 @@ class Config:
     def as_dict(self) -> dict[str, dict[str, Any]]:
         return copy.deepcopy(self._values)
 
+    def snapshot(self) -> Config:
+        """A Config that later ``set`` calls do not change (cheap: ``set`` never mutates the values it
+        replaces, so the snapshot shares them)."""
+        return Config(self._values, list(self.sources))
+
 
 def _merge(into: dict[str, dict[str, Any]], layer: Mapping[str, Mapping[str, Any]]) -> None:
     for section, values in layer.items():

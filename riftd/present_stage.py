@@ -6,16 +6,16 @@ Two halves, because the raycaster may live in its own process (riftd.render_stag
   opens the window *first* and the renderer is built on ``window.ctx``, so the raycaster's output
   texture is presented without a CPU read-back; ``present(renderer, index) -> dict`` after each render
   returns the present timing (plain values, picklable: it crosses the process pipe).
-* ``PresentStage`` lives in the daemon: the pipeline's ``presenter`` hook ``stage(renderer, record,
-  present)`` turns that timing into the frame record's ``presented``, ``missed_vsync``,
-  ``present_ms``, ``pose_to_dispatch_ms``, ``dispatch_to_present_ms`` and ``latency`` (None until the
-  frame's vsync is seen, then filled in the same record dict); ``on_open()`` after the source opened
+* ``PresentStage`` lives in the daemon: the pipeline's presentation stage ``stage(renderer, record,
+  present)`` turns that timing into the :class:`riftd.contracts.FrameRecord` fields ``presented``,
+  ``missed_vsync``, ``present_ms``, ``pose_to_dispatch_ms``, ``dispatch_to_present_ms`` and ``latency``
+  (None until the frame's vsync is seen, then set on the same record); ``on_open()`` after the source opened
   switches ReadPixel on (live headset only), ``on_batch(batch)`` from the reader thread feeds the
   FrameID stream, ``close()`` restores the Display report and closes the frame log; ``stats()`` ->
   ``{"display": ..., "latency": ...}`` for the socket API's ``stats``.
 
 ``wrap_renderer_factory`` joins both halves for an in-process renderer (tests, --render-inline).
-Latency is measured live only (``source.kind == "hid"``): a replay's FrameIDs belong to the frames of
+Latency is measured live only (``source.capabilities.latency_tester``): a replay's FrameIDs belong to the frames of
 the recorded run, which ``riftd replay CAPTURE --latency-report`` analyses from the frame log.
 """
 
@@ -29,7 +29,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from riftd.latency import FrameLogWriter, FrameRecord, LatencyTracker, ReadPixelSwitch, ScanTiming, row_ms
+from riftd.contracts import FrameRecord
+from riftd.latency import FrameLogWriter, LatencyTracker, ReadPixelSwitch, ScanTiming, row_ms
+from riftd.latency import FrameRecord as PresentedFrame
 
 log = logging.getLogger("riftd.present")
 
@@ -132,7 +134,8 @@ class PresentStage:
         self.window: WindowPresenter | None = None  # in-process renderers only (wrap_renderer_factory)
         self.window_size = window_size
         if measure_latency is None:  # live and presenting: a replay's FrameIDs are the recorded run's
-            measure_latency = getattr(source, "kind", "") == "hid" and self.display != "none"
+            caps = getattr(source, "capabilities", None)
+            measure_latency = bool(getattr(caps, "latency_tester", False)) and self.display != "none"
         self.measure = bool(measure_latency)
         self.tracker = LatencyTracker(timing=ScanTiming.from_hmd_config(hmd_config)) if self.measure else None
         self._switch: ReadPixelSwitch | None = None
@@ -143,7 +146,7 @@ class PresentStage:
             from riftd.cli import UserError
 
             raise UserError(str(exc)) from None
-        self._records: collections.OrderedDict[int, dict] = collections.OrderedDict()
+        self._records: collections.OrderedDict[int, FrameRecord] = collections.OrderedDict()
         self._records_lock = threading.Lock()
         self._last_display: dict[str, Any] | None = None
         self.presented = 0
@@ -186,25 +189,26 @@ class PresentStage:
         return build
 
     # -- the pipeline's presenter hook (frame thread) ------------------------------------------------------
-    def __call__(self, renderer: Any, record: dict, present: dict[str, Any] | None = None) -> dict:
-        """Frame-record keys for one rendered frame. ``present``: the render side's ``WindowPresenter.present``
-        result (from the render process); without it an in-process window presents now."""
-        if present is None:
-            present = record.get("present") if isinstance(record.get("present"), dict) else None
+    def __call__(
+        self, renderer: Any, record: FrameRecord, present: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """FrameRecord fields for one rendered frame. ``present``: the render side's
+        ``WindowPresenter.present`` result (from the render process); without it an in-process window
+        presents now."""
         if present is None and self.window is not None and renderer is not None:
-            present = self.window.present(renderer, int(record["index"]))
+            present = self.window.present(renderer, int(record.index))
         if not present or not present.get("presented"):
             return {"presented": False}
         self.presented += 1
         self._last_display = present.get("display")
         t_present = _num(present.get("t_present"))
-        t_pose = _num(record.get("t_latch_host", record.get("t")))
-        t_dispatch = _num(record.get("t_dispatch_host"))
+        t_pose = _num(record.t if record.t_latch_host is None else record.t_latch_host)
+        t_dispatch = _num(record.t_dispatch_host)
+        p2d = _num(record.latch_to_dispatch_ms)
         if not math.isfinite(t_dispatch) and math.isfinite(t_pose):
-            t_dispatch = t_pose + _num(record.get("latch_to_dispatch_ms", math.nan)) / 1e3
+            t_dispatch = t_pose + p2d / 1e3
         # Durations from one clock each: latch -> dispatch as the frame loop timed it, dispatch -> present
         # as the render side timed it (a replay's source clock is the capture's, not the window's).
-        p2d = _num(record.get("latch_to_dispatch_ms"))
         if not math.isfinite(p2d):
             p2d = (t_dispatch - t_pose) * 1e3
         d2p = _num(present.get("dispatch_to_present_ms"))
@@ -215,17 +219,16 @@ class PresentStage:
             "missed_vsync": int(present.get("missed_vsync", 0)),
             "present_ms": _num(present.get("present_ms")),
             "t_present": t_present,
-            "frame_id": int(record["index"]) % 256,
+            "frame_id": int(record.index) % 256,
             "pose_to_dispatch_ms": p2d if math.isfinite(p2d) else None,
             "dispatch_to_present_ms": d2p if math.isfinite(d2p) else None,
-            "latency": None,
-        }
+        }  # no "latency": the match may already have set it on the record (vsync seen before this)
         first = present.get("first_pixel")
         if first is not None and len(first) == 3:
             out["first_pixel_green"] = int(first[1])
             for fn in self.delivered_listeners:
                 fn(int(first[1]), t_present)
-        frame = FrameRecord(int(record["index"]), _num(record.get("t_sample")), t_pose, t_dispatch, t_present)
+        frame = PresentedFrame(int(record.index), _num(record.t_sample), t_pose, t_dispatch, t_present)
         if self._frame_log is not None:
             self._frame_log.write(frame)
         if self.tracker is not None and math.isfinite(frame.t_imu_device_s):
@@ -276,7 +279,7 @@ class PresentStage:
         with self._records_lock:
             record = self._records.pop(int(row["index"]), None)
         if record is not None:
-            record["latency"] = row_ms(row)  # the key exists already: no resize while serialised
+            record.latency = row_ms(row)  # one attribute store: safe while another thread serialises
 
     def stats(self) -> dict[str, Any]:
         display = self._last_display

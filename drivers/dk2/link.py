@@ -27,7 +27,14 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from riftd.drivers import probe
-from riftd.drivers.base import DeviceInfo, LinkState, SampleBatch, SensorError, SensorSource
+from riftd.drivers.base import (
+    DeviceInfo,
+    LinkState,
+    SampleBatch,
+    SensorError,
+    SensorSource,
+    SourceCapabilities,
+)
 from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.stream import SampleStream
@@ -71,6 +78,7 @@ class Dk2Link(StreamSourceState, SensorSource):
     ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
 
     kind = "hid"
+    capabilities = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ import json
 import signal
 import socket
 import subprocess
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from riftd.drivers.base import (
     LinkState,
     SampleBatch,
     SensorSource,
+    SourceCapabilities,
     StreamStats,
 )
 
@@ -31,6 +33,7 @@ class FakeSource(SensorSource):
     speed 0 delivers as fast as read() is called; speed > 0 paces by the wall clock."""
 
     kind = "replay"
+    capabilities = SourceCapabilities(virtual_clock=True, finite=True)
 
     def __init__(
         self,
@@ -119,9 +122,11 @@ def _yaw_q(yaw):
 
 
 class FakeTracker:
-    """Integrates the gyro's Y axis into a yaw angle: enough to make poses data-dependent."""
+    """Integrates the gyro's Y axis into a yaw angle: enough to make poses data-dependent. Thread-safe,
+    as the Tracker contract asks (one lock around every method)."""
 
     def __init__(self, *a, **k):
+        self._lock = threading.RLock()
         self.ts, self.yaws = [0.0], [0.0]
         self.w = np.zeros(3)
         self.t = 0.0
@@ -129,6 +134,10 @@ class FakeTracker:
         self.updates = 0
 
     def update(self, samples):
+        with self._lock:
+            self._update(samples)
+
+    def _update(self, samples):
         self.updates += 1
         for s in samples:
             dt = s["t_device_s"] - self.t if len(self.ts) > 1 else 0.0
@@ -139,24 +148,29 @@ class FakeTracker:
 
     @property
     def orientation(self):
-        return _yaw_q(self.yaws[-1] - self.offset)
+        with self._lock:
+            return _yaw_q(self.yaws[-1] - self.offset)
 
     @property
     def angular_velocity(self):
-        return self.w.copy()
+        with self._lock:
+            return self.w.copy()
 
     def pose_at(self, t):
-        if t > self.t:
-            return self.predict(t)
-        yaw = float(np.interp(t, self.ts, self.yaws))
-        return Pose(t, _yaw_q(yaw - self.offset), self.w.copy(), False)
+        with self._lock:
+            if t > self.t:
+                return self.predict(t)
+            yaw = float(np.interp(t, self.ts, self.yaws))
+            return Pose(t, _yaw_q(yaw - self.offset), self.w.copy(), False)
 
     def predict(self, t_display, method="constant_velocity", speed_scaled=False):
-        h = min(max(t_display - self.t, 0.0), 0.1)
-        return Pose(self.t + h, _yaw_q(self.yaws[-1] - self.offset + self.w[1] * h), self.w.copy(), True)
+        with self._lock:
+            h = min(max(t_display - self.t, 0.0), 0.1)
+            return Pose(self.t + h, _yaw_q(self.yaws[-1] - self.offset + self.w[1] * h), self.w.copy(), True)
 
     def recenter(self):
-        self.offset = self.yaws[-1]
+        with self._lock:
+            self.offset = self.yaws[-1]
 
     def eye_positions(self, q, ipd_m):
         return (np.array([-ipd_m / 2, 0, 0]), np.array([ipd_m / 2, 0, 0]))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 
@@ -73,87 +72,129 @@ def test_gaps_in_the_sample_counter_are_counted(fakes, config):
     assert p.continuity()["lost_in_pipeline"] == 0
 
 
+class _Once:
+    """An observer that makes a config change from the reader thread once the fused device time
+    reaches ``t``: a point fixed by the capture, not by how fast this machine runs."""
+
+    def __init__(self, pipeline, t, params):
+        self.pipeline, self.t, self.params = pipeline, t, params
+        self.change = None
+        self.fed_at = None
+        self.t_host_at = None
+
+    def on_pose(self, pose):
+        if self.change is None and pose.t_device_s >= self.t:
+            self.fed_at = self.pipeline.samples_fed
+            self.t_host_at = pose.t
+            self.change = self.pipeline.change_config(self.params)
+
+
+class _ModeRenderer:
+    """The fake renderer, remembering which mode rendered which frame."""
+
+    def __init__(self, fakes, config, log):
+        self._inner, self._log = fakes["renderer"](config), log
+
+    def render(self, q, eye_positions=None, gaze=None, index=0):
+        self._log[index] = self._inner.mode
+        return self._inner.render(q, eye_positions, gaze, index)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
 def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
-    src = fakes["source"](seconds=2.0, speed=1.0)
+    """Every setting of a change (render mode and frame rate) takes effect at one slot, the first
+    latched after the change; ``first_frame`` names it, and every frame before it used the old ones."""
+    rendered_mode: dict[int, str] = {}
     p = Pipeline(
-        src,
+        fakes["source"](seconds=2.0),
         config,
-        renderer_factory=fakes["renderer"],
+        renderer_factory=lambda c: _ModeRenderer(fakes, c, rendered_mode),
         tracker_factory=lambda c, d: fakes["tracker"](),
-        realtime=True,
+        realtime=False,
     )
+    once = _Once(p, 0.7, {"render.mode": "full", "render.fps": 30})
+    p.add_observer(once)
     p.start()
-    try:
-        while p.frames < 3:
-            assert not p.wait(0.02)
-        p.set_config({"render.mode": "full", "render.fps": 30})
-        applied_from = p.frames
-        while p.frames < applied_from + 5 and not p.finished:
-            p.wait(0.02)
-        fut = p.request_snapshot(tmp_path / "snap.png")
-        assert fut.result(10) == str(tmp_path / "snap.png")
-    finally:
-        p.stop()
-        p.join(10)
-    recs = p.recent_frames(1000)
-    later = [r for r in recs if r["index"] > recs[0]["index"] and r["mode"] == "full"]
-    assert later, "mode change never reached the frame records"
-    # after the change, slots are 1/30 s apart
-    t = [r["t"] for r in recs if r["mode"] == "full"]
-    steps = np.diff(t)
-    assert len(steps) and all(
-        math.isclose(s % (1 / 30), 0, abs_tol=1e-6) or math.isclose(s % (1 / 30), 1 / 30, abs_tol=1e-6)
-        for s in steps
-    )
+    assert p.wait(60), "pipeline did not finish"
+    assert p.join(10)
+    assert p.error is None and once.change is not None
+    first = once.change.first_frame.result(0)
+    recs = p.recent_records(10_000)
+    assert [r.index for r in recs] == list(range(len(recs)))  # speed 0: every slot rendered
+    before, after = recs[:first], recs[first:]
+    assert len(before) > 10 and len(after) > 10
+    # the first frame with the new settings is the first slot latched after the change
+    assert before[-1].samples <= once.fed_at <= after[0].samples
+    assert {r.mode for r in before} == {"adaptive"} and {r.mode for r in after} == {"full"}
+    assert all(rendered_mode[r.index] == r.mode for r in recs)  # the renderer saw what the record says
+    # slots 1/75 s apart up to and including the first new one (its interval was scheduled at 75 Hz),
+    # 1/30 s from there on
+    t = np.array([r.t for r in recs])
+    assert np.allclose(np.diff(t[: first + 1]), 1 / 75) and np.allclose(np.diff(t[first:]), 1 / 30)
+    fut = p.request_snapshot(tmp_path / "snap.png")  # after the run: the last frame, written at once
+    assert fut.result(10) == str(tmp_path / "snap.png")
     from PIL import Image
 
     assert Image.open(tmp_path / "snap.png").size == (96, 54)
 
 
-def test_loss_between_source_and_tracker_is_detected(fakes, config):
+def test_a_change_before_any_frame_and_a_rejected_one(fakes, config):
+    p = Pipeline(fakes["source"](seconds=0.3), config, tracker_factory=lambda c, d: fakes["tracker"]())
+    early = p.change_config({"render.chroma": "off"})
+    import pytest
+
+    from riftd.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"render\.chroma"):
+        p.change_config({"render.chroma": "blue"})
+    p.start()
+    assert p.wait(60) and p.join(10)
+    assert early.first_frame.result(0) == 0
+    assert {r.chroma for r in p.recent_records(1000)} == {"off"}
+
+
+def test_loss_between_source_and_tracker_is_detected(fakes):
     """The accounting the bench relies on: a sample that the source delivered but the tracker
     never saw shows up as lost, even where the source itself had no gap."""
     from riftd.drivers.base import REPORT_DTYPE, SampleBatch
 
+    from riftd.accounting import SampleAccounting
+
     src = fakes["source"](seconds=0.1)
-    p = Pipeline(src, config, tracker_factory=lambda c, d: fakes["tracker"]())
-    p._tracker = fakes["tracker"]()
+    acc = SampleAccounting()
     batch = SampleBatch(src.all[:50], np.zeros(0, REPORT_DTYPE))
-    p._account(batch)
-    p._fed(SampleBatch(src.all[:20], batch.reports))
-    p._fed(SampleBatch(src.all[21:50], batch.reports))  # sample 20 went missing inside the pipeline
-    c = p.continuity()
+    acc.delivered(batch)
+    acc.consumed(SampleBatch(src.all[:20], batch.reports))
+    acc.consumed(SampleBatch(src.all[21:50], batch.reports))  # sample 20 went missing inside the pipeline
+    c = acc.continuity(reader_done=True)
     assert c["sample_gaps"] == 0 and c["lost_in_pipeline"] >= 1
+    assert c["samples_read"] == 50 and c["samples_fed"] == 49 and c["in_flight"] == 1
 
 
 def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
-    src = fakes["source"](seconds=3.0, speed=1.0)
+    """Free-running and back: slot times never go back, and the 75 Hz slots restart at the reader's
+    position, not where they stopped (no burst of stale slots)."""
     p = Pipeline(
-        src,
+        fakes["source"](seconds=2.0),
         config,
         renderer_factory=fakes["renderer"],
         tracker_factory=lambda c, d: fakes["tracker"](),
-        realtime=True,
+        realtime=False,
     )
+    to_max = _Once(p, 0.5, {"render.fps": "max"})
+    back = _Once(p, 1.0, {"render.fps": 75})
+    p.add_observer(to_max)
+    p.add_observer(back)
     p.start()
-    try:
-        while p.frames < 3:
-            assert not p.wait(0.01)
-        p.set_config({"render.fps": "max"})
-        n = p.frames
-        while p.frames < n + 20:
-            assert not p.wait(0.01), "frames stopped after switching to fps max"
-        p.set_config({"render.fps": 75})
-        n = p.frames
-        while p.frames < n + 5 and not p.finished:
-            p.wait(0.01)
-    finally:
-        p.stop()
-        p.join(10)
-    recs = p.recent_frames(10_000)
-    latched = [r for r in recs if r["index"] >= 0]
-    # slot times never go back, and after "max" the 75 Hz slots start at the reader's position,
-    # not where they stopped (no burst of stale slots)
-    t = [r["t"] for r in latched]
+    assert p.wait(60) and p.join(10)
+    assert p.error is None
+    recs = p.recent_records(10_000)
+    t = [r.t for r in recs]
     assert all(b >= a - 1e-9 for a, b in itertools.pairwise(t))
-    assert p.skipped_frames < 75
+    first_back = back.change.first_frame.result(0)
+    rec = next(r for r in recs if r.index == first_back and r.t >= back.t_host_at)
+    after = [r.t for r in recs[recs.index(rec) :]]
+    assert len(after) > 10 and np.allclose(np.diff(after), 1 / 75)
+    assert p.skipped_frames == 0  # speed 0 renders every slot

@@ -51,7 +51,7 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
                 break
             time.sleep(0.2)
         stats = pipeline.stats()
-        records = list(pipeline._frames)
+        records = pipeline.recent_frames(10_000)
     finally:
         pipeline.stop()
         pipeline.join(30)
@@ -116,7 +116,7 @@ def test_replay_with_a_window_presents_and_records_present_times(x_env):
     pipeline.stop()
     pipeline.join(30)
     assert pipeline.error is None, pipeline.error
-    records = list(pipeline._frames)
+    records = pipeline.recent_frames(10_000)
     assert len(records) == 3
     for r in records:
         assert r["presented"] is True and r["present_ms"] > 0 and r["t_present"] > 0

@@ -8,15 +8,19 @@ import time
 
 import numpy as np
 import pytest
+from riftd.drivers.base import SourceCapabilities
 from riftd.drivers.dk2.stream import SampleStream
 
+from riftd.contracts import FrameRecord
 from riftd.latency import read_frame_log
 from riftd.latency_sim import FakeHeadset, HidFeatures
 from riftd.present_stage import PresentStage
 
+LIVE = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
+
 
 class _Source(HidFeatures):
-    kind = "hid"
+    capabilities = LIVE
 
     def __init__(self, headset):
         super().__init__(headset)
@@ -69,12 +73,9 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
             time.sleep(max(0.0, t_next - time.monotonic()))
             if newest["t"] is None:
                 continue
-            rec = {
-                "index": len(records),
-                "t": headset.clock(),
-                "t_sample": newest["t"],
-                "latch_to_dispatch_ms": 0.2,
-            }
+            rec = FrameRecord(
+                index=len(records), t=headset.clock(), t_sample=newest["t"], latch_to_dispatch_ms=0.2
+            )
             rec.update(stage(renderer, rec))
             records.append(rec)
         time.sleep(0.1)
@@ -92,21 +93,18 @@ def test_stage_presents_fills_records_and_measures_latency(x_env, fresh_thread, 
         th.join(2)
     stage.close()
     assert headset.features[13] == before  # Display report restored
-    assert all(
-        r["presented"] is True and r["present_ms"] >= 0 and isinstance(r["missed_vsync"], int)
-        for r in records
-    )
-    assert all(r["pose_to_dispatch_ms"] == pytest.approx(0.2) for r in records)
-    assert [r["first_pixel_green"] for r in records] == [i % 256 for i in range(120)]
-    with_latency = [r for r in records if r["latency"] is not None]
+    assert all(r.presented is True and r.present_ms >= 0 and isinstance(r.missed_vsync, int) for r in records)
+    assert all(r.pose_to_dispatch_ms == pytest.approx(0.2) for r in records)
+    assert [r.first_pixel_green for r in records] == [i % 256 for i in range(120)]
+    with_latency = [r for r in records if r.latency is not None]
     assert len(with_latency) > 60
-    p2v = np.array([r["latency"]["present_to_vsync_ms"] for r in with_latency[20:]])
+    p2v = np.array([r.latency["present_to_vsync_ms"] for r in with_latency[20:]])
     assert np.all(np.abs(p2v - delay * 1e3) < 1.0), p2v
     stats = stage.stats()
     assert stats["latency"]["matched"] == len(with_latency) and stats["display"]["presented"] == 120
     frames_logged, problems = read_frame_log(tmp_path / "run.frames.jsonl")
     assert len(frames_logged) == 120 and problems["bad_lines"] == 0
-    assert frames_logged[5].t_present_host_s == pytest.approx(records[5]["t_present"])
+    assert frames_logged[5].t_present_host_s == pytest.approx(records[5].t_present)
 
 
 def test_stage_headless_and_replay(monkeypatch):
@@ -114,7 +112,7 @@ def test_stage_headless_and_replay(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
 
     class Replay:
-        kind = "replay"
+        capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True, finite=True)
 
         def clock(self):
             return 0.0
@@ -123,7 +121,7 @@ def test_stage_headless_and_replay(monkeypatch):
     assert stage.tracker is None  # a replay's FrameIDs belong to the recorded run's frames
     built = stage.wrap_renderer_factory(lambda config, ctx=None: ("renderer", ctx))(None)
     assert built == ("renderer", None) and stage.presenter is None  # headless: the factory's own context
-    assert stage(None, {"index": 0}) == {"presented": False}
+    assert stage(None, FrameRecord(index=0, t=0.0)) == {"presented": False}
     assert stage.stats() == {"display": None, "latency": None}
     stage.on_open()
     stage.close()
@@ -133,14 +131,14 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
     """With the raycaster in its own process the window lives there; the stage gets its timing dict."""
 
     class Live:
-        kind = "hid"
+        capabilities = LIVE
 
         def get_feature(self, rid):
             raise OSError("unplugged")  # ReadPixel cannot be switched on: logged, latency just stays empty
 
     stage = PresentStage("auto", Live(), frame_log=tmp_path / "f.frames.jsonl")
     stage.on_open()
-    rec = {"index": 300, "t": 10.0, "t_sample": 4.2, "latch_to_dispatch_ms": 0.5}
+    rec = FrameRecord(index=300, t=10.0, t_sample=4.2, latch_to_dispatch_ms=0.5)
     out = stage(
         object(),
         rec,
@@ -156,8 +154,8 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
     assert out["pose_to_dispatch_ms"] == pytest.approx(0.5) and out[
         "dispatch_to_present_ms"
     ] == pytest.approx(12.0)
-    assert out["latency"] is None
-    assert stage(object(), {"index": 301}, {"presented": False}) == {"presented": False}
+    assert "latency" not in out and rec.latency is None  # set only when the frame's vsync is matched
+    assert stage(object(), FrameRecord(index=301, t=10.1), {"presented": False}) == {"presented": False}
     stage.close()
     assert stage.stats()["display"] == {"presented": 1, "missed_vsync": 1}
     assert stage.stats()["latency"]["matched"] == 0
@@ -209,7 +207,7 @@ def test_stage_leaves_the_headset_alone_without_a_display_and_names_a_bad_frame_
     from riftd.cli import UserError
 
     class Live:
-        kind = "hid"
+        capabilities = LIVE
 
     assert PresentStage("none", Live()).tracker is None  # --display none: ReadPixel is not touched
     assert PresentStage("auto", Live()).tracker is not None
