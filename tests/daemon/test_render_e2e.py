@@ -60,11 +60,18 @@ def test_runtime_mode_change_reaches_the_render_process(config):
         realtime=False,
         max_frames=4,
     )
+
+    class ChangeMode:  # on the reader thread, at a point of the capture: slots 0 and 1 keep the old mode
+        change = None
+
+        def on_pose(self, pose):
+            if self.change is None and p.samples_fed >= 10:
+                self.change = p.change_config({"render.mode": "full"})
+
+    obs = ChangeMode()
+    p.add_observer(obs)
     p.start()
     try:
-        while p.frames < 1 and not p.finished:
-            p.wait(0.05)
-        p.set_config({"render.mode": "full"})
         assert p.wait(300)
     finally:
         p.stop()
@@ -73,3 +80,4 @@ def test_runtime_mode_change_reaches_the_render_process(config):
     full = [r for r in recs if r["mode"] == "full"]
     assert full and all(r["rays"]["primary"] == 1920 * 1080 for r in full)
     assert recs[0]["mode"] == "adaptive" and recs[0]["rays"]["primary"] < 1920 * 1080
+    assert obs.change.first_frame.result(0) == full[0]["index"]
