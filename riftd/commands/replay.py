@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from riftd import paths
-from riftd.cli import UserError
+from riftd.errors import UserError
 from riftd.present_stage import PresentStage, add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
@@ -68,7 +68,7 @@ def run(args) -> int:
     if args.no_render:
         render = False
     elif args.trace and not (args.render or args.out or args.serve):
-        render = False  # tracing alone needs no rays (issue 3)
+        render = False  # tracing alone needs no rays
     if args.out and not render:
         raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
     end_s = None if args.seconds is None else args.start + args.seconds

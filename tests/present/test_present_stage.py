@@ -204,7 +204,7 @@ def test_readpixel_is_switched_on_again_after_a_replug():
 
 
 def test_stage_leaves_the_headset_alone_without_a_display_and_names_a_bad_frame_log(tmp_path):
-    from riftd.cli import UserError
+    from riftd.errors import UserError
 
     class Live:
         capabilities = LIVE
