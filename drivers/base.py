@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -150,6 +150,16 @@ class DeviceInfo:
         return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
 
 
+class LatencyTester(Protocol):
+    """Turns a device's motion-to-photon tester on for a run and puts the device back afterwards.
+    Failures are reported in ``error`` and logged, never raised: without it riftd only cannot measure."""
+
+    error: str | None
+
+    def enable(self) -> bool: ...
+    def restore(self) -> None: ...
+
+
 class SensorSource(abc.ABC):
     """A stream of IMU samples from a headset or from a capture.
 
@@ -193,6 +203,10 @@ class SensorSource(abc.ABC):
     def clock(self) -> float:
         """Current host time in seconds on this source's clock: wall clock live, the capture's own
         (virtual) clock in replay, so that everything timed from it replays deterministically."""
+
+    def latency_tester(self) -> LatencyTester | None:
+        """The switch for the device's latency tester (``capabilities.latency_tester``), else None."""
+        return None
 
     def get_feature(self, report_id: int) -> bytes:
         """GET a feature report (replay answers from the capture or DK2 defaults)."""

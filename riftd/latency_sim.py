@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from riftd.latency import FrameRecord
+from riftd.latency import PresentedFrame
 
 
 @dataclass
@@ -144,7 +144,7 @@ class SimulatedPanel:
 @dataclass
 class SyntheticRun:
     reports: np.ndarray  # REPORT_DTYPE, arrival order
-    frames: list[FrameRecord]
+    frames: list[PresentedFrame]
     panel: SimulatedPanel
     clock: DeviceClock
     t_present_device: dict[int, float]  # truth
@@ -171,7 +171,7 @@ def synthetic_run(
     clock = clock or DeviceClock(host0=1000.0, skew=80e-6, drift_per_s=-1e-6)
     jitter = jitter or TransportJitter()
     panel = SimulatedPanel(delay_s=delay_s)
-    frames: list[FrameRecord] = []
+    frames: list[PresentedFrame] = []
     truth: dict[int, float] = {}
     t = clock.host0 + 0.5
     k = 0
@@ -181,14 +181,14 @@ def synthetic_run(
         t_imu_dev = round(float(clock.device(t_present - 4e-3 - rng.uniform(0, 1e-3))) * 1e6) / 1e6
         t_pose = float(clock.host(t_imu_dev)) + 0.4e-3 + rng.uniform(0, 0.3e-3)
         t_dispatch = t_pose + 0.2e-3
-        frames.append(FrameRecord(k, t_imu_dev, t_pose, t_dispatch, t_present))
+        frames.append(PresentedFrame(k, t_imu_dev, t_pose, t_dispatch, t_present))
         truth[k] = float(clock.device(t_present))
         panel.present(k, truth[k])
         k += 1
         if double_every and k % double_every == 0:
             t_present2 = t_present + 1e-3
             t_imu2 = round(float(clock.device(t_present2 - 3e-3)) * 1e6) / 1e6
-            frames.append(FrameRecord(k, t_imu2, t_present2 - 2e-3, t_present2 - 1.8e-3, t_present2))
+            frames.append(PresentedFrame(k, t_imu2, t_present2 - 2e-3, t_present2 - 1.8e-3, t_present2))
             truth[k] = float(clock.device(t_present2))
             panel.present(k, truth[k])
             k += 1
@@ -324,10 +324,15 @@ class FakeHeadset(_fake_hid_device_class()):
 
 
 class HidFeatures:
-    """``get_feature``/``set_feature`` of a SensorSource over a hidapi-like device (for ReadPixelSwitch)."""
+    """``get_feature``/``set_feature`` and ``latency_tester`` of a SensorSource over a hidapi-like device."""
 
     def __init__(self, device):
         self.device = device
+
+    def latency_tester(self):
+        from riftd.drivers.dk2.latency_tester import ReadPixelSwitch
+
+        return ReadPixelSwitch(self)
 
     def get_feature(self, report_id: int) -> bytes:
         from riftd.drivers.dk2.codec import FEATURE_SIZES
@@ -362,7 +367,7 @@ def latency_loop(
     import time
 
     from riftd.drivers.dk2.stream import SampleStream
-    from riftd.latency import FrameRecord, LatencyTracker, ReadPixelSwitch
+    from riftd.latency import LatencyTracker
 
     tracker = tracker or LatencyTracker()
     stream = SampleStream()
@@ -391,9 +396,10 @@ def latency_loop(
         headset.open_path(headset.path)
     delivered: dict[int, int] = {}
     clock = headset.clock
-    with ReadPixelSwitch(source if source is not None else HidFeatures(headset)) as switch:
-        if not switch.changed and switch.error:
-            raise RuntimeError(switch.error)
+    switch = (source if source is not None else HidFeatures(headset)).latency_tester()
+    if switch is None or not switch.enable():
+        raise RuntimeError(switch.error if switch is not None else "the source has no latency tester")
+    try:
         th = threading.Thread(target=reader, name="latency-loop-reader", daemon=True)
         th.start()
         try:
@@ -415,7 +421,7 @@ def latency_loop(
                 green = int(timing.first_pixel[1])
                 headset.delivered(green, timing.t_present)
                 delivered[index] = green
-                tracker.add_frame(FrameRecord(index, t_imu, t_pose, t_dispatch, timing.t_present))
+                tracker.add_frame(PresentedFrame(index, t_imu, t_pose, t_dispatch, timing.t_present))
                 index += 1
                 if progress is not None:
                     progress(index)
@@ -424,6 +430,8 @@ def latency_loop(
         finally:
             stop.set()
             th.join(2.0)
+    finally:
+        switch.restore()
     tracker.finish()
     return tracker, delivered
 

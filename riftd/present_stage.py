@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from riftd.contracts import FrameRecord
-from riftd.latency import FrameLogWriter, LatencyTracker, ReadPixelSwitch, ScanTiming, row_ms
-from riftd.latency import FrameRecord as PresentedFrame
+from riftd.drivers.base import LatencyTester
+from riftd.latency import FrameLogWriter, LatencyTracker, PresentedFrame, ScanTiming, row_ms
 
 log = logging.getLogger("riftd.present")
 
@@ -138,7 +138,7 @@ class PresentStage:
             measure_latency = bool(getattr(caps, "latency_tester", False)) and self.display != "none"
         self.measure = bool(measure_latency)
         self.tracker = LatencyTracker(timing=ScanTiming.from_hmd_config(hmd_config)) if self.measure else None
-        self._switch: ReadPixelSwitch | None = None
+        self._switch: LatencyTester | None = None
         meta = {"display": self.display} | dict(frame_log_meta or {})
         try:
             self._frame_log = FrameLogWriter(frame_log, meta) if frame_log else None
@@ -247,7 +247,11 @@ class PresentStage:
         """After the source opened: switch the latency tester on (live headset only). Idempotent."""
         if self.measure:
             if self._switch is None:
-                self._switch = ReadPixelSwitch(self.source)
+                make = getattr(self.source, "latency_tester", None)
+                self._switch = make() if callable(make) else None
+                if self._switch is None:
+                    log.warning("the source has no latency tester switch: latency will not be measured")
+                    return
             self._switch.enable()
 
     def _on_connect(self, link: Any) -> None:

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 from riftd.drivers import discovery
 from riftd.drivers.base import (
     DeviceInfo,
+    LatencyTester,
     LinkState,
     SampleBatch,
     SensorError,
@@ -267,6 +268,12 @@ class Dk2Link(StreamSourceState, SensorSource):
         info.config = new
 
     # -- feature transfers --------------------------------------------------------------------------
+    def latency_tester(self) -> LatencyTester:
+        """ReadPixel in the Display report (``drivers/dk2/latency_tester.py``)."""
+        from riftd.drivers.dk2.latency_tester import ReadPixelSwitch
+
+        return ReadPixelSwitch(self)
+
     def get_feature(self, report_id: int) -> bytes:
         size = codec.FEATURE_SIZES.get(report_id)
         if size is None:

@@ -128,7 +128,7 @@ def test_replay_with_a_window_presents_and_records_present_times(x_env):
 
 
 def test_replay_latency_report_command(tmp_path, capsys):
-    """`riftd replay run.pcapng --latency-report --out DIR` (F's command calling riftd.latency.report)."""
+    """`riftd replay run.pcapng --latency-report --out DIR`."""
     import json
 
     from riftd.cli import main

@@ -13,8 +13,8 @@ from riftd.latency import (
     ClockEstimator,
     FrameLogWriter,
     FrameMatcher,
-    FrameRecord,
     LatencyTracker,
+    PresentedFrame,
     ScanTiming,
     VsyncExtractor,
     analyze,
@@ -108,7 +108,7 @@ def test_a_frame_first_seen_after_unreported_vsyncs_is_counted_not_measured():
     m = FrameMatcher()
     dt = [("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1"), ("unreported_before", "i8")]
     for k in range(3):
-        m.add_frame(FrameRecord(k, k / 75))
+        m.add_frame(PresentedFrame(k, k / 75))
     # Frame 1 may have started at vsync 2, which no report carried: seen first at vsync 3.
     out = m.add_vsyncs(
         np.array([(1, 0.01, 0, 0), (3, 0.01 + 2 / 75, 1, 1), (4, 0.01 + 3 / 75, 2, 0)], dtype=dt)
@@ -122,7 +122,7 @@ def test_matcher_wraps_repeats_and_unknown_ids():
     m = FrameMatcher(timing)
     # 600 frames at 75 Hz: the 8-bit id wraps twice; each shown 10 ms after its IMU sample.
     for k in range(600):
-        m.add_frame(FrameRecord(k, k / 75.0))
+        m.add_frame(PresentedFrame(k, k / 75.0))
     vs = np.zeros(600 + 2, dtype=[("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1")])
     rows = []
     for k in range(600):
@@ -147,12 +147,12 @@ def test_matcher_wraps_repeats_and_unknown_ids():
 def test_matcher_counts_frames_never_shown_and_waits_for_late_records():
     m = FrameMatcher()
     vs_dtype = [("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1")]
-    m.add_frame(FrameRecord(0, 0.000))
-    m.add_frame(FrameRecord(1, 0.001))  # replaced frame 0 before the vsync
+    m.add_frame(PresentedFrame(0, 0.000))
+    m.add_frame(PresentedFrame(1, 0.001))  # replaced frame 0 before the vsync
     # The vsync of frame 2 arrives before frame 2's record (reader thread ahead of the render thread).
     assert len(m.add_vsyncs(np.array([(1, 0.010, 1), (2, 0.030, 2)], dtype=vs_dtype))) == 1
     assert m.counters.frames_not_shown == 1
-    out = m.add_frame(FrameRecord(2, 0.020))
+    out = m.add_frame(PresentedFrame(2, 0.020))
     assert [int(r["index"]) for r in out] == [2]
 
 
@@ -211,8 +211,8 @@ def test_frame_log_round_trip_and_bad_lines(tmp_path):
     assert frame_log_path("/x/run.pcapng.gz").name == "run.frames.jsonl"
     path = tmp_path / "run.frames.jsonl"
     with FrameLogWriter(path, {"display": "test"}) as w:
-        w.write(FrameRecord(0, 0.5, 1.0, 1.1, 1.2))
-        w.write(FrameRecord(1, 0.6, math.nan, math.nan, math.nan, presented=False))
+        w.write(PresentedFrame(0, 0.5, 1.0, 1.1, 1.2))
+        w.write(PresentedFrame(1, 0.6, math.nan, math.nan, math.nan, presented=False))
     with path.open("a") as f:
         f.write("{not json\n")
         f.write(json.dumps({"index": 1, "t_imu_device_s": 0.7}) + "\n")  # index not increasing
@@ -292,7 +292,7 @@ def test_readpixel_off_gives_no_false_matches_and_bounded_memory():
     dt = [("frame_count", "i8"), ("t_vsync_device_s", "f8"), ("frame_id", "u1")]
     out = []
     for k in range(3000):  # 40 s at 75 Hz: frame ids wrap through 0 eleven times
-        out += m.add_frame(FrameRecord(k, k / 75))
+        out += m.add_frame(PresentedFrame(k, k / 75))
         out += m.add_vsyncs(np.array([(k + 1, k / 75 + 0.02, 0)], dtype=dt))
     assert len(out) <= 1
     assert m.counters.repeated_vsyncs >= 2990

@@ -61,7 +61,7 @@ def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_threa
 
 
 def test_loop_through_the_live_link(x_env, fresh_thread):
-    """The same loop through B's Dk2Link on a FakeHidModule: keep-alive, feature reads, ReadPixel via
+    """The same loop through Dk2Link on a FakeHidModule: keep-alive, feature reads, ReadPixel via
     the link's get_feature/set_feature, restored before the link closes."""
     from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link

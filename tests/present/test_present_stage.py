@@ -136,6 +136,11 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
         def get_feature(self, rid):
             raise OSError("unplugged")  # ReadPixel cannot be switched on: logged, latency just stays empty
 
+        def latency_tester(self):
+            from riftd.drivers.dk2.latency_tester import ReadPixelSwitch
+
+            return ReadPixelSwitch(self)
+
     stage = PresentStage("auto", Live(), frame_log=tmp_path / "f.frames.jsonl")
     stage.on_open()
     rec = FrameRecord(index=300, t=10.0, t_sample=4.2, latch_to_dispatch_ms=0.5)

@@ -1,0 +1,73 @@
+"""When the DK2 panel lights its rows relative to vsync (the ``[panel]`` section of the HMD config)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ScanTiming:
+    """When the DK2 panel lights its rows relative to vsync.
+
+    Defaults from LibOVR 0.4.4's DK2 profile (`CreateDebugHMDInfo`; 75 Hz per the real device and Monado); the
+    ``[panel]`` section of configs/hmd/dk2.toml holds the same values, ``from_hmd_config``.
+    """
+
+    refresh_hz: float = 75.0
+    vsync_to_first_row_s: float = 27.3e-6
+    scan_out_s: float = 13.1e-3  # first to last scanline
+    persistence: float = 0.18  # fraction of the frame period each row stays lit
+
+    @property
+    def frame_period_s(self) -> float:
+        return 1.0 / self.refresh_hz
+
+    @property
+    def mid_scan_s(self) -> float:
+        """Vsync to the middle of the scan-out (the centre column of the landscape frame)."""
+        return self.vsync_to_first_row_s + 0.5 * self.scan_out_s
+
+    def column_time_s(self, x: np.ndarray | float, width: int = 1920) -> np.ndarray | float:
+        """Vsync to the moment landscape column ``x`` (0 = left) is lit: the scan runs right to left."""
+        frac = (width - 1 - np.asarray(x, dtype=float)) / max(width - 1, 1)
+        return self.vsync_to_first_row_s + frac * self.scan_out_s
+
+    @classmethod
+    def from_hmd_config(cls, path: str | Path | None = None) -> ScanTiming:
+        """Values from the ``[panel]`` section of the HMD config, defaults for keys it lacks."""
+        if path is None:
+            try:
+                from riftd.paths import config_file
+
+                path = config_file("hmd/dk2.toml")
+            except Exception:  # no installed config: the documented defaults
+                return cls()
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ValueError(f"{path}: cannot read the display section: {exc}") from exc
+        section = data.get("panel", {})
+        if not isinstance(section, dict):
+            raise ValueError(f"{path}: [panel] must be a table")
+        keys = {  # dk2.toml [panel] key -> field
+            "refresh_hz": "refresh_hz",
+            "vsync_to_first_scanline_s": "vsync_to_first_row_s",
+            "first_to_last_scanline_s": "scan_out_s",
+            "persistence": "persistence",
+        }
+        kwargs = {}
+        for key, name in keys.items():
+            if key in section:
+                value = section[key]
+                if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+                    raise ValueError(f"{path}: panel.{key} must be a finite number >= 0, got {value!r}")
+                kwargs[name] = float(value)
+        timing = cls(**kwargs)
+        if timing.refresh_hz <= 0:
+            raise ValueError(f"{path}: panel.refresh_hz must be > 0")
+        return timing
