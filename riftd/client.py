@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from riftd import paths
+from riftd.pose_reader import PoseReader as PoseReader  # the shared-memory pose channel (docs/api.md)
 
 
 class RpcError(Exception):

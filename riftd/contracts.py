@@ -140,6 +140,7 @@ _OPTIONAL_KEYS = frozenset(
         "pose_to_dispatch_ms",
         "dispatch_to_present_ms",
         "first_pixel_green",
+        "governor",
     }
 )
 
@@ -189,6 +190,9 @@ class FrameRecord:
     dispatch_to_present_ms: float | None = None
     first_pixel_green: int | None = None
     frame_ms: float = 0.0  # frame thread time for this frame, latch to record
+    governor: dict[str, Any] | None = (
+        None  # the frame-time governor's state after this frame (riftd/governor.py)
+    )
 
     def update(self, values: Mapping[str, Any]) -> None:
         """Set fields from a mapping (a presenter's output); an unknown key is a bug, so it raises."""

@@ -149,6 +149,7 @@ class Pipeline:
         self._stage = stage
         self._faults = RateLimitedLog(log)
         self._observers = _Observers()
+        self.pose_channel: Any = None  # the shared-memory pose writer, when one serves (riftd/shm.py)
         if stage is not None:
             self._observers.add(stage)
         for obs in observers:
@@ -581,6 +582,7 @@ class Pipeline:
             record.pixels_reconstructed = int(stats.pixels_reconstructed)
             record.gpu_ms = float(stats.gpu_ms)
             record.wall_ms = float(stats.wall_ms)
+            record.governor = getattr(stats, "extra", {}).get("governor")
             present = getattr(stats, "present", None)
         record.latch_to_dispatch_ms = (wall0 - latch.latched_wall) * 1e3
         if self._stage is not None and renderer is not None:
@@ -706,6 +708,7 @@ class Pipeline:
             "skipped_frames": self.skipped_frames,
             "t_device": self.accounting.t_device_last,
             "error": self.error,
+            "pose_channel": None if self.pose_channel is None else self.pose_channel.status(),
         }
 
     def fps(self) -> float:
@@ -732,10 +735,18 @@ class Pipeline:
             "skipped_frames": self.skipped_frames,
             "rays_total": self.rays_total,
             "last_frame": self.last_frame(),
+            "governor": self._governor_state(),
         }
         if self._stage is not None:
             out.update(self._stage.stats())  # "latency", "display"
         return out
+
+    def _governor_state(self) -> dict[str, Any] | None:
+        """The frame-time governor's state after the newest rendered frame (None: off or no frame)."""
+        try:
+            return self._frames[-1].governor
+        except IndexError:
+            return None
 
     def recent_records(self, n: int) -> list[FrameRecord]:
         frames = list(self._frames)

@@ -134,16 +134,15 @@ class RaycastRenderer:
 class _Stats:
     """FrameStats as it comes back from the render process (the fields the pipeline reads)."""
 
-    __slots__ = ("extra", "governor", "gpu_ms", "pixels_reconstructed", "present", "rays", "wall_ms")
+    __slots__ = ("extra", "gpu_ms", "pixels_reconstructed", "present", "rays", "wall_ms")
 
     def __init__(self, d: dict[str, Any]):
         self.rays = d["rays"]
         self.pixels_reconstructed = d["pixels_reconstructed"]
         self.gpu_ms = d["gpu_ms"]
         self.wall_ms = d["wall_ms"]
-        self.extra = d.get("extra", {})
+        self.extra = {**d.get("extra", {}), "governor": d.get("governor")}  # governor: as FrameStats.extra
         self.present = d.get("present", {})
-        self.governor = d.get("governor")  # the frame-time governor's state after this frame, or None
 
 
 def _lower_priority(config: Config) -> dict[str, Any]:

@@ -124,6 +124,7 @@ def serve(
     ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
     Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
     """
+    from riftd import paths, shm
     from riftd.drivers.base import SensorError
     from riftd.server import Server, ServerError, sd_notify, systemd_listen_socket
 
@@ -137,6 +138,7 @@ def serve(
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:
         server = Server(pipeline, None if listen else socket, listen_sock=listen)
+        shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
     with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
         try:
             pipeline.start()
