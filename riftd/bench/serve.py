@@ -1,33 +1,45 @@
 """`riftd bench serve`: the socket API under load while replaying with rendering on.
 
-The daemon (replay pipeline + server) runs in this process; the load runs in two other processes
-(so client-side work does not share this interpreter's lock): N clients looping `pose` requests back
-to back, and M subscribers to the pose topic at a given rate. Reports request latency p50/p99/max,
-notifications delivered per second, samples lost in the pipeline (sample-counter continuity from the
-source to the tracker), frames, and this process's memory before and after. Writes JSON + Markdown.
+What it measures is kept apart from what it costs. The daemon (replay pipeline, renderer in its own
+process, server) runs in this process; the load runs in ONE other process, an asyncio loop with
+``--clients`` connections looping ``pose`` and ``--subscribers`` connections subscribed to the pose
+topic (32 connections by default), and that process reports its own CPU time, so a reader can see
+how much of the machine the load itself took.
+
+Reported: the client-side ``pose`` round trip (p50/p99/max) next to the server-side handling time
+(parse, answer, hand to the socket; measured inside the server), the tracker lag (age of the newest
+fused sample on the source clock, sampled at ``LAG_HZ`` in the daemon), samples lost in the pipeline,
+each subscriber's delivered rate against what it asked for (its shortfall: the pose topic sends only
+new poses, so the most it can get is the pose publication rate), frames rendered meanwhile, and the
+daemon's memory. ``--json`` prints one JSON object; results.json and report.md go to ``--out``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import math
 import multiprocessing as mp
 import os
 import platform
+import resource
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from riftd.bench.hist import Histogram
 
-def add_parser(bsub):
+LAG_HZ = 500  # tracker-lag sampling rate in the daemon
+
+
+def add_parser(bsub: Any) -> None:
     p = bsub.add_parser("serve", help="socket API latency and fan-out under load while replaying")
     p.add_argument("--seconds", type=float, default=10.0, help="load duration (default 10)")
-    p.add_argument("--clients", type=int, default=32, help="clients looping pose calls (default 32)")
-    p.add_argument("--subscribers", type=int, default=8, help="pose subscribers (default 8)")
+    p.add_argument("--clients", type=int, default=24, help="connections looping pose calls (default 24)")
+    p.add_argument("--subscribers", type=int, default=8, help="pose subscriber connections (default 8)")
     p.add_argument("--rate", type=float, default=1000.0, help="subscription rate in Hz (default 1000)")
     p.add_argument(
         "--pose-hz",
@@ -38,13 +50,14 @@ def add_parser(bsub):
     p.add_argument("--no-render", action="store_true", help="replay without the raycaster")
     p.add_argument("--capture", help="capture to replay in a loop (default: the bundled demo)")
     p.add_argument("--out", default="reports/bench-serve", help="report folder (default reports/bench-serve)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.set_defaults(func=run)
 
 
-# ----------------------------------------------------------------------------- load processes
+# ----------------------------------------------------------------------------- the load process
 
 
-async def _pose_client(path: str, deadline: float, hz: float, lat: list[float], errors: list[str]) -> None:
+async def _pose_client(path: str, deadline: float, hz: float, hist: Histogram, out: dict[str, Any]) -> None:
     reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
     i = 0
     period = 1.0 / hz if hz > 0 else 0.0
@@ -58,30 +71,27 @@ async def _pose_client(path: str, deadline: float, hz: float, lat: list[float], 
             t0 = time.perf_counter()
             writer.write(b'{"jsonrpc":"2.0","id":%d,"method":"pose"}\n' % i)
             line = await reader.readline()
-            lat.append(time.perf_counter() - t0)
+            dt = time.perf_counter() - t0
             if not line:
-                errors.append("connection closed")
+                out["errors"].append("connection closed")
                 return
+            hist.append(dt)
+            out["max"] = max(out["max"], dt)
             if b'"error"' in line:
-                errors.append(line[:200].decode(errors="replace"))
+                out["errors"].append(line[:200].decode(errors="replace"))
     finally:
         writer.close()
 
 
 async def _subscriber(path: str, rate: float, deadline: float, out: dict[str, Any]) -> None:
     reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
-    writer.write(
-        json.dumps(
-            {"jsonrpc": "2.0", "id": 1, "method": "subscribe", "params": {"topic": "pose", "rate_hz": rate}}
-        ).encode()
-        + b"\n"
-    )
+    req = {"jsonrpc": "2.0", "id": 1, "method": "subscribe", "params": {"topic": "pose", "rate_hz": rate}}
+    writer.write(json.dumps(req).encode() + b"\n")
     first = json.loads(await reader.readline())
     if "error" in first:
         out["error"] = first["error"]
         return
-    n, t_first, t_last, last_t = 0, None, None, None
-    stale = 0
+    n, t_first, t_last, last_t, stale = 0, None, None, None, 0
     while time.perf_counter() < deadline:
         try:
             line = await asyncio.wait_for(reader.readline(), max(0.01, deadline - time.perf_counter()))
@@ -98,43 +108,45 @@ async def _subscriber(path: str, rate: float, deadline: float, out: dict[str, An
             last_t = msg["params"]["t"]
     writer.write(b'{"jsonrpc":"2.0","id":2,"method":"unsubscribe","params":{"topic":"pose"}}\n')
     while True:
-        msg = json.loads(await reader.readline())
+        msg = json.loads(await asyncio.wait_for(reader.readline(), 10))
         if msg.get("id") == 2:
             out.update(msg.get("result", {}))
             break
+    writer.close()
     out.update(
         received=n,
         non_increasing=stale,
         seconds=(t_last - t_first) if t_first and t_last and t_last > t_first else 0.0,
     )
-    writer.close()
 
 
-def _load_process(kind: str, path: str, n: int, seconds: float, rate: float, q: Any) -> None:
-    """``rate``: the subscription rate for subscribers, the per-client call rate for pose clients."""
+def _load_process(
+    path: str, clients: int, subscribers: int, seconds: float, pose_hz: float, rate: float, q: Any
+) -> None:
+    """All the load in one process, one event loop: its CPU time is the load's cost."""
 
     async def main() -> dict[str, Any]:
         deadline = time.perf_counter() + seconds
-        if kind == "pose":
-            lat: list[float] = []
-            errors: list[str] = []
-            t0 = time.perf_counter()
-            await asyncio.gather(*(_pose_client(path, deadline, rate, lat, errors) for _ in range(n)))
-            # Summarised here: shipping every latency back would grow the daemon's memory being measured.
-            return {
-                "n": len(lat),
-                "p50": _percentile(lat, 50),
-                "p99": _percentile(lat, 99),
-                "max": max(lat) if lat else float("nan"),
-                "errors": errors[:10],
-                "n_errors": len(errors),
-                "seconds": time.perf_counter() - t0,
-            }
-        outs: list[dict[str, Any]] = [{} for _ in range(n)]
-        await asyncio.gather(*(_subscriber(path, rate, deadline, o) for o in outs))
-        return {"subscribers": outs}
+        hist = Histogram()
+        pose_out: dict[str, Any] = {"errors": [], "max": 0.0}
+        subs: list[dict[str, Any]] = [{"rate_hz": rate} for _ in range(subscribers)]
+        await asyncio.gather(
+            *(_pose_client(path, deadline, pose_hz, hist, pose_out) for _ in range(clients)),
+            *(_subscriber(path, rate, deadline, s) for s in subs),
+        )
+        return {
+            "pose_bins": hist.bins,
+            "pose_max_s": pose_out["max"],
+            "pose_errors": pose_out["errors"][:10],
+            "n_errors": len(pose_out["errors"]),
+            "subscribers": subs,
+        }
 
-    q.put((kind, asyncio.run(main())))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    out = asyncio.run(main())
+    out["wall_s"] = time.perf_counter() - wall0
+    out["cpu_s"] = time.process_time() - cpu0
+    q.put(out)
 
 
 # ----------------------------------------------------------------------------- daemon side
@@ -149,42 +161,32 @@ def _rss_kib() -> dict[str, int]:
     return out
 
 
-class _Histogram:
-    """Fixed memory (log-spaced bins, 2% wide, 100 ns .. 10 s): recording every request's time in
-    the daemon must not grow the memory this benchmark reports."""
+class _LagSampler:
+    """Tracker lag: the source clock minus the arrival time of the newest sample the tracker has fused,
+    sampled at LAG_HZ on its own thread."""
 
-    LO, STEP = 1e-7, 1.02
+    def __init__(self, pipeline: Any):
+        self.pipeline = pipeline
+        self.hist = Histogram()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-lag", daemon=True)
 
-    def __init__(self) -> None:
-        self.bins = [0] * (int(math.log(1e8) / math.log(self.STEP)) + 2)
-        self.n = 0
+    def start(self) -> None:
+        self._thread.start()
 
-    def append(self, seconds: float) -> None:
-        k = 0 if seconds <= self.LO else int(math.log(seconds / self.LO) / math.log(self.STEP)) + 1
-        self.bins[min(k, len(self.bins) - 1)] += 1
-        self.n += 1
+    def _run(self) -> None:
+        clock, acc = self.pipeline.source.clock, self.pipeline.accounting
+        while not self._stop.wait(1.0 / LAG_HZ):
+            last = acc.t_host_last
+            if last is not None:
+                self.hist.append(max(0.0, clock() - last))
 
-    def percentile(self, p: float) -> float:
-        """Upper edge of the bin holding the p-th percentile (within 2%), NaN when empty."""
-        if not self.n:
-            return float("nan")
-        want, seen = p / 100 * self.n, 0
-        for k, c in enumerate(self.bins):
-            seen += c
-            if seen >= want and c:
-                return self.LO * self.STEP**k
-        return float("nan")
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
 
 
-def _percentile(xs: list[float], p: float) -> float:
-    if not xs:
-        return float("nan")
-    s = sorted(xs)
-    k = min(len(s) - 1, max(0, round(p / 100 * (len(s) - 1))))
-    return s[k]
-
-
-def run(args) -> int:
+def run(args: Any) -> int:
     from riftd import paths
     from riftd.config import Config
     from riftd.drivers.replay import ReplaySource
@@ -200,160 +202,194 @@ def run(args) -> int:
     capture = Path(args.capture) if args.capture else paths.bundled_capture()
     source = ReplaySource(capture, speed=1.0, loop=True)
     pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
+    poses = _PoseCounter()
+    pipeline.add_observer(poses)
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-bench-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock)
-    server.handle_times = _Histogram()
     print(
-        f"bench serve: replaying {capture.name} in a loop, rendering {'on' if render else 'off'}; "
-        f"{args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for {args.seconds:g} s",
+        f"bench serve: replaying {capture.name} in a loop, rendering {'on' if render else 'off'}; one load "
+        f"process: {args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for "
+        f"{args.seconds:g} s",
         file=sys.stderr,
     )
     pipeline.start()
     server.start()
+    lag = _LagSampler(pipeline)
     try:
         t_warm = time.monotonic()
-        while pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile, first frames
+        while render and pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile
             time.sleep(0.05)
         mem_before = _rss_kib()
         load_before = os.getloadavg()[0]  # other work on the machine competes for the same CPUs
-        status_before = pipeline.status()
-        frames_before = pipeline.frames
-        server.handle_times = _Histogram()
+        samples0, frames0, poses0 = pipeline.status()["samples"], pipeline.frames, poses.n
+        lost0 = pipeline.continuity()["lost_in_pipeline"]
+        cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+        server.handle_times = Histogram()
+        lag.start()
         t0 = time.monotonic()
         ctx = mp.get_context("spawn")
-        q = ctx.Queue()
-        procs = []
-        if args.clients:
-            procs.append(
-                ctx.Process(
-                    target=_load_process,
-                    args=("pose", str(sock), args.clients, args.seconds, args.pose_hz, q),
-                )
-            )
-        if args.subscribers:
-            procs.append(
-                ctx.Process(
-                    target=_load_process,
-                    args=("sub", str(sock), args.subscribers, args.seconds, args.rate, q),
-                )
-            )
-        for p in procs:
-            p.start()
-        results = {}
-        for _ in procs:
-            kind, res = q.get(timeout=args.seconds + 120)
-            results[kind] = res
-            print(f"  {kind} load finished", file=sys.stderr)
-        for p in procs:
-            p.join(30)
+        q: Any = ctx.Queue()
+        proc = ctx.Process(
+            target=_load_process,
+            args=(str(sock), args.clients, args.subscribers, args.seconds, args.pose_hz, args.rate, q),
+        )
+        proc.start()
+        load = q.get(timeout=args.seconds + 120)
+        proc.join(30)
         wall = time.monotonic() - t0
+        lag.stop()
+        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         handled = server.handle_times
         mem_after = _rss_kib()
-        status_after = pipeline.status()
-        frames = pipeline.frames - frames_before
-        cont = pipeline.continuity()
+        samples = pipeline.status()["samples"] - samples0
+        frames = pipeline.frames - frames0
+        pose_rate = (poses.n - poses0) / wall if wall else 0.0
+        governor = pipeline.stats().get("governor")
     finally:
         server.stop()
         pipeline.stop()
         pipeline.join(30)
         shutil.rmtree(sockdir, ignore_errors=True)
-    cont_final = pipeline.continuity()
-    pose = results.get("pose", {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")})
-    subs = results.get("sub", {}).get("subscribers", [])
-    sub_rates = [s["received"] / s["seconds"] for s in subs if s.get("seconds")]
+    lost = pipeline.continuity()["lost_in_pipeline"] - lost0
+    pose_hist = Histogram()
+    pose_hist.merge(load["pose_bins"])
+    subs = []
+    for s in load["subscribers"]:
+        got = s.get("received", 0) / s["seconds"] if s.get("seconds") else 0.0
+        expected = min(args.rate, pose_rate)  # only new poses are sent
+        subs.append(
+            {
+                "requested_hz": args.rate,
+                "delivered_hz": got,
+                "new_poses_hz": pose_rate,
+                "shortfall_hz": max(0.0, expected - got),
+                "dropped": s.get("dropped", 0),
+                "out_of_order": s.get("non_increasing", 0),
+                "error": s.get("error"),
+            }
+        )
     report = {
-        "machine": f"{platform.node()} {platform.machine()}, {mp.cpu_count()} CPUs, Python {platform.python_version()}",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
         "load_average_1m_before": load_before,
-        "render": render,
+        "rendering": render,
         "capture": capture.name,
-        "load_seconds": wall,
+        "seconds": load["wall_s"],
         "clients": args.clients,
         "subscribers": args.subscribers,
         "rate_hz": args.rate,
         "pose_hz_per_client": args.pose_hz,
-        "pose_requests": pose["n"],
-        "pose_requests_per_s": pose["n"] / wall if wall else 0.0,
-        "pose_latency_ms": {"p50": pose["p50"] * 1e3, "p99": pose["p99"] * 1e3, "max": pose["max"] * 1e3},
-        "pose_errors": results.get("pose", {}).get("n_errors", 0),
-        "server_handling_ms": {
-            "p50": handled.percentile(50) * 1e3,
-            "p99": handled.percentile(99) * 1e3,
-            "n": handled.n,
+        "pose_requests": pose_hist.n,
+        "pose_requests_per_s": pose_hist.n / load["wall_s"] if load["wall_s"] else 0.0,
+        "pose_errors": load["n_errors"],
+        "pose_ms": {**_ms(pose_hist), "max": load["pose_max_s"] * 1e3},
+        "server_ms": _ms(handled),
+        "tracker_lag_ms": _ms(lag.hist),
+        "lost_samples": lost,
+        "samples": samples,
+        "sample_rate_hz": samples / wall if wall else 0.0,
+        "new_poses_hz": pose_rate,
+        "subscriptions": subs,
+        "frames": frames,
+        "fps": frames / wall if wall else 0.0,
+        "governor": governor,
+        "load_process_cpu_s": load["cpu_s"],
+        "load_process_cpu_share": load["cpu_s"] / load["wall_s"] if load["wall_s"] else 0.0,
+        "daemon_cpu_s": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+        "rss_kib": {
+            "before": mem_before.get("VmRSS"),
+            "after": mem_after.get("VmRSS"),
+            "peak": mem_after.get("VmHWM"),
         },
-        "notifications_per_s_total": sum(sub_rates),
-        "notifications_per_s_per_subscriber": (sum(sub_rates) / len(sub_rates)) if sub_rates else 0.0,
-        "notifications_dropped": sum(s.get("dropped", 0) for s in subs),
-        "notifications_out_of_order": sum(s.get("non_increasing", 0) for s in subs),
-        "samples_during_load": status_after["samples"] - status_before["samples"],
-        "sample_rate_hz": (status_after["samples"] - status_before["samples"]) / wall if wall else 0.0,
-        "samples_lost_in_pipeline": cont_final["lost_in_pipeline"],
-        "sample_counter_gaps": cont["sample_gaps"],
-        "frames_during_load": frames,
-        "fps_during_load": frames / wall if wall else 0.0,
-        "frames_skipped_total": pipeline.skipped_frames,
-        "rss_kib_before": mem_before.get("VmRSS"),
-        "rss_kib_after": mem_after.get("VmRSS"),
-        "rss_kib_peak": mem_after.get("VmHWM"),
-        "targets": {"pose_p99_ms<=2": None, "lost_samples==0": cont_final["lost_in_pipeline"] == 0},
     }
-    report["targets"]["pose_p99_ms<=2"] = bool(pose["n"]) and report["pose_latency_ms"]["p99"] <= 2.0
+    report["targets"] = {
+        "pose_p99_ms<=2": bool(pose_hist.n) and report["pose_ms"]["p99"] <= 2.0,
+        "lost_samples==0": lost == 0,
+        "tracker_lag_p99_ms<=2": bool(lag.hist.n) and report["tracker_lag_ms"]["p99"] <= 2.0,
+        "subscriptions_at_rate": all(s["shortfall_hz"] <= 0.05 * s["requested_hz"] for s in subs),
+    }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(report, indent=2))
     md = _markdown(report)
     (out / "report.md").write_text(md)
-    print(md)
-    print(f"bench serve: wrote {out}/results.json and {out}/report.md", file=sys.stderr)
-    return 0 if report["samples_lost_in_pipeline"] == 0 and not report["pose_errors"] else 1
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(md)
+        print(f"bench serve: wrote {out}/results.json and {out}/report.md", file=sys.stderr)
+    return 0 if lost == 0 and not report["pose_errors"] else 1
 
 
-def _pace(hz: float) -> str:
-    return f"{hz:g} Hz each" if hz > 0 else "back to back"
+class _PoseCounter:
+    """Counts poses published (the most a pose subscriber can be sent)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def on_pose(self, pose: Any) -> None:
+        self.n += 1
+
+
+def _ms(h: Histogram) -> dict[str, float]:
+    return {"p50": h.percentile(50) * 1e3, "p99": h.percentile(99) * 1e3}
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
 
 
 def _markdown(r: dict[str, Any]) -> str:
-    lat = r["pose_latency_ms"]
+    t = r["targets"]
+    pace = f"{r['pose_hz_per_client']:g} Hz each" if r["pose_hz_per_client"] > 0 else "back to back"
+    gov = r["governor"] or {}
+    subs = r["subscriptions"]
+    worst = max(subs, key=lambda s: s["shortfall_hz"]) if subs else None
     rows = [
         ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
-        ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['render'] else 'off'}"),
+        ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['rendering'] else 'off'}"),
         (
-            "load",
-            f"{r['clients']} clients looping pose ({_pace(r['pose_hz_per_client'])}), {r['subscribers']} pose "
-            f"subscribers at {r['rate_hz']:g} Hz, "
-            f"{r['load_seconds']:.1f} s",
+            "load (one process)",
+            f"{r['clients']} clients looping pose ({pace}) + {r['subscribers']} pose subscribers at "
+            f"{r['rate_hz']:g} Hz, {r['seconds']:.1f} s; its CPU {r['load_process_cpu_s']:.1f} s "
+            f"({r['load_process_cpu_share']:.0%} of a core); daemon CPU {r['daemon_cpu_s']:.1f} s",
         ),
         (
             "pose requests",
             f"{r['pose_requests']:,} ({r['pose_requests_per_s']:,.0f}/s), errors {r['pose_errors']}",
         ),
         (
-            "pose latency p50 / p99 / max",
-            f"{lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} ms "
-            f"(target p99 <= 2 ms: {'met' if r['targets']['pose_p99_ms<=2'] else 'NOT met'})",
+            "pose round trip p50 / p99 / max",
+            f"{r['pose_ms']['p50']:.3f} / {r['pose_ms']['p99']:.3f} / {r['pose_ms']['max']:.1f} ms "
+            f"(target p99 <= 2 ms: {_met(t['pose_p99_ms<=2'])})",
         ),
+        ("server handling p50 / p99", f"{r['server_ms']['p50']:.3f} / {r['server_ms']['p99']:.3f} ms"),
         (
-            "server handling p50 / p99",
-            f"{r['server_handling_ms']['p50']:.3f} / {r['server_handling_ms']['p99']:.3f} ms "
-            "(parse, answer, hand to the socket: the daemon's own share)",
-        ),
-        (
-            "notifications delivered",
-            f"{r['notifications_per_s_total']:,.0f}/s in total, "
-            f"{r['notifications_per_s_per_subscriber']:,.0f}/s per subscriber; dropped (latest-only) "
-            f"{r['notifications_dropped']}, out of order {r['notifications_out_of_order']}",
+            "tracker lag p50 / p99",
+            f"{r['tracker_lag_ms']['p50']:.2f} / {r['tracker_lag_ms']['p99']:.2f} ms "
+            f"(target p99 <= 2 ms: {_met(t['tracker_lag_p99_ms<=2'])})",
         ),
         (
             "samples",
-            f"{r['samples_during_load']:,} during the load ({r['sample_rate_hz']:,.0f}/s); lost in the pipeline "
-            f"{r['samples_lost_in_pipeline']} (target 0: {'met' if r['targets']['lost_samples==0'] else 'NOT met'}), "
-            f"counter gaps {r['sample_counter_gaps']}",
+            f"{r['samples']:,} ({r['sample_rate_hz']:,.0f}/s), lost {r['lost_samples']} "
+            f"(target 0: {_met(t['lost_samples==0'])}); new poses {r['new_poses_hz']:.0f}/s",
         ),
-        ("frames", f"{r['frames_during_load']} during the load ({r['fps_during_load']:.2f} fps)"),
+        (
+            "subscriptions",
+            "none"
+            if not subs
+            else f"delivered {min(s['delivered_hz'] for s in subs):.0f}-{max(s['delivered_hz'] for s in subs):.0f}/s "
+            f"each of {r['rate_hz']:g} asked; worst shortfall {worst['shortfall_hz']:.0f}/s against the "
+            f"{min(r['rate_hz'], r['new_poses_hz']):.0f}/s it could get ({_met(t['subscriptions_at_rate'])})",
+        ),
+        (
+            "frames",
+            f"{r['frames']} ({r['fps']:.2f} fps); governor "
+            + (f"rung {gov.get('level')}/{gov.get('levels')}, {gov.get('choice')}" if gov else "off"),
+        ),
         (
             "memory (RSS)",
-            f"{r['rss_kib_before'] / 1024:.1f} MiB before, {r['rss_kib_after'] / 1024:.1f} MiB after, "
-            f"peak {r['rss_kib_peak'] / 1024:.1f} MiB",
+            f"{r['rss_kib']['before'] / 1024:.1f} MiB before, {r['rss_kib']['after'] / 1024:.1f} MiB after",
         ),
     ]
     return (
