@@ -6,9 +6,13 @@ needed to use the API.
 
 from __future__ import annotations
 
+import errno
 import itertools
 import json
+import os
 import socket
+import struct
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,24 +28,64 @@ class RpcError(Exception):
         self.code, self.message, self.data = code, message, data
 
 
+#: connect() errors worth another try: the listen queue is full (EAGAIN) or the server is between a
+#: stale socket's removal and its bind (ECONNREFUSED right after a restart is not retried: nothing serves)
+_RETRY_ERRNOS = (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR)
+
+
+def server_uid(sock: socket.socket) -> int:
+    """The uid of the process serving at the other end (Linux SO_PEERCRED)."""
+    raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    return int(struct.unpack("3i", raw)[1])
+
+
+def check_server(sock: socket.socket, path: Path) -> None:
+    """Refuse a server that is neither this user nor root: in a directory others can write, someone
+    else may have put their socket in riftd's place (and would be fed our requests, or feed us poses)."""
+    uid, me = server_uid(sock), os.getuid()
+    if uid not in (me, 0):
+        raise ConnectionError(
+            f"refusing the server at {path}: it runs as uid {uid}, not as you (uid {me}) or root; "
+            "someone else may have replaced riftd's socket"
+        )
+
+
 class Client:
     """One connection. Not thread-safe: use one Client per thread."""
 
     def __init__(self, socket_path: str | Path | None = None, timeout: float | None = 5.0):
         self.path = Path(socket_path) if socket_path else paths.default_socket()
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(timeout)
+        self.sock = self._connect(timeout)
         try:
-            self.sock.connect(str(self.path))
-        except OSError as exc:
+            check_server(self.sock, self.path)
+        except BaseException:
             self.sock.close()
-            raise ConnectionError(
-                f"cannot connect to riftd at {self.path}: {exc.strerror or exc} "
-                "(is `riftd run` or `riftd replay --serve` running?)"
-            ) from None
+            raise
         self._rfile = self.sock.makefile("rb")
         self._ids = itertools.count(1)
         self._notifications: list[dict[str, Any]] = []
+
+    def _connect(self, timeout: float | None) -> socket.socket:
+        """Connect, retrying with backoff while the server's listen queue is full (EAGAIN), for up to
+        ``timeout`` seconds (5 s when there is none)."""
+        deadline = time.monotonic() + (timeout if timeout is not None else 5.0)
+        delay = 0.005
+        while True:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.settimeout(timeout)
+            try:
+                sock.connect(str(self.path))
+                return sock
+            except OSError as exc:
+                sock.close()
+                if exc.errno in _RETRY_ERRNOS and time.monotonic() + delay < deadline:
+                    time.sleep(delay)
+                    delay = min(delay * 2, 0.25)
+                    continue
+                raise ConnectionError(
+                    f"cannot connect to riftd at {self.path}: {exc.strerror or exc} "
+                    "(is `riftd run` or `riftd replay --serve` running?)"
+                ) from None
 
     def close(self) -> None:
         self._rfile.close()

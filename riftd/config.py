@@ -151,6 +151,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_clients": Key(number(32, 4096, integer=True)),
         "max_line_bytes": Key(number(1024, 16 * 1024 * 1024, integer=True)),
         "status_rate_hz": Key(number(0.01, 1000.0)),
+        "max_batch": Key(number(1, 4096, integer=True)),
+        "max_reply_bytes": Key(number(64 * 1024, 256 * 1024 * 1024, integer=True)),
+        "connect_rate_hz": Key(number(1.0, 100_000.0)),
+        "insecure_socket_dir": Key(boolean),
     },
     "display": {
         "output": Key(string),

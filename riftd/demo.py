@@ -124,7 +124,7 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
                 "frames": client.call("frames", last=config["render.ring_frames"]),
             }
             if render and final["stats"]["frames"]:
-                snap = client.call("snapshot", path=str(out / "snapshot_last.png"))
+                snap = client.call("snapshot", name="snapshot_last.png")  # written in snapshot_dir=out
                 calls.append({"method": "snapshot", "result": snap})
             live.update(build_table(final["status"], final["stats"], pose))
     finally:

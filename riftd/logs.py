@@ -7,6 +7,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 
 class _JsonFormatter(logging.Formatter):
@@ -50,7 +51,9 @@ class RateLimitedLog:
     Counting stays exact: ``counts[kind]`` holds every occurrence, logged or not.
     """
 
-    def __init__(self, logger: logging.Logger, interval_s: float = 5.0, clock=time.monotonic):
+    def __init__(
+        self, logger: logging.Logger, interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic
+    ):
         self._logger = logger
         self._interval = interval_s
         self._clock = clock
@@ -59,7 +62,11 @@ class RateLimitedLog:
         self.counts: dict[str, int] = {}
         self._lock = threading.Lock()
 
-    def __call__(self, kind: str, message: str, level: int = logging.WARNING) -> None:
+    def __call__(
+        self, kind: str, message: str, level: int = logging.WARNING, exc_info: BaseException | None = None
+    ) -> None:
+        """``exc_info``: an exception whose traceback goes with the message, when it is logged (a
+        flood of failing requests writes one traceback per interval, not one each)."""
         with self._lock:
             self.counts[kind] = self.counts.get(kind, 0) + 1
             now = self._clock()
@@ -71,5 +78,8 @@ class RateLimitedLog:
             self._last[kind] = now
         suffix = f" ({suppressed} more since last report)" if suppressed else ""
         self._logger.log(
-            level, f"{message}{suffix}", extra={"fields": {"kind": kind, "count": self.counts[kind]}}
+            level,
+            f"{message}{suffix}",
+            exc_info=exc_info,
+            extra={"fields": {"kind": kind, "count": self.counts[kind]}},
         )

@@ -36,10 +36,21 @@ def render_settings(config: Config) -> Any:
     return RenderSettings(**kwargs).validate()
 
 
-def _load_scene(name: str) -> Any:
-    from riftd.render.scene import load_scene
+#: A scene file larger than this is refused before it is read (the bundled ones are a few KiB).
+SCENE_MAX_BYTES = 1 << 20
 
-    return load_scene(paths.scene_file(name))
+
+def _load_scene(name: str) -> Any:
+    """Only a regular file under SCENE_MAX_BYTES is read (a FIFO would block, /dev/zero never ends)."""
+    from riftd.render.scene import parse_scene
+
+    path = paths.scene_file(name)
+    data = paths.read_regular_file(path, SCENE_MAX_BYTES, "scene file")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"scene file {path}: not UTF-8 (byte {exc.start}: {exc.reason})") from None
+    return parse_scene(text, path)
 
 
 class RaycastRenderer:

@@ -15,16 +15,17 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
-import contextlib
 import json
 import logging
 import math
 import os
+import re
+import select
 import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,12 @@ TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> not
 DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0}
 MAX_RATE_HZ = 1000.0
 LINES_PER_TURN = 32  # requests answered per client before the loop serves the others
+WRITE_HIGH_WATER = 256 * 1024  # unread reply bytes a client may hold before we stop reading it
+ACCEPTS_PER_TURN = 16  # connections accepted per loop turn before the loop serves the others
+REAP_INTERVAL_S = 1.0  # how often connections whose reading is paused are checked for a hang-up
+FRAMES_PER_CHUNK = 32  # frame records serialised per loop turn (each turn well under a millisecond)
+CONFIG_SET_TIMEOUT_S = 10.0  # a config.set that loads a scene runs off the loop, for at most this long
+SNAPSHOT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}\.png")
 
 
 class RawJson:
@@ -115,55 +122,45 @@ class _Subscription:
 
 
 class Connection(asyncio.Protocol):
-    """One client. Reads lines, answers requests in order, holds one pending message per topic."""
+    """One client. Answers its lines in order, one at a time, and holds one pending message per topic.
 
-    def __init__(self, server: Server):
+    It reads only while it can answer: never while its replies are unread (``paused``: the socket
+    buffer is over the high-water mark), while an asynchronous reply is being produced (``busy``), or
+    while it waits for its next turn (``scheduled``). So a client that sends and never reads costs at
+    most one reply plus the socket buffer, however much it sends.
+    """
+
+    def __init__(self, server: Server, peer: tuple[int, int, int], sock: socket.socket | None):
         self.server = server
+        self.peer = peer
+        self.sock = sock  # the accepted socket, polled for a hang-up while reading is paused
         self.transport: asyncio.Transport | None = None
         self.buf = bytearray()
-        self.paused = False  # its socket buffer is full (pause_writing)
-        self.fair_paused = False  # reading paused to give other clients a turn
-        self.yielding = False  # a _process continuation is scheduled
+        self.paused = False
+        self.busy = False
+        self.scheduled = False
+        self.reading = True
+        self.eof = False
         self.closing = False
         self.pending: dict[str, tuple[bytes, _Subscription]] = {}  # topic -> newest undelivered message
         self.subs: dict[str, _Subscription] = {}
-        self.peer: tuple[int, int, int] | None = None
 
     # asyncio.Protocol ---------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
-        sock = transport.get_extra_info("socket")
-        try:
-            self.peer = peer_credentials(sock)
-        except OSError as exc:
-            self._refuse(PERMISSION_DENIED, f"cannot read peer credentials: {exc}")
-            return
-        if self.peer[1] != os.getuid():
-            self.server.faults(
-                "foreign_uid", f"refused a connection from uid {self.peer[1]} (pid {self.peer[0]})"
-            )
-            self._refuse(PERMISSION_DENIED, "permission denied: riftd serves only its own user")
-            return
-        if len(self.server.connections) >= self.server.max_clients:
-            self.server.faults("too_many_clients", f"refused a client: {self.server.max_clients} connected")
-            self._refuse(TOO_MANY_CLIENTS, f"too many clients ({self.server.max_clients})")
-            return
-        self.server.connections.add(self)
-        transport.set_write_buffer_limits(high=256 * 1024)  # type: ignore[attr-defined]
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        transport.set_write_buffer_limits(high=WRITE_HIGH_WATER)
+        if self.closing:  # hung up (reaped) before the transport existed
+            transport.abort()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.closing = True
-        self.server.connections.discard(self)
-        for sub in self.subs.values():
-            self.server.subscriptions.discard(sub)
-        self.subs.clear()
+        self.server.forget(self)
         self.pending.clear()
 
     def pause_writing(self) -> None:
-        # The client is not reading. Stop reading its requests too (their replies would pile up).
         self.paused = True
-        if self.transport is not None and not self.closing:
-            self.transport.pause_reading()
+        self._update_reading()
 
     def resume_writing(self) -> None:
         self.paused = False
@@ -173,60 +170,86 @@ class Connection(asyncio.Protocol):
         for data, sub in pending.values():
             self.transport.write(data)
             sub.delivered += 1
-        if not self.paused and not self.fair_paused:
-            self.transport.resume_reading()
+        self._process()
 
     def data_received(self, data: bytes) -> None:
         if self.closing:
             return
         self.buf += data
-        if not self.yielding:
+        if not self.scheduled:
             self._process()
+
+    def eof_received(self) -> bool:
+        """The client finished sending: answer what it sent (a last line may lack its newline),
+        then close. True keeps the transport open until then."""
+        self.eof = True
+        if not self.scheduled:
+            self._process()
+        return True
+
+    # ------------------------------------------------------------------------
+    def _ready(self) -> bool:
+        return not (self.closing or self.paused or self.busy)
 
     def _process(self) -> None:
         """Answer the complete lines in the buffer, at most LINES_PER_TURN before letting the other
         clients have the loop (a client pipelining thousands of requests cannot hog it)."""
-        self.yielding = False
+        self.scheduled = False
         limit = self.server.max_line_bytes
         for _ in range(LINES_PER_TURN):
-            if self.closing:
-                return
+            if not self._ready():
+                break
             nl = self.buf.find(b"\n")
             if nl < 0:
                 if len(self.buf) > limit:
                     self._too_long()
-                elif self.fair_paused and not self.paused:
-                    self.fair_paused = False
-                    self.transport.resume_reading()  # type: ignore[union-attr]
-                return
+                    return
+                if self.eof:
+                    self._finish_eof()
+                break
             if nl > limit:
                 self._too_long()
                 return
             line = bytes(self.buf[:nl])
             del self.buf[: nl + 1]
             self._handle_line(line)
-        if not self.closing:  # more may be waiting: continue on the next loop turn
-            if not self.fair_paused:
-                self.fair_paused = True
-                self.transport.pause_reading()  # type: ignore[union-attr]
-            self.yielding = True
-            self.server.loop.call_soon(self._process)
+        else:
+            if self._ready():  # the turn is used up: continue after the other clients
+                self.scheduled = True
+                self.server.loop.call_soon(self._process)
+        self._update_reading()
 
-    def eof_received(self) -> bool | None:
-        """The client finished sending: answer what it sent (a last line may lack its newline)."""
-        while not self.closing and b"\n" in self.buf:
-            self._process()
-        if self.buf.strip() and not self.closing:
-            line, self.buf = bytes(self.buf), bytearray()
+    def _finish_eof(self) -> None:
+        line, self.buf = bytes(self.buf), bytearray()
+        if line.strip():
             self._handle_line(line)
-        return False
+        if not self.busy and not self.closing and self.transport is not None:
+            self.closing = True
+            self.transport.close()  # after the buffered replies are written
 
-    # ------------------------------------------------------------------------
+    def _update_reading(self) -> None:
+        if self.transport is None or self.closing or self.eof:
+            return
+        want = self._ready() and not self.scheduled
+        if want != self.reading:
+            self.reading = want
+            if want:
+                self.transport.resume_reading()
+            else:
+                self.transport.pause_reading()
+
+    def hang_up(self) -> None:
+        """The peer is gone (found by the reaper while reading was paused): drop it now."""
+        self.closing = True
+        self.server.forget(self)
+        if self.transport is not None:
+            self.transport.abort()
+
     def _refuse(self, code: int, message: str) -> None:
         self.closing = True
-        assert self.transport is not None
-        self.transport.write(_dumps(_error(None, code, message)))
-        self.transport.close()
+        if self.transport is not None:
+            self.transport.write(_dumps(_error(None, code, message)))
+            self.transport.close()
 
     def _too_long(self) -> None:
         self.server.faults("line_too_long", "a client sent a line over the limit; disconnected")
@@ -261,44 +284,144 @@ class Connection(asyncio.Protocol):
         if not line.strip():
             return
         try:
-            req = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            req = parse_line(line)
+        except ValueError as exc:
             self.server.faults("parse_error", "a client sent a line that is not UTF-8 JSON", logging.INFO)
             self.send(_dumps(_error(None, PARSE_ERROR, f"parse error: {exc}")))
             return
         if isinstance(req, list):
+            limit = self.server.max_batch
             if not req:
                 self.send(_dumps(_error(None, INVALID_REQUEST, "invalid request: empty batch")))
-                return
-            self.server.loop.create_task(self._batch(req))
+            elif len(req) > limit:
+                self.server.faults("batch_too_long", f"refused a batch of {len(req)} requests", logging.INFO)
+                self.send(
+                    _dumps(
+                        _error(
+                            None,
+                            INVALID_REQUEST,
+                            f"invalid request: a batch of {len(req)} requests is over the limit of {limit} "
+                            "([server] max_batch); send fewer per batch",
+                            {"limit": limit, "max_batch": limit},
+                        )
+                    )
+                )
+            else:
+                self._start(self._batch(req))
             return
         result = self.server.dispatch(self, req)
         if asyncio.iscoroutine(result):
-            self.server.loop.create_task(self._finish(result))
+            self._start(self._finish(result))
         elif isinstance(result, bytes):
             self.send(result)
         elif result is not None:
             self.send(_dumps(result))
 
+    def _start(self, coro: Coroutine[Any, Any, None]) -> None:
+        """Run an asynchronous reply; this connection answers nothing else until it is sent."""
+        self.busy = True
+        task = self.server.loop.create_task(coro)
+        task.add_done_callback(self._done)
+
+    def _done(self, task: asyncio.Task[None]) -> None:
+        self.busy = False
+        if not task.cancelled() and task.exception() is not None:
+            self.server.faults("reply_failed", f"a reply failed: {task.exception()!r}", logging.ERROR)
+        if not self.closing and not self.scheduled:
+            self._process()
+
     async def _finish(self, coro: Any) -> None:
         reply = await coro
-        if reply is not None:
+        if isinstance(reply, bytes):
+            self.send(reply)
+        elif reply is not None:
             self.send(_dumps(reply))
 
     async def _batch(self, reqs: list[Any]) -> None:
-        replies = []
-        for i, r in enumerate(reqs):
-            if i and i % LINES_PER_TURN == 0:
-                await asyncio.sleep(0)  # let the other clients in
+        """Each element is answered and serialised on its own loop turn (the other clients go in
+        between); the batch's reply stays under [server] max_reply_bytes: elements past it get an
+        error instead of their result."""
+        parts: list[bytes] = []
+        total, budget = 2, self.server.max_reply_bytes
+        for r in reqs:
             out = self.server.dispatch(self, r)
             if asyncio.iscoroutine(out):
                 out = await out
-            if isinstance(out, bytes):
-                out = json.loads(out)
-            if out is not None:
-                replies.append(out)
-        if replies:
-            self.send(_dumps(replies))
+            else:
+                await asyncio.sleep(0)
+            if self.closing:
+                return
+            if out is None:
+                continue
+            data = (out if isinstance(out, bytes) else _dumps(out)).rstrip(b"\n")
+            if total + len(data) + 1 > budget:
+                data = _dumps(_reply_too_large(_request_id(r), total + len(data) + 1, budget)).rstrip(b"\n")
+            total += len(data) + 1
+            parts.append(data)
+        if parts:
+            self.send(b"[" + b",".join(parts) + b"]\n")
+
+
+def parse_line(line: bytes) -> Any:
+    """One request line -> a JSON value; ValueError says what is wrong. Strict JSON: no NaN or
+    Infinity (a reply echoing such an id would not be JSON), bounded nesting, bounded integers."""
+    try:
+        return json.loads(line.decode("utf-8"), parse_constant=_no_constant)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 (byte {exc.start}: {exc.reason})") from None
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    except ValueError as exc:  # JSONDecodeError, and int() refusing a number of thousands of digits
+        raise ValueError(str(exc)) from None
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _request_id(req: Any) -> Any:
+    id_ = req.get("id") if isinstance(req, dict) else None
+    return id_ if _valid_id(id_) else None
+
+
+def _valid_id(id_: Any) -> bool:
+    return id_ is None or (isinstance(id_, str | int | float) and not isinstance(id_, bool))
+
+
+def _reply_too_large(id_: Any, size: int, budget: int) -> dict[str, Any]:
+    return _error(
+        id_,
+        INVALID_PARAMS,
+        f"invalid params: the reply would be {size} bytes, over the limit of {budget} "
+        "([server] max_reply_bytes); ask for less (e.g. a smaller frames last, fewer per batch)",
+        {"limit": budget, "size": size},
+    )
+
+
+def _refuse_raw(sock: socket.socket, code: int, message: str) -> None:
+    """Answer a connection that is not admitted with one error line and close it, without the cost
+    of a transport (this path runs for every refused connect, so it stays cheap)."""
+    try:
+        sock.setblocking(False)
+        sock.send(_dumps(_error(None, code, message)))
+    except OSError:
+        pass
+    sock.close()
+
+
+class _ConnectRate:
+    """Token bucket per uid: at most ``rate_hz`` new connections per second, bursts of ``burst``."""
+
+    def __init__(self, rate_hz: float, burst: float):
+        self.rate, self.burst = rate_hz, burst
+        self.buckets: dict[int, tuple[float, float]] = {}  # uid -> (tokens, time)
+
+    def allow(self, uid: int, now: float) -> bool:
+        tokens, then = self.buckets.get(uid, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - then) * self.rate)
+        ok = tokens >= 1.0
+        self.buckets[uid] = (tokens - 1.0 if ok else tokens, now)
+        return ok
 
 
 # ----------------------------------------------------------------------------- the server
@@ -317,6 +440,7 @@ class Server:
         max_line_bytes: int | None = None,
         status_rate_hz: float | None = None,
         snapshot_dir: Path | None = None,
+        insecure_socket_dir: bool | None = None,
     ):
         cfg = pipeline.config
         self.pipeline = pipeline
@@ -326,7 +450,14 @@ class Server:
         self.max_clients = max_clients or cfg["server.max_clients"]
         self.max_line_bytes = max_line_bytes or cfg["server.max_line_bytes"]
         self.status_rate_hz = status_rate_hz or cfg["server.status_rate_hz"]
+        self.insecure_socket_dir = (
+            cfg["server.insecure_socket_dir"] if insecure_socket_dir is None else insecure_socket_dir
+        )
         self.snapshot_dir = Path(snapshot_dir) if snapshot_dir else _snapshot_dir(cfg["render.snapshot_dir"])
+        self.max_batch: int = cfg["server.max_batch"]
+        self.max_reply_bytes: int = cfg["server.max_reply_bytes"]
+        rate = cfg["server.connect_rate_hz"]
+        self._connect_rate = _ConnectRate(rate, max(rate, float(self.max_clients)))
         self.faults = RateLimitedLog(log)
         self.connections: set[Connection] = set()
         self.subscriptions: set[_Subscription] = set()
@@ -335,6 +466,8 @@ class Server:
         self._ready = threading.Event()
         self._stopped = asyncio.Event()
         self._timer: asyncio.Handle | None = None
+        self._reaper: asyncio.Handle | None = None
+        self._accept_resume: asyncio.Handle | None = None
         self._pose_cache: tuple[dict, bytes] | None = None
         self._started = time.monotonic()
         self.requests = 0
@@ -361,7 +494,7 @@ class Server:
         if self._listen_sock is None:
             if self.socket_path is None:
                 self.socket_path = paths.default_socket()
-            self._owned_path = SocketPath(self.socket_path)
+            self._owned_path = SocketPath(self.socket_path, insecure=self.insecure_socket_dir)
             self._listen_sock = self._owned_path.bind()
         self._thread = threading.Thread(target=self._run, name="riftd-server", daemon=True)
         self._thread.start()
@@ -375,18 +508,115 @@ class Server:
             self.loop.close()
 
     async def _main(self) -> None:
-        srv = await self.loop.create_unix_server(lambda: Connection(self), sock=self._listen_sock)
+        assert self._listen_sock is not None
+        self._listen_sock.setblocking(False)
+        self.loop.add_reader(self._listen_sock.fileno(), self._accept)
+        self._reaper = self.loop.call_later(REAP_INTERVAL_S, self._reap_tick)
         self._ready.set()
         log.info("serving", extra={"fields": {"socket": str(self.socket_path or "systemd fd 3")}})
         await self._stopped.wait()
-        if self._timer is not None:
-            self._timer.cancel()
-        srv.close()
+        for handle in (self._timer, self._reaper, self._accept_resume):
+            if handle is not None:
+                handle.cancel()
+        self.loop.remove_reader(self._listen_sock.fileno())
         for c in list(self.connections):
+            c.closing = True
             if c.transport is not None:
                 c.transport.close()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(srv.wait_closed(), 1.0)
+        deadline = self.loop.time() + 1.0
+        while self.connections and self.loop.time() < deadline:
+            await asyncio.sleep(0.01)
+
+    # admission -------------------------------------------------------------------
+    def _accept(self) -> None:
+        """Accept up to ACCEPTS_PER_TURN connections; refuse the ones not admitted before any
+        transport exists (a connect/close storm must not cost the other clients their turns)."""
+        assert self._listen_sock is not None
+        for _ in range(ACCEPTS_PER_TURN):
+            try:
+                sock, _addr = self._listen_sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # EMFILE, ENFILE, ENOBUFS: out of descriptors or memory for now
+                self.faults("accept_failed", f"accept failed: {exc.strerror or exc}; pausing accepts 100 ms")
+                self._pause_accepting(0.1)
+                return
+            self._admit(sock)
+
+    def _pause_accepting(self, seconds: float) -> None:
+        assert self._listen_sock is not None
+        fd = self._listen_sock.fileno()
+        self.loop.remove_reader(fd)
+
+        def resume() -> None:
+            self._accept_resume = None
+            self.loop.add_reader(fd, self._accept)
+
+        self._accept_resume = self.loop.call_later(seconds, resume)
+
+    def _admit(self, sock: socket.socket) -> None:
+        try:
+            peer = peer_credentials(sock)
+        except OSError as exc:
+            _refuse_raw(sock, PERMISSION_DENIED, f"cannot read peer credentials: {exc}")
+            return
+        pid, uid, _gid = peer
+        if uid != os.getuid():
+            self.faults("foreign_uid", f"refused a connection from uid {uid} (pid {pid})")
+            _refuse_raw(sock, PERMISSION_DENIED, "permission denied: riftd serves only its own user")
+            return
+        if not self._connect_rate.allow(uid, self.loop.time()):
+            rate = self._connect_rate.rate
+            self.faults("connect_rate", f"refused a connection from uid {uid}: over {rate:g} connects/s")
+            _refuse_raw(
+                sock,
+                TOO_MANY_CLIENTS,
+                f"too many new connections: over {rate:g} per second from uid {uid} "
+                "([server] connect_rate_hz); keep one connection open, or retry later",
+            )
+            return
+        if len(self.connections) >= self.max_clients:
+            self.reap()
+        if len(self.connections) >= self.max_clients:
+            self.faults("too_many_clients", f"refused a client: {self.max_clients} connected")
+            _refuse_raw(sock, TOO_MANY_CLIENTS, f"too many clients ({self.max_clients})")
+            return
+        conn = Connection(self, peer, sock)
+        self.connections.add(conn)
+        self.loop.create_task(self._attach(conn, sock))
+
+    async def _attach(self, conn: Connection, sock: socket.socket) -> None:
+        try:
+            await self.loop.connect_accepted_socket(lambda: conn, sock)
+        except OSError as exc:
+            self.forget(conn)
+            sock.close()
+            self.faults("attach_failed", f"could not set up a connection: {exc}")
+
+    def forget(self, conn: Connection) -> None:
+        self.connections.discard(conn)
+        for sub in conn.subs.values():
+            self.subscriptions.discard(sub)
+        conn.subs.clear()
+
+    def reap(self) -> int:
+        """Drop connections whose peer has closed. A connection whose reading is paused (its replies
+        unread, or waiting for its turn) would otherwise not notice, and keep its max_clients seat."""
+        poller = select.poll()
+        by_fd: dict[int, Connection] = {}
+        for c in self.connections:
+            fd = c.sock.fileno() if c.sock is not None else -1
+            if fd >= 0 and not c.closing:
+                poller.register(fd, select.POLLHUP | select.POLLERR)  # POLLHUP: both directions closed
+                by_fd[fd] = c
+        gone = [by_fd[fd] for fd, _ev in poller.poll(0) if fd in by_fd]
+        for c in gone:
+            c.hang_up()
+        return len(gone)
+
+    def _reap_tick(self) -> None:
+        self.reap()
+        self._reaper = self.loop.call_later(REAP_INTERVAL_S, self._reap_tick)
 
     def stop(self) -> None:
         """Stop serving, close clients, remove the socket and the lock (not a systemd-owned socket)."""
@@ -394,6 +624,8 @@ class Server:
             self.loop.call_soon_threadsafe(self._stopped.set)
             self._thread.join(5)
         if self._owned_path is not None:
+            if self._listen_sock is not None:
+                self._listen_sock.close()
             self._owned_path.release()
             self._owned_path = None
 
@@ -405,9 +637,11 @@ class Server:
             return _error(None, INVALID_REQUEST, "invalid request: expected a JSON object")
         id_ = req.get("id")
         is_notification = "id" not in req
+        if not _valid_id(id_):
+            return _error(None, INVALID_REQUEST, "invalid request: id must be a string, a number or null")
         if req.get("jsonrpc") != "2.0" or not isinstance(req.get("method"), str):
             return _error(
-                id_ if isinstance(id_, str | int) else None,
+                id_,
                 INVALID_REQUEST,
                 'invalid request: needs "jsonrpc": "2.0" and a string "method"',
             )
@@ -437,7 +671,7 @@ class Server:
         except RpcError as exc:
             return None if is_notification else _error(id_, exc.code, exc.message, exc.data)
         except Exception as exc:
-            log.exception("handler %s failed", req["method"])
+            self.faults("handler_failed", f"handler {req['method']} failed", logging.ERROR, exc_info=exc)
             return None if is_notification else _error(id_, INTERNAL_ERROR, f"internal error: {exc!r}")
         if asyncio.iscoroutine(result):
             return self._await_reply(id_, is_notification, result)
@@ -454,7 +688,11 @@ class Server:
             return None if is_notification else _error(id_, exc.code, exc.message, exc.data)
         except Exception as exc:
             return None if is_notification else _error(id_, SERVER_ERROR, str(exc))
-        return None if is_notification else {"jsonrpc": "2.0", "id": id_, "result": result}
+        if is_notification:
+            return None
+        if isinstance(result, RawJson):
+            return b'{"jsonrpc":"2.0","id":%s,"result":%s}\n' % (json.dumps(id_).encode(), result.data)
+        return {"jsonrpc": "2.0", "id": id_, "result": result}
 
     # methods ---------------------------------------------------------------------
     def m_version(self, conn: Connection, params: dict) -> dict:
@@ -471,12 +709,10 @@ class Server:
         st["socket"] = str(self.socket_path) if self.socket_path else "systemd"
         return st
 
-    def m_pose(self, conn: Connection, params: dict) -> dict:
+    def m_pose(self, conn: Connection, params: dict) -> dict | RawJson:
         _only(params, {"at"})
-        at = params.get("at")
-        if at is not None and (
-            isinstance(at, bool) or not isinstance(at, int | float) or not math.isfinite(at)
-        ):
+        at = _finite(params.get("at"))
+        if at is _INVALID:
             raise RpcError(INVALID_PARAMS, "invalid params: at must be a finite number (device seconds)")
         try:
             pose = self.pipeline.pose(at)
@@ -497,12 +733,30 @@ class Server:
         _no_params(params)
         return self.pipeline.stats()
 
-    def m_frames(self, conn: Connection, params: dict) -> list:
+    async def m_frames(self, conn: Connection, params: dict) -> RawJson:
+        """Serialised FRAMES_PER_CHUNK records per loop turn, so a large ``last`` never holds the
+        loop; the reply is bounded by [server] max_reply_bytes."""
         _only(params, {"last"})
         n = params.get("last", 10)
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise RpcError(INVALID_PARAMS, "invalid params: last must be a non-negative integer")
-        return self.pipeline.recent_frames(n)
+        frames = self.pipeline.recent_frames(min(n, 1 << 20))
+        parts: list[bytes] = []
+        size, budget = 2, self.max_reply_bytes - 64  # 64: room for the envelope
+        for i in range(0, len(frames), FRAMES_PER_CHUNK):
+            if i:
+                await asyncio.sleep(0)
+            chunk = _dumps(frames[i : i + FRAMES_PER_CHUNK])[1:-2]  # the elements, without [ ] and newline
+            size += len(chunk) + 1
+            if size > budget:
+                raise RpcError(
+                    INVALID_PARAMS,
+                    f"invalid params: {len(frames)} frames would take over {budget} bytes "
+                    f"([server] max_reply_bytes); ask for fewer (about {max(1, i)} fit)",
+                    {"limit": self.max_reply_bytes},
+                )
+            parts.append(chunk)
+        return RawJson(b"[" + b",".join(parts) + b"]")
 
     def m_config_get(self, conn: Connection, params: dict) -> Any:
         _only(params, {"key"})
@@ -516,11 +770,18 @@ class Server:
                 INVALID_PARAMS, f"invalid params: {exc}", {"key": exc.key, "reason": exc.reason}
             ) from None
 
-    def m_config_set(self, conn: Connection, params: dict) -> dict:
+    async def m_config_set(self, conn: Connection, params: dict) -> dict:
+        """Runs on a worker thread: a change of scene reads and parses a file, which must not hold
+        the loop (the file itself is checked before it is opened: render_stage.read_scene_text)."""
         if not params:
             raise RpcError(INVALID_PARAMS, 'invalid params: nothing to set (e.g. {"render.mode": "full"})')
+        work = self.loop.run_in_executor(None, self.pipeline.set_config, params)
         try:
-            changed = self.pipeline.set_config(params)
+            changed = await asyncio.wait_for(work, CONFIG_SET_TIMEOUT_S)
+        except TimeoutError:
+            raise RpcError(
+                SERVER_ERROR, f"config.set took over {CONFIG_SET_TIMEOUT_S:g} s; not applied"
+            ) from None
         except ConfigError as exc:
             raise RpcError(
                 INVALID_PARAMS,
@@ -537,13 +798,24 @@ class Server:
         return {"recentered": True, "t": self.pipeline.pose_snapshot["t"]}
 
     async def m_snapshot(self, conn: Connection, params: dict) -> dict:
-        _only(params, {"path"})
+        """Snapshots go to one directory, fixed at start; a client names a file in it, never a path."""
+        _only(params, {"name"})
         frame = self.pipeline.last_frame()
         index = frame["index"] if frame else 0
-        path = params.get("path")
-        if path is not None and not isinstance(path, str):
-            raise RpcError(INVALID_PARAMS, "invalid params: path must be a string")
-        target = Path(path) if path else self.snapshot_dir / f"snapshot_{int(time.time())}_{index:06d}.png"
+        name = params.get("name")
+        if name is not None and (not isinstance(name, str) or not SNAPSHOT_NAME.fullmatch(name)):
+            raise RpcError(
+                INVALID_PARAMS,
+                "invalid params: name must be a file name ending in .png (letters, digits, . _ -), "
+                "not a path: snapshots are written to the snapshot directory set at start "
+                "([render] snapshot_dir)",
+                {"snapshot_dir": str(self.snapshot_dir)},
+            )
+        try:
+            paths.private_dir(self.snapshot_dir)
+        except paths.UnsafePathError as exc:
+            raise RpcError(SERVER_ERROR, f"cannot write snapshots: {exc}") from None
+        target = self.snapshot_dir / (name or f"snapshot_{int(time.time())}_{index:06d}.png")
         fut = self.pipeline.request_snapshot(target)
         try:
             written = await asyncio.wait_for(asyncio.wrap_future(fut), 30.0)
@@ -556,10 +828,11 @@ class Server:
     def m_subscribe(self, conn: Connection, params: dict) -> dict:
         _only(params, {"topic", "rate_hz"})
         topic = params.get("topic")
-        if topic not in TOPICS:
+        if not isinstance(topic, str) or topic not in TOPICS:
             raise RpcError(INVALID_PARAMS, f"invalid params: topic must be one of {sorted(TOPICS)}")
         rate = params.get("rate_hz", DEFAULT_RATE_HZ[topic] if topic != "status" else self.status_rate_hz)
-        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate <= MAX_RATE_HZ:
+        rate = _finite(rate)
+        if rate is _INVALID or rate is None or not 0 < rate <= MAX_RATE_HZ:
             raise RpcError(INVALID_PARAMS, f"invalid params: rate_hz must be in (0, {MAX_RATE_HZ:g}]")
         old = conn.subs.pop(topic, None)
         if old is not None:
@@ -577,7 +850,7 @@ class Server:
         if sub is None:
             raise RpcError(INVALID_PARAMS, f"invalid params: not subscribed to {topic!r}")
         self.subscriptions.discard(sub)
-        conn.pending.pop(topic, None)
+        conn.pending.pop(sub.topic, None)
         return {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
 
     # notifications ---------------------------------------------------------------
@@ -624,6 +897,23 @@ class Server:
             return frame["index"], _dumps({"jsonrpc": "2.0", "method": "frame", "params": frame})
         status = self._status()
         return None, _dumps({"jsonrpc": "2.0", "method": "status", "params": status})
+
+
+_INVALID: Any = object()
+
+
+def _finite(v: Any) -> Any:
+    """``v`` as a finite float, None if absent, or _INVALID (bools, strings, NaN, and integers too
+    large for a float, which ``math.isfinite`` would answer with OverflowError)."""
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return _INVALID
+    try:
+        f = float(v)
+    except OverflowError:
+        return _INVALID
+    return f if math.isfinite(f) else _INVALID
 
 
 def _no_params(params: dict) -> None:

@@ -33,6 +33,12 @@ def add_config_flags(p: Any) -> None:
     p.add_argument(
         "--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
     )
+    p.add_argument(
+        "--insecure-socket-dir",
+        action="store_true",
+        default=None,
+        help="serve even if the socket's directory is writable by other users (they could replace the socket)",
+    )
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
@@ -54,6 +60,7 @@ def load_config(args: Any) -> Config:
         "render.scene": args.scene,
         "tracking.mode": args.tracking,
         "server.socket": args.socket,
+        "server.insecure_socket_dir": getattr(args, "insecure_socket_dir", None),
     }
     try:
         return Config.load(args.config, overrides)

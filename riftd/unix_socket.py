@@ -21,6 +21,15 @@ from riftd import paths
 log = logging.getLogger("riftd.server")
 
 
+def listen_backlog() -> int:
+    """The kernel's ceiling for a listen backlog (net.core.somaxconn), so a burst of connects waits
+    in the queue instead of failing with EAGAIN."""
+    try:
+        return max(socket.SOMAXCONN, int(Path("/proc/sys/net/core/somaxconn").read_text()))
+    except (OSError, ValueError):
+        return socket.SOMAXCONN
+
+
 class ServerError(RuntimeError):
     """Cannot serve (socket in use, path not a socket, ...): the message says what to do."""
 
@@ -65,35 +74,63 @@ def sd_notify(message: str) -> bool:
 class SocketPath:
     """Owns a socket path: the 0700 directory, the instance lock, the 0600 socket, and cleanup."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, insecure: bool = False):
+        """``insecure``: serve even in a directory other users can write (``--insecure-socket-dir``)."""
         self.path = Path(path)
+        self.insecure = insecure
         self.lock_path = self.path.with_name(self.path.name + ".lock")
         self._lock_fd: int | None = None
         self._inode: tuple[int, int] | None = None
 
     def _prepare_dir(self) -> None:
+        """The socket's directory must be one only this user can write (else another user could swap
+        the socket for theirs): riftd's own runtime directory is created or tightened to 0700; any other
+        directory is refused if it is a symlink, another user's, or writable by others (unless the user
+        accepted that with ``insecure``)."""
         d = self.path.parent
-        if not d.exists():
-            d.mkdir(parents=True, mode=0o700)
-            os.chmod(d, 0o700)  # mkdir's mode is filtered by the umask
-            return
-        st = d.stat()
-        if d == paths.runtime_dir() and st.st_uid != os.getuid():
-            # e.g. a /tmp/riftd-<uid> fallback made by someone else: they could swap our socket for theirs
-            raise ServerError(f"{d} belongs to uid {st.st_uid}, not to you; remove it or set XDG_RUNTIME_DIR")
-        if st.st_uid == os.getuid() and st.st_mode & 0o077 and d == paths.runtime_dir():
-            os.chmod(d, 0o700)
-        elif st.st_mode & 0o077:
+        own = d == paths.runtime_dir()
+        try:
+            paths.private_dir(d, fix_mode=own, insecure=self.insecure)
+        except paths.UnsafePathError as exc:
+            raise ServerError(f"refusing the socket directory: {exc}") from None
+        if self.insecure and os.lstat(d).st_mode & 0o022:
             log.warning(
-                "socket directory %s is mode %o (not 0700); the socket itself is 0600 and other "
-                "users are refused by uid",
+                "serving in %s, which other users can write (--insecure-socket-dir): they could replace "
+                "the socket",
                 d,
-                stat.S_IMODE(st.st_mode),
             )
+
+    def _open_lock(self) -> int:
+        """Open (or create) the lock file without following a planted link, and only if it is our own
+        regular file: opening it truncates it, which must never reach some other file."""
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+        try:
+            fd = os.open(self.lock_path, flags, 0o600)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise ServerError(
+                    f"{self.lock_path} is a symbolic link; refusing to open it (remove it)"
+                ) from None
+            raise ServerError(f"cannot open the lock {self.lock_path}: {exc.strerror}") from None
+        st = os.fstat(fd)
+        problem = (
+            "is not a regular file"
+            if not stat.S_ISREG(st.st_mode)
+            else f"belongs to uid {st.st_uid}"
+            if st.st_uid != os.getuid()
+            else "has other hard links"
+            if st.st_nlink != 1
+            else None
+        )
+        if problem:
+            os.close(fd)
+            raise ServerError(f"{self.lock_path} {problem}; refusing to use it as riftd's lock (remove it)")
+        os.set_blocking(fd, True)
+        return fd
 
     def bind(self) -> socket.socket:
         self._prepare_dir()
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        fd = self._open_lock()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -127,7 +164,7 @@ class SocketPath:
             os.chmod(self.path, 0o600)  # before listen(): nobody can connect in between
             st = self.path.stat()
             self._inode = (st.st_dev, st.st_ino)
-            sock.listen(128)
+            sock.listen(listen_backlog())
             sock.setblocking(False)
             return sock
         except BaseException:

@@ -1,0 +1,273 @@
+"""The standing attack suite's harness: a real daemon in a child process under an address-space
+limit (so an attack that makes memory grow kills it instead of the machine), raw socket clients,
+and an in-process server over a small pipeline stand-in for the attacks that only need the API.
+
+Every wait here is a hang guard (a bounded poll or a socket timeout), never a timed assertion."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from riftd.config import Config
+
+HANG_GUARD_S = 20.0
+#: Address space for a daemon child: ample for an idle replay daemon (numpy, the tracker, one capture),
+#: far below what the amplification and bomb attacks used to take.
+DAEMON_AS_BYTES = 1536 * 1024 * 1024
+#: Resident memory a daemon may reach during an attack (VmHWM), checked after it.
+DAEMON_RSS_BOUND_BYTES = 160 * 1024 * 1024
+
+
+def wait_until(pred: Any, what: str, timeout: float = HANG_GUARD_S) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+class Raw:
+    """A raw line client: send bytes, read JSON lines, each read bounded by a timeout."""
+
+    def __init__(self, path: Path, timeout: float = HANG_GUARD_S):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout)
+        self.sock.connect(str(path))
+        self.rfile = self.sock.makefile("rb")
+        self.ids = 0
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def line(self) -> bytes:
+        line = self.rfile.readline()
+        if not line:
+            raise ConnectionError("closed")
+        return line
+
+    def read(self) -> Any:
+        return json.loads(self.line())
+
+    def request(self, method: str, params: Any = None) -> Any:
+        self.ids += 1
+        req: dict[str, Any] = {"jsonrpc": "2.0", "id": self.ids, "method": method}
+        if params is not None:
+            req["params"] = params
+        self.send(json.dumps(req).encode() + b"\n")
+        while True:
+            msg = self.read()
+            if "id" in msg:
+                return msg
+
+    def close(self) -> None:
+        self.rfile.close()
+        self.sock.close()
+
+
+@pytest.fixture
+def raw():
+    opened: list[Raw] = []
+
+    def make(path: Path, timeout: float = HANG_GUARD_S) -> Raw:
+        c = Raw(path, timeout)
+        opened.append(c)
+        return c
+
+    yield make
+    for c in opened:
+        c.close()
+
+
+def _limit_child(as_bytes: int, fsize: int | None) -> Any:
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (as_bytes, as_bytes))
+        if fsize is not None:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+
+    return apply
+
+
+class Daemon:
+    """``riftd`` in a child process, stderr captured to a file."""
+
+    def __init__(
+        self, tmp: Path, args: list[str], *, as_bytes: int = DAEMON_AS_BYTES, fsize: int | None = None
+    ):
+        self.tmp = tmp
+        self.socket = tmp / "riftd" / "riftd.sock"  # the default under XDG_RUNTIME_DIR=tmp
+        self.stderr_path = tmp / "daemon.stderr"
+        env = child_env(tmp)
+        self._err = open(self.stderr_path, "wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "riftd", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=self._err,
+            env=env,
+            preexec_fn=_limit_child(as_bytes, fsize),
+        )
+
+    def wait_serving(self) -> None:
+        def up() -> bool:
+            if self.proc.poll() is not None:
+                pytest.fail(f"daemon exited {self.proc.returncode}: {self.stderr()[-2000:]}")
+            try:
+                with socket.socket(socket.AF_UNIX) as s:
+                    s.connect(str(self.socket))
+                return True
+            except OSError:
+                return False
+
+        wait_until(up, "the daemon to serve")
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def peak_rss(self) -> int:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+        raise AssertionError("no VmHWM")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = HANG_GUARD_S) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._err.close()
+        return self.proc.returncode
+
+
+def child_env(tmp: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(
+        XDG_RUNTIME_DIR=str(tmp),
+        XDG_STATE_HOME=str(tmp / "state"),
+        XDG_CONFIG_HOME=str(tmp / "config"),
+        OPENBLAS_NUM_THREADS="1",
+        OMP_NUM_THREADS="1",
+        PYTHONFAULTHANDLER="1",
+    )
+    env.pop("RIFTD_SOCKET", None)
+    return env
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    started: list[Daemon] = []
+
+    def start(*args: str, **kw: Any) -> Daemon:
+        d = Daemon(tmp_path, list(args), **kw)
+        started.append(d)
+        if "--serve" in args:
+            d.wait_serving()
+        return d
+
+    yield start
+    for d in started:
+        d.stop()
+
+
+# ----------------------------------------------------------------------------- in-process server
+
+
+class StandInPipeline:
+    """What the server reads from a pipeline, with fixed content: enough to attack the API alone."""
+
+    def __init__(self, n_frames: int = 1024, render_check: Any = None):
+        self.config = Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
+        self.frames = n_frames
+        self._frames = [
+            {
+                "index": i,
+                "t": i / 75.0,
+                "q": [1.0, 0.0, 0.0, 0.0],
+                "rays": {"primary": 1000 + i},
+                "pad": "x" * 400,
+            }
+            for i in range(n_frames)
+        ]
+        self.pose_snapshot: dict[str, Any] | None = {
+            "t": 1.0,
+            "q": [1.0, 0.0, 0.0, 0.0],
+            "angular_velocity": [0.0, 0.0, 0.0],
+            "predicted": False,
+        }
+        self.render_check = render_check
+        self.snapshots: list[Path] = []
+        self.fail_status = False
+
+    def status(self) -> dict[str, Any]:
+        if self.fail_status:
+            raise RuntimeError("status exploded")
+        return {"source": "stand-in", "state": "connected", "samples": 1, "frames": self.frames}
+
+    def state(self) -> str:
+        return "connected"
+
+    def pose(self, at: float | None = None) -> dict[str, Any] | None:
+        if at is not None and abs(at) > 1e6:
+            raise ValueError("at is too far from now")
+        return self.pose_snapshot
+
+    def stats(self) -> dict[str, Any]:
+        return {"frames": self.frames}
+
+    def recent_frames(self, n: int) -> list[dict[str, Any]]:
+        return self._frames[-n:] if n > 0 else []
+
+    def last_frame(self) -> dict[str, Any] | None:
+        return self._frames[-1] if self._frames else None
+
+    def set_config(self, params: dict[str, Any]) -> dict[str, Any]:
+        scene = params.get("render.scene")
+        if scene is not None and self.render_check is not None:
+            self.render_check(scene)
+        return self.config.set(params)
+
+    def recenter(self) -> None:
+        pass
+
+    def request_snapshot(self, path: Path) -> concurrent.futures.Future:
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self.snapshots.append(Path(path))
+        fut.set_result(str(path))
+        return fut
+
+
+@pytest.fixture
+def served(tmp_path):
+    """An in-process Server over a StandInPipeline; yields (server, socket path, pipeline)."""
+    from riftd.server import Server
+
+    made: list[Any] = []
+
+    def make(**kw: Any) -> tuple[Any, Path, StandInPipeline]:
+        pipe = kw.pop("pipeline", None) or StandInPipeline()
+        path = tmp_path / "run" / f"s{len(made)}.sock"
+        srv = Server(pipe, path, snapshot_dir=tmp_path / "snaps", **kw)
+        srv.start()
+        made.append(srv)
+        return srv, path, pipe
+
+    yield make
+    for srv in made:
+        srv.stop()

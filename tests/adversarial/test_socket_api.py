@@ -1,0 +1,290 @@
+"""Attacks on the socket API: reply amplification, pipelining without reading, malformed and edge
+JSON, connection churn. Each keeps a well-behaved client answered and memory bounded."""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+
+import pytest
+
+from riftd.client import Client
+from riftd.logs import RateLimitedLog
+
+from .conftest import DAEMON_RSS_BOUND_BYTES, HANG_GUARD_S, StandInPipeline, wait_until
+
+FRAMES_1024 = b'{"jsonrpc":"2.0","id":%d,"method":"frames","params":{"last":1024}}'
+
+
+def _not_json(name: str) -> None:
+    raise AssertionError(f"the reply contains {name}, which is not JSON")
+
+
+def _batch_line(n: int) -> bytes:
+    return b"[" + b",".join(FRAMES_1024 % i for i in range(n)) + b"]\n"
+
+
+def test_amplifying_batch_is_refused_by_length(served, raw):
+    srv, path, _ = served()
+    c = raw(path)
+    c.send(_batch_line(srv.max_batch + 1))
+    err = c.read()["error"]
+    assert err["code"] == -32600 and str(srv.max_batch) in err["message"] and "max_batch" in err["message"]
+    assert c.request("version")["result"]["protocol"] == 1  # the connection goes on
+
+
+def test_batch_reply_is_bounded_element_by_element(served, raw):
+    srv, path, _ = served()
+    srv.max_reply_bytes = 200_000
+    c = raw(path)
+    c.send(_batch_line(20))
+    replies = json.loads(c.line())
+    assert len(replies) == 20
+    assert len(json.dumps(replies)) <= srv.max_reply_bytes + 1024
+    over = [r for r in replies if "error" in r]
+    assert over and all(
+        r["error"]["code"] == -32602 and "max_reply_bytes" in r["error"]["message"] for r in over
+    )
+    assert {r["id"] for r in replies} == set(range(20))  # each error carries its element's id
+
+
+def test_large_frames_reply_names_the_limit(served, raw):
+    srv, path, _ = served()
+    srv.max_reply_bytes = 65536
+    c = raw(path)
+    err = c.request("frames", {"last": 1024})["error"]
+    assert err["code"] == -32602 and "max_reply_bytes" in err["message"]
+    assert len(c.request("frames", {"last": 10})["result"]) == 10
+
+
+def test_client_that_never_reads_does_not_stall_the_others(served, raw):
+    """Pipelining thousands of large requests without reading: the server stops reading that client
+    once its replies are unread; another client is answered meanwhile."""
+    srv, path, _ = served()
+    hog = raw(path)
+    hog.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    payload = b"".join(FRAMES_1024 % i + b"\n" for i in range(3000))
+    sent = [0]
+
+    def push() -> None:
+        hog.sock.settimeout(0.5)
+        try:
+            while sent[0] < len(payload):
+                sent[0] += hog.sock.send(payload[sent[0] : sent[0] + 65536])
+        except OSError:
+            pass  # the server stopped reading us: the point
+
+    t = threading.Thread(target=push, daemon=True)
+    t.start()
+    good = raw(path)
+    for _ in range(20):
+        assert good.request("pose")["result"]["q"] == [1.0, 0.0, 0.0, 0.0]
+    t.join(HANG_GUARD_S)
+    conn = next(c for c in srv.connections if c.peer is not None and c.transport is not None and c.paused)
+    # Held for the hog: one socket buffer of replies plus at most one reply being produced.
+    assert conn.transport.get_write_buffer_size() <= 256 * 1024 + srv.max_reply_bytes
+    assert sent[0] < len(payload)  # it could not push everything: we stopped reading it
+
+
+@pytest.mark.slow
+def test_amplification_against_the_daemon_keeps_memory_and_sensor_path(daemon, raw):
+    """The reported attack end to end: 64 KB batches of frames{last: 1024}, never read, against a
+    replaying daemon under an address-space limit; the pose keeps advancing, peak RSS stays bounded."""
+    d = daemon("replay", "--serve", "--no-render", "--loop")
+    good = raw(d.socket)
+    wait_until(lambda: "result" in good.request("pose"), "a first pose")
+    wait_until(lambda: good.request("status")["result"]["frames"] >= 300, "300 frames in the ring")
+    t0 = good.request("pose")["result"]["t"]
+    hogs = [raw(d.socket) for _ in range(3)]
+    lines = [_batch_line(860)] * 4 + [_batch_line(60)] * 20  # the reported 64 KB line, then smaller ones
+    for h in hogs:
+        h.sock.settimeout(0.2)
+        try:
+            for line in lines:
+                h.sock.sendall(line)
+        except OSError:
+            pass  # the daemon stopped reading this hog
+    wait_until(
+        lambda: good.request("pose")["result"]["t"] > t0 + 0.5, "the pose to advance during the attack"
+    )
+    assert good.request("status")["result"]["state"] in ("connected", "ended")
+    assert d.alive()
+    assert d.peak_rss() < DAEMON_RSS_BOUND_BYTES
+
+
+# ----------------------------------------------------------------------------- JSON edges
+
+
+@pytest.mark.parametrize(
+    ("line", "code"),
+    [
+        (b'{"jsonrpc":"2.0","id":1,"method":"pose","params":{"at":1' + b"0" * 400 + b"}}", -32602),
+        (b'{"jsonrpc":"2.0","id":1,"method":"subscribe","params":{"topic":[]}}', -32602),
+        (
+            b'{"jsonrpc":"2.0","id":1,"method":"subscribe","params":{"topic":"pose","rate_hz":1'
+            + b"0" * 400
+            + b"}}",
+            -32602,
+        ),
+        (b'{"jsonrpc":"2.0","id":1,"method":"unsubscribe","params":{"topic":{}}}', -32602),
+        (b'{"jsonrpc":"2.0","id":NaN,"method":"version"}', -32700),
+        (b'{"jsonrpc":"2.0","id":Infinity,"method":"version"}', -32700),
+        (b'{"jsonrpc":"2.0","id":' + b"7" * 5000 + b',"method":"version"}', -32700),
+        (b"[" * 20000 + b"]" * 20000, -32700),
+        (b'{"a":' * 5000 + b"1" + b"}" * 5000, -32700),
+        (b"\xff\xfe{}", -32700),
+        (b'{"jsonrpc":"2.0","id":[1],"method":"version"}', -32600),
+        (b'{"jsonrpc":"2.0","id":true,"method":"version"}', -32600),
+    ],
+    ids=[
+        "pose-at-400-digits",
+        "subscribe-topic-list",
+        "subscribe-rate-400-digits",
+        "unsubscribe-topic-object",
+        "nan-id",
+        "infinity-id",
+        "5000-digit-id",
+        "nested-arrays",
+        "nested-objects",
+        "not-utf8",
+        "list-id",
+        "bool-id",
+    ],
+)
+def test_edge_json_gets_a_clear_error_and_the_connection_stays(served, raw, line, code):
+    _, path, _ = served()
+    c = raw(path)
+    c.send(line + b"\n")
+    reply_line = c.line()
+    reply = json.loads(reply_line, parse_constant=_not_json)  # strict: the reply itself is JSON
+    assert reply["error"]["code"] == code, reply
+    assert c.request("version")["result"]["protocol"] == 1
+
+
+def test_handler_tracebacks_are_rate_limited(served, raw, caplog):
+    pipe = StandInPipeline()
+    pipe.fail_status = True
+    srv, path, _ = served(pipeline=pipe)
+    c = raw(path)
+    with caplog.at_level(logging.ERROR, logger="riftd.server"):
+        for i in range(300):
+            c.send(b'{"jsonrpc":"2.0","id":%d,"method":"status"}\n' % i)
+        codes = [c.read()["error"]["code"] for _ in range(300)]
+    assert codes == [-32603] * 300
+    with_tb = [r for r in caplog.records if r.exc_info]
+    assert 1 <= len(with_tb) <= 2
+    assert srv.faults.counts["handler_failed"] == 300  # every one counted
+
+
+def test_rate_limited_log_attaches_one_traceback_per_interval():
+    records: list[logging.LogRecord] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    logger = logging.getLogger("riftd.test.ratelimit")
+    logger.addHandler(Keep())
+    logger.propagate = False
+    now = [0.0]
+    faults = RateLimitedLog(logger, interval_s=5.0, clock=lambda: now[0])
+    for i in range(1000):
+        now[0] = i * 0.001
+        faults("boom", "it failed", logging.ERROR, exc_info=RuntimeError("x"))
+    assert len(records) == 1 and records[0].exc_info is not None
+    now[0] = 10.0
+    faults("boom", "it failed", logging.ERROR, exc_info=RuntimeError("x"))
+    assert len(records) == 2 and "999 more" in records[1].getMessage()
+
+
+# ----------------------------------------------------------------------------- churn
+
+
+def test_connection_churn_keeps_clients_served_and_seats_free(served, raw):
+    srv, path, _ = served(max_clients=32)
+    good = raw(path)
+    stop = threading.Event()
+    churned = [0]
+
+    def churn() -> None:
+        while not stop.is_set():
+            s = socket.socket(socket.AF_UNIX)
+            s.setblocking(False)
+            try:
+                s.connect(str(path))
+            except OSError:
+                pass
+            s.close()
+            churned[0] += 1
+
+    threads = [threading.Thread(target=churn, daemon=True) for _ in range(2)]
+    for t in threads:
+        t.start()
+    try:
+        wait_until(lambda: churned[0] > 2000, "churn")
+        for _ in range(10):
+            assert good.request("pose")["result"]["t"] == 1.0
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(HANG_GUARD_S)
+    assert srv.faults.counts.get("connect_rate", 0) > 0  # the churn was throttled, not served
+    assert good.request("version")["result"]["protocol"] == 1
+
+
+def test_vanished_clients_give_their_seats_back(served):
+    """Clients that stall (replies unread, so their reading is paused) and then vanish must not keep
+    their max_clients seats: the next clients are all admitted."""
+    srv, path, _ = served(max_clients=32)
+    for _ in range(32):
+        s = socket.socket(socket.AF_UNIX)
+        s.connect(str(path))
+        s.sendall(b"".join(FRAMES_1024 % i + b"\n" for i in range(40)))
+        s.close()
+    wait_until(lambda: not srv.connections, "closed connections to be reaped")
+    clients = [Client(path) for _ in range(32)]
+    try:
+        assert all(c.call("version")["protocol"] == 1 for c in clients)
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_client_retries_a_full_listen_queue(tmp_path):
+    """EAGAIN from connect (the server's backlog is full) is retried with backoff until the server
+    accepts, instead of failing at once."""
+    path = tmp_path / "q.sock"
+    lsock = socket.socket(socket.AF_UNIX)
+    lsock.bind(str(path))
+    lsock.listen(0)
+    fillers = []
+    for _ in range(8):  # fill the queue until connect says EAGAIN
+        s = socket.socket(socket.AF_UNIX)
+        s.setblocking(False)
+        try:
+            s.connect(str(path))
+        except BlockingIOError:
+            s.close()
+            break
+        fillers.append(s)
+    else:
+        pytest.skip("could not fill the listen queue on this kernel")
+
+    def drain() -> None:
+        time.sleep(0.3)
+        for _ in range(len(fillers) + 1):
+            conn, _ = lsock.accept()
+            conn.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"protocol":1}}\n')
+
+    t = threading.Thread(target=drain, daemon=True)
+    t.start()
+    c = Client(path, timeout=HANG_GUARD_S)
+    assert c.call("version") == {"protocol": 1}
+    c.close()
+    t.join(HANG_GUARD_S)
+    for s in fillers:
+        s.close()
+    lsock.close()
