@@ -1,0 +1,227 @@
+"""Planted files and paths: the socket's lock and directory, the snapshot directory, scene files
+that are not files, and a server that is not ours."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import stat
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from riftd import paths
+from riftd.client import Client
+from riftd.render_stage import SCENE_MAX_BYTES, RaycastRenderer
+from riftd.unix_socket import ServerError, SocketPath
+
+from .conftest import HANG_GUARD_S, StandInPipeline, wait_until
+
+
+def _private(tmp_path: Path, name: str) -> Path:
+    d = tmp_path / name
+    d.mkdir(mode=0o700)
+    return d
+
+
+def test_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path):
+    d = _private(tmp_path, "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (d / "riftd.sock.lock").symlink_to(victim)
+    with pytest.raises(ServerError, match="symbolic link"):
+        SocketPath(d / "riftd.sock").bind()
+    assert victim.read_text() == "precious\n"
+
+
+def test_planted_lock_hardlink_or_fifo_is_refused(tmp_path):
+    d = _private(tmp_path, "run")
+    victim = d / "victim.txt"
+    victim.write_text("precious\n")
+    os.link(victim, d / "riftd.sock.lock")
+    with pytest.raises(ServerError, match="hard links"):
+        SocketPath(d / "riftd.sock").bind()
+    assert victim.read_text() == "precious\n"
+    (d / "riftd.sock.lock").unlink()
+    os.mkfifo(d / "riftd.sock.lock")
+    with pytest.raises(ServerError, match="not a regular file"):
+        SocketPath(d / "riftd.sock").bind()
+
+
+def test_planted_runtime_dir_symlink_is_refused_and_the_victim_keeps_its_mode(tmp_path, monkeypatch):
+    xdg = _private(tmp_path, "xdg")
+    victim = tmp_path / "victim_dir"
+    victim.mkdir(mode=0o755)
+    os.chmod(victim, 0o755)
+    (xdg / "riftd").symlink_to(victim)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
+    assert paths.runtime_dir() == xdg / "riftd"
+    with pytest.raises(ServerError, match="symbolic link"):
+        SocketPath(paths.default_socket()).bind()
+    assert stat.S_IMODE(victim.stat().st_mode) == 0o755
+    assert not (victim / "riftd.sock").exists()
+
+
+def test_runtime_dir_of_another_user_is_refused(tmp_path, monkeypatch):
+    if os.getuid() != 0:
+        pytest.skip("needs root to make a directory owned by another uid")
+    xdg = _private(tmp_path, "xdg")
+    (xdg / "riftd").mkdir(mode=0o700)
+    os.chown(xdg / "riftd", 65534, 65534)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
+    with pytest.raises(ServerError, match="uid 65534"):
+        SocketPath(paths.default_socket()).bind()
+
+
+def test_socket_dir_writable_by_others_needs_the_explicit_flag(tmp_path):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o1777)
+    with pytest.raises(ServerError, match="insecure-socket-dir"):
+        SocketPath(shared / "riftd.sock").bind()
+    sp = SocketPath(shared / "riftd.sock", insecure=True)
+    sock = sp.bind()
+    sock.close()
+    sp.release()
+    assert stat.S_IMODE(shared.stat().st_mode) == 0o1777  # not ours to change
+
+
+def test_our_runtime_dir_is_tightened_to_0700(tmp_path, monkeypatch):
+    xdg = _private(tmp_path, "xdg")
+    (xdg / "riftd").mkdir()
+    os.chmod(xdg / "riftd", 0o777)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
+    sp = SocketPath(paths.default_socket())
+    sp.bind().close()
+    sp.release()
+    assert stat.S_IMODE((xdg / "riftd").stat().st_mode) == 0o700
+
+
+def _serve_as_nobody(path: Path) -> int:
+    """Fork a child that becomes uid 65534 and listens at ``path`` (SO_PEERCRED reports the uid of
+    whoever called listen()); returns its pid."""
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.setgid(65534)
+            os.setuid(65534)
+            s = socket.socket(socket.AF_UNIX)
+            s.bind(str(path))
+            s.listen(4)
+            s.settimeout(HANG_GUARD_S)
+            for _ in range(2):  # the readiness probe, then the client
+                c, _ = s.accept()
+                c.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"q":[0,0,0,1]}}\n')
+        finally:
+            os._exit(0)
+    return pid
+
+
+def _connects(path: Path) -> bool:
+    with socket.socket(socket.AF_UNIX) as s:
+        try:
+            s.connect(str(path))
+            return True
+        except OSError:
+            return False
+
+
+def test_client_refuses_a_server_that_is_not_the_user_or_root(tmp_path, monkeypatch):
+    if os.getuid() == 0:  # a real other user's server, in a directory both can reach
+        d = Path(tempfile.mkdtemp(prefix="riftd-foreign-"))
+        os.chmod(d, 0o777)
+        path = d / "other.sock"
+        pid = _serve_as_nobody(path)
+        try:
+            wait_until(lambda: _connects(path), "the foreign server to listen")
+            with pytest.raises(ConnectionError, match="uid 65534"):
+                Client(path)
+        finally:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            shutil.rmtree(d, ignore_errors=True)
+    else:  # a server of our own uid, seen by a client that believes it is someone else
+        path = tmp_path / "other.sock"
+        lsock = socket.socket(socket.AF_UNIX)
+        lsock.bind(str(path))
+        lsock.listen(4)
+        monkeypatch.setattr("riftd.client.os.getuid", lambda: os.geteuid() + 12345)
+        with pytest.raises(ConnectionError, match="not as you"):
+            Client(path)
+        lsock.close()
+
+
+# ----------------------------------------------------------------------------- snapshots
+
+
+@pytest.mark.parametrize(
+    "params", [{"path": "/tmp/x.png"}, {"name": "../x.png"}, {"name": "a/b.png"}, {"name": ".png"}]
+)
+def test_snapshot_takes_a_name_in_its_directory_never_a_path(served, raw, params):
+    _, path, pipe = served()
+    err = raw(path).request("snapshot", params)["error"]
+    assert err["code"] == -32602
+    assert pipe.snapshots == []
+
+
+def test_snapshot_goes_into_the_fixed_directory(served, raw, tmp_path):
+    _, path, _ = served()
+    res = raw(path).request("snapshot", {"name": "view.png"})["result"]
+    assert Path(res["path"]) == tmp_path / "snaps" / "view.png"
+    assert stat.S_IMODE((tmp_path / "snaps").stat().st_mode) == 0o700
+
+
+def test_snapshot_directory_symlink_is_refused(tmp_path, raw):
+    from riftd.server import Server
+
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (tmp_path / "snaps").symlink_to(victim)
+    srv = Server(StandInPipeline(), tmp_path / "run" / "s.sock", snapshot_dir=tmp_path / "snaps")
+    srv.start()
+    try:
+        err = raw(tmp_path / "run" / "s.sock").request("snapshot", {})["error"]
+        assert err["code"] == -32000 and "symbolic link" in err["message"]
+    finally:
+        srv.stop()
+
+
+# ----------------------------------------------------------------------------- scene files
+
+
+def test_scene_fifo_is_refused_without_blocking(tmp_path):
+    fifo = tmp_path / "scene.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(Exception, match="FIFO"):  # ConfigError naming render.scene
+        RaycastRenderer.check_scene(str(fifo))
+
+
+def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path):
+    with pytest.raises(Exception, match="character device"):
+        RaycastRenderer.check_scene("/dev/zero")
+    big = tmp_path / "big.toml"
+    with open(big, "wb") as f:
+        f.truncate(SCENE_MAX_BYTES + 1)  # sparse: no disk used
+    with pytest.raises(Exception, match="over the limit"):
+        RaycastRenderer.check_scene(str(big))
+    link = tmp_path / "link.toml"
+    link.symlink_to(paths.scene_file("spheres"))
+    with pytest.raises(Exception, match="symbolic link"):
+        RaycastRenderer.check_scene(str(link))
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe not utf-8")
+    with pytest.raises(Exception, match="UTF-8"):
+        RaycastRenderer.check_scene(str(bad))
+    RaycastRenderer.check_scene("spheres")  # a bundled scene still loads
+
+
+def test_config_set_scene_fifo_does_not_block_the_api(served, raw, tmp_path):
+    fifo = tmp_path / "scene.toml"
+    os.mkfifo(fifo)
+    _, path, _ = served(pipeline=StandInPipeline(render_check=RaycastRenderer.check_scene))
+    c = raw(path, timeout=HANG_GUARD_S)
+    err = c.request("config.set", {"render.scene": str(fifo)})["error"]
+    assert err["code"] == -32602 and "FIFO" in err["message"]
+    assert c.request("version")["result"]["protocol"] == 1
