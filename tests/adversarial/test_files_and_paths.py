@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from riftd import paths
+from riftd import paths, render_stage
 from riftd.client import Client
-from riftd.render_stage import SCENE_MAX_BYTES, RaycastRenderer
+from riftd.render_stage import RaycastRenderer
 from riftd.unix_socket import ServerError, SocketPath
 
 from .conftest import HANG_GUARD_S, StandInPipeline, wait_until
@@ -203,7 +203,7 @@ def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path):
         RaycastRenderer.check_scene("/dev/zero")
     big = tmp_path / "big.toml"
     with open(big, "wb") as f:
-        f.truncate(SCENE_MAX_BYTES + 1)  # sparse: no disk used
+        f.truncate(getattr(render_stage, "SCENE_MAX_BYTES", 1 << 20) + 1)  # sparse: no disk used
     with pytest.raises(Exception, match="over the limit"):
         RaycastRenderer.check_scene(str(big))
     link = tmp_path / "link.toml"
