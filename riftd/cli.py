@@ -15,7 +15,7 @@ from riftd import __version__
 from riftd.errors import UserError
 
 # Order is the order shown in --help.
-COMMANDS = ("run", "replay", "record", "dump", "render", "bench", "ctl", "watch", "doctor")
+COMMANDS = ("run", "replay", "record", "dump", "render", "bench", "ctl", "watch", "doctor", "hil", "sim")
 
 
 def build_parser() -> argparse.ArgumentParser:

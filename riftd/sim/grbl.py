@@ -84,6 +84,7 @@ class GrblSim(PtyDevice):
         self.overflows = 0
         self.max_rx = 0  # most bytes ever waiting in the RX buffer
         self.lines: list[str] = []  # every line received, for tests
+        self.realtime = bytearray()  # every real-time byte received (? excepted), for tests
         self.reports = 0
         self._wco_countdown = 0
         self._t_last: float | None = None
@@ -100,7 +101,10 @@ class GrblSim(PtyDevice):
             c = bytes([b])
             if c == b"?":
                 self._report()
-            elif c == b"!":
+                continue
+            if c in (b"!", b"~", b"\x18") or b >= 0x80:
+                self.realtime += c
+            if c == b"!":
                 if self.state in ("Run", "Jog"):
                     self.hold = True
                     self.state = "Hold:1" if self.state == "Run" else "Jog"

@@ -131,7 +131,7 @@ def test_stop_mid_move_halts_before_reset_so_no_alarm(grbl_sim):
     rig = open_rig(f"grbl:{sim.path}")
     try:
         rig.connect()
-        rig.move_to((80.0, 0.0, 0.0), 200.0)
+        rig.move_to((80.0, 0.0, 0.0), 60.0)  # well over a second of motion
         time.sleep(0.15)
         msg = rig.stop()
         assert "halted" in msg and "acknowledged" in msg
@@ -145,9 +145,10 @@ def test_silent_rig_times_out(grbl_sim):
     rig = GrblRig(sim.path, status_timeout_s=0.3)
     try:
         rig.connect()
+        rig.move_to((80.0, 0.0, 0.0), 10.0)  # 8 s of motion: only a timeout can end the wait below
         sim.muted = True
         with pytest.raises(RigTimeout, match="no status report"):
-            rig.wait_idle(3.0)
+            rig.wait_idle(6.0)
     finally:
         rig.close()
 

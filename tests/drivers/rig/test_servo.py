@@ -40,11 +40,15 @@ def test_stop_and_pulled_cable(servo_sim):
     rig = open_rig(f"servo:{servo_sim.path}")
     try:
         rig.connect()
-        rig.move_to((80.0, 0.0, 0.0), 40.0)
-        time.sleep(0.2)
+        rig.move_to((80.0, 0.0, 0.0), 40.0)  # 2 s glide
+        deadline = time.monotonic() + 5.0
+        while servo_sim.pos[0] <= 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert rig.stop() == "STOP sent"
-        time.sleep(0.2)
-        assert 0 < servo_sim.pos[0] < 80 and servo_sim.target[0] == servo_sim.pos[0]
+        deadline = time.monotonic() + 5.0
+        while servo_sim.target[0] == 80.0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert servo_sim.target[0] < 80 and rig.wait_idle(5.0).pos[0] < 80
         servo_sim.pull_cable()
         with pytest.raises(RigLinkError):
             rig.wait_idle(3.0)

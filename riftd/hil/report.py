@@ -1,0 +1,109 @@
+"""RUN_DIR/report.json, report.md and (with matplotlib, the bench extra) plots, from ``analysis.analyse``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from riftd.hil.analysis import analyse
+
+
+def _f(v: Any, fmt: str = ".2f") -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def summary_lines(rep: dict[str, Any]) -> list[str]:
+    m = rep["mounting"]
+    lm = rep["latency_ms"]
+    lines = [
+        f"mounting rotation: rpy {_rpy(m['rpy_deg'])} deg, quat {_quat(m['quat'])}",
+        f"orientation error after the fit: RMSE {_f(rep['orientation_rmse_deg'], '.3f')} deg, "
+        f"max {_f(rep['orientation_max_deg'], '.3f')} deg",
+        f"lag rig -> tracking: {_f(rep['lag_ms'])} ms; drift at rest {_f(rep['drift_deg_per_min'], '.3f')} deg/min",
+    ]
+    pd, fid = lm["photodiode"], lm["frameid"]
+    if lm.get("frames"):
+        lines.append(
+            f"motion-to-photon over {lm['frames']} flashes: photodiode p50/p95/p99 {_f(pd['p50'])}/{_f(pd['p95'])}/"
+            f"{_f(pd['p99'])} ms, FrameID (first vsync) {_f(fid['p50'])}/{_f(fid['p95'])}/{_f(fid['p99'])} ms, "
+            f"difference p50 {_f(lm['photodiode_minus_frameid']['p50'])} ms"
+        )
+    rig = rep["rig"]
+    lines.append(
+        f"rig {rig['dialect']}: {rig['moves']} moves, {rig['errors']} errors, {rig['status_reports']} positions"
+    )
+    return lines
+
+
+def _rpy(v: Any) -> str:
+    return "n/a" if v is None else "(" + ", ".join(f"{x:.3f}" for x in v) + ")"
+
+
+def _quat(v: Any) -> str:
+    return "n/a" if v is None else "[" + ", ".join(f"{x:.5f}" for x in v) + "]"
+
+
+def write_report(run_dir: Path) -> dict[str, Any]:
+    rep = analyse(run_dir)
+    samples = rep.pop("_latency_samples", [])
+    (run_dir / "report.json").write_text(json.dumps(_json_safe(rep), indent=1))
+    md = [f"# HIL report: {rep.get('profile')}", "", f"Outcome: {rep['outcome'].get('reason')}", ""]
+    md += [f"- {line}" for line in summary_lines(rep)]
+    if rep.get("simulation"):
+        s = rep["simulation"]
+        md += [
+            "",
+            f"Simulated headset: mount rpy {s.get('mount_rpy_deg')} deg, delay {s.get('delay_ms')} ms, "
+            f"probe delay {s.get('probe_delay_ms')} ms.",
+        ]
+    md += ["", "| step | kind | s | RMSE deg | max deg | drift deg/min |", "|---|---|---|---|---|---|"]
+    for seg in rep["segments"]:
+        md.append(
+            f"| {seg['index']} {seg['name']} | {seg['kind']} | {seg['seconds']:.1f} | {_f(seg['rmse_deg'], '.3f')} | "
+            f"{_f(seg['max_deg'], '.3f')} | {_f(seg.get('drift_deg_per_min'), '.3f')} |"
+        )
+    if rep["notes"]:
+        md += ["", "Notes:"] + [f"- {n}" for n in rep["notes"]]
+    plots = _plots(run_dir, samples)
+    if plots:
+        md += [""] + [f"![{p}]({p})" for p in plots]
+    (run_dir / "report.md").write_text("\n".join(md) + "\n")
+    return rep
+
+
+def _plots(run_dir: Path, samples: list[dict[str, Any]]) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []  # plots need the bench extra; the numbers do not
+    pd = [s["photodiode_ms"] for s in samples if math.isfinite(s["photodiode_ms"])]
+    fid = [s["frameid_ms"] for s in samples if math.isfinite(s["frameid_ms"])]
+    if not pd and not fid:
+        return []
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    if pd:
+        ax.hist(pd, bins=30, alpha=0.7, label="photodiode")
+    if fid:
+        ax.hist(fid, bins=30, alpha=0.7, label="FrameID (first vsync)")
+    ax.set_xlabel("motion-to-photon latency (ms)")
+    ax.set_ylabel("flashes")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "latency-histogram.png", dpi=100)
+    plt.close(fig)
+    return ["latency-histogram.png"]

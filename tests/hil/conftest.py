@@ -1,0 +1,39 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from riftd.sim.grbl import GrblSim
+
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.fixture
+def grbl():
+    sims = []
+
+    def make(**kw):
+        sim = GrblSim(**kw).start()
+        sims.append(sim)
+        return sim
+
+    yield make
+    for s in sims:
+        s.close()
+
+
+@pytest.fixture
+def hil(capsys):
+    """Run `riftd hil` in-process; returns (exit code, stdout, stderr, report.json as a dict)."""
+    from riftd.cli import main
+
+    def run(out: Path, *args: str):
+        rc = main(["hil", *args, "--out", str(out), "--force"])
+        cap = capsys.readouterr()
+        rep_path = out / "report.json"
+        rep = json.loads(rep_path.read_text()) if rep_path.exists() else None
+        return rc, cap.out, cap.err, rep
+
+    return run

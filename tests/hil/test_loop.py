@@ -1,0 +1,137 @@
+"""The whole loop with no hardware: simulated Grbl rig on a pty, simulated headset and probe. The report
+must recover what the simulation injected, and every failure must stop the rig with one clear line and
+leave a report of what was recorded."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from riftd.hil.rotations import quat_from_rpy
+from riftd.tracking import quat
+
+from .conftest import HERE
+
+SHORT = str(HERE / "short.toml")
+FLASH = str(HERE / "flash.toml")
+pytestmark = pytest.mark.slow
+
+
+def test_recovers_mounting_and_delay_and_replays_the_same(grbl, hil, tmp_path):
+    sim = grbl()
+    out = tmp_path / "run"
+    rc, stdout, _err, rep = hil(
+        out,
+        SHORT,
+        "--rig",
+        f"grbl:{sim.path}",
+        "--headset",
+        "sim",
+        "--sim-mount-rpy-deg",
+        "10,-5,3",
+        "--sim-delay-ms",
+        "12",
+    )
+    assert rc == 0, _err
+    err_deg = np.degrees(
+        float(quat.angle_between(np.array(rep["mounting"]["quat"]), quat_from_rpy(10, -5, 3)))
+    )
+    assert err_deg < 0.2, rep["mounting"]
+    assert rep["mounting"]["rpy_deg"] == pytest.approx([10, -5, 3], abs=0.2)
+    assert rep["lag_ms"] == pytest.approx(12.0, abs=1.0)
+    assert 0 < rep["orientation_rmse_deg"] < 0.5 and rep["drift_deg_per_min"] is not None
+    assert {s["kind"] for s in rep["segments"]} == {"rest", "sweep", "sine", "flick", "move"}
+    assert all(s["rmse_deg"] is not None for s in rep["segments"])
+    assert rep["rig"]["dialect"] == "grbl" and rep["rig"]["moves"] > 10 and rep["rig"]["errors"] == 0
+    assert sim.overflows == 0
+    assert "mounting rotation" in stdout and (out / "report.md").exists()
+    # offline: the same numbers from the files alone
+    rc2, _stdout2, _, rep2 = hil(tmp_path / "unused", "--replay", str(out))
+    assert rc2 == 0 and rep2 is None
+    import json
+
+    again = json.loads((out / "report.json").read_text())
+    assert again["mounting"] == rep["mounting"] and again["lag_ms"] == rep["lag_ms"]
+
+
+@pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
+def test_photodiode_delay_is_recovered(grbl, hil, tmp_path, delay_ms):
+    sim = grbl()
+    rc, _out, err, rep = hil(
+        tmp_path / "run",
+        FLASH,
+        "--rig",
+        f"grbl:{sim.path}",
+        "--headset",
+        "sim",
+        "--probe",
+        "sim",
+        "--sim-probe-delay-ms",
+        str(delay_ms),
+    )
+    assert rc == 0, err
+    lm = rep["latency_ms"]
+    assert lm["frames"] >= 8 and lm["matched_photodiode"] >= lm["frames"] - 1
+    assert lm["photodiode_minus_frameid"]["p50"] == pytest.approx(delay_ms, abs=1.0)
+    assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
+
+
+def _fault_run(grbl, hil, tmp_path, **fault):
+    sim = grbl()
+    if fault:
+        sim.fault_after_motion_s = (fault["kind"], 0.6, 1)
+    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    return sim, rc, err, rep
+
+
+def _assert_stopped_with_report(rc, err, rep, words, tmp_path):
+    assert rc == 1, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("riftd hil: stopped after") and all(w in last for w in words), last
+    assert rep is not None and rep["outcome"]["ok"] is False
+    assert rep["rig"]["status_reports"] > 20  # what was recorded before the stop is kept
+    assert (tmp_path / "run" / "dk2.pcapng").stat().st_size > 0
+
+
+def test_alarm_stops_and_reports(grbl, hil, tmp_path):
+    sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="alarm")
+    _assert_stopped_with_report(rc, err, rep, ["ALARM:1", "feed hold", "soft reset"], tmp_path)
+    assert sim.state == "Alarm" and "$X" not in sim.lines  # never unlocked behind the user's back
+
+
+def test_silent_rig_times_out_and_stops(grbl, hil, tmp_path):
+    sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="mute")
+    _assert_stopped_with_report(rc, err, rep, ["no status report"], tmp_path)
+    assert b"!" in sim.realtime and b"\x18" in sim.realtime  # hold and reset were still sent
+
+
+def test_pulled_cable_stops_and_reports(grbl, hil, tmp_path):
+    _sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="pull")
+    _assert_stopped_with_report(rc, err, rep, ["lost"], tmp_path)
+
+
+def test_sigint_stops_the_rig_and_reports(grbl, hil, tmp_path):
+    timer = threading.Timer(4.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        sim, rc, err, rep = _fault_run(grbl, hil, tmp_path)
+    finally:
+        timer.cancel()
+    assert rc == 130, err
+    assert "interrupted (Ctrl-C)" in err.strip().splitlines()[-1]
+    assert rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
+    assert not sim.blocks and b"\x18" in sim.realtime
+
+
+def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl, hil, tmp_path):
+    sim = grbl(start_in_alarm=True)
+    rc, _out, err, _rep = hil(tmp_path / "a", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    assert rc == 1 and "in alarm" in err and not any(line.startswith("$J") for line in sim.lines)
+    slow = grbl(settings={112: 6000})  # 100 deg/s on roll: the roll flick needs 400
+    rc, _out, err, _rep = hil(tmp_path / "b", SHORT, "--rig", f"grbl:{slow.path}", "--headset", "sim")
+    assert rc == 1 and "$112=6000" in err and "nothing was moved" in err
+    assert not any(line.startswith("$J") for line in slow.lines)
