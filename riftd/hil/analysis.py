@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from riftd.hil.rotations import rig_quat, rpy_from_quat
-from riftd.latency import ClockEstimator
+from riftd.latency.clock import ClockEstimator
 from riftd.tracking import quat
 
 GRID_HZ = 1000.0
