@@ -1,9 +1,12 @@
 """`make demo`: the first thing a newcomer runs.
 
-Replays the bundled capture in real time for a few seconds with rendering on, serves the socket API
-on a private socket, shows a live stats table read back through that API, switches the sampling mode
-through `config.set` on the way (so the ray table compares modes), then writes a short report: PNG
-frames of both eyes, the ray table and the frame rates, in ./demo-report/.
+Replays the bundled capture in real time (looping) with rendering on, serves the socket API on a
+private socket, shows a live stats table read back through that API, and runs three phases of equal
+wall time once the first frame is on screen, switching the sampling mode through `config.set`
+(adaptive, full, conventional), so the report compares them. The frame-time governor holds each
+frame within DEMO_BUDGET_MS by lowering density where the CPU renders (llvmpipe); the report says what
+it chose per phase. Writes PNG frames of both eyes, the ray table, the phases and the frame rates to
+./demo-report/ (stats.json: ``phases``, a list of {mode, fps, frames, governor}).
 """
 
 from __future__ import annotations
@@ -21,15 +24,20 @@ from typing import Any
 from riftd import paths
 from riftd.server import json_safe
 
-DEMO_SECONDS = 9.0
-#: (capture seconds from the start, sampling mode set through the API from then on)
-MODE_SCHEDULE = ((0.0, "adaptive"), (3.0, "full"), (6.0, "conventional"))
+DEMO_SECONDS = 9.0  # wall seconds of the three phases together
+PHASE_MODES = ("adaptive", "full", "conventional")
+#: Frame-time budget of the demo: 80 ms = 12.5 fps, so that a moving picture (>= 10 fps) survives
+#: some jitter on a 2-core llvmpipe machine; the daemon's default is the display period (13.3 ms).
+DEMO_BUDGET_MS = 80.0
+FIRST_FRAME_TIMEOUT_S = 180.0  # renderer start-up (process, context, shader compiles) on a busy machine
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m riftd.demo", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo-report", help="report folder (default ./demo-report)")
-    ap.add_argument("--seconds", type=float, default=DEMO_SECONDS, help="capture seconds to replay")
+    ap.add_argument(
+        "--seconds", type=float, default=DEMO_SECONDS, help="wall seconds of the three phases together"
+    )
     ap.add_argument("--no-render", action="store_true", help="skip the raycaster (no GL needed)")
     args = ap.parse_args(argv)
 
@@ -72,6 +80,7 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     from rich.console import Console
     from rich.live import Live
 
+    from riftd import shm
     from riftd.client import Client
     from riftd.commands.watch import build_table
     from riftd.config import Config
@@ -81,8 +90,9 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     from riftd.service import renderer_factory
 
     config = Config.load(paths.config_file("riftd.toml"))  # the bundled defaults, whatever the user has
+    config.set({"render": {"budget_ms": DEMO_BUDGET_MS, "mode": PHASE_MODES[0]}})
     capture = paths.bundled_capture()
-    source = ReplaySource(capture, speed=1.0, end_s=seconds)
+    source = ReplaySource(capture, speed=1.0, loop=True)
     pipeline = Pipeline(
         source,
         config,
@@ -93,31 +103,47 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock, snapshot_dir=out)
+    shm.attach(pipeline, sock)
     console = Console()
     console.print(
-        f"[bold]riftd demo[/]: replaying {capture.name} ({seconds:g} s, real time, rendering "
-        f"{'on' if render else 'off'}), API on {sock}"
+        f"[bold]riftd demo[/]: replaying {capture.name} (real time, looping; rendering "
+        f"{'on' if render else 'off'}), then {len(PHASE_MODES)} phases of {seconds / len(PHASE_MODES):g} s "
+        f"({', '.join(PHASE_MODES)}), API on {sock}"
     )
+    t_open = time.monotonic()
     pipeline.start()
     server.start()
     calls: list[dict[str, Any]] = []
-    schedule = list(MODE_SCHEDULE)
+    phase_s = seconds / len(PHASE_MODES)
+    phases: list[dict[str, Any]] = []  # {mode, t0, t1} in wall seconds
+    first_pose_s = None
     try:
-        with Client(sock) as client, Live(console=console, refresh_per_second=4) as live:
+        with Client(sock, timeout=30) as client, Live(console=console, refresh_per_second=4) as live:
             calls.append({"method": "version", "result": client.call("version")})
+            pose = None
             while not pipeline.finished:
                 status, stats = client.call("status"), client.call("stats")
                 try:
                     pose = client.call("pose")
+                    if first_pose_s is None:
+                        first_pose_s = time.monotonic() - t_open
                 except Exception:
                     pose = None
                 live.update(build_table(status, stats, pose))
-                t = 0.0 if status["t_device"] is None else status["t_device"]
-                while schedule and t >= schedule[0][0]:
-                    _, mode = schedule.pop(0)
+                now = time.monotonic()
+                started = stats["frames"] > 0 or not render or now - t_open > FIRST_FRAME_TIMEOUT_S
+                if started and (not phases or now - phases[-1]["t0"] >= phase_s):
+                    if phases:
+                        phases[-1]["t1"] = now
+                    if len(phases) == len(PHASE_MODES):
+                        break
+                    mode = PHASE_MODES[len(phases)]
                     res = client.call("config.set", **{"render.mode": mode})
                     calls.append({"method": "config.set", "params": {"render.mode": mode}, "result": res})
-                time.sleep(0.25)
+                    phases.append({"mode": mode, "t0": now, "first_frame": res.get("applies_from_frame")})
+                time.sleep(0.1)
+            pipeline.stop()  # the frame thread finishes its frame; the socket keeps serving
+            pipeline.wait(60)
             final = {
                 "status": client.call("status"),
                 "stats": client.call("stats"),
@@ -139,8 +165,30 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
         capture=str(capture),
         continuity=pipeline.continuity(),
         config=config.as_dict(),
+        first_pose_s=first_pose_s,
+        phases=_phase_stats(phases, final["frames"]),
     )
     return final
+
+
+def _phase_stats(phases: list[dict[str, Any]], frames: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per phase: frames rendered in its mode, their rate over the phase's wall time, and the
+    governor's state after its last frame (budget, chosen settings, headroom, floor)."""
+    out = []
+    for ph in phases:
+        fs = [f for f in frames if f["mode"] == ph["mode"] and f.get("rendered")]
+        wall = ph.get("t1", ph["t0"]) - ph["t0"]
+        gov = fs[-1].get("governor") if fs else None
+        out.append(
+            {
+                "mode": ph["mode"],
+                "fps": len(fs) / wall if wall > 0 else 0.0,
+                "frames": len(fs),
+                "seconds": wall,
+                "governor": gov,
+            }
+        )
+    return out
 
 
 def _fmt(v: Any) -> str:
@@ -158,7 +206,7 @@ def _write_report(out: Path, r: dict[str, Any]) -> None:
     lines = [
         "# riftd demo report",
         "",
-        f"Replayed `{Path(r['capture']).name}` for {r['seconds']:g} s of capture time in real time, rendering "
+        f"Replayed `{Path(r['capture']).name}` in real time ({r['seconds']:g} s of phases), rendering "
         f"{'on (moderngl compute raycaster on ' + str(r['gl_renderer']) + ')' if r['render'] else 'off'}, "
         f"the socket API serving throughout; demo wall time {r['demo_wall_s']:.1f} s.",
         "",
@@ -188,6 +236,22 @@ def _write_report(out: Path, r: dict[str, Any]) -> None:
             f"{ry['primary_by_eye'][1]:,} | {tiers} | {ry['shadow']:,} | {ry['reflection']:,} | "
             f"{f['pixels_reconstructed']:,} | {_fmt(f['wall_ms'])} | {f['prediction_s'] * 1e3:.1f} |"
         )
+    lines += [
+        "",
+        "## Phases (equal wall time each; the governor may lower density to keep the frame rate)",
+        "",
+        "| mode | frames | fps | governor: budget, rung, chosen settings, last frame |",
+        "|---|---:|---:|---|",
+    ]
+    for ph in r.get("phases", []):
+        g = ph["governor"]
+        gs = (
+            ("no frame rendered" if not ph["frames"] else "off")
+            if not g
+            else f"{g['budget_ms']:.0f} ms, rung {g['level']}/{g['levels'] - 1}, {_choice(g['choice'])}, "
+            f"last frame {_fmt(g['wall_ms'])} ms{' (at its floor)' if g['at_floor'] else ''}"
+        )
+        lines.append(f"| {ph['mode']} | {ph['frames']} | {ph['fps']:.1f} | {gs} |")
     by_mode: dict[str, list[dict]] = {}
     for f in frames:
         by_mode.setdefault(f["mode"], []).append(f)
@@ -222,6 +286,11 @@ def _write_report(out: Path, r: dict[str, Any]) -> None:
         if _finite(r)
         else json.dumps(json_safe(r), indent=2, default=str)
     )
+
+
+def _choice(c: dict[str, Any]) -> str:
+    keep = ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
+    return ", ".join(f"{k} {c[k]}" for k in keep if c.get(k) is not None)
 
 
 def _finite(v: Any) -> bool:

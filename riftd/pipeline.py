@@ -312,10 +312,10 @@ class Pipeline:
         """Batches from the source, split at frame-slot boundaries so that each slot is latched with
         exactly the samples that arrived by its time (virtual clock); bookkeeping after each is fed."""
         caps = self.source.capabilities
-        if caps.virtual_clock:
-            # A replay's clock starts with its first read: let the renderer finish starting (process,
-            # context, shader compile) first, or a real-time replay would lose its first seconds of
-            # frames to start-up. Live, samples flow at once; this is the only wait on the renderer.
+        if caps.virtual_clock and not self.realtime:
+            # Rendering every slot (speed 0): the reader may as well wait for the renderer to start.
+            # In real time, samples and poses flow at once, live or replayed (the socket serves a pose
+            # before the renderer has compiled its shaders); slots latched meanwhile are skipped.
             while not self._renderer_ready.wait(0.1):
                 if self._stop.is_set():
                     return

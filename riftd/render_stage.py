@@ -109,7 +109,12 @@ class RaycastRenderer:
         frame = self.governor.state()  # the rung this frame was rendered on
         changed = self.governor.observe(float(stats.wall_ms))
         after = self.governor.state()
-        after.update(level=frame["level"], choice=frame["choice"], next_level=after["level"])
+        after.update(
+            level=frame["level"],
+            choice=frame["choice"],
+            next_level=after["level"],
+            wall_ms=float(stats.wall_ms),
+        )
         stats.extra["governor"] = after
         if changed:
             self.raycaster.update_settings(self.governor.settings())

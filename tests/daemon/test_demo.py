@@ -20,9 +20,14 @@ def test_demo_writes_frames_ray_table_and_stats(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"report written to {out}" in res.stdout
     stats = json.loads((out / "stats.json").read_text())
-    # 2 s of the 1000 Hz capture went through the tracker, none lost between reader and tracker.
-    assert 1900 <= stats["status"]["samples"] <= 2100
+    # The capture loops in real time from the start (samples do not wait for the renderer), none lost
+    # between reader and tracker; then three phases, one per sampling mode, each with its governor.
+    assert stats["status"]["samples"] >= 1900
     assert stats["continuity"]["lost_in_pipeline"] == 0
+    assert [p["mode"] for p in stats["phases"]] == ["adaptive", "full", "conventional"]
+    assert sum(p["frames"] for p in stats["phases"]) >= 1
+    assert all(p["governor"] is None or p["governor"]["budget_ms"] == 80.0 for p in stats["phases"])
+    assert stats["first_pose_s"] is not None
     assert stats["stats"]["frames"] >= 1 and stats["stats"]["rays_total"] > 0
     report = (out / "report.md").read_text()
     assert "## Ray table" in report and "samples lost in the pipeline | 0" in report
