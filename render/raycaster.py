@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import moderngl
 import numpy as np
@@ -25,10 +26,18 @@ from riftd.render.gl_shaders import assemble
 from riftd.render.optics import Hmd
 from riftd.render.scene import Scene
 
+if TYPE_CHECKING:
+    from riftd.render.bvh import Bvh
+
 MODES = ("full", "adaptive", "foveated", "conventional")
 CHROMAS = ("off", "rgb", "resample")
 FOVS = ("panel", "sdk")
-AOVS = ("raydir", "depth", "id")
+AOVS = ("origin", "raydir", "depth", "id", "prim")
+AOV_FRAMES = ("eye", "world")
+BVH_CHOICES = ("auto", "on", "off")
+# "auto" traverses a BVH for scenes with meshes, and for analytic objects only from this many (spheres and
+# boxes): below it the per-object loops cost less than the traversal.
+BVH_AUTO_MIN_OBJECTS = 16
 TIER_NAMES = ("1x1", "2x2", "4x4")
 ALL_FEATURES = frozenset(
     {
@@ -67,7 +76,9 @@ class RenderSettings:
     - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
       eye_relief_m likewise override the Hmd (None = keep).
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
-    - shader: "scene" (generated for the scene's features) or "all" (every feature compiled in).
+    - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
+    - bvh: "auto" (a BVH for meshes and for >= BVH_AUTO_MIN_OBJECTS spheres + boxes), "on", or "off"
+      (every ray tests every object; the benchmark's comparison).
     """
 
     mode: str = "full"
@@ -85,6 +96,7 @@ class RenderSettings:
     spp: int = 1
     shader: str = "scene"
     ipd_m: float = 0.064
+    bvh: str = "auto"
 
     def validate(self) -> RenderSettings:
         def check(ok, msg):
@@ -111,6 +123,7 @@ class RenderSettings:
         check(isinstance(self.spp, int) and 1 <= self.spp <= 8, f"spp must be 1..8, got {self.spp!r}")
         check(self.spp == 1 or self.mode == "full", "spp > 1 only in full mode")
         check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
+        check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
         if self.gaze is not None:
             g = np.asarray(self.gaze, dtype=np.float64)
@@ -203,6 +216,16 @@ class Raycaster:
         self._scene_buffers = {}
         for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
             self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
+        if scene.meshes:
+            from riftd.render.bvh import triangle_buffers
+
+            first_mesh_id = len(scene.spheres) + len(scene.planes) + len(scene.boxes)
+            for binding, (name, arr) in zip(
+                (11, 12), triangle_buffers(scene, first_mesh_id).items(), strict=True
+            ):
+                self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
+        self.bvh: Bvh | None = None  # built on first use, from the disk cache where it can
+        self.bvh_from_cache = False
         self._baseline = None
         self._baselines: dict = {}
         self.settings = RenderSettings()
@@ -250,6 +273,8 @@ class Raycaster:
             self._upload_fov_mask()
         if settings.mode != "conventional" and self._lut_key != self.hmd.cache_key:
             self._build_lens_lut()
+        if self.uses_bvh():
+            self._ensure_bvh()
         if settings.mode == "conventional":
             from riftd.render.baseline import ConventionalPipeline
 
@@ -281,8 +306,30 @@ class Raycaster:
         self._mask.write(np.ascontiguousarray(mask).tobytes())
         self._mask_key = self.hmd.cache_key
 
+    def uses_bvh(self) -> bool:
+        """Whether the current settings traverse a BVH (see RenderSettings.bvh)."""
+        mode = self.settings.bvh
+        if mode == "auto":
+            return (
+                bool(self.scene.meshes)
+                or len(self.scene.spheres) + len(self.scene.boxes) >= BVH_AUTO_MIN_OBJECTS
+            )
+        return mode == "on" and bool(self.scene.meshes or self.scene.spheres or self.scene.boxes)
+
+    def _ensure_bvh(self) -> None:
+        if self.bvh is not None:
+            return
+        from riftd.render.bvh import scene_tree
+
+        tree, self.bvh_from_cache = scene_tree(self.scene)
+        self.bvh = tree
+        for binding, name, arr in ((9, "bvh_nodes", tree.gpu_nodes()), (10, "bvh_prims", tree.prims)):
+            self._scene_buffers[name] = (binding, self.ctx.buffer(np.ascontiguousarray(arr).tobytes()))
+
     def features(self) -> frozenset[str]:
-        return ALL_FEATURES if self.settings.shader == "all" else self.scene.features
+        f = ALL_FEATURES if self.settings.shader == "all" else self.scene.features
+        f = f | ({"HAS_TRIANGLES"} if self.scene.meshes else set())
+        return f | {"HAS_BVH"} if self.uses_bvh() else f
 
     def scene_defines(self) -> dict[str, object]:
         d: dict[str, object] = dict.fromkeys(self.features())
@@ -358,6 +405,7 @@ class Raycaster:
             "u_n_spheres": len(sc.spheres),
             "u_n_planes": len(sc.planes),
             "u_n_boxes": len(sc.boxes),
+            "u_n_tris": sc.triangle_count,
             "u_n_lights": len(sc.lights),
             "u_ambient": sc.ambient,
             "u_sky_zenith": sc.sky_zenith,
@@ -421,7 +469,7 @@ class Raycaster:
         gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         return self._stats(counts, gpu_ms, wall_ms)
 
-    def _render_direct(self, head, eyes, gaze, aov: bool = False) -> None:
+    def _render_direct(self, head, eyes, gaze, aov: str | None = None) -> None:
         s = self.settings
         vw, vh = self.hmd.viewport_size
         lens = self._lens_uniforms()
@@ -446,6 +494,8 @@ class Raycaster:
         defines = self._direct_defines()
         if aov:
             defines["AOV"] = None
+            if aov == "world":
+                defines["AOV_WORLD"] = None
         trace = self.program("k_trace.glsl", defines)
         self.set_uniforms(trace, {**common, **self.scene_uniforms(head, eyes)})
         if sampled:
@@ -527,24 +577,31 @@ class Raycaster:
         raw = np.frombuffer(self.output_texture.read(), dtype=np.uint8)
         return raw.reshape(self.height, self.width, 4)[..., :3].copy()
 
-    def aov(self, name: str) -> np.ndarray:
+    def aov(self, name: str, frame: str = "eye") -> np.ndarray:
         """Re-trace the last frame's primary rays and return an AOV (direct modes only).
 
+        - "origin": float32 [1080, 1920, 3 (R, G, B), 3 (x, y, z)] world-space ray origins, NaN where no
+          ray is traced.
         - "raydir": float32 [1080, 1920, 3 (R, G, B), 3 (x, y, z)] unit directions in each eye's frame
-          (+X right, +Y up, -Z forward), NaN where no ray is traced. With chroma off all three channels
-          hold the one (green) ray.
+          (+X right, +Y up, -Z forward; ``frame="world"``: rotated by the head pose, the directions the
+          tracer casts), NaN where no ray is traced. With chroma off all three channels hold the one
+          (green) ray.
         - "depth": float32 [1080, 1920, 3] distance along the ray to the first hit (scene units), -1 on a
           miss (background), NaN where no ray is traced.
-        - "id": int32 [1080, 1920, 3] object index (spheres, planes, boxes in file order), -1 on a miss,
-          -2 where no ray is traced.
+        - "id": int32 [1080, 1920, 3] object index (spheres, planes, boxes in file order, then one per
+          [[mesh]]), -1 on a miss, -2 where no ray is traced.
+        - "prim": int32 [1080, 1920, 3] index of the hit triangle in ``Scene.triangles()`` (the list
+          `riftd scene export` writes), -1 for a miss or an analytic object, -2 where no ray is traced.
         """
-        return self.aovs((name,))[name]
+        return self.aovs((name,), frame)[name]
 
-    def aovs(self, names=AOVS) -> dict[str, np.ndarray]:
+    def aovs(self, names=AOVS, frame: str = "eye") -> dict[str, np.ndarray]:
         """Several AOVs from one re-trace (see aov())."""
         for name in names:
             if name not in AOVS:
                 raise ValueError(f"aov must be one of {AOVS}, got {name!r}")
+        if frame not in AOV_FRAMES:
+            raise ValueError(f"aov frame must be one of {AOV_FRAMES}, got {frame!r}")
         if self.settings.mode == "conventional":
             raise ValueError("AOVs are per display-pixel ray: use a direct mode (full, adaptive, foveated)")
         if self.settings.spp != 1:
@@ -557,17 +614,19 @@ class Raycaster:
             "raydir": (np.float32, (h, w, 3, 3), np.float32(np.nan)),
             "depth": (np.float32, (h, w, 3), np.float32(np.nan)),
             "id": (np.int32, (h, w, 3), np.int32(-2)),
+            "origin": (np.float32, (h, w, 3, 3), np.float32(np.nan)),
+            "prim": (np.int32, (h, w, 3), np.int32(-2)),
         }
         bufs = {}
         try:
-            for binding, key in ((6, "raydir"), (7, "depth"), (8, "id")):
+            for binding, key in ((6, "raydir"), (7, "depth"), (8, "id"), (13, "origin"), (14, "prim")):
                 _, shape, fill = layout[key]
                 bufs[key] = self.ctx.buffer(reserve=int(np.prod(shape)) * 4)
                 bufs[key].clear(chunk=fill.tobytes())
                 bufs[key].bind_to_storage_buffer(binding)
             self._counters.write(bytes(2 * CTR_PER_EYE * 4))
             self._frame = self._frame + 1 if self._frame + 1 < _TAG_LIMIT else 1
-            self._render_direct(head, eyes, gaze, aov=True)
+            self._render_direct(head, eyes, gaze, aov=frame)
             return {
                 k: np.frombuffer(bufs[k].read(), layout[k][0]).reshape(layout[k][1]).copy() for k in names
             }

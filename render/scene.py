@@ -1,6 +1,7 @@
 """Scenes for the raycaster: TOML files (configs/scenes/*.toml) parsed and validated in full.
 
-A scene holds spheres, planes and axis-aligned boxes, named materials (flat colour, Lambert, Phong,
+A scene holds spheres, planes, axis-aligned boxes and triangle meshes (``[[mesh]]``: glTF 2.0 or OBJ
+files, render/meshes.py; see docs/render-meshes.md), named materials (flat colour, Lambert, Phong,
 optional checker, optional mirror reflection), directional and point lights (optionally casting hard
 shadows) and a background gradient. Validation is strict and happens before anything is returned, so the
 renderer never starts with a half-parsed scene: unknown keys, wrong types, negative radii, a lit material
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from riftd.render.meshes import MeshData, MeshError, load_mesh
 
 MATERIAL_TYPES = ("flat", "lambert", "phong")
 LIGHT_TYPES = ("directional", "point")
@@ -72,6 +74,19 @@ class Box:
 
 
 @dataclass(frozen=True)
+class SceneMesh:
+    """One ``[[mesh]]``: the file's triangles after its node transforms and the scene's transform.
+
+    ``material`` int32 [N]: each triangle's index into ``Scene.materials`` (the scene material named in
+    the entry, or one lambert material per base colour of the file).
+    """
+
+    file: str
+    data: MeshData
+    material: np.ndarray
+
+
+@dataclass(frozen=True)
 class Light:
     type: str  # directional | point
     vector: tuple[float, float, float]  # directional: unit direction the light travels; point: position
@@ -87,6 +102,7 @@ class Scene:
     spheres: tuple[Sphere, ...] = ()
     planes: tuple[Plane, ...] = ()
     boxes: tuple[Box, ...] = ()
+    meshes: tuple[SceneMesh, ...] = ()
     lights: tuple[Light, ...] = ()
     ambient: tuple[float, float, float] = (0.05, 0.05, 0.05)
     sky_zenith: tuple[float, float, float] = (0.25, 0.4, 0.75)
@@ -101,8 +117,12 @@ class Scene:
     def features(self) -> frozenset[str]:
         """Shader feature flags this scene needs (names of GLSL #defines)."""
         used = {o.material for o in (*self.spheres, *self.planes, *self.boxes)}
+        for m in self.meshes:
+            used.update(int(i) for i in np.unique(m.material))
         mats = [self.materials[i] for i in sorted(used)]
         f = set()
+        if self.meshes:
+            f.add("HAS_TRIANGLES")
         if self.spheres:
             f.add("HAS_SPHERES")
         if self.planes:
@@ -166,6 +186,16 @@ class Scene:
             "lights": lights,
         }
 
+    @property
+    def triangle_count(self) -> int:
+        return sum(len(m.material) for m in self.meshes)
+
+    def triangles(self) -> np.ndarray:
+        """All mesh triangles in world space, float32 [N, 3 vertices, 3], in the order the ``prim`` AOV indexes."""
+        if not self.meshes:
+            return np.zeros((0, 3, 3), np.float32)
+        return np.concatenate([m.data.triangles for m in self.meshes]).astype(np.float32)
+
 
 # ---------------------------------------------------------------------------------------------- parsing
 
@@ -180,6 +210,7 @@ _TOP_KEYS = {
     "spheres",
     "planes",
     "boxes",
+    "mesh",
     "lights",
 }
 _MATERIAL_KEYS = {"type", "color", "checker_color", "checker_scale", "specular", "shininess", "mirror"}
@@ -187,6 +218,7 @@ _BACKGROUND_KEYS = {"zenith", "horizon", "ground"}
 _SPHERE_KEYS = {"center", "radius", "material"}
 _PLANE_KEYS = {"normal", "offset", "material"}
 _BOX_KEYS = {"min", "max", "material"}
+_MESH_KEYS = {"file", "material", "translate", "rotate_deg", "scale"}
 _LIGHT_KEYS = {"type", "direction", "position", "color", "intensity", "shadows"}
 
 
@@ -395,6 +427,8 @@ class _Parser:
                 self.fail((*kp, "max"), f"must be greater than min in every axis (min {lo}, max {hi})")
             boxes.append(Box(lo, hi, material_ref(b, kp)))
 
+        meshes = self.meshes(doc, materials, index)
+
         lights = []
         for i, li in enumerate(self.array_of_tables(doc, "lights")):
             kp = ("lights", i)
@@ -417,15 +451,12 @@ class _Parser:
             shadows = self.boolean(li.get("shadows", False), (*kp, "shadows"))
             lights.append(Light(ltype, vector, tuple(c * intensity for c in color), shadows))
 
-        if not (spheres or planes or boxes):
-            self.fail(("spheres",), "the scene has no objects (spheres, planes or boxes)")
-        used_lit = sorted(
-            {
-                materials[o.material].name
-                for o in (*spheres, *planes, *boxes)
-                if materials[o.material].type != "flat"
-            }
-        )
+        if not (spheres or planes or boxes or meshes):
+            self.fail(("spheres",), "the scene has no objects (spheres, planes, boxes or meshes)")
+        used: set[int] = {o.material for o in (*spheres, *planes, *boxes)}
+        for m in meshes:
+            used.update(int(i) for i in np.unique(m.material))
+        used_lit = sorted({materials[i].name for i in used if materials[i].type != "flat"})
         if used_lit and not lights:
             self.fail(
                 ("lights",),
@@ -438,6 +469,7 @@ class _Parser:
             spheres=tuple(spheres),
             planes=tuple(planes),
             boxes=tuple(boxes),
+            meshes=tuple(meshes),
             lights=tuple(lights),
             ambient=ambient,
             sky_zenith=zenith,
@@ -447,6 +479,63 @@ class _Parser:
             max_bounces=max_bounces,
             description=description,
         )
+
+    def meshes(self, doc: dict, materials: list[Material], index: dict[str, int]) -> list[SceneMesh]:
+        """``[[mesh]]`` entries: files resolved next to the scene file, loaded, transformed, validated."""
+        out: list[SceneMesh] = []
+        for i, m in enumerate(self.array_of_tables(doc, "mesh")):
+            kp: tuple = ("mesh", i)
+            self.table(m, kp, _MESH_KEYS)
+            if "file" not in m:
+                self.fail((*kp, "file"), "missing (a .glb, .gltf or .obj path, relative to the scene file)")
+            rel = self.string(m["file"], (*kp, "file"))
+            file = (self.path.parent / rel) if not Path(rel).is_absolute() else Path(rel)
+            translate = np.array(
+                self.vec3(m.get("translate", [0.0, 0.0, 0.0]), (*kp, "translate"), -1e7, 1e7)
+            )
+            rot = self.vec3(m.get("rotate_deg", [0.0, 0.0, 0.0]), (*kp, "rotate_deg"), -3600.0, 3600.0)
+            sc = m.get("scale", 1.0)
+            if isinstance(sc, list):
+                scale = np.array(self.vec3(sc, (*kp, "scale"), -1e7, 1e7))
+            else:
+                scale = np.full(3, self.number(sc, (*kp, "scale"), -1e7, 1e7))
+            if np.any(np.abs(scale) < 1e-12):
+                self.fail((*kp, "scale"), f"must not be zero in any axis, got {scale.tolist()}")
+            try:
+                data = load_mesh(file).transformed(_transform(translate, rot, scale))
+            except MeshError as exc:
+                self.fail((*kp, "file"), f"cannot use the mesh: {exc}")
+            if not np.isfinite(data.triangles).all():
+                self.fail((*kp, "scale"), "the transform takes vertices outside the float range")
+            if "material" in m:
+                ref = self.string(m["material"], (*kp, "material"))
+                if ref not in index:
+                    known = ", ".join(index) or "none defined"
+                    self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
+                tri_mat = np.full(len(data.color_index), index[ref], np.int32)
+            else:  # the file's own base colours, each a lambert material
+                slots = []
+                for k, col in enumerate(data.colors):
+                    slots.append(len(materials))
+                    materials.append(Material(name=f"mesh[{i}].color[{k}]", type="lambert", color=col))
+                tri_mat = np.asarray(slots, np.int32)[data.color_index]
+            out.append(SceneMesh(str(file), data, tri_mat))
+        return out
+
+
+def _transform(
+    translate: np.ndarray, rotate_deg: tuple[float, float, float], scale: np.ndarray
+) -> np.ndarray:
+    """4x4 matrix T * Rz * Ry * Rx * S: scale, then rotate about x, y, z (degrees), then translate."""
+    m = np.diag([*scale, 1.0])
+    for axis, deg in enumerate(rotate_deg):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        i, j = [(1, 2), (2, 0), (0, 1)][axis]
+        r = np.eye(4)
+        r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+        m = r @ m
+    m[:3, 3] = translate
+    return m
 
 
 def parse_scene(text: str, path: str | Path = "<string>") -> Scene:

@@ -14,7 +14,7 @@ import sys
 from riftd import __version__
 
 # Order is the order shown in --help.
-COMMANDS = ("run", "replay", "record", "dump", "render", "bench", "ctl", "watch", "doctor")
+COMMANDS = ("run", "replay", "record", "dump", "render", "scene", "bench", "ctl", "watch", "doctor")
 
 
 class UserError(Exception):

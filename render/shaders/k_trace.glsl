@@ -3,8 +3,9 @@
 // (neighbouring invocations run the same tier, so SIMD lanes stay coherent). Writes linear radiance into
 // the HDR image with alpha = the frame tag (marks "traced this frame" for reconstruction).
 // Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
-// DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray
-// directions / depth / ids), HAS_* scene features. With one sample per pixel the tan-angles come from the
+// DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray origins /
+// directions / depth / ids / triangle indices; AOV_WORLD: directions in world space), HAS_* scene
+// features. With one sample per pixel the tan-angles come from the
 // per-pixel lens table (k_lens_lut.glsl, the same lens model); sub-samples evaluate lens.glsl directly.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
@@ -26,6 +27,8 @@ layout(rgba8, binding = 2) uniform writeonly image2D u_out;
 layout(std430, binding = 6) buffer RayDirBuf { float aov_raydir[]; };   // [1080][1920][3 ch][3]
 layout(std430, binding = 7) buffer DepthBuf { float aov_depth[]; };     // [1080][1920][3 ch]
 layout(std430, binding = 8) buffer IdBuf { int aov_id[]; };             // [1080][1920][3 ch]
+layout(std430, binding = 13) buffer OriginBuf { float aov_origin[]; };  // [1080][1920][3 ch][3], world
+layout(std430, binding = 14) buffer PrimBuf { int aov_prim[]; };        // [1080][1920][3 ch]
 #endif
 
 #ifndef SPP_N
@@ -85,11 +88,23 @@ void trace_point(ivec2 q, int eye, int tier) {
 #ifdef AOV
     int base = fb.y * 2 * u_viewport.x + fb.x;
     vec3 dr = tan_to_dir(t_r), dg = tan_to_dir(t_g), db = tan_to_dir(t_b);
+#ifdef AOV_WORLD
+    dr = u_head * dr;  // the very directions trace_channel casts
+    dg = u_head * dg;
+    db = u_head * db;
+#endif
+    vec3 eye_o = u_eye_pos[eye];
     for (int k = 0; k < 3; ++k) {
         aov_raydir[base * 9 + k] = dr[k];
         aov_raydir[base * 9 + 3 + k] = dg[k];
         aov_raydir[base * 9 + 6 + k] = db[k];
+        aov_origin[base * 9 + k] = eye_o[k];
+        aov_origin[base * 9 + 3 + k] = eye_o[k];
+        aov_origin[base * 9 + 6 + k] = eye_o[k];
     }
+    aov_prim[base * 3 + 0] = hit_r.prim;
+    aov_prim[base * 3 + 1] = hit_g.prim;
+    aov_prim[base * 3 + 2] = hit_b.prim;
     aov_depth[base * 3 + 0] = hit_r.t;
     aov_depth[base * 3 + 1] = hit_g.t;
     aov_depth[base * 3 + 2] = hit_b.t;

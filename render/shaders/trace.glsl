@@ -9,13 +9,22 @@
 #endif
 #ifdef HAS_BOXES
 #include "isect_box.glsl"
+#else
+#ifdef HAS_BVH
+#include "isect_box.glsl"
+#endif
+#endif
+#ifdef HAS_TRIANGLES
+#include "tri_data.glsl"
+#include "isect_tri.glsl"
 #endif
 
 struct Hit {
     float t;
     vec3 n;     // unit, facing the ray
     int mat;
-    int id;     // spheres, planes, boxes in file order
+    int id;     // spheres, planes, boxes in file order, then meshes
+    int prim;   // triangle index in export order; -1 for analytic objects and misses
 };
 
 // Per-invocation ray tallies, summed per workgroup in counters.glsl.
@@ -27,12 +36,109 @@ vec3 safe_normalize(vec3 v, vec3 fallback) {
     return (l2 > 1e-30 && l2 < 1e30) ? v * inversesqrt(l2) : fallback;
 }
 
+#ifdef HAS_TRIANGLES
+// The surface at a triangle hit: interpolated vertex normal, turned to face the ray like the face normal.
+void triangle_hit(int p, vec3 o, vec3 d, inout Hit h) {
+    vec3 p0 = tris[p].p0_mat.xyz, p1 = tris[p].p1_obj.xyz, p2 = tris[p].p2.xyz;
+    float t = 3.0e38;
+    vec3 uvw;
+    hit_tri(o, tri_ray(d), p0, p1, p2, t, uvw);
+    vec3 ng = cross(p1 - p0, p2 - p0);
+    vec3 ns = uvw.x * tri_normals[3 * p].xyz + uvw.y * tri_normals[3 * p + 1].xyz + uvw.z * tri_normals[3 * p + 2].xyz;
+    float flip = dot(ng, d) < 0.0 ? 1.0 : -1.0;
+    ng = safe_normalize(ng * flip, -d);
+    ns = safe_normalize(ns * flip, ng);
+    h.n = dot(ns, ng) > 0.0 ? ns : ng;
+    h.mat = int(tris[p].p0_mat.w);
+    h.id = int(tris[p].p1_obj.w);
+    h.prim = p;
+}
+
+#ifndef HAS_BVH
+// Without a BVH: every triangle, closest first wins (the "bvh off" comparison).
+int triangles_closest(vec3 o, vec3 d, inout float t_best) {
+    TriRay tr = tri_ray(d);
+    int best = -1;
+    for (int i = 0; i < u_n_tris; ++i) {
+        vec3 uvw;
+        if (hit_tri(o, tr, tris[i].p0_mat.xyz, tris[i].p1_obj.xyz, tris[i].p2.xyz, t_best, uvw)) best = i;
+    }
+    return best;
+}
+#endif
+#endif
+
+#ifdef HAS_BVH
+// An analytic primitive in the tree (id p - u_n_tris: spheres, then boxes).
+bool prim_hit(int p, vec3 o, vec3 d, vec3 inv, float t_min, inout float t_best) {
+#ifdef HAS_TRIANGLES
+    p -= u_n_tris;
+#endif
+#ifdef HAS_SPHERES
+    if (p < u_n_spheres) return hit_sphere(o, d, spheres[p].centre_radius, t_min, t_best);
+    p -= u_n_spheres;
+#endif
+#ifdef HAS_BOXES
+    vec3 n;
+    return hit_box(o, inv, boxes[p].min_mat.xyz, boxes[p].max_pad.xyz, t_min, t_best, n);
+#else
+    return false;
+#endif
+}
+#include "bvh.glsl"
+#endif
+
 bool scene_hit(vec3 o, vec3 d, out Hit h) {
     h.t = T_MAX;
     h.n = -d;
     h.mat = -1;
     h.id = -1;
+    h.prim = -1;
     float t_min = 1e-4;
+#ifdef HAS_BVH
+    int best = bvh_closest(o, d, t_min, h.t);
+#ifdef HAS_PLANES
+    int best_p = -1;
+    for (int i = 0; i < u_n_planes; ++i) {
+        if (hit_plane(o, d, planes[i].normal_offset, t_min, h.t)) best_p = i;
+    }
+    if (best_p >= 0) {
+        vec3 n = planes[best_p].normal_offset.xyz;
+        h.n = dot(n, d) < 0.0 ? n : -n;
+        h.mat = int(planes[best_p].mat.x);
+        h.id = u_n_spheres + best_p;
+        return true;
+    }
+#endif
+    if (best < 0) return false;
+#ifdef HAS_TRIANGLES
+    if (best < u_n_tris) {
+        triangle_hit(best, o, d, h);
+        return true;
+    }
+    best -= u_n_tris;
+#endif
+#ifdef HAS_SPHERES
+    if (best < u_n_spheres) {
+        vec4 cr = spheres[best].centre_radius;
+        vec3 n = safe_normalize(o + h.t * d - cr.xyz, -d);
+        h.n = dot(n, d) < 0.0 ? n : -n;
+        h.mat = int(spheres[best].mat.x);
+        h.id = best;
+        return true;
+    }
+    best -= u_n_spheres;
+#endif
+#ifdef HAS_BOXES
+    float tb = 3.0e38;
+    vec3 bn = vec3(0.0, 1.0, 0.0);
+    hit_box(o, safe_inverse(d), boxes[best].min_mat.xyz, boxes[best].max_pad.xyz, t_min, tb, bn);
+    h.n = bn;
+    h.mat = int(boxes[best].min_mat.w);
+    h.id = u_n_spheres + u_n_planes + best;
+#endif
+    return true;
+#else
 #ifdef HAS_SPHERES
     int best_s = -1;
     for (int i = 0; i < u_n_spheres; ++i) {
@@ -56,6 +162,15 @@ bool scene_hit(vec3 o, vec3 d, out Hit h) {
             box_n = n;
         }
     }
+#endif
+#ifdef HAS_TRIANGLES
+    int best_t = triangles_closest(o, d, h.t);
+    if (best_t >= 0) {
+        triangle_hit(best_t, o, d, h);
+        return true;
+    }
+#endif
+#ifdef HAS_BOXES
     if (best_b >= 0) {
         h.n = box_n;
         h.mat = int(boxes[best_b].min_mat.w);
@@ -83,6 +198,7 @@ bool scene_hit(vec3 o, vec3 d, out Hit h) {
     }
 #endif
     return false;
+#endif
 }
 
 #ifdef HAS_SHADOWS
@@ -90,6 +206,14 @@ bool scene_hit(vec3 o, vec3 d, out Hit h) {
 bool scene_occluded(vec3 o, vec3 d, float t_max) {
     float t = t_max;
     float t_min = 1e-4;
+#ifdef HAS_BVH
+    if (bvh_any(o, d, t_min, t_max)) return true;
+#ifdef HAS_PLANES
+    for (int i = 0; i < u_n_planes; ++i) {
+        if (hit_plane(o, d, planes[i].normal_offset, t_min, t)) return true;
+    }
+#endif
+#else
 #ifdef HAS_SPHERES
     for (int i = 0; i < u_n_spheres; ++i) {
         if (hit_sphere(o, d, spheres[i].centre_radius, t_min, t)) return true;
@@ -106,6 +230,11 @@ bool scene_occluded(vec3 o, vec3 d, float t_max) {
         vec3 n;
         if (hit_box(o, inv, boxes[i].min_mat.xyz, boxes[i].max_pad.xyz, t_min, t, n)) return true;
     }
+#endif
+#ifdef HAS_TRIANGLES
+    float tt = t_max;
+    if (triangles_closest(o, d, tt) >= 0) return true;
+#endif
 #endif
     return false;
 }
@@ -193,6 +322,7 @@ vec3 radiance(vec3 o, vec3 d, out Hit first) {
     vec3 throughput = vec3(1.0);
     first.t = -1.0;
     first.id = -1;
+    first.prim = -1;
 #ifdef HAS_MIRRORS
     for (int bounce = 0; bounce <= MAX_BOUNCES; ++bounce) {
 #endif

@@ -3,12 +3,14 @@
     riftd render --scene spheres --out frame.png
     riftd render --scene gallery --mode adaptive --chroma rgb --fov sdk --out frame.png --stats
     riftd render --scene spheres --aov raydir --out raydir.npy    # float32 [1080, 1920, 3, 3], NaN = no ray
+    riftd render --scene mesh_room --aov origin,raydir,depth,prim --aov-frame world --out rays.npz
 
 AOVs default to --chroma rgb (each channel's own ray); with --chroma off or resample all three channels
 hold the one green-tan ray that was traced.
 
 AOVs are rendered for the identity head pose unless --pose is given; their layout is documented in
-``Raycaster.aov`` (docs/render.md, "GL raycaster").
+``Raycaster.aov`` (docs/render.md, "GL raycaster"). Several AOVs go into one .npz (one array per name);
+with --aov-frame world, origin + raydir are the very rays the tracer cast (docs/render-meshes.md).
 """
 
 from __future__ import annotations
@@ -33,6 +35,12 @@ def add_render_options(p) -> None:
     )
     p.add_argument(
         "--spline", choices=("0.4.4", "0.5"), help="SDK spline variant (default: the HMD config's)"
+    )
+    p.add_argument(
+        "--bvh",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="bounding volume hierarchy: auto (meshes, or many objects), on, off (every ray tests every object)",
     )
 
 
@@ -72,9 +80,18 @@ def add_parser(sub):
         help="head orientation quaternion (default identity)",
     )
     p.add_argument(
-        "--aov", choices=("raydir", "depth", "id"), help="write this AOV as .npy instead of the image"
+        "--aov",
+        metavar="NAMES",
+        help="write AOVs instead of the image: comma-separated from origin, raydir, depth, id, prim "
+        "(one name: .npy or .npz; several: .npz)",
     )
-    p.add_argument("--out", required=True, help="output file: .png for the image, .npy for an AOV")
+    p.add_argument(
+        "--aov-frame",
+        choices=("eye", "world"),
+        default="eye",
+        help="raydir in each eye's frame (default) or in world space (with origin: the traced rays)",
+    )
+    p.add_argument("--out", required=True, help="output file: .png for the image, .npy/.npz for AOVs")
     p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
     p.set_defaults(func=run)
 
@@ -97,6 +114,7 @@ def settings_from_args(args, **overrides):
         gaze=gaze,
         model=args.model,
         spline=args.spline,
+        bvh=getattr(args, "bvh", "auto"),
     )
     fields.update(overrides)
     try:
@@ -127,13 +145,30 @@ def load_inputs(args):
     return ctx, hmd, scene
 
 
+def aov_names(spec: str | None) -> tuple[str, ...]:
+    """The --aov list, checked (UserError names the unknown one)."""
+    from riftd.render.raycaster import AOVS
+
+    if not spec:
+        return ()
+    names = tuple(n.strip() for n in spec.split(",") if n.strip())
+    for n in names:
+        if n not in AOVS:
+            raise UserError(f"--aov: unknown AOV {n!r} (choose from {', '.join(AOVS)})")
+    if not names:
+        raise UserError("--aov: no AOV named")
+    return tuple(dict.fromkeys(names))
+
+
 def run(args) -> int:
     out = Path(args.out)
-    want = ".npy" if args.aov else ".png"
-    if out.suffix.lower() != want:
-        raise UserError(
-            f"--out must end in {want} {'for an AOV' if args.aov else 'for the image'}, got {out}"
-        )
+    names = aov_names(args.aov)
+    suffix = out.suffix.lower()
+    if not names and suffix != ".png":
+        raise UserError(f"--out must end in .png for the image, got {out}")
+    if names and suffix not in ((".npy", ".npz") if len(names) == 1 else (".npz",)):
+        want = ".npy or .npz for an AOV" if len(names) == 1 else ".npz for several AOVs"
+        raise UserError(f"--out must end in {want}, got {out}")
     if args.aov and args.mode == "conventional":
         raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
     if args.chroma is None:
@@ -145,10 +180,14 @@ def run(args) -> int:
     try:
         rc = Raycaster(ctx, hmd, scene, settings)
         stats = rc.render(head_q=args.pose)
-        if args.aov:
+        if names:
             import numpy as np
 
-            np.save(out, rc.aov(args.aov))
+            arrays = rc.aovs(names, frame=args.aov_frame)
+            if suffix == ".npy":
+                np.save(out, arrays[names[0]])
+            else:
+                np.savez(out, **arrays)
         else:
             from PIL import Image
 

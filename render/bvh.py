@@ -1,0 +1,318 @@
+"""Bounding volume hierarchy over a scene's primitives: binned SAH, built on the CPU with numpy.
+
+The build is level-synchronous: all nodes of one tree level are binned, scored and partitioned together
+with segment reductions (``np.minimum.reduceat``) and one stable sort, so the Python loop runs once per
+level rather than once per node. Each node tries ``BINS`` centroid bins on each axis and takes the split
+with the lowest surface area heuristic cost (MacDonald and Booth 1990; binning as in Wald 2007, "On fast
+Construction of SAH-based Bounding Volume Hierarchies"), or becomes a leaf when that is cheaper.
+
+The flattened tree (``Bvh.gpu_nodes``) is what render/shaders/bvh.glsl traverses: two vec4 per node,
+``(min.xyz, a)`` and ``(max.xyz, n)`` with a and n as int bits; n == 0: inner node whose children are
+a and a + 1; n > 0: leaf holding ``prims[a : a + n]``. Bounds are rounded outward to float32, so a box
+always contains its primitives' float32 vertices. Builds are cached on disk (``build_cached``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+BINS = 16
+MAX_LEAF = 4  # leaves may hold up to this many primitives when SAH prefers it
+MAX_DEPTH = 48  # the GLSL traversal stack (bvh.glsl BVH_STACK) holds this many entries
+COST_TRAVERSAL = 1.0  # SAH: cost of one node visit relative to one primitive test
+CACHE_VERSION = 1  # bump when the layout or the build changes, so old cache files are not reused
+
+
+@dataclass(frozen=True)
+class Bvh:
+    """A flattened BVH: ``lo``/``hi`` float32 [M, 3], ``a``/``n`` int32 [M], ``prims`` int32 [N]."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    a: np.ndarray
+    n: np.ndarray
+    prims: np.ndarray
+    depth: int
+    build_s: float
+
+    @property
+    def node_count(self) -> int:
+        return len(self.a)
+
+    def gpu_nodes(self) -> np.ndarray:
+        """float32 [M, 8] rows for the std430 node buffer (ints stored as their bits)."""
+        out = np.zeros((self.node_count, 8), np.float32)
+        out[:, 0:3] = self.lo
+        out[:, 4:7] = self.hi
+        out[:, 3] = self.a.astype(np.int32).view(np.float32)
+        out[:, 7] = self.n.astype(np.int32).view(np.float32)
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes on the GPU for the tree (nodes + primitive references)."""
+        return self.node_count * 32 + len(self.prims) * 4
+
+
+def _outward_f32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    lo32 = np.where(lo32.astype(np.float64) > lo, np.nextafter(lo32, np.float32(-np.inf)), lo32)
+    hi32 = np.where(hi32.astype(np.float64) < hi, np.nextafter(hi32, np.float32(np.inf)), hi32)
+    return lo32, hi32
+
+
+def _half_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    d = np.maximum(hi - lo, 0.0)
+    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+
+
+def build(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> Bvh:
+    """Build over primitives with bounds ``lo``/``hi`` [N, 3] (finite); primitive i keeps id i."""
+    t0 = time.perf_counter()
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    count = len(lo)
+    if count == 0:
+        raise ValueError("a BVH needs at least one primitive")
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise ValueError("primitive bounds must be finite")
+    # primitive data kept in tree order (permuted with `order`), so each level reads it sequentially
+    order = np.arange(count, dtype=np.int64)
+    olo, ohi = lo.copy(), hi.copy()
+    ocen = 0.5 * (lo + hi)
+    out_lo: list[np.ndarray] = []
+    out_hi: list[np.ndarray] = []
+    out_a: list[np.ndarray] = []
+    out_n: list[np.ndarray] = []
+    starts = np.zeros(1, np.int64)
+    counts = np.full(1, count, np.int64)
+    offset = 0  # global id of this level's first node
+    depth = 0
+    while len(starts):
+        k = len(starts)
+        seg = np.cumsum(counts) - counts  # where each node's primitives begin in the level's arrays
+        total = int(counts.sum())
+        nid = np.repeat(np.arange(k), counts)
+        pos = starts[nid] + (np.arange(total) - seg[nid])
+        plo, phi, c = olo[pos], ohi[pos], ocen[pos]
+        node_lo = np.minimum.reduceat(plo, seg)
+        node_hi = np.maximum.reduceat(phi, seg)
+        c_lo = np.minimum.reduceat(c, seg)
+        ext = np.maximum.reduceat(c, seg) - c_lo
+        # bins per primitive and axis (all in bin 0 where the node's centroids do not spread on an axis)
+        scale = np.divide(BINS * (1 - 1e-9), ext, out=np.zeros_like(ext), where=ext > 0)
+        bins = np.clip(((c - c_lo[nid]) * scale[nid]).astype(np.int64), 0, BINS - 1)  # [total, 3]
+        best_cost = np.full(k, np.inf)
+        best_axis = np.zeros(k, np.int64)
+        best_split = np.zeros(k, np.int64)
+        for axis in range(3):
+            key = nid * BINS + bins[:, axis]
+            cnt = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
+            b_lo = np.full((3, k * BINS), np.inf)
+            b_hi = np.full((3, k * BINS), -np.inf)
+            for col in range(3):
+                np.minimum.at(b_lo[col], key, plo[:, col])
+                np.maximum.at(b_hi[col], key, phi[:, col])
+            bl = b_lo.T.reshape(k, BINS, 3)
+            bh = b_hi.T.reshape(k, BINS, 3)
+            n_l = np.cumsum(cnt, axis=1)[:, :-1]
+            n_r = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
+            a_l = _half_area(np.minimum.accumulate(bl, axis=1), np.maximum.accumulate(bh, axis=1))[:, :-1]
+            a_r = _half_area(
+                np.minimum.accumulate(bl[:, ::-1], axis=1)[:, ::-1],
+                np.maximum.accumulate(bh[:, ::-1], axis=1)[:, ::-1],
+            )[:, 1:]
+            with np.errstate(invalid="ignore"):
+                cost = np.where((n_l > 0) & (n_r > 0), a_l * n_l + a_r * n_r, np.inf)
+            split = np.argmin(cost, axis=1)
+            c_best = cost[np.arange(k), split]
+            better = c_best < best_cost
+            best_cost = np.where(better, c_best, best_cost)
+            best_axis = np.where(better, axis, best_axis)
+            best_split = np.where(better, split + 1, best_split)
+        area = _half_area(node_lo, node_hi)
+        split_cost = COST_TRAVERSAL + np.divide(best_cost, area, out=np.zeros_like(area), where=area > 0)
+        has_split = np.isfinite(best_cost)
+        leaf = (counts <= 1) | ((counts <= max_leaf) & ((split_cost >= counts) | ~has_split))
+        leaf |= depth >= MAX_DEPTH - 1
+        median = ~leaf & ~has_split  # identical centroids and too many primitives: split by position
+        split_nodes = np.flatnonzero(~leaf)
+        # partition split nodes in place: left (bin below the split) first, order kept within each side
+        rank = np.arange(total) - seg[nid]
+        side = bins[np.arange(total), best_axis[nid]] >= best_split[nid]
+        side = np.where(median[nid], rank >= counts[nid] // 2, side)
+        right = side.astype(np.int64)
+        cr = np.cumsum(right) - right
+        rank_r = cr - cr[seg][nid]
+        n_left = counts - np.add.reduceat(right, seg)
+        dest = starts[nid] + np.where(side, n_left[nid] + rank_r, rank - rank_r)
+        sel = ~leaf[nid]
+        d = dest[sel]
+        order[d] = order[pos[sel]]
+        olo[d], ohi[d], ocen[d] = plo[sel], phi[sel], c[sel]
+        a = np.where(leaf, starts, 0)
+        a[split_nodes] = offset + k + 2 * np.arange(len(split_nodes))
+        out_lo.append(node_lo)
+        out_hi.append(node_hi)
+        out_a.append(a)
+        out_n.append(np.where(leaf, counts, 0))
+        s = starts[split_nodes]
+        nl = n_left[split_nodes]
+        starts = np.stack([s, s + nl], axis=1).reshape(-1)
+        counts = np.stack([nl, counts[split_nodes] - nl], axis=1).reshape(-1)
+        offset += k
+        depth += 1
+    node_lo32, node_hi32 = _outward_f32(np.concatenate(out_lo), np.concatenate(out_hi))
+    return Bvh(
+        lo=node_lo32,
+        hi=node_hi32,
+        a=np.concatenate(out_a).astype(np.int32),
+        n=np.concatenate(out_n).astype(np.int32),
+        prims=order.astype(np.int32),
+        depth=depth,
+        build_s=time.perf_counter() - t0,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- cache
+
+
+def cache_dir() -> Path:
+    """$XDG_CACHE_HOME/riftd/bvh (default ~/.cache/riftd/bvh)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "riftd" / "bvh"
+
+
+def content_key(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> str:
+    """Hash of everything the tree depends on: the primitives' bounds, the build parameters, the layout."""
+    h = hashlib.sha256(f"riftd-bvh v{CACHE_VERSION} bins={BINS} leaf={max_leaf} depth={MAX_DEPTH}".encode())
+    h.update(np.ascontiguousarray(lo, np.float64).tobytes())
+    h.update(np.ascontiguousarray(hi, np.float64).tobytes())
+    return h.hexdigest()[:32]
+
+
+def build_cached(
+    lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF, use_cache: bool = True
+) -> tuple[Bvh, bool]:
+    """``(bvh, from_cache)``: the tree from the disk cache when the same primitives were built before.
+
+    Keyed by ``content_key`` (the hash of the transformed primitives, so a changed mesh file or scene
+    transform never reuses a stale tree). A cache file that cannot be read is rebuilt and replaced.
+    """
+    if not use_cache:
+        return build(lo, hi, max_leaf), False
+    path = cache_dir() / f"{content_key(lo, hi, max_leaf)}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                t = Bvh(z["lo"], z["hi"], z["a"], z["n"], z["prims"], int(z["depth"]), float(z["build_s"]))
+            if len(t.prims) == len(lo) and t.node_count > 0:
+                return t, True
+            log.warning("bvh cache %s does not match the scene; rebuilding", path)
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("bvh cache %s unreadable (%s); rebuilding", path, exc)
+    t = build(lo, hi, max_leaf)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, lo=t.lo, hi=t.hi, a=t.a, n=t.n, prims=t.prims, depth=t.depth, build_s=t.build_s)
+        os.replace(tmp, path)
+    except OSError as exc:  # a read-only cache is not an error: the tree is simply built each time
+        log.info("bvh cache not written (%s)", exc)
+    return t, False
+
+
+# ------------------------------------------------------------------------------------------ reference
+
+
+def closest_hits_reference(
+    bvh: Bvh, lo: np.ndarray, hi: np.ndarray, o: np.ndarray, d: np.ndarray
+) -> np.ndarray:
+    """Per ray (numpy, slow): the set sizes of leaves whose boxes the ray enters; for tests of the layout.
+
+    Returns bool [rays, N]: primitive reachable (its leaf box is hit by the ray). A correct tree reaches
+    every primitive whose own box the ray hits.
+    """
+    nrays = len(o)
+    reach = np.zeros((nrays, len(bvh.prims)), bool)
+    inv = 1.0 / np.where(np.abs(d) < 1e-30, 1e-30, d)
+    for r in range(nrays):
+        stack = [0]
+        while stack:
+            i = stack.pop()
+            t1 = (bvh.lo[i] - o[r]) * inv[r]
+            t2 = (bvh.hi[i] - o[r]) * inv[r]
+            tn = np.minimum(t1, t2).max()
+            tf = np.maximum(t1, t2).min()
+            if tn > tf * (1 + 1e-6) + 1e-12 or tf < 0:
+                continue
+            if bvh.n[i] > 0:
+                reach[r, bvh.prims[bvh.a[i] : bvh.a[i] + bvh.n[i]]] = True
+            else:
+                stack += [int(bvh.a[i]), int(bvh.a[i]) + 1]
+    return reach
+
+
+# ------------------------------------------------------------------------------------ scene buffers
+
+
+class SceneLike(Protocol):
+    """What the scene buffers need from ``render.scene.Scene``."""
+
+    spheres: tuple
+    boxes: tuple
+    meshes: tuple
+
+    def triangles(self) -> np.ndarray: ...
+
+
+def primitive_bounds(scene: SceneLike) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds [N, 3] of the tree's primitives in id order: triangles (export order), spheres, boxes."""
+    tris = scene.triangles().astype(np.float64)  # the float32 vertices the GPU tests, exactly
+    los = [tris.min(axis=1)] if len(tris) else []
+    his = [tris.max(axis=1)] if len(tris) else []
+    if scene.spheres:
+        c = np.array([s.center for s in scene.spheres], np.float64)
+        r = np.array([s.radius for s in scene.spheres], np.float64)[:, None]
+        los.append(c - r)
+        his.append(c + r)
+    if scene.boxes:
+        los.append(np.array([b.min for b in scene.boxes], np.float64))
+        his.append(np.array([b.max for b in scene.boxes], np.float64))
+    if not los:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(los), np.concatenate(his)
+
+
+def triangle_buffers(scene: SceneLike, first_mesh_id: int) -> dict[str, np.ndarray]:
+    """``tris`` float32 [N, 12] (p0, material, p1, object id, p2, 0) and ``tri_normals`` float32 [N * 3, 4]."""
+    tris = scene.triangles()
+    n = len(tris)
+    rows = np.zeros((max(n, 1), 12), np.float32)
+    nrm = np.zeros((max(n, 1) * 3, 4), np.float32)
+    if n:
+        rows[:n, 0:3], rows[:n, 4:7], rows[:n, 8:11] = tris[:, 0], tris[:, 1], tris[:, 2]
+        rows[:n, 3] = np.concatenate([m.material for m in scene.meshes])
+        rows[:n, 7] = np.concatenate(
+            [np.full(len(m.material), first_mesh_id + i) for i, m in enumerate(scene.meshes)]
+        )
+        nrm[: 3 * n, :3] = np.concatenate([m.data.normals for m in scene.meshes]).reshape(-1, 3)
+    return {"tris": rows, "tri_normals": nrm}
+
+
+def scene_tree(scene: SceneLike, use_cache: bool = True) -> tuple[Bvh, bool]:
+    """The scene's BVH over triangles, spheres and boxes (``(bvh, from_cache)``)."""
+    lo, hi = primitive_bounds(scene)
+    if len(lo) == 0:
+        lo, hi = np.zeros((1, 3)), np.zeros((1, 3))  # planes only: one empty leaf the traversal skips
+    return build_cached(lo, hi, use_cache=use_cache)
