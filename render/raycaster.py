@@ -606,8 +606,8 @@ class Raycaster:
             raise ValueError("AOVs are per display-pixel ray: use a direct mode (full, adaptive, foveated)")
         if self.settings.spp != 1:
             raise ValueError("AOVs need spp = 1")
-        if self._last_pose is None:
-            self.render()
+        if self._last_pose is None:  # no frame yet: the default pose (the re-trace needs no image)
+            self._last_pose = (*self._pose(None, None), self.settings.gaze)
         head, eyes, gaze = self._last_pose
         h, w = self.height, self.width
         layout = {

@@ -10,13 +10,14 @@ layout(std430, binding = 10) readonly buffer BvhPrimBuf { int bvh_prims[]; };
 #define BVH_STACK 48
 #endif
 
-// Slab test of node i against (t_min, t_best); the entry distance goes to t_enter. The far distance is
-// widened by 2 ulp-scale so float32 rounding never culls a box the ray just touches (Ize 2013).
-bool bvh_enter(int i, vec3 o, vec3 inv, float t_min, float t_best, out float t_enter) {
+// Slab test of node i against (0, t_best); the entry distance goes to t_enter. From 0, not the analytic
+// objects' t_min: triangles count from 0 (a mesh 1e-6 units across, 1e-5 from the eye). The far distance
+// is widened by a few ulp so float32 rounding never culls a box the ray just touches (Ize 2013).
+bool bvh_enter(int i, vec3 o, vec3 inv, float t_best, out float t_enter) {
     vec3 ta = (bvh_nodes[i].lo_a.xyz - o) * inv;
     vec3 tb = (bvh_nodes[i].hi_n.xyz - o) * inv;
     vec3 tn = min(ta, tb), tf = max(ta, tb);
-    t_enter = max(max(tn.x, tn.y), max(tn.z, t_min));
+    t_enter = max(max(tn.x, tn.y), max(tn.z, 0.0));
     float t_exit = min(min(tf.x, tf.y), min(tf.z, t_best)) * 1.0000004;
     return t_enter <= t_exit;
 }
@@ -32,7 +33,7 @@ int bvh_closest(vec3 o, vec3 d, float t_min, inout float t_best) {
     int sp = 0;
     float te;
     int node = 0;
-    if (!bvh_enter(0, o, inv, t_min, t_best, te)) return -1;
+    if (!bvh_enter(0, o, inv, t_best, te)) return -1;
     while (true) {
         int a = floatBitsToInt(bvh_nodes[node].lo_a.w);
         int n = floatBitsToInt(bvh_nodes[node].hi_n.w);
@@ -50,8 +51,8 @@ int bvh_closest(vec3 o, vec3 d, float t_min, inout float t_best) {
             }
         } else {
             float tl, tr2;
-            bool hl = bvh_enter(a, o, inv, t_min, t_best, tl);
-            bool hr = bvh_enter(a + 1, o, inv, t_min, t_best, tr2);
+            bool hl = bvh_enter(a, o, inv, t_best, tl);
+            bool hr = bvh_enter(a + 1, o, inv, t_best, tr2);
             if (hl && hr) {
                 if (sp < BVH_STACK) stack[sp++] = tl <= tr2 ? a + 1 : a;
                 node = tl <= tr2 ? a : a + 1;
@@ -79,7 +80,7 @@ bool bvh_any(vec3 o, vec3 d, float t_min, float t_max) {
     int sp = 0;
     float te;
     int node = 0;
-    if (!bvh_enter(0, o, inv, t_min, t_max, te)) return false;
+    if (!bvh_enter(0, o, inv, t_max, te)) return false;
     while (true) {
         int a = floatBitsToInt(bvh_nodes[node].lo_a.w);
         int n = floatBitsToInt(bvh_nodes[node].hi_n.w);
@@ -98,8 +99,8 @@ bool bvh_any(vec3 o, vec3 d, float t_min, float t_max) {
             }
         } else {
             float tl, tr2;
-            bool hl = bvh_enter(a, o, inv, t_min, t_max, tl);
-            bool hr = bvh_enter(a + 1, o, inv, t_min, t_max, tr2);
+            bool hl = bvh_enter(a, o, inv, t_max, tl);
+            bool hr = bvh_enter(a + 1, o, inv, t_max, tr2);
             if (hl && hr) {
                 if (sp < BVH_STACK) stack[sp++] = a + 1;
                 node = a;

@@ -1,0 +1,142 @@
+"""Meshes on the GPU: BVH against brute force, watertightness, extreme cases, the AOV/export contract.
+
+Kept quick on llvmpipe: foveated sampling with a small fovea traces ~0.14 M of the 2 M rays, which is
+plenty for hit/miss statistics; the full-frame comparisons against Embree are in test_embree_mesh.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from riftd.render.meshes import box_triangles, generated_mesh, write_glb
+from riftd.render.scene import parse_scene
+
+pytestmark = pytest.mark.gl
+FEW_RAYS = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+
+
+def _scene(tmp_path, parts, viewer=(0.0, 0.0, 0.0), extra=""):
+    """A flat-shaded scene: each part (triangles) as its own [[mesh]] file."""
+    text = f'viewer = {list(viewer)}\n[materials.m]\ntype = "flat"\ncolor = [0.7, 0.7, 0.7]\n{extra}\n'
+    for i, tris in enumerate(parts):
+        write_glb(tmp_path / f"p{i}.glb", [(f"p{i}", np.asarray(tris), (0.5, 0.5, 0.5))])
+        text += f'[[mesh]]\nfile = "p{i}.glb"\nmaterial = "m"\n'
+    return parse_scene(text, tmp_path / "s.toml")
+
+
+def _aovs(gl_ctx, hmd, scene, **settings):
+    from riftd.render.raycaster import Raycaster, RenderSettings
+
+    rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(**{**FEW_RAYS, **settings}))
+    try:
+        return rc.aovs(("origin", "raydir", "depth", "id", "prim"), frame="world")
+    finally:
+        rc.release()
+
+
+def _traced(a):
+    return ~np.isnan(a["origin"][..., 1, 0])  # the green channel's ray (chroma off: the one ray)
+
+
+@pytest.mark.slow
+def test_bvh_and_brute_force_agree_on_meshes_and_analytic_objects(tmp_path, gl_ctx, hmd):
+    rng = np.random.default_rng(4)
+    boxes = [box_triangles(c - 0.2, c + 0.2) for c in rng.uniform((-2, -1.5, -6), (2, 1.5, -2), (3, 3))]
+    spheres = "".join(
+        f'[[spheres]]\ncenter = {list(c)}\nradius = 0.25\nmaterial = "m"\n'
+        for c in rng.uniform((-2, -1.5, -6), (2, 1.5, -2), (20, 3)).round(3).tolist()
+    )
+    blob = generated_mesh(150, radius=0.6).triangles + np.array([0.3, 0.0, -3.5])
+    sc = _scene(tmp_path, [*boxes, blob], extra=spheres)
+    with_bvh = _aovs(gl_ctx, hmd, sc, bvh="on")
+    without = _aovs(gl_ctx, hmd, sc, bvh="off")
+    t = _traced(with_bvh)
+    assert t.sum() > 100_000
+    g, b = with_bvh["prim"][..., 1][t], without["prim"][..., 1][t]
+    ids_g, ids_b = with_bvh["id"][..., 1][t], without["id"][..., 1][t]
+    assert (
+        (g >= 0).mean() > 0.05 and (ids_g >= 0).mean() > 0.2 and (ids_g < 20).any()
+    )  # meshes and spheres seen
+    assert (ids_g == ids_b).mean() > 0.9999 and (g == b).mean() > 0.9999
+    both = (ids_g >= 0) & (ids_b >= 0)
+    d_g, d_b = with_bvh["depth"][..., 1][t][both], without["depth"][..., 1][t][both]
+    assert np.allclose(d_g, d_b, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_camera_inside_a_closed_mesh_every_ray_hits(tmp_path, gl_ctx, hmd):
+    """Watertight: rays leave through shared edges and vertices of a closed surface, none slips out."""
+    sc = _scene(tmp_path, [generated_mesh(1000, radius=3.0, bumps=0.2).triangles], viewer=(0.0, 0.2, 0.1))
+    a = _aovs(gl_ctx, hmd, sc)
+    t = ~np.isnan(a["origin"][..., 0])
+    assert t.sum() > 3 * 100_000
+    assert (a["prim"][t] >= 0).all() and (a["depth"][t] > 0).all()
+
+
+def test_one_triangle_degenerate_triangles_and_the_hit_point(tmp_path, gl_ctx, hmd):
+    one = np.array([[[-1.0, -1.0, -2.0], [1.0, -1.0, -2.0], [0.0, 1.0, -2.0]]])
+    sliver = np.array([[[-3.0, -3.0, -1.5], [3.0, 3.0, -1.5], [0.0, 0.0, -1.5]]])  # zero area, in front of it
+    point = np.array([[[0.1, 0.1, -1.0]] * 3])
+    sc = _scene(tmp_path, [one, sliver, point], viewer=(0.0, 0.0, 0.0))
+    a = _aovs(gl_ctx, hmd, sc, ipd_m=0.0)
+    t = _traced(a)
+    prim = a["prim"][..., 1][t]
+    assert set(np.unique(prim).tolist()) == {-1, 0}  # only the real triangle is ever hit
+    hit = prim == 0
+    o, d, depth = a["origin"][..., 1, :][t][hit], a["raydir"][..., 1, :][t][hit], a["depth"][..., 1][t][hit]
+    p = o + depth[:, None] * d
+    assert hit.sum() > 1000 and np.allclose(p[:, 2], -2.0, atol=1e-5)
+    assert np.allclose(a["id"][..., 1][t][hit], 0)  # the first (and only analytic-free) object id
+
+
+@pytest.mark.parametrize(("scale", "offset"), [(1e-6, 0.0), (1.0, 9.9e5)])
+def test_tiny_and_huge_coordinates(tmp_path, gl_ctx, hmd, scale, offset):
+    """A mesh 1e-6 units across right in front of the eye, or one ~1e6 units from the origin, is seen."""
+    tris = generated_mesh(500, radius=1.0).triangles * scale + offset
+    eye = np.array([offset, offset, offset + 3.0 * scale])
+    sc = _scene(tmp_path, [tris], viewer=tuple(eye.tolist()))
+    a = _aovs(gl_ctx, hmd, sc, ipd_m=0.0)
+    t = _traced(a)
+    hit = a["prim"][..., 1][t] >= 0
+    assert 0.1 < hit.mean() < 0.9
+    depth = a["depth"][..., 1][t][hit]
+    assert (depth > 1.0 * scale).all() and (depth < 4.5 * scale).all()
+
+
+@pytest.mark.slow
+def test_cli_aov_npz_and_scene_export_recast(tmp_path, capsys):
+    """`riftd render --aov ... --aov-frame world --out F.npz` + `riftd scene export`: o + t d is on the
+    exported triangle that `prim` names, for every hit."""
+    from riftd.cli import main
+
+    _scene(tmp_path, [generated_mesh(300, radius=1.0).triangles + np.array([0.0, 0.0, -3.0])])
+    scene = str(tmp_path / "s.toml")
+    (tmp_path / "s.toml").write_text(
+        'viewer = [0.0, 0.0, 0.0]\n[materials.m]\ntype = "flat"\ncolor = [1, 1, 1]\n[[mesh]]\nfile = "p0.glb"\n'
+        'material = "m"\ntranslate = [0.1, 0.0, 0.0]\n'
+    )
+    out = tmp_path / "rays.npz"
+    args = ["render", "--scene", scene, "--mode", "foveated", "--fovea", "2", "--falloff", "2"]
+    assert main([*args, "--aov", "origin,raydir,depth,prim", "--aov-frame", "world", "--out", str(out)]) == 0
+    assert main(["scene", "export", scene, "--out", str(tmp_path / "tris.npy")]) == 0
+    a = np.load(out)
+    tris = np.load(tmp_path / "tris.npy")
+    assert set(a.files) == {"origin", "raydir", "depth", "prim"} and tris.dtype == np.float32
+    assert a["origin"].shape == (1080, 1920, 3, 3) and a["prim"].shape == (1080, 1920, 3)
+    assert a["prim"].dtype == np.int32 and (a["prim"] == -2).any()
+    hit = a["prim"] >= 0
+    assert hit.sum() > 10_000
+    p = a["origin"][hit] + a["depth"][hit][:, None] * a["raydir"][hit]
+    tri = tris[a["prim"][hit]].astype(np.float64)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert np.abs(((p - tri[:, 0]) * n).sum(1)).max() < 1e-4  # on the named triangle's plane
+    assert main([*args, "--aov", "prim,depth", "--out", str(tmp_path / "x.npy")]) == 2
+    assert ".npz for several AOVs" in capsys.readouterr().err
+    assert main([*args, "--aov", "normals", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "unknown AOV 'normals'" in capsys.readouterr().err
