@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import moderngl
 import numpy as np
@@ -27,6 +27,7 @@ from riftd.render.optics import Hmd
 from riftd.render.scene import Scene
 
 if TYPE_CHECKING:
+    from riftd.render.baseline import ConventionalPipeline
     from riftd.render.bvh import Bvh
 
 MODES = ("full", "adaptive", "foveated", "conventional")
@@ -58,6 +59,8 @@ ALL_FEATURES = frozenset(
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
 _TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to here
 _GROUP = 8
+_NO_RING_DEG = 1e9  # a ring radius no eccentricity reaches
+_MIN_TIER = {1: 0, 2: 1, 4: 2}  # min_spacing -> lowest tier index (TIER_NAMES)
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,9 @@ class RenderSettings:
     - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
     - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
       eye_relief_m likewise override the Hmd (None = keep).
+    - min_spacing: direct modes trace at most one ray per min_spacing x min_spacing pixels (1, 2 or 4:
+      the 1x1 / 2x2 / 4x4 tier lattices; untraced pixels are reconstructed as in adaptive mode). The frame
+      governor lowers it to stay in its time budget (riftd/governor.py). Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
     - bvh: "auto" (a BVH for meshes and for >= BVH_AUTO_MIN_OBJECTS spheres + boxes), "on", or "off"
@@ -93,13 +99,14 @@ class RenderSettings:
     spline: str | None = None
     power_p: float | None = None
     eye_relief_m: float | None = None
+    min_spacing: int = 1
     spp: int = 1
     shader: str = "scene"
     ipd_m: float = 0.064
     bvh: str = "auto"
 
     def validate(self) -> RenderSettings:
-        def check(ok, msg):
+        def check(ok: object, msg: str) -> None:
             if not ok:
                 raise ValueError(f"RenderSettings: {msg}")
 
@@ -122,6 +129,8 @@ class RenderSettings:
         check(self.falloff_deg is None or self.falloff_deg > 0, "falloff_deg must be > 0")
         check(isinstance(self.spp, int) and 1 <= self.spp <= 8, f"spp must be 1..8, got {self.spp!r}")
         check(self.spp == 1 or self.mode == "full", "spp > 1 only in full mode")
+        check(self.min_spacing in (1, 2, 4), f"min_spacing must be 1, 2 or 4, got {self.min_spacing!r}")
+        check(self.spp == 1 or self.min_spacing == 1, "spp > 1 only with min_spacing 1")
         check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
         check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
@@ -163,7 +172,7 @@ class FrameStats:
         return d
 
 
-def quat_to_matrix(q) -> np.ndarray:
+def quat_to_matrix(q: Any) -> np.ndarray:
     """Rotation matrix for a (w, x, y, z) quaternion; renormalised, identity for a zero/non-finite input."""
     q = np.asarray(q, dtype=np.float64).reshape(4)
     n = float(np.linalg.norm(q))
@@ -188,13 +197,18 @@ def _groups(n: int, step: int = 1) -> int:
 class Raycaster:
     """GLSL compute raycaster; see the module docstring. Not thread-safe: one GL context, one thread."""
 
-    def __init__(self, ctx: moderngl.Context, hmd: Hmd, scene: Scene, settings: RenderSettings | None = None):
+    def __init__(
+        self, ctx: moderngl.Context, hmd: Hmd, scene: Scene, settings: RenderSettings | None = None
+    ) -> None:
         self.ctx = ctx
         self.base_hmd = hmd
+        self.hmd: Hmd = hmd
         self.scene = scene
         self._programs: dict[tuple, moderngl.ComputeShader] = {}
         self._frame = 0
-        self._last_pose: tuple | None = None
+        self._last_pose: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._uniforms: dict[str, Any] = {}
+        self.radii: tuple[float, ...] | None = None
         w, h = hmd.resolution
         self.width, self.height = w, h
         self.output_texture = ctx.texture((w, h), 4, dtype="f1")
@@ -205,15 +219,15 @@ class Raycaster:
         self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
         self._mask = ctx.texture((w, h), 1, dtype="u1")
         self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
-        self._recon = None  # sampled modes with chroma resample: the reconstructed HDR image
-        self._lut_key = None
-        self._mask_key = None
+        self._recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
+        self._lut_key: tuple | None = None
+        self._mask_key: tuple | None = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
         # garbage), so GPU time is only reported where the driver measures it.
         self.gpu_timer = "llvmpipe" not in str(ctx.info.get("GL_RENDERER", "")).lower()
-        self._scene_buffers = {}
+        self._scene_buffers: dict[str, tuple[int, moderngl.Buffer]] = {}
         for binding, (name, arr) in enumerate(scene.buffers().items(), start=1):
             self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
         if scene.meshes:
@@ -226,8 +240,8 @@ class Raycaster:
                 self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
         self.bvh: Bvh | None = None  # built on first use, from the disk cache where it can
         self.bvh_from_cache = False
-        self._baseline = None
-        self._baselines: dict = {}
+        self._baseline: ConventionalPipeline | None = None
+        self._baselines: dict[tuple, ConventionalPipeline] = {}
         self.settings = RenderSettings()
         self.update_settings(settings or RenderSettings())
 
@@ -238,13 +252,7 @@ class Raycaster:
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
         settings = settings.validate()
-        saved = (
-            self.__dict__.get("hmd"),
-            self.settings,
-            self.__dict__.get("_uniforms"),
-            self.__dict__.get("radii"),
-            self._baseline,
-        )
+        saved = (self.hmd, self.settings, self._uniforms, self.radii, self._baseline)
         try:
             self._apply_settings(settings)
         except Exception:
@@ -267,6 +275,8 @@ class Raycaster:
             fovea = samp["fovea_deg"] if settings.fovea_deg is None else settings.fovea_deg
             falloff = samp["falloff_deg"] if settings.falloff_deg is None else settings.falloff_deg
             self.radii = (fovea + falloff, fovea + 3.0 * falloff)
+        elif settings.mode == "full" and settings.min_spacing > 1:
+            self.radii = (_NO_RING_DEG, _NO_RING_DEG)  # every block on the min_spacing lattice
         else:
             self.radii = None
         if settings.fov == "sdk" and settings.mode != "conventional" and self._mask_key != self.hmd.cache_key:
@@ -342,31 +352,38 @@ class Raycaster:
             self._programs[key] = self.ctx.compute_shader(assemble(kernel, defines))
         return self._programs[key]
 
-    def source(self, kernel: str = "k_trace.glsl", **extra) -> str:
+    def source(self, kernel: str = "k_trace.glsl", **extra: object) -> str:
         """The generated source of a kernel for the current scene and settings (for tests and docs)."""
         return assemble(kernel, {**self._direct_defines(), **extra})
+
+    def _sampled(self) -> bool:
+        """Tiered lattices (classify, trace per block, reconstruct) rather than a ray per pixel."""
+        s = self.settings
+        return s.mode in ("adaptive", "foveated") or (s.mode == "full" and s.min_spacing > 1)
 
     def _direct_defines(self) -> dict[str, object]:
         s = self.settings
         d = self.scene_defines()
-        if s.mode in ("adaptive", "foveated"):
+        if self._sampled():
             d["SAMPLED"] = None
         if s.fov == "sdk":
             d["FOV_SDK"] = None
         if s.chroma == "rgb":
             d["CHROMA_RGB"] = None
-        if s.mode == "full" and s.chroma != "resample":
+        if s.mode == "full" and s.chroma != "resample" and not self._sampled():
             d["DIRECT_OUT"] = None
         if s.spp > 1:
             d["SPP_N"] = s.spp
         return d
 
     # ---------------------------------------------------------------------------------- uniforms
-    def set_uniforms(self, prog, values: dict) -> None:
+    def set_uniforms(self, prog: moderngl.ComputeShader | moderngl.Program, values: dict[str, Any]) -> None:
         for name, value in values.items():
             if name not in prog:
                 continue  # optimised out of this variant
             u = prog[name]
+            if not isinstance(u, moderngl.Uniform):
+                continue  # a block or attribute of that name: not a plain uniform
             if isinstance(value, np.ndarray):
                 value = value.tolist()
             if isinstance(value, list) and value and isinstance(value[0], list | tuple):
@@ -375,7 +392,7 @@ class Raycaster:
                 value = tuple(value)
             u.value = value
 
-    def _lens_uniforms(self) -> dict:
+    def _lens_uniforms(self) -> dict[str, Any]:
         g = self._uniforms
         keys = (
             "u_model",
@@ -399,7 +416,7 @@ class Raycaster:
         u["u_viewport"] = tuple(int(v) for v in g["u_viewport_size"])
         return u
 
-    def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict:
+    def scene_uniforms(self, head: np.ndarray, eyes: np.ndarray) -> dict[str, Any]:
         sc = self.scene
         return {
             "u_n_spheres": len(sc.spheres),
@@ -421,7 +438,7 @@ class Raycaster:
             buf.bind_to_storage_buffer(binding)
 
     # ---------------------------------------------------------------------------------- frames
-    def _pose(self, head_q, eye_positions) -> tuple[np.ndarray, np.ndarray]:
+    def _pose(self, head_q: Any, eye_positions: Any) -> tuple[np.ndarray, np.ndarray]:
         head = quat_to_matrix(head_q if head_q is not None else (1.0, 0.0, 0.0, 0.0))
         if eye_positions is None:
             half = self.settings.ipd_m / 2
@@ -431,7 +448,7 @@ class Raycaster:
             raise ValueError(f"eye positions must be finite, got {eye_positions!r}")
         return head, eyes + np.asarray(self.scene.viewer)
 
-    def _centre_dirs(self, gaze) -> list[tuple]:
+    def _centre_dirs(self, gaze: Any) -> list[tuple]:
         if self.settings.mode != "foveated" or gaze is None:
             return [(0.0, 0.0, -1.0), (0.0, 0.0, -1.0)]
         g = np.asarray(gaze, dtype=np.float64).reshape(2, 2)
@@ -441,7 +458,7 @@ class Raycaster:
         v /= np.linalg.norm(v, axis=1, keepdims=True)
         return [tuple(r) for r in v]
 
-    def render(self, head_q=None, eye_positions=None, gaze=None) -> FrameStats:
+    def render(self, head_q: Any = None, eye_positions: Any = None, gaze: Any = None) -> FrameStats:
         """Render one stereo frame for a head pose (w, x, y, z; head -> world) and world eye offsets.
 
         ``eye_positions``: (left, right) eye positions relative to the scene's viewer point, e.g. from
@@ -459,6 +476,7 @@ class Raycaster:
         self._counters.write(bytes(2 * CTR_PER_EYE * 4))
         with self._query:
             if self.settings.mode == "conventional":
+                assert self._baseline is not None  # set by _apply_settings for this mode
                 self._baseline.render(head, eyes)
             else:
                 self._render_direct(head, eyes, gaze)
@@ -469,7 +487,7 @@ class Raycaster:
         gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         return self._stats(counts, gpu_ms, wall_ms)
 
-    def _render_direct(self, head, eyes, gaze, aov: str | None = None) -> None:
+    def _render_direct(self, head: np.ndarray, eyes: np.ndarray, gaze: Any, aov: str | None = None) -> None:
         s = self.settings
         vw, vh = self.hmd.viewport_size
         lens = self._lens_uniforms()
@@ -479,13 +497,19 @@ class Raycaster:
         self._luts[0].bind_to_image(4, read=True, write=False)
         self._luts[1].bind_to_image(5, read=True, write=False)
         self.output_texture.bind_to_image(2, read=False, write=True)
-        sampled = s.mode in ("adaptive", "foveated")
+        sampled = self._sampled()
         if s.fov == "sdk":
             self._mask.bind_to_image(3, read=True, write=False)
         if sampled:
             cls = self.program("k_classify.glsl", {})
             self.set_uniforms(
-                cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii}
+                cls,
+                {
+                    **lens,
+                    "u_centre_dir": self._centre_dirs(gaze),
+                    "u_radii_deg": self.radii,
+                    "u_min_tier": _MIN_TIER[s.min_spacing],
+                },
             )
             self._tiers.bind_to_image(1, read=False, write=True)
             cls.run(_groups(vw // 4), _groups(vh // 4), 2)
@@ -508,7 +532,9 @@ class Raycaster:
         source = self._hdr
         if sampled:
             resample = s.chroma == "resample"
-            rdef = {k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on}
+            rdef: dict[str, object] = {
+                k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on
+            }
             recon = self.program("k_reconstruct.glsl", rdef)
             self.set_uniforms(recon, common)
             if resample:
@@ -516,12 +542,13 @@ class Raycaster:
                     self._recon = self.ctx.texture((self.width, self.height), 4, dtype="f4")
                     self._recon.filter = (moderngl.LINEAR, moderngl.LINEAR)
                     self._recon.repeat_x = self._recon.repeat_y = False
-                self._recon.bind_to_image(7, read=False, write=True)
+                recon_tex = self._recon
+                recon_tex.bind_to_image(7, read=False, write=True)
             recon.run(_groups(vw // 4), _groups(vh // 4), 2)
             self.ctx.memory_barrier()
             if not resample:
                 return
-            source = self._recon
+            source = recon_tex
         # chroma resample: R and B taps at the lens table's source points
         all_valid = not sampled and s.fov == "panel"
         rdef = {
@@ -545,7 +572,8 @@ class Raycaster:
         by_eye = [int(v) for v in prim.sum(axis=(1, 2))]
         total = sum(by_eye)
         by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(TIER_NAMES)}
-        if s.mode in ("full", "conventional"):
+        by_channel: dict[str, int]
+        if s.mode == "conventional" or not self._sampled():
             by_tier = {"1x1": by_tier["1x1"]}
         if s.chroma == "rgb" and s.mode != "conventional":
             by_channel = {c: int(prim[:, :, i].sum()) for i, c in enumerate("rgb")}
@@ -595,7 +623,7 @@ class Raycaster:
         """
         return self.aovs((name,), frame)[name]
 
-    def aovs(self, names=AOVS, frame: str = "eye") -> dict[str, np.ndarray]:
+    def aovs(self, names: tuple[str, ...] = AOVS, frame: str = "eye") -> dict[str, np.ndarray]:
         """Several AOVs from one re-trace (see aov())."""
         for name in names:
             if name not in AOVS:
@@ -634,7 +662,7 @@ class Raycaster:
             for b in bufs.values():
                 b.release()
 
-    def lens_probe(self, px, py, eye) -> np.ndarray:
+    def lens_probe(self, px: Any, py: Any, eye: Any) -> np.ndarray:
         """The GLSL lens model at framebuffer points: tan-angles [..., 3 (R, G, B), 2], like Hmd.forward."""
         px, py, eye = np.broadcast_arrays(
             np.asarray(px, np.float32), np.asarray(py, np.float32), np.asarray(eye, np.float32)
@@ -666,20 +694,14 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        for obj in (
-            self.output_texture,
-            self._hdr,
-            self._tiers,
-            self._mask,
-            self._counters,
-            *self._luts,
-            *([self._recon] if self._recon is not None else []),
-        ):
-            obj.release()
+        textures = [self.output_texture, self._hdr, self._tiers, self._mask, *self._luts]
+        for tex in textures + ([self._recon] if self._recon is not None else []):
+            tex.release()
+        self._counters.release()
         for b in self._baselines.values():
             b.release()
         self._baselines.clear()
 
-    def replace_settings(self, **changes) -> None:
+    def replace_settings(self, **changes: Any) -> None:
         """Convenience: update_settings(replace(self.settings, **changes))."""
         self.update_settings(replace(self.settings, **changes))

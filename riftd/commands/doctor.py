@@ -77,21 +77,32 @@ def check_displays() -> dict[str, Any]:
         }
 
 
+def check_priority() -> dict[str, Any]:
+    """CPU priorities the daemon applies with the bundled config (riftd/priority.py)."""
+    from riftd import paths
+    from riftd.config import Config
+    from riftd.priority import probe
+
+    c = Config.load(paths.config_file("riftd.toml"))
+    return probe(c["render.nice"], c["render.sched"], c["render.lp_threads"])
+
+
 def collect(
     hid_module: Any = None,
     usb_lister: Callable | None = None,
     gl_check: Callable = check_gl,
     display_check: Callable = check_displays,
+    priority_check: Callable = check_priority,
 ) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
-    from riftd.drivers import probe
+    from riftd.drivers import discovery
 
     fixes: list[str] = []
     report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
     try:
-        cands = probe.enumerate_hid(hid_module)
+        cands = discovery.enumerate_hid(hid_module)
         report["hid"] = [
-            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": probe.node_problem(c.node)}
+            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": discovery.node_problem(c.node)}
             for c in cands
         ]
     except Exception as exc:  # hidapi missing or its library failing: report, don't crash
@@ -99,9 +110,9 @@ def collect(
         fixes.append("install hidapi: pip install hidapi")
         cands = []
     try:
-        usb = (usb_lister or probe.list_usb_devices)()
+        usb = (usb_lister or discovery.list_usb_devices)()
         report["usb"] = [asdict(u) for u in usb]
-    except probe.UsbUnavailable as exc:
+    except discovery.UsbUnavailable as exc:
         report["usb_error"] = str(exc)
         fixes.append(str(exc))
         usb = []
@@ -110,7 +121,7 @@ def collect(
         u for u in report["usb"] if u["problem"]
     ]
     for p in perm:
-        fixes.append(f"{p['problem']}: {probe.permission_fix()}")
+        fixes.append(f"{p['problem']}: {discovery.permission_fix()}")
     rules = udev_rule_files()
     report["udev_rules"] = rules
     if (headsets or usb) and not rules and not perm:
@@ -118,8 +129,8 @@ def collect(
             "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
         )
     elif (headsets or usb) and not rules:
-        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {probe.permission_fix()}")
-    hmd_usb = [u for u in usb if u.product_id == probe.DK2_PID]
+        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
+    hmd_usb = [u for u in usb if u.product_id == discovery.DK2_PID]
     if hmd_usb and not headsets and not report.get("hid_error"):
         fixes.append(
             "the DK2 is on USB but no accepted HID interface was found (see the HID list); "
@@ -129,6 +140,7 @@ def collect(
     if not report["gl"]["ok"]:
         fixes.append(report["gl"]["problem"])
     report["displays"] = display_check()
+    report["priority"] = priority_check()
     report["headset"] = bool(headsets)
     report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
     return report
@@ -173,6 +185,12 @@ def print_report(r: dict) -> None:
         )
     )
     print_displays(r["displays"])
+    if r.get("priority"):
+        p = r["priority"]
+        print(
+            f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
+            f"LP_NUM_THREADS {p['lp_num_threads']}; sensor reader thread {p['reader_thread']}"
+        )
     if r["fixes"]:
         print("To fix:")
         for i, f in enumerate(r["fixes"], 1):

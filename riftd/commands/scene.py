@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from riftd.cli import UserError
+from riftd.errors import UserError
 
 
 def add_parser(sub):
