@@ -20,6 +20,10 @@ import numpy as np
 
 from riftd.config import Config
 
+#: A gap in host time larger than this between a slot and the next sample is a clock discontinuity
+#: (a DK2 report arrives every 1-2 ms; a USB hiccup or a stall of the capturing host is well under this; a longer real gap, e.g. an unplug during a recording, is also better skipped than filled with frozen frames).
+HOST_JUMP_S = 5.0
+
 #: Latched-but-unrendered slots kept at most (speed 0 with --loop could otherwise grow forever).
 MAX_PENDING_LATCHES = 100_000
 
@@ -56,6 +60,17 @@ class SlotClock:
 
     def reset(self) -> None:
         self._base = None
+
+    def rebase_on_jump(self, t_next: float, k: int, fps: float) -> bool:
+        """A host-time discontinuity (a capture's clock stepped, by NTP or a suspend) would make slot
+        k wait for, or latch, one slot per 1/fps of the jump: millions for a jump of a day. If the
+        next sample's time ``t_next`` is more than HOST_JUMP_S away from slot k's time, slot k moves to
+        ``t_next`` instead (bounded work) and True says a jump was seen, for the caller to count."""
+        slot_t = self.time(k, fps)
+        if abs(t_next - slot_t) <= HOST_JUMP_S:
+            return False
+        self._base = (float(t_next), k, float(fps))
+        return True
 
     def time(self, k: int, fps: float) -> float:
         """Slot k's time at frame rate ``fps``; a new rate takes over from slot k (which keeps the

@@ -46,7 +46,7 @@ from riftd.accounting import SampleAccounting
 from riftd.config import Config, from_dotted, validate
 from riftd.contracts import FrameRecord, PoseSnapshot, Renderer, Tracker, empty_rays, pose_json
 from riftd.drivers.base import EndOfStream, LinkState, SampleBatch, SensorError, SensorSource
-from riftd.frame_slots import MAX_PENDING_LATCHES, Latch, LatchQueue, SlotClock, frames_expected
+from riftd.frame_slots import HOST_JUMP_S, MAX_PENDING_LATCHES, Latch, LatchQueue, SlotClock, frames_expected
 from riftd.logs import RateLimitedLog
 from riftd.snapshots import SnapshotWriter
 
@@ -161,6 +161,7 @@ class Pipeline:
         self._threads: list[threading.Thread] = []
         self.started_wall: float | None = None
         self.error: str | None = None
+        self.host_clock_jumps = 0  # host-time discontinuities seen while latching slots
 
         # config snapshots: one per `config.set`, carried by each latch
         self._config_lock = threading.Lock()
@@ -355,6 +356,8 @@ class Pipeline:
                     self._fed(rest, tracker)
                     self._slots.reset()
                     break
+                if self._slots.rebase_on_jump(float(t_host[i]), self._next_slot, fps):
+                    self._host_clock_jump(float(t_host[i]))
                 slot_t = self._slots.time(self._next_slot, fps)
                 j = i + int(np.searchsorted(t_host[i:], slot_t, side="right"))
                 if j > i:
@@ -376,6 +379,15 @@ class Pipeline:
                 if j < n:
                     self._latches.put(self._make_latch(tracker, self._next_slot, slot_t, settings))
                     self._next_slot += 1
+
+    def _host_clock_jump(self, t_host: float) -> None:
+        """Counted, warned about once per interval; the slots go on from the new time."""
+        self.host_clock_jumps += 1
+        self._faults(
+            "host_clock_jump",
+            f"host time jumped to {t_host:.6f} s (more than {HOST_JUMP_S:g} s from the frame slot): "
+            "a clock discontinuity; frame slots restart there",
+        )
 
     def _fed(self, sub: SampleBatch, tracker: Tracker) -> None:
         """After the tracker has consumed ``sub``: accounting, the pose snapshot, the observers."""
@@ -706,6 +718,7 @@ class Pipeline:
             "malformed_reports": int(st.malformed_reports),
             "frames": self.frames,
             "skipped_frames": self.skipped_frames,
+            "host_clock_jumps": self.host_clock_jumps,
             "t_device": self.accounting.t_device_last,
             "error": self.error,
             "pose_channel": None if self.pose_channel is None else self.pose_channel.status(),
