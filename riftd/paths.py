@@ -8,6 +8,7 @@ import os
 import stat
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 
 def config_file(relative: str) -> Path:
@@ -167,3 +168,58 @@ def write_atomic(path: Path, data: bytes) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise OSError(exc.errno, f"cannot write {path}: {exc.strerror}") from None
+
+
+class AtomicTextOutput:
+    """A text output file (``--trace``) that appears only when complete: written to a temporary
+    file beside it, renamed over it by ``commit``. A write error (a full disk) does not raise into
+    the producer, which keeps working: it is kept in ``error``, later writes are dropped, and
+    ``commit`` removes the temporary file and returns the error, so nothing half-written is left."""
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        self.error: str | None = None
+        try:
+            self._fh: Any = open(self._tmp, "w", newline="", encoding="utf-8")
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot write {self.path}: {exc.strerror}") from None
+
+    def _failed(self, exc: OSError) -> None:
+        if self.error is None:
+            self.error = f"cannot write {self.path}: {exc.strerror or exc}"
+
+    def write(self, text: str) -> int:
+        if self.error is None:
+            try:
+                return self._fh.write(text)
+            except OSError as exc:
+                self._failed(exc)
+        return 0
+
+    def flush(self) -> None:
+        if self.error is None:
+            try:
+                self._fh.flush()
+            except OSError as exc:
+                self._failed(exc)
+
+    def commit(self) -> str | None:
+        """Finish: rename into place, or remove the partial file. Returns the error, or None."""
+        if self.error is None:
+            try:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            except OSError as exc:
+                self._failed(exc)
+        with contextlib.suppress(OSError):
+            self._fh.close()
+        if self.error is None:
+            try:
+                os.replace(self._tmp, self.path)
+            except OSError as exc:
+                self._failed(exc)
+        if self.error is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self._tmp)
+        return self.error

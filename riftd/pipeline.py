@@ -185,7 +185,7 @@ class Pipeline:
         self._live_skipped = 0
         self.rays_total = 0
         self._fps_window: collections.deque[float] = collections.deque(maxlen=64)
-        self._snapshots = SnapshotWriter()
+        self._snapshots = SnapshotWriter(on_out_error=self._out_failed)
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -379,6 +379,11 @@ class Pipeline:
                 if j < n:
                     self._latches.put(self._make_latch(tracker, self._next_slot, slot_t, settings))
                     self._next_slot += 1
+
+    def _out_failed(self, message: str) -> None:
+        """An --out frame could not be written (a full disk): the run says so and exits non-zero."""
+        if self.error is None:
+            self.error = f"--out: {message} (later frames are counted in png_write_errors)"
 
     def _host_clock_jump(self, t_host: float) -> None:
         """Counted, warned about once per interval; the slots go on from the new time."""
@@ -719,6 +724,7 @@ class Pipeline:
             "frames": self.frames,
             "skipped_frames": self.skipped_frames,
             "host_clock_jumps": self.host_clock_jumps,
+            "png_write_errors": self._snapshots.out_failures,
             "t_device": self.accounting.t_device_last,
             "error": self.error,
             "pose_channel": None if self.pose_channel is None else self.pose_channel.status(),

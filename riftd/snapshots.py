@@ -26,7 +26,10 @@ _Item = tuple[np.ndarray, Path, "concurrent.futures.Future[str] | None"]
 class SnapshotWriter:
     """Pending snapshot requests and the writer thread that encodes PNGs."""
 
-    def __init__(self, queue_size: int = 8) -> None:
+    def __init__(self, queue_size: int = 8, on_out_error: Callable[[str], None] | None = None) -> None:
+        """``on_out_error(message)``: called once, on the first ``--out`` frame that cannot be written."""
+        self.on_out_error = on_out_error
+        self.out_failures = 0
         self._lock = threading.Lock()
         self._requests: list[tuple[Path, concurrent.futures.Future[str]]] = []
         self._q: queue.Queue[_Item | None] = queue.Queue(maxsize=queue_size)
@@ -97,19 +100,34 @@ class SnapshotWriter:
             item = self._q.get()
             if item is None:
                 return
-            write_png(*item)
+            error = write_png(*item)
+            if error is not None and item[2] is None:  # an --out frame: nobody else hears of it
+                self.out_failures += 1
+                if self.on_out_error is not None and self.out_failures == 1:
+                    self.on_out_error(error)
 
 
-def write_png(image: np.ndarray, path: Path, fut: concurrent.futures.Future[str] | None) -> None:
+def write_png(image: np.ndarray, path: Path, fut: concurrent.futures.Future[str] | None) -> str | None:
+    """Encode in memory, then write atomically (temporary file + rename, never following a link): a
+    full disk leaves no truncated PNG, and a link planted at the name is replaced, not written
+    through. Returns the error (also set on ``fut``), or None."""
     try:
+        import io
+
         from PIL import Image
 
+        from riftd.paths import write_atomic
+
         path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(np.ascontiguousarray(image)).save(path)
+        buf = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+        write_atomic(path, buf.getvalue())
         if fut is not None:
             fut.set_result(str(path))
+        return None
     except Exception as exc:
         if fut is not None:
             fut.set_exception(exc)
         else:
             log.error("could not write %s: %s", path, exc)
+        return str(exc)

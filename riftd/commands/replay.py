@@ -79,7 +79,12 @@ def run(args) -> int:
 
     trace = None
     if args.trace:
-        trace = open(args.trace, "w", newline="")
+        from riftd.paths import AtomicTextOutput
+
+        try:
+            trace = AtomicTextOutput(args.trace)  # appears only when complete; a full disk is reported
+        except OSError as exc:
+            raise UserError(f"--trace: {exc.strerror}") from None
     stage = PresentStage(args.display or config["display.output"] or "none", source)
     pipeline = Pipeline(
         source,
@@ -101,13 +106,15 @@ def run(args) -> int:
             on_tick=progress,
         )
     finally:
-        if trace is not None:
-            trace.close()
+        trace_error = trace.commit() if trace is not None else None
     if progress:
         progress.done()
     print(f"riftd replay {capture.name}: {summary(pipeline)}")
     if pipeline.error:
         print(f"riftd replay: {pipeline.error}", file=sys.stderr)
+    if trace_error:
+        print(f"riftd replay: --trace: {trace_error} (no trace written)", file=sys.stderr)
+        return rc or 1
     return rc
 
 

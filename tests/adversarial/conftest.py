@@ -90,11 +90,15 @@ def raw():
         c.close()
 
 
-def _limit_child(as_bytes: int, fsize: int | None) -> Any:
+def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Any:
+    """A preexec_fn: an address-space limit, and a file-size limit that makes writes past it fail
+    with EFBIG (SIGXFSZ ignored), the unprivileged stand-in for a full disk."""
+
     def apply() -> None:
-        resource.setrlimit(resource.RLIMIT_AS, (as_bytes, as_bytes))
+        if as_bytes is not None:
+            resource.setrlimit(resource.RLIMIT_AS, (as_bytes, as_bytes))
         if fsize is not None:
-            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
             resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
 
     return apply
@@ -116,7 +120,7 @@ class Daemon:
             stdout=subprocess.DEVNULL,
             stderr=self._err,
             env=env,
-            preexec_fn=_limit_child(as_bytes, fsize),
+            preexec_fn=limit_child(as_bytes, fsize),
         )
 
     def wait_serving(self) -> None:
