@@ -2,7 +2,7 @@
 
 Step 1 traces a rectilinear eye buffer per eye (``hmd.render_target_size(density)``, 1182 x 1461 at 1.0;
 asymmetric frustum from DefaultEyeFov) with the same generated scene code as the direct modes
-(shaders/k_rect.glsl). Step 2 draws D's 64 x 64-quad distortion mesh (render/mesh.py) into the same
+(shaders/k_rect.glsl). Step 2 draws the 64 x 64-quad distortion mesh (render/distortion_mesh.py) into the same
 1920 x 1080 output texture with one bilinear tap per channel (shaders/warp_*.glsl).
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import moderngl
 import numpy as np
+from riftd.render.distortion_mesh import distortion_mesh
 from riftd.render.gl_shaders import assemble
-from riftd.render.mesh import distortion_mesh
 
 MESH_N = 64
 

@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import json
 import math
-import re
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+from riftd.render.tomlschema import TomlError, check_tables, read_toml, satisfies
 
 EYES = ("left", "right")
 CHANNELS = ("r", "g", "b")
@@ -33,8 +32,8 @@ MODEL_IDS = {"sdk": 0, "power": 1, "panotools": 2}
 SPLINE_VARIANTS = {"0.4.4": 0, "0.5": 1}
 
 
-class HmdConfigError(ValueError):
-    """A broken HMD config: the message names the file, the key and (when found) the line."""
+class HmdConfigError(TomlError):
+    """A broken HMD config: ``file:line: key: reason`` (:class:`riftd.render.tomlschema.TomlError`)."""
 
 
 class InverseNotConverged(ArithmeticError):
@@ -263,10 +262,12 @@ SCHEMA: dict[str, Any] = {
         ),
         "size_m": _spec("a list of 2 positive numbers", lambda v: _num_list(2)(v) and all(x > 0 for x in v)),
         "lens_centre_from_top_m": _positive,
-        "refresh_hz": _positive,
+        "refresh_hz": _spec("a finite number > 0", lambda v: _NUMBER(v) and 0 < v < math.inf),
         "persistence": _spec("a number in (0, 1]", lambda v: _NUMBER(v) and 0 < v <= 1),
-        "vsync_to_first_scanline_s": _NUMBER,
-        "first_to_last_scanline_s": _NUMBER,
+        "vsync_to_first_scanline_s": _spec(
+            "a finite number >= 0", lambda v: _NUMBER(v) and 0 <= v < math.inf
+        ),
+        "first_to_last_scanline_s": _spec("a finite number >= 0", lambda v: _NUMBER(v) and 0 <= v < math.inf),
         "scan_direction": _one_of("right_to_left", "left_to_right"),
         "pentile_offset_px": _num_list(2),
     },
@@ -323,37 +324,22 @@ SCHEMA: dict[str, Any] = {
 }
 
 
-def _line_of(text: str, dotted: str) -> str:
-    """', line N' of a key (searched after its [table] header), or '' if not found."""
-    table, _, key = dotted.rpartition(".")
-    start = 0
-    if table:
-        header = re.search(rf"^\s*\[{re.escape(table)}\]", text, flags=re.MULTILINE)
-        start = header.end() if header else 0
-    m = re.compile(rf"^\s*{re.escape(key)}\s*=", flags=re.MULTILINE).search(text, start)
-    if m is None:  # a table itself: its [header]
-        m = re.search(rf"^\s*\[{re.escape(dotted)}\]", text, flags=re.MULTILINE)
-    return f", line {text.count(chr(10), 0, m.start()) + 1}" if m else ""
-
-
-def _validate(data: dict, schema: dict, where: str, text: str, prefix: str = "") -> None:
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        if key not in schema:
-            raise HmdConfigError(f"{where}{_line_of(text, dotted)}: unknown key '{dotted}'")
-        spec = schema[key]
-        if isinstance(spec, dict):
-            if not isinstance(value, dict):
-                raise HmdConfigError(f"{where}{_line_of(text, dotted)}: '{dotted}' must be a table")
-            _validate(value, spec, where, text, dotted + ".")
-        elif not spec(value):
-            what = spec.__doc__ or "a valid value"
-            raise HmdConfigError(
-                f"{where}{_line_of(text, dotted)}: key '{dotted}' must be {what}, got {value!r}"
-            )
-    for key in schema:
-        if key not in data:
-            raise HmdConfigError(f"{where}: missing key '{prefix}{key}'")
+def load_hmd_config(path: str | Path | None = None, *, partial: bool = False) -> dict[str, Any]:
+    """The one reader of the HMD description (default: the bundled configs/hmd/dk2.toml), validated
+    against ``SCHEMA``. ``partial``: keys may be missing (a file holding only the sections a caller
+    reads, e.g. ``[panel]`` for the scan timing); what is there is still checked."""
+    path = Path(path) if path is not None else default_config_path()
+    data, text = read_toml(path, HmdConfigError)
+    check_tables(
+        data,
+        SCHEMA,
+        source=str(path),
+        text=text,
+        error=HmdConfigError,
+        leaf=lambda fn: satisfies(fn, fn.__doc__ or "a valid value"),
+        required=not partial,
+    )
+    return data
 
 
 def default_config_path() -> Path:
@@ -393,15 +379,7 @@ class Hmd:
     def load(cls, path: str | Path | None = None, **overrides) -> Hmd:
         """Read and validate a TOML HMD description (default: the bundled DK2). Overrides as in replace()."""
         path = Path(path) if path is not None else default_config_path()
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise HmdConfigError(f"{path}: cannot read HMD config ({exc.strerror or exc})") from exc
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise HmdConfigError(f"{path}: TOML syntax error: {exc}") from exc
-        _validate(data, SCHEMA, str(path), text)
+        data = load_hmd_config(path)
         hmd = cls(
             config=data,
             source=str(path),

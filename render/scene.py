@@ -13,12 +13,11 @@ from those, so a scene without boxes, shadows or mirrors compiles no code for th
 from __future__ import annotations
 
 import math
-import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from riftd.render.tomlschema import KeyLocator, TomlError, dotted, parse_toml
 
 MATERIAL_TYPES = ("flat", "lambert", "phong")
 LIGHT_TYPES = ("directional", "point")
@@ -27,15 +26,13 @@ MAX_BOUNCES_LIMIT = 8
 MAX_OBJECTS = 256
 
 
-class SceneError(ValueError):
-    """A scene file that cannot be used: ``path``, ``line`` (1-based, 0 if unknown) and ``key`` say where."""
+class SceneError(TomlError):
+    """A scene file that cannot be used: ``path``, ``line`` (1-based, 0 if unknown) and ``key`` say where
+    (``file:line: key: reason``, :class:`riftd.render.tomlschema.TomlError`)."""
 
     def __init__(self, path: str | Path, line: int, key: str, message: str):
+        super().__init__(str(path), line, key, message)
         self.path = str(path)
-        self.line = line
-        self.key = key
-        where = f"{self.path}:{line}" if line else self.path
-        super().__init__(f"{where}: {key}: {message}" if key else f"{where}: {message}")
 
 
 @dataclass(frozen=True)
@@ -190,68 +187,13 @@ _BOX_KEYS = {"min", "max", "material"}
 _LIGHT_KEYS = {"type", "direction", "position", "color", "intensity", "shadows"}
 
 
-class _Locator:
-    """Finds the line of a key path in TOML text (tomllib keeps no positions).
-
-    Tracks ``[table]`` / ``[[array]]`` headers and counts array-of-table entries, so
-    ``("spheres", 2, "radius")`` resolves to the ``radius =`` line inside the third ``[[spheres]]``.
-    Falls back to the table's header line, then 0 (unknown).
-    """
-
-    _header = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?")
-    _assign = re.compile(r"^\s*([A-Za-z0-9_\-\"'.]+)\s*=")
-
-    def __init__(self, text: str):
-        self.entries: list[tuple[tuple, str, int]] = []  # (table path, key, line)
-        self.tables: dict[tuple, int] = {}
-        counts: dict[str, int] = {}
-        table: tuple = ()
-        for n, line in enumerate(text.splitlines(), 1):
-            m = self._header.match(line)
-            if m:
-                name = m.group(2).strip().strip('"')
-                parts = tuple(p.strip().strip('"') for p in name.split("."))
-                if m.group(1) == "[[":
-                    i = counts.get(name, 0)
-                    counts[name] = i + 1
-                    table = (*parts, i)
-                else:
-                    table = parts
-                self.tables.setdefault(table, n)
-                continue
-            m = self._assign.match(line)
-            if m:
-                key = m.group(1).strip().strip('"').strip("'")
-                self.entries.append((table, key, n))
-                # inline tables: record their keys too, with the same line
-                for inner in re.findall(r"[{,]\s*([A-Za-z0-9_]+)\s*=", line):
-                    self.entries.append(((*table, *key.split(".")), inner, n))
-
-    def line(self, path: tuple) -> int:
-        if not path:
-            return 0
-        table, key = tuple(path[:-1]), str(path[-1])
-        for t, k, n in self.entries:
-            if t == table and k == key:
-                return n
-        # dotted keys written inline at a parent level, e.g. `materials.red = {...}`
-        for t, k, n in self.entries:
-            if k == key and table[: len(t)] == t:
-                return n
-        for cut in range(len(path), 0, -1):
-            if tuple(path[:cut]) in self.tables:
-                return self.tables[tuple(path[:cut])]
-        return 0
-
-
 class _Parser:
     def __init__(self, path: Path, text: str):
         self.path = path
-        self.loc = _Locator(text)
+        self.loc = KeyLocator(text)
 
     def fail(self, keypath: tuple, message: str):
-        key = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in keypath).replace(".[", "[")
-        raise SceneError(self.path, self.loc.line(keypath), key, message)
+        raise SceneError(self.path, self.loc.line(keypath), dotted(keypath), message)
 
     def table(self, value, keypath: tuple, allowed: set[str]) -> dict:
         if not isinstance(value, dict):
@@ -452,11 +394,7 @@ class _Parser:
 def parse_scene(text: str, path: str | Path = "<string>") -> Scene:
     """Parse and validate scene TOML text; ``path`` is only used in error messages."""
     path = Path(path)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        m = re.search(r"line (\d+)", str(exc))
-        raise SceneError(path, int(m.group(1)) if m else 0, "", f"not valid TOML: {exc}") from None
+    doc = parse_toml(text, str(path), lambda src, line, key, reason: SceneError(path, line, key, reason))
     return _Parser(path, text).parse(doc)
 
 

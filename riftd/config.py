@@ -13,23 +13,26 @@ from __future__ import annotations
 
 import copy
 import math
-import re
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from riftd import paths
+from riftd.render.tomlschema import TomlError, check_tables, read_toml
 
 
-class ConfigError(ValueError):
-    """A refused configuration value. ``str()`` names where (file:line), the key and the reason."""
+class ConfigError(TomlError):
+    """A refused configuration value. ``str()`` names where (file:line), the key and the reason
+    (:class:`riftd.render.tomlschema.TomlError`; ``line`` is None when unknown)."""
 
     def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
-        self.key, self.reason, self.source, self.line = key, reason, source, line
-        where = f"{source}:{line}: " if source and line else f"{source}: " if source else ""
-        super().__init__(f"{where}{key}: {reason}")
+        super().__init__(source, line or 0, key, reason)
+        self.line: int | None = line or None  # type: ignore[assignment]
+
+
+def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:
+    return ConfigError(key, reason, source, line)
 
 
 @dataclass(frozen=True)
@@ -158,24 +161,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
 }
 
 
-def _line_of(text: str | None, section: str, key: str | None) -> int | None:
-    """Line number of ``key`` inside ``[section]`` (or of the section header), found by a light scan."""
-    if not text:
-        return None
-    current = ""
-    header = re.compile(r"^\s*\[\s*([^\]]+?)\s*\]")
-    for n, line in enumerate(text.splitlines(), 1):
-        m = header.match(line)
-        if m:
-            current = m.group(1)
-            if key is None and current == section:
-                return n
-            continue
-        if key is not None and current == section and re.match(rf"^\s*{re.escape(key)}\s*=", line):
-            return n
-    return None
-
-
 def validate(
     data: Mapping[str, Any], source: str | None = None, text: str | None = None, runtime: bool = False
 ) -> dict[str, dict[str, Any]]:
@@ -183,37 +168,21 @@ def validate(
 
     ``runtime`` refuses keys that only take effect at start (the `config.set` path).
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError("(top level)", f"expected a table of sections, got {_type_name(data)}", source)
-    out: dict[str, dict[str, Any]] = {}
-    for section, values in data.items():
-        keys = SCHEMA.get(section)
-        if keys is None:
-            raise ConfigError(
-                section,
-                f"unknown section (known: {', '.join(SCHEMA)})",
-                source,
-                _line_of(text, section, None),
-            )
-        if not isinstance(values, Mapping):
-            raise ConfigError(section, f"expected a table, got {_type_name(values)}", source)
-        for key, value in values.items():
-            name = f"{section}.{key}"
-            spec = keys.get(key)
-            line = _line_of(text, section, key)
-            if spec is None:
-                raise ConfigError(
-                    name, f"unknown key (known in [{section}]: {', '.join(keys)})", source, line
-                )
-            if runtime and not spec.runtime:
-                raise ConfigError(
-                    name, "can only be set at start (config file or CLI flag), not at runtime", source, line
-                )
-            try:
-                out.setdefault(section, {})[key] = spec.check(value)
-            except ValueError as exc:
-                raise ConfigError(name, str(exc), source, line) from None
-    return out
+
+    def refuse(name: str, spec: Any) -> str | None:
+        if runtime and isinstance(spec, Key) and not spec.runtime:
+            return "can only be set at start (config file or CLI flag), not at runtime"
+        return None
+
+    return check_tables(
+        data,
+        SCHEMA,
+        source=source,
+        text=text,
+        error=_config_error,
+        leaf=lambda spec: spec.check,
+        refuse=refuse,
+    )
 
 
 def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -236,14 +205,7 @@ def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
 
 def load_file(path: Path) -> dict[str, dict[str, Any]]:
     """Read and validate one TOML file; TOML syntax errors name the file and line too."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError("(file)", f"cannot read: {exc.strerror or exc}", str(path)) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(syntax)", str(exc), str(path)) from None
+    data, text = read_toml(path, _config_error)
     return validate(data, source=str(path), text=text)
 
 

@@ -319,17 +319,12 @@ def _num(v: Any) -> float:
 
 def _rotation_settings(hmd_config: str | Path | None) -> tuple[str, str]:
     """(rotation, portrait_rotation) from dk2.toml [presentation]; the defaults if it has none."""
-    import tomllib
-
+    from riftd.render.optics import HmdConfigError, load_hmd_config
     from riftd.render.present import rotation_from_config
 
     try:
-        if hmd_config is None:
-            from riftd.paths import config_file
-
-            hmd_config = config_file("hmd/dk2.toml")
-        data = tomllib.loads(Path(hmd_config).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        log.warning("HMD config unreadable for the display rotation (%s): defaults", exc)
+        data = load_hmd_config(hmd_config, partial=True)
+    except HmdConfigError as exc:
+        log.warning("HMD config unusable for the display rotation (%s): defaults", exc)
         return "auto", "left"
     return rotation_from_config(data.get("presentation"))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,35 +37,15 @@ class ScanTiming:
 
     @classmethod
     def from_hmd_config(cls, path: str | Path | None = None) -> ScanTiming:
-        """Values from the ``[panel]`` section of the HMD config, defaults for keys it lacks."""
-        if path is None:
-            try:
-                from riftd.paths import config_file
+        """Values from the ``[panel]`` section of the HMD config (default: the bundled one), defaults for
+        keys it lacks. A broken file raises ValueError naming file, line and key."""
+        from riftd.render.optics import load_hmd_config
 
-                path = config_file("hmd/dk2.toml")
-            except Exception:  # no installed config: the documented defaults
-                return cls()
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read the display section: {exc}") from exc
-        section = data.get("panel", {})
-        if not isinstance(section, dict):
-            raise ValueError(f"{path}: [panel] must be a table")
-        keys = {  # dk2.toml [panel] key -> field
+        section = load_hmd_config(path, partial=True).get("panel", {})
+        keys = {  # dk2.toml [panel] key -> field (the HMD schema has checked each value)
             "refresh_hz": "refresh_hz",
             "vsync_to_first_scanline_s": "vsync_to_first_row_s",
             "first_to_last_scanline_s": "scan_out_s",
             "persistence": "persistence",
         }
-        kwargs = {}
-        for key, name in keys.items():
-            if key in section:
-                value = section[key]
-                if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
-                    raise ValueError(f"{path}: panel.{key} must be a finite number >= 0, got {value!r}")
-                kwargs[name] = float(value)
-        timing = cls(**kwargs)
-        if timing.refresh_hz <= 0:
-            raise ValueError(f"{path}: panel.refresh_hz must be > 0")
-        return timing
+        return cls(**{name: float(section[key]) for key, name in keys.items() if key in section})

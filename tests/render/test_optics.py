@@ -261,7 +261,8 @@ def test_unknown_key_is_named_with_file_and_line(tmp_path):
     with pytest.raises(HmdConfigError) as err:
         Hmd.load(p)
     msg = str(err.value)
-    assert str(p) in msg and "eye.ipd_mm" in msg and "line" in msg
+    line = next(i for i, s in enumerate(p.read_text().splitlines(), 1) if s.startswith("ipd_mm"))
+    assert f"{p}:{line}: eye.ipd_mm: unknown key" in msg
 
 
 def test_wrong_type_is_named(tmp_path):
@@ -275,7 +276,7 @@ def test_wrong_type_is_named(tmp_path):
 
 def test_missing_key_and_syntax_error(tmp_path):
     p = _write(tmp_path, "relief_m = 0.011", "")
-    with pytest.raises(HmdConfigError, match=r"missing key 'eye\.relief_m'"):
+    with pytest.raises(HmdConfigError, match=r"eye\.relief_m: missing"):
         Hmd.load(p)
     p = _write(tmp_path, "relief_m = 0.011", "relief_m = = 0.011")
     with pytest.raises(HmdConfigError, match="TOML syntax error"):
@@ -357,10 +358,10 @@ def test_error_line_points_into_the_right_table(tmp_path):
     line = next(
         i for i, s in enumerate(p.read_text().splitlines(), 1) if s.startswith("chroma = [0.985, 1.0]")
     )
-    with pytest.raises(HmdConfigError, match=rf"line {line}: key 'model\.panotools\.chroma'"):
+    with pytest.raises(HmdConfigError, match=rf":{line}: model\.panotools\.chroma: must be"):
         Hmd.load(p)
     p.write_text(text + "\n[model.fisheye]\nk = 1\n")
-    with pytest.raises(HmdConfigError, match=r"unknown key 'model\.fisheye'"):
+    with pytest.raises(HmdConfigError, match=r"model\.fisheye: unknown key"):
         Hmd.load(p)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.render.mesh import distortion_mesh, rt_texel_tan, warp_reference
+from riftd.render.distortion_mesh import distortion_mesh, rt_texel_tan, warp_reference
 
 
 @pytest.mark.parametrize("eye", [0, 1])
