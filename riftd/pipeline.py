@@ -149,6 +149,7 @@ class Pipeline:
         self._stage = stage
         self._faults = RateLimitedLog(log)
         self._observers = _Observers()
+        self.reader_priority: str | None = None  # what the reader thread's priority request got
         self.pose_channel: Any = None  # the shared-memory pose writer, when one serves (riftd/shm.py)
         if stage is not None:
             self._observers.add(stage)
@@ -282,6 +283,9 @@ class Pipeline:
         return self.source.capabilities.virtual_clock and cfg["render.fps"] != "max"
 
     def _read_loop(self) -> None:
+        from riftd.priority import boost_current_thread
+
+        self.reader_priority = boost_current_thread()  # ahead of the renderer, where permitted
         try:
             if not self._open_live():
                 return

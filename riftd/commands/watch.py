@@ -74,11 +74,27 @@ def build_table(status: dict, stats: dict, pose: dict | None):
         t.add_row("gpu / wall", f"{_ms(f['gpu_ms'])} / {_ms(f['wall_ms'])}")
         t.add_row("prediction", f"{f['prediction_s'] * 1e3:.1f} ms")
     t.add_row("rays total", f"{stats['rays_total']:,}")
+    if stats.get("governor"):
+        t.add_row("governor", format_governor(stats["governor"]))
     if stats.get("latency"):
         from riftd.latency import format_latency
 
         t.add_row("latency", format_latency(stats["latency"]))
     return t
+
+
+def format_governor(g: dict) -> str:
+    """The frame-time governor's state (stats["governor"]): budget, rung, what it chose, headroom."""
+    c = g.get("choice", {})
+    parts = [
+        f"{k} {c[k]}"
+        for k in ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
+        if c.get(k) is not None
+    ]
+    head = g.get("headroom_ms")
+    room = "n/a" if head is None else f"{head:+.1f} ms"
+    floor = "  AT FLOOR" if g.get("at_floor") else ""
+    return f"budget {g['budget_ms']:.1f} ms, rung {g['level']}/{g['levels'] - 1} ({', '.join(parts)}), headroom {room}{floor}"
 
 
 def _poll(client):

@@ -1,0 +1,30 @@
+"""`riftd watch` shows the governor's state from `stats`."""
+
+from riftd.commands.watch import build_table, format_governor
+
+
+def test_watch_shows_the_governor():
+    g = {
+        "budget_ms": 13.3,
+        "level": 7,
+        "levels": 8,
+        "choice": {"chroma": "off", "min_spacing": 4, "density": 0.0625},
+        "headroom_ms": -200.0,
+        "at_floor": True,
+    }
+    text = format_governor(g)
+    assert "budget 13.3 ms" in text and "rung 7/7" in text and "min_spacing 4" in text
+    assert "AT FLOOR" in text and "-200.0 ms" in text
+    status = {
+        "source": "replay",
+        "state": "connected",
+        "samples": 1,
+        "dropped_samples": 0,
+        "malformed_reports": 0,
+    }
+    stats = {"frames": 1, "fps": 1.0, "target_fps": 75, "rays_total": 5, "last_frame": None, "governor": g}
+    from rich.console import Console
+
+    console = Console(record=True, width=200)
+    console.print(build_table(status, stats, None))
+    assert "AT FLOOR" in console.export_text()
