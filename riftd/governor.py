@@ -32,8 +32,9 @@ from typing import Any
 log = logging.getLogger("riftd.governor")
 
 CHROMA_ORDER = ("rgb", "resample", "off")  # most to least expensive
-#: Tier-radius scale factors, configured rings first (1.0) down to every block on the coarsest lattice.
-TIER_SCALES = (1.0, 0.75, 0.5, 0.25, 0.0)
+#: Tier-radius scale factors, configured rings first (1.0). Not down to 0: rings of radius 0 put every
+#: block on the coarsest lattice, which the density steps (min_spacing 2, then 4) reach more gently.
+TIER_SCALES = (1.0, 0.75, 0.5, 0.25)
 #: Direct modes: finest lattice spacing traced (1 ray per spacing x spacing pixels).
 DIRECT_SPACINGS = (1, 2, 4)
 #: Conventional mode: each density rung is this fraction of the previous one.
@@ -66,7 +67,7 @@ class Floor:
 
     density: float = 0.0625  # direct: one ray per 4x4 block; conventional: eye buffer at this density
     chroma: str = "off"
-    tier_scale: float = 0.0
+    tier_scale: float = 0.25
 
 
 def _tier_ray_fraction(scale: float) -> float:

@@ -254,14 +254,21 @@ class FakeHeadset(_fake_hid_device_class()):
         self.min_delay_s = min_delay_s
         self._next_ms = math.ceil(float(self.device_clock.device(t0)) * 1e3)
         self._sample_count = 0
-        self._pending: list[bytes] = []
+        self._pending: list[tuple[int, int]] = []
+        self._last_read_ms = -1  # device tick of the newest report the host has read
         self.dropped = 0
         self.delivered_frames = 0
+        #: frames told (``delivered``) after the host had already read reports from past their scan-out:
+        #: those reports went out without the frame's ID, as they would have on a late present
+        self.late_deliveries = 0
 
     # -- the presentation path's side --------------------------------------------------------------------
     def delivered(self, green: int, t_present_host: float) -> None:
         """A frame whose top-left green is ``green`` was presented at ``t_present_host``."""
-        self.panel.present_id(int(green), float(self.device_clock.device(t_present_host)))
+        t_dev = float(self.device_clock.device(t_present_host))
+        if (t_dev + self.panel.delay_s) * 1e3 < self._last_read_ms:
+            self.late_deliveries += 1
+        self.panel.present_id(int(green), t_dev)
         self.delivered_frames += 1
 
     @property
@@ -273,8 +280,11 @@ class FakeHeadset(_fake_hid_device_class()):
         return self.sets
 
     # -- IN reports --------------------------------------------------------------------------------------
-    def _due(self, now_host: float) -> list[bytes]:
-        """Reports whose emission (+ the minimum transport delay) is at or before ``now_host``."""
+    def _due(self, now_host: float) -> list[tuple[int, int]]:
+        """(device ms tick, sample count) of the reports emitted (+ the minimum transport delay) by
+        ``now_host``. Their contents are encoded when read (``_encode``), from the panel's state at
+        each report's own device tick: what the headset echoes is timed by its clock, not by when
+        this thread got the CPU."""
         t_dev_now = float(self.device_clock.device(now_host - self.min_delay_s))
         last = math.floor(t_dev_now * 1e3)
         out = []
@@ -283,25 +293,28 @@ class FakeHeadset(_fake_hid_device_class()):
             self.dropped += skip
             self._sample_count += skip
             self._next_ms += skip
-        read_pixel = self.read_pixel
         while self._next_ms <= last:
-            t_dev = self._next_ms / 1e3
-            count, ts, fid = self.panel.state_at(t_dev)
-            rep = self._codec.TrackerReport(
-                num_samples=1,
-                sample_count=self._sample_count & 0xFFFF,
-                temperature_c=30.0,
-                timestamp_us=round(t_dev * 1e6) & 0xFFFFFFFF,
-                accel=((0.0, 9.81, 0.0), (0.0, 0.0, 0.0)),
-                gyro=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
-                frame_count=count & 0xFFFF,
-                frame_timestamp_us=round(ts * 1e6) & 0xFFFFFFFF,
-                frame_id=fid if read_pixel else 0,
-            )
-            out.append(self._codec.encode_report(rep))
+            out.append((self._next_ms, self._sample_count))
             self._sample_count += 1
             self._next_ms += 1
         return out
+
+    def _encode(self, tick_ms: int, sample_count: int) -> bytes:
+        t_dev = tick_ms / 1e3
+        count, ts, fid = self.panel.state_at(t_dev)
+        rep = self._codec.TrackerReport(
+            num_samples=1,
+            sample_count=sample_count & 0xFFFF,
+            temperature_c=30.0,
+            timestamp_us=round(t_dev * 1e6) & 0xFFFFFFFF,
+            accel=((0.0, 9.81, 0.0), (0.0, 0.0, 0.0)),
+            gyro=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+            frame_count=count & 0xFFFF,
+            frame_timestamp_us=round(ts * 1e6) & 0xFFFFFFFF,
+            frame_id=fid if self.read_pixel else 0,
+        )
+        self._last_read_ms = tick_ms
+        return self._codec.encode_report(rep)
 
     def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
         import time
@@ -317,7 +330,7 @@ class FakeHeadset(_fake_hid_device_class()):
                 del self._pending[: len(self._pending) - self.QUEUE]
             if self._pending:
                 self.reads += 1
-                return list(self._pending.pop(0)[:max_length])
+                return list(self._encode(*self._pending.pop(0))[:max_length])
             if (self.nonblocking and timeout_ms <= 0) or self.clock() >= deadline:
                 return []
             time.sleep(2e-4)

@@ -40,7 +40,7 @@ def test_ladder_order_tiers_then_density_then_chroma():
     assert kinds == sorted(kinds, key=("tier_scale", "density", "chroma").index)
     assert {"tier_scale", "density", "chroma"} == set(kinds)
     assert ladder[0].tier_scale == 1.0 and ladder[0].density == 1.0 and ladder[0].chroma == "rgb"
-    assert ladder[-1].density == 0.0625 and ladder[-1].chroma == "off" and ladder[-1].tier_scale == 0.0
+    assert ladder[-1].density == 0.0625 and ladder[-1].chroma == "off" and ladder[-1].tier_scale == 0.25
 
 
 def test_ladder_respects_floor_and_mode():
