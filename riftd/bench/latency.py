@@ -115,7 +115,9 @@ def run(args) -> int:
                         file=sys.stderr,
                     )
                     headset = FakeHeadset(delay_s=d * 1e-3, skew=120e-6)
+                    load0, cpu0 = os.getloadavg()[0], os.times()
                     tracker, delivered = latency_loop(p, headset, tex, seconds=args.seconds)
+                    cpu1 = os.times()
                     rows.append(
                         _row(
                             d,
@@ -124,6 +126,9 @@ def run(args) -> int:
                                 "mode": "window",
                                 "delivered": len(delivered),
                                 "reports_dropped": headset.dropped,
+                                "late_deliveries": headset.late_deliveries,
+                                "load_average_1m": [load0, os.getloadavg()[0]],
+                                "process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
                                 "renderer": p.ctx.info.get("GL_RENDERER"),
                             },
                         )
@@ -135,8 +140,23 @@ def run(args) -> int:
     machine = (
         f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
     )
-    (out / "latency_bench.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=1))
+    from riftd import paths
+    from riftd.config import Config
+    from riftd.governor import budget_from_config
+
+    cfg = Config.load(paths.config_file("riftd.toml"))
+    budget = budget_from_config(cfg["render.budget_ms"], cfg["render.fps"])
+    load = os.getloadavg()
+    (out / "latency_bench.json").write_text(
+        json.dumps(
+            {"machine": machine, "load_average": load, "governor_budget_ms": budget, "rows": rows}, indent=1
+        )
+    )
     print(f"riftd bench latency ({rows[0]['mode'] if rows else '-'}; {machine})")
+    print(
+        f"machine load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on {os.cpu_count()} CPUs; "
+        f"the governor's frame budget {budget:.1f} ms (render.budget_ms) for comparison with motion-to-photon"
+    )
     print(
         f"{'injected':>9} {'matched':>8} {'measured p50':>13} {'max |err|':>10} {'MTP p50':>8} {'MTP p99':>8} {'skew':>8}"
     )
@@ -148,8 +168,16 @@ def run(args) -> int:
             f"{r['injected_ms']:>7.1f}ms {r['matched']:>8} {r['present_to_vsync_p50_ms'] or float('nan'):>11.3f}ms "
             f"{err if err is not None else float('nan'):>8.3f}ms {r['motion_to_photon_p50_ms'] or float('nan'):>6.1f}ms "
             f"{r['motion_to_photon_p99_ms'] or float('nan'):>6.1f}ms {r['skew_ppm'] or 0:>+6.0f}ppm"
+            + (
+                f"  IN reports dropped {r['reports_dropped']}, frames told late {r['late_deliveries']}, "
+                f"load {r['load_average_1m'][0]:.1f}->{r['load_average_1m'][1]:.1f}"
+                if "reports_dropped" in r
+                else ""
+            )
         )
+        ok &= r.get("reports_dropped", 0) == 0
     print(
-        f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'}; report in {out}"
+        f"target: every frame within 1 ms of the injected delay, no IN report dropped: {'met' if ok else 'NOT met'}; "
+        f"report in {out}"
     )
     return 0 if ok else 1
