@@ -19,6 +19,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 AXES = ("yaw", "pitch", "roll")
+RANGE_TOL_DEG = (
+    1e-6  # a limit reached by floating-point arithmetic (a sine peak) is at the limit, not over it
+)
 
 
 class RigError(Exception):

@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 
 from riftd.drivers.rig import (
+    RANGE_TOL_DEG,
     AxisLimits,
     AxisMap,
     RigAlarm,
@@ -425,7 +426,7 @@ class GrblRig:
             for name, v, (lo, hi) in zip(
                 ("yaw", "pitch", "roll"), target_deg, self.soft_limits_deg, strict=True
             ):
-                if not (lo <= v <= hi):
+                if not (lo - RANGE_TOL_DEG <= v <= hi + RANGE_TOL_DEG):
                     raise RigRangeError(
                         f"target {name} {v:.2f} deg is outside the rig's limits [{lo:g}, {hi:g}]"
                     )

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 
 from riftd.drivers.rig import (
+    RANGE_TOL_DEG,
     AxisLimits,
     AxisMap,
     RigCommandError,
@@ -181,7 +182,7 @@ class ServoRig:
 
     def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
         for name, v, (lo, hi) in zip(("yaw", "pitch", "roll"), target_deg, self.soft_limits_deg, strict=True):
-            if not (lo <= v <= hi):
+            if not (lo - RANGE_TOL_DEG <= v <= hi + RANGE_TOL_DEG):
                 raise RigRangeError(f"target {name} {v:.2f} deg is outside the rig's range [{lo:g}, {hi:g}]")
         if not (math.isfinite(rate_dps) and rate_dps > 0):
             raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")

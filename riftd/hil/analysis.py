@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,9 +33,12 @@ from riftd.hil.rotations import rig_quat, rpy_from_quat
 from riftd.latency.clock import ClockEstimator
 from riftd.tracking import quat
 
+log = logging.getLogger("riftd.hil")
 GRID_HZ = 1000.0
 MAX_LAG_S = 0.25
-FIT_STRIDE = 10  # fit on every 10th grid sample (100 Hz): plenty for three rotation parameters each
+FIT_STRIDE = 10
+#: rig reports closer than this arrived in one read burst (a starved reader): only the first is kept
+BURST_S = 0.01  # fit on every 10th grid sample (100 Hz): plenty for three rotation parameters each
 
 
 class AnalysisError(ValueError):
@@ -62,8 +66,11 @@ def load_json(path: Path, default: Any = None) -> Any:
 
 
 def load_rig(path: Path) -> tuple[np.ndarray, np.ndarray, list[str], int]:
-    """(t_host [N], ypr [N, 3], states, skipped rows)."""
-    t, ypr, states, skipped = [], [], [], 0
+    """(t_host [N], ypr [N, 3], states, skipped rows); reports of one read burst merged (``BURST_S``)."""
+    t: list[float] = []
+    ypr: list[list[float]] = []
+    states: list[str] = []
+    skipped = merged = 0
     if not path.exists():
         raise AnalysisError(f"{path}: missing")
     with path.open(newline="") as f:
@@ -76,9 +83,13 @@ def load_rig(path: Path) -> tuple[np.ndarray, np.ndarray, list[str], int]:
             if not all(math.isfinite(v) for v in vals) or (t and vals[0] <= t[-1]):
                 skipped += 1
                 continue
+            if t and vals[0] - t[-1] < BURST_S:
+                merged += 1  # same read burst as the previous report: the first is kept
+                continue
             t.append(vals[0])
             ypr.append(vals[1:])
             states.append(row.get("state", ""))
+    log.debug("%s: %d burst reports merged", path, merged)
     return np.array(t), np.array(ypr).reshape(-1, 3), states, skipped
 
 

@@ -31,6 +31,7 @@ import numpy as np
 from riftd.drivers.dk2.fake import FakeHidDevice
 from riftd.drivers.rig import RigStatus
 from riftd.drivers.synth import pack_tracker_reports
+from riftd.hil.analysis import BURST_S
 from riftd.hil.rotations import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_rotate, rig_quat
 from riftd.tracking import quat
 
@@ -63,6 +64,9 @@ class SimHeadset(FakeHidDevice):
         self._ypr: list[tuple[float, float, float]] = []
         self._k = 0
         self._queue: collections.deque[bytes] = collections.deque()
+        self._hist_n = 0
+        self._t_arr = np.zeros(0)
+        self._ypr_arr = np.zeros((0, 3))
         self._t0: float | None = None
         self.period_s = 0.001
         self.device_offset_us = 123_456_789  # the DK2's counter starts anywhere
@@ -79,6 +83,11 @@ class SimHeadset(FakeHidDevice):
     def feed(self, st: RigStatus) -> None:
         with self._lock:
             if self._t and st.t_host <= self._t[-1]:
+                return
+            if self._t and st.t_host - self._t[-1] < BURST_S:
+                # a second report read in the same burst (the reader was starved): both carry the same
+                # late arrival time, so together they would make a near-vertical step. Only the first is
+                # kept (samples may already follow it), as the report's analysis does.
                 return
             self._t.append(st.t_host)
             self._ypr.append(st.pos)
@@ -113,11 +122,18 @@ class SimHeadset(FakeHidDevice):
                 self._generate()
                 if self._queue or time.monotonic() >= deadline:
                     break
-                time.sleep(0.0005)
+                # sleep until the next sample is due, so it is read as soon as it exists
+                due = self._next_due() - self.host_clock()
+                time.sleep(min(max(due, 0.0001), 0.002))
         if not self._queue:
             return []
         self.reads += 1
         return list(self._queue.popleft()[:max_length])
+
+    def _next_due(self) -> float:
+        if self._t0 is None:
+            return self.host_clock() + 0.001
+        return self._t0 + self._k * self.period_s
 
     def _generate(self) -> None:
         """Every sample that is due (its time has passed on the shifted clock and the rig reports around
@@ -126,8 +142,10 @@ class SimHeadset(FakeHidDevice):
         with self._lock:
             if not self._t:
                 return
-            t_hist = np.array(self._t)
-            ypr_hist = np.array(self._ypr)
+            if self._hist_n != len(self._t):  # only convert when new reports arrived
+                self._t_arr, self._ypr_arr = np.array(self._t), np.array(self._ypr)
+                self._hist_n = len(self._t)
+            t_hist, ypr_hist = self._t_arr, self._ypr_arr
         if self._t0 is None:
             self._t0 = max(now, t_hist[0] + self.delay_s + 0.002)
         h = 0.5 * self.period_s
