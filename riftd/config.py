@@ -28,7 +28,7 @@ class ConfigError(TomlError):
 
     def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
         super().__init__(source, line or 0, key, reason)
-        self.line: int | None = line or None  # type: ignore[assignment]
+        self.line: int | None = line or None
 
 
 def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:
@@ -89,7 +89,7 @@ def fps(v: Any) -> int | str:
         return "max"
     if isinstance(v, str):
         raise ValueError(f'expected a frame rate in Hz or "max", got {v!r}')
-    return number(1, 1000, integer=True)(v)
+    return int(number(1, 1000, integer=True)(v))
 
 
 def budget(v: Any) -> str | float:
@@ -107,7 +107,7 @@ def lp_threads(v: Any) -> str | int:
         return "auto"
     if isinstance(v, str):
         raise ValueError(f'expected a thread count or "auto", got {v!r}')
-    return number(0, 64, integer=True)(v)
+    return int(number(0, 64, integer=True)(v))
 
 
 HMD = "hmd"  # "take this from the HMD description" (configs/hmd/dk2.toml), so no constant is copied here

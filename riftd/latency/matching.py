@@ -71,11 +71,11 @@ class FrameMatcher:
         self._vsyncs: collections.deque[tuple[int, float, int, int]] = collections.deque()
         self._max_pending_vsyncs = int(max_pending_vsyncs)
         self._last_vsync_id: int | None = None
-        self._last_match_row: np.void | None = None
+        self._last_match_row: np.ndarray | None = None  # 0-d MATCH_DTYPE row, updated in place
         self._last_index = -1
         self.counters = MatchCounters()
 
-    def add_frame(self, frame: PresentedFrame) -> np.ndarray:
+    def add_frame(self, frame: PresentedFrame) -> list[np.ndarray]:
         if frame.index <= self._last_index:
             raise ValueError(f"frame index {frame.index} is not after {self._last_index}")
         self._last_index = frame.index
@@ -85,9 +85,9 @@ class FrameMatcher:
             self.counters.frames_dropped_unmatched += 1
         return self._process()
 
-    def add_vsyncs(self, vsyncs: np.ndarray) -> np.ndarray:
+    def add_vsyncs(self, vsyncs: np.ndarray) -> list[np.ndarray]:
         for v in vsyncs:
-            gap = int(v["unreported_before"]) if "unreported_before" in vsyncs.dtype.names else 0
+            gap = int(v["unreported_before"]) if "unreported_before" in (vsyncs.dtype.names or ()) else 0
             self._vsyncs.append(
                 (int(v["frame_count"]), float(v["t_vsync_device_s"]), int(v["frame_id"]), gap)
             )
@@ -96,8 +96,9 @@ class FrameMatcher:
             self.counters.unmatched_vsyncs += 1
         return self._process()
 
-    def _process(self) -> list[tuple]:
-        out: list[tuple] = []
+    def _process(self) -> list[np.ndarray]:
+        """Matched rows (0-d MATCH_DTYPE arrays), in vsync order."""
+        out: list[np.ndarray] = []
         while self._vsyncs:
             count, t_v, fid, gap = self._vsyncs[0]
             self._prune(t_v)

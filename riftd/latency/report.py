@@ -167,7 +167,7 @@ def report(
                 (k.removesuffix("_s") + "_ms" if k.endswith("_s") else k): (
                     _ms(r[k]) if k.endswith("_s") else int(r[k])
                 )
-                for k in MATCH_DTYPE.names
+                for k in MATCH_DTYPE.names or ()
             }
             for r in m
         ]

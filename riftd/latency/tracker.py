@@ -64,8 +64,8 @@ class LatencyTracker:
         self._lock = threading.Lock()
         self._vsync = VsyncExtractor()
         self._matcher = FrameMatcher(self.timing, self.clock)
-        self._matches: collections.deque[np.void] = collections.deque(maxlen=self.history)
-        self.by_index: collections.OrderedDict[int, np.void] = collections.OrderedDict()
+        self._matches: collections.deque[np.ndarray] = collections.deque(maxlen=self.history)
+        self.by_index: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self.resets = 0
 
     def feed_reports(self, reports: np.ndarray) -> None:
@@ -99,7 +99,7 @@ class LatencyTracker:
             rows = self._keep(self._matcher.add_vsyncs(self._vsync.flush()))
         self._notify(rows)
 
-    def _keep(self, rows: Iterable[np.void]) -> list[np.void]:
+    def _keep(self, rows: Iterable[np.ndarray]) -> list[np.ndarray]:
         rows = list(rows)
         for r in rows:
             self._matches.append(r)
@@ -108,7 +108,7 @@ class LatencyTracker:
                 self.by_index.popitem(last=False)
         return rows
 
-    def _notify(self, rows: list[np.void]) -> None:
+    def _notify(self, rows: list[np.ndarray]) -> None:
         for r in rows:
             for fn in self.listeners:
                 try:
@@ -150,11 +150,12 @@ class LatencyTracker:
             return out
 
 
-def _ms(v: float) -> float | None:
+def _ms(v: Any) -> float | None:
+    """Seconds (a float or a 0-d array field) -> ms, None where not finite."""
     return float(v) * 1e3 if math.isfinite(float(v)) else None
 
 
-def row_ms(row: np.void) -> dict[str, Any]:
+def row_ms(row: np.ndarray) -> dict[str, Any]:
     """A matched frame's latency for its frame record: each stage in ms (None where unknown)."""
     out: dict[str, Any] = {"motion_to_photon_ms": _ms(row["imu_to_midscan_s"])}
     out.update(
