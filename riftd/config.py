@@ -165,6 +165,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "fps": Key(fps, runtime=True),
         "ipd_m": Key(number(0.04, 0.09), runtime=True),
         "snapshot_dir": Key(string),
+        "watchdog_budgets": Key(number(1.0, 100_000.0)),
+        "hang_s": Key(number(0.5, 3600.0)),
         "ring_frames": Key(number(1, 100_000, integer=True)),
         "governor": Key(boolean, runtime=True),
         "budget_ms": Key(budget, runtime=True),

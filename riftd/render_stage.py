@@ -7,11 +7,32 @@ raycaster.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
+import threading
+import time
+import weakref
+from collections.abc import Callable
 from typing import Any
 
 from riftd import paths
 from riftd.config import HMD, Config, ConfigError
+
+log = logging.getLogger("riftd.render")
+
+#: How often a wait for the render process looks at the child's health and the shutdown flag.
+POLL_S = 0.05
+#: On shutdown the render process gets this long to exit by itself before it is killed; with the
+#: frame-thread join this keeps a stop well inside the systemd unit's TimeoutStopSec (15 s).
+CLOSE_DEADLINE_S = 2.0
+#: The first frame of a new render process may take this long before it counts as hung.
+FIRST_FRAME_HANG_S = 120.0
+#: Restart backoff: the first retry after this long, doubling up to BACKOFF_MAX_S.
+BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.5, 30.0
+
+#: Set by ``shutdown()`` (the daemon is stopping): every wait on a render process ends at once.
+SHUTDOWN = threading.Event()
 
 #: [render] keys that RenderSettings takes as they are ("hmd" becomes None: the HMD config's value).
 _SETTING_KEYS = ("mode", "chroma", "fov", "density", "tiers", "fovea_deg", "falloff_deg", "model", "ipd_m")
@@ -256,37 +277,244 @@ class RenderProcess:
         #: what the render process applied to stay out of tracking's way (riftd/priority.py)
         self.priority: dict[str, Any] = self._call_reply() or {}  # or the error that kept it from starting
 
-    def _call_reply(self) -> Any:
+    def _call_reply(self, watch: FrameWatch | None = None) -> Any:
+        """Wait for the render process's reply in short slices: a process that died, a shutdown, or
+        (with ``watch``) a reply overdue past the watchdog's limits ends the wait with RenderFault
+        instead of blocking the frame thread for as long as the child is stopped or hung."""
+        while not self._conn.poll(POLL_S):
+            if SHUTDOWN.is_set():
+                raise RenderFault("shutting down")
+            if not self._proc.is_alive():
+                raise RenderFault(f"the render process died (exit code {self._proc.exitcode})")
+            if watch is not None:
+                watch.check()  # raises RenderFault past the hang limit
         try:
             status, value = self._conn.recv()
-        except EOFError:
-            raise RuntimeError(f"the render process died (exit code {self._proc.exitcode})") from None
+        except (EOFError, OSError):
+            raise RenderFault(f"the render process died (exit code {self._proc.exitcode})") from None
         if status == "error":
             raise RuntimeError(f"render process: {value}")
         return value
 
-    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None, index: int = 0) -> _Stats:
-        eyes = None if eye_positions is None else [list(map(float, e)) for e in eye_positions]
-        self._conn.send(("render", [float(x) for x in q], eyes, int(index)))
-        return _Stats(self._call_reply())
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        try:
+            self._conn.send(msg)
+        except (OSError, ValueError):
+            raise RenderFault(f"the render process is gone (exit code {self._proc.exitcode})") from None
 
-    def read_image(self) -> Any:
+    def render(
+        self,
+        q: Any,
+        eye_positions: Any = None,
+        gaze: Any = None,
+        index: int = 0,
+        watch: FrameWatch | None = None,
+    ) -> _Stats:
+        eyes = None if eye_positions is None else [list(map(float, e)) for e in eye_positions]
+        self._send(("render", [float(x) for x in q], eyes, int(index)))
+        return _Stats(self._call_reply(watch))
+
+    def read_image(self, watch: FrameWatch | None = None) -> Any:
         import numpy as np
 
-        self._conn.send(("read_image",))
-        shape, dtype = self._call_reply()
+        self._send(("read_image",))
+        shape, dtype = self._call_reply(watch)
         return np.frombuffer(self._conn.recv_bytes(), dtype=dtype).reshape(shape)
 
+    def apply(self, config: Config, watch: FrameWatch | None = None) -> None:
+        self._send(("apply", config.as_dict()))
+        self._call_reply(watch)
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def close(self, deadline_s: float = CLOSE_DEADLINE_S) -> None:
+        """Ask the child to finish, give it ``deadline_s``, then kill it (SIGKILL works on a stopped
+        process too): shutdown never waits on a render process that does not answer."""
+        with contextlib.suppress(OSError, ValueError):
+            self._conn.send(("close",))
+        self._proc.join(deadline_s)
+        if self._proc.is_alive():
+            if deadline_s > 0:
+                log.warning(
+                    "render process %s did not exit in %.1f s; killing it", self._proc.pid, deadline_s
+                )
+            self._proc.kill()
+            self._proc.join(5)
+        self._conn.close()
+
+
+# ----------------------------------------------------------------------------- supervision
+
+_SUPERVISORS: weakref.WeakSet[SupervisedRenderer] = weakref.WeakSet()
+
+
+def shutdown() -> None:
+    """The daemon is stopping: no frame thread may wait on its render process any more."""
+    SHUTDOWN.set()
+
+
+def supervision_status() -> dict[str, Any] | None:
+    """The render process's health for ``status`` (None when no supervised renderer exists)."""
+    for sup in list(_SUPERVISORS):
+        return sup.health
+    return None
+
+
+class RenderFault(RuntimeError):
+    """The render process died, hangs, or the daemon is stopping: the frame goes unrendered."""
+
+
+class FrameWatch:
+    """The watchdog for one call: a reply overdue by ``budgets`` frame budgets is reported (in the
+    supervisor's health, for ``status``); one overdue past ``hang_s`` is a fault (stopped or hung)."""
+
+    def __init__(self, sup: SupervisedRenderer, what: str, budget_s: float):
+        self.sup, self.what = sup, what
+        self.t0 = time.monotonic()
+        self.overdue_after = sup.watchdog_budgets * budget_s
+        # a fresh process compiles its shaders on the first frame: on a CPU rasteriser that can take long
+        self.hang_s = sup.hang_s if sup.warm else max(sup.hang_s, FIRST_FRAME_HANG_S)
+        self.reported = False
+
+    def check(self) -> None:
+        waited = time.monotonic() - self.t0
+        if not self.reported and waited > self.overdue_after:
+            self.reported = True
+            self.sup.overdue(
+                f"{self.what} overdue: no reply after {waited * 1e3:.0f} ms "
+                f"({self.sup.watchdog_budgets:g} frame budgets)"
+            )
+        if waited > self.hang_s:
+            raise RenderFault(
+                f"{self.what}: no reply for {waited:.1f} s (the render process is stopped or hung)"
+            )
+
+
+class SupervisedRenderer:
+    """A RenderProcess under a watchdog, restarted with backoff when it dies or hangs.
+
+    Tracking and the API never depend on the renderer; the frame loop does, so here a fault costs
+    frames, not the daemon: the hung or dead child is killed, frames go on unrendered (counted) and a
+    new child is started after BACKOFF_FIRST_S, doubling up to BACKOFF_MAX_S while starts keep failing.
+    ``health`` (swapped whole, read by the server thread) says what happened and why.
+    """
+
+    check_scene = staticmethod(RaycastRenderer.check_scene)
+
+    def __init__(self, config: Config, display: str | None = None, start: Callable[..., Any] | None = None):
+        self._start = start or RenderProcess
+        self._config, self._display = config, display
+        self.watchdog_budgets = float(config["render.watchdog_budgets"])
+        self.hang_s = float(config["render.hang_s"])
+        self._proc: Any = self._start(config, display=display)  # a first start that fails is an error
+        self.priority: dict[str, Any] = getattr(self._proc, "priority", {})
+        self.restarts = 0
+        self.unrendered = 0
+        self.warm = False  # the current process has answered a frame
+        self._backoff = BACKOFF_FIRST_S
+        self._retry_at = 0.0
+        self.health: dict[str, Any] = {"state": "running", "pid": self._pid(), "restarts": 0, "reason": None}
+        _SUPERVISORS.add(self)
+
+    def _pid(self) -> int | None:
+        return getattr(self._proc, "pid", None)
+
+    def _set(self, **changes: Any) -> None:
+        self.health = {
+            **self.health,
+            **changes,
+            "restarts": self.restarts,
+            "unrendered_frames": self.unrendered,
+        }
+
+    def overdue(self, reason: str) -> None:
+        self._set(state="overdue", reason=reason)
+        log.warning("render watchdog: %s", reason)
+
+    def _budget_s(self) -> float:
+        fps = self._config["render.fps"]
+        return 1.0 / (75.0 if fps == "max" else float(fps))
+
+    def _fault(self, exc: BaseException) -> None:
+        proc, self._proc = self._proc, None
+        self.warm = False
+        if proc is not None:
+            with contextlib.suppress(Exception):
+                proc.close(0.0 if not SHUTDOWN.is_set() else CLOSE_DEADLINE_S)
+        if SHUTDOWN.is_set():
+            self._set(state="stopped", reason=str(exc), pid=None)
+            return
+        self._retry_at = time.monotonic() + self._backoff
+        log.error(
+            "render process fault: %s; restarting in %.1f s (tracking and the API go on)", exc, self._backoff
+        )
+        self._set(state="restarting", reason=str(exc), pid=None, retry_in_s=self._backoff)
+        self._backoff = min(self._backoff * 2, BACKOFF_MAX_S)
+
+    def _live(self) -> Any:
+        """The running process, or a new one when the backoff has passed (None meanwhile)."""
+        if self._proc is not None or SHUTDOWN.is_set() or time.monotonic() < self._retry_at:
+            return self._proc
+        try:
+            self._proc = self._start(self._config, display=self._display)
+        except Exception as exc:
+            self._fault(exc)
+            return None
+        self.restarts += 1
+        self._backoff = BACKOFF_FIRST_S
+        log.warning("render process restarted (pid %s, restart %d)", self._pid(), self.restarts)
+        self._set(state="running", pid=self._pid(), retry_in_s=None)
+        return self._proc
+
+    def render(self, q: Any, eye_positions: Any = None, gaze: Any = None, index: int = 0) -> Any:
+        proc = self._live()
+        if proc is not None:
+            try:
+                stats = proc.render(
+                    q, eye_positions, gaze, index, watch=FrameWatch(self, f"frame {index}", self._budget_s())
+                )
+                self.warm = True
+                if self.health["state"] == "overdue":
+                    self._set(state="running")
+                return stats
+            except RenderFault as exc:
+                self._fault(exc)
+        self.unrendered += 1
+        self._set()
+        return _Stats(
+            {
+                "rays": {},
+                "pixels_reconstructed": 0,
+                "gpu_ms": 0.0,
+                "wall_ms": 0.0,
+                "extra": {"unrendered": True},
+            }
+        )
+
+    def read_image(self) -> Any:
+        proc = self._live()
+        if proc is None:
+            raise RuntimeError(f"no render process ({self.health['state']}: {self.health['reason']})")
+        try:
+            return proc.read_image(watch=FrameWatch(self, "image read-back", self._budget_s()))
+        except RenderFault as exc:
+            self._fault(exc)
+            raise RuntimeError(f"render process fault: {exc}") from None
+
     def apply(self, config: Config) -> None:
-        self._conn.send(("apply", config.as_dict()))
-        self._call_reply()
+        self._config = config  # a restarted process starts with the newest settings
+        proc = self._live()
+        if proc is None:
+            return
+        try:
+            proc.apply(config, watch=FrameWatch(self, "settings change", self._budget_s()))
+        except RenderFault as exc:
+            self._fault(exc)
 
     def close(self) -> None:
-        try:
-            self._conn.send(("close",))
-        except (OSError, ValueError):
-            pass
-        self._proc.join(10)
-        if self._proc.is_alive():
-            self._proc.kill()
-        self._conn.close()
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            proc.close(CLOSE_DEADLINE_S)
+        self._set(state="closed", pid=None)

@@ -29,7 +29,7 @@ from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
-from riftd import PROTOCOL_VERSION, __version__, paths
+from riftd import PROTOCOL_VERSION, __version__, paths, render_stage
 from riftd.config import ConfigError
 from riftd.logs import RateLimitedLog
 from riftd.unix_socket import ServerError, SocketPath, sd_notify, systemd_listen_socket
@@ -706,6 +706,7 @@ class Server:
     def _status(self) -> dict:
         st = self.pipeline.status()
         st["clients"] = len(self.connections)
+        st["render_process"] = render_stage.supervision_status()
         st["socket"] = str(self.socket_path) if self.socket_path else "systemd"
         return st
 

@@ -78,12 +78,12 @@ def renderer_factory(enabled: bool, display: str | None = None) -> Callable[[Con
     """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``."""
     if not enabled:
         return None
-    from riftd.render_stage import RenderProcess
+    from riftd.render_stage import SupervisedRenderer
 
     def make(config: Config) -> Any:
-        return RenderProcess(config, display=display)
+        return SupervisedRenderer(config, display=display)  # watchdog, restart with backoff
 
-    make.check_scene = RenderProcess.check_scene  # type: ignore[attr-defined]
+    make.check_scene = SupervisedRenderer.check_scene  # type: ignore[attr-defined]
     return make
 
 
@@ -172,6 +172,9 @@ def serve(
             t0 = time.monotonic()
             if server is not None:
                 server.stop()
+            from riftd import render_stage
+
+            render_stage.shutdown()  # no frame may wait on a stopped or hung render process now
             pipeline.stop()
             pipeline.join(10)
             if cleanup:

@@ -1,0 +1,74 @@
+"""Faults of the render process: killed (restarted with backoff while tracking and the API go on),
+stopped (the overdue frame is reported in status, and a SIGTERM still stops the daemon promptly)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from .conftest import wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.gl]
+
+#: Cheap frames: 10 Hz, a tenth of the density, no chroma; a stopped frame is overdue after 5 budgets.
+CONFIG = """
+[render]
+density = 0.1
+mode = "conventional"
+chroma = "off"
+fps = 10
+watchdog_budgets = 5
+hang_s = 60.0
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+def test_render_process_killed_then_stopped(daemon, raw, tmp_path):
+    cfg = tmp_path / "riftd.toml"
+    cfg.write_text(CONFIG)
+    d = daemon("replay", "--serve", "--loop", "--render", "--config", str(cfg))
+    c = raw(d.socket, timeout=30)
+
+    def status():
+        return c.request("status")["result"]
+
+    wait_until(
+        lambda: status()["frames"] >= 2 and (status()["render_process"] or {}).get("pid"), "frames", 120
+    )
+    first = status()["render_process"]["pid"]
+
+    os.kill(first, signal.SIGKILL)
+    wait_until(lambda: status()["render_process"]["restarts"] >= 1, "a restart", 120)
+    assert d.alive()  # the daemon outlived its renderer
+    frames_then = status()["frames"]
+    wait_until(lambda: status()["frames"] > frames_then + 2, "frames after the restart", 120)
+    assert "result" in c.request("pose")
+    second = status()["render_process"]["pid"]
+    assert second != first
+
+    os.kill(second, signal.SIGSTOP)
+    try:
+        wait_until(lambda: status()["render_process"]["state"] == "overdue", "the overdue report", 60)
+        assert "overdue" in status()["render_process"]["reason"]
+        assert "result" in c.request("pose")  # the API is not held by the stopped renderer
+        d.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = d.proc.wait(15)  # the systemd unit's TimeoutStopSec
+        except subprocess.TimeoutExpired:
+            pytest.fail("SIGTERM did not stop the daemon within 15 s while its render process was stopped")
+        assert rc == 0, d.stderr()[-2000:]
+        wait_until(lambda: _gone(second), "the stopped render process to be killed", 10)
+    finally:
+        if not _gone(second):
+            os.kill(second, signal.SIGKILL)
