@@ -707,6 +707,9 @@ class Server:
         st = self.pipeline.status()
         st["clients"] = len(self.connections)
         st["render_process"] = render_stage.supervision_status()
+        recording = getattr(getattr(self.pipeline, "source", None), "recording_status", None)
+        if callable(recording):
+            st["recording"] = recording()
         st["socket"] = str(self.socket_path) if self.socket_path else "systemd"
         return st
 

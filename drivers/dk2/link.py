@@ -313,6 +313,11 @@ class Dk2Link(StreamSourceState, SensorSource):
         self._last_keepalive = self._clock()
         self.keepalives_sent += 1
 
+    def recording_status(self) -> dict[str, Any] | None:
+        """The recorder's own report (``status.recording``: error, written, dropped), if it has one."""
+        status = getattr(self._writer, "status", None)
+        return status() if callable(status) else None
+
     def record_to(self, writer: Any) -> None:
         """Write everything from now on (and the open-time feature reads) to ``writer``
         (a ``riftd.drivers.usbmon.CaptureWriter``); ``None`` stops recording."""

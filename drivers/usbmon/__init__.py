@@ -6,11 +6,17 @@
 
 from riftd.drivers.usbmon.header import LINKTYPE_USB_LINUX, LINKTYPE_USB_LINUX_MMAPPED
 from riftd.drivers.usbmon.reader import Capture, CaptureCounts, CaptureError, UsbPacket, read_capture
-from riftd.drivers.usbmon.writer import CaptureWriteError, CaptureWriter, device_descriptor
+from riftd.drivers.usbmon.writer import (
+    BackgroundCaptureWriter,
+    CaptureWriteError,
+    CaptureWriter,
+    device_descriptor,
+)
 
 __all__ = [
     "LINKTYPE_USB_LINUX",
     "LINKTYPE_USB_LINUX_MMAPPED",
+    "BackgroundCaptureWriter",
     "Capture",
     "CaptureCounts",
     "CaptureError",

@@ -13,13 +13,19 @@ from __future__ import annotations
 
 import gzip
 import io
+import logging
 import os
+import queue
 import struct
+import threading
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 from riftd.drivers.base import SensorError
 from riftd.drivers.usbmon import header as h
+
+log = logging.getLogger("riftd.drivers.usbmon")
 
 PCAPNG_SHB = 0x0A0D0D0A
 PCAPNG_IDB = 0x00000001
@@ -318,3 +324,93 @@ class CaptureWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class BackgroundCaptureWriter:
+    """A CaptureWriter on its own thread behind a bounded queue, for recording a live link.
+
+    The sensor path must never wait on the disk: each ``write_*`` only queues (O(1), never blocks).
+    If the queue is full (the disk stalls) the exchange is dropped and counted in ``dropped``. On a
+    write error (a full disk) recording stops: ``error`` says why, one line is logged, later
+    exchanges are counted in ``dropped``, and nothing raises into the caller. ``counts`` are those of
+    the file: what was really written. ``close`` drains what it can within a deadline and never raises.
+    """
+
+    def __init__(self, writer: CaptureWriter, max_queued: int = 1 << 16):
+        self.writer = writer
+        self.path = writer.path
+        self.error: str | None = None
+        self.dropped = 0
+        self._q: queue.Queue[tuple[str, tuple[Any, ...], dict[str, Any]] | None] = queue.Queue(max_queued)
+        self._thread = threading.Thread(target=self._drain, name="riftd-recorder", daemon=True)
+        self._thread.start()
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return self.writer.counts
+
+    def _put(self, op: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+        if self.error is not None:
+            self.dropped += 1
+            return
+        try:
+            self._q.put_nowait((op, args, kwargs))
+        except queue.Full:
+            self.dropped += 1
+
+    def write_in(self, *args: Any, **kwargs: Any) -> None:
+        self._put("write_in", args, kwargs)
+
+    def write_in_error(self, *args: Any, **kwargs: Any) -> None:
+        self._put("write_in_error", args, kwargs)
+
+    def write_get(self, *args: Any, **kwargs: Any) -> None:
+        self._put("write_get", args, kwargs)
+
+    def write_set(self, *args: Any, **kwargs: Any) -> None:
+        self._put("write_set", args, kwargs)
+
+    def flush(self) -> None:
+        self._put("flush", (), {})
+
+    def _drain(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            if self.error is not None:
+                self.dropped += 1
+                continue
+            op, args, kwargs = item
+            try:
+                getattr(self.writer, op)(*args, **kwargs)
+            except (CaptureWriteError, OSError) as exc:
+                self.error = str(exc)
+                log.error("recording stopped: %s (tracking goes on)", exc)
+
+    def status(self) -> dict[str, Any]:
+        """For the socket API's ``status.recording``."""
+        return {
+            "path": str(self.path),
+            "error": self.error,
+            "written": dict(self.writer.counts),
+            "dropped": self.dropped,
+            "queued": self._q.qsize(),
+        }
+
+    def close(self, deadline_s: float = 10.0) -> str | None:
+        """Write what is queued (within ``deadline_s``), close the file; returns the error, if any."""
+        try:
+            self._q.put(None, timeout=deadline_s)
+        except queue.Full:
+            pass
+        self._thread.join(deadline_s)
+        if self._thread.is_alive() and self.error is None:
+            self.error = f"writing capture {self.path} did not finish within {deadline_s:g} s"
+        if not self._thread.is_alive():
+            try:
+                self.writer.close()
+            except CaptureWriteError as exc:
+                if self.error is None:
+                    self.error = str(exc)
+        return self.error

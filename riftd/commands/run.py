@@ -23,6 +23,7 @@ def add_parser(sub):
         "Reconnects after an unplug; without a headset it says so and waits.",
     )
     p.add_argument("--record", metavar="FILE", help="record every HID exchange losslessly (usbmon pcapng)")
+    p.add_argument("--force", action="store_true", help="with --record: overwrite an existing FILE")
     p.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument(
@@ -46,13 +47,16 @@ def run(args, hid_module=None) -> int:
     writer = None
     offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     if args.record:
-        from riftd.drivers.usbmon import CaptureWriter
+        from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
 
+        if Path(args.record).exists() and not args.force:  # the same rule as `riftd record`
+            raise UserError(f"{args.record} exists; pass --force to overwrite it")
         comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
         try:
-            writer = CaptureWriter(Path(args.record), clock_offset_s=offset, comment=comment)
+            file_writer = CaptureWriter(Path(args.record), clock_offset_s=offset, comment=comment)
         except Exception as exc:
             raise UserError(str(exc)) from None
+        writer = BackgroundCaptureWriter(file_writer)  # the disk never stalls the sensor path
         link.record_to(writer)
     _say_if_absent()
     stage = PresentStage(
@@ -79,9 +83,12 @@ def run(args, hid_module=None) -> int:
 
     def cleanup() -> None:
         if writer is not None:
-            writer.close()  # flushes: the recording holds every exchange up to the stop
+            error = writer.close()  # drains and flushes: every exchange up to the stop, if it could
+            lost = f", {writer.dropped} exchanges not recorded" if writer.dropped else ""
+            if error:
+                print(f"riftd run: recording failed: {error}{lost}", file=sys.stderr)
             print(
-                f"riftd run: recording written to {args.record} ({writer.counts['in']} IN reports)",
+                f"riftd run: recording {args.record}: {writer.counts['in']} IN reports written{lost}",
                 file=sys.stderr,
             )
 
@@ -94,6 +101,8 @@ def run(args, hid_module=None) -> int:
         notify_systemd=True,
     )
     print(f"riftd run: {summary(pipeline)}")
+    if writer is not None and writer.error:
+        return rc or 1
     return rc
 
 

@@ -1,0 +1,95 @@
+"""`riftd run --record` against a full disk, with the fake headset: recording stops (status says
+why), tracking goes on, shutdown is clean and the exit code says the recording failed. And an
+existing recording is not overwritten without --force."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .conftest import HANG_GUARD_S, child_env, limit_child
+
+fake = pytest.importorskip("riftd.drivers.dk2.fake")
+
+SCRIPT = r"""
+import json, os, signal, sys, threading, time
+from riftd.cli import build_parser
+from riftd.client import Client
+from riftd.commands import run as run_cmd
+from riftd.drivers.dk2 import fake
+
+rec, sock = sys.argv[1], sys.argv[2]
+dev = fake.FakeHidDevice.from_synth("yaw_sweep", seconds=1.0, loop=True)
+args = build_parser().parse_args(["run", "--no-render", "--record", rec, "--socket", sock])
+
+def watch():
+    deadline = time.monotonic() + 60
+    c = None
+    while c is None and time.monotonic() < deadline:
+        try:
+            c = Client(sock)
+        except ConnectionError:
+            time.sleep(0.05)
+    st = c.call("status")
+    while not (st.get("recording") or {}).get("error") and time.monotonic() < deadline:
+        time.sleep(0.05)
+        st = c.call("status")
+    at_error = st["samples"]
+    while c.call("status")["samples"] < at_error + 500 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    after = c.call("status")
+    print("STATUS " + json.dumps({"at_error": at_error, "after": after["samples"], "state": after["state"],
+                                  "recording": after.get("recording")}), flush=True)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+threading.Thread(target=watch, daemon=True).start()
+sys.exit(run_cmd.run(args, hid_module=fake.FakeHidModule(dev)))
+"""
+
+
+def test_full_disk_while_recording_stops_the_recording_not_tracking(tmp_path):
+    rec = tmp_path / "rec.pcapng"
+    r = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(rec), str(tmp_path / "run" / "riftd.sock")],
+        capture_output=True,
+        text=True,
+        env=child_env(tmp_path),
+        preexec_fn=limit_child(fsize=48 * 1024),
+        timeout=HANG_GUARD_S * 4,
+    )
+    line = next((x for x in r.stdout.splitlines() if x.startswith("STATUS ")), None)
+    assert line is not None, r.stdout[-2000:] + r.stderr[-3000:]
+    st = json.loads(line[len("STATUS ") :])
+    assert st["recording"]["error"] and str(rec) in st["recording"]["error"]
+    assert st["after"] >= st["at_error"] + 500 and st["state"] == "connected"  # tracking went on
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert "recording failed" in r.stderr
+    assert r.returncode == 1
+    assert st["recording"]["written"]["in"] > 0
+
+
+def test_run_record_refuses_to_overwrite_without_force(tmp_path):
+    rec = tmp_path / "rec.pcapng"
+    rec.write_bytes(b"an earlier recording")
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "riftd",
+            "run",
+            "--no-render",
+            "--record",
+            str(rec),
+            "--socket",
+            str(tmp_path / "s"),
+        ],
+        capture_output=True,
+        text=True,
+        env=child_env(tmp_path),
+        timeout=HANG_GUARD_S,
+    )
+    assert r.returncode == 2 and "--force" in r.stderr
+    assert rec.read_bytes() == b"an earlier recording"
