@@ -33,6 +33,12 @@ def add_config_flags(p: Any) -> None:
     p.add_argument(
         "--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
     )
+    p.add_argument(
+        "--insecure-socket-dir",
+        action="store_true",
+        default=None,
+        help="serve even if the socket's directory is writable by other users (they could replace the socket)",
+    )
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
@@ -54,6 +60,7 @@ def load_config(args: Any) -> Config:
         "render.scene": args.scene,
         "tracking.mode": args.tracking,
         "server.socket": args.socket,
+        "server.insecure_socket_dir": getattr(args, "insecure_socket_dir", None),
     }
     try:
         return Config.load(args.config, overrides)
@@ -71,12 +78,12 @@ def renderer_factory(enabled: bool, display: str | None = None) -> Callable[[Con
     """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``."""
     if not enabled:
         return None
-    from riftd.render_stage import RenderProcess
+    from riftd.render_stage import SupervisedRenderer
 
     def make(config: Config) -> Any:
-        return RenderProcess(config, display=display)
+        return SupervisedRenderer(config, display=display)  # watchdog, restart with backoff
 
-    make.check_scene = RenderProcess.check_scene  # type: ignore[attr-defined]
+    make.check_scene = SupervisedRenderer.check_scene  # type: ignore[attr-defined]
     return make
 
 
@@ -165,6 +172,9 @@ def serve(
             t0 = time.monotonic()
             if server is not None:
                 server.stop()
+            from riftd import render_stage
+
+            render_stage.shutdown()  # no frame may wait on a stopped or hung render process now
             pipeline.stop()
             pipeline.join(10)
             if cleanup:
