@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from riftd.drivers.base import SAMPLE_DTYPE
-from riftd.tracking import DEFAULT_MODE, Tracker, frames, prediction, quat
+from riftd.tracking import DEFAULT_MODE, Tracker, TrackerParams, frames, prediction, quat, saturation
 from riftd.tracking import evaluation as ev
 from riftd.tracking import synthetic as sy
 
@@ -53,11 +53,11 @@ class Estimator:
     heading_free: bool  # 6D: heading offset removed before scoring
 
 
-def _riftd(mode: str) -> Callable:
+def _riftd(mode: str, params: TrackerParams | None = None) -> Callable:
     def run(gyr, acc, mag, t, rate_hz):
         s = np.zeros(len(gyr), SAMPLE_DTYPE)
         s["t_device_s"], s["gyro"], s["accel"], s["mag"] = t, gyr, acc, mag * ev.UT_TO_GAUSS
-        trk = Tracker(mode, rate_hz=rate_hz)
+        trk = Tracker(mode, rate_hz=rate_hz, params=params)
         return frames.enu_from_world(trk.process(s))
 
     return run
@@ -343,6 +343,98 @@ def bench_extreme(ests: list[Estimator], cases: tuple[str, ...]) -> dict:
             f"extreme case {k + 1}/{len(cases)} {name}: "
             + ", ".join(f"{e}={'ok' if r['survived'] else 'FAIL'}" for e, r in res[name].items())
         )
+    return res
+
+
+# ---- accelerometer saturation -----------------------------------------------------------------------
+
+SAT_SYNTH_RANGE_G = 4  # the DK2's power-on Range
+SAT_BROAD_RANGE_G = 2  # the MPU-6500's lowest range: BROAD's hand-held trials peak near 3 g
+
+
+def _vqf_skip_clipped(range_ms2: float) -> Callable:
+    """Plain VQF with clipped samples' accelerometer withheld: the naive guard, for comparison."""
+
+    def run(gyr, acc, mag, t, rate_hz):
+        from vqf import VQF
+
+        a = np.array(acc, dtype=float)
+        a[saturation.clipped_axes(a, range_ms2).any(axis=1)] = 0.0  # VQF's "no sample" marker
+        return VQF(1.0 / rate_hz).updateBatch(np.ascontiguousarray(gyr, dtype=float), a)["quat6D"]
+
+    return run
+
+
+def saturation_estimators(range_g: float, with_peers: bool) -> list[Estimator]:
+    """riftd told the range (as the Range report does), its switch off, the naive guard, then the peers."""
+    on = TrackerParams(accel_range_ms2=range_g * 9.80665)
+    off = TrackerParams(accel_range_ms2=range_g * 9.80665, rebuild_clipped_accel=False)
+    return [
+        Estimator("riftd 6D", _riftd("6d", on), True),
+        Estimator("riftd 9D", _riftd("9d", on), False),
+        Estimator("riftd 6D, no rebuild", _riftd("6d", off), True),
+        Estimator("vqf 6D, clipped skipped", _vqf_skip_clipped(range_g * 9.80665), True),
+        *(e for e in estimators(with_peers) if e.name not in ("riftd 6D", "riftd 9D")),
+    ]
+
+
+def bench_saturation(
+    broad_dir: Path | None, with_peers: bool, seconds: float, max_samples: int | None
+) -> dict:
+    """Inclination RMSE (°) on clipped and unclipped accelerometer data, every estimator side by side:
+    synthetic jerky fast translation (exact truth, peaks near 10 g) clipped at +-4 g, and the BROAD trials
+    clipped at +-2 g (BROAD's metric, movement phase)."""
+    res: dict = {"synthetic": {}, "broad": {}}
+    lim = SAT_SYNTH_RANGE_G * 9.80665
+    st = sy.fast_translation(seconds)
+    s = st.samples
+    clipped = s.copy()
+    clipped["accel"] = np.clip(s["accel"], -lim, lim)
+    n_clip = int(np.count_nonzero(saturation.clipped_axes(clipped["accel"], lim).any(axis=1)))
+    res["synthetic"] = {
+        "range_g": SAT_SYNTH_RANGE_G,
+        "clipped_samples": n_clip,
+        "samples": len(s),
+        "rows": {},
+    }
+    keep = st.t_true >= 3.0
+    for est in saturation_estimators(SAT_SYNTH_RANGE_G, with_peers):
+        row = {}
+        for label, data in (("clipped", clipped), ("unclipped", s)):
+            with np.errstate(all="ignore"):
+                q = frames.world_from_enu(_timed(est, *_estimator_inputs(data), 1000.0)[0])
+                e = np.degrees(sy.inclination_error(q, st.q_true))[keep]
+            row[label] = float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else None
+        res["synthetic"]["rows"][est.name] = row
+        _progress(
+            f"saturation synthetic {est.name:24s} clipped {_fmt(row['clipped'])}° unclipped {_fmt(row['unclipped'])}°"
+        )
+    if broad_dir is None:
+        return res
+    blim = SAT_BROAD_RANGE_G * 9.80665
+    ests = saturation_estimators(SAT_BROAD_RANGE_G, with_peers)
+    for name in ev.BROAD_TRIALS:
+        path = broad_dir / f"{name}.hdf5"
+        if not path.exists():
+            continue
+        trial = ev.load_broad(path)
+        gyr, acc, mag, t = _broad_inputs(trial, max_samples)
+        acc_c = np.clip(acc, -blim, blim)
+        n = len(gyr)
+        q_ref, mv = trial.q_ref[:n], trial.movement[:n]
+        entry: dict = {
+            "clipped_samples": int(np.count_nonzero(saturation.clipped_axes(acc_c, blim).any(axis=1)))
+        }
+        for est in ests:
+            row = {}
+            for label, a in (("clipped", acc_c), ("unclipped", acc)):
+                q_head_enu, _ = _timed(est, gyr.copy(), a.copy(), mag.copy(), t.copy(), trial.rate_hz)
+                q_sensor = quat.mul(q_head_enu, ev.Q_HEAD_FROM_SENSOR)
+                row[label] = ev.broad_errors(q_sensor, q_ref, mv, True)["inclination"]
+            entry[est.name] = row
+        res["broad"][name] = entry
+        _progress(f"saturation BROAD {name[:2]} ({entry['clipped_samples']} clipped) done")
+    res["broad_range_g"] = SAT_BROAD_RANGE_G
     return res
 
 
@@ -642,6 +734,28 @@ def markdown(results: dict) -> str:
             rows.append(cells)
         lines += _table(["case", *names], rows)
         lines.append("")
+    sat = results.get("saturation")
+    if sat:
+        syn = sat["synthetic"]
+        lines.append(
+            f"## Accelerometer saturation (inclination RMSE °, clipped / unclipped)\n\n"
+            f"Synthetic jerky fast translation ({syn['samples'] / 1000:.0f} s, peaks near 10 g, exact truth) "
+            f"clipped at ±{syn['range_g']} g: {syn['clipped_samples']} samples have an axis at the limit. "
+            f"BROAD trials clipped at ±{sat.get('broad_range_g', SAT_BROAD_RANGE_G)} g (movement phase).\n"
+        )
+        names = list(syn["rows"])
+        broad_s = sat.get("broad") or {}
+        header = ["estimator", f"synthetic ±{syn['range_g']} g"]
+        header += [f"BROAD {t[:2]} ({broad_s[t]['clipped_samples']} clipped)" for t in broad_s]
+        rows = []
+        for e in names:
+            cells = [e, f"{_fmt(syn['rows'][e]['clipped'])} / {_fmt(syn['rows'][e]['unclipped'])}"]
+            cells += [
+                f"{_fmt(broad_s[t][e]['clipped'])} / {_fmt(broad_s[t][e]['unclipped'])}" for t in broad_s
+            ]
+            rows.append(cells)
+        lines += _table(header, rows)
+        lines.append("")
     thr = results.get("throughput")
     if thr:
         lines.append("## Replay-path throughput (synthetic DK2 capture, ReplaySource speed 0)\n")
@@ -739,7 +853,7 @@ def run(args) -> int:
             import h5py  # noqa: F401
         except ImportError as exc:
             raise UserError("reading BROAD needs h5py: pip install 'riftd[bench]'") from exc
-    all_sections = {"broad", "synthetic", "prediction", "capture", "extreme", "throughput"}
+    all_sections = {"broad", "synthetic", "prediction", "capture", "extreme", "saturation", "throughput"}
     sections = {x.strip() for x in args.only.split(",") if x.strip()} if args.only else all_sections
     if sections - all_sections:
         raise UserError(
@@ -756,6 +870,10 @@ def run(args) -> int:
     if "extreme" in sections:
         cases = ("baseline", "nan_gyro", "clipped_burst", "gap_long") if quick else sy.EXTREME_CASES
         results["extreme"] = bench_extreme(ests, cases)
+    if "saturation" in sections:
+        results["saturation"] = bench_saturation(
+            broad_dir if have_broad else None, not args.no_peers, 20.0 if quick else 60.0, max_samples
+        )
     if "throughput" in sections:
         results["throughput"] = bench_throughput(10.0 if quick else 60.0)
     results["summary"] = summarize(results)
@@ -779,6 +897,6 @@ def add_parser(bsub) -> None:
     p.add_argument(
         "--only",
         default="",
-        help="comma list of sections: broad,synthetic,prediction,capture,extreme,throughput",
+        help="comma list of sections: broad,synthetic,prediction,capture,extreme,saturation,throughput",
     )
     p.set_defaults(func=run)

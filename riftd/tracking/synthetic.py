@@ -223,3 +223,54 @@ def inclination_error(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
 
 def heading_free_total(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     return quat.angle_between(q_est, q_true)
+
+
+# ---- fast translation (accelerometer saturation) ----------------------------------------------------
+
+
+def fast_translation(
+    seconds: float = 60.0,
+    rate_hz: float = 1000.0,
+    seed: int = 4,
+    peak_g: float = 10.0,
+    burst_s: tuple[float, float] = (1.5, 4.0),
+    pause_s: tuple[float, float] = (0.5, 2.0),
+) -> Stream:
+    """Head rotation (up to ~90 deg/s) with bursts of jerky translation along random, mostly horizontal
+    directions: each jab is a sharp half-sine push of 0.6-1.0 x ``peak_g`` lasting 20-40 ms and a slow
+    1.5-3 g stop with the same impulse, then the same back, so velocity returns to zero after every move.
+    The hard starts exceed the DK2's +-4 g default range and their clipped tops all push one way, which is
+    what biases a gravity low-pass (issue: real fast-translation data peaks near 10 g). ``pause_s``: calm
+    time between bursts (a short one makes the shaking continuous). The accelerometer is unclipped here:
+    clip it with ``np.clip`` at the range under test. Truth as in ``motion``.
+    """
+    rng = np.random.default_rng(seed)
+    n = round(seconds * rate_hz)
+    t = np.arange(n) / rate_hz
+    omega = head_rates(t, seed, 90.0)
+    q = integrate_truth(omega, 1.0 / rate_hz)
+    lin = np.zeros((n, 3))
+
+    def push(start: float, dur: float, amp: float, d: np.ndarray) -> None:
+        k0, k1 = np.searchsorted(t, (start, start + dur))
+        lin[k0:k1] += (amp * np.sin(np.pi * (t[k0:k1] - start) / dur))[:, None] * d
+
+    t0 = 2.0
+    while t0 < seconds - 1.0:
+        end = t0 + rng.uniform(*burst_s)
+        d = rng.normal(size=3)
+        d[1] *= 0.3
+        d /= np.linalg.norm(d)
+        a1, t1 = rng.uniform(0.6, 1.0) * peak_g * G, rng.uniform(0.02, 0.04)
+        a2 = rng.uniform(1.5, 3.0) * G
+        t2 = a1 * t1 / a2  # equal impulse: the move ends at rest
+        while t0 < end:
+            push(t0, t1, a1, d)  # out: sharp start, slow stop
+            push(t0 + t1, t2, -a2, d)
+            push(t0 + t1 + t2 + 0.02, t2, -a2, d)  # back: slow start, sharp stop
+            push(t0 + t1 + 2 * t2 + 0.02, t1, a1, d)
+            t0 += 2 * (t1 + t2) + 0.04 + rng.uniform(0.0, 0.1)
+        t0 += rng.uniform(*pause_s)
+    s = make_samples(t, omega, q, seed)
+    s["accel"] += quat.rotate(quat.conj(q), lin)
+    return Stream(s, t, q, (2.0, seconds), {"name": "fast_translation", "peak_g": peak_g})

@@ -23,6 +23,11 @@ Channels (each checked per sample, rejected independently, counted):
     inclination is re-seeded from the accelerometer (VQF's accelerometer low-pass restarts its averaging,
     so the next samples pull inclination to gravity at once) and, in 9D with an undisturbed field,
     heading re-converges quickly from the magnetometer (VQF's start-up gain).
+  * accelerometer axis at >= 98 % of the Range report's full scale: clipped. Each clipped run is rebuilt
+    (``riftd.tracking.saturation``): VQF is snapshotted at the run's first sample, fed provisionally, and
+    once two unclipped samples give the exit slope it is rolled back and re-fed with the rebuilt peak, so the
+    gravity low-pass sees (nearly) the true impulse and the state stays that of a filter that never saw the
+    clip. Skipping clipped samples instead removes whole peaks and biases inclination far more.
   * accelerometer non-finite, or |a| outside [``accel_min_ms2``, ``accel_max_ms2``] (free fall, beyond the ±16 g range): not passed to
     VQF for that sample (gyro-only step), so there is no correction toward a meaningless gravity vector
     and no division by a zero norm.
@@ -43,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from vqf import VQF
 
-from riftd.tracking import frames, prediction, quat
+from riftd.tracking import frames, prediction, quat, saturation
 from riftd.tracking.calibration import ImuCalibration
 from riftd.tracking.history import PoseHistory
 from riftd.tracking.neck import NeckModel
@@ -57,6 +62,7 @@ MODES = ("6d", "9d")
 #: same result (tests/tracking/test_robustness.py checks it).
 SMALL_BATCH = 8
 _ZERO3 = np.zeros(3)
+_NO_CLIP = np.zeros(3, dtype=bool)
 _NEEDED_FIELDS = frozenset(("t_device_s", "gyro", "accel", "mag", "temperature_c"))
 
 COUNTER_NAMES = (
@@ -68,6 +74,9 @@ COUNTER_NAMES = (
     "mag_rejected",  # non-finite magnetometer
     "mag_gated",  # zero or implausible field norm
     "clipped",  # gyro samples at the range limit
+    "accel_clipped",  # accelerometer samples with an axis at the range limit
+    "accel_rebuilt",  # of those, samples re-fed with the rebuilt peak
+    "accel_rebuild_abandoned",  # clipped episodes left as measured (irregular time, plateau, gated sample)
     "saturation_events",
     "recoveries",  # inclination re-seeds (after saturation or a long gap)
     "duplicates",  # dt == 0
@@ -90,6 +99,10 @@ class TrackerParams:
     gyro_range_rad_s: float = math.radians(
         2000.0
     )  # the DK2 firmware's default ramp (docs/dk2-protocol.md §3.4)
+    # The DK2's power-on accelerometer Range is +-4 g (docs/dk2-protocol.md §3.4); the device's Range report
+    # overrides it.
+    accel_range_ms2: float = 4.0 * GRAVITY_MS2
+    rebuild_clipped_accel: bool = True
     clip_fraction: float = 0.98  # |ω_axis| >= this x range counts as clipped
     implausible_factor: float = 4.0  # |ω_axis| beyond this x range is garbage, not motion
     # Accept |a| in [min, max]. VQF low-passes the vector in an almost-inertial frame, so transient
@@ -118,6 +131,20 @@ class PoseSample:
 
 
 _SKIP, _STEP, _BRIDGE = 0, 1, 2
+
+
+@dataclass
+class _ClipEpisode:
+    """An accelerometer clipping episode in progress: VQF's state before it and what it was fed since."""
+
+    state: dict
+    pre_acc: np.ndarray  # [<=2, 3] the samples before it (entry slopes)
+    pre_clip: np.ndarray
+    gyro: list[np.ndarray] = field(default_factory=list)
+    acc: list[np.ndarray] = field(default_factory=list)
+    mag: list[np.ndarray] = field(default_factory=list)
+    clip: list[np.ndarray] = field(default_factory=list)
+    rows: int = 0
 
 
 class Tracker:
@@ -151,6 +178,9 @@ class Tracker:
         if isinstance(rng_dps, int | float) and math.isfinite(rng_dps) and rng_dps > 0:
             # the ramp the headset reports decides where clipping starts (docs/dk2-protocol.md §3.4)
             self.params = dataclasses.replace(self.params, gyro_range_rad_s=math.radians(rng_dps))
+        rng_g = getattr(getattr(device, "range", None), "accel_range_g", None)
+        if isinstance(rng_g, int | float) and math.isfinite(rng_g) and rng_g > 0:
+            self.params = dataclasses.replace(self.params, accel_range_ms2=float(rng_g) * GRAVITY_MS2)
         self.neck = neck or NeckModel()
         self.calibration = ImuCalibration.from_device(device)
         self._vqf = VQF(self.ts, **self.params.vqf)
@@ -164,10 +194,16 @@ class Tracker:
         self._omega = np.zeros(3)
         self._yaw_ref = np.array([1.0, 0.0, 0.0, 0.0])  # inverse yaw applied on output
         self._saturated = False
-        self._bias_snapshot: tuple[list, list] | None = None
+        self._bias_snapshot: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_reseed = False
         self._heading_reinit_left = 0
         self._reinit_chunk = max(1, int(0.02 * rate_hz))
+        # accelerometer clipping: the last two fed samples (accel, clipped axes) and the open episode
+        self._acc_tail = np.zeros((0, 3))
+        self._clip_tail = np.zeros((0, 3), dtype=bool)
+        self._episode: _ClipEpisode | None = None
+        self._flag_tail = (False, False)  # were the last two samples clipped (any axis)?
+        self._episode_max = 2 * round(saturation.DECLIP_MAX_S * rate_hz) + 2
 
     # ---- read-only state -------------------------------------------------------------------------
     @property
@@ -249,8 +285,11 @@ class Tracker:
             m_ok = m_fin & (mnorm >= p.mag_min_gauss) & (mnorm <= p.mag_max_gauss)
             dt_raw = np.diff(t, prepend=np.nan)
             regular = (dt_raw >= 0.5 * self.ts) & (dt_raw < 1.5 * self.ts)
+        aclip = saturation.clipped_axes(samples["accel"], p.accel_range_ms2) & a_ok[:, None]
+        any_clip = aclip.any(axis=1)
         c["gyro_rejected"] += int(n - np.count_nonzero(g_ok))
         c["clipped"] += int(np.count_nonzero(clipped))
+        c["accel_clipped"] += int(np.count_nonzero(any_clip))
         c["accel_rejected"] += int(n - np.count_nonzero(a_fin))
         c["accel_gated"] += int(np.count_nonzero(a_fin & ~a_ok))
         if self.mode == "9d":
@@ -270,16 +309,33 @@ class Tracker:
         edge = np.zeros(n, dtype=bool)
         edge[0] = True
         edge[1:] = ~regular[1:] | (clipped[1:] != clipped[:-1])
+        onset = resolve = None
+        if self.params.rebuild_clipped_accel and (
+            any_clip.any() or self._flag_tail[-1] or self._flag_tail[-2]
+        ):
+            # accelerometer clipping episodes open at a clipped sample after an unclipped one and resolve at
+            # the second unclipped sample in a row: both must be run boundaries
+            flags = np.concatenate((self._flag_tail, any_clip))
+            onset = any_clip & ~flags[1:-1]
+            resolve = ~any_clip & ~flags[1:-1] & flags[:-2]
+            edge |= onset
+            edge[1:] |= resolve[:-1]
+        if len(any_clip) >= 2:
+            self._flag_tail = (bool(any_clip[-2]), bool(any_clip[-1]))
+        else:
+            self._flag_tail = (self._flag_tail[-1], bool(any_clip[-1]))
         starts = np.flatnonzero(edge)
         i = 0
         while i < n:
             kind, steps = self._admit(t[i])
             if kind == _SKIP:
+                self._abandon_episode()
                 if out is not None:
                     out[i] = self.orientation
                 i += 1
                 continue
             if kind == _BRIDGE:
+                self._abandon_episode()
                 self._bridge(gyro[i], steps)
             if clipped[i] and not self._saturated:
                 self._enter_saturation()
@@ -291,9 +347,81 @@ class Tracker:
             j = int(starts[k]) if k < len(starts) else n
             if self._heading_reinit_left > 0:  # short runs while waiting to re-arm the heading
                 j = min(j, i + self._reinit_chunk)
+            if onset is not None and onset[i]:
+                self._open_episode(kind == _STEP)
             self._fuse_run(t, gyro, accel, mag, i, j, out)
+            self._after_fused(
+                gyro[i:j], accel[i:j], mag[i:j], aclip[i:j], resolve is not None and resolve[j - 1]
+            )
             i = j
         return out
+
+    # ---- accelerometer clipping episodes (riftd.tracking.saturation) --------------------------------
+    def _open_episode(self, adjacent: bool) -> None:
+        """Snapshot VQF before the first clipped sample; ``adjacent``: the tail samples lead up to it."""
+        if self._episode is None:
+            pre = slice(None) if adjacent else slice(0, 0)
+            self._episode = _ClipEpisode(self._vqf.state, self._acc_tail[pre], self._clip_tail[pre])
+
+    def _abandon_episode(self) -> None:
+        if self._episode is not None:
+            self._episode = None
+            self._counters["accel_rebuild_abandoned"] += 1
+
+    def _after_fused(
+        self, g: np.ndarray, a: np.ndarray, m: np.ndarray, clip: np.ndarray, resolve: bool
+    ) -> None:
+        """Record rows VQF was just fed ([k, 3] each) in the open episode; resolve it at its end."""
+        ep = self._episode
+        if ep is not None:
+            ep.gyro.append(g)
+            ep.acc.append(a)
+            ep.mag.append(m)
+            ep.clip.append(clip)
+            ep.rows += len(g)
+            if ep.rows > self._episode_max:  # a plateau, not a peak: left as measured
+                self._abandon_episode()
+            elif resolve:
+                a = self._resolve_episode()
+        self._acc_tail = np.concatenate((self._acc_tail, a))[-2:]
+        self._clip_tail = np.concatenate((self._clip_tail, clip))[-2:]
+
+    def _resolve_episode(self) -> np.ndarray:
+        """Rebuild the clipped peaks, roll VQF back and re-feed the episode; returns the accel fed."""
+        ep = self._episode
+        assert ep is not None
+        self._episode = None
+        acc, clip = np.concatenate(ep.acc), np.concatenate(ep.clip)
+        if not np.all(np.any(acc != 0.0, axis=1)):  # a gated sample inside: nothing sound to rebuild
+            self._counters["accel_rebuild_abandoned"] += 1
+            return acc
+        k = len(ep.pre_acc)
+        rebuilt = saturation.reconstruct(
+            np.concatenate((ep.pre_acc, acc)),
+            np.concatenate((ep.pre_clip, clip)),
+            self.ts,
+            self.params.accel_range_ms2,
+        )[k:]
+        changed = int(np.count_nonzero(np.any(rebuilt != acc, axis=1)))
+        if changed == 0:
+            self._counters["accel_rebuild_abandoned"] += 1
+            return acc
+        gyro = np.concatenate(ep.gyro)
+        self._vqf.state = ep.state
+        if self.mode == "9d":
+            r = self._vqf.updateBatch(gyro, rebuilt, np.ascontiguousarray(np.concatenate(ep.mag)))
+            q_enu = r["quat9D"][-1]
+        else:
+            r = self._vqf.updateBatch(gyro, rebuilt)
+            q_enu = r["quat6D"][-1]
+        bias = r["bias"][-1]
+        if not (np.all(np.isfinite(q_enu)) and np.all(np.isfinite(bias))):
+            self._restore_good_state()
+            return acc
+        self._q_raw = quat.mul1(frames.Q_WORLD_FROM_ENU, q_enu)
+        self._omega = gyro[-1] - bias
+        self._counters["accel_rebuilt"] += changed
+        return rebuilt
 
     def _process_small(self, samples: np.ndarray, out: np.ndarray | None) -> None:
         """Scalar twin of the vectorised path (same classification, same VQF calls, one sample each)."""
@@ -310,6 +438,8 @@ class Tracker:
                 )
         ts = samples["t_device_s"].tolist()
         gs, as_, ms = gyro_a.tolist(), accel_a.tolist(), samples["mag"].tolist()
+        a_clip_all = saturation.clipped_axes(samples["accel"], p.accel_range_ms2)
+        rebuild = p.rebuild_clipped_accel
         g_lim, clip = p.implausible_factor * p.gyro_range_rad_s, p.clip_fraction * p.gyro_range_rad_s
         isfinite, sqrt = math.isfinite, math.sqrt
         nine = self.mode == "9d"
@@ -341,13 +471,22 @@ class Tracker:
                     c["mag_rejected"] += 1
                 elif not m_ok:
                     c["mag_gated"] += 1
+            a_clip = a_clip_all[k] if a_ok else _NO_CLIP
+            any_clip = bool(a_clip.any())
+            c["accel_clipped"] += any_clip
+            prev2, prev1 = self._flag_tail
+            self._flag_tail = (prev1, any_clip)
+            onset = rebuild and any_clip and not prev1
+            resolve = rebuild and not any_clip and not prev1 and prev2
             kind, steps = self._admit(ts[k])
             if kind == _SKIP:
+                self._abandon_episode()
                 if out is not None:
                     out[k] = self.orientation
                 continue
             g = np.array(last_valid, dtype=np.float64)
             if kind == _BRIDGE:
+                self._abandon_episode()
                 self._bridge(g, steps)
             if clipped and not self._saturated:
                 self._enter_saturation()
@@ -356,8 +495,10 @@ class Tracker:
             if self._pending_reseed:
                 self._reseed()
             a = np.array(as_[k], dtype=np.float64) if a_ok else _ZERO3
+            if onset:
+                self._open_episode(kind == _STEP)
+            m = np.array(ms[k], dtype=np.float64) * GAUSS_TO_UT if nine and m_ok else _ZERO3
             if nine:
-                m = np.array(ms[k], dtype=np.float64) * GAUSS_TO_UT if m_ok else _ZERO3
                 self._vqf.update(g, a, m)
                 q_enu = self._vqf.getQuat9D()
             else:
@@ -380,6 +521,8 @@ class Tracker:
             self._t_last = te
             self._q_raw, self._omega, self._last_gyro = q_w, omega, g
             c["fused"] += 1
+            if self._episode is not None or rebuild:
+                self._after_fused(g[None], a[None], m[None], a_clip[None], resolve)
 
     def _admit(self, t_raw: float) -> tuple[int, int]:
         """Decide what a sample at device time t_raw (before offset) does; may adjust the offset."""
@@ -431,12 +574,14 @@ class Tracker:
             self._vqf.updateBatch(g, zeros)
 
     def _enter_saturation(self) -> None:
+        self._abandon_episode()
         self._saturated = True
         self._counters["saturation_events"] += 1
         s = self._vqf.state
         self._bias_snapshot = (np.array(s["bias"]), np.array(s["biasP"]))
 
     def _leave_saturation(self) -> None:
+        self._abandon_episode()
         self._saturated = False
         s = self._vqf.state
         if self._bias_snapshot is not None:  # bias learnt from a wrong inclination is worse than none
@@ -449,6 +594,7 @@ class Tracker:
         """Restart VQF's accelerometer low-pass: its averaging start-up makes the next samples define
         the inclination (full correction), heading untouched. In 9D with an undisturbed field, re-arm
         VQF's fast initial heading convergence too."""
+        self._abandon_episode()
         self._pending_reseed = False
         self._counters["recoveries"] += 1
         s = self._vqf.state
@@ -500,6 +646,7 @@ class Tracker:
     def _restore_good_state(self) -> None:
         """Last resort: rebuild VQF at the last good orientation (the guards make this unreachable in
         every case we know; it exists so that an unknown one cannot poison the estimate forever)."""
+        self._abandon_episode()
         self._counters["estimator_resets"] += 1
         self._vqf = VQF(self.ts, **self.params.vqf)
         s = self._vqf.state
