@@ -27,10 +27,12 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 BINS = 16
+SMALL_NODE = 8  # nodes of at most this many primitives are binned with SMALL_BINS
+SMALL_BINS = 4
 MAX_LEAF = 4  # leaves may hold up to this many primitives when SAH prefers it
 MAX_DEPTH = 48  # the GLSL traversal stack (bvh.glsl BVH_STACK) holds this many entries
 COST_TRAVERSAL = 1.0  # SAH: cost of one node visit relative to one primitive test
-CACHE_VERSION = 1  # bump when the layout or the build changes, so old cache files are not reused
+CACHE_VERSION = 2  # bump when the layout or the build changes, so old cache files are not reused
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,47 @@ def _half_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
 
 
+def _best_splits(
+    nid: np.ndarray, rel: np.ndarray, ext: np.ndarray, plo: np.ndarray, phi: np.ndarray, k: int, nbins: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Binned SAH for ``k`` nodes: per node the cost (A_l n_l + A_r n_r, inf where no split exists), axis
+    and split bin (primitives with bin >= split go right), plus each primitive's bins [n, 3].
+
+    ``nid``: node (0..k-1) of each primitive; ``rel``: centroid minus its node's centroid minimum.
+    """
+    scale = np.divide(nbins * (1 - 1e-9), ext, out=np.zeros_like(ext), where=ext > 0)
+    bins = np.clip((rel * scale[nid]).astype(np.int64), 0, nbins - 1)  # all in bin 0 on a flat axis
+    best_cost = np.full(k, np.inf)
+    best_axis = np.zeros(k, np.int64)
+    best_split = np.zeros(k, np.int64)
+    for axis in range(3):
+        key = nid * nbins + bins[:, axis]
+        cnt = np.bincount(key, minlength=k * nbins).reshape(k, nbins)
+        b_lo = np.full((3, k * nbins), np.inf)
+        b_hi = np.full((3, k * nbins), -np.inf)
+        for col in range(3):
+            np.minimum.at(b_lo[col], key, plo[:, col])
+            np.maximum.at(b_hi[col], key, phi[:, col])
+        bl = b_lo.T.reshape(k, nbins, 3)
+        bh = b_hi.T.reshape(k, nbins, 3)
+        n_l = np.cumsum(cnt, axis=1)[:, :-1]
+        n_r = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
+        a_l = _half_area(np.minimum.accumulate(bl, axis=1), np.maximum.accumulate(bh, axis=1))[:, :-1]
+        a_r = _half_area(
+            np.minimum.accumulate(bl[:, ::-1], axis=1)[:, ::-1],
+            np.maximum.accumulate(bh[:, ::-1], axis=1)[:, ::-1],
+        )[:, 1:]
+        with np.errstate(invalid="ignore"):
+            cost = np.where((n_l > 0) & (n_r > 0), a_l * n_l + a_r * n_r, np.inf)
+        split = np.argmin(cost, axis=1)
+        c_best = cost[np.arange(k), split]
+        better = c_best < best_cost
+        best_cost = np.where(better, c_best, best_cost)
+        best_axis = np.where(better, axis, best_axis)
+        best_split = np.where(better, split + 1, best_split)
+    return best_cost, best_axis, best_split, bins
+
+
 def build(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> Bvh:
     """Build over primitives with bounds ``lo``/``hi`` [N, 3] (finite); primitive i keeps id i."""
     t0 = time.perf_counter()
@@ -109,37 +152,24 @@ def build(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> Bvh:
         node_hi = np.maximum.reduceat(phi, seg)
         c_lo = np.minimum.reduceat(c, seg)
         ext = np.maximum.reduceat(c, seg) - c_lo
-        # bins per primitive and axis (all in bin 0 where the node's centroids do not spread on an axis)
-        scale = np.divide(BINS * (1 - 1e-9), ext, out=np.zeros_like(ext), where=ext > 0)
-        bins = np.clip(((c - c_lo[nid]) * scale[nid]).astype(np.int64), 0, BINS - 1)  # [total, 3]
+        # Nodes are scored in two groups: small ones (most nodes of the deep levels) with fewer bins, as
+        # a node of n primitives has at most n - 1 distinct splits anyway.
         best_cost = np.full(k, np.inf)
         best_axis = np.zeros(k, np.int64)
         best_split = np.zeros(k, np.int64)
-        for axis in range(3):
-            key = nid * BINS + bins[:, axis]
-            cnt = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
-            b_lo = np.full((3, k * BINS), np.inf)
-            b_hi = np.full((3, k * BINS), -np.inf)
-            for col in range(3):
-                np.minimum.at(b_lo[col], key, plo[:, col])
-                np.maximum.at(b_hi[col], key, phi[:, col])
-            bl = b_lo.T.reshape(k, BINS, 3)
-            bh = b_hi.T.reshape(k, BINS, 3)
-            n_l = np.cumsum(cnt, axis=1)[:, :-1]
-            n_r = np.cumsum(cnt[:, ::-1], axis=1)[:, ::-1][:, 1:]
-            a_l = _half_area(np.minimum.accumulate(bl, axis=1), np.maximum.accumulate(bh, axis=1))[:, :-1]
-            a_r = _half_area(
-                np.minimum.accumulate(bl[:, ::-1], axis=1)[:, ::-1],
-                np.maximum.accumulate(bh[:, ::-1], axis=1)[:, ::-1],
-            )[:, 1:]
-            with np.errstate(invalid="ignore"):
-                cost = np.where((n_l > 0) & (n_r > 0), a_l * n_l + a_r * n_r, np.inf)
-            split = np.argmin(cost, axis=1)
-            c_best = cost[np.arange(k), split]
-            better = c_best < best_cost
-            best_cost = np.where(better, c_best, best_cost)
-            best_axis = np.where(better, axis, best_axis)
-            best_split = np.where(better, split + 1, best_split)
+        side = np.zeros(total, bool)  # the primitive goes right of its node's best split
+        small = counts <= SMALL_NODE
+        for group, nbins in ((small, SMALL_BINS), (~small, BINS)):
+            nodes = np.flatnonzero(group)
+            if not len(nodes):
+                continue
+            pm = group[nid]
+            local = (np.cumsum(group) - 1)[nid[pm]]
+            cost, axis, split, prim_bins = _best_splits(
+                local, c[pm] - c_lo[nid[pm]], ext[nodes], plo[pm], phi[pm], len(nodes), nbins
+            )
+            best_cost[nodes], best_axis[nodes], best_split[nodes] = cost, axis, split
+            side[pm] = prim_bins[np.arange(len(local)), axis[local]] >= split[local]
         area = _half_area(node_lo, node_hi)
         split_cost = COST_TRAVERSAL + np.divide(best_cost, area, out=np.zeros_like(area), where=area > 0)
         has_split = np.isfinite(best_cost)
@@ -149,7 +179,6 @@ def build(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> Bvh:
         split_nodes = np.flatnonzero(~leaf)
         # partition split nodes in place: left (bin below the split) first, order kept within each side
         rank = np.arange(total) - seg[nid]
-        side = bins[np.arange(total), best_axis[nid]] >= best_split[nid]
         side = np.where(median[nid], rank >= counts[nid] // 2, side)
         right = side.astype(np.int64)
         cr = np.cumsum(right) - right
@@ -195,7 +224,9 @@ def cache_dir() -> Path:
 
 def content_key(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> str:
     """Hash of everything the tree depends on: the primitives' bounds, the build parameters, the layout."""
-    h = hashlib.sha256(f"riftd-bvh v{CACHE_VERSION} bins={BINS} leaf={max_leaf} depth={MAX_DEPTH}".encode())
+    h = hashlib.sha256(
+        f"riftd-bvh v{CACHE_VERSION} bins={BINS}/{SMALL_BINS}@{SMALL_NODE} leaf={max_leaf} depth={MAX_DEPTH}".encode()
+    )
     h.update(np.ascontiguousarray(lo, np.float64).tobytes())
     h.update(np.ascontiguousarray(hi, np.float64).tobytes())
     return h.hexdigest()[:32]

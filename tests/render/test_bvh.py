@@ -113,3 +113,12 @@ def test_disk_cache_reuses_rebuilds_on_change_and_survives_corruption(tmp_path, 
     rebuilt, cached = build_cached(lo, hi)
     assert not cached and np.array_equal(rebuilt.prims, first.prims)
     assert build_cached(lo, hi)[1]  # and the rebuilt file is good again
+
+
+def test_bench_fit_exponent_recovers_known_slopes():
+    from riftd.bench.bvh import fit_exponent
+
+    n = [1e3, 1e4, 1e5, 1e6]
+    assert fit_exponent(n, [2.0 * x**0.5 for x in n]) == pytest.approx(0.5)
+    assert fit_exponent(n, [3.0 * x for x in n]) == pytest.approx(1.0)
+    assert np.isnan(fit_exponent([1e3], [1.0]))
