@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.fake import FakeClock
+
 from riftd.latency_sim import FakeHeadset
 
 
