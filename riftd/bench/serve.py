@@ -225,7 +225,8 @@ def run(args: Any) -> int:
         samples0, frames0, poses0 = pipeline.status()["samples"], pipeline.frames, poses.n
         lost0 = pipeline.continuity()["lost_in_pipeline"]
         cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-        server.handle_times = Histogram()
+        handled = Histogram()
+        server.handle_times = handled  # type: ignore[assignment]  # anything with append(seconds)
         lag.start()
         t0 = time.monotonic()
         ctx = mp.get_context("spawn")
@@ -240,7 +241,6 @@ def run(args: Any) -> int:
         wall = time.monotonic() - t0
         lag.stop()
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-        handled = server.handle_times
         mem_after = _rss_kib()
         samples = pipeline.status()["samples"] - samples0
         frames = pipeline.frames - frames0
@@ -344,7 +344,7 @@ def _markdown(r: dict[str, Any]) -> str:
     pace = f"{r['pose_hz_per_client']:g} Hz each" if r["pose_hz_per_client"] > 0 else "back to back"
     gov = r["governor"] or {}
     subs = r["subscriptions"]
-    worst = max(subs, key=lambda s: s["shortfall_hz"]) if subs else None
+    worst = max(subs, key=lambda s: s["shortfall_hz"]) if subs else {"shortfall_hz": 0.0}
     rows = [
         ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
         ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['rendering'] else 'off'}"),
