@@ -9,7 +9,7 @@ BENCHES = ("ingest", "fusion", "rays", "render", "serve", "latency", "shm", "gov
 
 
 def add_parser(sub):
-    p = sub.add_parser("bench", help="benchmarks: ingest, fusion, rays, render, serve, latency")
+    p = sub.add_parser("bench", help="benchmarks: ingest, fusion, rays, render, serve, latency, bvh")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     for name in BENCHES:
         try:
