@@ -140,3 +140,30 @@ def test_cli_aov_npz_and_scene_export_recast(tmp_path, capsys):
     assert ".npz for several AOVs" in capsys.readouterr().err
     assert main([*args, "--aov", "normals", "--out", str(tmp_path / "x.npz")]) == 2
     assert "unknown AOV 'normals'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bundled_mesh_scene_renders_in_every_mode(repo_root, gl_ctx, hmd):
+    """mesh_room in each mode (each with another chroma; conventional at a small density): an image
+    with the furniture in it, and the GPU's ray counts as in any scene."""
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.scene import load_scene
+
+    sc = load_scene(repo_root / "configs/scenes/mesh_room.toml")
+    rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS))
+    try:
+        for settings in (
+            {**FEW_RAYS, "chroma": "resample"},
+            {**FEW_RAYS, "chroma": "rgb"},
+            {"mode": "adaptive", "tiers": (5.0, 10.0), "chroma": "off"},
+            {"mode": "conventional", "density": 0.25, "chroma": "rgb"},
+        ):
+            rc.update_settings(RenderSettings(**settings))
+            stats = rc.render()
+            img = rc.read_image()
+            assert stats.rays["primary"] > 100_000 and stats.rays["shadow"] > 0 and stats.holes == 0
+            # the vase (blue, on the table, straight ahead in each eye) is there
+            centre = img[590:690, 500:600].reshape(-1, 3).astype(int)
+            assert ((centre[:, 2] - centre[:, 0]) > 60).sum() > 50, settings
+    finally:
+        rc.release()
