@@ -325,8 +325,15 @@ def primitive_bounds(scene: SceneLike) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(los), np.concatenate(his)
 
 
+def pack_half2(uv: np.ndarray) -> np.ndarray:
+    """float32 words holding two float16 (x low, y high), as GLSL unpackHalf2x16 reads them."""
+    h = np.ascontiguousarray(uv, np.float32).astype(np.float16).view(np.uint16).astype(np.uint32)
+    return (h[..., 0] | (h[..., 1] << 16)).view(np.float32)
+
+
 def triangle_buffers(scene: SceneLike, first_mesh_id: int) -> dict[str, np.ndarray]:
-    """``tris`` float32 [N, 12] (p0, material, p1, object id, p2, 0) and ``tri_normals`` float32 [N * 3, 4]."""
+    """``tris`` float32 [N, 12] (p0, material, p1, object id, p2, texture layer or -1) and
+    ``tri_normals`` float32 [N * 3, 4] (unit normal, the vertex's uv as two float16 in w)."""
     tris = scene.triangles()
     n = len(tris)
     rows = np.zeros((max(n, 1), 12), np.float32)
@@ -337,7 +344,12 @@ def triangle_buffers(scene: SceneLike, first_mesh_id: int) -> dict[str, np.ndarr
         rows[:n, 7] = np.concatenate(
             [np.full(len(m.material), first_mesh_id + i) for i, m in enumerate(scene.meshes)]
         )
+        rows[:n, 11] = np.concatenate([m.texture for m in scene.meshes])
         nrm[: 3 * n, :3] = np.concatenate([m.data.normals for m in scene.meshes]).reshape(-1, 3)
+        uvs = [
+            m.data.uvs if m.data.uvs is not None else np.zeros((len(m.material), 3, 2)) for m in scene.meshes
+        ]
+        nrm[: 3 * n, 3] = pack_half2(np.concatenate(uvs).reshape(-1, 2))
     return {"tris": rows, "tri_normals": nrm}
 
 

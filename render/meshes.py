@@ -6,8 +6,10 @@ OBJ is a line format, parsed here so errors name the line. A file is loaded comp
 ``MeshError`` (file, where, why): no partial mesh, no NaN/Inf vertex (refused with its index).
 
 Only what the raycaster draws is kept: positions, per-vertex normals (face normals where the file has
-none) and one base colour per triangle (glTF ``baseColorFactor``, OBJ ``Kd`` from its .mtl). What is
-skipped on purpose (point and line primitives, base colour textures) is counted in ``MeshData.skipped``.
+none), one base colour per triangle (glTF ``baseColorFactor``, OBJ ``Kd`` from its .mtl) and the glTF
+base colour texture with its ``TEXCOORD_0`` coordinates (decoded with Pillow, converted from sRGB to
+linear). What is skipped on purpose (point and line primitives, textures on other UV sets or without
+coordinates) is counted in ``MeshData.skipped``.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ class MeshData:
 
     ``triangles`` float64 [N, 3, 3] (triangle, vertex, xyz); ``normals`` float64 [N, 3, 3] unit per-vertex
     normals; ``color_index`` int32 [N] into ``colors`` (linear rgb base colours, one per file material).
+    ``textures`` (aligned with ``colors``): a linear rgb float32 [H, W, 3] base colour texture, or None;
+    ``uvs`` float64 [N, 3, 2] texture coordinates (None: the file has none).
     """
 
     path: str
@@ -59,6 +63,8 @@ class MeshData:
     color_index: np.ndarray
     colors: tuple[tuple[float, float, float], ...]
     skipped: dict[str, int] = field(default_factory=dict)
+    textures: tuple[np.ndarray | None, ...] = ()
+    uvs: np.ndarray | None = None
 
     @property
     def degenerate(self) -> int:
@@ -110,7 +116,9 @@ def _apply(mesh: MeshData, m: np.ndarray) -> MeshData:
     if not math.isfinite(det) or abs(det) < 1e-300:
         raise MeshError(mesh.path, "transform", "is singular (a zero scale flattens the mesh)")
     nrm = _unit_or(mesh.normals @ np.linalg.inv(lin), face_normals(tris)[:, None, :])
-    return MeshData(mesh.path, tris, nrm, mesh.color_index, mesh.colors, dict(mesh.skipped))
+    return MeshData(
+        mesh.path, tris, nrm, mesh.color_index, mesh.colors, dict(mesh.skipped), mesh.textures, mesh.uvs
+    )
 
 
 def _check_finite(path: Path, where: str, what: str, a: np.ndarray) -> None:
@@ -120,9 +128,19 @@ def _check_finite(path: Path, where: str, what: str, a: np.ndarray) -> None:
         raise MeshError(path, where, f"{what} {i} is not finite ({a[i].tolist()}); {int(bad.sum())} in all")
 
 
-def _finish(path: Path, tris: np.ndarray, nrm: np.ndarray | None, color_index, colors, skipped) -> MeshData:
+def _finish(
+    path: Path,
+    tris: np.ndarray,
+    nrm: np.ndarray | None,
+    color_index,
+    colors,
+    skipped,
+    textures: tuple[np.ndarray | None, ...] = (),
+    uvs: np.ndarray | None = None,
+) -> MeshData:
     fn = face_normals(tris)[:, None, :].repeat(3, axis=1)
     nrm = fn if nrm is None else _unit_or(nrm, fn)
+    textured = any(t is not None for t in textures)
     return MeshData(
         str(path),
         tris,
@@ -130,7 +148,15 @@ def _finish(path: Path, tris: np.ndarray, nrm: np.ndarray | None, color_index, c
         np.asarray(color_index, np.int32),
         tuple(colors),
         {k: v for k, v in skipped.items() if v},
+        tuple(textures) if textured else (),
+        uvs if textured else None,
     )
+
+
+def srgb_to_linear(rgb8: np.ndarray) -> np.ndarray:
+    """8-bit sRGB to linear float32 (IEC 61966-2-1 transfer function)."""
+    c = rgb8.astype(np.float32) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------- glTF
@@ -174,7 +200,11 @@ class _GltfReader:
         if self.gltf is None:
             raise MeshError(path, "", "not a readable glTF 2.0 file")
         self._buffers: dict[int, bytes] = {}
-        self.skipped = {"point/line primitives": 0, "base colour textures (factor used)": 0}
+        self.skipped = {
+            "point/line primitives": 0,
+            "base colour textures without TEXCOORD_0 (factor used)": 0,
+        }
+        self._images: dict[int, np.ndarray] = {}
 
     def fail(self, where: str, message: str) -> NoReturn:
         raise MeshError(self.path, where, message)
@@ -278,15 +308,16 @@ class _GltfReader:
                     stack.append((c, m, (*chain, c)))
         else:  # no scene: the spec allows meshes that are not placed; draw each once, untransformed
             instances = [(-1, mi, np.eye(4)) for mi in range(len(g.meshes))]
-        tris, nrms, cidx = [], [], []
+        tris, nrms, cidx, uvs = [], [], [], []
         colors: list[tuple[float, float, float]] = []
-        color_of: dict[int, int] = {}
+        textures: list[np.ndarray | None] = []
+        color_of: dict[tuple[int, bool], int] = {}
         for ni, mi, m in instances:
             if not 0 <= mi < len(g.meshes):
                 self.fail(f"node {ni}", f"mesh {mi} does not exist ({len(g.meshes)} meshes)")
             for pi, prim in enumerate(g.meshes[mi].primitives or []):
                 where = f"{'' if ni < 0 else f'node {ni}, '}mesh {mi}, primitive {pi}"
-                t, n = self.primitive(prim, where)
+                t, n, uv = self.primitive(prim, where)
                 if t is None:
                     continue
                 if n is None:
@@ -294,40 +325,103 @@ class _GltfReader:
                 part = _apply(
                     MeshData(str(self.path), t, n, np.zeros(len(t), np.int32), ((1.0, 1.0, 1.0),)), m
                 )
-                key = -1 if prim.material is None else int(prim.material)
+                mat = -1 if prim.material is None else int(prim.material)
+                key = (mat, uv is not None)
                 if key not in color_of:
                     color_of[key] = len(colors)
-                    colors.append(self.base_color(key, where))
+                    rgb, tex = self.base_color(mat, where, uv is not None)
+                    colors.append(rgb)
+                    textures.append(tex)
                 tris.append(part.triangles)
                 nrms.append(part.normals)
+                uvs.append(uv if uv is not None else np.zeros((len(t), 3, 2)))
                 cidx.append(np.full(len(t), color_of[key], np.int32))
         if not tris or sum(len(t) for t in tris) == 0:
             self.fail("", "has no triangles in its scene")
         return _finish(
-            self.path, np.concatenate(tris), np.concatenate(nrms), np.concatenate(cidx), colors, self.skipped
+            self.path,
+            np.concatenate(tris),
+            np.concatenate(nrms),
+            np.concatenate(cidx),
+            colors,
+            self.skipped,
+            tuple(textures),
+            np.concatenate(uvs),
         )
 
-    def base_color(self, mat: int, where: str) -> tuple[float, float, float]:
+    def base_color(
+        self, mat: int, where: str, has_uv: bool
+    ) -> tuple[tuple[float, float, float], np.ndarray | None]:
+        """(linear rgb factor, linear texture or None) of a material."""
         if mat < 0:
-            return (1.0, 1.0, 1.0)  # spec default material
+            return (1.0, 1.0, 1.0), None  # spec default material
         mats = self.gltf.materials or []
         if mat >= len(mats):
             self.fail(where, f"material {mat} does not exist ({len(mats)} materials)")
         pbr = mats[mat].pbrMetallicRoughness
         if pbr is None:
-            return (1.0, 1.0, 1.0)
-        if pbr.baseColorTexture is not None:
-            self.skipped["base colour textures (factor used)"] += 1
+            return (1.0, 1.0, 1.0), None
         f = pbr.baseColorFactor or [1.0, 1.0, 1.0, 1.0]
         if len(f) != 4 or not all(isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 1 for v in f):
             self.fail(f"material {mat}", f"baseColorFactor must be 4 numbers in [0, 1], got {f!r}")
-        return (float(f[0]), float(f[1]), float(f[2]))
+        tex = None
+        info = pbr.baseColorTexture
+        if info is not None:
+            if not has_uv or (info.texCoord or 0) != 0:
+                self.skipped["base colour textures without TEXCOORD_0 (factor used)"] += 1
+            else:
+                tex = self.texture(int(info.index), f"material {mat}")
+        return (float(f[0]), float(f[1]), float(f[2])), tex
 
-    def primitive(self, prim, where: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def texture(self, index: int, where: str) -> np.ndarray:
+        from io import BytesIO
+
+        from PIL import Image, UnidentifiedImageError
+
+        texs = self.gltf.textures or []
+        if not 0 <= index < len(texs) or texs[index].source is None:
+            self.fail(where, f"texture {index} does not exist or has no image")
+        src = int(texs[index].source)
+        if src in self._images:
+            return self._images[src]
+        imgs = self.gltf.images or []
+        if not 0 <= src < len(imgs):
+            self.fail(f"texture {index}", f"image {src} does not exist ({len(imgs)} images)")
+        im = imgs[src]
+        where = f"image {src}"
+        if im.bufferView is not None:
+            views = self.gltf.bufferViews or []
+            if not 0 <= im.bufferView < len(views):
+                self.fail(where, f"bufferView {im.bufferView} does not exist")
+            v = views[im.bufferView]
+            data = self.buffer(v.buffer, where)
+            start = v.byteOffset or 0
+            blob = data[start : start + v.byteLength]
+        elif im.uri and im.uri.startswith("data:"):
+            try:
+                blob = base64.b64decode(im.uri.split(",", 1)[1], validate=True)
+            except (ValueError, IndexError) as exc:
+                self.fail(where, f"bad data URI ({exc})")
+        elif im.uri:
+            try:
+                blob = (self.path.parent / urllib.parse.unquote(im.uri)).read_bytes()
+            except OSError as exc:
+                self.fail(where, f"cannot read {im.uri}: {exc.strerror or exc}")
+        else:
+            self.fail(where, "has neither a bufferView nor a uri")
+        try:
+            with Image.open(BytesIO(blob)) as pil:
+                rgb = np.asarray(pil.convert("RGB"))
+        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            self.fail(where, f"not a readable image ({exc})")
+        self._images[src] = srgb_to_linear(rgb)
+        return self._images[src]
+
+    def primitive(self, prim, where: str) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
         mode = _TRIANGLES if prim.mode is None else prim.mode
         if mode not in (_TRIANGLES, _STRIP, _FAN):
             self.skipped["point/line primitives"] += 1
-            return None, None
+            return None, None, None
         attrs = prim.attributes
         pos_i = getattr(attrs, "POSITION", None)
         if pos_i is None:
@@ -341,6 +435,13 @@ class _GltfReader:
             if len(nrm) != len(pos):
                 self.fail(where, f"NORMAL has {len(nrm)} entries for {len(pos)} vertices")
             _check_finite(self.path, where, "normal", nrm)
+        uv = None
+        uv_i = getattr(attrs, "TEXCOORD_0", None)
+        if uv_i is not None:
+            uv = self.accessor(uv_i, where, (2,))
+            if len(uv) != len(pos):
+                self.fail(where, f"TEXCOORD_0 has {len(uv)} entries for {len(pos)} vertices")
+            _check_finite(self.path, where, "texture coordinate", uv)
         if prim.indices is not None:
             idx = self.accessor(prim.indices, where, (1,))[:, 0]
             if idx.dtype.kind == "f":
@@ -362,8 +463,8 @@ class _GltfReader:
             k = np.arange(1, max(len(idx) - 1, 1))
             faces = np.stack([np.full(len(k), idx[0] if len(idx) else 0), idx[k], idx[k + 1]], 1)
         if len(faces) == 0:
-            return np.zeros((0, 3, 3)), None
-        return pos[faces], None if nrm is None else nrm[faces]
+            return np.zeros((0, 3, 3)), None, None
+        return pos[faces], None if nrm is None else nrm[faces], None if uv is None else uv[faces]
 
 
 # -------------------------------------------------------------------------------------------------- OBJ
@@ -514,12 +615,20 @@ def generated_mesh(n_triangles: int, radius: float = 1.0, bumps: float = 0.15, s
     )
 
 
-def write_glb(path: str | Path, parts: list[tuple[str, np.ndarray, tuple[float, float, float]]]) -> None:
+def write_glb(
+    path: str | Path,
+    parts: list[tuple[str, np.ndarray, tuple[float, float, float]]],
+    textures: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> None:
     """Write triangle soups ``(name, triangles [N, 3, 3], base colour)`` as one glTF 2.0 binary file.
 
     Each part becomes a mesh with one indexed primitive (shared vertices merged) and its own material.
+    ``textures``: part index -> (uvs [N, 3, 2], sRGB uint8 image [H, W, 3]) for a base colour texture.
     """
+    from io import BytesIO
+
     import pygltflib
+    from PIL import Image
 
     blob = bytearray()
     gltf = pygltflib.GLTF2(asset=pygltflib.Asset(version="2.0", generator="riftd.render.meshes"))
@@ -544,18 +653,35 @@ def write_glb(path: str | Path, parts: list[tuple[str, np.ndarray, tuple[float, 
         return len(gltf.accessors) - 1
 
     for i, (name, tris, color) in enumerate(parts):
+        tex = (textures or {}).get(i)
         flat = np.asarray(tris, np.float32).reshape(-1, 3)
+        if tex is not None:
+            flat = np.concatenate([flat, np.asarray(tex[0], np.float32).reshape(-1, 2)], axis=1)
         verts, inverse = np.unique(flat, axis=0, return_inverse=True)
-        pos = add(verts.astype(np.float32), pygltflib.ARRAY_BUFFER, "VEC3", 5126, True)
+        pos = add(np.ascontiguousarray(verts[:, :3]), pygltflib.ARRAY_BUFFER, "VEC3", 5126, True)
         ind = add(
             inverse.reshape(-1).astype(np.uint32), pygltflib.ELEMENT_ARRAY_BUFFER, "SCALAR", 5125, False
         )
-        gltf.materials.append(
-            pygltflib.Material(
-                name=name, pbrMetallicRoughness=pygltflib.PbrMetallicRoughness(baseColorFactor=[*color, 1.0])
+        pbr = pygltflib.PbrMetallicRoughness(baseColorFactor=[*color, 1.0])
+        attrs = pygltflib.Attributes(POSITION=pos)
+        if tex is not None:
+            attrs.TEXCOORD_0 = add(
+                np.ascontiguousarray(verts[:, 3:]), pygltflib.ARRAY_BUFFER, "VEC2", 5126, False
             )
-        )
-        prim = pygltflib.Primitive(attributes=pygltflib.Attributes(POSITION=pos), indices=ind, material=i)
+            png = BytesIO()
+            Image.fromarray(np.asarray(tex[1], np.uint8)).save(png, format="PNG")
+            data = png.getvalue()
+            while len(blob) % 4:
+                blob.append(0)
+            gltf.bufferViews.append(
+                pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data))
+            )
+            blob.extend(data)
+            gltf.images.append(pygltflib.Image(bufferView=len(gltf.bufferViews) - 1, mimeType="image/png"))
+            gltf.textures.append(pygltflib.Texture(source=len(gltf.images) - 1))
+            pbr.baseColorTexture = pygltflib.TextureInfo(index=len(gltf.textures) - 1)
+        gltf.materials.append(pygltflib.Material(name=name, pbrMetallicRoughness=pbr))
+        prim = pygltflib.Primitive(attributes=attrs, indices=ind, material=i)
         gltf.meshes.append(pygltflib.Mesh(name=name, primitives=[prim]))
         gltf.nodes.append(pygltflib.Node(name=name, mesh=i))
     gltf.buffers = [pygltflib.Buffer(byteLength=len(blob))]

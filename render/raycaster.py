@@ -39,6 +39,7 @@ BVH_CHOICES = ("auto", "on", "off")
 # "auto" traverses a BVH for scenes with meshes, and for analytic objects only from this many (spheres and
 # boxes): below it the per-object loops cost less than the traversal.
 BVH_AUTO_MIN_OBJECTS = 16
+TEXTURE_UNIT_BASE = 3  # sampler unit of the mesh textures (k_resolve samples the HDR image on unit 0)
 TIER_NAMES = ("1x1", "2x2", "4x4")
 ALL_FEATURES = frozenset(
     {
@@ -238,6 +239,7 @@ class Raycaster:
                 (11, 12), triangle_buffers(scene, first_mesh_id).items(), strict=True
             ):
                 self._scene_buffers[name] = (binding, ctx.buffer(np.ascontiguousarray(arr).tobytes()))
+        self._base_tex = self._texture_array(scene.textures) if scene.textures else None
         self.bvh: Bvh | None = None  # built on first use, from the disk cache where it can
         self.bvh_from_cache = False
         self._baseline: ConventionalPipeline | None = None
@@ -315,6 +317,31 @@ class Raycaster:
         mask = np.concatenate([fov_mask(self.hmd, 0), fov_mask(self.hmd, 1)], axis=1).astype(np.uint8)
         self._mask.write(np.ascontiguousarray(mask).tobytes())
         self._mask_key = self.hmd.cache_key
+
+    # One size for every layer of the texture array: the largest texture's, at most this many texels a side.
+    TEXTURE_MAX_SIZE = 1024
+
+    def _texture_array(self, textures: tuple[np.ndarray, ...]) -> moderngl.TextureArray:
+        """The scene's base colour textures as one float16 rgba texture array, each resized to one size."""
+        from PIL import Image
+
+        size = min(self.TEXTURE_MAX_SIZE, max(max(t.shape[0], t.shape[1]) for t in textures))
+        layers = []
+        for t in textures:
+            chans = [
+                np.asarray(
+                    Image.fromarray(np.ascontiguousarray(t[..., c])).resize(
+                        (size, size), Image.Resampling.BILINEAR
+                    )
+                )
+                for c in range(3)
+            ]
+            layers.append(np.stack([*chans, np.ones((size, size), np.float32)], axis=-1))
+        data = np.ascontiguousarray(np.stack(layers), np.float16)
+        tex = self.ctx.texture_array((size, size, len(layers)), 4, data.tobytes(), dtype="f2")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = True
+        return tex
 
     def uses_bvh(self) -> bool:
         """Whether the current settings traverse a BVH (see RenderSettings.bvh)."""
@@ -423,6 +450,7 @@ class Raycaster:
             "u_n_planes": len(sc.planes),
             "u_n_boxes": len(sc.boxes),
             "u_n_tris": sc.triangle_count,
+            "u_base_tex": TEXTURE_UNIT_BASE,
             "u_n_lights": len(sc.lights),
             "u_ambient": sc.ambient,
             "u_sky_zenith": sc.sky_zenith,
@@ -433,6 +461,8 @@ class Raycaster:
         }
 
     def bind_scene(self) -> None:
+        if self._base_tex is not None:
+            self._base_tex.use(location=TEXTURE_UNIT_BASE)
         self._counters.bind_to_storage_buffer(0)
         for binding, buf in self._scene_buffers.values():
             buf.bind_to_storage_buffer(binding)
@@ -695,6 +725,8 @@ class Raycaster:
         for _, buf in self._scene_buffers.values():
             buf.release()
         textures = [self.output_texture, self._hdr, self._tiers, self._mask, *self._luts]
+        if self._base_tex is not None:
+            self._base_tex.release()
         for tex in textures + ([self._recon] if self._recon is not None else []):
             tex.release()
         self._counters.release()

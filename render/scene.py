@@ -75,12 +75,14 @@ class SceneMesh:
     """One ``[[mesh]]``: the file's triangles after its node transforms and the scene's transform.
 
     ``material`` int32 [N]: each triangle's index into ``Scene.materials`` (the scene material named in
-    the entry, or one lambert material per base colour of the file).
+    the entry, or one lambert material per base colour of the file); ``texture`` int32 [N]: the
+    triangle's base colour texture in ``Scene.textures`` (-1: none), multiplied into the material colour.
     """
 
     file: str
     data: MeshData
     material: np.ndarray
+    texture: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,7 @@ class Scene:
     planes: tuple[Plane, ...] = ()
     boxes: tuple[Box, ...] = ()
     meshes: tuple[SceneMesh, ...] = ()
+    textures: tuple[np.ndarray, ...] = ()  # linear rgb float32 [H, W, 3] base colour textures of meshes
     lights: tuple[Light, ...] = ()
     ambient: tuple[float, float, float] = (0.05, 0.05, 0.05)
     sky_zenith: tuple[float, float, float] = (0.25, 0.4, 0.75)
@@ -113,13 +116,16 @@ class Scene:
     @property
     def features(self) -> frozenset[str]:
         """Shader feature flags this scene needs (names of GLSL #defines)."""
-        used = {o.material for o in (*self.spheres, *self.planes, *self.boxes)}
+        used = {s.material for s in self.spheres} | {p.material for p in self.planes}
+        used |= {b.material for b in self.boxes}
         for m in self.meshes:
             used.update(int(i) for i in np.unique(m.material))
         mats = [self.materials[i] for i in sorted(used)]
         f = set()
         if self.meshes:
             f.add("HAS_TRIANGLES")
+        if self.textures:
+            f.add("HAS_TEXTURES")
         if self.spheres:
             f.add("HAS_SPHERES")
         if self.planes:
@@ -340,7 +346,7 @@ class _Parser:
                 self.fail((*kp, key), "missing")
             return obj[key]
 
-        spheres = []
+        spheres: list[Sphere] = []
         for i, s in enumerate(self.array_of_tables(doc, "spheres")):
             kp = ("spheres", i)
             self.table(s, kp, _SPHERE_KEYS)
@@ -348,7 +354,7 @@ class _Parser:
             radius = self.number(required(s, kp, "radius"), (*kp, "radius"), 0.0, 1e7, lo_open=True)
             spheres.append(Sphere(center, radius, material_ref(s, kp)))
 
-        planes = []
+        planes: list[Plane] = []
         for i, p in enumerate(self.array_of_tables(doc, "planes")):
             kp = ("planes", i)
             self.table(p, kp, _PLANE_KEYS)
@@ -359,7 +365,7 @@ class _Parser:
             offset = self.number(p.get("offset", 0.0), (*kp, "offset"), -1e7, 1e7)
             planes.append(Plane(tuple(float(v) for v in n / norm), offset, material_ref(p, kp)))
 
-        boxes = []
+        boxes: list[Box] = []
         for i, b in enumerate(self.array_of_tables(doc, "boxes")):
             kp = ("boxes", i)
             self.table(b, kp, _BOX_KEYS)
@@ -369,7 +375,8 @@ class _Parser:
                 self.fail((*kp, "max"), f"must be greater than min in every axis (min {lo}, max {hi})")
             boxes.append(Box(lo, hi, material_ref(b, kp)))
 
-        meshes = self.meshes(doc, materials, index)
+        textures: list[np.ndarray] = []
+        meshes = self.meshes(doc, materials, index, textures)
 
         lights = []
         for i, li in enumerate(self.array_of_tables(doc, "lights")):
@@ -395,7 +402,7 @@ class _Parser:
 
         if not (spheres or planes or boxes or meshes):
             self.fail(("spheres",), "the scene has no objects (spheres, planes, boxes or meshes)")
-        used: set[int] = {o.material for o in (*spheres, *planes, *boxes)}
+        used = {s.material for s in spheres} | {p.material for p in planes} | {b.material for b in boxes}
         for m in meshes:
             used.update(int(i) for i in np.unique(m.material))
         used_lit = sorted({materials[i].name for i in used if materials[i].type != "flat"})
@@ -412,6 +419,7 @@ class _Parser:
             planes=tuple(planes),
             boxes=tuple(boxes),
             meshes=tuple(meshes),
+            textures=tuple(textures),
             lights=tuple(lights),
             ambient=ambient,
             sky_zenith=zenith,
@@ -422,7 +430,9 @@ class _Parser:
             description=description,
         )
 
-    def meshes(self, doc: dict, materials: list[Material], index: dict[str, int]) -> list[SceneMesh]:
+    def meshes(
+        self, doc: dict, materials: list[Material], index: dict[str, int], textures: list[np.ndarray]
+    ) -> list[SceneMesh]:
         """``[[mesh]]`` entries: files resolved next to the scene file, loaded, transformed, validated."""
         out: list[SceneMesh] = []
         for i, m in enumerate(self.array_of_tables(doc, "mesh")):
@@ -455,13 +465,19 @@ class _Parser:
                     known = ", ".join(index) or "none defined"
                     self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
                 tri_mat = np.full(len(data.color_index), index[ref], np.int32)
-            else:  # the file's own base colours, each a lambert material
-                slots = []
+                tri_tex = np.full(len(data.color_index), -1, np.int32)
+            else:  # the file's own base colours (and textures), each a lambert material
+                slots, layers = [], []
                 for k, col in enumerate(data.colors):
                     slots.append(len(materials))
                     materials.append(Material(name=f"mesh[{i}].color[{k}]", type="lambert", color=col))
+                    tex = data.textures[k] if k < len(data.textures) else None
+                    layers.append(-1 if tex is None else len(textures))
+                    if tex is not None:
+                        textures.append(tex)
                 tri_mat = np.asarray(slots, np.int32)[data.color_index]
-            out.append(SceneMesh(str(file), data, tri_mat))
+                tri_tex = np.asarray(layers, np.int32)[data.color_index]
+            out.append(SceneMesh(str(file), data, tri_mat, tri_tex))
         return out
 
 

@@ -25,6 +25,9 @@ struct Hit {
     int mat;
     int id;     // spheres, planes, boxes in file order, then meshes
     int prim;   // triangle index in export order; -1 for analytic objects and misses
+#ifdef HAS_TEXTURES
+    vec3 tint;  // base colour texture at the hit (1 where untextured), times the material colour
+#endif
 };
 
 // Per-invocation ray tallies, summed per workgroup in counters.glsl.
@@ -52,6 +55,15 @@ void triangle_hit(int p, vec3 o, vec3 d, inout Hit h) {
     h.mat = int(tris[p].p0_mat.w);
     h.id = int(tris[p].p1_obj.w);
     h.prim = p;
+#ifdef HAS_TEXTURES
+    float layer = tris[p].p2.w;
+    if (layer >= 0.0) {
+        vec2 uv = uvw.x * unpackHalf2x16(floatBitsToUint(tri_normals[3 * p].w))
+                + uvw.y * unpackHalf2x16(floatBitsToUint(tri_normals[3 * p + 1].w))
+                + uvw.z * unpackHalf2x16(floatBitsToUint(tri_normals[3 * p + 2].w));
+        h.tint = textureLod(u_base_tex, vec3(uv, layer), 0.0).rgb;  // compute: no derivatives, level 0
+    }
+#endif
 }
 
 #ifndef HAS_BVH
@@ -94,6 +106,9 @@ bool scene_hit(vec3 o, vec3 d, out Hit h) {
     h.mat = -1;
     h.id = -1;
     h.prim = -1;
+#ifdef HAS_TEXTURES
+    h.tint = vec3(1.0);
+#endif
     float t_min = 1e-4;
 #ifdef HAS_BVH
     int best = bvh_closest(o, d, t_min, h.t);
@@ -339,6 +354,9 @@ vec3 radiance(vec3 o, vec3 d, out Hit first) {
             first = h;
 #endif
             Material m = materials[h.mat];
+#ifdef HAS_TEXTURES
+            m.color_type.rgb *= h.tint;
+#endif
             vec3 p = o + h.t * d;
             vec3 local = shade(p, h.n, d, m);
 #ifdef HAS_MIRRORS

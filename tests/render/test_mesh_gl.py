@@ -167,3 +167,50 @@ def test_bundled_mesh_scene_renders_in_every_mode(repo_root, gl_ctx, hmd):
             assert ((centre[:, 2] - centre[:, 0]) > 60).sum() > 50, settings
     finally:
         rc.release()
+
+
+def _quadrant_texture() -> np.ndarray:
+    """16 x 16 sRGB: top-left red, top-right green, bottom-left blue, bottom-right white."""
+    img = np.zeros((16, 16, 3), np.uint8)
+    img[:8, :8] = (255, 0, 0)
+    img[:8, 8:] = (0, 255, 0)
+    img[8:, :8] = (0, 0, 255)
+    img[8:, 8:] = (255, 255, 255)
+    return img
+
+
+QUAD = np.array([[[-1, -1, -2], [1, -1, -2], [1, 1, -2]], [[-1, -1, -2], [1, 1, -2], [-1, 1, -2]]], float)
+QUAD_UV = np.array([[[0, 1], [1, 1], [1, 0]], [[0, 1], [1, 0], [0, 0]]], float)  # glTF: v runs down
+
+
+@pytest.mark.slow
+def test_base_colour_texture_lands_where_its_uvs_say(tmp_path, gl_ctx, hmd):
+    from riftd.render.raycaster import Raycaster, RenderSettings
+
+    write_glb(
+        tmp_path / "q.glb", [("quad", QUAD, (1.0, 1.0, 1.0))], textures={0: (QUAD_UV, _quadrant_texture())}
+    )
+    text = 'viewer = [0, 0, 0]\n[[mesh]]\nfile = "q.glb"\n[[lights]]\ntype = "directional"\ndirection = [0, 0, -1]\n'
+    sc = parse_scene(text, tmp_path / "s.toml")
+    assert "HAS_TEXTURES" in sc.features and len(sc.textures) == 1
+    rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS, ipd_m=0.0))
+    try:
+        assert "sampler2DArray" in rc.source()
+        a = rc.aovs(("origin", "raydir", "depth", "prim"), frame="world")
+        rc.render()
+        img = rc.read_image().astype(int)
+    finally:
+        rc.release()
+    hit = a["prim"][..., 1] >= 0
+    p = a["origin"][..., 1, :] + a["depth"][..., 1, None] * a["raydir"][..., 1, :]
+    inner = hit & (np.abs(np.abs(p[..., 0]) - 0.5) < 0.3) & (np.abs(np.abs(p[..., 1]) - 0.5) < 0.3)
+    for sx, sy, dominant in ((-1, 1, "r"), (1, 1, "g"), (-1, -1, "b"), (1, -1, "w")):
+        sel = inner & (np.sign(p[..., 0]) == sx) & (np.sign(p[..., 1]) == sy)
+        px = img[sel]
+        assert len(px) > 200
+        if dominant == "w":
+            assert (px.min(axis=1) > 150).mean() > 0.95
+        else:
+            c = "rgb".index(dominant)
+            others = [k for k in range(3) if k != c]
+            assert ((px[:, c] > 150) & (px[:, others].max(axis=1) < 60)).mean() > 0.95, dominant

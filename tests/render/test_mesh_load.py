@@ -233,3 +233,17 @@ def test_bundled_model_is_the_generator_output(repo_root):
     assert np.array_equal(m.triangles.astype(np.float32), want)
     assert (repo_root / "configs/scenes/models/furniture.glb").stat().st_size < 5e6
     assert m.degenerate > 0  # the lathe and sphere poles: zero-area triangles, kept on purpose
+
+
+def test_textures_load_linear_and_broken_images_are_refused(tmp_path):
+    tris = box_triangles((0, 0, 0), (1, 1, 1))[:2]
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
+    img = np.full((4, 4, 3), 128, np.uint8)
+    path = tmp_path / "t.glb"
+    write_glb(path, [("t", tris, (1.0, 1.0, 1.0))], textures={0: (uv, img)})
+    m = load_mesh(path)
+    assert m.textures[0].shape == (4, 4, 3) and np.allclose(m.textures[0], 0.2158605, atol=1e-5)  # sRGB 128
+    assert m.uvs.shape == (2, 3, 2) and set(np.unique(m.uvs).tolist()) == {0.0, 1.0}
+    _patch_glb_json(path, lambda d: d["images"][0].update(bufferView=1))  # points at the index data
+    with pytest.raises(MeshError, match=r"image 0: not a readable image"):
+        load_mesh(path)
