@@ -32,6 +32,7 @@ from typing import Any
 from riftd import PROTOCOL_VERSION, __version__, paths, render_stage
 from riftd.config import ConfigError
 from riftd.logs import RateLimitedLog
+from riftd.tracking.history import PoseOutOfWindow
 from riftd.unix_socket import ServerError, SocketPath, sd_notify, systemd_listen_socket
 
 __all__ = ["RpcError", "Server", "ServerError", "peer_credentials", "sd_notify", "systemd_listen_socket"]
@@ -720,6 +721,8 @@ class Server:
             raise RpcError(INVALID_PARAMS, "invalid params: at must be a finite number (device seconds)")
         try:
             pose = self.pipeline.pose(at)
+        except PoseOutOfWindow as exc:  # the message and data name the window held
+            raise RpcError(INVALID_PARAMS, f"invalid params: {exc}", exc.window()) from None
         except ValueError as exc:
             raise RpcError(INVALID_PARAMS, f"invalid params: {exc}") from None
         if pose is None:

@@ -4,9 +4,19 @@ See docs/tracking.md for the frames (head = DK2 IMU frame +X right, +Y up, +Z to
 right-handed, +Y up, -Z forward at recenter; q = (w, x, y, z) rotating head vectors into the world).
 """
 
+from riftd.tracking.history import PoseOutOfWindow
 from riftd.tracking.neck import NeckModel
 from riftd.tracking.tracker import COUNTER_NAMES, MODES, PoseSample, Tracker, TrackerParams
 
 DEFAULT_MODE = "6d"
 
-__all__ = ["COUNTER_NAMES", "DEFAULT_MODE", "MODES", "NeckModel", "PoseSample", "Tracker", "TrackerParams"]
+__all__ = [
+    "COUNTER_NAMES",
+    "DEFAULT_MODE",
+    "MODES",
+    "NeckModel",
+    "PoseOutOfWindow",
+    "PoseSample",
+    "Tracker",
+    "TrackerParams",
+]

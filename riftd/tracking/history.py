@@ -12,6 +12,24 @@ import numpy as np
 from riftd.tracking import quat
 
 
+class PoseOutOfWindow(ValueError):
+    """A pose was asked for at a time the tracker cannot answer honestly: older than the history it holds,
+    or further ahead than prediction reaches. Carries the window (device seconds, the caller's timeline)."""
+
+    def __init__(self, t: float, oldest: float, newest: float, max_ahead_s: float):
+        self.t, self.oldest, self.newest, self.max_ahead_s = t, oldest, newest, max_ahead_s
+        self.latest = newest + max_ahead_s
+        when = "older than the pose history" if t < oldest else "beyond the prediction horizon"
+        super().__init__(
+            f"at={t:.6f} is {when}: the history holds t {oldest:.6f} .. {newest:.6f} and prediction reaches "
+            f"{max_ahead_s:g} s past the newest (up to {self.latest:.6f})"
+        )
+
+    def window(self) -> dict[str, float]:
+        """The window as JSON-friendly numbers (the socket API's error data)."""
+        return {"oldest_t": self.oldest, "newest_t": self.newest, "latest_at": self.latest}
+
+
 class PoseHistory:
     def __init__(self, capacity: int):
         self.capacity = max(2, int(capacity))

@@ -50,7 +50,7 @@ from vqf import VQF
 
 from riftd.tracking import frames, prediction, quat, saturation
 from riftd.tracking.calibration import ImuCalibration
-from riftd.tracking.history import PoseHistory
+from riftd.tracking.history import PoseHistory, PoseOutOfWindow
 from riftd.tracking.neck import NeckModel
 
 GRAVITY_MS2 = 9.80665
@@ -660,17 +660,24 @@ class Tracker:
             self._yaw_ref = frames.yaw_quat(-float(frames.yaw_of(self._q_raw)))
 
     def pose_at(self, t: float) -> PoseSample:
-        """Pose at device time t (the samples' timeline): slerp from history for past times (clamped to
-        the oldest entry), prediction for future times. Internally times are kept monotonic across a
-        wrap or timeline reset; callers always use the times their samples carry."""
+        """Pose at device time t (the samples' timeline): slerp from history for past times, prediction
+        for future times up to the prediction clamp. Outside that window it raises ``PoseOutOfWindow``
+        (naming the window) rather than answer with a pose from another time. Internally times are kept
+        monotonic across a wrap or timeline reset; callers always use the times their samples carry."""
         t = float(t)
         with self._lock:
             ti = t + self._t_offset  # internal (unwrapped, monotonic) timeline
+            h = self._history
+            if self._t_last is not None and len(h):
+                oldest, newest = float(h.t[0]), self._t_last
+                if not (oldest <= ti <= newest + prediction.MAX_HORIZON_S):
+                    off = self._t_offset
+                    raise PoseOutOfWindow(t, oldest - off, newest - off, prediction.MAX_HORIZON_S)
             if self._t_last is not None and ti > self._t_last:
                 return self.predict(t)
-            if len(self._history) == 0:
+            if len(h) == 0:
                 return PoseSample(t, self.orientation, self.angular_velocity, False)
-            q, w = self._history.at(ti)
+            q, w = h.at(ti)
             return PoseSample(t, quat.mul(self._yaw_ref, q), w, False)
 
     def angular_acceleration(self) -> np.ndarray:

@@ -270,3 +270,33 @@ def test_pipelined_requests_are_all_answered_in_order(served, raw_client, sock_p
         data += chunk
     s.close()
     assert [json.loads(x)["id"] for x in data.splitlines()] == [1, 2]
+
+
+def test_pose_outside_the_window_is_invalid_params_naming_it(fakes, config, sock_path, tmp_path, raw_client):
+    from riftd.tracking import Tracker
+
+    src = fakes["source"](seconds=120.0, speed=1.0)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=fakes["renderer"],
+        tracker_factory=lambda c, d: Tracker("6d", history_s=0.5),
+        realtime=True,
+    )
+    p.start()
+    srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
+    srv.start()
+    try:
+        wait_until(lambda: p.pose_snapshot is not None and p.pose_snapshot["t"] > 1.0, "a second of samples")
+        c = raw_client(sock_path)
+        t = c.call("pose")["t"]
+        assert c.call("pose", {"at": t - 0.1})["predicted"] is False  # inside the window: answered
+        for at in (t - 30.0, t + 5.0):
+            err = c.request("pose", {"at": at})["error"]
+            assert err["code"] == -32602 and "history holds t" in err["message"]
+            w = err["data"]
+            assert w["oldest_t"] < w["newest_t"] < w["latest_at"] and w["newest_t"] >= t
+    finally:
+        srv.stop()
+        p.stop()
+        p.join(10)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from riftd.tracking import NeckModel, Tracker, frames, prediction, quat
+from riftd.tracking import NeckModel, PoseOutOfWindow, Tracker, frames, prediction, quat
 
 from .helpers import still
 
@@ -121,11 +121,31 @@ def test_history_slerp_and_clamps():
     assert not p.predicted
     assert _deg(p.q, quat.mul(trk.orientation, quat.from_axis_angle([0, 1, 0], -w * 0.2005))) < 0.01
     assert p.angular_velocity[1] == pytest.approx(w, abs=0.01)
-    # older than the history: clamped to the oldest kept pose (about 1 s back)
-    old = trk.pose_at(t_last - 10.0)
-    assert _deg(old.q, quat.mul(trk.orientation, quat.from_axis_angle([0, 1, 0], -w * 1.0))) < 0.2
-    # future: prediction
+    # the oldest kept pose (about 1 s back) is still answered
+    oldest = float(trk.history.t[0])
+    assert t_last - 1.01 < oldest < t_last - 0.99
+    old = trk.pose_at(oldest)
+    assert (
+        _deg(old.q, quat.mul(trk.orientation, quat.from_axis_angle([0, 1, 0], -w * (t_last - oldest)))) < 0.01
+    )
+    # future: prediction, up to the clamp
     assert trk.pose_at(t_last + 0.02).predicted
+    assert trk.pose_at(t_last + prediction.MAX_HORIZON_S).predicted
+
+
+@pytest.mark.parametrize("ahead", [-10.0, -1.5, 0.1001, 5.0])
+def test_pose_outside_the_window_is_an_error_that_names_the_window(ahead):
+    trk = Tracker("6d", history_s=1.0)
+    trk.update(still(3000, gyro=(0.0, 0.5, 0.0), t0=40.0))
+    t_last, oldest = trk.t, float(trk.history.t[0])
+    with pytest.raises(PoseOutOfWindow) as info:
+        trk.pose_at(t_last + ahead)
+    e = info.value
+    assert e.oldest == pytest.approx(oldest) and e.newest == pytest.approx(t_last)
+    assert e.latest == pytest.approx(t_last + prediction.MAX_HORIZON_S)
+    assert f"{oldest:.6f}" in str(e) and f"{t_last:.6f}" in str(e)
+    assert ("older" in str(e)) == (ahead < 0)
+    assert set(e.window()) == {"oldest_t", "newest_t", "latest_at"}
 
 
 def test_history_extend_compacts_and_keeps_order():
