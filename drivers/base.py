@@ -9,10 +9,24 @@ from __future__ import annotations
 
 import abc
 import enum
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from riftd.drivers.device_info import DeviceInfo  # re-exported: part of the SensorSource interface
+
+__all__ = [
+    "REPORT_DTYPE",
+    "SAMPLE_DTYPE",
+    "DeviceInfo",
+    "EndOfStream",
+    "LinkState",
+    "SampleBatch",
+    "SensorError",
+    "SensorSource",
+    "SourceCapabilities",
+    "StreamStats",
+]
 
 #: One IMU sample. Device times are unwrapped and counted from the stream's first sample.
 SAMPLE_DTYPE = np.dtype(
@@ -109,42 +123,6 @@ class StreamStats:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-@dataclass
-class DeviceInfo:
-    """What the source knows about the headset; the feature-report fields hold codec dataclasses."""
-
-    vendor_id: int = 0x2833
-    product_id: int = 0x0021
-    manufacturer: str | None = None
-    product: str | None = None
-    serial: str | None = None
-    path: str | None = None
-    uuid: Any = None
-    config: Any = None
-    range: Any = None
-    calibrate: Any = None
-    display_info: Any = None
-    lens_distortion: Any = None
-    temperature: list[Any] = field(default_factory=list)
-    gyro_offset: Any = None
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-friendly view (dataclasses become dicts, bytes become hex)."""
-
-        def conv(v: Any) -> Any:
-            if is_dataclass(v) and not isinstance(v, type):
-                return {f.name: conv(getattr(v, f.name)) for f in fields(v)}
-            if isinstance(v, bytes | bytearray):
-                return v.hex()
-            if isinstance(v, list | tuple):
-                return [conv(x) for x in v]
-            if isinstance(v, np.generic):
-                return v.item()
-            return v
-
-        return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
 
 
 class SensorSource(abc.ABC):

@@ -1,52 +1,50 @@
-"""Fill a DeviceInfo from the feature reports a headset answered (live at open, or from a capture)."""
+"""What a source knows about the device behind it (``SensorSource.device``).
+
+The identity fields are common to every USB device; the feature-report fields hold the decoded
+reports of the device family (for a DK2 the codec dataclasses, filled by
+``riftd.drivers.dk2.features.device_info_from_features``). ``as_dict`` is the JSON view the socket
+API serves.
+"""
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Iterable
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any
 
-from riftd.drivers.base import DeviceInfo
-from riftd.drivers.dk2 import codec
-
-log = logging.getLogger("riftd.drivers")
-
-_FIELDS = {
-    2: "config",
-    4: "range",
-    3: "calibrate",
-    9: "display_info",
-    22: "lens_distortion",
-    21: "gyro_offset",
-}
+import numpy as np
 
 
-def device_info_from_features(answers: Iterable[bytes], info: DeviceInfo | None = None) -> DeviceInfo:
-    """Decode each GET answer into its DeviceInfo field; undecodable answers are logged and skipped.
+@dataclass
+class DeviceInfo:
+    """What the source knows about the headset; the feature-report fields hold codec dataclasses."""
 
-    The USB serial string of a DK2 is its 20-character UUID (docs/dk2-protocol.md 3.19), so ``serial`` is the
-    UUID when known, else the 12-character Serial report.
-    """
-    info = info or DeviceInfo()
-    serial12 = None
-    for data in answers:
-        if not data:
-            continue
-        try:
-            rep = codec.decode_report(bytes(data))
-        except codec.MalformedReport as exc:
-            log.warning("ignoring undecodable feature report %d: %s", data[0], exc.detail)
-            continue
-        rid = data[0]
-        if rid in _FIELDS:
-            setattr(info, _FIELDS[rid], rep)
-        elif rid == 20:
-            info.temperature.append(rep)
-        elif rid == 19:
-            info.uuid = rep
-            if rep.text:
-                info.serial = rep.text
-        elif rid == 10:
-            serial12 = rep.text or None
-    if info.serial is None and serial12:
-        info.serial = serial12
-    return info
+    vendor_id: int = 0x2833
+    product_id: int = 0x0021
+    manufacturer: str | None = None
+    product: str | None = None
+    serial: str | None = None
+    path: str | None = None
+    uuid: Any = None
+    config: Any = None
+    range: Any = None
+    calibrate: Any = None
+    display_info: Any = None
+    lens_distortion: Any = None
+    temperature: list[Any] = field(default_factory=list)
+    gyro_offset: Any = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly view (dataclasses become dicts, bytes become hex)."""
+
+        def conv(v: Any) -> Any:
+            if is_dataclass(v) and not isinstance(v, type):
+                return {f.name: conv(getattr(v, f.name)) for f in fields(v)}
+            if isinstance(v, bytes | bytearray):
+                return v.hex()
+            if isinstance(v, list | tuple):
+                return [conv(x) for x in v]
+            if isinstance(v, np.generic):
+                return v.item()
+            return v
+
+        return {f.name: conv(getattr(self, f.name)) for f in fields(self)}

@@ -147,4 +147,4 @@ def open_source(spec: str, **opts: Any) -> SensorSource:
 
 
 register_scheme("dk2", _lazy("riftd.drivers.dk2.link", "from_spec"))
-register_scheme("replay", _lazy("riftd.drivers.replay", "from_spec"))
+register_scheme("replay", _lazy("riftd.drivers.dk2.replay", "from_spec"))

@@ -75,7 +75,7 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     from riftd.client import Client
     from riftd.commands.watch import build_table
     from riftd.config import Config
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
     from riftd.pipeline import Pipeline
     from riftd.server import Server
     from riftd.service import renderer_factory

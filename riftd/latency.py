@@ -751,69 +751,6 @@ def format_latency(latency: Mapping[str, Any] | None) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# ReadPixel: the latency tester switch in the Display feature report (13)
-# ---------------------------------------------------------------------------------------------------------
-
-DISPLAY_REPORT_ID = 13
-
-
-class ReadPixelSwitch:
-    """Turns on ReadPixel (Display report 13, flags bit 10) at open and puts the previous report back.
-
-    Read-modify-write (GET, change one bit, SET), as ouvrt does, so brightness, persistence and the
-    other panel settings stay as the user had them. ``restore`` SETs the exact bytes read at ``enable``
-    and only when ``enable`` changed something. Works on any SensorSource (replay records and ignores
-    the SET). Failures are logged and reported, never raised: without ReadPixel riftd still runs, it
-    only cannot measure latency.
-    """
-
-    def __init__(self, source: Any):
-        self.source = source
-        self.previous: bytes | None = None
-        self.changed = False
-        self.error: str | None = None
-
-    def enable(self) -> bool:
-        from riftd.drivers.dk2.codec import Display, MalformedReport, decode_as, encode_report
-
-        try:
-            raw = bytes(self.source.get_feature(DISPLAY_REPORT_ID))
-            display = decode_as(Display, raw)
-            if self.previous is None:  # what the user had: kept from the first enable (reconnects re-enable)
-                self.previous = raw[: len(encode_report(display))]
-            if display.read_pixel:
-                log.info("ReadPixel already on: FrameID latency measurement active")
-                return True
-            self.source.set_feature(encode_report(display.with_flags(read_pixel=True)))
-            self.changed = True
-            log.info("ReadPixel enabled in the Display report: FrameID latency measurement active")
-            return True
-        except (NotImplementedError, OSError, ValueError, MalformedReport) as exc:
-            self.error = f"could not enable ReadPixel (Display report 13): {exc}"
-        except Exception as exc:  # SensorError and hidapi's plain exceptions
-            self.error = f"could not enable ReadPixel (Display report 13): {exc}"
-        log.warning("%s: latency will not be measured", self.error)
-        return False
-
-    def restore(self) -> None:
-        if not self.changed or self.previous is None:
-            return
-        try:
-            self.source.set_feature(self.previous)
-            self.changed = False
-            log.info("Display report restored (ReadPixel back off)")
-        except Exception as exc:  # the headset may be gone already: say so, do not mask the exit
-            log.warning("could not restore the Display report 13: %s", exc)
-
-    def __enter__(self) -> ReadPixelSwitch:
-        self.enable()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.restore()
-
-
-# ---------------------------------------------------------------------------------------------------------
 # Frame log (the frame records beside a recording) and the offline report
 # ---------------------------------------------------------------------------------------------------------
 
@@ -955,8 +892,8 @@ def analyze(
 
 def read_capture_reports(capture_path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     """All REPORT_DTYPE rows of a capture through the same decoder the daemon uses."""
+    from riftd.devices import ReplaySource
     from riftd.drivers.base import REPORT_DTYPE, EndOfStream
-    from riftd.drivers.replay import ReplaySource
 
     rows = []
     src = ReplaySource(str(capture_path), speed=0.0)

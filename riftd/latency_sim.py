@@ -215,7 +215,7 @@ def truth_present_to_vsync(run: SyntheticRun) -> dict[int, float]:
 
 
 def _fake_hid_device_class():
-    from riftd.drivers.dk2.fake import FakeHidDevice
+    from riftd.devices import FakeHidDevice
 
     return FakeHidDevice
 
@@ -238,7 +238,7 @@ class FakeHeadset(_fake_hid_device_class()):
     def __init__(self, delay_s: float, clock=None, skew: float = 80e-6, min_delay_s: float = 50e-6, **kw):
         import time
 
-        from riftd.drivers.dk2 import codec
+        from riftd.devices import dk2_codec as codec
 
         features = dict(codec.default_feature_reports())
         display = codec.Display(
@@ -330,7 +330,7 @@ class HidFeatures:
         self.device = device
 
     def get_feature(self, report_id: int) -> bytes:
-        from riftd.drivers.dk2.codec import FEATURE_SIZES
+        from riftd.devices import FEATURE_SIZES
 
         return bytes(self.device.get_feature_report(report_id, FEATURE_SIZES[report_id]))
 
@@ -361,8 +361,8 @@ def latency_loop(
     import threading
     import time
 
-    from riftd.drivers.dk2.stream import SampleStream
-    from riftd.latency import FrameRecord, LatencyTracker, ReadPixelSwitch
+    from riftd.devices import ReadPixelSwitch, SampleStream
+    from riftd.latency import FrameRecord, LatencyTracker
 
     tracker = tracker or LatencyTracker()
     stream = SampleStream()
@@ -431,7 +431,7 @@ def latency_loop(
 def write_run_capture(run: SyntheticRun, path, device_t0_us: int = 4_294_000_000) -> None:
     """Record a synthetic run like ``riftd run --record``: the IN reports as a usbmon pcapng and the frame
     records beside it (``frame_log_path``). ``device_t0_us`` near 2^32 makes the device clock wrap."""
-    from riftd.drivers.dk2 import codec
+    from riftd.devices import dk2_codec as codec
     from riftd.drivers.usbmon import CaptureWriter
     from riftd.latency import FrameLogWriter, frame_log_path
 

@@ -29,7 +29,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from riftd.latency import FrameLogWriter, FrameRecord, LatencyTracker, ReadPixelSwitch, ScanTiming, row_ms
+from riftd.devices import ReadPixelSwitch
+from riftd.latency import FrameLogWriter, FrameRecord, LatencyTracker, ScanTiming, row_ms
 
 log = logging.getLogger("riftd.present")
 

@@ -95,7 +95,7 @@ class FakeHidDevice:
     def from_synth(
         cls, motion: str = "still", seconds: float = 1.0, seed: int = 0, **kw: Any
     ) -> FakeHidDevice:
-        from riftd.drivers.synth import synth_capture
+        from riftd.drivers.dk2.synth import synth_capture
 
         res = synth_capture(None, motion, seconds, seed=seed)
         return cls([r.tobytes() for r in res.report_bytes], res.features, **kw)

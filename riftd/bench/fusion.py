@@ -352,8 +352,8 @@ def bench_extreme(ests: list[Estimator], cases: tuple[str, ...]) -> dict:
 def bench_throughput(seconds: float, repeats: int = 3) -> dict:
     """Replay path as fast as possible: capture decode (ReplaySource, speed 0) + fusion, 6D and 9D.
     Best of ``repeats`` (the machine is shared; the best run is the least disturbed one)."""
-    from riftd.drivers import synth
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
+    from riftd.devices import dk2_synth as synth
     from riftd.tracking.trace import batches_from, write_trace
 
     def replay_once(cap, mode, trace: bool):
@@ -408,8 +408,8 @@ def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> di
     The resampling interpolates gyro/acc/mag linearly and slerps the optical truth (NaN where either
     neighbour is untracked). This is riftd's own version of the "independently generated capture of
     real BROAD motion" check: the decoder, stream, replay and tracker all run as in ``riftd replay``."""
-    from riftd.drivers.dk2 import codec
-    from riftd.drivers.synth import HOST_EPOCH_NS, pack_tracker_reports
+    from riftd.devices import HOST_EPOCH_NS, pack_tracker_reports
+    from riftd.devices import dk2_codec as codec
     from riftd.drivers.usbmon import CaptureWriter
 
     t_src = np.arange(len(trial)) / trial.rate_hz
@@ -454,7 +454,7 @@ def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> di
 
 def bench_broad_capture(broad_dir: Path, max_samples: int | None) -> dict:
     """Each BROAD trial as a 1 kHz DK2 capture -> ReplaySource -> Tracker (6D and 9D) -> trace."""
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
     from riftd.tracking.trace import batches_from, read_trace, write_trace
 
     res: dict = {}

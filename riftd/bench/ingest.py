@@ -50,7 +50,7 @@ def _best(fn, repeat: int) -> tuple[float, object]:
 
 
 def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
-    from riftd.drivers.dk2.stream import SampleStream
+    from riftd.devices import SampleStream
     from riftd.drivers.usbmon import read_capture
 
     _progress(f"reading {path}")
@@ -115,7 +115,7 @@ def run(args) -> int:
             if not path.is_file():
                 raise UserError(f"capture not found: {path}")
         else:
-            from riftd.drivers.synth import synth_capture
+            from riftd.devices import synth_capture
 
             path = Path(tmp) / "bench.pcapng"
             _progress(f"synthesising a {args.seconds:g} s capture")

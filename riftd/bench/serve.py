@@ -187,7 +187,7 @@ def _percentile(xs: list[float], p: float) -> float:
 def run(args) -> int:
     from riftd import paths
     from riftd.config import Config
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
     from riftd.errors import UserError
     from riftd.pipeline import Pipeline
     from riftd.server import Server

@@ -29,6 +29,12 @@ def add_parser(sub):
         epilog="exit status: 0 ready, 1 something to fix, 3 no headset connected (replay still works)",
     )
     p.add_argument("--json", action="store_true", help="machine-readable report")
+    p.add_argument(
+        "--source",
+        metavar="SPEC",
+        default="dk2:",
+        help="the source `riftd run --source` would use (default dk2:); checked without opening it",
+    )
     p.set_defaults(func=run)
 
 
@@ -77,11 +83,44 @@ def check_displays() -> dict[str, Any]:
         }
 
 
+def check_source(spec: str, headsets: list[Any]) -> tuple[dict[str, Any], str | None]:
+    """What ``spec`` names (built through open_source, never opened) and, for a DK2 picked by serial
+    or path, whether that headset is among ``headsets``; the second value is a fix, if one is needed."""
+    from riftd.drivers import open_source
+    from riftd.drivers.base import SensorError
+    from riftd.drivers.registry import parse_spec
+
+    try:
+        parsed = parse_spec(spec)
+        src = open_source(spec)
+    except SensorError as exc:
+        return {"spec": spec, "ok": False, "problem": str(exc)}, str(exc)
+    info: dict[str, Any] = {
+        "spec": spec,
+        "ok": True,
+        "kind": src.kind,
+        "capabilities": asdict(src.capabilities),
+    }
+    if parsed.scheme == "dk2" and headsets:
+        serial, path = parsed.params.get("serial"), parsed.params.get("path")
+        found = [
+            h
+            for h in headsets
+            if (serial is None or h.serial == serial) and (path is None or path in (h.node, h.path.decode()))
+        ]
+        if not found:
+            info.update(ok=False, problem=f"no attached DK2 matches {spec}")
+            serials = ", ".join(repr(h.serial) for h in headsets)
+            return info, f"no attached DK2 matches --source {spec} (attached: {serials})"
+    return info, None
+
+
 def collect(
     hid_module: Any = None,
     usb_lister: Callable | None = None,
     gl_check: Callable = check_gl,
     display_check: Callable = check_displays,
+    source: str = "dk2:",
 ) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
     from riftd.drivers import discovery
@@ -125,6 +164,9 @@ def collect(
             "the DK2 is on USB but no accepted HID interface was found (see the HID list); "
             "check that the usbhid driver is bound (dmesg)"
         )
+    report["source"], fix = check_source(source, headsets)
+    if fix:
+        fixes.append(fix)
     report["gl"] = gl_check()
     if not report["gl"]["ok"]:
         fixes.append(report["gl"]["problem"])
@@ -163,6 +205,13 @@ def print_report(r: dict) -> None:
         f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
         + (f" ({r['udev_note']})" if r.get("udev_note") else "")
     )
+    src = r.get("source")
+    if src:
+        caps = ", ".join(k for k, v in src.get("capabilities", {}).items() if v) or "none"
+        print(
+            f"  Source   {src['spec']}: "
+            + (f"{src['kind']} ({caps})" if src["ok"] and "kind" in src else src.get("problem", ""))
+        )
     gl = r["gl"]
     print(
         "  OpenGL   "
@@ -199,7 +248,7 @@ def print_displays(d: dict) -> None:
 
 
 def run(args) -> int:
-    r = collect()
+    r = collect(source=args.source)
     if args.json:
         print(json.dumps(r, indent=2, default=str))
     else:

@@ -1,7 +1,7 @@
 """`riftd dump [CAPTURE]`: a capture's IMU samples as CSV/JSON lines, or a summary of what it holds.
 
-It reads through the replay driver at full speed, so it shows exactly what `riftd replay` feeds the
-tracker. The CSV columns are a contract other tools rely on (docs/drivers.md).
+It reads through the same source `riftd replay` uses (``riftd.drivers.open_source``; a capture at
+full speed), so it shows exactly what the tracker is fed. The CSV columns are a contract other tools rely on (docs/drivers.md).
 """
 
 from __future__ import annotations
@@ -27,7 +27,12 @@ def add_parser(sub):
         description="Decode a usbmon capture (pcapng/pcap, .gz ok) of a DK2 and print one line per IMU "
         "sample, or with --summary what it holds. Without CAPTURE: the bundled demo capture.",
     )
-    p.add_argument("capture", nargs="?", help="capture file (default: the bundled demo capture)")
+    p.add_argument(
+        "capture",
+        nargs="?",
+        metavar="SPEC",
+        help="capture file or source spec (replay:PATH, dk2: ...); default: the bundled demo capture",
+    )
     p.add_argument(
         "--format", choices=("csv", "jsonl"), default="csv", help="per-sample output format (default csv)"
     )
@@ -88,16 +93,33 @@ def write_jsonl(samples: np.ndarray, out) -> None:
 
 
 def run(args) -> int:
+    from riftd.drivers import open_source
     from riftd.drivers.base import EndOfStream, SensorError
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.registry import parse_spec
 
-    path = resolve_capture(args.capture)
-    src = ReplaySource(path, speed=0, device=parse_device(args.device), max_batch=4096)
     try:
-        src.open()
+        parsed = parse_spec(args.capture) if args.capture else None
     except SensorError as exc:
         raise UserError(str(exc)) from None
     summary = args.summary or args.json
+    if parsed is None or parsed.scheme == "replay":  # a capture: full speed, big batches
+        path: Path | None = resolve_capture(parsed.target if parsed else None)
+        opts: dict = {"speed": 0, "max_batch": 4096}
+        device = parse_device(args.device)
+        if device is not None:
+            opts["device"] = device
+        spec = args.capture or str(path)
+    else:
+        if args.device:
+            raise UserError("--device picks a headset in a multi-device capture; SPEC is not a capture")
+        if summary:
+            raise UserError(f"--summary describes a capture file; {args.capture!r} is not one")
+        path, opts, spec = None, {}, args.capture
+    try:
+        src = open_source(spec, **opts)
+        src.open()
+    except SensorError as exc:
+        raise UserError(str(exc)) from None
     out = sys.stdout
     if not summary and args.format == "csv":
         out.write(",".join(COLUMNS) + "\n")
@@ -134,7 +156,7 @@ def run(args) -> int:
 
 
 def summarize(src, path: Path, first, last, error: str | None) -> dict:
-    from riftd.drivers.dk2.codec import REPORT_NAMES
+    from riftd.devices import REPORT_NAMES
     from riftd.paths import bundled_capture
 
     cap = src.capture

@@ -27,14 +27,20 @@ def add_parser(sub):
         "--seconds", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)"
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.add_argument(
+        "--source",
+        metavar="SPEC",
+        default="dk2:",
+        help="the headset: dk2: (default), dk2:serial=XYZ, dk2:path=...",
+    )
     p.set_defaults(func=run)
 
 
-def make_link():
-    """The live link (tests replace this with one on a fake hidapi)."""
-    from riftd.drivers.dk2.link import Dk2Link
+def make_link(spec: str = "dk2:"):
+    """The live source ``spec`` names (tests replace this with one on a fake hidapi)."""
+    from riftd.drivers import open_source
 
-    return Dk2Link()
+    return open_source(spec)
 
 
 def _check_out(path: Path, force: bool) -> None:
@@ -57,7 +63,12 @@ def run(args) -> int:
     if args.seconds is not None and not args.seconds > 0:
         raise UserError("--seconds must be > 0")
     _check_out(out, args.force)
-    link = make_link()
+    try:
+        link = make_link(args.source)
+    except SensorError as exc:
+        raise UserError(str(exc)) from None
+    if not callable(getattr(link, "record_to", None)):
+        raise UserError(f"riftd record records a live headset; the source {args.source!r} cannot be recorded")
     try:
         link.open()
     except SensorError as exc:

@@ -1,4 +1,8 @@
-"""`riftd replay CAPTURE`: play a capture through the same pipeline as the headset, on its clock."""
+"""`riftd replay [SPEC]`: play a capture through the same pipeline as the headset, on its clock.
+
+SPEC is a capture path or any source spec ``riftd.drivers.open_source`` knows (``replay:PATH?speed=0``,
+a scheme a plugin or test registered); ``--speed``/``--loop``/``--start``/``--seconds`` override the
+spec's parameters when given."""
 
 from __future__ import annotations
 
@@ -19,12 +23,17 @@ def add_parser(sub):
         description="Replay a usbmon capture (default: the bundled demo capture) through the "
         "same pipeline as `riftd run`, on the capture's own clock.",
     )
-    p.add_argument("capture", nargs="?", help="capture file (.pcapng, .pcap, .gz); default: the bundled demo")
     p.add_argument(
-        "--speed", type=float, default=1.0, help="1 real time (default), 0 as fast as possible, or a factor"
+        "capture",
+        nargs="?",
+        metavar="SPEC",
+        help="capture file (.pcapng, .pcap, .gz) or source spec (replay:PATH?speed=0); default: the bundled demo",
+    )
+    p.add_argument(
+        "--speed", type=float, default=None, help="1 real time (default), 0 as fast as possible, or a factor"
     )
     p.add_argument("--loop", action="store_true", help="start again at the end instead of stopping")
-    p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--start", type=float, default=None, metavar="S", help="skip the first S seconds")
     p.add_argument("--seconds", type=float, metavar="S", help="replay only S seconds")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--serve", action="store_true", help="serve the socket API while replaying")
@@ -46,20 +55,47 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
+def _source_opts(args) -> dict:
+    """The replay flags the user gave, as ``open_source`` options (they override the spec's parameters)."""
+    if args.speed is not None and args.speed < 0:
+        raise UserError("--speed must be >= 0 (0 = as fast as possible)")
+    if args.start is not None and args.start < 0:
+        raise UserError("--start must be >= 0")
+    opts: dict = {}
+    if args.speed is not None:
+        opts["speed"] = args.speed
+    if args.loop:
+        opts["loop"] = True
+    if args.start is not None:
+        opts["start_s"] = args.start
+    if args.seconds is not None:
+        opts["end_s"] = (args.start or 0.0) + args.seconds
+    return opts
+
+
 def run(args) -> int:
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers import open_source
+    from riftd.drivers.base import SensorError
+    from riftd.drivers.registry import parse_spec
     from riftd.pipeline import Pipeline
 
     config = load_config(args)
-    capture = Path(args.capture) if args.capture else paths.bundled_capture()
-    if not capture.is_file():
+    spec = args.capture or str(paths.bundled_capture())
+    try:
+        parsed = parse_spec(spec)
+    except SensorError as exc:
+        raise UserError(str(exc)) from None
+    capture = Path(parsed.target) if parsed.scheme == "replay" else None
+    if capture is not None and not capture.is_file():
         raise UserError(f"{capture}: no such capture file")
     if args.latency_report:
         from riftd.latency import report
 
+        if capture is None:
+            raise UserError(
+                f"--latency-report analyses a recorded capture (a path or replay:PATH), not {spec!r}"
+            )
         return report(capture, args.out)
-    if args.speed < 0:
-        raise UserError("--speed must be >= 0 (0 = as fast as possible)")
     if args.frames is not None and args.frames < 1:
         raise UserError("--frames must be >= 1")
     if args.seconds is not None and args.seconds <= 0:
@@ -71,11 +107,12 @@ def run(args) -> int:
         render = False  # tracing alone needs no rays
     if args.out and not render:
         raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
-    end_s = None if args.seconds is None else args.start + args.seconds
     try:
-        source = ReplaySource(capture, speed=args.speed, loop=args.loop, start_s=args.start, end_s=end_s)
-    except ValueError as exc:
+        source = open_source(spec, **_source_opts(args))
+    except (SensorError, TypeError, ValueError) as exc:  # TypeError: a scheme without these options
         raise UserError(str(exc)) from None
+    # A virtual-clock source paced at speed 0 runs as fast as possible; everything else in real time.
+    speed = float(getattr(source, "speed", 1.0))
 
     trace = None
     if args.trace:
@@ -85,7 +122,7 @@ def run(args) -> int:
         source,
         config,
         renderer_factory=renderer_factory(render, stage.display),
-        realtime=args.speed > 0,
+        realtime=speed > 0,
         max_frames=args.frames,
         out_dir=Path(args.out) if args.out else None,
         trace_out=trace,
@@ -105,7 +142,7 @@ def run(args) -> int:
             trace.close()
     if progress:
         progress.done()
-    print(f"riftd replay {capture.name}: {summary(pipeline)}")
+    print(f"riftd replay {capture.name if capture is not None else spec}: {summary(pipeline)}")
     if pipeline.error:
         print(f"riftd replay: {pipeline.error}", file=sys.stderr)
     return rc

@@ -1,4 +1,7 @@
-"""`riftd run`: the daemon with the headset: live HID link -> tracking -> frames, served on the socket."""
+"""`riftd run`: the daemon with the headset: live HID link -> tracking -> frames, served on the socket.
+
+``--source SPEC`` picks the sensor source through ``riftd.drivers.open_source`` (default ``dk2:``), so the
+same daemon runs on any registered source; ``--device PATH`` is kept as ``dk2:path=PATH``."""
 
 from __future__ import annotations
 
@@ -26,27 +29,51 @@ def add_parser(sub):
     p.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument(
-        "--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)"
+        "--source",
+        metavar="SPEC",
+        help="sensor source: dk2: (default, the first DK2), dk2:serial=XYZ, replay:PATH?speed=1, a capture path",
+    )
+    p.add_argument(
+        "--device", metavar="PATH", help="hidraw path of the headset (the same as --source dk2:path=PATH)"
     )
     add_config_flags(p)
     add_display_flag(p)
     p.set_defaults(func=run)
 
 
-def run(args, hid_module=None) -> int:
-    """``hid_module`` lets tests pass the fake hid module of riftd.drivers.dk2.fake."""
-    from riftd.drivers.dk2.link import Dk2Link
+def source_spec(args) -> str:
+    """The spec ``--source``/``--device`` name (``dk2:`` when neither is given)."""
+    if args.device and args.source:
+        raise UserError("give --source or --device, not both (--device PATH is --source dk2:path=PATH)")
+    if args.device:
+        return f"dk2:path={args.device}"
+    return args.source or "dk2:"
+
+
+def run(args, **source_opts) -> int:
+    """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
+    riftd.drivers.dk2.fake)."""
+    from riftd.drivers import open_source
+    from riftd.drivers.base import SensorError
+    from riftd.drivers.registry import parse_spec
     from riftd.latency import frame_log_path
     from riftd.pipeline import Pipeline
     from riftd.present_stage import PresentStage
 
     config = load_config(args)
     render = config["render.enabled"] and not args.no_render
-    link = Dk2Link(path=args.device, hid_module=hid_module) if hid_module else Dk2Link(path=args.device)
+    spec = source_spec(args)
+    try:
+        link = open_source(spec, **source_opts)
+    except SensorError as exc:
+        raise UserError(str(exc)) from None
     writer = None
     offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     if args.record:
         from riftd.drivers.usbmon import CaptureWriter
+
+        if not callable(getattr(link, "record_to", None)):
+            raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
 
         comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
         try:
@@ -54,7 +81,8 @@ def run(args, hid_module=None) -> int:
         except Exception as exc:
             raise UserError(str(exc)) from None
         link.record_to(writer)
-    _say_if_absent()
+    if parse_spec(spec).scheme == "dk2":
+        _say_if_absent()
     stage = PresentStage(
         args.display or config["display.output"] or "auto",
         link,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.drivers.replay import ReplaySource
+from riftd.drivers.dk2.replay import ReplaySource
 
 from riftd import paths
 from riftd.pipeline import Pipeline

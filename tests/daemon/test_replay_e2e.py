@@ -19,7 +19,7 @@ HANG_GUARD_S = 60.0
 
 def capture_truth(path):
     """Samples and arrival span of a capture, read directly through ReplaySource at speed 0."""
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     from riftd.tracking.trace import batches_from
 

@@ -9,7 +9,7 @@ import json
 
 import numpy as np
 import pytest
-from riftd.drivers.synth import synth_capture
+from riftd.drivers.dk2.synth import synth_capture
 
 from riftd.cli import main
 

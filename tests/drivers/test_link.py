@@ -9,7 +9,7 @@ from riftd.drivers.base import LinkState, SensorError
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.synth import synth_capture
+from riftd.drivers.dk2.synth import synth_capture
 
 T0 = 1000.0
 
@@ -221,7 +221,7 @@ def test_device_nodes_for_both_hidapi_backends():
 
 def test_fake_device_serves_a_capture_like_replay_does(repo_root):
     """The same capture through the live link (fake hidapi) and through replay gives the same samples."""
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     demo = repo_root / "riftd" / "data" / "demo.pcapng"
     clk = FakeClock(T0)

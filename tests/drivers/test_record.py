@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.synth import synth_capture
+from riftd.drivers.dk2.synth import synth_capture
 from riftd.drivers.usbmon import read_capture
 
 from riftd.cli import main
@@ -20,7 +20,7 @@ def fake_link(monkeypatch):
     clk = FakeClock()
     dev = FakeHidDevice([r.tobytes() for r in res.report_bytes], res.features, clock=clk)
     monkeypatch.setattr(
-        record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+        record, "make_link", lambda spec: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
     )
     return res, dev
 
@@ -35,7 +35,7 @@ def test_record_writes_every_report_read(fake_link, tmp_path, capsys):
     assert 2400 < cap.n_in <= 2600
     assert cap.feature_reports()[19] == res.features[19]
     # The recording replays to the very samples that were synthesised.
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     src = ReplaySource(out, speed=0)
     src.open()
@@ -57,7 +57,7 @@ def test_unwritable_folder(fake_link, tmp_path, capsys):
 
 
 def test_no_headset(monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(record, "make_link", lambda: Dk2Link(hid_module=FakeHidModule()))
+    monkeypatch.setattr(record, "make_link", lambda spec: Dk2Link(hid_module=FakeHidModule()))
     assert main(["record", str(tmp_path / "x.pcapng"), "--seconds", "1"]) == 2
     assert "no Oculus Rift DK2 found" in capsys.readouterr().err
     assert not (tmp_path / "x.pcapng").exists()

@@ -9,9 +9,9 @@ from riftd.drivers import open_source, register_scheme
 from riftd.drivers.base import EndOfStream, SensorError, SourceCapabilities
 from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
+from riftd.drivers.dk2.replay import ReplaySource
+from riftd.drivers.dk2.synth import synth_capture
 from riftd.drivers.registry import SourceSpecError, known_schemes, parse_spec, unregister_scheme
-from riftd.drivers.replay import ReplaySource
-from riftd.drivers.synth import synth_capture
 
 
 @pytest.fixture(scope="module")

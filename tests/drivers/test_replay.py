@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.drivers.base import EndOfStream, LinkState, SensorError
-from riftd.drivers.replay import ReplaySource
-from riftd.drivers.synth import synth_capture
+from riftd.drivers.dk2.replay import ReplaySource
+from riftd.drivers.dk2.synth import synth_capture
 
 from riftd.tracking.trace import batches_from
 

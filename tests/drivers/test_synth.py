@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.drivers import synth
-from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2 import codec, synth
 
 
 def test_packer_matches_the_spec_vector():

@@ -93,7 +93,7 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
 def test_replay_with_a_window_presents_and_records_present_times(x_env):
     """`riftd replay CAPTURE --display window`: frames presented from the render process; replay never
     measures latency (its FrameIDs belong to the recorded run's frames)."""
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     from riftd import paths
     from riftd.config import Config

@@ -73,7 +73,7 @@ def test_extreme_case_metrics_flag_failures():
 def test_broad_motion_through_dk2_capture_and_replay(broad_dir, tmp_path):
     """The acceptance path on a BROAD subset: real motion as a 1 kHz DK2 capture -> ReplaySource
     -> Tracker -> trace; inclination < 1.5° and heading (after offset) < 5° against the optical truth."""
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     from riftd.tracking.trace import batches_from, read_trace, write_trace
 

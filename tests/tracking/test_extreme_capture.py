@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 import pytest
-from riftd.drivers import synth
+from riftd.drivers.dk2 import synth
 
 from riftd.tracking import quat
 from riftd.tracking import synthetic as sy

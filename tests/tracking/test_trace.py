@@ -43,8 +43,8 @@ def test_trace_to_file_object_and_bad_header(tmp_path):
 
 @pytest.mark.parametrize("mode", ["6d", "9d"])
 def test_end_to_end_synth_capture_replay_trace(tmp_path, mode):
-    synth = pytest.importorskip("riftd.drivers.synth")
-    replay = pytest.importorskip("riftd.drivers.replay")
+    synth = pytest.importorskip("riftd.drivers.dk2.synth")
+    replay = pytest.importorskip("riftd.drivers.dk2.replay")
     cap = tmp_path / "demo.pcapng"
     res = synth.synth_capture(cap, "demo", 12.0, seed=5, double_every=7, stalls=((6.0, 0.08),))
     src = replay.ReplaySource(cap, speed=0)

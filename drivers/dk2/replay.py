@@ -29,10 +29,10 @@ from riftd.drivers.base import (
     SensorSource,
     SourceCapabilities,
 )
-from riftd.drivers.device_info import device_info_from_features
 from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2.features import device_info_from_features
 from riftd.drivers.dk2.stream import SampleStream
-from riftd.drivers.stream_source import StreamSourceState
+from riftd.drivers.dk2.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, read_capture
 
 if TYPE_CHECKING:

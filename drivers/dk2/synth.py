@@ -14,7 +14,7 @@ averaged first slot after a USB stall (NumSamples > 2, with the 254-sample cap).
 feature GETs a driver makes at open and the keep-alive SETs are written as a usbmon pcapng capture.
 ``SynthResult.encoded`` holds, per sample row a decoder should produce, the exact integers encoded.
 
-Regenerate the bundled demo capture with ``python -m riftd.drivers.synth riftd/data/demo.pcapng``.
+Regenerate the bundled demo capture with ``python -m riftd.drivers.dk2.synth riftd/data/demo.pcapng``.
 """
 
 from __future__ import annotations
@@ -646,7 +646,7 @@ def synth_capture(
 
 def _main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m riftd.drivers.synth",
+        prog="python -m riftd.drivers.dk2.synth",
         description="Write a synthetic DK2 usbmon capture (defaults: the bundled demo capture).",
     )
     p.add_argument("out", help="output .pcapng (e.g. riftd/data/demo.pcapng)")
