@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from riftd.drivers.device_info import DeviceInfo  # re-exported: part of the SensorSource interface
@@ -113,16 +113,29 @@ class StreamStats:
 
     reports: int = 0
     samples: int = 0
-    dropped_samples: int = 0  # samples the counter says exist but never arrived (gaps, averaging)
-    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2)
+    # samples that reached the host neither individually nor inside an averaged slot (counter gaps,
+    # including the firmware's 254 cap)
+    dropped_samples: int = 0
+    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2): delivered, not dropped
     duplicate_reports: int = 0
     out_of_order_reports: int = 0
     malformed_reports: int = 0
+    foreign_format_reports: int = 0  # well-formed reports of the other format (DK1 id 1 in a DK2 stream)
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+class LatencyTester(Protocol):
+    """Turns a device's motion-to-photon tester on for a run and puts the device back afterwards.
+    Failures are reported in ``error`` and logged, never raised: without it riftd only cannot measure."""
+
+    error: str | None
+
+    def enable(self) -> bool: ...
+    def restore(self) -> None: ...
 
 
 class SensorSource(abc.ABC):
@@ -168,6 +181,10 @@ class SensorSource(abc.ABC):
     def clock(self) -> float:
         """Current host time in seconds on this source's clock: wall clock live, the capture's own
         (virtual) clock in replay, so that everything timed from it replays deterministically."""
+
+    def latency_tester(self) -> LatencyTester | None:
+        """The switch for the device's latency tester (``capabilities.latency_tester``), else None."""
+        return None
 
     def get_feature(self, report_id: int) -> bytes:
         """GET a feature report (replay answers from the capture or DK2 defaults)."""

@@ -25,7 +25,7 @@ _NAMES: dict[str, tuple[str, str | None]] = {
     "HOST_EPOCH_NS": ("riftd.drivers.dk2.synth", "HOST_EPOCH_NS"),
     "pack_tracker_reports": ("riftd.drivers.dk2.synth", "pack_tracker_reports"),
     "synth_capture": ("riftd.drivers.dk2.synth", "synth_capture"),
-    "ReadPixelSwitch": ("riftd.drivers.dk2.display", "ReadPixelSwitch"),
+    "ReadPixelSwitch": ("riftd.drivers.dk2.latency_tester", "ReadPixelSwitch"),
     "FakeHidDevice": ("riftd.drivers.dk2.fake", "FakeHidDevice"),
     "FakeHidModule": ("riftd.drivers.dk2.fake", "FakeHidModule"),
     "ReplaySource": ("riftd.drivers.dk2.replay", "ReplaySource"),

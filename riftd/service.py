@@ -33,6 +33,12 @@ def add_config_flags(p: Any) -> None:
     p.add_argument(
         "--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
     )
+    p.add_argument(
+        "--insecure-socket-dir",
+        action="store_true",
+        default=None,
+        help="serve even if the socket's directory is writable by other users (they could replace the socket)",
+    )
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
@@ -54,6 +60,7 @@ def load_config(args: Any) -> Config:
         "render.scene": args.scene,
         "tracking.mode": args.tracking,
         "server.socket": args.socket,
+        "server.insecure_socket_dir": getattr(args, "insecure_socket_dir", None),
     }
     try:
         return Config.load(args.config, overrides)
@@ -124,6 +131,7 @@ def serve(
     ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
     Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
     """
+    from riftd import paths, shm
     from riftd.drivers.base import SensorError
     from riftd.server import Server, ServerError, sd_notify, systemd_listen_socket
 
@@ -137,6 +145,7 @@ def serve(
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:
         server = Server(pipeline, None if listen else socket, listen_sock=listen)
+        shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
     with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
         try:
             pipeline.start()

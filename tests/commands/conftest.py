@@ -7,6 +7,7 @@ theta(t) = A / (2 pi f) (1 - cos(2 pi f t)), the truth the tests hold the traces
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -152,3 +153,12 @@ def isolated_env(tmp_path, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     return tmp_path
+
+
+@pytest.fixture(autouse=True)
+def _riftd_logging_propagates():
+    """`riftd.cli.main` run in-process (its setup_logging) makes the "riftd" logger stop propagating,
+    which would hide later tests' log records from caplog: every test here ends with the default."""
+    yield
+    logger = logging.getLogger("riftd")
+    logger.handlers[:], logger.level, logger.propagate = [], logging.NOTSET, True

@@ -1,18 +1,25 @@
-"""The DK2's latency tester switch: ReadPixel in the Display feature report (13).
+"""The DK2's latency tester: ReadPixel in the Display feature report (13).
 
-With ReadPixel on, the headset samples the top-left pixel of every frame it scans out and reports
-its green value as FrameID in the IN report (DK2 firmware Display report, flags bit 10), which is
-how riftd matches a frame to the vsync that showed it (docs/dk2-protocol.md, docs/presentation.md).
+With ReadPixel on, every IN report carries the FrameID (green value of the top-left pixel) of the last
+frame scanned out (docs/dk2-protocol.md), which is what riftd's latency measurement matches. This is
+device I/O, so it lives with the driver; the daemon reaches it through
+``SensorSource.latency_tester()`` when ``source.capabilities.latency_tester`` is set.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Protocol
 
-from riftd.drivers.dk2 import codec
+log = logging.getLogger("riftd.drivers.dk2.latency_tester")
 
-log = logging.getLogger("riftd.drivers.dk2.display")
+
+class FeatureReports(Protocol):
+    """What the switch needs of a source: feature report GET and SET."""
+
+    def get_feature(self, report_id: int) -> bytes: ...
+    def set_feature(self, data: bytes) -> None: ...
+
 
 DISPLAY_REPORT_ID = 13
 
@@ -27,26 +34,28 @@ class ReadPixelSwitch:
     only cannot measure latency.
     """
 
-    def __init__(self, source: Any):
+    def __init__(self, source: FeatureReports):
         self.source = source
         self.previous: bytes | None = None
         self.changed = False
         self.error: str | None = None
 
     def enable(self) -> bool:
+        from riftd.drivers.dk2.codec import Display, MalformedReport, decode_as, encode_report
+
         try:
             raw = bytes(self.source.get_feature(DISPLAY_REPORT_ID))
-            display = codec.decode_as(codec.Display, raw)
+            display = decode_as(Display, raw)
             if self.previous is None:  # what the user had: kept from the first enable (reconnects re-enable)
-                self.previous = raw[: len(codec.encode_report(display))]
+                self.previous = raw[: len(encode_report(display))]
             if display.read_pixel:
                 log.info("ReadPixel already on: FrameID latency measurement active")
                 return True
-            self.source.set_feature(codec.encode_report(display.with_flags(read_pixel=True)))
+            self.source.set_feature(encode_report(display.with_flags(read_pixel=True)))
             self.changed = True
             log.info("ReadPixel enabled in the Display report: FrameID latency measurement active")
             return True
-        except (NotImplementedError, OSError, ValueError, codec.MalformedReport) as exc:
+        except (NotImplementedError, OSError, ValueError, MalformedReport) as exc:
             self.error = f"could not enable ReadPixel (Display report 13): {exc}"
         except Exception as exc:  # SensorError and hidapi's plain exceptions
             self.error = f"could not enable ReadPixel (Display report 13): {exc}"
