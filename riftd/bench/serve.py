@@ -189,7 +189,7 @@ class _LagSampler:
 def run(args: Any) -> int:
     from riftd import paths
     from riftd.config import Config
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
     from riftd.errors import UserError
     from riftd.pipeline import Pipeline
     from riftd.server import Server

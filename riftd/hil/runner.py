@@ -208,7 +208,7 @@ def _open_headset(opts: HilOptions, rig: Rig) -> tuple[Any, Callable[[], float],
         link = open_source(opts.headset)
         link.open()
         return link, time.monotonic, None
-    from riftd.drivers.dk2.fake import FakeHidModule
+    from riftd.devices import FakeHidModule
     from riftd.sim.headset import SimHeadset
     from riftd.sim.panel import SimPanel
 
