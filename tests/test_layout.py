@@ -71,6 +71,7 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
             "-m",
             "pip",
             "wheel",
+            "-v",  # shows the build backend's warnings
             "--no-deps",
             "--no-build-isolation",
             "-w",
@@ -81,8 +82,11 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
         text=True,
     )
     assert out.returncode == 0, out.stderr[-2000:]
+    assert "deprecated" not in out.stdout + out.stderr, "setuptools warns about the project metadata"
     wheel = next(tmp_path.glob("riftd-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
+    meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert "License-Expression: MIT" in meta and any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     assert "riftd/drivers/base.py" in names
     assert "riftd/render/context.py" in names
     assert not any(n.startswith(("drivers/", "render/", "configs/")) for n in names), (

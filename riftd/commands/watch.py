@@ -1,9 +1,15 @@
-"""`riftd watch`: a live table of pose, frame rate and ray counts from a running riftd."""
+"""`riftd watch`: a live table of pose, frame rate and ray counts from a running riftd.
+
+On a terminal the table redraws in place; when stdout is not one (a pipe, a log file) a redrawn table would
+be unreadable escape codes, so it prints one plain line per second instead.
+"""
 
 from __future__ import annotations
 
 import math
+import sys
 import time
+from collections.abc import Callable
 
 from riftd.errors import UserError
 
@@ -15,7 +21,9 @@ def add_parser(sub):
         description="Poll a running riftd over its socket and show pose, fps and rays.",
     )
     p.add_argument("--socket", metavar="PATH", help="socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)")
-    p.add_argument("--rate", type=float, default=10.0, help="refreshes per second (default 10)")
+    p.add_argument(
+        "--rate", type=float, default=10.0, help="table refreshes per second (default 10; plain lines: 1)"
+    )
     p.add_argument("--once", action="store_true", help="print one table and exit")
     p.set_defaults(func=run)
 
@@ -83,6 +91,37 @@ def build_table(status: dict, stats: dict, pose: dict | None):
     return t
 
 
+def plain_line(status: dict, stats: dict, pose: dict | None) -> str:
+    """One line of what the table shows (for a stdout that is not a terminal)."""
+    parts = [
+        f"{status.get('source')} {status.get('state')}",
+        f"samples {status['samples']} (dropped {status['dropped_samples']}, malformed "
+        f"{status['malformed_reports']})",
+        f"frames {stats['frames']} ({stats['fps']:.1f} fps, skipped {stats.get('skipped_frames', 0)})",
+    ]
+    if pose:
+        yaw, pitch, roll = euler_deg(pose["q"])
+        parts.append(f"t {pose['t']:.3f} s yaw {yaw:+.2f} pitch {pitch:+.2f} roll {roll:+.2f} deg")
+    else:
+        parts.append("no pose yet")
+    parts.append(f"rays {stats['rays_total']:,}")
+    return "  |  ".join(parts)
+
+
+def watch_lines(poll: Callable[[], tuple], out=None, sleep: Callable[[float], None] = time.sleep) -> int:
+    """Print ``plain_line`` once per second until riftd goes away (1) or Ctrl-C (0)."""
+    out = out or sys.stdout
+    try:
+        while True:
+            print(plain_line(*poll()), file=out, flush=True)
+            sleep(1.0)
+    except ConnectionError:
+        print("riftd went away", file=out, flush=True)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+
+
 def format_governor(g: dict) -> str:
     """The frame-time governor's state (stats["governor"]): budget, rung, what it chose, headroom."""
     c = g.get("choice", {})
@@ -124,6 +163,8 @@ def run(args) -> int:
         if args.once:
             console.print(build_table(*_poll(client)))
             return 0
+        if not console.is_terminal:
+            return watch_lines(lambda: _poll(client))
         period = 1.0 / max(0.5, min(args.rate, 60.0))
         try:
             with Live(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import time
 
@@ -69,6 +70,47 @@ def test_watch_once_shows_pose_fps_and_rays(served, sock_path, capsys):
     out = capsys.readouterr().out
     for word in ("samples", "frames", "fps", "yaw", "primary rays", "rays total"):
         assert word in out
+
+
+def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(served, sock_path, capsys, monkeypatch):
+    from riftd.commands import watch
+
+    polled = []
+
+    def lines(poll):  # what run() hands over when stdout is not a terminal (capsys: a pipe)
+        polled.append(watch.plain_line(*poll()))
+        return 0
+
+    monkeypatch.setattr(watch, "watch_lines", lines)
+    assert main(["watch", "--socket", str(sock_path)]) == 0
+    assert len(polled) == 1 and "samples" in polled[0] and "fps" in polled[0] and "yaw" in polled[0]
+    assert "\x1b" not in polled[0]
+
+
+def test_watch_lines_once_per_second_until_riftd_goes_away():
+    from riftd.commands import watch
+
+    status = {
+        "source": "replay",
+        "state": "connected",
+        "samples": 5,
+        "dropped_samples": 0,
+        "malformed_reports": 0,
+    }
+    stats = {"frames": 3, "fps": 74.5, "rays_total": 1000}
+    polls = iter([(status, stats, None), (status, stats, {"t": 1.5, "q": [1, 0, 0, 0]})])
+
+    def poll():
+        try:
+            return next(polls)
+        except StopIteration:
+            raise ConnectionError("gone") from None
+
+    slept, out = [], io.StringIO()
+    assert watch.watch_lines(poll, out, slept.append) == 1
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3 and slept == [1.0, 1.0] and lines[-1] == "riftd went away"
+    assert "no pose yet" in lines[0] and "t 1.500 s yaw +0.00" in lines[1] and "74.5 fps" in lines[1]
 
 
 def test_client_call_and_subscribe(served, sock_path):
