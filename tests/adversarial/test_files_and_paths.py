@@ -7,6 +7,8 @@ import os
 import shutil
 import socket
 import stat
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -99,24 +101,18 @@ def test_our_runtime_dir_is_tightened_to_0700(tmp_path, monkeypatch):
     assert stat.S_IMODE((xdg / "riftd").stat().st_mode) == 0o700
 
 
-def _serve_as_nobody(path: Path) -> int:
-    """Fork a child that becomes uid 65534 and listens at ``path`` (SO_PEERCRED reports the uid of
-    whoever called listen()); returns its pid."""
-    pid = os.fork()
-    if pid == 0:
-        try:
-            os.setgid(65534)
-            os.setuid(65534)
-            s = socket.socket(socket.AF_UNIX)
-            s.bind(str(path))
-            s.listen(4)
-            s.settimeout(HANG_GUARD_S)
-            for _ in range(2):  # the readiness probe, then the client
-                c, _ = s.accept()
-                c.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"q":[0,0,0,1]}}\n')
-        finally:
-            os._exit(0)
-    return pid
+_AS_NOBODY = """
+import os, socket, sys
+os.setgid(65534)
+os.setuid(65534)  # before listen(): SO_PEERCRED reports the uid of whoever called listen()
+s = socket.socket(socket.AF_UNIX)
+s.bind(sys.argv[1])
+s.listen(4)
+s.settimeout(60)
+for _ in range(2):  # the readiness probe, then the client
+    c, _ = s.accept()
+    c.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"q":[0,0,0,1]}}\\n')
+"""
 
 
 def _connects(path: Path) -> bool:
@@ -133,14 +129,14 @@ def test_client_refuses_a_server_that_is_not_the_user_or_root(tmp_path, monkeypa
         d = Path(tempfile.mkdtemp(prefix="riftd-foreign-"))
         os.chmod(d, 0o777)
         path = d / "other.sock"
-        pid = _serve_as_nobody(path)
+        proc = subprocess.Popen([sys.executable, "-c", _AS_NOBODY, str(path)])  # root, then uid 65534
         try:
             wait_until(lambda: _connects(path), "the foreign server to listen")
             with pytest.raises(ConnectionError, match="uid 65534"):
                 Client(path)
         finally:
-            os.kill(pid, 9)
-            os.waitpid(pid, 0)
+            proc.kill()
+            proc.wait(HANG_GUARD_S)
             shutil.rmtree(d, ignore_errors=True)
     else:  # a server of our own uid, seen by a client that believes it is someone else
         path = tmp_path / "other.sock"

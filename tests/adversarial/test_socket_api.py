@@ -273,11 +273,17 @@ def test_client_retries_a_full_listen_queue(tmp_path):
     else:
         pytest.skip("could not fill the listen queue on this kernel")
 
+    accepted: list[socket.socket] = []
+
     def drain() -> None:
         time.sleep(0.3)
-        for _ in range(len(fillers) + 1):
-            conn, _ = lsock.accept()
-            conn.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"protocol":1}}\n')
+        for _ in range(len(fillers)):
+            accepted.append(lsock.accept()[0])
+        conn, _ = lsock.accept()  # the Client: answer its request
+        accepted.append(conn)
+        conn.settimeout(HANG_GUARD_S)
+        conn.recv(4096)
+        conn.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"protocol":1}}\n')
 
     t = threading.Thread(target=drain, daemon=True)
     t.start()
@@ -285,6 +291,6 @@ def test_client_retries_a_full_listen_queue(tmp_path):
     assert c.call("version") == {"protocol": 1}
     c.close()
     t.join(HANG_GUARD_S)
-    for s in fillers:
+    for s in fillers + accepted:
         s.close()
     lsock.close()
