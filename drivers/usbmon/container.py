@@ -10,10 +10,14 @@ stops the walk at the bad block and records the byte offset; what came before st
 from __future__ import annotations
 
 import gzip
+import os
+import stat
 import struct
+import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -57,6 +61,10 @@ class RawPackets:
     comments: list[str] = field(default_factory=list)
 
 
+#: offset, caplen, iface, t_ns, block_offset
+_Columns = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 class _Cols:
     def __init__(self) -> None:
         self.parts: list[tuple[np.ndarray, ...]] = []
@@ -90,7 +98,7 @@ class _Cols:
         self.flush()
         self.parts.append(cols)
 
-    def result(self) -> tuple[np.ndarray, ...]:
+    def result(self) -> _Columns:
         self.flush()
         if not self.parts:
             return (
@@ -100,49 +108,137 @@ class _Cols:
                 np.zeros(0, np.int64),
                 np.zeros(0, np.int64),
             )
-        return tuple(np.concatenate([p[i] for p in self.parts]) for i in range(5))
+        off, cap, ifc, ts, blk = (np.concatenate([p[i] for p in self.parts]) for i in range(5))
+        return off, cap, ifc, ts, blk
 
 
-def load_bytes(path: str | Path) -> tuple[bytes, bool, list[tuple[int, str]]]:
-    """The file's bytes, gunzipped when it starts with the gzip magic. A truncated gzip stream
-    yields what decompressed, plus an error naming the compressed byte offset."""
-    raw = Path(path).read_bytes()
-    if not raw.startswith(GZIP_MAGIC):
-        return raw, False, []
+#: The most bytes a capture may hold once decompressed: the file is parsed in memory, so a gzip bomb
+#: (a few MB that inflate to gigabytes) or a runaway file must stop with an error, not take the RAM.
+#: About two hours of DK2 traffic; callers pass ``max_bytes`` for more.
+DEFAULT_MAX_CAPTURE_BYTES = 1 << 30
+_CHUNK = 1 << 16
+
+
+def _too_big(path: str | Path, limit: int) -> ValueError:
+    return ValueError(
+        f"{path}: more than {limit} bytes (decompressed); refusing to read further "
+        "(a larger capture needs a larger max_bytes)"
+    )
+
+
+def _open_input(path: str | Path) -> BinaryIO:
+    """The file to read: a regular file, or stdin for ``-``. A FIFO would block, a device such as
+    /dev/zero never ends: both are refused unless asked for explicitly as ``-``."""
+    if str(path) == "-":
+        return sys.stdin.buffer
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        kind = (
+            "a FIFO"
+            if stat.S_ISFIFO(st.st_mode)
+            else "a character device"
+            if stat.S_ISCHR(st.st_mode)
+            else "a block device"
+            if stat.S_ISBLK(st.st_mode)
+            else "a directory"
+            if stat.S_ISDIR(st.st_mode)
+            else "a socket"
+            if stat.S_ISSOCK(st.st_mode)
+            else "not a regular file"
+        )
+        raise ValueError(
+            f"{path} is {kind}, not a capture file (to read a pipe, give - and pipe it to stdin)"
+        )
+    return open(path, "rb")
+
+
+def load_bytes(path: str | Path, max_bytes: int | None = None) -> tuple[bytes, bool, list[tuple[int, str]]]:
+    """The file's bytes, gunzipped when it starts with the gzip magic, read in chunks and never more
+    than ``max_bytes`` (default DEFAULT_MAX_CAPTURE_BYTES) after decompression. A truncated or corrupt
+    gzip stream yields what decompressed, plus an error naming the compressed byte offset."""
+    limit = DEFAULT_MAX_CAPTURE_BYTES if max_bytes is None else int(max_bytes)
+    fh = _open_input(path)
+    try:
+        head = fh.read(2)
+        if head != GZIP_MAGIC:
+            return _read_plain(fh, head, path, limit), False, []
+        return _gunzip(fh, head, path, limit)
+    finally:
+        if fh is not sys.stdin.buffer:
+            fh.close()
+
+
+def _read_plain(fh: BinaryIO, head: bytes, path: str | Path, limit: int) -> bytes:
+    parts, total = [head], len(head)
+    while True:
+        chunk = fh.read(_CHUNK)
+        if not chunk:
+            return b"".join(parts)
+        total += len(chunk)
+        if total > limit:
+            raise _too_big(path, limit)
+        parts.append(chunk)
+
+
+def _gunzip(
+    fh: BinaryIO, head: bytes, path: str | Path, limit: int
+) -> tuple[bytes, bool, list[tuple[int, str]]]:
+    """Decompress chunk by chunk with a bounded output (``max_length``), so a bomb costs at most
+    ``limit`` bytes; concatenated gzip members are legal."""
     out: list[bytes] = []
     errors: list[tuple[int, str]] = []
-    pos = 0
-    while pos < len(raw):  # concatenated gzip members are legal
-        d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+    total = 0
+    consumed = 0  # compressed bytes fed so far
+    start = 0  # where the current member started
+    d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+    pending = head
+    at_eof = False
+    while True:
+        if not pending:
+            if at_eof:
+                break
+            pending = fh.read(_CHUNK)
+            if not pending:
+                at_eof = True
+                break
         try:
-            chunk_size = 1 << 16
-            start = pos
-            while pos < len(raw) and not d.eof:
-                out.append(d.decompress(raw[pos : pos + chunk_size]))
-                pos += chunk_size
-            out.append(d.flush())
+            piece = d.decompress(pending, limit + 1 - total)
         except zlib.error as exc:
-            errors.append((pos, f"gzip data corrupt near compressed byte offset {pos}: {exc}"))
-            break
-        if not d.eof:
-            errors.append(
-                (
-                    len(raw),
-                    f"gzip stream truncated at compressed byte offset {len(raw)} (member started at {start})",
-                )
+            errors.append((consumed, f"gzip data corrupt near compressed byte offset {consumed}: {exc}"))
+            return b"".join(out), True, errors
+        total += len(piece)
+        if total > limit:
+            raise _too_big(path, limit)
+        out.append(piece)
+        rest = d.unconsumed_tail
+        consumed += len(pending) - len(rest) - (len(d.unused_data) if d.eof else 0)
+        if d.eof:
+            tail = d.unused_data + rest
+            if not tail:
+                tail = fh.read(_CHUNK)
+            if not tail.startswith(GZIP_MAGIC[: len(tail)]) or not tail:
+                return b"".join(out), True, errors  # the end (trailing bytes after a member are ignored)
+            d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+            start = consumed
+            pending = tail
+            continue
+        pending = rest
+    if not d.eof:
+        errors.append(
+            (
+                consumed,
+                f"gzip stream truncated at compressed byte offset {consumed} (member started at {start})",
             )
-            break
-        pos = len(raw) - len(d.unused_data)
-        if not raw[pos:].startswith(GZIP_MAGIC):
-            break
+        )
     return b"".join(out), True, errors
 
 
-def read_packets(path: str | Path) -> RawPackets:
+def read_packets(path: str | Path, max_bytes: int | None = None) -> RawPackets:
     """Parse a pcap or pcapng file (optionally gzip-compressed) into columns. Never raises for a bad
-    file body: problems go to ``errors``; a file that is neither format raises ValueError."""
+    file body: problems go to ``errors``; a file that is neither format, is not a regular file (``-``
+    reads stdin), or holds more than ``max_bytes``, raises ValueError."""
     try:
-        buf, compressed, errors = load_bytes(path)
+        buf, compressed, errors = load_bytes(path, max_bytes)
     except OSError as exc:
         raise ValueError(f"cannot read capture {path}: {exc.strerror or exc}") from exc
     except (EOFError, gzip.BadGzipFile) as exc:
@@ -164,15 +260,26 @@ def read_packets(path: str | Path) -> RawPackets:
     return res
 
 
+_I64_MAX = (1 << 63) - 1
+
+
 def _ts_to_ns(ts: int, ifc: Interface) -> int:
-    return ts * ifc.ts_num // ifc.ts_den
+    """Nanoseconds, clamped to int64 (a corrupt timestamp must not overflow the columns)."""
+    return min(ts * ifc.ts_num // ifc.ts_den, _I64_MAX)
 
 
-def _parse_tsresol(v: int) -> tuple[int, int]:
-    """if_tsresol byte -> (num, den) so that ns = ts * num // den."""
-    if v & 0x80:
-        return 10**9, 1 << (v & 0x7F)
+#: Usable if_tsresol exponents: 10^-0 .. 10^-18 s and 2^-0 .. 2^-62 s. Beyond, one tick is finer
+#: than any clock a capture could come from, and the arithmetic would not fit in 64 bits.
+MAX_TSRESOL_DECIMAL, MAX_TSRESOL_BINARY = 18, 62
+
+
+def _parse_tsresol(v: int) -> tuple[int, int] | None:
+    """if_tsresol byte -> (num, den) so that ns = ts * num // den; None if it is not usable."""
     exp = v & 0x7F
+    if v & 0x80:
+        return (10**9, 1 << exp) if exp <= MAX_TSRESOL_BINARY else None
+    if exp > MAX_TSRESOL_DECIMAL:
+        return None
     return (10 ** (9 - exp), 1) if exp <= 9 else (1, 10 ** (exp - 9))
 
 
@@ -290,7 +397,17 @@ def _walk_pcapng(buf: bytes) -> RawPackets:
             ifc = Interface(linktype, e)
             for code, val in _options(buf, off + 16, off + blen - 4, e):
                 if code == 9 and val:
-                    ifc.ts_num, ifc.ts_den = _parse_tsresol(val[0])
+                    resol = _parse_tsresol(val[0])
+                    if resol is None:  # keep the default (microseconds), say so, read on
+                        errors.append(
+                            (
+                                off,
+                                f"interface block at byte offset {off}: if_tsresol {val[0]:#04x} is not a usable "
+                                "timestamp resolution; its timestamps are read as microseconds",
+                            )
+                        )
+                    else:
+                        ifc.ts_num, ifc.ts_den = resol
             section.append(len(ifcs))
             ifcs.append(ifc)
         elif btype == PCAPNG_SPB:
@@ -353,8 +470,14 @@ def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
     base = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 12, strides=(blen,)).astype(np.int64)
     low = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 16, strides=(blen,)).astype(np.int64)
     ts = (base << 32) | low
-    # Split so a binary resolution (den = 2^v) does not overflow int64.
-    t_ns = (ts // ifc.ts_den) * ifc.ts_num + (ts % ifc.ts_den) * ifc.ts_num // ifc.ts_den
+    # Split so a binary resolution (den = 2^v) does not overflow int64; clamp what a corrupt timestamp
+    # at a coarse resolution (seconds: num = 10^9) would still overflow.
+    whole, frac = np.divmod(ts, ifc.ts_den)
+    if len(whole) and int(np.abs(whole).max()) > _I64_MAX // ifc.ts_num:
+        cap = float(_I64_MAX - 1023)  # the largest float64 below 2^63
+        t_ns = np.clip(whole.astype(np.float64) * ifc.ts_num, -cap, cap).astype(np.int64)
+    else:
+        t_ns = whole * ifc.ts_num + frac * ifc.ts_num // ifc.ts_den
     caps = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 20, strides=(blen,)).astype(np.int64)
     blocks = off + np.arange(n, dtype=np.int64) * blen
     cols.add_arrays(blocks + 28, caps, np.full(n, gi, np.int32), t_ns, blocks)

@@ -264,15 +264,18 @@ def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, 
     )
 
 
-def read_capture(path: str | os.PathLike, device: tuple[int, int] | None = None) -> Capture:
-    """Read a capture and select the DK2's traffic (or ``device=(bus, devnum)``).
+def read_capture(
+    path: str | os.PathLike, device: tuple[int, int] | None = None, max_bytes: int | None = None
+) -> Capture:
+    """Read a capture and select the DK2's traffic (or ``device=(bus, devnum)``). ``path`` ``-`` reads
+    stdin; ``max_bytes`` bounds the decompressed size (container.DEFAULT_MAX_CAPTURE_BYTES).
 
     Raises CaptureError when the file is not a capture or holds no DK2 traffic; damage after readable
     packets is reported in ``Capture.errors`` instead.
     """
     path = os.fspath(path)
     try:
-        raw = read_packets(path)
+        raw = read_packets(path, max_bytes)
     except ValueError as exc:
         raise CaptureError(str(exc)) from exc
     counts = CaptureCounts(urbs=len(raw.offset))

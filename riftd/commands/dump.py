@@ -54,6 +54,8 @@ def parse_device(text: str | None) -> tuple[int, int] | None:
 def resolve_capture(path: str | None) -> Path:
     from riftd.paths import bundled_capture
 
+    if path == "-":
+        return Path("-")  # stdin, asked for explicitly (a pipe given by name is refused as not a file)
     p = Path(path) if path else bundled_capture()
     if not p.exists():
         raise UserError(f"capture not found: {p}")
@@ -148,7 +150,7 @@ def summarize(src, path: Path, first, last, error: str | None) -> dict:
         "bundled_demo": path.resolve() == bundled_capture().resolve(),
         "container": cap.container + (" (gzip)" if cap.compressed else ""),
         "link_types": cap.linktypes,
-        "size_bytes": path.stat().st_size,
+        "size_bytes": None if str(path) == "-" else path.stat().st_size,  # stdin has no size
         "device_address": list(cap.device_address) if cap.device_address else None,
         "device_addresses": [list(a) for a in cap.device_addresses],
         "notes": cap.notes,
