@@ -54,8 +54,8 @@ def analyze(
 
 def read_capture_reports(capture_path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     """All REPORT_DTYPE rows of a capture through the same decoder the daemon uses."""
+    from riftd.devices import ReplaySource
     from riftd.drivers.base import REPORT_DTYPE, EndOfStream
-    from riftd.drivers.replay import ReplaySource
 
     rows = []
     src = ReplaySource(str(capture_path), speed=0.0)

@@ -161,7 +161,7 @@ def test_c_reader_in_docs_reads_the_same_pose(tmp_path):
 
 
 def test_pose_reader_predicts_as_the_server_does(tmp_path):
-    from riftd.drivers.replay import ReplaySource
+    from riftd.drivers.dk2.replay import ReplaySource
 
     from riftd.config import Config
     from riftd.pipeline import Pipeline
