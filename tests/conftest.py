@@ -2,10 +2,27 @@
 
 from __future__ import annotations
 
+import logging
+import math
 import os
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from riftd.drivers import register_scheme
+from riftd.drivers.base import (
+    REPORT_DTYPE,
+    SAMPLE_DTYPE,
+    DeviceInfo,
+    EndOfStream,
+    LinkState,
+    SampleBatch,
+    SensorSource,
+    SourceCapabilities,
+    StreamStats,
+)
+from riftd.drivers.registry import unregister_scheme
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -83,3 +100,150 @@ def cheap_scene_toml() -> str:
 def flat_scene_toml() -> str:
     """One grey sphere (its radius on line 7): the smallest scene that renders something."""
     return FLAT_SCENE
+
+
+# --- A toy ``sine:`` sensor source, registered through the public scheme registry as a plugin would
+# be. Head upright (gravity along head +Y), gyro about +Y: omega(t) = A sin(2 pi f t), so the yaw is
+# theta(t) = A / (2 pi f) (1 - cos(2 pi f t)), the truth command and output tests hold traces to.
+
+RATE_HZ = 1000.0
+T_HOST0 = 500.0  # host time of the first sample, on the source's virtual clock
+
+
+def sine_yaw_deg(t: np.ndarray, amp_dps: float, freq_hz: float) -> np.ndarray:
+    """The yaw (degrees) the sine source has turned by at device time ``t``."""
+    return amp_dps / (2 * math.pi * freq_hz) * (1 - np.cos(2 * math.pi * freq_hz * np.asarray(t)))
+
+
+class SineSource(SensorSource):
+    """``seconds`` of 1 kHz samples, ``chunk`` per read at most. At speed 0 the clock jumps to each
+    batch (as fast as read is called); at speed s > 0 samples are due at s times wall time."""
+
+    kind = "sine"
+    capabilities = SourceCapabilities(virtual_clock=True, finite=True)
+
+    def __init__(
+        self,
+        seconds: float = 2.0,
+        amp_dps: float = 90.0,
+        freq_hz: float = 0.5,
+        chunk: int = 40,
+        speed: float = 0.0,
+    ):
+        n = round(seconds * RATE_HZ)
+        s = np.zeros(n, SAMPLE_DTYPE)
+        s["t_device_s"] = np.arange(n) / RATE_HZ
+        s["t_host_s"] = T_HOST0 + s["t_device_s"] + 0.002
+        s["sample_count"] = np.arange(n)
+        # The gyro reads the rate at the middle of the step to the next sample: integrating sample by
+        # sample then follows the analytic yaw to second order.
+        s["gyro"][:, 1] = np.radians(amp_dps) * np.sin(
+            2 * math.pi * freq_hz * (s["t_device_s"] + 0.5 / RATE_HZ)
+        )
+        s["accel"][:, 1] = 9.80665
+        s["mag"][:, 2] = -0.4
+        s["temperature_c"] = 30.0
+        self.samples, self.chunk, self.speed = s, chunk, speed
+        self._wall0: float | None = None
+        self.amp_dps, self.freq_hz = amp_dps, freq_hz
+        self._i = 0
+        self._state = LinkState.DISCONNECTED
+        self._stats = StreamStats()
+
+    def open(self) -> None:
+        self._state = LinkState.CONNECTED
+        self._wall0 = time.monotonic()
+
+    def read(self, timeout_s: float = 0.1) -> SampleBatch | None:
+        if self._i >= len(self.samples):
+            self._state = LinkState.ENDED
+            raise EndOfStream("sine")
+        end = self._i + self.chunk
+        if self.speed > 0:
+            due = int(np.searchsorted(self.samples["t_host_s"], self.clock(), side="right"))
+            if due <= self._i:
+                time.sleep(min(timeout_s, 0.005))
+                return None
+            end = min(end, due)
+        s = self.samples[self._i : end]
+        self._i += len(s)
+        self._stats.samples += len(s)
+        self._stats.reports += len(s)
+        r = np.zeros(len(s), REPORT_DTYPE)
+        r["t_host_s"], r["t_device_s"], r["sample_count"], r["num_samples"] = (
+            s["t_host_s"],
+            s["t_device_s"],
+            s["sample_count"],
+            1,
+        )
+        return SampleBatch(s, r)
+
+    def close(self) -> None:
+        if self._state != LinkState.ENDED:
+            self._state = LinkState.DISCONNECTED
+
+    @property
+    def state(self) -> LinkState:
+        return self._state
+
+    @property
+    def stats(self) -> StreamStats:
+        return self._stats
+
+    @property
+    def device(self) -> DeviceInfo:
+        return DeviceInfo(vendor_id=0, product_id=0, product="sine test source")
+
+    def clock(self) -> float:
+        if self.speed > 0 and self._wall0 is not None:
+            return T_HOST0 + (time.monotonic() - self._wall0) * self.speed
+        return float(self.samples["t_host_s"][max(0, self._i - 1)])
+
+
+def open_sine(spec, **opts) -> SineSource:
+    """``sine:?seconds=2&amp=90&freq=0.5&speed=1``; the ``speed`` option (``riftd replay --speed``)
+    overrides the spec's."""
+    spec.check_params(("seconds", "amp", "freq", "speed"))
+    speed = opts.pop("speed", spec.get_float("speed", 1.0))
+    if opts:
+        raise TypeError(f"sine: takes no option {', '.join(sorted(opts))}")
+    return SineSource(
+        seconds=spec.get_float("seconds", 2.0),
+        amp_dps=spec.get_float("amp", 90.0),
+        freq_hz=spec.get_float("freq", 0.5),
+        speed=speed,
+    )
+
+
+@pytest.fixture
+def sine_truth():
+    """``sine_yaw_deg(t, amp_dps, freq_hz)``: the yaw the sine source has turned by."""
+    return sine_yaw_deg
+
+
+@pytest.fixture
+def sine_scheme():
+    register_scheme("sine", open_sine)
+    yield open_sine
+    unregister_scheme("sine")
+
+
+@pytest.fixture
+def isolated_env(tmp_path, monkeypatch):
+    """No user config or state leaks into an in-process command run."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    (tmp_path / "run").mkdir()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    return tmp_path
+
+
+@pytest.fixture(autouse=True)
+def _riftd_logging_propagates():
+    """`riftd.cli.main` run in-process (its setup_logging) makes the "riftd" logger stop propagating,
+    which would hide later tests' log records from caplog: every test ends with the default."""
+    yield
+    logger = logging.getLogger("riftd")
+    logger.handlers[:], logger.level, logger.propagate = [], logging.NOTSET, True

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from riftd import paths
 from riftd.errors import UserError
+from riftd.outputs import add_output_flag, open_outputs, report_outputs
 from riftd.present_stage import PresentStage, add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
@@ -50,6 +51,7 @@ def add_parser(sub):
     g = p.add_mutually_exclusive_group()
     g.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     g.add_argument("--render", action="store_true", help="render even when only tracing")
+    add_output_flag(p)
     add_config_flags(p)
     add_display_flag(p)
     p.set_defaults(func=run)
@@ -113,6 +115,7 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     # A virtual-clock source paced at speed 0 runs as fast as possible; everything else in real time.
     speed = float(getattr(source, "speed", 1.0))
+    outputs = open_outputs(args.output)
 
     trace = None
     if args.trace:
@@ -132,6 +135,7 @@ def run(args) -> int:
         out_dir=Path(args.out) if args.out else None,
         trace_out=trace,
         stage=stage,
+        observers=outputs,
     )
     progress = _Progress(pipeline, source) if sys.stderr.isatty() else None
     try:
@@ -147,6 +151,7 @@ def run(args) -> int:
     if progress:
         progress.done()
     print(f"riftd replay {capture.name if capture is not None else spec}: {summary(pipeline)}")
+    report_outputs(outputs, "riftd replay")
     if pipeline.error:
         print(f"riftd replay: {pipeline.error}", file=sys.stderr)
     if trace_error:

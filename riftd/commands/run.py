@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from riftd.errors import UserError
+from riftd.outputs import add_output_flag, open_outputs, report_outputs
 from riftd.present_stage import add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
@@ -37,6 +38,7 @@ def add_parser(sub):
     p.add_argument(
         "--device", metavar="PATH", help="hidraw path of the headset (the same as --source dk2:path=PATH)"
     )
+    add_output_flag(p)
     add_config_flags(p)
     add_display_flag(p)
     p.set_defaults(func=run)
@@ -68,6 +70,7 @@ def run(args, **source_opts) -> int:
         link = open_source(spec, **source_opts)
     except SensorError as exc:
         raise UserError(str(exc)) from None
+    outputs = open_outputs(args.output)  # before the recording file: a refused output leaves none
     writer = None
     offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     if args.record:
@@ -99,6 +102,7 @@ def run(args, **source_opts) -> int:
         realtime=True,
         max_frames=args.frames,
         stage=stage,
+        observers=outputs,
     )
     state = {"last": None}
 
@@ -128,6 +132,7 @@ def run(args, **source_opts) -> int:
         notify_systemd=True,
     )
     print(f"riftd run: {summary(pipeline)}")
+    report_outputs(outputs, "riftd run")
     if writer is not None and writer.error:
         return rc or 1
     return rc

@@ -10,8 +10,6 @@ import pytest
 
 from riftd.cli import main
 
-from .conftest import sine_yaw_deg
-
 
 def _yaw_deg(q: np.ndarray) -> np.ndarray:
     """Yaw about world +Y of (w, x, y, z) orientations (positive turns the head left)."""
@@ -19,7 +17,7 @@ def _yaw_deg(q: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(2 * (w * y + x * z), 1 - 2 * (x * x + y * y)))
 
 
-def test_replay_traces_a_registered_source(sine_scheme, isolated_env, capsys):
+def test_replay_traces_a_registered_source(sine_scheme, sine_truth, isolated_env, capsys):
     from riftd.tracking.trace import read_trace
 
     trace = isolated_env / "sine.csv"
@@ -30,7 +28,7 @@ def test_replay_traces_a_registered_source(sine_scheme, isolated_env, capsys):
     tr = read_trace(trace)
     assert len(tr) == 2000
     np.testing.assert_allclose(np.linalg.norm(tr[:, 1:], axis=1), 1.0, atol=1e-9)
-    truth = sine_yaw_deg(tr[:, 0] + 1e-3, 90.0, 0.5)  # the estimate after sample k covers its step
+    truth = sine_truth(tr[:, 0] + 1e-3, 90.0, 0.5)  # the estimate after sample k covers its step
     err = np.abs(_yaw_deg(tr[:, 1:]) - truth)
     assert truth.max() > 55  # the head really turned (57.3 deg at the top)
     assert err.max() < 1.0, f"yaw off by up to {err.max():.3f} deg"

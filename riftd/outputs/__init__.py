@@ -1,0 +1,117 @@
+"""Pose outputs: pipeline observers that send the newest pose to another program.
+
+``--output SCHEME:HOST:PORT[?rate=HZ]`` (repeatable) on `riftd run` and `riftd replay`. Each output
+sends from a thread of its own, at most ``rate`` times a second (default 60), the newest pose only;
+the pipeline never waits for it. HOST defaults to 127.0.0.1: riftd sends to loopback unless the user
+names another address. Adding an output is one module with ``DEFAULT_PORT`` and ``encode(pose) ->
+bytes`` plus one line in ``OUTPUTS``. See docs/outputs.md.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import sys
+import urllib.parse
+from typing import Any
+
+from riftd.errors import UserError
+from riftd.outputs.base import MAX_RATE_HZ, OutputTarget, PoseSender
+
+#: scheme -> module (with DEFAULT_PORT and encode).
+OUTPUTS: dict[str, str] = {
+    "opentrack": "riftd.outputs.opentrack",  # OpenTrack "UDP over network" input, yaw/pitch/roll
+    "osc": "riftd.outputs.osc",  # Open Sound Control /riftd/pose t qw qx qy qz
+}
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_RATE_HZ = 60.0
+
+__all__ = [
+    "OUTPUTS",
+    "OutputTarget",
+    "PoseSender",
+    "add_output_flag",
+    "open_output",
+    "open_outputs",
+    "parse_output",
+    "report_outputs",
+]
+
+_HOST_PORT = re.compile(r"^(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:\[\]]*))(?::(?P<port>[^:]*))?$")
+
+
+def parse_output(spec: str) -> OutputTarget:
+    """``opentrack:HOST:PORT?rate=60``; HOST and PORT may be left out (``opentrack:``, ``osc::9001``)."""
+    scheme, colon, rest = spec.partition(":")
+    scheme = scheme.lower()
+    if not colon or scheme not in OUTPUTS:
+        known = ", ".join(f"{s}:HOST:PORT" for s in sorted(OUTPUTS))
+        raise UserError(f"--output {spec!r}: unknown output; known: {known}")
+    where, _, query = rest.partition("?")
+    m = _HOST_PORT.match(where)
+    if m is None:
+        raise UserError(f"--output {spec!r}: expected {scheme}:HOST:PORT (IPv6 as [ADDR]:PORT)")
+    host = m.group("v6") or m.group("host") or DEFAULT_HOST
+    module = importlib.import_module(OUTPUTS[scheme])
+    port_text = m.group("port")
+    try:
+        port = int(port_text) if port_text else int(module.DEFAULT_PORT)
+    except ValueError:
+        raise UserError(f"--output {spec!r}: port must be a number, got {port_text!r}") from None
+    if not 0 < port < 65536:
+        raise UserError(f"--output {spec!r}: port must be 1..65535, got {port}")
+    params = dict(urllib.parse.parse_qsl(query, keep_blank_values=True))
+    unknown = sorted(set(params) - {"rate"})
+    if unknown:
+        raise UserError(f"--output {spec!r}: unknown parameter {', '.join(unknown)} (it takes: rate)")
+    try:
+        rate = float(params.get("rate", DEFAULT_RATE_HZ))
+    except ValueError:
+        raise UserError(f"--output {spec!r}: rate must be a number of Hz, got {params['rate']!r}") from None
+    if not 0 < rate <= MAX_RATE_HZ:
+        raise UserError(f"--output {spec!r}: rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate:g}")
+    return OutputTarget(scheme, host, port, rate, spec, params)
+
+
+def open_output(spec: str) -> PoseSender:
+    target = parse_output(spec)
+    module = importlib.import_module(OUTPUTS[target.scheme])
+    try:
+        return PoseSender(target, module.encode)
+    except OSError as exc:  # an unresolvable host name
+        raise UserError(f"--output {spec!r}: cannot send to {target.host}:{target.port}: {exc}") from None
+
+
+def open_outputs(specs: list[str] | None) -> list[PoseSender]:
+    """Every ``--output``; if one is refused, those already opened are closed again."""
+    opened: list[PoseSender] = []
+    try:
+        for spec in specs or ():
+            opened.append(open_output(spec))
+    except BaseException:
+        for out in opened:
+            out.close()
+        raise
+    return opened
+
+
+def report_outputs(outputs: list[PoseSender], prefix: str) -> None:
+    """One line per output on stderr: what it sent and what it skipped (nothing goes uncounted)."""
+    for out in outputs:
+        st = out.stats()
+        print(
+            f"{prefix}: output {out.name}: {st['sent']} poses sent, {st['superseded']} superseded by a newer "
+            f"one, {st['errors']} send errors",
+            file=sys.stderr,
+        )
+
+
+def add_output_flag(p: Any) -> None:
+    p.add_argument(
+        "--output",
+        action="append",
+        metavar="SCHEME:HOST:PORT",
+        help="send the pose to another program, repeatable: opentrack:127.0.0.1:4242 (OpenTrack 'UDP over "
+        "network'), osc:127.0.0.1:9000 (/riftd/pose t qw qx qy qz); ?rate=HZ (default 60)",
+    )

@@ -1,0 +1,119 @@
+"""What every pose output shares: a pipeline observer that keeps only the newest pose and a thread of
+its own that sends it at a fixed rate, so a slow or absent receiver never holds up the pipeline.
+
+An output module (``riftd/outputs/<name>.py``) defines ``DEFAULT_PORT`` and ``encode(pose) -> bytes``
+(one UDP datagram); :func:`riftd.outputs.open_output` builds a :class:`PoseSender` from them.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from riftd.contracts import PoseSnapshot
+from riftd.logs import RateLimitedLog
+
+log = logging.getLogger("riftd.outputs")
+
+MAX_RATE_HZ = 1000.0
+
+
+@dataclass(frozen=True)
+class OutputTarget:
+    """A parsed ``--output`` spec: ``scheme:HOST:PORT?rate=HZ``."""
+
+    scheme: str
+    host: str
+    port: int
+    rate_hz: float
+    text: str = ""
+    params: dict[str, str] = field(default_factory=dict)
+
+
+class PoseSender:
+    """``on_pose`` (the pipeline's reader thread) only swaps in the newest pose; the sender thread wakes
+    ``rate_hz`` times a second and sends it if it is new. Poses that arrive between two sends are
+    superseded (counted), never queued. ``close`` sends the newest pose if it is still unsent, stops the
+    thread and closes the socket. Send errors (no receiver: ECONNREFUSED on loopback) are counted and
+    logged rate-limited; they never stop the output or the pipeline."""
+
+    def __init__(
+        self,
+        target: OutputTarget,
+        encode: Callable[[PoseSnapshot], bytes],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.target, self.name = target, target.text or target.scheme
+        self._encode = encode
+        self._clock = clock
+        infos = socket.getaddrinfo(target.host, target.port, type=socket.SOCK_DGRAM)
+        family, _, _, _, addr = infos[0]
+        self._addr: tuple[Any, ...] = tuple(addr)
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        self._sock.settimeout(0.5)  # a send never hangs the sender thread for long
+        self._latest: PoseSnapshot | None = None
+        self._sent_pose: PoseSnapshot | None = None
+        self._send_lock = threading.Lock()  # the sender thread and close() never send at once
+        self.received = 0
+        self.sent = 0
+        self.errors = 0
+        self._faults = RateLimitedLog(log)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"riftd-output-{target.scheme}", daemon=True)
+        self._thread.start()
+
+    # -- observer ------------------------------------------------------------------------------------
+    def on_pose(self, pose: PoseSnapshot) -> None:
+        self._latest = pose  # one reference swap: never blocks
+        self.received += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._send_newest()
+        self._sock.close()
+        log.info(
+            "output closed",
+            extra={"fields": {"output": self.name, **self.stats()}},
+        )
+
+    # -- sender thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / self.target.rate_hz
+        next_t = self._clock()
+        while not self._stop.is_set():
+            next_t += period
+            now = self._clock()
+            if next_t < now:  # fell behind (a stalled machine): skip ahead, do not burst
+                next_t = now
+            if self._stop.wait(max(0.0, next_t - now)):
+                return
+            self._send_newest()
+
+    def _send_newest(self) -> None:
+        with self._send_lock:
+            pose = self._latest
+            if pose is None or pose is self._sent_pose:
+                return
+            self._sent_pose = pose
+            try:
+                data = self._encode(pose)
+                self._sock.sendto(data, self._addr)
+                self.sent += 1
+            except (OSError, ValueError) as exc:  # no receiver yet, network down, a pose it cannot encode
+                self.errors += 1
+                self._faults("send", f"output {self.name}: send failed: {exc}")
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "received": self.received,
+            "sent": self.sent,
+            "superseded": max(0, self.received - self.sent - self.errors),
+            "errors": self.errors,
+        }
