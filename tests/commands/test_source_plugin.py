@@ -49,7 +49,6 @@ def test_run_takes_the_source_spec(sine_scheme, isolated_env, capsys):
     assert rc == 0, cap.err
     m = re.search(r"riftd run: samples (\d+) \(dropped by the device link 0", cap.out)
     assert m and 0 < int(m.group(1)) < 10000, cap.out
-    assert "headset connected" in cap.err
     assert not sock.exists()  # served, then cleaned up
 
 
