@@ -106,7 +106,7 @@ def load_frames(path: Path) -> tuple[list[dict[str, Any]], int]:
 
 
 def tracked_orientation(capture: Path, clock_offset_s: float) -> Tracked:
-    from riftd.drivers.dk2.stream import SampleStream
+    from riftd.devices import SampleStream
     from riftd.drivers.usbmon import read_capture
     from riftd.tracking.tracker import Tracker
 
