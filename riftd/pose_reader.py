@@ -16,6 +16,7 @@ import numpy as np
 
 from riftd import paths, shm
 from riftd.tracking import prediction
+from riftd.tracking.history import PoseOutOfWindow
 
 #: Copies of one slot tried before ``latest`` gives up (only a writer lapping the ring on every try).
 MAX_TRIES = 64
@@ -105,11 +106,14 @@ class PoseReader:
 
     def predict(self, t: float) -> PredictedPose | None:
         """The pose at device time ``t`` from the newest slot: constant angular velocity over the
-        horizon ``t - latest.t`` clamped to [0, 0.1] s, as the server predicts a future ``at``. For a
-        ``t`` before the newest sample this gives the newest pose (the server interpolates its history)."""
+        horizon ``t - latest.t``, as the server predicts a future ``at``; past the 0.1 s clamp it raises
+        PoseOutOfWindow, as the server does. For a ``t`` before the newest sample this gives the newest
+        pose (the server interpolates its history there)."""
         p = self.latest()
         if p is None:
             return None
+        if float(t) > p.t + prediction.MAX_HORIZON_S:  # as the server: no pose from beyond the clamp
+            raise PoseOutOfWindow(float(t), p.t, p.t, prediction.MAX_HORIZON_S)
         q = np.asarray(p.q, dtype=np.float64)
         w = np.asarray(p.angular_velocity, dtype=np.float64)
         h = float(prediction.clamp_horizon(float(t) - p.t))

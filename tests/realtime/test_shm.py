@@ -16,6 +16,7 @@ import pytest
 
 from riftd import paths, shm
 from riftd.pose_reader import PoseChannelError, PoseReader
+from riftd.tracking.history import PoseOutOfWindow
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -180,11 +181,14 @@ def test_pose_reader_predicts_as_the_server_does(tmp_path):
             assert latest is not None and latest.t == server["t"] and list(latest.q) == server["q"]
             assert latest.status == shm.STATUS_ENDED or latest.status == shm.STATUS_CONNECTED
             assert np.linalg.norm(latest.angular_velocity) > 0  # the capture moves: a real test of h
-            for h in (0.0, 0.004, 0.02, 0.1, 0.5):  # 0.5: clamped to 0.1 s by both
+            for h in (0.0, 0.004, 0.02, 0.1):
                 mine, theirs = r.predict(latest.t + h), pipeline.pose(at=latest.t + h)
                 np.testing.assert_allclose(mine.q, theirs["q"], rtol=0, atol=1e-12)
                 assert mine.t == pytest.approx(theirs["t"], abs=1e-12)
                 assert mine.predicted == theirs["predicted"]
+            for ask in (r.predict, lambda t: pipeline.pose(at=t)):  # beyond the clamp: both refuse
+                with pytest.raises(PoseOutOfWindow):
+                    ask(latest.t + 0.5)
     finally:
         pipeline.stop()
         pipeline.join(30)
