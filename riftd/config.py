@@ -142,6 +142,13 @@ def gaze(v: Any) -> list[float]:
     return [number(-60.0, 60.0)(x) for x in v]
 
 
+def accel_range_g(v: Any) -> int:
+    """The MPU-6500's accelerometer full scales (docs/dk2-protocol.md §3.4)."""
+    if isinstance(v, bool) or not isinstance(v, int) or v not in (2, 4, 8, 16):
+        raise ValueError(f"expected 2, 4, 8 or 16 (g), got {_type_name(v)} {v!r}")
+    return v
+
+
 SCHEMA: dict[str, dict[str, Key]] = {
     "tracking": {
         "mode": Key(choice("6d", "9d")),
@@ -188,6 +195,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "display": {
         "output": Key(string),
+    },
+    "hmd": {
+        "accel_range_g": Key(accel_range_g),
     },
 }
 

@@ -198,7 +198,7 @@ class FakeHidDevice:
             self._stream_id = 1  # FW: report 8 switches the IN stream to the DK1 format
         elif rid == 17:
             self._stream_id = b[3] if len(b) > 3 else 11
-        if rid in (2, 13, 12, 17) and len(b) >= codec.FEATURE_SIZES[rid]:
+        if rid in (2, 4, 13, 12, 17) and len(b) >= codec.FEATURE_SIZES[rid]:
             self.features[rid] = b[: codec.FEATURE_SIZES[rid]]
         return len(b)
 

@@ -98,6 +98,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         backoff_s: Sequence[float] = BACKOFF_S,
         max_batch: int = 256,
         stream_log: Callable[[str, str], None] | None = None,
+        accel_range_g: int | None = None,
     ):
         self._path = path.encode() if isinstance(path, str) else path
         self._serial = serial
@@ -132,6 +133,10 @@ class Dk2Link(StreamSourceState, SensorSource):
         #: sent), outside the I/O lock; e.g. to restore Display settings a power cycle reset.
         #: Exceptions are logged, not raised.
         self.on_connect: list[Callable[[Dk2Link], None]] = []
+        #: Accelerometer full scale (g) to SET in the Range report at every open and reconnect (None: keep
+        #: the headset's); the Range as first found is SET back at close.
+        self.accel_range_g = accel_range_g
+        self._range_found: bytes | None = None
 
     # -- opening ------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -199,6 +204,7 @@ class Dk2Link(StreamSourceState, SensorSource):
                 answers = self._read_features()
                 info = device_info_from_features(answers, info)
                 self._ensure_config(info)
+                self._ensure_range(info, answers)
                 self._send_keepalive()
         except (OSError, SensorError) as exc:
             with self._io:
@@ -266,6 +272,44 @@ class Dk2Link(StreamSourceState, SensorSource):
         )
         self.set_feature(codec.encode_report(new))
         info.config = new
+
+    def _ensure_range(self, info: DeviceInfo, answers: list[bytes]) -> None:
+        """SET the wanted accelerometer range and read it back; remember the Range as first found."""
+        want, rng = self.accel_range_g, info.range
+        if want is None or rng is None:
+            return
+        if self._range_found is None:
+            self._range_found = next((a for a in answers if a[:1] == bytes((codec.Range.REPORT_ID,))), None)
+        if rng.accel_range_g == want:
+            return
+        self.set_feature(codec.encode_report(dataclasses.replace(rng, accel_range_g=want)))
+        back = self._try_get(codec.Range.REPORT_ID)
+        try:
+            got = codec.decode_as(codec.Range, back) if back else None
+        except codec.MalformedReport:
+            got = None
+        if got is None or got.accel_range_g != want:
+            log.warning(
+                "DK2 Range: asked for +-%d g, the headset reports %s",
+                want,
+                f"+-{got.accel_range_g} g" if got else "nothing readable",
+            )
+        else:
+            log.info("DK2 accelerometer range +-%d g -> +-%d g", rng.accel_range_g, want)
+        if got is not None:
+            info.range = got  # what the headset says it uses (the tracker's clip level comes from it)
+
+    def _restore_range(self) -> None:
+        found, self._range_found = self._range_found, None
+        if found is None or self._dev is None:
+            return
+        try:
+            now = self.get_feature(codec.Range.REPORT_ID)
+            if now[: len(found)] != found:
+                self.set_feature(found)
+                log.info("DK2 Range report restored")
+        except (SensorError, OSError) as exc:
+            log.warning("could not restore the DK2 Range report 4: %s", exc)
 
     # -- feature transfers --------------------------------------------------------------------------
     def latency_tester(self) -> LatencyTester:
@@ -421,6 +465,7 @@ class Dk2Link(StreamSourceState, SensorSource):
     # -- SensorSource properties ------------------------------------------------------------------------
     def close(self) -> None:
         with self._io:
+            self._restore_range()
             if self._dev is not None:
                 self._close_handle(self._dev)
             self._dev = None

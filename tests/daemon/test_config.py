@@ -21,6 +21,7 @@ def test_defaults_hold_every_key(config):
         for key in keys:
             config[f"{section}.{key}"]
     assert config["render.fps"] == 75 and config["tracking.mode"] in ("6d", "9d")
+    assert config["hmd.accel_range_g"] == 8  # wider than the DK2's power-on 4 g: fast translation clips less
 
 
 @pytest.mark.parametrize(
@@ -36,6 +37,8 @@ def test_defaults_hold_every_key(config):
         ("[render]\ntiers = [30.0, 20.0]\n", "render.tiers", "ascending", 2),
         ("[server]\nmax_clients = 4\n", "server.max_clients", "out of range", 2),
         ("render = 3\n", "render", "expected a table", None),
+        ("[hmd]\naccel_range_g = 3\n", "hmd.accel_range_g", "expected 2, 4, 8 or 16", 2),
+        ("[hmd]\naccel_range_g = 8.0\n", "hmd.accel_range_g", "expected 2, 4, 8 or 16", 2),
     ],
 )
 def test_bad_files_are_refused_with_file_key_and_reason(tmp_path, monkeypatch, text, key, reason, line):

@@ -236,3 +236,28 @@ def test_fake_device_serves_a_capture_like_replay_does(repo_root):
     for k in ("t_device_s", "sample_count", "accel", "gyro", "mag", "temperature_c"):
         np.testing.assert_array_equal(live[k], rep[k])
     assert link.device.serial == src.device.serial
+
+
+def test_accel_range_is_set_read_back_and_restored_at_close(synth12):
+    clk = FakeClock(T0)
+    dev = FakeHidDevice([r.tobytes() for r in synth12.report_bytes], synth12.features, clock=clk)
+    link = Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep, accel_range_g=8)
+    found = dev.features[4]
+    assert codec.decode_report(found).accel_range_g == 4  # the DK2's power-on range
+    link.open()
+    assert codec.decode_report(dev.features[4]).accel_range_g == 8  # sent...
+    assert link.device.range.accel_range_g == 8  # ... and read back into the device info
+    assert dev.gets.count(4) == 2
+    rng = codec.decode_report(dev.features[4])
+    assert (rng.gyro_range_dps, rng.mag_range_mgauss) == (2000, 4000)  # the other ranges kept
+    link.close()
+    assert dev.features[4] == found  # restored at exit, like the Display report
+
+
+def test_accel_range_already_right_sends_nothing(synth12):
+    clk = FakeClock(T0)
+    dev = FakeHidDevice([r.tobytes() for r in synth12.report_bytes], synth12.features, clock=clk)
+    link = Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep, accel_range_g=4)
+    link.open()
+    link.close()
+    assert not [b for b in dev.sets if b[0] == 4]
