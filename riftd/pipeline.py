@@ -56,6 +56,7 @@ log = logging.getLogger("riftd.pipeline")
 
 #: Seconds between attempts to open a live headset that was not there at start.
 LIVE_OPEN_RETRY_S = 1.0
+STARTING = "starting"  # pipeline state while the renderer starts (the source is already connected)
 
 
 def default_tracker_factory(config: Config, device: Any) -> Tracker:
@@ -693,10 +694,31 @@ class Pipeline:
         return pose_json(p.t, p.q, p.angular_velocity, p.predicted)
 
     def state(self) -> str:
+        """The source's link state, ``ended`` once a finite source is done, and ``starting`` while the
+        source is connected but the renderer is still starting (samples and poses already flow in real
+        time; ``state_reason`` in ``status`` says so)."""
         if self._done.is_set() and self.source.capabilities.finite:
             return LinkState.ENDED.value
         st = self.source.state
-        return st.value if hasattr(st, "value") else str(st)
+        value = st.value if hasattr(st, "value") else str(st)
+        if value == LinkState.CONNECTED.value and self._renderer_starting():
+            return STARTING
+        return value
+
+    def _renderer_starting(self) -> bool:
+        return (
+            self.started_wall is not None
+            and self._renderer_factory is not None
+            and not self._renderer_ready.is_set()
+            and not self._done.is_set()
+        )
+
+    def state_reason(self) -> str | None:
+        """Why the state is what it is, where that is not obvious (``starting``), else None."""
+        if self.state() != STARTING:
+            return None
+        flowing = "samples and poses are served meanwhile" if self.realtime else "samples wait for it"
+        return f"the renderer is starting (GL context, shaders); {flowing}"
 
     @property
     def skipped_frames(self) -> int:
@@ -720,6 +742,7 @@ class Pipeline:
         return {
             "source": self.source.kind,
             "state": self.state(),
+            "state_reason": self.state_reason(),
             "device": device,
             "uptime_s": 0.0 if self.started_wall is None else time.monotonic() - self.started_wall,
             "samples": self.accounting.fed,

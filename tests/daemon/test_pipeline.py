@@ -198,3 +198,44 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
     after = [r.t for r in recs[recs.index(rec) :]]
     assert len(after) > 10 and np.allclose(np.diff(after), 1 / 75)
     assert p.skipped_frames == 0  # speed 0 renders every slot
+
+
+def test_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhile(fakes, config):
+    import threading
+    import time
+
+    from riftd.pipeline import STARTING
+
+    gate = threading.Event()
+
+    def slow_renderer(cfg):  # a renderer whose start (GL context, shaders) takes as long as the test says
+        assert gate.wait(30), "test never released the renderer"
+        return fakes["renderer"](cfg)
+
+    src = fakes["source"](seconds=30.0, speed=1.0)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=slow_renderer,
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
+    p.start()
+    try:
+        deadline = time.monotonic() + 30
+        while p.status()["samples"] == 0 or p.pose_snapshot is None:  # bounded wait (hang guard)
+            assert time.monotonic() < deadline, "no samples while the renderer starts"
+            time.sleep(0.01)
+        st = p.status()
+        assert st["state"] == STARTING and "renderer is starting" in st["state_reason"]
+        assert p.pose(None) is not None and p.frames == 0
+        gate.set()
+        while p.frames == 0:
+            assert time.monotonic() < deadline, "no frame after the renderer started"
+            time.sleep(0.01)
+        st = p.status()
+        assert st["state"] == "connected" and st["state_reason"] is None
+    finally:
+        gate.set()
+        p.stop()
+        assert p.join(10)
