@@ -5,7 +5,7 @@ Each benchmark is a module in ``riftd.bench`` exposing ``add_parser(subparsers)`
 
 import importlib
 
-BENCHES = ("ingest", "fusion", "rays", "render", "serve", "latency", "shm", "governor", "bvh")
+BENCHES = ("ingest", "fusion", "rays", "render", "serve", "latency", "shm", "governor", "bvh", "chaos")
 
 
 def add_parser(sub):
