@@ -104,6 +104,8 @@ def parse_toml(text: str, source: str | None, error: ErrorFactory = TomlError) -
     except tomllib.TOMLDecodeError as exc:
         m = re.search(r"line (\d+)", str(exc))
         raise error(source, int(m.group(1)) if m else 0, "", f"TOML syntax error: {exc}") from None
+    except RecursionError:  # tomllib recurses per nesting level: arrays thousands deep
+        raise error(source, 0, "", "TOML nested too deeply") from None
 
 
 def read_toml(path: str | Path, error: ErrorFactory = TomlError) -> tuple[dict[str, Any], str]:
@@ -171,7 +173,7 @@ def check_tables(
                 continue
             try:
                 out[key] = leaf(sub)(item)
-            except ValueError as exc:
+            except (ValueError, OverflowError) as exc:  # OverflowError: a 400-digit integer as a float
                 raise fail(here, str(exc)) from None
         if required:
             for key in spec:

@@ -64,6 +64,8 @@ def number(lo: float, hi: float, integer: bool = False) -> Callable[[Any], float
             raise ValueError(f"expected a {'integer' if integer else 'number'}, got {_type_name(v)} {v!r}")
         if integer and not isinstance(v, int):
             raise ValueError(f"expected an integer, got {v!r}")
+        if isinstance(v, int) and abs(v) > 2**64:  # no setting is that large; float(v) could overflow
+            raise ValueError(f"a {len(str(abs(v)))}-digit number is out of range [{lo}, {hi}]")
         if not math.isfinite(v) or not lo <= v <= hi:
             raise ValueError(f"{v!r} is out of range [{lo}, {hi}]")
         return int(v) if integer else float(v)

@@ -71,7 +71,10 @@ def _load_scene(name: str) -> Any:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ValueError(f"scene file {path}: not UTF-8 (byte {exc.start}: {exc.reason})") from None
-    return parse_scene(text, path)
+    try:
+        return parse_scene(text, path)
+    except OverflowError as exc:  # a number of hundreds of digits where a float belongs
+        raise ValueError(f"scene file {path}: a number is out of range ({exc})") from None
 
 
 class RaycastRenderer:

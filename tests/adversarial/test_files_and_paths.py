@@ -221,3 +221,48 @@ def test_config_set_scene_fifo_does_not_block_the_api(served, raw, tmp_path):
     err = c.request("config.set", {"render.scene": str(fifo)})["error"]
     assert err["code"] == -32602 and "FIFO" in err["message"]
     assert c.request("version")["result"]["protocol"] == 1
+
+
+# ----------------------------------------------------------------------------- configs and scenes
+
+
+def _toml_cases(tmp_path: Path) -> dict[str, Path]:
+    cases = {
+        "config-400-digits": "[render]\nfps = 1" + "0" * 400 + "\n",
+        "config-deep": "[render]\ngaze = " + "[" * 3000 + "]" * 3000 + "\n",
+        "config-not-utf8": "\udcff[render]\n",
+    }
+    out = {}
+    for name, text in cases.items():
+        p = tmp_path / f"{name}.toml"
+        p.write_bytes(text.encode("utf-8", "surrogateescape"))
+        out[name] = p
+    return out
+
+
+@pytest.mark.parametrize("case", ["config-400-digits", "config-deep", "config-not-utf8"])
+def test_hostile_config_files_get_a_named_error(tmp_path, case):
+    from riftd.config import Config, ConfigError
+
+    path = _toml_cases(tmp_path)[case]
+    with pytest.raises(ConfigError) as info:
+        Config.load(path, user_file=Path("/nonexistent/riftd.toml"))
+    assert path.name in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[[spheres]]\ncenter = [0, 1" + "0" * 400 + ", -3]\nradius = 1\n",
+        'name = "x"\n[[spheres]]\ncenter = ' + "[" * 3000 + "]" * 3000 + "\n",
+    ],
+    ids=["scene-400-digits", "scene-deep"],
+)
+def test_hostile_scene_files_get_a_named_error(tmp_path, text):
+    from riftd.config import ConfigError
+
+    path = tmp_path / "hostile.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        RaycastRenderer.check_scene(str(path))
+    assert "hostile.toml" in str(info.value)
