@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from riftd.pipeline import Pipeline, frames_expected
 
@@ -143,8 +144,6 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
 def test_a_change_before_any_frame_and_a_rejected_one(fakes, config):
     p = Pipeline(fakes["source"](seconds=0.3), config, tracker_factory=lambda c, d: fakes["tracker"]())
     early = p.change_config({"render.chroma": "off"})
-    import pytest
-
     from riftd.config import ConfigError
 
     with pytest.raises(ConfigError, match=r"render\.chroma"):
@@ -198,3 +197,40 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
     after = [r.t for r in recs[recs.index(rec) :]]
     assert len(after) > 10 and np.allclose(np.diff(after), 1 / 75)
     assert p.skipped_frames == 0  # speed 0 renders every slot
+
+
+def test_slot_clock_changes_rate_at_a_slot_and_does_not_drift():
+    from riftd.frame_slots import SlotClock
+
+    c = SlotClock()
+    c.start(100.0, 0, 75)
+    assert c.time(1_000_000, 75) == 100.0 + 1_000_000 / 75  # from the base, not summed periods
+    assert c.time(10, 75) == 100.0 + 10 / 75
+    # slot 10 keeps its place (its interval was scheduled at 75 Hz); 30 Hz from there on
+    assert c.time(10, 30) == 100.0 + 10 / 75
+    assert c.time(13, 30) == pytest.approx(100.0 + 10 / 75 + 3 / 30, abs=1e-12)
+    c.reset()
+    assert not c.started
+    with pytest.raises(RuntimeError):
+        c.time(0, 75)
+
+
+def _latch(i):
+    from riftd.frame_slots import Latch
+
+    return Latch(i, float(i), np.array([1.0, 0, 0, 0]), 0.0, 0.0, 0, 0.0, 0.0, None, 0)
+
+
+def test_latch_queue_catch_up_overflow_and_end():
+    from riftd.frame_slots import LatchQueue
+
+    overflows = []
+    q = LatchQueue(on_overflow=lambda: overflows.append(1), max_pending=3)
+    for i in range(5):
+        q.put(_latch(i))
+    assert q.dropped == 2 and len(overflows) == 2  # the two oldest went, counted
+    assert q.take(catch_up=False, interrupt=lambda: False).index == 2
+    assert q.take(catch_up=True, interrupt=lambda: False).index == 4 and q.skipped == 1
+    assert q.take(catch_up=False, interrupt=lambda: True, timeout=0.01) is None  # e.g. a snapshot to serve
+    q.close()
+    assert q.take(catch_up=False, interrupt=lambda: False) is None and q.drained()
