@@ -82,7 +82,7 @@ class _TimedWriter:
 def run(args: Any) -> int:
     from riftd import paths, shm
     from riftd.config import Config
-    from riftd.drivers.replay import ReplaySource
+    from riftd.devices import ReplaySource
     from riftd.errors import UserError
     from riftd.pipeline import Pipeline
     from riftd.service import renderer_factory

@@ -2,7 +2,7 @@
 
 A rig at (yaw, pitch, roll) degrees is q = Ry(yaw) Rx(pitch) Rz(roll): the turntable (yaw, about +Y)
 carries the pitch gimbal (about +X), which carries the roll stage (about +Z, the view axis), the same
-order ``riftd.drivers.synth`` uses for head motion. A fixed rotation given as (roll, pitch, yaw) is built
+order ``riftd.drivers.dk2.synth`` uses for head motion. A fixed rotation given as (roll, pitch, yaw) is built
 in the same order. The quaternion algebra is ``riftd.tracking.quat``'s.
 """
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from riftd.drivers.dk2.codec import Display, decode_as
 from riftd.drivers.dk2.fake import FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.replay import ReplaySource
+from riftd.drivers.dk2.replay import ReplaySource
 
 from riftd import paths
 from riftd.latency_sim import FakeHeadset, HidFeatures
