@@ -96,3 +96,30 @@ def test_an_irregular_sample_inside_a_clipped_run_abandons_the_rebuild_and_stays
     trk = Tracker("6d")
     q = trk.process(s)
     assert np.all(np.isfinite(q)) and trk.counters["accel_rebuild_abandoned"] >= 1
+
+
+def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_does_not(broad_dir):
+    """BROAD trial 30 (hand-held, moved about a magnet) has sustained centripetal peaks past 2 g: riftd
+    with the range known stays within 0.1 deg of its unclipped inclination; withholding the clipped
+    samples' accelerometer (the naive guard) is several times worse."""
+    pytest.importorskip("h5py")
+    from riftd.bench import fusion as bf
+    from riftd.tracking import evaluation as ev
+    from riftd.tracking import quat
+
+    trial = ev.load_broad(broad_dir / "30_disturbed_stationary_magnet_C.hdf5")
+    gyr, acc, mag, t = bf._broad_inputs(trial, None)
+    lim = 2 * G
+    clipped = np.clip(acc, -lim, lim)
+    assert np.count_nonzero(saturation.clipped_axes(clipped, lim).any(axis=1)) > 1000
+
+    def incl(est, a):
+        q, _ = bf._timed(est, gyr.copy(), a.copy(), mag.copy(), t.copy(), trial.rate_hz)
+        err = ev.broad_errors(quat.mul(q, ev.Q_HEAD_FROM_SENSOR), trial.q_ref, trial.movement, True)
+        return err["inclination"]
+
+    riftd, naive = bf.saturation_estimators(2, with_peers=False)[0], bf.saturation_estimators(2, False)[3]
+    assert riftd.name == "riftd 6D" and naive.name == "vqf 6D, clipped skipped"
+    ok = incl(riftd, clipped)
+    assert ok <= incl(riftd, acc) + 0.1
+    assert incl(naive, clipped) > 3 * ok
