@@ -124,3 +124,39 @@ def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path,
 def test_user_errors_exit_2_with_a_message(argv, msg, capsys):
     rc, _, err = _dump(capsys, *argv)
     assert rc == 2 and msg in err
+
+
+def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted(messy, capsys, tmp_path):
+    """The messy capture rewritten twice, once as is and once with a DK1-format report (id 1, 62 bytes,
+    no new sample) and a truncated DK2 report in the middle: every dumped sample row is the same."""
+    from riftd.drivers.dk2.codec import Dk1Report, encode_report
+    from riftd.drivers.usbmon import CaptureWriter, read_capture
+
+    cap = read_capture(messy[0])
+    ins = [(int(t), cap.in_payload(i)) for i, t in enumerate(cap.in_t_ns)]
+    k = len(ins) // 2
+    stray = encode_report(Dk1Report(num_samples=1, timestamp_ms=123))
+    truncated = ins[k][1][:20]
+    paths = []
+    for name, rows in (
+        ("clean", ins),
+        ("stray", [*ins[:k], (ins[k][0], stray), *ins[k : k + 7], (ins[k + 7][0], truncated), *ins[k + 7 :]]),
+    ):
+        paths.append(tmp_path / f"{name}.pcapng")
+        with CaptureWriter(paths[-1]) as w:
+            for t, data in rows:
+                w.write_in(t_ns=t, data=data)
+    dumps = [_dump(capsys, p, "--format", "csv")[1] for p in paths]
+    assert dumps[0] == dumps[1] and len(dumps[0].splitlines()) > 5000
+    a, b = (json.loads(_dump(capsys, p, "--summary", "--json")[1]) for p in paths)
+    assert b["foreign_format_reports"] == 1 and b["malformed_reports"] == a["malformed_reports"] + 1
+    for key in (
+        "reports",
+        "samples",
+        "dropped_samples",
+        "averaged_samples",
+        "duplicates",
+        "gaps",
+        "out_of_order",
+    ):
+        assert a[key] == b[key], key
