@@ -371,6 +371,7 @@ def _tracking(
     out["world_alignment_rpy_deg"] = [float(v) for v in rpy_from_quat(a)]
     q_model = quat.mul(_yaw_quat(w * tau), quat.mul(quat.mul(a, q_rig), b))
     err = np.degrees(quat.angle_between(q_model, q_trk_shift))
+    out["_series"] = {"t": grid[::10] - grid[0], "err": err[::10], "ypr": rig_ypr[::10], "t0": float(grid[0])}
     out["orientation_rmse_deg"] = float(np.sqrt(np.mean(err**2)))
     out["orientation_max_deg"] = float(np.max(err))
     e_q = quat.mul(quat.conj(q_model), q_trk_shift)
@@ -385,6 +386,7 @@ def _tracking(
             "name": seg.get("name"),
             "kind": seg.get("kind"),
             "seconds": float(s1 - s0),
+            "t_start_s": float(s0 - grid[0]),  # from the start of the compared span
             "rmse_deg": None,
             "max_deg": None,
         }

@@ -9,6 +9,7 @@ file:line:key errors and checked against the rig's limits before anything moves.
     axes = { yaw = "X", pitch = "Y", roll = "Z" }
     signs = { yaw = 1, pitch = 1, roll = 1 }
     poll_hz = 20
+    start = "zero"             # "zero": where the rig stands is 0; "keep": its work origin; "home": $H first
     [latency]
     trigger = "motion"          # "motion": the patch turns white when |rate| crosses threshold_dps; "timer"
     threshold_dps = 60
@@ -79,6 +80,7 @@ class Profile:
     poll_hz: float
     accel_dps2: float | None
     latency: dict[str, Any]
+    start: str = "zero"  # before the first step: zero the rig where it is, keep its origin, or home it
 
     @property
     def duration_s(self) -> float:
@@ -148,7 +150,7 @@ def load_profile(path: str | Path) -> Profile:
     lat = doc.get("latency", {})
     for sec, table, known in (
         ("profile", prof, {"name", "accel_dps2", "description"}),
-        ("rig", rig, {"range_deg", "axes", "signs", "poll_hz"}),
+        ("rig", rig, {"range_deg", "axes", "signs", "poll_hz", "start"}),
         ("latency", lat, {"trigger", "threshold_dps", "period_s", "white_frames"}),
     ):
         for k in table:
@@ -186,6 +188,11 @@ def load_profile(path: str | Path) -> Profile:
         poll_hz = _num(rig.get("poll_hz", 20), "rig.poll_hz", 10, 200)
     except ValueError as exc:
         raise err("rig", "rig.poll_hz", str(exc).split(": ", 1)[1]) from None
+    start = rig.get("start", "zero")
+    if start not in ("zero", "keep", "home"):
+        raise err(
+            "rig", "rig.start", f"must be 'zero' (current position is 0), 'keep' or 'home', got {start!r}"
+        )
     latency = {
         "trigger": lat.get("trigger", "motion"),
         "threshold_dps": lat.get("threshold_dps", 60.0),
@@ -240,6 +247,7 @@ def load_profile(path: str | Path) -> Profile:
         accel,
         latency,
     )
+    profile.start = start
     _check_range(profile)
     return profile
 

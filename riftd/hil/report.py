@@ -58,6 +58,7 @@ def _quat(v: Any) -> str:
 def write_report(run_dir: Path) -> dict[str, Any]:
     rep = analyse(run_dir)
     samples = rep.pop("_latency_samples", [])
+    series = rep.pop("_series", None)
     (run_dir / "report.json").write_text(json.dumps(_json_safe(rep), indent=1))
     md = [f"# HIL report: {rep.get('profile')}", "", f"Outcome: {rep['outcome'].get('reason')}", ""]
     md += [f"- {line}" for line in summary_lines(rep)]
@@ -76,14 +77,19 @@ def write_report(run_dir: Path) -> dict[str, Any]:
         )
     if rep["notes"]:
         md += ["", "Notes:"] + [f"- {n}" for n in rep["notes"]]
-    plots = _plots(run_dir, samples)
+    plots = _plots(run_dir, samples, series, rep["segments"])
     if plots:
         md += [""] + [f"![{p}]({p})" for p in plots]
     (run_dir / "report.md").write_text("\n".join(md) + "\n")
     return rep
 
 
-def _plots(run_dir: Path, samples: list[dict[str, Any]]) -> list[str]:
+def _plots(
+    run_dir: Path,
+    samples: list[dict[str, Any]],
+    series: dict[str, Any] | None,
+    segments: list[dict[str, Any]],
+) -> list[str]:
     try:
         import matplotlib
 
@@ -91,10 +97,27 @@ def _plots(run_dir: Path, samples: list[dict[str, Any]]) -> list[str]:
         import matplotlib.pyplot as plt
     except ImportError:
         return []  # plots need the bench extra; the numbers do not
+    names = []
+    if series is not None:
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
+        for i, label in enumerate(("yaw", "pitch", "roll")):
+            ax1.plot(series["t"], series["ypr"][:, i], lw=0.8, label=label)
+        ax1.set_ylabel("rig (deg)")
+        ax1.legend(loc="upper right", fontsize=7)
+        ax2.plot(series["t"], series["err"], lw=0.8, color="k")
+        ax2.set_ylabel("error after fit (deg)")
+        ax2.set_xlabel("time (s)")
+        for seg in segments:
+            for ax in (ax1, ax2):
+                ax.axvline(seg.get("t_start_s", 0.0), color="0.85", lw=0.5)
+        fig.tight_layout()
+        fig.savefig(run_dir / "orientation-error.png", dpi=100)
+        plt.close(fig)
+        names.append("orientation-error.png")
     pd = [s["photodiode_ms"] for s in samples if math.isfinite(s["photodiode_ms"])]
     fid = [s["frameid_ms"] for s in samples if math.isfinite(s["frameid_ms"])]
     if not pd and not fid:
-        return []
+        return names
     fig, ax = plt.subplots(figsize=(6, 3.2))
     if pd:
         ax.hist(pd, bins=30, alpha=0.7, label="photodiode")
@@ -106,4 +129,4 @@ def _plots(run_dir: Path, samples: list[dict[str, Any]]) -> list[str]:
     fig.tight_layout()
     fig.savefig(run_dir / "latency-histogram.png", dpi=100)
     plt.close(fig)
-    return ["latency-histogram.png"]
+    return [*names, "latency-histogram.png"]

@@ -115,7 +115,10 @@ def run_hil(opts: HilOptions) -> RunOutcome:
         check_against_rig(prof, rig.limits(), getattr(rig, "travel_deg", None))
         rec.meta["rig_dialect"] = rig.dialect
         rec.meta["rig_settings"] = getattr(rig, "settings", {})
-        rig.zero()
+        if prof.start == "home":
+            rig.home()
+        if prof.start in ("zero", "home"):
+            rig.zero()
         link, dev_clock, panel = _open_headset(opts, rig)
         from riftd.drivers.usbmon import CaptureWriter
 

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.fake import FakeHidDevice
 from riftd.drivers.rig import RigStatus
 from riftd.drivers.synth import pack_tracker_reports
@@ -50,7 +51,11 @@ class SimHeadset(FakeHidDevice):
         panel: Any = None,
         **kw: Any,
     ):
-        super().__init__(reports=(), enforce_keepalive=False, **kw)
+        feats = codec.default_feature_reports()
+        feats[10] = codec.encode_report(codec.Serial(serial="SIMHIL000001"))
+        feats[19] = codec.encode_report(codec.Uuid(uuid="SIMHIL00000000000001"))
+        kw.setdefault("serial", "SIMHIL00000000000001")
+        super().__init__(reports=(), features=feats, enforce_keepalive=False, **kw)
         self.q_mount = quat_from_rpy(*mount_rpy_deg)
         self.delay_s = float(delay_s)
         self.gyro_noise, self.accel_noise = float(gyro_noise_rad_s), float(accel_noise_m_s2)
