@@ -149,6 +149,7 @@ class GrblRig:
         self._poller: threading.Thread | None = None
         self._closing = False
         self._inches = False
+        self._stopping = False  # our own feed hold is in progress: a Hold state is expected
 
     # ---- reader thread ------------------------------------------------------------------------
     def _on_failure(self, why: str) -> None:
@@ -211,8 +212,16 @@ class GrblRig:
         status = RigStatus(time.monotonic(), self.axis_map.from_axes(axes), state)
         self._status = status
         self.counters.status_reports += 1
-        if st["state"] == "Alarm" and self._failure is None and self._poller is not None:
-            self._failure = RigAlarm("rig is in the Alarm state")  # during a run (connect checks its own)
+        if self._failure is None and self._poller is not None and not self._stopping:
+            # during a run (connect checks its own): states that mean the controller stopped on its own
+            if st["state"] == "Alarm":
+                self._failure = RigAlarm("rig is in the Alarm state")
+            elif st["state"] == "Door":
+                self._failure = RigAlarm(f"rig safety door opened ({state})")
+            elif st["state"] == "Hold":
+                self._failure = RigAlarm(f"rig went into a feed hold riftd did not send ({state})")
+            elif st["state"] in ("Sleep", "Check"):
+                self._failure = RigAlarm(f"rig left normal operation ({state})")
         for fn in list(self._listeners):
             fn(status)
 
@@ -469,6 +478,7 @@ class GrblRig:
         """Feed hold, wait (<= 1 s) for the halt, then soft reset: Grbl forgets everything queued."""
         if self._link._port is None:
             return "rig port already closed"
+        self._stopping = True
         try:
             self._link.write(FEED_HOLD)
             deadline = time.monotonic() + 1.0

@@ -231,3 +231,19 @@ def test_against_a_scripted_board():
     finally:
         rig.close()
         dev.close()
+
+
+def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim):
+    sim = grbl_sim()
+    rig = open_rig(f"grbl:{sim.path}")
+    try:
+        rig.connect()
+        rig.move_to((80.0, 0.0, 0.0), 60.0)
+        time.sleep(0.1)
+        with sim.lock:
+            sim.state = "Door:1"  # the safety door switch opened
+            sim.hold = True
+        with pytest.raises(RigAlarm, match=r"safety door opened \(Door:1\)"):
+            rig.wait_idle(5.0)
+    finally:
+        rig.close()
