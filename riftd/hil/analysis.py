@@ -41,6 +41,13 @@ FIT_STRIDE = 10
 BURST_S = 0.01  # fit on every 10th grid sample (100 Hz): plenty for three rotation parameters each
 
 
+def offline_clock() -> ClockEstimator:
+    """The drift-tracking estimator set up for a whole recorded run: one line over all of it (a window
+    as long as any run, instead of the live default's last 20 s, which would extrapolate the early part
+    of a long run from the end's fit)."""
+    return ClockEstimator(window_s=3600.0, max_bins=16384)
+
+
 class AnalysisError(ValueError):
     """A run folder that cannot give a report (missing or unreadable file): says which and why."""
 
@@ -121,7 +128,7 @@ def tracked_orientation(capture: Path, clock_offset_s: float) -> Tracked:
     batch = SampleStream().feed_array(cap.in_data(), cap.in_t_host_s - clock_offset_s)
     if not len(batch.samples):
         raise AnalysisError(f"{capture}: no IMU samples decoded")
-    est = ClockEstimator()
+    est = offline_clock()
     est.update(batch.reports["t_device_s"], batch.reports["t_host_s"])
     s = batch.samples
     q = Tracker("6d").process(s)
@@ -423,7 +430,7 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
     if probe_path.exists():
         try:
             z = np.load(probe_path)
-            pest = ClockEstimator()
+            pest = offline_clock()
             pest.update(z["block_t_probe"], z["block_t_host"])
             t_probe_host = np.asarray(pest.to_host(z["t_probe_s"]), float)
             edges, thr = probe_edges(t_probe_host, z["level"].astype(float))
@@ -435,24 +442,29 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
             }
         except (OSError, KeyError, ValueError) as exc:
             out["notes"].append(f"{probe_path}: unreadable: {exc}")
-    # flashes too close to the end of either stream cannot be matched: left out and counted
-    t_end = float(tr.t_host[-1]) - 0.2
+    # flashes outside the span both streams cover cannot be matched: left out and counted
+    t_begin, t_end = float(tr.t_host[0]), float(tr.t_host[-1]) - 0.2
     if probe_path.exists() and "probe" in out:
+        t_begin = max(t_begin, float(np.min(t_probe_host)))
         t_end = min(t_end, float(np.max(t_probe_host)) - 0.2)
-    late = [f for f in onsets if float(f["t_present"]) > t_end]
-    onsets = [f for f in onsets if float(f["t_present"]) <= t_end]
+    late = [f for f in onsets if not t_begin <= float(f["t_present"]) <= t_end]
+    onsets = [f for f in onsets if t_begin <= float(f["t_present"]) <= t_end]
     per_frame = []
     used_edge = -1
-    for f in sorted(onsets, key=lambda f: float(f["t_present"])):
+    onsets.sort(key=lambda f: float(f["t_present"]))
+    for n, f in enumerate(onsets):
         t_p, t_s_dev = float(f["t_present"]), float(f["t_sample_device"])
         t_s_host = float(tr.clock.to_host(t_s_dev))
         j = np.flatnonzero(
             (v_fid == (int(f["frame_id"]) & 0xFF)) & (v_t_host >= t_p - 0.002) & (v_t_host < t_p + 0.5)
         )
         lat_fid = float(v_t_dev[j[0]] - t_s_dev) if j.size else math.nan
-        k = max(int(np.searchsorted(edges, t_p)), used_edge + 1)  # each edge belongs to one flash
+        # a flash's edge comes after it was presented and before the next flash was: a flash whose edge
+        # is missing must not take the next one's (that would shift every later match by a flash)
+        t_next = float(onsets[n + 1]["t_present"]) if n + 1 < len(onsets) else math.inf
+        k = max(int(np.searchsorted(edges, t_p)), used_edge + 1)
         lat_pd = math.nan
-        if k < edges.size and edges[k] - t_p < 0.2:
+        if k < edges.size and edges[k] < min(t_p + 0.2, t_next):
             lat_pd, used_edge = float(edges[k] - t_s_host), k
         fid_lat.append(lat_fid)
         pd_lat.append(lat_pd)
@@ -463,7 +475,7 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
     lm["frameid"] = percentiles_ms(np.array(fid_lat))
     lm["photodiode_minus_frameid"] = percentiles_ms(np.array(diffs))
     lm["frames"] = len(onsets)
-    lm["left_out_at_end"] = len(late)
+    lm["left_out"] = len(late)  # presented before one stream began or after it ended
     lm["matched_photodiode"] = int(np.count_nonzero(np.isfinite(pd_lat)))
     lm["matched_frameid"] = int(np.count_nonzero(np.isfinite(fid_lat)))
     out["_latency_samples"] = per_frame
