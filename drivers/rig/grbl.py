@@ -150,6 +150,7 @@ class GrblRig:
         self._closing = False
         self._inches = False
         self._stopping = False  # our own feed hold is in progress: a Hold state is expected
+        self._acked_at = 0.0  # when the newest response arrived
 
     # ---- reader thread ------------------------------------------------------------------------
     def _on_failure(self, why: str) -> None:
@@ -166,6 +167,7 @@ class GrblRig:
                 if self._pending:
                     _, sent = self._pending.popleft()
                     self._responses.append((sent, line))
+                    self._acked_at = time.monotonic()
                     if line.startswith("error:"):
                         self.counters.errors += 1
                 else:
@@ -182,6 +184,10 @@ class GrblRig:
                 self._banners += 1
                 self._pending.clear()
                 self._query_open = False
+                if self._poller is not None and not self._stopping and self._failure is None:
+                    self._failure = RigError(
+                        f"rig restarted during the run ('{self.version}' banner): its queue and position are lost"
+                    )
             elif line.startswith("[MSG:"):
                 self.counters.messages.append(line)
                 log.info("rig: %s", line)
@@ -459,12 +465,14 @@ class GrblRig:
             while True:
                 self.check()
                 st = self._status
-                # an Idle report that arrived after every queued move was acknowledged
+                # an Idle report that arrived after every queued move was acknowledged (one that came
+                # before the last ok was generated before that move was planned)
                 if (
                     st is not None
                     and st.state == "Idle"
                     and not self._pending
                     and self.counters.status_reports > n
+                    and st.t_host > self._acked_at
                 ):
                     break
                 left = deadline - time.monotonic()

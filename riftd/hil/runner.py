@@ -22,7 +22,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from riftd.drivers.rig import AxisMap, Rig, RigError, open_rig
+from riftd.drivers.rig import AxisMap, Rig, RigError, RigTimeout, open_rig
 from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
 
@@ -396,11 +396,14 @@ def _sequence(rig: Rig, prof: Profile, rec: RunRecorder, state: _State, settle_s
                 planned += leg.duration_s
             deadline_s = 5.0 + 3.0 * planned
             t_wait = time.monotonic()
-            while True:  # wait for the rig to finish, checking for failures
-                _sleep_checked(rig, state, time.monotonic() + 0.02)
-                st = rig.status()
-                if st is not None and st.state == "Idle" and st.t_host > rec.last_command_t + 0.05:
+            while True:  # wait for the rig to finish, checking the other threads' failures meanwhile
+                if state.failure:
+                    raise _Stopped()
+                try:
+                    rig.wait_idle(0.25)
                     break
+                except RigTimeout:
+                    rig.check()  # a real failure (no status, alarm) raises here; otherwise still moving
                 if time.monotonic() - t_wait > deadline_s:
                     raise RigError(f"rig did not finish {step.name} within {deadline_s:.0f} s")
         if step.rest_s:

@@ -91,9 +91,8 @@ class GrblSim(PtyDevice):
         self._alarm_at: tuple[float, int] | None = None
         self.fault_after_motion_s: tuple[str, float, int] | None = None  # (kind, seconds of motion, code)
         self._moving_s = 0.0
-        self.send(BANNER.encode())
-        if start_in_alarm:
-            self.send(b"[MSG:'$H'|'$X' to unlock]\r\n")
+        # No banner here: it is printed at power-up, before any client has the port open, and a UART
+        # loses it; clients see it after a soft reset (0x18).
 
     # ---- bytes in -----------------------------------------------------------------------------
     def on_bytes(self, data: bytes) -> None:

@@ -10,6 +10,7 @@ from riftd.drivers.rig import (
     AxisMap,
     RigAlarm,
     RigCommandError,
+    RigError,
     RigLinkError,
     RigRangeError,
     RigTimeout,
@@ -244,6 +245,20 @@ def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim):
             sim.state = "Door:1"  # the safety door switch opened
             sim.hold = True
         with pytest.raises(RigAlarm, match=r"safety door opened \(Door:1\)"):
+            rig.wait_idle(5.0)
+    finally:
+        rig.close()
+
+
+def test_a_controller_reset_during_a_run_fails_it(grbl_sim):
+    sim = grbl_sim()
+    rig = open_rig(f"grbl:{sim.path}")
+    try:
+        rig.connect()
+        rig.move_to((80.0, 0.0, 0.0), 60.0)
+        with sim.lock:
+            sim.send(b"\r\nGrbl 1.1h ['$' for help]\r\n")  # as after a brown-out or a reset button
+        with pytest.raises(RigError, match="restarted during the run"):
             rig.wait_idle(5.0)
     finally:
         rig.close()
