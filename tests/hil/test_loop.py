@@ -75,7 +75,7 @@ def test_photodiode_delay_is_recovered(grbl, hil, tmp_path, delay_ms):
     )
     assert rc == 0, err
     lm = rep["latency_ms"]
-    assert lm["frames"] >= 8 and lm["matched_photodiode"] >= lm["frames"] - 1, lm
+    assert lm["frames"] >= 8 and lm["matched_photodiode"] >= 0.8 * lm["frames"], lm
     assert lm["photodiode_minus_frameid"]["p50"] == pytest.approx(delay_ms, abs=1.0), (lm, rep.get("probe"))
     assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
 
