@@ -242,8 +242,7 @@ def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim):
         rig.move_to((80.0, 0.0, 0.0), 60.0)
         time.sleep(0.1)
         with sim.lock:
-            sim.state = "Door:1"  # the safety door switch opened
-            sim.hold = True
+            sim.state = "Door:1"  # the safety door switch opened (the state the next report carries)
         with pytest.raises(RigAlarm, match=r"safety door opened \(Door:1\)"):
             rig.wait_idle(5.0)
     finally:
