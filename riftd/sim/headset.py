@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from riftd.devices import FakeHidDevice, pack_tracker_reports
+from riftd.devices import dk2_codec as codec
 from riftd.drivers.rig import RigStatus
 from riftd.hil.analysis import BURST_S
 from riftd.hil.rotations import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_rotate, rig_quat
@@ -49,7 +50,11 @@ class SimHeadset(FakeHidDevice):
         panel: Any = None,
         **kw: Any,
     ):
-        super().__init__(reports=(), enforce_keepalive=False, **kw)
+        feats = codec.default_feature_reports()
+        feats[10] = codec.encode_report(codec.Serial(serial="SIMHIL000001"))
+        feats[19] = codec.encode_report(codec.Uuid(uuid="SIMHIL00000000000001"))
+        kw.setdefault("serial", "SIMHIL00000000000001")
+        super().__init__(reports=(), features=feats, enforce_keepalive=False, **kw)
         self.q_mount = quat_from_rpy(*mount_rpy_deg)
         self.delay_s = float(delay_s)
         self.gyro_noise, self.accel_noise = float(gyro_noise_rad_s), float(accel_noise_m_s2)
