@@ -1,7 +1,7 @@
 """Xvfb for the window tests: a private X server per test session (GLX through Mesa llvmpipe).
 
-Without Xvfb the window tests skip, and say so on the terminal (in CI too, where .ci/run installs the
-Debian package xvfb, so a skip there is a visible setup fault, not a silent pass).
+Without Xvfb the window tests skip, and say so on the terminal; with CI set they fail instead
+(.ci/run installs the Debian package xvfb, so a missing Xvfb there is a setup fault, not a pass).
 """
 
 from __future__ import annotations
@@ -33,14 +33,22 @@ def _die_with_parent() -> None:
         pass
 
 
+def _missing(reason: str) -> None:
+    """Skip, and say so on the terminal; with the environment variable CI set, fail instead: CI installs
+    Xvfb (.ci/run), so its absence there is a setup fault, not a pass."""
+    if os.environ.get("CI"):
+        pytest.fail(reason + " -- CI is set: this is a CI setup fault")
+    _say(reason)
+    pytest.skip(reason)
+
+
 @contextlib.contextmanager
 def _xvfb(screen: str):
     """A private Xvfb with one screen of ``screen`` ("WxHxD"); yields ':N' (skips when Xvfb is missing)."""
     exe = shutil.which("Xvfb")
     if exe is None:
         reason = "Xvfb not installed (Debian: apt-get install -y xvfb): window presentation tests skipped"
-        _say(reason + (" -- CI is set: this is a CI setup fault" if os.environ.get("CI") else ""))
-        pytest.skip(reason)
+        _missing(reason)
     r, w = os.pipe()
     proc = subprocess.Popen(
         [exe, "-displayfd", str(w), "-screen", "0", screen, "-nolisten", "tcp", "-noreset"],
@@ -55,8 +63,7 @@ def _xvfb(screen: str):
     if not number:
         err = proc.stderr.read().decode(errors="replace")[-500:] if proc.stderr else ""
         proc.kill()
-        _say(f"Xvfb did not start: {err}")
-        pytest.skip(f"Xvfb did not start: {err}")
+        _missing(f"Xvfb did not start: {err}")
     try:
         yield f":{number}"
     finally:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 
@@ -202,36 +203,43 @@ def test_no_dk2_names_the_devices_seen(tmp_path):
         read_capture(tmp_path / "m.pcapng")
 
 
-needs_editcap = pytest.mark.skipif(
-    shutil.which("editcap") is None, reason="editcap (Wireshark) not installed"
-)
-needs_tshark = pytest.mark.skipif(shutil.which("tshark") is None, reason="tshark not installed")
+def _wireshark_tool(name: str) -> str:
+    """The path of a Wireshark tool. Without it the test skips; with the environment variable CI set
+    it fails instead, since the CI setup (.ci/run) installs Wireshark and a missing tool there is a
+    setup fault, not a pass."""
+    exe = shutil.which(name)
+    if exe is None:
+        msg = f"{name} (Wireshark) not installed (Debian: apt-get install -y tshark)"
+        if os.environ.get("CI"):
+            pytest.fail(f"{msg}, and CI is set: the CI setup must provide it")
+        pytest.skip(msg)
+    return exe
 
 
-@needs_editcap
 @pytest.mark.parametrize("fmt", ["pcap", "nsecpcap", "pcapng"])
 def test_files_rewritten_by_wiretap_read_the_same(tmp_path, fmt):
     """editcap (Wireshark's own writer) re-encodes our capture; the reader must not care."""
+    editcap = _wireshark_tool("editcap")
     src = tmp_path / "c.pcapng"
     ins = _write(src)
     mid = tmp_path / "c.pcap"
-    subprocess.run(["editcap", "-F", "pcap", str(src), str(mid)], check=True, capture_output=True)
+    subprocess.run([editcap, "-F", "pcap", str(src), str(mid)], check=True, capture_output=True)
     out = tmp_path / f"out.{fmt}"
     subprocess.run(
-        ["editcap", "-F", fmt, str(src if fmt != "pcapng" else mid), str(out)],
+        [editcap, "-F", fmt, str(src if fmt != "pcapng" else mid), str(out)],
         check=True,
         capture_output=True,
     )
     _check(read_capture(out), ins, 1 if fmt == "nsecpcap" else 1000)
 
 
-@needs_tshark
 def test_tshark_shows_the_hid_data(tmp_path):
+    tshark = _wireshark_tool("tshark")
     path = tmp_path / "c.pcapng"
     ins = _write(path, n=10)
     res = subprocess.run(
         [
-            "tshark",
+            tshark,
             "-r",
             str(path),
             "-T",
@@ -249,7 +257,7 @@ def test_tshark_shows_the_hid_data(tmp_path):
     )
     hexes = [f.replace(":", "") for line in res.stdout.splitlines() for f in line.split("\t")[1:] if f]
     assert hexes == [d.hex() for _, d in ins]
-    info = subprocess.run(["tshark", "-r", str(path)], capture_output=True, text=True, check=True).stdout
+    info = subprocess.run([tshark, "-r", str(path)], capture_output=True, text=True, check=True).stdout
     assert "GET_REPORT" in info and "SET_REPORT" in info and "GET DESCRIPTOR Response DEVICE" in info
 
 
