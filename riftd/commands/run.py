@@ -66,9 +66,9 @@ def run(args, **source_opts) -> int:
     config = load_config(args)
     render = config["render.enabled"] and not args.no_render
     spec = source_spec(args)
-    if parse_spec(spec).scheme == "dk2":  # the live headset: its accelerometer range from [hmd]
-        source_opts = {"accel_range_g": config["hmd.accel_range_g"], **source_opts}
     try:
+        if parse_spec(spec).scheme == "dk2":  # the live headset: its accelerometer range from [hmd]
+            source_opts = {"accel_range_g": config["hmd.accel_range_g"], **source_opts}
         link = open_source(spec, **source_opts)
     except SensorError as exc:
         raise UserError(str(exc)) from None
