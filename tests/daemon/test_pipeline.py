@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 
 from riftd.pipeline import Pipeline, frames_expected
 
@@ -143,8 +144,6 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
 def test_a_change_before_any_frame_and_a_rejected_one(fakes, config):
     p = Pipeline(fakes["source"](seconds=0.3), config, tracker_factory=lambda c, d: fakes["tracker"]())
     early = p.change_config({"render.chroma": "off"})
-    import pytest
-
     from riftd.config import ConfigError
 
     with pytest.raises(ConfigError, match=r"render\.chroma"):
@@ -198,3 +197,81 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
     after = [r.t for r in recs[recs.index(rec) :]]
     assert len(after) > 10 and np.allclose(np.diff(after), 1 / 75)
     assert p.skipped_frames == 0  # speed 0 renders every slot
+
+
+def test_slot_clock_changes_rate_at_a_slot_and_does_not_drift():
+    from riftd.frame_slots import SlotClock
+
+    c = SlotClock()
+    c.start(100.0, 0, 75)
+    assert c.time(1_000_000, 75) == 100.0 + 1_000_000 / 75  # from the base, not summed periods
+    assert c.time(10, 75) == 100.0 + 10 / 75
+    # slot 10 keeps its place (its interval was scheduled at 75 Hz); 30 Hz from there on
+    assert c.time(10, 30) == 100.0 + 10 / 75
+    assert c.time(13, 30) == pytest.approx(100.0 + 10 / 75 + 3 / 30, abs=1e-12)
+    c.reset()
+    assert not c.started
+    with pytest.raises(RuntimeError):
+        c.time(0, 75)
+
+
+def _latch(i):
+    from riftd.frame_slots import Latch
+
+    return Latch(i, float(i), np.array([1.0, 0, 0, 0]), 0.0, 0.0, 0, 0.0, 0.0, None, 0)
+
+
+def test_latch_queue_catch_up_overflow_and_end():
+    from riftd.frame_slots import LatchQueue
+
+    overflows = []
+    q = LatchQueue(on_overflow=lambda: overflows.append(1), max_pending=3)
+    for i in range(5):
+        q.put(_latch(i))
+    assert q.dropped == 2 and len(overflows) == 2  # the two oldest went, counted
+    assert q.take(catch_up=False, interrupt=lambda: False).index == 2
+    assert q.take(catch_up=True, interrupt=lambda: False).index == 4 and q.skipped == 1
+    assert q.take(catch_up=False, interrupt=lambda: True, timeout=0.01) is None  # e.g. a snapshot to serve
+    q.close()
+    assert q.take(catch_up=False, interrupt=lambda: False) is None and q.drained()
+
+
+def test_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhile(fakes, config):
+    import threading
+    import time
+
+    from riftd.pipeline import STARTING
+
+    gate = threading.Event()
+
+    def slow_renderer(cfg):  # a renderer whose start (GL context, shaders) takes as long as the test says
+        assert gate.wait(30), "test never released the renderer"
+        return fakes["renderer"](cfg)
+
+    src = fakes["source"](seconds=30.0, speed=1.0)
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=slow_renderer,
+        tracker_factory=lambda c, d: fakes["tracker"](),
+        realtime=True,
+    )
+    p.start()
+    try:
+        deadline = time.monotonic() + 30
+        while p.status()["samples"] == 0 or p.pose_snapshot is None:  # bounded wait (hang guard)
+            assert time.monotonic() < deadline, "no samples while the renderer starts"
+            time.sleep(0.01)
+        st = p.status()
+        assert st["state"] == STARTING and "renderer is starting" in st["state_reason"]
+        assert p.pose(None) is not None and p.frames == 0
+        gate.set()
+        while p.frames == 0:
+            assert time.monotonic() < deadline, "no frame after the renderer started"
+            time.sleep(0.01)
+        st = p.status()
+        assert st["state"] == "connected" and st["state_reason"] is None
+    finally:
+        gate.set()
+        p.stop()
+        assert p.join(10)
