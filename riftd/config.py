@@ -64,6 +64,8 @@ def number(lo: float, hi: float, integer: bool = False) -> Callable[[Any], float
             raise ValueError(f"expected a {'integer' if integer else 'number'}, got {_type_name(v)} {v!r}")
         if integer and not isinstance(v, int):
             raise ValueError(f"expected an integer, got {v!r}")
+        if isinstance(v, int) and abs(v) > 2**64:  # no setting is that large; float(v) could overflow
+            raise ValueError(f"a {len(str(abs(v)))}-digit number is out of range [{lo}, {hi}]")
         if not math.isfinite(v) or not lo <= v <= hi:
             raise ValueError(f"{v!r} is out of range [{lo}, {hi}]")
         return int(v) if integer else float(v)
@@ -142,6 +144,13 @@ def gaze(v: Any) -> list[float]:
     return [number(-60.0, 60.0)(x) for x in v]
 
 
+def accel_range_g(v: Any) -> int:
+    """The MPU-6500's accelerometer full scales (docs/dk2-protocol.md §3.4)."""
+    if isinstance(v, bool) or not isinstance(v, int) or v not in (2, 4, 8, 16):
+        raise ValueError(f"expected 2, 4, 8 or 16 (g), got {_type_name(v)} {v!r}")
+    return v
+
+
 SCHEMA: dict[str, dict[str, Key]] = {
     "tracking": {
         "mode": Key(choice("6d", "9d")),
@@ -188,6 +197,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "display": {
         "output": Key(string),
+    },
+    "hmd": {
+        "accel_range_g": Key(accel_range_g),
     },
 }
 
