@@ -189,7 +189,7 @@ def _plot(res: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("frame wall time, ms (median; log)")
     ax.set_ylabel(f"FLIP vs {res['reference']['spp']}-spp rgb reference (lower is better)")
     ax.set_title(f"riftd bench governor: {res['scene']} ({res['machine']})", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
