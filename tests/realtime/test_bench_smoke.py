@@ -1,0 +1,41 @@
+"""`riftd bench shm` and `riftd bench serve --json` run end to end (small, rendering off) and report
+what they promise; the figures themselves are for the benches, not for asserts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def _bench(tmp_path, *args):
+    res = subprocess.run(
+        [sys.executable, "-m", "riftd", "bench", *args, "--no-render", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_bench_shm_json(tmp_path):
+    r = _bench(tmp_path, "shm", "--readers", "2", "--seconds", "0.5")
+    assert r["reads"] > 0 and r["torn_reads"] == 0 and r["readers"] == 2
+    assert set(r["read_us"]) == {"p50", "p99"} and r["read_us"]["p50"] <= r["read_us"]["p99"]
+    assert r["rendering"] is False and r["lost_samples"] == 0
+
+
+def test_bench_serve_json(tmp_path):
+    r = _bench(tmp_path, "serve", "--clients", "2", "--subscribers", "1", "--seconds", "1", "--out", "rep")
+    assert r["pose_requests"] > 0 and r["pose_errors"] == 0 and r["lost_samples"] == 0
+    assert set(r["pose_ms"]) >= {"p50", "p99"} and set(r["server_ms"]) == {"p50", "p99"}
+    assert r["rendering"] is False and len(r["subscriptions"]) == 1
+    sub = r["subscriptions"][0]
+    assert sub["requested_hz"] == 1000 and sub["shortfall_hz"] >= 0 and sub["delivered_hz"] > 0
+    assert r["load_process_cpu_s"] > 0 and (tmp_path / "rep" / "results.json").exists()
