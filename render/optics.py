@@ -179,6 +179,8 @@ class Chroma:
         if self.constant is not None:
             f = np.stack([one * c for c in self.constant], axis=-1)
             return f, np.zeros_like(f)
+        if self.ca is None:
+            raise ValueError("Chroma needs either CA coefficients or constant scales")
         r0, r2c, b0, b2c = self.ca
         f = np.stack([1 + r0 + r2c * r2, one, 1 + b0 + b2c * r2], axis=-1)
         df = np.stack([one * r2c, 0 * one, one * b2c], axis=-1)
@@ -402,15 +404,62 @@ class Hmd:
         except tomllib.TOMLDecodeError as exc:
             raise HmdConfigError(f"{path}: TOML syntax error: {exc}") from exc
         _validate(data, SCHEMA, str(path), text)
-        hmd = cls(
-            config=data,
-            source=str(path),
-            model=data["lens"]["model"],
-            spline=data["model"]["sdk"]["spline"],
-            eye_relief_m=float(data["eye"]["relief_m"]),
-            power_p=float(data["model"]["power"]["p"]),
-        )
+        try:
+            hmd = cls(
+                config=data,
+                source=str(path),
+                model=data["lens"]["model"],
+                spline=data["model"]["sdk"]["spline"],
+                eye_relief_m=float(data["eye"]["relief_m"]),
+                power_p=float(data["model"]["power"]["p"]),
+            )
+        except ValueError as exc:
+            raise HmdConfigError(f"{path}: [eye] relief_m / [chroma]: {exc}") from None
         return hmd.replace(**overrides) if overrides else hmd
+
+    def __post_init__(self) -> None:
+        self.check_eye_relief()
+
+    def check_eye_relief(self) -> None:
+        """Refuse an extrapolated eye relief whose chromatic scales break a channel's map over the panel.
+
+        With ``out_of_range = "extrapolate"`` the CA line is unbounded: at 1 m the red factor
+        1 + c0 + c2 r^2 turns negative beyond r^2 = 1.2 and red rays point backwards (a mirrored red
+        image). Every channel must keep a positive factor and an increasing T_c(r) wherever green's T(r)
+        increases, from the lens centre to the farthest panel corner. Clamped or in-range reliefs are
+        convex mixes of the calibrated entries and need no check.
+        """
+        c = self.config.get("chroma") if isinstance(self.config, dict) else None
+        if not c or c.get("out_of_range") != "extrapolate":
+            return
+        lo, hi = c["eye_relief_m"]
+        if lo <= self.eye_relief_m <= hi or self.config["model"][self.model]["chroma"] != "relief":
+            return
+        r = np.linspace(0.0, self.panel_radius_max(), 4097)
+        f, _ = self.chroma.factors(r * r)
+        _, dtc = self.channel_radius(r)
+        rising = dtc[:, 1] > 0
+        for ch in (0, 2):
+            bad = (f[:, ch] <= 0) | (rising & ~(dtc[:, ch] > 0))
+            if bad.any():
+                r0 = float(r[np.argmax(bad)])
+                raise ValueError(
+                    f"eye relief {self.eye_relief_m * 1e3:g} mm is outside the calibrated "
+                    f"{lo * 1e3:g}-{hi * 1e3:g} mm and extrapolating chroma.ca there makes the "
+                    f"{CHANNELS[ch].upper()} channel's map {'non-positive' if f[np.argmax(bad), ch] <= 0 else 'non-monotonic'}"
+                    f' from r = {r0:.3f} (panel corner r = {r[-1]:.3f}); use out_of_range = "clamp" or a relief '
+                    "closer to the calibration"
+                )
+
+    def panel_radius_max(self) -> float:
+        """The largest display radius (centre-tan units) of any viewport corner, either eye."""
+        vw, vh = self.viewport_size
+        radii = []
+        for e in (0, 1):
+            x0 = self.viewport_x0(e)
+            d = self.display_offset(np.array([x0, x0 + vw, x0, x0 + vw]), np.array([0, 0, vh, vh]), e)
+            radii.append(float(np.hypot(d[:, 0], d[:, 1]).max()))
+        return max(radii)
 
     def replace(self, **changes) -> Hmd:
         """A copy with other settings: model, spline ("0.4.4"|"0.5"), eye_relief_m, power_p."""
@@ -504,7 +553,8 @@ class Hmd:
     def ca(self) -> tuple[float, float, float, float]:
         """[R0, R2, B0, B2] at this eye relief (11 mm: -0.01234, -0.0165, 0.02059, 0.0165)."""
         c = self.config["chroma"]
-        return interpolate_ca(self.eye_relief_m, c["eye_relief_m"], c["ca"], c["out_of_range"])
+        r0, r2, b0, b2 = interpolate_ca(self.eye_relief_m, c["eye_relief_m"], c["ca"], c["out_of_range"])
+        return r0, r2, b0, b2
 
     @property
     def chroma(self) -> Chroma:

@@ -448,3 +448,42 @@ def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path, hmd):
     g, r = gpu[traced], ref[traced]
     err = np.degrees(np.arctan2(np.linalg.norm(np.cross(g, r), axis=-1), np.sum(g * r, axis=-1)))
     assert err.max() < 0.01, err.max()
+
+
+def _extrapolating(hmd):
+    import copy
+    import dataclasses
+
+    cfg = copy.deepcopy(hmd.config)
+    cfg["chroma"]["out_of_range"] = "extrapolate"
+    return dataclasses.replace(hmd, config=cfg)
+
+
+def test_extrapolated_eye_relief_that_breaks_a_channel_is_rejected(hmd):
+    ext = _extrapolating(hmd)
+    # A little beyond the calibrated 8-18 mm stays usable: every channel positive and increasing.
+    for relief in (0.005, 0.03):
+        t, dt = ext.replace(eye_relief_m=relief).channel_radius(np.linspace(0, ext.panel_radius_max(), 500))
+        assert (t[1:] > 0).all() and (dt > 0).all()
+    # At 1 m the line runs away: red's factor turns negative inside the panel, rays would point backwards.
+    with pytest.raises(ValueError, match=r"extrapolat.*R channel"):
+        ext.replace(eye_relief_m=1.0)
+    # The clamp rule (the SDK's, the default) never extrapolates, so any relief is fine there.
+    assert hmd.replace(eye_relief_m=1.0).ca == hmd.replace(eye_relief_m=0.018).ca
+
+
+def test_extrapolated_eye_relief_in_a_config_file_names_the_file(tmp_path):
+    text = default_config_path().read_text()
+    text = text.replace('out_of_range = "clamp"', 'out_of_range = "extrapolate"')
+    text = text.replace("relief_m = 0.011 ", "relief_m = 1.0 ")
+    assert 'out_of_range = "extrapolate"' in text and "relief_m = 1.0 " in text
+    path = tmp_path / "far.toml"
+    path.write_text(text)
+    with pytest.raises(HmdConfigError, match=r"far\.toml.*eye relief"):
+        Hmd.load(path)
+
+
+def test_panel_radius_reaches_the_far_corner(hmd):
+    r = hmd.panel_radius_max()
+    d = hmd.display_offset(960.0, 1080.0, 0)  # the left eye's inner corner (its lens sits 4.7 px outward)
+    assert r == pytest.approx(float(np.hypot(*d)), rel=1e-12) and 1.2 < r < 1.5
