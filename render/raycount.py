@@ -32,15 +32,29 @@ def foveation_radii(fovea_deg: float, falloff_deg: float) -> tuple[float, float]
     return fovea_deg + 1.0 * falloff_deg, fovea_deg + 3.0 * falloff_deg
 
 
+_BLOCK_DIRS: dict[tuple, np.ndarray] = {}
+
+
+def _block_dirs(hmd: Hmd, e: int) -> np.ndarray:
+    """Unit green ray directions [270, 240, 3] through each 4x4 block's centre, cached per HMD setting."""
+    key = (hmd.cache_key, e)
+    if key not in _BLOCK_DIRS:
+        if len(_BLOCK_DIRS) >= 8:
+            _BLOCK_DIRS.pop(next(iter(_BLOCK_DIRS)))
+        vw, vh = hmd.viewport_size
+        x0 = hmd.viewport_x0(e)
+        bx = x0 + BLOCK * np.arange(vw // BLOCK) + BLOCK / 2
+        by = BLOCK * np.arange(vh // BLOCK) + BLOCK / 2
+        px, py = np.meshgrid(bx, by)
+        d = tan_to_dir(hmd.forward(px, py, e)[..., 1, :])
+        d.setflags(write=False)
+        _BLOCK_DIRS[key] = d
+    return _BLOCK_DIRS[key]
+
+
 def block_eccentricity(hmd: Hmd, eye: int | str, centre_tan=(0.0, 0.0)) -> np.ndarray:
     """Degrees between each 4x4 block's centre green ray and the centre direction: float64 [270, 240]."""
-    e = eye_index(eye)
-    vw, vh = hmd.viewport_size
-    x0 = hmd.viewport_x0(e)
-    bx = x0 + BLOCK * np.arange(vw // BLOCK) + BLOCK / 2
-    by = BLOCK * np.arange(vh // BLOCK) + BLOCK / 2
-    px, py = np.meshgrid(bx, by)
-    d = tan_to_dir(hmd.forward(px, py, e)[..., 1, :])
+    d = _block_dirs(hmd, eye_index(eye))
     c = tan_to_dir(np.asarray(centre_tan, dtype=np.float64))
     # atan2(|a x b|, a . b): accurate at small angles, where arccos(a . b) loses digits.
     cross = np.linalg.norm(np.cross(d, c), axis=-1)
@@ -72,6 +86,84 @@ def fov_mask(hmd: Hmd, eye: int | str) -> np.ndarray:
         mask.setflags(write=False)
         _MASKS[key] = mask
     return _MASKS[key]
+
+
+# The GPU's float32 source points (k_lens_lut.glsl) agree with these float64 ones to ~1e-3 px; a bilinear
+# footprint within this margin of an invalid texel gets its own ray, so the GPU never clamps a tap.
+GUARD_MARGIN_PX = 0.05
+GUARD_R, GUARD_B = 1, 2  # bits of the guard map
+_SOURCES: dict[tuple, np.ndarray] = {}
+_GUARDS: dict[tuple, np.ndarray] = {}
+
+
+def resample_sources(hmd: Hmd, eye: int | str) -> np.ndarray:
+    """Framebuffer points [1080, 960, 2 (R, B), 2] whose green ray carries this pixel's R / B tan-angle.
+
+    Chroma ``resample`` reads R and B there; NaN where no display point has that green tan (beyond the
+    model's range). Cached per HMD setting; read-only.
+    """
+    e = eye_index(eye)
+    key = (hmd.cache_key, e)
+    if key not in _SOURCES:
+        if len(_SOURCES) >= 8:
+            _SOURCES.pop(next(iter(_SOURCES)))
+        # The map is radial: source radius r_s(r) = T_g^-1(T_c(r)). Solve it on a fine 1-D grid (spacing
+        # ~0.02 px) and interpolate; per-pixel Newton solves would cost seconds per setting.
+        d = hmd.display_offset(*hmd.pixel_centres(e), e)
+        r = np.hypot(d[..., 0], d[..., 1])
+        grid = np.linspace(0.0, float(r.max()) * 1.001 + 1e-9, 65537)
+        tc, _ = hmd.channel_radius(grid)
+        cx, cy = hmd.model_centre_px(e)
+        safe = np.where(r > 0, r, 1.0)
+        chans = []
+        for c in (0, 2):
+            rs, ok, _ = hmd.inverse_radius(tc[:, c], "g")
+            rs = np.where(ok, rs, np.nan)  # interp of a NaN neighbour gives NaN: no source there
+            scale = np.where(r > 0, np.interp(r, grid, rs) / safe, 1.0) * hmd.px_per_tan
+            chans.append(np.stack([cx + d[..., 0] * scale, cy - d[..., 1] * scale], axis=-1))
+        src = np.stack(chans, axis=-2)
+        src.setflags(write=False)
+        _SOURCES[key] = src
+    return _SOURCES[key]
+
+
+def guard_map(hmd: Hmd, eye: int | str, fov: str = "panel") -> np.ndarray:
+    """Per eye pixel [1080, 960] uint8: GUARD_R | GUARD_B where resample traces that channel's own ray.
+
+    A displayed pixel's R or B value is resampled bilinearly from the green image at its source point
+    (:func:`resample_sources`); where that footprint (widened by GUARD_MARGIN_PX) reaches a texel that is off
+    the eye's viewport or not displayed (``fov`` = "sdk"), the tap would clamp or renormalise onto the
+    wrong texels, so the channel is traced instead: the guard band that keeps resample exact at the edge.
+    """
+    e = eye_index(eye)
+    key = (hmd.cache_key, e, fov)
+    if key not in _GUARDS:
+        if len(_GUARDS) >= 8:
+            _GUARDS.pop(next(iter(_GUARDS)))
+        vw, vh = hmd.viewport_size
+        shown = fov_mask(hmd, e) if fov == "sdk" else np.ones((vh, vw), dtype=bool)
+        padded = np.zeros((vh + 6, vw + 6), dtype=bool)  # 3 invalid texels around the viewport
+        padded[3:-3, 3:-3] = shown
+        src = resample_sources(hmd, e)
+        out = np.zeros((vh, vw), dtype=np.uint8)
+        for k, bit in ((0, GUARD_R), (1, GUARD_B)):
+            x = src[..., k, 0] - hmd.viewport_x0(e) - 0.5
+            y = src[..., k, 1] - 0.5
+            finite = np.isfinite(x) & np.isfinite(y)
+            x, y = np.where(finite, x, -10.0), np.where(finite, y, -10.0)
+            lo_x = np.clip(np.floor(x - GUARD_MARGIN_PX), -3, vw + 1).astype(np.intp)
+            hi_x = np.clip(np.floor(x + GUARD_MARGIN_PX) + 1, -3, vw + 2).astype(np.intp)
+            lo_y = np.clip(np.floor(y - GUARD_MARGIN_PX), -3, vh + 1).astype(np.intp)
+            hi_y = np.clip(np.floor(y + GUARD_MARGIN_PX) + 1, -3, vh + 2).astype(np.intp)
+            ok = finite.copy()
+            for dy in range(3):
+                for dx in range(3):
+                    tx, ty = np.minimum(lo_x + dx, hi_x), np.minimum(lo_y + dy, hi_y)
+                    ok &= padded[ty + 3, tx + 3]
+            out |= np.where(shown & ~ok, np.uint8(bit), np.uint8(0))
+        out.setflags(write=False)
+        _GUARDS[key] = out
+    return _GUARDS[key]
 
 
 def _radii(hmd: Hmd, mode: str, radii_deg, fovea_deg, falloff_deg):
@@ -135,8 +227,8 @@ def count_rays(
     Conventional: 2 x render-target pixels at ``density``; chroma is done by the warp's three taps, so it
     does not change the count. Direct modes: traced samples x (3 if chroma == "rgb").
     """
-    if chroma not in ("off", "rgb"):
-        raise ValueError(f"chroma must be 'off' or 'rgb', got {chroma!r}")
+    if chroma not in ("off", "rgb", "resample"):
+        raise ValueError(f"chroma must be 'off', 'rgb' or 'resample', got {chroma!r}")
     if mode == "conventional":
         w, h = hmd.render_target_size(density)
         n = w * h
@@ -152,6 +244,7 @@ def count_rays(
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     per_ray = 3 if chroma == "rgb" else 1
     by_eye, by_tier, reconstructed, displayed = [], dict.fromkeys(TIER_NAMES, 0), 0, 0
+    guard = {"r": 0, "b": 0}
     for e in (0, 1):
         g = None if gaze is None else gaze[e]
         tiers = sample_tiers(hmd, e, mode, fov, radii_deg, fovea_deg, falloff_deg, g)
@@ -159,13 +252,25 @@ def count_rays(
         for name, c in zip(TIER_NAMES, counts, strict=True):
             by_tier[name] += int(c) * per_ray
         traced = int(counts.sum())
-        by_eye.append(traced * per_ray)
+        extra = 0
+        if chroma == "resample":  # the guard band's own R / B rays, one per pixel (tier 1x1)
+            gm = guard_map(hmd, e, fov)
+            guard["r"] += int(np.count_nonzero(gm & GUARD_R))
+            guard["b"] += int(np.count_nonzero(gm & GUARD_B))
+            extra = int(np.count_nonzero(gm & GUARD_R)) + int(np.count_nonzero(gm & GUARD_B))
+            by_tier["1x1"] += extra
+        by_eye.append(traced * per_ray + extra)
         shown = int(fov_mask(hmd, e).sum()) if fov == "sdk" else tiers.size
         displayed += shown
         reconstructed += shown - traced
     total = sum(by_eye)
-    channels = {c: total // 3 for c in "rgb"} if chroma == "rgb" else {"rgb": total}
-    return {
+    if chroma == "rgb":
+        channels = {c: total // 3 for c in "rgb"}
+    elif chroma == "resample":
+        channels = {"r": guard["r"], "g": total - guard["r"] - guard["b"], "b": guard["b"]}
+    else:
+        channels = {"rgb": total}
+    out: dict[str, Any] = {
         "primary": total,
         "primary_by_eye": by_eye,
         "primary_by_tier": by_tier,
@@ -173,6 +278,9 @@ def count_rays(
         "pixels_reconstructed": reconstructed,
         "pixels_displayed": displayed,
     }
+    if chroma == "resample":
+        out["guard"] = guard["r"] + guard["b"]
+    return out
 
 
 def ray_table(hmd: Hmd, density: float = 1.0) -> dict[str, dict[str, int]]:

@@ -3,12 +3,28 @@
 // CHROMA_RESAMPLE: the HDR image holds green-tan rays; R and B are read bilinearly at the display points
 // whose green ray has this pixel's R / B tan-angle (k_lens_lut.glsl), so chromatic aberration is
 // corrected without extra rays (a display-resolution version of the SDK warp's per-channel taps).
+// GUARD: where a tap's footprint leaves the valid image (the panel edge, the SDK FOV mask) the uploaded
+// guard map (render/raycount.py guard_map) says so per channel, and that channel traces its own ray
+// instead: a guard band, so resample stays exact at the edge instead of clamping onto wrong texels.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
 #include "lens.glsl"
 #include "sampling.glsl"
 #include "counters.glsl"
 #include "tonemap.glsl"
+#ifdef GUARD
+#include "camera.glsl"
+#include "trace.glsl"
+layout(r8ui, binding = 1) uniform readonly uimage2D u_guard;    // bit 0: R, bit 1: B trace their own ray
+layout(rgba32f, binding = 4) uniform readonly image2D u_lut0;   // tan_g, tan_r
+layout(rgba32f, binding = 5) uniform readonly image2D u_lut1;   // tan_b
+
+float own_ray(vec2 tan_c, int eye, int channel) {
+    Hit first;
+    counters_add(eye, ctr_primary(0, channel), 1u);
+    return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first)[channel];
+}
+#endif
 
 layout(rgba32f, binding = 0) uniform readonly image2D u_hdr;
 layout(rgba8, binding = 2) uniform writeonly image2D u_out;
@@ -64,8 +80,14 @@ void main() {
             if (v.a == float(u_frame_tag)) {
 #ifdef CHROMA_RESAMPLE
                 vec4 src = imageLoad(u_lut2, fb);
+#ifdef GUARD
+                uint guard = imageLoad(u_guard, fb).r;
+                v.r = (guard & 1u) != 0u ? own_ray(imageLoad(u_lut0, fb).zw, eye, 0) : tap(src.xy, eye, 0, v.r);
+                v.b = (guard & 2u) != 0u ? own_ray(imageLoad(u_lut1, fb).xy, eye, 2) : tap(src.zw, eye, 2, v.b);
+#else
                 v.r = tap(src.xy, eye, 0, v.r);
                 v.b = tap(src.zw, eye, 2, v.b);
+#endif
 #endif
                 c = tonemap(v.rgb);
             } else {
@@ -74,5 +96,9 @@ void main() {
         }
         imageStore(u_out, fb, vec4(c, 1.0));
     }
+#ifdef GUARD
+    counters_add(eye, CTR_SHADOW, g_shadow_rays);
+    counters_add(eye, CTR_REFLECTION, g_reflection_rays);
+#endif
     counters_flush();
 }

@@ -123,3 +123,72 @@ def test_bad_arguments(hmd):
         count_rays(hmd, "full", chroma="rb")
     with pytest.raises(ValueError, match="falloff"):
         foveation_radii(10.0, 0.0)
+
+
+def test_guard_band_covers_exactly_the_sources_off_the_image(hmd):
+    from riftd.render.raycount import GUARD_B, GUARD_R, guard_map, resample_sources
+
+    src = resample_sources(hmd, 0)
+    # Red is magnified less than green: its source point moves inward and never leaves the panel.
+    g = guard_map(hmd, 0, "panel")
+    assert not (g & GUARD_R).any()
+    bx, by = src[..., 1, 0], src[..., 1, 1]
+    off = (bx < 0.5) | (bx > 959.5) | (by < 0.5) | (by > 1079.5)  # past the outermost texel centres
+    blue = (g & GUARD_B) != 0
+    assert 35_000 < off.sum() < 45_000  # ~10 px of blue falls off each edge of the traced image
+    assert (blue >= off).all()  # every off-image source gets its own ray ...
+    assert blue.sum() - off.sum() < 0.02 * off.sum()  # ... plus only the thin safety margin
+    # Source points agree with the exact per-pixel inverse map.
+    tan = hmd.forward_eye(0)[::97, ::89]
+    exact = hmd.inverse(tan[..., 2, :], 0, "g").px
+    assert np.abs(exact - src[::97, ::89, 1]).max() < 2e-3
+    # With the SDK FOV mask, sources that land on masked texels are guarded too.
+    sdk = guard_map(hmd, 0, "sdk")
+    assert not (sdk[~fov_mask(hmd, 0)]).any() and (sdk & GUARD_B).sum() > 0
+
+
+def test_resample_counts_include_the_guard_rays(hmd):
+    from riftd.render.raycount import guard_map
+
+    off = count_rays(hmd, "full", "off")
+    res = count_rays(hmd, "full", "resample")
+    guard = sum(int(np.count_nonzero(guard_map(hmd, e, "panel"))) for e in (0, 1))
+    assert res["guard"] == guard and res["primary"] == off["primary"] + guard
+    assert res["primary_by_channel"] == {"r": 0, "g": off["primary"], "b": guard}
+    assert res["primary_by_tier"]["1x1"] == res["primary"]
+
+
+@pytest.mark.gl
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("settings", "count"),
+    [
+        # A block centre within ~2e-5 deg of a tier ring: float32 classification on the GPU used to
+        # disagree here (492,372 vs 492,378; 776,796 vs 776,748); the uploaded tier map cannot.
+        (
+            {"mode": "foveated", "gaze": ((0.0, 1.3293), (0.0, 1.3293))},
+            {"gaze": ((0.0, 1.3293), (0.0, 1.3293))},
+        ),
+        ({"mode": "adaptive", "model": "panotools"}, {}),
+        ({"mode": "full", "chroma": "resample"}, {}),
+        ({"mode": "adaptive", "chroma": "resample", "fov": "sdk"}, {}),
+    ],
+)
+def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(gl_ctx, hmd, flat_scene_toml, settings, count):
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.scene import parse_scene
+
+    rc = Raycaster(gl_ctx, hmd, parse_scene(flat_scene_toml, "flat.toml"), RenderSettings(**settings))
+    try:
+        stats = rc.render()
+        s = rc.settings
+        expected = count_rays(rc.hmd, s.mode, s.chroma, s.fov, **count)
+    finally:
+        rc.release()
+    for key in ("primary", "primary_by_eye", "primary_by_tier", "primary_by_channel"):
+        got = stats.rays[key]
+        want = expected[key]
+        if key == "primary_by_tier":
+            want = {k: v for k, v in want.items() if k in got}
+        assert got == want, key
+    assert stats.pixels_reconstructed == expected["pixels_reconstructed"] and stats.holes == 0
