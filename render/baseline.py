@@ -2,57 +2,84 @@
 
 Step 1 traces a rectilinear eye buffer per eye (``hmd.render_target_size(density)``, 1182 x 1461 at 1.0;
 asymmetric frustum from DefaultEyeFov) with the same generated scene code as the direct modes
-(shaders/k_rect.glsl). Step 2 draws D's 64 x 64-quad distortion mesh (render/mesh.py) into the same
-1920 x 1080 output texture with one bilinear tap per channel (shaders/warp_*.glsl).
+(shaders/k_rect.glsl). Step 2 draws the SDK's 64 x 64-quad distortion mesh (render/mesh.py) into the
+same 1920 x 1080 output texture with one bilinear tap per channel (shaders/warp_*.glsl).
+
+``RenderSettings.baseline`` picks how the warp treats the eye buffer's edge:
+- ``sdk`` (default): clamp-to-edge taps and the edge vignette, as LibOVR 0.4.4 shipped it (the
+  distortion sampler clamps; ovrDistortionCap_Vignette fades to black over the last 7.5 % of blue's
+  render-target NDC and 3.75 % of the screen's).
+- ``clamp``: clamp-to-edge taps, no vignette (the fairest comparison with a reference that has none).
+- ``black``: 0 outside the eye buffer: blue, which spreads furthest, is missing in a ~10 px rim.
+In every variant the mesh has one extra ring of quads and the uploaded FOV mask decides what is shown,
+so conventional displays exactly the pixels of the SDK FOV rectangle (the SDK's own mesh edge is a chord
+that leaves 124 of them black).
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import moderngl
 import numpy as np
 from riftd.render.gl_shaders import assemble
 from riftd.render.mesh import distortion_mesh
+from riftd.render.optics import Hmd
 
-MESH_N = 64
+if TYPE_CHECKING:
+    from riftd.render.raycaster import Raycaster, RenderSettings
+
+MESH_N = 64  # the SDK's DMA_GridSize (2^6)
+MESH_MARGIN = 1  # extra quad rings beyond the eye buffer, so the FOV mask rather than the mesh edge decides
+_MASK_UNIT = 1  # texture unit of the FOV mask (unit 0: the eye buffer)
 
 
 class ConventionalPipeline:
-    def __init__(self, rc, hmd, settings):
+    """Eye buffers, their trace kernel, the warp program and one mesh VAO per eye for one density."""
+
+    def __init__(self, rc: Raycaster, hmd: Hmd, settings: RenderSettings) -> None:
         self.rc = rc
         self.hmd = hmd
         ctx = rc.ctx
         self.size = hmd.render_target_size(settings.density)
         self.fovs = [hmd.eye_fov(e) for e in (0, 1)]
-        self.eye_buffers = []
+        self.eye_buffers: list[moderngl.Texture] = []
         for _ in range(2):
             tex = ctx.texture(self.size, 4, dtype="f2")
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
-            tex.repeat_x = tex.repeat_y = False
+            tex.repeat_x = tex.repeat_y = False  # CLAMP_TO_EDGE, the SDK sampler's addressing
             self.eye_buffers.append(tex)
         self.trace = ctx.compute_shader(assemble("k_rect.glsl", rc.scene_defines()))
         self.warp = ctx.program(
             vertex_shader=assemble("warp_vert.glsl", {}), fragment_shader=assemble("warp_frag.glsl", {})
         )
-        self.warp["u_framebuffer"].value = (float(rc.width), float(rc.height))
-        self.vaos, self._buffers = [], []
+        self._set("u_framebuffer", (float(rc.width), float(rc.height)))
+        self.vaos: list[moderngl.VertexArray] = []
+        self._buffers: list[moderngl.Buffer] = []
         for e in (0, 1):
-            mesh = distortion_mesh(hmd, e, n=MESH_N, density=settings.density)
-            vbo = ctx.buffer(np.ascontiguousarray(mesh.vertex_array(), dtype=np.float32).tobytes())
+            mesh = distortion_mesh(hmd, e, n=MESH_N, density=settings.density, margin=MESH_MARGIN)
+            verts = np.concatenate([mesh.vertex_array(), mesh.shade[:, None]], axis=1)
+            vbo = ctx.buffer(np.ascontiguousarray(verts, dtype=np.float32).tobytes())
             ibo = ctx.buffer(np.ascontiguousarray(mesh.indices, dtype=np.uint32).tobytes())
             self._buffers += [vbo, ibo]
             self.vaos.append(
                 ctx.vertex_array(
                     self.warp,
-                    [(vbo, "2f 2f 2f 2f", "in_pos_px", "in_uv_r", "in_uv_g", "in_uv_b")],
+                    [(vbo, "2f 2f 2f 2f 1f", "in_pos_px", "in_uv_r", "in_uv_g", "in_uv_b", "in_shade")],
                     index_buffer=ibo,
                     index_element_size=4,
                 )
             )
         self.fbo = ctx.framebuffer(color_attachments=[rc.output_texture])
 
+    def _set(self, name: str, value: object) -> None:
+        u = self.warp[name]
+        if isinstance(u, moderngl.Uniform):
+            u.value = value
+
     @staticmethod
-    def key_for(hmd, settings) -> tuple:
-        """What the pipeline depends on (chroma is a uniform of the warp, not part of the key)."""
+    def key_for(hmd: Hmd, settings: RenderSettings) -> tuple:
+        """What the pipeline depends on (chroma and the edge variant are uniforms of the warp, not keys)."""
         return (hmd.cache_key, settings.density, settings.shader)
 
     def render(self, head: np.ndarray, eyes: np.ndarray) -> None:
@@ -74,13 +101,25 @@ class ConventionalPipeline:
         ctx.viewport = (0, 0, rc.width, rc.height)
         ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
         self.fbo.clear(0.0, 0.0, 0.0, 1.0)
-        self.warp["u_chroma_rgb"].value = int(rc.settings.chroma != "off")
+        edge = rc.settings.baseline
+        self._set("u_chroma_rgb", int(rc.settings.chroma != "off"))
+        self._set("u_edge", int(edge != "black"))
+        self._set("u_vignette", int(edge == "sdk"))
+        rc.fov_mask_texture.use(location=_MASK_UNIT)
+        self._set("u_fov_mask", _MASK_UNIT)
         for e in (0, 1):
             self.eye_buffers[e].use(location=0)
-            self.warp["u_eye_buffer"].value = 0
+            self._set("u_eye_buffer", 0)
             self.vaos[e].render(moderngl.TRIANGLES)
         ctx.memory_barrier()
 
     def release(self) -> None:
-        for obj in (*self.vaos, *self._buffers, *self.eye_buffers, self.trace, self.warp, self.fbo):
-            obj.release()
+        for vao in self.vaos:
+            vao.release()
+        for buf in self._buffers:
+            buf.release()
+        for tex in self.eye_buffers:
+            tex.release()
+        self.trace.release()
+        self.warp.release()
+        self.fbo.release()

@@ -2,10 +2,10 @@
 
 LibOVR 0.4.x (Util_Render_Stereo.cpp DistortionMeshCreate) builds, per eye, a grid uniform in
 render-target space, inverse-maps every grid point to the display (clamped to the eye's screen
-rectangle) and stores at each vertex the display position plus the three channels' tan-angles. The
-warp pass draws it with one texture tap per channel: tan -> eye-buffer UV, bilinear. The fragment
-stage interpolates linearly across each triangle, the piecewise-linear approximation the direct
-raycaster avoids.
+rectangle) and stores at each vertex the display position, the three channels' tan-angles and the
+edge-vignette shade. The warp pass draws it with one clamp-to-edge bilinear tap per channel
+(tan -> eye-buffer UV) times the shade. The fragment stage interpolates linearly across each
+triangle, the piecewise-linear approximation the direct raycaster avoids.
 
 Conventions: display positions are framebuffer pixels (x right, y down, row 0 top); tan-angles are
 y up (render.optics); eye-buffer UVs have u right and **v down** (v = 0 is texel row 0, the top row of
@@ -20,10 +20,37 @@ from dataclasses import dataclass
 import numpy as np
 from riftd.render.optics import Hmd, eye_index
 
+# LibOVR 0.4.4 DistortionMeshCreate: "When does the fade-to-black edge start? Chosen heuristically."
+# The shade falls linearly to 0 over this fraction of the blue channel's render-target NDC, and over
+# half of it in screen (eye viewport) NDC.
+FADE_OUT_BORDER_FRACTION = 0.075
+WARP_EDGES = ("sdk", "clamp", "black")  # how the warp samples the eye buffer's edge (see warp_reference)
+
+
+def edge_shade(screen_ndc: np.ndarray, uv_blue: np.ndarray) -> np.ndarray:
+    """The SDK's vignette factor in [0, 1] from eye-viewport NDC [..., 2] and blue's eye-buffer UV [..., 2].
+
+    min(2 / f (1 - max|screen NDC|), 1 / f (1 - max|blue RT NDC|)) clamped to [0, 1], f = 0.075 (blue
+    spreads furthest, so its UV decides when the eye buffer runs out).
+    """
+    ndc_b = 2.0 * np.asarray(uv_blue, dtype=np.float64) - 1.0
+    screen = np.asarray(screen_ndc, dtype=np.float64)
+    f = FADE_OUT_BORDER_FRACTION
+    fade_tex = (1.0 - np.abs(ndc_b).max(axis=-1)) / f
+    fade_screen = (1.0 - np.abs(screen).max(axis=-1)) * 2.0 / f
+    return np.clip(np.minimum(fade_tex, fade_screen), 0.0, 1.0)
+
+
+def screen_ndc(hmd: Hmd, px: np.ndarray, py: np.ndarray, eye: int | str) -> np.ndarray:
+    """Framebuffer points -> the eye viewport's NDC [..., 2] in [-1, 1] (sign irrelevant to the vignette)."""
+    vw, vh = hmd.viewport_size
+    x0 = hmd.viewport_x0(eye)
+    return np.stack([2.0 * (np.asarray(px) - x0) / vw - 1.0, 2.0 * np.asarray(py) / vh - 1.0], axis=-1)
+
 
 @dataclass(frozen=True)
 class DistortionMesh:
-    """One eye's warp mesh: (n + 1)^2 vertices, 2 n^2 triangles."""
+    """One eye's warp mesh: (n + 2 margin + 1)^2 vertices, 2 (n + 2 margin)^2 triangles."""
 
     n: int
     eye: int
@@ -34,20 +61,30 @@ class DistortionMesh:
     uv: np.ndarray  # [V, 3, 2] eye-buffer UV per channel (v down); may leave [0, 1]: sample as black
     valid: np.ndarray  # [V] the inverse converged and needed no clamping
     indices: np.ndarray  # [2 n^2, 3] uint32 triangle vertex indices (counter-clockwise in y-down pixels)
+    shade: np.ndarray  # [V] the SDK edge vignette (edge_shade) at the vertex, in [0, 1]
 
     def vertex_array(self) -> np.ndarray:
         """Interleaved float32 [V, 8]: pos_px.xy, uv_r.xy, uv_g.xy, uv_b.xy (for one VBO)."""
         return np.concatenate([self.pos_px, self.uv.reshape(-1, 6)], axis=1).astype(np.float32)
 
 
-def distortion_mesh(hmd: Hmd, eye: int | str, n: int = 64, density: float = 1.0) -> DistortionMesh:
-    """The SDK-style warp mesh for one eye: n x n quads uniform in render-target UV."""
+def distortion_mesh(
+    hmd: Hmd, eye: int | str, n: int = 64, density: float = 1.0, margin: int = 0
+) -> DistortionMesh:
+    """The SDK-style warp mesh for one eye: n x n quads uniform in render-target UV.
+
+    ``margin`` adds that many rings of quads beyond the eye buffer (UV outside [0, 1]): the SDK's mesh
+    ends at the buffer's edge, and its straight edges between boundary vertices leave a few pixels of
+    the FOV rectangle uncovered (124 on the DK2); with a margin ring the FOV mask decides instead.
+    """
     if not (isinstance(n, int) and 1 <= n <= 1024):
         raise ValueError(f"mesh size n must be an integer in 1..1024, got {n!r}")
+    if not (isinstance(margin, int) and 0 <= margin <= n):
+        raise ValueError(f"mesh margin must be an integer in 0..n, got {margin!r}")
     e = eye_index(eye)
     rt = hmd.render_target_size(density, e)
     f = hmd.eye_fov(e)
-    s = np.linspace(0.0, 1.0, n + 1)
+    s = np.linspace(-margin / n, 1.0 + margin / n, n + 2 * margin + 1)
     u, v = np.meshgrid(s, s)  # row-major: vertex index = j * (n + 1) + i, j down
     grid_uv = np.stack([u.ravel(), v.ravel()], axis=-1)
     tan_g = np.stack(
@@ -70,10 +107,12 @@ def distortion_mesh(hmd: Hmd, eye: int | str, n: int = 64, density: float = 1.0)
     valid = inv.ok & np.all(np.abs(clamped - px) <= 1e-6, axis=-1)  # float noise at the edge midpoints
     tan = hmd.forward(clamped[:, 0], clamped[:, 1], e)
     uv = hmd.tan_to_rt_uv(tan, e)
-    idx = np.arange((n + 1) * (n + 1), dtype=np.uint32).reshape(n + 1, n + 1)
+    shade = edge_shade(screen_ndc(hmd, clamped[:, 0], clamped[:, 1], e), uv[:, 2])
+    side = n + 2 * margin + 1
+    idx = np.arange(side * side, dtype=np.uint32).reshape(side, side)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
     tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
-    return DistortionMesh(n, e, rt, grid_uv, clamped, tan, uv, valid, tris.astype(np.uint32))
+    return DistortionMesh(n, e, rt, grid_uv, clamped, tan, uv, valid, tris.astype(np.uint32), shade)
 
 
 def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> np.ndarray:
@@ -91,31 +130,44 @@ def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> np.ndarray:
     return np.stack([gx, gy], axis=-1)
 
 
-def warp_reference(hmd: Hmd, eye: int | str, eye_image: np.ndarray) -> np.ndarray:
+def warp_reference(hmd: Hmd, eye: int | str, eye_image: np.ndarray, edge: str = "sdk") -> np.ndarray:
     """CPU reference of the warp: [1080, 960, 3] float image for one eye from an eye buffer [H, W, 3].
 
-    Exact per-pixel UVs (what the mesh approximates), one bilinear tap per channel, black outside [0, 1]^2.
-    For tests of the GL warp; slow-ish (numpy), not for frames.
+    Exact per-pixel UVs (what the mesh approximates), one bilinear tap per channel. ``edge``: "clamp"
+    (clamp-to-edge taps, what the SDK's sampler does), "sdk" (clamp-to-edge times the SDK's edge vignette,
+    evaluated per pixel where the mesh interpolates it per vertex) or "black" (0 outside [0, 1]^2).
+    Pixels whose green tan lies outside the DefaultEyeFov rectangle are 0 in every mode (the SDK draws
+    nothing there). For tests of the GL warp; slow-ish (numpy), not for frames.
     """
+    if edge not in WARP_EDGES:
+        raise ValueError(f"edge must be one of {WARP_EDGES}, got {edge!r}")
     e = eye_index(eye)
     img = np.asarray(eye_image, dtype=np.float64)
     h, w = img.shape[:2]
     tan = hmd.forward_eye(e)
     uv = hmd.tan_to_rt_uv(tan, e)  # [1080, 960, 3, 2]
+    shown = hmd.inside_fov(tan[..., 1, :], e)
     out = np.zeros((*uv.shape[:2], 3))
     for c in range(3):
         u, v = uv[..., c, 0], uv[..., c, 1]
         inside = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
         x = np.clip(u * w - 0.5, 0, w - 1)
         y = np.clip(v * h - 0.5, 0, h - 1)
-        xi, yi = np.minimum(np.floor(x).astype(int), w - 2), np.minimum(np.floor(y).astype(int), h - 2)
+        xi, yi = (
+            np.minimum(np.floor(x).astype(int), max(w - 2, 0)),
+            np.minimum(np.floor(y).astype(int), max(h - 2, 0)),
+        )
         fx, fy = x - xi, y - yi
+        x1, y1 = np.minimum(xi + 1, w - 1), np.minimum(yi + 1, h - 1)
         ch = img[..., c]
         val = (
             ch[yi, xi] * (1 - fx) * (1 - fy)
-            + ch[yi, xi + 1] * fx * (1 - fy)
-            + ch[yi + 1, xi] * (1 - fx) * fy
-            + ch[yi + 1, xi + 1] * fx * fy
+            + ch[yi, x1] * fx * (1 - fy)
+            + ch[y1, xi] * (1 - fx) * fy
+            + ch[y1, x1] * fx * fy
         )
-        out[..., c] = np.where(inside, val, 0.0)
-    return out
+        out[..., c] = np.where(inside | (edge != "black"), val, 0.0)
+    if edge == "sdk":
+        px, py = hmd.pixel_centres(e)
+        out *= edge_shade(screen_ndc(hmd, px, py, e), uv[..., 2, :])[..., None]
+    return np.where(shown[..., None], out, 0.0)

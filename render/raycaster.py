@@ -6,10 +6,12 @@ image lands in ``output_texture`` (1920 x 1080 rgba8, texel (x, y) = display pix
 top, left eye in columns 0-959), which the presenter can sample directly; ``read_image()`` copies it out.
 
 Direct modes (full / adaptive / foveated) generate each display pixel's ray through the lens model
-(render/shaders/lens.glsl, uniforms from ``Hmd.gl_uniforms()``): a classify pass picks each 4x4 block's
-tier, trace passes run per lattice spacing (4, 2, 1) so invocations stay coherent, reconstruction passes
-fill untraced lattice points bilinearly (coarse to fine), and a resolve pass tonemaps into the output and
-applies the FOV mask. ``conventional`` is the SDK baseline in the same renderer (render/baseline.py).
+(render/shaders/lens.glsl, uniforms from ``Hmd.gl_uniforms()``): each 4x4 block's tier comes from the
+uploaded tier map (render/raycount.py, float64, so the GPU's counts equal the analytic ones), trace passes
+run per lattice spacing (4, 2, 1) so invocations stay coherent, reconstruction passes fill untraced
+lattice points bilinearly (coarse to fine), and a resolve pass tonemaps into the output and applies the
+FOV mask; with chroma resample it reads R and B at their source points and traces the guard band's own
+R / B rays where a source point leaves the valid image (raycount.guard_map). ``conventional`` is the SDK baseline in the same renderer (render/baseline.py).
 Ray counts come from GPU atomics (shader storage buffer, summed per workgroup), GPU time from timer queries.
 """
 
@@ -30,6 +32,7 @@ if TYPE_CHECKING:
     from riftd.render.baseline import ConventionalPipeline
 
 MODES = ("full", "adaptive", "foveated", "conventional")
+BASELINES = ("sdk", "clamp", "black")  # conventional's warp: see render/baseline.py
 CHROMAS = ("off", "rgb", "resample")
 FOVS = ("panel", "sdk")
 AOVS = ("raydir", "depth", "id")
@@ -51,6 +54,9 @@ ALL_FEATURES = frozenset(
 
 # Counter slots, as in shaders/counters.glsl: per eye 16 uints.
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
+# Conventional eye-buffer density: one range for the CLI, the daemon config and these settings
+# (0.1 = a 118 x 146 eye buffer, 3.0 = 3546 x 4383, about 2 x 124 MB of rgba16f).
+DENSITY_RANGE = (0.1, 3.0)
 _TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to here
 _GROUP = 8
 
@@ -64,7 +70,9 @@ class RenderSettings:
     - chroma: off (one green-tan ray per pixel for all channels) | rgb (one ray per channel, each with its
       own tan-angle) | resample (one green-tan ray per pixel; R and B read bilinearly from the traced
       image at the display points whose green ray has that channel's tan: CA corrected without extra rays).
-    - density: conventional eye-buffer pixel density (1.0 = 1182 x 1461 per eye).
+    - density: conventional eye-buffer pixel density (1.0 = 1182 x 1461 per eye), DENSITY_RANGE.
+    - baseline: conventional warp sampling: sdk (clamp-to-edge taps and the SDK's edge vignette, as
+      LibOVR 0.4.4 shipped it) | clamp (clamp-to-edge, no vignette) | black (0 outside the eye buffer).
     - tiers: adaptive ring radii in degrees of eccentricity from the lens axis (ascending pair).
     - fovea_deg / falloff_deg: foveated rings at fovea + falloff and fovea + 3 falloff around the gaze.
     - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
@@ -78,6 +86,7 @@ class RenderSettings:
     chroma: str = "off"
     fov: str = "panel"
     density: float = 1.0
+    baseline: str = "sdk"
     tiers: tuple[float, float] | None = None
     fovea_deg: float | None = None
     falloff_deg: float | None = None
@@ -98,10 +107,12 @@ class RenderSettings:
         check(self.mode in MODES, f"mode must be one of {MODES}, got {self.mode!r}")
         check(self.chroma in CHROMAS, f"chroma must be one of {CHROMAS}, got {self.chroma!r}")
         check(self.fov in FOVS, f"fov must be one of {FOVS}, got {self.fov!r}")
+        lo, hi = DENSITY_RANGE
         check(
-            math.isfinite(self.density) and 0.05 <= self.density <= 4.0,
-            f"density must be in [0.05, 4], got {self.density!r}",
+            math.isfinite(self.density) and lo <= self.density <= hi,
+            f"density must be in [{lo:g}, {hi:g}], got {self.density!r}",
         )
+        check(self.baseline in BASELINES, f"baseline must be one of {BASELINES}, got {self.baseline!r}")
         if self.tiers is not None:
             t = tuple(float(v) for v in self.tiers)
             check(
@@ -200,10 +211,14 @@ class Raycaster:
         self._hdr.repeat_x = self._hdr.repeat_y = False
         self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
         self._mask = ctx.texture((w, h), 1, dtype="u1")
+        self._mask.filter = (moderngl.NEAREST, moderngl.NEAREST)  # an integer texture is complete only so
+        self._guard = ctx.texture((w, h), 1, dtype="u1")  # raycount.guard_map bits, chroma resample
         self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
         self._recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
         self._lut_key: tuple | None = None
         self._mask_key: tuple | None = None
+        self._tier_key: tuple | None = None
+        self._guard_key: tuple | None = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
@@ -249,8 +264,13 @@ class Raycaster:
             self.radii = (fovea + falloff, fovea + 3.0 * falloff)
         else:
             self.radii = None
-        if settings.fov == "sdk" and settings.mode != "conventional" and self._mask_key != self.hmd.cache_key:
+        # conventional uses the mask too: its warp shows exactly the pixels the SDK FOV rectangle covers
+        if (
+            settings.fov == "sdk" or settings.mode == "conventional"
+        ) and self._mask_key != self.hmd.cache_key:
             self._upload_fov_mask()
+        if settings.chroma == "resample" and settings.mode != "conventional":
+            self._upload_guard(settings.fov)
         if settings.mode != "conventional" and self._lut_key != self.hmd.cache_key:
             self._build_lens_lut()
         if settings.mode == "conventional":
@@ -283,6 +303,34 @@ class Raycaster:
         mask = np.concatenate([fov_mask(self.hmd, 0), fov_mask(self.hmd, 1)], axis=1).astype(np.uint8)
         self._mask.write(np.ascontiguousarray(mask).tobytes())
         self._mask_key = self.hmd.cache_key
+
+    def _upload_guard(self, fov: str) -> None:
+        """The guard map (which pixels trace their own R / B ray under resample), once per lens and FOV."""
+        from riftd.render.raycount import guard_map
+
+        key = (self.hmd.cache_key, fov)
+        if self._guard_key != key:
+            g = np.concatenate([guard_map(self.hmd, e, fov) for e in (0, 1)], axis=1)
+            self._guard.write(np.ascontiguousarray(g).tobytes())
+            self._guard_key = key
+
+    def _upload_tiers(self, gaze: Any) -> None:
+        """Block tiers from the float64 reference (raycount.tier_map), so the GPU's per-block decisions and
+        hence its ray counts equal the analytic ones even for blocks within float32 rounding of a ring."""
+        from riftd.render.raycount import tier_map
+
+        assert self.radii is not None  # set for the sampled modes
+        centres = self._centre_tans(gaze)
+        key = (self.hmd.cache_key, self.radii, centres)
+        if self._tier_key != key:
+            blocks = np.concatenate([tier_map(self.hmd, e, self.radii, centres[e]) for e in (0, 1)], axis=1)
+            self._tiers.write(np.ascontiguousarray(blocks, dtype=np.uint8).tobytes())
+            self._tier_key = key
+
+    @property
+    def fov_mask_texture(self) -> moderngl.Texture:
+        """The uploaded per-pixel SDK FOV mask (r8ui, 1 = shown), for the conventional warp."""
+        return self._mask
 
     def features(self) -> frozenset[str]:
         return ALL_FEATURES if self.settings.shader == "all" else self.scene.features
@@ -388,15 +436,14 @@ class Raycaster:
             raise ValueError(f"eye positions must be finite, got {eye_positions!r}")
         return head, eyes + np.asarray(self.scene.viewer)
 
-    def _centre_dirs(self, gaze: Any) -> list[tuple]:
+    def _centre_tans(self, gaze: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Per-eye tier centre as a tan-angle: the gaze (foveated) or the lens axis."""
         if self.settings.mode != "foveated" or gaze is None:
-            return [(0.0, 0.0, -1.0), (0.0, 0.0, -1.0)]
+            return ((0.0, 0.0), (0.0, 0.0))
         g = np.asarray(gaze, dtype=np.float64).reshape(2, 2)
         if not np.isfinite(g).all():
             raise ValueError(f"gaze must be finite tan-angles, got {gaze!r}")
-        v = np.concatenate([g, -np.ones((2, 1))], axis=1)
-        v /= np.linalg.norm(v, axis=1, keepdims=True)
-        return [tuple(r) for r in v]
+        return ((float(g[0, 0]), float(g[0, 1])), (float(g[1, 0]), float(g[1, 1])))
 
     def render(self, head_q: Any = None, eye_positions: Any = None, gaze: Any = None) -> FrameStats:
         """Render one stereo frame for a head pose (w, x, y, z; head -> world) and world eye offsets.
@@ -441,13 +488,7 @@ class Raycaster:
         if s.fov == "sdk":
             self._mask.bind_to_image(3, read=True, write=False)
         if sampled:
-            cls = self.program("k_classify.glsl", {})
-            self.set_uniforms(
-                cls, {**lens, "u_centre_dir": self._centre_dirs(gaze), "u_radii_deg": self.radii}
-            )
-            self._tiers.bind_to_image(1, read=False, write=True)
-            cls.run(_groups(vw // 4), _groups(vh // 4), 2)
-            self.ctx.memory_barrier()
+            self._upload_tiers(gaze)
             self._tiers.bind_to_image(1, read=True, write=False)
         defines = self._direct_defines()
         if aov:
@@ -488,8 +529,11 @@ class Raycaster:
             for k, on in (("FOV_SDK", s.fov == "sdk"), ("CHROMA_RESAMPLE", True), ("ALL_VALID", all_valid))
             if on
         }
+        rdef.update(self.scene_defines())
+        rdef["GUARD"] = None
         resolve = self.program("k_resolve.glsl", rdef)
-        self.set_uniforms(resolve, common)
+        self.set_uniforms(resolve, {**common, **self.scene_uniforms(head, eyes)})
+        self._guard.bind_to_image(1, read=True, write=False)  # unit 1 (the tier map's) is free here
         source.bind_to_image(0, read=True, write=False)
         self._luts[2].bind_to_image(6, read=True, write=False)
         if all_valid:
@@ -507,7 +551,8 @@ class Raycaster:
         by_channel: dict[str, int]
         if s.mode in ("full", "conventional"):
             by_tier = {"1x1": by_tier["1x1"]}
-        if s.chroma == "rgb" and s.mode != "conventional":
+        if s.chroma in ("rgb", "resample") and s.mode != "conventional":
+            # resample: g = the traced green rays, r / b = the guard band's own rays
             by_channel = {c: int(prim[:, :, i].sum()) for i, c in enumerate("rgb")}
         else:
             by_channel = {"rgb": total}
@@ -618,7 +663,7 @@ class Raycaster:
         self._programs.clear()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        textures = [self.output_texture, self._hdr, self._tiers, self._mask, *self._luts]
+        textures = [self.output_texture, self._hdr, self._tiers, self._mask, self._guard, *self._luts]
         for tex in textures + ([self._recon] if self._recon is not None else []):
             tex.release()
         self._counters.release()

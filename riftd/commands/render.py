@@ -52,6 +52,12 @@ def add_parser(sub):
     )
     p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
     p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
+    p.add_argument(
+        "--baseline",
+        choices=("sdk", "clamp", "black"),
+        default="sdk",
+        help="conventional warp edge: sdk (clamp-to-edge + the SDK edge vignette, default), clamp, black",
+    )
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
     p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
     p.add_argument(
@@ -91,6 +97,7 @@ def settings_from_args(args, **overrides):
         chroma=getattr(args, "chroma", "off"),
         fov=getattr(args, "fov", "panel"),
         density=getattr(args, "density", 1.0),
+        baseline=getattr(args, "baseline", "sdk"),
         tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
         fovea_deg=getattr(args, "fovea", None),
         falloff_deg=getattr(args, "falloff", None),

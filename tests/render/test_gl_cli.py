@@ -43,7 +43,8 @@ def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys, flat_scene_tom
 
     img = np.asarray(Image.open(png))
     assert img.shape == (1080, 1920, 3) and img.max() > 0
-    assert '"primary": 2073600' in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert '"g": 2073600' in out  # one green ray per pixel (plus the guard band's own blue rays)
 
 
 def test_render_reports_bad_input(tmp_path, capsys, flat_scene_toml):
@@ -62,31 +63,52 @@ def test_bench_render_targets_and_report():
     from riftd.bench import render as bench
 
     rows = bench.configurations(True, {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0})
+    rounds = 5
     fake = []
     for i, r in enumerate(rows):
-        primary = 3_453_804 if r["group"] == "conventional" else 700_000
+        conv = r["group"].startswith("conventional")
+        flip = 0.08 if conv else 0.05
+        region = {"pixels": 10, "flip": flip, "psnr": 30.0, "ssim": 0.9, "mae_rgb": [1.0, 1.0, 1.0]}
+        # conventional ~100 ms with a wide spread; direct rows 60-69 ms, tight
+        walls = (
+            [100.0 + 10 * k for k in range(rounds)] if conv else [60.0 + i * 0.5 + k for k in range(rounds)]
+        )
         fake.append(
             {
                 **r,
-                "rays": {"primary": primary, "shadow": 0, "reflection": 0},
-                "wall_ms": 100.0 + i,
+                "rays": {"primary": 3_453_804 if conv else 700_000, "shadow": 0, "reflection": 0},
+                "wall_ms_rounds": walls,
+                "cpu_ms_rounds": walls,
+                "wall_ms": bench.spread(walls),
+                "cpu_ms": bench.spread(walls),
                 "gpu_ms": None,
-                "psnr": 20.0,
+                "errors": {
+                    ref: {n: dict(region) for n in ("all", "ecc<30", "edge12px")} for ref in bench.REFS
+                },
+                "flip": flip,
+                "psnr": 30.0,
                 "ssim": 0.9,
-                "flip": 0.05 if r["group"] != "conventional" else 0.08,
             }
         )
     res = {
         "rows": fake,
         "scene": "t",
-        "frames": 1,
-        "reference": {"spp": 4, "rays": {"primary": 1}, "wall_ms": 1.0},
+        "rounds": rounds,
+        "gpu_timer": False,
+        "regions": ["all", "ecc<30", "edge12px"],
+        "reference": {"box": {"spp": 4, "rays": {"primary": 1}}, "exact": {"spp": 1, "rays": {"primary": 1}}},
         "machine": {"renderer": "x", "gl_version": "y", "cpus": 2, "platform": "z"},
     }
     t = bench.targets(res)
-    assert t["baseline"] == "conventional d=1 rgb"
-    assert t["adaptive_off_ray_ratio"] == round(700_000 / 3_453_804, 3) and t["adaptive_off_meets"]
-    assert not t["direct_resample_meets"]  # 100+ ms vs ~100 ms: ratio ~1
+    assert t["baseline"] == bench.BASELINE
+    # paired per-round ratios: direct off (row 3: 61.5 + k) over conventional (100 + 10 k)
+    r = t["direct_off_time_ratio"]
+    assert r["min"] == pytest.approx(65.5 / 140) and r["max"] == pytest.approx(61.5 / 100)
+    assert not t["direct_off_meets"]  # 0.615 at the worse end misses <= 0.6, though the median meets it
+    assert r["median"] < 0.6
+    assert t["adaptive_ray_ratio"] == pytest.approx(700_000 / 3_453_804) and t["adaptive_meets"]
+    # every conventional point is beaten: lower FLIP and slowest direct round <= fastest conventional
+    assert all(b["beaten_by"] for b in t["beaten"]["box"])
     res["targets"] = t
     text = bench.report(res)
-    assert "| conventional d=1 rgb |" in text and "not met" in text
+    assert f"| {bench.BASELINE} |" in text and "not met" in text and "[" in text

@@ -80,7 +80,8 @@ def test_conventional_counts_and_image(rc, hmd):
     rc.update_settings(RenderSettings(mode="full", chroma="rgb"))
     rc.render()
     direct = rc.read_image().astype(np.float64)
-    rc.update_settings(RenderSettings(mode="conventional", chroma="rgb", density=0.5))
+    # clamp: SDK sampling without the vignette, which darkens the edge on purpose (tests/render/test_baseline.py)
+    rc.update_settings(RenderSettings(mode="conventional", chroma="rgb", density=0.5, baseline="clamp"))
     stats = rc.render()
     _subset(stats, raycount.count_rays(hmd, "conventional", "rgb", density=0.5))
     img = rc.read_image().astype(np.float64)
@@ -148,14 +149,16 @@ def test_generic_shader_renders_the_same_image(rc):
     assert np.abs(rc.read_image().astype(int) - generated).max() <= 1
 
 
-def test_chroma_resample_costs_no_rays_and_matches_rgb(rc, hmd):
+def test_chroma_resample_costs_only_guard_rays_and_matches_rgb(rc, hmd):
     images = {}
     for chroma in ("off", "rgb", "resample"):
         rc.update_settings(RenderSettings(mode="full", chroma=chroma))
         stats = rc.render()
         images[chroma] = rc.read_image().astype(np.int32)
-        if chroma == "resample":
-            _subset(stats, raycount.count_rays(hmd, "full", "off", "panel"))
+        if chroma == "resample":  # one green ray per pixel, plus blue's own where its source is off-panel
+            expected = raycount.count_rays(hmd, "full", "resample", "panel")
+            _subset(stats, expected)
+            assert expected["guard"] < 0.05 * expected["primary"]
     d_resample = np.abs(images["resample"] - images["rgb"]).mean()
     d_off = np.abs(images["off"] - images["rgb"]).mean()
     assert d_resample < 0.5 * d_off

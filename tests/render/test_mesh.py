@@ -80,11 +80,14 @@ def test_warp_reference_samples_bilinearly(hmd):
     # An eye image whose value is linear in u: bilinear sampling reproduces it exactly inside the buffer.
     u = (np.arange(w) + 0.5) / w
     img = np.repeat(np.repeat(u[None, :, None], h, axis=0), 3, axis=2)
-    out = warp_reference(hmd, 0, img)
+    out = warp_reference(hmd, 0, img, edge="black")
     uv = hmd.tan_to_rt_uv(hmd.forward_eye(0), 0)
     for c in range(3):
         uc, vc = uv[..., c, 0], uv[..., c, 1]
-        core = (uc > 1 / w) & (uc < 1 - 1 / w) & (vc >= 0) & (vc <= 1)
+        shown = hmd.inside_fov(hmd.forward_eye(0)[..., 1, :], 0)  # the SDK draws only the FOV rectangle
+        core = (uc > 1 / w) & (uc < 1 - 1 / w) & (vc >= 0) & (vc <= 1) & shown
         np.testing.assert_allclose(out[..., c][core], uc[core], atol=1e-9)
-        outside = (uc < 0) | (uc > 1) | (vc < 0) | (vc > 1)
+        outside = (
+            (uc < 0) | (uc > 1) | (vc < 0) | (vc > 1) | ~hmd.inside_fov(hmd.forward_eye(0)[..., 1, :], 0)
+        )
         assert np.all(out[..., c][outside] == 0)
