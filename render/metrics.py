@@ -92,6 +92,40 @@ def ssim(ref, img, mask=None) -> float:
     return float(full.mean(axis=-1)[m].mean())
 
 
+def ssim_map(ref: Any, img: Any) -> np.ndarray:
+    """Per-pixel SSIM [H, W] (scikit-image, 7x7 window, mean over the colour channels)."""
+    r, i = _pair(ref, img)
+    skm = _require("skimage.metrics", "scikit-image")
+    _, full = skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0, full=True)
+    return np.asarray(full, dtype=np.float64).mean(axis=-1)
+
+
+def region_errors(ref: Any, img: Any, regions: dict[str, np.ndarray], ppd: float = 10.0) -> dict[str, dict]:
+    """FLIP, PSNR, SSIM and per-channel mean absolute error (0-255 units) inside each named pixel mask.
+
+    The FLIP and SSIM maps are computed once over the whole image (their filters see the neighbourhood,
+    as in the whole-image figures) and averaged per region; PSNR comes from the region's MSE.
+    """
+    r, i = _pair(ref, img)
+    fmap = flip_map(r, i, ppd)
+    smap = ssim_map(r, i)
+    diff = r.astype(np.float64) - i.astype(np.float64)
+    out: dict[str, dict] = {}
+    for name, mask in regions.items():
+        m = _mask(mask, r.shape)
+        assert m is not None  # a mask was given
+        d = diff[m]
+        mse = float(np.mean(d * d))
+        out[name] = {
+            "pixels": int(np.count_nonzero(m)),
+            "flip": float(fmap[m].mean()),
+            "psnr": math.inf if mse == 0.0 else float(-10.0 * math.log10(mse)),
+            "ssim": float(smap[m].mean()),
+            "mae_rgb": [float(v) for v in np.abs(d).mean(axis=0) * 255.0],
+        }
+    return out
+
+
 def flip_map(ref, img, ppd: float = 10.0) -> np.ndarray:
     """Per-pixel LDR FLIP error [H, W] in [0, 1] at ``ppd`` pixels per degree."""
     if not (math.isfinite(ppd) and ppd > 0):

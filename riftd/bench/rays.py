@@ -1,9 +1,10 @@
 """`riftd bench rays [--json] [--scene S]`: the seed's ray-count table for one stereo frame, counted by the GPU.
 
 Rows: conventional at density 1.0 (2364 x 1461 = 3,453,804 eye-buffer rays), direct over the full panel
-(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off
-and rgb (one ray per channel), plus the scene's shadow and reflection rays. Every figure is read from the
-GPU's atomic counters and checked against render/raycount.py's analytic count (the `match` column).
+(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off,
+rgb (one ray per channel) and resample (one green ray per pixel plus the guard band's own blue rays),
+plus the scene's shadow and reflection rays for each chroma (they follow the primaries). Every figure is
+read from the GPU's atomic counters and checked against render/raycount.py's analytic count (`match`).
 """
 
 from __future__ import annotations
@@ -45,11 +46,14 @@ def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
     try:
         for key, (mode, fov) in ROWS.items():
             row: dict = {}
-            for chroma in ("off", "rgb"):
+            for chroma in ("off", "rgb", "resample"):
                 rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, density=density))
                 stats = rc.render()
-                suffix = "" if chroma == "off" else "_rgb"
-                expected = count_rays(rc.hmd, mode, chroma, fov, density)["primary"]
+                suffix = "" if chroma == "off" else f"_{chroma}"
+                # conventional: CA is the warp's three taps, so every chroma traces the same eye buffer
+                expected = count_rays(
+                    rc.hmd, mode, "off" if mode == "conventional" else chroma, fov, density
+                )["primary"]
                 row[f"primary{suffix}"] = stats.rays["primary"]
                 row[f"shadow{suffix}"] = stats.rays["shadow"]
                 row[f"reflection{suffix}"] = stats.rays["reflection"]
@@ -57,9 +61,8 @@ def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
                 row[f"wall_ms{suffix}"] = round(stats.wall_ms, 1)
                 if progress:
                     progress(f"{key} chroma {chroma}: {stats.rays['primary']:,} rays")
-            row["match"] = (
-                row["primary"] == row["analytic_primary"]
-                and row["primary_rgb"] == row["analytic_primary_rgb"]
+            row["match"] = all(
+                row[f"primary{x}"] == row[f"analytic_primary{x}"] for x in ("", "_rgb", "_resample")
             )
             out[key] = row
     finally:
@@ -72,15 +75,19 @@ def format_table(table: dict, scene_name: str) -> str:
     lines = [
         f"Primary rays for one stereo frame (scene {scene_name}; counted by GPU atomics, checked against the analytic count)",
         "",
-        f"{'mode':<16}{'primary':>12}{'x conv':>8}{'primary rgb':>14}{'shadow':>12}{'reflection':>12}{'match':>7}",
+        f"{'mode':<16}{'chroma':>10}{'primary':>12}{'x conv':>8}{'shadow':>12}{'reflection':>12}{'match':>7}",
     ]
     for key, r in table.items():
-        lines.append(
-            f"{key:<16}{r['primary']:>12,}{r['primary'] / conv:>8.3f}{r['primary_rgb']:>14,}"
-            f"{r['shadow']:>12,}{r['reflection']:>12,}{'yes' if r['match'] else 'NO':>7}"
-        )
+        for chroma, x in (("off", ""), ("rgb", "_rgb"), ("resample", "_resample")):
+            lines.append(
+                f"{key:<16}{chroma:>10}{r[f'primary{x}']:>12,}{r[f'primary{x}'] / conv:>8.3f}"
+                f"{r[f'shadow{x}']:>12,}{r[f'reflection{x}']:>12,}{'yes' if r['match'] else 'NO':>7}"
+            )
     lines.append("")
-    lines.append("conventional rgb = off: chromatic aberration is done by the warp's three texture taps.")
+    lines.append("conventional: the same eye buffer for every chroma (CA is done by the warp's three taps).")
+    lines.append(
+        "resample: one green ray per pixel + the guard band's own R/B rays where a source is off-image."
+    )
     return "\n".join(lines)
 
 
@@ -88,8 +95,11 @@ def run(args) -> int:
     ctx, hmd, scene = load_inputs(args)
     if args.model or args.spline:
         hmd = hmd.replace(**{k: v for k, v in (("model", args.model), ("spline", args.spline)) if v})
-    if not (0.05 <= args.density <= 4.0):
-        raise UserError(f"--density must be in [0.05, 4], got {args.density}")
+    from riftd.render.raycaster import DENSITY_RANGE
+
+    lo, hi = DENSITY_RANGE
+    if not (lo <= args.density <= hi):
+        raise UserError(f"--density must be in [{lo:g}, {hi:g}], got {args.density}")
     table = count_table(ctx, hmd, scene, args.density, progress=lambda m: print(m, file=sys.stderr))
     if args.json:
         json.dump(table, sys.stdout, indent=2)
