@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -61,6 +61,25 @@ class SensorError(Exception):
     """A link or capture problem the user can act on (permissions, corrupt file): the message says what."""
 
 
+@dataclass(frozen=True)
+class SourceCapabilities:
+    """What a source can do, so that code asks for a capability instead of testing what kind it is.
+
+    ``virtual_clock``: ``clock()`` is the capture's own clock, and frames latch on it (replay).
+    ``feature_reports``: ``get_feature``/``set_feature`` work (a replay answers from its capture).
+    ``latency_tester``: the device echoes the FrameID of the presented frame, so motion-to-photon
+    latency can be measured (the DK2's ReadPixel mode).
+    ``reconnects``: a live device that may drop out and come back; ``read`` never ends on its own.
+    ``finite``: the stream ends: ``read`` raises ``EndOfStream``.
+    """
+
+    virtual_clock: bool = False
+    feature_reports: bool = False
+    latency_tester: bool = False
+    reconnects: bool = False
+    finite: bool = False
+
+
 @dataclass
 class SampleBatch:
     samples: np.ndarray  # SAMPLE_DTYPE, time order
@@ -80,11 +99,14 @@ class StreamStats:
 
     reports: int = 0
     samples: int = 0
-    dropped_samples: int = 0  # samples the counter says exist but never arrived (gaps, averaging)
-    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2)
+    # samples that reached the host neither individually nor inside an averaged slot (counter gaps,
+    # including the firmware's 254 cap)
+    dropped_samples: int = 0
+    averaged_samples: int = 0  # samples folded into an averaged slot (NumSamples > 2): delivered, not dropped
     duplicate_reports: int = 0
     out_of_order_reports: int = 0
     malformed_reports: int = 0
+    foreign_format_reports: int = 0  # well-formed reports of the other format (DK1 id 1 in a DK2 stream)
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
 
@@ -128,6 +150,16 @@ class DeviceInfo:
         return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
 
 
+class LatencyTester(Protocol):
+    """Turns a device's motion-to-photon tester on for a run and puts the device back afterwards.
+    Failures are reported in ``error`` and logged, never raised: without it riftd only cannot measure."""
+
+    error: str | None
+
+    def enable(self) -> bool: ...
+    def restore(self) -> None: ...
+
+
 class SensorSource(abc.ABC):
     """A stream of IMU samples from a headset or from a capture.
 
@@ -135,7 +167,10 @@ class SensorSource(abc.ABC):
     from any thread.
     """
 
-    kind: str = "abstract"  # "hid" or "replay"
+    #: What this source can do; subclasses (or instances, where it depends on options) replace it.
+    capabilities: SourceCapabilities = SourceCapabilities()
+    #: A name for status output and logs ("hid", "replay", ...); decide behaviour on ``capabilities``.
+    kind: str = "abstract"
 
     @abc.abstractmethod
     def open(self) -> None:
@@ -168,6 +203,10 @@ class SensorSource(abc.ABC):
     def clock(self) -> float:
         """Current host time in seconds on this source's clock: wall clock live, the capture's own
         (virtual) clock in replay, so that everything timed from it replays deterministically."""
+
+    def latency_tester(self) -> LatencyTester | None:
+        """The switch for the device's latency tester (``capabilities.latency_tester``), else None."""
+        return None
 
     def get_feature(self, report_id: int) -> bytes:
         """GET a feature report (replay answers from the capture or DK2 defaults)."""
