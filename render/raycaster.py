@@ -548,9 +548,11 @@ class Raycaster:
         }
         rdef.update(self.scene_defines())
         rdef["GUARD"] = None
+        if sampled:
+            rdef["SAMPLED"] = None  # the guard rays are counted in their block's tier
         resolve = self.program("k_resolve.glsl", rdef)
         self.set_uniforms(resolve, {**common, **self.scene_uniforms(head, eyes)})
-        self._guard.bind_to_image(1, read=True, write=False)  # unit 1 (the tier map's) is free here
+        self._guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
         source.bind_to_image(0, read=True, write=False)
         self._luts[2].bind_to_image(6, read=True, write=False)
         if all_valid:

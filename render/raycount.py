@@ -175,6 +175,24 @@ def _radii(hmd: Hmd, mode: str, radii_deg, fovea_deg, falloff_deg):
     return foveation_radii(fovea, falloff)
 
 
+def pixel_block_tiers(
+    hmd: Hmd,
+    eye: int | str,
+    mode: str,
+    radii_deg: Any = None,
+    fovea_deg: float | None = None,
+    falloff_deg: float | None = None,
+    gaze: Any = None,
+) -> np.ndarray:
+    """Per eye pixel [1080, 960], int8: the tier of the 4x4 block it lies in (0 everywhere in full mode)."""
+    vw, vh = hmd.viewport_size
+    if mode == "full":
+        return np.zeros((vh, vw), dtype=np.int8)
+    centre = (0.0, 0.0) if mode == "adaptive" or gaze is None else tuple(gaze)
+    blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
+    return np.repeat(np.repeat(blocks, BLOCK, axis=0), BLOCK, axis=1).astype(np.int8)
+
+
 def sample_tiers(
     hmd: Hmd,
     eye: int | str,
@@ -197,9 +215,7 @@ def sample_tiers(
     if mode == "full":
         tiers = np.zeros((vh, vw), dtype=np.int8)
     else:
-        centre = (0.0, 0.0) if mode == "adaptive" or gaze is None else tuple(gaze)
-        blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
-        per_px = np.repeat(np.repeat(blocks, BLOCK, axis=0), BLOCK, axis=1).astype(np.int8)
+        per_px = pixel_block_tiers(hmd, eye, mode, radii_deg, fovea_deg, falloff_deg, gaze)
         step = (1 << per_px.astype(np.int32)).astype(np.int32)
         x = np.arange(vw)[None, :]
         y = np.arange(vh)[:, None]
@@ -253,12 +269,15 @@ def count_rays(
             by_tier[name] += int(c) * per_ray
         traced = int(counts.sum())
         extra = 0
-        if chroma == "resample":  # the guard band's own R / B rays, one per pixel (tier 1x1)
+        if chroma == "resample":  # the guard band's own R / B rays, counted in their block's tier
             gm = guard_map(hmd, e, fov)
-            guard["r"] += int(np.count_nonzero(gm & GUARD_R))
-            guard["b"] += int(np.count_nonzero(gm & GUARD_B))
-            extra = int(np.count_nonzero(gm & GUARD_R)) + int(np.count_nonzero(gm & GUARD_B))
-            by_tier["1x1"] += extra
+            block = pixel_block_tiers(hmd, e, mode, radii_deg, fovea_deg, falloff_deg, g)
+            for bit, ch in ((GUARD_R, "r"), (GUARD_B, "b")):
+                own = (gm & bit) != 0
+                guard[ch] += int(np.count_nonzero(own))
+                extra += int(np.count_nonzero(own))
+                for t, name in enumerate(TIER_NAMES):
+                    by_tier[name] += int(np.count_nonzero(own & (block == t)))
         by_eye.append(traced * per_ray + extra)
         shown = int(fov_mask(hmd, e).sum()) if fov == "sdk" else tiers.size
         displayed += shown

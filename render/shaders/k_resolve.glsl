@@ -15,13 +15,19 @@ layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 #ifdef GUARD
 #include "camera.glsl"
 #include "trace.glsl"
-layout(r8ui, binding = 1) uniform readonly uimage2D u_guard;    // bit 0: R, bit 1: B trace their own ray
+layout(r8ui, binding = 7) uniform readonly uimage2D u_guard;    // bit 0: R, bit 1: B trace their own ray
 layout(rgba32f, binding = 4) uniform readonly image2D u_lut0;   // tan_g, tan_r
 layout(rgba32f, binding = 5) uniform readonly image2D u_lut1;   // tan_b
 
-float own_ray(vec2 tan_c, int eye, int channel) {
+// Counted in the tier of the pixel's block (SAMPLED: the uploaded tier map), like the samples around it.
+float own_ray(vec2 tan_c, ivec2 q, int eye, int channel) {
     Hit first;
-    counters_add(eye, ctr_primary(0, channel), 1u);
+#ifdef SAMPLED
+    int tier = block_tier(q, eye);
+#else
+    int tier = 0;
+#endif
+    counters_add(eye, ctr_primary(tier, channel), 1u);
     return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first)[channel];
 }
 #endif
@@ -82,8 +88,8 @@ void main() {
                 vec4 src = imageLoad(u_lut2, fb);
 #ifdef GUARD
                 uint guard = imageLoad(u_guard, fb).r;
-                v.r = (guard & 1u) != 0u ? own_ray(imageLoad(u_lut0, fb).zw, eye, 0) : tap(src.xy, eye, 0, v.r);
-                v.b = (guard & 2u) != 0u ? own_ray(imageLoad(u_lut1, fb).xy, eye, 2) : tap(src.zw, eye, 2, v.b);
+                v.r = (guard & 1u) != 0u ? own_ray(imageLoad(u_lut0, fb).zw, q, eye, 0) : tap(src.xy, eye, 0, v.r);
+                v.b = (guard & 2u) != 0u ? own_ray(imageLoad(u_lut1, fb).xy, q, eye, 2) : tap(src.zw, eye, 2, v.b);
 #else
                 v.r = tap(src.xy, eye, 0, v.r);
                 v.b = tap(src.zw, eye, 2, v.b);

@@ -80,9 +80,16 @@ def configurations(quick: bool, samp: dict) -> list[dict]:
     def add(group: str, label: str, **s: Any) -> None:
         rows.append({"group": group, "label": label, "settings": s})
 
-    densities = (0.5, 1.0) if quick else (0.5, 0.75, 1.0, 1.25, 1.5)
+    densities = (0.5, 1.0) if quick else (0.5, 0.75, 1.0, 1.5)
     for d in densities:
-        add("conventional", f"conventional clamp d={d:g} rgb", mode="conventional", density=d, chroma="rgb")
+        add(
+            "conventional",
+            f"conventional clamp d={d:g} rgb",
+            mode="conventional",
+            density=d,
+            chroma="rgb",
+            baseline="clamp",
+        )
     for edge in ("sdk",) if quick else ("sdk", "black"):
         add(
             "conventional_variant",
@@ -96,12 +103,12 @@ def configurations(quick: bool, samp: dict) -> list[dict]:
         add("direct", f"direct panel {chroma}", mode="full", chroma=chroma)
     add("direct_sdk", "direct sdk-fov resample", mode="full", fov="sdk", chroma="resample")
     r1, r2 = samp["adaptive_radii_deg"]
-    tiers = [(float(r1), float(r2))] + ([] if quick else [(10.0, 25.0), (20.0, 35.0), (40.0, 50.0)])
+    tiers = [(float(r1), float(r2))] + ([] if quick else [(10.0, 25.0), (20.0, 35.0)])
     for t in tiers:
         for chroma in ("resample", "rgb") if t == tiers[0] else ("resample",):
             add("adaptive", f"adaptive {t[0]:g}/{t[1]:g} {chroma}", mode="adaptive", tiers=t, chroma=chroma)
     f0 = float(samp["falloff_deg"])
-    falloffs = [f0] + ([] if quick else [4.0, 12.0, 16.0])
+    falloffs = [f0] + ([] if quick else [4.0, 16.0])
     for f in falloffs:
         add("foveated", f"foveated falloff {f:g} resample", mode="foveated", falloff_deg=f, chroma="resample")
     add("shader_all", "direct panel off, all features compiled", mode="full", chroma="off", shader="all")
