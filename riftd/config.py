@@ -13,23 +13,26 @@ from __future__ import annotations
 
 import copy
 import math
-import re
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from riftd import paths
+from riftd.render.tomlschema import TomlError, check_tables, read_toml
 
 
-class ConfigError(ValueError):
-    """A refused configuration value. ``str()`` names where (file:line), the key and the reason."""
+class ConfigError(TomlError):
+    """A refused configuration value. ``str()`` names where (file:line), the key and the reason
+    (:class:`riftd.render.tomlschema.TomlError`; ``line`` is None when unknown)."""
 
     def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
-        self.key, self.reason, self.source, self.line = key, reason, source, line
-        where = f"{source}:{line}: " if source and line else f"{source}: " if source else ""
-        super().__init__(f"{where}{key}: {reason}")
+        super().__init__(source, line or 0, key, reason)
+        self.line: int | None = line or None
+
+
+def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:
+    return ConfigError(key, reason, source, line)
 
 
 @dataclass(frozen=True)
@@ -86,7 +89,7 @@ def fps(v: Any) -> int | str:
         return "max"
     if isinstance(v, str):
         raise ValueError(f'expected a frame rate in Hz or "max", got {v!r}')
-    return number(1, 1000, integer=True)(v)
+    return int(number(1, 1000, integer=True)(v))
 
 
 def budget(v: Any) -> str | float:
@@ -104,7 +107,7 @@ def lp_threads(v: Any) -> str | int:
         return "auto"
     if isinstance(v, str):
         raise ValueError(f'expected a thread count or "auto", got {v!r}')
-    return number(0, 64, integer=True)(v)
+    return int(number(0, 64, integer=True)(v))
 
 
 HMD = "hmd"  # "take this from the HMD description" (configs/hmd/dk2.toml), so no constant is copied here
@@ -162,6 +165,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "fps": Key(fps, runtime=True),
         "ipd_m": Key(number(0.04, 0.09), runtime=True),
         "snapshot_dir": Key(string),
+        "watchdog_budgets": Key(number(1.0, 100_000.0)),
+        "hang_s": Key(number(0.5, 3600.0)),
         "ring_frames": Key(number(1, 100_000, integer=True)),
         "governor": Key(boolean, runtime=True),
         "budget_ms": Key(budget, runtime=True),
@@ -176,29 +181,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_clients": Key(number(32, 4096, integer=True)),
         "max_line_bytes": Key(number(1024, 16 * 1024 * 1024, integer=True)),
         "status_rate_hz": Key(number(0.01, 1000.0)),
+        "max_batch": Key(number(1, 4096, integer=True)),
+        "max_reply_bytes": Key(number(64 * 1024, 256 * 1024 * 1024, integer=True)),
+        "connect_rate_hz": Key(number(1.0, 100_000.0)),
+        "insecure_socket_dir": Key(boolean),
     },
     "display": {
         "output": Key(string),
     },
 }
-
-
-def _line_of(text: str | None, section: str, key: str | None) -> int | None:
-    """Line number of ``key`` inside ``[section]`` (or of the section header), found by a light scan."""
-    if not text:
-        return None
-    current = ""
-    header = re.compile(r"^\s*\[\s*([^\]]+?)\s*\]")
-    for n, line in enumerate(text.splitlines(), 1):
-        m = header.match(line)
-        if m:
-            current = m.group(1)
-            if key is None and current == section:
-                return n
-            continue
-        if key is not None and current == section and re.match(rf"^\s*{re.escape(key)}\s*=", line):
-            return n
-    return None
 
 
 def validate(
@@ -208,37 +199,21 @@ def validate(
 
     ``runtime`` refuses keys that only take effect at start (the `config.set` path).
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError("(top level)", f"expected a table of sections, got {_type_name(data)}", source)
-    out: dict[str, dict[str, Any]] = {}
-    for section, values in data.items():
-        keys = SCHEMA.get(section)
-        if keys is None:
-            raise ConfigError(
-                section,
-                f"unknown section (known: {', '.join(SCHEMA)})",
-                source,
-                _line_of(text, section, None),
-            )
-        if not isinstance(values, Mapping):
-            raise ConfigError(section, f"expected a table, got {_type_name(values)}", source)
-        for key, value in values.items():
-            name = f"{section}.{key}"
-            spec = keys.get(key)
-            line = _line_of(text, section, key)
-            if spec is None:
-                raise ConfigError(
-                    name, f"unknown key (known in [{section}]: {', '.join(keys)})", source, line
-                )
-            if runtime and not spec.runtime:
-                raise ConfigError(
-                    name, "can only be set at start (config file or CLI flag), not at runtime", source, line
-                )
-            try:
-                out.setdefault(section, {})[key] = spec.check(value)
-            except ValueError as exc:
-                raise ConfigError(name, str(exc), source, line) from None
-    return out
+
+    def refuse(name: str, spec: Any) -> str | None:
+        if runtime and isinstance(spec, Key) and not spec.runtime:
+            return "can only be set at start (config file or CLI flag), not at runtime"
+        return None
+
+    return check_tables(
+        data,
+        SCHEMA,
+        source=source,
+        text=text,
+        error=_config_error,
+        leaf=lambda spec: spec.check,
+        refuse=refuse,
+    )
 
 
 def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -261,14 +236,7 @@ def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
 
 def load_file(path: Path) -> dict[str, dict[str, Any]]:
     """Read and validate one TOML file; TOML syntax errors name the file and line too."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError("(file)", f"cannot read: {exc.strerror or exc}", str(path)) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(syntax)", str(exc), str(path)) from None
+    data, text = read_toml(path, _config_error)
     return validate(data, source=str(path), text=text)
 
 

@@ -1,4 +1,4 @@
-// Conventional baseline, step 2: the SDK-style distortion mesh (render/mesh.py DistortionMesh). Each
+// Conventional baseline, step 2: the SDK-style distortion mesh (render/distortion_mesh.py DistortionMesh). Each
 // vertex carries its framebuffer position, the three channels' eye-buffer UVs (v down) and the SDK's
 // edge-vignette shade; all are interpolated linearly across each triangle, as in the SDK.
 in vec2 in_pos_px;     // framebuffer pixels, row 0 at the top

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.render import raycount
-from riftd.render.mesh import FADE_OUT_BORDER_FRACTION, distortion_mesh, edge_shade, warp_reference
+from riftd.render.distortion_mesh import FADE_OUT_BORDER_FRACTION, distortion_mesh, edge_shade, warp_reference
 
 
 def test_edge_shade_is_the_sdk_fade():
