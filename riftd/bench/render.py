@@ -39,7 +39,8 @@ TARGET_SPARSE_FLIP = 0.03  # adaptive / foveated FLIP - direct FLIP
 EDGE_BAND_PX = 12
 MIN_ROUNDS = 5
 REFS = ("box", "exact")
-BASELINE = "conventional clamp d=1 rgb"  # the targets' baseline: SDK sampling, no vignette penalty
+BASELINE = "conventional clamp d=1 rgb"
+PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared VM it is noisy)  # the targets' baseline: SDK sampling, no vignette penalty
 GROUP_COLOURS = {
     "conventional": "tab:red",
     "conventional_variant": "tab:orange",
@@ -64,6 +65,11 @@ def add_parser(bsub: Any) -> None:
     )
     p.add_argument(
         "--ref-spp", type=int, default=4, help="box reference: N x N stratified samples per pixel (default 4)"
+    )
+    p.add_argument(
+        "--replot",
+        metavar="RESULTS_JSON",
+        help="rewrite report.md and pareto.png from an earlier run's results.json (no rendering)",
     )
     p.add_argument(
         "--quick",
@@ -219,9 +225,11 @@ def paired_ratio(a: dict, b: dict, key: str = "wall_ms_rounds") -> dict[str, flo
     return {"median": statistics.median(ratios), "min": min(ratios), "max": max(ratios)}
 
 
-def beaten_by(res: dict, ref: str) -> list[dict]:
+def beaten_by(res: dict, ref: str, cost: str = "wall_ms") -> list[dict]:
     """For each conventional row: the direct rows with lower FLIP that are no slower even at the spread's
-    worse end (their slowest round <= the conventional row's fastest), fastest first."""
+    worse end (their slowest round <= the conventional row's fastest), cheapest first. ``cost``: wall_ms or
+    cpu_ms (process CPU time: on llvmpipe all GL work is CPU work, and it is far less disturbed by other
+    processes on a shared machine than wall time)."""
     conv = [r for r in res["rows"] if r["group"].startswith("conventional")]
     direct = [
         r for r in res["rows"] if not r["group"].startswith("conventional") and r["group"] != "shader_all"
@@ -230,18 +238,11 @@ def beaten_by(res: dict, ref: str) -> list[dict]:
     for c in conv:
         cf = c["errors"][ref]["all"]["flip"]
         wins = [
-            d
-            for d in direct
-            if d["errors"][ref]["all"]["flip"] < cf and d["wall_ms"]["max"] <= c["wall_ms"]["min"]
+            d for d in direct if d["errors"][ref]["all"]["flip"] < cf and d[cost]["max"] <= c[cost]["min"]
         ]
-        wins.sort(key=lambda d: d["wall_ms"]["median"])
+        wins.sort(key=lambda d: d[cost]["median"])
         out.append(
-            {
-                "conventional": c["label"],
-                "flip": cf,
-                "wall_ms": c["wall_ms"],
-                "beaten_by": [d["label"] for d in wins],
-            }
+            {"conventional": c["label"], "flip": cf, cost: c[cost], "beaten_by": [d["label"] for d in wins]}
         )
     return out
 
@@ -273,6 +274,7 @@ def targets(res: dict) -> dict[str, Any]:
         rows["direct panel off"], rows["direct panel off, all features compiled"]
     )
     out["beaten"] = {ref: beaten_by(res, ref) for ref in REFS}
+    out["beaten_cpu"] = {ref: beaten_by(res, ref, "cpu_ms") for ref in REFS}
     return out
 
 
@@ -292,6 +294,7 @@ def plot(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     metrics = (("flip", "FLIP (lower is better)", False), ("psnr", "PSNR dB", True), ("ssim", "SSIM", True))
+    cost = PLOT_COST
     fig, axes = plt.subplots(len(REFS), 3, figsize=(16, 9.5), squeeze=False)
     for i, ref in enumerate(REFS):
         for j, (key, name, higher) in enumerate(metrics):
@@ -304,10 +307,10 @@ def plot(res: dict, path: Path) -> None:
                     pts = [r for r in sel if r["settings"].get("chroma", "off") == chroma]
                     if not pts:
                         continue
-                    x = np.array([r["wall_ms"]["median"] for r in pts])
-                    lo = x - np.array([r["wall_ms"]["min"] for r in pts])
-                    hi = np.array([r["wall_ms"]["max"] for r in pts]) - x
-                    y = [r["errors"][ref]["all"][key] for r in pts]
+                    x = np.array([r[cost]["median"] for r in pts])
+                    lo = x - np.array([r[cost]["min"] for r in pts])
+                    hi = np.array([r[cost]["max"] for r in pts]) - x
+                    y = [_finite(r["errors"][ref]["all"][key]) for r in pts]
                     ax.errorbar(
                         x,
                         y,
@@ -321,11 +324,11 @@ def plot(res: dict, path: Path) -> None:
                     )
             for fam, colour, style in (("conventional", "tab:red", "--"), ("direct", "tab:blue", "-")):
                 pts = [
-                    (r["wall_ms"]["median"], r["errors"][ref]["all"][key])
+                    (r[cost]["median"], r["errors"][ref]["all"][key])
                     for r in res["rows"]
                     if (r["group"].startswith("conventional")) == (fam == "conventional")
                     and r["group"] != "shader_all"
-                    and math.isfinite(r["errors"][ref]["all"][key])
+                    and math.isfinite(_finite(r["errors"][ref]["all"][key]))
                 ]
                 front = _front(pts, higher)
                 if front:
@@ -334,12 +337,12 @@ def plot(res: dict, path: Path) -> None:
                 if r["group"] == "conventional":
                     ax.annotate(
                         f"d={r['settings']['density']:g}",
-                        (r["wall_ms"]["median"], r["errors"][ref]["all"][key]),
+                        (r[cost]["median"], _finite(r["errors"][ref]["all"][key])),
                         fontsize=6,
                         xytext=(3, 3),
                         textcoords="offset points",
                     )
-            ax.set_xlabel("frame wall time, ms (median, bars: min-max over rounds)")
+            ax.set_xlabel("frame time, process CPU ms (median, bars: min-max over rounds)")
             ax.set_ylabel(f"{name} vs {ref} reference")
             ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=6, ncol=2)
@@ -351,6 +354,15 @@ def plot(res: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _finite(v: float | None) -> float:
+    """results.json stores inf (identical images: PSNR) as null."""
+    return math.nan if v is None else float(v)
+
+
+def _num(v: float | None, fmt: str) -> str:
+    return "inf" if v is None else format(v, fmt)
 
 
 def _ms(s: dict | None, digits: int = 0) -> str:
@@ -393,7 +405,7 @@ def report(res: dict) -> str:
         lines.append(
             f"| {r['label']} | {r['rays']['primary']:,} | {r['rays']['primary'] / conv['rays']['primary']:.3f} | "
             f"{_ms(r['wall_ms'])} | {_ms(r['cpu_ms'])} | {_ms(r['gpu_ms'], 1)} | {e['flip']:.4f} | "
-            f"{e['psnr']:.2f} | {e['ssim']:.4f} | {x['flip']:.4f} | {x['psnr']:.2f} |"
+            f"{_num(e['psnr'], '.2f')} | {e['ssim']:.4f} | {x['flip']:.4f} | {_num(x['psnr'], '.2f')} |"
         )
     names = res["regions"][1:]
     lines += [
@@ -438,23 +450,45 @@ def report(res: dict) -> str:
     lines += [
         "",
         "## Pareto: which conventional points a direct mode beats (lower FLIP, no slower at the "
-        "spread's worse end)",
+        "spread's worse end: its slowest round <= the conventional point's fastest)",
         "",
     ]
-    for refname in REFS:
-        lines.append(f"Against the `{refname}` reference:")
-        lines.append("")
-        for b in t["beaten"][refname]:
-            who = ", ".join(b["beaten_by"]) if b["beaten_by"] else "**none**"
-            lines.append(
-                f"- {b['conventional']} (FLIP {b['flip']:.4f}, {_ms(b['wall_ms'])} ms): beaten by {who}."
-            )
-        lines.append("")
-    lines += ["![error vs time](pareto.png)", ""]
+    for what, key, cost in (("CPU time", "beaten_cpu", "cpu_ms"), ("wall time", "beaten", "wall_ms")):
+        for refname in REFS:
+            lines.append(f"By {what}, against the `{refname}` reference:")
+            lines.append("")
+            for b in t[key][refname]:
+                who = ", ".join(b["beaten_by"]) if b["beaten_by"] else "**none**"
+                lines.append(
+                    f"- {b['conventional']} (FLIP {b['flip']:.4f}, {_ms(b[cost])} ms): beaten by {who}."
+                )
+            lines.append("")
+    lines += ["![error vs CPU frame time](pareto.png)", ""]
     return "\n".join(lines)
 
 
+def replot(path: Path, out: Path) -> int:
+    """Targets, report and plot again from a stored results.json (e.g. after changing the report)."""
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: cannot read bench results ({exc})") from None
+    if not isinstance(res, dict) or "rows" not in res or "reference" not in res:
+        raise UserError(f"{path}: not a results.json of riftd bench render")
+    res["targets"] = targets(res)
+    out.mkdir(parents=True, exist_ok=True)
+    from riftd.server import json_safe
+
+    (out / "results.json").write_text(json.dumps(json_safe(res), indent=2) + "\n")
+    plot(res, out / "pareto.png")
+    (out / "report.md").write_text(report(res))
+    print(f"wrote {out / 'report.md'}, {out / 'pareto.png'}", file=sys.stderr)
+    return 0
+
+
 def run(args: Any) -> int:
+    if args.replot:
+        return replot(Path(args.replot), Path(args.out))
     rounds = args.rounds if args.rounds is not None else (2 if args.quick else MIN_ROUNDS)
     if rounds < 1 or (rounds < MIN_ROUNDS and not args.quick) or not (1 <= args.ref_spp <= 8):
         raise UserError(f"--rounds must be >= {MIN_ROUNDS} (any >= 1 with --quick) and --ref-spp in 1..8")
