@@ -11,8 +11,8 @@ the way usbmon reports it, so a riftd recording and a dumpcap recording read the
 
 from __future__ import annotations
 
+import errno
 import gzip
-import io
 import logging
 import os
 import queue
@@ -112,11 +112,13 @@ class CaptureWriter:
         self._urb_id = 0xFFFF8880_12340000
         self._closed = False
         try:
-            raw = open(self.path, "wb")
-            self._fh: io.BufferedIOBase = (
-                gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if self.path.suffix == ".gz" else raw
-            )
+            # Unbuffered when uncompressed: each packet reaches the file or fails in its own write, so
+            # ``counts`` never include packets still sitting in a buffer when the disk fills.
+            gz = self.path.suffix == ".gz"
+            raw: Any = open(self.path, "wb") if gz else open(self.path, "wb", buffering=0)
+            self._fh: Any = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if gz else raw
             self._raw = raw
+            self._head = bytearray()  # the file header goes out with the first packet (or at close)
             self._write_file_header(comment)
         except OSError as exc:
             raise CaptureWriteError(f"cannot write capture {self.path}: {exc.strerror or exc}") from exc
@@ -127,19 +129,19 @@ class CaptureWriter:
         e = self.e
         if self.container == "pcap":
             magic = PCAP_MAGIC_NS if self.ts_div == 1 else PCAP_MAGIC_US
-            self._fh.write(struct.pack(e + "IHHiIII", magic, 2, 4, 0, 0, 262144, self.linktype))
+            self._head.extend(struct.pack(e + "IHHiIII", magic, 2, 4, 0, 0, 262144, self.linktype))
             return
         opts = _option(4, f"riftd {_riftd_version()}".encode(), e)  # shb_userappl
         if comment:
             opts += _option(1, comment.encode(), e)  # opt_comment
         opts += _option(0, b"", e)
         shb = struct.pack(e + "IHHq", PCAPNG_BOM, 1, 0, -1) + opts
-        self._fh.write(_block(PCAPNG_SHB, shb, e))
+        self._head.extend(_block(PCAPNG_SHB, shb, e))
         idb_opts = _option(2, f"usbmon{self.bus}".encode(), e)  # if_name
         idb_opts += _option(9, bytes([9 if self.ts_div == 1 else 6]), e)  # if_tsresol: 10^-9 or 10^-6
         idb_opts += _option(0, b"", e)
         idb = struct.pack(e + "HHI", self.linktype, 0, 262144) + idb_opts
-        self._fh.write(_block(PCAPNG_IDB, idb, e))
+        self._head.extend(_block(PCAPNG_IDB, idb, e))
 
     def _write_packet(self, t_ns: int, packet: bytes) -> None:
         e = self.e
@@ -147,15 +149,27 @@ class CaptureWriter:
         try:
             if self.container == "pcap":
                 sec, frac = divmod(ts, 1_000_000_000 // self.ts_div)
-                self._fh.write(struct.pack(e + "IIII", sec, frac, len(packet), len(packet)) + packet)
+                self._put(struct.pack(e + "IIII", sec, frac, len(packet), len(packet)) + packet)
             else:
                 body = (
                     struct.pack(e + "IIIII", 0, ts >> 32, ts & 0xFFFFFFFF, len(packet), len(packet)) + packet
                 )
-                self._fh.write(_block(PCAPNG_EPB, body, e))
+                self._put(_block(PCAPNG_EPB, body, e))
         except OSError as exc:
             raise CaptureWriteError(f"writing capture {self.path} failed: {exc.strerror or exc}") from exc
         self.counts["urbs"] += 1
+
+    def _put(self, data: bytes) -> None:
+        """Write all of ``data`` (an unbuffered write may be short: the rest is retried, and a full
+        disk then raises OSError)."""
+        if self._head:
+            data, self._head = bytes(self._head) + data, bytearray()
+        view = memoryview(data)
+        while view:
+            n = self._fh.write(view)
+            if not n:
+                raise OSError(errno.ENOSPC, "no space left on device")
+            view = view[n:]
 
     def _ns(self, t: float | None, t_ns: int | None) -> int:
         if t_ns is not None:
@@ -313,6 +327,8 @@ class CaptureWriter:
             return
         self._closed = True
         try:
+            if self._head:
+                self._put(b"")
             self._fh.close()
             if self._raw is not self._fh:
                 self._raw.close()

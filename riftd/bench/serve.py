@@ -309,10 +309,14 @@ def run(args: Any) -> int:
         "subscriptions_at_rate": all(s["shortfall_hz"] <= 0.05 * s["requested_hz"] for s in subs),
     }
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(report, indent=2))
     md = _markdown(report)
-    (out / "report.md").write_text(md)
+    try:  # atomically: a full disk leaves the previous results (or none), never an empty file
+        out.mkdir(parents=True, exist_ok=True)
+        paths.write_atomic(out / "results.json", json.dumps(report, indent=2).encode())
+        paths.write_atomic(out / "report.md", md.encode())
+    except OSError as exc:
+        print(f"bench serve: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(report))
     else:

@@ -93,3 +93,37 @@ def test_run_record_refuses_to_overwrite_without_force(tmp_path):
     )
     assert r.returncode == 2 and "--force" in r.stderr
     assert rec.read_bytes() == b"an earlier recording"
+
+
+RECORD_SCRIPT = r"""
+import sys
+from riftd.cli import main
+from riftd.commands import record
+from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.drivers.dk2.link import Dk2Link
+from riftd.drivers.dk2.synth import synth_capture
+
+res = synth_capture(None, "demo", 4.0, seed=9)
+clk = FakeClock()
+dev = FakeHidDevice([r.tobytes() for r in res.report_bytes], res.features, clock=clk)
+record.make_link = lambda spec: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+sys.exit(main(["record", sys.argv[1], "--seconds", "3"]))
+"""
+
+
+def test_riftd_record_on_a_full_disk_counts_only_what_the_file_holds(tmp_path):
+    from riftd.drivers.usbmon import read_capture
+
+    out = tmp_path / "rec.pcapng"
+    r = subprocess.run(
+        [sys.executable, "-c", RECORD_SCRIPT, str(out)],
+        capture_output=True,
+        text=True,
+        env=child_env(tmp_path),
+        preexec_fn=limit_child(fsize=40 * 1024),
+        timeout=HANG_GUARD_S * 3,
+    )
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    said = int(r.stdout.split("IN packets written ")[1].split(",")[0])
+    held = read_capture(out).n_in
+    assert said == held  # not the reports that were still in a buffer when the disk filled
