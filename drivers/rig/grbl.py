@@ -149,6 +149,8 @@ class GrblRig:
         self._poller: threading.Thread | None = None
         self._closing = False
         self._inches = False
+        self._stopping = False  # our own feed hold is in progress: a Hold state is expected
+        self._acked_at = 0.0  # when the newest response arrived
 
     # ---- reader thread ------------------------------------------------------------------------
     def _on_failure(self, why: str) -> None:
@@ -165,6 +167,7 @@ class GrblRig:
                 if self._pending:
                     _, sent = self._pending.popleft()
                     self._responses.append((sent, line))
+                    self._acked_at = time.monotonic()
                     if line.startswith("error:"):
                         self.counters.errors += 1
                 else:
@@ -181,6 +184,10 @@ class GrblRig:
                 self._banners += 1
                 self._pending.clear()
                 self._query_open = False
+                if self._poller is not None and not self._stopping and self._failure is None:
+                    self._failure = RigError(
+                        f"rig restarted during the run ('{self.version}' banner): its queue and position are lost"
+                    )
             elif line.startswith("[MSG:"):
                 self.counters.messages.append(line)
                 log.info("rig: %s", line)
@@ -211,8 +218,16 @@ class GrblRig:
         status = RigStatus(time.monotonic(), self.axis_map.from_axes(axes), state)
         self._status = status
         self.counters.status_reports += 1
-        if st["state"] == "Alarm" and self._failure is None and self._poller is not None:
-            self._failure = RigAlarm("rig is in the Alarm state")  # during a run (connect checks its own)
+        if self._failure is None and self._poller is not None and not self._stopping:
+            # during a run (connect checks its own): states that mean the controller stopped on its own
+            if st["state"] == "Alarm":
+                self._failure = RigAlarm("rig is in the Alarm state")
+            elif st["state"] == "Door":
+                self._failure = RigAlarm(f"rig safety door opened ({state})")
+            elif st["state"] == "Hold":
+                self._failure = RigAlarm(f"rig went into a feed hold riftd did not send ({state})")
+            elif st["state"] in ("Sleep", "Check"):
+                self._failure = RigAlarm(f"rig left normal operation ({state})")
         for fn in list(self._listeners):
             fn(status)
 
@@ -450,12 +465,14 @@ class GrblRig:
             while True:
                 self.check()
                 st = self._status
-                # an Idle report that arrived after every queued move was acknowledged
+                # an Idle report that arrived after every queued move was acknowledged (one that came
+                # before the last ok was generated before that move was planned)
                 if (
                     st is not None
                     and st.state == "Idle"
                     and not self._pending
                     and self.counters.status_reports > n
+                    and st.t_host > self._acked_at
                 ):
                     break
                 left = deadline - time.monotonic()
@@ -469,6 +486,7 @@ class GrblRig:
         """Feed hold, wait (<= 1 s) for the halt, then soft reset: Grbl forgets everything queued."""
         if self._link._port is None:
             return "rig port already closed"
+        self._stopping = True
         try:
             self._link.write(FEED_HOLD)
             deadline = time.monotonic() + 1.0
