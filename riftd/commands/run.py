@@ -1,4 +1,7 @@
-"""`riftd run`: the daemon with the headset: live HID link -> tracking -> frames, served on the socket."""
+"""`riftd run`: the daemon with the headset: live HID link -> tracking -> frames, served on the socket.
+
+``--source SPEC`` picks the sensor source through ``riftd.drivers.open_source`` (default ``dk2:``), so the
+same daemon runs on any registered source; ``--device PATH`` is kept as ``dk2:path=PATH``."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ import time
 from pathlib import Path
 
 from riftd.errors import UserError
+from riftd.outputs import add_output_flag, open_outputs, report_outputs
 from riftd.present_stage import add_display_flag
 from riftd.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 
@@ -27,28 +31,55 @@ def add_parser(sub):
     p.add_argument("--no-render", action="store_true", help="track only (frames are ticked, no rays)")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument(
-        "--device", metavar="PATH", help="hidraw path of the headset (default: the first DK2 found)"
+        "--source",
+        metavar="SPEC",
+        help="sensor source: dk2: (default, the first DK2), dk2:serial=XYZ, replay:PATH?speed=1, a capture path",
     )
+    p.add_argument(
+        "--device", metavar="PATH", help="hidraw path of the headset (the same as --source dk2:path=PATH)"
+    )
+    add_output_flag(p)
     add_config_flags(p)
     add_display_flag(p)
     p.set_defaults(func=run)
 
 
-def run(args, hid_module=None) -> int:
-    """``hid_module`` lets tests pass the fake hid module of riftd.drivers.dk2.fake."""
-    from riftd.drivers.dk2.link import Dk2Link
+def source_spec(args) -> str:
+    """The spec ``--source``/``--device`` name (``dk2:`` when neither is given)."""
+    if args.device and args.source:
+        raise UserError("give --source or --device, not both (--device PATH is --source dk2:path=PATH)")
+    if args.device:
+        return f"dk2:path={args.device}"
+    return args.source or "dk2:"
+
+
+def run(args, **source_opts) -> int:
+    """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
+    riftd.drivers.dk2.fake)."""
+    from riftd.drivers import open_source
+    from riftd.drivers.base import SensorError
+    from riftd.drivers.registry import parse_spec
     from riftd.latency import frame_log_path
     from riftd.pipeline import Pipeline
     from riftd.present_stage import PresentStage
 
     config = load_config(args)
     render = config["render.enabled"] and not args.no_render
-    link = Dk2Link(path=args.device, hid_module=hid_module) if hid_module else Dk2Link(path=args.device)
+    spec = source_spec(args)
+    try:
+        if parse_spec(spec).scheme == "dk2":  # the live headset: its accelerometer range from [hmd]
+            source_opts = {"accel_range_g": config["hmd.accel_range_g"], **source_opts}
+        link = open_source(spec, **source_opts)
+    except SensorError as exc:
+        raise UserError(str(exc)) from None
+    outputs = open_outputs(args.output)  # before the recording file: a refused output leaves none
     writer = None
     offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     if args.record:
         from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
 
+        if not callable(getattr(link, "record_to", None)):
+            raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
         if Path(args.record).exists() and not args.force:  # the same rule as `riftd record`
             raise UserError(f"{args.record} exists; pass --force to overwrite it")
         comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
@@ -58,7 +89,8 @@ def run(args, hid_module=None) -> int:
             raise UserError(str(exc)) from None
         writer = BackgroundCaptureWriter(file_writer)  # the disk never stalls the sensor path
         link.record_to(writer)
-    _say_if_absent()
+    if parse_spec(spec).scheme == "dk2":
+        _say_if_absent()
     stage = PresentStage(
         args.display or config["display.output"] or "auto",
         link,
@@ -72,6 +104,7 @@ def run(args, hid_module=None) -> int:
         realtime=True,
         max_frames=args.frames,
         stage=stage,
+        observers=outputs,
     )
     state = {"last": None}
 
@@ -101,6 +134,7 @@ def run(args, hid_module=None) -> int:
         notify_systemd=True,
     )
     print(f"riftd run: {summary(pipeline)}")
+    report_outputs(outputs, "riftd run")
     if writer is not None and writer.error:
         return rc or 1
     return rc
