@@ -266,3 +266,17 @@ def test_hostile_scene_files_get_a_named_error(tmp_path, text):
     with pytest.raises(ConfigError) as info:
         RaycastRenderer.check_scene(str(path))
     assert "hostile.toml" in str(info.value)
+
+
+def test_snapshot_png_replaces_a_planted_link_instead_of_writing_through_it(tmp_path):
+    import numpy as np
+
+    from riftd.snapshots import write_png
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    snaps = _private(tmp_path, "snaps")
+    (snaps / "view.png").symlink_to(victim)
+    assert write_png(np.zeros((8, 8, 3), np.uint8), snaps / "view.png", None) is None
+    assert victim.read_text() == "precious\n"
+    assert not (snaps / "view.png").is_symlink() and (snaps / "view.png").read_bytes()[:4] == b"\x89PNG"
