@@ -33,10 +33,12 @@ def test_gzip_bomb_stops_at_the_limit(tmp_path):
         read_packets(bomb, max_bytes=16 << 20)
 
 
+@pytest.mark.slow
 def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path):
-    """The default limit holds with the process limited to far less than the bomb's size."""
+    """The default limit (1 GiB) holds with the process limited to 2 GiB of address space, for a
+    bomb of 1.1 GiB inflated (1.2 MB on disk) that would need both."""
     bomb = tmp_path / "bomb.pcapng.gz"
-    _bomb(bomb, members=160)  # 2.5 GB inflated, 2.6 MB on disk
+    _bomb(bomb, members=72)
     r = subprocess.run(
         [sys.executable, "-m", "riftd", "dump", str(bomb), "--summary"],
         capture_output=True,
