@@ -266,13 +266,13 @@ def build_cached(
 # ------------------------------------------------------------------------------------------ reference
 
 
-def closest_hits_reference(
+def reachable_primitives(
     bvh: Bvh, lo: np.ndarray, hi: np.ndarray, o: np.ndarray, d: np.ndarray
 ) -> np.ndarray:
-    """Per ray (numpy, slow): the set sizes of leaves whose boxes the ray enters; for tests of the layout.
+    """Per ray (numpy, slow; for tests of the layout): which primitives a traversal would test.
 
-    Returns bool [rays, N]: primitive reachable (its leaf box is hit by the ray). A correct tree reaches
-    every primitive whose own box the ray hits.
+    Returns bool [rays, N]: the primitive sits in a leaf the ray reaches (every box on the way entered at
+    t >= 0). A correct tree reaches every primitive whose own box the ray hits.
     """
     nrays = len(o)
     reach = np.zeros((nrays, len(bvh.prims)), bool)

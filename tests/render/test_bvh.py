@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.render import bvh as bvh_mod
-from riftd.render.bvh import MAX_DEPTH, MAX_LEAF, build, build_cached, closest_hits_reference
+from riftd.render.bvh import MAX_DEPTH, MAX_LEAF, build, build_cached, reachable_primitives
 from riftd.render.meshes import generated_mesh
 
 
@@ -45,7 +45,7 @@ def test_every_primitive_a_ray_can_reach_is_in_a_visited_leaf():
     o = rng.uniform(-8, 8, (150, 3))
     d = rng.normal(size=(150, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    reach = closest_hits_reference(t, lo, hi, o, d)
+    reach = reachable_primitives(t, lo, hi, o, d)
     inv = 1.0 / d
     t1 = (lo[None] - o[:, None]) * inv[:, None]
     t2 = (hi[None] - o[:, None]) * inv[:, None]
