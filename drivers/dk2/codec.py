@@ -214,7 +214,7 @@ class _Bytes:
     def __init__(self, size: int):
         self.size = size
 
-    def decode(self, buf: bytes, off: int) -> bytes:
+    def decode(self, buf: bytes, off: int) -> bytes | str:  # str in _Text
         return bytes(buf[off : off + self.size])
 
     def encode_into(self, buf: bytearray, off: int, value: Any) -> None:
@@ -672,7 +672,7 @@ def decode_report(data: bytes | bytearray | memoryview) -> Any:
     return decode_as(cls, data)
 
 
-def decode_as(cls: type, data: bytes | bytearray | memoryview) -> Any:
+def decode_as(cls: type[Any], data: bytes | bytearray | memoryview) -> Any:
     """Decode ``data`` as report type ``cls``; a different ID byte is ``wrong_id``."""
     rid, size = cls.REPORT_ID, report_size(cls.REPORT_ID)
     if len(data) == 0:

@@ -183,6 +183,7 @@ class ReplaySource(StreamSourceState, SensorSource):
 
     def _feed(self, i: int, j: int) -> SampleBatch:
         cap = self.capture
+        assert cap is not None  # read() checked that the capture is open
         t = self._t_host[i:j] + self._offset_s
         if np.all(cap.in_len[i:j] == 64):
             buf = cap.in_data(i, j)

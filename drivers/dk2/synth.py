@@ -24,6 +24,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from riftd.drivers.dk2 import codec
@@ -36,7 +37,7 @@ SAMPLE_RATE_HZ = 1000
 HOST_EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: synthetic captures start here
 TRIPLET_MAX = (1 << 20) - 1
 CROCKFORD = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
-DEMO_ARGS = {"motion": "demo", "seconds": 10.0, "seed": 1}
+DEMO_ARGS: dict[str, Any] = {"motion": "demo", "seconds": 10.0, "seed": 1}
 DEFAULT_RANGE = (
     codec.Range()
 )  # DK2 firmware defaults: +-4 g, +-2000 deg/s, +-4 gauss (docs/dk2-protocol.md 3.4)
@@ -178,7 +179,7 @@ EXTREME_EVENTS = {"spin": (3.0, 4.0), "fall": (6.0, 6.3), "catch": (6.3, 6.38)}
 #: and the 16-bit sample counter wrapping inside, duplicated reports, garbage packets of each kind,
 #: missed polls (NumSamples 2), and an 8 g accelerometer ramp (set in the Range report) so the catch
 #: is measured in range while free fall reads ~0.
-EXTREME_ARGS = {
+EXTREME_ARGS: dict[str, Any] = {
     "motion": "extreme",
     "seconds": 13.0,
     "seed": 3,
@@ -501,7 +502,7 @@ def synth_capture(
     two = nums == 2
     acc[two, 1], gyr[two, 1] = q_acc[last[two]], q_gyr[last[two]]
     many = np.nonzero(nums > 2)[0]
-    for i in many:  # FW averages the first n-1 samples with integer division (truncates toward zero)
+    for i in many.tolist():  # FW averages the first n-1 samples with integer division (truncates toward zero)
         g = groups[i]
         for dst, src in ((acc, q_acc), (gyr, q_gyr)):
             s = src[g[:-1]].sum(0)
@@ -672,13 +673,18 @@ def _main(argv: list[str] | None = None) -> int:
             f"wrote {a.out}: {res.reports} reports, {res.samples} samples, {res.gyro_clipped_samples} gyro-clipped"
         )
         return 0
-    kw = {}
+    kw: dict[str, Any] = {}
     if a.near_wrap:
         kw = {
             "timestamp_start_us": (1 << 32) - round(a.seconds * 5e5),
             "sample_count_start": 65536 - round(a.seconds * 300),
         }
-    stalls = tuple(tuple(float(x) for x in s.split(":")) for s in a.stall)
+    try:
+        stalls: tuple[tuple[float, float], ...] = tuple(
+            (float(start), float(dur)) for start, dur in (s.split(":") for s in a.stall)
+        )
+    except ValueError:
+        p.error(f"--stall wants START:DUR in seconds, got {a.stall}")
     res = synth_capture(
         a.out,
         a.motion,

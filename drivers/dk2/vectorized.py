@@ -130,6 +130,8 @@ def decode_tracker_array(buf: np.ndarray | list[bytes], lengths: np.ndarray | No
     if lengths is None:
         buf, lengths = as_report_array(buf)
     else:
+        if not isinstance(buf, np.ndarray):  # padded rows come as an array; a list has its own lengths
+            raise TypeError("lengths goes with a uint8 [N, 64] array, not a list of reports")
         buf = np.ascontiguousarray(buf[:, :REPORT_SIZE])
     wire = buf.view(_WIRE).reshape(len(buf))
     out = np.empty(len(buf), TRACKER_DTYPE)

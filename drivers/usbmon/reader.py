@@ -167,7 +167,7 @@ class Capture:
 def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndarray]:
     """usbmon headers of every packet, vectorised per interface, in native-endian columns."""
     n = len(raw.offset)
-    cols = {
+    cols: dict[str, np.ndarray] = {
         "urb_id": np.zeros(n, np.uint64),
         "urb_type": np.zeros(n, np.uint8),
         "xfer": np.zeros(n, np.uint8),
