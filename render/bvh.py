@@ -252,7 +252,10 @@ def build_cached(
             log.warning("bvh cache %s does not match the scene; rebuilding", path)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("bvh cache %s unreadable (%s); rebuilding", path, exc)
+    if len(lo) >= 100_000:  # 1M primitives took 56 s on a loaded 2-core VM: say what is happening
+        log.info("building the BVH over %d primitives (cached afterwards in %s)", len(lo), path.parent)
     t = build(lo, hi, max_leaf)
+    log.info("BVH: %d nodes, depth %d, built in %.2f s", t.node_count, t.depth, t.build_s)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
