@@ -214,3 +214,29 @@ def test_base_colour_texture_lands_where_its_uvs_say(tmp_path, gl_ctx, hmd):
             c = "rgb".index(dominant)
             others = [k for k in range(3) if k != c]
             assert ((px[:, c] > 150) & (px[:, others].max(axis=1) < 60)).mean() > 0.95, dominant
+
+
+def test_every_trace_variant_compiles_with_meshes_textures_and_bvh(tmp_path, gl_ctx, hmd):
+    """Compile only (no dispatch): the kernels `riftd bench render` uses (the 4x4-spp reference, rgb,
+    sampled, SDK FOV, AOVs, the conventional eye buffers) all build for a textured mesh scene."""
+    from riftd.render.gl_shaders import assemble
+    from riftd.render.raycaster import Raycaster, RenderSettings
+
+    write_glb(
+        tmp_path / "q.glb", [("quad", QUAD, (1.0, 1.0, 1.0))], textures={0: (QUAD_UV, _quadrant_texture())}
+    )
+    text = 'viewer = [0, 0, 0]\n[[mesh]]\nfile = "q.glb"\n[[lights]]\ntype = "point"\nposition = [0, 1, 0]\nshadows = true\n'
+    sc = parse_scene(text, tmp_path / "s.toml")
+    rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(bvh="on"))
+    try:
+        base = rc.scene_defines()
+        assert {"HAS_TRIANGLES", "HAS_TEXTURES", "HAS_BVH", "HAS_SHADOWS"} <= base.keys()
+        variants = [
+            {"SPP_N": 4, "CHROMA_RGB": None, "DIRECT_OUT": None},
+            {"SAMPLED": None, "FOV_SDK": None, "AOV": None, "AOV_WORLD": None},
+        ]
+        for extra in variants:
+            gl_ctx.compute_shader(assemble("k_trace.glsl", {**base, **extra})).release()
+        gl_ctx.compute_shader(assemble("k_rect.glsl", base)).release()
+    finally:
+        rc.release()
