@@ -2,7 +2,7 @@
 
 The rest of riftd/ speaks only the device-neutral interface (``riftd.drivers.base``) and opens sources
 with ``riftd.drivers.open_source(spec)``. What it needs of one device family beyond that (the DK2's
-feature-report codec, its ReadPixel latency-tester switch, the replay of DK2 captures, the synthetic
+feature-report codec, finding the headset, its ReadPixel latency-tester switch, the replay of DK2 captures, the synthetic
 capture generator, the fake headset the latency simulation drives) is imported from here and from
 nowhere else, so a layout test can hold the line and a new device family adds its names here.
 Names resolve on first use: importing this module imports no driver.
@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 #: name -> (module, attribute); attribute None means the module itself.
 _NAMES: dict[str, tuple[str, str | None]] = {
     "dk2_codec": ("riftd.drivers.dk2.codec", None),
+    "dk2_discovery": ("riftd.drivers.dk2.discovery", None),
     "dk2_synth": ("riftd.drivers.dk2.synth", None),
     "FEATURE_SIZES": ("riftd.drivers.dk2.codec", "FEATURE_SIZES"),
     "REPORT_NAMES": ("riftd.drivers.dk2.codec", "REPORT_NAMES"),

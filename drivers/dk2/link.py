@@ -1,6 +1,6 @@
 """The live DK2 link over hidapi: find, open, read features, keep alive, stream, survive unplugging.
 
-* Finds the headset with ``discovery.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
+* Finds the headset with ``riftd.drivers.dk2.discovery.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
 * At open reads Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion, the Temperature
   table and GyroOffset into ``device``; makes sure Config has on-device calibration on and one
   report per sample (PacketInterval 0).
@@ -37,6 +37,7 @@ from riftd.drivers.base import (
     SourceCapabilities,
 )
 from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2 import discovery as dk2_discovery
 from riftd.drivers.dk2.features import device_info_from_features
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
@@ -140,13 +141,13 @@ class Dk2Link(StreamSourceState, SensorSource):
 
     # -- opening ------------------------------------------------------------------------------------
     def open(self) -> None:
-        self._hid = discovery._load_hid(self._hid_module)
+        self._hid = discovery.load_hid(self._hid_module)
         self._connect()
 
     def _find_path(self) -> bytes:
         if self._path is not None:
             return self._path
-        found = discovery.find_headsets(self._hid)
+        found = dk2_discovery.find_headsets(self._hid)
         if self._serial is not None:
             matching = [c for c in found if c.serial == self._serial]
             if matching:
@@ -157,7 +158,7 @@ class Dk2Link(StreamSourceState, SensorSource):
             )
         if found:
             return found[0].path
-        rejected = [c for c in discovery.enumerate_hid(self._hid) if not c.accepted]
+        rejected = [c for c in dk2_discovery.enumerate_hid(self._hid) if not c.accepted]
         extra = "; ".join(f"{c.node or c.path.decode(errors='replace')}: {c.reason}" for c in rejected)
         raise SensorError(
             "no Oculus Rift DK2 found (USB 2833:0021, manufacturer 'Oculus VR, Inc.'). Is it plugged in "
@@ -188,10 +189,10 @@ class Dk2Link(StreamSourceState, SensorSource):
         try:
             dev.set_nonblocking(1)
             manufacturer = dev.get_manufacturer_string()
-            if manufacturer != discovery.DK2_MANUFACTURER:
+            if manufacturer != dk2_discovery.DK2_MANUFACTURER:
                 raise SensorError(
                     f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
-                    f"{discovery.DK2_MANUFACTURER!r}; not treating it as a DK2"
+                    f"{dk2_discovery.DK2_MANUFACTURER!r}; not treating it as a DK2"
                 )
             info = DeviceInfo(
                 manufacturer=manufacturer,

@@ -134,12 +134,13 @@ def collect(
     priority_check: Callable = check_priority,
 ) -> dict:
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
+    from riftd.devices import dk2_discovery
     from riftd.drivers import discovery
 
     fixes: list[str] = []
     report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
     try:
-        cands = discovery.enumerate_hid(hid_module)
+        cands = dk2_discovery.enumerate_hid(hid_module)
         report["hid"] = [
             asdict(c) | {"path": c.path.decode(errors="replace"), "problem": discovery.node_problem(c.node)}
             for c in cands
@@ -149,7 +150,7 @@ def collect(
         fixes.append("install hidapi: pip install hidapi")
         cands = []
     try:
-        usb = (usb_lister or discovery.list_usb_devices)()
+        usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
         report["usb"] = [asdict(u) for u in usb]
     except discovery.UsbUnavailable as exc:
         report["usb_error"] = str(exc)
@@ -169,7 +170,7 @@ def collect(
         )
     elif (headsets or usb) and not rules:
         fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
-    hmd_usb = [u for u in usb if u.product_id == discovery.DK2_PID]
+    hmd_usb = [u for u in usb if u.product_id == dk2_discovery.DK2_PID]
     if hmd_usb and not headsets and not report.get("hid_error"):
         fixes.append(
             "the DK2 is on USB but no accepted HID interface was found (see the HID list); "

@@ -143,11 +143,11 @@ def run(args, **source_opts) -> int:
 def _say_if_absent() -> None:
     """Tell the user plainly when no DK2 is attached (and keep waiting for one: never invent data)."""
     try:
-        from riftd.drivers.discovery import find_headsets
+        from riftd.devices import dk2_discovery
     except ModuleNotFoundError:
         return
     try:
-        found = find_headsets()
+        found = dk2_discovery.find_headsets()
     except Exception as exc:  # probing is advisory only
         log.debug("headset probe failed: %s", exc)
         return

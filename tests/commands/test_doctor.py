@@ -8,14 +8,21 @@ import sys
 
 import pytest
 from riftd.drivers import discovery
+from riftd.drivers.dk2 import discovery as dk2_discovery
 from riftd.drivers.dk2.fake import FakeHidDevice, FakeHidModule
 
 from riftd.commands import doctor
 
 GL_OK = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
-HUB = discovery.UsbDevice(1, 4, 0x2833, 0x2021, discovery.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None)
-HMD = discovery.UsbDevice(1, 5, 0x2833, 0x0021, discovery.KNOWN_PIDS[0x0021], "/dev/bus/usb/001/005", None)
-CAM = discovery.UsbDevice(1, 6, 0x2833, 0x0201, discovery.KNOWN_PIDS[0x0201], "/dev/bus/usb/001/006", None)
+HUB = discovery.UsbDevice(
+    1, 4, 0x2833, 0x2021, dk2_discovery.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None
+)
+HMD = discovery.UsbDevice(
+    1, 5, 0x2833, 0x0021, dk2_discovery.KNOWN_PIDS[0x0021], "/dev/bus/usb/001/005", None
+)
+CAM = discovery.UsbDevice(
+    1, 6, 0x2833, 0x0201, dk2_discovery.KNOWN_PIDS[0x0201], "/dev/bus/usb/001/006", None
+)
 
 
 @pytest.fixture
