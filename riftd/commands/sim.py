@@ -7,6 +7,7 @@ import sys
 import time
 
 from riftd.errors import UserError
+from riftd.sim.pty_device import PtyDevice
 
 
 def add_parser(sub):
@@ -48,6 +49,7 @@ def _settings(items: list[str]) -> dict[int, float]:
 def run(args) -> int:
     if args.device is None:
         raise UserError("say what to simulate: riftd sim rig or riftd sim probe")
+    dev: PtyDevice
     if args.device == "rig":
         if args.dialect == "grbl":
             from riftd.sim.grbl import GrblSim

@@ -101,7 +101,8 @@ def load_rig(path: Path) -> tuple[np.ndarray, np.ndarray, list[str], int]:
 
 
 def load_frames(path: Path) -> tuple[list[dict[str, Any]], int]:
-    frames, skipped = [], 0
+    frames: list[dict[str, Any]] = []
+    skipped = 0
     if not path.exists():
         return frames, 0
     for line in path.read_text().splitlines():

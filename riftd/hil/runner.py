@@ -101,6 +101,7 @@ def run_hil(opts: HilOptions) -> RunOutcome:
     soft = tuple(prof.range_deg)
     rig: Rig = open_rig(opts.rig, AxisMap(prof.axes, prof.signs), poll_hz=prof.poll_hz, soft_limits_deg=soft)
     threads: list[threading.Thread] = []
+    sims: list[Any] = []  # simulated devices this run started
     link: Any = None
     writer: Any = None
     probe: Any = None
@@ -129,7 +130,7 @@ def run_hil(opts: HilOptions) -> RunOutcome:
         link.record_to(writer)
         threads.append(_thread("hil-headset", _read_headset, link, state))
         if opts.probe is not None:
-            probe = _open_probe(opts, panel, dev_clock)
+            probe = _open_probe(opts, panel, dev_clock, sims)
             threads.append(_thread("hil-probe", _read_probe, probe, rec, state))
         if panel is not None:
             threads.append(_thread("hil-present", _present, panel, dev_clock, prof.latency, rec, state))
@@ -171,7 +172,7 @@ def run_hil(opts: HilOptions) -> RunOutcome:
         if probe is not None:
             probe.close()
         rig.close()
-        for sim in getattr(opts, "_sims", []):
+        for sim in sims:
             sim.close()
         outcome.elapsed_s = time.monotonic() - t0
         outcome.steps_done = outcome.steps_done or sum(1 for s in rec.segments if "t_end" in s)
@@ -231,7 +232,8 @@ def _open_headset(opts: HilOptions, rig: Rig) -> tuple[Any, Callable[[], float],
     return link, hs.host_clock, panel
 
 
-def _open_probe(opts: HilOptions, panel: Any, clock: Callable[[], float]) -> Any:
+def _open_probe(opts: HilOptions, panel: Any, clock: Callable[[], float], sims: list[Any]) -> Any:
+    """The light probe; a simulated one is started on a pty and appended to ``sims`` (closed at the end)."""
     from riftd.drivers.probe.serial_probe import SerialProbe
 
     url = opts.probe or ""
@@ -241,7 +243,7 @@ def _open_probe(opts: HilOptions, panel: Any, clock: Callable[[], float]) -> Any
         from riftd.sim.probe import SimProbe
 
         sim = SimProbe(panel, clock, delay_s=opts.sim.probe_delay_ms / 1000.0).start()
-        opts._sims = [*getattr(opts, "_sims", []), sim]  # type: ignore[attr-defined]
+        sims.append(sim)
         url = sim.path
     elif panel is None:
         raise RigError(
