@@ -252,7 +252,10 @@ def build_cached(
             log.warning("bvh cache %s does not match the scene; rebuilding", path)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("bvh cache %s unreadable (%s); rebuilding", path, exc)
+    if len(lo) >= 100_000:  # 1M primitives took 56 s on a loaded 2-core VM: say what is happening
+        log.info("building the BVH over %d primitives (cached afterwards in %s)", len(lo), path.parent)
     t = build(lo, hi, max_leaf)
+    log.info("BVH: %d nodes, depth %d, built in %.2f s", t.node_count, t.depth, t.build_s)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
@@ -266,13 +269,13 @@ def build_cached(
 # ------------------------------------------------------------------------------------------ reference
 
 
-def closest_hits_reference(
+def reachable_primitives(
     bvh: Bvh, lo: np.ndarray, hi: np.ndarray, o: np.ndarray, d: np.ndarray
 ) -> np.ndarray:
-    """Per ray (numpy, slow): the set sizes of leaves whose boxes the ray enters; for tests of the layout.
+    """Per ray (numpy, slow; for tests of the layout): which primitives a traversal would test.
 
-    Returns bool [rays, N]: primitive reachable (its leaf box is hit by the ray). A correct tree reaches
-    every primitive whose own box the ray hits.
+    Returns bool [rays, N]: the primitive sits in a leaf the ray reaches (every box on the way entered at
+    t >= 0). A correct tree reaches every primitive whose own box the ray hits.
     """
     nrays = len(o)
     reach = np.zeros((nrays, len(bvh.prims)), bool)
