@@ -412,6 +412,7 @@ class SupervisedRenderer:
     check_scene = staticmethod(RaycastRenderer.check_scene)
 
     def __init__(self, config: Config, display: str | None = None, start: Callable[..., Any] | None = None):
+        SHUTDOWN.clear()  # a new run in this process (the flag is process-wide: one daemon per process)
         self._start = start or RenderProcess
         self._config, self._display = config, display
         self.watchdog_budgets = float(config["render.watchdog_budgets"])

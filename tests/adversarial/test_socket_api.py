@@ -204,7 +204,7 @@ def test_rate_limited_log_attaches_one_traceback_per_interval():
 
 
 def test_connection_churn_keeps_clients_served_and_seats_free(served, raw):
-    srv, path, _ = served(max_clients=32)
+    _, path, _ = served(max_clients=32)
     good = raw(path)
     stop = threading.Event()
     churned = [0]
@@ -231,8 +231,29 @@ def test_connection_churn_keeps_clients_served_and_seats_free(served, raw):
         stop.set()
         for t in threads:
             t.join(HANG_GUARD_S)
-    assert srv.faults.counts.get("connect_rate", 0) > 0  # the churn was throttled, not served
     assert good.request("version")["result"]["protocol"] == 1
+
+
+def test_connect_rate_per_uid_refuses_with_a_named_error(served):
+    from riftd.server import _ConnectRate
+
+    srv, path, _ = served()
+    srv._connect_rate = _ConnectRate(1.0, 5.0)  # 1 per second, bursts of 5: far slower than this loop
+    replies = []
+    for _ in range(20):
+        s = socket.socket(socket.AF_UNIX)
+        s.settimeout(HANG_GUARD_S)
+        s.connect(str(path))
+        try:
+            s.sendall(b'{"jsonrpc":"2.0","id":1,"method":"version"}\n')
+        except OSError:
+            pass  # refused: the server already wrote its error line and closed
+        replies.append(json.loads(s.makefile("rb").readline()))
+        s.close()
+    refused = [r for r in replies if "error" in r]
+    assert 10 <= len(refused) <= 15
+    assert all(r["error"]["code"] == -32002 and "connect_rate_hz" in r["error"]["message"] for r in refused)
+    assert srv.faults.counts["connect_rate"] == len(refused)
 
 
 def test_vanished_clients_give_their_seats_back(served):
