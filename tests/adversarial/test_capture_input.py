@@ -123,3 +123,27 @@ def _catch(out: list[BaseException], path) -> None:
         read_capture(path)
     except BaseException as exc:
         out.append(exc)
+
+
+def test_random_byte_mutations_of_the_bundled_capture_never_raise_anything_unexpected(tmp_path):
+    """The mutation attack, kept: bytes of the bundled capture changed at random; reading and
+    replaying each either works (counting what it skipped) or ends in a CaptureError/SensorError."""
+    import numpy as np
+    from riftd.drivers.base import EndOfStream, SensorError
+    from riftd.drivers.dk2.replay import ReplaySource
+
+    data = paths.bundled_capture().read_bytes()
+    rng = np.random.default_rng(15)
+    path = tmp_path / "mutated.pcapng"
+    for _ in range(40):
+        m = bytearray(data)
+        for _ in range(int(rng.integers(1, 8))):
+            m[int(rng.integers(0, len(m)))] = int(rng.integers(0, 256))
+        path.write_bytes(m)
+        try:
+            src = ReplaySource(path, speed=0)
+            src.open()
+            while True:
+                src.read()
+        except (EndOfStream, SensorError):
+            pass  # CaptureError is a SensorError
