@@ -177,7 +177,7 @@ def run(args) -> int:
         )
         ok &= r.get("reports_dropped", 0) == 0
     print(
-        f"target: every frame within 1 ms of the injected delay, no IN report dropped: {'met' if ok else 'NOT met'}; "
-        f"report in {out}"
+        f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'} "
+        f"(with no IN report dropped: {sum(r.get('reports_dropped', 0) for r in rows)} dropped); report in {out}"
     )
     return 0 if ok else 1
