@@ -44,6 +44,7 @@ import dataclasses
 import math
 import threading
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from vqf import VQF
@@ -62,7 +63,7 @@ MODES = ("6d", "9d")
 #: same result (tests/tracking/test_robustness.py checks it).
 SMALL_BATCH = 8
 _ZERO3 = np.zeros(3)
-_NO_CLIP = np.zeros(3, dtype=bool)
+_NO_CLIP = (False, False, False)
 _NEEDED_FIELDS = frozenset(("t_device_s", "gyro", "accel", "mag", "temperature_c"))
 
 COUNTER_NAMES = (
@@ -199,8 +200,7 @@ class Tracker:
         self._heading_reinit_left = 0
         self._reinit_chunk = max(1, int(0.02 * rate_hz))
         # accelerometer clipping: the last two fed samples (accel, clipped axes) and the open episode
-        self._acc_tail = np.zeros((0, 3))
-        self._clip_tail = np.zeros((0, 3), dtype=bool)
+        self._tail: list[tuple[Any, Any]] = []  # the last two fed samples: (accel row, clipped-axes row)
         self._episode: _ClipEpisode | None = None
         self._flag_tail = (False, False)  # were the last two samples clipped (any axis)?
         self._episode_max = 2 * round(saturation.DECLIP_MAX_S * rate_hz) + 2
@@ -360,8 +360,12 @@ class Tracker:
     def _open_episode(self, adjacent: bool) -> None:
         """Snapshot VQF before the first clipped sample; ``adjacent``: the tail samples lead up to it."""
         if self._episode is None:
-            pre = slice(None) if adjacent else slice(0, 0)
-            self._episode = _ClipEpisode(self._vqf.state, self._acc_tail[pre], self._clip_tail[pre])
+            pre = self._tail if adjacent else []
+            self._episode = _ClipEpisode(
+                self._vqf.state,
+                np.array([r[0] for r in pre], dtype=np.float64).reshape(-1, 3),
+                np.array([r[1] for r in pre], dtype=bool).reshape(-1, 3),
+            )
 
     def _abandon_episode(self) -> None:
         if self._episode is not None:
@@ -382,9 +386,8 @@ class Tracker:
             if ep.rows > self._episode_max:  # a plateau, not a peak: left as measured
                 self._abandon_episode()
             elif resolve:
-                a = self._resolve_episode()
-        self._acc_tail = np.concatenate((self._acc_tail, a))[-2:]
-        self._clip_tail = np.concatenate((self._clip_tail, clip))[-2:]
+                a, clip = self._resolve_episode(), np.concatenate(ep.clip)
+        self._tail = [*self._tail, *zip(a[-2:], clip[-2:], strict=True)][-2:]
 
     def _resolve_episode(self) -> np.ndarray:
         """Rebuild the clipped peaks, roll VQF back and re-feed the episode; returns the accel fed."""
@@ -438,8 +441,10 @@ class Tracker:
                 )
         ts = samples["t_device_s"].tolist()
         gs, as_, ms = gyro_a.tolist(), accel_a.tolist(), samples["mag"].tolist()
-        a_clip_all = saturation.clipped_axes(samples["accel"], p.accel_range_ms2)
+        raw_acc = samples["accel"].tolist() if self.calibration is not None else as_
+        a_lim = saturation.ACCEL_CLIP_FRACTION * p.accel_range_ms2
         rebuild = p.rebuild_clipped_accel
+        tail = self._tail
         g_lim, clip = p.implausible_factor * p.gyro_range_rad_s, p.clip_fraction * p.gyro_range_rad_s
         isfinite, sqrt = math.isfinite, math.sqrt
         nine = self.mode == "9d"
@@ -471,8 +476,12 @@ class Tracker:
                     c["mag_rejected"] += 1
                 elif not m_ok:
                     c["mag_gated"] += 1
-            a_clip = a_clip_all[k] if a_ok else _NO_CLIP
-            any_clip = bool(a_clip.any())
+            if a_ok:
+                rx, ry, rz = raw_acc[k]
+                a_clip = (abs(rx) >= a_lim, abs(ry) >= a_lim, abs(rz) >= a_lim)
+                any_clip = a_clip[0] or a_clip[1] or a_clip[2]
+            else:
+                a_clip, any_clip = _NO_CLIP, False
             c["accel_clipped"] += any_clip
             prev2, prev1 = self._flag_tail
             self._flag_tail = (prev1, any_clip)
@@ -521,8 +530,13 @@ class Tracker:
             self._t_last = te
             self._q_raw, self._omega, self._last_gyro = q_w, omega, g
             c["fused"] += 1
-            if self._episode is not None or rebuild:
-                self._after_fused(g[None], a[None], m[None], a_clip[None], resolve)
+            if self._episode is not None:
+                self._after_fused(g[None], a[None], m[None], np.array([a_clip]), resolve)
+                tail = self._tail
+            else:
+                tail.append((a, a_clip))
+                if len(tail) > 2:
+                    del tail[0]
 
     def _admit(self, t_raw: float) -> tuple[int, int]:
         """Decide what a sample at device time t_raw (before offset) does; may adjust the offset."""
