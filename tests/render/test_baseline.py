@@ -79,3 +79,23 @@ def test_gl_baselines_have_no_blue_rim_and_show_the_fov(gl_ctx, hmd, cheap_scene
     # The vignette darkens only the edge: the centre equals clamp, the edge is darker.
     assert (out["sdk"][500:580, 400:560] == out["clamp"][500:580, 400:560]).all()
     assert out["sdk"][fov].sum() < out["clamp"][fov].sum()
+
+
+def test_one_density_range_for_settings_config_and_cli():
+    from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
+
+    from riftd import paths
+    from riftd.config import Config
+
+    lo, hi = DENSITY_RANGE
+    cfg = Config.load(paths.config_file("riftd.toml"))
+    for ok in (lo, hi):
+        RenderSettings(density=ok).validate()
+        cfg.set({"render": {"density": ok}})
+    for bad in (lo - 0.01, hi + 0.01):
+        with pytest.raises(ValueError, match="density"):
+            RenderSettings(density=bad).validate()
+        with pytest.raises(ValueError, match="density"):
+            cfg.set({"render": {"density": bad}})
+    text = paths.config_file("riftd.toml").read_text()
+    assert f"{lo:g} .. {hi:g}" in text  # the comment in configs/riftd.toml says the same
