@@ -422,6 +422,10 @@ class SupervisedRenderer:
         self.restarts = 0
         self.unrendered = 0
         self.warm = False  # the current process has answered a frame
+        self.overdue_replies = 0
+        from riftd.logs import RateLimitedLog
+
+        self._faults = RateLimitedLog(log)
         self._backoff = BACKOFF_FIRST_S
         self._retry_at = 0.0
         self.health: dict[str, Any] = {"state": "running", "pid": self._pid(), "restarts": 0, "reason": None}
@@ -439,8 +443,9 @@ class SupervisedRenderer:
         }
 
     def overdue(self, reason: str) -> None:
-        self._set(state="overdue", reason=reason)
-        log.warning("render watchdog: %s", reason)
+        self.overdue_replies += 1
+        self._set(state="overdue", reason=reason, overdue_replies=self.overdue_replies)
+        self._faults("render_overdue", f"render watchdog: {reason}")  # one line per interval
 
     def _budget_s(self) -> float:
         fps = self._config["render.fps"]
