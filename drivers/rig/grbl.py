@@ -122,8 +122,12 @@ class GrblRig:
         boot_s: float = 2.5,
         baudrate: int = 115200,
         soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
+        max_rate_dps: float | None = None,
+        max_accel_dps2: float | None = None,
     ):
         self.url = url
+        # optional caps from the rig config, below what the firmware allows ($11x, $12x)
+        self.cap_rate_dps, self.cap_accel_dps2 = max_rate_dps, max_accel_dps2
         self.axis_map = axis_map or AxisMap()
         self.poll_hz = float(poll_hz)
         self.command_timeout_s = float(command_timeout_s)
@@ -399,20 +403,16 @@ class GrblRig:
             n = "XYZ".index(letter)
             rate = self.settings.get(110 + n, math.inf) / 60.0
             accel = self.settings.get(120 + n, math.inf)
+            rate_src = f"${110 + n}={self.settings.get(110 + n, math.nan):g} mm/min"
+            accel_src = f"${120 + n}={self.settings.get(120 + n, math.nan):g} mm/s^2"
+            if self.cap_rate_dps is not None and self.cap_rate_dps < rate:
+                rate, rate_src = self.cap_rate_dps, "[rig] max_rate_dps"
+            if self.cap_accel_dps2 is not None and self.cap_accel_dps2 < accel:
+                accel, accel_src = self.cap_accel_dps2, "[rig] max_accel_dps2"
             lo, hi = (-math.inf, math.inf)
             if self.soft_limits_deg is not None:
                 lo, hi = self.soft_limits_deg[i]
-            out.append(
-                AxisLimits(
-                    rate,
-                    accel,
-                    lo,
-                    hi,
-                    rate_source=f"${110 + n}={self.settings.get(110 + n, math.nan):g} mm/min",
-                    accel_source=f"${120 + n}={self.settings.get(120 + n, math.nan):g} mm/s^2",
-                    range_source="rig soft limits",
-                )
-            )
+            out.append(AxisLimits(rate, accel, lo, hi, rate_src, accel_src, "[rig] range_deg"))
         return (out[0], out[1], out[2])
 
     @property

@@ -45,8 +45,8 @@ class ServoRig:
         boot_s: float = 2.5,
         baudrate: int = 115200,
         soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
-        max_rate_dps: float = 300.0,
-        max_accel_dps2: float = 1500.0,
+        max_rate_dps: float | None = None,
+        max_accel_dps2: float | None = None,
     ):
         self.url = url
         self.axis_map = axis_map or AxisMap()  # letters unused: the wire order is yaw pitch roll
@@ -55,7 +55,9 @@ class ServoRig:
         self.status_timeout_s = float(status_timeout_s)
         self.boot_s = float(boot_s)
         self.soft_limits_deg = soft_limits_deg or ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0))
-        self.max_rate_dps, self.max_accel_dps2 = float(max_rate_dps), float(max_accel_dps2)
+        # the board has no settings to read: these come from the rig config (defaults: hobby servos)
+        self.max_rate_dps = 300.0 if max_rate_dps is None else float(max_rate_dps)
+        self.max_accel_dps2 = 1500.0 if max_accel_dps2 is None else float(max_accel_dps2)
         self.counters = RigCounters()
         self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
         self._cmd_lock = threading.Lock()  # one command on the wire at a time

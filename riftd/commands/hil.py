@@ -70,6 +70,11 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     if args.sim_delay_ms < 0 or args.sim_delay_ms > 200:
         raise UserError("--sim-delay-ms must be within [0, 200]")
+    if args.probe and args.headset != "sim":
+        raise UserError(
+            "--probe needs the probe patch on the headset's frames; this build draws it only on the simulated "
+            "panel (--headset sim); see docs/hil.md"
+        )
     if args.headset != "sim" and (args.sim_delay_ms or args.sim_mount_rpy_deg != "0,0,0"):
         raise UserError("--sim-* options need --headset sim")
     out = Path(args.out or f"hil-runs/{profile.name}-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -10,6 +10,8 @@ file:line:key errors and checked against the rig's limits before anything moves.
     signs = { yaw = 1, pitch = 1, roll = 1 }
     poll_hz = 20
     start = "zero"             # "zero": where the rig stands is 0; "keep": its work origin; "home": $H first
+    max_rate_dps = 600         # optional caps below the firmware's (a servo rig has no other source)
+    max_accel_dps2 = 2000
     [latency]
     trigger = "motion"          # "motion": the patch turns white when |rate| crosses threshold_dps; "timer"
     threshold_dps = 60
@@ -80,6 +82,8 @@ class Profile:
     poll_hz: float
     accel_dps2: float | None
     latency: dict[str, Any]
+    max_rate_dps: float | None = None  # caps from the rig config (a servo rig's only source)
+    max_accel_dps2: float | None = None
     start: str = "zero"  # before the first step: zero the rig where it is, keep its origin, or home it
 
     @property
@@ -150,7 +154,7 @@ def load_profile(path: str | Path) -> Profile:
     lat = doc.get("latency", {})
     for sec, table, known in (
         ("profile", prof, {"name", "accel_dps2", "description"}),
-        ("rig", rig, {"range_deg", "axes", "signs", "poll_hz", "start"}),
+        ("rig", rig, {"range_deg", "axes", "signs", "poll_hz", "start", "max_rate_dps", "max_accel_dps2"}),
         ("latency", lat, {"trigger", "threshold_dps", "period_s", "white_frames"}),
     ):
         for k in table:
@@ -188,6 +192,12 @@ def load_profile(path: str | Path) -> Profile:
         poll_hz = _num(rig.get("poll_hz", 20), "rig.poll_hz", 10, 200)
     except ValueError as exc:
         raise err("rig", "rig.poll_hz", str(exc).split(": ", 1)[1]) from None
+    caps: dict[str, float | None] = {}
+    for k in ("max_rate_dps", "max_accel_dps2"):
+        try:
+            caps[k] = None if k not in rig else _num(rig[k], f"rig.{k}", positive=True)
+        except ValueError as exc:
+            raise err("rig", f"rig.{k}", str(exc).split(": ", 1)[1]) from None
     start = rig.get("start", "zero")
     if start not in ("zero", "keep", "home"):
         raise err(
@@ -248,6 +258,7 @@ def load_profile(path: str | Path) -> Profile:
         latency,
     )
     profile.start = start
+    profile.max_rate_dps, profile.max_accel_dps2 = caps["max_rate_dps"], caps["max_accel_dps2"]
     _check_range(profile)
     return profile
 

@@ -99,7 +99,14 @@ def run_hil(opts: HilOptions) -> RunOutcome:
         rec.meta["sim"] = vars(opts.sim) | {"note": "headset side runs hold_s behind real time"}
     rec.write_meta()
     soft = tuple(prof.range_deg)
-    rig: Rig = open_rig(opts.rig, AxisMap(prof.axes, prof.signs), poll_hz=prof.poll_hz, soft_limits_deg=soft)
+    rig: Rig = open_rig(
+        opts.rig,
+        AxisMap(prof.axes, prof.signs),
+        poll_hz=prof.poll_hz,
+        soft_limits_deg=soft,
+        max_rate_dps=prof.max_rate_dps,
+        max_accel_dps2=prof.max_accel_dps2,
+    )
     threads: list[threading.Thread] = []
     sims: list[Any] = []  # simulated devices this run started
     link: Any = None

@@ -135,3 +135,18 @@ def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl, hil, tmp_path):
     rc, _out, err, _rep = hil(tmp_path / "b", SHORT, "--rig", f"grbl:{slow.path}", "--headset", "sim")
     assert rc == 1 and "$112=6000" in err and "nothing was moved" in err
     assert not any(line.startswith("$J") for line in slow.lines)
+
+
+def test_servo_rig_runs_the_loop(hil, tmp_path):
+    from riftd.sim.servo import ServoSim
+
+    sim = ServoSim().start()
+    try:
+        rc, _out, err, rep = hil(tmp_path / "run", FLASH, "--rig", f"servo:{sim.path}", "--headset", "sim")
+    finally:
+        sim.close()
+    assert rc == 0, err
+    assert (
+        rep["rig"]["dialect"] == "servo" and rep["rig"]["status_reports"] > 20 and rep["rig"]["errors"] == 0
+    )
+    assert any(line.startswith("POS?") for line in sim.lines)

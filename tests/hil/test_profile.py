@@ -78,3 +78,10 @@ def test_profile_the_rig_cannot_follow_is_refused_naming_the_setting():
         check_against_rig(p, (_lim(600, 500),) * 3)
     with pytest.raises(ProfileError, match=r"spans 90 deg .* travel of 60"):
         check_against_rig(p, ok, travel_deg=(60.0, 360.0, 360.0))
+
+
+def test_rig_caps_are_read_and_checked(tmp_path):
+    p = load_profile(_write(tmp_path, '[rig]\nmax_rate_dps = 250\n[[step]]\nkind = "rest"\nseconds = 1\n'))
+    assert p.max_rate_dps == 250 and p.max_accel_dps2 is None
+    with pytest.raises(ProfileError, match=r":2: rig.max_accel_dps2: must be > 0"):
+        load_profile(_write(tmp_path, '[rig]\nmax_accel_dps2 = 0\n[[step]]\nkind = "rest"\nseconds = 1\n'))

@@ -261,3 +261,15 @@ def test_a_controller_reset_during_a_run_fails_it(grbl_sim):
             rig.wait_idle(5.0)
     finally:
         rig.close()
+
+
+def test_rig_config_caps_below_the_firmware_are_named(grbl_sim):
+    sim = grbl_sim()
+    rig = GrblRig(sim.path, max_rate_dps=300.0, max_accel_dps2=5000.0)
+    try:
+        rig.connect()
+        lim = rig.limits()[0]
+        assert (lim.max_rate_dps, lim.rate_source) == (300.0, "[rig] max_rate_dps")
+        assert lim.max_accel_dps2 == 2000.0 and lim.accel_source.startswith("$120=2000")  # firmware lower
+    finally:
+        rig.close()
