@@ -423,6 +423,7 @@ class SupervisedRenderer:
         self.unrendered = 0
         self.warm = False  # the current process has answered a frame
         self.overdue_replies = 0
+        self.frame_errors = 0  # frames the render process answered with an error
         from riftd.logs import RateLimitedLog
 
         self._faults = RateLimitedLog(log)
@@ -490,11 +491,15 @@ class SupervisedRenderer:
                     q, eye_positions, gaze, index, watch=FrameWatch(self, f"frame {index}", self._budget_s())
                 )
                 self.warm = True
-                if self.health["state"] == "overdue":
+                if self.health["state"] in ("overdue", "error"):
                     self._set(state="running")
                 return stats
             except RenderFault as exc:
                 self._fault(exc)
+            except RuntimeError as exc:  # the process answered with an error: this frame is lost, not the run
+                self.frame_errors += 1
+                self._set(state="error", reason=str(exc), frame_errors=self.frame_errors)
+                self._faults("render_error", f"frame {index} not rendered: {exc}", logging.ERROR)
         self.unrendered += 1
         self._set()
         return _Stats(

@@ -23,6 +23,7 @@ chroma = "off"
 fps = 10
 watchdog_budgets = 5
 hang_s = 60.0
+governor = false
 """
 
 

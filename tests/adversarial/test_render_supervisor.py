@@ -25,11 +25,14 @@ class StandInProcess:
         self.pid = 1000 + StandInProcess.started
         self.priority = {}
         self.broken = False
+        self.erring = False
         self.closed = False
 
     def render(self, q, eye_positions=None, gaze=None, index=0, watch=None):
         if self.broken:
             raise RenderFault(f"the render process died (exit code -9), pid {self.pid}")
+        if self.erring:
+            raise RuntimeError("render process: ValueError: RenderSettings: density must be in [0.1, 3]")
         return render_stage._Stats(
             {"rays": {"primary": 10}, "pixels_reconstructed": 0, "gpu_ms": 1.0, "wall_ms": 1.0}
         )
@@ -85,4 +88,15 @@ def test_overdue_reply_is_reported_and_a_hang_is_a_fault():
         assert "stopped or hung" in str(exc)
     else:
         raise AssertionError("a reply overdue past hang_s must be a fault")
+    sup.close()
+
+
+def test_a_frame_the_process_answers_with_an_error_is_lost_not_the_run():
+    sup = SupervisedRenderer(_config(), start=StandInProcess)
+    sup._proc.erring = True
+    stats = sup.render([1, 0, 0, 0])
+    assert stats.rays == {} and sup.health["state"] == "error" and "density" in sup.health["reason"]
+    assert sup.health["frame_errors"] == 1 and sup.health["restarts"] == 0  # alive: no restart
+    sup._proc.erring = False
+    assert sup.render([1, 0, 0, 0]).rays == {"primary": 10} and sup.health["state"] == "running"
     sup.close()
