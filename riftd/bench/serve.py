@@ -225,7 +225,8 @@ def run(args: Any) -> int:
         samples0, frames0, poses0 = pipeline.status()["samples"], pipeline.frames, poses.n
         lost0 = pipeline.continuity()["lost_in_pipeline"]
         cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-        server.handle_times = Histogram()
+        handled = Histogram()
+        server.handle_times = handled  # type: ignore[assignment]  # anything with append(seconds)
         lag.start()
         t0 = time.monotonic()
         ctx = mp.get_context("spawn")
@@ -240,7 +241,6 @@ def run(args: Any) -> int:
         wall = time.monotonic() - t0
         lag.stop()
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-        handled = server.handle_times
         mem_after = _rss_kib()
         samples = pipeline.status()["samples"] - samples0
         frames = pipeline.frames - frames0
@@ -309,10 +309,14 @@ def run(args: Any) -> int:
         "subscriptions_at_rate": all(s["shortfall_hz"] <= 0.05 * s["requested_hz"] for s in subs),
     }
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(report, indent=2))
     md = _markdown(report)
-    (out / "report.md").write_text(md)
+    try:  # atomically: a full disk leaves the previous results (or none), never an empty file
+        out.mkdir(parents=True, exist_ok=True)
+        paths.write_atomic(out / "results.json", json.dumps(report, indent=2).encode())
+        paths.write_atomic(out / "report.md", md.encode())
+    except OSError as exc:
+        print(f"bench serve: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(report))
     else:
@@ -344,7 +348,7 @@ def _markdown(r: dict[str, Any]) -> str:
     pace = f"{r['pose_hz_per_client']:g} Hz each" if r["pose_hz_per_client"] > 0 else "back to back"
     gov = r["governor"] or {}
     subs = r["subscriptions"]
-    worst = max(subs, key=lambda s: s["shortfall_hz"]) if subs else None
+    worst = max(subs, key=lambda s: s["shortfall_hz"]) if subs else {"shortfall_hz": 0.0}
     rows = [
         ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
         ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['rendering'] else 'off'}"),
