@@ -34,6 +34,7 @@ test-fast: $(STAMP_TEST)
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 # Puts the riftd command on PATH (user site), for use outside .venv.
 install:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import moderngl
 
 REQUIRED_GL = 430
@@ -20,7 +22,9 @@ class GLUnavailable(RuntimeError):
 def create_context(backend: str = "egl") -> moderngl.Context:
     """A standalone context with compute shaders, or GLUnavailable with a message saying what to install."""
     try:
-        ctx = moderngl.create_standalone_context(require=REQUIRED_GL, backend=backend)
+        # moderngl's stub types **settings as dicts; the backend name is a plain keyword string.
+        settings: dict[str, Any] = {"backend": backend}
+        ctx = moderngl.create_standalone_context(require=REQUIRED_GL, **settings)
     except Exception as exc:  # moderngl/glcontext raise plain Exceptions with loader messages
         raise GLUnavailable(
             _EGL_HELP.format(req=f"{REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10}", err=exc)

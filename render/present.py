@@ -400,7 +400,7 @@ class Presenter:
                 window = glfw.create_window(int(size[0]), int(size[1]), title, None, None)
         except Exception as exc:
             window = None
-            err = exc
+            err: Exception | None = exc
         else:
             err = None
         if not window:

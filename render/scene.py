@@ -363,7 +363,10 @@ class _Parser:
             if norm < 1e-9:
                 self.fail((*kp, "normal"), "must not be the zero vector")
             offset = self.number(p.get("offset", 0.0), (*kp, "offset"), -1e7, 1e7)
-            planes.append(Plane(tuple(float(v) for v in n / norm), offset, material_ref(p, kp)))
+            unit = n / norm
+            planes.append(
+                Plane((float(unit[0]), float(unit[1]), float(unit[2])), offset, material_ref(p, kp))
+            )
 
         boxes: list[Box] = []
         for i, b in enumerate(self.array_of_tables(doc, "boxes")):
@@ -390,7 +393,7 @@ class _Parser:
                 norm = float(np.linalg.norm(d))
                 if norm < 1e-9:
                     self.fail((*kp, "direction"), "must not be the zero vector")
-                vector = tuple(float(v) for v in d / norm)
+                vector = (float(d[0] / norm), float(d[1] / norm), float(d[2] / norm))
             else:
                 if "direction" in li:
                     self.fail((*kp, "direction"), "a point light has a position, not a direction")
@@ -398,7 +401,8 @@ class _Parser:
             color = self.color(li.get("color", [1.0, 1.0, 1.0]), (*kp, "color"))
             intensity = self.number(li.get("intensity", 1.0), (*kp, "intensity"), 0.0, 1e6)
             shadows = self.boolean(li.get("shadows", False), (*kp, "shadows"))
-            lights.append(Light(ltype, vector, tuple(c * intensity for c in color), shadows))
+            radiance = (color[0] * intensity, color[1] * intensity, color[2] * intensity)
+            lights.append(Light(ltype, vector, radiance, shadows))
 
         if not (spheres or planes or boxes or meshes):
             self.fail(("spheres",), "the scene has no objects (spheres, planes, boxes or meshes)")
