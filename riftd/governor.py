@@ -29,6 +29,8 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from riftd.render.raycaster import DENSITY_RANGE
+
 log = logging.getLogger("riftd.governor")
 
 CHROMA_ORDER = ("rgb", "resample", "off")  # most to least expensive
@@ -94,7 +96,8 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
         densities = [1.0 / (s * s) for s in DIRECT_SPACINGS if 1.0 / (s * s) >= floor.density - 1e-12]
     else:
         densities = [density]
-        while densities[-1] * CONVENTIONAL_DENSITY_STEP >= max(floor.density, 0.05) - 1e-12:
+        # never below what the raycaster accepts, whatever the configured floor says
+        while densities[-1] * CONVENTIONAL_DENSITY_STEP >= max(floor.density, DENSITY_RANGE[0]) - 1e-12:
             densities.append(densities[-1] * CONVENTIONAL_DENSITY_STEP)
     start = CHROMA_ORDER.index(chroma)
     stop = max(start, CHROMA_ORDER.index(floor.chroma))

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.drivers.dk2.replay import ReplaySource
+from riftd.render.raycount import count_rays
 
 from riftd import paths
 from riftd.pipeline import Pipeline
@@ -52,7 +53,7 @@ def test_same_capture_and_config_give_the_same_rays(config, tmp_path):
     assert np.array_equal(np.asarray(Image.open(tmp_path / "snap.png")), img)
 
 
-def test_runtime_mode_change_reaches_the_render_process(config):
+def test_runtime_mode_change_reaches_the_render_process(config, hmd):
     p = Pipeline(
         ReplaySource(paths.bundled_capture(), speed=0),
         config,
@@ -78,6 +79,14 @@ def test_runtime_mode_change_reaches_the_render_process(config):
         p.join(60)
     recs = p.recent_frames(10)
     full = [r for r in recs if r["mode"] == "full"]
-    assert full and all(r["rays"]["primary"] == 1920 * 1080 for r in full)
-    assert recs[0]["mode"] == "adaptive" and recs[0]["rays"]["primary"] < 1920 * 1080
+    # The analytic count for the frame's own settings (resample adds guard rays at the panel edge).
+    expected = count_rays(
+        hmd,
+        "full",
+        chroma=config["render.chroma"],
+        fov=config["render.fov"],
+        density=config["render.density"],
+    )["primary"]
+    assert full and all(r["rays"]["primary"] == expected for r in full)
+    assert recs[0]["mode"] == "adaptive" and recs[0]["rays"]["primary"] < expected
     assert obs.change.first_frame.result(0) == full[0]["index"]

@@ -59,7 +59,10 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     assert len(pose["q"]) == 4 and len(pose["angular_velocity"]) == 3 and pose["predicted"] is False
     past = c.call("pose", {"at": pose["t"] - 0.05})
     future = c.call("pose", {"at": pose["t"] + 0.05})
-    assert past["predicted"] is False and future["predicted"] is True
+    assert past["predicted"] is False
+    # The replay runs in real time: 'at' is predicted exactly when it is newer than the newest sample at
+    # the call. If it was not predicted, the stream must have moved past it (no wall-clock assumption).
+    assert future["predicted"] is True or c.call("pose")["t"] >= pose["t"] + 0.05
     stats = c.call("stats")
     assert stats["frames"] >= 2 and stats["rays_total"] > 0
     lf = stats["last_frame"]

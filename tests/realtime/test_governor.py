@@ -151,3 +151,21 @@ def test_every_rung_maps_to_valid_render_settings():
             assert 0.1 <= seen[-1].density < 0.1 / 0.8
         else:
             assert seen[-1].min_spacing == 2  # floor 0.1 rays/pixel: 1/16 would be below it
+
+
+def test_conventional_ladder_stays_within_the_raycasters_density_range():
+    """The bundled floor (0.0625: one ray per 4x4 block in direct modes) is below the conventional eye
+    buffer's lowest density; the ladder must stop at the raycaster's limit, not hand it a density it
+    refuses (which used to end the render process with ValueError)."""
+    from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
+
+    from riftd.governor import RenderGovernor
+
+    base = RenderSettings(mode="conventional", chroma="rgb", density=1.0)
+    rg = RenderGovernor(base, {}, 13.3, Floor(density=0.0625, chroma="off"))
+    densities = []
+    for level in range(len(rg.governor.ladder)):
+        rg.governor.level = level
+        densities.append(rg.settings().validate().density)
+    assert min(densities) >= DENSITY_RANGE[0]
+    assert len(set(densities)) > 1  # it did step density down
