@@ -31,8 +31,10 @@ FIRST_FRAME_HANG_S = 120.0
 #: Restart backoff: the first retry after this long, doubling up to BACKOFF_MAX_S.
 BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.5, 30.0
 
-#: Set by ``shutdown()`` (the daemon is stopping): every wait on a render process ends at once.
-SHUTDOWN = threading.Event()
+#: Every render process and supervisor alive in this process; ``shutdown()`` sets each one's
+#: ``stopping`` event. Per instance, not one global flag, so a daemon stopped earlier in the same
+#: interpreter (tests, in-process CLI runs) leaves no stale state for the next one.
+_LIVE: weakref.WeakSet[Any] = weakref.WeakSet()
 
 #: [render] keys that RenderSettings takes as they are ("hmd" becomes None: the HMD config's value).
 _SETTING_KEYS = ("mode", "chroma", "fov", "density", "tiers", "fovea_deg", "falloff_deg", "model", "ipd_m")
@@ -275,6 +277,9 @@ class RenderProcess:
         context lives, and each render reply carries its present timing (``stats.present``)."""
         import multiprocessing as mp
 
+        #: set by ``shutdown()``: every wait on this render process ends at once
+        self.stopping = threading.Event()
+        _LIVE.add(self)
         ctx = mp.get_context("spawn")  # never fork a process that has threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
@@ -290,7 +295,7 @@ class RenderProcess:
         (with ``watch``) a reply overdue past the watchdog's limits ends the wait with RenderFault
         instead of blocking the frame thread for as long as the child is stopped or hung."""
         while not self._conn.poll(POLL_S):
-            if SHUTDOWN.is_set():
+            if self.stopping.is_set():
                 raise RenderFault("shutting down")
             if not self._proc.is_alive():
                 raise RenderFault(f"the render process died (exit code {self._proc.exitcode})")
@@ -360,7 +365,8 @@ _SUPERVISORS: weakref.WeakSet[SupervisedRenderer] = weakref.WeakSet()
 
 def shutdown() -> None:
     """The daemon is stopping: no frame thread may wait on its render process any more."""
-    SHUTDOWN.set()
+    for obj in list(_LIVE):
+        obj.stopping.set()
 
 
 def supervision_status() -> dict[str, Any] | None:
@@ -412,7 +418,9 @@ class SupervisedRenderer:
     check_scene = staticmethod(RaycastRenderer.check_scene)
 
     def __init__(self, config: Config, display: str | None = None, start: Callable[..., Any] | None = None):
-        SHUTDOWN.clear()  # a new run in this process (the flag is process-wide: one daemon per process)
+        #: set by ``shutdown()``: no restart, and a fault is final
+        self.stopping = threading.Event()
+        _LIVE.add(self)
         self._start = start or RenderProcess
         self._config, self._display = config, display
         self.watchdog_budgets = float(config["render.watchdog_budgets"])
@@ -457,8 +465,8 @@ class SupervisedRenderer:
         self.warm = False
         if proc is not None:
             with contextlib.suppress(Exception):
-                proc.close(0.0 if not SHUTDOWN.is_set() else CLOSE_DEADLINE_S)
-        if SHUTDOWN.is_set():
+                proc.close(0.0 if not self.stopping.is_set() else CLOSE_DEADLINE_S)
+        if self.stopping.is_set():
             self._set(state="stopped", reason=str(exc), pid=None)
             return
         self._retry_at = time.monotonic() + self._backoff
@@ -470,7 +478,7 @@ class SupervisedRenderer:
 
     def _live(self) -> Any:
         """The running process, or a new one when the backoff has passed (None meanwhile)."""
-        if self._proc is not None or SHUTDOWN.is_set() or time.monotonic() < self._retry_at:
+        if self._proc is not None or self.stopping.is_set() or time.monotonic() < self._retry_at:
             return self._proc
         try:
             self._proc = self._start(self._config, display=self._display)

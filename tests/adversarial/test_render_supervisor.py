@@ -100,3 +100,17 @@ def test_a_frame_the_process_answers_with_an_error_is_lost_not_the_run():
     sup._proc.erring = False
     assert sup.render([1, 0, 0, 0]).rays == {"primary": 10} and sup.health["state"] == "running"
     sup.close()
+
+
+def test_a_shutdown_stops_the_live_renderers_and_leaves_later_ones_alone():
+    """shutdown() reaches every render process alive in this interpreter, and nothing else: a daemon
+    stopped earlier in the same process (tests, in-process CLI runs) must not leave the next
+    renderer 'shutting down' before its first frame."""
+    StandInProcess.started, StandInProcess.fail_next_starts = 0, 0
+    before = SupervisedRenderer(_config(), start=StandInProcess)
+    render_stage.shutdown()
+    assert before.stopping.is_set()
+    after = SupervisedRenderer(_config(), start=StandInProcess)
+    assert not after.stopping.is_set()
+    stats = after.render((1.0, 0.0, 0.0, 0.0))
+    assert stats.rays["primary"] == 10
