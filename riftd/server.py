@@ -57,6 +57,8 @@ ACCEPTS_PER_TURN = 16  # connections accepted per loop turn before the loop serv
 REAP_INTERVAL_S = 1.0  # how often connections whose reading is paused are checked for a hang-up
 FRAMES_PER_CHUNK = 32  # frame records serialised per loop turn (each turn well under a millisecond)
 CONFIG_SET_TIMEOUT_S = 10.0  # a config.set that loads a scene runs off the loop, for at most this long
+#: How long config.set waits for the first frame made with its settings before answering null.
+APPLIES_WAIT_S = 2.0
 SNAPSHOT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}\.png")
 
 
@@ -782,9 +784,9 @@ class Server:
         the loop (the file itself is checked before it is opened: render_stage.read_scene_text)."""
         if not params:
             raise RpcError(INVALID_PARAMS, 'invalid params: nothing to set (e.g. {"render.mode": "full"})')
-        work = self.loop.run_in_executor(None, self.pipeline.set_config, params)
+        work = self.loop.run_in_executor(None, self.pipeline.change_config, params)
         try:
-            changed = await asyncio.wait_for(work, CONFIG_SET_TIMEOUT_S)
+            change = await asyncio.wait_for(work, CONFIG_SET_TIMEOUT_S)
         except TimeoutError:
             raise RpcError(
                 SERVER_ERROR, f"config.set took over {CONFIG_SET_TIMEOUT_S:g} s; not applied"
@@ -795,7 +797,17 @@ class Server:
                 f"invalid params: {exc.key}: {exc.reason}",
                 {"key": exc.key, "reason": exc.reason},
             ) from None
-        return {"changed": changed, "applies_from_frame": self.pipeline.frames}
+        # The index of the first frame made with the new settings, once that frame exists. Bounded: a
+        # paused or starved renderer answers null (the frame records carry the mode they used).
+        # shield: a timeout must not cancel the pipeline's future, which the frame thread resolves.
+        first: int | None
+        try:
+            first = await asyncio.wait_for(
+                asyncio.shield(asyncio.wrap_future(change.first_frame)), APPLIES_WAIT_S
+            )
+        except TimeoutError:
+            first = None
+        return {"changed": change.changes, "applies_from_frame": first}
 
     def m_recenter(self, conn: Connection, params: dict) -> dict:
         _no_params(params)

@@ -247,6 +247,13 @@ class StandInPipeline:
             self.render_check(scene)
         return self.config.set(params)
 
+    def change_config(self, params: dict[str, Any]) -> Any:
+        from riftd.pipeline import ConfigChange
+
+        first: concurrent.futures.Future[int] = concurrent.futures.Future()
+        first.set_result(self.frames)  # a stand-in: the next frame it would make
+        return ConfigChange(self.set_config(params), 0, first)
+
     def recenter(self) -> None:
         pass
 

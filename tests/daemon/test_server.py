@@ -86,6 +86,14 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     res = c.call("config.set", {"render.mode": "full"})
     assert res["changed"] == {"render": {"mode": "full"}}
     wait_until(lambda: c.call("stats")["last_frame"]["mode"] == "full", "mode change in frames")
+    # applies_from_frame: the index of the first frame made with the new settings (the fake renderer
+    # is quick, so it is known within the server's wait), and the frame before it used the old mode.
+    first = res["applies_from_frame"]
+    assert isinstance(first, int)
+    by_index = {f["index"]: f for f in c.call("frames", {"last": 1024})}
+    assert by_index[first]["mode"] == "full"
+    if first - 1 in by_index:
+        assert by_index[first - 1]["mode"] == "adaptive"
     bad = c.request("config.set", {"render.density": 99})
     assert bad["error"]["code"] == -32602 and "out of range" in bad["error"]["message"]
     assert bad["error"]["data"]["key"] == "render.density"
