@@ -9,7 +9,9 @@ BENCHES = ("ingest", "fusion", "rays", "render", "serve", "latency", "shm", "gov
 
 
 def add_parser(sub):
-    p = sub.add_parser("bench", help="benchmarks: ingest, fusion, rays, render, serve, latency, bvh")
+    p = sub.add_parser(
+        "bench", help="benchmarks: ingest, fusion, rays, render, serve, latency, bvh, governor, shm, chaos"
+    )
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
     for name in BENCHES:
         try:
