@@ -140,6 +140,21 @@ def dialects() -> list[str]:
     return sorted(names)
 
 
+def check_move(
+    target_deg: tuple[float, float, float],
+    soft_limits_deg: tuple[tuple[float, float], ...] | None,
+    rate_dps: float,
+) -> None:
+    """Every dialect's guard before a move goes on the wire: the target inside the soft limits (when
+    the rig has any) and a finite, positive rate; RigRangeError otherwise, naming the axis."""
+    if soft_limits_deg is not None:
+        for name, v, (lo, hi) in zip(AXES, target_deg, soft_limits_deg, strict=True):
+            if not (lo - RANGE_TOL_DEG <= v <= hi + RANGE_TOL_DEG):
+                raise RigRangeError(f"target {name} {v:.2f} deg is outside the rig's limits [{lo:g}, {hi:g}]")
+    if not (math.isfinite(rate_dps) and rate_dps > 0):
+        raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")
+
+
 def parse_rig_spec(spec: str) -> tuple[str, str]:
     """``DIALECT:URL`` -> (dialect, pyserial URL). The URL may itself contain colons (socket://h:p)."""
     dialect, sep, url = spec.partition(":")

@@ -36,7 +36,6 @@ import time
 from collections.abc import Callable
 
 from riftd.drivers.rig import (
-    RANGE_TOL_DEG,
     AxisLimits,
     AxisMap,
     RigAlarm,
@@ -44,9 +43,9 @@ from riftd.drivers.rig import (
     RigCounters,
     RigError,
     RigLinkError,
-    RigRangeError,
     RigStatus,
     RigTimeout,
+    check_move,
 )
 from riftd.drivers.rig.link import LineLink
 
@@ -437,16 +436,7 @@ class GrblRig:
 
     def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
         self._drain_responses()
-        if self.soft_limits_deg is not None:
-            for name, v, (lo, hi) in zip(
-                ("yaw", "pitch", "roll"), target_deg, self.soft_limits_deg, strict=True
-            ):
-                if not (lo - RANGE_TOL_DEG <= v <= hi + RANGE_TOL_DEG):
-                    raise RigRangeError(
-                        f"target {name} {v:.2f} deg is outside the rig's limits [{lo:g}, {hi:g}]"
-                    )
-        if not (math.isfinite(rate_dps) and rate_dps > 0):
-            raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")
+        check_move(target_deg, self.soft_limits_deg, rate_dps)
         axes = self.axis_map.to_axes(target_deg)
         words = "".join(f"{letter}{axes[letter]:.3f}" for letter in sorted(axes))
         self._send_line(f"$J=G90G21{words}F{rate_dps * 60.0:.1f}")

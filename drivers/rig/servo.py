@@ -15,16 +15,15 @@ import time
 from collections.abc import Callable
 
 from riftd.drivers.rig import (
-    RANGE_TOL_DEG,
     AxisLimits,
     AxisMap,
     RigCommandError,
     RigCounters,
     RigError,
     RigLinkError,
-    RigRangeError,
     RigStatus,
     RigTimeout,
+    check_move,
 )
 from riftd.drivers.rig.link import LineLink
 
@@ -183,11 +182,7 @@ class ServoRig:
         return 0.0  # no queue: each MOVE replaces the last, so it is sent when it should start
 
     def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
-        for name, v, (lo, hi) in zip(("yaw", "pitch", "roll"), target_deg, self.soft_limits_deg, strict=True):
-            if not (lo - RANGE_TOL_DEG <= v <= hi + RANGE_TOL_DEG):
-                raise RigRangeError(f"target {name} {v:.2f} deg is outside the rig's range [{lo:g}, {hi:g}]")
-        if not (math.isfinite(rate_dps) and rate_dps > 0):
-            raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")
+        check_move(target_deg, self.soft_limits_deg, rate_dps)
         cur = self._status.pos if self._status is not None else (0.0, 0.0, 0.0)
         dist = math.dist(cur, target_deg)
         ms = max(1, round(1000.0 * dist / rate_dps))
