@@ -247,3 +247,20 @@ def _riftd_logging_propagates():
     yield
     logger = logging.getLogger("riftd")
     logger.handlers[:], logger.level, logger.propagate = [], logging.NOTSET, True
+
+
+@pytest.fixture
+def grbl_sim():
+    """Simulated Grbl 1.1 rigs on ptys: ``grbl_sim(**options)`` starts one; all are closed after the test."""
+    from riftd.sim.grbl import GrblSim
+
+    sims = []
+
+    def make(**kw):
+        sim = GrblSim(**kw).start()
+        sims.append(sim)
+        return sim
+
+    yield make
+    for s in sims:
+        s.close()

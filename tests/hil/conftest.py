@@ -5,23 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from riftd.sim.grbl import GrblSim
-
 HERE = Path(__file__).resolve().parent
-
-
-@pytest.fixture
-def grbl():
-    sims = []
-
-    def make(**kw):
-        sim = GrblSim(**kw).start()
-        sims.append(sim)
-        return sim
-
-    yield make
-    for s in sims:
-        s.close()
 
 
 @pytest.fixture

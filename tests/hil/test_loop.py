@@ -21,8 +21,8 @@ FLASH = str(HERE / "flash.toml")
 pytestmark = pytest.mark.slow
 
 
-def test_recovers_mounting_and_delay_and_replays_the_same(grbl, hil, tmp_path):
-    sim = grbl()
+def test_recovers_mounting_and_delay_and_replays_the_same(grbl_sim, hil, tmp_path):
+    sim = grbl_sim()
     out = tmp_path / "run"
     rc, stdout, _err, rep = hil(
         out,
@@ -59,8 +59,8 @@ def test_recovers_mounting_and_delay_and_replays_the_same(grbl, hil, tmp_path):
 
 
 @pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
-def test_photodiode_delay_is_recovered(grbl, hil, tmp_path, delay_ms):
-    sim = grbl()
+def test_photodiode_delay_is_recovered(grbl_sim, hil, tmp_path, delay_ms):
+    sim = grbl_sim()
     rc, _out, err, rep = hil(
         tmp_path / "run",
         FLASH,
@@ -80,8 +80,8 @@ def test_photodiode_delay_is_recovered(grbl, hil, tmp_path, delay_ms):
     assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
 
 
-def _fault_run(grbl, hil, tmp_path, **fault):
-    sim = grbl()
+def _fault_run(grbl_sim, hil, tmp_path, **fault):
+    sim = grbl_sim()
     if fault:
         sim.fault_after_motion_s = (fault["kind"], 0.6, 1)
     rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
@@ -97,28 +97,28 @@ def _assert_stopped_with_report(rc, err, rep, words, tmp_path):
     assert (tmp_path / "run" / "dk2.pcapng").stat().st_size > 0
 
 
-def test_alarm_stops_and_reports(grbl, hil, tmp_path):
-    sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="alarm")
+def test_alarm_stops_and_reports(grbl_sim, hil, tmp_path):
+    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm")
     _assert_stopped_with_report(rc, err, rep, ["ALARM:1", "feed hold", "soft reset"], tmp_path)
     assert sim.state == "Alarm" and "$X" not in sim.lines  # never unlocked behind the user's back
 
 
-def test_silent_rig_times_out_and_stops(grbl, hil, tmp_path):
-    sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="mute")
+def test_silent_rig_times_out_and_stops(grbl_sim, hil, tmp_path):
+    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="mute")
     _assert_stopped_with_report(rc, err, rep, ["no status report"], tmp_path)
     assert b"!" in sim.realtime and b"\x18" in sim.realtime  # hold and reset were still sent
 
 
-def test_pulled_cable_stops_and_reports(grbl, hil, tmp_path):
-    _sim, rc, err, rep = _fault_run(grbl, hil, tmp_path, kind="pull")
+def test_pulled_cable_stops_and_reports(grbl_sim, hil, tmp_path):
+    _sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="pull")
     _assert_stopped_with_report(rc, err, rep, ["lost"], tmp_path)
 
 
-def test_sigint_stops_the_rig_and_reports(grbl, hil, tmp_path):
+def test_sigint_stops_the_rig_and_reports(grbl_sim, hil, tmp_path):
     timer = threading.Timer(4.0, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
     try:
-        sim, rc, err, rep = _fault_run(grbl, hil, tmp_path)
+        sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path)
     finally:
         timer.cancel()
     assert rc == 130, err
@@ -127,11 +127,11 @@ def test_sigint_stops_the_rig_and_reports(grbl, hil, tmp_path):
     assert not sim.blocks and b"\x18" in sim.realtime
 
 
-def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl, hil, tmp_path):
-    sim = grbl(start_in_alarm=True)
+def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl_sim, hil, tmp_path):
+    sim = grbl_sim(start_in_alarm=True)
     rc, _out, err, _rep = hil(tmp_path / "a", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert rc == 1 and "in alarm" in err and not any(line.startswith("$J") for line in sim.lines)
-    slow = grbl(settings={112: 6000})  # 100 deg/s on roll: the roll flick needs 400
+    slow = grbl_sim(settings={112: 6000})  # 100 deg/s on roll: the roll flick needs 400
     rc, _out, err, _rep = hil(tmp_path / "b", SHORT, "--rig", f"grbl:{slow.path}", "--headset", "sim")
     assert rc == 1 and "$112=6000" in err and "nothing was moved" in err
     assert not any(line.startswith("$J") for line in slow.lines)
