@@ -456,6 +456,23 @@ class Hmd:
                 raise ValueError(f"{key} must be a positive finite number, got {changes[key]!r}")
         return replace(self, **changes)
 
+    def at_scale(self, scale: int) -> Hmd:
+        """The same optics on a panel with ``scale`` x fewer pixels per axis (the render-scale grid).
+
+        Every pixel-based figure (viewport, pixels per tan, lens centre) derives from
+        ``panel.resolution_px`` over the unchanged ``panel.size_m``, so grid pixel (i, j) sees exactly the
+        rays of display point ((i + 0.5) s, (j + 0.5) s): tracing it is tracing the display at 1/s^2 of
+        the pixels. The per-eye viewport must stay a whole number of 4x4 tier blocks."""
+        if scale == 1:
+            return self
+        w, h = self.resolution
+        if scale < 1 or w % (2 * 4 * scale) or h % (4 * scale):
+            raise ValueError(
+                f"render scale {scale!r} does not divide the {w}x{h} panel into whole 4x4 blocks per eye"
+            )
+        panel = {**self.config["panel"], "resolution_px": [w // scale, h // scale]}
+        return replace(self, config={**self.config, "panel": panel})
+
     def __hash__(self) -> int:  # the config dict is not hashable; equal settings hash equal
         return hash(self.cache_key)
 

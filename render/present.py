@@ -330,7 +330,7 @@ class Presenter:
         self.finish = finish
         self.row0_top = row0_top
         self.prog = ctx.program(
-            vertex_shader="#version 430\n" + _shader("present.vert.glsl"),
+            vertex_shader="#version 430\n" + _shader("fullscreen.vert.glsl"),
             fragment_shader="#version 430\n" + _shader("present.frag.glsl"),
         )
         self.vao = ctx.vertex_array(self.prog, [])

@@ -69,6 +69,7 @@ _TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to her
 _GROUP = 8
 _NO_RING_DEG = 1e9  # a ring radius no eccentricity reaches
 _MIN_TIER = {1: 0, 2: 1, 4: 2}  # min_spacing -> lowest tier index (TIER_NAMES)
+RENDER_SCALES = (1, 2)  # display pixels per grid pixel and axis (RenderSettings.scale)
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,10 @@ class RenderSettings:
     - min_spacing: direct modes trace at most one ray per min_spacing x min_spacing pixels (1, 2 or 4:
       the 1x1 / 2x2 / 4x4 tier lattices; untraced pixels are reconstructed as in adaptive mode). The frame
       governor lowers it to stay in its time budget (riftd/governor.py). Conventional mode ignores it.
+    - scale: render scale of the direct modes, 1 or 2 (RENDER_SCALES): at 2 the pipeline traces and
+      reconstructs a half-resolution grid through the same lens model (``Hmd.at_scale``), then one
+      upscale pass fills every display pixel bilinearly within its eye (the frame governor's last step,
+      dynamic resolution). Ray counts then refer to grid pixels. Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
     - bvh: "auto" (a BVH for meshes and for >= BVH_AUTO_MIN_OBJECTS spheres + boxes), "on", or "off"
@@ -111,6 +116,7 @@ class RenderSettings:
     power_p: float | None = None
     eye_relief_m: float | None = None
     min_spacing: int = 1
+    scale: int = 1
     spp: int = 1
     shader: str = "scene"
     ipd_m: float = 0.064
@@ -144,6 +150,11 @@ class RenderSettings:
         check(self.spp == 1 or self.mode == "full", "spp > 1 only in full mode")
         check(self.min_spacing in (1, 2, 4), f"min_spacing must be 1, 2 or 4, got {self.min_spacing!r}")
         check(self.spp == 1 or self.min_spacing == 1, "spp > 1 only with min_spacing 1")
+        check(
+            isinstance(self.scale, int) and self.scale in RENDER_SCALES,
+            f"scale must be one of {RENDER_SCALES}, got {self.scale!r}",
+        )
+        check(self.spp == 1 or self.scale == 1, "spp > 1 only at scale 1")
         check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
         check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
@@ -174,6 +185,7 @@ class FrameStats:
     mode: str = ""
     chroma: str = ""
     fov: str = ""
+    scale: int = 1  # grid scale the frame was traced at (counts refer to that grid)
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -207,6 +219,38 @@ def _groups(n: int, step: int = 1) -> int:
     return max(1, -(-points // _GROUP))
 
 
+class _Grid:
+    """The direct modes' working images at one render scale: HDR samples, per-pixel lens tables, tier map,
+    FOV mask, guard map and (scale > 1) the grid's own output, which the upscale pass expands. Each upload
+    remembers the key it was made for, so a switch of scale or lens rebuilds only what changed."""
+
+    def __init__(self, ctx: moderngl.Context, size: tuple[int, int], scale: int) -> None:
+        w, h = size
+        self.scale = scale
+        self.hdr = ctx.texture((w, h), 4, dtype="f4")
+        self.hdr.filter = (moderngl.LINEAR, moderngl.LINEAR)  # sampled only by the resample resolve
+        self.hdr.repeat_x = self.hdr.repeat_y = False
+        self.tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
+        self.mask = ctx.texture((w, h), 1, dtype="u1")
+        self.mask.filter = (moderngl.NEAREST, moderngl.NEAREST)  # an integer texture is complete only so
+        self.guard = ctx.texture((w, h), 1, dtype="u1")  # raycount.guard_map bits, chroma resample
+        self.luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
+        self.recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
+        self.out: moderngl.Texture | None = None
+        if scale > 1:  # sampled by the upscale pass: linear, never across the texture's edge
+            self.out = ctx.texture((w, h), 4, dtype="f1")
+            self.out.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self.out.repeat_x = self.out.repeat_y = False
+        self.lut_key: tuple | None = None
+        self.mask_key: tuple | None = None
+        self.tier_key: tuple | None = None
+        self.guard_key: tuple | None = None
+
+    def textures(self) -> list[moderngl.Texture]:
+        extra = [t for t in (self.recon, self.out) if t is not None]
+        return [self.hdr, self.tiers, self.mask, self.guard, *self.luts, *extra]
+
+
 class Raycaster:
     """GLSL compute raycaster; see the module docstring. Not thread-safe: one GL context, one thread."""
 
@@ -226,19 +270,12 @@ class Raycaster:
         self.width, self.height = w, h
         self.output_texture = ctx.texture((w, h), 4, dtype="f1")
         self.output_texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self._hdr = ctx.texture((w, h), 4, dtype="f4")
-        self._hdr.filter = (moderngl.LINEAR, moderngl.LINEAR)  # sampled only by the resample resolve
-        self._hdr.repeat_x = self._hdr.repeat_y = False
-        self._tiers = ctx.texture((w // 4, h // 4), 1, dtype="u1")
-        self._mask = ctx.texture((w, h), 1, dtype="u1")
-        self._mask.filter = (moderngl.NEAREST, moderngl.NEAREST)  # an integer texture is complete only so
-        self._guard = ctx.texture((w, h), 1, dtype="u1")  # raycount.guard_map bits, chroma resample
-        self._luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
-        self._recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
-        self._lut_key: tuple | None = None
-        self._mask_key: tuple | None = None
-        self._tier_key: tuple | None = None
-        self._guard_key: tuple | None = None
+        self._grids: dict[int, _Grid] = {1: _Grid(ctx, (w, h), 1)}
+        self._grid = self._grids[1]
+        self.grid_hmd: Hmd = hmd  # the optics on the current grid (Hmd.at_scale(settings.scale))
+        self._grid_uniforms: dict[str, Any] = {}
+        self._draws: dict[tuple, tuple[moderngl.Program, moderngl.VertexArray]] = {}
+        self._upscale_fbo: moderngl.Framebuffer | None = None
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
@@ -270,11 +307,29 @@ class Raycaster:
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
         settings = settings.validate()
-        saved = (self.hmd, self.settings, self._uniforms, self.radii, self._baseline)
+        saved = (
+            self.hmd,
+            self.settings,
+            self._uniforms,
+            self.radii,
+            self._baseline,
+            self.grid_hmd,
+            self._grid,
+            self._grid_uniforms,
+        )
         try:
             self._apply_settings(settings)
         except Exception:
-            self.hmd, self.settings, self._uniforms, self.radii, self._baseline = saved
+            (
+                self.hmd,
+                self.settings,
+                self._uniforms,
+                self.radii,
+                self._baseline,
+                self.grid_hmd,
+                self._grid,
+                self._grid_uniforms,
+            ) = saved
             raise
 
     def _apply_settings(self, settings: RenderSettings) -> None:
@@ -286,6 +341,12 @@ class Raycaster:
         self.hmd = self.base_hmd.replace(**changes) if changes else self.base_hmd
         self.settings = settings
         self._uniforms = self.hmd.gl_uniforms()
+        scale = settings.scale if settings.mode != "conventional" else 1
+        self.grid_hmd = self.hmd.at_scale(scale)
+        self._grid_uniforms = self.grid_hmd.gl_uniforms() if scale > 1 else self._uniforms
+        if scale not in self._grids:
+            self._grids[scale] = _Grid(self.ctx, self.grid_hmd.resolution, scale)
+        self._grid = self._grids[scale]
         samp = self.hmd.config["sampling"]
         if settings.mode == "adaptive":
             self.radii = tuple(settings.tiers if settings.tiers is not None else samp["adaptive_radii_deg"])
@@ -297,14 +358,15 @@ class Raycaster:
             self.radii = (_NO_RING_DEG, _NO_RING_DEG)  # every block on the min_spacing lattice
         else:
             self.radii = None
-        # conventional uses the mask too: its warp shows exactly the pixels the SDK FOV rectangle covers
-        if (
-            settings.fov == "sdk" or settings.mode == "conventional"
-        ) and self._mask_key != self.hmd.cache_key:
-            self._upload_fov_mask()
+        # conventional uses the mask too: its warp shows exactly the pixels the SDK FOV rectangle covers;
+        # a scaled grid's upscale pass masks the display pixels with the full-resolution one
+        if settings.fov == "sdk" or settings.mode == "conventional":
+            self._upload_fov_mask(self._grids[1], self.hmd)
+            if scale > 1:
+                self._upload_fov_mask(self._grid, self.grid_hmd)
         if settings.chroma == "resample" and settings.mode != "conventional":
             self._upload_guard(settings.fov)
-        if settings.mode != "conventional" and self._lut_key != self.hmd.cache_key:
+        if settings.mode != "conventional" and self._grid.lut_key != self.grid_hmd.cache_key:
             self._build_lens_lut()
         if self.uses_bvh():
             self._ensure_bvh()
@@ -322,32 +384,36 @@ class Raycaster:
         """Per-pixel tan-angles (and resample source points) from the GLSL lens model, once per lens setting."""
         prog = self.program("k_lens_lut.glsl", {})
         self.set_uniforms(prog, self._lens_uniforms())
-        for unit, tex in enumerate(self._luts, start=4):
+        for unit, tex in enumerate(self._grid.luts, start=4):
             tex.bind_to_image(unit, read=False, write=True)
-        vw, vh = self.hmd.viewport_size
+        vw, vh = self.grid_hmd.viewport_size
         prog.run(_groups(vw), _groups(vh), 2)
         self.ctx.memory_barrier()
-        self._lut_key = self.hmd.cache_key
+        self._grid.lut_key = self.grid_hmd.cache_key
 
-    def _upload_fov_mask(self) -> None:
+    @staticmethod
+    def _upload_fov_mask(grid: _Grid, hmd: Hmd) -> None:
         # The SDK FOV mask per pixel from the optics reference, so the GPU's per-pixel decisions equal the
         # analytic counts exactly (float32 rounding right at the rectangle's edge would otherwise flip a
         # few pixels).
         from riftd.render.raycount import fov_mask
 
-        mask = np.concatenate([fov_mask(self.hmd, 0), fov_mask(self.hmd, 1)], axis=1).astype(np.uint8)
-        self._mask.write(np.ascontiguousarray(mask).tobytes())
-        self._mask_key = self.hmd.cache_key
+        if grid.mask_key == hmd.cache_key:
+            return
+        mask = np.concatenate([fov_mask(hmd, 0), fov_mask(hmd, 1)], axis=1).astype(np.uint8)
+        grid.mask.write(np.ascontiguousarray(mask).tobytes())
+        grid.mask_key = hmd.cache_key
 
     def _upload_guard(self, fov: str) -> None:
         """The guard map (which pixels trace their own R / B ray under resample), once per lens and FOV."""
         from riftd.render.raycount import guard_map
 
-        key = (self.hmd.cache_key, fov)
-        if self._guard_key != key:
-            g = np.concatenate([guard_map(self.hmd, e, fov) for e in (0, 1)], axis=1)
-            self._guard.write(np.ascontiguousarray(g).tobytes())
-            self._guard_key = key
+        hmd, grid = self.grid_hmd, self._grid
+        key = (hmd.cache_key, fov)
+        if grid.guard_key != key:
+            g = np.concatenate([guard_map(hmd, e, fov) for e in (0, 1)], axis=1)
+            grid.guard.write(np.ascontiguousarray(g).tobytes())
+            grid.guard_key = key
 
     def _upload_tiers(self, gaze: Any) -> None:
         """Block tiers from the float64 reference (raycount.tier_map), so the GPU's per-block decisions and
@@ -357,17 +423,18 @@ class Raycaster:
         assert self.radii is not None  # set for the sampled modes
         centres = self._centre_tans(gaze)
         min_tier = _MIN_TIER[self.settings.min_spacing]  # the lattice a lowered density allows
-        key = (self.hmd.cache_key, self.radii, centres, min_tier)
-        if self._tier_key != key:
-            blocks = np.concatenate([tier_map(self.hmd, e, self.radii, centres[e]) for e in (0, 1)], axis=1)
+        hmd, grid = self.grid_hmd, self._grid
+        key = (hmd.cache_key, self.radii, centres, min_tier)
+        if grid.tier_key != key:
+            blocks = np.concatenate([tier_map(hmd, e, self.radii, centres[e]) for e in (0, 1)], axis=1)
             blocks = np.maximum(blocks, min_tier)
-            self._tiers.write(np.ascontiguousarray(blocks, dtype=np.uint8).tobytes())
-            self._tier_key = key
+            grid.tiers.write(np.ascontiguousarray(blocks, dtype=np.uint8).tobytes())
+            grid.tier_key = key
 
     @property
     def fov_mask_texture(self) -> moderngl.Texture:
-        """The uploaded per-pixel SDK FOV mask (r8ui, 1 = shown), for the conventional warp."""
-        return self._mask
+        """The uploaded per-pixel SDK FOV mask (r8ui, 1 = shown) of the display, for the conventional warp."""
+        return self._grids[1].mask
 
     # One size for every layer of the texture array: the largest texture's, at most this many texels a side.
     TEXTURE_MAX_SIZE = 1024
@@ -452,6 +519,8 @@ class Raycaster:
             d["DIRECT_OUT"] = None
         if s.spp > 1:
             d["SPP_N"] = s.spp
+        if self._grid.scale > 1:
+            d["GRID_OUT"] = None
         return d
 
     # ---------------------------------------------------------------------------------- uniforms
@@ -470,8 +539,9 @@ class Raycaster:
                 value = tuple(value)
             u.value = value
 
-    def _lens_uniforms(self) -> dict[str, Any]:
-        g = self._uniforms
+    def _lens_uniforms(self, display: bool = False) -> dict[str, Any]:
+        """The lens model's uniforms on the current grid (``display``: on the display's own pixels)."""
+        g = self._uniforms if display else self._grid_uniforms
         keys = (
             "u_model",
             "u_model_centre_px",
@@ -552,7 +622,8 @@ class Raycaster:
         self._frame += 1
         if self._frame >= _TAG_LIMIT:
             self._frame = 1
-            self._hdr.write(bytes(self._hdr.width * self._hdr.height * 16))
+            for grid in self._grids.values():
+                grid.hdr.write(bytes(grid.hdr.width * grid.hdr.height * 16))
         self._counters.write(bytes(2 * CTR_PER_EYE * 4))
         with self._query:
             if self.settings.mode == "conventional":
@@ -568,21 +639,71 @@ class Raycaster:
         return self._stats(counts, gpu_ms, wall_ms)
 
     def _render_direct(self, head: np.ndarray, eyes: np.ndarray, gaze: Any, aov: str | None = None) -> None:
-        s = self.settings
+        grid = self._grid
+        self._trace_grid(head, eyes, gaze, aov, self.output_texture if grid.out is None else grid.out)
+        if grid.out is not None:
+            self._upscale(grid)
+
+    def _upscale(self, grid: _Grid) -> None:
+        """Expand a scaled grid's output to every display pixel (upscale.frag.glsl, a fragment pass)."""
+        assert grid.out is not None
+        fov_sdk = self.settings.fov == "sdk"
+        key = ("upscale", fov_sdk)
+        if key not in self._draws:
+            defines: dict[str, object] = {"FOV_SDK": None} if fov_sdk else {}
+            prog = self.ctx.program(
+                vertex_shader=assemble("fullscreen.vert.glsl", {}),
+                fragment_shader=assemble("upscale.frag.glsl", defines),
+            )
+            self._draws[key] = (prog, self.ctx.vertex_array(prog, []))
+        prog, vao = self._draws[key]
+        gw, gh = self.grid_hmd.viewport_size
         vw, vh = self.hmd.viewport_size
+        values: dict[str, Any] = {
+            "u_grid": (gw, gh),
+            "u_viewport": (vw, vh),
+            "u_scale": float(grid.scale),
+            "u_grid_tex": 0,
+        }
+        if fov_sdk:  # the fallback's coarser levels at the FOV edge (upscale.frag.glsl)
+            grid.out.build_mipmaps(0, 2)
+            grid.out.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
+        else:
+            grid.out.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        grid.out.use(location=0)
+        if fov_sdk:
+            self._grids[1].mask.use(location=1)
+            values["u_fov_mask"] = 1
+        self.set_uniforms(prog, values)
+        if self._upscale_fbo is None:
+            self._upscale_fbo = self.ctx.framebuffer(color_attachments=[self.output_texture])
+        # Leaves this framebuffer bound, as the conventional warp does: whoever draws next binds its own.
+        self._upscale_fbo.use()
+        self.ctx.viewport = (0, 0, self.width, self.height)
+        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        self.ctx.memory_barrier()
+
+    def _trace_grid(
+        self, head: np.ndarray, eyes: np.ndarray, gaze: Any, aov: str | None, target: moderngl.Texture
+    ) -> None:
+        """Trace, reconstruct and resolve the current grid into ``target`` (rgba8, the grid's size)."""
+        s = self.settings
+        grid = self._grid
+        vw, vh = self.grid_hmd.viewport_size
         lens = self._lens_uniforms()
         common = {**lens, "u_frame_tag": self._frame}
         self.bind_scene()
-        self._hdr.bind_to_image(0, read=True, write=True)
-        self._luts[0].bind_to_image(4, read=True, write=False)
-        self._luts[1].bind_to_image(5, read=True, write=False)
-        self.output_texture.bind_to_image(2, read=False, write=True)
+        grid.hdr.bind_to_image(0, read=True, write=True)
+        grid.luts[0].bind_to_image(4, read=True, write=False)
+        grid.luts[1].bind_to_image(5, read=True, write=False)
+        target.bind_to_image(2, read=False, write=True)
         sampled = self._sampled()
         if s.fov == "sdk":
-            self._mask.bind_to_image(3, read=True, write=False)
+            grid.mask.bind_to_image(3, read=True, write=False)
         if sampled:
             self._upload_tiers(gaze)
-            self._tiers.bind_to_image(1, read=True, write=False)
+            grid.tiers.bind_to_image(1, read=True, write=False)
         defines = self._direct_defines()
         if aov:
             defines["AOV"] = None
@@ -597,20 +718,26 @@ class Raycaster:
         self.ctx.memory_barrier()
         if "DIRECT_OUT" in defines:
             return  # full mode wrote the output itself
-        source = self._hdr
+        source = grid.hdr
         if sampled:
             resample = s.chroma == "resample"
             rdef: dict[str, object] = {
-                k: None for k, on in (("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample)) if on
+                k: None
+                for k, on in (
+                    ("FOV_SDK", s.fov == "sdk"),
+                    ("RESAMPLE_OUT", resample),
+                    ("GRID_OUT", grid.scale > 1),
+                )
+                if on
             }
             recon = self.program("k_reconstruct.glsl", rdef)
             self.set_uniforms(recon, common)
             if resample:
-                if self._recon is None:
-                    self._recon = self.ctx.texture((self.width, self.height), 4, dtype="f4")
-                    self._recon.filter = (moderngl.LINEAR, moderngl.LINEAR)
-                    self._recon.repeat_x = self._recon.repeat_y = False
-                recon_tex = self._recon
+                if grid.recon is None:
+                    grid.recon = self.ctx.texture(grid.hdr.size, 4, dtype="f4")
+                    grid.recon.filter = (moderngl.LINEAR, moderngl.LINEAR)
+                    grid.recon.repeat_x = grid.recon.repeat_y = False
+                recon_tex = grid.recon
                 recon_tex.bind_to_image(7, read=False, write=True)
             recon.run(_groups(vw // 4), _groups(vh // 4), 2)
             self.ctx.memory_barrier()
@@ -621,7 +748,12 @@ class Raycaster:
         all_valid = not sampled and s.fov == "panel"
         rdef = {
             k: None
-            for k, on in (("FOV_SDK", s.fov == "sdk"), ("CHROMA_RESAMPLE", True), ("ALL_VALID", all_valid))
+            for k, on in (
+                ("FOV_SDK", s.fov == "sdk"),
+                ("CHROMA_RESAMPLE", True),
+                ("ALL_VALID", all_valid),
+                ("GRID_OUT", grid.scale > 1),
+            )
             if on
         }
         rdef.update(self.scene_defines())
@@ -630,9 +762,9 @@ class Raycaster:
             rdef["SAMPLED"] = None  # the guard rays are counted in their block's tier
         resolve = self.program("k_resolve.glsl", rdef)
         self.set_uniforms(resolve, {**common, **self.scene_uniforms(head, eyes)})
-        self._guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
+        grid.guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
         source.bind_to_image(0, read=True, write=False)
-        self._luts[2].bind_to_image(6, read=True, write=False)
+        grid.luts[2].bind_to_image(6, read=True, write=False)
         if all_valid:
             source.use(location=0)
             resolve["u_hdr_tex"].value = 0
@@ -671,6 +803,7 @@ class Raycaster:
             mode=s.mode,
             chroma=s.chroma,
             fov=s.fov,
+            scale=self._grid.scale,
         )
 
     # ---------------------------------------------------------------------------------- outputs
@@ -706,8 +839,8 @@ class Raycaster:
             raise ValueError(f"aov frame must be one of {AOV_FRAMES}, got {frame!r}")
         if self.settings.mode == "conventional":
             raise ValueError("AOVs are per display-pixel ray: use a direct mode (full, adaptive, foveated)")
-        if self.settings.spp != 1:
-            raise ValueError("AOVs need spp = 1")
+        if self.settings.spp != 1 or self.settings.scale != 1:
+            raise ValueError("AOVs need spp = 1 and scale = 1 (one ray per display pixel)")
         if self._last_pose is None:  # no frame yet: the default pose (the re-trace needs no image)
             self._last_pose = (*self._pose(None, None), self.settings.gaze)
         head, eyes, gaze = self._last_pose
@@ -743,7 +876,7 @@ class Raycaster:
         )
         pts = np.stack([px.ravel(), py.ravel(), eye.ravel(), np.zeros(px.size, np.float32)], axis=1)
         prog = self.program("k_lens_probe.glsl", {})
-        self.set_uniforms(prog, {**self._lens_uniforms(), "u_n": int(px.size)})
+        self.set_uniforms(prog, {**self._lens_uniforms(display=True), "u_n": int(px.size)})
         src = self.ctx.buffer(np.ascontiguousarray(pts, np.float32).tobytes())
         dst = self.ctx.buffer(reserve=max(px.size, 1) * 24)
         try:
@@ -758,20 +891,27 @@ class Raycaster:
 
     def tier_map(self) -> np.ndarray:
         """The GPU's block tiers of the last sampled frame: uint8 [2 eyes, 270, 240]."""
-        t = np.frombuffer(self._tiers.read(), np.uint8).reshape(self._tiers.height, self._tiers.width)
-        nbx = self._tiers.width // 2
+        tiers = self._grid.tiers
+        t = np.frombuffer(tiers.read(), np.uint8).reshape(tiers.height, tiers.width)
+        nbx = tiers.width // 2
         return np.stack([t[:, :nbx], t[:, nbx:]])
 
     def release(self) -> None:
         for p in self._programs.values():
             p.release()
         self._programs.clear()
+        for prog, vao in self._draws.values():
+            vao.release()
+            prog.release()
+        self._draws.clear()
+        if self._upscale_fbo is not None:
+            self._upscale_fbo.release()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        textures = [self.output_texture, self._hdr, self._tiers, self._mask, self._guard, *self._luts]
+        textures = [self.output_texture, *(t for g in self._grids.values() for t in g.textures())]
         if self._base_tex is not None:
             self._base_tex.release()
-        for tex in textures + ([self._recon] if self._recon is not None else []):
+        for tex in textures:
             tex.release()
         self._counters.release()
         for b in self._baselines.values():

@@ -8,16 +8,24 @@ quality first (docs/realtime.md):
    the coarse 2x2 and 4x4 lattices (adaptive and foveated modes only);
 2. density, rays per panel pixel: direct modes trace at most one ray per 2x2 then 4x4 block
    (``RenderSettings.min_spacing``), conventional renders a smaller eye buffer;
-3. chroma: rgb (three rays per pixel) -> resample -> off.
+3. chroma: rgb (three rays per pixel) -> resample -> off;
+4. render scale (direct modes; dynamic resolution): the frame is traced and reconstructed on a
+   half-resolution grid and upscaled (``RenderSettings.scale``), first at the same rays per display pixel
+   (the per-pixel passes cost a quarter), then with its lattice coarsened again.
 
-It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``) and says so
-(``at_floor``, one log line) when even the floor is over budget.
+It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``,
+``render.floor_scale``) and says so (``at_floor``, one log line) when even the floor is over budget.
 
 Hysteresis, so it does not oscillate: it steps down as soon as the smoothed frame time is over budget
-(jumping several rungs when far over, estimated from each rung's relative ray cost), but steps up one
-rung at a time, only after ``settle_frames`` frames, only while the frame time is under
-``up_margin`` x budget, and never onto a rung it measured over budget in the last ``retry_frames``
-frames; each failed try of a rung doubles that wait (up to ``MAX_BACKOFF`` times).
+(jumping several rungs when far over, estimated from each rung's relative cost), but steps up only after
+``settle_frames`` frames, only while the frame time is under ``up_margin`` x budget, and never onto a
+rung it measured over budget in the last ``retry_frames`` frames; each failed try of a rung doubles that
+wait (up to ``MAX_BACKOFF`` times). It climbs straight to the best rung the estimate says fits (each rung
+skipped is a shader variant not compiled), else probes one rung up now and then.
+
+A changed configuration (another mode, budget or floor) gets a new ladder, started at the rung that the
+last one's measured cost per unit of ``rel_cost`` says fits (``prior_ms_per_cost``): a mode switch then
+costs no frame at the new mode's full settings, which on a CPU renderer takes seconds.
 
 Pure logic, no GL: the render stage feeds it measured frame times and applies its choice.
 """
@@ -43,6 +51,13 @@ DIRECT_SPACINGS = (1, 2, 4)
 CONVENTIONAL_DENSITY_STEP = 0.8
 #: Rays per pixel of each chroma mode relative to one green ray (rgb traces a ray per channel).
 CHROMA_RAYS = {"rgb": 3.0, "resample": 1.0, "off": 1.0}
+#: Direct modes: share of a one-ray-per-pixel frame spent in the per-display-pixel passes
+#: (reconstruction, tonemap, output), which scale with the grid's pixels rather than with the rays; only
+#: orders the jumps (measured on llvmpipe: about a third at one ray per 4x4 block).
+PIXEL_PASS_SHARE = 0.25
+#: Per-display-pixel work of each chroma mode relative to off: resample adds the resolve pass, which
+#: reads R and B at their source points (several times a reconstruction pass on llvmpipe).
+CHROMA_PIXEL_PASSES = {"rgb": 1.0, "resample": 3.0, "off": 1.0}
 #: A rung that failed repeatedly is retried at most every MAX_BACKOFF x retry_frames frames.
 MAX_BACKOFF = 16
 DIRECT_MODES = ("full", "adaptive", "foveated")
@@ -58,6 +73,7 @@ class Rung:
     density: float  # rays per panel pixel (direct) or eye-buffer density (conventional)
     chroma: str
     rel_cost: float
+    scale: int = 1  # render scale (direct modes): display pixels per traced grid pixel and axis
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,9 +83,11 @@ class Rung:
 class Floor:
     """The cheapest settings the governor may choose."""
 
-    density: float = 0.0625  # direct: one ray per 4x4 block; conventional: eye buffer at this density
+    density: float = 1.0 / 64.0  # direct: one ray per 4x4 block of the scale-2 grid; conventional: the
+    # eye buffer at this density (never below DENSITY_RANGE)
     chroma: str = "off"
     tier_scale: float = 0.25
+    scale: int = 2  # the largest render scale (1: never trace below the display's resolution)
 
 
 def _tier_ray_fraction(scale: float) -> float:
@@ -82,7 +100,7 @@ def _tier_ray_fraction(scale: float) -> float:
 
 def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = None) -> tuple[Rung, ...]:
     """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
-    for the order. Every rung is at least as cheap (by its ray estimate) as the one before."""
+    for the order. No rung is dearer (by its estimate) than the one before."""
     floor = floor or Floor()
     if chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
@@ -91,6 +109,8 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
     if not (math.isfinite(density) and density > 0):
         raise ValueError(f"governor: density must be a positive number, got {density!r}")
     scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
+    if floor.scale not in (1, 2):
+        raise ValueError(f"governor: floor scale must be 1 or 2, got {floor.scale!r}")
     if mode in DIRECT_MODES:
         # the configured density of a direct mode is one ray per pixel: the lattice is what can drop
         densities = [1.0 / (s * s) for s in DIRECT_SPACINGS if 1.0 / (s * s) >= floor.density - 1e-12]
@@ -104,17 +124,36 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
     chromas = list(CHROMA_ORDER[start : stop + 1])
     base_density = densities[0]
 
-    def cost(scale: float, d: float, c: str) -> float:
+    def cost(scale: float, d: float, c: str, grid: int = 1) -> float:
         tier = _tier_ray_fraction(scale) / _tier_ray_fraction(1.0) if mode in SAMPLED_MODES else 1.0
         # direct: density is already rays per pixel; conventional: it scales each eye-buffer axis
         rel_d = d / base_density if mode in DIRECT_MODES else (d / base_density) ** 2
-        return tier * rel_d * CHROMA_RAYS[c] / CHROMA_RAYS[chroma]
+        rays = tier * rel_d * CHROMA_RAYS[c] / CHROMA_RAYS[chroma]
+        if mode not in DIRECT_MODES:
+            return rays
+        pixels = CHROMA_PIXEL_PASSES[c] / CHROMA_PIXEL_PASSES[chroma] / (grid * grid)
+        return (1.0 - PIXEL_PASS_SHARE) * rays + PIXEL_PASS_SHARE * pixels
 
     rungs = [Rung(s, densities[0], chromas[0], cost(s, densities[0], chromas[0])) for s in scales]
     last_scale = scales[-1]
     rungs += [Rung(last_scale, d, chromas[0], cost(last_scale, d, chromas[0])) for d in densities[1:]]
     rungs += [Rung(last_scale, densities[-1], c, cost(last_scale, densities[-1], c)) for c in chromas[1:]]
-    return tuple(rungs)
+    if mode in DIRECT_MODES and floor.scale > 1:
+        # the half-resolution grid at the density reached so far, then its own coarser lattices (a grid
+        # ray stands for scale^2 display pixels, so its lattice spacing is density-matched)
+        c = chromas[-1]
+        grid = floor.scale
+        for d in (densities[-1], *(densities[-1] / (k * k) for k in (2, 4))):
+            spacing = math.sqrt(1.0 / (d * grid * grid))
+            if d >= floor.density - 1e-12 and any(abs(spacing - k) < 1e-9 for k in DIRECT_SPACINGS):
+                rungs.append(Rung(last_scale, d, c, cost(last_scale, d, c, grid), scale=grid))
+    # a rung the estimate finds dearer than the one before is left out (at a sparse lattice,
+    # resample's resolve pass costs more than rgb's extra rays)
+    kept = [rungs[0]]
+    for r in rungs[1:]:
+        if r.rel_cost <= kept[-1].rel_cost:
+            kept.append(r)
+    return tuple(kept)
 
 
 @dataclass
@@ -150,6 +189,7 @@ class Governor:
         settle_frames: int = 3,
         up_margin: float = 0.8,
         retry_frames: int = 150,
+        start_level: int = 0,
     ):
         if not (math.isfinite(budget_ms) and budget_ms > 0):
             raise ValueError(f"governor: budget_ms must be > 0, got {budget_ms!r}")
@@ -163,7 +203,7 @@ class Governor:
         self.settle_frames = max(1, int(settle_frames))
         self.up_margin = up_margin
         self.retry_frames = retry_frames
-        self.level = 0
+        self.level = min(max(0, int(start_level)), len(ladder) - 1)
         self._smoothed: float | None = None
         self._since_change = 0
         self._frame = 0
@@ -228,7 +268,9 @@ class Governor:
             probe_due = self._frame - self._last_probe >= wait
             if not recent_over and (confident or probe_due):
                 new = up
-                self._probing = up
+                while confident and new > 0 and self._may_climb_to(new - 1, smoothed):
+                    new -= 1
+                self._probing = new
                 if not confident:
                     self._last_probe = self._frame
         if new == self.level:
@@ -245,6 +287,18 @@ class Governor:
         if new < len(self.ladder) - 1:
             self._floor_logged = False
         return self.rung
+
+    def _may_climb_to(self, level: int, smoothed: float) -> bool:
+        """A confident climb may go on to ``level``: estimated within the margin, not recently over."""
+        wait = self.retry_frames * self._backoff.get(level, 1)
+        recent_over = self._frame - self._over_at.get(level, -(10**9)) <= wait
+        return not recent_over and self._estimate(level, smoothed) <= self.up_margin * self.budget_ms
+
+    def ms_per_cost(self) -> float | None:
+        """The measured frame time per unit of ``rel_cost`` on the current rung (None before a judgement)."""
+        if self._smoothed is None:
+            return None
+        return self._smoothed / max(self.rung.rel_cost, 1e-9)
 
     def _log_floor(self) -> None:
         if self.at_floor and not self._floor_logged:
@@ -293,9 +347,10 @@ def budget_from_config(budget: str | float, fps: int | str) -> float:
     return float(budget)
 
 
-def min_spacing_for(density: float) -> int:
-    """Direct modes: the lattice spacing whose rays per pixel (1 / spacing^2) is closest to ``density``."""
-    return min(DIRECT_SPACINGS, key=lambda s: abs(math.log(max(density, 1e-9) * s * s)))
+def min_spacing_for(density: float, scale: int = 1) -> int:
+    """Direct modes: the lattice spacing whose rays per display pixel (1 / (spacing scale)^2) is closest
+    to ``density`` on a grid of render scale ``scale``."""
+    return min(DIRECT_SPACINGS, key=lambda s: abs(math.log(max(density, 1e-9) * (s * scale) ** 2)))
 
 
 class RenderGovernor:
@@ -303,10 +358,23 @@ class RenderGovernor:
     each chosen rung into the RenderSettings to render (``settings``). ``sampling``: the HMD config's
     ``[sampling]`` table (the rings that "hmd" in the config stands for)."""
 
-    def __init__(self, base: Any, sampling: dict[str, Any], budget_ms: float, floor: Floor):
+    def __init__(
+        self,
+        base: Any,
+        sampling: dict[str, Any],
+        budget_ms: float,
+        floor: Floor,
+        prior_ms_per_cost: float | None = None,
+    ):
+        """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
         self.base = base
         self.sampling = sampling
-        self.governor = Governor(budget_ms, build_ladder(base.mode, base.chroma, base.density, floor))
+        ladder = build_ladder(base.mode, base.chroma, base.density, floor)
+        start = 0
+        if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
+            fits = [i for i, r in enumerate(ladder) if prior_ms_per_cost * r.rel_cost <= budget_ms]
+            start = fits[0] if fits else len(ladder) - 1
+        self.governor = Governor(budget_ms, ladder, start_level=start)
         self.key = (base, budget_ms, floor)
 
     def settings(self) -> Any:
@@ -325,7 +393,8 @@ class RenderGovernor:
             changes["fovea_deg"] = float(fovea) * r.tier_scale
             changes["falloff_deg"] = max(float(falloff) * r.tier_scale, 1e-3)  # must stay > 0
         if b.mode in DIRECT_MODES:
-            changes["min_spacing"] = min_spacing_for(r.density)
+            changes["min_spacing"] = min_spacing_for(r.density, r.scale)
+            changes["scale"] = r.scale
         else:
             changes["density"] = r.density
         return replace(b, **changes)
@@ -338,7 +407,10 @@ class RenderGovernor:
         """For frame records and `stats`: budget, rung, chosen settings, headroom, floor."""
         d = self.governor.state().as_dict()
         s = self.settings()
-        d["choice"].update(mode=s.mode, min_spacing=s.min_spacing if s.mode in DIRECT_MODES else None)
+        direct = s.mode in DIRECT_MODES
+        d["choice"].update(
+            mode=s.mode, min_spacing=s.min_spacing if direct else None, scale=s.scale if direct else 1
+        )
         if s.mode == "adaptive":
             d["choice"]["tiers"] = list(s.tiers)
         elif s.mode == "foveated":

@@ -122,9 +122,14 @@ class RaycastRenderer:
             self.governor = None
             return base
         budget = budget_from_config(config["render.budget_ms"], config["render.fps"])
-        floor = Floor(density=config["render.floor_density"], chroma=config["render.floor_chroma"])
+        floor = Floor(
+            density=config["render.floor_density"],
+            chroma=config["render.floor_chroma"],
+            scale=int(config["render.floor_scale"]),
+        )
         if self.governor is None or self.governor.key != (base, budget, floor):
-            self.governor = RenderGovernor(base, self.hmd.config["sampling"], budget, floor)
+            prior = self.governor.governor.ms_per_cost() if self.governor is not None else None
+            self.governor = RenderGovernor(base, self.hmd.config["sampling"], budget, floor, prior)
         return self.governor.settings()
 
     def _govern(self, stats: Any) -> None:

@@ -1,13 +1,6 @@
-// Exact ray accounting: per-workgroup sums in shared memory, one global atomicAdd per counter and
-// workgroup (render/gl_counters.py names the slots). Every invocation must reach counters_flush().
-layout(std430, binding = 0) buffer Counters { uint counters[]; };
-
-const int CTR_PER_EYE = 16;
-const int CTR_SHADOW = 9;
-const int CTR_REFLECTION = 10;
-const int CTR_RECONSTRUCTED = 11;
-const int CTR_HOLES = 12;
-int ctr_primary(int tier, int channel) { return tier * 3 + channel; }
+// Exact ray accounting in compute kernels: per-workgroup sums in shared memory, one global atomicAdd per
+// counter and workgroup. Every invocation must reach counters_flush().
+#include "counter_slots.glsl"
 
 shared uint s_counts[2 * CTR_PER_EYE];
 

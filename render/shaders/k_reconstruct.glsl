@@ -61,7 +61,7 @@ void main() {
                 ivec2 q = o + ivec2(x, y);
                 if (!displayed(q, eye)) {
 #ifndef RESAMPLE_OUT
-                    imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, 1.0));
+                    imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, MASKED_ALPHA));
 #else
                     imageStore(u_recon, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0));
 #endif

@@ -81,7 +81,9 @@ void main() {
     if (q.x < u_viewport.x && q.y < u_viewport.y) {
         ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
         vec3 c = vec3(0.0);
+        float alpha = MASKED_ALPHA;
         if (displayed(q, eye)) {
+            alpha = 1.0;
             vec4 v = imageLoad(u_hdr, fb);
             if (v.a == float(u_frame_tag)) {
 #ifdef CHROMA_RESAMPLE
@@ -100,7 +102,7 @@ void main() {
                 counters_add(eye, CTR_HOLES, 1u);
             }
         }
-        imageStore(u_out, fb, vec4(c, 1.0));
+        imageStore(u_out, fb, vec4(c, alpha));
     }
 #ifdef GUARD
     counters_add(eye, CTR_SHADOW, g_shadow_rays);

@@ -136,7 +136,7 @@ void main() {
             trace_point(q, eye, 0);
         } else {
 #ifdef DIRECT_OUT
-            imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, 1.0));  // masked
+            imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, MASKED_ALPHA));
 #endif
         }
     }

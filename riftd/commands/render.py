@@ -66,6 +66,13 @@ def add_parser(sub):
         default="sdk",
         help="conventional warp edge: sdk (clamp-to-edge + the SDK edge vignette, default), clamp, black",
     )
+    p.add_argument(
+        "--scale",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="direct modes: 2 traces a half-resolution grid through the lens model and upscales it",
+    )
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
     p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
     p.add_argument(
@@ -122,6 +129,7 @@ def settings_from_args(args, **overrides):
         model=args.model,
         spline=args.spline,
         bvh=getattr(args, "bvh", "auto"),
+        scale=getattr(args, "scale", 1),
     )
     fields.update(overrides)
     try:

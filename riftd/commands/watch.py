@@ -130,6 +130,8 @@ def format_governor(g: dict) -> str:
         for k in ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
         if c.get(k) is not None
     ]
+    if c.get("scale", 1) > 1:
+        parts.append(f"scale {c['scale']} (half-resolution grid)")
     head = g.get("headroom_ms")
     room = "n/a" if head is None else f"{head:+.1f} ms"
     floor = "  AT FLOOR" if g.get("at_floor") else ""

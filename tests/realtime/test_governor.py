@@ -28,19 +28,27 @@ def _run(gov, frames, cost=_cost, noise=0.0, seed=1):
     return levels
 
 
-def test_ladder_order_tiers_then_density_then_chroma():
-    ladder = build_ladder("adaptive", "rgb", 1.0, Floor(density=0.0625, chroma="off"))
+def test_ladder_order_tiers_then_density_then_chroma_then_scale():
+    ladder = build_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=2))
     kinds = []
     for a, b in itertools.pairwise(ladder):
-        assert b.rel_cost <= a.rel_cost + 1e-12  # every rung is no dearer than the one before
-        changed = [k for k in ("tier_scale", "density", "chroma") if getattr(a, k) != getattr(b, k)]
+        assert b.rel_cost <= a.rel_cost  # no rung is dearer than the one before
+        changed = [k for k in ("tier_scale", "density", "chroma", "scale") if getattr(a, k) != getattr(b, k)]
         assert len(changed) == 1
         kinds.append(changed[0])
-    # all tier steps first, then all density steps, then chroma
-    assert kinds == sorted(kinds, key=("tier_scale", "density", "chroma").index)
-    assert {"tier_scale", "density", "chroma"} == set(kinds)
+    # all tier steps first, then density, then chroma, then the half-resolution grid (its own lattices last)
+    first_scale = kinds.index("scale")
+    head = kinds[:first_scale]
+    assert head == sorted(head, key=("tier_scale", "density", "chroma").index)
+    assert {"tier_scale", "density", "chroma"} == set(head)
+    assert kinds[first_scale + 1 :] == ["density"]
     assert ladder[0].tier_scale == 1.0 and ladder[0].density == 1.0 and ladder[0].chroma == "rgb"
-    assert ladder[-1].density == 0.0625 and ladder[-1].chroma == "off" and ladder[-1].tier_scale == 0.25
+    assert ladder[0].scale == 1
+    last = ladder[-1]
+    assert last.density == 1 / 64 and last.chroma == "off" and last.tier_scale == 0.25 and last.scale == 2
+    # without the scale in the floor, the ladder ends at the display's resolution
+    flat = build_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=1))
+    assert {r.scale for r in flat} == {1} and flat[-1].density == 1 / 16
 
 
 def test_ladder_respects_floor_and_mode():
@@ -149,8 +157,12 @@ def test_every_rung_maps_to_valid_render_settings():
         assert seen[-1].chroma == "off"
         if mode == "conventional":
             assert 0.1 <= seen[-1].density < 0.1 / 0.8
+            assert {s.scale for s in seen} == {1}
         else:
-            assert seen[-1].min_spacing == 2  # floor 0.1 rays/pixel: 1/16 would be below it
+            # floor 0.1 rays per display pixel: the scale-2 grid at one ray per grid pixel (1/4), as
+            # 1/16 would be below it
+            assert (seen[-1].scale, seen[-1].min_spacing) == (2, 1)
+            assert max(s.min_spacing for s in seen if s.scale == 1) == 2
 
 
 def test_conventional_ladder_stays_within_the_raycasters_density_range():
@@ -169,3 +181,33 @@ def test_conventional_ladder_stays_within_the_raycasters_density_range():
         densities.append(rg.settings().validate().density)
     assert min(densities) >= DENSITY_RANGE[0]
     assert len(set(densities)) > 1  # it did step density down
+
+
+def test_a_new_ladder_starts_where_the_last_ones_cost_says_it_fits():
+    """A mode switch on a slow renderer must not pay one frame at the new mode's full settings."""
+    from riftd.render.raycaster import RenderSettings
+
+    from riftd.governor import RenderGovernor
+
+    sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
+    old = RenderGovernor(RenderSettings(mode="adaptive", chroma="resample"), sampling, 80.0, Floor())
+    _run(old.governor, 60, cost=lambda r: 500.0 * r.rel_cost)  # 0.5 s per unit of cost
+    prior = old.governor.ms_per_cost()
+    assert prior is not None and abs(prior - 500.0) < 1e-6
+    new = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), prior)
+    ladder = new.governor.ladder
+    assert new.governor.level > 0
+    assert prior * new.governor.rung.rel_cost <= 80.0  # the start fits by the estimate
+    assert prior * ladder[new.governor.level - 1].rel_cost > 80.0  # and is the best that does
+    fresh = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor())
+    assert fresh.governor.level == 0  # nothing measured: the configured settings first
+    hopeless = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), 1e9)
+    assert hopeless.governor.level == len(hopeless.governor.ladder) - 1
+
+
+def test_a_confident_climb_skips_the_rungs_in_between():
+    ladder = build_ladder("adaptive", "rgb", 1.0)
+    gov = Governor(1000.0, ladder, start_level=len(ladder) - 1)
+    levels = _run(gov, 10, cost=lambda r: 100.0 * r.rel_cost)  # everything fits easily
+    assert levels[-1] == 0
+    assert gov.changes == 1  # one jump, no rung in between rendered

@@ -139,7 +139,7 @@ def test_stiff_scene_stays_finite_and_hits_the_far_sphere(gl_ctx, hmd):
     try:
         stats = r.render()
         assert stats.holes == 0 and stats.rays["shadow"] > 0 and stats.rays["reflection"] > 0
-        hdr = np.frombuffer(r._hdr.read(), np.float32).reshape(1080, 1920, 4)
+        hdr = np.frombuffer(r._grid.hdr.read(), np.float32).reshape(1080, 1920, 4)
         assert np.isfinite(hdr).all()
         a = r.aovs(("depth", "id"))
         assert np.isfinite(a["depth"]).all()
