@@ -214,6 +214,29 @@ def rotate_image(img: np.ndarray, rotation: str) -> np.ndarray:
     raise ValueError(f"rotation must be none, left or right, got {rotation!r}")
 
 
+def frame_point_on_screen(
+    point: tuple[float, float], frame_size: tuple[int, int], fb_size: tuple[int, int], rotation: str
+) -> tuple[float, float]:
+    """Where a point of the landscape frame (x, y in pixels, top-left origin) lands in the framebuffer
+    (x, y from its top-left), after the present pass's rotation and letterbox: the inverse of
+    ``present.frag.glsl``'s mapping, for finding on the panel what the frame draws at a given spot."""
+    if rotation not in _ROTATION_CODE:
+        raise ValueError(f"rotation must be none, left or right, got {rotation!r}")
+    tw, th = frame_size
+    if tw <= 0 or th <= 0:
+        raise ValueError(f"frame size must be positive, got {frame_size}")
+    sx, sy = point[0] / tw, point[1] / th  # 0..1 in the frame
+    if rotation == "left":  # the shader's st = (1 - uv.y, uv.x)
+        u, v = sy, 1.0 - sx
+    elif rotation == "right":  # st = (uv.y, 1 - uv.x)
+        u, v = 1.0 - sy, sx
+    else:
+        u, v = sx, sy
+    shown = (th, tw) if rotation in ("left", "right") else (tw, th)
+    vx, vy, vw, vh = letterbox(fb_size, shown)
+    return vx + u * vw, vy + v * vh
+
+
 def letterbox(fb: tuple[int, int], image: tuple[int, int]) -> tuple[int, int, int, int]:
     """The largest rectangle of the image's aspect centred in the framebuffer (x, y from top-left, w, h)."""
     fw, fh = fb
@@ -628,18 +651,23 @@ def open_display(
     *,
     env: Mapping[str, str] | None = None,
     edids: Iterable[EdidInfo] | None = None,
+    required: bool = False,
     **presenter_kwargs: Any,
 ) -> Presenter | None:
     """``--display auto|NAME|none|window``: a Presenter, or None to run headless (logged, with the reason).
 
     ``auto`` never fails: anything missing means headless. ``window`` and ``NAME`` were asked for, so
-    anything missing raises DisplayError.
+    anything missing raises DisplayError. ``required``: a window is needed (``auto`` without a DK2
+    raises DisplayError saying why, and so does ``none``).
     """
     spec = (spec or "auto").strip()
     if spec == "none":
+        if required:
+            raise DisplayError("--display none: this needs a window on the DK2's monitor")
         return None
+    soft = spec == "auto" and not required  # auto may fall back to headless
     if not display_server_available(env):
-        if spec == "auto":
+        if soft:
             log.warning(
                 "display auto: no display server ($DISPLAY / $WAYLAND_DISPLAY unset): running headless"
             )
@@ -647,10 +675,15 @@ def open_display(
         raise DisplayError(f"--display {spec}: no display server ($DISPLAY / $WAYLAND_DISPLAY unset)")
     glfw = _glfw()
     if not glfw.init():
-        if spec == "auto":
+        if soft:
             log.warning("display auto: glfw could not connect to the display server: running headless")
             return None
-        raise DisplayError(f"--display {spec}: glfw could not connect to the display server")
+        names = os.environ if env is None else env
+        where = names.get("WAYLAND_DISPLAY") or names.get("DISPLAY")
+        raise DisplayError(
+            f"--display {spec}: glfw could not connect to the display server"
+            + (f" ({where!r} from $WAYLAND_DISPLAY / $DISPLAY)" if where else "")
+        )
     try:
         if spec == "window":
             p = _owning(Presenter.open(None, init=False, **presenter_kwargs))
@@ -660,6 +693,8 @@ def open_display(
         if spec == "auto":
             monitor, why = find_dk2_monitor(monitors, read_drm_edids() if edids is None else edids)
             if monitor is None:
+                if required:
+                    raise DisplayError(f"--display auto: {why}; name the DK2's monitor with --display NAME")
                 log.warning("display auto: %s: running headless (--display window for a mirror view)", why)
                 glfw.terminate()
                 return None
@@ -672,7 +707,7 @@ def open_display(
         return p
     except DisplayError as exc:
         glfw.terminate()
-        if spec == "auto":
+        if soft:
             log.warning("display auto: %s: running headless", exc)
             return None
         raise

@@ -32,6 +32,22 @@ def add_parser(sub):
     p.add_argument("--rig", help="DIALECT:URL, e.g. grbl:/dev/ttyUSB0, servo:socket://host:port")
     p.add_argument("--headset", default="dk2:", help="headset source spec (default dk2:), or 'sim'")
     p.add_argument("--probe", help="light probe: a serial URL, or 'sim' (with --headset sim)")
+    g = p.add_argument_group("the probe patch on a real headset (with --probe URL)")
+    g.add_argument(
+        "--display",
+        default="auto",
+        metavar="auto|NAME|window",
+        help="where the patch frames go: auto = the DK2's monitor (default; an error if none is found), "
+        "NAME = that monitor, window = a desktop window (development)",
+    )
+    g.add_argument(
+        "--probe-patch",
+        default="left",
+        metavar="left|right|px:X,Y|frac:X,Y",
+        help="the patch's centre in the 1920 x 1080 landscape frame: a lens' centre (default left), "
+        "pixels, or fractions of the width and height",
+    )
+    g.add_argument("--probe-patch-px", type=int, default=None, help="side of the square patch in pixels")
     p.add_argument("--out", help="run folder (default hil-runs/<profile>-<time>)")
     p.add_argument("--force", action="store_true", help="reuse a non-empty --out folder")
     p.add_argument("--unlock", action="store_true", help="send $X if the rig is in alarm (check it first)")
@@ -70,10 +86,22 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     if args.sim_delay_ms < 0 or args.sim_delay_ms > 200:
         raise UserError("--sim-delay-ms must be within [0, 200]")
-    if args.probe and args.headset != "sim":
+    from riftd.hil.panel import DEFAULT_PATCH_PX, PatchError, place_patch
+
+    patch_px = DEFAULT_PATCH_PX if args.probe_patch_px is None else args.probe_patch_px
+    real_probe = bool(args.probe) and args.headset != "sim"
+    if real_probe:
+        if args.probe == "sim":
+            raise UserError("--probe sim watches the simulated panel: it needs --headset sim")
+        _check_display(args.display)
+        try:
+            place_patch(args.probe_patch, patch_px)
+        except PatchError as exc:
+            raise UserError(str(exc)) from None
+    elif args.display != "auto" or args.probe_patch != "left" or args.probe_patch_px is not None:
         raise UserError(
-            "--probe needs the probe patch on the headset's frames; this build draws it only on the simulated "
-            "panel (--headset sim); see docs/hil.md"
+            "--display and --probe-patch place the probe patch on a real headset: they need --probe URL "
+            "and a real --headset (the simulated panel has no window)"
         )
     if args.headset != "sim" and (args.sim_delay_ms or args.sim_mount_rpy_deg != "0,0,0"):
         raise UserError("--sim-* options need --headset sim")
@@ -93,7 +121,16 @@ def run(args) -> int:
     try:
         outcome = run_hil(
             HilOptions(
-                profile, args.rig, out, headset=args.headset, probe=args.probe, sim=sim, unlock=args.unlock
+                profile,
+                args.rig,
+                out,
+                headset=args.headset,
+                probe=args.probe,
+                sim=sim,
+                unlock=args.unlock,
+                display=args.display,
+                patch=args.probe_patch,
+                patch_px=patch_px,
             )
         )
     except ValueError as exc:  # a bad rig spec
@@ -114,3 +151,18 @@ def run(args) -> int:
         file=sys.stderr,
     )
     return 130 if outcome.interrupted else 1
+
+
+def _check_display(spec: str) -> None:
+    """Refuse at once when no window can open (before the rig is touched): no display server, or
+    ``none``. Finding the DK2's monitor is the runner's (it opens the window): it stops with the reason."""
+    from riftd.render.present import display_server_available
+
+    if spec == "none":
+        raise UserError("--display none: the probe patch needs a window on the DK2's monitor")
+    if not display_server_available():
+        raise UserError(
+            "the probe patch needs a window on the DK2's monitor, but there is no display server "
+            "($DISPLAY and $WAYLAND_DISPLAY are unset); run riftd hil in the desktop session the DK2 "
+            "is part of (extended mode), e.g. DISPLAY=:0"
+        )

@@ -31,6 +31,7 @@ import numpy as np
 
 from riftd.hil.rotations import rig_quat, rpy_from_quat
 from riftd.latency.clock import ClockEstimator
+from riftd.latency.vsync import VsyncExtractor
 from riftd.tracking import quat
 
 log = logging.getLogger("riftd.hil")
@@ -347,6 +348,9 @@ def analyse(run_dir: Path) -> dict[str, Any]:
         out["notes"].append(f"only {t_rig.size} rig positions recorded: no tracking comparison")
     if tracked is not None:
         _latency(out, run_dir, tracked, frames)
+    if isinstance(meta.get("patch"), dict):  # the window's patch: where it was, when scan-out reaches it
+        out["patch"] = meta["patch"]
+        out["latency_ms"]["scan_to_patch_ms"] = meta["patch"].get("scan_to_patch_ms")
     if frames_skipped:
         out["notes"].append(f"{frames_skipped} unreadable lines in frames.jsonl skipped")
     return out
@@ -421,10 +425,13 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
     if not onsets:
         return
     rep = tr.reports
-    # FrameID: first vsync whose FrameID is the frame's, after the frame was presented
-    v_change = np.flatnonzero(np.diff(rep["frame_count"]) != 0) + 1
-    v_t_dev = rep["frame_t_device_s"][v_change]
-    v_fid = rep["frame_id"][v_change]
+    # FrameID: first vsync whose FrameID is the frame's, after the frame was presented. One row per vsync
+    # with the FrameID of the last report that carried it: the DK2 reads the pixel during the scan, so
+    # the first reports after a vsync may still carry the previous frame's ID (docs/presentation.md).
+    vsyncs = VsyncExtractor()
+    vs = np.concatenate([vsyncs.feed(rep), vsyncs.flush()])
+    v_t_dev = vs["t_vsync_device_s"]
+    v_fid = vs["frame_id"]
     v_t_host = np.asarray(tr.clock.to_host(v_t_dev), float)
     fid_lat, pd_lat, diffs = [], [], []
     edges = np.zeros(0)

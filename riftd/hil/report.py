@@ -39,6 +39,11 @@ def summary_lines(rep: dict[str, Any]) -> list[str]:
             f"motion-to-photon over {lm['frames']} flashes: photodiode p50/p95/p99 {_f(pd['p50'])}/{_f(pd['p95'])}/"
             f"{_f(pd['p99'])} ms, FrameID (first vsync) {_f(fid['p50'])}/{_f(fid['p95'])}/{_f(fid['p99'])} ms, "
             f"difference p50 {_f(lm['photodiode_minus_frameid']['p50'])} ms"
+            + (
+                f" (scan-out reaches the patch {_f(lm['scan_to_patch_ms'])} ms after vsync)"
+                if lm.get("scan_to_patch_ms") is not None
+                else ""
+            )
         )
     rig = rep["rig"]
     lines.append(

@@ -3,8 +3,11 @@ positions, the presented frames and the light probe; stop safely on any failure;
 
 Threads: the main thread sequences the profile (moves are sent ``rig.lead_s`` ahead of their planned
 start, rests wait), a reader thread drains the headset link into the capture, a presenter thread makes
-75 Hz frames whose probe patch turns white on the latency trigger, a probe thread drains the light probe,
-and a progress thread prints the segment, elapsed time and rig state. Any failure (a rig error, a dead
+75 Hz frames whose probe patch turns white on the latency trigger (on a ``riftd.hil.panel.HilPanel``:
+the simulated panel, or with a real headset and a probe a window on the DK2's monitor, which that thread
+opens, draws and closes, as glfw requires), a probe thread drains the light probe, and a progress thread
+prints the segment, elapsed time and rig state. The window is opened before the rig is connected, so a
+missing display or DK2 monitor stops the run before anything moves. Any failure (a rig error, a dead
 headset or probe, Ctrl-C) stops the rig at once (``Rig.stop``), keeps what was recorded, and ends with
 one line saying why.
 """
@@ -18,13 +21,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
 from riftd.drivers.rig import AxisMap, Rig, RigError, RigTimeout, open_rig
+from riftd.hil.panel import DEFAULT_PATCH_PX, HilPanel, PatchPlacement, PresentedPatch, place_patch
 from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
+
+if TYPE_CHECKING:
+    from riftd.drivers.base import LatencyTester
+    from riftd.sim.panel import SimPanel
 
 log = logging.getLogger("riftd.hil")
 MIN_DARK_S = 0.08  # the patch stays black this long before a flash (the edge finder needs 30 ms)
@@ -50,6 +58,14 @@ class HilOptions:
     headset: str = "dk2:"  # a source spec, or "sim"
     probe: str | None = None  # "sim" (needs --headset sim) or a pyserial URL
     sim: SimOptions = field(default_factory=SimOptions)
+    # With a real headset and a probe: the window's display (``--display auto|NAME|window``), the patch
+    # (``riftd.hil.panel.place_patch``) and the HMD config (rotation, lens centres, scan timing).
+    display: str = "auto"
+    patch: str = "left"
+    patch_px: int = DEFAULT_PATCH_PX
+    hmd_config: str | None = None
+    #: ``fn(PresentedPatch)`` per frame the window presented (simulated devices in tests watch here)
+    panel_listeners: list[Callable[[PresentedPatch], None]] = field(default_factory=list)
     unlock: bool = False
     stream: TextIO | None = None  # progress output (default: sys.stderr at run time)
     settle_s: float = 0.5
@@ -109,6 +125,8 @@ def run_hil(opts: HilOptions) -> RunOutcome:
     )
     threads: list[threading.Thread] = []
     sims: list[Any] = []  # simulated devices this run started
+    panels: list[_PanelThread] = []
+    read_pixel: Any = None  # the real headset's latency tester switch, restored at the end
     link: Any = None
     writer: Any = None
     probe: Any = None
@@ -117,6 +135,16 @@ def run_hil(opts: HilOptions) -> RunOutcome:
     stop_note = ""
     rig_connected = False
     try:
+        if opts.probe is not None and opts.headset != "sim":  # the patch goes on the real headset's panel
+            placement = place_patch(opts.patch, opts.patch_px, opts.hmd_config)
+            rec.meta["patch"] = placement.as_dict()
+            panels.append(
+                _PanelThread(
+                    lambda: _open_window_panel(opts, placement), time.monotonic, prof.latency, rec, state
+                )
+            )
+            threads.append(panels[0].thread)
+            panels[0].wait_open(30.0)
         rig.connect(unlock=opts.unlock)
         rig_connected = True
         rig.add_listener(rec.rig_status)
@@ -127,7 +155,7 @@ def run_hil(opts: HilOptions) -> RunOutcome:
             rig.home()
         if prof.start in ("zero", "home"):
             rig.zero()
-        link, dev_clock, panel = _open_headset(opts, rig)
+        link, dev_clock, panel, read_pixel = _open_headset(opts, rig)
         from riftd.drivers.usbmon import CaptureWriter
 
         writer = CaptureWriter(
@@ -140,7 +168,9 @@ def run_hil(opts: HilOptions) -> RunOutcome:
             probe = _open_probe(opts, panel, dev_clock, sims)
             threads.append(_thread("hil-probe", _read_probe, probe, rec, state))
         if panel is not None:
-            threads.append(_thread("hil-present", _present, panel, dev_clock, prof.latency, rec, state))
+            sim_panel: HilPanel = panel  # (mypy checks here that SimPanel is a HilPanel)
+            panels.append(_PanelThread(lambda: sim_panel, dev_clock, prof.latency, rec, state))
+            threads.append(panels[-1].thread)
         threads.append(_thread("hil-progress", _progress, rig, state, prof, stream, t0))
         _wait_for_samples(state, 3.0)
         _sequence(rig, prof, rec, state, opts.settle_s)
@@ -151,7 +181,7 @@ def run_hil(opts: HilOptions) -> RunOutcome:
     except RigError as exc:
         stop_note = rig.stop() if rig_connected else ""
         outcome = RunOutcome(False, str(exc))
-    except ProfileError as exc:
+    except (ProfileError, _PanelFailed) as exc:
         outcome = RunOutcome(False, f"{exc}; nothing was moved")
     except _Stopped:
         stop_note = rig.stop() if rig_connected else ""
@@ -165,6 +195,9 @@ def run_hil(opts: HilOptions) -> RunOutcome:
         state.stop.set()
         for t in threads:
             t.join(timeout=2.0)
+        if read_pixel is not None:
+            read_pixel.restore()  # the Display report as it was, before the link closes
+            rec.meta["read_pixel"] = {"error": read_pixel.error}
         if link is not None:
             try:
                 link.record_to(None)
@@ -197,6 +230,8 @@ def run_hil(opts: HilOptions) -> RunOutcome:
             probe_decoder=getattr(getattr(probe, "decoder", None), "as_dict", dict)(),
             recorded={"rig_rows": rec.rig_rows, "frames": rec.frame_rows, "samples": state.samples},
         )
+        if panels and panels[0].stats:
+            rec.meta["panel"] = panels[0].stats
         rec.close()
         print(file=stream)
     return outcome
@@ -206,19 +241,86 @@ class _Stopped(Exception):
     """A background thread failed (its reason is in the shared state)."""
 
 
+class _PanelFailed(Exception):
+    """The presenter window could not be opened (no display server, no DK2 monitor): says why."""
+
+
+class _PanelThread:
+    """The presenter thread: opens the panel (on this thread: glfw's windows belong to the thread that
+    made them), presents until the run stops, records the panel's statistics, closes it."""
+
+    def __init__(self, open_panel: Callable[[], HilPanel], *present_args: Any):
+        self.open_panel = open_panel
+        self.present_args = present_args
+        self.opened = threading.Event()
+        self.error: BaseException | None = None
+        self.stats: dict[str, Any] = {}
+        self.thread = _thread("hil-present", self._run)
+
+    def _run(self) -> None:
+        state: _State = self.present_args[-1]
+        try:
+            panel = self.open_panel()
+        except Exception as exc:
+            self.error = exc
+            self.opened.set()
+            return
+        self.opened.set()
+        try:
+            _present(panel, *self.present_args)
+        except Exception as exc:
+            log.exception("presenting the HIL frames failed")
+            state.fail(f"presenting frames failed: {type(exc).__name__}: {exc}")
+        finally:
+            try:
+                self.stats = dict(getattr(panel, "stats", dict)())
+                panel.close()
+            except Exception as exc:  # closing must not hide the run's own outcome
+                log.warning("closing the panel: %s", exc)
+
+    def wait_open(self, timeout_s: float) -> None:
+        if not self.opened.wait(timeout_s):
+            raise _PanelFailed(f"the presenter window did not open within {timeout_s:g} s")
+        if self.error is not None:
+            raise _PanelFailed(f"the probe patch needs a window on the DK2's monitor: {self.error}")
+
+
+def _open_window_panel(opts: HilOptions, placement: PatchPlacement) -> HilPanel:
+    from riftd.hil.panel import WindowPanel
+
+    panel = WindowPanel.open(opts.display, placement, clock=time.monotonic, hmd_config=opts.hmd_config)
+    panel.listeners.extend(opts.panel_listeners)
+    return panel
+
+
 def _thread(name: str, fn: Callable[..., None], *args: Any) -> threading.Thread:
     t = threading.Thread(target=fn, args=args, name=name, daemon=True)
     t.start()
     return t
 
 
-def _open_headset(opts: HilOptions, rig: Rig) -> tuple[Any, Callable[[], float], Any]:
+def _open_headset(
+    opts: HilOptions, rig: Rig
+) -> tuple[Any, Callable[[], float], SimPanel | None, LatencyTester | None]:
+    """(link, the headset side's clock, the simulated panel or None, the latency tester switch or None).
+    With a real headset and a probe, ReadPixel goes on (after every open and reconnect), so its reports
+    carry the FrameID of the window's frames."""
     from riftd.drivers import open_source
 
     if opts.headset != "sim":
         link = open_source(opts.headset)
+        switch = None
+        hooks = getattr(link, "on_connect", None)
+        if opts.probe is not None and link.capabilities.latency_tester:
+            switch = link.latency_tester()
+            if isinstance(hooks, list):
+                hooks.append(lambda _link: switch.enable())
+        elif opts.probe is not None:
+            log.warning("the headset %s has no latency tester: FrameID latency will be missing", opts.headset)
         link.open()
-        return link, time.monotonic, None
+        if switch is not None and not isinstance(hooks, list):
+            switch.enable()
+        return link, time.monotonic, None, switch
     from riftd.devices import FakeHidModule
     from riftd.sim.headset import SimHeadset
     from riftd.sim.panel import SimPanel
@@ -236,7 +338,7 @@ def _open_headset(opts: HilOptions, rig: Rig) -> tuple[Any, Callable[[], float],
     rig.add_listener(hs.feed)
     link = open_source("dk2:", hid_module=FakeHidModule(hs), clock=hs.host_clock, path=hs.path)
     link.open()
-    return link, hs.host_clock, panel
+    return link, hs.host_clock, panel, None
 
 
 def _open_probe(opts: HilOptions, panel: Any, clock: Callable[[], float], sims: list[Any]) -> Any:
@@ -252,11 +354,6 @@ def _open_probe(opts: HilOptions, panel: Any, clock: Callable[[], float], sims: 
         sim = SimProbe(panel, clock, delay_s=opts.sim.probe_delay_ms / 1000.0).start()
         sims.append(sim)
         url = sim.path
-    elif panel is None:
-        raise RigError(
-            "a real light probe needs frames with the probe patch on the headset's panel; "
-            "this build shows the patch only on the simulated panel (--headset sim)"
-        )
     probe = SerialProbe(url, clock=clock)
     probe.open()
     return probe
@@ -288,10 +385,11 @@ def _read_probe(probe: Any, rec: RunRecorder, state: _State) -> None:
 
 
 def _present(
-    panel: Any, clock: Callable[[], float], latency: dict[str, Any], rec: RunRecorder, state: _State
+    panel: HilPanel, clock: Callable[[], float], latency: dict[str, Any], rec: RunRecorder, state: _State
 ) -> None:
     """75 Hz frames. The probe patch turns white for ``white_frames`` frames when the newest IMU sample's
-    rate crosses ``threshold_dps`` (re-armed below half of it) or every ``period_s`` (timer)."""
+    rate crosses ``threshold_dps`` (re-armed below half of it) or every ``period_s`` (timer). A frame
+    slot more than a period late is given up, not made up with a burst of frames."""
     period = panel.period_s
     k = 0
     white_left = 0
@@ -304,6 +402,8 @@ def _present(
         delay = t_next - clock()
         if delay > 0:
             time.sleep(delay)
+        elif delay < -period:
+            t_next = clock()
         with state.lock:
             latest = state.latest
         if latest is None:
@@ -326,8 +426,7 @@ def _present(
         white_left = max(0, white_left - 1)
         if white:
             dark_s = 0.0
-        t_p = clock()
-        panel.present(t_p, k & 0xFF, white)
+        t_p = panel.present(clock(), k & 0xFF, white)  # when it was presented (after the swap)
         rec.frame(
             {
                 "index": k,

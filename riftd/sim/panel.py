@@ -21,12 +21,17 @@ class SimPanel:
         self._t: list[float] = []  # present times
         self._frames: list[tuple[int, bool]] = []  # (frame id, patch white)
 
-    def present(self, t: float, frame_id: int, white: bool) -> None:
+    def present(self, t: float, frame_id: int, white: bool) -> float:
+        """The frame is on the panel from ``t`` (a ``riftd.hil.panel.HilPanel``); returns ``t``."""
         with self._lock:
             if self._t and t < self._t[-1]:
                 t = self._t[-1]
             self._t.append(t)
             self._frames.append((frame_id & 0xFF, white))
+        return t
+
+    def close(self) -> None:
+        """Nothing to free (a ``HilPanel``)."""
 
     def vsync_index(self, t: float) -> int:
         return math.floor((t - self.t_origin) / self.period_s)

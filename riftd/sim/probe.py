@@ -1,5 +1,6 @@
-"""A simulated photodiode light probe on a pty: it watches a ``SimPanel`` and streams the framing of
-docs/probe-protocol.md at 2 kHz.
+"""A simulated photodiode light probe on a pty: it watches a ``SimPanel`` (or anything answering the
+same questions, ``ScannedPanel``: ``riftd.sim.window_patch`` for a real window) and streams the framing
+of docs/probe-protocol.md at 2 kHz.
 
 The patch under the probe lights ``delay_s`` after each vsync that starts a frame whose patch is white
 (scan-out reaching the patch's rows plus the panel's response) and stays lit ``persistence_s``; the
@@ -14,14 +15,24 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 from riftd.drivers.probe.framing import encode_frame
-from riftd.sim.panel import SimPanel
 from riftd.sim.pty_device import PtyDevice
 
 BLACK, WHITE = 180.0, 3200.0  # 12-bit ADC counts
+
+
+class ScannedPanel(Protocol):
+    """The frames on a panel by vsync: what the probe asks to know when the patch is lit."""
+
+    persistence_s: float
+
+    def vsync_index(self, t: float) -> int: ...
+    def vsync_time(self, n: int) -> float: ...
+    def frame_at_vsync(self, n: int) -> tuple[int, bool] | None: ...
 
 
 class SimProbe(PtyDevice):
@@ -29,7 +40,7 @@ class SimProbe(PtyDevice):
 
     def __init__(
         self,
-        panel: SimPanel,
+        panel: ScannedPanel,
         clock: Callable[[], float],
         delay_s: float = 0.013,
         rate_hz: float = 2000.0,
