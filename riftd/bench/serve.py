@@ -308,21 +308,39 @@ def run(args: Any) -> int:
         "tracker_lag_p99_ms<=2": bool(lag.hist.n) and report["tracker_lag_ms"]["p99"] <= 2.0,
         "subscriptions_at_rate": all(s["shortfall_hz"] <= 0.05 * s["requested_hz"] for s in subs),
     }
-    out = Path(args.out)
-    md = _markdown(report)
-    try:  # atomically: a full disk leaves the previous results (or none), never an empty file
+    return publish(
+        report, _markdown(report), Path(args.out), args.json, ok=lost == 0 and not report["pose_errors"]
+    )
+
+
+def publish(report: dict, md: str, out: Path, as_json: bool, ok: bool = True) -> int:
+    """Write results.json and report.md into ``out``, then print the report; the exit status.
+
+    Each file is written atomically: a full disk leaves the previous file (or none), never a
+    truncated one, and gives status 1 with the message naming the file that could not be written.
+    report.md goes second, so a failure there leaves no report.md that disagrees with results.json
+    (the new results.json is then removed as well)."""
+    from riftd import paths
+
+    results = out / "results.json"
+    try:
         out.mkdir(parents=True, exist_ok=True)
-        paths.write_atomic(out / "results.json", json.dumps(report, indent=2).encode())
-        paths.write_atomic(out / "report.md", md.encode())
+        paths.write_atomic(results, json.dumps(report, indent=2).encode())
     except OSError as exc:
         print(f"bench serve: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    if args.json:
+    try:
+        paths.write_atomic(out / "report.md", md.encode())
+    except OSError as exc:
+        results.unlink(missing_ok=True)
+        print(f"bench serve: {exc.strerror or exc} (results.json removed with it)", file=sys.stderr)
+        return 1
+    if as_json:
         print(json.dumps(report))
     else:
         print(md)
         print(f"bench serve: wrote {out}/results.json and {out}/report.md", file=sys.stderr)
-    return 0 if lost == 0 and not report["pose_errors"] else 1
+    return 0 if ok else 1
 
 
 class _PoseCounter:

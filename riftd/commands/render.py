@@ -15,6 +15,7 @@ with --aov-frame world, origin + raydir are the very rays the tracer cast (docs/
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 from pathlib import Path
@@ -182,27 +183,32 @@ def run(args) -> int:
         args.chroma = "rgb" if args.aov else "off"
     settings = settings_from_args(args)
     ctx, hmd, scene = load_inputs(args)
+    from riftd.paths import write_atomic
     from riftd.render.raycaster import Raycaster
 
     try:
         rc = Raycaster(ctx, hmd, scene, settings)
         stats = rc.render(head_q=args.pose)
+        # Encoded in memory, then written atomically: a full disk leaves no truncated file at ``out``.
+        encoded = io.BytesIO()
         if names:
             import numpy as np
 
             arrays = rc.aovs(names, frame=args.aov_frame)
             if suffix == ".npy":
-                np.save(out, arrays[names[0]])
+                np.save(encoded, arrays[names[0]])
             else:
-                np.savez(out, **arrays)
+                np.savez(encoded, **arrays)
         else:
             from PIL import Image
 
-            Image.fromarray(rc.read_image()).save(out)
+            Image.fromarray(rc.read_image()).save(encoded, format="PNG")
+        write_atomic(out, encoded.getvalue())
     except ValueError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
-        raise UserError(f"cannot write {out}: {exc.strerror or exc}") from None
+        msg = exc.strerror or str(exc)  # write_atomic's names the file already
+        raise UserError(f"--out: {msg if str(out) in msg else f'cannot write {out}: {msg}'}") from None
     if args.stats:
         json.dump(stats.as_dict(), sys.stdout, indent=2)
         print()

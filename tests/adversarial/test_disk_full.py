@@ -63,3 +63,68 @@ sys.exit(0 if err else 3)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "snap.png" in r.stdout
     assert not (tmp_path / "snap.png").exists()
+
+
+def test_render_png_on_a_full_disk_exits_non_zero_and_leaves_no_file(tmp_path):
+    out = tmp_path / "frame.png"  # the spheres frame is ~240 kB as PNG, far past the limit
+    r = _run(tmp_path, ["render", "--scene", "spheres", "--out", str(out)], fsize=16 * 1024)
+    assert r.returncode != 0
+    assert f"cannot write {out}" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert not out.exists()
+    assert not list(tmp_path.glob(".frame.png.*"))  # nor the temporary file
+
+
+def test_render_png_on_a_full_disk_keeps_the_previous_image(tmp_path):
+    out = tmp_path / "frame.png"
+    out.write_bytes(b"previous")
+    r = _run(tmp_path, ["render", "--scene", "spheres", "--out", str(out)], fsize=16 * 1024)
+    assert r.returncode != 0, r.stderr[-2000:]
+    assert out.read_bytes() == b"previous"
+
+
+def _publish(tmp_path, fsize, md_size):
+    """``bench serve``'s last step (riftd.bench.serve.publish) in a child under the file-size limit; the
+    load phase before it is what the benchmark measures and needs no disk."""
+    code = f"""
+import sys
+from pathlib import Path
+from riftd.bench.serve import publish
+report = {{"pose_ms": {{"p99": 0.5}}, "lost_samples": 0, "per_client": [[i, i * 0.001] for i in range(800)]}}
+sys.exit(publish(report, "# bench serve\\n" + "x" * {md_size}, Path({str(tmp_path / "out")!r}), False))
+"""
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=child_env(tmp_path),
+        preexec_fn=limit_child(fsize=fsize),
+        timeout=HANG_GUARD_S,
+    )
+
+
+def test_bench_serve_results_on_a_full_disk_fail_clearly_and_keep_the_old_ones(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text('{"old": true}')
+    r = _publish(tmp_path, fsize=4 * 1024, md_size=100)  # results.json is ~20 kB
+    assert r.returncode == 1
+    assert f"cannot write {out / 'results.json'}" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert (out / "results.json").read_text() == '{"old": true}'
+    assert not (out / "report.md").exists()
+    assert sorted(p.name for p in out.iterdir()) == ["results.json"]  # no temporary file left
+
+
+def test_bench_serve_report_md_on_a_full_disk_leaves_no_mismatched_pair(tmp_path):
+    r = _publish(tmp_path, fsize=64 * 1024, md_size=100_000)  # results.json fits, report.md does not
+    out = tmp_path / "out"
+    assert r.returncode == 1
+    assert f"cannot write {out / 'report.md'}" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert list(out.iterdir()) == []
+
+
+def test_bench_serve_results_written_when_there_is_room(tmp_path):
+    r = _publish(tmp_path, fsize=None, md_size=100)
+    out = tmp_path / "out"
+    assert r.returncode == 0, r.stderr
+    assert '"p99": 0.5' in (out / "results.json").read_text()
+    assert (out / "report.md").read_text().startswith("# bench serve")
