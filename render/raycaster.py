@@ -234,6 +234,9 @@ class _Grid:
         self.mask = ctx.texture((w, h), 1, dtype="u1")
         self.mask.filter = (moderngl.NEAREST, moderngl.NEAREST)  # an integer texture is complete only so
         self.guard = ctx.texture((w, h), 1, dtype="u1")  # raycount.guard_map bits, chroma resample
+        self.guard_list: moderngl.Buffer | None = None  # the guard pixels, compacted (k_guard.glsl)
+        self.guard_n = 0
+        self.guard_rad: moderngl.Texture | None = None  # their own R / B radiance
         self.luts = [ctx.texture((w, h), 4, dtype="f4") for _ in range(3)]
         self.recon: moderngl.Texture | None = None  # sampled modes with resample: the reconstructed image
         self.out: moderngl.Texture | None = None
@@ -247,8 +250,14 @@ class _Grid:
         self.guard_key: tuple | None = None
 
     def textures(self) -> list[moderngl.Texture]:
-        extra = [t for t in (self.recon, self.out) if t is not None]
+        extra = [t for t in (self.recon, self.out, self.guard_rad) if t is not None]
         return [self.hdr, self.tiers, self.mask, self.guard, *self.luts, *extra]
+
+    def release(self) -> None:
+        for tex in self.textures():
+            tex.release()
+        if self.guard_list is not None:
+            self.guard_list.release()
 
 
 class Raycaster:
@@ -413,6 +422,14 @@ class Raycaster:
         if grid.guard_key != key:
             g = np.concatenate([guard_map(hmd, e, fov) for e in (0, 1)], axis=1)
             grid.guard.write(np.ascontiguousarray(g).tobytes())
+            ys, xs = np.nonzero(g)
+            entries = np.stack([xs, ys, g[ys, xs], np.zeros_like(xs)], axis=1).astype(np.int32)
+            if grid.guard_list is not None:
+                grid.guard_list.release()
+            grid.guard_list = self.ctx.buffer(np.ascontiguousarray(entries).tobytes() or bytes(16))
+            grid.guard_n = len(entries)
+            if grid.guard_rad is None:
+                grid.guard_rad = self.ctx.texture(grid.guard.size, 2, dtype="f4")
             grid.guard_key = key
 
     def _upload_tiers(self, gaze: Any) -> None:
@@ -756,19 +773,37 @@ class Raycaster:
             )
             if on
         }
-        rdef.update(self.scene_defines())
         rdef["GUARD"] = None
-        if sampled:
-            rdef["SAMPLED"] = None  # the guard rays are counted in their block's tier
+        self._trace_guard(common, head, eyes, sampled)
         resolve = self.program("k_resolve.glsl", rdef)
-        self.set_uniforms(resolve, {**common, **self.scene_uniforms(head, eyes)})
+        self.set_uniforms(resolve, common)
         grid.guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
+        assert grid.guard_rad is not None  # made with the guard map
+        grid.guard_rad.bind_to_image(8, read=True, write=False)
         source.bind_to_image(0, read=True, write=False)
         grid.luts[2].bind_to_image(6, read=True, write=False)
         if all_valid:
             source.use(location=0)
             resolve["u_hdr_tex"].value = 0
         resolve.run(_groups(vw), _groups(vh), 2)
+        self.ctx.memory_barrier()
+
+    def _trace_guard(self, common: dict[str, Any], head: np.ndarray, eyes: np.ndarray, sampled: bool) -> None:
+        """The guard band's own R / B rays (k_guard.glsl), before the resolve reads them."""
+        grid = self._grid
+        assert grid.guard_list is not None and grid.guard_rad is not None  # _upload_guard made them
+        gdef: dict[str, object] = dict(self.scene_defines())
+        if sampled:
+            gdef["SAMPLED"] = None  # counted in their block's tier
+            grid.tiers.bind_to_image(1, read=True, write=False)
+        prog = self.program("k_guard.glsl", gdef)
+        self.set_uniforms(prog, {**common, **self.scene_uniforms(head, eyes), "u_guard_n": grid.guard_n})
+        grid.guard_list.bind_to_storage_buffer(15)
+        grid.luts[0].bind_to_image(4, read=True, write=False)
+        grid.luts[1].bind_to_image(5, read=True, write=False)
+        grid.guard_rad.bind_to_image(8, read=False, write=True)
+        if grid.guard_n:
+            prog.run(-(-grid.guard_n // 64))
         self.ctx.memory_barrier()
 
     def _stats(self, counts: np.ndarray, gpu_ms: float, wall_ms: float) -> FrameStats:
@@ -908,11 +943,11 @@ class Raycaster:
             self._upscale_fbo.release()
         for _, buf in self._scene_buffers.values():
             buf.release()
-        textures = [self.output_texture, *(t for g in self._grids.values() for t in g.textures())]
+        self.output_texture.release()
+        for grid in self._grids.values():
+            grid.release()
         if self._base_tex is not None:
             self._base_tex.release()
-        for tex in textures:
-            tex.release()
         self._counters.release()
         for b in self._baselines.values():
             b.release()

@@ -4,8 +4,9 @@
 // whose green ray has this pixel's R / B tan-angle (k_lens_lut.glsl), so chromatic aberration is
 // corrected without extra rays (a display-resolution version of the SDK warp's per-channel taps).
 // GUARD: where a tap's footprint leaves the valid image (the panel edge, the SDK FOV mask) the uploaded
-// guard map (render/raycount.py guard_map) says so per channel, and that channel traces its own ray
-// instead: a guard band, so resample stays exact at the edge instead of clamping onto wrong texels.
+// guard map (render/raycount.py guard_map) says so per channel, and that channel's own ray, traced by
+// k_guard.glsl before this pass, is used instead: a guard band, so resample stays exact at the edge
+// instead of clamping onto wrong texels.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
 #include "lens.glsl"
@@ -13,23 +14,8 @@ layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 #include "counters.glsl"
 #include "tonemap.glsl"
 #ifdef GUARD
-#include "camera.glsl"
-#include "trace.glsl"
-layout(r8ui, binding = 7) uniform readonly uimage2D u_guard;    // bit 0: R, bit 1: B trace their own ray
-layout(rgba32f, binding = 4) uniform readonly image2D u_lut0;   // tan_g, tan_r
-layout(rgba32f, binding = 5) uniform readonly image2D u_lut1;   // tan_b
-
-// Counted in the tier of the pixel's block (SAMPLED: the uploaded tier map), like the samples around it.
-float own_ray(vec2 tan_c, ivec2 q, int eye, int channel) {
-    Hit first;
-#ifdef SAMPLED
-    int tier = block_tier(q, eye);
-#else
-    int tier = 0;
-#endif
-    counters_add(eye, ctr_primary(tier, channel), 1u);
-    return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first)[channel];
-}
+layout(r8ui, binding = 7) uniform readonly uimage2D u_guard;    // bit 0: R, bit 1: B traced their own ray
+layout(rg32f, binding = 8) uniform readonly image2D u_guard_rad;  // their radiance (k_guard.glsl)
 #endif
 
 layout(rgba32f, binding = 0) uniform readonly image2D u_hdr;
@@ -90,8 +76,9 @@ void main() {
                 vec4 src = imageLoad(u_lut2, fb);
 #ifdef GUARD
                 uint guard = imageLoad(u_guard, fb).r;
-                v.r = (guard & 1u) != 0u ? own_ray(imageLoad(u_lut0, fb).zw, q, eye, 0) : tap(src.xy, eye, 0, v.r);
-                v.b = (guard & 2u) != 0u ? own_ray(imageLoad(u_lut1, fb).xy, q, eye, 2) : tap(src.zw, eye, 2, v.b);
+                vec2 own = guard != 0u ? imageLoad(u_guard_rad, fb).xy : vec2(0.0);
+                v.r = (guard & 1u) != 0u ? own.x : tap(src.xy, eye, 0, v.r);
+                v.b = (guard & 2u) != 0u ? own.y : tap(src.zw, eye, 2, v.b);
 #else
                 v.r = tap(src.xy, eye, 0, v.r);
                 v.b = tap(src.zw, eye, 2, v.b);
@@ -104,9 +91,5 @@ void main() {
         }
         imageStore(u_out, fb, vec4(c, alpha));
     }
-#ifdef GUARD
-    counters_add(eye, CTR_SHADOW, g_shadow_rays);
-    counters_add(eye, CTR_REFLECTION, g_reflection_rays);
-#endif
     counters_flush();
 }
