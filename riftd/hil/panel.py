@@ -47,6 +47,10 @@ class HilPanel(Protocol):
     def close(self) -> None: ...
 
 
+class PanelClosed(RuntimeError):
+    """The window was closed by the user or the desktop while the run needed it."""
+
+
 class PatchError(ValueError):
     """A probe patch that cannot be placed (bad spec, outside the frame): says which and why."""
 
@@ -207,7 +211,10 @@ class WindowPanel:
         return 1.0 / float(self.presenter.refresh_hz)
 
     def present(self, t: float, frame_id: int, white: bool) -> float:
-        """Draw the frame and swap; ``t`` is not used (the present time is measured after the swap)."""
+        """Draw the frame and swap; ``t`` is not used (the present time is measured after the swap).
+        PanelClosed once the window was closed (the run cannot measure latency any more)."""
+        if self.presenter.should_close:
+            raise PanelClosed("the presenter window was closed")
         watch = bool(self.listeners)
         timing, image = self.presenter.present(
             self._lit if white else self._dark, int(frame_id) & 0xFF, readback=watch, probe=not watch

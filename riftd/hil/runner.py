@@ -26,7 +26,14 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from riftd.drivers.rig import AxisMap, Rig, RigError, RigTimeout, open_rig
-from riftd.hil.panel import DEFAULT_PATCH_PX, HilPanel, PatchPlacement, PresentedPatch, place_patch
+from riftd.hil.panel import (
+    DEFAULT_PATCH_PX,
+    HilPanel,
+    PanelClosed,
+    PatchPlacement,
+    PresentedPatch,
+    place_patch,
+)
 from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
 
@@ -268,6 +275,8 @@ class _PanelThread:
         self.opened.set()
         try:
             _present(panel, *self.present_args)
+        except PanelClosed as exc:
+            state.fail(f"{exc}: no more latency frames")
         except Exception as exc:
             log.exception("presenting the HIL frames failed")
             state.fail(f"presenting frames failed: {type(exc).__name__}: {exc}")

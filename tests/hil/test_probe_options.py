@@ -39,3 +39,34 @@ def test_patch_options_are_checked_before_the_run(hil, tmp_path, monkeypatch, ar
     monkeypatch.setenv("DISPLAY", ":99")  # a display server is named (none is needed to refuse these)
     err = _refused(hil, tmp_path, *args)
     assert all(w in err for w in words), err
+
+
+def test_a_closed_window_stops_the_run_with_the_reason(tmp_path):
+    """The presenter thread turns a closed window into the run's failure and still closes the panel."""
+    import time
+
+    from riftd.hil.panel import PanelClosed
+    from riftd.hil.recorder import RunRecorder
+    from riftd.hil.runner import _PanelThread, _State
+
+    class ClosedWindow:
+        period_s = 0.005
+        closed = False
+
+        def present(self, t, frame_id, white):
+            raise PanelClosed("the presenter window was closed")
+
+        def close(self):
+            self.closed = True
+
+    state = _State()
+    state.latest = (0.0, 0.0, 0.0)  # a sample exists: the thread presents at once
+    panel = ClosedWindow()
+    rec = RunRecorder(tmp_path)
+    latency = {"trigger": "timer", "period_s": 0.1, "white_frames": 2, "threshold_dps": 40}
+    thread = _PanelThread(lambda: panel, time.monotonic, latency, rec, state)
+    thread.wait_open(5.0)
+    thread.thread.join(5.0)
+    rec.close()
+    assert not thread.thread.is_alive() and panel.closed
+    assert state.stop.is_set() and state.failure == "the presenter window was closed: no more latency frames"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from riftd.render.present import frame_point_on_screen, open_display, rotate_image
 
-from riftd.hil.panel import PatchError, WindowPanel, place_patch
+from riftd.hil.panel import PanelClosed, PatchError, WindowPanel, place_patch
 
 FLASH = Path(__file__).resolve().parents[1] / "hil" / "flash.toml"  # rests, patch flashing on a timer
 
@@ -31,6 +31,23 @@ def test_place_patch_specs():
             place_patch(bad)
     with pytest.raises(PatchError, match="size"):
         place_patch("left", 1)
+
+
+def test_a_required_display_says_why_there_is_none(monkeypatch):
+    from riftd.render.present import DisplayError
+
+    with pytest.raises(DisplayError, match=r"\$DISPLAY / \$WAYLAND_DISPLAY unset"):
+        open_display("auto", env={}, required=True)
+    with pytest.raises(DisplayError, match="needs a window"):
+        open_display("none", required=True)
+    assert open_display("auto", env={}) is None  # not required: headless, as before
+
+
+def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env):
+    from riftd.render.present import DisplayError
+
+    with pytest.raises(DisplayError, match=r"no DK2 among the monitors \('screen'\).*--display NAME"):
+        open_display("auto", edids=[], required=True)
 
 
 @pytest.mark.parametrize("rotation", ["left", "right", "none"])
@@ -100,6 +117,11 @@ def _mirror(rotation, size):
     try:
         for k in range(4):
             panel.present(time.monotonic(), k, k % 2 == 1)
+        import glfw
+
+        glfw.set_window_should_close(presenter.window, True)  # as the window manager's close button
+        with pytest.raises(PanelClosed):
+            panel.present(time.monotonic(), 4, False)
         return seen
     finally:
         panel.close()
