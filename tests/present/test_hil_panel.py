@@ -207,14 +207,23 @@ def test_hil_with_a_live_headset_measures_the_window_flashes(x_env, grbl_sim, fa
     # their last sample; docs/hil.md, limits): measured 8.9 ms here for 8 injected.
     expect = (probe_delay - 0.005) * 1e3
     assert expect - 0.5 <= lm["photodiode_minus_frameid"]["p50"] <= expect + 1.5, lm
-    # The photodiode's latency is the frame's age at its swap plus the probe's delay. The age here is
-    # from the sample's arrival, which is later than the sample by its transport: the measured figure
-    # may only be longer, by that and by the probe's transmission.
-    age = np.median([f["t_present"] - f["t_sample_host"] for f in onsets]) * 1e3
-    assert age + probe_delay * 1e3 - 0.5 <= lm["photodiode"]["p50"] <= age + probe_delay * 1e3 + 2.5, (
-        lm,
-        age,
+    # Per flash, the photodiode's latency is the frame's age at its swap plus the probe's delay. The age
+    # known here runs from the sample's arrival, later than the sample by its transport and the reader's
+    # delay, so each measured figure may only be longer; the flash whose sample arrived soonest bounds
+    # the measurement's own error (here 0.85 ms, most of it the probe mapping's, as above).
+    from riftd.hil.analysis import analyse
+
+    by_index = {f["index"]: f for f in onsets}
+    err = np.array(
+        [
+            s["photodiode_ms"]
+            - (by_index[s["frame"]]["t_present"] - by_index[s["frame"]]["t_sample_host"]) * 1e3
+            - probe_delay * 1e3
+            for s in analyse(out)["_latency_samples"]
+            if np.isfinite(s["photodiode_ms"])
+        ]
     )
+    assert err.size >= 0.8 * lm["frames"] and err.min() >= -0.5 and err.min() <= 2.0, np.round(err, 2)
 
 
 def test_hil_without_a_dk2_monitor_stops_before_touching_the_rig(x_env, grbl_sim, tmp_path):
