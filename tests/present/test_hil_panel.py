@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from riftd.render.present import frame_point_on_screen, open_display, rotate_image
 
-from riftd.hil.panel import PatchError, WindowPanel, place_patch
+from riftd.hil.panel import PanelClosed, PatchError, WindowPanel, place_patch
 
 FLASH = Path(__file__).resolve().parents[1] / "hil" / "flash.toml"  # rests, patch flashing on a timer
 
@@ -31,6 +31,23 @@ def test_place_patch_specs():
             place_patch(bad)
     with pytest.raises(PatchError, match="size"):
         place_patch("left", 1)
+
+
+def test_a_required_display_says_why_there_is_none(monkeypatch):
+    from riftd.render.present import DisplayError
+
+    with pytest.raises(DisplayError, match=r"\$DISPLAY / \$WAYLAND_DISPLAY unset"):
+        open_display("auto", env={}, required=True)
+    with pytest.raises(DisplayError, match="needs a window"):
+        open_display("none", required=True)
+    assert open_display("auto", env={}) is None  # not required: headless, as before
+
+
+def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env):
+    from riftd.render.present import DisplayError
+
+    with pytest.raises(DisplayError, match=r"no DK2 among the monitors \('screen'\).*--display NAME"):
+        open_display("auto", edids=[], required=True)
 
 
 @pytest.mark.parametrize("rotation", ["left", "right", "none"])
@@ -100,6 +117,11 @@ def _mirror(rotation, size):
     try:
         for k in range(4):
             panel.present(time.monotonic(), k, k % 2 == 1)
+        import glfw
+
+        glfw.set_window_should_close(presenter.window, True)  # as the window manager's close button
+        with pytest.raises(PanelClosed):
+            panel.present(time.monotonic(), 4, False)
         return seen
     finally:
         panel.close()
@@ -185,14 +207,23 @@ def test_hil_with_a_live_headset_measures_the_window_flashes(x_env, grbl_sim, fa
     # their last sample; docs/hil.md, limits): measured 8.9 ms here for 8 injected.
     expect = (probe_delay - 0.005) * 1e3
     assert expect - 0.5 <= lm["photodiode_minus_frameid"]["p50"] <= expect + 1.5, lm
-    # The photodiode's latency is the frame's age at its swap plus the probe's delay. The age here is
-    # from the sample's arrival, which is later than the sample by its transport: the measured figure
-    # may only be longer, by that and by the probe's transmission.
-    age = np.median([f["t_present"] - f["t_sample_host"] for f in onsets]) * 1e3
-    assert age + probe_delay * 1e3 - 0.5 <= lm["photodiode"]["p50"] <= age + probe_delay * 1e3 + 2.5, (
-        lm,
-        age,
+    # Per flash, the photodiode's latency is the frame's age at its swap plus the probe's delay. The age
+    # known here runs from the sample's arrival, later than the sample by its transport and the reader's
+    # delay, so each measured figure may only be longer; the flash whose sample arrived soonest bounds
+    # the measurement's own error (here 0.85 ms, most of it the probe mapping's, as above).
+    from riftd.hil.analysis import analyse
+
+    by_index = {f["index"]: f for f in onsets}
+    err = np.array(
+        [
+            s["photodiode_ms"]
+            - (by_index[s["frame"]]["t_present"] - by_index[s["frame"]]["t_sample_host"]) * 1e3
+            - probe_delay * 1e3
+            for s in analyse(out)["_latency_samples"]
+            if np.isfinite(s["photodiode_ms"])
+        ]
     )
+    assert err.size >= 0.8 * lm["frames"] and err.min() >= -0.5 and err.min() <= 2.0, np.round(err, 2)
 
 
 def test_hil_without_a_dk2_monitor_stops_before_touching_the_rig(x_env, grbl_sim, tmp_path):
