@@ -1,10 +1,13 @@
 """`riftd bench latency`: the FrameID loop with injected scan-out delays, measured like a real DK2 run.
 
-For each injected delay a window is presented (a private Xvfb when there is no display and Xvfb is
-installed), a ``FakeHeadset`` echoes the green of the top-left pixel it read back from each presented
-frame with that delay on its own drifting clock, and riftd's estimator recovers the delay through the
-clock mapping. ``--synthetic`` runs the numpy-only simulation (jitter, stalls, wrap) instead.
-Prints a table and writes ``latency_bench.json`` (+ one histogram per delay) into ``--out``.
+For each injected delay the daemon runs as `riftd run --display window` would on a headset: the
+pipeline reads a ``FakeHeadset`` through Dk2Link in this process (its reader thread, the tracker), while
+the raycaster renders and presents in its own lower-priority render process into a window (a private
+Xvfb when there is no display and Xvfb is installed). The headset echoes the FrameID of the pixel each
+presented frame really showed, with that delay, on its own drifting clock; riftd's estimator recovers
+the delay through the clock mapping. So the renderer runs, and the sensor path is the daemon's.
+``--synthetic`` runs the numpy-only simulation (jitter, stalls, wrap) instead. Prints a table (with the
+machine's load) and writes ``latency_bench.json`` (+ one histogram per delay) into ``--out``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +28,9 @@ import numpy as np
 def add_parser(bsub):
     p = bsub.add_parser("latency", help="FrameID latency loop: injected scan-out delays vs measured")
     p.add_argument("--delays", default="5,13,30", help="injected scan-out delays in ms (default 5,13,30)")
-    p.add_argument("--seconds", type=float, default=4.0, help="seconds per delay (default 4)")
+    p.add_argument(
+        "--seconds", type=float, default=6.0, help="seconds per delay once frames are matched (default 6)"
+    )
     p.add_argument("--synthetic", action="store_true", help="numpy simulation only (no window, no GL)")
     p.add_argument(
         "--out", metavar="DIR", default="bench-latency", help="report folder (default bench-latency)"
@@ -80,6 +86,64 @@ def _row(delay_ms: float, tracker, extra: dict) -> dict:
     }
 
 
+#: the render process's start (process, context, shader compiles) on a busy 2-core machine
+STARTUP_TIMEOUT_S = 180.0
+
+
+def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
+    """One injected delay through the daemon's own path; (its latency tracker, extra row fields)."""
+    import time
+
+    from riftd.config import Config
+    from riftd.drivers.dk2.fake import FakeHidModule
+    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.latency_sim import FakeHeadset
+    from riftd.pipeline import Pipeline
+    from riftd.present_stage import PresentStage
+    from riftd.service import renderer_factory
+
+    headset = FakeHeadset(delay_s=delay_s, skew=120e-6)
+    link = Dk2Link(hid_module=FakeHidModule(headset))
+    stage = PresentStage("window", link)
+    stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
+    config = Config.load(None, {"render.fps": 75})
+    pipeline = Pipeline(
+        link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True, stage=stage
+    )
+    assert stage.tracker is not None  # a live latency tester and a window: measured
+    pipeline.start()
+    load0: float | None = None
+    cpu0 = os.times()
+    try:
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while time.monotonic() < deadline and not pipeline.finished and not stage.tracker.matches().size:
+            time.sleep(0.2)
+        load0, cpu0 = os.getloadavg()[0], os.times()
+        dropped0 = headset.dropped
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end and not pipeline.finished:
+            time.sleep(0.2)
+        stats = pipeline.stats()
+        status = pipeline.status()
+    finally:
+        pipeline.stop()
+        pipeline.join(30)
+    cpu1 = os.times()
+    if pipeline.error:
+        raise SystemExit(f"riftd bench latency: the daemon failed: {pipeline.error}")
+    return stage.tracker, {
+        "mode": "daemon",
+        "frames_presented": (stats.get("display") or {}).get("presented"),
+        "samples_lost": status["dropped_samples"],
+        "fps": stats["fps"],
+        "reports_dropped": headset.dropped - dropped0,
+        "late_deliveries": headset.late_deliveries,
+        "load_average_1m": [load0 if load0 is not None else os.getloadavg()[0], os.getloadavg()[0]],
+        "daemon_process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
+        "governor": (stats.get("governor") or {}).get("choice"),
+    }
+
+
 def run(args) -> int:
     from riftd.latency import plot_histogram
 
@@ -102,41 +166,15 @@ def run(args) -> int:
             rows.append(_row(d, tracker, {"mode": "synthetic"}))
             plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
     else:
-        from riftd.latency_sim import FakeHeadset, latency_loop
-        from riftd.render.present import open_display
-
         with _display() as disp:
-            p = open_display("window", size=(216, 384))
-            try:
-                tex = p.ctx.texture((1920, 1080), 3, np.full((1080, 1920, 3), 90, np.uint8).tobytes())
-                for i, d in enumerate(delays):
-                    print(
-                        f"[{i + 1}/{len(delays)}] window loop {d:g} ms for {args.seconds:g} s on {disp} ...",
-                        file=sys.stderr,
-                    )
-                    headset = FakeHeadset(delay_s=d * 1e-3, skew=120e-6)
-                    load0, cpu0 = os.getloadavg()[0], os.times()
-                    tracker, delivered = latency_loop(p, headset, tex, seconds=args.seconds)
-                    cpu1 = os.times()
-                    rows.append(
-                        _row(
-                            d,
-                            tracker,
-                            {
-                                "mode": "window",
-                                "delivered": len(delivered),
-                                "reports_dropped": headset.dropped,
-                                "late_deliveries": headset.late_deliveries,
-                                "load_average_1m": [load0, os.getloadavg()[0]],
-                                "process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
-                                "renderer": p.ctx.info.get("GL_RENDERER"),
-                            },
-                        )
-                    )
-                    plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
-                tex.release()
-            finally:
-                p.close()
+            for i, d in enumerate(delays):
+                print(
+                    f"[{i + 1}/{len(delays)}] daemon loop {d:g} ms for {args.seconds:g} s on {disp} ...",
+                    file=sys.stderr,
+                )
+                tracker, extra = _daemon_run(d * 1e-3, args.seconds)
+                rows.append(_row(d, tracker, extra))
+                plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
     machine = (
         f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
     )
@@ -169,13 +207,14 @@ def run(args) -> int:
             f"{err if err is not None else float('nan'):>8.3f}ms {r['motion_to_photon_p50_ms'] or float('nan'):>6.1f}ms "
             f"{r['motion_to_photon_p99_ms'] or float('nan'):>6.1f}ms {r['skew_ppm'] or 0:>+6.0f}ppm"
             + (
-                f"  IN reports dropped {r['reports_dropped']}, frames told late {r['late_deliveries']}, "
+                f"  IN reports dropped {r['reports_dropped']}, samples lost {r['samples_lost']}, "
+                f"frames told late {r['late_deliveries']}, {r['fps']:.1f} fps rendered, "
                 f"load {r['load_average_1m'][0]:.1f}->{r['load_average_1m'][1]:.1f}"
                 if "reports_dropped" in r
                 else ""
             )
         )
-        ok &= r.get("reports_dropped", 0) == 0
+        ok &= r.get("reports_dropped", 0) == 0 and not r.get("samples_lost")
     print(
         f"target: every frame within 1 ms of the injected delay: {'met' if ok else 'NOT met'} "
         f"(with no IN report dropped: {sum(r.get('reports_dropped', 0) for r in rows)} dropped); report in {out}"
