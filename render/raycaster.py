@@ -310,35 +310,30 @@ class Raycaster:
         self.update_settings(settings or RenderSettings())
 
     # ------------------------------------------------------------------------------------ settings
+    #: What _apply_settings changes, restored when it fails.
+    _SETTINGS_STATE = (
+        "hmd",
+        "settings",
+        "_uniforms",
+        "radii",
+        "_baseline",
+        "grid_hmd",
+        "_grid",
+        "_grid_uniforms",
+    )
+
     def update_settings(self, settings: RenderSettings) -> None:
         """Switch mode/chroma/fov/... between frames; programs are compiled once per variant and cached.
 
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
         settings = settings.validate()
-        saved = (
-            self.hmd,
-            self.settings,
-            self._uniforms,
-            self.radii,
-            self._baseline,
-            self.grid_hmd,
-            self._grid,
-            self._grid_uniforms,
-        )
+        saved = {name: getattr(self, name) for name in self._SETTINGS_STATE}
         try:
             self._apply_settings(settings)
         except Exception:
-            (
-                self.hmd,
-                self.settings,
-                self._uniforms,
-                self.radii,
-                self._baseline,
-                self.grid_hmd,
-                self._grid,
-                self._grid_uniforms,
-            ) = saved
+            for name, value in saved.items():
+                setattr(self, name, value)
             raise
 
     def _apply_settings(self, settings: RenderSettings) -> None:
