@@ -205,6 +205,7 @@ class Governor:
         self.retry_frames = retry_frames
         self.level = min(max(0, int(start_level)), len(ladder) - 1)
         self._smoothed: float | None = None
+        self._ms_per_cost: float | None = None  # the newest judged frame time per unit of rel_cost
         self._since_change = 0
         self._frame = 0
         self._over_at: dict[int, int] = {}  # rung -> frame index it was last measured over budget
@@ -249,6 +250,7 @@ class Governor:
         s = self._smoothed
         smoothed = frame_ms if s is None else s + self.smoothing * (frame_ms - s)
         self._smoothed = smoothed
+        self._ms_per_cost = smoothed / max(self.rung.rel_cost, 1e-9)
         if smoothed > self.budget_ms:
             self._over_at[self.level] = self._frame
         far_over = smoothed > 2.0 * self.budget_ms
@@ -295,10 +297,9 @@ class Governor:
         return not recent_over and self._estimate(level, smoothed) <= self.up_margin * self.budget_ms
 
     def ms_per_cost(self) -> float | None:
-        """The measured frame time per unit of ``rel_cost`` on the current rung (None before a judgement)."""
-        if self._smoothed is None:
-            return None
-        return self._smoothed / max(self.rung.rel_cost, 1e-9)
+        """The newest measured frame time per unit of ``rel_cost``, on whichever rung it was judged
+        (None before the first judgement); kept across rung changes, which restart the smoothing."""
+        return self._ms_per_cost
 
     def _log_floor(self) -> None:
         if self.at_floor and not self._floor_logged:

@@ -211,3 +211,13 @@ def test_a_confident_climb_skips_the_rungs_in_between():
     levels = _run(gov, 10, cost=lambda r: 100.0 * r.rel_cost)  # everything fits easily
     assert levels[-1] == 0
     assert gov.changes == 1  # one jump, no rung in between rendered
+
+
+def test_the_cost_estimate_survives_a_rung_change():
+    """A mode switch right after the governor stepped must still seed the new ladder."""
+    ladder = build_ladder("adaptive", "resample", 1.0)
+    gov = Governor(50.0, ladder)
+    assert gov.ms_per_cost() is None
+    gov.observe(1000.0 * ladder[0].rel_cost)  # far over budget: steps down at once
+    assert gov.level > 0 and gov.state().frame_ms is None  # smoothing restarted on the new rung
+    assert gov.ms_per_cost() == pytest.approx(1000.0)
