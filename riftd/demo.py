@@ -5,8 +5,10 @@ private socket, shows a live stats table read back through that API, and runs th
 wall time once the first frame is on screen, switching the sampling mode through `config.set`
 (adaptive, full, conventional), so the report compares them. The frame-time governor holds each
 frame within DEMO_BUDGET_MS by lowering density where the CPU renders (llvmpipe); the report says what
-it chose per phase. Writes PNG frames of both eyes, the ray table, the phases and the frame rates to
-./demo-report/ (stats.json: ``phases``, a list of {mode, fps, frames, governor}).
+it chose per phase. Writes the last frame of each phase (both eyes, PNG, through the API's `snapshot`),
+the ray table, the phases and the frame rates to ./demo-report/ (stats.json: ``phases``, a list of
+{mode, fps, frames, governor}). Only those frames are written: encoding every frame as a PNG took more
+CPU than rendering it, and starved the renderer on a 2-core machine.
 """
 
 from __future__ import annotations
@@ -98,11 +100,10 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
         config,
         renderer_factory=renderer_factory(render),
         realtime=True,
-        out_dir=out / "frames" if render else None,
     )
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
-    server = Server(pipeline, sock, snapshot_dir=out)
+    server = Server(pipeline, sock, snapshot_dir=out / "frames")
     shm.attach(pipeline, sock)
     console = Console()
     console.print(
@@ -135,6 +136,11 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
                 if started and (not phases or now - phases[-1]["t0"] >= phase_s):
                     if phases:
                         phases[-1]["t1"] = now
+                        if render:  # the phase's newest frame, in frames/
+                            name = f"phase{len(phases)}_{phases[-1]['mode']}.png"
+                            snap = client.call("snapshot", name=name)
+                            calls.append({"method": "snapshot", "result": snap})
+                            now = time.monotonic()  # the next phase starts after the read-back
                     if len(phases) == len(PHASE_MODES):
                         break
                     mode = PHASE_MODES[len(phases)]
@@ -149,9 +155,6 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
                 "stats": client.call("stats"),
                 "frames": client.call("frames", last=config["render.ring_frames"]),
             }
-            if render and final["stats"]["frames"]:
-                snap = client.call("snapshot", name="snapshot_last.png")  # written in snapshot_dir=out
-                calls.append({"method": "snapshot", "result": snap})
             live.update(build_table(final["status"], final["stats"], pose))
     finally:
         server.stop()
