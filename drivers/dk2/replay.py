@@ -34,7 +34,7 @@ from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.features import device_info_from_features
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
-from riftd.drivers.usbmon import Capture, read_capture
+from riftd.drivers.usbmon import Capture, max_capture_bytes, read_capture
 
 if TYPE_CHECKING:
     from riftd.drivers.registry import SourceSpec
@@ -65,6 +65,7 @@ class ReplaySource(StreamSourceState, SensorSource):
         end_s: float | None = None,
         device: tuple[int, int] | None = None,
         *,
+        max_bytes: int | None = None,
         max_batch: int = 1000,
         log: Callable[[str, str], None] | None = None,
         wall_clock: Callable[[], float] = time.monotonic,
@@ -80,6 +81,7 @@ class ReplaySource(StreamSourceState, SensorSource):
             self.capabilities = SourceCapabilities(virtual_clock=True, feature_reports=True)
         self.start_s, self.end_s = float(start_s), end_s
         self.address = device
+        self.max_bytes = max_bytes  # bound on the decompressed capture (None: the reader's default)
         self.max_batch = max(1, int(max_batch))
         self._wall, self._sleep = wall_clock, sleep
         self._stream = SampleStream(log)
@@ -95,7 +97,7 @@ class ReplaySource(StreamSourceState, SensorSource):
 
     # -- SensorSource -----------------------------------------------------------------------------
     def open(self) -> None:
-        cap = read_capture(self.path, device=self.address)  # CaptureError is a SensorError
+        cap = read_capture(self.path, device=self.address, max_bytes=self.max_bytes)  # a SensorError
         # Pace on the running maximum: a merged capture may hold slightly out-of-order host times
         # (the stream still gets the true ones), and searching needs a sorted array.
         t = np.maximum.accumulate(cap.in_t_ns) if len(cap.in_t_ns) else cap.in_t_ns
@@ -241,13 +243,15 @@ def parse_device(text: str) -> tuple[int, int]:
 
 
 def from_spec(spec: SourceSpec, /, **opts: Any) -> ReplaySource:
-    """``replay:PATH?speed=1&loop=1&start=S&seconds=S&end=S&device=BUS:DEV`` (or a bare path).
+    """``replay:PATH?speed=1&loop=1&start=S&seconds=S&end=S&device=BUS:DEV&max_capture_mb=N`` (or a
+    bare path).
 
-    ``seconds`` is the length played from ``start`` (``end`` = ``start`` + ``seconds``); ``opts`` are
-    ReplaySource's keyword arguments and override the spec."""
+    ``seconds`` is the length played from ``start`` (``end`` = ``start`` + ``seconds``);
+    ``max_capture_mb`` bounds the decompressed capture (MiB); ``opts`` are ReplaySource's keyword
+    arguments and override the spec."""
     from riftd.drivers.registry import SourceSpecError
 
-    spec.check_params(("speed", "loop", "start", "seconds", "end", "device"))
+    spec.check_params(("speed", "loop", "start", "seconds", "end", "device", "max_capture_mb"))
     if not spec.target:
         raise SourceSpecError(f"source {spec.text!r}: replay: needs a capture path (replay:PATH)")
     if "seconds" in spec.params and "end" in spec.params:
@@ -262,6 +266,12 @@ def from_spec(spec: SourceSpec, /, **opts: Any) -> ReplaySource:
     seconds = spec.get_float("seconds")
     if seconds is not None:
         kwargs["end_s"] = kwargs.get("start_s", 0.0) + seconds
+    max_mb = spec.get_float("max_capture_mb")
+    if max_mb is not None:
+        try:
+            kwargs["max_bytes"] = max_capture_bytes(max_mb)
+        except ValueError as exc:
+            raise SourceSpecError(f"source {spec.text!r}: {exc}") from None
     if spec.params.get("device"):
         try:
             kwargs["device"] = parse_device(spec.params["device"])

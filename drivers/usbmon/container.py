@@ -1,21 +1,25 @@
-"""Walk pcap / pcapng / gzip containers into a columnar table of usbmon packets.
+"""Stream pcap / pcapng / gzip containers as windows of columnar usbmon packets.
 
-The result keeps the file's bytes and, per packet, where its usbmon header starts, its captured
-length, its interface (link type, byte order) and its timestamp in integer nanoseconds. Runs of
-equal-sized pcapng blocks (what riftd writes) are walked with numpy strides, so a million reports
-parse in well under a second; anything else is walked block by block. A truncated or corrupt file
-stops the walk at the bad block and records the byte offset; what came before stays usable.
+The (decompressed) file is read in bounded windows (``WINDOW_BYTES``); each window's complete blocks
+are walked into columns (where each packet's usbmon header starts in the window, its captured length,
+interface and timestamp in integer nanoseconds), and a block that straddles the window's end is
+carried into the next. Runs of equal-sized pcapng blocks (what riftd writes) are walked with numpy
+strides, anything else block by block; the walker's state (section byte order, interfaces,
+if_tsresol, comments) lives across windows. A truncated or corrupt file stops the walk at the bad
+block and records its byte offset in the decompressed stream; what came before stays usable.
 """
 
 from __future__ import annotations
 
 import gzip
+import math
 import os
 import stat
 import struct
 import sys
 import zlib
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
@@ -35,6 +39,32 @@ PCAP_MAGICS = {
 }
 GZIP_MAGIC = b"\x1f\x8b"
 
+#: The most bytes a capture may hold once decompressed. Reading streams in windows and keeps only the
+#: DK2's reports (about 100 B each), so memory no longer follows the file, and the old 1 GiB (set when
+#: the whole file sat in memory) is raised: the bound is now for a gzip bomb (a few MB inflating
+#: without end) or a runaway pipe, stopped with an error after bounded time. 4 GiB holds a 7 h riftd
+#: recording (160 B per report block), which keeps ~2.7 GB of reports, the most memory a capture
+#: under the default can take; a bus capture with other devices keeps far less. ``max_bytes``
+#: (``--max-capture-mb``, ``replay:PATH?max_capture_mb=N``) sets another bound.
+DEFAULT_MAX_CAPTURE_BYTES = 4 << 30
+#: Decompressed bytes walked per window: large enough that the per-window Python work is noise next
+#: to the numpy work, small enough to stay in cache-friendly, bounded memory.
+WINDOW_BYTES = 4 << 20
+#: The largest pcapng block taken as real (64 MiB, the bound pcap records have below): a longer
+#: declared length is corruption, reported at its byte offset, never a buffer of that size.
+MAX_BLOCK_BYTES = 1 << 26
+#: pcap records: captured length above this is corrupt (libpcap's own sanity bound is lower).
+MAX_PCAP_CAPLEN = 0x4000000
+_CHUNK = 1 << 16
+
+
+def max_capture_bytes(mb: float) -> int:
+    """``max_capture_mb`` (MiB, as users give it: ``--max-capture-mb``, ``?max_capture_mb=``) as
+    ``max_bytes``."""
+    if not (math.isfinite(mb) and mb > 0):
+        raise ValueError(f"max_capture_mb must be a positive number of MiB, got {mb:g}")
+    return int(mb * (1 << 20))
+
 
 @dataclass
 class Interface:
@@ -46,19 +76,17 @@ class Interface:
 
 @dataclass
 class RawPackets:
-    """Columnar packets of one file; ``errors`` holds (byte offset, message) for what stopped the walk."""
+    """One window's packets in columns. ``offset`` indexes ``buf`` (the window's bytes);
+    ``block_offset`` is absolute in the decompressed stream (for messages); ``iface`` indexes
+    ``interfaces`` (the stream's, so far)."""
 
     buf: bytes
-    container: str  # "pcapng" | "pcap"
-    compressed: bool
     interfaces: list[Interface]
-    offset: np.ndarray  # i8: byte offset of the packet data (the usbmon header) in ``buf``
+    offset: np.ndarray  # i8: offset of the packet data (the usbmon header) in ``buf``
     caplen: np.ndarray  # i8
     iface: np.ndarray  # i4: index into ``interfaces``
     t_ns: np.ndarray  # i8: host timestamp, ns since the epoch
-    block_offset: np.ndarray  # i8: offset of the enclosing block/record (for messages)
-    errors: list[tuple[int, str]] = field(default_factory=list)
-    comments: list[str] = field(default_factory=list)
+    block_offset: np.ndarray  # i8: offset of the enclosing block/record in the decompressed stream
 
 
 #: offset, caplen, iface, t_ns, block_offset
@@ -112,17 +140,10 @@ class _Cols:
         return off, cap, ifc, ts, blk
 
 
-#: The most bytes a capture may hold once decompressed: the file is parsed in memory, so a gzip bomb
-#: (a few MB that inflate to gigabytes) or a runaway file must stop with an error, not take the RAM.
-#: About two hours of DK2 traffic; callers pass ``max_bytes`` for more.
-DEFAULT_MAX_CAPTURE_BYTES = 1 << 30
-_CHUNK = 1 << 16
-
-
 def _too_big(path: str | Path, limit: int) -> ValueError:
     return ValueError(
         f"{path}: more than {limit} bytes (decompressed); refusing to read further "
-        "(a larger capture needs a larger max_bytes)"
+        "(a larger capture needs a larger bound: --max-capture-mb, or max_capture_mb= in a replay: spec)"
     )
 
 
@@ -152,74 +173,113 @@ def _open_input(path: str | Path) -> BinaryIO:
     return open(path, "rb")
 
 
-def load_bytes(path: str | Path, max_bytes: int | None = None) -> tuple[bytes, bool, list[tuple[int, str]]]:
-    """The file's bytes, gunzipped when it starts with the gzip magic, read in chunks and never more
-    than ``max_bytes`` (default DEFAULT_MAX_CAPTURE_BYTES) after decompression. A truncated or corrupt
-    gzip stream yields what decompressed, plus an error naming the compressed byte offset."""
-    limit = DEFAULT_MAX_CAPTURE_BYTES if max_bytes is None else int(max_bytes)
-    fh = _open_input(path)
-    try:
+class _Source:
+    """The decompressed byte stream of a capture, read ``n`` bytes at a time, never more than
+    ``limit`` bytes in all (ValueError past it). Gzip is recognised by its magic; its errors (with
+    the compressed byte offset) go to ``errors`` and end the stream."""
+
+    def __init__(self, fh: BinaryIO, path: str | Path, limit: int):
+        self.path, self.limit = path, limit
+        self.errors: list[tuple[int, str]] = []
         head = fh.read(2)
-        if head != GZIP_MAGIC:
-            return _read_plain(fh, head, path, limit), False, []
-        return _gunzip(fh, head, path, limit)
-    finally:
-        if fh is not sys.stdin.buffer:
-            fh.close()
+        self.compressed = head == GZIP_MAGIC
+        self.total = 0 if self.compressed else len(head)  # decompressed bytes read so far
+        self._fh = fh
+        self._pieces = _gunzip(fh, head, self.errors, path, limit) if self.compressed else iter(())
+        self._left = b"" if self.compressed else head
 
+    def _next_piece(self) -> bytes:
+        piece = next(self._pieces, b"")
+        self.total += len(piece)
+        if self.total > self.limit:
+            raise _too_big(self.path, self.limit)
+        return piece
 
-def _read_plain(fh: BinaryIO, head: bytes, path: str | Path, limit: int) -> bytes:
-    parts, total = [head], len(head)
-    while True:
-        chunk = fh.read(_CHUNK)
-        if not chunk:
-            return b"".join(parts)
-        total += len(chunk)
-        if total > limit:
-            raise _too_big(path, limit)
-        parts.append(chunk)
+    def read(self, n: int) -> bytes:
+        """``n`` bytes, fewer only at the end of the stream."""
+        parts, have = [self._left], len(self._left)
+        if not self.compressed:  # one buffer, read in place
+            data = self._left + self._fh.read(n - have)
+            self.total += len(data) - have
+            if self.total > self.limit:
+                raise _too_big(self.path, self.limit)
+            self._left = b""
+            return data
+        while have < n:
+            piece = self._next_piece()
+            if not piece:
+                break
+            parts.append(piece)
+            have += len(piece)
+        data = b"".join(parts)
+        if len(data) <= n:  # the usual case: no copy for the slice
+            self._left = b""
+            return data
+        self._left = data[n:]
+        return data[:n]
+
+    def skip(self, n: int) -> int:
+        """Read and drop up to ``n`` bytes (bounded memory); how many there were."""
+        got = 0
+        while got < n:
+            piece = self.read(min(n - got, _CHUNK * 16))
+            if not piece:
+                break
+            got += len(piece)
+        return got
 
 
 def _gunzip(
-    fh: BinaryIO, head: bytes, path: str | Path, limit: int
-) -> tuple[bytes, bool, list[tuple[int, str]]]:
-    """Decompress chunk by chunk with a bounded output (``max_length``), so a bomb costs at most
-    ``limit`` bytes; concatenated gzip members are legal."""
-    out: list[bytes] = []
-    errors: list[tuple[int, str]] = []
-    total = 0
+    fh: BinaryIO, head: bytes, errors: list[tuple[int, str]], path: str | Path, limit: int
+) -> Iterator[bytes]:
+    """Decompress chunk by chunk with a bounded output per call (``max_length``); concatenated gzip
+    members are legal. A chunk's output is handed on once the chunk decompressed cleanly, so data
+    corrupt in a chunk costs that chunk, and the offset named is where the chunk starts."""
     consumed = 0  # compressed bytes fed so far
     start = 0  # where the current member started
     d = zlib.decompressobj(16 + zlib.MAX_WBITS)
     pending = head
+    piece_start = 0  # compressed offset of the chunk ``pending`` came from
+    held: list[bytes] = []
+    out_total = 0
     at_eof = False
     while True:
         if not pending:
+            yield from held
+            held = []
             if at_eof:
                 break
+            piece_start = consumed
             pending = fh.read(_CHUNK)
             if not pending:
                 at_eof = True
                 break
         try:
-            piece = d.decompress(pending, limit + 1 - total)
+            piece = d.decompress(pending, _CHUNK * 4)
         except zlib.error as exc:
-            errors.append((consumed, f"gzip data corrupt near compressed byte offset {consumed}: {exc}"))
-            return b"".join(out), True, errors
-        total += len(piece)
-        if total > limit:
-            raise _too_big(path, limit)
-        out.append(piece)
-        rest = d.unconsumed_tail
+            errors.append(
+                (piece_start, f"gzip data corrupt near compressed byte offset {piece_start}: {exc}")
+            )
+            return
+        if piece:
+            out_total += len(piece)
+            if out_total > limit:  # checked here too: a bomb's chunk must not inflate whole first
+                raise _too_big(path, limit)
+            held.append(piece)
+        # At a member's end the input after it is in unused_data (and unconsumed_tail may still
+        # hold a stale copy of it under max_length: it is not input left to feed).
+        rest = b"" if d.eof else d.unconsumed_tail
         consumed += len(pending) - len(rest) - (len(d.unused_data) if d.eof else 0)
         if d.eof:
-            tail = d.unused_data + rest
+            yield from held
+            held = []
+            tail = d.unused_data
             if not tail:
                 tail = fh.read(_CHUNK)
             if not tail.startswith(GZIP_MAGIC[: len(tail)]) or not tail:
-                return b"".join(out), True, errors  # the end (trailing bytes after a member are ignored)
+                return  # the end (trailing bytes after a member are ignored)
             d = zlib.decompressobj(16 + zlib.MAX_WBITS)
-            start = consumed
+            start = piece_start = consumed
             pending = tail
             continue
         pending = rest
@@ -230,34 +290,317 @@ def _gunzip(
                 f"gzip stream truncated at compressed byte offset {consumed} (member started at {start})",
             )
         )
-    return b"".join(out), True, errors
 
 
-def read_packets(path: str | Path, max_bytes: int | None = None) -> RawPackets:
-    """Parse a pcap or pcapng file (optionally gzip-compressed) into columns. Never raises for a bad
-    file body: problems go to ``errors``; a file that is neither format, is not a regular file (``-``
-    reads stdin), or holds more than ``max_bytes``, raises ValueError."""
-    try:
-        buf, compressed, errors = load_bytes(path, max_bytes)
-    except OSError as exc:
-        raise ValueError(f"cannot read capture {path}: {exc.strerror or exc}") from exc
-    except (EOFError, gzip.BadGzipFile) as exc:
-        raise ValueError(f"{path}: not a readable gzip file: {exc}") from exc
-    head = buf[:4]
-    if len(buf) >= 4 and struct.unpack("<I", head)[0] == PCAPNG_SHB:
-        res = _walk_pcapng(buf)
-    elif head in PCAP_MAGICS:
-        res = _walk_pcap(buf)
-    elif not buf and errors:
-        res = RawPackets(buf, "unknown", compressed, [], *_Cols().result())
-    else:
-        raise ValueError(
-            f"{path}: not a pcap or pcapng capture (starts with {buf[:8].hex(' ') or 'nothing'})"
+class _Walker:
+    """What a container walker does with one window: walk its complete blocks into ``cols``."""
+
+    container = "unknown"
+    max_block = MAX_BLOCK_BYTES
+
+    def __init__(self) -> None:
+        self.interfaces: list[Interface] = []
+        self.errors: list[tuple[int, str]] = []
+        self.comments: list[str] = []
+        self.stopped = False  # an error ended the walk
+        self.need = 0  # bytes the block at the stop point needs, when the window ran out
+        self.block_type = 0
+
+    def walk(self, buf: bytes, base: int, eof: bool, cols: _Cols) -> int:
+        """Walk ``buf`` (stream offset ``base``); the bytes used (complete blocks). At ``eof`` a
+        partial block is an error; before it, ``need`` says how many bytes the next block takes."""
+        raise NotImplementedError
+
+    def _error(self, off: int, msg: str) -> None:
+        self.errors.append((off, msg))
+        self.stopped = True
+
+    def oversized(self, off: int, left: int) -> None:
+        """The block at ``off`` declares more than ``max_block`` bytes; ``left`` is what the stream
+        still held from ``off``: fewer is a truncation, as for any block; more, corruption."""
+        if left < self.need:
+            self._error(off, self._truncated(off, left))
+        else:
+            self._error(
+                off,
+                f"corrupt {self.container} block at byte offset {off}: length {self.need} is more than "
+                f"the {self.max_block} bytes a block may have",
+            )
+
+    def _truncated(self, off: int, left: int) -> str:
+        raise NotImplementedError
+
+
+class _PcapWalker(_Walker):
+    container = "pcap"
+    max_block = 16 + MAX_PCAP_CAPLEN
+
+    def __init__(self, magic: bytes) -> None:
+        super().__init__()
+        self.e, self.unit_ns = PCAP_MAGICS[magic]
+        self.rec = struct.Struct(self.e + "IIII")
+        self.started = False
+
+    def _truncated(self, off: int, left: int) -> str:
+        return f"pcap record truncated at byte offset {off} (needs {self.need} bytes, {left} left)"
+
+    def walk(self, buf: bytes, base: int, eof: bool, cols: _Cols) -> int:
+        off, end = 0, len(buf)
+        if not self.started:
+            if end < 24:
+                if eof:
+                    self._error(base + end, f"pcap file header truncated at byte offset {base + end}")
+                self.need = 24
+                return 0
+            linktype = struct.unpack_from(self.e + "I", buf, 20)[0] & 0x0FFFFFFF
+            self.interfaces.append(Interface(linktype & 0xFFFF, self.e, self.unit_ns, 1))
+            self.started, off = True, 24
+        frac_scale = self.unit_ns
+        while off < end:
+            at = base + off
+            if end - off < 16:
+                if eof:
+                    self._error(
+                        at, f"pcap record header truncated at byte offset {at} ({end - off} of 16 bytes)"
+                    )
+                self.need = 16
+                return off
+            sec, frac, incl, _orig = self.rec.unpack_from(buf, off)
+            if incl > MAX_PCAP_CAPLEN:
+                self._error(
+                    at, f"corrupt pcap record at byte offset {at}: captured length {incl} is impossible"
+                )
+                return off
+            if off + 16 + incl > end:
+                self.need = 16 + incl
+                if eof:
+                    self._error(at, self._truncated(at, end - off))
+                return off
+            cols.add(off + 16, incl, 0, sec * 1_000_000_000 + frac * frac_scale, at)
+            off += 16 + incl
+        self.need = 0
+        return off
+
+
+class _PcapngWalker(_Walker):
+    container = "pcapng"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.section: list[int] = []  # this section's interface ids -> global index
+        self.e = "<"
+
+    def _truncated(self, off: int, left: int) -> str:
+        return (
+            f"pcapng block truncated at byte offset {off} "
+            f"(type {self.block_type:#x} needs {self.need} bytes, {left} left)"
         )
-    res.compressed = compressed
-    # A gzip error explains the pcap-level truncation that follows it, so it goes first.
-    res.errors = errors + res.errors
-    return res
+
+    def walk(self, buf: bytes, base: int, eof: bool, cols: _Cols) -> int:
+        off, end = 0, len(buf)
+        ifcs, errors = self.interfaces, self.errors
+        while off < end:
+            at = base + off
+            if end - off < 12:
+                if eof:
+                    self._error(
+                        at, f"pcapng block truncated at byte offset {at} ({end - off} bytes left, 12 needed)"
+                    )
+                self.need = 12
+                return off
+            btype = struct.unpack_from("<I", buf, off)[0]
+            e = self.e
+            if btype == PCAPNG_SHB:
+                if end - off < 28:
+                    if eof:
+                        self._error(at, f"pcapng section header truncated at byte offset {at}")
+                    self.need = 28
+                    return off
+                bom = buf[off + 8 : off + 12]
+                if bom == b"\x4d\x3c\x2b\x1a":
+                    e = "<"
+                elif bom == b"\x1a\x2b\x3c\x4d":
+                    e = ">"
+                else:
+                    self._error(
+                        at,
+                        f"corrupt pcapng section header at byte offset {at}: bad byte-order magic {bom.hex()}",
+                    )
+                    return off
+            blen = struct.unpack_from(e + "I", buf, off + 4)[0]
+            if blen < 12 or blen % 4:
+                self._error(at, f"corrupt pcapng block at byte offset {at}: length {blen} (type {btype:#x})")
+                return off
+            if off + blen > end:
+                self.need, self.block_type = blen, btype
+                if eof:
+                    self._error(at, self._truncated(at, end - off))
+                return off
+            if btype == PCAPNG_SHB:  # the block is whole: its section begins
+                self.e, self.section = e, []
+            section = self.section
+            btype = struct.unpack_from(e + "I", buf, off)[0]
+            if struct.unpack_from(e + "I", buf, off + blen - 4)[0] != blen:
+                self._error(
+                    at, f"corrupt pcapng block at byte offset {at}: trailing length does not match {blen}"
+                )
+                return off
+            if btype == PCAPNG_EPB:
+                n = _epb_run(buf, off, blen, e, section, ifcs, cols, base) if blen >= 32 else 0
+                if n:
+                    off += n * blen
+                    continue
+                if blen < 32:
+                    self._error(at, f"corrupt pcapng packet block at byte offset {at}: length {blen}")
+                    return off
+                ifid, tsh, tsl, cap, _orig = struct.unpack_from(e + "IIIII", buf, off + 8)
+                if ifid >= len(section) or 28 + cap > blen - 4:
+                    self._error(
+                        at, f"corrupt pcapng packet block at byte offset {at}: interface {ifid}, length {cap}"
+                    )
+                    return off
+                gi = section[ifid]
+                cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), at)
+            elif btype == PCAPNG_IDB:
+                if blen < 20:
+                    self._error(at, f"corrupt pcapng interface block at byte offset {at}")
+                    return off
+                linktype = struct.unpack_from(e + "H", buf, off + 8)[0]
+                ifc = Interface(linktype, e)
+                for code, val in _options(buf, off + 16, off + blen - 4, e):
+                    if code == 9 and val:
+                        resol = _parse_tsresol(val[0])
+                        if resol is None:  # keep the default (microseconds), say so, read on
+                            errors.append(
+                                (
+                                    at,
+                                    f"interface block at byte offset {at}: if_tsresol {val[0]:#04x} is not a usable "
+                                    "timestamp resolution; its timestamps are read as microseconds",
+                                )
+                            )
+                        else:
+                            ifc.ts_num, ifc.ts_den = resol
+                section.append(len(ifcs))
+                ifcs.append(ifc)
+            elif btype == PCAPNG_SPB:
+                if section:
+                    cap = struct.unpack_from(e + "I", buf, off + 8)[0]
+                    cols.add(off + 12, min(cap, blen - 16), section[0], 0, at)
+            elif btype == PCAPNG_OPB and blen >= 32:
+                ifid = struct.unpack_from(e + "H", buf, off + 8)[0]
+                tsh, tsl, cap = struct.unpack_from(e + "III", buf, off + 12)
+                if ifid < len(section) and 28 + cap <= blen - 4:
+                    gi = section[ifid]
+                    cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), at)
+            elif btype == PCAPNG_SHB:
+                for code, val in _options(buf, off + 24, off + blen - 4, e):
+                    if code == 1:
+                        self.comments.append(val.decode("utf-8", "replace"))
+            off += blen
+        self.need = 0
+        return off
+
+
+class CaptureStream:
+    """A capture file read window by window: ``with CaptureStream(path) as cs: for raw in cs.windows()``.
+
+    Opening reads the first window and decides the container; it raises ValueError for a file that
+    is neither pcap nor pcapng, is not a regular file (``-`` reads stdin), cannot be read, or holds
+    more than ``max_bytes`` once decompressed (also raised mid-stream, when the bound is passed).
+    The walk never raises for a bad file body: ``errors`` (gzip ones first: they explain the
+    truncation that follows) and ``comments`` are complete once ``windows()`` is exhausted."""
+
+    def __init__(self, path: str | Path, max_bytes: int | None = None, window_bytes: int = WINDOW_BYTES):
+        self.path = path
+        self.window_bytes = max(64, int(window_bytes))
+        limit = DEFAULT_MAX_CAPTURE_BYTES if max_bytes is None else int(max_bytes)
+        try:
+            self._fh = _open_input(path)
+        except OSError as exc:
+            raise ValueError(f"cannot read capture {path}: {exc.strerror or exc}") from exc
+        try:
+            self._src = _Source(self._fh, path, limit)
+            self._first = self._read(self.window_bytes)
+        except BaseException:
+            self.close()
+            raise
+        self._eof = len(self._first) < self.window_bytes
+        head = self._first[:4]
+        self.walker: _Walker
+        if len(head) == 4 and struct.unpack("<I", head)[0] == PCAPNG_SHB:
+            self.walker = _PcapngWalker()
+        elif head in PCAP_MAGICS:
+            self.walker = _PcapWalker(head)
+        elif not self._first and self._src.errors:
+            self.walker = _Walker()
+            self.walker.stopped = True
+        else:
+            self.close()
+            raise ValueError(
+                f"{path}: not a pcap or pcapng capture (starts with {self._first[:8].hex(' ') or 'nothing'})"
+            )
+        self.container = self.walker.container
+        self.compressed = self._src.compressed
+        self.interfaces = self.walker.interfaces
+
+    def _read(self, n: int) -> bytes:
+        try:
+            return self._src.read(n)
+        except OSError as exc:
+            raise ValueError(f"cannot read capture {self.path}: {exc.strerror or exc}") from exc
+        except (EOFError, gzip.BadGzipFile) as exc:
+            raise ValueError(f"{self.path}: not a readable gzip file: {exc}") from exc
+
+    @property
+    def errors(self) -> list[tuple[int, str]]:
+        return self._src.errors + self.walker.errors
+
+    @property
+    def comments(self) -> list[str]:
+        return self.walker.comments
+
+    def windows(self) -> Iterator[RawPackets]:
+        """Each window's packets (windows without packets are skipped)."""
+        w, buf, base, eof = self.walker, self._first, 0, self._eof
+        self._first = b""
+        while not w.stopped:
+            cols = _Cols()
+            used = w.walk(buf, base, eof, cols)
+            if cols.parts or cols.off:
+                yield RawPackets(buf, self.interfaces, *cols.result())
+            if w.stopped and not eof and self.compressed:
+                # Read the rest, dropping it: a gzip error further on is what explains this damage.
+                self._skip(_I64_MAX)
+            if w.stopped or eof:
+                return
+            rest, base = buf[used:], base + used
+            buf = b""  # this window is done with (the caller drops its RawPackets too)
+            if w.need > w.max_block:  # count what is left without holding it
+                w.oversized(base, len(rest) + self._skip(w.need - len(rest)))
+                if self.compressed:
+                    self._skip(_I64_MAX)  # as above: a gzip error may explain it
+                return
+            want = max(self.window_bytes, w.need - len(rest))
+            more = self._read(want)
+            eof = len(more) < want
+            buf = rest + more
+
+    def _skip(self, n: int) -> int:
+        try:
+            return self._src.skip(n)
+        except OSError as exc:
+            raise ValueError(f"cannot read capture {self.path}: {exc.strerror or exc}") from exc
+
+    def close(self) -> None:
+        fh = getattr(self, "_fh", None)
+        if fh is not None and fh is not sys.stdin.buffer:
+            fh.close()
+
+    def __enter__(self) -> CaptureStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 _I64_MAX = (1 << 63) - 1
@@ -266,6 +609,23 @@ _I64_MAX = (1 << 63) - 1
 def _ts_to_ns(ts: int, ifc: Interface) -> int:
     """Nanoseconds, clamped to int64 (a corrupt timestamp must not overflow the columns)."""
     return min(ts * ifc.ts_num // ifc.ts_den, _I64_MAX)
+
+
+def _ts_column_to_ns(ts: np.ndarray, ifc: Interface) -> np.ndarray:
+    """``_ts_to_ns`` over a uint64 column, exactly (so a block's time never depends on whether it was
+    walked in a strided run or alone): split so a binary resolution (den = 2^v) does not overflow,
+    and the timestamps past int64 (corrupt ones, at a coarse unit) go through Python integers."""
+    num, den = ifc.ts_num, ifc.ts_den
+    whole, frac = np.divmod(ts, np.uint64(den))
+    fits = whole <= np.uint64((_I64_MAX - num) // num)
+    if (den - 1) * num > _I64_MAX:  # frac * num could overflow: every row the exact way
+        fits[:] = False
+    out = np.empty(len(ts), np.int64)
+    out[fits] = whole[fits].astype(np.int64) * num + frac[fits].astype(np.int64) * num // den
+    rest = np.flatnonzero(~fits)
+    if len(rest):
+        out[rest] = [_ts_to_ns(int(v), ifc) for v in ts[rest].tolist()]
+    return out
 
 
 #: Usable if_tsresol exponents: 10^-0 .. 10^-18 s and 2^-0 .. 2^-62 s. Beyond, one tick is finer
@@ -283,152 +643,7 @@ def _parse_tsresol(v: int) -> tuple[int, int] | None:
     return (10 ** (9 - exp), 1) if exp <= 9 else (1, 10 ** (exp - 9))
 
 
-def _walk_pcap(buf: bytes) -> RawPackets:
-    e, unit_ns = PCAP_MAGICS[buf[:4]]
-    cols = _Cols()
-    errors: list[tuple[int, str]] = []
-    if len(buf) < 24:
-        errors.append((len(buf), f"pcap file header truncated at byte offset {len(buf)}"))
-        return RawPackets(buf, "pcap", False, [], *cols.result(), errors=errors)
-    linktype = struct.unpack_from(e + "I", buf, 20)[0] & 0x0FFFFFFF
-    ifcs = [Interface(linktype & 0xFFFF, e, unit_ns, 1)]
-    rec = struct.Struct(e + "IIII")
-    frac_scale = unit_ns
-    off, end = 24, len(buf)
-    while off < end:
-        if end - off < 16:
-            errors.append(
-                (off, f"pcap record header truncated at byte offset {off} ({end - off} of 16 bytes)")
-            )
-            break
-        sec, frac, incl, _orig = rec.unpack_from(buf, off)
-        if incl > 0x4000000:
-            errors.append(
-                (off, f"corrupt pcap record at byte offset {off}: captured length {incl} is impossible")
-            )
-            break
-        if off + 16 + incl > end:
-            errors.append(
-                (
-                    off,
-                    f"pcap record truncated at byte offset {off} (needs {16 + incl} bytes, {end - off} left)",
-                )
-            )
-            break
-        cols.add(off + 16, incl, 0, sec * 1_000_000_000 + frac * frac_scale, off)
-        off += 16 + incl
-    return RawPackets(buf, "pcap", False, ifcs, *cols.result(), errors=errors)
-
-
-def _walk_pcapng(buf: bytes) -> RawPackets:
-    cols = _Cols()
-    errors: list[tuple[int, str]] = []
-    comments: list[str] = []
-    ifcs: list[Interface] = []
-    section: list[int] = []  # this section's interface ids -> global index
-    e = "<"
-    off, end = 0, len(buf)
-    while off < end:
-        if end - off < 12:
-            errors.append(
-                (off, f"pcapng block truncated at byte offset {off} ({end - off} bytes left, 12 needed)")
-            )
-            break
-        btype = struct.unpack_from("<I", buf, off)[0]
-        if btype == PCAPNG_SHB:
-            if end - off < 28:
-                errors.append((off, f"pcapng section header truncated at byte offset {off}"))
-                break
-            bom = buf[off + 8 : off + 12]
-            if bom == b"\x4d\x3c\x2b\x1a":
-                e = "<"
-            elif bom == b"\x1a\x2b\x3c\x4d":
-                e = ">"
-            else:
-                errors.append(
-                    (
-                        off,
-                        f"corrupt pcapng section header at byte offset {off}: bad byte-order magic {bom.hex()}",
-                    )
-                )
-                break
-            section = []
-        blen = struct.unpack_from(e + "I", buf, off + 4)[0]
-        if blen < 12 or blen % 4:
-            errors.append(
-                (off, f"corrupt pcapng block at byte offset {off}: length {blen} (type {btype:#x})")
-            )
-            break
-        if off + blen > end:
-            errors.append(
-                (
-                    off,
-                    f"pcapng block truncated at byte offset {off} (type {btype:#x} needs {blen} bytes, {end - off} left)",
-                )
-            )
-            break
-        btype = struct.unpack_from(e + "I", buf, off)[0]
-        if struct.unpack_from(e + "I", buf, off + blen - 4)[0] != blen:
-            errors.append(
-                (off, f"corrupt pcapng block at byte offset {off}: trailing length does not match {blen}")
-            )
-            break
-        if btype == PCAPNG_EPB:
-            n = _epb_run(buf, off, blen, e, section, ifcs, cols) if blen >= 32 else 0
-            if n:
-                off += n * blen
-                continue
-            if blen < 32:
-                errors.append((off, f"corrupt pcapng packet block at byte offset {off}: length {blen}"))
-                break
-            ifid, tsh, tsl, cap, _orig = struct.unpack_from(e + "IIIII", buf, off + 8)
-            if ifid >= len(section) or 28 + cap > blen - 4:
-                errors.append(
-                    (off, f"corrupt pcapng packet block at byte offset {off}: interface {ifid}, length {cap}")
-                )
-                break
-            gi = section[ifid]
-            cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), off)
-        elif btype == PCAPNG_IDB:
-            if blen < 20:
-                errors.append((off, f"corrupt pcapng interface block at byte offset {off}"))
-                break
-            linktype = struct.unpack_from(e + "H", buf, off + 8)[0]
-            ifc = Interface(linktype, e)
-            for code, val in _options(buf, off + 16, off + blen - 4, e):
-                if code == 9 and val:
-                    resol = _parse_tsresol(val[0])
-                    if resol is None:  # keep the default (microseconds), say so, read on
-                        errors.append(
-                            (
-                                off,
-                                f"interface block at byte offset {off}: if_tsresol {val[0]:#04x} is not a usable "
-                                "timestamp resolution; its timestamps are read as microseconds",
-                            )
-                        )
-                    else:
-                        ifc.ts_num, ifc.ts_den = resol
-            section.append(len(ifcs))
-            ifcs.append(ifc)
-        elif btype == PCAPNG_SPB:
-            if section:
-                cap = struct.unpack_from(e + "I", buf, off + 8)[0]
-                cols.add(off + 12, min(cap, blen - 16), section[0], 0, off)
-        elif btype == PCAPNG_OPB and blen >= 32:
-            ifid = struct.unpack_from(e + "H", buf, off + 8)[0]
-            tsh, tsl, cap = struct.unpack_from(e + "III", buf, off + 12)
-            if ifid < len(section) and 28 + cap <= blen - 4:
-                gi = section[ifid]
-                cols.add(off + 28, cap, gi, _ts_to_ns((tsh << 32) | tsl, ifcs[gi]), off)
-        elif btype == PCAPNG_SHB:
-            for code, val in _options(buf, off + 24, off + blen - 4, e):
-                if code == 1:
-                    comments.append(val.decode("utf-8", "replace"))
-        off += blen
-    return RawPackets(buf, "pcapng", False, ifcs, *cols.result(), errors=errors, comments=comments)
-
-
-def _options(buf: bytes, start: int, stop: int, e: str):
+def _options(buf: bytes, start: int, stop: int, e: str) -> Iterator[tuple[int, bytes]]:
     pos = start
     while pos + 4 <= stop:
         code, length = struct.unpack_from(e + "HH", buf, pos)
@@ -439,7 +654,9 @@ def _options(buf: bytes, start: int, stop: int, e: str):
         pos += 4 + length + ((-length) % 4)
 
 
-def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
+def _epb_run(
+    buf: bytes, off: int, blen: int, e: str, section: list[int], ifcs: list[Interface], cols: _Cols, base: int
+) -> int:
     """Number of consecutive, identical-length, well-formed EPBs starting at ``off`` (numpy strides),
     appended to ``cols``; 0 when the run is too short to be worth it."""
     avail = (len(buf) - off) // blen
@@ -450,11 +667,11 @@ def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
         return 0
     take, n = min(avail, 256), 0
     while True:
-        base = off + n * blen
+        at = off + n * blen
         cnt = take - n
 
-        def col(delta, dt=e + "u4", base=base, cnt=cnt):
-            return np.ndarray((cnt,), dt, buffer=buf, offset=base + delta, strides=(blen,))
+        def col(delta: int, at: int = at, cnt: int = cnt) -> np.ndarray:
+            return np.ndarray((cnt,), e + "u4", buffer=buf, offset=at + delta, strides=(blen,))
 
         ok = (col(0) == PCAPNG_EPB) & (col(4) == blen) & (col(blen - 4) == blen) & (col(8) == ifid)
         ok &= 28 + col(20).astype(np.int64) <= blen - 4
@@ -467,20 +684,12 @@ def _epb_run(buf, off, blen, e, section, ifcs, cols) -> int:
         return 0
     gi = section[ifid]
     ifc = ifcs[gi]
-    base = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 12, strides=(blen,)).astype(np.int64)
-    low = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 16, strides=(blen,)).astype(np.int64)
-    ts = (base << 32) | low
-    # Split so a binary resolution (den = 2^v) does not overflow int64; clamp what a corrupt timestamp
-    # at a coarse resolution (seconds: num = 10^9) would still overflow.
-    whole, frac = np.divmod(ts, ifc.ts_den)
-    if len(whole) and int(np.abs(whole).max()) > _I64_MAX // ifc.ts_num:
-        cap = float(_I64_MAX - 1023)  # the largest float64 below 2^63
-        t_ns = np.clip(whole.astype(np.float64) * ifc.ts_num, -cap, cap).astype(np.int64)
-    else:
-        t_ns = whole * ifc.ts_num + frac * ifc.ts_num // ifc.ts_den
+    high = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 12, strides=(blen,)).astype(np.uint64)
+    low = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 16, strides=(blen,)).astype(np.uint64)
+    t_ns = _ts_column_to_ns((high << np.uint64(32)) | low, ifc)
     caps = np.ndarray((n,), e + "u4", buffer=buf, offset=off + 20, strides=(blen,)).astype(np.int64)
     blocks = off + np.arange(n, dtype=np.int64) * blen
-    cols.add_arrays(blocks + 28, caps, np.full(n, gi, np.int32), t_ns, blocks)
+    cols.add_arrays(blocks + 28, caps, np.full(n, gi, np.int32), t_ns, blocks + base)
     return n
 
 

@@ -16,7 +16,7 @@ from functools import cached_property
 import numpy as np
 from riftd.drivers.base import SensorError
 from riftd.drivers.usbmon import header as h
-from riftd.drivers.usbmon.container import RawPackets, gather_rows, read_packets
+from riftd.drivers.usbmon.container import WINDOW_BYTES, CaptureStream, RawPackets, gather_rows
 
 DK2_VID, DK2_PID = 0x2833, 0x0021
 IN_ENDPOINT = 0x81
@@ -65,8 +65,10 @@ class CaptureCounts:
 class Capture:
     """One DK2's traffic from a capture file.
 
-    IN reports are kept in columns (``in_t_ns``, ``in_offset``, ``in_len``) over the file bytes so
-    replay and benchmarks can decode them in bulk (``in_data``); ``packets`` is the object view.
+    IN reports are kept in columns (``in_t_ns``, ``in_offset``, ``in_len``; ``in_block`` is the byte
+    offset of each one's block in the decompressed file) over one compact buffer of their payloads
+    (``in_offset`` indexes it; it holds no other traffic), so replay and benchmarks decode them in
+    bulk (``in_data``); ``packets`` is the object view.
     """
 
     path: str
@@ -108,8 +110,16 @@ class Capture:
 
     def in_data(self, start: int = 0, stop: int | None = None, width: int = DK2_IN_LEN) -> np.ndarray:
         """IN reports [start:stop] as uint8 [N, width] (shorter reports zero-padded; see ``in_len``)."""
-        lens = self.in_len[start:stop]
-        rows = gather_rows(self._buf, self.in_offset[start:stop], width)
+        lens, offsets = self.in_len[start:stop], self.in_offset[start:stop]
+        o0 = int(offsets[0]) if len(offsets) else 0
+        if (
+            len(offsets)
+            and np.all(lens == width)
+            and o0 + len(offsets) * width <= len(self._buf)
+            and np.all(np.diff(offsets) == width)
+        ):  # the usual case: the reports lie back to back in the compact buffer
+            return np.frombuffer(self._buf, np.uint8, len(offsets) * width, o0).reshape(-1, width).copy()
+        rows = gather_rows(self._buf, offsets, width)
         short = np.flatnonzero(lens < width)
         if len(short):  # don't show the bytes of the next block as report data
             rows[short] = np.where(np.arange(width)[None, :] < lens[short, None], rows[short], 0)
@@ -208,56 +218,210 @@ def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndar
     return cols
 
 
-def _count_devices(bus: np.ndarray, dev: np.ndarray) -> dict[tuple[int, int], int]:
-    keys, n = np.unique(bus.astype(np.int64) << 8 | dev.astype(np.int64), return_counts=True)
-    return {(int(k >> 8), int(k & 0xFF)): int(c) for k, c in zip(keys, n, strict=True)}
+def _device_keys(bus: np.ndarray, dev: np.ndarray) -> np.ndarray:
+    return bus.astype(np.int64) << 8 | dev.astype(np.int64)
 
 
-def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, first_byte: np.ndarray):
+def _add_counts(into: dict[int, int], keys: np.ndarray) -> None:
+    if not len(keys):
+        return
+    k0 = int(keys[0])
+    if np.all(keys == k0):  # the usual window: one device (no sort)
+        into[k0] = into.get(k0, 0) + len(keys)
+        return
+    uniq, n = np.unique(keys, return_counts=True)
+    for k, c in zip(uniq.tolist(), n.tolist(), strict=True):
+        into[k] = into.get(k, 0) + c
+
+
+def _addr(key: int) -> tuple[int, int]:
+    return key >> 8, key & 0xFF
+
+
+@dataclass
+class _DeviceControl:
+    """One device's control transfers, paired as they stream by (a device's pairing never depends on
+    another's, so it can be decided before the DK2 is picked)."""
+
+    features: list[tuple[int, UsbPacket]] = field(default_factory=list)  # (stream position, packet)
+    other: int = 0  # control requests that are not feature GET/SET
+    unmatched: int = 0  # completions without their submit
+
+
+class _Selection:
+    """What ``read_capture`` keeps from each window: every successful interrupt-IN completion (its
+    payload copied into one compact buffer), control transfers paired per device, GET_DESCRIPTOR
+    answers naming a DK2, and per-device counters. Bulk and isochronous traffic only counts."""
+
+    def __init__(self) -> None:
+        self.urbs = self.short_urbs = self.other_linktype = 0
+        self.valid: dict[int, int] = {}  # device key -> usbmon packets with a readable header
+        self.in_errors: dict[int, int] = {}  # interrupt completions with a non-zero status
+        self.interrupt_not_in: dict[int, int] = {}  # interrupt packets that are not IN reports
+        self.control: dict[int, _DeviceControl] = {}
+        self.pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, np.ndarray]] = {}
+        self.candidates: set[tuple[int, int]] = set()  # named 2833:0021 by their device descriptor
+        self._in_cols: list[tuple[np.ndarray, ...]] = []
+        self._payloads: list[bytes] = []
+        self._payload_bytes = 0
+
+    def add(self, raw: RawPackets) -> None:
+        counts = CaptureCounts()
+        c = _decode_headers(raw, counts)
+        self.urbs += len(raw.offset)
+        self.short_urbs += counts.short_urbs
+        self.other_linktype += counts.other_linktype
+        valid = c["valid"]
+        keys = _device_keys(c["bus"], c["dev"])
+        _add_counts(self.valid, keys[valid])
+        interrupt = valid & (c["xfer"] == h.XFER_INTERRUPT)
+        # Successful interrupt IN completions, empty ones included (the stream counts those as
+        # malformed); failed ones (unlinked at close, unplug) carry no report and are counted as in_errors.
+        complete = c["urb_type"] == h.URB_COMPLETE
+        is_in = interrupt & complete & (c["ep"] == IN_ENDPOINT) & (c["status"] == 0)
+        _add_counts(self.in_errors, keys[interrupt & complete & (c["status"] != 0)])
+        _add_counts(self.interrupt_not_in, keys[interrupt & ~is_in])
+        self._keep_in(raw, c, np.flatnonzero(is_in), keys)
+        self._pair_control(raw, c, np.flatnonzero(valid & (c["xfer"] == h.XFER_CONTROL)))
+
+    def _keep_in(self, raw: RawPackets, c: dict[str, np.ndarray], idx: np.ndarray, keys: np.ndarray) -> None:
+        if not len(idx):
+            return
+        off, lens = c["data_off"][idx], c["data_len"][idx]
+        total = int(lens.sum())
+        if total and np.all(lens == lens[0]):  # the usual case: every report 64 bytes
+            data = gather_rows(raw.buf, off, int(lens[0])).tobytes()
+        elif total:
+            starts = np.cumsum(lens) - lens
+            at = np.repeat(off - starts, lens) + np.arange(total, dtype=np.int64)
+            data = np.frombuffer(raw.buf, np.uint8)[at].tobytes()
+        else:
+            data = b""
+        first = np.zeros(len(idx), np.uint8)
+        has = lens > 0
+        first[has] = np.frombuffer(raw.buf, np.uint8)[off[has]]
+        where = self._payload_bytes + np.cumsum(lens) - lens
+        self._payloads.append(data)
+        self._payload_bytes += total
+        self._in_cols.append(
+            (
+                raw.t_ns[idx],
+                where,
+                lens,
+                raw.block_offset[idx],
+                c["bus"][idx],
+                c["dev"][idx],
+                first,
+                keys[idx],
+            )
+        )
+
+    def _pair_control(self, raw: RawPackets, c: dict[str, np.ndarray], idx: np.ndarray) -> None:
+        """Pair submits (setup, OUT data) with completions (status, IN data), in stream order."""
+        pending = self.pending
+        buf = raw.buf
+        for i in idx.tolist():
+            bus, dev = int(c["bus"][i]), int(c["dev"][i])
+            uid = (bus, dev, int(c["urb_id"][i]))
+            ctl = self.control.get(bus << 8 | dev)
+            if ctl is None:
+                ctl = self.control[bus << 8 | dev] = _DeviceControl()
+            t_ns, at = int(raw.t_ns[i]), int(raw.block_offset[i])
+            o, n = int(c["data_off"][i]), int(c["data_len"][i])
+            if c["urb_type"][i] == h.URB_SUBMIT and c["flag_setup"][i] == h.SETUP_PRESENT:
+                s = c["setup"][i]
+                w_value = int(s[2]) | int(s[3]) << 8
+                if (
+                    s[1] in (h.HID_GET_REPORT, h.HID_SET_REPORT)
+                    and (w_value >> 8) == h.REPORT_TYPE_FEATURE
+                    and s[0] & 0x60 == 0x20
+                ):
+                    pkt = None
+                    if s[1] == h.HID_SET_REPORT:
+                        pkt = UsbPacket(
+                            t_ns * 1e-9, "set", buf[o : o + n], w_value & 0xFF, bus, dev,
+                            int(c["ep"][i]), 0, at, bytes(s), t_ns,
+                        )  # fmt: skip
+                        ctl.features.append((at, pkt))
+                    pending[uid] = (w_value & 0xFF, pkt, s)
+                else:
+                    ctl.other += 1
+                    pending[uid] = (-1, None, s)
+            elif c["urb_type"][i] == h.URB_COMPLETE:
+                if uid not in pending:
+                    ctl.unmatched += 1
+                    continue
+                rid, pkt, s = pending.pop(uid)
+                status = int(c["status"][i])
+                if (
+                    s[0] == h.REQTYPE_STD_DEVICE_IN
+                    and s[1] == h.GET_DESCRIPTOR
+                    and s[3] == h.DESCRIPTOR_DEVICE
+                    and n >= 12
+                ):
+                    vid = int.from_bytes(buf[o + 8 : o + 10], "little")
+                    pid = int.from_bytes(buf[o + 10 : o + 12], "little")
+                    if (vid, pid) == (DK2_VID, DK2_PID):
+                        self.candidates.add((bus, dev))
+                if pkt is not None:  # SET completion: only its status matters
+                    pkt.status = status
+                elif rid >= 0:
+                    get = UsbPacket(
+                        t_ns * 1e-9, "get", buf[o : o + n], rid, bus, dev, int(c["ep"][i]), status, at,
+                        bytes(s), t_ns,
+                    )  # fmt: skip
+                    ctl.features.append((at, get))
+
+    def in_columns(self) -> dict[str, np.ndarray]:
+        names = ("t_ns", "offset", "len", "block", "bus", "dev", "first", "key")
+        if not self._in_cols:
+            dtypes = (np.int64, np.int64, np.int64, np.int64, np.uint16, np.uint8, np.uint8, np.int64)
+            return {k: np.zeros(0, dt) for k, dt in zip(names, dtypes, strict=True)}
+        cols = {}
+        for j, k in enumerate(names):  # column by column, each window's pieces dropped once copied
+            cols[k] = np.concatenate([p[j] for p in self._in_cols])
+            self._in_cols = [(*p[:j], _DROPPED, *p[j + 1 :]) for p in self._in_cols]
+        self._in_cols = []
+        return cols
+
+    def payload_buffer(self) -> bytes:
+        buf = b"".join(self._payloads)
+        self._payloads = []
+        return buf
+
+
+_DROPPED = np.zeros(0)
+
+
+def _pick_devices(
+    candidates: set[tuple[int, int]], ins: dict[str, np.ndarray]
+) -> tuple[list[tuple[int, int]], str | None]:
     """The DK2's (bus, devnum) addresses and a note: devices named by a GET_DESCRIPTOR(device) answer
     with 2833:0021, else those sending 64-byte report-11 IN transfers on ep 0x81. Several that
     streamed one after the other are one headset re-enumerated; at the same time, the busiest wins."""
-    candidates: set[tuple[int, int]] = set()
-    ctrl = np.nonzero(c["valid"] & (c["xfer"] == h.XFER_CONTROL))[0]
-    pending: dict[tuple[int, int, int], np.ndarray] = {}
-    for i in ctrl:
-        key = (int(c["bus"][i]), int(c["dev"][i]), int(c["urb_id"][i]))
-        if c["urb_type"][i] == h.URB_SUBMIT and c["flag_setup"][i] == h.SETUP_PRESENT:
-            pending[key] = c["setup"][i]
-        elif c["urb_type"][i] == h.URB_COMPLETE and key in pending:
-            s = pending.pop(key)
-            if (
-                s[0] == h.REQTYPE_STD_DEVICE_IN
-                and s[1] == h.GET_DESCRIPTOR
-                and s[3] == h.DESCRIPTOR_DEVICE
-                and c["data_len"][i] >= 12
-            ):
-                o = int(c["data_off"][i])
-                vid = int.from_bytes(raw.buf[o + 8 : o + 10], "little")
-                pid = int.from_bytes(raw.buf[o + 10 : o + 12], "little")
-                if (vid, pid) == (DK2_VID, DK2_PID):
-                    candidates.add(key[:2])
-    dk2_in = is_in & (c["data_len"] == DK2_IN_LEN) & (first_byte == DK2_IN_ID)
+    dk2_in = (ins["len"] == DK2_IN_LEN) & (ins["first"] == DK2_IN_ID)
+    keys, t_ns = ins["key"][dk2_in], ins["t_ns"][dk2_in]
+    counted: dict[int, int] = {}
+    _add_counts(counted, keys)
     score: dict[tuple[int, int], int] = {}
-    if dk2_in.any():
-        score = _count_devices(c["bus"][dk2_in], c["dev"][dk2_in])
+    spans: dict[tuple[int, int], tuple[int, int]] = {}
+    for k, c in sorted(counted.items()):  # a handful of devices: one pass over the rows each
+        t = t_ns if c == len(keys) else t_ns[keys == k]
+        score[_addr(k)] = c
+        spans[_addr(k)] = (int(t.min()), int(t.max()))
     pool = candidates or set(score)
     if not pool:
         return [], None
-    spans = {}
-    for k in pool:
-        m = dk2_in & (c["bus"] == k[0]) & (c["dev"] == k[1])
-        if m.any():
-            spans[k] = (int(raw.t_ns[m].min()), int(raw.t_ns[m].max()))
+    spans = {k: v for k, v in spans.items() if k in pool}
     if not spans:
         return [min(pool)], None
-    order = sorted(spans, key=lambda k: spans[k][0])
-    if all(spans[a][1] < spans[b][0] for a, b in itertools.pairwise(order)):
+    order_ = sorted(spans, key=lambda k: spans[k][0])
+    if all(spans[a][1] < spans[b][0] for a, b in itertools.pairwise(order_)):
         # One headset that re-enumerated (unplug/replug gives it a new device number): keep all of it.
-        note = f"the DK2 re-enumerated during the capture ({', '.join(f'{b}:{d}' for b, d in order)}); all used in time order"
-        return order, note if len(order) > 1 else None
+        note = f"the DK2 re-enumerated during the capture ({', '.join(f'{b}:{d}' for b, d in order_)}); all used in time order"
+        return order_, note if len(order_) > 1 else None
     best = max(spans, key=lambda k: score.get(k, 0))
-    others = ", ".join(f"{b}:{d}" for b, d in order if (b, d) != best)
+    others = ", ".join(f"{b}:{d}" for b, d in order_ if (b, d) != best)
     return (
         [best],
         f"several DK2s streamed at the same time; using {best[0]}:{best[1]} (also {others}; --device picks one)",
@@ -265,42 +429,35 @@ def _pick_devices(raw: RawPackets, c: dict[str, np.ndarray], is_in: np.ndarray, 
 
 
 def read_capture(
-    path: str | os.PathLike, device: tuple[int, int] | None = None, max_bytes: int | None = None
+    path: str | os.PathLike,
+    device: tuple[int, int] | None = None,
+    max_bytes: int | None = None,
+    *,
+    window_bytes: int = WINDOW_BYTES,
 ) -> Capture:
     """Read a capture and select the DK2's traffic (or ``device=(bus, devnum)``). ``path`` ``-`` reads
-    stdin; ``max_bytes`` bounds the decompressed size (container.DEFAULT_MAX_CAPTURE_BYTES).
+    stdin; ``max_bytes`` bounds the decompressed size (container.DEFAULT_MAX_CAPTURE_BYTES). The file
+    streams through in windows of ``window_bytes``: memory follows the reports kept, not the file.
 
-    Raises CaptureError when the file is not a capture or holds no DK2 traffic; damage after readable
-    packets is reported in ``Capture.errors`` instead.
+    Raises CaptureError when the file is not a capture, holds no DK2 traffic or passes ``max_bytes``;
+    damage after readable packets is reported in ``Capture.errors`` instead.
     """
     path = os.fspath(path)
+    sel = _Selection()
     try:
-        raw = read_packets(path, max_bytes)
+        with CaptureStream(path, max_bytes, window_bytes) as stream:
+            for raw in stream.windows():
+                sel.add(raw)
+                del raw  # the window's bytes go before the next window is read
     except ValueError as exc:
         raise CaptureError(str(exc)) from exc
-    counts = CaptureCounts(urbs=len(raw.offset))
-    c = _decode_headers(raw, counts)
-    has_data = c["valid"] & (c["data_len"] > 0)
-    # Successful interrupt IN completions, empty ones included (the stream counts those as malformed);
-    # failed ones (unlinked at close, unplug) carry no report and are counted as in_errors.
-    is_in = (
-        c["valid"]
-        & (c["urb_type"] == h.URB_COMPLETE)
-        & (c["xfer"] == h.XFER_INTERRUPT)
-        & (c["ep"] == IN_ENDPOINT)
-        & (c["status"] == 0)
-    )
-    first_byte = np.zeros(len(raw.offset), np.uint8)
-    if has_data.any():
-        first_byte[has_data] = np.frombuffer(raw.buf, np.uint8)[c["data_off"][has_data]]
-    errors = [msg for _, msg in raw.errors]
-    offsets = [o for o, _ in raw.errors]
-    devices: dict[tuple[int, int], int] = {}
-    if c["valid"].any():
-        devices = _count_devices(c["bus"][c["valid"]], c["dev"][c["valid"]])
+    errors = [msg for _, msg in stream.errors]
+    offsets = [o for o, _ in stream.errors]
+    devices = {_addr(k): n for k, n in sorted(sel.valid.items())}
+    ins = sel.in_columns()
     note = None
     if device is None:
-        picked, note = _pick_devices(raw, c, is_in, first_byte)
+        picked, note = _pick_devices(sel.candidates, ins)
         if not picked:
             seen = ", ".join(f"{b}:{d} ({k} URBs)" for (b, d), k in sorted(devices.items())) or "none"
             why = f"; the file is damaged: {errors[0]}" if errors else ""
@@ -314,99 +471,36 @@ def read_capture(
             seen = ", ".join(f"{b}:{d}" for b, d in sorted(devices)) or "none"
             raise CaptureError(f"{path}: no traffic for device {device[0]}:{device[1]}; devices seen: {seen}")
         picked = [device]
-    mine = np.zeros(len(raw.offset), bool)
-    for b, d in picked:
-        mine |= c["valid"] & (c["bus"] == b) & (c["dev"] == d)
-    counts.foreign_urbs = int((c["valid"] & ~mine).sum())
-    sel_in = mine & is_in
-    ins = np.nonzero(sel_in)[0]
-    counts.in_errors = int(
-        (
-            mine & (c["xfer"] == h.XFER_INTERRUPT) & (c["urb_type"] == h.URB_COMPLETE) & (c["status"] != 0)
-        ).sum()
-    )
-    # Control transfers: pair submits (setup, OUT data) with completions (status, IN data).
-    features: list[UsbPacket] = []
-    pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, np.ndarray]] = {}
-    other = 0
-    for i in np.nonzero(mine & (c["xfer"] == h.XFER_CONTROL))[0]:
-        bus, dev = int(c["bus"][i]), int(c["dev"][i])
-        uid = (bus, dev, int(c["urb_id"][i]))
-        t_ns = int(raw.t_ns[i])
-        o, n = int(c["data_off"][i]), int(c["data_len"][i])
-        if c["urb_type"][i] == h.URB_SUBMIT and c["flag_setup"][i] == h.SETUP_PRESENT:
-            s = c["setup"][i]
-            w_value = int(s[2]) | int(s[3]) << 8
-            if (
-                s[1] in (h.HID_GET_REPORT, h.HID_SET_REPORT)
-                and (w_value >> 8) == h.REPORT_TYPE_FEATURE
-                and s[0] & 0x60 == 0x20
-            ):
-                pkt = None
-                if s[1] == h.HID_SET_REPORT:
-                    pkt = UsbPacket(
-                        t_ns * 1e-9,
-                        "set",
-                        raw.buf[o : o + n],
-                        w_value & 0xFF,
-                        bus,
-                        dev,
-                        int(c["ep"][i]),
-                        0,
-                        int(raw.block_offset[i]),
-                        bytes(s),
-                        t_ns,
-                    )
-                    features.append(pkt)
-                pending[uid] = (w_value & 0xFF, pkt, s)
-            else:
-                other += 1
-                pending[uid] = (-1, None, s)
-        elif c["urb_type"][i] == h.URB_COMPLETE:
-            if uid not in pending:
-                counts.unmatched_completions += 1
-                continue
-            rid, pkt, s = pending.pop(uid)
-            status = int(c["status"][i])
-            if pkt is not None:  # SET completion: only its status matters
-                pkt.status = status
-            elif rid >= 0:
-                features.append(
-                    UsbPacket(
-                        t_ns * 1e-9,
-                        "get",
-                        raw.buf[o : o + n],
-                        rid,
-                        bus,
-                        dev,
-                        int(c["ep"][i]),
-                        status,
-                        int(raw.block_offset[i]),
-                        bytes(s),
-                        t_ns,
-                    )
-                )
-    counts.other_control = other
-    counts.submit_only = int((mine & ~sel_in & (c["xfer"] == h.XFER_INTERRUPT)).sum()) - counts.in_errors
+    mine_keys = [b << 8 | d for b, d in picked]
+    counts = CaptureCounts(urbs=sel.urbs, short_urbs=sel.short_urbs, other_linktype=sel.other_linktype)
+    counts.foreign_urbs = sum(n for k, n in sel.valid.items() if k not in mine_keys)
+    counts.in_errors = sum(sel.in_errors.get(k, 0) for k in mine_keys)
+    counts.submit_only = sum(sel.interrupt_not_in.get(k, 0) for k in mine_keys) - counts.in_errors
+    controls = [sel.control[k] for k in mine_keys if k in sel.control]
+    counts.other_control = sum(ctl.other for ctl in controls)
+    counts.unmatched_completions = sum(ctl.unmatched for ctl in controls)
+    features = [p for _, p in sorted((f for ctl in controls for f in ctl.features), key=lambda f: f[0])]
+    is_mine = np.isin(ins["key"], mine_keys)
+    mine: slice | np.ndarray = slice(None) if is_mine.all() else is_mine  # the usual case: no copy
     return Capture(
         path=path,
-        container=raw.container,
-        compressed=raw.compressed,
-        linktypes=sorted({i.linktype for i in raw.interfaces}),
+        container=stream.container,
+        compressed=stream.compressed,
+        linktypes=sorted({i.linktype for i in stream.interfaces}),
         device_address=picked[0],
         device_addresses=picked,
         notes=[note] if note else [],
-        in_bus=c["bus"][ins],
-        in_dev=c["dev"][ins],
+        in_bus=ins["bus"][mine],
+        in_dev=ins["dev"][mine],
         devices=devices,
-        in_t_ns=raw.t_ns[ins],
-        in_offset=c["data_off"][ins],
-        in_len=c["data_len"][ins],
-        in_block=raw.block_offset[ins],
+        in_t_ns=ins["t_ns"][mine],
+        in_offset=ins["offset"][mine],
+        in_len=ins["len"][mine],
+        in_block=ins["block"][mine],
         features=features,
         counts=counts,
         errors=errors,
         error_offsets=offsets,
-        comments=raw.comments,
-        _buf=raw.buf,
+        comments=stream.comments,
+        _buf=sel.payload_buffer(),
     )

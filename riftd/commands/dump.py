@@ -43,7 +43,31 @@ def add_parser(sub):
     )
     p.add_argument("--json", action="store_true", help="with --summary (implied): machine-readable JSON")
     p.add_argument("--device", metavar="BUS:DEV", help="which USB device in a multi-device capture")
+    add_max_capture_flag(p)
     p.set_defaults(func=run)
+
+
+def add_max_capture_flag(p) -> None:
+    """``--max-capture-mb``, for the commands that read a capture file."""
+    p.add_argument(
+        "--max-capture-mb",
+        type=float,
+        metavar="MB",
+        help="refuse a capture past MB MiB once decompressed (default 4096; guards against gzip bombs; "
+        "memory follows the DK2 reports kept, not this)",
+    )
+
+
+def max_capture_opts(args) -> dict:
+    """``--max-capture-mb`` as ``open_source`` options (none when not given)."""
+    if args.max_capture_mb is None:
+        return {}
+    from riftd.drivers.usbmon import max_capture_bytes
+
+    try:
+        return {"max_bytes": max_capture_bytes(args.max_capture_mb)}
+    except ValueError as exc:
+        raise UserError(f"--max-capture-mb: {exc}") from None
 
 
 def parse_device(text: str | None) -> tuple[int, int] | None:
@@ -110,10 +134,13 @@ def run(args) -> int:
         device = parse_device(args.device)
         if device is not None:
             opts["device"] = device
+        opts.update(max_capture_opts(args))
         spec = args.capture or str(path)
     else:
         if args.device:
             raise UserError("--device picks a headset in a multi-device capture; SPEC is not a capture")
+        if args.max_capture_mb is not None:
+            raise UserError("--max-capture-mb bounds a capture file; SPEC is not a capture")
         if summary:
             raise UserError(f"--summary describes a capture file; {args.capture!r} is not one")
         path, opts, spec = None, {}, args.capture

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from riftd import paths
+from riftd.commands.dump import add_max_capture_flag, max_capture_opts
 from riftd.errors import UserError
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 from riftd.present_stage import PresentStage, add_display_flag
@@ -37,6 +38,7 @@ def add_parser(sub):
     p.add_argument("--start", type=float, default=None, metavar="S", help="skip the first S seconds")
     p.add_argument("--seconds", type=float, metavar="S", help="replay only S seconds")
     p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    add_max_capture_flag(p)
     p.add_argument("--serve", action="store_true", help="serve the socket API while replaying")
     p.add_argument(
         "--hold", action="store_true", help="with --serve: keep serving after the end until a signal"
@@ -72,6 +74,7 @@ def _source_opts(args) -> dict:
         opts["start_s"] = args.start
     if args.seconds is not None:
         opts["end_s"] = (args.start or 0.0) + args.seconds
+    opts.update(max_capture_opts(args))
     return opts
 
 

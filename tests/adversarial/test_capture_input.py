@@ -11,7 +11,6 @@ import threading
 
 import pytest
 from riftd.drivers.usbmon import CaptureError, read_capture
-from riftd.drivers.usbmon.container import read_packets
 
 from riftd import paths
 
@@ -19,36 +18,58 @@ from .conftest import HANG_GUARD_S, child_env, limit_child
 
 
 def _bomb(path, members: int, member_mb: int = 16) -> None:
-    """Concatenated gzip members of zeros: ``members * member_mb`` MB inflated from ~16 KB each."""
-    one = gzip.compress(b"\0" * (member_mb << 20), compresslevel=9)
+    """A gzip bomb that is a valid capture: concatenated gzip members of one bulk transfer of zeros
+    repeated, ``members * member_mb`` MB inflated from ~16 KB each. Zeros alone would stop at the
+    first window (not a capture); these blocks stream through until the bound stops them."""
+    from riftd.drivers.usbmon import CaptureWriter
+    from riftd.drivers.usbmon import header as h
+
+    one = path.with_name("one.pcapng")
+    with CaptureWriter(one, descriptor=False) as w:
+        w.write_urb(1, urb_type=h.URB_COMPLETE, xfer=h.XFER_BULK, ep=0x82, data=bytes(16320), bus=2, devnum=3)
+    raw = one.read_bytes()
+    one.unlink()
+    block = raw[-int.from_bytes(raw[-4:], "little") :]  # the last block (its trailing length)
+    assert block[:4] == (6).to_bytes(4, "little") and len(block) == 28 + 64 + 16320 + 4
+    member = gzip.compress(block * ((member_mb << 20) // len(block)), compresslevel=9)
     with open(path, "wb") as f:
+        f.write(gzip.compress(raw[: -len(block)]))
         for _ in range(members):
-            f.write(one)
+            f.write(member)
 
 
 def test_gzip_bomb_stops_at_the_limit(tmp_path):
     bomb = tmp_path / "bomb.pcapng.gz"
-    _bomb(bomb, members=8)  # 128 MB inflated
-    with pytest.raises(ValueError, match="more than 16777216 bytes"):
-        read_packets(bomb, max_bytes=16 << 20)
+    _bomb(bomb, members=4)  # 64 MB inflated
+    with pytest.raises(CaptureError, match="more than 16777216 bytes"):
+        read_capture(bomb, max_bytes=16 << 20)
 
 
 @pytest.mark.slow
 def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path):
-    """The default limit (1 GiB) holds with the process limited to 2 GiB of address space, for a
-    bomb of 1.1 GiB inflated (1.2 MB on disk) that would need both."""
+    """A bomb of 1.1 GiB inflated (about 1 MB on disk) streams through `riftd dump` in a process
+    limited to 1 GiB of address space: it holds a window, never the file. Under the default bound
+    it is read to the end (no DK2 in it); under --max-capture-mb it stops at the bound."""
     bomb = tmp_path / "bomb.pcapng.gz"
     _bomb(bomb, members=72)
-    r = subprocess.run(
-        [sys.executable, "-m", "riftd", "dump", str(bomb), "--summary"],
-        capture_output=True,
-        text=True,
-        env=child_env(tmp_path),
-        preexec_fn=limit_child(as_bytes=2 << 30),
-        timeout=HANG_GUARD_S * 3,
-    )
+
+    def dump(*extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "riftd", "dump", str(bomb), "--summary", *extra],
+            capture_output=True,
+            text=True,
+            env=child_env(tmp_path),
+            preexec_fn=limit_child(as_bytes=1 << 30),
+            timeout=HANG_GUARD_S * 3,
+        )
+
+    r = dump()
     assert r.returncode == 2, r.stderr[-2000:]
-    assert "bomb.pcapng.gz" in r.stderr and "more than" in r.stderr
+    assert "no DK2 (2833:0021) traffic found; devices seen: 2:3" in r.stderr
+    assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr
+    r = dump("--max-capture-mb", "64")
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "bomb.pcapng.gz" in r.stderr and f"more than {64 << 20} bytes" in r.stderr
     assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr
 
 

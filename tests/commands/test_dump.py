@@ -119,6 +119,9 @@ def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path,
         (["/nonexistent.pcapng"], "not found"),
         (["--device", "x"], "BUS:DEV"),
         (["--device", "9:9"], "no traffic for device 9:9"),
+        (["--max-capture-mb", "0.5"], f"more than {1 << 19} bytes (decompressed)"),  # the 1.6 MB demo
+        (["--max-capture-mb", "-1"], "--max-capture-mb: max_capture_mb must be a positive number"),
+        (["dk2:", "--max-capture-mb", "5"], "--max-capture-mb bounds a capture file"),
     ],
 )
 def test_user_errors_exit_2_with_a_message(argv, msg, capsys):
@@ -160,3 +163,23 @@ def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted
         "out_of_order",
     ):
         assert a[key] == b[key], key
+
+
+def test_max_capture_mb_in_the_spec_and_as_a_flag(capsys):
+    from riftd.paths import bundled_capture
+
+    demo = bundled_capture()
+    rc, _, err = _dump(capsys, f"replay:{demo}?max_capture_mb=1", "--summary")
+    assert rc == 2 and f"more than {1 << 20} bytes" in err
+    rc, out, _ = _dump(capsys, f"replay:{demo}?max_capture_mb=2", "--summary", "--json")
+    assert rc == 0 and json.loads(out)["reports"] == 10000
+    rc, _, err = _dump(capsys, f"replay:{demo}?max_capture_mb=x")
+    assert rc == 2 and "max_capture_mb must be a number" in err
+    rc, out, _ = _dump(capsys, demo, "--max-capture-mb", "2", "--summary", "--json")
+    assert rc == 0 and json.loads(out)["reports"] == 10000
+
+
+def test_replay_takes_the_same_bound(capsys):
+    rc = main(["replay", "--speed", "0", "--no-render", "--max-capture-mb", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"more than {1 << 20} bytes" in err and "--max-capture-mb" in err
