@@ -29,6 +29,7 @@ _NAMES: dict[str, tuple[str, str | None]] = {
     "ReadPixelSwitch": ("riftd.drivers.dk2.latency_tester", "ReadPixelSwitch"),
     "FakeHidDevice": ("riftd.drivers.dk2.fake", "FakeHidDevice"),
     "FakeHidModule": ("riftd.drivers.dk2.fake", "FakeHidModule"),
+    "Dk2Link": ("riftd.drivers.dk2.link", "Dk2Link"),
     "ReplaySource": ("riftd.drivers.dk2.replay", "ReplaySource"),
     "SampleStream": ("riftd.drivers.dk2.stream", "SampleStream"),
 }

@@ -95,8 +95,7 @@ def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
     import time
 
     from riftd.config import Config
-    from riftd.drivers.dk2.fake import FakeHidModule
-    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.devices import Dk2Link, FakeHidModule
     from riftd.latency_sim import FakeHeadset
     from riftd.pipeline import Pipeline
     from riftd.present_stage import PresentStage
