@@ -328,18 +328,22 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     st.integers(1, 4),
     st.booleans(),
     st.sampled_from([3, 16, 4096]),
+    st.sampled_from([0, 8]),
 )
-def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block):
+def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block, scalar_max):
+    """``scalar_max`` 0: every chunk through the vectorised decoder, however small; 8: the default, small
+    chunks one by one."""
     from riftd.drivers.dk2 import stream as stream_mod
 
     reports = build(ops_list, sc0, ts0)
     if not reports:
         return
-    saved, stream_mod._BLOCK = stream_mod._BLOCK, block
+    saved = stream_mod._BLOCK, stream_mod._SCALAR_MAX
+    stream_mod._BLOCK, stream_mod._SCALAR_MAX = block, scalar_max
     try:
         _check_feed_array_equals_feed(reports, pieces, as_list)
     finally:
-        stream_mod._BLOCK = saved
+        stream_mod._BLOCK, stream_mod._SCALAR_MAX = saved
 
 
 def _check_feed_array_equals_feed(reports, pieces, as_list):
