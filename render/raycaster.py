@@ -10,8 +10,10 @@ Direct modes (full / adaptive / foveated) generate each display pixel's ray thro
 uploaded tier map (render/raycount.py, float64, so the GPU's counts equal the analytic ones), trace passes
 run per lattice spacing (4, 2, 1) so invocations stay coherent, reconstruction passes fill untraced
 lattice points bilinearly (coarse to fine), and a resolve pass tonemaps into the output and applies the
-FOV mask; with chroma resample it reads R and B at their source points and traces the guard band's own
-R / B rays where a source point leaves the valid image (raycount.guard_map). ``conventional`` is the
+FOV mask; with chroma resample it reads R and B at their source points, and where a source point leaves
+the valid image it uses that channel's own ray, traced beforehand by a compact guard pass over the
+guard band's pixels (raycount.guard_map, k_guard.glsl). At render scale 2 all of it runs on a
+half-resolution grid and one fragment pass upscales it to the display (RenderSettings.scale). ``conventional`` is the
 SDK baseline in the same renderer (render/baseline.py).
 Ray counts come from GPU atomics (shader storage buffer, summed per workgroup), GPU time from timer queries.
 """
