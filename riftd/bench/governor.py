@@ -225,5 +225,5 @@ def _markdown(res: dict[str, Any]) -> str:
 
 
 def _choice(c: dict[str, Any]) -> str:
-    keep = ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
+    keep = ("chroma", "scale", "min_spacing", "density", "tiers", "fovea_deg")
     return ", ".join(f"{k} {c[k]}" for k in keep if c.get(k) is not None)
