@@ -145,3 +145,19 @@ def test_replay_latency_report_command(tmp_path, capsys):
     assert data["stats"]["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(30.0, abs=1.0)
     assert (tmp_path / "rep" / "latency_hist.png").exists()
     assert main(["replay", str(tmp_path / "missing.pcapng"), "--latency-report"]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.gl
+def test_bench_latency_measures_through_the_daemons_own_path(x_env):
+    """`riftd bench latency` (window mode) runs the daemon's path per delay: its row holds the
+    injected delay measured through the render process's window, with nothing dropped or lost."""
+    from riftd.bench import latency as bench
+
+    tracker, extra = bench._daemon_run(0.009, seconds=2.0)
+    row = bench._row(9.0, tracker, extra)
+    assert row["mode"] == "daemon" and row["matched"] >= 3
+    assert row["present_to_vsync_p50_ms"] == pytest.approx(9.0, abs=1.0)
+    assert row["max_abs_error_ms"] is not None and row["max_abs_error_ms"] < 1.0
+    assert row["reports_dropped"] == 0 and row["samples_lost"] == 0
+    assert row["frames_presented"] >= row["matched"] and row["fps"] > 0
