@@ -9,7 +9,8 @@ vsync. It writes the (FrameCount, FrameTimestamp, FrameID) of the latest vsync i
 FrameID settling ``id_settle_s`` after the vsync (the firmware reads the pixel during the scan).
 
 ``synthetic_run`` builds a whole run (REPORT_DTYPE rows plus frame records plus the truth) in numpy for
-the estimator tests; ``FakePanelHid`` (in ``riftd.latency_loop``) uses ``SimulatedPanel`` live.
+the estimator tests; ``FakeHeadset`` (a fake DK2 HID device) plays ``SimulatedPanel`` live, and
+``latency_loop`` runs the FrameID loop through a presenter in this process (the window-loop tests).
 """
 
 from __future__ import annotations
@@ -221,7 +222,7 @@ def _fake_hid_device_class():
 
 
 class FakeHeadset(_fake_hid_device_class()):
-    """B's ``FakeHidDevice`` (a hidapi ``device`` stand-in) that plays the panel's part in the FrameID loop.
+    """The fake DK2 ``FakeHidDevice`` (a hidapi ``device`` stand-in) that plays the panel's part in the FrameID loop.
 
     It keeps the base's feature GET/SET handling (SETs of Display 13 are stored and recorded in
     ``writes``), plugging and keep-alive, and replaces the served IN reports with live ones: one report
@@ -369,7 +370,9 @@ def latency_loop(
     """Run the FrameID loop for ``seconds``: a reader thread decodes the headset's reports with the
     daemon's SampleStream and feeds a LatencyTracker; this thread presents a frame per slot at ``fps``
     with the newest IMU sample's device time as its pose sample, and tells the headset the top-left
-    green it read back. ReadPixel is switched on for the run and restored afterwards.
+    green it read back. ReadPixel is switched on for the run and restored afterwards. Reader and
+    presenter share this process, so the presenter's GL calls can delay the reader: a harness for the
+    window tests; `riftd bench latency` measures through the daemon's own path instead.
 
     ``source``: a SensorSource on the headset (e.g. ``Dk2Link(hid_module=FakeHidModule(headset))``, opened)
     to read through instead of the raw device.
