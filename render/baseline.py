@@ -70,7 +70,6 @@ class ConventionalPipeline:
                     index_element_size=4,
                 )
             )
-        self.fbo = ctx.framebuffer(color_attachments=[rc.output_texture])
 
     def _set(self, name: str, value: object) -> None:
         u = self.warp[name]
@@ -95,12 +94,7 @@ class ConventionalPipeline:
             self.eye_buffers[e].bind_to_image(0, read=False, write=True)
             self.trace.run(-(-w // 8), -(-h // 8), 1)
         ctx.memory_barrier()
-        # Leaves this framebuffer bound: whoever draws next in a shared context binds its own (the
-        # presenter uses ctx.screen each frame); restoring a remembered one could touch a released object.
-        self.fbo.use()
-        ctx.viewport = (0, 0, rc.width, rc.height)
-        ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
-        self.fbo.clear(0.0, 0.0, 0.0, 1.0)
+        rc.bind_output().clear(0.0, 0.0, 0.0, 1.0)
         edge = rc.settings.baseline
         self._set("u_chroma_rgb", int(rc.settings.chroma != "off"))
         self._set("u_edge", int(edge != "black"))
@@ -122,4 +116,3 @@ class ConventionalPipeline:
             tex.release()
         self.trace.release()
         self.warp.release()
-        self.fbo.release()

@@ -286,7 +286,7 @@ class Raycaster:
         self.grid_hmd: Hmd = hmd  # the optics on the current grid (Hmd.at_scale(settings.scale))
         self._grid_uniforms: dict[str, Any] = {}
         self._draws: dict[tuple, tuple[moderngl.Program, moderngl.VertexArray]] = {}
-        self._upscale_fbo: moderngl.Framebuffer | None = None
+        self._output_fbo: moderngl.Framebuffer | None = None  # draws into output_texture (bind_output)
         self._counters = ctx.buffer(reserve=2 * CTR_PER_EYE * 4)
         self._query = ctx.query(time=True)
         # llvmpipe runs compute dispatches on the CPU outside its timer-query bracket (elapsed reads 0 or
@@ -679,24 +679,32 @@ class Raycaster:
             "u_scale": float(grid.scale),
             "u_grid_tex": 0,
         }
-        if fov_sdk:  # the fallback's coarser levels at the FOV edge (upscale.frag.glsl)
+        if fov_sdk:  # the fallback's coarser levels at the FOV edge (upscale.frag.glsl), and the mask
             grid.out.build_mipmaps(0, 2)
             grid.out.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
+            self._grids[1].mask.use(location=1)
+            values["u_fov_mask"] = 1
         else:
             grid.out.filter = (moderngl.LINEAR, moderngl.LINEAR)
         grid.out.use(location=0)
-        if fov_sdk:
-            self._grids[1].mask.use(location=1)
-            values["u_fov_mask"] = 1
         self.set_uniforms(prog, values)
-        if self._upscale_fbo is None:
-            self._upscale_fbo = self.ctx.framebuffer(color_attachments=[self.output_texture])
-        # Leaves this framebuffer bound, as the conventional warp does: whoever draws next binds its own.
-        self._upscale_fbo.use()
-        self.ctx.viewport = (0, 0, self.width, self.height)
-        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
+        self.bind_output()
         vao.render(moderngl.TRIANGLES, vertices=3)
         self.ctx.memory_barrier()
+
+    def bind_output(self) -> moderngl.Framebuffer:
+        """Make ``output_texture`` the draw target of the fragment passes that fill it (the render-scale
+        upscale, the conventional warp): the whole display, no depth test, culling or blending.
+
+        Leaves this framebuffer bound: whoever draws next in a shared context binds its own (the
+        presenter uses ctx.screen each frame); restoring a remembered one could touch a released object.
+        """
+        if self._output_fbo is None:
+            self._output_fbo = self.ctx.framebuffer(color_attachments=[self.output_texture])
+        self._output_fbo.use()
+        self.ctx.viewport = (0, 0, self.width, self.height)
+        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.CULL_FACE | moderngl.BLEND)
+        return self._output_fbo
 
     def _trace_grid(
         self, head: np.ndarray, eyes: np.ndarray, gaze: Any, aov: str | None, target: moderngl.Texture
@@ -936,8 +944,8 @@ class Raycaster:
             vao.release()
             prog.release()
         self._draws.clear()
-        if self._upscale_fbo is not None:
-            self._upscale_fbo.release()
+        if self._output_fbo is not None:
+            self._output_fbo.release()
         for _, buf in self._scene_buffers.values():
             buf.release()
         self.output_texture.release()
