@@ -37,7 +37,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from riftd.render.raycaster import DENSITY_RANGE
+from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES
 
 log = logging.getLogger("riftd.governor")
 
@@ -109,8 +109,8 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
     if not (math.isfinite(density) and density > 0):
         raise ValueError(f"governor: density must be a positive number, got {density!r}")
     scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
-    if floor.scale not in (1, 2):
-        raise ValueError(f"governor: floor scale must be 1 or 2, got {floor.scale!r}")
+    if floor.scale not in RENDER_SCALES:
+        raise ValueError(f"governor: floor scale must be one of {RENDER_SCALES}, got {floor.scale!r}")
     if mode in DIRECT_MODES:
         # the configured density of a direct mode is one ray per pixel: the lattice is what can drop
         densities = [1.0 / (s * s) for s in DIRECT_SPACINGS if 1.0 / (s * s) >= floor.density - 1e-12]
@@ -139,13 +139,13 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
     rungs += [Rung(last_scale, d, chromas[0], cost(last_scale, d, chromas[0])) for d in densities[1:]]
     rungs += [Rung(last_scale, densities[-1], c, cost(last_scale, densities[-1], c)) for c in chromas[1:]]
     if mode in DIRECT_MODES and floor.scale > 1:
-        # the half-resolution grid at the density reached so far, then its own coarser lattices (a grid
-        # ray stands for scale^2 display pixels, so its lattice spacing is density-matched)
+        # the half-resolution grid's lattices, from the density reached so far down to the floor (a grid
+        # ray at spacing k stands for (k scale)^2 display pixels)
         c = chromas[-1]
         grid = floor.scale
-        for d in (densities[-1], *(densities[-1] / (k * k) for k in (2, 4))):
-            spacing = math.sqrt(1.0 / (d * grid * grid))
-            if d >= floor.density - 1e-12 and any(abs(spacing - k) < 1e-9 for k in DIRECT_SPACINGS):
+        for k in DIRECT_SPACINGS:
+            d = 1.0 / (k * grid) ** 2
+            if floor.density - 1e-12 <= d <= densities[-1] + 1e-12:
                 rungs.append(Rung(last_scale, d, c, cost(last_scale, d, c, grid), scale=grid))
     # a rung the estimate finds dearer than the one before is left out (at a sparse lattice,
     # resample's resolve pass costs more than rgb's extra rays)
@@ -264,13 +264,16 @@ class Governor:
             new = min(new, len(self.ladder) - 1)
         elif self.level > 0 and smoothed <= self.up_margin * self.budget_ms:
             up = self.level - 1
-            wait = self.retry_frames * self._backoff.get(up, 1)
-            recent_over = self._frame - self._over_at.get(up, -(10**9)) <= wait
-            confident = self._estimate(up, smoothed) <= self.up_margin * self.budget_ms
-            probe_due = self._frame - self._last_probe >= wait
-            if not recent_over and (confident or probe_due):
+            confident = self._fits(up, smoothed)
+            probe_due = self._frame - self._last_probe >= self._wait(up)
+            if not self._recently_over(up) and (confident or probe_due):
                 new = up
-                while confident and new > 0 and self._may_climb_to(new - 1, smoothed):
+                while (
+                    confident
+                    and new > 0
+                    and not self._recently_over(new - 1)
+                    and self._fits(new - 1, smoothed)
+                ):
                     new -= 1
                 self._probing = new
                 if not confident:
@@ -290,11 +293,16 @@ class Governor:
             self._floor_logged = False
         return self.rung
 
-    def _may_climb_to(self, level: int, smoothed: float) -> bool:
-        """A confident climb may go on to ``level``: estimated within the margin, not recently over."""
-        wait = self.retry_frames * self._backoff.get(level, 1)
-        recent_over = self._frame - self._over_at.get(level, -(10**9)) <= wait
-        return not recent_over and self._estimate(level, smoothed) <= self.up_margin * self.budget_ms
+    def _wait(self, level: int) -> int:
+        """Frames before ``level`` may be tried again: retry_frames, doubled per failed try."""
+        return self.retry_frames * self._backoff.get(level, 1)
+
+    def _recently_over(self, level: int) -> bool:
+        return self._frame - self._over_at.get(level, -(10**9)) <= self._wait(level)
+
+    def _fits(self, level: int, smoothed: float) -> bool:
+        """``level`` is estimated within the up margin, from the frame time measured on this rung."""
+        return self._estimate(level, smoothed) <= self.up_margin * self.budget_ms
 
     def ms_per_cost(self) -> float | None:
         """The newest measured frame time per unit of ``rel_cost``, on whichever rung it was judged
