@@ -111,8 +111,6 @@ def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
     )
     assert stage.tracker is not None  # a live latency tester and a window: measured
     pipeline.start()
-    load0: float | None = None
-    cpu0 = os.times()
     try:
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while time.monotonic() < deadline and not pipeline.finished and not stage.tracker.matches().size:
@@ -137,7 +135,7 @@ def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
         "fps": stats["fps"],
         "reports_dropped": headset.dropped - dropped0,
         "late_deliveries": headset.late_deliveries,
-        "load_average_1m": [load0 if load0 is not None else os.getloadavg()[0], os.getloadavg()[0]],
+        "load_average_1m": [load0, os.getloadavg()[0]],
         "daemon_process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
         "governor": (stats.get("governor") or {}).get("choice"),
     }
