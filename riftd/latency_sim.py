@@ -231,7 +231,7 @@ class FakeHeadset(_fake_hid_device_class()):
     what it delivered with ``delivered(green, t_present_host)``: ``green`` is read back from the presented
     framebuffer's top-left pixel (not riftd's own counter), so the loop checks the pixel that really went
     out. FrameID reads 0 while ReadPixel is off in the Display report, as on the headset. Like hidraw, at
-    most 64 reports wait; older ones are dropped (``dropped``). Works with ``FakeHidModule`` and Dk2Link.
+    most 64 reports wait; older ones are dropped (``dropped``, counted from the first read on). Works with ``FakeHidModule`` and Dk2Link.
     """
 
     QUEUE = 64
@@ -291,7 +291,8 @@ class FakeHeadset(_fake_hid_device_class()):
         out = []
         if last - self._next_ms >= self.QUEUE:  # the reader fell behind: hidraw keeps the newest 64
             skip = last - self._next_ms - self.QUEUE + 1
-            self.dropped += skip
+            if self._last_read_ms >= 0:  # before the first read nobody was reading: nothing was lost
+                self.dropped += skip
             self._sample_count += skip
             self._next_ms += skip
         while self._next_ms <= last:

@@ -116,24 +116,29 @@ def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
         while time.monotonic() < deadline and not pipeline.finished and not stage.tracker.matches().size:
             time.sleep(0.2)
         load0, cpu0 = os.getloadavg()[0], os.times()
-        dropped0 = headset.dropped
+        dropped0, lost0 = headset.dropped, pipeline.status()["dropped_samples"]
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end and not pipeline.finished:
             time.sleep(0.2)
         stats = pipeline.stats()
-        status = pipeline.status()
+        lost1, dropped1 = pipeline.status()["dropped_samples"], headset.dropped
     finally:
         pipeline.stop()
         pipeline.join(30)
     cpu1 = os.times()
+    whole = pipeline.status()["dropped_samples"]  # every report the fake dropped, seen as a gap or not
     if pipeline.error:
         raise SystemExit(f"riftd bench latency: the daemon failed: {pipeline.error}")
     return stage.tracker, {
         "mode": "daemon",
         "frames_presented": (stats.get("display") or {}).get("presented"),
-        "samples_lost": status["dropped_samples"],
+        # Over the measured window (start-up, renderer loading included, is not the steady state):
+        "samples_lost": lost1 - lost0,
         "fps": stats["fps"],
-        "reports_dropped": headset.dropped - dropped0,
+        "reports_dropped": dropped1 - dropped0,
+        # Over the whole run: what the headset dropped against what the daemon counted as lost.
+        "run_reports_dropped": headset.dropped,
+        "run_samples_lost": whole,
         "late_deliveries": headset.late_deliveries,
         "load_average_1m": [load0, os.getloadavg()[0]],
         "daemon_process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),

@@ -125,6 +125,13 @@ class ClockEstimator:
     def ready(self) -> bool:
         return bool(self._bins)
 
+    def span(self) -> tuple[float, float] | None:
+        """Device times (oldest, newest) of the minima the fit stands on; None before the first pair."""
+        if not self._bins:
+            return None
+        times = [t for t, _ in self._bins.values()]
+        return min(times), max(times)
+
     def _solve(self) -> tuple[float, float, float] | None:
         if not self._dirty:
             return self._fit

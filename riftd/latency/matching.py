@@ -25,8 +25,24 @@ MATCH_DTYPE = np.dtype(
         ("present_to_vsync_s", "f8"),  # mapped: the display's own queue + scan-out delay
         ("pose_to_midscan_s", "f8"),  # mapped: what the pose prediction must look ahead past the pose read
         ("vsyncs_shown", "i4"),  # how many vsyncs the frame stayed on the panel (> 1: riftd missed one)
+        # Host times behind the mapped stages, kept so that a later, better clock fit can map them again.
+        ("t_pose_host_s", "f8"),
+        ("t_present_host_s", "f8"),
+        ("clock_epoch", "i4"),  # which clock fit measured it (a reconnect starts a new one)
     ]
 )
+
+MAPPED_STAGES = ("imu_to_pose_s", "present_to_vsync_s", "pose_to_midscan_s")
+
+
+def map_stages(rows: np.ndarray, clock: ClockEstimator, mid_scan_s: float) -> None:
+    """Fill the stages that need the host clock mapped to the device clock, in place (0-d or 1-d rows)."""
+    to_dev = clock.to_device
+    t_pose = np.asarray(to_dev(rows["t_pose_host_s"]), dtype=float)  # NaN in, NaN out
+    t_present = np.asarray(to_dev(rows["t_present_host_s"]), dtype=float)
+    rows["imu_to_pose_s"] = t_pose - (rows["t_vsync_device_s"] - rows["imu_to_vsync_s"])
+    rows["present_to_vsync_s"] = rows["t_vsync_device_s"] - t_present
+    rows["pose_to_midscan_s"] = rows["t_vsync_device_s"] + mid_scan_s - t_pose
 
 
 @dataclass
@@ -61,7 +77,9 @@ class FrameMatcher:
         slack_s: float = 2e-3,
         max_pending_frames: int = 2048,
         max_pending_vsyncs: int = 1024,
+        clock_epoch: int = 0,
     ):
+        self.clock_epoch = int(clock_epoch)
         self.timing = timing or ScanTiming()
         self.clock = clock or ClockEstimator()
         self.max_age_s = float(max_age_s)
@@ -127,8 +145,7 @@ class FrameMatcher:
                 self._frames.popleft()
                 self.counters.frames_not_shown += 1
             self._frames.popleft()
-            row = np.zeros((), MATCH_DTYPE)
-            row[()] = self._measure(cand, count, t_v)
+            row = self._measure(cand, count, t_v)
             self._last_match_row = row
             if gap:
                 # The reader lost every report of the vsync(s) before this one: the frame may have started
@@ -164,21 +181,38 @@ class FrameMatcher:
             self._frames.popleft()
             self.counters.frames_dropped_unmatched += 1
 
-    def _measure(self, f: PresentedFrame, count: int, t_v: float) -> tuple:
-        to_dev = self.clock.to_device
+    def _measure(self, f: PresentedFrame, count: int, t_v: float) -> np.ndarray:
+        row = np.zeros((), MATCH_DTYPE)
         imu_to_vsync = t_v - f.t_imu_device_s
-        t_pose = to_dev(f.t_pose_host_s) if math.isfinite(f.t_pose_host_s) else math.nan
-        t_present = to_dev(f.t_present_host_s) if math.isfinite(f.t_present_host_s) else math.nan
-        return (
-            f.index,
-            count,
-            t_v,
-            imu_to_vsync,
-            imu_to_vsync + self.timing.mid_scan_s,
-            t_pose - f.t_imu_device_s,
-            f.t_dispatch_host_s - f.t_pose_host_s,
-            f.t_present_host_s - f.t_dispatch_host_s,
-            t_v - t_present,
-            t_v + self.timing.mid_scan_s - t_pose,
-            1,
-        )
+        row["index"] = f.index
+        row["frame_count"] = count
+        row["t_vsync_device_s"] = t_v
+        row["imu_to_vsync_s"] = imu_to_vsync
+        row["imu_to_midscan_s"] = imu_to_vsync + self.timing.mid_scan_s
+        row["pose_to_dispatch_s"] = f.t_dispatch_host_s - f.t_pose_host_s
+        row["dispatch_to_present_s"] = f.t_present_host_s - f.t_dispatch_host_s
+        row["vsyncs_shown"] = 1
+        row["t_pose_host_s"] = f.t_pose_host_s if math.isfinite(f.t_pose_host_s) else math.nan
+        row["t_present_host_s"] = f.t_present_host_s if math.isfinite(f.t_present_host_s) else math.nan
+        row["clock_epoch"] = self.clock_epoch
+        map_stages(row, self.clock, self.timing.mid_scan_s)
+        return row
+
+    def remapped(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` with their mapped stages measured again by today's clock fit, where it covers them.
+
+        A frame matched in the first second was mapped by a fit from a few minima, late by the queueing
+        of whatever reports arrived then (a loaded machine delays all of them); the fit now knows better.
+        Rows outside the fit's window (the clock may have drifted since) or from before a reconnect keep
+        the figures they were measured with.
+        """
+        span = self.clock.span()
+        if span is None or rows.size == 0:
+            return rows
+        out = rows.copy()
+        mine = (out["clock_epoch"] == self.clock_epoch) & (out["t_vsync_device_s"] >= span[0])
+        if np.any(mine):
+            sub = out[mine]
+            map_stages(sub, self.clock, self.timing.mid_scan_s)
+            out[mine] = sub
+        return out

@@ -89,9 +89,9 @@ class LatencyTracker:
             old = self._matcher.counters
             self.clock = ClockEstimator(self.clock.window_s, self.clock.bin_s)
             self._vsync = VsyncExtractor()
-            self._matcher = FrameMatcher(self.timing, self.clock)
-            self._matcher.counters = old
             self.resets += 1
+            self._matcher = FrameMatcher(self.timing, self.clock, clock_epoch=self.resets)
+            self._matcher.counters = old
 
     def finish(self) -> None:
         """End of stream: match the last vsync too."""
@@ -125,8 +125,9 @@ class LatencyTracker:
             return row_ms(r)
 
     def matches(self) -> np.ndarray:
+        """Every kept match, its mapped stages measured by the newest clock fit that covers it."""
         with self._lock:
-            return np.array(list(self._matches), dtype=MATCH_DTYPE)
+            return self._matcher.remapped(np.array(list(self._matches), dtype=MATCH_DTYPE))
 
     def stats(self) -> dict[str, Any]:
         m = self.matches()
