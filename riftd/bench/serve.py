@@ -8,7 +8,7 @@ how much of the machine the load itself took.
 
 Reported: the client-side ``pose`` round trip (p50/p99/max) next to the server-side handling time
 (parse, answer, hand to the socket; measured inside the server), the tracker lag (age of the newest
-fused sample on the source clock, sampled at ``LAG_HZ`` in the daemon), samples lost in the pipeline,
+fused sample on the source clock, sampled at ``LAG_HZ`` on the server's event loop), samples lost in the pipeline,
 each subscriber's delivered rate against what it asked for (its shortfall: the pose topic sends only
 new poses, so the most it can get is the pose publication rate), frames rendered meanwhile, and the
 daemon's memory. ``--json`` prints one JSON object; results.json and report.md go to ``--out``.
@@ -57,11 +57,15 @@ def add_parser(bsub: Any) -> None:
 # ----------------------------------------------------------------------------- the load process
 
 
-async def _pose_client(path: str, deadline: float, hz: float, hist: Histogram, out: dict[str, Any]) -> None:
+async def _pose_client(
+    path: str, deadline: float, hz: float, phase: float, hist: Histogram, out: dict[str, Any]
+) -> None:
+    """``phase`` (0..1 of a period) offsets a paced client's calls: independent programs polling at the
+    same rate are not in step, and clients in lock-step would measure a burst of all of them at once."""
     reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
     i = 0
     period = 1.0 / hz if hz > 0 else 0.0
-    next_t = time.perf_counter()
+    next_t = time.perf_counter() + phase * period - period
     try:
         while time.perf_counter() < deadline:
             if period:
@@ -131,7 +135,7 @@ def _load_process(
         pose_out: dict[str, Any] = {"errors": [], "max": 0.0}
         subs: list[dict[str, Any]] = [{"rate_hz": rate} for _ in range(subscribers)]
         await asyncio.gather(
-            *(_pose_client(path, deadline, pose_hz, hist, pose_out) for _ in range(clients)),
+            *(_pose_client(path, deadline, pose_hz, k / clients, hist, pose_out) for k in range(clients)),
             *(_subscriber(path, rate, deadline, s) for s in subs),
         )
         return {
@@ -163,27 +167,29 @@ def _rss_kib() -> dict[str, int]:
 
 class _LagSampler:
     """Tracker lag: the source clock minus the arrival time of the newest sample the tracker has fused,
-    sampled at LAG_HZ on its own thread."""
+    sampled at LAG_HZ by a timer on the server's own event loop: the age a pose request would see, and
+    no extra thread contending for the daemon's interpreter (a sampling thread's 500 wake-ups a second
+    would add to the very waits it measures)."""
 
-    def __init__(self, pipeline: Any):
+    def __init__(self, pipeline: Any, loop: asyncio.AbstractEventLoop):
         self.pipeline = pipeline
+        self.loop = loop
         self.hist = Histogram()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="bench-lag", daemon=True)
+        self._stopped = threading.Event()
 
     def start(self) -> None:
-        self._thread.start()
+        self.loop.call_soon_threadsafe(self._tick)
 
-    def _run(self) -> None:
-        clock, acc = self.pipeline.source.clock, self.pipeline.accounting
-        while not self._stop.wait(1.0 / LAG_HZ):
-            last = acc.t_host_last
-            if last is not None:
-                self.hist.append(max(0.0, clock() - last))
+    def _tick(self) -> None:
+        if self._stopped.is_set():
+            return
+        last = self.pipeline.accounting.t_host_last
+        if last is not None:
+            self.hist.append(max(0.0, self.pipeline.source.clock() - last))
+        self.loop.call_later(1.0 / LAG_HZ, self._tick)
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
+        self._stopped.set()  # the next tick ends the chain (the loop may already have stopped)
 
 
 def run(args: Any) -> int:
@@ -215,7 +221,7 @@ def run(args: Any) -> int:
     )
     pipeline.start()
     server.start()
-    lag = _LagSampler(pipeline)
+    lag = _LagSampler(pipeline, server.loop)
     try:
         t_warm = time.monotonic()
         while render and pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile
