@@ -86,6 +86,12 @@ class LatencyTracker:
         """After a reconnect: the device clock and FrameCount may restart, so the clock fit, the vsync
         continuity and the pending matches start afresh; the figures gathered so far are kept."""
         with self._lock:
+            # The rows of the ending stream keep the mapping of its last, best clock fit.
+            if self._matches:
+                rows = list(self._matches)
+                settled = self._matcher.remapped(np.array(rows, dtype=MATCH_DTYPE))
+                for row, best in zip(rows, settled, strict=True):
+                    row[()] = best
             old = self._matcher.counters
             self.clock = ClockEstimator(self.clock.window_s, self.clock.bin_s)
             self._vsync = VsyncExtractor()

@@ -350,3 +350,31 @@ def test_clock_estimator_restarts_after_a_device_clock_jump_but_not_for_a_stall(
     est.update(t_dev[:3000], t_host[7000:10000])
     assert est.jumps == 1
     assert abs(est.to_host(t_dev[2900]) - t_host[7000 + 2900]) < 1e-3
+
+
+def test_matches_are_mapped_again_by_the_settled_clock_fit():
+    """The first 1.5 s of reports all waited 2 ms (a loaded reader): frames matched then were mapped by
+    a fit 2 ms late. matches() measures them again by the fit the later, prompt reports gave; the
+    live per-frame figure (latency_of) keeps what was known when the frame was matched; a reconnect
+    keeps the old stream's best mapping, and the new stream's fit does not touch those frames."""
+    delay = 0.013
+    run = synthetic_run(delay, seconds=6.0, seed=3)
+    reports = run.reports.copy()
+    early = reports["t_host_s"] < reports["t_host_s"][0] + 1.5
+    reports["t_host_s"][early] += 2e-3
+    tracker = analyze(reports, run.frames)
+    m = tracker.matches()
+    first = m[m["t_vsync_device_s"] < m["t_vsync_device_s"][0] + 0.8]
+    assert len(first) > 20
+    err = first["present_to_vsync_s"] - delay
+    assert np.all(np.abs(err) < 1e-3), (err.min(), err.max())
+    live = tracker.latency_of(int(first["index"][0]))
+    assert live is not None and live["present_to_vsync_ms"] > (delay + 1.5e-3) * 1e3
+    # The stages that need no mapping are the same either way.
+    raw = np.array(list(tracker._matches), dtype=m.dtype)
+    np.testing.assert_array_equal(raw["imu_to_vsync_s"], m["imu_to_vsync_s"])
+    # After a reconnect the old rows keep the settled figures whatever the new fit says.
+    before = tracker.matches()["present_to_vsync_s"].copy()
+    tracker.reset_stream()
+    tracker.clock.update(np.array([100.0, 103.0]), np.array([50.0, 53.0]))
+    np.testing.assert_array_equal(tracker.matches()["present_to_vsync_s"], before)
