@@ -90,8 +90,16 @@ def _row(delay_ms: float, tracker, extra: dict) -> dict:
 STARTUP_TIMEOUT_S = 180.0
 
 
-def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
-    """One injected delay through the daemon's own path; (its latency tracker, extra row fields)."""
+#: how long a run may go on past ``seconds`` to reach ``min_matched`` frames (a starved renderer)
+MIN_MATCHED_WAIT_S = 60.0
+
+
+def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[Any, dict[str, Any]]:
+    """One injected delay through the daemon's own path; (its latency tracker, extra row fields).
+
+    The window is ``seconds`` long, or longer, up to MIN_MATCHED_WAIT_S more, until ``min_matched``
+    frames were matched in it: the render process yields the CPU to everything else, so on a busy
+    machine it may present only a few frames a second."""
     import time
 
     from riftd.config import Config
@@ -118,7 +126,14 @@ def _daemon_run(delay_s: float, seconds: float) -> tuple[Any, dict[str, Any]]:
         load0, cpu0 = os.getloadavg()[0], os.times()
         dropped0, lost0 = headset.dropped, pipeline.status()["dropped_samples"]
         t_end = time.monotonic() + seconds
-        while time.monotonic() < t_end and not pipeline.finished:
+        matched0 = stage.tracker.matches().size
+        while not pipeline.finished and (
+            time.monotonic() < t_end
+            or (
+                stage.tracker.matches().size - matched0 < min_matched
+                and time.monotonic() < t_end + MIN_MATCHED_WAIT_S
+            )
+        ):
             time.sleep(0.2)
         stats = pipeline.stats()
         lost1, dropped1 = pipeline.status()["dropped_samples"], headset.dropped

@@ -155,7 +155,7 @@ def test_bench_latency_measures_through_the_daemons_own_path(x_env):
     (a loaded machine can keep the reader off the CPU for longer than hidraw's 64 reports) is counted."""
     from riftd.bench import latency as bench
 
-    tracker, extra = bench._daemon_run(0.009, seconds=2.0)
+    tracker, extra = bench._daemon_run(0.009, seconds=2.0, min_matched=3)
     row = bench._row(9.0, tracker, extra)
     assert row["mode"] == "daemon" and row["matched"] >= 3
     assert row["present_to_vsync_p50_ms"] == pytest.approx(9.0, abs=1.0)
