@@ -55,7 +55,9 @@ class LineLink:
                 port.write(data)
                 port.flush()
         except (serial.SerialException, OSError) as exc:
-            raise RigLinkError(f"rig port {self.url}: write failed: {exc}") from None
+            # A pulled cable shows first as a failed write or a failed read, whichever comes first:
+            # both say the link is lost.
+            raise RigLinkError(f"rig link {self.url} lost on write: {exc}") from None
 
     def _read_loop(self) -> None:
         buf = bytearray()

@@ -150,3 +150,26 @@ def test_servo_rig_runs_the_loop(hil, tmp_path):
         rep["rig"]["dialect"] == "servo" and rep["rig"]["status_reports"] > 20 and rep["rig"]["errors"] == 0
     )
     assert any(line.startswith("POS?") for line in sim.lines)
+
+
+def test_a_pulled_cable_reads_as_lost_on_write_as_on_read():
+    """Whichever end notices first, a write or the reader thread, the reason says the link is lost
+    (the run's last line is matched on it)."""
+    import pty
+
+    from riftd.drivers.rig import RigLinkError
+    from riftd.drivers.rig.link import LineLink
+
+    master, slave = pty.openpty()
+    failures: list[str] = []
+    link = LineLink(os.ttyname(slave), on_line=lambda _line: None, on_failure=failures.append)
+    link.open()
+    try:
+        os.close(master)  # the cable
+        with pytest.raises(RigLinkError, match="lost"):
+            for _ in range(100):  # the pty may take a write or two before it reports the hang-up
+                link.write(b"?")
+    finally:
+        link.close()
+        os.close(slave)
+    assert all("lost" in f for f in failures)
