@@ -14,13 +14,11 @@ import pytest
 from riftd.drivers.usbmon import CaptureError, CaptureWriter, read_capture
 from riftd.drivers.usbmon import header as h
 
-T0 = 1_767_225_600_000_000_000
+from .helpers import T0, write_mouse_poll
+from .helpers import report as _report
+
 WHOLE = 1 << 30  # one window: the file parsed as one buffer
 DK2_SETUP_GET = h.setup_packet(h.REQTYPE_CLASS_IFACE_IN, h.HID_GET_REPORT, 0x0302, 0, 7)
-
-
-def _report(i: int) -> bytes:
-    return bytes([11]) + np.random.default_rng(i).integers(0, 256, 63, dtype=np.uint8).tobytes()
 
 
 def _busy_bus(path, container: str = "pcapng") -> None:
@@ -44,18 +42,7 @@ def _busy_bus(path, container: str = "pcapng") -> None:
                     t + 7, urb_type=h.URB_COMPLETE, xfer=h.XFER_BULK, ep=0x82, data=bytes(n), bus=2, devnum=3
                 )
             if i % 5 == 0:
-                uid = w.write_urb(
-                    t - 400, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=8, devnum=5
-                )
-                w.write_urb(
-                    t,
-                    urb_type=h.URB_COMPLETE,
-                    xfer=h.XFER_INTERRUPT,
-                    ep=0x81,
-                    data=bytes(8),
-                    devnum=5,
-                    urb_id=uid,
-                )
+                write_mouse_poll(w, t, lead_ns=400)
             if i == 150:
                 w.write_urb(t + 9, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, status=-2)
                 w.write_urb(t + 9, urb_type=h.URB_COMPLETE, xfer=h.XFER_CONTROL, ep=0x80, urb_id=12345)

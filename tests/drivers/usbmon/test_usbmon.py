@@ -11,14 +11,11 @@ import pytest
 from riftd.drivers.usbmon import CaptureError, CaptureWriter, read_capture
 from riftd.drivers.usbmon import header as h
 
-T0 = 1_767_225_600_000_000_000
+from .helpers import T0, write_mouse_poll
+from .helpers import report as _report
+
 CONFIG = bytes([2, 0, 0, 0x2C, 0, 0xE8, 3])
 KEEPALIVE = bytes([17, 0, 0, 11, 0x10, 0x27])
-
-
-def _report(i: int) -> bytes:
-    rng = np.random.default_rng(i)
-    return bytes([11]) + rng.integers(0, 256, 63, dtype=np.uint8).tobytes()
 
 
 def _write(path, n=50, **kw) -> list[tuple[int, bytes]]:
@@ -156,18 +153,7 @@ def _dumpcap_like(path, *, descriptor: bool):
             )
             w.write_in(t_ns=t, data=_report(i))
             dk2.append(_report(i))
-            uid = w.write_urb(
-                t - 500, urb_type=h.URB_SUBMIT, xfer=h.XFER_INTERRUPT, ep=0x81, length=8, devnum=5
-            )
-            w.write_urb(
-                t,
-                urb_type=h.URB_COMPLETE,
-                xfer=h.XFER_INTERRUPT,
-                ep=0x81,
-                data=bytes(8),
-                devnum=5,
-                urb_id=uid,
-            )
+            write_mouse_poll(w, t, lead_ns=500)
             w.write_urb(
                 t + 10,
                 urb_type=h.URB_COMPLETE,
