@@ -315,6 +315,14 @@ class _Walker:
         self.errors.append((off, msg))
         self.stopped = True
 
+    def _short(self, at: int, need: int, left: int, eof: bool, message: str | None = None) -> None:
+        """Only ``left`` of the ``need`` bytes the block at ``at`` takes are in the window: the next
+        window brings more, or at the end of the stream it is truncated (``message``, or the
+        container's own wording of a truncated block)."""
+        self.need = need
+        if eof:
+            self._error(at, message if message is not None else self._truncated(at, left))
+
     def oversized(self, off: int, left: int) -> None:
         """The block at ``off`` declares more than ``max_block`` bytes; ``left`` is what the stream
         still held from ``off``: fewer is a truncation, as for any block; more, corruption."""
@@ -348,9 +356,9 @@ class _PcapWalker(_Walker):
         off, end = 0, len(buf)
         if not self.started:
             if end < 24:
-                if eof:
-                    self._error(base + end, f"pcap file header truncated at byte offset {base + end}")
-                self.need = 24
+                self._short(
+                    base + end, 24, end, eof, f"pcap file header truncated at byte offset {base + end}"
+                )
                 return 0
             linktype = struct.unpack_from(self.e + "I", buf, 20)[0] & 0x0FFFFFFF
             self.interfaces.append(Interface(linktype & 0xFFFF, self.e, self.unit_ns, 1))
@@ -359,11 +367,13 @@ class _PcapWalker(_Walker):
         while off < end:
             at = base + off
             if end - off < 16:
-                if eof:
-                    self._error(
-                        at, f"pcap record header truncated at byte offset {at} ({end - off} of 16 bytes)"
-                    )
-                self.need = 16
+                self._short(
+                    at,
+                    16,
+                    end - off,
+                    eof,
+                    f"pcap record header truncated at byte offset {at} ({end - off} of 16 bytes)",
+                )
                 return off
             sec, frac, incl, _orig = self.rec.unpack_from(buf, off)
             if incl > MAX_PCAP_CAPLEN:
@@ -372,9 +382,7 @@ class _PcapWalker(_Walker):
                 )
                 return off
             if off + 16 + incl > end:
-                self.need = 16 + incl
-                if eof:
-                    self._error(at, self._truncated(at, end - off))
+                self._short(at, 16 + incl, end - off, eof)
                 return off
             cols.add(off + 16, incl, 0, sec * 1_000_000_000 + frac * frac_scale, at)
             off += 16 + incl
@@ -402,19 +410,21 @@ class _PcapngWalker(_Walker):
         while off < end:
             at = base + off
             if end - off < 12:
-                if eof:
-                    self._error(
-                        at, f"pcapng block truncated at byte offset {at} ({end - off} bytes left, 12 needed)"
-                    )
-                self.need = 12
+                self._short(
+                    at,
+                    12,
+                    end - off,
+                    eof,
+                    f"pcapng block truncated at byte offset {at} ({end - off} bytes left, 12 needed)",
+                )
                 return off
             btype = struct.unpack_from("<I", buf, off)[0]
             e = self.e
             if btype == PCAPNG_SHB:
                 if end - off < 28:
-                    if eof:
-                        self._error(at, f"pcapng section header truncated at byte offset {at}")
-                    self.need = 28
+                    self._short(
+                        at, 28, end - off, eof, f"pcapng section header truncated at byte offset {at}"
+                    )
                     return off
                 bom = buf[off + 8 : off + 12]
                 if bom == b"\x4d\x3c\x2b\x1a":
@@ -432,9 +442,8 @@ class _PcapngWalker(_Walker):
                 self._error(at, f"corrupt pcapng block at byte offset {at}: length {blen} (type {btype:#x})")
                 return off
             if off + blen > end:
-                self.need, self.block_type = blen, btype
-                if eof:
-                    self._error(at, self._truncated(at, end - off))
+                self.block_type = btype  # named by the truncation message
+                self._short(at, blen, end - off, eof)
                 return off
             if btype == PCAPNG_SHB:  # the block is whole: its section begins
                 self.e, self.section = e, []
