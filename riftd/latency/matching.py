@@ -32,8 +32,6 @@ MATCH_DTYPE = np.dtype(
     ]
 )
 
-MAPPED_STAGES = ("imu_to_pose_s", "present_to_vsync_s", "pose_to_midscan_s")
-
 
 def map_stages(rows: np.ndarray, clock: ClockEstimator, mid_scan_s: float) -> None:
     """Fill the stages that need the host clock mapped to the device clock, in place (0-d or 1-d rows)."""
@@ -199,7 +197,7 @@ class FrameMatcher:
         return row
 
     def remapped(self, rows: np.ndarray) -> np.ndarray:
-        """``rows`` with their mapped stages measured again by today's clock fit, where it covers them.
+        """``rows`` with their mapped stages measured again by the current clock fit, where it covers them.
 
         A frame matched in the first second was mapped by a fit from a few minima, late by the queueing
         of whatever reports arrived then (a loaded machine delays all of them); the fit now knows better.
