@@ -14,6 +14,9 @@ import numpy as np
 
 from riftd.drivers.base import SampleBatch
 
+#: Arrays up to this long are checked in plain Python (numpy's per-call cost dominates below it).
+_SCALAR_MAX = 16
+
 
 class CounterGaps:
     """Discontinuities of the unwrapped sample counter over a sequence of arrays."""
@@ -25,6 +28,15 @@ class CounterGaps:
 
     def check(self, counts: np.ndarray) -> None:
         if not len(counts):
+            return
+        if len(counts) <= _SCALAR_MAX:  # a real-time read: a report or two, cheaper in plain ints
+            prev = self.last
+            for c in counts.tolist():
+                if prev is not None and c - prev != 1:
+                    self.gaps += 1
+                    self.missing += max(0, c - prev - 1)
+                prev = c
+            self.last = prev
             return
         c = counts.astype(np.int64)
         if self.last is not None:

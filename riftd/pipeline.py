@@ -364,11 +364,19 @@ class Pipeline:
                 if self._slots.rebase_on_jump(float(t_host[i]), self._next_slot, fps):
                     self._host_clock_jump(float(t_host[i]))
                 slot_t = self._slots.time(self._next_slot, fps)
-                j = i + int(np.searchsorted(t_host[i:], slot_t, side="right"))
+                if t_host[n - 1] <= slot_t:  # the usual case: the rest arrived before the slot
+                    j = n
+                else:
+                    j = i + int(np.searchsorted(t_host[i:], slot_t, side="right"))
                 if j > i:
-                    lo, hi = t_host[i], t_host[j - 1]
-                    reports = batch.reports[(r_host >= lo) & (r_host <= hi)] if len(r_host) else batch.reports
-                    sub = SampleBatch(batch.samples[i:j], reports)
+                    if i == 0 and j == n:
+                        sub = batch
+                    else:
+                        lo, hi = t_host[i], t_host[j - 1]
+                        reports = (
+                            batch.reports[(r_host >= lo) & (r_host <= hi)] if len(r_host) else batch.reports
+                        )
+                        sub = SampleBatch(batch.samples[i:j], reports)
                     yield sub
                     self._fed(sub, tracker)
                     i = j

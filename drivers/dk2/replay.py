@@ -32,7 +32,7 @@ from riftd.drivers.base import (
 )
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.features import device_info_from_features
-from riftd.drivers.dk2.stream import SampleStream
+from riftd.drivers.dk2.stream import SCALAR_MAX, SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, max_capture_bytes, read_capture
 
@@ -187,10 +187,10 @@ class ReplaySource(StreamSourceState, SensorSource):
         cap = self.capture
         assert cap is not None  # read() checked that the capture is open
         t = self._t_host[i:j] + self._offset_s
-        if np.all(cap.in_len[i:j] == 64):
-            buf = cap.in_data(i, j)
+        if j - i <= SCALAR_MAX or not np.all(cap.in_len[i:j] == 64):
+            buf: np.ndarray | list[bytes] = cap.in_payloads(i, j)  # a real-time read: a report or two
         else:
-            buf = cap.in_payloads(i, j)
+            buf = cap.in_data(i, j)
         with self._lock:
             return self._stream.feed_array(buf, t)
 

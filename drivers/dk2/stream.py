@@ -62,7 +62,10 @@ RESYNC_AFTER_OUT_OF_ORDER = 8  # this many out-of-order reports in a row mean th
 FORMAT_SWITCH_AFTER = 8  # this many other-format reports in a row mean the device really switched format
 _MAX_HOST_GAP_S = 3600.0  # cap on the host time a resync may add (host clocks can be garbage)
 _BLOCK = 4096  # feed_array works in blocks this size: the intermediates stay in cache
-_SCALAR_MAX = 8  # feed_array decodes this many reports or fewer one by one (same output, see feed_array)
+#: feed_array decodes this many reports or fewer one by one (same output, see feed_array): a live or
+#: real-time replay read holds one report per millisecond, and the vectorised decoder's fixed cost, ~60
+#: numpy calls, is ten times the scalar decoder's per report.
+SCALAR_MAX = 8
 _RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
 _IN_IDS = (TrackerReport.REPORT_ID, Dk1Report.REPORT_ID)
 
@@ -465,16 +468,15 @@ class SampleStream:
 
         Same output and stats as calling ``feed`` on each report in order.
         """
-        arr, lengths = as_report_array(buf)
         t_host = np.asarray(t_host_s, np.float64).reshape(-1)
-        if len(t_host) != len(arr):
-            raise ValueError(f"{len(arr)} reports but {len(t_host)} host times")
-        if len(arr) <= _SCALAR_MAX:
-            # A few reports (a live or real-time replay read: one per millisecond): the vectorised
-            # decoder's fixed cost, ~60 numpy calls, is ten times the scalar decoder's per report.
-            for row, length, t in zip(arr, lengths, t_host, strict=True):
-                self._step_bytes(row.tobytes()[: int(length)], float(t))
+        if len(t_host) != len(buf):
+            raise ValueError(f"{len(buf)} reports but {len(t_host)} host times")
+        if len(buf) <= SCALAR_MAX:
+            rows = buf if isinstance(buf, list) else [r.tobytes() for r in as_report_array(buf)[0]]
+            for data, t in zip(rows, t_host.tolist(), strict=True):
+                self._step_bytes(data, t)
             return self._flush()
+        arr, lengths = as_report_array(buf)
         if len(arr) <= _BLOCK:
             return self._feed_block(arr, lengths, t_host)
         parts = [

@@ -338,12 +338,12 @@ def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block, scal
     reports = build(ops_list, sc0, ts0)
     if not reports:
         return
-    saved = stream_mod._BLOCK, stream_mod._SCALAR_MAX
-    stream_mod._BLOCK, stream_mod._SCALAR_MAX = block, scalar_max
+    saved = stream_mod._BLOCK, stream_mod.SCALAR_MAX
+    stream_mod._BLOCK, stream_mod.SCALAR_MAX = block, scalar_max
     try:
         _check_feed_array_equals_feed(reports, pieces, as_list)
     finally:
-        stream_mod._BLOCK, stream_mod._SCALAR_MAX = saved
+        stream_mod._BLOCK, stream_mod.SCALAR_MAX = saved
 
 
 def _check_feed_array_equals_feed(reports, pieces, as_list):
