@@ -51,6 +51,10 @@ SERVER_ERROR, PERMISSION_DENIED, TOO_MANY_CLIENTS, LINE_TOO_LONG = -32000, -3200
 TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> notification method
 DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0}
 MAX_RATE_HZ = 1000.0
+#: A pose subscription's rate limit is a token bucket this deep: poses come at the sample rate with
+#: jitter, so a subscriber at the sample rate gets every one, and none gets more than rate_hz x T + 2
+#: in any T seconds.
+POSE_BURST = 2.0
 LINES_PER_TURN = 32  # requests answered per client before the loop serves the others
 WRITE_HIGH_WATER = 256 * 1024  # unread reply bytes a client may hold before we stop reading it
 ACCEPTS_PER_TURN = 16  # connections accepted per loop turn before the loop serves the others
@@ -113,15 +117,37 @@ def _error(id_: Any, code: int, message: str, data: Any = None) -> dict[str, Any
 
 
 class _Subscription:
-    __slots__ = ("conn", "delivered", "dropped", "last_key", "next_due", "period", "topic")
+    __slots__ = (
+        "conn",
+        "delivered",
+        "dropped",
+        "last_key",
+        "next_due",
+        "period",
+        "rate",
+        "t_tokens",
+        "tokens",
+        "topic",
+    )
 
     def __init__(self, conn: Connection, topic: str, rate_hz: float, now: float):
         self.conn, self.topic = conn, topic
+        self.rate = rate_hz
         self.period = 1.0 / rate_hz
-        self.next_due = now
+        self.next_due = now  # frames and status: the ticker's schedule
+        self.tokens, self.t_tokens = 1.0, now  # pose: the token bucket (POSE_BURST deep)
         self.delivered = 0
         self.dropped = 0
         self.last_key: Any = None
+
+    def admit(self, now: float) -> float:
+        """Pose topic: 0 if a message may go now (the token is taken), else the seconds until one may."""
+        self.tokens = min(POSE_BURST, self.tokens + (now - self.t_tokens) * self.rate)
+        self.t_tokens = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return 0.0
+        return (1.0 - self.tokens) / self.rate
 
 
 class Connection(asyncio.Protocol):
@@ -365,11 +391,20 @@ class Connection(asyncio.Protocol):
             self.send(b"[" + b",".join(parts) + b"]\n")
 
 
+def _reply(id_: Any, result: Any) -> Any:
+    """The reply to a request: a dict to serialise, or bytes when the result is pre-serialised (the
+    pose hot path: spliced in, not encoded again; an integer id, the usual kind, without json)."""
+    if isinstance(result, RawJson):
+        ident = b"%d" % id_ if type(id_) is int else json.dumps(id_).encode()
+        return b'{"jsonrpc":"2.0","id":%s,"result":%s}\n' % (ident, result.data)
+    return {"jsonrpc": "2.0", "id": id_, "result": result}
+
+
 def parse_line(line: bytes) -> Any:
     """One request line -> a JSON value; ValueError says what is wrong. Strict JSON: no NaN or
     Infinity (a reply echoing such an id would not be JSON), bounded nesting, bounded integers."""
     try:
-        return json.loads(line.decode("utf-8"), parse_constant=_no_constant)
+        return _DECODER.decode(line.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ValueError(f"not UTF-8 (byte {exc.start}: {exc.reason})") from None
     except RecursionError:
@@ -380,6 +415,11 @@ def parse_line(line: bytes) -> Any:
 
 def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
+
+
+_DECODER = json.JSONDecoder(
+    parse_constant=_no_constant
+)  # made once: json.loads with options makes one a call
 
 
 def _request_id(req: Any) -> Any:
@@ -464,6 +504,9 @@ class Server:
         self.faults = RateLimitedLog(log)
         self.connections: set[Connection] = set()
         self.subscriptions: set[_Subscription] = set()
+        self.pose_subscribers = 0  # read by the reader thread's on_pose: wake the loop only if any
+        self._pose_wake_pending = False  # a _pose_tick is queued (set by on_pose, cleared by the tick)
+        self._pose_retry: asyncio.TimerHandle | None = None
         self.loop: asyncio.AbstractEventLoop = asyncio.new_event_loop()
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
@@ -499,6 +542,7 @@ class Server:
                 self.socket_path = paths.default_socket()
             self._owned_path = SocketPath(self.socket_path, insecure=self.insecure_socket_dir)
             self._listen_sock = self._owned_path.bind()
+        self.pipeline.add_observer(self)  # on_pose: poses go to subscribers as they are fused
         self._thread = threading.Thread(target=self._run, name="riftd-server", daemon=True)
         self._thread.start()
         self._ready.wait(10)
@@ -518,7 +562,7 @@ class Server:
         self._ready.set()
         log.info("serving", extra={"fields": {"socket": str(self.socket_path or "systemd fd 3")}})
         await self._stopped.wait()
-        for handle in (self._timer, self._reaper, self._accept_resume):
+        for handle in (self._timer, self._reaper, self._accept_resume, self._pose_retry):
             if handle is not None:
                 handle.cancel()
         self.loop.remove_reader(self._listen_sock.fileno())
@@ -601,6 +645,7 @@ class Server:
         for sub in conn.subs.values():
             self.subscriptions.discard(sub)
         conn.subs.clear()
+        self._subscriptions_changed()
 
     def reap(self) -> int:
         """Drop connections whose peer has closed. A connection whose reading is paused (its replies
@@ -680,9 +725,7 @@ class Server:
             return self._await_reply(id_, is_notification, result)
         if is_notification:
             return None
-        if isinstance(result, RawJson):  # pre-serialised (the pose hot path): splice, do not re-encode
-            return b'{"jsonrpc":"2.0","id":%s,"result":%s}\n' % (json.dumps(id_).encode(), result.data)
-        return {"jsonrpc": "2.0", "id": id_, "result": result}
+        return _reply(id_, result)
 
     async def _await_reply(self, id_: Any, is_notification: bool, coro: Any) -> Any:
         try:
@@ -693,9 +736,7 @@ class Server:
             return None if is_notification else _error(id_, SERVER_ERROR, str(exc))
         if is_notification:
             return None
-        if isinstance(result, RawJson):
-            return b'{"jsonrpc":"2.0","id":%s,"result":%s}\n' % (json.dumps(id_).encode(), result.data)
-        return {"jsonrpc": "2.0", "id": id_, "result": result}
+        return _reply(id_, result)
 
     # methods ---------------------------------------------------------------------
     def m_version(self, conn: Connection, params: dict) -> dict:
@@ -732,11 +773,16 @@ class Server:
                 SERVER_ERROR, f"no pose yet: no samples have arrived (state: {self.pipeline.state()})"
             )
         if at is None:
-            cached = self._pose_cache
-            if cached is None or cached[0] is not pose:  # the pipeline publishes a new dict per update
-                cached = self._pose_cache = (pose, _dumps(pose)[:-1])
-            return RawJson(cached[1])
+            return RawJson(self._pose_json(pose))
         return pose
+
+    def _pose_json(self, pose: dict) -> bytes:
+        """The newest pose serialised once, for every ``pose`` reply and notification made from it
+        (the pipeline publishes a new dict per update, so identity says when it changed)."""
+        cached = self._pose_cache
+        if cached is None or cached[0] is not pose:
+            cached = self._pose_cache = (pose, _dumps(pose)[:-1])
+        return cached[1]
 
     def m_stats(self, conn: Connection, params: dict) -> dict:
         _no_params(params)
@@ -859,7 +905,11 @@ class Server:
         sub = _Subscription(conn, topic, float(rate), self.loop.time())
         conn.subs[topic] = sub
         self.subscriptions.add(sub)
-        self._reschedule()
+        self._subscriptions_changed()
+        if topic == "pose":
+            self.loop.call_soon(self._pose_tick)  # the current pose at once
+        else:
+            self._reschedule()
         return {"topic": topic, "rate_hz": float(rate), "method": TOPICS[topic]}
 
     def m_unsubscribe(self, conn: Connection, params: dict) -> dict:
@@ -869,14 +919,54 @@ class Server:
         if sub is None:
             raise RpcError(INVALID_PARAMS, f"invalid params: not subscribed to {topic!r}")
         self.subscriptions.discard(sub)
+        self._subscriptions_changed()
         conn.pending.pop(sub.topic, None)
         return {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
 
     # notifications ---------------------------------------------------------------
+    def _subscriptions_changed(self) -> None:
+        self.pose_subscribers = sum(1 for s in self.subscriptions if s.topic == "pose")
+
+    def on_pose(self, pose: Any) -> None:
+        """Pipeline observer, on the reader thread: a new pose wakes the loop to send it (one wake-up
+        queued at a time; nothing at all without pose subscribers). A timer would alias with the
+        sample clock: polling at 1000 Hz for poses made at 1000 Hz sees some twice and misses others."""
+        if not self.pose_subscribers or self._pose_wake_pending:
+            return
+        self._pose_wake_pending = True
+        try:
+            self.loop.call_soon_threadsafe(self._pose_tick)
+        except RuntimeError:  # the loop has closed (the server stopped before the pipeline)
+            pass
+
+    def _pose_tick(self) -> None:
+        """Send the newest pose, serialised once, to each pose subscriber that has not had it and whose
+        rate allows it now; for those it does not yet, retry when the first of them will."""
+        self._pose_wake_pending = False
+        if self._pose_retry is not None:
+            self._pose_retry.cancel()
+            self._pose_retry = None
+        key, data = self._message("pose")
+        if data is None:
+            return
+        now = self.loop.time()
+        retry = math.inf
+        for sub in list(self.subscriptions):
+            if sub.topic != "pose" or key == sub.last_key:
+                continue
+            wait = sub.admit(now)
+            if wait > 0.0:
+                retry = min(retry, wait)
+                continue
+            sub.last_key = key
+            sub.conn.notify("pose", data, sub)
+        if retry < math.inf:
+            self._pose_retry = self.loop.call_at(now + retry, self._pose_tick)
+
     def _tick(self) -> None:
-        """One timer for every subscription (a loop callback, rescheduled for the earliest due one):
-        each message is built and serialised once per tick and handed to every due subscriber
-        (latest-only for those whose socket is full)."""
+        """One timer for the frames and status subscriptions (a loop callback, rescheduled for the
+        earliest due one): each message is built and serialised once per tick and handed to every due
+        subscriber (latest-only for those whose socket is full)."""
         self._timer = None
         if not self.subscriptions:
             return
@@ -884,6 +974,8 @@ class Server:
         built: dict[str, tuple[Any, bytes | None]] = {}
         next_due = math.inf
         for sub in list(self.subscriptions):
+            if sub.topic == "pose":
+                continue
             if sub.next_due <= now:
                 if sub.topic not in built:
                     built[sub.topic] = self._message(sub.topic)
@@ -908,7 +1000,7 @@ class Server:
             pose = self.pipeline.pose_snapshot
             if pose is None:
                 return None, None
-            return pose["t"], _dumps({"jsonrpc": "2.0", "method": "pose", "params": pose})
+            return pose["t"], b'{"jsonrpc":"2.0","method":"pose","params":%s}\n' % self._pose_json(pose)
         if topic == "frames":
             frame = self.pipeline.last_frame()
             if frame is None:

@@ -218,6 +218,7 @@ class StandInPipeline:
         self.render_check = render_check
         self.snapshots: list[Path] = []
         self.fail_status = False
+        self.observers: list[Any] = []
 
     def status(self) -> dict[str, Any]:
         if self.fail_status:
@@ -226,6 +227,9 @@ class StandInPipeline:
 
     def state(self) -> str:
         return "connected"
+
+    def add_observer(self, observer: Any) -> None:
+        self.observers.append(observer)  # the pose never changes here, so no on_pose is due
 
     def pose(self, at: float | None = None) -> dict[str, Any] | None:
         if at is not None and abs(at) > 1e6:
