@@ -57,71 +57,157 @@ def add_parser(bsub: Any) -> None:
 # ----------------------------------------------------------------------------- the load process
 
 
-async def _pose_client(
-    path: str, deadline: float, hz: float, phase: float, hist: Histogram, out: dict[str, Any]
-) -> None:
-    """``phase`` (0..1 of a period) offsets a paced client's calls: independent programs polling at the
-    same rate are not in step, and clients in lock-step would measure a burst of all of them at once."""
-    reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
-    i = 0
-    period = 1.0 / hz if hz > 0 else 0.0
-    next_t = time.perf_counter() + phase * period - period
-    try:
-        while time.perf_counter() < deadline:
-            if period:
-                next_t += period
-                await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
-            i += 1
-            t0 = time.perf_counter()
-            writer.write(b'{"jsonrpc":"2.0","id":%d,"method":"pose"}\n' % i)
-            line = await reader.readline()
-            dt = time.perf_counter() - t0
-            if not line:
-                out["errors"].append("connection closed")
-                return
-            hist.append(dt)
-            out["max"] = max(out["max"], dt)
-            if b'"error"' in line:
-                out["errors"].append(line[:200].decode(errors="replace"))
-    finally:
-        writer.close()
+class _Lines(asyncio.Protocol):
+    """A connection that hands each complete line to ``line``. Protocols, not streams: a stream's
+    ``readline`` under ``wait_for`` costs a task and a timer per message, and at 10,000 messages a
+    second that cost would be the load's, on the CPUs the daemon is measured on."""
+
+    def __init__(self) -> None:
+        self.transport: asyncio.Transport | None = None
+        self.buf = b""
+        self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self.start()
+
+    def data_received(self, data: bytes) -> None:
+        self.buf += data
+        if b"\n" not in self.buf:
+            return
+        *lines, self.buf = self.buf.split(b"\n")
+        for line in lines:
+            self.line(line)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.finish("connection closed")
+
+    def finish(self, error: str | None = None) -> None:
+        if not self.done.done():
+            if error is not None:
+                self.failed(error)
+            self.done.set_result(None)
+            if self.transport is not None:
+                self.transport.close()
+
+    def start(self) -> None:
+        """Connected: send the first request."""
+
+    def line(self, line: bytes) -> None:
+        """One reply or notification, without its newline."""
+
+    def failed(self, error: str) -> None:
+        """The connection ended before ``finish``: record why."""
 
 
-async def _subscriber(path: str, rate: float, deadline: float, out: dict[str, Any]) -> None:
-    reader, writer = await asyncio.open_unix_connection(path, limit=1 << 20)
-    req = {"jsonrpc": "2.0", "id": 1, "method": "subscribe", "params": {"topic": "pose", "rate_hz": rate}}
-    writer.write(json.dumps(req).encode() + b"\n")
-    first = json.loads(await reader.readline())
-    if "error" in first:
-        out["error"] = first["error"]
-        return
-    n, t_first, t_last, last_t, stale = 0, None, None, None, 0
-    while time.perf_counter() < deadline:
-        try:
-            line = await asyncio.wait_for(reader.readline(), max(0.01, deadline - time.perf_counter()))
-        except TimeoutError:
-            break
+class _PoseClient(_Lines):
+    """Calls ``pose`` in a loop: back to back, or at ``hz`` from ``phase`` (0..1 of a period) into it.
+    Independent programs polling at the same rate are not in step, and clients in lock-step would
+    measure a burst of all of them at once."""
+
+    def __init__(self, deadline: float, hz: float, phase: float, hist: Histogram, out: dict[str, Any]):
+        super().__init__()
+        self.deadline, self.hist, self.out = deadline, hist, out
+        self.period = 1.0 / hz if hz > 0 else 0.0
+        self.next_t = time.perf_counter() + phase * self.period
+        self.i, self.t0 = 0, 0.0
+        self.loop = asyncio.get_running_loop()
+
+    def start(self) -> None:
+        self._schedule()
+
+    def _schedule(self) -> None:
+        if not self.period:
+            self._send()
+            return
+        now = time.perf_counter()
+        self.loop.call_later(max(0.0, self.next_t - now), self._send)
+        self.next_t += self.period
+
+    def _send(self) -> None:
+        if self.done.done() or self.transport is None:
+            return
+        if time.perf_counter() >= self.deadline:
+            self.finish()
+            return
+        self.i += 1
+        self.t0 = time.perf_counter()
+        self.transport.write(b'{"jsonrpc":"2.0","id":%d,"method":"pose"}\n' % self.i)
+
+    def line(self, line: bytes) -> None:
+        dt = time.perf_counter() - self.t0
+        self.hist.append(dt)
+        self.out["max"] = max(self.out["max"], dt)
+        if b'"error"' in line:
+            self.out["errors"].append(line[:200].decode(errors="replace"))
+        self._schedule()
+
+    def failed(self, error: str) -> None:
+        self.out["errors"].append(error)
+
+
+class _Subscriber(_Lines):
+    """Subscribes to the pose topic at ``rate``, counts what arrives until ``deadline``, and checks
+    that each pose is newer than the one before; then unsubscribes for the server's own counts."""
+
+    def __init__(self, rate: float, deadline: float, out: dict[str, Any]):
+        super().__init__()
+        self.rate, self.out = rate, out
+        self.n, self.stale = 0, 0
+        self.t_first: float | None = None
+        self.t_last: float | None = None
+        self.last_t: float | None = None
+        self.unsubscribed = False
+        asyncio.get_running_loop().call_later(max(0.0, deadline - time.perf_counter()), self._unsubscribe)
+
+    def start(self) -> None:
+        assert self.transport is not None
+        req = {
+            "jsonrpc": "2.0",
+            "id": 1,
+            "method": "subscribe",
+            "params": {"topic": "pose", "rate_hz": self.rate},
+        }
+        self.transport.write(json.dumps(req).encode() + b"\n")
+
+    def _unsubscribe(self) -> None:
+        if self.done.done() or self.transport is None:
+            return
+        self.unsubscribed = True
+        self.transport.write(b'{"jsonrpc":"2.0","id":2,"method":"unsubscribe","params":{"topic":"pose"}}\n')
+
+    def line(self, line: bytes) -> None:
         msg = json.loads(line)
         if msg.get("method") == "pose":
-            n += 1
+            if self.unsubscribed:
+                return  # sent before the server had the unsubscribe: not counted in its window
             now = time.perf_counter()
-            t_first = t_first or now
-            t_last = now
-            if last_t is not None and msg["params"]["t"] <= last_t:
-                stale += 1
-            last_t = msg["params"]["t"]
-    writer.write(b'{"jsonrpc":"2.0","id":2,"method":"unsubscribe","params":{"topic":"pose"}}\n')
-    while True:
-        msg = json.loads(await asyncio.wait_for(reader.readline(), 10))
-        if msg.get("id") == 2:
-            out.update(msg.get("result", {}))
-            break
-    writer.close()
-    out.update(
-        received=n,
-        non_increasing=stale,
-        seconds=(t_last - t_first) if t_first and t_last and t_last > t_first else 0.0,
-    )
+            self.n += 1
+            self.t_first = self.t_first or now
+            self.t_last = now
+            t = msg["params"]["t"]
+            if self.last_t is not None and t <= self.last_t:
+                self.stale += 1
+            self.last_t = t
+        elif msg.get("id") == 1 and "error" in msg:
+            self.out["error"] = msg["error"]
+            self.finish()
+        elif msg.get("id") == 2:
+            self.out.update(msg.get("result", {}))
+            self.finish()
+
+    def failed(self, error: str) -> None:
+        self.out.setdefault("error", error)
+
+    def finish(self, error: str | None = None) -> None:
+        first, last = self.t_first, self.t_last
+        self.out.update(
+            received=self.n,
+            non_increasing=self.stale,
+            seconds=(last - first) if first and last and last > first else 0.0,
+        )
+        super().finish(error)
 
 
 def _load_process(
@@ -130,14 +216,21 @@ def _load_process(
     """All the load in one process, one event loop: its CPU time is the load's cost."""
 
     async def main() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
         deadline = time.perf_counter() + seconds
         hist = Histogram()
         pose_out: dict[str, Any] = {"errors": [], "max": 0.0}
         subs: list[dict[str, Any]] = [{"rate_hz": rate} for _ in range(subscribers)]
-        await asyncio.gather(
-            *(_pose_client(path, deadline, pose_hz, k / clients, hist, pose_out) for k in range(clients)),
-            *(_subscriber(path, rate, deadline, s) for s in subs),
-        )
+        conns: list[_Lines] = []
+        for k in range(clients):
+            _, c = await loop.create_unix_connection(
+                lambda k=k: _PoseClient(deadline, pose_hz, k / clients, hist, pose_out), path
+            )
+            conns.append(c)
+        for s in subs:
+            _, c = await loop.create_unix_connection(lambda s=s: _Subscriber(rate, deadline, s), path)
+            conns.append(c)
+        await asyncio.wait_for(asyncio.gather(*(c.done for c in conns)), seconds + 30)
         return {
             "pose_bins": hist.bins,
             "pose_max_s": pose_out["max"],
