@@ -44,8 +44,10 @@ def add_parser(bsub: Any) -> None:
     p.add_argument(
         "--pose-hz",
         type=float,
-        default=0.0,
-        help="each client's pose call rate; 0 = back to back, the next as soon as the answer is in (default)",
+        default=100.0,
+        help="each client's pose call rate (default 100, a client polling once a frame); 0 = back to back, "
+        "the next as soon as the answer is in: a throughput test, whose round trip is the wait behind the "
+        "other clients (Little's law)",
     )
     p.add_argument("--no-render", action="store_true", help="replay without the raycaster")
     p.add_argument("--capture", help="capture to replay in a loop (default: the bundled demo)")
@@ -294,8 +296,16 @@ def run(args: Any) -> int:
     from riftd.server import Server
     from riftd.service import renderer_factory
 
-    if args.clients < 0 or args.subscribers < 0 or args.seconds <= 0 or not 0 < args.rate <= 1000:
-        raise UserError("need --clients/--subscribers >= 0, --seconds > 0, 0 < --rate <= 1000")
+    if (
+        args.clients < 0
+        or args.subscribers < 0
+        or not args.seconds > 0
+        or not 0 < args.rate <= 1000
+        or not 0 <= args.pose_hz <= 1e5
+    ):
+        raise UserError(
+            "need --clients/--subscribers >= 0, --seconds > 0, 0 < --rate <= 1000, 0 <= --pose-hz <= 1e5"
+        )
     config = Config.load(paths.config_file("riftd.toml"))
     render = not args.no_render
     capture = Path(args.capture) if args.capture else paths.bundled_capture()
