@@ -21,6 +21,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import re
 import resource
 import shutil
 import sys
@@ -75,6 +76,9 @@ class _Lines(asyncio.Protocol):
         self.start()
 
     def data_received(self, data: bytes) -> None:
+        if not self.buf and data.endswith(b"\n") and data.count(b"\n") == 1:
+            self.line(data[:-1])  # the usual read: one whole message
+            return
         self.buf += data
         if b"\n" not in self.buf:
             return
@@ -149,6 +153,12 @@ class _PoseClient(_Lines):
         self.out["errors"].append(error)
 
 
+#: The server's pose notification (riftd.server: the method, then the pose object, ``t`` first).
+_POSE_T = re.compile(
+    rb'\{"jsonrpc":"2\.0","method":"pose","params":\{"t":(-?[0-9]+(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?),'
+)
+
+
 class _Subscriber(_Lines):
     """Subscribes to the pose topic at ``rate``, counts what arrives until ``deadline``, and checks
     that each pose is newer than the one before; then unsubscribes for the server's own counts."""
@@ -180,24 +190,31 @@ class _Subscriber(_Lines):
         self.transport.write(b'{"jsonrpc":"2.0","id":2,"method":"unsubscribe","params":{"topic":"pose"}}\n')
 
     def line(self, line: bytes) -> None:
+        m = _POSE_T.match(line)  # a pose notification: its time is all this counts (json.loads is dearer)
+        if m is not None:
+            self._pose(float(m.group(1)))
+            return
         msg = json.loads(line)
         if msg.get("method") == "pose":
-            if self.unsubscribed:
-                return  # sent before the server had the unsubscribe: not counted in its window
-            now = time.perf_counter()
-            self.n += 1
-            self.t_first = self.t_first or now
-            self.t_last = now
-            t = msg["params"]["t"]
-            if self.last_t is not None and t <= self.last_t:
-                self.stale += 1
-            self.last_t = t
+            self._pose(msg["params"].get("t"))
         elif msg.get("id") == 1 and "error" in msg:
             self.out["error"] = msg["error"]
             self.finish()
         elif msg.get("id") == 2:
             self.out.update(msg.get("result", {}))
             self.finish()
+
+    def _pose(self, t: float | None) -> None:
+        if self.unsubscribed:
+            return  # sent before the server had the unsubscribe: not counted in its window
+        now = time.perf_counter()
+        self.n += 1
+        self.t_first = self.t_first or now
+        self.t_last = now
+        if t is None or (self.last_t is not None and t <= self.last_t):
+            self.stale += 1  # not newer than the last (or no time at all)
+        else:
+            self.last_t = t
 
     def failed(self, error: str) -> None:
         self.out.setdefault("error", error)

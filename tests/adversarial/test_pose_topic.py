@@ -5,6 +5,7 @@ when the rate held it back."""
 
 from __future__ import annotations
 
+import json
 import time
 
 from riftd.server import POSE_BURST
@@ -65,3 +66,20 @@ def test_a_fast_publisher_cannot_push_a_subscriber_past_its_rate(served, raw):
     assert len(seen) <= rate * elapsed + POSE_BURST
     ts = seen[:-1]
     assert ts == sorted(set(ts))  # in order, none twice
+
+
+def test_bench_serve_reads_the_servers_pose_notification_without_json(served, raw):
+    """`bench serve` takes ``t`` from a pose notification by its form (json.loads costs the load
+    process more than the server spends sending it); that form is the server's own."""
+    from riftd.bench.serve import _POSE_T
+
+    _, path, pipe = served()
+    c = raw(path)
+    c.request("subscribe", {"topic": "pose", "rate_hz": 1000})
+    for t in (1.0, -2.5e-7, 123456.789):
+        if t != 1.0:
+            _publish(pipe, t)
+        line = c.line().rstrip(b"\n")
+        m = _POSE_T.match(line)
+        assert m is not None, line
+        assert float(m.group(1)) == json.loads(line)["params"]["t"] == t

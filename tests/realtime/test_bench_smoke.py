@@ -38,4 +38,5 @@ def test_bench_serve_json(tmp_path):
     assert r["rendering"] is False and len(r["subscriptions"]) == 1
     sub = r["subscriptions"][0]
     assert sub["requested_hz"] == 1000 and sub["shortfall_hz"] >= 0 and sub["delivered_hz"] > 0
+    assert sub["out_of_order"] == 0 and sub["error"] is None
     assert r["load_process_cpu_s"] > 0 and (tmp_path / "rep" / "results.json").exists()
