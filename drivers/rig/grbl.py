@@ -31,23 +31,20 @@ import collections
 import logging
 import math
 import re
-import threading
 import time
-from collections.abc import Callable
 
-from riftd.drivers.rig import (
+from . import (
     AxisLimits,
     AxisMap,
     RigAlarm,
     RigCommandError,
-    RigCounters,
     RigError,
     RigLinkError,
     RigStatus,
     RigTimeout,
     check_move,
 )
-from riftd.drivers.rig.link import LineLink
+from .link import LinkedRig
 
 log = logging.getLogger("riftd.drivers.rig.grbl")
 
@@ -107,7 +104,7 @@ def parse_status(line: str) -> dict[str, object] | None:
     return out
 
 
-class GrblRig:
+class GrblRig(LinkedRig):
     dialect = "grbl"
 
     def __init__(
@@ -124,44 +121,25 @@ class GrblRig:
         max_rate_dps: float | None = None,
         max_accel_dps2: float | None = None,
     ):
-        self.url = url
+        super().__init__(url, axis_map, poll_hz, command_timeout_s, status_timeout_s, boot_s, baudrate)
         # optional caps from the rig config, below what the firmware allows ($11x, $12x)
         self.cap_rate_dps, self.cap_accel_dps2 = max_rate_dps, max_accel_dps2
-        self.axis_map = axis_map or AxisMap()
-        self.poll_hz = float(poll_hz)
-        self.command_timeout_s = float(command_timeout_s)
-        self.status_timeout_s = float(status_timeout_s)
-        self.boot_s = float(boot_s)
         self.soft_limits_deg = soft_limits_deg
-        self.counters = RigCounters()
         self.settings: dict[int, float] = {}
         self.version = ""
-        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
-        self._cv = threading.Condition()
         self._pending: collections.deque[tuple[int, str]] = collections.deque()  # (bytes, line) unanswered
         self._responses: collections.deque[tuple[str, str]] = collections.deque()  # (line, response)
         self._collect: list[str] | None = None
-        self._failure: RigError | None = None
-        self._status: RigStatus | None = None
         self._wco = (0.0, 0.0, 0.0)
         self._banners = 0
         self._alarm: int | None = None
-        self._listeners: list[Callable[[RigStatus], None]] = []
         self._query_sent = 0.0
         self._query_open = False
-        self._poller: threading.Thread | None = None
-        self._closing = False
         self._inches = False
         self._stopping = False  # our own feed hold is in progress: a Hold state is expected
         self._acked_at = 0.0  # when the newest response arrived
 
     # ---- reader thread ------------------------------------------------------------------------
-    def _on_failure(self, why: str) -> None:
-        with self._cv:
-            if self._failure is None:
-                self._failure = RigLinkError(why)
-            self._cv.notify_all()
-
     def _on_line(self, line: str) -> None:
         with self._cv:
             if line.startswith("<"):
@@ -231,8 +209,7 @@ class GrblRig:
                 self._failure = RigAlarm(f"rig went into a feed hold riftd did not send ({state})")
             elif st["state"] in ("Sleep", "Check"):
                 self._failure = RigAlarm(f"rig left normal operation ({state})")
-        for fn in list(self._listeners):
-            fn(status)
+        self._notify(status)
 
     # ---- polling thread -----------------------------------------------------------------------
     def _poll_loop(self) -> None:
@@ -266,10 +243,6 @@ class GrblRig:
             time.sleep(max(0.0, period - (time.monotonic() - now)))
 
     # ---- commands -----------------------------------------------------------------------------
-    def check(self) -> None:
-        if self._failure is not None:
-            raise self._failure
-
     def _send_line(self, line: str, timeout_s: float | None = None) -> None:
         """Queue one line, honouring the 128-byte RX buffer (character counting)."""
         data = (line + "\n").encode("ascii")
@@ -359,8 +332,7 @@ class GrblRig:
                 raise RigAlarm("rig is still in alarm after $X")
         if not st.state.startswith("Idle"):
             raise RigError(f"rig on {self.url} is busy (state {st.state}); a run starts only from Idle")
-        self._poller = threading.Thread(target=self._poll_loop, name="rig-poll", daemon=True)
-        self._poller.start()
+        self._start_polling()
 
     def _query_status(self) -> RigStatus:
         with self._cv:
@@ -442,12 +414,6 @@ class GrblRig:
         self._send_line(f"$J=G90G21{words}F{rate_dps * 60.0:.1f}")
         self.counters.moves += 1
 
-    def status(self) -> RigStatus | None:
-        return self._status
-
-    def add_listener(self, fn: Callable[[RigStatus], None]) -> None:
-        self._listeners.append(fn)
-
     def wait_idle(self, timeout_s: float) -> RigStatus:
         deadline = time.monotonic() + timeout_s
         with self._cv:
@@ -474,7 +440,7 @@ class GrblRig:
 
     def stop(self) -> str:
         """Feed hold, wait (<= 1 s) for the halt, then soft reset: Grbl forgets everything queued."""
-        if self._link._port is None:
+        if not self._link.is_open:
             return "rig port already closed"
         self._stopping = True
         try:
@@ -502,12 +468,6 @@ class GrblRig:
             )
         except RigLinkError as exc:
             return f"could not send feed hold/reset: {exc}"
-
-    def close(self) -> None:
-        self._closing = True
-        if self._poller is not None and self._poller is not threading.current_thread():
-            self._poller.join(timeout=1.0)
-        self._link.close()
 
 
 DIALECT = GrblRig

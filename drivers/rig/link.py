@@ -1,4 +1,5 @@
-"""A line-oriented serial link shared by the rig dialects: pyserial underneath, a reader thread on top.
+"""A line-oriented serial link shared by the rig dialects: pyserial underneath, a reader thread on top,
+and :class:`LinkedRig`, what every dialect over such a link holds in common.
 
 ``serial.serial_for_url`` accepts device paths and pyserial's URLs (``socket://host:port``,
 ``rfc2217://host:port``, ``loop://``), so every dialect gets all of them for free. The reader thread splits
@@ -14,7 +15,8 @@ from collections.abc import Callable
 from typing import Any
 
 import serial
-from riftd.drivers.rig import RigLinkError
+
+from . import AxisMap, RigCounters, RigError, RigLinkError, RigStatus
 
 log = logging.getLogger("riftd.drivers.rig")
 MAX_LINE = 512  # a longer "line" is garbage (wrong baud rate): dropped and counted
@@ -37,6 +39,10 @@ class LineLink:
         self._thread: threading.Thread | None = None
         self._closing = False
         self.garbage_lines = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
 
     def open(self) -> None:
         try:
@@ -100,3 +106,79 @@ class LineLink:
                 port.close()
             except (serial.SerialException, OSError):
                 pass
+
+
+class LinkedRig:
+    """The part of a rig dialect that is not its protocol: the link and its first failure (which
+    ``check`` raises from then on, on every thread), the newest status and who listens for it, and the
+    polling thread's start and stop. A dialect supplies ``_on_line`` (the link's reader thread) and
+    ``_poll_loop`` (the polling thread)."""
+
+    dialect = ""
+    _failure: RigError | None
+    _status: RigStatus | None
+
+    def __init__(
+        self,
+        url: str,
+        axis_map: AxisMap | None,
+        poll_hz: float,
+        command_timeout_s: float,
+        status_timeout_s: float,
+        boot_s: float,
+        baudrate: int,
+    ):
+        self.url = url
+        self.axis_map = axis_map or AxisMap()
+        self.poll_hz = float(poll_hz)
+        self.command_timeout_s = float(command_timeout_s)
+        self.status_timeout_s = float(status_timeout_s)
+        self.boot_s = float(boot_s)
+        self.counters = RigCounters()
+        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
+        self._cv = threading.Condition()
+        self._failure = None
+        self._status = None
+        self._listeners: list[Callable[[RigStatus], None]] = []
+        self._poller: threading.Thread | None = None
+        self._closing = False
+
+    def _on_line(self, line: str) -> None:
+        raise NotImplementedError
+
+    def _poll_loop(self) -> None:
+        raise NotImplementedError
+
+    def _on_failure(self, why: str) -> None:
+        self._fail(RigLinkError(why))
+
+    def _fail(self, exc: RigError) -> None:
+        """The first failure is the one reported; waiters wake to see it."""
+        with self._cv:
+            if self._failure is None:
+                self._failure = exc
+            self._cv.notify_all()
+
+    def check(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+
+    def _notify(self, status: RigStatus) -> None:
+        for fn in list(self._listeners):
+            fn(status)
+
+    def _start_polling(self) -> None:
+        self._poller = threading.Thread(target=self._poll_loop, name="rig-poll", daemon=True)
+        self._poller.start()
+
+    def status(self) -> RigStatus | None:
+        return self._status
+
+    def add_listener(self, fn: Callable[[RigStatus], None]) -> None:
+        self._listeners.append(fn)
+
+    def close(self) -> None:
+        self._closing = True
+        if self._poller is not None and self._poller is not threading.current_thread():
+            self._poller.join(timeout=1.0)
+        self._link.close()

@@ -12,25 +12,23 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
 
-from riftd.drivers.rig import (
+from . import (
     AxisLimits,
     AxisMap,
     RigCommandError,
-    RigCounters,
     RigError,
     RigLinkError,
     RigStatus,
     RigTimeout,
     check_move,
 )
-from riftd.drivers.rig.link import LineLink
+from .link import LinkedRig
 
 STATES = {"IDLE": "Idle", "MOVING": "Run"}
 
 
-class ServoRig:
+class ServoRig(LinkedRig):
     dialect = "servo"
 
     def __init__(
@@ -47,32 +45,14 @@ class ServoRig:
         max_rate_dps: float | None = None,
         max_accel_dps2: float | None = None,
     ):
-        self.url = url
-        self.axis_map = axis_map or AxisMap()  # letters unused: the wire order is yaw pitch roll
-        self.poll_hz = float(poll_hz)
-        self.command_timeout_s = float(command_timeout_s)
-        self.status_timeout_s = float(status_timeout_s)
-        self.boot_s = float(boot_s)
+        # axis_map's letters are unused: the wire order is yaw pitch roll
+        super().__init__(url, axis_map, poll_hz, command_timeout_s, status_timeout_s, boot_s, baudrate)
         self.soft_limits_deg = soft_limits_deg or ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0))
         # the board has no settings to read: these come from the rig config (defaults: hobby servos)
         self.max_rate_dps = 300.0 if max_rate_dps is None else float(max_rate_dps)
         self.max_accel_dps2 = 1500.0 if max_accel_dps2 is None else float(max_accel_dps2)
-        self.counters = RigCounters()
-        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
         self._cmd_lock = threading.Lock()  # one command on the wire at a time
-        self._cv = threading.Condition()
         self._reply: str | None = None
-        self._failure: RigError | None = None
-        self._status: RigStatus | None = None
-        self._listeners: list[Callable[[RigStatus], None]] = []
-        self._poller: threading.Thread | None = None
-        self._closing = False
-
-    def _on_failure(self, why: str) -> None:
-        with self._cv:
-            if self._failure is None:
-                self._failure = RigLinkError(why)
-            self._cv.notify_all()
 
     def _on_line(self, line: str) -> None:
         if line.startswith("#"):
@@ -80,10 +60,6 @@ class ServoRig:
         with self._cv:
             self._reply = line
             self._cv.notify_all()
-
-    def check(self) -> None:
-        if self._failure is not None:
-            raise self._failure
 
     def _command(self, line: str, expect: str) -> str:
         with self._cmd_lock:
@@ -122,8 +98,7 @@ class ServoRig:
         st = RigStatus(time.monotonic(), ypr, state)
         self._status = st
         self.counters.status_reports += 1
-        for fn in list(self._listeners):
-            fn(st)
+        self._notify(st)
         return st
 
     def _poll_loop(self) -> None:
@@ -133,10 +108,7 @@ class ServoRig:
             try:
                 self._query()
             except RigError as exc:
-                with self._cv:
-                    if self._failure is None:
-                        self._failure = exc
-                    self._cv.notify_all()
+                self._fail(exc)
                 return
             time.sleep(max(0.0, period - (time.monotonic() - t0)))
 
@@ -152,8 +124,7 @@ class ServoRig:
                     raise RigTimeout(
                         f"no servo rig answering POS? on {self.url} in {self.boot_s:g} s"
                     ) from None
-        self._poller = threading.Thread(target=self._poll_loop, name="rig-poll", daemon=True)
-        self._poller.start()
+        self._start_polling()
 
     def zero(self) -> None:
         """The servo rig's zero is its calibrated centre: move there."""
@@ -189,12 +160,6 @@ class ServoRig:
         self._command(f"MOVE {target_deg[0]:.2f} {target_deg[1]:.2f} {target_deg[2]:.2f} {ms}", "OK")
         self.counters.moves += 1
 
-    def status(self) -> RigStatus | None:
-        return self._status
-
-    def add_listener(self, fn: Callable[[RigStatus], None]) -> None:
-        self._listeners.append(fn)
-
     def wait_idle(self, timeout_s: float) -> RigStatus:
         deadline = time.monotonic() + timeout_s
         n = self.counters.status_reports
@@ -208,19 +173,13 @@ class ServoRig:
             time.sleep(0.02)
 
     def stop(self) -> str:
-        if self._link._port is None:
+        if not self._link.is_open:
             return "rig port already closed"
         try:
             self._link.write(b"STOP\n")  # not through _command: it must go out even if a reply is overdue
             return "STOP sent"
         except RigLinkError as exc:
             return f"could not send STOP: {exc}"
-
-    def close(self) -> None:
-        self._closing = True
-        if self._poller is not None and self._poller is not threading.current_thread():
-            self._poller.join(timeout=1.0)
-        self._link.close()
 
 
 DIALECT = ServoRig
