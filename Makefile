@@ -31,10 +31,17 @@ test: lint
 test-fast: $(STAMP_TEST)
 	$(PYTEST) -m "not slow"; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; fi; exit $$rc
 
+# mypy checks the package as it installs (riftd.drivers is drivers/, riftd.render is render/, a
+# package-dir mapping mypy cannot follow): through a tree of links, so that imports across the layers
+# are checked against their real types instead of Any.
+TYPECHECK := build/typecheck
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy
+	rm -rf $(TYPECHECK)/riftd && mkdir -p $(TYPECHECK)/riftd
+	for f in riftd/*; do ln -s ../../../$$f $(TYPECHECK)/riftd/; done
+	ln -s ../../../drivers $(TYPECHECK)/riftd/drivers && ln -s ../../../render $(TYPECHECK)/riftd/render
+	cd $(TYPECHECK) && ../../$(BIN)/mypy --config-file ../../pyproject.toml
 
 # Puts the riftd command on PATH (user site), for use outside .venv.
 install:

@@ -301,11 +301,14 @@ def reachable_primitives(
 
 
 class SceneLike(Protocol):
-    """What the scene buffers need from ``render.scene.Scene``."""
+    """What the scene buffers need from ``render.scene.Scene`` (read-only, as its frozen fields are)."""
 
-    spheres: tuple
-    boxes: tuple
-    meshes: tuple
+    @property
+    def spheres(self) -> tuple: ...
+    @property
+    def boxes(self) -> tuple: ...
+    @property
+    def meshes(self) -> tuple: ...
 
     def triangles(self) -> np.ndarray: ...
 

@@ -26,7 +26,9 @@ Check = Callable[[Any], Any]
 
 class TomlError(ValueError):
     """A refused TOML file or value. ``str()`` is ``source:line: key: reason`` (parts left out when
-    unknown); ``line`` is 1-based, 0 when unknown."""
+    unknown); ``line`` is 1-based, 0 (or None) when unknown."""
+
+    line: int | None
 
     def __init__(self, source: str | None, line: int, key: str, reason: str):
         self.source, self.line, self.key, self.reason = source, line, key, reason

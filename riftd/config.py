@@ -28,7 +28,7 @@ class ConfigError(TomlError):
 
     def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
         super().__init__(source, line or 0, key, reason)
-        self.line: int | None = line or None
+        self.line = line or None
 
 
 def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:

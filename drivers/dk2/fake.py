@@ -98,6 +98,8 @@ class FakeHidDevice:
         from riftd.drivers.dk2.synth import synth_capture
 
         res = synth_capture(None, motion, seconds, seed=seed)
+        if res.report_bytes is None:
+            raise ValueError(f"the synthesiser made no reports for {motion!r} over {seconds:g} s")
         return cls([r.tobytes() for r in res.report_bytes], res.features, **kw)
 
     # -- simulation controls --------------------------------------------------------------------

@@ -322,7 +322,7 @@ def _open_headset(
         hooks = getattr(link, "on_connect", None)
         if opts.probe is not None and link.capabilities.latency_tester:
             switch = link.latency_tester()
-            if isinstance(hooks, list):
+            if switch is not None and isinstance(hooks, list):
                 hooks.append(lambda _link: switch.enable())
         elif opts.probe is not None:
             log.warning("the headset %s has no latency tester: FrameID latency will be missing", opts.headset)
