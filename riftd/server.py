@@ -417,9 +417,8 @@ def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
 
 
-_DECODER = json.JSONDecoder(
-    parse_constant=_no_constant
-)  # made once: json.loads with options makes one a call
+# Made once: json.loads with any option builds a new decoder on every call.
+_DECODER = json.JSONDecoder(parse_constant=_no_constant)
 
 
 def _request_id(req: Any) -> Any:

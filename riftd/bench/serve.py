@@ -8,8 +8,8 @@ how much of the machine the load itself took.
 
 Reported: the client-side ``pose`` round trip (p50/p99/max) next to the server-side handling time
 (parse, answer, hand to the socket; measured inside the server), the tracker lag (age of the newest
-fused sample on the source clock, sampled at ``LAG_HZ`` on the server's event loop), samples lost in the pipeline,
-each subscriber's delivered rate against what it asked for (its shortfall: the pose topic sends only
+fused sample on the source clock, sampled at ``LAG_HZ`` on the server's event loop), samples lost in
+the pipeline, each subscriber's delivered rate against what it asked for (its shortfall: the pose topic sends only
 new poses, so the most it can get is the pose publication rate), frames rendered meanwhile, and the
 daemon's memory. ``--json`` prints one JSON object; results.json and report.md go to ``--out``.
 """
