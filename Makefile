@@ -20,7 +20,7 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP_RUN)
 
 demo: $(STAMP_RUN)
-	$(BIN)/python -m riftd.demo
+	$(BIN)/python -m riftd.cli.demo
 
 # Skip reasons are shown (-rs); pytest's exit code 5 (no tests collected) is not a failure.
 PYTEST = $(BIN)/python -m pytest -rs

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from riftd.drivers.base import SensorError, SensorSource
+from riftd.core.sensor import SensorError, SensorSource
 
 
 class SourceSpecError(SensorError):

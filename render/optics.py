@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from riftd.render.tomlschema import TomlError, check_tables, read_toml, satisfies
+
+from riftd.core.tomlschema import TomlError, check_tables, read_toml, satisfies
 
 EYES = ("left", "right")
 CHANNELS = ("r", "g", "b")
@@ -33,7 +34,7 @@ SPLINE_VARIANTS = {"0.4.4": 0, "0.5": 1}
 
 
 class HmdConfigError(TomlError):
-    """A broken HMD config: ``file:line: key: reason`` (:class:`riftd.render.tomlschema.TomlError`)."""
+    """A broken HMD config: ``file:line: key: reason`` (:class:`riftd.core.tomlschema.TomlError`)."""
 
 
 class InverseNotConverged(ArithmeticError):
@@ -392,7 +393,7 @@ class Hmd:
                 power_p=float(data["model"]["power"]["p"]),
             )
         except ValueError as exc:  # an extrapolated eye relief that breaks a channel (check_eye_relief)
-            from riftd.render.tomlschema import KeyLocator
+            from riftd.core.tomlschema import KeyLocator
 
             line = KeyLocator(Path(path).read_text()).line(("eye", "relief_m"))
             raise HmdConfigError(str(path), line, "eye.relief_m", str(exc)) from None

@@ -93,7 +93,7 @@ class RenderSettings:
       eye_relief_m likewise override the Hmd (None = keep).
     - min_spacing: direct modes trace at most one ray per min_spacing x min_spacing pixels (1, 2 or 4:
       the 1x1 / 2x2 / 4x4 tier lattices; untraced pixels are reconstructed as in adaptive mode). The frame
-      governor lowers it to stay in its time budget (riftd/governor.py). Conventional mode ignores it.
+      governor lowers it to stay in its time budget (riftd/daemon/governor.py). Conventional mode ignores it.
     - scale: render scale of the direct modes, 1 or 2 (RENDER_SCALES): at 2 the pipeline traces and
       reconstructs a half-resolution grid through the same lens model (``Hmd.at_scale``), then one
       upscale pass fills every display pixel bilinearly within its eye (the frame governor's last step,

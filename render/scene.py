@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 from riftd.render.meshes import MeshData, MeshError, load_mesh
-from riftd.render.tomlschema import KeyLocator, TomlError, dotted, parse_toml
+
+from riftd.core.tomlschema import KeyLocator, TomlError, dotted, parse_toml
 
 MATERIAL_TYPES = ("flat", "lambert", "phong")
 LIGHT_TYPES = ("directional", "point")
@@ -30,7 +31,7 @@ MAX_OBJECTS = 256
 
 class SceneError(TomlError):
     """A scene file that cannot be used: ``path``, ``line`` (1-based, 0 if unknown) and ``key`` say where
-    (``file:line: key: reason``, :class:`riftd.render.tomlschema.TomlError`)."""
+    (``file:line: key: reason``, :class:`riftd.core.tomlschema.TomlError`)."""
 
     def __init__(self, path: str | Path, line: int, key: str, message: str):
         super().__init__(str(path), line, key, message)

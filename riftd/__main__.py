@@ -2,6 +2,6 @@
 
 import sys
 
-from riftd.cli import main
+from riftd.cli.main import main
 
 sys.exit(main())

@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from riftd.drivers import register_scheme
-from riftd.drivers.base import (
+from riftd.drivers.registry import unregister_scheme
+
+from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
     DeviceInfo,
@@ -22,7 +24,6 @@ from riftd.drivers.base import (
     SourceCapabilities,
     StreamStats,
 )
-from riftd.drivers.registry import unregister_scheme
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -242,7 +243,7 @@ def isolated_env(tmp_path, monkeypatch):
 
 @pytest.fixture(autouse=True)
 def _riftd_logging_propagates():
-    """`riftd.cli.main` run in-process (its setup_logging) makes the "riftd" logger stop propagating,
+    """`riftd.cli.main.main` run in-process (its setup_logging) makes the "riftd" logger stop propagating,
     which would hide later tests' log records from caplog: every test ends with the default."""
     yield
     logger = logging.getLogger("riftd")

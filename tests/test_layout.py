@@ -1,4 +1,5 @@
-"""The package layout contract: import rule, subpackage mapping, wheel contents."""
+"""The package layout contract: the layers and the import edges allowed between them, the installed
+mapping of the source folders, the size limits, and the wheel's contents (docs/architecture.md)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import ast
 import re
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -13,25 +15,65 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+#: The layers and what each may import (besides itself, ``riftd`` for its version constants, and the
+#: data packages riftd.configs and riftd.data). The order is bottom to top.
+ALLOWED: dict[str, frozenset[str]] = {
+    "riftd.core": frozenset(),
+    "riftd.drivers": frozenset({"riftd.core"}),
+    "riftd.render": frozenset({"riftd.core"}),
+    "riftd.tracking": frozenset({"riftd.core"}),
+    "riftd.outputs": frozenset({"riftd.core"}),
+    "riftd.latency": frozenset({"riftd.core", "riftd.drivers", "riftd.render"}),
+    "riftd.daemon": frozenset(
+        {"riftd.core", "riftd.drivers", "riftd.render", "riftd.tracking", "riftd.latency"}
+    ),
+    "riftd.api": frozenset({"riftd.core", "riftd.tracking"}),
+    "riftd.hil": frozenset(
+        {"riftd.core", "riftd.drivers", "riftd.render", "riftd.tracking", "riftd.latency"}
+    ),
+    "riftd.sim": frozenset({"riftd.core", "riftd.drivers", "riftd.tracking", "riftd.latency", "riftd.hil"}),
+    "riftd.cli": frozenset(
+        {
+            "riftd.core",
+            "riftd.drivers",
+            "riftd.render",
+            "riftd.tracking",
+            "riftd.outputs",
+            "riftd.latency",
+            "riftd.daemon",
+            "riftd.api",
+            "riftd.hil",
+            "riftd.sim",
+        }
+    ),
+}
+DATA = ("riftd.configs", "riftd.data")
+#: Device families: only these layers name one (the rest speak riftd.core.sensor, the neutral interface).
+FAMILIES = ("riftd.drivers.dk2",)
+FAMILY_USERS = ("riftd.drivers", "riftd.latency", "riftd.hil", "riftd.sim", "riftd.cli")
+#: Size limits (docs/architecture.md names each exception and why).
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 80
+SIZE_EXCEPTIONS: dict[str, str] = {}
 
-_MODULE_NAME = re.compile(r"^riftd(\.[A-Za-z_]\w*)+$")
+SOURCE_ROOTS = {"riftd": "riftd", "drivers": "riftd.drivers", "render": "riftd.render"}
+_MODULE_REF = re.compile(r"^(riftd(?:\.[A-Za-z_]\w*)+)(?::[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)?$")
 
 
 def _module_of(path: Path) -> tuple[str, bool]:
     """(dotted installed name, is a package __init__) of a source file, e.g. riftd.drivers.dk2.link."""
-    mapping = {"drivers": "riftd.drivers", "render": "riftd.render", "riftd": "riftd"}
     rel = path.relative_to(REPO)
-    parts = [mapping[rel.parts[0]], *rel.parts[1:-1]]
+    parts = [SOURCE_ROOTS[rel.parts[0]], *rel.parts[1:-1]]
     if rel.name != "__init__.py":
         parts.append(rel.stem)
     return ".".join(parts), rel.name == "__init__.py"
 
 
-def _imports(path: Path) -> list[tuple[str, int]]:
-    """Every module a file imports, by any route: import statements (relative ones resolved to the
+def _imports(path: Path, text: str | None = None) -> list[tuple[str, int]]:
+    """Every riftd module a file imports, by any route: import statements (relative ones resolved to the
     installed name, or to a '<above ...>' marker when they climb out of the top package) and module
-    names given as strings (importlib.import_module, __import__, lazy registries)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+    names given as strings (``riftd.x.y`` and the registries' ``riftd.x.y:attr``)."""
+    tree = ast.parse(path.read_text() if text is None else text, filename=str(path))
     module, is_pkg = _module_of(path)
     package = module.split(".") if is_pkg else module.split(".")[:-1]
     found = []
@@ -40,77 +82,122 @@ def _imports(path: Path) -> list[tuple[str, int]]:
             found += [(a.name, node.lineno) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level == 0:
-                found.append((node.module or "", node.lineno))
+                base = node.module or ""
+                # `from riftd.x import y` may import the module riftd.x.y
+                found += [(f"{base}.{a.name}", node.lineno) for a in node.names]
                 continue
             keep = len(package) - (node.level - 1)
             if keep < 1:
                 found.append((f"<above {module} by {node.level} levels>", node.lineno))
                 continue
             base = ".".join(package[:keep])
-            found.append((f"{base}.{node.module}" if node.module else base, node.lineno))
-        elif (
-            isinstance(node, ast.Constant) and isinstance(node.value, str) and _MODULE_NAME.match(node.value)
-        ):
-            found.append((node.value, node.lineno))
-    return found
+            base = f"{base}.{node.module}" if node.module else base
+            found += [(f"{base}.{a.name}", node.lineno) for a in node.names]
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            m = _MODULE_REF.match(node.value)
+            if m and _layer(m.group(1)) is not None:  # not "riftd.sock", "riftd.toml", ...
+                found.append((m.group(1), node.lineno))
+    return [(mod, line) for mod, line in found if mod == "riftd" or mod.startswith(("riftd.", "<above"))]
 
 
-def _is_daemon_side(mod: str, own: str) -> bool:
-    """A module of the daemon side (riftd.* other than the layer itself and the data-only riftd.configs),
-    or an import climbing out of the package."""
+def _layer(mod: str) -> str | None:
+    """The layer a dotted riftd name belongs to (None: the top package or a data package)."""
+    for layer in ALLOWED:
+        if mod == layer or mod.startswith(layer + "."):
+            return layer
+    return None
+
+
+def _violation(own: str, mod: str) -> str | None:
+    """Why ``own`` (a module) may not import ``mod``, or None when it may."""
     if mod.startswith("<above"):
-        return True
-    if mod == "riftd" or mod.startswith("riftd."):
-        shared = ("riftd.configs",)  # data files only (installed from configs/)
-        return not any(mod == ok or mod.startswith(ok + ".") for ok in (own, *shared))
-    return False
+        return "climbs out of the package"
+    if mod in ("riftd", "riftd.__version__", "riftd.PROTOCOL_VERSION") or mod.startswith(DATA):
+        return None
+    mine, theirs = _layer(own), _layer(mod)
+    if theirs is None:
+        return f"{mod} is in no layer"
+    assert mine is not None, own
+    if theirs != mine and theirs not in ALLOWED[mine]:
+        return f"{mine} may not import {theirs}"
+    if mod.startswith(FAMILIES) and not own.startswith(FAMILY_USERS):
+        return f"{mine} speaks the device-neutral interface (riftd.core.sensor), not a device family"
+    return None
 
 
-@pytest.mark.parametrize("layer", ["drivers", "render"])
-def test_lower_layers_never_import_the_daemon(layer):
-    own = f"riftd.{layer}"
+def _source_files() -> list[Path]:
+    return sorted(p for top in SOURCE_ROOTS for p in (REPO / top).rglob("*.py"))
+
+
+def test_every_import_follows_the_declared_edges():
     bad = []
-    for path in (REPO / layer).rglob("*.py"):
+    for path in _source_files():
+        own, _ = _module_of(path)
+        if own in ("riftd", "riftd.__main__"):
+            continue  # the entry point: it imports riftd.cli
         for mod, line in _imports(path):
-            if _is_daemon_side(mod, own):
-                bad.append(f"{path.relative_to(REPO)}:{line} imports {mod}")
+            why = _violation(own, mod)
+            if why:
+                bad.append(f"{path.relative_to(REPO)}:{line} imports {mod}: {why}")
     assert not bad, "\n".join(bad)
 
 
-def test_the_import_scan_catches_every_route(tmp_path, monkeypatch):
+def test_every_source_file_is_in_a_layer():
+    loose = [
+        str(p.relative_to(REPO))
+        for p in _source_files()
+        if _layer(_module_of(p)[0]) is None
+        and not _module_of(p)[0].startswith(("riftd.__main__", *DATA))
+        and _module_of(p)[0] != "riftd"
+    ]
+    assert not loose, f"files outside every layer: {loose}"
+
+
+def test_riftd_top_level_is_layer_packages():
+    entries = sorted(p.name for p in (REPO / "riftd").iterdir() if p.name != "__pycache__")
+    packages = {layer.split(".")[1] for layer in ALLOWED if layer.count(".") == 1} - {"drivers", "render"}
+    assert set(entries) <= packages | {"__init__.py", "__main__.py", "data"}, entries
+
+
+def test_the_import_scan_catches_every_route(monkeypatch):
     """The scanner itself: relative imports that climb out of the layer, string module names."""
     fake = REPO / "drivers" / "dk2" / "_layout_probe.py"
     cases = {
-        "from ... import config": "riftd",  # riftd.config, the daemon's
+        "from ... import daemon": "riftd.daemon",
         "from .... import x": "<above riftd.drivers.dk2._layout_probe by 4 levels>",
-        "from .. import base": "riftd.drivers",
-        "from ..base import SensorError": "riftd.drivers.base",
-        "importlib.import_module('riftd.pipeline')": "riftd.pipeline",
-        "import riftd.server": "riftd.server",
+        "from .. import base": "riftd.drivers.base",
+        "from ..registry import SourceSpec": "riftd.drivers.registry.SourceSpec",
+        "importlib.import_module('riftd.daemon.pipeline')": "riftd.daemon.pipeline",
+        "SOURCES = {'x': 'riftd.api.server:Server'}": "riftd.api.server",
+        "import riftd.api.server": "riftd.api.server",
     }
     for code, expect in cases.items():
-        monkeypatch.setattr(Path, "read_text", lambda self, code=code: code)
-        assert _imports(fake) == [(expect, 1)], code
-    assert _is_daemon_side("<above riftd.drivers.dk2._layout_probe by 4 levels>", "riftd.drivers")
-    assert _is_daemon_side("riftd", "riftd.drivers")
-    assert _is_daemon_side("riftd.pipeline", "riftd.drivers")
-    assert not _is_daemon_side("riftd.drivers.base", "riftd.drivers")
+        assert _imports(fake, code) == [(expect, 1)], code
+    own = "riftd.drivers.dk2._layout_probe"
+    assert _violation(own, "<above riftd.drivers.dk2._layout_probe by 4 levels>")
+    assert _violation(own, "riftd.daemon.pipeline")
+    assert _violation("riftd.daemon.pipeline", "riftd.drivers.dk2.codec")
+    assert _violation("riftd.hil.runner", "riftd.sim.panel")
+    assert _violation("riftd.api.server", "riftd.daemon.pipeline")
+    assert not _violation(own, "riftd.core.sensor")
+    assert not _violation("riftd.sim.panel", "riftd.hil.panel")
+    assert not _violation("riftd.cli.main", "riftd.sim.dk2")
 
 
-def test_importing_the_lower_layers_loads_no_daemon_module():
-    """Transitively: import every module of riftd.drivers and riftd.render in a fresh interpreter and
-    look at what got loaded (a daemon module reached through any chain of imports shows up)."""
+def test_importing_the_lower_layers_loads_no_upper_module():
+    """Transitively: import every module of the bottom layers in a fresh interpreter and look at what got
+    loaded (a module of a higher layer reached through any chain of imports shows up)."""
     code = """
 import importlib, pkgutil, sys
 failed = []
-for top in ("riftd.drivers", "riftd.render"):
+for top in ("riftd.core", "riftd.drivers", "riftd.render"):
     pkg = importlib.import_module(top)
     for info in pkgutil.walk_packages(pkg.__path__, top + "."):
         try:
             importlib.import_module(info.name)
         except ImportError as exc:  # an optional third-party package missing: reported, not hidden
             failed.append(f"{info.name}: {exc}")
-allowed = ("riftd.drivers", "riftd.render", "riftd.configs")
+allowed = ("riftd.core", "riftd.drivers", "riftd.render", "riftd.configs")
 bad = sorted(m for m in sys.modules if m.startswith("riftd.") and not m.startswith(allowed))
 print("BAD", bad)
 print("FAILED", failed)
@@ -121,21 +208,35 @@ print("FAILED", failed)
     assert "FAILED []" in res.stdout, res.stdout
 
 
-def test_the_daemon_names_device_modules_only_in_its_composition_point():
-    """riftd/ reaches DK2 code (riftd.drivers.dk2.*) only through riftd/devices.py."""
-    bad = []
-    for path in (REPO / "riftd").rglob("*.py"):
-        if path == REPO / "riftd" / "devices.py":
-            continue
-        for mod, line in _imports(path):
-            if mod.startswith("riftd.drivers.dk2"):
-                bad.append(f"{path.relative_to(REPO)}:{line} imports {mod}")
-    assert not bad, "\n".join(bad)
+def _sizes() -> tuple[list[str], list[str]]:
+    modules, functions = [], []
+    for path in _source_files():
+        rel = str(path.relative_to(REPO))
+        text = path.read_text()
+        n = text.count("\n")
+        if n > MAX_MODULE_LINES and rel not in SIZE_EXCEPTIONS:
+            modules.append(f"{rel}: {n} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = (node.end_lineno or node.lineno) - node.lineno + 1
+                key = f"{rel}:{node.name}"
+                if length > MAX_FUNCTION_LINES and key not in SIZE_EXCEPTIONS:
+                    functions.append(f"{key}: {length} lines")
+    return modules, functions
+
+
+def test_no_module_or_function_over_the_size_limits():
+    modules, functions = _sizes()
+    assert not modules and not functions, "\n".join(modules + functions)
+
+
+def test_size_exceptions_are_documented():
+    text = (REPO / "docs" / "architecture.md").read_text()
+    missing = [key for key in SIZE_EXCEPTIONS if key not in text]
+    assert not missing, f"docs/architecture.md does not name: {missing}"
 
 
 def test_every_python_folder_is_a_listed_package():
-    import tomllib
-
     cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(cfg["packages"])
     mapping = {v: k for k, v in cfg["package-dir"].items()}
@@ -185,8 +286,9 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "License-Expression: MIT" in meta and any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
-    assert "riftd/drivers/base.py" in names
+    assert "riftd/drivers/dk2/codec.py" in names
     assert "riftd/render/context.py" in names
+    assert "riftd/core/sensor.py" in names
     assert not any(n.startswith(("drivers/", "render/", "configs/")) for n in names), (
         "generic top-level package"
     )
@@ -195,7 +297,10 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "-t", str(target), str(wheel)], check=True
     )
-    code = "import riftd.drivers.base, riftd.render.context, riftd.paths as p; print(p.config_file('hmd/dk2.toml').is_file())"
+    code = (
+        "import riftd.drivers.dk2.codec, riftd.render.context, riftd.core.paths as p; "
+        "print(p.config_file('hmd/dk2.toml').is_file())"
+    )
     res = subprocess.run(
         [sys.executable, "-c", code],
         cwd=tmp_path,
@@ -208,7 +313,7 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
 
 
 def test_cli_help_for_every_command():
-    from riftd.cli import COMMANDS
+    from riftd.cli.main import COMMANDS
 
     for cmd in [None, *COMMANDS]:
         argv = [sys.executable, "-m", "riftd"] + ([cmd] if cmd else []) + ["--help"]

@@ -5,8 +5,9 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 
-from riftd.drivers.base import DeviceInfo
 from riftd.drivers.dk2 import codec
+
+from riftd.core.sensor import DeviceInfo
 
 log = logging.getLogger("riftd.drivers")
 

@@ -27,7 +27,14 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from riftd.drivers import discovery
-from riftd.drivers.base import (
+from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2 import discovery as dk2_discovery
+from riftd.drivers.dk2.features import device_info_from_features
+from riftd.drivers.dk2.stream import SampleStream
+from riftd.drivers.dk2.stream_source import StreamSourceState
+from riftd.drivers.usbmon import CaptureWriteError
+
+from riftd.core.sensor import (
     DeviceInfo,
     LatencyTester,
     LinkState,
@@ -36,12 +43,6 @@ from riftd.drivers.base import (
     SensorSource,
     SourceCapabilities,
 )
-from riftd.drivers.dk2 import codec
-from riftd.drivers.dk2 import discovery as dk2_discovery
-from riftd.drivers.dk2.features import device_info_from_features
-from riftd.drivers.dk2.stream import SampleStream
-from riftd.drivers.dk2.stream_source import StreamSourceState
-from riftd.drivers.usbmon import CaptureWriteError
 
 if TYPE_CHECKING:
     from riftd.drivers.registry import SourceSpec
@@ -80,7 +81,7 @@ def _guard_set(data: bytes) -> None:
 class Dk2Link(StreamSourceState, SensorSource):
     """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching;
     ``serial``: the headset with this USB serial string (a DK2's UUID) when several are attached.
-    ``hid_module``: the ``hid`` module or a stand-in (``riftd.drivers.dk2.fake.FakeHidModule``).
+    ``hid_module``: the ``hid`` module or a stand-in (``riftd.sim.dk2.FakeHidModule``).
     ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
 
     kind = "hid"

@@ -21,7 +21,13 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from riftd.drivers.base import (
+from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2.features import device_info_from_features
+from riftd.drivers.dk2.stream import SCALAR_MAX, SampleStream
+from riftd.drivers.dk2.stream_source import StreamSourceState
+from riftd.drivers.usbmon import Capture, max_capture_bytes, read_capture
+
+from riftd.core.sensor import (
     DeviceInfo,
     EndOfStream,
     LinkState,
@@ -30,11 +36,6 @@ from riftd.drivers.base import (
     SensorSource,
     SourceCapabilities,
 )
-from riftd.drivers.dk2 import codec
-from riftd.drivers.dk2.features import device_info_from_features
-from riftd.drivers.dk2.stream import SCALAR_MAX, SampleStream
-from riftd.drivers.dk2.stream_source import StreamSourceState
-from riftd.drivers.usbmon import Capture, max_capture_bytes, read_capture
 
 if TYPE_CHECKING:
     from riftd.drivers.registry import SourceSpec

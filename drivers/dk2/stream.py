@@ -51,10 +51,10 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from riftd.drivers.dk2.codec import Dk1Report, MalformedReport, TrackerReport, decode_report
+from riftd.drivers.dk2.vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_tracker_array
 
-from ..base import REPORT_DTYPE, SAMPLE_DTYPE, SampleBatch, StreamStats
-from .codec import Dk1Report, MalformedReport, TrackerReport, decode_report
-from .vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_tracker_array
+from riftd.core.sensor import REPORT_DTYPE, SAMPLE_DTYPE, SampleBatch, StreamStats
 
 LogFn = Callable[[str, str], None]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-from riftd.drivers.base import DeviceInfo, LinkState, StreamStats
+from riftd.core.sensor import DeviceInfo, LinkState, StreamStats
 
 if TYPE_CHECKING:
     from riftd.drivers.dk2.stream import SampleStream

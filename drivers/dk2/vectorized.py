@@ -11,8 +11,7 @@ whatever the bytes say and must be ignored.
 from __future__ import annotations
 
 import numpy as np
-
-from .codec import MAX_NUM_SAMPLES, TrackerReport
+from riftd.drivers.dk2.codec import MAX_NUM_SAMPLES, TrackerReport
 
 ERROR_KINDS: tuple[str, ...] = ("", "empty", "wrong_id", "short", "bad_num_samples")
 ERR_OK, ERR_EMPTY, ERR_WRONG_ID, ERR_SHORT, ERR_BAD_NUM_SAMPLES = range(5)

@@ -33,7 +33,7 @@ import math
 import re
 import time
 
-from . import (
+from riftd.drivers.rig import (
     AxisLimits,
     AxisMap,
     RigAlarm,
@@ -44,7 +44,7 @@ from . import (
     RigTimeout,
     check_move,
 )
-from .link import LinkedRig
+from riftd.drivers.rig.link import LinkedRig
 
 log = logging.getLogger("riftd.drivers.rig.grbl")
 

@@ -15,8 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 import serial
-
-from . import AxisMap, RigCounters, RigError, RigLinkError, RigStatus
+from riftd.drivers.rig import AxisMap, RigCounters, RigError, RigLinkError, RigStatus
 
 log = logging.getLogger("riftd.drivers.rig")
 MAX_LINE = 512  # a longer "line" is garbage (wrong baud rate): dropped and counted

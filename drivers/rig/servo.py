@@ -13,7 +13,7 @@ import math
 import threading
 import time
 
-from . import (
+from riftd.drivers.rig import (
     AxisLimits,
     AxisMap,
     RigCommandError,
@@ -23,7 +23,7 @@ from . import (
     RigTimeout,
     check_move,
 )
-from .link import LinkedRig
+from riftd.drivers.rig.link import LinkedRig
 
 STATES = {"IDLE": "Idle", "MOVING": "Run"}
 

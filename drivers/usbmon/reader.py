@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from riftd.drivers.base import SensorError
 from riftd.drivers.usbmon import header as h
 from riftd.drivers.usbmon.container import WINDOW_BYTES, CaptureStream, RawPackets, gather_rows
+
+from riftd.core.sensor import SensorError
 
 DK2_VID, DK2_PID = 0x2833, 0x0021
 IN_ENDPOINT = 0x81

@@ -22,8 +22,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from riftd.drivers.base import SensorError
 from riftd.drivers.usbmon import header as h
+
+from riftd.core.sensor import SensorError
 
 log = logging.getLogger("riftd.drivers.usbmon")
 

@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
+from riftd.core import quat
 from riftd.hil.rotations import rig_quat, rpy_from_quat
 from riftd.latency.clock import ClockEstimator
 from riftd.latency.vsync import VsyncExtractor
-from riftd.tracking import quat
 
 log = logging.getLogger("riftd.hil")
 GRID_HZ = 1000.0
@@ -115,7 +115,7 @@ def load_frames(path: Path) -> tuple[list[dict[str, Any]], int]:
 
 
 def tracked_orientation(capture: Path, clock_offset_s: float) -> Tracked:
-    from riftd.devices import SampleStream
+    from riftd.drivers.dk2.stream import SampleStream
     from riftd.drivers.usbmon import read_capture
     from riftd.tracking.tracker import Tracker
 

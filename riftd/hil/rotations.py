@@ -2,8 +2,8 @@
 
 A rig at (yaw, pitch, roll) degrees is q = Ry(yaw) Rx(pitch) Rz(roll): the turntable (yaw, about +Y)
 carries the pitch gimbal (about +X), which carries the roll stage (about +Z, the view axis), the same
-order ``riftd.drivers.dk2.synth`` uses for head motion. A fixed rotation given as (roll, pitch, yaw) is built
-in the same order. The quaternion algebra is ``riftd.tracking.quat``'s.
+order ``riftd.sim.dk2_capture`` uses for head motion. A fixed rotation given as (roll, pitch, yaw) is built
+in the same order. The quaternion algebra is ``riftd.core.quat``'s.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from riftd.tracking import quat
+from riftd.core import quat
 
 GRAVITY = 9.80665
 

@@ -38,7 +38,7 @@ from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
 
 if TYPE_CHECKING:
-    from riftd.drivers.base import LatencyTester
+    from riftd.core.sensor import LatencyTester
     from riftd.sim.panel import SimPanel
 
 log = logging.getLogger("riftd.hil")
@@ -330,7 +330,7 @@ def _open_headset(
         if switch is not None and not isinstance(hooks, list):
             switch.enable()
         return link, time.monotonic, None, switch
-    from riftd.devices import FakeHidModule
+    from riftd.sim.dk2 import FakeHidModule
     from riftd.sim.headset import SimHeadset
     from riftd.sim.panel import SimPanel
 

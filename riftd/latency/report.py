@@ -54,8 +54,8 @@ def analyze(
 
 def read_capture_reports(capture_path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     """All REPORT_DTYPE rows of a capture through the same decoder the daemon uses."""
-    from riftd.devices import ReplaySource
-    from riftd.drivers.base import REPORT_DTYPE, EndOfStream
+    from riftd.core.sensor import REPORT_DTYPE, EndOfStream
+    from riftd.drivers.dk2.replay import ReplaySource
 
     rows = []
     src = ReplaySource(str(capture_path), speed=0.0)
@@ -111,7 +111,7 @@ def report(
     (``frame_log_path``), prints a summary, and with ``out_dir`` writes ``latency.json`` (stats plus the
     per-frame table) and ``latency_hist.png``. Returns 0, or 1 when nothing could be matched.
     """
-    from riftd.errors import UserError
+    from riftd.core.errors import UserError
 
     capture_path = Path(capture_path)
     frames_path = Path(frames_path) if frames_path else frame_log_path(capture_path)
@@ -136,7 +136,7 @@ def report(
             f.t_pose_host_s += offset
             f.t_dispatch_host_s += offset
             f.t_present_host_s += offset
-    from riftd.drivers.base import SensorError
+    from riftd.core.sensor import SensorError
 
     try:
         reports, stream_stats = read_capture_reports(capture_path)

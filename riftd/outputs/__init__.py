@@ -15,7 +15,7 @@ import sys
 import urllib.parse
 from typing import Any
 
-from riftd.errors import UserError
+from riftd.core.errors import UserError
 from riftd.outputs.base import MAX_RATE_HZ, OutputTarget, PoseSender
 
 #: scheme -> module (with DEFAULT_PORT and encode).

@@ -15,8 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from riftd.contracts import PoseSnapshot
-from riftd.logs import RateLimitedLog
+from riftd.core.contracts import PoseSnapshot
+from riftd.core.logs import RateLimitedLog
 
 log = logging.getLogger("riftd.outputs")
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import struct
 
-from riftd.contracts import PoseSnapshot
+from riftd.core.contracts import PoseSnapshot
 
 DEFAULT_PORT = 4242
 _DATAGRAM = struct.Struct("<6d")

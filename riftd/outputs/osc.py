@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from riftd.contracts import PoseSnapshot
+from riftd.core.contracts import PoseSnapshot
 
 DEFAULT_PORT = 9000  # a common OSC listening port; give the receiver's port explicitly
 ADDRESS = "/riftd/pose"

@@ -13,7 +13,7 @@ side of the bench (its HID link, the panel, the probe) therefore reads the shift
 the rig keeps real time, so the lag between rig and headset is ``delay_s`` and nothing else.
 
 Rig angles (deg) to orientation: q = Ry(yaw) Rx(pitch) Rz(roll) in riftd's world frame (+Y up), the
-convention ``riftd.drivers.dk2.synth`` uses; ``mount_rpy_deg`` = (roll, pitch, yaw) of the mounting rotation.
+convention ``riftd.sim.dk2_capture`` uses; ``mount_rpy_deg`` = (roll, pitch, yaw) of the mounting rotation.
 """
 
 from __future__ import annotations
@@ -28,12 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from riftd.devices import FakeHidDevice, pack_tracker_reports
-from riftd.devices import dk2_codec as codec
+from riftd.core import quat
+from riftd.drivers.dk2 import codec
 from riftd.drivers.rig import RigStatus
 from riftd.hil.analysis import BURST_S
 from riftd.hil.rotations import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_rotate, rig_quat
-from riftd.tracking import quat
+from riftd.sim.dk2 import FakeHidDevice
+from riftd.sim.dk2_capture import pack_tracker_reports
 
 
 class SimHeadset(FakeHidDevice):

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from riftd.drivers.base import SAMPLE_DTYPE
-from riftd.tracking import frames, quat
+from riftd.core import quat
+from riftd.core.sensor import SAMPLE_DTYPE
+from riftd.tracking import frames
 
 BROAD_TRIALS = (
     "02_undisturbed_slow_rotation_B",

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from riftd.tracking import quat
+from riftd.core import quat
 
 _H = math.sqrt(0.5)
 #: ENU vectors -> world vectors: east -> +X, up -> +Y, north -> -Z.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from riftd.tracking import quat
+from riftd.core import quat
 
 
 class PoseOutOfWindow(ValueError):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from riftd.tracking import quat
+from riftd.core import quat
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from riftd.tracking import quat
+from riftd.core import quat
 
 MAX_HORIZON_S = 0.1  # LibOVR 0.4.x Tracking_SensorStateReader.cpp clamp
 SPEED_SCALE_S = 0.2  # LibOVR calcPredictedPose: Δt = min(horizon, 0.2·|ω|)

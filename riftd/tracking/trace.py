@@ -14,7 +14,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from riftd.drivers.base import EndOfStream, SampleBatch, SensorSource
+from riftd.core.sensor import EndOfStream, SampleBatch, SensorSource
 
 HEADER = "t_device_s,qw,qx,qy,qz"
 _FMT = "%.6f,%.9f,%.9f,%.9f,%.9f\n"

@@ -49,7 +49,8 @@ from typing import Any
 import numpy as np
 from vqf import VQF
 
-from riftd.tracking import frames, prediction, quat, saturation
+from riftd.core import quat
+from riftd.tracking import frames, prediction, saturation
 from riftd.tracking.calibration import ImuCalibration
 from riftd.tracking.history import PoseHistory, PoseOutOfWindow
 from riftd.tracking.neck import NeckModel

@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from riftd.config import Config
+from riftd.daemon.config import Config
 
 HANG_GUARD_S = 20.0
 #: Address space for a daemon child: ample for an idle replay daemon (numpy, the tracker, one capture),
@@ -252,7 +252,7 @@ class StandInPipeline:
         return self.config.set(params)
 
     def change_config(self, params: dict[str, Any]) -> Any:
-        from riftd.pipeline import ConfigChange
+        from riftd.daemon.pipeline import ConfigChange
 
         first: concurrent.futures.Future[int] = concurrent.futures.Future()
         first.set_result(self.frames)  # a stand-in: the next frame it would make
@@ -271,7 +271,7 @@ class StandInPipeline:
 @pytest.fixture
 def served(tmp_path):
     """An in-process Server over a StandInPipeline; yields (server, socket path, pipeline)."""
-    from riftd.server import Server
+    from riftd.api.server import Server
 
     made: list[Any] = []
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from riftd.drivers.base import (
+
+from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
     DeviceInfo,
@@ -17,9 +18,8 @@ from riftd.drivers.base import (
     SourceCapabilities,
     StreamStats,
 )
-
-from riftd.config import Config
-from riftd.pipeline import Pipeline
+from riftd.daemon.config import Config
+from riftd.daemon.pipeline import Pipeline
 
 from .conftest import HANG_GUARD_S
 

@@ -12,7 +12,7 @@ import threading
 import pytest
 from riftd.drivers.usbmon import CaptureError, read_capture
 
-from riftd import paths
+from riftd.core import paths
 
 from .conftest import HANG_GUARD_S, child_env, limit_child
 
@@ -150,8 +150,9 @@ def test_random_byte_mutations_of_the_bundled_capture_never_raise_anything_unexp
     """The mutation attack, kept: bytes of the bundled capture changed at random; reading and
     replaying each either works (counting what it skipped) or ends in a CaptureError/SensorError."""
     import numpy as np
-    from riftd.drivers.base import EndOfStream, SensorError
     from riftd.drivers.dk2.replay import ReplaySource
+
+    from riftd.core.sensor import EndOfStream, SensorError
 
     data = paths.bundled_capture().read_bytes()
     rng = np.random.default_rng(15)

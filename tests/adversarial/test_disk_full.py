@@ -46,7 +46,7 @@ def test_snapshot_png_on_a_full_disk_is_an_error_and_no_truncated_file(tmp_path)
     code = f"""
 import numpy as np, sys
 from pathlib import Path
-from riftd.snapshots import write_png
+from riftd.daemon.snapshots import write_png
 img = np.random.default_rng(0).integers(0, 255, (400, 400, 3), dtype=np.uint8)
 err = write_png(img, Path({str(tmp_path / "snap.png")!r}), None)
 print("ERR", err)
@@ -83,12 +83,12 @@ def test_render_png_on_a_full_disk_keeps_the_previous_image(tmp_path):
 
 
 def _publish(tmp_path, fsize, md_size):
-    """``bench serve``'s last step (riftd.bench.serve.publish) in a child under the file-size limit; the
+    """``bench serve``'s last step (riftd.cli.bench.serve.publish) in a child under the file-size limit; the
     load phase before it is what the benchmark measures and needs no disk."""
     code = f"""
 import sys
 from pathlib import Path
-from riftd.bench.serve import publish
+from riftd.cli.bench.serve import publish
 report = {{"pose_ms": {{"p99": 0.5}}, "lost_samples": 0, "per_client": [[i, i * 0.001] for i in range(800)]}}
 sys.exit(publish(report, "# bench serve\\n" + "x" * {md_size}, Path({str(tmp_path / "out")!r}), False))
 """

@@ -14,10 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from riftd import paths, render_stage
-from riftd.client import Client
-from riftd.render_stage import RaycastRenderer
-from riftd.unix_socket import ServerError, SocketPath
+from riftd.api.client import Client
+from riftd.api.unix_socket import ServerError, SocketPath
+from riftd.core import paths
+from riftd.daemon import render_stage
+from riftd.daemon.render_stage import RaycastRenderer
 
 from .conftest import HANG_GUARD_S, StandInPipeline, wait_until
 
@@ -143,7 +144,7 @@ def test_client_refuses_a_server_that_is_not_the_user_or_root(tmp_path, monkeypa
         lsock = socket.socket(socket.AF_UNIX)
         lsock.bind(str(path))
         lsock.listen(4)
-        monkeypatch.setattr("riftd.client.os.getuid", lambda: os.geteuid() + 12345)
+        monkeypatch.setattr("riftd.api.client.os.getuid", lambda: os.geteuid() + 12345)
         with pytest.raises(ConnectionError, match="not as you"):
             Client(path)
         lsock.close()
@@ -170,7 +171,7 @@ def test_snapshot_goes_into_the_fixed_directory(served, raw, tmp_path):
 
 
 def test_snapshot_directory_symlink_is_refused(tmp_path, raw):
-    from riftd.server import Server
+    from riftd.api.server import Server
 
     victim = tmp_path / "victim"
     victim.mkdir()
@@ -242,7 +243,7 @@ def _toml_cases(tmp_path: Path) -> dict[str, Path]:
 
 @pytest.mark.parametrize("case", ["config-400-digits", "config-deep", "config-not-utf8"])
 def test_hostile_config_files_get_a_named_error(tmp_path, case):
-    from riftd.config import Config, ConfigError
+    from riftd.daemon.config import Config, ConfigError
 
     path = _toml_cases(tmp_path)[case]
     with pytest.raises(ConfigError) as info:
@@ -259,7 +260,7 @@ def test_hostile_config_files_get_a_named_error(tmp_path, case):
     ids=["scene-400-digits", "scene-deep"],
 )
 def test_hostile_scene_files_get_a_named_error(tmp_path, text):
-    from riftd.config import ConfigError
+    from riftd.daemon.config import ConfigError
 
     path = tmp_path / "hostile.toml"
     path.write_text(text)
@@ -271,7 +272,7 @@ def test_hostile_scene_files_get_a_named_error(tmp_path, text):
 def test_snapshot_png_replaces_a_planted_link_instead_of_writing_through_it(tmp_path):
     import numpy as np
 
-    from riftd.snapshots import write_png
+    from riftd.daemon.snapshots import write_png
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious\n")

@@ -12,14 +12,14 @@ import pytest
 
 from .conftest import HANG_GUARD_S, child_env, limit_child
 
-fake = pytest.importorskip("riftd.drivers.dk2.fake")
+fake = pytest.importorskip("riftd.sim.dk2")
 
 SCRIPT = r"""
 import json, os, signal, sys, threading, time
-from riftd.cli import build_parser
-from riftd.client import Client
-from riftd.commands import run as run_cmd
-from riftd.drivers.dk2 import fake
+from riftd.cli.main import build_parser
+from riftd.api.client import Client
+from riftd.cli.commands import run as run_cmd
+from riftd.sim import dk2 as fake
 
 rec, sock = sys.argv[1], sys.argv[2]
 dev = fake.FakeHidDevice.from_synth("yaw_sweep", seconds=1.0, loop=True)
@@ -97,11 +97,11 @@ def test_run_record_refuses_to_overwrite_without_force(tmp_path):
 
 RECORD_SCRIPT = r"""
 import sys
-from riftd.cli import main
-from riftd.commands import record
-from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.cli.main import main
+from riftd.cli.commands import record
+from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.dk2.synth import synth_capture
+from riftd.sim.dk2_capture import synth_capture
 
 res = synth_capture(None, "demo", 4.0, seed=9)
 clk = FakeClock()

@@ -6,9 +6,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from riftd import render_stage
-from riftd.config import Config
-from riftd.render_stage import RenderFault, SupervisedRenderer
+from riftd.daemon import render_stage
+from riftd.daemon.config import Config
+from riftd.daemon.render_stage import RenderFault, SupervisedRenderer
 
 
 class StandInProcess:

@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from riftd.client import Client
-from riftd.logs import RateLimitedLog
+from riftd.api.client import Client
+from riftd.core.logs import RateLimitedLog
 
 from .conftest import DAEMON_RSS_BOUND_BYTES, HANG_GUARD_S, StandInPipeline, wait_until
 
@@ -169,7 +169,7 @@ def test_handler_tracebacks_are_rate_limited(served, raw, caplog):
     pipe.fail_status = True
     srv, path, _ = served(pipeline=pipe)
     c = raw(path)
-    with caplog.at_level(logging.ERROR, logger="riftd.server"):
+    with caplog.at_level(logging.ERROR, logger="riftd.api.server"):
         for i in range(300):
             c.send(b'{"jsonrpc":"2.0","id":%d,"method":"status"}\n' % i)
         codes = [c.read()["error"]["code"] for _ in range(300)]
@@ -235,7 +235,7 @@ def test_connection_churn_keeps_clients_served_and_seats_free(served, raw):
 
 
 def test_connect_rate_per_uid_refuses_with_a_named_error(served):
-    from riftd.server import _ConnectRate
+    from riftd.api.server import _ConnectRate
 
     srv, path, _ = served()
     srv._connect_rate = _ConnectRate(1.0, 5.0)  # 1 per second, bursts of 5: far slower than this loop

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from riftd.cli import main
+from riftd.cli.main import main
 
 
 def test_bench_ingest_on_the_demo_capture(tmp_path, capsys):
@@ -26,6 +26,6 @@ def test_bench_ingest_on_the_demo_capture(tmp_path, capsys):
 
 
 def _demo():
-    from riftd.paths import bundled_capture
+    from riftd.core.paths import bundled_capture
 
     return bundled_capture()

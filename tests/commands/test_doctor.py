@@ -9,9 +9,9 @@ import sys
 import pytest
 from riftd.drivers import discovery
 from riftd.drivers.dk2 import discovery as dk2_discovery
-from riftd.drivers.dk2.fake import FakeHidDevice, FakeHidModule
 
-from riftd.commands import doctor
+from riftd.cli.commands import doctor
+from riftd.sim.dk2 import FakeHidDevice, FakeHidModule
 
 GL_OK = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
 HUB = discovery.UsbDevice(

@@ -9,9 +9,9 @@ import json
 
 import numpy as np
 import pytest
-from riftd.drivers.dk2.synth import synth_capture
 
-from riftd.cli import main
+from riftd.cli.main import main
+from riftd.sim.dk2_capture import synth_capture
 
 HEADER = "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
 
@@ -166,7 +166,7 @@ def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted
 
 
 def test_max_capture_mb_in_the_spec_and_as_a_flag(capsys):
-    from riftd.paths import bundled_capture
+    from riftd.core.paths import bundled_capture
 
     demo = bundled_capture()
     rc, _, err = _dump(capsys, f"replay:{demo}?max_capture_mb=1", "--summary")

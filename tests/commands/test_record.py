@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.dk2.synth import synth_capture
 from riftd.drivers.usbmon import read_capture
 
-from riftd.cli import main
-from riftd.commands import record
+from riftd.cli.commands import record
+from riftd.cli.main import main
+from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.sim.dk2_capture import synth_capture
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from riftd.cli import main
+from riftd.cli.main import main
 
 
 def _yaw_deg(q: np.ndarray) -> np.ndarray:

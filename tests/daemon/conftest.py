@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from riftd.drivers.base import (
+
+from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
     DeviceInfo,
@@ -232,7 +233,7 @@ def config(tmp_path, monkeypatch):
     """Defaults only: the user's own config file must not leak into tests."""
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg-config"))
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xdg-state"))
-    from riftd.config import Config
+    from riftd.daemon.config import Config
 
     return Config.load()
 

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from riftd.config import SCHEMA, Config, ConfigError
+from riftd.daemon.config import SCHEMA, Config, ConfigError
 
 
 def write(tmp_path, text, name="riftd.toml"):
@@ -91,7 +91,7 @@ def test_runtime_set_uses_the_same_validator(config):
 def test_every_raycaster_chroma_is_a_config_choice(config):
     from riftd.render.raycaster import CHROMAS
 
-    from riftd.render_stage import render_settings
+    from riftd.daemon.render_stage import render_settings
 
     assert config["render.chroma"] == "resample"  # the default: CA corrected at no extra rays
     for chroma in CHROMAS:

@@ -1,4 +1,4 @@
-"""`make demo` runs `python -m riftd.demo`: a short run must produce the report a newcomer reads."""
+"""`make demo` runs `python -m riftd.cli.demo`: a short run must produce the report a newcomer reads."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from PIL import Image
 def test_demo_writes_frames_ray_table_and_stats(tmp_path):
     out = tmp_path / "report"
     res = subprocess.run(
-        [sys.executable, "-m", "riftd.demo", "--seconds", "2", "--out", str(out)],
+        [sys.executable, "-m", "riftd.cli.demo", "--seconds", "2", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=240,

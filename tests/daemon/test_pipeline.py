@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from riftd.pipeline import Pipeline, frames_expected
+from riftd.daemon.pipeline import Pipeline, frames_expected
 
 
 def run(fakes, config, seconds=1.0, renderer=True, **kw):
@@ -144,7 +144,7 @@ def test_runtime_config_applies_from_the_next_frame(fakes, config, tmp_path):
 def test_a_change_before_any_frame_and_a_rejected_one(fakes, config):
     p = Pipeline(fakes["source"](seconds=0.3), config, tracker_factory=lambda c, d: fakes["tracker"]())
     early = p.change_config({"render.chroma": "off"})
-    from riftd.config import ConfigError
+    from riftd.daemon.config import ConfigError
 
     with pytest.raises(ConfigError, match=r"render\.chroma"):
         p.change_config({"render.chroma": "blue"})
@@ -157,9 +157,8 @@ def test_a_change_before_any_frame_and_a_rejected_one(fakes, config):
 def test_loss_between_source_and_tracker_is_detected(fakes):
     """The accounting the bench relies on: a sample that the source delivered but the tracker
     never saw shows up as lost, even where the source itself had no gap."""
-    from riftd.drivers.base import REPORT_DTYPE, SampleBatch
-
-    from riftd.accounting import SampleAccounting
+    from riftd.core.sensor import REPORT_DTYPE, SampleBatch
+    from riftd.daemon.accounting import SampleAccounting
 
     src = fakes["source"](seconds=0.1)
     acc = SampleAccounting()
@@ -200,7 +199,7 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes, config):
 
 
 def test_slot_clock_changes_rate_at_a_slot_and_does_not_drift():
-    from riftd.frame_slots import SlotClock
+    from riftd.daemon.frame_slots import SlotClock
 
     c = SlotClock()
     c.start(100.0, 0, 75)
@@ -216,13 +215,13 @@ def test_slot_clock_changes_rate_at_a_slot_and_does_not_drift():
 
 
 def _latch(i):
-    from riftd.frame_slots import Latch
+    from riftd.daemon.frame_slots import Latch
 
     return Latch(i, float(i), np.array([1.0, 0, 0, 0]), 0.0, 0.0, 0, 0.0, 0.0, None, 0)
 
 
 def test_latch_queue_catch_up_overflow_and_end():
-    from riftd.frame_slots import LatchQueue
+    from riftd.daemon.frame_slots import LatchQueue
 
     overflows = []
     q = LatchQueue(on_overflow=lambda: overflows.append(1), max_pending=3)
@@ -240,7 +239,7 @@ def test_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhi
     import threading
     import time
 
-    from riftd.pipeline import STARTING
+    from riftd.daemon.pipeline import STARTING
 
     gate = threading.Event()
 

@@ -7,11 +7,11 @@ import time
 
 import pytest
 
-from riftd import paths
-from riftd.pipeline import Pipeline
-from riftd.server import Server
+from riftd.api.server import Server
+from riftd.core import paths
+from riftd.daemon.pipeline import Pipeline
 
-fake = pytest.importorskip("riftd.drivers.dk2.fake")
+fake = pytest.importorskip("riftd.sim.dk2")
 link_mod = pytest.importorskip("riftd.drivers.dk2.link")
 
 

@@ -9,9 +9,9 @@ import pytest
 from riftd.drivers.dk2.replay import ReplaySource
 from riftd.render.raycount import count_rays
 
-from riftd import paths
-from riftd.pipeline import Pipeline
-from riftd.render_stage import RenderProcess
+from riftd.core import paths
+from riftd.daemon.pipeline import Pipeline
+from riftd.daemon.render_stage import RenderProcess
 
 pytestmark = pytest.mark.gl
 

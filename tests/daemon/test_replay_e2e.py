@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from riftd import paths
-from riftd.pipeline import frames_expected
+from riftd.core import paths
+from riftd.daemon.pipeline import frames_expected
 
 HANG_GUARD_S = 60.0
 

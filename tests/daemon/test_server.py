@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from riftd import server as server_mod
-from riftd.pipeline import Pipeline
-from riftd.server import Server, ServerError
+from riftd.api import server as server_mod
+from riftd.api.server import Server, ServerError
+from riftd.daemon.pipeline import Pipeline
 
 HANG_GUARD_S = 30.0
 

@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 
-from riftd import paths
+from riftd.core import paths
 
 HANG_GUARD_S = 60.0
 
@@ -67,7 +67,7 @@ def test_units_are_user_units_with_socket_activation():
 
 def test_second_signal_exits_at_once(monkeypatch):
     """First SIGTERM asks for a clean stop; a second one removes the socket and exits immediately."""
-    from riftd import service
+    from riftd.cli import service
 
     calls = []
 

@@ -1,4 +1,4 @@
-"""riftd ctl, riftd watch --once and riftd.client against a served pipeline (fakes behind it)."""
+"""riftd ctl, riftd watch --once and riftd.api.client against a served pipeline (fakes behind it)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import time
 
 import pytest
 
-from riftd.cli import main
-from riftd.client import Client, RpcError
-from riftd.pipeline import Pipeline
-from riftd.server import Server
+from riftd.api.client import Client, RpcError
+from riftd.api.server import Server
+from riftd.cli.main import main
+from riftd.daemon.pipeline import Pipeline
 
 
 @pytest.fixture
@@ -73,7 +73,7 @@ def test_watch_once_shows_pose_fps_and_rays(served, sock_path, capsys):
 
 
 def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(served, sock_path, capsys, monkeypatch):
-    from riftd.commands import watch
+    from riftd.cli.commands import watch
 
     polled = []
 
@@ -88,7 +88,7 @@ def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(served, sock_pat
 
 
 def test_watch_lines_once_per_second_until_riftd_goes_away():
-    from riftd.commands import watch
+    from riftd.cli.commands import watch
 
     status = {
         "source": "replay",

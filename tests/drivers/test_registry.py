@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.drivers import open_source, register_scheme
-from riftd.drivers.base import EndOfStream, SensorError, SourceCapabilities
-from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
 from riftd.drivers.dk2.replay import ReplaySource
-from riftd.drivers.dk2.synth import synth_capture
 from riftd.drivers.registry import SourceSpecError, known_schemes, parse_spec, unregister_scheme
+
+from riftd.core.sensor import EndOfStream, SensorError, SourceCapabilities
+from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.sim.dk2_capture import synth_capture
 
 
 @pytest.fixture(scope="module")

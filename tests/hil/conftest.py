@@ -11,7 +11,7 @@ HERE = Path(__file__).resolve().parent
 @pytest.fixture
 def hil(capsys):
     """Run `riftd hil` in-process; returns (exit code, stdout, stderr, report.json as a dict)."""
-    from riftd.cli import main
+    from riftd.cli.main import main
 
     def run(out: Path, *args: str):
         rc = main(["hil", *args, "--out", str(out), "--force"])

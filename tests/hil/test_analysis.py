@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from riftd.core import quat
 from riftd.hil.analysis import fit_mounting, probe_edges, xcorr_lag
 from riftd.hil.rotations import quat_from_rpy, rig_quat, rpy_from_quat
-from riftd.tracking import quat
 
 
 def test_rpy_round_trip_including_near_gimbal_lock():

@@ -11,8 +11,8 @@ import threading
 import numpy as np
 import pytest
 
+from riftd.core import quat
 from riftd.hil.rotations import quat_from_rpy
-from riftd.tracking import quat
 
 from .conftest import HERE
 

@@ -10,8 +10,8 @@ import struct
 import numpy as np
 import pytest
 
-from riftd.cli import main
-from riftd.contracts import PoseSnapshot
+from riftd.cli.main import main
+from riftd.core.contracts import PoseSnapshot
 from riftd.outputs import opentrack
 from riftd.outputs.opentrack import opentrack_angles_deg, yaw_pitch_roll_deg
 

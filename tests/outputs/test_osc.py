@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pythonosc.osc_message import OscMessage
 
-from riftd.cli import main
-from riftd.contracts import PoseSnapshot
+from riftd.cli.main import main
+from riftd.core.contracts import PoseSnapshot
 from riftd.outputs import osc
 
 

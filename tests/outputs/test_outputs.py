@@ -8,8 +8,8 @@ import threading
 
 import pytest
 
-from riftd.contracts import PoseSnapshot
-from riftd.errors import UserError
+from riftd.core.contracts import PoseSnapshot
+from riftd.core.errors import UserError
 from riftd.outputs import OUTPUTS, open_output, open_outputs, parse_output
 from riftd.outputs.base import OutputTarget, PoseSender
 

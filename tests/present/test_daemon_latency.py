@@ -9,21 +9,21 @@ import time
 
 import pytest
 
-from riftd.latency_sim import FakeHeadset
+from riftd.sim.latency_headset import FakeHeadset
 
 
 @pytest.mark.slow
 @pytest.mark.gl
 def test_daemon_measures_the_injected_delay(x_env, tmp_path):
-    from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link
     from riftd.drivers.usbmon import CaptureWriter
 
-    from riftd.config import Config
+    from riftd.cli.service import renderer_factory
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.present_stage import PresentStage
     from riftd.latency import frame_log_path, read_frame_log, report
-    from riftd.pipeline import Pipeline
-    from riftd.present_stage import PresentStage
-    from riftd.service import renderer_factory
+    from riftd.sim.dk2 import FakeHidModule
 
     delay = 0.013
     headset = FakeHeadset(delay_s=delay)
@@ -95,11 +95,11 @@ def test_replay_with_a_window_presents_and_records_present_times(x_env):
     measures latency (its FrameIDs belong to the recorded run's frames)."""
     from riftd.drivers.dk2.replay import ReplaySource
 
-    from riftd import paths
-    from riftd.config import Config
-    from riftd.pipeline import Pipeline
-    from riftd.present_stage import PresentStage
-    from riftd.service import renderer_factory
+    from riftd.cli.service import renderer_factory
+    from riftd.core import paths
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.present_stage import PresentStage
 
     source = ReplaySource(paths.bundled_capture(), speed=0.0)
     stage = PresentStage("window", source)
@@ -131,8 +131,8 @@ def test_replay_latency_report_command(tmp_path, capsys):
     """`riftd replay run.pcapng --latency-report --out DIR`."""
     import json
 
-    from riftd.cli import main
-    from riftd.latency_sim import synthetic_run, write_run_capture
+    from riftd.cli.main import main
+    from riftd.sim.latency_headset import synthetic_run, write_run_capture
 
     run = synthetic_run(0.030, seconds=4.0, seed=9)
     write_run_capture(run, tmp_path / "run.pcapng")
@@ -153,7 +153,7 @@ def test_bench_latency_measures_through_the_daemons_own_path(x_env):
     """`riftd bench latency` (window mode) runs the daemon's path per delay: its row holds the
     injected delay measured through the render process's window, and every report the headset dropped
     (a loaded machine can keep the reader off the CPU for longer than hidraw's 64 reports) is counted."""
-    from riftd.bench import latency as bench
+    from riftd.cli.bench import latency as bench
 
     tracker, extra = bench._daemon_run(0.009, seconds=2.0, min_matched=3)
     row = bench._row(9.0, tracker, extra)

@@ -144,11 +144,11 @@ def test_patch_read_back_where_it_was_placed_in_a_scaled_window(x_env, fresh_thr
 def fake_dk2_scheme():
     """``fakedk2:``: a Dk2Link on the fake DK2 of the FrameID tests, injected scan-out delay 5 ms."""
     from riftd.drivers import register_scheme
-    from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link
     from riftd.drivers.registry import unregister_scheme
 
-    from riftd.latency_sim import FakeHeadset
+    from riftd.sim.dk2 import FakeHidModule
+    from riftd.sim.latency_headset import FakeHeadset
 
     headset = FakeHeadset(delay_s=0.005, skew=60e-6)
     register_scheme("fakedk2", lambda spec, **opts: Dk2Link(hid_module=FakeHidModule(headset)))

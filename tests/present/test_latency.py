@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from riftd.drivers.base import REPORT_DTYPE
 
+from riftd.core.sensor import REPORT_DTYPE
 from riftd.latency import (
     ClockEstimator,
     FrameLogWriter,
@@ -21,7 +21,7 @@ from riftd.latency import (
     frame_log_path,
     read_frame_log,
 )
-from riftd.latency_sim import DeviceClock, TransportJitter, synthetic_run, truth_present_to_vsync
+from riftd.sim.latency_headset import DeviceClock, TransportJitter, synthetic_run, truth_present_to_vsync
 
 
 def _pairs(clock: DeviceClock, seconds: float, jitter: TransportJitter, seed: int = 1):
@@ -253,7 +253,7 @@ def test_scan_timing_from_config(tmp_path):
 def test_latency_report_from_a_recorded_run(tmp_path, capsys):
     """`riftd replay CAPTURE --latency-report`: the capture's FrameID stream + the frame log beside it."""
     from riftd.latency import report
-    from riftd.latency_sim import write_run_capture
+    from riftd.sim.latency_headset import write_run_capture
 
     run = synthetic_run(0.013, seconds=6.0, seed=4)
     cap = tmp_path / "run.pcapng"
@@ -273,7 +273,7 @@ def test_latency_report_from_a_recorded_run(tmp_path, capsys):
 
 
 def test_latency_report_errors_name_the_file(tmp_path):
-    from riftd.errors import UserError
+    from riftd.core.errors import UserError
     from riftd.latency import report
 
     cap = tmp_path / "run.pcapng"
@@ -301,7 +301,7 @@ def test_readpixel_off_gives_no_false_matches_and_bounded_memory():
 
 def test_latency_report_says_when_the_log_does_not_fit_the_capture(tmp_path, capsys):
     from riftd.latency import report
-    from riftd.latency_sim import write_run_capture
+    from riftd.sim.latency_headset import write_run_capture
 
     run = synthetic_run(0.013, seconds=3.0, seed=5)
     write_run_capture(run, tmp_path / "a.pcapng")
@@ -318,7 +318,7 @@ def test_latency_report_says_when_the_log_does_not_fit_the_capture(tmp_path, cap
 def test_bench_latency_synthetic_writes_its_report(tmp_path, capsys):
     import argparse
 
-    from riftd.bench import latency as bench
+    from riftd.cli.bench import latency as bench
 
     p = argparse.ArgumentParser()
     bench.add_parser(p.add_subparsers())

@@ -1,6 +1,6 @@
 """The FrameID loop end to end: Xvfb window -> fake headset echoing the presented pixel -> latency.
 
-The fake headset (riftd.latency_sim.FakeHeadset) has its own drifting microsecond clock and starts the
+The fake headset (riftd.sim.latency_headset.FakeHeadset) has its own drifting microsecond clock and starts the
 scan-out of each delivered frame a chosen delay after it was presented; riftd must measure that delay
 through its clock estimate within 1 ms, with ReadPixel switched on for the run and restored after it.
 """
@@ -12,7 +12,7 @@ import pytest
 from riftd.drivers.dk2.codec import Display, decode_as
 from riftd.render.present import open_display
 
-from riftd.latency_sim import FakeHeadset, latency_loop
+from riftd.sim.latency_headset import FakeHeadset, latency_loop
 
 
 def _run_loop(headset, seconds, source=None):
@@ -63,8 +63,9 @@ def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_threa
 def test_loop_through_the_live_link(x_env, fresh_thread):
     """The same loop through Dk2Link on a FakeHidModule: keep-alive, feature reads, ReadPixel via
     the link's get_feature/set_feature, restored before the link closes."""
-    from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link
+
+    from riftd.sim.dk2 import FakeHidModule
 
     headset = FakeHeadset(delay_s=0.013)
     before = headset.features[13]

@@ -4,13 +4,13 @@ user's Display report put back byte for byte, failures reported instead of raise
 from __future__ import annotations
 
 from riftd.drivers.dk2.codec import Display, decode_as
-from riftd.drivers.dk2.fake import FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
 from riftd.drivers.dk2.replay import ReplaySource
 
-from riftd import paths
-from riftd.latency_sim import FakeHeadset, HidFeatures
-from riftd.present_stage import PresentStage
+from riftd.core import paths
+from riftd.daemon.present_stage import PresentStage
+from riftd.sim.dk2 import FakeHidModule
+from riftd.sim.latency_headset import FakeHeadset, HidFeatures
 
 
 def test_dk2_link_switches_read_pixel_on_and_restores_the_exact_report():

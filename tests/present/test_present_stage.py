@@ -8,13 +8,13 @@ import time
 
 import numpy as np
 import pytest
-from riftd.drivers.base import SourceCapabilities
 from riftd.drivers.dk2.stream import SampleStream
 
-from riftd.contracts import FrameRecord
+from riftd.core.contracts import FrameRecord
+from riftd.core.sensor import SourceCapabilities
+from riftd.daemon.present_stage import PresentStage
 from riftd.latency import read_frame_log
-from riftd.latency_sim import FakeHeadset, HidFeatures
-from riftd.present_stage import PresentStage
+from riftd.sim.latency_headset import FakeHeadset, HidFeatures
 
 LIVE = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
@@ -171,9 +171,10 @@ def test_stage_takes_the_present_timing_from_a_render_process(tmp_path):
 def test_readpixel_is_switched_on_again_after_a_replug():
     """A replugged DK2 powers up with its Display defaults: Dk2Link's on_connect hook turns ReadPixel on
     again, the latency clock fit restarts, and at the end the user's original report is put back."""
-    from riftd.drivers.base import LinkState
-    from riftd.drivers.dk2.fake import FakeHidModule
     from riftd.drivers.dk2.link import Dk2Link
+
+    from riftd.core.sensor import LinkState
+    from riftd.sim.dk2 import FakeHidModule
 
     headset = FakeHeadset(delay_s=0.01)
     before = headset.features[13]
@@ -209,7 +210,7 @@ def test_readpixel_is_switched_on_again_after_a_replug():
 
 
 def test_stage_leaves_the_headset_alone_without_a_display_and_names_a_bad_frame_log(tmp_path):
-    from riftd.errors import UserError
+    from riftd.core.errors import UserError
 
     class Live:
         capabilities = LIVE

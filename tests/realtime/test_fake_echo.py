@@ -4,9 +4,9 @@ said what it presented still carries the frame from the report's own tick on, as
 from __future__ import annotations
 
 from riftd.drivers.dk2 import codec
-from riftd.drivers.dk2.fake import FakeClock
 
-from riftd.latency_sim import FakeHeadset
+from riftd.sim.dk2 import FakeClock
+from riftd.sim.latency_headset import FakeHeadset
 
 
 def test_echo_follows_the_device_clock_not_the_reading_thread():

@@ -8,8 +8,8 @@ import pytest
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
-from riftd import paths
-from riftd.config import Config
+from riftd.core import paths
+from riftd.daemon.config import Config
 
 pytestmark = pytest.mark.gl
 
@@ -47,7 +47,7 @@ def _config(**render):
 
 
 def test_renderer_renders_the_governors_rung_and_reports_it(gl_ctx):
-    from riftd.render_stage import RaycastRenderer
+    from riftd.daemon.render_stage import RaycastRenderer
 
     r = RaycastRenderer(_config(mode="adaptive", chroma="resample", budget_ms=50.0), ctx=gl_ctx)
     try:

@@ -11,7 +11,7 @@ from dataclasses import replace
 
 import pytest
 
-from riftd.governor import Floor, Governor, build_ladder
+from riftd.daemon.governor import Floor, Governor, build_ladder
 
 
 def _cost(rung, fixed_ms=20.0, per_ms=300.0):
@@ -86,7 +86,7 @@ def test_converges_to_the_best_rung_that_fits(budget):
 def test_holds_the_floor_and_says_so(caplog):
     ladder = build_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="off"))
     gov = Governor(5.0, ladder)  # cheaper than even the fixed part: unreachable
-    with caplog.at_level(logging.WARNING, logger="riftd.governor"):
+    with caplog.at_level(logging.WARNING, logger="riftd.daemon.governor"):
         levels = _run(gov, 300)
     assert max(levels) == len(ladder) - 1  # never past the floor
     assert gov.at_floor and gov.state().at_floor
@@ -138,7 +138,7 @@ def test_bad_frame_times_are_counted_not_used():
 def test_every_rung_maps_to_valid_render_settings():
     from riftd.render.raycaster import RenderSettings
 
-    from riftd.governor import RenderGovernor
+    from riftd.daemon.governor import RenderGovernor
 
     sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
     for mode in ("full", "adaptive", "foveated", "conventional"):
@@ -171,7 +171,7 @@ def test_conventional_ladder_stays_within_the_raycasters_density_range():
     refuses (which used to end the render process with ValueError)."""
     from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
 
-    from riftd.governor import RenderGovernor
+    from riftd.daemon.governor import RenderGovernor
 
     base = RenderSettings(mode="conventional", chroma="rgb", density=1.0)
     rg = RenderGovernor(base, {}, 13.3, Floor(density=0.0625, chroma="off"))
@@ -187,7 +187,7 @@ def test_a_new_ladder_starts_where_the_last_ones_cost_says_it_fits():
     """A mode switch on a slow renderer must not pay one frame at the new mode's full settings."""
     from riftd.render.raycaster import RenderSettings
 
-    from riftd.governor import RenderGovernor
+    from riftd.daemon.governor import RenderGovernor
 
     sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
     old = RenderGovernor(RenderSettings(mode="adaptive", chroma="resample"), sampling, 80.0, Floor())

@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from riftd import paths, shm
-from riftd.pose_reader import PoseChannelError, PoseReader
+from riftd.api import shm
+from riftd.api.pose_reader import PoseChannelError, PoseReader
+from riftd.core import paths
 from riftd.tracking.history import PoseOutOfWindow
 
 REPO = Path(__file__).resolve().parents[2]
@@ -94,7 +95,7 @@ def test_slot_being_written_or_corrupt_is_never_returned(tmp_path):
 
 
 def shm_tries() -> int:
-    from riftd.pose_reader import MAX_TRIES
+    from riftd.api.pose_reader import MAX_TRIES
 
     return MAX_TRIES
 
@@ -164,8 +165,8 @@ def test_c_reader_in_docs_reads_the_same_pose(tmp_path):
 def test_pose_reader_predicts_as_the_server_does(tmp_path):
     from riftd.drivers.dk2.replay import ReplaySource
 
-    from riftd.config import Config
-    from riftd.pipeline import Pipeline
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
 
     config = Config.load(paths.config_file("riftd.toml"))
     pipeline = Pipeline(ReplaySource(paths.bundled_capture(), speed=0, end_s=1.5), config, realtime=False)

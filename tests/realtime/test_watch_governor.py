@@ -1,6 +1,6 @@
 """`riftd watch` shows the governor's state from `stats`."""
 
-from riftd.commands.watch import build_table, format_governor
+from riftd.cli.commands.watch import build_table, format_governor
 
 
 def test_watch_shows_the_governor():

@@ -84,8 +84,8 @@ def test_gl_baselines_have_no_blue_rim_and_show_the_fov(gl_ctx, hmd, cheap_scene
 def test_one_density_range_for_settings_config_and_cli():
     from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
 
-    from riftd import paths
-    from riftd.config import Config
+    from riftd.core import paths
+    from riftd.daemon.config import Config
 
     lo, hi = DENSITY_RANGE
     cfg = Config.load(paths.config_file("riftd.toml"))

@@ -116,7 +116,7 @@ def test_disk_cache_reuses_rebuilds_on_change_and_survives_corruption(tmp_path, 
 
 
 def test_bench_fit_exponent_recovers_known_slopes():
-    from riftd.bench.bvh import fit_exponent
+    from riftd.cli.bench.bvh import fit_exponent
 
     n = [1e3, 1e4, 1e5, 1e6]
     assert fit_exponent(n, [2.0 * x**0.5 for x in n]) == pytest.approx(0.5)

@@ -27,7 +27,7 @@ def test_riftd_render_without_egl_is_a_clear_error_not_a_traceback(tmp_path):
         "import sys, moderngl\n"
         "def no_egl(**kw): raise Exception('EGL: no display')\n"
         "moderngl.create_standalone_context = no_egl\n"
-        "from riftd.cli import main\n"
+        "from riftd.cli.main import main\n"
         f"sys.exit(main(['render', '--scene', 'spheres', '--out', {str(tmp_path / 'f.png')!r}]))\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from riftd.cli import main
+from riftd.cli.main import main
 
 
 @pytest.mark.gl
@@ -60,7 +60,7 @@ def test_render_reports_bad_input(tmp_path, capsys, flat_scene_toml):
 
 
 def test_bench_render_targets_and_report():
-    from riftd.bench import render as bench
+    from riftd.cli.bench import render as bench
 
     rows = bench.configurations(True, {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0})
     rounds = 5

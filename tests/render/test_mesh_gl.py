@@ -112,7 +112,7 @@ def test_tiny_and_huge_coordinates(tmp_path, gl_ctx, hmd, scale, offset):
 def test_cli_aov_npz_and_scene_export_recast(tmp_path, capsys):
     """`riftd render --aov ... --aov-frame world --out F.npz` + `riftd scene export`: o + t d is on the
     exported triangle that `prim` names, for every hit."""
-    from riftd.cli import main
+    from riftd.cli.main import main
 
     _scene(tmp_path, [generated_mesh(300, radius=1.0).triangles + np.array([0.0, 0.0, -3.0])])
     scene = str(tmp_path / "s.toml")

@@ -198,7 +198,7 @@ def test_riftd_render_scale_2_writes_a_display_resolution_png(tmp_path, capsys, 
 
     from PIL import Image
 
-    from riftd.cli import main
+    from riftd.cli.main import main
 
     scene = tmp_path / "flat.toml"
     scene.write_text(flat_scene_toml)

@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 from riftd.render.optics import HmdConfigError, default_config_path, load_hmd_config
 from riftd.render.scene import SceneError, parse_scene
-from riftd.render.tomlschema import KeyLocator, TomlError, check_tables, read_toml, satisfies
 
-from riftd.config import ConfigError, load_file
+from riftd.core.tomlschema import KeyLocator, TomlError, check_tables, read_toml, satisfies
+from riftd.daemon.config import ConfigError, load_file
 
 TEXT = """\
 top = 1

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from riftd.drivers.base import SAMPLE_DTYPE
+
+from riftd.core.sensor import SAMPLE_DTYPE
 
 G = 9.80665
 

@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 
-from riftd.bench import fusion as bench
+from riftd.cli.bench import fusion as bench
+from riftd.sim import motion as sy
 from riftd.tracking import Tracker
 from riftd.tracking import evaluation as ev
-from riftd.tracking import synthetic as sy
 
 
 def _score(broad_dir, trial, mode, stop=12000):

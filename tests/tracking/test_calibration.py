@@ -4,9 +4,9 @@ import math
 
 import numpy as np
 import pytest
-from riftd.drivers.base import DeviceInfo
 from riftd.drivers.dk2 import codec
 
+from riftd.core.sensor import DeviceInfo
 from riftd.tracking import Tracker, frames
 from riftd.tracking.calibration import ImuCalibration
 

@@ -14,10 +14,10 @@ import sys
 
 import numpy as np
 import pytest
-from riftd.drivers.dk2 import synth
 
-from riftd.tracking import quat
-from riftd.tracking import synthetic as sy
+from riftd.core import quat
+from riftd.sim import dk2_capture as synth
+from riftd.sim import motion as sy
 from riftd.tracking.trace import read_trace
 
 RECOVERY_S = 1.0  # inclination error back under 5 deg within 1 s

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from riftd.tracking import Tracker, frames, quat
+from riftd.core import quat
+from riftd.tracking import Tracker, frames
 from riftd.tracking import evaluation as ev
 
 from .helpers import G, still

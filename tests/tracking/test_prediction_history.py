@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from riftd.tracking import NeckModel, PoseOutOfWindow, Tracker, frames, prediction, quat
+from riftd.core import quat
+from riftd.tracking import NeckModel, PoseOutOfWindow, Tracker, frames, prediction
 
 from .helpers import still
 

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from riftd.drivers.base import SAMPLE_DTYPE
 
-from riftd.tracking import Tracker, frames, quat
-from riftd.tracking import synthetic as sy
+from riftd.core import quat
+from riftd.core.sensor import SAMPLE_DTYPE
+from riftd.sim import motion as sy
+from riftd.tracking import Tracker, frames
 
 from .helpers import still
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from riftd.drivers.dk2.codec import Range
 
+from riftd.sim import motion as sy
 from riftd.tracking import Tracker, TrackerParams, saturation
-from riftd.tracking import synthetic as sy
 
 G = 9.80665
 LIMIT_DEG = 1.5  # the issue's target for fast translation clipped at 4 g
@@ -103,9 +103,9 @@ def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_
     with the range known stays within 0.1 deg of its unclipped inclination; withholding the clipped
     samples' accelerometer (the naive guard) is several times worse."""
     pytest.importorskip("h5py")
-    from riftd.bench import fusion as bf
+    from riftd.cli.bench import fusion as bf
+    from riftd.core import quat
     from riftd.tracking import evaluation as ev
-    from riftd.tracking import quat
 
     trial = ev.load_broad(broad_dir / "30_disturbed_stationary_magnet_C.hdf5")
     gyr, acc, mag, t = bf._broad_inputs(trial, None)

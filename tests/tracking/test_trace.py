@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from riftd.tracking import Tracker, quat
-from riftd.tracking import synthetic as sy
+from riftd.core import quat
+from riftd.sim import motion as sy
+from riftd.tracking import Tracker
 from riftd.tracking.trace import HEADER, batches_from, read_trace, write_trace
 
 from .helpers import still
@@ -43,7 +44,7 @@ def test_trace_to_file_object_and_bad_header(tmp_path):
 
 @pytest.mark.parametrize("mode", ["6d", "9d"])
 def test_end_to_end_synth_capture_replay_trace(tmp_path, mode):
-    synth = pytest.importorskip("riftd.drivers.dk2.synth")
+    synth = pytest.importorskip("riftd.sim.dk2_capture")
     replay = pytest.importorskip("riftd.drivers.dk2.replay")
     cap = tmp_path / "demo.pcapng"
     res = synth.synth_capture(cap, "demo", 12.0, seed=5, double_every=7, stalls=((6.0, 0.08),))

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.drivers.base import LinkState, SensorError
 from riftd.drivers.dk2 import codec
-from riftd.drivers.dk2.fake import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.drivers.dk2.link import Dk2Link
-from riftd.drivers.dk2.synth import synth_capture
+
+from riftd.core.sensor import LinkState, SensorError
+from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
+from riftd.sim.dk2_capture import synth_capture
 
 T0 = 1000.0
 

@@ -6,10 +6,10 @@ import logging
 
 import numpy as np
 import pytest
-from riftd.drivers.base import EndOfStream, LinkState, SensorError
 from riftd.drivers.dk2.replay import ReplaySource
-from riftd.drivers.dk2.synth import synth_capture
 
+from riftd.core.sensor import EndOfStream, LinkState, SensorError
+from riftd.sim.dk2_capture import synth_capture
 from riftd.tracking.trace import batches_from
 
 

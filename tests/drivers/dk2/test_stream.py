@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from riftd.drivers.base import SampleBatch
 from riftd.drivers.dk2.codec import Config, Dk1Report, TrackerReport, encode_report
 from riftd.drivers.dk2.stream import SampleStream
+
+from riftd.core.sensor import SampleBatch
 
 
 def value(k: int) -> tuple[float, float, float]:

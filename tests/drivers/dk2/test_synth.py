@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from riftd.drivers.dk2 import codec, synth
+from riftd.drivers.dk2 import codec
+
+from riftd.sim import dk2_capture as synth
 
 
 def test_packer_matches_the_spec_vector():

@@ -1,0 +1,1 @@
+"""``riftd bench ...``: benchmarks that print their figures and write reports (docs/performance.md)."""

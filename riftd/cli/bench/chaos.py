@@ -1,0 +1,332 @@
+"""`riftd bench chaos`: the daemon under a scripted mix of the attacks in docs/security.md.
+
+The daemon (replay in a loop, rendering on unless ``--no-render``, the socket server) runs in this
+process; a well-behaved client (``pose`` at ``--pose-hz``) and the attackers each run in a process of
+their own. Each round is a quiet phase (the good client alone) followed by an attack phase (the good
+client and every attacker), so quiet and attacked figures are interleaved and see the same machine.
+
+Reported per phase: the good client's ``pose`` round trip (p50/p99/max) and its errors; for the whole
+run: samples lost in the sensor path (``lost_in_pipeline``, which must stay 0), the daemon process's
+peak resident memory (VmHWM of this process: pipeline, server and harness together; the render
+process is separate), what the server refused and counted (its fault counts), and what each attacker
+managed. ``--json`` prints one object; results.json goes to ``--out`` (written atomically).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import socket
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from riftd.cli.bench.hist import Histogram
+
+ATTACKS = ("amplify", "pipeline", "churn", "garbage", "flood", "scene")
+_FRAMES = b'{"jsonrpc":"2.0","id":%d,"method":"frames","params":{"last":1024}}'
+
+
+def add_parser(bsub: Any) -> None:
+    p = bsub.add_parser("chaos", help="lost samples, a good client's p99 and peak RSS under scripted attacks")
+    p.add_argument("--rounds", type=int, default=3, help="quiet/attack rounds, interleaved (default 3)")
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each phase (default 5)")
+    p.add_argument("--pose-hz", type=float, default=100.0, help="the good client's pose rate (default 100)")
+    p.add_argument("--attacks", default=",".join(ATTACKS), help=f"comma list of {', '.join(ATTACKS)}")
+    p.add_argument("--no-render", action="store_true", help="replay without the raycaster")
+    p.add_argument("--out", default="reports/bench-chaos", help="report folder (default reports/bench-chaos)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=run)
+
+
+# ----------------------------------------------------------------------------- the processes
+
+
+def _good_client(path: str, seconds: float, hz: float, q: Any, ready: Any) -> None:
+    """pose at ``hz`` on one connection it holds (as a well-behaved client does, connected before the
+    attack starts); every round trip is recorded."""
+    hist, errors, worst = Histogram(), 0, 0.0
+    sock = socket.socket(socket.AF_UNIX)
+    sock.settimeout(10.0)
+    sock.connect(path)
+    f = sock.makefile("rb")
+    ready.set()
+    deadline = time.perf_counter() + seconds
+    period, next_t, i = 1.0 / hz, time.perf_counter(), 0
+    while time.perf_counter() < deadline:
+        next_t += period
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+        i += 1
+        t0 = time.perf_counter()
+        try:
+            sock.sendall(b'{"jsonrpc":"2.0","id":%d,"method":"pose"}\n' % i)
+            line = f.readline()
+        except OSError:
+            line = b""
+        dt = time.perf_counter() - t0
+        hist.append(dt)
+        worst = max(worst, dt)
+        if not line or b'"error"' in line:
+            errors += 1
+    sock.close()
+    q.put({"bins": hist.bins, "n": hist.n, "errors": errors, "max_s": worst})
+
+
+def _connect(path: str) -> socket.socket | None:
+    s = socket.socket(socket.AF_UNIX)
+    s.settimeout(0.5)
+    try:
+        s.connect(path)
+        return s
+    except OSError:
+        s.close()
+        return None
+
+
+def _attacker(kind: str, path: str, seconds: float, scene: str, q: Any) -> None:
+    """One attack for ``seconds``; reports what it got done (sent, connections, refusals)."""
+    deadline = time.perf_counter() + seconds
+    done: dict[str, Any] = {"attack": kind, "actions": 0, "refused": 0}
+    held: list[socket.socket] = []
+    if kind == "amplify":  # 64 KB batches of frames{last: 1024}, never read
+        line = b"[" + b",".join(_FRAMES % i for i in range(860)) + b"]\n"
+        small = b"[" + b",".join(_FRAMES % i for i in range(60)) + b"]\n"
+        for _ in range(4):
+            s = _connect(path)
+            if s is None:
+                continue
+            held.append(s)
+            s.settimeout(0.05)
+            for data in (line, small, small, small):
+                try:
+                    s.sendall(data)
+                    done["actions"] += 1
+                except OSError:
+                    break
+    elif kind == "pipeline":  # thousands of large requests line by line, never read
+        data = b"".join(_FRAMES % i + b"\n" for i in range(4000))
+        s = _connect(path)
+        if s is not None:
+            held.append(s)
+            s.settimeout(0.2)
+            sent = 0
+            while sent < len(data) and time.perf_counter() < deadline:
+                try:
+                    sent += s.send(data[sent : sent + 65536])
+                except OSError:
+                    time.sleep(0.05)
+            done["actions"] = sent
+    elif kind == "churn":  # connect/close as fast as possible
+        while time.perf_counter() < deadline:
+            s = socket.socket(socket.AF_UNIX)
+            s.setblocking(False)
+            try:
+                s.connect(path)
+                done["actions"] += 1
+            except OSError:
+                done["refused"] += 1
+            s.close()
+    elif kind == "garbage":  # malformed, edge and oversize requests on one connection, replies read
+        lines = [
+            b"\xff\xfe garbage",
+            b'{"jsonrpc":"2.0","id":NaN,"method":"version"}',
+            b'{"jsonrpc":"2.0","id":' + b"7" * 5000 + b',"method":"version"}',
+            b"[" * 20000 + b"]" * 20000,
+            b'{"jsonrpc":"2.0","id":1,"method":"pose","params":{"at":1' + b"0" * 400 + b"}}",
+            b'{"jsonrpc":"2.0","id":1,"method":"subscribe","params":{"topic":[]}}',
+            b'{"jsonrpc":"2.0","id":1,"method":"snapshot","params":{"path":"/etc/passwd"}}',
+        ]
+        s = _connect(path)
+        while s is not None and time.perf_counter() < deadline:
+            try:
+                for ln in lines:
+                    s.sendall(ln + b"\n")
+                    s.recv(1 << 16)
+                    done["actions"] += 1
+                s.sendall(b"x" * (1 << 17))  # over the line limit: refused and closed
+            except OSError:
+                pass
+            s.close()
+            done["refused"] += 1
+            s = _connect(path)
+        if s is not None:
+            s.close()
+    elif kind == "flood":  # as many idle connections as it can hold
+        while time.perf_counter() < deadline and len(held) < 500:
+            s = _connect(path)
+            if s is None:
+                done["refused"] += 1
+                time.sleep(0.01)
+                continue
+            held.append(s)
+            done["actions"] += 1
+    elif kind == "scene" and scene:  # config.set with a FIFO, then /dev/zero as the scene
+        s = _connect(path)
+        if s is not None:
+            for target in (scene, "/dev/zero") * 10:
+                req = {"jsonrpc": "2.0", "id": 1, "method": "config.set", "params": {"render.scene": target}}
+                try:
+                    s.sendall(json.dumps(req).encode() + b"\n")
+                    s.settimeout(15)
+                    if b"error" in s.recv(1 << 16):
+                        done["refused"] += 1
+                    done["actions"] += 1
+                except OSError:
+                    break
+            s.close()
+    time.sleep(max(0.0, deadline - time.perf_counter()))  # hold what it has until the phase ends
+    for s in held:
+        s.close()
+    q.put(done)
+
+
+# ----------------------------------------------------------------------------- daemon side
+
+
+def _peak_rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _phase(path: str, seconds: float, hz: float, attacks: list[str], scene: str) -> dict[str, Any]:
+    ctx = mp.get_context("spawn")
+    q: Any = ctx.Queue()
+    ready = ctx.Event()
+    procs = [ctx.Process(target=_good_client, args=(path, seconds, hz, q, ready))]
+    procs[0].start()
+    ready.wait(30)
+    # The churn starts last: it exhausts the uid's connection rate, which would otherwise keep the
+    # other attackers from connecting at all (and hide the defences they exercise).
+    for a in sorted(attacks, key=lambda a: a == "churn"):
+        if a == "churn":
+            time.sleep(min(1.0, seconds / 4))
+        p = ctx.Process(target=_attacker, args=(a, path, seconds, scene, q))
+        p.start()
+        procs.append(p)
+    results = [q.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join(30)
+    good = next(r for r in results if "bins" in r)
+    hist = Histogram()
+    hist.merge(good["bins"])
+    return {
+        "pose_ms": {
+            "p50": hist.percentile(50) * 1e3,
+            "p99": hist.percentile(99) * 1e3,
+            "max": good["max_s"] * 1e3,
+        },
+        "pose_requests": good["n"],
+        "pose_errors": good["errors"],
+        "attackers": [r for r in results if "attack" in r],
+    }
+
+
+def run(args: Any) -> int:
+    from riftd.api.server import Server
+    from riftd.cli.service import renderer_factory
+    from riftd.core import paths
+    from riftd.core.errors import UserError
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.drivers.dk2.replay import ReplaySource
+
+    attacks = [a for a in args.attacks.split(",") if a]
+    unknown = sorted(set(attacks) - set(ATTACKS))
+    if unknown or args.rounds < 1 or args.seconds <= 0 or args.pose_hz <= 0:
+        raise UserError(
+            f"need --rounds >= 1, --seconds > 0, --pose-hz > 0, attacks from {ATTACKS} (got {unknown})"
+        )
+    render = not args.no_render
+    config = Config.load(paths.config_file("riftd.toml"))
+    source = ReplaySource(paths.bundled_capture(), speed=1.0, loop=True)
+    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
+    workdir = Path(tempfile.mkdtemp(prefix="riftd-chaos-"))
+    os.chmod(workdir, 0o700)
+    sock = workdir / "riftd.sock"
+    fifo = workdir / "scene.toml"
+    os.mkfifo(fifo)
+    server = Server(pipeline, sock, snapshot_dir=workdir / "snaps")
+    print(
+        f"bench chaos: replaying the demo capture in a loop, rendering {'on' if render else 'off'}; "
+        f"{args.rounds} rounds of {args.seconds:g} s quiet + {args.seconds:g} s under {', '.join(attacks)}",
+        file=sys.stderr,
+    )
+    pipeline.start()
+    server.start()
+    rounds: list[dict[str, Any]] = []
+    try:
+        t_warm = time.monotonic()
+        while render and pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile
+            time.sleep(0.05)
+        lost0 = pipeline.continuity()["lost_in_pipeline"]
+        samples0 = pipeline.status()["samples"]
+        for k in range(args.rounds):
+            quiet = _phase(str(sock), args.seconds, args.pose_hz, [], "")
+            attacked = _phase(str(sock), args.seconds, args.pose_hz, attacks, str(fifo))
+            rounds.append({"quiet": quiet, "attack": attacked})
+            print(
+                f"  round {k + 1}: pose p99 quiet {quiet['pose_ms']['p99']:.2f} ms, under attack "
+                f"{attacked['pose_ms']['p99']:.2f} ms; errors {attacked['pose_errors']}",
+                file=sys.stderr,
+            )
+        status = pipeline.status()
+        lost = pipeline.continuity()["lost_in_pipeline"] - lost0
+        samples = status["samples"] - samples0
+        faults = dict(server.faults.counts)
+        frames = pipeline.frames
+    finally:
+        server.stop()
+        pipeline.stop()
+        pipeline.join(30)
+        shutil.rmtree(workdir, ignore_errors=True)
+
+    def med(phase: str, key: str) -> dict[str, float]:
+        vals = [r[phase]["pose_ms"][key] for r in rounds]
+        return {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
+
+    report = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "load_average_1m": os.getloadavg()[0],
+        "rendering": render,
+        "rounds": args.rounds,
+        "phase_seconds": args.seconds,
+        "attacks": attacks,
+        "lost_samples": lost,
+        "samples": samples,
+        "frames": frames,
+        "peak_rss_mib": _peak_rss_mib(),
+        "pose_p99_ms": {"quiet": med("quiet", "p99"), "attack": med("attack", "p99")},
+        "pose_p50_ms": {"quiet": med("quiet", "p50"), "attack": med("attack", "p50")},
+        "pose_errors_under_attack": sum(r["attack"]["pose_errors"] for r in rounds),
+        "server_faults": faults,
+        "per_round": rounds,
+    }
+    quiet99, attack99 = report["pose_p99_ms"]["quiet"]["median"], report["pose_p99_ms"]["attack"]["median"]
+    report["p99_ratio"] = attack99 / quiet99 if quiet99 > 0 else float("nan")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        paths.write_atomic(out / "results.json", json.dumps(report, indent=2).encode() + b"\n")
+    except OSError as exc:
+        print(f"bench chaos: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(
+            f"lost samples {lost} of {samples}; peak RSS {report['peak_rss_mib']:.0f} MiB (this process: "
+            f"pipeline, server, harness)\n"
+            f"good client pose p99: quiet {quiet99:.2f} ms, under attack {attack99:.2f} ms "
+            f"(x{report['p99_ratio']:.2f}; medians of {args.rounds} rounds), "
+            f"errors under attack {report['pose_errors_under_attack']}\n"
+            f"server refused/counted: {faults}\nresults: {out / 'results.json'}"
+        )
+    return 0 if lost == 0 else 1

@@ -1,0 +1,109 @@
+"""`riftd bench rays [--json] [--scene S]`: the seed's ray-count table for one stereo frame, counted by the GPU.
+
+Rows: conventional at density 1.0 (2364 x 1461 = 3,453,804 eye-buffer rays), direct over the full panel
+(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off,
+rgb (one ray per channel) and resample (one green ray per pixel plus the guard band's own blue rays),
+plus the scene's shadow and reflection rays for each chroma (they follow the primaries). Every figure is
+read from the GPU's atomic counters and checked against render/raycount.py's analytic count (`match`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from riftd.cli.commands.render import add_render_options, load_inputs
+from riftd.core.errors import UserError
+
+ROWS = {
+    "conventional": ("conventional", "panel"),
+    "direct_panel": ("full", "panel"),
+    "direct_sdk_fov": ("full", "sdk"),
+    "adaptive": ("adaptive", "panel"),
+    "foveated": ("foveated", "panel"),
+}
+
+
+def add_parser(bsub):
+    p = bsub.add_parser(
+        "rays",
+        help="ray counts per sampling mode for one stereo frame (GPU-counted)",
+        description=__doc__.split("\n\n")[1],
+    )
+    add_render_options(p)
+    p.add_argument("--density", type=float, default=1.0, help="conventional pixel density (default 1.0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.set_defaults(func=run)
+
+
+def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
+    """{row: {primary, primary_rgb, shadow, shadow_rgb, reflection, reflection_rgb, analytic_*, match}}."""
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycount import count_rays
+
+    rc = Raycaster(ctx, hmd, scene, RenderSettings())
+    out: dict[str, dict] = {}
+    try:
+        for key, (mode, fov) in ROWS.items():
+            row: dict = {}
+            for chroma in ("off", "rgb", "resample"):
+                rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, density=density))
+                stats = rc.render()
+                suffix = "" if chroma == "off" else f"_{chroma}"
+                # conventional: CA is the warp's three taps, so every chroma traces the same eye buffer
+                expected = count_rays(
+                    rc.hmd, mode, "off" if mode == "conventional" else chroma, fov, density
+                )["primary"]
+                row[f"primary{suffix}"] = stats.rays["primary"]
+                row[f"shadow{suffix}"] = stats.rays["shadow"]
+                row[f"reflection{suffix}"] = stats.rays["reflection"]
+                row[f"analytic_primary{suffix}"] = expected
+                row[f"wall_ms{suffix}"] = round(stats.wall_ms, 1)
+                if progress:
+                    progress(f"{key} chroma {chroma}: {stats.rays['primary']:,} rays")
+            row["match"] = all(
+                row[f"primary{x}"] == row[f"analytic_primary{x}"] for x in ("", "_rgb", "_resample")
+            )
+            out[key] = row
+    finally:
+        rc.release()
+    return out
+
+
+def format_table(table: dict, scene_name: str) -> str:
+    conv = table["conventional"]["primary"]
+    lines = [
+        f"Primary rays for one stereo frame (scene {scene_name}; counted by GPU atomics, checked against the analytic count)",
+        "",
+        f"{'mode':<16}{'chroma':>10}{'primary':>12}{'x conv':>8}{'shadow':>12}{'reflection':>12}{'match':>7}",
+    ]
+    for key, r in table.items():
+        for chroma, x in (("off", ""), ("rgb", "_rgb"), ("resample", "_resample")):
+            lines.append(
+                f"{key:<16}{chroma:>10}{r[f'primary{x}']:>12,}{r[f'primary{x}'] / conv:>8.3f}"
+                f"{r[f'shadow{x}']:>12,}{r[f'reflection{x}']:>12,}{'yes' if r['match'] else 'NO':>7}"
+            )
+    lines.append("")
+    lines.append("conventional: the same eye buffer for every chroma (CA is done by the warp's three taps).")
+    lines.append(
+        "resample: one green ray per pixel + the guard band's own R/B rays where a source is off-image."
+    )
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    ctx, hmd, scene = load_inputs(args)
+    if args.model or args.spline:
+        hmd = hmd.replace(**{k: v for k, v in (("model", args.model), ("spline", args.spline)) if v})
+    from riftd.render.raycaster import DENSITY_RANGE
+
+    lo, hi = DENSITY_RANGE
+    if not (lo <= args.density <= hi):
+        raise UserError(f"--density must be in [{lo:g}, {hi:g}], got {args.density}")
+    table = count_table(ctx, hmd, scene, args.density, progress=lambda m: print(m, file=sys.stderr))
+    if args.json:
+        json.dump(table, sys.stdout, indent=2)
+        print()
+    else:
+        print(format_table(table, scene.name))
+    return 0 if all(r["match"] for r in table.values()) else 1

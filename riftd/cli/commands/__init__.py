@@ -1,0 +1,1 @@
+"""The ``riftd`` subcommands, one module each (registered in ``riftd.cli.main``)."""

@@ -1,0 +1,275 @@
+"""`riftd doctor`: is this machine ready for a live DK2? Lists Oculus devices (hidapi and pyusb),
+checks device-node permissions, the udev rule and an EGL OpenGL context, shows the displays frames
+could be presented on (``--display auto``), and says what to fix.
+
+Exit codes: 0 ready (headset usable, GL works); 1 something to fix (permissions, GL, USB library);
+3 no headset connected (nothing else wrong: replaying captures works). The display section informs
+only: without a display server riftd runs headless, which is not a fault.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+READY, FIX, NO_HEADSET = 0, 1, 3
+RULE_DIRS = ("/etc/udev/rules.d", "/run/udev/rules.d", "/usr/lib/udev/rules.d", "/lib/udev/rules.d")
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "doctor",
+        help="check the headset, permissions and OpenGL; say what to fix",
+        description="Check what riftd needs for a live DK2: the headset's USB devices (HMD 2833:0021, "
+        "hub 2833:2021, camera 2833:0201), permission on their /dev nodes, the udev rule, and a "
+        "headless EGL OpenGL context; shows the display server and monitors (where the DK2's panel is).",
+        epilog="exit status: 0 ready, 1 something to fix, 3 no headset connected (replay still works)",
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable report")
+    p.add_argument(
+        "--source",
+        metavar="SPEC",
+        default="dk2:",
+        help="the source `riftd run --source` would use (default dk2:); checked without opening it",
+    )
+    p.set_defaults(func=run)
+
+
+def udev_rule_files() -> list[str]:
+    """Installed udev rule files that mention the Oculus vendor id."""
+    hits = []
+    for d in RULE_DIRS:
+        for f in sorted(glob.glob(f"{d}/*.rules")):
+            try:
+                with open(f, encoding="utf-8", errors="replace") as fh:
+                    if "2833" in fh.read():
+                        hits.append(f)
+            except OSError:
+                continue
+    return hits
+
+
+def check_gl() -> dict[str, Any]:
+    try:
+        from riftd.render.context import GLUnavailable, create_context, describe
+    except ImportError as exc:
+        return {"ok": False, "problem": f"cannot import the renderer: {exc}"}
+    try:
+        ctx = create_context()
+    except GLUnavailable as exc:
+        return {"ok": False, "problem": str(exc)}
+    try:
+        return {"ok": True, **describe(ctx)}
+    finally:
+        ctx.release()
+
+
+def check_displays() -> dict[str, Any]:
+    """``riftd.render.present.probe_displays()``; a probe that fails is reported, not raised."""
+    try:
+        from riftd.render.present import probe_displays
+
+        return probe_displays()
+    except Exception as exc:  # glfw missing or the display server refusing: report, don't crash
+        return {
+            "display_server": None,
+            "monitors": [],
+            "oculus_edids": [],
+            "dk2_monitor": None,
+            "why": f"display probe failed: {exc}",
+        }
+
+
+def check_source(spec: str, headsets: list[Any]) -> tuple[dict[str, Any], str | None]:
+    """What ``spec`` names (built through open_source, never opened) and, for a DK2 picked by serial
+    or path, whether that headset is among ``headsets``; the second value is a fix, if one is needed."""
+    from riftd.core.sensor import SensorError
+    from riftd.drivers import open_source
+    from riftd.drivers.registry import parse_spec
+
+    try:
+        parsed = parse_spec(spec)
+        src = open_source(spec)
+    except SensorError as exc:
+        return {"spec": spec, "ok": False, "problem": str(exc)}, str(exc)
+    info: dict[str, Any] = {
+        "spec": spec,
+        "ok": True,
+        "kind": src.kind,
+        "capabilities": asdict(src.capabilities),
+    }
+    if parsed.scheme == "dk2" and headsets:
+        serial, path = parsed.params.get("serial"), parsed.params.get("path")
+        found = [
+            h
+            for h in headsets
+            if (serial is None or h.serial == serial) and (path is None or path in (h.node, h.path.decode()))
+        ]
+        if not found:
+            info.update(ok=False, problem=f"no attached DK2 matches {spec}")
+            serials = ", ".join(repr(h.serial) for h in headsets)
+            return info, f"no attached DK2 matches --source {spec} (attached: {serials})"
+    return info, None
+
+
+def check_priority() -> dict[str, Any]:
+    """CPU priorities the daemon applies with the bundled config (riftd/daemon/priority.py)."""
+    from riftd.core import paths
+    from riftd.daemon.config import Config
+    from riftd.daemon.priority import probe
+
+    c = Config.load(paths.config_file("riftd.toml"))
+    return probe(c["render.nice"], c["render.sched"], c["render.lp_threads"])
+
+
+def collect(
+    hid_module: Any = None,
+    usb_lister: Callable | None = None,
+    gl_check: Callable = check_gl,
+    display_check: Callable = check_displays,
+    source: str = "dk2:",
+    priority_check: Callable = check_priority,
+) -> dict:
+    """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
+    from riftd.drivers import discovery
+    from riftd.drivers.dk2 import discovery as dk2_discovery
+
+    fixes: list[str] = []
+    report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
+    try:
+        cands = dk2_discovery.enumerate_hid(hid_module)
+        report["hid"] = [
+            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": discovery.node_problem(c.node)}
+            for c in cands
+        ]
+    except Exception as exc:  # hidapi missing or its library failing: report, don't crash
+        report["hid_error"] = f"hidapi unavailable: {exc}"
+        fixes.append("install hidapi: pip install hidapi")
+        cands = []
+    try:
+        usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
+        report["usb"] = [asdict(u) for u in usb]
+    except discovery.UsbUnavailable as exc:
+        report["usb_error"] = str(exc)
+        fixes.append(str(exc))
+        usb = []
+    headsets = [c for c in cands if c.accepted]
+    perm = [h for h in report["hid"] if h["accepted"] and h["problem"]] + [
+        u for u in report["usb"] if u["problem"]
+    ]
+    for p in perm:
+        fixes.append(f"{p['problem']}: {discovery.permission_fix()}")
+    rules = udev_rule_files()
+    report["udev_rules"] = rules
+    if (headsets or usb) and not rules and not perm:
+        report["udev_note"] = (
+            "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
+        )
+    elif (headsets or usb) and not rules:
+        fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
+    hmd_usb = [u for u in usb if u.product_id == dk2_discovery.DK2_PID]
+    if hmd_usb and not headsets and not report.get("hid_error"):
+        fixes.append(
+            "the DK2 is on USB but no accepted HID interface was found (see the HID list); "
+            "check that the usbhid driver is bound (dmesg)"
+        )
+    report["source"], fix = check_source(source, headsets)
+    if fix:
+        fixes.append(fix)
+    report["gl"] = gl_check()
+    if not report["gl"]["ok"]:
+        fixes.append(report["gl"]["problem"])
+    report["displays"] = display_check()
+    report["priority"] = priority_check()
+    report["headset"] = bool(headsets)
+    report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
+    return report
+
+
+def print_report(r: dict) -> None:
+    print("riftd doctor")
+    if r.get("hid_error"):
+        print(f"  HID      {r['hid_error']}")
+    for h in r["hid"]:
+        mark = "ok " if h["accepted"] and not h["problem"] else "-- " if not h["accepted"] else "!! "
+        print(
+            f"  HID  {mark} {h['node'] or h['path']}  {h['vendor_id']:04x}:{h['product_id']:04x} "
+            f"{h['manufacturer'] or '?'} {h['product'] or ''} serial {h['serial'] or '?'}: {h['problem'] or h['reason']}"
+        )
+    if r.get("usb_error"):
+        print(f"  USB      {r['usb_error']}")
+    for u in r["usb"]:
+        mark = "!! " if u["problem"] else "ok "
+        print(
+            f"  USB  {mark} bus {u['bus']} device {u['address']}  {u['vendor_id']:04x}:{u['product_id']:04x} "
+            f"{u['name']}  {u['problem'] or u['node']}"
+        )
+    if not r["hid"] and not r["usb"] and not r.get("usb_error"):
+        print(
+            "  No Oculus headset is connected (no USB device with vendor id 2833: no HMD 2833:0021, "
+            "hub 2833:2021 or camera 2833:0201)."
+        )
+        print("  Plug in the DK2's USB cable and its power box, switch it on, then run `riftd doctor` again.")
+        print("  Without a headset riftd still works on captures: `make demo`, `riftd dump`, `riftd replay`.")
+    print(
+        f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
+        + (f" ({r['udev_note']})" if r.get("udev_note") else "")
+    )
+    src = r.get("source")
+    if src:
+        caps = ", ".join(k for k, v in src.get("capabilities", {}).items() if v) or "none"
+        print(
+            f"  Source   {src['spec']}: "
+            + (f"{src['kind']} ({caps})" if src["ok"] and "kind" in src else src.get("problem", ""))
+        )
+    gl = r["gl"]
+    print(
+        "  OpenGL   "
+        + (
+            f"ok: {gl.get('GL_RENDERER')} / {gl.get('GL_VERSION')}"
+            if gl["ok"]
+            else f"not available: {gl['problem']}"
+        )
+    )
+    print_displays(r["displays"])
+    if r.get("priority"):
+        p = r["priority"]
+        print(
+            f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
+            f"LP_NUM_THREADS {p['lp_num_threads']}; sensor reader thread {p['reader_thread']}"
+        )
+    if r["fixes"]:
+        print("To fix:")
+        for i, f in enumerate(r["fixes"], 1):
+            print(f"  {i}. {f}")
+    elif r["headset"]:
+        print("Ready: `riftd run` will use the headset.")
+    else:
+        print("Nothing to fix on this machine; connect a headset to use it live.")
+
+
+def print_displays(d: dict) -> None:
+    """The display server, each monitor with its mode, Oculus EDIDs, and the DK2's monitor (or why none)."""
+    if not d["display_server"]:
+        print(f"  Display  {'unknown' if d['display_server'] is None else 'none'}: {d['why']}")
+        return
+    for m in d["monitors"]:
+        mark = "DK2" if m["name"] == d["dk2_monitor"] else "   "
+        hz = f"{m['refresh_hz']:g} Hz" if m["refresh_hz"] else "refresh rate not reported"
+        print(f"  Display  {mark} {m['name']}  {m['width']}x{m['height']}, {hz}")
+    for e in d["oculus_edids"]:
+        print(f"  EDID     {e.get('connector', '?')}: {e.get('vendor', '?')} {e.get('name', '')}")
+    found = f"DK2 monitor {d['dk2_monitor']}" if d["dk2_monitor"] else "no DK2 monitor"
+    print(f"  Display  {found}" + (f": {d['why']}" if d["why"] else ""))
+
+
+def run(args) -> int:
+    r = collect(source=args.source)
+    if args.json:
+        print(json.dumps(r, indent=2, default=str))
+    else:
+        print_report(r)
+    return r["status"]

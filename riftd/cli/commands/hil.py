@@ -1,0 +1,168 @@
+"""`riftd hil PROFILE.toml --rig DIALECT:URL`: run a motion profile on a rig with the headset on it and
+report tracking error, lag, drift and motion-to-photon latency against physical ground truth
+(docs/hil.md). `riftd hil --replay RUN_DIR` recomputes the report from a run's files."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from riftd.core.errors import UserError
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"expected three numbers R,P,Y, got {text!r}") from None
+    if len(v) != 3:
+        raise UserError(f"expected three numbers R,P,Y, got {text!r}")
+    return (v[0], v[1], v[2])
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "hil",
+        help="hardware in the loop: drive a motion rig, measure tracking and latency",
+        description="Drive a motion rig through a profile with the headset mounted on it; record the "
+        "headset, the rig's positions, the frames and the light probe into --out; write report.md/json.",
+    )
+    p.add_argument("profile", nargs="?", help="motion profile TOML (e.g. configs/hil/sweep-60s.toml)")
+    p.add_argument("--rig", help="DIALECT:URL, e.g. grbl:/dev/ttyUSB0, servo:socket://host:port")
+    p.add_argument("--headset", default="dk2:", help="headset source spec (default dk2:), or 'sim'")
+    p.add_argument("--probe", help="light probe: a serial URL, or 'sim' (with --headset sim)")
+    g = p.add_argument_group("the probe patch on a real headset (with --probe URL)")
+    g.add_argument(
+        "--display",
+        default="auto",
+        metavar="auto|NAME|window",
+        help="where the patch frames go: auto = the DK2's monitor (default; an error if none is found), "
+        "NAME = that monitor, window = a desktop window (development)",
+    )
+    g.add_argument(
+        "--probe-patch",
+        default="left",
+        metavar="left|right|px:X,Y|frac:X,Y",
+        help="the patch's centre in the 1920 x 1080 landscape frame: a lens' centre (default left), "
+        "pixels, or fractions of the width and height",
+    )
+    g.add_argument("--probe-patch-px", type=int, default=None, help="side of the square patch in pixels")
+    p.add_argument("--out", help="run folder (default hil-runs/<profile>-<time>)")
+    p.add_argument("--force", action="store_true", help="reuse a non-empty --out folder")
+    p.add_argument("--unlock", action="store_true", help="send $X if the rig is in alarm (check it first)")
+    p.add_argument("--replay", metavar="RUN_DIR", help="recompute the report of a recorded run")
+    g = p.add_argument_group("simulated headset and probe")
+    g.add_argument("--sim-mount-rpy-deg", default="0,0,0", help="mounting rotation R,P,Y in degrees")
+    g.add_argument("--sim-delay-ms", type=float, default=0.0, help="IMU delay behind the rig (ms)")
+    g.add_argument("--sim-probe-delay-ms", type=float, default=13.0, help="vsync to light at the probe (ms)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from riftd.hil.analysis import AnalysisError
+    from riftd.hil.report import summary_lines, write_report
+
+    if args.replay:
+        run_dir = Path(args.replay)
+        if not run_dir.is_dir():
+            raise UserError(f"{run_dir}: not a folder")
+        try:
+            rep = write_report(run_dir)
+        except AnalysisError as exc:
+            raise UserError(str(exc)) from None
+        for line in summary_lines(rep):
+            print(line)
+        print(f"report: {run_dir / 'report.md'}")
+        return 0
+    if not args.profile or not args.rig:
+        raise UserError("give a PROFILE and --rig DIALECT:URL (or --replay RUN_DIR)")
+    from riftd.hil.profile import ProfileError, load_profile
+    from riftd.hil.runner import HilOptions, SimOptions, run_hil
+
+    try:
+        profile = load_profile(args.profile)
+    except ProfileError as exc:
+        raise UserError(str(exc)) from None
+    if args.sim_delay_ms < 0 or args.sim_delay_ms > 200:
+        raise UserError("--sim-delay-ms must be within [0, 200]")
+    from riftd.hil.panel import DEFAULT_PATCH_PX, PatchError, place_patch
+
+    patch_px = DEFAULT_PATCH_PX if args.probe_patch_px is None else args.probe_patch_px
+    real_probe = bool(args.probe) and args.headset != "sim"
+    if real_probe:
+        if args.probe == "sim":
+            raise UserError("--probe sim watches the simulated panel: it needs --headset sim")
+        _check_display(args.display)
+        try:
+            place_patch(args.probe_patch, patch_px)
+        except PatchError as exc:
+            raise UserError(str(exc)) from None
+    elif args.display != "auto" or args.probe_patch != "left" or args.probe_patch_px is not None:
+        raise UserError(
+            "--display and --probe-patch place the probe patch on a real headset: they need --probe URL "
+            "and a real --headset (the simulated panel has no window)"
+        )
+    if args.headset != "sim" and (args.sim_delay_ms or args.sim_mount_rpy_deg != "0,0,0"):
+        raise UserError("--sim-* options need --headset sim")
+    out = Path(args.out or f"hil-runs/{profile.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise UserError(f"{out} is not empty; pass --force to reuse it")
+    sim = SimOptions(
+        mount_rpy_deg=_triple(args.sim_mount_rpy_deg),
+        delay_ms=args.sim_delay_ms,
+        probe_delay_ms=args.sim_probe_delay_ms,
+    )
+    print(
+        f"riftd hil: {profile.name} (~{profile.duration_s:.0f} s, {len(profile.steps)} steps) on {args.rig}, "
+        f"headset {args.headset}{', probe ' + args.probe if args.probe else ''}; recording to {out}",
+        file=sys.stderr,
+    )
+    try:
+        outcome = run_hil(
+            HilOptions(
+                profile,
+                args.rig,
+                out,
+                headset=args.headset,
+                probe=args.probe,
+                sim=sim,
+                unlock=args.unlock,
+                display=args.display,
+                patch=args.probe_patch,
+                patch_px=patch_px,
+            )
+        )
+    except ValueError as exc:  # a bad rig spec
+        raise UserError(str(exc)) from None
+    try:
+        rep = write_report(out)
+        for line in summary_lines(rep):
+            print(line)
+        where = f"report: {out / 'report.md'}"
+    except AnalysisError as exc:
+        where = f"no report: {exc}"
+    if outcome.ok:
+        print(where)
+        return 0
+    print(
+        f"riftd hil: stopped after {outcome.elapsed_s:.1f} s ({outcome.steps_done}/{len(profile.steps)} steps): "
+        f"{outcome.reason}; what was recorded is in {out} ({where})",
+        file=sys.stderr,
+    )
+    return 130 if outcome.interrupted else 1
+
+
+def _check_display(spec: str) -> None:
+    """Refuse at once when no window can open (before the rig is touched): no display server, or
+    ``none``. Finding the DK2's monitor is the runner's (it opens the window): it stops with the reason."""
+    from riftd.render.present import display_server_available
+
+    if spec == "none":
+        raise UserError("--display none: the probe patch needs a window on the DK2's monitor")
+    if not display_server_available():
+        raise UserError(
+            "the probe patch needs a window on the DK2's monitor, but there is no display server "
+            "($DISPLAY and $WAYLAND_DISPLAY are unset); run riftd hil in the desktop session the DK2 "
+            "is part of (extended mode), e.g. DISPLAY=:0"
+        )

@@ -1,0 +1,228 @@
+"""`riftd render`: one stereo frame through the DK2 lens model, as a PNG or as an AOV (.npy).
+
+    riftd render --scene spheres --out frame.png
+    riftd render --scene gallery --mode adaptive --chroma rgb --fov sdk --out frame.png --stats
+    riftd render --scene spheres --aov raydir --out raydir.npy    # float32 [1080, 1920, 3, 3], NaN = no ray
+    riftd render --scene mesh_room --aov origin,raydir,depth,prim --aov-frame world --out rays.npz
+
+AOVs default to --chroma rgb (each channel's own ray); with --chroma off or resample all three channels
+hold the one green-tan ray that was traced.
+
+AOVs are rendered for the identity head pose unless --pose is given; their layout is documented in
+``Raycaster.aov`` (docs/render.md, "GL raycaster"). Several AOVs go into one .npz (one array per name);
+with --aov-frame world, origin + raydir are the very rays the tracer cast (docs/render-meshes.md).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+from pathlib import Path
+
+from riftd.core.errors import UserError
+
+
+def add_render_options(p) -> None:
+    """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
+    p.add_argument(
+        "--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path"
+    )
+    p.add_argument(
+        "--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)"
+    )
+    p.add_argument(
+        "--model", choices=("sdk", "power", "panotools"), help="lens model (default: the HMD config's)"
+    )
+    p.add_argument(
+        "--spline", choices=("0.4.4", "0.5"), help="SDK spline variant (default: the HMD config's)"
+    )
+    p.add_argument(
+        "--bvh",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="bounding volume hierarchy: auto (meshes, or many objects), on, off (every ray tests every object)",
+    )
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "render",
+        help="render one frame (PNG) or an AOV (.npy) through the DK2 lens model",
+        description="Render one stereo frame with the GLSL compute raycaster (headless EGL; llvmpipe works).",
+    )
+    add_render_options(p)
+    p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
+    p.add_argument(
+        "--chroma",
+        choices=("off", "rgb", "resample"),
+        help="rgb: one ray per colour channel; resample: green rays, R/B resampled (no extra rays); "
+        "default off for images, rgb for AOVs (so each channel holds its own ray)",
+    )
+    p.add_argument("--fov", choices=("panel", "sdk"), default="panel", help="sdk: black outside the SDK FOV")
+    p.add_argument("--density", type=float, default=1.0, help="conventional eye-buffer pixel density")
+    p.add_argument(
+        "--baseline",
+        choices=("sdk", "clamp", "black"),
+        default="sdk",
+        help="conventional warp edge: sdk (clamp-to-edge + the SDK edge vignette, default), clamp, black",
+    )
+    p.add_argument(
+        "--scale",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="direct modes: 2 traces a half-resolution grid through the lens model and upscales it",
+    )
+    p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
+    p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
+    p.add_argument(
+        "--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing"
+    )
+    p.add_argument(
+        "--gaze",
+        type=float,
+        nargs=4,
+        metavar=("LX", "LY", "RX", "RY"),
+        help="foveated: per-eye gaze tan-angles (y up); default the lens axes",
+    )
+    p.add_argument(
+        "--pose",
+        type=float,
+        nargs=4,
+        metavar=("W", "X", "Y", "Z"),
+        help="head orientation quaternion (default identity)",
+    )
+    p.add_argument(
+        "--aov",
+        metavar="NAMES",
+        help="write AOVs instead of the image: comma-separated from origin, raydir, depth, id, prim "
+        "(one name: .npy or .npz; several: .npz)",
+    )
+    p.add_argument(
+        "--aov-frame",
+        choices=("eye", "world"),
+        default="eye",
+        help="raydir in each eye's frame (default) or in world space (with origin: the traced rays)",
+    )
+    p.add_argument("--out", required=True, help="output file: .png for the image, .npy/.npz for AOVs")
+    p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
+    p.set_defaults(func=run)
+
+
+def settings_from_args(args, **overrides):
+    from riftd.render.raycaster import RenderSettings
+
+    gaze = None
+    if getattr(args, "gaze", None):
+        g = args.gaze
+        gaze = ((g[0], g[1]), (g[2], g[3]))
+    fields = dict(
+        mode=getattr(args, "mode", "full"),
+        chroma=getattr(args, "chroma", "off"),
+        fov=getattr(args, "fov", "panel"),
+        density=getattr(args, "density", 1.0),
+        baseline=getattr(args, "baseline", "sdk"),
+        tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
+        fovea_deg=getattr(args, "fovea", None),
+        falloff_deg=getattr(args, "falloff", None),
+        gaze=gaze,
+        model=args.model,
+        spline=args.spline,
+        bvh=getattr(args, "bvh", "auto"),
+        scale=getattr(args, "scale", 1),
+    )
+    fields.update(overrides)
+    try:
+        return RenderSettings(**fields).validate()
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def load_inputs(args):
+    """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, HMD config, no EGL)."""
+    from riftd.core.paths import scene_file
+    from riftd.render.context import GLUnavailable, create_context
+    from riftd.render.optics import Hmd, HmdConfigError
+    from riftd.render.scene import SceneError, load_scene
+
+    try:
+        scene = load_scene(scene_file(args.scene))
+    except SceneError as exc:
+        raise UserError(f"scene: {exc}") from None
+    try:
+        hmd = Hmd.load(args.hmd) if args.hmd else Hmd.load()
+    except HmdConfigError as exc:
+        raise UserError(f"hmd: {exc}") from None
+    try:
+        ctx = create_context()
+    except GLUnavailable as exc:
+        raise UserError(str(exc)) from None
+    return ctx, hmd, scene
+
+
+def aov_names(spec: str | None) -> tuple[str, ...]:
+    """The --aov list, checked (UserError names the unknown one)."""
+    from riftd.render.raycaster import AOVS
+
+    if not spec:
+        return ()
+    names = tuple(n.strip() for n in spec.split(",") if n.strip())
+    for n in names:
+        if n not in AOVS:
+            raise UserError(f"--aov: unknown AOV {n!r} (choose from {', '.join(AOVS)})")
+    if not names:
+        raise UserError("--aov: no AOV named")
+    return tuple(dict.fromkeys(names))
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    names = aov_names(args.aov)
+    suffix = out.suffix.lower()
+    if not names and suffix != ".png":
+        raise UserError(f"--out must end in .png for the image, got {out}")
+    if names and suffix not in ((".npy", ".npz") if len(names) == 1 else (".npz",)):
+        want = ".npy or .npz for an AOV" if len(names) == 1 else ".npz for several AOVs"
+        raise UserError(f"--out must end in {want}, got {out}")
+    if args.aov and args.mode == "conventional":
+        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+    if args.chroma is None:
+        args.chroma = "rgb" if args.aov else "off"
+    settings = settings_from_args(args)
+    ctx, hmd, scene = load_inputs(args)
+    from riftd.core.paths import write_atomic
+    from riftd.render.raycaster import Raycaster
+
+    try:
+        rc = Raycaster(ctx, hmd, scene, settings)
+        stats = rc.render(head_q=args.pose)
+        # Encoded in memory, then written atomically: a full disk leaves no truncated file at ``out``.
+        encoded = io.BytesIO()
+        if names:
+            import numpy as np
+
+            arrays = rc.aovs(names, frame=args.aov_frame)
+            if suffix == ".npy":
+                np.save(encoded, arrays[names[0]])
+            else:
+                np.savez(encoded, **arrays)
+        else:
+            from PIL import Image
+
+            Image.fromarray(rc.read_image()).save(encoded, format="PNG")
+        write_atomic(out, encoded.getvalue())
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        msg = exc.strerror or str(exc)  # write_atomic's names the file already
+        raise UserError(f"--out: {msg if str(out) in msg else f'cannot write {out}: {msg}'}") from None
+    if args.stats:
+        json.dump(stats.as_dict(), sys.stdout, indent=2)
+        print()
+    print(
+        f"wrote {out} ({scene.name}, {settings.mode}, chroma {settings.chroma}, fov {settings.fov}; "
+        f"{stats.rays['primary']:,} primary rays, {stats.wall_ms:.0f} ms)",
+        file=sys.stderr,
+    )
+    return 0

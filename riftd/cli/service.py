@@ -1,0 +1,196 @@
+"""What `riftd run` and `riftd replay` share: building the pipeline from the config, serving it,
+signals and a clean stop.
+
+Stop order on SIGINT/SIGTERM: the server stops accepting and closes clients, the pipeline threads
+finish (a recording is flushed by closing its writer), then the socket and its lock are removed.
+A second signal exits at once (after a best-effort removal of the socket file).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from riftd.core.errors import UserError
+from riftd.daemon.config import Config, ConfigError
+
+log = logging.getLogger("riftd.service")
+
+
+def add_config_flags(p: Any) -> None:
+    """Flags shared by run and replay; each maps onto one config key (CLI beats the files)."""
+    p.add_argument(
+        "--config", metavar="FILE", help="config file instead of $XDG_CONFIG_HOME/riftd/riftd.toml"
+    )
+    p.add_argument(
+        "--socket", metavar="PATH", help="Unix socket path (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
+    )
+    p.add_argument(
+        "--insecure-socket-dir",
+        action="store_true",
+        default=None,
+        help="serve even if the socket's directory is writable by other users (they could replace the socket)",
+    )
+    p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
+    p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
+    p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
+    p.add_argument("--scene", help="bundled scene name or scene TOML path")
+    p.add_argument("--tracking", metavar="MODE", help="fusion mode: 6d or 9d")
+
+
+def load_config(args: Any) -> Config:
+    fps: Any = args.fps
+    if fps is not None and fps != "max":
+        try:
+            fps = int(fps)
+        except ValueError:
+            raise UserError(f"--fps: expected a number of Hz or 'max', got {fps!r}") from None
+    overrides = {
+        "render.fps": fps,
+        "render.mode": args.mode,
+        "render.chroma": args.chroma,
+        "render.scene": args.scene,
+        "tracking.mode": args.tracking,
+        "server.socket": args.socket,
+        "server.insecure_socket_dir": getattr(args, "insecure_socket_dir", None),
+    }
+    try:
+        return Config.load(args.config, overrides)
+    except ConfigError as exc:
+        raise UserError(f"configuration refused: {exc}") from None
+
+
+def socket_path(config: Config) -> Path:
+    from riftd.core import paths
+
+    return Path(config["server.socket"]).expanduser() if config["server.socket"] else paths.default_socket()
+
+
+def renderer_factory(enabled: bool, display: str | None = None) -> Callable[[Config], Any] | None:
+    """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``."""
+    if not enabled:
+        return None
+    from riftd.daemon.render_stage import SupervisedRenderer
+
+    def make(config: Config) -> Any:
+        return SupervisedRenderer(config, display=display)  # watchdog, restart with backoff
+
+    make.check_scene = SupervisedRenderer.check_scene  # type: ignore[attr-defined]
+    return make
+
+
+class StopSignals:
+    """First SIGINT/SIGTERM sets ``event``; a second one exits at once."""
+
+    def __init__(self, on_second: Callable[[], None] | None = None):
+        self.event = threading.Event()
+        self._on_second = on_second
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.event.is_set():
+            if self._on_second:
+                with contextlib.suppress(Exception):
+                    self._on_second()
+            os._exit(128 + signum)
+        self.signum = signum
+        self.event.set()
+        print(f"riftd: {signal.Signals(signum).name}: stopping (again to exit at once)", file=sys.stderr)
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def serve(
+    pipeline: Any,
+    *,
+    serve_socket: bool,
+    socket: Path | None,
+    hold: bool = False,
+    on_tick: Callable[[], None] | None = None,
+    cleanup: Callable[[], None] | None = None,
+    notify_systemd: bool = False,
+) -> int:
+    """Start the pipeline (and the server), wait for its end or a signal, stop everything cleanly.
+
+    ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
+    Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
+    """
+    from riftd.api import shm
+    from riftd.api.server import Server, ServerError, sd_notify, systemd_listen_socket
+    from riftd.core import paths
+    from riftd.core.sensor import SensorError
+
+    log.info(
+        "effective configuration",
+        extra={
+            "fields": {"sources": " < ".join(pipeline.config.sources), "config": pipeline.config.as_dict()}
+        },
+    )
+    server = None
+    listen = systemd_listen_socket() if serve_socket else None
+    if serve_socket:
+        server = Server(pipeline, None if listen else socket, listen_sock=listen)
+        shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
+    with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
+        try:
+            pipeline.start()
+        except SensorError as exc:
+            raise UserError(str(exc)) from None
+        try:
+            if server is not None:
+                try:
+                    server.start()
+                except ServerError as exc:
+                    raise UserError(str(exc)) from None
+                print(f"riftd: serving on {server.socket_path or 'the systemd socket'}", file=sys.stderr)
+            if notify_systemd:
+                sd_notify("READY=1\nSTATUS=tracking")
+            while not stop.event.is_set():
+                if pipeline.finished and not hold:
+                    break
+                if on_tick:
+                    on_tick()
+                stop.event.wait(0.1)
+        finally:
+            if notify_systemd:
+                sd_notify("STOPPING=1")
+            t0 = time.monotonic()
+            if server is not None:
+                server.stop()
+            from riftd.daemon import render_stage
+
+            render_stage.shutdown()  # no frame may wait on a stopped or hung render process now
+            pipeline.stop()
+            pipeline.join(10)
+            if cleanup:
+                cleanup()
+            log.info("stopped", extra={"fields": {"seconds": round(time.monotonic() - t0, 3)}})
+    if stop.signum is not None:  # asked to stop: a clean stop, whatever state the headset was in
+        log.info("stopped by signal", extra={"fields": {"signal": signal.Signals(stop.signum).name}})
+        return 0
+    return 1 if pipeline.error else 0
+
+
+def summary(pipeline: Any) -> str:
+    st, stats, cont = pipeline.status(), pipeline.stats(), pipeline.continuity()
+    return (
+        f"samples {st['samples']} (dropped by the device link {st['dropped_samples']}, malformed reports "
+        f"{st['malformed_reports']}, lost in the pipeline {cont['lost_in_pipeline']}), frames {stats['frames']} "
+        f"(skipped {stats['skipped_frames']}), rays {stats['rays_total']}, {stats['fps']:.1f} fps wall"
+    )

@@ -1,0 +1,322 @@
+"""riftd configuration: one schema, one validator, for files at start and `config.set` at runtime.
+
+Layers, lowest first: the bundled defaults (configs/riftd.toml), then the user file
+($XDG_CONFIG_HOME/riftd/riftd.toml) or the file given with ``--config`` (which replaces the user
+file), then CLI flags. Every layer goes through ``validate``: unknown keys, wrong types and values out
+of range are refused with the file, the line (when found) and the key, so a typo never silently
+falls back to a default (the failure reported in OSVR-Core issue #563).
+
+The bundled defaults hold every key and its value; this module holds only types and bounds.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from riftd.core import paths
+from riftd.core.tomlschema import TomlError, check_tables, read_toml
+
+
+class ConfigError(TomlError):
+    """A refused configuration value. ``str()`` names where (file:line), the key and the reason
+    (:class:`riftd.core.tomlschema.TomlError`; ``line`` is None when unknown)."""
+
+    def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
+        super().__init__(source, line or 0, key, reason)
+        self.line = line or None
+
+
+def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:
+    return ConfigError(key, reason, source, line)
+
+
+@dataclass(frozen=True)
+class Key:
+    """Type and bounds of one key. ``check`` returns the normalised value or raises ValueError."""
+
+    check: Callable[[Any], Any]
+    runtime: bool = False  # may be changed by `config.set` while running
+
+
+def _type_name(v: Any) -> str:
+    return type(v).__name__
+
+
+def choice(*options: str) -> Callable[[Any], str]:
+    def check(v: Any) -> str:
+        if not isinstance(v, str):
+            raise ValueError(f"expected a string, one of {list(options)}, got {_type_name(v)} {v!r}")
+        if v not in options:
+            raise ValueError(f"{v!r} is not one of {list(options)}")
+        return v
+
+    return check
+
+
+def number(lo: float, hi: float, integer: bool = False) -> Callable[[Any], float | int]:
+    def check(v: Any) -> float | int:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ValueError(f"expected a {'integer' if integer else 'number'}, got {_type_name(v)} {v!r}")
+        if integer and not isinstance(v, int):
+            raise ValueError(f"expected an integer, got {v!r}")
+        if isinstance(v, int) and abs(v) > 2**64:  # no setting is that large; float(v) could overflow
+            raise ValueError(f"a {len(str(abs(v)))}-digit number is out of range [{lo}, {hi}]")
+        if not math.isfinite(v) or not lo <= v <= hi:
+            raise ValueError(f"{v!r} is out of range [{lo}, {hi}]")
+        return int(v) if integer else float(v)
+
+    return check
+
+
+def boolean(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"expected true or false, got {_type_name(v)} {v!r}")
+    return v
+
+
+def string(v: Any) -> str:
+    if not isinstance(v, str):
+        raise ValueError(f"expected a string, got {_type_name(v)} {v!r}")
+    return v
+
+
+def fps(v: Any) -> int | str:
+    """Target frame rate: 1 .. 1000 Hz, or "max" (as fast as the renderer goes)."""
+    if v == "max":
+        return "max"
+    if isinstance(v, str):
+        raise ValueError(f'expected a frame rate in Hz or "max", got {v!r}')
+    return int(number(1, 1000, integer=True)(v))
+
+
+def budget(v: Any) -> str | float:
+    """Frame-time budget in ms, or "display": the display period of the target rate (13.3 ms at 75 Hz)."""
+    if v == "display":
+        return "display"
+    if isinstance(v, str):
+        raise ValueError(f'expected a budget in ms or "display", got {v!r}')
+    return number(1.0, 10_000.0)(v)
+
+
+def lp_threads(v: Any) -> str | int:
+    """llvmpipe rasteriser threads: "auto" (one core left to tracking and the API) or a count."""
+    if v == "auto":
+        return "auto"
+    if isinstance(v, str):
+        raise ValueError(f'expected a thread count or "auto", got {v!r}')
+    return int(number(0, 64, integer=True)(v))
+
+
+HMD = "hmd"  # "take this from the HMD description" (configs/hmd/dk2.toml), so no constant is copied here
+
+
+def or_hmd(check: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    def wrapped(v: Any) -> Any:
+        if v == HMD:
+            return HMD
+        try:
+            return check(v)
+        except ValueError as exc:
+            raise ValueError(f'{exc} (or "hmd" for the HMD description\'s value)') from None
+
+    return wrapped
+
+
+def tiers(v: Any) -> list[float]:
+    """Adaptive ring radii in degrees of eccentricity: [inner, outer], ascending, within (0, 90)."""
+    if not isinstance(v, list) or len(v) != 2:
+        raise ValueError(f"expected [inner_deg, outer_deg], got {v!r}")
+    out = [number(0.0, 90.0)(x) for x in v]
+    if not 0 < out[0] <= out[1]:
+        raise ValueError(f"ring radii must be positive and ascending, got {out}")
+    return out
+
+
+def gaze(v: Any) -> list[float]:
+    """[] for the lens axis, or [x_deg, y_deg]: the gaze direction in each eye (within +-60 deg)."""
+    if not isinstance(v, list) or len(v) not in (0, 2):
+        raise ValueError(f"expected [] or [x_deg, y_deg], got {v!r}")
+    return [number(-60.0, 60.0)(x) for x in v]
+
+
+def accel_range_g(v: Any) -> int:
+    """The MPU-6500's accelerometer full scales (docs/dk2-protocol.md §3.4)."""
+    if isinstance(v, bool) or not isinstance(v, int) or v not in (2, 4, 8, 16):
+        raise ValueError(f"expected 2, 4, 8 or 16 (g), got {_type_name(v)} {v!r}")
+    return v
+
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "tracking": {
+        "mode": Key(choice("6d", "9d")),
+        "prediction": Key(choice("constant_velocity", "constant_acceleration", "off"), runtime=True),
+        "speed_scaled": Key(boolean, runtime=True),
+        "display_delay_s": Key(number(0.0, 0.1), runtime=True),
+        "history_s": Key(number(0.1, 60.0)),
+    },
+    "render": {
+        "enabled": Key(boolean),
+        "scene": Key(string, runtime=True),
+        "mode": Key(choice("full", "adaptive", "foveated", "conventional"), runtime=True),
+        "chroma": Key(choice("off", "rgb", "resample"), runtime=True),
+        "fov": Key(choice("panel", "sdk"), runtime=True),
+        "density": Key(number(0.1, 3.0), runtime=True),
+        "model": Key(or_hmd(choice("sdk", "power", "panotools")), runtime=True),
+        "tiers": Key(or_hmd(tiers), runtime=True),
+        "fovea_deg": Key(or_hmd(number(0.0, 90.0)), runtime=True),
+        "falloff_deg": Key(or_hmd(number(0.1, 90.0)), runtime=True),
+        "gaze": Key(gaze, runtime=True),
+        "fps": Key(fps, runtime=True),
+        "ipd_m": Key(number(0.04, 0.09), runtime=True),
+        "snapshot_dir": Key(string),
+        "watchdog_budgets": Key(number(1.0, 100_000.0)),
+        "hang_s": Key(number(0.5, 3600.0)),
+        "ring_frames": Key(number(1, 100_000, integer=True)),
+        "governor": Key(boolean, runtime=True),
+        "budget_ms": Key(budget, runtime=True),
+        "floor_density": Key(number(0.01, 1.0), runtime=True),
+        "floor_scale": Key(number(1, 2, integer=True), runtime=True),
+        "floor_chroma": Key(choice("off", "resample", "rgb"), runtime=True),
+        "nice": Key(number(0, 19, integer=True)),
+        "sched": Key(choice("batch", "idle", "other")),
+        "lp_threads": Key(lp_threads),
+    },
+    "server": {
+        "socket": Key(string),
+        "max_clients": Key(number(32, 4096, integer=True)),
+        "max_line_bytes": Key(number(1024, 16 * 1024 * 1024, integer=True)),
+        "status_rate_hz": Key(number(0.01, 1000.0)),
+        "max_batch": Key(number(1, 4096, integer=True)),
+        "max_reply_bytes": Key(number(64 * 1024, 256 * 1024 * 1024, integer=True)),
+        "connect_rate_hz": Key(number(1.0, 100_000.0)),
+        "insecure_socket_dir": Key(boolean),
+    },
+    "display": {
+        "output": Key(string),
+    },
+    "hmd": {
+        "accel_range_g": Key(accel_range_g),
+    },
+}
+
+
+def validate(
+    data: Mapping[str, Any], source: str | None = None, text: str | None = None, runtime: bool = False
+) -> dict[str, dict[str, Any]]:
+    """Check a (partial) nested config against SCHEMA; return it normalised. Raises ConfigError.
+
+    ``runtime`` refuses keys that only take effect at start (the `config.set` path).
+    """
+
+    def refuse(name: str, spec: Any) -> str | None:
+        if runtime and isinstance(spec, Key) and not spec.runtime:
+            return "can only be set at start (config file or CLI flag), not at runtime"
+        return None
+
+    return check_tables(
+        data,
+        SCHEMA,
+        source=source,
+        text=text,
+        error=_config_error,
+        leaf=lambda spec: spec.check,
+        refuse=refuse,
+    )
+
+
+def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{"render.mode": "full"}`` or ``{"render": {"mode": "full"}}`` -> nested form (both accepted)."""
+    nested: dict[str, Any] = {}
+    for k, v in params.items():
+        if "." in k:
+            section, _, key = k.partition(".")
+            nested.setdefault(section, {})
+            if not isinstance(nested[section], dict):
+                raise ConfigError(k, "mixes a dotted key with a non-table value for its section")
+            nested[section][key] = v
+        elif isinstance(v, Mapping):
+            nested.setdefault(k, {})
+            nested[k].update(v)
+        else:
+            raise ConfigError(k, 'expected "section.key" or a section table')
+    return nested
+
+
+def load_file(path: Path) -> dict[str, dict[str, Any]]:
+    """Read and validate one TOML file; TOML syntax errors name the file and line too."""
+    data, text = read_toml(path, _config_error)
+    return validate(data, source=str(path), text=text)
+
+
+class Config:
+    """The effective configuration: defaults with the layers merged in. Thread-safe to read: every
+    change builds a new nested dict and swaps the reference."""
+
+    def __init__(self, values: dict[str, dict[str, Any]], sources: list[str]):
+        self._values = values
+        self.sources = sources
+
+    @classmethod
+    def load(
+        cls,
+        config_path: Path | str | None = None,
+        overrides: Mapping[str, Any] | None = None,
+        user_file: Path | None = None,
+    ) -> Config:
+        """Defaults, then ``config_path`` (or the user file if it exists), then CLI ``overrides``
+        (dotted keys, ``None`` values ignored)."""
+        defaults_path = paths.config_file("riftd.toml")
+        values = load_file(defaults_path)
+        missing = [f"{s}.{k}" for s, keys in SCHEMA.items() for k in keys if k not in values.get(s, {})]
+        if missing:
+            raise ConfigError(", ".join(missing), "missing from the bundled defaults", str(defaults_path))
+        sources = [str(defaults_path)]
+        layer_path = Path(config_path) if config_path else (user_file or paths.user_config())
+        if config_path or layer_path.is_file():
+            _merge(values, load_file(layer_path))
+            sources.append(str(layer_path))
+        if overrides:
+            given = {k: v for k, v in overrides.items() if v is not None}
+            if given:
+                _merge(values, validate(from_dotted(given), source="command line"))
+                sources.append("command line")
+        return cls(values, sources)
+
+    def get(self, dotted: str | None = None) -> Any:
+        """A copy of one value (``"render.mode"``), one section (``"render"``) or everything."""
+        if not dotted:
+            return copy.deepcopy(self._values)
+        section, _, key = dotted.partition(".")
+        if section not in self._values or (key and key not in self._values[section]):
+            raise ConfigError(dotted, "unknown key")
+        return copy.deepcopy(self._values[section][key] if key else self._values[section])
+
+    def __getitem__(self, dotted: str) -> Any:
+        section, _, key = dotted.partition(".")
+        return self._values[section][key]
+
+    def set(self, params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+        """Apply a runtime change (same validator, runtime keys only); returns what changed."""
+        changes = validate(from_dotted(params), source="config.set", runtime=True)
+        values = copy.deepcopy(self._values)
+        _merge(values, changes)
+        self._values = values
+        return changes
+
+    def as_dict(self) -> dict[str, dict[str, Any]]:
+        return copy.deepcopy(self._values)
+
+    def snapshot(self) -> Config:
+        """A Config that later ``set`` calls do not change (cheap: ``set`` never mutates the values it
+        replaces, so the snapshot shares them)."""
+        return Config(self._values, list(self.sources))
+
+
+def _merge(into: dict[str, dict[str, Any]], layer: Mapping[str, Mapping[str, Any]]) -> None:
+    for section, values in layer.items():
+        into.setdefault(section, {}).update(values)

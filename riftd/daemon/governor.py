@@ -1,0 +1,427 @@
+"""Frame-time governor: keep each frame inside a time budget by leaving out what the frame needs least.
+
+A VR runtime keeps its frame rate by spending fewer rays, not by dropping frames. The governor walks a
+*ladder* of cheaper settings built from the configured ones, in the order that costs the least image
+quality first (docs/realtime.md):
+
+1. foveation strength / adaptive tiers: the ring radii shrink, so more of the periphery is traced on
+   the coarse 2x2 and 4x4 lattices (adaptive and foveated modes only);
+2. density, rays per panel pixel: direct modes trace at most one ray per 2x2 then 4x4 block
+   (``RenderSettings.min_spacing``), conventional renders a smaller eye buffer;
+3. chroma: rgb (three rays per pixel) -> resample -> off;
+4. render scale (direct modes; dynamic resolution): the frame is traced and reconstructed on a
+   half-resolution grid and upscaled (``RenderSettings.scale``), first at the same rays per display pixel
+   (the per-pixel passes cost a quarter), then with its lattice coarsened again.
+
+It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``,
+``render.floor_scale``) and says so (``at_floor``, one log line) when even the floor is over budget.
+
+Hysteresis, so it does not oscillate: it steps down as soon as the smoothed frame time is over budget
+(jumping several rungs when far over, estimated from each rung's relative cost), but steps up only after
+``settle_frames`` frames, only while the frame time is under ``up_margin`` x budget, and never onto a
+rung it measured over budget in the last ``retry_frames`` frames; each failed try of a rung doubles that
+wait (up to ``MAX_BACKOFF`` times). It climbs straight to the best rung the estimate says fits (each rung
+skipped is a shader variant not compiled), else probes one rung up now and then.
+
+A changed configuration (another mode, budget or floor) gets a new ladder, started at the rung that the
+last one's measured cost per unit of ``rel_cost`` says fits (``prior_ms_per_cost``): a mode switch then
+costs no frame at the new mode's full settings, which on a CPU renderer takes seconds.
+
+Pure logic, no GL: the render stage feeds it measured frame times and applies its choice.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES
+
+log = logging.getLogger("riftd.daemon.governor")
+
+CHROMA_ORDER = ("rgb", "resample", "off")  # most to least expensive
+#: Tier-radius scale factors, configured rings first (1.0). Not down to 0: rings of radius 0 put every
+#: block on the coarsest lattice, which the density steps (min_spacing 2, then 4) reach more gently.
+TIER_SCALES = (1.0, 0.75, 0.5, 0.25)
+#: Direct modes: finest lattice spacing traced (1 ray per spacing x spacing pixels).
+DIRECT_SPACINGS = (1, 2, 4)
+#: Conventional mode: each density rung is this fraction of the previous one.
+CONVENTIONAL_DENSITY_STEP = 0.8
+#: Rays per pixel of each chroma mode relative to one green ray (rgb traces a ray per channel).
+CHROMA_RAYS = {"rgb": 3.0, "resample": 1.0, "off": 1.0}
+#: Direct modes: share of a one-ray-per-pixel frame spent in the per-display-pixel passes
+#: (reconstruction, tonemap, output), which scale with the grid's pixels rather than with the rays; only
+#: orders the jumps (measured on llvmpipe: about a third at one ray per 4x4 block).
+PIXEL_PASS_SHARE = 0.25
+#: Per-display-pixel work of each chroma mode relative to off: resample adds the resolve pass, which
+#: reads R and B at their source points (several times a reconstruction pass on llvmpipe).
+CHROMA_PIXEL_PASSES = {"rgb": 1.0, "resample": 3.0, "off": 1.0}
+#: A rung that failed repeatedly is retried at most every MAX_BACKOFF x retry_frames frames.
+MAX_BACKOFF = 16
+DIRECT_MODES = ("full", "adaptive", "foveated")
+SAMPLED_MODES = ("adaptive", "foveated")
+
+
+@dataclass(frozen=True)
+class Rung:
+    """One set of governed settings. ``rel_cost`` is an estimate of its frame time relative to the
+    configured settings (ray fraction), used only to decide how far to jump; measurements decide the rest."""
+
+    tier_scale: float  # multiplies the configured ring radii (1 = as configured, 0 = all coarse)
+    density: float  # rays per panel pixel (direct) or eye-buffer density (conventional)
+    chroma: str
+    rel_cost: float
+    scale: int = 1  # render scale (direct modes): display pixels per traced grid pixel and axis
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Floor:
+    """The cheapest settings the governor may choose."""
+
+    density: float = 1.0 / 64.0  # direct: one ray per 4x4 block of the scale-2 grid; conventional: the
+    # eye buffer at this density (never below DENSITY_RANGE)
+    chroma: str = "off"
+    tier_scale: float = 0.25
+    scale: int = 2  # the largest render scale (1: never trace below the display's resolution)
+
+
+def _tier_ray_fraction(scale: float) -> float:
+    """Rough ray fraction of the adaptive tiers at a radius scale: the 1x1 disc's share of the panel
+    grows with the radius squared; the rest is traced at 1/4 and 1/16. Only orders the jumps."""
+    disc = min(1.0, 0.4 * scale * scale)
+    ring = min(1.0 - disc, 0.3 * scale * scale)
+    return disc + ring / 4.0 + (1.0 - disc - ring) / 16.0
+
+
+def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = None) -> tuple[Rung, ...]:
+    """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
+    for the order. No rung is dearer (by its estimate) than the one before."""
+    floor = floor or Floor()
+    if chroma not in CHROMA_ORDER:
+        raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
+    if floor.chroma not in CHROMA_ORDER:
+        raise ValueError(f"governor: unknown floor chroma {floor.chroma!r}; expected one of {CHROMA_ORDER}")
+    if not (math.isfinite(density) and density > 0):
+        raise ValueError(f"governor: density must be a positive number, got {density!r}")
+    scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
+    if floor.scale not in RENDER_SCALES:
+        raise ValueError(f"governor: floor scale must be one of {RENDER_SCALES}, got {floor.scale!r}")
+    if mode in DIRECT_MODES:
+        # the configured density of a direct mode is one ray per pixel: the lattice is what can drop
+        densities = [1.0 / (s * s) for s in DIRECT_SPACINGS if 1.0 / (s * s) >= floor.density - 1e-12]
+    else:
+        densities = [density]
+        # never below what the raycaster accepts, whatever the configured floor says
+        while densities[-1] * CONVENTIONAL_DENSITY_STEP >= max(floor.density, DENSITY_RANGE[0]) - 1e-12:
+            densities.append(densities[-1] * CONVENTIONAL_DENSITY_STEP)
+    start = CHROMA_ORDER.index(chroma)
+    stop = max(start, CHROMA_ORDER.index(floor.chroma))
+    chromas = list(CHROMA_ORDER[start : stop + 1])
+    base_density = densities[0]
+
+    def cost(scale: float, d: float, c: str, grid: int = 1) -> float:
+        tier = _tier_ray_fraction(scale) / _tier_ray_fraction(1.0) if mode in SAMPLED_MODES else 1.0
+        # direct: density is already rays per pixel; conventional: it scales each eye-buffer axis
+        rel_d = d / base_density if mode in DIRECT_MODES else (d / base_density) ** 2
+        rays = tier * rel_d * CHROMA_RAYS[c] / CHROMA_RAYS[chroma]
+        if mode not in DIRECT_MODES:
+            return rays
+        pixels = CHROMA_PIXEL_PASSES[c] / CHROMA_PIXEL_PASSES[chroma] / (grid * grid)
+        return (1.0 - PIXEL_PASS_SHARE) * rays + PIXEL_PASS_SHARE * pixels
+
+    rungs = [Rung(s, densities[0], chromas[0], cost(s, densities[0], chromas[0])) for s in scales]
+    last_scale = scales[-1]
+    rungs += [Rung(last_scale, d, chromas[0], cost(last_scale, d, chromas[0])) for d in densities[1:]]
+    rungs += [Rung(last_scale, densities[-1], c, cost(last_scale, densities[-1], c)) for c in chromas[1:]]
+    if mode in DIRECT_MODES and floor.scale > 1:
+        # the half-resolution grid's lattices, from the density reached so far down to the floor (a grid
+        # ray at spacing k stands for (k scale)^2 display pixels)
+        c = chromas[-1]
+        grid = floor.scale
+        for k in DIRECT_SPACINGS:
+            d = 1.0 / (k * grid) ** 2
+            if floor.density - 1e-12 <= d <= densities[-1] + 1e-12:
+                rungs.append(Rung(last_scale, d, c, cost(last_scale, d, c, grid), scale=grid))
+    # a rung the estimate finds dearer than the one before is left out (at a sparse lattice,
+    # resample's resolve pass costs more than rgb's extra rays)
+    kept = [rungs[0]]
+    for r in rungs[1:]:
+        if r.rel_cost <= kept[-1].rel_cost:
+            kept.append(r)
+    return tuple(kept)
+
+
+@dataclass
+class GovernorState:
+    """What the governor reports (frame records, `stats`, `riftd watch`)."""
+
+    budget_ms: float
+    level: int
+    levels: int
+    choice: dict[str, Any]
+    frame_ms: float | None  # smoothed measured frame time
+    headroom_ms: float | None  # budget - frame_ms (negative: over budget)
+    at_floor: bool
+    changes: int
+    ignored: int = 0  # frame times that were not finite or negative (not used)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class Governor:
+    """Chooses a rung of ``ladder`` from measured frame times; see the module docstring.
+
+    ``smoothing``: weight of the newest frame in the running mean; ``settle_frames``: frames on a rung
+    before it is judged (a frame over twice the budget is judged at once)."""
+
+    def __init__(
+        self,
+        budget_ms: float,
+        ladder: tuple[Rung, ...],
+        *,
+        smoothing: float = 0.5,
+        settle_frames: int = 3,
+        up_margin: float = 0.8,
+        retry_frames: int = 150,
+        start_level: int = 0,
+    ):
+        if not (math.isfinite(budget_ms) and budget_ms > 0):
+            raise ValueError(f"governor: budget_ms must be > 0, got {budget_ms!r}")
+        if not ladder:
+            raise ValueError("governor: empty ladder")
+        if not 0 < smoothing <= 1:
+            raise ValueError(f"governor: smoothing must be in (0, 1], got {smoothing!r}")
+        self.budget_ms = float(budget_ms)
+        self.ladder = ladder
+        self.smoothing = smoothing
+        self.settle_frames = max(1, int(settle_frames))
+        self.up_margin = up_margin
+        self.retry_frames = retry_frames
+        self.level = min(max(0, int(start_level)), len(ladder) - 1)
+        self._smoothed: float | None = None
+        self._ms_per_cost: float | None = None  # the newest judged frame time per unit of rel_cost
+        self._since_change = 0
+        self._frame = 0
+        self._over_at: dict[int, int] = {}  # rung -> frame index it was last measured over budget
+        self._last_probe = 0
+        self._probing: int | None = None  # the rung last stepped up to, until it is judged
+        self._backoff: dict[int, int] = {}  # rung -> multiplier of retry_frames after failed tries
+        self.changes = 0
+        self.ignored = 0
+        self._floor_logged = False
+
+    @property
+    def rung(self) -> Rung:
+        return self.ladder[self.level]
+
+    @property
+    def at_floor(self) -> bool:
+        """On the cheapest rung and still over budget."""
+        return (
+            self.level == len(self.ladder) - 1
+            and self._smoothed is not None
+            and self._smoothed > self.budget_ms
+        )
+
+    def _estimate(self, level: int, measured: float) -> float:
+        here = max(self.ladder[self.level].rel_cost, 1e-9)
+        return measured * self.ladder[level].rel_cost / here
+
+    def observe(self, frame_ms: float) -> Rung | None:
+        """Feed one frame's measured time (ms); returns the new rung when the choice changes.
+
+        The first frame on a new rung is not used: it pays for the new settings' shader compiles."""
+        if isinstance(frame_ms, bool) or not isinstance(frame_ms, int | float) or not frame_ms >= 0:
+            self.ignored += 1
+            return None
+        if not math.isfinite(frame_ms):
+            self.ignored += 1
+            return None
+        self._frame += 1
+        self._since_change += 1
+        if self._since_change == 1 and self.changes:
+            return None
+        s = self._smoothed
+        smoothed = frame_ms if s is None else s + self.smoothing * (frame_ms - s)
+        self._smoothed = smoothed
+        self._ms_per_cost = smoothed / max(self.rung.rel_cost, 1e-9)
+        if smoothed > self.budget_ms:
+            self._over_at[self.level] = self._frame
+        far_over = smoothed > 2.0 * self.budget_ms
+        if self._since_change < self.settle_frames and not far_over:
+            return None
+        new = self.level
+        if smoothed > self.budget_ms:
+            new = self.level + 1  # at least one rung down, further while the estimate is over budget
+            while new < len(self.ladder) - 1 and self._estimate(new, smoothed) > self.budget_ms:
+                new += 1
+            new = min(new, len(self.ladder) - 1)
+        elif self.level > 0 and smoothed <= self.up_margin * self.budget_ms:
+            up = self.level - 1
+            confident = self._fits(up, smoothed)
+            probe_due = self._frame - self._last_probe >= self._wait(up)
+            if not self._recently_over(up) and (confident or probe_due):
+                new = up
+                while (
+                    confident
+                    and new > 0
+                    and not self._recently_over(new - 1)
+                    and self._fits(new - 1, smoothed)
+                ):
+                    new -= 1
+                self._probing = new
+                if not confident:
+                    self._last_probe = self._frame
+        if new == self.level:
+            self._log_floor()
+            return None
+        if new > self.level and self._probing == self.level:
+            # the rung just stepped up to did not hold: wait twice as long before trying it again
+            self._backoff[self.level] = min(MAX_BACKOFF, 2 * self._backoff.get(self.level, 1))
+        self._probing = None if new > self.level else self._probing
+        self.level = new
+        self._since_change = 0
+        self._smoothed = None  # a different rung is a different cost
+        self.changes += 1
+        if new < len(self.ladder) - 1:
+            self._floor_logged = False
+        return self.rung
+
+    def _wait(self, level: int) -> int:
+        """Frames before ``level`` may be tried again: retry_frames, doubled per failed try."""
+        return self.retry_frames * self._backoff.get(level, 1)
+
+    def _recently_over(self, level: int) -> bool:
+        return self._frame - self._over_at.get(level, -(10**9)) <= self._wait(level)
+
+    def _fits(self, level: int, smoothed: float) -> bool:
+        """``level`` is estimated within the up margin, from the frame time measured on this rung."""
+        return self._estimate(level, smoothed) <= self.up_margin * self.budget_ms
+
+    def ms_per_cost(self) -> float | None:
+        """The newest measured frame time per unit of ``rel_cost``, on whichever rung it was judged
+        (None before the first judgement); kept across rung changes, which restart the smoothing."""
+        return self._ms_per_cost
+
+    def _log_floor(self) -> None:
+        if self.at_floor and not self._floor_logged:
+            self._floor_logged = True
+            log.warning(
+                "render governor at its floor (%s): frame time %.1f ms is over the %.1f ms budget",
+                self.rung.as_dict(),
+                self._smoothed or 0.0,
+                self.budget_ms,
+            )
+
+    def set_budget(self, budget_ms: float) -> None:
+        if not (math.isfinite(budget_ms) and budget_ms > 0):
+            raise ValueError(f"governor: budget_ms must be > 0, got {budget_ms!r}")
+        self.budget_ms = float(budget_ms)
+        self._over_at.clear()
+        self._backoff.clear()
+
+    def state(self) -> GovernorState:
+        s = self._smoothed
+        return GovernorState(
+            budget_ms=self.budget_ms,
+            level=self.level,
+            levels=len(self.ladder),
+            choice={k: v for k, v in self.rung.as_dict().items() if k != "rel_cost"},
+            frame_ms=s,
+            headroom_ms=None if s is None else self.budget_ms - s,
+            at_floor=self.at_floor,
+            changes=self.changes,
+            ignored=self.ignored,
+        )
+
+
+# ------------------------------------------------------------------------ render settings adapter
+
+DISPLAY_HZ = (
+    75.0  # the DK2 panel's refresh (configs/riftd.toml [render] fps): the "display" budget at fps "max"
+)
+
+
+def budget_from_config(budget: str | float, fps: int | str) -> float:
+    """``render.budget_ms``: a number of ms, or "display": the period of the target frame rate."""
+    if budget == "display":
+        hz = DISPLAY_HZ if fps == "max" else float(fps)
+        return 1000.0 / hz
+    return float(budget)
+
+
+def min_spacing_for(density: float, scale: int = 1) -> int:
+    """Direct modes: the lattice spacing whose rays per display pixel (1 / (spacing scale)^2) is closest
+    to ``density`` on a grid of render scale ``scale``."""
+    return min(DIRECT_SPACINGS, key=lambda s: abs(math.log(max(density, 1e-9) * (s * scale) ** 2)))
+
+
+class RenderGovernor:
+    """A Governor for one renderer: builds its ladder from the configured RenderSettings, and turns
+    each chosen rung into the RenderSettings to render (``settings``). ``sampling``: the HMD config's
+    ``[sampling]`` table (the rings that "hmd" in the config stands for)."""
+
+    def __init__(
+        self,
+        base: Any,
+        sampling: dict[str, Any],
+        budget_ms: float,
+        floor: Floor,
+        prior_ms_per_cost: float | None = None,
+    ):
+        """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
+        self.base = base
+        self.sampling = sampling
+        ladder = build_ladder(base.mode, base.chroma, base.density, floor)
+        start = 0
+        if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
+            fits = [i for i, r in enumerate(ladder) if prior_ms_per_cost * r.rel_cost <= budget_ms]
+            start = fits[0] if fits else len(ladder) - 1
+        self.governor = Governor(budget_ms, ladder, start_level=start)
+        self.key = (base, budget_ms, floor)
+
+    def settings(self) -> Any:
+        """The RenderSettings of the current rung."""
+        from dataclasses import replace
+
+        r = self.governor.rung
+        b = self.base
+        changes: dict[str, Any] = {"chroma": r.chroma}
+        if b.mode == "adaptive":
+            radii = b.tiers if b.tiers is not None else self.sampling["adaptive_radii_deg"]
+            changes["tiers"] = (float(radii[0]) * r.tier_scale, float(radii[1]) * r.tier_scale)
+        elif b.mode == "foveated":
+            fovea = self.sampling["fovea_deg"] if b.fovea_deg is None else b.fovea_deg
+            falloff = self.sampling["falloff_deg"] if b.falloff_deg is None else b.falloff_deg
+            changes["fovea_deg"] = float(fovea) * r.tier_scale
+            changes["falloff_deg"] = max(float(falloff) * r.tier_scale, 1e-3)  # must stay > 0
+        if b.mode in DIRECT_MODES:
+            changes["min_spacing"] = min_spacing_for(r.density, r.scale)
+            changes["scale"] = r.scale
+        else:
+            changes["density"] = r.density
+        return replace(b, **changes)
+
+    def observe(self, frame_ms: float) -> bool:
+        """Feed a frame time; True when the settings to render changed."""
+        return self.governor.observe(frame_ms) is not None
+
+    def state(self) -> dict[str, Any]:
+        """For frame records and `stats`: budget, rung, chosen settings, headroom, floor."""
+        d = self.governor.state().as_dict()
+        s = self.settings()
+        direct = s.mode in DIRECT_MODES
+        d["choice"].update(
+            mode=s.mode, min_spacing=s.min_spacing if direct else None, scale=s.scale if direct else 1
+        )
+        if s.mode == "adaptive":
+            d["choice"]["tiers"] = list(s.tiers)
+        elif s.mode == "foveated":
+            d["choice"]["fovea_deg"], d["choice"]["falloff_deg"] = s.fovea_deg, s.falloff_deg
+        return d
