@@ -265,3 +265,24 @@ def grbl_sim():
     yield make
     for s in sims:
         s.close()
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """The tests that ran against the wall clock, apart from the rest: their outcome can depend on the
+    machine's load (they assert on counts and orderings, never durations), so a failure there reads
+    differently from one in a test that runs on injected clocks."""
+    rows = []
+    for outcome in ("passed", "failed", "error", "skipped"):
+        for rep in terminalreporter.stats.get(outcome, []):
+            if getattr(rep, "when", "call") in ("call", "setup") and "realtime" in getattr(
+                rep, "keywords", {}
+            ):
+                rows.append((outcome, rep.nodeid, round(getattr(rep, "duration", 0.0), 1)))
+    if not rows:
+        return
+    counts = {o: sum(1 for r in rows if r[0] == o) for o in ("passed", "failed", "error", "skipped")}
+    terminalreporter.section("real-time tests (marked realtime)")
+    terminalreporter.line(", ".join(f"{n} {o}" for o, n in counts.items() if n))
+    for outcome, nodeid, seconds in rows:
+        if outcome != "passed":
+            terminalreporter.line(f"{outcome.upper()} {nodeid} ({seconds} s)")

@@ -34,7 +34,7 @@ from riftd.api.unix_socket import ServerError, SocketPath, sd_notify, systemd_li
 from riftd.core import paths
 from riftd.core.logs import RateLimitedLog
 from riftd.daemon import render_stage
-from riftd.daemon.config import ConfigError
+from riftd.core.errors import ConfigError
 from riftd.tracking.history import PoseOutOfWindow
 
 __all__ = ["RpcError", "Server", "ServerError", "peer_credentials", "sd_notify", "systemd_listen_socket"]

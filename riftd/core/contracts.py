@@ -11,9 +11,11 @@ their abstract base class in the driver layer (it carries shared behaviour); it 
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -21,8 +23,11 @@ import numpy as np
 from riftd.core.sensor import SampleBatch, SensorSource, SourceCapabilities
 
 __all__ = [
+    "ConfigChange",
     "FrameRecord",
+    "JsonObject",
     "PipelineObserver",
+    "PipelineView",
     "PoseLike",
     "PoseSnapshot",
     "RenderStats",
@@ -33,6 +38,10 @@ __all__ = [
     "Tracker",
     "pose_json",
 ]
+
+
+#: A JSON object as the socket API serves it (values are JSON types; readers check what they use).
+JsonObject = dict[str, object]
 
 
 class PoseLike(Protocol):
@@ -218,3 +227,56 @@ class FrameRecord:
 
 
 _FIELD_NAMES = tuple(f.name for f in fields(FrameRecord))
+
+
+@dataclass
+class ConfigChange:
+    """An accepted ``config.set``: what changed, and (once rendered) the index of the first frame made
+    with it. ``first_frame`` stays pending while no frame is made (no samples yet, run over)."""
+
+    changes: dict[str, dict[str, object]]
+    version: int
+    first_frame: concurrent.futures.Future[int]
+
+
+class PipelineView(Protocol):
+    """What the API may read and ask of a running pipeline; nothing else of the daemon crosses to it.
+
+    Every member may be called from any thread and returns at once: reads come from snapshots the
+    pipeline's threads swap in whole; ``change_config`` validates and may read a scene file (the
+    server calls it off its event loop); ``request_snapshot`` hands the work to the frame loop.
+    """
+
+    @property
+    def pose_snapshot(self) -> JsonObject | None:
+        """The newest pose as the API shows it: the same object until the next pose."""
+
+    def pose(self, at: float | None = None) -> JsonObject | None:
+        """The newest pose, or the pose at device time ``at`` (history or prediction; raises
+        ``riftd.tracking.PoseOutOfWindow`` or ValueError for a time it cannot serve)."""
+
+    def state(self) -> str:
+        """The link state (``connected``, ``starting``, ``ended``, ...)."""
+
+    def status(self) -> JsonObject:
+        """The ``status`` object: source, state, counters, render process, recording, pose channel."""
+
+    def stats(self) -> JsonObject:
+        """The ``stats`` object: frames, fps, rays, the governor, latency."""
+
+    def last_frame(self) -> JsonObject | None: ...
+
+    def recent_frames(self, n: int) -> list[JsonObject]: ...
+
+    def config_get(self, key: str | None = None) -> object:
+        """One key's value, a section, or the whole config (raises ConfigError for an unknown key)."""
+
+    def change_config(self, params: Mapping[str, object]) -> ConfigChange:
+        """Validate and apply a runtime change (raises ConfigError); it applies from the next slot."""
+
+    def recenter(self) -> None: ...
+
+    def request_snapshot(self, path: Path) -> concurrent.futures.Future[str]:
+        """A PNG of the last rendered frame at ``path``; the future gives the path written."""
+
+    def add_observer(self, observer: PipelineObserver) -> None: ...

@@ -19,16 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from riftd.core import paths
-from riftd.core.tomlschema import TomlError, check_tables, read_toml
+from riftd.core.errors import ConfigError
+from riftd.core.tomlschema import check_tables, read_toml
 
-
-class ConfigError(TomlError):
-    """A refused configuration value. ``str()`` names where (file:line), the key and the reason
-    (:class:`riftd.core.tomlschema.TomlError`; ``line`` is None when unknown)."""
-
-    def __init__(self, key: str, reason: str, source: str | None = None, line: int | None = None):
-        super().__init__(source, line or 0, key, reason)
-        self.line = line or None
+__all__ = ["Config", "ConfigError", "from_dotted", "load_file", "validate"]
 
 
 def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:
