@@ -25,6 +25,9 @@ from riftd.core.sensor import (
     StreamStats,
 )
 
+#: Fixtures shared across folders: the Xvfb display for window tests, the daemon's test doubles.
+pytest_plugins = ("tests.support.xvfb", "tests.support.daemon")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 BROAD = Path(os.environ.get("RIFTD_BROAD_DIR") or SHARED / "data" / "broad")

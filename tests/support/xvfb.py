@@ -18,7 +18,7 @@ import pytest
 
 def _say(msg: str) -> None:
     # Bypasses pytest's capture on purpose: a skipped window test must be visible in the CI log.
-    print(f"\n[tests/present] {msg}", file=sys.__stderr__, flush=True)
+    print(f"\n[tests] {msg}", file=sys.__stderr__, flush=True)
 
 
 def _die_with_parent() -> None:
