@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -149,6 +150,7 @@ class SineSource(SensorSource):
         s["temperature_c"] = 30.0
         self.samples, self.chunk, self.speed = s, chunk, speed
         self._wall0: float | None = None
+        self._blocked = threading.Event()  # never set: what a read blocks on while no sample is due
         self.amp_dps, self.freq_hz = amp_dps, freq_hz
         self._i = 0
         self._state = LinkState.DISCONNECTED
@@ -166,7 +168,8 @@ class SineSource(SensorSource):
         if self.speed > 0:
             due = int(np.searchsorted(self.samples["t_host_s"], self.clock(), side="right"))
             if due <= self._i:
-                time.sleep(min(timeout_s, 0.005))
+                # a device read blocks until a report is due (or its timeout passes)
+                self._blocked.wait(min(timeout_s, 0.005))
                 return None
             end = min(end, due)
         s = self.samples[self._i : end]
