@@ -7,24 +7,32 @@ wall time once the first frame is on screen, switching the sampling mode through
 frame within DEMO_BUDGET_MS by lowering density where the CPU renders (llvmpipe); the report says what
 it chose per phase. Writes the last frame of each phase (both eyes, PNG, through the API's `snapshot`),
 the ray table, the phases and the frame rates to ./demo-report/ (stats.json: ``phases``, a list of
-{mode, fps, frames, governor}). Only those frames are written: encoding every frame as a PNG took more
-CPU than rendering it, and starved the renderer on a 2-core machine.
+{mode, fps, frames, governor}; the report itself: riftd.cli.demo_report). Only those frames are written:
+encoding every frame as a PNG costs more CPU than rendering it, and would starve the renderer.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import shutil
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
-from riftd.api.server import json_safe
+from riftd.cli.demo_report import DemoResult, PhaseStats, write_report
+from riftd.cli.replies import Frame, Pose, Reply, Stats, objects
 from riftd.core import paths
+from riftd.core.contracts import JsonObject
+
+if TYPE_CHECKING:
+    from rich.live import Live
+
+    from riftd.api.client import Client
+    from riftd.cli.commands.watch import Reading
+    from riftd.daemon.pipeline import Pipeline
 
 DEMO_SECONDS = 9.0  # wall seconds of the three phases together
 PHASE_MODES = ("adaptive", "full", "conventional")
@@ -32,36 +40,38 @@ PHASE_MODES = ("adaptive", "full", "conventional")
 #: some jitter on a 2-core llvmpipe machine; the daemon's default is the display period (13.3 ms).
 DEMO_BUDGET_MS = 80.0
 FIRST_FRAME_TIMEOUT_S = 180.0  # renderer start-up (process, context, shader compiles) on a busy machine
+POLL_S = 0.1  # how often the table is read back through the API
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m riftd.cli.demo", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m riftd.cli.demo", description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--out", default="demo-report", help="report folder (default ./demo-report)")
     ap.add_argument(
         "--seconds", type=float, default=DEMO_SECONDS, help="wall seconds of the three phases together"
     )
     ap.add_argument("--no-render", action="store_true", help="skip the raycaster (no GL needed)")
-    args = ap.parse_args(argv)
+    ns = ap.parse_args(argv)
+    seconds: float = ns.seconds
+    no_render: bool = ns.no_render
 
     from riftd.core.logs import setup_logging
 
     setup_logging(0)
-    out = Path(args.out).resolve()
+    out = Path(ns.out).resolve()
     if out.exists():
         shutil.rmtree(out)
     (out / "frames").mkdir(parents=True)
     t_start = time.monotonic()
-    gl = None if args.no_render else _gl_renderer()
-    render = gl is not None
-    result = _run(out, args.seconds, render)
-    result["gl_renderer"] = gl
-    result["demo_wall_s"] = time.monotonic() - t_start
-    _write_report(out, result)
+    gl = None if no_render else _gl_renderer()
+    result = _run(out, seconds, gl is not None)
+    result.gl_renderer = gl
+    result.demo_wall_s = time.monotonic() - t_start
+    write_report(out, result)
     print(
         f"\nriftd demo: report written to {out}/ (report.md, frames/*.png, stats.json) "
-        f"in {result['demo_wall_s']:.1f} s"
+        f"in {result.demo_wall_s:.1f} s"
     )
-    return 0 if result["status"]["error"] is None else 1
+    return 0 if Reply.of(result.status, "status").raw("error", None) is None else 1
 
 
 def _gl_renderer() -> str | None:
@@ -78,14 +88,89 @@ def _gl_renderer() -> str | None:
     return name
 
 
-def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
+@dataclass
+class _Phase:
+    """One sampling mode's stretch of wall time (monotonic seconds; ``t1`` None while it runs)."""
+
+    mode: str
+    t0: float
+    t1: float | None = None
+
+
+@dataclass
+class _Phases:
+    """Drives the phases through the API: the first once a frame is on screen (or rendering is off,
+    or the renderer took FIRST_FRAME_TIMEOUT_S to start), the next each ``phase_s``; each phase ends
+    with a snapshot of its newest frame."""
+
+    client: Client
+    render: bool
+    phase_s: float
+    t_open: float
+    calls: list[JsonObject] = field(default_factory=list)
+    phases: list[_Phase] = field(default_factory=list)
+
+    def step(self, stats: Stats) -> bool:
+        """After one poll: start or end a phase when it is due; True once the last one ended."""
+        now = time.monotonic()
+        started = stats.frames > 0 or not self.render or now - self.t_open > FIRST_FRAME_TIMEOUT_S
+        if not started or (self.phases and now - self.phases[-1].t0 < self.phase_s):
+            return False
+        if self.phases:
+            self.phases[-1].t1 = now
+            if self.render:  # the phase's newest frame, in frames/
+                name = f"phase{len(self.phases)}_{self.phases[-1].mode}.png"
+                self.calls.append({"method": "snapshot", "result": self.client.call("snapshot", name=name)})
+                now = time.monotonic()  # the next phase starts after the read-back
+        if len(self.phases) == len(PHASE_MODES):
+            return True
+        mode = PHASE_MODES[len(self.phases)]
+        res: object = self.client.call("config.set", **{"render.mode": mode})
+        self.calls.append({"method": "config.set", "params": {"render.mode": mode}, "result": res})
+        self.phases.append(_Phase(mode, now))
+        return False
+
+
+def _poll(client: Client, live: Live) -> Reading:
+    """Read status, stats and pose back through the API into the live table."""
+    from riftd.api.client import RpcError
+    from riftd.cli.commands.watch import Reading, build_table
+
+    status: object = client.call("status")
+    stats: object = client.call("stats")
+    try:
+        pose: object | None = client.call("pose")
+    except RpcError:
+        pose = None
+    reading = Reading.parse(status, stats, pose)
+    live.update(build_table(reading))
+    return reading
+
+
+def _drive(
+    pipeline: Pipeline, client: Client, live: Live, phases: _Phases
+) -> tuple[float | None, Pose | None]:
+    """Poll until the last phase ended (or the replay did); (seconds to the first pose, the last pose)."""
+    first_pose_s, pose = None, None
+    while not pipeline.finished:
+        reading = _poll(client, live)
+        pose = reading.pose
+        if pose is not None and first_pose_s is None:
+            first_pose_s = time.monotonic() - phases.t_open
+        if phases.step(reading.stats):
+            break
+        time.sleep(POLL_S)
+    return first_pose_s, pose
+
+
+def _run(out: Path, seconds: float, render: bool) -> DemoResult:
     from rich.console import Console
     from rich.live import Live
 
     from riftd.api import shm
     from riftd.api.client import Client
     from riftd.api.server import Server
-    from riftd.cli.commands.watch import build_table
+    from riftd.cli.commands.watch import Reading, build_table
     from riftd.cli.service import renderer_factory
     from riftd.daemon.config import Config
     from riftd.daemon.pipeline import Pipeline
@@ -95,12 +180,7 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     config.set({"render": {"budget_ms": DEMO_BUDGET_MS, "mode": PHASE_MODES[0]}})
     capture = paths.bundled_capture()
     source = ReplaySource(capture, speed=1.0, loop=True)
-    pipeline = Pipeline(
-        source,
-        config,
-        renderer_factory=renderer_factory(render),
-        realtime=True,
-    )
+    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock, snapshot_dir=out / "frames")
@@ -114,194 +194,58 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     t_open = time.monotonic()
     pipeline.start()
     server.start()
-    calls: list[dict[str, Any]] = []
-    phase_s = seconds / len(PHASE_MODES)
-    phases: list[dict[str, Any]] = []  # {mode, t0, t1} in wall seconds
-    first_pose_s = None
     try:
         with Client(sock, timeout=30) as client, Live(console=console, refresh_per_second=4) as live:
-            calls.append({"method": "version", "result": client.call("version")})
-            pose = None
-            while not pipeline.finished:
-                status, stats = client.call("status"), client.call("stats")
-                try:
-                    pose = client.call("pose")
-                    if first_pose_s is None:
-                        first_pose_s = time.monotonic() - t_open
-                except Exception:
-                    pose = None
-                live.update(build_table(status, stats, pose))
-                now = time.monotonic()
-                started = stats["frames"] > 0 or not render or now - t_open > FIRST_FRAME_TIMEOUT_S
-                if started and (not phases or now - phases[-1]["t0"] >= phase_s):
-                    if phases:
-                        phases[-1]["t1"] = now
-                        if render:  # the phase's newest frame, in frames/
-                            name = f"phase{len(phases)}_{phases[-1]['mode']}.png"
-                            snap = client.call("snapshot", name=name)
-                            calls.append({"method": "snapshot", "result": snap})
-                            now = time.monotonic()  # the next phase starts after the read-back
-                    if len(phases) == len(PHASE_MODES):
-                        break
-                    mode = PHASE_MODES[len(phases)]
-                    res = client.call("config.set", **{"render.mode": mode})
-                    calls.append({"method": "config.set", "params": {"render.mode": mode}, "result": res})
-                    phases.append({"mode": mode, "t0": now, "first_frame": res.get("applies_from_frame")})
-                time.sleep(0.1)
+            phases = _Phases(client, render, seconds / len(PHASE_MODES), t_open)
+            phases.calls.append({"method": "version", "result": client.call("version")})
+            first_pose_s, pose = _drive(pipeline, client, live, phases)
             pipeline.stop()  # the frame thread finishes its frame; the socket keeps serving
             pipeline.wait(60)
-            final = {
-                "status": client.call("status"),
-                "stats": client.call("stats"),
-                "frames": client.call("frames", last=config["render.ring_frames"]),
-            }
-            live.update(build_table(final["status"], final["stats"], pose))
+            status: object = client.call("status")
+            stats: object = client.call("stats")
+            frames: object = client.call("frames", last=config["render.ring_frames"])
+            final = Reading.parse(status, stats, None)
+            live.update(build_table(Reading(final.status, final.stats, pose)))
     finally:
         server.stop()
         pipeline.stop()
         pipeline.join(30)
         shutil.rmtree(sockdir, ignore_errors=True)
-    final.update(
-        calls=calls,
+    return DemoResult(
+        status=status,
+        stats=stats,
+        frames=frames,
+        calls=phases.calls,
         render=render,
         seconds=seconds,
         capture=str(capture),
         continuity=pipeline.continuity(),
-        config=config.as_dict(),
+        config={k: v for k, v in config.as_dict().items()},
         first_pose_s=first_pose_s,
-        phases=_phase_stats(phases, final["frames"]),
+        phases=_phase_stats(phases.phases, frames),
     )
-    return final
 
 
-def _phase_stats(phases: list[dict[str, Any]], frames: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _phase_stats(phases: list[_Phase], frames: object) -> list[PhaseStats]:
     """Per phase: frames rendered in its mode, their rate over the phase's wall time, and the
     governor's state after its last frame (budget, chosen settings, headroom, floor)."""
+    replies = objects(frames, "frames")
+    parsed = [Frame.parse(r) for r in replies]
     out = []
     for ph in phases:
-        fs = [f for f in frames if f["mode"] == ph["mode"] and f.get("rendered")]
-        wall = ph.get("t1", ph["t0"]) - ph["t0"]
-        gov = fs[-1].get("governor") if fs else None
+        fs = [k for k, f in enumerate(parsed) if f.mode == ph.mode and f.rendered]
+        wall = (ph.t1 if ph.t1 is not None else ph.t0) - ph.t0
+        gov = replies[fs[-1]].maybe_obj("governor") if fs else None
         out.append(
-            {
-                "mode": ph["mode"],
-                "fps": len(fs) / wall if wall > 0 else 0.0,
-                "frames": len(fs),
-                "seconds": wall,
-                "governor": gov,
-            }
+            PhaseStats(
+                mode=ph.mode,
+                fps=len(fs) / wall if wall > 0 else 0.0,
+                frames=len(fs),
+                seconds=wall,
+                governor=None if gov is None else gov.obj,
+            )
         )
     return out
-
-
-def _fmt(v: Any) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "n/a"
-    if isinstance(v, float):
-        return f"{v:.1f}"
-    return f"{v:,}"
-
-
-def _write_report(out: Path, r: dict[str, Any]) -> None:
-    frames = r["frames"]
-    st, stats, cont = r["status"], r["stats"], r["continuity"]
-    pngs = sorted(p.name for p in (out / "frames").glob("*.png"))
-    lines = [
-        "# riftd demo report",
-        "",
-        f"Replayed `{Path(r['capture']).name}` in real time ({r['seconds']:g} s of phases), rendering "
-        f"{'on (moderngl compute raycaster on ' + str(r['gl_renderer']) + ')' if r['render'] else 'off'}, "
-        f"the socket API serving throughout; demo wall time {r['demo_wall_s']:.1f} s.",
-        "",
-        "## Pipeline",
-        "",
-        "| what | value |",
-        "|---|---|",
-        f"| IMU samples tracked | {st['samples']:,} |",
-        f"| dropped by the link / malformed reports | {st['dropped_samples']} / {st['malformed_reports']} |",
-        f"| samples lost in the pipeline | {cont['lost_in_pipeline']} |",
-        f"| frames rendered | {stats['frames']} (target {stats['target_fps']} Hz; {stats['skipped_frames']} slots "
-        f"skipped because the renderer was slower) |",
-        f"| render rate (wall clock) | {stats['fps']:.2f} fps |",
-        f"| rays traced in total | {stats['rays_total']:,} |",
-        "",
-        "## Ray table (per frame)",
-        "",
-        "| frame | t (s) | mode | primary | left | right | by tier | shadow | reflection | reconstructed px | wall ms | prediction ms |",
-        "|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---:|",
-    ]
-    t0 = frames[0]["t"] if frames else 0.0
-    for f in frames:
-        ry = f["rays"]
-        tiers = ", ".join(f"{k}: {v:,}" for k, v in ry.get("primary_by_tier", {}).items()) or "-"
-        lines.append(
-            f"| {f['index']} | {f['t'] - t0:.3f} | {f['mode']} | {ry['primary']:,} | {ry['primary_by_eye'][0]:,} | "
-            f"{ry['primary_by_eye'][1]:,} | {tiers} | {ry['shadow']:,} | {ry['reflection']:,} | "
-            f"{f['pixels_reconstructed']:,} | {_fmt(f['wall_ms'])} | {f['prediction_s'] * 1e3:.1f} |"
-        )
-    lines += [
-        "",
-        "## Phases (equal wall time each; the governor may lower density to keep the frame rate)",
-        "",
-        "| mode | frames | fps | governor: budget, rung, chosen settings, last frame |",
-        "|---|---:|---:|---|",
-    ]
-    for ph in r.get("phases", []):
-        g = ph["governor"]
-        gs = (
-            ("no frame rendered" if not ph["frames"] else "off")
-            if not g
-            else f"{g['budget_ms']:.0f} ms, rung {g['level']}/{g['levels'] - 1}, {_choice(g['choice'])}, "
-            f"last frame {_fmt(g['wall_ms'])} ms{' (at its floor)' if g['at_floor'] else ''}"
-        )
-        lines.append(f"| {ph['mode']} | {ph['frames']} | {ph['fps']:.1f} | {gs} |")
-    by_mode: dict[str, list[dict]] = {}
-    for f in frames:
-        by_mode.setdefault(f["mode"], []).append(f)
-    lines += [
-        "",
-        "## By sampling mode",
-        "",
-        "| mode | frames | primary rays / frame | mean wall ms |",
-        "|---|---:|---:|---:|",
-    ]
-    for mode, fs in by_mode.items():
-        prim = sum(f["rays"]["primary"] for f in fs) / len(fs)
-        wall = sum(f["wall_ms"] for f in fs) / len(fs)
-        lines.append(f"| {mode} | {len(fs)} | {prim:,.0f} | {wall:.1f} |")
-    lines += ["", "## Frames (both eyes, 1920x1080 as on the DK2 panel)", ""]
-    lines += [f"![{p}](frames/{p})" for p in pngs[:6]] or ["(rendering was off)"]
-    lines += [
-        "",
-        "## Try the API yourself",
-        "",
-        "```sh",
-        "riftd replay --serve --loop &      # or: riftd run, with the headset",
-        "riftd ctl status",
-        'echo \'{"jsonrpc":"2.0","id":1,"method":"pose"}\' | socat - UNIX-CONNECT:$XDG_RUNTIME_DIR/riftd/riftd.sock',
-        "riftd watch",
-        "```",
-        "",
-    ]
-    (out / "report.md").write_text("\n".join(lines))
-    (out / "stats.json").write_text(
-        json.dumps(r, indent=2, default=str, allow_nan=False)
-        if _finite(r)
-        else json.dumps(json_safe(r), indent=2, default=str)
-    )
-
-
-def _choice(c: dict[str, Any]) -> str:
-    keep = ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
-    return ", ".join(f"{k} {c[k]}" for k in keep if c.get(k) is not None)
-
-
-def _finite(v: Any) -> bool:
-    try:
-        json.dumps(v, allow_nan=False, default=str)
-        return True
-    except ValueError:
-        return False
 
 
 if __name__ == "__main__":

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+from dataclasses import dataclass
 
+from riftd.cli.args import Subparsers
 from riftd.core.errors import UserError
 
 
-def add_parser(sub):
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "ctl",
         help="call a socket API method: riftd ctl pose '{\"at\": 1.5}'",
@@ -33,24 +36,44 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+@dataclass(frozen=True)
+class CtlArgs:
+    method: str
+    params: str | None
+    socket: str | None
+    count: int
+    timeout: float
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> CtlArgs:
+        return cls(ns.method, ns.params, ns.socket, ns.count, ns.timeout)
+
+
+def parse_params(text: str | None) -> dict[str, object]:
+    """The JSON-PARAMS argument: a JSON object of named parameters (UserError otherwise)."""
+    if not text:
+        return {}
+    try:
+        params: object = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"params are not JSON: {exc}") from None
+    if not isinstance(params, dict):
+        raise UserError("params must be a JSON object of named parameters, e.g. '{\"last\": 5}'")
+    return {str(k): v for k, v in params.items()}
+
+
+def run(ns: argparse.Namespace) -> int:
     from riftd.api.client import Client, RpcError
 
-    params = {}
-    if args.params:
-        try:
-            params = json.loads(args.params)
-        except json.JSONDecodeError as exc:
-            raise UserError(f"params are not JSON: {exc}") from None
-        if not isinstance(params, dict):
-            raise UserError("params must be a JSON object of named parameters, e.g. '{\"last\": 5}'")
+    args = CtlArgs.read(ns)
+    params = parse_params(args.params)
     try:
         client = Client(args.socket, timeout=args.timeout)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
     with client:
         try:
-            result = client.call(args.method, **params)
+            result: object = client.call(args.method, **params)
         except RpcError as exc:
             print(f"riftd ctl {args.method}: error {exc.code}: {exc.message}", file=sys.stderr)
             if exc.data is not None:

@@ -9,17 +9,23 @@ only: without a display server riftd runs headless, which is not a fault.
 
 from __future__ import annotations
 
+import argparse
 import glob
 import json
-from collections.abc import Callable
-from dataclasses import asdict
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from riftd.cli.args import Subparsers
+from riftd.core.contracts import JsonObject
+from riftd.drivers.discovery import UsbDevice
+from riftd.drivers.dk2.discovery import HidCandidate
 
 READY, FIX, NO_HEADSET = 0, 1, 3
 RULE_DIRS = ("/etc/udev/rules.d", "/run/udev/rules.d", "/usr/lib/udev/rules.d", "/lib/udev/rules.d")
 
 
-def add_parser(sub):
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "doctor",
         help="check the headset, permissions and OpenGL; say what to fix",
@@ -40,7 +46,7 @@ def add_parser(sub):
 
 def udev_rule_files() -> list[str]:
     """Installed udev rule files that mention the Oculus vendor id."""
-    hits = []
+    hits: list[str] = []
     for d in RULE_DIRS:
         for f in sorted(glob.glob(f"{d}/*.rules")):
             try:
@@ -52,7 +58,7 @@ def udev_rule_files() -> list[str]:
     return hits
 
 
-def check_gl() -> dict[str, Any]:
+def check_gl() -> JsonObject:
     try:
         from riftd.render.context import GLUnavailable, create_context, describe
     except ImportError as exc:
@@ -67,7 +73,7 @@ def check_gl() -> dict[str, Any]:
         ctx.release()
 
 
-def check_displays() -> dict[str, Any]:
+def check_displays() -> JsonObject:
     """``riftd.render.present.probe_displays()``; a probe that fails is reported, not raised."""
     try:
         from riftd.render.present import probe_displays
@@ -83,7 +89,7 @@ def check_displays() -> dict[str, Any]:
         }
 
 
-def check_source(spec: str, headsets: list[Any]) -> tuple[dict[str, Any], str | None]:
+def check_source(spec: str, headsets: list[HidCandidate]) -> tuple[JsonObject, str | None]:
     """What ``spec`` names (built through open_source, never opened) and, for a DK2 picked by serial
     or path, whether that headset is among ``headsets``; the second value is a fix, if one is needed."""
     from riftd.core.sensor import SensorError
@@ -95,7 +101,7 @@ def check_source(spec: str, headsets: list[Any]) -> tuple[dict[str, Any], str | 
         src = open_source(spec)
     except SensorError as exc:
         return {"spec": spec, "ok": False, "problem": str(exc)}, str(exc)
-    info: dict[str, Any] = {
+    info: JsonObject = {
         "spec": spec,
         "ok": True,
         "kind": src.kind,
@@ -115,7 +121,7 @@ def check_source(spec: str, headsets: list[Any]) -> tuple[dict[str, Any], str | 
     return info, None
 
 
-def check_priority() -> dict[str, Any]:
+def check_priority() -> JsonObject:
     """CPU priorities the daemon applies with the bundled config (riftd/daemon/priority.py)."""
     from riftd.core import paths
     from riftd.daemon.config import Config
@@ -125,89 +131,132 @@ def check_priority() -> dict[str, Any]:
     return probe(c["render.nice"], c["render.sched"], c["render.lp_threads"])
 
 
+@dataclass(frozen=True)
+class HidEntry:
+    """One HID interface hidapi listed, and the permission problem on its node (None: none)."""
+
+    candidate: HidCandidate
+    problem: str | None
+
+    def to_json(self) -> JsonObject:
+        c = self.candidate
+        return asdict(c) | {"path": c.path.decode(errors="replace"), "problem": self.problem}
+
+
+@dataclass
+class DoctorReport:
+    """Everything doctor knows; ``fixes`` lists what to do, ``status`` is the exit code."""
+
+    hid: list[HidEntry] = field(default_factory=list)
+    usb: list[UsbDevice] = field(default_factory=list)
+    fixes: list[str] = field(default_factory=list)
+    hid_error: str | None = None
+    usb_error: str | None = None
+    udev_rules: list[str] = field(default_factory=list)
+    udev_note: str | None = None
+    source: JsonObject = field(default_factory=dict)
+    gl: JsonObject = field(default_factory=dict)
+    displays: JsonObject = field(default_factory=dict)
+    priority: JsonObject = field(default_factory=dict)
+    headset: bool = False
+    status: int = NO_HEADSET
+
+    def to_json(self) -> JsonObject:
+        """``--json``: the keys in this order; the error and note keys only when there is one."""
+        out: JsonObject = {"hid": [h.to_json() for h in self.hid], "usb": [asdict(u) for u in self.usb]}
+        out["fixes"] = self.fixes
+        for key in ("hid_error", "usb_error"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        out["udev_rules"] = self.udev_rules
+        if self.udev_note is not None:
+            out["udev_note"] = self.udev_note
+        out.update(
+            source=self.source,
+            gl=self.gl,
+            displays=self.displays,
+            priority=self.priority,
+            headset=self.headset,
+            status=self.status,
+        )
+        return out
+
+
 def collect(
     hid_module: Any = None,
-    usb_lister: Callable | None = None,
-    gl_check: Callable = check_gl,
-    display_check: Callable = check_displays,
+    usb_lister: Callable[[], list[UsbDevice]] | None = None,
+    gl_check: Callable[[], JsonObject] = check_gl,
+    display_check: Callable[[], JsonObject] = check_displays,
     source: str = "dk2:",
-    priority_check: Callable = check_priority,
-) -> dict:
-    """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
+    priority_check: Callable[[], JsonObject] = check_priority,
+) -> DoctorReport:
+    """Everything doctor knows. ``hid_module``: a hidapi module (tests pass riftd.sim.dk2's fake)."""
     from riftd.drivers import discovery
     from riftd.drivers.dk2 import discovery as dk2_discovery
 
-    fixes: list[str] = []
-    report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
+    r = DoctorReport()
+    fixes = r.fixes
+    cands: list[HidCandidate] = []
     try:
         cands = dk2_discovery.enumerate_hid(hid_module)
-        report["hid"] = [
-            asdict(c) | {"path": c.path.decode(errors="replace"), "problem": discovery.node_problem(c.node)}
-            for c in cands
-        ]
+        r.hid = [HidEntry(c, discovery.node_problem(c.node)) for c in cands]
     except Exception as exc:  # hidapi missing or its library failing: report, don't crash
-        report["hid_error"] = f"hidapi unavailable: {exc}"
+        r.hid_error = f"hidapi unavailable: {exc}"
         fixes.append("install hidapi: pip install hidapi")
-        cands = []
     try:
-        usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
-        report["usb"] = [asdict(u) for u in usb]
+        r.usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
     except discovery.UsbUnavailable as exc:
-        report["usb_error"] = str(exc)
+        r.usb_error = str(exc)
         fixes.append(str(exc))
-        usb = []
     headsets = [c for c in cands if c.accepted]
-    perm = [h for h in report["hid"] if h["accepted"] and h["problem"]] + [
-        u for u in report["usb"] if u["problem"]
-    ]
-    for p in perm:
-        fixes.append(f"{p['problem']}: {discovery.permission_fix()}")
-    rules = udev_rule_files()
-    report["udev_rules"] = rules
-    if (headsets or usb) and not rules and not perm:
-        report["udev_note"] = (
-            "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
-        )
-    elif (headsets or usb) and not rules:
+    perm = [h.problem for h in r.hid if h.candidate.accepted and h.problem]
+    perm += [u.problem for u in r.usb if u.problem]
+    for problem in perm:
+        fixes.append(f"{problem}: {discovery.permission_fix()}")
+    r.udev_rules = udev_rule_files()
+    if (headsets or r.usb) and not r.udev_rules and not perm:
+        r.udev_note = "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
+    elif (headsets or r.usb) and not r.udev_rules:
         fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
-    hmd_usb = [u for u in usb if u.product_id == dk2_discovery.DK2_PID]
-    if hmd_usb and not headsets and not report.get("hid_error"):
+    hmd_usb = [u for u in r.usb if u.product_id == dk2_discovery.DK2_PID]
+    if hmd_usb and not headsets and not r.hid_error:
         fixes.append(
             "the DK2 is on USB but no accepted HID interface was found (see the HID list); "
             "check that the usbhid driver is bound (dmesg)"
         )
-    report["source"], fix = check_source(source, headsets)
+    r.source, fix = check_source(source, headsets)
     if fix:
         fixes.append(fix)
-    report["gl"] = gl_check()
-    if not report["gl"]["ok"]:
-        fixes.append(report["gl"]["problem"])
-    report["displays"] = display_check()
-    report["priority"] = priority_check()
-    report["headset"] = bool(headsets)
-    report["status"] = FIX if fixes else (READY if headsets else NO_HEADSET)
-    return report
+    r.gl = gl_check()
+    if not r.gl["ok"]:
+        fixes.append(str(r.gl["problem"]))
+    r.displays = display_check()
+    r.priority = priority_check()
+    r.headset = bool(headsets)
+    r.status = FIX if fixes else (READY if headsets else NO_HEADSET)
+    return r
 
 
-def print_report(r: dict) -> None:
+def print_report(r: DoctorReport) -> None:
     print("riftd doctor")
-    if r.get("hid_error"):
-        print(f"  HID      {r['hid_error']}")
-    for h in r["hid"]:
-        mark = "ok " if h["accepted"] and not h["problem"] else "-- " if not h["accepted"] else "!! "
+    if r.hid_error:
+        print(f"  HID      {r.hid_error}")
+    for h in r.hid:
+        c = h.candidate
+        mark = "ok " if c.accepted and not h.problem else "-- " if not c.accepted else "!! "
         print(
-            f"  HID  {mark} {h['node'] or h['path']}  {h['vendor_id']:04x}:{h['product_id']:04x} "
-            f"{h['manufacturer'] or '?'} {h['product'] or ''} serial {h['serial'] or '?'}: {h['problem'] or h['reason']}"
+            f"  HID  {mark} {c.node or c.path.decode(errors='replace')}  {c.vendor_id:04x}:{c.product_id:04x} "
+            f"{c.manufacturer or '?'} {c.product or ''} serial {c.serial or '?'}: {h.problem or c.reason}"
         )
-    if r.get("usb_error"):
-        print(f"  USB      {r['usb_error']}")
-    for u in r["usb"]:
-        mark = "!! " if u["problem"] else "ok "
+    if r.usb_error:
+        print(f"  USB      {r.usb_error}")
+    for u in r.usb:
+        mark = "!! " if u.problem else "ok "
         print(
-            f"  USB  {mark} bus {u['bus']} device {u['address']}  {u['vendor_id']:04x}:{u['product_id']:04x} "
-            f"{u['name']}  {u['problem'] or u['node']}"
+            f"  USB  {mark} bus {u.bus} device {u.address}  {u.vendor_id:04x}:{u.product_id:04x} "
+            f"{u.name}  {u.problem or u.node}"
         )
-    if not r["hid"] and not r["usb"] and not r.get("usb_error"):
+    if not r.hid and not r.usb and not r.usb_error:
         print(
             "  No Oculus headset is connected (no USB device with vendor id 2833: no HMD 2833:0021, "
             "hub 2833:2021 or camera 2833:0201)."
@@ -215,17 +264,11 @@ def print_report(r: dict) -> None:
         print("  Plug in the DK2's USB cable and its power box, switch it on, then run `riftd doctor` again.")
         print("  Without a headset riftd still works on captures: `make demo`, `riftd dump`, `riftd replay`.")
     print(
-        f"  udev     {', '.join(r['udev_rules']) if r['udev_rules'] else 'no rule for 2833 installed'}"
-        + (f" ({r['udev_note']})" if r.get("udev_note") else "")
+        f"  udev     {', '.join(r.udev_rules) if r.udev_rules else 'no rule for 2833 installed'}"
+        + (f" ({r.udev_note})" if r.udev_note else "")
     )
-    src = r.get("source")
-    if src:
-        caps = ", ".join(k for k, v in src.get("capabilities", {}).items() if v) or "none"
-        print(
-            f"  Source   {src['spec']}: "
-            + (f"{src['kind']} ({caps})" if src["ok"] and "kind" in src else src.get("problem", ""))
-        )
-    gl = r["gl"]
+    _print_source(r.source)
+    gl = r.gl
     print(
         "  OpenGL   "
         + (
@@ -234,42 +277,64 @@ def print_report(r: dict) -> None:
             else f"not available: {gl['problem']}"
         )
     )
-    print_displays(r["displays"])
-    if r.get("priority"):
-        p = r["priority"]
+    print_displays(r.displays)
+    if r.priority:
+        p = r.priority
         print(
             f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
             f"LP_NUM_THREADS {p['lp_num_threads']}; sensor reader thread {p['reader_thread']}"
         )
-    if r["fixes"]:
+    if r.fixes:
         print("To fix:")
-        for i, f in enumerate(r["fixes"], 1):
+        for i, f in enumerate(r.fixes, 1):
             print(f"  {i}. {f}")
-    elif r["headset"]:
+    elif r.headset:
         print("Ready: `riftd run` will use the headset.")
     else:
         print("Nothing to fix on this machine; connect a headset to use it live.")
 
 
-def print_displays(d: dict) -> None:
+def _print_source(src: JsonObject) -> None:
+    if not src:
+        return
+    caps_obj = src.get("capabilities")
+    caps = ", ".join(k for k, v in caps_obj.items() if v) if isinstance(caps_obj, dict) else ""
+    print(
+        f"  Source   {src['spec']}: "
+        + (
+            f"{src['kind']} ({caps or 'none'})"
+            if src["ok"] and "kind" in src
+            else str(src.get("problem", ""))
+        )
+    )
+
+
+def _objects(value: object) -> list[Mapping[str, object]]:
+    """The JSON objects in a list (anything else in it is skipped)."""
+    return [v for v in value if isinstance(v, dict)] if isinstance(value, list) else []
+
+
+def print_displays(d: JsonObject) -> None:
     """The display server, each monitor with its mode, Oculus EDIDs, and the DK2's monitor (or why none)."""
     if not d["display_server"]:
         print(f"  Display  {'unknown' if d['display_server'] is None else 'none'}: {d['why']}")
         return
-    for m in d["monitors"]:
+    for m in _objects(d["monitors"]):
         mark = "DK2" if m["name"] == d["dk2_monitor"] else "   "
         hz = f"{m['refresh_hz']:g} Hz" if m["refresh_hz"] else "refresh rate not reported"
         print(f"  Display  {mark} {m['name']}  {m['width']}x{m['height']}, {hz}")
-    for e in d["oculus_edids"]:
+    for e in _objects(d["oculus_edids"]):
         print(f"  EDID     {e.get('connector', '?')}: {e.get('vendor', '?')} {e.get('name', '')}")
     found = f"DK2 monitor {d['dk2_monitor']}" if d["dk2_monitor"] else "no DK2 monitor"
     print(f"  Display  {found}" + (f": {d['why']}" if d["why"] else ""))
 
 
-def run(args) -> int:
-    r = collect(source=args.source)
-    if args.json:
-        print(json.dumps(r, indent=2, default=str))
+def run(ns: argparse.Namespace) -> int:
+    source: str = ns.source
+    as_json: bool = ns.json
+    r = collect(source=source)
+    if as_json:
+        print(json.dumps(r.to_json(), indent=2, default=str))
     else:
         print_report(r)
-    return r["status"]
+    return r.status

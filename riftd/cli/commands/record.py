@@ -7,15 +7,22 @@ report read was written and prints both numbers.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from riftd.cli.args import Subparsers
 from riftd.core.errors import UserError
 
+if TYPE_CHECKING:
+    from riftd.core.sensor import SensorSource
 
-def add_parser(sub):
+
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "record",
         help="record a live DK2 to a pcapng capture",
@@ -36,7 +43,19 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def make_link(spec: str = "dk2:"):
+@dataclass(frozen=True)
+class RecordArgs:
+    out: Path
+    seconds: float | None
+    force: bool
+    source: str
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> RecordArgs:
+        return cls(Path(ns.out), ns.seconds, ns.force, ns.source)
+
+
+def make_link(spec: str = "dk2:") -> SensorSource:
     """The live source ``spec`` names (tests replace this with one on a fake hidapi)."""
     from riftd.drivers import open_source
 
@@ -55,11 +74,13 @@ def _check_out(path: Path, force: bool) -> None:
         raise UserError(f"cannot write to folder {parent} (permission denied)")
 
 
-def run(args) -> int:
+def run(ns: argparse.Namespace) -> int:
     from riftd.core.sensor import LinkState, SensorError
+    from riftd.drivers.dk2.link import Dk2Link
     from riftd.drivers.usbmon import CaptureWriteError, CaptureWriter
 
-    out = Path(args.out)
+    args = RecordArgs.read(ns)
+    out = args.out
     if args.seconds is not None and not args.seconds > 0:
         raise UserError("--seconds must be > 0")
     _check_out(out, args.force)
@@ -67,7 +88,7 @@ def run(args) -> int:
         link = make_link(args.source)
     except SensorError as exc:
         raise UserError(str(exc)) from None
-    if not callable(getattr(link, "record_to", None)):
+    if not isinstance(link, Dk2Link):  # the one source that records its exchanges (record_to)
         raise UserError(f"riftd record records a live headset; the source {args.source!r} cannot be recorded")
     try:
         link.open()
@@ -88,7 +109,7 @@ def run(args) -> int:
     )
     t0 = link.clock()
     last_note = t0
-    error = None
+    error: str | None = None
     was_connected = True
     try:
         link.record_to(writer)

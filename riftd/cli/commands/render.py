@@ -15,15 +15,27 @@ with --aov-frame world, origin + raydir are the very rays the tracer cast (docs/
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import io
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from riftd.cli.args import Subparsers
 from riftd.core.errors import UserError
 
+if TYPE_CHECKING:
+    import moderngl
 
-def add_render_options(p) -> None:
+    from riftd.render.optics import Hmd
+    from riftd.render.raycaster import RenderSettings
+    from riftd.render.scene import Scene
+
+
+def add_render_options(p: argparse.ArgumentParser) -> None:
     """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
     p.add_argument(
         "--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path"
@@ -45,7 +57,26 @@ def add_render_options(p) -> None:
     )
 
 
-def add_parser(sub):
+@dataclass(frozen=True)
+class SceneOptions:
+    """What ``add_render_options`` adds: the scene, the HMD description and its lens model overrides."""
+
+    scene: str
+    hmd: str | None
+    model: str | None
+    spline: str | None
+    bvh: str
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> SceneOptions:
+        return cls(ns.scene, ns.hmd, ns.model, ns.spline, ns.bvh)
+
+    def lens_overrides(self) -> dict[str, str]:
+        """``--model`` / ``--spline`` as ``Hmd.replace`` arguments (those given)."""
+        return {k: v for k, v in (("model", self.model), ("spline", self.spline)) if v}
+
+
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "render",
         help="render one frame (PNG) or an AOV (.npy) through the DK2 lens model",
@@ -110,36 +141,73 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def settings_from_args(args, **overrides):
+@dataclass(frozen=True)
+class RenderArgs:
+    scene: SceneOptions
+    mode: str
+    chroma: str | None
+    fov: str
+    density: float
+    baseline: str
+    scale: int
+    tiers: tuple[float, float] | None
+    fovea: float | None
+    falloff: float | None
+    gaze: tuple[tuple[float, float], tuple[float, float]] | None
+    pose: tuple[float, float, float, float] | None
+    aov: str | None
+    aov_frame: str
+    out: Path
+    stats: bool
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> RenderArgs:
+        g = ns.gaze
+        return cls(
+            scene=SceneOptions.read(ns),
+            mode=ns.mode,
+            chroma=ns.chroma,
+            fov=ns.fov,
+            density=ns.density,
+            baseline=ns.baseline,
+            scale=ns.scale,
+            tiers=(ns.tiers[0], ns.tiers[1]) if ns.tiers else None,
+            fovea=ns.fovea,
+            falloff=ns.falloff,
+            gaze=((g[0], g[1]), (g[2], g[3])) if g else None,
+            pose=(ns.pose[0], ns.pose[1], ns.pose[2], ns.pose[3]) if ns.pose else None,
+            aov=ns.aov,
+            aov_frame=ns.aov_frame,
+            out=Path(ns.out),
+            stats=ns.stats,
+        )
+
+
+def settings_from_args(args: RenderArgs) -> RenderSettings:
     from riftd.render.raycaster import RenderSettings
 
-    gaze = None
-    if getattr(args, "gaze", None):
-        g = args.gaze
-        gaze = ((g[0], g[1]), (g[2], g[3]))
-    fields = dict(
-        mode=getattr(args, "mode", "full"),
-        chroma=getattr(args, "chroma", "off"),
-        fov=getattr(args, "fov", "panel"),
-        density=getattr(args, "density", 1.0),
-        baseline=getattr(args, "baseline", "sdk"),
-        tiers=tuple(args.tiers) if getattr(args, "tiers", None) else None,
-        fovea_deg=getattr(args, "fovea", None),
-        falloff_deg=getattr(args, "falloff", None),
-        gaze=gaze,
-        model=args.model,
-        spline=args.spline,
-        bvh=getattr(args, "bvh", "auto"),
-        scale=getattr(args, "scale", 1),
+    settings = RenderSettings(
+        mode=args.mode,
+        chroma=args.chroma or "off",
+        fov=args.fov,
+        density=args.density,
+        baseline=args.baseline,
+        tiers=args.tiers,
+        fovea_deg=args.fovea,
+        falloff_deg=args.falloff,
+        gaze=args.gaze,
+        model=args.scene.model,
+        spline=args.scene.spline,
+        bvh=args.scene.bvh,
+        scale=args.scale,
     )
-    fields.update(overrides)
     try:
-        return RenderSettings(**fields).validate()
+        return settings.validate()
     except ValueError as exc:
         raise UserError(str(exc)) from None
 
 
-def load_inputs(args):
+def load_inputs(scene_name: str, hmd_path: str | None) -> tuple[moderngl.Context, Hmd, Scene]:
     """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, HMD config, no EGL)."""
     from riftd.core.paths import scene_file
     from riftd.render.context import GLUnavailable, create_context
@@ -147,11 +215,11 @@ def load_inputs(args):
     from riftd.render.scene import SceneError, load_scene
 
     try:
-        scene = load_scene(scene_file(args.scene))
+        scene = load_scene(scene_file(scene_name))
     except SceneError as exc:
         raise UserError(f"scene: {exc}") from None
     try:
-        hmd = Hmd.load(args.hmd) if args.hmd else Hmd.load()
+        hmd = Hmd.load(hmd_path) if hmd_path else Hmd.load()
     except HmdConfigError as exc:
         raise UserError(f"hmd: {exc}") from None
     try:
@@ -176,8 +244,9 @@ def aov_names(spec: str | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
-def run(args) -> int:
-    out = Path(args.out)
+def run(ns: argparse.Namespace) -> int:
+    args = RenderArgs.read(ns)
+    out = args.out
     names = aov_names(args.aov)
     suffix = out.suffix.lower()
     if not names and suffix != ".png":
@@ -188,9 +257,9 @@ def run(args) -> int:
     if args.aov and args.mode == "conventional":
         raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
     if args.chroma is None:
-        args.chroma = "rgb" if args.aov else "off"
+        args = dataclasses.replace(args, chroma="rgb" if args.aov else "off")
     settings = settings_from_args(args)
-    ctx, hmd, scene = load_inputs(args)
+    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd)
     from riftd.core.paths import write_atomic
     from riftd.render.raycaster import Raycaster
 
@@ -206,7 +275,7 @@ def run(args) -> int:
             if suffix == ".npy":
                 np.save(encoded, arrays[names[0]])
             else:
-                np.savez(encoded, **arrays)
+                np.savez(encoded, allow_pickle=True, **arrays)  # numpy's default, named for the type checker
         else:
             from PIL import Image
 

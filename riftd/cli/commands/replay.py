@@ -6,10 +6,14 @@ spec's parameters when given."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from riftd.cli.args import Subparsers
 from riftd.cli.commands.dump import add_max_capture_flag, max_capture_opts
 from riftd.cli.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 from riftd.core import paths
@@ -17,8 +21,14 @@ from riftd.core.errors import UserError
 from riftd.daemon.present_stage import PresentStage, add_display_flag
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 
+if TYPE_CHECKING:
+    from riftd.core.paths import AtomicTextOutput
+    from riftd.core.sensor import SensorSource
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
 
-def add_parser(sub):
+
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "replay",
         help="replay a capture through tracking and rendering (optionally serving the API)",
@@ -59,13 +69,54 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def _source_opts(args) -> dict:
+@dataclass(frozen=True)
+class ReplayArgs:
+    capture: str | None
+    speed: float | None
+    loop: bool
+    start: float | None
+    seconds: float | None
+    frames: int | None
+    max_capture_mb: float | None
+    serve: bool
+    hold: bool
+    out: Path | None
+    trace: str | None
+    latency_report: bool
+    no_render: bool
+    render: bool
+    output: list[str] | None
+    display: str | None
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> ReplayArgs:
+        return cls(
+            capture=ns.capture,
+            speed=ns.speed,
+            loop=ns.loop,
+            start=ns.start,
+            seconds=ns.seconds,
+            frames=ns.frames,
+            max_capture_mb=ns.max_capture_mb,
+            serve=ns.serve,
+            hold=ns.hold,
+            out=Path(ns.out) if ns.out else None,
+            trace=ns.trace,
+            latency_report=ns.latency_report,
+            no_render=ns.no_render,
+            render=ns.render,
+            output=ns.output,
+            display=ns.display,
+        )
+
+
+def _source_opts(args: ReplayArgs) -> dict[str, object]:
     """The replay flags the user gave, as ``open_source`` options (they override the spec's parameters)."""
     if args.speed is not None and args.speed < 0:
         raise UserError("--speed must be >= 0 (0 = as fast as possible)")
     if args.start is not None and args.start < 0:
         raise UserError("--start must be >= 0")
-    opts: dict = {}
+    opts: dict[str, object] = {}
     if args.speed is not None:
         opts["speed"] = args.speed
     if args.loop:
@@ -74,18 +125,15 @@ def _source_opts(args) -> dict:
         opts["start_s"] = args.start
     if args.seconds is not None:
         opts["end_s"] = (args.start or 0.0) + args.seconds
-    opts.update(max_capture_opts(args))
+    opts.update(max_capture_opts(args.max_capture_mb))
     return opts
 
 
-def run(args) -> int:
+def _capture_path(spec: str) -> Path | None:
+    """The capture file ``spec`` names (checked to exist), None for a source that is not a capture."""
     from riftd.core.sensor import SensorError
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.drivers import open_source
     from riftd.drivers.registry import parse_spec
 
-    config = load_config(args)
-    spec = args.capture or str(paths.bundled_capture())
     try:
         parsed = parse_spec(spec)
     except SensorError as exc:
@@ -93,6 +141,59 @@ def run(args) -> int:
     capture = Path(parsed.target) if parsed.scheme == "replay" else None
     if capture is not None and not capture.is_file():
         raise UserError(f"{capture}: no such capture file")
+    return capture
+
+
+def _renders(args: ReplayArgs, config: Config) -> bool:
+    """Whether frames are raycast: the config's choice, unless the flags say otherwise."""
+    if args.frames is not None and args.frames < 1:
+        raise UserError("--frames must be >= 1")
+    if args.seconds is not None and args.seconds <= 0:
+        raise UserError("--seconds must be > 0")
+    render = bool(config["render.enabled"])
+    if args.no_render:
+        render = False
+    elif args.trace and not (args.render or args.out or args.serve):
+        render = False  # tracing alone needs no rays
+    if args.out and not render:
+        raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
+    return render
+
+
+def _open_source(spec: str, args: ReplayArgs) -> SensorSource:
+    from riftd.core.sensor import SensorError
+    from riftd.drivers import open_source
+
+    try:
+        return open_source(spec, **_source_opts(args))
+    except (SensorError, TypeError, ValueError) as exc:  # TypeError: a scheme without these options
+        raise UserError(str(exc)) from None
+
+
+def _open_trace(path: str | None) -> AtomicTextOutput | None:
+    from riftd.core.paths import AtomicTextOutput
+
+    if not path:
+        return None
+    try:
+        return AtomicTextOutput(path)  # appears only when complete; a full disk is reported
+    except OSError as exc:
+        raise UserError(f"--trace: {exc.strerror}") from None
+
+
+def _speed(source: SensorSource) -> float:
+    """A virtual-clock source's pace (0: as fast as possible); 1 for any other source."""
+    speed: object = getattr(source, "speed", 1.0)
+    return float(speed) if isinstance(speed, int | float) else 1.0
+
+
+def run(ns: argparse.Namespace) -> int:
+    from riftd.daemon.pipeline import Pipeline
+
+    args = ReplayArgs.read(ns)
+    config = load_config(ns)
+    spec = args.capture or str(paths.bundled_capture())
+    capture = _capture_path(spec)
     if args.latency_report:
         from riftd.latency import report
 
@@ -101,33 +202,11 @@ def run(args) -> int:
                 f"--latency-report analyses a recorded capture (a path or replay:PATH), not {spec!r}"
             )
         return report(capture, args.out)
-    if args.frames is not None and args.frames < 1:
-        raise UserError("--frames must be >= 1")
-    if args.seconds is not None and args.seconds <= 0:
-        raise UserError("--seconds must be > 0")
-    render = config["render.enabled"]
-    if args.no_render:
-        render = False
-    elif args.trace and not (args.render or args.out or args.serve):
-        render = False  # tracing alone needs no rays
-    if args.out and not render:
-        raise UserError("--out writes rendered frames; it cannot be combined with --no-render")
-    try:
-        source = open_source(spec, **_source_opts(args))
-    except (SensorError, TypeError, ValueError) as exc:  # TypeError: a scheme without these options
-        raise UserError(str(exc)) from None
-    # A virtual-clock source paced at speed 0 runs as fast as possible; everything else in real time.
-    speed = float(getattr(source, "speed", 1.0))
+    render = _renders(args, config)
+    source = _open_source(spec, args)
+    speed = _speed(source)  # speed 0 runs as fast as possible; everything else in real time
     outputs = open_outputs(args.output)
-
-    trace = None
-    if args.trace:
-        from riftd.core.paths import AtomicTextOutput
-
-        try:
-            trace = AtomicTextOutput(args.trace)  # appears only when complete; a full disk is reported
-        except OSError as exc:
-            raise UserError(f"--trace: {exc.strerror}") from None
+    trace = _open_trace(args.trace)
     stage = PresentStage(args.display or config["display.output"] or "none", source)
     pipeline = Pipeline(
         source,
@@ -135,7 +214,7 @@ def run(args) -> int:
         renderer_factory=renderer_factory(render, stage.display),
         realtime=speed > 0,
         max_frames=args.frames,
-        out_dir=Path(args.out) if args.out else None,
+        out_dir=args.out,
         trace_out=trace,
         stage=stage,
         observers=outputs,
@@ -166,7 +245,7 @@ def run(args) -> int:
 class _Progress:
     """One status line on stderr, refreshed at most every half second."""
 
-    def __init__(self, pipeline, source):
+    def __init__(self, pipeline: Pipeline, source: SensorSource):
         self.pipeline, self.source = pipeline, source
         self.last = 0.0
 
@@ -175,10 +254,11 @@ class _Progress:
         if now - self.last < 0.5:
             return
         self.last = now
-        frac = getattr(self.source, "progress", 0.0)
+        frac: object = getattr(self.source, "progress", 0.0)
+        done = float(frac) if isinstance(frac, int | float) else 0.0
         st = self.pipeline.status()
         sys.stderr.write(
-            f"\r  {frac * 100:5.1f}%  samples {st['samples']}  frames {st['frames']}  "
+            f"\r  {done * 100:5.1f}%  samples {st['samples']}  frames {st['frames']}  "
             f"{self.pipeline.fps():5.1f} fps "
         )
         sys.stderr.flush()

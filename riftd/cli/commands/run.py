@@ -5,21 +5,31 @@ same daemon runs on any registered source; ``--device PATH`` is kept as ``dk2:pa
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from riftd.cli.args import Subparsers
 from riftd.cli.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
 from riftd.core.errors import UserError
 from riftd.daemon.present_stage import add_display_flag
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 
+if TYPE_CHECKING:
+    from riftd.core.sensor import SensorSource
+    from riftd.daemon.config import Config
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.drivers.usbmon import BackgroundCaptureWriter
+
 log = logging.getLogger("riftd.run")
 
 
-def add_parser(sub):
+def add_parser(sub: Subparsers) -> None:
     p = sub.add_parser(
         "run",
         help="run the daemon with the DK2 attached (serves the socket API)",
@@ -44,7 +54,32 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def source_spec(args) -> str:
+@dataclass(frozen=True)
+class RunArgs:
+    record: Path | None
+    force: bool
+    no_render: bool
+    frames: int | None
+    source: str | None
+    device: str | None
+    output: list[str] | None
+    display: str | None
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> RunArgs:
+        return cls(
+            record=Path(ns.record) if ns.record else None,
+            force=ns.force,
+            no_render=ns.no_render,
+            frames=ns.frames,
+            source=ns.source,
+            device=ns.device,
+            output=ns.output,
+            display=ns.display,
+        )
+
+
+def source_spec(args: RunArgs) -> str:
     """The spec ``--source``/``--device`` name (``dk2:`` when neither is given)."""
     if args.device and args.source:
         raise UserError("give --source or --device, not both (--device PATH is --source dk2:path=PATH)")
@@ -53,48 +88,85 @@ def source_spec(args) -> str:
     return args.source or "dk2:"
 
 
-def run(args, **source_opts) -> int:
-    """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
-    riftd.sim.dk2)."""
+def _open_link(spec: str, config: Config, source_opts: dict[str, object]) -> SensorSource:
     from riftd.core.sensor import SensorError
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
     from riftd.drivers import open_source
     from riftd.drivers.registry import parse_spec
-    from riftd.latency import frame_log_path
 
-    config = load_config(args)
-    render = config["render.enabled"] and not args.no_render
-    spec = source_spec(args)
     try:
         if parse_spec(spec).scheme == "dk2":  # the live headset: its accelerometer range from [hmd]
             source_opts = {"accel_range_g": config["hmd.accel_range_g"], **source_opts}
-        link = open_source(spec, **source_opts)
+        return open_source(spec, **source_opts)
     except SensorError as exc:
         raise UserError(str(exc)) from None
-    outputs = open_outputs(args.output)  # before the recording file: a refused output leaves none
-    writer = None
-    offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
-    if args.record:
-        from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
 
-        if not callable(getattr(link, "record_to", None)):
-            raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
-        if Path(args.record).exists() and not args.force:  # the same rule as `riftd record`
-            raise UserError(f"{args.record} exists; pass --force to overwrite it")
-        comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
-        try:
-            file_writer = CaptureWriter(Path(args.record), clock_offset_s=offset, comment=comment)
-        except Exception as exc:
-            raise UserError(str(exc)) from None
-        writer = BackgroundCaptureWriter(file_writer)  # the disk never stalls the sensor path
-        link.record_to(writer)
+
+def _start_recording(
+    link: SensorSource, spec: str, record: Path, force: bool, config: Config, offset: float
+) -> BackgroundCaptureWriter:
+    """Every HID exchange of ``link`` into ``record`` (usbmon pcapng), written off the sensor path."""
+    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
+
+    if not isinstance(link, Dk2Link):  # the one source that records its exchanges (record_to)
+        raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
+    if record.exists() and not force:  # the same rule as `riftd record`
+        raise UserError(f"{record} exists; pass --force to overwrite it")
+    comment = json.dumps({"riftd_config": config.as_dict()}, sort_keys=True)
+    try:
+        file_writer = CaptureWriter(record, clock_offset_s=offset, comment=comment)
+    except Exception as exc:
+        raise UserError(str(exc)) from None
+    writer = BackgroundCaptureWriter(file_writer)  # the disk never stalls the sensor path
+    link.record_to(writer)
+    return writer
+
+
+def _close_recording(writer: BackgroundCaptureWriter, record: Path) -> None:
+    error = writer.close()  # drains and flushes: every exchange up to the stop, if it could
+    lost = f", {writer.dropped} exchanges not recorded" if writer.dropped else ""
+    if error:
+        print(f"riftd run: recording failed: {error}{lost}", file=sys.stderr)
+    print(f"riftd run: recording {record}: {writer.counts['in']} IN reports written{lost}", file=sys.stderr)
+
+
+class _StateLine:
+    """Says on stderr each time the headset's link state changes."""
+
+    def __init__(self, pipeline: Pipeline):
+        self.pipeline = pipeline
+        self.last: str | None = None
+
+    def __call__(self) -> None:
+        now = self.pipeline.state()
+        if now != self.last:
+            self.last = now
+            print(f"riftd run: headset {now}", file=sys.stderr)
+
+
+def run(ns: argparse.Namespace, **source_opts: object) -> int:
+    """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
+    riftd.sim.dk2)."""
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.present_stage import PresentStage
+    from riftd.drivers.registry import parse_spec
+    from riftd.latency import frame_log_path
+
+    args = RunArgs.read(ns)
+    config = load_config(ns)
+    render = config["render.enabled"] and not args.no_render
+    spec = source_spec(args)
+    link = _open_link(spec, config, source_opts)
+    outputs = open_outputs(args.output)  # before the recording file: a refused output leaves none
+    offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
+    record = args.record
+    writer = _start_recording(link, spec, record, args.force, config, offset) if record else None
     if parse_spec(spec).scheme == "dk2":
         _say_if_absent()
     stage = PresentStage(
         args.display or config["display.output"] or "auto",
         link,
-        frame_log=frame_log_path(args.record) if args.record else None,
+        frame_log=frame_log_path(record) if record else None,
         frame_log_meta={"capture_clock_offset_s": offset},
     )
     pipeline = Pipeline(
@@ -106,31 +178,12 @@ def run(args, **source_opts) -> int:
         stage=stage,
         observers=outputs,
     )
-    state = {"last": None}
-
-    def tick() -> None:
-        now = pipeline.state()
-        if now != state["last"]:
-            state["last"] = now
-            print(f"riftd run: headset {now}", file=sys.stderr)
-
-    def cleanup() -> None:
-        if writer is not None:
-            error = writer.close()  # drains and flushes: every exchange up to the stop, if it could
-            lost = f", {writer.dropped} exchanges not recorded" if writer.dropped else ""
-            if error:
-                print(f"riftd run: recording failed: {error}{lost}", file=sys.stderr)
-            print(
-                f"riftd run: recording {args.record}: {writer.counts['in']} IN reports written{lost}",
-                file=sys.stderr,
-            )
-
     rc = serve(
         pipeline,
         serve_socket=True,
         socket=socket_path(config),
-        on_tick=tick,
-        cleanup=cleanup,
+        on_tick=_StateLine(pipeline),
+        cleanup=(lambda: _close_recording(writer, record)) if writer is not None and record else None,
         notify_systemd=True,
     )
     print(f"riftd run: {summary(pipeline)}")

@@ -11,9 +11,10 @@ from riftd.drivers import discovery
 from riftd.drivers.dk2 import discovery as dk2_discovery
 
 from riftd.cli.commands import doctor
+from riftd.core.contracts import JsonObject
 from riftd.sim.dk2 import FakeHidDevice, FakeHidModule
 
-GL_OK = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
+GL_OK: JsonObject = {"ok": True, "GL_RENDERER": "fake", "GL_VERSION": "4.5"}
 HUB = discovery.UsbDevice(
     1, 4, 0x2833, 0x2021, dk2_discovery.KNOWN_PIDS[0x2021], "/dev/bus/usb/001/004", None
 )
@@ -26,30 +27,32 @@ CAM = discovery.UsbDevice(
 
 
 @pytest.fixture
-def nodes_ok(monkeypatch):
+def nodes_ok(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(discovery, "node_problem", lambda node: None)
     monkeypatch.setattr(doctor, "udev_rule_files", lambda: ["/etc/udev/rules.d/70-riftd.rules"])
 
 
-def test_no_headset_says_so_plainly(capsys):
+def test_no_headset_says_so_plainly(capsys: pytest.CaptureFixture[str]) -> None:
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
-    assert r["status"] == doctor.NO_HEADSET and not r["fixes"]
+    assert r.status == doctor.NO_HEADSET and not r.fixes
     doctor.print_report(r)
     out = capsys.readouterr().out
     assert "No Oculus headset is connected" in out and "make demo" in out
 
 
-def test_ready_headset(nodes_ok, capsys):
+def test_ready_headset(nodes_ok: None, capsys: pytest.CaptureFixture[str]) -> None:
     r = doctor.collect(
         FakeHidModule(FakeHidDevice()), usb_lister=lambda: [HUB, HMD, CAM], gl_check=lambda: GL_OK
     )
-    assert r["status"] == doctor.READY and r["headset"]
+    assert r.status == doctor.READY and r.headset
     doctor.print_report(r)
     out = capsys.readouterr().out
     assert "Rift DK2 internal USB hub" in out and "positional tracker" in out and "Ready" in out
 
 
-def test_permission_problem_names_node_and_fix(monkeypatch, capsys):
+def test_permission_problem_names_node_and_fix(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.setattr(
         discovery, "node_problem", lambda n: f"no read/write permission on {n} (mode 600)" if n else None
     )
@@ -60,26 +63,26 @@ def test_permission_problem_names_node_and_fix(monkeypatch, capsys):
         )
     ]
     r = doctor.collect(FakeHidModule(FakeHidDevice()), usb_lister=lambda: usb, gl_check=lambda: GL_OK)
-    assert r["status"] == doctor.FIX
-    text = "\n".join(r["fixes"])
+    assert r.status == doctor.FIX
+    text = "\n".join(r.fixes)
     assert "/dev/hidraw7" in text and "/dev/bus/usb/001/005" in text
     assert "70-riftd.rules" in text and "udevadm trigger" in text and "no udev rule" in text
 
 
-def test_lookalike_is_listed_but_not_accepted(nodes_ok, capsys):
+def test_lookalike_is_listed_but_not_accepted(nodes_ok: None, capsys: pytest.CaptureFixture[str]) -> None:
     fake = FakeHidDevice(manufacturer="VR-Tek", path=b"/dev/hidraw3")
     r = doctor.collect(FakeHidModule(fake), usb_lister=list, gl_check=lambda: GL_OK)
-    assert not r["headset"] and r["hid"][0]["accepted"] is False and "VR-Tek" in r["hid"][0]["reason"]
+    assert not r.headset and r.hid[0].candidate.accepted is False and "VR-Tek" in r.hid[0].candidate.reason
 
 
-def test_missing_gl_is_a_fix(nodes_ok):
+def test_missing_gl_is_a_fix(nodes_ok: None) -> None:
     r = doctor.collect(
         FakeHidModule(), usb_lister=list, gl_check=lambda: {"ok": False, "problem": "install libegl1"}
     )
-    assert r["status"] == doctor.FIX and r["fixes"] == ["install libegl1"]
+    assert r.status == doctor.FIX and r.fixes == ["install libegl1"]
 
 
-HEADLESS = {
+HEADLESS: JsonObject = {
     "display_server": False,
     "monitors": [],
     "oculus_edids": [],
@@ -88,23 +91,32 @@ HEADLESS = {
 }
 
 
-def test_display_section_without_a_display_server(monkeypatch, capsys):
+def test_display_section_without_a_display_server(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.render import present
 
-    calls = []
-    monkeypatch.setattr(present, "probe_displays", lambda: calls.append(1) or HEADLESS)
+    calls: list[int] = []
+
+    def probe() -> JsonObject:
+        calls.append(1)
+        return HEADLESS
+
+    monkeypatch.setattr(present, "probe_displays", probe)
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
-    assert calls and r["displays"] == HEADLESS
-    assert r["status"] == doctor.NO_HEADSET and not r["fixes"]  # headless is not a fault
+    assert calls and r.displays == HEADLESS
+    assert r.status == doctor.NO_HEADSET and not r.fixes  # headless is not a fault
     doctor.print_report(r)
     out = capsys.readouterr().out
     assert "Display  none: no display server ($DISPLAY / $WAYLAND_DISPLAY unset)" in out
 
 
-def test_display_section_lists_monitors_and_the_dk2(monkeypatch, capsys):
+def test_display_section_lists_monitors_and_the_dk2(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.render import present
 
-    found = {
+    found: JsonObject = {
         "display_server": True,
         "dk2_monitor": "HDMI-1",
         "why": "EDID OVR 'Rift DK2' on HDMI-A-1",
@@ -123,15 +135,17 @@ def test_display_section_lists_monitors_and_the_dk2(monkeypatch, capsys):
     assert "  Display  DK2 monitor HDMI-1: EDID OVR 'Rift DK2' on HDMI-A-1" in lines
 
 
-def test_a_failing_display_probe_is_reported_not_raised(monkeypatch, capsys):
+def test_a_failing_display_probe_is_reported_not_raised(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.render import present
 
-    def broken():
+    def broken() -> JsonObject:
         raise present.DisplayError("the presenter needs the glfw package (No module named 'glfw')")
 
     monkeypatch.setattr(present, "probe_displays", broken)
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
-    assert r["status"] == doctor.NO_HEADSET
+    assert r.status == doctor.NO_HEADSET
     doctor.print_report(r)
     assert (
         "Display  unknown: display probe failed: the presenter needs the glfw package"
@@ -139,7 +153,7 @@ def test_a_failing_display_probe_is_reported_not_raised(monkeypatch, capsys):
     )
 
 
-def test_real_machine_json():
+def test_real_machine_json() -> None:
     res = subprocess.run(
         [sys.executable, "-m", "riftd", "doctor", "--json"], capture_output=True, text=True, timeout=120
     )

@@ -6,13 +6,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
+from typing import Any
 
 import pytest
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def _bench(tmp_path, *args):
+def _bench(tmp_path: Path, *args: str) -> dict[str, Any]:
     res = subprocess.run(
         [sys.executable, "-m", "riftd", "bench", *args, "--no-render", "--json"],
         capture_output=True,
@@ -21,17 +23,18 @@ def _bench(tmp_path, *args):
         cwd=tmp_path,
     )
     assert res.returncode == 0, res.stderr[-2000:]
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    report: dict[str, Any] = json.loads(res.stdout.strip().splitlines()[-1])  # the bench's JSON, read as is
+    return report
 
 
-def test_bench_shm_json(tmp_path):
+def test_bench_shm_json(tmp_path: Path) -> None:
     r = _bench(tmp_path, "shm", "--readers", "2", "--seconds", "0.5")
     assert r["reads"] > 0 and r["torn_reads"] == 0 and r["readers"] == 2
     assert set(r["read_us"]) == {"p50", "p99"} and r["read_us"]["p50"] <= r["read_us"]["p99"]
     assert r["rendering"] is False and r["lost_samples"] == 0
 
 
-def test_bench_serve_json(tmp_path):
+def test_bench_serve_json(tmp_path: Path) -> None:
     r = _bench(tmp_path, "serve", "--clients", "2", "--subscribers", "1", "--seconds", "1", "--out", "rep")
     assert r["pose_requests"] > 0 and r["pose_errors"] == 0 and r["lost_samples"] == 0
     assert set(r["pose_ms"]) >= {"p50", "p99"} and set(r["server_ms"]) == {"p50", "p99"}

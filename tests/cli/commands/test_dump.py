@@ -6,18 +6,23 @@ from __future__ import annotations
 import csv
 import io
 import json
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from riftd.cli.main import main
-from riftd.sim.dk2_capture import synth_capture
+from riftd.sim.dk2_capture import SynthResult, synth_capture
 
 HEADER = "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
 
 
+Messy = tuple[Path, SynthResult]
+
+
 @pytest.fixture(scope="module")
-def messy(tmp_path_factory):
+def messy(tmp_path_factory: pytest.TempPathFactory) -> Messy:
     """Feature transfers, both wraparounds (counter at ~2 s, timestamp at ~3 s), a 100 ms stall
     (NumSamples 101), a 350 ms stall (254-sample cap), 2-sample reports, duplicates and garbage."""
     path = tmp_path_factory.mktemp("dump") / "messy.pcapng"
@@ -36,13 +41,15 @@ def messy(tmp_path_factory):
     return path, res
 
 
-def _dump(capsys, *argv) -> tuple[int, str, str]:
+def _dump(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, str]:
     rc = main(["dump", *map(str, argv)])
     out = capsys.readouterr()
     return rc, out.out, out.err
 
 
-def test_messy_capture_dumps_exactly_what_was_encoded(messy, capsys):
+def test_messy_capture_dumps_exactly_what_was_encoded(
+    messy: Messy, capsys: pytest.CaptureFixture[str]
+) -> None:
     path, res = messy
     rc, out, err = _dump(capsys, path, "--format", "csv")
     assert rc == 0, err
@@ -67,11 +74,11 @@ def test_messy_capture_dumps_exactly_what_was_encoded(messy, capsys):
     assert got[-1, 2] > 65536 and got[-1, 0] > 3.5  # both wraps are inside
 
 
-def test_messy_capture_summary_counts(messy, capsys):
+def test_messy_capture_summary_counts(messy: Messy, capsys: pytest.CaptureFixture[str]) -> None:
     path, res = messy
     rc, out, _ = _dump(capsys, path, "--summary", "--json")
     assert rc == 0
-    s = json.loads(out)
+    s: dict[str, Any] = json.loads(out)
     n = res.encoded["num_samples"][res.encoded["slot"] == 0]
     assert s["reports"] == res.reports
     assert s["samples"] == res.samples
@@ -84,25 +91,27 @@ def test_messy_capture_summary_counts(messy, capsys):
     assert s["error"] is None
 
 
-def test_text_summary_reads_like_a_sentence(messy, capsys):
+def test_text_summary_reads_like_a_sentence(messy: Messy, capsys: pytest.CaptureFixture[str]) -> None:
     rc, out, _ = _dump(capsys, messy[0], "--summary")
     assert rc == 0
     for word in ("Reports", "Samples", "Dropped", "Duplicates", "Malformed", "serial", "Duration"):
         assert word in out
 
 
-def test_jsonl_has_the_same_columns(messy, capsys):
+def test_jsonl_has_the_same_columns(messy: Messy, capsys: pytest.CaptureFixture[str]) -> None:
     rc, out, _ = _dump(capsys, messy[0], "--format", "jsonl")
     rows = [json.loads(x) for x in out.splitlines()]
     assert rc == 0 and list(rows[0]) == HEADER.split(",") and len(rows) == messy[1].samples
 
 
-def test_default_is_the_bundled_demo(capsys):
+def test_default_is_the_bundled_demo(capsys: pytest.CaptureFixture[str]) -> None:
     rc, out, _ = _dump(capsys, "--summary")
     assert rc == 0 and "bundled synthetic demo capture" in out and "10000 IMU samples" in out
 
 
-def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path, capsys):
+def test_corrupt_capture_prints_readable_rows_then_names_offset(
+    messy: Messy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     raw = messy[0].read_bytes()
     cut = tmp_path / "cut.pcapng"
     cut.write_bytes(raw[: len(raw) // 2 + 77])
@@ -124,12 +133,16 @@ def test_corrupt_capture_prints_readable_rows_then_names_offset(messy, tmp_path,
         (["dk2:", "--max-capture-mb", "5"], "--max-capture-mb bounds a capture file"),
     ],
 )
-def test_user_errors_exit_2_with_a_message(argv, msg, capsys):
+def test_user_errors_exit_2_with_a_message(
+    argv: list[str], msg: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     rc, _, err = _dump(capsys, *argv)
     assert rc == 2 and msg in err
 
 
-def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted(messy, capsys, tmp_path):
+def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted(
+    messy: Messy, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     """The messy capture rewritten twice, once as is and once with a DK1-format report (id 1, 62 bytes,
     no new sample) and a truncated DK2 report in the middle: every dumped sample row is the same."""
     from riftd.drivers.dk2.codec import Dk1Report, encode_report
@@ -140,7 +153,7 @@ def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted
     k = len(ins) // 2
     stray = encode_report(Dk1Report(num_samples=1, timestamp_ms=123))
     truncated = ins[k][1][:20]
-    paths = []
+    paths: list[Path] = []
     for name, rows in (
         ("clean", ins),
         ("stray", [*ins[:k], (ins[k][0], stray), *ins[k : k + 7], (ins[k + 7][0], truncated), *ins[k + 7 :]]),
@@ -165,7 +178,7 @@ def test_a_stray_dk1_and_a_truncated_report_change_no_dumped_row_and_are_counted
         assert a[key] == b[key], key
 
 
-def test_max_capture_mb_in_the_spec_and_as_a_flag(capsys):
+def test_max_capture_mb_in_the_spec_and_as_a_flag(capsys: pytest.CaptureFixture[str]) -> None:
     from riftd.core.paths import bundled_capture
 
     demo = bundled_capture()
@@ -179,7 +192,7 @@ def test_max_capture_mb_in_the_spec_and_as_a_flag(capsys):
     assert rc == 0 and json.loads(out)["reports"] == 10000
 
 
-def test_replay_takes_the_same_bound(capsys):
+def test_replay_takes_the_same_bound(capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["replay", "--speed", "0", "--no-render", "--max-capture-mb", "1"])
     err = capsys.readouterr().err
     assert rc == 2 and f"more than {1 << 20} bytes" in err and "--max-capture-mb" in err

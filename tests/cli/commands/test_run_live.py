@@ -6,14 +6,23 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
 
 import pytest
 
-HANG_GUARD_S = 60.0
+from tests.support.daemon import Daemons, RawClient
 
 
-def test_run_without_a_headset_serves_the_truth(raw_client, sock_path, tmp_path, daemons):
+@pytest.mark.realtime
+def test_run_without_a_headset_serves_the_truth(
+    raw_client: Callable[[Path], RawClient],
+    sock_path: Path,
+    tmp_path: Path,
+    daemons: Daemons,
+    wait_for_line: Callable[[IO[str], str], list[str]],
+) -> None:
     env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path), XDG_STATE_HOME=str(tmp_path))
     proc = daemons.watch(
         subprocess.Popen(
@@ -24,12 +33,8 @@ def test_run_without_a_headset_serves_the_truth(raw_client, sock_path, tmp_path,
             env=env,
         )
     )
-    deadline = time.monotonic() + HANG_GUARD_S
-    while not sock_path.exists():
-        if proc.poll() is not None:
-            pytest.fail(f"riftd run exited: {proc.stderr.read()[-2000:]}")
-        assert time.monotonic() < deadline, "never served"
-        time.sleep(0.05)
+    assert proc.stderr is not None
+    before = wait_for_line(proc.stderr, "riftd: serving on")  # printed once the socket accepts
     c = raw_client(sock_path)
     st = c.call("status")
     assert st["source"] == "hid" and st["state"] in ("disconnected", "reconnecting")
@@ -40,6 +45,7 @@ def test_run_without_a_headset_serves_the_truth(raw_client, sock_path, tmp_path,
     assert c.call("stats")["last_frame"] is None
     assert c.request("recenter")["error"]["code"] == -32000
     c.close()
-    _, stderr = daemons.stop(proc)
+    _, after = daemons.stop(proc)
+    stderr = "".join(before) + after
     assert "no Oculus DK2 found" in stderr or "no Oculus Rift DK2 found" in stderr
     assert not sock_path.exists()

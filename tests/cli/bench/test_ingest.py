@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+import pytest
 
 from riftd.cli.main import main
 
 
-def test_bench_ingest_on_the_demo_capture(tmp_path, capsys):
+def test_bench_ingest_on_the_demo_capture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "ingest.json"
     rc = main(
         ["bench", "ingest", str(_demo()), "--repeat", "1", "--scalar-reports", "300", "--json", str(out)]
@@ -25,7 +28,7 @@ def test_bench_ingest_on_the_demo_capture(tmp_path, capsys):
     assert "samples/s" in capsys.readouterr().out
 
 
-def _demo():
+def _demo() -> Path:
     from riftd.core.paths import bundled_capture
 
     return bundled_capture()

@@ -4,39 +4,63 @@ from __future__ import annotations
 
 import io
 import json
-import time
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
 from riftd.api.client import Client, RpcError
 from riftd.api.server import Server
+from riftd.cli.commands import watch
 from riftd.cli.main import main
+from riftd.cli.replies import ReplyError
+from riftd.core.contracts import FrameRecord
+from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
+from tests.support.daemon import FakeRenderer, FakeSource, FakeTracker
+
+FIRST_FRAMES_GUARD_S = 30.0  # a pipeline that has not made its first frames this long after start has hung
+
+
+class _Frames:
+    """Sets ``ready`` once the pipeline has recorded ``n`` frames (an observer, on the frame thread)."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.seen = n, 0
+        self.ready = threading.Event()
+
+    def on_frame(self, record: FrameRecord) -> None:
+        self.seen += 1
+        if self.seen >= self.n:
+            self.ready.set()
 
 
 @pytest.fixture
-def served(fakes, config, sock_path):
+def served(config: Config, sock_path: Path) -> Iterator[Pipeline]:
+    frames = _Frames(2)
     p = Pipeline(
-        fakes["source"](seconds=60.0, speed=1.0),
+        FakeSource(seconds=60.0, speed=1.0),
         config,
-        renderer_factory=fakes["renderer"],
-        tracker_factory=lambda c, d: fakes["tracker"](),
+        renderer_factory=FakeRenderer,
+        tracker_factory=lambda c, d: FakeTracker(),
         realtime=True,
+        observers=[frames],
     )
     p.start()
     srv = Server(p, sock_path)
     srv.start()
-    deadline = time.monotonic() + 30
-    while p.frames < 2:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    assert frames.ready.wait(FIRST_FRAMES_GUARD_S), "no frames"
     yield p
     srv.stop()
     p.stop()
     p.join(10)
 
 
-def test_ctl_prints_results_and_errors(served, sock_path, capsys):
+@pytest.mark.realtime
+def test_ctl_prints_results_and_errors(
+    served: Pipeline, sock_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["ctl", "status", "--socket", str(sock_path)]) == 0
     st = json.loads(capsys.readouterr().out)
     assert st["source"] == "replay" and st["samples"] > 0
@@ -65,20 +89,24 @@ def test_ctl_prints_results_and_errors(served, sock_path, capsys):
     assert "cannot connect" in capsys.readouterr().err
 
 
-def test_watch_once_shows_pose_fps_and_rays(served, sock_path, capsys):
+@pytest.mark.realtime
+def test_watch_once_shows_pose_fps_and_rays(
+    served: Pipeline, sock_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["watch", "--once", "--socket", str(sock_path)]) == 0
     out = capsys.readouterr().out
     for word in ("samples", "frames", "fps", "yaw", "primary rays", "rays total"):
         assert word in out
 
 
-def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(served, sock_path, capsys, monkeypatch):
-    from riftd.cli.commands import watch
-
+@pytest.mark.realtime
+def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(
+    served: Pipeline, sock_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     polled = []
 
-    def lines(poll):  # what run() hands over when stdout is not a terminal (capsys: a pipe)
-        polled.append(watch.plain_line(*poll()))
+    def lines(poll: Callable[[], watch.Reading]) -> int:  # what run() hands over when stdout is a pipe
+        polled.append(watch.plain_line(poll()))
         return 0
 
     monkeypatch.setattr(watch, "watch_lines", lines)
@@ -87,9 +115,7 @@ def test_watch_prints_plain_lines_when_stdout_is_not_a_terminal(served, sock_pat
     assert "\x1b" not in polled[0]
 
 
-def test_watch_lines_once_per_second_until_riftd_goes_away():
-    from riftd.cli.commands import watch
-
+def test_watch_lines_once_per_second_until_riftd_goes_away() -> None:
     status = {
         "source": "replay",
         "state": "connected",
@@ -97,23 +123,45 @@ def test_watch_lines_once_per_second_until_riftd_goes_away():
         "dropped_samples": 0,
         "malformed_reports": 0,
     }
-    stats = {"frames": 3, "fps": 74.5, "rays_total": 1000}
-    polls = iter([(status, stats, None), (status, stats, {"t": 1.5, "q": [1, 0, 0, 0]})])
+    stats = {"frames": 3, "fps": 74.5, "target_fps": 75, "rays_total": 1000}
+    pose = {"t": 1.5, "q": [1, 0, 0, 0], "angular_velocity": [0, 0, 0]}
+    polls = iter([watch.Reading.parse(status, stats, None), watch.Reading.parse(status, stats, pose)])
 
-    def poll():
+    def poll() -> watch.Reading:
         try:
             return next(polls)
         except StopIteration:
             raise ConnectionError("gone") from None
 
-    slept, out = [], io.StringIO()
+    slept: list[float] = []
+    out = io.StringIO()
     assert watch.watch_lines(poll, out, slept.append) == 1
     lines = out.getvalue().splitlines()
     assert len(lines) == 3 and slept == [1.0, 1.0] and lines[-1] == "riftd went away"
     assert "no pose yet" in lines[0] and "t 1.500 s yaw +0.00" in lines[1] and "74.5 fps" in lines[1]
 
 
-def test_client_call_and_subscribe(served, sock_path):
+def test_a_malformed_reply_is_one_line_naming_the_field() -> None:
+    status = {"source": "replay", "state": "connected", "samples": "many", "dropped_samples": 0}
+    with pytest.raises(ReplyError, match="riftd's status reply: 'samples' is not an integer: 'many'"):
+        watch.Reading.parse(status, {}, None)
+    good = {
+        "source": "replay",
+        "state": "connected",
+        "samples": 1,
+        "dropped_samples": 0,
+        "malformed_reports": 0,
+    }
+    with pytest.raises(ReplyError, match="riftd's stats reply has no 'frames'"):
+        watch.Reading.parse(good, {}, None)
+    with pytest.raises(ReplyError, match="riftd's pose reply: 'q' is not a list of 4 numbers"):
+        watch.Reading.parse(
+            good, {"frames": 0, "fps": 0, "target_fps": 75, "rays_total": 0}, {"t": 0, "q": [1]}
+        )
+
+
+@pytest.mark.realtime
+def test_client_call_and_subscribe(served: Pipeline, sock_path: Path) -> None:
     with Client(sock_path) as c:
         assert c.call("version")["protocol"] == 1
         assert c.call("frames", last=1)[0]["index"] >= 0

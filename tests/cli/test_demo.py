@@ -5,11 +5,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import pytest
 from PIL import Image
 
 
-def test_demo_writes_frames_ray_table_and_stats(tmp_path):
+@pytest.mark.realtime
+def test_demo_writes_frames_ray_table_and_stats(tmp_path: Path) -> None:
     out = tmp_path / "report"
     res = subprocess.run(
         [sys.executable, "-m", "riftd.cli.demo", "--seconds", "2", "--out", str(out)],

@@ -9,13 +9,21 @@ import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
 
 from riftd.core import paths
+from tests.support.daemon import Daemons, RawClient
 
 HANG_GUARD_S = 60.0
 
 
-def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_path, daemons):
+@pytest.mark.realtime
+def test_socket_activation_and_ready_notification(
+    raw_client: Callable[[Path], RawClient], sock_path: Path, tmp_path: Path, daemons: Daemons
+) -> None:
     sock_path.parent.mkdir(mode=0o700)
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(str(sock_path))
@@ -54,7 +62,7 @@ def test_socket_activation_and_ready_notification(raw_client, sock_path, tmp_pat
     assert sock_path.exists(), "a systemd-owned socket must be left to systemd (RemoveOnStop=)"
 
 
-def test_units_are_user_units_with_socket_activation():
+def test_units_are_user_units_with_socket_activation() -> None:
     sock = configparser.ConfigParser(strict=False, interpolation=None)
     sock.read(paths.config_file("systemd/riftd.socket"))
     assert sock["Socket"]["ListenStream"] == "%t/riftd/riftd.sock"
@@ -65,16 +73,16 @@ def test_units_are_user_units_with_socket_activation():
     assert svc["Unit"]["Requires"] == "riftd.socket"
 
 
-def test_second_signal_exits_at_once(monkeypatch):
+def test_second_signal_exits_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     """First SIGTERM asks for a clean stop; a second one removes the socket and exits immediately."""
     from riftd.cli import service
 
-    calls = []
+    calls: list[str] = []
 
-    def fake_exit(code):
+    def fake_exit(code: int) -> None:
         raise SystemExit(code)
 
-    monkeypatch.setattr(service.os, "_exit", fake_exit)
+    monkeypatch.setattr(os, "_exit", fake_exit)  # the os module service.py calls
     stop = service.StopSignals(on_second=lambda: calls.append("socket removed"))
     stop._handle(signal.SIGTERM, None)
     assert stop.event.is_set() and not calls
