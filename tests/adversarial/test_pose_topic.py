@@ -71,7 +71,7 @@ def test_a_fast_publisher_cannot_push_a_subscriber_past_its_rate(served, raw):
 def test_bench_serve_reads_the_servers_pose_notification_without_json(served, raw):
     """`bench serve` takes ``t`` from a pose notification by its form (json.loads costs the load
     process more than the server spends sending it); that form is the server's own."""
-    from riftd.cli.bench.serve import _POSE_T
+    from riftd.cli.bench.serve_load import _POSE_T
 
     _, path, pipe = served()
     c = raw(path)

@@ -1,8 +1,8 @@
 """`riftd bench bvh`: what the bounding volume hierarchy buys, measured in one run.
 
 Rows (each timed in interleaved rounds A B C ... A B C, median and spread of wall time per frame):
-- the gallery scene with the BVH and without it (every ray tests every object: the renderer before
-  meshes), shading, shadows and mirror bounces included;
+- the gallery scene with the BVH and without it (every ray tests every object), shading, shadows and
+  mirror bounces included;
 - the bundled mesh scene (mesh_room, 58k triangles) with the BVH;
 - a generated closed mesh (render.meshes.generated_mesh) of 1k, 10k, 100k and 1M triangles filling the
   view, flat-shaded, with the BVH, and without it where rays x triangles stays under --brute-budget.
@@ -16,6 +16,9 @@ Writes report.md, results.json and bvh_scaling.png into --out (default reports/b
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -24,21 +27,31 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from riftd.cli.args import Subparsers
 from riftd.core.errors import UserError
 
+if TYPE_CHECKING:
+    import moderngl
+
+    from riftd.render.optics import Hmd
+    from riftd.render.scene import Scene
+
 SIZES = (1_000, 10_000, 100_000, 1_000_000)
-TIMING = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
+TIMING_FOVEA_DEG = 2.0  # every row traces foveated rays: this fovea, and falloff
 
 
-def add_parser(bsub):
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser(
         "bvh",
         help="BVH: rays/s with and without it, build time, memory, frame time against triangle count",
-        description=__doc__.split("\n\n")[1],
+        description=(__doc__ or "").split("\n\n")[1],
     )
     p.add_argument("--out", default="reports/bvh", help="report folder (default reports/bvh)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (default 5)")
@@ -53,7 +66,7 @@ def add_parser(bsub):
     p.set_defaults(func=run)
 
 
-def _generated_scene(n: int, folder: Path):
+def _generated_scene(n: int, folder: Path) -> Scene:
     from riftd.render.meshes import generated_mesh, write_glb
     from riftd.render.scene import parse_scene
 
@@ -67,7 +80,7 @@ def _generated_scene(n: int, folder: Path):
     return parse_scene(text, folder / f"generated_{n}.toml")
 
 
-def _tree_stats(scene) -> dict:
+def _tree_stats(scene: Scene) -> dict[str, Any]:
     """Build figures for one scene; run() points the disk cache at an empty folder, so builds are cold
     here and the renderers that follow load the trees from it."""
     from riftd.render.bvh import primitive_bounds, scene_tree
@@ -96,12 +109,17 @@ def fit_exponent(n: list[float], ms: list[float]) -> float:
     return float(np.polyfit(np.log(n), np.log(ms), 1)[0])
 
 
-def measure(ctx, hmd, rows: list[dict], rounds: int, progress) -> None:
+def measure(
+    ctx: moderngl.Context, hmd: Hmd, rows: list[dict[str, Any]], rounds: int, progress: Callable[[str], None]
+) -> None:
     """Fills each row's timing in place: one warm-up frame each, then ``rounds`` interleaved rounds."""
     from riftd.render.raycaster import Raycaster, RenderSettings
 
     for row in rows:
-        rc = Raycaster(ctx, hmd, row["scene"], RenderSettings(**TIMING, bvh=row["bvh"]))
+        timing = RenderSettings(
+            mode="foveated", fovea_deg=TIMING_FOVEA_DEG, falloff_deg=TIMING_FOVEA_DEG, bvh=row["bvh"]
+        )
+        rc = Raycaster(ctx, hmd, row["scene"], timing)
         row["rc"] = rc
         stats = rc.render()
         row["rays"] = stats.rays["primary"]
@@ -125,7 +143,7 @@ def measure(ctx, hmd, rows: list[dict], rounds: int, progress) -> None:
         del row["rc"]
 
 
-def plot(res: dict, path: Path) -> None:
+def plot(res: dict[str, Any], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -165,7 +183,7 @@ def plot(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def report(res: dict) -> str:
+def report(res: dict[str, Any]) -> str:
     m = res["machine"]
     lines = [
         "# riftd bench bvh",
@@ -206,90 +224,81 @@ def report(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(args) -> int:
-    from riftd.cli.commands.render import load_inputs
-    from riftd.core.paths import scene_file
-    from riftd.render.scene import SceneError, load_scene
+@dataclass(frozen=True)
+class BvhArgs:
+    out: Path
+    rounds: int
+    sizes: list[int]
+    brute_budget: float
 
-    if args.rounds < 1:
-        raise UserError("--rounds must be >= 1")
-    sizes = [1_000, 10_000] if args.quick else sorted(set(args.sizes))
-    rounds = 2 if args.quick else args.rounds
-    if any(n < 1 or n > 5_000_000 for n in sizes):
-        raise UserError("--sizes must be in 1..5,000,000")
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> BvhArgs:
+        if ns.rounds < 1:
+            raise UserError("--rounds must be >= 1")
+        sizes = [1_000, 10_000] if ns.quick else sorted(set(ns.sizes))
+        if any(n < 1 or n > 5_000_000 for n in sizes):
+            raise UserError("--sizes must be in 1..5,000,000")
+        return cls(Path(ns.out), 2 if ns.quick else ns.rounds, sizes, ns.brute_budget)
+
+
+def _progress(msg: str) -> None:
+    print(f"bench bvh: {msg}", file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def _cold_cache(folder: Path) -> Iterator[None]:
+    """The BVH disk cache pointed at an empty folder: cold builds, measured in this run."""
+    saved = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(folder / "cache")
     try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise UserError("riftd bench bvh needs the bench extra: pip install 'riftd[bench]'") from None
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot create {out}: {exc.strerror or exc}") from None
-
-    class _Args:
-        scene = "gallery"
-        hmd = None
-
-    ctx, hmd, gallery = load_inputs(_Args())
-    try:
-        mesh_room = load_scene(scene_file("mesh_room"))
-    except SceneError as exc:
-        raise UserError(f"scene: {exc}") from None
-
-    def progress(msg: str) -> None:
-        print(f"bench bvh: {msg}", file=sys.stderr, flush=True)
-
-    rows: list[dict] = []
-    trees: list[dict] = []
-    skipped: list[dict] = []
-    saved_cache = os.environ.get("XDG_CACHE_HOME")
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            os.environ["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")  # cold builds, measured in this run
-            scenes = [
-                ("gallery", "gallery", gallery, ("on", "off")),
-                ("mesh_room", "mesh_room", mesh_room, ("on", "off")),
-            ]
-            for n in sizes:
-                progress(f"generating a {n:,}-triangle mesh")
-                scenes.append(
-                    ("generated", f"generated {n:,}", _generated_scene(n, Path(tmp)), ("on", "off"))
-                )
-            for group, label, scene, variants in scenes:
-                stats = _tree_stats(scene)
-                stats["label"] = label
-                trees.append(stats)
-                progress(f"{label}: cold build {stats['build_s']} s, {stats['nodes']:,} nodes")
-                for bvh in variants:
-                    cost = 150_000 * max(scene.triangle_count, 1)
-                    if bvh == "off" and scene.triangle_count and cost > args.brute_budget:
-                        skipped.append(
-                            {
-                                "label": label,
-                                "triangles": scene.triangle_count,
-                                "why": f"~{cost:.1e} ray-triangle tests per frame > --brute-budget {args.brute_budget:.0e}",
-                            }
-                        )
-                        continue
-                    rows.append(
-                        {
-                            "group": group,
-                            "label": label,
-                            "scene": scene,
-                            "bvh": bvh,
-                            "triangles": scene.triangle_count,
-                        }
-                    )
-            measure(ctx, hmd, rows, rounds, progress)
+        yield
     finally:
-        if saved_cache is None:
+        if saved is None:
             os.environ.pop("XDG_CACHE_HOME", None)
         else:
-            os.environ["XDG_CACHE_HOME"] = saved_cache
-    for r in rows:
-        del r["scene"]
-    res: dict = {"rows": rows, "trees": trees, "skipped": skipped, "rounds": rounds}
+            os.environ["XDG_CACHE_HOME"] = saved
+
+
+#: A scene to time: (group, label, scene, BVH variants).
+_Case = tuple[str, str, "Scene", tuple[str, ...]]
+
+
+def _rows(
+    args: BvhArgs, cases: list[_Case], trees: list[dict[str, Any]]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Each case's tree figures into ``trees``; (the rows to time, the no-BVH rows over the budget)."""
+    rows: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
+    for group, label, scene, variants in cases:
+        stats = _tree_stats(scene)
+        stats["label"] = label
+        trees.append(stats)
+        _progress(f"{label}: cold build {stats['build_s']} s, {stats['nodes']:,} nodes")
+        for bvh in variants:
+            cost = 150_000 * max(scene.triangle_count, 1)
+            if bvh == "off" and scene.triangle_count and cost > args.brute_budget:
+                skipped.append(
+                    {
+                        "label": label,
+                        "triangles": scene.triangle_count,
+                        "why": f"~{cost:.1e} ray-triangle tests per frame > --brute-budget {args.brute_budget:.0e}",
+                    }
+                )
+                continue
+            rows.append(
+                {
+                    "group": group,
+                    "label": label,
+                    "scene": scene,
+                    "bvh": bvh,
+                    "triangles": scene.triangle_count,
+                }
+            )
+    return rows, skipped
+
+
+def _summary(rows: list[dict[str, Any]], res: dict[str, Any]) -> None:
+    """The gallery's with/without ratio per round and the fitted scaling exponent, into ``res``."""
     res["rays_per_frame"] = rows[0]["rays"] if rows else 0
     gal = {r["bvh"]: r for r in rows if r["group"] == "gallery"}
     if {"on", "off"} <= gal.keys():
@@ -304,8 +313,42 @@ def run(args) -> int:
         (r["triangles"], r["wall_ms_median"]) for r in rows if r["group"] == "generated" and r["bvh"] == "on"
     )
     res["fit_exponent"] = fit_exponent([g[0] for g in gen], [g[1] for g in gen])
-    from riftd.render.context import describe
 
+
+def run(ns: argparse.Namespace) -> int:
+    from riftd.cli.commands.render import load_inputs
+    from riftd.core.paths import scene_file
+    from riftd.render.context import describe
+    from riftd.render.scene import SceneError, load_scene
+
+    args = BvhArgs.read(ns)
+    if importlib.util.find_spec("matplotlib") is None:
+        raise UserError("riftd bench bvh needs the bench extra: pip install 'riftd[bench]'")
+    out = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create {out}: {exc.strerror or exc}") from None
+    ctx, hmd, gallery = load_inputs("gallery", None)
+    try:
+        mesh_room = load_scene(scene_file("mesh_room"))
+    except SceneError as exc:
+        raise UserError(f"scene: {exc}") from None
+    trees: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp, _cold_cache(Path(tmp)):
+        cases: list[_Case] = [
+            ("gallery", "gallery", gallery, ("on", "off")),
+            ("mesh_room", "mesh_room", mesh_room, ("on", "off")),
+        ]
+        for n in args.sizes:
+            _progress(f"generating a {n:,}-triangle mesh")
+            cases.append(("generated", f"generated {n:,}", _generated_scene(n, Path(tmp)), ("on", "off")))
+        rows, skipped = _rows(args, cases, trees)
+        measure(ctx, hmd, rows, args.rounds, _progress)
+    for r in rows:
+        del r["scene"]
+    res: dict[str, Any] = {"rows": rows, "trees": trees, "skipped": skipped, "rounds": args.rounds}
+    _summary(rows, res)
     info = describe(ctx)
     res["machine"] = {
         "renderer": info["GL_RENDERER"],

@@ -14,26 +14,32 @@ managed. ``--json`` prints one object; results.json goes to ``--out`` (written a
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import os
 import platform
-import shutil
 import socket
 import statistics
 import sys
-import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
 from pathlib import Path
 from typing import Any
 
+from riftd.cli.args import Subparsers
+from riftd.cli.bench.daemon import bench_daemon
 from riftd.cli.bench.hist import Histogram
+from riftd.core.errors import UserError
 
 ATTACKS = ("amplify", "pipeline", "churn", "garbage", "flood", "scene")
 _FRAMES = b'{"jsonrpc":"2.0","id":%d,"method":"frames","params":{"last":1024}}'
 
 
-def add_parser(bsub: Any) -> None:
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser("chaos", help="lost samples, a good client's p99 and peak RSS under scripted attacks")
     p.add_argument("--rounds", type=int, default=3, help="quiet/attack rounds, interleaved (default 3)")
     p.add_argument("--seconds", type=float, default=5.0, help="length of each phase (default 5)")
@@ -45,10 +51,54 @@ def add_parser(bsub: Any) -> None:
     p.set_defaults(func=run)
 
 
+@dataclass(frozen=True)
+class ChaosArgs:
+    rounds: int
+    seconds: float
+    pose_hz: float
+    attacks: list[str]
+    render: bool
+    out: Path
+    json: bool
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> ChaosArgs:
+        attacks = [a for a in str(ns.attacks).split(",") if a]
+        args = cls(ns.rounds, ns.seconds, ns.pose_hz, attacks, not ns.no_render, Path(ns.out), ns.json)
+        unknown = sorted(set(attacks) - set(ATTACKS))
+        if unknown or args.rounds < 1 or args.seconds <= 0 or args.pose_hz <= 0:
+            raise UserError(
+                f"need --rounds >= 1, --seconds > 0, --pose-hz > 0, attacks from {ATTACKS} (got {unknown})"
+            )
+        return args
+
+
 # ----------------------------------------------------------------------------- the processes
 
 
-def _good_client(path: str, seconds: float, hz: float, q: Any, ready: Any) -> None:
+@dataclass(frozen=True)
+class GoodResult:
+    """The well-behaved client's round trips (histogram bins), errors and slowest answer."""
+
+    bins: list[int]
+    n: int
+    errors: int
+    max_s: float
+
+
+@dataclass
+class AttackResult:
+    """What one attacker got done: actions (sent, connections) and refusals it saw."""
+
+    attack: str
+    actions: int = 0
+    refused: int = 0
+
+
+Result = GoodResult | AttackResult
+
+
+def _good_client(path: str, seconds: float, hz: float, q: Queue[Result], ready: Event) -> None:
     """pose at ``hz`` on one connection it holds (as a well-behaved client does, connected before the
     attack starts); every round trip is recorded."""
     hist, errors, worst = Histogram(), 0, 0.0
@@ -75,7 +125,7 @@ def _good_client(path: str, seconds: float, hz: float, q: Any, ready: Any) -> No
         if not line or b'"error"' in line:
             errors += 1
     sock.close()
-    q.put({"bins": hist.bins, "n": hist.n, "errors": errors, "max_s": worst})
+    q.put(GoodResult(hist.bins, hist.n, errors, worst))
 
 
 def _connect(path: str) -> socket.socket | None:
@@ -89,97 +139,131 @@ def _connect(path: str) -> socket.socket | None:
         return None
 
 
-def _attacker(kind: str, path: str, seconds: float, scene: str, q: Any) -> None:
+def _amplify(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """64 KB batches of frames{last: 1024}, never read."""
+    line = b"[" + b",".join(_FRAMES % i for i in range(860)) + b"]\n"
+    small = b"[" + b",".join(_FRAMES % i for i in range(60)) + b"]\n"
+    for _ in range(4):
+        s = _connect(path)
+        if s is None:
+            continue
+        held.append(s)
+        s.settimeout(0.05)
+        for data in (line, small, small, small):
+            try:
+                s.sendall(data)
+                done.actions += 1
+            except OSError:
+                break
+
+
+def _pipeline(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """Thousands of large requests line by line, never read."""
+    data = b"".join(_FRAMES % i + b"\n" for i in range(4000))
+    s = _connect(path)
+    if s is None:
+        return
+    held.append(s)
+    s.settimeout(0.2)
+    sent = 0
+    while sent < len(data) and time.perf_counter() < deadline:
+        try:
+            sent += s.send(data[sent : sent + 65536])
+        except OSError:
+            time.sleep(0.05)
+    done.actions = sent
+
+
+def _churn(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """Connect and close as fast as possible."""
+    while time.perf_counter() < deadline:
+        s = socket.socket(socket.AF_UNIX)
+        s.setblocking(False)
+        try:
+            s.connect(path)
+            done.actions += 1
+        except OSError:
+            done.refused += 1
+        s.close()
+
+
+_GARBAGE = [
+    b"\xff\xfe garbage",
+    b'{"jsonrpc":"2.0","id":NaN,"method":"version"}',
+    b'{"jsonrpc":"2.0","id":' + b"7" * 5000 + b',"method":"version"}',
+    b"[" * 20000 + b"]" * 20000,
+    b'{"jsonrpc":"2.0","id":1,"method":"pose","params":{"at":1' + b"0" * 400 + b"}}",
+    b'{"jsonrpc":"2.0","id":1,"method":"subscribe","params":{"topic":[]}}',
+    b'{"jsonrpc":"2.0","id":1,"method":"snapshot","params":{"path":"/etc/passwd"}}',
+]
+
+
+def _garbage(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """Malformed, edge and oversize requests on one connection, replies read."""
+    s = _connect(path)
+    while s is not None and time.perf_counter() < deadline:
+        try:
+            for ln in _GARBAGE:
+                s.sendall(ln + b"\n")
+                s.recv(1 << 16)
+                done.actions += 1
+            s.sendall(b"x" * (1 << 17))  # over the line limit: refused and closed
+        except OSError:
+            pass
+        s.close()
+        done.refused += 1
+        s = _connect(path)
+    if s is not None:
+        s.close()
+
+
+def _flood(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """As many idle connections as it can hold."""
+    while time.perf_counter() < deadline and len(held) < 500:
+        s = _connect(path)
+        if s is None:
+            done.refused += 1
+            time.sleep(0.01)
+            continue
+        held.append(s)
+        done.actions += 1
+
+
+def _scene(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """config.set with a FIFO, then /dev/zero as the scene."""
+    s = _connect(path) if scene else None
+    if s is None:
+        return
+    for target in (scene, "/dev/zero") * 10:
+        req = {"jsonrpc": "2.0", "id": 1, "method": "config.set", "params": {"render.scene": target}}
+        try:
+            s.sendall(json.dumps(req).encode() + b"\n")
+            s.settimeout(15)
+            if b"error" in s.recv(1 << 16):
+                done.refused += 1
+            done.actions += 1
+        except OSError:
+            break
+    s.close()
+
+
+#: Each attack: (socket path, deadline, the scene FIFO, its tally, the connections it holds open).
+_ATTACKERS: dict[str, Callable[[str, float, str, AttackResult, list[socket.socket]], None]] = {
+    "amplify": _amplify,
+    "pipeline": _pipeline,
+    "churn": _churn,
+    "garbage": _garbage,
+    "flood": _flood,
+    "scene": _scene,
+}
+
+
+def _attacker(kind: str, path: str, seconds: float, scene: str, q: Queue[Result]) -> None:
     """One attack for ``seconds``; reports what it got done (sent, connections, refusals)."""
     deadline = time.perf_counter() + seconds
-    done: dict[str, Any] = {"attack": kind, "actions": 0, "refused": 0}
+    done = AttackResult(kind)
     held: list[socket.socket] = []
-    if kind == "amplify":  # 64 KB batches of frames{last: 1024}, never read
-        line = b"[" + b",".join(_FRAMES % i for i in range(860)) + b"]\n"
-        small = b"[" + b",".join(_FRAMES % i for i in range(60)) + b"]\n"
-        for _ in range(4):
-            s = _connect(path)
-            if s is None:
-                continue
-            held.append(s)
-            s.settimeout(0.05)
-            for data in (line, small, small, small):
-                try:
-                    s.sendall(data)
-                    done["actions"] += 1
-                except OSError:
-                    break
-    elif kind == "pipeline":  # thousands of large requests line by line, never read
-        data = b"".join(_FRAMES % i + b"\n" for i in range(4000))
-        s = _connect(path)
-        if s is not None:
-            held.append(s)
-            s.settimeout(0.2)
-            sent = 0
-            while sent < len(data) and time.perf_counter() < deadline:
-                try:
-                    sent += s.send(data[sent : sent + 65536])
-                except OSError:
-                    time.sleep(0.05)
-            done["actions"] = sent
-    elif kind == "churn":  # connect/close as fast as possible
-        while time.perf_counter() < deadline:
-            s = socket.socket(socket.AF_UNIX)
-            s.setblocking(False)
-            try:
-                s.connect(path)
-                done["actions"] += 1
-            except OSError:
-                done["refused"] += 1
-            s.close()
-    elif kind == "garbage":  # malformed, edge and oversize requests on one connection, replies read
-        lines = [
-            b"\xff\xfe garbage",
-            b'{"jsonrpc":"2.0","id":NaN,"method":"version"}',
-            b'{"jsonrpc":"2.0","id":' + b"7" * 5000 + b',"method":"version"}',
-            b"[" * 20000 + b"]" * 20000,
-            b'{"jsonrpc":"2.0","id":1,"method":"pose","params":{"at":1' + b"0" * 400 + b"}}",
-            b'{"jsonrpc":"2.0","id":1,"method":"subscribe","params":{"topic":[]}}',
-            b'{"jsonrpc":"2.0","id":1,"method":"snapshot","params":{"path":"/etc/passwd"}}',
-        ]
-        s = _connect(path)
-        while s is not None and time.perf_counter() < deadline:
-            try:
-                for ln in lines:
-                    s.sendall(ln + b"\n")
-                    s.recv(1 << 16)
-                    done["actions"] += 1
-                s.sendall(b"x" * (1 << 17))  # over the line limit: refused and closed
-            except OSError:
-                pass
-            s.close()
-            done["refused"] += 1
-            s = _connect(path)
-        if s is not None:
-            s.close()
-    elif kind == "flood":  # as many idle connections as it can hold
-        while time.perf_counter() < deadline and len(held) < 500:
-            s = _connect(path)
-            if s is None:
-                done["refused"] += 1
-                time.sleep(0.01)
-                continue
-            held.append(s)
-            done["actions"] += 1
-    elif kind == "scene" and scene:  # config.set with a FIFO, then /dev/zero as the scene
-        s = _connect(path)
-        if s is not None:
-            for target in (scene, "/dev/zero") * 10:
-                req = {"jsonrpc": "2.0", "id": 1, "method": "config.set", "params": {"render.scene": target}}
-                try:
-                    s.sendall(json.dumps(req).encode() + b"\n")
-                    s.settimeout(15)
-                    if b"error" in s.recv(1 << 16):
-                        done["refused"] += 1
-                    done["actions"] += 1
-                except OSError:
-                    break
-            s.close()
+    _ATTACKERS[kind](path, deadline, scene, done, held)
     time.sleep(max(0.0, deadline - time.perf_counter()))  # hold what it has until the phase ends
     for s in held:
         s.close()
@@ -198,7 +282,7 @@ def _peak_rss_mib() -> float:
 
 def _phase(path: str, seconds: float, hz: float, attacks: list[str], scene: str) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
-    q: Any = ctx.Queue()
+    q: Queue[Result] = ctx.Queue()
     ready = ctx.Event()
     procs = [ctx.Process(target=_good_client, args=(path, seconds, hz, q, ready))]
     procs[0].start()
@@ -214,104 +298,78 @@ def _phase(path: str, seconds: float, hz: float, attacks: list[str], scene: str)
     results = [q.get(timeout=seconds + 120) for _ in procs]
     for p in procs:
         p.join(30)
-    good = next(r for r in results if "bins" in r)
+    good = next(r for r in results if isinstance(r, GoodResult))
     hist = Histogram()
-    hist.merge(good["bins"])
+    hist.merge(good.bins)
     return {
         "pose_ms": {
             "p50": hist.percentile(50) * 1e3,
             "p99": hist.percentile(99) * 1e3,
-            "max": good["max_s"] * 1e3,
+            "max": good.max_s * 1e3,
         },
-        "pose_requests": good["n"],
-        "pose_errors": good["errors"],
-        "attackers": [r for r in results if "attack" in r],
+        "pose_requests": good.n,
+        "pose_errors": good.errors,
+        "attackers": [
+            {"attack": r.attack, "actions": r.actions, "refused": r.refused}
+            for r in results
+            if isinstance(r, AttackResult)
+        ],
     }
 
 
-def run(args: Any) -> int:
-    from riftd.api.server import Server
-    from riftd.cli.service import renderer_factory
-    from riftd.core import paths
-    from riftd.core.errors import UserError
-    from riftd.daemon.config import Config
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.drivers.dk2.replay import ReplaySource
+@dataclass(frozen=True)
+class _Run:
+    """The rounds and what the daemon counted over them."""
 
-    attacks = [a for a in args.attacks.split(",") if a]
-    unknown = sorted(set(attacks) - set(ATTACKS))
-    if unknown or args.rounds < 1 or args.seconds <= 0 or args.pose_hz <= 0:
-        raise UserError(
-            f"need --rounds >= 1, --seconds > 0, --pose-hz > 0, attacks from {ATTACKS} (got {unknown})"
-        )
-    render = not args.no_render
-    config = Config.load(paths.config_file("riftd.toml"))
-    source = ReplaySource(paths.bundled_capture(), speed=1.0, loop=True)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
-    workdir = Path(tempfile.mkdtemp(prefix="riftd-chaos-"))
-    os.chmod(workdir, 0o700)
-    sock = workdir / "riftd.sock"
-    fifo = workdir / "scene.toml"
-    os.mkfifo(fifo)
-    server = Server(pipeline, sock, snapshot_dir=workdir / "snaps")
-    print(
-        f"bench chaos: replaying the demo capture in a loop, rendering {'on' if render else 'off'}; "
-        f"{args.rounds} rounds of {args.seconds:g} s quiet + {args.seconds:g} s under {', '.join(attacks)}",
-        file=sys.stderr,
-    )
-    pipeline.start()
-    server.start()
+    rounds: list[dict[str, Any]]
+    lost: int
+    samples: int
+    frames: int
+    faults: dict[str, int]
+
+
+def _rounds(args: ChaosArgs) -> _Run:
+    """The daemon, then ``rounds`` x (a quiet phase, an attacked phase)."""
     rounds: list[dict[str, Any]] = []
-    try:
-        t_warm = time.monotonic()
-        while render and pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile
-            time.sleep(0.05)
+    with bench_daemon(render=args.render, snapshots=True, prefix="riftd-chaos-") as d:
+        pipeline, server = d.pipeline, d.server
+        assert server is not None
+        fifo = d.workdir / "scene.toml"
+        os.mkfifo(fifo)
+        sock = str(d.socket)
         lost0 = pipeline.continuity()["lost_in_pipeline"]
         samples0 = pipeline.status()["samples"]
         for k in range(args.rounds):
-            quiet = _phase(str(sock), args.seconds, args.pose_hz, [], "")
-            attacked = _phase(str(sock), args.seconds, args.pose_hz, attacks, str(fifo))
+            quiet = _phase(sock, args.seconds, args.pose_hz, [], "")
+            attacked = _phase(sock, args.seconds, args.pose_hz, args.attacks, str(fifo))
             rounds.append({"quiet": quiet, "attack": attacked})
             print(
                 f"  round {k + 1}: pose p99 quiet {quiet['pose_ms']['p99']:.2f} ms, under attack "
                 f"{attacked['pose_ms']['p99']:.2f} ms; errors {attacked['pose_errors']}",
                 file=sys.stderr,
             )
-        status = pipeline.status()
-        lost = pipeline.continuity()["lost_in_pipeline"] - lost0
-        samples = status["samples"] - samples0
-        faults = dict(server.faults.counts)
-        frames = pipeline.frames
-    finally:
-        server.stop()
-        pipeline.stop()
-        pipeline.join(30)
-        shutil.rmtree(workdir, ignore_errors=True)
+        return _Run(
+            rounds=rounds,
+            lost=pipeline.continuity()["lost_in_pipeline"] - lost0,
+            samples=pipeline.status()["samples"] - samples0,
+            frames=pipeline.frames,
+            faults=dict(server.faults.counts),
+        )
 
-    def med(phase: str, key: str) -> dict[str, float]:
-        vals = [r[phase]["pose_ms"][key] for r in rounds]
-        return {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
 
-    report = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-        "load_average_1m": os.getloadavg()[0],
-        "rendering": render,
-        "rounds": args.rounds,
-        "phase_seconds": args.seconds,
-        "attacks": attacks,
-        "lost_samples": lost,
-        "samples": samples,
-        "frames": frames,
-        "peak_rss_mib": _peak_rss_mib(),
-        "pose_p99_ms": {"quiet": med("quiet", "p99"), "attack": med("attack", "p99")},
-        "pose_p50_ms": {"quiet": med("quiet", "p50"), "attack": med("attack", "p50")},
-        "pose_errors_under_attack": sum(r["attack"]["pose_errors"] for r in rounds),
-        "server_faults": faults,
-        "per_round": rounds,
-    }
+def run(ns: argparse.Namespace) -> int:
+    from riftd.core import paths
+
+    args = ChaosArgs.read(ns)
+    print(
+        f"bench chaos: replaying the demo capture in a loop, rendering {'on' if args.render else 'off'}; "
+        f"{args.rounds} rounds of {args.seconds:g} s quiet + {args.seconds:g} s under {', '.join(args.attacks)}",
+        file=sys.stderr,
+    )
+    r = _rounds(args)
+    report = _report(args, r)
     quiet99, attack99 = report["pose_p99_ms"]["quiet"]["median"], report["pose_p99_ms"]["attack"]["median"]
-    report["p99_ratio"] = attack99 / quiet99 if quiet99 > 0 else float("nan")
-    out = Path(args.out)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     try:
         paths.write_atomic(out / "results.json", json.dumps(report, indent=2).encode() + b"\n")
@@ -322,11 +380,38 @@ def run(args: Any) -> int:
         print(json.dumps(report))
     else:
         print(
-            f"lost samples {lost} of {samples}; peak RSS {report['peak_rss_mib']:.0f} MiB (this process: "
+            f"lost samples {r.lost} of {r.samples}; peak RSS {report['peak_rss_mib']:.0f} MiB (this process: "
             f"pipeline, server, harness)\n"
             f"good client pose p99: quiet {quiet99:.2f} ms, under attack {attack99:.2f} ms "
             f"(x{report['p99_ratio']:.2f}; medians of {args.rounds} rounds), "
             f"errors under attack {report['pose_errors_under_attack']}\n"
-            f"server refused/counted: {faults}\nresults: {out / 'results.json'}"
+            f"server refused/counted: {r.faults}\nresults: {out / 'results.json'}"
         )
-    return 0 if lost == 0 else 1
+    return 0 if r.lost == 0 else 1
+
+
+def _report(args: ChaosArgs, r: _Run) -> dict[str, Any]:
+    def med(phase: str, key: str) -> dict[str, float]:
+        vals = [rd[phase]["pose_ms"][key] for rd in r.rounds]
+        return {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
+
+    report: dict[str, Any] = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "load_average_1m": os.getloadavg()[0],
+        "rendering": args.render,
+        "rounds": args.rounds,
+        "phase_seconds": args.seconds,
+        "attacks": args.attacks,
+        "lost_samples": r.lost,
+        "samples": r.samples,
+        "frames": r.frames,
+        "peak_rss_mib": _peak_rss_mib(),
+        "pose_p99_ms": {"quiet": med("quiet", "p99"), "attack": med("attack", "p99")},
+        "pose_p50_ms": {"quiet": med("quiet", "p50"), "attack": med("attack", "p50")},
+        "pose_errors_under_attack": sum(rd["attack"]["pose_errors"] for rd in r.rounds),
+        "server_faults": r.faults,
+        "per_round": r.rounds,
+    }
+    quiet99, attack99 = report["pose_p99_ms"]["quiet"]["median"], report["pose_p99_ms"]["attack"]["median"]
+    report["p99_ratio"] = attack99 / quiet99 if quiet99 > 0 else float("nan")
+    return report

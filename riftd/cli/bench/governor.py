@@ -10,17 +10,28 @@ samples per pixel; riftd.render.metrics). Writes report.md, results.json and fli
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import statistics
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
+from numpy.typing import NDArray
+
+from riftd.cli.args import Subparsers
 from riftd.core.errors import UserError
 
+if TYPE_CHECKING:
+    from riftd.daemon.governor import Floor
+    from riftd.render.optics import Hmd
+    from riftd.render.raycaster import Raycaster, RenderSettings
+
 DEFAULT_BUDGETS = "50,100,200,400,800"
-FIXED = (
+FIXED: tuple[tuple[str, dict[str, Any]], ...] = (
     ("conventional d=1 rgb", {"mode": "conventional", "density": 1.0, "chroma": "rgb"}),
     ("direct panel resample", {"mode": "full", "chroma": "resample"}),
     ("adaptive resample", {"mode": "adaptive", "chroma": "resample"}),
@@ -28,7 +39,7 @@ FIXED = (
 )
 
 
-def add_parser(bsub: Any) -> None:
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser("governor", help="FLIP against frame time for the governor's choices per budget")
     p.add_argument("--scene", default="spheres", help="bundled scene name or scene TOML (default spheres)")
     p.add_argument("--mode", default="adaptive", help="the mode the governor governs (default adaptive)")
@@ -53,37 +64,46 @@ def _budgets(text: str) -> list[float]:
     return out
 
 
-def run(args: Any) -> int:
-    import numpy as np
+@dataclass(frozen=True)
+class GovernorArgs:
+    scene: str
+    mode: str
+    chroma: str
+    budgets: list[float]
+    frames: int
+    timing: int
+    ref_spp: int
+    out: Path
 
-    from riftd.core import paths
-    from riftd.daemon.governor import Floor, RenderGovernor
-    from riftd.render import metrics
-    from riftd.render.context import create_context
-    from riftd.render.optics import Hmd
-    from riftd.render.raycaster import Raycaster, RenderSettings
-    from riftd.render.raycount import fov_mask
-    from riftd.render.scene import load_scene
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> GovernorArgs:
+        args = cls(
+            ns.scene, ns.mode, ns.chroma, _budgets(ns.budgets), ns.frames, ns.timing, ns.ref_spp, Path(ns.out)
+        )
+        if args.frames < 2 or args.timing < 1:
+            raise UserError("need --frames >= 2 and --timing >= 1")
+        return args
 
-    budgets = _budgets(args.budgets)
-    if args.frames < 2 or args.timing < 1:
-        raise UserError("need --frames >= 2 and --timing >= 1")
-    try:
-        base = RenderSettings(mode=args.mode, chroma=args.chroma).validate()
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    ctx = create_context()
-    hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
-    scene = load_scene(paths.scene_file(args.scene))
-    mask = np.concatenate([fov_mask(hmd, 0), fov_mask(hmd, 1)], axis=1)
-    rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=args.ref_spp))
-    log = sys.stderr
 
-    def score(settings: Any) -> dict[str, Any]:
+class _Scorer:
+    """Times and scores settings on one raycaster against one reference image (FLIP in the SDK FOV)."""
+
+    def __init__(self, rc: Raycaster, hmd: Hmd, timing: int) -> None:
+        from riftd.render.raycount import fov_mask
+
+        self.rc, self.timing = rc, timing
+        self.mask = np.concatenate([fov_mask(hmd, 0), fov_mask(hmd, 1)], axis=1)
+        rc.render()
+        self.ref: NDArray[np.uint8] = rc.read_image()
+
+    def score(self, settings: RenderSettings) -> dict[str, Any]:
+        from riftd.render import metrics
+
+        rc = self.rc
         rc.update_settings(settings)
         stats = rc.render()  # warm-up: compiles this variant's programs
-        flip = metrics.flip(ref, rc.read_image(), ppd=10.0, mask=mask)
-        walls = [rc.render().wall_ms for _ in range(args.timing)]
+        flip = metrics.flip(self.ref, rc.read_image(), ppd=10.0, mask=self.mask)
+        walls = [rc.render().wall_ms for _ in range(self.timing)]
         return {
             "wall_ms": statistics.median(walls),
             "wall_ms_range": [min(walls), max(walls)],
@@ -91,63 +111,99 @@ def run(args: Any) -> int:
             "primary_rays": stats.rays["primary"],
         }
 
-    try:
-        print(f"bench governor: reference ({args.ref_spp}x{args.ref_spp} spp, chroma rgb)", file=log)
-        rc.render()
-        ref = rc.read_image()
-        fixed = []
-        for label, s in FIXED:
-            print(f"  fixed: {label}", file=log)
-            fixed.append({"label": label, "settings": s, **score(RenderSettings(**s))})
-        floor = Floor()
-        probe = RenderGovernor(base, hmd.config["sampling"], budgets[0], floor)
-        ladder = []
-        for level in range(len(probe.governor.ladder)):
-            probe.governor.level = level
-            print(f"  rung {level}: {probe.state()['choice']}", file=log)
-            ladder.append({"level": level, "choice": probe.state()["choice"], **score(probe.settings())})
-        choices = []
-        for budget in budgets:
-            g = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+
+def _ladder(s: _Scorer, base: RenderSettings, hmd: Hmd, budget: float, floor: Floor) -> list[dict[str, Any]]:
+    """Every rung of the governor's ladder, scored."""
+    from riftd.daemon.governor import RenderGovernor
+
+    probe = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+    ladder = []
+    for level in range(len(probe.governor.ladder)):
+        probe.governor.level = level
+        print(f"  rung {level}: {probe.state()['choice']}", file=sys.stderr)
+        ladder.append({"level": level, "choice": probe.state()["choice"], **s.score(probe.settings())})
+    return ladder
+
+
+def _choice_for(
+    s: _Scorer, args: GovernorArgs, base: RenderSettings, hmd: Hmd, budget: float, floor: Floor
+) -> dict[str, Any]:
+    """A fresh governor run for ``frames`` frames at ``budget``; the rung it ends on, scored."""
+    from riftd.daemon.governor import RenderGovernor
+
+    rc = s.rc
+    g = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+    rc.update_settings(g.settings())
+    trace = []
+    for _ in range(args.frames):
+        stats = rc.render()
+        trace.append((g.governor.level, stats.wall_ms))
+        if g.observe(stats.wall_ms):
             rc.update_settings(g.settings())
-            trace = []
-            for _ in range(args.frames):
-                stats = rc.render()
-                trace.append((g.governor.level, stats.wall_ms))
-                if g.observe(stats.wall_ms):
-                    rc.update_settings(g.settings())
-            st = g.state()
-            print(f"  budget {budget:g} ms: rung {st['level']} {st['choice']}", file=log)
-            choices.append(
-                {
-                    "budget_ms": budget,
-                    "level": st["level"],
-                    "choice": st["choice"],
-                    "at_floor": st["at_floor"],
-                    "trace": trace,
-                    **score(g.settings()),
-                }
-            )
+    st = g.state()
+    print(f"  budget {budget:g} ms: rung {st['level']} {st['choice']}", file=sys.stderr)
+    return {
+        "budget_ms": budget,
+        "level": st["level"],
+        "choice": st["choice"],
+        "at_floor": st["at_floor"],
+        "trace": trace,
+        **s.score(g.settings()),
+    }
+
+
+def _measure(args: GovernorArgs, base: RenderSettings) -> dict[str, Any]:
+    from riftd.core import paths
+    from riftd.daemon.governor import Floor
+    from riftd.render.context import create_context
+    from riftd.render.optics import Hmd
+    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.scene import load_scene
+
+    ctx = create_context()
+    hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
+    scene = load_scene(paths.scene_file(args.scene))
+    rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=args.ref_spp))
+    try:
+        print(f"bench governor: reference ({args.ref_spp}x{args.ref_spp} spp, chroma rgb)", file=sys.stderr)
+        s = _Scorer(rc, hmd, args.timing)
+        fixed = []
+        for label, fields in FIXED:
+            print(f"  fixed: {label}", file=sys.stderr)
+            fixed.append({"label": label, "settings": fields, **s.score(RenderSettings(**fields))})
+        floor = Floor()
+        ladder = _ladder(s, base, hmd, args.budgets[0], floor)
+        choices = [_choice_for(s, args, base, hmd, budget, floor) for budget in args.budgets]
     finally:
         rc.release()
         ctx.release()
+    return {"fixed": fixed, "ladder": ladder, "choices": choices}
+
+
+def run(ns: argparse.Namespace) -> int:
+    from riftd.render.raycaster import RenderSettings
+
+    args = GovernorArgs.read(ns)
+    try:
+        base = RenderSettings(mode=args.mode, chroma=args.chroma).validate()
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    measured = _measure(args, base)
     res = {
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}",
         "scene": args.scene,
         "governed": {"mode": args.mode, "chroma": args.chroma},
         "reference": {"spp": args.ref_spp**2, "chroma": "rgb", "metric": "FLIP at 10 ppd, SDK FOV"},
-        "fixed": fixed,
-        "ladder": ladder,
-        "choices": choices,
+        **measured,
     }
-    out = Path(args.out)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     _plot(res, out / "flip_vs_time.png")
     md = _markdown(res)
     (out / "report.md").write_text(md)
     print(md)
-    print(f"bench governor: wrote {out}/report.md, results.json, flip_vs_time.png", file=log)
+    print(f"bench governor: wrote {out}/report.md, results.json, flip_vs_time.png", file=sys.stderr)
     return 0
 
 

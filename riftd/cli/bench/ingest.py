@@ -13,18 +13,26 @@ The target is >= 1e6 samples/s vectorized on a 2-core machine.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
+
+from riftd.cli.args import Subparsers
+
+T = TypeVar("T")
 
 TARGET = 1e6
 
 
-def add_parser(bsub):
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser("ingest", help="capture decode throughput (samples/s), vectorized and scalar")
     p.add_argument("capture", nargs="?", help="pcapng/pcap capture (default: a synthetic 60 s capture)")
     p.add_argument("--seconds", type=float, default=60.0, help="length of the synthetic capture (default 60)")
@@ -40,16 +48,19 @@ def _progress(msg: str) -> None:
     print(f"[bench ingest] {msg}", file=sys.stderr, flush=True)
 
 
-def _best(fn, repeat: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(max(1, repeat)):
+def _best(fn: Callable[[], T], repeat: int) -> tuple[float, T]:
+    """The shortest of ``repeat`` runs (at least one) and the last run's result."""
+    t = time.perf_counter()
+    out = fn()
+    best = time.perf_counter() - t
+    for _ in range(max(1, repeat) - 1):
         t = time.perf_counter()
         out = fn()
         best = min(best, time.perf_counter() - t)
     return best, out
 
 
-def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
+def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict[str, Any]:
     from riftd.drivers.dk2.stream import SampleStream
     from riftd.drivers.usbmon import read_capture
 
@@ -58,23 +69,26 @@ def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
     data = cap.in_data() if cap.all_in_are_64 else cap.in_payloads()
     t_host = cap.in_t_host_s
 
-    def vectorized():
-        return len(SampleStream(log=lambda *a: None).feed_array(data, t_host))
+    def quiet(kind: str, message: str) -> None:
+        return None
 
-    def end_to_end():
+    def vectorized() -> int:
+        return len(SampleStream(log=quiet).feed_array(data, t_host))
+
+    def end_to_end() -> int:
         c = read_capture(path)
         d = c.in_data() if c.all_in_are_64 else c.in_payloads()
-        return len(SampleStream(log=lambda *a: None).feed_array(d, c.in_t_host_s))
+        return len(SampleStream(log=quiet).feed_array(d, c.in_t_host_s))
 
     k = min(scalar_reports, cap.n_in)
     payloads = cap.in_payloads(0, k)
     times = t_host[:k].tolist()
 
-    def scalar():
-        s = SampleStream(log=lambda *a: None)
+    def scalar() -> int:
+        s = SampleStream(log=quiet)
         return sum(len(s.feed(b, t)) for b, t in zip(payloads, times, strict=True))
 
-    def read_only():
+    def read_only() -> object:
         c = read_capture(path)
         return c.in_data() if c.all_in_are_64 else c.in_payloads()
 
@@ -106,12 +120,32 @@ def measure(path: Path, repeat: int = 5, scalar_reports: int = 20000) -> dict:
     }
 
 
-def run(args) -> int:
+@dataclass(frozen=True)
+class IngestArgs:
+    capture: Path | None
+    seconds: float
+    repeat: int
+    scalar_reports: int
+    json: Path | None
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> IngestArgs:
+        return cls(
+            Path(ns.capture) if ns.capture else None,
+            ns.seconds,
+            ns.repeat,
+            ns.scalar_reports,
+            Path(ns.json) if ns.json else None,
+        )
+
+
+def run(ns: argparse.Namespace) -> int:
     from riftd.core.errors import UserError
 
+    args = IngestArgs.read(ns)
     with tempfile.TemporaryDirectory(prefix="riftd-bench-") as tmp:
         if args.capture:
-            path = Path(args.capture)
+            path = args.capture
             if not path.is_file():
                 raise UserError(f"capture not found: {path}")
         else:
@@ -150,6 +184,6 @@ def run(args) -> int:
         f"  machine       {r['machine']['platform']}, {r['machine']['cpus']} CPUs, Python {r['machine']['python']}"
     )
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(r, indent=2))
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(r, indent=2))
     return 0

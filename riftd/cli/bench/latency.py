@@ -12,6 +12,7 @@ machine's load) and writes ``latency_bench.json`` (+ one histogram per delay) in
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import os
@@ -19,13 +20,19 @@ import platform
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from riftd.cli.args import Subparsers
 
-def add_parser(bsub):
+if TYPE_CHECKING:
+    from riftd.latency.tracker import LatencyTracker
+
+
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser("latency", help="FrameID latency loop: injected scan-out delays vs measured")
     p.add_argument("--delays", default="5,13,30", help="injected scan-out delays in ms (default 5,13,30)")
     p.add_argument(
@@ -39,7 +46,7 @@ def add_parser(bsub):
 
 
 @contextlib.contextmanager
-def _display():
+def _display() -> Iterator[str | None]:
     """$DISPLAY as it is, or a private Xvfb for the duration."""
     if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
         yield os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
@@ -68,7 +75,7 @@ def _display():
         proc.wait(5)
 
 
-def _row(delay_ms: float, tracker, extra: dict) -> dict:
+def _row(delay_ms: float, tracker: LatencyTracker, extra: dict[str, Any]) -> dict[str, Any]:
     m = tracker.matches()
     stats = tracker.stats()
     settled = m[m["t_vsync_device_s"] > (m["t_vsync_device_s"][0] + 0.5 if len(m) else 0)]
@@ -94,7 +101,9 @@ STARTUP_TIMEOUT_S = 180.0
 MIN_MATCHED_WAIT_S = 60.0
 
 
-def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[Any, dict[str, Any]]:
+def _daemon_run(
+    delay_s: float, seconds: float, min_matched: int = 0
+) -> tuple[LatencyTracker, dict[str, Any]]:
     """One injected delay through the daemon's own path; (its latency tracker, extra row fields).
 
     The window is ``seconds`` long, or longer, up to MIN_MATCHED_WAIT_S more, until ``min_matched``
@@ -162,24 +171,27 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
     }
 
 
-def run(args) -> int:
+def run(ns: argparse.Namespace) -> int:
     from riftd.latency import plot_histogram
 
+    delays_text: str = ns.delays
+    seconds: float = ns.seconds
+    synthetic: bool = ns.synthetic
     try:
-        delays = [float(x) for x in args.delays.split(",") if x.strip()]
+        delays = [float(x) for x in delays_text.split(",") if x.strip()]
     except ValueError:
-        print(f"riftd bench latency: --delays wants numbers in ms, got {args.delays!r}", file=sys.stderr)
+        print(f"riftd bench latency: --delays wants numbers in ms, got {delays_text!r}", file=sys.stderr)
         return 2
-    out = Path(args.out)
+    out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    if args.synthetic:
+    rows: list[dict[str, Any]] = []
+    if synthetic:
         from riftd.latency import analyze
         from riftd.sim.latency_headset import synthetic_run
 
         for i, d in enumerate(delays):
             print(f"[{i + 1}/{len(delays)}] synthetic {d:g} ms ...", file=sys.stderr)
-            run_ = synthetic_run(d * 1e-3, seconds=max(args.seconds, 3.0), seed=i)
+            run_ = synthetic_run(d * 1e-3, seconds=max(seconds, 3.0), seed=i)
             tracker = analyze(run_.reports, run_.frames)
             rows.append(_row(d, tracker, {"mode": "synthetic"}))
             plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
@@ -187,10 +199,10 @@ def run(args) -> int:
         with _display() as disp:
             for i, d in enumerate(delays):
                 print(
-                    f"[{i + 1}/{len(delays)}] daemon loop {d:g} ms for {args.seconds:g} s on {disp} ...",
+                    f"[{i + 1}/{len(delays)}] daemon loop {d:g} ms for {seconds:g} s on {disp} ...",
                     file=sys.stderr,
                 )
-                tracker, extra = _daemon_run(d * 1e-3, args.seconds)
+                tracker, extra = _daemon_run(d * 1e-3, seconds)
                 rows.append(_row(d, tracker, extra))
                 plot_histogram(tracker.matches(), out / f"latency_hist_{d:g}ms.png", tracker.timing)
     machine = (

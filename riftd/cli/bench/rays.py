@@ -1,4 +1,4 @@
-"""`riftd bench rays [--json] [--scene S]`: the seed's ray-count table for one stereo frame, counted by the GPU.
+"""`riftd bench rays [--json] [--scene S]`: the ray-count table for one stereo frame, counted by the GPU.
 
 Rows: conventional at density 1.0 (2364 x 1461 = 3,453,804 eye-buffer rays), direct over the full panel
 (2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off,
@@ -9,11 +9,21 @@ read from the GPU's atomic counters and checked against render/raycount.py's ana
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
-from riftd.cli.commands.render import add_render_options, load_inputs
+from riftd.cli.args import Subparsers
+from riftd.cli.commands.render import SceneOptions, add_render_options, load_inputs
 from riftd.core.errors import UserError
+
+if TYPE_CHECKING:
+    import moderngl
+
+    from riftd.render.optics import Hmd
+    from riftd.render.scene import Scene
 
 ROWS = {
     "conventional": ("conventional", "panel"),
@@ -24,11 +34,11 @@ ROWS = {
 }
 
 
-def add_parser(bsub):
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser(
         "rays",
         help="ray counts per sampling mode for one stereo frame (GPU-counted)",
-        description=__doc__.split("\n\n")[1],
+        description=(__doc__ or "").split("\n\n")[1],
     )
     add_render_options(p)
     p.add_argument("--density", type=float, default=1.0, help="conventional pixel density (default 1.0)")
@@ -36,16 +46,22 @@ def add_parser(bsub):
     p.set_defaults(func=run)
 
 
-def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
+def count_table(
+    ctx: moderngl.Context,
+    hmd: Hmd,
+    scene: Scene,
+    density: float = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, dict[str, Any]]:
     """{row: {primary, primary_rgb, shadow, shadow_rgb, reflection, reflection_rgb, analytic_*, match}}."""
     from riftd.render.raycaster import Raycaster, RenderSettings
     from riftd.render.raycount import count_rays
 
     rc = Raycaster(ctx, hmd, scene, RenderSettings())
-    out: dict[str, dict] = {}
+    out: dict[str, dict[str, Any]] = {}
     try:
         for key, (mode, fov) in ROWS.items():
-            row: dict = {}
+            row: dict[str, Any] = {}
             for chroma in ("off", "rgb", "resample"):
                 rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, density=density))
                 stats = rc.render()
@@ -70,7 +86,7 @@ def count_table(ctx, hmd, scene, density: float = 1.0, progress=None) -> dict:
     return out
 
 
-def format_table(table: dict, scene_name: str) -> str:
+def format_table(table: dict[str, dict[str, Any]], scene_name: str) -> str:
     conv = table["conventional"]["primary"]
     lines = [
         f"Primary rays for one stereo frame (scene {scene_name}; counted by GPU atomics, checked against the analytic count)",
@@ -91,17 +107,20 @@ def format_table(table: dict, scene_name: str) -> str:
     return "\n".join(lines)
 
 
-def run(args) -> int:
-    ctx, hmd, scene = load_inputs(args)
-    if args.model or args.spline:
-        hmd = hmd.replace(**{k: v for k, v in (("model", args.model), ("spline", args.spline)) if v})
+def run(ns: argparse.Namespace) -> int:
+    opts = SceneOptions.read(ns)
+    density: float = ns.density
+    as_json: bool = ns.json
+    ctx, hmd, scene = load_inputs(opts.scene, opts.hmd)
+    if opts.lens_overrides():
+        hmd = hmd.replace(**opts.lens_overrides())
     from riftd.render.raycaster import DENSITY_RANGE
 
     lo, hi = DENSITY_RANGE
-    if not (lo <= args.density <= hi):
-        raise UserError(f"--density must be in [{lo:g}, {hi:g}], got {args.density}")
-    table = count_table(ctx, hmd, scene, args.density, progress=lambda m: print(m, file=sys.stderr))
-    if args.json:
+    if not (lo <= density <= hi):
+        raise UserError(f"--density must be in [{lo:g}, {hi:g}], got {density}")
+    table = count_table(ctx, hmd, scene, density, progress=lambda m: print(m, file=sys.stderr))
+    if as_json:
         json.dump(table, sys.stdout, indent=2)
         print()
     else:

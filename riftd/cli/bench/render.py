@@ -1,7 +1,7 @@
 """`riftd bench render --scene S`: image error against frame time for every sampling mode, as Pareto plots.
 
 Configurations: conventional (the SDK pipeline) at several eye-buffer densities with clamp-to-edge taps,
-plus its `sdk` (clamp + the SDK's edge vignette) and `black` (the old rim) variants at density 1; direct
+plus its `sdk` (clamp + the SDK's edge vignette) and `black` (0 outside the eye buffer) variants at density 1; direct
 full panel with chroma off / resample / rgb; direct inside the SDK FOV; adaptive at several ring radii and
 foveated at several falloffs (the sparse modes' ray budgets). Two references, both direct through the
 lens model: `box` = chroma rgb with N x N stratified sub-samples per pixel averaged (a box filter, which
@@ -18,6 +18,7 @@ Writes report.md, results.json and pareto.png into --out (default reports/render
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -25,13 +26,22 @@ import platform
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
-from riftd.cli.commands.render import add_render_options, load_inputs
+from riftd.cli.args import Subparsers
+from riftd.cli.commands.render import SceneOptions, add_render_options, load_inputs
 from riftd.core.errors import UserError
+
+if TYPE_CHECKING:
+    import moderngl
+
+    from riftd.render.optics import Hmd
+    from riftd.render.scene import Scene
 
 TARGET_DIRECT_TIME = 0.6  # direct full-panel frame time / conventional at density 1.0
 TARGET_SPARSE_RAYS = 0.35  # adaptive / foveated primary rays / conventional
@@ -39,8 +49,8 @@ TARGET_SPARSE_FLIP = 0.03  # adaptive / foveated FLIP - direct FLIP
 EDGE_BAND_PX = 12
 MIN_ROUNDS = 5
 REFS = ("box", "exact")
-BASELINE = "conventional clamp d=1 rgb"
-PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared VM it is noisy)  # the targets' baseline: SDK sampling, no vignette penalty
+BASELINE = "conventional clamp d=1 rgb"  # the targets' baseline: SDK sampling, no vignette penalty
+PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared machine it is noisy)
 GROUP_COLOURS = {
     "conventional": "tab:red",
     "conventional_variant": "tab:orange",
@@ -52,11 +62,11 @@ GROUP_COLOURS = {
 }
 
 
-def add_parser(bsub: Any) -> None:
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser(
         "render",
         help="error (PSNR/SSIM/FLIP) against frame time per sampling mode, Pareto plots",
-        description=__doc__.split("\n\n")[1],
+        description=(__doc__ or "").split("\n\n")[1],
     )
     add_render_options(p)
     p.add_argument("--out", default="reports/render", help="report folder (default reports/render)")
@@ -79,9 +89,9 @@ def add_parser(bsub: Any) -> None:
     p.set_defaults(func=run)
 
 
-def configurations(quick: bool, samp: dict) -> list[dict]:
+def configurations(quick: bool, samp: dict[str, Any]) -> list[dict[str, Any]]:
     """The sweep: one dict of RenderSettings fields (+ a label and group) per row."""
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
 
     def add(group: str, label: str, **s: Any) -> None:
         rows.append({"group": group, "label": label, "settings": s})
@@ -121,7 +131,7 @@ def configurations(quick: bool, samp: dict) -> list[dict]:
     return rows
 
 
-def regions(hmd: Any) -> dict[str, np.ndarray]:
+def regions(hmd: Hmd) -> dict[str, NDArray[np.bool_]]:
     """Pixel masks [1080, 1920] inside the SDK FOV: all, by green-ray eccentricity, the panel-edge band."""
     from riftd.render.raycount import fov_mask
 
@@ -148,8 +158,15 @@ def spread(values: list[float]) -> dict[str, float] | None:
     return {"median": statistics.median(values), "min": min(values), "max": max(values), "n": len(values)}
 
 
+class Progress(Protocol):
+    """A progress bar (tqdm's): what step runs, and one more step done."""
+
+    def set_description(self, desc: str) -> None: ...
+    def update(self, n: float | None = 1) -> bool | None: ...
+
+
 def measure(
-    ctx: Any, hmd: Any, scene: Any, quick: bool, rounds: int, ref_spp: int, progress: Any
+    ctx: moderngl.Context, hmd: Hmd, scene: Scene, quick: bool, rounds: int, ref_spp: int, progress: Progress
 ) -> dict[str, Any]:
     """References, one warm-up frame per configuration (image + errors), then the interleaved rounds."""
     from riftd.render import metrics
@@ -158,9 +175,9 @@ def measure(
     masks = regions(hmd)
     rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=ref_spp))
     rows = configurations(quick, hmd.config["sampling"])
-    results: list[dict] = []
-    refs: dict[str, np.ndarray] = {}
-    ref_info: dict[str, dict] = {}
+    results: list[dict[str, Any]] = []
+    refs: dict[str, NDArray[np.uint8]] = {}
+    ref_info: dict[str, dict[str, Any]] = {}
     try:
         for key, settings in (
             ("box", RenderSettings(mode="full", chroma="rgb", spp=ref_spp)),
@@ -219,13 +236,13 @@ def measure(
     return {"reference": ref_info, "rows": results, "gpu_timer": gpu_timer, "regions": list(masks)}
 
 
-def paired_ratio(a: dict, b: dict, key: str = "wall_ms_rounds") -> dict[str, float]:
+def paired_ratio(a: dict[str, Any], b: dict[str, Any], key: str = "wall_ms_rounds") -> dict[str, float]:
     """Per-round ratios a / b (same round, same load): median, min, max."""
     ratios = [x / y for x, y in zip(a[key], b[key], strict=True) if y > 0]
     return {"median": statistics.median(ratios), "min": min(ratios), "max": max(ratios)}
 
 
-def beaten_by(res: dict, ref: str, cost: str = "wall_ms") -> list[dict]:
+def beaten_by(res: dict[str, Any], ref: str, cost: str = "wall_ms") -> list[dict[str, Any]]:
     """For each conventional row: the direct rows with lower FLIP that are no slower even at the spread's
     worse end (their slowest round <= the conventional row's fastest), cheapest first. ``cost``: wall_ms or
     cpu_ms (process CPU time: on llvmpipe all GL work is CPU work, and it is far less disturbed by other
@@ -247,7 +264,7 @@ def beaten_by(res: dict, ref: str, cost: str = "wall_ms") -> list[dict]:
     return out
 
 
-def targets(res: dict) -> dict[str, Any]:
+def targets(res: dict[str, Any]) -> dict[str, Any]:
     rows = {r["label"]: r for r in res["rows"]}
     conv = rows[BASELINE]
     out: dict[str, Any] = {"baseline": BASELINE}
@@ -287,7 +304,7 @@ def _front(points: list[tuple[float, float]], higher_is_better: bool) -> list[tu
     return front
 
 
-def plot(res: dict, path: Path) -> None:
+def plot(res: dict[str, Any], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -365,21 +382,19 @@ def _num(v: float | None, fmt: str) -> str:
     return "inf" if v is None else format(v, fmt)
 
 
-def _ms(s: dict | None, digits: int = 0) -> str:
+def _ms(s: dict[str, Any] | None, digits: int = 0) -> str:
     if s is None:
         return "n/a"
     return f"{s['median']:.{digits}f} [{s['min']:.{digits}f}-{s['max']:.{digits}f}]"
 
 
-def _ratio(s: dict) -> str:
+def _ratio(s: dict[str, Any]) -> str:
     return f"{s['median']:.3f}x [{s['min']:.3f}-{s['max']:.3f}]"
 
 
-def report(res: dict) -> str:
-    m, t = res["machine"], res["targets"]
-    ref = res["reference"]
-    rows = res["rows"]
-    conv = next(r for r in rows if r["label"] == t["baseline"])
+def _config_table(res: dict[str, Any]) -> list[str]:
+    m, ref, rows = res["machine"], res["reference"], res["rows"]
+    conv = next(r for r in rows if r["label"] == res["targets"]["baseline"])
     gpu_note = (
         "GPU ms from timer queries."
         if res["gpu_timer"]
@@ -407,22 +422,30 @@ def report(res: dict) -> str:
             f"{_ms(r['wall_ms'])} | {_ms(r['cpu_ms'])} | {_ms(r['gpu_ms'], 1)} | {e['flip']:.4f} | "
             f"{_num(e['psnr'], '.2f')} | {e['ssim']:.4f} | {x['flip']:.4f} | {_num(x['psnr'], '.2f')} |"
         )
+    return lines
+
+
+def _region_table(res: dict[str, Any]) -> list[str]:
     names = res["regions"][1:]
-    lines += [
+    lines = [
         "",
         "## Error by region (FLIP vs box / vs exact; blue MAE in 8-bit steps vs box)",
         "",
         "| configuration | " + " | ".join(names) + " | blue MAE " + names[-1] + " |",
         "|---|" + "---:|" * (len(names) + 1),
     ]
-    for r in rows:
+    for r in res["rows"]:
         cells = [
             f"{r['errors']['box'][n]['flip']:.4f} / {r['errors']['exact'][n]['flip']:.4f}" for n in names
         ]
         blue = r["errors"]["box"][names[-1]]["mae_rgb"][2]
         lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {blue:.2f} |")
+    return lines
+
+
+def _target_lines(t: dict[str, Any]) -> list[str]:
     yes = {True: "met", False: "**not met**"}
-    lines += ["", "## Targets (paired per-round ratios, median [min-max]; met only at the worse end)", ""]
+    lines = ["", "## Targets (paired per-round ratios, median [min-max]; met only at the worse end)", ""]
     lines.append(f"Baseline: {t['baseline']}.")
     lines.append("")
     for chroma, what in (
@@ -447,7 +470,11 @@ def report(res: dict) -> str:
         f"- Scene-generated shader vs every feature compiled in: {_ratio(t['generated_vs_all_features'])} "
         "the frame time."
     )
-    lines += [
+    return lines
+
+
+def _pareto_lines(t: dict[str, Any]) -> list[str]:
+    lines = [
         "",
         "## Pareto: which conventional points a direct mode beats (lower FLIP, no slower at the "
         "spread's worse end: its slowest round <= the conventional point's fastest)",
@@ -463,6 +490,16 @@ def report(res: dict) -> str:
                     f"- {b['conventional']} (FLIP {b['flip']:.4f}, {_ms(b[cost])} ms): beaten by {who}."
                 )
             lines.append("")
+    return lines
+
+
+def report(res: dict[str, Any]) -> str:
+    lines = (
+        _config_table(res)
+        + _region_table(res)
+        + _target_lines(res["targets"])
+        + _pareto_lines(res["targets"])
+    )
     lines += ["![error vs CPU frame time](pareto.png)", ""]
     return "\n".join(lines)
 
@@ -486,21 +523,44 @@ def replot(path: Path, out: Path) -> int:
     return 0
 
 
-def run(args: Any) -> int:
+@dataclass(frozen=True)
+class BenchRenderArgs:
+    scene: SceneOptions
+    out: Path
+    rounds: int
+    ref_spp: int
+    replot: Path | None
+    quick: bool
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> BenchRenderArgs:
+        rounds = ns.rounds if ns.rounds is not None else (2 if ns.quick else MIN_ROUNDS)
+        return cls(
+            SceneOptions.read(ns),
+            Path(ns.out),
+            rounds,
+            ns.ref_spp,
+            Path(ns.replot) if ns.replot else None,
+            ns.quick,
+        )
+
+
+def run(ns: argparse.Namespace) -> int:
+    args = BenchRenderArgs.read(ns)
     if args.replot:
-        return replot(Path(args.replot), Path(args.out))
-    rounds = args.rounds if args.rounds is not None else (2 if args.quick else MIN_ROUNDS)
+        return replot(args.replot, args.out)
+    rounds = args.rounds
     if rounds < 1 or (rounds < MIN_ROUNDS and not args.quick) or not (1 <= args.ref_spp <= 8):
         raise UserError(f"--rounds must be >= {MIN_ROUNDS} (any >= 1 with --quick) and --ref-spp in 1..8")
-    ctx, hmd, scene = load_inputs(args)
-    if args.model or args.spline:
-        hmd = hmd.replace(**{k: v for k, v in (("model", args.model), ("spline", args.spline)) if v})
+    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd)
+    if args.scene.lens_overrides():
+        hmd = hmd.replace(**args.scene.lens_overrides())
     try:
         from tqdm import tqdm
     except ImportError:
         raise UserError("riftd bench render needs the bench extra: pip install 'riftd[bench]'") from None
     ref_spp = min(args.ref_spp, 2) if args.quick else args.ref_spp
-    out = Path(args.out)
+    out = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -534,7 +594,7 @@ def run(args: Any) -> int:
     return 0
 
 
-def _json_default(o: Any) -> Any:
+def _json_default(o: object) -> object:
     if isinstance(o, np.generic):
         return o.item()
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")

@@ -9,21 +9,30 @@ and per sample (time in ``publish`` on the reader thread). ``--json`` prints one
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import os
 import platform
-import shutil
 import sys
-import tempfile
 import time
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
+from typing import TYPE_CHECKING, Any
 
+from riftd.cli.args import Subparsers
+from riftd.cli.bench.daemon import bench_daemon
 from riftd.cli.bench.hist import Histogram
+from riftd.core.contracts import PoseSnapshot
+from riftd.core.errors import UserError
+
+if TYPE_CHECKING:
+    from riftd.api.shm import PoseShmWriter
+    from riftd.daemon.pipeline import Pipeline
 
 
-def add_parser(bsub: Any) -> None:
+def add_parser(bsub: Subparsers) -> None:
     p = bsub.add_parser("shm", help="shared-memory pose channel: read time and torn reads under load")
     p.add_argument("--seconds", type=float, default=5.0, help="read duration (default 5)")
     p.add_argument("--readers", type=int, default=32, help="reader processes (default 32)")
@@ -32,7 +41,33 @@ def add_parser(bsub: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _reader(path: str, seconds: float, ready: Any, start: Any, q: Any) -> None:
+@dataclass(frozen=True)
+class ShmArgs:
+    seconds: float
+    readers: int
+    render: bool
+    json: bool
+
+    @classmethod
+    def read(cls, ns: argparse.Namespace) -> ShmArgs:
+        args = cls(ns.seconds, ns.readers, not ns.no_render, ns.json)
+        if args.readers < 1 or args.seconds <= 0:
+            raise UserError("need --readers >= 1 and --seconds > 0")
+        return args
+
+
+@dataclass(frozen=True)
+class ReaderResult:
+    """One reader process's count, sent back through its queue."""
+
+    bins: list[int]
+    reads: int
+    torn: int
+    retries: int
+    failures: int
+
+
+def _reader(path: str, seconds: float, ready: Queue[int], start: Event, q: Queue[ReaderResult]) -> None:
     from riftd.api.pose_reader import PoseChannelError, PoseReader
 
     hist = Histogram()
@@ -55,19 +90,19 @@ def _reader(path: str, seconds: float, ready: Any, start: Any, q: Any) -> None:
             if p is None:
                 empty += 1
             reads += 1
-        q.put({"bins": hist.bins, "reads": reads, "torn": r.torn, "retries": r.retries, "failures": failures})
+        q.put(ReaderResult(hist.bins, reads, r.torn, r.retries, failures))
 
 
 class _TimedWriter:
     """The pose writer, with the time of each publish recorded (the cost the reader thread pays)."""
 
-    def __init__(self, writer: Any):
+    def __init__(self, writer: PoseShmWriter):
         self.writer = writer
         self.hist = Histogram()
         self.total_s = 0.0
         self.poses = 0
 
-    def on_pose(self, pose: Any) -> None:
+    def on_pose(self, pose: PoseSnapshot) -> None:
         t0 = time.perf_counter()
         self.writer.on_pose(pose)
         dt = time.perf_counter() - t0
@@ -79,45 +114,31 @@ class _TimedWriter:
         self.writer.close()
 
 
-def run(args: Any) -> int:
-    from riftd.api import shm
-    from riftd.cli.service import renderer_factory
-    from riftd.core import paths
-    from riftd.core.errors import UserError
-    from riftd.daemon.config import Config
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.drivers.dk2.replay import ReplaySource
+@dataclass(frozen=True)
+class _Window:
+    """The read window: the readers' results and what the daemon did meanwhile."""
 
-    if args.readers < 1 or args.seconds <= 0:
-        raise UserError("need --readers >= 1 and --seconds > 0")
-    config = Config.load(paths.config_file("riftd.toml"))
-    render = not args.no_render
-    source = ReplaySource(paths.bundled_capture(), speed=1.0, loop=True)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
-    tmp = Path(tempfile.mkdtemp(prefix="riftd-bench-shm-"))
-    writer = shm.PoseShmWriter(shm.segment_path(tmp / "riftd.sock"))
-    timed = _TimedWriter(writer)
-    pipeline.add_observer(timed)
-    log = sys.stderr
-    print(
-        f"bench shm: {args.readers} readers for {args.seconds:g} s, replaying in a loop, rendering "
-        f"{'on' if render else 'off'}",
-        file=log,
-    )
+    results: list[ReaderResult]
+    wall_s: float
+    load: float
+    poses: int
+    publish_s: float
+    samples: int
+    frames: int
+    lost: int
+
+
+def _read_window(args: ShmArgs, pipeline: Pipeline, timed: _TimedWriter, path: str) -> _Window:
+    """Start the readers, let them all map the segment, then read for ``seconds`` together."""
     ctx = mp.get_context("spawn")
-    q: Any = ctx.Queue()
+    q: Queue[ReaderResult] = ctx.Queue()
     start = ctx.Event()
-    ready: Any = ctx.Queue()
+    ready: Queue[int] = ctx.Queue()
     procs = [
-        ctx.Process(target=_reader, args=(str(writer.path), args.seconds, ready, start, q), daemon=True)
+        ctx.Process(target=_reader, args=(path, args.seconds, ready, start, q), daemon=True)
         for _ in range(args.readers)
     ]
-    results: list[dict[str, Any]] = []
-    pipeline.start()
     try:
-        t_warm = time.monotonic()
-        while render and pipeline.frames < 1 and time.monotonic() - t_warm < 120:
-            time.sleep(0.05)
         for p in procs:
             p.start()
         for _ in procs:  # every reader has mapped the segment
@@ -127,53 +148,77 @@ def run(args: Any) -> int:
         samples0, frames0 = pipeline.status()["samples"], pipeline.frames
         t0 = time.monotonic()
         start.set()
-        for _ in procs:
-            results.append(q.get(timeout=args.seconds + 120))
+        results = [q.get(timeout=args.seconds + 120) for _ in procs]
         wall = time.monotonic() - t0
-        poses, pub_s = timed.poses - poses0, timed.total_s - t_pub0
-        samples = pipeline.status()["samples"] - samples0
-        frames = pipeline.frames - frames0
-        cont = pipeline.continuity()
+        return _Window(
+            results=results,
+            wall_s=wall,
+            load=load,
+            poses=timed.poses - poses0,
+            publish_s=timed.total_s - t_pub0,
+            samples=pipeline.status()["samples"] - samples0,
+            frames=pipeline.frames - frames0,
+            lost=pipeline.continuity()["lost_in_pipeline"],
+        )
     finally:
         for p in procs:
             p.join(10)
-        pipeline.stop()
-        pipeline.join(30)
-        shutil.rmtree(tmp, ignore_errors=True)
-    hist = Histogram()
-    for r in results:
-        hist.merge(r["bins"])
-    reads = sum(r["reads"] for r in results)
-    report = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
-        "load_average_1m": load,
-        "rendering": render,
-        "readers": args.readers,
-        "seconds": wall,
-        "reads": reads,
-        "reads_per_s": reads / wall if wall else 0.0,
-        "read_us": {"p50": hist.percentile(50) * 1e6, "p99": hist.percentile(99) * 1e6},
-        "torn_reads": sum(r["torn"] for r in results),
-        "retries": sum(r["retries"] for r in results),
-        "failed_reads": sum(r["failures"] for r in results),
-        "poses_published": poses,
-        "writer_us_per_pose": pub_s / poses * 1e6 if poses else None,
-        "writer_us_per_sample": pub_s / samples * 1e6 if samples else None,
-        "writer_publish_us": {"p50": timed.hist.percentile(50) * 1e6, "p99": timed.hist.percentile(99) * 1e6},
-        "samples": samples,
-        "lost_samples": cont["lost_in_pipeline"],
-        "frames": frames,
-        "fps": frames / wall if wall else 0.0,
-    }
-    report["targets"] = {
-        "read_p99_us<=20": report["read_us"]["p99"] <= 20.0,
-        "torn_reads==0": report["torn_reads"] == 0,
-    }
+
+
+def run(ns: argparse.Namespace) -> int:
+    from riftd.api import shm
+
+    args = ShmArgs.read(ns)
+    print(
+        f"bench shm: {args.readers} readers for {args.seconds:g} s, replaying in a loop, rendering "
+        f"{'on' if args.render else 'off'}",
+        file=sys.stderr,
+    )
+    # The writer's segment sits in a folder of its own, removed with the daemon's.
+    with bench_daemon(render=args.render, serve=False, warm_frames=1, prefix="riftd-bench-shm-") as d:
+        timed = _TimedWriter(shm.PoseShmWriter(shm.segment_path(d.socket)))
+        d.pipeline.add_observer(timed)
+        window = _read_window(args, d.pipeline, timed, str(timed.writer.path))
+    report = _report(args, window, timed)
     if args.json:
         print(json.dumps(report))
     else:
         _print(report)
     return 0 if report["torn_reads"] == 0 else 1
+
+
+def _report(args: ShmArgs, w: _Window, timed: _TimedWriter) -> dict[str, Any]:
+    hist = Histogram()
+    for r in w.results:
+        hist.merge(r.bins)
+    reads = sum(r.reads for r in w.results)
+    wall, poses, samples = w.wall_s, w.poses, w.samples
+    report: dict[str, Any] = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "load_average_1m": w.load,
+        "rendering": args.render,
+        "readers": args.readers,
+        "seconds": wall,
+        "reads": reads,
+        "reads_per_s": reads / wall if wall else 0.0,
+        "read_us": {"p50": hist.percentile(50) * 1e6, "p99": hist.percentile(99) * 1e6},
+        "torn_reads": sum(r.torn for r in w.results),
+        "retries": sum(r.retries for r in w.results),
+        "failed_reads": sum(r.failures for r in w.results),
+        "poses_published": poses,
+        "writer_us_per_pose": w.publish_s / poses * 1e6 if poses else None,
+        "writer_us_per_sample": w.publish_s / samples * 1e6 if samples else None,
+        "writer_publish_us": {"p50": timed.hist.percentile(50) * 1e6, "p99": timed.hist.percentile(99) * 1e6},
+        "samples": samples,
+        "lost_samples": w.lost,
+        "frames": w.frames,
+        "fps": w.frames / wall if wall else 0.0,
+    }
+    report["targets"] = {
+        "read_p99_us<=20": report["read_us"]["p99"] <= 20.0,
+        "torn_reads==0": report["torn_reads"] == 0,
+    }
+    return report
 
 
 def _print(r: dict[str, Any]) -> None:
