@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from riftd.cli.bench import fusion as bench
+from riftd.cli.bench import fusion_accuracy, fusion_prediction, fusion_replay
 from riftd.sim import motion as sy
 from riftd.tracking import Tracker
 from riftd.tracking import evaluation as ev
@@ -53,7 +53,7 @@ def test_broad_metric_on_known_errors():
 
 def test_prediction_error_harness_exact_for_constant_rate():
     w = np.tile([0.0, 3.0, 0.0], (400, 1))
-    res = bench.prediction_errors(w, 1000.0, np.ones(400, bool), [0, 10, 50])
+    res = fusion_prediction.prediction_errors(w, 1000.0, np.ones(400, bool), [0, 10, 50])
     assert res["horizon_ms"] == [0.0, 10.0, 50.0]
     assert max(res["constant_velocity"]) < 1e-9 and max(res["constant_acceleration"]) < 1e-9
     assert math.isclose(res["none"][2], math.degrees(3.0 * 0.05), rel_tol=1e-9)
@@ -62,11 +62,11 @@ def test_prediction_error_harness_exact_for_constant_rate():
 def test_extreme_case_metrics_flag_failures():
     stream = sy.extreme_case("nan_gyro")
     n = len(stream.samples)
-    good = bench._case_metrics(stream.q_true[stream.samples["sample_count"]], stream)
+    good = fusion_accuracy.case_metrics(stream.q_true[stream.samples["sample_count"]], stream)
     assert good["survived"] and good["recovery_s"] == 0.0
     bad_q = stream.q_true.copy()
     bad_q[n // 2 :] = np.nan
-    bad = bench._case_metrics(bad_q, stream)
+    bad = fusion_accuracy.case_metrics(bad_q, stream)
     assert not bad["survived"] and bad["recovery_s"] is None
 
 
@@ -83,7 +83,7 @@ def test_broad_motion_through_dk2_capture_and_replay(broad_dir, tmp_path):
         tr.name, tr.rate_hz, tr.gyr[:stop], tr.acc[:stop], tr.mag[:stop], tr.q_ref[:stop], tr.movement[:stop]
     )
     cap = tmp_path / "broad07.pcapng"
-    truth = bench.broad_to_capture(tr, cap)
+    truth = fusion_replay.broad_to_capture(tr, cap)
     src = ReplaySource(cap, speed=0)
     src.open()
     trk = Tracker("6d", device=src.device)

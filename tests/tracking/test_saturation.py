@@ -103,18 +103,18 @@ def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_
     with the range known stays within 0.1 deg of its unclipped inclination; withholding the clipped
     samples' accelerometer (the naive guard) is several times worse."""
     pytest.importorskip("h5py")
-    from riftd.cli.bench import fusion as bf
+    from riftd.cli.bench import fusion_estimators as bf
     from riftd.core import quat
     from riftd.tracking import evaluation as ev
 
     trial = ev.load_broad(broad_dir / "30_disturbed_stationary_magnet_C.hdf5")
-    gyr, acc, mag, t = bf._broad_inputs(trial, None)
+    gyr, acc, mag, t = bf.broad_inputs(trial, None)
     lim = 2 * G
     clipped = np.clip(acc, -lim, lim)
     assert np.count_nonzero(saturation.clipped_axes(clipped, lim).any(axis=1)) > 1000
 
     def incl(est, a):
-        q, _ = bf._timed(est, gyr.copy(), a.copy(), mag.copy(), t.copy(), trial.rate_hz)
+        q, _ = bf.timed(est, gyr.copy(), a.copy(), mag.copy(), t.copy(), trial.rate_hz)
         err = ev.broad_errors(quat.mul(q, ev.Q_HEAD_FROM_SENSOR), trial.q_ref, trial.movement, True)
         return err["inclination"]
 
