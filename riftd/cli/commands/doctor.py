@@ -14,12 +14,14 @@ import glob
 import json
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from riftd.cli.args import Subparsers
 from riftd.core.contracts import JsonObject
-from riftd.drivers.discovery import UsbDevice
-from riftd.drivers.dk2.discovery import HidCandidate
+
+if TYPE_CHECKING:
+    from riftd.drivers.discovery import UsbDevice
+    from riftd.drivers.dk2.discovery import HidCandidate
 
 READY, FIX, NO_HEADSET = 0, 1, 3
 RULE_DIRS = ("/etc/udev/rules.d", "/run/udev/rules.d", "/usr/lib/udev/rules.d", "/lib/udev/rules.d")

@@ -275,7 +275,9 @@ def run(ns: argparse.Namespace) -> int:
             if suffix == ".npy":
                 np.save(encoded, arrays[names[0]])
             else:
-                np.savez(encoded, allow_pickle=True, **arrays)  # numpy's default, named for the type checker
+                np.savez(
+                    encoded, allow_pickle=True, **arrays
+                )  # the default, named: else numpy's stubs match it to **arrays
         else:
             from PIL import Image
 
