@@ -12,19 +12,20 @@ A spec names a sensor source the way a URL names a resource (in the spirit of py
 Each scheme is a factory ``factory(spec, **opts) -> SensorSource``; ``opts`` are keyword options from
 code (e.g. a fake hidapi module in tests) and take precedence over the spec's parameters. A factory
 builds the source without opening it: ``open()`` connects (the pipeline calls it; so does ``with``).
-Factories of the built-in schemes are imported on first use, so importing the registry stays cheap.
+The schemes are a :class:`riftd.core.registry.Registry` (``SCHEMES``): the built-in factories are
+``"module:attr"`` references imported on first use, so importing the registry stays cheap.
 """
 
 from __future__ import annotations
 
-import importlib
 import re
 import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol, TypeGuard
 
+from riftd.core.registry import Registry, is_callable
 from riftd.core.sensor import SensorError, SensorSource
 
 
@@ -75,40 +76,47 @@ class SourceSpec:
 
 
 class SourceFactory(Protocol):
-    """Builds an unopened source from a spec; ``opts`` override the spec's parameters."""
+    """Builds an unopened source from a spec; ``opts`` (keyword options from code, such as a fake hidapi
+    module) override the spec's parameters."""
 
-    def __call__(self, spec: SourceSpec, /, **opts: Any) -> SensorSource: ...
+    def __call__(self, spec: SourceSpec, /, **opts: object) -> SensorSource: ...
 
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):(.*)$", re.DOTALL)
 _PAIRS = re.compile(r"^[A-Za-z_]\w*=")  # a target that starts "key=" holds parameters, not a path
-_factories: dict[str, SourceFactory] = {}
 
 
-def register_scheme(name: str, factory: SourceFactory) -> None:
-    """Make ``NAME:...`` specs build sources with ``factory`` (a later registration replaces an earlier)."""
+def _is_factory(obj: object) -> TypeGuard[SourceFactory]:
+    return is_callable(obj)
+
+
+#: scheme -> factory. One line per built-in scheme; more with :func:`register_scheme`.
+SCHEMES: Registry[SourceFactory] = Registry(
+    "source scheme",
+    _is_factory,
+    "a source factory: factory(spec, **opts) -> SensorSource",
+    [
+        ("dk2", "riftd.drivers.dk2.link:from_spec"),  # the live DK2 over hidapi
+        ("replay", "riftd.drivers.dk2.replay:from_spec"),  # a usbmon capture on its own clock
+    ],
+)
+
+
+def register_scheme(name: str, factory: SourceFactory | str) -> None:
+    """Make ``NAME:...`` specs build sources with ``factory`` (a later registration replaces an earlier);
+    ``factory`` may be a ``"module:attr"`` reference, imported when a spec of the scheme is opened."""
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9+.-]*", name):
         raise ValueError(f"a scheme is a letter then letters, digits, '+', '.' or '-'; got {name!r}")
-    _factories[name.lower()] = factory
+    SCHEMES.register(name.lower(), factory)
 
 
 def unregister_scheme(name: str) -> None:
     """Forget a scheme (tests register toy schemes and remove them again)."""
-    _factories.pop(name.lower(), None)
+    SCHEMES.unregister(name.lower())
 
 
 def known_schemes() -> list[str]:
-    return sorted(_factories)
-
-
-def _lazy(module: str, function: str) -> SourceFactory:
-    """A factory that imports ``module`` only when a spec of its scheme is opened."""
-
-    def factory(spec: SourceSpec, /, **opts: Any) -> SensorSource:
-        made: SensorSource = getattr(importlib.import_module(module), function)(spec, **opts)
-        return made
-
-    return factory
+    return sorted(SCHEMES)
 
 
 def _unknown(text: str, scheme: str | None) -> SourceSpecError:
@@ -122,10 +130,10 @@ def parse_spec(text: str) -> SourceSpec:
     if not isinstance(text, str) or not text.strip():
         raise _unknown(str(text), None)
     m = _SCHEME.match(text)
-    if m is None or (m.group(1).lower() not in _factories and Path(text).exists()):
+    if m is None or (m.group(1).lower() not in SCHEMES and Path(text).exists()):
         return SourceSpec("replay", text, {}, text)  # a bare path, taken literally
     scheme, rest = m.group(1).lower(), m.group(2)
-    if scheme not in _factories:
+    if scheme not in SCHEMES:
         raise _unknown(text, m.group(1))
     target, _, query = rest.partition("?")
     params: dict[str, str] = {}
@@ -140,11 +148,7 @@ def parse_spec(text: str) -> SourceSpec:
     return SourceSpec(scheme, urllib.parse.unquote(target), params, text)
 
 
-def open_source(spec: str, **opts: Any) -> SensorSource:
+def open_source(spec: str, **opts: object) -> SensorSource:
     """The source a spec names, built but not opened (``open()`` connects; the pipeline calls it)."""
     parsed = parse_spec(spec)
-    return _factories[parsed.scheme](parsed, **opts)
-
-
-register_scheme("dk2", _lazy("riftd.drivers.dk2.link", "from_spec"))
-register_scheme("replay", _lazy("riftd.drivers.dk2.replay", "from_spec"))
+    return SCHEMES.get(parsed.scheme)(parsed, **opts)

@@ -1,9 +1,9 @@
 """Motion rigs: boards that turn the headset through commanded (yaw, pitch, roll) angles.
 
 A rig is ground truth for tracking: riftd commands moves and records the positions the rig reports back.
-Every dialect (the firmware's wire protocol) is one small class in its own module of this package that
-sets a module attribute ``DIALECT``; ``open_rig("grbl:/dev/ttyUSB0")`` imports ``riftd.drivers.rig.grbl``
-and builds its ``DIALECT``. Adding a dialect is adding one module: nothing else names them.
+Every dialect (the firmware's wire protocol) is one small class in its own module of this package, named
+in ``DIALECTS`` (a :class:`riftd.core.registry.Registry`); ``open_rig("grbl:/dev/ttyUSB0")`` imports
+``riftd.drivers.rig.grbl`` and builds its ``GrblRig``. Adding a dialect is one module and one line there.
 
 Angles are degrees, rates deg/s, accelerations deg/s^2, always in rig terms (yaw, pitch, roll); a dialect
 maps them to its axes with ``AxisMap``. Times are host ``time.monotonic()`` seconds.
@@ -11,12 +11,12 @@ maps them to its axes with ``AxisMap``. Times are host ``time.monotonic()`` seco
 
 from __future__ import annotations
 
-import importlib
 import math
-import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, TypeGuard
+
+from riftd.core.registry import Registry, is_callable
 
 AXES = ("yaw", "pitch", "roll")
 RANGE_TOL_DEG = (
@@ -130,14 +130,31 @@ class Rig(Protocol):
     def close(self) -> None: ...
 
 
+class RigFactory(Protocol):
+    """A dialect: builds (does not connect) a rig on a pyserial URL; ``opts`` are the dialect's keyword
+    options (poll rate, timeouts, limits from the rig config)."""
+
+    def __call__(self, url: str, /, *, axis_map: AxisMap, **opts: object) -> Rig: ...
+
+
+def _is_dialect(obj: object) -> TypeGuard[RigFactory]:
+    return is_callable(obj)
+
+
+DIALECTS: Registry[RigFactory] = Registry(
+    "rig dialect",
+    _is_dialect,
+    "a rig class: Dialect(url, axis_map=..., **opts) -> Rig",
+    [
+        ("grbl", "riftd.drivers.rig.grbl:GrblRig"),  # Grbl 1.1 controllers (jogs, character counting)
+        ("servo", "riftd.drivers.rig.servo:ServoRig"),  # the plain servo line protocol
+    ],
+)
+
+
 def dialects() -> list[str]:
-    """The dialect modules in this package (every module with a ``DIALECT``)."""
-    names = []
-    for info in pkgutil.iter_modules(__path__):
-        if info.name.startswith("_") or info.name in ("link",):
-            continue
-        names.append(info.name)
-    return sorted(names)
+    """The dialects' names, sorted."""
+    return sorted(DIALECTS)
 
 
 def check_move(
@@ -170,7 +187,4 @@ def open_rig(spec: str, axis_map: AxisMap | None = None, **opts: object) -> Rig:
     dialect, url = parse_rig_spec(spec)
     if dialect not in dialects():
         raise ValueError(f"unknown rig dialect {dialect!r} in {spec!r}; known: {', '.join(dialects())}")
-    module = importlib.import_module(f"{__name__}.{dialect}")
-    cls = module.DIALECT
-    rig: Rig = cls(url, axis_map=axis_map or AxisMap(), **opts)
-    return rig
+    return DIALECTS.get(dialect)(url, axis_map=axis_map or AxisMap(), **opts)

@@ -468,6 +468,3 @@ class GrblRig(LinkedRig):
             )
         except RigLinkError as exc:
             return f"could not send feed hold/reset: {exc}"
-
-
-DIALECT = GrblRig

@@ -180,6 +180,3 @@ class ServoRig(LinkedRig):
             return "STOP sent"
         except RigLinkError as exc:
             return f"could not send STOP: {exc}"
-
-
-DIALECT = ServoRig

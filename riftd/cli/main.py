@@ -1,33 +1,58 @@
 """The ``riftd`` command line: one subcommand per module in ``riftd.cli.commands``.
 
 Each command module exposes ``add_parser(subparsers)``, which registers its parser and sets
-``func`` to a callable taking the parsed arguments and returning an exit code.
+``func`` to a callable taking the parsed arguments and returning an exit code. ``COMMANDS`` names
+them (a :class:`riftd.core.registry.Registry`): adding a command is one module and one line there.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
+from typing import Protocol, TypeAlias, TypeGuard
 
 from riftd import __version__
 from riftd.core.errors import UserError
+from riftd.core.registry import Registry, is_callable
 
-# Order is the order shown in --help.
-COMMANDS = (
-    "run",
-    "replay",
-    "record",
-    "dump",
-    "render",
-    "scene",
-    "bench",
-    "ctl",
-    "watch",
-    "doctor",
-    "hil",
-    "sim",
+#: What ``add_parser`` is given: the subcommands of a parser (``riftd``'s own, or ``riftd bench``'s).
+Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+
+
+class AddParser(Protocol):
+    """A command module's ``add_parser``: adds the command's parser (with ``func`` set) to ``sub``."""
+
+    def __call__(self, sub: Subparsers, /) -> object: ...
+
+
+def is_add_parser(obj: object) -> TypeGuard[AddParser]:
+    return is_callable(obj)
+
+
+def _command(name: str) -> tuple[str, str]:
+    return name, f"riftd.cli.commands.{name}:add_parser"
+
+
+#: The subcommands, in the order shown in --help.
+COMMANDS: Registry[AddParser] = Registry(
+    "command",
+    is_add_parser,
+    "an add_parser(subparsers) function",
+    [
+        _command("run"),
+        _command("replay"),
+        _command("record"),
+        _command("dump"),
+        _command("render"),
+        _command("scene"),
+        _command("bench"),
+        _command("ctl"),
+        _command("watch"),
+        _command("doctor"),
+        _command("hil"),
+        _command("sim"),
+    ],
 )
 
 
@@ -41,22 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-json", action="store_true", help="log one JSON object per line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        module = importlib.import_module(f"riftd.cli.commands.{name}")
-        module.add_parser(sub)
+        COMMANDS.get(name)(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
+    func = getattr(args, "func", None)
+    if not callable(func):
         parser.print_help()
         return 2
     from riftd.core.logs import setup_logging
 
-    setup_logging(verbosity=args.verbose, json_lines=args.log_json)
+    setup_logging(verbosity=int(args.verbose), json_lines=bool(args.log_json))
     try:
-        return int(args.func(args) or 0)
+        return int(func(args) or 0)
     except UserError as exc:
         print(f"riftd {args.command}: error: {exc}", file=sys.stderr)
         return 2

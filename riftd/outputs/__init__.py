@@ -3,26 +3,37 @@
 ``--output SCHEME:HOST:PORT[?rate=HZ]`` (repeatable) on `riftd run` and `riftd replay`. Each output
 sends from a thread of its own, at most ``rate`` times a second (default 60), the newest pose only;
 the pipeline never waits for it. HOST defaults to 127.0.0.1: riftd sends to loopback unless the user
-names another address. Adding an output is one module with ``DEFAULT_PORT`` and ``encode(pose) ->
-bytes`` plus one line in ``OUTPUTS``. See docs/outputs.md.
+names another address. Adding an output is one module with ``DEFAULT_PORT``, ``encode(pose) -> bytes``
+and ``OUTPUT = PoseOutput(DEFAULT_PORT, encode)``, plus one line in ``OUTPUTS``. See docs/outputs.md.
 """
 
 from __future__ import annotations
 
-import importlib
+import argparse
 import re
 import sys
 import urllib.parse
-from typing import Any
+from typing import TypeGuard
 
 from riftd.core.errors import UserError
-from riftd.outputs.base import MAX_RATE_HZ, OutputTarget, PoseSender
+from riftd.core.registry import Registry
+from riftd.outputs.base import MAX_RATE_HZ, OutputTarget, PoseOutput, PoseSender
 
-#: scheme -> module (with DEFAULT_PORT and encode).
-OUTPUTS: dict[str, str] = {
-    "opentrack": "riftd.outputs.opentrack",  # OpenTrack "UDP over network" input, yaw/pitch/roll
-    "osc": "riftd.outputs.osc",  # Open Sound Control /riftd/pose t qw qx qy qz
-}
+
+def _is_output(obj: object) -> TypeGuard[PoseOutput]:
+    return isinstance(obj, PoseOutput)
+
+
+#: scheme -> the output module's ``OUTPUT``.
+OUTPUTS: Registry[PoseOutput] = Registry(
+    "output",
+    _is_output,
+    "a riftd.outputs.base.PoseOutput",
+    [
+        ("opentrack", "riftd.outputs.opentrack:OUTPUT"),  # OpenTrack "UDP over network" input, yaw/pitch/roll
+        ("osc", "riftd.outputs.osc:OUTPUT"),  # Open Sound Control /riftd/pose t qw qx qy qz
+    ],
+)
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_RATE_HZ = 60.0
@@ -30,6 +41,7 @@ DEFAULT_RATE_HZ = 60.0
 __all__ = [
     "OUTPUTS",
     "OutputTarget",
+    "PoseOutput",
     "PoseSender",
     "add_output_flag",
     "open_output",
@@ -53,10 +65,9 @@ def parse_output(spec: str) -> OutputTarget:
     if m is None:
         raise UserError(f"--output {spec!r}: expected {scheme}:HOST:PORT (IPv6 as [ADDR]:PORT)")
     host = m.group("v6") or m.group("host") or DEFAULT_HOST
-    module = importlib.import_module(OUTPUTS[scheme])
     port_text = m.group("port")
     try:
-        port = int(port_text) if port_text else int(module.DEFAULT_PORT)
+        port = int(port_text) if port_text else OUTPUTS.get(scheme).default_port
     except ValueError:
         raise UserError(f"--output {spec!r}: port must be a number, got {port_text!r}") from None
     if not 0 < port < 65536:
@@ -76,9 +87,8 @@ def parse_output(spec: str) -> OutputTarget:
 
 def open_output(spec: str) -> PoseSender:
     target = parse_output(spec)
-    module = importlib.import_module(OUTPUTS[target.scheme])
     try:
-        return PoseSender(target, module.encode)
+        return PoseSender(target, OUTPUTS.get(target.scheme).encode)
     except OSError as exc:  # an unresolvable host name
         raise UserError(f"--output {spec!r}: cannot send to {target.host}:{target.port}: {exc}") from None
 
@@ -107,7 +117,7 @@ def report_outputs(outputs: list[PoseSender], prefix: str) -> None:
         )
 
 
-def add_output_flag(p: Any) -> None:
+def add_output_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--output",
         action="append",

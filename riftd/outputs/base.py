@@ -1,8 +1,9 @@
 """What every pose output shares: a pipeline observer that keeps only the newest pose and a thread of
 its own that sends it at a fixed rate, so a slow or absent receiver never holds up the pipeline.
 
-An output module (``riftd/outputs/<name>.py``) defines ``DEFAULT_PORT`` and ``encode(pose) -> bytes``
-(one UDP datagram); :func:`riftd.outputs.open_output` builds a :class:`PoseSender` from them.
+An output module (``riftd/outputs/<name>.py``) defines ``DEFAULT_PORT``, ``encode(pose) -> bytes`` (one
+UDP datagram) and ``OUTPUT = PoseOutput(DEFAULT_PORT, encode)``, the entry ``riftd.outputs.OUTPUTS``
+names; :func:`riftd.outputs.open_output` builds a :class:`PoseSender` from it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 from riftd.core.contracts import PoseSnapshot
 from riftd.core.logs import RateLimitedLog
@@ -21,6 +21,14 @@ from riftd.core.logs import RateLimitedLog
 log = logging.getLogger("riftd.outputs")
 
 MAX_RATE_HZ = 1000.0
+
+
+@dataclass(frozen=True)
+class PoseOutput:
+    """One kind of output: the port it sends to by default and how it encodes a pose as one datagram."""
+
+    default_port: int
+    encode: Callable[[PoseSnapshot], bytes]
 
 
 @dataclass(frozen=True)
@@ -54,7 +62,7 @@ class PoseSender:
         self._clock = clock
         infos = socket.getaddrinfo(target.host, target.port, type=socket.SOCK_DGRAM)
         family, _, _, _, addr = infos[0]
-        self._addr: tuple[Any, ...] = tuple(addr)
+        self._addr = addr
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         self._sock.settimeout(0.5)  # a send never hangs the sender thread for long
         self._latest: PoseSnapshot | None = None
@@ -110,7 +118,7 @@ class PoseSender:
                 self.errors += 1
                 self._faults("send", f"output {self.name}: send failed: {exc}")
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> dict[str, int]:
         return {
             "received": self.received,
             "sent": self.sent,

@@ -21,6 +21,7 @@ import math
 import struct
 
 from riftd.core.contracts import PoseSnapshot
+from riftd.outputs.base import PoseOutput
 
 DEFAULT_PORT = 4242
 _DATAGRAM = struct.Struct("<6d")
@@ -54,3 +55,6 @@ def opentrack_angles_deg(q: tuple[float, float, float, float]) -> tuple[float, f
 def encode(pose: PoseSnapshot) -> bytes:
     yaw, pitch, roll = opentrack_angles_deg(pose.q)
     return _DATAGRAM.pack(0.0, 0.0, 0.0, yaw, pitch, roll)
+
+
+OUTPUT = PoseOutput(DEFAULT_PORT, encode)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pythonosc.osc_message_builder import OscMessageBuilder
 
 from riftd.core.contracts import PoseSnapshot
+from riftd.outputs.base import PoseOutput
 
 DEFAULT_PORT = 9000  # a common OSC listening port; give the receiver's port explicitly
 ADDRESS = "/riftd/pose"
@@ -22,3 +23,6 @@ def encode(pose: PoseSnapshot) -> bytes:
     for v in pose.q:
         msg.add_arg(float(v), OscMessageBuilder.ARG_TYPE_FLOAT)
     return bytes(msg.build().dgram)
+
+
+OUTPUT = PoseOutput(DEFAULT_PORT, encode)
