@@ -1,5 +1,5 @@
 """Find USB/HID devices and what stands in the way of opening them: device-node permissions, the
-udev rule riftd ships, the hidapi backend. Device families pick their own devices on top of this
+udev rule riftd ships. Device families pick their own devices on top of this
 (the DK2: ``riftd.drivers.dk2.discovery``).
 """
 
@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import os
 import re
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any
+
+from riftd.drivers.pyusb import UsbBackend, find_devices
 
 UDEV_RULE_NAME = "70-riftd.rules"
 
@@ -62,24 +62,6 @@ def node_problem(node: str | None) -> str | None:
     return None
 
 
-def load_hid(hid_module: Any = None) -> Any:
-    """The hidapi module. On Linux the PyPI ``hidapi`` wheel has two: ``hidraw`` (kernel hidraw nodes:
-    the usbhid driver stays bound, permissions are on /dev/hidrawN) and ``hid`` (libusb: detaches the
-    kernel driver). riftd uses ``hidraw`` when present, as the udev rule and messages assume."""
-    if hid_module is not None:
-        return hid_module
-    if sys.platform.startswith("linux"):
-        try:
-            import hidraw
-
-            return hidraw
-        except ImportError:
-            pass
-    import hid  # the hidapi package; ships its own libhidapi
-
-    return hid
-
-
 @dataclass
 class UsbDevice:
     bus: int
@@ -91,39 +73,15 @@ class UsbDevice:
     problem: str | None  # permission problem on the /dev/bus/usb node, None if fine
 
 
-class UsbUnavailable(RuntimeError):
-    """pyusb has no libusb backend (the message says what to install)."""
-
-
-def list_usb_devices(vendor_id: int, names: Mapping[int, str], backend: Any = None) -> list[UsbDevice]:
+def list_usb_devices(
+    vendor_id: int, names: Mapping[int, str], backend: UsbBackend | None = None
+) -> list[UsbDevice]:
     """All USB devices with ``vendor_id`` (pyusb through libusb_package's bundled libusb), named from
-    ``names`` (product id -> what it is)."""
-    try:
-        import usb.core
-    except ImportError as exc:  # pragma: no cover - pyusb is a runtime dependency
-        raise UsbUnavailable(f"pyusb is not installed ({exc}); pip install pyusb libusb-package") from exc
-    if backend is None:
-        try:
-            import libusb_package
-
-            backend = libusb_package.get_libusb1_backend()
-        except ImportError:
-            backend = None
-        if backend is None:
-            raise UsbUnavailable(
-                "no libusb backend for pyusb: pip install libusb-package (or install libusb-1.0)"
-            )
-    try:
-        devs = list(usb.core.find(find_all=True, idVendor=vendor_id, backend=backend))
-    except usb.core.NoBackendError as exc:
-        raise UsbUnavailable(f"pyusb found no libusb backend: {exc}") from exc
+    ``names`` (product id -> what it is). Raises ``riftd.drivers.pyusb.UsbUnavailable`` without a
+    libusb backend."""
     out = []
-    for d in devs:
-        node = f"/dev/bus/usb/{int(d.bus):03d}/{int(d.address):03d}"
-        name = names.get(int(d.idProduct), f"unknown device {vendor_id:04x}:{int(d.idProduct):04x}")
-        out.append(
-            UsbDevice(
-                int(d.bus), int(d.address), int(d.idVendor), int(d.idProduct), name, node, node_problem(node)
-            )
-        )
+    for d in find_devices(vendor_id, backend):
+        node = f"/dev/bus/usb/{d.bus:03d}/{d.address:03d}"
+        name = names.get(d.product_id, f"unknown device {vendor_id:04x}:{d.product_id:04x}")
+        out.append(UsbDevice(d.bus, d.address, d.vendor_id, d.product_id, name, node, node_problem(node)))
     return sorted(out, key=lambda u: (u.bus, u.address))

@@ -7,10 +7,12 @@ other vendors reuse Oculus IDs (docs/dk2-protocol.md 1.1; OpenHMD and Monado che
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
-from riftd.drivers.discovery import UsbDevice, hidraw_node, list_usb_devices, load_hid
+from riftd.drivers.discovery import UsbDevice, hidraw_node, list_usb_devices
+from riftd.drivers.hidapi import HidModule, load_hid
+from riftd.drivers.pyusb import UsbBackend
 
 OCULUS_VID = 0x2833
 DK2_PID = 0x0021
@@ -42,14 +44,24 @@ class HidCandidate:
     reason: str  # why accepted/rejected, in words
 
 
-def enumerate_hid(hid_module: Any = None) -> list[HidCandidate]:
+def _int(entry: Mapping[str, object], key: str, default: int) -> int:
+    v = entry.get(key, default)
+    return v if isinstance(v, int) else default
+
+
+def _text(entry: Mapping[str, object], key: str) -> str | None:
+    v = entry.get(key)
+    return v if isinstance(v, str) and v else None
+
+
+def enumerate_hid(hid_module: HidModule | None = None) -> list[HidCandidate]:
     """Every HID interface with the Oculus vendor id, each marked accepted or not (with the reason)."""
     hid = load_hid(hid_module)
     out = []
     for d in hid.enumerate(OCULUS_VID, 0):
-        pid = int(d.get("product_id", 0))
-        manu = d.get("manufacturer_string") or None
-        iface = int(d.get("interface_number", -1))
+        pid = _int(d, "product_id", 0)
+        manu = _text(d, "manufacturer_string")
+        iface = _int(d, "interface_number", -1)
         if pid != DK2_PID:
             ok, why = False, f"not a DK2 HMD ({KNOWN_PIDS.get(pid, 'unknown product')})"
         elif manu != DK2_MANUFACTURER:
@@ -61,16 +73,17 @@ def enumerate_hid(hid_module: Any = None) -> list[HidCandidate]:
             ok, why = False, f"interface {iface}, the DK2 sensor is interface 0"
         else:
             ok, why = True, "Rift DK2 sensor interface"
-        path = d.get("path") or b""
+        raw = d.get("path") or b""
+        path = raw if isinstance(raw, bytes) else str(raw).encode()
         out.append(
             HidCandidate(
-                path=path if isinstance(path, bytes) else str(path).encode(),
+                path=path,
                 node=hidraw_node(path),
-                vendor_id=int(d.get("vendor_id", OCULUS_VID)),
+                vendor_id=_int(d, "vendor_id", OCULUS_VID),
                 product_id=pid,
                 manufacturer=manu,
-                product=d.get("product_string") or None,
-                serial=d.get("serial_number") or None,
+                product=_text(d, "product_string"),
+                serial=_text(d, "serial_number"),
                 interface=iface,
                 accepted=ok,
                 reason=why,
@@ -79,11 +92,11 @@ def enumerate_hid(hid_module: Any = None) -> list[HidCandidate]:
     return out
 
 
-def find_headsets(hid_module: Any = None) -> list[HidCandidate]:
+def find_headsets(hid_module: HidModule | None = None) -> list[HidCandidate]:
     """The DK2 sensor interfaces present (usually zero or one), sorted by path for a stable choice."""
     return sorted((c for c in enumerate_hid(hid_module) if c.accepted), key=lambda c: c.path)
 
 
-def list_oculus_usb_devices(backend: Any = None) -> list[UsbDevice]:
+def list_oculus_usb_devices(backend: UsbBackend | None = None) -> list[UsbDevice]:
     """All USB devices with the Oculus vendor id, named (HMD, hub, camera, ...)."""
     return list_usb_devices(OCULUS_VID, KNOWN_PIDS, backend)

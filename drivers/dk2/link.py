@@ -24,18 +24,20 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from riftd.drivers import discovery
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2 import discovery as dk2_discovery
-from riftd.drivers.dk2.features import device_info_from_features
+from riftd.drivers.dk2.features import Dk2Reports, parse_features
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
+from riftd.drivers.hidapi import HidDevice, HidModule, load_hid
 from riftd.drivers.usbmon import CaptureWriteError
 
 from riftd.core.sensor import (
-    DeviceInfo,
+    CaptureSink,
+    ConnectHook,
     LatencyTester,
     LinkState,
     SampleBatch,
@@ -65,6 +67,13 @@ OPEN_FEATURES = (
 CONFIG_WANTED_FLAGS = 0x2C  # UseCalibration | AutoCalibration | CommandKeepAlive (FW power-on default)
 
 
+@runtime_checkable
+class _ReportsStatus(Protocol):
+    """A recorder that keeps a report of its own (``BackgroundCaptureWriter``)."""
+
+    def status(self) -> dict[str, object]: ...
+
+
 def _guard_set(data: bytes) -> None:
     """Every feature SET passes here. Report 8 switches a DK2 to DK1-format IN reports and 6 reboots
     it into the bootloader (docs/dk2-protocol.md 3.6, 3.8): never send them, whoever asks."""
@@ -78,10 +87,18 @@ def _guard_set(data: bytes) -> None:
         )
 
 
+def _write_transfer(writer: CaptureSink, t: float, kind: str, data: bytes) -> None:
+    if kind == "get":
+        writer.write_get(t, data[0], data)
+    else:
+        writer.write_set(t, data)
+
+
 class Dk2Link(StreamSourceState, SensorSource):
     """The DK2 over hidapi. ``path``: a hidapi path (e.g. b"/dev/hidraw3") instead of searching;
     ``serial``: the headset with this USB serial string (a DK2's UUID) when several are attached.
-    ``hid_module``: the ``hid`` module or a stand-in (``riftd.sim.dk2.FakeHidModule``).
+    ``hid_module``: the ``hid`` module or a stand-in (``riftd.sim.dk2.FakeHidModule``), see
+    :mod:`riftd.drivers.hidapi`.
     ``clock``: host time for samples and keep-alive (inject a fake one in tests), ``sleep`` likewise."""
 
     kind = "hid"
@@ -90,7 +107,7 @@ class Dk2Link(StreamSourceState, SensorSource):
     def __init__(
         self,
         path: bytes | str | None = None,
-        hid_module: Any = None,
+        hid_module: HidModule | None = None,
         clock: Callable[[], float] = time.monotonic,
         *,
         serial: str | None = None,
@@ -116,11 +133,11 @@ class Dk2Link(StreamSourceState, SensorSource):
         self._lock = threading.Lock()  # state, device info
         self._io = threading.RLock()  # the hidapi handle
         self._stream_lock = threading.Lock()  # the sample stream (stats readable while a read blocks)
-        self._dev: Any = None
-        self._hid: Any = None
+        self._dev: HidDevice | None = None
+        self._hid: HidModule | None = None
         self._state = LinkState.DISCONNECTED
-        self._device = DeviceInfo()
-        self._writer: Any = None
+        self._device = Dk2Reports().device_info()
+        self._writer: CaptureSink | None = None
         self._transfers: list[tuple[float, str, bytes]] = []  # open-time feature exchanges, for record_to
         self._last_keepalive: float | None = None
         self._next_attempt = 0.0
@@ -134,7 +151,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         #: Called with the link after every successful open and reconnect (features read, keep-alive
         #: sent), outside the I/O lock; e.g. to restore Display settings a power cycle reset.
         #: Exceptions are logged, not raised.
-        self.on_connect: list[Callable[[Dk2Link], None]] = []
+        self.on_connect: list[ConnectHook] = []
         #: Accelerometer full scale (g) to SET in the Range report at every open and reconnect (None: keep
         #: the headset's); the Range as first found is SET back at close.
         self.accel_range_g = accel_range_g
@@ -142,13 +159,17 @@ class Dk2Link(StreamSourceState, SensorSource):
 
     # -- opening ------------------------------------------------------------------------------------
     def open(self) -> None:
-        self._hid = discovery.load_hid(self._hid_module)
+        self._hid = load_hid(self._hid_module)
         self._connect()
 
-    def _find_path(self) -> bytes:
+    def add_connect_hook(self, hook: ConnectHook) -> bool:
+        self.on_connect.append(hook)
+        return True
+
+    def _find_path(self, hid: HidModule) -> bytes:
         if self._path is not None:
             return self._path
-        found = dk2_discovery.find_headsets(self._hid)
+        found = dk2_discovery.find_headsets(hid)
         if self._serial is not None:
             matching = [c for c in found if c.serial == self._serial]
             if matching:
@@ -159,7 +180,7 @@ class Dk2Link(StreamSourceState, SensorSource):
             )
         if found:
             return found[0].path
-        rejected = [c for c in dk2_discovery.enumerate_hid(self._hid) if not c.accepted]
+        rejected = [c for c in dk2_discovery.enumerate_hid(hid) if not c.accepted]
         extra = "; ".join(f"{c.node or c.path.decode(errors='replace')}: {c.reason}" for c in rejected)
         raise SensorError(
             "no Oculus Rift DK2 found (USB 2833:0021, manufacturer 'Oculus VR, Inc.'). Is it plugged in "
@@ -181,8 +202,11 @@ class Dk2Link(StreamSourceState, SensorSource):
         )
 
     def _connect(self) -> None:
-        path = self._find_path()
-        dev = self._hid.device()
+        hid = self._hid
+        if hid is None:
+            raise SensorError("Dk2Link used before open()")
+        path = self._find_path(hid)
+        dev = hid.device()
         try:
             dev.open_path(path)
         except OSError as exc:
@@ -195,19 +219,19 @@ class Dk2Link(StreamSourceState, SensorSource):
                     f"{path.decode(errors='replace')}: manufacturer {manufacturer!r} is not "
                     f"{dk2_discovery.DK2_MANUFACTURER!r}; not treating it as a DK2"
                 )
-            info = DeviceInfo(
+            with self._io:
+                self._dev = dev
+                answers = self._read_features()
+                reports = parse_features(answers)
+                self._ensure_config(reports)
+                self._ensure_range(reports, answers)
+                self._send_keepalive()
+            info = reports.device_info(
                 manufacturer=manufacturer,
                 product=dev.get_product_string(),
                 serial=dev.get_serial_number_string() or None,
                 path=discovery.hidraw_node(path) or path.decode(errors="replace"),
             )
-            with self._io:
-                self._dev = dev
-                answers = self._read_features()
-                info = device_info_from_features(answers, info)
-                self._ensure_config(info)
-                self._ensure_range(info, answers)
-                self._send_keepalive()
         except (OSError, SensorError) as exc:
             with self._io:
                 self._dev = None
@@ -239,7 +263,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         if first:
             answers.append(first)
             try:
-                t = codec.decode_report(first)
+                t = codec.decode_as(codec.Temperature, first)
                 more = t.num_bins * t.num_samples - 1 if t.version else 0
             except codec.MalformedReport:
                 more = 0
@@ -259,8 +283,8 @@ class Dk2Link(StreamSourceState, SensorSource):
             log.warning("feature report %d (%s) unavailable: %s", rid, codec.REPORT_NAMES.get(rid, "?"), exc)
             return None
 
-    def _ensure_config(self, info: DeviceInfo) -> None:
-        cfg = info.config
+    def _ensure_config(self, reports: Dk2Reports) -> None:
+        cfg = reports.config
         if cfg is None or (
             cfg.flags & CONFIG_WANTED_FLAGS == CONFIG_WANTED_FLAGS and cfg.packet_interval == 0
         ):
@@ -273,11 +297,11 @@ class Dk2Link(StreamSourceState, SensorSource):
             cfg.packet_interval,
         )
         self.set_feature(codec.encode_report(new))
-        info.config = new
+        reports.config = new
 
-    def _ensure_range(self, info: DeviceInfo, answers: list[bytes]) -> None:
+    def _ensure_range(self, reports: Dk2Reports, answers: list[bytes]) -> None:
         """SET the wanted accelerometer range and read it back; remember the Range as first found."""
-        want, rng = self.accel_range_g, info.range
+        want, rng = self.accel_range_g, reports.range
         if want is None or rng is None:
             return
         if self._range_found is None:
@@ -299,7 +323,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         else:
             log.info("DK2 accelerometer range +-%d g -> +-%d g", rng.accel_range_g, want)
         if got is not None:
-            info.range = got  # what the headset says it uses (the tracker's clip level comes from it)
+            reports.range = got  # what the headset says it uses (the tracker's clip level comes from it)
 
     def _restore_range(self) -> None:
         found, self._range_found = self._range_found, None
@@ -350,7 +374,7 @@ class Dk2Link(StreamSourceState, SensorSource):
     def _log_transfer(self, kind: str, data: bytes) -> None:
         t = self._clock()
         if self._writer is not None:
-            (self._writer.write_get(t, data[0], data) if kind == "get" else self._writer.write_set(t, data))
+            _write_transfer(self._writer, t, kind, data)
         elif len(self._transfers) < 256:
             self._transfers.append((t, kind, data))
 
@@ -359,26 +383,27 @@ class Dk2Link(StreamSourceState, SensorSource):
         self._last_keepalive = self._clock()
         self.keepalives_sent += 1
 
-    def recording_status(self) -> dict[str, Any] | None:
+    def recording_status(self) -> dict[str, object] | None:
         """The recorder's own report (``status.recording``: error, written, dropped), if it has one."""
-        status = getattr(self._writer, "status", None)
-        return status() if callable(status) else None
+        writer = self._writer
+        return writer.status() if isinstance(writer, _ReportsStatus) else None
 
-    def record_to(self, writer: Any) -> None:
+    def record_to(self, writer: CaptureSink | None) -> None:
         """Write everything from now on (and the open-time feature reads) to ``writer``
         (a ``riftd.drivers.usbmon.CaptureWriter``); ``None`` stops recording."""
         with self._io:
             self._writer = writer
             if writer is not None:
                 for t, kind, data in self._transfers:
-                    writer.write_get(t, data[0], data) if kind == "get" else writer.write_set(t, data)
+                    _write_transfer(writer, t, kind, data)
                 self._transfers = []
 
     # -- streaming ----------------------------------------------------------------------------------
     def read(self, timeout_s: float = 0.1) -> SampleBatch | None:
         if self._hid is None:
             raise SensorError("Dk2Link.read before open()")
-        if self._dev is None:
+        dev = self._dev
+        if dev is None:
             self._reconnect_step(timeout_s)
             return None
         datas: list[bytes] = []
@@ -387,14 +412,14 @@ class Dk2Link(StreamSourceState, SensorSource):
         with self._io:
             try:
                 self._keepalive_due()
-                first = self._dev.read(IN_REPORT_LEN, max(1, int(timeout_s * 1000)))
+                first = dev.read(IN_REPORT_LEN, max(1, int(timeout_s * 1000)))
                 while first:
                     datas.append(bytes(first))
                     times.append(self._clock())
                     if len(datas) >= self.max_batch:
                         break
                     self._keepalive_due()
-                    first = self._dev.read(IN_REPORT_LEN, 0)
+                    first = dev.read(IN_REPORT_LEN, 0)
             except CaptureWriteError:
                 raise  # the recording failed, not the headset
             except (OSError, SensorError) as exc:
@@ -421,7 +446,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         if self._last_keepalive is None or self._clock() - self._last_keepalive >= self.keepalive_every_s:
             self._send_keepalive()
 
-    def _close_handle(self, dev: Any) -> None:
+    def _close_handle(self, dev: HidDevice) -> None:
         try:
             dev.close()
         except Exception:  # a vanished device may fail to close; nothing to do about it
@@ -433,7 +458,7 @@ class Dk2Link(StreamSourceState, SensorSource):
                 self._close_handle(self._dev)
             self._dev = None
             if self._writer is not None:  # mark the break in the recording, as usbmon shows an unplug
-                self._writer.write_in_error(self._clock(), status=-19)
+                self._writer.write_in_error(self._clock(), -19)
         with self._lock:
             self._state = LinkState.DISCONNECTED
         self.disconnects += 1
@@ -486,6 +511,7 @@ def from_spec(spec: SourceSpec, /, **opts: Any) -> Dk2Link:
         from riftd.drivers.registry import SourceSpecError
 
         raise SourceSpecError(f"source {spec.text!r}: dk2: takes serial=... or path=..., not {spec.target!r}")
+    # opts pass through to Dk2Link's keyword arguments, which type them
     kwargs: dict[str, Any] = {k: v for k, v in spec.params.items() if v}
     kwargs.update(opts)
     return Dk2Link(**kwargs)

@@ -22,13 +22,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from riftd.drivers.dk2 import codec
-from riftd.drivers.dk2.features import device_info_from_features
+from riftd.drivers.dk2.features import Dk2Reports, device_info_from_features
 from riftd.drivers.dk2.stream import SCALAR_MAX, SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
 from riftd.drivers.usbmon import Capture, max_capture_bytes, read_capture
 
 from riftd.core.sensor import (
-    DeviceInfo,
     EndOfStream,
     LinkState,
     SampleBatch,
@@ -59,7 +58,7 @@ class ReplaySource(StreamSourceState, SensorSource):
 
     def __init__(
         self,
-        path: str | os.PathLike,
+        path: str | os.PathLike[str],
         speed: float = 1.0,
         loop: bool = False,
         start_s: float = 0.0,
@@ -89,7 +88,7 @@ class ReplaySource(StreamSourceState, SensorSource):
         self._lock = threading.Lock()
         self._stream_lock = self._lock  # the replay reads and decodes under one lock
         self._state = LinkState.DISCONNECTED
-        self._device = DeviceInfo(path=self.path)
+        self._device = Dk2Reports().device_info(path=self.path)
         self.capture: Capture | None = None
         self.sets: list[bytes] = []  # feature SETs received (ignored, like a headset that is not there)
         self.loops = 0
@@ -125,7 +124,7 @@ class ReplaySource(StreamSourceState, SensorSource):
         self._span_s = (int(t[hi - 1]) - int(t[lo])) * 1e-9 + 1e-3  # one loop's length on the virtual clock
         self._offset_s = 0.0
         self._answers = codec.default_feature_reports() | cap.feature_reports()
-        info = device_info_from_features(cap.feature_reports().values(), DeviceInfo(path=self.path))
+        info = device_info_from_features(cap.feature_reports().values(), path=self.path)
         with self._lock:
             self._device = info
             self._vclock = float(self._t_pace[lo])

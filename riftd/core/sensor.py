@@ -3,25 +3,37 @@
 Data flows one way: IN reports -> per-sample records (``SAMPLE_DTYPE``) plus per-report display and
 tracking fields (``REPORT_DTYPE``), delivered in ``SampleBatch`` objects by ``SensorSource.read``.
 All units are SI: m/s^2, rad/s, gauss, degC, seconds.
+
+Besides reading, a source may call hooks after each (re)connect (``add_connect_hook``) and record what
+it reads (``RecordableSource``: the live DK2 link records to a usbmon capture).
 """
 
 from __future__ import annotations
 
 import abc
 import enum
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
+from numpy.typing import NDArray
 
-from riftd.core.device_info import DeviceInfo  # re-exported: part of the SensorSource interface
+# re-exported: part of the SensorSource interface
+from riftd.core.device_info import DeviceInfo, HostCalibration, ImuInfo
 
 __all__ = [
     "REPORT_DTYPE",
     "SAMPLE_DTYPE",
+    "CaptureSink",
+    "ConnectHook",
     "DeviceInfo",
     "EndOfStream",
+    "HostCalibration",
+    "ImuInfo",
     "LinkState",
+    "RecordableSource",
+    "Records",
     "SampleBatch",
     "SensorError",
     "SensorSource",
@@ -61,6 +73,10 @@ REPORT_DTYPE = np.dtype(
 )
 
 
+#: A structured array of ``SAMPLE_DTYPE`` or ``REPORT_DTYPE`` records, shape (N,).
+Records: TypeAlias = NDArray[np.void]
+
+
 class LinkState(enum.StrEnum):
     CONNECTED = "connected"
     DISCONNECTED = "disconnected"
@@ -97,8 +113,11 @@ class SourceCapabilities:
 
 @dataclass
 class SampleBatch:
-    samples: np.ndarray  # SAMPLE_DTYPE, time order
-    reports: np.ndarray  # REPORT_DTYPE, one row per accepted IN report
+    """``samples``: (N,) ``SAMPLE_DTYPE`` in time order; ``reports``: (M,) ``REPORT_DTYPE``, one row per
+    accepted IN report."""
+
+    samples: Records
+    reports: Records
 
     @classmethod
     def empty(cls) -> SampleBatch:
@@ -125,7 +144,7 @@ class StreamStats:
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -137,6 +156,34 @@ class LatencyTester(Protocol):
 
     def enable(self) -> bool: ...
     def restore(self) -> None: ...
+
+
+class CaptureSink(Protocol):
+    """Where a recording source writes what crosses the link, each with its host time (seconds on the
+    source's clock): IN reports, a failed IN transfer (``status`` a negative errno: -19 is an unplug),
+    feature report GETs (the answer) and SETs. ``riftd.drivers.usbmon.CaptureWriter`` is one."""
+
+    def write_in(self, t: float, data: bytes) -> None: ...
+    def write_in_error(self, t: float, status: int) -> None: ...
+    def write_get(self, t: float, report_id: int, data: bytes) -> None: ...
+    def write_set(self, t: float, data: bytes) -> None: ...
+
+
+@runtime_checkable
+class RecordableSource(Protocol):
+    """A source that can record what it reads (``riftd run --record``, ``riftd record``, HIL runs)."""
+
+    def record_to(self, writer: CaptureSink | None) -> None:
+        """Write everything from now on to ``writer``; None stops recording."""
+        ...
+
+    def recording_status(self) -> dict[str, object] | None:
+        """The recorder's own report (``status.recording``), None when it keeps none."""
+        ...
+
+
+#: Called with the source after it (re)connected; see :meth:`SensorSource.add_connect_hook`.
+ConnectHook: TypeAlias = "Callable[[SensorSource], None]"
 
 
 class SensorSource(abc.ABC):
@@ -182,6 +229,13 @@ class SensorSource(abc.ABC):
     def clock(self) -> float:
         """Current host time in seconds on this source's clock: wall clock live, the capture's own
         (virtual) clock in replay, so that everything timed from it replays deterministically."""
+
+    def add_connect_hook(self, hook: ConnectHook) -> bool:
+        """Call ``hook(source)`` after every successful open and reconnect (a replugged headset comes
+        back with its power-on settings), outside the source's locks; a hook's exception is logged, not
+        raised. False when this source has no connects of its own (a replay opens once): the hook is
+        not kept, and the caller does once after ``open`` what the hook would do."""
+        return False
 
     def latency_tester(self) -> LatencyTester | None:
         """The switch for the device's latency tester (``capabilities.latency_tester``), else None."""

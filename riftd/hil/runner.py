@@ -38,7 +38,7 @@ from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
 
 if TYPE_CHECKING:
-    from riftd.core.sensor import LatencyTester
+    from riftd.core.sensor import ConnectHook, LatencyTester, SensorSource
     from riftd.sim.panel import SimPanel
 
 log = logging.getLogger("riftd.hil")
@@ -308,6 +308,13 @@ def _thread(name: str, fn: Callable[..., None], *args: Any) -> threading.Thread:
     return t
 
 
+def _enable_on_connect(switch: LatencyTester) -> ConnectHook:
+    def hook(_source: SensorSource) -> None:
+        switch.enable()
+
+    return hook
+
+
 def _open_headset(
     opts: HilOptions, rig: Rig
 ) -> tuple[Any, Callable[[], float], SimPanel | None, LatencyTester | None]:
@@ -319,15 +326,15 @@ def _open_headset(
     if opts.headset != "sim":
         link = open_source(opts.headset)
         switch = None
-        hooks = getattr(link, "on_connect", None)
+        hooked = False
         if opts.probe is not None and link.capabilities.latency_tester:
             switch = link.latency_tester()
-            if switch is not None and isinstance(hooks, list):
-                hooks.append(lambda _link: switch.enable())
+            if switch is not None:
+                hooked = link.add_connect_hook(_enable_on_connect(switch))
         elif opts.probe is not None:
             log.warning("the headset %s has no latency tester: FrameID latency will be missing", opts.headset)
         link.open()
-        if switch is not None and not isinstance(hooks, list):
+        if switch is not None and not hooked:
             switch.enable()
         return link, time.monotonic, None, switch
     from riftd.sim.dk2 import FakeHidModule

@@ -50,6 +50,7 @@ import numpy as np
 from vqf import VQF
 
 from riftd.core import quat
+from riftd.core.sensor import DeviceInfo, ImuInfo
 from riftd.tracking import frames, prediction, saturation
 from riftd.tracking.calibration import ImuCalibration
 from riftd.tracking.history import PoseHistory, PoseOutOfWindow
@@ -159,7 +160,7 @@ class Tracker:
         mode: str = "6d",
         history_s: float = 2.0,
         neck: NeckModel | None = None,
-        device=None,
+        device: DeviceInfo | None = None,
         rate_hz: float = 1000.0,
         params: TrackerParams | None = None,
     ):
@@ -176,12 +177,13 @@ class Tracker:
         self.rate_hz = rate_hz
         self.ts = 1.0 / rate_hz
         self.params = params or TrackerParams()
-        rng_dps = getattr(getattr(device, "range", None), "gyro_range_dps", None)
-        if isinstance(rng_dps, int | float) and math.isfinite(rng_dps) and rng_dps > 0:
+        imu = device.imu if device is not None else ImuInfo()
+        rng_dps = imu.gyro_range_dps
+        if rng_dps is not None and math.isfinite(rng_dps) and rng_dps > 0:
             # the ramp the headset reports decides where clipping starts (docs/dk2-protocol.md §3.4)
             self.params = dataclasses.replace(self.params, gyro_range_rad_s=math.radians(rng_dps))
-        rng_g = getattr(getattr(device, "range", None), "accel_range_g", None)
-        if isinstance(rng_g, int | float) and math.isfinite(rng_g) and rng_g > 0:
+        rng_g = imu.accel_range_g
+        if rng_g is not None and math.isfinite(rng_g) and rng_g > 0:
             self.params = dataclasses.replace(self.params, accel_range_ms2=float(rng_g) * GRAVITY_MS2)
         self.neck = neck or NeckModel()
         self.calibration = ImuCalibration.from_device(device)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.drivers.dk2.codec import Range
+from riftd.drivers.dk2.features import Dk2Reports
 
 from riftd.sim import motion as sy
 from riftd.tracking import Tracker, TrackerParams, saturation
@@ -64,7 +65,7 @@ def test_clipped_fast_translation_meets_the_target_and_the_guard_is_what_does_it
     accel = jabs.samples["accel"]
     clipped = np.clip(accel, -lim, lim)
     assert np.count_nonzero(saturation.clipped_axes(clipped, lim).any(axis=1)) > 500  # the case is real
-    dev = type("Dev", (), {"range": Range(accel_range_g=4)})()
+    dev = Dk2Reports(range=Range(accel_range_g=4)).device_info()
     trk = Tracker("6d", device=dev)
     assert trk.params.accel_range_ms2 == pytest.approx(lim)  # from the Range report
     err = _incl_rmse_deg(trk, jabs, clipped)

@@ -136,6 +136,7 @@ def collect(
     """Everything doctor knows, as a dict; ``fixes`` lists what to do, ``status`` the exit code."""
     from riftd.drivers import discovery
     from riftd.drivers.dk2 import discovery as dk2_discovery
+    from riftd.drivers.pyusb import UsbUnavailable
 
     fixes: list[str] = []
     report: dict[str, Any] = {"hid": [], "usb": [], "fixes": fixes}
@@ -152,7 +153,7 @@ def collect(
     try:
         usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
         report["usb"] = [asdict(u) for u in usb]
-    except discovery.UsbUnavailable as exc:
+    except UsbUnavailable as exc:
         report["usb_error"] = str(exc)
         fixes.append(str(exc))
         usb = []

@@ -56,7 +56,7 @@ def _check_out(path: Path, force: bool) -> None:
 
 
 def run(args) -> int:
-    from riftd.core.sensor import LinkState, SensorError
+    from riftd.core.sensor import LinkState, RecordableSource, SensorError
     from riftd.drivers.usbmon import CaptureWriteError, CaptureWriter
 
     out = Path(args.out)
@@ -67,7 +67,7 @@ def run(args) -> int:
         link = make_link(args.source)
     except SensorError as exc:
         raise UserError(str(exc)) from None
-    if not callable(getattr(link, "record_to", None)):
+    if not isinstance(link, RecordableSource):
         raise UserError(f"riftd record records a live headset; the source {args.source!r} cannot be recorded")
     try:
         link.open()

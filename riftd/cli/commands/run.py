@@ -56,7 +56,7 @@ def source_spec(args) -> str:
 def run(args, **source_opts) -> int:
     """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
     riftd.sim.dk2)."""
-    from riftd.core.sensor import SensorError
+    from riftd.core.sensor import RecordableSource, SensorError
     from riftd.daemon.pipeline import Pipeline
     from riftd.daemon.present_stage import PresentStage
     from riftd.drivers import open_source
@@ -78,7 +78,7 @@ def run(args, **source_opts) -> int:
     if args.record:
         from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
 
-        if not callable(getattr(link, "record_to", None)):
+        if not isinstance(link, RecordableSource):
             raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
         if Path(args.record).exists() and not args.force:  # the same rule as `riftd record`
             raise UserError(f"{args.record} exists; pass --force to overwrite it")

@@ -3,30 +3,46 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
+from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2.features import dk2_reports
 from riftd.drivers.dk2.replay import ReplaySource
 
-from riftd.core.sensor import EndOfStream, LinkState, SensorError
-from riftd.sim.dk2_capture import synth_capture
+from riftd.core.sensor import EndOfStream, LinkState, Records, SensorError
+from riftd.sim.dk2_capture import SynthResult, synth_capture
 from riftd.tracking.trace import batches_from
+
+Capture2s = tuple[Path, SynthResult]
 
 
 @pytest.fixture(scope="module")
-def cap2s(tmp_path_factory):
+def cap2s(tmp_path_factory: pytest.TempPathFactory) -> Capture2s:
     path = tmp_path_factory.mktemp("replay") / "two.pcapng"
     return path, synth_capture(path, "demo", 2.0, seed=2)
 
 
-def _drain(src) -> np.ndarray:
+def _drain(src: ReplaySource) -> Records:
     return np.concatenate([b.samples for b in batches_from(src)])
+
+
+def _samples(src: ReplaySource) -> Records:
+    """The next batch's samples: a replay at speed 0 always has one until it ends."""
+    batch = src.read()
+    assert batch is not None
+    return batch.samples
+
+
+def _state(src: ReplaySource) -> LinkState:
+    return src.state
 
 
 class FakeWall:
     """A wall clock that only moves when the replay sleeps."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.now = 100.0
         self.sleeps: list[float] = []
 
@@ -38,29 +54,30 @@ class FakeWall:
         self.now += s
 
 
-def test_fast_replay_delivers_everything_and_ends(cap2s):
+def test_fast_replay_delivers_everything_and_ends(cap2s: Capture2s) -> None:
     path, res = cap2s
     src = ReplaySource(path, speed=0, max_batch=300)
     src.open()
-    assert src.state == LinkState.CONNECTED and src.kind == "replay"
+    assert _state(src) == LinkState.CONNECTED and src.kind == "replay"
     s = _drain(src)
     assert len(s) == res.samples and src.stats.samples == res.samples and src.stats.reports == res.reports
     np.testing.assert_allclose(s["gyro"], res.encoded["gyro"] * 1e-4)
-    assert src.state == LinkState.ENDED
+    assert _state(src) == LinkState.ENDED
     assert src.clock() == pytest.approx(res.encoded["t_host_ns"][-1] * 1e-9)
     with pytest.raises(EndOfStream):
         src.read()
 
 
-def test_fast_replay_is_deterministic(cap2s):
+def test_fast_replay_is_deterministic(cap2s: Capture2s) -> None:
     runs = []
     for _ in range(2):
         src = ReplaySource(cap2s[0], speed=0, max_batch=777)
         src.open()
-        clocks, samples = [], []
+        clocks: list[float] = []
+        samples: list[Records] = []
         while True:
             try:
-                samples.append(src.read().samples)
+                samples.append(_samples(src))
             except EndOfStream:
                 break
             clocks.append(src.clock())
@@ -69,7 +86,7 @@ def test_fast_replay_is_deterministic(cap2s):
 
 
 @pytest.mark.parametrize("speed", [1.0, 2.5])
-def test_paced_replay_follows_the_virtual_clock(cap2s, speed):
+def test_paced_replay_follows_the_virtual_clock(cap2s: Capture2s, speed: float) -> None:
     path, res = cap2s
     wall = FakeWall()
     src = ReplaySource(path, speed=speed, wall_clock=wall, sleep=wall.sleep)
@@ -77,9 +94,9 @@ def test_paced_replay_follows_the_virtual_clock(cap2s, speed):
     t0 = src.clock()
     assert t0 == pytest.approx(res.encoded["t_host_ns"][0] * 1e-9)
     first = src.read(timeout_s=0.1)
-    assert len(first) == 1  # only the first report is due when the clock starts
+    assert first is not None and len(first) == 1  # only the first report is due when the clock starts
     b = src.read(timeout_s=0.1)  # waits (fake) for the next report, then delivers what is due
-    assert len(b) >= 1 and all(s <= 0.1 for s in wall.sleeps)
+    assert b is not None and len(b) >= 1 and all(s <= 0.1 for s in wall.sleeps)
     # After 0.5 s of wall time the virtual clock has advanced speed * 0.5 s, and what was delivered is
     # exactly the reports up to it.
     wall.now += 0.5
@@ -96,7 +113,7 @@ def test_paced_replay_follows_the_virtual_clock(cap2s, speed):
     assert src.stats.samples == int(np.sum(res.encoded["t_host_ns"] * 1e-9 <= delivered_until + 1e-9))
 
 
-def test_paced_read_times_out_with_none(tmp_path):
+def test_paced_read_times_out_with_none(tmp_path: Path) -> None:
     path = tmp_path / "gap.pcapng"
     synth_capture(path, "still", 1.0, stalls=((0.3, 0.4),))  # 400 ms without reports
     wall = FakeWall()
@@ -109,20 +126,21 @@ def test_paced_read_times_out_with_none(tmp_path):
     assert nones >= 5 and max(wall.sleeps) <= 0.05
 
 
-def test_loop_continues_the_timeline(cap2s):
+def test_loop_continues_the_timeline(cap2s: Capture2s) -> None:
     path, res = cap2s
     src = ReplaySource(path, speed=0, loop=True, max_batch=500)
     src.open()
     samples = []
     while src.loops < 2:
-        samples.append(src.read().samples)
+        samples.append(_samples(src))
     s = np.concatenate(samples)
     assert len(s) >= 2 * res.samples
     assert np.all(np.diff(s["t_device_s"]) > 0) and np.all(np.diff(s["t_host_s"]) > 0)
-    assert src.state == LinkState.CONNECTED
+    assert _state(src) == LinkState.CONNECTED
+    assert not src.add_connect_hook(lambda source: None)  # a replay opens once: no connect events
 
 
-def test_loop_wrap_is_not_an_anomaly(cap2s, caplog):
+def test_loop_wrap_is_not_an_anomaly(cap2s: Capture2s, caplog: pytest.LogCaptureFixture) -> None:
     """The wrap is announced, not guessed: no out-of-order run, resync or gap; the counter goes on by one,
     device time by at least the report's length; no warning, one info line per wrap."""
     path, res = cap2s
@@ -131,7 +149,7 @@ def test_loop_wrap_is_not_an_anomaly(cap2s, caplog):
     src.open()
     samples = []
     while src.loops < 3:
-        samples.append(src.read().samples)
+        samples.append(_samples(src))
     s = np.concatenate(samples)
     st = src.stats
     assert st.out_of_order_reports == 0 and st.gaps == 0 and st.dropped_samples == 0
@@ -145,7 +163,7 @@ def test_loop_wrap_is_not_an_anomaly(cap2s, caplog):
     assert np.all(np.diff(k) > 0) and np.all(np.diff(s["t_device_s"]) > 0)
 
 
-def test_start_and_end_offsets(cap2s):
+def test_start_and_end_offsets(cap2s: Capture2s) -> None:
     path, res = cap2s
     src = ReplaySource(path, speed=0, start_s=0.5, end_s=1.25)
     src.open()
@@ -160,16 +178,17 @@ def test_start_and_end_offsets(cap2s):
         ReplaySource(path, speed=-1)
 
 
-def test_features_from_capture_and_defaults(cap2s, tmp_path):
-    from riftd.drivers.dk2 import codec
-
+def test_features_from_capture_and_defaults(cap2s: Capture2s, tmp_path: Path) -> None:
     path, res = cap2s
     src = ReplaySource(path, speed=0)
     src.open()
     assert src.get_feature(19) == res.features[19] and src.get_feature(2) == res.features[2]
     dev = src.device
-    assert dev.serial == res.uuid and dev.config.sample_rate == 1000 and dev.display_info.resolution_x == 1920
-    assert dev.lens_distortion is not None and dev.range.gyro_range_dps == 2000
+    r = dk2_reports(dev)
+    assert r is not None and r.config is not None and r.display_info is not None and r.range is not None
+    assert dev.serial == res.uuid and r.config.sample_rate == 1000 and r.display_info.resolution_x == 1920
+    assert r.lens_distortion is not None and r.range.gyro_range_dps == 2000
+    assert dev.imu.sample_rate_hz == 1000.0 and dev.imu.gyro_range_dps == 2000.0 and dev.path == str(path)
     src.set_feature(codec.encode_report(codec.KeepAliveMux()))
     assert len(src.sets) == 1
     for rid in (6, 8):
@@ -182,7 +201,7 @@ def test_features_from_capture_and_defaults(cap2s, tmp_path):
     assert src.get_feature(2) == codec.default_feature_reports()[2] and src.device.serial is None
 
 
-def test_damaged_capture_plays_readable_part_then_errors(cap2s, tmp_path):
+def test_damaged_capture_plays_readable_part_then_errors(cap2s: Capture2s, tmp_path: Path) -> None:
     path, res = cap2s
     raw = path.read_bytes()
     cut = tmp_path / "cut.pcapng"
@@ -192,14 +211,14 @@ def test_damaged_capture_plays_readable_part_then_errors(cap2s, tmp_path):
     got = []
     with pytest.raises(SensorError, match="byte offset"):
         while True:
-            got.append(src.read().samples)
+            got.append(_samples(src))
     n = sum(len(g) for g in got)
     assert 0.6 * res.samples < n < 0.75 * res.samples and src.stats.samples == n
     with pytest.raises(EndOfStream):
         src.read()
 
 
-def test_stats_are_a_snapshot(cap2s):
+def test_stats_are_a_snapshot(cap2s: Capture2s) -> None:
     src = ReplaySource(cap2s[0], speed=0)
     src.open()
     st = src.stats
@@ -207,7 +226,7 @@ def test_stats_are_a_snapshot(cap2s):
     assert st.samples == 0 and src.stats.samples > 0
 
 
-def test_out_of_order_host_times_still_pace_and_deliver(tmp_path):
+def test_out_of_order_host_times_still_pace_and_deliver(tmp_path: Path) -> None:
     """A merged capture can step back in host time; pacing uses the running maximum, the stream the truth."""
     from riftd.drivers.usbmon import CaptureWriter, read_capture
 
