@@ -47,13 +47,26 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
 from collections.abc import Callable
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.drivers.dk2.codec import Dk1Report, MalformedReport, TrackerReport, decode_report
+from riftd.drivers.dk2.runs import (
+    IN_IDS,
+    Deltas,
+    LastReport,
+    error_detail,
+    expand_run,
+    find_runs,
+    prev_valid,
+    row_report,
+    s32,
+    slot0_offset_us,
+)
 from riftd.drivers.dk2.vectorized import ERR_WRONG_ID, ERROR_KINDS, as_report_array, decode_tracker_array
 
+from riftd.core.logs import RateLimitedLog
 from riftd.core.sensor import REPORT_DTYPE, SAMPLE_DTYPE, SampleBatch, StreamStats
 
 LogFn = Callable[[str, str], None]
@@ -66,13 +79,6 @@ _BLOCK = 4096  # feed_array works in blocks this size: the intermediates stay in
 #: real-time replay read holds one report per millisecond, and the vectorised decoder's fixed cost, ~60
 #: numpy calls, is ten times the scalar decoder's per report.
 SCALAR_MAX = 8
-_RUN_MAX_DT_US = 16_000_000  # reports this close need no timestamp help to unwrap the counter
-_IN_IDS = (TrackerReport.REPORT_ID, Dk1Report.REPORT_ID)
-
-
-def _s32(v: int) -> int:
-    v &= 0xFFFFFFFF
-    return v - (1 << 32) if v & 0x80000000 else v
 
 
 def _s16(v: int) -> int:
@@ -80,67 +86,13 @@ def _s16(v: int) -> int:
     return v - (1 << 16) if v & 0x8000 else v
 
 
-class _RateLimitedLog:
-    """Fallback for ``log``: the first message of each kind at once, then one per ``interval_s``."""
-
-    def __init__(self, interval_s: float = 5.0):
-        self._logger = logging.getLogger("riftd.drivers")
-        self._interval = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def __call__(self, kind: str, message: str) -> None:
-        now = time.monotonic()
-        last = self._last.get(kind)
-        if last is not None and now - last < self._interval:
-            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-            return
-        self._last[kind] = now
-        more = self._suppressed.pop(kind, 0)
-        self._logger.warning("%s%s", message, f" ({more} more since last report)" if more else "")
-
-
-class _Last:
-    """Raw and unwrapped fields of the last accepted report."""
-
-    __slots__ = (
-        "fmt",
-        "fts_raw",
-        "fts_u",
-        "n",
-        "sc_raw",
-        "sc_u",
-        "t_host",
-        "ts_raw",
-        "ts_u",
-        "tts_raw",
-        "tts_u",
-    )
-
-    fmt: int  # 11 (DK2 format) or 1 (DK1 format)
-    fts_raw: int
-    fts_u: int
-    n: int
-    sc_raw: int
-    sc_u: int
-    t_host: float
-    ts_raw: int
-    ts_u: int
-    tts_raw: int
-    tts_u: int
-
-    def __init__(self, **kw: int | float) -> None:
-        for k, v in kw.items():
-            setattr(self, k, v)
-
-
 class SampleStream:
     """Turns DK2 (and DK1-format) IN reports into ``SampleBatch`` objects; see the module docstring."""
 
     def __init__(self, log: LogFn | None = None):
-        self._log: LogFn = log if log is not None else _RateLimitedLog()
+        self._log: LogFn = log if log is not None else RateLimitedLog(logging.getLogger("riftd.drivers"))
         self._stats = StreamStats()
-        self._last: _Last | None = None
+        self._last: LastReport | None = None
         self._t0_us: int | None = None  # unwrapped device time of the first emitted sample
         self._end_us = 0  # time of the newest emitted sample
         self._fc: tuple[int, int] | None = None  # (raw, unwrapped) frame / tracking counters
@@ -150,8 +102,8 @@ class SampleStream:
         self._splice = False
         self._fmt = TrackerReport.REPORT_ID  # the stream's format; see the module docstring
         self._held: list[tuple[TrackerReport | Dk1Report, float]] = []  # foreign reports in a row
-        self._out_samples: list[tuple] = []
-        self._out_reports: list[tuple] = []
+        self._out_samples: list[tuple[object, ...]] = []
+        self._out_reports: list[tuple[object, ...]] = []
 
     @property
     def stats(self) -> StreamStats:
@@ -185,12 +137,13 @@ class SampleStream:
 
     def _step_bytes(self, data: bytes | bytearray | memoryview, t_host: float) -> None:
         try:
-            if len(data) and data[0] not in _IN_IDS:
+            if len(data) and data[0] not in IN_IDS:
                 raise MalformedReport("wrong_id", f"report id {data[0]} is not an IN report (1 or 11)")
             rep = decode_report(data)
         except MalformedReport as e:
             self._malformed(e.kind, e.detail)
             return
+        assert isinstance(rep, TrackerReport | Dk1Report)  # the ids checked above
         self._step_report(rep, t_host)
 
     def _step_report(self, rep: TrackerReport | Dk1Report, t_host: float) -> None:
@@ -219,8 +172,8 @@ class SampleStream:
             # vsync and camera counters continue where they were: no frame is claimed across the splice
             if self._fc is not None and self._tc is not None:
                 self._fc, self._tc = (rep.frame_count, self._fc[1]), (rep.tracking_count, self._tc[1])
-            fts_u = ts_u + _s32(rep.frame_timestamp_us - rep.timestamp_us)
-            tts_u = ts_u + _s32(rep.tracking_timestamp_us - rep.timestamp_us)
+            fts_u = ts_u + s32(rep.frame_timestamp_us - rep.timestamp_us)
+            tts_u = ts_u + s32(rep.tracking_timestamp_us - rep.timestamp_us)
             self._accept_dk2(rep, t_host, sc_u, ts_u, fts_u, tts_u)
         else:
             self._accept_dk1(rep, t_host, sc_u, ts_u)
@@ -282,7 +235,7 @@ class SampleStream:
         last, n = self._last, r.num_samples
         resync = ""
         if last is not None and last.fmt == 11:
-            d_ts = _s32(r.timestamp_us - last.ts_raw)
+            d_ts = s32(r.timestamp_us - last.ts_raw)
             end_sc = last.sc_u + last.n
             delta0 = (r.sample_count - last.sc_raw - last.n) & 0xFFFF  # raw: a splice may shift sc_u
             m = (d_ts - 1000 * (n + delta0) + 32_768_000) // 65_536_000  # counter wraps the clock implies
@@ -300,22 +253,22 @@ class SampleStream:
             if not resync:
                 self._count_gap(gap, end_sc)
                 ts_u = last.ts_u + d_ts
-                fts_u = last.fts_u + _s32(r.frame_timestamp_us - last.fts_raw)
-                tts_u = last.tts_u + _s32(r.tracking_timestamp_us - last.tts_raw)
+                fts_u = last.fts_u + s32(r.frame_timestamp_us - last.fts_raw)
+                tts_u = last.tts_u + s32(r.tracking_timestamp_us - last.tts_raw)
                 self._accept_dk2(r, t_host, end_sc + gap, ts_u, fts_u, tts_u)
                 return
         elif last is not None:
             resync = "stream format changed"
         if last is None:  # the stream's first report
             ts_u, sc_u = r.timestamp_us, r.sample_count
-            self._t0_us = ts_u - _slot0_offset_us(n)
+            self._t0_us = ts_u - slot0_offset_us(n)
         else:
             self._resync_log(resync)
             ts_u = self._end_us + max(1000 * n, self._host_dt_us(t_host))
             end_sc = last.sc_u + last.n
             sc_u = end_sc + ((r.sample_count - end_sc) & 0xFFFF)
-        fts_u = ts_u + _s32(r.frame_timestamp_us - r.timestamp_us)
-        tts_u = ts_u + _s32(r.tracking_timestamp_us - r.timestamp_us)
+        fts_u = ts_u + s32(r.frame_timestamp_us - r.timestamp_us)
+        tts_u = ts_u + s32(r.tracking_timestamp_us - r.timestamp_us)
         self._accept_dk2(r, t_host, sc_u, ts_u, fts_u, tts_u)
 
     def _count_up(self, prev: tuple[int, int] | None, raw: int) -> int:
@@ -329,7 +282,7 @@ class SampleStream:
         fc_u = self._count_up(self._fc, r.frame_count)
         tc_u = self._count_up(self._tc, r.tracking_count)
         self._fc, self._tc = (r.frame_count, fc_u), (r.tracking_count, tc_u)
-        self._last = _Last(
+        self._last = LastReport(
             fmt=11,
             n=n,
             sc_raw=r.sample_count,
@@ -346,7 +299,7 @@ class SampleStream:
         rec = self._out_samples.append
         rec(
             (
-                (ts_u - _slot0_offset_us(n) - t0) / 1e6,
+                (ts_u - slot0_offset_us(n) - t0) / 1e6,
                 t_host,
                 sc_u,
                 r.accel[0],
@@ -433,7 +386,7 @@ class SampleStream:
     def _accept_dk1(self, r: Dk1Report, t_host: float, sc_u: int, ts_u: int) -> None:
         n, t0 = r.num_samples, self._t0_us
         assert t0 is not None  # set by the stream's first report, before any is accepted
-        self._last = _Last(fmt=1, n=n, sc_raw=r.timestamp_ms, sc_u=sc_u, ts_u=ts_u, t_host=t_host)
+        self._last = LastReport(fmt=1, n=n, sc_raw=r.timestamp_ms, sc_u=sc_u, ts_u=ts_u, t_host=t_host)
         self._after_reset, self._ooo_run, self._end_us = False, 0, ts_u
         offsets = _dk1_slot_offsets_us(n)
         counts = (sc_u, sc_u + n - 2, sc_u + n - 1) if n > 3 else (sc_u, sc_u + 1, sc_u + 2)
@@ -463,7 +416,9 @@ class SampleStream:
 
     # --------------------------------------------------------------------------------------- vectorized
 
-    def feed_array(self, buf: np.ndarray | list[bytes], t_host_s: np.ndarray | list[float]) -> SampleBatch:
+    def feed_array(
+        self, buf: NDArray[np.uint8] | list[bytes], t_host_s: NDArray[np.float64] | list[float]
+    ) -> SampleBatch:
         """Many IN reports at once: ``uint8 [N, 64]`` (or a list of byte strings) with host times ``[N]``.
 
         Same output and stats as calling ``feed`` on each report in order.
@@ -487,18 +442,16 @@ class SampleStream:
             np.concatenate([p.samples for p in parts]), np.concatenate([p.reports for p in parts])
         )
 
-    def _feed_block(self, arr: np.ndarray, lengths: np.ndarray, t_host: np.ndarray) -> SampleBatch:
+    def _feed_block(
+        self, arr: NDArray[np.uint8], lengths: NDArray[np.int64], t_host: NDArray[np.float64]
+    ) -> SampleBatch:
         if len(arr) == 0:
             return SampleBatch.empty()
         d = decode_tracker_array(arr, lengths)
         ok = d["error"] == 0
-        sc = d["sample_count"].astype(np.int64)
         n = d["num_samples"].astype(np.int64)
-        # Each valid row compared with the previous valid row (the first one with the stream's last accepted
-        # report, if that is a DK2 report): is it an ordinary successor?
-        idx = np.flatnonzero(ok)
-        run = np.zeros(len(arr), bool)
-        deltas = {k: np.zeros(len(arr), np.int64) for k in ("ts", "fts", "tts")}
+        # Each valid row compared with the previous valid row (the first one with the stream's last
+        # accepted report, if that is a DK2 report): is it an ordinary successor?
         last = self._last
         chain = (
             last is not None
@@ -506,45 +459,23 @@ class SampleStream:
             and self._fmt == 11
             and not (self._after_reset or self._splice)
         )
-        if len(idx):
-            sel = slice(None) if len(idx) == len(arr) else idx  # the common case: no gathers
-            for key, col in (
-                ("ts", "timestamp_us"),
-                ("fts", "frame_timestamp_us"),
-                ("tts", "tracking_timestamp_us"),
-            ):
-                v = d[col][sel].astype(np.int64)
-                prev = np.empty_like(v)
-                prev[0] = getattr(last, key + "_raw") if chain else 0
-                prev[1:] = v[:-1]
-                deltas[key][sel] = ((v - prev + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
-            scv, nv = sc[sel], n[sel]
-            expect = np.empty_like(scv)
-            expect[0] = last.sc_raw + last.n if chain and last is not None else 0
-            expect[1:] = scv[:-1] + nv[:-1]
-            dts = deltas["ts"][sel]
-            run[sel] = (dts > 0) & (dts <= _RUN_MAX_DT_US) & (scv == (expect & 0xFFFF))
-            run[idx[0]] &= chain
+        run, deltas = find_runs(d, ok, last if chain else None)
         # Rows that break a run: everything not an ordinary successor (malformed, DK1, anomalies, firsts).
         breaks = np.flatnonzero(~run)
         chunks: list[SampleBatch] = []
         i, total, last_row = 0, len(arr), -1
         while i < total:
-            if run[i] and last_row == _prev_valid(ok, i):
+            if run[i] and last_row == prev_valid(ok, i):
                 k = np.searchsorted(breaks, i, side="right")
                 j = int(breaks[k]) if k < len(breaks) else total
                 if self._out_samples or self._out_reports:
                     chunks.append(self._flush())
-                chunks.append(
-                    self._run_dk2(
-                        d[i:j], t_host[i:j], sc[i:j], n[i:j], {key: v[i:j] for key, v in deltas.items()}
-                    )
-                )
+                chunks.append(self._run_dk2(d[i:j], t_host[i:j], n[i:j], deltas.rows(i, j)))
                 last_row, i = j - 1, j
                 continue
             if ok[i]:
                 before = self._stats.reports
-                self._step_report(_row_report(d[i]), float(t_host[i]))
+                self._step_report(row_report(d[i]), float(t_host[i]))
                 if self._stats.reports != before:
                     last_row = i
             elif d["error"][i] == ERR_WRONG_ID and arr[i, 0] == Dk1Report.REPORT_ID:  # a DK1-format report
@@ -554,7 +485,7 @@ class SampleStream:
                     last_row = -2  # the DK2 state is no longer the previous row's
             else:
                 kind = ERROR_KINDS[d["error"][i]]
-                self._malformed(kind, _error_detail(kind, arr[i], int(lengths[i])))
+                self._malformed(kind, error_detail(kind, arr[i], int(lengths[i])))
             i += 1
         chunks.append(self._flush())
         chunks = [c for c in chunks if len(c.reports)] or chunks[-1:]
@@ -565,99 +496,21 @@ class SampleStream:
         )
 
     def _run_dk2(
-        self, d: np.ndarray, t_host: np.ndarray, sc: np.ndarray, n: np.ndarray, deltas: dict
+        self, d: NDArray[np.void], t_host: NDArray[np.float64], n: NDArray[np.int64], deltas: Deltas
     ) -> SampleBatch:
         """A run of ordinary DK2 reports, each the exact successor of the one before (no gap, no anomaly)."""
-        last, t0 = self._last, self._t0_us
+        last, t0, fc, tc = self._last, self._t0_us, self._fc, self._tc
         # A run only starts after an accepted DK2 report, which set all four.
-        assert last is not None and t0 is not None and self._fc is not None and self._tc is not None
-        m = len(d)
-        ts_u = last.ts_u + np.cumsum(deltas["ts"])
-        fts_u = last.fts_u + np.cumsum(deltas["fts"])
-        tts_u = last.tts_u + np.cumsum(deltas["tts"])
-        sc_u = np.empty(m, np.int64)
-        sc_u[0] = last.sc_u + last.n
-        np.cumsum(n[:-1], out=sc_u[1:])
-        sc_u[1:] += sc_u[0]
-        fc_u = self._fc[1] + np.cumsum(_u16_steps(self._fc[0], d["frame_count"]))
-        tc_u = self._tc[1] + np.cumsum(_u16_steps(self._tc[0], d["tracking_count"]))
-
-        # Slot 0 of every report and slot 1 of those with n >= 2, in time order: (row r, slot).
-        two = n >= 2
-        if two.any():
-            keep = np.empty((m, 2), bool)
-            keep[:, 0], keep[:, 1] = True, two
-            flat = np.flatnonzero(keep.reshape(-1))
-            r, second = flat >> 1, (flat & 1).astype(bool)
-        else:
-            r, second = np.arange(m), np.zeros(m, bool)
-        nr = n[r]
-        t_us = ts_u[r] - np.where(second, 0, _slot0_offset_us_array(nr))
-        out = np.empty(len(r), SAMPLE_DTYPE)
-        out["t_device_s"] = (t_us - t0) / 1e6
-        out["t_host_s"] = t_host[r]
-        out["sample_count"] = sc_u[r] + np.where(second, nr - 1, 0)
-        slot = second.view(np.uint8)
-        out["accel"] = d["accel"][r, slot]
-        out["gyro"] = d["gyro"][r, slot]
-        out["mag"] = d["mag"][r]
-        out["temperature_c"] = d["temperature_c"][r]
-        out["averaged"] = (nr > 2) & ~second
-
-        rep = np.empty(m, REPORT_DTYPE)
-        rep["t_host_s"] = t_host
-        rep["t_device_s"] = (ts_u - t0) / 1e6
-        rep["sample_count"] = sc_u
-        rep["num_samples"] = n
-        rep["last_command_id"] = d["command_id"]
-        rep["frame_count"] = fc_u
-        rep["frame_t_device_s"] = (fts_u - t0) / 1e6
-        rep["frame_id"] = d["frame_id"]
-        rep["tracking_pattern"] = d["tracking_pattern"]
-        rep["tracking_count"] = tc_u
-        rep["tracking_t_device_s"] = (tts_u - t0) / 1e6
-
+        assert last is not None and t0 is not None and fc is not None and tc is not None
+        run = expand_run(d, t_host, n, deltas, last, t0, fc, tc)
         st = self._stats
-        many = n > 2
-        st.reports += m
-        st.samples += len(out)
-        st.averaged_samples += int((n[many] - 1).sum())
+        st.reports += len(d)
+        st.samples += len(run.batch.samples)
+        st.averaged_samples += run.averaged_samples
         self._held.clear()
-        e = d[-1]
-        self._fc, self._tc = (int(e["frame_count"]), int(fc_u[-1])), (int(e["tracking_count"]), int(tc_u[-1]))
-        self._last = _Last(
-            fmt=11,
-            n=int(n[-1]),
-            sc_raw=int(e["sample_count"]),
-            sc_u=int(sc_u[-1]),
-            ts_raw=int(e["timestamp_us"]),
-            ts_u=int(ts_u[-1]),
-            fts_raw=int(e["frame_timestamp_us"]),
-            fts_u=int(fts_u[-1]),
-            tts_raw=int(e["tracking_timestamp_us"]),
-            tts_u=int(tts_u[-1]),
-            t_host=float(t_host[-1]),
-        )
-        self._ooo_run, self._end_us = 0, int(ts_u[-1])
-        return SampleBatch(out, rep)
-
-
-def _u16_steps(prev_raw: int, raw: np.ndarray) -> np.ndarray:
-    """Unsigned 16-bit steps of a counter that only counts up, starting from ``prev_raw``."""
-    v = raw.astype(np.int64)
-    steps = np.empty(len(v), np.int64)
-    steps[0] = v[0] - prev_raw
-    steps[1:] = v[1:] - v[:-1]
-    return steps & 0xFFFF
-
-
-def _slot0_offset_us(n: int) -> int:
-    """How long before SampleTimestamp slot 0 lies: 0, 1 ms, or the midpoint of the averaged samples."""
-    return 0 if n == 1 else 1000 if n == 2 else 500 * n
-
-
-def _slot0_offset_us_array(n: np.ndarray) -> np.ndarray:
-    return np.where(n == 1, 0, np.where(n == 2, 1000, 500 * n))
+        self._fc, self._tc, self._last = run.fc, run.tc, run.last
+        self._ooo_run, self._end_us = 0, run.last.ts_u
+        return run.batch
 
 
 def _dk1_slot_offsets_us(n: int) -> tuple[int, ...]:
@@ -665,43 +518,3 @@ def _dk1_slot_offsets_us(n: int) -> tuple[int, ...]:
     if n <= 3:
         return tuple(1000 * (n - 1 - i) for i in range(n))
     return (500 * (n + 1), 1000, 0)  # samples 0..n-3 lie (n-1-k) ms back; their mean is (n+1)/2 ms
-
-
-def _prev_valid(ok: np.ndarray, i: int) -> int:
-    """Index of the last valid row before ``i`` (-1 if none). Only called at run starts."""
-    j = i - 1
-    while j >= 0 and not ok[j]:
-        j -= 1
-    return j
-
-
-def _row_report(row: np.void) -> TrackerReport:
-    """A TrackerReport from one decoded row (same values as the scalar decoder would give)."""
-    return TrackerReport(
-        command_id=int(row["command_id"]),
-        num_samples=int(row["num_samples"]),
-        sample_count=int(row["sample_count"]),
-        temperature_c=float(row["temperature_c"]),
-        timestamp_us=int(row["timestamp_us"]),
-        accel=tuple(map(tuple, row["accel"].tolist())),
-        gyro=tuple(map(tuple, row["gyro"].tolist())),
-        mag=tuple(row["mag"].tolist()),
-        frame_count=int(row["frame_count"]),
-        frame_timestamp_us=int(row["frame_timestamp_us"]),
-        frame_id=int(row["frame_id"]),
-        tracking_pattern=int(row["tracking_pattern"]),
-        tracking_count=int(row["tracking_count"]),
-        tracking_timestamp_us=int(row["tracking_timestamp_us"]),
-    )
-
-
-def _error_detail(kind: str, row: np.ndarray, length: int) -> str:
-    """The same message the scalar path would log for this row."""
-    try:
-        data = row.tobytes()[:length]
-        if len(data) and data[0] not in _IN_IDS:
-            return f"report id {data[0]} is not an IN report (1 or 11)"
-        decode_report(data)
-    except MalformedReport as e:
-        return e.detail
-    return kind

@@ -69,7 +69,8 @@ class ServoRig(LinkedRig):
             self._link.write((line + "\n").encode("ascii"))
             deadline = time.monotonic() + self.command_timeout_s
             with self._cv:
-                while self._reply is None:
+                reply = self._reply
+                while reply is None:
                     self.check()
                     left = deadline - time.monotonic()
                     if left <= 0:
@@ -77,7 +78,7 @@ class ServoRig(LinkedRig):
                             f"servo rig did not answer {line!r} within {self.command_timeout_s:g} s"
                         )
                     self._cv.wait(left)
-                reply = self._reply
+                    reply = self._reply
         if reply.startswith("ERR"):
             self.counters.errors += 1
             raise RigCommandError(f"servo rig refused {line!r}: {reply}")

@@ -127,7 +127,7 @@ def test_longer_buffers_decode_the_same(data):
 
 @pytest.mark.parametrize("rid", DECODED_IDS)
 def test_short_reports_are_malformed(rid):
-    data = encode_report(codec._TYPES[rid]())
+    data = encode_report(codec.REPORT_TYPES[rid]())
     with pytest.raises(MalformedReport) as e:
         decode_report(data[:-1])
     assert e.value.kind == "short"
@@ -176,7 +176,7 @@ def test_layout_covers_every_byte_once(rid):
             for b in range(off, off + fc.size):
                 covered[b] += 1
 
-    for _name, off, fc in codec._TYPES[rid].LAYOUT:
+    for _name, off, fc in codec.REPORT_TYPES[rid].LAYOUT:
         cover(off, fc)
     assert covered[1:] == [1] * (_size(rid) - 1)
 

@@ -133,9 +133,9 @@ def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path, kind, 
 
 
 def test_a_block_longer_than_any_real_one_is_corruption_named_at_its_offset(tmp_path, monkeypatch):
-    from riftd.drivers.usbmon import container
+    from riftd.drivers.usbmon import walkers
 
-    monkeypatch.setattr(container._PcapngWalker, "max_block", 64 << 10)  # MAX_BLOCK_BYTES, scaled down
+    monkeypatch.setattr(walkers.PcapngWalker, "max_block", 64 << 10)  # MAX_BLOCK_BYTES, scaled down
     path = tmp_path / "c.pcapng"
     _busy_bus(path)
     raw = bytearray(path.read_bytes())
