@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.features import Dk2Reports, device_info_from_features
 from riftd.drivers.dk2.stream import SCALAR_MAX, SampleStream
@@ -188,7 +189,7 @@ class ReplaySource(StreamSourceState, SensorSource):
         assert cap is not None  # read() checked that the capture is open
         t = self._t_host[i:j] + self._offset_s
         if j - i <= SCALAR_MAX or not np.all(cap.in_len[i:j] == 64):
-            buf: np.ndarray | list[bytes] = cap.in_payloads(i, j)  # a real-time read: a report or two
+            buf: NDArray[np.uint8] | list[bytes] = cap.in_payloads(i, j)  # a real-time read: a report or two
         else:
             buf = cap.in_data(i, j)
         with self._lock:

@@ -11,6 +11,7 @@ whatever the bytes say and must be ignored.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.drivers.dk2.codec import MAX_NUM_SAMPLES, TrackerReport
 
 ERROR_KINDS: tuple[str, ...] = ("", "empty", "wrong_id", "short", "bad_num_samples")
@@ -89,7 +90,7 @@ _WIRE = np.dtype(
 )
 
 
-def _unpack21(words: np.ndarray, out: np.ndarray) -> None:
+def _unpack21(words: NDArray[np.uint64], out: NDArray[np.int32]) -> None:
     """[N] big-endian packed triplets -> ``out`` [N, 3] (§2.2).
 
     Each value sits in the top bits of the signed 64-bit word after a left shift, so an arithmetic right
@@ -101,7 +102,7 @@ def _unpack21(words: np.ndarray, out: np.ndarray) -> None:
     out[:, 2] = (w << 42) >> 43
 
 
-def as_report_array(buf: np.ndarray | list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+def as_report_array(buf: NDArray[np.uint8] | list[bytes]) -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
     """A C-contiguous ``uint8 [N, 64]`` array plus each report's true length.
 
     Lists of bytes may hold reports of any length: longer ones are cut to 64 (the Windows n + 1 quirk),
@@ -121,7 +122,9 @@ def as_report_array(buf: np.ndarray | list[bytes]) -> tuple[np.ndarray, np.ndarr
     return arr, lengths
 
 
-def decode_tracker_array(buf: np.ndarray | list[bytes], lengths: np.ndarray | None = None) -> np.ndarray:
+def decode_tracker_array(
+    buf: NDArray[np.uint8] | list[bytes], lengths: NDArray[np.int64] | None = None
+) -> NDArray[np.void]:
     """Decode ``[N, 64]`` uint8 reports (or a list of byte strings) into a ``TRACKER_DTYPE`` array.
 
     ``lengths`` gives each row's true byte count when rows were padded (see :func:`as_report_array`).

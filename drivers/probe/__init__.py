@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True)
@@ -16,8 +17,8 @@ class ProbeBlock:
     """Consecutive samples from one frame: probe clock times (s, unwrapped), levels (ADC counts), the
     host time the frame arrived, and its sequence number."""
 
-    t_probe_s: np.ndarray
-    levels: np.ndarray
+    t_probe_s: NDArray[np.float64]
+    levels: NDArray[np.float64]
     t_host_s: float
     seq: int
 

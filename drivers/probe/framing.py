@@ -14,6 +14,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 SYNC = b"\xa5\x5a"
 VERSION = 1
@@ -29,7 +30,7 @@ def crc16_ccitt(data: bytes, crc: int = 0xFFFF) -> int:
     return crc
 
 
-def encode_frame(seq: int, t0_us: int, period_us: int, levels: np.ndarray | list[int]) -> bytes:
+def encode_frame(seq: int, t0_us: int, period_us: int, levels: NDArray[np.integer] | list[int]) -> bytes:
     lv = np.asarray(levels, dtype="<u2")
     if not 1 <= lv.size <= MAX_SAMPLES:
         raise ValueError(f"a frame holds 1..{MAX_SAMPLES} samples, got {lv.size}")
@@ -42,7 +43,7 @@ class DecodedFrame:
     seq: int  # unwrapped
     t0_s: float  # unwrapped probe time of the first sample
     period_s: float
-    levels: np.ndarray
+    levels: NDArray[np.float64]
 
 
 @dataclass
@@ -90,7 +91,7 @@ class FrameDecoder:
             del self.buf[:size]
             out.append(self._accept(seq, t0, period, np.frombuffer(body[HEADER.size :], dtype="<u2")))
 
-    def _accept(self, seq: int, t0: int, period: int, levels: np.ndarray) -> DecodedFrame:
+    def _accept(self, seq: int, t0: int, period: int, levels: NDArray[np.uint16]) -> DecodedFrame:
         if self._seq is None:
             useq = seq
         else:

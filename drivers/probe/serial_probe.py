@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 import serial
@@ -22,7 +21,7 @@ class SerialProbe:
         self.baudrate = baudrate
         self.clock = clock
         self.decoder = FrameDecoder()
-        self._port: Any = None
+        self._port: serial.Serial | None = None
 
     def open(self) -> None:
         try:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any
 
 import serial
 from riftd.drivers.rig import AxisMap, RigCounters, RigError, RigLinkError, RigStatus
@@ -33,7 +32,7 @@ class LineLink:
         self._on_line = on_line
         self._on_failure = on_failure
         self.baudrate = baudrate
-        self._port: Any = None
+        self._port: serial.Serial | None = None
         self._wlock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._closing = False
@@ -67,6 +66,8 @@ class LineLink:
     def _read_loop(self) -> None:
         buf = bytearray()
         port = self._port
+        if port is None:
+            return
         while not self._closing:
             try:
                 chunk = port.read(port.in_waiting or 1)

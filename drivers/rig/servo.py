@@ -61,6 +61,10 @@ class ServoRig(LinkedRig):
             self._reply = line
             self._cv.notify_all()
 
+    def _reply_line(self) -> str | None:
+        """The reply the reader thread stored (read through a call: that thread sets it)."""
+        return self._reply
+
     def _command(self, line: str, expect: str) -> str:
         with self._cmd_lock:
             self.check()
@@ -69,7 +73,7 @@ class ServoRig(LinkedRig):
             self._link.write((line + "\n").encode("ascii"))
             deadline = time.monotonic() + self.command_timeout_s
             with self._cv:
-                reply = self._reply
+                reply = self._reply_line()
                 while reply is None:
                     self.check()
                     left = deadline - time.monotonic()
@@ -78,7 +82,7 @@ class ServoRig(LinkedRig):
                             f"servo rig did not answer {line!r} within {self.command_timeout_s:g} s"
                         )
                     self._cv.wait(left)
-                    reply = self._reply
+                    reply = self._reply_line()
         if reply.startswith("ERR"):
             self.counters.errors += 1
             raise RigCommandError(f"servo rig refused {line!r}: {reply}")

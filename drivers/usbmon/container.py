@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.drivers.usbmon.inflate import ByteSource, open_input
 from riftd.drivers.usbmon.walkers import (
     I64_MAX,
@@ -61,11 +62,11 @@ class RawPackets:
 
     buf: bytes
     interfaces: list[Interface]
-    offset: np.ndarray  # i8: offset of the packet data (the usbmon header) in ``buf``
-    caplen: np.ndarray  # i8
-    iface: np.ndarray  # i4: index into ``interfaces``
-    t_ns: np.ndarray  # i8: host timestamp, ns since the epoch
-    block_offset: np.ndarray  # i8: offset of the enclosing block/record in the decompressed stream
+    offset: NDArray[np.int64]  # offset of the packet data (the usbmon header) in ``buf``
+    caplen: NDArray[np.int64]
+    iface: NDArray[np.int32]  # index into ``interfaces``
+    t_ns: NDArray[np.int64]  # host timestamp, ns since the epoch
+    block_offset: NDArray[np.int64]  # offset of the enclosing block/record in the decompressed stream
 
 
 class CaptureStream:
@@ -170,7 +171,7 @@ class CaptureStream:
         self.close()
 
 
-def gather_rows(buf: bytes, offsets: np.ndarray, width: int) -> np.ndarray:
+def gather_rows(buf: bytes, offsets: NDArray[np.int64], width: int) -> NDArray[np.uint8]:
     """``buf[o : o + width]`` for every offset, as uint8 [N, width] (zero-padded past the end).
 
     Gathers 32-bit words (a quarter of the index work of a byte gather), grouping the offsets by

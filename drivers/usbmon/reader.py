@@ -12,8 +12,10 @@ import itertools
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.drivers.usbmon import header as h
 from riftd.drivers.usbmon.container import WINDOW_BYTES, CaptureStream, RawPackets, gather_rows
 
@@ -22,6 +24,10 @@ from riftd.core.sensor import SensorError
 DK2_VID, DK2_PID = 0x2833, 0x0021
 IN_ENDPOINT = 0x81
 DK2_IN_ID, DK2_IN_LEN = 11, 64
+
+
+#: Named columns of per-packet values, each (N,) (header fields, offsets, flags).
+Columns = dict[str, NDArray[Any]]  # integer columns of several widths
 
 
 class CaptureError(SensorError):
@@ -78,18 +84,18 @@ class Capture:
     linktypes: list[int]
     device_address: tuple[int, int] | None
     devices: dict[tuple[int, int], int]
-    in_t_ns: np.ndarray
-    in_offset: np.ndarray
-    in_len: np.ndarray
-    in_block: np.ndarray
+    in_t_ns: NDArray[np.int64]  # (N,) host time of each IN report, ns since the epoch
+    in_offset: NDArray[np.int64]  # (N,) where each report's payload starts in the compact buffer
+    in_len: NDArray[np.int64]  # (N,)
+    in_block: NDArray[np.int64]  # (N,) byte offset of each report's block in the decompressed file
     features: list[UsbPacket]
     counts: CaptureCounts
     errors: list[str] = field(default_factory=list)
     error_offsets: list[int] = field(default_factory=list)
     device_addresses: list[tuple[int, int]] = field(default_factory=list)  # several if it re-enumerated
     notes: list[str] = field(default_factory=list)  # device choices worth telling the user
-    in_bus: np.ndarray | None = None
-    in_dev: np.ndarray | None = None
+    in_bus: NDArray[np.int64] | None = None
+    in_dev: NDArray[np.int64] | None = None
     comments: list[str] = field(default_factory=list)
     _buf: bytes = b""
 
@@ -98,7 +104,7 @@ class Capture:
         return self.errors[0] if self.errors else None
 
     @property
-    def in_t_host_s(self) -> np.ndarray:
+    def in_t_host_s(self) -> NDArray[np.float64]:
         return self.in_t_ns.astype(np.float64) * 1e-9
 
     @property
@@ -109,7 +115,7 @@ class Capture:
     def all_in_are_64(self) -> bool:
         return bool(np.all(self.in_len == DK2_IN_LEN))
 
-    def in_data(self, start: int = 0, stop: int | None = None, width: int = DK2_IN_LEN) -> np.ndarray:
+    def in_data(self, start: int = 0, stop: int | None = None, width: int = DK2_IN_LEN) -> NDArray[np.uint8]:
         """IN reports [start:stop] as uint8 [N, width] (shorter reports zero-padded; see ``in_len``)."""
         lens, offsets = self.in_len[start:stop], self.in_offset[start:stop]
         o0 = int(offsets[0]) if len(offsets) else 0
@@ -175,10 +181,10 @@ class Capture:
         return float(self.in_t_ns[-1] - self.in_t_ns[0]) * 1e-9
 
 
-def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndarray]:
+def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> Columns:
     """usbmon headers of every packet, vectorised per interface, in native-endian columns."""
     n = len(raw.offset)
-    cols: dict[str, np.ndarray] = {
+    cols: Columns = {
         "urb_id": np.zeros(n, np.uint64),
         "urb_type": np.zeros(n, np.uint8),
         "xfer": np.zeros(n, np.uint8),
@@ -219,11 +225,12 @@ def _decode_headers(raw: RawPackets, counts: CaptureCounts) -> dict[str, np.ndar
     return cols
 
 
-def _device_keys(bus: np.ndarray, dev: np.ndarray) -> np.ndarray:
-    return bus.astype(np.int64) << 8 | dev.astype(np.int64)
+def _device_keys(bus: NDArray[np.integer], dev: NDArray[np.integer]) -> NDArray[np.int64]:
+    keys: NDArray[np.int64] = bus.astype(np.int64) << 8 | dev.astype(np.int64)
+    return keys
 
 
-def _add_counts(into: dict[int, int], keys: np.ndarray) -> None:
+def _add_counts(into: dict[int, int], keys: NDArray[np.int64]) -> None:
     if not len(keys):
         return
     k0 = int(keys[0])
@@ -260,9 +267,9 @@ class _Selection:
         self.in_errors: dict[int, int] = {}  # interrupt completions with a non-zero status
         self.interrupt_not_in: dict[int, int] = {}  # interrupt packets that are not IN reports
         self.control: dict[int, _DeviceControl] = {}
-        self.pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, np.ndarray]] = {}
+        self.pending: dict[tuple[int, int, int], tuple[int, UsbPacket | None, NDArray[np.uint8]]] = {}
         self.candidates: set[tuple[int, int]] = set()  # named 2833:0021 by their device descriptor
-        self._in_cols: list[tuple[np.ndarray, ...]] = []
+        self._in_cols: list[tuple[NDArray[Any], ...]] = []
         self._payloads: list[bytes] = []
         self._payload_bytes = 0
 
@@ -285,7 +292,7 @@ class _Selection:
         self._keep_in(raw, c, np.flatnonzero(is_in), keys)
         self._pair_control(raw, c, np.flatnonzero(valid & (c["xfer"] == h.XFER_CONTROL)))
 
-    def _keep_in(self, raw: RawPackets, c: dict[str, np.ndarray], idx: np.ndarray, keys: np.ndarray) -> None:
+    def _keep_in(self, raw: RawPackets, c: Columns, idx: NDArray[np.intp], keys: NDArray[np.int64]) -> None:
         if not len(idx):
             return
         off, lens = c["data_off"][idx], c["data_len"][idx]
@@ -317,7 +324,7 @@ class _Selection:
             )
         )
 
-    def _pair_control(self, raw: RawPackets, c: dict[str, np.ndarray], idx: np.ndarray) -> None:
+    def _pair_control(self, raw: RawPackets, c: Columns, idx: NDArray[np.intp]) -> None:
         """Pair submits (setup, OUT data) with completions (status, IN data), in stream order."""
         pending = self.pending
         buf = raw.buf
@@ -373,7 +380,7 @@ class _Selection:
                     )  # fmt: skip
                     ctl.features.append((at, get))
 
-    def in_columns(self) -> dict[str, np.ndarray]:
+    def in_columns(self) -> Columns:
         names = ("t_ns", "offset", "len", "block", "bus", "dev", "first", "key")
         if not self._in_cols:
             dtypes = (np.int64, np.int64, np.int64, np.int64, np.uint16, np.uint8, np.uint8, np.int64)
@@ -394,9 +401,7 @@ class _Selection:
 _DROPPED = np.zeros(0)
 
 
-def _pick_devices(
-    candidates: set[tuple[int, int]], ins: dict[str, np.ndarray]
-) -> tuple[list[tuple[int, int]], str | None]:
+def _pick_devices(candidates: set[tuple[int, int]], ins: Columns) -> tuple[list[tuple[int, int]], str | None]:
     """The DK2's (bus, devnum) addresses and a note: devices named by a GET_DESCRIPTOR(device) answer
     with 2833:0021, else those sending 64-byte report-11 IN transfers on ep 0x81. Several that
     streamed one after the other are one headset re-enumerated; at the same time, the busiest wins."""
@@ -430,7 +435,7 @@ def _pick_devices(
 
 
 def read_capture(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     device: tuple[int, int] | None = None,
     max_bytes: int | None = None,
     *,
@@ -482,7 +487,7 @@ def read_capture(
     counts.unmatched_completions = sum(ctl.unmatched for ctl in controls)
     features = [p for _, p in sorted((f for ctl in controls for f in ctl.features), key=lambda f: f[0])]
     is_mine = np.isin(ins["key"], mine_keys)
-    mine: slice | np.ndarray = slice(None) if is_mine.all() else is_mine  # the usual case: no copy
+    mine: slice | NDArray[np.bool_] = slice(None) if is_mine.all() else is_mine  # the usual case: no copy
     return Capture(
         path=path,
         container=stream.container,

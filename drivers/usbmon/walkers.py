@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 PCAPNG_SHB = 0x0A0D0D0A
 PCAPNG_IDB = 1
@@ -46,12 +47,14 @@ class Interface:
 
 
 #: offset, caplen, iface, t_ns, block_offset
-ColumnArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+ColumnArrays = tuple[
+    NDArray[np.int64], NDArray[np.int64], NDArray[np.int32], NDArray[np.int64], NDArray[np.int64]
+]
 
 
 class Columns:
     def __init__(self) -> None:
-        self.parts: list[tuple[np.ndarray, ...]] = []
+        self.parts: list[ColumnArrays] = []
         self.off: list[int] = []
         self.cap: list[int] = []
         self.ifc: list[int] = []
@@ -78,9 +81,16 @@ class Columns:
             )
             self.off, self.cap, self.ifc, self.ts, self.blk = [], [], [], [], []
 
-    def add_arrays(self, *cols: np.ndarray) -> None:
+    def add_arrays(
+        self,
+        off: NDArray[np.int64],
+        cap: NDArray[np.int64],
+        ifc: NDArray[np.int32],
+        ts: NDArray[np.int64],
+        blk: NDArray[np.int64],
+    ) -> None:
         self.flush()
-        self.parts.append(cols)
+        self.parts.append((off, cap, ifc, ts, blk))
 
     def result(self) -> ColumnArrays:
         self.flush()
@@ -92,8 +102,14 @@ class Columns:
                 np.zeros(0, np.int64),
                 np.zeros(0, np.int64),
             )
-        off, cap, ifc, ts, blk = (np.concatenate([p[i] for p in self.parts]) for i in range(5))
-        return off, cap, ifc, ts, blk
+        parts = self.parts
+        return (
+            np.concatenate([p[0] for p in parts]),
+            np.concatenate([p[1] for p in parts]),
+            np.concatenate([p[2] for p in parts]),
+            np.concatenate([p[3] for p in parts]),
+            np.concatenate([p[4] for p in parts]),
+        )
 
 
 class Walker:
@@ -347,7 +363,7 @@ def _ts_to_ns(ts: int, ifc: Interface) -> int:
     return min(ts * ifc.ts_num // ifc.ts_den, I64_MAX)
 
 
-def _ts_column_to_ns(ts: np.ndarray, ifc: Interface) -> np.ndarray:
+def _ts_column_to_ns(ts: NDArray[np.uint64], ifc: Interface) -> NDArray[np.int64]:
     """``_ts_to_ns`` over a uint64 column, exactly (so a block's time never depends on whether it was
     walked in a strided run or alone): split so a binary resolution (den = 2^v) does not overflow,
     and the timestamps past int64 (corrupt ones, at a coarse unit) go through Python integers."""
@@ -413,7 +429,7 @@ def _epb_run(
         at = off + n * blen
         cnt = take - n
 
-        def col(delta: int, at: int = at, cnt: int = cnt) -> np.ndarray:
+        def col(delta: int, at: int = at, cnt: int = cnt) -> NDArray[np.uint32]:
             return np.ndarray((cnt,), e + "u4", buffer=buf, offset=at + delta, strides=(blen,))
 
         ok = (col(0) == PCAPNG_EPB) & (col(4) == blen) & (col(blen - 4) == blen) & (col(8) == ifid)

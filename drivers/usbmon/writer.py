@@ -18,9 +18,10 @@ import os
 import queue
 import struct
 import threading
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import BinaryIO
 
 from riftd.drivers.usbmon import header as h
 
@@ -88,7 +89,7 @@ class CaptureWriter:
 
     def __init__(
         self,
-        path: str | os.PathLike,
+        path: str | os.PathLike[str],
         *,
         bus: int = 1,
         devnum: int = 2,
@@ -116,8 +117,8 @@ class CaptureWriter:
             # Unbuffered when uncompressed: each packet reaches the file or fails in its own write, so
             # ``counts`` never include packets still sitting in a buffer when the disk fills.
             gz = self.path.suffix == ".gz"
-            raw: Any = open(self.path, "wb") if gz else open(self.path, "wb", buffering=0)
-            self._fh: Any = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if gz else raw
+            raw: BinaryIO = open(self.path, "wb") if gz else open(self.path, "wb", buffering=0)
+            self._fh: BinaryIO | gzip.GzipFile = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if gz else raw
             self._raw = raw
             self._head = bytearray()  # the file header goes out with the first packet (or at close)
             self._write_file_header(comment)
@@ -358,7 +359,7 @@ class BackgroundCaptureWriter:
         self.path = writer.path
         self.error: str | None = None
         self.dropped = 0
-        self._q: queue.Queue[tuple[str, tuple[Any, ...], dict[str, Any]] | None] = queue.Queue(max_queued)
+        self._q: queue.Queue[Callable[[CaptureWriter], None] | None] = queue.Queue(max_queued)
         self._thread = threading.Thread(target=self._drain, name="riftd-recorder", daemon=True)
         self._thread.start()
 
@@ -366,29 +367,40 @@ class BackgroundCaptureWriter:
     def counts(self) -> dict[str, int]:
         return self.writer.counts
 
-    def _put(self, op: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+    def _put(self, op: Callable[[CaptureWriter], None]) -> None:
         if self.error is not None:
             self.dropped += 1
             return
         try:
-            self._q.put_nowait((op, args, kwargs))
+            self._q.put_nowait(op)
         except queue.Full:
             self.dropped += 1
 
-    def write_in(self, *args: Any, **kwargs: Any) -> None:
-        self._put("write_in", args, kwargs)
+    # The CaptureWriter's own signatures, queued as calls on it.
+    def write_in(self, t: float | None = None, data: bytes = b"", *, t_ns: int | None = None) -> None:
+        self._put(lambda w: w.write_in(t, data, t_ns=t_ns))
 
-    def write_in_error(self, *args: Any, **kwargs: Any) -> None:
-        self._put("write_in_error", args, kwargs)
+    def write_in_error(self, t: float | None = None, status: int = -19, *, t_ns: int | None = None) -> None:
+        self._put(lambda w: w.write_in_error(t, status, t_ns=t_ns))
 
-    def write_get(self, *args: Any, **kwargs: Any) -> None:
-        self._put("write_get", args, kwargs)
+    def write_get(
+        self,
+        t: float | None = None,
+        report_id: int = 0,
+        data: bytes = b"",
+        *,
+        t_ns: int | None = None,
+        status: int = 0,
+    ) -> None:
+        self._put(lambda w: w.write_get(t, report_id, data, t_ns=t_ns, status=status))
 
-    def write_set(self, *args: Any, **kwargs: Any) -> None:
-        self._put("write_set", args, kwargs)
+    def write_set(
+        self, t: float | None = None, data: bytes = b"", *, t_ns: int | None = None, status: int = 0
+    ) -> None:
+        self._put(lambda w: w.write_set(t, data, t_ns=t_ns, status=status))
 
     def flush(self) -> None:
-        self._put("flush", (), {})
+        self._put(lambda w: w.flush())
 
     def _drain(self) -> None:
         while True:
@@ -398,14 +410,13 @@ class BackgroundCaptureWriter:
             if self.error is not None:
                 self.dropped += 1
                 continue
-            op, args, kwargs = item
             try:
-                getattr(self.writer, op)(*args, **kwargs)
+                item(self.writer)
             except (CaptureWriteError, OSError) as exc:
                 self.error = str(exc)
                 log.error("recording stopped: %s (tracking goes on)", exc)
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> dict[str, object]:
         """For the socket API's ``status.recording``."""
         return {
             "path": str(self.path),

@@ -8,7 +8,7 @@ import os
 import stat
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TextIO
 
 
 def config_file(relative: str) -> Path:
@@ -181,7 +181,7 @@ class AtomicTextOutput:
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         self.error: str | None = None
         try:
-            self._fh: Any = open(self._tmp, "w", newline="", encoding="utf-8")
+            self._fh: TextIO = open(self._tmp, "w", newline="", encoding="utf-8")
         except OSError as exc:
             raise OSError(exc.errno, f"cannot write {self.path}: {exc.strerror}") from None
 
