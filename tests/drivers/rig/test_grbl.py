@@ -1,25 +1,53 @@
 """The Grbl 1.1 rig driver: status parsing per the interface documentation, character-counting flow
-control, alarms, timeouts, a pulled cable, and a responder that is not riftd's simulator."""
+control, alarms, timeouts, a pulled cable, and a responder that is not riftd's simulator.
+
+The tests against a simulated board run on a pty in real time (marked ``realtime``): they wait for the
+rig's own status reports (events), never for time, and assert on counts and orderings."""
 
 from __future__ import annotations
 
-import time
+import threading
+from collections.abc import Callable
 
 import pytest
 from riftd.drivers.rig import (
     AxisMap,
+    Rig,
     RigAlarm,
     RigCommandError,
     RigError,
     RigLinkError,
     RigRangeError,
+    RigStatus,
     RigTimeout,
     dialects,
     open_rig,
 )
 from riftd.drivers.rig.grbl import GrblRig, parse_status
 
+from riftd.sim.grbl import GrblSim
 from riftd.sim.pty_device import PtyDevice
+
+MakeSim = Callable[..., GrblSim]
+
+
+def wait_for_status(rig: Rig, pred: Callable[[RigStatus], bool], timeout_s: float = 5.0) -> RigStatus:
+    """The first status report from now on that satisfies ``pred`` (the rig's listener: an event)."""
+    seen = threading.Event()
+    got: list[RigStatus] = []
+
+    def listen(st: RigStatus) -> None:
+        if not seen.is_set() and pred(st):
+            got.append(st)
+            seen.set()
+
+    rig.add_listener(listen)
+    assert seen.wait(timeout_s), "no such status report came"
+    return got[0]
+
+
+def moving(st: RigStatus) -> bool:
+    return st.state == "Jog" and st.pos[0] > 0
 
 
 @pytest.mark.parametrize(
@@ -41,7 +69,7 @@ from riftd.sim.pty_device import PtyDevice
         ("<Home|MPos:0,0,0>", "Home", "MPos", (0, 0, 0)),
     ],
 )
-def test_status_report_variants(line, state, key, xyz):
+def test_status_report_variants(line: str, state: str, key: str, xyz: tuple[float, ...]) -> None:
     st = parse_status(line)
     assert st is not None and st["state"] == state and st[key] == xyz
 
@@ -49,11 +77,11 @@ def test_status_report_variants(line, state, key, xyz):
 @pytest.mark.parametrize(
     "line", ["<Idle>", "<Bogus|MPos:0,0,0>", "<Idle|MPos:1,x,3>", "Idle|MPos:0,0,0", "<Idle|MPos:nan,0,0>"]
 )
-def test_malformed_status_is_refused(line):
+def test_malformed_status_is_refused(line: str) -> None:
     assert parse_status(line) is None
 
 
-def test_dialects_are_discovered_from_modules():
+def test_dialects_are_listed_from_the_registry() -> None:
     assert dialects() == ["grbl", "servo"]
     with pytest.raises(ValueError, match="known: grbl, servo"):
         open_rig("marlin:/dev/null")
@@ -61,7 +89,8 @@ def test_dialects_are_discovered_from_modules():
         open_rig("/dev/ttyUSB0")
 
 
-def test_connect_reads_settings_and_streams_within_the_rx_buffer(grbl_sim):
+@pytest.mark.realtime
+def test_connect_reads_settings_and_streams_within_the_rx_buffer(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
@@ -81,7 +110,8 @@ def test_connect_reads_settings_and_streams_within_the_rx_buffer(grbl_sim):
         rig.close()
 
 
-def test_work_positions_with_wpos_mask_and_axis_signs(grbl_sim):
+@pytest.mark.realtime
+def test_work_positions_with_wpos_mask_and_axis_signs(grbl_sim: MakeSim) -> None:
     sim = grbl_sim(settings={10: 0})  # $10=0: reports carry WPos
     sim.mpos[:] = (5.0, 5.0, 5.0)
     rig = open_rig(f"grbl:{sim.path}", axis_map=AxisMap(("Y", "X", "Z"), (-1.0, 1.0, 1.0)))
@@ -96,7 +126,8 @@ def test_work_positions_with_wpos_mask_and_axis_signs(grbl_sim):
         rig.close()
 
 
-def test_refuses_to_start_in_alarm_and_unlocks_only_when_asked(grbl_sim):
+@pytest.mark.realtime
+def test_refuses_to_start_in_alarm_and_unlocks_only_when_asked(grbl_sim: MakeSim) -> None:
     sim = grbl_sim(start_in_alarm=True)
     rig = open_rig(f"grbl:{sim.path}")
     with pytest.raises(RigAlarm, match=r"in alarm.*--unlock"):
@@ -111,13 +142,14 @@ def test_refuses_to_start_in_alarm_and_unlocks_only_when_asked(grbl_sim):
         rig.close()
 
 
-def test_alarm_during_motion_fails_the_rig_and_stop_holds_and_resets(grbl_sim):
+@pytest.mark.realtime
+def test_alarm_during_motion_fails_the_rig_and_stop_holds_and_resets(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
         rig.connect()
         rig.move_to((80.0, 0.0, 0.0), 100.0)
-        time.sleep(0.1)
+        wait_for_status(rig, moving)
         with sim.lock:
             sim.alarm(1)
         with pytest.raises(RigAlarm, match="ALARM:1"):
@@ -127,13 +159,14 @@ def test_alarm_during_motion_fails_the_rig_and_stop_holds_and_resets(grbl_sim):
         rig.close()
 
 
-def test_stop_mid_move_halts_before_reset_so_no_alarm(grbl_sim):
+@pytest.mark.realtime
+def test_stop_mid_move_halts_before_reset_so_no_alarm(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
         rig.connect()
         rig.move_to((80.0, 0.0, 0.0), 60.0)  # well over a second of motion
-        time.sleep(0.15)
+        wait_for_status(rig, moving)
         msg = rig.stop()
         assert "halted" in msg and "acknowledged" in msg
         assert sim.state == "Idle" and not sim.blocks and 0 < sim.mpos[0] < 80
@@ -141,7 +174,8 @@ def test_stop_mid_move_halts_before_reset_so_no_alarm(grbl_sim):
         rig.close()
 
 
-def test_silent_rig_times_out(grbl_sim):
+@pytest.mark.realtime
+def test_silent_rig_times_out(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = GrblRig(sim.path, status_timeout_s=0.3)
     try:
@@ -154,7 +188,8 @@ def test_silent_rig_times_out(grbl_sim):
         rig.close()
 
 
-def test_pulled_cable_is_a_link_error(grbl_sim):
+@pytest.mark.realtime
+def test_pulled_cable_is_a_link_error(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
@@ -167,7 +202,8 @@ def test_pulled_cable_is_a_link_error(grbl_sim):
         rig.close()
 
 
-def test_soft_limit_refusals(grbl_sim):
+@pytest.mark.realtime
+def test_soft_limit_refusals(grbl_sim: MakeSim) -> None:
     sim = grbl_sim(settings={20: 1, 130: 60})  # Grbl's own soft limits: +-30 around machine zero here
     rig = GrblRig(sim.path, soft_limits_deg=((-90, 90), (-45, 45), (-45, 45)))
     try:
@@ -185,14 +221,14 @@ class ScriptedGrbl(PtyDevice):
     """Not the simulator: answers like a Grbl 1.1 board with start-up lines and chatter, and never moves
     faster than one line per tick, so the driver's counting is all that keeps the RX buffer safe."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__()
         self.rx = bytearray()
         self.worst = 0
         self.received: list[str] = []
         self.ticks = 0
 
-    def on_bytes(self, data):
+    def on_bytes(self, data: bytes) -> None:
         for b in data:
             if b == ord("?"):
                 self.send(b"<Idle|WPos:1.000,2.000,3.000|Bf:15,128|FS:0,0|Pn:Z>\r\n")
@@ -202,7 +238,7 @@ class ScriptedGrbl(PtyDevice):
                 self.rx.append(b)
         self.worst = max(self.worst, len(self.rx))
 
-    def tick(self, now):
+    def tick(self, now: float) -> None:
         self.ticks += 1
         if self.ticks % 5:
             return
@@ -217,8 +253,10 @@ class ScriptedGrbl(PtyDevice):
             self.send(b"[MSG:chatter]\r\n>G54:ok\r\nok\r\n")
 
 
-def test_against_a_scripted_board():
-    dev = ScriptedGrbl().start()
+@pytest.mark.realtime
+def test_against_a_scripted_board() -> None:
+    dev = ScriptedGrbl()
+    dev.start()
     rig = GrblRig(dev.path)
     try:
         rig.connect()
@@ -228,19 +266,21 @@ def test_against_a_scripted_board():
         rig.wait_idle(10.0)
         assert len([r for r in dev.received if r.startswith("$J=G90G21")]) == 30
         assert dev.worst <= 128
-        assert rig.status().pos == (1.0, 2.0, 3.0)
+        st = rig.status()
+        assert st is not None and st.pos == (1.0, 2.0, 3.0)
     finally:
         rig.close()
         dev.close()
 
 
-def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim):
+@pytest.mark.realtime
+def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
         rig.connect()
         rig.move_to((80.0, 0.0, 0.0), 60.0)
-        time.sleep(0.1)
+        wait_for_status(rig, moving)
         with sim.lock:
             sim.state = "Door:1"  # the safety door switch opened (the state the next report carries)
         with pytest.raises(RigAlarm, match=r"safety door opened \(Door:1\)"):
@@ -249,7 +289,8 @@ def test_a_hold_or_door_the_rig_raised_itself_fails_the_run(grbl_sim):
         rig.close()
 
 
-def test_a_controller_reset_during_a_run_fails_it(grbl_sim):
+@pytest.mark.realtime
+def test_a_controller_reset_during_a_run_fails_it(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = open_rig(f"grbl:{sim.path}")
     try:
@@ -263,7 +304,8 @@ def test_a_controller_reset_during_a_run_fails_it(grbl_sim):
         rig.close()
 
 
-def test_rig_config_caps_below_the_firmware_are_named(grbl_sim):
+@pytest.mark.realtime
+def test_rig_config_caps_below_the_firmware_are_named(grbl_sim: MakeSim) -> None:
     sim = grbl_sim()
     rig = GrblRig(sim.path, max_rate_dps=300.0, max_accel_dps2=5000.0)
     try:
