@@ -50,7 +50,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from riftd.drivers.dk2.codec import Dk1Report, MalformedReport, TrackerReport, decode_report
 from riftd.drivers.dk2.runs import (
     IN_IDS,
@@ -417,7 +417,7 @@ class SampleStream:
     # --------------------------------------------------------------------------------------- vectorized
 
     def feed_array(
-        self, buf: NDArray[np.uint8] | list[bytes], t_host_s: NDArray[np.float64] | list[float]
+        self, buf: NDArray[np.uint8] | list[bytes], t_host_s: ArrayLike
     ) -> SampleBatch:
         """Many IN reports at once: ``uint8 [N, 64]`` (or a list of byte strings) with host times ``[N]``.
 

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 from riftd.drivers.usbmon import CaptureError, read_capture
@@ -38,7 +39,7 @@ def _bomb(path, members: int, member_mb: int = 16) -> None:
             f.write(member)
 
 
-def test_gzip_bomb_stops_at_the_limit(tmp_path):
+def test_gzip_bomb_stops_at_the_limit(tmp_path: Path) -> None:
     bomb = tmp_path / "bomb.pcapng.gz"
     _bomb(bomb, members=4)  # 64 MB inflated
     with pytest.raises(CaptureError, match="more than 16777216 bytes"):
@@ -46,7 +47,7 @@ def test_gzip_bomb_stops_at_the_limit(tmp_path):
 
 
 @pytest.mark.slow
-def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path):
+def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path: Path) -> None:
     """A bomb of 1.1 GiB inflated (about 1 MB on disk) streams through `riftd dump` in a process
     limited to 1 GiB of address space: it holds a window, never the file. Under the default bound
     it is read to the end (no DK2 in it); under --max-capture-mb it stops at the bound."""
@@ -73,7 +74,7 @@ def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path):
     assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr
 
 
-def test_device_and_fifo_are_refused_without_blocking(tmp_path):
+def test_device_and_fifo_are_refused_without_blocking(tmp_path: Path) -> None:
     with pytest.raises(CaptureError, match="character device"):
         read_capture("/dev/zero")
     fifo = tmp_path / "cap.fifo"
@@ -82,7 +83,7 @@ def test_device_and_fifo_are_refused_without_blocking(tmp_path):
         read_capture(fifo)  # would block forever if it were opened
 
 
-def test_stdin_is_read_when_asked_for_with_a_dash(tmp_path):
+def test_stdin_is_read_when_asked_for_with_a_dash(tmp_path: Path) -> None:
     data = paths.bundled_capture().read_bytes()
     r = subprocess.run(
         [sys.executable, "-m", "riftd", "dump", "-", "--summary", "--json"],
@@ -102,7 +103,7 @@ def _with_tsresol(src: bytes, value: int) -> bytes:
 
 
 @pytest.mark.parametrize("value", [0x00, 0x13, 0x7F, 0x3F, 0xBF, 0xFF])
-def test_odd_if_tsresol_is_named_not_a_traceback(tmp_path, value):
+def test_odd_if_tsresol_is_named_not_a_traceback(tmp_path: Path, value) -> None:
     data = paths.bundled_capture().read_bytes()
     cap = tmp_path / f"tsresol_{value:02x}.pcapng"
     cap.write_bytes(_with_tsresol(data, value))
@@ -112,7 +113,7 @@ def test_odd_if_tsresol_is_named_not_a_traceback(tmp_path, value):
         assert any("if_tsresol" in e for e in c.errors)
 
 
-def test_truncated_and_garbage_captures_still_hold(tmp_path):
+def test_truncated_and_garbage_captures_still_hold(tmp_path: Path) -> None:
     """Attacks that already held: keep them holding."""
     data = paths.bundled_capture().read_bytes()
     cut = tmp_path / "cut.pcapng"
@@ -129,7 +130,7 @@ def test_truncated_and_garbage_captures_still_hold(tmp_path):
     assert c.n_in > 0 and any("gzip" in e for e in c.errors)
 
 
-def test_capture_read_does_not_hang_on_a_fifo_in_a_thread(tmp_path):
+def test_capture_read_does_not_hang_on_a_fifo_in_a_thread(tmp_path: Path) -> None:
     fifo = tmp_path / "f"
     os.mkfifo(fifo)
     result: list[BaseException] = []
@@ -146,7 +147,7 @@ def _catch(out: list[BaseException], path) -> None:
         out.append(exc)
 
 
-def test_random_byte_mutations_of_the_bundled_capture_never_raise_anything_unexpected(tmp_path):
+def test_random_byte_mutations_of_the_bundled_capture_never_raise_anything_unexpected(tmp_path: Path) -> None:
     """The mutation attack, kept: bytes of the bundled capture changed at random; reading and
     replaying each either works (counting what it skipped) or ends in a CaptureError/SensorError."""
     import numpy as np

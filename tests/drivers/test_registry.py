@@ -36,7 +36,7 @@ def _drain(src) -> np.ndarray:
     return np.concatenate(got)
 
 
-def test_parse_specs():
+def test_parse_specs() -> None:
     assert parse_spec("dk2:") == parse_spec("dk2:")  # frozen, comparable
     s = parse_spec("dk2:")
     assert (s.scheme, s.target, s.params) == ("dk2", "", {})
@@ -49,7 +49,7 @@ def test_parse_specs():
     assert parse_spec("DK2:").scheme == "dk2"
 
 
-def test_unknown_scheme_is_one_line_listing_the_known_ones():
+def test_unknown_scheme_is_one_line_listing_the_known_ones() -> None:
     with pytest.raises(SourceSpecError) as e:
         open_source("serail:/dev/ttyUSB0")
     msg = str(e.value)
@@ -61,7 +61,7 @@ def test_unknown_scheme_is_one_line_listing_the_known_ones():
         open_source("   ")
 
 
-def test_unknown_and_bad_parameters_are_named(capture):
+def test_unknown_and_bad_parameters_are_named(capture) -> None:
     with pytest.raises(SourceSpecError, match=r"unknown parameter sped .*speed"):
         open_source(f"replay:{capture}?sped=0")
     with pytest.raises(SourceSpecError, match="speed must be a number"):
@@ -78,7 +78,7 @@ def test_unknown_and_bad_parameters_are_named(capture):
         open_source("dk2:colour=red")
 
 
-def test_replay_spec_matches_the_constructor(capture):
+def test_replay_spec_matches_the_constructor(capture) -> None:
     src = open_source(f"replay:{capture}?speed=0&start=0.5&seconds=1&device=1:7")
     assert isinstance(src, ReplaySource)
     assert (src.speed, src.start_s, src.end_s, src.address, src.loop) == (0.0, 0.5, 1.5, (1, 7), False)
@@ -94,7 +94,7 @@ def test_replay_spec_matches_the_constructor(capture):
     assert looping.loop and not looping.capabilities.finite and looping.capabilities.virtual_clock
 
 
-def test_dk2_spec_picks_the_headset_by_serial():
+def test_dk2_spec_picks_the_headset_by_serial() -> None:
     clk = FakeClock(1000.0)
     a = FakeHidDevice(path=b"/dev/hidraw3", serial="AAAA", clock=clk)
     b = FakeHidDevice(path=b"/dev/hidraw5", serial="BBBB", clock=clk)
@@ -118,7 +118,7 @@ def test_dk2_spec_picks_the_headset_by_serial():
     by_path.close()
 
 
-def test_a_registered_scheme_is_opened_and_listed(capture):
+def test_a_registered_scheme_is_opened_and_listed(capture) -> None:
     made = []
 
     def toy(spec, **opts):

@@ -17,7 +17,9 @@ def _yaw_deg(q: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(2 * (w * y + x * z), 1 - 2 * (x * x + y * y)))
 
 
-def test_replay_traces_a_registered_source(sine_scheme, sine_truth, isolated_env, capsys):
+def test_replay_traces_a_registered_source(
+    sine_scheme, sine_truth, isolated_env, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.tracking.trace import read_trace
 
     trace = isolated_env / "sine.csv"
@@ -34,14 +36,14 @@ def test_replay_traces_a_registered_source(sine_scheme, sine_truth, isolated_env
     assert err.max() < 1.0, f"yaw off by up to {err.max():.3f} deg"
 
 
-def test_unknown_scheme_is_a_user_error(isolated_env, capsys):
+def test_unknown_scheme_is_a_user_error(isolated_env, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["replay", "sine:?seconds=1", "--speed", "0", "--no-render"]) == 2
     err = capsys.readouterr().err
     assert "unknown source scheme 'sine'" in err and "dk2:" in err and "replay:" in err
 
 
 @pytest.mark.timeout(60)
-def test_run_takes_the_source_spec(sine_scheme, isolated_env, capsys):
+def test_run_takes_the_source_spec(sine_scheme, isolated_env, capsys: pytest.CaptureFixture[str]) -> None:
     sock = isolated_env / "run" / "riftd.sock"
     argv = ["run", "--source", "sine:?seconds=10", "--no-render", "--display", "none", "--socket", str(sock)]
     rc = main([*argv, "--frames", "3"])
@@ -52,7 +54,7 @@ def test_run_takes_the_source_spec(sine_scheme, isolated_env, capsys):
     assert not sock.exists()  # served, then cleaned up
 
 
-def test_run_refuses_a_bad_source(isolated_env, capsys):
+def test_run_refuses_a_bad_source(isolated_env, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--source", "serail:/dev/ttyUSB0", "--no-render"]) == 2
     assert "known schemes: dk2:, replay:" in capsys.readouterr().err
     assert main(["run", "--source", "dk2:", "--device", "/dev/hidraw0", "--no-render"]) == 2

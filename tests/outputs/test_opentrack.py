@@ -35,7 +35,7 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def test_single_axis_signs_follow_opentrack():
+def test_single_axis_signs_follow_opentrack() -> None:
     # riftd: +yaw about world +Y turns the head left; OpenTrack counts yaw positive to the right.
     assert opentrack_angles_deg(tuple(_axis_q("y", 30))) == pytest.approx((-30, 0, 0), abs=1e-9)
     # +pitch about head +X looks up, in both.
@@ -45,7 +45,7 @@ def test_single_axis_signs_follow_opentrack():
 
 
 @pytest.mark.parametrize("yaw,pitch,roll", [(40, 25, -15), (-170, -60, 80), (120, 5, 179), (0, 89.9, 0)])
-def test_composed_rotation_is_split_yaw_then_pitch_then_roll(yaw, pitch, roll):
+def test_composed_rotation_is_split_yaw_then_pitch_then_roll(yaw, pitch, roll) -> None:
     q = _qmul(_qmul(_axis_q("y", yaw), _axis_q("x", pitch)), _axis_q("z", roll))
     assert yaw_pitch_roll_deg(tuple(q)) == pytest.approx((yaw, pitch, roll), abs=1e-6)
     assert yaw_pitch_roll_deg(tuple(-3.0 * q)) == pytest.approx(
@@ -53,7 +53,7 @@ def test_composed_rotation_is_split_yaw_then_pitch_then_roll(yaw, pitch, roll):
     )  # any scale, sign
 
 
-def test_gimbal_lock_and_bad_input():
+def test_gimbal_lock_and_bad_input() -> None:
     q = _qmul(_qmul(_axis_q("y", 30), _axis_q("x", 90)), _axis_q("z", 0))
     y, p, r = yaw_pitch_roll_deg(tuple(q))
     assert p == pytest.approx(90, abs=1e-6) and y == pytest.approx(30, abs=1e-4) and r == 0
@@ -62,7 +62,7 @@ def test_gimbal_lock_and_bad_input():
             yaw_pitch_roll_deg(bad)
 
 
-def test_datagram_is_six_little_endian_doubles():
+def test_datagram_is_six_little_endian_doubles() -> None:
     pose = PoseSnapshot(1.0, 0.5, tuple(_axis_q("y", -45)), (0.0, 0.0, 0.0), 7, "connected")
     data = opentrack.encode(pose)
     assert len(data) == 48
@@ -75,7 +75,9 @@ def _yaw_deg(q: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.timeout(120)
-def test_replay_sends_the_traced_angles_over_loopback(sine_scheme, isolated_env, capsys):
+def test_replay_sends_the_traced_angles_over_loopback(
+    sine_scheme, isolated_env, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.tracking.trace import read_trace
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -14,7 +14,7 @@ from riftd.core.contracts import PoseSnapshot
 from riftd.outputs import osc
 
 
-def test_message_is_riftd_pose_with_a_double_time_and_float_quaternion():
+def test_message_is_riftd_pose_with_a_double_time_and_float_quaternion() -> None:
     pose = PoseSnapshot(5.0, 3600.000125, (0.5, 0.5, -0.5, 0.5), (0.0, 0.0, 0.0), 9, "connected")
     msg = OscMessage(osc.encode(pose))
     assert msg.address == "/riftd/pose"
@@ -25,7 +25,9 @@ def test_message_is_riftd_pose_with_a_double_time_and_float_quaternion():
 
 
 @pytest.mark.timeout(120)
-def test_replay_sends_the_traced_poses_over_loopback(sine_scheme, isolated_env, capsys):
+def test_replay_sends_the_traced_poses_over_loopback(
+    sine_scheme, isolated_env, capsys: pytest.CaptureFixture[str]
+) -> None:
     from riftd.tracking.trace import read_trace
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -18,7 +18,7 @@ def _pose(i: int) -> PoseSnapshot:
     return PoseSnapshot(float(i), i * 1e-3, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), i, "connected")
 
 
-def test_parse_defaults_to_loopback_and_the_scheme_port():
+def test_parse_defaults_to_loopback_and_the_scheme_port() -> None:
     t = parse_output("opentrack:")
     assert (t.scheme, t.host, t.port, t.rate_hz) == ("opentrack", "127.0.0.1", 4242, 60.0)
     t = parse_output("opentrack:192.168.1.20:5555?rate=120")
@@ -41,12 +41,12 @@ def test_parse_defaults_to_loopback_and_the_scheme_port():
         ("osc:a:b:c", "expected osc:HOST:PORT"),
     ],
 )
-def test_bad_specs_are_refused_by_name(spec, match):
+def test_bad_specs_are_refused_by_name(spec, match) -> None:
     with pytest.raises(UserError, match=match):
         parse_output(spec)
 
 
-def test_an_unresolvable_host_is_a_user_error_and_opened_outputs_are_closed():
+def test_an_unresolvable_host_is_a_user_error_and_opened_outputs_are_closed() -> None:
     def senders() -> int:
         return sum(t.name.startswith("riftd-output") and t.is_alive() for t in threading.enumerate())
 
@@ -56,7 +56,7 @@ def test_an_unresolvable_host_is_a_user_error_and_opened_outputs_are_closed():
     assert senders() == before  # the first output's thread was stopped again
 
 
-def test_on_pose_never_waits_for_a_stuck_sender():
+def test_on_pose_never_waits_for_a_stuck_sender() -> None:
     """The encoder blocks (a receiver that never drains, a stalled network): the producer keeps going,
     the sender later sends only the newest pose and counts what was superseded."""
     release = threading.Event()
@@ -80,7 +80,7 @@ def test_on_pose_never_waits_for_a_stuck_sender():
     assert len(encoded) < 5000 and sender.stats()["superseded"] == 5000 - len(encoded)
 
 
-def test_send_errors_are_counted_not_raised(caplog):
+def test_send_errors_are_counted_not_raised(caplog: pytest.LogCaptureFixture) -> None:
     def bad_encode(pose: PoseSnapshot) -> bytes:
         raise ValueError("not an orientation")
 
@@ -91,7 +91,7 @@ def test_send_errors_are_counted_not_raised(caplog):
     assert "send failed: not an orientation" in caplog.text
 
 
-def test_open_output_builds_a_sender_for_each_scheme():
+def test_open_output_builds_a_sender_for_each_scheme() -> None:
     for scheme in OUTPUTS:
         out = open_output(f"{scheme}:127.0.0.1:9?rate=10")
         assert out.target.rate_hz == 10.0

@@ -46,19 +46,19 @@ DECODED_IDS = [1, 2, 3, 4, 9, 10, 11, 12, 13, 17, 19, 20, 21, 22]
 
 
 @pytest.mark.parametrize(("values", "hexbytes"), TRIPLETS)
-def test_triplet_vectors(values, hexbytes):
+def test_triplet_vectors(values, hexbytes) -> None:
     b = bytes.fromhex(hexbytes)
     assert unpack21(b) == values
     assert pack21(*values) == b
 
 
 @pytest.mark.parametrize("bad", [(1 << 20, 0, 0), (0, -(1 << 20) - 1, 0)])
-def test_pack21_rejects_out_of_range(bad):
+def test_pack21_rejects_out_of_range(bad) -> None:
     with pytest.raises(ValueError, match="21-bit"):
         pack21(*bad)
 
 
-def test_synthetic_report_decodes_to_the_spec_values():
+def test_synthetic_report_decodes_to_the_spec_values() -> None:
     r = decode_report(SYNTHETIC_REPORT)
     assert isinstance(r, TrackerReport)
     assert (r.num_samples, r.sample_count, r.timestamp_us) == (2, 4660, 10_000_000)
@@ -73,7 +73,7 @@ def test_synthetic_report_decodes_to_the_spec_values():
     assert encode_report(r) == SYNTHETIC_REPORT
 
 
-def test_synthetic_report_encodes_from_fields():
+def test_synthetic_report_encodes_from_fields() -> None:
     r = TrackerReport(
         num_samples=2,
         sample_count=4660,
@@ -112,7 +112,7 @@ def valid_report_bytes(draw, rid=None):
 
 @settings(max_examples=600, deadline=None)
 @given(valid_report_bytes())
-def test_every_report_round_trips(data):
+def test_every_report_round_trips(data) -> None:
     obj = decode_report(data)
     assert type(obj).REPORT_ID == data[0]
     assert encode_report(obj) == data
@@ -121,12 +121,12 @@ def test_every_report_round_trips(data):
 
 @settings(max_examples=100, deadline=None)
 @given(valid_report_bytes())
-def test_longer_buffers_decode_the_same(data):
+def test_longer_buffers_decode_the_same(data) -> None:
     assert decode_report(data + b"\x99") == decode_report(data)  # hidapi's n + 1 on Windows
 
 
 @pytest.mark.parametrize("rid", DECODED_IDS)
-def test_short_reports_are_malformed(rid):
+def test_short_reports_are_malformed(rid) -> None:
     data = encode_report(codec.REPORT_TYPES[rid]())
     with pytest.raises(MalformedReport) as e:
         decode_report(data[:-1])
@@ -142,13 +142,13 @@ def test_short_reports_are_malformed(rid):
         (b"\x06\x00\x00\x01", "unknown_id"),
     ],
 )
-def test_undecodable_ids(data, kind):
+def test_undecodable_ids(data, kind) -> None:
     with pytest.raises(MalformedReport) as e:
         decode_report(data)
     assert e.value.kind == kind
 
 
-def test_decode_as_checks_the_id():
+def test_decode_as_checks_the_id() -> None:
     with pytest.raises(MalformedReport) as e:
         codec.decode_as(TrackerReport, encode_report(Config()) + bytes(60))
     assert e.value.kind == "wrong_id"
@@ -156,7 +156,7 @@ def test_decode_as_checks_the_id():
 
 @pytest.mark.parametrize(("rid", "count_offset"), [(11, 3), (1, 1)])
 @pytest.mark.parametrize("count", [0, 255])
-def test_impossible_sample_counts_are_malformed(rid, count_offset, count):
+def test_impossible_sample_counts_are_malformed(rid, count_offset, count) -> None:
     data = bytearray(_size(rid))
     data[0], data[count_offset] = rid, count
     with pytest.raises(MalformedReport) as e:
@@ -165,7 +165,7 @@ def test_impossible_sample_counts_are_malformed(rid, count_offset, count):
 
 
 @pytest.mark.parametrize("rid", DECODED_IDS)
-def test_layout_covers_every_byte_once(rid):
+def test_layout_covers_every_byte_once(rid) -> None:
     covered = [0] * _size(rid)
 
     def cover(off, fc):
@@ -181,14 +181,14 @@ def test_layout_covers_every_byte_once(rid):
     assert covered[1:] == [1] * (_size(rid) - 1)
 
 
-def test_encode_names_the_bad_field():
+def test_encode_names_the_bad_field() -> None:
     with pytest.raises(ValueError, match=r"TrackerReport\.accel"):
         encode_report(TrackerReport(accel=((200.0, 0, 0), (0, 0, 0))))
     with pytest.raises(ValueError, match=r"Config\.packet_interval"):
         encode_report(Config(packet_interval=256))
 
 
-def test_flag_properties_and_with_flags():
+def test_flag_properties_and_with_flags() -> None:
     c = Config()
     assert (c.use_calibration, c.auto_calibration, c.command_keep_alive) == (True, True, True)
     assert not (c.use_raw or c.motion_keep_alive or c.sensor_coordinates or c.override_power)
@@ -199,7 +199,7 @@ def test_flag_properties_and_with_flags():
         d.with_flags(no_such_flag=True)
 
 
-def test_default_feature_reports_hold_the_firmware_defaults():
+def test_default_feature_reports_hold_the_firmware_defaults() -> None:
     reps = {rid: decode_report(b) for rid, b in default_feature_reports().items()}
     for rid, b in default_feature_reports().items():
         assert len(b) == FEATURE_SIZES[rid] and b[0] == rid
@@ -218,13 +218,13 @@ def test_default_feature_reports_hold_the_firmware_defaults():
     assert not FORBIDDEN_SET_IDS & set(default_feature_reports())
 
 
-def test_sizes_and_forbidden_ids_match_the_spec():
+def test_sizes_and_forbidden_ids_match_the_spec() -> None:
     assert FORBIDDEN_SET_IDS == {6, 8}
     assert codec.IN_SIZES == {1: 62, 11: 64}
     assert (FEATURE_SIZES[13], FEATURE_SIZES[19], FEATURE_SIZES[22], FEATURE_SIZES[3]) == (16, 23, 64, 69)
 
 
-def test_calibrate_matrix_diagonal_offset():
+def test_calibrate_matrix_diagonal_offset() -> None:
     data = bytearray(encode_report(codec.Calibrate()))
     data[19:27] = pack21(-1048575, 1048575, 0)  # row 0: m00 = 1 - 1 = 0, m01 = 1
     cal = decode_report(bytes(data))
@@ -233,7 +233,7 @@ def test_calibrate_matrix_diagonal_offset():
     assert encode_report(cal) == bytes(data)
 
 
-def test_text_reports_round_trip_any_bytes():
+def test_text_reports_round_trip_any_bytes() -> None:
     data = bytes([19, 0, 0]) + b"2DK2ABCDEFGHJKMNPQRS"
     u = decode_report(data)
     assert u.text == "2DK2ABCDEFGHJKMNPQRS" and encode_report(u) == data

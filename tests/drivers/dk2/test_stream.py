@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from riftd.drivers.dk2.codec import Config, Dk1Report, TrackerReport, encode_report
+from riftd.drivers.dk2.fields import Vec3
 from riftd.drivers.dk2.stream import SampleStream
 
-from riftd.core.sensor import SampleBatch
+from riftd.core.sensor import Records, SampleBatch
 
 
 def value(k: int) -> tuple[float, float, float]:
@@ -21,9 +25,18 @@ def value(k: int) -> tuple[float, float, float]:
     return ((k % 50000) / 1e4, -(k % 7) / 1e4, 1.0)
 
 
-def tracker(sc: int, n: int, ts: int, *, frame=(0, 0), tracking=(0, 0), first_value=None) -> bytes:
+def tracker(
+    sc: int,
+    n: int,
+    ts: int,
+    *,
+    frame: tuple[int, int] = (0, 0),
+    tracking: tuple[int, int] = (0, 0),
+    first_value: Vec3 | None = None,
+) -> bytes:
     """One report as the firmware builds it: sample numbers sc..sc+n-1, the newest at ts (us)."""
     newest = sc + n - 1
+    slots: tuple[Vec3, Vec3]
     if n == 1:
         slots = (value(sc), (0.0, 0.0, 0.0))
     elif n == 2:
@@ -47,7 +60,7 @@ def tracker(sc: int, n: int, ts: int, *, frame=(0, 0), tracking=(0, 0), first_va
     )
 
 
-def stream_of(counts, sc0=0, ts0=1_000_000):
+def stream_of(counts: Iterable[int], sc0: int = 0, ts0: int = 1_000_000) -> list[bytes]:
     """Reports for consecutive batches of ``counts`` samples (1 kHz, no loss)."""
     out, sc = [], sc0
     for n in counts:
@@ -57,26 +70,32 @@ def stream_of(counts, sc0=0, ts0=1_000_000):
 
 
 class Recorder:
-    def __init__(self):
-        self.calls = []
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, str]] = []
 
-    def __call__(self, kind, message):
+    def __call__(self, kind: str, message: str) -> None:
         self.calls.append((kind, message))
 
-    def kinds(self):
+    def kinds(self) -> list[str]:
         return [k for k, _ in self.calls]
 
 
-def feed_all(reports, log=None, t_host=None):
+def feed_all(
+    reports: Sequence[bytes], log: Recorder | None = None, t_host: ArrayLike | None = None
+) -> tuple[SampleStream, Records, Records]:
     s = SampleStream(log=log or Recorder())
-    t_host = np.arange(len(reports)) * 1e-3 if t_host is None else t_host
-    batches = [SampleBatch.empty()] + [s.feed(r, t) for r, t in zip(reports, t_host, strict=True)]
+    times: list[float] = (
+        (np.arange(len(reports)) * 1e-3).tolist()
+        if t_host is None
+        else np.asarray(t_host, np.float64).tolist()
+    )
+    batches = [SampleBatch.empty()] + [s.feed(r, t) for r, t in zip(reports, times, strict=True)]
     samples = np.concatenate([b.samples for b in batches])
     reps = np.concatenate([b.reports for b in batches])
     return s, samples, reps
 
 
-def test_single_and_paired_samples_are_one_ms_apart():
+def test_single_and_paired_samples_are_one_ms_apart() -> None:
     s, smp, rep = feed_all(stream_of([1, 2, 1, 2, 2, 1]))
     assert smp["t_device_s"][0] == 0.0
     assert np.allclose(np.diff(smp["t_device_s"]), 1e-3)
@@ -89,7 +108,7 @@ def test_single_and_paired_samples_are_one_ms_apart():
     assert smp["mag"][0].tolist() == [0.25, -0.5, 0.125] and smp["temperature_c"][0] == 30.5
 
 
-def test_timestamp_and_counter_wraparound():
+def test_timestamp_and_counter_wraparound() -> None:
     reports = stream_of([1] * 10 + [2] * 10, sc0=65530, ts0=(1 << 32) - 5000)
     s, smp, _ = feed_all(reports)
     assert list(smp["sample_count"]) == list(range(65530, 65530 + 30))
@@ -97,7 +116,7 @@ def test_timestamp_and_counter_wraparound():
     assert s.stats.gaps == 0 and s.stats.out_of_order_reports == 0
 
 
-def test_gap_is_counted_as_dropped_samples():
+def test_gap_is_counted_as_dropped_samples() -> None:
     reports = stream_of([1] * 20)
     del reports[5:9]
     s, smp, _ = feed_all(reports)
@@ -105,7 +124,7 @@ def test_gap_is_counted_as_dropped_samples():
     assert smp["sample_count"][5] == 9 and smp["t_device_s"][5] == pytest.approx(9e-3)
 
 
-def test_stall_longer_than_a_counter_wrap_counts_every_lost_sample():
+def test_stall_longer_than_a_counter_wrap_counts_every_lost_sample() -> None:
     lost = 70_000 + 123  # more than 65 536 samples
     reports = [tracker(0, 1, 5_000_000), tracker(1 + lost, 1, 5_000_000 + 1000 * (1 + lost))]
     s, smp, _ = feed_all(reports)
@@ -114,7 +133,7 @@ def test_stall_longer_than_a_counter_wrap_counts_every_lost_sample():
     assert smp["t_device_s"][1] == pytest.approx((1 + lost) * 1e-3)
 
 
-def test_duplicates_are_skipped_and_counted():
+def test_duplicates_are_skipped_and_counted() -> None:
     reports = stream_of([1, 2, 1])
     log = Recorder()
     s, smp, _ = feed_all([reports[0], reports[1], reports[1], reports[2], reports[2]], log=log)
@@ -122,7 +141,7 @@ def test_duplicates_are_skipped_and_counted():
     assert log.kinds() == ["duplicate", "duplicate"]
 
 
-def test_out_of_order_report_is_skipped():
+def test_out_of_order_report_is_skipped() -> None:
     r = stream_of([1] * 6)
     s, smp, _ = feed_all([r[0], r[1], r[3], r[2], r[4], r[5]])
     assert s.stats.out_of_order_reports == 1
@@ -131,7 +150,7 @@ def test_out_of_order_report_is_skipped():
     assert np.all(np.diff(smp["t_device_s"]) > 0)
 
 
-def test_averaged_slot_sits_at_the_midpoint_of_what_it_averages():
+def test_averaged_slot_sits_at_the_midpoint_of_what_it_averages() -> None:
     reports = stream_of([1, 5, 1])  # the 5-sample report: samples 1..4 averaged, sample 5 newest
     s, smp, rep = feed_all(reports)
     assert list(smp["averaged"]) == [False, True, False, False]
@@ -145,14 +164,14 @@ def test_averaged_slot_sits_at_the_midpoint_of_what_it_averages():
     assert rep["num_samples"][1] == 5
 
 
-def test_first_report_may_be_averaged():
+def test_first_report_may_be_averaged() -> None:
     s, smp, _ = feed_all(stream_of([254, 1]))
     assert smp["t_device_s"][0] == 0.0 and smp["averaged"][0]
     assert smp["t_device_s"][1] == pytest.approx(127e-3)  # averaged: midpoint of 0..252 ms = 126; newest 253
     assert s.stats.samples - 1 + s.stats.averaged_samples == 255 and s.stats.dropped_samples == 0
 
 
-def test_254_cap_loss_is_revealed_by_the_counter():
+def test_254_cap_loss_is_revealed_by_the_counter() -> None:
     # 300 samples pile up; at 254 the FW discards the average, restarts with the newest, and goes on
     # accumulating: the report carries n = 300 - 253 = 47 and a SampleCount advanced past the loss.
     reports = [tracker(0, 1, 1_000_000), tracker(1 + 253, 47, 1_000_000 + 300_000)]
@@ -174,7 +193,7 @@ def test_254_cap_loss_is_revealed_by_the_counter():
         (b"\x01" + bytes(20), "short"),
     ],
 )
-def test_malformed_reports_are_counted_logged_and_skipped(data, kind):
+def test_malformed_reports_are_counted_logged_and_skipped(data: bytes, kind: str) -> None:
     log = Recorder()
     good = stream_of([1, 1])
     s, smp, _ = feed_all([good[0], data, data, good[1]], log=log)
@@ -183,7 +202,7 @@ def test_malformed_reports_are_counted_logged_and_skipped(data, kind):
     assert log.kinds() == [f"malformed:{kind}"] * 2
 
 
-def test_default_log_is_rate_limited(caplog):
+def test_default_log_is_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
     s = SampleStream()
     with caplog.at_level(logging.WARNING, logger="riftd.drivers"):
         for _ in range(50):
@@ -192,7 +211,7 @@ def test_default_log_is_rate_limited(caplog):
     assert len(caplog.records) == 1 and "64" in caplog.records[0].getMessage()
 
 
-def test_stats_snapshot_is_detached_from_the_live_counters():
+def test_stats_snapshot_is_detached_from_the_live_counters() -> None:
     s = SampleStream(log=Recorder())
     s.feed(b"\x0b\x01", 0.0)
     snap = s.stats_snapshot()
@@ -201,7 +220,7 @@ def test_stats_snapshot_is_detached_from_the_live_counters():
     assert s.stats.malformed_reports == 2 and s.stats.malformed_by_kind == {"short": 2}
 
 
-def test_device_restart_resyncs_the_timeline():
+def test_device_restart_resyncs_the_timeline() -> None:
     before = stream_of([1] * 5, sc0=1000, ts0=900_000_000)
     after = stream_of([1] * 12, sc0=7, ts0=50_000)  # clock and counter restarted
     t_host = np.r_[np.arange(5) * 1e-3, 2.0 + np.arange(12) * 1e-3]
@@ -215,7 +234,7 @@ def test_device_restart_resyncs_the_timeline():
     assert smp["sample_count"][5] % 65536 == 14  # the unwrapped counter keeps the raw low bits
 
 
-def test_reset_continues_a_consistent_clock():
+def test_reset_continues_a_consistent_clock() -> None:
     reports = stream_of([1] * 10)
     s = SampleStream(log=Recorder())
     for i, r in enumerate(reports[:4]):
@@ -226,7 +245,7 @@ def test_reset_continues_a_consistent_clock():
     assert b.samples["t_device_s"][0] == pytest.approx(7e-3)
 
 
-def test_frame_and_tracking_fields_unwrap_onto_the_device_timeline():
+def test_frame_and_tracking_fields_unwrap_onto_the_device_timeline() -> None:
     ts0 = (1 << 32) - 3000
     reports = [
         tracker(
@@ -243,11 +262,12 @@ def test_frame_and_tracking_fields_unwrap_onto_the_device_timeline():
 
 def dk1(ts_ms: int, n: int) -> bytes:
     k = min(n, 3)
-    slots = tuple(value(ts_ms + i) for i in range(k)) + ((0.0, 0.0, 0.0),) * (3 - k)
+    vs = [value(ts_ms + i) for i in range(k)] + [(0.0, 0.0, 0.0)] * (3 - k)
+    slots = (vs[0], vs[1], vs[2])
     return encode_report(Dk1Report(num_samples=n, timestamp_ms=ts_ms & 0xFFFF, accel=slots, gyro=slots))
 
 
-def test_dk1_reports():
+def test_dk1_reports() -> None:
     # 8 DK1-format reports in a row: the stream switches format and delivers all of them
     lead = [dk1(65530 + k, 1) for k in range(4)]
     s, smp, rep = feed_all([*lead, dk1(65534, 2), dk1(0, 3), dk1(3, 6), dk1(9, 1)])
@@ -285,8 +305,12 @@ ops = st.lists(
 GARBAGE = [b"", b"\x0b\x00\x00", encode_report(Config()), b"\x0b\x00\x00\x00" + bytes(60), bytes(64)]
 
 
-def build(ops_list, sc0, ts0):
-    reports, sc, ts = [], sc0, ts0
+Op = tuple[str, Any]  # (what, its argument): see ``ops``
+
+
+def build(ops_list: list[Op], sc0: int, ts0: int) -> list[bytes]:
+    reports: list[bytes] = []
+    sc, ts = sc0, ts0
     for op, arg in ops_list:
         for n in arg if op == "run" else [arg] if op == "ok" else []:
             ts += 1000 * n
@@ -317,7 +341,7 @@ def build(ops_list, sc0, ts0):
     return reports
 
 
-def _same(a: np.ndarray, b: np.ndarray) -> bool:
+def _same(a: NDArray[Any], b: NDArray[Any]) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
@@ -331,7 +355,9 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     st.sampled_from([3, 16, 4096]),
     st.sampled_from([0, 8]),
 )
-def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block, scalar_max):
+def test_feed_array_equals_feed(
+    ops_list: list[Op], sc0: int, ts0: int, pieces: int, as_list: bool, block: int, scalar_max: int
+) -> None:
     """``scalar_max`` 0: every chunk through the vectorised decoder, however small; 8: the default, small
     chunks one by one."""
     from riftd.drivers.dk2 import stream as stream_mod
@@ -347,7 +373,7 @@ def test_feed_array_equals_feed(ops_list, sc0, ts0, pieces, as_list, block, scal
         stream_mod._BLOCK, stream_mod.SCALAR_MAX = saved
 
 
-def _check_feed_array_equals_feed(reports, pieces, as_list):
+def _check_feed_array_equals_feed(reports: list[bytes], pieces: int, as_list: bool) -> None:
     t_host = np.cumsum(np.full(len(reports), 1e-3))
     log1, log2 = Recorder(), Recorder()
     s1, smp1, rep1 = feed_all(reports, log=log1, t_host=t_host)
@@ -356,14 +382,11 @@ def _check_feed_array_equals_feed(reports, pieces, as_list):
     batches = []
     for a, b in itertools.pairwise(cuts):
         chunk = reports[a:b]
-        if not as_list:  # the [N, 64] array form (DK1 reports padded); other short reports need a list
-            if any(len(r) < 64 and not (r[:1] == b"\x01" and len(r) >= 62) for r in chunk):
-                chunk = list(chunk)
-            else:
-                chunk = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(
-                    -1, 64
-                )
-        batches.append(s2.feed_array(chunk, t_host[a:b]))
+        rows: NDArray[np.uint8] | list[bytes] = chunk
+        # the [N, 64] array form (DK1 reports padded); other short reports need a list
+        if not as_list and not any(len(r) < 64 and not (r[:1] == b"\x01" and len(r) >= 62) for r in chunk):
+            rows = np.frombuffer(b"".join(r.ljust(64, b"\0")[:64] for r in chunk), np.uint8).reshape(-1, 64)
+        batches.append(s2.feed_array(rows, t_host[a:b]))
     smp2 = np.concatenate([x.samples for x in batches])
     rep2 = np.concatenate([x.reports for x in batches])
     assert s1.stats == s2.stats
@@ -372,7 +395,7 @@ def _check_feed_array_equals_feed(reports, pieces, as_list):
     assert log1.calls == log2.calls
 
 
-def test_feed_array_large_clean_stream_matches_and_counts():
+def test_feed_array_large_clean_stream_matches_and_counts() -> None:
     reports = stream_of(([1] * 9 + [2]) * 300, sc0=65000, ts0=(1 << 32) - 1_000_000)
     arr = np.frombuffer(b"".join(reports), np.uint8).reshape(-1, 64)
     s1, smp1, rep1 = feed_all(reports)
@@ -383,7 +406,7 @@ def test_feed_array_large_clean_stream_matches_and_counts():
     assert np.allclose(np.diff(b.samples["t_device_s"]), 1e-3)
 
 
-def test_feed_array_rejects_mismatched_host_times():
+def test_feed_array_rejects_mismatched_host_times() -> None:
     with pytest.raises(ValueError, match="host times"):
         SampleStream().feed_array(np.zeros((3, 64), np.uint8), np.zeros(2))
     assert len(SampleStream().feed_array(np.zeros((0, 64), np.uint8), np.zeros(0))) == 0
@@ -402,7 +425,7 @@ def _accounted(s: SampleStream) -> int:
 
 @settings(max_examples=100, deadline=None)
 @given(ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF))
-def test_every_report_is_accounted_for_exactly_once(ops_list, sc0, ts0):
+def test_every_report_is_accounted_for_exactly_once(ops_list: list[Op], sc0: int, ts0: int) -> None:
     reports = build(ops_list, sc0, ts0)
     s, smp, rep = feed_all(reports)
     assert _accounted(s) == len(reports)
@@ -427,7 +450,9 @@ clean_ops = st.lists(
 
 @settings(max_examples=100, deadline=None)
 @given(clean_ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF))
-def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_explained(ops_list, sc0, ts0):
+def test_without_restarts_time_and_counter_only_advance_and_the_counter_span_is_explained(
+    ops_list: list[Op], sc0: int, ts0: int
+) -> None:
     reports = build(ops_list, sc0, ts0)
     s, smp, rep = feed_all(reports)
     if not len(rep):
@@ -474,8 +499,8 @@ fuzz_report = st.one_of(
 
 @settings(max_examples=400, deadline=None)
 @given(st.lists(fuzz_report, max_size=40), st.lists(st.floats(allow_nan=True), min_size=40, max_size=40))
-def test_arbitrary_bytes_never_crash_and_both_paths_agree(reports, hosts):
-    t_host = np.array(hosts[: len(reports)])
+def test_arbitrary_bytes_never_crash_and_both_paths_agree(reports: list[bytes], hosts: list[float]) -> None:
+    t_host = np.array(hosts[: len(reports)], dtype=np.float64)
     s1, smp1, rep1 = feed_all(reports, t_host=t_host)
     s2 = SampleStream(log=Recorder())
     b = s2.feed_array(list(reports), t_host)
@@ -484,7 +509,7 @@ def test_arbitrary_bytes_never_crash_and_both_paths_agree(reports, hosts):
 
 
 @pytest.mark.parametrize("back_us", [500_000, 100_000_000])
-def test_a_clock_that_goes_back_for_eight_reports_resyncs(back_us):
+def test_a_clock_that_goes_back_for_eight_reports_resyncs(back_us: int) -> None:
     r = stream_of([1] * 4, ts0=200_000_000)
     stale = tracker(0, 1, 1_000)  # one stale report: skipped, the timeline does not move
     after = [tracker(4 + k, 1, 200_000_000 - back_us + 1000 * k) for k in range(10)]  # restarted clock
@@ -497,7 +522,7 @@ def test_a_clock_that_goes_back_for_eight_reports_resyncs(back_us):
     assert np.all(np.diff(smp["t_device_s"]) > 0)
 
 
-def test_reset_with_a_restarted_clock_resyncs():
+def test_reset_with_a_restarted_clock_resyncs() -> None:
     r = stream_of([1] * 4, ts0=100_000_000)
     s = SampleStream(log=Recorder())
     for i, x in enumerate(r):
@@ -508,14 +533,14 @@ def test_reset_with_a_restarted_clock_resyncs():
     assert b.samples["t_device_s"][0] == pytest.approx(3e-3 + 0.5 - 3e-3)
 
 
-def test_feed_accepts_bytearray_and_memoryview():
+def test_feed_accepts_bytearray_and_memoryview() -> None:
     r = stream_of([2, 1])
     s = SampleStream(log=Recorder())
     assert len(s.feed(bytearray(r[0]), 0.0)) == 2
     assert len(s.feed(memoryview(r[1]), 0.001)) == 1
 
 
-def test_stray_dk1_report_changes_nothing_and_is_counted_and_logged():
+def test_stray_dk1_report_changes_nothing_and_is_counted_and_logged() -> None:
     # A DK1-format report carrying no new sample between DK2 reports: not a format change (a DK2 switches
     # only when told, and then every report changes), so counters and the device timeline go on untouched.
     r = stream_of([1, 2, 1, 1, 2])
@@ -533,7 +558,7 @@ def test_stray_dk1_report_changes_nothing_and_is_counted_and_logged():
 
 
 @pytest.mark.parametrize("path", ["feed", "feed_array"])
-def test_a_real_format_switch_delivers_every_report_after_it(path):
+def test_a_real_format_switch_delivers_every_report_after_it(path: str) -> None:
     from riftd.drivers.dk2.stream import FORMAT_SWITCH_AFTER
 
     r = stream_of([1, 1])
@@ -552,7 +577,7 @@ def test_a_real_format_switch_delivers_every_report_after_it(path):
     assert np.all(np.diff(smp["t_device_s"]) > 0)
 
 
-def test_feed_array_in_blocks_matches_feed(monkeypatch):
+def test_feed_array_in_blocks_matches_feed(monkeypatch: pytest.MonkeyPatch) -> None:
     from riftd.drivers.dk2 import stream as stream_mod
 
     monkeypatch.setattr(stream_mod, "_BLOCK", 5)
@@ -577,7 +602,7 @@ def test_feed_array_in_blocks_matches_feed(monkeypatch):
 
 
 @pytest.mark.parametrize("host_gap_s", [0.001, 10.0])
-def test_reset_between_arrays_matches_feed(host_gap_s):
+def test_reset_between_arrays_matches_feed(host_gap_s: float) -> None:
     # After a reconnect the next report looks like an ordinary successor by its counter and clock; it
     # continues the timeline only if the host time agrees (0.001 s), else it resyncs (10 s).
     reports = stream_of([1] * 8)
@@ -596,7 +621,7 @@ def test_reset_between_arrays_matches_feed(host_gap_s):
     assert s1.stats.gaps == (0 if host_gap_s < 1 else 1)
 
 
-def test_dk1_duplicates_out_of_order_and_gaps():
+def test_dk1_duplicates_out_of_order_and_gaps() -> None:
     reports = [dk1(65528, 1), dk1(65529, 1), dk1(65530, 3), dk1(65530, 3), dk1(65533, 3), dk1(65531, 1)]
     s, smp, _ = feed_all([*reports, dk1(2, 1), dk1(3, 2)])
     assert s.stats.duplicate_reports == 1 and s.stats.out_of_order_reports == 1
@@ -605,7 +630,7 @@ def test_dk1_duplicates_out_of_order_and_gaps():
     assert np.allclose(smp["t_device_s"] * 1e3, smp["sample_count"] - 65528)
 
 
-def test_windows_n_plus_one_reports_are_accepted():
+def test_windows_n_plus_one_reports_are_accepted() -> None:
     r = stream_of([1, 2])
     s, smp, _ = feed_all([r[0] + b"\0", dk1(1, 1).ljust(64, b"\0"), r[1] + b"\0"])
     assert s.stats.malformed_reports == 0 and s.stats.reports == 2 and len(smp) == 3
@@ -638,9 +663,11 @@ stray_report = st.one_of(
 
 @settings(max_examples=150, deadline=None)
 @given(dk2_only_ops, st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF), stray_report, st.floats(0, 1))
-def test_one_stray_report_anywhere_changes_no_other_output_row(ops_list, sc0, ts0, stray, where):
+def test_one_stray_report_anywhere_changes_no_other_output_row(
+    ops_list: list[Op], sc0: int, ts0: int, stray: bytes, where: float
+) -> None:
     reports = build(ops_list, sc0, ts0)
-    t_host = list(np.cumsum(np.full(len(reports), 1e-3)))
+    t_host: list[float] = np.cumsum(np.full(len(reports), 1e-3)).tolist()
     pos = round(where * len(reports))
     with_stray = [*reports[:pos], stray, *reports[pos:]]
     t_stray = [*t_host[:pos], t_host[pos - 1] + 0.0005 if pos else 0.0, *t_host[pos:]]
@@ -651,7 +678,10 @@ def test_one_stray_report_anywhere_changes_no_other_output_row(ops_list, sc0, ts
     a, b = s0.stats.as_dict(), s1.stats.as_dict()
     extra = {k for k in a if a[k] != b[k]}
     assert extra in ({"foreign_format_reports"}, {"malformed_reports", "malformed_by_kind"})
-    assert sum(b[k] - a[k] for k in ("foreign_format_reports", "malformed_reports")) == 1
+    sa, sb = s0.stats, s1.stats
+    assert (sb.foreign_format_reports + sb.malformed_reports) - (
+        sa.foreign_format_reports + sa.malformed_reports
+    ) == 1
     # counted and logged once: the stray adds exactly one log call, every other call is unchanged
     assert len(log1.calls) == len(log0.calls) + 1
     s2 = SampleStream(log=Recorder())
@@ -659,7 +689,7 @@ def test_one_stray_report_anywhere_changes_no_other_output_row(ops_list, sc0, ts
     assert s2.stats == s1.stats and _same(b2.samples, smp1) and _same(b2.reports, rep1)
 
 
-def test_splice_continues_counter_and_timeline_without_anomalies():
+def test_splice_continues_counter_and_timeline_without_anomalies() -> None:
     r = stream_of([1, 2, 1, 3, 1], sc0=65530, ts0=(1 << 32) - 3000)
     log = Recorder()
     s1, s2 = SampleStream(log=log), SampleStream(log=Recorder())

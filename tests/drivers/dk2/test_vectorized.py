@@ -51,14 +51,14 @@ report = st.one_of(
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(report, min_size=1, max_size=40))
-def test_vectorized_equals_scalar_on_lists(reports):
+def test_vectorized_equals_scalar_on_lists(reports) -> None:
     decoded = decode_tracker_array(reports)
     assert len(decoded) == len(reports)
     for row, data in zip(decoded, reports, strict=True):
         _assert_row_matches_scalar(row, data)
 
 
-def test_vectorized_equals_scalar_on_a_large_random_array():
+def test_vectorized_equals_scalar_on_a_large_random_array() -> None:
     rng = np.random.default_rng(1)
     buf = rng.integers(0, 256, (3000, 64), dtype=np.uint8)
     buf[:2900, 0] = 11  # the rest keep random ids
@@ -69,7 +69,7 @@ def test_vectorized_equals_scalar_on_a_large_random_array():
     assert (decoded["error"] != 0).sum() > 100
 
 
-def test_wider_arrays_and_lengths():
+def test_wider_arrays_and_lengths() -> None:
     buf = np.zeros((3, 65), np.uint8)
     buf[:, 0], buf[:, 3] = 11, 1
     arr, lengths = as_report_array(buf)

@@ -7,11 +7,11 @@ import pytest
 from riftd.drivers.probe.framing import FrameDecoder, crc16_ccitt, encode_frame
 
 
-def test_crc_matches_the_ccitt_false_check_value():
+def test_crc_matches_the_ccitt_false_check_value() -> None:
     assert crc16_ccitt(b"123456789") == 0x29B1
 
 
-def test_round_trip_and_resync_after_garbage_and_a_corrupt_frame():
+def test_round_trip_and_resync_after_garbage_and_a_corrupt_frame() -> None:
     a = encode_frame(1, 1000, 500, [10, 20, 30])
     b = bytearray(encode_frame(2, 2500, 500, [40, 50]))
     b[-3] ^= 0xFF  # corrupt one level: CRC fails
@@ -24,7 +24,7 @@ def test_round_trip_and_resync_after_garbage_and_a_corrupt_frame():
     assert dec.bad_crc == 1 and dec.seq_gaps == 1 and dec.skipped_bytes > 0
 
 
-def test_sequence_and_clock_wraps_are_unwrapped():
+def test_sequence_and_clock_wraps_are_unwrapped() -> None:
     dec = FrameDecoder()
     frames = dec.feed(encode_frame(0xFFFF, 0xFFFFFF00, 100, [1]) + encode_frame(0, 0x100, 100, [2]))
     assert [f.seq for f in frames] == [0xFFFF, 0x10000]
@@ -32,7 +32,7 @@ def test_sequence_and_clock_wraps_are_unwrapped():
     assert dec.seq_gaps == 0
 
 
-def test_encoder_refuses_bad_sizes():
+def test_encoder_refuses_bad_sizes() -> None:
     with pytest.raises(ValueError):
         encode_frame(0, 0, 500, np.zeros(0))
     with pytest.raises(ValueError):

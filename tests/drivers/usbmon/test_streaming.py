@@ -8,6 +8,7 @@ import gzip
 import itertools
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,7 +104,7 @@ def _damaged(raw: bytes, how: str) -> bytes:
 
 @pytest.mark.parametrize("how", ["intact", "truncated", "corrupt"])
 @pytest.mark.parametrize("kind", ["pcapng", "pcapng.gz", "members.pcapng.gz", "pcap"])
-def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path, kind, how):
+def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path: Path, kind, how) -> None:
     src = tmp_path / "src.cap"
     _busy_bus(src, container="pcap" if kind == "pcap" else "pcapng")
     if kind == "pcap" and how == "corrupt":
@@ -132,7 +133,9 @@ def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path, kind, 
         assert _digest(read_capture(path, window_bytes=window)) == whole, f"window {window}"
 
 
-def test_a_block_longer_than_any_real_one_is_corruption_named_at_its_offset(tmp_path, monkeypatch):
+def test_a_block_longer_than_any_real_one_is_corruption_named_at_its_offset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from riftd.drivers.usbmon import walkers
 
     monkeypatch.setattr(walkers.PcapngWalker, "max_block", 64 << 10)  # MAX_BLOCK_BYTES, scaled down
@@ -172,7 +175,7 @@ def _big_foreign_capture(path, n_dk2: int = 2000) -> None:
                 w.write_in(t_ns=t + 1, data=_report(i))
 
 
-def test_memory_follows_the_reports_kept_not_the_file(tmp_path):
+def test_memory_follows_the_reports_kept_not_the_file(tmp_path: Path) -> None:
     path = tmp_path / "big.pcapng"
     _big_foreign_capture(path)
     size = path.stat().st_size
@@ -193,7 +196,7 @@ print(cap.n_in, cap.counts.foreign_urbs, tracemalloc.get_traced_memory()[1])
     assert peak < 16 << 20, f"peak {peak / 2**20:.1f} MiB for a {size / 2**20:.0f} MiB file"
 
 
-def test_the_decompressed_bound_is_kept_and_configurable(tmp_path):
+def test_the_decompressed_bound_is_kept_and_configurable(tmp_path: Path) -> None:
     path = tmp_path / "big.pcapng.gz"
     _big_foreign_capture(tmp_path / "big.pcapng", n_dk2=50)
     path.write_bytes(gzip.compress((tmp_path / "big.pcapng").read_bytes(), compresslevel=1))
@@ -203,7 +206,9 @@ def test_the_decompressed_bound_is_kept_and_configurable(tmp_path):
 
 
 @pytest.mark.parametrize("tsresol", [0x00, 0x13, 0x80 | 40, 0x80 | 10])
-def test_a_timestamp_is_the_same_whether_its_block_is_walked_in_a_run_or_alone(tmp_path, tsresol):
+def test_a_timestamp_is_the_same_whether_its_block_is_walked_in_a_run_or_alone(
+    tmp_path: Path, tsresol
+) -> None:
     """Coarse units overflow int64 (clamped), fine binary ones need exact integer work: the strided
     walk (runs of blocks inside one window) and the block walk (tiny windows) agree to the ns."""
     path = tmp_path / "c.pcapng"

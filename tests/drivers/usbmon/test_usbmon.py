@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,7 +56,9 @@ def _check(cap, ins, ts_div=1):
 @pytest.mark.parametrize("byteorder", ["<", ">"])
 @pytest.mark.parametrize("ts_resolution", ["ns", "us"])
 @pytest.mark.parametrize("linktype", [220, 189])
-def test_every_container_variant_reads_back(tmp_path, container, byteorder, ts_resolution, linktype):
+def test_every_container_variant_reads_back(
+    tmp_path: Path, container, byteorder, ts_resolution, linktype
+) -> None:
     path = tmp_path / "c.pcap"
     ins = _write(
         path, container=container, byteorder=byteorder, ts_resolution=ts_resolution, linktype=linktype
@@ -65,7 +68,7 @@ def test_every_container_variant_reads_back(tmp_path, container, byteorder, ts_r
     assert cap.container == container and cap.linktypes == [linktype]
 
 
-def test_gzip_by_suffix_and_by_magic(tmp_path):
+def test_gzip_by_suffix_and_by_magic(tmp_path: Path) -> None:
     ins = _write(tmp_path / "c.pcapng.gz")
     cap = read_capture(tmp_path / "c.pcapng.gz")
     assert cap.compressed
@@ -75,7 +78,7 @@ def test_gzip_by_suffix_and_by_magic(tmp_path):
     _check(read_capture(tmp_path / "renamed.pcapng"), ins)
 
 
-def test_packets_view_is_in_file_order(tmp_path):
+def test_packets_view_is_in_file_order(tmp_path: Path) -> None:
     ins = _write(tmp_path / "c.pcapng", n=5)
     pk = read_capture(tmp_path / "c.pcapng").packets
     assert [p.kind for p in pk] == ["get", "set"] + ["in"] * 5
@@ -84,7 +87,7 @@ def test_packets_view_is_in_file_order(tmp_path):
 
 
 @pytest.mark.parametrize("suffix", [".pcapng", ".pcapng.gz", ".pcap"])
-def test_truncated_file_yields_readable_part_and_names_offset(tmp_path, suffix):
+def test_truncated_file_yields_readable_part_and_names_offset(tmp_path: Path, suffix) -> None:
     path = tmp_path / f"c{suffix}"
     ins = _write(path, n=40, container="pcap" if suffix == ".pcap" else "pcapng")
     raw = path.read_bytes()
@@ -104,7 +107,7 @@ def test_truncated_file_yields_readable_part_and_names_offset(tmp_path, suffix):
     assert cap.error_offsets[0] <= cut
 
 
-def test_corrupt_block_length_stops_with_offset(tmp_path):
+def test_corrupt_block_length_stops_with_offset(tmp_path: Path) -> None:
     path = tmp_path / "c.pcapng"
     ins, raw = _write_small(path)
     blk = 160  # every IN block is 28 + 64 + 64 + 4 bytes
@@ -116,7 +119,7 @@ def test_corrupt_block_length_stops_with_offset(tmp_path):
     assert cap.error_offsets == [bad] and f"byte offset {bad}" in cap.errors[0]
 
 
-def test_random_damage_never_raises_or_hangs(tmp_path):
+def test_random_damage_never_raises_or_hangs(tmp_path: Path) -> None:
     path = tmp_path / "c.pcapng"
     _write(path, n=20)
     raw = path.read_bytes()
@@ -134,7 +137,7 @@ def test_random_damage_never_raises_or_hangs(tmp_path):
         assert cap.n_in <= 20
 
 
-def test_not_a_capture(tmp_path):
+def test_not_a_capture(tmp_path: Path) -> None:
     (tmp_path / "x.pcapng").write_text("hello, this is text")
     with pytest.raises(CaptureError, match="not a pcap or pcapng"):
         read_capture(tmp_path / "x.pcapng")
@@ -169,7 +172,7 @@ def _dumpcap_like(path, *, descriptor: bool):
 
 
 @pytest.mark.parametrize("descriptor", [True, False])
-def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path, descriptor):
+def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path: Path, descriptor) -> None:
     dk2 = _dumpcap_like(tmp_path / "bus.pcapng", descriptor=descriptor)
     cap = read_capture(tmp_path / "bus.pcapng")
     assert cap.device_address == (1, 2)
@@ -182,7 +185,7 @@ def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path, descriptor):
         read_capture(tmp_path / "bus.pcapng", device=(4, 4))
 
 
-def test_no_dk2_names_the_devices_seen(tmp_path):
+def test_no_dk2_names_the_devices_seen(tmp_path: Path) -> None:
     with CaptureWriter(tmp_path / "m.pcapng", descriptor=False) as w:
         w.write_urb(T0, urb_type=h.URB_COMPLETE, xfer=h.XFER_INTERRUPT, ep=0x81, data=bytes(8), devnum=5)
     with pytest.raises(CaptureError, match=r"no DK2.*1:5 \(1 URBs\).*--device"):
@@ -203,7 +206,7 @@ def _wireshark_tool(name: str) -> str:
 
 
 @pytest.mark.parametrize("fmt", ["pcap", "nsecpcap", "pcapng"])
-def test_files_rewritten_by_wiretap_read_the_same(tmp_path, fmt):
+def test_files_rewritten_by_wiretap_read_the_same(tmp_path: Path, fmt) -> None:
     """editcap (Wireshark's own writer) re-encodes our capture; the reader must not care."""
     editcap = _wireshark_tool("editcap")
     src = tmp_path / "c.pcapng"
@@ -219,7 +222,7 @@ def test_files_rewritten_by_wiretap_read_the_same(tmp_path, fmt):
     _check(read_capture(out), ins, 1 if fmt == "nsecpcap" else 1000)
 
 
-def test_tshark_shows_the_hid_data(tmp_path):
+def test_tshark_shows_the_hid_data(tmp_path: Path) -> None:
     tshark = _wireshark_tool("tshark")
     path = tmp_path / "c.pcapng"
     ins = _write(path, n=10)
@@ -247,7 +250,7 @@ def test_tshark_shows_the_hid_data(tmp_path):
     assert "GET_REPORT" in info and "SET_REPORT" in info and "GET DESCRIPTOR Response DEVICE" in info
 
 
-def test_concatenated_sections_with_different_resolutions(tmp_path):
+def test_concatenated_sections_with_different_resolutions(tmp_path: Path) -> None:
     """pcapng allows several sections; each has its own interfaces and timestamp resolution."""
     a = _write(tmp_path / "a.pcapng", n=5)
     with CaptureWriter(tmp_path / "b.pcapng", ts_resolution="us", byteorder=">", descriptor=False) as w:
@@ -261,7 +264,7 @@ def test_concatenated_sections_with_different_resolutions(tmp_path):
     np.testing.assert_array_equal(cap.in_t_ns, [t for t, _ in a] + [t // 1000 * 1000 for t, _ in b])
 
 
-def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(tmp_path):
+def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(tmp_path: Path) -> None:
     """Unplug/replug during a dumpcap capture gives the DK2 a new device number: both halves belong
     to it. Two DK2s streaming at once are two headsets: the busier one is used and a note says so."""
     first = [(T0 + i * 1_000_000, _report(i)) for i in range(20)]
@@ -289,7 +292,7 @@ def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(t
 
 
 @pytest.mark.parametrize(("code", "unit_ns"), [(0x80 | 10, 1e9 / 1024), (6, 1000.0), (3, 1e6)])
-def test_any_timestamp_resolution(tmp_path, code, unit_ns):
+def test_any_timestamp_resolution(tmp_path: Path, code, unit_ns) -> None:
     """if_tsresol: 10^-v or 2^-v seconds per unit (pcapng spec); re-label the units of a written file."""
     path = tmp_path / "c.pcapng"
     ins, raw = _write_small(path)
