@@ -18,7 +18,7 @@ from riftd.core import paths
 from .conftest import HANG_GUARD_S, child_env, limit_child
 
 
-def _bomb(path, members: int, member_mb: int = 16) -> None:
+def _bomb(path: Path, members: int, member_mb: int = 16) -> None:
     """A gzip bomb that is a valid capture: concatenated gzip members of one bulk transfer of zeros
     repeated, ``members * member_mb`` MB inflated from ~16 KB each. Zeros alone would stop at the
     first window (not a capture); these blocks stream through until the bound stops them."""
@@ -54,7 +54,7 @@ def test_gzip_bomb_against_dump_under_a_memory_limit(tmp_path: Path) -> None:
     bomb = tmp_path / "bomb.pcapng.gz"
     _bomb(bomb, members=72)
 
-    def dump(*extra: str) -> subprocess.CompletedProcess:
+    def dump(*extra: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
             [sys.executable, "-m", "riftd", "dump", str(bomb), "--summary", *extra],
             capture_output=True,
@@ -103,7 +103,7 @@ def _with_tsresol(src: bytes, value: int) -> bytes:
 
 
 @pytest.mark.parametrize("value", [0x00, 0x13, 0x7F, 0x3F, 0xBF, 0xFF])
-def test_odd_if_tsresol_is_named_not_a_traceback(tmp_path: Path, value) -> None:
+def test_odd_if_tsresol_is_named_not_a_traceback(tmp_path: Path, value: int) -> None:
     data = paths.bundled_capture().read_bytes()
     cap = tmp_path / f"tsresol_{value:02x}.pcapng"
     cap.write_bytes(_with_tsresol(data, value))
@@ -140,7 +140,7 @@ def test_capture_read_does_not_hang_on_a_fifo_in_a_thread(tmp_path: Path) -> Non
     assert not t.is_alive() and isinstance(result[0], CaptureError)
 
 
-def _catch(out: list[BaseException], path) -> None:
+def _catch(out: list[BaseException], path: Path) -> None:
     try:
         read_capture(path)
     except BaseException as exc:

@@ -3,26 +3,28 @@ clear errors for unknown schemes and parameters, and a scheme registered from ou
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from riftd.drivers import open_source, register_scheme
 from riftd.drivers.dk2.link import Dk2Link
 from riftd.drivers.dk2.replay import ReplaySource
-from riftd.drivers.registry import SourceSpecError, known_schemes, parse_spec, unregister_scheme
+from riftd.drivers.registry import SourceSpec, SourceSpecError, known_schemes, parse_spec, unregister_scheme
 
-from riftd.core.sensor import EndOfStream, SensorError, SourceCapabilities
+from riftd.core.sensor import EndOfStream, Records, SensorError, SensorSource, SourceCapabilities
 from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.sim.dk2_capture import synth_capture
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
+def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("reg") / "two.pcapng"
     synth_capture(path, "demo", 2.0, seed=3)
     return path
 
 
-def _drain(src) -> np.ndarray:
+def _drain(src: SensorSource) -> Records:
     src.open()
     got = []
     while True:
@@ -61,7 +63,7 @@ def test_unknown_scheme_is_one_line_listing_the_known_ones() -> None:
         open_source("   ")
 
 
-def test_unknown_and_bad_parameters_are_named(capture) -> None:
+def test_unknown_and_bad_parameters_are_named(capture: Path) -> None:
     with pytest.raises(SourceSpecError, match=r"unknown parameter sped .*speed"):
         open_source(f"replay:{capture}?sped=0")
     with pytest.raises(SourceSpecError, match="speed must be a number"):
@@ -78,7 +80,7 @@ def test_unknown_and_bad_parameters_are_named(capture) -> None:
         open_source("dk2:colour=red")
 
 
-def test_replay_spec_matches_the_constructor(capture) -> None:
+def test_replay_spec_matches_the_constructor(capture: Path) -> None:
     src = open_source(f"replay:{capture}?speed=0&start=0.5&seconds=1&device=1:7")
     assert isinstance(src, ReplaySource)
     assert (src.speed, src.start_s, src.end_s, src.address, src.loop) == (0.0, 0.5, 1.5, (1, 7), False)
@@ -89,8 +91,10 @@ def test_replay_spec_matches_the_constructor(capture) -> None:
     )
     bare = open_source(str(capture), speed=0)  # a bare path is a replay; opts override the spec
     assert isinstance(bare, ReplaySource) and bare.speed == 0.0
-    assert open_source(f"replay:{capture}?speed=2", speed=0).speed == 0.0
+    fast = open_source(f"replay:{capture}?speed=2", speed=0)
+    assert isinstance(fast, ReplaySource) and fast.speed == 0.0
     looping = open_source(f"replay:{capture}?loop=1")
+    assert isinstance(looping, ReplaySource)
     assert looping.loop and not looping.capabilities.finite and looping.capabilities.virtual_clock
 
 
@@ -118,10 +122,10 @@ def test_dk2_spec_picks_the_headset_by_serial() -> None:
     by_path.close()
 
 
-def test_a_registered_scheme_is_opened_and_listed(capture) -> None:
-    made = []
+def test_a_registered_scheme_is_opened_and_listed(capture: Path) -> None:
+    made: list[tuple[str, dict[str, str], dict[str, object]]] = []
 
-    def toy(spec, **opts):
+    def toy(spec: SourceSpec, /, **opts: object) -> SensorSource:
         made.append((spec.target, spec.params, opts))
         return ReplaySource(capture, speed=0)
 

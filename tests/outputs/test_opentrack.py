@@ -6,9 +6,11 @@ from __future__ import annotations
 import math
 import socket
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from riftd.cli.main import main
 from riftd.core.contracts import PoseSnapshot
@@ -45,7 +47,7 @@ def test_single_axis_signs_follow_opentrack() -> None:
 
 
 @pytest.mark.parametrize("yaw,pitch,roll", [(40, 25, -15), (-170, -60, 80), (120, 5, 179), (0, 89.9, 0)])
-def test_composed_rotation_is_split_yaw_then_pitch_then_roll(yaw, pitch, roll) -> None:
+def test_composed_rotation_is_split_yaw_then_pitch_then_roll(yaw: float, pitch: float, roll: float) -> None:
     q = _qmul(_qmul(_axis_q("y", yaw), _axis_q("x", pitch)), _axis_q("z", roll))
     assert yaw_pitch_roll_deg(tuple(q)) == pytest.approx((yaw, pitch, roll), abs=1e-6)
     assert yaw_pitch_roll_deg(tuple(-3.0 * q)) == pytest.approx(
@@ -69,14 +71,15 @@ def test_datagram_is_six_little_endian_doubles() -> None:
     assert struct.unpack("<6d", data) == pytest.approx((0, 0, 0, 45, 0, 0), abs=1e-9)
 
 
-def _yaw_deg(q: np.ndarray) -> np.ndarray:
+def _yaw_deg(q: NDArray[np.float64]) -> NDArray[np.float64]:
     w, x, y, z = q.T
-    return np.degrees(np.arctan2(2 * (w * y + x * z), 1 - 2 * (x * x + y * y)))
+    yaw: NDArray[np.float64] = np.degrees(np.arctan2(2 * (w * y + x * z), 1 - 2 * (x * x + y * y)))
+    return yaw
 
 
 @pytest.mark.timeout(120)
 def test_replay_sends_the_traced_angles_over_loopback(
-    sine_scheme, isolated_env, capsys: pytest.CaptureFixture[str]
+    sine_scheme: object, isolated_env: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from riftd.tracking.trace import read_trace
 

@@ -4,6 +4,7 @@ traced sample with the same device time."""
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ def test_message_is_riftd_pose_with_a_double_time_and_float_quaternion() -> None
 
 @pytest.mark.timeout(120)
 def test_replay_sends_the_traced_poses_over_loopback(
-    sine_scheme, isolated_env, capsys: pytest.CaptureFixture[str]
+    sine_scheme: object, isolated_env: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from riftd.tracking.trace import read_trace
 

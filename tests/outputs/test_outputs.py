@@ -41,7 +41,7 @@ def test_parse_defaults_to_loopback_and_the_scheme_port() -> None:
         ("osc:a:b:c", "expected osc:HOST:PORT"),
     ],
 )
-def test_bad_specs_are_refused_by_name(spec, match) -> None:
+def test_bad_specs_are_refused_by_name(spec: str, match: str) -> None:
     with pytest.raises(UserError, match=match):
         parse_output(spec)
 

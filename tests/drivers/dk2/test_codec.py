@@ -19,6 +19,7 @@ from riftd.drivers.dk2.codec import (
     pack21,
     unpack21,
 )
+from riftd.drivers.dk2.fields import FieldCodec, Seq
 
 # §2.2 self-made vectors.
 TRIPLETS = [
@@ -46,14 +47,14 @@ DECODED_IDS = [1, 2, 3, 4, 9, 10, 11, 12, 13, 17, 19, 20, 21, 22]
 
 
 @pytest.mark.parametrize(("values", "hexbytes"), TRIPLETS)
-def test_triplet_vectors(values, hexbytes) -> None:
+def test_triplet_vectors(values: tuple[int, int, int], hexbytes: str) -> None:
     b = bytes.fromhex(hexbytes)
     assert unpack21(b) == values
     assert pack21(*values) == b
 
 
 @pytest.mark.parametrize("bad", [(1 << 20, 0, 0), (0, -(1 << 20) - 1, 0)])
-def test_pack21_rejects_out_of_range(bad) -> None:
+def test_pack21_rejects_out_of_range(bad: tuple[int, int, int]) -> None:
     with pytest.raises(ValueError, match="21-bit"):
         pack21(*bad)
 
@@ -97,7 +98,7 @@ def _size(rid: int) -> int:
 
 
 @st.composite
-def valid_report_bytes(draw, rid=None):
+def valid_report_bytes(draw: st.DrawFn, rid: int | None = None) -> bytes:
     rid = draw(st.sampled_from(DECODED_IDS)) if rid is None else rid
     body = bytearray(draw(st.binary(min_size=_size(rid), max_size=_size(rid))))
     body[0] = rid
@@ -112,7 +113,7 @@ def valid_report_bytes(draw, rid=None):
 
 @settings(max_examples=600, deadline=None)
 @given(valid_report_bytes())
-def test_every_report_round_trips(data) -> None:
+def test_every_report_round_trips(data: bytes) -> None:
     obj = decode_report(data)
     assert type(obj).REPORT_ID == data[0]
     assert encode_report(obj) == data
@@ -121,12 +122,12 @@ def test_every_report_round_trips(data) -> None:
 
 @settings(max_examples=100, deadline=None)
 @given(valid_report_bytes())
-def test_longer_buffers_decode_the_same(data) -> None:
+def test_longer_buffers_decode_the_same(data: bytes) -> None:
     assert decode_report(data + b"\x99") == decode_report(data)  # hidapi's n + 1 on Windows
 
 
 @pytest.mark.parametrize("rid", DECODED_IDS)
-def test_short_reports_are_malformed(rid) -> None:
+def test_short_reports_are_malformed(rid: int) -> None:
     data = encode_report(codec.REPORT_TYPES[rid]())
     with pytest.raises(MalformedReport) as e:
         decode_report(data[:-1])
@@ -142,7 +143,7 @@ def test_short_reports_are_malformed(rid) -> None:
         (b"\x06\x00\x00\x01", "unknown_id"),
     ],
 )
-def test_undecodable_ids(data, kind) -> None:
+def test_undecodable_ids(data: bytes, kind: str) -> None:
     with pytest.raises(MalformedReport) as e:
         decode_report(data)
     assert e.value.kind == kind
@@ -156,7 +157,7 @@ def test_decode_as_checks_the_id() -> None:
 
 @pytest.mark.parametrize(("rid", "count_offset"), [(11, 3), (1, 1)])
 @pytest.mark.parametrize("count", [0, 255])
-def test_impossible_sample_counts_are_malformed(rid, count_offset, count) -> None:
+def test_impossible_sample_counts_are_malformed(rid: int, count_offset: int, count: int) -> None:
     data = bytearray(_size(rid))
     data[0], data[count_offset] = rid, count
     with pytest.raises(MalformedReport) as e:
@@ -165,11 +166,11 @@ def test_impossible_sample_counts_are_malformed(rid, count_offset, count) -> Non
 
 
 @pytest.mark.parametrize("rid", DECODED_IDS)
-def test_layout_covers_every_byte_once(rid) -> None:
+def test_layout_covers_every_byte_once(rid: int) -> None:
     covered = [0] * _size(rid)
 
-    def cover(off, fc):
-        if hasattr(fc, "inner"):  # a repeated field: each copy separately
+    def cover(off: int, fc: FieldCodec) -> None:
+        if isinstance(fc, Seq):  # a repeated field: each copy separately
             for k in range(fc.count):
                 cover(off + k * fc.stride, fc.inner)
         else:
@@ -200,21 +201,23 @@ def test_flag_properties_and_with_flags() -> None:
 
 
 def test_default_feature_reports_hold_the_firmware_defaults() -> None:
-    reps = {rid: decode_report(b) for rid, b in default_feature_reports().items()}
-    for rid, b in default_feature_reports().items():
+    defaults = default_feature_reports()
+    for rid, b in defaults.items():
         assert len(b) == FEATURE_SIZES[rid] and b[0] == rid
-    assert reps[2].flags == 0x2C and reps[2].packet_interval == 0 and reps[2].sample_rate == 1000
-    assert (reps[4].accel_range_g, reps[4].gyro_range_dps, reps[4].mag_range_mgauss) == (4, 2000, 4000)
-    di = reps[9]
+    cfg, rng = codec.decode_as(Config, defaults[2]), codec.decode_as(codec.Range, defaults[4])
+    assert cfg.flags == 0x2C and cfg.packet_interval == 0 and cfg.sample_rate == 1000
+    assert (rng.accel_range_g, rng.gyro_range_dps, rng.mag_range_mgauss) == (4, 2000, 4000)
+    di = codec.decode_as(codec.DisplayInfo, defaults[9])
     assert (di.resolution_x, di.resolution_y) == (1920, 1080)
     assert di.screen_width_m == pytest.approx(0.12576) and di.lens_separation_m == pytest.approx(0.0635)
     assert di.distortion_k == (0.0,) * 6
-    ld = reps[22]
+    ld = codec.decode_as(codec.LensDistortion, defaults[22])
     assert ld.version == 1 and ld.eye_relief_m == pytest.approx(0.017)
     assert ld.k[0] == pytest.approx(1.003, abs=1e-3) and ld.k[10] == pytest.approx(1.380, abs=1e-3)
     assert ld.meters_per_tan_angle_at_center == pytest.approx(0.036, abs=1e-4)
     assert ld.chromatic_aberration == pytest.approx((-0.015, -0.020, 0.025, 0.020), abs=1e-4)
-    assert reps[17].in_report == 11 and reps[17].interval_ms == 10000
+    ka = codec.decode_as(codec.KeepAliveMux, defaults[17])
+    assert ka.in_report == 11 and ka.interval_ms == 10000
     assert not FORBIDDEN_SET_IDS & set(default_feature_reports())
 
 
@@ -227,7 +230,8 @@ def test_sizes_and_forbidden_ids_match_the_spec() -> None:
 def test_calibrate_matrix_diagonal_offset() -> None:
     data = bytearray(encode_report(codec.Calibrate()))
     data[19:27] = pack21(-1048575, 1048575, 0)  # row 0: m00 = 1 - 1 = 0, m01 = 1
-    cal = decode_report(bytes(data))
+    cal = codec.decode_as(codec.Calibrate, bytes(data))
+    assert isinstance(decode_report(bytes(data)), codec.Calibrate)
     assert cal.accel_matrix[0] == (0.0, 1.0, 0.0)
     assert cal.accel_matrix[1] == (0.0, 1.0, 0.0)
     assert encode_report(cal) == bytes(data)
@@ -236,6 +240,6 @@ def test_calibrate_matrix_diagonal_offset() -> None:
 def test_text_reports_round_trip_any_bytes() -> None:
     data = bytes([19, 0, 0]) + b"2DK2ABCDEFGHJKMNPQRS"
     u = decode_report(data)
-    assert u.text == "2DK2ABCDEFGHJKMNPQRS" and encode_report(u) == data
+    assert isinstance(u, codec.Uuid) and u.text == "2DK2ABCDEFGHJKMNPQRS" and encode_report(u) == data
     s = decode_report(bytes([10, 0, 0]) + b"ABC\xff" + bytes(8))
-    assert s.text == "ABC\xff"
+    assert isinstance(s, codec.Serial) and s.text == "ABC\xff"

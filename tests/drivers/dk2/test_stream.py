@@ -8,10 +8,10 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numpy.typing import ArrayLike, NDArray
 from riftd.drivers.dk2.codec import Config, Dk1Report, TrackerReport, encode_report
 from riftd.drivers.dk2.fields import Vec3
 from riftd.drivers.dk2.stream import SampleStream

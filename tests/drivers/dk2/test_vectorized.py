@@ -9,7 +9,7 @@ from riftd.drivers.dk2.codec import MalformedReport, TrackerReport, decode_repor
 from riftd.drivers.dk2.vectorized import ERROR_KINDS, as_report_array, decode_tracker_array
 
 
-def _assert_row_matches_scalar(row, data: bytes):
+def _assert_row_matches_scalar(row: np.void, data: bytes) -> None:
     try:
         if len(data) and data[0] != 11:
             raise MalformedReport("wrong_id", "")
@@ -51,7 +51,7 @@ report = st.one_of(
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(report, min_size=1, max_size=40))
-def test_vectorized_equals_scalar_on_lists(reports) -> None:
+def test_vectorized_equals_scalar_on_lists(reports: list[bytes]) -> None:
     decoded = decode_tracker_array(reports)
     assert len(decoded) == len(reports)
     for row, data in zip(decoded, reports, strict=True):

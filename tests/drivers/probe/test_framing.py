@@ -34,6 +34,6 @@ def test_sequence_and_clock_wraps_are_unwrapped() -> None:
 
 def test_encoder_refuses_bad_sizes() -> None:
     with pytest.raises(ValueError):
-        encode_frame(0, 0, 500, np.zeros(0))
+        encode_frame(0, 0, 500, np.zeros(0, np.uint16))
     with pytest.raises(ValueError):
-        encode_frame(0, 0, 500, np.zeros(256))
+        encode_frame(0, 0, 500, np.zeros(256, np.uint16))

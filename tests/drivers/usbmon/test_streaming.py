@@ -9,10 +9,11 @@ import itertools
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from riftd.drivers.usbmon import CaptureError, CaptureWriter, read_capture
+from riftd.drivers.usbmon import Capture, CaptureError, CaptureWriter, read_capture
 from riftd.drivers.usbmon import header as h
 
 from .helpers import T0, write_mouse_poll
@@ -22,7 +23,7 @@ WHOLE = 1 << 30  # one window: the file parsed as one buffer
 DK2_SETUP_GET = h.setup_packet(h.REQTYPE_CLASS_IFACE_IN, h.HID_GET_REPORT, 0x0302, 0, 7)
 
 
-def _busy_bus(path, container: str = "pcapng") -> None:
+def _busy_bus(path: Path, container: str = "pcapng") -> None:
     """A DK2 that re-enumerates (1:2, then 1:7, each answering GET_DESCRIPTOR), among a mouse (1:5),
     a storage device streaming bulk blocks of varying size (2:3), feature GET/SETs, a GET whose
     completion comes much later, other control requests, failed polls and a completion without
@@ -65,7 +66,8 @@ def _busy_bus(path, container: str = "pcapng") -> None:
             w.write_in(t_ns=t, data=_report(i))
 
 
-def _digest(cap) -> dict:
+def _digest(cap: Capture) -> dict[str, Any]:
+    """Everything a read gives, as plain values: compared whole between window sizes."""
     return {
         "container": cap.container,
         "compressed": cap.compressed,
@@ -80,8 +82,8 @@ def _digest(cap) -> dict:
         "in_t_ns": cap.in_t_ns.tolist(),
         "in_len": cap.in_len.tolist(),
         "in_block": cap.in_block.tolist(),
-        "in_bus": cap.in_bus.tolist(),
-        "in_dev": cap.in_dev.tolist(),
+        "in_bus": None if cap.in_bus is None else cap.in_bus.tolist(),
+        "in_dev": None if cap.in_dev is None else cap.in_dev.tolist(),
         "in_payloads": cap.in_payloads(),
         "in_data": cap.in_data().tobytes(),
         "features": [(p.t_ns, p.kind, p.data, p.report_id, p.devnum, p.status, p.offset, p.setup) for p in cap.features],
@@ -104,7 +106,7 @@ def _damaged(raw: bytes, how: str) -> bytes:
 
 @pytest.mark.parametrize("how", ["intact", "truncated", "corrupt"])
 @pytest.mark.parametrize("kind", ["pcapng", "pcapng.gz", "members.pcapng.gz", "pcap"])
-def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path: Path, kind, how) -> None:
+def test_small_windows_read_exactly_what_one_whole_buffer_reads(tmp_path: Path, kind: str, how: str) -> None:
     src = tmp_path / "src.cap"
     _busy_bus(src, container="pcap" if kind == "pcap" else "pcapng")
     if kind == "pcap" and how == "corrupt":
@@ -163,7 +165,7 @@ def test_a_block_longer_than_any_real_one_is_corruption_named_at_its_offset(
 FOREIGN_MB = 50
 
 
-def _big_foreign_capture(path, n_dk2: int = 2000) -> None:
+def _big_foreign_capture(path: Path, n_dk2: int = 2000) -> None:
     """50 MB of a bulk device (16 KiB transfers) with DK2 reports interleaved."""
     chunk = bytes(range(256)) * 64
     with CaptureWriter(path) as w:
@@ -207,7 +209,7 @@ def test_the_decompressed_bound_is_kept_and_configurable(tmp_path: Path) -> None
 
 @pytest.mark.parametrize("tsresol", [0x00, 0x13, 0x80 | 40, 0x80 | 10])
 def test_a_timestamp_is_the_same_whether_its_block_is_walked_in_a_run_or_alone(
-    tmp_path: Path, tsresol
+    tmp_path: Path, tsresol: int
 ) -> None:
     """Coarse units overflow int64 (clamped), fine binary ones need exact integer work: the strided
     walk (runs of blocks inside one window) and the block walk (tiny windows) agree to the ns."""

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from riftd.drivers.usbmon import CaptureError, CaptureWriter, read_capture
+from riftd.drivers.usbmon import Capture, CaptureError, CaptureWriter, read_capture
 from riftd.drivers.usbmon import header as h
 
 from .helpers import T0, write_mouse_poll
@@ -19,9 +19,19 @@ CONFIG = bytes([2, 0, 0, 0x2C, 0, 0xE8, 3])
 KEEPALIVE = bytes([17, 0, 0, 11, 0x10, 0x27])
 
 
-def _write(path, n=50, **kw) -> list[tuple[int, bytes]]:
+def _write(
+    path: Path,
+    n: int = 50,
+    *,
+    container: str = "pcapng",
+    byteorder: str = "<",
+    ts_resolution: str = "ns",
+    linktype: int = h.LINKTYPE_USB_LINUX_MMAPPED,
+) -> list[tuple[int, bytes]]:
     ins = [(T0 + 5_000_000 + i * 1_000_000 + 123, _report(i)) for i in range(n)]
-    with CaptureWriter(path, **kw) as w:
+    with CaptureWriter(
+        path, container=container, byteorder=byteorder, ts_resolution=ts_resolution, linktype=linktype
+    ) as w:
         w.write_get(t_ns=T0, report_id=2, data=CONFIG)
         w.write_set(t_ns=T0 + 1_000_000, data=KEEPALIVE)
         for t, d in ins:
@@ -29,7 +39,7 @@ def _write(path, n=50, **kw) -> list[tuple[int, bytes]]:
     return ins
 
 
-def _write_small(path) -> tuple[list[tuple[int, bytes]], bytearray]:
+def _write_small(path: Path) -> tuple[list[tuple[int, bytes]], bytearray]:
     """30 IN reports only, at small raw timestamps (no overflow in any unit); returns them and the bytes."""
     ins = [(5_000 + 37 * i, _report(i)) for i in range(30)]
     with CaptureWriter(path, descriptor=False) as w:
@@ -38,7 +48,7 @@ def _write_small(path) -> tuple[list[tuple[int, bytes]], bytearray]:
     return ins, bytearray(path.read_bytes())
 
 
-def _check(cap, ins, ts_div=1):
+def _check(cap: Capture, ins: list[tuple[int, bytes]], ts_div: int = 1) -> None:
     assert cap.device_address == (1, 2)
     assert cap.n_in == len(ins)
     assert [cap.in_payload(i) for i in range(cap.n_in)] == [d for _, d in ins]
@@ -57,7 +67,7 @@ def _check(cap, ins, ts_div=1):
 @pytest.mark.parametrize("ts_resolution", ["ns", "us"])
 @pytest.mark.parametrize("linktype", [220, 189])
 def test_every_container_variant_reads_back(
-    tmp_path: Path, container, byteorder, ts_resolution, linktype
+    tmp_path: Path, container: str, byteorder: str, ts_resolution: str, linktype: int
 ) -> None:
     path = tmp_path / "c.pcap"
     ins = _write(
@@ -83,11 +93,12 @@ def test_packets_view_is_in_file_order(tmp_path: Path) -> None:
     pk = read_capture(tmp_path / "c.pcapng").packets
     assert [p.kind for p in pk] == ["get", "set"] + ["in"] * 5
     assert pk[2].data == ins[0][1] and pk[2].report_id == 11 and pk[2].t_ns == ins[0][0]
+    assert pk[0].setup is not None and pk[1].setup is not None
     assert pk[0].setup[:2] == bytes([0xA1, 0x01]) and pk[1].setup[:2] == bytes([0x21, 0x09])
 
 
 @pytest.mark.parametrize("suffix", [".pcapng", ".pcapng.gz", ".pcap"])
-def test_truncated_file_yields_readable_part_and_names_offset(tmp_path: Path, suffix) -> None:
+def test_truncated_file_yields_readable_part_and_names_offset(tmp_path: Path, suffix: str) -> None:
     path = tmp_path / f"c{suffix}"
     ins = _write(path, n=40, container="pcap" if suffix == ".pcap" else "pcapng")
     raw = path.read_bytes()
@@ -143,7 +154,7 @@ def test_not_a_capture(tmp_path: Path) -> None:
         read_capture(tmp_path / "x.pcapng")
 
 
-def _dumpcap_like(path, *, descriptor: bool):
+def _dumpcap_like(path: Path, *, descriptor: bool) -> list[bytes]:
     """A bus with a mouse (1:5, 8-byte reports on ep 0x81), a storage device (2:3) and the DK2 (1:2),
     logged as usbmon does: every interrupt poll as a submit and a completion."""
     dk2 = []
@@ -172,7 +183,7 @@ def _dumpcap_like(path, *, descriptor: bool):
 
 
 @pytest.mark.parametrize("descriptor", [True, False])
-def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path: Path, descriptor) -> None:
+def test_foreign_devices_and_submit_only_urbs_are_ignored(tmp_path: Path, descriptor: bool) -> None:
     dk2 = _dumpcap_like(tmp_path / "bus.pcapng", descriptor=descriptor)
     cap = read_capture(tmp_path / "bus.pcapng")
     assert cap.device_address == (1, 2)
@@ -206,7 +217,7 @@ def _wireshark_tool(name: str) -> str:
 
 
 @pytest.mark.parametrize("fmt", ["pcap", "nsecpcap", "pcapng"])
-def test_files_rewritten_by_wiretap_read_the_same(tmp_path: Path, fmt) -> None:
+def test_files_rewritten_by_wiretap_read_the_same(tmp_path: Path, fmt: str) -> None:
     """editcap (Wireshark's own writer) re-encodes our capture; the reader must not care."""
     editcap = _wireshark_tool("editcap")
     src = tmp_path / "c.pcapng"
@@ -292,7 +303,7 @@ def test_reenumerated_headset_is_followed_and_simultaneous_ones_are_told_apart(t
 
 
 @pytest.mark.parametrize(("code", "unit_ns"), [(0x80 | 10, 1e9 / 1024), (6, 1000.0), (3, 1e6)])
-def test_any_timestamp_resolution(tmp_path: Path, code, unit_ns) -> None:
+def test_any_timestamp_resolution(tmp_path: Path, code: int, unit_ns: float) -> None:
     """if_tsresol: 10^-v or 2^-v seconds per unit (pcapng spec); re-label the units of a written file."""
     path = tmp_path / "c.pcapng"
     ins, raw = _write_small(path)
