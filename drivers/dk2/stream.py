@@ -416,9 +416,7 @@ class SampleStream:
 
     # --------------------------------------------------------------------------------------- vectorized
 
-    def feed_array(
-        self, buf: NDArray[np.uint8] | list[bytes], t_host_s: ArrayLike
-    ) -> SampleBatch:
+    def feed_array(self, buf: NDArray[np.uint8] | list[bytes], t_host_s: ArrayLike) -> SampleBatch:
         """Many IN reports at once: ``uint8 [N, 64]`` (or a list of byte strings) with host times ``[N]``.
 
         Same output and stats as calling ``feed`` on each report in order.

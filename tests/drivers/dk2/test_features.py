@@ -11,7 +11,7 @@ from riftd.drivers.dk2.features import Dk2Reports, device_info_from_features, dk
 
 from riftd.core.sensor import DeviceInfo, ImuInfo
 
-#: The keys ``status.device`` has always had for a DK2 (docs/api.md); ``imu`` follows them.
+#: The keys ``status.device`` serves for a DK2 (docs/api.md), ``imu`` after them.
 DK2_KEYS = [
     "vendor_id",
     "product_id",
