@@ -3,26 +3,28 @@ clear errors for unknown schemes and parameters, and a scheme registered from ou
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from riftd.drivers import open_source, register_scheme
 from riftd.drivers.dk2.link import Dk2Link
 from riftd.drivers.dk2.replay import ReplaySource
-from riftd.drivers.registry import SourceSpecError, known_schemes, parse_spec, unregister_scheme
+from riftd.drivers.registry import SourceSpec, SourceSpecError, known_schemes, parse_spec, unregister_scheme
 
-from riftd.core.sensor import EndOfStream, SensorError, SourceCapabilities
+from riftd.core.sensor import EndOfStream, Records, SensorError, SensorSource, SourceCapabilities
 from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.sim.dk2_capture import synth_capture
 
 
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
+def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("reg") / "two.pcapng"
     synth_capture(path, "demo", 2.0, seed=3)
     return path
 
 
-def _drain(src) -> np.ndarray:
+def _drain(src: SensorSource) -> Records:
     src.open()
     got = []
     while True:
@@ -36,7 +38,7 @@ def _drain(src) -> np.ndarray:
     return np.concatenate(got)
 
 
-def test_parse_specs():
+def test_parse_specs() -> None:
     assert parse_spec("dk2:") == parse_spec("dk2:")  # frozen, comparable
     s = parse_spec("dk2:")
     assert (s.scheme, s.target, s.params) == ("dk2", "", {})
@@ -49,7 +51,7 @@ def test_parse_specs():
     assert parse_spec("DK2:").scheme == "dk2"
 
 
-def test_unknown_scheme_is_one_line_listing_the_known_ones():
+def test_unknown_scheme_is_one_line_listing_the_known_ones() -> None:
     with pytest.raises(SourceSpecError) as e:
         open_source("serail:/dev/ttyUSB0")
     msg = str(e.value)
@@ -61,7 +63,7 @@ def test_unknown_scheme_is_one_line_listing_the_known_ones():
         open_source("   ")
 
 
-def test_unknown_and_bad_parameters_are_named(capture):
+def test_unknown_and_bad_parameters_are_named(capture: Path) -> None:
     with pytest.raises(SourceSpecError, match=r"unknown parameter sped .*speed"):
         open_source(f"replay:{capture}?sped=0")
     with pytest.raises(SourceSpecError, match="speed must be a number"):
@@ -78,7 +80,7 @@ def test_unknown_and_bad_parameters_are_named(capture):
         open_source("dk2:colour=red")
 
 
-def test_replay_spec_matches_the_constructor(capture):
+def test_replay_spec_matches_the_constructor(capture: Path) -> None:
     src = open_source(f"replay:{capture}?speed=0&start=0.5&seconds=1&device=1:7")
     assert isinstance(src, ReplaySource)
     assert (src.speed, src.start_s, src.end_s, src.address, src.loop) == (0.0, 0.5, 1.5, (1, 7), False)
@@ -89,12 +91,14 @@ def test_replay_spec_matches_the_constructor(capture):
     )
     bare = open_source(str(capture), speed=0)  # a bare path is a replay; opts override the spec
     assert isinstance(bare, ReplaySource) and bare.speed == 0.0
-    assert open_source(f"replay:{capture}?speed=2", speed=0).speed == 0.0
+    fast = open_source(f"replay:{capture}?speed=2", speed=0)
+    assert isinstance(fast, ReplaySource) and fast.speed == 0.0
     looping = open_source(f"replay:{capture}?loop=1")
+    assert isinstance(looping, ReplaySource)
     assert looping.loop and not looping.capabilities.finite and looping.capabilities.virtual_clock
 
 
-def test_dk2_spec_picks_the_headset_by_serial():
+def test_dk2_spec_picks_the_headset_by_serial() -> None:
     clk = FakeClock(1000.0)
     a = FakeHidDevice(path=b"/dev/hidraw3", serial="AAAA", clock=clk)
     b = FakeHidDevice(path=b"/dev/hidraw5", serial="BBBB", clock=clk)
@@ -118,10 +122,10 @@ def test_dk2_spec_picks_the_headset_by_serial():
     by_path.close()
 
 
-def test_a_registered_scheme_is_opened_and_listed(capture):
-    made = []
+def test_a_registered_scheme_is_opened_and_listed(capture: Path) -> None:
+    made: list[tuple[str, dict[str, str], dict[str, object]]] = []
 
-    def toy(spec, **opts):
+    def toy(spec: SourceSpec, /, **opts: object) -> SensorSource:
         made.append((spec.target, spec.params, opts))
         return ReplaySource(capture, speed=0)
 

@@ -195,6 +195,7 @@ def collect(
     """Everything doctor knows. ``hid_module``: a hidapi module (tests pass riftd.sim.dk2's fake)."""
     from riftd.drivers import discovery
     from riftd.drivers.dk2 import discovery as dk2_discovery
+    from riftd.drivers.pyusb import UsbUnavailable
 
     r = DoctorReport()
     fixes = r.fixes
@@ -207,7 +208,7 @@ def collect(
         fixes.append("install hidapi: pip install hidapi")
     try:
         r.usb = (usb_lister or dk2_discovery.list_oculus_usb_devices)()
-    except discovery.UsbUnavailable as exc:
+    except UsbUnavailable as exc:
         r.usb_error = str(exc)
         fixes.append(str(exc))
     headsets = [c for c in cands if c.accepted]

@@ -76,7 +76,7 @@ def _check_out(path: Path, force: bool) -> None:
 
 def run(ns: argparse.Namespace) -> int:
     from riftd.core.sensor import LinkState, SensorError
-    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.core.sensor import RecordableSource
     from riftd.drivers.usbmon import CaptureWriteError, CaptureWriter
 
     args = RecordArgs.read(ns)
@@ -88,7 +88,7 @@ def run(ns: argparse.Namespace) -> int:
         link = make_link(args.source)
     except SensorError as exc:
         raise UserError(str(exc)) from None
-    if not isinstance(link, Dk2Link):  # the one source that records its exchanges (record_to)
+    if not isinstance(link, RecordableSource):
         raise UserError(f"riftd record records a live headset; the source {args.source!r} cannot be recorded")
     try:
         link.open()

@@ -105,10 +105,10 @@ def _start_recording(
     link: SensorSource, spec: str, record: Path, force: bool, config: Config, offset: float
 ) -> BackgroundCaptureWriter:
     """Every HID exchange of ``link`` into ``record`` (usbmon pcapng), written off the sensor path."""
-    from riftd.drivers.dk2.link import Dk2Link
+    from riftd.core.sensor import RecordableSource
     from riftd.drivers.usbmon import BackgroundCaptureWriter, CaptureWriter
 
-    if not isinstance(link, Dk2Link):  # the one source that records its exchanges (record_to)
+    if not isinstance(link, RecordableSource):
         raise UserError(f"--record records a live headset; the source {spec!r} cannot be recorded")
     if record.exists() and not force:  # the same rule as `riftd record`
         raise UserError(f"{record} exists; pass --force to overwrite it")
