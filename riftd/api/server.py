@@ -32,9 +32,9 @@ from typing import Any
 from riftd import PROTOCOL_VERSION, __version__
 from riftd.api.unix_socket import ServerError, SocketPath, sd_notify, systemd_listen_socket
 from riftd.core import paths
+from riftd.core.errors import ConfigError
 from riftd.core.logs import RateLimitedLog
 from riftd.daemon import render_stage
-from riftd.core.errors import ConfigError
 from riftd.tracking.history import PoseOutOfWindow
 
 __all__ = ["RpcError", "Server", "ServerError", "peer_credentials", "sd_notify", "systemd_listen_socket"]

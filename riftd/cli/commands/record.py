@@ -75,8 +75,7 @@ def _check_out(path: Path, force: bool) -> None:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from riftd.core.sensor import LinkState, SensorError
-    from riftd.core.sensor import RecordableSource
+    from riftd.core.sensor import LinkState, RecordableSource, SensorError
     from riftd.drivers.usbmon import CaptureWriteError, CaptureWriter
 
     args = RecordArgs.read(ns)
