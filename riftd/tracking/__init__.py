@@ -6,7 +6,8 @@ right-handed, +Y up, -Z forward at recenter; q = (w, x, y, z) rotating head vect
 
 from riftd.tracking.history import PoseOutOfWindow
 from riftd.tracking.neck import NeckModel
-from riftd.tracking.tracker import COUNTER_NAMES, MODES, PoseSample, Tracker, TrackerParams
+from riftd.tracking.params import COUNTER_NAMES, MODES, TrackerParams
+from riftd.tracking.tracker import PoseSample, Tracker
 
 DEFAULT_MODE = "6d"
 

@@ -22,6 +22,7 @@ import numpy as np
 from riftd.core import quat
 from riftd.core.sensor import SAMPLE_DTYPE
 from riftd.tracking import frames
+from riftd.tracking.params import BoolArray, FloatArray, SampleArray
 
 BROAD_TRIALS = (
     "02_undisturbed_slow_rotation_B",
@@ -38,20 +39,23 @@ Q_HEAD_FROM_SENSOR = frames.Q_WORLD_FROM_ENU.copy()  # same relabelling: (x, y, 
 
 @dataclass
 class Trial:
+    """One BROAD trial of N samples."""
+
     name: str
     rate_hz: float
-    gyr: np.ndarray  # sensor frame, rad/s
-    acc: np.ndarray  # m/s^2
-    mag: np.ndarray  # µT
-    q_ref: np.ndarray  # ENU <- sensor, NaN where untracked
-    movement: np.ndarray  # bool
+    gyr: FloatArray  # [N, 3] sensor frame, rad/s
+    acc: FloatArray  # [N, 3] m/s^2
+    mag: FloatArray  # [N, 3] µT
+    q_ref: FloatArray  # [N, 4] ENU <- sensor, NaN where untracked
+    movement: BoolArray  # [N]
 
     def __len__(self) -> int:
         return len(self.gyr)
 
 
 def load_broad(path: Path | str) -> Trial:
-    """Read one BROAD HDF5 trial (h5py, a test/bench extra, imported here only)."""
+    """Read one BROAD HDF5 trial (h5py, a test/bench extra without type information: reached here only,
+    each dataset converted to a typed array at once)."""
     import h5py
 
     path = Path(path)
@@ -70,8 +74,9 @@ def load_broad(path: Path | str) -> Trial:
         raise ValueError(f"{path}: not a readable BROAD trial ({exc})") from exc
 
 
-def to_head_samples(trial: Trial, stop: int | None = None) -> np.ndarray:
-    """BROAD samples as SAMPLE_DTYPE in the DK2 head frame (mag in gauss, t = i / rate)."""
+def to_head_samples(trial: Trial, stop: int | None = None) -> SampleArray:
+    """BROAD samples as SAMPLE_DTYPE in the DK2 head frame (mag in gauss, t = i / rate), the first
+    ``stop`` (all by default)."""
     n = len(trial) if stop is None else min(stop, len(trial))
     s = np.zeros(n, SAMPLE_DTYPE)
     s["t_device_s"] = np.arange(n) / trial.rate_hz
@@ -84,19 +89,25 @@ def to_head_samples(trial: Trial, stop: int | None = None) -> np.ndarray:
     return s
 
 
-def enu_sensor_from_world_head(q_world_head: np.ndarray) -> np.ndarray:
+def enu_sensor_from_world_head(q_world_head: FloatArray) -> FloatArray:
+    """A riftd estimate head -> world ([N, 4]) as BROAD's sensor -> ENU."""
     return quat.mul(frames.enu_from_world(q_world_head), Q_HEAD_FROM_SENSOR)
 
 
-def heading_offset(q_est: np.ndarray, q_ref: np.ndarray, mask: np.ndarray) -> float:
-    """Circular mean of the earth-frame heading error (rad) over mask."""
+def heading_offset(q_est: FloatArray, q_ref: FloatArray, mask: BoolArray) -> float:
+    """Circular mean of the earth-frame heading error (rad) of q_est against q_ref ([N, 4] each) over
+    mask ([N])."""
     e = quat.mul(q_est[mask], quat.conj(q_ref[mask]))
     ang = 2.0 * np.arctan2(e[:, 3], e[:, 0])
     return float(np.arctan2(np.mean(np.sin(ang)), np.mean(np.cos(ang)))) if len(ang) else 0.0
 
 
-def broad_errors(q_est: np.ndarray, q_ref: np.ndarray, movement: np.ndarray, remove_heading: bool) -> dict:
-    """BROAD's total / heading / inclination RMSE in degrees (both quaternions sensor -> ENU)."""
+def broad_errors(
+    q_est: FloatArray, q_ref: FloatArray, movement: BoolArray, remove_heading: bool
+) -> dict[str, float]:
+    """BROAD's total / heading / inclination RMSE in degrees (both quaternions [N, 4] sensor -> ENU, over
+    the ``movement`` samples [N] with finite truth), the heading offset removed (deg) and ``n`` (int), the
+    samples scored."""
     q_est = np.asarray(q_est, dtype=np.float64)
     valid = np.asarray(movement, bool) & np.all(np.isfinite(q_ref), axis=1)
     finite = np.all(np.isfinite(q_est), axis=1)
@@ -114,7 +125,7 @@ def broad_errors(q_est: np.ndarray, q_ref: np.ndarray, movement: np.ndarray, rem
     heading = 2.0 * np.arctan2(np.abs(e[:, 3]), w)
     incl = 2.0 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0.0, 1.0))
 
-    def rmse(x):
+    def rmse(x: FloatArray) -> float:
         return float(np.degrees(np.sqrt(np.mean(x * x))))
 
     return {

@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from riftd.core import quat
+from riftd.tracking.params import FloatArray
 
 _H = math.sqrt(0.5)
 #: ENU vectors -> world vectors: east -> +X, up -> +Y, north -> -Z.
@@ -23,17 +24,18 @@ Q_WORLD_FROM_ENU = np.array([_H, -_H, 0.0, 0.0])
 WORLD_UP = np.array([0.0, 1.0, 0.0])
 
 
-def world_from_enu(q_enu: np.ndarray) -> np.ndarray:
-    """Orientation(s) head->ENU (VQF output) to head->world."""
+def world_from_enu(q_enu: FloatArray) -> FloatArray:
+    """Orientation(s) head->ENU (VQF output) to head->world ([4] or [N, 4] each)."""
     return quat.mul(Q_WORLD_FROM_ENU, q_enu)
 
 
-def enu_from_world(q_world: np.ndarray) -> np.ndarray:
+def enu_from_world(q_world: FloatArray) -> FloatArray:
+    """``world_from_enu`` undone ([4] or [N, 4] each)."""
     return quat.mul(quat.conj(Q_WORLD_FROM_ENU), q_world)
 
 
-def yaw_of(q_world: np.ndarray) -> np.ndarray:
-    """Heading (rad) about world +Y of head->world orientation(s): the angle ψ of a Y-X-Z
+def yaw_of(q_world: FloatArray) -> FloatArray:
+    """Heading (rad, [] or [N]) about world +Y of head->world orientation(s) ([4] or [N, 4]): the angle ψ of a Y-X-Z
     (yaw, pitch, roll) decomposition, taken from the forward axis. Looking straight up or down the
     forward axis has no heading, so the head's +X axis gives it there (continuous, never atan2(0, 0))."""
     r = quat.to_matrix(q_world)
@@ -41,8 +43,10 @@ def yaw_of(q_world: np.ndarray) -> np.ndarray:
     gimbal = np.hypot(fx, fz) < 1e-6
     psi_fwd = np.arctan2(fx, fz)
     psi_right = np.arctan2(-r[..., 2, 0], r[..., 0, 0])
-    return np.where(gimbal, psi_right, psi_fwd)
+    psi: FloatArray = np.where(gimbal, psi_right, psi_fwd)
+    return psi
 
 
-def yaw_quat(psi: np.ndarray | float) -> np.ndarray:
+def yaw_quat(psi: FloatArray | float) -> FloatArray:
+    """Rotation(s) by psi (rad) about world +Y, [4] or [N, 4]."""
     return quat.from_axis_angle(WORLD_UP, psi)

@@ -10,13 +10,14 @@ from __future__ import annotations
 import numpy as np
 
 from riftd.core import quat
+from riftd.tracking.params import FloatArray
 
 
 class PoseOutOfWindow(ValueError):
     """A pose was asked for at a time the tracker cannot answer honestly: older than the history it holds,
     or further ahead than prediction reaches. Carries the window (device seconds, the caller's timeline)."""
 
-    def __init__(self, t: float, oldest: float, newest: float, max_ahead_s: float):
+    def __init__(self, t: float, oldest: float, newest: float, max_ahead_s: float) -> None:
         self.t, self.oldest, self.newest, self.max_ahead_s = t, oldest, newest, max_ahead_s
         self.latest = newest + max_ahead_s
         when = "older than the pose history" if t < oldest else "beyond the prediction horizon"
@@ -31,7 +32,10 @@ class PoseOutOfWindow(ValueError):
 
 
 class PoseHistory:
-    def __init__(self, capacity: int):
+    """Up to ``capacity`` poses: times [N] (strictly increasing), orientations [N, 4] (w, x, y, z),
+    rates [N, 3] rad/s."""
+
+    def __init__(self, capacity: int) -> None:
         self.capacity = max(2, int(capacity))
         size = 2 * self.capacity
         self._t = np.zeros(size)
@@ -46,8 +50,8 @@ class PoseHistory:
     def clear(self) -> None:
         self._lo = self._hi = 0
 
-    def extend(self, t: np.ndarray, q: np.ndarray, w: np.ndarray) -> None:
-        """Append samples in time order (the tracker guarantees strictly increasing t)."""
+    def extend(self, t: FloatArray, q: FloatArray, w: FloatArray) -> None:
+        """Append samples in time order ([N], [N, 4], [N, 3]; the tracker guarantees strictly increasing t)."""
         n = len(t)
         if n == 0:
             return
@@ -66,8 +70,8 @@ class PoseHistory:
         if len(self) > self.capacity:
             self._lo = self._hi - self.capacity
 
-    def append(self, t: float, q: np.ndarray, w: np.ndarray) -> None:
-        """One sample (the scalar path's cheap twin of ``extend``)."""
+    def append(self, t: float, q: FloatArray, w: FloatArray) -> None:
+        """One sample (q [4], w [3]; the scalar path's cheap twin of ``extend``)."""
         if self._hi == len(self._t):
             keep = self.capacity - 1
             src = slice(self._hi - keep, self._hi)
@@ -82,19 +86,19 @@ class PoseHistory:
             self._lo = self._hi - self.capacity
 
     @property
-    def t(self) -> np.ndarray:
+    def t(self) -> FloatArray:
         return self._t[self._lo : self._hi]
 
     @property
-    def q(self) -> np.ndarray:
+    def q(self) -> FloatArray:
         return self._q[self._lo : self._hi]
 
     @property
-    def w(self) -> np.ndarray:
+    def w(self) -> FloatArray:
         return self._w[self._lo : self._hi]
 
-    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(q, ω) at time t by slerp / linear interpolation; clamped to the oldest/newest entry."""
+    def at(self, t: float) -> tuple[FloatArray, FloatArray]:
+        """(q [4], ω [3]) at time t by slerp / linear interpolation; clamped to the oldest/newest entry."""
         ts = self.t
         if len(ts) == 0:
             raise LookupError("pose history is empty")

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from riftd.core import quat
+from riftd.tracking.params import FloatArray
 
 
 @dataclass(frozen=True)
@@ -20,8 +21,9 @@ class NeckModel:
     ipd_m: float = 0.064
     pivot: tuple[float, float, float] = (0.0, 0.0, 0.0)  # neck pivot in world coordinates
 
-    def eye_positions(self, q: np.ndarray, ipd_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """World (left, right) eye positions for head->world orientation q (head frame: +X right)."""
+    def eye_positions(self, q: FloatArray, ipd_m: float | None = None) -> tuple[FloatArray, FloatArray]:
+        """World (left, right) eye positions ([3] or [N, 3] each, m) for head->world orientation(s) q ([4] or
+        [N, 4]; head frame: +X right)."""
         ipd = self.ipd_m if ipd_m is None else float(ipd_m)
         if not np.isfinite(ipd) or ipd < 0:
             raise ValueError(f"IPD must be a finite non-negative length in metres, got {ipd_m!r}")

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from riftd.core import quat
+from riftd.tracking.params import FloatArray
 
 MAX_HORIZON_S = 0.1  # LibOVR 0.4.x Tracking_SensorStateReader.cpp clamp
 SPEED_SCALE_S = 0.2  # LibOVR calcPredictedPose: Δt = min(horizon, 0.2·|ω|)
@@ -20,34 +21,41 @@ METHODS = ("constant_velocity", "constant_acceleration")
 _ACCEL_SUBSTEPS = 4
 
 
-def clamp_horizon(h: np.ndarray | float, omega: np.ndarray | None = None, speed_scaled: bool = False):
-    """Horizon in [0, MAX_HORIZON_S]; NaN becomes 0 (no prediction rather than a NaN pose)."""
+def clamp_horizon(
+    h: FloatArray | float, omega: FloatArray | None = None, speed_scaled: bool = False
+) -> FloatArray | float:
+    """Horizon(s) in [0, MAX_HORIZON_S]; NaN becomes 0 (no prediction rather than a NaN pose).
+
+    ``h`` is one horizon (s) or [N]; ``omega`` ([3] or [N, 3] rad/s) is needed with ``speed_scaled``. One
+    horizon with one rate gives a float (the per-frame call), anything else an array."""
     if np.ndim(h) == 0 and (omega is None or np.ndim(omega) == 1):  # the per-frame call
         x = float(h)
         x = 0.0 if math.isnan(x) else min(max(x, 0.0), MAX_HORIZON_S)
         if speed_scaled and omega is not None:
             x = min(x, SPEED_SCALE_S * math.sqrt(sum(float(v) * float(v) for v in omega)))
         return x
-    h = np.nan_to_num(np.asarray(h, dtype=np.float64), nan=0.0, posinf=MAX_HORIZON_S, neginf=0.0)
-    h = np.clip(h, 0.0, MAX_HORIZON_S)
+    hs = np.nan_to_num(np.asarray(h, dtype=np.float64), nan=0.0, posinf=MAX_HORIZON_S, neginf=0.0)
+    hs = np.clip(hs, 0.0, MAX_HORIZON_S)
     if speed_scaled and omega is not None:
-        h = np.minimum(h, SPEED_SCALE_S * np.linalg.norm(omega, axis=-1))
-    return h
+        hs = np.minimum(hs, SPEED_SCALE_S * np.linalg.norm(omega, axis=-1))
+    return hs
 
 
-def delta_constant_velocity(omega: np.ndarray, h: np.ndarray | float) -> np.ndarray:
-    """Body-frame rotation over horizon h at constant rate omega (rad/s)."""
-    h = np.asarray(h, dtype=np.float64)
-    return quat.exp_map(np.asarray(omega, dtype=np.float64) * h[..., None])
+def delta_constant_velocity(omega: FloatArray, h: FloatArray | float) -> FloatArray:
+    """Body-frame rotation(s) [..., 4] over horizon h (s, scalar or [...]) at constant rate omega ([..., 3]
+    rad/s)."""
+    hs = np.asarray(h, dtype=np.float64)
+    return quat.exp_map(np.asarray(omega, dtype=np.float64) * hs[..., None])
 
 
-def delta_constant_acceleration(omega: np.ndarray, alpha: np.ndarray, h: np.ndarray | float) -> np.ndarray:
-    """Body-frame rotation over h with ω(τ) = ω + α τ (midpoint exp-map sub-steps)."""
+def delta_constant_acceleration(omega: FloatArray, alpha: FloatArray, h: FloatArray | float) -> FloatArray:
+    """Body-frame rotation(s) [..., 4] over h (s, scalar or [...]) with ω(τ) = ω + α τ (ω, α: [..., 3];
+    midpoint exp-map sub-steps)."""
     omega = np.asarray(omega, dtype=np.float64)
     alpha = np.asarray(alpha, dtype=np.float64)
-    h = np.asarray(h, dtype=np.float64)[..., None]
-    step = h / _ACCEL_SUBSTEPS
-    d = np.zeros((*np.broadcast_shapes(omega.shape, alpha.shape, h.shape)[:-1], 4))
+    hs = np.asarray(h, dtype=np.float64)[..., None]
+    step = hs / _ACCEL_SUBSTEPS
+    d = np.zeros((*np.broadcast_shapes(omega.shape, alpha.shape, hs.shape)[:-1], 4))
     d[..., 0] = 1.0
     for k in range(_ACCEL_SUBSTEPS):
         mid = omega + alpha * (k + 0.5) * step
@@ -55,7 +63,7 @@ def delta_constant_acceleration(omega: np.ndarray, alpha: np.ndarray, h: np.ndar
     return quat.normalize(d)
 
 
-def _predict1(q: np.ndarray, omega: np.ndarray, h: float, alpha: np.ndarray | None) -> np.ndarray:
+def _predict1(q: FloatArray, omega: FloatArray, h: float, alpha: FloatArray | None) -> FloatArray:
     """One pose in plain floats (the per-frame call: ~10x cheaper than the vectorised form)."""
     wx, wy, wz = (float(x) for x in omega)
     if alpha is None:
@@ -67,11 +75,19 @@ def _predict1(q: np.ndarray, omega: np.ndarray, h: float, alpha: np.ndarray | No
         for k in range(_ACCEL_SUBSTEPS):
             u = (k + 0.5) * step
             d = quat.mul1(d, quat.exp1((wx + ax * u) * step, (wy + ay * u) * step, (wz + az * u) * step))
-    out = quat.mul1(q, d)
+    out: FloatArray = quat.mul1(q, d)
     return out / math.sqrt(float(out @ out))
 
 
-def predict(q, omega, h, method="constant_velocity", alpha=None):
+def predict(
+    q: FloatArray,
+    omega: FloatArray,
+    h: FloatArray | float,
+    method: str = "constant_velocity",
+    alpha: FloatArray | None = None,
+) -> FloatArray:
+    """Orientation(s) q ([4] or [N, 4], head -> world) carried ahead by h (s, scalar or [N]) at rate omega
+    ([3] or [N, 3] rad/s, head frame); ``constant_acceleration`` needs alpha ([3] or [N, 3] rad/s^2)."""
     if method not in METHODS:
         raise ValueError(f"unknown prediction method {method!r}; expected one of {METHODS}")
     if method == "constant_acceleration" and alpha is None:
@@ -87,15 +103,16 @@ def predict(q, omega, h, method="constant_velocity", alpha=None):
     raise ValueError(f"unknown prediction method {method!r}; expected one of {METHODS}")
 
 
-def slope_weights(n: int, ts: float) -> np.ndarray:
-    """Least-squares slope weights for n equally spaced samples (oldest first): slope = Σ c_k x_k."""
+def slope_weights(n: int, ts: float) -> FloatArray:
+    """Least-squares slope weights [n] for n equally spaced samples (oldest first): slope = Σ c_k x_k."""
     n = max(2, int(n))
     k = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
     return k / (np.sum(k * k) * ts)
 
 
-def ls_slope(t: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Least-squares slope dx/dt of samples x[k] at times t[k] (any spacing); zero if degenerate."""
+def ls_slope(t: FloatArray, x: FloatArray) -> FloatArray:
+    """Least-squares slope dx/dt ([...]) of samples x[k] ([K, ...]) at times t[k] ([K], any spacing); zero if
+    degenerate."""
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(x, dtype=np.float64)
     if len(t) < 2:
@@ -104,12 +121,13 @@ def ls_slope(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     den = float(np.sum(tc * tc))
     if not np.isfinite(den) or den <= 0:
         return np.zeros(x.shape[1:])
-    return np.tensordot(tc, x - x.mean(axis=0), axes=(0, 0)) / den
+    slope: FloatArray = np.tensordot(tc, x - x.mean(axis=0), axes=(0, 0)) / den
+    return slope
 
 
-def rolling_slope(x: np.ndarray, n: int, ts: float) -> np.ndarray:
-    """Causal least-squares slope over the last n samples of each row of x ([N, 3]); the first n-1
-    rows (incomplete window) get zero."""
+def rolling_slope(x: FloatArray, n: int, ts: float) -> FloatArray:
+    """Causal least-squares slope [N, 3] over the last n samples of each row of x ([N, 3], sample time ts);
+    the first n-1 rows (incomplete window) get zero."""
     c = slope_weights(n, ts)
     out = np.zeros_like(x, dtype=np.float64)
     if len(x) >= n:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from riftd.tracking.params import BoolArray, FloatArray
+
 #: An axis at or beyond this fraction of the Range report's full scale counts as clipped (the ADC saturates
 #: at full scale; quantisation and calibration put a clipped value just below or at it).
 ACCEL_CLIP_FRACTION = 0.98
@@ -28,15 +30,16 @@ DECLIP_MAX_S = 0.1
 MAX_EXCESS_FACTOR = 3.0
 
 
-def clipped_axes(accel: np.ndarray, range_ms2: float, fraction: float = ACCEL_CLIP_FRACTION) -> np.ndarray:
-    """[N, 3] bool: which axes of which samples sit at the range limit (non-finite counts as not clipped)."""
+def clipped_axes(accel: FloatArray, range_ms2: float, fraction: float = ACCEL_CLIP_FRACTION) -> BoolArray:
+    """[N, 3] bool: which axes of which samples (``accel`` [N, 3] m/s^2) sit at the range limit (non-finite
+    counts as not clipped)."""
     with np.errstate(invalid="ignore"):
         return np.abs(np.asarray(accel, np.float64)) >= fraction * range_ms2
 
 
 def reconstruct(
-    accel: np.ndarray, clipped: np.ndarray, ts: float, range_ms2: float, fraction: float = ACCEL_CLIP_FRACTION
-) -> np.ndarray:
+    accel: FloatArray, clipped: BoolArray, ts: float, range_ms2: float, fraction: float = ACCEL_CLIP_FRACTION
+) -> FloatArray:
     """``accel`` [N, 3] with every clipped run of each axis replaced by the parabola through its crossings.
 
     ``clipped`` [N, 3] marks the clipped axes (``clipped_axes`` with the same ``range_ms2`` and

@@ -8,16 +8,24 @@ stream delivers it (as in ``riftd dump``), q is head -> world (recentered frame;
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 from collections.abc import Iterable, Iterator
+from typing import Protocol, TextIO
 
 import numpy as np
 
 from riftd.core.sensor import EndOfStream, SampleBatch, SensorSource
+from riftd.tracking.params import FloatArray, SampleArray
 
 HEADER = "t_device_s,qw,qx,qy,qz"
 _FMT = "%.6f,%.9f,%.9f,%.9f,%.9f\n"
+
+
+class OrientationProcessor(Protocol):
+    """What a trace needs of a tracker (``riftd.tracking.Tracker.process``): the orientation [N, 4]
+    (w, x, y, z) after each of N samples."""
+
+    def process(self, samples: SampleArray) -> FloatArray: ...
 
 
 def batches_from(source: SensorSource, timeout_s: float = 0.1) -> Iterator[SampleBatch]:
@@ -31,11 +39,19 @@ def batches_from(source: SensorSource, timeout_s: float = 0.1) -> Iterator[Sampl
             yield b
 
 
-def write_trace(batches: Iterable[SampleBatch | np.ndarray], tracker, out) -> int:
-    """Feed each batch to ``tracker`` and write its per-sample orientation to ``out`` (a path or a text
-    file object). Returns the number of sample lines written."""
-    own = isinstance(out, str | os.PathLike)
-    fh: io.TextIOBase = open(out, "w", newline="") if own else out
+def write_trace(
+    batches: Iterable[SampleBatch | SampleArray],
+    tracker: OrientationProcessor,
+    out: str | os.PathLike[str] | TextIO,
+) -> int:
+    """Feed each batch (a ``SampleBatch`` or SAMPLE_DTYPE samples) to ``tracker`` and write its
+    per-sample orientation to ``out`` (a path or a text file object). Returns the number of sample lines
+    written."""
+    fh: TextIO
+    if isinstance(out, str | os.PathLike):
+        fh, own = open(out, "w", newline=""), True
+    else:
+        fh, own = out, False
     rows = 0
     try:
         fh.write(HEADER + "\n")
@@ -54,11 +70,11 @@ def write_trace(batches: Iterable[SampleBatch | np.ndarray], tracker, out) -> in
     return rows
 
 
-def read_trace(path) -> np.ndarray:
+def read_trace(path: str | os.PathLike[str]) -> FloatArray:
     """[N, 5] float array of a trace file (header checked)."""
     with open(path) as fh:
         head = fh.readline().strip()
         if head != HEADER:
             raise ValueError(f"{path}: not a riftd trace (header {head!r}, expected {HEADER!r})")
-        data = np.loadtxt(fh, delimiter=",", ndmin=2)
+        data: FloatArray = np.loadtxt(fh, delimiter=",", ndmin=2)
     return data.reshape(-1, 5)
