@@ -5,9 +5,12 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from typing import Any
+from typing import overload
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from riftd.core.contracts import JsonObject
 
 log = logging.getLogger("riftd.latency")
 
@@ -43,7 +46,7 @@ class ClockEstimator:
         min_skew_span_s: float = 2.0,
         max_skew: float = 1e-3,
         jump_s: float = 0.25,
-    ):
+    ) -> None:
         if not (window_s > 0 and bin_s > 0 and window_s >= bin_s):
             raise ValueError("ClockEstimator needs window_s >= bin_s > 0")
         self.window_s = float(window_s)
@@ -62,7 +65,9 @@ class ClockEstimator:
         self.rejected_pairs = 0  # non-finite input
         self.outlier_bins = 0
 
-    def update(self, t_device: np.ndarray | float, t_host: np.ndarray | float) -> None:
+    def update(self, t_device: ArrayLike, t_host: ArrayLike) -> None:
+        """Pairs (device time of a report's newest sample, host arrival), s: scalars or [N] each; pairs
+        with a non-finite time are counted and dropped."""
         d = np.atleast_1d(np.asarray(t_device, dtype=float))
         h = np.atleast_1d(np.asarray(t_host, dtype=float))
         if d.shape != h.shape:
@@ -157,28 +162,40 @@ class ClockEstimator:
         self._fit = (t_ref, a, s)
         return self._fit
 
-    def to_host(self, t_device: np.ndarray | float) -> np.ndarray | float:
-        """Host time of a device time (NaN until the first pair arrived)."""
+    @overload
+    def to_host(self, t_device: float) -> float: ...
+    @overload
+    def to_host(self, t_device: NDArray[np.float64]) -> NDArray[np.float64] | float: ...
+
+    def to_host(self, t_device: NDArray[np.float64] | float) -> NDArray[np.float64] | float:
+        """Host time(s) of device time(s) (NaN until the first pair arrived); an array in (any shape), an
+        array out, except a 0-d array, which gives a float."""
         fit = self._solve()
         d = np.asarray(t_device, dtype=float)
         if fit is None:
             return np.full_like(d, np.nan) if d.ndim else math.nan
         t_ref, a, s = fit
-        out = d + a + s * (d - t_ref)
+        out: NDArray[np.float64] = d + a + s * (d - t_ref)
         return out if d.ndim else float(out)
 
-    def to_device(self, t_host: np.ndarray | float) -> np.ndarray | float:
-        """Device time of a host time (NaN until the first pair arrived)."""
+    @overload
+    def to_device(self, t_host: float) -> float: ...
+    @overload
+    def to_device(self, t_host: NDArray[np.float64]) -> NDArray[np.float64] | float: ...
+
+    def to_device(self, t_host: NDArray[np.float64] | float) -> NDArray[np.float64] | float:
+        """Device time(s) of host time(s) (NaN until the first pair arrived), shaped as ``to_host``."""
         fit = self._solve()
         h = np.asarray(t_host, dtype=float)
         if fit is None:
             return np.full_like(h, np.nan) if h.ndim else math.nan
         t_ref, a, s = fit
         # h = d + a + s (d - t_ref)  =>  d = (h - a + s t_ref) / (1 + s); |s| is ~1e-4, never near -1.
-        out = (h - a + s * t_ref) / (1.0 + s)
+        out: NDArray[np.float64] = (h - a + s * t_ref) / (1.0 + s)
         return out if h.ndim else float(out)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
+        """The fit as the socket API's ``latency.clock`` object."""
         fit = self._solve()
         if fit is None:
             return {"ready": False, "pairs": self.pairs}
@@ -196,8 +213,9 @@ class ClockEstimator:
         }
 
 
-def _lower_hull_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """(intercept at x=0, slope) of the lower-convex-hull edge of points (x sorted) spanning mean(x)."""
+def _lower_hull_line(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float, float]:
+    """(intercept at x=0, slope) of the lower-convex-hull edge of points ([N] each, x sorted) spanning
+    mean(x)."""
     hull: list[int] = []
     for i in range(x.size):  # Andrew's monotone chain, lower half
         while len(hull) >= 2:

@@ -11,7 +11,9 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TypedDict
+
+from riftd.core.contracts import JsonObject
 
 
 @dataclass
@@ -29,7 +31,9 @@ class PresentedFrame:
     def frame_id(self) -> int:
         return self.index % 256
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
+        """The record as a frame log line (non-finite times as null)."""
+
         def num(v: float) -> float | None:
             return v if math.isfinite(v) else None
 
@@ -69,13 +73,16 @@ class FrameLogWriter:
     with the link (so replaying the capture reproduces the same device times).
     """
 
-    def __init__(self, path: str | Path, meta: Mapping[str, Any] | None = None):
+    def __init__(self, path: str | Path, meta: Mapping[str, object] | None = None) -> None:
         self.path = Path(path)
         try:
             self._f = self.path.open("w", encoding="utf-8")
         except OSError as exc:
             raise OSError(f"cannot write the frame log {self.path}: {exc.strerror or exc}") from exc
-        header = {"riftd_frame_log": FRAME_LOG_VERSION, "fields": list(PresentedFrame(0, 0.0).as_dict())}
+        header: JsonObject = {
+            "riftd_frame_log": FRAME_LOG_VERSION,
+            "fields": list(PresentedFrame(0, 0.0).as_dict()),
+        }
         header.update(meta or {})
         self._f.write(json.dumps(header) + "\n")
         self.written = 0
@@ -96,11 +103,30 @@ class FrameLogWriter:
 
 
 class FrameLogError(ValueError):
-    pass
+    """A frame log that cannot be read at all (a bad line is counted, not raised)."""
 
 
-def read_frame_log(path: str | Path) -> tuple[list[PresentedFrame], dict[str, Any]]:
-    """Frame records from a frame log, plus a dict of problems (bad lines are counted with line numbers)."""
+class FrameLogProblems(TypedDict):
+    """What ``read_frame_log`` found besides the frames."""
+
+    bad_lines: int
+    bad_line_examples: list[str]  # the first few, each "PATH:LINE: why"
+    header: JsonObject
+
+
+def _host_time(d: Mapping[str, object], key: str) -> float:
+    """A host time field: NaN when null or absent."""
+    v = d.get(key)
+    if v is None:
+        return math.nan
+    if not isinstance(v, int | float | str):
+        raise TypeError(f"{key} is not a number")
+    return float(v)
+
+
+def read_frame_log(path: str | Path) -> tuple[list[PresentedFrame], FrameLogProblems]:
+    """Frame records from a frame log, plus what was wrong with it (bad lines are counted with line
+    numbers)."""
     path = Path(path)
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
@@ -124,24 +150,21 @@ def read_frame_log(path: str | Path) -> tuple[list[PresentedFrame], dict[str, An
             continue
         try:
             d = json.loads(line)
+            if not isinstance(d, dict):
+                raise TypeError("not a JSON object")
             idx = int(d["index"])
             t_imu = d["t_imu_device_s"]
             if t_imu is None or not math.isfinite(float(t_imu)):
                 raise ValueError("t_imu_device_s missing")
             if idx <= last:
                 raise ValueError(f"index {idx} not after {last}")
-
-            def f(key: str, d: dict = d) -> float:
-                v = d.get(key)
-                return math.nan if v is None else float(v)
-
             frames.append(
                 PresentedFrame(
                     idx,
                     float(t_imu),
-                    f("t_pose_host_s"),
-                    f("t_dispatch_host_s"),
-                    f("t_present_host_s"),
+                    _host_time(d, "t_pose_host_s"),
+                    _host_time(d, "t_dispatch_host_s"),
+                    _host_time(d, "t_present_host_s"),
                     bool(d.get("presented", True)),
                 )
             )

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from riftd.latency.clock import ClockEstimator
 from riftd.latency.framelog import PresentedFrame
@@ -33,7 +34,13 @@ MATCH_DTYPE = np.dtype(
 )
 
 
-def map_stages(rows: np.ndarray, clock: ClockEstimator, mid_scan_s: float) -> None:
+#: MATCH_DTYPE records: [N], or one 0-d row (``row["index"]``).
+MatchRows = NDArray[np.void]
+#: VSYNC_DTYPE records (``riftd.latency.vsync``), [N].
+VsyncRows = NDArray[np.void]
+
+
+def map_stages(rows: MatchRows, clock: ClockEstimator, mid_scan_s: float) -> None:
     """Fill the stages that need the host clock mapped to the device clock, in place (0-d or 1-d rows)."""
     to_dev = clock.to_device
     t_pose = np.asarray(to_dev(rows["t_pose_host_s"]), dtype=float)  # NaN in, NaN out
@@ -45,6 +52,8 @@ def map_stages(rows: np.ndarray, clock: ClockEstimator, mid_scan_s: float) -> No
 
 @dataclass
 class MatchCounters:
+    """What the matcher saw besides the matches (the socket API's ``latency.counters``)."""
+
     matched: int = 0
     repeated_vsyncs: int = 0  # a vsync showed the same FrameID as the one before: no new frame ready
     unmatched_vsyncs: int = 0  # FrameID of no known frame (ReadPixel off, another program drew, stale)
@@ -76,7 +85,7 @@ class FrameMatcher:
         max_pending_frames: int = 2048,
         max_pending_vsyncs: int = 1024,
         clock_epoch: int = 0,
-    ):
+    ) -> None:
         self.clock_epoch = int(clock_epoch)
         self.timing = timing or ScanTiming()
         self.clock = clock or ClockEstimator()
@@ -87,11 +96,12 @@ class FrameMatcher:
         self._vsyncs: collections.deque[tuple[int, float, int, int]] = collections.deque()
         self._max_pending_vsyncs = int(max_pending_vsyncs)
         self._last_vsync_id: int | None = None
-        self._last_match_row: np.ndarray | None = None  # 0-d MATCH_DTYPE row, updated in place
+        self._last_match_row: MatchRows | None = None  # 0-d row, updated in place
         self._last_index = -1
         self.counters = MatchCounters()
 
-    def add_frame(self, frame: PresentedFrame) -> list[np.ndarray]:
+    def add_frame(self, frame: PresentedFrame) -> list[MatchRows]:
+        """A presented frame (indices strictly increasing); returns the rows it let match (0-d each)."""
         if frame.index <= self._last_index:
             raise ValueError(f"frame index {frame.index} is not after {self._last_index}")
         self._last_index = frame.index
@@ -101,7 +111,8 @@ class FrameMatcher:
             self.counters.frames_dropped_unmatched += 1
         return self._process()
 
-    def add_vsyncs(self, vsyncs: np.ndarray) -> list[np.ndarray]:
+    def add_vsyncs(self, vsyncs: VsyncRows) -> list[MatchRows]:
+        """Vsyncs in order (VSYNC_DTYPE, or without ``unreported_before``); returns the rows they matched."""
         for v in vsyncs:
             gap = int(v["unreported_before"]) if "unreported_before" in (vsyncs.dtype.names or ()) else 0
             self._vsyncs.append(
@@ -112,9 +123,9 @@ class FrameMatcher:
             self.counters.unmatched_vsyncs += 1
         return self._process()
 
-    def _process(self) -> list[np.ndarray]:
+    def _process(self) -> list[MatchRows]:
         """Matched rows (0-d MATCH_DTYPE arrays), in vsync order."""
-        out: list[np.ndarray] = []
+        out: list[MatchRows] = []
         while self._vsyncs:
             count, t_v, fid, gap = self._vsyncs[0]
             self._prune(t_v)
@@ -179,7 +190,7 @@ class FrameMatcher:
             self._frames.popleft()
             self.counters.frames_dropped_unmatched += 1
 
-    def _measure(self, f: PresentedFrame, count: int, t_v: float) -> np.ndarray:
+    def _measure(self, f: PresentedFrame, count: int, t_v: float) -> MatchRows:
         row = np.zeros((), MATCH_DTYPE)
         imu_to_vsync = t_v - f.t_imu_device_s
         row["index"] = f.index
@@ -196,7 +207,7 @@ class FrameMatcher:
         map_stages(row, self.clock, self.timing.mid_scan_s)
         return row
 
-    def remapped(self, rows: np.ndarray) -> np.ndarray:
+    def remapped(self, rows: MatchRows) -> MatchRows:
         """``rows`` with their mapped stages measured again by the current clock fit, where it covers them.
 
         A frame matched in the first second was mapped by a fit from a few minima, late by the queueing

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True)
@@ -30,10 +32,16 @@ class ScanTiming:
         """Vsync to the middle of the scan-out (the centre column of the landscape frame)."""
         return self.vsync_to_first_row_s + 0.5 * self.scan_out_s
 
-    def column_time_s(self, x: np.ndarray | float, width: int = 1920) -> np.ndarray | float:
-        """Vsync to the moment landscape column ``x`` (0 = left) is lit: the scan runs right to left."""
+    @overload
+    def column_time_s(self, x: float, width: int = ...) -> float: ...
+    @overload
+    def column_time_s(self, x: NDArray[np.float64], width: int = ...) -> NDArray[np.float64]: ...
+
+    def column_time_s(self, x: NDArray[np.float64] | float, width: int = 1920) -> NDArray[np.float64] | float:
+        """Vsync to the moment landscape column(s) ``x`` (0 = left) are lit: the scan runs right to left."""
         frac = (width - 1 - np.asarray(x, dtype=float)) / max(width - 1, 1)
-        return self.vsync_to_first_row_s + frac * self.scan_out_s
+        t: NDArray[np.float64] | float = self.vsync_to_first_row_s + frac * self.scan_out_s
+        return t
 
     @classmethod
     def from_hmd_config(cls, path: str | Path | None = None) -> ScanTiming:

@@ -5,12 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from riftd.latency.panel import ScanTiming
 
 
-def plot_histogram(matches: np.ndarray, path: str | Path, timing: ScanTiming | None = None) -> None:
-    """Histograms (matplotlib, bench extra): motion-to-photon on top, the stages it is made of below.
+def plot_histogram(matches: NDArray[np.void], path: str | Path, timing: ScanTiming | None = None) -> None:
+    """Histograms (matplotlib, bench extra) of ``matches`` (MATCH_DTYPE rows): motion-to-photon on top, the
+    stages it is made of below.
 
     Each panel shares one set of bins up to the 99.5th percentile, so a narrow peak stays visible; what
     lies beyond is counted in the legend, not dropped silently.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 VSYNC_DTYPE = np.dtype(
     [
@@ -33,7 +34,8 @@ class VsyncExtractor:
         self.skipped_counts = 0  # vsyncs the counter says happened but no report showed (reader too slow)
         self.non_finite = 0  # reports with a NaN/Inf vsync time (skipped)
 
-    def feed(self, reports: np.ndarray) -> np.ndarray:
+    def feed(self, reports: NDArray[np.void]) -> NDArray[np.void]:
+        """REPORT_DTYPE rows in arrival order -> VSYNC_DTYPE rows of the vsyncs they completed."""
         out: list[tuple[int, float, int, float, int]] = []
         if len(reports) == 0:
             return np.zeros(0, VSYNC_DTYPE)
@@ -59,7 +61,7 @@ class VsyncExtractor:
         self.vsyncs += len(out)
         return np.array(out, dtype=VSYNC_DTYPE)
 
-    def flush(self) -> np.ndarray:
+    def flush(self) -> NDArray[np.void]:
         """The last vsync seen (at the end of a capture)."""
         if self._pending is None:
             return np.zeros(0, VSYNC_DTYPE)
