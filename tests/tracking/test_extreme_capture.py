@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ import pytest
 from riftd.core import quat
 from riftd.sim import dk2_capture as synth
 from riftd.sim import motion as sy
+from riftd.tracking.params import FloatArray
 from riftd.tracking.trace import read_trace
 
 RECOVERY_S = 1.0  # inclination error back under 5 deg within 1 s
@@ -32,13 +34,17 @@ def _riftd(*args: str) -> str:
     return proc.stdout
 
 
+Capture = tuple[Path, synth.SynthResult]
+Replayed = tuple[str, synth.SynthResult, FloatArray]
+
+
 @pytest.fixture(scope="module")
-def capture(tmp_path_factory):
+def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     path = tmp_path_factory.mktemp("extreme") / "extreme.pcapng"
     return path, synth.synth_capture(path, **synth.EXTREME_ARGS)
 
 
-def test_pulses_are_exact_integrals():
+def test_pulses_are_exact_integrals() -> None:
     """Wave pulses: value and rate are the integrals of the second derivative (spin and drop shapes)."""
     w = synth.Wave(
         pulses=synth.spin_pulses(0.2, 1.0, 40.0, 0.05) + synth.drop_pulses(1.5, 0.3, 0.06), edge_s=0.05
@@ -54,7 +60,7 @@ def test_pulses_are_exact_integrals():
     assert abs(d1[-1]) < 1e-9  # the catch brings the head back to rest
 
 
-def test_capture_holds_every_extreme_case(capture):
+def test_capture_holds_every_extreme_case(capture: Capture) -> None:
     """The capture really contains what the replay test relies on (else that test proves nothing)."""
     _, res = capture
     rng = res.features[4]
@@ -74,14 +80,15 @@ def test_capture_holds_every_extreme_case(capture):
 
 
 @pytest.fixture(scope="module", params=["6d", "9d"])
-def replayed(request, capture):
+def replayed(request: pytest.FixtureRequest, capture: Capture) -> Replayed:
     path, res = capture
-    trace = path.with_name(f"trace_{request.param}.csv")
-    _riftd("replay", str(path), "--speed", "0", "--trace", str(trace), "--tracking", request.param)
-    return request.param, res, read_trace(trace)
+    mode = str(request.param)
+    trace = path.with_name(f"trace_{mode}.csv")
+    _riftd("replay", str(path), "--speed", "0", "--trace", str(trace), "--tracking", mode)
+    return mode, res, read_trace(trace)
 
 
-def test_trace_finite_unit_and_one_row_per_sample(replayed, capture):
+def test_trace_finite_unit_and_one_row_per_sample(replayed: Replayed, capture: Capture) -> None:
     _, res, d = replayed
     assert np.all(np.isfinite(d))
     assert np.max(np.abs(np.linalg.norm(d[:, 1:], axis=1) - 1.0)) <= NORM_TOL
@@ -93,14 +100,16 @@ def test_trace_finite_unit_and_one_row_per_sample(replayed, capture):
     assert np.allclose(t[plain], res.encoded["t_device_s"][plain], atol=1e-6)
 
 
-def _inclination_deg(d: np.ndarray, res) -> np.ndarray:
+def _inclination_deg(d: FloatArray, res: synth.SynthResult) -> FloatArray:
     k = np.clip(np.rint(d[:, 0] * synth.SAMPLE_RATE_HZ).astype(int), 0, len(res.truth) - 1)
-    return np.degrees(sy.inclination_error(d[:, 1:], res.truth.q[k]))
+    incl: FloatArray = np.degrees(sy.inclination_error(d[:, 1:], res.truth.q[k]))
+    return incl
 
 
-def test_inclination_recovers_after_saturation_and_stall(replayed):
+def test_inclination_recovers_after_saturation_and_stall(replayed: Replayed) -> None:
     _, res, d = replayed
     t, incl = d[:, 0], _inclination_deg(d, res)
+    assert res.gyro_clipped is not None
     clip_end = res.truth.t[np.flatnonzero(res.gyro_clipped)[-1]]
     stall_start, _ = synth.EXTREME_ARGS["stalls"][0]
     spin = (t >= synth.EXTREME_EVENTS["spin"][0]) & (t <= clip_end)
@@ -112,7 +121,7 @@ def test_inclination_recovers_after_saturation_and_stall(replayed):
     assert after.sum() > 1500 and incl[after].max() < INCLINATION_LIMIT_DEG
 
 
-def test_no_integrated_step_across_the_stall(replayed):
+def test_no_integrated_step_across_the_stall(replayed: Replayed) -> None:
     """The gap is held, not integrated with the stale rate: the estimate moves no more than the head."""
     _, res, d = replayed
     t = d[:, 0]

@@ -1,9 +1,12 @@
 """Extreme and stiff input (docs/tracking.md, extreme inputs): every case stays finite and unit-norm, faults are
 counted, and inclination recovers; a property suite feeds random and adversarial streams."""
 
+from __future__ import annotations
+
 import functools
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,16 +17,20 @@ from riftd.core import quat
 from riftd.core.sensor import SAMPLE_DTYPE
 from riftd.sim import motion as sy
 from riftd.tracking import Tracker, frames
+from riftd.tracking.params import FloatArray, SampleArray
+from riftd.tracking.vqf_filter import VqfFilter
 
 from .helpers import still
 
 
 @functools.cache
-def _case(name):
+def _case(name: str) -> sy.Stream:
     return sy.extreme_case(name)
 
 
-def _run(name, mode, batch=None):
+def _run(
+    name: str, mode: str, batch: int | None = None
+) -> tuple[Tracker, FloatArray, FloatArray, FloatArray, sy.Stream]:
     s = _case(name)
     trk = Tracker(mode)
     samples = s.samples
@@ -36,8 +43,8 @@ def _run(name, mode, batch=None):
     return trk, q, qt, t, s
 
 
-def _err_at(t, err, when):
-    return float(np.degrees(err[min(np.searchsorted(t, when), len(t) - 1)]))
+def _err_at(t: FloatArray, err: FloatArray, when: float) -> float:
+    return float(np.degrees(err[min(int(np.searchsorted(t, when)), len(t) - 1)]))
 
 
 CASES_COUNTED = {
@@ -59,7 +66,7 @@ CASES_COUNTED = {
 
 
 @pytest.mark.parametrize("name", sorted(CASES_COUNTED))
-def test_extreme_case_finite_unit_counted_6d(name):
+def test_extreme_case_finite_unit_counted_6d(name: str) -> None:
     trk, q, qt, t, s = _run(name, "6d")
     assert np.all(np.isfinite(q))
     assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-9
@@ -71,7 +78,7 @@ def test_extreme_case_finite_unit_counted_6d(name):
 
 
 @pytest.mark.parametrize("name", ["nan_mag", "nan_all", "mag_zero", "clipped_burst", "gap_long", "inf_gyro"])
-def test_extreme_case_9d_recovers_heading_too(name):
+def test_extreme_case_9d_recovers_heading_too(name: str) -> None:
     _trk, q, qt, t, s = _run(name, "9d", batch=37)  # odd batch size: fast/slow paths split mid-event
     assert np.all(np.isfinite(q))
     assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-9
@@ -79,7 +86,7 @@ def test_extreme_case_9d_recovers_heading_too(name):
     assert _err_at(t, quat.angle_between(q, qt), s.event[1] + 2.0) < 3.0
 
 
-def test_saturation_recovery_is_fast_and_counted():
+def test_saturation_recovery_is_fast_and_counted() -> None:
     trk, q, qt, t, s = _run("clipped_burst", "6d", batch=2)  # DK2-like 2-sample batches
     c = trk.counters
     assert c["clipped"] == 300 and c["saturation_events"] == 1 and c["recoveries"] == 1
@@ -90,20 +97,19 @@ def test_saturation_recovery_is_fast_and_counted():
     assert np.max(incl[after]) < 5.0  # and stays recovered
 
 
-def test_saturation_without_recovery_would_stay_wrong():
+def test_saturation_without_recovery_would_stay_wrong() -> None:
     """Control: the same burst through plain VQF keeps a large inclination error at +1 s."""
-    from vqf import VQF
-
     s = _case("clipped_burst")
-    v = VQF(0.001)
-    r = v.updateBatch(np.ascontiguousarray(s.samples["gyro"]), np.ascontiguousarray(s.samples["accel"]))
-    q = frames.world_from_enu(r["quat6D"])
+    v = VqfFilter(0.001, nine_d=False)
+    gyro, accel = np.ascontiguousarray(s.samples["gyro"]), np.ascontiguousarray(s.samples["accel"])
+    r = v.step_batch(gyro, accel, np.zeros_like(gyro))
+    q = frames.world_from_enu(r.quat)
     incl = np.degrees(sy.inclination_error(q, s.q_true))
     k = np.searchsorted(s.t_true, s.event[1] + 1.0)
     assert incl[k] > 5.0
 
 
-def test_long_gap_is_not_integrated_with_a_stale_rate():
+def test_long_gap_is_not_integrated_with_a_stale_rate() -> None:
     # 200 °/s yaw, then a 2 s stall, then still: bridging would add 400° of made-up yaw.
     a = still(500, gyro=(0.0, math.radians(200.0), 0.0))
     b = still(500, t0=2.5)
@@ -115,7 +121,7 @@ def test_long_gap_is_not_integrated_with_a_stale_rate():
     assert abs(float(frames.yaw_of(trk.orientation)) - yaw_before) < math.radians(1.0)
 
 
-def test_short_gap_bridged_with_interpolated_rate():
+def test_short_gap_bridged_with_interpolated_rate() -> None:
     rate = math.radians(100.0)
     s = still(1000, gyro=(0.0, rate, 0.0))
     s = np.concatenate([s[:300], s[700:]])  # 0.4 s of samples lost while turning
@@ -125,7 +131,7 @@ def test_short_gap_bridged_with_interpolated_rate():
     assert math.degrees(float(frames.yaw_of(trk.orientation))) == pytest.approx(100.0, abs=0.2)
 
 
-def test_backward_time_reset_is_a_gap_not_a_stall():
+def test_backward_time_reset_is_a_gap_not_a_stall() -> None:
     s = still(2000)
     s["t_device_s"][1000:] -= 50.0  # timeline restarts (not a 2^32 µs wrap)
     trk = Tracker("6d")
@@ -134,7 +140,7 @@ def test_backward_time_reset_is_a_gap_not_a_stall():
     assert c["time_resets"] == 1 and c["fused"] == 2000  # later samples are not all skipped
 
 
-def test_high_rate_exact_and_unit_norm_over_1e7_samples():
+def test_high_rate_exact_and_unit_norm_over_1e7_samples() -> None:
     """1800 °/s about head +Y for 10^7 samples at 1 kHz: the exponential map keeps the heading exact
     (to float rounding) and the norm within 1e-9."""
     w = math.radians(1800.0)
@@ -172,7 +178,7 @@ _dts = st.one_of(
 
 
 @st.composite
-def _streams(draw):
+def _streams(draw: st.DrawFn) -> SampleArray:
     n = draw(st.integers(1, 60))
     s = np.zeros(n, SAMPLE_DTYPE)
     dts = draw(st.lists(_dts, min_size=n, max_size=n))
@@ -187,7 +193,7 @@ def _streams(draw):
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(mode=st.sampled_from(["6d", "9d"]), batches=st.lists(_streams(), min_size=1, max_size=4))
-def test_property_adversarial_streams_stay_finite_and_unit(mode, batches):
+def test_property_adversarial_streams_stay_finite_and_unit(mode: str, batches: list[SampleArray]) -> None:
     trk = Tracker(mode)
     trk.update(still(200))  # a sane start, then garbage
     total = 200
@@ -222,7 +228,9 @@ def test_property_adversarial_streams_stay_finite_and_unit(mode, batches):
     dps=st.floats(0.0, 1800.0),
     seconds=st.floats(0.01, 0.5),
 )
-def test_property_known_truth_constant_rate_bounded_error(axis, dps, seconds):
+def test_property_known_truth_constant_rate_bounded_error(
+    axis: tuple[float, float, float], dps: float, seconds: float
+) -> None:
     """Noise-free constant rate from level rest, consistent accelerometer: error stays tiny."""
     n = max(1, int(seconds * 1000))
     ax = np.asarray(axis) / np.linalg.norm(axis)
@@ -237,7 +245,7 @@ def test_property_known_truth_constant_rate_bounded_error(axis, dps, seconds):
     assert math.degrees(float(np.max(quat.angle_between(q, q_true)))) < 0.5
 
 
-def test_times_stay_on_the_callers_timeline_after_a_reset():
+def test_times_stay_on_the_callers_timeline_after_a_reset() -> None:
     s = still(2000, gyro=(0.0, 0.5, 0.0))
     s["t_device_s"][1000:] -= 50.0  # timeline restarts
     trk = Tracker("6d")
@@ -251,7 +259,7 @@ def test_times_stay_on_the_callers_timeline_after_a_reset():
     assert trk.predict(s["t_device_s"][-1] + 0.02).t == pytest.approx(s["t_device_s"][-1] + 0.02)
 
 
-def _messy_stream(seed: int, n: int = 3000) -> np.ndarray:
+def _messy_stream(seed: int, n: int = 3000) -> SampleArray:
     rng = np.random.default_rng(seed)
     st_ = sy.motion(n / 1000.0, seed=seed, scale_dps=200.0)
     s = st_.samples.copy()
@@ -272,15 +280,15 @@ def _messy_stream(seed: int, n: int = 3000) -> np.ndarray:
 
 @pytest.mark.parametrize("mode", ["6d", "9d"])
 @pytest.mark.parametrize("seed", [1, 2])
-def test_scalar_and_vector_paths_agree(mode, seed):
+def test_scalar_and_vector_paths_agree(mode: str, seed: int) -> None:
     """The small-batch scalar path and the vectorised path are twins: same estimates, same counters."""
     s = _messy_stream(seed)
     whole = Tracker(mode)
     q_whole = whole.process(s)
     rng = np.random.default_rng(seed)
     parts = Tracker(mode)
-    cuts = np.cumsum(rng.integers(1, 12, size=len(s)))
-    cuts = [0, *[int(c) for c in cuts if c < len(s)], len(s)]
+    steps = np.cumsum(rng.integers(1, 12, size=len(s)))
+    cuts = [0, *[int(c) for c in steps if c < len(s)], len(s)]
     q_parts = np.concatenate([parts.process(s[a:b]) for a, b in itertools.pairwise(cuts)])
     assert whole.counters == parts.counters
     assert whole.counters["saturation_events"] == 1 and whole.counters["long_gaps"] == 1
@@ -288,10 +296,12 @@ def test_scalar_and_vector_paths_agree(mode, seed):
     assert whole.t == parts.t
 
 
-def test_wrong_input_type_is_a_clear_error():
+def test_wrong_input_type_is_a_clear_error() -> None:
     trk = Tracker()
+    plain: Any = np.zeros((3, 10))  # what a caller outside the type checker may pass
     with pytest.raises(TypeError, match="SAMPLE_DTYPE"):
-        trk.update(np.zeros((3, 10)))
+        trk.update(plain)
+    listed: Any = [1, 2, 3]
     with pytest.raises(TypeError, match="SAMPLE_DTYPE"):
-        trk.update([1, 2, 3])
+        trk.update(listed)
     assert trk.counters["samples"] == 0

@@ -3,24 +3,28 @@ not tilt the gravity estimate (issue: 6.9 deg at +-4 g on real data, 0.7 deg unc
 
 from __future__ import annotations
 
+import types
+from pathlib import Path
+
 import numpy as np
 import pytest
 from riftd.drivers.dk2.codec import Range
 
 from riftd.sim import motion as sy
 from riftd.tracking import Tracker, TrackerParams, saturation
+from riftd.tracking.params import FloatArray
 
 G = 9.80665
 LIMIT_DEG = 1.5  # the issue's target for fast translation clipped at 4 g
 
 
-def _half_sine(n: int = 200, peak: float = 10 * G, dur_ms: int = 30) -> np.ndarray:
+def _half_sine(n: int = 200, peak: float = 10 * G, dur_ms: int = 30) -> FloatArray:
     x = np.zeros((n, 3))
     x[50 : 50 + dur_ms, 0] = peak * np.sin(np.pi * (np.arange(dur_ms) + 0.5) / dur_ms)
     return x
 
 
-def test_reconstruct_recovers_most_of_a_clipped_impulse():
+def test_reconstruct_recovers_most_of_a_clipped_impulse() -> None:
     true = _half_sine()
     lim = 4 * G
     clipped = np.clip(true, -lim, lim)
@@ -33,7 +37,7 @@ def test_reconstruct_recovers_most_of_a_clipped_impulse():
     assert np.array_equal(rebuilt[:, 1:], clipped[:, 1:])  # unclipped axes untouched
 
 
-def test_reconstruct_leaves_plateaus_and_unsloped_runs_as_measured():
+def test_reconstruct_leaves_plateaus_and_unsloped_runs_as_measured() -> None:
     lim = 4 * G
     plateau = np.zeros((400, 3))
     plateau[50:300, 2] = -lim  # 250 ms at the limit: sustained, not a peak
@@ -45,7 +49,7 @@ def test_reconstruct_leaves_plateaus_and_unsloped_runs_as_measured():
     assert np.array_equal(saturation.reconstruct(flat, saturation.clipped_axes(flat, lim), 1e-3, lim), flat)
 
 
-def _incl_rmse_deg(tracker: Tracker, stream: sy.Stream, accel: np.ndarray) -> float:
+def _incl_rmse_deg(tracker: Tracker, stream: sy.Stream, accel: FloatArray) -> float:
     s = stream.samples.copy()
     s["accel"] = accel
     q = tracker.process(s)
@@ -55,16 +59,16 @@ def _incl_rmse_deg(tracker: Tracker, stream: sy.Stream, accel: np.ndarray) -> fl
 
 
 @pytest.fixture(scope="module")
-def jabs():
+def jabs() -> sy.Stream:
     return sy.fast_translation(25.0, seed=4)
 
 
-def test_clipped_fast_translation_meets_the_target_and_the_guard_is_what_does_it(jabs):
+def test_clipped_fast_translation_meets_the_target_and_the_guard_is_what_does_it(jabs: sy.Stream) -> None:
     lim = 4 * G
     accel = jabs.samples["accel"]
     clipped = np.clip(accel, -lim, lim)
     assert np.count_nonzero(saturation.clipped_axes(clipped, lim).any(axis=1)) > 500  # the case is real
-    dev = type("Dev", (), {"range": Range(accel_range_g=4)})()
+    dev = types.SimpleNamespace(range=Range(accel_range_g=4))
     trk = Tracker("6d", device=dev)
     assert trk.params.accel_range_ms2 == pytest.approx(lim)  # from the Range report
     err = _incl_rmse_deg(trk, jabs, clipped)
@@ -76,7 +80,7 @@ def test_clipped_fast_translation_meets_the_target_and_the_guard_is_what_does_it
     assert _incl_rmse_deg(Tracker("6d"), jabs, accel) <= LIMIT_DEG  # and unclipped
 
 
-def test_small_batches_and_one_big_batch_agree_on_clipped_data(jabs):
+def test_small_batches_and_one_big_batch_agree_on_clipped_data(jabs: sy.Stream) -> None:
     lim = 4 * G
     s = jabs.samples[:6000].copy()
     s["accel"] = np.clip(s["accel"], -lim, lim)
@@ -87,7 +91,9 @@ def test_small_batches_and_one_big_batch_agree_on_clipped_data(jabs):
     assert a.counters == b.counters and a.counters["accel_rebuilt"] > 0
 
 
-def test_an_irregular_sample_inside_a_clipped_run_abandons_the_rebuild_and_stays_finite(jabs):
+def test_an_irregular_sample_inside_a_clipped_run_abandons_the_rebuild_and_stays_finite(
+    jabs: sy.Stream,
+) -> None:
     lim = 4 * G
     s = jabs.samples[:8000].copy()
     s["accel"] = np.clip(s["accel"], -lim, lim)
@@ -98,7 +104,9 @@ def test_an_irregular_sample_inside_a_clipped_run_abandons_the_rebuild_and_stays
     assert np.all(np.isfinite(q)) and trk.counters["accel_rebuild_abandoned"] >= 1
 
 
-def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_does_not(broad_dir):
+def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_does_not(
+    broad_dir: Path,
+) -> None:
     """BROAD trial 30 (hand-held, moved about a magnet) has sustained centripetal peaks past 2 g: riftd
     with the range known stays within 0.1 deg of its unclipped inclination; withholding the clipped
     samples' accelerometer (the naive guard) is several times worse."""
@@ -113,7 +121,7 @@ def test_real_trial_clipped_at_2g_stays_as_good_as_unclipped_and_the_naive_skip_
     clipped = np.clip(acc, -lim, lim)
     assert np.count_nonzero(saturation.clipped_axes(clipped, lim).any(axis=1)) > 1000
 
-    def incl(est, a):
+    def incl(est: bf.Estimator, a: FloatArray) -> float:
         q, _ = bf._timed(est, gyr.copy(), a.copy(), mag.copy(), t.copy(), trial.rate_hz)
         err = ev.broad_errors(quat.mul(q, ev.Q_HEAD_FROM_SENSOR), trial.q_ref, trial.movement, True)
         return err["inclination"]

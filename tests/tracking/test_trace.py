@@ -1,13 +1,18 @@
 """Trace CSV and the end-to-end path: synthetic DK2 capture of known motion -> ReplaySource -> Tracker
 -> trace, compared with the capture's ground truth."""
 
+from __future__ import annotations
+
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from riftd.drivers.dk2.replay import ReplaySource
 
 from riftd.core import quat
+from riftd.sim import dk2_capture as synth
 from riftd.sim import motion as sy
 from riftd.tracking import Tracker
 from riftd.tracking.trace import HEADER, batches_from, read_trace, write_trace
@@ -15,7 +20,7 @@ from riftd.tracking.trace import HEADER, batches_from, read_trace, write_trace
 from .helpers import still
 
 
-def test_trace_one_line_per_sample_with_header(tmp_path):
+def test_trace_one_line_per_sample_with_header(tmp_path: Path) -> None:
     s = still(250, gyro=(0.0, 1.0, 0.0))
     s["accel"][100] = np.nan  # a rejected channel still gives a line
     s["t_device_s"][200] = s["t_device_s"][199]  # a duplicate sample too
@@ -32,7 +37,7 @@ def test_trace_one_line_per_sample_with_header(tmp_path):
     assert np.allclose(data[200, 1:], data[199, 1:])  # the skipped duplicate repeats the estimate
 
 
-def test_trace_to_file_object_and_bad_header(tmp_path):
+def test_trace_to_file_object_and_bad_header(tmp_path: Path) -> None:
     buf = io.StringIO()
     assert write_trace([still(3)], Tracker(), buf) == 3
     assert buf.getvalue().startswith(HEADER + "\n")
@@ -43,12 +48,10 @@ def test_trace_to_file_object_and_bad_header(tmp_path):
 
 
 @pytest.mark.parametrize("mode", ["6d", "9d"])
-def test_end_to_end_synth_capture_replay_trace(tmp_path, mode):
-    synth = pytest.importorskip("riftd.sim.dk2_capture")
-    replay = pytest.importorskip("riftd.drivers.dk2.replay")
+def test_end_to_end_synth_capture_replay_trace(tmp_path: Path, mode: str) -> None:
     cap = tmp_path / "demo.pcapng"
     res = synth.synth_capture(cap, "demo", 12.0, seed=5, double_every=7, stalls=((6.0, 0.08),))
-    src = replay.ReplaySource(cap, speed=0)
+    src = ReplaySource(cap, speed=0)
     src.open()
     trk = Tracker(mode, device=src.device)
     out = tmp_path / "trace.csv"

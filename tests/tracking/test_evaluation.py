@@ -1,16 +1,22 @@
-"""BROAD accuracy smoke test (a trial subset) and the benchmark's own measuring code."""
+"""BROAD accuracy smoke test (a trial subset), BROAD's metric, and the benchmark's own measuring code,
+which rests on it."""
+
+from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
+from riftd.drivers.dk2.replay import ReplaySource
 
 from riftd.cli.bench import fusion as bench
 from riftd.sim import motion as sy
-from riftd.tracking import Tracker
+from riftd.tracking import Tracker, frames
 from riftd.tracking import evaluation as ev
+from riftd.tracking.trace import batches_from, read_trace, write_trace
 
 
-def _score(broad_dir, trial, mode, stop=12000):
+def _score(broad_dir: Path, trial: str, mode: str, stop: int = 12000) -> dict[str, float]:
     tr = ev.load_broad(broad_dir / f"{trial}.hdf5")
     trk = Tracker(mode, rate_hz=tr.rate_hz)
     q = trk.process(ev.to_head_samples(tr, stop))
@@ -19,47 +25,47 @@ def _score(broad_dir, trial, mode, stop=12000):
     )
 
 
-def test_broad_subset_accuracy(broad_dir):
+def test_broad_subset_accuracy(broad_dir: Path) -> None:
     e6 = _score(broad_dir, "02_undisturbed_slow_rotation_B", "6d")
     assert e6["n"] > 100 and e6["total"] < 1.0 and e6["inclination"] < 1.0
     e9 = _score(broad_dir, "07_undisturbed_fast_rotation_B", "9d")
     assert e9["total"] < 3.5 and e9["inclination"] < 2.0
 
 
-def test_broad_frame_mistake_would_show(broad_dir):
+def test_broad_frame_mistake_would_show(broad_dir: Path) -> None:
     """The metric and mounting are sharp: skipping the head-mounting rotation gives ~90° errors."""
     tr = ev.load_broad(broad_dir / "02_undisturbed_slow_rotation_B.hdf5")
     stop = 14000  # movement starts at sample 11449
     q = Tracker("6d", rate_hz=tr.rate_hz).process(ev.to_head_samples(tr, stop))
-    from riftd.tracking import frames
-
     wrong = frames.enu_from_world(q)  # forgot ⊗ Q_HEAD_FROM_SENSOR
     e = ev.broad_errors(wrong, tr.q_ref[:stop], tr.movement[:stop], True)
     assert e["total"] > 45.0
 
 
-def test_broad_metric_on_known_errors():
-    q_ref = np.tile([1.0, 0, 0, 0], (100, 1))
-    yaw = np.tile([math.cos(0.05), 0, 0, math.sin(0.05)], (100, 1))  # 0.1 rad about ENU z: heading only
+def test_broad_metric_on_known_errors() -> None:
+    q_ref = np.tile(np.array([1.0, 0, 0, 0]), (100, 1))
+    yaw = np.tile(
+        np.array([math.cos(0.05), 0, 0, math.sin(0.05)]), (100, 1)
+    )  # 0.1 rad about ENU z: heading only
     e = ev.broad_errors(yaw, q_ref, np.ones(100, bool), remove_heading=False)
     assert math.isclose(e["total"], math.degrees(0.1)) and math.isclose(e["heading"], math.degrees(0.1))
     assert e["inclination"] < 1e-6
     assert ev.broad_errors(yaw, q_ref, np.ones(100, bool), remove_heading=True)["total"] < 1e-6
-    tilt = np.tile([math.cos(0.05), math.sin(0.05), 0, 0], (100, 1))
+    tilt = np.tile(np.array([math.cos(0.05), math.sin(0.05), 0, 0]), (100, 1))
     assert math.isclose(
         ev.broad_errors(tilt, q_ref, np.ones(100, bool), False)["inclination"], math.degrees(0.1)
     )
 
 
-def test_prediction_error_harness_exact_for_constant_rate():
-    w = np.tile([0.0, 3.0, 0.0], (400, 1))
+def test_prediction_error_harness_exact_for_constant_rate() -> None:
+    w = np.tile(np.array([0.0, 3.0, 0.0]), (400, 1))
     res = bench.prediction_errors(w, 1000.0, np.ones(400, bool), [0, 10, 50])
     assert res["horizon_ms"] == [0.0, 10.0, 50.0]
     assert max(res["constant_velocity"]) < 1e-9 and max(res["constant_acceleration"]) < 1e-9
     assert math.isclose(res["none"][2], math.degrees(3.0 * 0.05), rel_tol=1e-9)
 
 
-def test_extreme_case_metrics_flag_failures():
+def test_extreme_case_metrics_flag_failures() -> None:
     stream = sy.extreme_case("nan_gyro")
     n = len(stream.samples)
     good = bench._case_metrics(stream.q_true[stream.samples["sample_count"]], stream)
@@ -70,13 +76,9 @@ def test_extreme_case_metrics_flag_failures():
     assert not bad["survived"] and bad["recovery_s"] is None
 
 
-def test_broad_motion_through_dk2_capture_and_replay(broad_dir, tmp_path):
+def test_broad_motion_through_dk2_capture_and_replay(broad_dir: Path, tmp_path: Path) -> None:
     """The acceptance path on a BROAD subset: real motion as a 1 kHz DK2 capture -> ReplaySource
     -> Tracker -> trace; inclination < 1.5° and heading (after offset) < 5° against the optical truth."""
-    from riftd.drivers.dk2.replay import ReplaySource
-
-    from riftd.tracking.trace import batches_from, read_trace, write_trace
-
     tr = ev.load_broad(broad_dir / "07_undisturbed_fast_rotation_B.hdf5")
     stop = 14000
     tr = ev.Trial(
