@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 from riftd.drivers.dk2 import codec
 
+from riftd.core import quat
 from riftd.sim import dk2_capture as synth
 
 
-def test_packer_matches_the_spec_vector():
+def test_packer_matches_the_spec_vector() -> None:
     """docs/dk2-protocol.md 2.2: the synthetic 64-byte report."""
-    f = {
+    f: dict[str, np.ndarray] = {
         "num_samples": np.array([2]),
         "sample_count": np.array([4660]),
         "temperature": np.array([2512]),
@@ -33,10 +39,10 @@ def test_packer_matches_the_spec_vector():
     assert synth.pack_tracker_reports(f)[0].tobytes() == expect
 
 
-def test_packer_agrees_with_the_codec_on_random_reports():
+def test_packer_agrees_with_the_codec_on_random_reports() -> None:
     rng = np.random.default_rng(5)
     n = 200
-    f = {
+    f: dict[str, np.ndarray] = {
         "command_id": rng.integers(0, 1 << 16, n),
         "num_samples": rng.integers(1, 255, n),
         "sample_count": rng.integers(0, 1 << 16, n),
@@ -62,13 +68,13 @@ def test_packer_agrees_with_the_codec_on_random_reports():
 
 
 @pytest.mark.parametrize("name", sorted(synth.MOTIONS))
-def test_truth_is_self_consistent(name):
+def test_truth_is_self_consistent(name: str) -> None:
     m = synth.imu_motion(name, 3.0, rate_hz=20_000)  # a fine step keeps the finite difference honest
     assert np.allclose(np.linalg.norm(m.q, axis=1), 1.0)
     # Body rate from the quaternion's finite difference: omega = 2 Im(conj(q) dq/dt).
     dq = (m.q[2:] - m.q[:-2]) / (m.t[2] - m.t[0])
     conj = m.q[1:-1] * np.array([1, -1, -1, -1])
-    w = 2 * synth._quat_mul(conj, dq)[:, 1:]
+    w = 2 * quat.mul(conj, dq)[:, 1:]
     err = np.abs(w - m.omega[1:-1]).max(axis=1)
     # Central differences are O(h^2) except at the fade-in edges, where the angles' second derivative jumps.
     assert np.quantile(err, 0.998) < 1e-5 and err.max() < 2e-3
@@ -78,18 +84,18 @@ def test_truth_is_self_consistent(name):
         assert np.allclose(np.linalg.norm(m.accel, axis=1), synth.GRAVITY)
 
 
-def test_still_headset_reads_gravity_up_in_the_imu_frame():
+def test_still_headset_reads_gravity_up_in_the_imu_frame() -> None:
     m = synth.imu_motion("still", 0.01)
     assert np.allclose(m.accel, [0, synth.GRAVITY, 0]) and np.allclose(m.omega, 0)
 
 
-def test_yaw_rotates_about_imu_y():
+def test_yaw_rotates_about_imu_y() -> None:
     m = synth.imu_motion("spin", 1.0)
     assert np.allclose(m.omega, [0, 1.0, 0])
 
 
-def test_generation_is_deterministic(tmp_path):
-    kw = {"seed": 4, "stalls": ((0.3, 0.05),), "duplicates": 3, "garbage": 3}
+def test_generation_is_deterministic(tmp_path: Path) -> None:
+    kw: dict[str, Any] = {"seed": 4, "stalls": ((0.3, 0.05),), "duplicates": 3, "garbage": 3}
     a = synth.synth_capture(tmp_path / "a.pcapng", "demo", 1.0, **kw)
     b = synth.synth_capture(tmp_path / "b.pcapng", "demo", 1.0, **kw)
     assert (tmp_path / "a.pcapng").read_bytes() == (tmp_path / "b.pcapng").read_bytes()
@@ -98,7 +104,7 @@ def test_generation_is_deterministic(tmp_path):
     assert not np.array_equal(a.encoded["gyro"], c.encoded["gyro"][: len(a.encoded)])
 
 
-def test_stall_gives_averaged_report_and_cap():
+def test_stall_gives_averaged_report_and_cap() -> None:
     r = synth.synth_capture(None, "still", 2.0, noise=False, stalls=((0.5, 0.1), (1.0, 0.3)))
     nums = r.encoded["num_samples"][r.encoded["slot"] == 0]
     assert nums[nums > 2].tolist() == [101, 301 - 254]  # stall samples + the first after it; 254 cap
@@ -107,7 +113,7 @@ def test_stall_gives_averaged_report_and_cap():
     assert len(avg) == 2 and np.all(avg["accel"][:, 1] == np.rint(synth.GRAVITY * 1e4))  # no noise: exact
 
 
-def test_bundled_demo_capture_is_small_and_regenerable(repo_root):
+def test_bundled_demo_capture_is_small_and_regenerable(repo_root: Path) -> None:
     path = repo_root / "riftd" / "data" / "demo.pcapng"
     assert path.stat().st_size < 2_000_000
     from riftd.drivers.usbmon import read_capture
@@ -116,3 +122,20 @@ def test_bundled_demo_capture_is_small_and_regenerable(repo_root):
     args = synth.DEMO_ARGS
     assert f"motion={args['motion']} seconds={args['seconds']} seed={args['seed']}" in cap.comments[0]
     assert cap.n_in == round(args["seconds"] * 1000) and not cap.errors
+
+
+@pytest.mark.slow
+def test_the_command_regenerates_the_bundled_capture_byte_for_byte(repo_root: Path, tmp_path: Path) -> None:
+    """``python -m riftd.sim.dk2_capture OUT`` with its defaults writes riftd/data/demo.pcapng exactly."""
+    out = tmp_path / "demo.pcapng"
+    subprocess.run([sys.executable, "-m", "riftd.sim.dk2_capture", str(out)], check=True, capture_output=True)
+    assert out.read_bytes() == (repo_root / "riftd" / "data" / "demo.pcapng").read_bytes()
+
+
+def test_the_capture_module_is_split_by_job() -> None:
+    """Truth, packing and the capture each come from their own module; the capture module re-exports
+    the names its callers use."""
+    from riftd.sim import dk2_reports, head_motion
+
+    assert synth.imu_motion is head_motion.imu_motion and synth.MOTIONS is head_motion.MOTIONS
+    assert synth.pack_tracker_reports is dk2_reports.pack_tracker_reports
