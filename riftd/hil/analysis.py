@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from riftd.core import quat
-from riftd.hil.rotations import rig_quat, rpy_from_quat
+from riftd.hil.rig_angles import rig_quat, rpy_from_quat
 from riftd.latency.clock import ClockEstimator
 from riftd.latency.vsync import VsyncExtractor
 
@@ -357,7 +357,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
 
 
 def _tracking(
-    out: dict[str, Any], tr: Tracked, t_rig: np.ndarray, ypr: np.ndarray, segments: list[dict]
+    out: dict[str, Any], tr: Tracked, t_rig: np.ndarray, ypr: np.ndarray, segments: list[dict[str, Any]]
 ) -> None:
     dt = 1.0 / GRID_HZ
     t0 = max(t_rig[0], tr.t_host[0]) + MAX_LAG_S

@@ -5,7 +5,7 @@ trigger), and the frame's FrameID in the green channel of the corner pixels, wri
 own present pass (``riftd.render.present``, docs/presentation.md), which the DK2's latency tester reads
 back. Two panels take these frames, both ``HilPanel``s:
 
-* ``riftd.sim.panel.SimPanel``: a simulated panel for ``--headset sim``;
+* the simulated bench's panel (``--headset sim``);
 * ``WindowPanel``: a window on the DK2's monitor (``--display``, default ``auto``: the monitor found by
   ``find_dk2_monitor``; borderless fullscreen in the monitor's mode, rotated for the portrait panel per
   ``dk2.toml [presentation]``, vsync on). It returns the host time the swap completed, so the run's
@@ -22,9 +22,12 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from riftd.render.present import Presenter
 
 #: Side of the square patch in panel pixels: ~10.5 mm on the DK2's panel (15267 px/m, dk2.toml), so a
 #: photodiode centred on the lens by hand lies well inside it.
@@ -165,7 +168,7 @@ class WindowPanel:
     pixel is (a 1-pixel read, as the daemon's presenter does), recorded as ``last_green``.
     """
 
-    def __init__(self, presenter: Any, placement: PatchPlacement):
+    def __init__(self, presenter: Presenter, placement: PatchPlacement):
         self.presenter = presenter
         self.placement = placement
         self.listeners: list[Callable[[PresentedPatch], None]] = []
@@ -255,7 +258,8 @@ class WindowPanel:
         return float(region.mean()) if region.size else math.nan
 
     def stats(self) -> dict[str, Any]:
-        return self.presenter.stats() | {
+        stats: dict[str, Any] = self.presenter.stats()
+        return stats | {
             "patch": self.placement.as_dict(),
             "green_mismatches": self.green_mismatches,
         }

@@ -71,6 +71,24 @@ class Step:
     rest_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class LatencyTrigger:
+    """``[latency]``: when the probe patch turns white, for how many frames."""
+
+    trigger: str = "motion"  # "motion": |rate| crosses threshold_dps (re-armed below half); "timer"
+    threshold_dps: float = 60.0
+    period_s: float = 0.5  # for "timer"
+    white_frames: float = 8.0
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "trigger": self.trigger,
+            "threshold_dps": self.threshold_dps,
+            "period_s": self.period_s,
+            "white_frames": self.white_frames,
+        }
+
+
 @dataclass
 class Profile:
     path: str
@@ -81,7 +99,7 @@ class Profile:
     signs: tuple[float, float, float]
     poll_hz: float
     accel_dps2: float | None
-    latency: dict[str, Any]
+    latency: LatencyTrigger
     max_rate_dps: float | None = None  # caps from the rig config (a servo rig's only source)
     max_accel_dps2: float | None = None
     start: str = "zero"  # before the first step: zero the rig where it is, keep its origin, or home it
@@ -128,6 +146,59 @@ def _num(v: Any, where: str, lo: float = -math.inf, hi: float = math.inf, positi
     return float(v)
 
 
+class _Source:
+    """The profile's text, for errors that name file:line: key."""
+
+    def __init__(self, path: Path, text: str):
+        self.path, self.text = path, text
+        self.sections, self.step_lines = _lines(text)
+
+    def err(self, section: str | None, key: str, reason: str, line: int | None = None) -> ProfileError:
+        parts = key.split(".")
+        name = parts[1] if len(parts) > 1 else parts[0]
+        ln = line if line is not None else _key_line(self.text, self.sections.get(section or ""), name)
+        return ProfileError(f"{self.path}:{ln if ln else '?'}: {key}: {reason}")
+
+    def step_err(self, i: int, key: str, reason: str) -> ProfileError:
+        line = self.step_lines[i] if i < len(self.step_lines) else None
+        return ProfileError(
+            f"{self.path}:{_key_line(self.text, line, key) or '?'}: step[{i + 1}].{key}: {reason}"
+        )
+
+    def number(
+        self,
+        section: str,
+        key: str,
+        v: object,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        positive: bool = False,
+    ) -> float:
+        """``_num`` with its error as file:line: section.key: reason."""
+        try:
+            return _num(v, f"{section}.{key}", lo, hi, positive)
+        except ValueError as exc:
+            raise self.err(section, f"{section}.{key}", str(exc).split(": ", 1)[1]) from None
+
+
+@dataclass(frozen=True)
+class _RigTable:
+    range_deg: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    axes: tuple[str, str, str]
+    signs: tuple[float, float, float]
+    poll_hz: float
+    max_rate_dps: float | None
+    max_accel_dps2: float | None
+    start: str
+
+
+def _table(src: _Source, doc: dict[str, object], name: str) -> dict[str, object]:
+    t = doc.get(name, {})
+    if not isinstance(t, dict):
+        raise src.err(None, name, f"expected a table [{name}], got {t!r}", 1)
+    return t
+
+
 def load_profile(path: str | Path) -> Profile:
     path = Path(path)
     try:
@@ -138,37 +209,50 @@ def load_profile(path: str | Path) -> Profile:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{path}: not valid TOML: {exc}") from None
-    sections, step_lines = _lines(text)
+    src = _Source(path, text)
+    _check_keys(src, doc)
+    prof = _table(src, doc, "profile")
+    name = str(prof.get("name", path.stem))
+    accel = (
+        None
+        if "accel_dps2" not in prof
+        else src.number("profile", "accel_dps2", prof["accel_dps2"], positive=True)
+    )
+    rig = _rig_table(src, _table(src, doc, "rig"))
+    latency = _latency(src, _table(src, doc, "latency"))
+    profile = Profile(
+        str(path),
+        name,
+        _steps(src, doc.get("step", [])),
+        rig.range_deg,
+        rig.axes,
+        rig.signs,
+        rig.poll_hz,
+        accel,
+        latency,
+        max_rate_dps=rig.max_rate_dps,
+        max_accel_dps2=rig.max_accel_dps2,
+        start=rig.start,
+    )
+    _check_range(profile)
+    return profile
 
-    def err(section: str | None, key: str, reason: str, line: int | None = None) -> ProfileError:
-        parts = key.split(".")
-        name = parts[1] if len(parts) > 1 else parts[0]
-        ln = line if line is not None else _key_line(text, sections.get(section or ""), name)
-        return ProfileError(f"{path}:{ln if ln else '?'}: {key}: {reason}")
 
+def _check_keys(src: _Source, doc: dict[str, object]) -> None:
     unknown = set(doc) - {"profile", "rig", "latency", "step"}
     if unknown:
-        raise err(None, sorted(unknown)[0], "unknown section (known: profile, rig, latency, step)", 1)
-    prof = doc.get("profile", {})
-    rig = doc.get("rig", {})
-    lat = doc.get("latency", {})
-    for sec, table, known in (
-        ("profile", prof, {"name", "accel_dps2", "description"}),
-        ("rig", rig, {"range_deg", "axes", "signs", "poll_hz", "start", "max_rate_dps", "max_accel_dps2"}),
-        ("latency", lat, {"trigger", "threshold_dps", "period_s", "white_frames"}),
+        raise src.err(None, sorted(unknown)[0], "unknown section (known: profile, rig, latency, step)", 1)
+    for sec, known in (
+        ("profile", {"name", "accel_dps2", "description"}),
+        ("rig", {"range_deg", "axes", "signs", "poll_hz", "start", "max_rate_dps", "max_accel_dps2"}),
+        ("latency", {"trigger", "threshold_dps", "period_s", "white_frames"}),
     ):
-        for k in table:
+        for k in _table(src, doc, sec):
             if k not in known:
-                raise err(sec, f"{sec}.{k}", f"unknown key (known: {', '.join(sorted(known))})")
-    try:
-        name = str(prof.get("name", path.stem))
-        accel = (
-            None
-            if "accel_dps2" not in prof
-            else _num(prof["accel_dps2"], "profile.accel_dps2", positive=True)
-        )
-    except ValueError as exc:
-        raise err("profile", "profile.accel_dps2", str(exc).split(": ", 1)[1]) from None
+                raise src.err(sec, f"{sec}.{k}", f"unknown key (known: {', '.join(sorted(known))})")
+
+
+def _rig_table(src: _Source, rig: dict[str, object]) -> _RigTable:
     rng = []
     raw_rng = rig.get("range_deg", {})
     for a in AXES:
@@ -176,91 +260,88 @@ def load_profile(path: str | Path) -> Profile:
         if not (
             isinstance(v, list) and len(v) == 2 and all(isinstance(x, int | float) for x in v) and v[0] < v[1]
         ):
-            raise err("rig", f"rig.range_deg.{a}", f"expected [low, high] degrees with low < high, got {v!r}")
+            raise src.err(
+                "rig", f"rig.range_deg.{a}", f"expected [low, high] degrees with low < high, got {v!r}"
+            )
         rng.append((float(v[0]), float(v[1])))
     axes_raw, signs_raw = rig.get("axes", {}), rig.get("signs", {})
-    axes = tuple(str(axes_raw.get(a, "XYZ"[i])).upper() for i, a in enumerate(AXES))
+    for key, table in (("axes", axes_raw), ("signs", signs_raw)):
+        if not isinstance(table, dict):
+            raise src.err(
+                "rig",
+                f"rig.{key}",
+                f"expected a table {{ yaw = ..., pitch = ..., roll = ... }}, got {table!r}",
+            )
+    axes_map = axes_raw if isinstance(axes_raw, dict) else {}
+    signs_map = signs_raw if isinstance(signs_raw, dict) else {}
+    axes = tuple(str(axes_map.get(a, "XYZ"[i])).upper() for i, a in enumerate(AXES))
     if len(set(axes)) != 3 or not all(x in ("X", "Y", "Z", "A", "B", "C") for x in axes):
-        raise err("rig", "rig.axes", f"three different axis letters expected, got {axes}")
+        raise src.err("rig", "rig.axes", f"three different axis letters expected, got {axes}")
     signs = []
     for a in AXES:
-        s = signs_raw.get(a, 1)
+        s = signs_map.get(a, 1)
         if s not in (1, -1):
-            raise err("rig", f"rig.signs.{a}", f"must be 1 or -1, got {s!r}")
+            raise src.err("rig", f"rig.signs.{a}", f"must be 1 or -1, got {s!r}")
         signs.append(float(s))
-    try:
-        poll_hz = _num(rig.get("poll_hz", 20), "rig.poll_hz", 10, 200)
-    except ValueError as exc:
-        raise err("rig", "rig.poll_hz", str(exc).split(": ", 1)[1]) from None
-    caps: dict[str, float | None] = {}
-    for k in ("max_rate_dps", "max_accel_dps2"):
-        try:
-            caps[k] = None if k not in rig else _num(rig[k], f"rig.{k}", positive=True)
-        except ValueError as exc:
-            raise err("rig", f"rig.{k}", str(exc).split(": ", 1)[1]) from None
+    poll_hz = src.number("rig", "poll_hz", rig.get("poll_hz", 20), 10, 200)
+    caps = {
+        k: None if k not in rig else src.number("rig", k, rig[k], positive=True)
+        for k in ("max_rate_dps", "max_accel_dps2")
+    }
     start = rig.get("start", "zero")
     if start not in ("zero", "keep", "home"):
-        raise err(
+        raise src.err(
             "rig", "rig.start", f"must be 'zero' (current position is 0), 'keep' or 'home', got {start!r}"
         )
-    latency = {
-        "trigger": lat.get("trigger", "motion"),
-        "threshold_dps": lat.get("threshold_dps", 60.0),
-        "period_s": lat.get("period_s", 0.5),
-        "white_frames": lat.get("white_frames", 8),
-    }
-    if latency["trigger"] not in ("motion", "timer"):
-        raise err("latency", "latency.trigger", f"must be 'motion' or 'timer', got {latency['trigger']!r}")
-    for k, lo, hi in (("threshold_dps", 1, 2000), ("period_s", 0.05, 60), ("white_frames", 1, 750)):
-        try:
-            latency[k] = _num(latency[k], f"latency.{k}", lo, hi)
-        except ValueError as exc:
-            raise err("latency", f"latency.{k}", str(exc).split(": ", 1)[1]) from None
-
-    raw_steps = doc.get("step", [])
-    if not isinstance(raw_steps, list) or not raw_steps:
-        raise err(None, "step", "a profile needs at least one [[step]]", 1)
-    steps = []
-    pos = (0.0, 0.0, 0.0)
-    for i, st in enumerate(raw_steps):
-        line = step_lines[i] if i < len(step_lines) else None
-
-        def serr(key: str, reason: str, _i: int = i, _line: int | None = line) -> ProfileError:
-            return ProfileError(
-                f"{path}:{_key_line(text, _line, key) or '?'}: step[{_i + 1}].{key}: {reason}"
-            )
-
-        kind = st.get("kind")
-        if kind not in KINDS:
-            raise serr("kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
-        for k in sorted(KINDS[kind]):
-            if k not in st:
-                raise serr(k, f"missing (a {kind} step needs {', '.join(sorted(KINDS[kind]))})")
-        for k in st:
-            if k not in KINDS[kind] | OPTIONAL | {"kind"}:
-                raise serr(k, f"unknown key for a {kind} step")
-        step = Step(i + 1, kind, str(st.get("name", f"{kind}-{i + 1}")), line, dict(st))
-        try:
-            pos = _expand(step, pos, serr)
-        except ValueError as exc:
-            key, _, reason = str(exc).partition(": ")
-            raise serr(key, reason) from None
-        steps.append(step)
-    profile = Profile(
-        str(path),
-        name,
-        steps,
+    return _RigTable(
         (rng[0], rng[1], rng[2]),
         (axes[0], axes[1], axes[2]),
         (signs[0], signs[1], signs[2]),
         poll_hz,
-        accel,
-        latency,
+        caps["max_rate_dps"],
+        caps["max_accel_dps2"],
+        str(start),
     )
-    profile.start = start
-    profile.max_rate_dps, profile.max_accel_dps2 = caps["max_rate_dps"], caps["max_accel_dps2"]
-    _check_range(profile)
-    return profile
+
+
+def _latency(src: _Source, lat: dict[str, object]) -> LatencyTrigger:
+    trigger = lat.get("trigger", "motion")
+    if trigger not in ("motion", "timer"):
+        raise src.err("latency", "latency.trigger", f"must be 'motion' or 'timer', got {trigger!r}")
+    default = LatencyTrigger()
+    num = {
+        k: src.number("latency", k, lat.get(k, getattr(default, k)), lo, hi)
+        for k, lo, hi in (("threshold_dps", 1, 2000), ("period_s", 0.05, 60), ("white_frames", 1, 750))
+    }
+    return LatencyTrigger(str(trigger), num["threshold_dps"], num["period_s"], num["white_frames"])
+
+
+def _steps(src: _Source, raw_steps: object) -> list[Step]:
+    if not isinstance(raw_steps, list) or not raw_steps:
+        raise src.err(None, "step", "a profile needs at least one [[step]]", 1)
+    steps = []
+    pos = (0.0, 0.0, 0.0)
+    for i, st in enumerate(raw_steps):
+        line = src.step_lines[i] if i < len(src.step_lines) else None
+        if not isinstance(st, dict):
+            raise src.step_err(i, "kind", f"expected a [[step]] table, got {st!r}")
+        kind = st.get("kind")
+        if kind not in KINDS:
+            raise src.step_err(i, "kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+        for k in sorted(KINDS[kind]):
+            if k not in st:
+                raise src.step_err(i, k, f"missing (a {kind} step needs {', '.join(sorted(KINDS[kind]))})")
+        for k in st:
+            if k not in KINDS[kind] | OPTIONAL | {"kind"}:
+                raise src.step_err(i, k, f"unknown key for a {kind} step")
+        step = Step(i + 1, kind, str(st.get("name", f"{kind}-{i + 1}")), line, dict(st))
+        try:
+            pos = _expand(step, pos)
+        except ValueError as exc:
+            key, _, reason = str(exc).partition(": ")
+            raise src.step_err(i, key, reason) from None
+        steps.append(step)
+    return steps
 
 
 def _axis(step: Step) -> int:
@@ -280,7 +361,7 @@ def _leg(frm: tuple[float, float, float], to: tuple[float, float, float], rate: 
     return Leg(to, rate, math.dist(frm, to) / rate)
 
 
-def _expand(step: Step, pos: tuple[float, float, float], serr: Any) -> tuple[float, float, float]:
+def _expand(step: Step, pos: tuple[float, float, float]) -> tuple[float, float, float]:
     p = step.params
     repeat = int(_num(p.get("repeat", 1), "repeat", 1, 1000))
     if step.kind == "rest":

@@ -1,27 +1,54 @@
-"""A fake hidapi for testing the live link without hardware.
+"""The fake DK2 behind a fake hidapi: the one simulated headset device, for testing the live link without
+hardware.
 
-``FakeHidDevice`` is a simulated DK2 behind a hidapi-style handle: it has the methods of hidapi's
+``FakeHidDevice`` is a simulated DK2 behind a hidapi-style handle, with the methods of cython-hidapi's
 ``hid.device`` (open_path, read, get_feature_report, send_feature_report, set_nonblocking, close,
-get_manufacturer_string, ...), serves IN reports from a capture or from synth, answers feature GETs,
-records every feature write with the time it happened, and can be unplugged, replugged or made to
-refuse opening for lack of permission. ``FakeHidModule`` stands in for the ``hid`` module
-(``enumerate`` and ``device``) and owns the fake devices currently on the "bus".
+get_manufacturer_string, ...). What it copies, and from where:
 
-Time: pass ``clock`` (e.g. a ``FakeClock``) and ``report_period_s``; each report served advances a
-FakeClock by that period, so tests of keep-alive timing need no sleeps. The firmware's command
-keep-alive is simulated: without a SET for the KeepAliveMux interval the stream stops.
+* feature reports (docs/dk2-protocol.md section 3): GETs answered from its table (an unknown id stalls,
+  which hidapi raises as an OSError); SETs of Config, Range, Display, Tracking and KeepAliveMux stored
+  and every SET recorded with the time it happened (``writes``); report 8 switches the IN stream to the
+  DK1 format until a KeepAliveMux asks for report 11 again (section 3.17);
+* the command keep-alive (section 3.17): the firmware withholds IN reports once no SET came for the
+  KeepAliveMux interval (``enforce_keepalive``);
+* hidraw's input queue (Linux drivers/hid/hidraw.c): it holds the newest 64 reports, older ones are
+  dropped (``dropped``, counted from the first read on);
+* the latency tester (section 3.13 and 2): with a panel (``riftd.sim.panel.SimPanel``) the firmware
+  writes FrameCount, FrameTimestamp and FrameID of the latest vsync into every live IN report; FrameID
+  reads 0 while ReadPixel is off in the Display report (13);
+* cython-hidapi's failures: a read on an unplugged device raises OSError, a call on a closed handle
+  ValueError, an open without permission PermissionError (EACCES).
+
+What the IN reports hold is pluggable (a ``ReportSource``): ``CaptureReports`` serves a capture's or the
+synthesiser's reports as fast as they are read; ``riftd.sim.imu_reports.LiveReports`` makes them in
+real time from an IMU model (a still headset, one following a rig, ``riftd.sim.headset``).
+
+``FakeHidModule`` stands in for the ``hid`` module (``enumerate`` and ``device``) and owns the fake
+devices currently on the "bus".
+
+Time: pass ``clock`` (e.g. a ``FakeClock``). Serving a captured report advances a FakeClock by
+``report_period_s`` and a blocking read that finds nothing moves it on by its timeout, so tests of
+keep-alive timing need no sleeps; on a real clock a blocking read waits until the next live report.
 """
 
 from __future__ import annotations
 
+import collections
 import errno
 import os
+import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any
+from dataclasses import dataclass
+from typing import Protocol
 
 from riftd.drivers.dk2 import codec
+from riftd.sim.device_clock import DeviceClock
+from riftd.sim.dk2_reports import stamp_frame
+from riftd.sim.panel import SimPanel
 
 DK2_VID, DK2_PID = 0x2833, 0x0021
+#: Reports hidraw keeps for a reader that has not read them (HIDRAW_BUFFER_SIZE, drivers/hid/hidraw.c).
+HIDRAW_QUEUE = 64
 
 
 class FakeClock:
@@ -40,14 +67,77 @@ class FakeClock:
         self.t += max(dt, 0.0)
 
 
+@dataclass(frozen=True)
+class InReport:
+    """One IN report as the device emitted it. ``t_host``/``t_device``: when its (newest) sample was taken
+    on the host's and the device's clocks, for a live report whose frame fields the firmware fills at
+    read time; None for a recorded report, served as it is."""
+
+    data: bytes
+    t_host: float | None = None
+    t_device: float | None = None
+
+
+class ReportSource(Protocol):
+    """What a ``FakeHidDevice``'s IN reports hold and when they are emitted."""
+
+    def emitted(self, now: float | None, keep: int) -> tuple[list[InReport], int]:
+        """The reports emitted since the last call, up to host time ``now`` (None: the device has no
+        clock), oldest first: at most the newest ``keep``, and how many older ones were skipped."""
+        ...
+
+    def wait_s(self, now: float | None) -> float | None:
+        """How long from ``now`` until the next report is emitted; None: no more will come."""
+        ...
+
+
+class CaptureReports:
+    """A ``ReportSource`` of recorded reports, served as fast as they are read (one per read), optionally
+    looping; each served report moves a ``FakeClock`` on by ``period_s``."""
+
+    def __init__(
+        self, reports: Iterable[bytes], *, loop: bool = False, clock: object = None, period_s: float = 0.001
+    ):
+        self._reports = list(reports)
+        self._loop = loop
+        self._it: Iterator[bytes] = iter(self._reports)
+        self._clock = clock if isinstance(clock, FakeClock) else None
+        self.period_s = period_s
+
+    def emitted(self, now: float | None, keep: int) -> tuple[list[InReport], int]:
+        try:
+            data = next(self._it)
+        except StopIteration:
+            if not (self._loop and self._reports):
+                return [], 0
+            self._it = iter(self._reports)
+            data = next(self._it)
+        if self._clock is not None:
+            self._clock.advance(self.period_s)
+        return [InReport(data)], 0
+
+    def wait_s(self, now: float | None) -> float | None:
+        return None  # whatever is left is served at once; after the end nothing more comes
+
+
 class FakeHidDevice:
-    """One simulated DK2 (and the hidapi handle to it; ``FakeHidModule.device()`` makes handles)."""
+    """One simulated DK2 (and the hidapi handle to it; ``FakeHidModule.device()`` makes handles).
+
+    ``reports`` (with ``loop``, ``report_period_s``) builds a ``CaptureReports`` source; pass ``source``
+    for another. ``panel`` with ``device_clock``: the panel the firmware's latency tester reads (live
+    sources only). ``clock``: the host clock the device is read on (None: reads are not timed).
+    """
+
+    QUEUE = HIDRAW_QUEUE
 
     def __init__(
         self,
         reports: Iterable[bytes] = (),
         features: dict[int, bytes] | None = None,
         *,
+        source: ReportSource | None = None,
+        panel: SimPanel | None = None,
+        device_clock: DeviceClock | None = None,
         path: bytes = b"/dev/hidraw7",
         serial: str = "FAKE0DK2SERIAL000000",
         manufacturer: str = "Oculus VR, Inc.",
@@ -60,15 +150,18 @@ class FakeHidDevice:
         loop: bool = False,
         enforce_keepalive: bool = True,
     ):
+        if panel is not None and device_clock is None:
+            raise ValueError("a FakeHidDevice with a panel needs its device_clock (FrameTimestamp is on it)")
         self.path = path
         self.serial, self.manufacturer, self.product = serial, manufacturer, product
         self.vendor_id, self.product_id, self.interface = vendor_id, product_id, interface
         self.features = dict(codec.default_feature_reports() if features is None else features)
-        self._reports = list(reports)
-        self._loop = loop
-        self._it: Iterator[bytes] = iter(self._reports)
+        self.source: ReportSource = source or CaptureReports(
+            reports, loop=loop, clock=clock, period_s=report_period_s
+        )
+        self.panel = panel
+        self.device_clock = device_clock
         self.clock = clock
-        self.report_period_s = report_period_s
         self.enforce_keepalive = enforce_keepalive
         self.plugged = True
         self.permission_denied = False
@@ -78,29 +171,47 @@ class FakeHidDevice:
         self.gets: list[int] = []
         self.reads = 0  # reports served
         self.open_count = 0
+        self.dropped = 0  # reports hidraw dropped for a reader that fell behind
+        self.delivered_frames = 0
+        #: frames told (``delivered``) after the host had already read reports from past their scan-out:
+        #: those reports went out without the frame's ID, as they would have on a late present
+        self.late_deliveries = 0
+        self._queue: collections.deque[InReport] = collections.deque()
+        self._last_read_t: float | None = None  # panel-clock time of the newest live report read
+        self._reading = False
+        self._display_seen: tuple[bytes, bool] | None = None
         self._last_set: float | None = None
         self._stream_id = 11
 
     # -- factories ------------------------------------------------------------------------------
     @classmethod
-    def from_capture(cls, path: str | os.PathLike, **kw: Any) -> FakeHidDevice:
+    def from_capture(
+        cls, path: str | os.PathLike[str], *, clock: Callable[[], float] | None = None, loop: bool = False
+    ) -> FakeHidDevice:
         """Serve a capture's IN reports and answer its feature GETs (defaults for the rest)."""
         from riftd.drivers.usbmon import read_capture
 
         cap = read_capture(path)
         feats = codec.default_feature_reports() | cap.feature_reports()
-        return cls(cap.in_payloads(), feats, **kw)
+        return cls(cap.in_payloads(), feats, clock=clock, loop=loop)
 
     @classmethod
     def from_synth(
-        cls, motion: str = "still", seconds: float = 1.0, seed: int = 0, **kw: Any
+        cls,
+        motion: str = "still",
+        seconds: float = 1.0,
+        seed: int = 0,
+        *,
+        clock: Callable[[], float] | None = None,
+        loop: bool = False,
     ) -> FakeHidDevice:
+        """Serve ``riftd.sim.dk2_capture.synth_capture``'s reports of ``motion`` and its feature answers."""
         from riftd.sim.dk2_capture import synth_capture
 
         res = synth_capture(None, motion, seconds, seed=seed)
         if res.report_bytes is None:
             raise ValueError(f"the synthesiser made no reports for {motion!r} over {seconds:g} s")
-        return cls([r.tobytes() for r in res.report_bytes], res.features, **kw)
+        return cls([r.tobytes() for r in res.report_bytes], res.features, clock=clock, loop=loop)
 
     # -- simulation controls --------------------------------------------------------------------
     def unplug(self) -> None:
@@ -119,7 +230,7 @@ class FakeHidDevice:
         if not self.opened:
             raise ValueError("not open")
 
-    def enumerate_entry(self) -> dict[str, Any]:
+    def enumerate_entry(self) -> dict[str, object]:
         return {
             "path": self.path,
             "vendor_id": self.vendor_id,
@@ -132,6 +243,38 @@ class FakeHidDevice:
             "usage": 1,
             "interface_number": self.interface,
         }
+
+    # -- the presentation path's side: frames reaching the panel ---------------------------------------
+    def delivered(self, green: int, t_present_host: float) -> None:
+        """A frame whose top-left green is ``green`` was presented at host time ``t_present_host``; the
+        panel schedules its scan-out (green is read back from the framebuffer, so the loop checks the
+        pixel that really went out, not riftd's own counter)."""
+        panel, dclock = self._panel()
+        t = dclock.device(t_present_host) if panel.clock == "device" else t_present_host
+        t_vsync = panel.present_id(int(green), t)
+        if self._last_read_t is not None and t_vsync < self._last_read_t:
+            self.late_deliveries += 1
+        self.delivered_frames += 1
+
+    def _panel(self) -> tuple[SimPanel, DeviceClock]:
+        if self.panel is None or self.device_clock is None:
+            raise RuntimeError("this fake DK2 has no panel: build it with panel= and device_clock=")
+        return self.panel, self.device_clock
+
+    @property
+    def read_pixel(self) -> bool:
+        """ReadPixel in the Display report (13): the firmware echoes FrameIDs only while it is on."""
+        display = self.features.get(13)
+        if display is None:
+            return False
+        if self._display_seen is None or self._display_seen[0] != display:  # decoded once per SET
+            self._display_seen = (display, bool(codec.decode_as(codec.Display, display).read_pixel))
+        return self._display_seen[1]
+
+    @property
+    def queued(self) -> int:
+        """Reports waiting in the hidraw queue."""
+        return len(self._queue)
 
     # -- hid.device methods -----------------------------------------------------------------------
     def open_path(self, path: bytes) -> None:
@@ -151,27 +294,63 @@ class FakeHidDevice:
         self.nonblocking = bool(v)
         return 0
 
-    def read(self, max_length: int, timeout_ms: int = 0) -> list[int]:
+    def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
+        """hidapi's read: the oldest queued report; with ``timeout_ms`` > 0 it waits up to that long for
+        one, else it returns only what is already queued (an empty list: nothing)."""
         self._alive()
         if self.enforce_keepalive and self._expired():
             return self._timed_out(timeout_ms)  # FW withholds IN reports after the keep-alive expired
-        try:
-            data = next(self._it)
-        except StopIteration:
-            if not (self._loop and self._reports):
+        start = self._now()
+        while True:
+            self._take_emitted()
+            if self._queue:
+                break
+            now = self._now()
+            wait = self.source.wait_s(now)
+            if wait is None or timeout_ms <= 0 or now is None or start is None:
                 return self._timed_out(timeout_ms)
-            self._it = iter(self._reports)
-            data = next(self._it)
+            left = start + timeout_ms / 1000 - now
+            if left <= 0:
+                return []
+            self._sleep(min(max(wait, 1e-5), left))
         self.reads += 1
-        if self.clock is not None and hasattr(self.clock, "advance"):
-            self.clock.advance(self.report_period_s)
+        self._reading = True
+        return list(self._firmware(self._queue.popleft())[:max_length])
+
+    def _take_emitted(self) -> None:
+        items, skipped = self.source.emitted(self._now(), self.QUEUE)
+        self._queue.extend(items)
+        over = max(0, len(self._queue) - self.QUEUE)
+        for _ in range(over):  # hidraw keeps the newest: the oldest go
+            self._queue.popleft()
+        if self._reading:  # before the first read nobody was reading: nothing was lost
+            self.dropped += skipped + over
+
+    def _firmware(self, item: InReport) -> bytes:
+        """What the firmware puts in the report as it leaves: the panel's latest vsync (live reports),
+        the DK1 layout after report 8."""
+        data = item.data
+        if self.panel is not None and item.t_host is not None and item.t_device is not None:
+            panel, dclock = self._panel()
+            t = item.t_device if panel.clock == "device" else item.t_host
+            count, t_vsync, frame_id = panel.state_at(t)
+            t_vsync_dev = t_vsync if panel.clock == "device" or count == 0 else dclock.device(t_vsync)
+            fid = frame_id if self.read_pixel else 0
+            data = stamp_frame(data, count, round(t_vsync_dev * 1e6), fid)
+            self._last_read_t = t
         if self._stream_id == 1 and data[:1] == b"\x0b":  # switched to DK1 format by report 8
             data = bytes([1]) + data[1:62]
-        return list(data[:max_length])
+        return data
+
+    def _sleep(self, dt: float) -> None:
+        if isinstance(self.clock, FakeClock):
+            self.clock.sleep(dt)
+        else:
+            time.sleep(dt)
 
     def _timed_out(self, timeout_ms: int) -> list[int]:
         """Nothing to read: a blocking read waits its timeout (on a FakeClock, instantly)."""
-        if timeout_ms > 0 and self.clock is not None and hasattr(self.clock, "advance"):
+        if timeout_ms > 0 and isinstance(self.clock, FakeClock):
             self.clock.advance(timeout_ms / 1000)
         return []
 
@@ -179,8 +358,10 @@ class FakeHidDevice:
         now = self._now()
         if now is None or self._last_set is None:
             return False
-        ka = codec.decode_report(self.features.get(17, codec.encode_report(codec.KeepAliveMux())))
-        return now - self._last_set > ka.interval_ms / 1000
+        ka = codec.decode_as(
+            codec.KeepAliveMux, self.features.get(17, codec.encode_report(codec.KeepAliveMux()))
+        )
+        return bool(now - self._last_set > ka.interval_ms / 1000)
 
     def get_feature_report(self, report_id: int, max_length: int) -> list[int]:
         self._alive()
@@ -250,7 +431,7 @@ class _Handle:
                 return self.open_path(dev.path)
         raise OSError("open failed")
 
-    def __getattr__(self, name: str) -> Any:
+    def __getattr__(self, name: str) -> object:
         if self._dev is None:
             raise ValueError("not open")
         return getattr(self._dev, name)
@@ -262,7 +443,7 @@ class FakeHidModule:
     def __init__(self, *devices: FakeHidDevice):
         self.devices = {d.path: d for d in devices}
 
-    def enumerate(self, vendor_id: int = 0, product_id: int = 0) -> list[dict[str, Any]]:
+    def enumerate(self, vendor_id: int = 0, product_id: int = 0) -> list[dict[str, object]]:
         return [
             d.enumerate_entry()
             for d in self.devices.values()

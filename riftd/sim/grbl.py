@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import math
 import re
+from collections.abc import Callable
 
 import numpy as np
 
@@ -86,6 +87,8 @@ class GrblSim(PtyDevice):
         self.lines: list[str] = []  # every line received, for tests
         self.realtime = bytearray()  # every real-time byte received (? excepted), for tests
         self.reports = 0
+        #: ``fn(sim)`` after each status report sent: tests act on the rig's own events, not on timers
+        self.report_listeners: list[Callable[[GrblSim], None]] = []
         self._wco_countdown = 0
         self._t_last: float | None = None
         self._alarm_at: tuple[float, int] | None = None
@@ -266,6 +269,8 @@ class GrblSim(PtyDevice):
             if self.reports % 7 == 0:
                 fields.append("Ov:100,100,100")
         self.send(("<" + "|".join(fields) + ">\r\n").encode())
+        for fn in self.report_listeners:
+            fn(self)
 
     # ---- faults (tests) -----------------------------------------------------------------------
     def alarm(self, code: int = 1) -> None:

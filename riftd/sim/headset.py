@@ -1,4 +1,5 @@
-"""A simulated DK2 (the fake hidapi device) whose IMU follows a rig's reported motion.
+"""A simulated DK2 mounted on a rig: the fake DK2 (``riftd.sim.dk2.FakeHidDevice``) whose IMU follows the
+rig's reported motion.
 
 The headset is mounted on the rig with a fixed rotation ``mount`` (head = rig * mount) and its IMU sees
 the rig's motion ``delay_s`` late, with white gyro/accelerometer noise and a constant gyro bias. It
@@ -8,36 +9,49 @@ real or simulated, and needs no model of the rig's planner.
 Timing: positions arrive at the poll rate (10-50 Hz), far slower than the 1 kHz IMU. To interpolate
 between two polls instead of extrapolating past the newest one, the headset runs ``hold_s`` behind real
 time: the sample for time ``v`` is made once real time reaches ``v + hold_s``. Everything on the headset
-side of the bench (its HID link, the panel, the probe) therefore reads the shifted clock ``clock()`` =
-``time.monotonic() - hold_s``, on which a sample arrives when it was taken, as from a real-time device;
-the rig keeps real time, so the lag between rig and headset is ``delay_s`` and nothing else.
+side of the bench (its HID link, the panel, the probe) therefore reads the shifted clock
+``host_clock()`` = ``time.monotonic() - hold_s``, on which a sample arrives when it was taken, as from a
+real-time device; the rig keeps real time, so the lag between rig and headset is ``delay_s`` and
+nothing else.
 
-Rig angles (deg) to orientation: q = Ry(yaw) Rx(pitch) Rz(roll) in riftd's world frame (+Y up), the
-convention ``riftd.sim.dk2_capture`` uses; ``mount_rpy_deg`` = (roll, pitch, yaw) of the mounting rotation.
+Rig angles (deg) to orientation: ``riftd.hil.rig_angles`` (q = Ry(yaw) Rx(pitch) Rz(roll), the order
+``riftd.sim.head_motion`` uses for head motion); ``mount_rpy_deg`` = (roll, pitch, yaw) of the mounting.
 """
 
 from __future__ import annotations
 
 import bisect
-import collections
-import math
 import threading
-import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from riftd.core import quat
 from riftd.drivers.dk2 import codec
 from riftd.drivers.rig import RigStatus
 from riftd.hil.analysis import BURST_S
-from riftd.hil.rotations import GRAVITY, quat_conj, quat_from_rpy, quat_mul, quat_rotate, rig_quat
+from riftd.hil.rig_angles import quat_from_rpy, rig_quat
+from riftd.sim.device_clock import DeviceClock
 from riftd.sim.dk2 import FakeHidDevice
-from riftd.sim.dk2_capture import pack_tracker_reports
+from riftd.sim.head_motion import GRAVITY
+from riftd.sim.imu_reports import ImuSamples, LiveReports
+from riftd.sim.panel import SimPanel
+
+F64 = NDArray[np.float64]
+#: The magnetometer reads a fixed field (gauss): the HIL analysis fuses 6D, without it.
+MAG_GAUSS = (0.2, -0.4, 0.1)
+SERIAL = "SIMHIL00000000000001"
+SAMPLE_S = 0.001  # the IMU's sample period
+#: A report reaches the host this long after its sample, on average: the DK2's interrupt endpoint is
+#: polled once per 1 ms USB frame, out of step with its 1 kHz sampling (USB 2.0 spec 5.7.4).
+USB_WAIT_S = 0.0005
 
 
-class SimHeadset(FakeHidDevice):
+class RigFollowingImu:
+    """An ``riftd.sim.imu_reports.ImuModel``: the IMU of a headset mounted on a rig, from the rig's
+    reported positions (``feed``). Its samples are for host times (the bench's shifted clock)."""
+
     def __init__(
         self,
         mount_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -45,47 +59,25 @@ class SimHeadset(FakeHidDevice):
         gyro_noise_rad_s: float = 0.002,
         accel_noise_m_s2: float = 0.02,
         gyro_bias_rad_s: tuple[float, float, float] = (0.002, -0.001, 0.0015),
-        hold_s: float = 0.15,
-        drift_ppm: float = 30.0,
         seed: int = 0,
-        panel: Any = None,
-        **kw: Any,
+        temperature_c: float = 25.0,
     ):
-        feats = codec.default_feature_reports()
-        feats[10] = codec.encode_report(codec.Serial(serial="SIMHIL000001"))
-        feats[19] = codec.encode_report(codec.Uuid(uuid="SIMHIL00000000000001"))
-        kw.setdefault("serial", "SIMHIL00000000000001")
-        super().__init__(reports=(), features=feats, enforce_keepalive=False, **kw)
         self.q_mount = quat_from_rpy(*mount_rpy_deg)
         self.delay_s = float(delay_s)
         self.gyro_noise, self.accel_noise = float(gyro_noise_rad_s), float(accel_noise_m_s2)
         self.gyro_bias = np.asarray(gyro_bias_rad_s, float)
-        self.hold_s = float(hold_s)
-        self.drift = drift_ppm * 1e-6
+        self.temperature_c = temperature_c
         self.rng = np.random.default_rng(seed)
-        self.panel = panel
         self._lock = threading.Lock()
         self._t: list[float] = []
         self._ypr: list[tuple[float, float, float]] = []
-        self._k = 0
-        self._queue: collections.deque[bytes] = collections.deque()
         self._hist_n = 0
         self._t_arr = np.zeros(0)
         self._ypr_arr = np.zeros((0, 3))
-        self._t0: float | None = None
-        self.period_s = 0.001
-        self.device_offset_us = 123_456_789  # the DK2's counter starts anywhere
-
-    # ---- clocks -------------------------------------------------------------------------------
-    def host_clock(self) -> float:
-        """The headset side's host clock (real time minus the hold)."""
-        return time.monotonic() - self.hold_s
-
-    def device_us(self, t: float) -> int:
-        return round(t * (1.0 + self.drift) * 1e6) + self.device_offset_us
 
     # ---- rig positions ------------------------------------------------------------------------
     def feed(self, st: RigStatus) -> None:
+        """A position the rig reported (a rig listener)."""
         with self._lock:
             if self._t and st.t_host <= self._t[-1]:
                 return
@@ -110,91 +102,74 @@ class SimHeadset(FakeHidDevice):
         w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
         return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
 
-    def head_quat(self, t: float) -> np.ndarray | None:
+    def head_quat(self, t: float) -> F64 | None:
+        """The headset's orientation at host time ``t`` (None: the rig has not reported that far)."""
         ypr = self.rig_at(t - self.delay_s)
         if ypr is None:
             return None
-        return quat_mul(rig_quat(*ypr), self.q_mount)
+        return quat.mul(rig_quat(*ypr), self.q_mount)
 
-    # ---- hidapi read --------------------------------------------------------------------------
-    def read(self, max_length: int, timeout_ms: int = 0) -> list[int]:
-        """hidapi's read: a non-blocking read (timeout 0) returns only what is already queued, as a
-        device's input buffer does, so a reader draining it gets what was due and no more."""
-        self._alive()
-        if not self._queue and timeout_ms > 0:
-            deadline = time.monotonic() + timeout_ms / 1000.0
-            while True:
-                self._generate()
-                if self._queue or time.monotonic() >= deadline:
-                    break
-                # sleep until the next sample is due, so it is read as soon as it exists
-                due = self._next_due() - self.host_clock()
-                time.sleep(min(max(due, 0.0001), 0.002))
-        if not self._queue:
-            return []
-        self.reads += 1
-        return list(self._queue.popleft()[:max_length])
-
-    def _next_due(self) -> float:
-        if self._t0 is None:
-            return self.host_clock() + 0.001
-        return self._t0 + self._k * self.period_s
-
-    def _generate(self) -> None:
-        """Every sample that is due (its time has passed on the shifted clock and the rig reports around
-        it are in), in one vectorised pass: Python per sample could not keep up with 1 kHz."""
-        now = self.host_clock()
+    # ---- the ImuModel -------------------------------------------------------------------------
+    def coverage(self) -> tuple[float, float] | None:
+        """From just after the first report (the delay on) to half a sample before the newest one:
+        samples interpolate between reports, never extrapolate."""
         with self._lock:
             if not self._t:
-                return
+                return None
+            return self._t[0] + self.delay_s + 0.002, self._t[-1] + self.delay_s - 0.5 * SAMPLE_S
+
+    def _history(self) -> tuple[F64, F64]:
+        with self._lock:
             if self._hist_n != len(self._t):  # only convert when new reports arrived
                 self._t_arr, self._ypr_arr = np.array(self._t), np.array(self._ypr)
                 self._hist_n = len(self._t)
-            t_hist, ypr_hist = self._t_arr, self._ypr_arr
-        if self._t0 is None:
-            self._t0 = max(now, t_hist[0] + self.delay_s + 0.002)
-        h = 0.5 * self.period_s
-        last_ok = min(now, t_hist[-1] + self.delay_s - h)  # newest time the reports cover
-        n = math.floor((last_ok - self._t0) / self.period_s) + 1 - self._k
-        if n <= 0:
-            return
-        n = min(n, 2000)
-        v = self._t0 + (self._k + np.arange(n)) * self.period_s
+            return self._t_arr, self._ypr_arr
 
-        def head(t: np.ndarray) -> np.ndarray:
+    def sample(self, t_host: F64) -> ImuSamples:
+        """Body rates from the orientation half a sample either side; specific force: gravity in the
+        IMU frame. Vectorised: Python per sample could not keep up with 1 kHz."""
+        t_hist, ypr_hist = self._history()
+        n = len(t_host)
+        h = 0.5 * SAMPLE_S
+
+        def head(t: F64) -> F64:
             tr = t - self.delay_s
             ypr = np.stack([np.interp(tr, t_hist, ypr_hist[:, i]) for i in range(3)], axis=-1)
-            return quat_mul(rig_quat(ypr[:, 0], ypr[:, 1], ypr[:, 2]), self.q_mount)
+            return quat.mul(rig_quat(ypr[:, 0], ypr[:, 1], ypr[:, 2]), self.q_mount)
 
-        qa, qb, q = head(v - h), head(v + h), head(v)
-        omega = quat.log_map(quat_mul(quat_conj(qa), qb)) / self.period_s  # body rates
+        qa, qb, q = head(t_host - h), head(t_host + h), head(t_host)
+        omega = quat.log_map(quat.mul(quat.conj(qa), qb)) / SAMPLE_S  # body rates
         gyro = omega + self.gyro_bias + self.rng.normal(0.0, self.gyro_noise, (n, 3))
         up = np.broadcast_to(np.array([0.0, GRAVITY, 0.0]), (n, 3))
-        accel = quat_rotate(quat_conj(q), up) + self.rng.normal(0.0, self.accel_noise, (n, 3))
-        fc = np.zeros(n, np.int64)
-        fts = np.zeros(n, np.int64)
-        fid = np.zeros(n, np.int64)
-        if self.panel is not None:
-            for i, vi in enumerate(v):
-                c, t_vsync, f = self.panel.scanned_at(float(vi))
-                fc[i], fid[i] = c, f
-                fts[i] = self.device_us(t_vsync) if t_vsync is not None else 0
-        zeros = np.zeros((n, 3))
-        fields = {
-            "num_samples": np.ones(n, np.int64),
-            "sample_count": (self._k + np.arange(n)) & 0xFFFF,
-            "temperature": np.full(n, 2500),
-            "timestamp": np.array([self.device_us(float(x)) for x in v], np.int64) & 0xFFFFFFFF,
-            "accel": np.round(np.stack([accel, zeros], 1) * 1e4).astype(np.int64),
-            "gyro": np.round(np.stack([gyro, zeros], 1) * 1e4).astype(np.int64),
-            "mag": np.tile(np.array([2000, -4000, 1000]), (n, 1)),
-            "frame_count": fc & 0xFFFF,
-            "frame_timestamp": fts & 0xFFFFFFFF,
-            "frame_id": fid & 0xFF,
-        }
-        for row in pack_tracker_reports(fields):
-            self._queue.append(row.tobytes())
-        self._k += n
+        accel = quat.rotate(quat.conj(q), up) + self.rng.normal(0.0, self.accel_noise, (n, 3))
+        mag = np.broadcast_to(np.array(MAG_GAUSS), (n, 3)).copy()
+        return ImuSamples(gyro, accel, mag, np.full(n, self.temperature_c))
 
-    def listener(self) -> Callable[[RigStatus], None]:
-        return self.feed
+
+def rig_headset(
+    imu: RigFollowingImu,
+    clock: Callable[[], float],
+    panel: SimPanel | None = None,
+    drift_ppm: float = 30.0,
+    transport_s: float = USB_WAIT_S,
+) -> FakeHidDevice:
+    """The fake DK2 whose IMU is ``imu``, read on ``clock`` (the bench's shifted clock), optionally
+    with the bench's panel in its reports (ReadPixel on: the bench's stand-in for the latency tester's
+    switch). Its crystal runs ``drift_ppm`` fast and its counter starts anywhere, so the host side has to
+    map its clock; each report reaches the host ``transport_s`` after its sample."""
+    features = codec.default_feature_reports()
+    features[10] = codec.encode_report(codec.Serial(serial="SIMHIL000001"))
+    features[19] = codec.encode_report(codec.Uuid(uuid=SERIAL))
+    display = codec.Display(brightness=255, flags=0x43, persistence=345, total_rows=1920)
+    features[13] = codec.encode_report(display.with_flags(read_pixel=True))
+    drift = drift_ppm * 1e-6
+    device_clock = DeviceClock(host0=-123.456789 / (1.0 + drift), skew=drift)
+    return FakeHidDevice(
+        features=features,
+        source=LiveReports(imu, device_clock, clock(), min_delay_s=transport_s),
+        panel=panel,
+        device_clock=device_clock,
+        clock=clock,
+        serial=SERIAL,
+        enforce_keepalive=False,
+    )

@@ -30,7 +30,7 @@ class Stream:
     t_true: np.ndarray  # truth time grid (every nominal sample time, also where samples are missing)
     q_true: np.ndarray  # head -> world at t_true
     event: tuple[float, float] = (0.0, 0.0)  # start and end of the injected event, device s
-    info: dict = field(default_factory=dict)
+    info: dict[str, object] = field(default_factory=dict)
 
 
 def integrate_truth(omega: np.ndarray, ts: float, q0: np.ndarray | None = None) -> np.ndarray:
@@ -107,7 +107,9 @@ def _swings(t: np.ndarray) -> np.ndarray:
     return w
 
 
-def _case(event_s: float, dur_s: float, rate_hz: float, rate_fn: Callable | None = None):
+def _case(
+    event_s: float, dur_s: float, rate_hz: float, rate_fn: Callable[[np.ndarray], np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     n = round((WARMUP_S + dur_s + AFTER_S) * rate_hz)
     t = np.arange(n) / rate_hz
     w = _swings(t)
@@ -130,7 +132,7 @@ def extreme_case(name: str, rate_hz: float = 1000.0, seed: int = 0) -> Stream:
         dps = {"yaw_burst": 1900.0, "clipped_burst": 3500.0, "high_rate": 1800.0}[name]
         axis = tilt_axis if name == "clipped_burst" else np.array([0.0, 1.0, 0.0])
 
-        def rate_fn(tt, dps=dps, axis=axis):
+        def rate_fn(tt: np.ndarray, dps: float = dps, axis: np.ndarray = axis) -> np.ndarray:
             return np.outer(np.ones_like(tt), axis * math.radians(dps))
     elif name in ("gap_short", "gap_long"):
         dur = 0.4 if name == "gap_short" else 3.0
@@ -219,7 +221,8 @@ def inclination_error(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
     b = quat.rotate(quat.conj(q_true), up)
     c = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
     s = np.linalg.norm(np.cross(a, b), axis=-1)
-    return np.arctan2(s, c)
+    out: np.ndarray = np.arctan2(s, c)
+    return out
 
 
 def heading_free_total(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:

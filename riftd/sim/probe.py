@@ -1,6 +1,6 @@
-"""A simulated photodiode light probe on a pty: it watches a ``SimPanel`` (or anything answering the
-same questions, ``ScannedPanel``: ``riftd.sim.window_patch`` for a real window) and streams the framing
-of docs/probe-protocol.md at 2 kHz.
+"""A simulated photodiode light probe on a pty: it watches a ``riftd.sim.panel.SimPanel`` (or anything
+answering the same question, ``ScannedPanel``: ``riftd.sim.window_patch`` for a real window) and streams
+the framing of docs/probe-protocol.md at 2 kHz.
 
 The patch under the probe lights ``delay_s`` after each vsync that starts a frame whose patch is white
 (scan-out reaching the patch's rows plus the panel's response) and stays lit ``persistence_s``; the
@@ -13,13 +13,13 @@ origin, so the host side has to map it.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 
 from riftd.drivers.probe.framing import encode_frame
+from riftd.sim.panel import Scanned
 from riftd.sim.pty_device import PtyDevice
 
 BLACK, WHITE = 180.0, 3200.0  # 12-bit ADC counts
@@ -28,11 +28,14 @@ BLACK, WHITE = 180.0, 3200.0  # 12-bit ADC counts
 class ScannedPanel(Protocol):
     """The frames on a panel by vsync: what the probe asks to know when the patch is lit."""
 
-    persistence_s: float
+    @property
+    def persistence_s(self) -> float:
+        """How long a lit row stays lit after its scan."""
+        ...
 
-    def vsync_index(self, t: float) -> int: ...
-    def vsync_time(self, n: int) -> float: ...
-    def frame_at_vsync(self, n: int) -> tuple[int, bool] | None: ...
+    def frame_scanned_before(self, t: float) -> Scanned | None:
+        """The frame the last vsync at or before ``t`` started (None: none yet)."""
+        ...
 
 
 class SimProbe(PtyDevice):
@@ -64,12 +67,10 @@ class SimProbe(PtyDevice):
         self.origin_us = 987_654_321
 
     def _lit(self, t: float) -> bool:
-        n = self.panel.vsync_index(t - self.delay_s)
-        on = self.panel.vsync_time(n) + self.delay_s
-        if t - on >= self.panel.persistence_s:
+        scanned = self.panel.frame_scanned_before(t - self.delay_s)
+        if scanned is None or t - (scanned.t_vsync + self.delay_s) >= self.panel.persistence_s:
             return False
-        f = self.panel.frame_at_vsync(n)
-        return bool(f and f[1])
+        return scanned.white
 
     def tick(self, now: float) -> None:
         t_now = self.clock()
@@ -88,7 +89,3 @@ class SimProbe(PtyDevice):
             self.send(encode_frame(self._seq, t0_us, self.period_us, np.clip(levels, 0, 4095).astype(int)))
             self._seq += 1
             self._next_t += self.block * dt
-
-
-def monotonic_minus(hold_s: float) -> Callable[[], float]:
-    return lambda: time.monotonic() - hold_s

@@ -12,6 +12,7 @@ import select
 import threading
 import time
 import tty
+from typing import Self
 
 
 class PtyDevice:
@@ -29,7 +30,7 @@ class PtyDevice:
         self.pulled = False
         self.muted = False  # stop answering (a hung board): reads are still drained
 
-    def start(self) -> PtyDevice:
+    def start(self) -> Self:
         self._thread = threading.Thread(target=self._loop, name=type(self).__name__, daemon=True)
         self._thread.start()
         return self

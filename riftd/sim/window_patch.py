@@ -1,20 +1,20 @@
 """What a photodiode over the probe patch of a real presenter window would see, for ``SimProbe``.
 
 ``WindowPatchWatch`` listens to a ``riftd.hil.panel.WindowPanel`` (``panel.listeners``), which reads each
-frame back from the framebuffer before its swap, and serves ``SimProbe`` the same questions a
-``SimPanel`` answers. Each completed swap counts as a vsync (a window on Xvfb has none of its own): a
-frame whose patch was read back lit starts the light ``SimProbe.delay_s`` after its swap completed,
-for ``persistence_s``. The light therefore comes from the pixels that were drawn, not from the runner's
-``white`` flag.
+frame back from the framebuffer before its swap, and answers ``SimProbe`` the question a ``SimPanel``
+answers (``riftd.sim.probe.ScannedPanel``). Each completed swap counts as a vsync (a window on Xvfb has
+none of its own): a frame whose patch was read back lit starts the light ``SimProbe.delay_s`` after its
+swap completed, for ``persistence_s``. The light therefore comes from the pixels that were drawn, not
+from the runner's ``white`` flag.
 """
 
 from __future__ import annotations
 
 import bisect
-import math
 import threading
 
 from riftd.hil.panel import PresentedPatch
+from riftd.sim.panel import Scanned
 
 
 class WindowPatchWatch:
@@ -35,14 +35,10 @@ class WindowPatchWatch:
         with self._lock:
             return sum(1 for _, lit in self._frames if lit)
 
-    def vsync_index(self, t: float) -> int:
+    def frame_scanned_before(self, t: float) -> Scanned | None:
         with self._lock:
-            return bisect.bisect_right(self._t, t) - 1
-
-    def vsync_time(self, n: int) -> float:
-        with self._lock:
-            return self._t[n] if 0 <= n < len(self._t) else -math.inf
-
-    def frame_at_vsync(self, n: int) -> tuple[int, bool] | None:
-        with self._lock:
-            return self._frames[n] if 0 <= n < len(self._frames) else None
+            n = bisect.bisect_right(self._t, t) - 1
+            if n < 0:
+                return None
+            frame_id, lit = self._frames[n]
+            return Scanned(self._t[n], frame_id, lit)

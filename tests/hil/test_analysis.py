@@ -4,19 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from riftd.core import quat
 from riftd.hil.analysis import fit_mounting, probe_edges, xcorr_lag
-from riftd.hil.rotations import quat_from_rpy, rig_quat, rpy_from_quat
+from riftd.hil.rig_angles import quat_from_rpy, rig_quat, rpy_from_quat
 
 
-def test_rpy_round_trip_including_near_gimbal_lock():
+def test_rpy_round_trip_including_near_gimbal_lock() -> None:
     for rpy in [(10, -5, 3), (-170, 30, 120), (0, 89.9, 0), (45, -60, -45)]:
         back = rpy_from_quat(quat_from_rpy(*rpy))
         assert float(quat.angle_between(quat_from_rpy(*back), quat_from_rpy(*rpy))) < 1e-9
 
 
-def test_fit_recovers_world_alignment_mounting_and_heading_drift():
+def test_fit_recovers_world_alignment_mounting_and_heading_drift() -> None:
     rng = np.random.default_rng(3)
     t = np.arange(0, 20, 0.01)
     ypr = np.stack([40 * np.sin(0.7 * t), 25 * np.sin(1.3 * t + 1), 20 * np.sin(0.9 * t + 2)], -1)
@@ -34,15 +35,19 @@ def test_fit_recovers_world_alignment_mounting_and_heading_drift():
 
 
 @pytest.mark.parametrize("lag_ms", [0.0, 3.3, 12.0, -7.6])
-def test_xcorr_lag_is_sub_sample(lag_ms):
+def test_xcorr_lag_is_sub_sample(lag_ms: float) -> None:
     dt = 0.001
     t = np.arange(0, 8, dt)
-    f = lambda x: np.abs(np.sin(1.1 * x)) + 0.5 * np.abs(np.sin(2.9 * x + 0.3))  # noqa: E731
+
+    def f(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        out: NDArray[np.float64] = np.abs(np.sin(1.1 * x)) + 0.5 * np.abs(np.sin(2.9 * x + 0.3))
+        return out
+
     lag, corr = xcorr_lag(f(t), f(t - lag_ms / 1000), dt)
     assert lag * 1000 == pytest.approx(lag_ms, abs=0.1) and corr > 0.99
 
 
-def test_probe_edges_time_the_half_level_crossing_after_darkness():
+def test_probe_edges_time_the_half_level_crossing_after_darkness() -> None:
     t = np.arange(0, 1, 0.0005)
     lit = ((t % 0.2) > 0.1003) & ((t % 0.2) < 0.1023)  # 2 ms flashes every 0.2 s, start at 0.1003
     level = np.where(lit, 3000.0, 200.0)

@@ -1,27 +1,32 @@
 """The whole loop with no hardware: simulated Grbl rig on a pty, simulated headset and probe. The report
 must recover what the simulation injected, and every failure must stop the rig with one clear line and
-leave a report of what was recorded."""
+leave a report of what was recorded. Real time: the rig and the bench run against the wall clock."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
-import threading
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from riftd.core import quat
-from riftd.hil.rotations import quat_from_rpy
+from riftd.hil.rig_angles import quat_from_rpy
+from riftd.sim.grbl import GrblSim
 
-from .conftest import HERE
+from .conftest import HERE, GrblFactory, HilRun
 
 SHORT = str(HERE / "short.toml")
 FLASH = str(HERE / "flash.toml")
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def test_recovers_mounting_and_delay_and_replays_the_same(grbl_sim, hil, tmp_path):
+def test_recovers_mounting_and_delay_and_replays_the_same(
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path
+) -> None:
     sim = grbl_sim()
     out = tmp_path / "run"
     rc, stdout, _err, rep = hil(
@@ -37,6 +42,7 @@ def test_recovers_mounting_and_delay_and_replays_the_same(grbl_sim, hil, tmp_pat
         "12",
     )
     assert rc == 0, _err
+    assert rep is not None
     err_deg = np.degrees(
         float(quat.angle_between(np.array(rep["mounting"]["quat"]), quat_from_rpy(10, -5, 3)))
     )
@@ -52,14 +58,14 @@ def test_recovers_mounting_and_delay_and_replays_the_same(grbl_sim, hil, tmp_pat
     # offline: the same numbers from the files alone
     rc2, _stdout2, _, rep2 = hil(tmp_path / "unused", "--replay", str(out))
     assert rc2 == 0 and rep2 is None
-    import json
-
     again = json.loads((out / "report.json").read_text())
     assert again["mounting"] == rep["mounting"] and again["lag_ms"] == rep["lag_ms"]
 
 
 @pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
-def test_photodiode_delay_is_recovered(grbl_sim, hil, tmp_path, delay_ms):
+def test_photodiode_delay_is_recovered(
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, delay_ms: float
+) -> None:
     sim = grbl_sim()
     rc, _out, err, rep = hil(
         tmp_path / "run",
@@ -74,21 +80,26 @@ def test_photodiode_delay_is_recovered(grbl_sim, hil, tmp_path, delay_ms):
         str(delay_ms),
     )
     assert rc == 0, err
+    assert rep is not None
     lm = rep["latency_ms"]
     assert lm["frames"] >= 8 and lm["matched_photodiode"] >= 0.8 * lm["frames"], lm
     assert lm["photodiode_minus_frameid"]["p50"] == pytest.approx(delay_ms, abs=1.0), (lm, rep.get("probe"))
     assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
 
 
-def _fault_run(grbl_sim, hil, tmp_path, **fault):
+def _fault_run(
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, kind: str | None = None
+) -> tuple[GrblSim, int, str, dict[str, Any] | None]:
     sim = grbl_sim()
-    if fault:
-        sim.fault_after_motion_s = (fault["kind"], 0.6, 1)
+    if kind is not None:
+        sim.fault_after_motion_s = (kind, 0.6, 1)
     rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     return sim, rc, err, rep
 
 
-def _assert_stopped_with_report(rc, err, rep, words, tmp_path):
+def _assert_stopped_with_report(
+    rc: int, err: str, rep: dict[str, Any] | None, words: list[str], tmp_path: Path
+) -> None:
     assert rc == 1, err
     last = err.strip().splitlines()[-1]
     assert last.startswith("riftd hil: stopped after") and all(w in last for w in words), last
@@ -97,37 +108,48 @@ def _assert_stopped_with_report(rc, err, rep, words, tmp_path):
     assert (tmp_path / "run" / "dk2.pcapng").stat().st_size > 0
 
 
-def test_alarm_stops_and_reports(grbl_sim, hil, tmp_path):
+def test_alarm_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
     sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm")
     _assert_stopped_with_report(rc, err, rep, ["ALARM:1", "feed hold", "soft reset"], tmp_path)
     assert sim.state == "Alarm" and "$X" not in sim.lines  # never unlocked behind the user's back
 
 
-def test_silent_rig_times_out_and_stops(grbl_sim, hil, tmp_path):
+def test_silent_rig_times_out_and_stops(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
     sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="mute")
     _assert_stopped_with_report(rc, err, rep, ["no status report"], tmp_path)
     assert b"!" in sim.realtime and b"\x18" in sim.realtime  # hold and reset were still sent
 
 
-def test_pulled_cable_stops_and_reports(grbl_sim, hil, tmp_path):
+def test_pulled_cable_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
     _sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="pull")
     _assert_stopped_with_report(rc, err, rep, ["lost"], tmp_path)
 
 
-def test_sigint_stops_the_rig_and_reports(grbl_sim, hil, tmp_path):
-    timer = threading.Timer(4.0, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    try:
-        sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path)
-    finally:
-        timer.cancel()
-    assert rc == 130, err
+#: SIGINT once the rig has been moving and has answered this many status polls (25 Hz: about 2.4 s).
+INTERRUPT_AFTER_REPORTS = 60
+
+
+def test_sigint_stops_the_rig_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
+    sim = grbl_sim()
+    sent: list[int] = []
+
+    def interrupt(rig: GrblSim) -> None:  # Ctrl-C while the profile runs, timed by the rig's own events
+        moving = any(line.startswith("$J") for line in rig.lines)
+        if moving and not sent and rig.reports >= INTERRUPT_AFTER_REPORTS:
+            sent.append(rig.reports)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sim.report_listeners.append(interrupt)
+    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    assert sent and rc == 130, err
     assert "interrupted (Ctrl-C)" in err.strip().splitlines()[-1]
-    assert rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
+    assert rep is not None and rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
     assert not sim.blocks and b"\x18" in sim.realtime
 
 
-def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl_sim, hil, tmp_path):
+def test_refuses_to_start_in_alarm_or_beyond_the_rig(
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path
+) -> None:
     sim = grbl_sim(start_in_alarm=True)
     rc, _out, err, _rep = hil(tmp_path / "a", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert rc == 1 and "in alarm" in err and not any(line.startswith("$J") for line in sim.lines)
@@ -137,7 +159,7 @@ def test_refuses_to_start_in_alarm_or_beyond_the_rig(grbl_sim, hil, tmp_path):
     assert not any(line.startswith("$J") for line in slow.lines)
 
 
-def test_servo_rig_runs_the_loop(hil, tmp_path):
+def test_servo_rig_runs_the_loop(hil: HilRun, tmp_path: Path) -> None:
     from riftd.sim.servo import ServoSim
 
     sim = ServoSim().start()
@@ -146,13 +168,14 @@ def test_servo_rig_runs_the_loop(hil, tmp_path):
     finally:
         sim.close()
     assert rc == 0, err
+    assert rep is not None
     assert (
         rep["rig"]["dialect"] == "servo" and rep["rig"]["status_reports"] > 20 and rep["rig"]["errors"] == 0
     )
     assert any(line.startswith("POS?") for line in sim.lines)
 
 
-def test_a_pulled_cable_reads_as_lost_on_write_as_on_read():
+def test_a_pulled_cable_reads_as_lost_on_write_as_on_read() -> None:
     """Whichever end notices first, a write or the reader thread, the reason says the link is lost
     (the run's last line is matched on it)."""
     import pty

@@ -14,13 +14,13 @@ REPO = Path(__file__).resolve().parents[2]
 SWEEP = REPO / "configs" / "hil" / "sweep-60s.toml"
 
 
-def _write(tmp_path, text):
+def _write(tmp_path: Path, text: str) -> Path:
     p = tmp_path / "p.toml"
     p.write_text(text)
     return p
 
 
-def test_bundled_profile_is_about_a_minute_within_45_deg():
+def test_bundled_profile_is_about_a_minute_within_45_deg() -> None:
     p = load_profile(SWEEP)
     assert 45 < p.duration_s < 75
     kinds = {s.kind for s in p.steps}
@@ -55,18 +55,18 @@ def test_bundled_profile_is_about_a_minute_within_45_deg():
         ("[[step]\n", ": not valid TOML"),
     ],
 )
-def test_errors_name_file_line_and_key(tmp_path, body, where):
+def test_errors_name_file_line_and_key(tmp_path: Path, body: str, where: str) -> None:
     path = _write(tmp_path, body)
     with pytest.raises(ProfileError) as info:
         load_profile(path)
     assert str(info.value).startswith(str(path)) and where in str(info.value), str(info.value)
 
 
-def _lim(rate, accel, src="$110=30000 mm/min"):
+def _lim(rate: float, accel: float, src: str = "$110=30000 mm/min") -> AxisLimits:
     return AxisLimits(rate, accel, -math.inf, math.inf, rate_source=src, accel_source="$120=500 mm/s^2")
 
 
-def test_profile_the_rig_cannot_follow_is_refused_naming_the_setting():
+def test_profile_the_rig_cannot_follow_is_refused_naming_the_setting() -> None:
     p = load_profile(SWEEP)
     ok = (_lim(600, 2000),) * 3
     check_against_rig(p, ok)  # exactly what it was made for
@@ -80,8 +80,38 @@ def test_profile_the_rig_cannot_follow_is_refused_naming_the_setting():
         check_against_rig(p, ok, travel_deg=(60.0, 360.0, 360.0))
 
 
-def test_rig_caps_are_read_and_checked(tmp_path):
+def test_rig_caps_are_read_and_checked(tmp_path: Path) -> None:
     p = load_profile(_write(tmp_path, '[rig]\nmax_rate_dps = 250\n[[step]]\nkind = "rest"\nseconds = 1\n'))
     assert p.max_rate_dps == 250 and p.max_accel_dps2 is None
     with pytest.raises(ProfileError, match=r":2: rig.max_accel_dps2: must be > 0"):
         load_profile(_write(tmp_path, '[rig]\nmax_accel_dps2 = 0\n[[step]]\nkind = "rest"\nseconds = 1\n'))
+
+
+@pytest.mark.parametrize(
+    ("body", "where"),
+    [
+        ('profile = 3\n[[step]]\nkind = "rest"\nseconds = 1\n', ":1: profile: expected a table [profile]"),
+        ('[rig]\naxes = "XYZ"\n[[step]]\nkind = "rest"\nseconds = 1\n', ":2: rig.axes: expected a table"),
+        ("step = [1]\n", ":?: step[1].kind: expected a [[step]] table"),
+    ],
+)
+def test_malformed_tables_are_refused_not_crashed_on(tmp_path: Path, body: str, where: str) -> None:
+    with pytest.raises(ProfileError) as info:
+        load_profile(_write(tmp_path, body))
+    assert where in str(info.value), str(info.value)
+
+
+def test_the_latency_trigger_is_read_with_its_defaults(tmp_path: Path) -> None:
+    p = load_profile(
+        _write(
+            tmp_path, '[latency]\ntrigger = "timer"\nperiod_s = 0.2\n[[step]]\nkind = "rest"\nseconds = 1\n'
+        )
+    )
+    assert p.latency.as_dict() == {
+        "trigger": "timer",
+        "threshold_dps": 60.0,
+        "period_s": 0.2,
+        "white_frames": 8.0,
+    }
+    with pytest.raises(ProfileError, match=r":2: latency.white_frames: must be within \[1, 750\]"):
+        load_profile(_write(tmp_path, '[latency]\nwhite_frames = 0\n[[step]]\nkind = "rest"\nseconds = 1\n'))

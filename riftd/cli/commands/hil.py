@@ -4,11 +4,16 @@ report tracking error, lag, drift and motion-to-photon latency against physical 
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from riftd.core.errors import UserError
+
+if TYPE_CHECKING:
+    from riftd.hil.bench import Bench
 
 
 def _triple(text: str) -> tuple[float, float, float]:
@@ -21,7 +26,7 @@ def _triple(text: str) -> tuple[float, float, float]:
     return (v[0], v[1], v[2])
 
 
-def add_parser(sub):
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "hil",
         help="hardware in the loop: drive a motion rig, measure tracking and latency",
@@ -59,36 +64,94 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from riftd.hil.analysis import AnalysisError
-    from riftd.hil.report import summary_lines, write_report
-
+def run(args: argparse.Namespace) -> int:
     if args.replay:
-        run_dir = Path(args.replay)
-        if not run_dir.is_dir():
-            raise UserError(f"{run_dir}: not a folder")
-        try:
-            rep = write_report(run_dir)
-        except AnalysisError as exc:
-            raise UserError(str(exc)) from None
-        for line in summary_lines(rep):
-            print(line)
-        print(f"report: {run_dir / 'report.md'}")
-        return 0
+        return _replay(Path(args.replay))
     if not args.profile or not args.rig:
         raise UserError("give a PROFILE and --rig DIALECT:URL (or --replay RUN_DIR)")
     from riftd.hil.profile import ProfileError, load_profile
-    from riftd.hil.runner import HilOptions, SimOptions, run_hil
+    from riftd.hil.runner import HilOptions, run_hil
 
     try:
         profile = load_profile(args.profile)
     except ProfileError as exc:
         raise UserError(str(exc)) from None
-    if args.sim_delay_ms < 0 or args.sim_delay_ms > 200:
-        raise UserError("--sim-delay-ms must be within [0, 200]")
+    patch_px = _check_options(args)
+    out = Path(args.out or f"hil-runs/{profile.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise UserError(f"{out} is not empty; pass --force to reuse it")
+    bench = _bench(args)
+    print(
+        f"riftd hil: {profile.name} (~{profile.duration_s:.0f} s, {len(profile.steps)} steps) on {args.rig}, "
+        f"headset {args.headset}{', probe ' + args.probe if args.probe else ''}; recording to {out}",
+        file=sys.stderr,
+    )
+    try:
+        outcome = run_hil(
+            HilOptions(
+                profile,
+                args.rig,
+                out,
+                headset=args.headset,
+                probe=args.probe,
+                bench=bench,
+                unlock=args.unlock,
+                display=args.display,
+                patch=args.probe_patch,
+                patch_px=patch_px,
+            )
+        )
+    except ValueError as exc:  # a bad rig spec
+        raise UserError(str(exc)) from None
+    where = _report(out)
+    if outcome.ok:
+        print(where)
+        return 0
+    print(
+        f"riftd hil: stopped after {outcome.elapsed_s:.1f} s ({outcome.steps_done}/{len(profile.steps)} steps): "
+        f"{outcome.reason}; what was recorded is in {out} ({where})",
+        file=sys.stderr,
+    )
+    return 130 if outcome.interrupted else 1
+
+
+def _replay(run_dir: Path) -> int:
+    from riftd.hil.analysis import AnalysisError
+    from riftd.hil.report import summary_lines, write_report
+
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: not a folder")
+    try:
+        rep = write_report(run_dir)
+    except AnalysisError as exc:
+        raise UserError(str(exc)) from None
+    for line in summary_lines(rep):
+        print(line)
+    print(f"report: {run_dir / 'report.md'}")
+    return 0
+
+
+def _report(out: Path) -> str:
+    """Write the run's report; print its summary. Returns where it is (or why there is none)."""
+    from riftd.hil.analysis import AnalysisError
+    from riftd.hil.report import summary_lines, write_report
+
+    try:
+        rep = write_report(out)
+    except AnalysisError as exc:
+        return f"no report: {exc}"
+    for line in summary_lines(rep):
+        print(line)
+    return f"report: {out / 'report.md'}"
+
+
+def _check_options(args: argparse.Namespace) -> int:
+    """Refuse contradicting options before anything is connected; returns the patch size (px)."""
     from riftd.hil.panel import DEFAULT_PATCH_PX, PatchError, place_patch
 
-    patch_px = DEFAULT_PATCH_PX if args.probe_patch_px is None else args.probe_patch_px
+    if args.sim_delay_ms < 0 or args.sim_delay_ms > 200:
+        raise UserError("--sim-delay-ms must be within [0, 200]")
+    patch_px: int = DEFAULT_PATCH_PX if args.probe_patch_px is None else args.probe_patch_px
     real_probe = bool(args.probe) and args.headset != "sim"
     if real_probe:
         if args.probe == "sim":
@@ -105,52 +168,23 @@ def run(args) -> int:
         )
     if args.headset != "sim" and (args.sim_delay_ms or args.sim_mount_rpy_deg != "0,0,0"):
         raise UserError("--sim-* options need --headset sim")
-    out = Path(args.out or f"hil-runs/{profile.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and any(out.iterdir()) and not args.force:
-        raise UserError(f"{out} is not empty; pass --force to reuse it")
+    return patch_px
+
+
+def _bench(args: argparse.Namespace) -> Bench:
+    """The real devices, or with ``--headset sim`` the simulated bench (and probe, with ``--probe sim``)."""
+    from riftd.hil.bench import RealBench
+
+    if args.headset != "sim":
+        return RealBench(args.headset, args.probe)
+    from riftd.sim.bench import SimBench, SimOptions
+
     sim = SimOptions(
         mount_rpy_deg=_triple(args.sim_mount_rpy_deg),
         delay_ms=args.sim_delay_ms,
         probe_delay_ms=args.sim_probe_delay_ms,
     )
-    print(
-        f"riftd hil: {profile.name} (~{profile.duration_s:.0f} s, {len(profile.steps)} steps) on {args.rig}, "
-        f"headset {args.headset}{', probe ' + args.probe if args.probe else ''}; recording to {out}",
-        file=sys.stderr,
-    )
-    try:
-        outcome = run_hil(
-            HilOptions(
-                profile,
-                args.rig,
-                out,
-                headset=args.headset,
-                probe=args.probe,
-                sim=sim,
-                unlock=args.unlock,
-                display=args.display,
-                patch=args.probe_patch,
-                patch_px=patch_px,
-            )
-        )
-    except ValueError as exc:  # a bad rig spec
-        raise UserError(str(exc)) from None
-    try:
-        rep = write_report(out)
-        for line in summary_lines(rep):
-            print(line)
-        where = f"report: {out / 'report.md'}"
-    except AnalysisError as exc:
-        where = f"no report: {exc}"
-    if outcome.ok:
-        print(where)
-        return 0
-    print(
-        f"riftd hil: stopped after {outcome.elapsed_s:.1f} s ({outcome.steps_done}/{len(profile.steps)} steps): "
-        f"{outcome.reason}; what was recorded is in {out} ({where})",
-        file=sys.stderr,
-    )
-    return 130 if outcome.interrupted else 1
+    return SimBench(sim, probe=args.probe)
 
 
 def _check_display(spec: str) -> None:

@@ -3,14 +3,19 @@ without a bench. Prints the pty path and serves until Ctrl-C."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
 from riftd.core.errors import UserError
+from riftd.sim.panel import SimPanel
 from riftd.sim.pty_device import PtyDevice
 
+#: The probe runs this far behind real time, so every frame it sees was presented before it samples.
+PROBE_HOLD_S = 0.1
 
-def add_parser(sub):
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="simulated rig or light probe on a pty", description=__doc__)
     ssub = p.add_subparsers(dest="device", metavar="DEVICE")
     r = ssub.add_parser("rig", help="a simulated motion rig (Grbl 1.1 or the servo protocol)")
@@ -46,45 +51,62 @@ def _settings(items: list[str]) -> dict[int, float]:
     return out
 
 
-def run(args) -> int:
+def _rig(args: argparse.Namespace) -> PtyDevice:
+    if args.dialect == "grbl":
+        from riftd.sim.grbl import GrblSim
+
+        grbl = GrblSim(settings=_settings(args.set), start_in_alarm=args.alarm)
+        if args.fault:
+            grbl.fault_after_motion_s = (args.fault, args.fault_after_s, 1)
+        return grbl
+    from riftd.sim.servo import ServoSim
+
+    return ServoSim()
+
+
+class _FlashingPanel:
+    """The probe's panel and what is presented on it: white for 8 frames every flash period."""
+
+    def __init__(self, flash_period_s: float):
+        self.t0 = time.monotonic()
+        self.panel = SimPanel.free_running(self.t0)
+        self.flash_period_s = flash_period_s
+        self._k = 0
+
+    def present_until(self, now: float) -> None:
+        """Present a frame just before each vsync up to ``now``."""
+        panel = self.panel
+        n = panel.state_at(now)[0]
+        while self._k <= n:
+            tv = self.t0 + self._k * panel.period_s  # vsync k of the grid from t0
+            panel.present(tv - 0.001, self._k, (tv - self.t0) % self.flash_period_s < 8 * panel.period_s)
+            self._k += 1
+
+
+def run(args: argparse.Namespace) -> int:
     if args.device is None:
         raise UserError("say what to simulate: riftd sim rig or riftd sim probe")
+    flashing: _FlashingPanel | None = None
     dev: PtyDevice
     if args.device == "rig":
-        if args.dialect == "grbl":
-            from riftd.sim.grbl import GrblSim
-
-            dev = GrblSim(settings=_settings(args.set), start_in_alarm=args.alarm)
-            if args.fault:
-                dev.fault_after_motion_s = (args.fault, args.fault_after_s, 1)
-        else:
-            from riftd.sim.servo import ServoSim
-
-            dev = ServoSim()
+        dev = _rig(args)
         what = f"{args.dialect} rig"
     else:
-        from riftd.sim.panel import SimPanel
-        from riftd.sim.probe import SimProbe, monotonic_minus
+        from riftd.sim.device_clock import HeldClock
+        from riftd.sim.probe import SimProbe
 
-        panel = SimPanel(t_origin=time.monotonic())
-        # the probe runs 0.1 s behind so every frame it sees was presented before it samples
-        dev = SimProbe(panel, monotonic_minus(0.1), delay_s=args.delay_ms / 1000.0)
+        flashing = _FlashingPanel(args.flash_period_s)
+        dev = SimProbe(flashing.panel, HeldClock(PROBE_HOLD_S), delay_s=args.delay_ms / 1000.0)
         what = "light probe"
     dev.start()
     print(dev.path, flush=True)
     print(f"riftd sim: {what} on {dev.path} (Ctrl-C stops)", file=sys.stderr)
     t0 = time.monotonic()
-    k = 0
     try:
         while args.seconds is None or time.monotonic() - t0 < args.seconds:
             time.sleep(0.05)
-            if args.device == "probe":  # the timer pattern: white for 8 frames every flash period
-                now = time.monotonic()
-                n = panel.vsync_index(now)
-                while k <= n:
-                    tv = panel.vsync_time(k)
-                    panel.present(tv - 0.001, k, (tv - t0) % args.flash_period_s < 8 * panel.period_s)
-                    k += 1
+            if flashing is not None:
+                flashing.present_until(time.monotonic())
             if dev.pulled:
                 print("riftd sim: cable pulled (fault injected)", file=sys.stderr)
                 break

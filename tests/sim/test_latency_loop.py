@@ -1,22 +1,41 @@
 """The FrameID loop end to end: Xvfb window -> fake headset echoing the presented pixel -> latency.
 
-The fake headset (riftd.sim.latency_headset.FakeHeadset) has its own drifting microsecond clock and starts the
-scan-out of each delivered frame a chosen delay after it was presented; riftd must measure that delay
+The fake headset (riftd.sim.latency_headset.FakeHeadset) has its own drifting microsecond clock and starts
+the scan-out of each delivered frame a chosen delay after it was presented; riftd must measure that delay
 through its clock estimate within 1 ms, with ReadPixel switched on for the run and restored after it.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import ParamSpec, Protocol, TypeVar
 
 import numpy as np
 import pytest
 from riftd.drivers.dk2.codec import Display, decode_as
 from riftd.render.present import open_display
 
-from riftd.sim.latency_headset import FakeHeadset, latency_loop
+from riftd.core.sensor import SensorSource
+from riftd.latency import LatencyTracker
+from riftd.sim.latency_headset import FakeHeadset
+from riftd.sim.latency_loop import latency_loop
+
+P = ParamSpec("P")
+T = TypeVar("T")
+pytestmark = pytest.mark.realtime  # a window under Xvfb, presenting in real time
 
 
-def _run_loop(headset, seconds, source=None):
+class FreshThread(Protocol):
+    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args)`` on a new thread, its result or its error."""
+
+    def __call__(self, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T: ...
+
+
+def _run_loop(
+    headset: FakeHeadset, seconds: float, source: SensorSource | None = None
+) -> tuple[LatencyTracker, dict[int, int]]:
     presenter = open_display("window", size=(216, 384))  # small: llvmpipe keeps up with 75 Hz
+    assert presenter is not None
     try:
         img = np.full((1080, 1920, 3), 90, np.uint8)
         tex = presenter.ctx.texture((1920, 1080), 3, img.tobytes())
@@ -29,12 +48,14 @@ def _run_loop(headset, seconds, source=None):
 
 
 @pytest.mark.parametrize("delay_ms", [5.0, 13.0, 30.0])
-def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_thread, delay_ms):
+def test_measured_latency_matches_the_injected_scan_out_delay(
+    x_env: str, fresh_thread: FreshThread, delay_ms: float
+) -> None:
     headset = FakeHeadset(delay_s=delay_ms * 1e-3, skew=120e-6)
     before = headset.features[13]
     tracker, delivered = fresh_thread(_run_loop, headset, 2.0)
     # ReadPixel was on during the run and the previous Display report is back.
-    sets = [decode_as(Display, s) for s in headset.feature_sets if s[0] == 13]
+    sets = [decode_as(Display, s) for s in headset.sets if s[0] == 13]
     assert [d.read_pixel for d in sets] == [True, False]
     assert headset.features[13] == before
     # The green that went out is the frame counter.
@@ -44,6 +65,7 @@ def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_threa
     c = stats["counters"]
     # Every frame the panel showed is matched; frames it replaced before a vsync (presented less than half
     # a period after the previous one, when the loop caught up after a stall) are counted as not shown.
+    assert headset.panel is not None
     shown = len(headset.panel.shown)
     # (A frame first seen right after vsyncs whose reports were all lost is counted, not measured.)
     # A frame whose only vsync no received report carried (the reader lost >= 13 reports) is invisible.
@@ -60,7 +82,7 @@ def test_measured_latency_matches_the_injected_scan_out_delay(x_env, fresh_threa
     assert stats["p50"] > delay_ms + 6.5
 
 
-def test_loop_through_the_live_link(x_env, fresh_thread):
+def test_loop_through_the_live_link(x_env: str, fresh_thread: FreshThread) -> None:
     """The same loop through Dk2Link on a FakeHidModule: keep-alive, feature reads, ReadPixel via
     the link's get_feature/set_feature, restored before the link closes."""
     from riftd.drivers.dk2.link import Dk2Link

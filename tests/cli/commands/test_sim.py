@@ -7,20 +7,23 @@ import sys
 import time
 
 import pytest
+from riftd.drivers.probe import ProbeBlock
 from riftd.drivers.probe.serial_probe import SerialProbe
 from riftd.drivers.rig import open_rig
 
-pytestmark = pytest.mark.slow  # subprocesses that start the CLI: a few seconds each
+# subprocesses that start the CLI (a few seconds each), serving pty devices in real time
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def _start(*args: str) -> tuple[subprocess.Popen, str]:
+def _start(*args: str) -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "riftd", "sim", *args, "--seconds", "20"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    path = proc.stdout.readline().strip()
+    assert proc.stdout is not None
+    path = proc.stdout.readline().strip()  # the event: the device is up and its pty path printed
     if not path.startswith("/dev/"):
         proc.kill()
         pytest.fail(f"riftd sim printed {path!r} instead of a pty path; stderr: {proc.communicate()[1]}")
@@ -28,7 +31,7 @@ def _start(*args: str) -> tuple[subprocess.Popen, str]:
 
 
 @pytest.mark.parametrize("dialect", ["grbl", "servo"])
-def test_sim_rig_serves_a_driver(dialect):
+def test_sim_rig_serves_a_driver(dialect: str) -> None:
     proc, path = _start("rig", "--dialect", dialect)
     rig = open_rig(f"{dialect}:{path}")
     try:
@@ -41,7 +44,7 @@ def test_sim_rig_serves_a_driver(dialect):
         proc.wait(10)
 
 
-def test_sim_rig_settings_and_alarm_flags():
+def test_sim_rig_settings_and_alarm_flags() -> None:
     proc, path = _start("rig", "--set", "$110=30000", "--alarm")
     rig = open_rig(f"grbl:{path}")
     try:
@@ -59,12 +62,12 @@ def test_sim_rig_settings_and_alarm_flags():
         proc.wait(10)
 
 
-def test_sim_probe_streams_frames_with_flashes():
+def test_sim_probe_streams_frames_with_flashes() -> None:
     proc, path = _start("probe", "--delay-ms", "13", "--flash-period-s", "0.2")
     probe = SerialProbe(path)
     try:
         probe.open()
-        levels = []
+        levels: list[ProbeBlock] = []
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and sum(len(b.levels) for b in levels) < 3000:
             levels += probe.read(0.1)

@@ -7,18 +7,34 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, ParamSpec, Protocol, TypeVar
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render.present import frame_point_on_screen, open_display, rotate_image
 
-from riftd.hil.panel import PanelClosed, PatchError, WindowPanel, place_patch
+from riftd.hil.panel import PanelClosed, PatchError, PresentedPatch, WindowPanel, place_patch
+from riftd.sim.latency_headset import FakeHeadset
 
-FLASH = Path(__file__).resolve().parents[1] / "hil" / "flash.toml"  # rests, patch flashing on a timer
+from .conftest import HERE, GrblFactory
+
+FLASH = HERE / "flash.toml"  # rests, patch flashing on a timer
+P = ParamSpec("P")
+T = TypeVar("T")
+#: What ``_dk2_fullscreen`` saw per frame: (asked at, returned, swap time, rotation, framebuffer)
+Shown = tuple[float, float, float, str, NDArray[np.uint8]]
 
 
-def test_place_patch_specs():
+class FreshThread(Protocol):
+    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args)`` on a new thread, its result or its error."""
+
+    def __call__(self, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T: ...
+
+
+def test_place_patch_specs() -> None:
     left = place_patch()
     assert left.eye == "left" and left.centre_px == pytest.approx((475.3, 540.0), abs=0.1)  # lens axis
     right = place_patch("right", 100)
@@ -33,7 +49,7 @@ def test_place_patch_specs():
         place_patch("left", 1)
 
 
-def test_a_required_display_says_why_there_is_none(monkeypatch):
+def test_a_required_display_says_why_there_is_none() -> None:
     from riftd.render.present import DisplayError
 
     with pytest.raises(DisplayError, match=r"\$DISPLAY / \$WAYLAND_DISPLAY unset"):
@@ -43,7 +59,8 @@ def test_a_required_display_says_why_there_is_none(monkeypatch):
     assert open_display("auto", env={}) is None  # not required: headless, as before
 
 
-def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env):
+@pytest.mark.realtime
+def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env: str) -> None:
     from riftd.render.present import DisplayError
 
     with pytest.raises(DisplayError, match=r"no DK2 among the monitors \('screen'\).*--display NAME"):
@@ -51,7 +68,7 @@ def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env):
 
 
 @pytest.mark.parametrize("rotation", ["left", "right", "none"])
-def test_frame_points_land_where_the_present_pass_draws_them(rotation):
+def test_frame_points_land_where_the_present_pass_draws_them(rotation: str) -> None:
     """``frame_point_on_screen`` against ``rotate_image`` (the present pass's reference) at full size."""
     img = np.zeros((1080, 1920), np.uint8)
     img[200, 1500] = 1
@@ -61,35 +78,42 @@ def test_frame_points_land_where_the_present_pass_draws_them(rotation):
     assert shown[int(y), int(x)] == 1
 
 
-def _dk2_fullscreen(frames):
+def _dk2_fullscreen(
+    frames: list[tuple[int, bool]], monkeypatch: pytest.MonkeyPatch
+) -> tuple[list[Shown], list[PresentedPatch], dict[str, Any]]:
     """Fullscreen on the Xvfb monitor in the DK2's mode (rotation from dk2.toml: portrait, left)."""
     panel = WindowPanel.open("screen", place_patch("left"), clock=time.monotonic)
-    seen = []
+    seen: list[PresentedPatch] = []
     panel.listeners.append(seen.append)
-    drawn = []
+    drawn: list[NDArray[np.uint8]] = []
     present = panel.presenter.present
 
-    def spy(*args, **kwargs):  # what the panel's own present call drew and read back
+    def spy(*args: Any, **kwargs: Any) -> Any:  # what the panel's own present call drew and read back
         timing, image = present(*args, **kwargs)
+        assert image is not None  # the panel reads back when it has listeners
         drawn.append(image)
         return timing, image
 
-    panel.presenter.present = spy
+    monkeypatch.setattr(panel.presenter, "present", spy)
     try:
-        out = []
+        out: list[Shown] = []
         for frame_id, white in frames:
             t0 = time.monotonic()
             t = panel.present(t0, frame_id, white)
             timing = panel.presenter.last
+            assert timing is not None
             out.append((t0, t, timing.t_present, timing.rotation, drawn[-1]))
         return out, seen, panel.stats()
     finally:
         panel.close()
 
 
-def test_window_panel_draws_the_patch_and_the_frame_id(dk2_screen_env, fresh_thread):
+@pytest.mark.realtime
+def test_window_panel_draws_the_patch_and_the_frame_id(
+    dk2_screen_env: str, fresh_thread: FreshThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
     frames = [(254, False), (255, True), (0, True), (1, False)]
-    out, seen, stats = fresh_thread(_dk2_fullscreen, frames)
+    out, seen, stats = fresh_thread(_dk2_fullscreen, frames, monkeypatch)
     placement = place_patch("left")
     dark, lit = placement.frames()
     for (frame_id, white), (t0, t, t_swap, rotation, image), shown in zip(frames, out, seen, strict=True):
@@ -109,10 +133,11 @@ def test_window_panel_draws_the_patch_and_the_frame_id(dk2_screen_env, fresh_thr
     assert stats["presented"] == 4 and stats["green_mismatches"] == 0 and stats["patch"]["eye"] == "left"
 
 
-def _mirror(rotation, size):
+def _mirror(rotation: str, size: tuple[int, int]) -> list[PresentedPatch]:
     presenter = open_display("window", size=size, rotation=rotation, portrait_rotation="left")
+    assert presenter is not None
     panel = WindowPanel(presenter, place_patch("px:1500,300", 120))
-    seen = []
+    seen: list[PresentedPatch] = []
     panel.listeners.append(seen.append)
     try:
         for k in range(4):
@@ -128,7 +153,10 @@ def _mirror(rotation, size):
 
 
 @pytest.mark.parametrize("rotation,size", [("left", (216, 384)), ("right", (216, 384)), ("none", (384, 216))])
-def test_patch_read_back_where_it_was_placed_in_a_scaled_window(x_env, fresh_thread, rotation, size):
+@pytest.mark.realtime
+def test_patch_read_back_where_it_was_placed_in_a_scaled_window(
+    x_env: str, fresh_thread: FreshThread, rotation: str, size: tuple[int, int]
+) -> None:
     seen = fresh_thread(_mirror, rotation, size)
     assert [s.lit for s in seen] == [False, True, False, True]
     assert [s.green for s in seen] == [0, 1, 2, 3]
@@ -141,23 +169,30 @@ def test_patch_read_back_where_it_was_placed_in_a_scaled_window(x_env, fresh_thr
 
 
 @pytest.fixture
-def fake_dk2_scheme():
+def fake_dk2_scheme() -> Iterator[FakeHeadset]:
     """``fakedk2:``: a Dk2Link on the fake DK2 of the FrameID tests, injected scan-out delay 5 ms."""
     from riftd.drivers import register_scheme
     from riftd.drivers.dk2.link import Dk2Link
-    from riftd.drivers.registry import unregister_scheme
+    from riftd.drivers.registry import SourceSpec, unregister_scheme
 
+    from riftd.core.sensor import SensorSource
     from riftd.sim.dk2 import FakeHidModule
-    from riftd.sim.latency_headset import FakeHeadset
 
     headset = FakeHeadset(delay_s=0.005, skew=60e-6)
-    register_scheme("fakedk2", lambda spec, **opts: Dk2Link(hid_module=FakeHidModule(headset)))
+
+    def factory(spec: SourceSpec, /, **opts: object) -> SensorSource:
+        return Dk2Link(hid_module=FakeHidModule(headset))
+
+    register_scheme("fakedk2", factory)
     yield headset
     unregister_scheme("fakedk2")
 
 
 @pytest.mark.slow
-def test_hil_with_a_live_headset_measures_the_window_flashes(x_env, grbl_sim, fake_dk2_scheme, tmp_path):
+@pytest.mark.realtime
+def test_hil_with_a_live_headset_measures_the_window_flashes(
+    x_env: str, grbl_sim: GrblFactory, fake_dk2_scheme: FakeHeadset, tmp_path: Path
+) -> None:
     from riftd.drivers.dk2.codec import Display, decode_as
 
     from riftd.hil.profile import load_profile
@@ -226,7 +261,10 @@ def test_hil_with_a_live_headset_measures_the_window_flashes(x_env, grbl_sim, fa
     assert err.size >= 0.8 * lm["frames"] and err.min() >= -0.5 and err.min() <= 2.0, np.round(err, 2)
 
 
-def test_hil_without_a_dk2_monitor_stops_before_touching_the_rig(x_env, grbl_sim, tmp_path):
+@pytest.mark.realtime
+def test_hil_without_a_dk2_monitor_stops_before_touching_the_rig(
+    x_env: str, grbl_sim: GrblFactory, tmp_path: Path
+) -> None:
     from riftd.hil.profile import load_profile
     from riftd.hil.runner import HilOptions, run_hil
 
