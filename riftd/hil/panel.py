@@ -87,7 +87,7 @@ class PatchPlacement:
         lit[y0:y1, x0:x1] = 255
         return dark, lit
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         return {
             "spec": self.spec,
             "eye": self.eye,

@@ -8,8 +8,9 @@
     frames.jsonl    one line per presented frame: index, frame_id, t_present, t_sample_device, t_sample_host, white
     probe.npz       t_probe_s, level, block_t_host, block_t_probe (the light probe's stream)
 
-All host times share one clock: ``time.monotonic()`` (the headset side's clock when it is simulated,
-see ``riftd.sim.headset``). ``riftd hil --replay RUN_DIR`` recomputes the report from these files.
+All host times share one clock: ``time.monotonic()``, or the clock of the bench's headset side
+(``riftd.hil.bench.HeadsetSide.clock``: a simulated bench runs behind real time).
+``riftd hil --replay RUN_DIR`` recomputes the report from these files.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import json
 import math
 import threading
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -39,12 +39,12 @@ class RunRecorder:
         self._cmd_csv = csv.writer(self._cmd)
         self._cmd_csv.writerow(["t_host", "yaw", "pitch", "roll", "rate_dps"])
         self._frames = (out / "frames.jsonl").open("w", buffering=1)
-        self.segments: list[dict[str, Any]] = []
+        self.segments: list[dict[str, object]] = []
         self.probe_blocks: list[ProbeBlock] = []
         self.rig_rows = 0
         self.last_command_t = -math.inf
         self.frame_rows = 0
-        self.meta: dict[str, Any] = {}
+        self.meta: dict[str, object] = {}
         self._closed = False
 
     def rig_status(self, st: RigStatus) -> None:
@@ -60,13 +60,13 @@ class RunRecorder:
             if not self._closed:
                 self._cmd_csv.writerow([f"{t:.6f}", *(f"{v:.4f}" for v in target), f"{rate:.3f}"])
 
-    def frame(self, row: dict[str, Any]) -> None:
+    def frame(self, row: dict[str, object]) -> None:
         with self._lock:
             if not self._closed:
                 self._frames.write(json.dumps(row) + "\n")
                 self.frame_rows += 1
 
-    def segment(self, row: dict[str, Any]) -> None:
+    def segment(self, row: dict[str, object]) -> None:
         with self._lock:
             self.segments.append(row)
             (self.out / "segments.json").write_text(json.dumps(self.segments, indent=1))

@@ -10,9 +10,9 @@ Timing: positions arrive at the poll rate (10-50 Hz), far slower than the 1 kHz 
 between two polls instead of extrapolating past the newest one, the headset runs ``hold_s`` behind real
 time: the sample for time ``v`` is made once real time reaches ``v + hold_s``. Everything on the headset
 side of the bench (its HID link, the panel, the probe) therefore reads the shifted clock
-``host_clock()`` = ``time.monotonic() - hold_s``, on which a sample arrives when it was taken, as from a
-real-time device; the rig keeps real time, so the lag between rig and headset is ``delay_s`` and
-nothing else.
+``riftd.sim.device_clock.HeldClock`` (``time.monotonic() - hold_s``), on which a sample arrives when it
+was taken (plus the USB transfer), as from a real-time device; the rig keeps real time, so the lag
+between rig and headset is ``delay_s`` and nothing else.
 
 Rig angles (deg) to orientation: ``riftd.hil.rig_angles`` (q = Ry(yaw) Rx(pitch) Rz(roll), the order
 ``riftd.sim.head_motion`` uses for head motion); ``mount_rpy_deg`` = (roll, pitch, yaw) of the mounting.

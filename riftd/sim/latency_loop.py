@@ -37,10 +37,15 @@ class Presenter(Protocol):
     ) -> tuple[PresentTiming, object]: ...
 
 
+#: Reports the reader takes from the device per batch at most (as riftd.drivers.dk2.link.Dk2Link does).
+MAX_BATCH = 256
+
+
 class _Reader:
     """The reader thread: decodes the headset's reports (through ``source`` when given, else straight
-    from the device with the daemon's SampleStream) and feeds them to the tracker; keeps the newest
-    sample's device time for the presenter."""
+    from the device with the daemon's SampleStream, draining what is queued into one batch, each report
+    stamped when it was read) and feeds them to the tracker; keeps the newest sample's device time for
+    the presenter."""
 
     def __init__(self, headset: FakeHeadset, tracker: LatencyTracker, source: SensorSource | None):
         self.headset, self.tracker, self.source = headset, tracker, source
@@ -58,8 +63,17 @@ class _Reader:
     def _next_batch(self) -> SampleBatch | None:
         if self.source is not None:
             return self.source.read(timeout_s=0.05)
+        clock = self.headset.host_clock
         data = self.headset.read(64, 50)
-        return self.stream.feed(bytes(data), self.headset.host_clock()) if data else None
+        datas: list[bytes] = []
+        times: list[float] = []
+        while data:
+            datas.append(bytes(data))
+            times.append(clock())
+            if len(datas) >= MAX_BATCH:
+                break
+            data = self.headset.read(64, 0)
+        return self.stream.feed_array(datas, times) if datas else None
 
     def _run(self) -> None:
         while not self.stop.is_set():
