@@ -189,6 +189,15 @@ def slerp(a: npt.ArrayLike, b: npt.ArrayLike, u: npt.ArrayLike) -> F64:
     return normalize(mul(aa, exp_map(log_map(rel) * uu[..., None])))
 
 
+def average(q: npt.ArrayLike) -> F64:
+    """The mean rotation of quaternions q [N, 4]: the dominant eigenvector of sum q q^T (Markley et al.,
+    "Averaging Quaternions", J. Guidance 30(4), 2007), insensitive to each one's sign; w >= 0."""
+    qa = _f64(q)
+    w, v = np.linalg.eigh(qa.T @ qa)
+    out = _f64(v[:, int(np.argmax(w))])
+    return out if out[0] >= 0 else -out
+
+
 def to_matrix(q: npt.ArrayLike) -> F64:
     """Rotation matrices [..., 3, 3] of quaternion(s), normalised first."""
     return matrix_of_unit(normalize(q))

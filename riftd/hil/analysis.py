@@ -183,16 +183,9 @@ def xcorr_lag(a: np.ndarray, b: np.ndarray, dt: float, max_lag_s: float = MAX_LA
     return (float(lags[j]) + frac) * dt, float(c[j])
 
 
-def average_quat(q: np.ndarray) -> np.ndarray:
-    m = q.T @ q
-    w, v = np.linalg.eigh(m)
-    out = v[:, int(np.argmax(w))]
-    return out if out[0] >= 0 else -out
-
-
-def _yaw_quat(angle_rad: np.ndarray) -> np.ndarray:
-    a = np.asarray(angle_rad, float)
-    return np.stack([np.cos(a / 2), np.zeros_like(a), np.sin(a / 2), np.zeros_like(a)], axis=-1)
+def _yaw(angle_rad: np.ndarray) -> np.ndarray:
+    """Rotation(s) about world +Y (heading)."""
+    return quat.about_axis(angle_rad, 1)
 
 
 def fit_mounting(
@@ -204,11 +197,11 @@ def fit_mounting(
     tau = np.zeros(len(q_trk)) if tau is None else np.asarray(tau, float)
     b = np.array([1.0, 0.0, 0.0, 0.0])
     w = 0.0
-    a = average_quat(quat.mul(q_trk, quat.conj(q_rig)))
+    a = quat.average(quat.mul(q_trk, quat.conj(q_rig)))
     for _ in range(iters):
-        q_c = quat.mul(_yaw_quat(-w * tau), q_trk)
-        b_new = average_quat(quat.mul(quat.conj(quat.mul(a, q_rig)), q_c))
-        a_new = average_quat(quat.mul(q_c, quat.conj(quat.mul(q_rig, b_new))))
+        q_c = quat.mul(_yaw(-w * tau), q_trk)
+        b_new = quat.average(quat.mul(quat.conj(quat.mul(a, q_rig)), q_c))
+        a_new = quat.average(quat.mul(q_c, quat.conj(quat.mul(q_rig, b_new))))
         # heading residual about world +Y, regressed on tau
         r = quat.mul(q_trk, quat.conj(quat.mul(quat.mul(a_new, q_rig), b_new)))
         yaw = quat.log_map(r)[:, 1]
@@ -226,7 +219,7 @@ def fit_mounting(
 
 
 def _model(q_rig: np.ndarray, tau: np.ndarray, a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
-    return quat.mul(_yaw_quat(w * tau), quat.mul(quat.mul(a, q_rig), b))
+    return quat.mul(_yaw(w * tau), quat.mul(quat.mul(a, q_rig), b))
 
 
 def _refine(
@@ -381,7 +374,7 @@ def _tracking(
     out["heading_drift_deg_per_min"] = math.degrees(w) * 60.0
     out["mounting"] = {"quat": [float(v) for v in b], "rpy_deg": [float(v) for v in rpy_from_quat(b)]}
     out["world_alignment_rpy_deg"] = [float(v) for v in rpy_from_quat(a)]
-    q_model = quat.mul(_yaw_quat(w * tau), quat.mul(quat.mul(a, q_rig), b))
+    q_model = quat.mul(_yaw(w * tau), quat.mul(quat.mul(a, q_rig), b))
     err = np.degrees(quat.angle_between(q_model, q_trk_shift))
     out["_series"] = {"t": grid[::10] - grid[0], "err": err[::10], "ypr": rig_ypr[::10], "t0": float(grid[0])}
     out["orientation_rmse_deg"] = float(np.sqrt(np.mean(err**2)))

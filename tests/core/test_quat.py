@@ -32,3 +32,12 @@ def test_matrix_of_unit_is_to_matrix_without_renormalising() -> None:
     q = quat.normalize([0.9, 0.1, -0.3, 0.2])
     assert quat.matrix_of_unit(q) == pytest.approx(quat.to_matrix(q))
     assert quat.matrix_of_unit(q) @ [1.0, 2.0, 3.0] == pytest.approx(quat.rotate(q, [1.0, 2.0, 3.0]))
+
+
+def test_average_is_the_mean_rotation_whatever_the_signs() -> None:
+    rng = np.random.default_rng(2)
+    centre = quat.normalize([0.8, 0.2, -0.5, 0.1])
+    q = quat.mul(centre, quat.exp_map(rng.normal(0, 0.01, (500, 3))))
+    q[::2] *= -1  # q and -q are one rotation
+    assert float(quat.angle_between(quat.average(q), centre)) < 2e-3
+    assert quat.average(q)[0] >= 0
