@@ -10,7 +10,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol
 
 from riftd.core.sensor import ConnectHook, LatencyTester, SensorSource
 from riftd.drivers.probe import LightProbe
@@ -20,7 +20,6 @@ from riftd.hil.panel import HilPanel
 log = logging.getLogger("riftd.hil")
 
 
-@runtime_checkable
 @dataclass
 class HeadsetSide:
     """The opened headset: its link (reading, recording to the run's capture), the host clock everything
