@@ -32,9 +32,8 @@ from typing import Any
 from riftd import PROTOCOL_VERSION, __version__
 from riftd.api.unix_socket import ServerError, SocketPath, sd_notify, systemd_listen_socket
 from riftd.core import paths
-from riftd.core.logs import RateLimitedLog
-from riftd.daemon import render_stage
 from riftd.core.errors import ConfigError
+from riftd.core.logs import RateLimitedLog
 from riftd.tracking.history import PoseOutOfWindow
 
 __all__ = ["RpcError", "Server", "ServerError", "peer_credentials", "sd_notify", "systemd_listen_socket"]
@@ -751,7 +750,6 @@ class Server:
     def _status(self) -> dict:
         st = self.pipeline.status()
         st["clients"] = len(self.connections)
-        st["render_process"] = render_stage.supervision_status()
         recording = getattr(getattr(self.pipeline, "source", None), "recording_status", None)
         if callable(recording):
             st["recording"] = recording()

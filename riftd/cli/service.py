@@ -8,6 +8,7 @@ A second signal exits at once (after a best-effort removal of the socket file).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
 import os
@@ -17,15 +18,33 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING
 
 from riftd.core.errors import UserError
 from riftd.daemon.config import Config, ConfigError
 
+if TYPE_CHECKING:
+    from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.supervisor import SupervisedRenderers
+
 log = logging.getLogger("riftd.service")
 
+DISPLAY_CHOICES = "auto|NAME|none|window"
 
-def add_config_flags(p: Any) -> None:
+
+def add_display_flag(p: argparse.ArgumentParser) -> None:
+    """``--display`` for run and replay."""
+    p.add_argument(
+        "--display",
+        default=None,
+        metavar=DISPLAY_CHOICES,
+        help="present frames: auto = the DK2's monitor if found (default for run), NAME = that monitor, "
+        "window = a desktop mirror window, none = headless",
+    )
+
+
+def add_config_flags(p: argparse.ArgumentParser) -> None:
     """Flags shared by run and replay; each maps onto one config key (CLI beats the files)."""
     p.add_argument(
         "--config", metavar="FILE", help="config file instead of $XDG_CONFIG_HOME/riftd/riftd.toml"
@@ -46,8 +65,8 @@ def add_config_flags(p: Any) -> None:
     p.add_argument("--tracking", metavar="MODE", help="fusion mode: 6d or 9d")
 
 
-def load_config(args: Any) -> Config:
-    fps: Any = args.fps
+def load_config(args: argparse.Namespace) -> Config:
+    fps: int | str | None = args.fps
     if fps is not None and fps != "max":
         try:
             fps = int(fps)
@@ -74,17 +93,15 @@ def socket_path(config: Config) -> Path:
     return Path(config["server.socket"]).expanduser() if config["server.socket"] else paths.default_socket()
 
 
-def renderer_factory(enabled: bool, display: str | None = None) -> Callable[[Config], Any] | None:
-    """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``."""
+def renderer_factory(enabled: bool, display: str | None = None) -> SupervisedRenderers | None:
+    """The pipeline's renderer factory: the raycaster in its own process, presenting on ``display``,
+    under a watchdog that restarts it with backoff. The factory holds this daemon's supervision
+    (``Pipeline.shutdown_renderer``, ``status.render_process``)."""
     if not enabled:
         return None
-    from riftd.daemon.render_stage import SupervisedRenderer
+    from riftd.daemon.supervisor import SupervisedRenderers
 
-    def make(config: Config) -> Any:
-        return SupervisedRenderer(config, display=display)  # watchdog, restart with backoff
-
-    make.check_scene = SupervisedRenderer.check_scene  # type: ignore[attr-defined]
-    return make
+    return SupervisedRenderers(display)
 
 
 class StopSignals:
@@ -94,14 +111,14 @@ class StopSignals:
         self.event = threading.Event()
         self._on_second = on_second
         self.signum: int | None = None
-        self._old: dict[int, Any] = {}
+        self._old: dict[int, Callable[[int, FrameType | None], object] | int | None] = {}
 
     def __enter__(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._old[sig] = signal.signal(sig, self._handle)
         return self
 
-    def _handle(self, signum: int, frame: Any) -> None:
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.event.is_set():
             if self._on_second:
                 with contextlib.suppress(Exception):
@@ -117,7 +134,7 @@ class StopSignals:
 
 
 def serve(
-    pipeline: Any,
+    pipeline: Pipeline,
     *,
     serve_socket: bool,
     socket: Path | None,
@@ -147,7 +164,12 @@ def serve(
     if serve_socket:
         server = Server(pipeline, None if listen else socket, listen_sock=listen)
         shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
-    with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
+
+    def remove_socket() -> None:
+        if socket and not listen:
+            socket.unlink(missing_ok=True)
+
+    with StopSignals(on_second=remove_socket) as stop:
         try:
             pipeline.start()
         except SensorError as exc:
@@ -173,9 +195,7 @@ def serve(
             t0 = time.monotonic()
             if server is not None:
                 server.stop()
-            from riftd.daemon import render_stage
-
-            render_stage.shutdown()  # no frame may wait on a stopped or hung render process now
+            pipeline.shutdown_renderer()  # no frame may wait on a stopped or hung render process now
             pipeline.stop()
             pipeline.join(10)
             if cleanup:
@@ -187,7 +207,7 @@ def serve(
     return 1 if pipeline.error else 0
 
 
-def summary(pipeline: Any) -> str:
+def summary(pipeline: Pipeline) -> str:
     st, stats, cont = pipeline.status(), pipeline.stats(), pipeline.continuity()
     return (
         f"samples {st['samples']} (dropped by the device link {st['dropped_samples']}, malformed reports "

@@ -7,52 +7,69 @@ the stream (pose outputs, the presentation stage, recorders) is a :class:`Pipeli
 
 Trackers and renderers are Protocols (structural), so test fakes need no base class. Sources keep
 their abstract base class in the driver layer (it carries shared behaviour); it is re-exported here.
+Arrays are float64 unless said otherwise; their shapes are given where they are declared.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import NotRequired, Protocol, Required, TypedDict, TypeVar, runtime_checkable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from riftd.core.sensor import SampleBatch, SensorSource, SourceCapabilities
 
 __all__ = [
     "ConfigChange",
+    "EyePositions",
     "FrameRecord",
+    "Gaze",
+    "GovernorChoice",
+    "GovernorReport",
     "JsonObject",
+    "LatencyReport",
     "PipelineObserver",
     "PipelineView",
     "PoseLike",
     "PoseSnapshot",
+    "PresentReport",
+    "RayCounts",
     "RenderStats",
     "Renderer",
     "SampleBatch",
     "SensorSource",
     "SourceCapabilities",
     "Tracker",
+    "empty_rays",
     "pose_json",
+    "ray_counts",
 ]
 
 
 #: A JSON object as the socket API serves it (values are JSON types; readers check what they use).
 JsonObject = dict[str, object]
 
+#: The eyes' positions in the head frame, metres: (left, right), each of shape (3,).
+EyePositions = tuple[NDArray[np.float64], NDArray[np.float64]]
+
+#: Per-eye gaze tan-angles ((left x, left y), (right x, right y)), y up.
+Gaze = tuple[tuple[float, float], tuple[float, float]]
+
 
 class PoseLike(Protocol):
     """A pose as a tracker returns it (``riftd.tracking.PoseSample``)."""
 
     @property
-    def t(self) -> float: ...
+    def t(self) -> float: ...  # device seconds
     @property
-    def q(self) -> Any: ...
+    def q(self) -> NDArray[np.float64]: ...  # shape (4,): (w, x, y, z) head -> world
     @property
-    def angular_velocity(self) -> Any: ...
+    def angular_velocity(self) -> NDArray[np.float64]: ...  # shape (3,): rad/s, head frame
     @property
     def predicted(self) -> bool: ...
 
@@ -64,36 +81,166 @@ class Tracker(Protocol):
     @property
     def t(self) -> float: ...  # device time of the newest sample fused
     @property
-    def orientation(self) -> Any: ...  # (w, x, y, z)
+    def orientation(self) -> NDArray[np.float64]: ...  # shape (4,): (w, x, y, z)
     @property
-    def angular_velocity(self) -> Any: ...  # rad/s, head frame
+    def angular_velocity(self) -> NDArray[np.float64]: ...  # shape (3,): rad/s, head frame
 
-    def update(self, samples: np.ndarray) -> None: ...
+    def update(self, samples: NDArray[np.void]) -> None: ...  # SAMPLE_DTYPE records, shape (n,)
     def predict(self, t_display: float, method: str = ..., speed_scaled: bool = ...) -> PoseLike: ...
     def pose_at(self, t: float) -> PoseLike: ...
     def recenter(self) -> None: ...
-    def eye_positions(self, q: np.ndarray, ipd_m: float) -> Any: ...
+    def eye_positions(self, q: NDArray[np.float64], ipd_m: float) -> EyePositions: ...
+
+
+class RayCounts(TypedDict):
+    """Rays traced for one frame (GPU-counted): primary rays in all, by eye (left, right), by tier
+    ("1x1", "2x2", "4x4") and by colour channel, then secondary rays."""
+
+    primary: int
+    primary_by_eye: list[int]
+    primary_by_tier: dict[str, int]
+    primary_by_channel: dict[str, int]
+    shadow: int
+    reflection: int
+
+
+def empty_rays() -> RayCounts:
+    return {
+        "primary": 0,
+        "primary_by_eye": [0, 0],
+        "primary_by_tier": {},
+        "primary_by_channel": {},
+        "shadow": 0,
+        "reflection": 0,
+    }
+
+
+def _count(value: object, what: str) -> int:
+    if isinstance(value, int | np.integer) and not isinstance(value, bool):
+        return int(value)
+    raise TypeError(f"ray counts: {what} is {value!r}, not an integer")
+
+
+def _counts_by(value: object, what: str) -> dict[str, int]:
+    if not isinstance(value, Mapping):
+        raise TypeError(f"ray counts: {what} is {value!r}, not a table")
+    return {str(k): _count(v, f"{what}[{k!r}]") for k, v in value.items()}
+
+
+def ray_counts(rays: Mapping[str, object]) -> RayCounts:
+    """A renderer's ray counts as plain ints (numpy integers included); keys it leaves out are 0 or
+    empty. Raises TypeError naming the entry that is not a count."""
+    out = empty_rays()
+    if "primary" in rays:
+        out["primary"] = _count(rays["primary"], "primary")
+    if "primary_by_eye" in rays:
+        by_eye = rays["primary_by_eye"]
+        if not isinstance(by_eye, Iterable):
+            raise TypeError(f"ray counts: primary_by_eye is {by_eye!r}, not a list")
+        out["primary_by_eye"] = [_count(v, "primary_by_eye") for v in by_eye]
+    if "primary_by_tier" in rays:
+        out["primary_by_tier"] = _counts_by(rays["primary_by_tier"], "primary_by_tier")
+    if "primary_by_channel" in rays:
+        out["primary_by_channel"] = _counts_by(rays["primary_by_channel"], "primary_by_channel")
+    if "shadow" in rays:
+        out["shadow"] = _count(rays["shadow"], "shadow")
+    if "reflection" in rays:
+        out["reflection"] = _count(rays["reflection"], "reflection")
+    return out
+
+
+class GovernorChoice(TypedDict):
+    """The settings the frame-time governor chose (riftd/daemon/governor.py): its rung, and what that
+    means for the sampling mode (``tiers`` in adaptive mode, ``fovea_deg``/``falloff_deg`` foveated)."""
+
+    tier_scale: float
+    density: float
+    chroma: str
+    scale: int
+    mode: str
+    min_spacing: int | None  # None in conventional mode (no lattice)
+    tiers: NotRequired[list[float]]
+    fovea_deg: NotRequired[float | None]
+    falloff_deg: NotRequired[float | None]
+
+
+class GovernorReport(TypedDict):
+    """The frame-time governor's state. In a frame record: the rung the frame was rendered on
+    (``level``, ``choice``), the one chosen for the next frame (``next_level``) and the frame's time."""
+
+    budget_ms: float
+    level: int
+    levels: int
+    choice: GovernorChoice
+    frame_ms: float | None  # smoothed measured frame time
+    headroom_ms: float | None  # budget - frame_ms (negative: over budget)
+    at_floor: bool
+    changes: int
+    ignored: int
+    next_level: NotRequired[int]
+    wall_ms: NotRequired[float]
+
+
+class PresentReport(TypedDict, total=False):
+    """One present as the render side timed it (host times in seconds on the presenter's clock,
+    durations in ms); plain values, so it crosses the render process's pipe. Only ``presented`` is
+    always there: a headless renderer reports ``{"presented": False}``."""
+
+    presented: Required[bool]
+    dispatch_to_present_ms: float | None
+    first_pixel: list[int] | None  # RGB of the framebuffer's top-left pixel as drawn
+    index: int
+    frame_id: int
+    t_start: float
+    t_swap: float
+    t_present: float
+    present_ms: float
+    interval_ms: float
+    missed_vsync: int
+    missed_total: int
+    rotation: str
+    window_closed: bool
+    display: JsonObject  # the presenter's counters (``riftd.render.present.Presenter.stats``)
+
+
+#: A matched frame's latency (``riftd.latency.row_ms``): each stage of ``riftd.latency.STAGES`` in ms
+#: (None where unknown), ``motion_to_photon_ms``, ``vsyncs_shown`` and ``frame_count``.
+LatencyReport = dict[str, float | int | None]
 
 
 class RenderStats(Protocol):
-    """What a renderer reports per frame (``riftd.render.raycaster.FrameStats`` or the render process's)."""
+    """What a renderer reports per frame."""
 
     @property
-    def rays(self) -> Mapping[str, Any]: ...
+    def rays(self) -> Mapping[str, object]: ...  # the keys of RayCounts
     @property
     def pixels_reconstructed(self) -> int: ...
     @property
     def gpu_ms(self) -> float: ...
     @property
     def wall_ms(self) -> float: ...
+    @property
+    def governor(self) -> GovernorReport | None: ...  # None: no frame-time governor
+    @property
+    def present(self) -> PresentReport | None: ...  # None: the renderer did not present the frame
 
 
-class Renderer(Protocol):
-    """Lives on the pipeline's frame thread (a GL context is bound to one thread)."""
+ConfigT_contra = TypeVar("ConfigT_contra", contravariant=True)
 
-    def render(self, q: Any, eye_positions: Any = ..., gaze: Any = ..., index: int = ...) -> RenderStats: ...
-    def read_image(self) -> Any: ...
-    def apply(self, config: Any) -> None: ...
+
+class Renderer(Protocol[ConfigT_contra]):
+    """Lives on the pipeline's frame thread (a GL context is bound to one thread). Its settings come
+    from the daemon's config type, ``ConfigT_contra`` (``riftd.daemon.config.Config``)."""
+
+    def render(
+        self,
+        q: NDArray[np.float64],  # shape (4,): the head's orientation (w, x, y, z)
+        eye_positions: EyePositions | None = None,
+        gaze: Gaze | None = None,
+        index: int = 0,  # the frame slot; a presenting renderer tags the frame with it
+    ) -> RenderStats: ...
+    def read_image(self) -> NDArray[np.uint8]: ...  # the last frame, shape (1080, 1920, 3), row 0 at the top
+    def apply(self, config: ConfigT_contra) -> None: ...
     def close(self) -> None: ...
 
 
@@ -112,7 +259,7 @@ class PipelineObserver(Protocol):
     def close(self) -> None: ...
 
 
-def pose_json(t: float, q: Any, angular_velocity: Any, predicted: bool) -> dict[str, Any]:
+def pose_json(t: float, q: Iterable[float], angular_velocity: Iterable[float], predicted: bool) -> JsonObject:
     """The socket API's pose object (``pose``, the ``pose`` subscription): ``t`` in device seconds."""
     return {
         "t": float(t),
@@ -134,7 +281,7 @@ class PoseSnapshot:
     sample_count: int  # unwrapped sample counter of the newest sample fused
     status: str  # the source's link state when published ("connected", ...)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return pose_json(self.t_device_s, self.q, self.angular_velocity, False)
 
 
@@ -152,17 +299,6 @@ _OPTIONAL_KEYS = frozenset(
         "governor",
     }
 )
-
-
-def empty_rays() -> dict[str, Any]:
-    return {
-        "primary": 0,
-        "primary_by_eye": [0, 0],
-        "primary_by_tier": {},
-        "primary_by_channel": {},
-        "shadow": 0,
-        "reflection": 0,
-    }
 
 
 @dataclass
@@ -183,7 +319,7 @@ class FrameRecord:
     rendered: bool = False
     t_latch_host: float | None = None  # source clock when latched (rendered frames)
     t_dispatch_host: float | None = None  # source clock when the render was dispatched
-    rays: dict[str, Any] = field(default_factory=empty_rays)
+    rays: RayCounts = field(default_factory=empty_rays)
     pixels_reconstructed: int = 0
     gpu_ms: float = 0.0
     wall_ms: float = 0.0
@@ -192,18 +328,16 @@ class FrameRecord:
     presented: bool | None = None
     missed_vsync: int | None = None
     present_ms: float | None = None
-    latency: dict[str, Any] | None = None
+    latency: LatencyReport | None = None
     t_present: float | None = None
     frame_id: int | None = None
     pose_to_dispatch_ms: float | None = None
     dispatch_to_present_ms: float | None = None
     first_pixel_green: int | None = None
     frame_ms: float = 0.0  # frame thread time for this frame, latch to record
-    governor: dict[str, Any] | None = (
-        None  # the frame-time governor's state after this frame (riftd/daemon/governor.py)
-    )
+    governor: GovernorReport | None = None  # the frame-time governor's state after this frame
 
-    def update(self, values: Mapping[str, Any]) -> None:
+    def update(self, values: Mapping[str, object]) -> None:
         """Set fields from a mapping (a presenter's output); an unknown key is a bug, so it raises."""
         for key, value in values.items():
             if key not in _FIELD_NAMES:
@@ -213,11 +347,11 @@ class FrameRecord:
     @property
     def rays_total(self) -> int:
         r = self.rays
-        return int(r.get("primary", 0)) + int(r.get("shadow", 0)) + int(r.get("reflection", 0))
+        return r["primary"] + r["shadow"] + r["reflection"]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         """The socket API's frame object (``frames``, ``stats.last_frame``, the ``frames`` subscription)."""
-        out: dict[str, Any] = {}
+        out: JsonObject = {}
         for name in _FIELD_NAMES:
             value = getattr(self, name)
             if value is None and name in _OPTIONAL_KEYS:
@@ -259,7 +393,7 @@ class PipelineView(Protocol):
         """The link state (``connected``, ``starting``, ``ended``, ...)."""
 
     def status(self) -> JsonObject:
-        """The ``status`` object: source, state, counters, render process, recording, pose channel."""
+        """The ``status`` object: source, state, counters, the render process, the recording."""
 
     def stats(self) -> JsonObject:
         """The ``stats`` object: frames, fps, rays, the governor, latency."""

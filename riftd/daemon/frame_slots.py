@@ -13,11 +13,15 @@ from __future__ import annotations
 import collections
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
+from riftd.core.contracts import Tracker
 from riftd.daemon.config import Config
 
 #: A gap in host time larger than this between a slot and the next sample is a clock discontinuity
@@ -28,13 +32,20 @@ HOST_JUMP_S = 5.0
 MAX_PENDING_LATCHES = 100_000
 
 
+class Settings(NamedTuple):
+    """The config snapshot frames are made with, and its version (counts ``config.set`` calls)."""
+
+    config: Config
+    version: int
+
+
 @dataclass
 class Latch:
     """The pose chosen for one frame slot, and where it came from."""
 
     index: int
     t: float  # slot time on the source clock (capture clock in replay)
-    q: np.ndarray  # predicted head orientation (w, x, y, z)
+    q: NDArray[np.float64]  # shape (4,): predicted head orientation (w, x, y, z)
     t_sample: float  # device time of the newest sample the tracker had
     t_display: float  # device time the pose was predicted to
     samples: int  # samples fed to the tracker when latched
@@ -42,6 +53,36 @@ class Latch:
     t_latch_host: float  # source clock at latch
     config: Config  # the settings this frame is made with (a snapshot)
     config_version: int  # counts `config.set` calls; tells the renderer when to re-apply
+
+
+def latch_pose(
+    tracker: Tracker,
+    index: int,
+    t_slot: float,
+    settings: Settings,
+    *,
+    t_arrival: float | None,
+    samples: int,
+    t_latch_host: float,
+) -> Latch:
+    """Latch the pose for the slot at source time ``t_slot`` under ``settings``. The display time on
+    the device clock is the newest sample's device time plus the time since it arrived (``t_arrival``,
+    on the source clock) plus the display delay. (Live, a sample fused between reading ``t`` and
+    predicting moves the tracker on; the pose is still predicted to ``t_display``.) ``samples``: fed
+    to the tracker so far; ``t_latch_host``: the source clock now."""
+    cfg, version = settings
+    t_sample = float(tracker.t)
+    since = 0.0 if t_arrival is None else max(0.0, t_slot - t_arrival)
+    t_display = t_sample + since + cfg["tracking.display_delay_s"]
+    method = cfg["tracking.prediction"]
+    if method == "off":
+        q = np.asarray(tracker.orientation, dtype=np.float64).copy()
+    else:
+        p = tracker.predict(t_display, method=method, speed_scaled=cfg["tracking.speed_scaled"])
+        q = np.asarray(p.q, dtype=np.float64).copy()
+    return Latch(
+        index, t_slot, q, t_sample, t_display, samples, time.perf_counter(), t_latch_host, cfg, version
+    )
 
 
 class SlotClock:

@@ -27,17 +27,19 @@ A changed configuration (another mode, budget or floor) gets a new ladder, start
 last one's measured cost per unit of ``rel_cost`` says fits (``prior_ms_per_cost``): a mode switch then
 costs no frame at the new mode's full settings, which on a CPU renderer takes seconds.
 
-Pure logic, no GL: the render stage feeds it measured frame times and applies its choice.
+Pure logic, no GL: the render adapter (riftd/daemon/render_process.py) feeds it measured frame times,
+applies its choice, and tells it what the raycaster accepts (``RaycasterLimits``).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from collections.abc import Mapping
+from dataclasses import Field, asdict, dataclass, replace
+from typing import ClassVar, Generic, Protocol, TypeVar
 
-from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES
+from riftd.core.contracts import GovernorChoice, GovernorReport
 
 log = logging.getLogger("riftd.daemon.governor")
 
@@ -75,8 +77,17 @@ class Rung:
     rel_cost: float
     scale: int = 1  # render scale (direct modes): display pixels per traced grid pixel and axis
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, float | str | int]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class RaycasterLimits:
+    """What the raycaster accepts (``riftd.render.raycaster``: DENSITY_RANGE, RENDER_SCALES); the render
+    adapter passes them in, so that this module stays free of GL."""
+
+    density_range: tuple[float, float]  # conventional eye-buffer density, lowest and highest
+    render_scales: tuple[int, ...]  # render scales of the direct modes
 
 
 @dataclass(frozen=True)
@@ -84,7 +95,7 @@ class Floor:
     """The cheapest settings the governor may choose."""
 
     density: float = 1.0 / 64.0  # direct: one ray per 4x4 block of the scale-2 grid; conventional: the
-    # eye buffer at this density (never below DENSITY_RANGE)
+    # eye buffer at this density (never below the raycaster's lowest density)
     chroma: str = "off"
     tier_scale: float = 0.25
     scale: int = 2  # the largest render scale (1: never trace below the display's resolution)
@@ -98,9 +109,12 @@ def _tier_ray_fraction(scale: float) -> float:
     return disc + ring / 4.0 + (1.0 - disc - ring) / 16.0
 
 
-def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = None) -> tuple[Rung, ...]:
+def build_ladder(
+    mode: str, chroma: str, density: float, floor: Floor | None = None, *, limits: RaycasterLimits
+) -> tuple[Rung, ...]:
     """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
-    for the order. No rung is dearer (by its estimate) than the one before."""
+    for the order. No rung is dearer (by its estimate) than the one before, and none is outside
+    ``limits``."""
     floor = floor or Floor()
     if chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
@@ -109,15 +123,16 @@ def build_ladder(mode: str, chroma: str, density: float, floor: Floor | None = N
     if not (math.isfinite(density) and density > 0):
         raise ValueError(f"governor: density must be a positive number, got {density!r}")
     scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
-    if floor.scale not in RENDER_SCALES:
-        raise ValueError(f"governor: floor scale must be one of {RENDER_SCALES}, got {floor.scale!r}")
+    if floor.scale not in limits.render_scales:
+        raise ValueError(f"governor: floor scale must be one of {limits.render_scales}, got {floor.scale!r}")
     if mode in DIRECT_MODES:
         # the configured density of a direct mode is one ray per pixel: the lattice is what can drop
         densities = [1.0 / (s * s) for s in DIRECT_SPACINGS if 1.0 / (s * s) >= floor.density - 1e-12]
     else:
         densities = [density]
         # never below what the raycaster accepts, whatever the configured floor says
-        while densities[-1] * CONVENTIONAL_DENSITY_STEP >= max(floor.density, DENSITY_RANGE[0]) - 1e-12:
+        lowest = max(floor.density, limits.density_range[0])
+        while densities[-1] * CONVENTIONAL_DENSITY_STEP >= lowest - 1e-12:
             densities.append(densities[-1] * CONVENTIONAL_DENSITY_STEP)
     start = CHROMA_ORDER.index(chroma)
     stop = max(start, CHROMA_ORDER.index(floor.chroma))
@@ -163,15 +178,12 @@ class GovernorState:
     budget_ms: float
     level: int
     levels: int
-    choice: dict[str, Any]
+    choice: Rung
     frame_ms: float | None  # smoothed measured frame time
     headroom_ms: float | None  # budget - frame_ms (negative: over budget)
     at_floor: bool
     changes: int
     ignored: int = 0  # frame times that were not finite or negative (not used)
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class Governor:
@@ -332,7 +344,7 @@ class Governor:
             budget_ms=self.budget_ms,
             level=self.level,
             levels=len(self.ladder),
-            choice={k: v for k, v in self.rung.as_dict().items() if k != "rel_cost"},
+            choice=self.rung,
             frame_ms=s,
             headroom_ms=None if s is None else self.budget_ms - s,
             at_floor=self.at_floor,
@@ -362,23 +374,66 @@ def min_spacing_for(density: float, scale: int = 1) -> int:
     return min(DIRECT_SPACINGS, key=lambda s: abs(math.log(max(density, 1e-9) * (s * scale) ** 2)))
 
 
-class RenderGovernor:
+class GovernedSettings(Protocol):
+    """The render settings the governor varies: ``riftd.render.raycaster.RenderSettings``, a frozen
+    dataclass (each rung's settings are the configured ones with a few fields replaced)."""
+
+    __dataclass_fields__: ClassVar[dict[str, Field[object]]]
+
+    @property
+    def mode(self) -> str: ...
+    @property
+    def chroma(self) -> str: ...
+    @property
+    def density(self) -> float: ...
+    @property
+    def tiers(self) -> tuple[float, float] | None: ...
+    @property
+    def fovea_deg(self) -> float | None: ...
+    @property
+    def falloff_deg(self) -> float | None: ...
+    @property
+    def min_spacing(self) -> int: ...
+    @property
+    def scale(self) -> int: ...
+
+
+SettingsT = TypeVar("SettingsT", bound=GovernedSettings)
+
+
+def _sampling_float(sampling: Mapping[str, object], key: str) -> float:
+    value = sampling[key]
+    if not isinstance(value, int | float):
+        raise ValueError(f"governor: the HMD config's [sampling] {key} is {value!r}, not a number")
+    return float(value)
+
+
+def _sampling_pair(sampling: Mapping[str, object], key: str) -> tuple[float, float]:
+    value = sampling[key]
+    if not (isinstance(value, list | tuple) and len(value) == 2):
+        raise ValueError(f"governor: the HMD config's [sampling] {key} is {value!r}, not a pair")
+    return (float(value[0]), float(value[1]))
+
+
+class RenderGovernor(Generic[SettingsT]):
     """A Governor for one renderer: builds its ladder from the configured RenderSettings, and turns
     each chosen rung into the RenderSettings to render (``settings``). ``sampling``: the HMD config's
     ``[sampling]`` table (the rings that "hmd" in the config stands for)."""
 
     def __init__(
         self,
-        base: Any,
-        sampling: dict[str, Any],
+        base: SettingsT,
+        sampling: Mapping[str, object],
         budget_ms: float,
         floor: Floor,
         prior_ms_per_cost: float | None = None,
+        *,
+        limits: RaycasterLimits,
     ):
         """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
         self.base = base
         self.sampling = sampling
-        ladder = build_ladder(base.mode, base.chroma, base.density, floor)
+        ladder = build_ladder(base.mode, base.chroma, base.density, floor, limits=limits)
         start = 0
         if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
             fits = [i for i, r in enumerate(ladder) if prior_ms_per_cost * r.rel_cost <= budget_ms]
@@ -386,19 +441,19 @@ class RenderGovernor:
         self.governor = Governor(budget_ms, ladder, start_level=start)
         self.key = (base, budget_ms, floor)
 
-    def settings(self) -> Any:
+    def settings(self) -> SettingsT:
         """The RenderSettings of the current rung."""
-        from dataclasses import replace
-
         r = self.governor.rung
         b = self.base
-        changes: dict[str, Any] = {"chroma": r.chroma}
+        changes: dict[str, object] = {"chroma": r.chroma}
         if b.mode == "adaptive":
-            radii = b.tiers if b.tiers is not None else self.sampling["adaptive_radii_deg"]
+            radii = b.tiers if b.tiers is not None else _sampling_pair(self.sampling, "adaptive_radii_deg")
             changes["tiers"] = (float(radii[0]) * r.tier_scale, float(radii[1]) * r.tier_scale)
         elif b.mode == "foveated":
-            fovea = self.sampling["fovea_deg"] if b.fovea_deg is None else b.fovea_deg
-            falloff = self.sampling["falloff_deg"] if b.falloff_deg is None else b.falloff_deg
+            fovea = _sampling_float(self.sampling, "fovea_deg") if b.fovea_deg is None else b.fovea_deg
+            falloff = (
+                _sampling_float(self.sampling, "falloff_deg") if b.falloff_deg is None else b.falloff_deg
+            )
             changes["fovea_deg"] = float(fovea) * r.tier_scale
             changes["falloff_deg"] = max(float(falloff) * r.tier_scale, 1e-3)  # must stay > 0
         if b.mode in DIRECT_MODES:
@@ -412,16 +467,31 @@ class RenderGovernor:
         """Feed a frame time; True when the settings to render changed."""
         return self.governor.observe(frame_ms) is not None
 
-    def state(self) -> dict[str, Any]:
+    def state(self) -> GovernorReport:
         """For frame records and `stats`: budget, rung, chosen settings, headroom, floor."""
-        d = self.governor.state().as_dict()
+        g = self.governor.state()
         s = self.settings()
         direct = s.mode in DIRECT_MODES
-        d["choice"].update(
-            mode=s.mode, min_spacing=s.min_spacing if direct else None, scale=s.scale if direct else 1
-        )
-        if s.mode == "adaptive":
-            d["choice"]["tiers"] = list(s.tiers)
+        choice: GovernorChoice = {
+            "tier_scale": g.choice.tier_scale,
+            "density": g.choice.density,
+            "chroma": g.choice.chroma,
+            "scale": s.scale if direct else 1,
+            "mode": s.mode,
+            "min_spacing": s.min_spacing if direct else None,
+        }
+        if s.mode == "adaptive" and s.tiers is not None:
+            choice["tiers"] = list(s.tiers)
         elif s.mode == "foveated":
-            d["choice"]["fovea_deg"], d["choice"]["falloff_deg"] = s.fovea_deg, s.falloff_deg
-        return d
+            choice["fovea_deg"], choice["falloff_deg"] = s.fovea_deg, s.falloff_deg
+        return {
+            "budget_ms": g.budget_ms,
+            "level": g.level,
+            "levels": g.levels,
+            "choice": choice,
+            "frame_ms": g.frame_ms,
+            "headroom_ms": g.headroom_ms,
+            "at_floor": g.at_floor,
+            "changes": g.changes,
+            "ignored": g.ignored,
+        }

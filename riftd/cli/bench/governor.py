@@ -58,6 +58,7 @@ def run(args: Any) -> int:
 
     from riftd.core import paths
     from riftd.daemon.governor import Floor, RenderGovernor
+    from riftd.daemon.render_process import raycaster_limits
     from riftd.render import metrics
     from riftd.render.context import create_context
     from riftd.render.optics import Hmd
@@ -100,7 +101,8 @@ def run(args: Any) -> int:
             print(f"  fixed: {label}", file=log)
             fixed.append({"label": label, "settings": s, **score(RenderSettings(**s))})
         floor = Floor()
-        probe = RenderGovernor(base, hmd.config["sampling"], budgets[0], floor)
+        limits = raycaster_limits()
+        probe = RenderGovernor(base, hmd.config["sampling"], budgets[0], floor, limits=limits)
         ladder = []
         for level in range(len(probe.governor.ladder)):
             probe.governor.level = level
@@ -108,7 +110,7 @@ def run(args: Any) -> int:
             ladder.append({"level": level, "choice": probe.state()["choice"], **score(probe.settings())})
         choices = []
         for budget in budgets:
-            g = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+            g = RenderGovernor(base, hmd.config["sampling"], budget, floor, limits=limits)
             rc.update_settings(g.settings())
             trace = []
             for _ in range(args.frames):

@@ -104,8 +104,9 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
 
     from riftd.cli.service import renderer_factory
     from riftd.daemon.config import Config
+    from riftd.daemon.latency_stage import LatencyStage
     from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
+    from riftd.daemon.present import PresentStage
     from riftd.drivers.dk2.link import Dk2Link
     from riftd.sim.dk2 import FakeHidModule
     from riftd.sim.latency_headset import FakeHeadset
@@ -114,24 +115,30 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
     link = Dk2Link(hid_module=FakeHidModule(headset))
     stage = PresentStage("window", link)
     stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
+    latency = LatencyStage(link, display=stage.display)
     config = Config.load(None, {"render.fps": 75})
     pipeline = Pipeline(
-        link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True, stage=stage
+        link,
+        config,
+        renderer_factory=renderer_factory(True, stage.display),
+        realtime=True,
+        stages=(stage, latency),
     )
-    assert stage.tracker is not None  # a live latency tester and a window: measured
+    tracker = latency.tracker
+    assert tracker is not None  # a live latency tester and a window: measured
     pipeline.start()
     try:
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while time.monotonic() < deadline and not pipeline.finished and not stage.tracker.matches().size:
+        while time.monotonic() < deadline and not pipeline.finished and not tracker.matches().size:
             time.sleep(0.2)
         load0, cpu0 = os.getloadavg()[0], os.times()
         dropped0, lost0 = headset.dropped, pipeline.status()["dropped_samples"]
         t_end = time.monotonic() + seconds
-        matched0 = stage.tracker.matches().size
+        matched0 = tracker.matches().size
         while not pipeline.finished and (
             time.monotonic() < t_end
             or (
-                stage.tracker.matches().size - matched0 < min_matched
+                tracker.matches().size - matched0 < min_matched
                 and time.monotonic() < t_end + MIN_MATCHED_WAIT_S
             )
         ):
@@ -145,7 +152,7 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
     whole = pipeline.status()["dropped_samples"]  # every report the fake dropped, seen as a gap or not
     if pipeline.error:
         raise SystemExit(f"riftd bench latency: the daemon failed: {pipeline.error}")
-    return stage.tracker, {
+    return tracker, {
         "mode": "daemon",
         "frames_presented": (stats.get("display") or {}).get("presented"),
         # Over the measured window (start-up, renderer loading included, is not the steady state):

@@ -11,10 +11,19 @@ import time
 from pathlib import Path
 
 from riftd.cli.commands.dump import add_max_capture_flag, max_capture_opts
-from riftd.cli.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
+from riftd.cli.service import (
+    add_config_flags,
+    add_display_flag,
+    load_config,
+    renderer_factory,
+    serve,
+    socket_path,
+    summary,
+)
 from riftd.core import paths
 from riftd.core.errors import UserError
-from riftd.daemon.present_stage import PresentStage, add_display_flag
+from riftd.daemon.latency_stage import LatencyStage
+from riftd.daemon.present import PresentStage
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 
 
@@ -137,7 +146,7 @@ def run(args) -> int:
         max_frames=args.frames,
         out_dir=Path(args.out) if args.out else None,
         trace_out=trace,
-        stage=stage,
+        stages=(stage, LatencyStage(source, display=stage.display)),
         observers=outputs,
     )
     progress = _Progress(pipeline, source) if sys.stderr.isatty() else None

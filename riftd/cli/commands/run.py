@@ -11,9 +11,16 @@ import sys
 import time
 from pathlib import Path
 
-from riftd.cli.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
+from riftd.cli.service import (
+    add_config_flags,
+    add_display_flag,
+    load_config,
+    renderer_factory,
+    serve,
+    socket_path,
+    summary,
+)
 from riftd.core.errors import UserError
-from riftd.daemon.present_stage import add_display_flag
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 
 log = logging.getLogger("riftd.run")
@@ -57,8 +64,9 @@ def run(args, **source_opts) -> int:
     """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
     riftd.sim.dk2)."""
     from riftd.core.sensor import SensorError
+    from riftd.daemon.latency_stage import LatencyStage
     from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
+    from riftd.daemon.present import PresentStage
     from riftd.drivers import open_source
     from riftd.drivers.registry import parse_spec
     from riftd.latency import frame_log_path
@@ -91,9 +99,10 @@ def run(args, **source_opts) -> int:
         link.record_to(writer)
     if parse_spec(spec).scheme == "dk2":
         _say_if_absent()
-    stage = PresentStage(
-        args.display or config["display.output"] or "auto",
+    stage = PresentStage(args.display or config["display.output"] or "auto", link)
+    latency = LatencyStage(
         link,
+        display=stage.display,
         frame_log=frame_log_path(args.record) if args.record else None,
         frame_log_meta={"capture_clock_offset_s": offset},
     )
@@ -103,7 +112,7 @@ def run(args, **source_opts) -> int:
         renderer_factory=renderer_factory(render, stage.display),
         realtime=True,
         max_frames=args.frames,
-        stage=stage,
+        stages=(stage, latency),
         observers=outputs,
     )
     state = {"last": None}
