@@ -252,7 +252,7 @@ class StandInPipeline:
         return self.config.set(params)
 
     def change_config(self, params: dict[str, Any]) -> Any:
-        from riftd.daemon.pipeline import ConfigChange
+        from riftd.core.contracts import ConfigChange
 
         first: concurrent.futures.Future[int] = concurrent.futures.Future()
         first.set_result(self.frames)  # a stand-in: the next frame it would make

@@ -30,7 +30,7 @@ class JumpySource(SensorSource):
     kind = "replay"
     capabilities = SourceCapabilities(virtual_clock=True, finite=True)
 
-    def __init__(self, jump_s: float):
+    def __init__(self, jump_s: float) -> None:
         n = 2000
         s = np.zeros(n, SAMPLE_DTYPE)
         s["t_device_s"] = np.arange(n) / 1000.0
@@ -74,7 +74,9 @@ class JumpySource(SensorSource):
 
 
 @pytest.mark.parametrize("jump_s", [1e6, -1e6, 3.0e9])
-def test_host_clock_jump_is_bounded_counted_and_warned(jump_s, caplog):
+def test_host_clock_jump_is_bounded_counted_and_warned(
+    jump_s: float, caplog: pytest.LogCaptureFixture
+) -> None:
     config = Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
     p = Pipeline(JumpySource(jump_s), config, renderer_factory=None, realtime=False)
     p.start()

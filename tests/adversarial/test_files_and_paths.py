@@ -17,8 +17,8 @@ import pytest
 from riftd.api.client import Client
 from riftd.api.unix_socket import ServerError, SocketPath
 from riftd.core import paths
-from riftd.daemon import render_stage
-from riftd.daemon.render_stage import RaycastRenderer
+from riftd.daemon import render_process
+from riftd.daemon.render_process import RaycastRenderer
 
 from .conftest import HANG_GUARD_S, StandInPipeline, wait_until
 
@@ -200,7 +200,7 @@ def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path):
         RaycastRenderer.check_scene("/dev/zero")
     big = tmp_path / "big.toml"
     with open(big, "wb") as f:
-        f.truncate(getattr(render_stage, "SCENE_MAX_BYTES", 1 << 20) + 1)  # sparse: no disk used
+        f.truncate(getattr(render_process, "SCENE_MAX_BYTES", 1 << 20) + 1)  # sparse: no disk used
     with pytest.raises(Exception, match="over the limit"):
         RaycastRenderer.check_scene(str(big))
     link = tmp_path / "link.toml"

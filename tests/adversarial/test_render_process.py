@@ -1,18 +1,21 @@
 """Faults of the render process: killed (restarted with backoff while tracking and the API go on),
-stopped (the overdue frame is reported in status, and a SIGTERM still stops the daemon promptly)."""
+stopped (the overdue frame is reported in status, and a SIGTERM still stops the daemon promptly). A
+real daemon in real time: the assertions are on states and counts; each wait has a hang guard."""
 
 from __future__ import annotations
 
 import os
 import signal
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from .conftest import wait_until
+from .conftest import Daemon, Raw, wait_until
 
-pytestmark = [pytest.mark.slow, pytest.mark.gl]
+pytestmark = [pytest.mark.slow, pytest.mark.gl, pytest.mark.realtime]
 
 #: Cheap frames: 10 Hz, a tenth of the density, no chroma; a stopped frame is overdue after 5 budgets.
 CONFIG = """
@@ -35,14 +38,17 @@ def _gone(pid: int) -> bool:
     return state in ("Z", "X")
 
 
-def test_render_process_killed_then_stopped(daemon, raw, tmp_path):
+def test_render_process_killed_then_stopped(
+    daemon: Callable[..., Daemon], raw: Callable[..., Raw], tmp_path: Path
+) -> None:
     cfg = tmp_path / "riftd.toml"
     cfg.write_text(CONFIG)
     d = daemon("replay", "--serve", "--loop", "--render", "--config", str(cfg))
     c = raw(d.socket, timeout=30)
 
-    def status():
-        return c.request("status")["result"]
+    def status() -> dict[str, Any]:
+        result: dict[str, Any] = c.request("status")["result"]
+        return result
 
     wait_until(
         lambda: status()["frames"] >= 2 and (status()["render_process"] or {}).get("pid"), "frames", 120

@@ -4,19 +4,22 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+from riftd.render.raycaster import CHROMAS
 
 from riftd.daemon.config import SCHEMA, Config, ConfigError
+from riftd.daemon.render_process import render_settings
 
 
-def write(tmp_path, text, name="riftd.toml"):
+def write(tmp_path: Path, text: str, name: str = "riftd.toml") -> Path:
     p = tmp_path / name
     p.write_text(text)
     return p
 
 
-def test_defaults_hold_every_key(config):
+def test_defaults_hold_every_key(config: Config) -> None:
     for section, keys in SCHEMA.items():
         for key in keys:
             config[f"{section}.{key}"]
@@ -41,7 +44,9 @@ def test_defaults_hold_every_key(config):
         ("[hmd]\naccel_range_g = 8.0\n", "hmd.accel_range_g", "expected 2, 4, 8 or 16", 2),
     ],
 )
-def test_bad_files_are_refused_with_file_key_and_reason(tmp_path, monkeypatch, text, key, reason, line):
+def test_bad_files_are_refused_with_file_key_and_reason(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, text: str, key: str, reason: str, line: int | None
+) -> None:
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
     (tmp_path / "riftd").mkdir()
     path = write(tmp_path / "riftd", text)
@@ -53,13 +58,13 @@ def test_bad_files_are_refused_with_file_key_and_reason(tmp_path, monkeypatch, t
         assert e.line == line and f"{path}:{line}: {key}" in str(e)
 
 
-def test_toml_syntax_error_names_the_file(tmp_path):
+def test_toml_syntax_error_names_the_file(tmp_path: Path) -> None:
     path = write(tmp_path, "[render\nmode = ")
     with pytest.raises(ConfigError, match=str(path)):
         Config.load(path)
 
 
-def test_layers_cli_over_config_file_over_defaults(tmp_path, monkeypatch):
+def test_layers_cli_over_config_file_over_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
     (tmp_path / "xdg" / "riftd").mkdir(parents=True)
     write(tmp_path / "xdg" / "riftd", '[render]\nmode = "full"\nchroma = "rgb"\n')
@@ -74,7 +79,7 @@ def test_layers_cli_over_config_file_over_defaults(tmp_path, monkeypatch):
         Config.load(other, {"render.fps": 5000})
 
 
-def test_runtime_set_uses_the_same_validator(config):
+def test_runtime_set_uses_the_same_validator(config: Config) -> None:
     with pytest.raises(ConfigError) as from_set:
         config.set({"render.density": 9.5})
     assert "out of range" in from_set.value.reason
@@ -88,11 +93,7 @@ def test_runtime_set_uses_the_same_validator(config):
     assert config["render.mode"] == "full" and config["render.fps"] == 30
 
 
-def test_every_raycaster_chroma_is_a_config_choice(config):
-    from riftd.render.raycaster import CHROMAS
-
-    from riftd.daemon.render_stage import render_settings
-
+def test_every_raycaster_chroma_is_a_config_choice(config: Config) -> None:
     assert config["render.chroma"] == "resample"  # the default: CA corrected at no extra rays
     for chroma in CHROMAS:
         config.set({"render.chroma": chroma})
@@ -101,7 +102,7 @@ def test_every_raycaster_chroma_is_a_config_choice(config):
         config.set({"render.chroma": "blue"})
 
 
-def test_cli_refuses_a_bad_config_at_start(tmp_path):
+def test_cli_refuses_a_bad_config_at_start(tmp_path: Path) -> None:
     path = write(tmp_path, "[render]\nfps = -3\n")
     res = subprocess.run(
         [sys.executable, "-m", "riftd", "replay", "--config", str(path), "--no-render"],

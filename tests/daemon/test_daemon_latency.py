@@ -5,23 +5,32 @@ end, the frame log written, and `--latency-report` recomputing the same figures 
 
 from __future__ import annotations
 
+import threading
 import time
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
+from numpy.typing import NDArray
 
+from riftd.cli.service import renderer_factory
+from riftd.daemon.config import Config
+from riftd.daemon.latency_stage import LatencyStage
+from riftd.daemon.pipeline import Pipeline
+from riftd.daemon.present import PresentStage
 from riftd.sim.latency_headset import FakeHeadset
+
+HANG_GUARD_S = 120.0
 
 
 @pytest.mark.slow
 @pytest.mark.gl
-def test_daemon_measures_the_injected_delay(x_env, tmp_path):
+@pytest.mark.realtime
+def test_daemon_measures_the_injected_delay(x_env: str, tmp_path: Path) -> None:
     from riftd.drivers.dk2.link import Dk2Link
     from riftd.drivers.usbmon import CaptureWriter
 
-    from riftd.cli.service import renderer_factory
-    from riftd.daemon.config import Config
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
     from riftd.latency import frame_log_path, read_frame_log, report
     from riftd.sim.dk2 import FakeHidModule
 
@@ -34,24 +43,34 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
     writer = CaptureWriter(capture, clock_offset_s=offset)
     link.record_to(writer)
     log_path = frame_log_path(capture)
-    stage = PresentStage(
-        "window", link, frame_log=log_path, frame_log_meta={"capture_clock_offset_s": offset}
+    stage = PresentStage("window", link)
+    latency = LatencyStage(
+        link, display=stage.display, frame_log=log_path, frame_log_meta={"capture_clock_offset_s": offset}
     )
     stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
+    assert latency.tracker is not None
+    matches: list[int] = []
+    six = threading.Event()
+
+    def matched(row: NDArray[np.void]) -> None:  # after the stage's own listener set the record's latency
+        matches.append(int(row["index"]))
+        if len(matches) >= 6:
+            six.set()
+
+    latency.tracker.listeners.append(matched)
     config = Config.load(None, {"render.fps": 75})
     pipeline = Pipeline(
-        link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True, stage=stage
+        link,
+        config,
+        renderer_factory=renderer_factory(True, stage.display),
+        realtime=True,
+        stages=(stage, latency),
     )
     pipeline.start()
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not pipeline.finished:
-            lat = pipeline.stats().get("latency") or {}
-            if lat.get("matched", 0) >= 6:
-                break
-            time.sleep(0.2)
-        stats = pipeline.stats()
-        records = pipeline.recent_frames(10_000)
+        assert six.wait(HANG_GUARD_S), f"only {len(matches)} frames matched"
+        stats: dict[str, Any] = pipeline.stats()
+        records: list[dict[str, Any]] = pipeline.recent_frames(10_000)
     finally:
         pipeline.stop()
         pipeline.join(30)
@@ -90,16 +109,12 @@ def test_daemon_measures_the_injected_delay(x_env, tmp_path):
 
 
 @pytest.mark.gl
-def test_replay_with_a_window_presents_and_records_present_times(x_env):
+def test_replay_with_a_window_presents_and_records_present_times(x_env: str) -> None:
     """`riftd replay CAPTURE --display window`: frames presented from the render process; replay never
     measures latency (its FrameIDs belong to the recorded run's frames)."""
     from riftd.drivers.dk2.replay import ReplaySource
 
-    from riftd.cli.service import renderer_factory
     from riftd.core import paths
-    from riftd.daemon.config import Config
-    from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
 
     source = ReplaySource(paths.bundled_capture(), speed=0.0)
     stage = PresentStage("window", source)
@@ -109,25 +124,25 @@ def test_replay_with_a_window_presents_and_records_present_times(x_env):
         renderer_factory=renderer_factory(True, stage.display),
         realtime=False,
         max_frames=3,
-        stage=stage,
+        stages=(stage, LatencyStage(source, display=stage.display)),
     )
     pipeline.start()
     assert pipeline.wait(120)
     pipeline.stop()
     pipeline.join(30)
     assert pipeline.error is None, pipeline.error
-    records = pipeline.recent_frames(10_000)
+    records: list[dict[str, Any]] = pipeline.recent_frames(10_000)
     assert len(records) == 3
     for r in records:
         assert r["presented"] is True and r["present_ms"] > 0 and r["t_present"] > 0
         assert isinstance(r["missed_vsync"], int) and r["latency"] is None
         assert r["first_pixel_green"] == r["index"] % 256 and r["dispatch_to_present_ms"] > 0
-    stats = pipeline.stats()
+    stats: dict[str, Any] = pipeline.stats()
     assert stats["display"]["presented"] == 3 and stats["display"]["rotation"] == "none"
     assert stats["latency"] is None
 
 
-def test_replay_latency_report_command(tmp_path, capsys):
+def test_replay_latency_report_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`riftd replay run.pcapng --latency-report --out DIR`."""
     import json
 
@@ -149,7 +164,8 @@ def test_replay_latency_report_command(tmp_path, capsys):
 
 @pytest.mark.slow
 @pytest.mark.gl
-def test_bench_latency_measures_through_the_daemons_own_path(x_env):
+@pytest.mark.realtime
+def test_bench_latency_measures_through_the_daemons_own_path(x_env: str) -> None:
     """`riftd bench latency` (window mode) runs the daemon's path per delay: its row holds the
     injected delay measured through the render process's window, and every report the headset dropped
     (a loaded machine can keep the reader off the CPU for longer than hidraw's 64 reports) is counted."""

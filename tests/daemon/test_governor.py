@@ -7,19 +7,32 @@ import itertools
 import logging
 import math
 import random
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Any
 
 import pytest
+from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES, RenderSettings
 
-from riftd.daemon.governor import Floor, Governor, build_ladder
+from riftd.daemon.governor import Floor, Governor, RaycasterLimits, RenderGovernor, Rung, build_ladder
+from riftd.daemon.render_process import raycaster_limits
+
+#: What the raycaster accepts, as the render adapter tells the governor.
+LIMITS = RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES)
 
 
-def _cost(rung, fixed_ms=20.0, per_ms=300.0):
+def make_ladder(mode: str, chroma: str, density: float, floor: Floor | None = None) -> tuple[Rung, ...]:
+    return build_ladder(mode, chroma, density, floor, limits=LIMITS)
+
+
+def _cost(rung: Rung, fixed_ms: float = 20.0, per_ms: float = 300.0) -> float:
     """A renderer whose frame time is a fixed part plus a part proportional to the rays traced."""
     return fixed_ms + per_ms * rung.rel_cost
 
 
-def _run(gov, frames, cost=_cost, noise=0.0, seed=1):
+def _run(
+    gov: Governor, frames: int, cost: Callable[[Rung], float] = _cost, noise: float = 0.0, seed: int = 1
+) -> list[int]:
     rng = random.Random(seed)
     levels = []
     for _ in range(frames):
@@ -28,8 +41,8 @@ def _run(gov, frames, cost=_cost, noise=0.0, seed=1):
     return levels
 
 
-def test_ladder_order_tiers_then_density_then_chroma_then_scale():
-    ladder = build_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=2))
+def test_ladder_order_tiers_then_density_then_chroma_then_scale() -> None:
+    ladder = make_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=2))
     kinds = []
     for a, b in itertools.pairwise(ladder):
         assert b.rel_cost <= a.rel_cost  # no rung is dearer than the one before
@@ -47,23 +60,23 @@ def test_ladder_order_tiers_then_density_then_chroma_then_scale():
     last = ladder[-1]
     assert last.density == 1 / 64 and last.chroma == "off" and last.tier_scale == 0.25 and last.scale == 2
     # without the scale in the floor, the ladder ends at the display's resolution
-    flat = build_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=1))
+    flat = make_ladder("adaptive", "rgb", 1.0, Floor(density=1 / 64, chroma="off", scale=1))
     assert {r.scale for r in flat} == {1} and flat[-1].density == 1 / 16
 
 
-def test_ladder_respects_floor_and_mode():
-    full = build_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="resample"))
+def test_ladder_respects_floor_and_mode() -> None:
+    full = make_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="resample"))
     assert [r.tier_scale for r in full] == [1.0] * len(full)  # full mode has no tiers to shrink
     assert min(r.density for r in full) == 0.25
     assert {r.chroma for r in full} == {"resample"}
-    conv = build_ladder("conventional", "off", 1.0, Floor(density=0.3))
+    conv = make_ladder("conventional", "off", 1.0, Floor(density=0.3))
     assert conv[-1].density >= 0.3 and conv[-1].density < 0.3 / 0.8
     with pytest.raises(ValueError, match="chroma"):
-        build_ladder("full", "purple", 1.0)
+        make_ladder("full", "purple", 1.0)
 
 
-def test_ample_budget_stays_at_the_configured_settings():
-    gov = Governor(1000.0, build_ladder("adaptive", "resample", 1.0))
+def test_ample_budget_stays_at_the_configured_settings() -> None:
+    gov = Governor(1000.0, make_ladder("adaptive", "resample", 1.0))
     assert set(_run(gov, 200, noise=0.3)) == {0}
     assert gov.changes == 0 and not gov.at_floor
     st = gov.state()
@@ -71,8 +84,8 @@ def test_ample_budget_stays_at_the_configured_settings():
 
 
 @pytest.mark.parametrize("budget", [60.0, 100.0, 150.0, 250.0])
-def test_converges_to_the_best_rung_that_fits(budget):
-    ladder = build_ladder("adaptive", "rgb", 1.0)
+def test_converges_to_the_best_rung_that_fits(budget: float) -> None:
+    ladder = make_ladder("adaptive", "rgb", 1.0)
     gov = Governor(budget, ladder)
     levels = _run(gov, 1000)
     tail = levels[-600:]
@@ -83,8 +96,8 @@ def test_converges_to_the_best_rung_that_fits(budget):
         assert _cost(ladder[level - 1]) > gov.up_margin * budget
 
 
-def test_holds_the_floor_and_says_so(caplog):
-    ladder = build_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="off"))
+def test_holds_the_floor_and_says_so(caplog: pytest.LogCaptureFixture) -> None:
+    ladder = make_ladder("full", "resample", 1.0, Floor(density=0.25, chroma="off"))
     gov = Governor(5.0, ladder)  # cheaper than even the fixed part: unreachable
     with caplog.at_level(logging.WARNING, logger="riftd.daemon.governor"):
         levels = _run(gov, 300)
@@ -95,8 +108,8 @@ def test_holds_the_floor_and_says_so(caplog):
     assert len(floor_msgs) == 1  # said once, not every frame
 
 
-def test_hysteresis_no_oscillation_at_a_rung_boundary():
-    ladder = build_ladder("adaptive", "resample", 1.0)
+def test_hysteresis_no_oscillation_at_a_rung_boundary() -> None:
+    ladder = make_ladder("adaptive", "resample", 1.0)
     # a budget just above one rung's cost: noise crosses it often
     gov = Governor(_cost(ladder[3]) * 1.02, ladder, retry_frames=150)
     levels = [0, *_run(gov, 1500, noise=0.1)]
@@ -106,13 +119,13 @@ def test_hysteresis_no_oscillation_at_a_rung_boundary():
     assert gov.changes == changes
 
 
-def test_follows_a_load_change_down_and_back_up():
-    ladder = build_ladder("adaptive", "resample", 1.0)
+def test_follows_a_load_change_down_and_back_up() -> None:
+    ladder = make_ladder("adaptive", "resample", 1.0)
     budget = _cost(ladder[0]) * 1.2
     gov = Governor(budget, ladder, retry_frames=60)
     loaded = [False]
 
-    def cost(r):
+    def cost(r: Rung) -> float:
         return _cost(r) * (3.0 if loaded[0] else 1.0)
 
     assert set(_run(gov, 100, cost)) == {0}
@@ -124,27 +137,24 @@ def test_follows_a_load_change_down_and_back_up():
     assert gov.level == 0
 
 
-def test_bad_frame_times_are_counted_not_used():
-    gov = Governor(10.0, build_ladder("full", "off", 1.0))
-    for v in (math.nan, math.inf, -1.0, None, True):
-        assert gov.observe(v) is None  # type: ignore[arg-type]
+def test_bad_frame_times_are_counted_not_used() -> None:
+    gov = Governor(10.0, make_ladder("full", "off", 1.0))
+    bad: tuple[Any, ...] = (math.nan, math.inf, -1.0, None, True)  # what a broken timer could hand over
+    for v in bad:
+        assert gov.observe(v) is None
     assert gov.ignored == 5 and gov.level == 0 and gov.state().frame_ms is None
     with pytest.raises(ValueError):
-        Governor(0.0, build_ladder("full", "off", 1.0))
+        Governor(0.0, make_ladder("full", "off", 1.0))
     with pytest.raises(ValueError):
-        Governor(math.nan, build_ladder("full", "off", 1.0))
+        Governor(math.nan, make_ladder("full", "off", 1.0))
 
 
-def test_every_rung_maps_to_valid_render_settings():
-    from riftd.render.raycaster import RenderSettings
-
-    from riftd.daemon.governor import RenderGovernor
-
+def test_every_rung_maps_to_valid_render_settings() -> None:
     sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
     for mode in ("full", "adaptive", "foveated", "conventional"):
         base = RenderSettings(mode=mode, chroma="rgb")
-        rg = RenderGovernor(base, sampling, 13.3, Floor(density=0.1, chroma="off"))
-        seen = []
+        rg = RenderGovernor(base, sampling, 13.3, Floor(density=0.1, chroma="off"), limits=LIMITS)
+        seen: list[RenderSettings] = []
         for level in range(len(rg.governor.ladder)):
             rg.governor.level = level
             s = rg.settings().validate()
@@ -152,8 +162,11 @@ def test_every_rung_maps_to_valid_render_settings():
             seen.append(s)
             st = rg.state()
             assert st["choice"]["chroma"] == s.chroma
-        top = {"adaptive": {"tiers": (30.0, 45.0)}, "foveated": {"fovea_deg": 20.0, "falloff_deg": 8.0}}
-        assert seen[0] == replace(base, **top.get(mode, {}))  # rung 0: the configured settings
+        top = {
+            "adaptive": replace(base, tiers=(30.0, 45.0)),
+            "foveated": replace(base, fovea_deg=20.0, falloff_deg=8.0),
+        }
+        assert seen[0] == top.get(mode, base)  # rung 0: the configured settings
         assert seen[-1].chroma == "off"
         if mode == "conventional":
             assert 0.1 <= seen[-1].density < 0.1 / 0.8
@@ -165,16 +178,12 @@ def test_every_rung_maps_to_valid_render_settings():
             assert max(s.min_spacing for s in seen if s.scale == 1) == 2
 
 
-def test_conventional_ladder_stays_within_the_raycasters_density_range():
+def test_conventional_ladder_stays_within_the_raycasters_density_range() -> None:
     """The bundled floor (0.0625: one ray per 4x4 block in direct modes) is below the conventional eye
     buffer's lowest density; the ladder must stop at the raycaster's limit, not hand it a density it
-    refuses (which used to end the render process with ValueError)."""
-    from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
-
-    from riftd.daemon.governor import RenderGovernor
-
+    refuses (a ValueError that would end the render process)."""
     base = RenderSettings(mode="conventional", chroma="rgb", density=1.0)
-    rg = RenderGovernor(base, {}, 13.3, Floor(density=0.0625, chroma="off"))
+    rg = RenderGovernor(base, {}, 13.3, Floor(density=0.0625, chroma="off"), limits=raycaster_limits())
     densities = []
     for level in range(len(rg.governor.ladder)):
         rg.governor.level = level
@@ -183,41 +192,57 @@ def test_conventional_ladder_stays_within_the_raycasters_density_range():
     assert len(set(densities)) > 1  # it did step density down
 
 
-def test_a_new_ladder_starts_where_the_last_ones_cost_says_it_fits():
+def test_a_new_ladder_starts_where_the_last_ones_cost_says_it_fits() -> None:
     """A mode switch on a slow renderer must not pay one frame at the new mode's full settings."""
-    from riftd.render.raycaster import RenderSettings
-
-    from riftd.daemon.governor import RenderGovernor
-
     sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
-    old = RenderGovernor(RenderSettings(mode="adaptive", chroma="resample"), sampling, 80.0, Floor())
+    old = RenderGovernor(
+        RenderSettings(mode="adaptive", chroma="resample"), sampling, 80.0, Floor(), limits=LIMITS
+    )
     _run(old.governor, 60, cost=lambda r: 500.0 * r.rel_cost)  # 0.5 s per unit of cost
     prior = old.governor.ms_per_cost()
     assert prior is not None and abs(prior - 500.0) < 1e-6
-    new = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), prior)
+    new = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), prior, limits=LIMITS)
     ladder = new.governor.ladder
     assert new.governor.level > 0
     assert prior * new.governor.rung.rel_cost <= 80.0  # the start fits by the estimate
     assert prior * ladder[new.governor.level - 1].rel_cost > 80.0  # and is the best that does
-    fresh = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor())
+    fresh = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), limits=LIMITS)
     assert fresh.governor.level == 0  # nothing measured: the configured settings first
-    hopeless = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), 1e9)
+    hopeless = RenderGovernor(RenderSettings(mode="full"), sampling, 80.0, Floor(), 1e9, limits=LIMITS)
     assert hopeless.governor.level == len(hopeless.governor.ladder) - 1
 
 
-def test_a_confident_climb_skips_the_rungs_in_between():
-    ladder = build_ladder("adaptive", "rgb", 1.0)
+def test_a_confident_climb_skips_the_rungs_in_between() -> None:
+    ladder = make_ladder("adaptive", "rgb", 1.0)
     gov = Governor(1000.0, ladder, start_level=len(ladder) - 1)
     levels = _run(gov, 10, cost=lambda r: 100.0 * r.rel_cost)  # everything fits easily
     assert levels[-1] == 0
     assert gov.changes == 1  # one jump, no rung in between rendered
 
 
-def test_the_cost_estimate_survives_a_rung_change():
+def test_the_cost_estimate_survives_a_rung_change() -> None:
     """A mode switch right after the governor stepped must still seed the new ladder."""
-    ladder = build_ladder("adaptive", "resample", 1.0)
+    ladder = make_ladder("adaptive", "resample", 1.0)
     gov = Governor(50.0, ladder)
     assert gov.ms_per_cost() is None
     gov.observe(1000.0 * ladder[0].rel_cost)  # far over budget: steps down at once
     assert gov.level > 0 and gov.state().frame_ms is None  # smoothing restarted on the new rung
     assert gov.ms_per_cost() == pytest.approx(1000.0)
+
+
+def test_the_ladder_keeps_within_the_limits_it_is_given() -> None:
+    narrow = RaycasterLimits(density_range=(0.5, 3.0), render_scales=(1,))
+    conv = build_ladder("conventional", "off", 1.0, Floor(density=0.1, scale=1), limits=narrow)
+    assert min(r.density for r in conv) >= 0.5  # the raycaster's lowest density, not the floor's
+    with pytest.raises(ValueError, match="floor scale"):
+        build_ladder("full", "off", 1.0, Floor(scale=2), limits=narrow)
+
+
+def test_the_governor_is_pure_logic() -> None:
+    """It loads no GL and no raycaster: the render adapter tells it the raycaster's limits."""
+    import subprocess
+    import sys
+
+    code = "import sys, riftd.daemon.governor; print(sorted(m for m in sys.modules if m.startswith(('riftd.render', 'moderngl'))))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]"

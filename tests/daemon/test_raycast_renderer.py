@@ -1,27 +1,33 @@
-"""The governor's choices reach the raycaster: fewer rays at a lowered density, the floor's settings
-rendered when the governor is at its floor, frame records carry the governor's state. No timing."""
+"""The render adapter: the governor's choices reach the raycaster (fewer rays at a lowered density, the
+floor's settings rendered when the governor is at its floor), each frame reports the governor's state,
+and the [render] config becomes RenderSettings. No timing."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
+import moderngl
 import numpy as np
 import pytest
+from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
 from riftd.core import paths
 from riftd.daemon.config import Config
+from riftd.daemon.render_process import RaycastRenderer, render_settings
 
 pytestmark = pytest.mark.gl
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd, cheap_scene_toml):
+def rc(gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str) -> Iterator[Raycaster]:
     r = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
     yield r
     r.release()
 
 
-def test_min_spacing_traces_one_ray_per_block_without_holes(rc):
+def test_min_spacing_traces_one_ray_per_block_without_holes(rc: Raycaster) -> None:
     q = np.array([1.0, 0.0, 0.0, 0.0])
     rc.update_settings(RenderSettings(mode="full", chroma="off"))
     full = rc.render(q)
@@ -40,31 +46,51 @@ def test_min_spacing_traces_one_ray_per_block_without_holes(rc):
         RenderSettings(min_spacing=3).validate()
 
 
-def _config(**render):
+def _config(**render: object) -> Config:
     c = Config.load(paths.config_file("riftd.toml"))
     c.set({"render": {"scene": "spheres", **render}})
     return c
 
 
-def test_renderer_renders_the_governors_rung_and_reports_it(gl_ctx):
-    from riftd.daemon.render_stage import RaycastRenderer
-
+def test_renderer_renders_the_governors_rung_and_reports_it(gl_ctx: moderngl.Context) -> None:
     r = RaycastRenderer(_config(mode="adaptive", chroma="resample", budget_ms=50.0), ctx=gl_ctx)
     try:
         q = np.array([1.0, 0.0, 0.0, 0.0])
         top = r.render(q)
-        assert top.extra["governor"]["level"] == 0 and top.extra["governor"]["budget_ms"] == 50.0
+        assert top.governor is not None
+        assert top.governor["level"] == 0 and top.governor["budget_ms"] == 50.0
         g = r.governor
+        assert g is not None
         g.governor.level = len(g.governor.ladder) - 1  # as if every frame had been over budget
         r.raycaster.update_settings(g.settings())
         low = r.render(q)
-        st = low.extra["governor"]
-        assert st["level"] == st["levels"] - 1
+        st = low.governor
+        assert st is not None and st["level"] == st["levels"] - 1
         assert st["choice"]["chroma"] == "off" and st["choice"]["min_spacing"] == 4
-        assert low.chroma == "off"
+        assert st["next_level"] == st["level"] and st["wall_ms"] == low.wall_ms
+        assert r.last_frame is not None and r.last_frame.chroma == "off"  # what the raycaster rendered
         assert low.rays["primary"] < top.rays["primary"] / 2
         assert low.rays["primary_by_tier"]["1x1"] == 0 and low.rays["primary_by_tier"]["2x2"] == 0
         r.apply(_config(mode="adaptive", chroma="resample", governor=False))
         assert r.governor is None and r.raycaster.settings.chroma == "resample"
+        assert r.render(q).governor is None
     finally:
         r.close()
+
+
+def test_render_settings_take_the_hmd_values_where_the_config_says_hmd(config: Config) -> None:
+    s = render_settings(config)
+    assert (s.mode, s.chroma, s.gaze) == (config["render.mode"], config["render.chroma"], None)
+    config.set({"render": {"tiers": [20.0, 40.0], "gaze": [10.0, -5.0], "model": "sdk"}})
+    s = render_settings(config)
+    assert s.tiers == (20.0, 40.0) and s.model == "sdk"
+    assert (
+        s.gaze is not None
+        and s.gaze[0] == s.gaze[1]
+        and s.gaze[0][0] == pytest.approx(np.tan(np.radians(10.0)))
+    )
+    config.set(
+        {"render": {"tiers": "hmd", "model": "hmd", "fovea_deg": "hmd", "falloff_deg": "hmd", "gaze": []}}
+    )
+    s = render_settings(config)
+    assert (s.tiers, s.model, s.fovea_deg, s.falloff_deg, s.gaze) == (None, None, None, None, None)

@@ -4,21 +4,29 @@ config.set reaches the render process; snapshots and --out write the rendered fr
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
+
 import numpy as np
 import pytest
 from riftd.drivers.dk2.replay import ReplaySource
+from riftd.render.optics import Hmd
 from riftd.render.raycount import count_rays
 
 from riftd.core import paths
+from riftd.core.contracts import ConfigChange, PoseSnapshot
+from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
-from riftd.daemon.render_stage import RenderProcess
+from riftd.daemon.render_process import RenderProcess
 
 pytestmark = pytest.mark.gl
 
 
-def replay(config, frames, out_dir=None, **cfg):
-    if cfg:
-        config.set(cfg)
+def replay(
+    config: Config, frames: int, out_dir: Path | None = None, settings: Mapping[str, object] | None = None
+) -> Pipeline:
+    if settings:
+        config.set(settings)
     p = Pipeline(
         ReplaySource(paths.bundled_capture(), speed=0),
         config,
@@ -34,16 +42,17 @@ def replay(config, frames, out_dir=None, **cfg):
     return p
 
 
-def test_same_capture_and_config_give_the_same_rays(config, tmp_path):
+def test_same_capture_and_config_give_the_same_rays(config: Config, tmp_path: Path) -> None:
     # the gallery scene has shadows and mirrors, so its ray counts depend on the pose
-    a = replay(config, 3, out_dir=tmp_path / "a", **{"render.scene": "gallery"})
-    b = replay(config, 3, **{"render.scene": "gallery"})
-    fa, fb = a.recent_frames(10), b.recent_frames(10)
-    assert [f["index"] for f in fa] == [0, 1, 2]
+    a = replay(config, 3, out_dir=tmp_path / "a", settings={"render.scene": "gallery"})
+    b = replay(config, 3, settings={"render.scene": "gallery"})
+    fa, fb = a.recent_records(10), b.recent_records(10)
+    assert [f.index for f in fa] == [0, 1, 2]
     for x, y in zip(fa, fb, strict=True):
-        assert x["q"] == y["q"] and x["rays"] == y["rays"]
-    assert fa[0]["rays"]["shadow"] > 0 and fa[0]["rays"]["reflection"] > 0
-    assert len({f["rays"]["shadow"] for f in fa}) > 1 or len({f["rays"]["reflection"] for f in fa}) > 1
+        assert x.q == y.q and x.rays == y.rays
+    assert fa[0].rays["shadow"] > 0 and fa[0].rays["reflection"] > 0
+    assert len({f.rays["shadow"] for f in fa}) > 1 or len({f.rays["reflection"] for f in fa}) > 1
+    assert a.recent_frames(10) == [f.to_json() for f in fa]  # the API's frames are these records
     from PIL import Image
 
     img = np.asarray(Image.open(tmp_path / "a" / "frame_000002.png"))
@@ -53,7 +62,7 @@ def test_same_capture_and_config_give_the_same_rays(config, tmp_path):
     assert np.array_equal(np.asarray(Image.open(tmp_path / "snap.png")), img)
 
 
-def test_runtime_mode_change_reaches_the_render_process(config, hmd):
+def test_runtime_mode_change_reaches_the_render_process(config: Config, hmd: Hmd) -> None:
     p = Pipeline(
         ReplaySource(paths.bundled_capture(), speed=0),
         config,
@@ -63,9 +72,9 @@ def test_runtime_mode_change_reaches_the_render_process(config, hmd):
     )
 
     class ChangeMode:  # on the reader thread, at a point of the capture: slots 0 and 1 keep the old mode
-        change = None
+        change: ConfigChange | None = None
 
-        def on_pose(self, pose):
+        def on_pose(self, pose: PoseSnapshot) -> None:
             if self.change is None and p.samples_fed >= 10:
                 self.change = p.change_config({"render.mode": "full"})
 
@@ -77,8 +86,8 @@ def test_runtime_mode_change_reaches_the_render_process(config, hmd):
     finally:
         p.stop()
         p.join(60)
-    recs = p.recent_frames(10)
-    full = [r for r in recs if r["mode"] == "full"]
+    recs = p.recent_records(10)
+    full = [r for r in recs if r.mode == "full"]
     # The analytic count for the frame's own settings (resample adds guard rays at the panel edge).
     expected = count_rays(
         hmd,
@@ -87,6 +96,6 @@ def test_runtime_mode_change_reaches_the_render_process(config, hmd):
         fov=config["render.fov"],
         density=config["render.density"],
     )["primary"]
-    assert full and all(r["rays"]["primary"] == expected for r in full)
-    assert recs[0]["mode"] == "adaptive" and recs[0]["rays"]["primary"] < expected
-    assert obs.change.first_frame.result(0) == full[0]["index"]
+    assert full and all(r.rays["primary"] == expected for r in full)
+    assert recs[0].mode == "adaptive" and recs[0].rays["primary"] < expected
+    assert obs.change is not None and obs.change.first_frame.result(0) == full[0].index

@@ -1,23 +1,28 @@
 """`riftd replay` end to end with the real capture reader, stream and tracker: the served API agrees
-with the capture, SIGTERM stops cleanly, and replays are deterministic."""
+with the capture, SIGTERM stops cleanly, and replays are deterministic. Each wait is for an event (the
+line the daemon prints once it serves, a status notification), bounded by a hang guard."""
 
 from __future__ import annotations
 
 import os
+import selectors
 import subprocess
 import sys
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from riftd.core import paths
 from riftd.daemon.pipeline import frames_expected
+from tests.support.daemon import Daemons, RawClient, RawClientFactory
 
 HANG_GUARD_S = 60.0
 
 
-def capture_truth(path):
+def capture_truth(path: Path) -> tuple[int, float]:
     """Samples and arrival span of a capture, read directly through ReplaySource at speed 0."""
     from riftd.drivers.dk2.replay import ReplaySource
 
@@ -29,32 +34,60 @@ def capture_truth(path):
     return len(t), float(t.max() - t.min())
 
 
-def riftd(*args, **kw):
+def riftd(*args: str, env: dict[str, str]) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "riftd", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        **kw,
+        env=env,
     )
 
 
-def connect(raw_client, path, proc):
+def wait_for_stderr(proc: subprocess.Popen[str], needle: str) -> str:
+    """Read the child's stderr (below its text wrapper, so ``communicate`` later gets the rest) until
+    ``needle`` appears; fails if the child exits first or the hang guard runs out."""
+    assert proc.stderr is not None
+    fd = proc.stderr.fileno()
+    seen = b""
     deadline = time.monotonic() + HANG_GUARD_S
-    while True:
-        if proc.poll() is not None:
-            pytest.fail(f"riftd exited early: {proc.stderr.read()[-2000:]}")
-        if path.exists():
-            try:
-                return raw_client(path)
-            except OSError:
-                pass
-        if time.monotonic() > deadline:
-            pytest.fail("riftd never served")
-        time.sleep(0.05)
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while needle.encode() not in seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                pytest.fail(f"riftd never printed {needle!r}: {seen.decode(errors='replace')[-2000:]}")
+            if sel.select(left):
+                chunk = os.read(fd, 65536)
+                if not chunk:
+                    pytest.fail(f"riftd exited early: {seen.decode(errors='replace')[-2000:]}")
+                seen += chunk
+    return seen.decode(errors="replace")
 
 
-def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path, tmp_path, daemons):
+def connect(raw_client: RawClientFactory, path: Path, proc: subprocess.Popen[str]) -> RawClient:
+    """A client once the daemon says it serves on ``path``."""
+    wait_for_stderr(proc, f"serving on {path}")
+    return raw_client(path)
+
+
+def wait_until_ended(raw_client: RawClientFactory, path: Path) -> dict[str, Any]:
+    """The status once the replay has ended, from the status notifications of a client of its own."""
+    watcher = raw_client(path, HANG_GUARD_S)
+    st: dict[str, Any] = watcher.call("status")
+    if st["state"] != "ended":
+        watcher.call("subscribe", {"topic": "status", "rate_hz": 20})
+        while st["state"] != "ended":
+            note = watcher.read_msg()
+            if note.get("method") == "status":
+                st = note["params"]
+    watcher.close()
+    return st
+
+
+def test_replay_serve_answers_and_agrees_with_the_capture(
+    raw_client: RawClientFactory, sock_path: Path, tmp_path: Path, daemons: Daemons
+) -> None:
     capture = paths.bundled_capture()
     n_samples, span = capture_truth(capture)
     env = dict(os.environ, XDG_STATE_HOME=str(tmp_path / "state"), XDG_CONFIG_HOME=str(tmp_path / "cfg"))
@@ -74,10 +107,7 @@ def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path,
     )
     c = connect(raw_client, sock_path, proc)
     assert c.call("version")["protocol"] == 1
-    deadline = time.monotonic() + HANG_GUARD_S
-    while (st := c.call("status"))["state"] != "ended":
-        assert time.monotonic() < deadline, "replay never ended"
-        time.sleep(0.05)
+    st = wait_until_ended(raw_client, sock_path)
     assert st["source"] == "replay" and st["samples"] == n_samples
     assert st["dropped_samples"] == 0 and st["malformed_reports"] == 0
     stats = c.call("stats")
@@ -110,7 +140,10 @@ def test_replay_serve_answers_and_agrees_with_the_capture(raw_client, sock_path,
     assert f"samples {n_samples}" in out
 
 
-def test_sigterm_during_realtime_replay_stops_cleanly(raw_client, sock_path, tmp_path, daemons):
+@pytest.mark.realtime
+def test_sigterm_during_realtime_replay_stops_cleanly(
+    raw_client: RawClientFactory, sock_path: Path, tmp_path: Path, daemons: Daemons
+) -> None:
     proc = daemons.watch(
         riftd(
             "replay",
@@ -130,7 +163,7 @@ def test_sigterm_during_realtime_replay_stops_cleanly(raw_client, sock_path, tmp
     assert not sock_path.exists()
 
 
-def test_two_replays_give_the_same_trace(tmp_path):
+def test_two_replays_give_the_same_trace(tmp_path: Path) -> None:
     outs = []
     for i in range(2):
         trace = tmp_path / f"trace{i}.csv"
@@ -150,7 +183,7 @@ def test_two_replays_give_the_same_trace(tmp_path):
     assert outs[0] == outs[1]
 
 
-def test_a_damaged_capture_plays_its_readable_part_and_says_where(tmp_path):
+def test_a_damaged_capture_plays_its_readable_part_and_says_where(tmp_path: Path) -> None:
     bad = tmp_path / "truncated.pcapng"
     bad.write_bytes(paths.bundled_capture().read_bytes()[:700_000])
     res = subprocess.run(

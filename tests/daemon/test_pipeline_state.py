@@ -1,0 +1,62 @@
+"""The shared state's parts: the frame history (ring, counters, frame rate on an injected clock) and
+the observers (a raising observer costs a log line, never the others or the pipeline)."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from riftd.core.contracts import FrameRecord, PoseSnapshot
+from riftd.core.logs import RateLimitedLog
+from riftd.daemon.state import FrameHistory, Observers
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_frame_history_keeps_a_ring_and_counts_everything() -> None:
+    clock = Clock()
+    h = FrameHistory(ring_frames=3, clock=clock)
+    assert h.last() is None and h.recent(5) == [] and h.fps() == 0.0
+    for i in range(5):
+        rec = FrameRecord(index=i, t=float(i))
+        rec.rays["primary"], rec.rays["shadow"] = 10, 1
+        h.add(rec)
+        clock.t += 0.02  # 50 Hz on the injected clock
+    assert h.count == 5 and h.rays_total == 55
+    assert [r.index for r in h.recent(5)] == [2, 3, 4] and [r.index for r in h.recent(1)] == [4]
+    assert h.recent(0) == [] and h.last() is not None and h.last() is h.recent(1)[0]
+    assert h.fps() == pytest.approx(50.0)
+
+
+def test_a_raising_observer_is_logged_and_the_others_still_hear(caplog: pytest.LogCaptureFixture) -> None:
+    obs = Observers(RateLimitedLog(logging.getLogger("riftd.daemon.pipeline")))
+    heard: list[str] = []
+
+    class Bad:
+        def on_pose(self, pose: PoseSnapshot) -> None:
+            raise ValueError("boom")
+
+    class Good:
+        def on_pose(self, pose: PoseSnapshot) -> None:
+            heard.append("pose")
+
+        def on_frame(self, record: FrameRecord) -> None:
+            heard.append("frame")
+
+    obs.add(Bad())
+    obs.add(Good())
+    obs.add(object())  # implements nothing: called for nothing
+    assert len(obs.on_pose) == 2 and len(obs.on_frame) == 1 and not obs.on_batch and not obs.close
+    pose = PoseSnapshot(0.0, 0.0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, "connected")
+    with caplog.at_level(logging.ERROR, logger="riftd.daemon.pipeline"):
+        obs.pose(pose)
+        obs.frame(FrameRecord(index=0, t=0.0))
+    assert heard == ["pose", "frame"]
+    assert any("on_pose raised" in r.getMessage() for r in caplog.records)
