@@ -267,7 +267,7 @@ def run(args: Any) -> int:
         while render and pipeline.frames < 2 and time.monotonic() - t_warm < 120:  # shader compile
             time.sleep(0.05)
         lost0 = pipeline.continuity()["lost_in_pipeline"]
-        samples0 = pipeline.status()["samples"]
+        samples0 = pipeline.samples_fed
         for k in range(args.rounds):
             quiet = _phase(str(sock), args.seconds, args.pose_hz, [], "")
             attacked = _phase(str(sock), args.seconds, args.pose_hz, attacks, str(fifo))
@@ -277,9 +277,8 @@ def run(args: Any) -> int:
                 f"{attacked['pose_ms']['p99']:.2f} ms; errors {attacked['pose_errors']}",
                 file=sys.stderr,
             )
-        status = pipeline.status()
         lost = pipeline.continuity()["lost_in_pipeline"] - lost0
-        samples = status["samples"] - samples0
+        samples = pipeline.samples_fed - samples0
         faults = dict(server.faults.counts)
         frames = pipeline.frames
     finally:

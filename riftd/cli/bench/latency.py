@@ -132,7 +132,7 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
         while time.monotonic() < deadline and not pipeline.finished and not tracker.matches().size:
             time.sleep(0.2)
         load0, cpu0 = os.getloadavg()[0], os.times()
-        dropped0, lost0 = headset.dropped, pipeline.status()["dropped_samples"]
+        dropped0, lost0 = headset.dropped, pipeline.source.stats.dropped_samples
         t_end = time.monotonic() + seconds
         matched0 = tracker.matches().size
         while not pipeline.finished and (
@@ -144,17 +144,18 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
         ):
             time.sleep(0.2)
         stats = pipeline.stats()
-        lost1, dropped1 = pipeline.status()["dropped_samples"], headset.dropped
+        lost1, dropped1 = pipeline.source.stats.dropped_samples, headset.dropped
     finally:
         pipeline.stop()
         pipeline.join(30)
     cpu1 = os.times()
-    whole = pipeline.status()["dropped_samples"]  # every report the fake dropped, seen as a gap or not
+    whole = pipeline.source.stats.dropped_samples  # every report the fake dropped, seen as a gap or not
     if pipeline.error:
         raise SystemExit(f"riftd bench latency: the daemon failed: {pipeline.error}")
+    display, governor = stats.get("display"), stats.get("governor")
     return tracker, {
         "mode": "daemon",
-        "frames_presented": (stats.get("display") or {}).get("presented"),
+        "frames_presented": display.get("presented") if isinstance(display, dict) else None,
         # Over the measured window (start-up, renderer loading included, is not the steady state):
         "samples_lost": lost1 - lost0,
         "fps": stats["fps"],
@@ -165,7 +166,7 @@ def _daemon_run(delay_s: float, seconds: float, min_matched: int = 0) -> tuple[A
         "late_deliveries": headset.late_deliveries,
         "load_average_1m": [load0, os.getloadavg()[0]],
         "daemon_process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
-        "governor": (stats.get("governor") or {}).get("choice"),
+        "governor": governor.get("choice") if isinstance(governor, dict) else None,
     }
 
 

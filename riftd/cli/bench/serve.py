@@ -348,7 +348,7 @@ def run(args: Any) -> int:
             time.sleep(0.05)
         mem_before = _rss_kib()
         load_before = os.getloadavg()[0]  # other work on the machine competes for the same CPUs
-        samples0, frames0, poses0 = pipeline.status()["samples"], pipeline.frames, poses.n
+        samples0, frames0, poses0 = pipeline.samples_fed, pipeline.frames, poses.n
         lost0 = pipeline.continuity()["lost_in_pipeline"]
         cpu0 = resource.getrusage(resource.RUSAGE_SELF)
         handled = Histogram()
@@ -368,7 +368,7 @@ def run(args: Any) -> int:
         lag.stop()
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         mem_after = _rss_kib()
-        samples = pipeline.status()["samples"] - samples0
+        samples = pipeline.samples_fed - samples0
         frames = pipeline.frames - frames0
         pose_rate = (poses.n - poses0) / wall if wall else 0.0
         governor = pipeline.stats().get("governor")

@@ -124,14 +124,14 @@ def run(args: Any) -> int:
             ready.get(timeout=120)
         load = os.getloadavg()[0]
         poses0, t_pub0 = timed.poses, timed.total_s
-        samples0, frames0 = pipeline.status()["samples"], pipeline.frames
+        samples0, frames0 = pipeline.samples_fed, pipeline.frames
         t0 = time.monotonic()
         start.set()
         for _ in procs:
             results.append(q.get(timeout=args.seconds + 120))
         wall = time.monotonic() - t0
         poses, pub_s = timed.poses - poses0, timed.total_s - t_pub0
-        samples = pipeline.status()["samples"] - samples0
+        samples = pipeline.samples_fed - samples0
         frames = pipeline.frames - frames0
         cont = pipeline.continuity()
     finally:
