@@ -338,7 +338,7 @@ def _rounds(args: ChaosArgs) -> _Run:
         os.mkfifo(fifo)
         sock = str(d.socket)
         lost0 = pipeline.continuity()["lost_in_pipeline"]
-        samples0 = pipeline.status()["samples"]
+        samples0 = pipeline.samples_fed
         for k in range(args.rounds):
             quiet = _phase(sock, args.seconds, args.pose_hz, [], "")
             attacked = _phase(sock, args.seconds, args.pose_hz, args.attacks, str(fifo))
@@ -351,7 +351,7 @@ def _rounds(args: ChaosArgs) -> _Run:
         return _Run(
             rounds=rounds,
             lost=pipeline.continuity()["lost_in_pipeline"] - lost0,
-            samples=pipeline.status()["samples"] - samples0,
+            samples=pipeline.samples_fed - samples0,
             frames=pipeline.frames,
             faults=dict(server.faults.counts),
         )

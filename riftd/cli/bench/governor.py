@@ -115,8 +115,9 @@ class _Scorer:
 def _ladder(s: _Scorer, base: RenderSettings, hmd: Hmd, budget: float, floor: Floor) -> list[dict[str, Any]]:
     """Every rung of the governor's ladder, scored."""
     from riftd.daemon.governor import RenderGovernor
+    from riftd.daemon.render_process import raycaster_limits
 
-    probe = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+    probe = RenderGovernor(base, hmd.config["sampling"], budget, floor, limits=raycaster_limits())
     ladder = []
     for level in range(len(probe.governor.ladder)):
         probe.governor.level = level
@@ -130,9 +131,10 @@ def _choice_for(
 ) -> dict[str, Any]:
     """A fresh governor run for ``frames`` frames at ``budget``; the rung it ends on, scored."""
     from riftd.daemon.governor import RenderGovernor
+    from riftd.daemon.render_process import raycaster_limits
 
     rc = s.rc
-    g = RenderGovernor(base, hmd.config["sampling"], budget, floor)
+    g = RenderGovernor(base, hmd.config["sampling"], budget, floor, limits=raycaster_limits())
     rc.update_settings(g.settings())
     trace = []
     for _ in range(args.frames):

@@ -113,8 +113,9 @@ def _daemon_run(
 
     from riftd.cli.service import renderer_factory
     from riftd.daemon.config import Config
+    from riftd.daemon.latency_stage import LatencyStage
     from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
+    from riftd.daemon.present import PresentStage
     from riftd.drivers.dk2.link import Dk2Link
     from riftd.sim.dk2 import FakeHidModule
     from riftd.sim.latency_headset import FakeHeadset
@@ -123,40 +124,47 @@ def _daemon_run(
     link = Dk2Link(hid_module=FakeHidModule(headset))
     stage = PresentStage("window", link)
     stage.delivered_listeners.append(headset.delivered)  # the headset sees what the window showed
+    latency = LatencyStage(link, display=stage.display)
     config = Config.load(None, {"render.fps": 75})
     pipeline = Pipeline(
-        link, config, renderer_factory=renderer_factory(True, stage.display), realtime=True, stage=stage
+        link,
+        config,
+        renderer_factory=renderer_factory(True, stage.display),
+        realtime=True,
+        stages=(stage, latency),
     )
-    assert stage.tracker is not None  # a live latency tester and a window: measured
+    tracker = latency.tracker
+    assert tracker is not None  # a live latency tester and a window: measured
     pipeline.start()
     try:
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while time.monotonic() < deadline and not pipeline.finished and not stage.tracker.matches().size:
+        while time.monotonic() < deadline and not pipeline.finished and not tracker.matches().size:
             time.sleep(0.2)
         load0, cpu0 = os.getloadavg()[0], os.times()
-        dropped0, lost0 = headset.dropped, pipeline.status()["dropped_samples"]
+        dropped0, lost0 = headset.dropped, pipeline.source.stats.dropped_samples
         t_end = time.monotonic() + seconds
-        matched0 = stage.tracker.matches().size
+        matched0 = tracker.matches().size
         while not pipeline.finished and (
             time.monotonic() < t_end
             or (
-                stage.tracker.matches().size - matched0 < min_matched
+                tracker.matches().size - matched0 < min_matched
                 and time.monotonic() < t_end + MIN_MATCHED_WAIT_S
             )
         ):
             time.sleep(0.2)
         stats = pipeline.stats()
-        lost1, dropped1 = pipeline.status()["dropped_samples"], headset.dropped
+        lost1, dropped1 = pipeline.source.stats.dropped_samples, headset.dropped
     finally:
         pipeline.stop()
         pipeline.join(30)
     cpu1 = os.times()
-    whole = pipeline.status()["dropped_samples"]  # every report the fake dropped, seen as a gap or not
+    whole = pipeline.source.stats.dropped_samples  # every report the fake dropped, seen as a gap or not
     if pipeline.error:
         raise SystemExit(f"riftd bench latency: the daemon failed: {pipeline.error}")
-    return stage.tracker, {
+    display, governor = stats.get("display"), stats.get("governor")
+    return tracker, {
         "mode": "daemon",
-        "frames_presented": (stats.get("display") or {}).get("presented"),
+        "frames_presented": display.get("presented") if isinstance(display, dict) else None,
         # Over the measured window (start-up, renderer loading included, is not the steady state):
         "samples_lost": lost1 - lost0,
         "fps": stats["fps"],
@@ -167,7 +175,7 @@ def _daemon_run(
         "late_deliveries": headset.late_deliveries,
         "load_average_1m": [load0, os.getloadavg()[0]],
         "daemon_process_cpu_s": (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
-        "governor": (stats.get("governor") or {}).get("choice"),
+        "governor": governor.get("choice") if isinstance(governor, dict) else None,
     }
 
 

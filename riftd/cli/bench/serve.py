@@ -200,7 +200,7 @@ def _measure(args: ServeArgs, d: BenchDaemon, poses: _PoseCounter) -> tuple[_Win
     lag = _LagSampler(pipeline, server.loop)
     mem_before = _rss_kib()
     load_before = os.getloadavg()[0]  # other work on the machine competes for the same CPUs
-    samples0, frames0, poses0 = pipeline.status()["samples"], pipeline.frames, poses.n
+    samples0, frames0, poses0 = pipeline.samples_fed, pipeline.frames, poses.n
     lost0 = pipeline.continuity()["lost_in_pipeline"]
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     handled = _HandleTimes()
@@ -215,7 +215,7 @@ def _measure(args: ServeArgs, d: BenchDaemon, poses: _PoseCounter) -> tuple[_Win
         wall_s=wall,
         load=load,
         load_before=load_before,
-        samples=pipeline.status()["samples"] - samples0,
+        samples=pipeline.samples_fed - samples0,
         lost=0,
         frames=pipeline.frames - frames0,
         pose_rate=(poses.n - poses0) / wall if wall else 0.0,

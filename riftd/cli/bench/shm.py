@@ -145,7 +145,7 @@ def _read_window(args: ShmArgs, pipeline: Pipeline, timed: _TimedWriter, path: s
             ready.get(timeout=120)
         load = os.getloadavg()[0]
         poses0, t_pub0 = timed.poses, timed.total_s
-        samples0, frames0 = pipeline.status()["samples"], pipeline.frames
+        samples0, frames0 = pipeline.samples_fed, pipeline.frames
         t0 = time.monotonic()
         start.set()
         results = [q.get(timeout=args.seconds + 120) for _ in procs]
@@ -156,7 +156,7 @@ def _read_window(args: ShmArgs, pipeline: Pipeline, timed: _TimedWriter, path: s
             load=load,
             poses=timed.poses - poses0,
             publish_s=timed.total_s - t_pub0,
-            samples=pipeline.status()["samples"] - samples0,
+            samples=pipeline.samples_fed - samples0,
             frames=pipeline.frames - frames0,
             lost=pipeline.continuity()["lost_in_pipeline"],
         )

@@ -15,9 +15,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from riftd.cli.args import Subparsers
-from riftd.cli.service import add_config_flags, load_config, renderer_factory, serve, socket_path, summary
+from riftd.cli.service import (
+    add_config_flags,
+    add_display_flag,
+    load_config,
+    renderer_factory,
+    serve,
+    socket_path,
+    summary,
+)
 from riftd.core.errors import UserError
-from riftd.daemon.present_stage import add_display_flag
 from riftd.outputs import add_output_flag, open_outputs, report_outputs
 
 if TYPE_CHECKING:
@@ -147,8 +154,9 @@ class _StateLine:
 def run(ns: argparse.Namespace, **source_opts: object) -> int:
     """``source_opts`` go to ``open_source`` (tests pass ``hid_module``, the fake hidapi of
     riftd.sim.dk2)."""
+    from riftd.daemon.latency_stage import LatencyStage
     from riftd.daemon.pipeline import Pipeline
-    from riftd.daemon.present_stage import PresentStage
+    from riftd.daemon.present import PresentStage
     from riftd.drivers.registry import parse_spec
     from riftd.latency import frame_log_path
 
@@ -163,9 +171,10 @@ def run(ns: argparse.Namespace, **source_opts: object) -> int:
     writer = _start_recording(link, spec, record, args.force, config, offset) if record else None
     if parse_spec(spec).scheme == "dk2":
         _say_if_absent()
-    stage = PresentStage(
-        args.display or config["display.output"] or "auto",
+    stage = PresentStage(args.display or config["display.output"] or "auto", link)
+    latency = LatencyStage(
         link,
+        display=stage.display,
         frame_log=frame_log_path(record) if record else None,
         frame_log_meta={"capture_clock_offset_s": offset},
     )
@@ -175,7 +184,7 @@ def run(ns: argparse.Namespace, **source_opts: object) -> int:
         renderer_factory=renderer_factory(render, stage.display),
         realtime=True,
         max_frames=args.frames,
-        stage=stage,
+        stages=(stage, latency),
         observers=outputs,
     )
     rc = serve(
