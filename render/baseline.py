@@ -18,29 +18,43 @@ that leaves 124 of them black).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import moderngl
 import numpy as np
+from numpy.typing import NDArray
 from riftd.render.distortion_mesh import distortion_mesh
+from riftd.render.gl_resources import OutputTarget, set_uniforms
 from riftd.render.gl_shaders import assemble
-from riftd.render.optics import Hmd
-
-if TYPE_CHECKING:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.gpu_scene import GpuScene
+from riftd.render.optics import Hmd, HmdKey
+from riftd.render.settings import RenderSettings
 
 MESH_N = 64  # the SDK's DMA_GridSize (2^6)
 MESH_MARGIN = 1  # extra quad rings beyond the eye buffer, so the FOV mask rather than the mesh edge decides
 _MASK_UNIT = 1  # texture unit of the FOV mask (unit 0: the eye buffer)
 
+#: What a pipeline's GL objects depend on: the optics, the density, the shader variant.
+PipelineKey = tuple[HmdKey, float, str]
+
 
 class ConventionalPipeline:
-    """Eye buffers, their trace kernel, the warp program and one mesh VAO per eye for one density."""
+    """Eye buffers, their trace kernel, the warp program and one mesh VAO per eye for one density.
 
-    def __init__(self, rc: Raycaster, hmd: Hmd, settings: RenderSettings) -> None:
-        self.rc = rc
+    ``fov_mask``: the display's uploaded SDK FOV mask (r8ui, 1 = shown); ``output``: where the warp draws.
+    """
+
+    def __init__(
+        self,
+        scene: GpuScene,
+        output: OutputTarget,
+        fov_mask: moderngl.Texture,
+        hmd: Hmd,
+        settings: RenderSettings,
+    ) -> None:
+        self.scene = scene
+        self.output = output
+        self.fov_mask = fov_mask
         self.hmd = hmd
-        ctx = rc.ctx
+        ctx = self.ctx = scene.ctx
         self.size = hmd.render_target_size(settings.density)
         self.fovs = [hmd.eye_fov(e) for e in (0, 1)]
         self.eye_buffers: list[moderngl.Texture] = []
@@ -49,11 +63,13 @@ class ConventionalPipeline:
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = False  # CLAMP_TO_EDGE, the SDK sampler's addressing
             self.eye_buffers.append(tex)
-        self.trace = ctx.compute_shader(assemble("k_rect.glsl", rc.scene_defines()))
+        defines = scene.defines(settings.shader, scene.uses_bvh(settings.bvh))
+        self.trace = ctx.compute_shader(assemble("k_rect.glsl", defines))
         self.warp = ctx.program(
             vertex_shader=assemble("warp_vert.glsl", {}), fragment_shader=assemble("warp_frag.glsl", {})
         )
-        self._set("u_framebuffer", (float(rc.width), float(rc.height)))
+        w, h = output.size
+        set_uniforms(self.warp, {"u_framebuffer": (float(w), float(h))})
         self.vaos: list[moderngl.VertexArray] = []
         self._buffers: list[moderngl.Buffer] = []
         for e in (0, 1):
@@ -71,39 +87,41 @@ class ConventionalPipeline:
                 )
             )
 
-    def _set(self, name: str, value: object) -> None:
-        u = self.warp[name]
-        if isinstance(u, moderngl.Uniform):
-            u.value = value
-
     @staticmethod
-    def key_for(hmd: Hmd, settings: RenderSettings) -> tuple:
+    def key_for(hmd: Hmd, settings: RenderSettings) -> PipelineKey:
         """What the pipeline depends on (chroma and the edge variant are uniforms of the warp, not keys)."""
         return (hmd.cache_key, settings.density, settings.shader)
 
-    def render(self, head: np.ndarray, eyes: np.ndarray) -> None:
-        rc, ctx = self.rc, self.rc.ctx
-        rc.bind_scene()
-        rc.set_uniforms(self.trace, rc.scene_uniforms(head, eyes))
-        self.trace["u_size"].value = self.size
+    def render(self, head: NDArray[np.float64], eyes: NDArray[np.float64], settings: RenderSettings) -> None:
+        """Trace both eye buffers for a head rotation [3, 3] and world eye positions [2, 3], then warp
+        them into the output with ``settings``' chroma and edge variant."""
+        ctx = self.ctx
+        self.scene.bind()
+        set_uniforms(self.trace, self.scene.uniforms(head, eyes))
         w, h = self.size
         for e in (0, 1):
             f = self.fovs[e]
-            self.trace["u_eye"].value = e
-            self.trace["u_fov_eye"].value = (f["left"], f["right"], f["up"], f["down"])
+            set_uniforms(
+                self.trace,
+                {"u_size": self.size, "u_eye": e, "u_fov_eye": (f["left"], f["right"], f["up"], f["down"])},
+            )
             self.eye_buffers[e].bind_to_image(0, read=False, write=True)
             self.trace.run(-(-w // 8), -(-h // 8), 1)
         ctx.memory_barrier()
-        rc.bind_output().clear(0.0, 0.0, 0.0, 1.0)
-        edge = rc.settings.baseline
-        self._set("u_chroma_rgb", int(rc.settings.chroma != "off"))
-        self._set("u_edge", int(edge != "black"))
-        self._set("u_vignette", int(edge == "sdk"))
-        rc.fov_mask_texture.use(location=_MASK_UNIT)
-        self._set("u_fov_mask", _MASK_UNIT)
+        self.output.bind().clear(0.0, 0.0, 0.0, 1.0)
+        edge = settings.baseline
+        set_uniforms(
+            self.warp,
+            {
+                "u_chroma_rgb": int(settings.chroma != "off"),
+                "u_edge": int(edge != "black"),
+                "u_vignette": int(edge == "sdk"),
+            },
+        )
+        self.fov_mask.use(location=_MASK_UNIT)
+        set_uniforms(self.warp, {"u_fov_mask": _MASK_UNIT, "u_eye_buffer": 0})
         for e in (0, 1):
             self.eye_buffers[e].use(location=0)
-            self._set("u_eye_buffer", 0)
             self.vaos[e].render(moderngl.TRIANGLES)
         ctx.memory_barrier()
 

@@ -18,11 +18,13 @@ import hashlib
 import logging
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from riftd.render.scene import Box, SceneMesh, Sphere
 
 log = logging.getLogger(__name__)
 
@@ -34,16 +36,18 @@ MAX_DEPTH = 48  # the GLSL traversal stack (bvh.glsl BVH_STACK) holds this many 
 COST_TRAVERSAL = 1.0  # SAH: cost of one node visit relative to one primitive test
 CACHE_VERSION = 2  # bump when the layout or the build changes, so old cache files are not reused
 
+F64 = NDArray[np.float64]
+
 
 @dataclass(frozen=True)
 class Bvh:
     """A flattened BVH: ``lo``/``hi`` float32 [M, 3], ``a``/``n`` int32 [M], ``prims`` int32 [N]."""
 
-    lo: np.ndarray
-    hi: np.ndarray
-    a: np.ndarray
-    n: np.ndarray
-    prims: np.ndarray
+    lo: NDArray[np.float32]
+    hi: NDArray[np.float32]
+    a: NDArray[np.int32]
+    n: NDArray[np.int32]
+    prims: NDArray[np.int32]
     depth: int
     build_s: float
 
@@ -51,7 +55,7 @@ class Bvh:
     def node_count(self) -> int:
         return len(self.a)
 
-    def gpu_nodes(self) -> np.ndarray:
+    def gpu_nodes(self) -> NDArray[np.float32]:
         """float32 [M, 8] rows for the std430 node buffer (ints stored as their bits)."""
         out = np.zeros((self.node_count, 8), np.float32)
         out[:, 0:3] = self.lo
@@ -66,21 +70,22 @@ class Bvh:
         return self.node_count * 32 + len(self.prims) * 4
 
 
-def _outward_f32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _outward_f32(lo: F64, hi: F64) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
     lo32 = np.where(lo32.astype(np.float64) > lo, np.nextafter(lo32, np.float32(-np.inf)), lo32)
     hi32 = np.where(hi32.astype(np.float64) < hi, np.nextafter(hi32, np.float32(np.inf)), hi32)
     return lo32, hi32
 
 
-def _half_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def _half_area(lo: F64, hi: F64) -> F64:
     d = np.maximum(hi - lo, 0.0)
-    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+    area: F64 = d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+    return area
 
 
 def _best_splits(
-    nid: np.ndarray, rel: np.ndarray, ext: np.ndarray, plo: np.ndarray, phi: np.ndarray, k: int, nbins: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    nid: NDArray[np.int64], rel: F64, ext: F64, plo: F64, phi: F64, k: int, nbins: int
+) -> tuple[F64, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Binned SAH for ``k`` nodes: per node the cost (A_l n_l + A_r n_r, inf where no split exists), axis
     and split bin (primitives with bin >= split go right), plus each primitive's bins [n, 3].
 
@@ -119,98 +124,130 @@ def _best_splits(
     return best_cost, best_axis, best_split, bins
 
 
-def build(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> Bvh:
+@dataclass
+class _Tree:
+    """A build in progress: the primitives in tree order (``order`` [N] their ids, ``lo``/``hi``/``cen``
+    [N, 3]), and each finished level's nodes."""
+
+    order: NDArray[np.int64]
+    lo: F64
+    hi: F64
+    cen: F64
+    node_lo: list[F64] = field(default_factory=list)
+    node_hi: list[F64] = field(default_factory=list)
+    node_a: list[NDArray[np.int64]] = field(default_factory=list)
+    node_n: list[NDArray[np.int64]] = field(default_factory=list)
+
+
+def build(lo: ArrayLike, hi: ArrayLike, max_leaf: int = MAX_LEAF) -> Bvh:
     """Build over primitives with bounds ``lo``/``hi`` [N, 3] (finite); primitive i keeps id i."""
     t0 = time.perf_counter()
-    lo = np.asarray(lo, np.float64)
-    hi = np.asarray(hi, np.float64)
-    count = len(lo)
+    lo_a = np.asarray(lo, np.float64)
+    hi_a = np.asarray(hi, np.float64)
+    count = len(lo_a)
     if count == 0:
         raise ValueError("a BVH needs at least one primitive")
-    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+    if not (np.isfinite(lo_a).all() and np.isfinite(hi_a).all()):
         raise ValueError("primitive bounds must be finite")
     # primitive data kept in tree order (permuted with `order`), so each level reads it sequentially
-    order = np.arange(count, dtype=np.int64)
-    olo, ohi = lo.copy(), hi.copy()
-    ocen = 0.5 * (lo + hi)
-    out_lo: list[np.ndarray] = []
-    out_hi: list[np.ndarray] = []
-    out_a: list[np.ndarray] = []
-    out_n: list[np.ndarray] = []
+    tree = _Tree(np.arange(count, dtype=np.int64), lo_a.copy(), hi_a.copy(), 0.5 * (lo_a + hi_a))
     starts = np.zeros(1, np.int64)
     counts = np.full(1, count, np.int64)
     offset = 0  # global id of this level's first node
     depth = 0
     while len(starts):
-        k = len(starts)
-        seg = np.cumsum(counts) - counts  # where each node's primitives begin in the level's arrays
-        total = int(counts.sum())
-        nid = np.repeat(np.arange(k), counts)
-        pos = starts[nid] + (np.arange(total) - seg[nid])
-        plo, phi, c = olo[pos], ohi[pos], ocen[pos]
-        node_lo = np.minimum.reduceat(plo, seg)
-        node_hi = np.maximum.reduceat(phi, seg)
-        c_lo = np.minimum.reduceat(c, seg)
-        ext = np.maximum.reduceat(c, seg) - c_lo
-        # Nodes are scored in two groups: small ones (most nodes of the deep levels) with fewer bins, as
-        # a node of n primitives has at most n - 1 distinct splits anyway.
-        best_cost = np.full(k, np.inf)
-        best_axis = np.zeros(k, np.int64)
-        best_split = np.zeros(k, np.int64)
-        side = np.zeros(total, bool)  # the primitive goes right of its node's best split
-        small = counts <= SMALL_NODE
-        for group, nbins in ((small, SMALL_BINS), (~small, BINS)):
-            nodes = np.flatnonzero(group)
-            if not len(nodes):
-                continue
-            pm = group[nid]
-            local = (np.cumsum(group) - 1)[nid[pm]]
-            cost, axis, split, prim_bins = _best_splits(
-                local, c[pm] - c_lo[nid[pm]], ext[nodes], plo[pm], phi[pm], len(nodes), nbins
-            )
-            best_cost[nodes], best_axis[nodes], best_split[nodes] = cost, axis, split
-            side[pm] = prim_bins[np.arange(len(local)), axis[local]] >= split[local]
-        area = _half_area(node_lo, node_hi)
-        split_cost = COST_TRAVERSAL + np.divide(best_cost, area, out=np.zeros_like(area), where=area > 0)
-        has_split = np.isfinite(best_cost)
-        leaf = (counts <= 1) | ((counts <= max_leaf) & ((split_cost >= counts) | ~has_split))
-        leaf |= depth >= MAX_DEPTH - 1
-        median = ~leaf & ~has_split  # identical centroids and too many primitives: split by position
-        split_nodes = np.flatnonzero(~leaf)
-        # partition split nodes in place: left (bin below the split) first, order kept within each side
-        rank = np.arange(total) - seg[nid]
-        side = np.where(median[nid], rank >= counts[nid] // 2, side)
-        right = side.astype(np.int64)
-        cr = np.cumsum(right) - right
-        rank_r = cr - cr[seg][nid]
-        n_left = counts - np.add.reduceat(right, seg)
-        dest = starts[nid] + np.where(side, n_left[nid] + rank_r, rank - rank_r)
-        sel = ~leaf[nid]
-        d = dest[sel]
-        order[d] = order[pos[sel]]
-        olo[d], ohi[d], ocen[d] = plo[sel], phi[sel], c[sel]
-        a = np.where(leaf, starts, 0)
-        a[split_nodes] = offset + k + 2 * np.arange(len(split_nodes))
-        out_lo.append(node_lo)
-        out_hi.append(node_hi)
-        out_a.append(a)
-        out_n.append(np.where(leaf, counts, 0))
-        s = starts[split_nodes]
-        nl = n_left[split_nodes]
-        starts = np.stack([s, s + nl], axis=1).reshape(-1)
-        counts = np.stack([nl, counts[split_nodes] - nl], axis=1).reshape(-1)
-        offset += k
+        starts, counts = _build_level(tree, starts, counts, offset, depth, max_leaf)
+        offset += len(tree.node_a[-1])
         depth += 1
-    node_lo32, node_hi32 = _outward_f32(np.concatenate(out_lo), np.concatenate(out_hi))
+    node_lo32, node_hi32 = _outward_f32(np.concatenate(tree.node_lo), np.concatenate(tree.node_hi))
     return Bvh(
         lo=node_lo32,
         hi=node_hi32,
-        a=np.concatenate(out_a).astype(np.int32),
-        n=np.concatenate(out_n).astype(np.int32),
-        prims=order.astype(np.int32),
+        a=np.concatenate(tree.node_a).astype(np.int32),
+        n=np.concatenate(tree.node_n).astype(np.int32),
+        prims=tree.order.astype(np.int32),
         depth=depth,
         build_s=time.perf_counter() - t0,
     )
+
+
+def _build_level(
+    tree: _Tree,
+    starts: NDArray[np.int64],
+    counts: NDArray[np.int64],
+    offset: int,
+    depth: int,
+    max_leaf: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """One tree level: its nodes (``starts``/``counts`` into the tree-order arrays, the first with
+    global id ``offset``) are bounded, scored, made leaves or split in place. Returns the next level's
+    (starts, counts), the children in order."""
+    k = len(starts)
+    seg = np.cumsum(counts) - counts  # where each node's primitives begin in the level's arrays
+    total = int(counts.sum())
+    nid = np.repeat(np.arange(k), counts)
+    pos = starts[nid] + (np.arange(total) - seg[nid])
+    plo, phi, c = tree.lo[pos], tree.hi[pos], tree.cen[pos]
+    node_lo = np.minimum.reduceat(plo, seg)
+    node_hi = np.maximum.reduceat(phi, seg)
+    c_lo = np.minimum.reduceat(c, seg)
+    ext = np.maximum.reduceat(c, seg) - c_lo
+    best_cost, side = _score_level(counts, nid, c - c_lo[nid], ext, plo, phi)
+    area = _half_area(node_lo, node_hi)
+    split_cost = COST_TRAVERSAL + np.divide(best_cost, area, out=np.zeros_like(area), where=area > 0)
+    has_split = np.isfinite(best_cost)
+    leaf = (counts <= 1) | ((counts <= max_leaf) & ((split_cost >= counts) | ~has_split))
+    leaf |= depth >= MAX_DEPTH - 1
+    median = ~leaf & ~has_split  # identical centroids and too many primitives: split by position
+    split_nodes = np.flatnonzero(~leaf)
+    # partition split nodes in place: left (bin below the split) first, order kept within each side
+    rank = np.arange(total) - seg[nid]
+    side = np.where(median[nid], rank >= counts[nid] // 2, side)
+    right = side.astype(np.int64)
+    cr = np.cumsum(right) - right
+    rank_r = cr - cr[seg][nid]
+    n_left = counts - np.add.reduceat(right, seg)
+    dest = starts[nid] + np.where(side, n_left[nid] + rank_r, rank - rank_r)
+    sel = ~leaf[nid]
+    d = dest[sel]
+    tree.order[d] = tree.order[pos[sel]]
+    tree.lo[d], tree.hi[d], tree.cen[d] = plo[sel], phi[sel], c[sel]
+    a = np.where(leaf, starts, 0)
+    a[split_nodes] = offset + k + 2 * np.arange(len(split_nodes))
+    tree.node_lo.append(node_lo)
+    tree.node_hi.append(node_hi)
+    tree.node_a.append(a)
+    tree.node_n.append(np.where(leaf, counts, 0))
+    s = starts[split_nodes]
+    nl = n_left[split_nodes]
+    return np.stack([s, s + nl], axis=1).reshape(-1), np.stack(
+        [nl, counts[split_nodes] - nl], axis=1
+    ).reshape(-1)
+
+
+def _score_level(
+    counts: NDArray[np.int64], nid: NDArray[np.int64], rel: F64, ext: F64, plo: F64, phi: F64
+) -> tuple[F64, NDArray[np.bool_]]:
+    """Per node its best split's SAH cost (inf: none), and per primitive whether it goes right of it.
+
+    Nodes are scored in two groups: small ones (most nodes of the deep levels) with fewer bins, as a node
+    of n primitives has at most n - 1 distinct splits anyway."""
+    k, total = len(counts), len(nid)
+    best_cost = np.full(k, np.inf)
+    side = np.zeros(total, bool)  # the primitive goes right of its node's best split
+    small = counts <= SMALL_NODE
+    for group, nbins in ((small, SMALL_BINS), (~small, BINS)):
+        nodes = np.flatnonzero(group)
+        if not len(nodes):
+            continue
+        pm = group[nid]
+        local = (np.cumsum(group) - 1)[nid[pm]]
+        cost, axis, split, prim_bins = _best_splits(
+            local, rel[pm], ext[nodes], plo[pm], phi[pm], len(nodes), nbins
+        )
+        best_cost[nodes] = cost
+        side[pm] = prim_bins[np.arange(len(local)), axis[local]] >= split[local]
+    return best_cost, side
 
 
 # ---------------------------------------------------------------------------------------------- cache
@@ -222,7 +259,7 @@ def cache_dir() -> Path:
     return Path(base) / "riftd" / "bvh"
 
 
-def content_key(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> str:
+def content_key(lo: ArrayLike, hi: ArrayLike, max_leaf: int = MAX_LEAF) -> str:
     """Hash of everything the tree depends on: the primitives' bounds, the build parameters, the layout."""
     h = hashlib.sha256(
         f"riftd-bvh v{CACHE_VERSION} bins={BINS}/{SMALL_BINS}@{SMALL_NODE} leaf={max_leaf} depth={MAX_DEPTH}".encode()
@@ -232,9 +269,7 @@ def content_key(lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF) -> str
     return h.hexdigest()[:32]
 
 
-def build_cached(
-    lo: np.ndarray, hi: np.ndarray, max_leaf: int = MAX_LEAF, use_cache: bool = True
-) -> tuple[Bvh, bool]:
+def build_cached(lo: F64, hi: F64, max_leaf: int = MAX_LEAF, use_cache: bool = True) -> tuple[Bvh, bool]:
     """``(bvh, from_cache)``: the tree from the disk cache when the same primitives were built before.
 
     Keyed by ``content_key`` (the hash of the transformed primitives, so a changed mesh file or scene
@@ -252,7 +287,7 @@ def build_cached(
             log.warning("bvh cache %s does not match the scene; rebuilding", path)
         except (OSError, ValueError, KeyError) as exc:
             log.warning("bvh cache %s unreadable (%s); rebuilding", path, exc)
-    if len(lo) >= 100_000:  # 1M primitives took 56 s on a loaded 2-core VM: say what is happening
+    if len(lo) >= 100_000:  # a build of 1M primitives takes about a minute: say what is happening
         log.info("building the BVH over %d primitives (cached afterwards in %s)", len(lo), path.parent)
     t = build(lo, hi, max_leaf)
     log.info("BVH: %d nodes, depth %d, built in %.2f s", t.node_count, t.depth, t.build_s)
@@ -269,9 +304,7 @@ def build_cached(
 # ------------------------------------------------------------------------------------------ reference
 
 
-def reachable_primitives(
-    bvh: Bvh, lo: np.ndarray, hi: np.ndarray, o: np.ndarray, d: np.ndarray
-) -> np.ndarray:
+def reachable_primitives(bvh: Bvh, lo: F64, hi: F64, o: F64, d: F64) -> NDArray[np.bool_]:
     """Per ray (numpy, slow; for tests of the layout): which primitives a traversal would test.
 
     Returns bool [rays, N]: the primitive sits in a leaf the ray reaches (every box on the way entered at
@@ -304,16 +337,16 @@ class SceneLike(Protocol):
     """What the scene buffers need from ``render.scene.Scene`` (read-only, as its frozen fields are)."""
 
     @property
-    def spheres(self) -> tuple: ...
+    def spheres(self) -> tuple[Sphere, ...]: ...
     @property
-    def boxes(self) -> tuple: ...
+    def boxes(self) -> tuple[Box, ...]: ...
     @property
-    def meshes(self) -> tuple: ...
+    def meshes(self) -> tuple[SceneMesh, ...]: ...
 
-    def triangles(self) -> np.ndarray: ...
+    def triangles(self) -> NDArray[np.float32]: ...
 
 
-def primitive_bounds(scene: SceneLike) -> tuple[np.ndarray, np.ndarray]:
+def primitive_bounds(scene: SceneLike) -> tuple[F64, F64]:
     """Bounds [N, 3] of the tree's primitives in id order: triangles (export order), spheres, boxes."""
     tris = scene.triangles().astype(np.float64)  # the float32 vertices the GPU tests, exactly
     los = [tris.min(axis=1)] if len(tris) else []
@@ -331,13 +364,14 @@ def primitive_bounds(scene: SceneLike) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(los), np.concatenate(his)
 
 
-def pack_half2(uv: np.ndarray) -> np.ndarray:
+def pack_half2(uv: ArrayLike) -> NDArray[np.float32]:
     """float32 words holding two float16 (x low, y high), as GLSL unpackHalf2x16 reads them."""
     h = np.ascontiguousarray(uv, np.float32).astype(np.float16).view(np.uint16).astype(np.uint32)
-    return (h[..., 0] | (h[..., 1] << 16)).view(np.float32)
+    words: NDArray[np.float32] = (h[..., 0] | (h[..., 1] << 16)).view(np.float32)
+    return words
 
 
-def triangle_buffers(scene: SceneLike, first_mesh_id: int) -> dict[str, np.ndarray]:
+def triangle_buffers(scene: SceneLike, first_mesh_id: int) -> dict[str, NDArray[np.float32]]:
     """``tris`` float32 [N, 12] (p0, material, p1, object id, p2, texture layer or -1) and
     ``tri_normals`` float32 [N * 3, 4] (unit normal, the vertex's uv as two float16 in w)."""
     tris = scene.triangles()

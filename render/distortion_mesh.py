@@ -18,7 +18,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 from riftd.render.optics import Hmd, eye_index
+
+F64 = NDArray[np.float64]
 
 # LibOVR 0.4.4 DistortionMeshCreate: "When does the fade-to-black edge start? Chosen heuristically."
 # The shade falls linearly to 0 over this fraction of the blue channel's render-target NDC, and over
@@ -27,7 +30,7 @@ FADE_OUT_BORDER_FRACTION = 0.075
 WARP_EDGES = ("sdk", "clamp", "black")  # how the warp samples the eye buffer's edge (see warp_reference)
 
 
-def edge_shade(screen_ndc: np.ndarray, uv_blue: np.ndarray) -> np.ndarray:
+def edge_shade(screen_ndc: ArrayLike, uv_blue: ArrayLike) -> F64:
     """The SDK's vignette factor in [0, 1] from eye-viewport NDC [..., 2] and blue's eye-buffer UV [..., 2].
 
     min(2 / f (1 - max|screen NDC|), 1 / f (1 - max|blue RT NDC|)) clamped to [0, 1], f = 0.075 (blue
@@ -38,10 +41,11 @@ def edge_shade(screen_ndc: np.ndarray, uv_blue: np.ndarray) -> np.ndarray:
     f = FADE_OUT_BORDER_FRACTION
     fade_tex = (1.0 - np.abs(ndc_b).max(axis=-1)) / f
     fade_screen = (1.0 - np.abs(screen).max(axis=-1)) * 2.0 / f
-    return np.clip(np.minimum(fade_tex, fade_screen), 0.0, 1.0)
+    shade: F64 = np.clip(np.minimum(fade_tex, fade_screen), 0.0, 1.0)
+    return shade
 
 
-def screen_ndc(hmd: Hmd, px: np.ndarray, py: np.ndarray, eye: int | str) -> np.ndarray:
+def screen_ndc(hmd: Hmd, px: ArrayLike, py: ArrayLike, eye: int | str) -> F64:
     """Framebuffer points -> the eye viewport's NDC [..., 2] in [-1, 1] (sign irrelevant to the vignette)."""
     vw, vh = hmd.viewport_size
     x0 = hmd.viewport_x0(eye)
@@ -55,15 +59,17 @@ class DistortionMesh:
     n: int
     eye: int
     rt_size: tuple[int, int]  # eye buffer (width, height) at the requested density
-    grid_uv: np.ndarray  # [V, 2] the render-target grid point each vertex came from
-    pos_px: np.ndarray  # [V, 2] framebuffer pixels (clamped to the eye's viewport)
-    tan: np.ndarray  # [V, 3 (R, G, B), 2] tan-angles (y up) of the display position
-    uv: np.ndarray  # [V, 3, 2] eye-buffer UV per channel (v down); may leave [0, 1]: sample as black
-    valid: np.ndarray  # [V] the inverse converged and needed no clamping
-    indices: np.ndarray  # [2 n^2, 3] uint32 triangle vertex indices (counter-clockwise in y-down pixels)
-    shade: np.ndarray  # [V] the SDK edge vignette (edge_shade) at the vertex, in [0, 1]
+    grid_uv: F64  # [V, 2] the render-target grid point each vertex came from
+    pos_px: F64  # [V, 2] framebuffer pixels (clamped to the eye's viewport)
+    tan: F64  # [V, 3 (R, G, B), 2] tan-angles (y up) of the display position
+    uv: F64  # [V, 3, 2] eye-buffer UV per channel (v down); may leave [0, 1]: sample as black
+    valid: NDArray[np.bool_]  # [V] the inverse converged and needed no clamping
+    indices: NDArray[
+        np.uint32
+    ]  # [2 n^2, 3] uint32 triangle vertex indices (counter-clockwise in y-down pixels)
+    shade: F64  # [V] the SDK edge vignette (edge_shade) at the vertex, in [0, 1]
 
-    def vertex_array(self) -> np.ndarray:
+    def vertex_array(self) -> NDArray[np.float32]:
         """Interleaved float32 [V, 8]: pos_px.xy, uv_r.xy, uv_g.xy, uv_b.xy (for one VBO)."""
         return np.concatenate([self.pos_px, self.uv.reshape(-1, 6)], axis=1).astype(np.float32)
 
@@ -115,7 +121,7 @@ def distortion_mesh(
     return DistortionMesh(n, e, rt, grid_uv, clamped, tan, uv, valid, tris.astype(np.uint32), shade)
 
 
-def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> np.ndarray:
+def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> F64:
     """Tan-angles (y up) of the eye buffer's texel centres [H, W, 2]: the rays the conventional mode traces.
 
     Texel (i, j) (j = row, 0 at the top) looks along tan = (-L + (i + 0.5)/W (L + R), U - (j + 0.5)/H (U + D)),
@@ -130,7 +136,7 @@ def rt_texel_tan(hmd: Hmd, eye: int | str, density: float = 1.0) -> np.ndarray:
     return np.stack([gx, gy], axis=-1)
 
 
-def warp_reference(hmd: Hmd, eye: int | str, eye_image: np.ndarray, edge: str = "sdk") -> np.ndarray:
+def warp_reference(hmd: Hmd, eye: int | str, eye_image: ArrayLike, edge: str = "sdk") -> F64:
     """CPU reference of the warp: [1080, 960, 3] float image for one eye from an eye buffer [H, W, 3].
 
     Exact per-pixel UVs (what the mesh approximates), one bilinear tap per channel. ``edge``: "clamp"

@@ -1,63 +1,92 @@
 """Image error in display space: PSNR and SSIM (scikit-image), FLIP (flip-evaluator) at the DK2's ppd.
 
-The metric packages belong to the ``bench`` extra and are imported lazily, inside the functions, so the
-runtime never needs them. Images are H x W x 3, uint8 (0-255) or float in [0, 1], display-referred sRGB.
+The metric packages belong to the ``bench`` extra and are reached through render/metric_libs.py, which
+imports them lazily, so the runtime never needs them. Images are H x W x 3, uint8 (0-255) or float in
+[0, 1], display-referred sRGB.
 
 FLIP needs the viewing condition as pixels per degree. Seen through the DK2's lens the panel is a
 monitor 0.036 m away (MetersPerTanAngleAtCenter) that is 0.12576 m / 1920 px wide, i.e. 9.59 ppd at the
-lens centre, rising to ~11.9 (tangential) at 54 deg; ``ppd=10`` (the default) is the representative single
-value the issue asks for, :func:`dk2_viewing_condition` gives the exact centre figures.
+lens centre, rising to ~11.9 (tangential) at 54 deg; ``ppd=10`` (the default) is the representative
+single value, :func:`dk2_viewing_condition` gives the exact centre figures.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from riftd.render.metric_libs import (
+    BENCH_HINT,
+    MetricUnavailable,
+    flip_error_map,
+    peak_signal_noise_ratio,
+    structural_similarity,
+)
+from riftd.render.optics import Hmd
 
-BENCH_HINT = "install the bench extra: pip install 'riftd[bench]' (or: make test)"
+__all__ = [
+    "BENCH_HINT",
+    "MetricUnavailable",
+    "RegionError",
+    "ViewingCondition",
+    "as_float_image",
+    "dk2_viewing_condition",
+    "flip",
+    "flip_map",
+    "psnr",
+    "region_errors",
+    "ssim",
+    "ssim_map",
+]
+
+F32 = NDArray[np.float32]
 
 
-class MetricUnavailable(ImportError):
-    """A metric's package is missing; the message names the `bench` extra."""
+class RegionError(TypedDict):
+    """region_errors: one region's figures."""
+
+    pixels: int
+    flip: float
+    psnr: float
+    ssim: float
+    mae_rgb: list[float]  # mean absolute error per channel, 0-255 units
 
 
-def _require(module: str, package: str):
-    import importlib
+class ViewingCondition(TypedDict):
+    """FLIP's viewing condition: ``vc`` [distance m, display width px, display width m] and the ppd."""
 
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:
-        raise MetricUnavailable(
-            f"{package} is needed for this image metric but is not installed; {BENCH_HINT}"
-        ) from exc
+    vc: list[float]
+    ppd: float
 
 
-def as_float_image(img: Any, name: str = "image") -> np.ndarray:
+def as_float_image(img: ArrayLike, name: str = "image") -> F32:
     """float32 H x W x 3 in [0, 1] from uint8 or float input; errors name the argument."""
     a = np.asarray(img)
     if a.ndim != 3 or a.shape[2] != 3:
         raise ValueError(f"{name} must be H x W x 3, got shape {a.shape}")
     if a.dtype == np.uint8:
-        return a.astype(np.float32) / 255.0
+        scaled: F32 = a.astype(np.float32) / np.float32(255.0)
+        return scaled
     if not np.issubdtype(a.dtype, np.floating):
         raise ValueError(f"{name} must be uint8 or float, got {a.dtype}")
     if not np.isfinite(a).all():
         raise ValueError(f"{name} has {int((~np.isfinite(a)).sum())} non-finite values")
     if a.min() < -1e-6 or a.max() > 1 + 1e-6:
         raise ValueError(f"{name} must lie in [0, 1] (got {a.min():.4g} .. {a.max():.4g})")
-    return np.clip(a, 0.0, 1.0).astype(np.float32)
+    out: F32 = np.clip(a, 0.0, 1.0).astype(np.float32)
+    return out
 
 
-def _pair(ref, img):
+def _pair(ref: ArrayLike, img: ArrayLike) -> tuple[F32, F32]:
     r, i = as_float_image(ref, "ref"), as_float_image(img, "img")
     if r.shape != i.shape:
         raise ValueError(f"ref and img differ in shape: {r.shape} vs {i.shape}")
     return r, i
 
 
-def _mask(mask, shape) -> np.ndarray | None:
+def _mask(mask: ArrayLike | None, shape: tuple[int, ...]) -> NDArray[np.bool_] | None:
     if mask is None:
         return None
     m = np.asarray(mask, dtype=bool)
@@ -68,7 +97,7 @@ def _mask(mask, shape) -> np.ndarray | None:
     return m
 
 
-def psnr(ref, img, mask=None) -> float:
+def psnr(ref: ArrayLike, img: ArrayLike, mask: ArrayLike | None = None) -> float:
     """Peak signal-to-noise ratio in dB (data range 1); ``inf`` for identical images. Optional pixel mask."""
     r, i = _pair(ref, img)
     m = _mask(mask, r.shape)
@@ -77,30 +106,30 @@ def psnr(ref, img, mask=None) -> float:
     mse = float(np.mean((r.astype(np.float64) - i.astype(np.float64)) ** 2))
     if mse == 0.0:
         return math.inf  # skimage would divide by zero here
-    skm = _require("skimage.metrics", "scikit-image")
-    return float(skm.peak_signal_noise_ratio(r, i, data_range=1.0))
+    return peak_signal_noise_ratio(r, i)
 
 
-def ssim(ref, img, mask=None) -> float:
+def ssim(ref: ArrayLike, img: ArrayLike, mask: ArrayLike | None = None) -> float:
     """Mean structural similarity (scikit-image, 7x7 window, colour channels); mean over ``mask`` if given."""
     r, i = _pair(ref, img)
     m = _mask(mask, r.shape)
-    skm = _require("skimage.metrics", "scikit-image")
+    mean, full = structural_similarity(r, i)
     if m is None:
-        return float(skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0))
-    _, full = skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0, full=True)
+        return mean
     return float(full.mean(axis=-1)[m].mean())
 
 
-def ssim_map(ref: Any, img: Any) -> np.ndarray:
+def ssim_map(ref: ArrayLike, img: ArrayLike) -> NDArray[np.float64]:
     """Per-pixel SSIM [H, W] (scikit-image, 7x7 window, mean over the colour channels)."""
     r, i = _pair(ref, img)
-    skm = _require("skimage.metrics", "scikit-image")
-    _, full = skm.structural_similarity(r, i, channel_axis=-1, data_range=1.0, full=True)
-    return np.asarray(full, dtype=np.float64).mean(axis=-1)
+    _, full = structural_similarity(r, i)
+    out: NDArray[np.float64] = full.mean(axis=-1)
+    return out
 
 
-def region_errors(ref: Any, img: Any, regions: dict[str, np.ndarray], ppd: float = 10.0) -> dict[str, dict]:
+def region_errors(
+    ref: ArrayLike, img: ArrayLike, regions: dict[str, NDArray[np.bool_]], ppd: float = 10.0
+) -> dict[str, RegionError]:
     """FLIP, PSNR, SSIM and per-channel mean absolute error (0-255 units) inside each named pixel mask.
 
     The FLIP and SSIM maps are computed once over the whole image (their filters see the neighbourhood,
@@ -110,7 +139,7 @@ def region_errors(ref: Any, img: Any, regions: dict[str, np.ndarray], ppd: float
     fmap = flip_map(r, i, ppd)
     smap = ssim_map(r, i)
     diff = r.astype(np.float64) - i.astype(np.float64)
-    out: dict[str, dict] = {}
+    out: dict[str, RegionError] = {}
     for name, mask in regions.items():
         m = _mask(mask, r.shape)
         assert m is not None  # a mask was given
@@ -126,28 +155,25 @@ def region_errors(ref: Any, img: Any, regions: dict[str, np.ndarray], ppd: float
     return out
 
 
-def flip_map(ref, img, ppd: float = 10.0) -> np.ndarray:
+def flip_map(ref: ArrayLike, img: ArrayLike, ppd: float = 10.0) -> F32:
     """Per-pixel LDR FLIP error [H, W] in [0, 1] at ``ppd`` pixels per degree."""
     if not (math.isfinite(ppd) and ppd > 0):
         raise ValueError(f"ppd must be a positive number, got {ppd!r}")
     r, i = _pair(ref, img)
-    fe = _require("flip_evaluator", "flip-evaluator")
-    err, _, params = fe.evaluate(
-        r, i, "LDR", inputsRGB=True, applyMagma=False, parameters={"ppd": float(ppd)}
-    )
-    if abs(float(params.get("ppd", ppd)) - ppd) > 1e-6 * ppd:
-        raise RuntimeError(f"flip-evaluator ignored ppd={ppd} (used {params.get('ppd')})")
-    return np.asarray(err, dtype=np.float32).reshape(r.shape[:2])
+    err, used = flip_error_map(r, i, ppd)
+    if abs(used - ppd) > 1e-6 * ppd:
+        raise RuntimeError(f"flip-evaluator ignored ppd={ppd} (used {used})")
+    return err
 
 
-def flip(ref, img, ppd: float = 10.0, mask=None) -> float:
+def flip(ref: ArrayLike, img: ArrayLike, ppd: float = 10.0, mask: ArrayLike | None = None) -> float:
     """Mean LDR FLIP error (0 = identical) at the DK2's ~10 pixels per degree; mean over ``mask`` if given."""
     err = flip_map(ref, img, ppd)
     m = _mask(mask, err.shape)
     return float(err.mean() if m is None else err[m].mean())
 
 
-def dk2_viewing_condition(hmd) -> dict[str, Any]:
+def dk2_viewing_condition(hmd: Hmd) -> ViewingCondition:
     """FLIP's viewing condition for the DK2 seen through its lens, from the HMD config.
 
     ``vc`` is FLIP's [distance m, display width px, display width m]; ``ppd`` the equivalent figure at the

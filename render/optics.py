@@ -1,7 +1,8 @@
-"""DK2 optics in numpy: lens models, display pixel <-> tan-angle maps, FOV and render-target size.
+"""DK2 optics in numpy: display pixel <-> tan-angle maps, FOV and render-target size (``Hmd``).
 
 This is the reference implementation: the GLSL raycaster evaluates the same formulas from
-``Hmd.gl_uniforms()`` and its tests compare against :meth:`Hmd.raydir`.
+``Hmd.gl_uniforms()`` and its tests compare against :meth:`Hmd.raydir`. The radial lens models are in
+render/lens_models.py, the HMD description file's schema and reader in render/hmd_config.py.
 
 Conventions (also in docs/render.md, "Optics"):
 
@@ -21,20 +22,42 @@ import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple, TypedDict
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from riftd.render.hmd_config import (
+    MODEL_IDS,
+    SPLINE_VARIANTS,
+    HmdConfig,
+    HmdConfigError,
+    default_config_path,
+    load_hmd_config,
+)
+from riftd.render.lens_models import Chroma, LensModel, PanotoolsModel, PowerModel, SdkSpline, interpolate_ca
 
-from riftd.core.tomlschema import TomlError, check_tables, read_toml, satisfies
+from riftd.core.tomlschema import KeyLocator
 
+__all__ = [
+    "CHANNELS",
+    "EYES",
+    "Hmd",
+    "HmdConfigError",
+    "Inverse",
+    "InverseNotConverged",
+    "LensUniforms",
+    "channel_index",
+    "default_config_path",
+    "eye_index",
+    "load_hmd_config",
+    "tan_to_dir",
+]
+
+F64 = NDArray[np.float64]
 EYES = ("left", "right")
 CHANNELS = ("r", "g", "b")
-MODEL_IDS = {"sdk": 0, "power": 1, "panotools": 2}
-SPLINE_VARIANTS = {"0.4.4": 0, "0.5": 1}
-
-
-class HmdConfigError(TomlError):
-    """A broken HMD config: ``file:line: key: reason`` (:class:`riftd.core.tomlschema.TomlError`)."""
+#: The hashable identity of an Hmd's optics (Hmd.cache_key).
+HmdKey = tuple[str, str, str, float, float]
 
 
 class InverseNotConverged(ArithmeticError):
@@ -61,308 +84,45 @@ def channel_index(channel: int | str) -> int:
     return int(channel)
 
 
-def tan_to_dir(tan: np.ndarray) -> np.ndarray:
-    """Unit eye-frame directions (+X right, +Y up, -Z forward) for tan-angles [..., 2] (y up)."""
-    tan = np.asarray(tan, dtype=np.float64)
-    v = np.concatenate([tan, -np.ones((*tan.shape[:-1], 1))], axis=-1)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)  # norm >= 1: never a division by 0
+def tan_to_dir(tan: ArrayLike) -> F64:
+    """Unit eye-frame directions [..., 3] (+X right, +Y up, -Z forward) for tan-angles [..., 2] (y up)."""
+    t = np.asarray(tan, dtype=np.float64)
+    v = np.concatenate([t, -np.ones((*t.shape[:-1], 1))], axis=-1)
+    out: F64 = v / np.linalg.norm(v, axis=-1, keepdims=True)  # norm >= 1: never a division by 0
+    return out
 
 
-# ----------------------------------------------------------------------------------------------------
-# Radial lens models. Each maps the display radius r (centre-tan units) to the green tan radius T(r)
-# and gives dT/dr for the Newton inverse. Vectorised, float64, finite for every r >= 0.
+class LensUniforms(TypedDict):
+    """Every number the GLSL lens model needs (:meth:`Hmd.gl_uniforms`). Formulas: docs/render.md."""
 
-
-class SdkSpline:
-    """LibOVR's Catmull-Rom scale s(r^2) over 11 knots; T(r) = r s(r^2). Linear beyond the last knot."""
-
-    name = "sdk"
-
-    def __init__(self, k: list[float], max_r: float, variant: str):
-        self.k = np.asarray(k, dtype=np.float64)
-        self.max_r = float(max_r)
-        self.variant = variant
-        self.segments = self._segments()
-
-    def _segments(self) -> np.ndarray:
-        """Hermite (p0, p1, m0, m1) per segment k = 0..10 (the SDK's table, k = 10 is the straight line)."""
-        k = self.k
-        seg = np.zeros((11, 4))
-        seg[0] = (1.0, k[1], k[1] - k[0], 0.5 * (k[2] - k[0]))  # pinned to 1 at r = 0; K[0] is a slope
-        for i in range(1, 9):
-            seg[i] = (k[i], k[i + 1], 0.5 * (k[i + 1] - k[i - 1]), 0.5 * (k[i + 2] - k[i]))
-        m0_last = 0.5 * (k[10] - k[9]) if self.variant == "0.4.4" else 0.5 * (k[10] - k[8])
-        seg[9] = (k[9], k[10], m0_last, k[10] - k[9])
-        slope = k[10] - k[9]
-        seg[10] = (k[10], k[10] + slope, slope, slope)
-        return seg
-
-    def scale(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """s(r^2) and ds/d(r^2)."""
-        u = 10.0 * np.asarray(r2, dtype=np.float64) / (self.max_r * self.max_r)
-        seg_i = np.clip(np.floor(u), 0, 10).astype(np.intp)
-        t = u - seg_i  # t > 1 in the last segment: a straight line there, so extrapolation is linear
-        p0, p1, m0, m1 = np.moveaxis(self.segments[seg_i], -1, 0)
-        t2, t3 = t * t, t * t * t
-        s = (2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * p1 + (t3 - t2) * m1
-        ds_dt = (
-            (6 * t2 - 6 * t) * p0 + (3 * t2 - 4 * t + 1) * m0 + (-6 * t2 + 6 * t) * p1 + (3 * t2 - 2 * t) * m1
-        )
-        # Beyond the last knot the cubic is a straight line; evaluate it as one, since the cubic's t^3
-        # terms cancel badly for large t (r^2 >> 1).
-        last = seg_i == 10
-        slope = self.segments[10, 2]
-        s = np.where(last, self.k[10] + slope * t, s)
-        ds_dt = np.where(last, slope, ds_dt)
-        return s, ds_dt * 10.0 / (self.max_r * self.max_r)
-
-    def radius(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = np.asarray(r, dtype=np.float64)
-        s, ds = self.scale(r * r)
-        return r * s, s + 2.0 * r * r * ds
-
-
-class PowerModel:
-    """The seed's barrel power: T(r) = tan_ref (r / r_ref)^p (about the viewport or the lens centre)."""
-
-    name = "power"
-
-    def __init__(self, p: float, r_ref: float, tan_ref: float, centre: str):
-        self.p, self.r_ref, self.tan_ref, self.centre = float(p), float(r_ref), float(tan_ref), centre
-
-    def radius(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = np.maximum(np.asarray(r, dtype=np.float64), 0.0) / self.r_ref
-        pos = x > 0
-        xs = np.where(pos, x, 1.0)  # keep pow() away from 0 (p < 1 would give inf slopes there)
-        t = np.where(pos, self.tan_ref * xs**self.p, 0.0)
-        # dT/dr at r = 0 is 0 (p > 1), tan_ref/r_ref (p = 1) or unbounded (p < 1): report a large finite slope.
-        slope0 = 0.0 if self.p > 1 else (self.tan_ref / self.r_ref if self.p == 1 else 1e12)
-        dt = np.where(pos, self.tan_ref * self.p * xs ** (self.p - 1) / self.r_ref, slope0)
-        return t, dt
-
-
-class PanotoolsModel:
-    """OpenHMD's polynomial: T(r) = (r_m (d + c q + b q^2 + a q^3)) / f, q = r_m / warp_scale, r_m in metres."""
-
-    name = "panotools"
-
-    def __init__(
-        self, abcd: list[float], warp_scale_m: float, meters_per_tan: float, centre_m_per_tan: float
-    ):
-        self.a, self.b, self.c, self.d = (float(v) for v in abcd)
-        self.warp_scale_m, self.meters_per_tan = float(warp_scale_m), float(meters_per_tan)
-        self.m_per_unit = float(centre_m_per_tan)  # metres per centre-tan unit of display radius
-
-    def radius(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rm = np.asarray(r, dtype=np.float64) * self.m_per_unit
-        q = rm / self.warp_scale_m
-        poly = self.d + q * (self.c + q * (self.b + q * self.a))
-        dpoly_dq = self.c + q * (2 * self.b + q * 3 * self.a)
-        t = rm * poly / self.meters_per_tan
-        dt = (poly + q * dpoly_dq) * self.m_per_unit / self.meters_per_tan
-        return t, dt
-
-
-class Chroma:
-    """Per-channel radial factors: SDK-style 1 + c0 + c2 r^2 (R, B; G = 1) or constant scales."""
-
-    def __init__(
-        self, ca: tuple[float, float, float, float] | None, constant: tuple[float, float, float] | None
-    ):
-        self.ca = None if ca is None else tuple(float(v) for v in ca)
-        self.constant = None if constant is None else tuple(float(v) for v in constant)
-
-    def factors(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """[..., 3] factors and their derivatives d/d(r^2)."""
-        r2 = np.asarray(r2, dtype=np.float64)
-        one = np.ones_like(r2)
-        if self.constant is not None:
-            f = np.stack([one * c for c in self.constant], axis=-1)
-            return f, np.zeros_like(f)
-        if self.ca is None:
-            raise ValueError("Chroma needs either CA coefficients or constant scales")
-        r0, r2c, b0, b2c = self.ca
-        f = np.stack([1 + r0 + r2c * r2, one, 1 + b0 + b2c * r2], axis=-1)
-        df = np.stack([one * r2c, 0 * one, one * b2c], axis=-1)
-        return f, df
-
-
-def interpolate_ca(
-    relief_m: float, knots_m: list[float], ca: list[list[float]], mode: str
-) -> tuple[float, ...]:
-    """CA at an eye relief: linear between the calibration reliefs; outside them clamp (SDK) or extrapolate."""
-    (e0, e1), (c0, c1) = knots_m, ca
-    w = (relief_m - e0) / (e1 - e0)
-    if mode == "clamp":
-        w = min(max(w, 0.0), 1.0)
-    return tuple(a + w * (b - a) for a, b in zip(c0, c1, strict=True))
-
-
-# ----------------------------------------------------------------------------------------------------
-# Config loading with validation.
-
-_NUM = (int, float)
-
-
-def _num_list(n: int):
-    def check(v):
-        return (
-            isinstance(v, list)
-            and len(v) == n
-            and all(isinstance(x, _NUM) and not isinstance(x, bool) for x in v)
-        )
-
-    check.__doc__ = f"a list of {n} numbers"
-    return check
-
-
-def _is(kind, what):
-    def check(v):
-        return isinstance(v, kind) and not isinstance(v, bool)
-
-    check.__doc__ = what
-    return check
-
-
-def _one_of(*names):
-    def check(v):
-        return v in names
-
-    check.__doc__ = "one of " + ", ".join(repr(n) for n in names)
-    return check
-
-
-def _spec(doc: str, fn):
-    """Attach the human-readable expectation used in error messages."""
-    fn.__doc__ = doc
-    return fn
-
-
-def _positive(v):
-    """a positive number"""
-    return isinstance(v, _NUM) and not isinstance(v, bool) and v > 0
-
-
-def _chroma_spec(v):
-    """ "relief" or a list of 3 positive numbers (constant R, G, B scales)"""
-    return v == "relief" or (_num_list(3)(v) and all(x > 0 for x in v))
-
-
-def _ca_table(v):
-    """a list of 2 lists of 4 numbers"""
-    return isinstance(v, list) and len(v) == 2 and all(_num_list(4)(row) for row in v)
-
-
-_NUMBER = _is(_NUM, "a number")
-_STRING = _is(str, "a string")
-
-SCHEMA: dict[str, Any] = {
-    "name": _STRING,
-    "panel": {
-        "resolution_px": _spec(
-            "a list of 2 positive integers",
-            lambda v: _num_list(2)(v) and all(isinstance(x, int) and x > 0 for x in v),
-        ),
-        "size_m": _spec("a list of 2 positive numbers", lambda v: _num_list(2)(v) and all(x > 0 for x in v)),
-        "lens_centre_from_top_m": _positive,
-        "refresh_hz": _spec("a finite number > 0", lambda v: _NUMBER(v) and 0 < v < math.inf),
-        "persistence": _spec("a number in (0, 1]", lambda v: _NUMBER(v) and 0 < v <= 1),
-        "vsync_to_first_scanline_s": _spec(
-            "a finite number >= 0", lambda v: _NUMBER(v) and 0 <= v < math.inf
-        ),
-        "first_to_last_scanline_s": _spec("a finite number >= 0", lambda v: _NUMBER(v) and 0 <= v < math.inf),
-        "scan_direction": _one_of("right_to_left", "left_to_right"),
-        "pentile_offset_px": _num_list(2),
-    },
-    "presentation": {
-        "native_resolution_px": _num_list(2),
-        "orientation": _one_of("landscape", "portrait"),
-        "orientations": _spec(
-            "a list of 'landscape'/'portrait'",
-            lambda v: isinstance(v, list) and all(x in ("landscape", "portrait") for x in v),
-        ),
-        "portrait_rotation_deg": _one_of(90, -90, 270),
-    },
-    "lens": {
-        "separation_m": _positive,
-        "diameter_m": _positive,
-        "surface_to_midplate_m": _positive,
-        "meters_per_tan_angle_at_centre": _positive,
-        "model": _one_of(*MODEL_IDS),
-    },
-    "eye": {"relief_m": _positive, "ipd_m": _positive},
-    "chroma": {
-        "eye_relief_m": _spec("a list of 2 increasing numbers", lambda v: _num_list(2)(v) and v[1] > v[0]),
-        "ca": _ca_table,
-        "out_of_range": _one_of("clamp", "extrapolate"),
-    },
-    "model": {
-        "sdk": {
-            "spline": _one_of(*SPLINE_VARIANTS),
-            "k": _spec("a list of 11 positive numbers", lambda v: _num_list(11)(v) and all(x > 0 for x in v)),
-            "max_r": _positive,
-            "chroma": _chroma_spec,
-        },
-        "power": {
-            "p": _positive,
-            "centre": _one_of("viewport", "lens"),
-            "r_ref": _positive,
-            "tan_ref": _positive,
-            "chroma": _chroma_spec,
-        },
-        "panotools": {
-            "abcd": _num_list(4),
-            "warp_scale_m": _positive,
-            "meters_per_tan_angle": _positive,
-            "chroma": _chroma_spec,
-        },
-    },
-    "sampling": {
-        "adaptive_radii_deg": _spec(
-            "a list of 2 ascending angles >= 0", lambda v: _num_list(2)(v) and 0 <= v[0] <= v[1]
-        ),
-        "fovea_deg": _spec("a number >= 0", lambda v: _NUMBER(v) and v >= 0),
-        "falloff_deg": _positive,
-    },
-}
-
-
-def load_hmd_config(path: str | Path | None = None, *, partial: bool = False) -> dict[str, Any]:
-    """The one reader of the HMD description (default: the bundled configs/hmd/dk2.toml), validated
-    against ``SCHEMA``. ``partial``: keys may be missing (a file holding only the sections a caller
-    reads, e.g. ``[panel]`` for the scan timing); what is there is still checked."""
-    path = Path(path) if path is not None else default_config_path()
-    data, text = read_toml(path, HmdConfigError)
-    check_tables(
-        data,
-        SCHEMA,
-        source=str(path),
-        text=text,
-        error=HmdConfigError,
-        leaf=lambda fn: satisfies(fn, fn.__doc__ or "a valid value"),
-        required=not partial,
-    )
-    return data
-
-
-def default_config_path() -> Path:
-    """The bundled configs/hmd/dk2.toml.
-
-    configs/ sits next to render/ both in the source tree and installed (riftd/configs beside riftd/render),
-    so a path relative to this file works in both; importlib.resources cannot resolve the data-only
-    riftd.configs namespace under an editable install.
-    """
-    return Path(__file__).resolve().parents[1] / "configs" / "hmd" / "dk2.toml"
-
-
-# ----------------------------------------------------------------------------------------------------
+    u_model: int
+    u_viewport_size: list[int]
+    u_viewport_x0: list[int]
+    u_px_per_tan: float
+    u_lens_centre_px: list[list[float]]
+    u_model_centre_px: list[list[float]]
+    u_spline_k: list[float]
+    u_spline_variant: int
+    u_spline_max_r2: float
+    u_spline_seg: list[list[float]]  # [11][p0, p1, m0, m1]
+    u_chroma_mode: int
+    u_ca: list[float]  # R0, R2, B0, B2 (mode 0)
+    u_aberration: list[float]  # constant R, G, B scales (mode 1)
+    u_power_p: float
+    u_power_r_ref: float
+    u_power_tan_ref: float
+    u_pano_abcd: list[float]
+    u_pano_m_per_unit: float
+    u_pano_warp_scale_m: float
+    u_pano_m_per_tan: float
+    u_fov: list[list[float]]  # per eye [left, right, up, down]
 
 
 class Inverse(NamedTuple):
     """Result of :meth:`Hmd.inverse`: framebuffer pixel coordinates [..., 2] (NaN where ``ok`` is False)."""
 
-    px: np.ndarray
-    ok: np.ndarray
+    px: F64
+    ok: NDArray[np.bool_]
     iterations: int
 
 
@@ -370,7 +130,7 @@ class Inverse(NamedTuple):
 class Hmd:
     """A loaded, validated HMD description. Construct with :meth:`load`; vary with :meth:`replace`."""
 
-    config: dict = field(repr=False)
+    config: HmdConfig = field(repr=False)
     source: str = "<dict>"
     model: str = "sdk"
     spline: str = "0.4.4"
@@ -379,7 +139,7 @@ class Hmd:
 
     # --- construction -------------------------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path | None = None, **overrides) -> Hmd:
+    def load(cls, path: str | Path | None = None, **overrides: str | float) -> Hmd:
         """Read and validate a TOML HMD description (default: the bundled DK2). Overrides as in replace()."""
         path = Path(path) if path is not None else default_config_path()
         data = load_hmd_config(path)
@@ -393,8 +153,6 @@ class Hmd:
                 power_p=float(data["model"]["power"]["p"]),
             )
         except ValueError as exc:  # an extrapolated eye relief that breaks a channel (check_eye_relief)
-            from riftd.core.tomlschema import KeyLocator
-
             line = KeyLocator(Path(path).read_text()).line(("eye", "relief_m"))
             raise HmdConfigError(str(path), line, "eye.relief_m", str(exc)) from None
         return hmd.replace(**overrides) if overrides else hmd
@@ -436,14 +194,14 @@ class Hmd:
     def panel_radius_max(self) -> float:
         """The largest display radius (centre-tan units) of any viewport corner, either eye."""
         vw, vh = self.viewport_size
-        radii = []
+        radii: list[float] = []
         for e in (0, 1):
             x0 = self.viewport_x0(e)
             d = self.display_offset(np.array([x0, x0 + vw, x0, x0 + vw]), np.array([0, 0, vh, vh]), e)
             radii.append(float(np.hypot(d[:, 0], d[:, 1]).max()))
         return max(radii)
 
-    def replace(self, **changes) -> Hmd:
+    def replace(self, **changes: str | float) -> Hmd:
         """A copy with other settings: model, spline ("0.4.4"|"0.5"), eye_relief_m, power_p."""
         unknown = set(changes) - {"model", "spline", "eye_relief_m", "power_p"}
         if unknown:
@@ -453,9 +211,16 @@ class Hmd:
         if "spline" in changes and changes["spline"] not in SPLINE_VARIANTS:
             raise ValueError(f"spline must be one of {sorted(SPLINE_VARIANTS)}, got {changes['spline']!r}")
         for key in ("eye_relief_m", "power_p"):
-            if key in changes and not (math.isfinite(changes[key]) and changes[key] > 0):
-                raise ValueError(f"{key} must be a positive finite number, got {changes[key]!r}")
-        return replace(self, **changes)
+            v = changes.get(key)
+            if key in changes and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{key} must be a positive finite number, got {v!r}")
+        return replace(
+            self,
+            model=str(changes.get("model", self.model)),
+            spline=str(changes.get("spline", self.spline)),
+            eye_relief_m=float(changes.get("eye_relief_m", self.eye_relief_m)),
+            power_p=float(changes.get("power_p", self.power_p)),
+        )
 
     def at_scale(self, scale: int) -> Hmd:
         """The same optics on a panel with ``scale`` x fewer pixels per axis (the render-scale grid).
@@ -478,7 +243,7 @@ class Hmd:
         return hash(self.cache_key)
 
     @property
-    def cache_key(self) -> tuple:
+    def cache_key(self) -> HmdKey:
         """Hashable identity of everything the maps depend on (for caches of per-pixel arrays)."""
         return (
             json.dumps(self.config, sort_keys=True),
@@ -506,12 +271,12 @@ class Hmd:
     @property
     def pixels_per_metre(self) -> tuple[float, float]:
         (w, h), (wm, hm) = self.resolution, self.config["panel"]["size_m"]
-        return w / wm, h / hm
+        return w / float(wm), h / float(hm)
 
     @property
     def px_per_tan(self) -> float:
         """Display pixels per centre-tan unit (549.618 on the DK2): the density at the lens centre."""
-        return self.pixels_per_metre[0] * self.config["lens"]["meters_per_tan_angle_at_centre"]
+        return self.pixels_per_metre[0] * float(self.config["lens"]["meters_per_tan_angle_at_centre"])
 
     @property
     def ppd_centre(self) -> float:
@@ -522,10 +287,10 @@ class Hmd:
         """Framebuffer position of the lens axis: from panel width, lens separation and pixels per metre."""
         e = eye_index(eye)
         ppm_x, ppm_y = self.pixels_per_metre
-        panel_w_m = self.config["panel"]["size_m"][0]
-        sep = self.config["lens"]["separation_m"]
+        panel_w_m = float(self.config["panel"]["size_m"][0])
+        sep = float(self.config["lens"]["separation_m"])
         x_m = panel_w_m / 2 - sep / 2 if e == 0 else panel_w_m / 2 + sep / 2
-        return x_m * ppm_x, self.config["panel"]["lens_centre_from_top_m"] * ppm_y
+        return x_m * ppm_x, float(self.config["panel"]["lens_centre_from_top_m"]) * ppm_y
 
     def model_centre_px(self, eye: int | str) -> tuple[float, float]:
         """The centre the active model's radius is measured from (the lens, or the viewport for `power`)."""
@@ -536,7 +301,7 @@ class Hmd:
 
     # --- lens model ---------------------------------------------------------------------------------
     @property
-    def lens(self):
+    def lens(self) -> LensModel:
         """The active radial model (SdkSpline | PowerModel | PanotoolsModel): T(r), dT/dr."""
         m = self.config["model"]
         if self.model == "sdk":
@@ -545,7 +310,7 @@ class Hmd:
             pw = m["power"]
             return PowerModel(self.power_p, pw["r_ref"], pw["tan_ref"], pw["centre"])
         pt = m["panotools"]
-        m_per_unit = self.config["lens"]["meters_per_tan_angle_at_centre"]
+        m_per_unit = float(self.config["lens"]["meters_per_tan_angle_at_centre"])
         return PanotoolsModel(pt["abcd"], pt["warp_scale_m"], pt["meters_per_tan_angle"], m_per_unit)
 
     @property
@@ -558,12 +323,12 @@ class Hmd:
     @property
     def chroma(self) -> Chroma:
         spec = self.config["model"][self.model]["chroma"]
-        return Chroma(self.ca, None) if spec == "relief" else Chroma(None, tuple(spec))
+        if spec == "relief":
+            return Chroma(self.ca, None)
+        return Chroma(None, (float(spec[0]), float(spec[1]), float(spec[2])))
 
-    def channel_radius(
-        self, r: np.ndarray, channel: int | str | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Tan radius per channel T_c(r) [..., 3] (or one channel) and dT_c/dr, r in centre-tan units."""
+    def channel_radius(self, r: ArrayLike, channel: int | str | None = None) -> tuple[F64, F64]:
+        """Tan radius per channel T_c(r) [..., 3] (or one channel: [...]) and dT_c/dr, r in centre-tan units."""
         r = np.asarray(r, dtype=np.float64)
         t, dt = self.lens.radius(r)
         f, df = self.chroma.factors(r * r)
@@ -574,7 +339,7 @@ class Hmd:
         c = channel_index(channel)
         return tc[..., c], dtc[..., c]
 
-    def ca_shift_px(self, r) -> np.ndarray:
+    def ca_shift_px(self, r: ArrayLike) -> F64:
         """Chromatic shift [..., 3] (R, G, B) in display pixels at display radius r (centre-tan units).
 
         First order: how far a channel's image of a point sits from green's, along the radius,
@@ -582,9 +347,10 @@ class Hmd:
         """
         tc, dtc = self.channel_radius(r)
         g, dg = tc[..., 1:2], dtc[..., 1:2]
-        return (tc - g) / np.where(dg > 0, dg, np.inf) * self.px_per_tan
+        out: F64 = (tc - g) / np.where(dg > 0, dg, np.inf) * self.px_per_tan
+        return out
 
-    def local_density(self, r, density: float = 1.0) -> dict[str, np.ndarray]:
+    def local_density(self, r: ArrayLike, density: float = 1.0) -> dict[str, F64]:
         """Sampling density at display radius r (centre-tan units, green, r > 0), in pixels per degree.
 
         Display: radial ``px_per_tan (1 + T^2) / T'(r)``, tangential ``px_per_tan r / sin(theta)``; a rectilinear
@@ -595,7 +361,7 @@ class Hmd:
         t, dt = self.channel_radius(r, "g")
         theta = np.arctan(t)
         k = self.px_per_tan * math.pi / 180.0
-        out = {
+        out: dict[str, F64] = {
             "eccentricity_deg": np.degrees(theta),
             "display_radial": k * (1 + t * t) / np.where(dt > 0, dt, np.inf),
             "display_tangential": k * r / np.sin(theta),
@@ -608,32 +374,34 @@ class Hmd:
         return out
 
     # --- forward map --------------------------------------------------------------------------------
-    def display_offset(self, px, py, eye: int | str) -> np.ndarray:
+    def display_offset(self, px: ArrayLike, py: ArrayLike, eye: int | str) -> F64:
         """Centre-tan offsets d [..., 2] (y up) of framebuffer points from the model centre."""
         cx, cy = self.model_centre_px(eye)
-        px, py = np.broadcast_arrays(np.asarray(px, dtype=np.float64), np.asarray(py, dtype=np.float64))
-        return np.stack([(px - cx) / self.px_per_tan, (cy - py) / self.px_per_tan], axis=-1)
+        x, y = np.broadcast_arrays(np.asarray(px, dtype=np.float64), np.asarray(py, dtype=np.float64))
+        return np.stack([(x - cx) / self.px_per_tan, (cy - y) / self.px_per_tan], axis=-1)
 
-    def forward(self, px, py, eye: int | str) -> np.ndarray:
+    def forward(self, px: ArrayLike, py: ArrayLike, eye: int | str) -> F64:
         """Tan-angles [..., 3 (R, G, B), 2 (x, y up)] for framebuffer points (pixel centres at +0.5)."""
         d = self.display_offset(px, py, eye)
         r = np.hypot(d[..., 0], d[..., 1])
         safe = np.where(r > 0, r, 1.0)
         unit = np.where((r > 0)[..., None], d / safe[..., None], 0.0)  # unit(0) = 0: tan 0 on the axis
         tc, _ = self.channel_radius(r)
-        return unit[..., None, :] * tc[..., :, None]
+        out: F64 = unit[..., None, :] * tc[..., :, None]
+        return out
 
-    def pixel_centres(self, eye: int | str) -> tuple[np.ndarray, np.ndarray]:
+    def pixel_centres(self, eye: int | str) -> tuple[F64, F64]:
         """Framebuffer pixel-centre coordinates (px, py), each [1080, 960], for one eye's viewport."""
         vw, vh = self.viewport_size
         x0 = self.viewport_x0(eye)
-        return np.meshgrid(x0 + np.arange(vw) + 0.5, np.arange(vh) + 0.5)
+        px, py = np.meshgrid(x0 + np.arange(vw) + 0.5, np.arange(vh) + 0.5)
+        return px, py
 
-    def forward_eye(self, eye: int | str) -> np.ndarray:
+    def forward_eye(self, eye: int | str) -> F64:
         """Tan-angles for every pixel centre of one eye: [1080, 960, 3, 2]."""
         return self.forward(*self.pixel_centres(eye), eye)
 
-    def raydir(self, eye: int | str | None = None) -> np.ndarray:
+    def raydir(self, eye: int | str | None = None) -> F64:
         """Unit eye-frame ray directions [1080, 960, 3, 3] for one eye, or [1080, 1920, 3, 3] for both."""
         if eye is None:
             return np.concatenate([self.raydir(0), self.raydir(1)], axis=1)
@@ -641,17 +409,22 @@ class Hmd:
 
     # --- inverse map --------------------------------------------------------------------------------
     def inverse_radius(
-        self, t, channel: int | str = "g", r_max: float = 4.0, tol: float = 1e-12, max_iter: int = 100
-    ) -> tuple[np.ndarray, np.ndarray, int]:
+        self,
+        t: ArrayLike,
+        channel: int | str = "g",
+        r_max: float = 4.0,
+        tol: float = 1e-12,
+        max_iter: int = 100,
+    ) -> tuple[F64, NDArray[np.bool_], int]:
         """Solve T_c(r) = t for r in [0, r_max]: Newton inside a shrinking bracket, bisection fallback.
 
         Returns (r, ok, iterations); ok is False where t is negative/non-finite, beyond T_c(r_max), or the
         solve did not reach ``tol`` (then r is NaN).
         """
-        t = np.asarray(t, dtype=np.float64)
-        valid = np.isfinite(t) & (t >= 0)
-        tt = np.where(valid, t, 0.0)
-        t_hi, _ = self.channel_radius(np.full(t.shape, r_max), channel)
+        ta = np.asarray(t, dtype=np.float64)
+        valid = np.isfinite(ta) & (ta >= 0)
+        tt = np.where(valid, ta, 0.0)
+        t_hi, _ = self.channel_radius(np.full(ta.shape, r_max), channel)
         valid &= tt <= t_hi
         lo, hi = np.zeros_like(tt), np.full_like(tt, r_max)
         _, slope0 = self.channel_radius(np.zeros_like(tt), channel)
@@ -676,7 +449,14 @@ class Hmd:
         return np.where(ok, r, np.nan), ok, it
 
     def inverse(
-        self, tan, eye: int | str, channel: int | str = "g", strict: bool = False, **solve
+        self,
+        tan: ArrayLike,
+        eye: int | str,
+        channel: int | str = "g",
+        strict: bool = False,
+        r_max: float = 4.0,
+        tol: float = 1e-12,
+        max_iter: int = 100,
     ) -> Inverse:
         """Framebuffer points [..., 2] whose channel ray has the tan-angle ``tan`` [..., 2] (y up).
 
@@ -685,7 +465,7 @@ class Hmd:
         """
         tan = np.asarray(tan, dtype=np.float64)
         t = np.hypot(tan[..., 0], tan[..., 1])
-        r, ok, it = self.inverse_radius(t, channel, **solve)
+        r, ok, it = self.inverse_radius(t, channel, r_max, tol, max_iter)
         tan = np.where(ok[..., None], tan, 0.0)  # NaN/inf inputs are reported via ok, not propagated
         t = np.where(ok, t, 0.0)
         safe = np.where(t > 0, t, 1.0)
@@ -714,7 +494,7 @@ class Hmd:
         vw, vh = self.viewport_size
         s = np.linspace(0.0, 1.0, samples + 1)[1:]
         ends = {"left": (x0, cy), "right": (x0 + vw, cy), "up": (cx, 0.0), "down": (cx, vh)}
-        fov = {}
+        fov: dict[str, float] = {}
         for side, (ex, ey) in ends.items():
             tan = self.forward(cx + s * (ex - cx), cy + s * (ey - cy), e)[:, 1]  # green
             comp = {"left": -tan[:, 0], "right": tan[:, 0], "up": tan[:, 1], "down": -tan[:, 1]}[side]
@@ -730,13 +510,16 @@ class Hmd:
         h = math.floor(density * self.px_per_tan * (f["up"] + f["down"]) + 0.5)
         return max(w, 1), max(h, 1)
 
-    def inside_fov(self, tan: np.ndarray, eye: int | str) -> np.ndarray:
+    def inside_fov(self, tan: F64, eye: int | str) -> NDArray[np.bool_]:
         """True where tan-angles [..., 2] lie inside the DefaultEyeFov rectangle (closed)."""
         f = self.eye_fov(eye)
         tx, ty = tan[..., 0], tan[..., 1]
-        return (tx >= -f["left"]) & (tx <= f["right"]) & (ty >= -f["down"]) & (ty <= f["up"])
+        inside: NDArray[np.bool_] = (
+            (tx >= -f["left"]) & (tx <= f["right"]) & (ty >= -f["down"]) & (ty <= f["up"])
+        )
+        return inside
 
-    def tan_to_rt_uv(self, tan: np.ndarray, eye: int | str) -> np.ndarray:
+    def tan_to_rt_uv(self, tan: F64, eye: int | str) -> F64:
         """Eye-buffer UVs [..., 2] for tan-angles [..., 2]: u right, **v down** (texel row 0 = top = +up)."""
         f = self.eye_fov(eye)
         u = (tan[..., 0] + f["left"]) / (f["left"] + f["right"])
@@ -744,7 +527,7 @@ class Hmd:
         return np.stack([u, v], axis=-1)
 
     # --- export for GLSL ----------------------------------------------------------------------------
-    def gl_uniforms(self) -> dict[str, Any]:
+    def gl_uniforms(self) -> LensUniforms:
         """Every number the GLSL lens model needs (plain floats/ints/lists). Formulas: docs/render.md."""
         m = self.config["model"]
         spec = m[self.model]["chroma"]

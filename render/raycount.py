@@ -12,15 +12,43 @@ per-pixel decisions identical to these, independent of float32 rounding near the
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from typing import NotRequired, TypedDict
 
 import numpy as np
-from riftd.render.optics import Hmd, eye_index, tan_to_dir
+from numpy.typing import ArrayLike, NDArray
+from riftd.render.frame_stats import TIER_NAMES
+from riftd.render.optics import Hmd, HmdKey, eye_index, tan_to_dir
+from riftd.render.settings import MODES
+
+__all__ = [
+    "BLOCK",
+    "DIRECT_SDK_FOV_PER_EYE",
+    "GUARD_B",
+    "GUARD_MARGIN_PX",
+    "GUARD_R",
+    "MODES",
+    "TIER_NAMES",
+    "ExpectedRays",
+    "block_eccentricity",
+    "count_rays",
+    "fov_mask",
+    "foveation_radii",
+    "guard_map",
+    "pixel_block_tiers",
+    "ray_table",
+    "resample_sources",
+    "sample_tiers",
+    "tier_map",
+]
 
 BLOCK = 4  # pixels; the coarsest tier's spacing
-TIER_NAMES = ("1x1", "2x2", "4x4")
-MODES = ("full", "adaptive", "foveated", "conventional")
 DIRECT_SDK_FOV_PER_EYE = 915_868  # the doc's figure; reproduced in tests, not used here
+_CACHE_SIZE = 8  # entries kept per per-pixel cache (each HMD setting has its own)
+
+F64 = NDArray[np.float64]
+#: A pair of per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up.
+GazePair = Sequence[ArrayLike]
 
 
 def foveation_radii(fovea_deg: float, falloff_deg: float) -> tuple[float, float]:
@@ -32,14 +60,14 @@ def foveation_radii(fovea_deg: float, falloff_deg: float) -> tuple[float, float]
     return fovea_deg + 1.0 * falloff_deg, fovea_deg + 3.0 * falloff_deg
 
 
-_BLOCK_DIRS: dict[tuple, np.ndarray] = {}
+_BLOCK_DIRS: dict[tuple[HmdKey, int], F64] = {}
 
 
-def _block_dirs(hmd: Hmd, e: int) -> np.ndarray:
+def _block_dirs(hmd: Hmd, e: int) -> F64:
     """Unit green ray directions [270, 240, 3] through each 4x4 block's centre, cached per HMD setting."""
     key = (hmd.cache_key, e)
     if key not in _BLOCK_DIRS:
-        if len(_BLOCK_DIRS) >= 8:
+        if len(_BLOCK_DIRS) >= _CACHE_SIZE:
             _BLOCK_DIRS.pop(next(iter(_BLOCK_DIRS)))
         vw, vh = hmd.viewport_size
         x0 = hmd.viewport_x0(e)
@@ -52,16 +80,19 @@ def _block_dirs(hmd: Hmd, e: int) -> np.ndarray:
     return _BLOCK_DIRS[key]
 
 
-def block_eccentricity(hmd: Hmd, eye: int | str, centre_tan=(0.0, 0.0)) -> np.ndarray:
+def block_eccentricity(hmd: Hmd, eye: int | str, centre_tan: ArrayLike = (0.0, 0.0)) -> F64:
     """Degrees between each 4x4 block's centre green ray and the centre direction: float64 [270, 240]."""
     d = _block_dirs(hmd, eye_index(eye))
     c = tan_to_dir(np.asarray(centre_tan, dtype=np.float64))
     # atan2(|a x b|, a . b): accurate at small angles, where arccos(a . b) loses digits.
     cross = np.linalg.norm(np.cross(d, c), axis=-1)
-    return np.degrees(np.arctan2(cross, d @ c))
+    ecc: F64 = np.degrees(np.arctan2(cross, d @ c))
+    return ecc
 
 
-def tier_map(hmd: Hmd, eye: int | str, radii_deg, centre_tan=(0.0, 0.0)) -> np.ndarray:
+def tier_map(
+    hmd: Hmd, eye: int | str, radii_deg: ArrayLike, centre_tan: ArrayLike = (0.0, 0.0)
+) -> NDArray[np.uint8]:
     """Tier per 4x4 block, uint8 [270, 240]: the number of ring radii <= the block's eccentricity."""
     r = np.asarray(radii_deg, dtype=np.float64)
     if r.shape != (2,) or not (np.isfinite(r).all() and 0 <= r[0] <= r[1]):
@@ -70,17 +101,17 @@ def tier_map(hmd: Hmd, eye: int | str, radii_deg, centre_tan=(0.0, 0.0)) -> np.n
     return np.searchsorted(r, ecc, side="right").astype(np.uint8)
 
 
-_MASKS: dict[tuple, np.ndarray] = {}
+_MASKS: dict[tuple[HmdKey, int], NDArray[np.bool_]] = {}
 
 
-def fov_mask(hmd: Hmd, eye: int | str) -> np.ndarray:
+def fov_mask(hmd: Hmd, eye: int | str) -> NDArray[np.bool_]:
     """True per eye pixel [1080, 960] whose green tan lies inside the DefaultEyeFov rectangle (closed).
 
     Cached per HMD setting (a full-eye forward map is the expensive part of every count); read-only.
     """
     key = (hmd.cache_key, eye_index(eye))
     if key not in _MASKS:
-        if len(_MASKS) >= 8:
+        if len(_MASKS) >= _CACHE_SIZE:
             _MASKS.pop(next(iter(_MASKS)))
         mask = hmd.inside_fov(hmd.forward_eye(eye)[..., 1, :], eye)
         mask.setflags(write=False)
@@ -92,11 +123,11 @@ def fov_mask(hmd: Hmd, eye: int | str) -> np.ndarray:
 # footprint within this margin of an invalid texel gets its own ray, so the GPU never clamps a tap.
 GUARD_MARGIN_PX = 0.05
 GUARD_R, GUARD_B = 1, 2  # bits of the guard map
-_SOURCES: dict[tuple, np.ndarray] = {}
-_GUARDS: dict[tuple, np.ndarray] = {}
+_SOURCES: dict[tuple[HmdKey, int], F64] = {}
+_GUARDS: dict[tuple[HmdKey, int, str], NDArray[np.uint8]] = {}
 
 
-def resample_sources(hmd: Hmd, eye: int | str) -> np.ndarray:
+def resample_sources(hmd: Hmd, eye: int | str) -> F64:
     """Framebuffer points [1080, 960, 2 (R, B), 2] whose green ray carries this pixel's R / B tan-angle.
 
     Chroma ``resample`` reads R and B there; NaN where no display point has that green tan (beyond the
@@ -105,7 +136,7 @@ def resample_sources(hmd: Hmd, eye: int | str) -> np.ndarray:
     e = eye_index(eye)
     key = (hmd.cache_key, e)
     if key not in _SOURCES:
-        if len(_SOURCES) >= 8:
+        if len(_SOURCES) >= _CACHE_SIZE:
             _SOURCES.pop(next(iter(_SOURCES)))
         # The map is radial: source radius r_s(r) = T_g^-1(T_c(r)). Solve it on a fine 1-D grid (spacing
         # ~0.02 px) and interpolate; per-pixel Newton solves would cost seconds per setting.
@@ -127,7 +158,7 @@ def resample_sources(hmd: Hmd, eye: int | str) -> np.ndarray:
     return _SOURCES[key]
 
 
-def guard_map(hmd: Hmd, eye: int | str, fov: str = "panel") -> np.ndarray:
+def guard_map(hmd: Hmd, eye: int | str, fov: str = "panel") -> NDArray[np.uint8]:
     """Per eye pixel [1080, 960] uint8: GUARD_R | GUARD_B where resample traces that channel's own ray.
 
     A displayed pixel's R or B value is resampled bilinearly from the green image at its source point
@@ -138,7 +169,7 @@ def guard_map(hmd: Hmd, eye: int | str, fov: str = "panel") -> np.ndarray:
     e = eye_index(eye)
     key = (hmd.cache_key, e, fov)
     if key not in _GUARDS:
-        if len(_GUARDS) >= 8:
+        if len(_GUARDS) >= _CACHE_SIZE:
             _GUARDS.pop(next(iter(_GUARDS)))
         vw, vh = hmd.viewport_size
         shown = fov_mask(hmd, e) if fov == "sdk" else np.ones((vh, vw), dtype=bool)
@@ -166,12 +197,15 @@ def guard_map(hmd: Hmd, eye: int | str, fov: str = "panel") -> np.ndarray:
     return _GUARDS[key]
 
 
-def _radii(hmd: Hmd, mode: str, radii_deg, fovea_deg, falloff_deg):
+def _radii(
+    hmd: Hmd, mode: str, radii_deg: ArrayLike | None, fovea_deg: float | None, falloff_deg: float | None
+) -> tuple[float, ...]:
     s = hmd.config["sampling"]
     if mode == "adaptive":
-        return tuple(radii_deg if radii_deg is not None else s["adaptive_radii_deg"])
-    fovea = s["fovea_deg"] if fovea_deg is None else fovea_deg
-    falloff = s["falloff_deg"] if falloff_deg is None else falloff_deg
+        radii = np.asarray(radii_deg if radii_deg is not None else s["adaptive_radii_deg"], np.float64)
+        return tuple(float(r) for r in radii.reshape(-1))
+    fovea = float(s["fovea_deg"] if fovea_deg is None else fovea_deg)
+    falloff = float(s["falloff_deg"] if falloff_deg is None else falloff_deg)
     return foveation_radii(fovea, falloff)
 
 
@@ -179,16 +213,16 @@ def pixel_block_tiers(
     hmd: Hmd,
     eye: int | str,
     mode: str,
-    radii_deg: Any = None,
+    radii_deg: ArrayLike | None = None,
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
-    gaze: Any = None,
-) -> np.ndarray:
+    gaze: ArrayLike | None = None,
+) -> NDArray[np.int8]:
     """Per eye pixel [1080, 960], int8: the tier of the 4x4 block it lies in (0 everywhere in full mode)."""
     vw, vh = hmd.viewport_size
     if mode == "full":
         return np.zeros((vh, vw), dtype=np.int8)
-    centre = (0.0, 0.0) if mode == "adaptive" or gaze is None else tuple(gaze)
+    centre: ArrayLike = (0.0, 0.0) if mode == "adaptive" or gaze is None else gaze
     blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
     return np.repeat(np.repeat(blocks, BLOCK, axis=0), BLOCK, axis=1).astype(np.int8)
 
@@ -198,11 +232,11 @@ def sample_tiers(
     eye: int | str,
     mode: str,
     fov: str = "panel",
-    radii_deg=None,
+    radii_deg: ArrayLike | None = None,
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
-    gaze=None,
-) -> np.ndarray:
+    gaze: ArrayLike | None = None,
+) -> NDArray[np.int8]:
     """Per eye pixel [1080, 960], int8: the tier of the ray traced there, -1 where no ray is traced.
 
     ``gaze`` (foveated only): the gaze tan-angle (x, y up) for this eye, default the lens axis.
@@ -226,17 +260,30 @@ def sample_tiers(
     return tiers
 
 
+class ExpectedRays(TypedDict):
+    """count_rays: the raycaster's FrameStats.rays names, and what the frame displays."""
+
+    primary: int
+    primary_by_eye: list[int]
+    primary_by_tier: dict[str, int]
+    primary_by_channel: dict[str, int]
+    pixels_reconstructed: int
+    pixels_displayed: NotRequired[int]  # direct modes
+    render_target: NotRequired[list[int]]  # conventional: the eye buffer (width, height)
+    guard: NotRequired[int]  # chroma resample: the guard band's own R and B rays
+
+
 def count_rays(
     hmd: Hmd,
     mode: str,
     chroma: str = "off",
     fov: str = "panel",
     density: float = 1.0,
-    radii_deg=None,
+    radii_deg: ArrayLike | None = None,
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
-    gaze=None,
-) -> dict[str, Any]:
+    gaze: GazePair | None = None,
+) -> ExpectedRays:
     """Expected primary rays for one stereo frame, with the key names of the raycaster's FrameStats.rays.
 
     ``gaze``: None or a pair of per-eye gaze tan-angles ((lx, ly), (rx, ry)), foveated only.
@@ -259,7 +306,8 @@ def count_rays(
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     per_ray = 3 if chroma == "rgb" else 1
-    by_eye, by_tier, reconstructed, displayed = [], dict.fromkeys(TIER_NAMES, 0), 0, 0
+    by_eye: list[int] = []
+    by_tier, reconstructed, displayed = dict.fromkeys(TIER_NAMES, 0), 0, 0
     guard = {"r": 0, "b": 0}
     for e in (0, 1):
         g = None if gaze is None else gaze[e]
@@ -289,7 +337,7 @@ def count_rays(
         channels = {"r": guard["r"], "g": total - guard["r"] - guard["b"], "b": guard["b"]}
     else:
         channels = {"rgb": total}
-    out: dict[str, Any] = {
+    out: ExpectedRays = {
         "primary": total,
         "primary_by_eye": by_eye,
         "primary_by_tier": by_tier,
@@ -303,7 +351,7 @@ def count_rays(
 
 
 def ray_table(hmd: Hmd, density: float = 1.0) -> dict[str, dict[str, int]]:
-    """The seed's table: {conventional, direct_panel, direct_sdk_fov, adaptive, foveated} -> primary, primary_rgb."""
+    """The ray table: {conventional, direct_panel, direct_sdk_fov, adaptive, foveated} -> primary, primary_rgb."""
     rows = {
         "conventional": ("conventional", "panel"),
         "direct_panel": ("full", "panel"),
@@ -311,7 +359,7 @@ def ray_table(hmd: Hmd, density: float = 1.0) -> dict[str, dict[str, int]]:
         "adaptive": ("adaptive", "panel"),
         "foveated": ("foveated", "panel"),
     }
-    out = {}
+    out: dict[str, dict[str, int]] = {}
     for key, (mode, fov) in rows.items():
         off = count_rays(hmd, mode, "off", fov, density)
         rgb = count_rays(hmd, mode, "rgb", fov, density)

@@ -14,19 +14,25 @@ from those, so a scene without boxes, shadows or mirrors compiles no code for th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 from riftd.render.meshes import MeshData, MeshError, load_mesh
 
-from riftd.core.tomlschema import KeyLocator, TomlError, dotted, parse_toml
+from riftd.core.tomlschema import KeyLocator, KeyPath, TomlError, dotted, parse_toml
 
 MATERIAL_TYPES = ("flat", "lambert", "phong")
 LIGHT_TYPES = ("directional", "point")
 MAX_BOUNCES_LIMIT = 8
 # Objects per kind: buffers are small and loops are per ray; beyond this a BVH would be needed.
 MAX_OBJECTS = 256
+
+Vec3 = tuple[float, float, float]
+_T = TypeVar("_T")
 
 
 class SceneError(TomlError):
@@ -82,8 +88,8 @@ class SceneMesh:
 
     file: str
     data: MeshData
-    material: np.ndarray
-    texture: np.ndarray
+    material: NDArray[np.int32]
+    texture: NDArray[np.int32]
 
 
 @dataclass(frozen=True)
@@ -103,7 +109,9 @@ class Scene:
     planes: tuple[Plane, ...] = ()
     boxes: tuple[Box, ...] = ()
     meshes: tuple[SceneMesh, ...] = ()
-    textures: tuple[np.ndarray, ...] = ()  # linear rgb float32 [H, W, 3] base colour textures of meshes
+    textures: tuple[
+        NDArray[np.float32], ...
+    ] = ()  # linear rgb float32 [H, W, 3] base colour textures of meshes
     lights: tuple[Light, ...] = ()
     ambient: tuple[float, float, float] = (0.05, 0.05, 0.05)
     sky_zenith: tuple[float, float, float] = (0.25, 0.4, 0.75)
@@ -112,7 +120,7 @@ class Scene:
     viewer: tuple[float, float, float] = (0.0, 1.6, 0.0)
     max_bounces: int = 0
     description: str = ""
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, object] = field(default_factory=dict)
 
     @property
     def features(self) -> frozenset[str]:
@@ -122,7 +130,7 @@ class Scene:
         for m in self.meshes:
             used.update(int(i) for i in np.unique(m.material))
         mats = [self.materials[i] for i in sorted(used)]
-        f = set()
+        f: set[str] = set()
         if self.meshes:
             f.add("HAS_TRIANGLES")
         if self.textures:
@@ -149,21 +157,21 @@ class Scene:
             f.add("HAS_MIRRORS")
         return frozenset(f)
 
-    def buffers(self) -> dict[str, np.ndarray]:
+    def buffers(self) -> dict[str, NDArray[np.float32]]:
         """Object, material and light data packed for std430 SSBOs (vec4-aligned float32 rows)."""
 
-        def rows(items, fn, width):
+        def rows(items: Sequence[_T], fn: Callable[[_T], list[float]], width: int) -> NDArray[np.float32]:
             a = np.zeros((max(len(items), 1), width), np.float32)  # >= 1 row: empty SSBOs are not allowed
             for i, it in enumerate(items):
                 a[i] = fn(it)
             return a
 
-        spheres = rows(self.spheres, lambda s: [*s.center, s.radius, s.material, 0, 0, 0], 8)
-        planes = rows(self.planes, lambda p: [*p.normal, p.offset, p.material, 0, 0, 0], 8)
-        boxes = rows(self.boxes, lambda b: [*b.min, b.material, *b.max, 0], 8)
+        spheres = rows(self.spheres, lambda s: [*s.center, s.radius, s.material, 0.0, 0.0, 0.0], 8)
+        planes = rows(self.planes, lambda p: [*p.normal, p.offset, p.material, 0.0, 0.0, 0.0], 8)
+        boxes = rows(self.boxes, lambda b: [*b.min, b.material, *b.max, 0.0], 8)
         type_code = {t: float(i) for i, t in enumerate(MATERIAL_TYPES)}
 
-        def mat_row(m: Material):
+        def mat_row(m: Material) -> list[float]:
             checker = m.checker_color if m.checker_color is not None else m.color
             return [
                 *m.color,
@@ -179,7 +187,7 @@ class Scene:
         materials = rows(self.materials, mat_row, 12)
         lights = rows(
             self.lights,
-            lambda li: [*li.vector, LIGHT_TYPES.index(li.type), *li.color, 1.0 if li.shadows else 0.0],
+            lambda li: [*li.vector, float(LIGHT_TYPES.index(li.type)), *li.color, 1.0 if li.shadows else 0.0],
             8,
         )
         return {
@@ -194,7 +202,7 @@ class Scene:
     def triangle_count(self) -> int:
         return sum(len(m.material) for m in self.meshes)
 
-    def triangles(self) -> np.ndarray:
+    def triangles(self) -> NDArray[np.float32]:
         """All mesh triangles in world space, float32 [N, 3 vertices, 3], in the order the ``prim`` AOV indexes."""
         if not self.meshes:
             return np.zeros((0, 3, 3), np.float32)
@@ -226,15 +234,20 @@ _MESH_KEYS = {"file", "material", "translate", "rotate_deg", "scale"}
 _LIGHT_KEYS = {"type", "direction", "position", "color", "intensity", "shadows"}
 
 
+#: What a lit-or-not check and the materials' indices need while parsing: name -> index.
+_Index = dict[str, int]
+
+
 class _Parser:
     def __init__(self, path: Path, text: str):
         self.path = path
         self.loc = KeyLocator(text)
 
-    def fail(self, keypath: tuple, message: str):
+    # ------------------------------------------------------------------------------- values
+    def fail(self, keypath: KeyPath, message: str) -> NoReturn:
         raise SceneError(self.path, self.loc.line(keypath), dotted(keypath), message)
 
-    def table(self, value, keypath: tuple, allowed: set[str]) -> dict:
+    def table(self, value: object, keypath: KeyPath, allowed: set[str]) -> dict[str, object]:
         if not isinstance(value, dict):
             self.fail(keypath, f"must be a table, got {type(value).__name__}")
         for k in value:
@@ -242,7 +255,14 @@ class _Parser:
                 self.fail((*keypath, k), f"unknown key (allowed: {', '.join(sorted(allowed))})")
         return value
 
-    def number(self, value, keypath, lo=-math.inf, hi=math.inf, lo_open=False) -> float:
+    def number(
+        self,
+        value: object,
+        keypath: KeyPath,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        lo_open: bool = False,
+    ) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(keypath, f"must be a number, got {type(value).__name__} {value!r}")
         v = float(value)
@@ -253,158 +273,78 @@ class _Parser:
             self.fail(keypath, f"must be in {rng}, got {v}")
         return v
 
-    def integer(self, value, keypath, lo, hi) -> int:
+    def integer(self, value: object, keypath: KeyPath, lo: int, hi: int) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(keypath, f"must be an integer, got {type(value).__name__} {value!r}")
         if not lo <= value <= hi:
             self.fail(keypath, f"must be in [{lo}, {hi}], got {value}")
         return int(value)
 
-    def vec3(self, value, keypath, lo=-math.inf, hi=math.inf) -> tuple[float, float, float]:
+    def vec3(self, value: object, keypath: KeyPath, lo: float = -math.inf, hi: float = math.inf) -> Vec3:
         if not isinstance(value, list) or len(value) != 3:
             self.fail(keypath, f"must be an array of 3 numbers, got {value!r}")
-        return tuple(self.number(v, (*keypath, i), lo, hi) for i, v in enumerate(value))  # type: ignore[return-value]
+        x, y, z = (self.number(v, (*keypath, i), lo, hi) for i, v in enumerate(value))
+        return x, y, z
 
-    def color(self, value, keypath) -> tuple[float, float, float]:
+    def color(self, value: object, keypath: KeyPath) -> Vec3:
         return self.vec3(value, keypath, 0.0, 1e4)
 
-    def boolean(self, value, keypath) -> bool:
+    def boolean(self, value: object, keypath: KeyPath) -> bool:
         if not isinstance(value, bool):
             self.fail(keypath, f"must be true or false, got {value!r}")
         return value
 
-    def string(self, value, keypath, choices=None) -> str:
+    def string(self, value: object, keypath: KeyPath, choices: Sequence[str] | None = None) -> str:
         if not isinstance(value, str):
             self.fail(keypath, f"must be a string, got {type(value).__name__} {value!r}")
         if choices and value not in choices:
             self.fail(keypath, f"must be one of {', '.join(choices)}, got {value!r}")
         return value
 
-    def array_of_tables(self, doc, name) -> list[dict]:
+    def array_of_tables(
+        self, doc: dict[str, object], name: str, allowed: set[str]
+    ) -> Iterator[tuple[KeyPath, dict[str, object]]]:
+        """The entries of ``[[name]]`` with their key paths, each checked to be a table of ``allowed``
+        keys as it is reached (so errors come in file order)."""
         items = doc.get(name, [])
         if not isinstance(items, list):
             self.fail((name,), "must be an array of tables ([[" + name + "]])")
         if len(items) > MAX_OBJECTS:
             self.fail((name,), f"at most {MAX_OBJECTS} entries, got {len(items)}")
-        return items
+        for i, item in enumerate(items):
+            yield (name, i), self.table(item, (name, i), allowed)
 
-    def parse(self, doc: dict) -> Scene:
-        self.table(doc, (), _TOP_KEYS)
-        name = self.string(doc.get("name", self.path.stem), ("name",))
-        description = self.string(doc.get("description", ""), ("description",))
-        max_bounces = self.integer(doc.get("max_bounces", 0), ("max_bounces",), 0, MAX_BOUNCES_LIMIT)
-        ambient_raw = doc.get("ambient", 0.05)
-        if isinstance(ambient_raw, list):
-            ambient = self.color(ambient_raw, ("ambient",))
-        else:
-            a = self.number(ambient_raw, ("ambient",), 0.0, 1e4)
-            ambient = (a, a, a)
-        viewer = self.vec3(doc.get("viewer", [0.0, 1.6, 0.0]), ("viewer",), -1e6, 1e6)
+    def required(self, obj: dict[str, object], kp: KeyPath, key: str) -> object:
+        if key not in obj:
+            self.fail((*kp, key), "missing")
+        return obj[key]
 
-        bg = self.table(doc.get("background", {}), ("background",), _BACKGROUND_KEYS)
+    def material_ref(self, obj: dict[str, object], kp: KeyPath, index: _Index) -> int:
+        if "material" not in obj:
+            self.fail((*kp, "material"), "missing (the name of a [materials.NAME] table)")
+        ref = self.string(obj["material"], (*kp, "material"))
+        if ref not in index:
+            known = ", ".join(index) or "none defined"
+            self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
+        return index[ref]
+
+    # ----------------------------------------------------------------------------- sections
+    def parse(self, doc: object) -> Scene:
+        top = self.table(doc, (), _TOP_KEYS)
+        name = self.string(top.get("name", self.path.stem), ("name",))
+        description = self.string(top.get("description", ""), ("description",))
+        max_bounces = self.integer(top.get("max_bounces", 0), ("max_bounces",), 0, MAX_BOUNCES_LIMIT)
+        ambient = self.ambient(top)
+        viewer = self.vec3(top.get("viewer", [0.0, 1.6, 0.0]), ("viewer",), -1e6, 1e6)
+        bg = self.table(top.get("background", {}), ("background",), _BACKGROUND_KEYS)
         zenith = self.color(bg.get("zenith", [0.25, 0.4, 0.75]), ("background", "zenith"))
         horizon = self.color(bg.get("horizon", [0.8, 0.85, 0.9]), ("background", "horizon"))
         ground = self.color(bg.get("ground", [0.3, 0.28, 0.25]), ("background", "ground"))
-
-        mats_doc = self.table(doc.get("materials", {}), ("materials",), set(doc.get("materials", {}) or {}))
-        materials: list[Material] = []
-        index: dict[str, int] = {}
-        for mname, m in mats_doc.items():
-            kp = ("materials", mname)
-            self.table(m, kp, _MATERIAL_KEYS)
-            mtype = self.string(m.get("type", "lambert"), (*kp, "type"), MATERIAL_TYPES)
-            if "color" not in m:
-                self.fail((*kp, "color"), "missing (an array of 3 numbers)")
-            checker = m.get("checker_color")
-            mat = Material(
-                name=mname,
-                type=mtype,
-                color=self.color(m["color"], (*kp, "color")),
-                checker_color=None if checker is None else self.color(checker, (*kp, "checker_color")),
-                checker_scale=self.number(
-                    m.get("checker_scale", 1.0), (*kp, "checker_scale"), 0.0, 1e6, lo_open=True
-                ),
-                specular=self.number(m.get("specular", 0.0), (*kp, "specular"), 0.0, 1e3),
-                shininess=self.number(m.get("shininess", 32.0), (*kp, "shininess"), 1.0, 1e4),
-                mirror=self.number(m.get("mirror", 0.0), (*kp, "mirror"), 0.0, 1.0),
-            )
-            if mat.type != "phong" and "specular" in m:
-                self.fail((*kp, "specular"), f"only phong materials have a specular term (type is {mtype!r})")
-            index[mname] = len(materials)
-            materials.append(mat)
-
-        def material_ref(obj, kp):
-            if "material" not in obj:
-                self.fail((*kp, "material"), "missing (the name of a [materials.NAME] table)")
-            ref = self.string(obj["material"], (*kp, "material"))
-            if ref not in index:
-                known = ", ".join(index) or "none defined"
-                self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
-            return index[ref]
-
-        def required(obj, kp, key):
-            if key not in obj:
-                self.fail((*kp, key), "missing")
-            return obj[key]
-
-        spheres: list[Sphere] = []
-        for i, s in enumerate(self.array_of_tables(doc, "spheres")):
-            kp = ("spheres", i)
-            self.table(s, kp, _SPHERE_KEYS)
-            center = self.vec3(required(s, kp, "center"), (*kp, "center"), -1e7, 1e7)
-            radius = self.number(required(s, kp, "radius"), (*kp, "radius"), 0.0, 1e7, lo_open=True)
-            spheres.append(Sphere(center, radius, material_ref(s, kp)))
-
-        planes: list[Plane] = []
-        for i, p in enumerate(self.array_of_tables(doc, "planes")):
-            kp = ("planes", i)
-            self.table(p, kp, _PLANE_KEYS)
-            n = np.array(self.vec3(required(p, kp, "normal"), (*kp, "normal"), -1e6, 1e6))
-            norm = float(np.linalg.norm(n))
-            if norm < 1e-9:
-                self.fail((*kp, "normal"), "must not be the zero vector")
-            offset = self.number(p.get("offset", 0.0), (*kp, "offset"), -1e7, 1e7)
-            unit = n / norm
-            planes.append(
-                Plane((float(unit[0]), float(unit[1]), float(unit[2])), offset, material_ref(p, kp))
-            )
-
-        boxes: list[Box] = []
-        for i, b in enumerate(self.array_of_tables(doc, "boxes")):
-            kp = ("boxes", i)
-            self.table(b, kp, _BOX_KEYS)
-            lo = self.vec3(required(b, kp, "min"), (*kp, "min"), -1e7, 1e7)
-            hi = self.vec3(required(b, kp, "max"), (*kp, "max"), -1e7, 1e7)
-            if not all(h > low for low, h in zip(lo, hi, strict=True)):
-                self.fail((*kp, "max"), f"must be greater than min in every axis (min {lo}, max {hi})")
-            boxes.append(Box(lo, hi, material_ref(b, kp)))
-
-        textures: list[np.ndarray] = []
-        meshes = self.meshes(doc, materials, index, textures)
-
-        lights = []
-        for i, li in enumerate(self.array_of_tables(doc, "lights")):
-            kp = ("lights", i)
-            self.table(li, kp, _LIGHT_KEYS)
-            ltype = self.string(required(li, kp, "type"), (*kp, "type"), LIGHT_TYPES)
-            if ltype == "directional":
-                if "position" in li:
-                    self.fail((*kp, "position"), "a directional light has a direction, not a position")
-                d = np.array(self.vec3(required(li, kp, "direction"), (*kp, "direction"), -1e6, 1e6))
-                norm = float(np.linalg.norm(d))
-                if norm < 1e-9:
-                    self.fail((*kp, "direction"), "must not be the zero vector")
-                vector = (float(d[0] / norm), float(d[1] / norm), float(d[2] / norm))
-            else:
-                if "direction" in li:
-                    self.fail((*kp, "direction"), "a point light has a position, not a direction")
-                vector = self.vec3(required(li, kp, "position"), (*kp, "position"), -1e7, 1e7)
-            color = self.color(li.get("color", [1.0, 1.0, 1.0]), (*kp, "color"))
-            intensity = self.number(li.get("intensity", 1.0), (*kp, "intensity"), 0.0, 1e6)
-            shadows = self.boolean(li.get("shadows", False), (*kp, "shadows"))
-            radiance = (color[0] * intensity, color[1] * intensity, color[2] * intensity)
-            lights.append(Light(ltype, vector, radiance, shadows))
-
+        materials, index = self.materials(top)
+        spheres, planes, boxes = self.spheres(top, index), self.planes(top, index), self.boxes(top, index)
+        textures: list[NDArray[np.float32]] = []
+        meshes = self.meshes(top, materials, index, textures)
+        lights = self.lights(top)
         if not (spheres or planes or boxes or meshes):
             self.fail(("spheres",), "the scene has no objects (spheres, planes, boxes or meshes)")
         used = {s.material for s in spheres} | {p.material for p in planes} | {b.material for b in boxes}
@@ -435,41 +375,123 @@ class _Parser:
             description=description,
         )
 
+    def ambient(self, top: dict[str, object]) -> Vec3:
+        raw = top.get("ambient", 0.05)
+        if isinstance(raw, list):
+            return self.color(raw, ("ambient",))
+        a = self.number(raw, ("ambient",), 0.0, 1e4)
+        return (a, a, a)
+
+    def materials(self, top: dict[str, object]) -> tuple[list[Material], _Index]:
+        raw = top.get("materials", {})
+        mats_doc = self.table(raw, ("materials",), set(raw) if isinstance(raw, dict) else set())
+        materials: list[Material] = []
+        index: _Index = {}
+        for mname, m_raw in mats_doc.items():
+            kp: KeyPath = ("materials", mname)
+            m = self.table(m_raw, kp, _MATERIAL_KEYS)
+            mtype = self.string(m.get("type", "lambert"), (*kp, "type"), MATERIAL_TYPES)
+            if "color" not in m:
+                self.fail((*kp, "color"), "missing (an array of 3 numbers)")
+            checker = m.get("checker_color")
+            mat = Material(
+                name=mname,
+                type=mtype,
+                color=self.color(m["color"], (*kp, "color")),
+                checker_color=None if checker is None else self.color(checker, (*kp, "checker_color")),
+                checker_scale=self.number(
+                    m.get("checker_scale", 1.0), (*kp, "checker_scale"), 0.0, 1e6, lo_open=True
+                ),
+                specular=self.number(m.get("specular", 0.0), (*kp, "specular"), 0.0, 1e3),
+                shininess=self.number(m.get("shininess", 32.0), (*kp, "shininess"), 1.0, 1e4),
+                mirror=self.number(m.get("mirror", 0.0), (*kp, "mirror"), 0.0, 1.0),
+            )
+            if mat.type != "phong" and "specular" in m:
+                self.fail((*kp, "specular"), f"only phong materials have a specular term (type is {mtype!r})")
+            index[mname] = len(materials)
+            materials.append(mat)
+        return materials, index
+
+    def spheres(self, top: dict[str, object], index: _Index) -> list[Sphere]:
+        out: list[Sphere] = []
+        for kp, s in self.array_of_tables(top, "spheres", _SPHERE_KEYS):
+            center = self.vec3(self.required(s, kp, "center"), (*kp, "center"), -1e7, 1e7)
+            radius = self.number(self.required(s, kp, "radius"), (*kp, "radius"), 0.0, 1e7, lo_open=True)
+            out.append(Sphere(center, radius, self.material_ref(s, kp, index)))
+        return out
+
+    def planes(self, top: dict[str, object], index: _Index) -> list[Plane]:
+        out: list[Plane] = []
+        for kp, p in self.array_of_tables(top, "planes", _PLANE_KEYS):
+            n = np.array(self.vec3(self.required(p, kp, "normal"), (*kp, "normal"), -1e6, 1e6), np.float64)
+            norm = float(np.linalg.norm(n))
+            if norm < 1e-9:
+                self.fail((*kp, "normal"), "must not be the zero vector")
+            offset = self.number(p.get("offset", 0.0), (*kp, "offset"), -1e7, 1e7)
+            unit = n / norm
+            out.append(
+                Plane(
+                    (float(unit[0]), float(unit[1]), float(unit[2])), offset, self.material_ref(p, kp, index)
+                )
+            )
+        return out
+
+    def boxes(self, top: dict[str, object], index: _Index) -> list[Box]:
+        out: list[Box] = []
+        for kp, b in self.array_of_tables(top, "boxes", _BOX_KEYS):
+            lo = self.vec3(self.required(b, kp, "min"), (*kp, "min"), -1e7, 1e7)
+            hi = self.vec3(self.required(b, kp, "max"), (*kp, "max"), -1e7, 1e7)
+            if not all(h > low for low, h in zip(lo, hi, strict=True)):
+                self.fail((*kp, "max"), f"must be greater than min in every axis (min {lo}, max {hi})")
+            out.append(Box(lo, hi, self.material_ref(b, kp, index)))
+        return out
+
+    def lights(self, top: dict[str, object]) -> list[Light]:
+        out: list[Light] = []
+        for kp, li in self.array_of_tables(top, "lights", _LIGHT_KEYS):
+            ltype = self.string(self.required(li, kp, "type"), (*kp, "type"), LIGHT_TYPES)
+            if ltype == "directional":
+                if "position" in li:
+                    self.fail((*kp, "position"), "a directional light has a direction, not a position")
+                d = np.array(self.vec3(self.required(li, kp, "direction"), (*kp, "direction"), -1e6, 1e6))
+                norm = float(np.linalg.norm(d))
+                if norm < 1e-9:
+                    self.fail((*kp, "direction"), "must not be the zero vector")
+                vector = (float(d[0] / norm), float(d[1] / norm), float(d[2] / norm))
+            else:
+                if "direction" in li:
+                    self.fail((*kp, "direction"), "a point light has a position, not a direction")
+                vector = self.vec3(self.required(li, kp, "position"), (*kp, "position"), -1e7, 1e7)
+            color = self.color(li.get("color", [1.0, 1.0, 1.0]), (*kp, "color"))
+            intensity = self.number(li.get("intensity", 1.0), (*kp, "intensity"), 0.0, 1e6)
+            shadows = self.boolean(li.get("shadows", False), (*kp, "shadows"))
+            radiance = (color[0] * intensity, color[1] * intensity, color[2] * intensity)
+            out.append(Light(ltype, vector, radiance, shadows))
+        return out
+
     def meshes(
-        self, doc: dict, materials: list[Material], index: dict[str, int], textures: list[np.ndarray]
+        self,
+        top: dict[str, object],
+        materials: list[Material],
+        index: _Index,
+        textures: list[NDArray[np.float32]],
     ) -> list[SceneMesh]:
         """``[[mesh]]`` entries: files resolved next to the scene file, loaded, transformed, validated."""
         out: list[SceneMesh] = []
-        for i, m in enumerate(self.array_of_tables(doc, "mesh")):
-            kp: tuple = ("mesh", i)
-            self.table(m, kp, _MESH_KEYS)
+        for i, (kp, m) in enumerate(self.array_of_tables(top, "mesh", _MESH_KEYS)):
             if "file" not in m:
                 self.fail((*kp, "file"), "missing (a .glb, .gltf or .obj path, relative to the scene file)")
             rel = self.string(m["file"], (*kp, "file"))
             file = (self.path.parent / rel) if not Path(rel).is_absolute() else Path(rel)
-            translate = np.array(
-                self.vec3(m.get("translate", [0.0, 0.0, 0.0]), (*kp, "translate"), -1e7, 1e7)
-            )
-            rot = self.vec3(m.get("rotate_deg", [0.0, 0.0, 0.0]), (*kp, "rotate_deg"), -3600.0, 3600.0)
-            sc = m.get("scale", 1.0)
-            if isinstance(sc, list):
-                scale = np.array(self.vec3(sc, (*kp, "scale"), -1e7, 1e7))
-            else:
-                scale = np.full(3, self.number(sc, (*kp, "scale"), -1e7, 1e7))
-            if np.any(np.abs(scale) < 1e-12):
-                self.fail((*kp, "scale"), f"must not be zero in any axis, got {scale.tolist()}")
+            transform = self.mesh_transform(m, kp)
             try:
-                data = load_mesh(file).transformed(_transform(translate, rot, scale))
+                data = load_mesh(file).transformed(transform)
             except MeshError as exc:
                 self.fail((*kp, "file"), f"cannot use the mesh: {exc}")
             if not np.isfinite(data.triangles).all():
                 self.fail((*kp, "scale"), "the transform takes vertices outside the float range")
             if "material" in m:
-                ref = self.string(m["material"], (*kp, "material"))
-                if ref not in index:
-                    known = ", ".join(index) or "none defined"
-                    self.fail((*kp, "material"), f"unknown material {ref!r} (known: {known})")
-                tri_mat = np.full(len(data.color_index), index[ref], np.int32)
+                tri_mat = np.full(len(data.color_index), self.material_ref(m, kp, index), np.int32)
                 tri_tex = np.full(len(data.color_index), -1, np.int32)
             else:  # the file's own base colours (and textures), each a lambert material
                 slots, layers = [], []
@@ -485,10 +507,23 @@ class _Parser:
             out.append(SceneMesh(str(file), data, tri_mat, tri_tex))
         return out
 
+    def mesh_transform(self, m: dict[str, object], kp: KeyPath) -> NDArray[np.float64]:
+        """A ``[[mesh]]`` entry's 4x4 transform from its translate, rotate_deg and scale."""
+        translate = np.array(self.vec3(m.get("translate", [0.0, 0.0, 0.0]), (*kp, "translate"), -1e7, 1e7))
+        rot = self.vec3(m.get("rotate_deg", [0.0, 0.0, 0.0]), (*kp, "rotate_deg"), -3600.0, 3600.0)
+        sc = m.get("scale", 1.0)
+        if isinstance(sc, list):
+            scale = np.array(self.vec3(sc, (*kp, "scale"), -1e7, 1e7))
+        else:
+            scale = np.full(3, self.number(sc, (*kp, "scale"), -1e7, 1e7))
+        if np.any(np.abs(scale) < 1e-12):
+            self.fail((*kp, "scale"), f"must not be zero in any axis, got {scale.tolist()}")
+        return _transform(translate, rot, scale)
+
 
 def _transform(
-    translate: np.ndarray, rotate_deg: tuple[float, float, float], scale: np.ndarray
-) -> np.ndarray:
+    translate: NDArray[np.float64], rotate_deg: Vec3, scale: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """4x4 matrix T * Rz * Ry * Rx * S: scale, then rotate about x, y, z (degrees), then translate."""
     m = np.diag([*scale, 1.0])
     for axis, deg in enumerate(rotate_deg):

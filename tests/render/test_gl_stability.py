@@ -129,7 +129,7 @@ def test_conventional_at_extreme_densities(rc, hmd, density):
     stats = rc.render()
     w, h = hmd.render_target_size(density)
     assert stats.rays["primary"] == 2 * w * h
-    for tex in rc._baseline.eye_buffers:
+    for tex in rc.baseline.eye_buffers:
         assert np.isfinite(np.frombuffer(tex.read(), np.float16)).all()
     assert rc.read_image().mean() > 20
 
@@ -139,7 +139,7 @@ def test_stiff_scene_stays_finite_and_hits_the_far_sphere(gl_ctx, hmd):
     try:
         stats = r.render()
         assert stats.holes == 0 and stats.rays["shadow"] > 0 and stats.rays["reflection"] > 0
-        hdr = np.frombuffer(r._grid.hdr.read(), np.float32).reshape(1080, 1920, 4)
+        hdr = np.frombuffer(r.grid.hdr.read(), np.float32).reshape(1080, 1920, 4)
         assert np.isfinite(hdr).all()
         a = r.aovs(("depth", "id"))
         assert np.isfinite(a["depth"]).all()

@@ -106,7 +106,7 @@ def test_the_upscale_is_the_per_eye_bilinear_map_and_keeps_the_fov_exact(rc, hmd
     stats = rc.render()
     assert stats.holes == 0
     img = rc.read_image().astype(np.float64)
-    grid_raw = np.frombuffer(rc._grid.out.read(), np.uint8).reshape(540, 960, 4)
+    grid_raw = np.frombuffer(rc.grid.out.read(), np.uint8).reshape(540, 960, 4)
     shown = grid_raw[..., 3] > 0  # masked grid pixels carry alpha 0
     if fov == "sdk":
         grid = hmd.at_scale(2)

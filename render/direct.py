@@ -1,0 +1,204 @@
+"""The direct modes' per-frame dispatch (full / adaptive / foveated): every display pixel's ray through
+the lens model (shaders/lens.glsl), on the current grid.
+
+Each 4x4 block's tier comes from the uploaded tier map; the trace pass runs one invocation per pixel
+(full) or per block (sampled modes, one lattice spacing per tier so invocations stay coherent), the
+reconstruction pass fills untraced lattice points bilinearly (coarse to fine), and a resolve pass
+tonemaps into the output and applies the FOV mask. With chroma resample the resolve reads R and B at
+their source points, and where a source point leaves the valid image it uses that channel's own ray,
+traced beforehand by a compact guard pass over the guard band's pixels (k_guard.glsl). At render scale
+2 all of it runs on a half-resolution grid and one fragment pass upscales it to the display.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+from numpy.typing import NDArray
+from riftd.render.gl_resources import OutputTarget, ProgramCache, UniformValue, groups, set_uniforms
+from riftd.render.gpu_scene import GpuScene
+from riftd.render.grid import Centres, Grid
+from riftd.render.optics import Hmd
+from riftd.render.settings import RenderSettings
+
+_MIN_TIER = {1: 0, 2: 1, 4: 2}  # min_spacing -> lowest tier index (frame_stats.TIER_NAMES)
+
+F64 = NDArray[np.float64]
+
+
+def _flags(*pairs: tuple[str, bool]) -> dict[str, object]:
+    """Defines for the names whose condition holds."""
+    return {name: None for name, on in pairs if on}
+
+
+@dataclass(frozen=True)
+class DirectPipeline:
+    """The direct passes for one set of settings: what they read is fixed when the settings are applied.
+
+    ``grid``/``grid_hmd``: the current render scale's images and optics; ``display_grid``: the scale-1
+    grid, whose FOV mask the upscale pass applies to display pixels; ``radii``: the tier rings (sampled
+    modes); ``lens``: the lens uniforms on the grid (gl_resources.lens_uniforms).
+    """
+
+    ctx: moderngl.Context
+    programs: ProgramCache
+    scene: GpuScene
+    output: OutputTarget
+    settings: RenderSettings
+    hmd: Hmd
+    grid: Grid
+    grid_hmd: Hmd
+    display_grid: Grid
+    radii: tuple[float, ...] | None
+    lens: dict[str, UniformValue]
+    bvh: bool
+
+    def defines(self) -> dict[str, object]:
+        """The trace kernel's defines: the scene's features and this pipeline's options."""
+        s = self.settings
+        d = self.scene.defines(s.shader, self.bvh)
+        d.update(
+            _flags(
+                ("SAMPLED", s.sampled),
+                ("FOV_SDK", s.fov == "sdk"),
+                ("CHROMA_RGB", s.chroma == "rgb"),
+                ("DIRECT_OUT", s.mode == "full" and s.chroma != "resample" and not s.sampled),
+            )
+        )
+        if s.spp > 1:
+            d["SPP_N"] = s.spp
+        if self.grid.scale > 1:
+            d["GRID_OUT"] = None
+        return d
+
+    def render(self, head: F64, eyes: F64, centres: Centres, frame_tag: int, aov: str | None = None) -> None:
+        """One frame into the output texture (``aov``: "eye" / "world" also writes the bound AOV buffers)."""
+        target = self.output.texture if self.grid.out is None else self.grid.out
+        common = {**self.lens, "u_frame_tag": frame_tag}
+        if not self._trace(head, eyes, centres, common, aov, target):
+            self._resolve(head, eyes, common, target)
+        if self.grid.out is not None:
+            self._upscale(self.grid.out)
+
+    def _trace(
+        self,
+        head: F64,
+        eyes: F64,
+        centres: Centres,
+        common: dict[str, UniformValue],
+        aov: str | None,
+        target: moderngl.Texture,
+    ) -> bool:
+        """The trace pass, and the reconstruction of sampled modes. True when the output is complete
+        (full mode writes it itself; reconstruction without resample does too)."""
+        s, grid = self.settings, self.grid
+        vw, vh = self.grid_hmd.viewport_size
+        self.scene.bind()
+        grid.hdr.bind_to_image(0, read=True, write=True)
+        grid.luts[0].bind_to_image(4, read=True, write=False)
+        grid.luts[1].bind_to_image(5, read=True, write=False)
+        target.bind_to_image(2, read=False, write=True)
+        if s.fov == "sdk":
+            grid.mask.bind_to_image(3, read=True, write=False)
+        if s.sampled:
+            assert self.radii is not None  # set for the sampled modes
+            grid.upload_tiers(self.grid_hmd, self.radii, centres, _MIN_TIER[s.min_spacing])
+            grid.tiers.bind_to_image(1, read=True, write=False)
+        defines = self.defines()
+        defines.update(_flags(("AOV", aov is not None), ("AOV_WORLD", aov == "world")))
+        trace = self.programs.compute("k_trace.glsl", defines)
+        set_uniforms(trace, {**common, **self.scene.uniforms(head, eyes)})
+        if s.sampled:
+            trace.run(groups(vw // 4), groups(vh // 4), 2)  # one invocation per 4x4 block
+        else:
+            trace.run(groups(vw), groups(vh), 2)
+        self.ctx.memory_barrier()
+        if "DIRECT_OUT" in defines:
+            return True  # full mode wrote the output itself
+        if not s.sampled:
+            return False
+        resample = s.chroma == "resample"
+        rdef = _flags(("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample), ("GRID_OUT", grid.scale > 1))
+        recon = self.programs.compute("k_reconstruct.glsl", rdef)
+        set_uniforms(recon, common)
+        if resample:
+            grid.reconstruction().bind_to_image(7, read=False, write=True)
+        recon.run(groups(vw // 4), groups(vh // 4), 2)
+        self.ctx.memory_barrier()
+        return not resample
+
+    def _resolve(
+        self, head: F64, eyes: F64, common: dict[str, UniformValue], target: moderngl.Texture
+    ) -> None:
+        """Chroma resample's resolve: R and B taps at the lens table's source points, the guard band's
+        own rays where a tap would leave the valid image."""
+        s, grid = self.settings, self.grid
+        vw, vh = self.grid_hmd.viewport_size
+        source = grid.reconstruction() if s.sampled else grid.hdr
+        all_valid = not s.sampled and s.fov == "panel"
+        rdef = _flags(
+            ("FOV_SDK", s.fov == "sdk"),
+            ("CHROMA_RESAMPLE", True),
+            ("ALL_VALID", all_valid),
+            ("GRID_OUT", grid.scale > 1),
+            ("GUARD", True),
+        )
+        self._trace_guard(common, head, eyes)
+        resolve = self.programs.compute("k_resolve.glsl", rdef)
+        set_uniforms(resolve, common)
+        grid.guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
+        assert grid.guard_rad is not None  # made with the guard map
+        grid.guard_rad.bind_to_image(8, read=True, write=False)
+        source.bind_to_image(0, read=True, write=False)
+        grid.luts[2].bind_to_image(6, read=True, write=False)
+        target.bind_to_image(2, read=False, write=True)
+        if all_valid:
+            source.use(location=0)
+            set_uniforms(resolve, {"u_hdr_tex": 0})
+        resolve.run(groups(vw), groups(vh), 2)
+        self.ctx.memory_barrier()
+
+    def _trace_guard(self, common: dict[str, UniformValue], head: F64, eyes: F64) -> None:
+        """The guard band's own R / B rays (k_guard.glsl), before the resolve reads them."""
+        grid = self.grid
+        assert grid.guard_list is not None and grid.guard_rad is not None  # upload_guard made them
+        gdef = self.scene.defines(self.settings.shader, self.bvh)
+        if self.settings.sampled:
+            gdef["SAMPLED"] = None  # counted in their block's tier
+            grid.tiers.bind_to_image(1, read=True, write=False)
+        prog = self.programs.compute("k_guard.glsl", gdef)
+        set_uniforms(prog, {**common, **self.scene.uniforms(head, eyes), "u_guard_n": grid.guard_n})
+        grid.guard_list.bind_to_storage_buffer(15)
+        grid.luts[0].bind_to_image(4, read=True, write=False)
+        grid.luts[1].bind_to_image(5, read=True, write=False)
+        grid.guard_rad.bind_to_image(8, read=False, write=True)
+        if grid.guard_n:
+            prog.run(-(-grid.guard_n // 64))
+        self.ctx.memory_barrier()
+
+    def _upscale(self, grid_out: moderngl.Texture) -> None:
+        """Expand a scaled grid's output to every display pixel (upscale.frag.glsl, a fragment pass)."""
+        fov_sdk = self.settings.fov == "sdk"
+        prog, vao = self.programs.draw("upscale.frag.glsl", _flags(("FOV_SDK", fov_sdk)))
+        gw, gh = self.grid_hmd.viewport_size
+        vw, vh = self.hmd.viewport_size
+        values: dict[str, UniformValue] = {
+            "u_grid": (gw, gh),
+            "u_viewport": (vw, vh),
+            "u_scale": float(self.grid.scale),
+            "u_grid_tex": 0,
+        }
+        if fov_sdk:  # the fallback's coarser levels at the FOV edge (upscale.frag.glsl), and the mask
+            grid_out.build_mipmaps(0, 2)
+            grid_out.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
+            self.display_grid.mask.use(location=1)
+            values["u_fov_mask"] = 1
+        else:
+            grid_out.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        grid_out.use(location=0)
+        set_uniforms(prog, values)
+        self.output.bind()
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        self.ctx.memory_barrier()
