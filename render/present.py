@@ -88,6 +88,7 @@ __all__ = [
     "MonitorInfo",
     "PresentTiming",
     "Presenter",
+    "PresenterOptions",
     "display_server_available",
     "egl_context_current",
     "find_dk2_monitor",

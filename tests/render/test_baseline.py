@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import moderngl
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render import raycount
 from riftd.render.distortion_mesh import FADE_OUT_BORDER_FRACTION, distortion_mesh, edge_shade, warp_reference
+from riftd.render.optics import Hmd
 
 
-def test_edge_shade_is_the_sdk_fade():
+def test_edge_shade_is_the_sdk_fade() -> None:
     centre = edge_shade(np.zeros(2), np.full(2, 0.5))
     assert centre == 1.0
     f = FADE_OUT_BORDER_FRACTION
@@ -19,7 +22,7 @@ def test_edge_shade_is_the_sdk_fade():
     np.testing.assert_allclose(edge_shade(np.array([[1 - f / 4, 0.0]]), np.full((1, 2), 0.5)), [0.5])
 
 
-def test_mesh_shade_and_margin(hmd):
+def test_mesh_shade_and_margin(hmd: Hmd) -> None:
     m = distortion_mesh(hmd, 0, n=16, margin=1)
     assert m.pos_px.shape == (19 * 19, 2) and m.indices.shape == (2 * 18 * 18, 3)
     assert m.shade.shape == (19 * 19,) and m.shade.min() == 0.0 and m.shade.max() == 1.0
@@ -30,7 +33,7 @@ def test_mesh_shade_and_margin(hmd):
         distortion_mesh(hmd, 0, n=4, margin=5)
 
 
-def test_warp_reference_edge_modes(hmd):
+def test_warp_reference_edge_modes(hmd: Hmd) -> None:
     w, h = hmd.render_target_size(0.25)
     img = np.full((h, w, 3), 0.5)
     shown = raycount.fov_mask(hmd, 0)
@@ -51,7 +54,9 @@ def test_warp_reference_edge_modes(hmd):
 
 @pytest.mark.gl
 @pytest.mark.slow
-def test_gl_baselines_have_no_blue_rim_and_show_the_fov(gl_ctx, hmd, cheap_scene_toml):
+def test_gl_baselines_have_no_blue_rim_and_show_the_fov(
+    gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str
+) -> None:
     from riftd.render.raycaster import Raycaster, RenderSettings
     from riftd.render.scene import parse_scene
 
@@ -68,10 +73,12 @@ def test_gl_baselines_have_no_blue_rim_and_show_the_fov(gl_ctx, hmd, cheap_scene
     finally:
         rc.release()
 
-    def rim(img):  # green shown, blue gone, where the scene has blue
-        return fov & (direct[..., 2] > 20) & (img[..., 2] == 0) & (img[..., 1] > 10)
+    def rim(img: NDArray[np.int32]) -> NDArray[np.bool_]:
+        """Green shown, blue gone, where the scene has blue."""
+        found: NDArray[np.bool_] = fov & (direct[..., 2] > 20) & (img[..., 2] == 0) & (img[..., 1] > 10)
+        return found
 
-    assert rim(out["black"]).sum() > 30_000  # the old warp: a solid yellow rim
+    assert rim(out["black"]).sum() > 30_000  # 0 outside the eye buffer: a solid yellow rim
     assert rim(out["clamp"]).sum() == 0 and rim(out["sdk"]).sum() == 0
     # Conventional shows exactly the SDK FOV rectangle (no mesh-chord holes), black outside it.
     lit = out["clamp"].max(axis=-1) > 0
@@ -81,7 +88,7 @@ def test_gl_baselines_have_no_blue_rim_and_show_the_fov(gl_ctx, hmd, cheap_scene
     assert out["sdk"][fov].sum() < out["clamp"][fov].sum()
 
 
-def test_one_density_range_for_settings_config_and_cli():
+def test_one_density_range_for_settings_config_and_cli() -> None:
     from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
 
     from riftd.core import paths

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render import bvh as bvh_mod
-from riftd.render.bvh import MAX_DEPTH, MAX_LEAF, build, build_cached, reachable_primitives
+from riftd.render.bvh import MAX_DEPTH, MAX_LEAF, Bvh, build, build_cached, reachable_primitives
 from riftd.render.meshes import generated_mesh
 
+F64 = NDArray[np.float64]
 
-def _check_tree(t, lo, hi):
+
+def _check_tree(t: Bvh, lo: F64, hi: F64) -> None:
     """Every primitive in exactly one leaf, every box holds what is below it, children are adjacent."""
     assert sorted(t.prims.tolist()) == list(range(len(lo)))
     leaves = np.flatnonzero(t.n > 0)
@@ -24,12 +29,13 @@ def _check_tree(t, lo, hi):
     assert t.depth <= MAX_DEPTH
 
 
-def _bounds(tris):
-    tris = tris.astype(np.float32).astype(np.float64)
-    return tris.min(axis=1), tris.max(axis=1)
+def _bounds(tris: F64) -> tuple[F64, F64]:
+    """Bounds [N, 3] of triangles [N, 3, 3] as their float32 vertices."""
+    t = tris.astype(np.float32).astype(np.float64)
+    return t.min(axis=1), t.max(axis=1)
 
 
-def test_tree_invariants_on_a_generated_mesh():
+def test_tree_invariants_on_a_generated_mesh() -> None:
     lo, hi = _bounds(generated_mesh(5000).triangles)
     t = build(lo, hi)
     _check_tree(t, lo, hi)
@@ -37,7 +43,7 @@ def test_tree_invariants_on_a_generated_mesh():
     assert t.depth < 30  # SAH on a smooth surface: close to log2(5000 / leaf size)
 
 
-def test_every_primitive_a_ray_can_reach_is_in_a_visited_leaf():
+def test_every_primitive_a_ray_can_reach_is_in_a_visited_leaf() -> None:
     rng = np.random.default_rng(1)
     c = rng.uniform(-5, 5, (400, 3))
     lo, hi = c - rng.uniform(0.05, 1.0, (400, 3)), c + rng.uniform(0.05, 1.0, (400, 3))
@@ -55,7 +61,7 @@ def test_every_primitive_a_ray_can_reach_is_in_a_visited_leaf():
 
 
 @pytest.mark.parametrize("case", ["one", "identical", "degenerate", "huge", "tiny"])
-def test_extreme_inputs_build_valid_trees(case):
+def test_extreme_inputs_build_valid_trees(case: str) -> None:
     base = generated_mesh(200).triangles
     if case == "one":
         tris = base[:1]
@@ -76,14 +82,14 @@ def test_extreme_inputs_build_valid_trees(case):
         assert t.n[t.n > 0].max() <= MAX_LEAF
 
 
-def test_bounds_are_rounded_outward_to_float32():
+def test_bounds_are_rounded_outward_to_float32() -> None:
     lo = np.array([[0.1, 0.2, 0.3]])
     hi = np.array([[0.7, 0.8, 0.9]])
     t = build(lo, hi)
     assert (t.lo.astype(np.float64) <= lo).all() and (t.hi.astype(np.float64) >= hi).all()
 
 
-def test_gpu_node_rows_carry_the_ints_bit_exactly():
+def test_gpu_node_rows_carry_the_ints_bit_exactly() -> None:
     lo, hi = _bounds(generated_mesh(300).triangles)
     t = build(lo, hi)
     rows = t.gpu_nodes()
@@ -92,14 +98,16 @@ def test_gpu_node_rows_carry_the_ints_bit_exactly():
     assert t.nbytes == t.node_count * 32 + len(lo) * 4
 
 
-def test_bad_input_is_refused():
+def test_bad_input_is_refused() -> None:
     with pytest.raises(ValueError, match="at least one"):
         build(np.zeros((0, 3)), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="finite"):
         build(np.array([[0, 0, np.nan]]), np.ones((1, 3)))
 
 
-def test_disk_cache_reuses_rebuilds_on_change_and_survives_corruption(tmp_path, monkeypatch):
+def test_disk_cache_reuses_rebuilds_on_change_and_survives_corruption(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     lo, hi = _bounds(generated_mesh(800).triangles)
     first, cached = build_cached(lo, hi)
@@ -115,7 +123,7 @@ def test_disk_cache_reuses_rebuilds_on_change_and_survives_corruption(tmp_path, 
     assert build_cached(lo, hi)[1]  # and the rebuilt file is good again
 
 
-def test_bench_fit_exponent_recovers_known_slopes():
+def test_bench_fit_exponent_recovers_known_slopes() -> None:
     from riftd.cli.bench.bvh import fit_exponent
 
     n = [1e3, 1e4, 1e5, 1e6]

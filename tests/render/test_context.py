@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import moderngl
 import pytest
 from riftd.render import context
 
 
-def test_missing_egl_names_the_debian_packages(monkeypatch):
-    def no_egl(**kwargs):
+def test_missing_egl_names_the_debian_packages(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_egl(**kwargs: object) -> moderngl.Context:
         raise Exception("libEGL.so.1: cannot open shared object file")
 
     monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
@@ -21,7 +22,7 @@ def test_missing_egl_names_the_debian_packages(monkeypatch):
     assert "libegl1" in msg and "libgl1-mesa-dri" in msg and "libEGL.so.1" in msg
 
 
-def test_riftd_render_without_egl_is_a_clear_error_not_a_traceback(tmp_path):
+def test_riftd_render_without_egl_is_a_clear_error_not_a_traceback(tmp_path: Path) -> None:
     # A child process whose moderngl cannot make a context, as on a machine without Mesa's EGL.
     code = (
         "import sys, moderngl\n"

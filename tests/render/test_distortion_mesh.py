@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from riftd.render.distortion_mesh import distortion_mesh, rt_texel_tan, warp_reference
+from riftd.render.optics import Hmd
 
 
 @pytest.mark.parametrize("eye", [0, 1])
-def test_mesh_shape_and_bounds(hmd, eye):
+def test_mesh_shape_and_bounds(hmd: Hmd, eye: int) -> None:
     m = distortion_mesh(hmd, eye)
     assert m.pos_px.shape == (65 * 65, 2) and m.tan.shape == (65 * 65, 3, 2) and m.uv.shape == (65 * 65, 3, 2)
     assert m.indices.shape == (8192, 3) and m.indices.max() == 65 * 65 - 1
@@ -21,7 +22,7 @@ def test_mesh_shape_and_bounds(hmd, eye):
     assert np.isfinite(m.vertex_array()).all() and m.vertex_array().shape == (4225, 8)
 
 
-def test_mesh_green_uv_reproduces_the_grid(hmd):
+def test_mesh_green_uv_reproduces_the_grid(hmd: Hmd) -> None:
     m = distortion_mesh(hmd, 0)
     np.testing.assert_allclose(m.uv[:, 1], m.grid_uv, atol=1e-9)
     # Red is magnified less, blue more: red UVs pull toward the FOV centre, blue UVs push out.
@@ -33,7 +34,7 @@ def test_mesh_green_uv_reproduces_the_grid(hmd):
     assert np.all(dr[far] < dg[far]) and np.all(db[far] > dg[far])
 
 
-def test_right_mesh_mirrors_left(hmd):
+def test_right_mesh_mirrors_left(hmd: Hmd) -> None:
     left, right = distortion_mesh(hmd, 0), distortion_mesh(hmd, 1)
     # Mirror: right vertex (i, j) corresponds to left vertex (n - i, j).
     lp = left.pos_px.reshape(65, 65, 2)[:, ::-1]
@@ -42,7 +43,7 @@ def test_right_mesh_mirrors_left(hmd):
     np.testing.assert_allclose(rp[..., 1], lp[..., 1], atol=1e-6)
 
 
-def test_piecewise_linear_mesh_error_is_small_but_nonzero(hmd):
+def test_piecewise_linear_mesh_error_is_small_but_nonzero(hmd: Hmd) -> None:
     """Interpolating UVs across a 64x64 mesh vs the exact per-pixel map: sub-texel, as the SDK intended.
 
     Measured: median 0.08, max 0.79 texels (at the bottom edge, where the eye buffer is ~4x oversampled).
@@ -59,13 +60,13 @@ def test_piecewise_linear_mesh_error_is_small_but_nonzero(hmd):
     assert np.median(err_texels.max(axis=-1)) < 0.2
 
 
-def test_mesh_density_and_bad_size(hmd):
+def test_mesh_density_and_bad_size(hmd: Hmd) -> None:
     assert distortion_mesh(hmd, 0, n=8, density=0.5).rt_size == hmd.render_target_size(0.5)
     with pytest.raises(ValueError, match="mesh size"):
         distortion_mesh(hmd, 0, n=0)
 
 
-def test_rt_texel_tan_grid(hmd):
+def test_rt_texel_tan_grid(hmd: Hmd) -> None:
     t = rt_texel_tan(hmd, 0)
     assert t.shape == (1461, 1182, 2)
     f = hmd.eye_fov(0)
@@ -75,7 +76,7 @@ def test_rt_texel_tan_grid(hmd):
     np.testing.assert_allclose(uv[0, 0], [0.5 / 1182, 0.5 / 1461], atol=1e-12)
 
 
-def test_warp_reference_samples_bilinearly(hmd):
+def test_warp_reference_samples_bilinearly(hmd: Hmd) -> None:
     w, h = hmd.render_target_size(0.25)
     # An eye image whose value is linear in u: bilinear sampling reproduces it exactly inside the buffer.
     u = (np.arange(w) + 0.5) / w

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,9 @@ from riftd.cli.main import main
 
 
 @pytest.mark.gl
-def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys, flat_scene_toml):
+def test_render_writes_the_raydir_aov_and_a_png(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flat_scene_toml: str
+) -> None:
     scene = tmp_path / "flat.toml"
     scene.write_text(flat_scene_toml)
     out = tmp_path / "raydir.npy"
@@ -43,11 +47,13 @@ def test_render_writes_the_raydir_aov_and_a_png(tmp_path, capsys, flat_scene_tom
 
     img = np.asarray(Image.open(png))
     assert img.shape == (1080, 1920, 3) and img.max() > 0
-    out = capsys.readouterr().out
-    assert '"g": 2073600' in out  # one green ray per pixel (plus the guard band's own blue rays)
+    printed = capsys.readouterr().out
+    assert '"g": 2073600' in printed  # one green ray per pixel (plus the guard band's own blue rays)
 
 
-def test_render_reports_bad_input(tmp_path, capsys, flat_scene_toml):
+def test_render_reports_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flat_scene_toml: str
+) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(flat_scene_toml.replace("radius = 1.0", "radius = -1.0"))
     assert main(["render", "--scene", str(bad), "--out", str(tmp_path / "x.png")]) == 2
@@ -59,7 +65,7 @@ def test_render_reports_bad_input(tmp_path, capsys, flat_scene_toml):
     assert "no such scene file" in capsys.readouterr().err
 
 
-def test_bench_render_targets_and_report():
+def test_bench_render_targets_and_report() -> None:
     from riftd.cli.bench import render as bench
 
     rows = bench.configurations(True, {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0})

@@ -3,10 +3,17 @@ without holes or seams, the conventional baseline. One Raycaster per module; che
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from typing import Any
+
+import moderngl
 import numpy as np
 import pytest
 from riftd.render import raycount
+from riftd.render.frame_stats import FrameStats
+from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.raycount import ExpectedRays
 from riftd.render.scene import parse_scene
 
 pytestmark = pytest.mark.gl
@@ -28,15 +35,16 @@ material = "m"
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd, cheap_scene_toml):
+def rc(gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str) -> Iterator[Raycaster]:
     r = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
     yield r
     r.release()
 
 
-def _subset(stats, expected):
-    for key in ("primary", "primary_by_eye", "primary_by_channel"):
-        assert stats.rays[key] == expected[key], key
+def _subset(stats: FrameStats, expected: ExpectedRays) -> None:
+    assert stats.rays["primary"] == expected["primary"]
+    assert stats.rays["primary_by_eye"] == expected["primary_by_eye"]
+    assert stats.rays["primary_by_channel"] == expected["primary_by_channel"]
     got_tiers = stats.rays["primary_by_tier"]
     assert got_tiers == {k: v for k, v in expected["primary_by_tier"].items() if k in got_tiers}
     assert sum(got_tiers.values()) == expected["primary"]
@@ -54,7 +62,9 @@ def _subset(stats, expected):
         ("foveated", "panel", "off", {"gaze": ((0.3, -0.2), (-0.1, 0.25)), "falloff_deg": 5.0}),
     ],
 )
-def test_gpu_counts_equal_the_analytic_counts(rc, hmd, mode, fov, chroma, extra):
+def test_gpu_counts_equal_the_analytic_counts(
+    rc: Raycaster, hmd: Hmd, mode: str, fov: str, chroma: str, extra: dict[str, Any]
+) -> None:
     rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, **extra))
     stats = rc.render()
     expected = raycount.count_rays(
@@ -76,7 +86,7 @@ def test_gpu_counts_equal_the_analytic_counts(rc, hmd, mode, fov, chroma, extra)
             assert (gpu[e] == ref).all()
 
 
-def test_conventional_counts_and_image(rc, hmd):
+def test_conventional_counts_and_image(rc: Raycaster, hmd: Hmd) -> None:
     rc.update_settings(RenderSettings(mode="full", chroma="rgb"))
     rc.render()
     direct = rc.read_image().astype(np.float64)
@@ -93,7 +103,7 @@ def test_conventional_counts_and_image(rc, hmd):
     assert img[fov].mean() > 40
 
 
-def test_raydir_aov_matches_the_numpy_forward_map(rc, hmd):
+def test_raydir_aov_matches_the_numpy_forward_map(rc: Raycaster, hmd: Hmd) -> None:
     rc.update_settings(RenderSettings(mode="adaptive", fov="sdk", chroma="rgb"))
     rc.render()
     aovs = rc.aovs()
@@ -114,7 +124,7 @@ def test_raydir_aov_matches_the_numpy_forward_map(rc, hmd):
     assert (depth[ids >= 0] > 0).all()
 
 
-def test_reconstruction_has_no_seams_or_holes(gl_ctx, hmd):
+def test_reconstruction_has_no_seams_or_holes(gl_ctx: moderngl.Context, hmd: Hmd) -> None:
     rc = Raycaster(gl_ctx, hmd, parse_scene(SMOOTH, "smooth.toml"), RenderSettings())
     try:
         for fov in ("panel", "sdk"):
@@ -138,7 +148,7 @@ def test_reconstruction_has_no_seams_or_holes(gl_ctx, hmd):
         rc.release()
 
 
-def test_generic_shader_renders_the_same_image(rc):
+def test_generic_shader_renders_the_same_image(rc: Raycaster) -> None:
     rc.update_settings(RenderSettings(mode="full"))
     rc.render()
     generated = rc.read_image()
@@ -149,7 +159,7 @@ def test_generic_shader_renders_the_same_image(rc):
     assert np.abs(rc.read_image().astype(int) - generated).max() <= 1
 
 
-def test_chroma_resample_costs_only_guard_rays_and_matches_rgb(rc, hmd):
+def test_chroma_resample_costs_only_guard_rays_and_matches_rgb(rc: Raycaster, hmd: Hmd) -> None:
     images = {}
     for chroma in ("off", "rgb", "resample"):
         rc.update_settings(RenderSettings(mode="full", chroma=chroma))
@@ -166,7 +176,7 @@ def test_chroma_resample_costs_only_guard_rays_and_matches_rgb(rc, hmd):
     assert np.abs(images["resample"][..., 1] - images["rgb"][..., 1]).max() <= 1
 
 
-def test_rejected_settings_keep_the_previous_ones(rc):
+def test_rejected_settings_keep_the_previous_ones(rc: Raycaster) -> None:
     rc.update_settings(RenderSettings(mode="adaptive"))
     with pytest.raises(ValueError):
         rc.update_settings(RenderSettings(mode="full", power_p=-1.0, model="power"))

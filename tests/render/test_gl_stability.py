@@ -3,8 +3,13 @@ and finite output for stiff scenes (near-parallel planes, spheres 1e5 units away
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
+import moderngl
 import numpy as np
 import pytest
+from numpy.typing import NDArray
+from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
@@ -60,14 +65,15 @@ shadows = true
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd, flat_scene_toml):
+def rc(gl_ctx: moderngl.Context, hmd: Hmd, flat_scene_toml: str) -> Iterator[Raycaster]:
     r = Raycaster(gl_ctx, hmd, parse_scene(flat_scene_toml, "flat.toml"), RenderSettings())
     yield r
     r.release()
 
 
-def _probe_points(hmd):
-    pts = []
+def _probe_points(hmd: Hmd) -> NDArray[np.float64]:
+    """Framebuffer points (x, y, eye) [n, 3] where the GLSL lens model is compared with numpy's."""
+    pts: list[tuple[float, float, int]] = []
     for e in (0, 1):
         for c in (hmd.lens_centre_px(e), hmd.model_centre_px(e)):
             pts.append((*c, e))  # exactly at the centre: no atan2(0, 0), no pow(0, p)
@@ -96,7 +102,7 @@ def _probe_points(hmd):
         {"model": "panotools"},
     ],
 )
-def test_glsl_lens_model_matches_numpy(rc, hmd, changes):
+def test_glsl_lens_model_matches_numpy(rc: Raycaster, hmd: Hmd, changes: dict[str, str | float]) -> None:
     h = hmd.replace(**changes)
     rc.update_settings(
         RenderSettings(model=h.model, spline=h.spline, eye_relief_m=h.eye_relief_m, power_p=h.power_p)
@@ -111,7 +117,7 @@ def test_glsl_lens_model_matches_numpy(rc, hmd, changes):
     assert (gpu[centre] == 0).all()
 
 
-def test_extreme_settings_give_finite_aovs(rc, hmd):
+def test_extreme_settings_give_finite_aovs(rc: Raycaster, hmd: Hmd) -> None:
     # The steepest model near the centre (p = 0.5) beyond the calibrated eye relief, every channel; the
     # probe test above covers the other models point by point.
     rc.update_settings(
@@ -124,17 +130,18 @@ def test_extreme_settings_give_finite_aovs(rc, hmd):
 
 
 @pytest.mark.parametrize("density", [0.1, 3.0])
-def test_conventional_at_extreme_densities(rc, hmd, density):
+def test_conventional_at_extreme_densities(rc: Raycaster, hmd: Hmd, density: float) -> None:
     rc.update_settings(RenderSettings(mode="conventional", density=density))
     stats = rc.render()
     w, h = hmd.render_target_size(density)
     assert stats.rays["primary"] == 2 * w * h
+    assert rc.baseline is not None  # conventional mode
     for tex in rc.baseline.eye_buffers:
         assert np.isfinite(np.frombuffer(tex.read(), np.float16)).all()
     assert rc.read_image().mean() > 20
 
 
-def test_stiff_scene_stays_finite_and_hits_the_far_sphere(gl_ctx, hmd):
+def test_stiff_scene_stays_finite_and_hits_the_far_sphere(gl_ctx: moderngl.Context, hmd: Hmd) -> None:
     r = Raycaster(gl_ctx, hmd, parse_scene(STIFF, "stiff.toml"), RenderSettings())
     try:
         stats = r.render()

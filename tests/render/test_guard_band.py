@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import moderngl
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render import raycount
+from riftd.render.optics import Hmd
 
 pytestmark = [pytest.mark.gl, pytest.mark.slow]
 
 
-def test_resample_blue_in_the_edge_band_is_as_good_as_per_channel_rays(gl_ctx, hmd, cheap_scene_toml):
+def test_resample_blue_in_the_edge_band_is_as_good_as_per_channel_rays(
+    gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str
+) -> None:
     from riftd.render.raycaster import Raycaster, RenderSettings
     from riftd.render.scene import parse_scene
 
@@ -36,8 +41,8 @@ def test_resample_blue_in_the_edge_band_is_as_good_as_per_channel_rays(gl_ctx, h
     band = edge_dist < 12
     fov = np.concatenate([raycount.fov_mask(hmd, 0), raycount.fov_mask(hmd, 1)], axis=1)
 
-    def blue_mae(key, where):
-        return np.abs(images[key][..., 2] - images["ref"][..., 2])[where].mean()
+    def blue_mae(key: str, where: NDArray[np.bool_]) -> float:
+        return float(np.abs(images[key][..., 2] - images["ref"][..., 2])[where].mean())
 
     # Panel edge band: within 10 % of exact per-channel rays; uncorrected CA is far worse.
     assert blue_mae("resample", band) <= 1.1 * blue_mae("rgb", band)

@@ -6,21 +6,35 @@ plenty for hit/miss statistics; the full-frame comparisons against Embree are in
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+import moderngl
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render.meshes import box_triangles, generated_mesh, write_glb
-from riftd.render.scene import parse_scene
+from riftd.render.optics import Hmd
+from riftd.render.readback import AovArray
+from riftd.render.scene import Scene, parse_scene
 
 pytestmark = pytest.mark.gl
-FEW_RAYS = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
+FEW_RAYS: dict[str, Any] = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
+#: AOVs as float64 (ids and triangle indices exactly): one array type for the arithmetic below.
+Aovs = dict[str, NDArray[np.float64]]
 
 
 @pytest.fixture(autouse=True)
-def _private_cache(tmp_path, monkeypatch):
+def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
 
 
-def _scene(tmp_path, parts, viewer=(0.0, 0.0, 0.0), extra=""):
+def _scene(
+    tmp_path: Path,
+    parts: list[NDArray[np.float64]],
+    viewer: tuple[float, ...] = (0.0, 0.0, 0.0),
+    extra: str = "",
+) -> Scene:
     """A flat-shaded scene: each part (triangles) as its own [[mesh]] file."""
     text = f'viewer = {list(viewer)}\n[materials.m]\ntype = "flat"\ncolor = [0.7, 0.7, 0.7]\n{extra}\n'
     for i, tris in enumerate(parts):
@@ -29,22 +43,29 @@ def _scene(tmp_path, parts, viewer=(0.0, 0.0, 0.0), extra=""):
     return parse_scene(text, tmp_path / "s.toml")
 
 
-def _aovs(gl_ctx, hmd, scene, **settings):
+def _as_f64(aovs: dict[str, AovArray]) -> Aovs:
+    return {k: v.astype(np.float64) for k, v in aovs.items()}
+
+
+def _aovs(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene, **settings: str | float) -> Aovs:
     from riftd.render.raycaster import Raycaster, RenderSettings
 
     rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(**{**FEW_RAYS, **settings}))
     try:
-        return rc.aovs(("origin", "raydir", "depth", "id", "prim"), frame="world")
+        return _as_f64(rc.aovs(("origin", "raydir", "depth", "id", "prim"), frame="world"))
     finally:
         rc.release()
 
 
-def _traced(a):
-    return ~np.isnan(a["origin"][..., 1, 0])  # the green channel's ray (chroma off: the one ray)
+def _traced(a: Aovs) -> NDArray[np.bool_]:
+    traced: NDArray[np.bool_] = ~np.isnan(a["origin"][..., 1, 0])  # the green ray (chroma off: the one ray)
+    return traced
 
 
 @pytest.mark.slow
-def test_bvh_and_brute_force_agree_on_meshes_and_analytic_objects(tmp_path, gl_ctx, hmd):
+def test_bvh_and_brute_force_agree_on_meshes_and_analytic_objects(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     rng = np.random.default_rng(4)
     boxes = [box_triangles(c - 0.2, c + 0.2) for c in rng.uniform((-2, -1.5, -6), (2, 1.5, -2), (3, 3))]
     spheres = "".join(
@@ -69,7 +90,9 @@ def test_bvh_and_brute_force_agree_on_meshes_and_analytic_objects(tmp_path, gl_c
 
 
 @pytest.mark.slow
-def test_camera_inside_a_closed_mesh_every_ray_hits(tmp_path, gl_ctx, hmd):
+def test_camera_inside_a_closed_mesh_every_ray_hits(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     """Watertight: rays leave through shared edges and vertices of a closed surface, none slips out."""
     sc = _scene(tmp_path, [generated_mesh(1000, radius=3.0, bumps=0.2).triangles], viewer=(0.0, 0.2, 0.1))
     a = _aovs(gl_ctx, hmd, sc)
@@ -78,7 +101,9 @@ def test_camera_inside_a_closed_mesh_every_ray_hits(tmp_path, gl_ctx, hmd):
     assert (a["prim"][t] >= 0).all() and (a["depth"][t] > 0).all()
 
 
-def test_one_triangle_degenerate_triangles_and_the_hit_point(tmp_path, gl_ctx, hmd):
+def test_one_triangle_degenerate_triangles_and_the_hit_point(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     one = np.array([[[-1.0, -1.0, -2.0], [1.0, -1.0, -2.0], [0.0, 1.0, -2.0]]])
     sliver = np.array([[[-3.0, -3.0, -1.5], [3.0, 3.0, -1.5], [0.0, 0.0, -1.5]]])  # zero area, in front of it
     point = np.array([[[0.1, 0.1, -1.0]] * 3])
@@ -95,7 +120,9 @@ def test_one_triangle_degenerate_triangles_and_the_hit_point(tmp_path, gl_ctx, h
 
 
 @pytest.mark.parametrize(("scale", "offset"), [(1e-6, 0.0), (1.0, 9.9e5)])
-def test_tiny_and_huge_coordinates(tmp_path, gl_ctx, hmd, scale, offset):
+def test_tiny_and_huge_coordinates(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd, scale: float, offset: float
+) -> None:
     """A mesh 1e-6 units across right in front of the eye, or one ~1e6 units from the origin, is seen."""
     tris = generated_mesh(500, radius=1.0).triangles * scale + offset
     eye = np.array([offset, offset, offset + 3.0 * scale])
@@ -109,7 +136,7 @@ def test_tiny_and_huge_coordinates(tmp_path, gl_ctx, hmd, scale, offset):
 
 
 @pytest.mark.slow
-def test_cli_aov_npz_and_scene_export_recast(tmp_path, capsys):
+def test_cli_aov_npz_and_scene_export_recast(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`riftd render --aov ... --aov-frame world --out F.npz` + `riftd scene export`: o + t d is on the
     exported triangle that `prim` names, for every hit."""
     from riftd.cli.main import main
@@ -143,7 +170,9 @@ def test_cli_aov_npz_and_scene_export_recast(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_bundled_mesh_scene_renders_in_every_mode(repo_root, gl_ctx, hmd):
+def test_bundled_mesh_scene_renders_in_every_mode(
+    repo_root: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     """mesh_room in each mode (each with another chroma; conventional at a small density): an image
     with the furniture in it, and the GPU's ray counts as in any scene."""
     from riftd.render.raycaster import Raycaster, RenderSettings
@@ -152,12 +181,13 @@ def test_bundled_mesh_scene_renders_in_every_mode(repo_root, gl_ctx, hmd):
     sc = load_scene(repo_root / "configs/scenes/mesh_room.toml")
     rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS))
     try:
-        for settings in (
+        cases: list[dict[str, Any]] = [
             {**FEW_RAYS, "chroma": "resample"},
             {**FEW_RAYS, "chroma": "rgb"},
             {"mode": "adaptive", "tiers": (5.0, 10.0), "chroma": "off"},
             {"mode": "conventional", "density": 0.25, "chroma": "rgb"},
-        ):
+        ]
+        for settings in cases:
             rc.update_settings(RenderSettings(**settings))
             stats = rc.render()
             img = rc.read_image()
@@ -169,7 +199,7 @@ def test_bundled_mesh_scene_renders_in_every_mode(repo_root, gl_ctx, hmd):
         rc.release()
 
 
-def _quadrant_texture() -> np.ndarray:
+def _quadrant_texture() -> NDArray[np.uint8]:
     """16 x 16 sRGB: top-left red, top-right green, bottom-left blue, bottom-right white."""
     img = np.zeros((16, 16, 3), np.uint8)
     img[:8, :8] = (255, 0, 0)
@@ -184,7 +214,9 @@ QUAD_UV = np.array([[[0, 1], [1, 1], [1, 0]], [[0, 1], [1, 0], [0, 0]]], float) 
 
 
 @pytest.mark.slow
-def test_base_colour_texture_lands_where_its_uvs_say(tmp_path, gl_ctx, hmd):
+def test_base_colour_texture_lands_where_its_uvs_say(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     from riftd.render.raycaster import Raycaster, RenderSettings
 
     write_glb(
@@ -196,7 +228,7 @@ def test_base_colour_texture_lands_where_its_uvs_say(tmp_path, gl_ctx, hmd):
     rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS, ipd_m=0.0))
     try:
         assert "sampler2DArray" in rc.source()
-        a = rc.aovs(("origin", "raydir", "depth", "prim"), frame="world")
+        a = _as_f64(rc.aovs(("origin", "raydir", "depth", "prim"), frame="world"))
         rc.render()
         img = rc.read_image().astype(int)
     finally:
@@ -216,7 +248,9 @@ def test_base_colour_texture_lands_where_its_uvs_say(tmp_path, gl_ctx, hmd):
             assert ((px[:, c] > 150) & (px[:, others].max(axis=1) < 60)).mean() > 0.95, dominant
 
 
-def test_every_trace_variant_compiles_with_meshes_textures_and_bvh(tmp_path, gl_ctx, hmd):
+def test_every_trace_variant_compiles_with_meshes_textures_and_bvh(
+    tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
+) -> None:
     """Compile only (no dispatch): the kernels `riftd bench render` uses (the 4x4-spp reference, rgb,
     sampled, SDK FOV, AOVs, the conventional eye buffers) all build for a textured mesh scene."""
     from riftd.render.gl_shaders import assemble
@@ -231,7 +265,7 @@ def test_every_trace_variant_compiles_with_meshes_textures_and_bvh(tmp_path, gl_
     try:
         base = rc.scene_defines()
         assert {"HAS_TRIANGLES", "HAS_TEXTURES", "HAS_BVH", "HAS_SHADOWS"} <= base.keys()
-        variants = [
+        variants: list[dict[str, object]] = [
             {"SPP_N": 4, "CHROMA_RGB": None, "DIRECT_OUT": None},
             {"SAMPLED": None, "FOV_SDK": None, "AOV": None, "AOV_WORLD": None},
         ]

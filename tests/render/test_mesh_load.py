@@ -4,20 +4,29 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render.meshes import MeshError, box_triangles, generated_mesh, load_mesh, write_glb
 from riftd.render.scene import SceneError, parse_scene
 
 
-def _glb(tmp_path, tris, name="m.glb", color=(0.2, 0.4, 0.6)):
+def _glb(
+    tmp_path: Path,
+    tris: NDArray[np.float64],
+    name: str = "m.glb",
+    color: tuple[float, float, float] = (0.2, 0.4, 0.6),
+) -> Path:
     path = tmp_path / name
     write_glb(path, [("part", np.asarray(tris), color)])
     return path
 
 
-def _patch_glb_json(path, edit):
+def _patch_glb_json(path: Path, edit: Callable[[dict[str, Any]], object]) -> None:
     """Rewrite the JSON chunk of a .glb written by write_glb (tests of broken files)."""
     data = path.read_bytes()
     jlen = struct.unpack_from("<I", data, 12)[0]
@@ -32,7 +41,7 @@ def _patch_glb_json(path, edit):
     path.write_bytes(out + js + rest)
 
 
-def test_glb_round_trip_keeps_triangles_order_and_colour(tmp_path):
+def test_glb_round_trip_keeps_triangles_order_and_colour(tmp_path: Path) -> None:
     mesh = generated_mesh(500)
     loaded = load_mesh(_glb(tmp_path, mesh.triangles))
     assert np.array_equal(loaded.triangles, mesh.triangles.astype(np.float32).astype(np.float64))
@@ -40,7 +49,7 @@ def test_glb_round_trip_keeps_triangles_order_and_colour(tmp_path):
     assert np.allclose(np.linalg.norm(loaded.normals, axis=-1), 1.0)
 
 
-def test_gltf_node_transforms_apply_to_vertices_and_normals(tmp_path):
+def test_gltf_node_transforms_apply_to_vertices_and_normals(tmp_path: Path) -> None:
     path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
     # translate by (10, 0, 0), rotate 90 deg about z (quaternion x, y, z, w), scale 2
     h = np.sqrt(0.5)
@@ -71,7 +80,9 @@ def test_gltf_node_transforms_apply_to_vertices_and_normals(tmp_path):
         (lambda d: d["buffers"][0].update(uri="missing.bin"), "cannot read"),
     ],
 )
-def test_broken_gltf_is_refused_with_where_and_why(tmp_path, edit, expect):
+def test_broken_gltf_is_refused_with_where_and_why(
+    tmp_path: Path, edit: Callable[[dict[str, Any]], object], expect: str
+) -> None:
     path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
     _patch_glb_json(path, edit)
     with pytest.raises(MeshError) as exc:
@@ -79,7 +90,30 @@ def test_broken_gltf_is_refused_with_where_and_why(tmp_path, edit, expect):
     assert str(path) in str(exc.value) and expect in str(exc.value)
 
 
-def test_out_of_range_index_names_the_primitive(tmp_path):
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (lambda d: d["accessors"][0].update(count=-1), "accessor 0: count must be >= 0"),
+        (lambda d: d["nodes"][0].update(matrix=[1, 0, 0]), "node 0: matrix must be 16 numbers"),
+        (lambda d: d["nodes"][0].update(children=[True]), "node 0: children must be an array of integers"),
+        (
+            lambda d: d["meshes"][0]["primitives"][0]["attributes"].update(POSITION="a"),
+            "primitive 0: POSITION must be an integer, got 'a'",
+        ),
+    ],
+)
+def test_gltf_fields_of_the_wrong_type_are_refused(
+    tmp_path: Path, edit: Callable[[dict[str, Any]], object], expect: str
+) -> None:
+    """What pygltflib passes on unchecked, the reader checks where it uses it."""
+    path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
+    _patch_glb_json(path, edit)
+    with pytest.raises(MeshError) as exc:
+        load_mesh(path)
+    assert str(path) in str(exc.value) and expect in str(exc.value)
+
+
+def test_out_of_range_index_names_the_primitive(tmp_path: Path) -> None:
     path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
     _patch_glb_json(path, lambda d: d["accessors"][0].update(count=3))  # 8 vertices cut to 3
     with pytest.raises(
@@ -89,7 +123,7 @@ def test_out_of_range_index_names_the_primitive(tmp_path):
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_non_finite_vertex_is_refused_with_its_index(tmp_path, bad):
+def test_non_finite_vertex_is_refused_with_its_index(tmp_path: Path, bad: float) -> None:
     tris = box_triangles((0, 0, 0), (1, 1, 1))
     path = _glb(tmp_path, tris)
     verts = np.unique(tris.astype(np.float32).reshape(-1, 3), axis=0)
@@ -103,7 +137,7 @@ def test_non_finite_vertex_is_refused_with_its_index(tmp_path, bad):
         load_mesh(path)
 
 
-def test_truncated_and_foreign_files_are_refused(tmp_path):
+def test_truncated_and_foreign_files_are_refused(tmp_path: Path) -> None:
     path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
     path.write_bytes(path.read_bytes()[:40])
     with pytest.raises(MeshError, match=r"m\.glb"):
@@ -128,7 +162,7 @@ f -4 -2 -1
 """
 
 
-def test_obj_fan_triangulates_and_reads_mtl_colours(tmp_path):
+def test_obj_fan_triangulates_and_reads_mtl_colours(tmp_path: Path) -> None:
     (tmp_path / "m.mtl").write_text("newmtl red\nKd 0.9 0.1 0.1\n")
     (tmp_path / "m.obj").write_text(OBJ)
     m = load_mesh(tmp_path / "m.obj")
@@ -148,7 +182,7 @@ def test_obj_fan_triangulates_and_reads_mtl_colours(tmp_path):
         ("f 1/x/1 2 3", "line 11: texture coordinate index 'x'"),
     ],
 )
-def test_broken_obj_names_the_line(tmp_path, line, expect):
+def test_broken_obj_names_the_line(tmp_path: Path, line: str, expect: str) -> None:
     (tmp_path / "m.obj").write_text(OBJ + line + "\n")
     with pytest.raises(MeshError) as exc:
         load_mesh(tmp_path / "m.obj")
@@ -165,7 +199,7 @@ color = [0.5, 0.5, 0.5]
 """
 
 
-def test_mesh_entry_transforms_and_exports_in_prim_order(tmp_path):
+def test_mesh_entry_transforms_and_exports_in_prim_order(tmp_path: Path) -> None:
     _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)), "a.glb")
     _glb(tmp_path, generated_mesh(100).triangles, "b.glb")
     text = _scene(
@@ -194,23 +228,23 @@ def test_mesh_entry_transforms_and_exports_in_prim_order(tmp_path):
         ('file = "a.glb"\nspin = 3', "mesh[0].spin", "unknown key"),
     ],
 )
-def test_bad_mesh_entries_name_file_line_and_key(tmp_path, lines, key, msg):
+def test_bad_mesh_entries_name_file_line_and_key(tmp_path: Path, lines: str, key: str, msg: str) -> None:
     _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)), "a.glb")
     with pytest.raises(SceneError) as exc:
         parse_scene(_scene(lines), tmp_path / "s.toml")
     text = str(exc.value)
     assert f"{tmp_path / 's.toml'}:" in text and key in text and msg in text
-    assert exc.value.line >= 5
+    assert exc.value.line is not None and exc.value.line >= 5
 
 
-def test_a_broken_mesh_file_error_carries_the_mesh_location(tmp_path):
+def test_a_broken_mesh_file_error_carries_the_mesh_location(tmp_path: Path) -> None:
     path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)), "a.glb")
     _patch_glb_json(path, lambda d: d["meshes"][0]["primitives"][0].update(indices=42))
     with pytest.raises(SceneError, match=r"s.toml:6: mesh\[0\].file: .*a.glb: node 0, mesh 0, primitive 0"):
         parse_scene(_scene('file = "a.glb"'), tmp_path / "s.toml")
 
 
-def test_scenes_without_meshes_generate_no_triangle_or_bvh_code(repo_root):
+def test_scenes_without_meshes_generate_no_triangle_or_bvh_code(repo_root: Path) -> None:
     from riftd.render.gl_shaders import assemble
     from riftd.render.scene import load_scene
 
@@ -224,7 +258,7 @@ def test_scenes_without_meshes_generate_no_triangle_or_bvh_code(repo_root):
     assert "sampler" not in src  # no texture sampling in a scene without textures
 
 
-def test_bundled_model_is_the_generator_output(repo_root):
+def test_bundled_model_is_the_generator_output(repo_root: Path) -> None:
     """configs/scenes/models/furniture.glb is reproducible from riftd.render.meshes.furniture_parts."""
     from riftd.render.meshes import furniture_parts
 
@@ -235,14 +269,16 @@ def test_bundled_model_is_the_generator_output(repo_root):
     assert m.degenerate > 0  # the lathe and sphere poles: zero-area triangles, kept on purpose
 
 
-def test_textures_load_linear_and_broken_images_are_refused(tmp_path):
+def test_textures_load_linear_and_broken_images_are_refused(tmp_path: Path) -> None:
     tris = box_triangles((0, 0, 0), (1, 1, 1))[:2]
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
     img = np.full((4, 4, 3), 128, np.uint8)
     path = tmp_path / "t.glb"
     write_glb(path, [("t", tris, (1.0, 1.0, 1.0))], textures={0: (uv, img)})
     m = load_mesh(path)
-    assert m.textures[0].shape == (4, 4, 3) and np.allclose(m.textures[0], 0.2158605, atol=1e-5)  # sRGB 128
+    tex = m.textures[0]
+    assert tex is not None and m.uvs is not None
+    assert tex.shape == (4, 4, 3) and np.allclose(tex, 0.2158605, atol=1e-5)  # sRGB 128
     assert m.uvs.shape == (2, 3, 2) and set(np.unique(m.uvs).tolist()) == {0.0, 1.0}
     _patch_glb_json(path, lambda d: d["images"][0].update(bufferView=1))  # points at the index data
     with pytest.raises(MeshError, match=r"image 0: not a readable image"):

@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
+from riftd.render.lens_models import SdkSpline
 from riftd.render.optics import Hmd, HmdConfigError, InverseNotConverged, default_config_path, tan_to_dir
 
+#: A float64 or float32 array (the independent model runs in either).
+FArray = NDArray[np.floating[Any]]
 
-def test_default_eye_fov_matches_the_runtime(hmd):
+
+def test_default_eye_fov_matches_the_runtime(hmd: Hmd) -> None:
     left = hmd.eye_fov("left")
     assert left["up"] == pytest.approx(1.3292863, abs=5e-8)
     assert left["down"] == pytest.approx(1.3292863, abs=5e-8)
@@ -20,13 +27,13 @@ def test_default_eye_fov_matches_the_runtime(hmd):
     assert right["right"] == pytest.approx(left["left"], abs=1e-12)
 
 
-def test_spline_05_variant_only_changes_top_and_bottom(hmd):
+def test_spline_05_variant_only_changes_top_and_bottom(hmd: Hmd) -> None:
     f = hmd.replace(spline="0.5").eye_fov(0)
     assert f["up"] == pytest.approx(1.3316032, abs=5e-8)
     assert f["left"] == pytest.approx(1.0586574, abs=5e-8)
 
 
-def test_render_target_sizes(hmd):
+def test_render_target_sizes(hmd: Hmd) -> None:
     assert hmd.render_target_size(1.0) == (1182, 1461)
     assert hmd.replace(spline="0.5").render_target_size(1.0) == (1182, 1464)
     w, h = hmd.render_target_size(0.5)
@@ -39,7 +46,7 @@ def test_render_target_sizes(hmd):
         hmd.render_target_size(0.0)
 
 
-def test_lens_centre_is_derived_from_the_panel(hmd):
+def test_lens_centre_is_derived_from_the_panel(hmd: Hmd) -> None:
     x, y = hmd.lens_centre_px("left")
     assert (round(x, 2), y) == (475.27, 540.0)
     xr, yr = hmd.lens_centre_px("right")
@@ -48,7 +55,7 @@ def test_lens_centre_is_derived_from_the_panel(hmd):
     assert hmd.px_per_tan == pytest.approx(549.618, abs=1e-3)
 
 
-def test_forward_at_lens_centre_is_exactly_the_axis(hmd):
+def test_forward_at_lens_centre_is_exactly_the_axis(hmd: Hmd) -> None:
     for eye in (0, 1):
         cx, cy = hmd.lens_centre_px(eye)
         tan = hmd.forward(cx, cy, eye)
@@ -57,7 +64,7 @@ def test_forward_at_lens_centre_is_exactly_the_axis(hmd):
         np.testing.assert_array_equal(tan_to_dir(tan), np.tile([0.0, 0.0, -1.0], (3, 1)))
 
 
-def test_forward_signs_and_mirroring(hmd):
+def test_forward_signs_and_mirroring(hmd: Hmd) -> None:
     cx, cy = hmd.lens_centre_px(0)
     up = hmd.forward(cx, cy - 100, 0)[1]  # a row above the centre: smaller row index -> +Y
     assert up[1] > 0 and up[0] == 0
@@ -70,7 +77,7 @@ def test_forward_signs_and_mirroring(hmd):
     np.testing.assert_allclose(tr[..., 1], tl[..., 1], atol=1e-12)
 
 
-def test_channels_are_collinear_and_ordered(hmd):
+def test_channels_are_collinear_and_ordered(hmd: Hmd) -> None:
     tan = hmd.forward_eye(0)
     g = tan[:, :, 1]
     for c in (0, 2):
@@ -81,7 +88,7 @@ def test_channels_are_collinear_and_ordered(hmd):
     assert np.all(rr[nz] < rg[nz]) and np.all(rb[nz] > rg[nz])
 
 
-def test_ca_coefficients_at_default_relief(hmd):
+def test_ca_coefficients_at_default_relief(hmd: Hmd) -> None:
     assert hmd.ca == pytest.approx((-0.01234, -0.0165, 0.02059, 0.0165), abs=1e-12)
     assert hmd.replace(eye_relief_m=0.008).ca == pytest.approx((-0.0112, -0.015, 0.0187, 0.015))
     assert hmd.replace(eye_relief_m=0.018).ca == pytest.approx((-0.015, -0.02, 0.025, 0.02))
@@ -101,7 +108,7 @@ def test_ca_coefficients_at_default_relief(hmd):
         (1.0, -7.9, 10.1),
     ],
 )
-def test_ca_shift_in_display_pixels(hmd, r, red, blue):
+def test_ca_shift_in_display_pixels(hmd: Hmd, r: float, red: float, blue: float) -> None:
     """The doc's CA table (5.7, 14, 28, 41, 48, 54 deg = display radius 0.1 ... 1.0)."""
     shift = hmd.ca_shift_px(np.array(r))
     assert round(float(shift[0]), 1) == red
@@ -109,14 +116,14 @@ def test_ca_shift_in_display_pixels(hmd, r, red, blue):
     assert shift[1] == 0.0
 
 
-def test_ca_angle_at_54_degrees(hmd):
+def test_ca_angle_at_54_degrees(hmd: Hmd) -> None:
     t, _ = hmd.channel_radius(np.array(1.0))
     deg = np.degrees(np.arctan(t) - np.arctan(t[1]))
     assert round(float(deg[0]), 2) == -0.80 and round(float(deg[2]), 2) == 0.99
 
 
 @pytest.mark.parametrize(("t", "r"), [(0.5, 0.47694), (1.0, 0.83307), (1.3292863, 0.98250), (1.7, 1.10627)])
-def test_inverse_radius_examples(hmd, t, r):
+def test_inverse_radius_examples(hmd: Hmd, t: float, r: float) -> None:
     got, ok, _ = hmd.inverse_radius(np.array([t]))
     assert ok.all() and got[0] == pytest.approx(r, abs=5e-6)
 
@@ -134,7 +141,7 @@ ROUND_TRIP = [
 
 @pytest.mark.parametrize("settings", ROUND_TRIP, ids=lambda s: ",".join(f"{k}={v}" for k, v in s.items()))
 @pytest.mark.parametrize("channel", ["r", "g", "b"])
-def test_forward_inverse_round_trip(hmd, settings, channel):
+def test_forward_inverse_round_trip(hmd: Hmd, settings: dict[str, str | float], channel: str) -> None:
     h = hmd.replace(**settings)
     rng = np.random.default_rng(1)
     for eye in (0, 1):
@@ -150,7 +157,7 @@ def test_forward_inverse_round_trip(hmd, settings, channel):
         np.testing.assert_allclose(inv.px[:, 1], py, atol=1e-6)
 
 
-def test_inverse_reports_non_convergence(hmd):
+def test_inverse_reports_non_convergence(hmd: Hmd) -> None:
     tan = np.array([[0.3, 0.2], [50.0, 0.0], [np.nan, 0.0], [np.inf, 1.0]])
     inv = hmd.inverse(tan, 0)
     assert inv.ok.tolist() == [True, False, False, False]
@@ -162,8 +169,9 @@ def test_inverse_reports_non_convergence(hmd):
     assert not starved.ok.any() and np.isnan(starved.px).all()
 
 
-def test_spline_extrapolates_linearly_beyond_the_last_knot(hmd):
+def test_spline_extrapolates_linearly_beyond_the_last_knot(hmd: Hmd) -> None:
     lens = hmd.lens
+    assert isinstance(lens, SdkSpline)
     r2 = np.array([1.0, 1.5, 2.0, 4.0])
     s, ds = lens.scale(r2)
     k = lens.k
@@ -173,10 +181,11 @@ def test_spline_extrapolates_linearly_beyond_the_last_knot(hmd):
     assert s0[0] == 1.0  # pinned at the centre
 
 
-def test_spline_04_has_the_kink_and_05_is_c1(hmd):
+def test_spline_04_has_the_kink_and_05_is_c1(hmd: Hmd) -> None:
     eps = 1e-7
     for variant, kinked in (("0.4.4", True), ("0.5", False)):
         lens = hmd.replace(spline=variant).lens
+        assert isinstance(lens, SdkSpline)
         _, below = lens.scale(np.array([0.9 - eps]))
         _, above = lens.scale(np.array([0.9 + eps]))
         assert bool(abs(below[0] - above[0]) > 1e-3) is kinked
@@ -196,7 +205,7 @@ EXTREMES = [
 
 
 @pytest.mark.parametrize("settings", EXTREMES, ids=lambda s: ",".join(f"{k}={v}" for k, v in s.items()))
-def test_extreme_settings_stay_finite(hmd, settings):
+def test_extreme_settings_stay_finite(hmd: Hmd, settings: dict[str, str | float]) -> None:
     h = hmd.replace(**settings)
     for eye in (0, 1):
         d = h.raydir(eye)
@@ -213,20 +222,20 @@ def test_extreme_settings_stay_finite(hmd, settings):
         assert min(h.render_target_size(density)) >= 1
 
 
-def test_power_model_centre_and_slope_edges(hmd):
+def test_power_model_centre_and_slope_edges(hmd: Hmd) -> None:
     h = hmd.replace(model="power", power_p=0.5)
     t, dt = h.lens.radius(np.array([0.0, 1e-300, 0.5]))
     assert np.isfinite(t).all() and np.isfinite(dt).all()
     assert t[0] == 0.0
 
 
-def test_raydir_shape_and_identity(hmd):
+def test_raydir_shape_and_identity(hmd: Hmd) -> None:
     d = hmd.raydir()
     assert d.shape == (1080, 1920, 3, 3)
     assert (d[..., 2] < 0).all()  # everything looks forward (-Z)
 
 
-def test_gl_uniforms_are_plain_and_consistent(hmd):
+def test_gl_uniforms_are_plain_and_consistent(hmd: Hmd) -> None:
     u = hmd.gl_uniforms()
     assert u["u_model"] == 0 and len(u["u_spline_k"]) == 11 and len(u["u_spline_seg"]) == 11
     assert u["u_lens_centre_px"][0] == pytest.approx([475.2671756, 540.0])
@@ -238,7 +247,7 @@ def test_gl_uniforms_are_plain_and_consistent(hmd):
     json.dumps(u)  # plain numbers only
 
 
-def test_rt_uv_covers_the_fov(hmd):
+def test_rt_uv_covers_the_fov(hmd: Hmd) -> None:
     f = hmd.eye_fov(0)
     uv = hmd.tan_to_rt_uv(np.array([[-f["left"], f["up"]], [f["right"], -f["down"]], [0.0, 0.0]]), 0)
     np.testing.assert_allclose(uv[0], [0, 0], atol=1e-12)
@@ -248,7 +257,7 @@ def test_rt_uv_covers_the_fov(hmd):
 # --- config validation ------------------------------------------------------------------------------
 
 
-def _write(tmp_path, old, new):
+def _write(tmp_path: Path, old: str, new: str) -> Path:
     text = default_config_path().read_text()
     assert old in text
     p = tmp_path / "hmd.toml"
@@ -256,7 +265,7 @@ def _write(tmp_path, old, new):
     return p
 
 
-def test_unknown_key_is_named_with_file_and_line(tmp_path):
+def test_unknown_key_is_named_with_file_and_line(tmp_path: Path) -> None:
     p = _write(tmp_path, "ipd_m = 0.064", "ipd_m = 0.064\nipd_mm = 64")
     with pytest.raises(HmdConfigError) as err:
         Hmd.load(p)
@@ -265,7 +274,7 @@ def test_unknown_key_is_named_with_file_and_line(tmp_path):
     assert f"{p}:{line}: eye.ipd_mm: unknown key" in msg
 
 
-def test_wrong_type_is_named(tmp_path):
+def test_wrong_type_is_named(tmp_path: Path) -> None:
     p = _write(tmp_path, "max_r = 1.0", 'max_r = "one"')
     with pytest.raises(HmdConfigError, match=r"model\.sdk\.max_r.*positive number"):
         Hmd.load(p)
@@ -274,7 +283,7 @@ def test_wrong_type_is_named(tmp_path):
         Hmd.load(p)
 
 
-def test_missing_key_and_syntax_error(tmp_path):
+def test_missing_key_and_syntax_error(tmp_path: Path) -> None:
     p = _write(tmp_path, "relief_m = 0.011", "")
     with pytest.raises(HmdConfigError, match=r"eye\.relief_m: missing"):
         Hmd.load(p)
@@ -285,19 +294,30 @@ def test_missing_key_and_syntax_error(tmp_path):
         Hmd.load(tmp_path / "missing.toml")
 
 
-def test_bad_overrides_are_rejected(hmd):
+def test_bad_overrides_are_rejected(hmd: Hmd) -> None:
     with pytest.raises(ValueError, match="lens model"):
         hmd.replace(model="fisheye")
     with pytest.raises(ValueError, match="eye_relief_m"):
         hmd.replace(eye_relief_m=-1.0)
     with pytest.raises(TypeError):
         hmd.replace(colour="red")
+    with pytest.raises(ValueError, match="power_p must be a positive finite number, got 'x'"):
+        hmd.replace(power_p="x")
+    h = hmd.replace(spline="0.5", eye_relief_m=0.012)
+    assert (h.model, h.spline, h.eye_relief_m, h.power_p) == ("sdk", "0.5", 0.012, hmd.power_p)
 
 
 # --- an independent re-implementation, straight from the SDK's NDC formulation --------------------
 
 
-def _sdk_ndc_raydir(px, py, eye, k, ca, dtype=np.float64):
+def _sdk_ndc_raydir(
+    px: FArray,
+    py: FArray,
+    eye: NDArray[np.int_],
+    k: list[float],
+    ca: tuple[float, float, float, float],
+    dtype: type[np.floating[Any]] = np.float64,
+) -> FArray:
     """LibOVR 0.4.4's path, written independently of render.optics: viewport NDC (y down), LensCenter,
     TanEyeAngleScale, per-segment Catmull-Rom by explicit cases, SDK tan (y down), then flip y."""
     f = dtype
@@ -336,7 +356,7 @@ def _sdk_ndc_raydir(px, py, eye, k, ca, dtype=np.float64):
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_raydir_matches_an_independent_sdk_implementation(hmd, dtype):
+def test_raydir_matches_an_independent_sdk_implementation(hmd: Hmd, dtype: type[np.floating[Any]]) -> None:
     """Every 5th pixel of both eyes; float32 shows the margin a GPU has against the 0.01 deg target."""
     d = hmd.raydir()[::5, ::5]
     py, px = np.mgrid[0:1080:5, 0:1920:5].astype(np.float64) + 0.5
@@ -350,7 +370,7 @@ def test_raydir_matches_an_independent_sdk_implementation(hmd, dtype):
     assert err_deg.max() < limit, err_deg.max()
 
 
-def test_error_line_points_into_the_right_table(tmp_path):
+def test_error_line_points_into_the_right_table(tmp_path: Path) -> None:
     """`chroma` exists in three model tables: the error names the panotools one's line."""
     text = default_config_path().read_text()
     p = tmp_path / "hmd.toml"
@@ -365,24 +385,24 @@ def test_error_line_points_into_the_right_table(tmp_path):
         Hmd.load(p)
 
 
-def test_model_comparison_against_the_sdk(hmd):
+def test_model_comparison_against_the_sdk(hmd: Hmd) -> None:
     """Green-ray angle to the SDK model inside the SDK FOV (every 8th pixel; docs/render.md figures)."""
     from riftd.render.raycount import fov_mask
 
     m = fov_mask(hmd, 0)[::8, ::8]
     ref = hmd.raydir(0)[::8, ::8, 1]
 
-    def worst(**settings):
+    def worst(**settings: str | float) -> float:
         d = hmd.replace(**settings).raydir(0)[::8, ::8, 1]
         e = np.degrees(np.arctan2(np.linalg.norm(np.cross(ref, d), axis=-1), np.sum(ref * d, axis=-1)))
         return float(e[m].max())
 
     assert 0.05 < worst(spline="0.5") < 0.1  # the variants differ only beyond r^2 = 0.9
     assert 0.5 < worst(model="panotools") < 1.0  # OpenHMD's hand-measured fit: within a degree
-    assert worst(model="power", power_p=1.08) > 4.0  # the seed's power law misses by degrees
+    assert worst(model="power", power_p=1.08) > 4.0  # the power law misses by degrees
 
 
-def test_sampling_density_table(hmd):
+def test_sampling_density_table(hmd: Hmd) -> None:
     """The doc's section 3.4 table: display vs render-target ppd and the oversampling ratio."""
     d = hmd.local_density(np.array([0.0, 0.25, 0.5, 0.75, 0.9, 1.0]))
     np.testing.assert_allclose(d["eccentricity_deg"], [0, 14.2, 27.8, 40.7, 48.5, 54.1], atol=0.05)
@@ -393,21 +413,21 @@ def test_sampling_density_table(hmd):
     np.testing.assert_allclose(d["rt_per_display"], [1.00, 1.05, 1.24, 1.79, 2.70, 3.84], atol=0.005)
 
 
-def test_fov_in_degrees(hmd):
+def test_fov_in_degrees(hmd: Hmd) -> None:
     f = hmd.eye_fov(0)
     horizontal = math.degrees(math.atan(f["left"]) + math.atan(f["right"]))
     vertical = math.degrees(math.atan(f["up"]) + math.atan(f["down"]))
     assert (round(horizontal, 1), round(vertical, 1)) == (94.2, 106.1)
 
 
-def test_hmd_is_hashable_by_settings(hmd):
+def test_hmd_is_hashable_by_settings(hmd: Hmd) -> None:
     assert hash(hmd) == hash(Hmd.load()) and hmd == Hmd.load()
     assert hmd.replace(model="power") != hmd
     assert len({hmd, Hmd.load(), hmd.replace(spline="0.5")}) == 2
 
 
 @pytest.mark.gl
-def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path, hmd):
+def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path: Path, hmd: Hmd) -> None:
     """End to end: `riftd render --aov raydir` (GLSL, identity pose) against
     the independent SDK re-implementation above, within 0.01 deg on every traced pixel and channel.
     Measured on llvmpipe: max 1.9e-5 deg, median 3.6e-6 deg over 1,831,736 pixels x 3 channels."""
@@ -451,7 +471,7 @@ def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path, hmd):
     assert err.max() < 0.01, err.max()
 
 
-def _extrapolating(hmd):
+def _extrapolating(hmd: Hmd) -> Hmd:
     import copy
     import dataclasses
 
@@ -460,7 +480,7 @@ def _extrapolating(hmd):
     return dataclasses.replace(hmd, config=cfg)
 
 
-def test_extrapolated_eye_relief_that_breaks_a_channel_is_rejected(hmd):
+def test_extrapolated_eye_relief_that_breaks_a_channel_is_rejected(hmd: Hmd) -> None:
     ext = _extrapolating(hmd)
     # A little beyond the calibrated 8-18 mm stays usable: every channel positive and increasing.
     for relief in (0.005, 0.03):
@@ -473,7 +493,7 @@ def test_extrapolated_eye_relief_that_breaks_a_channel_is_rejected(hmd):
     assert hmd.replace(eye_relief_m=1.0).ca == hmd.replace(eye_relief_m=0.018).ca
 
 
-def test_extrapolated_eye_relief_in_a_config_file_names_the_file(tmp_path):
+def test_extrapolated_eye_relief_in_a_config_file_names_the_file(tmp_path: Path) -> None:
     text = default_config_path().read_text()
     text = text.replace('out_of_range = "clamp"', 'out_of_range = "extrapolate"')
     text = text.replace("relief_m = 0.011 ", "relief_m = 1.0 ")
@@ -484,7 +504,7 @@ def test_extrapolated_eye_relief_in_a_config_file_names_the_file(tmp_path):
         Hmd.load(path)
 
 
-def test_panel_radius_reaches_the_far_corner(hmd):
+def test_panel_radius_reaches_the_far_corner(hmd: Hmd) -> None:
     r = hmd.panel_radius_max()
     d = hmd.display_offset(960.0, 1080.0, 0)  # the left eye's inner corner (its lens sits 4.7 px outward)
     assert r == pytest.approx(float(np.hypot(*d)), rel=1e-12) and 1.2 < r < 1.5

@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import ParamSpec, Protocol, TypeVar, Unpack
 
+import moderngl
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.render.present import (
     DisplayError,
     EdidInfo,
     MonitorInfo,
     Presenter,
+    PresenterOptions,
+    PresentTiming,
     find_dk2_monitor,
     letterbox,
     open_display,
@@ -22,6 +29,17 @@ from riftd.render.present import (
     rotate_image,
     rotation_from_config,
 )
+
+#: An 8-bit image or pixel array (frames, framebuffers, their corners).
+Image8 = NDArray[np.uint8]
+_T = TypeVar("_T")
+_P = ParamSpec("_P")
+
+
+class FreshThread(Protocol):
+    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args, **kwargs)`` on a new thread, its result."""
+
+    def __call__(self, fn: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs) -> _T: ...
 
 
 def _edid(vendor: str, name: str) -> bytes:
@@ -38,7 +56,7 @@ def _edid(vendor: str, name: str) -> bytes:
     return bytes(e)
 
 
-def test_parse_edid_vendor_and_name(tmp_path):
+def test_parse_edid_vendor_and_name(tmp_path: Path) -> None:
     assert parse_edid(_edid("OVR", "Rift DK2")) == ("OVR", "Rift DK2")
     assert parse_edid(b"\x00" * 128) is None and parse_edid(b"") is None
     card = tmp_path / "card0-HDMI-A-1"
@@ -54,9 +72,9 @@ DK2_PORTRAIT = MonitorInfo("HDMI-1", 1080, 1920, 75.0)
 OTHER_PORTRAIT = MonitorInfo("DP-2", 1080, 1920, 75.0)
 
 
-def test_find_dk2_monitor_rules():
+def test_find_dk2_monitor_rules() -> None:
     m, why = find_dk2_monitor([DESK, MonitorInfo("Rift DK2", 1080, 1920, 75.0)])
-    assert m.name == "Rift DK2" and "name" in why
+    assert m is not None and m.name == "Rift DK2" and "name" in why
     oculus = EdidInfo("HDMI-A-1", "OVR", "Rift DK2")
     m, why = find_dk2_monitor([DESK, DK2_PORTRAIT], [oculus])
     assert m is DK2_PORTRAIT and "HDMI-A-1" in why
@@ -73,7 +91,7 @@ def test_find_dk2_monitor_rules():
     assert m is None and "'screen'" in why
 
 
-def test_pick_monitor_by_name():
+def test_pick_monitor_by_name() -> None:
     mons = [DESK, DK2_PORTRAIT, OTHER_PORTRAIT]
     assert pick_monitor("hdmi-1", mons) is DK2_PORTRAIT
     assert pick_monitor("HDMI", mons) is DK2_PORTRAIT  # unique substring
@@ -83,7 +101,7 @@ def test_pick_monitor_by_name():
         pick_monitor("VGA-1", mons)
 
 
-def test_rotation_rules():
+def test_rotation_rules() -> None:
     assert rotation_from_config({"orientation": "portrait", "portrait_rotation_deg": 90}) == ("auto", "left")
     assert rotation_from_config({"orientation": "portrait", "portrait_rotation_deg": -90}) == (
         "auto",
@@ -92,6 +110,8 @@ def test_rotation_rules():
     assert rotation_from_config({"orientation": "landscape", "portrait_rotation_deg": 270})[0] == "none"
     with pytest.raises(ValueError, match="portrait_rotation_deg"):
         rotation_from_config({"portrait_rotation_deg": 45})
+    with pytest.raises(ValueError, match="portrait_rotation_deg"):
+        rotation_from_config({"portrait_rotation_deg": [90]})
     assert resolve_rotation("auto", (1080, 1920), "right") == "right"
     assert resolve_rotation("auto", (1920, 1080), "right") == "none"
     with pytest.raises(ValueError):
@@ -104,7 +124,7 @@ def test_rotation_rules():
     assert letterbox((1080, 1920), (1080, 1920)) == (0, 0, 1080, 1920)
 
 
-def test_open_display_without_a_display_server(caplog):
+def test_open_display_without_a_display_server(caplog: pytest.LogCaptureFixture) -> None:
     env = {"HOME": "/tmp"}
     with caplog.at_level(logging.INFO, logger="riftd.render.present"):
         assert open_display("auto", env=env) is None
@@ -116,17 +136,19 @@ def test_open_display_without_a_display_server(caplog):
         open_display("HDMI-1", env=env)
 
 
-def test_presenter_refuses_a_thread_holding_an_egl_context(x_env, gl_ctx):
+@pytest.mark.gl
+@pytest.mark.realtime
+def test_presenter_refuses_a_thread_holding_an_egl_context(x_env: str, gl_ctx: moderngl.Context) -> None:
     from riftd.render.present import egl_context_current
 
-    if not egl_context_current():
-        gl_ctx.__enter__()  # glcontext makes the EGL context current
-    assert egl_context_current()
-    with pytest.raises(DisplayError, match="EGL context is current"):
-        open_display("window", size=(64, 64))
+    with gl_ctx:  # glcontext makes the EGL context current on this thread
+        assert egl_context_current()
+        with pytest.raises(DisplayError, match="EGL context is current"):
+            open_display("window", size=(64, 64))
 
 
-def test_open_display_auto_without_a_dk2_runs_headless(x_env, caplog):
+@pytest.mark.realtime
+def test_open_display_auto_without_a_dk2_runs_headless(x_env: str, caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.INFO, logger="riftd.render.present"):
         assert open_display("auto", edids=[]) is None
     assert "no DK2 among the monitors ('screen')" in caplog.text
@@ -134,34 +156,51 @@ def test_open_display_auto_without_a_dk2_runs_headless(x_env, caplog):
         open_display("Rift DK2")
 
 
-def _test_image(seed=0):
+def _test_image(seed: int = 0) -> Image8:
     rng = np.random.default_rng(seed)
     img = rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8)
     img[:40, :40] = (255, 0, 0)  # a red top-left block: orientation visible by eye in a failure dump
     return img
 
 
-def _corners(a):
+def _corners(a: Image8) -> list[Image8]:
     return [a[0, 0], a[0, -1], a[-1, 0], a[-1, -1]]
 
 
+def _window(**kwargs: Unpack[PresenterOptions]) -> Presenter:
+    """``--display window``: a mirror window (the test fails if none opens)."""
+    p = open_display("window", **kwargs)
+    assert p is not None
+    return p
+
+
+def _shown(result: tuple[PresentTiming, Image8 | None]) -> tuple[PresentTiming, Image8]:
+    """A present() with readback: its timing and the framebuffer as presented."""
+    timing, shown = result
+    assert shown is not None
+    return timing, shown
+
+
+@pytest.mark.realtime
 @pytest.mark.parametrize(
     ("size", "rotation", "expect"),
     [((1080, 1920), "auto", "left"), ((1080, 1920), "right", "right"), ((1920, 1080), "auto", "none")],
 )
-def test_window_presents_the_rotated_frame_exactly(x_env, fresh_thread, size, rotation, expect):
+def test_window_presents_the_rotated_frame_exactly(
+    x_env: str, fresh_thread: FreshThread, size: tuple[int, int], rotation: str, expect: str
+) -> None:
     fresh_thread(_present_rotated, size, rotation, expect)
 
 
-def _present_rotated(size, rotation, expect):
-    p = open_display("window", size=size, rotation=rotation, portrait_rotation="left")
+def _present_rotated(size: tuple[int, int], rotation: str, expect: str) -> None:
+    p = _window(size=size, rotation=rotation, portrait_rotation="left")
     try:
-        assert p is not None and p.ctx.version_code >= 430
+        assert p.ctx.version_code >= 430
         img = _test_image()
         tex = p.ctx.texture((1920, 1080), 3, img.tobytes())  # texel row 0 = the image's top row
         timings = []
         for index in (254, 255, 256):  # the FrameID wraps at 256
-            timing, shown = p.present(tex, index, readback=True)
+            timing, shown = _shown(p.present(tex, index, readback=True))
             timings.append(timing)
             assert timing.rotation == expect and timing.frame_id == index % 256
             assert shown.shape == (size[1], size[0], 3)
@@ -176,24 +215,27 @@ def _present_rotated(size, rotation, expect):
         assert t == sorted(t) and all(x.present_ms >= 0 for x in timings)
         assert p.presented == 3 and p.stats()["rotation"] == expect
         rec = timings[-1].as_record()
-        assert rec["presented"] is True and isinstance(rec["missed_vsync"], int) and rec["present_ms"] >= 0
+        present_ms = rec["present_ms"]
+        assert rec["presented"] is True and isinstance(rec["missed_vsync"], int)
+        assert isinstance(present_ms, float) and present_ms >= 0
         tex.release()
     finally:
         p.close()
 
 
-def test_mirror_window_letterboxes_and_scales(x_env, fresh_thread):
+@pytest.mark.realtime
+def test_mirror_window_letterboxes_and_scales(x_env: str, fresh_thread: FreshThread) -> None:
     fresh_thread(_mirror)
 
 
-def _mirror():
-    p = open_display("window", size=(960, 700))
+def _mirror() -> None:
+    p = _window(size=(960, 700))
     try:
         img = np.zeros((1080, 1920, 3), np.uint8)
         img[:, :960] = (200, 10, 10)  # left eye red, right eye blue
         img[:, 960:] = (10, 10, 200)
         tex = p.ctx.texture((1920, 1080), 3, img.tobytes())
-        timing, shown = p.present(tex, 7, readback=True)
+        timing, shown = _shown(p.present(tex, 7, readback=True))
         assert timing.rotation == "none"
         x, y, w, h = letterbox((960, 700), (1920, 1080))
         assert (x, y, w, h) == (0, 80, 960, 540)
@@ -205,11 +247,12 @@ def _mirror():
         p.close()
 
 
-def test_missed_vsync_from_swap_intervals(x_env, fresh_thread):
+@pytest.mark.realtime
+def test_missed_vsync_from_swap_intervals(x_env: str, fresh_thread: FreshThread) -> None:
     fresh_thread(_missed_vsync)
 
 
-def _missed_vsync():
+def _missed_vsync() -> None:
     clock_t = [0.0]
     p = Presenter.open(None, size=(64, 64), clock=lambda: clock_t[0])
     try:
@@ -225,9 +268,10 @@ def _missed_vsync():
 
 
 @pytest.mark.gl
+@pytest.mark.realtime
 def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render(
-    x_env, gl_ctx, fresh_thread, cheap_scene_toml
-):
+    x_env: str, gl_ctx: moderngl.Context, fresh_thread: FreshThread, cheap_scene_toml: str
+) -> None:
     """No CPU read-back on the way out: the Raycaster is built on the window's own context and its
     output texture is presented; the panel image equals the headless (EGL) render, rotated."""
     from riftd.render.optics import Hmd
@@ -245,13 +289,13 @@ def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render
     finally:
         headless.release()
 
-    def on_window():
-        p = open_display("window", size=(1080, 1920))
+    def on_window() -> tuple[PresentTiming, Image8]:
+        p = _window(size=(1080, 1920))
         try:
             rc = Raycaster(p.ctx, hmd, scene, RenderSettings())
             try:
                 rc.render(q, eye_positions=eyes)
-                return p.present(rc.output_texture, 41, readback=True)
+                return _shown(p.present(rc.output_texture, 41, readback=True))
             finally:
                 rc.release()
         finally:
@@ -268,21 +312,24 @@ def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render
     assert int(shown[0, 0, 1]) == 41
 
 
-def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(dk2_screen_env, fresh_thread):
+@pytest.mark.realtime
+def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(
+    dk2_screen_env: str, fresh_thread: FreshThread
+) -> None:
     """`--display auto` with an Oculus EDID connected and the one monitor in the DK2's mode (Xvfb names
     its output "screen", so the connector cannot line up): borderless fullscreen there, rotated left."""
     oculus = [EdidInfo("HDMI-A-1", "OVR", "Rift DK2")]
 
-    def body():
+    def body() -> tuple[PresentTiming, Image8, Image8]:
         p = open_display("auto", edids=oculus)
         assert p is not None, "auto did not take the DK2-mode monitor"
         try:
             assert p.monitor is not None and p.monitor.name == "screen"
-            assert "only monitor in the DK2's mode" in p.stats()["found_by"]
+            assert "only monitor in the DK2's mode" in str(p.stats()["found_by"])
             assert p.framebuffer_size == (1080, 1920)
             img = _test_image(3)
             tex = p.ctx.texture((1920, 1080), 3, img.tobytes())
-            timing, shown = p.present(tex, 200, readback=True)
+            timing, shown = _shown(p.present(tex, 200, readback=True))
             tex.release()
             return timing, shown, img
         finally:
@@ -297,9 +344,12 @@ def test_auto_goes_fullscreen_on_the_dk2_monitor_and_rotates(dk2_screen_env, fre
     assert int(shown[0, 0, 1]) == 200
 
 
-def test_probe_displays_for_doctor(x_env):
+@pytest.mark.realtime
+def test_probe_displays_for_doctor(x_env: str) -> None:
     info = probe_displays(edids=[])
-    assert info["display_server"] and info["monitors"][0]["name"] == "screen"
-    assert info["dk2_monitor"] is None and "no DK2" in info["why"]
+    monitors = info["monitors"]
+    assert info["display_server"] and isinstance(monitors, list) and monitors[0]["name"] == "screen"
+    assert info["dk2_monitor"] is None and "no DK2" in str(info["why"])
     info = probe_displays(env={}, edids=[EdidInfo("HDMI-A-1", "OVR", "Rift DK2")])
-    assert not info["display_server"] and info["oculus_edids"][0]["vendor"] == "OVR"
+    edids = info["oculus_edids"]
+    assert not info["display_server"] and isinstance(edids, list) and edids[0]["vendor"] == "OVR"

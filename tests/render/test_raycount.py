@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import moderngl
 import numpy as np
 import pytest
+from riftd.render.optics import Hmd
 from riftd.render.raycount import (
     block_eccentricity,
     count_rays,
@@ -15,7 +19,7 @@ from riftd.render.raycount import (
 )
 
 
-def test_seed_table_figures(hmd):
+def test_ray_table_figures(hmd: Hmd) -> None:
     t = ray_table(hmd)
     assert t["conventional"] == {"primary": 2364 * 1461, "primary_rgb": 3_453_804}
     assert t["direct_panel"] == {"primary": 2_073_600, "primary_rgb": 3 * 2_073_600}
@@ -28,19 +32,19 @@ def test_seed_table_figures(hmd):
     assert t["foveated"]["primary"] <= 0.35 * conv
 
 
-def test_sdk_fov_pixels_per_eye(hmd):
+def test_sdk_fov_pixels_per_eye(hmd: Hmd) -> None:
     for eye in (0, 1):
         assert int(fov_mask(hmd, eye).sum()) == 915_868
     assert 915_868 / (960 * 1080) == pytest.approx(0.883, abs=5e-4)
 
 
-def test_conventional_scales_with_density(hmd):
+def test_conventional_scales_with_density(hmd: Hmd) -> None:
     assert count_rays(hmd, "conventional", density=0.5)["render_target"] == list(hmd.render_target_size(0.5))
     c = count_rays(hmd, "conventional", "rgb")
     assert c["primary"] == 3_453_804 and c["primary_by_eye"] == [1182 * 1461] * 2
 
 
-def test_tier_map_geometry(hmd):
+def test_tier_map_geometry(hmd: Hmd) -> None:
     radii = (20.0, 35.0)
     tiers = tier_map(hmd, 0, radii)
     assert tiers.shape == (270, 240) and tiers.dtype == np.uint8
@@ -56,13 +60,13 @@ def test_tier_map_geometry(hmd):
     assert np.mean(right[:, ::-1] != tiers) < 0.01
 
 
-def test_eccentricity_matches_angle_of_the_green_ray(hmd):
+def test_eccentricity_matches_angle_of_the_green_ray(hmd: Hmd) -> None:
     ecc = block_eccentricity(hmd, 0)
     tan = hmd.forward(4 * 10 + 2, 4 * 20 + 2, 0)[1]
     assert ecc[20, 10] == pytest.approx(np.degrees(np.arctan(np.hypot(*tan))), abs=1e-9)
 
 
-def test_sample_lattice_per_tier(hmd):
+def test_sample_lattice_per_tier(hmd: Hmd) -> None:
     t = sample_tiers(hmd, 0, "adaptive", radii_deg=(20.0, 35.0))
     blocks = tier_map(hmd, 0, (20.0, 35.0))
     for tier, per_block in ((0, 16), (1, 4), (2, 1)):
@@ -75,7 +79,7 @@ def test_sample_lattice_per_tier(hmd):
     assert np.all(xs % 2 == 0) and np.all(ys % 2 == 0)
 
 
-def test_counts_obey_channel_and_reconstruction_invariants(hmd):
+def test_counts_obey_channel_and_reconstruction_invariants(hmd: Hmd) -> None:
     for mode in ("full", "adaptive", "foveated"):
         for fov in ("panel", "sdk"):
             off = count_rays(hmd, mode, "off", fov)
@@ -86,14 +90,14 @@ def test_counts_obey_channel_and_reconstruction_invariants(hmd):
             assert off["pixels_displayed"] - off["pixels_reconstructed"] == off["primary"]
 
 
-def test_sdk_mask_applies_to_samples(hmd):
+def test_sdk_mask_applies_to_samples(hmd: Hmd) -> None:
     panel = count_rays(hmd, "adaptive", fov="panel")
     sdk = count_rays(hmd, "adaptive", fov="sdk")
     assert sdk["primary"] < panel["primary"]
     assert sdk["pixels_displayed"] == 2 * 915_868
 
 
-def test_foveation_follows_the_gaze(hmd):
+def test_foveation_follows_the_gaze(hmd: Hmd) -> None:
     centred = count_rays(hmd, "foveated")
     # Looking up and outward moves the full-rate region with the gaze, and the count changes.
     gazed = count_rays(hmd, "foveated", gaze=((-0.6, 0.5), (0.6, 0.5)))
@@ -105,7 +109,7 @@ def test_foveation_follows_the_gaze(hmd):
     assert foveation_radii(20.0, 8.0) == (28.0, 44.0)
 
 
-def test_more_generous_rings_cost_more_rays(hmd):
+def test_more_generous_rings_cost_more_rays(hmd: Hmd) -> None:
     counts = [
         count_rays(hmd, "adaptive", radii_deg=r)["primary"] for r in ((0, 0), (15, 30), (30, 45), (90, 90))
     ]
@@ -114,7 +118,7 @@ def test_more_generous_rings_cost_more_rays(hmd):
     assert counts[-1] == 2_073_600  # everything full rate
 
 
-def test_bad_arguments(hmd):
+def test_bad_arguments(hmd: Hmd) -> None:
     with pytest.raises(ValueError, match="ring radii"):
         tier_map(hmd, 0, (35.0, 20.0))
     with pytest.raises(ValueError, match="mode"):
@@ -125,7 +129,7 @@ def test_bad_arguments(hmd):
         foveation_radii(10.0, 0.0)
 
 
-def test_guard_band_covers_exactly_the_sources_off_the_image(hmd):
+def test_guard_band_covers_exactly_the_sources_off_the_image(hmd: Hmd) -> None:
     from riftd.render.raycount import GUARD_B, GUARD_R, guard_map, resample_sources
 
     src = resample_sources(hmd, 0)
@@ -147,7 +151,7 @@ def test_guard_band_covers_exactly_the_sources_off_the_image(hmd):
     assert not (sdk[~fov_mask(hmd, 0)]).any() and (sdk & GUARD_B).sum() > 0
 
 
-def test_resample_counts_include_the_guard_rays(hmd):
+def test_resample_counts_include_the_guard_rays(hmd: Hmd) -> None:
     from riftd.render.raycount import guard_map
 
     off = count_rays(hmd, "full", "off")
@@ -163,8 +167,8 @@ def test_resample_counts_include_the_guard_rays(hmd):
 @pytest.mark.parametrize(
     ("settings", "count"),
     [
-        # A block centre within ~2e-5 deg of a tier ring: float32 classification on the GPU used to
-        # disagree here (492,372 vs 492,378; 776,796 vs 776,748); the uploaded tier map cannot.
+        # A block centre within ~2e-5 deg of a tier ring: a float32 classification on the GPU would
+        # disagree here (by a few blocks' rays); the uploaded float64 tier map cannot.
         (
             {"mode": "foveated", "gaze": ((0.0, 1.3293), (0.0, 1.3293))},
             {"gaze": ((0.0, 1.3293), (0.0, 1.3293))},
@@ -174,7 +178,9 @@ def test_resample_counts_include_the_guard_rays(hmd):
         ({"mode": "adaptive", "chroma": "resample", "fov": "sdk"}, {}),
     ],
 )
-def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(gl_ctx, hmd, flat_scene_toml, settings, count):
+def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(
+    gl_ctx: moderngl.Context, hmd: Hmd, flat_scene_toml: str, settings: dict[str, Any], count: dict[str, Any]
+) -> None:
     from riftd.render.raycaster import Raycaster, RenderSettings
     from riftd.render.scene import parse_scene
 
@@ -185,10 +191,9 @@ def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(gl_ctx, hmd, flat_scen
         expected = count_rays(rc.hmd, s.mode, s.chroma, s.fov, **count)
     finally:
         rc.release()
-    for key in ("primary", "primary_by_eye", "primary_by_tier", "primary_by_channel"):
-        got = stats.rays[key]
-        want = expected[key]
-        if key == "primary_by_tier":
-            want = {k: v for k, v in want.items() if k in got}
-        assert got == want, key
+    assert stats.rays["primary"] == expected["primary"]
+    assert stats.rays["primary_by_eye"] == expected["primary_by_eye"]
+    got_tiers = stats.rays["primary_by_tier"]
+    assert got_tiers == {k: v for k, v in expected["primary_by_tier"].items() if k in got_tiers}
+    assert stats.rays["primary_by_channel"] == expected["primary_by_channel"]
     assert stats.pixels_reconstructed == expected["pixels_reconstructed"] and stats.holes == 0

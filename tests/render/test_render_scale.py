@@ -6,16 +6,21 @@ within its stated bound of pow()."""
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
+import moderngl
 import numpy as np
 import pytest
 from riftd.render import raycount
 from riftd.render.gl_shaders import shader_text
+from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster, RenderSettings
 from riftd.render.scene import parse_scene
 
 
-def test_the_grid_sees_the_display_points_at_its_pixel_centres(hmd):
+def test_the_grid_sees_the_display_points_at_its_pixel_centres(hmd: Hmd) -> None:
     grid = hmd.at_scale(2)
     assert grid.resolution == (960, 540) and grid.viewport_size == (480, 540)
     assert grid.at_scale(1) is grid and hmd.at_scale(1) is hmd
@@ -31,7 +36,7 @@ def test_the_grid_sees_the_display_points_at_its_pixel_centres(hmd):
         hmd.at_scale(0)
 
 
-def test_render_settings_refuse_what_scale_2_cannot_do():
+def test_render_settings_refuse_what_scale_2_cannot_do() -> None:
     with pytest.raises(ValueError, match="scale"):
         RenderSettings(scale=3).validate()
     with pytest.raises(ValueError, match="spp > 1 only at scale 1"):
@@ -39,7 +44,7 @@ def test_render_settings_refuse_what_scale_2_cannot_do():
 
 
 @pytest.fixture(scope="module")
-def rc(gl_ctx, hmd, cheap_scene_toml):
+def rc(gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str) -> Iterator[Raycaster]:
     r = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
     yield r
     r.release()
@@ -55,7 +60,9 @@ def rc(gl_ctx, hmd, cheap_scene_toml):
         ("foveated", "panel", "off", {"gaze": ((0.3, -0.2), (-0.1, 0.25)), "falloff_deg": 5.0}),
     ],
 )
-def test_gpu_counts_equal_the_analytic_counts_on_the_grid(rc, hmd, mode, fov, chroma, extra):
+def test_gpu_counts_equal_the_analytic_counts_on_the_grid(
+    rc: Raycaster, hmd: Hmd, mode: str, fov: str, chroma: str, extra: dict[str, Any]
+) -> None:
     rc.update_settings(RenderSettings(mode=mode, fov=fov, chroma=chroma, scale=2, **extra))
     stats = rc.render()
     grid = hmd.at_scale(2)
@@ -101,11 +108,14 @@ def _upscale_reference(grid_img: np.ndarray, shown: np.ndarray, scale: int) -> n
 
 @pytest.mark.gl
 @pytest.mark.parametrize("fov", ["panel", "sdk"])
-def test_the_upscale_is_the_per_eye_bilinear_map_and_keeps_the_fov_exact(rc, hmd, fov):
+def test_the_upscale_is_the_per_eye_bilinear_map_and_keeps_the_fov_exact(
+    rc: Raycaster, hmd: Hmd, fov: str
+) -> None:
     rc.update_settings(RenderSettings(mode="full", fov=fov, scale=2))
     stats = rc.render()
     assert stats.holes == 0
     img = rc.read_image().astype(np.float64)
+    assert rc.grid.out is not None  # a scaled grid has its own output
     grid_raw = np.frombuffer(rc.grid.out.read(), np.uint8).reshape(540, 960, 4)
     shown = grid_raw[..., 3] > 0  # masked grid pixels carry alpha 0
     if fov == "sdk":
@@ -134,7 +144,7 @@ def test_the_upscale_is_the_per_eye_bilinear_map_and_keeps_the_fov_exact(rc, hmd
 
 
 @pytest.mark.gl
-def test_scale_2_agrees_with_scale_1_up_to_resolution(rc):
+def test_scale_2_agrees_with_scale_1_up_to_resolution(rc: Raycaster) -> None:
     rc.update_settings(RenderSettings(mode="full", scale=1))
     rc.render()
     full = rc.read_image().astype(np.float64)
@@ -153,7 +163,7 @@ def _poly_coefficients() -> list[float]:
     return [float(v) for v in m.groups()]
 
 
-def test_the_tonemap_polynomial_stays_within_its_bound_of_pow():
+def test_the_tonemap_polynomial_stays_within_its_bound_of_pow() -> None:
     c1, c2, c3, c4 = _poly_coefficients()
     x = np.concatenate([np.linspace(0.0, 1.0, 200_001), np.geomspace(1e-9, 1e-2, 20_001)])
     t = np.sqrt(np.sqrt(x))
@@ -164,7 +174,7 @@ def test_the_tonemap_polynomial_stays_within_its_bound_of_pow():
 
 
 @pytest.mark.gl
-def test_the_gpu_tonemap_matches_pow_within_half_a_step(gl_ctx):
+def test_the_gpu_tonemap_matches_pow_within_half_a_step(gl_ctx: moderngl.Context) -> None:
     n = 4096
     src = "\n".join(
         [
@@ -193,7 +203,9 @@ def test_the_gpu_tonemap_matches_pow_within_half_a_step(gl_ctx):
 
 
 @pytest.mark.gl
-def test_riftd_render_scale_2_writes_a_display_resolution_png(tmp_path, capsys, flat_scene_toml):
+def test_riftd_render_scale_2_writes_a_display_resolution_png(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flat_scene_toml: str
+) -> None:
     import json
 
     from PIL import Image

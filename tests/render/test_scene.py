@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from riftd.render.gl_shaders import ShaderSourceError, _expand, assemble
 from riftd.render.scene import SceneError, load_scene, parse_scene
@@ -24,13 +26,13 @@ direction = [0.0, -1.0, 0.0]
 
 
 @pytest.mark.parametrize("name", ["spheres", "room", "gallery"])
-def test_bundled_scenes_load(repo_root, name):
+def test_bundled_scenes_load(repo_root: Path, name: str) -> None:
     scene = load_scene(repo_root / "configs" / "scenes" / f"{name}.toml")
     assert scene.name == name
     assert scene.spheres or scene.planes or scene.boxes
 
 
-def test_feature_flags_follow_the_scene(repo_root):
+def test_feature_flags_follow_the_scene(repo_root: Path) -> None:
     simple = load_scene(repo_root / "configs/scenes/spheres.toml").features
     assert not simple & {"HAS_BOXES", "HAS_SHADOWS", "HAS_MIRRORS", "HAS_PHONG", "HAS_POINT_LIGHTS"}
     demanding = load_scene(repo_root / "configs/scenes/gallery.toml")
@@ -39,7 +41,7 @@ def test_feature_flags_follow_the_scene(repo_root):
     assert demanding.max_bounces >= 2
 
 
-def test_generated_shader_has_no_code_for_unused_features(repo_root):
+def test_generated_shader_has_no_code_for_unused_features(repo_root: Path) -> None:
     scene = load_scene(repo_root / "configs/scenes/spheres.toml")
     src = assemble("k_trace.glsl", {**dict.fromkeys(scene.features), "MAX_BOUNCES": 0})
     for absent in ("hit_box", "scene_occluded", "g_reflection_rays += ", "pow(rv"):
@@ -53,7 +55,7 @@ def test_generated_shader_has_no_code_for_unused_features(repo_root):
     assert len(src) < len(full)
 
 
-def test_preprocessor_nesting_and_errors(monkeypatch):
+def test_preprocessor_nesting_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
     import riftd.render.gl_shaders as gs
 
     files = {
@@ -80,7 +82,7 @@ def _error(text: str) -> SceneError:
     return info.value
 
 
-def test_minimal_scene_parses():
+def test_minimal_scene_parses() -> None:
     s = parse_scene(MINIMAL)
     assert s.spheres[0].radius == 1.0 and s.lights[0].vector == (0.0, -1.0, 0.0)
 
@@ -105,7 +107,7 @@ def test_minimal_scene_parses():
         ('name = "t"', 'name = "t"\nmax_bounces = 99', 3, "max_bounces", "[0, 8]"),
     ],
 )
-def test_invalid_scenes_name_file_line_and_key(old, new, line, key, words):
+def test_invalid_scenes_name_file_line_and_key(old: str, new: str, line: int, key: str, words: str) -> None:
     assert old in MINIMAL
     err = _error(MINIMAL.replace(old, new, 1))
     assert err.path == "bad.toml"
@@ -114,7 +116,7 @@ def test_invalid_scenes_name_file_line_and_key(old, new, line, key, words):
     assert words in str(err) and "bad.toml" in str(err)
 
 
-def test_lit_material_without_lights_is_an_error():
+def test_lit_material_without_lights_is_an_error() -> None:
     text = MINIMAL.split("[[lights]]")[0]
     err = _error(text)
     assert err.key == "lights" and "no [[lights]]" in str(err)
@@ -122,7 +124,7 @@ def test_lit_material_without_lights_is_an_error():
     assert parse_scene(flat).features == {"HAS_SPHERES"}  # unlit: no lights needed, no lighting code
 
 
-def test_box_and_plane_validation():
+def test_box_and_plane_validation() -> None:
     base = MINIMAL + '\n[[boxes]]\nmin = [0.0, 0.0, 0.0]\nmax = [1.0, -1.0, 1.0]\nmaterial = "m"\n'
     assert _error(base).key == "boxes[0].max"
     plane = MINIMAL + '\n[[planes]]\nnormal = [0.0, 0.0, 0.0]\nmaterial = "m"\n'
@@ -130,7 +132,7 @@ def test_box_and_plane_validation():
     assert err.key == "planes[0].normal" and err.line == 17
 
 
-def test_syntax_errors_and_missing_files(tmp_path):
+def test_syntax_errors_and_missing_files(tmp_path: Path) -> None:
     err = _error('name = "t"\n[materials.m\n')
     assert err.line == 2 and "TOML" in str(err)
     with pytest.raises(SceneError, match="no such scene file"):

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from riftd.render.optics import HmdConfigError, default_config_path, load_hmd_config
 from riftd.render.scene import SceneError, parse_scene
@@ -24,7 +26,7 @@ w = { p = 1, q = 2 }
 """
 
 
-def test_locator_finds_keys_in_tables_arrays_and_inline_tables():
+def test_locator_finds_keys_in_tables_arrays_and_inline_tables() -> None:
     loc = KeyLocator(TEXT)
     assert loc.line(("top",)) == 1
     assert loc.line(("a", "x")) == 3 and loc.line(("a", "b", "y")) == 5
@@ -34,7 +36,7 @@ def test_locator_finds_keys_in_tables_arrays_and_inline_tables():
     assert loc.line(("nowhere",)) == 0
 
 
-def test_check_tables_normalises_and_names_the_first_problem():
+def test_check_tables_normalises_and_names_the_first_problem() -> None:
     schema = {"top": lambda v: int(v), "a": {"x": satisfies(lambda v: v > 0, "positive"), "b": {"y": int}}}
     data = {"top": 1.0, "a": {"x": 2, "b": {"y": 3}}}
     assert check_tables(data, schema, source="f.toml", text=TEXT) == {"top": 1, "a": {"x": 2, "b": {"y": 3}}}
@@ -49,7 +51,7 @@ def test_check_tables_normalises_and_names_the_first_problem():
         check_tables({"a": 5}, schema, source="f.toml", text=TEXT)
 
 
-def test_the_three_file_kinds_report_the_same_way(tmp_path):
+def test_the_three_file_kinds_report_the_same_way(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[render]\nmode = 3\n")
     with pytest.raises(ConfigError) as c:
@@ -69,7 +71,7 @@ def test_the_three_file_kinds_report_the_same_way(tmp_path):
         assert isinstance(err, TomlError) and str(err).startswith(where), str(err)
 
 
-def test_syntax_and_missing_files_name_the_file(tmp_path):
+def test_syntax_and_missing_files_name_the_file(tmp_path: Path) -> None:
     p = tmp_path / "x.toml"
     p.write_text("a = 1\n[b\n")
     with pytest.raises(TomlError, match=r"x\.toml:2: TOML syntax error"):
@@ -78,7 +80,7 @@ def test_syntax_and_missing_files_name_the_file(tmp_path):
         read_toml(tmp_path / "missing.toml")
 
 
-def test_a_partial_hmd_file_is_checked_but_may_lack_sections(tmp_path):
+def test_a_partial_hmd_file_is_checked_but_may_lack_sections(tmp_path: Path) -> None:
     p = tmp_path / "panel.toml"
     p.write_text("[panel]\nrefresh_hz = 90.0\n")
     assert load_hmd_config(p, partial=True) == {"panel": {"refresh_hz": 90.0}}
