@@ -33,7 +33,7 @@ def _flags(*pairs: tuple[str, bool]) -> dict[str, object]:
     return {name: None for name, on in pairs if on}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity: it holds GL objects
 class DirectPipeline:
     """The direct passes for one set of settings: what they read is fixed when the settings are applied.
 

@@ -1,4 +1,4 @@
-// The frame's counters: 16 uints per eye (render/raycaster.py CTR_* names the same slots).
+// The frame's counters: 16 uints per eye (render/frame_stats.py CTR_* names the same slots).
 layout(std430, binding = 0) buffer Counters { uint counters[]; };
 
 const int CTR_PER_EYE = 16;

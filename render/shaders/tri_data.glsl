@@ -1,4 +1,4 @@
-// Triangle buffers (render/bvh.py scene_buffers): world-space vertices in export order, the material
+// Triangle buffers (render/bvh.py triangle_buffers): world-space vertices in export order, the material
 // index in p0_mat.w and the object id (the `id` AOV) in p1_obj.w; three unit vertex normals per triangle.
 struct Tri { vec4 p0_mat; vec4 p1_obj; vec4 p2; };
 layout(std430, binding = 11) readonly buffer TriBuf { Tri tris[]; };

@@ -138,13 +138,22 @@ def test_open_display_without_a_display_server(caplog: pytest.LogCaptureFixture)
 
 @pytest.mark.gl
 @pytest.mark.realtime
-def test_presenter_refuses_a_thread_holding_an_egl_context(x_env: str, gl_ctx: moderngl.Context) -> None:
+def test_presenter_refuses_a_thread_holding_an_egl_context(x_env: str, fresh_thread: FreshThread) -> None:
+    fresh_thread(_refused_beside_egl)
+
+
+def _refused_beside_egl() -> None:
+    """On a thread of its own, so the session's EGL context stays current on the main thread."""
+    from riftd.render.context import create_context
     from riftd.render.present import egl_context_current
 
-    with gl_ctx:  # glcontext makes the EGL context current on this thread
+    ctx = create_context()  # a standalone context is current on the thread that made it
+    try:
         assert egl_context_current()
         with pytest.raises(DisplayError, match="EGL context is current"):
             open_display("window", size=(64, 64))
+    finally:
+        ctx.release()
 
 
 @pytest.mark.realtime
