@@ -23,6 +23,8 @@ import numpy.typing as npt
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
+#: One quaternion or vector in plain floats or a 1-D float array (the per-sample functions unpack it).
+Floats = Sequence[float] | NDArray[np.floating]
 
 #: Below this rotation angle (rad) the exponential map uses its Taylor series (no 0/0).
 _SMALL_ANGLE = 1e-8
@@ -65,7 +67,7 @@ def mul(a: npt.ArrayLike, b: npt.ArrayLike) -> F64:
     )
 
 
-def mul1(a: Sequence[float], b: Sequence[float]) -> F64:
+def mul1(a: Floats, b: Floats) -> F64:
     """a ⊗ b for single quaternions in plain floats: ~10x cheaper than ``mul`` on 4-vectors, for the
     per-sample path."""
     aw, ax, ay, az = a
@@ -87,7 +89,7 @@ def exp1(rx: float, ry: float, rz: float) -> F64:
     return np.array([math.cos(0.5 * theta), k * rx, k * ry, k * rz])
 
 
-def rotate1(q: Sequence[float], v: Sequence[float]) -> F64:
+def rotate1(q: Floats, v: Floats) -> F64:
     """``rotate`` for one quaternion and one vector in plain floats."""
     w, x, y, z = q
     vx, vy, vz = v

@@ -13,7 +13,7 @@ from typing import SupportsFloat
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.contracts import JsonObject
+from riftd.core.contracts import JsonObject, LatencyReport
 from riftd.latency.clock import ClockEstimator
 from riftd.latency.framelog import PresentedFrame
 from riftd.latency.matching import MATCH_DTYPE, FrameMatcher, MatchRows
@@ -125,7 +125,7 @@ class LatencyTracker:
                 except Exception:  # a listener must not break the reader thread
                     log.exception("latency listener failed")
 
-    def latency_of(self, index: int) -> JsonObject | None:
+    def latency_of(self, index: int) -> LatencyReport | None:
         """Per-frame latency (ms) for a frame record, once its vsync was seen; None before."""
         with self._lock:
             r = self.by_index.get(index)
@@ -174,10 +174,10 @@ def ms_or_none(v: SupportsFloat) -> float | None:
     return float(v) * 1e3 if math.isfinite(float(v)) else None
 
 
-def row_ms(row: MatchRows) -> JsonObject:
+def row_ms(row: MatchRows) -> LatencyReport:
     """A matched frame's latency for its frame record (a 0-d MATCH_DTYPE row): each stage in ms (None where
     unknown)."""
-    out: JsonObject = {"motion_to_photon_ms": ms_or_none(row["imu_to_midscan_s"])}
+    out: LatencyReport = {"motion_to_photon_ms": ms_or_none(row["imu_to_midscan_s"])}
     out.update(
         {
             name.removesuffix("_s") + "_ms": ms_or_none(row[name])

@@ -431,10 +431,41 @@ class _Handle:
                 return self.open_path(dev.path)
         raise OSError("open failed")
 
-    def __getattr__(self, name: str) -> object:
+    def _open_dev(self) -> FakeHidDevice:
         if self._dev is None:
-            raise ValueError("not open")
-        return getattr(self._dev, name)
+            raise ValueError("not open")  # cython-hidapi's check_open on an unopened device
+        return self._dev
+
+    def set_nonblocking(self, v: int) -> int:
+        return self._open_dev().set_nonblocking(v)
+
+    def get_manufacturer_string(self) -> str:
+        return self._open_dev().get_manufacturer_string()
+
+    def get_product_string(self) -> str:
+        return self._open_dev().get_product_string()
+
+    def get_serial_number_string(self) -> str:
+        return self._open_dev().get_serial_number_string()
+
+    def read(self, max_length: int, timeout_ms: int = 0) -> list[int]:
+        return self._open_dev().read(max_length, timeout_ms)
+
+    def get_feature_report(self, report_id: int, max_length: int) -> list[int]:
+        return self._open_dev().get_feature_report(report_id, max_length)
+
+    def send_feature_report(self, data: bytes) -> int:
+        return self._open_dev().send_feature_report(data)
+
+    def write(self, data: bytes) -> int:
+        return self._open_dev().write(data)
+
+    def error(self) -> str:
+        return self._open_dev().error()
+
+    def close(self) -> None:
+        if self._dev is not None:
+            self._dev.close()
 
 
 class FakeHidModule:

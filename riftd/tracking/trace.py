@@ -8,9 +8,10 @@ stream delivers it (as in ``riftd dump``), q is head -> world (recentered frame;
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 from collections.abc import Iterable, Iterator
-from typing import Protocol, TextIO
+from typing import Protocol
 
 import numpy as np
 
@@ -28,6 +29,12 @@ class OrientationProcessor(Protocol):
     def process(self, samples: SampleArray) -> FloatArray: ...
 
 
+class TextSink(Protocol):
+    """Where a trace's lines go when it is not a path: an open text file, or anything that writes text."""
+
+    def write(self, text: str, /) -> int: ...
+
+
 def batches_from(source: SensorSource, timeout_s: float = 0.1) -> Iterator[SampleBatch]:
     """Every batch of an opened source until EndOfStream (None results, i.e. timeouts, are skipped)."""
     while True:
@@ -42,14 +49,14 @@ def batches_from(source: SensorSource, timeout_s: float = 0.1) -> Iterator[Sampl
 def write_trace(
     batches: Iterable[SampleBatch | SampleArray],
     tracker: OrientationProcessor,
-    out: str | os.PathLike[str] | TextIO,
+    out: str | os.PathLike[str] | TextSink,
 ) -> int:
     """Feed each batch (a ``SampleBatch`` or SAMPLE_DTYPE samples) to ``tracker`` and write its
     per-sample orientation to ``out`` (a path or a text file object). Returns the number of sample lines
     written."""
-    fh: TextIO
     if isinstance(out, str | os.PathLike):
-        fh, own = open(out, "w", newline=""), True
+        fh: TextSink = open(out, "w", newline="")
+        own = True
     else:
         fh, own = out, False
     rows = 0
@@ -64,7 +71,7 @@ def write_trace(
             fh.write("".join(map(_FMT.__mod__, map(tuple, table))))  # ~1.4x np.savetxt
             rows += len(samples)
     finally:
-        if own:
+        if own and isinstance(fh, io.TextIOBase):
             with contextlib.suppress(OSError):
                 fh.close()
     return rows

@@ -76,19 +76,24 @@ def _display() -> Iterator[str | None]:
 
 
 def _row(delay_ms: float, tracker: LatencyTracker, extra: dict[str, Any]) -> dict[str, Any]:
+    from riftd.cli.replies import Reply
+
     m = tracker.matches()
-    stats = tracker.stats()
+    stats = Reply.of(tracker.stats(), "latency stats")
+    stages = stats.maybe_obj("stages")
+    present = stages.maybe_obj("present_to_vsync_ms") if stages is not None else None
+    clock = stats.maybe_obj("clock")
     settled = m[m["t_vsync_device_s"] > (m["t_vsync_device_s"][0] + 0.5 if len(m) else 0)]
     err = (settled["present_to_vsync_s"] - delay_ms * 1e-3) * 1e3
     return {
         "injected_ms": delay_ms,
-        "matched": stats["matched"],
-        "present_to_vsync_p50_ms": stats["stages"]["present_to_vsync_ms"]["p50"],
+        "matched": stats.raw("matched"),
+        "present_to_vsync_p50_ms": present.maybe_number("p50") if present is not None else None,
         "max_abs_error_ms": float(np.max(np.abs(err))) if err.size else None,
-        "motion_to_photon_p50_ms": stats["p50"],
-        "motion_to_photon_p99_ms": stats["p99"],
-        "skew_ppm": stats["clock"].get("skew_ppm"),
-        "counters": stats["counters"],
+        "motion_to_photon_p50_ms": stats.raw("p50"),
+        "motion_to_photon_p99_ms": stats.raw("p99"),
+        "skew_ppm": clock.raw("skew_ppm", None) if clock is not None else None,
+        "counters": stats.raw("counters"),
         **extra,
     }
 

@@ -75,7 +75,8 @@ def _check_out(path: Path, force: bool) -> None:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from riftd.core.sensor import LinkState, RecordableSource, SensorError
+    from riftd.core.sensor import LinkState, SensorError
+    from riftd.drivers.dk2.link import Dk2Link
     from riftd.drivers.usbmon import CaptureWriteError, CaptureWriter
 
     args = RecordArgs.read(ns)
@@ -87,7 +88,7 @@ def run(ns: argparse.Namespace) -> int:
         link = make_link(args.source)
     except SensorError as exc:
         raise UserError(str(exc)) from None
-    if not isinstance(link, RecordableSource):
+    if not isinstance(link, Dk2Link):  # `riftd record` is the DK2's recorder (its link counters below)
         raise UserError(f"riftd record records a live headset; the source {args.source!r} cannot be recorded")
     try:
         link.open()
