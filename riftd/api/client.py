@@ -19,12 +19,13 @@ from typing import Any
 
 from riftd.api.pose_reader import PoseReader as PoseReader  # the shared-memory pose channel (docs/api.md)
 from riftd.core import paths
+from riftd.core.contracts import JsonObject
 
 
 class RpcError(Exception):
     """The server answered with an error object."""
 
-    def __init__(self, code: int, message: str, data: Any = None):
+    def __init__(self, code: int, message: str, data: object = None):
         super().__init__(f"{message} (code {code})")
         self.code, self.message, self.data = code, message, data
 
@@ -64,7 +65,7 @@ class Client:
             raise
         self._rfile = self.sock.makefile("rb")
         self._ids = itertools.count(1)
-        self._notifications: list[dict[str, Any]] = []
+        self._notifications: list[JsonObject] = []
 
     def _connect(self, timeout: float | None) -> socket.socket:
         """Connect, retrying with backoff while the server's listen queue is full (EAGAIN), for up to
@@ -98,17 +99,26 @@ class Client:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _read(self) -> dict[str, Any]:
+    def _read(self) -> JsonObject:
         line = self._rfile.readline()
         if not line:
             raise ConnectionError("riftd closed the connection")
-        return json.loads(line)
+        try:
+            msg: object = json.loads(line)
+        except ValueError as exc:
+            raise ConnectionError(f"riftd sent a line that is not JSON: {exc}") from None
+        if not isinstance(msg, dict):
+            raise ConnectionError(f"riftd sent {type(msg).__name__} where a JSON-RPC object belongs")
+        return msg
 
-    def call(self, method: str, /, **params: Any) -> Any:
+    def call(self, method: str, /, **params: object) -> Any:
         """Send one request and return its result (raises RpcError). Notifications that arrive
-        meanwhile are kept for ``notifications``."""
+        meanwhile are kept for ``notifications``.
+
+        The result is JSON from the wire, typed Any here only: its shape is the method's (docs/api.md),
+        and the caller reads what it asked for."""
         id_ = next(self._ids)
-        req = {"jsonrpc": "2.0", "id": id_, "method": method}
+        req: JsonObject = {"jsonrpc": "2.0", "id": id_, "method": method}
         if params:
             req["params"] = params
         self.sock.sendall(json.dumps(req).encode() + b"\n")
@@ -120,11 +130,10 @@ class Client:
             if msg.get("id") not in (id_, None):
                 continue
             if "error" in msg:
-                e = msg["error"]
-                raise RpcError(e.get("code", 0), e.get("message", ""), e.get("data"))
-            return msg["result"]
+                raise _error(msg["error"])
+            return msg.get("result")
 
-    def notifications(self) -> Iterator[dict[str, Any]]:
+    def notifications(self) -> Iterator[JsonObject]:
         """Notifications as ``{"method", "params"}``, buffered ones first, then from the socket."""
         while True:
             while self._notifications:
@@ -133,11 +142,26 @@ class Client:
             if "method" in msg and "id" not in msg:
                 yield msg
 
-    def subscribe(self, topic: str, rate_hz: float | None = None) -> Iterator[dict[str, Any]]:
+    def subscribe(self, topic: str, rate_hz: float | None = None) -> Iterator[JsonObject]:
         """Subscribe and iterate over the topic's notification params."""
-        params: dict[str, Any] = {"topic": topic}
+        params: JsonObject = {"topic": topic}
         if rate_hz is not None:
             params["rate_hz"] = rate_hz
         self.call("subscribe", **params)
         for msg in self.notifications():
-            yield msg["params"]
+            body = msg.get("params")
+            if isinstance(body, dict):
+                yield body
+
+
+def _error(err: object) -> RpcError:
+    """The exception for an error object from the wire (fields that are missing or of the wrong type
+    read as 0 and "")."""
+    if not isinstance(err, dict):
+        return RpcError(0, repr(err))
+    code, message = err.get("code", 0), err.get("message", "")
+    return RpcError(
+        code if isinstance(code, int) else 0,
+        message if isinstance(message, str) else repr(message),
+        err.get("data"),
+    )

@@ -23,9 +23,11 @@ import mmap
 import os
 import struct
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+
+from riftd.core.contracts import FrameRecord, JsonObject, PipelineView, PoseSnapshot, SampleBatch
 
 log = logging.getLogger("riftd.api.shm")
 
@@ -90,7 +92,7 @@ class ShmPose:
     index: int  # which pose this is (0 = the first the writer published)
 
 
-def describe() -> dict[str, Any]:
+def describe() -> JsonObject:
     """What `status` says about the layout (docs/api.md)."""
     return {
         "layout_version": LAYOUT_VERSION,
@@ -102,7 +104,8 @@ def describe() -> dict[str, Any]:
 
 class PoseShmWriter:
     """Pipeline observer publishing each new pose. ``on_pose`` runs on the reader thread and costs a
-    few struct packs and slice copies (``riftd bench shm`` measures it): it never blocks."""
+    few struct packs and slice copies (``riftd bench shm`` measures it): it never blocks. The pipeline
+    calls each of ``on_batch``, ``on_pose``, ``on_frame`` and ``close``; poses are all it publishes."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -126,8 +129,8 @@ class PoseShmWriter:
     def publish(
         self,
         t: float,
-        q: Any,
-        angular_velocity: Any,
+        q: Sequence[float],
+        angular_velocity: Sequence[float],
         sample_count: int,
         status: int,
         t_host: float = 0.0,
@@ -159,8 +162,7 @@ class PoseShmWriter:
             SEQ.pack_into(mv, OFF_WRITE_COUNT, n + 1)
             self.count = n + 1
 
-    def on_pose(self, pose: Any) -> None:
-        """``pose``: a PoseSnapshot (riftd/core/contracts.py)."""
+    def on_pose(self, pose: PoseSnapshot) -> None:
         self.publish(
             pose.t_device_s,
             pose.q,
@@ -170,7 +172,14 @@ class PoseShmWriter:
             pose.t,
         )
 
-    def status(self) -> dict[str, Any]:
+    def on_batch(self, batch: SampleBatch) -> None:
+        """Batches are not published: the pose made from them is."""
+
+    def on_frame(self, record: FrameRecord) -> None:
+        """Frames are not published here (the socket serves them)."""
+
+    def status(self) -> JsonObject:
+        """What ``status`` shows as ``pose_channel``."""
         return {"path": str(self.path), "poses": self.count, **describe()}
 
     def close(self) -> None:
@@ -189,14 +198,14 @@ class PoseShmWriter:
             pass
 
 
-def attach(pipeline: Any, socket_path: Path) -> PoseShmWriter | None:
-    """Serve ``pipeline``'s poses in the segment that goes with ``socket_path``; `status` names it.
-    A segment that cannot be created is logged and left out (the socket API still serves poses)."""
+def attach(view: PipelineView, socket_path: Path) -> PoseShmWriter | None:
+    """Serve the pipeline's poses in the segment that goes with ``socket_path``, as an observer of
+    ``view``; the writer is returned for the server, whose ``status`` names it. A segment that cannot be
+    created is logged and left out (None: the socket API still serves poses)."""
     try:
         writer = PoseShmWriter(segment_path(socket_path))
     except OSError as exc:
         log.warning("no shared-memory pose channel at %s: %s", segment_path(socket_path), exc)
         return None
-    pipeline.add_observer(writer)
-    pipeline.pose_channel = writer
+    view.add_observer(writer)
     return writer

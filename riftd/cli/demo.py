@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from riftd.api.server import json_safe
+from riftd.api.rpc import json_safe
 from riftd.core import paths
 
 DEMO_SECONDS = 9.0  # wall seconds of the three phases together
@@ -103,8 +103,7 @@ def _run(out: Path, seconds: float, render: bool) -> dict[str, Any]:
     )
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
-    server = Server(pipeline, sock, snapshot_dir=out / "frames")
-    shm.attach(pipeline, sock)
+    server = Server(pipeline, sock, snapshot_dir=out / "frames", pose_channel=shm.attach(pipeline, sock))
     console = Console()
     console.print(
         f"[bold]riftd demo[/]: replaying {capture.name} (real time, looping; rendering "

@@ -132,7 +132,8 @@ def serve(
     Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
     """
     from riftd.api import shm
-    from riftd.api.server import Server, ServerError, sd_notify, systemd_listen_socket
+    from riftd.api.server import Server
+    from riftd.api.unix_socket import ServerError, sd_notify, systemd_listen_socket
     from riftd.core import paths
     from riftd.core.sensor import SensorError
 
@@ -145,8 +146,8 @@ def serve(
     server = None
     listen = systemd_listen_socket() if serve_socket else None
     if serve_socket:
-        server = Server(pipeline, None if listen else socket, listen_sock=listen)
-        shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
+        channel = shm.attach(pipeline, socket or paths.default_socket())  # the pose channel beside the socket
+        server = Server(pipeline, None if listen else socket, listen_sock=listen, pose_channel=channel)
     with StopSignals(on_second=lambda: socket and not listen and socket.unlink(missing_ok=True)) as stop:
         try:
             pipeline.start()

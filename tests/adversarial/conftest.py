@@ -228,6 +228,9 @@ class StandInPipeline:
     def state(self) -> str:
         return "connected"
 
+    def config_get(self, key: str | None = None) -> object:
+        return self.config.get(key)
+
     def add_observer(self, observer: Any) -> None:
         self.observers.append(observer)  # the pose never changes here, so no on_pose is due
 

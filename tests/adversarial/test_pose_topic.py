@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import time
 
-from riftd.api.server import POSE_BURST
+from riftd.api.subscriptions import POSE_BURST
 
 
 def _publish(pipe, t: float) -> None:

@@ -30,20 +30,24 @@ def _batch_line(n: int) -> bytes:
 def test_amplifying_batch_is_refused_by_length(served, raw):
     srv, path, _ = served()
     c = raw(path)
-    c.send(_batch_line(srv.max_batch + 1))
+    c.send(_batch_line(srv.limits.max_batch + 1))
     err = c.read()["error"]
-    assert err["code"] == -32600 and str(srv.max_batch) in err["message"] and "max_batch" in err["message"]
+    assert (
+        err["code"] == -32600
+        and str(srv.limits.max_batch) in err["message"]
+        and "max_batch" in err["message"]
+    )
     assert c.request("version")["result"]["protocol"] == 1  # the connection goes on
 
 
 def test_batch_reply_is_bounded_element_by_element(served, raw):
     srv, path, _ = served()
-    srv.max_reply_bytes = 200_000
+    srv.limits.max_reply_bytes = 200_000
     c = raw(path)
     c.send(_batch_line(20))
     replies = json.loads(c.line())
     assert len(replies) == 20
-    assert len(json.dumps(replies)) <= srv.max_reply_bytes + 1024
+    assert len(json.dumps(replies)) <= srv.limits.max_reply_bytes + 1024
     over = [r for r in replies if "error" in r]
     assert over and all(
         r["error"]["code"] == -32602 and "max_reply_bytes" in r["error"]["message"] for r in over
@@ -53,7 +57,7 @@ def test_batch_reply_is_bounded_element_by_element(served, raw):
 
 def test_large_frames_reply_names_the_limit(served, raw):
     srv, path, _ = served()
-    srv.max_reply_bytes = 65536
+    srv.limits.max_reply_bytes = 65536
     c = raw(path)
     err = c.request("frames", {"last": 1024})["error"]
     assert err["code"] == -32602 and "max_reply_bytes" in err["message"]
@@ -85,7 +89,7 @@ def test_client_that_never_reads_does_not_stall_the_others(served, raw):
     t.join(HANG_GUARD_S)
     conn = next(c for c in srv.connections if c.peer is not None and c.transport is not None and c.paused)
     # Held for the hog: one socket buffer of replies plus at most one reply being produced.
-    assert conn.transport.get_write_buffer_size() <= 256 * 1024 + srv.max_reply_bytes
+    assert conn.transport.get_write_buffer_size() <= 256 * 1024 + srv.limits.max_reply_bytes
     assert sent[0] < len(payload)  # it could not push everything: we stopped reading it
 
 
@@ -235,10 +239,10 @@ def test_connection_churn_keeps_clients_served_and_seats_free(served, raw):
 
 
 def test_connect_rate_per_uid_refuses_with_a_named_error(served):
-    from riftd.api.server import _ConnectRate
+    from riftd.api.admission import ConnectRate
 
     srv, path, _ = served()
-    srv._connect_rate = _ConnectRate(1.0, 5.0)  # 1 per second, bursts of 5: far slower than this loop
+    srv.admission.rate = ConnectRate(1.0, 5.0)  # 1 per second, bursts of 5: far slower than this loop
     replies = []
     for _ in range(20):
         s = socket.socket(socket.AF_UNIX)

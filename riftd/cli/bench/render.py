@@ -477,7 +477,7 @@ def replot(path: Path, out: Path) -> int:
         raise UserError(f"{path}: not a results.json of riftd bench render")
     res["targets"] = targets(res)
     out.mkdir(parents=True, exist_ok=True)
-    from riftd.api.server import json_safe
+    from riftd.api.rpc import json_safe
 
     (out / "results.json").write_text(json.dumps(json_safe(res), indent=2) + "\n")
     plot(res, out / "pareto.png")
@@ -523,7 +523,7 @@ def run(args: Any) -> int:
         },
     )
     res["targets"] = targets(res)
-    from riftd.api.server import json_safe
+    from riftd.api.rpc import json_safe
 
     (out / "results.json").write_text(json.dumps(json_safe(res), indent=2, default=_json_default) + "\n")
     plot(res, out / "pareto.png")

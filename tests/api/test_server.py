@@ -12,8 +12,9 @@ import time
 
 import pytest
 
-from riftd.api import server as server_mod
-from riftd.api.server import Server, ServerError
+from riftd.api import admission
+from riftd.api.server import Server
+from riftd.api.unix_socket import ServerError
 from riftd.daemon.pipeline import Pipeline
 
 HANG_GUARD_S = 30.0
@@ -231,7 +232,7 @@ def test_socket_file_and_directory_modes(served, sock_path):
 
 
 def test_other_uids_are_refused(served, raw_client, sock_path, monkeypatch):
-    monkeypatch.setattr(server_mod, "peer_credentials", lambda sock: (4242, os.getuid() + 1, 100))
+    monkeypatch.setattr(admission, "peer_credentials", lambda sock: (4242, os.getuid() + 1, 100))
     c = raw_client(sock_path)
     msg = c.read_msg()
     assert msg["error"]["code"] == -32001

@@ -171,11 +171,12 @@ def test_pose_reader_predicts_as_the_server_does(tmp_path):
     config = Config.load(paths.config_file("riftd.toml"))
     pipeline = Pipeline(ReplaySource(paths.bundled_capture(), speed=0, end_s=1.5), config, realtime=False)
     writer = shm.attach(pipeline, tmp_path / "riftd.sock")
+    assert writer is not None
     assert writer.path == tmp_path / "riftd.pose"
     pipeline.start()
     try:
         assert pipeline.wait(60)
-        assert pipeline.status()["pose_channel"]["path"] == str(writer.path)
+        assert writer.status()["path"] == str(writer.path)
         with PoseReader(writer.path) as r:
             latest = r.latest()
             server = pipeline.pose()

@@ -1,0 +1,261 @@
+"""Subscriptions: the topics, the pacing of each subscriber, and the notifications they get.
+
+Poses are driven by the poses themselves: the pipeline's ``on_pose`` (on the reader thread) wakes the
+event loop, which sends the newest pose to every subscriber whose token bucket (``POSE_BURST`` deep,
+refilled at its ``rate_hz``) holds a token, and retries when the first held-back one gets its next.
+Frames and status go out on one timer, rescheduled for the earliest subscription due. Each message is
+built and serialised once for every subscriber it goes to. A subscriber whose socket is full keeps
+only the newest message per topic (:class:`Subscriber`), so none can make the daemon's memory grow.
+
+All timing comes from a :class:`Scheduler` (the server's event loop), so the pacing is testable on
+a virtual clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Protocol
+
+from riftd.api.rpc import dumps
+from riftd.core.contracts import FrameRecord, JsonObject, PoseSnapshot, SampleBatch
+
+__all__ = [
+    "DEFAULT_RATE_HZ",
+    "MAX_RATE_HZ",
+    "POSE_BURST",
+    "TOPICS",
+    "Scheduler",
+    "Subscriber",
+    "Subscription",
+    "Subscriptions",
+    "TopicSource",
+]
+
+TOPICS = {"pose": "pose", "frames": "frame", "status": "status"}  # topic -> notification method
+DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0}
+MAX_RATE_HZ = 1000.0
+#: A pose subscription's rate limit is a token bucket this deep: poses come at the sample rate with
+#: jitter, so a subscriber at the sample rate gets every one, and none gets more than rate_hz x T + 2
+#: in any T seconds.
+POSE_BURST = 2.0
+
+
+class Cancellable(Protocol):
+    def cancel(self) -> None: ...
+
+
+class Scheduler(Protocol):
+    """What the subscriptions need of an event loop (``asyncio.AbstractEventLoop`` is one)."""
+
+    def time(self) -> float: ...
+    def call_soon(self, callback: Callable[[], object]) -> Cancellable: ...
+    def call_at(self, when: float, callback: Callable[[], object]) -> Cancellable: ...
+    def call_soon_threadsafe(self, callback: Callable[[], object]) -> Cancellable: ...
+
+
+class TopicSource(Protocol):
+    """Where the notifications' content comes from (the methods: the same objects their replies show)."""
+
+    def pose_message(self) -> tuple[object, bytes] | None:
+        """(the newest pose's key, that pose serialised) or None before the first pose."""
+
+    def last_frame(self) -> JsonObject | None: ...
+
+    def status(self) -> JsonObject: ...
+
+
+class Subscriber(Protocol):
+    """A client's end: ``notify`` sends at once, or keeps the message as the topic's newest pending."""
+
+    subs: dict[str, Subscription]
+
+    def notify(self, topic: str, data: bytes, sub: Subscription) -> None: ...
+
+    def drop_pending(self, topic: str) -> None: ...
+
+
+class Subscription:
+    __slots__ = (
+        "conn",
+        "delivered",
+        "dropped",
+        "last_key",
+        "next_due",
+        "period",
+        "rate",
+        "t_tokens",
+        "tokens",
+        "topic",
+    )
+
+    def __init__(self, conn: Subscriber, topic: str, rate_hz: float, now: float):
+        self.conn, self.topic = conn, topic
+        self.rate = rate_hz
+        self.period = 1.0 / rate_hz
+        self.next_due = now  # frames and status: the ticker's schedule
+        self.tokens, self.t_tokens = 1.0, now  # pose: the token bucket (POSE_BURST deep)
+        self.delivered = 0
+        self.dropped = 0
+        self.last_key: object = None
+
+    def admit(self, now: float) -> float:
+        """Pose topic: 0 if a message may go now (the token is taken), else the seconds until one may."""
+        self.tokens = min(POSE_BURST, self.tokens + (now - self.t_tokens) * self.rate)
+        self.t_tokens = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return 0.0
+        return (1.0 - self.tokens) / self.rate
+
+
+class Subscriptions:
+    """Every subscription of every client. Runs on the scheduler's thread, except ``on_pose``.
+
+    Also a pipeline observer: the pipeline calls each of ``on_batch``, ``on_pose``, ``on_frame`` and
+    ``close``; only poses matter here.
+    """
+
+    def __init__(self, scheduler: Scheduler, source: TopicSource):
+        self.scheduler = scheduler
+        self.source = source
+        self.all: set[Subscription] = set()
+        self.pose_subscribers = 0  # read by the reader thread's on_pose: wake the loop only if any
+        self._pose_wake_pending = False  # a _pose_tick is queued (set by on_pose, cleared by the tick)
+        self._pose_retry: Cancellable | None = None
+        self._timer: Cancellable | None = None
+
+    def subscribe(self, conn: Subscriber, topic: str, rate_hz: float) -> Subscription:
+        """Replace ``conn``'s subscription to ``topic`` (``topic`` in TOPICS, ``rate_hz`` checked)."""
+        old = conn.subs.pop(topic, None)
+        if old is not None:
+            self.all.discard(old)
+        sub = Subscription(conn, topic, rate_hz, self.scheduler.time())
+        conn.subs[topic] = sub
+        self.all.add(sub)
+        self._changed()
+        if topic == "pose":
+            self.scheduler.call_soon(self._pose_tick)  # the current pose at once
+        else:
+            self._reschedule()
+        return sub
+
+    def unsubscribe(self, conn: Subscriber, topic: str) -> Subscription | None:
+        sub = conn.subs.pop(topic, None)
+        if sub is None:
+            return None
+        self.all.discard(sub)
+        self._changed()
+        conn.drop_pending(topic)
+        return sub
+
+    def forget(self, conn: Subscriber) -> None:
+        """``conn`` is gone: its subscriptions end."""
+        for sub in conn.subs.values():
+            self.all.discard(sub)
+        conn.subs.clear()
+        self._changed()
+
+    def cancel(self) -> None:
+        """Stop the timers (the server is stopping)."""
+        for handle in (self._timer, self._pose_retry):
+            if handle is not None:
+                handle.cancel()
+        self._timer = self._pose_retry = None
+
+    def _changed(self) -> None:
+        self.pose_subscribers = sum(1 for s in self.all if s.topic == "pose")
+
+    # pipeline observer ----------------------------------------------------------
+    def on_pose(self, pose: PoseSnapshot) -> None:
+        """On the reader thread: a new pose wakes the loop to send it (one wake-up queued at a time;
+        nothing at all without pose subscribers). A timer would alias with the sample clock: polling
+        at 1000 Hz for poses made at 1000 Hz sees some twice and misses others."""
+        if not self.pose_subscribers or self._pose_wake_pending:
+            return
+        self._pose_wake_pending = True
+        try:
+            self.scheduler.call_soon_threadsafe(self._pose_tick)
+        except RuntimeError:  # the loop has closed (the server stopped before the pipeline)
+            pass
+
+    def on_batch(self, batch: SampleBatch) -> None:
+        """Batches are not a topic."""
+
+    def on_frame(self, record: FrameRecord) -> None:
+        """Frames go out on the timer (the newest one when due), not as they are made."""
+
+    def close(self) -> None:
+        """The pipeline is joined; the server's stop ends the subscriptions."""
+
+    # sending ----------------------------------------------------------------------
+    def _pose_tick(self) -> None:
+        """Send the newest pose, serialised once, to each pose subscriber that has not had it and whose
+        rate allows it now; for those it does not yet, retry when the first of them will."""
+        self._pose_wake_pending = False
+        if self._pose_retry is not None:
+            self._pose_retry.cancel()
+            self._pose_retry = None
+        key, data = self._message("pose")
+        if data is None:
+            return
+        now = self.scheduler.time()
+        retry = math.inf
+        for sub in list(self.all):
+            if sub.topic != "pose" or key == sub.last_key:
+                continue
+            wait = sub.admit(now)
+            if wait > 0.0:
+                retry = min(retry, wait)
+                continue
+            sub.last_key = key
+            sub.conn.notify("pose", data, sub)
+        if retry < math.inf:
+            self._pose_retry = self.scheduler.call_at(now + retry, self._pose_tick)
+
+    def _tick(self) -> None:
+        """One timer for the frames and status subscriptions (a loop callback, rescheduled for the
+        earliest due one): each message is built and serialised once per tick and handed to every due
+        subscriber (latest-only for those whose socket is full)."""
+        self._timer = None
+        if not self.all:
+            return
+        now = self.scheduler.time()
+        built: dict[str, tuple[object, bytes | None]] = {}
+        next_due = math.inf
+        for sub in list(self.all):
+            if sub.topic == "pose":
+                continue
+            if sub.next_due <= now:
+                if sub.topic not in built:
+                    built[sub.topic] = self._message(sub.topic)
+                key, data = built[sub.topic]
+                if data is not None and (sub.topic == "status" or key != sub.last_key):
+                    sub.last_key = key
+                    sub.conn.notify(sub.topic, data, sub)
+                sub.next_due = max(sub.next_due + sub.period, now)
+            next_due = min(next_due, sub.next_due)
+        if next_due < math.inf:
+            self._timer = self.scheduler.call_at(next_due, self._tick)
+
+    def _reschedule(self) -> None:
+        """A subscription was added: run the ticker now (it reschedules itself)."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = self.scheduler.call_soon(self._tick)
+
+    def _message(self, topic: str) -> tuple[object, bytes | None]:
+        """(a key telling whether it changed, the serialised notification or None if nothing yet)."""
+        if topic == "pose":
+            pose = self.source.pose_message()
+            if pose is None:
+                return None, None
+            key, data = pose
+            return key, b'{"jsonrpc":"2.0","method":"pose","params":%s}\n' % data
+        if topic == "frames":
+            frame = self.source.last_frame()
+            if frame is None:
+                return None, None
+            return frame.get("index"), dumps({"jsonrpc": "2.0", "method": "frame", "params": frame})
+        status = self.source.status()
+        return None, dumps({"jsonrpc": "2.0", "method": "status", "params": status})
