@@ -39,6 +39,9 @@ MAX_RATE_HZ = 1000.0
 #: jitter, so a subscriber at the sample rate gets every one, and none gets more than rate_hz x T + 2
 #: in any T seconds.
 POSE_BURST = 2.0
+#: A token short by no more than this counts as whole: a retry scheduled at ``now + wait`` may run when
+#: float rounding leaves the bucket a hair below 1, and would otherwise reschedule itself at the same time.
+TOKEN_SLACK = 1e-9
 
 
 class Cancellable(Protocol):
@@ -103,8 +106,8 @@ class Subscription:
         """Pose topic: 0 if a message may go now (the token is taken), else the seconds until one may."""
         self.tokens = min(POSE_BURST, self.tokens + (now - self.t_tokens) * self.rate)
         self.t_tokens = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
+        if self.tokens >= 1.0 - TOKEN_SLACK:
+            self.tokens = max(0.0, self.tokens - 1.0)
             return 0.0
         return (1.0 - self.tokens) / self.rate
 

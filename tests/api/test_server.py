@@ -1,4 +1,6 @@
-"""The socket API against a pipeline fed by fakes, through a plain JSON-RPC socket client."""
+"""The socket API against a pipeline fed by fakes, through a plain JSON-RPC socket client. The pipeline
+runs in real time (a replay at speed 1), so these tests are marked realtime: they wait for events or
+for conditions (hang-guarded), and assert on counts and orderings."""
 
 from __future__ import annotations
 
@@ -9,18 +11,25 @@ import socket
 import stat
 import threading
 import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 
 from riftd.api import admission
 from riftd.api.server import Server
 from riftd.api.unix_socket import ServerError
+from riftd.core import contracts
+from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
+from riftd.tracking import Tracker
+from tests.support.daemon import FakeRenderer, FakeSource, FakeTracker, RawClient
 
 HANG_GUARD_S = 30.0
+MakeClient = Callable[[Path], RawClient]
 
 
-def wait_until(pred, what, timeout=HANG_GUARD_S):
+def wait_until(pred: Callable[[], object], what: str, timeout: float = HANG_GUARD_S) -> None:
     """Hang guard only: polls a condition, fails if it never becomes true."""
     deadline = time.monotonic() + timeout
     while not pred():
@@ -29,16 +38,19 @@ def wait_until(pred, what, timeout=HANG_GUARD_S):
         time.sleep(0.01)
 
 
-@pytest.fixture
-def served(fakes, config, sock_path, tmp_path):
-    src = fakes["source"](seconds=120.0, speed=1.0)
-    p = Pipeline(
-        src,
+def _pipeline(config: Config, tracker: Callable[[], contracts.Tracker] = FakeTracker) -> Pipeline:
+    return Pipeline(
+        FakeSource(seconds=120.0, speed=1.0),
         config,
-        renderer_factory=fakes["renderer"],
-        tracker_factory=lambda c, d: fakes["tracker"](),
+        renderer_factory=FakeRenderer,
+        tracker_factory=lambda c, d: tracker(),
         realtime=True,
     )
+
+
+@pytest.fixture
+def served(config: Config, sock_path: Path, tmp_path: Path) -> Iterator[tuple[Pipeline, Server]]:
+    p = _pipeline(config)
     p.start()
     srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
     srv.start()
@@ -49,7 +61,10 @@ def served(fakes, config, sock_path, tmp_path):
     p.join(10)
 
 
-def test_every_method_answers(served, raw_client, sock_path, tmp_path):
+@pytest.mark.realtime
+def test_every_method_answers(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path, tmp_path: Path
+) -> None:
     c = raw_client(sock_path)
     v = c.call("version")
     assert v["protocol"] == 1 and isinstance(v["riftd"], str)
@@ -111,10 +126,9 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     assert msg["method"] == "pose" and "id" not in msg and len(msg["params"]["q"]) == 4
     c.call("subscribe", {"topic": "frames"})
     c.call("subscribe", {"topic": "status", "rate_hz": 50})
-    seen = set()
-    wait_until(
-        lambda: seen.add(c.read_msg().get("method")) or {"pose", "frame", "status"} <= seen, "all topics"
-    )
+    seen: set[object] = set()
+    while not {"pose", "frame", "status"} <= seen:  # each read is bounded by the client's timeout
+        seen.add(c.read_msg().get("method"))
     un = c.call("unsubscribe", {"topic": "pose"})
     assert un["delivered"] >= 1
     assert c.request("unsubscribe", {"topic": "pose"})["error"]["code"] == -32602
@@ -124,7 +138,10 @@ def test_every_method_answers(served, raw_client, sock_path, tmp_path):
     assert c.request("subscribe", {"topic": "pose", "rate_hz": 5000})["error"]["code"] == -32602
 
 
-def test_bad_input_leaves_the_service_answering(served, raw_client, sock_path):
+@pytest.mark.realtime
+def test_bad_input_leaves_the_service_answering(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+) -> None:
     p, srv = served
     probe = raw_client(sock_path)
     before = probe.call("status")["samples"]
@@ -141,11 +158,10 @@ def test_bad_input_leaves_the_service_answering(served, raw_client, sock_path):
     assert c.read_msg()["error"]["code"] == -32600
     assert c.call("version")["protocol"] == 1
 
-    # a request split over several writes is answered once complete
+    # a request split over several writes is answered once complete (each piece on its own read:
+    # tests/api/test_connection.py)
     c.send_raw(b'{"jsonrpc": "2.0", "id": 99, ')
-    time.sleep(0.05)
     c.send_raw(b'"method": "version"}')
-    time.sleep(0.05)
     c.send_raw(b"\n")
     assert c.read_msg()["id"] == 99
 
@@ -182,7 +198,10 @@ def test_bad_input_leaves_the_service_answering(served, raw_client, sock_path):
     assert p.continuity()["lost_in_pipeline"] == 0 and p.error is None
 
 
-def test_a_client_that_never_reads_cannot_grow_memory(served, raw_client, sock_path):
+@pytest.mark.realtime
+def test_a_client_that_never_reads_cannot_grow_memory(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+) -> None:
     p, srv = served
     lazy = raw_client(sock_path)
     for topic in ("pose", "frames", "status"):
@@ -203,35 +222,42 @@ def test_a_client_that_never_reads_cannot_grow_memory(served, raw_client, sock_p
     wait_until(lambda: conn.subs["pose"].dropped > 10, "latest-only replacement of pose messages")
     # bounded: at most one pending message per topic, and the socket buffer stays at its limit
     assert len(conn.pending) <= 3
-    assert conn.transport.get_write_buffer_size() < 2 * 1024 * 1024
+    assert conn.transport is not None and conn.transport.get_write_buffer_size() < 2 * 1024 * 1024
     other = raw_client(sock_path)
     assert other.call("version")["protocol"] == 1
     wait_until(lambda: p.frames > frames_then + 3, "frames to keep coming")
     assert p.continuity()["lost_in_pipeline"] == 0
 
 
-def test_many_clients_at_once(served, raw_client, sock_path):
+@pytest.mark.realtime
+def test_many_clients_at_once(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+) -> None:
     clients = [raw_client(sock_path) for _ in range(40)]
-    results = [None] * len(clients)
+    q_lengths: list[int | None] = [None] * len(clients)
 
-    def ask(i):
-        results[i] = clients[i].call("pose")
+    def ask(i: int) -> None:
+        q_lengths[i] = len(clients[i].call("pose")["q"])
 
     threads = [threading.Thread(target=ask, args=(i,)) for i in range(len(clients))]
     for t in threads:
         t.start()
     for t in threads:
         t.join(HANG_GUARD_S)
-    assert all(r is not None and len(r["q"]) == 4 for r in results)
+    assert q_lengths == [4] * len(clients)
 
 
-def test_socket_file_and_directory_modes(served, sock_path):
+@pytest.mark.realtime
+def test_socket_file_and_directory_modes(served: tuple[Pipeline, Server], sock_path: Path) -> None:
     assert stat.S_IMODE(os.stat(sock_path).st_mode) == 0o600
     assert stat.S_IMODE(os.stat(sock_path.parent).st_mode) == 0o700
     assert stat.S_ISSOCK(os.stat(sock_path).st_mode)
 
 
-def test_other_uids_are_refused(served, raw_client, sock_path, monkeypatch):
+@pytest.mark.realtime
+def test_other_uids_are_refused(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(admission, "peer_credentials", lambda sock: (4242, os.getuid() + 1, 100))
     c = raw_client(sock_path)
     msg = c.read_msg()
@@ -242,12 +268,12 @@ def test_other_uids_are_refused(served, raw_client, sock_path, monkeypatch):
     assert raw_client(sock_path).call("version")["protocol"] == 1
 
 
-def test_second_instance_refused_and_stale_socket_replaced(fakes, config, sock_path):
+def test_second_instance_refused_and_stale_socket_replaced(config: Config, sock_path: Path) -> None:
     sock_path.parent.mkdir(mode=0o700)
     stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     stale.bind(str(sock_path))
     stale.close()  # the file stays: a crashed daemon's leftover
-    p = Pipeline(fakes["source"](seconds=1.0), config, tracker_factory=lambda c, d: fakes["tracker"]())
+    p = Pipeline(FakeSource(seconds=1.0), config, tracker_factory=lambda c, d: FakeTracker())
     srv = Server(p, sock_path)
     srv.start()
     try:
@@ -262,7 +288,10 @@ def test_second_instance_refused_and_stale_socket_replaced(fakes, config, sock_p
         Server(p, sock_path).start()
 
 
-def test_pipelined_requests_are_all_answered_in_order(served, raw_client, sock_path):
+@pytest.mark.realtime
+def test_pipelined_requests_are_all_answered_in_order(
+    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+) -> None:
     c = raw_client(sock_path)
     n = 500
     c.send_raw(
@@ -284,17 +313,11 @@ def test_pipelined_requests_are_all_answered_in_order(served, raw_client, sock_p
     assert [json.loads(x)["id"] for x in data.splitlines()] == [1, 2]
 
 
-def test_pose_outside_the_window_is_invalid_params_naming_it(fakes, config, sock_path, tmp_path, raw_client):
-    from riftd.tracking import Tracker
-
-    src = fakes["source"](seconds=120.0, speed=1.0)
-    p = Pipeline(
-        src,
-        config,
-        renderer_factory=fakes["renderer"],
-        tracker_factory=lambda c, d: Tracker("6d", history_s=0.5),
-        realtime=True,
-    )
+@pytest.mark.realtime
+def test_pose_outside_the_window_is_invalid_params_naming_it(
+    config: Config, sock_path: Path, tmp_path: Path, raw_client: MakeClient
+) -> None:
+    p = _pipeline(config, tracker=lambda: Tracker("6d", history_s=0.5))
     p.start()
     srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
     srv.start()

@@ -4,12 +4,14 @@ docs/, and PoseReader.predict against the server's predictor on a replay."""
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import shutil
 import stat
 import subprocess
+import sys
+import threading
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import pytest
@@ -22,20 +24,24 @@ from riftd.tracking.history import PoseOutOfWindow
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _pose_of(n: int) -> tuple:
+PoseArgs = tuple[float, tuple[float, float, float, float], tuple[float, float, float], int, int]
+
+
+def _pose_of(n: int) -> PoseArgs:
     """Every field derived from n, so a reader can tell a slot mixing two poses."""
     q = (1.0, n * 1e-6, -n * 2e-6, n * 3e-6)
     return float(n), q, (n + 0.5, -n - 0.25, n * 2.0), n * 7, shm.STATUS_CONNECTED
 
 
-def _consistent(p: shm.ShmPose) -> bool:
+def _consistent(p: shm.ShmPose | None) -> bool:
+    assert p is not None
     t, q, w, count, status = _pose_of(int(p.t))
     return (
         p.t == t and p.q == q and p.angular_velocity == w and p.sample_count == count and p.status == status
     )
 
 
-def test_segment_layout_and_permissions(tmp_path):
+def test_segment_layout_and_permissions(tmp_path: Path) -> None:
     path = tmp_path / "rt" / "riftd.pose"
     w = shm.PoseShmWriter(path)
     try:
@@ -57,7 +63,7 @@ def test_segment_layout_and_permissions(tmp_path):
         PoseReader(path)
 
 
-def test_reader_refuses_what_is_not_a_pose_segment(tmp_path):
+def test_reader_refuses_what_is_not_a_pose_segment(tmp_path: Path) -> None:
     bad = tmp_path / "x.pose"
     bad.write_bytes(b"\0" * shm.SEGMENT_SIZE)
     with pytest.raises(PoseChannelError, match="magic"):
@@ -67,7 +73,7 @@ def test_reader_refuses_what_is_not_a_pose_segment(tmp_path):
         PoseReader(bad)
 
 
-def test_slot_being_written_or_corrupt_is_never_returned(tmp_path):
+def test_slot_being_written_or_corrupt_is_never_returned(tmp_path: Path) -> None:
     path = tmp_path / "riftd.pose"
     w = shm.PoseShmWriter(path)
     try:
@@ -100,23 +106,38 @@ def shm_tries() -> int:
     return MAX_TRIES
 
 
-def _writer_process(path: str, n: int, ready, done) -> None:
-    w = shm.PoseShmWriter(Path(path))
-    ready.set()
-    for k in range(n):
-        w.publish(*_pose_of(k))
-    done.set()
-    w.close()
+#: A writer in its own process: says "ready" once the segment exists, publishes the poses of
+#: ``_pose_of`` (the same arithmetic: a pose that differed would fail ``_consistent``), then "done".
+WRITER = r"""
+import sys
+from pathlib import Path
+from riftd.api import shm
+w = shm.PoseShmWriter(Path(sys.argv[1]))
+print("ready", flush=True)
+for k in range(int(sys.argv[2])):
+    w.publish(float(k), (1.0, k * 1e-6, -k * 2e-6, k * 3e-6), (k + 0.5, -k - 0.25, k * 2.0), k * 7,
+              shm.STATUS_CONNECTED)
+print("done", flush=True)
+w.close()
+"""
 
 
-def test_seqlock_never_tears_under_a_concurrent_writer(tmp_path):
+@pytest.mark.realtime
+def test_seqlock_never_tears_under_a_concurrent_writer(tmp_path: Path) -> None:
     path = tmp_path / "riftd.pose"
-    ctx = mp.get_context("spawn")
-    ready, done = ctx.Event(), ctx.Event()
-    proc = ctx.Process(target=_writer_process, args=(str(path), 300_000, ready, done), daemon=True)
-    proc.start()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path), "300000"], stdout=subprocess.PIPE, text=True, cwd=REPO
+    )
+    assert proc.stdout is not None
+    done = threading.Event()
+
+    def watch(out: IO[str]) -> None:
+        if out.readline() == "done\n":
+            done.set()
+
     try:
-        assert ready.wait(30)
+        assert proc.stdout.readline() == "ready\n"
+        threading.Thread(target=watch, args=(proc.stdout,), daemon=True).start()
         reads = inconsistent = 0
         last = -1
         with PoseReader(path) as r:
@@ -133,14 +154,14 @@ def test_seqlock_never_tears_under_a_concurrent_writer(tmp_path):
                 last = p.index
             torn, retries = r.torn, r.retries
     finally:
-        proc.join(30)
+        assert proc.wait(30) == 0
     assert reads > 100 and last > 0
     assert inconsistent == 0 and torn == 0
     print(f"reads {reads}, retries {retries}")
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
-def test_c_reader_in_docs_reads_the_same_pose(tmp_path):
+def test_c_reader_in_docs_reads_the_same_pose(tmp_path: Path) -> None:
     exe = tmp_path / "pose_reader"
     subprocess.run(["cc", "-O2", "-Wall", "-o", str(exe), str(REPO / "docs" / "pose_reader.c")], check=True)
     path = tmp_path / "riftd.pose"
@@ -162,7 +183,7 @@ def test_c_reader_in_docs_reads_the_same_pose(tmp_path):
     assert subprocess.run([str(exe), str(bad)], capture_output=True, timeout=10).returncode == 1
 
 
-def test_pose_reader_predicts_as_the_server_does(tmp_path):
+def test_pose_reader_predicts_as_the_server_does(tmp_path: Path) -> None:
     from riftd.drivers.dk2.replay import ReplaySource
 
     from riftd.daemon.config import Config
@@ -176,15 +197,18 @@ def test_pose_reader_predicts_as_the_server_does(tmp_path):
     pipeline.start()
     try:
         assert pipeline.wait(60)
-        assert writer.status()["path"] == str(writer.path)
+        published = writer.status()  # what the server's status shows as pose_channel
+        assert published["path"] == str(tmp_path / "riftd.pose") and published["poses"] == writer.count > 0
         with PoseReader(writer.path) as r:
             latest = r.latest()
             server = pipeline.pose()
+            assert server is not None
             assert latest is not None and latest.t == server["t"] and list(latest.q) == server["q"]
             assert latest.status == shm.STATUS_ENDED or latest.status == shm.STATUS_CONNECTED
             assert np.linalg.norm(latest.angular_velocity) > 0  # the capture moves: a real test of h
             for h in (0.0, 0.004, 0.02, 0.1):
                 mine, theirs = r.predict(latest.t + h), pipeline.pose(at=latest.t + h)
+                assert mine is not None and theirs is not None
                 np.testing.assert_allclose(mine.q, theirs["q"], rtol=0, atol=1e-12)
                 assert mine.t == pytest.approx(theirs["t"], abs=1e-12)
                 assert mine.predicted == theirs["predicted"]
