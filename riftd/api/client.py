@@ -13,7 +13,7 @@ import os
 import socket
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -52,12 +52,42 @@ def check_server(sock: socket.socket, path: Path) -> None:
         )
 
 
+def connect(
+    path: Path,
+    timeout: float | None,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> socket.socket:
+    """Connect to the socket at ``path``, retrying with backoff (5 ms doubling to 250 ms) while the
+    server's listen queue is full (EAGAIN), for up to ``timeout`` seconds (5 s when there is none).
+    ``clock`` and ``sleep`` pace the retries."""
+    deadline = clock() + (timeout if timeout is not None else 5.0)
+    delay = 0.005
+    while True:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        sock.settimeout(timeout)
+        try:
+            sock.connect(str(path))
+            return sock
+        except OSError as exc:
+            sock.close()
+            if exc.errno in _RETRY_ERRNOS and clock() + delay < deadline:
+                sleep(delay)
+                delay = min(delay * 2, 0.25)
+                continue
+            raise ConnectionError(
+                f"cannot connect to riftd at {path}: {exc.strerror or exc} "
+                "(is `riftd run` or `riftd replay --serve` running?)"
+            ) from None
+
+
 class Client:
     """One connection. Not thread-safe: use one Client per thread."""
 
     def __init__(self, socket_path: str | Path | None = None, timeout: float | None = 5.0):
         self.path = Path(socket_path) if socket_path else paths.default_socket()
-        self.sock = self._connect(timeout)
+        self.sock = connect(self.path, timeout)
         try:
             check_server(self.sock, self.path)
         except BaseException:
@@ -66,28 +96,6 @@ class Client:
         self._rfile = self.sock.makefile("rb")
         self._ids = itertools.count(1)
         self._notifications: list[JsonObject] = []
-
-    def _connect(self, timeout: float | None) -> socket.socket:
-        """Connect, retrying with backoff while the server's listen queue is full (EAGAIN), for up to
-        ``timeout`` seconds (5 s when there is none)."""
-        deadline = time.monotonic() + (timeout if timeout is not None else 5.0)
-        delay = 0.005
-        while True:
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            sock.settimeout(timeout)
-            try:
-                sock.connect(str(self.path))
-                return sock
-            except OSError as exc:
-                sock.close()
-                if exc.errno in _RETRY_ERRNOS and time.monotonic() + delay < deadline:
-                    time.sleep(delay)
-                    delay = min(delay * 2, 0.25)
-                    continue
-                raise ConnectionError(
-                    f"cannot connect to riftd at {self.path}: {exc.strerror or exc} "
-                    "(is `riftd run` or `riftd replay --serve` running?)"
-                ) from None
 
     def close(self) -> None:
         self._rfile.close()

@@ -122,7 +122,9 @@ class Server:
 
     ``listen_sock``: a listening socket handed over (systemd's), served instead of binding
     ``socket_path``. ``pose_channel``: the shared-memory pose writer served beside the socket, which
-    ``status`` names. The keyword arguments given (not None) replace the configuration's values.
+    ``status`` names. ``faults``: where client faults are counted and logged, rate-limited (by default
+    on this module's logger and the monotonic clock). The other keyword arguments given (not None)
+    replace the configuration's values.
     """
 
     def __init__(
@@ -137,6 +139,7 @@ class Server:
         snapshot_dir: Path | None = None,
         insecure_socket_dir: bool | None = None,
         pose_channel: PoseShmWriter | None = None,
+        faults: RateLimitedLog | None = None,
     ):
         self.view = view
         self.settings = Settings.from_view(
@@ -151,7 +154,7 @@ class Server:
         self._listen_sock = listen_sock
         self._owned_path: SocketPath | None = None
         self.limits = self.settings.limits
-        self.faults = RateLimitedLog(log)
+        self.faults = RateLimitedLog(log) if faults is None else faults
         self.loop: asyncio.AbstractEventLoop = asyncio.new_event_loop()
         self.admission = Admission(
             self.settings.max_clients, self.settings.connect_rate_hz, self.faults, self.loop.time

@@ -15,11 +15,15 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, TypedDict, Unpack
 
 import pytest
 
+from riftd.api.server import Server
+from riftd.core.contracts import ConfigChange, JsonObject, PipelineObserver, PoseSnapshot
+from riftd.core.logs import RateLimitedLog
 from riftd.daemon.config import Config
 
 HANG_GUARD_S = 20.0
@@ -30,7 +34,8 @@ DAEMON_AS_BYTES = 1536 * 1024 * 1024
 DAEMON_RSS_BOUND_BYTES = 160 * 1024 * 1024
 
 
-def wait_until(pred: Any, what: str, timeout: float = HANG_GUARD_S) -> None:
+def wait_until(pred: Callable[[], object], what: str, timeout: float = HANG_GUARD_S) -> None:
+    """Hang guard only, for tests marked realtime: polls a condition, fails if it never holds."""
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
@@ -57,12 +62,14 @@ class Raw:
             raise ConnectionError("closed")
         return line
 
-    def read(self) -> Any:
-        return json.loads(self.line())
+    def read(self) -> JsonObject:
+        msg = json.loads(self.line())
+        assert isinstance(msg, dict), msg
+        return msg
 
-    def request(self, method: str, params: Any = None) -> Any:
+    def request(self, method: str, params: JsonObject | None = None) -> JsonObject:
         self.ids += 1
-        req: dict[str, Any] = {"jsonrpc": "2.0", "id": self.ids, "method": method}
+        req: JsonObject = {"jsonrpc": "2.0", "id": self.ids, "method": method}
         if params is not None:
             req["params"] = params
         self.send(json.dumps(req).encode() + b"\n")
@@ -76,8 +83,11 @@ class Raw:
         self.sock.close()
 
 
+MakeRaw = Callable[..., Raw]
+
+
 @pytest.fixture
-def raw():
+def raw() -> Iterator[MakeRaw]:
     opened: list[Raw] = []
 
     def make(path: Path, timeout: float = HANG_GUARD_S) -> Raw:
@@ -90,7 +100,7 @@ def raw():
         c.close()
 
 
-def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Any:
+def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Callable[[], None]:
     """A preexec_fn: an address-space limit, and a file-size limit that makes writes past it fail
     with EFBIG (SIGXFSZ ignored), the unprivileged stand-in for a full disk."""
 
@@ -114,7 +124,7 @@ class Daemon:
         self.socket = tmp / "riftd" / "riftd.sock"  # the default under XDG_RUNTIME_DIR=tmp
         self.stderr_path = tmp / "daemon.stderr"
         env = child_env(tmp)
-        self._err = open(self.stderr_path, "wb")
+        self._err: IO[bytes] = open(self.stderr_path, "wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "riftd", *args],
             stdout=subprocess.DEVNULL,
@@ -174,12 +184,15 @@ def child_env(tmp: Path) -> dict[str, str]:
     return env
 
 
+StartDaemon = Callable[..., Daemon]
+
+
 @pytest.fixture
-def daemon(tmp_path):
+def daemon(tmp_path: Path) -> Iterator[StartDaemon]:
     started: list[Daemon] = []
 
-    def start(*args: str, **kw: Any) -> Daemon:
-        d = Daemon(tmp_path, list(args), **kw)
+    def start(*args: str, as_bytes: int = DAEMON_AS_BYTES, fsize: int | None = None) -> Daemon:
+        d = Daemon(tmp_path, list(args), as_bytes=as_bytes, fsize=fsize)
         started.append(d)
         if "--serve" in args:
             d.wait_serving()
@@ -194,12 +207,13 @@ def daemon(tmp_path):
 
 
 class StandInPipeline:
-    """What the server reads from a pipeline, with fixed content: enough to attack the API alone."""
+    """A PipelineView with fixed content: enough to attack the API alone. ``n_frames`` records of
+    about 450 bytes each (large replies), one pose at t = 1 that changes only when a test publishes."""
 
-    def __init__(self, n_frames: int = 1024, render_check: Any = None):
+    def __init__(self, n_frames: int = 1024, render_check: Callable[[str], None] | None = None):
         self.config = Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
         self.frames = n_frames
-        self._frames = [
+        self._frames: list[JsonObject] = [
             {
                 "index": i,
                 "t": i / 75.0,
@@ -209,7 +223,7 @@ class StandInPipeline:
             }
             for i in range(n_frames)
         ]
-        self.pose_snapshot: dict[str, Any] | None = {
+        self.pose_snapshot: JsonObject | None = {
             "t": 1.0,
             "q": [1.0, 0.0, 0.0, 0.0],
             "angular_velocity": [0.0, 0.0, 0.0],
@@ -218,9 +232,9 @@ class StandInPipeline:
         self.render_check = render_check
         self.snapshots: list[Path] = []
         self.fail_status = False
-        self.observers: list[Any] = []
+        self.observers: list[PipelineObserver] = []
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> JsonObject:
         if self.fail_status:
             raise RuntimeError("status exploded")
         return {"source": "stand-in", "state": "connected", "samples": 1, "frames": self.frames}
@@ -231,55 +245,67 @@ class StandInPipeline:
     def config_get(self, key: str | None = None) -> object:
         return self.config.get(key)
 
-    def add_observer(self, observer: Any) -> None:
-        self.observers.append(observer)  # the pose never changes here, so no on_pose is due
+    def add_observer(self, observer: PipelineObserver) -> None:
+        self.observers.append(observer)
 
-    def pose(self, at: float | None = None) -> dict[str, Any] | None:
+    def publish(self, t: float) -> None:
+        """What the pipeline's reader thread does for each fused batch: a new pose, then on_pose."""
+        self.pose_snapshot = {"t": t, "q": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
+        snapshot = PoseSnapshot(t, t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, "connected")
+        for obs in self.observers:
+            obs.on_pose(snapshot)
+
+    def pose(self, at: float | None = None) -> JsonObject | None:
         if at is not None and abs(at) > 1e6:
             raise ValueError("at is too far from now")
         return self.pose_snapshot
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> JsonObject:
         return {"frames": self.frames}
 
-    def recent_frames(self, n: int) -> list[dict[str, Any]]:
+    def recent_frames(self, n: int) -> list[JsonObject]:
         return self._frames[-n:] if n > 0 else []
 
-    def last_frame(self) -> dict[str, Any] | None:
+    def last_frame(self) -> JsonObject | None:
         return self._frames[-1] if self._frames else None
 
-    def set_config(self, params: dict[str, Any]) -> dict[str, Any]:
+    def change_config(self, params: Mapping[str, object]) -> ConfigChange:
         scene = params.get("render.scene")
-        if scene is not None and self.render_check is not None:
+        if isinstance(scene, str) and self.render_check is not None:
             self.render_check(scene)
-        return self.config.set(params)
-
-    def change_config(self, params: dict[str, Any]) -> Any:
-        from riftd.daemon.pipeline import ConfigChange
-
         first: concurrent.futures.Future[int] = concurrent.futures.Future()
         first.set_result(self.frames)  # a stand-in: the next frame it would make
-        return ConfigChange(self.set_config(params), 0, first)
+        return ConfigChange(self.config.set(params), 0, first)
 
     def recenter(self) -> None:
         pass
 
-    def request_snapshot(self, path: Path) -> concurrent.futures.Future:
-        fut: concurrent.futures.Future = concurrent.futures.Future()
+    def request_snapshot(self, path: Path) -> concurrent.futures.Future[str]:
+        fut: concurrent.futures.Future[str] = concurrent.futures.Future()
         self.snapshots.append(Path(path))
         fut.set_result(str(path))
         return fut
 
 
+class ServerArgs(TypedDict, total=False):
+    """What a test may ask of the in-process server (the rest as Server's defaults)."""
+
+    max_clients: int
+    faults: RateLimitedLog
+
+
+Served = tuple[Server, Path, StandInPipeline]
+Serve = Callable[..., Served]
+
+
 @pytest.fixture
-def served(tmp_path):
-    """An in-process Server over a StandInPipeline; yields (server, socket path, pipeline)."""
-    from riftd.api.server import Server
+def served(tmp_path: Path) -> Iterator[Serve]:
+    """An in-process Server over a StandInPipeline; ``served(pipeline, **ServerArgs)`` gives (server,
+    socket path, pipeline)."""
+    made: list[Server] = []
 
-    made: list[Any] = []
-
-    def make(**kw: Any) -> tuple[Any, Path, StandInPipeline]:
-        pipe = kw.pop("pipeline", None) or StandInPipeline()
+    def make(pipeline: StandInPipeline | None = None, **kw: Unpack[ServerArgs]) -> Served:
+        pipe = pipeline or StandInPipeline()
         path = tmp_path / "run" / f"s{len(made)}.sock"
         srv = Server(pipe, path, snapshot_dir=tmp_path / "snaps", **kw)
         srv.start()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -14,7 +15,7 @@ from .conftest import HANG_GUARD_S, child_env, limit_child
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_FSIZE semantics are Linux's here")
 
 
-def _run(tmp_path, args, fsize):
+def _run(tmp_path: Path, args: list[str], fsize: int | None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "riftd", *args],
         capture_output=True,
@@ -25,7 +26,7 @@ def _run(tmp_path, args, fsize):
     )
 
 
-def test_trace_on_a_full_disk_fails_cleanly_and_leaves_no_half_file(tmp_path):
+def test_trace_on_a_full_disk_fails_cleanly_and_leaves_no_half_file(tmp_path: Path) -> None:
     out = tmp_path / "trace.csv"
     r = _run(tmp_path, ["replay", "--speed", "0", "--trace", str(out)], fsize=64 * 1024)
     assert r.returncode != 0
@@ -35,14 +36,14 @@ def test_trace_on_a_full_disk_fails_cleanly_and_leaves_no_half_file(tmp_path):
     assert "samples 10000" in r.stdout  # tracking went on to the end
 
 
-def test_trace_still_written_when_there_is_room(tmp_path):
+def test_trace_still_written_when_there_is_room(tmp_path: Path) -> None:
     out = tmp_path / "trace.csv"
     r = _run(tmp_path, ["replay", "--speed", "0", "--trace", str(out)], fsize=None)
     assert r.returncode == 0, r.stderr[-2000:]
     assert len(out.read_text().splitlines()) == 10001
 
 
-def test_snapshot_png_on_a_full_disk_is_an_error_and_no_truncated_file(tmp_path):
+def test_snapshot_png_on_a_full_disk_is_an_error_and_no_truncated_file(tmp_path: Path) -> None:
     code = f"""
 import numpy as np, sys
 from pathlib import Path
@@ -65,7 +66,7 @@ sys.exit(0 if err else 3)
     assert not (tmp_path / "snap.png").exists()
 
 
-def test_render_png_on_a_full_disk_exits_non_zero_and_leaves_no_file(tmp_path):
+def test_render_png_on_a_full_disk_exits_non_zero_and_leaves_no_file(tmp_path: Path) -> None:
     out = tmp_path / "frame.png"  # the spheres frame is ~240 kB as PNG, far past the limit
     r = _run(tmp_path, ["render", "--scene", "spheres", "--out", str(out)], fsize=16 * 1024)
     assert r.returncode != 0
@@ -74,7 +75,7 @@ def test_render_png_on_a_full_disk_exits_non_zero_and_leaves_no_file(tmp_path):
     assert not list(tmp_path.glob(".frame.png.*"))  # nor the temporary file
 
 
-def test_render_png_on_a_full_disk_keeps_the_previous_image(tmp_path):
+def test_render_png_on_a_full_disk_keeps_the_previous_image(tmp_path: Path) -> None:
     out = tmp_path / "frame.png"
     out.write_bytes(b"previous")
     r = _run(tmp_path, ["render", "--scene", "spheres", "--out", str(out)], fsize=16 * 1024)
@@ -82,7 +83,7 @@ def test_render_png_on_a_full_disk_keeps_the_previous_image(tmp_path):
     assert out.read_bytes() == b"previous"
 
 
-def _publish(tmp_path, fsize, md_size):
+def _publish(tmp_path: Path, fsize: int | None, md_size: int) -> subprocess.CompletedProcess[str]:
     """``bench serve``'s last step (riftd.cli.bench.serve.publish) in a child under the file-size limit; the
     load phase before it is what the benchmark measures and needs no disk."""
     code = f"""
@@ -102,7 +103,7 @@ sys.exit(publish(report, "# bench serve\\n" + "x" * {md_size}, Path({str(tmp_pat
     )
 
 
-def test_bench_serve_results_on_a_full_disk_fail_clearly_and_keep_the_old_ones(tmp_path):
+def test_bench_serve_results_on_a_full_disk_fail_clearly_and_keep_the_old_ones(tmp_path: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()
     (out / "results.json").write_text('{"old": true}')
@@ -114,7 +115,7 @@ def test_bench_serve_results_on_a_full_disk_fail_clearly_and_keep_the_old_ones(t
     assert sorted(p.name for p in out.iterdir()) == ["results.json"]  # no temporary file left
 
 
-def test_bench_serve_report_md_on_a_full_disk_leaves_no_mismatched_pair(tmp_path):
+def test_bench_serve_report_md_on_a_full_disk_leaves_no_mismatched_pair(tmp_path: Path) -> None:
     r = _publish(tmp_path, fsize=64 * 1024, md_size=100_000)  # results.json fits, report.md does not
     out = tmp_path / "out"
     assert r.returncode == 1
@@ -122,7 +123,7 @@ def test_bench_serve_report_md_on_a_full_disk_leaves_no_mismatched_pair(tmp_path
     assert list(out.iterdir()) == []
 
 
-def test_bench_serve_results_written_when_there_is_room(tmp_path):
+def test_bench_serve_results_written_when_there_is_room(tmp_path: Path) -> None:
     r = _publish(tmp_path, fsize=None, md_size=100)
     out = tmp_path / "out"
     assert r.returncode == 0, r.stderr

@@ -15,12 +15,14 @@ from pathlib import Path
 import pytest
 
 from riftd.api.client import Client
+from riftd.api.server import Server
 from riftd.api.unix_socket import ServerError, SocketPath
 from riftd.core import paths
+from riftd.core.contracts import JsonObject
 from riftd.daemon import render_stage
 from riftd.daemon.render_stage import RaycastRenderer
 
-from .conftest import HANG_GUARD_S, StandInPipeline, wait_until
+from .conftest import HANG_GUARD_S, MakeRaw, Serve, StandInPipeline
 
 
 def _private(tmp_path: Path, name: str) -> Path:
@@ -29,7 +31,7 @@ def _private(tmp_path: Path, name: str) -> Path:
     return d
 
 
-def test_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path):
+def test_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path: Path) -> None:
     d = _private(tmp_path, "run")
     victim = tmp_path / "victim.txt"
     victim.write_text("precious\n")
@@ -39,7 +41,7 @@ def test_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path):
     assert victim.read_text() == "precious\n"
 
 
-def test_planted_lock_hardlink_or_fifo_is_refused(tmp_path):
+def test_planted_lock_hardlink_or_fifo_is_refused(tmp_path: Path) -> None:
     d = _private(tmp_path, "run")
     victim = d / "victim.txt"
     victim.write_text("precious\n")
@@ -53,7 +55,9 @@ def test_planted_lock_hardlink_or_fifo_is_refused(tmp_path):
         SocketPath(d / "riftd.sock").bind()
 
 
-def test_planted_runtime_dir_symlink_is_refused_and_the_victim_keeps_its_mode(tmp_path, monkeypatch):
+def test_planted_runtime_dir_symlink_is_refused_and_the_victim_keeps_its_mode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     xdg = _private(tmp_path, "xdg")
     victim = tmp_path / "victim_dir"
     victim.mkdir(mode=0o755)
@@ -67,7 +71,7 @@ def test_planted_runtime_dir_symlink_is_refused_and_the_victim_keeps_its_mode(tm
     assert not (victim / "riftd.sock").exists()
 
 
-def test_runtime_dir_of_another_user_is_refused(tmp_path, monkeypatch):
+def test_runtime_dir_of_another_user_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if os.getuid() != 0:
         pytest.skip("needs root to make a directory owned by another uid")
     xdg = _private(tmp_path, "xdg")
@@ -78,7 +82,7 @@ def test_runtime_dir_of_another_user_is_refused(tmp_path, monkeypatch):
         SocketPath(paths.default_socket()).bind()
 
 
-def test_socket_dir_writable_by_others_needs_the_explicit_flag(tmp_path):
+def test_socket_dir_writable_by_others_needs_the_explicit_flag(tmp_path: Path) -> None:
     shared = tmp_path / "shared"
     shared.mkdir()
     os.chmod(shared, 0o1777)
@@ -91,7 +95,7 @@ def test_socket_dir_writable_by_others_needs_the_explicit_flag(tmp_path):
     assert stat.S_IMODE(shared.stat().st_mode) == 0o1777  # not ours to change
 
 
-def test_our_runtime_dir_is_tightened_to_0700(tmp_path, monkeypatch):
+def test_our_runtime_dir_is_tightened_to_0700(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     xdg = _private(tmp_path, "xdg")
     (xdg / "riftd").mkdir()
     os.chmod(xdg / "riftd", 0o777)
@@ -110,29 +114,24 @@ s = socket.socket(socket.AF_UNIX)
 s.bind(sys.argv[1])
 s.listen(4)
 s.settimeout(60)
-for _ in range(2):  # the readiness probe, then the client
-    c, _ = s.accept()
-    c.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"q":[0,0,0,1]}}\\n')
+print("listening", flush=True)
+c, _ = s.accept()
+c.sendall(b'{"jsonrpc":"2.0","id":1,"result":{"q":[0,0,0,1]}}\\n')
 """
 
 
-def _connects(path: Path) -> bool:
-    with socket.socket(socket.AF_UNIX) as s:
-        try:
-            s.connect(str(path))
-            return True
-        except OSError:
-            return False
-
-
-def test_client_refuses_a_server_that_is_not_the_user_or_root(tmp_path, monkeypatch):
+def test_client_refuses_a_server_that_is_not_the_user_or_root(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     if os.getuid() == 0:  # a real other user's server, in a directory both can reach
         d = Path(tempfile.mkdtemp(prefix="riftd-foreign-"))
         os.chmod(d, 0o777)
         path = d / "other.sock"
-        proc = subprocess.Popen([sys.executable, "-c", _AS_NOBODY, str(path)])  # root, then uid 65534
+        proc = subprocess.Popen(  # root, then uid 65534
+            [sys.executable, "-c", _AS_NOBODY, str(path)], stdout=subprocess.PIPE, text=True
+        )
         try:
-            wait_until(lambda: _connects(path), "the foreign server to listen")
+            assert proc.stdout is not None and proc.stdout.readline() == "listening\n"
             with pytest.raises(ConnectionError, match="uid 65534"):
                 Client(path)
         finally:
@@ -156,23 +155,23 @@ def test_client_refuses_a_server_that_is_not_the_user_or_root(tmp_path, monkeypa
 @pytest.mark.parametrize(
     "params", [{"path": "/tmp/x.png"}, {"name": "../x.png"}, {"name": "a/b.png"}, {"name": ".png"}]
 )
-def test_snapshot_takes_a_name_in_its_directory_never_a_path(served, raw, params):
+def test_snapshot_takes_a_name_in_its_directory_never_a_path(
+    served: Serve, raw: MakeRaw, params: JsonObject
+) -> None:
     _, path, pipe = served()
     err = raw(path).request("snapshot", params)["error"]
-    assert err["code"] == -32602
+    assert isinstance(err, dict) and err["code"] == -32602
     assert pipe.snapshots == []
 
 
-def test_snapshot_goes_into_the_fixed_directory(served, raw, tmp_path):
+def test_snapshot_goes_into_the_fixed_directory(served: Serve, raw: MakeRaw, tmp_path: Path) -> None:
     _, path, _ = served()
     res = raw(path).request("snapshot", {"name": "view.png"})["result"]
-    assert Path(res["path"]) == tmp_path / "snaps" / "view.png"
+    assert isinstance(res, dict) and res["path"] == str(tmp_path / "snaps" / "view.png")
     assert stat.S_IMODE((tmp_path / "snaps").stat().st_mode) == 0o700
 
 
-def test_snapshot_directory_symlink_is_refused(tmp_path, raw):
-    from riftd.api.server import Server
-
+def test_snapshot_directory_symlink_is_refused(tmp_path: Path, raw: MakeRaw) -> None:
     victim = tmp_path / "victim"
     victim.mkdir()
     (tmp_path / "snaps").symlink_to(victim)
@@ -180,7 +179,7 @@ def test_snapshot_directory_symlink_is_refused(tmp_path, raw):
     srv.start()
     try:
         err = raw(tmp_path / "run" / "s.sock").request("snapshot", {})["error"]
-        assert err["code"] == -32000 and "symbolic link" in err["message"]
+        assert isinstance(err, dict) and err["code"] == -32000 and "symbolic link" in str(err["message"])
     finally:
         srv.stop()
 
@@ -188,14 +187,14 @@ def test_snapshot_directory_symlink_is_refused(tmp_path, raw):
 # ----------------------------------------------------------------------------- scene files
 
 
-def test_scene_fifo_is_refused_without_blocking(tmp_path):
+def test_scene_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
     fifo = tmp_path / "scene.toml"
     os.mkfifo(fifo)
     with pytest.raises(Exception, match="FIFO"):  # ConfigError naming render.scene
         RaycastRenderer.check_scene(str(fifo))
 
 
-def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path):
+def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path: Path) -> None:
     with pytest.raises(Exception, match="character device"):
         RaycastRenderer.check_scene("/dev/zero")
     big = tmp_path / "big.toml"
@@ -214,14 +213,15 @@ def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path):
     RaycastRenderer.check_scene("spheres")  # a bundled scene still loads
 
 
-def test_config_set_scene_fifo_does_not_block_the_api(served, raw, tmp_path):
+def test_config_set_scene_fifo_does_not_block_the_api(served: Serve, raw: MakeRaw, tmp_path: Path) -> None:
     fifo = tmp_path / "scene.toml"
     os.mkfifo(fifo)
     _, path, _ = served(pipeline=StandInPipeline(render_check=RaycastRenderer.check_scene))
     c = raw(path, timeout=HANG_GUARD_S)
     err = c.request("config.set", {"render.scene": str(fifo)})["error"]
-    assert err["code"] == -32602 and "FIFO" in err["message"]
-    assert c.request("version")["result"]["protocol"] == 1
+    assert isinstance(err, dict) and err["code"] == -32602 and "FIFO" in str(err["message"])
+    version = c.request("version")["result"]
+    assert isinstance(version, dict) and version["protocol"] == 1
 
 
 # ----------------------------------------------------------------------------- configs and scenes
@@ -242,7 +242,7 @@ def _toml_cases(tmp_path: Path) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("case", ["config-400-digits", "config-deep", "config-not-utf8"])
-def test_hostile_config_files_get_a_named_error(tmp_path, case):
+def test_hostile_config_files_get_a_named_error(tmp_path: Path, case: str) -> None:
     from riftd.daemon.config import Config, ConfigError
 
     path = _toml_cases(tmp_path)[case]
@@ -259,7 +259,7 @@ def test_hostile_config_files_get_a_named_error(tmp_path, case):
     ],
     ids=["scene-400-digits", "scene-deep"],
 )
-def test_hostile_scene_files_get_a_named_error(tmp_path, text):
+def test_hostile_scene_files_get_a_named_error(tmp_path: Path, text: str) -> None:
     from riftd.daemon.config import ConfigError
 
     path = tmp_path / "hostile.toml"
@@ -269,7 +269,7 @@ def test_hostile_scene_files_get_a_named_error(tmp_path, text):
     assert "hostile.toml" in str(info.value)
 
 
-def test_snapshot_png_replaces_a_planted_link_instead_of_writing_through_it(tmp_path):
+def test_snapshot_png_replaces_a_planted_link_instead_of_writing_through_it(tmp_path: Path) -> None:
     import numpy as np
 
     from riftd.daemon.snapshots import write_png

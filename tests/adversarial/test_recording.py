@@ -7,42 +7,48 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from .conftest import HANG_GUARD_S, child_env, limit_child
 
-fake = pytest.importorskip("riftd.sim.dk2")
-
+#: ``riftd run --record`` with the fake headset, watched from a thread of the same process: once the
+#: server listens (its start returns), the status topic says when the recording failed and whether
+#: samples kept coming after it; every wait is for a notification, bounded by the client's timeout.
 SCRIPT = r"""
-import json, os, signal, sys, threading, time
-from riftd.cli.main import build_parser
+import json, os, signal, sys, threading
 from riftd.api.client import Client
+from riftd.api.server import Server
+from riftd.cli.main import build_parser
 from riftd.cli.commands import run as run_cmd
 from riftd.sim import dk2 as fake
 
 rec, sock = sys.argv[1], sys.argv[2]
 dev = fake.FakeHidDevice.from_synth("yaw_sweep", seconds=1.0, loop=True)
 args = build_parser().parse_args(["run", "--no-render", "--record", rec, "--socket", sock])
+serving = threading.Event()
+start = Server.start
+
+def start_and_tell(self):
+    start(self)
+    serving.set()
+
+Server.start = start_and_tell
 
 def watch():
-    deadline = time.monotonic() + 60
-    c = None
-    while c is None and time.monotonic() < deadline:
-        try:
-            c = Client(sock)
-        except ConnectionError:
-            time.sleep(0.05)
-    st = c.call("status")
-    while not (st.get("recording") or {}).get("error") and time.monotonic() < deadline:
-        time.sleep(0.05)
-        st = c.call("status")
-    at_error = st["samples"]
-    while c.call("status")["samples"] < at_error + 500 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    after = c.call("status")
-    print("STATUS " + json.dumps({"at_error": at_error, "after": after["samples"], "state": after["state"],
-                                  "recording": after.get("recording")}), flush=True)
+    if not serving.wait(60):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
+    c = Client(sock, timeout=60)
+    at_error = None
+    for st in c.subscribe("status", rate_hz=50):
+        if at_error is None and (st.get("recording") or {}).get("error"):
+            at_error = st["samples"]
+        if at_error is not None and st["samples"] >= at_error + 500:
+            break
+    print("STATUS " + json.dumps({"at_error": at_error, "after": st["samples"], "state": st["state"],
+                                  "recording": st.get("recording")}), flush=True)
     os.kill(os.getpid(), signal.SIGTERM)
 
 threading.Thread(target=watch, daemon=True).start()
@@ -50,7 +56,8 @@ sys.exit(run_cmd.run(args, hid_module=fake.FakeHidModule(dev)))
 """
 
 
-def test_full_disk_while_recording_stops_the_recording_not_tracking(tmp_path):
+@pytest.mark.realtime
+def test_full_disk_while_recording_stops_the_recording_not_tracking(tmp_path: Path) -> None:
     rec = tmp_path / "rec.pcapng"
     r = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(rec), str(tmp_path / "run" / "riftd.sock")],
@@ -71,7 +78,7 @@ def test_full_disk_while_recording_stops_the_recording_not_tracking(tmp_path):
     assert st["recording"]["written"]["in"] > 0
 
 
-def test_run_record_refuses_to_overwrite_without_force(tmp_path):
+def test_run_record_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     rec = tmp_path / "rec.pcapng"
     rec.write_bytes(b"an earlier recording")
     r = subprocess.run(
@@ -111,7 +118,7 @@ sys.exit(main(["record", sys.argv[1], "--seconds", "3"]))
 """
 
 
-def test_riftd_record_on_a_full_disk_counts_only_what_the_file_holds(tmp_path):
+def test_riftd_record_on_a_full_disk_counts_only_what_the_file_holds(tmp_path: Path) -> None:
     from riftd.drivers.usbmon import read_capture
 
     out = tmp_path / "rec.pcapng"

@@ -14,7 +14,6 @@ import pytest
 
 from riftd.api.subscriptions import Subscription
 from riftd.core.contracts import ConfigChange, JsonObject, PipelineObserver
-from riftd.core.errors import ConfigError
 from riftd.daemon.config import Config
 from riftd.tracking.history import PoseOutOfWindow
 
@@ -222,12 +221,3 @@ def line_client() -> Iterator[Callable[[Path], LineClient]]:
     yield make
     for c in made:
         c.close()
-
-
-def config_error_of(view: StandInView, key: str) -> ConfigError:
-    """The ConfigError the view's config gives for ``key`` (to compare with what the server says)."""
-    try:
-        view.config_get(key)
-    except ConfigError as exc:
-        return exc
-    raise AssertionError(f"{key} is a known key")
