@@ -28,8 +28,11 @@ __all__ = [
     "SERVER_ERROR",
     "TOO_MANY_CLIENTS",
     "BatchReply",
+    "Handler",
+    "JsonId",
     "Limits",
     "RawJson",
+    "Reply",
     "Request",
     "RpcError",
     "batch_error",
@@ -40,6 +43,9 @@ __all__ = [
     "parse_line",
     "read_request",
     "reply",
+    "reply_too_large",
+    "request_id",
+    "valid_id",
 ]
 
 PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS, INTERNAL_ERROR = (

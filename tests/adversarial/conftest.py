@@ -2,7 +2,8 @@
 limit (so an attack that makes memory grow kills it instead of the machine), raw socket clients,
 and an in-process server over a small pipeline stand-in for the attacks that only need the API.
 
-Every wait here is a hang guard (a bounded poll or a socket timeout), never a timed assertion."""
+Waits are for events (a line from the daemon, a reply) bounded by a hang guard; ``wait_until`` polls a
+condition, for the tests marked realtime only. None is a timed assertion."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
@@ -28,7 +30,7 @@ from riftd.daemon.config import Config
 
 HANG_GUARD_S = 20.0
 #: Address space for a daemon child: ample for an idle replay daemon (numpy, the tracker, one capture),
-#: far below what the amplification and bomb attacks used to take.
+#: far below what an amplification or bomb attack takes from a daemon whose memory it can grow.
 DAEMON_AS_BYTES = 1536 * 1024 * 1024
 #: Resident memory a daemon may reach during an attack (VmHWM), checked after it.
 DAEMON_RSS_BOUND_BYTES = 160 * 1024 * 1024
@@ -115,7 +117,10 @@ def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Callab
 
 
 class Daemon:
-    """``riftd`` in a child process, stderr captured to a file."""
+    """``riftd`` in a child process. Its stderr is copied line by line to a file by a thread, which
+    also says when the daemon announces that it serves (``riftd: serving on ...``) or exits."""
+
+    SERVING = b"riftd: serving on "
 
     def __init__(
         self, tmp: Path, args: list[str], *, as_bytes: int = DAEMON_AS_BYTES, fsize: int | None = None
@@ -123,31 +128,39 @@ class Daemon:
         self.tmp = tmp
         self.socket = tmp / "riftd" / "riftd.sock"  # the default under XDG_RUNTIME_DIR=tmp
         self.stderr_path = tmp / "daemon.stderr"
-        env = child_env(tmp)
-        self._err: IO[bytes] = open(self.stderr_path, "wb")
+        self.serving = threading.Event()
+        self._news = threading.Event()  # set when it serves, or when its stderr ends (it exited)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "riftd", *args],
             stdout=subprocess.DEVNULL,
-            stderr=self._err,
-            env=env,
+            stderr=subprocess.PIPE,
+            env=child_env(tmp),
             preexec_fn=limit_child(as_bytes, fsize),
         )
+        assert self.proc.stderr is not None
+        self._copier = threading.Thread(target=self._copy, args=(self.proc.stderr,), daemon=True)
+        self._copier.start()
+
+    def _copy(self, err: IO[bytes]) -> None:
+        with open(self.stderr_path, "wb") as out:
+            for line in err:
+                out.write(line)
+                out.flush()
+                if line.startswith(self.SERVING):
+                    self.serving.set()
+                    self._news.set()
+        self._news.set()
 
     def wait_serving(self) -> None:
-        def up() -> bool:
-            if self.proc.poll() is not None:
-                pytest.fail(f"daemon exited {self.proc.returncode}: {self.stderr()[-2000:]}")
-            try:
-                with socket.socket(socket.AF_UNIX) as s:
-                    s.connect(str(self.socket))
-                return True
-            except OSError:
-                return False
-
-        wait_until(up, "the daemon to serve")
+        """Until the daemon says it serves; a daemon that exits first fails the test with its stderr."""
+        if not self._news.wait(HANG_GUARD_S):
+            pytest.fail("timed out waiting for the daemon to serve")
+        if not self.serving.is_set():
+            self._copier.join(HANG_GUARD_S)
+            pytest.fail(f"daemon exited {self.proc.wait(HANG_GUARD_S)}: {self.stderr()[-2000:]}")
 
     def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
+        return self.stderr_path.read_text(errors="replace") if self.stderr_path.exists() else ""
 
     def peak_rss(self) -> int:
         for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
@@ -166,7 +179,7 @@ class Daemon:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        self._err.close()
+        self._copier.join(HANG_GUARD_S)
         return self.proc.returncode
 
 
