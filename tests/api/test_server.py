@@ -17,13 +17,17 @@ from pathlib import Path
 import pytest
 
 from riftd.api import admission
-from riftd.api.server import Server
+from riftd.api.rpc import Limits
+from riftd.api.server import Server, Settings
 from riftd.api.unix_socket import ServerError
 from riftd.core import contracts
+from riftd.core.errors import ConfigError
 from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
 from riftd.tracking import Tracker
 from tests.support.daemon import FakeRenderer, FakeSource, FakeTracker, RawClient
+
+from .conftest import StandInView
 
 HANG_GUARD_S = 30.0
 MakeClient = Callable[[Path], RawClient]
@@ -335,3 +339,40 @@ def test_pose_outside_the_window_is_invalid_params_naming_it(
         srv.stop()
         p.stop()
         p.join(10)
+
+
+class _OddView(StandInView):
+    """A view whose config holds what no validated config does: a word where a count belongs."""
+
+    def config_get(self, key: str | None = None) -> object:
+        return "many" if key == "server.max_clients" else super().config_get(key)
+
+
+def test_settings_come_from_the_view_with_the_arguments_in_their_place(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    view = StandInView()
+    st = Settings.from_view(view)
+    assert (st.max_clients, st.status_rate_hz, st.connect_rate_hz, st.insecure_socket_dir) == (
+        64,
+        1.0,
+        200.0,
+        False,
+    )
+    assert st.limits == Limits(max_line_bytes=65536, max_batch=64, max_reply_bytes=1 << 20)
+    assert st.snapshot_dir == tmp_path / "state" / "riftd" / "snapshots"
+    given = Settings.from_view(
+        view,
+        max_clients=3,
+        max_line_bytes=100,
+        status_rate_hz=7.0,
+        snapshot_dir=tmp_path,
+        insecure_socket_dir=True,
+    )
+    assert (given.max_clients, given.limits.max_line_bytes, given.status_rate_hz) == (3, 100, 7.0)
+    assert given.snapshot_dir == tmp_path and given.insecure_socket_dir is True
+    with pytest.raises(
+        ConfigError, match=r"server\.max_clients: the server needs an integer here, got 'many'"
+    ):
+        Settings.from_view(_OddView())
