@@ -92,6 +92,9 @@ def test_client_that_never_reads_does_not_stall_the_others(served: Serve, raw: M
     srv, path, _ = served()
     hog = raw(path)
     hog.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    # A Unix socket's unread data counts against its sender's buffer: a small one makes "the server
+    # stopped reading us" show as a blocked send whatever the machine's default buffer sizes.
+    hog.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
     payload = b"".join(FRAMES_1024 % i + b"\n" for i in range(3000))
     sent = [0]
 
