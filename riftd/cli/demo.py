@@ -183,8 +183,7 @@ def _run(out: Path, seconds: float, render: bool) -> DemoResult:
     pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
-    server = Server(pipeline, sock, snapshot_dir=out / "frames")
-    shm.attach(pipeline, sock)
+    server = Server(pipeline, sock, snapshot_dir=out / "frames", pose_channel=shm.attach(pipeline, sock))
     console = Console()
     console.print(
         f"[bold]riftd demo[/]: replaying {capture.name} (real time, looping; rendering "

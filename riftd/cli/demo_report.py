@@ -187,7 +187,7 @@ def _finite(v: object) -> bool:
 
 def write_report(out: Path, r: DemoResult) -> None:
     """report.md and stats.json into ``out`` (strict JSON: a NaN or infinity is written as null)."""
-    from riftd.api.server import json_safe
+    from riftd.api.rpc import json_safe
 
     pngs = sorted(p.name for p in (out / "frames").glob("*.png"))
     (out / "report.md").write_text(report_text(r, pngs))

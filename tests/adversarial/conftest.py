@@ -2,7 +2,8 @@
 limit (so an attack that makes memory grow kills it instead of the machine), raw socket clients,
 and an in-process server over a small pipeline stand-in for the attacks that only need the API.
 
-Every wait here is a hang guard (a bounded poll or a socket timeout), never a timed assertion."""
+Waits are for events (a line from the daemon, a reply) bounded by a hang guard; ``wait_until`` polls a
+condition, for the tests marked realtime only. None is a timed assertion."""
 
 from __future__ import annotations
 
@@ -14,23 +15,29 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, TypedDict, Unpack
 
 import pytest
 
+from riftd.api.server import Server
+from riftd.core.contracts import ConfigChange, JsonObject, PipelineObserver, PoseSnapshot
+from riftd.core.logs import RateLimitedLog
 from riftd.daemon.config import Config
 
 HANG_GUARD_S = 20.0
 #: Address space for a daemon child: ample for an idle replay daemon (numpy, the tracker, one capture),
-#: far below what the amplification and bomb attacks used to take.
+#: far below what an amplification or bomb attack takes from a daemon whose memory it can grow.
 DAEMON_AS_BYTES = 1536 * 1024 * 1024
 #: Resident memory a daemon may reach during an attack (VmHWM), checked after it.
 DAEMON_RSS_BOUND_BYTES = 160 * 1024 * 1024
 
 
-def wait_until(pred: Any, what: str, timeout: float = HANG_GUARD_S) -> None:
+def wait_until(pred: Callable[[], object], what: str, timeout: float = HANG_GUARD_S) -> None:
+    """Hang guard only, for tests marked realtime: polls a condition, fails if it never holds."""
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
@@ -57,12 +64,14 @@ class Raw:
             raise ConnectionError("closed")
         return line
 
-    def read(self) -> Any:
-        return json.loads(self.line())
+    def read(self) -> JsonObject:
+        msg = json.loads(self.line())
+        assert isinstance(msg, dict), msg
+        return msg
 
-    def request(self, method: str, params: Any = None) -> Any:
+    def request(self, method: str, params: JsonObject | None = None) -> JsonObject:
         self.ids += 1
-        req: dict[str, Any] = {"jsonrpc": "2.0", "id": self.ids, "method": method}
+        req: JsonObject = {"jsonrpc": "2.0", "id": self.ids, "method": method}
         if params is not None:
             req["params"] = params
         self.send(json.dumps(req).encode() + b"\n")
@@ -76,8 +85,11 @@ class Raw:
         self.sock.close()
 
 
+MakeRaw = Callable[..., Raw]
+
+
 @pytest.fixture
-def raw():
+def raw() -> Iterator[MakeRaw]:
     opened: list[Raw] = []
 
     def make(path: Path, timeout: float = HANG_GUARD_S) -> Raw:
@@ -90,7 +102,7 @@ def raw():
         c.close()
 
 
-def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Any:
+def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Callable[[], None]:
     """A preexec_fn: an address-space limit, and a file-size limit that makes writes past it fail
     with EFBIG (SIGXFSZ ignored), the unprivileged stand-in for a full disk."""
 
@@ -105,7 +117,10 @@ def limit_child(as_bytes: int | None = None, fsize: int | None = None) -> Any:
 
 
 class Daemon:
-    """``riftd`` in a child process, stderr captured to a file."""
+    """``riftd`` in a child process. Its stderr is copied line by line to a file by a thread, which
+    also says when the daemon announces that it serves (``riftd: serving on ...``) or exits."""
+
+    SERVING = b"riftd: serving on "
 
     def __init__(
         self, tmp: Path, args: list[str], *, as_bytes: int = DAEMON_AS_BYTES, fsize: int | None = None
@@ -113,31 +128,39 @@ class Daemon:
         self.tmp = tmp
         self.socket = tmp / "riftd" / "riftd.sock"  # the default under XDG_RUNTIME_DIR=tmp
         self.stderr_path = tmp / "daemon.stderr"
-        env = child_env(tmp)
-        self._err = open(self.stderr_path, "wb")
+        self.serving = threading.Event()
+        self._news = threading.Event()  # set when it serves, or when its stderr ends (it exited)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "riftd", *args],
             stdout=subprocess.DEVNULL,
-            stderr=self._err,
-            env=env,
+            stderr=subprocess.PIPE,
+            env=child_env(tmp),
             preexec_fn=limit_child(as_bytes, fsize),
         )
+        assert self.proc.stderr is not None
+        self._copier = threading.Thread(target=self._copy, args=(self.proc.stderr,), daemon=True)
+        self._copier.start()
+
+    def _copy(self, err: IO[bytes]) -> None:
+        with open(self.stderr_path, "wb") as out:
+            for line in err:
+                out.write(line)
+                out.flush()
+                if line.startswith(self.SERVING):
+                    self.serving.set()
+                    self._news.set()
+        self._news.set()
 
     def wait_serving(self) -> None:
-        def up() -> bool:
-            if self.proc.poll() is not None:
-                pytest.fail(f"daemon exited {self.proc.returncode}: {self.stderr()[-2000:]}")
-            try:
-                with socket.socket(socket.AF_UNIX) as s:
-                    s.connect(str(self.socket))
-                return True
-            except OSError:
-                return False
-
-        wait_until(up, "the daemon to serve")
+        """Until the daemon says it serves; a daemon that exits first fails the test with its stderr."""
+        if not self._news.wait(HANG_GUARD_S):
+            pytest.fail("timed out waiting for the daemon to serve")
+        if not self.serving.is_set():
+            self._copier.join(HANG_GUARD_S)
+            pytest.fail(f"daemon exited {self.proc.wait(HANG_GUARD_S)}: {self.stderr()[-2000:]}")
 
     def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
+        return self.stderr_path.read_text(errors="replace") if self.stderr_path.exists() else ""
 
     def peak_rss(self) -> int:
         for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
@@ -156,7 +179,7 @@ class Daemon:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        self._err.close()
+        self._copier.join(HANG_GUARD_S)
         return self.proc.returncode
 
 
@@ -174,12 +197,15 @@ def child_env(tmp: Path) -> dict[str, str]:
     return env
 
 
+StartDaemon = Callable[..., Daemon]
+
+
 @pytest.fixture
-def daemon(tmp_path):
+def daemon(tmp_path: Path) -> Iterator[StartDaemon]:
     started: list[Daemon] = []
 
-    def start(*args: str, **kw: Any) -> Daemon:
-        d = Daemon(tmp_path, list(args), **kw)
+    def start(*args: str, as_bytes: int = DAEMON_AS_BYTES, fsize: int | None = None) -> Daemon:
+        d = Daemon(tmp_path, list(args), as_bytes=as_bytes, fsize=fsize)
         started.append(d)
         if "--serve" in args:
             d.wait_serving()
@@ -194,12 +220,13 @@ def daemon(tmp_path):
 
 
 class StandInPipeline:
-    """What the server reads from a pipeline, with fixed content: enough to attack the API alone."""
+    """A PipelineView with fixed content: enough to attack the API alone. ``n_frames`` records of
+    about 450 bytes each (large replies), one pose at t = 1 that changes only when a test publishes."""
 
-    def __init__(self, n_frames: int = 1024, render_check: Any = None):
+    def __init__(self, n_frames: int = 1024, render_check: Callable[[str], None] | None = None):
         self.config = Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
         self.frames = n_frames
-        self._frames = [
+        self._frames: list[JsonObject] = [
             {
                 "index": i,
                 "t": i / 75.0,
@@ -209,7 +236,7 @@ class StandInPipeline:
             }
             for i in range(n_frames)
         ]
-        self.pose_snapshot: dict[str, Any] | None = {
+        self.pose_snapshot: JsonObject | None = {
             "t": 1.0,
             "q": [1.0, 0.0, 0.0, 0.0],
             "angular_velocity": [0.0, 0.0, 0.0],
@@ -218,9 +245,9 @@ class StandInPipeline:
         self.render_check = render_check
         self.snapshots: list[Path] = []
         self.fail_status = False
-        self.observers: list[Any] = []
+        self.observers: list[PipelineObserver] = []
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> JsonObject:
         if self.fail_status:
             raise RuntimeError("status exploded")
         return {"source": "stand-in", "state": "connected", "samples": 1, "frames": self.frames}
@@ -228,55 +255,70 @@ class StandInPipeline:
     def state(self) -> str:
         return "connected"
 
-    def add_observer(self, observer: Any) -> None:
-        self.observers.append(observer)  # the pose never changes here, so no on_pose is due
+    def config_get(self, key: str | None = None) -> object:
+        return self.config.get(key)
 
-    def pose(self, at: float | None = None) -> dict[str, Any] | None:
+    def add_observer(self, observer: PipelineObserver) -> None:
+        self.observers.append(observer)
+
+    def publish(self, t: float) -> None:
+        """What the pipeline's reader thread does for each fused batch: a new pose, then on_pose."""
+        self.pose_snapshot = {"t": t, "q": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
+        snapshot = PoseSnapshot(t, t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, "connected")
+        for obs in self.observers:
+            obs.on_pose(snapshot)
+
+    def pose(self, at: float | None = None) -> JsonObject | None:
         if at is not None and abs(at) > 1e6:
             raise ValueError("at is too far from now")
         return self.pose_snapshot
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> JsonObject:
         return {"frames": self.frames}
 
-    def recent_frames(self, n: int) -> list[dict[str, Any]]:
+    def recent_frames(self, n: int) -> list[JsonObject]:
         return self._frames[-n:] if n > 0 else []
 
-    def last_frame(self) -> dict[str, Any] | None:
+    def last_frame(self) -> JsonObject | None:
         return self._frames[-1] if self._frames else None
 
-    def set_config(self, params: dict[str, Any]) -> dict[str, Any]:
+    def change_config(self, params: Mapping[str, object]) -> ConfigChange:
         scene = params.get("render.scene")
-        if scene is not None and self.render_check is not None:
+        if isinstance(scene, str) and self.render_check is not None:
             self.render_check(scene)
-        return self.config.set(params)
-
-    def change_config(self, params: dict[str, Any]) -> Any:
-        from riftd.core.contracts import ConfigChange
-
         first: concurrent.futures.Future[int] = concurrent.futures.Future()
         first.set_result(self.frames)  # a stand-in: the next frame it would make
-        return ConfigChange(self.set_config(params), 0, first)
+        return ConfigChange(self.config.set(params), 0, first)
 
     def recenter(self) -> None:
         pass
 
-    def request_snapshot(self, path: Path) -> concurrent.futures.Future:
-        fut: concurrent.futures.Future = concurrent.futures.Future()
+    def request_snapshot(self, path: Path) -> concurrent.futures.Future[str]:
+        fut: concurrent.futures.Future[str] = concurrent.futures.Future()
         self.snapshots.append(Path(path))
         fut.set_result(str(path))
         return fut
 
 
+class ServerArgs(TypedDict, total=False):
+    """What a test may ask of the in-process server (the rest as Server's defaults)."""
+
+    max_clients: int
+    faults: RateLimitedLog
+
+
+Served = tuple[Server, Path, StandInPipeline]
+Serve = Callable[..., Served]
+
+
 @pytest.fixture
-def served(tmp_path):
-    """An in-process Server over a StandInPipeline; yields (server, socket path, pipeline)."""
-    from riftd.api.server import Server
+def served(tmp_path: Path) -> Iterator[Serve]:
+    """An in-process Server over a StandInPipeline; ``served(pipeline, **ServerArgs)`` gives (server,
+    socket path, pipeline)."""
+    made: list[Server] = []
 
-    made: list[Any] = []
-
-    def make(**kw: Any) -> tuple[Any, Path, StandInPipeline]:
-        pipe = kw.pop("pipeline", None) or StandInPipeline()
+    def make(pipeline: StandInPipeline | None = None, **kw: Unpack[ServerArgs]) -> Served:
+        pipe = pipeline or StandInPipeline()
         path = tmp_path / "run" / f"s{len(made)}.sock"
         srv = Server(pipe, path, snapshot_dir=tmp_path / "snaps", **kw)
         srv.start()
