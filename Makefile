@@ -41,6 +41,7 @@ lint: $(STAMP_TEST)
 	rm -rf $(TYPECHECK)/riftd && mkdir -p $(TYPECHECK)/riftd
 	for f in riftd/*; do ln -s ../../../$$f $(TYPECHECK)/riftd/; done
 	ln -s ../../../drivers $(TYPECHECK)/riftd/drivers && ln -s ../../../render $(TYPECHECK)/riftd/render
+	ln -sfn ../../tests $(TYPECHECK)/tests
 	cd $(TYPECHECK) && ../../$(BIN)/mypy --config-file ../../pyproject.toml
 
 # Puts the riftd command on PATH (user site), for use outside .venv.
