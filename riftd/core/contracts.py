@@ -39,6 +39,7 @@ __all__ = [
     "PoseSnapshot",
     "PresentReport",
     "RayCounts",
+    "RenderResult",
     "RenderStats",
     "Renderer",
     "SampleBatch",
@@ -418,3 +419,28 @@ class PipelineView(Protocol):
         """A PNG of the last rendered frame at ``path``; the future gives the path written."""
 
     def add_observer(self, observer: PipelineObserver) -> None: ...
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """One frame as the daemon's renderers report it (:class:`riftd.core.contracts.RenderStats`).
+    Plain values, so it crosses the render process's pipe as it is."""
+
+    rays: RayCounts
+    pixels_reconstructed: int
+    gpu_ms: float
+    wall_ms: float
+    governor: GovernorReport | None = None
+    present: PresentReport | None = None
+    unrendered: bool = False  # no renderer answered (the render process is down): nothing was traced
+
+    @classmethod
+    def of(cls, stats: RenderStats, present: PresentReport | None = None) -> RenderResult:
+        return cls(
+            ray_counts(stats.rays),
+            int(stats.pixels_reconstructed),
+            float(stats.gpu_ms),
+            float(stats.wall_ms),
+            stats.governor,
+            present if present is not None else stats.present,
+        )

@@ -7,7 +7,7 @@ Two halves, because the raycaster may live in its own process (riftd.daemon.rend
   texture is presented without a CPU read-back; ``present(renderer, index)`` after each render draws it
   (``riftd.render.present`` writes the FrameID, ``index mod 256``, into the corner pixels) and returns
   the present timing (a :class:`riftd.core.contracts.PresentReport`: plain values, it crosses the
-  process pipe in the frame's :class:`riftd.daemon.render_process.RenderResult`).
+  process pipe in the frame's :class:`riftd.core.contracts.RenderResult`).
 * ``PresentStage`` lives in the daemon: a stage of the pipeline's frame loop, it turns that timing into
   the :class:`riftd.core.contracts.FrameRecord` fields ``presented``, ``missed_vsync``, ``present_ms``,
   ``t_present``, ``frame_id``, ``pose_to_dispatch_ms``, ``dispatch_to_present_ms`` and
@@ -29,9 +29,16 @@ from typing import TYPE_CHECKING, Protocol, TypedDict
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.contracts import EyePositions, FrameRecord, Gaze, JsonObject, PresentReport, Renderer
+from riftd.core.contracts import (
+    EyePositions,
+    FrameRecord,
+    Gaze,
+    JsonObject,
+    PresentReport,
+    Renderer,
+    RenderResult,
+)
 from riftd.daemon.config import Config
-from riftd.daemon.render_process import RenderResult
 
 if TYPE_CHECKING:
     import moderngl

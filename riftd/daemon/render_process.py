@@ -16,7 +16,6 @@ import contextlib
 import logging
 import math
 import threading
-from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Protocol
 
@@ -28,9 +27,7 @@ from riftd.core.contracts import (
     EyePositions,
     Gaze,
     GovernorReport,
-    PresentReport,
-    RayCounts,
-    RenderStats,
+    RenderResult,
     ray_counts,
 )
 from riftd.daemon.config import HMD, Config, ConfigError
@@ -112,31 +109,6 @@ def check_scene(name: str) -> None:
         _load_scene(name)
     except Exception as exc:
         raise ConfigError("render.scene", str(exc)) from None
-
-
-@dataclass(frozen=True)
-class RenderResult:
-    """One frame as the daemon's renderers report it (:class:`riftd.core.contracts.RenderStats`).
-    Plain values, so it crosses the render process's pipe as it is."""
-
-    rays: RayCounts
-    pixels_reconstructed: int
-    gpu_ms: float
-    wall_ms: float
-    governor: GovernorReport | None = None
-    present: PresentReport | None = None
-    unrendered: bool = False  # no renderer answered (the render process is down): nothing was traced
-
-    @classmethod
-    def of(cls, stats: RenderStats, present: PresentReport | None = None) -> RenderResult:
-        return cls(
-            ray_counts(stats.rays),
-            int(stats.pixels_reconstructed),
-            float(stats.gpu_ms),
-            float(stats.wall_ms),
-            stats.governor,
-            present if present is not None else stats.present,
-        )
 
 
 class RaycastRenderer:

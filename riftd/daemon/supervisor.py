@@ -18,7 +18,7 @@ from typing import Protocol, Required, TypedDict
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.contracts import EyePositions, Gaze, empty_rays
+from riftd.core.contracts import EyePositions, Gaze, RenderResult, empty_rays
 from riftd.core.logs import RateLimitedLog
 from riftd.daemon.config import Config
 from riftd.daemon.render_process import (
@@ -26,7 +26,6 @@ from riftd.daemon.render_process import (
     Priority,
     RenderFault,
     RenderProcess,
-    RenderResult,
     ReplyWatch,
     check_scene,
 )

@@ -17,12 +17,11 @@ from riftd.drivers.dk2.codec import FEATURE_SIZES
 from riftd.drivers.dk2.latency_tester import ReadPixelSwitch
 from riftd.drivers.dk2.stream import SampleStream
 
-from riftd.core.contracts import EyePositions, FrameRecord, Gaze, empty_rays
+from riftd.core.contracts import EyePositions, FrameRecord, Gaze, RenderResult, empty_rays
 from riftd.core.sensor import LatencyTester, SourceCapabilities
 from riftd.daemon.config import Config
 from riftd.daemon.latency_stage import LatencyStage
 from riftd.daemon.present import PresentStage
-from riftd.daemon.render_process import RenderResult
 from riftd.latency import read_frame_log
 from riftd.sim.latency_headset import FakeHeadset
 
