@@ -7,12 +7,15 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from riftd.drivers import register_scheme
-from riftd.drivers.registry import unregister_scheme
+from riftd.drivers.registry import SourceFactory, SourceSpec, unregister_scheme
 
 from riftd.core.sensor import (
     REPORT_DTYPE,
@@ -25,6 +28,12 @@ from riftd.core.sensor import (
     SourceCapabilities,
     StreamStats,
 )
+
+if TYPE_CHECKING:  # the fixtures import GL and the simulators when first used, not at collection
+    import moderngl
+    from riftd.render.optics import Hmd
+
+    from riftd.sim.grbl import GrblSim
 
 #: Fixtures shared across folders: the Xvfb display for window tests, the daemon's test doubles.
 pytest_plugins = ("tests.support.xvfb", "tests.support.daemon")
@@ -47,7 +56,7 @@ def broad_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def hmd():
+def hmd() -> Hmd:
     """The bundled DK2 description (configs/hmd/dk2.toml). Hmd is frozen: tests vary it with ``replace``."""
     from riftd.render.optics import Hmd
 
@@ -55,7 +64,7 @@ def hmd():
 
 
 @pytest.fixture(scope="session")
-def gl_ctx():
+def gl_ctx() -> Iterator[moderngl.Context]:
     """A standalone EGL context. Fails (does not skip) with the package hint when EGL is missing."""
     from riftd.render.context import create_context
 
@@ -115,9 +124,10 @@ RATE_HZ = 1000.0
 T_HOST0 = 500.0  # host time of the first sample, on the source's virtual clock
 
 
-def sine_yaw_deg(t: np.ndarray, amp_dps: float, freq_hz: float) -> np.ndarray:
+def sine_yaw_deg(t: NDArray[np.float64], amp_dps: float, freq_hz: float) -> NDArray[np.float64]:
     """The yaw (degrees) the sine source has turned by at device time ``t``."""
-    return amp_dps / (2 * math.pi * freq_hz) * (1 - np.cos(2 * math.pi * freq_hz * np.asarray(t)))
+    w = 2 * math.pi * freq_hz
+    return (1.0 - np.cos(w * np.asarray(t))) * (amp_dps / w)
 
 
 class SineSource(SensorSource):
@@ -134,7 +144,7 @@ class SineSource(SensorSource):
         freq_hz: float = 0.5,
         chunk: int = 40,
         speed: float = 0.0,
-    ):
+    ) -> None:
         n = round(seconds * RATE_HZ)
         s = np.zeros(n, SAMPLE_DTYPE)
         s["t_device_s"] = np.arange(n) / RATE_HZ
@@ -207,36 +217,47 @@ class SineSource(SensorSource):
         return float(self.samples["t_host_s"][max(0, self._i - 1)])
 
 
-def open_sine(spec, **opts) -> SineSource:
+def _spec_float(spec: SourceSpec, name: str, default: float) -> float:
+    value = spec.get_float(name, default)
+    return default if value is None else value
+
+
+def open_sine(spec: SourceSpec, /, **opts: object) -> SineSource:
     """``sine:?seconds=2&amp=90&freq=0.5&speed=1``; the ``speed`` option (``riftd replay --speed``)
     overrides the spec's."""
     spec.check_params(("seconds", "amp", "freq", "speed"))
-    speed = opts.pop("speed", spec.get_float("speed", 1.0))
+    speed = opts.pop("speed", _spec_float(spec, "speed", 1.0))
+    if not isinstance(speed, int | float):
+        raise TypeError(f"sine: the speed option is {speed!r}, not a number")
     if opts:
         raise TypeError(f"sine: takes no option {', '.join(sorted(opts))}")
     return SineSource(
-        seconds=spec.get_float("seconds", 2.0),
-        amp_dps=spec.get_float("amp", 90.0),
-        freq_hz=spec.get_float("freq", 0.5),
+        seconds=_spec_float(spec, "seconds", 2.0),
+        amp_dps=_spec_float(spec, "amp", 90.0),
+        freq_hz=_spec_float(spec, "freq", 0.5),
         speed=speed,
     )
 
 
+#: ``sine_truth(t, amp_dps, freq_hz)``: the yaw (degrees) the sine source has turned by at times ``t``.
+SineTruth = Callable[[NDArray[np.float64], float, float], NDArray[np.float64]]
+
+
 @pytest.fixture
-def sine_truth():
+def sine_truth() -> SineTruth:
     """``sine_yaw_deg(t, amp_dps, freq_hz)``: the yaw the sine source has turned by."""
     return sine_yaw_deg
 
 
 @pytest.fixture
-def sine_scheme():
+def sine_scheme() -> Iterator[SourceFactory]:
     register_scheme("sine", open_sine)
     yield open_sine
     unregister_scheme("sine")
 
 
 @pytest.fixture
-def isolated_env(tmp_path, monkeypatch):
+def isolated_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """No user config or state leaks into an in-process command run."""
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
@@ -248,7 +269,7 @@ def isolated_env(tmp_path, monkeypatch):
 
 
 @pytest.fixture(autouse=True)
-def _riftd_logging_propagates():
+def _riftd_logging_propagates() -> Iterator[None]:
     """`riftd.cli.main.main` run in-process (its setup_logging) makes the "riftd" logger stop propagating,
     which would hide later tests' log records from caplog: every test ends with the default."""
     yield
@@ -256,15 +277,21 @@ def _riftd_logging_propagates():
     logger.handlers[:], logger.level, logger.propagate = [], logging.NOTSET, True
 
 
+class GrblFactory(Protocol):
+    """``grbl_sim(settings=None, start_in_alarm=False)``: a started GrblSim (its constructor's options)."""
+
+    def __call__(self, settings: dict[int, float] | None = None, start_in_alarm: bool = False) -> GrblSim: ...
+
+
 @pytest.fixture
-def grbl_sim():
+def grbl_sim() -> Iterator[GrblFactory]:
     """Simulated Grbl 1.1 rigs on ptys: ``grbl_sim(**options)`` starts one; all are closed after the test."""
     from riftd.sim.grbl import GrblSim
 
-    sims = []
+    sims: list[GrblSim] = []
 
-    def make(**kw):
-        sim = GrblSim(**kw).start()
+    def make(settings: dict[int, float] | None = None, start_in_alarm: bool = False) -> GrblSim:
+        sim = GrblSim(settings, start_in_alarm).start()
         sims.append(sim)
         return sim
 

@@ -129,7 +129,7 @@ def _source_files() -> list[Path]:
     return sorted(p for top in SOURCE_ROOTS for p in (REPO / top).rglob("*.py"))
 
 
-def test_every_import_follows_the_declared_edges():
+def test_every_import_follows_the_declared_edges() -> None:
     bad = []
     for path in _source_files():
         own, _ = _module_of(path)
@@ -142,7 +142,7 @@ def test_every_import_follows_the_declared_edges():
     assert not bad, "\n".join(bad)
 
 
-def test_every_source_file_is_in_a_layer():
+def test_every_source_file_is_in_a_layer() -> None:
     loose = [
         str(p.relative_to(REPO))
         for p in _source_files()
@@ -153,13 +153,13 @@ def test_every_source_file_is_in_a_layer():
     assert not loose, f"files outside every layer: {loose}"
 
 
-def test_riftd_top_level_is_layer_packages():
+def test_riftd_top_level_is_layer_packages() -> None:
     entries = sorted(p.name for p in (REPO / "riftd").iterdir() if p.name != "__pycache__")
     packages = {layer.split(".")[1] for layer in ALLOWED if layer.count(".") == 1} - {"drivers", "render"}
     assert set(entries) <= packages | {"__init__.py", "__main__.py", "data"}, entries
 
 
-def test_the_import_scan_catches_every_route(monkeypatch):
+def test_the_import_scan_catches_every_route(monkeypatch: pytest.MonkeyPatch) -> None:
     """The scanner itself: relative imports that climb out of the layer, string module names."""
     fake = REPO / "drivers" / "dk2" / "_layout_probe.py"
     cases = {
@@ -184,7 +184,7 @@ def test_the_import_scan_catches_every_route(monkeypatch):
     assert not _violation("riftd.cli.main", "riftd.sim.dk2")
 
 
-def test_importing_the_lower_layers_loads_no_upper_module():
+def test_importing_the_lower_layers_loads_no_upper_module() -> None:
     """Transitively: import every module of the bottom layers in a fresh interpreter and look at what got
     loaded (a module of a higher layer reached through any chain of imports shows up)."""
     code = """
@@ -225,18 +225,18 @@ def _sizes() -> tuple[list[str], list[str]]:
     return modules, functions
 
 
-def test_no_module_or_function_over_the_size_limits():
+def test_no_module_or_function_over_the_size_limits() -> None:
     modules, functions = _sizes()
     assert not modules and not functions, "\n".join(modules + functions)
 
 
-def test_size_exceptions_are_documented():
+def test_size_exceptions_are_documented() -> None:
     text = (REPO / "docs" / "architecture.md").read_text()
     missing = [key for key in SIZE_EXCEPTIONS if key not in text]
     assert not missing, f"docs/architecture.md does not name: {missing}"
 
 
-def test_every_python_folder_is_a_listed_package():
+def test_every_python_folder_is_a_listed_package() -> None:
     cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(cfg["packages"])
     mapping = {v: k for k, v in cfg["package-dir"].items()}
@@ -254,7 +254,7 @@ def test_every_python_folder_is_a_listed_package():
     assert not missing, f"add to [tool.setuptools] packages: {missing}"
 
 
-def test_installed_subpackages_resolve_to_the_source_folders():
+def test_installed_subpackages_resolve_to_the_source_folders() -> None:
     import riftd.drivers
     import riftd.render
 
@@ -263,7 +263,7 @@ def test_installed_subpackages_resolve_to_the_source_folders():
 
 
 @pytest.mark.slow
-def test_built_wheel_contains_subpackages_and_data(tmp_path):
+def test_built_wheel_contains_subpackages_and_data(tmp_path: Path) -> None:
     out = subprocess.run(
         [
             sys.executable,
@@ -312,7 +312,7 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path):
     assert res.stdout.strip() == "True"
 
 
-def test_cli_help_for_every_command():
+def test_cli_help_for_every_command() -> None:
     from riftd.cli.main import COMMANDS
 
     for cmd in [None, *COMMANDS]:

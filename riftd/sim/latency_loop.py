@@ -11,12 +11,18 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
 
 from riftd.core.sensor import SampleBatch, SensorSource
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.latency import LatencyTracker, PresentedFrame
 from riftd.sim.latency_headset import FakeHeadset, HidFeatures
+
+if TYPE_CHECKING:
+    import moderngl
 
 
 class PresentTiming(Protocol):
@@ -29,12 +35,13 @@ class PresentTiming(Protocol):
 
 
 class Presenter(Protocol):
-    """A window the loop presents into (``riftd.render.present.Presenter``). ``texture`` is the
-    presenter's own texture object, passed through as it is."""
+    """A window the loop presents into (``riftd.render.present.Presenter``): draws ``texture`` with
+    FrameID ``index`` and swaps; ``readback`` also returns the framebuffer (uint8 [h, w, 3]), ``probe``
+    reads back the top-left pixel (``PresentTiming.first_pixel``), which is all the loop asks for."""
 
     def present(
-        self, texture: object, index: int, *, probe: bool = False
-    ) -> tuple[PresentTiming, object]: ...
+        self, texture: moderngl.Texture, index: int, *, readback: bool = False, probe: bool = False
+    ) -> tuple[PresentTiming, NDArray[np.uint8] | None]: ...
 
 
 #: Reports the reader takes from the device per batch at most (as riftd.drivers.dk2.link.Dk2Link does).
@@ -90,7 +97,7 @@ class _Reader:
 def _present_for(
     presenter: Presenter,
     headset: FakeHeadset,
-    texture: object,
+    texture: moderngl.Texture,
     reader: _Reader,
     seconds: float,
     fps: float,
@@ -130,7 +137,7 @@ def _present_for(
 def latency_loop(
     presenter: Presenter,
     headset: FakeHeadset,
-    texture: object,
+    texture: moderngl.Texture,
     seconds: float,
     fps: float = 75.0,
     tracker: LatencyTracker | None = None,

@@ -9,9 +9,10 @@ import signal
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
+
+from riftd.cli.replies import Reply
 
 from .conftest import Daemon, Raw, wait_until
 
@@ -46,28 +47,29 @@ def test_render_process_killed_then_stopped(
     d = daemon("replay", "--serve", "--loop", "--render", "--config", str(cfg))
     c = raw(d.socket, timeout=30)
 
-    def status() -> dict[str, Any]:
-        result: dict[str, Any] = c.request("status")["result"]
-        return result
+    def status() -> Reply:
+        return Reply.of(c.request("status")["result"], "status")
 
-    wait_until(
-        lambda: status()["frames"] >= 2 and (status()["render_process"] or {}).get("pid"), "frames", 120
-    )
-    first = status()["render_process"]["pid"]
+    def render_process() -> Reply:
+        """status's render_process; null (before the first start) reads as an empty object."""
+        return status().maybe_obj("render_process") or Reply({}, "status.render_process")
+
+    wait_until(lambda: status().integer("frames") >= 2 and render_process().raw("pid", None), "frames", 120)
+    first = render_process().integer("pid")
 
     os.kill(first, signal.SIGKILL)
-    wait_until(lambda: status()["render_process"]["restarts"] >= 1, "a restart", 120)
+    wait_until(lambda: render_process().integer("restarts") >= 1, "a restart", 120)
     assert d.alive()  # the daemon outlived its renderer
-    frames_then = status()["frames"]
-    wait_until(lambda: status()["frames"] > frames_then + 2, "frames after the restart", 120)
+    frames_then = status().integer("frames")
+    wait_until(lambda: status().integer("frames") > frames_then + 2, "frames after the restart", 120)
     assert "result" in c.request("pose")
-    second = status()["render_process"]["pid"]
+    second = render_process().integer("pid")
     assert second != first
 
     os.kill(second, signal.SIGSTOP)
     try:
-        wait_until(lambda: status()["render_process"]["state"] == "overdue", "the overdue report", 60)
-        assert "overdue" in status()["render_process"]["reason"]
+        wait_until(lambda: render_process().text("state") == "overdue", "the overdue report", 60)
+        assert "overdue" in render_process().text("reason")
         assert "result" in c.request("pose")  # the API is not held by the stopped renderer
         d.proc.send_signal(signal.SIGTERM)
         try:

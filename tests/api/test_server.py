@@ -20,6 +20,7 @@ from riftd.api import admission
 from riftd.api.rpc import Limits
 from riftd.api.server import Server, Settings
 from riftd.api.unix_socket import ServerError
+from riftd.cli.replies import Reply
 from riftd.core import contracts
 from riftd.core.errors import ConfigError
 from riftd.daemon.config import Config
@@ -322,11 +323,16 @@ def test_pose_outside_the_window_is_invalid_params_naming_it(
     config: Config, sock_path: Path, tmp_path: Path, raw_client: MakeClient
 ) -> None:
     p = _pipeline(config, tracker=lambda: Tracker("6d", history_s=0.5))
+
+    def a_second_fused() -> bool:
+        pose = p.pose_snapshot
+        return pose is not None and Reply.of(pose, "pose").number("t") > 1.0
+
     p.start()
     srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
     srv.start()
     try:
-        wait_until(lambda: p.pose_snapshot is not None and p.pose_snapshot["t"] > 1.0, "a second of samples")
+        wait_until(a_second_fused, "a second of samples")
         c = raw_client(sock_path)
         t = c.call("pose")["t"]
         assert c.call("pose", {"at": t - 0.1})["predicted"] is False  # inside the window: answered

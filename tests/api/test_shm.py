@@ -18,6 +18,7 @@ import pytest
 
 from riftd.api import shm
 from riftd.api.pose_reader import PoseChannelError, PoseReader
+from riftd.cli.replies import Reply
 from riftd.core import paths
 from riftd.tracking.history import PoseOutOfWindow
 
@@ -209,7 +210,9 @@ def test_pose_reader_predicts_as_the_server_does(tmp_path: Path) -> None:
             for h in (0.0, 0.004, 0.02, 0.1):
                 mine, theirs = r.predict(latest.t + h), pipeline.pose(at=latest.t + h)
                 assert mine is not None and theirs is not None
-                np.testing.assert_allclose(mine.q, theirs["q"], rtol=0, atol=1e-12)
+                np.testing.assert_allclose(
+                    mine.q, Reply.of(theirs, "pose").numbers("q", 4), rtol=0, atol=1e-12
+                )
                 assert mine.t == pytest.approx(theirs["t"], abs=1e-12)
                 assert mine.predicted == theirs["predicted"]
             for ask in (r.predict, lambda t: pipeline.pose(at=t)):  # beyond the clamp: both refuse

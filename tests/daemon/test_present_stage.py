@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import moderngl
@@ -24,6 +23,7 @@ from riftd.daemon.latency_stage import LatencyStage
 from riftd.daemon.present import PresentStage
 from riftd.latency import read_frame_log
 from riftd.sim.latency_headset import FakeHeadset
+from tests.support.xvfb import FreshThread
 
 LIVE = SourceCapabilities(feature_reports=True, latency_tester=True, reconnects=True)
 
@@ -37,7 +37,7 @@ class _Source:
         self.headset = headset
 
     def clock(self) -> float:
-        return float(self.headset.clock())
+        return float(self.headset.host_clock())
 
     def get_feature(self, report_id: int) -> bytes:
         return bytes(self.headset.get_feature_report(report_id, FEATURE_SIZES[report_id]))
@@ -81,7 +81,7 @@ class _Renderer:
 @pytest.mark.realtime
 def test_stage_presents_fills_records_and_measures_latency(
     x_env: str,
-    fresh_thread: Callable[[Callable[[], list[FrameRecord]]], list[FrameRecord]],
+    fresh_thread: FreshThread,
     tmp_path: Path,
     config: Config,
 ) -> None:
@@ -103,7 +103,7 @@ def test_stage_presents_fills_records_and_measures_latency(
         while not stop.is_set():
             data = headset.read(64, 50)
             if data:
-                batch = stream.feed(bytes(data), headset.clock())
+                batch = stream.feed(bytes(data), headset.host_clock())
                 latency.on_batch(batch)
                 if len(batch.samples):
                     newest["t"] = float(batch.samples["t_device_s"][-1])
@@ -128,7 +128,7 @@ def test_stage_presents_fills_records_and_measures_latency(
             if "t" not in newest:
                 continue
             rec = FrameRecord(
-                index=len(records), t=headset.clock(), t_sample=newest["t"], latch_to_dispatch_ms=0.2
+                index=len(records), t=headset.host_clock(), t_sample=newest["t"], latch_to_dispatch_ms=0.2
             )
             stats = renderer.render(np.array([1.0, 0.0, 0.0, 0.0]), index=rec.index)
             stage.on_rendered(rec, stats.present)

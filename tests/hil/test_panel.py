@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, ParamSpec, Protocol, TypeVar
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,20 +18,13 @@ from riftd.render.present import frame_point_on_screen, open_display, rotate_ima
 
 from riftd.hil.panel import PanelClosed, PatchError, PresentedPatch, WindowPanel, place_patch
 from riftd.sim.latency_headset import FakeHeadset
+from tests.support.xvfb import FreshThread
 
 from .conftest import HERE, GrblFactory
 
 FLASH = HERE / "flash.toml"  # rests, patch flashing on a timer
-P = ParamSpec("P")
-T = TypeVar("T")
 #: What ``_dk2_fullscreen`` saw per frame: (asked at, returned, swap time, rotation, framebuffer)
 Shown = tuple[float, float, float, str, NDArray[np.uint8]]
-
-
-class FreshThread(Protocol):
-    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args)`` on a new thread, its result or its error."""
-
-    def __call__(self, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T: ...
 
 
 def test_place_patch_specs() -> None:
@@ -144,6 +137,7 @@ def _mirror(rotation: str, size: tuple[int, int]) -> list[PresentedPatch]:
             panel.present(time.monotonic(), k, k % 2 == 1)
         import glfw
 
+        assert presenter.window is not None  # open until the panel closes it
         glfw.set_window_should_close(presenter.window, True)  # as the window manager's close button
         with pytest.raises(PanelClosed):
             panel.present(time.monotonic(), 4, False)

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from pathlib import Path
-from typing import ParamSpec, Protocol, TypeVar, Unpack
+from typing import Unpack
 
 import moderngl
 import numpy as np
@@ -30,16 +29,10 @@ from riftd.render.present import (
     rotation_from_config,
 )
 
+from tests.support.xvfb import FreshThread
+
 #: An 8-bit image or pixel array (frames, framebuffers, their corners).
 Image8 = NDArray[np.uint8]
-_T = TypeVar("_T")
-_P = ParamSpec("_P")
-
-
-class FreshThread(Protocol):
-    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args, **kwargs)`` on a new thread, its result."""
-
-    def __call__(self, fn: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs) -> _T: ...
 
 
 def _edid(vendor: str, name: str) -> bytes:

@@ -60,7 +60,7 @@ def test_packer_agrees_with_the_codec_on_random_reports() -> None:
     }
     packed = synth.pack_tracker_reports(f)
     for i in range(n):
-        r = codec.decode_report(packed[i].tobytes())
+        r = codec.decode_as(codec.TrackerReport, packed[i].tobytes())
         assert r.num_samples == f["num_samples"][i] and r.timestamp_us == f["timestamp"][i]
         assert r.accel[1] == tuple(f["accel"][i, 1] / 1e4) and r.gyro[0] == tuple(f["gyro"][i, 0] / 1e4)
         assert r.mag == tuple(f["mag"][i] / 1e4) and r.tracking_timestamp_us == f["tracking_timestamp"][i]

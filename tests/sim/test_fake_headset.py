@@ -23,7 +23,7 @@ def _headset(clock: FakeClock, read_pixel: bool = True, delay_s: float = 0.007) 
 
 def _read(h: FakeHidDevice, timeout_ms: int = 0) -> codec.TrackerReport | None:
     data = h.read(64, timeout_ms)
-    return codec.decode_report(bytes(data)) if data else None
+    return codec.decode_as(codec.TrackerReport, bytes(data)) if data else None
 
 
 def test_echo_follows_the_device_clock_not_the_reading_thread() -> None:
@@ -96,7 +96,7 @@ def test_captured_reports_are_served_one_per_read_moving_a_fake_clock() -> None:
     reports = [codec.encode_report(codec.TrackerReport(num_samples=1, sample_count=k)) for k in range(3)]
     dev = FakeHidDevice(reports, clock=clock, report_period_s=0.002)
     dev.open()
-    got = [codec.decode_report(bytes(dev.read(64))).sample_count for _ in range(3)]
+    got = [codec.decode_as(codec.TrackerReport, bytes(dev.read(64))).sample_count for _ in range(3)]
     assert got == [0, 1, 2] and clock() == pytest.approx(10.006)
     assert dev.read(64, 20) == [] and clock() == pytest.approx(
         10.026

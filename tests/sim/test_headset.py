@@ -23,7 +23,7 @@ def test_the_imu_turns_with_the_rig_and_sees_gravity() -> None:
     dev = rig_headset(imu, clock, SimPanel.free_running(100.0), transport_s=0.0)
     dev.open()
     clock.advance(1.0)
-    reps = [codec.decode_report(bytes(d)) for d in iter(lambda: dev.read(64), [])]
+    reps = [codec.decode_as(codec.TrackerReport, bytes(d)) for d in iter(lambda: dev.read(64), [])]
     assert len(reps) == dev.QUEUE  # a reader a second late gets hidraw's newest 64
     assert [r.sample_count for r in reps] == list(range(reps[0].sample_count, reps[0].sample_count + 64))
     gyro_y = np.array([r.gyro[0][1] for r in reps])
@@ -42,6 +42,6 @@ def test_no_samples_before_the_rig_reports_and_none_past_its_newest_report() -> 
     imu.feed(RigStatus(100.1, (0.0, 0.0, 0.0), "Idle"))
     imu.feed(RigStatus(100.2, (0.0, 0.0, 0.0), "Idle"))
     clock.advance(0.2)  # now 100.4: the reports cover up to 100.2
-    reps = [codec.decode_report(bytes(d)) for d in iter(lambda: dev.read(64), [])]
+    reps = [codec.decode_as(codec.TrackerReport, bytes(d)) for d in iter(lambda: dev.read(64), [])]
     assert reps and len(reps) <= 100
     assert imu.coverage() == pytest.approx((100.102, 100.1995))

@@ -7,9 +7,6 @@ through its clock estimate within 1 ms, with ReadPixel switched on for the run a
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import ParamSpec, Protocol, TypeVar
-
 import numpy as np
 import pytest
 from riftd.drivers.dk2.codec import Display, decode_as
@@ -19,16 +16,10 @@ from riftd.core.sensor import SensorSource
 from riftd.latency import LatencyTracker
 from riftd.sim.latency_headset import FakeHeadset
 from riftd.sim.latency_loop import latency_loop
+from tests.latency.helpers import num, obj
+from tests.support.xvfb import FreshThread
 
-P = ParamSpec("P")
-T = TypeVar("T")
 pytestmark = pytest.mark.realtime  # a window under Xvfb, presenting in real time
-
-
-class FreshThread(Protocol):
-    """tests/support/xvfb.py's ``fresh_thread``: ``fn(*args)`` on a new thread, its result or its error."""
-
-    def __call__(self, fn: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> T: ...
 
 
 def _run_loop(
@@ -62,24 +53,25 @@ def test_measured_latency_matches_the_injected_scan_out_delay(
     assert len(delivered) > 60 and all(g == i % 256 for i, g in delivered.items())
     m = tracker.matches()
     stats = tracker.stats()
-    c = stats["counters"]
+    c = obj(stats["counters"])
     # Every frame the panel showed is matched; frames it replaced before a vsync (presented less than half
     # a period after the previous one, when the loop caught up after a stall) are counted as not shown.
     assert headset.panel is not None
     shown = len(headset.panel.shown)
     # (A frame first seen right after vsyncs whose reports were all lost is counted, not measured.)
     # A frame whose only vsync no received report carried (the reader lost >= 13 reports) is invisible.
-    hidden = c["vsyncs_unreported"]
-    assert shown - 2 - hidden <= stats["matched"] + c["ambiguous_matches"] <= shown, c
-    assert stats["matched"] + c["ambiguous_matches"] + c["frames_not_shown"] >= len(delivered) - 3, c
-    assert stats["matched"] > 0.7 * shown, c
-    assert c["unmatched_vsyncs"] <= 1, c  # only the stream's state before the first vsync
+    hidden = num(c["vsyncs_unreported"])
+    matched, ambiguous = num(stats["matched"]), num(c["ambiguous_matches"])
+    assert shown - 2 - hidden <= matched + ambiguous <= shown, c
+    assert matched + ambiguous + num(c["frames_not_shown"]) >= len(delivered) - 3, c
+    assert matched > 0.7 * shown, c
+    assert num(c["unmatched_vsyncs"]) <= 1, c  # only the stream's state before the first vsync
     settled = m[m["t_vsync_device_s"] > m["t_vsync_device_s"][0] + 0.5]  # after the clock fit settled
     err = settled["present_to_vsync_s"] - delay_ms * 1e-3
     assert np.all(np.abs(err) < 1e-3), (err.min(), err.max(), stats["clock"])
-    assert stats["stages"]["present_to_vsync_ms"]["p50"] == pytest.approx(delay_ms, abs=1.0)
+    assert num(obj(obj(stats["stages"])["present_to_vsync_ms"])["p50"]) == pytest.approx(delay_ms, abs=1.0)
     # Motion-to-photon adds the render path and half the scan-out on top of the injected delay.
-    assert stats["p50"] > delay_ms + 6.5
+    assert num(stats["p50"]) > delay_ms + 6.5
 
 
 def test_loop_through_the_live_link(x_env: str, fresh_thread: FreshThread) -> None:

@@ -27,7 +27,15 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from riftd.core.contracts import EyePositions, Gaze, GovernorReport, JsonObject, PresentReport, empty_rays
+from riftd.core.contracts import (
+    EyePositions,
+    Gaze,
+    GovernorReport,
+    JsonObject,
+    PresentReport,
+    RenderResult,
+    empty_rays,
+)
 from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
@@ -40,7 +48,7 @@ from riftd.core.sensor import (
     StreamStats,
 )
 from riftd.daemon.config import Config
-from riftd.daemon.render_process import RenderFault, RenderResult, ReplyWatch
+from riftd.daemon.render_process import RenderFault, ReplyWatch
 
 
 class FakeSource(SensorSource):
@@ -191,17 +199,22 @@ class FakeTracker:
         self.updates = 0
 
     def update(self, samples: NDArray[np.void]) -> None:
-        with self._lock:
-            self._update(samples)
+        self.process(samples)
 
-    def _update(self, samples: NDArray[np.void]) -> None:
-        self.updates += 1
-        for s in samples:
-            dt = float(s["t_device_s"]) - self.t if len(self.ts) > 1 else 0.0
-            self.yaws.append(self.yaws[-1] + float(s["gyro"][1]) * max(dt, 0.0))
-            self.ts.append(float(s["t_device_s"]))
-            self.t = float(s["t_device_s"])
-            self.w = np.array(s["gyro"], dtype=np.float64)
+    def process(self, samples: NDArray[np.void]) -> NDArray[np.float64]:
+        """``update``, returning the orientation after each sample, shape (n, 4), as
+        riftd.tracking.Tracker.process does."""
+        with self._lock:
+            self.updates += 1
+            out = np.empty((len(samples), 4))
+            for i, s in enumerate(samples):
+                dt = float(s["t_device_s"]) - self.t if len(self.ts) > 1 else 0.0
+                self.yaws.append(self.yaws[-1] + float(s["gyro"][1]) * max(dt, 0.0))
+                self.ts.append(float(s["t_device_s"]))
+                self.t = float(s["t_device_s"])
+                self.w = np.array(s["gyro"], dtype=np.float64)
+                out[i] = _yaw_q(self.yaws[-1] - self.offset)
+            return out
 
     @property
     def orientation(self) -> NDArray[np.float64]:

@@ -12,8 +12,19 @@ import shutil
 import subprocess
 import sys
 import threading
+from collections.abc import Callable, Iterator
+from typing import NoReturn, ParamSpec, Protocol, TypeVar
 
 import pytest
+
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
+
+class FreshThread(Protocol):
+    """The ``fresh_thread`` fixture: ``fn(*args, **kwargs)`` on a new thread, its result or its error."""
+
+    def __call__(self, fn: Callable[_P, _T], /, *args: _P.args, **kwargs: _P.kwargs) -> _T: ...
 
 
 def _say(msg: str) -> None:
@@ -33,7 +44,7 @@ def _die_with_parent() -> None:
         pass
 
 
-def _missing(reason: str) -> None:
+def _missing(reason: str) -> NoReturn:
     """Skip, and say so on the terminal; with the environment variable CI set, fail instead: CI installs
     Xvfb (.ci/run), so its absence there is a setup fault, not a pass."""
     if os.environ.get("CI"):
@@ -43,7 +54,7 @@ def _missing(reason: str) -> None:
 
 
 @contextlib.contextmanager
-def _xvfb(screen: str):
+def _xvfb(screen: str) -> Iterator[str]:
     """A private Xvfb with one screen of ``screen`` ("WxHxD"); yields ':N' (skips when Xvfb is missing)."""
     exe = shutil.which("Xvfb")
     if exe is None:
@@ -75,14 +86,14 @@ def _xvfb(screen: str):
 
 
 @pytest.fixture(scope="session")
-def xvfb_display():
+def xvfb_display() -> Iterator[str]:
     """A ':N' display string of a private Xvfb (2048 x 2048 x 24: room for a 1080 x 1920 portrait window)."""
     with _xvfb("2048x2048x24") as display:
         yield display
 
 
 @pytest.fixture
-def dk2_screen_env(monkeypatch):
+def dk2_screen_env(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     """$DISPLAY on a private Xvfb whose only monitor has the DK2's portrait mode, 1080 x 1920."""
     with _xvfb("1080x1920x24") as display:
         monkeypatch.setenv("DISPLAY", display)
@@ -91,7 +102,7 @@ def dk2_screen_env(monkeypatch):
 
 
 @pytest.fixture
-def x_env(xvfb_display, monkeypatch):
+def x_env(xvfb_display: str, monkeypatch: pytest.MonkeyPatch) -> str:
     """$DISPLAY pointed at the private Xvfb for one test (and no Wayland)."""
     monkeypatch.setenv("DISPLAY", xvfb_display)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -99,7 +110,7 @@ def x_env(xvfb_display, monkeypatch):
 
 
 @pytest.fixture
-def fresh_thread():
+def fresh_thread() -> FreshThread:
     """``fresh_thread(fn, *args)``: run fn on a new thread and return its result (re-raising its error).
 
     A window's GLX context cannot be made current on a thread that holds an EGL context (libglvnd: one
@@ -107,20 +118,21 @@ def fresh_thread():
     The daemon presents from its own frame thread for the same reason.
     """
 
-    def run(fn, *args, **kwargs):
-        box: dict = {}
+    def run(fn: Callable[_P, _T], /, *args: _P.args, **kwargs: _P.kwargs) -> _T:
+        results: list[_T] = []
+        errors: list[BaseException] = []
 
-        def target():
+        def target() -> None:
             try:
-                box["result"] = fn(*args, **kwargs)
+                results.append(fn(*args, **kwargs))
             except BaseException as exc:
-                box["error"] = exc
+                errors.append(exc)
 
         t = threading.Thread(target=target, name="present-test")
         t.start()
         t.join()
-        if "error" in box:
-            raise box["error"]
-        return box.get("result")
+        if errors:
+            raise errors[0]
+        return results[0]
 
     return run

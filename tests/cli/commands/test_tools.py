@@ -14,7 +14,7 @@ from riftd.api.client import Client, RpcError
 from riftd.api.server import Server
 from riftd.cli.commands import watch
 from riftd.cli.main import main
-from riftd.cli.replies import ReplyError
+from riftd.cli.replies import Reply, ReplyError
 from riftd.core.contracts import FrameRecord
 from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
@@ -170,7 +170,7 @@ def test_client_call_and_subscribe(served: Pipeline, sock_path: Path) -> None:
         assert e.value.code == -32601
         it = c.subscribe("frames", rate_hz=50)
         a, b = next(it), next(it)
-        assert b["index"] > a["index"]
+        assert Reply.of(b, "frames").integer("index") > Reply.of(a, "frames").integer("index")
         assert (
             c.call("unsubscribe", topic="frames")["delivered"] >= 2
         )  # replies still found amid notifications
