@@ -18,8 +18,6 @@ from typing import TypedDict
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from riftd.render.metric_libs import (
-    BENCH_HINT,
-    MetricUnavailable,
     flip_error_map,
     peak_signal_noise_ratio,
     structural_similarity,
@@ -27,8 +25,6 @@ from riftd.render.metric_libs import (
 from riftd.render.optics import Hmd
 
 __all__ = [
-    "BENCH_HINT",
-    "MetricUnavailable",
     "RegionError",
     "ViewingCondition",
     "as_float_image",

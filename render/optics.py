@@ -42,14 +42,11 @@ __all__ = [
     "CHANNELS",
     "EYES",
     "Hmd",
-    "HmdConfigError",
     "Inverse",
     "InverseNotConverged",
     "LensUniforms",
     "channel_index",
-    "default_config_path",
     "eye_index",
-    "load_hmd_config",
     "tan_to_dir",
 ]
 

@@ -37,10 +37,6 @@ import moderngl
 import numpy as np
 from numpy.typing import NDArray
 from riftd.render.displays import (
-    DK2_EDID_NAME,
-    DK2_EDID_VENDOR,
-    DK2_NAME_PATTERN,
-    DK2_NATIVE_SIZE,
     DK2_REFRESH_HZ,
     DisplayError,
     EdidInfo,
@@ -48,9 +44,7 @@ from riftd.render.displays import (
     display_server_available,
     find_dk2_monitor,
     list_monitors,
-    parse_edid,
     pick_monitor,
-    probe_displays,
     read_drm_edids,
     require_glfw,
 )
@@ -58,11 +52,8 @@ from riftd.render.gl_shaders import GLSL_VERSION, shader_text
 from riftd.render.screen_layout import (
     ROTATION_CODE,
     ROTATIONS,
-    frame_point_on_screen,
     letterbox,
     resolve_rotation,
-    rotate_image,
-    rotation_from_config,
 )
 
 from riftd.core.contracts import JsonObject
@@ -76,34 +67,7 @@ if TYPE_CHECKING:
     # glfw's stubs name its pointer types only there (the package itself has no such attribute).
     from glfw import _GLFWwindowPointerT as Window
 
-__all__ = [
-    "DK2_EDID_NAME",
-    "DK2_EDID_VENDOR",
-    "DK2_NAME_PATTERN",
-    "DK2_NATIVE_SIZE",
-    "DK2_REFRESH_HZ",
-    "ROTATIONS",
-    "DisplayError",
-    "EdidInfo",
-    "MonitorInfo",
-    "PresentTiming",
-    "Presenter",
-    "PresenterOptions",
-    "display_server_available",
-    "egl_context_current",
-    "find_dk2_monitor",
-    "frame_point_on_screen",
-    "letterbox",
-    "list_monitors",
-    "open_display",
-    "parse_edid",
-    "pick_monitor",
-    "probe_displays",
-    "read_drm_edids",
-    "resolve_rotation",
-    "rotate_image",
-    "rotation_from_config",
-]
+__all__ = ["PresentTiming", "Presenter", "PresenterOptions", "egl_context_current", "open_display"]
 
 log = logging.getLogger("riftd.render.present")
 

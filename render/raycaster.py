@@ -25,16 +25,14 @@ from riftd.render.bvh import Bvh
 from riftd.render.direct import DirectPipeline
 from riftd.render.frame_stats import (
     CTR_PER_EYE,
-    TIER_NAMES,
     FrameInfo,
     FrameStats,
-    RayCounts,
     frame_stats,
     read_counters,
 )
 from riftd.render.gl_resources import OutputTarget, ProgramCache, UniformValue, lens_uniforms
 from riftd.render.gl_shaders import assemble
-from riftd.render.gpu_scene import ALL_FEATURES, TEXTURE_MAX_SIZE, TEXTURE_UNIT_BASE, GpuScene
+from riftd.render.gpu_scene import GpuScene
 from riftd.render.grid import Centres, Grid
 from riftd.render.optics import Hmd
 from riftd.render.readback import AovArray, lens_probe, read_aovs
@@ -42,39 +40,12 @@ from riftd.render.scene import Scene
 from riftd.render.settings import (
     AOV_FRAMES,
     AOVS,
-    BASELINES,
-    BVH_AUTO_MIN_OBJECTS,
-    BVH_CHOICES,
-    CHROMAS,
-    DENSITY_RANGE,
-    FOVS,
-    MODES,
-    RENDER_SCALES,
     RenderSettings,
 )
 
 from riftd.core import quat
 
-__all__ = [
-    "ALL_FEATURES",
-    "AOVS",
-    "AOV_FRAMES",
-    "BASELINES",
-    "BVH_AUTO_MIN_OBJECTS",
-    "BVH_CHOICES",
-    "CHROMAS",
-    "DENSITY_RANGE",
-    "FOVS",
-    "MODES",
-    "RENDER_SCALES",
-    "TEXTURE_MAX_SIZE",
-    "TEXTURE_UNIT_BASE",
-    "TIER_NAMES",
-    "FrameStats",
-    "RayCounts",
-    "Raycaster",
-    "RenderSettings",
-]
+__all__ = ["Raycaster"]
 
 F64 = NDArray[np.float64]
 _TAG_LIMIT = 1 << 24  # frame tags are exact integers in float32 alpha up to here

@@ -27,8 +27,6 @@ __all__ = [
     "GUARD_B",
     "GUARD_MARGIN_PX",
     "GUARD_R",
-    "MODES",
-    "TIER_NAMES",
     "ExpectedRays",
     "block_eccentricity",
     "count_rays",

@@ -17,10 +17,10 @@ from numpy.typing import NDArray
 from riftd.drivers import register_scheme
 from riftd.drivers.registry import SourceFactory, SourceSpec, unregister_scheme
 
+from riftd.core.device_info import DeviceInfo
 from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
-    DeviceInfo,
     EndOfStream,
     LinkState,
     SampleBatch,

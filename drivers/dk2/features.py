@@ -19,8 +19,7 @@ from numpy.typing import NDArray
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.discovery import DK2_PID, OCULUS_VID
 
-from riftd.core.device_info import HostCalibration, ImuInfo, json_view
-from riftd.core.sensor import DeviceInfo
+from riftd.core.device_info import DeviceInfo, HostCalibration, ImuInfo, json_view
 
 log = logging.getLogger("riftd.drivers")
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING
 
-from riftd.core.sensor import DeviceInfo, LinkState, StreamStats
+from riftd.core.device_info import DeviceInfo
+from riftd.core.sensor import LinkState, StreamStats
 
 if TYPE_CHECKING:
     from riftd.drivers.dk2.stream import SampleStream

@@ -17,7 +17,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from riftd.api.pose_reader import PoseReader as PoseReader  # the shared-memory pose channel (docs/api.md)
 from riftd.core import paths
 from riftd.core.contracts import JsonObject
 

@@ -27,7 +27,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from riftd.core.contracts import FrameRecord, JsonObject, PipelineView, PoseSnapshot, SampleBatch
+from riftd.core.contracts import FrameRecord, JsonObject, PipelineView, PoseSnapshot
+from riftd.core.sensor import SampleBatch
 
 log = logging.getLogger("riftd.api.shm")
 

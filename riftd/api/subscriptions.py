@@ -18,7 +18,8 @@ from collections.abc import Callable
 from typing import Protocol
 
 from riftd.api.rpc import dumps
-from riftd.core.contracts import FrameRecord, JsonObject, PoseSnapshot, SampleBatch
+from riftd.core.contracts import FrameRecord, JsonObject, PoseSnapshot
+from riftd.core.sensor import SampleBatch
 
 __all__ = [
     "DEFAULT_RATE_HZ",

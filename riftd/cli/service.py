@@ -21,8 +21,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
-from riftd.core.errors import UserError
-from riftd.daemon.config import Config, ConfigError
+from riftd.core.errors import ConfigError, UserError
+from riftd.daemon.config import Config
 
 if TYPE_CHECKING:
     from riftd.daemon.pipeline import Pipeline

@@ -22,7 +22,7 @@ from typing import NotRequired, Protocol, Required, TypedDict, TypeVar, runtime_
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.sensor import SampleBatch, SensorSource, SourceCapabilities
+from riftd.core.sensor import SampleBatch
 
 __all__ = [
     "ConfigChange",
@@ -42,9 +42,6 @@ __all__ = [
     "RenderResult",
     "RenderStats",
     "Renderer",
-    "SampleBatch",
-    "SensorSource",
-    "SourceCapabilities",
     "Tracker",
     "empty_rays",
     "pose_json",

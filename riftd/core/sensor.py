@@ -20,17 +20,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 # re-exported: part of the SensorSource interface
-from riftd.core.device_info import DeviceInfo, HostCalibration, ImuInfo
+from riftd.core.device_info import DeviceInfo
 
 __all__ = [
     "REPORT_DTYPE",
     "SAMPLE_DTYPE",
     "CaptureSink",
     "ConnectHook",
-    "DeviceInfo",
     "EndOfStream",
-    "HostCalibration",
-    "ImuInfo",
     "LinkState",
     "RecordableSource",
     "Records",

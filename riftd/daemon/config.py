@@ -22,7 +22,7 @@ from riftd.core import paths
 from riftd.core.errors import ConfigError
 from riftd.core.tomlschema import check_tables, read_toml
 
-__all__ = ["Config", "ConfigError", "from_dotted", "load_file", "validate"]
+__all__ = ["Config", "from_dotted", "load_file", "validate"]
 
 
 def _config_error(source: str | None, line: int, key: str, reason: str) -> ConfigError:

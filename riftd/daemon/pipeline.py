@@ -32,7 +32,6 @@ from pathlib import Path
 from riftd.core.contracts import Tracker
 from riftd.core.sensor import SensorError, SensorSource
 from riftd.daemon.config import Config
-from riftd.daemon.frame_slots import MAX_PENDING_LATCHES, frames_expected
 from riftd.daemon.frames import FrameLoop, FrameStage, RendererFactory
 from riftd.daemon.reader import (
     LIVE_OPEN_RETRY_S,
@@ -42,9 +41,9 @@ from riftd.daemon.reader import (
     default_tracker_factory,
 )
 from riftd.daemon.state import PipelineState
-from riftd.daemon.view import STARTING, Supervises, View
+from riftd.daemon.view import Supervises, View
 
-__all__ = ["MAX_PENDING_LATCHES", "STARTING", "Pipeline", "frames_expected"]
+__all__ = ["Pipeline"]
 
 log = logging.getLogger("riftd.daemon.pipeline")
 

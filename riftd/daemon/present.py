@@ -302,8 +302,8 @@ def _num(v: object) -> float:
 
 def _rotation_settings(hmd_config: str | Path | None) -> tuple[str, str]:
     """(rotation, portrait_rotation) from dk2.toml [presentation]; the defaults if it has none."""
-    from riftd.render.optics import HmdConfigError, load_hmd_config
-    from riftd.render.present import rotation_from_config
+    from riftd.render.hmd_config import HmdConfigError, load_hmd_config
+    from riftd.render.screen_layout import rotation_from_config
 
     try:
         data = load_hmd_config(hmd_config, partial=True)

@@ -30,15 +30,18 @@ from riftd.core.contracts import (
     RenderResult,
     ray_counts,
 )
-from riftd.daemon.config import HMD, Config, ConfigError
+from riftd.core.errors import ConfigError
+from riftd.daemon.config import HMD, Config
 from riftd.daemon.governor import Floor, RaycasterLimits, RenderGovernor, budget_from_config
 
 if TYPE_CHECKING:
     import moderngl
 
     from riftd.daemon.present import WindowPresenter
-    from riftd.render.raycaster import FrameStats, Raycaster, RenderSettings
+    from riftd.render.frame_stats import FrameStats
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import Scene
+    from riftd.render.settings import RenderSettings
 
 log = logging.getLogger("riftd.render")
 
@@ -54,7 +57,7 @@ Priority = dict[str, int | str]
 
 def render_settings(config: Config) -> RenderSettings:
     """RenderSettings from the [render] section (its values already checked by the config schema)."""
-    from riftd.render.raycaster import RenderSettings
+    from riftd.render.settings import RenderSettings
 
     tiers = config["render.tiers"]
     g = config["render.gaze"]
@@ -78,7 +81,7 @@ def render_settings(config: Config) -> RenderSettings:
 
 def raycaster_limits() -> RaycasterLimits:
     """What the raycaster accepts, for the governor (which knows no GL)."""
-    from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES
+    from riftd.render.settings import DENSITY_RANGE, RENDER_SCALES
 
     return RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES)
 

@@ -35,7 +35,6 @@ __all__ = [
     "BACKOFF_MAX_S",
     "FIRST_FRAME_HANG_S",
     "FrameWatch",
-    "RenderFault",
     "RenderHealth",
     "RenderSupervision",
     "SupervisedRenderer",

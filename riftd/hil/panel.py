@@ -106,7 +106,8 @@ def place_patch(
     pixels) or ``frac:X,Y`` (centre as fractions of the frame's width and height). PatchError if the
     spec is malformed or the patch would not lie wholly inside the frame."""
     from riftd.latency import ScanTiming
-    from riftd.render.optics import Hmd, HmdConfigError
+    from riftd.render.hmd_config import HmdConfigError
+    from riftd.render.optics import Hmd
 
     try:
         hmd = Hmd.load(hmd_config)
@@ -192,8 +193,9 @@ class WindowPanel:
     ) -> WindowPanel:
         """The window per ``--display`` (``auto``, a monitor NAME, or ``window`` for a desktop window of
         ``window_size``); DisplayError saying why when there is no display server or no DK2 monitor."""
-        from riftd.render.optics import load_hmd_config
-        from riftd.render.present import open_display, rotation_from_config
+        from riftd.render.hmd_config import load_hmd_config
+        from riftd.render.present import open_display
+        from riftd.render.screen_layout import rotation_from_config
 
         rotation, portrait = rotation_from_config(
             load_hmd_config(hmd_config, partial=True).get("presentation")
@@ -240,7 +242,7 @@ class WindowPanel:
     def patch_on_screen(self, fb_size: tuple[int, int], rotation: str) -> tuple[int, int, int, int]:
         """The patch's inner half in framebuffer pixels (x0, y0, x1, y1 from the top-left, exclusive):
         clear of the blur at its edges when the frame is scaled into a smaller window."""
-        from riftd.render.present import frame_point_on_screen
+        from riftd.render.screen_layout import frame_point_on_screen
 
         x0, y0, x1, y1 = self.placement.rect()
         q = self.placement.size_px / 4

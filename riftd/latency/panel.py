@@ -47,7 +47,7 @@ class ScanTiming:
     def from_hmd_config(cls, path: str | Path | None = None) -> ScanTiming:
         """Values from the ``[panel]`` section of the HMD config (default: the bundled one), defaults for
         keys it lacks. A broken file raises ValueError naming file, line and key."""
-        from riftd.render.optics import load_hmd_config
+        from riftd.render.hmd_config import load_hmd_config
 
         section = load_hmd_config(path, partial=True).get("panel", {})
         keys = {  # dk2.toml [panel] key -> field (the HMD schema has checked each value)

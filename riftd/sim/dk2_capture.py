@@ -24,19 +24,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riftd.drivers.dk2 import codec
-from riftd.sim.dk2_reports import pack21_array, pack_tracker_reports
+from riftd.sim.dk2_reports import pack_tracker_reports
 from riftd.sim.head_motion import (
-    EXTREME_EVENTS,
-    GRAVITY,
-    MAG_EARTH_WORLD,
     MOTIONS,
-    SAMPLE_RATE_HZ,
     ImuMotion,
     Motion,
-    Wave,
-    drop_pulses,
     imu_motion,
-    spin_pulses,
 )
 from riftd.sim.usbmon_events import HOST_EPOCH_NS, control_events, in_events, write_capture
 
@@ -494,24 +487,4 @@ def _main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(_main())
 
-__all__ = [
-    "DEMO_ARGS",
-    "ENCODED_DTYPE",
-    "EXTREME_ARGS",
-    "EXTREME_EVENTS",
-    "GRAVITY",
-    "HOST_EPOCH_NS",
-    "MAG_EARTH_WORLD",
-    "MOTIONS",
-    "SAMPLE_RATE_HZ",
-    "ImuMotion",
-    "Motion",
-    "SynthResult",
-    "Wave",
-    "drop_pulses",
-    "imu_motion",
-    "pack21_array",
-    "pack_tracker_reports",
-    "spin_pulses",
-    "synth_capture",
-]
+__all__ = ["DEMO_ARGS", "ENCODED_DTYPE", "EXTREME_ARGS", "SynthResult", "synth_capture"]

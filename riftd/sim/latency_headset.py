@@ -230,7 +230,6 @@ def write_run_capture(
 
 
 __all__ = [
-    "DeviceClock",
     "FakeHeadset",
     "HidFeatures",
     "SyntheticRun",

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.sensor import DeviceInfo, HostCalibration
+from riftd.core.device_info import DeviceInfo, HostCalibration
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,7 +31,7 @@ from typing import Literal, overload
 import numpy as np
 
 from riftd.core import quat
-from riftd.core.sensor import DeviceInfo, ImuInfo
+from riftd.core.device_info import DeviceInfo, ImuInfo
 from riftd.tracking import frames, prediction
 from riftd.tracking.accel_clip import ClipEpisodes, Refed
 from riftd.tracking.calibration import ImuCalibration
@@ -53,7 +53,7 @@ from riftd.tracking.recovery import Recovery
 from riftd.tracking.timeline import Admit, Timeline, bridge_rates
 from riftd.tracking.vqf_filter import VqfFilter
 
-__all__ = ["COUNTER_NAMES", "MODES", "SMALL_BATCH", "PoseSample", "Tracker", "TrackerParams"]
+__all__ = ["SMALL_BATCH", "PoseSample", "Tracker"]
 
 #: Batches up to this size take the scalar path: the live link delivers 1-2 samples per read, where the
 #: vectorised path's fixed numpy overhead (~60 small-array calls) would dominate. Both paths give the

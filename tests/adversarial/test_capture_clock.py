@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from riftd.core.device_info import DeviceInfo
 from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
-    DeviceInfo,
     EndOfStream,
     LinkState,
     SampleBatch,

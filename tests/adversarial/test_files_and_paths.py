@@ -243,7 +243,8 @@ def _toml_cases(tmp_path: Path) -> dict[str, Path]:
 
 @pytest.mark.parametrize("case", ["config-400-digits", "config-deep", "config-not-utf8"])
 def test_hostile_config_files_get_a_named_error(tmp_path: Path, case: str) -> None:
-    from riftd.daemon.config import Config, ConfigError
+    from riftd.core.errors import ConfigError
+    from riftd.daemon.config import Config
 
     path = _toml_cases(tmp_path)[case]
     with pytest.raises(ConfigError) as info:
@@ -260,7 +261,7 @@ def test_hostile_config_files_get_a_named_error(tmp_path: Path, case: str) -> No
     ids=["scene-400-digits", "scene-deep"],
 )
 def test_hostile_scene_files_get_a_named_error(tmp_path: Path, text: str) -> None:
-    from riftd.daemon.config import ConfigError
+    from riftd.core.errors import ConfigError
 
     path = tmp_path / "hostile.toml"
     path.write_text(text)

@@ -10,13 +10,8 @@ import pytest
 
 from riftd.core.contracts import empty_rays
 from riftd.daemon.config import Config
-from riftd.daemon.supervisor import (
-    BACKOFF_FIRST_S,
-    FrameWatch,
-    RenderFault,
-    SupervisedRenderer,
-    SupervisedRenderers,
-)
+from riftd.daemon.render_process import RenderFault
+from riftd.daemon.supervisor import BACKOFF_FIRST_S, FrameWatch, SupervisedRenderer, SupervisedRenderers
 from tests.support.daemon import StandInStarts
 
 Q = np.array([1.0, 0.0, 0.0, 0.0])

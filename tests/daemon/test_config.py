@@ -7,9 +7,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from riftd.render.raycaster import CHROMAS
+from riftd.render.settings import CHROMAS
 
-from riftd.daemon.config import SCHEMA, Config, ConfigError
+from riftd.core.errors import ConfigError
+from riftd.daemon.config import SCHEMA, Config
 from riftd.daemon.render_process import render_settings
 
 

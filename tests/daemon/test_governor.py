@@ -12,7 +12,7 @@ from dataclasses import replace
 from typing import Any
 
 import pytest
-from riftd.render.raycaster import DENSITY_RANGE, RENDER_SCALES, RenderSettings
+from riftd.render.settings import DENSITY_RANGE, RENDER_SCALES, RenderSettings
 
 from riftd.daemon.governor import Floor, Governor, RaycasterLimits, RenderGovernor, Rung, build_ladder
 from riftd.daemon.render_process import raycaster_limits

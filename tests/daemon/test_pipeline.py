@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from riftd.daemon.config import Config
-from riftd.daemon.pipeline import Pipeline, frames_expected
+from riftd.daemon.frame_slots import frames_expected
+from riftd.daemon.pipeline import Pipeline
 from tests.support.daemon import FakeRenderer, Fakes, FakeSource, fake_tracker
 
 

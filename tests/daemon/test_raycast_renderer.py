@@ -10,8 +10,9 @@ import moderngl
 import numpy as np
 import pytest
 from riftd.render.optics import Hmd
-from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.raycaster import Raycaster
 from riftd.render.scene import parse_scene
+from riftd.render.settings import RenderSettings
 
 from riftd.core import paths
 from riftd.daemon.config import Config

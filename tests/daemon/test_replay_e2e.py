@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from riftd.core import paths
-from riftd.daemon.pipeline import frames_expected
+from riftd.daemon.frame_slots import frames_expected
 from tests.support.daemon import Daemons, RawClient, RawClientFactory
 
 HANG_GUARD_S = 60.0

@@ -10,7 +10,8 @@ import pytest
 from numpy.typing import NDArray
 
 from riftd.core.contracts import ConfigChange, EyePositions, Gaze, PoseSnapshot
-from riftd.daemon.config import Config, ConfigError
+from riftd.core.errors import ConfigError
+from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
 from riftd.daemon.runtime_config import RuntimeConfig
 from tests.support.daemon import FakeRenderer, Fakes, Stats, fake_tracker

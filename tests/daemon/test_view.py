@@ -8,9 +8,11 @@ import threading
 import pytest
 
 from riftd.core.contracts import FrameRecord, PipelineView, PoseSnapshot
-from riftd.daemon.config import Config, ConfigError
-from riftd.daemon.pipeline import STARTING, Pipeline
+from riftd.core.errors import ConfigError
+from riftd.daemon.config import Config
+from riftd.daemon.pipeline import Pipeline
 from riftd.daemon.supervisor import SupervisedRenderers
+from riftd.daemon.view import STARTING
 from tests.support.daemon import FakeRenderer, Fakes, FedSource, RecordingSource, StandInStarts, fake_tracker
 
 HANG_GUARD_S = 30.0

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -133,11 +134,11 @@ def test_sigint_stops_the_rig_and_reports(grbl_sim: GrblFactory, hil: HilRun, tm
     sim = grbl_sim()
     sent: list[int] = []
 
-    def interrupt(rig: GrblSim) -> None:  # Ctrl-C while the profile runs, timed by the rig's own events
-        moving = any(line.startswith("$J") for line in rig.lines)
-        if moving and not sent and rig.reports >= INTERRUPT_AFTER_REPORTS:
+    def interrupt(rig: GrblSim) -> None:  # Ctrl-C while the rig is jogging, timed by its own reports
+        if rig.state == "Jog" and not sent and rig.reports >= INTERRUPT_AFTER_REPORTS:
             sent.append(rig.reports)
-            os.kill(os.getpid(), signal.SIGINT)
+            # to the main thread, as a terminal's Ctrl-C reaches the foreground process's main thread
+            signal.pthread_kill(threading.main_thread().ident or 0, signal.SIGINT)
 
     sim.report_listeners.append(interrupt)
     rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from riftd.render.present import frame_point_on_screen, open_display, rotate_image
+from riftd.render.present import open_display
+from riftd.render.screen_layout import frame_point_on_screen, rotate_image
 
 from riftd.hil.panel import PanelClosed, PatchError, PresentedPatch, WindowPanel, place_patch
 from riftd.sim.latency_headset import FakeHeadset
@@ -43,7 +44,7 @@ def test_place_patch_specs() -> None:
 
 
 def test_a_required_display_says_why_there_is_none() -> None:
-    from riftd.render.present import DisplayError
+    from riftd.render.displays import DisplayError
 
     with pytest.raises(DisplayError, match=r"\$DISPLAY / \$WAYLAND_DISPLAY unset"):
         open_display("auto", env={}, required=True)
@@ -54,7 +55,7 @@ def test_a_required_display_says_why_there_is_none() -> None:
 
 @pytest.mark.realtime
 def test_a_required_auto_display_without_a_dk2_fails_with_the_rule(x_env: str) -> None:
-    from riftd.render.present import DisplayError
+    from riftd.render.displays import DisplayError
 
     with pytest.raises(DisplayError, match=r"no DK2 among the monitors \('screen'\).*--display NAME"):
         open_display("auto", edids=[], required=True)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from riftd.latency import ClockEstimator
-from riftd.sim.latency_headset import DeviceClock, TransportJitter
+from riftd.sim.device_clock import DeviceClock
+from riftd.sim.latency_headset import TransportJitter
 from riftd.tracking.params import FloatArray
 
 

@@ -57,8 +57,9 @@ def test_warp_reference_edge_modes(hmd: Hmd) -> None:
 def test_gl_baselines_have_no_blue_rim_and_show_the_fov(
     gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str
 ) -> None:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import parse_scene
+    from riftd.render.settings import RenderSettings
 
     rc = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings(chroma="rgb"))
     try:
@@ -89,7 +90,7 @@ def test_gl_baselines_have_no_blue_rim_and_show_the_fov(
 
 
 def test_one_density_range_for_settings_config_and_cli() -> None:
-    from riftd.render.raycaster import DENSITY_RANGE, RenderSettings
+    from riftd.render.settings import DENSITY_RANGE, RenderSettings
 
     from riftd.core import paths
     from riftd.daemon.config import Config

@@ -12,9 +12,10 @@ import pytest
 from riftd.render import raycount
 from riftd.render.frame_stats import FrameStats
 from riftd.render.optics import Hmd
-from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.raycaster import Raycaster
 from riftd.render.raycount import ExpectedRays
 from riftd.render.scene import parse_scene
+from riftd.render.settings import RenderSettings
 
 pytestmark = pytest.mark.gl
 

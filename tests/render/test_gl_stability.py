@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 from riftd.render.optics import Hmd
-from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.raycaster import Raycaster
 from riftd.render.scene import parse_scene
+from riftd.render.settings import RenderSettings
 
 pytestmark = pytest.mark.gl
 

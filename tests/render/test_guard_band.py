@@ -15,8 +15,9 @@ pytestmark = [pytest.mark.gl, pytest.mark.slow]
 def test_resample_blue_in_the_edge_band_is_as_good_as_per_channel_rays(
     gl_ctx: moderngl.Context, hmd: Hmd, cheap_scene_toml: str
 ) -> None:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import parse_scene
+    from riftd.render.settings import RenderSettings
 
     rc = Raycaster(gl_ctx, hmd, parse_scene(cheap_scene_toml, "cheap.toml"), RenderSettings())
     images = {}

@@ -48,7 +48,8 @@ def _as_f64(aovs: dict[str, AovArray]) -> Aovs:
 
 
 def _aovs(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene, **settings: str | float) -> Aovs:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
     rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(**{**FEW_RAYS, **settings}))
     try:
@@ -175,8 +176,9 @@ def test_bundled_mesh_scene_renders_in_every_mode(
 ) -> None:
     """mesh_room in each mode (each with another chroma; conventional at a small density): an image
     with the furniture in it, and the GPU's ray counts as in any scene."""
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import load_scene
+    from riftd.render.settings import RenderSettings
 
     sc = load_scene(repo_root / "configs/scenes/mesh_room.toml")
     rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS))
@@ -217,7 +219,8 @@ QUAD_UV = np.array([[[0, 1], [1, 1], [1, 0]], [[0, 1], [1, 0], [0, 0]]], float) 
 def test_base_colour_texture_lands_where_its_uvs_say(
     tmp_path: Path, gl_ctx: moderngl.Context, hmd: Hmd
 ) -> None:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
     write_glb(
         tmp_path / "q.glb", [("quad", QUAD, (1.0, 1.0, 1.0))], textures={0: (QUAD_UV, _quadrant_texture())}
@@ -254,7 +257,8 @@ def test_every_trace_variant_compiles_with_meshes_textures_and_bvh(
     """Compile only (no dispatch): the kernels `riftd bench render` uses (the 4x4-spp reference, rgb,
     sampled, SDK FOV, AOVs, the conventional eye buffers) all build for a textured mesh scene."""
     from riftd.render.gl_shaders import assemble
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
     write_glb(
         tmp_path / "q.glb", [("quad", QUAD, (1.0, 1.0, 1.0))], textures={0: (QUAD_UV, _quadrant_texture())}

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from riftd.render import metrics
+from riftd.render import metric_libs, metrics
 from riftd.render.optics import Hmd
 
 #: A reference image and a noisy copy, float32 [96, 128, 3] in [0, 1].
@@ -93,5 +93,5 @@ def test_bad_inputs_are_named(pair: Pair) -> None:
 def test_missing_package_names_the_bench_extra(pair: Pair, monkeypatch: pytest.MonkeyPatch) -> None:
     ref, noisy = pair
     monkeypatch.setitem(sys.modules, "flip_evaluator", None)  # makes `import flip_evaluator` fail
-    with pytest.raises(metrics.MetricUnavailable, match=r"flip-evaluator.*riftd\[bench\]"):
+    with pytest.raises(metric_libs.MetricUnavailable, match=r"flip-evaluator.*riftd\[bench\]"):
         metrics.flip(ref, noisy)

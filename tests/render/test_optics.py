@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from riftd.render.hmd_config import HmdConfigError, default_config_path
 from riftd.render.lens_models import SdkSpline
-from riftd.render.optics import Hmd, HmdConfigError, InverseNotConverged, default_config_path, tan_to_dir
+from riftd.render.optics import Hmd, InverseNotConverged, tan_to_dir
 
 #: A float64 or float32 array (the independent model runs in either).
 FArray = NDArray[np.floating[Any]]

@@ -10,24 +10,18 @@ import moderngl
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from riftd.render.present import (
+from riftd.render.displays import (
     DisplayError,
     EdidInfo,
     MonitorInfo,
-    Presenter,
-    PresenterOptions,
-    PresentTiming,
     find_dk2_monitor,
-    letterbox,
-    open_display,
     parse_edid,
     pick_monitor,
     probe_displays,
     read_drm_edids,
-    resolve_rotation,
-    rotate_image,
-    rotation_from_config,
 )
+from riftd.render.present import Presenter, PresenterOptions, PresentTiming, open_display
+from riftd.render.screen_layout import letterbox, resolve_rotation, rotate_image, rotation_from_config
 
 from tests.support.xvfb import FreshThread
 
@@ -277,8 +271,9 @@ def test_raycaster_renders_in_the_window_context_and_matches_the_headless_render
     """No CPU read-back on the way out: the Raycaster is built on the window's own context and its
     output texture is presented; the panel image equals the headless (EGL) render, rotated."""
     from riftd.render.optics import Hmd
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import parse_scene
+    from riftd.render.settings import RenderSettings
 
     hmd = Hmd.load()
     scene = parse_scene(cheap_scene_toml, "cheap.toml")

@@ -181,8 +181,9 @@ def test_resample_counts_include_the_guard_rays(hmd: Hmd) -> None:
 def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(
     gl_ctx: moderngl.Context, hmd: Hmd, flat_scene_toml: str, settings: dict[str, Any], count: dict[str, Any]
 ) -> None:
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import parse_scene
+    from riftd.render.settings import RenderSettings
 
     rc = Raycaster(gl_ctx, hmd, parse_scene(flat_scene_toml, "flat.toml"), RenderSettings(**settings))
     try:

@@ -16,8 +16,9 @@ import pytest
 from riftd.render import raycount
 from riftd.render.gl_shaders import shader_text
 from riftd.render.optics import Hmd
-from riftd.render.raycaster import Raycaster, RenderSettings
+from riftd.render.raycaster import Raycaster
 from riftd.render.scene import parse_scene
+from riftd.render.settings import RenderSettings
 
 
 def test_the_grid_sees_the_display_points_at_its_pixel_centres(hmd: Hmd) -> None:

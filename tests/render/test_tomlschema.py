@@ -6,11 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from riftd.render.optics import HmdConfigError, default_config_path, load_hmd_config
+from riftd.render.hmd_config import HmdConfigError, default_config_path, load_hmd_config
 from riftd.render.scene import SceneError, parse_scene
 
+from riftd.core.errors import ConfigError
 from riftd.core.tomlschema import KeyLocator, TomlError, check_tables, read_toml, satisfies
-from riftd.daemon.config import ConfigError, load_file
+from riftd.daemon.config import load_file
 
 TEXT = """\
 top = 1

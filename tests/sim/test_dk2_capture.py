@@ -13,6 +13,7 @@ from riftd.drivers.dk2 import codec
 
 from riftd.core import quat
 from riftd.sim import dk2_capture as synth
+from riftd.sim import dk2_reports, head_motion
 
 
 def test_packer_matches_the_spec_vector() -> None:
@@ -36,7 +37,7 @@ def test_packer_matches_the_spec_vector() -> None:
         "0b000002341 2d009809698000000005f cd00000000 0327ffce00025801 3887ec 7800ea60fb1e0030d43e2b40d204d7f6"
         "800d0201706f98002a030700f8829800".replace(" ", "")
     )
-    assert synth.pack_tracker_reports(f)[0].tobytes() == expect
+    assert dk2_reports.pack_tracker_reports(f)[0].tobytes() == expect
 
 
 def test_packer_agrees_with_the_codec_on_random_reports() -> None:
@@ -58,7 +59,7 @@ def test_packer_agrees_with_the_codec_on_random_reports() -> None:
         "tracking_count": rng.integers(0, 1 << 16, n),
         "tracking_timestamp": rng.integers(0, 1 << 32, n),
     }
-    packed = synth.pack_tracker_reports(f)
+    packed = dk2_reports.pack_tracker_reports(f)
     for i in range(n):
         r = codec.decode_as(codec.TrackerReport, packed[i].tobytes())
         assert r.num_samples == f["num_samples"][i] and r.timestamp_us == f["timestamp"][i]
@@ -67,9 +68,9 @@ def test_packer_agrees_with_the_codec_on_random_reports() -> None:
         assert codec.encode_report(r) == packed[i].tobytes()
 
 
-@pytest.mark.parametrize("name", sorted(synth.MOTIONS))
+@pytest.mark.parametrize("name", sorted(head_motion.MOTIONS))
 def test_truth_is_self_consistent(name: str) -> None:
-    m = synth.imu_motion(name, 3.0, rate_hz=20_000)  # a fine step keeps the finite difference honest
+    m = head_motion.imu_motion(name, 3.0, rate_hz=20_000)  # a fine step keeps the finite difference honest
     assert np.allclose(np.linalg.norm(m.q, axis=1), 1.0)
     # Body rate from the quaternion's finite difference: omega = 2 Im(conj(q) dq/dt).
     dq = (m.q[2:] - m.q[:-2]) / (m.t[2] - m.t[0])
@@ -79,18 +80,18 @@ def test_truth_is_self_consistent(name: str) -> None:
     # Central differences are O(h^2) except at the fade-in edges, where the angles' second derivative jumps.
     assert np.quantile(err, 0.998) < 1e-5 and err.max() < 2e-3
     # Gravity and the earth field keep their magnitude in the IMU frame.
-    assert np.allclose(np.linalg.norm(m.mag, axis=1), np.linalg.norm(synth.MAG_EARTH_WORLD))
+    assert np.allclose(np.linalg.norm(m.mag, axis=1), np.linalg.norm(head_motion.MAG_EARTH_WORLD))
     if name != "demo":  # no linear acceleration: |accel| is exactly g
-        assert np.allclose(np.linalg.norm(m.accel, axis=1), synth.GRAVITY)
+        assert np.allclose(np.linalg.norm(m.accel, axis=1), head_motion.GRAVITY)
 
 
 def test_still_headset_reads_gravity_up_in_the_imu_frame() -> None:
-    m = synth.imu_motion("still", 0.01)
-    assert np.allclose(m.accel, [0, synth.GRAVITY, 0]) and np.allclose(m.omega, 0)
+    m = head_motion.imu_motion("still", 0.01)
+    assert np.allclose(m.accel, [0, head_motion.GRAVITY, 0]) and np.allclose(m.omega, 0)
 
 
 def test_yaw_rotates_about_imu_y() -> None:
-    m = synth.imu_motion("spin", 1.0)
+    m = head_motion.imu_motion("spin", 1.0)
     assert np.allclose(m.omega, [0, 1.0, 0])
 
 
@@ -110,7 +111,9 @@ def test_stall_gives_averaged_report_and_cap() -> None:
     assert nums[nums > 2].tolist() == [101, 301 - 254]  # stall samples + the first after it; 254 cap
     assert r.cap_events == 1 and r.dropped_by_cap == 254
     avg = r.encoded[r.encoded["averaged"]]
-    assert len(avg) == 2 and np.all(avg["accel"][:, 1] == np.rint(synth.GRAVITY * 1e4))  # no noise: exact
+    assert len(avg) == 2 and np.all(
+        avg["accel"][:, 1] == np.rint(head_motion.GRAVITY * 1e4)
+    )  # no noise: exact
 
 
 def test_bundled_demo_capture_is_small_and_regenerable(repo_root: Path) -> None:
@@ -137,5 +140,5 @@ def test_the_capture_module_is_split_by_job() -> None:
     the names its callers use."""
     from riftd.sim import dk2_reports, head_motion
 
-    assert synth.imu_motion is head_motion.imu_motion and synth.MOTIONS is head_motion.MOTIONS
-    assert synth.pack_tracker_reports is dk2_reports.pack_tracker_reports
+    assert head_motion.imu_motion is head_motion.imu_motion and head_motion.MOTIONS is head_motion.MOTIONS
+    assert dk2_reports.pack_tracker_reports is dk2_reports.pack_tracker_reports

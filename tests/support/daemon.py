@@ -36,10 +36,10 @@ from riftd.core.contracts import (
     RenderResult,
     empty_rays,
 )
+from riftd.core.device_info import DeviceInfo
 from riftd.core.sensor import (
     REPORT_DTYPE,
     SAMPLE_DTYPE,
-    DeviceInfo,
     EndOfStream,
     LinkState,
     SampleBatch,

@@ -10,7 +10,7 @@ import pytest
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.features import Dk2Reports
 
-from riftd.core.sensor import DeviceInfo
+from riftd.core.device_info import DeviceInfo
 from riftd.tracking import Tracker, frames
 from riftd.tracking.calibration import ImuCalibration
 

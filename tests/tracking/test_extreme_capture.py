@@ -18,6 +18,7 @@ import pytest
 
 from riftd.core import quat
 from riftd.sim import dk2_capture as synth
+from riftd.sim import head_motion
 from riftd.sim import motion as sy
 from riftd.tracking.params import FloatArray
 from riftd.tracking.trace import read_trace
@@ -46,8 +47,9 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
 
 def test_pulses_are_exact_integrals() -> None:
     """Wave pulses: value and rate are the integrals of the second derivative (spin and drop shapes)."""
-    w = synth.Wave(
-        pulses=synth.spin_pulses(0.2, 1.0, 40.0, 0.05) + synth.drop_pulses(1.5, 0.3, 0.06), edge_s=0.05
+    w = head_motion.Wave(
+        pulses=head_motion.spin_pulses(0.2, 1.0, 40.0, 0.05) + head_motion.drop_pulses(1.5, 0.3, 0.06),
+        edge_s=0.05,
     )
     t = np.linspace(0.0, 2.5, 250_001)
     v, d1, d2 = w.eval(t)
@@ -56,7 +58,7 @@ def test_pulses_are_exact_integrals() -> None:
     assert np.allclose(integral, d1[1:] - d1[0], atol=1e-6)  # rate = integral of the second derivative
     assert np.allclose(np.gradient(v, h), d1, atol=1e-3)
     assert abs(d1[np.searchsorted(t, 0.7)] - 40.0) < 1e-9 and abs(d1[np.searchsorted(t, 1.25)]) < 1e-9
-    assert abs(d2[np.searchsorted(t, 1.7)] + synth.GRAVITY) < 1e-9  # free fall part of the drop
+    assert abs(d2[np.searchsorted(t, 1.7)] + head_motion.GRAVITY) < 1e-9  # free fall part of the drop
     assert abs(d1[-1]) < 1e-9  # the catch brings the head back to rest
 
 
@@ -69,7 +71,7 @@ def test_capture_holds_every_extreme_case(capture: Capture) -> None:
     assert res.gyro_clipped_samples > 500
     assert np.abs(res.encoded["gyro"]).max() == lim  # clipped samples sit at the range limit
     assert np.degrees(np.linalg.norm(res.truth.omega, axis=1).max()) > 2700  # the motion: 2800 deg/s
-    a = np.linalg.norm(res.truth.accel, axis=1) / synth.GRAVITY
+    a = np.linalg.norm(res.truth.accel, axis=1) / head_motion.GRAVITY
     assert a.min() < 0.01 and 5.5 < a.max() < 8 and res.accel_clipped_samples == 0  # free fall, 6 g in range
     n = len(res.truth)
     assert res.timestamp_start_us < 2**32 < res.timestamp_start_us + n * 1000
@@ -101,7 +103,7 @@ def test_trace_finite_unit_and_one_row_per_sample(replayed: Replayed, capture: C
 
 
 def _inclination_deg(d: FloatArray, res: synth.SynthResult) -> FloatArray:
-    k = np.clip(np.rint(d[:, 0] * synth.SAMPLE_RATE_HZ).astype(int), 0, len(res.truth) - 1)
+    k = np.clip(np.rint(d[:, 0] * head_motion.SAMPLE_RATE_HZ).astype(int), 0, len(res.truth) - 1)
     incl: FloatArray = np.degrees(sy.inclination_error(d[:, 1:], res.truth.q[k]))
     return incl
 
@@ -112,7 +114,7 @@ def test_inclination_recovers_after_saturation_and_stall(replayed: Replayed) -> 
     assert res.gyro_clipped is not None
     clip_end = res.truth.t[np.flatnonzero(res.gyro_clipped)[-1]]
     stall_start, _ = synth.EXTREME_ARGS["stalls"][0]
-    spin = (t >= synth.EXTREME_EVENTS["spin"][0]) & (t <= clip_end)
+    spin = (t >= head_motion.EXTREME_EVENTS["spin"][0]) & (t <= clip_end)
     assert incl[spin].max() > INCLINATION_LIMIT_DEG  # the clipped burst really costs inclination
     settled = (t >= clip_end + RECOVERY_S) & (t < stall_start)  # includes the free fall and the catch
     assert settled.sum() > 3000 and incl[settled].max() < INCLINATION_LIMIT_DEG
@@ -126,7 +128,7 @@ def test_no_integrated_step_across_the_stall(replayed: Replayed) -> None:
     _, res, d = replayed
     t = d[:, 0]
     i = int(np.flatnonzero(np.diff(t) > 0.5)[0])
-    k0, k1 = (round(x * synth.SAMPLE_RATE_HZ) for x in t[i : i + 2])
+    k0, k1 = (round(x * head_motion.SAMPLE_RATE_HZ) for x in t[i : i + 2])
     jump = math.degrees(float(quat.angle_between(d[i, 1:], d[i + 1, 1:])))
     true_change = math.degrees(float(quat.angle_between(res.truth.q[k0], res.truth.q[k1])))
     stale_step = math.degrees(float(np.linalg.norm(res.truth.omega[k0])) * (t[i + 1] - t[i]))

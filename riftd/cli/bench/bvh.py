@@ -113,7 +113,8 @@ def measure(
     ctx: moderngl.Context, hmd: Hmd, rows: list[dict[str, Any]], rounds: int, progress: Callable[[str], None]
 ) -> None:
     """Fills each row's timing in place: one warm-up frame each, then ``rounds`` interleaved rounds."""
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
     for row in rows:
         timing = RenderSettings(

@@ -75,7 +75,8 @@ def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> di
     real BROAD motion" check: the decoder, stream, replay and tracker all run as in ``riftd replay``."""
     from riftd.drivers.dk2 import codec
     from riftd.drivers.usbmon import CaptureWriter
-    from riftd.sim.dk2_capture import HOST_EPOCH_NS, pack_tracker_reports
+    from riftd.sim.dk2_reports import pack_tracker_reports
+    from riftd.sim.usbmon_events import HOST_EPOCH_NS
 
     t_src = np.arange(len(trial)) / trial.rate_hz
     n = int(t_src[-1] * rate_hz)

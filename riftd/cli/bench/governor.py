@@ -28,7 +28,8 @@ from riftd.core.errors import UserError
 if TYPE_CHECKING:
     from riftd.daemon.governor import Floor
     from riftd.render.optics import Hmd
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
 DEFAULT_BUDGETS = "50,100,200,400,800"
 FIXED: tuple[tuple[str, dict[str, Any]], ...] = (
@@ -159,8 +160,9 @@ def _measure(args: GovernorArgs, base: RenderSettings) -> dict[str, Any]:
     from riftd.daemon.governor import Floor
     from riftd.render.context import create_context
     from riftd.render.optics import Hmd
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import load_scene
+    from riftd.render.settings import RenderSettings
 
     ctx = create_context()
     hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
@@ -183,7 +185,7 @@ def _measure(args: GovernorArgs, base: RenderSettings) -> dict[str, Any]:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from riftd.render.raycaster import RenderSettings
+    from riftd.render.settings import RenderSettings
 
     args = GovernorArgs.read(ns)
     try:

@@ -54,8 +54,9 @@ def count_table(
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """{row: {primary, primary_rgb, shadow, shadow_rgb, reflection, reflection_rgb, analytic_*, match}}."""
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
     from riftd.render.raycount import count_rays
+    from riftd.render.settings import RenderSettings
 
     rc = Raycaster(ctx, hmd, scene, RenderSettings())
     out: dict[str, dict[str, Any]] = {}
@@ -114,7 +115,7 @@ def run(ns: argparse.Namespace) -> int:
     ctx, hmd, scene = load_inputs(opts.scene, opts.hmd)
     if opts.lens_overrides():
         hmd = hmd.replace(**opts.lens_overrides())
-    from riftd.render.raycaster import DENSITY_RANGE
+    from riftd.render.settings import DENSITY_RANGE
 
     lo, hi = DENSITY_RANGE
     if not (lo <= density <= hi):

@@ -170,7 +170,8 @@ def measure(
 ) -> dict[str, Any]:
     """References, one warm-up frame per configuration (image + errors), then the interleaved rounds."""
     from riftd.render import metrics
-    from riftd.render.raycaster import Raycaster, RenderSettings
+    from riftd.render.raycaster import Raycaster
+    from riftd.render.settings import RenderSettings
 
     masks = regions(hmd)
     rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=ref_spp))

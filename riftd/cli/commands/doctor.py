@@ -76,9 +76,9 @@ def check_gl() -> JsonObject:
 
 
 def check_displays() -> JsonObject:
-    """``riftd.render.present.probe_displays()``; a probe that fails is reported, not raised."""
+    """``riftd.render.displays.probe_displays()``; a probe that fails is reported, not raised."""
     try:
-        from riftd.render.present import probe_displays
+        from riftd.render.displays import probe_displays
 
         return probe_displays()
     except Exception as exc:  # glfw missing or the display server refusing: report, don't crash

@@ -190,7 +190,7 @@ def _bench(args: argparse.Namespace) -> Bench:
 def _check_display(spec: str) -> None:
     """Refuse at once when no window can open (before the rig is touched): no display server, or
     ``none``. Finding the DK2's monitor is the runner's (it opens the window): it stops with the reason."""
-    from riftd.render.present import display_server_available
+    from riftd.render.displays import display_server_available
 
     if spec == "none":
         raise UserError("--display none: the probe patch needs a window on the DK2's monitor")

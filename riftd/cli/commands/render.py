@@ -31,8 +31,8 @@ if TYPE_CHECKING:
     import moderngl
 
     from riftd.render.optics import Hmd
-    from riftd.render.raycaster import RenderSettings
     from riftd.render.scene import Scene
+    from riftd.render.settings import RenderSettings
 
 
 def add_render_options(p: argparse.ArgumentParser) -> None:
@@ -184,7 +184,7 @@ class RenderArgs:
 
 
 def settings_from_args(args: RenderArgs) -> RenderSettings:
-    from riftd.render.raycaster import RenderSettings
+    from riftd.render.settings import RenderSettings
 
     settings = RenderSettings(
         mode=args.mode,
@@ -211,7 +211,8 @@ def load_inputs(scene_name: str, hmd_path: str | None) -> tuple[moderngl.Context
     """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, HMD config, no EGL)."""
     from riftd.core.paths import scene_file
     from riftd.render.context import GLUnavailable, create_context
-    from riftd.render.optics import Hmd, HmdConfigError
+    from riftd.render.hmd_config import HmdConfigError
+    from riftd.render.optics import Hmd
     from riftd.render.scene import SceneError, load_scene
 
     try:
@@ -231,7 +232,7 @@ def load_inputs(scene_name: str, hmd_path: str | None) -> tuple[moderngl.Context
 
 def aov_names(spec: str | None) -> tuple[str, ...]:
     """The --aov list, checked (UserError names the unknown one)."""
-    from riftd.render.raycaster import AOVS
+    from riftd.render.settings import AOVS
 
     if not spec:
         return ()

@@ -94,7 +94,7 @@ HEADLESS: JsonObject = {
 def test_display_section_without_a_display_server(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from riftd.render import present
+    from riftd.render import displays
 
     calls: list[int] = []
 
@@ -102,7 +102,7 @@ def test_display_section_without_a_display_server(
         calls.append(1)
         return HEADLESS
 
-    monkeypatch.setattr(present, "probe_displays", probe)
+    monkeypatch.setattr(displays, "probe_displays", probe)
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
     assert calls and r.displays == HEADLESS
     assert r.status == doctor.NO_HEADSET and not r.fixes  # headless is not a fault
@@ -114,7 +114,7 @@ def test_display_section_without_a_display_server(
 def test_display_section_lists_monitors_and_the_dk2(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from riftd.render import present
+    from riftd.render import displays
 
     found: JsonObject = {
         "display_server": True,
@@ -126,7 +126,7 @@ def test_display_section_lists_monitors_and_the_dk2(
         ],
         "oculus_edids": [{"connector": "HDMI-A-1", "vendor": "OVR", "name": "Rift DK2"}],
     }
-    monkeypatch.setattr(present, "probe_displays", lambda: found)
+    monkeypatch.setattr(displays, "probe_displays", lambda: found)
     doctor.print_report(doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK))
     lines = capsys.readouterr().out.splitlines()
     assert "  Display      eDP-1  2560x1440, 60 Hz" in lines
@@ -138,12 +138,12 @@ def test_display_section_lists_monitors_and_the_dk2(
 def test_a_failing_display_probe_is_reported_not_raised(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from riftd.render import present
+    from riftd.render import displays
 
     def broken() -> JsonObject:
-        raise present.DisplayError("the presenter needs the glfw package (No module named 'glfw')")
+        raise displays.DisplayError("the presenter needs the glfw package (No module named 'glfw')")
 
-    monkeypatch.setattr(present, "probe_displays", broken)
+    monkeypatch.setattr(displays, "probe_displays", broken)
     r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
     assert r.status == doctor.NO_HEADSET
     doctor.print_report(r)

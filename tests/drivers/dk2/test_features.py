@@ -9,7 +9,7 @@ import numpy as np
 from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.features import Dk2Reports, device_info_from_features, dk2_reports, parse_features
 
-from riftd.core.sensor import DeviceInfo, ImuInfo
+from riftd.core.device_info import DeviceInfo, ImuInfo
 
 #: The keys ``status.device`` serves for a DK2 (docs/api.md), ``imu`` after them.
 DK2_KEYS = [
