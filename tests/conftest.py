@@ -36,7 +36,7 @@ if TYPE_CHECKING:  # the fixtures import GL and the simulators when first used, 
     from riftd.sim.grbl import GrblSim
 
 #: Fixtures shared across folders: the Xvfb display for window tests, the daemon's test doubles.
-pytest_plugins = ("tests.support.xvfb", "tests.support.daemon")
+pytest_plugins = ("tests.support.xvfb", "tests.support.daemon", "tests.support.wallclock")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

@@ -320,3 +320,38 @@ def test_cli_help_for_every_command() -> None:
         res = subprocess.run(argv, capture_output=True, text=True, cwd=REPO)
         assert res.returncode == 0, (cmd, res.stderr[-1000:])
         assert "usage:" in res.stdout
+
+
+def _sleeps_outside_realtime(path: Path) -> list[int]:
+    """Lines of ``time.sleep`` calls in a test file that are not inside a test marked realtime."""
+    tree = ast.parse(path.read_text())
+    module_marked = any(
+        isinstance(n, ast.Assign)
+        and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)
+        and "realtime" in ast.unparse(n.value)
+        for n in tree.body
+    )
+    marked = [
+        (fn.lineno, fn.end_lineno or fn.lineno)
+        for fn in tree.body
+        if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef)
+        and any("realtime" in ast.unparse(d) for d in fn.decorator_list)
+    ]
+    return [
+        node.lineno
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call)
+        and ast.unparse(node.func) in ("time.sleep", "sleep")
+        and not module_marked
+        and not any(a <= node.lineno <= b for a, b in marked)
+    ]
+
+
+def test_tests_sleep_only_when_marked_realtime() -> None:
+    """Tests run on injected clocks and events; only a test marked realtime may wait on the wall clock."""
+    bad = [
+        f"{p.relative_to(REPO)}:{line}"
+        for p in sorted((REPO / "tests").rglob("*.py"))
+        for line in _sleeps_outside_realtime(p)
+    ]
+    assert not bad, "time.sleep outside a realtime test: " + ", ".join(bad)

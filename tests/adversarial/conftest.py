@@ -2,8 +2,9 @@
 limit (so an attack that makes memory grow kills it instead of the machine), raw socket clients,
 and an in-process server over a small pipeline stand-in for the attacks that only need the API.
 
-Waits are for events (a line from the daemon, a reply) bounded by a hang guard; ``wait_until`` polls a
-condition, for the tests marked realtime only. None is a timed assertion."""
+Waits are for events (a line from the daemon, a reply) bounded by a hang guard; the ``wait_until``
+fixture (tests/support/wallclock.py) polls a condition, for the tests marked realtime only. None is a
+timed assertion."""
 
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, TypedDict, Unpack
@@ -34,15 +34,6 @@ HANG_GUARD_S = 20.0
 DAEMON_AS_BYTES = 1536 * 1024 * 1024
 #: Resident memory a daemon may reach during an attack (VmHWM), checked after it.
 DAEMON_RSS_BOUND_BYTES = 160 * 1024 * 1024
-
-
-def wait_until(pred: Callable[[], object], what: str, timeout: float = HANG_GUARD_S) -> None:
-    """Hang guard only, for tests marked realtime: polls a condition, fails if it never holds."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 class Raw:

@@ -13,8 +13,9 @@ from pathlib import Path
 import pytest
 
 from riftd.cli.replies import Reply
+from tests.support.wallclock import WaitUntil
 
-from .conftest import Daemon, Raw, wait_until
+from .conftest import Daemon, Raw
 
 pytestmark = [pytest.mark.slow, pytest.mark.gl, pytest.mark.realtime]
 
@@ -40,7 +41,7 @@ def _gone(pid: int) -> bool:
 
 
 def test_render_process_killed_then_stopped(
-    daemon: Callable[..., Daemon], raw: Callable[..., Raw], tmp_path: Path
+    wait_until: WaitUntil, daemon: Callable[..., Daemon], raw: Callable[..., Raw], tmp_path: Path
 ) -> None:
     cfg = tmp_path / "riftd.toml"
     cfg.write_text(CONFIG)

@@ -16,6 +16,7 @@ from riftd.api.admission import ConnectRate
 from riftd.api.client import Client
 from riftd.core.contracts import JsonObject
 from riftd.core.logs import RateLimitedLog
+from tests.support.wallclock import WaitUntil
 
 from .conftest import (
     DAEMON_RSS_BOUND_BYTES,
@@ -24,7 +25,6 @@ from .conftest import (
     Serve,
     StandInPipeline,
     StartDaemon,
-    wait_until,
 )
 
 FRAMES_1024 = b'{"jsonrpc":"2.0","id":%d,"method":"frames","params":{"last":1024}}'
@@ -122,7 +122,7 @@ def test_client_that_never_reads_does_not_stall_the_others(served: Serve, raw: M
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_amplification_against_the_daemon_keeps_memory_and_sensor_path(
-    daemon: StartDaemon, raw: MakeRaw
+    wait_until: WaitUntil, daemon: StartDaemon, raw: MakeRaw
 ) -> None:
     """The reported attack end to end: 64 KB batches of frames{last: 1024}, never read, against a
     replaying daemon under an address-space limit; the pose keeps advancing, peak RSS stays bounded."""
@@ -297,7 +297,7 @@ def test_connect_rate_per_uid_refuses_with_a_named_error(served: Serve) -> None:
 
 
 @pytest.mark.realtime
-def test_vanished_clients_give_their_seats_back(served: Serve) -> None:
+def test_vanished_clients_give_their_seats_back(wait_until: WaitUntil, served: Serve) -> None:
     """Clients that stall (replies unread, so their reading is paused) and then vanish must not keep
     their max_clients seats: the next clients are all admitted. (The reaper runs each second: this
     waits for it; the reaping itself is tests/api/test_admission.py.)"""

@@ -10,7 +10,6 @@ import random
 import socket
 import stat
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -27,20 +26,12 @@ from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
 from riftd.tracking import Tracker
 from tests.support.daemon import FakeRenderer, FakeSource, FakeTracker, RawClient
+from tests.support.wallclock import WaitUntil
 
 from .conftest import StandInView
 
 HANG_GUARD_S = 30.0
 MakeClient = Callable[[Path], RawClient]
-
-
-def wait_until(pred: Callable[[], object], what: str, timeout: float = HANG_GUARD_S) -> None:
-    """Hang guard only: polls a condition, fails if it never becomes true."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.01)
 
 
 def _pipeline(config: Config, tracker: Callable[[], contracts.Tracker] = FakeTracker) -> Pipeline:
@@ -54,7 +45,9 @@ def _pipeline(config: Config, tracker: Callable[[], contracts.Tracker] = FakeTra
 
 
 @pytest.fixture
-def served(config: Config, sock_path: Path, tmp_path: Path) -> Iterator[tuple[Pipeline, Server]]:
+def served(
+    wait_until: WaitUntil, config: Config, sock_path: Path, tmp_path: Path
+) -> Iterator[tuple[Pipeline, Server]]:
     p = _pipeline(config)
     p.start()
     srv = Server(p, sock_path, snapshot_dir=tmp_path / "snaps")
@@ -68,7 +61,11 @@ def served(config: Config, sock_path: Path, tmp_path: Path) -> Iterator[tuple[Pi
 
 @pytest.mark.realtime
 def test_every_method_answers(
-    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path, tmp_path: Path
+    wait_until: WaitUntil,
+    served: tuple[Pipeline, Server],
+    raw_client: MakeClient,
+    sock_path: Path,
+    tmp_path: Path,
 ) -> None:
     c = raw_client(sock_path)
     v = c.call("version")
@@ -145,7 +142,7 @@ def test_every_method_answers(
 
 @pytest.mark.realtime
 def test_bad_input_leaves_the_service_answering(
-    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+    wait_until: WaitUntil, served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
 ) -> None:
     p, srv = served
     probe = raw_client(sock_path)
@@ -205,7 +202,7 @@ def test_bad_input_leaves_the_service_answering(
 
 @pytest.mark.realtime
 def test_a_client_that_never_reads_cannot_grow_memory(
-    served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
+    wait_until: WaitUntil, served: tuple[Pipeline, Server], raw_client: MakeClient, sock_path: Path
 ) -> None:
     p, srv = served
     lazy = raw_client(sock_path)
@@ -320,7 +317,7 @@ def test_pipelined_requests_are_all_answered_in_order(
 
 @pytest.mark.realtime
 def test_pose_outside_the_window_is_invalid_params_naming_it(
-    config: Config, sock_path: Path, tmp_path: Path, raw_client: MakeClient
+    wait_until: WaitUntil, config: Config, sock_path: Path, tmp_path: Path, raw_client: MakeClient
 ) -> None:
     p = _pipeline(config, tracker=lambda: Tracker("6d", history_s=0.5))
 

@@ -67,6 +67,7 @@ def test_render_reports_bad_input(
 
 def test_bench_render_targets_and_report() -> None:
     from riftd.cli.bench import render as bench
+    from riftd.cli.bench import render_report
 
     rows = bench.configurations(True, {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0})
     rounds = 5
@@ -85,11 +86,12 @@ def test_bench_render_targets_and_report() -> None:
                 "rays": {"primary": 3_453_804 if conv else 700_000, "shadow": 0, "reflection": 0},
                 "wall_ms_rounds": walls,
                 "cpu_ms_rounds": walls,
-                "wall_ms": bench.spread(walls),
-                "cpu_ms": bench.spread(walls),
+                "wall_ms": render_report.spread(walls),
+                "cpu_ms": render_report.spread(walls),
                 "gpu_ms": None,
                 "errors": {
-                    ref: {n: dict(region) for n in ("all", "ecc<30", "edge12px")} for ref in bench.REFS
+                    ref: {n: dict(region) for n in ("all", "ecc<30", "edge12px")}
+                    for ref in render_report.REFS
                 },
                 "flip": flip,
                 "psnr": 30.0,
@@ -105,8 +107,8 @@ def test_bench_render_targets_and_report() -> None:
         "reference": {"box": {"spp": 4, "rays": {"primary": 1}}, "exact": {"spp": 1, "rays": {"primary": 1}}},
         "machine": {"renderer": "x", "gl_version": "y", "cpus": 2, "platform": "z"},
     }
-    t = bench.targets(res)
-    assert t["baseline"] == bench.BASELINE
+    t = render_report.targets(res)
+    assert t["baseline"] == render_report.BASELINE
     # paired per-round ratios: direct off (row 3: 61.5 + k) over conventional (100 + 10 k)
     r = t["direct_off_time_ratio"]
     assert r["min"] == pytest.approx(65.5 / 140) and r["max"] == pytest.approx(61.5 / 100)
@@ -116,5 +118,5 @@ def test_bench_render_targets_and_report() -> None:
     # every conventional point is beaten: lower FLIP and slowest direct round <= fastest conventional
     assert all(b["beaten_by"] for b in t["beaten"]["box"])
     res["targets"] = t
-    text = bench.report(res)
-    assert f"| {bench.BASELINE} |" in text and "not met" in text and "[" in text
+    text = render_report.report(res)
+    assert f"| {render_report.BASELINE} |" in text and "not met" in text and "[" in text

@@ -79,6 +79,7 @@ class FakeSource(SensorSource):
         self.all = s
         self.speed, self.chunk = speed, chunk
         self._i = 0
+        self._blocked = threading.Event()  # never set: what a read blocks on while no sample is due
         self._wall0 = time.monotonic()
         self._state = LinkState.DISCONNECTED
         self._stats = StreamStats()
@@ -102,7 +103,8 @@ class FakeSource(SensorSource):
             j = int(np.searchsorted(self.all["t_host_s"], now, side="right"))
             if j <= self._i:
                 wait = (self.all["t_host_s"][self._i] - now) / self.speed
-                time.sleep(min(timeout_s, max(wait, 0.0005)))
+                # a device read blocks until a report is due (or its timeout passes)
+                self._blocked.wait(min(timeout_s, max(wait, 0.0005)))
                 return None
         s = self.all[self._i : j]
         self._i = j
