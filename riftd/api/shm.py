@@ -27,8 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from riftd.core.contracts import FrameRecord, JsonObject, PipelineView, PoseSnapshot
-from riftd.core.sensor import SampleBatch
+from riftd.core.contracts import JsonObject, PipelineView, PoseSnapshot
 
 log = logging.getLogger("riftd.api.shm")
 
@@ -172,12 +171,6 @@ class PoseShmWriter:
             status_flags(str(pose.status)),
             pose.t,
         )
-
-    def on_batch(self, batch: SampleBatch) -> None:
-        """Batches are not published: the pose made from them is."""
-
-    def on_frame(self, record: FrameRecord) -> None:
-        """Frames are not published here (the socket serves them)."""
 
     def status(self) -> JsonObject:
         """What ``status`` shows as ``pose_channel``."""

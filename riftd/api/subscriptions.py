@@ -18,8 +18,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from riftd.api.rpc import dumps
-from riftd.core.contracts import FrameRecord, JsonObject, PoseSnapshot
-from riftd.core.sensor import SampleBatch
+from riftd.core.contracts import JsonObject, PoseSnapshot
 
 __all__ = [
     "DEFAULT_RATE_HZ",
@@ -182,15 +181,6 @@ class Subscriptions:
             self.scheduler.call_soon_threadsafe(self._pose_tick)
         except RuntimeError:  # the loop has closed (the server stopped before the pipeline)
             pass
-
-    def on_batch(self, batch: SampleBatch) -> None:
-        """Batches are not a topic."""
-
-    def on_frame(self, record: FrameRecord) -> None:
-        """Frames go out on the timer (the newest one when due), not as they are made."""
-
-    def close(self) -> None:
-        """The pipeline is joined; the server's stop ends the subscriptions."""
 
     # sending ----------------------------------------------------------------------
     def _pose_tick(self) -> None:

@@ -25,8 +25,11 @@ from numpy.typing import NDArray
 from riftd.core.sensor import SampleBatch
 
 __all__ = [
+    "BatchObserver",
+    "ClosingObserver",
     "ConfigChange",
     "EyePositions",
+    "FrameObserver",
     "FrameRecord",
     "Gaze",
     "GovernorChoice",
@@ -36,6 +39,7 @@ __all__ = [
     "PipelineObserver",
     "PipelineView",
     "PoseLike",
+    "PoseObserver",
     "PoseSnapshot",
     "PresentReport",
     "RayCounts",
@@ -247,18 +251,33 @@ class Renderer(Protocol[ConfigT_contra]):
 
 
 @runtime_checkable
-class PipelineObserver(Protocol):
-    """Watches the pipeline. Every method is optional: the pipeline calls those an observer has.
-
-    Each is called on the thread that produced the item (``on_batch`` / ``on_pose`` on the reader,
-    ``on_frame`` on the frame thread) and must not block: slow work goes through the observer's own
-    queue or thread. ``close`` is called once when the pipeline is joined, before the source closes.
-    """
-
+@runtime_checkable
+class BatchObserver(Protocol):
     def on_batch(self, batch: SampleBatch) -> None: ...
+
+
+@runtime_checkable
+class PoseObserver(Protocol):
     def on_pose(self, pose: PoseSnapshot) -> None: ...
+
+
+@runtime_checkable
+class FrameObserver(Protocol):
     def on_frame(self, record: FrameRecord) -> None: ...
+
+
+@runtime_checkable
+class ClosingObserver(Protocol):
     def close(self) -> None: ...
+
+
+#: Watches the pipeline: an object with any of ``on_batch``, ``on_pose``, ``on_frame`` and ``close``;
+#: the pipeline calls those it has, and only those (an observer without ``on_batch`` costs the
+#: reader nothing per batch). Each is called on the thread that produced the item (``on_batch`` /
+#: ``on_pose`` on the reader, ``on_frame`` on the frame thread) and must not block: slow work goes
+#: through the observer's own queue or thread. ``close`` is called once when the pipeline is joined,
+#: before the source closes.
+PipelineObserver = BatchObserver | PoseObserver | FrameObserver | ClosingObserver
 
 
 def pose_json(t: float, q: Iterable[float], angular_velocity: Iterable[float], predicted: bool) -> JsonObject:

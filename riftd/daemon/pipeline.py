@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from riftd.core.contracts import Tracker
+from riftd.core.contracts import PipelineObserver, Tracker
 from riftd.core.sensor import SensorError, SensorSource
 from riftd.daemon.config import Config
 from riftd.daemon.frames import FrameLoop, FrameStage, RendererFactory
@@ -77,7 +77,7 @@ class Pipeline(View):
         out_dir: Path | None = None,
         trace_out: TraceOutput | None = None,
         stages: Sequence[FrameStage] = (),
-        observers: Iterable[object] = (),
+        observers: Iterable[PipelineObserver] = (),
         clock: Callable[[], float] = time.monotonic,
     ):
         if not realtime and config["render.governor"]:

@@ -13,7 +13,16 @@ import threading
 from collections.abc import Callable
 from typing import TypeVar
 
-from riftd.core.contracts import FrameRecord, JsonObject, PoseSnapshot, Tracker
+from riftd.core.contracts import (
+    BatchObserver,
+    ClosingObserver,
+    FrameObserver,
+    FrameRecord,
+    JsonObject,
+    PoseObserver,
+    PoseSnapshot,
+    Tracker,
+)
 from riftd.core.logs import RateLimitedLog
 from riftd.core.sensor import SampleBatch, SensorSource
 from riftd.daemon.accounting import SampleAccounting
@@ -28,7 +37,7 @@ _T = TypeVar("_T")
 
 
 class Observers:
-    """The pipeline's observers, sorted by what they implement (``hasattr`` dispatch). Each list is
+    """The pipeline's observers, sorted by which of the four methods each implements. Each list is
     replaced whole on ``add``, so the producing threads iterate without a lock."""
 
     def __init__(self, faults: RateLimitedLog) -> None:
@@ -39,10 +48,14 @@ class Observers:
         self.close: list[Callable[[], None]] = []
 
     def add(self, observer: object) -> None:
-        for name in ("on_batch", "on_pose", "on_frame", "close"):
-            fn = getattr(observer, name, None)
-            if callable(fn):
-                setattr(self, name, [*getattr(self, name), fn])
+        if isinstance(observer, BatchObserver):
+            self.on_batch = [*self.on_batch, observer.on_batch]
+        if isinstance(observer, PoseObserver):
+            self.on_pose = [*self.on_pose, observer.on_pose]
+        if isinstance(observer, FrameObserver):
+            self.on_frame = [*self.on_frame, observer.on_frame]
+        if isinstance(observer, ClosingObserver):
+            self.close = [*self.close, observer.close]
 
     def batch(self, batch: SampleBatch) -> None:
         for fn in self.on_batch:

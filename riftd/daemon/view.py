@@ -17,6 +17,7 @@ from riftd.core.contracts import (
     FrameRecord,
     GovernorReport,
     JsonObject,
+    PipelineObserver,
     PoseSnapshot,
     pose_json,
 )
@@ -300,6 +301,6 @@ class View:
         s.latches.wake()
         return fut
 
-    def add_observer(self, observer: object) -> None:
+    def add_observer(self, observer: PipelineObserver) -> None:
         """Add a :class:`riftd.core.contracts.PipelineObserver` (any thread, any time)."""
         self._state.observers.add(observer)

@@ -24,7 +24,7 @@ from typing import IO, TypedDict, Unpack
 import pytest
 
 from riftd.api.server import Server
-from riftd.core.contracts import ConfigChange, JsonObject, PipelineObserver, PoseSnapshot
+from riftd.core.contracts import ConfigChange, JsonObject, PipelineObserver, PoseObserver, PoseSnapshot
 from riftd.core.logs import RateLimitedLog
 from riftd.daemon.config import Config
 
@@ -257,7 +257,8 @@ class StandInPipeline:
         self.pose_snapshot = {"t": t, "q": [1.0, 0.0, 0.0, 0.0], "angular_velocity": [0.0, 0.0, 0.0]}
         snapshot = PoseSnapshot(t, t, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, "connected")
         for obs in self.observers:
-            obs.on_pose(snapshot)
+            if isinstance(obs, PoseObserver):
+                obs.on_pose(snapshot)
 
     def pose(self, at: float | None = None) -> JsonObject | None:
         if at is not None and abs(at) > 1e6:

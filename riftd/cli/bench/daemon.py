@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from riftd.api.server import Server
+    from riftd.core.contracts import PipelineObserver
     from riftd.daemon.pipeline import Pipeline
 
 #: How long the first frames may take: the render process's start (process, context, shader compiles).
@@ -48,7 +49,7 @@ def bench_daemon(
     capture: Path | None = None,
     serve: bool = True,
     snapshots: bool = False,
-    observers: Iterable[object] = (),
+    observers: Iterable[PipelineObserver] = (),
     warm_frames: int = 2,
     prefix: str = "riftd-bench-",
 ) -> Iterator[BenchDaemon]:
