@@ -33,6 +33,8 @@ from riftd.drivers.dk2.fields import (
     Vec3,
 )
 
+from riftd.core.sensor import STANDARD_GRAVITY
+
 #: Report sizes in bytes including the ID byte (docs/dk2-protocol.md §1.3, Spec/driver column).
 IN_SIZES: dict[int, int] = {1: 62, 11: 64}
 FEATURE_SIZES: dict[int, int] = {
@@ -213,7 +215,7 @@ class Range(ReportBase):
 
     @property
     def accel_range_m_s2(self) -> float:
-        return self.accel_range_g * 9.80665
+        return self.accel_range_g * STANDARD_GRAVITY
 
     @property
     def gyro_range_rad_s(self) -> float:

@@ -25,6 +25,7 @@ from riftd.core.device_info import DeviceInfo
 __all__ = [
     "REPORT_DTYPE",
     "SAMPLE_DTYPE",
+    "STANDARD_GRAVITY",
     "CaptureSink",
     "ConnectHook",
     "EndOfStream",
@@ -37,6 +38,10 @@ __all__ = [
     "SourceCapabilities",
     "StreamStats",
 ]
+
+#: Standard gravity, m/s^2 (3rd CGPM, 1901): the g of accelerometer ranges (the DK2's Range report
+#: and the clip limits) and of the specific force at rest.
+STANDARD_GRAVITY = 9.80665
 
 #: One IMU sample. Device times are unwrapped and counted from the stream's first sample.
 SAMPLE_DTYPE = np.dtype(

@@ -20,10 +20,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riftd.core import quat
+from riftd.core.sensor import STANDARD_GRAVITY
 
 F64 = NDArray[np.float64]
 
-GRAVITY = 9.80665  # m/s^2, standard gravity (the DK2 FW itself uses 9.7859 only in raw mode)
+GRAVITY = STANDARD_GRAVITY  # (the DK2 FW itself uses 9.7859 only in raw mode)
 MAG_EARTH_WORLD = (0.0, -0.42, -0.21)  # gauss: ~0.47 G, pointing north (-Z) and down, mid-latitude
 SAMPLE_RATE_HZ = 1000
 

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from riftd.core import quat
-from riftd.core.sensor import SAMPLE_DTYPE
+from riftd.core.sensor import SAMPLE_DTYPE, STANDARD_GRAVITY
 from riftd.tracking import frames
 
-G = 9.80665
+G = STANDARD_GRAVITY
 #: Earth field in world (east, up, south) gauss: the field (0, 18, −46) µT in east-north-up.
 MAG_WORLD_GAUSS = np.array([0.0, -0.46, -0.18])
 DK2_GYRO_RANGE = math.radians(2000.0)

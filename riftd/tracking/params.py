@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from riftd.core.sensor import STANDARD_GRAVITY
+
 #: float64 arrays: vectors [3] or [N, 3] (rad/s, m/s^2, gauss), quaternions [4] or [N, 4] (w, x, y, z).
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -23,7 +25,7 @@ Counters = dict[str, int]
 #: VQF's own parameters by name (``tauAcc``, ``magDistRejectionEnabled``, ...), VQF defaults for the rest.
 VqfParams = dict[str, float | bool]
 
-GRAVITY_MS2 = 9.80665
+GRAVITY_MS2 = STANDARD_GRAVITY
 GAUSS_TO_UT = 100.0  # VQF is unit-agnostic for mag (relative thresholds); µT keeps values O(10)
 WRAP_S = 2.0**32 * 1e-6  # DK2 32-bit µs timestamp period (docs/dk2-protocol.md §7)
 MODES = ("6d", "9d")

@@ -18,6 +18,7 @@ from riftd.cli.bench.fusion_estimators import (
     timed,
 )
 from riftd.core import quat
+from riftd.core.sensor import STANDARD_GRAVITY
 from riftd.sim import motion as sy
 from riftd.tracking import evaluation as ev
 from riftd.tracking import frames, saturation
@@ -126,7 +127,7 @@ def bench_saturation(
     synthetic jerky fast translation (exact truth, peaks near 10 g) clipped at +-4 g, and the BROAD trials
     clipped at +-2 g (BROAD's metric, movement phase)."""
     res: dict[str, Any] = {"synthetic": {}, "broad": {}}
-    lim = SAT_SYNTH_RANGE_G * 9.80665
+    lim = SAT_SYNTH_RANGE_G * STANDARD_GRAVITY
     st = sy.fast_translation(seconds)
     s = st.samples
     clipped = s.copy()
@@ -152,7 +153,7 @@ def bench_saturation(
         )
     if broad_dir is None:
         return res
-    blim = SAT_BROAD_RANGE_G * 9.80665
+    blim = SAT_BROAD_RANGE_G * STANDARD_GRAVITY
     ests = saturation_estimators(SAT_BROAD_RANGE_G, with_peers)
     for name in ev.BROAD_TRIALS:
         path = broad_dir / f"{name}.hdf5"

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riftd.cli.bench import peers
-from riftd.core.sensor import SAMPLE_DTYPE
+from riftd.core.sensor import SAMPLE_DTYPE, STANDARD_GRAVITY
 from riftd.tracking import Tracker, TrackerParams, frames, saturation
 from riftd.tracking import evaluation as ev
 
@@ -100,13 +100,13 @@ def estimators(with_peers: bool = True) -> list[Estimator]:
 
 def saturation_estimators(range_g: float, with_peers: bool) -> list[Estimator]:
     """riftd told the range (as the Range report does), its switch off, the naive guard, then the peers."""
-    on = TrackerParams(accel_range_ms2=range_g * 9.80665)
-    off = TrackerParams(accel_range_ms2=range_g * 9.80665, rebuild_clipped_accel=False)
+    on = TrackerParams(accel_range_ms2=range_g * STANDARD_GRAVITY)
+    off = TrackerParams(accel_range_ms2=range_g * STANDARD_GRAVITY, rebuild_clipped_accel=False)
     return [
         Estimator("riftd 6D", riftd_estimator("6d", on), True),
         Estimator("riftd 9D", riftd_estimator("9d", on), False),
         Estimator("riftd 6D, no rebuild", riftd_estimator("6d", off), True),
-        Estimator("vqf 6D, clipped skipped", vqf_skip_clipped(range_g * 9.80665), True),
+        Estimator("vqf 6D, clipped skipped", vqf_skip_clipped(range_g * STANDARD_GRAVITY), True),
         *(e for e in estimators(with_peers) if e.name not in ("riftd 6D", "riftd 9D")),
     ]
 

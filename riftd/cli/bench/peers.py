@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riftd.core import quat
+from riftd.core.sensor import STANDARD_GRAVITY
 
 F64 = NDArray[np.float64]
 
@@ -66,7 +67,7 @@ def imufusion_ahrs(gyr: F64, acc: F64, mag: F64, t: F64, rate_hz: float) -> F64:
     s.rejection_timeout = int(5 * rate_hz)
     ahrs.set_settings(s)
     g = np.degrees(gyr)
-    a = acc / 9.80665
+    a = acc / STANDARD_GRAVITY
     dt = _dts(t, rate_hz)
 
     def step(k: int) -> F64:
