@@ -131,6 +131,16 @@ INTERRUPT_AFTER_REPORTS = 60
 
 
 def test_sigint_stops_the_rig_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
+    # Ctrl-C as a terminal delivers it: Python's KeyboardInterrupt handler in place, which it is not
+    # when the test process started with SIGINT ignored (a background job of a non-interactive shell)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _sigint_run(grbl_sim, hil, tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _sigint_run(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
     sim = grbl_sim()
     sent: list[int] = []
 
