@@ -16,7 +16,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 from riftd.core import paths
 from riftd.core.errors import ConfigError
@@ -247,6 +247,52 @@ def load_file(path: Path) -> dict[str, dict[str, Any]]:
     return validate(data, source=str(path), text=text)
 
 
+#: The value type of each key, as its validator in SCHEMA returns it (a test holds the two together):
+#: ``config["render.mode"]`` is a str to the type checker, ``config["render.fps"]`` an int or "max".
+StrKey = Literal[
+    "tracking.mode",
+    "tracking.prediction",
+    "render.scene",
+    "render.mode",
+    "render.chroma",
+    "render.fov",
+    "render.model",
+    "render.snapshot_dir",
+    "render.floor_chroma",
+    "render.sched",
+    "server.socket",
+    "display.output",
+]
+BoolKey = Literal["tracking.speed_scaled", "render.enabled", "render.governor", "server.insecure_socket_dir"]
+FloatKey = Literal[
+    "tracking.display_delay_s",
+    "tracking.history_s",
+    "render.density",
+    "render.ipd_m",
+    "render.watchdog_budgets",
+    "render.hang_s",
+    "render.floor_density",
+    "server.status_rate_hz",
+    "server.connect_rate_hz",
+]
+IntKey = Literal[
+    "render.ring_frames",
+    "render.floor_scale",
+    "render.nice",
+    "server.max_clients",
+    "server.max_line_bytes",
+    "server.max_batch",
+    "server.max_reply_bytes",
+    "hmd.accel_range_g",
+]
+HmdNumberKey = Literal["render.fovea_deg", "render.falloff_deg"]  # a number, or "hmd"
+BudgetKey = Literal["render.budget_ms"]  # ms, or "display"
+FpsKey = Literal["render.fps"]  # Hz, or "max"
+ThreadsKey = Literal["render.lp_threads"]  # a count, or "auto"
+GazeKey = Literal["render.gaze"]  # [] or [x_deg, y_deg]
+TiersKey = Literal["render.tiers"]  # [inner_deg, outer_deg], or "hmd"
+
+
 class Config:
     """The effective configuration: defaults with the layers merged in. Thread-safe to read: every
     change builds a new nested dict and swaps the reference."""
@@ -290,9 +336,33 @@ class Config:
             raise ConfigError(dotted, "unknown key")
         return copy.deepcopy(self._values[section][key] if key else self._values[section])
 
-    def __getitem__(self, dotted: str) -> Any:
+    @overload
+    def __getitem__(self, dotted: StrKey) -> str: ...
+    @overload
+    def __getitem__(self, dotted: BoolKey) -> bool: ...
+    @overload
+    def __getitem__(self, dotted: FloatKey) -> float: ...
+    @overload
+    def __getitem__(self, dotted: IntKey) -> int: ...
+    @overload
+    def __getitem__(self, dotted: HmdNumberKey) -> float | Literal["hmd"]: ...
+    @overload
+    def __getitem__(self, dotted: BudgetKey) -> float | Literal["display"]: ...
+    @overload
+    def __getitem__(self, dotted: FpsKey) -> int | Literal["max"]: ...
+    @overload
+    def __getitem__(self, dotted: ThreadsKey) -> int | Literal["auto"]: ...
+    @overload
+    def __getitem__(self, dotted: GazeKey) -> list[float]: ...
+    @overload
+    def __getitem__(self, dotted: TiersKey) -> list[float] | Literal["hmd"]: ...
+    @overload
+    def __getitem__(self, dotted: str) -> object: ...
+
+    def __getitem__(self, dotted: str) -> object:
         section, _, key = dotted.partition(".")
-        return self._values[section][key]
+        value: object = self._values[section][key]
+        return value
 
     def set(self, params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         """Apply a runtime change (same validator, runtime keys only); returns what changed."""

@@ -204,18 +204,18 @@ class Reader:
         s = self.state
         t_host = np.maximum.accumulate(batch.samples["t_host_s"])
         r_host = batch.reports["t_host_s"] if len(batch.reports) else np.zeros(0)
-        if not self._slots.started:
-            self._slots.start(float(t_host[0]), self._next_slot, s.settings.current.config["render.fps"])
         i, n = 0, len(t_host)
         while i < n:
             settings = s.settings.current  # one snapshot per slot: its rate, prediction and settings
             fps = settings.config["render.fps"]
-            if fps == "max":  # switched to free-running mid-batch: feed the rest as it comes
+            if fps == "max":  # switched to free-running (mid-batch too): feed the rest as it comes
                 rest = _rest(batch, i, t_host, r_host)
                 yield rest
                 self._fed(rest, tracker)
                 self._slots.reset()
                 return False
+            if not self._slots.started:  # from this snapshot's rate: a config.set may race the caller's
+                self._slots.start(float(t_host[i]), self._next_slot, fps)
             if self._slots.rebase_on_jump(float(t_host[i]), self._next_slot, fps):
                 self._host_clock_jump(float(t_host[i]))
             slot_t = self._slots.time(self._next_slot, fps)

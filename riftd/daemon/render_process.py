@@ -60,6 +60,7 @@ def render_settings(config: Config) -> RenderSettings:
     from riftd.render.settings import RenderSettings
 
     tiers = config["render.tiers"]
+    fovea, falloff, model = config["render.fovea_deg"], config["render.falloff_deg"], config["render.model"]
     g = config["render.gaze"]
     gaze = None
     if g:
@@ -71,9 +72,9 @@ def render_settings(config: Config) -> RenderSettings:
         fov=config["render.fov"],
         density=config["render.density"],
         tiers=None if tiers == HMD else (float(tiers[0]), float(tiers[1])),
-        fovea_deg=config["render.fovea_deg"] if config["render.fovea_deg"] != HMD else None,
-        falloff_deg=config["render.falloff_deg"] if config["render.falloff_deg"] != HMD else None,
-        model=config["render.model"] if config["render.model"] != HMD else None,
+        fovea_deg=None if fovea == "hmd" else fovea,
+        falloff_deg=None if falloff == "hmd" else falloff,
+        model=None if model == HMD else model,
         ipd_m=config["render.ipd_m"],
         gaze=gaze,
     ).validate()

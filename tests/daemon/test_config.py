@@ -113,3 +113,36 @@ def test_cli_refuses_a_bad_config_at_start(tmp_path: Path) -> None:
     )
     assert res.returncode == 2
     assert f"{path}:2: render.fps" in res.stderr and "out of range" in res.stderr
+
+
+def test_every_key_has_the_value_type_its_validator_returns() -> None:
+    """Config.__getitem__'s typed key groups and SCHEMA agree: every key is in exactly one group, and
+    the bundled default of each key is of that group's type (the type checker trusts the groups)."""
+    from typing import get_args
+
+    from riftd.daemon import config as cfg
+
+    groups: dict[str, tuple[type, ...]] = {
+        "StrKey": (str,),
+        "BoolKey": (bool,),
+        "FloatKey": (float,),
+        "IntKey": (int,),
+        "HmdNumberKey": (float, str),
+        "BudgetKey": (float, str),
+        "FpsKey": (int, str),
+        "ThreadsKey": (int, str),
+        "GazeKey": (list,),
+        "TiersKey": (list, str),
+    }
+    seen: dict[str, str] = {}
+    for name, types in groups.items():
+        for key in get_args(getattr(cfg, name)):
+            assert key not in seen, f"{key} is in {seen[key]} and {name}"
+            seen[key] = name
+            value = Config.load(None)[key]
+            assert isinstance(value, types) and (bool not in types) == (not isinstance(value, bool)), (
+                key,
+                value,
+            )
+    schema_keys = {f"{s}.{k}" for s, keys in cfg.SCHEMA.items() for k in keys}
+    assert set(seen) == schema_keys
