@@ -195,6 +195,12 @@ class Server:
         self._thread.start()
         self._ready.wait(START_TIMEOUT_S)
 
+    @property
+    def thread_id(self) -> int | None:
+        """The server thread's native id (its priority is raised by TID), None before ``start``."""
+        thread = self._thread
+        return None if thread is None else thread.native_id
+
     def stop(self) -> None:
         """Stop serving, close clients, remove the socket and the lock (not a systemd-owned socket)."""
         if self._thread is not None and self._thread.is_alive():
@@ -233,6 +239,18 @@ class Server:
         deadline = self.loop.time() + CLOSE_WAIT_S
         while self.connections and self.loop.time() < deadline:
             await asyncio.sleep(0.01)
+        await self._cancel_tasks()
+
+    async def _cancel_tasks(self) -> None:
+        """End every task still running (a request waiting on a snapshot, a connection being attached):
+        a loop closed with pending tasks destroys them, and asyncio logs each ("Task was destroyed but
+        it is pending!"). Their clients are already disconnected."""
+        me = asyncio.current_task()
+        tasks = [t for t in asyncio.all_tasks(self.loop) if t is not me and not t.done()]
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
 
     # the accept loop ---------------------------------------------------------------
     def _accept(self) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from riftd.cli.replies import Frame, Governor, Reply, Stats, Status, frames
 from riftd.core.contracts import JsonObject
+from riftd.daemon.traced import describe
 
 
 @dataclass(frozen=True)
@@ -68,9 +69,9 @@ def _fmt(v: float | None) -> str:
     return f"{v:.1f}"
 
 
-def _choice(c: JsonObject) -> str:
-    keep = ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
-    return ", ".join(f"{k} {c[k]}" for k in keep if c.get(k) is not None)
+def _choice(c: JsonObject, level: int) -> str:
+    """What the phase's last frame traced (the governor's choice), in words, its floats rounded."""
+    return describe(c, level) if level > 0 else f"{describe(c)} (as configured)"
 
 
 def _pipeline_section(r: DemoResult, st: Status, stats: Stats) -> list[str]:
@@ -107,8 +108,10 @@ def _ray_table(fs: list[Frame]) -> list[str]:
     for f in fs:
         ry = f.rays
         tiers = ", ".join(f"{k}: {v:,}" for k, v in ry.primary_by_tier.items()) or "-"
+        g = f.governor
+        mode = f.mode if g is None or g.level == 0 else f"{f.mode} (governor rung {g.level})"
         lines.append(
-            f"| {f.index} | {f.t - t0:.3f} | {f.mode} | {ry.primary:,} | {ry.primary_by_eye[0]:,} | "
+            f"| {f.index} | {f.t - t0:.3f} | {mode} | {ry.primary:,} | {ry.primary_by_eye[0]:,} | "
             f"{ry.primary_by_eye[1]:,} | {tiers} | {ry.shadow:,} | {ry.reflection:,} | "
             f"{f.pixels_reconstructed:,} | {_fmt(f.wall_ms)} | {f.prediction_s * 1e3:.1f} |"
         )
@@ -128,7 +131,7 @@ def _phase_table(phases: list[PhaseStats]) -> list[str]:
         gs = (
             ("no frame rendered" if not ph.frames else "off")
             if not g
-            else f"{g.budget_ms:.0f} ms, rung {g.level}/{g.levels - 1}, {_choice(g.choice)}, "
+            else f"{g.budget_ms:.0f} ms, rung {g.level}/{g.levels - 1}, traced {_choice(g.choice, g.level)}, "
             f"last frame {_fmt(g.wall_ms)} ms{' (at its floor)' if g.at_floor else ''}"
         )
         lines.append(f"| {ph.mode} | {ph.frames} | {ph.fps:.1f} | {gs} |")

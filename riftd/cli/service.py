@@ -16,13 +16,14 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
 from riftd.core.errors import ConfigError, UserError
 from riftd.daemon.config import Config
+from riftd.daemon.priority import ThreadPriorities
 
 if TYPE_CHECKING:
     from riftd.daemon.pipeline import Pipeline
@@ -133,6 +134,19 @@ class StopSignals:
             signal.signal(sig, old)
 
 
+@contextlib.contextmanager
+def _sigxcpu(priorities: ThreadPriorities) -> Iterator[None]:
+    """While serving, SIGXCPU (a real-time thread used its soft RT budget) demotes the real-time
+    threads instead of killing the daemon; the previous handler comes back afterwards."""
+    old = signal.getsignal(signal.SIGXCPU) if hasattr(signal, "SIGXCPU") else None
+    installed = priorities.install_sigxcpu(log.warning)
+    try:
+        yield
+    finally:
+        if installed and old is not None:
+            signal.signal(signal.SIGXCPU, old)
+
+
 def serve(
     pipeline: Pipeline,
     *,
@@ -170,7 +184,11 @@ def serve(
         if socket and not listen:
             socket.unlink(missing_ok=True)
 
-    with StopSignals(on_second=remove_socket) as stop:
+    priorities = pipeline.priorities
+    if priorities is None:
+        priorities = ThreadPriorities(pipeline.config["server.thread_priority"])
+        pipeline.use_priorities(priorities)
+    with StopSignals(on_second=remove_socket) as stop, _sigxcpu(priorities):
         try:
             pipeline.start()
         except SensorError as exc:
@@ -182,6 +200,8 @@ def serve(
                 except ServerError as exc:
                     raise UserError(str(exc)) from None
                 print(f"riftd: serving on {server.socket_path or 'the systemd socket'}", file=sys.stderr)
+                if server.thread_id is not None:
+                    priorities.raise_thread("server", server.thread_id)
             if notify_systemd:
                 sd_notify("READY=1\nSTATUS=tracking")
             while not stop.event.is_set():
@@ -199,6 +219,7 @@ def serve(
             pipeline.shutdown_renderer()  # no frame may wait on a stopped or hung render process now
             pipeline.stop()
             pipeline.join(10)
+            priorities.close()
             if cleanup:
                 cleanup()
             log.info("stopped", extra={"fields": {"seconds": round(time.monotonic() - t0, 3)}})

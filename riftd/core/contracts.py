@@ -185,6 +185,7 @@ class GovernorReport(TypedDict):
     ignored: int
     next_level: NotRequired[int]
     wall_ms: NotRequired[float]
+    traced: NotRequired[str]  # the choice in words (riftd.daemon.traced): what the frame traced
 
 
 class PresentReport(TypedDict, total=False):

@@ -177,7 +177,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "floor_scale": Key(number(1, 2, integer=True), runtime=True),
         "floor_chroma": Key(choice("off", "resample", "rgb"), runtime=True),
         "nice": Key(number(0, 19, integer=True)),
-        "sched": Key(choice("batch", "idle", "other")),
+        "sched": Key(choice("auto", "batch", "idle", "other")),
         "lp_threads": Key(lp_threads),
     },
     "server": {
@@ -189,6 +189,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_reply_bytes": Key(number(64 * 1024, 256 * 1024 * 1024, integer=True)),
         "connect_rate_hz": Key(number(1.0, 100_000.0)),
         "insecure_socket_dir": Key(boolean),
+        "thread_priority": Key(choice("auto", "off")),
     },
     "display": {
         "output": Key(string),
@@ -261,6 +262,7 @@ StrKey = Literal[
     "render.floor_chroma",
     "render.sched",
     "server.socket",
+    "server.thread_priority",
     "display.output",
 ]
 BoolKey = Literal["tracking.speed_scaled", "render.enabled", "render.governor", "server.insecure_socket_dir"]

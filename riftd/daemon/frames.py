@@ -27,6 +27,7 @@ from riftd.core.contracts import FrameRecord, JsonObject, PresentReport, Rendere
 from riftd.core.sensor import LinkState
 from riftd.daemon.config import Config
 from riftd.daemon.frame_slots import Latch
+from riftd.daemon.render_process import RenderStopped
 from riftd.daemon.state import PipelineState
 
 log = logging.getLogger("riftd.daemon.pipeline")
@@ -85,19 +86,30 @@ class FrameLoop:
                 self._replay_frames(renderer)
             else:
                 self._live_frames(renderer)
+        except RenderStopped:  # a stop asked while the renderer started or rendered: a clean end
+            log.info("frame loop: stopping")
         except Exception as exc:
             s.error = f"frame loop crashed: {exc!r}"
             log.exception("frame thread crashed")
         finally:
             if renderer is not None:
-                try:
-                    if s.frames.count and s.snapshots.last_image is None:
-                        s.snapshots.last_image = renderer.read_image()
-                except Exception:
-                    log.exception("could not read back the last frame")
+                self._keep_last_image(renderer)
                 renderer.close()
             s.snapshots.close()
             s.done.set()
+
+    def _keep_last_image(self, renderer: Renderer[Config]) -> None:
+        """The last frame's image, for snapshot requests after the end of the run (none when the
+        daemon is stopping: nobody will ask, and the render process is already told to go)."""
+        s = self.state
+        if not s.frames.count or s.snapshots.last_image is not None:
+            return
+        try:
+            s.snapshots.last_image = renderer.read_image()
+        except RenderStopped:
+            log.info("the last frame is not kept: the daemon is stopping")
+        except Exception as exc:
+            log.error("could not read back the last frame: %s", exc)
 
     def _serve_snapshots(self, renderer: Renderer[Config] | None) -> None:
         s = self.state
@@ -128,7 +140,7 @@ class FrameLoop:
                         return
                     s.latches.wait_for(self._first_pose_or_over, 0.5)
                     continue
-                latch = s.latch(tracker, s.frames.count, t_last, settings)
+                latch = s.latch(tracker, s.claim_index(), t_last, settings)
                 if s.settings.current is not settings:
                     continue  # changed meanwhile: slots may have restarted behind t_last
             else:

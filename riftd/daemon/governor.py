@@ -324,9 +324,14 @@ class Governor:
     def _log_floor(self) -> None:
         if self.at_floor and not self._floor_logged:
             self._floor_logged = True
+            r = self.rung
             log.warning(
-                "render governor at its floor (%s): frame time %.1f ms is over the %.1f ms budget",
-                self.rung.as_dict(),
+                "The render governor is at its floor (rings at %.2g of their radii, density %.3g, "
+                "chroma %s, render scale %d) and frames still take %.1f ms, over the %.1f ms budget.",
+                r.tier_scale,
+                r.density,
+                r.chroma,
+                r.scale,
                 self._smoothed or 0.0,
                 self.budget_ms,
             )

@@ -33,6 +33,7 @@ from riftd.core.contracts import PipelineObserver, Tracker
 from riftd.core.sensor import SensorError, SensorSource
 from riftd.daemon.config import Config
 from riftd.daemon.frames import FrameLoop, FrameStage, RendererFactory
+from riftd.daemon.priority import ThreadPriorities
 from riftd.daemon.reader import (
     LIVE_OPEN_RETRY_S,
     Reader,
@@ -63,6 +64,9 @@ class Pipeline(View):
     ``observers`` (and ``add_observer``): :class:`riftd.core.contracts.PipelineObserver` s.
 
     ``clock``: monotonic seconds, for the uptime and the frame rate.
+
+    ``priorities``: raises the reader thread's priority (and keeps what the server thread got), for
+    ``status``; None asks nothing (:class:`riftd.daemon.priority.ThreadPriorities`).
     """
 
     def __init__(
@@ -79,11 +83,14 @@ class Pipeline(View):
         stages: Sequence[FrameStage] = (),
         observers: Iterable[PipelineObserver] = (),
         clock: Callable[[], float] = time.monotonic,
+        priorities: ThreadPriorities | None = None,
     ):
         if not realtime and config["render.governor"]:
             # no frame deadline when every slot is rendered: the configured settings, frame for frame
             config.set({"render": {"governor": False}})
         state = PipelineState(source, config, realtime=realtime, clock=clock)
+        state.priorities = priorities
+        state.renders = renderer_factory is not None and bool(config["render.enabled"])
         super().__init__(state, renderer_factory, stages)
         self.max_frames = max_frames
         self.out_dir = Path(out_dir) if out_dir else None
@@ -98,6 +105,16 @@ class Pipeline(View):
             out_dir=self.out_dir,
         )
         self._threads: list[threading.Thread] = []
+
+    @property
+    def priorities(self) -> ThreadPriorities | None:
+        return self._state.priorities
+
+    def use_priorities(self, priorities: ThreadPriorities) -> None:
+        """Raise the reader thread's priority with ``priorities`` (before ``start``)."""
+        if self._threads:
+            raise RuntimeError("use_priorities after start")
+        self._state.priorities = priorities
 
     def start(self) -> None:
         """Open the source, build the tracker and start the threads. Raises SensorError on open of a

@@ -125,10 +125,13 @@ class Reader:
     # ---- the thread
 
     def run(self) -> None:
-        from riftd.daemon.priority import boost_current_thread
-
         s = self.state
-        s.reader_priority = boost_current_thread()  # ahead of the renderer, where permitted
+        if s.priorities is None:
+            s.reader_priority = "default priority (not requested)"
+        elif not s.realtime:  # reading as fast as possible never sleeps: past any RT budget
+            s.reader_priority = "default priority (not real time: speed 0)"
+        else:
+            s.reader_priority = s.priorities.raise_current("reader")  # ahead of the renderer
         try:
             if not self._open_live():
                 return
@@ -166,10 +169,11 @@ class Reader:
         (the consumer feeds the tracker before the generator resumes)."""
         s = self.state
         caps = s.source.capabilities
-        if caps.virtual_clock and not s.realtime:
-            # Rendering every slot (speed 0): the reader may as well wait for the renderer to start.
-            # In real time, samples and poses flow at once, live or replayed (the socket serves a pose
-            # before the renderer has compiled its shaders); slots latched meanwhile are skipped.
+        if caps.virtual_clock and (s.renders or not s.realtime):
+            # A replay's clock starts with its first read: one that renders reads once the renderer is
+            # ready (its first frame compiled), so that its slots are rendered rather than skipped
+            # while the renderer starts. Live, samples and poses flow at once (the socket serves a
+            # pose before the renderer has compiled its shaders); slots meanwhile are skipped.
             while not s.renderer_ready.wait(0.1):
                 if s.stop.is_set():
                     return
@@ -215,6 +219,7 @@ class Reader:
                 self._slots.reset()
                 return False
             if not self._slots.started:  # from this snapshot's rate: a config.set may race the caller's
+                self._next_slot = s.resume_index(self._next_slot)
                 self._slots.start(float(t_host[i]), self._next_slot, fps)
             if self._slots.rebase_on_jump(float(t_host[i]), self._next_slot, fps):
                 self._host_clock_jump(float(t_host[i]))
@@ -236,6 +241,7 @@ class Reader:
                 return True
             if j < n:
                 s.latches.put(s.latch(tracker, self._next_slot, slot_t, settings))
+                s.index_used(self._next_slot)
                 self._next_slot += 1
         return False
 

@@ -33,6 +33,7 @@ from riftd.core.contracts import (
 from riftd.core.errors import ConfigError
 from riftd.daemon.config import HMD, Config
 from riftd.daemon.governor import Floor, RaycasterLimits, RenderGovernor, budget_from_config
+from riftd.daemon.traced import describe
 
 if TYPE_CHECKING:
     import moderngl
@@ -189,6 +190,7 @@ class RaycastRenderer:
         after["level"], after["choice"] = frame["level"], frame["choice"]
         after["next_level"] = self.governor.governor.level
         after["wall_ms"] = wall_ms
+        after["traced"] = describe(after["choice"], after["level"])
         if changed:
             self.raycaster.update_settings(self.governor.settings())
         return after
@@ -287,6 +289,14 @@ class _Worker:
             self.window.close()
 
 
+def _warm_up(renderer: RaycastRenderer) -> None:
+    """Render one frame (the identity pose) before saying ready: the first frame of a context compiles
+    its shaders, which on llvmpipe under load takes seconds; "ready" then means the next frame comes
+    in about one frame time (a replay starts its clock at ready). The governor does not judge the first
+    frame on a rung, so this frame leaves it as it was."""
+    renderer.render(np.array([1.0, 0.0, 0.0, 0.0]))
+
+
 def _worker(conn: Connection, values: dict[str, dict[str, object]], display: str | None) -> None:
     """The render process's entry point: start the renderer (and the window), say ready, serve."""
     config = Config(values, ["render process"])
@@ -303,6 +313,13 @@ def _worker(conn: Connection, values: dict[str, dict[str, object]], display: str
             window.close()
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
+    try:
+        _warm_up(renderer)
+    except Exception as exc:
+        worker = _Worker(conn, renderer, window)
+        worker.close()
+        conn.send(("error", f"first frame: {type(exc).__name__}: {exc}"))
+        return
     conn.send(("ready", priority))
     worker = _Worker(conn, renderer, window)
     worker.serve()
@@ -311,6 +328,29 @@ def _worker(conn: Connection, values: dict[str, dict[str, object]], display: str
 
 class RenderFault(RuntimeError):
     """The render process died, hangs, or the daemon is stopping: the frame goes unrendered."""
+
+
+class RenderStopped(RenderFault):
+    """The daemon is stopping: a requested stop, not a fault (nothing to log, nothing to restart)."""
+
+
+#: How long a dead render process is waited for, so that its exit status can be told.
+REAP_S = 1.0
+
+
+def describe_exit(exitcode: int | None) -> str:
+    """A render process's end as a person reads it (multiprocessing: a negative exit code is the
+    signal that ended the process)."""
+    import signal
+
+    if exitcode is None:
+        return "exit status not known"
+    if exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
 
 
 class ReplyWatch(Protocol):
@@ -358,15 +398,17 @@ class RenderProcess:
         instead of blocking the frame thread for as long as the child is stopped or hung."""
         while not self._conn.poll(POLL_S):
             if self.stopping.is_set():
-                raise RenderFault("shutting down")
+                raise RenderStopped("shutting down")
             if not self._proc.is_alive():
-                raise RenderFault(f"the render process died (exit code {self._proc.exitcode})")
+                raise RenderFault(self._died())
             if watch is not None:
                 watch.check()  # raises RenderFault past the hang limit
         try:
             reply = self._conn.recv()
         except (EOFError, OSError):
-            raise RenderFault(f"the render process died (exit code {self._proc.exitcode})") from None
+            if self.stopping.is_set():
+                raise RenderStopped("shutting down") from None
+            raise RenderFault(self._died()) from None
         if not (isinstance(reply, tuple) and len(reply) == 2):
             raise RenderFault(f"the render process answered {reply!r}, not (status, value)")
         status, value = reply
@@ -374,11 +416,19 @@ class RenderProcess:
             raise RuntimeError(f"render process: {value}")
         return value
 
+    def _died(self) -> str:
+        """Why the process is gone: its pipe ends before the kernel has reaped it, so its exit status is
+        waited for (REAP_S) before it is told."""
+        self._proc.join(REAP_S)
+        return f"the render process died ({describe_exit(self._proc.exitcode)})"
+
     def _send(self, msg: tuple[object, ...]) -> None:
         try:
             self._conn.send(msg)
         except (OSError, ValueError):
-            raise RenderFault(f"the render process is gone (exit code {self._proc.exitcode})") from None
+            if self.stopping.is_set():
+                raise RenderStopped("shutting down") from None
+            raise RenderFault(self._died()) from None
 
     def render(
         self,

@@ -68,8 +68,15 @@ class SnapshotWriter:
         the last image kept when there is none to read."""
         with self._lock:
             requests, self._requests = self._requests, []
-        if requests:
-            self._answer(requests, self.last_image if read_image is None else read_image(), inline=False)
+        if not requests:
+            return
+        try:
+            image = self.last_image if read_image is None else read_image()
+        except Exception as exc:  # every request gets the answer, never a wait to the client's timeout
+            for _path, fut in requests:
+                fut.set_exception(RuntimeError(f"the frame could not be read back: {exc}"))
+            raise
+        self._answer(requests, image, inline=False)
 
     def _answer(
         self, requests: list[tuple[Path, concurrent.futures.Future[str]]], image: Any, inline: bool

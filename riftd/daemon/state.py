@@ -28,6 +28,7 @@ from riftd.core.sensor import SampleBatch, SensorSource
 from riftd.daemon.accounting import SampleAccounting
 from riftd.daemon.config import Config
 from riftd.daemon.frame_slots import Latch, LatchQueue, Settings, latch_pose
+from riftd.daemon.priority import ThreadPriorities
 from riftd.daemon.runtime_config import RuntimeConfig
 from riftd.daemon.snapshots import SnapshotWriter
 
@@ -126,16 +127,21 @@ class PipelineState:
         self.stop = threading.Event()  # asked to stop
         self.done = threading.Event()  # the frame loop has finished
         self.renderer_ready = threading.Event()  # the renderer was built (or failed to be)
+        self.renders = False  # a renderer is built (a replay then starts its clock when it is ready)
         self.started_wall: float | None = None
         self.error: str | None = None  # why there is no data, or why the run failed
         self.tracker: Tracker | None = None  # built once the source opened
         self.reader_priority: str | None = None  # what the reader thread's priority request got
+        #: asks for the tracking threads' priority (riftd/daemon/priority.py); None: nothing is asked
+        self.priorities: ThreadPriorities | None = None
         self.host_clock_jumps = 0  # host-time discontinuities seen while latching slots
         self.accounting = SampleAccounting()
         self.latches = LatchQueue(on_overflow=self._latch_overflow)
         self.frames = FrameHistory(config["render.ring_frames"], clock)
         self.snapshots = SnapshotWriter(on_out_error=self._out_failed)
         self._pose_lock = threading.Lock()  # build-and-publish of the pose snapshot (reader, recenter)
+        self._index_lock = threading.Lock()
+        self._next_index = 0  # frame indices given so far: slots and free-running frames share them
         self._pose: tuple[PoseSnapshot, JsonObject] | None = None
 
     @property
@@ -154,6 +160,25 @@ class PipelineState:
         """An --out frame could not be written (a full disk): the run says so and exits non-zero."""
         if self.error is None:
             self.error = f"--out: {message} (later frames are counted in png_write_errors)"
+
+    # ---- frame indices: they only grow, across switches between slots and free-running (fps "max")
+
+    def claim_index(self) -> int:
+        """The next frame index, for a free-running frame."""
+        with self._index_lock:
+            index = self._next_index
+            self._next_index += 1
+            return index
+
+    def resume_index(self, k: int) -> int:
+        """Where slot numbering goes on: at ``k``, or after the indices free-running frames took."""
+        with self._index_lock:
+            return max(k, self._next_index)
+
+    def index_used(self, k: int) -> None:
+        """Slot ``k`` was latched: a free-running frame after it gets a larger index."""
+        with self._index_lock:
+            self._next_index = max(self._next_index, k + 1)
 
     # ---- the pose snapshot
 

@@ -26,6 +26,7 @@ from riftd.daemon.render_process import (
     Priority,
     RenderFault,
     RenderProcess,
+    RenderStopped,
     ReplyWatch,
     check_scene,
 )
@@ -219,6 +220,7 @@ class SupervisedRenderer:
             self._fault(exc)
             return None
         self.restarts += 1
+        self.priority = self._proc.priority
         self._backoff = BACKOFF_FIRST_S
         log.warning("render process restarted (pid %s, restart %d)", self._pid(), self.restarts)
         update = self._state("running")
@@ -255,13 +257,18 @@ class SupervisedRenderer:
         return _unrendered()
 
     def read_image(self) -> NDArray[np.uint8]:
+        """The newest frame's image; RenderStopped once the daemon is stopping (a requested stop)."""
         proc = self._live()
         if proc is None:
+            if self.stopping.is_set():
+                raise RenderStopped("shutting down")
             raise RuntimeError(f"no render process ({self.health['state']}: {self.health['reason']})")
         try:
             return proc.read_image(FrameWatch(self, "image read-back", self._budget_s()))
         except RenderFault as exc:
             self._fault(exc)
+            if self.stopping.is_set():
+                raise RenderStopped("shutting down") from None
             raise RuntimeError(f"render process fault: {exc}") from None
 
     def apply(self, config: Config) -> None:
@@ -299,6 +306,11 @@ class RenderSupervision:
 
     def shutdown(self) -> None:
         self.stopping.set()
+
+    def priority(self) -> Priority | None:
+        """What the current render process applied to its own priority (None before one exists)."""
+        current = self._current
+        return None if current is None else current.priority
 
     def status(self) -> RenderHealth | None:
         """The render process's health for ``status`` (None before a supervised renderer exists)."""

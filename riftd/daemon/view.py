@@ -27,6 +27,7 @@ from riftd.daemon.config import Config
 from riftd.daemon.frames import FrameStage, RendererFactory
 from riftd.daemon.state import PipelineState
 from riftd.daemon.supervisor import RenderSupervision
+from riftd.daemon.traced import describe
 
 #: The pipeline's state while the source is connected but the renderer is still starting.
 STARTING = "starting"
@@ -191,7 +192,11 @@ class View:
         """Why the state is what it is, where that is not obvious (``starting``), else None."""
         if self.state() != STARTING:
             return None
-        flowing = "samples and poses are served meanwhile" if self._state.realtime else "samples wait for it"
+        s = self._state
+        if s.source.capabilities.virtual_clock:
+            flowing = "the replay's clock starts when it is ready"
+        else:
+            flowing = "samples and poses are served meanwhile"
         return f"the renderer is starting (GL context, shaders); {flowing}"
 
     def render_process(self) -> JsonObject | None:
@@ -199,6 +204,18 @@ class View:
         factory: object = self._renderer_factory
         health = factory.supervision.status() if isinstance(factory, Supervises) else None
         return None if health is None else dict(health)
+
+    def priority(self) -> JsonObject:
+        """What each thread's priority request got (riftd/daemon/priority.py), and the render process's."""
+        s = self._state
+        factory: object = self._renderer_factory
+        render = factory.supervision.priority() if isinstance(factory, Supervises) else None
+        server = s.priorities.obtained.get("server") if s.priorities is not None else None
+        return {
+            "reader": s.reader_priority,
+            "server": server if server is not None else "default priority (not requested)",
+            "render": None if render is None else dict(render),
+        }
 
     def status(self) -> JsonObject:
         s = self._state
@@ -223,6 +240,7 @@ class View:
             "t_device": s.accounting.t_device_last,
             "error": s.error,
             "render_process": self.render_process(),
+            "priority": self.priority(),
         }
         records, recording = _recording_status(s.source)
         if records:
@@ -252,6 +270,19 @@ class View:
         rec = self.last_record()
         return None if rec is None else rec.governor
 
+    def _traced(self) -> str | None:
+        """What the newest rendered frame traced, in words (the governor's choice; the configured
+        mode and chroma without a governor); None before a frame."""
+        rec = self.last_record()
+        if rec is None or not rec.rendered:
+            return None
+        g = rec.governor
+        return (
+            g.get("traced", describe(g["choice"], g["level"]))
+            if g is not None
+            else f"{rec.mode}, chroma {rec.chroma}"
+        )
+
     def stats(self) -> JsonObject:
         out: JsonObject = {
             "frames": self.frames,
@@ -261,6 +292,7 @@ class View:
             "rays_total": self.rays_total,
             "last_frame": self.last_frame(),
             "governor": self._governor_state(),
+            "traced": self._traced(),
         }
         for stage in self._stages:
             out.update(stage.stats())  # "display", "latency"
@@ -297,6 +329,9 @@ class View:
         s = self._state
         if self._renderer_factory is None or not self.config["render.enabled"]:
             return s.snapshots.fail("rendering is off (--no-render): there is no frame to snapshot")
+        if s.frames.count == 0 and s.snapshots.last_image is None:
+            # answered at once: the frame thread may be busy starting the renderer for a long time
+            return s.snapshots.fail("no frame has been rendered yet")
         fut = s.snapshots.request(Path(path))
         s.latches.wake()
         return fut

@@ -4,11 +4,13 @@ health, the recording), config reads and requests. Waits are for events, each wi
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import pytest
 
 from riftd.core.contracts import FrameRecord, PipelineView, PoseSnapshot
 from riftd.core.errors import ConfigError
+from riftd.core.sensor import SourceCapabilities
 from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
 from riftd.daemon.supervisor import SupervisedRenderers
@@ -32,21 +34,30 @@ class Events:
         self.framed.set()
 
 
-def test_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhile(
-    fakes: Fakes, config: Config
-) -> None:
-    gate = threading.Event()
+class LiveFedSource(FedSource):
+    """The fed capture behind a live source's capabilities (no virtual clock): as a headset is read."""
 
+    capabilities = SourceCapabilities(virtual_clock=False, finite=True)
+
+
+def _slow_start(fakes: Fakes, gate: threading.Event) -> Callable[[Config], FakeRenderer]:
     def slow_renderer(cfg: Config) -> FakeRenderer:  # its start (GL context, shaders) lasts until the gate
         assert gate.wait(HANG_GUARD_S), "test never released the renderer"
         return fakes["renderer"](cfg)
 
-    src = FedSource(seconds=1.0)
+    return slow_renderer
+
+
+def test_live_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhile(
+    fakes: Fakes, config: Config
+) -> None:
+    gate = threading.Event()
+    src = LiveFedSource(seconds=1.0)
     events = Events()
     p = Pipeline(
         src,
         config,
-        renderer_factory=slow_renderer,
+        renderer_factory=_slow_start(fakes, gate),
         tracker_factory=fake_tracker,
         realtime=True,
         observers=[events],
@@ -54,16 +65,48 @@ def test_status_says_starting_while_the_renderer_starts_and_samples_flow_meanwhi
     p.start()
     try:
         for _ in range(5):
-            src.deliver(40)  # 0.2 s of samples: slots latched meanwhile wait for the renderer
+            src.deliver(40)
         assert events.posed.wait(HANG_GUARD_S), "no pose while the renderer starts"
         st = p.status()
-        assert st["state"] == STARTING and "renderer is starting" in str(st["state_reason"])
+        assert st["state"] == STARTING and "served meanwhile" in str(st["state_reason"])
         assert st["samples"] == p.samples_fed > 0
         assert p.pose(None) is not None and p.frames == 0
         gate.set()
         assert events.framed.wait(HANG_GUARD_S), "no frame after the renderer started"
         st = p.status()
         assert st["state"] == "connected" and st["state_reason"] is None
+    finally:
+        gate.set()
+        src.end()
+        p.stop()
+        assert p.join(10)
+
+
+def test_a_replay_that_renders_starts_its_clock_once_the_renderer_is_ready(
+    fakes: Fakes, config: Config
+) -> None:
+    """Its slots are rendered, not skipped while the renderer starts: nothing is read before ready."""
+    gate = threading.Event()
+    src = FedSource(seconds=1.0)
+    events = Events()
+    p = Pipeline(
+        src,
+        config,
+        renderer_factory=_slow_start(fakes, gate),
+        tracker_factory=fake_tracker,
+        realtime=True,
+        observers=[events],
+    )
+    p.start()
+    try:
+        for _ in range(5):
+            src.deliver(40)
+        st = p.status()
+        assert st["state"] == STARTING and "clock starts when it is ready" in str(st["state_reason"])
+        assert not events.posed.is_set() and p.samples_read == 0  # nothing read: the clock has not started
+        gate.set()
+        assert events.framed.wait(HANG_GUARD_S), "no frame after the renderer started"
+        assert p.samples_read > 0
     finally:
         gate.set()
         src.end()

@@ -64,11 +64,15 @@ def bench_daemon(
     from riftd.core import paths
     from riftd.daemon.config import Config
     from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.priority import ThreadPriorities
     from riftd.drivers.dk2.replay import ReplaySource
 
     config = Config.load(paths.config_file("riftd.toml"))
     source = ReplaySource(capture or paths.bundled_capture(), speed=1.0, loop=True)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
+    priorities = ThreadPriorities(config["server.thread_priority"])  # as `riftd run` asks
+    pipeline = Pipeline(
+        source, config, renderer_factory=renderer_factory(render), realtime=True, priorities=priorities
+    )
     for observer in observers:
         pipeline.add_observer(observer)
     workdir = Path(tempfile.mkdtemp(prefix=prefix))  # mode 0700: nobody else reaches the socket
@@ -80,6 +84,8 @@ def bench_daemon(
     try:
         if server is not None:
             server.start()
+            if server.thread_id is not None:
+                priorities.raise_thread("server", server.thread_id)
         if render:
             wait_for_frames(pipeline, warm_frames)
         yield BenchDaemon(pipeline, server, workdir)
@@ -88,4 +94,5 @@ def bench_daemon(
             server.stop()
         pipeline.stop()
         pipeline.join(30)
+        priorities.close()
         shutil.rmtree(workdir, ignore_errors=True)

@@ -18,6 +18,7 @@ from riftd.cli.args import Subparsers
 from riftd.cli.replies import Frame, Governor, Pose, Status
 from riftd.cli.replies import Stats as StatsReply
 from riftd.core.errors import UserError
+from riftd.daemon.traced import describe
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -68,7 +69,11 @@ class Reading:
 
 def _frame_rows(t: Table, f: Frame) -> None:
     r = f.rays
-    t.add_row("mode", f"{f.mode}  chroma {f.chroma}")
+    g = f.governor
+    if g is not None and g.level > 0:  # stepped down: what was traced differs from what was asked
+        t.add_row("mode", f"{f.mode}  chroma {f.chroma} asked; traced {describe(g.choice, g.level)}")
+    else:
+        t.add_row("mode", f"{f.mode}  chroma {f.chroma}")
     t.add_row(
         "primary rays",
         f"{r.primary:,}  (left {r.primary_by_eye[0]:,}, right {r.primary_by_eye[1]:,})",
@@ -150,25 +155,13 @@ def watch_lines(
         return 0
 
 
-def _choice(c: dict[str, object]) -> list[str]:
-    parts = [
-        f"{k} {c[k]}"
-        for k in ("chroma", "min_spacing", "density", "tiers", "fovea_deg")
-        if c.get(k) is not None
-    ]
-    scale = c.get("scale", 1)
-    if isinstance(scale, int | float) and scale > 1:
-        parts.append(f"scale {scale} (half-resolution grid)")
-    return parts
-
-
 def format_governor(g: Governor) -> str:
     """The frame-time governor's state (stats["governor"]): budget, rung, what it chose, headroom."""
     head = g.headroom_ms
     room = "n/a" if head is None else f"{head:+.1f} ms"
     floor = "  AT FLOOR" if g.at_floor else ""
     return (
-        f"budget {g.budget_ms:.1f} ms, rung {g.level}/{g.levels - 1} ({', '.join(_choice(g.choice))}), "
+        f"budget {g.budget_ms:.1f} ms, rung {g.level}/{g.levels - 1} (traced: {describe(g.choice)}), "
         f"headroom {room}{floor}"
     )
 
