@@ -155,6 +155,11 @@ class LatchQueue:
             self.closed = True
             self.cond.notify_all()
 
+    def count_skipped(self) -> None:
+        """A latch the frame thread took but passed over (counted with the catch-up skips)."""
+        with self.cond:
+            self.skipped += 1
+
     def wake(self) -> None:
         with self.cond:
             self.cond.notify_all()

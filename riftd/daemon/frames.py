@@ -23,7 +23,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
-from riftd.core.contracts import FrameRecord, JsonObject, PresentReport, Renderer, Tracker, ray_counts
+from riftd.core.contracts import (
+    FrameRecord,
+    JsonObject,
+    PresentReport,
+    Renderer,
+    RenderResult,
+    Tracker,
+    ray_counts,
+)
 from riftd.core.sensor import LinkState
 from riftd.daemon.config import Config
 from riftd.daemon.frame_slots import Latch
@@ -120,9 +128,11 @@ class FrameLoop:
         s = self.state
         return s.stop.is_set() or s.snapshots.pending or s.settings.current.config["render.fps"] == "max"
 
-    def _enough(self) -> bool:
-        """``--frames`` reached: the run stops."""
-        if self._max_frames is not None and self.state.frames.count >= self._max_frames:
+    def _enough(self, renderer: Renderer[Config] | None) -> bool:
+        """``--frames`` reached (rendered frames; ticked ones without a renderer): the run stops."""
+        frames = self.state.frames
+        made = frames.rendered if renderer is not None else frames.count
+        if self._max_frames is not None and made >= self._max_frames:
             self.state.request_stop()
             return True
         return False
@@ -152,9 +162,15 @@ class FrameLoop:
                     if s.latches.drained() or s.stop.is_set():
                         return
                     continue
+                last = s.frames.last()
+                if last is not None and got.index <= last.index:
+                    # latched as fps "max" ended, after a free-running frame was numbered past it:
+                    # passed over (counted), so that frame indices only grow
+                    s.latches.count_skipped()
+                    continue
                 latch = got
             self._frame(renderer, latch)
-            if self._enough():
+            if self._enough(renderer):
                 return
 
     def _first_pose_or_over(self) -> bool:
@@ -207,7 +223,7 @@ class FrameLoop:
             index += 1
             if fps != "max":
                 next_t += 1.0 / fps
-            if self._enough():
+            if self._enough(renderer):
                 return
 
     def _frame(self, renderer: Renderer[Config] | None, latch: Latch) -> None:
@@ -242,6 +258,8 @@ class FrameLoop:
             record.gpu_ms = float(stats.gpu_ms)
             record.wall_ms = float(stats.wall_ms)
             record.governor = stats.governor
+            # a supervised renderer whose process is down answers "unrendered": nothing was traced
+            record.rendered = not (isinstance(stats, RenderResult) and stats.unrendered)
             present = stats.present
         record.latch_to_dispatch_ms = (wall0 - latch.latched_wall) * 1e3
         if renderer is not None:

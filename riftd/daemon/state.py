@@ -87,6 +87,7 @@ class FrameHistory:
         self._clock = clock
         self._times: collections.deque[float] = collections.deque(maxlen=64)
         self.count = 0  # frames made
+        self.rendered = 0  # frames the renderer traced (not ticked, not lost to a render process fault)
         self.rays_total = 0
         self.live_skipped = 0  # live slots passed over because the frame loop was late
 
@@ -94,6 +95,7 @@ class FrameHistory:
         self.rays_total += record.rays_total
         self._ring.append(record)
         self.count += 1
+        self.rendered += record.rendered
         self._times.append(self._clock())
 
     def last(self) -> FrameRecord | None:
@@ -171,9 +173,12 @@ class PipelineState:
             return index
 
     def resume_index(self, k: int) -> int:
-        """Where slot numbering goes on: at ``k``, or after the indices free-running frames took."""
+        """Where slot numbering goes on: at ``k``, or after the indices free-running frames took; the
+        index returned is reserved (a free-running frame made meanwhile is numbered after it)."""
         with self._index_lock:
-            return max(k, self._next_index)
+            k = max(k, self._next_index)
+            self._next_index = k + 1
+            return k
 
     def index_used(self, k: int) -> None:
         """Slot ``k`` was latched: a free-running frame after it gets a larger index."""

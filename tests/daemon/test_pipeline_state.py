@@ -9,7 +9,9 @@ import pytest
 
 from riftd.core.contracts import FrameRecord, PoseSnapshot
 from riftd.core.logs import RateLimitedLog
-from riftd.daemon.state import FrameHistory, Observers
+from riftd.daemon.config import Config
+from riftd.daemon.state import FrameHistory, Observers, PipelineState
+from tests.support.daemon import Fakes
 
 
 class Clock:
@@ -60,3 +62,23 @@ def test_a_raising_observer_is_logged_and_the_others_still_hear(caplog: pytest.L
         obs.frame(FrameRecord(index=0, t=0.0))
     assert heard == ["pose", "frame"]
     assert any("on_pose raised" in r.getMessage() for r in caplog.records)
+
+
+def test_frame_indices_only_grow_across_free_running_and_back(fakes: Fakes, config: Config) -> None:
+    """Slots 0..2304 latched (most skipped by a slow renderer: 57 frames made), then fps "max": the
+    free-running frames go on from 2305, not from the frame count; back at 75 Hz the slots go on after
+    them, and the index the reader resumes at is reserved against a free-running frame made meanwhile."""
+    s = PipelineState(fakes["source"](seconds=0.1), config, realtime=True, clock=Clock())
+    for _ in range(57):
+        s.frames.add(FrameRecord(index=0, t=0.0))
+    s.index_used(2304)
+    assert [s.claim_index() for _ in range(3)] == [2305, 2306, 2307]
+    k = s.resume_index(2305)  # the reader's own next slot number lags behind the free-running frames
+    assert k == 2308 and s.claim_index() == 2309
+
+
+def test_a_rendered_frame_is_counted_apart_from_a_ticked_or_unrendered_one() -> None:
+    h = FrameHistory(ring_frames=4, clock=Clock())
+    h.add(FrameRecord(index=0, t=0.0, rendered=True))
+    h.add(FrameRecord(index=1, t=0.1, rendered=False))
+    assert h.count == 2 and h.rendered == 1

@@ -134,10 +134,10 @@ def test_fps_max_and_back_restarts_slots_from_the_present(fakes: Fakes, config: 
     recs = p.recent_records(10_000)
     t = [r.t for r in recs]
     assert all(b >= a - 1e-9 for a, b in itertools.pairwise(t))
+    index = [r.index for r in recs]  # frame indices only grow, across both switches
+    assert all(b > a for a, b in itertools.pairwise(index)), index
     first_back = back.first_frame()
-    # the frame made with the change: the last of that index (a free-running frame numbered by the
-    # frame count may share it, made just before, while the reader was still making the change)
-    rec = [r for r in recs if r.index == first_back and r.t >= back.t_host_at][-1]
+    rec = [r for r in recs if r.index == first_back][-1]
     after = [r.t for r in recs[recs.index(rec) :]]
     assert len(after) > 10 and np.allclose(np.diff(after), 1 / 75)
     assert p.skipped_frames == 0  # speed 0 renders every slot

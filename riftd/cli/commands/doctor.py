@@ -285,7 +285,7 @@ def print_report(r: DoctorReport) -> None:
         p = r.priority
         print(
             f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
-            f"LP_NUM_THREADS {p['lp_num_threads']}; sensor reader thread {p['reader_thread']}"
+            f"LP_NUM_THREADS {p['lp_num_threads']}; reader and server threads {p['reader_thread']}"
         )
     if r.fixes:
         print("To fix:")

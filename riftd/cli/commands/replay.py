@@ -42,7 +42,9 @@ def add_parser(sub: Subparsers) -> None:
         "replay",
         help="replay a capture through tracking and rendering (optionally serving the API)",
         description="Replay a usbmon capture (default: the bundled demo capture) through the "
-        "same pipeline as `riftd run`, on the capture's own clock.",
+        "same pipeline as `riftd run`, on the capture's own clock. A replay that renders starts its "
+        "clock once the renderer is ready (its context made and its first frame compiled), so that no "
+        "slot is skipped while the renderer starts.",
     )
     p.add_argument(
         "capture",
@@ -56,7 +58,12 @@ def add_parser(sub: Subparsers) -> None:
     p.add_argument("--loop", action="store_true", help="start again at the end instead of stopping")
     p.add_argument("--start", type=float, default=None, metavar="S", help="skip the first S seconds")
     p.add_argument("--seconds", type=float, metavar="S", help="replay only S seconds")
-    p.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument(
+        "--frames",
+        type=int,
+        metavar="N",
+        help="stop after N rendered frames (ticked frames with --no-render)",
+    )
     add_max_capture_flag(p)
     p.add_argument("--serve", action="store_true", help="serve the socket API while replaying")
     p.add_argument(
