@@ -51,7 +51,20 @@ def add_parser(bsub: Subparsers) -> None:
     p.add_argument("--frames", type=int, default=12, help="frames the governor runs per budget (default 12)")
     p.add_argument("--timing", type=int, default=3, help="timed frames per scored configuration (default 3)")
     p.add_argument("--ref-spp", type=int, default=2, help="reference: N x N samples per pixel (default 2)")
-    p.add_argument("--out", default="reports/bench-governor", help="report folder")
+    p.add_argument("--out", default=None, help="report folder (default reports/bench-governor[-background])")
+    p.add_argument(
+        "--background",
+        type=int,
+        metavar="N",
+        help="instead: the render process as the daemon starts it, in adaptive and full, with no other "
+        "load and beside N CPU-bound processes (ready time, first frame, fps; bench/governor_load.py)",
+    )
+    p.add_argument(
+        "--seconds", type=float, default=5.0, help="with --background: seconds per run (default 5)"
+    )
+    p.add_argument(
+        "--repeats", type=int, default=3, help="with --background: interleaved repeats (default 3)"
+    )
     p.set_defaults(func=run)
 
 
@@ -187,6 +200,12 @@ def _measure(args: GovernorArgs, base: RenderSettings) -> dict[str, Any]:
 def run(ns: argparse.Namespace) -> int:
     from riftd.render.settings import RenderSettings
 
+    if ns.background is not None:
+        from riftd.cli.bench import governor_load
+
+        ns.out = ns.out or "reports/bench-governor-background"
+        return governor_load.run(ns)
+    ns.out = ns.out or "reports/bench-governor"
     args = GovernorArgs.read(ns)
     try:
         base = RenderSettings(mode=args.mode, chroma=args.chroma).validate()

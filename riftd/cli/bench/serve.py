@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from riftd.cli.args import Subparsers
+from riftd.cli.bench.background import cpu_bound
 from riftd.cli.bench.daemon import BenchDaemon, bench_daemon
 from riftd.cli.bench.hist import Histogram
 from riftd.cli.bench.serve_load import LoadResult, LoadSpec, load_process
@@ -64,6 +65,13 @@ def add_parser(bsub: Subparsers) -> None:
     p.add_argument("--capture", help="capture to replay in a loop (default: the bundled demo)")
     p.add_argument("--out", default="reports/bench-serve", help="report folder (default reports/bench-serve)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument(
+        "--background",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N other CPU-bound processes run throughout, daemon start included (default 0)",
+    )
     p.set_defaults(func=run)
 
 
@@ -78,6 +86,7 @@ class ServeArgs:
     capture: Path | None
     out: Path
     json: bool
+    background: int = 0
 
     @classmethod
     def read(cls, ns: argparse.Namespace) -> ServeArgs:
@@ -91,16 +100,18 @@ class ServeArgs:
             capture=Path(ns.capture) if ns.capture else None,
             out=Path(ns.out),
             json=ns.json,
+            background=ns.background,
         )
         if (
-            args.clients < 0
+            args.background < 0
+            or args.clients < 0
             or args.subscribers < 0
             or not args.seconds > 0
             or not 0 < args.rate <= 1000
             or not 0 <= args.pose_hz <= 1e5
         ):
             raise UserError(
-                "need --clients/--subscribers >= 0, --seconds > 0, 0 < --rate <= 1000, 0 <= --pose-hz <= 1e5"
+                "need --background/--clients/--subscribers >= 0, --seconds > 0, 0 < --rate <= 1000, 0 <= --pose-hz <= 1e5"
             )
         return args
 
@@ -238,14 +249,20 @@ def run(ns: argparse.Namespace) -> int:
     print(
         f"bench serve: replaying {capture.name} in a loop, rendering {'on' if args.render else 'off'}; one load "
         f"process: {args.clients} pose clients + {args.subscribers} subscribers at {args.rate:g} Hz for "
-        f"{args.seconds:g} s",
+        f"{args.seconds:g} s; {args.background} other CPU-bound processes",
         file=sys.stderr,
     )
-    with bench_daemon(render=args.render, capture=capture, observers=[poses]) as d:
+    with (
+        cpu_bound(args.background) as bg,
+        bench_daemon(render=args.render, capture=capture, observers=[poses]) as d,
+    ):
         window, lost0 = _measure(args, d, poses)
+        priority = d.pipeline.status()["priority"]
     # counted once the pipeline stopped: every sample read by then is accounted for
     window = dataclasses.replace(window, lost=d.pipeline.continuity()["lost_in_pipeline"] - lost0)
     report = _report(args, capture, window)
+    report["background"] = bg.as_dict()
+    report["priority"] = priority
     return publish(
         report, _markdown(report), args.out, args.json, ok=window.lost == 0 and not report["pose_errors"]
     )
@@ -362,6 +379,24 @@ def _met(ok: bool) -> str:
     return "met" if ok else "NOT met"
 
 
+def _background(r: dict[str, Any]) -> str:
+    bg = r.get("background") or {}
+    n = bg.get("processes", 0)
+    if not n:
+        return "none started by the benchmark"
+    shares = ", ".join(f"{s:.0%}" for s in bg.get("cpu_share", []) if s is not None)
+    return f"{n} CPU-bound processes (nice 0) throughout, each got {shares} of a core"
+
+
+def _priorities(r: dict[str, Any]) -> str:
+    p = r.get("priority") or {}
+    render = p.get("render") or {}
+    return (
+        f"reader: {p.get('reader')}; server: {p.get('server')}; render process: "
+        f"nice {render.get('nice', '-')}, {render.get('sched', '-')}"
+    )
+
+
 def _markdown(r: dict[str, Any]) -> str:
     t = r["targets"]
     pace = f"{r['pose_hz_per_client']:g} Hz each" if r["pose_hz_per_client"] > 0 else "back to back"
@@ -371,6 +406,8 @@ def _markdown(r: dict[str, Any]) -> str:
     rows = [
         ("machine", f"{r['machine']}; load average {r['load_average_1m_before']:.1f} at the start"),
         ("replay", f"{r['capture']} (loop, real time), rendering {'on' if r['rendering'] else 'off'}"),
+        ("other load", _background(r)),
+        ("priorities obtained", _priorities(r)),
         (
             "load (one process)",
             f"{r['clients']} clients looping pose ({pace}) + {r['subscribers']} pose subscribers at "
@@ -408,7 +445,7 @@ def _markdown(r: dict[str, Any]) -> str:
         (
             "frames",
             f"{r['frames']} ({r['fps']:.2f} fps); governor "
-            + (f"rung {gov.get('level')}/{gov.get('levels')}, {gov.get('choice')}" if gov else "off"),
+            + (f"rung {gov.get('level')}/{gov.get('levels')}, traced {gov.get('traced')}" if gov else "off"),
         ),
         (
             "memory (RSS)",

@@ -43,3 +43,15 @@ def test_bench_serve_json(tmp_path: Path) -> None:
     assert sub["requested_hz"] == 1000 and sub["shortfall_hz"] >= 0 and sub["delivered_hz"] > 0
     assert sub["out_of_order"] == 0 and sub["error"] is None
     assert r["load_process_cpu_s"] > 0 and (tmp_path / "rep" / "results.json").exists()
+
+
+def test_bench_serve_background_runs_beside_cpu_bound_processes(tmp_path: Path) -> None:
+    r = _bench(
+        tmp_path, "serve", "--clients", "2", "--subscribers", "1", "--seconds", "1", "--background", "1"
+    )
+    bg = r["background"]
+    assert bg["processes"] == 1 and len(bg["cpu_s"]) == 1 and bg["cpu_s"][0] > 0  # it really ran
+    assert r["pose_requests"] > 0 and r["lost_samples"] == 0
+    prio = r["priority"]
+    assert isinstance(prio["reader"], str) and prio["reader"] and isinstance(prio["server"], str)
+    assert "not requested" not in prio["server"]  # the bench asks as `riftd run` does
