@@ -147,20 +147,31 @@ def _poll(client: Client, live: Live) -> Reading:
     return reading
 
 
-def _drive(
-    pipeline: Pipeline, client: Client, live: Live, phases: _Phases
-) -> tuple[float | None, Pose | None]:
-    """Poll until the last phase ended (or the replay did); (seconds to the first pose, the last pose)."""
-    first_pose_s, pose = None, None
+@dataclass
+class _Firsts:
+    """Seconds from the start to the first pose (the renderer ready: a replay that renders starts its
+    clock then) and to the first rendered frame; the last pose read."""
+
+    pose_s: float | None = None
+    frame_s: float | None = None
+    pose: Pose | None = None
+
+
+def _drive(pipeline: Pipeline, client: Client, live: Live, phases: _Phases) -> _Firsts:
+    """Poll until the last phase ended (or the replay did)."""
+    firsts = _Firsts()
     while not pipeline.finished:
         reading = _poll(client, live)
-        pose = reading.pose
-        if pose is not None and first_pose_s is None:
-            first_pose_s = time.monotonic() - phases.t_open
+        firsts.pose = reading.pose
+        now = time.monotonic() - phases.t_open
+        if firsts.pose is not None and firsts.pose_s is None:
+            firsts.pose_s = now
+        if reading.stats.frames > 0 and firsts.frame_s is None:
+            firsts.frame_s = now
         if phases.step(reading.stats):
             break
         time.sleep(POLL_S)
-    return first_pose_s, pose
+    return firsts
 
 
 def _run(out: Path, seconds: float, render: bool) -> DemoResult:
@@ -174,13 +185,20 @@ def _run(out: Path, seconds: float, render: bool) -> DemoResult:
     from riftd.cli.service import renderer_factory
     from riftd.daemon.config import Config
     from riftd.daemon.pipeline import Pipeline
+    from riftd.daemon.priority import ThreadPriorities
     from riftd.drivers.dk2.replay import ReplaySource
 
     config = Config.load(paths.config_file("riftd.toml"))  # the bundled defaults, whatever the user has
     config.set({"render": {"budget_ms": DEMO_BUDGET_MS, "mode": PHASE_MODES[0]}})
     capture = paths.bundled_capture()
     source = ReplaySource(capture, speed=1.0, loop=True)
-    pipeline = Pipeline(source, config, renderer_factory=renderer_factory(render), realtime=True)
+    pipeline = Pipeline(
+        source,
+        config,
+        renderer_factory=renderer_factory(render),
+        realtime=True,
+        priorities=ThreadPriorities(config["server.thread_priority"]),  # as `riftd run` asks
+    )
     sockdir = Path(tempfile.mkdtemp(prefix="riftd-demo-"))
     sock = sockdir / "riftd.sock"
     server = Server(pipeline, sock, snapshot_dir=out / "frames", pose_channel=shm.attach(pipeline, sock))
@@ -193,18 +211,20 @@ def _run(out: Path, seconds: float, render: bool) -> DemoResult:
     t_open = time.monotonic()
     pipeline.start()
     server.start()
+    if server.thread_id is not None and pipeline.priorities is not None:
+        pipeline.priorities.raise_thread("server", server.thread_id)
     try:
         with Client(sock, timeout=30) as client, Live(console=console, refresh_per_second=4) as live:
             phases = _Phases(client, render, seconds / len(PHASE_MODES), t_open)
             phases.calls.append({"method": "version", "result": client.call("version")})
-            first_pose_s, pose = _drive(pipeline, client, live, phases)
+            firsts = _drive(pipeline, client, live, phases)
             pipeline.stop()  # the frame thread finishes its frame; the socket keeps serving
             pipeline.wait(60)
             status: object = client.call("status")
             stats: object = client.call("stats")
             frames: object = client.call("frames", last=config["render.ring_frames"])
             final = Reading.parse(status, stats, None)
-            live.update(build_table(Reading(final.status, final.stats, pose)))
+            live.update(build_table(Reading(final.status, final.stats, firsts.pose)))
     finally:
         server.stop()
         pipeline.stop()
@@ -220,8 +240,9 @@ def _run(out: Path, seconds: float, render: bool) -> DemoResult:
         capture=str(capture),
         continuity=pipeline.continuity(),
         config={k: v for k, v in config.as_dict().items()},
-        first_pose_s=first_pose_s,
+        first_pose_s=firsts.pose_s,
         phases=_phase_stats(phases.phases, frames),
+        first_frame_s=firsts.frame_s,
     )
 
 

@@ -43,6 +43,7 @@ class DemoResult:
     phases: list[PhaseStats]
     gl_renderer: str | None = None
     demo_wall_s: float = 0.0
+    first_frame_s: float | None = None  # wall seconds from the start to the first rendered frame
 
     def as_json(self) -> JsonObject:
         """stats.json: these keys in this order."""
@@ -60,6 +61,7 @@ class DemoResult:
             "phases": [asdict(p) for p in self.phases],
             "gl_renderer": self.gl_renderer,
             "demo_wall_s": self.demo_wall_s,
+            "first_frame_s": self.first_frame_s,
         }
 
 
@@ -72,6 +74,17 @@ def _fmt(v: float | None) -> str:
 def _choice(c: JsonObject, level: int) -> str:
     """What the phase's last frame traced (the governor's choice), in words, its floats rounded."""
     return describe(c, level) if level > 0 else f"{describe(c)} (as configured)"
+
+
+def _start(r: DemoResult) -> str:
+    """When the renderer was ready (the replay's clock starts then: the first pose) and the first frame
+    came, in seconds from the start."""
+    ready, first = r.first_pose_s, r.first_frame_s
+    if first is None:
+        return "no frame rendered"
+    if ready is None:
+        return f"first frame {first:.1f} s after the start"
+    return f"ready {ready:.1f} s after the start; first frame {first - ready:.1f} s after ready"
 
 
 def _pipeline_section(r: DemoResult, st: Status, stats: Stats) -> list[str]:
@@ -92,6 +105,7 @@ def _pipeline_section(r: DemoResult, st: Status, stats: Stats) -> list[str]:
         f"| frames rendered | {stats.frames} (target {stats.target_fps} Hz; {stats.skipped_frames} slots "
         f"skipped because the renderer was slower) |",
         f"| render rate (wall clock) | {stats.fps:.2f} fps |",
+        f"| renderer ready / first frame | {_start(r)} |",
         f"| rays traced in total | {stats.rays_total:,} |",
     ]
 
