@@ -4,6 +4,8 @@ for conditions (hang-guarded), and assert on counts and orderings."""
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import json
 import os
 import random
@@ -379,3 +381,36 @@ def test_settings_come_from_the_view_with_the_arguments_in_their_place(
         ConfigError, match=r"server\.max_clients: the server needs an integer here, got 'many'"
     ):
         Settings.from_view(_OddView())
+
+
+class _StuckSnapshotView(StandInView):
+    """A view whose snapshot never comes (a frame thread busy for as long as the test runs)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.asked = threading.Event()
+
+    def request_snapshot(self, path: Path) -> concurrent.futures.Future[str]:
+        self.asked.set()
+        return concurrent.futures.Future()
+
+
+def test_stop_ends_the_tasks_still_running_so_none_is_destroyed_pending(
+    sock_path: Path, tmp_path: Path
+) -> None:
+    """A request still waiting (a snapshot) when the daemon stops: its task is cancelled and awaited
+    before the loop closes, never left for asyncio to destroy ("Task was destroyed but it is pending!")."""
+    from .conftest import LineClient
+
+    view = _StuckSnapshotView()
+    srv = Server(view, sock_path, snapshot_dir=tmp_path / "snaps")
+    srv.start()
+    c = LineClient(sock_path)
+    try:
+        c.send(b'{"jsonrpc":"2.0","id":1,"method":"snapshot"}\n')
+        assert view.asked.wait(HANG_GUARD_S), "the snapshot request never reached the view"
+    finally:
+        srv.stop()
+        c.close()
+    assert srv.loop.is_closed()
+    assert [t for t in asyncio.all_tasks(srv.loop) if not t.done()] == []
