@@ -160,3 +160,7 @@ def test_real_machine_json() -> None:
     r = json.loads(res.stdout)
     assert res.returncode == r["status"] in (doctor.READY, doctor.FIX, doctor.NO_HEADSET)
     assert "gl" in r and "usb" in r and "display_server" in r["displays"]
+    # what the daemon would get here: the renderer SCHED_BATCH (render.sched "auto"), the tracking
+    # threads whatever this machine grants, in words
+    assert r["priority"]["render_sched"] == "SCHED_BATCH"
+    assert isinstance(r["priority"]["reader_thread"], str) and r["priority"]["reader_thread"]
