@@ -69,6 +69,10 @@ def test_renderer_renders_the_governors_rung_and_reports_it(gl_ctx: moderngl.Con
         assert st is not None and st["level"] == st["levels"] - 1
         assert st["choice"]["chroma"] == "off" and st["choice"]["min_spacing"] == 4
         assert st["next_level"] == st["level"] and st["wall_ms"] == low.wall_ms
+        # what was traced, next to the mode asked: the floor's lattice, scale and chroma, in words
+        assert top.governor["traced"] == "adaptive, chroma resample"
+        assert st["traced"].startswith("adaptive, rings at 0.25 of their radii, one ray per 4x4 block")
+        assert st["traced"].endswith(f"chroma off (governor rung {st['level']})")
         assert r.last_frame is not None and r.last_frame.chroma == "off"  # what the raycaster rendered
         assert low.rays["primary"] < top.rays["primary"] / 2
         assert low.rays["primary_by_tier"]["1x1"] == 0 and low.rays["primary_by_tier"]["2x2"] == 0
