@@ -325,10 +325,11 @@ class Governor:
         if self.at_floor and not self._floor_logged:
             self._floor_logged = True
             r = self.rung
+            rings = f"rings at {r.tier_scale:.2g} of their radii, " if r.tier_scale < 1 else ""
             log.warning(
-                "The render governor is at its floor (rings at %.2g of their radii, density %.3g, "
-                "chroma %s, render scale %d) and frames still take %.1f ms, over the %.1f ms budget.",
-                r.tier_scale,
+                "The render governor is at its floor (%sdensity %.3g, chroma %s, render scale %d) and "
+                "frames still take %.1f ms, over the %.1f ms budget.",
+                rings,
                 r.density,
                 r.chroma,
                 r.scale,

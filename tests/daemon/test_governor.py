@@ -106,6 +106,9 @@ def test_holds_the_floor_and_says_so(caplog: pytest.LogCaptureFixture) -> None:
     assert gov.rung.density == 0.25 and gov.rung.chroma == "off"
     floor_msgs = [r for r in caplog.records if "floor" in r.getMessage()]
     assert len(floor_msgs) == 1  # said once, not every frame
+    msg = floor_msgs[0].getMessage()  # a sentence naming the floor's settings, not a Python dict
+    assert msg.startswith("The render governor is at its floor (density 0.25, chroma off, render scale")
+    assert msg.endswith("ms budget.") and "{" not in msg and "rings" not in msg  # full mode has none
 
 
 def test_hysteresis_no_oscillation_at_a_rung_boundary() -> None:
