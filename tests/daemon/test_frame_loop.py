@@ -5,12 +5,23 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
+from numpy.typing import NDArray
 
-from riftd.core.contracts import FrameRecord, JsonObject, PresentReport
+from riftd.core.contracts import (
+    EyePositions,
+    FrameRecord,
+    Gaze,
+    JsonObject,
+    PresentReport,
+    RenderResult,
+    RenderStats,
+    empty_rays,
+)
 from riftd.daemon.config import Config
 from riftd.daemon.pipeline import Pipeline
-from tests.support.daemon import Fakes, fake_tracker
+from tests.support.daemon import FakeRenderer, Fakes, fake_tracker
 
 
 class Stage:
@@ -87,3 +98,50 @@ def test_max_frames_stops_the_run_and_out_writes_each_frame(
     assert sorted(f.name for f in (tmp_path / "out").iterdir()) == [
         f"frame_{i:06d}.png" for i in range(frames)
     ]
+
+
+class _DownFirst:
+    """The fake renderer whose first ``down`` frames are answered "unrendered", as a supervised
+    renderer answers while its render process is down (riftd.daemon.supervisor)."""
+
+    def __init__(self, config: Config, down: int = 3) -> None:
+        self._inner = FakeRenderer(config)
+        self.down = down
+
+    def render(
+        self,
+        q: NDArray[np.float64],
+        eye_positions: EyePositions | None = None,
+        gaze: Gaze | None = None,
+        index: int = 0,
+    ) -> RenderStats:
+        if self.down > 0:
+            self.down -= 1
+            return RenderResult(empty_rays(), 0, 0.0, 0.0, unrendered=True)
+        return self._inner.render(q, eye_positions, gaze, index)
+
+    def read_image(self) -> NDArray[np.uint8]:
+        return self._inner.read_image()
+
+    def apply(self, config: Config) -> None:
+        self._inner.apply(config)
+
+    def close(self) -> None:
+        self._inner.close()
+
+
+def test_max_frames_counts_rendered_frames(fakes: Fakes, config: Config) -> None:
+    """`--frames 2` stops after two frames were traced, not after two slots (three were lost first)."""
+    p = Pipeline(
+        fakes["source"](seconds=1.0),
+        config,
+        renderer_factory=_DownFirst,
+        tracker_factory=fake_tracker,
+        realtime=False,
+        max_frames=2,
+    )
+    p.start()
+    assert p.wait(60) and p.join(10)
+    recs = p.recent_records(100)
+    assert [r.rendered for r in recs] == [False, False, False, True, True]
+    assert p.frames == 5 and p.error is None
