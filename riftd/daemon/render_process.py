@@ -384,7 +384,11 @@ class RenderProcess:
         )
         self._proc.start()
         child.close()
-        ready = self._call_reply()  # or the error that kept it from starting
+        try:
+            ready = self._call_reply()  # or the error that kept it from starting
+        except BaseException:  # a failed or cancelled start (a stop): no child is left behind
+            self.close(0.0)
+            raise
         #: what the render process applied to stay out of tracking's way (riftd/daemon/priority.py)
         self.priority: Priority = (
             {str(k): v for k, v in ready.items() if isinstance(v, int | str)}
