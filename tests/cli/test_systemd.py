@@ -71,6 +71,10 @@ def test_units_are_user_units_with_socket_activation() -> None:
     svc.read(paths.config_file("systemd/riftd.service"))
     assert svc["Service"]["Type"] == "notify" and "riftd run" in svc["Service"]["ExecStart"]
     assert svc["Unit"]["Requires"] == "riftd.socket"
+    # real-time priority for the tracking threads without root, bounded (docs/realtime.md); no Nice=,
+    # which would apply to the renderer too and which a user manager may not set below 0
+    assert svc["Service"]["LimitRTPRIO"] == "10" and svc["Service"]["LimitRTTIME"] == "200ms"
+    assert svc["Service"]["LimitNICE"] == "-5" and "Nice" not in svc["Service"]
 
 
 def test_second_signal_exits_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
