@@ -17,7 +17,7 @@ from typing import TypeGuard
 
 from riftd.core.errors import UserError
 from riftd.core.registry import Registry
-from riftd.outputs.base import MAX_RATE_HZ, OutputTarget, PoseOutput, PoseSender
+from riftd.outputs.base import MAX_RATE_HZ, OutputSink, OutputTarget, PoseOutput, PoseSender
 
 
 def _is_output(obj: object) -> TypeGuard[PoseOutput]:
@@ -32,6 +32,7 @@ OUTPUTS: Registry[PoseOutput] = Registry(
     [
         ("opentrack", "riftd.outputs.opentrack:OUTPUT"),  # OpenTrack "UDP over network" input, yaw/pitch/roll
         ("osc", "riftd.outputs.osc:OUTPUT"),  # Open Sound Control /riftd/pose t qw qx qy qz
+        ("vrpn", "riftd.outputs.vrpn:OUTPUT"),  # a VRPN server: vrpn_Tracker "Tracker0", Pos_Quat
     ],
 )
 
@@ -40,6 +41,7 @@ DEFAULT_RATE_HZ = 60.0
 
 __all__ = [
     "OUTPUTS",
+    "OutputSink",
     "OutputTarget",
     "PoseOutput",
     "PoseSender",
@@ -54,10 +56,14 @@ _HOST_PORT = re.compile(r"^(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^:\[\]]*))(?::(?P<por
 
 
 def parse_output(spec: str) -> OutputTarget:
-    """``opentrack:HOST:PORT?rate=60``; HOST and PORT may be left out (``opentrack:``, ``osc::9001``)."""
+    """``opentrack:HOST:PORT?rate=60``; HOST and PORT may be left out (``opentrack:``, ``osc::9001``,
+    ``vrpn``); a lone number is the port (``vrpn:3883``)."""
     scheme, colon, rest = spec.partition(":")
+    scheme, _, bare_query = scheme.partition("?")
     scheme = scheme.lower()
-    if not colon or scheme not in OUTPUTS:
+    if not colon and scheme in OUTPUTS:  # `vrpn`, `vrpn?name=Head`
+        rest = "?" + bare_query if bare_query else ""
+    elif not colon or bare_query or scheme not in OUTPUTS:
         known = ", ".join(f"{s}:HOST:PORT" for s in sorted(OUTPUTS))
         raise UserError(f"--output {spec!r}: unknown output; known: {known}")
     where, _, query = rest.partition("?")
@@ -66,16 +72,22 @@ def parse_output(spec: str) -> OutputTarget:
         raise UserError(f"--output {spec!r}: expected {scheme}:HOST:PORT (IPv6 as [ADDR]:PORT)")
     host = m.group("v6") or m.group("host") or DEFAULT_HOST
     port_text = m.group("port")
+    if port_text is None and m.group("host") and m.group("host").isdigit():
+        host, port_text = DEFAULT_HOST, m.group("host")
     try:
         port = int(port_text) if port_text else OUTPUTS.get(scheme).default_port
     except ValueError:
         raise UserError(f"--output {spec!r}: port must be a number, got {port_text!r}") from None
-    if not 0 < port < 65536:
-        raise UserError(f"--output {spec!r}: port must be 1..65535, got {port}")
+    lowest = 0 if OUTPUTS.get(scheme).serve is not None else 1  # a server may listen on any free port
+    if not lowest <= port < 65536:
+        raise UserError(f"--output {spec!r}: port must be {lowest}..65535, got {port}")
     params = dict(urllib.parse.parse_qsl(query, keep_blank_values=True))
-    unknown = sorted(set(params) - {"rate"})
+    takes = ("rate", *OUTPUTS.get(scheme).params)
+    unknown = sorted(set(params) - set(takes))
     if unknown:
-        raise UserError(f"--output {spec!r}: unknown parameter {', '.join(unknown)} (it takes: rate)")
+        raise UserError(
+            f"--output {spec!r}: unknown parameter {', '.join(unknown)} (it takes: {', '.join(takes)})"
+        )
     try:
         rate = float(params.get("rate", DEFAULT_RATE_HZ))
     except ValueError:
@@ -85,17 +97,20 @@ def parse_output(spec: str) -> OutputTarget:
     return OutputTarget(scheme, host, port, rate, spec, params)
 
 
-def open_output(spec: str) -> PoseSender:
+def open_output(spec: str) -> OutputSink:
     target = parse_output(spec)
+    kind = OUTPUTS.get(target.scheme)
+    if kind.serve is not None:
+        return kind.serve(target)  # refuses its own parameters and a port it cannot listen on
     try:
-        return PoseSender(target, OUTPUTS.get(target.scheme).encode)
+        return PoseSender(target, kind.encode)
     except OSError as exc:  # an unresolvable host name
         raise UserError(f"--output {spec!r}: cannot send to {target.host}:{target.port}: {exc}") from None
 
 
-def open_outputs(specs: list[str] | None) -> list[PoseSender]:
+def open_outputs(specs: list[str] | None) -> list[OutputSink]:
     """Every ``--output``; if one is refused, those already opened are closed again."""
-    opened: list[PoseSender] = []
+    opened: list[OutputSink] = []
     try:
         for spec in specs or ():
             opened.append(open_output(spec))
@@ -106,13 +121,16 @@ def open_outputs(specs: list[str] | None) -> list[PoseSender]:
     return opened
 
 
-def report_outputs(outputs: list[PoseSender], prefix: str) -> None:
+def report_outputs(outputs: list[OutputSink], prefix: str) -> None:
     """One line per output on stderr: what it sent and what it skipped (nothing goes uncounted)."""
     for out in outputs:
         st = out.stats()
+        extra = "".join(
+            f", {v} {k}" for k, v in st.items() if k not in ("received", "sent", "superseded", "errors")
+        )
         print(
             f"{prefix}: output {out.name}: {st['sent']} poses sent, {st['superseded']} superseded by a newer "
-            f"one, {st['errors']} send errors",
+            f"one, {st['errors']} send errors{extra}",
             file=sys.stderr,
         )
 
@@ -123,5 +141,6 @@ def add_output_flag(p: argparse.ArgumentParser) -> None:
         action="append",
         metavar="SCHEME:HOST:PORT",
         help="send the pose to another program, repeatable: opentrack:127.0.0.1:4242 (OpenTrack 'UDP over "
-        "network'), osc:127.0.0.1:9000 (/riftd/pose t qw qx qy qz); ?rate=HZ (default 60)",
+        "network'), osc:127.0.0.1:9000 (/riftd/pose t qw qx qy qz), vrpn:127.0.0.1:3883 (a VRPN server, "
+        "tracker Tracker0; docs/outputs.md); ?rate=HZ (default 60)",
     )

@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from riftd.core.contracts import PoseSnapshot
 from riftd.core.logs import RateLimitedLog
@@ -23,12 +24,28 @@ log = logging.getLogger("riftd.outputs")
 MAX_RATE_HZ = 1000.0
 
 
+class OutputSink(Protocol):
+    """What ``--output`` opens: a pose observer that reports what it sent (``sent``, ``superseded``,
+    ``errors``, and any counts of its own)."""
+
+    name: str
+    target: OutputTarget
+
+    def on_pose(self, pose: PoseSnapshot) -> None: ...
+    def close(self) -> None: ...
+    def stats(self) -> dict[str, int]: ...
+
+
 @dataclass(frozen=True)
 class PoseOutput:
-    """One kind of output: the port it sends to by default and how it encodes a pose as one datagram."""
+    """One kind of output: the port it sends to by default and how it encodes a pose as one datagram.
+    An output that is a server rather than a datagram sender (VRPN) gives ``serve``, which opens its
+    sink from the target, and the extra ``?KEY=`` parameters it takes in ``params``."""
 
     default_port: int
     encode: Callable[[PoseSnapshot], bytes]
+    serve: Callable[[OutputTarget], OutputSink] | None = None
+    params: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -25,14 +25,19 @@ def test_parse_defaults_to_loopback_and_the_scheme_port() -> None:
     assert (t.host, t.port, t.rate_hz) == ("192.168.1.20", 5555, 120.0)
     assert parse_output("osc::9001").host == "127.0.0.1"
     assert parse_output("osc:[::1]:9001").host == "::1"
-    assert set(OUTPUTS) == {"opentrack", "osc"}
+    assert parse_output("opentrack:4243").port == 4243  # a lone number is the port
+    assert parse_output("opentrack").port == 4242  # a bare scheme takes every default
+    assert set(OUTPUTS) == {"opentrack", "osc", "vrpn"}
 
 
 @pytest.mark.parametrize(
     "spec,match",
     [
-        ("opentrak:127.0.0.1:4242", "unknown output; known: opentrack:HOST:PORT, osc:HOST:PORT"),
-        ("opentrack", "unknown output"),
+        (
+            "opentrak:127.0.0.1:4242",
+            "unknown output; known: opentrack:HOST:PORT, osc:HOST:PORT, vrpn:HOST:PORT",
+        ),
+        ("opentrak", "unknown output"),
         ("opentrack:127.0.0.1:http", "port must be a number"),
         ("opentrack:127.0.0.1:70000", "port must be 1..65535"),
         ("opentrack:127.0.0.1:4242?rate=0", r"rate must be in \(0, 1000\]"),
