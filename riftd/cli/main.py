@@ -52,6 +52,7 @@ COMMANDS: Registry[AddParser] = Registry(
         _command("doctor"),
         _command("hil"),
         _command("sim"),
+        _command("view"),  # the Rerun viewer (the `view` extra)
     ],
 )
 
