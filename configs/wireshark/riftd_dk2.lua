@@ -32,7 +32,7 @@ field("num_samples", ProtoField.uint8("dk2.num_samples", "NumSamples", base.DEC)
 field("sample_count", ProtoField.uint16("dk2.sample_count", "SampleCount (first sample)", base.DEC))
 field("temperature", ProtoField.double("dk2.temperature", "Temperature (degC)"))
 field("timestamp_us", ProtoField.uint32("dk2.timestamp_us", "SampleTimestamp (us, newest sample)", base.DEC))
-field("timestamp_ms", ProtoField.uint16("dk2.timestamp_ms", "Timestamp (ms, DK1 format)", base.DEC))
+field("timestamp_ms", ProtoField.uint16("dk2.timestamp_ms", "First sample's number (ms, DK1 format)", base.DEC))
 field("sample", ProtoField.none("dk2.sample", "Sample"))
 field("s_slot", ProtoField.uint8("dk2.sample.slot", "Slot", base.DEC))
 field("s_count", ProtoField.uint16("dk2.sample.count", "Sample number (mod 65536)", base.DEC))
@@ -217,26 +217,28 @@ local function dissect_tracker(tvb, tree)
     return string.format("Tracker n=%d count=%d t=%d us", n, sc, ts)
 end
 
--- IN 1 (§2.4): three slots, a 16-bit ms timestamp; with n > 3 slot 0 averages n - 2 samples.
+-- IN 1 (§2.4): three slots and the 16-bit sample number (1 kHz, "timestamp_ms") of the first sample;
+-- the newest is first + n - 1. With n > 3 slot 0 averages samples 0 .. n-3, whose mean lies (n+1)/2 ms
+-- before the newest. Times are that ms counter in us, so they wrap every 65,536,000 us.
 local function dissect_dk1(tvb, tree)
     local n = tvb(1, 1):uint()
     tree:add(F.num_samples, tvb(1, 1))
-    local ms = tvb(2, 2):le_uint()
+    local first = tvb(2, 2):le_uint()
     tree:add_le(F.timestamp_ms, tvb(2, 2))
     tree:add_le(F.command_id, tvb(4, 2))
     tree:add(F.temperature, tvb(6, 2), tvb(6, 2):le_int() / 100)
-    local us = ms * 1000
+    local newest_us = (first + n - 1) % 65536 * 1000
     if n == 0 then
         tree:add_proto_expert_info(ex_nosamples)
     elseif n <= 3 then
-        for i = 0, n - 1 do add_sample(tree, tvb, i, 8 + 16 * i, i, us - 1000 * (n - 1 - i), 0) end
+        for i = 0, n - 1 do add_sample(tree, tvb, i, 8 + 16 * i, first + i, newest_us - 1000 * (n - 1 - i), 0) end
     else
-        add_sample(tree, tvb, 0, 8, 0, us - 500 * (n + 1), n - 2)
-        add_sample(tree, tvb, 1, 24, n - 2, us - 1000, 0)
-        add_sample(tree, tvb, 2, 40, n - 1, us, 0)
+        add_sample(tree, tvb, 0, 8, first, newest_us - 500 * (n + 1), n - 2)
+        add_sample(tree, tvb, 1, 24, first + n - 2, newest_us - 1000, 0)
+        add_sample(tree, tvb, 2, 40, first + n - 1, newest_us, 0)
     end
     add_mag(tree, tvb, 56)
-    return string.format("DK1-format n=%d t=%d ms", n, ms)
+    return string.format("DK1-format n=%d first=%d", n, first)
 end
 
 local CAL_S = 1048575 -- 2^20 - 1

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from riftd.configs import __file__ as _configs_init
-from riftd.drivers.dk2.reports import FEATURE_SIZES, REPORT_TYPES
+from riftd.drivers.dk2.codec import encode_report
+from riftd.drivers.dk2.reports import FEATURE_SIZES, REPORT_TYPES, Dk1Report
 from riftd.drivers.usbmon.writer import CaptureWriter
 
 from riftd.cli.main import main
@@ -69,12 +70,13 @@ def dumped(capture: Path, capsys: pytest.CaptureFixture[str]) -> list[dict[str, 
     return [json.loads(line) for line in capsys.readouterr().out.splitlines()]
 
 
-def check_against_dump(capture: Path, capsys: pytest.CaptureFixture[str]) -> int:
+def check_against_dump(capture: Path, capsys: pytest.CaptureFixture[str], wrap_us: int = 2**32) -> int:
+    """``wrap_us``: the period of the sample times (the DK2's u32 us clock; DK1: its 16-bit ms counter)."""
     ours = list(dissected_samples(capture))
     theirs = dumped(capture, capsys)
     assert len(ours) == len(theirs) > 0
     t = np.array([d["dk2.sample.time_us"] for d in ours])
-    t_unwrapped = np.concatenate([[0], np.cumsum((np.diff(t) + 2**31) % 2**32 - 2**31)])  # the u32 clock
+    t_unwrapped = np.concatenate([[0], np.cumsum((np.diff(t) + wrap_us // 2) % wrap_us - wrap_us // 2)])
     for k, (a, b) in enumerate(zip(ours, theirs, strict=True)):
         assert a["dk2.sample.count"] == b["sample_count"] % 65536, k
         assert t_unwrapped[k] * 1e-6 == pytest.approx(b["t_device_s"], abs=1e-6), k
@@ -125,6 +127,30 @@ def test_synthetic_extremes_match_riftd_dump(tmp_path: Path, capsys: pytest.Capt
     assert n == 1 + 2 + 1 + 2 + 2 + 2 + 1 + 2 + 2 + 1 + 2 + 1  # the averaged slot counts once
     rows = tshark_fields(path, ["dk2.sample.averaged_of"], "dk2.sample.averaged == 1")
     assert [int(r[0][0]) for r in rows] == [2, 16, 253]
+
+
+def test_dk1_format_reports_match_riftd_dump(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A DK2 told to send the DK1 format (report 8): three slots, the averaged one at n > 3, the 16-bit
+    sample number wrapping."""
+    rng = np.random.default_rng(1)
+    ns = [1, 3, 2, 5, 3, 1, 9, 2, 3, 1, 4, 2]
+    first = 65530
+    path = tmp_path / "dk1.pcapng"
+    with CaptureWriter(path) as w:
+        for i, n in enumerate(ns):
+            vecs = [tuple(float(v) for v in rng.integers(-(1 << 20), 1 << 20, 3) / 1e4) for _ in range(6)]
+            rep = Dk1Report(
+                num_samples=n,
+                timestamp_ms=first % 65536,
+                temperature_c=float(rng.integers(-3000, 6000)) / 100,
+                accel=(vecs[0], vecs[1], vecs[2]),
+                gyro=(vecs[3], vecs[4], vecs[5]),
+                mag=(0.1234, -0.5, 1.0),
+            )
+            w.write_in(t=1.0 + 0.01 * i, data=encode_report(rep))
+            first += n
+    n = check_against_dump(path, capsys, wrap_us=65536 * 1000)
+    assert n == sum(min(k, 3) for k in ns)
 
 
 def _flat(value: object) -> list[object]:
