@@ -8,7 +8,7 @@ connects back. Both ends then exchange cookies and their sender and type names; 
 port (a UDP description) for low-latency messages, which is where VRPN servers send tracker reports, and
 pings the device once a second until the server pongs. This server listens for both, TCP and UDP, on
 HOST:PORT (127.0.0.1 unless a host is given). A lob is answered by connecting to the named port at the
-address the datagram came from, never a third host, and a UDP offer is taken at the TCP peer's address.
+datagram's source address, not the host it names, and a UDP offer is taken at the TCP peer's address.
 
 Never blocking, bounded. ``on_pose`` (the pipeline's reader thread) swaps in the newest pose; the
 server thread sends it to every client ``rate`` times a second (when new, and the newest once to each

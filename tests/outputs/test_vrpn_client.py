@@ -1,6 +1,7 @@
 """End to end with VRPN's own client (``vrpn_print_devices``, from ../shared/tools/vrpn; skipped
 without it): ``riftd replay --output vrpn`` serves two clients at once, each gets the pose the socket
-API serves, within the two decimals the client prints, and no "No response from server"."""
+API serves, within the two decimals the client prints, and no "No response from server"; in
+motion, every report it prints is a traced pose, in order."""
 
 from __future__ import annotations
 
@@ -110,3 +111,56 @@ def test_vrpn_print_devices_receives_the_served_pose(
     api.close()
     _out, err = daemons.stop(proc)
     assert re.search(r"output vrpn::\d+\?velocity=1: \d+ poses sent, .*2 connections", err), err
+
+
+@pytest.mark.timeout(180)
+def test_every_pose_vrpn_receives_in_motion_is_a_traced_pose_in_order(
+    tmp_path: Path, daemons: Daemons
+) -> None:
+    """A replay in real time while the head moves: each report VRPN's client prints is, within its two
+    decimals, the fused pose after some traced sample, and those samples come in order."""
+    from riftd.tracking.trace import read_trace
+
+    port = _free_port()
+    trace = tmp_path / "trace.csv"
+    env = dict(os.environ, XDG_STATE_HOME=str(tmp_path / "state"), XDG_CONFIG_HOME=str(tmp_path / "cfg"))
+    out = tmp_path / "vrpn.txt"
+    client = subprocess.Popen(
+        [*LINE_BUFFERED, str(CLIENT), f"Tracker0@127.0.0.1:{port}"],
+        stdout=out.open("w"),
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        proc = daemons.watch(
+            riftd(
+                "replay",
+                str(paths.bundled_capture()),
+                "--seconds",
+                "4",
+                "--no-render",
+                "--trace",
+                str(trace),
+                "--output",
+                f"vrpn::{port}",
+                env=env,
+            )
+        )
+        _out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+    finally:
+        client.send_signal(signal.SIGINT)
+        try:
+            client.wait(10)
+        except subprocess.TimeoutExpired:
+            client.kill()
+            client.wait()
+    got = np.array([[float(v) for v in m] for m in _QUAT.findall(out.read_text())])
+    assert len(got) >= 30, out.read_text()[-2000:]  # the client was connected for most of the 4 s
+    tr = read_trace(trace)
+    xyzw = tr[:, [2, 3, 4, 1]] * np.where(tr[:, 1:2] < 0, -1.0, 1.0)  # (x, y, z, w), w >= 0 as sent
+    assert np.ptp(tr[:, 1:], axis=0).max() > 0.05  # the head moved: poses differ beyond the print's precision
+    at = 0
+    for k, g in enumerate(got):
+        ok = np.flatnonzero(np.all(np.abs(xyzw[at:] - g) <= 0.005 + 1e-9, axis=1))
+        assert len(ok), f"report {k} {g} is no traced pose after row {at}"
+        at += int(ok[0])
