@@ -208,6 +208,20 @@ def serve(
     return 1 if pipeline.error else 0
 
 
+def neck_position(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """The centre eye's displacement (m, world frame) from its place when looking straight ahead, by the
+    tracker's neck model (``riftd.tracking.NeckModel``, LibOVR's defaults): for ``--output vrpn?neck=1``."""
+    import numpy as np
+
+    from riftd.tracking import NeckModel
+
+    neck = NeckModel()
+    left, right = neck.eye_positions(np.asarray(q, dtype=np.float64))
+    rest_l, rest_r = neck.eye_positions(np.array([1.0, 0.0, 0.0, 0.0]))
+    d = 0.5 * (left + right - rest_l - rest_r)
+    return float(d[0]), float(d[1]), float(d[2])
+
+
 def summary(pipeline: Pipeline) -> str:
     st, stats, cont = pipeline.status(), pipeline.stats(), pipeline.continuity()
     return (

@@ -17,7 +17,7 @@ from typing import TypeGuard
 
 from riftd.core.errors import UserError
 from riftd.core.registry import Registry
-from riftd.outputs.base import MAX_RATE_HZ, OutputSink, OutputTarget, PoseOutput, PoseSender
+from riftd.outputs.base import MAX_RATE_HZ, HeadPosition, OutputSink, OutputTarget, PoseOutput, PoseSender
 
 
 def _is_output(obj: object) -> TypeGuard[PoseOutput]:
@@ -41,6 +41,7 @@ DEFAULT_RATE_HZ = 60.0
 
 __all__ = [
     "OUTPUTS",
+    "HeadPosition",
     "OutputSink",
     "OutputTarget",
     "PoseOutput",
@@ -97,23 +98,24 @@ def parse_output(spec: str) -> OutputTarget:
     return OutputTarget(scheme, host, port, rate, spec, params)
 
 
-def open_output(spec: str) -> OutputSink:
+def open_output(spec: str, head_position: HeadPosition | None = None) -> OutputSink:
+    """``head_position``: the neck model's head position for an orientation, for outputs that report one."""
     target = parse_output(spec)
     kind = OUTPUTS.get(target.scheme)
     if kind.serve is not None:
-        return kind.serve(target)  # refuses its own parameters and a port it cannot listen on
+        return kind.serve(target, head_position)  # refuses its own parameters and a port it cannot use
     try:
         return PoseSender(target, kind.encode)
     except OSError as exc:  # an unresolvable host name
         raise UserError(f"--output {spec!r}: cannot send to {target.host}:{target.port}: {exc}") from None
 
 
-def open_outputs(specs: list[str] | None) -> list[OutputSink]:
+def open_outputs(specs: list[str] | None, head_position: HeadPosition | None = None) -> list[OutputSink]:
     """Every ``--output``; if one is refused, those already opened are closed again."""
     opened: list[OutputSink] = []
     try:
         for spec in specs or ():
-            opened.append(open_output(spec))
+            opened.append(open_output(spec, head_position))
     except BaseException:
         for out in opened:
             out.close()

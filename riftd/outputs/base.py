@@ -24,6 +24,11 @@ log = logging.getLogger("riftd.outputs")
 MAX_RATE_HZ = 1000.0
 
 
+#: The head's position (m, world frame) for an orientation (w, x, y, z): the composition root passes the
+#: tracker's neck model, which outputs may not import (docs/architecture.md).
+HeadPosition = Callable[[tuple[float, float, float, float]], tuple[float, float, float]]
+
+
 class OutputSink(Protocol):
     """What ``--output`` opens: a pose observer that reports what it sent (``sent``, ``superseded``,
     ``errors``, and any counts of its own)."""
@@ -40,11 +45,12 @@ class OutputSink(Protocol):
 class PoseOutput:
     """One kind of output: the port it sends to by default and how it encodes a pose as one datagram.
     An output that is a server rather than a datagram sender (VRPN) gives ``serve``, which opens its
-    sink from the target, and the extra ``?KEY=`` parameters it takes in ``params``."""
+    sink from the target (and the head-position function, for a server that reports position), and the
+    extra ``?KEY=`` parameters it takes in ``params``."""
 
     default_port: int
     encode: Callable[[PoseSnapshot], bytes]
-    serve: Callable[[OutputTarget], OutputSink] | None = None
+    serve: Callable[[OutputTarget, HeadPosition | None], OutputSink] | None = None
     params: tuple[str, ...] = ()
 
 

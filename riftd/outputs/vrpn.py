@@ -19,7 +19,9 @@ reliable messages (descriptions, pongs) pile past 256 KiB, sends a malformed str
 
 Parameters: ``rate`` (Hz, default 60), ``name`` (the tracker's name), ``velocity=1`` (also send
 ``vrpn_Tracker Velocity``), ``predict=MS`` (send the pose extrapolated MS ms ahead at the current
-angular velocity, stamped MS ms later), ``udp=0`` (send reports over TCP even when a client offers UDP).
+angular velocity, stamped MS ms later), ``udp=0`` (send reports over TCP even when a client offers UDP),
+``neck=1`` (position from the neck model: the centre eye's displacement from where it is when looking
+straight ahead, in metres; else position is zero: riftd tracks orientation only).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from riftd.core.contracts import PoseSnapshot
 from riftd.core.errors import UserError
 from riftd.core.logs import RateLimitedLog
 from riftd.outputs import vrpn_wire as wire
-from riftd.outputs.base import OutputTarget, PoseOutput
+from riftd.outputs.base import HeadPosition, OutputTarget, PoseOutput
 
 log = logging.getLogger("riftd.outputs.vrpn")
 
@@ -90,6 +92,7 @@ class VrpnServer:
     def __init__(
         self,
         target: OutputTarget,
+        head_position: HeadPosition | None = None,
         *,
         clock: Callable[[], float] = time.monotonic,
         wallclock: Callable[[], float] = time.time,
@@ -103,6 +106,11 @@ class VrpnServer:
         self.velocity = _flag(target, "velocity", False)
         self.use_udp = _flag(target, "udp", True)
         self.predict_s = _predict_s(target)
+        self.head_position = head_position if _flag(target, "neck", False) else None
+        if _flag(target, "neck", False) and head_position is None:
+            raise UserError(
+                f"--output {target.text!r}: neck=1 needs the neck model, which this command lacks"
+            )
         self._clock, self._wall = clock, wallclock
         self._sel = selectors.DefaultSelector()
         self._tcp, self._udp = _listen(target)
@@ -342,7 +350,8 @@ class VrpnServer:
         try:
             if self.predict_s > 0.0:
                 q, stamp = wire.predicted(q, pose.angular_velocity, self.predict_s), t_wall + self.predict_s
-            data = wire.message(_T_POS, _SENDER, wire.pos_quat(0, (0.0, 0.0, 0.0), q), stamp, peer.seq)
+            pos = self.head_position(q) if self.head_position is not None else (0.0, 0.0, 0.0)
+            data = wire.message(_T_POS, _SENDER, wire.pos_quat(0, pos, q), stamp, peer.seq)
             peer.seq += 1
             if self.velocity:
                 body = wire.velocity(0, q, pose.angular_velocity, VEL_QUAT_DT)
@@ -450,5 +459,5 @@ OUTPUT = PoseOutput(
     DEFAULT_PORT,
     encode,
     serve=VrpnServer,
-    params=("name", "velocity", "predict", "udp"),
+    params=("name", "velocity", "predict", "udp", "neck"),
 )

@@ -129,6 +129,10 @@ def test_synthetic_extremes_match_riftd_dump(tmp_path: Path, capsys: pytest.Capt
     assert [int(r[0][0]) for r in rows] == [2, 16, 253]
 
 
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def test_dk1_format_reports_match_riftd_dump(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A DK2 told to send the DK1 format (report 8): three slots, the averaged one at n > 3, the 16-bit
     sample number wrapping."""
@@ -138,7 +142,7 @@ def test_dk1_format_reports_match_riftd_dump(tmp_path: Path, capsys: pytest.Capt
     path = tmp_path / "dk1.pcapng"
     with CaptureWriter(path) as w:
         for i, n in enumerate(ns):
-            vecs = [tuple(float(v) for v in rng.integers(-(1 << 20), 1 << 20, 3) / 1e4) for _ in range(6)]
+            vecs = [_vec3(rng.integers(-(1 << 20), 1 << 20, 3) / 1e4) for _ in range(6)]
             rep = Dk1Report(
                 num_samples=n,
                 timestamp_ms=first % 65536,

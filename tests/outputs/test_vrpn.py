@@ -268,3 +268,33 @@ def test_specs_and_refusals() -> None:
     with pytest.raises(UserError, match=r"cannot listen on 127\.0\.0\.1:.*in use"):
         open_output(f"vrpn::{first.port}")
     first.close()
+
+
+def test_neck_position_is_reported_when_asked() -> None:
+    """``neck=1``: the position the composition root's neck model gives for the pose sent."""
+    seen: list[tuple[float, float, float, float]] = []
+
+    def neck(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+        seen.append(q)
+        return (0.01, -0.02, 0.03)
+
+    server = VrpnServer(parse_output("vrpn::0?udp=0&neck=1"), neck, clock=Clock(), start=False)
+    c = Client(server.port)
+    c.handshake(server)
+    q = _q(0.5, 0.0, 0.0)
+    server.on_pose(_pose(1, q))
+    _tick(server)
+    (m,) = c.read(server, wire.POS_QUAT)
+    assert wire.unpack_pos_quat(m.payload)[1] == (0.01, -0.02, 0.03) and seen == [q]
+    server.close()
+    with pytest.raises(UserError, match="neck=1 needs the neck model"):
+        open_output("vrpn::0?neck=1")
+
+
+def test_the_neck_model_position_of_the_cli() -> None:
+    """riftd run/replay pass the tracker's neck model: zero looking ahead, the eyes swing on the pivot."""
+    from riftd.cli.service import neck_position
+
+    assert neck_position((1.0, 0.0, 0.0, 0.0)) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    x, y, z = neck_position(_q(0.0, math.radians(-90), 0.0))  # looking straight down
+    assert (x, y, z) == pytest.approx((0.0, -0.0805 - 0.075, 0.0805 - 0.075), abs=1e-9)

@@ -19,6 +19,7 @@ from riftd.cli.service import (
     add_config_flags,
     add_display_flag,
     load_config,
+    neck_position,
     renderer_factory,
     serve,
     socket_path,
@@ -214,7 +215,7 @@ def run(ns: argparse.Namespace) -> int:
     render = _renders(args, config)
     source = _open_source(spec, args)
     speed = _speed(source)  # speed 0 runs as fast as possible; everything else in real time
-    outputs = open_outputs(args.output)
+    outputs = open_outputs(args.output, neck_position)
     trace = _open_trace(args.trace)
     stage = PresentStage(args.display or config["display.output"] or "none", source)
     pipeline = Pipeline(

@@ -19,6 +19,7 @@ from riftd.cli.service import (
     add_config_flags,
     add_display_flag,
     load_config,
+    neck_position,
     renderer_factory,
     serve,
     socket_path,
@@ -165,7 +166,8 @@ def run(ns: argparse.Namespace, **source_opts: object) -> int:
     render = config["render.enabled"] and not args.no_render
     spec = source_spec(args)
     link = _open_link(spec, config, source_opts)
-    outputs = open_outputs(args.output)  # before the recording file: a refused output leaves none
+    # before the recording file: a refused output leaves none
+    outputs = open_outputs(args.output, neck_position)
     offset = time.time() - time.monotonic()  # the recording shows wall-clock dates
     record = args.record
     writer = _start_recording(link, spec, record, args.force, config, offset) if record else None
