@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import rerun as rr
 
@@ -55,6 +56,12 @@ class Counts:
     notifications: dict[str, int] = field(default_factory=dict)
 
 
+class ApiCaller(Protocol):
+    """What the viewer asks of its connection besides notifications (``riftd.api.client.Client``)."""
+
+    def call(self, method: str, /, **params: object) -> object: ...
+
+
 def log_headset_model(rec: rr.RecordingStream) -> None:
     """The headset model, static (it moves with ``world/head``)."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
@@ -82,7 +89,7 @@ class Viewer:
     def __init__(
         self,
         rec: rr.RecordingStream,
-        client: Client,
+        client: ApiCaller,
         reader: PoseReader | None,
         *,
         image_every_s: float = 1.0,

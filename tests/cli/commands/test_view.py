@@ -98,3 +98,70 @@ def test_headless_without_save_is_refused(
     assert "riftd view: error: no display for the Rerun viewer: use --save F.rrd" in capsys.readouterr().err
     assert main(["view", "--save", "x.rrd", "--pose-rate", "0"]) == 2
     assert "--pose-rate must be in (0, 1000] Hz" in capsys.readouterr().err
+
+
+class FakeApi:
+    """The one call the viewer makes besides subscribing: ``snapshot``, answered as the daemon does
+    (a PNG path; error -32000 while rendering is off)."""
+
+    def __init__(self, png: Path | None) -> None:
+        self.png, self.calls = png, 0
+
+    def call(self, method: str, /, **params: object) -> object:
+        from riftd.api.client import RpcError
+
+        assert method == "snapshot" and params == {"name": "riftd-view.png"}
+        self.calls += 1
+        if self.png is None:
+            raise RpcError(-32000, "rendering is off")
+        return {"path": str(self.png), "frame": 3}
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _frame(index: int, t: float, **extra: object) -> dict[str, object]:
+    f: dict[str, object] = {"index": index, "t_display": t, "t_sample": t - 0.01, "prediction_s": 0.012}
+    f.update({"rays": {"primary": 1000 + index}, "wall_ms": 5.0, "frame_ms": 6.0, "gpu_ms": 0.0})
+    f.update(extra)
+    return f
+
+
+def test_viewer_logs_frames_latency_snapshots_and_socket_poses(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from riftd.cli.viewer import Viewer, log_headset_model
+
+    png = tmp_path / "snap.png"
+    Image.new("RGB", (8, 4), (10, 200, 30)).save(png)
+    out = tmp_path / "unit.rrd"
+    rec = rr.RecordingStream("riftd-test")
+    rec.save(str(out))
+    log_headset_model(rec)
+    clock = Clock()
+    api = FakeApi(png)
+    v = Viewer(rec, api, None, image_every_s=1.0, clock=clock)
+    v.step({"method": "pose", "params": {"t": 1.0, "q": [1, 0, 0, 0], "angular_velocity": [0.1, 0, 0]}})
+    v.step({"method": "pose", "params": {"t": 1.0, "q": [1, 0, 0, 0], "angular_velocity": [0.1, 0, 0]}})
+    v.step({"method": "pose", "params": {"t": 1.1, "q": [0, 1, 0, 0], "angular_velocity": "bad"}})
+    v.step({"method": "frame", "params": _frame(5, 1.02)})
+    v.step({"method": "frame", "params": _frame(8, 1.06, gpu_ms=2.5, latency={"motion_to_photon_ms": 21.0})})
+    v.step({"method": "frame", "params": _frame(7, 1.05)})  # older than one logged: ignored
+    clock.t = 1.5
+    v.step({"method": "status", "params": {"t_device": 1.1, "samples": 1100, "state": "ended"}})
+    rec.flush()
+    c = v.counts
+    assert (c.poses, c.frames, c.dropped_frames, c.latency, c.images, c.statuses) == (1, 2, 2, 1, 1, 1)
+    assert v.ended and api.calls == 1
+    cols = _columns(out)
+    assert len(cols["/frames/rays:Scalars:scalars"]) == 2
+    assert len(cols["/frames/gpu_ms:Scalars:scalars"]) == 1  # 0 ms: the driver cannot time it
+    assert [float(_floats(v)[0]) for v in cols["/latency/motion_to_photon_ms:Scalars:scalars"]] == [21.0]
+    assert len(cols["/frames/image:EncodedImage:blob"]) == 1
+    assert len(cols["/world/head:Transform3D:quaternion"]) == 1
+    assert len(cols["/status/state:TextLog:text"]) == 1
