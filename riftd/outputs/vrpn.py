@@ -155,12 +155,13 @@ class VrpnServer:
         log.info("output closed", extra={"fields": {"output": self.name, **self.stats()}})
 
     def stats(self) -> dict[str, int]:
+        peers = list(self._peers.values())  # a copy: the server thread may add or drop a client meanwhile
         return {
             "received": self.received,
-            "sent": self._sent_closed + sum(p.sent for p in self._peers.values()),
+            "sent": self._sent_closed + sum(p.sent for p in peers),
             "superseded": max(0, self.received - self.poses),
             "errors": self.errors,
-            "clients": len(self._peers),
+            "clients": len(peers),
             "connections": self.connections,
             "refused": self.refused,
             "dropped": self.dropped,
@@ -170,7 +171,7 @@ class VrpnServer:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                self.poll(self._period)
+                self.poll(min(self._period, 0.1))  # wakes often enough for close() and handshake limits
             except Exception as exc:  # a bug must not kill the output silently
                 self.errors += 1
                 self._faults("loop", f"output {self.name}: {type(exc).__name__}: {exc}")
