@@ -132,5 +132,5 @@ def test_every_riftd_registry_loads_each_entry() -> None:
     _load_every_entry(DIALECTS)
     _load_every_entry(OUTPUTS)
     assert list(COMMANDS)[:3] == ["run", "replay", "record"]  # help order
-    assert set(OUTPUTS) == {"opentrack", "osc"} and set(DIALECTS) == {"grbl", "servo"}
+    assert set(OUTPUTS) == {"opentrack", "osc", "vrpn"} and set(DIALECTS) == {"grbl", "servo"}
     assert set(SCHEMES) >= {"dk2", "replay"}
