@@ -19,7 +19,13 @@ __all__ = ["HidDevice", "HidModule", "load_hid"]
 
 
 class HidDevice(Protocol):
-    """A hidapi handle (``hid.device()``); every call raises OSError (or ValueError) on failure."""
+    """A hidapi handle (``hid.device()``), with hid.pyx's conventions (cython-hidapi 0.14-0.16 over
+    hidapi's ``linux/hid.c``): every call on an unopened or closed handle raises ValueError("not open");
+    ``open_path`` raises OSError("open failed") (no errno: a permission problem is found on the node,
+    ``riftd.drivers.discovery.node_problem``) and RuntimeError("already open"); ``read`` and
+    ``get_feature_report`` raise OSError("read error") when hidapi returns -1; ``send_feature_report``
+    returns hidapi's count (the bytes sent, report-id byte included) or -1, and never raises for a
+    failed transfer. Buffer sizes include the report-id byte."""
 
     def open_path(self, path: bytes) -> None: ...
     def set_nonblocking(self, v: int) -> int: ...
@@ -31,8 +37,15 @@ class HidDevice(Protocol):
         ...
 
     def get_feature_report(self, report_id: int, max_length: int) -> Sequence[int]: ...
-    def send_feature_report(self, data: bytes) -> int: ...
+    def send_feature_report(self, data: bytes) -> int:
+        """The number of bytes sent, or -1 when the transfer failed (no exception)."""
+        ...
+
     def close(self) -> None: ...
+    def error(self) -> str:
+        """hidapi's last error for this handle, or the global one (why the last open failed) when it is
+        not open (hid.pyx 0.15+)."""
+        ...
 
 
 class HidModule(Protocol):

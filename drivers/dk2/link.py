@@ -8,6 +8,12 @@
   firmware stops streaming 10 s after the last SET (docs/dk2-protocol.md section 4). Report 8 (which switches a
   DK2 to the DK1 stream format) and report 6 (bootloader) are refused in ``_guard_set``, the one
   place every SET passes through.
+* hidapi's conventions (cython-hidapi ``hid.pyx`` over hidapi ``linux/hid.c``): ``send_feature_report``
+  returns -1 on failure and raises nothing, so every SET checks the count it returns (``SetFailed``);
+  ``get_feature_report`` and ``read`` raise OSError; ``read`` returns [] on a timeout, so an empty read
+  is not an error. A failed keep-alive is counted, not taken as sent, and retried after 0.5 s; silence
+  while connected re-sends it and then reconnects, and DK1-format reports (another program sent report
+  8) get report 17 at once (``riftd.drivers.dk2.link_watch``).
 * Unplug: a failed read closes the handle, the state goes DISCONNECTED, then RECONNECTING with
   backoff; when the headset is back the features are re-read and reading resumes (the SampleStream
   keeps its counters and timeline across the gap).
@@ -19,7 +25,6 @@ Threads: ``read`` from one reader thread; ``get_feature``/``set_feature`` may co
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
@@ -27,9 +32,10 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 from riftd.drivers import discovery
-from riftd.drivers.dk2 import codec
+from riftd.drivers.dk2 import codec, link_setup
 from riftd.drivers.dk2 import discovery as dk2_discovery
 from riftd.drivers.dk2.features import Dk2Reports, parse_features
+from riftd.drivers.dk2.link_watch import KEEPALIVE_RETRY_S, STALE_AFTER_S, LinkWatch
 from riftd.drivers.dk2.stream import SampleStream
 from riftd.drivers.dk2.stream_source import StreamSourceState
 from riftd.drivers.hidapi import HidDevice, HidModule, load_hid
@@ -44,6 +50,7 @@ from riftd.core.sensor import (
     SensorError,
     SensorSource,
     SourceCapabilities,
+    StreamStats,
 )
 
 if TYPE_CHECKING:
@@ -64,7 +71,10 @@ OPEN_FEATURES = (
     3,
     22,
 )  # Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion
-CONFIG_WANTED_FLAGS = 0x2C  # UseCalibration | AutoCalibration | CommandKeepAlive (FW power-on default)
+
+
+class SetFailed(SensorError):
+    """hidapi reported a feature SET failed (``send_feature_report`` returned a negative count)."""
 
 
 @runtime_checkable
@@ -85,6 +95,14 @@ def _guard_set(data: bytes) -> None:
             f"refusing to SET feature report {data[0]} ({name}): 6 reboots the DK2 into its bootloader, "
             "8 switches it to the DK1 stream format; the DK2 keep-alive is report 17"
         )
+
+
+def _hid_error(dev: HidDevice) -> str:
+    """hidapi's error text for ``dev`` ("" when even that fails)."""
+    try:
+        return str(dev.error() or "")
+    except Exception:  # an older hid.pyx raises ValueError on an unopened handle
+        return ""
 
 
 def _write_transfer(writer: CaptureSink, t: float, kind: str, data: bytes) -> None:
@@ -118,6 +136,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         max_batch: int = 256,
         stream_log: Callable[[str, str], None] | None = None,
         accel_range_g: int | None = None,
+        stale_after_s: float = STALE_AFTER_S,
     ):
         self._path = path.encode() if isinstance(path, str) else path
         self._serial = serial
@@ -140,14 +159,14 @@ class Dk2Link(StreamSourceState, SensorSource):
         self._writer: CaptureSink | None = None
         self._transfers: list[tuple[float, str, bytes]] = []  # open-time feature exchanges, for record_to
         self._last_keepalive: float | None = None
+        self._next_keepalive: float | None = None  # None: due now
+        self._watch = LinkWatch(stale_after_s)
         self._next_attempt = 0.0
         self._attempts = 0
         self.last_error: str | None = None
         self.reports_read = 0  # IN reports read from hidapi (all of them, malformed ones too)
-        self.keepalives_sent = 0
         self.disconnects = 0
         self.reconnects = 0
-        self._dk1_warned = False
         #: Called with the link after every successful open and reconnect (features read, keep-alive
         #: sent), outside the I/O lock; e.g. to restore Display settings a power cycle reset.
         #: Exceptions are logged, not raised.
@@ -188,11 +207,16 @@ class Dk2Link(StreamSourceState, SensorSource):
             + (f" Ignored: {extra}." if extra else "")
         )
 
-    def _open_error(self, path: bytes, exc: OSError) -> str:
+    def _open_error(self, path: bytes, exc: OSError, hid_error: str) -> str:
+        """hid.pyx's OSError("open failed") carries no errno: the reason is hidapi's global error (the
+        hidraw backend names the errno: "...: Permission denied") or what the node itself shows."""
         node = discovery.hidraw_node(path) or path.decode(errors="replace")
         problem = discovery.node_problem(discovery.hidraw_node(path))
-        if isinstance(exc, PermissionError) or (problem and "permission" in problem):
-            why = problem if problem and "permission" in problem else "permission denied"
+        denied = "permission denied" in hid_error.lower()
+        if isinstance(exc, PermissionError) or denied or (problem and "permission" in problem):
+            why = (
+                problem if problem and "permission" in problem else f"permission denied ({hid_error or exc})"
+            )
             return f"cannot open the DK2 sensor {node}: {why}. Fix: {discovery.permission_fix()}"
         if problem:
             return f"cannot open the DK2 sensor {node}: {problem} (unplugged?)"
@@ -210,7 +234,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         try:
             dev.open_path(path)
         except OSError as exc:
-            raise SensorError(self._open_error(path, exc)) from exc
+            raise SensorError(self._open_error(path, exc, _hid_error(dev))) from exc
         try:
             dev.set_nonblocking(1)
             manufacturer = dev.get_manufacturer_string()
@@ -244,6 +268,7 @@ class Dk2Link(StreamSourceState, SensorSource):
         with self._lock:
             self._device = info
             self._state = LinkState.CONNECTED
+        self._watch.connected(self._clock())
         self._attempts = 0
         self.last_error = None
         log.info("DK2 connected", extra={"fields": {"path": info.path, "serial": info.serial}})
@@ -284,46 +309,15 @@ class Dk2Link(StreamSourceState, SensorSource):
             return None
 
     def _ensure_config(self, reports: Dk2Reports) -> None:
-        cfg = reports.config
-        if cfg is None or (
-            cfg.flags & CONFIG_WANTED_FLAGS == CONFIG_WANTED_FLAGS and cfg.packet_interval == 0
-        ):
-            return
-        new = dataclasses.replace(cfg, flags=cfg.flags | CONFIG_WANTED_FLAGS, packet_interval=0)
-        log.info(
-            "setting DK2 Config flags %#x -> %#x, packet interval %d -> 0",
-            cfg.flags,
-            new.flags,
-            cfg.packet_interval,
-        )
-        self.set_feature(codec.encode_report(new))
-        reports.config = new
+        link_setup.ensure_config(reports, self.set_feature, self._try_get)
 
     def _ensure_range(self, reports: Dk2Reports, answers: list[bytes]) -> None:
         """SET the wanted accelerometer range and read it back; remember the Range as first found."""
-        want, rng = self.accel_range_g, reports.range
-        if want is None or rng is None:
+        if self.accel_range_g is None or reports.range is None:
             return
         if self._range_found is None:
             self._range_found = next((a for a in answers if a[:1] == bytes((codec.Range.REPORT_ID,))), None)
-        if rng.accel_range_g == want:
-            return
-        self.set_feature(codec.encode_report(dataclasses.replace(rng, accel_range_g=want)))
-        back = self._try_get(codec.Range.REPORT_ID)
-        try:
-            got = codec.decode_as(codec.Range, back) if back else None
-        except codec.MalformedReport:
-            got = None
-        if got is None or got.accel_range_g != want:
-            log.warning(
-                "DK2 Range: asked for +-%d g, the headset reports %s",
-                want,
-                f"+-{got.accel_range_g} g" if got else "nothing readable",
-            )
-        else:
-            log.info("DK2 accelerometer range +-%d g -> +-%d g", rng.accel_range_g, want)
-        if got is not None:
-            reports.range = got  # what the headset says it uses (the tracker's clip level comes from it)
+        link_setup.ensure_range(reports, self.accel_range_g, self.set_feature, self._try_get)
 
     def _restore_range(self) -> None:
         found, self._range_found = self._range_found, None
@@ -366,9 +360,15 @@ class Dk2Link(StreamSourceState, SensorSource):
             if self._dev is None:
                 raise SensorError("the DK2 is not connected")
             try:
-                self._dev.send_feature_report(data)
-            except OSError as exc:
+                n = self._dev.send_feature_report(data)
+            except (OSError, ValueError) as exc:  # ValueError: hid.pyx's "not open"
                 raise SensorError(f"SET feature report {data[0]} failed: {exc}") from exc
+            if n < 0:  # hid_send_feature_report's -1: hid.pyx returns it and raises nothing
+                self._watch.counters.set_failures += 1
+                raise SetFailed(
+                    f"SET feature report {data[0]} ({codec.REPORT_NAMES.get(data[0], '?')}) failed: "
+                    f"hidapi returned {n}"
+                )
             self._log_transfer("set", data)
 
     def _log_transfer(self, kind: str, data: bytes) -> None:
@@ -379,9 +379,29 @@ class Dk2Link(StreamSourceState, SensorSource):
             self._transfers.append((t, kind, data))
 
     def _send_keepalive(self) -> None:
-        self.set_feature(self._keepalive)
+        """SET the keep-alive; raises SetFailed (counted) when hidapi says it failed."""
+        counters = self._watch.counters
+        try:
+            self.set_feature(self._keepalive)
+        except SetFailed:
+            counters.keepalive_failures += 1
+            self._next_keepalive = self._clock() + min(KEEPALIVE_RETRY_S, self.keepalive_every_s)
+            raise
         self._last_keepalive = self._clock()
-        self.keepalives_sent += 1
+        self._next_keepalive = self._last_keepalive + self.keepalive_every_s
+        counters.keepalives_sent += 1
+
+    @property
+    def keepalives_sent(self) -> int:
+        return self._watch.counters.keepalives_sent
+
+    @property
+    def stats(self) -> StreamStats:
+        """The stream's counters, with the link's own (``link``: keep-alives, silence, another program)."""
+        with self._stream_lock:
+            st = self._stream.stats_snapshot()
+        st.link = dict(self._watch.counters.as_dict())
+        return st
 
     def recording_status(self) -> dict[str, object] | None:
         """The recorder's own report (``status.recording``: error, written, dropped), if it has one."""
@@ -414,26 +434,26 @@ class Dk2Link(StreamSourceState, SensorSource):
                 self._keepalive_due()
                 first = dev.read(IN_REPORT_LEN, max(1, int(timeout_s * 1000)))
                 while first:
-                    datas.append(bytes(first))
-                    times.append(self._clock())
+                    data, t = bytes(first), self._clock()
+                    datas.append(data)
+                    times.append(t)
+                    if self._watch.report(data, t):  # another program sent report 8: switch back now
+                        log.warning("%s", self._watch.counters.foreign_driver)
+                        self._keepalive_due(force=True)
                     if len(datas) >= self.max_batch:
                         break
                     self._keepalive_due()
                     first = dev.read(IN_REPORT_LEN, 0)
             except CaptureWriteError:
                 raise  # the recording failed, not the headset
-            except (OSError, SensorError) as exc:
+            except (OSError, ValueError, SensorError) as exc:  # ValueError: hid.pyx's "not open"
                 lost = exc if isinstance(exc, OSError) else OSError(str(exc))
             self.reports_read += len(datas)
             if self._writer is not None:
                 for t, d in zip(times, datas, strict=True):
                     self._writer.write_in(t, d)
-        if datas and datas[-1][:1] == b"\x01" and not self._dk1_warned:
-            self._dk1_warned = True
-            log.warning(
-                "the DK2 streams DK1-format reports (something sent report 8); the keep-alive "
-                "(report 17, IN report 11) switches it back"
-            )
+        if lost is None and not datas:
+            lost = self._silence()
         batch = None
         if datas:
             with self._stream_lock:
@@ -442,9 +462,33 @@ class Dk2Link(StreamSourceState, SensorSource):
             self._lost(lost)
         return batch
 
-    def _keepalive_due(self) -> None:
-        if self._last_keepalive is None or self._clock() - self._last_keepalive >= self.keepalive_every_s:
+    def _keepalive_due(self, force: bool = False) -> None:
+        """Send the keep-alive when due (or ``force``). A failed one is logged on the first failure of a
+        run and retried after KEEPALIVE_RETRY_S; the silence rule reconnects if it keeps failing."""
+        due = self._next_keepalive
+        if not force and due is not None and self._clock() < due:
+            return
+        failures = self._watch.counters.keepalive_failures
+        try:
             self._send_keepalive()
+        except SetFailed as exc:
+            if failures == 0 or self._last_keepalive is not None:
+                log.warning("DK2 keep-alive failed (%s); retrying in %.1f s", exc, KEEPALIVE_RETRY_S)
+            self._last_keepalive = None
+
+    def _silence(self) -> OSError | None:
+        """A read found nothing: the silence rule (re-send the keep-alive, then give the handle up)."""
+        what = self._watch.silence(self._clock())
+        if what == "resend":
+            log.warning(
+                "no DK2 report for %.1f s while connected; re-sending the keep-alive",
+                self._watch.stale_after_s,
+            )
+            with self._io:
+                self._keepalive_due(force=True)
+        elif what == "reconnect":
+            return OSError(f"no IN report for {2 * self._watch.stale_after_s:.1f} s, even after a keep-alive")
+        return None
 
     def _close_handle(self, dev: HidDevice) -> None:
         try:

@@ -145,6 +145,8 @@ class StreamStats:
     foreign_format_reports: int = 0  # well-formed reports of the other format (DK1 id 1 in a DK2 stream)
     malformed_by_kind: dict[str, int] = field(default_factory=dict)
     gaps: int = 0  # discontinuities in the sample counter
+    # a live link's own counters (keep-alives, silence, another program on the device): status.link
+    link: dict[str, object] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)

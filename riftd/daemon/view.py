@@ -224,6 +224,8 @@ class View:
             "error": s.error,
             "render_process": self.render_process(),
         }
+        if st.link:  # a live link's keep-alive, silence and other-program counters
+            out["link"] = dict(st.link)
         records, recording = _recording_status(s.source)
         if records:
             out["recording"] = recording

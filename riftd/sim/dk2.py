@@ -16,8 +16,18 @@ get_manufacturer_string, ...). What it copies, and from where:
 * the latency tester (section 3.13 and 2): with a panel (``riftd.sim.panel.SimPanel``) the firmware
   writes FrameCount, FrameTimestamp and FrameID of the latest vsync into every live IN report; FrameID
   reads 0 while ReadPixel is off in the Display report (13);
-* cython-hidapi's failures: a read on an unplugged device raises OSError, a call on a closed handle
-  ValueError, an open without permission PermissionError (EACCES).
+* cython-hidapi's conventions (``hid.pyx`` 0.14-0.16 over hidapi ``linux/hid.c``; each method names the
+  one it copies, ``tests/sim/test_fake_hidapi_contract.py`` holds them): ``read`` returns [] on a timeout
+  and raises OSError("read error") when hid_read fails (unplugged); ``get_feature_report`` raises
+  OSError("read error") on a stall or an unplug and returns the report with its id byte, at most
+  ``max_length`` bytes; ``send_feature_report`` returns the bytes sent (id byte included) or -1 on a
+  stall or an unplug and never raises for a failed transfer; ``open_path`` raises OSError("open
+  failed") without an errno, also for a permission problem (hid_open_path returns NULL either way);
+  a second ``open_path`` on one handle raises RuntimeError("already open"); every call on a closed or
+  unopened handle raises ValueError("not open"); ``close`` twice is harmless.
+* failures to order: ``fail_set_ids`` (SETs of those reports stall: -1, as a firmware busy or an
+  endpoint halted makes them), ``unplug``/``replug``, ``permission_denied``. Config is stored as SET;
+  UseRaw's raw-count output is not modelled (the link reads Config back and refuses raw mode).
 
 What the IN reports hold is pluggable (a ``ReportSource``): ``CaptureReports`` serves a capture's or the
 synthesiser's reports as fast as they are read; ``riftd.sim.imu_reports.LiveReports`` makes them in
@@ -34,7 +44,6 @@ keep-alive timing need no sleeps; on a real clock a blocking read waits until th
 from __future__ import annotations
 
 import collections
-import errno
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -43,7 +52,7 @@ from typing import Protocol
 
 from riftd.drivers.dk2 import codec
 from riftd.sim.device_clock import DeviceClock
-from riftd.sim.dk2_reports import stamp_frame
+from riftd.sim.dk2_reports import dk1_format, stamp_frame
 from riftd.sim.panel import SimPanel
 
 DK2_VID, DK2_PID = 0x2833, 0x0021
@@ -165,6 +174,8 @@ class FakeHidDevice:
         self.enforce_keepalive = enforce_keepalive
         self.plugged = True
         self.permission_denied = False
+        self.fail_set_ids: set[int] = set()  # SETs of these report ids stall (hidapi returns -1)
+        self.failed_sets = 0
         self.opened = False
         self.nonblocking = False
         self.writes: list[tuple[float | None, bytes]] = []  # (clock time, SET data), in order
@@ -181,6 +192,7 @@ class FakeHidDevice:
         self._reading = False
         self._display_seen: tuple[bytes, bool] | None = None
         self._last_set: float | None = None
+        self._last_set = self._now()  # power-on: the keep-alive timer runs from here (FW main.c)
         self._stream_id = 11
 
     # -- factories ------------------------------------------------------------------------------
@@ -220,15 +232,17 @@ class FakeHidDevice:
 
     def replug(self) -> None:
         self.plugged = True
+        self._last_set = self._now()  # power-on: the firmware's keep-alive timer starts afresh
+        self._stream_id = 11  # and it streams the DK2 format (FW main.c init)
 
     def _now(self) -> float | None:
         return self.clock() if self.clock is not None else None
 
-    def _alive(self) -> None:
+    def _alive(self, error: str = "read error") -> None:
+        if not self.opened and self.plugged:
+            raise ValueError("not open")  # hid.pyx: _c_hid is NULL
         if not self.plugged:
-            raise OSError("read error")  # what cython-hidapi raises when hid_read returns -1
-        if not self.opened:
-            raise ValueError("not open")
+            raise OSError(error)  # hid.pyx raises IOError(...) when hidapi returns -1 (ENODEV)
 
     def enumerate_entry(self) -> dict[str, object]:
         return {
@@ -278,25 +292,26 @@ class FakeHidDevice:
 
     # -- hid.device methods -----------------------------------------------------------------------
     def open_path(self, path: bytes) -> None:
-        if not self.plugged or path != self.path:
+        """hid.pyx ``open_path``: hid_open_path returns NULL for a missing node and for EACCES alike, and
+        hid.pyx raises IOError("open failed") without the errno. Opening does not restart the stream."""
+        if not self.plugged or path != self.path or self.permission_denied:
             raise OSError("open failed")
-        if self.permission_denied:
-            raise PermissionError(errno.EACCES, "Permission denied", self.path.decode())
         self.opened = True
         self.open_count += 1
-        self._last_set = self._now()  # power-on / open counts as fresh
 
     def open(self, vendor_id: int = 0, product_id: int = 0, serial_number: str | None = None) -> None:
         self.open_path(self.path)
 
     def set_nonblocking(self, v: int | bool) -> int:
+        """hid_set_nonblocking on Linux only stores the flag: 0."""
         self._alive()
         self.nonblocking = bool(v)
         return 0
 
     def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
-        """hidapi's read: the oldest queued report; with ``timeout_ms`` > 0 it waits up to that long for
-        one, else it returns only what is already queued (an empty list: nothing)."""
+        """hid.pyx ``read``: the oldest queued report (truncated to ``max_length``, as hidraw's read
+        copies at most the buffer); with ``timeout_ms`` > 0 it waits up to that long for one (poll()),
+        else it returns only what is already queued. Nothing: [] (hid_read returns 0, not an error)."""
         self._alive()
         if self.enforce_keepalive and self._expired():
             return self._timed_out(timeout_ms)  # FW withholds IN reports after the keep-alive expired
@@ -338,8 +353,8 @@ class FakeHidDevice:
             fid = frame_id if self.read_pixel else 0
             data = stamp_frame(data, count, round(t_vsync_dev * 1e6), fid)
             self._last_read_t = t
-        if self._stream_id == 1 and data[:1] == b"\x0b":  # switched to DK1 format by report 8
-            data = bytes([1]) + data[1:62]
+        if self._stream_id == 1:  # switched to DK1 format by report 8 (FW feature_report.c, in_report.c)
+            data = dk1_format(data)
         return data
 
     def _sleep(self, dt: float) -> None:
@@ -364,16 +379,27 @@ class FakeHidDevice:
         return bool(now - self._last_set > ka.interval_ms / 1000)
 
     def get_feature_report(self, report_id: int, max_length: int) -> list[int]:
+        """hid.pyx ``get_feature_report``: the report from its id byte on (HIDIOCGFEATURE counts that
+        byte), at most ``max_length`` bytes; IOError("read error") when hidapi returns -1 (the device
+        stalls an unknown report: EPIPE; unplugged: ENODEV)."""
         self._alive()
         self.gets.append(report_id)
         data = self.features.get(report_id)
         if data is None:
-            raise OSError("read error")  # the device stalls unknown reports
+            raise OSError("read error")
         return list(data[:max_length])
 
     def send_feature_report(self, data: bytes | list[int]) -> int:
+        """hid.pyx ``send_feature_report``: returns hid_send_feature_report's count, the bytes sent with
+        the id byte (HIDIOCSFEATURE), or -1 on a stall (an unknown report, ``fail_set_ids``) or an
+        unplug; it raises only ValueError on a closed handle."""
+        if not self.plugged:
+            return -1
         self._alive()
         b = bytes(data)
+        if not b or b[0] not in codec.FEATURE_SIZES or b[0] in self.fail_set_ids:
+            self.failed_sets += 1
+            return -1
         self.writes.append((self._now(), b))
         self._last_set = self._now()
         rid = b[0]
@@ -386,15 +412,16 @@ class FakeHidDevice:
         return len(b)
 
     def get_manufacturer_string(self) -> str:
-        self._alive()
+        """hid.pyx: IOError("get manufacturer string error") when hidapi returns -1."""
+        self._alive("get manufacturer string error")
         return self.manufacturer
 
     def get_product_string(self) -> str:
-        self._alive()
+        self._alive("get product string error")
         return self.product
 
     def get_serial_number_string(self) -> str:
-        self._alive()
+        self._alive("get serial number string error")
         return self.serial
 
     def write(self, data: bytes | list[int]) -> int:
@@ -404,6 +431,7 @@ class FakeHidDevice:
         return "" if self.plugged else "device disconnected"
 
     def close(self) -> None:
+        """hid.pyx ``close``: idempotent."""
         self.opened = False
 
     @property
@@ -411,18 +439,30 @@ class FakeHidDevice:
         return [b for _, b in self.writes]
 
 
-class _Handle:
+class FakeHidHandle:
     """What ``FakeHidModule.device()`` returns: unbound until ``open_path`` finds a fake device."""
 
     def __init__(self, module: FakeHidModule):
         self._module = module
         self._dev: FakeHidDevice | None = None
+        self._error = "Success"  # hidapi's global error string (hid_error(NULL)) until one is opened
 
     def open_path(self, path: bytes) -> None:
+        if self._dev is not None:
+            raise RuntimeError("already open")  # hid.pyx open_path on an open handle
         dev = self._module.devices.get(path)
-        if dev is None:
-            raise OSError("open failed")
-        dev.open_path(path)
+        try:
+            if dev is None:
+                raise OSError("open failed")
+            dev.open_path(path)
+        except OSError:  # linux/hid.c hid_open_path: the global error names the path and errno
+            why = (
+                "Permission denied"
+                if dev is not None and dev.permission_denied
+                else "No such file or directory"
+            )
+            self._error = f"Failed to open a device with path '{path.decode(errors='replace')}': {why}"
+            raise
         self._dev = dev
 
     def open(self, vendor_id: int = 0, product_id: int = 0, serial_number: str | None = None) -> None:
@@ -461,11 +501,15 @@ class _Handle:
         return self._open_dev().write(data)
 
     def error(self) -> str:
-        return self._open_dev().error()
+        """hid.pyx 0.15+ ``error``: the device's last error, or hidapi's global one (the reason the last
+        open failed, "Success" before any) on an unopened or closed handle; never raises."""
+        return self._error if self._dev is None else self._dev.error()
 
     def close(self) -> None:
+        """hid.pyx ``close``: the handle is NULL afterwards, every call raises ValueError("not open")."""
         if self._dev is not None:
             self._dev.close()
+            self._dev = None
 
 
 class FakeHidModule:
@@ -481,5 +525,5 @@ class FakeHidModule:
             if d.plugged and vendor_id in (0, d.vendor_id) and product_id in (0, d.product_id)
         ]
 
-    def device(self) -> _Handle:
-        return _Handle(self)
+    def device(self) -> FakeHidHandle:
+        return FakeHidHandle(self)

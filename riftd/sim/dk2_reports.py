@@ -90,3 +90,22 @@ def stamp_frame(report: bytes, frame_count: int, frame_timestamp_us: int, frame_
     out[at + 2 : at + 6] = (frame_timestamp_us & 0xFFFFFFFF).to_bytes(4, "little")
     out[at + 6] = frame_id & 0xFF
     return bytes(out)
+
+
+def dk1_format(report: bytes) -> bytes:
+    """A DK2 report-11 as the firmware emits it in the DK1 format after a SET of report 8 (id 1, 62 bytes;
+    firmware in_report.c ``g_format_dk1``): NumSamples at 1, the sample counter at 2 (where the DK1 had
+    its ms timestamp), CommandID at 4, temperature at 6, three 16-byte slots from 8, mag at 56; no
+    vsync or camera fields. The two DK2 slots fill the first two; with NumSamples > 2 the DK1 firmware
+    would average n-2 samples, which the DK2 slots cannot give back, so they stand in (approximate)."""
+    if report[:1] != b"\x0b" or len(report) < 50:
+        return report
+    out = bytearray(62)
+    out[0] = 1
+    out[1] = report[3]
+    out[2:4] = report[4:6]
+    out[4:6] = report[1:3]
+    out[6:8] = report[6:8]
+    out[8:40] = report[12:44]
+    out[56:62] = report[44:50]
+    return bytes(out)

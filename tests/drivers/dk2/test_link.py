@@ -92,14 +92,6 @@ def test_keepalive_every_3s_on_the_link_clock(synth12: SynthResult) -> None:
     assert link.stats.samples > 11_000
 
 
-def test_without_keepalive_the_firmware_stops(synth12: SynthResult) -> None:
-    clk, _dev, link = _rig(synth12)
-    link.keepalive_every_s = 1e9
-    link.open()
-    s = _read_until(link, clk, T0 + 11.5)
-    assert 9_500 < len(s) <= 10_001  # the fake FW withholds reports 10 s after the last SET
-
-
 def test_forbidden_reports_are_refused_before_reaching_the_device(synth12: SynthResult) -> None:
     _clk, dev, link = _rig(synth12)
     link.open()
@@ -145,6 +137,7 @@ def test_unplug_replug_resumes_with_backoff(synth12: SynthResult) -> None:
 
 
 def test_permission_error_names_the_node_and_the_fix(synth12: SynthResult) -> None:
+    """hid.pyx raises a bare OSError("open failed") for EACCES too; hidapi's error() says why."""
     _clk, dev, link = _rig(synth12)
     dev.permission_denied = True
     with pytest.raises(SensorError) as e:
