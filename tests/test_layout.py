@@ -282,6 +282,7 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "deprecated" not in out.stdout + out.stderr, "setuptools warns about the project metadata"
+    assert "is absent from the `packages` configuration" not in out.stdout + out.stderr, "a data folder unlisted"
     wheel = next(tmp_path.glob("riftd-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
@@ -289,6 +290,7 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path: Path) -> None:
     assert "riftd/drivers/dk2/codec.py" in names
     assert "riftd/render/context.py" in names
     assert "riftd/core/sensor.py" in names
+    assert "riftd/configs/scenes/models/furniture.glb" in names
     assert not any(n.startswith(("drivers/", "render/", "configs/")) for n in names), (
         "generic top-level package"
     )

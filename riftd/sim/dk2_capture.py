@@ -202,7 +202,10 @@ def _poll_schedule(
     t: NDArray[np.float64], stalls: tuple[tuple[float, float], ...], double_every: int
 ) -> _Polls:
     """A report after every sample unless stalled (USB polls stop) or a poll is missed (every
-    ``double_every``-th); the firmware holds at most ``codec.MAX_NUM_SAMPLES`` pending samples."""
+    ``double_every``-th); the firmware holds at most ``codec.MAX_NUM_SAMPLES`` pending samples: when a
+    sample arrives with 254 pending, it discards the average of the first 253, keeps the newest
+    unaveraged one and adds the new one, the report's SampleCount then being that kept sample's
+    (firmware in_report.c ``in_report_update_mpu``: num_samples = 1, count = mpu->count - 1)."""
     n = len(t)
     stalled = np.zeros(n, bool)
     for start, dur in stalls:
@@ -211,10 +214,10 @@ def _poll_schedule(
     pending: list[int] = []
     dropped_by_cap = cap_events = 0
     for k in range(n):
-        if len(pending) >= codec.MAX_NUM_SAMPLES:  # FW cap: throw the accumulation away, keep the new one
-            dropped_by_cap += len(pending)
+        if len(pending) >= codec.MAX_NUM_SAMPLES:  # FW cap: the average goes, the last sample stays
+            dropped_by_cap += len(pending) - 1
             cap_events += 1
-            pending = []
+            pending = pending[-1:]
         pending.append(k)
         missed = double_every and (k % double_every == double_every - 1) and len(pending) == 1
         if not stalled[k] and not missed:
@@ -242,6 +245,19 @@ class _Reports:
         return len(self.t_last_us)
 
 
+def _fw_average(accel: I64, gyro: I64) -> tuple[I64, I64]:
+    """The firmware's averaged slot of [n, 3] samples (in_report.c ``in_report_compute_average``): the
+    accel sum is int32 and divided as integers (C truncates toward zero); the gyro is float, summed in
+    float32 one sample at a time, divided by n as float and packed with ``lroundf`` (report_helper.h
+    ``OFFSET_TO_INT``), which rounds half away from zero."""
+    n = len(accel)
+    s = accel.sum(0)
+    acc: I64 = np.sign(s) * (np.abs(s) // n)
+    g = np.cumsum(gyro.astype(np.float32), axis=0, dtype=np.float32)[-1] / np.float32(n)
+    gyr: I64 = (np.sign(g) * np.floor(np.abs(g).astype(np.float64) + 0.5)).astype(np.int64)
+    return acc, gyr
+
+
 def _report_fields(polls: _Polls, m: _Measured, timestamp_start_us: int, sample_count_start: int) -> _Reports:
     groups = polls.groups
     r = len(groups)
@@ -255,12 +271,10 @@ def _report_fields(polls: _Polls, m: _Measured, timestamp_start_us: int, sample_
     two = nums == 2
     acc[two, 1], gyr[two, 1] = m.accel[last[two]], m.gyro[last[two]]
     many = np.nonzero(nums > 2)[0]
-    for i in many.tolist():  # FW averages the first n-1 samples with integer division (truncates toward zero)
+    for i in many.tolist():
         g = groups[i]
-        for dst, src in ((acc, m.accel), (gyr, m.gyro)):
-            s = src[g[:-1]].sum(0)
-            dst[i, 0] = np.sign(s) * (np.abs(s) // (len(g) - 1))
-            dst[i, 1] = src[g[-1]]
+        acc[i, 0], gyr[i, 0] = _fw_average(m.accel[g[:-1]], m.gyro[g[:-1]])
+        acc[i, 1], gyr[i, 1] = m.accel[g[-1]], m.gyro[g[-1]]
     # Display vsync at 75 Hz and camera exposures at 60 Hz, on the device clock.
     t_last_us = ts_us[last]
     frame_n = (t_last_us - timestamp_start_us) * 75 // 1_000_000

@@ -108,8 +108,10 @@ def test_generation_is_deterministic(tmp_path: Path) -> None:
 def test_stall_gives_averaged_report_and_cap() -> None:
     r = synth.synth_capture(None, "still", 2.0, noise=False, stalls=((0.5, 0.1), (1.0, 0.3)))
     nums = r.encoded["num_samples"][r.encoded["slot"] == 0]
-    assert nums[nums > 2].tolist() == [101, 301 - 254]  # stall samples + the first after it; 254 cap
-    assert r.cap_events == 1 and r.dropped_by_cap == 254
+    # stall samples + the first after it; at the 254 cap the FW drops the 253-sample average and keeps
+    # the last sample, which starts the next accumulation (in_report.c)
+    assert nums[nums > 2].tolist() == [101, 301 - 253]
+    assert r.cap_events == 1 and r.dropped_by_cap == 253
     avg = r.encoded[r.encoded["averaged"]]
     assert len(avg) == 2 and np.all(
         avg["accel"][:, 1] == np.rint(head_motion.GRAVITY * 1e4)
@@ -142,3 +144,30 @@ def test_the_capture_module_is_split_by_job() -> None:
 
     assert head_motion.imu_motion is head_motion.imu_motion and head_motion.MOTIONS is head_motion.MOTIONS
     assert dk2_reports.pack_tracker_reports is dk2_reports.pack_tracker_reports
+
+
+def test_the_firmware_average_truncates_accel_and_rounds_gyro() -> None:
+    """in_report.c: accel int32 sum / n (C truncation toward zero); gyro float sum / n, lroundf (half away)."""
+    acc = np.array([[1, -1, 3], [2, -2, 4]], np.int64)  # sums 3, -3, 7 over 2: 1.5, -1.5, 3.5
+    acc_avg, gyr_avg = synth._fw_average(acc, acc)
+    assert acc_avg.tolist() == [1, -1, 3]
+    assert gyr_avg.tolist() == [2, -2, 4]
+
+
+def test_a_capture_at_the_254_cap_reads_back_with_the_firmwares_loss() -> None:
+    """A 0.3 s stall: 254 samples pile up, the FW drops the 253-sample average, keeps sample 254 and goes
+    on; the stream counts exactly those 253 as dropped and the 47 folded into the next average."""
+    from riftd.drivers.dk2.stream import SampleStream
+
+    r = synth.synth_capture(None, "still", 2.0, noise=False, stalls=((1.0, 0.3),))
+    assert r.report_bytes is not None
+    reports = [b.tobytes() for b in r.report_bytes]
+    capped = [codec.decode_as(codec.TrackerReport, d) for d in reports if d[3] > 2]
+    assert [c.num_samples for c in capped] == [48]
+    first = codec.decode_as(codec.TrackerReport, reports[0]).sample_count
+    assert capped[0].sample_count - first == 1253  # the kept sample's number: count - 1 (in_report.c)
+    stream = SampleStream()
+    stream.feed_array(reports, [1000.0 + 1e-3 * i for i in range(len(reports))])
+    st = stream.stats_snapshot()
+    assert st.dropped_samples == 253 == r.dropped_by_cap and st.gaps == 1
+    assert st.averaged_samples == 47
