@@ -282,7 +282,9 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "deprecated" not in out.stdout + out.stderr, "setuptools warns about the project metadata"
-    assert "is absent from the `packages` configuration" not in out.stdout + out.stderr, "a data folder unlisted"
+    assert "is absent from the `packages` configuration" not in out.stdout + out.stderr, (
+        "a data folder unlisted"
+    )
     wheel = next(tmp_path.glob("riftd-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()

@@ -40,7 +40,10 @@ def add_parser(bsub: Subparsers) -> None:
     )
     p.add_argument("--synthetic", action="store_true", help="numpy simulation only (no window, no GL)")
     p.add_argument(
-        "--out", metavar="DIR", default="bench-latency", help="report folder (default bench-latency)"
+        "--out",
+        metavar="DIR",
+        default="reports/bench-latency",
+        help="report folder (default reports/bench-latency, beside the other benchmarks' reports)",
     )
     p.set_defaults(func=run)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -156,6 +157,8 @@ class DoctorReport:
     usb_error: str | None = None
     udev_rules: list[str] = field(default_factory=list)
     udev_note: str | None = None
+    #: what is not a fault now but will be one (no udev rule while no headset is connected)
+    notes: list[str] = field(default_factory=list)
     source: JsonObject = field(default_factory=dict)
     gl: JsonObject = field(default_factory=dict)
     displays: JsonObject = field(default_factory=dict)
@@ -173,6 +176,7 @@ class DoctorReport:
         out["udev_rules"] = self.udev_rules
         if self.udev_note is not None:
             out["udev_note"] = self.udev_note
+        out["notes"] = self.notes
         out.update(
             source=self.source,
             gl=self.gl,
@@ -221,6 +225,11 @@ def collect(
         r.udev_note = "no udev rule for 2833 is installed, but the nodes are accessible (running as root?)"
     elif (headsets or r.usb) and not r.udev_rules:
         fixes.append(f"no udev rule for the Oculus vendor id 2833 is installed: {discovery.permission_fix()}")
+    elif not r.udev_rules and sys.platform.startswith("linux"):
+        r.notes.append(
+            "no udev rule for the Oculus vendor id 2833 is installed: a headset plugged in now would be "
+            f"root-only; {discovery.permission_fix()}"
+        )
     hmd_usb = [u for u in r.usb if u.product_id == dk2_discovery.DK2_PID]
     if hmd_usb and not headsets and not r.hid_error:
         fixes.append(
@@ -293,6 +302,10 @@ def print_report(r: DoctorReport) -> None:
             print(f"  {i}. {f}")
     elif r.headset:
         print("Ready: `riftd run` will use the headset.")
+    elif r.notes:  # nothing is broken, but "nothing to fix" would contradict the lines above
+        print("Captures work on this machine; before a headset is used live:")
+        for i, note in enumerate(r.notes, 1):
+            print(f"  {i}. {note}")
     else:
         print("Nothing to fix on this machine; connect a headset to use it live.")
 

@@ -22,8 +22,11 @@ from riftd.core.errors import UserError
 if TYPE_CHECKING:
     from riftd.core.sensor import SensorSource
 
+#: The CSV header: each column's unit is the end of its name (s, m/s^2, rad/s, gauss, deg C);
+#: sample_count is a count.
 COLUMNS = (
-    "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
+    "t_device_s,t_host_s,sample_count,accel_x_m_s2,accel_y_m_s2,accel_z_m_s2,gyro_x_rad_s,gyro_y_rad_s,"
+    "gyro_z_rad_s,mag_x_gauss,mag_y_gauss,mag_z_gauss,temperature_c"
 ).split(",")
 _FMT = ["%.6f", "%.6f", "%d"] + ["%.4f"] * 9 + ["%.2f"]
 

@@ -35,11 +35,18 @@ if TYPE_CHECKING:
     from riftd.render.settings import RenderSettings
 
 
+def bundled_scene_names() -> list[str]:
+    """The bundled scenes, as installed (configs/scenes/*.toml), sorted."""
+    from riftd.core.paths import config_file
+
+    folder = config_file("scenes")
+    return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
+
+
 def add_render_options(p: argparse.ArgumentParser) -> None:
     """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
-    p.add_argument(
-        "--scene", default="spheres", help="bundled scene name (spheres, room, gallery) or a .toml path"
-    )
+    names = ", ".join(bundled_scene_names()) or "none installed"
+    p.add_argument("--scene", default="spheres", help=f"bundled scene name ({names}) or a .toml path")
     p.add_argument(
         "--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)"
     )

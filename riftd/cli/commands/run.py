@@ -12,7 +12,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from riftd.cli.args import Subparsers
 from riftd.cli.service import (
@@ -30,7 +30,6 @@ from riftd.outputs import add_output_flag, open_outputs, report_outputs
 if TYPE_CHECKING:
     from riftd.core.sensor import SensorSource
     from riftd.daemon.config import Config
-    from riftd.daemon.pipeline import Pipeline
     from riftd.drivers.usbmon import BackgroundCaptureWriter
 
 log = logging.getLogger("riftd.run")
@@ -137,18 +136,34 @@ def _close_recording(writer: BackgroundCaptureWriter, record: Path) -> None:
     print(f"riftd run: recording {record}: {writer.counts['in']} IN reports written{lost}", file=sys.stderr)
 
 
-class _StateLine:
-    """Says on stderr each time the headset's link state changes."""
+class _HasState(Protocol):
+    def state(self) -> str: ...
 
-    def __init__(self, pipeline: Pipeline):
+
+class _StateLine:
+    """Says on stderr each time the headset's link state changes. Until the headset was connected once
+    there is nothing to lose: one "not connected yet" line, not "disconnected"/"reconnecting" per try."""
+
+    WAITING = ("disconnected", "reconnecting")
+
+    def __init__(self, pipeline: _HasState):
         self.pipeline = pipeline
         self.last: str | None = None
+        self.seen_connected = False
 
     def __call__(self) -> None:
         now = self.pipeline.state()
-        if now != self.last:
+        if now == self.last:
+            return
+        if not self.seen_connected and now in self.WAITING:
+            if self.last not in self.WAITING:
+                print("riftd run: headset not connected yet; waiting for it", file=sys.stderr)
             self.last = now
-            print(f"riftd run: headset {now}", file=sys.stderr)
+            return
+        self.last = now
+        if now in ("connected", "starting"):
+            self.seen_connected = True
+        print(f"riftd run: headset {now}", file=sys.stderr)
 
 
 def run(ns: argparse.Namespace, **source_opts: object) -> int:

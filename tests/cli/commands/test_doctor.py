@@ -40,6 +40,32 @@ def test_no_headset_says_so_plainly(capsys: pytest.CaptureFixture[str]) -> None:
     assert "No Oculus headset is connected" in out and "make demo" in out
 
 
+def test_no_headset_and_no_udev_rule_is_not_nothing_to_fix(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(doctor, "udev_rule_files", list)
+    monkeypatch.setattr(sys, "platform", "linux")
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
+    assert r.status == doctor.NO_HEADSET and not r.fixes and len(r.notes) == 1
+    doctor.print_report(r)
+    out = capsys.readouterr().out
+    assert "no rule for 2833 installed" in out and "Nothing to fix" not in out
+    assert "before a headset is used live:\n  1. no udev rule for the Oculus vendor id 2833" in out
+    assert "sudo cp" in out and "70-riftd.rules" in out
+    assert (
+        doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK).to_json()["notes"] == r.notes
+    )
+
+
+def test_no_headset_with_the_rule_has_nothing_to_fix(
+    nodes_ok: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    r = doctor.collect(FakeHidModule(), usb_lister=list, gl_check=lambda: GL_OK)
+    assert not r.notes
+    doctor.print_report(r)
+    assert "Nothing to fix on this machine" in capsys.readouterr().out
+
+
 def test_ready_headset(nodes_ok: None, capsys: pytest.CaptureFixture[str]) -> None:
     r = doctor.collect(
         FakeHidModule(FakeHidDevice()), usb_lister=lambda: [HUB, HMD, CAM], gl_check=lambda: GL_OK

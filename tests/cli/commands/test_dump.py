@@ -15,7 +15,16 @@ import pytest
 from riftd.cli.main import main
 from riftd.sim.dk2_capture import SynthResult, synth_capture
 
-HEADER = "t_device_s,t_host_s,sample_count,accel_x,accel_y,accel_z,gyro_x,gyro_y,gyro_z,mag_x,mag_y,mag_z,temperature_c"
+HEADER = (
+    "t_device_s,t_host_s,sample_count,accel_x_m_s2,accel_y_m_s2,accel_z_m_s2,gyro_x_rad_s,gyro_y_rad_s,"
+    "gyro_z_rad_s,mag_x_gauss,mag_y_gauss,mag_z_gauss,temperature_c"
+)
+UNITS = ("_s", "_m_s2", "_rad_s", "_gauss", "_c")
+
+
+def test_every_csv_column_but_the_counter_names_its_unit() -> None:
+    cols = HEADER.split(",")
+    assert [c for c in cols if not c.endswith(UNITS)] == ["sample_count"]
 
 
 Messy = tuple[Path, SynthResult]

@@ -48,4 +48,5 @@ def test_run_without_a_headset_serves_the_truth(
     _, after = daemons.stop(proc)
     stderr = "".join(before) + after
     assert "no Oculus DK2 found" in stderr or "no Oculus Rift DK2 found" in stderr
+    assert "headset disconnected" not in stderr  # it never was connected
     assert not sock_path.exists()

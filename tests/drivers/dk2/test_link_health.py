@@ -12,6 +12,7 @@ from riftd.drivers.dk2 import codec
 from riftd.drivers.dk2.link import Dk2Link
 
 from riftd.core.sensor import SAMPLE_DTYPE, LinkState, Records, SensorError
+from riftd.daemon.config import Config
 from riftd.sim.dk2 import FakeClock, FakeHidDevice, FakeHidModule
 from riftd.sim.dk2_capture import SynthResult, synth_capture
 
@@ -168,3 +169,26 @@ def test_another_program_sending_report_8_is_switched_back_and_reported(synth20:
     assert isinstance(note, str) and "another program is driving the headset" in note
     assert st.foreign_format_reports == 3  # the run it took to be sure, skipped and counted
     assert len(a) + len(b) > 1_950 and link.state == LinkState.CONNECTED
+
+
+def test_status_serves_the_link_counters(synth20: SynthResult, config: Config) -> None:
+    """The daemon's status carries the link's counters as ``link`` (through the source's stats)."""
+    from riftd.daemon.pipeline import Pipeline
+
+    clk, dev, link = _rig(synth20)
+    link.open()
+    dev.fail_set_ids = {17}
+    _read_until(link, clk, T0 + 3.2)
+    st = Pipeline(link, config).status()
+    got = st["link"]
+    assert isinstance(got, dict)
+    assert got["keepalives_sent"] == 1 and got["keepalive_failures"] == 1 and got["foreign_driver"] is None
+    assert set(got) == {
+        "keepalives_sent",
+        "keepalive_failures",
+        "set_failures",
+        "silent_keepalives",
+        "silent_reconnects",
+        "foreign_driver_switches",
+        "foreign_driver",
+    }
