@@ -22,8 +22,9 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 demo: $(STAMP_RUN)
 	$(BIN)/python -m riftd.cli.demo
 
-# Skip reasons are shown (-rs); pytest's exit code 5 (no tests collected) is not a failure.
-PYTEST = $(BIN)/python -m pytest -rs
+# Skip reasons are shown (-rs), and one line at the very end sums them up with how to install what was
+# missing (tests/support/skip_summary.py); pytest's exit code 5 (no tests collected) is not a failure.
+PYTEST = $(BIN)/python -m pytest -rs -p tests.support.skip_summary
 test: lint
 	$(PYTEST); rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
