@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.sensor import REPORT_DTYPE, LatencyTester
+from riftd.core.sensor import REPORT_DTYPE, LatencyTester, SensorError
 from riftd.drivers.dk2 import codec
 from riftd.latency import PresentedFrame
 from riftd.sim.device_clock import DeviceClock
@@ -86,7 +86,9 @@ class HidFeatures:
         return bytes(self.device.get_feature_report(report_id, codec.FEATURE_SIZES[report_id]))
 
     def set_feature(self, data: bytes) -> None:
-        self.device.send_feature_report(bytes(data))
+        """hidapi's -1 is a failure, as the live link treats it (``send_feature_report`` never raises)."""
+        if self.device.send_feature_report(bytes(data)) < 0:
+            raise SensorError(f"SET feature report {data[0]} failed: hidapi returned -1")
 
 
 @dataclass

@@ -101,3 +101,16 @@ def test_captured_reports_are_served_one_per_read_moving_a_fake_clock() -> None:
     assert dev.read(64, 20) == [] and clock() == pytest.approx(
         10.026
     )  # the end: a blocking read waits its timeout
+
+
+def test_the_feature_port_treats_hidapis_minus_one_as_a_failure() -> None:
+    from riftd.core.sensor import SensorError
+    from riftd.sim.latency_headset import HidFeatures
+
+    h = _headset(FakeClock(100.0))
+    port = HidFeatures(h)
+    display = h.features[13]
+    port.set_feature(display)
+    h.fail_set_ids = {13}
+    with pytest.raises(SensorError, match="SET feature report 13 failed: hidapi returned -1"):
+        port.set_feature(display)
