@@ -11,6 +11,7 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -146,6 +147,7 @@ def run(ns: argparse.Namespace) -> int:
         f"{writer.counts['get']} GET / {writer.counts['set']} SET; {st.samples} samples, "
         f"{st.dropped_samples} dropped, {st.malformed_reports} malformed, {link.disconnects} disconnects"
     )
+    _say_link_trouble(st.link)
     if error:
         print(f"riftd record: error: {error}", file=sys.stderr)
         return 1
@@ -153,3 +155,18 @@ def run(ns: argparse.Namespace) -> int:
         print(f"riftd record: error: {read - written} reports read but not written", file=sys.stderr)
         return 1
     return 0
+
+
+def _say_link_trouble(link: Mapping[str, object]) -> None:
+    """What the link met besides the stream (docs/drivers.md, "The live link"), when it met anything."""
+    counts = {
+        "keep-alive SETs failed": link.get("keepalive_failures"),
+        "keep-alives re-sent after silence": link.get("silent_keepalives"),
+        "reconnects after silence": link.get("silent_reconnects"),
+    }
+    said = [f"{v} {k}" for k, v in counts.items() if isinstance(v, int) and v > 0]
+    if said:
+        print(f"riftd record: link: {', '.join(said)}", file=sys.stderr)
+    note = link.get("foreign_driver")
+    if isinstance(note, str):
+        print(f"riftd record: {note}", file=sys.stderr)

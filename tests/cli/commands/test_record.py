@@ -72,3 +72,28 @@ def test_no_headset(
     assert main(["record", str(tmp_path / "x.pcapng"), "--seconds", "1"]) == 2
     assert "no Oculus Rift DK2 found" in capsys.readouterr().err
     assert not (tmp_path / "x.pcapng").exists()
+
+
+class _WithOpenHmd(FakeHidDevice):
+    """The fake headset with another program that SETs report 8 (OpenHMD's keep-alive) once, mid-run."""
+
+    def read(self, max_length: int = 64, timeout_ms: int = 0) -> list[int]:
+        if self.reads == 500:
+            self.send_feature_report(bytes([8, 0, 0, 0x10, 0x27]))
+        return super().read(max_length, timeout_ms)
+
+
+def test_another_program_on_the_headset_is_reported(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    res = synth_capture(None, "demo", 2.0, seed=9)
+    assert res.report_bytes is not None
+    clk = FakeClock()
+    dev = _WithOpenHmd([r.tobytes() for r in res.report_bytes], res.features, clock=clk)
+    monkeypatch.setattr(
+        record, "make_link", lambda spec: Dk2Link(hid_module=FakeHidModule(dev), clock=clk, sleep=clk.sleep)
+    )
+    assert main(["record", str(tmp_path / "rec.pcapng"), "--seconds", "1.5"]) == 0
+    err = capsys.readouterr().err
+    assert "riftd record: another program is driving the headset" in err
+    assert "riftd record: link:" not in err  # no keep-alive trouble to report
