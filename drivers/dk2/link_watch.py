@@ -58,6 +58,8 @@ class LinkWatch:
     """The silence rule and the foreign-format run, on the link's clock (times passed in)."""
 
     def __init__(self, stale_after_s: float = STALE_AFTER_S, foreign_run: int = FOREIGN_RUN):
+        if not stale_after_s > 0:  # NaN too: a rule that always fires would reconnect on every empty read
+            raise ValueError(f"stale_after_s must be > 0 (math.inf turns the rule off), not {stale_after_s}")
         self.stale_after_s = stale_after_s
         self.foreign_run = max(1, foreign_run)
         self.counters = LinkCounters()

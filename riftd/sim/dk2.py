@@ -5,12 +5,14 @@ hardware.
 ``hid.device`` (open_path, read, get_feature_report, send_feature_report, set_nonblocking, close,
 get_manufacturer_string, ...). What it copies, and from where:
 
-* feature reports (docs/dk2-protocol.md section 3): GETs answered from its table (an unknown id stalls,
-  which hidapi raises as an OSError); SETs of Config, Range, Display, Tracking and KeepAliveMux stored
-  and every SET recorded with the time it happened (``writes``); report 8 switches the IN stream to the
-  DK1 format until a KeepAliveMux asks for report 11 again (section 3.17);
+* feature reports (docs/dk2-protocol.md section 3): GETs answered from its table (an unknown id stalls);
+  SETs of Config, Range, Display, Tracking and KeepAliveMux stored and every SET that went through
+  recorded with the time it happened (``writes``); report 8 switches the IN stream to the DK1 format,
+  laid out as the firmware's ``g_format_dk1`` (``riftd.sim.dk2_reports.dk1_format``), until a
+  KeepAliveMux asks for report 11 again (section 3.17; firmware in_report.c ``in_report_update_id``);
 * the command keep-alive (section 3.17): the firmware withholds IN reports once no SET came for the
-  KeepAliveMux interval (``enforce_keepalive``);
+  KeepAliveMux interval since power-on (construction, ``replug``) or the last SET
+  (``enforce_keepalive``); opening the node does not restart it;
 * hidraw's input queue (Linux drivers/hid/hidraw.c): it holds the newest 64 reports, older ones are
   dropped (``dropped``, counted from the first read on);
 * the latency tester (section 3.13 and 2): with a panel (``riftd.sim.panel.SimPanel``) the firmware
@@ -24,7 +26,8 @@ get_manufacturer_string, ...). What it copies, and from where:
   stall or an unplug and never raises for a failed transfer; ``open_path`` raises OSError("open
   failed") without an errno, also for a permission problem (hid_open_path returns NULL either way);
   a second ``open_path`` on one handle raises RuntimeError("already open"); every call on a closed or
-  unopened handle raises ValueError("not open"); ``close`` twice is harmless.
+  unopened handle raises ValueError("not open") but ``error``, which then gives hidapi's global error
+  (why the last open failed); ``close`` twice is harmless.
 * failures to order: ``fail_set_ids`` (SETs of those reports stall: -1, as a firmware busy or an
   endpoint halted makes them), ``unplug``/``replug``, ``permission_denied``. Config is stored as SET;
   UseRaw's raw-count output is not modelled (the link reads Config back and refuses raw mode).

@@ -192,3 +192,9 @@ def test_status_serves_the_link_counters(synth20: SynthResult, config: Config) -
         "foreign_driver_switches",
         "foreign_driver",
     }
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan])
+def test_a_silence_rule_that_would_always_fire_is_refused(bad: float) -> None:
+    with pytest.raises(ValueError, match="stale_after_s must be > 0"):
+        Dk2Link(hid_module=FakeHidModule(), stale_after_s=bad)
