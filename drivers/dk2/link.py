@@ -236,7 +236,8 @@ class Dk2Link(StreamSourceState, SensorSource):
         except OSError as exc:
             raise SensorError(self._open_error(path, exc, _hid_error(dev))) from exc
         try:
-            dev.set_nonblocking(1)
+            if dev.set_nonblocking(1) < 0:  # hidapi's -1, returned, not raised
+                raise SensorError(f"{path.decode(errors='replace')}: hidapi could not set non-blocking reads")
             manufacturer = dev.get_manufacturer_string()
             if manufacturer != dk2_discovery.DK2_MANUFACTURER:
                 raise SensorError(

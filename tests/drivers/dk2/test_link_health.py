@@ -198,3 +198,19 @@ def test_status_serves_the_link_counters(synth20: SynthResult, config: Config) -
 def test_a_silence_rule_that_would_always_fire_is_refused(bad: float) -> None:
     with pytest.raises(ValueError, match="stale_after_s must be > 0"):
         Dk2Link(hid_module=FakeHidModule(), stale_after_s=bad)
+
+
+class _NoNonblocking(FakeHidDevice):
+    """A hidapi backend whose hid_set_nonblocking fails (Linux's never does; the count is checked anyway)."""
+
+    def set_nonblocking(self, v: int | bool) -> int:
+        super().set_nonblocking(v)
+        return -1
+
+
+def test_every_hidapi_minus_one_fails_the_open(synth20: SynthResult) -> None:
+    dev = _NoNonblocking([], synth20.features)
+    link = Dk2Link(hid_module=FakeHidModule(dev))
+    with pytest.raises(SensorError, match="could not set non-blocking reads"):
+        link.open()
+    assert not dev.opened
