@@ -2,8 +2,9 @@
 
 * Finds the headset with ``riftd.drivers.dk2.discovery.find_headsets`` (2833:0021, "Oculus VR, Inc.", interface 0).
 * At open reads Serial, UUID, DisplayInfo, Config, Range, Calibrate, LensDistortion, the Temperature
-  table and GyroOffset into ``device``; makes sure Config has on-device calibration on and one
-  report per sample (PacketInterval 0).
+  table and GyroOffset into ``device``; writes the Config flags whole (on-device calibration on, raw
+  mode off) with one report per sample (PacketInterval 0) and reads them back
+  (``riftd.drivers.dk2.link_setup``).
 * Keep-alive: KeepAliveMux (id 17, IN report 11, 10 000 ms) every 3 s on the link's clock. The
   firmware stops streaming 10 s after the last SET (docs/dk2-protocol.md section 4). Report 8 (which switches a
   DK2 to the DK1 stream format) and report 6 (bootloader) are refused in ``_guard_set``, the one
