@@ -242,6 +242,8 @@ class View:
             "render_process": self.render_process(),
             "priority": self.priority(),
         }
+        if st.link:  # a live link's keep-alive, silence and other-program counters
+            out["link"] = dict(st.link)
         records, recording = _recording_status(s.source)
         if records:
             out["recording"] = recording
