@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import base64
 import math
-import urllib.parse
 from io import BytesIO
 from pathlib import Path
 from typing import NoReturn
@@ -24,13 +23,16 @@ from PIL import Image, UnidentifiedImageError
 from riftd.render.gltf_file import GltfFileError, read_gltf
 from riftd.render.mesh_data import (
     F64,
+    MeshBudget,
     MeshData,
     MeshError,
     Rgb,
     apply_transform,
     check_finite,
+    check_range,
     face_normals,
     finish,
+    side_file,
     srgb_to_linear,
 )
 
@@ -52,6 +54,9 @@ _TRIANGLES, _STRIP, _FAN = 4, 5, 6
 _UNSUPPORTED_EXT = ("KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_mesh_quantization")
 _SKIP_PRIMS = "point/line primitives"
 _SKIP_TEX = "base colour textures without TEXCOORD_0 (factor used)"
+_SKIP_COLOR = "per-vertex colours (COLOR_0; the material's colour used)"
+# glTF 2.0 spec 3.6.2.4 "Data Alignment": byteStride is a multiple of 4 in [4, 252].
+_STRIDE_MIN, _STRIDE_MAX = 4, 252
 
 #: One primitive's triangle soup: positions [N, 3, 3], normals [N, 3, 3] or None, uvs [N, 3, 2] or None.
 Soup = tuple[F64, F64 | None, F64 | None]
@@ -59,21 +64,24 @@ Soup = tuple[F64, F64 | None, F64 | None]
 Elements = NDArray[np.float64] | NDArray[np.int64]
 
 
-def read_gltf_mesh(path: Path) -> MeshData:
-    """Load a .glb / .gltf file completely or raise MeshError."""
-    return _GltfReader(path).read()
+def read_gltf_mesh(path: Path, budget: MeshBudget | None = None) -> MeshData:
+    """Load a .glb / .gltf file completely or raise MeshError; every file it reads and every triangle
+    it makes counts against ``budget`` (one scene's)."""
+    return _GltfReader(path, budget or MeshBudget()).read()
 
 
 class _GltfReader:
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, budget: MeshBudget):
         self.path = path
+        self.budget = budget
+        data = budget.read(path, path, "", "mesh file")
         try:
-            f = read_gltf(path)
+            f = read_gltf(data, binary=path.suffix.lower() == ".glb")
         except GltfFileError as exc:
             raise MeshError(path, "", str(exc)) from None
         self.doc, self.blob = f.doc, f.blob
         self._buffers: dict[int, bytes] = {}
-        self.skipped = {_SKIP_PRIMS: 0, _SKIP_TEX: 0}
+        self.skipped = {_SKIP_PRIMS: 0, _SKIP_TEX: 0, _SKIP_COLOR: 0}
         self._images: dict[int, NDArray[np.float32]] = {}
 
     def fail(self, where: str, message: str) -> NoReturn:
@@ -138,26 +146,22 @@ class _GltfReader:
         elif not isinstance(uri, str):
             self.fail(f"buffer {i}", f"uri must be a string, got {uri!r}")
         else:
-            data = self.uri_bytes(uri, f"buffer {i}", say_path=True)
+            data = self.uri_bytes(uri, f"buffer {i}")
         length = self.int_(buf, "byteLength", f"buffer {i}")
         if len(data) < length:
             self.fail(f"buffer {i}", f"holds {len(data)} bytes, byteLength says {length}")
         self._buffers[i] = data
         return data
 
-    def uri_bytes(self, uri: str, where: str, say_path: bool = False) -> bytes:
-        """A data URI's bytes, or those of the file it names (relative to the glTF file; an error names
-        the file's path with ``say_path``, else the uri)."""
+    def uri_bytes(self, uri: str, where: str) -> bytes:
+        """A data URI's bytes, or those of the file it names (inside the glTF file's folder, read under
+        the safe-file rule and the scene's byte budget)."""
         if uri.startswith("data:"):
             try:
                 return base64.b64decode(uri.split(",", 1)[1], validate=True)
             except (ValueError, IndexError) as exc:
                 self.fail(where, f"bad data URI ({exc})")
-        file = self.path.parent / urllib.parse.unquote(uri)
-        try:
-            return file.read_bytes()
-        except OSError as exc:
-            self.fail(where, f"cannot read {file if say_path else uri}: {exc.strerror or exc}")
+        return self.budget.read(side_file(self.path, uri, where), self.path, where, f"uri {uri!r}:")
 
     def view_bytes(self, view: int, where: str, buffer_where: str) -> tuple[bytes, int, int, int | None]:
         """(buffer, byteOffset, byteLength, byteStride) of a bufferView (``buffer_where``: where a
@@ -166,12 +170,14 @@ class _GltfReader:
             self.fail(where, f"bufferView {view} does not exist")
         v = self.entry("bufferViews", view, f"bufferView {view}")
         data = self.buffer(self.int_(v, "buffer", where), buffer_where)
-        return (
-            data,
-            self.int_(v, "byteOffset", where),
-            self.int_(v, "byteLength", where),
-            self.opt_int(v, "byteStride", where),
-        )
+        offset, length = self.int_(v, "byteOffset", where), self.int_(v, "byteLength", where)
+        stride = self.opt_int(v, "byteStride", where)
+        where = f"{where}, bufferView {view}"
+        if offset < 0 or length < 0 or offset + length > len(data):
+            self.fail(where, f"bytes {offset}..{offset + length} are outside its buffer ({len(data)} bytes)")
+        if stride is not None and not (_STRIDE_MIN <= stride <= _STRIDE_MAX and stride % 4 == 0):
+            self.fail(where, f"byteStride {stride} is not a multiple of 4 in [4, 252] (glTF 2.0, 3.6.2.4)")
+        return data, offset, length, stride
 
     def accessor(self, index: int, where: str, widths: tuple[int, ...]) -> Elements:
         n = self.count("accessors")
@@ -190,8 +196,12 @@ class _GltfReader:
             self.fail(where, f"type {kind!r} where {'/'.join(f'{w}-component' for w in widths)} is needed")
         dtype = np.dtype(_COMPONENT[ctype]).newbyteorder("<")
         count = self.int_(a, "count", where)
-        if count < 0:
-            self.fail(where, f"count must be >= 0, got {count}")
+        cap = 3 * self.budget.limits.max_triangles  # no accessor the scene can use holds more elements
+        if not 0 <= count <= cap:
+            self.fail(where, f"count {count} is outside [0, {cap}] (3 x the scene's triangle bound)")
+        byte_offset = self.int_(a, "byteOffset", where)
+        if byte_offset < 0:
+            self.fail(where, f"byteOffset must be >= 0, got {byte_offset}")
         normalized = bool(a.get("normalized"))
         view = self.opt_int(a, "bufferView", where)
         as_float = dtype.kind == "f" or normalized
@@ -202,7 +212,7 @@ class _GltfReader:
         )
         elem = dtype.itemsize * width
         stride = view_stride or elem
-        start = view_offset + self.int_(a, "byteOffset", where)
+        start = view_offset + byte_offset
         end_view = view_offset + view_length
         need = start + (count - 1) * stride + elem if count else start
         if stride < elem or need > end_view or end_view > len(data) or start < 0:
@@ -238,7 +248,8 @@ class _GltfReader:
         colors: list[Rgb] = []
         textures: list[NDArray[np.float32] | None] = []
         color_of: dict[tuple[int, bool], int] = {}
-        for ni, mi, m in self.instances():
+        placed = self.instances()
+        for ni, mi, m in placed:
             if not 0 <= mi < n_meshes:
                 self.fail(f"node {ni}", f"mesh {mi} does not exist ({n_meshes} meshes)")
             mesh = self.entry("meshes", mi, f"mesh {mi}")
@@ -276,36 +287,52 @@ class _GltfReader:
             self.skipped,
             tuple(textures),
             np.concatenate(uvs),
+            len(placed),
         )
 
     def instances(self) -> list[tuple[int, int, F64]]:
         """(node, mesh, world matrix) of every mesh the default scene places (depth first, in order);
-        without scenes, each mesh once, untransformed (node -1)."""
+        without scenes, each mesh once, untransformed (node -1). Linear in the nodes: each is visited
+        once (glTF 2.0 spec 3.5.1: the hierarchy is disjoint strict trees, so a node reached twice is a
+        cycle or a second parent, refused), nesting is capped at ``max_depth`` and placements at
+        ``max_instances``."""
         scenes = self.items(self.doc, "scenes", "scenes")
         if not scenes:  # the spec allows meshes that are not placed; draw each once
             return [(-1, mi, np.eye(4)) for mi in range(self.count("meshes"))]
         si = self.int_(self.doc, "scene", "scene")
         if not 0 <= si < len(scenes):
             self.fail("scene", f"scene {si} does not exist")
+        limits = self.budget.limits
         n_nodes = self.count("nodes")
         roots = self.ints(self.obj(scenes[si], f"scene {si}"), "nodes", f"scene {si}")
-        stack: list[tuple[int, F64, tuple[int, ...]]] = [(r, np.eye(4), (r,)) for r in reversed(roots)]
+        stack: list[tuple[int, F64, int, int]] = [(r, np.eye(4), 1, -1) for r in reversed(roots)]
+        parent_of: dict[int, int] = {}
         out: list[tuple[int, int, F64]] = []
         while stack:
-            ni, parent, chain = stack.pop()
+            ni, parent, depth, up = stack.pop()
             if not 0 <= ni < n_nodes:
                 self.fail(f"node {ni}", f"does not exist ({n_nodes} nodes)")
+            if ni in parent_of:
+                first = parent_of[ni]
+                self.fail(
+                    f"node {up}" if up >= 0 else f"scene {si}",
+                    f"child {ni} makes a cycle or gives it a second parent (first reached from "
+                    f"{'the scene' if first < 0 else f'node {first}'}); glTF nodes form trees (spec 3.5.1)",
+                )
+            parent_of[ni] = up
+            if depth > limits.max_depth:
+                self.fail(f"node {ni}", f"is nested {depth} deep, over the bound of {limits.max_depth}")
             node = self.entry("nodes", ni, f"node {ni}")
             m = parent @ self.node_matrix(node, f"node {ni}")
             if not np.isfinite(m).all():
                 self.fail(f"node {ni}", "transform is not finite")
             mesh = self.opt_int(node, "mesh", f"node {ni}")
             if mesh is not None:
+                if len(out) >= limits.max_instances:
+                    self.fail(f"node {ni}", f"places more than {limits.max_instances} meshes (the bound)")
                 out.append((ni, mesh, m))
             for c in reversed(self.ints(node, "children", f"node {ni}")):
-                if c in chain:
-                    self.fail(f"node {ni}", f"child {c} makes a cycle")
-                stack.append((c, m, (*chain, c)))
+                stack.append((c, m, depth + 1, ni))
         return out
 
     def ints(self, d: JsonObject, key: str, where: str) -> list[int]:
@@ -414,6 +441,9 @@ class _GltfReader:
             self.fail(where, "has no POSITION attribute")
         pos = self.accessor(pos_i, where, (3,)).astype(np.float64)
         check_finite(self.path, where, "vertex", pos)
+        check_range(self.path, where, "vertex", pos)
+        if self.opt_int(attrs, "COLOR_0", where) is not None:
+            self.skipped[_SKIP_COLOR] += 1
         nrm = self.attribute(attrs, "NORMAL", where, 3, len(pos), "normal")
         uv = self.attribute(attrs, "TEXCOORD_0", where, 2, len(pos), "texture coordinate")
         indices = self.opt_int(prim, "indices", where)
@@ -427,6 +457,8 @@ class _GltfReader:
         if len(idx) and (idx.min() < 0 or idx.max() >= len(pos)):
             bad = int(np.flatnonzero((idx < 0) | (idx >= len(pos)))[0])
             self.fail(where, f"index {bad} is {int(idx[bad])}, outside the {len(pos)} vertices")
+        n_faces = len(idx) // 3 if mode == _TRIANGLES else max(len(idx) - 2, 0)
+        self.budget.take_triangles(n_faces, self.path, where)  # before they are made
         faces = _faces(idx, mode)
         if len(faces) == 0:
             return np.zeros((0, 3, 3)), None, None

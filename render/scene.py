@@ -13,6 +13,8 @@ from those, so a scene without boxes, shadows or mirrors compiles no code for th
 
 from __future__ import annotations
 
+import errno
+import logging
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -21,8 +23,10 @@ from typing import NoReturn, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from riftd.render.meshes import MeshData, MeshError, load_mesh
+from riftd.render.mesh_data import SKIP_DEGENERATE
+from riftd.render.meshes import MeshBudget, MeshData, MeshError, MeshLimits, fit_matrix, load_mesh
 
+from riftd.core import paths
 from riftd.core.tomlschema import KeyLocator, KeyPath, TomlError, dotted, parse_toml
 
 MATERIAL_TYPES = ("flat", "lambert", "phong")
@@ -30,6 +34,8 @@ LIGHT_TYPES = ("directional", "point")
 MAX_BOUNCES_LIMIT = 8
 # Objects per kind: buffers are small and loops are per ray; beyond this a BVH would be needed.
 MAX_OBJECTS = 256
+
+log = logging.getLogger("riftd.render.scene")
 
 Vec3 = tuple[float, float, float]
 _T = TypeVar("_T")
@@ -230,7 +236,10 @@ _BACKGROUND_KEYS = {"zenith", "horizon", "ground"}
 _SPHERE_KEYS = {"center", "radius", "material"}
 _PLANE_KEYS = {"normal", "offset", "material"}
 _BOX_KEYS = {"min", "max", "material"}
-_MESH_KEYS = {"file", "material", "translate", "rotate_deg", "scale"}
+_MESH_KEYS = {"file", "material", "translate", "rotate_deg", "scale", "fit"}
+#: Where ``fit`` puts a model without ``translate``: this many times its size in front of the viewer
+#: (about 37 degrees across, well inside the DK2's field of view).
+FIT_DISTANCE = 1.5
 _LIGHT_KEYS = {"type", "direction", "position", "color", "intensity", "shadows"}
 
 
@@ -239,9 +248,10 @@ _Index = dict[str, int]
 
 
 class _Parser:
-    def __init__(self, path: Path, text: str):
+    def __init__(self, path: Path, text: str, limits: MeshLimits | None = None):
         self.path = path
         self.loc = KeyLocator(text)
+        self.budget = MeshBudget(limits)  # one for the whole scene: its meshes share the bounds
 
     # ------------------------------------------------------------------------------- values
     def fail(self, keypath: KeyPath, message: str) -> NoReturn:
@@ -343,7 +353,7 @@ class _Parser:
         materials, index = self.materials(top)
         spheres, planes, boxes = self.spheres(top, index), self.planes(top, index), self.boxes(top, index)
         textures: list[NDArray[np.float32]] = []
-        meshes = self.meshes(top, materials, index, textures)
+        meshes = self.meshes(top, materials, index, textures, viewer)
         lights = self.lights(top)
         if not (spheres or planes or boxes or meshes):
             self.fail(("spheres",), "the scene has no objects (spheres, planes, boxes or meshes)")
@@ -475,8 +485,10 @@ class _Parser:
         materials: list[Material],
         index: _Index,
         textures: list[NDArray[np.float32]],
+        viewer: Vec3,
     ) -> list[SceneMesh]:
-        """``[[mesh]]`` entries: files resolved next to the scene file, loaded, transformed, validated."""
+        """``[[mesh]]`` entries: files resolved next to the scene file, loaded, transformed, validated.
+        What a loader skipped (a missing .mtl, per-vertex colours, a texture) is logged, one line a mesh."""
         out: list[SceneMesh] = []
         for i, (kp, m) in enumerate(self.array_of_tables(top, "mesh", _MESH_KEYS)):
             if "file" not in m:
@@ -485,11 +497,19 @@ class _Parser:
             file = (self.path.parent / rel) if not Path(rel).is_absolute() else Path(rel)
             transform = self.mesh_transform(m, kp)
             try:
-                data = load_mesh(file).transformed(transform)
+                data = load_mesh(file, self.budget)
             except MeshError as exc:
                 self.fail((*kp, "file"), f"cannot use the mesh: {exc}")
-            if not np.isfinite(data.triangles).all():
-                self.fail((*kp, "scale"), "the transform takes vertices outside the float range")
+            if "fit" in m:
+                transform = self.fit(m, kp, data, viewer)
+            try:
+                data = data.transformed(transform)
+            except MeshError as exc:
+                self.fail((*kp, "fit" if "fit" in m else "scale"), f"cannot place the mesh: {exc}")
+            lost = {k: n for k, n in data.skipped.items() if k != SKIP_DEGENERATE}  # those: never seen
+            if lost:
+                what = "; ".join(f"{n} {k}" for k, n in sorted(lost.items()))
+                log.warning("%s: mesh[%d] %s: skipped %s", self.path, i, rel, what)
             if "material" in m:
                 tri_mat = np.full(len(data.color_index), self.material_ref(m, kp, index), np.int32)
                 tri_tex = np.full(len(data.color_index), -1, np.int32)
@@ -506,6 +526,20 @@ class _Parser:
                 tri_tex = np.asarray(layers, np.int32)[data.color_index]
             out.append(SceneMesh(str(file), data, tri_mat, tri_tex))
         return out
+
+    def fit(self, m: dict[str, object], kp: KeyPath, data: MeshData, viewer: Vec3) -> NDArray[np.float64]:
+        """``fit = SIZE``: the model (rotated by ``rotate_deg``) scaled to SIZE metres on its largest side,
+        centred at ``translate`` (default: FIT_DISTANCE x SIZE in front of the viewer, along -z)."""
+        if "scale" in m:
+            self.fail((*kp, "fit"), "give fit or scale, not both (fit chooses the scale)")
+        size = self.number(m["fit"], (*kp, "fit"), 0.0, 1e6, lo_open=True)
+        rot = self.vec3(m.get("rotate_deg", [0.0, 0.0, 0.0]), (*kp, "rotate_deg"), -3600.0, 3600.0)
+        default = [viewer[0], viewer[1], viewer[2] - FIT_DISTANCE * size]
+        centre = np.array(self.vec3(m.get("translate", default), (*kp, "translate"), -1e7, 1e7))
+        try:
+            return fit_matrix(data, _transform(np.zeros(3), rot, np.ones(3)), size, centre)
+        except MeshError as exc:
+            self.fail((*kp, "fit"), f"cannot fit the mesh: {exc}")
 
     def mesh_transform(self, m: dict[str, object], kp: KeyPath) -> NDArray[np.float64]:
         """A ``[[mesh]]`` entry's 4x4 transform from its translate, rotate_deg and scale."""
@@ -536,20 +570,30 @@ def _transform(
     return m
 
 
-def parse_scene(text: str, path: str | Path = "<string>") -> Scene:
-    """Parse and validate scene TOML text; ``path`` is only used in error messages."""
+def parse_scene(text: str, path: str | Path = "<string>", limits: MeshLimits | None = None) -> Scene:
+    """Parse and validate scene TOML text; ``path`` names it in errors and is where mesh files are
+    found; ``limits`` bound what its meshes may cost (MeshLimits' defaults when None)."""
     path = Path(path)
     doc = parse_toml(text, str(path), lambda src, line, key, reason: SceneError(path, line, key, reason))
-    return _Parser(path, text).parse(doc)
+    return _Parser(path, text, limits).parse(doc)
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Load a scene file completely or raise SceneError (file, line, key); never a partial scene."""
+#: A scene file larger than this is refused before it is read (the bundled ones are a few KiB).
+SCENE_MAX_BYTES = 1 << 20
+
+
+def load_scene(path: str | Path, limits: MeshLimits | None = None) -> Scene:
+    """Load a scene file completely or raise SceneError (file, line, key); never a partial scene. The
+    file is read under the safe-file rule (riftd.core.paths.read_regular_file, SCENE_MAX_BYTES)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(path, 0, "", "no such scene file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(path, 0, "", f"cannot read: {exc}") from None
-    return parse_scene(text, path)
+        text = paths.read_regular_file(path, SCENE_MAX_BYTES, "scene file").decode("utf-8")
+    except paths.UnsafePathError as exc:
+        why = "no such scene file" if exc.errno == errno.ENOENT else str(exc.strerror)
+        raise SceneError(path, 0, "", why) from None
+    except UnicodeDecodeError as exc:
+        raise SceneError(path, 0, "", f"not UTF-8 (byte {exc.start}: {exc.reason})") from None
+    try:
+        return parse_scene(text, path, limits)
+    except OverflowError as exc:  # a number of hundreds of digits where a float belongs
+        raise SceneError(path, 0, "", f"a number is out of range ({exc})") from None

@@ -87,32 +87,72 @@ def raycaster_limits() -> RaycasterLimits:
     return RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES)
 
 
-#: A scene file larger than this is refused before it is read (the bundled ones are a few KiB).
-SCENE_MAX_BYTES = 1 << 20
+#: How long the check of a scene that ``config.set`` asks for may take before its process is killed:
+#: under the API's CONFIG_SET_TIMEOUT_S (10 s, riftd/api/methods.py; a test holds the order), so a
+#: load that runs too long has stopped, its memory returned, by the time the API answers.
+SCENE_CHECK_TIMEOUT_S = 8.0
+#: The check process's address space (RLIMIT_AS): the default MeshLimits' peak (about 1 KiB a
+#: triangle at 2 M triangles) with room for Python, numpy and Pillow; past it the load fails, not the
+#: daemon.
+SCENE_CHECK_AS_BYTES = 6 << 30
 
 
 def _load_scene(name: str) -> Scene:
-    """Only a regular file under SCENE_MAX_BYTES is read (a FIFO would block, /dev/zero never ends)."""
-    from riftd.render.scene import parse_scene
+    """The scene ``name`` (bundled name or path), read under the safe-file rule with every file its
+    meshes pull in (render/scene.py, render/mesh_data.py: regular files only, O_NOFOLLOW|O_NONBLOCK,
+    checked on the descriptor, size-capped, side files inside the model's folder)."""
+    from riftd.render.scene import load_scene
 
-    path = paths.scene_file(name)
-    data = paths.read_regular_file(path, SCENE_MAX_BYTES, "scene file")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"scene file {path}: not UTF-8 (byte {exc.start}: {exc.reason})") from None
-    try:
-        return parse_scene(text, path)
-    except OverflowError as exc:  # a number of hundreds of digits where a float belongs
-        raise ValueError(f"scene file {path}: a number is out of range ({exc})") from None
+    return load_scene(paths.scene_file(name))
 
 
-def check_scene(name: str) -> None:
-    """Refuse a scene that does not load (``config.set`` asks before it accepts the change)."""
+def _check_worker(conn: Connection, name: str, as_bytes: int) -> None:
+    """The scene check's process: load the scene under an address-space bound, say what came of it."""
+    import resource
+
+    with contextlib.suppress(ValueError, OSError):  # a lower hard limit stays
+        resource.setrlimit(resource.RLIMIT_AS, (as_bytes, resource.getrlimit(resource.RLIMIT_AS)[1]))
     try:
         _load_scene(name)
-    except Exception as exc:
-        raise ConfigError("render.scene", str(exc)) from None
+    except MemoryError:
+        conn.send(("error", f"scene {name}: loading it needs more than {as_bytes >> 20} MiB; refused"))
+    except Exception as exc:  # what the load says is the reply: one line, no traceback
+        conn.send(("error", str(exc) or type(exc).__name__))
+    else:
+        conn.send(("ok", ""))
+    conn.close()
+
+
+def check_scene(name: str, timeout_s: float = SCENE_CHECK_TIMEOUT_S) -> None:
+    """Refuse a scene that does not load (``config.set`` asks before it accepts the change).
+
+    The load runs in a process of its own, spawned for the check and killed past ``timeout_s``: a
+    killable process rather than a cancel flag, because a flag is only seen between reads and nodes,
+    while one numpy allocation or decode can take seconds and gigabytes; a process stops at once
+    wherever it is, gives back all its memory, and runs under its own RLIMIT_AS."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # never fork a process that has threads
+    reader, writer = ctx.Pipe(duplex=False)
+    proc = ctx.Process(
+        target=_check_worker, args=(writer, name, SCENE_CHECK_AS_BYTES), name="riftd-scene-check", daemon=True
+    )
+    proc.start()
+    writer.close()
+    try:
+        if not reader.poll(timeout_s):
+            raise ConfigError("render.scene", f"scene {name}: loading took over {timeout_s:g} s; stopped it")
+        try:
+            status, message = reader.recv()
+        except (EOFError, OSError, ValueError):
+            raise ConfigError("render.scene", f"scene {name}: the load's process died") from None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5)
+        reader.close()
+    if status != "ok":
+        raise ConfigError("render.scene", str(message))
 
 
 class RaycastRenderer:

@@ -93,7 +93,7 @@ def test_broken_gltf_is_refused_with_where_and_why(
 @pytest.mark.parametrize(
     ("edit", "expect"),
     [
-        (lambda d: d["accessors"][0].update(count=-1), "accessor 0: count must be >= 0"),
+        (lambda d: d["accessors"][0].update(count=-1), "accessor 0: count -1 is outside"),
         (lambda d: d["nodes"][0].update(matrix=[1, 0, 0]), "node 0: matrix must be 16 numbers"),
         (lambda d: d["nodes"][0].update(children=[True]), "node 0: children must be an array of integers"),
         (
@@ -263,10 +263,13 @@ def test_bundled_model_is_the_generator_output(repo_root: Path) -> None:
     from riftd.render.meshes import furniture_parts
 
     m = load_mesh(repo_root / "configs/scenes/models/furniture.glb")
-    want = np.concatenate([t for _, t, _ in furniture_parts()]).astype(np.float32)
-    assert np.array_equal(m.triangles.astype(np.float32), want)
+    want = np.concatenate([t for _, t, _ in furniture_parts()])
+    area = np.linalg.norm(np.cross(want[:, 1] - want[:, 0], want[:, 2] - want[:, 0]), axis=1)
+    assert np.array_equal(m.triangles.astype(np.float32), want[area > 0].astype(np.float32))
     assert (repo_root / "configs/scenes/models/furniture.glb").stat().st_size < 5e6
-    assert m.degenerate > 0  # the lathe and sphere poles: zero-area triangles, kept on purpose
+    # the lathe and sphere poles: zero-area triangles, dropped at load and counted
+    assert m.skipped["zero-area triangles (dropped: never hit)"] == int((area == 0).sum()) == 192
+    assert m.degenerate == 0
 
 
 def test_textures_load_linear_and_broken_images_are_refused(tmp_path: Path) -> None:
