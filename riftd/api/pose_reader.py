@@ -3,12 +3,20 @@
 Maps the daemon's pose segment read-only; ``latest()`` copies the newest complete slot under its
 seqlock, ``predict(t)`` extrapolates it with the same constant-angular-velocity predictor as the
 socket's ``pose {"at": t}`` (riftd/tracking/prediction.py).
+
+What is mapped is checked on the descriptor first, as ``Client`` checks the socket's peer: a regular
+file of the user's own (or root's), writable by no one else, so a segment another user planted in a
+shared directory is refused, not read. A reader never returns a pose of a writer that is gone without
+saying so: ``latest`` raises once the daemon closed the segment (a stop or restart: open the path
+again for the new ring), and when no new pose has come since the last call it checks that the writer
+process still lives (a daemon killed without closing).
 """
 
 from __future__ import annotations
 
 import mmap
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +58,9 @@ class PoseReader:
                 f"no pose segment at {self.path}: {exc.strerror or exc} (is riftd serving?)"
             ) from None
         try:
-            size = os.fstat(fd).st_size
+            st = os.fstat(fd)
+            _check_owner(self.path, st)
+            size = st.st_size
             if size < shm.SEGMENT_SIZE:
                 raise PoseChannelError(f"{self.path}: {size} bytes, a pose segment has {shm.SEGMENT_SIZE}")
             self._map = mmap.mmap(fd, shm.SEGMENT_SIZE, mmap.MAP_SHARED, mmap.PROT_READ)
@@ -73,6 +83,7 @@ class PoseReader:
                 f"knows version {shm.LAYOUT_VERSION}"
             )
         self.writer_pid = pid
+        self._last_count = -1  # write_count at the last latest(): unchanged -> is the writer alive?
         self.retries = 0  # slot copies repeated because the writer was in that slot
         self.torn = 0  # copies whose seqlock held but whose checksum did not (never expected)
 
@@ -86,9 +97,15 @@ class PoseReader:
         mv = self._mv
         for _ in range(MAX_TRIES):
             n = shm.SEQ.unpack_from(mv, shm.OFF_WRITE_COUNT)[0]
+            if self.closed_by_writer:
+                raise PoseChannelError(
+                    f"{self.path}: no writer: the daemon closed the pose channel (stopped or restarted; "
+                    "open it again)"
+                )
+            if n == self._last_count or self._last_count < 0:
+                self._check_writer()
+            self._last_count = n
             if n == 0:
-                if self.closed_by_writer:
-                    raise PoseChannelError(f"{self.path}: the daemon closed the pose channel")
                 return None
             off = shm.HEADER_SIZE + ((n - 1) % shm.SLOTS) * shm.SLOT_SIZE
             seq0 = shm.SEQ.unpack_from(mv, off)[0]
@@ -104,6 +121,17 @@ class PoseReader:
             t, t_host, qw, qx, qy, qz, wx, wy, wz, count, status, _ = shm.PAYLOAD.unpack(payload)
             return shm.ShmPose(t, t_host, (qw, qx, qy, qz), (wx, wy, wz), count, status, seq0 // 2 - 1)
         raise PoseChannelError(f"{self.path}: no stable slot after {MAX_TRIES} copies")
+
+    def _check_writer(self) -> None:
+        """PoseChannelError when the process that wrote the segment is gone (killed, never closed)."""
+        try:
+            os.kill(self.writer_pid, 0)  # signal 0: only asks whether the process exists
+        except (ProcessLookupError, PermissionError):  # gone, or its pid now another user's process
+            raise PoseChannelError(
+                f"{self.path}: no writer: the daemon (pid {self.writer_pid}) is gone; its last pose is stale"
+            ) from None
+        except (OSError, OverflowError):
+            pass  # a pid the kernel cannot look up (another pid namespace): the closed flag still holds
 
     def predict(self, t: float) -> PredictedPose | None:
         """The pose at device time ``t`` from the newest slot: constant angular velocity over the
@@ -132,3 +160,20 @@ class PoseReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _check_owner(path: Path, st: os.stat_result) -> None:
+    """Refuse a segment that is not a regular file of this user (or root), or that others can write:
+    in a shared directory another user could have made it first, with poses of their choosing."""
+    uid = os.getuid()
+    if not stat.S_ISREG(st.st_mode):
+        raise PoseChannelError(f"{path}: not a regular file; refusing to read poses from it")
+    if st.st_uid not in (uid, 0):
+        raise PoseChannelError(
+            f"{path} belongs to uid {st.st_uid}, not to you (uid {uid}) or root; refusing poses another "
+            "user could forge"
+        )
+    if st.st_mode & 0o022:
+        raise PoseChannelError(
+            f"{path} is mode {stat.S_IMODE(st.st_mode):o}: other users can write it; refusing its poses"
+        )

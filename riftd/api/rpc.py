@@ -150,7 +150,11 @@ def parse_line(line: bytes) -> object:
 
 
 def valid_id(id_: object) -> TypeGuard[JsonId]:
-    return id_ is None or (isinstance(id_, str | int | float) and not isinstance(id_, bool))
+    """A string, a number or null (JSON-RPC 2.0, section 4). A number the decoder could only hold as
+    an infinity (``1e400``) is no number JSON can echo back, so it is refused like any other bad id."""
+    if isinstance(id_, float):
+        return math.isfinite(id_)
+    return id_ is None or (isinstance(id_, str | int) and not isinstance(id_, bool))
 
 
 def request_id(req: object) -> JsonId:

@@ -14,13 +14,20 @@ payload, which lets a reader (and ``riftd bench shm``) prove that no torn pose g
 The segment is a file under ``$XDG_RUNTIME_DIR/riftd/`` (a tmpfs), mode 0600, created under a
 temporary name and renamed into place once its header is valid, and unlinked when the writer closes
 (after it marks the header closed, so readers that have it mapped learn the daemon is gone).
+
+The channel is only served where the daemon owns it (``PoseShmWriter.error`` says why not, and
+``status.pose_channel`` shows it): not in a directory other users can write unless it is sticky (they
+could swap the file), not over a file another user made first. Readers check the owner of what they
+mapped (riftd/api/pose_reader.py, docs/pose_reader.c), so a file planted by someone else is not believed.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import mmap
 import os
+import stat
 import struct
 import threading
 from collections.abc import Sequence
@@ -108,23 +115,65 @@ class PoseShmWriter:
     calls each of ``on_batch``, ``on_pose``, ``on_frame`` and ``close``; poses are all it publishes."""
 
     def __init__(self, path: Path):
+        """Creates the segment at ``path``; never raises for a place it cannot own: ``error`` then
+        says why (one line), and the writer publishes nothing."""
         self.path = Path(path)
-        self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
-        try:
-            os.fchmod(fd, 0o600)  # whatever the umask
-            os.ftruncate(fd, SEGMENT_SIZE)
-            self._map = mmap.mmap(fd, SEGMENT_SIZE, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
-        finally:
-            os.close(fd)
-        self._mv = memoryview(self._map)
-        HEADER.pack_into(self._mv, 0, MAGIC, LAYOUT_VERSION, HEADER_SIZE, SLOT_SIZE, SLOTS, 0, os.getpid(), 0)
-        os.replace(tmp, self.path)
-        self._inode = os.stat(self.path).st_ino
         self.count = 0  # poses published
         self._lock = threading.Lock()  # on_pose may be called from a second thread (recenter)
         self._closed = False
+        self._inode = -1
+        self._map: mmap.mmap | None = None
+        self._mv: memoryview | None = None
+        #: why the channel is not served (None: it is)
+        self.error: str | None = None
+        try:
+            self._create()
+        except OSError as exc:
+            self.error = f"not serving the pose channel at {self.path}: {exc.strerror or exc}"
+            self._closed = True
+
+    def _refuse(self, why: str) -> None:
+        raise OSError(errno.EPERM, why)
+
+    def _check_place(self) -> None:
+        """Refuse a directory others could swap the file in, and a file someone else made first."""
+        d = self.path.parent
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = os.stat(d)
+        if st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:
+            self._refuse(
+                f"other users can write {d} (mode {stat.S_IMODE(st.st_mode):o}) and replace the file"
+            )
+        try:
+            old = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        if old.st_uid != os.getuid():
+            self._refuse(f"{self.path} belongs to uid {old.st_uid}, not to you: another user made it first")
+        if not stat.S_ISREG(old.st_mode):
+            self._refuse(f"{self.path} is not a regular file")
+
+    def _create(self) -> None:
+        self._check_place()
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        try:
+            os.fchmod(fd, 0o600)  # whatever the umask
+            os.ftruncate(fd, SEGMENT_SIZE)
+            mapped = mmap.mmap(fd, SEGMENT_SIZE, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+            self._inode = os.fstat(fd).st_ino
+        finally:
+            os.close(fd)
+        mv = memoryview(mapped)
+        HEADER.pack_into(mv, 0, MAGIC, LAYOUT_VERSION, HEADER_SIZE, SLOT_SIZE, SLOTS, 0, os.getpid(), 0)
+        try:
+            os.replace(tmp, self.path)  # EPERM in a sticky directory over another user's file
+        except OSError:
+            mv.release()
+            mapped.close()
+            os.unlink(tmp)
+            raise
+        self._map, self._mv = mapped, mv
 
     def publish(
         self,
@@ -136,11 +185,11 @@ class PoseShmWriter:
         t_host: float = 0.0,
     ) -> None:
         with self._lock:
-            if self._closed:
+            mv = self._mv
+            if self._closed or mv is None:
                 return
             n = self.count
             off = HEADER_SIZE + (n % SLOTS) * SLOT_SIZE
-            mv = self._mv
             payload = PAYLOAD.pack(
                 float(t),
                 float(t_host),
@@ -173,12 +222,14 @@ class PoseShmWriter:
         )
 
     def status(self) -> JsonObject:
-        """What ``status`` shows as ``pose_channel``."""
+        """What ``status`` shows as ``pose_channel`` (with ``error`` when it is not served)."""
+        if self.error is not None:
+            return {"path": str(self.path), "poses": 0, "error": self.error}
         return {"path": str(self.path), "poses": self.count, **describe()}
 
     def close(self) -> None:
         with self._lock:
-            if self._closed:
+            if self._closed or self._mv is None or self._map is None:
                 return
             self._closed = True
             flags = struct.unpack_from("<I", self._mv, OFF_FLAGS)[0]
@@ -192,14 +243,13 @@ class PoseShmWriter:
             pass
 
 
-def attach(view: PipelineView, socket_path: Path) -> PoseShmWriter | None:
+def attach(view: PipelineView, socket_path: Path) -> PoseShmWriter:
     """Serve the pipeline's poses in the segment that goes with ``socket_path``, as an observer of
     ``view``; the writer is returned for the server, whose ``status`` names it. A segment that cannot be
-    created is logged and left out (None: the socket API still serves poses)."""
-    try:
-        writer = PoseShmWriter(segment_path(socket_path))
-    except OSError as exc:
-        log.warning("no shared-memory pose channel at %s: %s", segment_path(socket_path), exc)
-        return None
-    view.add_observer(writer)
+    served is logged, and ``status.pose_channel.error`` says why (the socket API still serves poses)."""
+    writer = PoseShmWriter(segment_path(socket_path))
+    if writer.error is not None:
+        log.warning("%s", writer.error)
+    else:
+        view.add_observer(writer)
     return writer

@@ -104,6 +104,11 @@ class SocketPath:
         """Open (or create) the lock file without following a planted link, and only if it is our own
         regular file: opening it truncates it, which must never reach some other file."""
         flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+        # The link first: opening one in a sticky directory can fail with EACCES (fs.protected_symlinks)
+        # before O_NOFOLLOW's ELOOP, which would hide what is wrong behind "Permission denied".
+        with contextlib.suppress(OSError):
+            if stat.S_ISLNK(os.lstat(self.lock_path).st_mode):
+                raise ServerError(f"{self.lock_path} is a symbolic link; refusing to open it (remove it)")
         try:
             fd = os.open(self.lock_path, flags, 0o600)
         except OSError as exc:

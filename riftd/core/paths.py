@@ -108,8 +108,13 @@ def private_dir(path: Path, *, fix_mode: bool = True, insecure: bool = False) ->
 
 
 def read_regular_file(path: Path, limit: int, what: str = "file") -> bytes:
-    """The bytes of a regular file of at most ``limit`` bytes. Refuses, before opening, anything else
-    (a FIFO would block, /dev/zero never ends), and a symlink (O_NOFOLLOW)."""
+    """The bytes of a regular file of at most ``limit`` bytes: the one safe-file rule for every file
+    riftd reads because a user or a file named it (scenes, meshes and their side files).
+
+    Refuses anything else (a FIFO would block, /dev/zero never ends) and a symlink: a first ``stat``
+    only words the error; the file is opened with O_NOFOLLOW|O_NONBLOCK (a FIFO swapped in cannot
+    block the open), and what decides is ``fstat`` of that descriptor (type and size), so what is
+    checked is what is read; reading stops one byte past ``limit`` (a file that grows is refused)."""
     path = Path(path)
     try:
         st = os.stat(path)
@@ -127,8 +132,15 @@ def read_regular_file(path: Path, limit: int, what: str = "file") -> bytes:
         why = "is a symbolic link; give the real path" if exc.errno == errno.ELOOP else exc.strerror
         raise UnsafePathError(exc.errno, f"{what} {path}: {why}") from None
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):  # swapped between stat and open
-            raise UnsafePathError(errno.EINVAL, f"{what} {path} is not a regular file")
+        fst = os.fstat(fd)
+        if not stat.S_ISREG(fst.st_mode):  # swapped between stat and open
+            raise UnsafePathError(
+                errno.EINVAL, f"{what} {path} is {_mode_text(fst.st_mode)}; expected a file"
+            )
+        if fst.st_size > limit:
+            raise UnsafePathError(
+                errno.EFBIG, f"{what} {path} is {fst.st_size} bytes, over the limit of {limit}"
+            )
         chunks, total = [], 0
         while total <= limit:
             chunk = os.read(fd, min(1 << 16, limit + 1 - total))

@@ -41,6 +41,25 @@ def test_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path: Path
     assert victim.read_text() == "precious\n"
 
 
+def test_lock_symlink_is_named_even_where_opening_it_is_denied(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """In a sticky directory the kernel (fs.protected_symlinks) can answer EACCES before O_NOFOLLOW's
+    ELOOP: the link is looked at first, so the refusal names it, not "Permission denied"."""
+    d = _private(tmp_path, "run")
+    (d / "riftd.sock.lock").symlink_to(tmp_path / "unreadable")
+    real_open = os.open
+
+    def denied(path: str | os.PathLike[str], flags: int, mode: int = 0o777) -> int:
+        if str(path).endswith(".lock"):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, mode)
+
+    monkeypatch.setattr(os, "open", denied)
+    with pytest.raises(ServerError, match="is a symbolic link; refusing to open it"):
+        SocketPath(d / "riftd.sock").bind()
+
+
 def test_planted_lock_hardlink_or_fifo_is_refused(tmp_path: Path) -> None:
     d = _private(tmp_path, "run")
     victim = d / "victim.txt"

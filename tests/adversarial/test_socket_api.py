@@ -172,6 +172,8 @@ def test_amplification_against_the_daemon_keeps_memory_and_sensor_path(
         (b"\xff\xfe{}", -32700),
         (b'{"jsonrpc":"2.0","id":[1],"method":"version"}', -32600),
         (b'{"jsonrpc":"2.0","id":true,"method":"version"}', -32600),
+        (b'{"jsonrpc":"2.0","id":1e400,"method":"version"}', -32600),
+        (b'{"jsonrpc":"2.0","id":-1e400,"method":"version"}', -32600),
     ],
     ids=[
         "pose-at-400-digits",
@@ -186,6 +188,8 @@ def test_amplification_against_the_daemon_keeps_memory_and_sensor_path(
         "not-utf8",
         "list-id",
         "bool-id",
+        "1e400-id",
+        "minus-1e400-id",
     ],
 )
 def test_edge_json_gets_a_clear_error_and_the_connection_stays(
@@ -197,6 +201,7 @@ def test_edge_json_gets_a_clear_error_and_the_connection_stays(
     reply_line = c.line()
     reply = json.loads(reply_line, parse_constant=_not_json)  # strict: the reply itself is JSON
     assert reply["error"]["code"] == code, reply
+    assert "result" not in reply and (code == -32602 or reply["id"] is None), reply
     assert _result(c.request("version"))["protocol"] == 1
 
 

@@ -53,7 +53,7 @@ def test_valid_ids(id_: object) -> None:
     assert rpc.valid_id(id_)
 
 
-@pytest.mark.parametrize("id_", [True, False, [1], {"a": 1}, b"x"])
+@pytest.mark.parametrize("id_", [True, False, [1], {"a": 1}, b"x", float("inf"), float("-inf"), float("nan")])
 def test_invalid_ids(id_: object) -> None:
     assert not rpc.valid_id(id_)
 
@@ -312,3 +312,11 @@ def test_a_batch_of_notifications_sends_nothing() -> None:
     small = rpc.BatchReply(1000)
     small.add({"id": 1}, {"jsonrpc": "2.0", "id": 1, "result": 1})
     assert small.line() == b'[{"jsonrpc":"2.0","id":1,"result":1}]\n'
+
+
+def test_an_id_that_overflows_to_infinity_is_an_invalid_request() -> None:
+    """``1e400`` decodes to inf: refused (-32600, id null), never answered with a result."""
+    got = rpc.read_request(rpc.parse_line(b'{"jsonrpc":"2.0","id":1e400,"method":"version"}'), METHODS)
+    assert isinstance(got, dict) and got["id"] is None
+    err = got["error"]
+    assert isinstance(err, dict) and err["code"] == rpc.INVALID_REQUEST
