@@ -12,6 +12,7 @@ The bundled defaults hold every key and its value; this module holds only types 
 from __future__ import annotations
 
 import copy
+import errno
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from typing import Any, Literal, overload
 
 from riftd.core import paths
 from riftd.core.errors import ConfigError
-from riftd.core.tomlschema import check_tables, read_toml
+from riftd.core.tomlschema import check_tables, parse_toml
 
 __all__ = ["Config", "from_dotted", "load_file", "validate"]
 
@@ -73,9 +74,17 @@ def boolean(v: Any) -> bool:
     return v
 
 
+#: The longest string value (PATH_MAX on Linux): names and paths, never bulk data.
+MAX_STRING = 4096
+#: A config file larger than this is refused before it is parsed (the shipped one is a few KiB).
+CONFIG_MAX_BYTES = 1 << 20
+
+
 def string(v: Any) -> str:
     if not isinstance(v, str):
         raise ValueError(f"expected a string, got {_type_name(v)} {v!r}")
+    if len(v) > MAX_STRING:
+        raise ValueError(f"a string of {len(v)} characters, over the limit of {MAX_STRING}")
     return v
 
 
@@ -242,8 +251,19 @@ def from_dotted(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def load_file(path: Path) -> dict[str, dict[str, Any]]:
-    """Read and validate one TOML file; TOML syntax errors name the file and line too."""
-    data, text = read_toml(path, _config_error)
+    """Read and validate one TOML file; TOML syntax errors name the file and line too. The file is
+    read under the safe-file rule (a regular file of at most CONFIG_MAX_BYTES, never a FIFO or device)."""
+    try:
+        raw = paths.read_regular_file(path, CONFIG_MAX_BYTES, "config file")
+    except paths.UnsafePathError as exc:
+        if exc.errno == errno.ENOENT:
+            raise _config_error(str(path), 0, "", "cannot read: no such file") from None
+        raise _config_error(str(path), 0, "", str(exc.strerror)) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _config_error(str(path), 0, "", f"cannot read: not UTF-8 (byte {exc.start})") from None
+    data = parse_toml(text, str(path), _config_error)
     return validate(data, source=str(path), text=text)
 
 

@@ -286,3 +286,69 @@ def test_textures_load_linear_and_broken_images_are_refused(tmp_path: Path) -> N
     _patch_glb_json(path, lambda d: d["images"][0].update(bufferView=1))  # points at the index data
     with pytest.raises(MeshError, match=r"image 0: not a readable image"):
         load_mesh(path)
+
+
+def test_what_a_loader_skips_is_counted_and_logged(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    (tmp_path / "m.mtl").write_text("newmtl red\nKd 0.9 0.1 0.1\nmap_Kd red.png\n")
+    obj = "mtllib m.mtl\nmtllib gone.mtl\nusemtl red\nv 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 0 1 0 0 0 1\nf 1 2 3\n"
+    (tmp_path / "m.obj").write_text(obj)
+    m = load_mesh(tmp_path / "m.obj")
+    assert m.skipped == {
+        "missing .mtl files": 1,
+        "per-vertex colours (v x y z r g b)": 3,
+        "texture maps in .mtl files (map_Kd, ...)": 1,
+    }
+    path = _glb(tmp_path, box_triangles((0, 0, 0), (1, 1, 1)))
+    _patch_glb_json(path, lambda d: d["meshes"][0]["primitives"][0]["attributes"].update(COLOR_0=0))
+    assert load_mesh(path).skipped == {"per-vertex colours (COLOR_0; the material's colour used)": 1}
+    (tmp_path / "s.toml").write_text(_scene('file = "m.obj"\nmaterial = "grey"'))
+    with caplog.at_level("WARNING", logger="riftd.render.scene"):
+        parse_scene((tmp_path / "s.toml").read_text(), tmp_path / "s.toml")
+    (line,) = [r.getMessage() for r in caplog.records]
+    assert "mesh[0] m.obj: skipped 1 missing .mtl files; 3 per-vertex colours" in line
+
+
+def test_fit_places_a_model_of_any_units_in_view(tmp_path: Path) -> None:
+    """fit = 2: a model authored in millimetres, 5000 units across, becomes 2 m on its largest side,
+    centred FIT_DISTANCE x 2 m in front of the viewer (or at translate)."""
+    from riftd.render.scene import FIT_DISTANCE
+
+    _glb(tmp_path, box_triangles((1000, 0, 0), (6000, 500, 2000)))
+    text = "viewer = [0.0, 1.6, 0.0]\n" + _scene('file = "m.glb"\nmaterial = "grey"\nfit = 2.0')
+    m = parse_scene(text, tmp_path / "s.toml").meshes[0].data.triangles.reshape(-1, 3)
+    lo, hi = m.min(0), m.max(0)
+    assert np.isclose((hi - lo).max(), 2.0)
+    assert np.allclose((lo + hi) / 2, [0.0, 1.6, -2.0 * FIT_DISTANCE])
+    at = parse_scene(
+        _scene(
+            'file = "m.glb"\nmaterial = "grey"\nfit = 1.0\ntranslate = [5, 0, 0]\nrotate_deg = [0, 90, 0]'
+        ),
+        tmp_path / "s.toml",
+    )
+    p = at.meshes[0].data.triangles.reshape(-1, 3)
+    assert np.isclose((p.max(0) - p.min(0)).max(), 1.0) and np.allclose((p.max(0) + p.min(0)) / 2, [5, 0, 0])
+    assert np.isclose(p[:, 2].max() - p[:, 2].min(), 1.0)  # rotated first: the long x side now along z
+    with pytest.raises(SceneError, match="give fit or scale, not both"):
+        parse_scene(_scene('file = "m.glb"\nmaterial = "grey"\nfit = 1.0\nscale = 2.0'), tmp_path / "s.toml")
+    with pytest.raises(SceneError, match=r"fit: must be in \(0.0"):
+        parse_scene(_scene('file = "m.glb"\nmaterial = "grey"\nfit = 0.0'), tmp_path / "s.toml")
+
+
+def test_scene_info_reports_meshes_skips_and_the_bvh(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    (tmp_path / "m.obj").write_text("mtllib gone.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 2 2\nf 1 2 3\nf 1 1 4\n")
+    (tmp_path / "s.toml").write_text(_scene('file = "m.obj"\nmaterial = "grey"'))
+    r = subprocess.run(
+        [sys.executable, "-m", "riftd", "scene", "info", str(tmp_path / "s.toml")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    out = r.stdout
+    assert "mesh[0] m.obj: 1 triangles, 1 instances" in out
+    assert "skipped: 1 missing .mtl files" in out and "skipped: 1 zero-area triangles" in out
+    assert "bounds [0, 0, 0] .. [1, 1, 0]" in out
+    assert "BVH: 1 primitives, 1 nodes, 36 bytes, built in" in out
