@@ -129,3 +129,15 @@ def test_bench_serve_results_written_when_there_is_room(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     assert '"p99": 0.5' in (out / "results.json").read_text()
     assert (out / "report.md").read_text().startswith("# bench serve")
+
+
+def test_replay_out_on_a_full_disk_names_the_failure_and_leaves_no_partial_png(tmp_path: Path) -> None:
+    """`replay --out` renders and writes PNGs on the writer thread: each failed write is logged and
+    counted, no truncated or temporary file stays, tracking replays to the end, the exit says so."""
+    out = tmp_path / "frames"
+    r = _run(tmp_path, ["replay", "--speed", "0", "--frames", "2", "--out", str(out)], fsize=16 * 1024)
+    assert r.returncode != 0, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert "riftd replay: --out:" in r.stderr and "png_write_errors" in r.stderr
+    assert "samples 10000" in r.stdout and "lost in the pipeline 0" in r.stdout
+    assert not list(out.iterdir())  # neither a truncated PNG nor a temporary file

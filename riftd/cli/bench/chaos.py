@@ -35,7 +35,7 @@ from riftd.cli.bench.daemon import bench_daemon
 from riftd.cli.bench.hist import Histogram
 from riftd.core.errors import UserError
 
-ATTACKS = ("amplify", "pipeline", "churn", "garbage", "flood", "scene")
+ATTACKS = ("amplify", "pipeline", "churn", "garbage", "flood", "scene", "mesh", "spoof")
 _FRAMES = b'{"jsonrpc":"2.0","id":%d,"method":"frames","params":{"last":1024}}'
 
 
@@ -247,6 +247,103 @@ def _scene(path: str, deadline: float, scene: str, done: AttackResult, held: lis
     s.close()
 
 
+def _mesh(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """config.set with hostile mesh scenes (made by ``_hostile_meshes``): side files that are devices,
+    FIFOs or outside the model's folder, a node DAG, a 100,000-node chain, a lying accessor."""
+    s = _connect(path) if scene else None
+    if s is None:
+        return
+    targets = sorted(str(p) for p in (Path(scene).parent / "hostile").glob("*.toml"))
+    while targets and time.perf_counter() < deadline:
+        for target in targets:
+            req = {"jsonrpc": "2.0", "id": 1, "method": "config.set", "params": {"render.scene": target}}
+            try:
+                s.sendall(json.dumps(req).encode() + b"\n")
+                s.settimeout(30)
+                if b"error" in s.recv(1 << 16):
+                    done.refused += 1
+                done.actions += 1
+            except OSError:
+                s.close()
+                return
+    s.close()
+
+
+def _spoof(path: str, deadline: float, scene: str, done: AttackResult, held: list[socket.socket]) -> None:
+    """Forged pose segments beside the real one (docs/security.md): open to others' writes, truncated,
+    closed, of a writer that is gone; a PoseReader must refuse each (refused) and still read the
+    daemon's own channel (actions count every try)."""
+    from riftd.api import shm
+    from riftd.api.pose_reader import PoseChannelError, PoseReader
+
+    folder = Path(path).parent / "spoof"
+    folder.mkdir(exist_ok=True)
+    real = shm.segment_path(Path(path))
+    while time.perf_counter() < deadline:
+        for kind in ("open", "truncated", "closed", "gone"):
+            forged = folder / f"{kind}.pose"
+            _forge(forged, kind)
+            done.actions += 1
+            try:
+                with PoseReader(forged) as r:
+                    r.latest()
+            except PoseChannelError:
+                done.refused += 1
+        with PoseReader(real) as r:  # the genuine channel still reads
+            r.latest()
+        time.sleep(0.01)
+
+
+def _forge(path: Path, kind: str) -> None:
+    """A segment with a forged pose, made one hostile way."""
+    from riftd.api import shm
+
+    w = shm.PoseShmWriter(path)
+    w.publish(99.0, (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1, shm.STATUS_CONNECTED)
+    if kind == "closed":  # the flag set in the file, as a stopped daemon leaves it (close would unlink)
+        with open(path, "r+b") as f:
+            f.seek(shm.OFF_FLAGS)
+            f.write(shm.FLAG_CLOSED.to_bytes(4, "little"))
+    elif kind == "open":
+        os.chmod(path, 0o666)
+    elif kind == "truncated":
+        os.truncate(path, shm.HEADER_SIZE)
+    elif kind == "gone":
+        with open(path, "r+b") as f:  # the pid of a process that has exited
+            f.seek(24)
+            f.write((2**22 + 1).to_bytes(4, "little"))  # above the default pid_max (2^22)
+
+
+def _hostile_meshes(folder: Path) -> None:
+    """The scenes the mesh attack sends, each naming one hostile model in ``folder``."""
+    folder.mkdir()
+    tri = {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}
+
+    def model(name: str, uri: str = "m.bin", nodes: list[Any] | None = None, acc: Any = None) -> None:
+        doc = {
+            "asset": {"version": "2.0"},
+            "buffers": [{"uri": uri, "byteLength": 36}],
+            "bufferViews": [{"buffer": 0, "byteLength": 36}],
+            "accessors": [acc or tri],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+            "nodes": nodes or [{"mesh": 0}],
+            "scenes": [{"nodes": [0]}],
+        }
+        (folder / f"{name}.gltf").write_text(json.dumps(doc))
+        (folder / f"{name}.toml").write_text(
+            f'[materials.m]\ntype = "flat"\ncolor = [1, 1, 1]\n[[mesh]]\nfile = "{name}.gltf"\nmaterial = "m"\n'
+        )
+
+    (folder / "m.bin").write_bytes(bytes(36))
+    os.mkfifo(folder / "fifo.bin")
+    model("dev_zero", uri="/dev/zero")
+    model("passwd", uri="../../../../etc/passwd")
+    model("fifo", uri="fifo.bin")
+    model("dag", nodes=[{"children": [i + 1, i + 1], "mesh": 0} for i in range(39)] + [{"mesh": 0}])
+    model("chain", nodes=[{"children": [i + 1]} for i in range(99_999)] + [{"mesh": 0}])
+    model("count", acc={**tri, "count": 3_000_000_000, "bufferView": None})
+
+
 #: Each attack: (socket path, deadline, the scene FIFO, its tally, the connections it holds open).
 _ATTACKERS: dict[str, Callable[[str, float, str, AttackResult, list[socket.socket]], None]] = {
     "amplify": _amplify,
@@ -255,6 +352,8 @@ _ATTACKERS: dict[str, Callable[[str, float, str, AttackResult, list[socket.socke
     "garbage": _garbage,
     "flood": _flood,
     "scene": _scene,
+    "mesh": _mesh,
+    "spoof": _spoof,
 }
 
 
@@ -336,6 +435,11 @@ def _rounds(args: ChaosArgs) -> _Run:
         assert server is not None
         fifo = d.workdir / "scene.toml"
         os.mkfifo(fifo)
+        _hostile_meshes(d.workdir / "hostile")
+        from riftd.api import shm
+
+        channel = shm.PoseShmWriter(shm.segment_path(d.socket))  # the genuine channel beside the forgeries
+        pipeline.add_observer(channel)
         sock = str(d.socket)
         lost0 = pipeline.continuity()["lost_in_pipeline"]
         samples0 = pipeline.samples_fed
@@ -348,6 +452,7 @@ def _rounds(args: ChaosArgs) -> _Run:
                 f"{attacked['pose_ms']['p99']:.2f} ms; errors {attacked['pose_errors']}",
                 file=sys.stderr,
             )
+        channel.close()
         return _Run(
             rounds=rounds,
             lost=pipeline.continuity()["lost_in_pipeline"] - lost0,
