@@ -20,8 +20,18 @@ from riftd.render.meshes import MeshBudget, MeshError, MeshLimits, load_mesh
 from riftd.api import methods
 from riftd.daemon import render_process
 from riftd.daemon.render_process import RaycastRenderer
+from tests.support.wallclock import WaitUntil
 
-from .conftest import HANG_GUARD_S, MakeRaw, Serve, StandInPipeline, child_env, limit_child
+from .conftest import (
+    DAEMON_RSS_BOUND_BYTES,
+    HANG_GUARD_S,
+    MakeRaw,
+    Serve,
+    StandInPipeline,
+    StartDaemon,
+    child_env,
+    limit_child,
+)
 
 #: Address space for a hostile load's child: ample for numpy, pygltflib and a small model; a load
 #: that allocates what a hostile file asks for (GiBs) fails against it instead of swapping.
@@ -56,7 +66,7 @@ def _doc(uri: str = "m.bin", length: int = 36) -> dict[str, Any]:
 
 def _model(tmp_path: Path, doc: dict[str, Any], name: str = "m.gltf") -> Path:
     folder = tmp_path / "model"
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     (folder / "m.bin").write_bytes(TRIANGLE)
     (folder / name).write_text(json.dumps(doc))
     scene = folder / "s.toml"
@@ -285,3 +295,60 @@ def test_config_set_hostile_mesh_scene_is_one_line_and_the_api_goes_on(
     version = c.request("version")["result"]
     assert isinstance(version, dict) and version["protocol"] == 1
     assert not [p for p in multiprocessing.active_children() if p.name == "riftd-scene-check"]
+
+
+CHEAP = """
+[render]
+density = 0.1
+mode = "conventional"
+chroma = "off"
+fps = 10
+governor = false
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_hostile_mesh_scenes_against_the_daemon_keep_memory_and_tracking(
+    wait_until: WaitUntil, daemon: StartDaemon, raw: MakeRaw, tmp_path: Path
+) -> None:
+    """Through a real daemon (RLIMIT_AS): each hostile model is one -32602 line, the daemon's memory
+    stays bounded (the loads ran, and ended, in the check's own process), no check process is left,
+    and the sensor path goes on."""
+    cfg = tmp_path / "riftd.toml"
+    cfg.write_text(CHEAP)
+    d = daemon("replay", "--serve", "--loop", "--render", "--config", str(cfg))
+    c = raw(d.socket, timeout=HANG_GUARD_S * 3)
+    scenes = []
+    for k, (uri, edit) in enumerate(
+        [("/dev/zero", {}), ("fifo.bin", {}), ("m.bin", {"count": 3_000_000_000, "bufferView": None})]
+    ):
+        doc = _doc(uri)
+        for key, v in edit.items():
+            if v is None:
+                doc["accessors"][0].pop(key)
+            else:
+                doc["accessors"][0][key] = v
+        scene = _model(tmp_path / f"case{k}", doc)
+        if uri == "fifo.bin":
+            os.mkfifo(scene.parent / "fifo.bin")
+        scenes.append(scene)
+
+    def samples() -> int:
+        st = c.request("status")["result"]
+        assert isinstance(st, dict)
+        n = st["samples"]
+        assert isinstance(n, int)
+        return n
+
+    before = samples()
+    for scene in scenes:
+        err = c.request("config.set", {"render.scene": str(scene)})["error"]
+        assert isinstance(err, dict) and err["code"] == -32602, err
+        assert "model/m.gltf" in str(err["message"]) and "\n" not in str(err["message"])
+    wait_until(lambda: samples() > before + 1000, "tracking to go on", 60)
+    assert d.peak_rss() < DAEMON_RSS_BOUND_BYTES
+    kids = Path(f"/proc/{d.proc.pid}/task/{d.proc.pid}/children").read_text().split()
+    names = [Path(f"/proc/{k}/cmdline").read_bytes() for k in kids if Path(f"/proc/{k}").exists()]
+    assert len(names) <= 2, names  # the render process (and multiprocessing's resource tracker) only
+    assert "Traceback" not in d.stderr()
