@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import math
+import warnings
 from io import BytesIO
 from pathlib import Path
 from typing import NoReturn
@@ -55,6 +56,8 @@ _UNSUPPORTED_EXT = ("KHR_draco_mesh_compression", "EXT_meshopt_compression", "KH
 _SKIP_PRIMS = "point/line primitives"
 _SKIP_TEX = "base colour textures without TEXCOORD_0 (factor used)"
 _SKIP_COLOR = "per-vertex colours (COLOR_0; the material's colour used)"
+#: Texture pixels decoded at most (4096 x 4096): textures are resampled to at most 1024 a side anyway.
+_MAX_IMAGE_PIXELS = 1 << 24
 # glTF 2.0 spec 3.6.2.4 "Data Alignment": byteStride is a multiple of 4 in [4, 252].
 _STRIDE_MIN, _STRIDE_MAX = 4, 252
 
@@ -421,9 +424,16 @@ class _GltfReader:
         else:
             self.fail(where, "has neither a bufferView nor a uri")
         try:
-            with Image.open(BytesIO(blob)) as pil:
-                rgb = np.asarray(pil.convert("RGB"))
-        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the size is checked here
+                with Image.open(BytesIO(blob)) as pil:
+                    w, h = pil.size
+                    if w * h > _MAX_IMAGE_PIXELS:  # before decoding: a small file can declare gigapixels
+                        self.fail(where, f"is {w}x{h}, over the limit of {_MAX_IMAGE_PIXELS} pixels")
+                    rgb = np.asarray(pil.convert("RGB"))
+        except MeshError:
+            raise
+        except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
             self.fail(where, f"not a readable image ({exc})")
         self._images[src] = srgb_to_linear(rgb)
         return self._images[src]

@@ -9,8 +9,10 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import struct
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -145,6 +147,34 @@ def test_buffer_and_image_that_are_devices_fifos_or_links_are_refused_without_bl
     scene.write_text(SCENE.format(file="m.gltf").replace('material = "m"\n', "") + "[[lights]]\n")
     line = _info(scene).stderr
     assert "a FIFO" in line and "Traceback" not in line, line
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG that declares ``width`` x ``height`` pixels (and holds none): a decompression bomb's head."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+    )
+
+
+def test_an_image_declaring_gigapixels_is_refused_before_decoding(tmp_path: Path) -> None:
+    doc = _doc()
+    doc["images"] = [{"uri": "big.png"}]
+    doc["textures"] = [{"source": 0}]
+    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    doc["accessors"].append({"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC2"})
+    doc["meshes"] = [{"primitives": [{"attributes": {"POSITION": 0, "TEXCOORD_0": 1}, "material": 0}]}]
+    folder = _model(tmp_path, doc).parent
+    (folder / "big.png").write_bytes(_png_header(5_000, 5_000))
+    with pytest.raises(MeshError, match="image 0: is 5000x5000, over the limit of 16777216 pixels"):
+        load_mesh(folder / "m.gltf")
+    (folder / "big.png").write_bytes(_png_header(40_000, 40_000))  # past Pillow's own bomb check
+    with pytest.raises(MeshError, match=r"image 0: not a readable image .*decompression bomb"):
+        load_mesh(folder / "m.gltf")
 
 
 def test_model_file_that_is_a_link_fifo_or_oversize_is_refused(tmp_path: Path) -> None:
