@@ -6,6 +6,7 @@ plenty for hit/miss statistics; the full-frame comparisons against Embree are in
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -13,10 +14,10 @@ import moderngl
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from riftd.render.meshes import box_triangles, generated_mesh, write_glb
+from riftd.render.meshes import MeshData, box_triangles, generated_mesh, write_glb
 from riftd.render.optics import Hmd
 from riftd.render.readback import AovArray
-from riftd.render.scene import Scene, parse_scene
+from riftd.render.scene import Scene, SceneMesh, parse_scene
 
 pytestmark = pytest.mark.gl
 FEW_RAYS: dict[str, Any] = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
@@ -108,7 +109,22 @@ def test_one_triangle_degenerate_triangles_and_the_hit_point(
     one = np.array([[[-1.0, -1.0, -2.0], [1.0, -1.0, -2.0], [0.0, 1.0, -2.0]]])
     sliver = np.array([[[-3.0, -3.0, -1.5], [3.0, 3.0, -1.5], [0.0, 0.0, -1.5]]])  # zero area, in front of it
     point = np.array([[[0.1, 0.1, -1.0]] * 3])
-    sc = _scene(tmp_path, [one, sliver, point], viewer=(0.0, 0.0, 0.0))
+    loaded = _scene(tmp_path, [np.concatenate([one, sliver, point])], viewer=(0.0, 0.0, 0.0))
+    assert loaded.triangle_count == 1  # a file's zero-area triangles are dropped at load, and counted
+    assert loaded.meshes[0].data.skipped == {"zero-area triangles (dropped: never hit)": 2}
+    # The shader still meets zero-area triangles (a transform can flatten a sliver in float32): put
+    # them back behind the loader, after the real one, and see that none is ever hit.
+    m = loaded.meshes[0]
+    tris = np.concatenate([m.data.triangles, sliver, point])
+    data = MeshData(
+        m.data.path,
+        tris,
+        np.broadcast_to([0.0, 0.0, 1.0], tris.shape).copy(),
+        np.zeros(3, np.int32),
+        m.data.colors,
+    )
+    mesh = SceneMesh(m.file, data, np.full(3, m.material[0], np.int32), np.full(3, -1, np.int32))
+    sc = dataclasses.replace(loaded, meshes=(mesh,))
     a = _aovs(gl_ctx, hmd, sc, ipd_m=0.0)
     t = _traced(a)
     prim = a["prim"][..., 1][t]
