@@ -8,8 +8,9 @@ What is mapped is checked on the descriptor first, as ``Client`` checks the sock
 file of the user's own (or root's), writable by no one else, so a segment another user planted in a
 shared directory is refused, not read. A reader never returns a pose of a writer that is gone without
 saying so: ``latest`` raises once the daemon closed the segment (a stop or restart: open the path
-again for the new ring), and when no new pose has come since the last call it checks that the writer
-process still lives (a daemon killed without closing).
+again for the new ring), and when no new pose has come since the last call it checks (on the first
+such call, then every WRITER_CHECK_EVERY-th) that the writer process still lives (a daemon killed
+without closing).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ from riftd.tracking.history import PoseOutOfWindow
 
 #: Copies of one slot tried before ``latest`` gives up (only a writer lapping the ring on every try).
 MAX_TRIES = 64
+#: While no new pose comes, the writer's pid is looked at on the first such read and every this many
+#: after (one kill(pid, 0) system call), so a reader polling faster than poses come stays cheap.
+WRITER_CHECK_EVERY = 64
 
 
 class PoseChannelError(RuntimeError):
@@ -84,6 +88,7 @@ class PoseReader:
             )
         self.writer_pid = pid
         self._last_count = -1  # write_count at the last latest(): unchanged -> is the writer alive?
+        self._unchanged = 0  # reads in a row that found no new pose
         self.retries = 0  # slot copies repeated because the writer was in that slot
         self.torn = 0  # copies whose seqlock held but whose checksum did not (never expected)
 
@@ -95,16 +100,23 @@ class PoseReader:
         """The newest complete pose, None before the first. Raises PoseChannelError if the writer
         closed the segment or kept overwriting the slot for MAX_TRIES copies."""
         mv = self._mv
+        if self.closed_by_writer:
+            raise PoseChannelError(
+                f"{self.path}: no writer: the daemon closed the pose channel (stopped or restarted; "
+                "open it again)"
+            )
+        count = shm.SEQ.unpack_from(mv, shm.OFF_WRITE_COUNT)[0]
+        if count == self._last_count:  # no new pose since the last read: is the writer still there?
+            if self._unchanged % WRITER_CHECK_EVERY == 0:
+                self._check_writer()
+            self._unchanged += 1
+        else:
+            if self._last_count < 0:
+                self._check_writer()
+            self._unchanged = 0
+        self._last_count = count
         for _ in range(MAX_TRIES):
             n = shm.SEQ.unpack_from(mv, shm.OFF_WRITE_COUNT)[0]
-            if self.closed_by_writer:
-                raise PoseChannelError(
-                    f"{self.path}: no writer: the daemon closed the pose channel (stopped or restarted; "
-                    "open it again)"
-                )
-            if n == self._last_count or self._last_count < 0:
-                self._check_writer()
-            self._last_count = n
             if n == 0:
                 return None
             off = shm.HEADER_SIZE + ((n - 1) % shm.SLOTS) * shm.SLOT_SIZE

@@ -127,15 +127,21 @@ def test_a_writer_killed_without_closing_is_no_writer(tmp_path: Path) -> None:
     path = tmp_path / "riftd.pose"
     w = shm.PoseShmWriter(path)
     w.publish(*POSE)
+    early = PoseReader(path)  # mapped while the writer lives
+    assert early.latest() is not None
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait(HANG_GUARD_S)
     with open(path, "r+b") as f:  # the header as the killed daemon left it, with its pid
         f.seek(24)
         f.write(dead.pid.to_bytes(4, "little"))
+    early.writer_pid = dead.pid  # as if the one that wrote it had been that process all along
     try:
         with PoseReader(path) as r, pytest.raises(PoseChannelError, match="is gone"):
-            r.latest()
+            r.latest()  # a fresh reader: on its first read
+        with pytest.raises(PoseChannelError, match="is gone"):
+            early.latest()  # a reader already reading: as soon as no new pose comes
     finally:
+        early.close()
         w.close()
 
 
