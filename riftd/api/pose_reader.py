@@ -89,6 +89,7 @@ class PoseReader:
         self.writer_pid = pid
         self._last_count = -1  # write_count at the last latest(): unchanged -> is the writer alive?
         self._unchanged = 0  # reads in a row that found no new pose
+        self._last_pose: shm.ShmPose | None = None  # the newest pose returned: never one older than it
         self.retries = 0  # slot copies repeated because the writer was in that slot
         self.torn = 0  # copies whose seqlock held but whose checksum did not (never expected)
 
@@ -130,8 +131,15 @@ class PoseReader:
             if shm.SEQ.unpack_from(raw, len(raw) - 8)[0] != shm.checksum(payload):
                 self.torn += 1
                 continue
+            index = seq0 // 2 - 1
+            last = self._last_pose
+            if last is not None and index < last.index:
+                # An earlier copy found its slot already lapped by a newer pose than write_count said
+                # (the writer publishes write_count after the slot): that pose is still the newest seen.
+                return last
             t, t_host, qw, qx, qy, qz, wx, wy, wz, count, status, _ = shm.PAYLOAD.unpack(payload)
-            return shm.ShmPose(t, t_host, (qw, qx, qy, qz), (wx, wy, wz), count, status, seq0 // 2 - 1)
+            self._last_pose = shm.ShmPose(t, t_host, (qw, qx, qy, qz), (wx, wy, wz), count, status, index)
+            return self._last_pose
         raise PoseChannelError(f"{self.path}: no stable slot after {MAX_TRIES} copies")
 
     def _check_writer(self) -> None:

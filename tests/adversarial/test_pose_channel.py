@@ -179,3 +179,29 @@ def test_the_c_reader_refuses_planted_and_closed_segments(tmp_path: Path) -> Non
             [str(exe), str(tmp_path / "copy.pose")], capture_output=True, text=True, timeout=10
         )
         assert r.returncode == 1 and "refusing" in r.stderr
+
+
+def test_a_reader_never_goes_back_to_an_older_pose_after_a_lapped_slot(tmp_path: Path) -> None:
+    """The writer fills a slot before it publishes write_count: a reader can find its slot already
+    holding a newer pose (lapped), and return it; the next read, at the older write_count, must not
+    hand back an older pose than that one."""
+    path = tmp_path / "riftd.pose"
+    w = shm.PoseShmWriter(path)
+    for k in range(shm.SLOTS + 1):  # pose 16 is in slot 0
+        w.publish(float(k), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), k, shm.STATUS_CONNECTED)
+
+    def write_count(n: int) -> None:
+        with open(path, "r+b") as f:
+            f.seek(shm.OFF_WRITE_COUNT)
+            f.write(n.to_bytes(8, "little"))
+
+    try:
+        with PoseReader(path) as r:
+            write_count(1)  # as read just before the writer lapped slot 0
+            first = r.latest()
+            assert first is not None and first.index == shm.SLOTS and first.t == float(shm.SLOTS)
+            write_count(shm.SLOTS)  # the newest complete by write_count: pose 15, older than the one seen
+            again = r.latest()
+            assert again is not None and again.index == shm.SLOTS
+    finally:
+        w.close()
