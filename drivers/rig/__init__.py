@@ -22,6 +22,11 @@ AXES = ("yaw", "pitch", "roll")
 RANGE_TOL_DEG = (
     1e-6  # a limit reached by floating-point arithmetic (a sine peak) is at the limit, not over it
 )
+#: a reported position this far outside the soft limits cannot be the rig's: the run stops at once
+POSITION_MARGIN_DEG = 5.0
+#: default of ``[rig] stall_s``: how long a rig may show no progress (no position change, no planner
+#: change, no reply) before a wait for it gives up
+STALL_S = 3.0
 
 
 class RigError(Exception):
@@ -46,6 +51,10 @@ class RigLinkError(RigError):
 
 class RigRangeError(RigError):
     """A target outside the rig's limits: refused before anything is sent."""
+
+
+class RigBadReport(RigError):
+    """The rig reported something it cannot have done (a non-finite or out-of-range position)."""
 
 
 @dataclass(frozen=True)
@@ -98,7 +107,17 @@ class RigCounters:
     errors: int = 0
     status_reports: int = 0
     missed_status: int = 0
+    discarded_lines: int = 0  # over-long lines (garbage) the link dropped
+    discarded_bytes: int = 0
     messages: list[str] = field(default_factory=list)
+
+    def discard_note(self) -> str:
+        """'' or '; N over-long lines (B bytes) from the rig discarded', for a failure's one line."""
+        if not self.discarded_lines:
+            return ""
+        return (
+            f"; {self.discarded_lines} over-long lines ({self.discarded_bytes} bytes) from the rig discarded"
+        )
 
 
 class Rig(Protocol):
@@ -128,6 +147,9 @@ class Rig(Protocol):
         ...
 
     def close(self) -> None: ...
+    def progress(self) -> tuple[float, str]:
+        """(host time the rig last showed progress, a short description of what it was last seen doing)."""
+        ...
 
 
 class RigFactory(Protocol):
@@ -170,6 +192,29 @@ def check_move(
                 raise RigRangeError(f"target {name} {v:.2f} deg is outside the rig's limits [{lo:g}, {hi:g}]")
     if not (math.isfinite(rate_dps) and rate_dps > 0):
         raise RigRangeError(f"move rate must be > 0 deg/s, got {rate_dps!r}")
+
+
+def check_position(
+    pos: tuple[float, float, float], soft_limits_deg: tuple[tuple[float, float], ...] | None, raw: str
+) -> RigBadReport | None:
+    """A reported position the rig cannot have: non-finite, or beyond the soft limits by more than
+    ``POSITION_MARGIN_DEG``. ``raw`` (the wire text, cut to 80 characters) goes into the reason."""
+    shown = raw if len(raw) <= 80 else raw[:77] + "..."
+    if not all(math.isfinite(v) for v in pos):
+        return RigBadReport(f"rig reported a non-finite position ({shown})")
+    if soft_limits_deg is not None:
+        for name, v, (lo, hi) in zip(AXES, pos, soft_limits_deg, strict=True):
+            if not lo - POSITION_MARGIN_DEG <= v <= hi + POSITION_MARGIN_DEG:
+                return RigBadReport(
+                    f"rig reported {name} at {v:.6g} deg, outside its range [{lo:g}, {hi:g}] "
+                    f"by more than {POSITION_MARGIN_DEG:g} deg ({shown})"
+                )
+    return None
+
+
+def fmt_pos(pos: tuple[float, ...]) -> str:
+    """A position for a one-line message: '(1.0, -2.5, 0.0)', huge values in short exponent form."""
+    return "(" + ", ".join(f"{v:.1f}" if abs(v) < 1e6 else f"{v:.3g}" for v in pos) + ")"
 
 
 def parse_rig_spec(spec: str) -> tuple[str, str]:

@@ -34,9 +34,11 @@ import re
 import time
 
 from riftd.drivers.rig import (
+    STALL_S,
     AxisLimits,
     AxisMap,
     RigAlarm,
+    RigBadReport,
     RigCommandError,
     RigError,
     RigLinkError,
@@ -77,7 +79,8 @@ MOTION_STATES = ("Run", "Jog", "Home")
 
 def parse_status(line: str) -> dict[str, object] | None:
     """``<Idle|MPos:1,2,3|FS:0,0|WCO:...>`` -> {"state", "substate", "MPos"/"WPos"/"WCO": (x, y, z), ...}.
-    None for a malformed report (counted by the caller)."""
+    None for a malformed report (counted by the caller). Values are not range-checked here: a non-finite
+    position is the caller's to refuse, with its reason."""
     if not (line.startswith("<") and line.endswith(">")):
         return None
     fields = line[1:-1].split("|")
@@ -94,7 +97,7 @@ def parse_status(line: str) -> dict[str, object] | None:
                 vals = tuple(float(v) for v in value.split(","))
             except ValueError:
                 return None
-            if len(vals) < 3 or not all(math.isfinite(v) for v in vals):
+            if len(vals) < 3:
                 return None
             out[key] = vals
         else:
@@ -120,11 +123,21 @@ class GrblRig(LinkedRig):
         soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
         max_rate_dps: float | None = None,
         max_accel_dps2: float | None = None,
+        stall_s: float = STALL_S,
     ):
-        super().__init__(url, axis_map, poll_hz, command_timeout_s, status_timeout_s, boot_s, baudrate)
+        super().__init__(
+            url,
+            axis_map,
+            poll_hz,
+            command_timeout_s,
+            status_timeout_s,
+            boot_s,
+            baudrate,
+            stall_s=stall_s,
+            soft_limits_deg=soft_limits_deg,
+        )
         # optional caps from the rig config, below what the firmware allows ($11x, $12x)
         self.cap_rate_dps, self.cap_accel_dps2 = max_rate_dps, max_accel_dps2
-        self.soft_limits_deg = soft_limits_deg
         self.settings: dict[int, float] = {}
         self.version = ""
         self._pending: collections.deque[tuple[int, str]] = collections.deque()  # (bytes, line) unanswered
@@ -138,6 +151,7 @@ class GrblRig(LinkedRig):
         self._inches = False
         self._stopping = False  # our own feed hold is in progress: a Hold state is expected
         self._acked_at = 0.0  # when the newest response arrived
+        self._planner: str | None = None  # the last status report's Bf: field (planner blocks, RX bytes)
 
     # ---- reader thread ------------------------------------------------------------------------
     def _on_line(self, line: str) -> None:
@@ -149,6 +163,7 @@ class GrblRig(LinkedRig):
                     _, sent = self._pending.popleft()
                     self._responses.append((sent, line))
                     self._acked_at = time.monotonic()
+                    self._progressed()  # Grbl answers a line once its planner took it
                     if line.startswith("error:"):
                         self.counters.errors += 1
                 else:
@@ -197,6 +212,12 @@ class GrblRig(LinkedRig):
         axes = dict(zip("XYZ", (scale * v for v in work), strict=True))
         state = str(st["state"]) + (f":{st['substate']}" if st["substate"] is not None else "")
         status = RigStatus(time.monotonic(), self.axis_map.from_axes(axes), state)
+        if not self._check_report(status.pos, line):
+            return  # a position the rig cannot have: the run stops on it, and it is not recorded
+        planner = st.get("Bf")
+        if self._moved(self._status, status) or (planner is not None and planner != self._planner):
+            self._progressed()  # a moving rig, or its planner taking or finishing blocks
+        self._planner = planner if isinstance(planner, str) else None
         self._status = status
         self.counters.status_reports += 1
         if self._failure is None and self._poller is not None and not self._stopping:
@@ -243,30 +264,38 @@ class GrblRig(LinkedRig):
             time.sleep(max(0.0, period - (time.monotonic() - now)))
 
     # ---- commands -----------------------------------------------------------------------------
-    def _send_line(self, line: str, timeout_s: float | None = None) -> None:
-        """Queue one line, honouring the 128-byte RX buffer (character counting)."""
+    def _pending_note(self) -> str:
+        n = len(self._pending)
+        bf = f", Bf:{self._planner}" if self._planner else ""
+        return f"{bf}; {n} lines ({sum(b for b, _ in self._pending)} bytes) unanswered" if n else bf
+
+    def _send_line(self, line: str) -> None:
+        """Queue one line, honouring the 128-byte RX buffer (character counting). Grbl answers a line
+        only when its planner has room for it (interface.md, "Streaming Protocol"), so with the planner
+        full the wait lasts as long as the block being executed: it is bounded by the stall rule (no
+        progress for ``stall_s``), not by a fixed time."""
         data = (line + "\n").encode("ascii")
         if len(data) > RX_BUFFER:
             raise RigCommandError(f"line longer than Grbl's {RX_BUFFER}-byte buffer: {line!r}")
-        deadline = time.monotonic() + (timeout_s or self.command_timeout_s)
+        since = time.monotonic()
         with self._cv:
             while sum(n for n, _ in self._pending) + len(data) > RX_BUFFER:
                 self.check()
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise RigTimeout(
-                        f"rig did not answer within {timeout_s or self.command_timeout_s:g} s (RX buffer full)"
-                    )
-                self._cv.wait(left)
+                stall = self._stall(f"waiting for room in the RX buffer to send {line!r}", since)
+                if stall is not None:
+                    raise stall
+                self._cv.wait(0.1)
             self.check()
             self._pending.append((len(data), line))
         self._link.write(data)
 
     def _command(self, line: str, timeout_s: float | None = None) -> str:
-        """Send a line and wait for its own response; raises on error:N."""
+        """Send a line and wait for its own response (while the rig shows progress, and at least
+        ``timeout_s``); raises on error:N."""
         timeout = timeout_s or self.command_timeout_s
-        self._send_line(line, timeout)
-        deadline = time.monotonic() + timeout
+        self._send_line(line)
+        since = time.monotonic()
+        deadline = since + timeout
         with self._cv:
             while True:
                 for i, (sent, resp) in enumerate(self._responses):
@@ -279,10 +308,11 @@ class GrblRig(LinkedRig):
                             )
                         return resp
                 self.check()
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise RigTimeout(f"rig did not answer {line!r} within {timeout:g} s")
-                self._cv.wait(left)
+                if time.monotonic() > deadline:
+                    stall = self._stall(f"waiting for the answer to {line!r}", since)
+                    if stall is not None:
+                        raise stall
+                self._cv.wait(0.1)
 
     def _drain_responses(self) -> None:
         """Raise on the first error reply to a streamed move (moves are not waited for one by one)."""
@@ -343,6 +373,8 @@ class GrblRig(LinkedRig):
             with self._cv:
                 while self.counters.status_reports == n and time.monotonic() < deadline:
                     self.check_link()
+                    if isinstance(self._failure, RigBadReport):
+                        raise self._failure
                     self._cv.wait(0.05)
                 if self.counters.status_reports != n and self._status is not None:
                     return self._status
@@ -409,6 +441,7 @@ class GrblRig(LinkedRig):
     def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
         self._drain_responses()
         check_move(target_deg, self.soft_limits_deg, rate_dps)
+        self._range_armed = True
         axes = self.axis_map.to_axes(target_deg)
         words = "".join(f"{letter}{axes[letter]:.3f}" for letter in sorted(axes))
         self._send_line(f"$J=G90G21{words}F{rate_dps * 60.0:.1f}")

@@ -10,14 +10,29 @@ USB cable, a closed pty), calls ``on_failure`` once with a one-line reason. Writ
 from __future__ import annotations
 
 import logging
+import termios
 import threading
+import time
 from collections.abc import Callable
 
 import serial
-from riftd.drivers.rig import AxisMap, RigCounters, RigError, RigLinkError, RigStatus
+from riftd.drivers.rig import (
+    STALL_S,
+    AxisMap,
+    RigCounters,
+    RigError,
+    RigLinkError,
+    RigStatus,
+    RigTimeout,
+    check_position,
+    fmt_pos,
+)
 
 log = logging.getLogger("riftd.drivers.rig")
 MAX_LINE = 512  # a longer "line" is garbage (wrong baud rate): dropped and counted
+#: this many bytes discarded since the last good line stop the run: the port is not speaking the dialect
+#: (wrong baud rate, another device, a flood), and nothing would ever parse
+MAX_GARBAGE_BYTES = 64 * 1024
 
 
 class LineLink:
@@ -27,8 +42,10 @@ class LineLink:
         on_line: Callable[[str], None],
         on_failure: Callable[[str], None],
         baudrate: int = 115200,
+        counters: RigCounters | None = None,
     ):
         self.url = url
+        self.counters = counters or RigCounters()  # discarded lines are counted here
         self._on_line = on_line
         self._on_failure = on_failure
         self.baudrate = baudrate
@@ -36,7 +53,7 @@ class LineLink:
         self._wlock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._closing = False
-        self.garbage_lines = 0
+        self._garbage_run = 0  # bytes discarded since the last good line
 
     @property
     def is_open(self) -> bool:
@@ -58,7 +75,9 @@ class LineLink:
             with self._wlock:
                 port.write(data)
                 port.flush()
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:
+            # termios.error (not an OSError): pyserial's flush() is tcdrain() on a POSIX port, and a
+            # port closed under it (a pulled adapter, a pty whose other end went away) fails there
             # A pulled cable shows first as a failed write or a failed read, whichever comes first:
             # both say the link is lost.
             raise RigLinkError(f"rig link {self.url} lost on write: {exc}") from None
@@ -71,7 +90,7 @@ class LineLink:
         while not self._closing:
             try:
                 chunk = port.read(port.in_waiting or 1)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            except (serial.SerialException, OSError, termios.error, TypeError, AttributeError) as exc:
                 if not self._closing:
                     self._on_failure(f"rig link {self.url} lost: {exc}")
                 return
@@ -82,19 +101,34 @@ class LineLink:
                 cut = min((i for i in (buf.find(b"\r"), buf.find(b"\n")) if i >= 0), default=-1)
                 if cut < 0:
                     if len(buf) > MAX_LINE:
-                        self.garbage_lines += 1
+                        self._discard(len(buf))
                         buf.clear()
                     break
                 line = bytes(buf[:cut])
                 del buf[: cut + 1]
                 if not line:
                     continue
+                if len(line) > MAX_LINE:
+                    self._discard(len(line))
+                    continue
+                self._garbage_run = 0
                 text = line.decode("ascii", errors="replace").strip()
                 if text:
                     try:
                         self._on_line(text)
                     except Exception:  # a parser bug must not kill the reader: log and go on
                         log.exception("rig line handler failed on %r", text)
+
+    def _discard(self, n: int) -> None:
+        self.counters.discarded_lines += 1
+        self.counters.discarded_bytes += n
+        self._garbage_run += n
+        if self._garbage_run >= MAX_GARBAGE_BYTES and not self._closing:
+            self._on_failure(
+                f"rig on {self.url} sent {self._garbage_run} bytes without a line of at most {MAX_LINE} "
+                "bytes: wrong baud rate, or not a rig of this dialect"
+            )
+            self._garbage_run = -(1 << 62)  # reported once
 
     def close(self) -> None:
         self._closing = True
@@ -127,21 +161,27 @@ class LinkedRig:
         status_timeout_s: float,
         boot_s: float,
         baudrate: int,
+        stall_s: float = STALL_S,
+        soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
     ):
         self.url = url
+        self.stall_s = float(stall_s)
+        self.soft_limits_deg = soft_limits_deg
         self.axis_map = axis_map or AxisMap()
         self.poll_hz = float(poll_hz)
         self.command_timeout_s = float(command_timeout_s)
         self.status_timeout_s = float(status_timeout_s)
         self.boot_s = float(boot_s)
         self.counters = RigCounters()
-        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate)
+        self._link = LineLink(url, self._on_line, self._on_failure, baudrate=baudrate, counters=self.counters)
         self._cv = threading.Condition()
         self._failure = None
         self._status = None
         self._listeners: list[Callable[[RigStatus], None]] = []
         self._poller: threading.Thread | None = None
         self._closing = False
+        self._progress_t = time.monotonic()
+        self._range_armed = False  # positions are held to the soft limits once the first move is sent
 
     def _on_line(self, line: str) -> None:
         raise NotImplementedError
@@ -162,6 +202,46 @@ class LinkedRig:
     def check(self) -> None:
         if self._failure is not None:
             raise self._failure
+
+    def progress(self) -> tuple[float, str]:
+        st = self._status
+        seen = "no status report yet" if st is None else f"{st.state} at {fmt_pos(st.pos)}"
+        return self._progress_t, seen + self._pending_note()
+
+    def _pending_note(self) -> str:
+        """What the dialect still waits on, for a stall's message (e.g. '; 3 lines unanswered')."""
+        return ""
+
+    def _progressed(self) -> None:
+        self._progress_t = time.monotonic()
+
+    def _moved(self, old: RigStatus | None, new: RigStatus) -> bool:
+        """A status report that shows progress: a changed position or state."""
+        return (
+            old is None
+            or old.state != new.state
+            or any(abs(a - b) > 1e-6 for a, b in zip(old.pos, new.pos, strict=True))
+        )
+
+    def _stall(self, doing: str, since: float) -> RigTimeout | None:
+        """The stall rule: a RigTimeout when nothing has moved for ``stall_s`` since the later of the
+        last progress and ``since`` (when the wait began), else None."""
+        idle = time.monotonic() - max(self._progress_t, since)
+        if idle <= self.stall_s:
+            return None
+        _t, seen = self.progress()
+        return RigTimeout(
+            f"rig made no progress for {idle:.1f} s while {doing} ([rig] stall_s = {self.stall_s:g}); "
+            f"last seen: {seen}"
+        )
+
+    def _check_report(self, pos: tuple[float, float, float], raw: str) -> bool:
+        """Hold a reported position to what the rig can have done; a bad one fails the run at once."""
+        bad = check_position(pos, self.soft_limits_deg if self._range_armed else None, raw)
+        if bad is not None:
+            self._fail(bad)
+            return False
+        return True
 
     def _notify(self, status: RigStatus) -> None:
         for fn in list(self._listeners):

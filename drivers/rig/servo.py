@@ -14,6 +14,7 @@ import threading
 import time
 
 from riftd.drivers.rig import (
+    STALL_S,
     AxisLimits,
     AxisMap,
     RigCommandError,
@@ -22,6 +23,7 @@ from riftd.drivers.rig import (
     RigStatus,
     RigTimeout,
     check_move,
+    check_position,
 )
 from riftd.drivers.rig.link import LinkedRig
 
@@ -44,15 +46,26 @@ class ServoRig(LinkedRig):
         soft_limits_deg: tuple[tuple[float, float], ...] | None = None,
         max_rate_dps: float | None = None,
         max_accel_dps2: float | None = None,
+        stall_s: float = STALL_S,
     ):
         # axis_map's letters are unused: the wire order is yaw pitch roll
-        super().__init__(url, axis_map, poll_hz, command_timeout_s, status_timeout_s, boot_s, baudrate)
-        self.soft_limits_deg = soft_limits_deg or ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0))
+        super().__init__(
+            url,
+            axis_map,
+            poll_hz,
+            command_timeout_s,
+            status_timeout_s,
+            boot_s,
+            baudrate,
+            stall_s=stall_s,
+            soft_limits_deg=soft_limits_deg or ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0)),
+        )
         # the board has no settings to read: these come from the rig config (defaults: hobby servos)
         self.max_rate_dps = 300.0 if max_rate_dps is None else float(max_rate_dps)
         self.max_accel_dps2 = 1500.0 if max_accel_dps2 is None else float(max_accel_dps2)
         self._cmd_lock = threading.Lock()  # one command on the wire at a time
         self._reply: str | None = None
+        self._last_move: tuple[tuple[float, float, float], float] | None = None  # (target, rate)
 
     def _on_line(self, line: str) -> None:
         if line.startswith("#"):
@@ -98,9 +111,12 @@ class ServoRig(LinkedRig):
             state = STATES[parts[4]]
         except (IndexError, ValueError, KeyError):
             raise RigCommandError(f"servo rig sent a malformed position {reply!r}") from None
-        if not all(math.isfinite(v) for v in ypr):
-            raise RigCommandError(f"servo rig sent a non-finite position {reply!r}")
         st = RigStatus(time.monotonic(), ypr, state)
+        bad = check_position(ypr, self.soft_limits_deg if self._range_armed else None, reply)
+        if bad is not None:
+            raise bad
+        if self._moved(self._status, st):
+            self._progressed()
         self._status = st
         self.counters.status_reports += 1
         self._notify(st)
@@ -149,7 +165,7 @@ class ServoRig(LinkedRig):
                 "[rig] max_accel_dps2",
                 "[rig] range_deg",
             )
-            for lo, hi in self.soft_limits_deg
+            for lo, hi in self.soft_limits_deg or ()
         ]
         return (lim[0], lim[1], lim[2])
 
@@ -159,11 +175,33 @@ class ServoRig(LinkedRig):
 
     def move_to(self, target_deg: tuple[float, float, float], rate_dps: float) -> None:
         check_move(target_deg, self.soft_limits_deg, rate_dps)
+        self._range_armed = True
+        self._await_previous()
         cur = self._status.pos if self._status is not None else (0.0, 0.0, 0.0)
         dist = math.dist(cur, target_deg)
         ms = max(1, round(1000.0 * dist / rate_dps))
         self._command(f"MOVE {target_deg[0]:.2f} {target_deg[1]:.2f} {target_deg[2]:.2f} {ms}", "OK")
+        self._last_move = (target_deg, rate_dps)
         self.counters.moves += 1
+
+    def _await_previous(self) -> None:
+        """A MOVE replaces the one in progress, so a board slower than planned would cut every leg short:
+        the next MOVE waits until the last one's target is within one poll period's travel (or the board
+        is IDLE), for as long as the board shows progress (the stall rule)."""
+        if self._last_move is None:
+            return
+        target, rate = self._last_move
+        near = max(0.05, rate / self.poll_hz)
+        since = time.monotonic()
+        while True:
+            self.check()
+            st = self._status
+            if st is not None and (st.state == "Idle" or math.dist(st.pos, target) <= near):
+                return
+            stall = self._stall(f"waiting for the board to reach {target}", since)
+            if stall is not None:
+                raise stall
+            time.sleep(0.005)
 
     def wait_idle(self, timeout_s: float) -> RigStatus:
         deadline = time.monotonic() + timeout_s

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from riftd.core import quat
+from riftd.hil.following import command_at, commanded, following
 from riftd.hil.rig_angles import rig_quat, rpy_from_quat
 from riftd.latency.clock import ClockEstimator
 from riftd.latency.vsync import VsyncExtractor
@@ -99,6 +100,29 @@ def load_rig(path: Path) -> tuple[np.ndarray, np.ndarray, list[str], int]:
             states.append(row.get("state", ""))
     log.debug("%s: %d burst reports merged", path, merged)
     return np.array(t), np.array(ypr).reshape(-1, 3), states, skipped
+
+
+def load_commands(path: Path) -> tuple[list[tuple[float, float, tuple[float, float, float], int]], int]:
+    """commands.csv as (planned start, planned end, target, step) per leg, and the rows skipped (no
+    schedule: written before it was recorded, or cut short)."""
+    rows: list[tuple[float, float, tuple[float, float, float], int]] = []
+    skipped = 0
+    if not path.exists():
+        return rows, 0
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                t0, t1 = float(row["t_plan_start"]), float(row["t_plan_end"])
+                tgt = (float(row["yaw"]), float(row["pitch"]), float(row["roll"]))
+                step = int(row["step"])
+            except (KeyError, TypeError, ValueError):
+                skipped += 1
+                continue
+            if not all(math.isfinite(v) for v in (t0, t1, *tgt)) or t1 < t0:
+                skipped += 1
+                continue
+            rows.append((t0, t1, tgt, step))
+    return rows, skipped
 
 
 def load_frames(path: Path) -> tuple[list[dict[str, Any]], int]:
@@ -318,6 +342,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
             "errors": meta.get("rig_counters", {}).get("errors", 0),
             "status_reports": int(t_rig.size),
             "skipped_rows": rig_skipped,
+            "discarded_lines": meta.get("rig_counters", {}).get("discarded_lines", 0),
         },
         "mounting": {"quat": None, "rpy_deg": None},
         "orientation_rmse_deg": None,
@@ -330,6 +355,7 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     }
     if "sim" in meta:
         out["simulation"] = meta["sim"]
+    _following(out, run_dir, meta, t_rig, ypr, segments)
     tracked = None
     try:
         tracked = tracked_orientation(run_dir / "dk2.pcapng", float(meta.get("capture_clock_offset_s", 0.0)))
@@ -347,6 +373,32 @@ def analyse(run_dir: Path) -> dict[str, Any]:
     if frames_skipped:
         out["notes"].append(f"{frames_skipped} unreadable lines in frames.jsonl skipped")
     return out
+
+
+def _following(
+    out: dict[str, Any],
+    run_dir: Path,
+    meta: dict[str, Any],
+    t_rig: np.ndarray,
+    ypr: np.ndarray,
+    segments: list[dict[str, Any]],
+) -> None:
+    """The rig against its commands (``riftd.hil.following``): slip, following error, share performed."""
+    legs, skipped = load_commands(run_dir / "commands.csv")
+    if skipped:
+        out["notes"].append(f"{skipped} rows of commands.csv without a schedule skipped")
+    if not legs:
+        return
+    start = meta.get("rig_start_deg") or [0.0, 0.0, 0.0]
+    cmd = commanded(legs, (float(start[0]), float(start[1]), float(start[2])))
+    out["following"] = following(cmd, t_rig, ypr, segments)
+    t_plot = t_rig[t_rig >= cmd.t0[0] - 0.5]
+    if t_plot.size:
+        out["_following_series"] = {
+            "t": t_plot - t_plot[0],
+            "rig": ypr[t_rig >= cmd.t0[0] - 0.5],
+            "cmd": command_at(cmd, t_plot),
+        }
 
 
 def _tracking(

@@ -36,9 +36,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from riftd.drivers.rig import AXES, AxisLimits
+from riftd.drivers.rig import AXES, STALL_S, AxisLimits
 
 SINE_DT_S = 0.04  # leg length of a streamed sinusoid: 25 legs per second keep Grbl's planner fed
+#: Bounds on a profile, checked before it is parsed or expanded (nothing is allocated per step first):
+MAX_PROFILE_BYTES = 1 << 20  # the bundled one is 3 kB
+MAX_STEPS = 1000
+MAX_LEGS = 100_000  # 40 ms sine legs: over an hour of streaming
+MAX_DURATION_S = 4 * 3600.0
 KINDS = {
     "rest": {"seconds"},
     "move": {"to", "rate_dps"},
@@ -103,6 +108,7 @@ class Profile:
     max_rate_dps: float | None = None  # caps from the rig config (a servo rig's only source)
     max_accel_dps2: float | None = None
     start: str = "zero"  # before the first step: zero the rig where it is, keep its origin, or home it
+    stall_s: float = STALL_S  # a wait for the rig gives up after this long without progress
 
     @property
     def duration_s(self) -> float:
@@ -190,6 +196,7 @@ class _RigTable:
     max_rate_dps: float | None
     max_accel_dps2: float | None
     start: str
+    stall_s: float
 
 
 def _table(src: _Source, doc: dict[str, object], name: str) -> dict[str, object]:
@@ -199,17 +206,37 @@ def _table(src: _Source, doc: dict[str, object], name: str) -> dict[str, object]
     return t
 
 
-def load_profile(path: str | Path) -> Profile:
-    path = Path(path)
+def _read_bounded(path: Path) -> str:
+    """The profile's text, refused past ``MAX_PROFILE_BYTES`` before it is read whole."""
     try:
-        text = path.read_text()
+        with path.open("rb") as f:
+            data = f.read(MAX_PROFILE_BYTES + 1)
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read profile: {exc.strerror or exc}") from None
+    if len(data) > MAX_PROFILE_BYTES:
+        raise ProfileError(
+            f"{path}:1: profile is over {MAX_PROFILE_BYTES >> 10} KiB (the limit); "
+            f"a profile holds at most {MAX_STEPS} steps"
+        )
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{path}: not UTF-8 text: {exc}") from None
+
+
+def load_profile(path: str | Path) -> Profile:
+    path = Path(path)
+    text = _read_bounded(path)
+    src = _Source(path, text)
+    if len(src.step_lines) > MAX_STEPS:  # counted on the text, before TOML builds a table per step
+        raise ProfileError(
+            f"{path}:{src.step_lines[MAX_STEPS]}: step[{MAX_STEPS + 1}]: a profile holds at most "
+            f"{MAX_STEPS} steps (this one has {len(src.step_lines)})"
+        )
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{path}: not valid TOML: {exc}") from None
-    src = _Source(path, text)
     _check_keys(src, doc)
     prof = _table(src, doc, "profile")
     name = str(prof.get("name", path.stem))
@@ -233,6 +260,7 @@ def load_profile(path: str | Path) -> Profile:
         max_rate_dps=rig.max_rate_dps,
         max_accel_dps2=rig.max_accel_dps2,
         start=rig.start,
+        stall_s=rig.stall_s,
     )
     _check_range(profile)
     return profile
@@ -244,7 +272,10 @@ def _check_keys(src: _Source, doc: dict[str, object]) -> None:
         raise src.err(None, sorted(unknown)[0], "unknown section (known: profile, rig, latency, step)", 1)
     for sec, known in (
         ("profile", {"name", "accel_dps2", "description"}),
-        ("rig", {"range_deg", "axes", "signs", "poll_hz", "start", "max_rate_dps", "max_accel_dps2"}),
+        (
+            "rig",
+            {"range_deg", "axes", "signs", "poll_hz", "start", "max_rate_dps", "max_accel_dps2", "stall_s"},
+        ),
         ("latency", {"trigger", "threshold_dps", "period_s", "white_frames"}),
     ):
         for k in _table(src, doc, sec):
@@ -284,6 +315,7 @@ def _rig_table(src: _Source, rig: dict[str, object]) -> _RigTable:
             raise src.err("rig", f"rig.signs.{a}", f"must be 1 or -1, got {s!r}")
         signs.append(float(s))
     poll_hz = src.number("rig", "poll_hz", rig.get("poll_hz", 20), 10, 200)
+    stall_s = src.number("rig", "stall_s", rig.get("stall_s", STALL_S), 0.5, 60)
     caps = {
         k: None if k not in rig else src.number("rig", k, rig[k], positive=True)
         for k in ("max_rate_dps", "max_accel_dps2")
@@ -301,6 +333,7 @@ def _rig_table(src: _Source, rig: dict[str, object]) -> _RigTable:
         caps["max_rate_dps"],
         caps["max_accel_dps2"],
         str(start),
+        stall_s,
     )
 
 
@@ -319,8 +352,10 @@ def _latency(src: _Source, lat: dict[str, object]) -> LatencyTrigger:
 def _steps(src: _Source, raw_steps: object) -> list[Step]:
     if not isinstance(raw_steps, list) or not raw_steps:
         raise src.err(None, "step", "a profile needs at least one [[step]]", 1)
-    steps = []
+    steps: list[Step] = []
     pos = (0.0, 0.0, 0.0)
+    legs = 0
+    duration = 0.0
     for i, st in enumerate(raw_steps):
         line = src.step_lines[i] if i < len(src.step_lines) else None
         if not isinstance(st, dict):
@@ -336,10 +371,16 @@ def _steps(src: _Source, raw_steps: object) -> list[Step]:
                 raise src.step_err(i, k, f"unknown key for a {kind} step")
         step = Step(i + 1, kind, str(st.get("name", f"{kind}-{i + 1}")), line, dict(st))
         try:
-            pos = _expand(step, pos)
+            pos = _expand(step, pos, MAX_LEGS - legs)
         except ValueError as exc:
             key, _, reason = str(exc).partition(": ")
             raise src.step_err(i, key, reason) from None
+        legs += len(step.legs)
+        duration += step.rest_s + sum(leg.duration_s for leg in step.legs)
+        if duration > MAX_DURATION_S:
+            raise src.step_err(
+                i, "kind", f"the profile's planned time passes {MAX_DURATION_S / 3600:g} h (the limit) here"
+            )
         steps.append(step)
     return steps
 
@@ -361,9 +402,13 @@ def _leg(frm: tuple[float, float, float], to: tuple[float, float, float], rate: 
     return Leg(to, rate, math.dist(frm, to) / rate)
 
 
-def _expand(step: Step, pos: tuple[float, float, float]) -> tuple[float, float, float]:
+def _expand(step: Step, pos: tuple[float, float, float], legs_left: int) -> tuple[float, float, float]:
+    """Cut a step into legs; ``legs_left`` of the profile's ``MAX_LEGS`` remain (checked before the
+    legs are built)."""
     p = step.params
     repeat = int(_num(p.get("repeat", 1), "repeat", 1, 1000))
+    if step.kind in ("sweep", "flick") and 2 * repeat + 1 > legs_left:
+        raise ValueError(f"repeat: the profile would pass {MAX_LEGS} moves (the limit)")
     if step.kind == "rest":
         step.rest_s = _num(p["seconds"], "seconds", 0, 3600, positive=True)
         return pos
@@ -395,7 +440,13 @@ def _expand(step: Step, pos: tuple[float, float, float]) -> tuple[float, float, 
     f = _num(p["freq_hz"], "freq_hz", 0.01, 20, positive=True)
     cycles = _num(p["cycles"], "cycles", positive=True)
     c = _num(p.get("center_deg", pos[i]), "center_deg")
+    if cycles / f > MAX_DURATION_S:
+        raise ValueError(
+            f"cycles: {cycles:g} cycles at {f:g} Hz last over the {MAX_DURATION_S / 3600:g} h limit"
+        )
     n = max(2, math.ceil(cycles / f / SINE_DT_S))
+    if n + 1 > legs_left:
+        raise ValueError(f"cycles: the profile would pass {MAX_LEGS} moves (the limit) with {n} sine legs")
     dt = cycles / f / n
     legs, prev = [], pos
     if abs(pos[i] - c) > 1e-9:

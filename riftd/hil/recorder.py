@@ -3,7 +3,8 @@
     run.json        what was run: profile, rig, headset, simulation parameters, clock offsets, outcome
     dk2.pcapng      the headset's IN reports and feature transfers (as `riftd record`)
     rig.csv         t_host, yaw, pitch, roll, state: every position the rig reported
-    commands.csv    t_host, yaw, pitch, roll, rate_dps: every move sent
+    commands.csv    t_host, yaw, pitch, roll, rate_dps, t_plan_start, t_plan_end, step: every move sent, when
+                    the schedule had it start and end, and its step's index
     segments.json   [{index, name, kind, t_start, t_end}] host times of each profile step
     frames.jsonl    one line per presented frame: index, frame_id, t_present, t_sample_device, t_sample_host, white
     probe.npz       t_probe_s, level, block_t_host, block_t_probe (the light probe's stream)
@@ -37,11 +38,18 @@ class RunRecorder:
         self._rig_csv.writerow(["t_host", "yaw", "pitch", "roll", "state"])
         self._cmd = (out / "commands.csv").open("w", newline="", buffering=1)
         self._cmd_csv = csv.writer(self._cmd)
-        self._cmd_csv.writerow(["t_host", "yaw", "pitch", "roll", "rate_dps"])
+        self._cmd_csv.writerow(
+            ["t_host", "yaw", "pitch", "roll", "rate_dps", "t_plan_start", "t_plan_end", "step"]
+        )
         self._frames = (out / "frames.jsonl").open("w", buffering=1)
         self.segments: list[dict[str, object]] = []
         self.probe_blocks: list[ProbeBlock] = []
         self.rig_rows = 0
+        #: (planned start, planned end, target, step) per leg sent, and (t, pos) per rig report: the
+        #: following check at the end of a run reads them (``riftd.hil.following``)
+        self.legs: list[tuple[float, float, tuple[float, float, float], int]] = []
+        self.rig_t: list[float] = []
+        self.rig_pos: list[tuple[float, float, float]] = []
         self.last_command_t = -math.inf
         self.frame_rows = 0
         self.meta: dict[str, object] = {}
@@ -53,12 +61,37 @@ class RunRecorder:
                 return
             self._rig_csv.writerow([f"{st.t_host:.6f}", *(f"{v:.4f}" for v in st.pos), st.state])
             self.rig_rows += 1
+            self.rig_t.append(st.t_host)
+            self.rig_pos.append(st.pos)
 
-    def command(self, t: float, target: tuple[float, float, float], rate: float) -> None:
+    def rig_track(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rig's reports so far: host times [N] and positions [N, 3] (deg)."""
+        with self._lock:
+            return np.array(self.rig_t, float), np.array(self.rig_pos, float).reshape(-1, 3)
+
+    def command(
+        self,
+        t: float,
+        target: tuple[float, float, float],
+        rate: float,
+        plan: tuple[float, float] = (math.nan, math.nan),
+        step: int = 0,
+    ) -> None:
+        """One move sent at ``t``; ``plan``: when the schedule had it start and end."""
         with self._lock:
             self.last_command_t = t
+            self.legs.append((plan[0], plan[1], target, step))
             if not self._closed:
-                self._cmd_csv.writerow([f"{t:.6f}", *(f"{v:.4f}" for v in target), f"{rate:.3f}"])
+                self._cmd_csv.writerow(
+                    [
+                        f"{t:.6f}",
+                        *(f"{v:.4f}" for v in target),
+                        f"{rate:.3f}",
+                        f"{plan[0]:.6f}",
+                        f"{plan[1]:.6f}",
+                        step,
+                    ]
+                )
 
     def frame(self, row: dict[str, object]) -> None:
         with self._lock:

@@ -45,9 +45,19 @@ def summary_lines(rep: dict[str, Any]) -> list[str]:
                 else ""
             )
         )
+    fol = rep.get("following")
+    if fol is not None:
+        share = fol["performed_share"]
+        lines.append(
+            f"rig following: {_f(None if share is None else 100 * share, '.1f')} % of {fol['commanded_deg']:.0f} deg "
+            f"commanded travel performed; schedule slip max {_f(fol['slip_s']['max'])} s, at the end "
+            f"{_f(fol['slip_s']['end'])} s; following error peak {_f(fol['error_deg']['peak'])} deg, "
+            f"RMS {_f(fol['error_deg']['rms'])} deg"
+        )
     rig = rep["rig"]
     lines.append(
         f"rig {rig['dialect']}: {rig['moves']} moves, {rig['errors']} errors, {rig['status_reports']} positions"
+        + (f", {rig['discarded_lines']} over-long lines discarded" if rig.get("discarded_lines") else "")
     )
     return lines
 
@@ -64,6 +74,7 @@ def write_report(run_dir: Path) -> dict[str, Any]:
     rep = analyse(run_dir)
     samples = rep.pop("_latency_samples", [])
     series = rep.pop("_series", None)
+    fol_series = rep.pop("_following_series", None)
     (run_dir / "report.json").write_text(json.dumps(_json_safe(rep), indent=1))
     md = [f"# HIL report: {rep.get('profile')}", "", f"Outcome: {rep['outcome'].get('reason')}", ""]
     md += [f"- {line}" for line in summary_lines(rep)]
@@ -80,13 +91,56 @@ def write_report(run_dir: Path) -> dict[str, Any]:
             f"| {seg['index']} {seg['name']} | {seg['kind']} | {seg['seconds']:.1f} | {_f(seg['rmse_deg'], '.3f')} | "
             f"{_f(seg['max_deg'], '.3f')} | {_f(seg.get('drift_deg_per_min'), '.3f')} |"
         )
+    md += _following_table(rep.get("following"))
     if rep["notes"]:
         md += ["", "Notes:"] + [f"- {n}" for n in rep["notes"]]
     plots = _plots(run_dir, samples, series, rep["segments"])
+    if fol_series is not None and _following_plot(run_dir, fol_series):
+        plots.append("following.png")
     if plots:
         md += [""] + [f"![{p}]({p})" for p in plots]
     (run_dir / "report.md").write_text("\n".join(md) + "\n")
     return rep
+
+
+def _following_table(fol: dict[str, Any] | None) -> list[str]:
+    if not fol or not fol["steps"]:
+        return []
+    md = [
+        "",
+        'Rig following (docs/hil.md, "The rig\'s following error"):',
+        "",
+        "| step | legs | commanded deg | slip at end s | slip max s | error peak deg | error RMS deg |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in fol["steps"]:
+        md.append(
+            f"| {row['index']} {row['name']} | {row['legs']} | {row['commanded_deg']:.1f} | {_f(row['slip_end_s'])} | "
+            f"{_f(row['slip_max_s'])} | {_f(row['error_peak_deg'])} | {_f(row['error_rms_deg'])} |"
+        )
+    return md
+
+
+def _following_plot(run_dir: Path, series: dict[str, Any]) -> bool:
+    """following.png: commanded and reported position per axis over time (needs matplotlib)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for i, (ax, label) in enumerate(zip(axes, ("yaw", "pitch", "roll"), strict=True)):
+        ax.plot(series["t"], series["cmd"][:, i], lw=0.8, color="0.5", label="commanded")
+        ax.plot(series["t"], series["rig"][:, i], lw=0.8, color="C0", label="reported")
+        ax.set_ylabel(f"{label} (deg)")
+    axes[0].legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("time from the first move (s)")
+    fig.tight_layout()
+    fig.savefig(run_dir / "following.png", dpi=100)
+    plt.close(fig)
+    return True
 
 
 def _plots(

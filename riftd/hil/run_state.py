@@ -11,6 +11,11 @@ class Stopped(Exception):
     """A background thread failed (its reason is in the shared state)."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, a service manager): stops the run as Ctrl-C does, report included. Raised
+    in the main thread by the handler ``riftd hil`` installs for the run."""
+
+
 class RunState:
     def __init__(self) -> None:
         self.failure: str | None = None

@@ -16,6 +16,7 @@ one line saying why.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -28,14 +29,15 @@ import numpy as np
 
 from riftd.core.sensor import RecordableSource
 from riftd.drivers.probe import LightProbe
-from riftd.drivers.rig import AxisMap, Rig, RigError, RigTimeout, open_rig
+from riftd.drivers.rig import AxisMap, Rig, RigError, RigTimeout, fmt_pos, open_rig
 from riftd.drivers.usbmon import CaptureWriter
 from riftd.hil.bench import Bench, HeadsetSide, RealBench
+from riftd.hil.following import ARRIVE_TOL_DEG, commanded, following, not_performed
 from riftd.hil.panel import DEFAULT_PATCH_PX, PresentedPatch, place_patch
 from riftd.hil.presenter import PanelFailed, PresenterThread, open_window_panel
 from riftd.hil.profile import Profile, ProfileError, check_against_rig
 from riftd.hil.recorder import RunRecorder
-from riftd.hil.run_state import RunState, Stopped, start_thread
+from riftd.hil.run_state import RunState, Stopped, Terminated, start_thread
 
 log = logging.getLogger("riftd.hil")
 
@@ -101,6 +103,9 @@ def run_hil(opts: HilOptions) -> RunOutcome:
     try:
         _drive(run)
         outcome = RunOutcome(True, "profile complete", steps_done=len(opts.profile.steps))
+    except Terminated:
+        stop_note = _stop_rig(run)
+        outcome = RunOutcome(False, "terminated (SIGTERM)", interrupted=True)
     except KeyboardInterrupt:
         stop_note = _stop_rig(run)
         outcome = RunOutcome(False, "interrupted (Ctrl-C)", interrupted=True)
@@ -144,6 +149,7 @@ def _start(opts: HilOptions) -> _Run:
         soft_limits_deg=prof.range_deg,
         max_rate_dps=prof.max_rate_dps,
         max_accel_dps2=prof.max_accel_dps2,
+        stall_s=prof.stall_s,
     )
     return _Run(opts, bench, rig, rec)
 
@@ -184,7 +190,7 @@ def _drive(run: _Run) -> None:
         rig.zero()
     _open_headset_side(run)
     run.threads.append(start_thread("hil-progress", lambda: _progress(run)))
-    _wait_for_samples(state, 3.0)
+    _wait_for_samples(rig, state, 3.0)
     _sequence(rig, prof, rec, state, opts.settle_s)
 
 
@@ -248,6 +254,8 @@ def _record_outcome(run: _Run, outcome: RunOutcome, stop_note: str) -> None:
     rig, rec = run.rig, run.rec
     outcome.elapsed_s = time.monotonic() - run.t0
     outcome.steps_done = outcome.steps_done or sum(1 for s in rec.segments if "t_end" in s)
+    if not outcome.ok:
+        outcome.reason += rig.counters.discard_note()
     if stop_note:
         outcome.reason += f"; rig stopped: {stop_note}"
     decoder = getattr(run.probe, "decoder", None)  # SerialProbe's frame decoder
@@ -258,6 +266,8 @@ def _record_outcome(run: _Run, outcome: RunOutcome, stop_note: str) -> None:
             "errors": rig.counters.errors,
             "status_reports": rig.counters.status_reports,
             "missed_status": rig.counters.missed_status,
+            "discarded_lines": rig.counters.discarded_lines,
+            "discarded_bytes": rig.counters.discarded_bytes,
             "messages": rig.counters.messages[-20:],
         },
         probe_decoder=decoder.as_dict() if decoder is not None else {},
@@ -303,7 +313,11 @@ def _progress(run: _Run) -> None:
             continue
         last_line = now
         st = rig.status()
-        pos = "(?)" if st is None else "(" + ", ".join(f"{v:6.1f}" for v in st.pos) + ")"
+        pos = (
+            "(?)"
+            if st is None
+            else "(" + ", ".join(f"{v:6.1f}" if abs(v) < 1e5 else f"{v:.2g}" for v in st.pos) + ")"
+        )
         line = (
             f"  {state.step:<28} {now - run.t0:6.1f} s / ~{total:.0f} s  rig {st.state if st else '?':<7} "
             f"{pos}  headset {state.samples} samples"
@@ -311,9 +325,10 @@ def _progress(run: _Run) -> None:
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=stream, flush=True)
 
 
-def _wait_for_samples(state: RunState, timeout_s: float) -> None:
+def _wait_for_samples(rig: Rig, state: RunState, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while state.samples == 0:
+        rig.check()
         if state.failure:
             raise Stopped()
         if time.monotonic() > deadline:
@@ -332,9 +347,9 @@ def _sleep_checked(rig: Rig, state: RunState, until: float) -> None:
         time.sleep(min(left, 0.02))
 
 
-def _wait_idle(rig: Rig, state: RunState, name: str, planned_s: float) -> None:
-    """Wait for the rig to finish a step's moves, checking the other threads' failures meanwhile."""
-    deadline_s = 5.0 + 3.0 * planned_s
+def _wait_idle(rig: Rig, state: RunState, name: str, stall_s: float) -> None:
+    """Wait for the rig to finish a step's moves, for as long as it shows progress (a slow rig is
+    waited for; one that stopped moving is not), checking the other threads' failures meanwhile."""
     t_wait = time.monotonic()
     while True:
         if state.failure:
@@ -344,12 +359,33 @@ def _wait_idle(rig: Rig, state: RunState, name: str, planned_s: float) -> None:
             return
         except RigTimeout:
             rig.check()  # a real failure (no status, alarm) raises here; otherwise still moving
-        if time.monotonic() - t_wait > deadline_s:
-            raise RigError(f"rig did not finish {name} within {deadline_s:.0f} s")
+        t_progress, seen = rig.progress()
+        idle = time.monotonic() - max(t_progress, t_wait)
+        if idle > stall_s:
+            raise RigTimeout(
+                f"rig made no progress for {idle:.1f} s while finishing {name} ([rig] stall_s = {stall_s:g}); "
+                f"last seen: {seen}"
+            )
+
+
+def _check_arrived(rig: Rig, step_name: str, target: tuple[float, float, float]) -> None:
+    """A rig at rest after a step's moves must stand at the step's last target."""
+    st = rig.status()
+    if st is None:
+        return
+    off = math.dist(st.pos, target)
+    if off > ARRIVE_TOL_DEG:
+        raise RigError(
+            f"rig reported {st.state} at {fmt_pos(st.pos)}, {off:.1f} deg from the target of {step_name} "
+            f"{fmt_pos(target)}, after acknowledging its moves: it did not perform the profile"
+        )
 
 
 def _sequence(rig: Rig, prof: Profile, rec: RunRecorder, state: RunState, settle_s: float) -> None:
     _sleep_checked(rig, state, time.monotonic() + settle_s)
+    st0 = rig.status()
+    start = st0.pos if st0 is not None else (0.0, 0.0, 0.0)
+    rec.meta["rig_start_deg"] = list(start)
     n = len(prof.steps)
     for step in prof.steps:
         state.step = f"step {step.index}/{n} {step.name}"
@@ -362,16 +398,22 @@ def _sequence(rig: Rig, prof: Profile, rec: RunRecorder, state: RunState, settle
         rec.segment(seg)
         if step.legs:
             t_next = time.monotonic() + rig.lead_s
-            planned = 0.0
             for leg in step.legs:
                 _sleep_checked(rig, state, t_next - rig.lead_s)
                 rig.move_to(leg.target, leg.rate_dps)
-                rec.command(time.monotonic(), leg.target, leg.rate_dps)
+                rec.command(
+                    time.monotonic(), leg.target, leg.rate_dps, (t_next, t_next + leg.duration_s), step.index
+                )
                 t_next += leg.duration_s
-                planned += leg.duration_s
-            _wait_idle(rig, state, step.name, planned)
+            _wait_idle(rig, state, f"step {step.index} ({step.name})", prof.stall_s)
+            _check_arrived(rig, f"step {step.index} ({step.name})", step.legs[-1].target)
         if step.rest_s:
             _sleep_checked(rig, state, time.monotonic() + step.rest_s)
         seg["t_end"] = time.monotonic()
         rec.segment_update()
     state.step = "done"
+    t_rig, pos_rig = rec.rig_track()
+    fol = following(commanded(rec.legs, start), t_rig, pos_rig, rec.segments)
+    reason = not_performed(fol)
+    if reason is not None:
+        raise RigError(reason)

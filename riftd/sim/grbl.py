@@ -7,7 +7,16 @@ planner is full, which is what makes character counting matter), real-time ``?``
 jogging (``$J=``, G90/G91, G20/G21, F), ``$$`` and ``$N=value``, ``$X``, ``$H`` (when $22=1), ``G10 L20``,
 status reports honouring ``$10`` (MPos or WPos, Bf:) with WCO every 10 reports, soft limits (``$20``;
 with no homing switches here travel is taken as +-$13x/2 around machine zero) and, for tests,
-injected faults: an alarm, going silent, or a pulled cable.
+injected faults: an alarm, going silent, or a pulled cable; and hostile controllers (``HOSTILE``): one
+that answers ``ok`` to every jog and never moves, one reporting impossible or non-finite positions, one
+flooding the line with bytes that never end a line.
+
+Speed: ``speed`` scales the time the controller executes in (0.25: motion takes four times as long
+as planned), which is how a controller slower than real time looks from the host: the firmware run by
+grbl-sim steps the AVR's timers in software at 0.8 of real time or less, and a real board whose
+settings, junction deviation ($11) or acceleration differ from a profile's assumptions is slower than
+the profile planned. Grbl then answers lines later (``ok`` waits for planner room), which is what a
+driver's flow control must follow.
 
 Motion: the planner's blocks are executed one after another along straight lines at the jog feed, capped
 by each axis's $11x, with acceleration capped by each axis's $12x; look-ahead keeps the speed through a
@@ -67,11 +76,33 @@ DEFAULT_SETTINGS: dict[int, float] = {
     132: 180,
 }
 _WORD = re.compile(r"([A-Z])([-+]?\d*\.?\d+)")
+#: hostile controllers for the tests of the driver's input checks
+HOSTILE = {
+    "liar": "answers ok to every jog and stays Idle where it is",
+    "huge-position": "after the first jog, reports MPos:99999,-99999,1e308",
+    "nan-position": "after the first jog, reports MPos:nan,nan,nan",
+    "garbage": "after the first jog, sends 1 MB of bytes without a line end",
+}
+GARBAGE_BYTES = 1 << 20
 
 
 class GrblSim(PtyDevice):
-    def __init__(self, settings: dict[int, float] | None = None, start_in_alarm: bool = False):
+    def __init__(
+        self,
+        settings: dict[int, float] | None = None,
+        start_in_alarm: bool = False,
+        speed: float = 1.0,
+        hostile: str | None = None,
+    ):
         super().__init__()
+        if not 0.01 <= speed <= 10.0:
+            raise ValueError(f"speed must be within [0.01, 10], got {speed!r}")
+        if hostile is not None and hostile not in HOSTILE:
+            raise ValueError(f"unknown hostile mode {hostile!r}; known: {', '.join(HOSTILE)}")
+        self.speed_factor = float(speed)
+        self.hostile = hostile
+        self._garbage_left = 0
+        self._jogged = False
         self.settings = dict(DEFAULT_SETTINGS) | (settings or {})
         self.mpos = np.zeros(3)
         self.wco = np.zeros(3)
@@ -182,6 +213,11 @@ class GrblSim(PtyDevice):
             self.send(b"[GC:G0 G54 G17 G21 G90 G94 M5 M9 T0 F0 S0]\r\n")
             return "ok"
         if line.startswith("$J="):
+            self._jogged = True
+            if self.hostile == "liar":
+                return "ok"  # a liar: acknowledged, never planned
+            if self.hostile == "garbage" and not self._garbage_left:
+                self._garbage_left = GARBAGE_BYTES
             return self._jog(line[3:])
         if line.startswith("$") and "=" in line:
             if self.state not in ("Idle", "Alarm"):
@@ -258,6 +294,10 @@ class GrblSim(PtyDevice):
         mask = int(self.settings.get(10, 1))
         pos = self.mpos if mask & 1 else self.mpos - self.wco
         fields = [self.state, ("MPos:" if mask & 1 else "WPos:") + ",".join(f"{v:.3f}" for v in pos)]
+        if self.hostile == "huge-position" and self._jogged:
+            fields[1] = "MPos:99999,-99999,1e308"
+        elif self.hostile == "nan-position" and self._jogged:
+            fields[1] = "MPos:nan,nan,nan"
         if mask & 2:
             fields.append(f"Bf:{PLANNER_BLOCKS - len(self.blocks)},{RX_BUFFER - len(self.rx)}")
         fields.append(f"FS:{self.speed * 60:.0f},0")
@@ -282,8 +322,12 @@ class GrblSim(PtyDevice):
 
     # ---- motion -------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        dt = 0.0 if self._t_last is None else min(now - self._t_last, 0.05)
+        dt = 0.0 if self._t_last is None else min(now - self._t_last, 0.05) * self.speed_factor
         self._t_last = now
+        if self._garbage_left > 0 and self.writable():
+            n = min(4096, self._garbage_left)
+            self._garbage_left -= n
+            self.send(b"\xfe" * n)
         if not self.blocks or dt <= 0:
             if self.state == "Jog" and not self.blocks:
                 self.state = "Idle"

@@ -43,6 +43,15 @@ class PtyDevice:
         except OSError:
             pass  # nobody listening: a UART talks into the void too
 
+    def writable(self) -> bool:
+        """Whether the pty takes more bytes now (a flood must not block the device's thread)."""
+        if self.pulled:
+            return False
+        try:
+            return bool(select.select([], [self._master], [], 0)[1])
+        except (OSError, ValueError):
+            return False
+
     def on_bytes(self, data: bytes) -> None:
         raise NotImplementedError
 

@@ -1,5 +1,7 @@
 """A simulated servo-protocol rig (docs/rig-protocol.md) on a pty: MOVE glides linearly over the given
-milliseconds with the rate and acceleration of hobby servos capped, POS? reports, STOP holds."""
+milliseconds with the rate and acceleration of hobby servos capped, POS? reports, STOP holds.
+``speed`` scales the time the board moves in (0.25: four times slower than commanded), as a board whose
+servos are slower than the profile assumed."""
 
 from __future__ import annotations
 
@@ -11,8 +13,11 @@ RANGE_DEG = ((-90.0, 90.0), (-60.0, 60.0), (-60.0, 60.0))
 
 
 class ServoSim(PtyDevice):
-    def __init__(self, max_rate_dps: float = 300.0, max_accel_dps2: float = 1500.0):
+    def __init__(self, max_rate_dps: float = 300.0, max_accel_dps2: float = 1500.0, speed: float = 1.0):
         super().__init__()
+        if not 0.01 <= speed <= 10.0:
+            raise ValueError(f"speed must be within [0.01, 10], got {speed!r}")
+        self.speed_factor = float(speed)
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.target = np.zeros(3)
@@ -59,7 +64,7 @@ class ServoSim(PtyDevice):
         return "ERR 1 unknown command"
 
     def tick(self, now: float) -> None:
-        dt = 0.0 if self._t_last is None else min(now - self._t_last, 0.05)
+        dt = 0.0 if self._t_last is None else min(now - self._t_last, 0.05) * self.speed_factor
         self._t_last = now
         if dt <= 0:
             return

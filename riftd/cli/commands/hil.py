@@ -5,9 +5,14 @@ report tracking error, lag, drift and motion-to-photon latency against physical 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING
 
 from riftd.core.errors import UserError
@@ -87,20 +92,21 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     try:
-        outcome = run_hil(
-            HilOptions(
-                profile,
-                args.rig,
-                out,
-                headset=args.headset,
-                probe=args.probe,
-                bench=bench,
-                unlock=args.unlock,
-                display=args.display,
-                patch=args.probe_patch,
-                patch_px=patch_px,
+        with _sigterm_stops_the_run():
+            outcome = run_hil(
+                HilOptions(
+                    profile,
+                    args.rig,
+                    out,
+                    headset=args.headset,
+                    probe=args.probe,
+                    bench=bench,
+                    unlock=args.unlock,
+                    display=args.display,
+                    patch=args.probe_patch,
+                    patch_px=patch_px,
+                )
             )
-        )
     except ValueError as exc:  # a bad rig spec
         raise UserError(str(exc)) from None
     where = _report(out)
@@ -112,7 +118,30 @@ def run(args: argparse.Namespace) -> int:
         f"{outcome.reason}; what was recorded is in {out} ({where})",
         file=sys.stderr,
     )
-    return 130 if outcome.interrupted else 1
+    if outcome.interrupted:
+        return 143 if "SIGTERM" in outcome.reason else 130
+    return 1
+
+
+@contextmanager
+def _sigterm_stops_the_run() -> Iterator[None]:
+    """SIGTERM (``timeout``, a service manager) during the run raises ``Terminated`` in the main thread,
+    which the runner handles as Ctrl-C: rig stopped, the partial report written. The previous handler
+    is put back after the run (and nothing is installed off the main thread, where Python cannot)."""
+    from riftd.hil.run_state import Terminated
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum: int, _frame: FrameType | None) -> None:
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def _replay(run_dir: Path) -> int:

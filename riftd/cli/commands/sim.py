@@ -28,6 +28,18 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--fault", choices=("alarm", "mute", "pull"), help="inject a fault after --fault-after-s of motion"
     )
     r.add_argument("--fault-after-s", type=float, default=2.0)
+    r.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="execute at this fraction of real time (0.25: moves take 4x as long; 0.01-10)",
+    )
+    r.add_argument(
+        "--hostile",
+        choices=("liar", "huge-position", "nan-position", "garbage"),
+        help="a hostile Grbl: liar = ok to every jog, never moves; huge-/nan-position = impossible "
+        "positions; garbage = 1 MB without a line end after the first jog",
+    )
     r.add_argument("--seconds", type=float, default=None, help="exit after this long (default: until Ctrl-C)")
     pr = ssub.add_parser(
         "probe", help="a simulated photodiode probe watching a panel that flashes on a timer"
@@ -55,13 +67,26 @@ def _rig(args: argparse.Namespace) -> PtyDevice:
     if args.dialect == "grbl":
         from riftd.sim.grbl import GrblSim
 
-        grbl = GrblSim(settings=_settings(args.set), start_in_alarm=args.alarm)
+        grbl = GrblSim(
+            settings=_settings(args.set),
+            start_in_alarm=args.alarm,
+            speed=_speed(args.speed),
+            hostile=args.hostile,
+        )
         if args.fault:
             grbl.fault_after_motion_s = (args.fault, args.fault_after_s, 1)
         return grbl
     from riftd.sim.servo import ServoSim
 
-    return ServoSim()
+    if args.hostile:
+        raise UserError("--hostile is a Grbl controller's (--dialect grbl)")
+    return ServoSim(speed=_speed(args.speed))
+
+
+def _speed(v: float) -> float:
+    if not 0.01 <= v <= 10.0:
+        raise UserError(f"--speed must be within [0.01, 10], got {v:g}")
+    return v
 
 
 class _FlashingPanel:

@@ -6,6 +6,8 @@ rig's own status reports (events), never for time, and assert on counts and orde
 
 from __future__ import annotations
 
+import math
+
 import threading
 from collections.abc import Callable
 
@@ -75,10 +77,19 @@ def test_status_report_variants(line: str, state: str, key: str, xyz: tuple[floa
 
 
 @pytest.mark.parametrize(
-    "line", ["<Idle>", "<Bogus|MPos:0,0,0>", "<Idle|MPos:1,x,3>", "Idle|MPos:0,0,0", "<Idle|MPos:nan,0,0>"]
+    "line", ["<Idle>", "<Bogus|MPos:0,0,0>", "<Idle|MPos:1,x,3>", "Idle|MPos:0,0,0", "<Idle|MPos:1,2>"]
 )
 def test_malformed_status_is_refused(line: str) -> None:
     assert parse_status(line) is None
+
+
+def test_a_non_finite_position_parses_for_the_driver_to_refuse_with_its_reason() -> None:
+    """Not dropped as malformed (that would read as "no status report" a second later): the driver
+    stops on it at once, naming it (tests/hil/test_hostile_rigs.py)."""
+    st = parse_status("<Idle|MPos:nan,0,1e308>")
+    assert st is not None
+    mpos = st["MPos"]
+    assert isinstance(mpos, tuple) and math.isnan(mpos[0]) and mpos[2] == 1e308
 
 
 def test_dialects_are_listed_from_the_registry() -> None:

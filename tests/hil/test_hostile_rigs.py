@@ -1,0 +1,74 @@
+"""Hostile Grbl controllers (``riftd.sim.grbl.HOSTILE``) on a pty: each run ends at the step where the
+rig misbehaved, with one line naming what it did, the rig told to stop (feed hold and soft reset on the
+wire), and the report of what was recorded. Real time: the rig and the bench run against the wall clock."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from riftd.sim.grbl import GrblSim
+
+from .conftest import HERE, HilRun
+
+SHORT = str(HERE / "short.toml")
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+
+@pytest.fixture
+def hostile() -> Iterator[list[GrblSim]]:
+    sims: list[GrblSim] = []
+    yield sims
+    for s in sims:
+        s.close()
+
+
+def _run(
+    hil: HilRun, tmp_path: Path, sims: list[GrblSim], mode: str
+) -> tuple[GrblSim, int, str, dict[str, Any]]:
+    sim = GrblSim(hostile=mode).start()
+    sims.append(sim)
+    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    assert rc == 1, err
+    assert rep is not None and rep["outcome"]["ok"] is False
+    last = err.strip().splitlines()[-1]
+    # at the first moving step (the flood's 64 KiB may take until the next one on a loaded machine)
+    assert last.startswith("riftd hil: stopped after") and ("(1/" in last or "(2/" in last), last
+    assert "rig stopped: feed hold" in last and "Traceback" not in err, err
+    assert b"!" in sim.realtime and b"\x18" in sim.realtime  # the rig was told to stop
+    return sim, rc, last, rep
+
+
+def test_a_rig_that_acknowledges_jogs_and_never_moves_fails(
+    hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
+) -> None:
+    sim, _rc, last, rep = _run(hil, tmp_path, hostile, "liar")
+    assert "did not perform the profile" in last and "Idle at (0.0, 0.0, 0.0)" in last, last
+    assert any(line.startswith("$J=") for line in sim.lines) and not sim.blocks
+    assert rep["following"]["performed_share"] < 0.1  # the report says so too
+
+
+def test_an_impossible_position_stops_the_run_at_once(
+    hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
+) -> None:
+    _sim, _rc, last, rep = _run(hil, tmp_path, hostile, "huge-position")
+    assert "outside its range" in last and "99999" in last and "0000000000" not in last, last
+    assert rep["rig"]["moves"] <= 30  # stopped on the first report after the first jogs, not later
+
+
+def test_a_non_finite_position_stops_the_run_at_once(
+    hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
+) -> None:
+    _sim, _rc, last, _rep = _run(hil, tmp_path, hostile, "nan-position")
+    assert "non-finite position" in last and "no status report" not in last, last
+
+
+def test_a_flood_without_line_ends_is_bounded_counted_and_named(
+    hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
+) -> None:
+    _sim, _rc, last, rep = _run(hil, tmp_path, hostile, "garbage")
+    assert "without a line of at most 512 bytes" in last and "over-long lines" in last, last
+    assert rep["rig"]["discarded_lines"] > 0
