@@ -26,7 +26,7 @@ RANGE_TOL_DEG = (
 POSITION_MARGIN_DEG = 5.0
 #: default of ``[rig] stall_s``: how long a rig may show no progress (no position change, no planner
 #: change, no reply) before a wait for it gives up
-STALL_S = 3.0
+STALL_S = 5.0
 
 
 class RigError(Exception):

@@ -51,6 +51,8 @@ from riftd.drivers.rig.link import LinkedRig
 log = logging.getLogger("riftd.drivers.rig.grbl")
 
 RX_BUFFER = 128  # bytes in Grbl's serial receive buffer (interface.md, "Streaming Protocol")
+HOLD_STALL_S = 1.0  # a feed hold that shows no deceleration for this long is not waited for further
+HOLD_MAX_S = 10.0
 BANNER = re.compile(r"^Grbl (\d+)\.(\d+)(\w*) \[.*\]")
 STATES = ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep")
 SOFT_RESET, FEED_HOLD, RESUME, STATUS = b"\x18", b"!", b"~", b"?"
@@ -472,15 +474,19 @@ class GrblRig(LinkedRig):
         return st
 
     def stop(self) -> str:
-        """Feed hold, wait (<= 1 s) for the halt, then soft reset: Grbl forgets everything queued."""
+        """Feed hold, wait for the halt, then soft reset: Grbl forgets everything queued. The wait lasts
+        while the rig is still decelerating (a controller slower than real time takes longer to halt),
+        at most ``HOLD_MAX_S``, and gives up after ``HOLD_STALL_S`` without a changed position: a reset
+        while moving raises ALARM:3 and loses the position, so it is worth the wait."""
         if not self._link.is_open:
             return "rig port already closed"
         self._stopping = True
         try:
             self._link.write(FEED_HOLD)
-            deadline = time.monotonic() + 1.0
+            t0 = time.monotonic()
+            self._progressed()
             halted = False
-            while time.monotonic() < deadline:
+            while time.monotonic() - t0 < HOLD_MAX_S and time.monotonic() - self._progress_t < HOLD_STALL_S:
                 self._link.write(STATUS)
                 time.sleep(0.03)
                 st = self._status
@@ -496,7 +502,7 @@ class GrblRig(LinkedRig):
                     self._cv.wait(0.05)
                 reset_ok = self._banners != banners
             return (
-                f"feed hold ({'halted' if halted else 'no halt seen in 1 s'}) and soft reset "
+                f"feed hold ({'halted' if halted else f'no halt seen in {time.monotonic() - t0:.1f} s'}) and soft reset "
                 f"({'acknowledged' if reset_ok else 'no banner seen'})"
             )
         except RigLinkError as exc:

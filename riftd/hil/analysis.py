@@ -464,6 +464,35 @@ def _tracking(
         out["notes"].append("no rest of 2 s or more: drift at rest not measured")
 
 
+#: the probe's light must follow the flashes: this share of its light edges must come within
+#: ``FOLLOW_WINDOW_S`` after a flash was presented, and this share of the flashes must have an edge
+FOLLOW_SHARE = 0.8
+FOLLOW_WINDOW_S = 0.2
+
+
+def _light_follows_panel(
+    edges: np.ndarray, onsets: list[dict[str, Any]], t_begin: float, t_end: float, used: int
+) -> str | None:
+    """Why the photodiode figure is refused (the probe's light does not follow what the panel showed:
+    a probe on another screen, on its own timer, or seeing room light), or None. Edges inside the span
+    both streams cover are counted; a flash explains an edge that comes within ``FOLLOW_WINDOW_S``."""
+    e = edges[(edges >= t_begin) & (edges <= t_end + FOLLOW_WINDOW_S)] if edges.size else edges
+    if not onsets or e.size == 0:
+        return None  # nothing to compare: the matched counts say so
+    t_on = np.array(sorted(float(f["t_present"]) for f in onsets))
+    k = np.searchsorted(t_on, e, side="right") - 1
+    explained = int(np.count_nonzero((k >= 0) & (e - t_on[np.maximum(k, 0)] <= FOLLOW_WINDOW_S)))
+    share_e, share_f = explained / e.size, used / len(onsets)
+    if share_e >= FOLLOW_SHARE and share_f >= FOLLOW_SHARE:
+        return None
+    return (
+        f"photodiode latency refused: the probe's light does not follow the panel ({explained} of {e.size} "
+        f"light edges came within {FOLLOW_WINDOW_S * 1e3:.0f} ms after a flash, {used} of {len(onsets)} "
+        f"flashes were seen; at least {FOLLOW_SHARE:.0%} of each needed): check that the probe watches "
+        "the patch on this headset's panel"
+    )
+
+
 def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[str, Any]]) -> None:
     onsets = [f for f in frames if f.get("onset")]
     probe_path = run_dir / "probe.npz"
@@ -524,6 +553,13 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
         diffs.append(lat_pd - lat_fid)
         per_frame.append({"frame": f["index"], "frameid_ms": lat_fid * 1e3, "photodiode_ms": lat_pd * 1e3})
     lm = out["latency_ms"]
+    refused = _light_follows_panel(edges, onsets, t_begin, t_end, used=int(np.count_nonzero(np.isfinite(pd_lat))))
+    if refused is not None:
+        out["notes"].append(refused)
+        lm["photodiode_refused"] = refused
+        pd_lat = [math.nan] * len(pd_lat)
+        diffs = [math.nan] * len(diffs)
+        per_frame = [dict(row, photodiode_ms=math.nan) for row in per_frame]
     lm["photodiode"] = percentiles_ms(np.array(pd_lat))
     lm["frameid"] = percentiles_ms(np.array(fid_lat))
     lm["photodiode_minus_frameid"] = percentiles_ms(np.array(diffs))

@@ -34,6 +34,8 @@ def summary_lines(rep: dict[str, Any]) -> list[str]:
         f"lag rig -> tracking: {_f(rep['lag_ms'])} ms; drift at rest {_f(rep['drift_deg_per_min'], '.3f')} deg/min",
     ]
     pd, fid = lm["photodiode"], lm["frameid"]
+    if lm.get("photodiode_refused"):
+        lines.append(lm["photodiode_refused"])
     if lm.get("frames"):
         lines.append(
             f"motion-to-photon over {lm['frames']} flashes: photodiode p50/p95/p99 {_f(pd['p50'])}/{_f(pd['p95'])}/"

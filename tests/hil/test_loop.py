@@ -207,3 +207,61 @@ def test_a_pulled_cable_reads_as_lost_on_write_as_on_read() -> None:
         link.close()
         os.close(slave)
     assert all("lost" in f for f in failures)
+
+
+def test_sigterm_stops_the_rig_and_writes_the_partial_report(
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path
+) -> None:
+    """`timeout riftd hil ...` sends SIGTERM: the run stops as for Ctrl-C (rig halted, report of what was
+    recorded), exit 143, and the handler in place before the run is put back after it."""
+    sim = grbl_sim()
+    sent: list[int] = []
+
+    def terminate(rig: GrblSim) -> None:  # SIGTERM while the rig is jogging, timed by its own reports
+        if rig.state == "Jog" and not sent and rig.reports >= INTERRUPT_AFTER_REPORTS:
+            sent.append(rig.reports)
+            signal.pthread_kill(threading.main_thread().ident or 0, signal.SIGTERM)
+
+    sim.report_listeners.append(terminate)
+    before = signal.getsignal(signal.SIGTERM)
+    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    assert sent and rc == 143, err
+    last = err.strip().splitlines()[-1]
+    assert "terminated (SIGTERM)" in last and "rig stopped: feed hold" in last, last
+    assert rep is not None and rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
+    assert (tmp_path / "run" / "report.md").exists() and not sim.blocks and b"\x18" in sim.realtime
+    assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_a_rig_slower_than_planned_completes_the_bundled_profile_with_its_slip(
+    hil: HilRun, tmp_path: Path
+) -> None:
+    """A controller executing at a quarter of real time (riftd's Grbl simulator, ``speed=0.25``): the
+    flow control waits for it while it makes progress, the run completes, the fit still recovers the
+    mounting and the delay (judged against the reported positions), and the report gives the slip."""
+    sim = GrblSim(speed=0.25).start()
+    try:
+        out = tmp_path / "run"
+        rc, stdout, err, rep = hil(
+            out,
+            str(HERE.parent.parent / "configs" / "hil" / "sweep-60s.toml"),
+            "--rig",
+            f"grbl:{sim.path}",
+            "--headset",
+            "sim",
+            "--sim-mount-rpy-deg",
+            "10,-5,3",
+            "--sim-delay-ms",
+            "12",
+        )
+    finally:
+        sim.close()
+    assert rc == 0, err
+    assert rep is not None and rep["outcome"]["reason"] == "profile complete"
+    assert rep["mounting"]["rpy_deg"] == pytest.approx([10, -5, 3], abs=0.2)
+    assert rep["lag_ms"] == pytest.approx(12.0, abs=1.0)
+    fol = rep["following"]
+    assert fol["performed_share"] > 0.95
+    assert fol["slip_s"]["max"] > 1.0  # a quarter speed is seconds late by the end of a step
+    assert all(row["slip_end_s"] is not None for row in fol["steps"])
+    assert "schedule slip" in stdout and (out / "following.png").exists()

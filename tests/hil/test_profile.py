@@ -115,3 +115,69 @@ def test_the_latency_trigger_is_read_with_its_defaults(tmp_path: Path) -> None:
     }
     with pytest.raises(ProfileError, match=r":2: latency.white_frames: must be within \[1, 750\]"):
         load_profile(_write(tmp_path, '[latency]\nwhite_frames = 0\n[[step]]\nkind = "rest"\nseconds = 1\n'))
+
+
+SERVO = REPO / "configs" / "hil" / "servo-30s.toml"
+
+
+def test_the_bundled_servo_profile_fits_the_servo_dialect_and_the_grbl_one_does_not() -> None:
+    """One profile per dialect: the servo one within hobby servos' 300 deg/s and 1500 deg/s^2, every
+    kind of step on all three axes; the Grbl one (600 deg/s flicks) is refused by a servo rig, naming
+    the cap."""
+    from riftd.drivers.rig.servo import ServoRig
+
+    p = load_profile(SERVO)
+    assert 20 < p.duration_s < 40 and {s.kind for s in p.steps} == {"rest", "sweep", "sine", "flick", "move"}
+    rig = ServoRig(
+        "loop://", soft_limits_deg=p.range_deg, max_rate_dps=p.max_rate_dps, max_accel_dps2=p.max_accel_dps2
+    )
+    check_against_rig(p, rig.limits())
+    with pytest.raises(ProfileError, match=r"needs 600 deg/s on yaw .*\[rig\] max_rate_dps"):
+        check_against_rig(load_profile(SWEEP), ServoRig("loop://").limits())
+
+
+def test_a_million_step_profile_is_refused_before_it_is_parsed(tmp_path: Path) -> None:
+    """36 MB of TOML: refused on its size, before tomllib builds a table per step (no time asserted:
+    the refusal happens before anything per step exists, which the message and the bound say)."""
+    from riftd.hil.profile import MAX_PROFILE_BYTES
+
+    p = tmp_path / "huge.toml"
+    p.write_text('[[step]]\nkind = "rest"\nseconds = 1\n\n' * 1_000_000)
+    assert p.stat().st_size > 30 * MAX_PROFILE_BYTES
+    with pytest.raises(ProfileError, match=r"huge.toml:1: profile is over 1024 KiB"):
+        load_profile(p)
+
+
+def test_too_many_steps_are_refused_at_the_first_one_over(tmp_path: Path) -> None:
+    from riftd.hil.profile import MAX_STEPS
+
+    p = _write(tmp_path, '[[step]]\nkind = "rest"\nseconds = 1\n' * (MAX_STEPS + 5))
+    with pytest.raises(
+        ProfileError, match=rf"p.toml:{3 * MAX_STEPS + 1}: step\[{MAX_STEPS + 1}\]: .*at most"
+    ):
+        load_profile(p)
+
+
+@pytest.mark.parametrize(
+    ("step", "words"),
+    [
+        (
+            'kind = "sine"\naxis = "yaw"\namplitude_deg = 5\nfreq_hz = 0.01\ncycles = 1e6\n',
+            "cycles: 1e+06 cycles",
+        ),
+        ('kind = "sine"\naxis = "yaw"\namplitude_deg = 5\nfreq_hz = 20\ncycles = 50000\n', "100000 moves"),
+        ('kind = "rest"\nseconds = 3600\n', "passes 4 h"),
+    ],
+)
+def test_duration_and_moves_are_bounded_with_file_line(tmp_path: Path, step: str, words: str) -> None:
+    body = "".join(f"[[step]]\n{step}\n" for _ in range(5))
+    with pytest.raises(ProfileError, match=r"p.toml:\d+: step\[\d\]") as err:
+        load_profile(_write(tmp_path, body))
+    assert words in str(err.value), err.value
+
+
+def test_stall_s_is_read_and_bounded(tmp_path: Path) -> None:
+    base = '[[step]]\nkind = "rest"\nseconds = 1\n'
+    assert load_profile(_write(tmp_path, "[rig]\nstall_s = 12\n" + base)).stall_s == 12
+    with pytest.raises(ProfileError, match=r"p.toml:2: rig.stall_s"):
+        load_profile(_write(tmp_path, "[rig]\nstall_s = 0.1\n" + base))

@@ -78,3 +78,35 @@ def test_sim_probe_streams_frames_with_flashes() -> None:
         probe.close()
         proc.terminate()
         proc.wait(10)
+
+
+def test_sim_rig_speed_and_hostile_flags() -> None:
+    """``--speed`` reaches the simulator (a slow rig still arrives), ``--hostile liar`` acknowledges and
+    stays put, and flags that do not fit are refused with exit 2."""
+    proc, path = _start("rig", "--speed", "0.5")
+    rig = open_rig(f"grbl:{path}")
+    try:
+        rig.connect()
+        rig.move_to((4.0, 0.0, 0.0), 100.0)
+        assert rig.wait_idle(20.0).pos == pytest.approx((4.0, 0.0, 0.0), abs=0.02)
+    finally:
+        rig.close()
+        proc.terminate()
+        proc.wait(10)
+    proc, path = _start("rig", "--hostile", "liar")
+    rig = open_rig(f"grbl:{path}")
+    try:
+        rig.connect()
+        rig.move_to((4.0, 0.0, 0.0), 100.0)
+        assert rig.wait_idle(10.0).pos == pytest.approx((0.0, 0.0, 0.0))
+    finally:
+        rig.close()
+        proc.terminate()
+        proc.wait(10)
+    for bad in (["--speed", "0"], ["--dialect", "servo", "--hostile", "liar"]):
+        done = subprocess.run(
+            [sys.executable, "-m", "riftd", "sim", "rig", *bad, "--seconds", "1"],
+            capture_output=True,
+            text=True,
+        )
+        assert done.returncode == 2 and ("--speed" in done.stderr or "--hostile" in done.stderr), done.stderr
