@@ -553,7 +553,9 @@ def _latency(out: dict[str, Any], run_dir: Path, tr: Tracked, frames: list[dict[
         diffs.append(lat_pd - lat_fid)
         per_frame.append({"frame": f["index"], "frameid_ms": lat_fid * 1e3, "photodiode_ms": lat_pd * 1e3})
     lm = out["latency_ms"]
-    refused = _light_follows_panel(edges, onsets, t_begin, t_end, used=int(np.count_nonzero(np.isfinite(pd_lat))))
+    refused = _light_follows_panel(
+        edges, onsets, t_begin, t_end, used=int(np.count_nonzero(np.isfinite(pd_lat)))
+    )
     if refused is not None:
         out["notes"].append(refused)
         lm["photodiode_refused"] = refused

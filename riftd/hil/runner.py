@@ -401,8 +401,11 @@ def _sequence(rig: Rig, prof: Profile, rec: RunRecorder, state: RunState, settle
             for leg in step.legs:
                 _sleep_checked(rig, state, t_next - rig.lead_s)
                 rig.move_to(leg.target, leg.rate_dps)
+                # the rig starts a move when the one before it ends, the first when it is sent: the
+                # schedule it is held to is the send schedule, lead_s earlier than t_next
+                t_plan = t_next - rig.lead_s
                 rec.command(
-                    time.monotonic(), leg.target, leg.rate_dps, (t_next, t_next + leg.duration_s), step.index
+                    time.monotonic(), leg.target, leg.rate_dps, (t_plan, t_plan + leg.duration_s), step.index
                 )
                 t_next += leg.duration_s
             _wait_idle(rig, state, f"step {step.index} ({step.name})", prof.stall_s)

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from riftd.sim.grbl import PLANNER_BLOCKS, RX_BUFFER, GrblSim
+from riftd.sim.grbl import PLANNER_BLOCKS, GrblSim
 from riftd.sim.servo import ServoSim
 
 

@@ -7,7 +7,6 @@ rig's own status reports (events), never for time, and assert on counts and orde
 from __future__ import annotations
 
 import math
-
 import threading
 from collections.abc import Callable
 
