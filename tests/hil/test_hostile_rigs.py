@@ -4,6 +4,7 @@ wire), and the report of what was recorded. Real time: the rig and the bench run
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -11,8 +12,9 @@ from typing import Any
 import pytest
 
 from riftd.sim.grbl import GrblSim
+from tests.support.wallclock import WaitUntil
 
-from .conftest import HERE, HilRun
+from .conftest import HERE, GrblFactory, HilRun
 
 SHORT = str(HERE / "short.toml")
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
@@ -72,3 +74,37 @@ def test_a_flood_without_line_ends_is_bounded_counted_and_named(
     _sim, _rc, last, rep = _run(hil, tmp_path, hostile, "garbage")
     assert "without a line of at most 512 bytes" in last and "over-long lines" in last, last
     assert rep["rig"]["discarded_lines"] > 0
+
+
+def test_a_port_closing_under_a_write_is_a_lost_link_not_a_traceback(
+    grbl_sim: GrblFactory,
+    wait_until: WaitUntil,
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """pyserial's flush() is tcdrain(), which raises termios.error (not an OSError) on a port that went
+    away under it: the poll thread's next write must fail the rig as a lost link, and log no traceback."""
+    import termios
+
+    from riftd.drivers.rig import RigLinkError
+    from riftd.drivers.rig.grbl import GrblRig
+
+    crashed: list[threading.ExceptHookArgs] = []
+    monkeypatch.setattr(threading, "excepthook", crashed.append)
+    sim = grbl_sim()
+    rig = GrblRig(sim.path)
+    rig.connect()
+    try:
+        port = rig._link._port
+        assert port is not None
+
+        def gone() -> None:
+            raise termios.error(5, "Input/output error")
+
+        port.flush = gone  # type: ignore[method-assign]  # the port as it is after the adapter went away
+        wait_until(lambda: rig._failure is not None, "the poll thread's next write")
+        with pytest.raises(RigLinkError, match="lost on write"):
+            rig.check()
+    finally:
+        rig.close()
+    assert not crashed and "Traceback" not in caplog.text
