@@ -30,8 +30,8 @@ from riftd.drivers.rig import (
 
 log = logging.getLogger("riftd.drivers.rig")
 MAX_LINE = 512  # a longer "line" is garbage (wrong baud rate): dropped and counted
-#: this many bytes discarded since the last good line stop the run: the port is not speaking the dialect
-#: (wrong baud rate, another device, a flood), and nothing would ever parse
+#: this many bytes discarded in over-long lines stop the run: the port is not speaking the dialect (wrong
+#: baud rate, another device, a flood); good lines between them may still get through, so it is a total
 MAX_GARBAGE_BYTES = 64 * 1024
 
 
@@ -53,7 +53,7 @@ class LineLink:
         self._wlock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._closing = False
-        self._garbage_run = 0  # bytes discarded since the last good line
+        self._garbage_reported = False
 
     @property
     def is_open(self) -> bool:
@@ -111,7 +111,6 @@ class LineLink:
                 if len(line) > MAX_LINE:
                     self._discard(len(line))
                     continue
-                self._garbage_run = 0
                 text = line.decode("ascii", errors="replace").strip()
                 if text:
                     try:
@@ -122,13 +121,16 @@ class LineLink:
     def _discard(self, n: int) -> None:
         self.counters.discarded_lines += 1
         self.counters.discarded_bytes += n
-        self._garbage_run += n
-        if self._garbage_run >= MAX_GARBAGE_BYTES and not self._closing:
+        if (
+            self.counters.discarded_bytes >= MAX_GARBAGE_BYTES
+            and not self._garbage_reported
+            and not self._closing
+        ):
+            self._garbage_reported = True
             self._on_failure(
-                f"rig on {self.url} sent {self._garbage_run} bytes without a line of at most {MAX_LINE} "
-                "bytes: wrong baud rate, or not a rig of this dialect"
+                f"rig on {self.url} sent {self.counters.discarded_bytes} bytes in lines over {MAX_LINE} bytes: "
+                "wrong baud rate, or not a rig of this dialect"
             )
-            self._garbage_run = -(1 << 62)  # reported once
 
     def close(self) -> None:
         self._closing = True

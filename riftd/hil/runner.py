@@ -151,7 +151,9 @@ def _start(opts: HilOptions) -> _Run:
         max_accel_dps2=prof.max_accel_dps2,
         stall_s=prof.stall_s,
     )
-    return _Run(opts, bench, rig, rec)
+    run = _Run(opts, bench, rig, rec)
+    rec.meta["started_monotonic"] = run.t0  # the host clock of rig.csv and commands.csv at the start
+    return run
 
 
 def _stop_rig(run: _Run) -> str:

@@ -324,10 +324,8 @@ class GrblSim(PtyDevice):
     def tick(self, now: float) -> None:
         dt = 0.0 if self._t_last is None else min(now - self._t_last, 0.05) * self.speed_factor
         self._t_last = now
-        if self._garbage_left > 0 and self.writable():
-            n = min(4096, self._garbage_left)
-            self._garbage_left -= n
-            self.send(b"\xfe" * n)
+        if self._garbage_left > 0:
+            self._garbage_left -= self.send_some(b"\xfe" * min(4096, self._garbage_left))
         if not self.blocks or dt <= 0:
             if self.state == "Jog" and not self.blocks:
                 self.state = "Idle"

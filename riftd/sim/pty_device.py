@@ -43,14 +43,19 @@ class PtyDevice:
         except OSError:
             pass  # nobody listening: a UART talks into the void too
 
-    def writable(self) -> bool:
-        """Whether the pty takes more bytes now (a flood must not block the device's thread)."""
-        if self.pulled:
-            return False
+    def send_some(self, data: bytes) -> int:
+        """Write what the pty takes now, without blocking (a flood must not block the device's thread
+        once its client stops reading); returns how many bytes went."""
+        if self.pulled or self.muted:
+            return 0
         try:
-            return bool(select.select([], [self._master], [], 0)[1])
-        except (OSError, ValueError):
-            return False
+            os.set_blocking(self._master, False)
+            try:
+                return os.write(self._master, data)
+            finally:
+                os.set_blocking(self._master, True)
+        except OSError:  # BlockingIOError: full; other errors: nobody listening
+            return 0
 
     def on_bytes(self, data: bytes) -> None:
         raise NotImplementedError

@@ -72,7 +72,7 @@ def test_a_flood_without_line_ends_is_bounded_counted_and_named(
     hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
 ) -> None:
     _sim, _rc, last, rep = _run(hil, tmp_path, hostile, "garbage")
-    assert "without a line of at most 512 bytes" in last and "over-long lines" in last, last
+    assert "bytes in lines over 512 bytes" in last and "over-long lines" in last, last
     assert rep["rig"]["discarded_lines"] > 0
 
 
