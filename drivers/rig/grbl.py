@@ -489,8 +489,12 @@ class GrblRig(LinkedRig):
             while time.monotonic() - t0 < HOLD_MAX_S and time.monotonic() - self._progress_t < HOLD_STALL_S:
                 self._link.write(STATUS)
                 time.sleep(0.03)
-                st = self._status
-                if st is not None and (st.state in ("Hold:0", "Idle") or st.state.startswith("Alarm")):
+                st = self._status  # a report from after the hold was sent, not one from before it
+                if (
+                    st is not None
+                    and st.t_host > t0
+                    and (st.state in ("Hold:0", "Idle") or st.state.startswith("Alarm"))
+                ):
                     halted = True
                     break
             with self._cv:

@@ -65,7 +65,7 @@ class ServoRig(LinkedRig):
         self.max_accel_dps2 = 1500.0 if max_accel_dps2 is None else float(max_accel_dps2)
         self._cmd_lock = threading.Lock()  # one command on the wire at a time
         self._reply: str | None = None
-        self._last_move: tuple[tuple[float, float, float], float] | None = None  # (target, rate)
+        self._last_move: tuple[tuple[float, float, float], float, float] | None = None  # target, rate, length
 
     def _on_line(self, line: str) -> None:
         if line.startswith("#"):
@@ -181,17 +181,20 @@ class ServoRig(LinkedRig):
         dist = math.dist(cur, target_deg)
         ms = max(1, round(1000.0 * dist / rate_dps))
         self._command(f"MOVE {target_deg[0]:.2f} {target_deg[1]:.2f} {target_deg[2]:.2f} {ms}", "OK")
-        self._last_move = (target_deg, rate_dps)
+        self._last_move = (target_deg, rate_dps, dist)
         self.counters.moves += 1
 
     def _await_previous(self) -> None:
         """A MOVE replaces the one in progress, so a board slower than planned would cut every leg short:
-        the next MOVE waits until the last one's target is within one poll period's travel (or the board
-        is IDLE), for as long as the board shows progress (the stall rule)."""
+        the next MOVE waits until the last one's target is near (one poll period's travel, at most a
+        quarter of that move) or the board is IDLE, for as long as the board shows progress (the stall
+        rule)."""
         if self._last_move is None:
             return
-        target, rate = self._last_move
-        near = max(0.05, rate / self.poll_hz)
+        target, rate, length = self._last_move
+        # within what it covers in one poll period, but never more than a quarter of the move (a flick
+        # must reach its peak before it turns back)
+        near = max(0.05, min(rate / self.poll_hz, 0.25 * length))
         since = time.monotonic()
         while True:
             self.check()

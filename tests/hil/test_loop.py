@@ -265,3 +265,30 @@ def test_a_rig_slower_than_planned_completes_the_bundled_profile_with_its_slip(
     assert fol["slip_s"]["max"] > 1.0  # a quarter speed is seconds late by the end of a step
     assert all(row["slip_end_s"] is not None for row in fol["steps"])
     assert "schedule slip" in stdout and (out / "following.png").exists()
+
+
+@pytest.mark.parametrize("speed", [1.0, 0.5])
+def test_the_bundled_servo_profile_runs_on_a_servo_rig(hil: HilRun, tmp_path: Path, speed: float) -> None:
+    """configs/hil/servo-30s.toml on the simulated servo board, at full speed and at half: completed,
+    the board performed the profile (a MOVE that replaces the one in progress would cut it short, so
+    the driver waits for a slow board), the slip reported."""
+    from riftd.sim.servo import ServoSim
+
+    sim = ServoSim(speed=speed).start()
+    try:
+        rc, _out, err, rep = hil(
+            tmp_path / "run",
+            str(HERE.parent.parent / "configs" / "hil" / "servo-30s.toml"),
+            "--rig",
+            f"servo:{sim.path}",
+            "--headset",
+            "sim",
+            "--sim-delay-ms",
+            "12",
+        )
+    finally:
+        sim.close()
+    assert rc == 0, err
+    assert rep is not None and rep["rig"]["dialect"] == "servo" and rep["rig"]["errors"] == 0
+    assert rep["following"]["performed_share"] > 0.9 and rep["following"]["slip_s"]["max"] is not None
+    assert rep["lag_ms"] == pytest.approx(12.0, abs=1.0)
