@@ -66,6 +66,7 @@ class ServoRig(LinkedRig):
         self._cmd_lock = threading.Lock()  # one command on the wire at a time
         self._reply: str | None = None
         self._last_move: tuple[tuple[float, float, float], float, float] | None = None  # target, rate, length
+        self._moved_at = 0.0  # when the last MOVE was answered
 
     def _on_line(self, line: str) -> None:
         if line.startswith("#"):
@@ -182,6 +183,7 @@ class ServoRig(LinkedRig):
         ms = max(1, round(1000.0 * dist / rate_dps))
         self._command(f"MOVE {target_deg[0]:.2f} {target_deg[1]:.2f} {target_deg[2]:.2f} {ms}", "OK")
         self._last_move = (target_deg, rate_dps, dist)
+        self._moved_at = time.monotonic()
         self.counters.moves += 1
 
     def _await_previous(self) -> None:
@@ -198,8 +200,12 @@ class ServoRig(LinkedRig):
         since = time.monotonic()
         while True:
             self.check()
-            st = self._status
-            if st is not None and (st.state == "Idle" or math.dist(st.pos, target) <= near):
+            st = self._status  # only a report from after the last MOVE was answered says where it went
+            if (
+                st is not None
+                and st.t_host > self._moved_at
+                and (st.state == "Idle" or math.dist(st.pos, target) <= near)
+            ):
                 return
             stall = self._stall(f"waiting for the board to reach {target}", since)
             if stall is not None:
