@@ -8,6 +8,10 @@ photodiode's level rises and falls with a ``rise_s`` time constant, with noise. 
 it runs ``hold_s`` behind real time (it can only know a sample once the frames before it were presented)
 and stamps with the shifted clock it is given. Its own clock runs ``drift_ppm`` fast from an arbitrary
 origin, so the host side has to map it.
+
+For the tests of the reader's bounds, ``hostile`` makes a probe no board should be: ``"garbage"``
+streams bytes that never frame (a wrong baud rate looks like this), ``"backwards"`` sends frames whose
+clock steps back each time (a board resetting in a loop).
 """
 
 from __future__ import annotations
@@ -52,8 +56,12 @@ class SimProbe(PtyDevice):
         noise: float = 15.0,
         drift_ppm: float = -40.0,
         seed: int = 1,
+        hostile: str | None = None,
     ):
         super().__init__()
+        if hostile not in (None, "garbage", "backwards"):
+            raise ValueError(f"unknown hostile probe {hostile!r}; known: garbage, backwards")
+        self.hostile = hostile
         self.panel, self.clock = panel, clock
         self.delay_s = float(delay_s)
         self.period_us = round(1e6 / rate_hz)
@@ -86,6 +94,12 @@ class SimProbe(PtyDevice):
                 self._level = target + (self._level - target) * k
                 levels[i] = self._level + self.rng.normal(0.0, self.noise)
             t0_us = round(float(t[0]) * (1.0 + self.drift) * 1e6) + self.origin_us
+            if self.hostile == "backwards":
+                t0_us = self.origin_us - 10_000 * self._seq
+            if self.hostile == "garbage":
+                self.send_some(b"\x00\x11" * 512)  # 100 kB/s: what a wrong baud rate can look like
+                self._next_t += self.block * dt
+                continue
             self.send(encode_frame(self._seq, t0_us, self.period_us, np.clip(levels, 0, 4095).astype(int)))
             self._seq += 1
             self._next_t += self.block * dt
