@@ -43,6 +43,20 @@ class PtyDevice:
         except OSError:
             pass  # nobody listening: a UART talks into the void too
 
+    def send_some(self, data: bytes) -> int:
+        """Write what the pty takes now, without blocking (a flood must not block the device's thread
+        once its client stops reading); returns how many bytes went."""
+        if self.pulled or self.muted:
+            return 0
+        try:
+            os.set_blocking(self._master, False)
+            try:
+                return os.write(self._master, data)
+            finally:
+                os.set_blocking(self._master, True)
+        except OSError:  # BlockingIOError: full; other errors: nobody listening
+            return 0
+
     def on_bytes(self, data: bytes) -> None:
         raise NotImplementedError
 
