@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from riftd.tracking import saturation
+from riftd.tracking.impulse import note_refeed
 from riftd.tracking.params import BoolArray, Counters, FloatArray
 from riftd.tracking.vqf_filter import VqfFilter, VqfState
 
@@ -41,9 +42,10 @@ class _Episode:
 class Refed:
     """An episode re-fed with its rebuilt peaks: VQF's estimate after its last sample, as (orientation
     [4] sensor -> ENU, bias-corrected rate [3]); None where VQF went non-finite (the caller restores its
-    last good state)."""
+    last good state). ``accel`` [k, 3]: what the episode's k samples were re-fed with."""
 
     estimate: tuple[FloatArray, FloatArray] | None
+    accel: FloatArray
 
 
 class ClipEpisodes:
@@ -143,10 +145,12 @@ class ClipEpisodes:
             self._counters["accel_rebuild_abandoned"] += 1
             return acc, None
         gyro = np.concatenate(ep.gyro)
+        before = filt.quat()
         filt.restore(ep.state)
         r = filt.step_batch(gyro, rebuilt, np.ascontiguousarray(np.concatenate(ep.mag)))
         q_enu, bias = r.quat[-1], r.bias[-1]
         if not (np.all(np.isfinite(q_enu)) and np.all(np.isfinite(bias))):
-            return acc, Refed(None)
+            return acc, Refed(None, rebuilt)
         self._counters["accel_rebuilt"] += changed
-        return rebuilt, Refed((q_enu, gyro[-1] - bias))
+        note_refeed(self._counters, ep.rows, self._ts, before, q_enu)
+        return rebuilt, Refed((q_enu, gyro[-1] - bias), rebuilt)

@@ -52,6 +52,10 @@ class CheckedBatch:
     clipped: BoolArray  # gyro at the range limit
     accel_clipped: BoolArray  # [N, 3] accelerometer axes at the range limit (usable samples only)
     any_accel_clipped: BoolArray
+    # m/s^2 as measured wherever finite, gated rows too (near free fall is a measurement for the velocity
+    # balance of riftd.tracking.impulse, though not a gravity reference); NaN where not finite or beyond
+    # the largest full scale (no sensor measured that)
+    accel_seen: FloatArray
 
 
 def check_batch(
@@ -99,11 +103,12 @@ def check_batch(
         np.maximum.accumulate(idx, out=idx)
         held = np.where((idx >= 0)[:, None], gyro[np.maximum(idx, 0)], last_gyro)
         gyro = np.ascontiguousarray(held)
+    accel_seen = np.where((a_fin & (anorm <= p.accel_max_ms2))[:, None], accel, np.nan)
     accel[~a_ok] = 0.0
     with np.errstate(over="ignore", invalid="ignore"):
         mag = mag * GAUSS_TO_UT
     mag[~m_ok] = 0.0
-    return CheckedBatch(t, gyro, accel, mag, regular, clipped, aclip, any_clip)
+    return CheckedBatch(t, gyro, accel, mag, regular, clipped, aclip, any_clip, accel_seen)
 
 
 class SampleLists(NamedTuple):

@@ -42,6 +42,11 @@ COUNTER_NAMES = (
     "accel_clipped",  # accelerometer samples with an axis at the range limit
     "accel_rebuilt",  # of those, samples re-fed with the rebuilt peak
     "accel_rebuild_abandoned",  # clipped episodes left as measured (irregular time, plateau, gated sample)
+    "accel_impulse_blocks",  # blocks re-fed with the impulse fill (riftd.tracking.impulse)
+    "accel_impulse_filled",  # samples those fills changed
+    "accel_impulse_abandoned",  # blocks with clipping left as measured (irregular time, gated sample)
+    "refeed_delay_max_ms",  # the longest look-back of a re-feed: how late a correction arrives
+    "refeed_correction_max_mdeg",  # the largest change of the estimate a re-feed made (millidegrees)
     "saturation_events",
     "recoveries",  # inclination re-seeds (after saturation or a long gap)
     "duplicates",  # dt == 0
@@ -67,7 +72,10 @@ class TrackerParams:
     # The DK2's power-on accelerometer Range is +-4 g (docs/dk2-protocol.md §3.4); the device's Range report
     # overrides it.
     accel_range_ms2: float = 4.0 * GRAVITY_MS2
+    # Clipped accelerometer (riftd.tracking.saturation): stage 1 rebuilds short peaks from their slopes,
+    # stage 2 fills what is left from each block's velocity balance. Each can be switched off on its own.
     rebuild_clipped_accel: bool = True
+    fill_clipped_impulse: bool = True
     clip_fraction: float = 0.98  # |ω_axis| >= this x range counts as clipped
     implausible_factor: float = 4.0  # |ω_axis| beyond this x range is garbage, not motion
     # Accept |a| in [min, max]. VQF low-passes the vector in an almost-inertial frame, so transient

@@ -11,6 +11,7 @@ the guard around it, in parts:
   * ``riftd.tracking.timeline``: device time -> VQF steps (skips, bridged gaps, held gaps, wraps, resets);
   * ``riftd.tracking.recovery``: gyro saturation (bias frozen) and inclination re-seeds;
   * ``riftd.tracking.accel_clip``: clipped accelerometer peaks rebuilt, VQF rolled back and re-fed;
+  * ``riftd.tracking.impulse``: the clipped impulse left over filled from each block's velocity balance;
   * ``riftd.tracking.vqf_filter``: the typed way into VQF.
 
 Fast path: runs of samples with regular time and no saturation edge go through one batch call of VQF;
@@ -37,6 +38,7 @@ from riftd.tracking.accel_clip import ClipEpisodes, Refed
 from riftd.tracking.calibration import ImuCalibration
 from riftd.tracking.guards import CheckedBatch, SampleGuard, check_batch, require_samples, sample_lists
 from riftd.tracking.history import PoseHistory, PoseOutOfWindow
+from riftd.tracking.impulse import ImpulseBlocks, Refill
 from riftd.tracking.neck import NeckModel
 from riftd.tracking.params import (
     COUNTER_NAMES,
@@ -117,6 +119,9 @@ class Tracker:
         self._clips = ClipEpisodes(
             self.ts, rate_hz, p.accel_range_ms2, p.rebuild_clipped_accel, self._counters
         )
+        self._blocks = ImpulseBlocks(
+            self.ts, rate_hz, p.accel_range_ms2, p.fill_clipped_impulse, self._counters
+        )
         self._history = PoseHistory(math.ceil(history_s * rate_hz) + 2)
         self._n_alpha = max(3, round(p.accel_window_s * rate_hz) + 1)
         self._last_gyro = np.zeros(3)
@@ -193,27 +198,32 @@ class Tracker:
     def _admit(self, t_raw: float, gyro_next: FloatArray, clipped: bool) -> Admit:
         """Device time, gaps, saturation and re-seeds before a sample is fused (both paths)."""
         adm = self._timeline.admit(t_raw)
-        rec, clips, filt = self._recovery, self._clips, self._filter
+        rec, filt = self._recovery, self._filter
         if adm.reseed:
             rec.pending_reseed = True
         if adm.kind is Admit.SKIP:
-            clips.abandon()
+            self._abandon_refeeds()
             return adm.kind
         if adm.kind is Admit.BRIDGE:
-            clips.abandon()
+            self._abandon_refeeds()
             g = bridge_rates(self._last_gyro, gyro_next, adm.steps)
             zeros = np.zeros_like(g)
             filt.step_batch(g, zeros, zeros)
         if clipped and not rec.saturated:
-            clips.abandon()
+            self._abandon_refeeds()
             rec.enter_saturation(filt)
         elif not clipped and rec.saturated:
-            clips.abandon()
+            self._abandon_refeeds()
             rec.leave_saturation(filt)
         if rec.pending_reseed:
-            clips.abandon()
+            self._abandon_refeeds()
             rec.reseed(filt)
         return adm.kind
+
+    def _abandon_refeeds(self) -> None:
+        """Something a re-feed cannot replay happened (a skipped or bridged step, a filter edit)."""
+        self._clips.abandon()
+        self._blocks.abandon()
 
     # ---- the vectorised path ---------------------------------------------------------------------
     def _process_batch(self, samples: SampleArray, out: FloatArray | None) -> None:
@@ -236,12 +246,17 @@ class Tracker:
                 j = min(j, i + self._reinit_chunk)
             if onset is not None and onset[i]:
                 self._clips.open(self._filter, kind is Admit.STEP)
-            self._fuse_run(b, i, j, out)
+            self._blocks.start(self._filter)
+            cut = self._blocks.run_end(i, b.any_accel_clipped)
+            j = j if cut is None else min(j, cut)
+            q_enu = self._fuse_run(b, i, j, out)
             ends = resolve is not None and bool(resolve[j - 1])
-            refed = self._clips.record(
-                self._filter, b.gyro[i:j], b.accel[i:j], b.mag[i:j], b.accel_clipped[i:j], ends
-            )
+            g, a, m, c = b.gyro[i:j], b.accel[i:j], b.mag[i:j], b.accel_clipped[i:j]
+            refed = self._clips.record(self._filter, g, a, m, c, ends)
             self._take_refed(refed)
+            seen, rebuilt = b.accel_seen[i:j], None if refed is None else refed.accel
+            if self._blocks.record(g, a, m, c, seen, q_enu, rebuilt):
+                self._take_refed(self._blocks.resolve(self._filter))
             i = j
 
     def _run_starts(self, b: CheckedBatch) -> tuple[IntArray, BoolArray | None, BoolArray | None]:
@@ -259,8 +274,9 @@ class Tracker:
         edge[1:] |= resolve[:-1]
         return np.flatnonzero(edge), onset, resolve
 
-    def _fuse_run(self, b: CheckedBatch, i: int, j: int, out: FloatArray | None) -> None:
-        """One VQF batch call over samples i..j-1, which need no decision between them."""
+    def _fuse_run(self, b: CheckedBatch, i: int, j: int, out: FloatArray | None) -> FloatArray:
+        """One VQF batch call over samples i..j-1, which need no decision between them; returns the
+        estimates after each, [j - i, 4] sensor -> ENU."""
         g = b.gyro[i:j]
         r = self._filter.step_batch(g, b.accel[i:j], b.mag[i:j])
         q_enu = r.quat
@@ -283,12 +299,13 @@ class Tracker:
         self._omega = omega[-1].copy()
         self._last_gyro = g[-1].copy()
         self._counters["fused"] += j - i
+        return q_enu
 
     # ---- the scalar path -------------------------------------------------------------------------
     def _process_small(self, samples: SampleArray, out: FloatArray | None) -> None:
         """Scalar twin of the vectorised path (same classification, same VQF calls, one sample each)."""
         s = sample_lists(samples, self.calibration)
-        guard, clips = self._guard, self._clips
+        guard, clips, blocks = self._guard, self._clips, self._blocks
         last_valid: list[float] | FloatArray = self._last_gyro
         for k in range(len(s.t)):
             chk = guard.check(s.gyro[k], s.accel[k], s.mag[k], s.raw_accel[k])
@@ -304,24 +321,36 @@ class Tracker:
             a = np.array(s.accel[k], dtype=np.float64) if chk.accel_ok else _ZERO3
             if onset:
                 clips.open(self._filter, kind is Admit.STEP)
+            blocks.start(self._filter)
             m = np.array(s.mag[k], dtype=np.float64) * GAUSS_TO_UT if chk.mag_ok else _ZERO3
-            q_w = self._fuse_one(s.t[k], g, a, m)
+            q_w, q_enu = self._fuse_one(s.t[k], g, a, m)
             if out is not None:
                 out[k] = quat.mul1(self._yaw_ref, q_w)
+            refed, c = None, np.array([chk.accel_clip])
             if clips.active:
-                self._take_refed(
-                    clips.record(self._filter, g[None], a[None], m[None], np.array([chk.accel_clip]), resolve)
-                )
+                refed = clips.record(self._filter, g[None], a[None], m[None], c, resolve)
+                self._take_refed(refed)
             else:
                 clips.push_tail(a, chk.accel_clip)
+            if blocks.enabled:
+                seen = np.array([s.accel[k]], dtype=np.float64)
+                if not math.hypot(*s.accel[k]) <= self.params.accel_max_ms2:  # NaN compares False
+                    seen[:] = np.nan  # as the batch path's accel_seen
+                rebuilt = None if refed is None else refed.accel
+                if blocks.record(g[None], a[None], m[None], c, seen, q_enu[None], rebuilt):
+                    self._take_refed(blocks.resolve(self._filter))
 
-    def _fuse_one(self, t_raw: float, g: FloatArray, a: FloatArray, m: FloatArray) -> FloatArray:
-        """One VQF step; returns the new orientation head -> world [4] (before recenter)."""
+    def _fuse_one(
+        self, t_raw: float, g: FloatArray, a: FloatArray, m: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """One VQF step; returns the new orientation head -> world [4] (before recenter) and VQF's
+        estimate [4] sensor -> ENU."""
         isfinite = math.isfinite
         q_enu, bias = self._filter.step(g, a, m)
         if not all(map(isfinite, q_enu)) or not all(map(isfinite, bias)):
             self._restore_good_state()
             q_w, omega = self._q_raw.copy(), self._omega.copy()
+            q_enu = frames.enu_from_world(q_w)
         else:
             q_w, omega = quat.mul1(frames.Q_WORLD_FROM_ENU, q_enu), g - bias
         rec = self._recovery
@@ -332,12 +361,12 @@ class Tracker:
         self._timeline.t_last = te
         self._q_raw, self._omega, self._last_gyro = q_w, omega, g
         self._counters["fused"] += 1
-        return q_w
+        return q_w, q_enu
 
     # ---- faults ----------------------------------------------------------------------------------
-    def _take_refed(self, refed: Refed | None) -> None:
-        """A clipping episode was re-fed: its estimate replaces the provisional one (history keeps the
-        provisional poses)."""
+    def _take_refed(self, refed: Refed | Refill | None) -> None:
+        """A clipping episode or impulse block was re-fed: its estimate replaces the provisional one
+        (history keeps the provisional poses)."""
         if refed is None:
             return
         if refed.estimate is None:
@@ -350,7 +379,7 @@ class Tracker:
     def _restore_good_state(self) -> None:
         """Last resort: rebuild VQF at the last good orientation (the guards make this unreachable in
         every case we know; it exists so that an unknown one cannot poison the estimate forever)."""
-        self._clips.abandon()
+        self._abandon_refeeds()
         self._counters["estimator_resets"] += 1
         self._filter.reset(frames.enu_from_world(self._q_raw))
 

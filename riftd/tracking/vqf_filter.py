@@ -93,6 +93,10 @@ class VqfFilter:
         r = self._vqf.updateBatch(gyr, acc)
         return BatchResult(r["quat6D"], r["bias"], None)
 
+    def quat(self) -> FloatArray:
+        """The orientation [4] after the last sample (6D or 9D, the filter's mode)."""
+        return self._vqf.getQuat9D() if self.nine_d else self._vqf.getQuat6D()
+
     @property
     def mag_disturbed(self) -> bool:
         """VQF's magnetic disturbance detection after the last sample (always False in 6D)."""

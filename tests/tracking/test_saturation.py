@@ -75,7 +75,7 @@ def test_clipped_fast_translation_meets_the_target_and_the_guard_is_what_does_it
     c = trk.counters
     assert c["accel_clipped"] > 500 and c["accel_rebuilt"] > 0.9 * c["accel_clipped"]
     assert err <= LIMIT_DEG
-    off = TrackerParams(rebuild_clipped_accel=False)
+    off = TrackerParams(rebuild_clipped_accel=False, fill_clipped_impulse=False)
     assert _incl_rmse_deg(Tracker("6d", params=off), jabs, clipped) > 2 * LIMIT_DEG  # what clipping does
     assert _incl_rmse_deg(Tracker("6d"), jabs, accel) <= LIMIT_DEG  # and unclipped
 

@@ -7,7 +7,8 @@ exact truth (riftd.sim.motion). Peers (bench extra, imported lazily): vqf used d
 imufusion (x-io Fusion), ahrs Madgwick and Mahony, with their documented default settings.
 
 Writes to --out (default reports/fusion): fusion.json, fusion.md, accuracy_vs_cpu.png,
-prediction_vs_horizon.png. Progress goes to stderr. The parts: fusion_estimators (riftd's and the
+prediction_vs_horizon.png, clipped_error_vs_time_NN.png (one per fast-translation trial). Progress goes
+to stderr. The parts: fusion_clipped, fusion_estimators (riftd's and the
 peers', the peers reached through peers), fusion_accuracy, fusion_prediction, fusion_replay, fusion_report.
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from riftd.cli.args import Subparsers
 from riftd.cli.bench.fusion_accuracy import bench_broad, bench_extreme, bench_saturation, bench_synthetic
+from riftd.cli.bench.fusion_clipped import bench_clipped, clipped_md, plot_clipped
 from riftd.cli.bench.fusion_estimators import estimators, progress
 from riftd.cli.bench.fusion_prediction import bench_prediction
 from riftd.cli.bench.fusion_replay import bench_broad_capture, bench_throughput
@@ -40,7 +42,7 @@ DEFAULT_BROAD = Path(
     os.environ.get("RIFTD_BROAD_DIR")
     or Path(__file__).resolve().parents[2].parent / "shared" / "data" / "broad"
 )
-SECTIONS = ("broad", "synthetic", "prediction", "capture", "extreme", "saturation", "throughput")
+SECTIONS = ("broad", "synthetic", "prediction", "capture", "extreme", "saturation", "clipped", "throughput")
 
 
 def _machine() -> str:
@@ -87,6 +89,8 @@ def _measure(args: FusionArgs, have_broad: bool) -> dict[str, Any]:
         results["saturation"] = bench_saturation(
             broad_dir if have_broad else None, args.peers, 20.0 if quick else 60.0, max_samples
         )
+    if "clipped" in args.sections and have_broad:
+        results["clipped"] = bench_clipped(broad_dir, args.peers, max_samples)
     if "throughput" in args.sections:
         results["throughput"] = bench_throughput(10.0 if quick else 60.0)
     return results
@@ -108,9 +112,11 @@ def run(ns: argparse.Namespace) -> int:
     results = _measure(args, have_broad)
     results["summary"] = summarize(results)
     (out / "fusion.json").write_text(json.dumps(results, indent=1, default=float))
-    md = markdown(results)
+    md = markdown(results) + "\n".join(clipped_md(results))
     (out / "fusion.md").write_text(md)
     files = plots(results, out)
+    if "clipped" in results and importlib.util.find_spec("matplotlib") is not None:
+        files += plot_clipped(results, out)
     print(md)
     print("wrote " + ", ".join([str(out / "fusion.json"), str(out / "fusion.md"), *files]))
     return 0

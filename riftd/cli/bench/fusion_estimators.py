@@ -99,9 +99,12 @@ def estimators(with_peers: bool = True) -> list[Estimator]:
 
 
 def saturation_estimators(range_g: float, with_peers: bool) -> list[Estimator]:
-    """riftd told the range (as the Range report does), its switch off, the naive guard, then the peers."""
+    """riftd told the range (as the Range report does), both its saturation stages off, the naive guard,
+    then the peers."""
     on = TrackerParams(accel_range_ms2=range_g * STANDARD_GRAVITY)
-    off = TrackerParams(accel_range_ms2=range_g * STANDARD_GRAVITY, rebuild_clipped_accel=False)
+    off = TrackerParams(
+        accel_range_ms2=range_g * STANDARD_GRAVITY, rebuild_clipped_accel=False, fill_clipped_impulse=False
+    )
     return [
         Estimator("riftd 6D", riftd_estimator("6d", on), True),
         Estimator("riftd 9D", riftd_estimator("9d", on), False),

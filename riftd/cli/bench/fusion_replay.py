@@ -13,6 +13,7 @@ import numpy as np
 
 from riftd.cli.bench.fusion_estimators import F64, progress
 from riftd.core import quat
+from riftd.core.sensor import STANDARD_GRAVITY
 from riftd.tracking import Tracker
 from riftd.tracking import evaluation as ev
 
@@ -66,9 +67,15 @@ def bench_throughput(seconds: float, repeats: int = 3) -> dict[str, Any]:
     return out
 
 
-def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> dict[str, F64]:
+def broad_to_capture(
+    trial: ev.Trial, path: Path, rate_hz: float = 1000.0, clip_g: float | None = None
+) -> dict[str, F64]:
     """Write BROAD's IMU motion as a DK2 usbmon capture at 1 kHz (head mounting, 1e-4 report units,
     one sample per report) and return the truth on that 1 kHz grid: {t, q_enu_sensor, movement}.
+
+    ``clip_g``: the accelerometer saturates at +-clip_g g before it is quantised, as the MPU-6500's ADC
+    does at its full scale; where that is one of the DK2's ramps (2, 4, 8, 16 g) the capture's Range
+    report (id 4) states it, as the firmware would.
 
     The resampling interpolates gyro/acc/mag linearly and slerps the optical truth (NaN where either
     neighbour is untracked). This is riftd's own version of the "independently generated capture of
@@ -92,6 +99,8 @@ def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> di
     shift = 0.5 * (1.0 / trial.rate_hz - 1.0 / rate_hz)
     gyr = interp(head["gyro"], np.minimum(t + shift, t_src[-1]))
     acc, mag = interp(head["accel"], t), interp(head["mag"], t)
+    if clip_g is not None:
+        acc = np.clip(acc, -clip_g * STANDARD_GRAVITY, clip_g * STANDARD_GRAVITY)
     k = np.minimum(np.searchsorted(t_src, t, side="right") - 1, len(t_src) - 2)
     u = (t - t_src[k]) / (t_src[k + 1] - t_src[k])
     q_ref = quat.slerp(trial.q_ref[k], trial.q_ref[k + 1], u)
@@ -113,6 +122,9 @@ def broad_to_capture(trial: ev.Trial, path: Path, rate_hz: float = 1000.0) -> di
     reports = pack_tracker_reports(fields)
     with CaptureWriter(path, comment=f"BROAD {trial.name} resampled to 1 kHz ({ev.BROAD_ATTRIBUTION})") as w:
         w.write_get(t_ns=HOST_EPOCH_NS - 1_000_000, report_id=2, data=codec.encode_report(codec.Config()))
+        if clip_g is not None and clip_g in (2, 4, 8, 16):
+            rng = codec.encode_report(codec.Range(accel_range_g=int(clip_g)))
+            w.write_get(t_ns=HOST_EPOCH_NS - 900_000, report_id=4, data=rng)
         for i in range(n):
             w.write_in(t_ns=HOST_EPOCH_NS + i * 1_000_000 + 350_000, data=reports[i].tobytes())
     return {"t": t, "q_ref": q_ref, "movement": movement}
