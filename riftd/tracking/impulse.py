@@ -73,6 +73,7 @@ class ImpulseBlocks:
     def __init__(self, ts: float, rate_hz: float, range_ms2: float, enabled: bool, counters: Counters):
         self._ts = ts
         self._cap = saturation.MAX_EXCESS_FACTOR * saturation.ACCEL_CLIP_FRACTION * range_ms2
+        self._at_level = saturation.AT_LEVEL_FRACTION * range_ms2
         self._gravity = GRAVITY_MS2  # the measured vertical mean of unclipped blocks, from the first one
         self.enabled = enabled
         self._counters = counters
@@ -158,7 +159,8 @@ class ImpulseBlocks:
             self._carry = np.zeros(3)
             return None
         clip = np.concatenate(blk.clip)
-        candidates = clip & (fed == meas)
+        # censored: flagged, left by stage 1, and reading at the level (a value beyond it was measured)
+        candidates = clip & (fed == meas) & (np.abs(meas) <= self._at_level)
         shape = saturation.fill_shape(fed, candidates, self._ts)
         q_enu = np.concatenate(blk.q_enu)
         balance = np.where(fed != meas, fed, seen)  # the short peaks as rebuilt

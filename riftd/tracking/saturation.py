@@ -36,6 +36,9 @@ from riftd.tracking.params import BoolArray, FloatArray
 ACCEL_CLIP_FRACTION = 0.98
 #: A clipped run longer than this is a plateau, not a peak: left as measured (see module docstring).
 DECLIP_MAX_S = 0.1
+#: A clipped sample reads at most this fraction of full scale (quantisation, calibration); one beyond it
+#: is a measurement, not a censored one (only a range set below what the sensor reports produces it).
+AT_LEVEL_FRACTION = 1.02
 #: The rebuilt excess over the clip level is at most this multiple of the level (16 g at the 4 g range).
 MAX_EXCESS_FACTOR = 3.0
 
@@ -97,8 +100,10 @@ _E = np.eye(3)
 IMPULSE_BLOCK_S = 1.0
 #: The velocity balance is carried from block to block with this time constant: the world-frame velocity
 #: of hand-held or head motion stays bounded, so what one block's balance leaves open is owed by the next
-#: ones, while an error of the gravity estimate (it adds g x tilt to the balance) is forgotten.
-IMPULSE_CARRY_TAU_S = 15.0
+#: ones, while an error of the gravity estimate (it adds g x tilt to the balance) is forgotten. VQF's own
+#: accelerometer low-pass time constant (tauAcc, 3 s): the carry remembers what the low-pass still holds
+#: (3, 5, 8, 15 and 30 s measured on BROAD 15, 30 and the synthetic strokes; 3 s best on all three).
+IMPULSE_CARRY_TAU_S = 3.0
 #: How much steeper than the steepest measured slope the fill may leave the level: a parabola fitted to a
 #: rounded peak (a half-sine) leaves it about 10 % steeper than the peak does; 2 leaves room for that and
 #: still bounds a one-sample run's fill to a fraction of a g.
