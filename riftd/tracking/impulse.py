@@ -20,6 +20,7 @@ longest look-back of any re-feed, this one or a short-peak episode's: how late a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,18 +34,24 @@ from riftd.tracking.vqf_filter import VqfFilter, VqfState
 _GRAVITY_GAIN = 0.2
 
 
+#: A recorded chunk: [k, 3] / [k, 4] rows from the batch path, or one row ([3] / [4]) from the per-sample
+#: path (``np.vstack`` joins both).
+Rows = FloatArray | Sequence[float]
+ClipRows = BoolArray | tuple[bool, bool, bool]
+
+
 @dataclass
 class _Block:
-    """A block in progress: VQF's state before it and what it was fed since ([k, 3] / [k, 4] chunks)."""
+    """A block in progress: VQF's state before it and what it was fed since (chunks of ``Rows``)."""
 
     state: VqfState
-    gyro: list[FloatArray] = field(default_factory=list)
-    meas: list[FloatArray] = field(default_factory=list)  # accelerometer as first fed
-    fed: list[FloatArray] = field(default_factory=list)  # as finally fed (short peaks rebuilt)
-    seen: list[FloatArray] = field(default_factory=list)  # as measured, gated rows too; NaN: unknown
-    mag: list[FloatArray] = field(default_factory=list)
-    clip: list[BoolArray] = field(default_factory=list)
-    q_enu: list[FloatArray] = field(default_factory=list)  # the live estimate after each sample, [k, 4]
+    gyro: list[Rows] = field(default_factory=list)
+    meas: list[Rows] = field(default_factory=list)  # accelerometer as first fed
+    fed: list[Rows] = field(default_factory=list)  # as finally fed (short peaks rebuilt)
+    seen: list[Rows] = field(default_factory=list)  # as measured, gated rows too; NaN: unknown
+    mag: list[Rows] = field(default_factory=list)
+    clip: list[ClipRows] = field(default_factory=list)
+    q_enu: list[Rows] = field(default_factory=list)  # the live estimate after each sample
     rows: int = 0
     clipped: bool = False
 
@@ -134,7 +141,7 @@ class ImpulseBlocks:
         blk.seen.append(seen)
         blk.q_enu.append(q_enu)
         if rebuilt is not None and len(rebuilt):
-            fed = np.concatenate([*blk.fed, a])
+            fed = np.vstack([*blk.fed, a])
             k = min(len(rebuilt), len(fed))
             fed[-k:] = rebuilt[-k:]
             blk.fed = [fed]
@@ -147,22 +154,54 @@ class ImpulseBlocks:
         self._last_clip = bool(any_clip[-1])
         return blk.rows >= self._len and not any_clip[-1] and not prev
 
+    def record_one(
+        self,
+        g: FloatArray,
+        a: FloatArray,
+        m: FloatArray,
+        clip: tuple[bool, bool, bool],
+        seen: Sequence[float],
+        q_enu: FloatArray,
+        rebuilt: FloatArray | None,
+    ) -> bool:
+        """``record`` for one sample ([3] each, ``q_enu`` [4]), without building arrays (the live link's
+        per-sample path)."""
+        blk = self._block
+        if blk is None:
+            return False
+        if rebuilt is not None:
+            seen_a = np.array([seen], dtype=np.float64)
+            return self.record(g[None], a[None], m[None], np.array([clip]), seen_a, q_enu[None], rebuilt)
+        blk.gyro.append(g)
+        blk.meas.append(a)
+        blk.fed.append(a)
+        blk.mag.append(m)
+        blk.clip.append(clip)
+        blk.seen.append(seen)
+        blk.q_enu.append(q_enu)
+        blk.rows += 1
+        c = clip[0] or clip[1] or clip[2]
+        blk.clipped = blk.clipped or c
+        prev, self._last_clip = self._last_clip, c
+        return blk.rows >= self._len and not c and not prev
+
     def resolve(self, filt: VqfFilter) -> Refill | None:
         """Fit the block's fill and re-feed it; None when nothing was changed."""
         blk, self._block = self._block, None
         if blk is None:
             return None
-        fed, meas, seen = np.concatenate(blk.fed), np.concatenate(blk.meas), np.concatenate(blk.seen)
+        fed, meas = np.vstack(blk.fed).astype(np.float64), np.vstack(blk.meas).astype(np.float64)
+        seen = np.vstack(blk.seen).astype(np.float64)
         if not np.all(np.isfinite(seen)):  # a sample with no measurement: the balance is unknown
             if blk.clipped:
                 self._counters["accel_impulse_abandoned"] += 1
             self._carry = np.zeros(3)
             return None
-        clip = np.concatenate(blk.clip)
+        clip = np.vstack(blk.clip).astype(bool)
         # censored: flagged, left by stage 1, and reading at the level (a value beyond it was measured)
         candidates = clip & (fed == meas) & (np.abs(meas) <= self._at_level)
         shape = saturation.fill_shape(fed, candidates, self._ts)
-        q_enu = np.concatenate(blk.q_enu)
+        q_enu = np.vstack(blk.q_enu).astype(np.float64)
         balance = np.where(fed != meas, fed, seen)  # the short peaks as rebuilt
         if not np.any(shape != 0.0):  # nothing to fill: the block measures gravity (scale error included)
             up = float(np.mean(quat.rotate(q_enu, balance)[:, 2]))
@@ -182,7 +221,8 @@ class ImpulseBlocks:
         if not np.any(gains > 0.0):
             return None
         filled = fed + shape * gains
-        gyro, mag = np.concatenate(blk.gyro), np.ascontiguousarray(np.concatenate(blk.mag))
+        gyro = np.ascontiguousarray(np.vstack(blk.gyro), dtype=np.float64)
+        mag = np.ascontiguousarray(np.vstack(blk.mag), dtype=np.float64)
         before = filt.quat()
         filt.restore(blk.state)
         r = filt.step_batch(gyro, filled, mag)

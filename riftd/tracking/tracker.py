@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, overload
 
@@ -62,6 +63,7 @@ __all__ = ["SMALL_BATCH", "PoseSample", "Tracker"]
 #: same result (tests/tracking/test_robustness.py checks it).
 SMALL_BATCH = 8
 _ZERO3 = np.zeros(3)
+_NAN3 = (math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -326,18 +328,19 @@ class Tracker:
             q_w, q_enu = self._fuse_one(s.t[k], g, a, m)
             if out is not None:
                 out[k] = quat.mul1(self._yaw_ref, q_w)
-            refed, c = None, np.array([chk.accel_clip])
+            refed = None
             if clips.active:
+                c = np.array([chk.accel_clip])
                 refed = clips.record(self._filter, g[None], a[None], m[None], c, resolve)
                 self._take_refed(refed)
             else:
                 clips.push_tail(a, chk.accel_clip)
             if blocks.enabled:
-                seen = np.array([s.accel[k]], dtype=np.float64)
-                if not math.hypot(*s.accel[k]) <= self.params.accel_max_ms2:  # NaN compares False
-                    seen[:] = np.nan  # as the batch path's accel_seen
+                seen: Sequence[float] = s.accel[k]
+                if not math.hypot(*seen) <= self.params.accel_max_ms2:  # NaN compares False
+                    seen = _NAN3  # as the batch path's accel_seen
                 rebuilt = None if refed is None else refed.accel
-                if blocks.record(g[None], a[None], m[None], c, seen, q_enu[None], rebuilt):
+                if blocks.record_one(g, a, m, chk.accel_clip, seen, q_enu, rebuilt):
                     self._take_refed(blocks.resolve(self._filter))
 
     def _fuse_one(
