@@ -248,12 +248,12 @@ def clipped_md(results: dict[str, Any]) -> list[str]:
             cells = ["" if unc is None else f"{unc:.2f}"]
             cells += [f"{trial[k]['rows'][est]['inclination']:.2f}" for k in keys]
             lines.append(f"| {est} | " + " | ".join(cells) + " |")
-        r = trial[keys[-1]]["rows"]["riftd 6D"] if keys else None
-        if r is not None:
-            lines.append("")
+        lines.append("")
+        for k in keys:
+            r = trial[k]["rows"]["riftd 6D"]
             lines.append(
-                f"riftd 6D at ±{keys[-1]}: longest re-feed look-back {r['refeed_delay_max_ms']} ms, largest "
-                f"correction {r['refeed_correction_max_mdeg'] / 1000:.2f}°, {r['accel_impulse_blocks']} blocks filled."
+                f"- riftd 6D at ±{k}: longest re-feed look-back {r['refeed_delay_max_ms']} ms, largest "
+                f"correction {r['refeed_correction_max_mdeg'] / 1000:.2f}°, {r['accel_impulse_blocks']} blocks filled"
             )
         lines.append("")
     return lines
