@@ -1,9 +1,10 @@
 """`riftd bench fusion`'s estimators through their typed seams: every estimator, the peers included (through
 riftd.cli.bench.peers), returns one unit quaternion per sample; a peer that raises leaves NaN rows; bad
-sections are refused by name."""
+sections are refused by name; the clipped section runs each level and writes its table and plot."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -53,3 +54,25 @@ def test_an_unknown_section_is_refused_by_name(tmp_path: Path, capsys: pytest.Ca
     )
     err = capsys.readouterr().err
     assert "--only: unknown section(s) ['nope']" in err and "throughput" in err
+
+
+def test_the_clipped_section_runs_every_level_and_writes_its_table_and_plot(
+    broad_dir: Path, tmp_path: Path
+) -> None:
+    """``--only clipped`` on the first 12k samples of trial 15: every level is a decoded capture (the
+    Range report says 2 g where a DK2 ramp does, nothing at 2.5 g), every strategy has a figure."""
+    pytest.importorskip("h5py")
+    from riftd.cli.bench import fusion_clipped as fc
+
+    res = fc.bench_clipped(broad_dir, with_peers=False, max_samples=12000)
+    trial = res["15_undisturbed_fast_translation_A"]
+    assert list(trial) == ["unclipped", "2g", "2.5g", "3g", "4g"]
+    for key in ("2g", "4g"):
+        rows = trial[key]["rows"]
+        assert {"riftd 6D", "riftd 6D, short-peak rebuild only", "vqf 6D, clipped events gated"} <= set(rows)
+        assert all(np.isfinite(r["inclination"]) for r in rows.values())
+    md = "\n".join(fc.clipped_md({"clipped": res}))
+    assert "| riftd 6D | " in md and "±2.5g" in md
+    if importlib.util.find_spec("matplotlib") is not None:
+        files = fc.plot_clipped({"clipped": res}, tmp_path)
+        assert files and Path(files[0]).stat().st_size > 0
