@@ -199,9 +199,11 @@ class _GltfReader:
             self.fail(where, f"type {kind!r} where {'/'.join(f'{w}-component' for w in widths)} is needed")
         dtype = np.dtype(_COMPONENT[ctype]).newbyteorder("<")
         count = self.int_(a, "count", where)
-        cap = 3 * self.budget.limits.max_triangles  # no accessor the scene can use holds more elements
+        lim = self.budget.limits
+        cap = 3 * lim.max_triangles  # no accessor the scene can use holds more elements
         if not 0 <= count <= cap:
-            self.fail(where, f"count {count} is outside [0, {cap}] (3 x the scene's triangle bound)")
+            bound = lim.named("3 x the scene's triangle bound", lim.triangles_setting)
+            self.fail(where, f"count {count} is outside [0, {cap}] ({bound})")
         byte_offset = self.int_(a, "byteOffset", where)
         if byte_offset < 0:
             self.fail(where, f"byteOffset must be >= 0, got {byte_offset}")

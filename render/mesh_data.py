@@ -51,6 +51,14 @@ class MeshLimits:
     max_bytes: int = 256 << 20  # per scene: every mesh file, buffer, image and .mtl read
     max_depth: int = 64  # glTF node nesting
     max_instances: int = 10_000  # glTF mesh placements (node graph walks)
+    #: Where a caller sets the triangle and byte bounds (a config key), named in the error so the
+    #: user knows what to raise; "" when the bound is this class's default and nothing sets it.
+    triangles_setting: str = ""
+    bytes_setting: str = ""
+
+    def named(self, what: str, setting: str) -> str:
+        """``what`` followed by the setting that sets it, when there is one."""
+        return f"{what}, set by {setting}" if setting else what
 
 
 class MeshBudget:
@@ -75,7 +83,9 @@ class MeshBudget:
             else:
                 msg = f"cannot read {exc.strerror or exc}"
             if "over the limit" in msg or "grew past" in msg:
-                msg += f" (what is left of the scene's {self.limits.max_bytes} bytes of mesh files)"
+                lim = self.limits
+                total = f"{lim.max_bytes} bytes ({lim.max_bytes / (1 << 20):g} MiB) of mesh files"
+                msg += f" (what is left of the scene's {lim.named(total, lim.bytes_setting)})"
             raise MeshError(where_path, where, msg) from None
         self.bytes_read += len(data)
         self.files += 1
@@ -87,7 +97,8 @@ class MeshBudget:
             raise MeshError(
                 path,
                 where,
-                f"{n} more triangles would take the scene past its bound of {self.limits.max_triangles} "
+                f"{n} more triangles would take the scene past its bound of "
+                f"{self.limits.named(str(self.limits.max_triangles), self.limits.triangles_setting)} "
                 f"({self.triangles} so far); simplify the model or raise the bound",
             )
         self.triangles += n

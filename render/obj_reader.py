@@ -123,9 +123,8 @@ def read_obj_mesh(path: Path, budget: MeshBudget | None = None) -> MeshData:
         if tag in ("v", "vn"):
             target = verts if tag == "v" else normals
             if len(target) // 3 >= max_vertices:
-                raise MeshError(
-                    path, f"line {n}", f"more than {max_vertices} {tag} lines (3 x the triangle bound)"
-                )
+                bound = budget.limits.named("3 x the triangle bound", budget.limits.triangles_setting)
+                raise MeshError(path, f"line {n}", f"more than {max_vertices} {tag} lines ({bound})")
             target.extend(_xyz(tag, parts, raw, path, n, len(target) // 3))
             if tag == "v" and len(parts) >= 7:
                 _count(skipped, SKIP_COLOR)

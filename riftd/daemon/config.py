@@ -154,6 +154,12 @@ def accel_range_g(v: Any) -> int:
     return v
 
 
+#: The most a config may raise the scene bounds to ([render] mesh_max_triangles, mesh_max_mib): at
+#: about 1 KiB a triangle at the peak of a load and BVH build (riftd.render.mesh_data.MeshLimits),
+#: 50 M triangles is about 50 GiB, and 16 GiB of mesh files is more than such a scene holds.
+MESH_MAX_TRIANGLES = 50_000_000
+MESH_MAX_MIB = 16 * 1024
+
 SCHEMA: dict[str, dict[str, Key]] = {
     "tracking": {
         "mode": Key(choice("6d", "9d")),
@@ -188,6 +194,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "nice": Key(number(0, 19, integer=True)),
         "sched": Key(choice("auto", "batch", "idle", "other")),
         "lp_threads": Key(lp_threads),
+        # start only: the operator's bound on what a scene may cost the daemon's memory (a socket
+        # client may not raise it), and the scene check's address space is sized from it
+        "mesh_max_triangles": Key(number(1, MESH_MAX_TRIANGLES, integer=True)),
+        "mesh_max_mib": Key(number(1, MESH_MAX_MIB, integer=True)),
     },
     "server": {
         "socket": Key(string),
@@ -301,6 +311,8 @@ IntKey = Literal[
     "render.ring_frames",
     "render.floor_scale",
     "render.nice",
+    "render.mesh_max_triangles",
+    "render.mesh_max_mib",
     "server.max_clients",
     "server.max_line_bytes",
     "server.max_batch",

@@ -33,6 +33,7 @@ from riftd.core.contracts import (
 from riftd.core.errors import ConfigError
 from riftd.daemon.config import HMD, Config
 from riftd.daemon.governor import Floor, RaycasterLimits, RenderGovernor, budget_from_config
+from riftd.daemon.scene_bounds import mesh_limits
 from riftd.daemon.traced import describe
 
 if TYPE_CHECKING:
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
 
     from riftd.daemon.present import WindowPresenter
     from riftd.render.frame_stats import FrameStats
+    from riftd.render.mesh_data import MeshLimits
     from riftd.render.raycaster import Raycaster
     from riftd.render.scene import Scene
     from riftd.render.settings import RenderSettings
@@ -92,29 +94,36 @@ def raycaster_limits() -> RaycasterLimits:
 #: under the API's CONFIG_SET_TIMEOUT_S (10 s, riftd/api/methods.py; a test holds the order), so a
 #: load that runs too long has stopped, its memory returned, by the time the API answers.
 SCENE_CHECK_TIMEOUT_S = 8.0
-#: The check process's address space (RLIMIT_AS): the default MeshLimits' peak (about 1 KiB a
-#: triangle at 2 M triangles) with room for Python, numpy and Pillow; past it the load fails, not the
-#: daemon.
-SCENE_CHECK_AS_BYTES = 6 << 30
+#: The check process's address space (RLIMIT_AS) is the scene bounds' peak (about 1 KiB a triangle
+#: at the peak of a load, MeshLimits' docstring, plus the mesh files' bytes) with this much room for
+#: Python, numpy and Pillow (6 GiB in all at the default bounds); past it the load fails, not the daemon.
+SCENE_CHECK_AS_ROOM = 4 << 30
+PEAK_BYTES_PER_TRIANGLE = 1 << 10
 
 
-def _load_scene(name: str) -> Scene:
+def scene_check_address_space(limits: MeshLimits) -> int:
+    """RLIMIT_AS for the check of a scene under ``limits``: a scene within its bounds fits."""
+    return SCENE_CHECK_AS_ROOM + limits.max_triangles * PEAK_BYTES_PER_TRIANGLE + limits.max_bytes
+
+
+def _load_scene(name: str, limits: MeshLimits) -> Scene:
     """The scene ``name`` (bundled name or path), read under the safe-file rule with every file its
     meshes pull in (render/scene.py, render/mesh_data.py: regular files only, O_NOFOLLOW|O_NONBLOCK,
-    checked on the descriptor, size-capped, side files inside the model's folder)."""
+    checked on the descriptor, size-capped, side files inside the model's folder), its meshes within
+    ``limits`` (the config's scene bounds, riftd/daemon/scene_bounds.py)."""
     from riftd.render.scene import load_scene
 
-    return load_scene(paths.scene_file(name))
+    return load_scene(paths.scene_file(name), limits)
 
 
-def _check_worker(conn: Connection, name: str, as_bytes: int) -> None:
+def _check_worker(conn: Connection, name: str, limits: MeshLimits, as_bytes: int) -> None:
     """The scene check's process: load the scene under an address-space bound, say what came of it."""
     import resource
 
     with contextlib.suppress(ValueError, OSError):  # a lower hard limit stays
         resource.setrlimit(resource.RLIMIT_AS, (as_bytes, resource.getrlimit(resource.RLIMIT_AS)[1]))
     try:
-        _load_scene(name)
+        _load_scene(name, limits)
     except MemoryError:
         conn.send(("error", f"scene {name}: loading it needs more than {as_bytes >> 20} MiB; refused"))
     except Exception as exc:  # what the load says is the reply: one line, no traceback
@@ -124,8 +133,9 @@ def _check_worker(conn: Connection, name: str, as_bytes: int) -> None:
     conn.close()
 
 
-def check_scene(name: str, timeout_s: float = SCENE_CHECK_TIMEOUT_S) -> None:
-    """Refuse a scene that does not load (``config.set`` asks before it accepts the change).
+def check_scene(name: str, config: Config, timeout_s: float = SCENE_CHECK_TIMEOUT_S) -> None:
+    """Refuse a scene that does not load within ``config``'s scene bounds (``config.set`` asks before
+    it accepts the change; the bounds are start-only keys, so the render process loads under the same).
 
     The load runs in a process of its own, spawned for the check and killed past ``timeout_s``: a
     killable process rather than a cancel flag, because a flag is only seen between reads and nodes,
@@ -133,11 +143,11 @@ def check_scene(name: str, timeout_s: float = SCENE_CHECK_TIMEOUT_S) -> None:
     wherever it is, gives back all its memory, and runs under its own RLIMIT_AS."""
     import multiprocessing as mp
 
+    limits = mesh_limits(config)
     ctx = mp.get_context("spawn")  # never fork a process that has threads
     reader, writer = ctx.Pipe(duplex=False)
-    proc = ctx.Process(
-        target=_check_worker, args=(writer, name, SCENE_CHECK_AS_BYTES), name="riftd-scene-check", daemon=True
-    )
+    args = (writer, name, limits, scene_check_address_space(limits))
+    proc = ctx.Process(target=_check_worker, args=args, name="riftd-scene-check", daemon=True)
     proc.start()
     writer.close()
     try:
@@ -168,6 +178,7 @@ class RaycastRenderer:
         self.ctx = create_context() if ctx is None else ctx
         self.hmd = Hmd.load(paths.config_file("hmd/dk2.toml"))
         self.scene_name: str = config["render.scene"]
+        self.limits = mesh_limits(config)  # start-only keys: every scene of this renderer has them
         self.governor: RenderGovernor[RenderSettings] | None = None
         self.last_frame: FrameStats | None = None  # the raycaster's own account of the last frame
         self.raycaster = self._raycaster(config)
@@ -175,7 +186,9 @@ class RaycastRenderer:
     def _raycaster(self, config: Config) -> Raycaster:
         from riftd.render.raycaster import Raycaster
 
-        return Raycaster(self.ctx, self.hmd, _load_scene(self.scene_name), self._governed(config))
+        return Raycaster(
+            self.ctx, self.hmd, _load_scene(self.scene_name, self.limits), self._governed(config)
+        )
 
     check_scene = staticmethod(check_scene)
 

@@ -28,14 +28,15 @@ class RuntimeConfig:
         self._pending: list[ConfigChange] = []
 
     def change(
-        self, params: Mapping[str, object], check_scene: Callable[[str], None] | None = None
+        self, params: Mapping[str, object], check_scene: Callable[[str, Config], None] | None = None
     ) -> ConfigChange:
         """Validate and apply a runtime change (raises ConfigError, and ``check_scene``'s ConfigError
-        for a scene that does not load). It applies from the next slot latched."""
+        for a scene that does not load under this config's scene bounds). It applies from the next
+        slot latched."""
         changes = validate(from_dotted(params), source="config.set", runtime=True)
         scene = changes.get("render", {}).get("scene")
         if scene is not None and check_scene is not None:
-            check_scene(scene)  # raises ConfigError naming the scene file's problem
+            check_scene(scene, self.config)  # raises ConfigError naming the scene file's problem
         with self._lock:
             self.config.set(changes)
             version = self.current.version + 1

@@ -37,7 +37,7 @@ STARTING = "starting"
 class ChecksScenes(Protocol):
     """A renderer factory that can tell whether a scene loads (before ``config.set`` accepts it)."""
 
-    def check_scene(self, name: str) -> None: ...
+    def check_scene(self, name: str, config: Config) -> None: ...
 
 
 @runtime_checkable

@@ -210,12 +210,24 @@ def daemon(tmp_path: Path) -> Iterator[StartDaemon]:
 # ----------------------------------------------------------------------------- in-process server
 
 
+def bundled_config() -> Config:
+    """The bundled defaults alone (no user file)."""
+    return Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
+
+
 class StandInPipeline:
     """A PipelineView with fixed content: enough to attack the API alone. ``n_frames`` records of
     about 450 bytes each (large replies), one pose at t = 1 that changes only when a test publishes."""
 
-    def __init__(self, n_frames: int = 1024, render_check: Callable[[str], None] | None = None):
-        self.config = Config.load(None, user_file=Path("/nonexistent/riftd.toml"))
+    def __init__(
+        self,
+        n_frames: int = 1024,
+        render_check: Callable[[str, Config], None] | None = None,
+        config: Config | None = None,
+    ):
+        """``render_check``: the scene check ``config.set`` runs (with ``config``: the bundled
+        defaults when None)."""
+        self.config = config or bundled_config()
         self.frames = n_frames
         self._frames: list[JsonObject] = [
             {
@@ -277,7 +289,7 @@ class StandInPipeline:
     def change_config(self, params: Mapping[str, object]) -> ConfigChange:
         scene = params.get("render.scene")
         if isinstance(scene, str) and self.render_check is not None:
-            self.render_check(scene)
+            self.render_check(scene, self.config)
         first: concurrent.futures.Future[int] = concurrent.futures.Future()
         first.set_result(self.frames)  # a stand-in: the next frame it would make
         return ConfigChange(self.config.set(params), 0, first)

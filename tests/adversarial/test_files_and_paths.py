@@ -22,7 +22,7 @@ from riftd.core.contracts import JsonObject
 from riftd.daemon import render_process
 from riftd.daemon.render_process import RaycastRenderer
 
-from .conftest import HANG_GUARD_S, MakeRaw, Serve, StandInPipeline
+from .conftest import HANG_GUARD_S, MakeRaw, Serve, StandInPipeline, bundled_config
 
 
 def _private(tmp_path: Path, name: str) -> Path:
@@ -210,26 +210,26 @@ def test_scene_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
     fifo = tmp_path / "scene.toml"
     os.mkfifo(fifo)
     with pytest.raises(Exception, match="FIFO"):  # ConfigError naming render.scene
-        RaycastRenderer.check_scene(str(fifo))
+        RaycastRenderer.check_scene(str(fifo), bundled_config())
 
 
 def test_scene_device_and_oversize_and_symlink_are_refused(tmp_path: Path) -> None:
     with pytest.raises(Exception, match="character device"):
-        RaycastRenderer.check_scene("/dev/zero")
+        RaycastRenderer.check_scene("/dev/zero", bundled_config())
     big = tmp_path / "big.toml"
     with open(big, "wb") as f:
         f.truncate(getattr(render_process, "SCENE_MAX_BYTES", 1 << 20) + 1)  # sparse: no disk used
     with pytest.raises(Exception, match="over the limit"):
-        RaycastRenderer.check_scene(str(big))
+        RaycastRenderer.check_scene(str(big), bundled_config())
     link = tmp_path / "link.toml"
     link.symlink_to(paths.scene_file("spheres"))
     with pytest.raises(Exception, match="symbolic link"):
-        RaycastRenderer.check_scene(str(link))
+        RaycastRenderer.check_scene(str(link), bundled_config())
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"\xff\xfe not utf-8")
     with pytest.raises(Exception, match="UTF-8"):
-        RaycastRenderer.check_scene(str(bad))
-    RaycastRenderer.check_scene("spheres")  # a bundled scene still loads
+        RaycastRenderer.check_scene(str(bad), bundled_config())
+    RaycastRenderer.check_scene("spheres", bundled_config())  # a bundled scene still loads
 
 
 def test_config_set_scene_fifo_does_not_block_the_api(served: Serve, raw: MakeRaw, tmp_path: Path) -> None:
@@ -285,7 +285,7 @@ def test_hostile_scene_files_get_a_named_error(tmp_path: Path, text: str) -> Non
     path = tmp_path / "hostile.toml"
     path.write_text(text)
     with pytest.raises(ConfigError) as info:
-        RaycastRenderer.check_scene(str(path))
+        RaycastRenderer.check_scene(str(path), bundled_config())
     assert "hostile.toml" in str(info.value)
 
 

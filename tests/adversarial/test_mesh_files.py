@@ -31,6 +31,7 @@ from .conftest import (
     Serve,
     StandInPipeline,
     StartDaemon,
+    bundled_config,
     child_env,
     limit_child,
 )
@@ -309,7 +310,7 @@ def test_scene_check_stops_before_the_api_gives_up() -> None:
 def test_a_timed_out_scene_check_is_killed(tmp_path: Path) -> None:
     """A check that runs past its time is a killed process, not a thread still reading."""
     with pytest.raises(Exception, match=r"took over 0\.01 s; stopped"):
-        render_process.check_scene("mesh_room", timeout_s=0.01)
+        render_process.check_scene("mesh_room", bundled_config(), timeout_s=0.01)
     assert not [p for p in multiprocessing.active_children() if p.name == "riftd-scene-check"]
 
 

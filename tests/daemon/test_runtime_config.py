@@ -164,7 +164,8 @@ def test_a_scene_is_checked_before_the_change_is_accepted(config: Config) -> Non
     rc = RuntimeConfig(config)
     asked: list[str] = []
 
-    def check(name: str) -> None:
+    def check(name: str, cfg: Config) -> None:
+        assert cfg is rc.config  # the scene bounds the check applies are this config's
         asked.append(name)
         raise ConfigError("render.scene", f"{name}: no such scene")
 

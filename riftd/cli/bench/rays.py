@@ -112,7 +112,7 @@ def run(ns: argparse.Namespace) -> int:
     opts = SceneOptions.read(ns)
     density: float = ns.density
     as_json: bool = ns.json
-    ctx, hmd, scene = load_inputs(opts.scene, opts.hmd)
+    ctx, hmd, scene = load_inputs(opts.scene, opts.hmd, opts.config)
     if opts.lens_overrides():
         hmd = hmd.replace(**opts.lens_overrides())
     from riftd.render.settings import DENSITY_RANGE

@@ -262,7 +262,7 @@ def run(ns: argparse.Namespace) -> int:
     rounds = args.rounds
     if rounds < 1 or (rounds < MIN_ROUNDS and not args.quick) or not (1 <= args.ref_spp <= 8):
         raise UserError(f"--rounds must be >= {MIN_ROUNDS} (any >= 1 with --quick) and --ref-spp in 1..8")
-    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd)
+    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd, args.scene.config)
     if args.scene.lens_overrides():
         hmd = hmd.replace(**args.scene.lens_overrides())
     try:

@@ -30,6 +30,7 @@ from riftd.core.errors import UserError
 if TYPE_CHECKING:
     import moderngl
 
+    from riftd.render.mesh_data import MeshLimits
     from riftd.render.optics import Hmd
     from riftd.render.scene import Scene
     from riftd.render.settings import RenderSettings
@@ -47,6 +48,7 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     """Scene / HMD / sampling options shared by `riftd render` and the render benchmarks."""
     names = ", ".join(bundled_scene_names()) or "none installed"
     p.add_argument("--scene", default="spheres", help=f"bundled scene name ({names}) or a .toml path")
+    add_bounds_option(p)
     p.add_argument(
         "--hmd", metavar="TOML", help="HMD description (default: the bundled configs/hmd/dk2.toml)"
     )
@@ -64,6 +66,29 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_bounds_option(p: argparse.ArgumentParser) -> None:
+    """``--config``: where an offline scene load takes the scene bounds from (``scene_limits``)."""
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="config file whose [render] mesh_max_triangles / mesh_max_mib bound the scene "
+        "(instead of $XDG_CONFIG_HOME/riftd/riftd.toml; its other keys are not used here)",
+    )
+
+
+def scene_limits(config_path: str | None) -> MeshLimits:
+    """The scene bounds of the config layers `riftd run` reads (the bundled defaults, then the user file
+    or ``config_path``), so a scene loads offline exactly when the daemon would load it."""
+    from riftd.core.errors import ConfigError
+    from riftd.daemon.config import Config
+    from riftd.daemon.scene_bounds import mesh_limits
+
+    try:
+        return mesh_limits(Config.load(config_path))
+    except ConfigError as exc:
+        raise UserError(f"configuration refused: {exc}") from None
+
+
 @dataclass(frozen=True)
 class SceneOptions:
     """What ``add_render_options`` adds: the scene, the HMD description and its lens model overrides."""
@@ -73,10 +98,11 @@ class SceneOptions:
     model: str | None
     spline: str | None
     bvh: str
+    config: str | None  # the config file with the scene bounds (None: the user file)
 
     @classmethod
     def read(cls, ns: argparse.Namespace) -> SceneOptions:
-        return cls(ns.scene, ns.hmd, ns.model, ns.spline, ns.bvh)
+        return cls(ns.scene, ns.hmd, ns.model, ns.spline, ns.bvh, ns.config)
 
     def lens_overrides(self) -> dict[str, str]:
         """``--model`` / ``--spline`` as ``Hmd.replace`` arguments (those given)."""
@@ -214,8 +240,11 @@ def settings_from_args(args: RenderArgs) -> RenderSettings:
         raise UserError(str(exc)) from None
 
 
-def load_inputs(scene_name: str, hmd_path: str | None) -> tuple[moderngl.Context, Hmd, Scene]:
-    """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, HMD config, no EGL)."""
+def load_inputs(
+    scene_name: str, hmd_path: str | None, config_path: str | None = None
+) -> tuple[moderngl.Context, Hmd, Scene]:
+    """(ctx, hmd, scene) or UserError naming what is wrong (scene file/line/key, the scene bounds of
+    ``config_path`` or the user file, HMD config, no EGL)."""
     from riftd.core.paths import scene_file
     from riftd.render.context import GLUnavailable, create_context
     from riftd.render.hmd_config import HmdConfigError
@@ -223,7 +252,7 @@ def load_inputs(scene_name: str, hmd_path: str | None) -> tuple[moderngl.Context
     from riftd.render.scene import SceneError, load_scene
 
     try:
-        scene = load_scene(scene_file(scene_name))
+        scene = load_scene(scene_file(scene_name), scene_limits(config_path))
     except SceneError as exc:
         raise UserError(f"scene: {exc}") from None
     try:
@@ -267,7 +296,7 @@ def run(ns: argparse.Namespace) -> int:
     if args.chroma is None:
         args = dataclasses.replace(args, chroma="rgb" if args.aov else "off")
     settings = settings_from_args(args)
-    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd)
+    ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd, args.scene.config)
     from riftd.core.paths import write_atomic
     from riftd.render.raycaster import Raycaster
 

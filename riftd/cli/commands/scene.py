@@ -3,9 +3,10 @@ outside ray tracer needs them, and what a scene's meshes hold.
 
 ``export`` writes float32 [N, 3 vertices, 3] in world space, after every node and scene transform, in the
 order the `prim` AOV of `riftd render` indexes, so a tool can recast the AOV's rays against the same
-triangles. ``info`` loads the scene as the renderer does (the same file rules and bounds) and prints its
-bounds, each mesh's triangles, instances, bounds and what its loader skipped, and the BVH's size and
-build time (built afresh, without the disk cache).
+triangles. ``info`` loads the scene as the renderer does (the same file rules, and the scene bounds of the
+config: the user file or ``--config FILE``) and prints its bounds, each mesh's triangles, instances,
+bounds and what its loader skipped, and the BVH's size and build time (built afresh, without the disk
+cache).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from riftd.cli.args import Subparsers, show_help
+from riftd.cli.commands.render import add_bounds_option, scene_limits
 from riftd.core.errors import UserError
 
 if TYPE_CHECKING:
@@ -36,22 +38,25 @@ def add_parser(sub: Subparsers) -> None:
     )
     e.add_argument("scene", help="bundled scene name or a .toml path")
     e.add_argument("--out", required=True, help="output .npy file")
+    add_bounds_option(e)
     e.set_defaults(func=run_export)
     i = ssub.add_parser(
         "info",
         help="bounds, triangles and instances per mesh, what was skipped, the BVH's size and build time",
     )
     i.add_argument("scene", help="bundled scene name or a .toml path")
+    add_bounds_option(i)
     i.set_defaults(func=run_info)
     p.set_defaults(func=show_help(p))
 
 
-def _load(name: str) -> Scene:
+def _load(name: str, config_path: str | None) -> Scene:
+    """The scene under the config's scene bounds, as the daemon loads it."""
     from riftd.core.paths import scene_file
     from riftd.render.scene import SceneError, load_scene
 
     try:
-        return load_scene(scene_file(name))
+        return load_scene(scene_file(name), scene_limits(config_path))
     except SceneError as exc:
         raise UserError(f"scene: {exc}") from None
 
@@ -65,7 +70,7 @@ def run_info(ns: argparse.Namespace) -> int:
 
     from riftd.render import bvh
 
-    scene = _load(ns.scene)
+    scene = _load(ns.scene, ns.config)
     folder = Path(scene.path).parent
     print(f"scene {scene.name} ({scene.path})")
     print(
@@ -105,7 +110,7 @@ def run_export(ns: argparse.Namespace) -> int:
     out = Path(ns.out)
     if out.suffix.lower() != ".npy":
         raise UserError(f"--out must end in .npy, got {out}")
-    scene = _load(ns.scene)
+    scene = _load(ns.scene, ns.config)
     tris = scene.triangles()
     try:
         np.save(out, tris)
