@@ -22,6 +22,7 @@ from riftd.render.gpu_scene import GpuScene
 from riftd.render.grid import Centres, Grid
 from riftd.render.optics import Hmd
 from riftd.render.settings import RenderSettings
+from riftd.render.temporal import TemporalReport, TemporalState
 
 _MIN_TIER = {1: 0, 2: 1, 4: 2}  # min_spacing -> lowest tier index (frame_stats.TIER_NAMES)
 
@@ -54,6 +55,7 @@ class DirectPipeline:
     radii: tuple[float, ...] | None
     lens: dict[str, UniformValue]
     bvh: bool
+    temporal: TemporalState | None = None  # temporal accumulate: the history (render/temporal.py)
 
     def defines(self) -> dict[str, object]:
         """The trace kernel's defines: the scene's features and this pipeline's options."""
@@ -64,7 +66,10 @@ class DirectPipeline:
                 ("SAMPLED", s.sampled),
                 ("FOV_SDK", s.fov == "sdk"),
                 ("CHROMA_RGB", s.chroma == "rgb"),
-                ("DIRECT_OUT", s.mode == "full" and s.chroma != "resample" and not s.sampled),
+                (
+                    "DIRECT_OUT",
+                    s.mode == "full" and s.chroma != "resample" and not s.sampled and self.temporal is None,
+                ),
             )
         )
         if s.spp > 1:
@@ -73,14 +78,32 @@ class DirectPipeline:
             d["GRID_OUT"] = None
         return d
 
-    def render(self, head: F64, eyes: F64, centres: Centres, frame_tag: int, aov: str | None = None) -> None:
-        """One frame into the output texture (``aov``: "eye" / "world" also writes the bound AOV buffers)."""
+    def render(
+        self, head: F64, eyes: F64, centres: Centres, frame_tag: int, aov: str | None = None
+    ) -> TemporalReport | None:
+        """One frame into the output texture (``aov``: "eye" / "world" also writes the bound AOV buffers;
+        such a re-trace neither jitters nor touches the temporal history). Returns the temporal state
+        after the frame (temporal accumulate), else None."""
         target = self.output.texture if self.grid.out is None else self.grid.out
         common = {**self.lens, "u_frame_tag": frame_tag}
+        temporal = self.temporal if aov is None else None
+        report = None
+        if temporal is not None:
+            common["u_jitter"] = temporal.current_jitter()
         if not self._trace(head, eyes, centres, common, aov, target):
-            self._resolve(head, eyes, common, target)
+            source = None
+            if temporal is not None:
+                grid = self.grid
+                mask = grid.mask if self.settings.fov == "sdk" else None
+                cam = {**common, **self.scene.uniforms(head, eyes)}
+                report = temporal.accumulate(
+                    self.programs, self.grid_hmd, grid.hdr, grid.luts[0], mask, cam, (head, eyes)
+                )
+                source = temporal.latest
+            self._resolve(head, eyes, common, target, source)
         if self.grid.out is not None:
             self._upscale(self.grid.out)
+        return report
 
     def _trace(
         self,
@@ -107,7 +130,11 @@ class DirectPipeline:
             grid.upload_tiers(self.grid_hmd, self.radii, centres, _MIN_TIER[s.min_spacing])
             grid.tiers.bind_to_image(1, read=True, write=False)
         defines = self.defines()
-        defines.update(_flags(("AOV", aov is not None), ("AOV_WORLD", aov == "world")))
+        jitter = self.temporal is not None and aov is None
+        if self.temporal is not None and aov is not None:
+            defines.pop("DIRECT_OUT", None)  # the re-trace resolves as the accumulated frames do
+        defines.update(_flags(("AOV", aov is not None), ("AOV_WORLD", aov == "world"), ("JITTER", jitter)))
+
         trace = self.programs.compute("k_trace.glsl", defines)
         set_uniforms(trace, {**common, **self.scene.uniforms(head, eyes)})
         if s.sampled:
@@ -130,29 +157,41 @@ class DirectPipeline:
         return not resample
 
     def _resolve(
-        self, head: F64, eyes: F64, common: dict[str, UniformValue], target: moderngl.Texture
+        self,
+        head: F64,
+        eyes: F64,
+        common: dict[str, UniformValue],
+        target: moderngl.Texture,
+        source: moderngl.Texture | None = None,
     ) -> None:
-        """Chroma resample's resolve: R and B taps at the lens table's source points, the guard band's
-        own rays where a tap would leave the valid image."""
+        """The resolve into the output: chroma resample's R and B taps at the lens table's source points,
+        the guard band's own rays where a tap would leave the valid image; chroma off (temporal only) a
+        tonemap. ``source``: the image to resolve (default the traced or reconstructed one)."""
         s, grid = self.settings, self.grid
         vw, vh = self.grid_hmd.viewport_size
-        source = grid.reconstruction() if s.sampled else grid.hdr
-        all_valid = not s.sampled and s.fov == "panel"
+        history = source is not None
+        if source is None:
+            source = grid.reconstruction() if s.sampled else grid.hdr
+        resample = s.chroma == "resample"
+        all_valid = not s.sampled and s.fov == "panel" and resample
         rdef = _flags(
             ("FOV_SDK", s.fov == "sdk"),
-            ("CHROMA_RESAMPLE", True),
+            ("CHROMA_RESAMPLE", resample),
             ("ALL_VALID", all_valid),
             ("GRID_OUT", grid.scale > 1),
-            ("GUARD", True),
+            ("GUARD", resample),
+            ("HISTORY_IN", history),
         )
-        self._trace_guard(common, head, eyes)
+        if resample:
+            self._trace_guard(common, head, eyes)
         resolve = self.programs.compute("k_resolve.glsl", rdef)
         set_uniforms(resolve, common)
-        grid.guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
-        assert grid.guard_rad is not None  # made with the guard map
-        grid.guard_rad.bind_to_image(8, read=True, write=False)
+        if resample:
+            grid.guard.bind_to_image(7, read=True, write=False)  # unit 7 (the reconstruction's) is free here
+            assert grid.guard_rad is not None  # made with the guard map
+            grid.guard_rad.bind_to_image(8, read=True, write=False)
+            grid.luts[2].bind_to_image(6, read=True, write=False)
         source.bind_to_image(0, read=True, write=False)
-        grid.luts[2].bind_to_image(6, read=True, write=False)
         target.bind_to_image(2, read=False, write=True)
         if all_valid:
             source.use(location=0)

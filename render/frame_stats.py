@@ -38,6 +38,8 @@ class FrameStats:
     ``gpu_ms`` is the timer-query time (NaN where the driver cannot time compute work, e.g. llvmpipe);
     ``wall_ms`` the host time of render() including the counter read-back (a full sync).
     ``holes``: displayed pixels without a value (always 0 unless reconstruction is broken).
+    ``temporal``: temporal accumulate's state after the frame (render/temporal.py TemporalReport:
+    history_valid, reset_reason, frames_accumulated), else None.
     """
 
     rays: RayCounts
@@ -51,6 +53,7 @@ class FrameStats:
     fov: str = ""
     scale: int = 1  # grid scale the frame was traced at (counts refer to that grid)
     extra: dict[str, object] = field(default_factory=dict)
+    temporal: dict[str, object] | None = None
 
     def as_dict(self) -> JsonObject:
         """Plain JSON-able dict (NaN times become None)."""

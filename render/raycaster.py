@@ -14,6 +14,7 @@ render/frame_stats.py), GPU time from timer queries.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -42,6 +43,7 @@ from riftd.render.settings import (
     AOVS,
     RenderSettings,
 )
+from riftd.render.temporal import TemporalState
 
 from riftd.core import quat
 
@@ -77,6 +79,7 @@ class Raycaster:
         self.gpu_timer = "llvmpipe" not in str(ctx.info.get("GL_RENDERER", "")).lower()
         self.gpu_scene = GpuScene(ctx, scene, self._counters)
         self._baselines: dict[PipelineKey, ConventionalPipeline] = {}
+        self._temporal: TemporalState | None = None  # made on the first temporal setting
         self.settings = RenderSettings()
         self._pipeline: DirectPipeline | ConventionalPipeline  # set by update_settings
         self.update_settings(settings or RenderSettings())
@@ -122,6 +125,12 @@ class Raycaster:
             if self.gpu_scene.uses_bvh(settings.bvh):
                 self.gpu_scene.ensure_bvh()
             pipeline = self._direct(settings, hmd, scale, self._radii(settings, hmd), lens)
+        if settings.temporal != "off" and isinstance(pipeline, DirectPipeline):
+            if self._temporal is None:
+                self._temporal = TemporalState(self.ctx, grid_hmd.resolution)
+            if settings != self.settings and self._temporal.frames > 0:
+                self._temporal.reset("settings")  # a mode or setting change: the history no longer fits
+            pipeline = dataclasses.replace(pipeline, temporal=self._temporal)
         self.hmd, self.settings, self._pipeline = hmd, settings, pipeline
 
     def _radii(self, settings: RenderSettings, hmd: Hmd) -> tuple[float, ...] | None:
@@ -276,17 +285,20 @@ class Raycaster:
         self._last_pose = (head, eyes, gaze)
         self._next_tag()
         self._counters.write(bytes(2 * CTR_PER_EYE * 4))
+        temporal = None
         with self._query:
             if isinstance(self._pipeline, ConventionalPipeline):
                 self._pipeline.render(head, eyes, self.settings)
             else:
-                self._pipeline.render(head, eyes, self._centre_tans(gaze), self._frame)
+                temporal = self._pipeline.render(head, eyes, self._centre_tans(gaze), self._frame)
         counts = read_counters(self._counters.read())
         wall_ms = (time.perf_counter() - t0) * 1e3
         gpu_ms = self._query.elapsed / 1e6 if self.gpu_timer else math.nan
         s = self.settings
         info = FrameInfo(self._frame, s.mode, s.chroma, s.fov, self.grid.scale, s.sampled)
-        return frame_stats(counts, info, gpu_ms, wall_ms)
+        stats = frame_stats(counts, info, gpu_ms, wall_ms)
+        stats.temporal = temporal.as_dict() if temporal is not None else None
+        return stats
 
     # ---------------------------------------------------------------------------------- outputs
     def read_image(self) -> NDArray[np.uint8]:
@@ -339,6 +351,8 @@ class Raycaster:
         for grid in self._grids.values():
             grid.release()
         self._counters.release()
+        if self._temporal is not None:
+            self._temporal.release()
         for b in self._baselines.values():
             b.release()
         self._baselines.clear()

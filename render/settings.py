@@ -26,6 +26,7 @@ BVH_AUTO_MIN_OBJECTS = 16
 # (0.1 = a 118 x 146 eye buffer, 3.0 = 3546 x 4383, about 2 x 124 MB of rgba16f).
 DENSITY_RANGE = (0.1, 3.0)
 RENDER_SCALES = (1, 2)  # display pixels per grid pixel and axis (RenderSettings.scale)
+TEMPORALS = ("off", "accumulate")  # RenderSettings.temporal: render/temporal.py
 
 #: Per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up.
 Gaze = tuple[tuple[float, float], tuple[float, float]]
@@ -59,6 +60,9 @@ class RenderSettings:
       dynamic resolution). Ray counts then refer to grid pixels. Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
+    - temporal: "off" | "accumulate" (direct full mode, chroma off or resample, scale 1, spp 1): each frame
+      traces one ray per pixel at a sub-pixel jitter (R2 sequence by frame index) and blends it into a
+      history reprojected by the pose change (render/temporal.py); a settings change resets the history.
     - bvh: "auto" (a BVH for meshes and for >= BVH_AUTO_MIN_OBJECTS spheres + boxes), "on", or "off"
       (every ray tests every object; the benchmark's comparison).
     """
@@ -82,6 +86,7 @@ class RenderSettings:
     shader: str = "scene"
     ipd_m: float = 0.064
     bvh: str = "auto"
+    temporal: str = "off"
 
     def validate(self) -> RenderSettings:
         """This object, or ValueError naming the first field out of range."""
@@ -102,6 +107,18 @@ class RenderSettings:
         self._validate_sampling(check)
         check(self.shader in ("scene", "all"), f"shader must be 'scene' or 'all', got {self.shader!r}")
         check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
+        check(self.temporal in TEMPORALS, f"temporal must be one of {TEMPORALS}, got {self.temporal!r}")
+        check(
+            self.temporal == "off"
+            or (
+                self.mode == "full"
+                and self.chroma != "rgb"
+                and not self.sampled
+                and self.spp == 1
+                and self.scale == 1
+            ),
+            "temporal accumulate needs mode full, chroma off or resample, min_spacing 1, spp 1 and scale 1",
+        )
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
         if self.gaze is not None:
             g = np.asarray(self.gaze, dtype=np.float64)

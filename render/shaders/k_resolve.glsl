@@ -19,6 +19,12 @@ layout(rg32f, binding = 8) uniform readonly image2D u_guard_rad;  // their radia
 #endif
 
 layout(rgba32f, binding = 0) uniform readonly image2D u_hdr;
+#ifdef HISTORY_IN
+// temporal accumulation's history (k_accum.glsl): alpha = its frames, 0 where not displayed
+#define IS_VALID(v) ((v).a > 0.0)
+#else
+#define IS_VALID(v) ((v).a == float(u_frame_tag))
+#endif
 layout(rgba8, binding = 2) uniform writeonly image2D u_out;
 
 #ifdef CHROMA_RESAMPLE
@@ -48,13 +54,13 @@ float tap(vec2 s, int eye, int channel, float fallback) {
     vec4 v;
     float w;
     v = imageLoad(u_hdr, i0);                  w = (1.0 - f.x) * (1.0 - f.y);
-    if (v.a == float(u_frame_tag)) { acc += w * v[channel]; wsum += w; }
+    if (IS_VALID(v)) { acc += w * v[channel]; wsum += w; }
     v = imageLoad(u_hdr, ivec2(i1.x, i0.y));   w = f.x * (1.0 - f.y);
-    if (v.a == float(u_frame_tag)) { acc += w * v[channel]; wsum += w; }
+    if (IS_VALID(v)) { acc += w * v[channel]; wsum += w; }
     v = imageLoad(u_hdr, ivec2(i0.x, i1.y));   w = (1.0 - f.x) * f.y;
-    if (v.a == float(u_frame_tag)) { acc += w * v[channel]; wsum += w; }
+    if (IS_VALID(v)) { acc += w * v[channel]; wsum += w; }
     v = imageLoad(u_hdr, i1);                  w = f.x * f.y;
-    if (v.a == float(u_frame_tag)) { acc += w * v[channel]; wsum += w; }
+    if (IS_VALID(v)) { acc += w * v[channel]; wsum += w; }
     return wsum > 1e-6 ? acc / wsum : fallback;
 }
 #endif
@@ -71,7 +77,7 @@ void main() {
         if (displayed(q, eye)) {
             alpha = 1.0;
             vec4 v = imageLoad(u_hdr, fb);
-            if (v.a == float(u_frame_tag)) {
+            if (IS_VALID(v)) {
 #ifdef CHROMA_RESAMPLE
                 vec4 src = imageLoad(u_lut2, fb);
 #ifdef GUARD

@@ -5,7 +5,9 @@
 // Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
 // DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray origins /
 // directions / depth / ids / triangle indices; AOV_WORLD: directions in world space), HAS_* scene
-// features. With one sample per pixel the tan-angles come from the
+// features. JITTER (temporal accumulation, render/temporal.py): the one ray per pixel goes through
+// fb + 0.5 + u_jitter (lens.glsl evaluated there), and the HDR alpha holds the green ray's first-hit
+// distance (-1 on a miss; -2 at a pixel not displayed) for k_accum.glsl's reprojection. With one sample per pixel the tan-angles come from the
 // per-pixel lens table (k_lens_lut.glsl, the same lens model); sub-samples evaluate lens.glsl directly.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
@@ -35,6 +37,10 @@ layout(std430, binding = 14) buffer PrimBuf { int aov_prim[]; };        // [1080
 #define SPP_N 1
 #endif
 
+#ifdef JITTER
+uniform vec2 u_jitter;  // this frame's sub-pixel offset, each component in [-0.5, 0.5)
+#endif
+
 vec3 trace_channel(vec2 tan_c, int eye, out Hit first) {
     return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first);  // a rotation keeps it unit
 }
@@ -47,7 +53,9 @@ void trace_point(ivec2 q, int eye, int tier) {
     vec2 t_r, t_g, t_b;
     for (int sy = 0; sy < SPP_N; ++sy) {
         for (int sx = 0; sx < SPP_N; ++sx) {
-#if SPP_N == 1
+#if defined(JITTER)
+            lens_forward(vec2(fb) + 0.5 + u_jitter, eye, t_r, t_g, t_b);
+#elif SPP_N == 1
             vec4 l0 = imageLoad(u_lut0, fb);
             t_g = l0.xy;
             t_r = l0.zw;
@@ -72,7 +80,9 @@ void trace_point(ivec2 q, int eye, int tier) {
         }
     }
     col /= float(SPP_N * SPP_N);
-#ifdef DIRECT_OUT
+#if defined(JITTER)
+    imageStore(u_hdr, fb, vec4(col, hit_g.t < 0.5 * T_MAX ? hit_g.t : -1.0));
+#elif defined(DIRECT_OUT)
     imageStore(u_out, fb, vec4(tonemap(col), 1.0));
 #else
     imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
@@ -137,6 +147,9 @@ void main() {
         } else {
 #ifdef DIRECT_OUT
             imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, MASKED_ALPHA));
+#endif
+#ifdef JITTER
+            imageStore(u_hdr, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, -2.0));
 #endif
         }
     }

@@ -3,7 +3,8 @@
 Configurations: conventional (the SDK pipeline) at several eye-buffer densities with clamp-to-edge taps,
 plus its `sdk` (clamp + the SDK's edge vignette) and `black` (0 outside the eye buffer) variants at density 1; direct
 full panel with chroma off / resample / rgb; direct inside the SDK FOV; adaptive at several ring radii and
-foveated at several falloffs (the sparse modes' ray budgets). Two references, both direct through the
+foveated at several falloffs (the sparse modes' ray budgets); direct with temporal accumulation (`taa`:
+jittered rays, reprojected history) after --warmup still frames. Two references, both direct through the
 lens model: `box` = chroma rgb with N x N stratified sub-samples per pixel averaged (a box filter, which
 rewards blur), and `exact` = each channel's own ray through the pixel centre (point-sampled, no filter;
 direct rgb scores 0 against it by construction). Errors are PSNR / SSIM / FLIP (10 pixels per degree)
@@ -13,7 +14,9 @@ interleaved (A B C ... A B C ...), >= 5 rounds after a warm-up frame; per config
 the min-max spread of wall time and process CPU time (llvmpipe's threads are in-process), GPU time from
 timer queries where the driver times compute (not llvmpipe). Ratios are paired per round (same round,
 same load) and reported as median [min, max]; a target counts as met only at the spread's worse end.
-Writes report.md, results.json and pareto.png into --out (default reports/render).
+Then a moving-head sequence (render_motion.py: a scripted head turn, FLIP per frame against the `box`
+reference at each frame's pose, its mean and worst frame, and the flicker). Writes report.md,
+results.json, pareto.png and pareto-motion.png into --out (default reports/render).
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from riftd.cli.args import Subparsers
-from riftd.cli.bench.render_report import REFS, plot, report, spread, targets
+from riftd.cli.bench.render_motion import MOTION_LABELS, measure_motion, plot_motion
+from riftd.cli.bench.render_report import BASELINE, REFS, plot, report, spread, targets
 from riftd.cli.commands.render import SceneOptions, add_render_options, load_inputs
 from riftd.core.errors import UserError
 
@@ -44,6 +48,7 @@ if TYPE_CHECKING:
 
 EDGE_BAND_PX = 12
 MIN_ROUNDS = 5
+STILL_WARMUP = 20  # still frames before a temporal configuration is measured (its history caps at 16)
 
 
 def add_parser(bsub: Subparsers) -> None:
@@ -64,6 +69,25 @@ def add_parser(bsub: Subparsers) -> None:
         "--replot",
         metavar="RESULTS_JSON",
         help="rewrite report.md and pareto.png from an earlier run's results.json (no rendering)",
+    )
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=STILL_WARMUP,
+        help=f"still frames rendered before a temporal configuration is measured (default {STILL_WARMUP})",
+    )
+    p.add_argument(
+        "--motion-frames",
+        type=int,
+        default=6,
+        help="measured frames of the moving-head sequence (default 6; 0: no sequence)",
+    )
+    p.add_argument("--motion-warmup", type=int, default=8, help="unmeasured frames before them (default 8)")
+    p.add_argument(
+        "--only",
+        action="append",
+        metavar="TEXT",
+        help="keep only configurations whose label contains TEXT (repeatable; the baseline always stays)",
     )
     p.add_argument(
         "--quick",
@@ -112,7 +136,24 @@ def configurations(quick: bool, samp: dict[str, Any]) -> list[dict[str, Any]]:
     for f in falloffs:
         add("foveated", f"foveated falloff {f:g} resample", mode="foveated", falloff_deg=f, chroma="resample")
     add("shader_all", "direct panel off, all features compiled", mode="full", chroma="off", shader="all")
+    for chroma, fov in (("resample", "panel"), ("off", "panel"), ("resample", "sdk")):
+        where = "panel" if fov == "panel" else "sdk-fov"
+        add(
+            "temporal",
+            f"direct {where} {chroma} taa",
+            mode="full",
+            chroma=chroma,
+            fov=fov,
+            temporal="accumulate",
+        )
     return rows
+
+
+def select(rows: list[dict[str, Any]], only: list[str] | None) -> list[dict[str, Any]]:
+    """The rows whose label contains one of ``only`` (all rows for None), and always the baseline."""
+    if not only:
+        return rows
+    return [r for r in rows if r["label"] == BASELINE or any(o in r["label"] for o in only)]
 
 
 def regions(hmd: Hmd) -> dict[str, NDArray[np.bool_]]:
@@ -143,16 +184,24 @@ class Progress(Protocol):
 
 
 def measure(
-    ctx: moderngl.Context, hmd: Hmd, scene: Scene, quick: bool, rounds: int, ref_spp: int, progress: Progress
+    ctx: moderngl.Context,
+    hmd: Hmd,
+    scene: Scene,
+    rows: list[dict[str, Any]],
+    rounds: int,
+    ref_spp: int,
+    warmup: int,
+    progress: Progress,
 ) -> dict[str, Any]:
-    """References, one warm-up frame per configuration (image + errors), then the interleaved rounds."""
+    """References, one warm-up frame per configuration (``warmup`` for a temporal one, in a renderer of
+    its own that keeps its history) with its image and errors, then the interleaved rounds."""
     from riftd.render import metrics
     from riftd.render.raycaster import Raycaster
     from riftd.render.settings import RenderSettings
 
     masks = regions(hmd)
     rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=ref_spp))
-    rows = configurations(quick, hmd.config["sampling"])
+    own: dict[str, Raycaster] = {}  # temporal rows: their history survives the other rows' frames
     results: list[dict[str, Any]] = []
     refs: dict[str, NDArray[np.uint8]] = {}
     ref_info: dict[str, dict[str, Any]] = {}
@@ -172,9 +221,15 @@ def measure(
         ref_info["exact"]["spp"] = 1
         for row in rows:
             progress.set_description(row["label"])
-            rc.update_settings(RenderSettings(**row["settings"]))
-            stats = rc.render()
-            img = rc.read_image()
+            r_rc = rc
+            if row["settings"].get("temporal", "off") != "off":
+                r_rc = own[row["label"]] = Raycaster(ctx, hmd, scene, RenderSettings(**row["settings"]))
+                for _ in range(max(0, warmup - 1)):
+                    r_rc.render()
+            else:
+                rc.update_settings(RenderSettings(**row["settings"]))
+            stats = r_rc.render()
+            img = r_rc.read_image()
             errors = {k: metrics.region_errors(refs[k], img, masks) for k in REFS}
             results.append(
                 {
@@ -182,6 +237,7 @@ def measure(
                     "rays": stats.rays,
                     "pixels_reconstructed": stats.pixels_reconstructed,
                     "errors": errors,
+                    "temporal": stats.temporal,
                     "flip": errors["box"]["all"]["flip"],
                     "psnr": errors["box"]["all"]["psnr"],
                     "ssim": errors["box"]["all"]["ssim"],
@@ -194,9 +250,10 @@ def measure(
         for i in range(rounds):
             progress.set_description(f"timing round {i + 1}/{rounds}")
             for r in results:
-                rc.update_settings(RenderSettings(**r["settings"]))
+                r_rc = own.get(r["label"], rc)
+                r_rc.update_settings(RenderSettings(**r["settings"]))  # the same settings keep a history
                 c0 = time.process_time()
-                stats = rc.render()
+                stats = r_rc.render()
                 r["_cpu"].append((time.process_time() - c0) * 1e3)
                 r["_wall"].append(stats.wall_ms)
                 r["_gpu"].append(stats.gpu_ms)
@@ -204,6 +261,8 @@ def measure(
         gpu_timer = rc.gpu_timer
     finally:
         rc.release()
+        for o in own.values():
+            o.release()
     for r in results:
         r["wall_ms_rounds"] = [round(v, 2) for v in r.pop("_wall")]
         r["cpu_ms_rounds"] = [round(v, 2) for v in r.pop("_cpu")]
@@ -228,6 +287,8 @@ def replot(path: Path, out: Path) -> int:
 
     (out / "results.json").write_text(json.dumps(json_safe(res), indent=2) + "\n")
     plot(res, out / "pareto.png")
+    if "motion" in res:
+        plot_motion(res["motion"], out / "pareto-motion.png")
     (out / "report.md").write_text(report(res))
     print(f"wrote {out / 'report.md'}, {out / 'pareto.png'}", file=sys.stderr)
     return 0
@@ -241,6 +302,10 @@ class BenchRenderArgs:
     ref_spp: int
     replot: Path | None
     quick: bool
+    warmup: int
+    motion_frames: int
+    motion_warmup: int
+    only: list[str] | None
 
     @classmethod
     def read(cls, ns: argparse.Namespace) -> BenchRenderArgs:
@@ -252,6 +317,10 @@ class BenchRenderArgs:
             ns.ref_spp,
             Path(ns.replot) if ns.replot else None,
             ns.quick,
+            ns.warmup,
+            ns.motion_frames,
+            ns.motion_warmup,
+            ns.only,
         )
 
 
@@ -262,6 +331,8 @@ def run(ns: argparse.Namespace) -> int:
     rounds = args.rounds
     if rounds < 1 or (rounds < MIN_ROUNDS and not args.quick) or not (1 <= args.ref_spp <= 8):
         raise UserError(f"--rounds must be >= {MIN_ROUNDS} (any >= 1 with --quick) and --ref-spp in 1..8")
+    if not (1 <= args.warmup <= 1000 and 0 <= args.motion_frames <= 1000 and 0 <= args.motion_warmup <= 1000):
+        raise UserError("--warmup must be in 1..1000, --motion-frames and --motion-warmup in 0..1000")
     ctx, hmd, scene = load_inputs(args.scene.scene, args.scene.hmd)
     if args.scene.lens_overrides():
         hmd = hmd.replace(**args.scene.lens_overrides())
@@ -275,12 +346,20 @@ def run(ns: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create {out}: {exc.strerror or exc}") from None
-    n_rows = len(configurations(args.quick, hmd.config["sampling"])) + len(REFS) + rounds
+    rows = select(configurations(args.quick, hmd.config["sampling"]), args.only)
+    motion_rows = [r for r in rows if r["label"] in MOTION_LABELS] if args.motion_frames else []
+    n_motion = args.motion_warmup + args.motion_frames if motion_rows else 0
+    n_rows = len(rows) + len(REFS) + rounds + n_motion
     from riftd.render.context import describe
 
     info = describe(ctx)
     with tqdm(total=n_rows, desc="reference", file=sys.stderr, unit="step") as bar:
-        res = measure(ctx, hmd, scene, args.quick, rounds, ref_spp, bar)
+        res = measure(ctx, hmd, scene, rows, rounds, ref_spp, args.warmup, bar)
+        if motion_rows:
+            masks = regions(hmd)
+            res["motion"] = measure_motion(
+                ctx, hmd, scene, motion_rows, masks, args.motion_warmup, args.motion_frames, ref_spp, bar
+            )
     res.update(
         scene=scene.name,
         rounds=rounds,
@@ -297,6 +376,8 @@ def run(ns: argparse.Namespace) -> int:
 
     (out / "results.json").write_text(json.dumps(json_safe(res), indent=2, default=_json_default) + "\n")
     plot(res, out / "pareto.png")
+    if "motion" in res:
+        plot_motion(res["motion"], out / "pareto-motion.png")
     text = report(res)
     (out / "report.md").write_text(text)
     print(text)

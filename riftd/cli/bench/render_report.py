@@ -23,6 +23,7 @@ GROUP_COLOURS = {
     "adaptive": "tab:green",
     "foveated": "tab:purple",
     "shader_all": "tab:gray",
+    "temporal": "tab:olive",
 }
 PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared machine it is noisy)
 
@@ -185,6 +186,8 @@ def _target_lines(t: dict[str, Any]) -> list[str]:
         ("off", "no CA correction"),
         ("rgb", "3 rays per pixel"),
     ):
+        if f"direct_{chroma}_meets" not in t:
+            continue
         lines.append(
             f"- Direct full panel, chroma {chroma} ({what}): wall {_ratio(t[f'direct_{chroma}_time_ratio'])}, "
             f"CPU {_ratio(t[f'direct_{chroma}_cpu_ratio'])} of conventional (target <= {TARGET_DIRECT_TIME} "
@@ -192,16 +195,25 @@ def _target_lines(t: dict[str, Any]) -> list[str]:
             f"(target < 0): {yes[t[f'direct_{chroma}_meets']]}."
         )
     for group in ("adaptive", "foveated"):
+        if f"{group}_meets" not in t:
+            continue
         lines.append(
             f"- {t[f'{group}_label']}: {t[f'{group}_ray_ratio']:.3f}x conventional primary rays (target <= "
             f"{TARGET_SPARSE_RAYS}), wall {_ratio(t[f'{group}_time_ratio'])}, FLIP "
             f"{t[f'{group}_flip_minus_direct']:+.4f} vs direct resample (target <= +{TARGET_SPARSE_FLIP}): "
             f"{yes[t[f'{group}_meets']]}."
         )
-    lines.append(
-        f"- Scene-generated shader vs every feature compiled in: {_ratio(t['generated_vs_all_features'])} "
-        "the frame time."
-    )
+    if "generated_vs_all_features" in t:
+        lines.append(
+            f"- Scene-generated shader vs every feature compiled in: {_ratio(t['generated_vs_all_features'])} "
+            "the frame time."
+        )
+    for label, v in t.get("temporal", {}).items():
+        lines.append(
+            f"- {label}: CPU {_ratio(v['cpu_ratio'])} of {t['baseline']}, FLIP "
+            f"{v['flip_box_minus_conventional']:+.4f} (box) / {v['flip_exact_minus_conventional']:+.4f} (exact) "
+            "against it."
+        )
     return lines
 
 
@@ -233,6 +245,11 @@ def report(res: dict[str, Any]) -> str:
         + _pareto_lines(res["targets"])
     )
     lines += ["![error vs CPU frame time](pareto.png)", ""]
+    if "motion" in res:
+        from riftd.cli.bench.render_motion import motion_report
+
+        lines += motion_report(res["motion"], res["targets"]["motion"])
+        lines += ["", "![error vs CPU frame time, in motion](pareto-motion.png)", ""]
     return "\n".join(lines)
 
 
@@ -272,11 +289,16 @@ def beaten_by(res: dict[str, Any], ref: str, cost: str = "wall_ms") -> list[dict
 
 
 def targets(res: dict[str, Any]) -> dict[str, Any]:
+    """The targets of a run (rows a ``--only`` run left out are skipped)."""
+    from riftd.cli.bench.render_motion import motion_targets
+
     rows = {r["label"]: r for r in res["rows"]}
     conv = rows[BASELINE]
     out: dict[str, Any] = {"baseline": BASELINE}
     for chroma in ("off", "resample", "rgb"):
-        d = rows[f"direct panel {chroma}"]
+        d = rows.get(f"direct panel {chroma}")
+        if d is None:
+            continue
         ratio = paired_ratio(d, conv)
         cpu = paired_ratio(d, conv, "cpu_ms_rounds")
         out[f"direct_{chroma}_time_ratio"] = ratio
@@ -284,8 +306,12 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
         out[f"direct_{chroma}_flip_minus_conventional"] = d["flip"] - conv["flip"]
         out[f"direct_{chroma}_meets"] = ratio["max"] <= TARGET_DIRECT_TIME and d["flip"] < conv["flip"]
     for group in ("adaptive", "foveated"):
-        r = next(x for x in res["rows"] if x["group"] == group and x["settings"]["chroma"] == "resample")
-        d = rows["direct panel resample"]
+        r = next(
+            (x for x in res["rows"] if x["group"] == group and x["settings"]["chroma"] == "resample"), None
+        )
+        d = rows.get("direct panel resample")
+        if r is None or d is None:
+            continue
         ray_ratio = r["rays"]["primary"] / conv["rays"]["primary"]
         out[f"{group}_label"] = r["label"]
         out[f"{group}_ray_ratio"] = ray_ratio
@@ -294,9 +320,23 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
         out[f"{group}_meets"] = (
             ray_ratio <= TARGET_SPARSE_RAYS and r["flip"] - d["flip"] <= TARGET_SPARSE_FLIP
         )
-    out["generated_vs_all_features"] = paired_ratio(
-        rows["direct panel off"], rows["direct panel off, all features compiled"]
-    )
+    if "direct panel off" in rows and "direct panel off, all features compiled" in rows:
+        out["generated_vs_all_features"] = paired_ratio(
+            rows["direct panel off"], rows["direct panel off, all features compiled"]
+        )
+    out["temporal"] = {
+        r["label"]: {
+            "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
+            "flip_box_minus_conventional": r["errors"]["box"]["all"]["flip"]
+            - conv["errors"]["box"]["all"]["flip"],
+            "flip_exact_minus_conventional": r["errors"]["exact"]["all"]["flip"]
+            - conv["errors"]["exact"]["all"]["flip"],
+        }
+        for r in res["rows"]
+        if r["group"] == "temporal"
+    }
     out["beaten"] = {ref: beaten_by(res, ref) for ref in REFS}
     out["beaten_cpu"] = {ref: beaten_by(res, ref, "cpu_ms") for ref in REFS}
+    if "motion" in res:
+        out["motion"] = motion_targets(res["motion"], BASELINE)
     return out
