@@ -1,0 +1,168 @@
+"""Temporal accumulation (render/temporal.py, k_accum.glsl): the jitter sequence, the lens model's inverse
+table, the state in the frame stats and its resets, determinism, convergence towards the box filter, and
+a reprojection that follows the head."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import moderngl
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+from riftd.render.optics import Hmd
+from riftd.render.raycaster import Raycaster
+from riftd.render.scene import Scene, parse_scene
+from riftd.render.settings import RenderSettings
+from riftd.render.temporal import MAX_FRAMES, inverse_radius_table, jitter
+
+from riftd.core import quat
+
+TAA = RenderSettings(mode="full", chroma="resample", temporal="accumulate")
+# The checker near the horizon and the ball's outline: where one ray per pixel aliases.
+CROP = (slice(380, 700), slice(200, 760))
+
+
+def test_jitter_is_a_low_discrepancy_sequence_of_the_frame_index() -> None:
+    pts = np.array([jitter(k) for k in range(64)])
+    assert ((pts >= -0.5) & (pts < 0.5)).all()
+    assert jitter(0) == (0.0, 0.0)  # the first frame is the plain point-sampled one
+    assert [jitter(k) for k in range(8)] == [jitter(k) for k in range(8)]  # no state, no clock
+    # R2: every cell of a 4 x 4 grid over the pixel gets at least one of the first 16 offsets' neighbours
+    cells = np.floor((pts[:32] + 0.5) * 4).astype(int)
+    assert len({(int(a), int(b)) for a, b in cells}) == 16
+    assert np.abs(pts.mean(axis=0)).max() < 0.02  # centred on the pixel: no drift of the average
+
+
+def test_inverse_radius_table_maps_every_pixel_back_to_itself(hmd: Hmd) -> None:
+    table, t_max = inverse_radius_table(hmd)
+    vw, vh = hmd.viewport_size
+    for eye in (0, 1):
+        x0 = hmd.viewport_x0(eye)
+        ys, xs = np.mgrid[0:vh:5, 0:vw:5] + 0.5
+        xs = xs + x0
+        tan = hmd.forward(xs, ys, eye)[..., 1, :]
+        t = np.hypot(tan[..., 0], tan[..., 1])
+        assert t.max() < t_max  # the farthest corner is inside the table
+        r = np.interp(t / t_max * (len(table) - 1), np.arange(len(table)), table.astype(np.float64))
+        cx, cy = hmd.model_centre_px(eye)
+        err_px = np.abs(r - np.hypot(xs - cx, ys - cy) / hmd.px_per_tan) * hmd.px_per_tan
+        assert err_px.max() < 0.02
+
+
+def test_temporal_needs_the_full_one_ray_per_pixel_mode() -> None:
+    for bad in (
+        RenderSettings(mode="adaptive", chroma="resample", temporal="accumulate"),
+        RenderSettings(mode="full", chroma="rgb", temporal="accumulate"),
+        RenderSettings(mode="full", chroma="resample", scale=2, temporal="accumulate"),
+        RenderSettings(mode="full", temporal="sometimes"),
+    ):
+        with pytest.raises(ValueError, match="temporal"):
+            bad.validate()
+
+
+@pytest.fixture(scope="module")
+def scene(cheap_scene_toml: str) -> Scene:
+    return parse_scene(cheap_scene_toml, "cheap.toml")
+
+
+@pytest.fixture(scope="module")
+def taa(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene) -> Iterator[Raycaster]:
+    r = Raycaster(gl_ctx, hmd, scene, TAA)
+    yield r
+    r.release()
+
+
+def _mae(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> float:
+    return float(np.abs(a[CROP].astype(np.float64) - b[CROP].astype(np.float64)).mean())
+
+
+@pytest.mark.gl
+def test_state_is_reported_and_reset_on_a_settings_change(taa: Raycaster) -> None:
+    first = taa.render()
+    assert first.temporal == {"history_valid": False, "reset_reason": "start", "frames_accumulated": 1}
+    second = taa.render()
+    assert second.temporal == {"history_valid": True, "reset_reason": "start", "frames_accumulated": 2}
+    assert second.holes == 0
+    taa.update_settings(TAA)  # the same settings keep the history
+    assert taa.render().temporal == {"history_valid": True, "reset_reason": "start", "frames_accumulated": 3}
+    taa.update_settings(RenderSettings(mode="full", chroma="resample"))
+    assert taa.render().temporal is None
+    taa.update_settings(TAA)
+    assert taa.render().temporal == {
+        "history_valid": False,
+        "reset_reason": "settings",
+        "frames_accumulated": 1,
+    }
+    assert taa.render().as_dict()["temporal"] == {
+        "history_valid": True,
+        "reset_reason": "settings",
+        "frames_accumulated": 2,
+    }
+
+
+@pytest.mark.gl
+def test_still_frames_converge_towards_the_box_filter_and_replay_identically(
+    gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene
+) -> None:
+    ref_rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(mode="full", chroma="resample", spp=3))
+    ref_rc.render()
+    box = ref_rc.read_image()
+    ref_rc.release()
+    images = []
+    for _ in range(2):  # two renderers, the same frames: the same images (no clock, no randomness)
+        rc = Raycaster(gl_ctx, hmd, scene, TAA)
+        rc.render()
+        point = rc.read_image()  # frame 0: jitter (0, 0), the point-sampled frame
+        for _ in range(5):
+            rc.render()
+        images.append(rc.read_image())
+        rc.release()
+    assert np.array_equal(images[0], images[1])
+    # 6 jittered frames average the pixel's footprint: closer to the 9-sample box than one ray (which
+    # without accumulation they would equal, ratio 1)
+    assert _mae(images[0], box) < 0.75 * _mae(point, box)
+
+
+@pytest.mark.gl
+def test_the_history_follows_the_head(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene) -> None:
+    """Accumulated at pose A, then one frame at pose B (3 deg of yaw and 1 of pitch; the eyes move with
+    the head): nearer a history accumulated at B itself than one point-sampled frame at B is, and far
+    nearer it than to A's picture (a history left in place would drag A's checker and ball edge along:
+    measured with 6 frames: 3.3 8-bit steps against 1.45)."""
+    a = quat.from_euler_yxz(0.0, 0.0, 0.0)
+    b = quat.normalize(quat.from_euler_yxz(np.radians(3.0), np.radians(1.0), 0.0))
+    settled = {}
+    moving = Raycaster(gl_ctx, hmd, scene, TAA)
+    for key, q in (("a", a), ("b", b)):
+        rc = Raycaster(gl_ctx, hmd, scene, TAA)
+        for _ in range(4):
+            rc.render(q)
+        settled[key] = rc.read_image()
+        rc.release()
+    for _ in range(4):
+        moving.render(a)
+    stats = moving.render(b)
+    moved = moving.read_image()
+    moving.release()
+    assert stats.temporal is not None and stats.temporal["history_valid"]
+    plain = Raycaster(gl_ctx, hmd, scene, RenderSettings(mode="full", chroma="resample"))
+    plain.render(b)
+    point_b = plain.read_image()
+    plain.release()
+    reprojected = _mae(moved, settled["b"])
+    assert reprojected < 0.85 * _mae(point_b, settled["b"]), (reprojected, _mae(point_b, settled["b"]))
+    assert reprojected < 0.5 * _mae(settled["a"], settled["b"])
+
+
+@pytest.mark.gl
+def test_aov_retrace_is_not_jittered(taa: Raycaster, hmd: Hmd) -> None:
+    taa.update_settings(TAA)
+    for _ in range(3):
+        taa.render()
+    d = taa.aov("raydir")[..., 1, :]  # green, eye frame
+    ref = hmd.raydir()[..., 1, :]
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(d, ref), axis=-1), (d * ref).sum(-1)))
+    assert angle.max() < 0.01
+    after = taa.render()
+    assert after.temporal is not None and after.temporal["frames_accumulated"] == 4  # untouched history
