@@ -14,7 +14,7 @@ from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster
 from riftd.render.scene import Scene, parse_scene
 from riftd.render.settings import RenderSettings
-from riftd.render.temporal import MAX_FRAMES, inverse_radius_table, jitter
+from riftd.render.temporal import inverse_radius_table, jitter
 
 from riftd.core import quat
 
