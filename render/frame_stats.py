@@ -13,7 +13,7 @@ from typing import TypedDict
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.contracts import JsonObject
+from riftd.core.contracts import JsonObject, TemporalReport
 
 # Counter slots, as in shaders/counters.glsl: per eye 16 uints.
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
@@ -53,7 +53,7 @@ class FrameStats:
     fov: str = ""
     scale: int = 1  # grid scale the frame was traced at (counts refer to that grid)
     extra: dict[str, object] = field(default_factory=dict)
-    temporal: dict[str, object] | None = None
+    temporal: TemporalReport | None = None
 
     def as_dict(self) -> JsonObject:
         """Plain JSON-able dict (NaN times become None)."""

@@ -22,6 +22,8 @@ from numpy.typing import NDArray
 from riftd.render.gl_resources import ProgramCache, UniformValue, groups, set_uniforms
 from riftd.render.optics import Hmd, HmdKey
 
+from riftd.core.contracts import TemporalReport as TemporalJson
+
 F64 = NDArray[np.float64]
 
 #: History length cap: the blend weight of a new sample is 1 / n for a pixel's n-th frame, then stays
@@ -68,7 +70,7 @@ class TemporalReport:
     reset_reason: str
     frames_accumulated: int
 
-    def as_dict(self) -> dict[str, object]:
+    def as_dict(self) -> TemporalJson:
         return {
             "history_valid": self.history_valid,
             "reset_reason": self.reset_reason,

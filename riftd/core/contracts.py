@@ -46,6 +46,7 @@ __all__ = [
     "RenderResult",
     "RenderStats",
     "Renderer",
+    "TemporalReport",
     "Tracker",
     "empty_rays",
     "pose_json",
@@ -187,6 +188,15 @@ class GovernorReport(TypedDict):
     wall_ms: NotRequired[float]
 
 
+class TemporalReport(TypedDict):
+    """Temporal accumulation's state after a frame (``riftd.render.temporal``): whether a history was
+    reprojected into it, why it was last reset ("start", "settings"), frames accumulated since."""
+
+    history_valid: bool
+    reset_reason: str
+    frames_accumulated: int
+
+
 class PresentReport(TypedDict, total=False):
     """One present as the render side timed it (host times in seconds on the presenter's clock,
     durations in ms); plain values, so it crosses the render process's pipe. Only ``presented`` is
@@ -318,6 +328,7 @@ _OPTIONAL_KEYS = frozenset(
         "dispatch_to_present_ms",
         "first_pixel_green",
         "governor",
+        "temporal",
     }
 )
 
@@ -357,6 +368,7 @@ class FrameRecord:
     first_pixel_green: int | None = None
     frame_ms: float = 0.0  # frame thread time for this frame, latch to record
     governor: GovernorReport | None = None  # the frame-time governor's state after this frame
+    temporal: TemporalReport | None = None  # temporal accumulation's state (None: not accumulating)
 
     def update(self, values: Mapping[str, object]) -> None:
         """Set fields from a mapping (a presenter's output); an unknown key is a bug, so it raises."""
@@ -449,6 +461,7 @@ class RenderResult:
     governor: GovernorReport | None = None
     present: PresentReport | None = None
     unrendered: bool = False  # no renderer answered (the render process is down): nothing was traced
+    temporal: TemporalReport | None = None  # temporal accumulation's state (None: not accumulating)
 
     @classmethod
     def of(cls, stats: RenderStats, present: PresentReport | None = None) -> RenderResult:
@@ -459,4 +472,5 @@ class RenderResult:
             float(stats.wall_ms),
             stats.governor,
             present if present is not None else stats.present,
+            temporal=stats.temporal if isinstance(stats, RenderResult) else None,
         )

@@ -23,7 +23,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
-from riftd.core.contracts import FrameRecord, JsonObject, PresentReport, Renderer, Tracker, ray_counts
+from riftd.core.contracts import (
+    FrameRecord,
+    JsonObject,
+    PresentReport,
+    Renderer,
+    RenderResult,
+    Tracker,
+    ray_counts,
+)
 from riftd.core.sensor import LinkState
 from riftd.daemon.config import Config
 from riftd.daemon.frame_slots import Latch
@@ -230,6 +238,8 @@ class FrameLoop:
             record.gpu_ms = float(stats.gpu_ms)
             record.wall_ms = float(stats.wall_ms)
             record.governor = stats.governor
+            if isinstance(stats, RenderResult):  # the state a temporal renderer carries between frames
+                record.temporal = stats.temporal
             present = stats.present
         record.latch_to_dispatch_ms = (wall0 - latch.latched_wall) * 1e3
         if renderer is not None:

@@ -154,6 +154,7 @@ class RaycastRenderer:
             float(stats.gpu_ms),
             float(stats.wall_ms),
             governor=self._govern(float(stats.wall_ms)),
+            temporal=stats.temporal,
         )
 
     # ---- frame-time governor (riftd/daemon/governor.py): the settings each frame is rendered with

@@ -17,6 +17,7 @@ from riftd.render.settings import RenderSettings
 from riftd.render.temporal import inverse_radius_table, jitter
 
 from riftd.core import quat
+from riftd.core.contracts import TemporalReport
 
 TAA = RenderSettings(mode="full", chroma="resample", temporal="accumulate")
 # The checker near the horizon and the ball's outline: where one ray per pixel aliases.
@@ -166,3 +167,15 @@ def test_aov_retrace_is_not_jittered(taa: Raycaster, hmd: Hmd) -> None:
     assert angle.max() < 0.01
     after = taa.render()
     assert after.temporal is not None and after.temporal["frames_accumulated"] == 4  # untouched history
+
+
+def test_the_frame_record_carries_the_state_only_when_there_is_one() -> None:
+    from riftd.core.contracts import FrameRecord, RenderResult, empty_rays
+
+    state: TemporalReport = {"history_valid": True, "reset_reason": "settings", "frames_accumulated": 7}
+    result = RenderResult(empty_rays(), 0, 0.0, 1.0, temporal=state)
+    assert RenderResult.of(result).temporal == state  # a presenting wrapper keeps it
+    record = FrameRecord(index=3, t=0.04)
+    assert "temporal" not in record.to_json()  # not accumulating: the API's frame object is unchanged
+    record.temporal = result.temporal
+    assert record.to_json()["temporal"] == state
