@@ -44,6 +44,7 @@ if TYPE_CHECKING:
     import moderngl
 
     from riftd.render.optics import Hmd
+    from riftd.render.raycaster import Raycaster
     from riftd.render.scene import Scene
 
 EDGE_BAND_PX = 12
@@ -203,22 +204,8 @@ def measure(
     rc = Raycaster(ctx, hmd, scene, RenderSettings(mode="full", chroma="rgb", spp=ref_spp))
     own: dict[str, Raycaster] = {}  # temporal rows: their history survives the other rows' frames
     results: list[dict[str, Any]] = []
-    refs: dict[str, NDArray[np.uint8]] = {}
-    ref_info: dict[str, dict[str, Any]] = {}
     try:
-        for key, settings in (
-            ("box", RenderSettings(mode="full", chroma="rgb", spp=ref_spp)),
-            ("exact", RenderSettings(mode="full", chroma="rgb")),
-        ):
-            progress.set_description(f"reference {key}")
-            rc.update_settings(settings)
-            t0 = time.perf_counter()
-            stats = rc.render()
-            refs[key] = rc.read_image()
-            ref_info[key] = {"rays": stats.rays, "wall_ms": round((time.perf_counter() - t0) * 1e3, 1)}
-            progress.update(1)
-        ref_info["box"]["spp"] = ref_spp * ref_spp
-        ref_info["exact"]["spp"] = 1
+        refs, ref_info = _references(rc, ref_spp, progress)
         for row in rows:
             progress.set_description(row["label"])
             r_rc = rc
@@ -271,6 +258,30 @@ def measure(
         r["cpu_ms"] = spread(r["cpu_ms_rounds"])
         r["gpu_ms"] = spread(gpus)
     return {"reference": ref_info, "rows": results, "gpu_timer": gpu_timer, "regions": list(masks)}
+
+
+def _references(
+    rc: Raycaster, ref_spp: int, progress: Progress
+) -> tuple[dict[str, NDArray[np.uint8]], dict[str, dict[str, Any]]]:
+    """The `box` and `exact` reference images at the identity pose, and what they cost."""
+    from riftd.render.settings import RenderSettings
+
+    refs: dict[str, NDArray[np.uint8]] = {}
+    info: dict[str, dict[str, Any]] = {}
+    for key, settings in (
+        ("box", RenderSettings(mode="full", chroma="rgb", spp=ref_spp)),
+        ("exact", RenderSettings(mode="full", chroma="rgb")),
+    ):
+        progress.set_description(f"reference {key}")
+        rc.update_settings(settings)
+        t0 = time.perf_counter()
+        stats = rc.render()
+        refs[key] = rc.read_image()
+        info[key] = {"rays": stats.rays, "wall_ms": round((time.perf_counter() - t0) * 1e3, 1)}
+        progress.update(1)
+    info["box"]["spp"] = ref_spp * ref_spp
+    info["exact"]["spp"] = 1
+    return refs, info
 
 
 def replot(path: Path, out: Path) -> int:

@@ -118,22 +118,7 @@ def measure_motion(
         shared.release()
         for rc in own.values():
             rc.release()
-    out = []
-    for r in rows:
-        p = per[r["label"]]
-        out.append(
-            {
-                "label": r["label"],
-                "group": r["group"],
-                "settings": r["settings"],
-                "flip_frames": [round(v, 5) for v in p["flip"]],
-                "flip_mean": statistics.fmean(p["flip"]),
-                "flip_worst": max(p["flip"]),
-                "flicker": statistics.fmean(p["flicker"]) if p["flicker"] else math.nan,
-                "cpu_ms_frames": [round(v, 2) for v in p["cpu"]],
-                "cpu_ms": _spread(p["cpu"]),
-            }
-        )
+    out = [_summary(r, per[r["label"]]) for r in rows]
     return {
         "fps": FPS,
         "yaw_dps": YAW_DPS,
@@ -142,6 +127,21 @@ def measure_motion(
         "frames": frames,
         "reference_ms": _spread(ref_ms) if ref_ms else None,
         "rows": out,
+    }
+
+
+def _summary(row: dict[str, Any], p: dict[str, Any]) -> dict[str, Any]:
+    """One configuration's sequence: FLIP per frame, mean, worst, flicker, CPU ms per frame."""
+    return {
+        "label": row["label"],
+        "group": row["group"],
+        "settings": row["settings"],
+        "flip_frames": [round(v, 5) for v in p["flip"]],
+        "flip_mean": statistics.fmean(p["flip"]),
+        "flip_worst": max(p["flip"]),
+        "flicker": statistics.fmean(p["flicker"]) if p["flicker"] else math.nan,
+        "cpu_ms_frames": [round(v, 2) for v in p["cpu"]],
+        "cpu_ms": _spread(p["cpu"]),
     }
 
 
