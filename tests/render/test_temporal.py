@@ -179,3 +179,46 @@ def test_the_frame_record_carries_the_state_only_when_there_is_one() -> None:
     assert "temporal" not in record.to_json()  # not accumulating: the API's frame object is unchanged
     record.temporal = result.temporal
     assert record.to_json()["temporal"] == state
+
+
+def test_motion_sequence_bookkeeping() -> None:
+    from riftd.cli.bench.render_motion import head_path, motion_report, motion_targets
+
+    q = head_path(4)
+    assert np.allclose(q[0], [1.0, 0.0, 0.0, 0.0])
+    step = np.degrees(quat.angle_between(q[0], q[1]))
+    assert 0.7 < float(step) < 0.9  # 60 deg/s of yaw and 15 of pitch at 75 Hz: 0.82 deg per frame
+
+    def row(
+        label: str, group: str, flips: list[float], flicker: float, cpu: list[float]
+    ) -> dict[str, object]:
+        return {
+            "label": label,
+            "group": group,
+            "settings": {},
+            "flip_frames": flips,
+            "flip_mean": float(np.mean(flips)),
+            "flip_worst": max(flips),
+            "flicker": flicker,
+            "cpu_ms_frames": cpu,
+            "cpu_ms": {"median": float(np.median(cpu)), "min": min(cpu), "max": max(cpu), "n": len(cpu)},
+        }
+
+    motion = {
+        "fps": 75.0,
+        "yaw_dps": 60.0,
+        "pitch_dps": 15.0,
+        "warmup": 2,
+        "frames": 2,
+        "rows": [
+            row("conv", "conventional", [0.05, 0.06], 3.0, [100.0, 110.0]),
+            row("good", "temporal", [0.04, 0.05], 2.5, [80.0, 95.0]),
+            row("slow", "temporal", [0.03, 0.04], 2.0, [90.0, 101.0]),  # slowest frame > conv's fastest
+            row("flickers", "direct", [0.04, 0.05], 3.5, [60.0, 61.0]),
+            row("worse frame", "direct", [0.03, 0.065], 2.0, [60.0, 61.0]),
+        ],
+    }
+    t = motion_targets(motion, "conv")
+    assert t["beaten_by"] == ["good"]
+    text = "\n".join(motion_report(motion, t))
+    assert "| good | 88 [80-95] | 0.0450 | 0.0500 | 2.500 |" in text and "in motion" in text
