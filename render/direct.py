@@ -7,7 +7,9 @@ reconstruction pass fills untraced lattice points bilinearly (coarse to fine), a
 tonemaps into the output and applies the FOV mask. With chroma resample the resolve reads R and B at
 their source points, and where a source point leaves the valid image it uses that channel's own ray,
 traced beforehand by a compact guard pass over the guard band's pixels (k_guard.glsl). At render scale
-2 all of it runs on a half-resolution grid and one fragment pass upscales it to the display.
+2 all of it runs on a half-resolution grid and one fragment pass upscales it to the display. With
+temporal accumulation (full mode) the trace jitters its rays and k_accum.glsl blends them into the
+reprojected history before the resolve, which then reads the history (render/temporal.py).
 """
 
 from __future__ import annotations
@@ -130,9 +132,7 @@ class DirectPipeline:
             grid.upload_tiers(self.grid_hmd, self.radii, centres, _MIN_TIER[s.min_spacing])
             grid.tiers.bind_to_image(1, read=True, write=False)
         defines = self.defines()
-        jitter = self.temporal is not None and aov is None
-        if self.temporal is not None and aov is not None:
-            defines.pop("DIRECT_OUT", None)  # the re-trace resolves as the accumulated frames do
+        jitter = self.temporal is not None and aov is None  # an AOV re-trace casts the pixel centres
         defines.update(_flags(("AOV", aov is not None), ("AOV_WORLD", aov == "world"), ("JITTER", jitter)))
 
         trace = self.programs.compute("k_trace.glsl", defines)
