@@ -159,14 +159,17 @@ def test_the_history_follows_the_head(gl_ctx: moderngl.Context, hmd: Hmd, scene:
 @pytest.mark.gl
 def test_aov_retrace_is_not_jittered(taa: Raycaster, hmd: Hmd) -> None:
     taa.update_settings(TAA)
-    for _ in range(3):
-        taa.render()
+    for _ in range(2):
+        before = taa.render().temporal  # jittered frames (k >= 1 is off the pixel centre)
+    assert before is not None and before["frames_accumulated"] >= 2
     d = taa.aov("raydir")[..., 1, :]  # green, eye frame
     ref = hmd.raydir()[..., 1, :]
     angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(d, ref), axis=-1), (d * ref).sum(-1)))
     assert angle.max() < 0.01
     after = taa.render()
-    assert after.temporal is not None and after.temporal["frames_accumulated"] == 4  # untouched history
+    assert after.temporal is not None  # the re-trace left the history alone: one frame more, still valid
+    assert after.temporal["frames_accumulated"] == before["frames_accumulated"] + 1
+    assert after.temporal["history_valid"]
 
 
 def test_the_frame_record_carries_the_state_only_when_there_is_one() -> None:
