@@ -13,7 +13,7 @@ from typing import TypedDict
 import numpy as np
 from numpy.typing import NDArray
 
-from riftd.core.contracts import JsonObject
+from riftd.core.contracts import JsonObject, TemporalReport
 
 # Counter slots, as in shaders/counters.glsl: per eye 16 uints.
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
@@ -38,6 +38,8 @@ class FrameStats:
     ``gpu_ms`` is the timer-query time (NaN where the driver cannot time compute work, e.g. llvmpipe);
     ``wall_ms`` the host time of render() including the counter read-back (a full sync).
     ``holes``: displayed pixels without a value (always 0 unless reconstruction is broken).
+    ``temporal``: temporal accumulate's state after the frame (render/temporal.py TemporalReport:
+    history_valid, reset_reason, frames_accumulated), else None.
     """
 
     rays: RayCounts
@@ -51,6 +53,7 @@ class FrameStats:
     fov: str = ""
     scale: int = 1  # grid scale the frame was traced at (counts refer to that grid)
     extra: dict[str, object] = field(default_factory=dict)
+    temporal: TemporalReport | None = None
 
     def as_dict(self) -> JsonObject:
         """Plain JSON-able dict (NaN times become None)."""

@@ -260,6 +260,8 @@ class FrameLoop:
             record.governor = stats.governor
             # a supervised renderer whose process is down answers "unrendered": nothing was traced
             record.rendered = not (isinstance(stats, RenderResult) and stats.unrendered)
+            if isinstance(stats, RenderResult):  # the state a temporal renderer carries between frames
+                record.temporal = stats.temporal
             present = stats.present
         record.latch_to_dispatch_ms = (wall0 - latch.latched_wall) * 1e3
         if renderer is not None:
