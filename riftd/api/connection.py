@@ -203,6 +203,9 @@ class Connection(asyncio.Protocol):
     def drop_pending(self, topic: str) -> None:
         self.pending.pop(topic, None)
 
+    def has_pending(self, topic: str) -> bool:
+        return topic in self.pending
+
     # answering ------------------------------------------------------------------
     def _handle_line(self, line: bytes) -> None:
         times = self.server.handle_times

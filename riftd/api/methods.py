@@ -280,7 +280,10 @@ class Methods:
         sub = self.subscriptions.unsubscribe(conn, topic) if isinstance(topic, str) else None
         if sub is None:
             raise RpcError(INVALID_PARAMS, f"invalid params: not subscribed to {topic!r}")
-        return {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
+        out: JsonObject = {"topic": topic, "delivered": sub.delivered, "dropped": sub.dropped}
+        if topic == "imu":  # the samples it was sent and those the ring let go before it could take them
+            out["samples"], out["missed"] = sub.imu_sent, sub.missed
+        return out
 
 
 class _Invalid(enum.Enum):

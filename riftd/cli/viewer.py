@@ -10,8 +10,12 @@ however slow the viewer, it never slows the daemon or the sensor path. Entities 
 * ``world/head``: the head's orientation (``Transform3D``, head -> world, riftd's frame: +Y up, -Z
   forward) carrying a headset model (``world/head/model``: the DK2's shell as a box, its lenses, a view
   arrow); logged once per new pose.
-* ``imu/gyro/x|y|z``: the bias-corrected angular velocity (rad/s, head frame) fused with each pose;
-  ``pose/yaw|pitch|roll`` (deg, docs/outputs.md's convention).
+* ``pose/angular_velocity/x|y|z``: the bias-corrected angular velocity (rad/s, head frame) fused with
+  each pose; ``pose/yaw|pitch|roll`` (deg, docs/outputs.md's convention).
+* ``imu/accel|gyro|mag/x|y|z`` and ``imu/temperature``: every sample the ``imu`` topic delivered, as
+  fed to the tracker (m/s^2, rad/s, gauss, degC), at its own device time (columns, one call per entity
+  per notification); ``fusion/bias/x|y|z`` (rad/s) and ``fusion/rest|mag_disturbed|gyro_saturated|
+  accel_clipped`` (0 or 1): the filter's state each imu notification carries.
 * ``frames/index`` (the frame slot; a gap is frames the API superseded), ``frames/rays``, ``frames/wall_ms``, ``frames/frame_ms``, ``frames/prediction_ms``, ``frames/gpu_ms``
   (where the GL driver times compute work), ``latency/motion_to_photon_ms`` (frames whose vsync was
   matched), ``frames/image`` (the rendered frame, every ``image_every_s`` seconds, via ``snapshot``).
@@ -28,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
 import rerun as rr
 
 from riftd.api.client import Client, RpcError
@@ -53,6 +58,11 @@ class Counts:
     statuses: int = 0
     latency: int = 0
     dropped_frames: int = 0  # frame notifications the API superseded before the viewer read them
+    imu_samples: int = 0  # IMU samples logged (each in imu/accel|gyro|mag/x|y|z, imu/temperature)
+    imu_missed: int = 0  # samples the imu topic let go before the viewer took them (its count)
+    imu_offered: int = 0  # samples the topic had since the viewer subscribed (seq + n of the last)
+    imu_bad: int = 0  # imu notifications of the wrong shape, not logged
+    fusion: int = 0  # fusion states logged
     notifications: dict[str, int] = field(default_factory=dict)
 
 
@@ -76,6 +86,16 @@ def log_headset_model(rec: rr.RecordingStream) -> None:
         static=True,
     )
     rec.log("world/head/view", rr.Arrows3D(origins=[(0, 0, 0)], vectors=[(0, 0, -0.3)]), static=True)
+
+
+#: The fusion state's flags (docs/api.md, the imu topic), each logged as 0 or 1.
+FUSION_FLAGS = ("rest", "mag_disturbed", "gyro_saturated", "accel_clipped")
+
+
+def _int(v: object) -> int:
+    if isinstance(v, int) and not isinstance(v, bool) and v >= 0:
+        return v
+    raise ValueError(f"not a count: {v!r}")
 
 
 def _ypr_deg(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
@@ -102,6 +122,7 @@ class Viewer:
         self._last_frame = -1
         self._first_frame = -1
         self._state = ""
+        self._fusion_t = -math.inf
         self.image_every_s = image_every_s
         self._clock = clock
         self._next_image = clock() + image_every_s if image_every_s > 0 else math.inf
@@ -122,6 +143,8 @@ class Viewer:
             self._frame(params)
         elif method == "status":
             self._status(params)
+        elif method == "imu":
+            self._imu(params)
         if self._clock() >= self._next_image:
             self._next_image = self._clock() + self.image_every_s
             self._image()
@@ -161,10 +184,49 @@ class Viewer:
         rec.set_time(TIMELINE, duration=t)
         rec.log("world/head", rr.Transform3D(quaternion=rr.Quaternion(xyzw=[x, y, z, w])))
         for axis, v in zip("xyz", omega, strict=True):
-            rec.log(f"imu/gyro/{axis}", rr.Scalars(v))
+            rec.log(f"pose/angular_velocity/{axis}", rr.Scalars(v))
         for name, v in zip(("yaw", "pitch", "roll"), _ypr_deg((w, x, y, z)), strict=True):
             rec.log(f"pose/{name}", rr.Scalars(v))
         self.counts.poses += 1
+
+    # -- IMU samples and the fusion state ----------------------------------------------------------
+    def _imu(self, params: JsonObject) -> None:
+        c = self.counts
+        try:
+            seq, n, missed = (_int(params.get(k)) for k in ("seq", "n", "missed"))
+            t = np.asarray(params.get("t_device_s"), dtype=np.float64).reshape(n)
+            chans = {
+                k: np.asarray(params.get(k), dtype=np.float64).reshape(n, 3) for k in ("accel", "gyro", "mag")
+            }
+            temp = np.asarray(params.get("temperature_c"), dtype=np.float64).reshape(n)
+        except (TypeError, ValueError):
+            c.imu_bad += 1
+            return
+        times = [rr.TimeColumn(TIMELINE, duration=t)]
+        for name, v in chans.items():
+            for i, axis in enumerate("xyz"):
+                self.rec.send_columns(f"imu/{name}/{axis}", times, rr.Scalars.columns(scalars=v[:, i]))
+        self.rec.send_columns("imu/temperature", times, rr.Scalars.columns(scalars=temp))
+        c.imu_samples += n
+        c.imu_missed, c.imu_offered = missed, seq + n
+        fusion = params.get("fusion")
+        if isinstance(fusion, dict):
+            self._fusion(fusion)
+
+    def _fusion(self, f: JsonObject) -> None:
+        t, bias = f.get("t"), f.get("bias")
+        if not isinstance(t, int | float) or not t > self._fusion_t:
+            return  # the same state again (no sample fused since), or no time
+        if not (isinstance(bias, list) and len(bias) == 3 and all(isinstance(b, int | float) for b in bias)):
+            return
+        self._fusion_t = float(t)
+        rec = self.rec
+        rec.set_time(TIMELINE, duration=float(t))
+        for axis, b in zip("xyz", bias, strict=True):
+            rec.log(f"fusion/bias/{axis}", rr.Scalars(float(b)))
+        for flag in FUSION_FLAGS:
+            rec.log(f"fusion/{flag}", rr.Scalars(1.0 if f.get(flag) is True else 0.0))
+        self.counts.fusion += 1
 
     # -- frames and status ---------------------------------------------------------------------------
     def _frame(self, f: JsonObject) -> None:
@@ -239,6 +301,7 @@ def open_recording(save: str | None) -> rr.RecordingStream:
 
 
 FRAME_RATE_HZ = 1000.0  # every frame the API has (it sends a frame only when new)
+IMU_RATE_HZ = 20.0  # about 50 samples per imu notification at 1000 Hz (the ring holds 2 s)
 STATUS_RATE_HZ = 2.0
 
 
@@ -264,6 +327,7 @@ def view(
     client.call("subscribe", topic="status", rate_hz=STATUS_RATE_HZ)
     client.call("subscribe", topic="pose", rate_hz=pose_rate)
     client.call("subscribe", topic="frames", rate_hz=FRAME_RATE_HZ)
+    client.call("subscribe", topic="imu", rate_hz=IMU_RATE_HZ)
     viewer.poll_channel()  # the newest pose at once (a replay that has ended sends no new one)
     deadline = time.monotonic() + seconds if seconds else math.inf
     try:

@@ -31,6 +31,7 @@ __all__ = [
     "EyePositions",
     "FrameObserver",
     "FrameRecord",
+    "FusionState",
     "Gaze",
     "GovernorChoice",
     "GovernorReport",
@@ -76,6 +77,26 @@ class PoseLike(Protocol):
     def predicted(self) -> bool: ...
 
 
+@dataclass(frozen=True)
+class FusionState:
+    """The orientation filter's state after the newest sample fused (per batch, with the pose)."""
+
+    bias: tuple[float, float, float]  # gyro bias estimate, rad/s, IMU frame (VQF's getBiasEstimate)
+    rest: bool  # VQF's rest detection (the bias is then learnt fast)
+    mag_disturbed: bool  # VQF's magnetic disturbance detection (always False in 6D)
+    gyro_saturated: bool  # a gyro axis is at its range: bias learning frozen (riftd.tracking.recovery)
+    accel_clipped: bool  # an accelerometer clipping episode is open (its peak is rebuilt when it ends)
+
+    def to_json(self) -> JsonObject:
+        return {
+            "bias": list(self.bias),
+            "rest": self.rest,
+            "mag_disturbed": self.mag_disturbed,
+            "gyro_saturated": self.gyro_saturated,
+            "accel_clipped": self.accel_clipped,
+        }
+
+
 class Tracker(Protocol):
     """Orientation from samples. Thread-safe: the reader thread calls ``update`` while the frame and
     socket threads read; each call sees the state between two batches (the tracker's own lock)."""
@@ -96,6 +117,7 @@ class Tracker(Protocol):
     def pose_at(self, t: float) -> PoseLike: ...
     def recenter(self) -> None: ...
     def eye_positions(self, q: NDArray[np.float64], ipd_m: float) -> EyePositions: ...
+    def fusion_state(self) -> FusionState: ...  # after the newest sample fused
 
 
 class RayCounts(TypedDict):
@@ -302,6 +324,7 @@ class PoseSnapshot:
     angular_velocity: tuple[float, float, float]  # rad/s, head frame
     sample_count: int  # unwrapped sample counter of the newest sample fused
     status: str  # the source's link state when published ("connected", ...)
+    fusion: FusionState | None = None  # the filter's state with this pose (None: not known)
 
     def to_json(self) -> JsonObject:
         return pose_json(self.t_device_s, self.q, self.angular_velocity, False)

@@ -205,6 +205,7 @@ class PipelineState:
                 angular_velocity=(w[0], w[1], w[2]),
                 sample_count=-1 if acc.count_last is None else acc.count_last,
                 status=str(self.source.state),
+                fusion=tracker.fusion_state(),
             )
             self._pose = (snap, snap.to_json())
         return snap

@@ -33,6 +33,7 @@ from typing import Literal, overload
 import numpy as np
 
 from riftd.core import quat
+from riftd.core.contracts import FusionState
 from riftd.core.device_info import DeviceInfo, ImuInfo
 from riftd.tracking import frames, prediction
 from riftd.tracking.accel_clip import ClipEpisodes, Refed
@@ -165,6 +166,19 @@ class Tracker:
     @property
     def saturated(self) -> bool:
         return self._recovery.saturated
+
+    def fusion_state(self) -> FusionState:
+        """The filter's bias estimate and flags after the newest sample fused (three binding calls)."""
+        with self._lock:
+            f = self._filter
+            b = f.bias()
+            return FusionState(
+                bias=(float(b[0]), float(b[1]), float(b[2])),
+                rest=f.rest,
+                mag_disturbed=f.mag_disturbed,
+                gyro_saturated=self._recovery.saturated,
+                accel_clipped=self._clips.active,
+            )
 
     @property
     def history(self) -> PoseHistory:

@@ -38,6 +38,7 @@ class _Binding(Protocol):
     def getQuat9D(self) -> FloatArray: ...
     def getBiasEstimate(self) -> tuple[FloatArray, float]: ...
     def getMagDistDetected(self) -> bool: ...
+    def getRestDetected(self) -> bool: ...
 
 
 def _binding(ts: float, params: Mapping[str, float | bool]) -> _Binding:
@@ -101,6 +102,15 @@ class VqfFilter:
     def mag_disturbed(self) -> bool:
         """VQF's magnetic disturbance detection after the last sample (always False in 6D)."""
         return self.nine_d and bool(self._vqf.getMagDistDetected())
+
+    @property
+    def rest(self) -> bool:
+        """VQF's rest detection after the last sample (gyro and accelerometer both still)."""
+        return bool(self._vqf.getRestDetected())
+
+    def bias(self) -> FloatArray:
+        """The gyro bias estimate [3], rad/s (cheaper than ``bias_state``: no state dictionary)."""
+        return self._vqf.getBiasEstimate()[0]
 
     # ---- state --------------------------------------------------------------------------------------
     def snapshot(self) -> VqfState:

@@ -38,6 +38,9 @@ class _Nobody:
     def drop_pending(self, topic: str) -> None:
         pass
 
+    def has_pending(self, topic: str) -> bool:
+        return False
+
 
 def test_every_new_pose_reaches_a_subscriber_at_the_sample_rate(served: Serve, raw: MakeRaw) -> None:
     _, path, pipe = served()

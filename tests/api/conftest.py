@@ -141,8 +141,28 @@ class Inbox:
         self.subs: dict[str, Subscription] = {}
         self.got: list[tuple[float, str, JsonObject]] = []  # (time, method, params)
         self.dropped_topics: list[str] = []
+        self.full = False  # True: a full socket, as riftd.api.connection.Connection keeps one per topic
+        self.pending: dict[str, tuple[bytes, Subscription]] = {}
 
     def notify(self, topic: str, data: bytes, sub: Subscription) -> None:
+        if self.full:
+            if topic in self.pending:
+                sub.dropped += 1
+            self.pending[topic] = (data, sub)
+            return
+        self._receive(data, sub)
+
+    def drain(self) -> None:
+        """The socket drained: what was pending goes out (Connection.resume_writing)."""
+        self.full = False
+        pending, self.pending = self.pending, {}
+        for data, sub in pending.values():
+            self._receive(data, sub)
+
+    def has_pending(self, topic: str) -> bool:
+        return topic in self.pending
+
+    def _receive(self, data: bytes, sub: Subscription) -> None:
         msg = json.loads(data)
         assert data.endswith(b"\n") and data.count(b"\n") == 1
         self.got.append((self.loop.now, msg["method"], msg["params"]))
@@ -150,6 +170,7 @@ class Inbox:
 
     def drop_pending(self, topic: str) -> None:
         self.dropped_topics.append(topic)
+        self.pending.pop(topic, None)
 
     def poses(self) -> list[tuple[float, float]]:
         """(time sent, pose t) of each pose notification."""

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from riftd.core.contracts import (
     EyePositions,
+    FusionState,
     Gaze,
     GovernorReport,
     JsonObject,
@@ -249,6 +250,10 @@ class FakeTracker:
 
     def eye_positions(self, q: NDArray[np.float64], ipd_m: float) -> EyePositions:
         return (np.array([-ipd_m / 2, 0.0, 0.0]), np.array([ipd_m / 2, 0.0, 0.0]))
+
+    def fusion_state(self) -> FusionState:
+        """No bias model: VQF's state before it has learnt a bias (zero, no flags raised)."""
+        return FusionState((0.0, 0.0, 0.0), False, False, False, False)
 
 
 @dataclass

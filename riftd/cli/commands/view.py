@@ -140,6 +140,8 @@ def run(ns: argparse.Namespace) -> int:
     where = f"saved to {args.save}" if args.save else "sent to the viewer"
     print(
         f"riftd view: {counts.poses} poses, {counts.frames} frames ({counts.dropped_frames} superseded), "
-        f"{counts.images} images, {counts.latency} latency matches, {counts.statuses} status; {where}"
+        f"{counts.images} images, {counts.latency} latency matches, {counts.statuses} status, "
+        f"{counts.imu_samples} imu samples ({counts.imu_missed} missed of {counts.imu_offered}), "
+        f"{counts.fusion} fusion states; {where}"
     )
     return 0

@@ -1,7 +1,8 @@
 """`riftd view --replay --save F.rrd`: a replay served on a private socket, followed by the viewer as a
 client, written as a Rerun recording; read back with Rerun's own reader (its catalog server and
-dataframe query), the recording holds the pose, gyro, frame and status entities at exactly the counts
-the viewer reports, the poses at no more than the pose rate allows, and unit quaternions."""
+dataframe query), the recording holds the pose, IMU, fusion, frame and status entities at exactly the
+counts the viewer reports (the IMU samples: every one the imu topic delivered, and with what it counted
+as missed every one it had), the poses at no more than the pose rate allows, and unit quaternions."""
 
 from __future__ import annotations
 
@@ -58,15 +59,19 @@ def test_view_saves_a_replay_with_every_entity(
     assert rc == 0
     line = capsys.readouterr().out
     m = re.search(
-        r"(\d+) poses, (\d+) frames \((\d+) superseded\), (\d+) images, (\d+) latency matches, (\d+) status",
+        r"(\d+) poses, (\d+) frames \((\d+) superseded\), (\d+) images, (\d+) latency matches, (\d+) status, "
+        r"(\d+) imu samples \((\d+) missed of (\d+)\), (\d+) fusion states",
         line,
     )
     assert m, line
-    poses, frames, superseded, images, _latency, statuses = (int(g) for g in m.groups())
+    poses, frames, superseded, images, _latency, statuses, imu, missed, offered, fusion = (
+        int(g) for g in m.groups()
+    )
     cols = _columns(out)
     quats = cols["/world/head:Transform3D:quaternion"]
     assert len(quats) == poses > 0
-    assert len(cols["/imu/gyro/x:Scalars:scalars"]) == len(cols["/pose/yaw:Scalars:scalars"]) == poses
+    omega = cols["/pose/angular_velocity/x:Scalars:scalars"]
+    assert len(omega) == len(cols["/pose/yaw:Scalars:scalars"]) == poses
     q = np.array([_floats(v) for v in quats])
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
     # the pose topic's token bucket: at most rate x T + 2 poses in T seconds, plus the one read at start
@@ -77,6 +82,27 @@ def test_view_saves_a_replay_with_every_entity(
     assert superseded == sum(int(b - a) - 1 for a, b in itertools.pairwise(idx))
     assert frames + superseded <= math.ceil(seconds * 75) + 1  # never more frames than the replay made
     assert len(cols["/status/samples:Scalars:scalars"]) == statuses >= 1
+    # every IMU sample the imu topic delivered, each channel on its own entity; with what it counted
+    # as missed, every sample the replay fed since the viewer subscribed
+    assert imu > 0 and imu + missed == offered
+    for name in ("accel", "gyro", "mag"):
+        for axis in "xyz":
+            assert len(cols[f"/imu/{name}/{axis}:Scalars:scalars"]) == imu, (name, axis)
+    temps = np.array([_floats(v)[0] for v in cols["/imu/temperature:Scalars:scalars"]])
+    assert len(temps) == imu and np.all((temps > -40) & (temps < 100))
+    accel = np.array([_floats(v)[0] for v in cols["/imu/accel/y:Scalars:scalars"]])
+    assert np.all(np.isfinite(accel)) and 0 < np.median(np.abs(accel)) < 4 * 9.81
+    samples = [float(_floats(v)[0]) for v in cols["/status/samples:Scalars:scalars"]]
+    assert offered <= max(samples)  # the topic served no more than the replay fed
+    assert (
+        len(cols["/fusion/bias/x:Scalars:scalars"]) == len(cols["/fusion/rest:Scalars:scalars"]) == fusion > 0
+    )
+    bias = np.array([_floats(v)[0] for v in cols["/fusion/bias/z:Scalars:scalars"]])
+    assert np.all(np.abs(bias) < 0.2)  # rad/s: a bias estimate, not a rate
+    flags = {
+        float(_floats(v)[0]) for f in ("rest", "mag_disturbed") for v in cols[f"/fusion/{f}:Scalars:scalars"]
+    }
+    assert flags <= {0.0, 1.0}
     assert images == 0  # rendering off: no snapshot to show
     assert "/world/head/model:Boxes3D:half_sizes" in _static_columns(out)
 
