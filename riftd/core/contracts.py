@@ -17,7 +17,7 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import NotRequired, Protocol, Required, TypedDict, TypeVar, runtime_checkable
+from typing import NamedTuple, NotRequired, Protocol, Required, TypedDict, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,9 +77,10 @@ class PoseLike(Protocol):
     def predicted(self) -> bool: ...
 
 
-@dataclass(frozen=True)
-class FusionState:
-    """The orientation filter's state after the newest sample fused (per batch, with the pose)."""
+class FusionState(NamedTuple):
+    """The orientation filter's state after the newest sample fused (per batch, with the pose). A
+    NamedTuple: immutable like the snapshot that carries it, and built in a third of a frozen
+    dataclass's time on the reader's per-batch path."""
 
     bias: tuple[float, float, float]  # gyro bias estimate, rad/s, IMU frame (VQF's getBiasEstimate)
     rest: bool  # VQF's rest detection (the bias is then learnt fast)

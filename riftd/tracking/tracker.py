@@ -168,16 +168,13 @@ class Tracker:
         return self._recovery.saturated
 
     def fusion_state(self) -> FusionState:
-        """The filter's bias estimate and flags after the newest sample fused (three binding calls)."""
+        """The filter's bias estimate and flags after the newest sample fused (two or three binding
+        calls: the reader builds one per batch)."""
         with self._lock:
             f = self._filter
-            b = f.bias()
+            bx, by, bz = f.bias().tolist()
             return FusionState(
-                bias=(float(b[0]), float(b[1]), float(b[2])),
-                rest=f.rest,
-                mag_disturbed=f.mag_disturbed,
-                gyro_saturated=self._recovery.saturated,
-                accel_clipped=self._clips.active,
+                (bx, by, bz), f.rest, f.mag_disturbed, self._recovery.saturated, self._clips.active
             )
 
     @property

@@ -191,3 +191,43 @@ def test_viewer_logs_frames_latency_snapshots_and_socket_poses(tmp_path: Path) -
     assert len(cols["/frames/image:EncodedImage:blob"]) == 1
     assert len(cols["/world/head:Transform3D:quaternion"]) == 1
     assert len(cols["/status/state:TextLog:text"]) == 1
+
+
+def _imu_msg(seq: int, t0: float, n: int, fusion_t: float | None, missed: int = 0) -> dict[str, object]:
+    k = range(n)
+    p: dict[str, object] = {"seq": seq, "n": n, "missed": missed, "t_device_s": [t0 + i * 1e-3 for i in k]}
+    p.update({"accel": [[0.0, 9.8, float(i)] for i in k], "gyro": [[0.01, 0.0, 0.0]] * n})
+    p.update({"mag": [[0.2, 0.1, 0.4]] * n, "temperature_c": [31.0] * n, "sample_count": list(k)})
+    if fusion_t is not None:
+        p["fusion"] = {"t": fusion_t, "bias": [0.001, 0.0, -0.002], "rest": True, "mag_disturbed": False}
+    return {"method": "imu", "params": p}
+
+
+def test_viewer_logs_every_imu_sample_and_each_new_fusion_state(tmp_path: Path) -> None:
+    from riftd.cli.viewer import Viewer
+
+    out = tmp_path / "imu.rrd"
+    rec = rr.RecordingStream("riftd-test")
+    rec.save(str(out))
+    v = Viewer(rec, FakeApi(None), None, image_every_s=0.0)
+    v.step(_imu_msg(0, 1.0, 5, 1.004))
+    v.step(
+        _imu_msg(7, 1.007, 3, 1.004, missed=2)
+    )  # the same fusion state again: logged once; 2 samples missed
+    bad = _imu_msg(10, 1.01, 4, 1.02)
+    params = bad["params"]
+    assert isinstance(params, dict)
+    params["accel"] = [[0.0, 9.8]] * 4  # wrong shape: not logged, counted
+    v.step(bad)
+    rec.flush()
+    c = v.counts
+    assert (c.imu_samples, c.imu_missed, c.imu_offered, c.imu_bad, c.fusion) == (8, 2, 10, 1, 1)
+    cols = _columns(out)
+    for name in ("accel", "gyro", "mag"):
+        for axis in "xyz":
+            assert len(cols[f"/imu/{name}/{axis}:Scalars:scalars"]) == 8
+    assert [float(_floats(x)[0]) for x in cols["/imu/accel/z:Scalars:scalars"]] == [0, 1, 2, 3, 4, 0, 1, 2]
+    assert len(cols["/imu/temperature:Scalars:scalars"]) == 8
+    assert [float(_floats(x)[0]) for x in cols["/fusion/bias/z:Scalars:scalars"]] == [-0.002]
+    assert [float(_floats(x)[0]) for x in cols["/fusion/rest:Scalars:scalars"]] == [1.0]
+    assert [float(_floats(x)[0]) for x in cols["/fusion/gyro_saturated:Scalars:scalars"]] == [0.0]
