@@ -215,12 +215,15 @@ class Subscriptions:
         """On the reader thread, before the batch is fed: its samples join the imu ring (a reference,
         no copy; the oldest chunks leave once the ring holds IMU_RING without them)."""
         samples = batch.samples
-        if not self.imu_subscribers or len(samples) == 0:
+        n = len(samples)
+        if not self.imu_subscribers or n == 0:
             return
+        if n > IMU_RING:  # a replay read at full speed: only the tail fits (a copy, not a view of it all)
+            samples = samples[-IMU_RING:].copy()
         with self._imu_lock:
             chunks = self._imu_chunks
-            chunks.append((self._imu_seq, samples))
-            self._imu_seq += len(samples)
+            chunks.append((self._imu_seq + n - len(samples), samples))
+            self._imu_seq += n
             self._imu_held += len(samples)
             while self._imu_held - len(chunks[0][1]) >= IMU_RING:
                 self._imu_held -= len(chunks.popleft()[1])
@@ -301,9 +304,10 @@ class Subscriptions:
             end = self._imu_seq
             oldest = self._imu_chunks[0][0] if self._imu_chunks else end
             start = sub.imu_next
-            if start < oldest:
-                sub.missed += oldest - start
-                start = oldest
+            first = max(oldest, end - IMU_RING)  # at most IMU_RING samples in one message
+            if start < first:
+                sub.missed += first - start
+                start = first
             if start >= end:
                 sub.imu_next = end
                 return

@@ -188,3 +188,17 @@ def test_the_topic_is_listed_with_its_default_rate(vloop: VirtualLoop) -> None:
     from riftd.api.subscriptions import DEFAULT_RATE_HZ, TOPICS
 
     assert TOPICS["imu"] == "imu" and DEFAULT_RATE_HZ["imu"] == 50.0
+
+
+def test_a_huge_batch_keeps_only_what_one_message_may_carry(vloop: VirtualLoop) -> None:
+    subs, feeder, inbox = _setup(vloop)
+    subs.subscribe(inbox, "imu", 50.0)
+    feeder.feed(3)
+    feeder.feed(3 * IMU_RING + 7)  # a replay read at full speed: one read, many seconds of samples
+    assert subs._imu_held <= 2 * IMU_RING
+    vloop.run_until(vloop.now + 0.05)
+    msgs = _imu(inbox)
+    got = _counts(msgs)
+    assert got == list(range(feeder.count - IMU_RING, feeder.count))  # the newest, in order
+    assert max(_int(m, "n") for m in msgs) == IMU_RING
+    assert inbox.subs["imu"].missed == feeder.count - IMU_RING == _int(msgs[-1], "missed")

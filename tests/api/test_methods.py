@@ -254,12 +254,25 @@ def test_subscribe_and_unsubscribe(m: Methods) -> None:
     assert err.code == -32602 and err.message == "invalid params: not subscribed to {}"
 
 
+def test_the_imu_topic_and_its_unsubscribe_counts(m: Methods) -> None:
+    conn = Inbox(VirtualLoop())
+    assert m.subscribe(conn, {"topic": "imu"}) == {"topic": "imu", "rate_hz": 50.0, "method": "imu"}
+    conn.subs["imu"].imu_sent, conn.subs["imu"].missed = 40, 3
+    assert m.unsubscribe(conn, {"topic": "imu"}) == {
+        "topic": "imu",
+        "delivered": 0,
+        "dropped": 0,
+        "samples": 40,
+        "missed": 3,
+    }
+
+
 @pytest.mark.parametrize("topic", ["poses", [], None, 1])
 def test_subscribe_topic_must_be_known(m: Methods, topic: object) -> None:
     err = _error(m, "subscribe", {"topic": topic})
     assert (
         err.code == -32602
-        and err.message == "invalid params: topic must be one of ['frames', 'pose', 'status']"
+        and err.message == "invalid params: topic must be one of ['frames', 'imu', 'pose', 'status']"
     )
 
 

@@ -27,7 +27,8 @@ def add_parser(sub: Subparsers) -> None:
         "view",
         help="show a running daemon (or a replay) in the Rerun viewer, or --save F.rrd",
         description="A client of the socket API and the pose channel that logs the head pose, the "
-        "gyro, frames (rays, timings, latency) and status to Rerun (pip install 'riftd[view]').",
+        "IMU channels, the fusion's bias and flags, frames (rays, timings, latency) and status to "
+        "Rerun (pip install 'riftd[view]').",
     )
     p.add_argument(
         "--socket", metavar="PATH", help="the daemon's socket (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
