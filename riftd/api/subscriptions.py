@@ -9,10 +9,10 @@ only the newest message per topic (:class:`Subscriber`), so none can make the da
 
 The imu topic batches: the pipeline's ``on_batch`` (reader thread) appends each batch's samples, as
 they are fed to the tracker, to one shared ring of the newest ``IMU_RING`` samples (kept only while
-someone subscribes). Each tick sends a subscriber every sample after the last it was sent, in one
-notification; a subscriber whose last imu message is still unsent gets none, and the samples the ring
+someone subscribes). Each tick sends a subscriber the samples after the last it was sent (at most
+IMU_MAX_MESSAGE), in one notification; a subscriber whose last imu message is still unsent gets none, and the samples the ring
 overwrites before it is ready again are counted in its ``missed``. So a slow client costs one pending
-message of at most the ring's size, and delivered + missed is every sample since it subscribed.
+message of at most IMU_MAX_MESSAGE samples, and delivered + missed is every sample since it subscribed.
 
 All timing comes from a :class:`Scheduler` (the server's event loop), so the pacing is testable on
 a virtual clock.
@@ -34,6 +34,7 @@ from riftd.core.sensor import Records, SampleBatch
 
 __all__ = [
     "DEFAULT_RATE_HZ",
+    "IMU_MAX_MESSAGE",
     "IMU_RING",
     "MAX_RATE_HZ",
     "POSE_BURST",
@@ -50,6 +51,12 @@ DEFAULT_RATE_HZ = {"pose": 60.0, "frames": 75.0, "status": 1.0, "imu": 50.0}
 #: The imu topic's ring: the newest samples kept for its subscribers (2 s at the DK2's 1000 Hz), the
 #: most one notification carries and the longest a subscriber may lag before it misses samples.
 IMU_RING = 2000
+#: The most samples one imu notification carries: about 10 ms to build on a loaded 2-core machine, so a
+#: subscriber catching up never holds the loop (and the other clients) long. A subscriber gets this
+#: many per tick until it has caught up, so below 2 Hz it cannot keep up with 1000 Hz.
+IMU_MAX_MESSAGE = 500
+#: Decimals the imu topic's values keep (the DK2's resolution: 1e-4 SI units, 1 us timestamps).
+IMU_DECIMALS = 6
 MAX_RATE_HZ = 1000.0
 #: A pose subscription's rate limit is a token bucket this deep: poses come at the sample rate with
 #: jitter, so a subscriber at the sample rate gets every one, and none gets more than rate_hz x T + 2
@@ -298,20 +305,24 @@ class Subscriptions:
             self._timer = self.scheduler.call_at(next_due, self._tick)
 
     def _send_imu(self, sub: Subscription, built: dict[tuple[int, int, int, int], bytes]) -> None:
-        """Every sample after the last ``sub`` was sent, in one notification (none if there is none);
-        those the ring no longer holds are counted in ``sub.missed``."""
+        """The samples after the last ``sub`` was sent, up to IMU_MAX_MESSAGE, in one notification (none
+        if there is none); those the ring no longer holds are counted in ``sub.missed``."""
         with self._imu_lock:
             end = self._imu_seq
             oldest = self._imu_chunks[0][0] if self._imu_chunks else end
             start = sub.imu_next
-            first = max(oldest, end - IMU_RING)  # at most IMU_RING samples in one message
-            if start < first:
-                sub.missed += first - start
-                start = first
+            if start < oldest:
+                sub.missed += oldest - start
+                start = oldest
             if start >= end:
                 sub.imu_next = end
                 return
-            parts = [c[max(0, start - s0) :] for s0, c in self._imu_chunks if s0 + len(c) > start]
+            end = min(end, start + IMU_MAX_MESSAGE)  # the rest goes on the next ticks
+            parts = [
+                c[max(0, start - s0) : end - s0]
+                for s0, c in self._imu_chunks
+                if s0 < end and s0 + len(c) > start
+            ]
         key = (start, end, sub.imu_base, sub.missed)
         data = built.get(key)
         if data is None:
@@ -321,18 +332,21 @@ class Subscriptions:
         sub.conn.notify("imu", data, sub)
 
     def _imu_message(self, seq: int, s: Records, missed: int) -> bytes:
-        """The imu notification: samples column by column (SAMPLE_DTYPE's units), the newest fusion state."""
+        """The imu notification: samples column by column (SAMPLE_DTYPE's units), the newest fusion
+        state. Values are rounded to IMU_DECIMALS: the DK2 reports 1e-4 SI units and microseconds, so
+        nothing it measured is lost, and the short numbers halve the serialisation (the loop's time)."""
         fusion = self._fusion
+        r = IMU_DECIMALS
         params: JsonObject = {
             "seq": seq,
             "n": len(s),
             "missed": missed,
-            "t_device_s": s["t_device_s"].tolist(),
+            "t_device_s": s["t_device_s"].round(r).tolist(),
             "sample_count": s["sample_count"].tolist(),
-            "accel": s["accel"].tolist(),
-            "gyro": s["gyro"].tolist(),
-            "mag": s["mag"].tolist(),
-            "temperature_c": s["temperature_c"].tolist(),
+            "accel": s["accel"].round(r).tolist(),
+            "gyro": s["gyro"].round(r).tolist(),
+            "mag": s["mag"].round(r).tolist(),
+            "temperature_c": s["temperature_c"].round(r).tolist(),
             "averaged": s["averaged"].tolist(),
             "fusion": None if fusion is None else {"t": fusion[0], **fusion[1].to_json()},
         }

@@ -9,7 +9,7 @@ import json
 
 import numpy as np
 
-from riftd.api.subscriptions import IMU_RING, Subscriptions
+from riftd.api.subscriptions import IMU_MAX_MESSAGE, IMU_RING, Subscriptions
 from riftd.core.contracts import FusionState, JsonObject, PoseSnapshot
 from riftd.core.sensor import REPORT_DTYPE, SAMPLE_DTYPE, SampleBatch
 
@@ -132,7 +132,7 @@ def test_a_full_socket_holds_one_message_and_counts_what_the_ring_overwrote(vloo
     assert got == sorted(set(got))  # in order, none twice
     sub = inbox.subs["imu"]
     assert sub.missed > 0 and sub.missed == feeder.count - len(got)  # every sample: sent or counted
-    assert len(got) > IMU_RING  # after the drain: the whole ring, then on at the rate
+    assert len(got) > IMU_RING  # after the drain: the whole ring (in messages of IMU_MAX_MESSAGE), then on
     assert msgs[-1]["missed"] == sub.missed
     delivered = 0
     for m in msgs:  # seq: the samples before it, delivered or missed
@@ -140,7 +140,7 @@ def test_a_full_socket_holds_one_message_and_counts_what_the_ring_overwrote(vloo
         delivered += _int(m, "n")
     gap = next(i for i in range(1, len(got)) if got[i] != got[i - 1] + 1)
     assert got[gap] - got[gap - 1] - 1 == sub.missed  # the missed are the ones the ring let go
-    assert max(_int(m, "n") for m in msgs) <= IMU_RING
+    assert max(_int(m, "n") for m in msgs) == IMU_MAX_MESSAGE
 
 
 def test_the_fusion_state_of_the_newest_pose_rides_along(vloop: VirtualLoop) -> None:
@@ -190,15 +190,31 @@ def test_the_topic_is_listed_with_its_default_rate(vloop: VirtualLoop) -> None:
     assert TOPICS["imu"] == "imu" and DEFAULT_RATE_HZ["imu"] == 50.0
 
 
-def test_a_huge_batch_keeps_only_what_one_message_may_carry(vloop: VirtualLoop) -> None:
+def test_a_huge_batch_keeps_only_the_ring_and_goes_out_in_bounded_messages(vloop: VirtualLoop) -> None:
     subs, feeder, inbox = _setup(vloop)
     subs.subscribe(inbox, "imu", 50.0)
     feeder.feed(3)
     feeder.feed(3 * IMU_RING + 7)  # a replay read at full speed: one read, many seconds of samples
     assert subs._imu_held <= 2 * IMU_RING
-    vloop.run_until(vloop.now + 0.05)
+    vloop.run_until(vloop.now + 0.5)
     msgs = _imu(inbox)
     got = _counts(msgs)
     assert got == list(range(feeder.count - IMU_RING, feeder.count))  # the newest, in order
-    assert max(_int(m, "n") for m in msgs) == IMU_RING
+    assert [_int(m, "n") for m in msgs] == [IMU_MAX_MESSAGE] * (IMU_RING // IMU_MAX_MESSAGE)
+    times = [t for t, method, _ in inbox.got if method == "imu"]
+    assert all(b - a >= 0.02 - 1e-9 for a, b in itertools.pairwise(times))  # one per tick
     assert inbox.subs["imu"].missed == feeder.count - IMU_RING == _int(msgs[-1], "missed")
+
+
+def test_values_keep_six_decimals_and_non_finite_ones_go_out_as_null(vloop: VirtualLoop) -> None:
+    subs, _, inbox = _setup(vloop)
+    subs.subscribe(inbox, "imu", 50.0)
+    s = np.zeros(2, SAMPLE_DTYPE)
+    s["accel"][0] = [0.123456789, 1234 * 1e-4, -9.80665]
+    s["mag"][1] = [np.nan, 0.0, np.inf]  # what a guard would reject still goes out as it was fed
+    subs.on_batch(SampleBatch(s, np.zeros(0, REPORT_DTYPE)))
+    vloop.run_until(vloop.now + 0.05)
+    (m,) = _imu(inbox)
+    accel, mag = m["accel"], m["mag"]
+    assert isinstance(accel, list) and isinstance(mag, list)
+    assert accel[0] == [0.123457, 0.1234, -9.80665] and mag[1] == [None, 0.0, None]
