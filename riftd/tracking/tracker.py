@@ -33,6 +33,7 @@ from typing import Literal, overload
 import numpy as np
 
 from riftd.core import quat
+from riftd.core.contracts import FusionState
 from riftd.core.device_info import DeviceInfo, ImuInfo
 from riftd.tracking import frames, prediction
 from riftd.tracking.accel_clip import ClipEpisodes, Refed
@@ -165,6 +166,16 @@ class Tracker:
     @property
     def saturated(self) -> bool:
         return self._recovery.saturated
+
+    def fusion_state(self) -> FusionState:
+        """The filter's bias estimate and flags after the newest sample fused (two or three binding
+        calls: the reader builds one per batch)."""
+        with self._lock:
+            f = self._filter
+            bx, by, bz = f.bias().tolist()
+            return FusionState(
+                (bx, by, bz), f.rest, f.mag_disturbed, self._recovery.saturated, self._clips.active
+            )
 
     @property
     def history(self) -> PoseHistory:

@@ -27,7 +27,8 @@ def add_parser(sub: Subparsers) -> None:
         "view",
         help="show a running daemon (or a replay) in the Rerun viewer, or --save F.rrd",
         description="A client of the socket API and the pose channel that logs the head pose, the "
-        "gyro, frames (rays, timings, latency) and status to Rerun (pip install 'riftd[view]').",
+        "IMU channels, the fusion's bias and flags, frames (rays, timings, latency) and status to "
+        "Rerun (pip install 'riftd[view]').",
     )
     p.add_argument(
         "--socket", metavar="PATH", help="the daemon's socket (default $XDG_RUNTIME_DIR/riftd/riftd.sock)"
@@ -140,6 +141,8 @@ def run(ns: argparse.Namespace) -> int:
     where = f"saved to {args.save}" if args.save else "sent to the viewer"
     print(
         f"riftd view: {counts.poses} poses, {counts.frames} frames ({counts.dropped_frames} superseded), "
-        f"{counts.images} images, {counts.latency} latency matches, {counts.statuses} status; {where}"
+        f"{counts.images} images, {counts.latency} latency matches, {counts.statuses} status, "
+        f"{counts.imu_samples} imu samples ({counts.imu_missed} missed of {counts.imu_offered}), "
+        f"{counts.fusion} fusion states; {where}"
     )
     return 0

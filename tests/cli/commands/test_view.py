@@ -1,7 +1,8 @@
 """`riftd view --replay --save F.rrd`: a replay served on a private socket, followed by the viewer as a
 client, written as a Rerun recording; read back with Rerun's own reader (its catalog server and
-dataframe query), the recording holds the pose, gyro, frame and status entities at exactly the counts
-the viewer reports, the poses at no more than the pose rate allows, and unit quaternions."""
+dataframe query), the recording holds the pose, IMU, fusion, frame and status entities at exactly the
+counts the viewer reports (the IMU samples: every one the imu topic delivered, and with what it counted
+as missed every one it had), the poses at no more than the pose rate allows, and unit quaternions."""
 
 from __future__ import annotations
 
@@ -58,15 +59,19 @@ def test_view_saves_a_replay_with_every_entity(
     assert rc == 0
     line = capsys.readouterr().out
     m = re.search(
-        r"(\d+) poses, (\d+) frames \((\d+) superseded\), (\d+) images, (\d+) latency matches, (\d+) status",
+        r"(\d+) poses, (\d+) frames \((\d+) superseded\), (\d+) images, (\d+) latency matches, (\d+) status, "
+        r"(\d+) imu samples \((\d+) missed of (\d+)\), (\d+) fusion states",
         line,
     )
     assert m, line
-    poses, frames, superseded, images, _latency, statuses = (int(g) for g in m.groups())
+    poses, frames, superseded, images, _latency, statuses, imu, missed, offered, fusion = (
+        int(g) for g in m.groups()
+    )
     cols = _columns(out)
     quats = cols["/world/head:Transform3D:quaternion"]
     assert len(quats) == poses > 0
-    assert len(cols["/imu/gyro/x:Scalars:scalars"]) == len(cols["/pose/yaw:Scalars:scalars"]) == poses
+    omega = cols["/pose/angular_velocity/x:Scalars:scalars"]
+    assert len(omega) == len(cols["/pose/yaw:Scalars:scalars"]) == poses
     q = np.array([_floats(v) for v in quats])
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
     # the pose topic's token bucket: at most rate x T + 2 poses in T seconds, plus the one read at start
@@ -77,6 +82,27 @@ def test_view_saves_a_replay_with_every_entity(
     assert superseded == sum(int(b - a) - 1 for a, b in itertools.pairwise(idx))
     assert frames + superseded <= math.ceil(seconds * 75) + 1  # never more frames than the replay made
     assert len(cols["/status/samples:Scalars:scalars"]) == statuses >= 1
+    # every IMU sample the imu topic delivered, each channel on its own entity; with what it counted
+    # as missed, every sample the replay fed since the viewer subscribed
+    assert imu > 0 and imu + missed == offered
+    for name in ("accel", "gyro", "mag"):
+        for axis in "xyz":
+            assert len(cols[f"/imu/{name}/{axis}:Scalars:scalars"]) == imu, (name, axis)
+    temps = np.array([_floats(v)[0] for v in cols["/imu/temperature:Scalars:scalars"]])
+    assert len(temps) == imu and np.all((temps > -40) & (temps < 100))
+    accel = np.array([_floats(v)[0] for v in cols["/imu/accel/y:Scalars:scalars"]])
+    assert np.all(np.isfinite(accel)) and 0 < np.median(np.abs(accel)) < 4 * 9.81
+    samples = [float(_floats(v)[0]) for v in cols["/status/samples:Scalars:scalars"]]
+    assert offered <= max(samples)  # the topic served no more than the replay fed
+    assert (
+        len(cols["/fusion/bias/x:Scalars:scalars"]) == len(cols["/fusion/rest:Scalars:scalars"]) == fusion > 0
+    )
+    bias = np.array([_floats(v)[0] for v in cols["/fusion/bias/z:Scalars:scalars"]])
+    assert np.all(np.abs(bias) < 0.2)  # rad/s: a bias estimate, not a rate
+    flags = {
+        float(_floats(v)[0]) for f in ("rest", "mag_disturbed") for v in cols[f"/fusion/{f}:Scalars:scalars"]
+    }
+    assert flags <= {0.0, 1.0}
     assert images == 0  # rendering off: no snapshot to show
     assert "/world/head/model:Boxes3D:half_sizes" in _static_columns(out)
 
@@ -165,3 +191,43 @@ def test_viewer_logs_frames_latency_snapshots_and_socket_poses(tmp_path: Path) -
     assert len(cols["/frames/image:EncodedImage:blob"]) == 1
     assert len(cols["/world/head:Transform3D:quaternion"]) == 1
     assert len(cols["/status/state:TextLog:text"]) == 1
+
+
+def _imu_msg(seq: int, t0: float, n: int, fusion_t: float | None, missed: int = 0) -> dict[str, object]:
+    k = range(n)
+    p: dict[str, object] = {"seq": seq, "n": n, "missed": missed, "t_device_s": [t0 + i * 1e-3 for i in k]}
+    p.update({"accel": [[0.0, 9.8, float(i)] for i in k], "gyro": [[0.01, 0.0, 0.0]] * n})
+    p.update({"mag": [[0.2, 0.1, 0.4]] * n, "temperature_c": [31.0] * n, "sample_count": list(k)})
+    if fusion_t is not None:
+        p["fusion"] = {"t": fusion_t, "bias": [0.001, 0.0, -0.002], "rest": True, "mag_disturbed": False}
+    return {"method": "imu", "params": p}
+
+
+def test_viewer_logs_every_imu_sample_and_each_new_fusion_state(tmp_path: Path) -> None:
+    from riftd.cli.viewer import Viewer
+
+    out = tmp_path / "imu.rrd"
+    rec = rr.RecordingStream("riftd-test")
+    rec.save(str(out))
+    v = Viewer(rec, FakeApi(None), None, image_every_s=0.0)
+    v.step(_imu_msg(0, 1.0, 5, 1.004))
+    v.step(
+        _imu_msg(7, 1.007, 3, 1.004, missed=2)
+    )  # the same fusion state again: logged once; 2 samples missed
+    bad = _imu_msg(10, 1.01, 4, 1.02)
+    params = bad["params"]
+    assert isinstance(params, dict)
+    params["accel"] = [[0.0, 9.8]] * 4  # wrong shape: not logged, counted
+    v.step(bad)
+    rec.flush()
+    c = v.counts
+    assert (c.imu_samples, c.imu_missed, c.imu_offered, c.imu_bad, c.fusion) == (8, 2, 10, 1, 1)
+    cols = _columns(out)
+    for name in ("accel", "gyro", "mag"):
+        for axis in "xyz":
+            assert len(cols[f"/imu/{name}/{axis}:Scalars:scalars"]) == 8
+    assert [float(_floats(x)[0]) for x in cols["/imu/accel/z:Scalars:scalars"]] == [0, 1, 2, 3, 4, 0, 1, 2]
+    assert len(cols["/imu/temperature:Scalars:scalars"]) == 8
+    assert [float(_floats(x)[0]) for x in cols["/fusion/bias/z:Scalars:scalars"]] == [-0.002]
+    assert [float(_floats(x)[0]) for x in cols["/fusion/rest:Scalars:scalars"]] == [1.0]
+    assert [float(_floats(x)[0]) for x in cols["/fusion/gyro_saturated:Scalars:scalars"]] == [0.0]
