@@ -81,8 +81,9 @@ def check_against_dump(capture: Path, capsys: pytest.CaptureFixture[str], wrap_u
         assert a["dk2.sample.count"] == b["sample_count"] % 65536, k
         assert t_unwrapped[k] * 1e-6 == pytest.approx(b["t_device_s"], abs=1e-6), k
         for axis in "xyz":
-            for s in ("accel", "gyro", "mag"):
-                assert round(a[f"dk2.{s}_{axis}"], 4) == pytest.approx(b[f"{s}_{axis}"], abs=1e-9), (k, s)
+            for s, unit in (("accel", "m_s2"), ("gyro", "rad_s"), ("mag", "gauss")):
+                want = b[f"{s}_{axis}_{unit}"]
+                assert round(a[f"dk2.{s}_{axis}"], 4) == pytest.approx(want, abs=1e-9), (k, s)
         assert round(a["dk2.temperature"], 2) == pytest.approx(b["temperature_c"], abs=1e-9), k
     return len(ours)
 
