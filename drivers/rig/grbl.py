@@ -269,7 +269,15 @@ class GrblRig(LinkedRig):
     def _pending_note(self) -> str:
         n = len(self._pending)
         bf = f", Bf:{self._planner}" if self._planner else ""
-        return f"{bf}; {n} lines ({sum(b for b, _ in self._pending)} bytes) unanswered" if n else bf
+        note = f"{bf}; {n} lines ({sum(b for b, _ in self._pending)} bytes) unanswered" if n else bf
+        st = self._status
+        if st is not None and st.state.split(":")[0] in ("Run", "Jog"):
+            # Only asked for on a stall: every report in it showed this motion state at this position.
+            # Grbl reports Run/Jog only while it has blocks to execute, and executes them at a non-zero
+            # speed, so this is a controller that stopped stepping (grbl-sim does: docs/hil.md), not a
+            # slow one.
+            note += f"; the rig reports {st.state} but its position does not change: it stopped executing its moves"
+        return note
 
     def _send_line(self, line: str) -> None:
         """Queue one line, honouring the 128-byte RX buffer (character counting). Grbl answers a line

@@ -9,7 +9,8 @@ status reports honouring ``$10`` (MPos or WPos, Bf:) with WCO every 10 reports, 
 with no homing switches here travel is taken as +-$13x/2 around machine zero) and, for tests,
 injected faults: an alarm, going silent, or a pulled cable; and hostile controllers (``HOSTILE``): one
 that answers ``ok`` to every jog and never moves, one reporting impossible or non-finite positions, one
-flooding the line with bytes that never end a line.
+flooding the line with bytes that never end a line, and one whose step generation stops mid-jog, as
+grbl-sim's does.
 
 Speed: ``speed`` scales the time the controller executes in (0.25: motion takes four times as long
 as planned), which is how a controller slower than real time looks from the host: the firmware run by
@@ -82,7 +83,14 @@ HOSTILE = {
     "huge-position": "after the first jog, reports MPos:99999,-99999,1e308",
     "nan-position": "after the first jog, reports MPos:nan,nan,nan",
     "garbage": "after the first jog, sends 1 MB of bytes without a line end",
+    # grbl-sim (the firmware built for a host) emulates the AVR's interrupt flag as a plain variable
+    # shared by its two threads: the real-time '?' handler's SREG save/cli/restore, run on the
+    # simulator thread, races the main loop's (system.c, system_set_exec_state_flag), which spins in
+    # mc_line while the planner is full; the flag is lost, the stepper timer never fires again, and
+    # the firmware goes on answering '?' with Jog at a fixed position (docs/hil.md, "Limits")
+    "frozen": "after 0.5 s of motion, stops executing its queue: Jog at a fixed position, planner full",
 }
+FROZEN_AFTER_S = 0.5  # seconds of motion before a "frozen" rig stops stepping
 GARBAGE_BYTES = 1 << 20
 
 
@@ -125,6 +133,7 @@ class GrblSim(PtyDevice):
         self._alarm_at: tuple[float, int] | None = None
         self.fault_after_motion_s: tuple[str, float, int] | None = None  # (kind, seconds of motion, code)
         self._moving_s = 0.0
+        self._stepped_s = 0.0  # seconds of motion, for the "frozen" rig
         # No banner here: it is printed at power-up, before any client has the port open, and a UART
         # loses it; clients see it after a soft reset (0x18).
 
@@ -342,6 +351,10 @@ class GrblSim(PtyDevice):
                 elif kind == "pull":
                     self.pull_cable()
                 return
+        if self.hostile == "frozen":
+            self._stepped_s += dt
+            if self._stepped_s >= FROZEN_AFTER_S:
+                return  # no steps: position, state and queue stay as they are; '?' is still answered
         self._advance(dt)
         self._process_lines()  # planner space may have freed up
 

@@ -76,6 +76,17 @@ def test_a_flood_without_line_ends_is_bounded_counted_and_named(
     assert rep["rig"]["discarded_lines"] > 0
 
 
+def test_a_rig_that_stops_stepping_mid_jog_is_named_a_stopped_controller(
+    hil: HilRun, tmp_path: Path, hostile: list[GrblSim]
+) -> None:
+    """grbl-sim's failure (riftd.sim.grbl.HOSTILE["frozen"]): Jog at a fixed position, planner full."""
+    sim, _rc, last, _rep = _run(hil, tmp_path, hostile, "frozen")
+    assert "rig made no progress for" in last and "last seen: Jog at" in last, last
+    assert "reports Jog but its position does not change: it stopped executing its moves" in last, last
+    # a feed hold cannot stop a rig that does not step; the soft reset flushed its queue
+    assert "feed hold (no halt seen in" in last and not sim.blocks, last
+
+
 def test_a_port_closing_under_a_write_is_a_lost_link_not_a_traceback(
     grbl_sim: GrblFactory,
     wait_until: WaitUntil,

@@ -36,9 +36,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     r.add_argument(
         "--hostile",
-        choices=("liar", "huge-position", "nan-position", "garbage"),
+        choices=("liar", "huge-position", "nan-position", "garbage", "frozen"),
         help="a hostile Grbl: liar = ok to every jog, never moves; huge-/nan-position = impossible "
-        "positions; garbage = 1 MB without a line end after the first jog",
+        "positions; garbage = 1 MB without a line end after the first jog; frozen = stops stepping "
+        "after 0.5 s of motion, reporting Jog at a fixed position (as grbl-sim does)",
     )
     r.add_argument("--seconds", type=float, default=None, help="exit after this long (default: until Ctrl-C)")
     pr = ssub.add_parser(
