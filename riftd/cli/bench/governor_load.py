@@ -6,8 +6,8 @@ mode (adaptive, full) and per load (none, then N CPU-bound processes; ``riftd.cl
 interleaved over ``--repeats``. Per run: the time until the renderer is ready (context, scene, the
 first frame compiled), the first frame after ready, and the frame rate over ``--seconds`` with
 frames paced at the target rate (75 Hz), as the demo's phases render; the rung the governor ended on
-says what was traced. The targets (docs/performance.md, "Beside other load"): beside one CPU-bound process, adaptive and full at
-10 fps or more, and the first frame within 3 s of ready.
+says what was traced. The targets (docs/performance.md, "Beside other load"): beside one CPU-bound
+process, adaptive and full at 10 fps or more, and the first frame within 3 s of ready.
 """
 
 from __future__ import annotations
