@@ -85,8 +85,10 @@ class Raycaster:
         self.update_settings(settings or RenderSettings())
 
     # ------------------------------------------------------------------------------------ settings
-    def update_settings(self, settings: RenderSettings) -> None:
+    def update_settings(self, settings: RenderSettings, reset_reason: str = "settings") -> None:
         """Switch mode/chroma/fov/... between frames; programs are compiled once per variant and cached.
+        ``reset_reason``: what a temporal history reset by this change reports (the daemon says which
+        of its inputs changed the settings: "config", "governor").
 
         On an error (invalid settings, a lens override the Hmd rejects) the previous settings stay active.
         """
@@ -129,9 +131,15 @@ class Raycaster:
             if self._temporal is None:
                 self._temporal = TemporalState(self.ctx, grid_hmd.resolution)
             if settings != self.settings and self._temporal.frames > 0:
-                self._temporal.reset("settings")  # a mode or setting change: the history no longer fits
+                self._temporal.reset(reset_reason)  # a mode or setting change: the history no longer fits
             pipeline = dataclasses.replace(pipeline, temporal=self._temporal)
         self.hmd, self.settings, self._pipeline = hmd, settings, pipeline
+
+    def reset_temporal(self, reason: str) -> None:
+        """Forget the temporal history (the next frame starts afresh, reporting ``reason``), e.g. after
+        a frame nobody sees."""
+        if self._temporal is not None:
+            self._temporal.reset(reason)
 
     def _radii(self, settings: RenderSettings, hmd: Hmd) -> tuple[float, ...] | None:
         """The tier rings in degrees of eccentricity (sampled modes), else None."""

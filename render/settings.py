@@ -109,14 +109,7 @@ class RenderSettings:
         check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
         check(self.temporal in TEMPORALS, f"temporal must be one of {TEMPORALS}, got {self.temporal!r}")
         check(
-            self.temporal == "off"
-            or (
-                self.mode == "full"
-                and self.chroma != "rgb"
-                and not self.sampled
-                and self.spp == 1
-                and self.scale == 1
-            ),
+            self.temporal == "off" or self.can_accumulate,
             "temporal accumulate needs mode full, chroma off or resample, min_spacing 1, spp 1 and scale 1",
         )
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
@@ -127,6 +120,18 @@ class RenderSettings:
                 f"gaze must be ((lx, ly), (rx, ry)), got {self.gaze!r}",
             )
         return self
+
+    @property
+    def can_accumulate(self) -> bool:
+        """Whether these settings, with ``temporal="accumulate"``, are valid: direct full mode, chroma off
+        or resample, one ray per pixel (min_spacing 1, spp 1), scale 1."""
+        return (
+            self.mode == "full"
+            and self.chroma != "rgb"
+            and not self.sampled
+            and self.spp == 1
+            and self.scale == 1
+        )
 
     def _validate_sampling(self, check: _Check) -> None:
         """The tier rings, the lattice spacing, sub-samples and render scale."""

@@ -124,6 +124,8 @@ def _ray_table(fs: list[Frame]) -> list[str]:
         tiers = ", ".join(f"{k}: {v:,}" for k, v in ry.primary_by_tier.items()) or "-"
         g = f.governor
         mode = f.mode if g is None or g.level == 0 else f"{f.mode} (governor rung {g.level})"
+        if f.temporal is not None:
+            mode += f", {f.temporal.frames_accumulated} accumulated ({f.temporal.reset_reason})"
         lines.append(
             f"| {f.index} | {f.t - t0:.3f} | {mode} | {ry.primary:,} | {ry.primary_by_eye[0]:,} | "
             f"{ry.primary_by_eye[1]:,} | {tiers} | {ry.shadow:,} | {ry.reflection:,} | "

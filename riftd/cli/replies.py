@@ -173,6 +173,26 @@ class Governor:
 
 
 @dataclass(frozen=True)
+class Temporal:
+    """A frame's temporal accumulation state (a frame's ``temporal``; absent: not accumulating)."""
+
+    history_valid: bool
+    reset_reason: str
+    frames_accumulated: int
+
+    @classmethod
+    def maybe(cls, r: Reply | None) -> Temporal | None:
+        if r is None:
+            return None
+        return cls(r.flag("history_valid"), r.text("reset_reason"), r.integer("frames_accumulated"))
+
+    def describe(self) -> str:
+        """E.g. "accumulating, 12 frames since the reset (governor)"."""
+        n = self.frames_accumulated
+        return f"accumulating, {n} frame{'s' if n != 1 else ''} since the reset ({self.reset_reason})"
+
+
+@dataclass(frozen=True)
 class Rays:
     """A frame's ray counts."""
 
@@ -211,6 +231,7 @@ class Frame:
     wall_ms: float
     prediction_s: float
     governor: Governor | None
+    temporal: Temporal | None = None
 
     @classmethod
     def parse(cls, r: Reply) -> Frame:
@@ -229,6 +250,7 @@ class Frame:
             wall_ms=r.number("wall_ms"),
             prediction_s=r.number("prediction_s"),
             governor=Governor.maybe(r.maybe_obj("governor")),
+            temporal=Temporal.maybe(r.maybe_obj("temporal")),
         )
 
 

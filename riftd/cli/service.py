@@ -62,6 +62,10 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
     p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
+    p.add_argument(
+        "--temporal",
+        help="temporal accumulation in full mode at one ray per pixel: accumulate, off (render.temporal)",
+    )
     p.add_argument("--scene", help="bundled scene name or scene TOML path")
     p.add_argument("--tracking", metavar="MODE", help="fusion mode: 6d or 9d")
 
@@ -77,6 +81,7 @@ def load_config(args: argparse.Namespace) -> Config:
         "render.fps": fps,
         "render.mode": args.mode,
         "render.chroma": args.chroma,
+        "render.temporal": getattr(args, "temporal", None),
         "render.scene": args.scene,
         "tracking.mode": args.tracking,
         "server.socket": args.socket,

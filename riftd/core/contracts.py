@@ -169,6 +169,7 @@ class GovernorChoice(TypedDict):
     tiers: NotRequired[list[float]]
     fovea_deg: NotRequired[float | None]
     falloff_deg: NotRequired[float | None]
+    temporal: NotRequired[str]  # "accumulate" on a rung that accumulates (render.temporal), else "off"
 
 
 class GovernorReport(TypedDict):
@@ -191,7 +192,8 @@ class GovernorReport(TypedDict):
 
 class TemporalReport(TypedDict):
     """Temporal accumulation's state after a frame (``riftd.render.temporal``): whether a history was
-    reprojected into it, why it was last reset ("start", "settings"), frames accumulated since."""
+    reprojected into it, why it was last reset ("start": a new renderer; "settings": a settings change;
+    in the daemon "config": a ``config.set``, "governor": a rung change), frames accumulated since."""
 
     history_valid: bool
     reset_reason: str

@@ -13,6 +13,11 @@ quality first (docs/realtime.md):
    half-resolution grid and upscaled (``RenderSettings.scale``), first at the same rays per display pixel
    (the per-pixel passes cost a quarter), then with its lattice coarsened again.
 
+Temporal accumulation (``render.temporal``) runs only in full mode at one ray per pixel, scale 1, chroma
+off or resample: with it configured, rung 0 accumulates and the first step down is the same settings
+without it; no other rung accumulates (the raycaster refuses it there), and a return to rung 0 starts a
+new history (reset reason "governor").
+
 It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``,
 ``render.floor_scale``) and says so (``at_floor``, one log line) when even the floor is over budget.
 
@@ -62,6 +67,12 @@ PIXEL_PASS_SHARE = 0.25
 CHROMA_PIXEL_PASSES = {"rgb": 1.0, "resample": 3.0, "off": 1.0}
 #: A rung that failed repeatedly is retried at most every MAX_BACKOFF x retry_frames frames.
 MAX_BACKOFF = 16
+#: Frame time of a temporal accumulation frame relative to the same frame without it: 897 / 719 ms CPU
+#: (direct panel resample, spheres, llvmpipe; docs/performance.md, "Temporal accumulation against the
+#: filtered reference"). Only orders the jumps.
+TEMPORAL_COST = 1.25
+#: The chroma modes temporal accumulation takes (RenderSettings.can_accumulate).
+TEMPORAL_CHROMAS = ("off", "resample")
 DIRECT_MODES = ("full", "adaptive", "foveated")
 SAMPLED_MODES = ("adaptive", "foveated")
 
@@ -76,6 +87,7 @@ class Rung:
     chroma: str
     rel_cost: float
     scale: int = 1  # render scale (direct modes): display pixels per traced grid pixel and axis
+    temporal: bool = False  # accumulates (only full mode at one ray per pixel, scale 1; render.temporal)
 
     def as_dict(self) -> dict[str, float | str | int]:
         return asdict(self)
@@ -110,11 +122,18 @@ def _tier_ray_fraction(scale: float) -> float:
 
 
 def build_ladder(
-    mode: str, chroma: str, density: float, floor: Floor | None = None, *, limits: RaycasterLimits
+    mode: str,
+    chroma: str,
+    density: float,
+    floor: Floor | None = None,
+    *,
+    limits: RaycasterLimits,
+    temporal: bool = False,
 ) -> tuple[Rung, ...]:
     """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
     for the order. No rung is dearer (by its estimate) than the one before, and none is outside
-    ``limits``."""
+    ``limits``. ``temporal``: the configured settings accumulate (only where full mode can: see
+    ``with_temporal``)."""
     floor = floor or Floor()
     if chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
@@ -168,7 +187,17 @@ def build_ladder(
     for r in rungs[1:]:
         if r.rel_cost <= kept[-1].rel_cost:
             kept.append(r)
-    return tuple(kept)
+    return with_temporal(tuple(kept), mode) if temporal else tuple(kept)
+
+
+def with_temporal(ladder: tuple[Rung, ...], mode: str) -> tuple[Rung, ...]:
+    """``ladder`` with a temporal rung 0 where its rung 0 can accumulate (full mode, one ray per pixel,
+    scale 1, chroma off or resample), the others' costs relative to it; else ``ladder`` unchanged."""
+    top = ladder[0]
+    if not (mode == "full" and top.density == 1.0 and top.scale == 1 and top.chroma in TEMPORAL_CHROMAS):
+        return ladder
+    rest = tuple(replace(r, rel_cost=r.rel_cost / TEMPORAL_COST) for r in ladder)
+    return (replace(top, temporal=True), *rest)
 
 
 @dataclass
@@ -402,6 +431,8 @@ class GovernedSettings(Protocol):
     def min_spacing(self) -> int: ...
     @property
     def scale(self) -> int: ...
+    @property
+    def temporal(self) -> str: ...
 
 
 SettingsT = TypeVar("SettingsT", bound=GovernedSettings)
@@ -439,7 +470,9 @@ class RenderGovernor(Generic[SettingsT]):
         """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
         self.base = base
         self.sampling = sampling
-        ladder = build_ladder(base.mode, base.chroma, base.density, floor, limits=limits)
+        ladder = build_ladder(
+            base.mode, base.chroma, base.density, floor, limits=limits, temporal=base.temporal != "off"
+        )
         start = 0
         if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
             fits = [i for i, r in enumerate(ladder) if prior_ms_per_cost * r.rel_cost <= budget_ms]
@@ -451,7 +484,7 @@ class RenderGovernor(Generic[SettingsT]):
         """The RenderSettings of the current rung."""
         r = self.governor.rung
         b = self.base
-        changes: dict[str, object] = {"chroma": r.chroma}
+        changes: dict[str, object] = {"chroma": r.chroma, "temporal": b.temporal if r.temporal else "off"}
         if b.mode == "adaptive":
             radii = b.tiers if b.tiers is not None else _sampling_pair(self.sampling, "adaptive_radii_deg")
             changes["tiers"] = (float(radii[0]) * r.tier_scale, float(radii[1]) * r.tier_scale)
@@ -485,6 +518,7 @@ class RenderGovernor(Generic[SettingsT]):
             "scale": s.scale if direct else 1,
             "mode": s.mode,
             "min_spacing": s.min_spacing if direct else None,
+            "temporal": s.temporal,
         }
         if s.mode == "adaptive" and s.tiers is not None:
             choice["tiers"] = list(s.tiers)

@@ -13,6 +13,7 @@ the raycaster or GL before a renderer is built, so a run without rendering never
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -59,7 +60,9 @@ Priority = dict[str, int | str]
 
 
 def render_settings(config: Config) -> RenderSettings:
-    """RenderSettings from the [render] section (its values already checked by the config schema)."""
+    """RenderSettings from the [render] section (its values already checked by the config schema).
+    ``render.temporal`` applies where the settings can accumulate (``RenderSettings.can_accumulate``:
+    full mode, one ray per pixel, chroma off or resample); other modes render without it."""
     from riftd.render.settings import RenderSettings
 
     tiers = config["render.tiers"]
@@ -69,7 +72,7 @@ def render_settings(config: Config) -> RenderSettings:
     if g:
         tan = (math.tan(math.radians(g[0])), math.tan(math.radians(g[1])))
         gaze = (tan, tan)
-    return RenderSettings(
+    settings = RenderSettings(
         mode=config["render.mode"],
         chroma=config["render.chroma"],
         fov=config["render.fov"],
@@ -80,7 +83,10 @@ def render_settings(config: Config) -> RenderSettings:
         model=None if model == HMD else model,
         ipd_m=config["render.ipd_m"],
         gaze=gaze,
-    ).validate()
+    )
+    if config["render.temporal"] != "off" and settings.can_accumulate:
+        settings = dataclasses.replace(settings, temporal=config["render.temporal"])
+    return settings.validate()
 
 
 def raycaster_limits() -> RaycasterLimits:
@@ -245,8 +251,8 @@ class RaycastRenderer:
         after["next_level"] = self.governor.governor.level
         after["wall_ms"] = wall_ms
         after["traced"] = describe(after["choice"], after["level"])
-        if changed:
-            self.raycaster.update_settings(self.governor.settings())
+        if changed:  # a temporal history the rung change resets says "governor"
+            self.raycaster.update_settings(self.governor.settings(), reset_reason="governor")
         return after
 
     def read_image(self) -> NDArray[np.uint8]:
@@ -262,7 +268,7 @@ class RaycastRenderer:
             old, self.raycaster = self.raycaster, self._raycaster(config)
             old.release()
         else:
-            self.raycaster.update_settings(self._governed(config))
+            self.raycaster.update_settings(self._governed(config), reset_reason="config")
 
     def close(self) -> None:
         self.raycaster.release()
@@ -347,8 +353,10 @@ def _warm_up(renderer: RaycastRenderer) -> None:
     """Render one frame (the identity pose) before saying ready: the first frame of a context compiles
     its shaders, which on llvmpipe under load takes seconds; "ready" then means the next frame comes
     in about one frame time (a replay starts its clock at ready). The governor does not judge the first
-    frame on a rung, so this frame leaves it as it was."""
+    frame on a rung, so this frame leaves it as it was; nor is a temporal history left from it (the
+    first frame shown starts one, at frame 0 of the jitter)."""
     renderer.render(np.array([1.0, 0.0, 0.0, 0.0]))
+    renderer.raycaster.reset_temporal("start")
 
 
 def _worker(conn: Connection, values: dict[str, dict[str, object]], display: str | None) -> None:

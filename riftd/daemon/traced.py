@@ -20,7 +20,8 @@ def _number(value: object) -> float | None:
 
 def describe(choice: Mapping[str, object], level: int | None = None) -> str:
     """``choice`` as a person reads it, e.g. "full, one ray per 4x4 block at half resolution, chroma
-    off (governor rung 9)"; ``level`` 0 (the configured settings) gives the mode and chroma only."""
+    off (governor rung 9)"; ``level`` 0 (the configured settings) gives the mode and chroma only (and
+    "temporal accumulation" on a rung that accumulates)."""
     mode = str(choice.get("mode", "?"))
     parts = [mode]
     tier_scale = _number(choice.get("tier_scale"))
@@ -41,6 +42,8 @@ def describe(choice: Mapping[str, object], level: int | None = None) -> str:
     if spacing is None and density is not None and density < 1.0:  # conventional: a smaller eye buffer
         parts.append(f"eye buffer at {density:.2f} density")
     parts.append(f"chroma {choice.get('chroma', '?')}")
+    if choice.get("temporal") == "accumulate":
+        parts.append("temporal accumulation")
     label = ", ".join(parts)
     return label if not level else f"{label} (governor rung {level})"
 

@@ -274,16 +274,20 @@ class View:
 
     def _traced(self) -> str | None:
         """What the newest rendered frame traced, in words (the governor's choice; the configured
-        mode and chroma without a governor); None before a frame."""
+        mode and chroma without a governor), with its temporal accumulation state; None before a frame."""
         rec = self.last_record()
         if rec is None or not rec.rendered:
             return None
         g = rec.governor
-        return (
+        t = rec.temporal
+        label = (
             g.get("traced", describe(g["choice"], g["level"]))
             if g is not None
-            else f"{rec.mode}, chroma {rec.chroma}"
+            else f"{rec.mode}, chroma {rec.chroma}{', temporal accumulation' if t is not None else ''}"
         )
+        if t is not None:  # the history's state: how far it has converged, and what last reset it
+            label += f"; {t['frames_accumulated']} frames accumulated since the reset ({t['reset_reason']})"
+        return label
 
     def stats(self) -> JsonObject:
         out: JsonObject = {

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from riftd.render.settings import CHROMAS
+from riftd.render.settings import CHROMAS, TEMPORALS
 
 from riftd.core.errors import ConfigError
 from riftd.daemon.config import SCHEMA, Config
@@ -101,6 +101,16 @@ def test_every_raycaster_chroma_is_a_config_choice(config: Config) -> None:
         assert render_settings(config).chroma == chroma
     with pytest.raises(ConfigError, match=r"render\.chroma"):
         config.set({"render.chroma": "blue"})
+
+
+def test_every_raycaster_temporal_is_a_config_choice_settable_at_runtime(config: Config) -> None:
+    assert config["render.temporal"] == "off"  # the bundled default (configs/riftd.toml says why)
+    config.set({"render.mode": "full"})
+    for temporal in TEMPORALS:
+        assert config.set({"render.temporal": temporal}) == {"render": {"temporal": temporal}}
+        assert render_settings(config).temporal == temporal
+    with pytest.raises(ConfigError, match=r"render\.temporal.*'on' is not one of"):
+        config.set({"render.temporal": "on"})
 
 
 def test_cli_refuses_a_bad_config_at_start(tmp_path: Path) -> None:

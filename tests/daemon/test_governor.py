@@ -16,6 +16,7 @@ from riftd.render.settings import DENSITY_RANGE, RENDER_SCALES, RenderSettings
 
 from riftd.daemon.governor import Floor, Governor, RaycasterLimits, RenderGovernor, Rung, build_ladder
 from riftd.daemon.render_process import raycaster_limits
+from riftd.daemon.traced import describe
 
 #: What the raycaster accepts, as the render adapter tells the governor.
 LIMITS = RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES)
@@ -249,3 +250,39 @@ def test_the_governor_is_pure_logic() -> None:
     code = "import sys, riftd.daemon.governor; print(sorted(m for m in sys.modules if m.startswith(('riftd.render', 'moderngl'))))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("chroma", ["off", "resample"])
+def test_temporal_is_kept_only_on_the_rungs_that_can_accumulate(chroma: str) -> None:
+    """Full mode, temporal on: rung 0 accumulates, the first step down is the same settings without it,
+    and no other rung asks for it (the raycaster's validate() refuses it off full mode at one ray per
+    pixel and scale 1, which would end the render process)."""
+    base = RenderSettings(mode="full", chroma=chroma, temporal="accumulate")
+    rg = RenderGovernor(base, {}, 13.3, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
+    ladder = rg.governor.ladder
+    seen = []
+    for level in range(len(ladder)):
+        rg.governor.level = level
+        s = rg.settings().validate()  # raises on a rung that keeps temporal where it cannot run
+        seen.append(s)
+        assert rg.state()["choice"]["temporal"] == s.temporal
+    assert seen[0] == base and ladder[0].temporal
+    assert seen[1] == replace(base, temporal="off")  # the first thing dropped: the accumulation pass
+    assert [s.temporal for s in seen[1:]] == ["off"] * (len(seen) - 1)
+    assert any(s.scale == 2 for s in seen) and any(s.min_spacing > 1 for s in seen)
+    costs = [r.rel_cost for r in ladder]
+    assert costs == sorted(costs, reverse=True) and costs[1] < costs[0]
+    # without temporal the ladder is the one below rung 0, costs relative to its own rung 0
+    plain = build_ladder("full", chroma, 1.0, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
+    assert [replace(r, rel_cost=0.0) for r in ladder[1:]] == [replace(r, rel_cost=0.0) for r in plain]
+    rg.governor.level = 0
+    assert describe(rg.state()["choice"]) == f"full, chroma {chroma}, temporal accumulation"
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "foveated", "conventional"])
+def test_temporal_never_reaches_a_mode_that_cannot_accumulate(mode: str) -> None:
+    ladder = build_ladder(mode, "resample", 1.0, Floor(), limits=LIMITS, temporal=True)
+    assert ladder == make_ladder(mode, "resample", 1.0, Floor())
+    assert not any(r.temporal for r in ladder)
+    # full mode with chroma rgb: one ray per channel, which accumulation does not take
+    assert not any(r.temporal for r in build_ladder("full", "rgb", 1.0, limits=LIMITS, temporal=True))

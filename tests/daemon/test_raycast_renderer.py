@@ -5,10 +5,12 @@ and the [render] config becomes RenderSettings. No timing."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import moderngl
 import numpy as np
 import pytest
+from riftd.render.frame_stats import FrameStats
 from riftd.render.optics import Hmd
 from riftd.render.raycaster import Raycaster
 from riftd.render.scene import parse_scene
@@ -99,3 +101,79 @@ def test_render_settings_take_the_hmd_values_where_the_config_says_hmd(config: C
     )
     s = render_settings(config)
     assert (s.tiers, s.model, s.fovea_deg, s.falloff_deg, s.gaze) == (None, None, None, None, None)
+
+
+def test_render_temporal_applies_where_the_settings_can_accumulate(config: Config) -> None:
+    config.set({"render": {"temporal": "accumulate", "mode": "full", "chroma": "resample"}})
+    assert render_settings(config).temporal == "accumulate"
+    for other in ({"chroma": "rgb"}, {"mode": "adaptive"}, {"mode": "conventional"}):
+        config.set({"render": {"mode": "full", "chroma": "resample", **other}})
+        assert render_settings(config).temporal == "off"  # valid settings, without it
+    config.set({"render": {"mode": "full", "chroma": "off", "temporal": "off"}})
+    assert render_settings(config).temporal == "off"
+
+
+def _temporal(r: RaycastRenderer, q: np.ndarray) -> tuple[bool, str, int] | None:
+    t = r.render(q).temporal
+    return None if t is None else (t["history_valid"], t["reset_reason"], t["frames_accumulated"])
+
+
+def test_a_config_change_resets_the_history_and_says_so(gl_ctx: moderngl.Context) -> None:
+    on = {"mode": "full", "chroma": "off", "temporal": "accumulate", "governor": False}
+    r = RaycastRenderer(_config(**on), ctx=gl_ctx)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    try:
+        assert [_temporal(r, q) for _ in range(2)] == [(False, "start", 1), (True, "start", 2)]
+        r.apply(_config(**on, fps=30))  # not a render setting: the history stays
+        assert _temporal(r, q) == (True, "start", 3)
+        r.apply(_config(**on, gaze=[5.0, 0.0]))
+        assert _temporal(r, q) == (False, "config", 1)
+        r.apply(_config(**{**on, "mode": "adaptive"}))  # a mode that cannot accumulate: none reported
+        assert _temporal(r, q) is None
+        r.apply(_config(**on, gaze=[5.0, 0.0]))
+        assert _temporal(r, q) == (False, "config", 1)
+        r.apply(_config(**{**on, "temporal": "off"}))
+        assert _temporal(r, q) is None and r.raycaster.settings.temporal == "off"
+    finally:
+        r.close()
+
+
+def test_a_governor_rung_change_drops_and_resets_the_history(
+    gl_ctx: moderngl.Context, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Frame times scripted (the governor judges what it is fed, not the machine): far over budget
+    on rung 0 it steps down to rungs that cannot accumulate (no temporal state reported, the raycaster
+    accepts every one), and back on rung 0 the history restarts with reason "governor"."""
+    cfg = {"mode": "full", "chroma": "resample", "temporal": "accumulate", "budget_ms": 10.0}
+    r = RaycastRenderer(_config(**cfg), ctx=gl_ctx)
+    times = iter([100.0] + [0.01] * 12)
+    real = r.raycaster.render
+
+    def scripted(*args: Any, **kwargs: Any) -> FrameStats:
+        stats = real(*args, **kwargs)
+        stats.wall_ms = next(times)
+        return stats
+
+    monkeypatch.setattr(r.raycaster, "render", scripted)
+    assert r.governor is not None
+    r.governor.governor.retry_frames = 1  # rung 0 may be tried again a frame after it was over budget
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    try:
+        first = r.render(q)
+        assert first.temporal is not None and first.temporal["reset_reason"] == "start"
+        assert first.governor is not None and first.governor["choice"]["temporal"] == "accumulate"
+        assert "temporal accumulation" in first.governor["traced"]
+        assert first.governor["next_level"] > 1
+        states = []
+        for _ in range(12):
+            res = r.render(q)
+            assert res.governor is not None
+            states.append((res.governor["level"], res.temporal))
+            if res.governor["level"] == 0:
+                break
+        stepped = [t for level, t in states if level > 0]
+        assert stepped and all(t is None for t in stepped)
+        assert states[-1][0] == 0, states
+        assert states[-1][1] == {"history_valid": False, "reset_reason": "governor", "frames_accumulated": 1}
+    finally:
+        r.close()

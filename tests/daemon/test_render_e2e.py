@@ -99,3 +99,32 @@ def test_runtime_mode_change_reaches_the_render_process(config: Config, hmd: Hmd
     assert full and all(r.rays["primary"] == expected for r in full)
     assert recs[0].mode == "adaptive" and recs[0].rays["primary"] < expected
     assert obs.change is not None and obs.change.first_frame.result(0) == full[0].index
+
+
+def test_a_replay_with_temporal_accumulation_gives_the_same_frames_twice(tmp_path: Path) -> None:
+    """render.temporal through the render process: speed 0, 3 frames, twice: the same images, and each
+    frame record carries the accumulation state (the governor is off: its rung follows the wall clock)."""
+    settings = {
+        "render.mode": "full",
+        "render.chroma": "off",
+        "render.temporal": "accumulate",
+        "render.governor": False,
+    }
+    runs = []
+    for name in ("a", "b"):
+        c = Config.load(paths.config_file("riftd.toml"))
+        runs.append(replay(c, 3, out_dir=tmp_path / name, settings=settings))
+    from PIL import Image
+
+    for k in range(3):
+        a, b = (np.asarray(Image.open(tmp_path / n / f"frame_{k:06d}.png")) for n in ("a", "b"))
+        assert np.array_equal(a, b), f"frame {k} differs between two replays"
+    recs = runs[0].recent_records(10)
+    assert [r.temporal for r in recs] == [
+        {"history_valid": k > 0, "reset_reason": "start", "frames_accumulated": k + 1} for k in range(3)
+    ]
+    assert [r.temporal for r in runs[1].recent_records(10)] == [r.temporal for r in recs]
+    assert recs[0].to_json()["temporal"] == recs[0].temporal  # the API's frame record has it
+    assert runs[0].stats()["traced"] == (
+        "full, chroma off, temporal accumulation; 3 frames accumulated since the reset (start)"
+    )

@@ -120,3 +120,51 @@ def test_bench_render_targets_and_report() -> None:
     res["targets"] = t
     text = render_report.report(res)
     assert f"| {render_report.BASELINE} |" in text and "not met" in text and "[" in text
+
+
+@pytest.mark.gl
+def test_render_accumulates_frames_with_temporal(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], cheap_scene_toml: str
+) -> None:
+    """``--temporal accumulate --frames N``: N jittered frames at the pose, the last written, its state
+    in --stats; frame 0 of an accumulation is the pixel-centre frame, so one frame equals --temporal off;
+    and the option is refused (one line) where the settings cannot accumulate."""
+    scene = tmp_path / "cheap.toml"
+    scene.write_text(cheap_scene_toml)
+    import json
+
+    from PIL import Image
+
+    def render(*extra: str) -> tuple[np.ndarray, dict[str, object]]:
+        out = tmp_path / "f.png"
+        assert main(["render", "--scene", str(scene), "--out", str(out), "--stats", *extra]) == 0
+        printed = capsys.readouterr().out
+        return np.asarray(Image.open(out)), json.loads(printed)
+
+    plain, st0 = render()
+    one, st1 = render("--temporal", "accumulate")
+    four, st4 = render("--temporal", "accumulate", "--frames", "4")
+    assert st0["temporal"] is None
+    assert st1["temporal"] == {"history_valid": False, "reset_reason": "start", "frames_accumulated": 1}
+    assert st4["temporal"] == {"history_valid": True, "reset_reason": "start", "frames_accumulated": 4}
+    assert np.array_equal(one, plain)
+    assert not np.array_equal(four, plain)  # the checker's edges averaged over 4 sub-pixel offsets
+    assert (
+        main(
+            [
+                "render",
+                "--scene",
+                str(scene),
+                "--out",
+                str(tmp_path / "x.png"),
+                "--temporal",
+                "accumulate",
+                "--mode",
+                "adaptive",
+            ]
+        )
+        == 2
+    )
+    assert "temporal accumulate needs mode full" in capsys.readouterr().err
+    assert main(["render", "--scene", str(scene), "--out", str(tmp_path / "x.png"), "--frames", "0"]) == 2
+    assert "--frames must be" in capsys.readouterr().err

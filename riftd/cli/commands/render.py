@@ -2,6 +2,7 @@
 
     riftd render --scene spheres --out frame.png
     riftd render --scene gallery --mode adaptive --chroma rgb --fov sdk --out frame.png --stats
+    riftd render --scene spheres --temporal accumulate --frames 16 --out frame.png  # 16 jittered frames
     riftd render --scene spheres --aov raydir --out raydir.npy    # float32 [1080, 1920, 3, 3], NaN = no ray
     riftd render --scene mesh_room --aov origin,raydir,depth,prim --aov-frame world --out rays.npz
 
@@ -34,6 +35,11 @@ if TYPE_CHECKING:
     from riftd.render.optics import Hmd
     from riftd.render.scene import Scene
     from riftd.render.settings import RenderSettings
+
+
+#: The most frames ``--frames`` renders (a temporal history's weight caps at 16 frames; a few times that
+#: is a converged still frame, and bounds the run on a CPU renderer at a second or so a frame).
+MAX_FRAMES = 256
 
 
 def bundled_scene_names() -> list[str]:
@@ -138,6 +144,20 @@ def add_parser(sub: Subparsers) -> None:
         default=1,
         help="direct modes: 2 traces a half-resolution grid through the lens model and upscales it",
     )
+    p.add_argument(
+        "--temporal",
+        choices=("off", "accumulate"),
+        default="off",
+        help="accumulate: jittered rays blended over --frames frames (full mode, chroma off or resample, "
+        "scale 1; the config's render.temporal)",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=1,
+        metavar="N",
+        help="render N frames at the pose and write the last (with --temporal accumulate: N accumulated)",
+    )
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
     p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
     p.add_argument(
@@ -183,6 +203,8 @@ class RenderArgs:
     density: float
     baseline: str
     scale: int
+    temporal: str
+    frames: int
     tiers: tuple[float, float] | None
     fovea: float | None
     falloff: float | None
@@ -204,6 +226,8 @@ class RenderArgs:
             density=ns.density,
             baseline=ns.baseline,
             scale=ns.scale,
+            temporal=ns.temporal,
+            frames=ns.frames,
             tiers=(ns.tiers[0], ns.tiers[1]) if ns.tiers else None,
             fovea=ns.fovea,
             falloff=ns.falloff,
@@ -233,6 +257,7 @@ def settings_from_args(args: RenderArgs) -> RenderSettings:
         spline=args.scene.spline,
         bvh=args.scene.bvh,
         scale=args.scale,
+        temporal=args.temporal,
     )
     try:
         return settings.validate()
@@ -293,6 +318,8 @@ def run(ns: argparse.Namespace) -> int:
         raise UserError(f"--out must end in {want}, got {out}")
     if args.aov and args.mode == "conventional":
         raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+    if not 1 <= args.frames <= MAX_FRAMES:
+        raise UserError(f"--frames must be 1..{MAX_FRAMES}, got {args.frames}")
     if args.chroma is None:
         args = dataclasses.replace(args, chroma="rgb" if args.aov else "off")
     settings = settings_from_args(args)
@@ -303,6 +330,8 @@ def run(ns: argparse.Namespace) -> int:
     try:
         rc = Raycaster(ctx, hmd, scene, settings)
         stats = rc.render(head_q=args.pose)
+        for _ in range(args.frames - 1):  # the same pose each frame: a temporal history converges
+            stats = rc.render(head_q=args.pose)
         # Encoded in memory, then written atomically: a full disk leaves no truncated file at ``out``.
         encoded = io.BytesIO()
         if names:

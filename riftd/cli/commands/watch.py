@@ -74,6 +74,8 @@ def _frame_rows(t: Table, f: Frame) -> None:
         t.add_row("mode", f"{f.mode}  chroma {f.chroma} asked; traced {describe(g.choice, g.level)}")
     else:
         t.add_row("mode", f"{f.mode}  chroma {f.chroma}")
+    if f.temporal is not None:
+        t.add_row("temporal", f.temporal.describe())
     t.add_row(
         "primary rays",
         f"{r.primary:,}  (left {r.primary_by_eye[0]:,}, right {r.primary_by_eye[1]:,})",

@@ -3,6 +3,7 @@ the mode that was asked."""
 
 from __future__ import annotations
 
+import pytest
 from rich.console import Console
 
 from riftd.cli.commands.watch import Reading, build_table, format_governor
@@ -73,3 +74,37 @@ def test_watch_says_what_a_stepped_down_frame_traced_next_to_its_mode() -> None:
     text = console.export_text()
     assert "full  chroma resample asked; traced full, one ray per 4x4 block at half resolution" in text
     assert "(governor rung 9)" in text
+
+
+def test_watch_shows_the_temporal_state_and_bad_state_is_refused() -> None:
+    from riftd.cli.replies import Frame, ReplyError
+
+    rays = {"primary": 5, "primary_by_eye": [3, 2], "primary_by_tier": {}, "shadow": 0, "reflection": 0}
+    frame: dict[str, object] = {
+        "index": 4,
+        "t": 0.1,
+        "mode": "full",
+        "chroma": "off",
+        "rendered": True,
+        "rays": rays,
+        "pixels_reconstructed": 0,
+        "wall_ms": 20.0,
+        "prediction_s": 0.02,
+        "temporal": {"history_valid": True, "reset_reason": "governor", "frames_accumulated": 5},
+    }
+    status = {
+        "source": "replay",
+        "state": "connected",
+        "samples": 1,
+        "dropped_samples": 0,
+        "malformed_reports": 0,
+    }
+    stats = {"frames": 1, "fps": 1.0, "target_fps": 75, "rays_total": 5, "last_frame": frame}
+    console = Console(record=True, width=300)
+    console.print(build_table(Reading.parse(status, stats, None)))
+    assert "accumulating, 5 frames since the reset (governor)" in console.export_text()
+    without = {k: v for k, v in frame.items() if k != "temporal"}
+    assert Frame.parse(Reply.of(without, "frame")).temporal is None
+    broken = {**frame, "temporal": {"history_valid": True, "reset_reason": "x"}}
+    with pytest.raises(ReplyError, match="frames_accumulated"):
+        Frame.parse(Reply.of(broken, "frame"))
