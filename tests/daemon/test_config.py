@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from riftd.render.settings import CHROMAS, TEMPORALS
 
-from riftd.core.errors import ConfigError
+from riftd.core.errors import ConfigError, UserError
 from riftd.daemon.config import SCHEMA, Config
 from riftd.daemon.render_process import render_settings
 
@@ -156,3 +156,15 @@ def test_every_key_has_the_value_type_its_validator_returns() -> None:
             )
     schema_keys = {f"{s}.{k}" for s, keys in cfg.SCHEMA.items() for k in keys}
     assert set(seen) == schema_keys
+
+
+def test_run_and_replay_take_temporal_on_the_command_line() -> None:
+    from riftd.cli.main import build_parser
+    from riftd.cli.service import load_config
+
+    for command in ("run", "replay"):
+        ns = build_parser().parse_args([command, "--temporal", "accumulate", "--mode", "full"])
+        assert load_config(ns)["render.temporal"] == "accumulate"
+    ns = build_parser().parse_args(["replay", "--temporal", "on"])
+    with pytest.raises(UserError, match=r"command line.*render\.temporal"):
+        load_config(ns)
