@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from riftd.render.settings import CHROMAS
+from riftd.render.settings import CHROMAS, TEMPORALS
 
-from riftd.core.errors import ConfigError
+from riftd.core.errors import ConfigError, UserError
 from riftd.daemon.config import SCHEMA, Config
 from riftd.daemon.render_process import render_settings
 
@@ -103,6 +103,16 @@ def test_every_raycaster_chroma_is_a_config_choice(config: Config) -> None:
         config.set({"render.chroma": "blue"})
 
 
+def test_every_raycaster_temporal_is_a_config_choice_settable_at_runtime(config: Config) -> None:
+    assert config["render.temporal"] == "off"  # the bundled default (configs/riftd.toml says why)
+    config.set({"render.mode": "full"})
+    for temporal in TEMPORALS:
+        assert config.set({"render.temporal": temporal}) == {"render": {"temporal": temporal}}
+        assert render_settings(config).temporal == temporal
+    with pytest.raises(ConfigError, match=r"render\.temporal.*'on' is not one of"):
+        config.set({"render.temporal": "on"})
+
+
 def test_cli_refuses_a_bad_config_at_start(tmp_path: Path) -> None:
     path = write(tmp_path, "[render]\nfps = -3\n")
     res = subprocess.run(
@@ -146,3 +156,15 @@ def test_every_key_has_the_value_type_its_validator_returns() -> None:
             )
     schema_keys = {f"{s}.{k}" for s, keys in cfg.SCHEMA.items() for k in keys}
     assert set(seen) == schema_keys
+
+
+def test_run_and_replay_take_temporal_on_the_command_line() -> None:
+    from riftd.cli.main import build_parser
+    from riftd.cli.service import load_config
+
+    for command in ("run", "replay"):
+        ns = build_parser().parse_args([command, "--temporal", "accumulate", "--mode", "full"])
+        assert load_config(ns)["render.temporal"] == "accumulate"
+    ns = build_parser().parse_args(["replay", "--temporal", "on"])
+    with pytest.raises(UserError, match=r"command line.*render\.temporal"):
+        load_config(ns)
