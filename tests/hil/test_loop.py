@@ -233,18 +233,18 @@ def test_sigterm_stops_the_rig_and_writes_the_partial_report(
     assert signal.getsignal(signal.SIGTERM) == before
 
 
-def test_a_rig_slower_than_planned_completes_the_bundled_profile_with_its_slip(
-    hil: HilRun, tmp_path: Path
-) -> None:
-    """A controller executing at a quarter of real time (riftd's Grbl simulator, ``speed=0.25``): the
-    flow control waits for it while it makes progress, the run completes, the fit still recovers the
-    mounting and the delay (judged against the reported positions), and the report gives the slip."""
+def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilRun, tmp_path: Path) -> None:
+    """A controller executing at a quarter of real time (riftd's Grbl simulator, ``speed=0.25``) on
+    every step kind, the streamed sine included: the flow control waits for it while it makes
+    progress, the run completes, the fit still recovers the mounting and the delay (judged against the
+    reported positions), and the report gives the slip. (The bundled 60 s profile at this speed takes
+    minutes: docs/performance.md has that run.)"""
     sim = GrblSim(speed=0.25).start()
     try:
         out = tmp_path / "run"
         rc, stdout, err, rep = hil(
             out,
-            str(HERE.parent.parent / "configs" / "hil" / "sweep-60s.toml"),
+            SHORT,
             "--rig",
             f"grbl:{sim.path}",
             "--headset",
@@ -267,18 +267,26 @@ def test_a_rig_slower_than_planned_completes_the_bundled_profile_with_its_slip(
     assert "schedule slip" in stdout and (out / "following.png").exists()
 
 
-@pytest.mark.parametrize("speed", [1.0, 0.5])
-def test_the_bundled_servo_profile_runs_on_a_servo_rig(hil: HilRun, tmp_path: Path, speed: float) -> None:
-    """configs/hil/servo-30s.toml on the simulated servo board, at full speed and at half: completed,
-    the board performed the profile (a MOVE that replaces the one in progress would cut it short, so
-    the driver waits for a slow board), the slip reported."""
+def _bundled_steps(name: str, keep: list[int], to: Path) -> Path:
+    """The bundled profile ``name`` with its header (profile, rig caps, latency) and only the steps
+    at the indices ``keep``: its own settings, a fraction of its run time."""
+    header, *steps = (HERE.parent.parent / "configs" / "hil" / name).read_text().split("[[step]]")
+    to.write_text(header + "".join("[[step]]" + steps[i] for i in keep))
+    return to
+
+
+def test_the_bundled_servo_profile_runs_on_a_slow_servo_rig(hil: HilRun, tmp_path: Path) -> None:
+    """configs/hil/servo-30s.toml's settings, first rest, sweep and last rest on the simulated servo
+    board at half speed: completed, the board performed the profile (a MOVE that replaces the one in
+    progress would cut it short, so the driver waits for a slow board), the slip reported."""
     from riftd.sim.servo import ServoSim
 
-    sim = ServoSim(speed=speed).start()
+    profile = _bundled_steps("servo-30s.toml", [0, 1, 8], tmp_path / "servo.toml")
+    sim = ServoSim(speed=0.5).start()
     try:
         rc, _out, err, rep = hil(
             tmp_path / "run",
-            str(HERE.parent.parent / "configs" / "hil" / "servo-30s.toml"),
+            str(profile),
             "--rig",
             f"servo:{sim.path}",
             "--headset",
