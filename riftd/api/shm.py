@@ -167,7 +167,7 @@ class PoseShmWriter:
         mv = memoryview(mapped)
         HEADER.pack_into(mv, 0, MAGIC, LAYOUT_VERSION, HEADER_SIZE, SLOT_SIZE, SLOTS, 0, os.getpid(), 0)
         try:
-            os.replace(tmp, self.path)  # EPERM in a sticky directory over another user's file
+            os.replace(tmp, self.path)  # EPERM in a sticky directory over a file another user owns
         except OSError:
             mv.release()
             mapped.close()

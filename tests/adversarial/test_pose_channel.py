@@ -66,7 +66,7 @@ def test_a_segment_another_user_made_first_is_refused_and_status_says_why(
     pipeline = StandInPipeline()
     writer = shm.attach(pipeline, run / "riftd.sock")
     assert writer.error is not None and "another user made it first" in writer.error
-    assert writer not in pipeline.observers  # nothing published into someone else's file
+    assert writer not in pipeline.observers  # nothing published into a file someone else owns
     with pytest.raises(PoseChannelError, match="not to you"):
         PoseReader(planted)  # the user's reader does not believe it either
     monkeypatch.undo()
@@ -173,7 +173,7 @@ def test_the_c_reader_refuses_planted_and_closed_segments(tmp_path: Path) -> Non
     os.chmod(tmp_path / "copy.pose", 0o600)
     r = subprocess.run([str(exe), str(tmp_path / "copy.pose")], capture_output=True, text=True, timeout=10)
     assert r.returncode == 4 and "no writer" in r.stderr
-    if os.getuid() == 0:  # as root another user's file can be made: the owner check refuses it
+    if os.getuid() == 0:  # as root a file another user owns can be made: the owner check refuses it
         os.chown(tmp_path / "copy.pose", 5555, 5555)
         r = subprocess.run(
             [str(exe), str(tmp_path / "copy.pose")], capture_output=True, text=True, timeout=10
