@@ -52,6 +52,18 @@ class Trial:
     def __len__(self) -> int:
         return len(self.gyr)
 
+    def head(self, n: int) -> Trial:
+        """The trial's first ``n`` samples (views, not copies)."""
+        return Trial(
+            self.name,
+            self.rate_hz,
+            self.gyr[:n],
+            self.acc[:n],
+            self.mag[:n],
+            self.q_ref[:n],
+            self.movement[:n],
+        )
+
 
 def load_broad(path: Path | str) -> Trial:
     """Read one BROAD HDF5 trial (h5py, a test/bench extra without type information: reached here only,

@@ -160,16 +160,7 @@ def bench_clipped(broad_dir: Path, with_peers: bool, max_samples: int | None) ->
                 continue
             trial = ev.load_broad(path)
             if max_samples:
-                m = max_samples
-                trial = ev.Trial(
-                    trial.name,
-                    trial.rate_hz,
-                    trial.gyr[:m],
-                    trial.acc[:m],
-                    trial.mag[:m],
-                    trial.q_ref[:m],
-                    trial.movement[:m],
-                )
+                trial = trial.head(max_samples)
             res[name] = {}
             for level in (None, *CLIP_LEVELS_G):
                 cap = Path(d) / f"{name}_{level}.pcapng"

@@ -143,15 +143,7 @@ def bench_broad_capture(broad_dir: Path, max_samples: int | None) -> dict[str, A
                 continue
             trial = ev.load_broad(path)
             if max_samples:
-                trial = ev.Trial(
-                    trial.name,
-                    trial.rate_hz,
-                    trial.gyr[:max_samples],
-                    trial.acc[:max_samples],
-                    trial.mag[:max_samples],
-                    trial.q_ref[:max_samples],
-                    trial.movement[:max_samples],
-                )
+                trial = trial.head(max_samples)
             cap = Path(d) / f"{name}.pcapng"
             truth = broad_to_capture(trial, cap)
             res[name] = {}
