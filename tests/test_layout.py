@@ -316,14 +316,18 @@ def test_built_wheel_contains_subpackages_and_data(tmp_path: Path) -> None:
     assert res.stdout.strip() == "True"
 
 
-def test_cli_help_for_every_command() -> None:
-    from riftd.cli.main import COMMANDS
+def test_cli_help_for_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    from riftd.cli.main import COMMANDS, main
 
-    for cmd in [None, *COMMANDS]:
-        argv = [sys.executable, "-m", "riftd"] + ([cmd] if cmd else []) + ["--help"]
-        res = subprocess.run(argv, capture_output=True, text=True, cwd=REPO)
-        assert res.returncode == 0, (cmd, res.stderr[-1000:])
-        assert "usage:" in res.stdout
+    # the entry point as installed, once; each command's help through the same main() in-process
+    res = subprocess.run([sys.executable, "-m", "riftd", "--help"], capture_output=True, text=True, cwd=REPO)
+    assert res.returncode == 0 and "usage:" in res.stdout, res.stderr[-1000:]
+    for cmd in COMMANDS:
+        with pytest.raises(SystemExit) as exit_:
+            main([cmd, "--help"])
+        out = capsys.readouterr()
+        assert exit_.value.code == 0, (cmd, out.err[-1000:])
+        assert "usage:" in out.out and f"riftd {cmd}" in out.out, cmd
 
 
 def _sleeps_outside_realtime(path: Path) -> list[int]:
