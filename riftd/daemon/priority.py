@@ -15,7 +15,14 @@ answered late is stale. So:
   SCHED_FIFO directly (root, CAP_SYS_NICE, or an RLIMIT_RTPRIO such as systemd's ``LimitRTPRIO=``),
   RealtimeKit's SCHED_RR over D-Bus (a desktop's way, :mod:`riftd.daemon.rtkit`), then a negative nice
   value (CAP_SYS_NICE or an RLIMIT_NICE such as ``LimitNICE=``), RealtimeKit's high priority; refused
-  everywhere, they keep the default and say why.
+  everywhere, they keep the default and say why;
+- the daemon's other Python threads that run while tracking does (the frame loop) ask the same way at
+  the lowest real-time priority (``COMPANION_RT_PRIORITY``), under the tracking threads: CPython runs one
+  thread at a time (the GIL), so a real-time thread waiting for the interpreter waits for its holder,
+  and a holder at normal priority can be preempted by any other program while it holds it (priority
+  inversion: the server then answers late however high its own priority). A companion holds the lock
+  only for short steps and blocks between them; the PNG writer, which can hold a CPU for longer than the
+  RT budget, keeps the default.
 
 Every function returns what it applied, so ``riftd doctor``, ``status`` and the render process's ready
 message can say so. The system calls are injected (:class:`SysCalls`) so that each branch is tested
@@ -38,6 +45,8 @@ READER_NICE = -5  # the tracking threads' niceness, where real-time priority is 
 #: SCHED_FIFO priority of the reader and server threads: under RealtimeKit's default
 #: MaxRealtimePriority (20), and far under the kernel's own threads (sched(7): 1..99).
 RT_PRIORITY = 10
+#: SCHED_FIFO priority of the companion threads: above every ordinary program, under the tracking threads.
+COMPANION_RT_PRIORITY = 1
 #: RLIMIT_RTTIME (setrlimit(2)): CPU time in microseconds a real-time thread may use without a
 #: blocking system call. At the soft limit the kernel sends SIGXCPU (the threads are then demoted,
 #: ``ThreadPriorities.demote``); at the hard limit SIGKILL. The hard limit is RealtimeKit's default
@@ -162,26 +171,29 @@ class ThreadPriorities:
         self._kit_error: str | None = None
         self._lock = threading.Lock()
 
-    def raise_current(self, name: str) -> str:
+    def raise_current(self, name: str, *, companion: bool = False) -> str:
         """``raise_thread`` for the calling thread."""
-        return self.raise_thread(name, threading.get_native_id())
+        return self.raise_thread(name, threading.get_native_id(), companion=companion)
 
-    def raise_thread(self, name: str, tid: int) -> str:
-        """Ask for the best priority this machine gives thread ``tid``; returns (and keeps) what it got."""
+    def raise_thread(self, name: str, tid: int, *, companion: bool = False) -> str:
+        """Ask for the best priority this machine gives thread ``tid``; returns (and keeps) what it got.
+        ``companion``: at ``COMPANION_RT_PRIORITY``, under the tracking threads (module docstring)."""
         with self._lock:
             if self.mode == "off":
                 got = "default priority (server.thread_priority = off)"
             elif _limits() is None:
                 got = "default priority (no real-time scheduling on this system)"
             else:
-                got = self._raise(name, tid)
+                got = self._raise(name, tid, COMPANION_RT_PRIORITY if companion else self.rt_priority)
             self.obtained[name] = got
         return got
 
-    def _raise(self, name: str, tid: int) -> str:
+    def _raise(self, name: str, tid: int, rt_priority: int) -> str:
         tried: list[str] = []
         if self._rt_budget(tried):
-            got = self._fifo(name, tid, tried) or self._rtkit_realtime(name, tid, tried)
+            got = self._fifo(name, tid, tried, rt_priority) or self._rtkit_realtime(
+                name, tid, tried, rt_priority
+            )
             if got:
                 return got
         got = self._nice(tid, tried) or self._rtkit_nice(tid, tried)
@@ -207,11 +219,11 @@ class ThreadPriorities:
     def _budget_text(self) -> str:
         return f"RLIMIT_RTTIME {(self._budget or 0) / 1000:g} ms"
 
-    def _fifo(self, name: str, tid: int, tried: list[str]) -> str | None:
+    def _fifo(self, name: str, tid: int, tried: list[str], rt_priority: int) -> str | None:
         limits = _limits()
         assert limits is not None
         rtprio = self._sys.getrlimit(limits[1])[0]
-        prio = self.rt_priority
+        prio = rt_priority
         if self._sys.geteuid() != 0 and rtprio != _INF and 0 < rtprio < prio:
             prio = rtprio  # the most RLIMIT_RTPRIO allows
         try:
@@ -233,12 +245,12 @@ class ThreadPriorities:
             tried.append(f"RealtimeKit: {self._kit_error}")
         return self._kit
 
-    def _rtkit_realtime(self, name: str, tid: int, tried: list[str]) -> str | None:
+    def _rtkit_realtime(self, name: str, tid: int, tried: list[str], rt_priority: int) -> str | None:
         kit = self._rtkit(tried)
         if kit is None:
             return None
         try:
-            prio = min(self.rt_priority, kit.max_realtime_priority())
+            prio = min(rt_priority, kit.max_realtime_priority())
             if prio < 1:
                 tried.append(f"RealtimeKit grants no real-time priority (MaxRealtimePriority {prio})")
                 return None

@@ -134,6 +134,7 @@ class PipelineState:
         self.error: str | None = None  # why there is no data, or why the run failed
         self.tracker: Tracker | None = None  # built once the source opened
         self.reader_priority: str | None = None  # what the reader thread's priority request got
+        self.frames_priority: str | None = None  # and the frame thread's (a companion: priority.py)
         #: asks for the tracking threads' priority (riftd/daemon/priority.py); None: nothing is asked
         self.priorities: ThreadPriorities | None = None
         self.host_clock_jumps = 0  # host-time discontinuities seen while latching slots

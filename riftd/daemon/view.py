@@ -214,6 +214,7 @@ class View:
         return {
             "reader": s.reader_priority,
             "server": server if server is not None else "default priority (not requested)",
+            "frames": s.frames_priority or "default priority (not requested)",
             "render": None if render is None else dict(render),
         }
 

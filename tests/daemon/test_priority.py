@@ -15,6 +15,7 @@ import pytest
 
 from riftd.daemon import rtkit
 from riftd.daemon.priority import (
+    COMPANION_RT_PRIORITY,
     RT_BUDGET_US,
     RT_PRIORITY,
     RT_SOFT_US,
@@ -241,6 +242,30 @@ def test_demote_returns_real_time_threads_to_the_default_policy() -> None:
     assert k.threads[reader] == (os.SCHED_OTHER, 0)
     assert p.obtained["reader"] == "default priority (demoted: exceeded the real-time budget, SIGXCPU)"
     assert p.obtained["server"] == "ended (ESRCH)"
+
+
+@pytest.mark.parametrize("who", ["root", "desktop"])
+def test_a_companion_thread_gets_real_time_under_the_tracking_threads(who: str) -> None:
+    """The frame thread holds the interpreter the tracking threads wait for: above every ordinary
+    program (so none preempts it while it holds the lock), under the reader and the server."""
+    k = FakeKernel(euid=0 if who == "root" else 1000)
+    reader, frames = k.spawn(40), k.spawn(41)
+    p = ThreadPriorities("auto", calls_for(k, None if who == "root" else FakeRtkit(k)))
+    p.raise_thread("reader", reader)
+    got = p.raise_thread("frames", frames, companion=True)
+    policy = os.SCHED_FIFO if who == "root" else os.SCHED_RR
+    assert k.threads[frames] == (policy, COMPANION_RT_PRIORITY)
+    assert k.threads[reader] == (policy, RT_PRIORITY) and COMPANION_RT_PRIORITY < RT_PRIORITY
+    assert got.startswith(("SCHED_FIFO 1 ", "SCHED_RR 1 ")) and p.obtained["frames"] == got
+    assert sorted(p.demote("exceeded the real-time budget, SIGXCPU")) == ["frames", "reader"]
+    assert k.threads[frames] == (os.SCHED_OTHER, 0)
+
+
+def test_a_companion_without_real_time_gets_the_same_nice_as_the_tracking_threads() -> None:
+    k = FakeKernel(nice_limit=25)
+    tid = k.spawn(42)
+    got = ThreadPriorities("auto", calls_for(k, None)).raise_thread("frames", tid, companion=True)
+    assert got == "nice -5" and k.nice[tid] == -5
 
 
 def test_off_asks_nothing() -> None:

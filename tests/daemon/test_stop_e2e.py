@@ -66,6 +66,7 @@ def test_sigint_while_rendering_is_clean_and_status_names_the_priorities(
     prio = c.call("status")["priority"]
     assert isinstance(prio["reader"], str) and isinstance(prio["server"], str)
     assert "not requested" not in prio["reader"] and "not requested" not in prio["server"]
+    assert "not requested" not in prio["frames"]  # the frame thread asks too, as a companion
     assert prio["render"]["sched"] == "SCHED_BATCH"  # render.sched "auto"
     c.close()
     err = _stop(proc, signal.SIGINT)

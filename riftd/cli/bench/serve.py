@@ -72,6 +72,14 @@ def add_parser(bsub: Subparsers) -> None:
         metavar="N",
         help="N other CPU-bound processes run throughout, daemon start included (default 0)",
     )
+    p.add_argument(
+        "--load-priority",
+        choices=("default", "daemon"),
+        default="default",
+        help="the load process's priority: default, or daemon (it asks for what the daemon's server thread "
+        "asks for, as a compositor asks for its frame threads: the round trip is then the daemon's, not the "
+        "load's wait for a CPU beside the background processes)",
+    )
     p.set_defaults(func=run)
 
 
@@ -87,6 +95,7 @@ class ServeArgs:
     out: Path
     json: bool
     background: int = 0
+    load_priority: str = "default"
 
     @classmethod
     def read(cls, ns: argparse.Namespace) -> ServeArgs:
@@ -101,6 +110,7 @@ class ServeArgs:
             out=Path(ns.out),
             json=ns.json,
             background=ns.background,
+            load_priority=ns.load_priority,
         )
         if (
             args.background < 0
@@ -135,6 +145,10 @@ class _LagSampler:
         self.pipeline = pipeline
         self.loop = loop
         self.hist = Histogram()
+        #: how late each tick fired: the server loop's own wait for a CPU and the interpreter, which
+        #: every request it reads shares
+        self.late = Histogram()
+        self._due: float | None = None
         self._stopped = threading.Event()
 
     def start(self) -> None:
@@ -143,10 +157,14 @@ class _LagSampler:
     def _tick(self) -> None:
         if self._stopped.is_set():
             return
+        now = self.loop.time()
+        if self._due is not None:
+            self.late.append(max(0.0, now - self._due))
         last = self.pipeline.accounting.t_host_last
         if last is not None:
             self.hist.append(max(0.0, self.pipeline.source.clock() - last))
-        self.loop.call_later(1.0 / LAG_HZ, self._tick)
+        self._due = max((self._due or now) + 1.0 / LAG_HZ, now)
+        self.loop.call_at(self._due, self._tick)
 
     def stop(self) -> None:
         self._stopped.set()  # the next tick ends the chain (the loop may already have stopped)
@@ -191,12 +209,15 @@ class _Window:
     mem_after: dict[str, int]
     handled: Histogram
     lag: Histogram
+    server_late: Histogram
 
 
 def _run_load(args: ServeArgs, sock: Path) -> LoadResult:
     ctx = mp.get_context("spawn")
     q: Queue[LoadResult] = ctx.Queue()
-    spec = LoadSpec(str(sock), args.clients, args.subscribers, args.seconds, args.pose_hz, args.rate)
+    spec = LoadSpec(
+        str(sock), args.clients, args.subscribers, args.seconds, args.pose_hz, args.rate, args.load_priority
+    )
     proc = ctx.Process(target=load_process, args=(spec, q))
     proc.start()
     load = q.get(timeout=args.seconds + 120)
@@ -236,6 +257,7 @@ def _measure(args: ServeArgs, d: BenchDaemon, poses: _PoseCounter) -> tuple[_Win
         mem_after=_rss_kib(),
         handled=handled.hist,
         lag=lag.hist,
+        server_late=lag.late,
     )
     return window, lost0
 
@@ -297,6 +319,8 @@ def _report(args: ServeArgs, capture: Path, w: _Window) -> dict[str, Any]:
     load = w.load
     pose_hist = Histogram()
     pose_hist.merge(load.pose_bins)
+    load_late = Histogram()
+    load_late.merge(load.loop_late_bins)
     subs = _subscriptions(args, w)
     wall = w.wall_s
     report: dict[str, Any] = {
@@ -315,6 +339,9 @@ def _report(args: ServeArgs, capture: Path, w: _Window) -> dict[str, Any]:
         "pose_ms": {**_ms(pose_hist), "max": load.pose_max_s * 1e3},
         "server_ms": _ms(w.handled),
         "tracker_lag_ms": _ms(w.lag),
+        "server_loop_late_ms": _ms(w.server_late),
+        "load_loop_late_ms": _ms(load_late),
+        "load_priority": load.priority,
         "lost_samples": w.lost,
         "samples": w.samples,
         "sample_rate_hz": w.samples / wall if wall else 0.0,
@@ -424,6 +451,12 @@ def _markdown(r: dict[str, Any]) -> str:
             f"(target p99 <= 2 ms: {_met(t['pose_p99_ms<=2'])})",
         ),
         ("server handling p50 / p99", f"{r['server_ms']['p50']:.3f} / {r['server_ms']['p99']:.3f} ms"),
+        (
+            "timer lateness p50 / p99: server loop, load loop",
+            f"{r['server_loop_late_ms']['p50']:.3f} / {r['server_loop_late_ms']['p99']:.3f} ms, "
+            f"{r['load_loop_late_ms']['p50']:.3f} / {r['load_loop_late_ms']['p99']:.3f} ms "
+            f"(load process: {r['load_priority']})",
+        ),
         (
             "tracker lag p50 / p99",
             f"{r['tracker_lag_ms']['p50']:.2f} / {r['tracker_lag_ms']['p99']:.2f} ms "

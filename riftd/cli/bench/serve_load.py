@@ -38,6 +38,10 @@ class LoadResult:
     subscribers: list[SubscriberResult]
     wall_s: float = 0.0
     cpu_s: float = 0.0
+    #: lateness of a 1 kHz timer on the load's own event loop: how long a reply can wait in this
+    #: process before it is read (its scheduling and its other connections), part of every round trip
+    loop_late_bins: list[int] = field(default_factory=list)
+    priority: str = "default priority"
 
 
 class _Lines(asyncio.Protocol):
@@ -239,6 +243,33 @@ class LoadSpec:
     seconds: float
     pose_hz: float
     rate: float
+    #: "default", or "daemon": the load asks for the priority the daemon's server thread asks for
+    #: (riftd.daemon.priority), as a compositor or game asks for its own frame threads
+    priority: str = "default"
+
+
+class _LoopLateness:
+    """A timer chain at LATE_HZ on the running loop, recording how late each tick fires. A round trip
+    that is long while this is not was spent in the daemon; one that is long when this is too may have
+    waited in this process (for a CPU, or behind the other connections' messages)."""
+
+    def __init__(self, deadline: float) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.hist = Histogram()
+        self.deadline = deadline
+        self.due = self.loop.time() + 1.0 / LATE_HZ
+        self.loop.call_at(self.due, self._tick)
+
+    def _tick(self) -> None:
+        now = self.loop.time()
+        self.hist.append(max(0.0, now - self.due))
+        if time.perf_counter() >= self.deadline:
+            return
+        self.due = max(self.due + 1.0 / LATE_HZ, now)  # after a long stall: no burst of catch-up ticks
+        self.loop.call_at(self.due, self._tick)
+
+
+LATE_HZ = 1000
 
 
 async def _load(spec: LoadSpec) -> LoadResult:
@@ -247,6 +278,7 @@ async def _load(spec: LoadSpec) -> LoadResult:
     tally = _PoseTally()
     subs = [SubscriberResult(rate_hz=spec.rate) for _ in range(spec.subscribers)]
     conns: list[_Lines] = []
+    late = _LoopLateness(deadline)
 
     def client(phase: float) -> Callable[[], _Lines]:
         return lambda: _PoseClient(deadline, spec.pose_hz, phase, tally)
@@ -265,13 +297,20 @@ async def _load(spec: LoadSpec) -> LoadResult:
         pose_errors=tally.errors[:10],
         n_errors=len(tally.errors),
         subscribers=subs,
+        loop_late_bins=late.hist.bins,
     )
 
 
 def load_process(spec: LoadSpec, q: Queue[LoadResult]) -> None:
     """All the load in one process, one event loop: its CPU time is the load's cost."""
+    got = "default priority"
+    if spec.priority == "daemon":
+        from riftd.daemon.priority import ThreadPriorities
+
+        got = ThreadPriorities().raise_current("load")
     wall0, cpu0 = time.perf_counter(), time.process_time()
     out = asyncio.run(_load(spec))
+    out.priority = got
     out.wall_s = time.perf_counter() - wall0
     out.cpu_s = time.process_time() - cpu0
     q.put(out)

@@ -43,11 +43,26 @@ def test_bench_serve_json(tmp_path: Path) -> None:
     assert sub["requested_hz"] == 1000 and sub["shortfall_hz"] >= 0 and sub["delivered_hz"] > 0
     assert sub["out_of_order"] == 0 and sub["error"] is None
     assert r["load_process_cpu_s"] > 0 and (tmp_path / "rep" / "results.json").exists()
+    # both timers ran for the whole window (500 Hz and 1 kHz for 1 s): the round trip's two waits
+    for late in (r["server_loop_late_ms"], r["load_loop_late_ms"]):
+        assert 0 <= late["p50"] <= late["p99"] < 1000
+    assert r["load_priority"] == "default priority"
 
 
 def test_bench_serve_background_runs_beside_cpu_bound_processes(tmp_path: Path) -> None:
     r = _bench(
-        tmp_path, "serve", "--clients", "2", "--subscribers", "1", "--seconds", "1", "--background", "1"
+        tmp_path,
+        "serve",
+        "--clients",
+        "2",
+        "--subscribers",
+        "1",
+        "--seconds",
+        "1",
+        "--background",
+        "1",
+        "--load-priority",
+        "daemon",
     )
     bg = r["background"]
     assert bg["processes"] == 1 and len(bg["cpu_s"]) == 1 and bg["cpu_s"][0] > 0  # it really ran
@@ -55,3 +70,5 @@ def test_bench_serve_background_runs_beside_cpu_bound_processes(tmp_path: Path) 
     prio = r["priority"]
     assert isinstance(prio["reader"], str) and prio["reader"] and isinstance(prio["server"], str)
     assert "not requested" not in prio["server"]  # the bench asks as `riftd run` does
+    # the load asked the way the server thread asked, with the same calls: the same answer
+    assert r["load_priority"] == prio["server"]
