@@ -16,10 +16,10 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from riftd.core.errors import ConfigError, UserError
 from riftd.daemon.config import Config
@@ -32,6 +32,14 @@ if TYPE_CHECKING:
 log = logging.getLogger("riftd.service")
 
 DISPLAY_CHOICES = "auto|NAME|none|window"
+
+
+class ThreadOwner(Protocol):
+    """Something that runs threads of its own beside the pipeline's (an output: riftd.outputs.OutputSink)."""
+
+    name: str
+
+    def thread_ids(self) -> list[int]: ...
 
 
 def add_display_flag(p: argparse.ArgumentParser) -> None:
@@ -161,10 +169,12 @@ def serve(
     on_tick: Callable[[], None] | None = None,
     cleanup: Callable[[], None] | None = None,
     notify_systemd: bool = False,
+    companions: Sequence[ThreadOwner] = (),
 ) -> int:
     """Start the pipeline (and the server), wait for its end or a signal, stop everything cleanly.
 
-    ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal.
+    ``hold`` keeps serving after the pipeline finished (an ended replay) until a signal. ``companions``
+    (the outputs): their threads ask for priority under the tracking threads, as the frame thread does.
     Returns the exit code: 0 after a stop by signal or a clean end, 1 if the pipeline ended on an error.
     """
     from riftd.api import shm
@@ -207,6 +217,12 @@ def serve(
                 print(f"riftd: serving on {server.socket_path or 'the systemd socket'}", file=sys.stderr)
                 if server.thread_id is not None:
                     priorities.raise_thread("server", server.thread_id)
+            if pipeline.realtime:
+                for owner in companions:
+                    for k, tid in enumerate(owner.thread_ids()):
+                        priorities.raise_thread(
+                            f"output {owner.name}" + (f" {k}" if k else ""), tid, companion=True
+                        )
             if notify_systemd:
                 sd_notify("READY=1\nSTATUS=tracking")
             while not stop.event.is_set():

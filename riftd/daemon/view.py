@@ -210,11 +210,13 @@ class View:
         s = self._state
         factory: object = self._renderer_factory
         render = factory.supervision.priority() if isinstance(factory, Supervises) else None
-        server = s.priorities.obtained.get("server") if s.priorities is not None else None
+        obtained = dict(s.priorities.obtained) if s.priorities is not None else {}
+        server = obtained.get("server")
         return {
             "reader": s.reader_priority,
             "server": server if server is not None else "default priority (not requested)",
             "frames": s.frames_priority or "default priority (not requested)",
+            "outputs": {k.removeprefix("output "): v for k, v in obtained.items() if k.startswith("output ")},
             "render": None if render is None else dict(render),
         }
 

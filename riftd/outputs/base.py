@@ -39,6 +39,9 @@ class OutputSink(Protocol):
     def on_pose(self, pose: PoseSnapshot) -> None: ...
     def close(self) -> None: ...
     def stats(self) -> dict[str, int]: ...
+    def thread_ids(self) -> list[int]:
+        """Native ids of the threads it runs, so the daemon can raise their priority with its own."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,10 @@ class PoseSender:
             except (OSError, ValueError) as exc:  # no receiver yet, network down, a pose it cannot encode
                 self.errors += 1
                 self._faults("send", f"output {self.name}: send failed: {exc}")
+
+    def thread_ids(self) -> list[int]:
+        tid = self._thread.native_id
+        return [] if tid is None else [tid]
 
     def stats(self) -> dict[str, int]:
         return {

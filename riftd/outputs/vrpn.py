@@ -154,6 +154,10 @@ class VrpnServer:
         self._udp.close()
         log.info("output closed", extra={"fields": {"output": self.name, **self.stats()}})
 
+    def thread_ids(self) -> list[int]:
+        tid = self._thread.native_id if self._thread is not None else None
+        return [] if tid is None else [tid]
+
     def stats(self) -> dict[str, int]:
         peers = list(self._peers.values())  # a copy: the server thread may add or drop a client meanwhile
         return {

@@ -3,6 +3,7 @@ sending that never blocks the producer, counted send errors."""
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 
@@ -90,6 +91,8 @@ def test_send_errors_are_counted_not_raised(caplog: pytest.LogCaptureFixture) ->
         raise ValueError("not an orientation")
 
     sender = PoseSender(OutputTarget("test", "127.0.0.1", 9, 1000.0, "test"), bad_encode)
+    [tid] = sender.thread_ids()  # the sender thread, one of this process's (its priority is raised by id)
+    assert os.path.exists(f"/proc/self/task/{tid}") or not os.path.exists("/proc/self/task")
     sender.on_pose(_pose(1))
     sender.close()
     assert sender.stats() == {"received": 1, "sent": 0, "superseded": 0, "errors": 1}

@@ -244,6 +244,7 @@ def run(ns: argparse.Namespace) -> int:
             socket=socket_path(config),
             hold=args.hold and args.serve,
             on_tick=progress,
+            companions=outputs,
         )
     finally:
         trace_error = trace.commit() if trace is not None else None

@@ -211,6 +211,7 @@ def run(ns: argparse.Namespace, **source_opts: object) -> int:
         on_tick=_StateLine(pipeline),
         cleanup=(lambda: _close_recording(writer, record)) if writer is not None and record else None,
         notify_systemd=True,
+        companions=outputs,
     )
     print(f"riftd run: {summary(pipeline)}")
     report_outputs(outputs, "riftd run")
