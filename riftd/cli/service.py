@@ -26,6 +26,7 @@ from riftd.daemon.config import Config
 from riftd.daemon.priority import ThreadPriorities
 
 if TYPE_CHECKING:
+    from riftd.api.server import Server
     from riftd.daemon.pipeline import Pipeline
     from riftd.daemon.supervisor import SupervisedRenderers
 
@@ -160,6 +161,28 @@ def _sigxcpu(priorities: ThreadPriorities) -> Iterator[None]:
             signal.signal(signal.SIGXCPU, old)
 
 
+def _start_server(server: Server | None, priorities: ThreadPriorities) -> None:
+    """Start the socket server (if any) and raise its thread's priority."""
+    from riftd.api.unix_socket import ServerError
+
+    if server is None:
+        return
+    try:
+        server.start()
+    except ServerError as exc:
+        raise UserError(str(exc)) from None
+    print(f"riftd: serving on {server.socket_path or 'the systemd socket'}", file=sys.stderr)
+    if server.thread_id is not None:
+        priorities.raise_thread("server", server.thread_id)
+
+
+def _raise_companions(priorities: ThreadPriorities, companions: Sequence[ThreadOwner]) -> None:
+    """Each output's threads at the companion priority (riftd/daemon/priority.py), named by the output."""
+    for owner in companions:
+        for k, tid in enumerate(owner.thread_ids()):
+            priorities.raise_thread(f"output {owner.name}" + (f" {k}" if k else ""), tid, companion=True)
+
+
 def serve(
     pipeline: Pipeline,
     *,
@@ -179,7 +202,7 @@ def serve(
     """
     from riftd.api import shm
     from riftd.api.server import Server
-    from riftd.api.unix_socket import ServerError, sd_notify, systemd_listen_socket
+    from riftd.api.unix_socket import sd_notify, systemd_listen_socket
     from riftd.core import paths
     from riftd.core.sensor import SensorError
 
@@ -209,20 +232,9 @@ def serve(
         except SensorError as exc:
             raise UserError(str(exc)) from None
         try:
-            if server is not None:
-                try:
-                    server.start()
-                except ServerError as exc:
-                    raise UserError(str(exc)) from None
-                print(f"riftd: serving on {server.socket_path or 'the systemd socket'}", file=sys.stderr)
-                if server.thread_id is not None:
-                    priorities.raise_thread("server", server.thread_id)
+            _start_server(server, priorities)
             if pipeline.realtime:
-                for owner in companions:
-                    for k, tid in enumerate(owner.thread_ids()):
-                        priorities.raise_thread(
-                            f"output {owner.name}" + (f" {k}" if k else ""), tid, companion=True
-                        )
+                _raise_companions(priorities, companions)
             if notify_systemd:
                 sd_notify("READY=1\nSTATUS=tracking")
             while not stop.event.is_set():
