@@ -24,13 +24,20 @@ demo: $(STAMP_RUN)
 
 # Skip reasons are shown (-rs), and one line at the very end sums them up with how to install what was
 # missing (tests/support/skip_summary.py); pytest's exit code 5 (no tests collected) is not a failure.
+# Two runs: the tests not marked realtime on every core (pytest-xdist), then the realtime ones alone, so
+# that no other test competes with the wall clock they run against. The skip line counts both runs.
 PYTEST = $(BIN)/python -m pytest -rs -p tests.support.skip_summary
+SKIPS := build/test-skips.txt
 test: lint
-	$(PYTEST); rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
+	@mkdir -p build && rm -f $(SKIPS)
+	RIFTD_SKIPS_FILE=$(SKIPS) RIFTD_SKIPS_QUIET=1 $(PYTEST) -n auto -m "not realtime"; a=$$?; \
+	RIFTD_SKIPS_FILE=$(SKIPS) $(PYTEST) -m realtime; b=$$?; \
+	for rc in $$a $$b; do if [ $$rc -ne 0 ] && [ $$rc -ne 5 ]; then exit $$rc; fi; done; \
+	if [ $$a -eq 5 ] && [ $$b -eq 5 ]; then echo "pytest: no tests collected"; fi
 
 # The quick loop while developing: everything but the end-to-end tests marked slow.
 test-fast: $(STAMP_TEST)
-	$(PYTEST) -m "not slow"; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; fi; exit $$rc
+	$(PYTEST) -n auto -m "not slow"; rc=$$?; if [ $$rc -eq 5 ]; then exit 0; fi; exit $$rc
 
 # mypy checks the package as it installs (riftd.drivers is drivers/, riftd.render is render/, a
 # package-dir mapping mypy cannot follow): through a tree of links, so that imports across the layers

@@ -24,6 +24,13 @@ def test_skips_naming_one_package_are_one_group_with_the_install_command() -> No
     assert summary_line([]) is None
 
 
+def _without_carry() -> dict[str, str]:
+    """This process's environment less make test's carry variables (it may run under make test)."""
+    import os
+
+    return {k: v for k, v in os.environ.items() if not k.startswith("RIFTD_SKIPS_")}
+
+
 def test_the_line_is_the_last_thing_pytest_prints(tmp_path: Path, repo_root: Path) -> None:
     t = tmp_path / "test_some.py"
     t.write_text(
@@ -46,6 +53,7 @@ def test_the_line_is_the_last_thing_pytest_prints(tmp_path: Path, repo_root: Pat
         capture_output=True,
         text=True,
         timeout=120,
+        env=_without_carry(),
     )
     lines = res.stdout.strip().splitlines()
     assert res.returncode == 0, res.stdout + res.stderr
@@ -54,3 +62,42 @@ def test_the_line_is_the_last_thing_pytest_prints(tmp_path: Path, repo_root: Pat
         == "make test: skipped 2: 2 need xvfb (apt-get install -y xvfb). `.ci/run` installs xvfb and runs make test"
     )
     assert "1 passed, 2 skipped" in lines[-2]
+
+
+def test_two_runs_carry_their_skips_into_one_line(tmp_path: Path, repo_root: Path) -> None:
+    """make test's two runs: the first quiet, the second's line counts both runs' skips."""
+
+    a, b = tmp_path / "test_a.py", tmp_path / "test_b.py"
+    a.write_text(f"import pytest\ndef test_x():\n    pytest.skip({XVFB!r})\n")
+    b.write_text(
+        "import pytest\ndef test_y():\n    pytest.skip('tshark (Wireshark) not installed "
+        "(Debian: apt-get install -y tshark)')\n"
+    )
+    carry = tmp_path / "skips.txt"
+    outs = []
+    for path, quiet in ((a, "1"), (b, "0")):
+        env = {**_without_carry(), "RIFTD_SKIPS_FILE": str(carry), "RIFTD_SKIPS_QUIET": quiet}
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-p",
+                "tests.support.skip_summary",
+                "-p",
+                "no:cacheprovider",
+                str(path),
+            ],
+            cwd=repo_root,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=env,
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+        outs.append(res.stdout.strip().splitlines())
+    assert not any(line.startswith("make test:") for line in outs[0])
+    assert outs[1][-1] == (
+        "make test: skipped 2: 1 need xvfb (apt-get install -y xvfb); 1 need tshark (apt-get install -y "
+        "tshark). `.ci/run` installs xvfb and tshark and runs make test"
+    )

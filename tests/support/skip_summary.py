@@ -3,10 +3,15 @@ install what was missing (the skip reasons name the package: "Xvfb not installed
 install -y xvfb)..."). ``make test`` loads it with ``-p tests.support.skip_summary``.
 
 Skip reasons that differ only in a path or a number (one per parametrised case) count as one reason.
+
+``make test`` runs pytest twice (the tests in parallel, then those marked realtime alone): with
+``RIFTD_SKIPS_FILE`` set, each run adds its skip reasons to that file and the line counts them all;
+``RIFTD_SKIPS_QUIET=1`` (the first run) prints nothing.
 """
 
 from __future__ import annotations
 
+import os
 import re
 from collections import Counter
 from collections.abc import Iterable
@@ -56,9 +61,26 @@ def summary_line(reasons: Iterable[str]) -> str | None:
 @pytest.hookimpl(trylast=True)
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter, config: pytest.Config) -> None:
     reports = terminalreporter.stats.get("skipped", [])
-    line = summary_line(_reason(r) for r in reports if isinstance(r, pytest.TestReport))
-    if line is not None:
+    reasons = [_reason(r) for r in reports if isinstance(r, pytest.TestReport)]
+    carry = os.environ.get("RIFTD_SKIPS_FILE")
+    if carry and not hasattr(config, "workerinput"):  # the controller's count, not a pytest-xdist worker's
+        reasons = _carry(carry, reasons)
+    line = summary_line(reasons)
+    if line is not None and os.environ.get("RIFTD_SKIPS_QUIET") != "1":
         config.stash[_KEY] = line
+
+
+def _carry(path: str, reasons: list[str]) -> list[str]:
+    """The reasons of the earlier runs (one per line in ``path``) and these, all written back."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            earlier = [r for r in f.read().splitlines() if r]
+    except FileNotFoundError:
+        earlier = []
+    every = earlier + [" ".join(r.split()) for r in reasons]  # one line each
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("".join(r + "\n" for r in every))
+    return every
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
