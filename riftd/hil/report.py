@@ -72,7 +72,9 @@ def _quat(v: Any) -> str:
     return "n/a" if v is None else "[" + ", ".join(f"{x:.5f}" for x in v) + "]"
 
 
-def write_report(run_dir: Path) -> dict[str, Any]:
+def write_report(run_dir: Path, plots: bool = True) -> dict[str, Any]:
+    """report.json and report.md; with ``plots`` (and matplotlib) the plots too, which take longer
+    than the analysis."""
     rep = analyse(run_dir)
     samples = rep.pop("_latency_samples", [])
     series = rep.pop("_series", None)
@@ -96,11 +98,12 @@ def write_report(run_dir: Path) -> dict[str, Any]:
     md += _following_table(rep.get("following"))
     if rep["notes"]:
         md += ["", "Notes:"] + [f"- {n}" for n in rep["notes"]]
-    plots = _plots(run_dir, samples, series, rep["segments"])
-    if fol_series is not None and _following_plot(run_dir, fol_series):
-        plots.append("following.png")
     if plots:
-        md += [""] + [f"![{p}]({p})" for p in plots]
+        written = _plots(run_dir, samples, series, rep["segments"])
+        if fol_series is not None and _following_plot(run_dir, fol_series):
+            written.append("following.png")
+        if written:
+            md += [""] + [f"![{p}]({p})" for p in written]
     (run_dir / "report.md").write_text("\n".join(md) + "\n")
     return rep
 

@@ -17,16 +17,18 @@ HilResult = tuple[int, str, str, dict[str, Any] | None]
 
 
 class HilRun(Protocol):
-    def __call__(self, out: Path, *args: str) -> HilResult: ...
+    def __call__(self, out: Path, *args: str, plots: bool = False) -> HilResult: ...
 
 
 @pytest.fixture
 def hil(capsys: pytest.CaptureFixture[str]) -> HilRun:
-    """Run `riftd hil` in-process; returns (exit code, stdout, stderr, report.json as a dict)."""
+    """Run `riftd hil` in-process; returns (exit code, stdout, stderr, report.json as a dict). With
+    ``--no-plots`` unless ``plots``: matplotlib takes longer than the analysis, and the tests that look
+    at the plots ask for them."""
     from riftd.cli.main import main
 
-    def run(out: Path, *args: str) -> HilResult:
-        rc = main(["hil", *args, "--out", str(out), "--force"])
+    def run(out: Path, *args: str, plots: bool = False) -> HilResult:
+        rc = main(["hil", *args, "--out", str(out), "--force", *([] if plots else ["--no-plots"])])
         cap = capsys.readouterr()
         rep_path = out / "report.json"
         rep = json.loads(rep_path.read_text()) if rep_path.exists() else None

@@ -16,7 +16,7 @@ from tests.support.wallclock import WaitUntil
 
 from .conftest import HERE, GrblFactory, HilRun
 
-SHORT = str(HERE / "short.toml")
+FAULT = str(HERE / "fault.toml")  # short.toml's steps, short rests, [rig] stall_s = 2
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
@@ -33,7 +33,7 @@ def _run(
 ) -> tuple[GrblSim, int, str, dict[str, Any]]:
     sim = GrblSim(hostile=mode).start()
     sims.append(sim)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert rc == 1, err
     assert rep is not None and rep["outcome"]["ok"] is False
     last = err.strip().splitlines()[-1]

@@ -22,6 +22,8 @@ from .conftest import HERE, GrblFactory, HilRun
 
 SHORT = str(HERE / "short.toml")
 FLASH = str(HERE / "flash.toml")
+#: SHORT's steps with short rests and [rig] stall_s = 2: for the runs that stop at a fault
+FAULT = str(HERE / "fault.toml")
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
@@ -41,6 +43,7 @@ def test_recovers_mounting_and_delay_and_replays_the_same(
         "10,-5,3",
         "--sim-delay-ms",
         "12",
+        plots=True,
     )
     assert rc == 0, _err
     assert rep is not None
@@ -56,6 +59,7 @@ def test_recovers_mounting_and_delay_and_replays_the_same(
     assert rep["rig"]["dialect"] == "grbl" and rep["rig"]["moves"] > 10 and rep["rig"]["errors"] == 0
     assert sim.overflows == 0
     assert "mounting rotation" in stdout and (out / "report.md").exists()
+    assert (out / "orientation-error.png").exists() and (out / "following.png").exists()
     # offline: the same numbers from the files alone
     rc2, _stdout2, _, rep2 = hil(tmp_path / "unused", "--replay", str(out))
     assert rc2 == 0 and rep2 is None
@@ -79,6 +83,7 @@ def test_photodiode_delay_is_recovered(
         "sim",
         "--sim-probe-delay-ms",
         str(delay_ms),
+        plots=delay_ms == 30.0,  # the latency histogram, once
     )
     assert rc == 0, err
     assert rep is not None
@@ -86,15 +91,18 @@ def test_photodiode_delay_is_recovered(
     assert lm["frames"] >= 8 and lm["matched_photodiode"] >= 0.8 * lm["frames"], lm
     assert lm["photodiode_minus_frameid"]["p50"] == pytest.approx(delay_ms, abs=1.0), (lm, rep.get("probe"))
     assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
+    assert (tmp_path / "run" / "latency-histogram.png").exists() == (delay_ms == 30.0)
 
 
 def _fault_run(
-    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, kind: str | None = None
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, kind: str | None = None, plots: bool = False
 ) -> tuple[GrblSim, int, str, dict[str, Any] | None]:
     sim = grbl_sim()
     if kind is not None:
         sim.fault_after_motion_s = (kind, 0.6, 1)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(
+        tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim", plots=plots
+    )
     return sim, rc, err, rep
 
 
@@ -110,8 +118,9 @@ def _assert_stopped_with_report(
 
 
 def test_alarm_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
-    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm")
+    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm", plots=True)
     _assert_stopped_with_report(rc, err, rep, ["ALARM:1", "feed hold", "soft reset"], tmp_path)
+    assert "![following.png](following.png)" in (tmp_path / "run" / "report.md").read_text()  # partial data
     assert sim.state == "Alarm" and "$X" not in sim.lines  # never unlocked behind the user's back
 
 
@@ -119,6 +128,9 @@ def test_silent_rig_times_out_and_stops(grbl_sim: GrblFactory, hil: HilRun, tmp_
     sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="mute")
     _assert_stopped_with_report(rc, err, rep, ["no status report"], tmp_path)
     assert b"!" in sim.realtime and b"\x18" in sim.realtime  # hold and reset were still sent
+    # --no-plots: the report without plots
+    assert "![" not in (tmp_path / "run" / "report.md").read_text()
+    assert not list((tmp_path / "run").glob("*.png"))
 
 
 def test_pulled_cable_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
@@ -151,7 +163,7 @@ def _sigint_run(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
             signal.pthread_kill(threading.main_thread().ident or 0, signal.SIGINT)
 
     sim.report_listeners.append(interrupt)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert sent and rc == 130, err
     assert "interrupted (Ctrl-C)" in err.strip().splitlines()[-1]
     assert rep is not None and rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
@@ -224,7 +236,7 @@ def test_sigterm_stops_the_rig_and_writes_the_partial_report(
 
     sim.report_listeners.append(terminate)
     before = signal.getsignal(signal.SIGTERM)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert sent and rc == 143, err
     last = err.strip().splitlines()[-1]
     assert "terminated (SIGTERM)" in last and "rig stopped: feed hold" in last, last
@@ -253,6 +265,7 @@ def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilR
             "10,-5,3",
             "--sim-delay-ms",
             "12",
+            plots=True,
         )
     finally:
         sim.close()

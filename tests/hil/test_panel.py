@@ -226,7 +226,7 @@ def test_hil_with_a_live_headset_measures_the_window_flashes(
     assert len(frames) > 60 and len(onsets) >= 8 and watch.lit_frames >= len(onsets)
     meta = json.loads((out / "run.json").read_text())
     assert meta["patch"]["eye"] == "left" and meta["panel"]["green_mismatches"] == 0
-    rep = write_report(out)
+    rep = write_report(out, plots=False)  # the numbers; tests/hil/test_loop.py looks at the plots
     lm = rep["latency_ms"]
     # where scan-out reaches the left lens' centre: 27.3 us + 13.1 ms * (1919 - 475.3) / 1919 (dk2.toml)
     assert lm["scan_to_patch_ms"] == pytest.approx(9.88, abs=0.01)

@@ -62,6 +62,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--force", action="store_true", help="reuse a non-empty --out folder")
     p.add_argument("--unlock", action="store_true", help="send $X if the rig is in alarm (check it first)")
     p.add_argument("--replay", metavar="RUN_DIR", help="recompute the report of a recorded run")
+    p.add_argument(
+        "--no-plots", action="store_true", help="write report.json and report.md without the plots"
+    )
     g = p.add_argument_group("simulated headset and probe")
     g.add_argument("--sim-mount-rpy-deg", default="0,0,0", help="mounting rotation R,P,Y in degrees")
     g.add_argument("--sim-delay-ms", type=float, default=0.0, help="IMU delay behind the rig (ms)")
@@ -71,7 +74,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 def run(args: argparse.Namespace) -> int:
     if args.replay:
-        return _replay(Path(args.replay))
+        return _replay(Path(args.replay), not args.no_plots)
     if not args.profile or not args.rig:
         raise UserError("give a PROFILE and --rig DIALECT:URL (or --replay RUN_DIR)")
     from riftd.hil.profile import ProfileError, load_profile
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
             )
     except ValueError as exc:  # a bad rig spec
         raise UserError(str(exc)) from None
-    where = _report(out)
+    where = _report(out, not args.no_plots)
     if outcome.ok:
         print(where)
         return 0
@@ -144,14 +147,14 @@ def _sigterm_stops_the_run() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
-def _replay(run_dir: Path) -> int:
+def _replay(run_dir: Path, plots: bool) -> int:
     from riftd.hil.analysis import AnalysisError
     from riftd.hil.report import summary_lines, write_report
 
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: not a folder")
     try:
-        rep = write_report(run_dir)
+        rep = write_report(run_dir, plots)
     except AnalysisError as exc:
         raise UserError(str(exc)) from None
     for line in summary_lines(rep):
@@ -160,13 +163,13 @@ def _replay(run_dir: Path) -> int:
     return 0
 
 
-def _report(out: Path) -> str:
+def _report(out: Path, plots: bool) -> str:
     """Write the run's report; print its summary. Returns where it is (or why there is none)."""
     from riftd.hil.analysis import AnalysisError
     from riftd.hil.report import summary_lines, write_report
 
     try:
-        rep = write_report(out)
+        rep = write_report(out, plots)
     except AnalysisError as exc:
         return f"no report: {exc}"
     for line in summary_lines(rep):
