@@ -6,6 +6,9 @@ The rays are the `origin` / `raydir` AOVs in world space (per pixel and channel)
 Agreement targets: hit or miss on >= 99.99 % of traced rays; where both hit, distance within 1e-4
 relative; the same triangle wherever Embree's hit is more than 1e-5 (barycentric) from an edge, unless
 the GPU's triangle is hit at that very point too (a tie between coincident or touching triangles).
+
+The panel is the DK2's at half its resolution per axis (``Hmd.at_scale(2)``: the same optics, each
+pixel the ray of every second display pixel), a quarter of the rays: the tracer's cost on llvmpipe.
 """
 
 from __future__ import annotations
@@ -34,6 +37,13 @@ embree_mesh = pytest.importorskip(
 )
 
 pytestmark = [pytest.mark.gl, pytest.mark.slow]
+#: rays per display ray: the panel at half resolution per axis (``Hmd.at_scale(2)``)
+SCALE = 2
+
+
+@pytest.fixture(scope="module")
+def half_hmd(hmd: Hmd) -> Hmd:
+    return hmd.at_scale(SCALE)
 
 
 @pytest.fixture(autouse=True)
@@ -151,7 +161,7 @@ def _assert_agrees(stats: dict[str, float], min_hits: int) -> None:
 
 
 def test_bundled_mesh_scene_agrees_with_embree(
-    repo_root: Path, gl_ctx: moderngl.Context, hmd: Hmd, tmp_path: Path
+    repo_root: Path, gl_ctx: moderngl.Context, half_hmd: Hmd, tmp_path: Path
 ) -> None:
     """The bundled furniture (58k triangles) from the mesh_room viewpoint, every pixel, chroma rgb.
 
@@ -160,8 +170,8 @@ def test_bundled_mesh_scene_agrees_with_embree(
     model = repo_root / "configs/scenes/models/furniture.glb"
     text = f'viewer = [0.0, 1.3, 0.0]\n[materials.m]\ntype = "flat"\ncolor = [1, 1, 1]\n[[mesh]]\nfile = "{model}"\nmaterial = "m"\n'
     scene = parse_scene(text, tmp_path / "s.toml")
-    aov = _render_aovs(gl_ctx, hmd, scene, RenderSettings(chroma="rgb"))
-    _assert_agrees(compare(scene, aov), min_hits=500_000)
+    aov = _render_aovs(gl_ctx, half_hmd, scene, RenderSettings(chroma="rgb"))
+    _assert_agrees(compare(scene, aov), min_hits=500_000 // SCALE**2)
 
 
 @pytest.mark.parametrize(
@@ -176,7 +186,7 @@ def test_bundled_mesh_scene_agrees_with_embree(
 )
 def test_generated_mesh_agrees_with_embree(
     gl_ctx: moderngl.Context,
-    hmd: Hmd,
+    half_hmd: Hmd,
     tmp_path: Path,
     label: str,
     scale: float,
@@ -188,7 +198,7 @@ def test_generated_mesh_agrees_with_embree(
     text = f'viewer = {list(viewer)}\n[materials.m]\ntype = "flat"\ncolor = [1, 1, 1]\n[[mesh]]\nfile = "g.glb"\nmaterial = "m"\n'
     scene = parse_scene(text, tmp_path / "s.toml")
     aov = _render_aovs(
-        gl_ctx, hmd, scene, RenderSettings(ipd_m=0.0)
+        gl_ctx, half_hmd, scene, RenderSettings(ipd_m=0.0)
     )  # chroma off: the three channels hold one ray
     stats = compare(scene, aov, channels=(1,))
-    _assert_agrees(stats, min_hits=200_000)
+    _assert_agrees(stats, min_hits=200_000 // SCALE**2)
