@@ -1,7 +1,9 @@
 """Meshes on the GPU: BVH against brute force, watertightness, extreme cases, the AOV/export contract.
 
-Kept quick on llvmpipe: foveated sampling with a small fovea traces ~0.14 M of the 2 M rays, which is
-plenty for hit/miss statistics; the full-frame comparisons against Embree are in test_embree_mesh.py.
+Kept quick on llvmpipe: the AOV tests trace the DK2's optics on a half-resolution panel
+(``Hmd.at_scale(2)``: each pixel the ray of every second display pixel per axis, a quarter of the
+per-pixel work) with foveated sampling (~0.11 M of the 0.5 M rays), which is plenty for hit/miss
+statistics; the full-frame comparisons against Embree are in test_embree_mesh.py.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ from riftd.render.scene import Scene, SceneMesh, parse_scene
 
 pytestmark = pytest.mark.gl
 FEW_RAYS: dict[str, Any] = {"mode": "foveated", "fovea_deg": 2.0, "falloff_deg": 2.0}
+#: the AOV tests' panel (``Hmd.at_scale``) and sampling: about as many traced rays as FEW_RAYS on the display
+AOV_SCALE = 2
+AOV_RAYS: dict[str, Any] = {"mode": "foveated", "fovea_deg": 16.0, "falloff_deg": 5.0}
 #: AOVs as float64 (ids and triangle indices exactly): one array type for the arithmetic below.
 Aovs = dict[str, NDArray[np.float64]]
 
@@ -49,10 +54,11 @@ def _as_f64(aovs: dict[str, AovArray]) -> Aovs:
 
 
 def _aovs(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene, **settings: str | float) -> Aovs:
+    """The world-frame AOVs of ``scene`` with AOV_RAYS on ``hmd``'s half-resolution panel."""
     from riftd.render.raycaster import Raycaster
     from riftd.render.settings import RenderSettings
 
-    rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(**{**FEW_RAYS, **settings}))
+    rc = Raycaster(gl_ctx, hmd.at_scale(AOV_SCALE), scene, RenderSettings(**{**AOV_RAYS, **settings}))
     try:
         return _as_f64(rc.aovs(("origin", "raydir", "depth", "id", "prim"), frame="world"))
     finally:
@@ -244,7 +250,7 @@ def test_base_colour_texture_lands_where_its_uvs_say(
     text = 'viewer = [0, 0, 0]\n[[mesh]]\nfile = "q.glb"\n[[lights]]\ntype = "directional"\ndirection = [0, 0, -1]\n'
     sc = parse_scene(text, tmp_path / "s.toml")
     assert "HAS_TEXTURES" in sc.features and len(sc.textures) == 1
-    rc = Raycaster(gl_ctx, hmd, sc, RenderSettings(**FEW_RAYS, ipd_m=0.0))
+    rc = Raycaster(gl_ctx, hmd.at_scale(AOV_SCALE), sc, RenderSettings(**AOV_RAYS, ipd_m=0.0))
     try:
         assert "sampler2DArray" in rc.source()
         a = _as_f64(rc.aovs(("origin", "raydir", "depth", "prim"), frame="world"))
