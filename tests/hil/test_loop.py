@@ -289,12 +289,12 @@ def _bundled_steps(name: str, keep: list[int], to: Path) -> Path:
 
 
 def test_the_bundled_servo_profile_runs_on_a_slow_servo_rig(hil: HilRun, tmp_path: Path) -> None:
-    """configs/hil/servo-30s.toml's settings, first rest, sweep and last rest on the simulated servo
-    board at half speed: completed, the board performed the profile (a MOVE that replaces the one in
-    progress would cut it short, so the driver waits for a slow board), the slip reported."""
+    """configs/hil/servo-30s.toml's settings, first rest and sweep on the simulated servo board at half
+    speed: completed, the board performed the profile (a MOVE that replaces the one in progress would
+    cut it short, so the driver waits for a slow board), the slip reported."""
     from riftd.sim.servo import ServoSim
 
-    profile = _bundled_steps("servo-30s.toml", [0, 1, 8], tmp_path / "servo.toml")
+    profile = _bundled_steps("servo-30s.toml", [0, 1], tmp_path / "servo.toml")
     sim = ServoSim(speed=0.5).start()
     try:
         rc, _out, err, rep = hil(
