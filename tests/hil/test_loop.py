@@ -249,14 +249,19 @@ def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilR
     """A controller executing at a quarter of real time (riftd's Grbl simulator, ``speed=0.25``) on
     every step kind, the streamed sine included: the flow control waits for it while it makes
     progress, the run completes, the fit still recovers the mounting and the delay (judged against the
-    reported positions), and the report gives the slip. (The bundled 60 s profile at this speed takes
-    minutes: docs/performance.md has that run.)"""
+    reported positions), and the report gives the slip. SHORT with its last rest cut to 0.5 s (the
+    first, where the filter settles, is kept; no drift is measured). (The bundled 60 s profile at this
+    speed takes minutes: docs/performance.md has that run.)"""
+    text = Path(SHORT).read_text()
+    head, last_rest = text.rsplit("seconds = 2.0", 1)
+    profile = tmp_path / "short-last-rest.toml"
+    profile.write_text(head + "seconds = 0.5" + last_rest)
     sim = GrblSim(speed=0.25).start()
     try:
         out = tmp_path / "run"
         rc, stdout, err, rep = hil(
             out,
-            SHORT,
+            str(profile),
             "--rig",
             f"grbl:{sim.path}",
             "--headset",
