@@ -429,14 +429,17 @@ def test_hmd_is_hashable_by_settings(hmd: Hmd) -> None:
 
 @pytest.mark.gl
 def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path: Path, hmd: Hmd) -> None:
-    """End to end: `riftd render --aov raydir` (GLSL, identity pose; in-process, as the command line
-    runs it) against the independent SDK re-implementation above, within 0.01 deg on every traced pixel
-    and channel. Measured on llvmpipe: max 1.9e-5 deg, median 3.6e-6 deg over 1,831,736 pixels x 3
-    channels."""
-    from riftd.cli.main import main
+    """End to end: `riftd render --aov raydir` (GLSL, identity pose) against
+    the independent SDK re-implementation above, within 0.01 deg on every traced pixel and channel.
+    Measured on llvmpipe: max 1.9e-5 deg, median 3.6e-6 deg over 1,831,736 pixels x 3 channels."""
+    import subprocess
+    import sys
 
     out = tmp_path / "raydir.npy"
     cmd = [
+        sys.executable,
+        "-m",
+        "riftd",
         "render",
         "--scene",
         "spheres",
@@ -449,7 +452,8 @@ def test_cli_raydir_aov_matches_the_independent_sdk_model(tmp_path: Path, hmd: H
         "--out",
         str(out),
     ]
-    assert main(cmd) == 0
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
     gpu = np.load(out).astype(np.float64)
     assert gpu.shape == (1080, 1920, 3, 3)
     py, px = np.mgrid[0:1080, 0:1920].astype(np.float64) + 0.5
