@@ -27,6 +27,19 @@ FAULT = str(HERE / "fault.toml")
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
+def _with_last(profile: str, old: str, new: str, to: Path) -> str:
+    """``profile`` with its last ``old`` replaced by ``new`` (a rest cut short), written to ``to``."""
+    head, sep, tail = Path(profile).read_text().rpartition(old)
+    assert sep, (profile, old)
+    to.write_text(head + new + tail)
+    return str(to)
+
+
+def _short_flash(tmp_path: Path) -> str:
+    """FLASH's rest of 4 s cut to 2.5 s: about 16 flashes, twice the 8 the latency tests need."""
+    return _with_last(FLASH, "seconds = 4.0", "seconds = 2.5", tmp_path / "flash-2.5s.toml")
+
+
 def test_recovers_mounting_and_delay_and_replays_the_same(
     grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path
 ) -> None:
@@ -74,7 +87,7 @@ def test_photodiode_delay_is_recovered(
     sim = grbl_sim()
     rc, _out, err, rep = hil(
         tmp_path / "run",
-        FLASH,
+        _short_flash(tmp_path),
         "--rig",
         f"grbl:{sim.path}",
         "--headset",
@@ -187,7 +200,9 @@ def test_servo_rig_runs_the_loop(hil: HilRun, tmp_path: Path) -> None:
 
     sim = ServoSim().start()
     try:
-        rc, _out, err, rep = hil(tmp_path / "run", FLASH, "--rig", f"servo:{sim.path}", "--headset", "sim")
+        rc, _out, err, rep = hil(
+            tmp_path / "run", _short_flash(tmp_path), "--rig", f"servo:{sim.path}", "--headset", "sim"
+        )
     finally:
         sim.close()
     assert rc == 0, err
@@ -252,16 +267,13 @@ def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilR
     reported positions), and the report gives the slip. SHORT with its last rest cut to 0.5 s (the
     first, where the filter settles, is kept; no drift is measured). (The bundled 60 s profile at this
     speed takes minutes: docs/performance.md has that run.)"""
-    text = Path(SHORT).read_text()
-    head, last_rest = text.rsplit("seconds = 2.0", 1)
-    profile = tmp_path / "short-last-rest.toml"
-    profile.write_text(head + "seconds = 0.5" + last_rest)
+    profile = _with_last(SHORT, "seconds = 2.0", "seconds = 0.5", tmp_path / "short-last-rest.toml")
     sim = GrblSim(speed=0.25).start()
     try:
         out = tmp_path / "run"
         rc, stdout, err, rep = hil(
             out,
-            str(profile),
+            profile,
             "--rig",
             f"grbl:{sim.path}",
             "--headset",
