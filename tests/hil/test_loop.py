@@ -22,7 +22,22 @@ from .conftest import HERE, GrblFactory, HilRun
 
 SHORT = str(HERE / "short.toml")
 FLASH = str(HERE / "flash.toml")
+#: SHORT's steps with short rests and [rig] stall_s = 2: for the runs that stop at a fault
+FAULT = str(HERE / "fault.toml")
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+
+def _with_last(profile: str, old: str, new: str, to: Path) -> str:
+    """``profile`` with its last ``old`` replaced by ``new`` (a rest cut short), written to ``to``."""
+    head, sep, tail = Path(profile).read_text().rpartition(old)
+    assert sep, (profile, old)
+    to.write_text(head + new + tail)
+    return str(to)
+
+
+def _short_flash(tmp_path: Path) -> str:
+    """FLASH's rest of 4 s cut to 2.5 s: about 16 flashes, twice the 8 the latency tests need."""
+    return _with_last(FLASH, "seconds = 4.0", "seconds = 2.5", tmp_path / "flash-2.5s.toml")
 
 
 def test_recovers_mounting_and_delay_and_replays_the_same(
@@ -41,6 +56,7 @@ def test_recovers_mounting_and_delay_and_replays_the_same(
         "10,-5,3",
         "--sim-delay-ms",
         "12",
+        plots=True,
     )
     assert rc == 0, _err
     assert rep is not None
@@ -56,6 +72,7 @@ def test_recovers_mounting_and_delay_and_replays_the_same(
     assert rep["rig"]["dialect"] == "grbl" and rep["rig"]["moves"] > 10 and rep["rig"]["errors"] == 0
     assert sim.overflows == 0
     assert "mounting rotation" in stdout and (out / "report.md").exists()
+    assert (out / "orientation-error.png").exists() and (out / "following.png").exists()
     # offline: the same numbers from the files alone
     rc2, _stdout2, _, rep2 = hil(tmp_path / "unused", "--replay", str(out))
     assert rc2 == 0 and rep2 is None
@@ -70,7 +87,7 @@ def test_photodiode_delay_is_recovered(
     sim = grbl_sim()
     rc, _out, err, rep = hil(
         tmp_path / "run",
-        FLASH,
+        _short_flash(tmp_path),
         "--rig",
         f"grbl:{sim.path}",
         "--headset",
@@ -79,6 +96,7 @@ def test_photodiode_delay_is_recovered(
         "sim",
         "--sim-probe-delay-ms",
         str(delay_ms),
+        plots=delay_ms == 30.0,  # the latency histogram, once
     )
     assert rc == 0, err
     assert rep is not None
@@ -86,15 +104,18 @@ def test_photodiode_delay_is_recovered(
     assert lm["frames"] >= 8 and lm["matched_photodiode"] >= 0.8 * lm["frames"], lm
     assert lm["photodiode_minus_frameid"]["p50"] == pytest.approx(delay_ms, abs=1.0), (lm, rep.get("probe"))
     assert lm["photodiode"]["p50"] > lm["frameid"]["p50"] > 0
+    assert (tmp_path / "run" / "latency-histogram.png").exists() == (delay_ms == 30.0)
 
 
 def _fault_run(
-    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, kind: str | None = None
+    grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path, kind: str | None = None, plots: bool = False
 ) -> tuple[GrblSim, int, str, dict[str, Any] | None]:
     sim = grbl_sim()
     if kind is not None:
         sim.fault_after_motion_s = (kind, 0.6, 1)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(
+        tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim", plots=plots
+    )
     return sim, rc, err, rep
 
 
@@ -110,8 +131,9 @@ def _assert_stopped_with_report(
 
 
 def test_alarm_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
-    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm")
+    sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="alarm", plots=True)
     _assert_stopped_with_report(rc, err, rep, ["ALARM:1", "feed hold", "soft reset"], tmp_path)
+    assert "![following.png](following.png)" in (tmp_path / "run" / "report.md").read_text()  # partial data
     assert sim.state == "Alarm" and "$X" not in sim.lines  # never unlocked behind the user's back
 
 
@@ -119,6 +141,9 @@ def test_silent_rig_times_out_and_stops(grbl_sim: GrblFactory, hil: HilRun, tmp_
     sim, rc, err, rep = _fault_run(grbl_sim, hil, tmp_path, kind="mute")
     _assert_stopped_with_report(rc, err, rep, ["no status report"], tmp_path)
     assert b"!" in sim.realtime and b"\x18" in sim.realtime  # hold and reset were still sent
+    # --no-plots: the report without plots
+    assert "![" not in (tmp_path / "run" / "report.md").read_text()
+    assert not list((tmp_path / "run").glob("*.png"))
 
 
 def test_pulled_cable_stops_and_reports(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
@@ -151,7 +176,7 @@ def _sigint_run(grbl_sim: GrblFactory, hil: HilRun, tmp_path: Path) -> None:
             signal.pthread_kill(threading.main_thread().ident or 0, signal.SIGINT)
 
     sim.report_listeners.append(interrupt)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert sent and rc == 130, err
     assert "interrupted (Ctrl-C)" in err.strip().splitlines()[-1]
     assert rep is not None and rep["outcome"]["ok"] is False and rep["rig"]["status_reports"] > 20
@@ -175,7 +200,9 @@ def test_servo_rig_runs_the_loop(hil: HilRun, tmp_path: Path) -> None:
 
     sim = ServoSim().start()
     try:
-        rc, _out, err, rep = hil(tmp_path / "run", FLASH, "--rig", f"servo:{sim.path}", "--headset", "sim")
+        rc, _out, err, rep = hil(
+            tmp_path / "run", _short_flash(tmp_path), "--rig", f"servo:{sim.path}", "--headset", "sim"
+        )
     finally:
         sim.close()
     assert rc == 0, err
@@ -224,7 +251,7 @@ def test_sigterm_stops_the_rig_and_writes_the_partial_report(
 
     sim.report_listeners.append(terminate)
     before = signal.getsignal(signal.SIGTERM)
-    rc, _out, err, rep = hil(tmp_path / "run", SHORT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
+    rc, _out, err, rep = hil(tmp_path / "run", FAULT, "--rig", f"grbl:{sim.path}", "--headset", "sim")
     assert sent and rc == 143, err
     last = err.strip().splitlines()[-1]
     assert "terminated (SIGTERM)" in last and "rig stopped: feed hold" in last, last
@@ -237,14 +264,16 @@ def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilR
     """A controller executing at a quarter of real time (riftd's Grbl simulator, ``speed=0.25``) on
     every step kind, the streamed sine included: the flow control waits for it while it makes
     progress, the run completes, the fit still recovers the mounting and the delay (judged against the
-    reported positions), and the report gives the slip. (The bundled 60 s profile at this speed takes
-    minutes: docs/performance.md has that run.)"""
+    reported positions), and the report gives the slip. SHORT with its last rest cut to 0.5 s (the
+    first, where the filter settles, is kept; no drift is measured). (The bundled 60 s profile at this
+    speed takes minutes: docs/performance.md has that run.)"""
+    profile = _with_last(SHORT, "seconds = 2.0", "seconds = 0.5", tmp_path / "short-last-rest.toml")
     sim = GrblSim(speed=0.25).start()
     try:
         out = tmp_path / "run"
         rc, stdout, err, rep = hil(
             out,
-            SHORT,
+            profile,
             "--rig",
             f"grbl:{sim.path}",
             "--headset",
@@ -253,6 +282,7 @@ def test_a_rig_slower_than_planned_completes_the_profile_with_its_slip(hil: HilR
             "10,-5,3",
             "--sim-delay-ms",
             "12",
+            plots=True,
         )
     finally:
         sim.close()
@@ -276,12 +306,12 @@ def _bundled_steps(name: str, keep: list[int], to: Path) -> Path:
 
 
 def test_the_bundled_servo_profile_runs_on_a_slow_servo_rig(hil: HilRun, tmp_path: Path) -> None:
-    """configs/hil/servo-30s.toml's settings, first rest, sweep and last rest on the simulated servo
-    board at half speed: completed, the board performed the profile (a MOVE that replaces the one in
-    progress would cut it short, so the driver waits for a slow board), the slip reported."""
+    """configs/hil/servo-30s.toml's settings, first rest and sweep on the simulated servo board at half
+    speed: completed, the board performed the profile (a MOVE that replaces the one in progress would
+    cut it short, so the driver waits for a slow board), the slip reported."""
     from riftd.sim.servo import ServoSim
 
-    profile = _bundled_steps("servo-30s.toml", [0, 1, 8], tmp_path / "servo.toml")
+    profile = _bundled_steps("servo-30s.toml", [0, 1], tmp_path / "servo.toml")
     sim = ServoSim(speed=0.5).start()
     try:
         rc, _out, err, rep = hil(
