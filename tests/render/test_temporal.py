@@ -20,7 +20,8 @@ from riftd.core import quat
 from riftd.core.contracts import TemporalReport
 
 TAA = RenderSettings(mode="full", chroma="resample", temporal="accumulate")
-# The checker near the horizon and the ball's outline: where one ray per pixel aliases.
+# The checker near the horizon and the ball's outline: where one ray per pixel aliases (rows, columns of
+# the 1080 x 1920 panel; scaled for a panel at a render scale).
 CROP = (slice(380, 700), slice(200, 760))
 
 
@@ -75,7 +76,9 @@ def taa(gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene) -> Iterator[Raycaster]
 
 
 def _mae(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> float:
-    return float(np.abs(a[CROP].astype(np.float64) - b[CROP].astype(np.float64)).mean())
+    k = max(1, 1080 // a.shape[0])  # 1 on the panel, 2 on the half-resolution one
+    crop = tuple(slice(c.start // k, c.stop // k) for c in CROP)
+    return float(np.abs(a[crop].astype(np.float64) - b[crop].astype(np.float64)).mean())
 
 
 @pytest.mark.gl
@@ -106,6 +109,7 @@ def test_state_is_reported_and_reset_on_a_settings_change(taa: Raycaster) -> Non
 def test_still_frames_converge_towards_the_box_filter_and_replay_identically(
     gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene
 ) -> None:
+    hmd = hmd.at_scale(2)  # the DK2's optics on a half-resolution panel: a quarter of the rays
     ref_rc = Raycaster(gl_ctx, hmd, scene, RenderSettings(mode="full", chroma="resample", spp=3))
     ref_rc.render()
     box = ref_rc.read_image()
@@ -130,7 +134,9 @@ def test_the_history_follows_the_head(gl_ctx: moderngl.Context, hmd: Hmd, scene:
     """Accumulated at pose A, then one frame at pose B (3 deg of yaw and 1 of pitch; the eyes move with
     the head): nearer a history accumulated at B itself than one point-sampled frame at B is, and far
     nearer it than to A's picture (a history left in place would drag A's checker and ball edge along:
-    measured with 6 frames: 3.3 8-bit steps against 1.45)."""
+    measured with 6 frames: 3.3 8-bit steps against 1.45). On the DK2's optics at half resolution per
+    axis (a quarter of the rays): the footprints double, the reprojection is the same."""
+    hmd = hmd.at_scale(2)
     a = quat.from_euler_yxz(0.0, 0.0, 0.0)
     b = quat.normalize(quat.from_euler_yxz(np.radians(3.0), np.radians(1.0), 0.0))
     settled = {}
