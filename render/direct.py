@@ -1,7 +1,7 @@
-"""The direct modes' per-frame dispatch (full / adaptive / foveated): every display pixel's ray through
-the lens model (shaders/lens.glsl), on the current grid.
+"""The direct modes' per-frame dispatch (full / adaptive / foveated / matched): every display pixel's ray
+through the lens model (shaders/lens.glsl), on the current grid.
 
-Each 4x4 block's tier comes from the uploaded tier map; the trace pass runs one invocation per pixel
+Each 4x4 block's tier comes from the uploaded tier map (rings, or matched mode's render/matched.py); the trace pass runs one invocation per pixel
 (full) or per block (sampled modes, one lattice spacing per tier so invocations stay coherent), the
 reconstruction pass fills untraced lattice points bilinearly (coarse to fine), and a resolve pass
 tonemaps into the output and applies the FOV mask. With chroma resample the resolve reads R and B at
@@ -58,6 +58,12 @@ class DirectPipeline:
     lens: dict[str, UniformValue]
     bvh: bool
     temporal: TemporalState | None = None  # temporal accumulate: the history (render/temporal.py)
+
+    @property
+    def quality(self) -> float:
+        """Matched mode's quality knob: the settings' or the HMD config's ``matched_quality``."""
+        q = self.settings.quality
+        return float(self.hmd.config["sampling"]["matched_quality"] if q is None else q)
 
     def defines(self) -> dict[str, object]:
         """The trace kernel's defines: the scene's features and this pipeline's options."""
@@ -127,8 +133,11 @@ class DirectPipeline:
         target.bind_to_image(2, read=False, write=True)
         if s.fov == "sdk":
             grid.mask.bind_to_image(3, read=True, write=False)
-        if s.sampled:
-            assert self.radii is not None  # set for the sampled modes
+        if s.mode == "matched":
+            grid.upload_matched_tiers(self.grid_hmd, self.quality, centres)
+            grid.tiers.bind_to_image(1, read=True, write=False)
+        elif s.sampled:
+            assert self.radii is not None  # set for the ring-tiered modes
             grid.upload_tiers(self.grid_hmd, self.radii, centres, _MIN_TIER[s.min_spacing])
             grid.tiers.bind_to_image(1, read=True, write=False)
         defines = self.defines()

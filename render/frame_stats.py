@@ -1,7 +1,8 @@
 """One frame's accounting: the GPU's atomic counters read back into ``FrameStats``.
 
-The counter layout is shaders/counters.glsl's: per eye 16 uints, slots 0-8 the primary rays by
-(tier, channel), then shadow and reflection rays, reconstructed pixels and holes.
+The counter layout is shaders/counter_slots.glsl's: per eye 16 uints, slots 0-8 the primary rays by
+(tier, channel), then shadow and reflection rays, reconstructed pixels and holes; slots 13-15 the matched
+mode's supersampled tier by channel.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ from riftd.core.contracts import JsonObject, TemporalReport
 
 # Counter slots, as in shaders/counters.glsl: per eye 16 uints.
 CTR_PER_EYE, CTR_SHADOW, CTR_REFLECTION, CTR_RECONSTRUCTED, CTR_HOLES = 16, 9, 10, 11, 12
+CTR_SS = 13  # slots 13-15: the supersampled tier (matched mode, 2x2 rays per pixel) by channel
 TIER_NAMES = ("1x1", "2x2", "4x4")
+SS_TIER_NAME = "ss2x2"
 
 
 class RayCounts(TypedDict):
@@ -84,9 +87,13 @@ def read_counters(raw: bytes) -> NDArray[np.int64]:
 def frame_stats(counts: NDArray[np.int64], info: FrameInfo, gpu_ms: float, wall_ms: float) -> FrameStats:
     """FrameStats from the counters [2 eyes, CTR_PER_EYE] (read_counters)."""
     prim = counts[:, :9].reshape(2, 3, 3)  # eye, tier, channel
+    names: tuple[str, ...] = TIER_NAMES
+    if info.mode == "matched":
+        prim = np.concatenate([prim, counts[:, None, CTR_SS : CTR_SS + 3]], axis=1)
+        names = (*TIER_NAMES, SS_TIER_NAME)
     by_eye = [int(v) for v in prim.sum(axis=(1, 2))]
     total = sum(by_eye)
-    by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(TIER_NAMES)}
+    by_tier = {name: int(prim[:, i].sum()) for i, name in enumerate(names)}
     by_channel: dict[str, int]
     if info.mode == "conventional" or not info.sampled:
         by_tier = {"1x1": by_tier["1x1"]}

@@ -15,13 +15,15 @@ from collections.abc import Mapping
 import moderngl
 import numpy as np
 from riftd.render.gl_resources import ProgramCache, UniformValue, groups, set_uniforms
+from riftd.render.matched import matched_tier_map
 from riftd.render.optics import Hmd, HmdKey
 from riftd.render.raycount import fov_mask, guard_map, tier_map
 
 #: Per-eye tier centre as a tan-angle ((lx, ly), (rx, ry)).
 Centres = tuple[tuple[float, float], tuple[float, float]]
-#: What a tier map was made for: the optics, the ring radii, the centres, the lowest tier.
-TierKey = tuple[HmdKey, tuple[float, ...], Centres, int]
+#: What a tier map was made for: its kind ("rings" or "matched"), the optics, the ring radii (rings) or
+#: the quality knob (matched), the centres, the lowest tier.
+TierKey = tuple[str, HmdKey, tuple[float, ...], Centres, int]
 
 
 class Grid:
@@ -106,11 +108,20 @@ class Grid:
     def upload_tiers(self, hmd: Hmd, radii: tuple[float, ...], centres: Centres, min_tier: int) -> None:
         """Block tiers from the float64 reference (raycount.tier_map), raised to ``min_tier`` at least
         (the lattice a lowered density allows)."""
-        key = (hmd.cache_key, radii, centres, min_tier)
+        key = ("rings", hmd.cache_key, radii, centres, min_tier)
         if self.tier_key == key:
             return
         blocks = np.concatenate([tier_map(hmd, e, radii, centres[e]) for e in (0, 1)], axis=1)
         blocks = np.maximum(blocks, min_tier)
+        self.tiers.write(np.ascontiguousarray(blocks, dtype=np.uint8).tobytes())
+        self.tier_key = key
+
+    def upload_matched_tiers(self, hmd: Hmd, quality: float, centres: Centres) -> None:
+        """Matched mode's block tiers (render/matched.py) from the float64 reference."""
+        key = ("matched", hmd.cache_key, (quality,), centres, 0)
+        if self.tier_key == key:
+            return
+        blocks = np.concatenate([matched_tier_map(hmd, e, quality, centres[e]) for e in (0, 1)], axis=1)
         self.tiers.write(np.ascontiguousarray(blocks, dtype=np.uint8).tobytes())
         self.tier_key = key
 

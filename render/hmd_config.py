@@ -152,6 +152,9 @@ SCHEMA: dict[str, Any] = {
         ),
         "fovea_deg": _spec("a number >= 0", _in_range(0, math.inf, False, False)),
         "falloff_deg": _positive,
+        "matched_quality": _positive,
+        "mar0_arcmin": _positive,
+        "mar_e2_deg": _positive,
     },
 }
 

@@ -5,7 +5,7 @@ One long-lived object per GL context: ``Raycaster(ctx, hmd, scene, settings)``, 
 image lands in ``output_texture`` (1920 x 1080 rgba8, texel (x, y) = display pixel (x, y), row 0 at the
 top, left eye in columns 0-959), which the presenter can sample directly; ``read_image()`` copies it out.
 
-The direct modes (full / adaptive / foveated) run render/direct.py's passes on the current render
+The direct modes (full / adaptive / foveated / matched) run render/direct.py's passes on the current render
 scale's grid (render/grid.py); ``conventional`` is the SDK baseline in the same renderer
 (render/baseline.py). The scene's buffers live in render/gpu_scene.py, compiled programs in
 render/gl_resources.py. Ray counts come from GPU atomics (a shader storage buffer, summed per workgroup,
@@ -260,8 +260,8 @@ class Raycaster:
         return head, eyes + np.asarray(self.scene.viewer)
 
     def _centre_tans(self, gaze: ArrayLike | None) -> Centres:
-        """Per-eye tier centre as a tan-angle: the gaze (foveated) or the lens axis."""
-        if self.settings.mode != "foveated" or gaze is None:
+        """Per-eye tier centre as a tan-angle: the gaze (foveated, matched) or the lens axis."""
+        if self.settings.mode not in ("foveated", "matched") or gaze is None:
             return ((0.0, 0.0), (0.0, 0.0))
         g = np.asarray(gaze, dtype=np.float64).reshape(2, 2)
         if not np.isfinite(g).all():

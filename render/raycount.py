@@ -4,7 +4,8 @@ The definition (docs/render.md, "Sampling tiers") in short: each eye viewport is
 blocks aligned to the viewport origin; a block's eccentricity is the angle between the green ray through
 its centre (a pixel corner) and a centre direction (lens axis, or the gaze for ``foveated``); ring radii
 give the tier t (0, 1, 2 = spacing 1, 2, 4 px); inside a block, pixel (x, y) (eye-local) is traced iff
-``x % 2**t == 0 and y % 2**t == 0``; the ``sdk`` FOV mask drops samples whose green tan is outside the
+``x % 2**t == 0 and y % 2**t == 0``; ``matched`` takes its block tiers from render/matched.py, whose
+extra tier SS_TIER traces every pixel with 2x2 stratified rays (counted as "ss2x2"); the ``sdk`` FOV mask drops samples whose green tan is outside the
 DefaultEyeFov rectangle. Chroma ``rgb`` traces 3 rays per sample. The GPU's atomic counters must equal
 these numbers; uploading :func:`tier_map` (and :func:`fov_mask` for ``sdk``) as textures makes the GPU's
 per-pixel decisions identical to these, independent of float32 rounding near the ring and FOV borders.
@@ -17,7 +18,8 @@ from typing import NotRequired, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from riftd.render.frame_stats import TIER_NAMES
+from riftd.render.frame_stats import SS_TIER_NAME, TIER_NAMES
+from riftd.render.matched import SS_SUB, SS_TIER, matched_tier_map
 from riftd.render.optics import Hmd, HmdKey, eye_index, tan_to_dir
 from riftd.render.settings import MODES
 
@@ -215,13 +217,19 @@ def pixel_block_tiers(
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
     gaze: ArrayLike | None = None,
+    quality: float | None = None,
 ) -> NDArray[np.int8]:
-    """Per eye pixel [1080, 960], int8: the tier of the 4x4 block it lies in (0 everywhere in full mode)."""
+    """Per eye pixel [1080, 960], int8: the tier of the 4x4 block it lies in (0 everywhere in full mode).
+
+    ``quality``: matched mode's knob (None = the HMD config's)."""
     vw, vh = hmd.viewport_size
     if mode == "full":
         return np.zeros((vh, vw), dtype=np.int8)
     centre: ArrayLike = (0.0, 0.0) if mode == "adaptive" or gaze is None else gaze
-    blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
+    if mode == "matched":
+        blocks = matched_tier_map(hmd, eye, quality, centre)
+    else:
+        blocks = tier_map(hmd, eye, _radii(hmd, mode, radii_deg, fovea_deg, falloff_deg), centre)
     return np.repeat(np.repeat(blocks, BLOCK, axis=0), BLOCK, axis=1).astype(np.int8)
 
 
@@ -234,21 +242,23 @@ def sample_tiers(
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
     gaze: ArrayLike | None = None,
+    quality: float | None = None,
 ) -> NDArray[np.int8]:
-    """Per eye pixel [1080, 960], int8: the tier of the ray traced there, -1 where no ray is traced.
+    """Per eye pixel [1080, 960], int8: the tier of the ray traced there, -1 where no ray is traced
+    (SS_TIER: SS_SUB x SS_SUB rays at that pixel).
 
-    ``gaze`` (foveated only): the gaze tan-angle (x, y up) for this eye, default the lens axis.
+    ``gaze`` (foveated, matched): the gaze tan-angle (x, y up) for this eye, default the lens axis.
     """
-    if mode not in ("full", "adaptive", "foveated"):
-        raise ValueError(f"direct sampling mode must be full, adaptive or foveated, got {mode!r}")
+    if mode not in ("full", "adaptive", "foveated", "matched"):
+        raise ValueError(f"direct sampling mode must be full, adaptive, foveated or matched, got {mode!r}")
     if fov not in ("panel", "sdk"):
         raise ValueError(f"fov must be 'panel' or 'sdk', got {fov!r}")
     vw, vh = hmd.viewport_size
     if mode == "full":
         tiers = np.zeros((vh, vw), dtype=np.int8)
     else:
-        per_px = pixel_block_tiers(hmd, eye, mode, radii_deg, fovea_deg, falloff_deg, gaze)
-        step = (1 << per_px.astype(np.int32)).astype(np.int32)
+        per_px = pixel_block_tiers(hmd, eye, mode, radii_deg, fovea_deg, falloff_deg, gaze, quality)
+        step = np.where(per_px == SS_TIER, 1, 1 << per_px.astype(np.int32)).astype(np.int32)
         x = np.arange(vw)[None, :]
         y = np.arange(vh)[:, None]
         on_lattice = (x % step == 0) & (y % step == 0)
@@ -281,10 +291,12 @@ def count_rays(
     fovea_deg: float | None = None,
     falloff_deg: float | None = None,
     gaze: GazePair | None = None,
+    quality: float | None = None,
 ) -> ExpectedRays:
     """Expected primary rays for one stereo frame, with the key names of the raycaster's FrameStats.rays.
 
-    ``gaze``: None or a pair of per-eye gaze tan-angles ((lx, ly), (rx, ry)), foveated only.
+    ``gaze``: None or a pair of per-eye gaze tan-angles ((lx, ly), (rx, ry)), foveated and matched.
+    ``quality``: matched mode's knob (None = the HMD config's).
     Conventional: 2 x render-target pixels at ``density``; chroma is done by the warp's three taps, so it
     does not change the count. Direct modes: traced samples x (3 if chroma == "rgb").
     """
@@ -304,27 +316,31 @@ def count_rays(
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     per_ray = 3 if chroma == "rgb" else 1
+    names = (*TIER_NAMES, SS_TIER_NAME) if mode == "matched" else TIER_NAMES
+    subs = [1] * len(TIER_NAMES) + [SS_SUB * SS_SUB]  # rays per traced pixel of each tier
     by_eye: list[int] = []
-    by_tier, reconstructed, displayed = dict.fromkeys(TIER_NAMES, 0), 0, 0
+    by_tier, reconstructed, displayed = dict.fromkeys(names, 0), 0, 0
     guard = {"r": 0, "b": 0}
     for e in (0, 1):
         g = None if gaze is None else gaze[e]
-        tiers = sample_tiers(hmd, e, mode, fov, radii_deg, fovea_deg, falloff_deg, g)
-        counts = np.bincount(tiers[tiers >= 0].astype(np.intp), minlength=3)
-        for name, c in zip(TIER_NAMES, counts, strict=True):
-            by_tier[name] += int(c) * per_ray
+        tiers = sample_tiers(hmd, e, mode, fov, radii_deg, fovea_deg, falloff_deg, g, quality)
+        counts = np.bincount(tiers[tiers >= 0].astype(np.intp), minlength=len(names))
+        rays = 0
+        for name, c, sub in zip(names, counts, subs, strict=False):
+            by_tier[name] += int(c) * sub * per_ray
+            rays += int(c) * sub * per_ray
         traced = int(counts.sum())
         extra = 0
         if chroma == "resample":  # the guard band's own R / B rays, counted in their block's tier
             gm = guard_map(hmd, e, fov)
-            block = pixel_block_tiers(hmd, e, mode, radii_deg, fovea_deg, falloff_deg, g)
+            block = pixel_block_tiers(hmd, e, mode, radii_deg, fovea_deg, falloff_deg, g, quality)
             for bit, ch in ((GUARD_R, "r"), (GUARD_B, "b")):
                 own = (gm & bit) != 0
                 guard[ch] += int(np.count_nonzero(own))
                 extra += int(np.count_nonzero(own))
-                for t, name in enumerate(TIER_NAMES):
+                for t, name in enumerate(names):
                     by_tier[name] += int(np.count_nonzero(own & (block == t)))
-        by_eye.append(traced * per_ray + extra)
+        by_eye.append(rays + extra)
         shown = int(fov_mask(hmd, e).sum()) if fov == "sdk" else tiers.size
         displayed += shown
         reconstructed += shown - traced

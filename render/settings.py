@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MODES = ("full", "adaptive", "foveated", "conventional")
+MODES = ("full", "adaptive", "foveated", "matched", "conventional")
 BASELINES = ("sdk", "clamp", "black")  # conventional's warp: see render/baseline.py
 CHROMAS = ("off", "rgb", "resample")
 FOVS = ("panel", "sdk")
@@ -27,6 +27,8 @@ BVH_AUTO_MIN_OBJECTS = 16
 DENSITY_RANGE = (0.1, 3.0)
 RENDER_SCALES = (1, 2)  # display pixels per grid pixel and axis (RenderSettings.scale)
 TEMPORALS = ("off", "accumulate")  # RenderSettings.temporal: render/temporal.py
+SAMPLED_MODES = ("adaptive", "foveated", "matched")  # tier maps and reconstruction
+QUALITY_MAX = 1e4  # matched quality knob's upper bound (render/matched.py)
 
 #: Per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up.
 Gaze = tuple[tuple[float, float], tuple[float, float]]
@@ -38,7 +40,7 @@ _Check = Callable[[object, str], None]
 class RenderSettings:
     """What to render. ``None`` fields take the HMD config's ``[sampling]`` defaults.
 
-    - mode: full | adaptive | foveated | conventional; fov: panel | sdk (black outside the SDK's
+    - mode: full | adaptive | foveated | matched | conventional; fov: panel | sdk (black outside the SDK's
       DefaultEyeFov rectangle).
     - chroma: off (one green-tan ray per pixel for all channels) | rgb (one ray per channel, each with its
       own tan-angle) | resample (one green-tan ray per pixel; R and B read bilinearly from the traced
@@ -48,6 +50,8 @@ class RenderSettings:
       LibOVR 0.4.4 shipped it) | clamp (clamp-to-edge, no vignette) | black (0 outside the eye buffer).
     - tiers: adaptive ring radii in degrees of eccentricity from the lens axis (ascending pair).
     - fovea_deg / falloff_deg: foveated rings at fovea + falloff and fovea + 3 falloff around the gaze.
+    - quality: matched mode's knob, a scale of the required samples per pixel (acuity density x pixel
+      solid angle, render/matched.py); None = the HMD config's ``matched_quality``.
     - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
     - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
       eye_relief_m likewise override the Hmd (None = keep).
@@ -87,6 +91,7 @@ class RenderSettings:
     ipd_m: float = 0.064
     bvh: str = "auto"
     temporal: str = "off"
+    quality: float | None = None
 
     def validate(self) -> RenderSettings:
         """This object, or ValueError naming the first field out of range."""
@@ -153,8 +158,14 @@ class RenderSettings:
             f"scale must be one of {RENDER_SCALES}, got {self.scale!r}",
         )
         check(self.spp == 1 or self.scale == 1, "spp > 1 only at scale 1")
+        q = self.quality
+        check(
+            q is None or (isinstance(q, int | float) and math.isfinite(q) and 0 < q <= QUALITY_MAX),
+            f"quality must be in (0, {QUALITY_MAX:g}], got {q!r}",
+        )
+        check(self.min_spacing == 1 or self.mode != "matched", "matched mode takes quality, not min_spacing")
 
     @property
     def sampled(self) -> bool:
         """Tiered lattices (classify, trace per block, reconstruct) rather than a ray per pixel."""
-        return self.mode in ("adaptive", "foveated") or (self.mode == "full" and self.min_spacing > 1)
+        return self.mode in SAMPLED_MODES or (self.mode == "full" and self.min_spacing > 1)

@@ -2,7 +2,7 @@
 // foveated): one invocation per 4x4 block, tracing the top-left pixel of each k x k cell of its tier
 // (neighbouring invocations run the same tier, so SIMD lanes stay coherent). Writes linear radiance into
 // the HDR image with alpha = the frame tag (marks "traced this frame" for reconstruction).
-// Defines: SAMPLED, FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
+// Defines: SAMPLED (tier 3, the matched mode's: every pixel with 2 x 2 stratified rays), FOV_SDK, CHROMA_RGB, SPP_N (stratified n x n sub-samples per pixel, reference),
 // DIRECT_OUT (full mode: tonemap straight into the output, no resolve pass), AOV (write ray origins /
 // directions / depth / ids / triangle indices; AOV_WORLD: directions in world space), HAS_* scene
 // features. JITTER (temporal accumulation, render/temporal.py): the one ray per pixel goes through
@@ -45,26 +45,29 @@ vec3 trace_channel(vec2 tan_c, int eye, out Hit first) {
     return radiance(u_eye_pos[eye], u_head * tan_to_dir(tan_c), first);  // a rotation keeps it unit
 }
 
-// One traced point: eye-local pixel q, counted in `tier`.
-void trace_point(ivec2 q, int eye, int tier) {
+// One traced point: eye-local pixel q, counted in `tier`, with n x n stratified sub-samples (SPP_N, or
+// 2 in the matched mode's supersampled tier 3).
+void trace_point(ivec2 q, int eye, int tier, int n) {
     ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
     vec3 col = vec3(0.0);
     Hit hit_r, hit_g, hit_b;
     vec2 t_r, t_g, t_b;
-    for (int sy = 0; sy < SPP_N; ++sy) {
-        for (int sx = 0; sx < SPP_N; ++sx) {
+    for (int sy = 0; sy < n; ++sy) {
+        for (int sx = 0; sx < n; ++sx) {
 #if defined(JITTER)
             lens_forward(vec2(fb) + 0.5 + u_jitter, eye, t_r, t_g, t_b);
-#elif SPP_N == 1
-            vec4 l0 = imageLoad(u_lut0, fb);
-            t_g = l0.xy;
-            t_r = l0.zw;
-#ifdef CHROMA_RGB
-            t_b = imageLoad(u_lut1, fb).xy;
-#endif
 #else
-            vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(SPP_N);
-            lens_forward(p, eye, t_r, t_g, t_b);
+            if (n == 1) {
+                vec4 l0 = imageLoad(u_lut0, fb);
+                t_g = l0.xy;
+                t_r = l0.zw;
+#ifdef CHROMA_RGB
+                t_b = imageLoad(u_lut1, fb).xy;
+#endif
+            } else {
+                vec2 p = vec2(fb) + (vec2(sx, sy) + 0.5) / float(n);
+                lens_forward(p, eye, t_r, t_g, t_b);
+            }
 #endif
 #ifdef CHROMA_RGB
             col.r += trace_channel(t_r, eye, hit_r).r;
@@ -79,7 +82,7 @@ void trace_point(ivec2 q, int eye, int tier) {
 #endif
         }
     }
-    col /= float(SPP_N * SPP_N);
+    col /= float(n * n);
 #if defined(JITTER)
     imageStore(u_hdr, fb, vec4(col, hit_g.t < 0.5 * T_MAX ? hit_g.t : -1.0));
 #elif defined(DIRECT_OUT)
@@ -87,13 +90,13 @@ void trace_point(ivec2 q, int eye, int tier) {
 #else
     imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
 #endif
-    uint n = uint(SPP_N * SPP_N);
+    uint rays = uint(n * n);
 #ifdef CHROMA_RGB
-    counters_add(eye, ctr_primary(tier, 0), n);
-    counters_add(eye, ctr_primary(tier, 1), n);
-    counters_add(eye, ctr_primary(tier, 2), n);
+    counters_add(eye, ctr_primary(tier, 0), rays);
+    counters_add(eye, ctr_primary(tier, 1), rays);
+    counters_add(eye, ctr_primary(tier, 2), rays);
 #else
-    counters_add(eye, ctr_primary(tier, 1), n);
+    counters_add(eye, ctr_primary(tier, 1), rays);
 #endif
 #ifdef AOV
     int base = fb.y * 2 * u_viewport.x + fb.x;
@@ -131,11 +134,12 @@ void main() {
     ivec2 b = ivec2(gl_GlobalInvocationID.xy);
     if (b.x < (u_viewport.x >> 2) && b.y < (u_viewport.y >> 2)) {
         int tier = block_tier(b * 4, eye);
-        int k = 1 << tier;
+        int k = tier == 3 ? 1 : 1 << tier;  // tier 3: every pixel, 2 x 2 sub-samples each
+        int n = tier == 3 ? 2 : 1;
         for (int y = 0; y < 4; y += k) {
             for (int x = 0; x < 4; x += k) {
                 ivec2 q = b * 4 + ivec2(x, y);
-                if (displayed(q, eye)) trace_point(q, eye, tier);
+                if (displayed(q, eye)) trace_point(q, eye, tier, n);
             }
         }
     }
@@ -143,7 +147,7 @@ void main() {
     ivec2 q = ivec2(gl_GlobalInvocationID.xy);
     if (q.x < u_viewport.x && q.y < u_viewport.y) {
         if (displayed(q, eye)) {
-            trace_point(q, eye, 0);
+            trace_point(q, eye, 0, SPP_N);
         } else {
 #ifdef DIRECT_OUT
             imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, MASKED_ALPHA));

@@ -171,7 +171,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "render": {
         "enabled": Key(boolean),
         "scene": Key(string, runtime=True),
-        "mode": Key(choice("full", "adaptive", "foveated", "conventional"), runtime=True),
+        "mode": Key(choice("full", "adaptive", "foveated", "matched", "conventional"), runtime=True),
         "chroma": Key(choice("off", "rgb", "resample"), runtime=True),
         "temporal": Key(choice("off", "accumulate"), runtime=True),
         "fov": Key(choice("panel", "sdk"), runtime=True),

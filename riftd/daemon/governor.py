@@ -13,6 +13,10 @@ quality first (docs/realtime.md):
    half-resolution grid and upscaled (``RenderSettings.scale``), first at the same rays per display pixel
    (the per-pixel passes cost a quarter), then with its lattice coarsened again.
 
+Matched mode (render/matched.py) has no rings or lattices to drop: its rungs scale its quality knob (the
+required samples per pixel) by MATCHED_QUALITY_SCALES, each costed from the analytic ray count, then
+chroma, then the same scales on the half-resolution grid.
+
 Temporal accumulation (``render.temporal``) runs only in full mode at one ray per pixel, scale 1, chroma
 off or resample: with it configured, rung 0 accumulates and the first step down is the same settings
 without it; no other rung accumulates (the raycaster refuses it there), and a return to rung 0 starts a
@@ -40,7 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import Field, asdict, dataclass, replace
 from typing import ClassVar, Generic, Protocol, TypeVar
 
@@ -75,6 +79,10 @@ TEMPORAL_COST = 1.25
 TEMPORAL_CHROMAS = ("off", "resample")
 DIRECT_MODES = ("full", "adaptive", "foveated")
 SAMPLED_MODES = ("adaptive", "foveated")
+#: Matched mode's rungs: scales of its quality knob (the required samples per pixel), configured first.
+MATCHED_QUALITY_SCALES = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
+#: matched_rays(quality_scale, render_scale) -> rays per display pixel (analytic, render/matched.py).
+MatchedRays = Callable[[float, int], float]
 
 
 @dataclass(frozen=True)
@@ -82,7 +90,8 @@ class Rung:
     """One set of governed settings. ``rel_cost`` is an estimate of its frame time relative to the
     configured settings (ray fraction), used only to decide how far to jump; measurements decide the rest."""
 
-    tier_scale: float  # multiplies the configured ring radii (1 = as configured, 0 = all coarse)
+    tier_scale: float  # multiplies the configured ring radii (1 = as configured, 0 = all coarse); matched
+    # mode: the configured quality knob
     density: float  # rays per panel pixel (direct) or eye-buffer density (conventional)
     chroma: str
     rel_cost: float
@@ -129,12 +138,17 @@ def build_ladder(
     *,
     limits: RaycasterLimits,
     temporal: bool = False,
+    matched_rays: MatchedRays | None = None,
 ) -> tuple[Rung, ...]:
     """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
     for the order. No rung is dearer (by its estimate) than the one before, and none is outside
     ``limits``. ``temporal``: the configured settings accumulate (only where full mode can: see
-    ``with_temporal``)."""
+    ``with_temporal``). ``matched_rays``: matched mode's analytic rays per display pixel (required there)."""
     floor = floor or Floor()
+    if mode == "matched":
+        if matched_rays is None:
+            raise ValueError("governor: matched mode needs its ray count (matched_rays)")
+        return _matched_ladder(chroma, floor, matched_rays)
     if chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
     if floor.chroma not in CHROMA_ORDER:
@@ -188,6 +202,60 @@ def build_ladder(
         if r.rel_cost <= kept[-1].rel_cost:
             kept.append(r)
     return with_temporal(tuple(kept), mode) if temporal else tuple(kept)
+
+
+def _matched_ladder(chroma: str, floor: Floor, rays: MatchedRays) -> tuple[Rung, ...]:
+    """Matched mode: the quality knob's scales (MATCHED_QUALITY_SCALES) down to the floor's rays per
+    display pixel, then chroma, then the half-resolution grid at the same scales; each rung's cost from
+    the analytic ray count (``rays``), mixed with the per-pixel passes as for the other direct modes."""
+    for c in (chroma, floor.chroma):
+        if c not in CHROMA_ORDER:
+            raise ValueError(f"governor: unknown chroma {c!r}; expected one of {CHROMA_ORDER}")
+    base = rays(1.0, 1)
+    if not (math.isfinite(base) and base > 0):
+        raise ValueError(f"governor: matched mode's ray count must be positive, got {base!r}")
+    start = CHROMA_ORDER.index(chroma)
+    chromas = list(CHROMA_ORDER[start : max(start, CHROMA_ORDER.index(floor.chroma)) + 1])
+
+    def rung(q: float, c: str, grid: int) -> Rung:
+        d = rays(q, grid)
+        ray_cost = d / base * CHROMA_RAYS[c] / CHROMA_RAYS[chroma]
+        pixels = CHROMA_PIXEL_PASSES[c] / CHROMA_PIXEL_PASSES[chroma] / (grid * grid)
+        cost = (1.0 - PIXEL_PASS_SHARE) * ray_cost + PIXEL_PASS_SHARE * pixels
+        return Rung(q, d, c, cost, scale=grid)
+
+    def scales(grid: int) -> list[float]:
+        out = [q for q in MATCHED_QUALITY_SCALES if rays(q, grid) >= floor.density - 1e-12]
+        return out or [MATCHED_QUALITY_SCALES[0]]
+
+    rungs = [rung(q, chromas[0], 1) for q in scales(1)]
+    rungs += [rung(rungs[-1].tier_scale, c, 1) for c in chromas[1:]]
+    if floor.scale > 1:
+        rungs += [rung(q, chromas[-1], floor.scale) for q in scales(floor.scale)]
+    kept = [rungs[0]]
+    for r in rungs[1:]:
+        if r.rel_cost <= kept[-1].rel_cost and r != kept[-1]:
+            kept.append(r)
+    return tuple(kept)
+
+
+def matched_ray_model(sampling: Mapping[str, object]) -> MatchedRays:
+    """Matched mode's analytic rays per display pixel (render/matched.py on the bundled DK2 optics with
+    this ``[sampling]`` table): a function of the quality scale and the render scale, memoised."""
+    from riftd.render.matched import rays_per_pixel
+    from riftd.render.optics import Hmd
+
+    hmd = Hmd.load()
+    hmd = replace(hmd, config={**hmd.config, "sampling": dict(sampling)})
+    base = _sampling_float(sampling, "matched_quality")
+    memo: dict[tuple[float, int], float] = {}
+
+    def rays(q: float, scale: int) -> float:
+        if (q, scale) not in memo:
+            memo[(q, scale)] = rays_per_pixel(hmd.at_scale(scale), base * q) / (scale * scale)
+        return memo[(q, scale)]
+
+    return rays
 
 
 def with_temporal(ladder: tuple[Rung, ...], mode: str) -> tuple[Rung, ...]:
@@ -433,6 +501,8 @@ class GovernedSettings(Protocol):
     def scale(self) -> int: ...
     @property
     def temporal(self) -> str: ...
+    @property
+    def quality(self) -> float | None: ...
 
 
 SettingsT = TypeVar("SettingsT", bound=GovernedSettings)
@@ -450,6 +520,12 @@ def _sampling_pair(sampling: Mapping[str, object], key: str) -> tuple[float, flo
     if not (isinstance(value, list | tuple) and len(value) == 2):
         raise ValueError(f"governor: the HMD config's [sampling] {key} is {value!r}, not a pair")
     return (float(value[0]), float(value[1]))
+
+
+def _quality(settings: GovernedSettings, sampling: Mapping[str, object]) -> dict[str, float]:
+    """Matched mode's configured knob: the settings' quality, else the HMD config's."""
+    q = settings.quality
+    return {"matched_quality": _sampling_float(sampling, "matched_quality") if q is None else float(q)}
 
 
 class RenderGovernor(Generic[SettingsT]):
@@ -470,8 +546,17 @@ class RenderGovernor(Generic[SettingsT]):
         """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
         self.base = base
         self.sampling = sampling
+        matched = None
+        if base.mode == "matched":
+            matched = matched_ray_model({**sampling, **_quality(base, sampling)})
         ladder = build_ladder(
-            base.mode, base.chroma, base.density, floor, limits=limits, temporal=base.temporal != "off"
+            base.mode,
+            base.chroma,
+            base.density,
+            floor,
+            limits=limits,
+            temporal=base.temporal != "off",
+            matched_rays=matched,
         )
         start = 0
         if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
@@ -495,7 +580,10 @@ class RenderGovernor(Generic[SettingsT]):
             )
             changes["fovea_deg"] = float(fovea) * r.tier_scale
             changes["falloff_deg"] = max(float(falloff) * r.tier_scale, 1e-3)  # must stay > 0
-        if b.mode in DIRECT_MODES:
+        if b.mode == "matched":
+            changes["quality"] = _quality(b, self.sampling)["matched_quality"] * r.tier_scale
+            changes["scale"] = r.scale
+        elif b.mode in DIRECT_MODES:
             changes["min_spacing"] = min_spacing_for(r.density, r.scale)
             changes["scale"] = r.scale
         else:
@@ -510,7 +598,7 @@ class RenderGovernor(Generic[SettingsT]):
         """For frame records and `stats`: budget, rung, chosen settings, headroom, floor."""
         g = self.governor.state()
         s = self.settings()
-        direct = s.mode in DIRECT_MODES
+        direct = s.mode in (*DIRECT_MODES, "matched")
         choice: GovernorChoice = {
             "tier_scale": g.choice.tier_scale,
             "density": g.choice.density,

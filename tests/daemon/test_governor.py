@@ -286,3 +286,44 @@ def test_temporal_never_reaches_a_mode_that_cannot_accumulate(mode: str) -> None
     assert not any(r.temporal for r in ladder)
     # full mode with chroma rgb: one ray per channel, which accumulation does not take
     assert not any(r.temporal for r in build_ladder("full", "rgb", 1.0, limits=LIMITS, temporal=True))
+
+
+def test_matched_ladder_steps_the_quality_knob_costed_by_its_rays() -> None:
+    """Matched mode: rungs are scales of the quality knob, each costed from the rays it traces."""
+
+    def rays(q: float, scale: int) -> float:  # a made-up analytic count: linear in the knob
+        return 0.5 * q + 0.01
+
+    ladder = build_ladder(
+        "matched", "rgb", 1.0, Floor(density=0.05, scale=2), limits=LIMITS, matched_rays=rays
+    )
+    assert ladder[0] == Rung(1.0, 0.51, "rgb", 1.0)
+    costs = [r.rel_cost for r in ladder]
+    assert costs == sorted(costs, reverse=True) and len(set(costs)) == len(costs)
+    one = [r for r in ladder if r.scale == 1 and r.chroma == "rgb"]
+    assert [r.tier_scale for r in one] == [1.0, 0.5, 0.25, 0.125]  # 0.0625 would trace < 0.05 per pixel
+    # resample's resolve pass costs more than rgb's rays at this sparse a knob: left out, as for lattices
+    assert {r.chroma for r in ladder} == {"rgb", "off"} and ladder[-1].scale == 2
+    assert all(r.density >= 0.05 for r in ladder)
+    with pytest.raises(ValueError, match="matched_rays"):
+        build_ladder("matched", "off", 1.0, limits=LIMITS)
+
+
+def test_matched_governor_settings_trace_what_each_rung_says() -> None:
+    from riftd.render.optics import Hmd
+    from riftd.render.raycount import count_rays
+
+    hmd = Hmd.load()
+    base = RenderSettings(mode="matched", chroma="off", quality=0.5)
+    rg = RenderGovernor(base, hmd.config["sampling"], 13.3, Floor(density=0.02, scale=1), limits=LIMITS)
+    vw, vh = hmd.viewport_size
+    qualities = []
+    for level in range(len(rg.governor.ladder)):
+        rg.governor.level = level
+        s = rg.settings().validate()
+        assert s.mode == "matched" and s.min_spacing == 1 and s.quality is not None
+        qualities.append(s.quality)
+        if level < 3:  # the analytic count the rung was costed with
+            per_px = count_rays(hmd, "matched", quality=s.quality)["primary"] / (2 * vw * vh)
+            assert rg.governor.rung.density == pytest.approx(per_px)
+    assert qualities[0] == 0.5 and qualities == sorted(qualities, reverse=True) and len(qualities) > 3

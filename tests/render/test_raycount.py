@@ -176,6 +176,12 @@ def test_resample_counts_include_the_guard_rays(hmd: Hmd) -> None:
         ({"mode": "adaptive", "model": "panotools"}, {}),
         ({"mode": "full", "chroma": "resample"}, {}),
         ({"mode": "adaptive", "chroma": "resample", "fov": "sdk"}, {}),
+        # matched: all four tiers (2x2 rays per pixel at the gaze), the SDK mask, three channels
+        (
+            {"mode": "matched", "chroma": "rgb", "fov": "sdk", "quality": 0.5, "gaze": ((0.1, -0.2),) * 2},
+            {"quality": 0.5, "gaze": ((0.1, -0.2),) * 2},
+        ),
+        ({"mode": "matched", "chroma": "resample", "quality": 0.2}, {"quality": 0.2}),
     ],
 )
 def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(

@@ -73,3 +73,25 @@ def test_frame_stats_of_unsampled_and_conventional_frames_fold_tiers_and_channel
     assert full.rays["primary_by_tier"] == {"1x1": 66} and full.rays["primary_by_channel"] == {"rgb": 495}
     conv = frame_stats(_counts(), FrameInfo(1, "conventional", "rgb", "panel", 1, False), 1.0, 1.0)
     assert conv.rays["primary_by_channel"] == {"rgb": 495}  # the warp's taps are not rays
+
+
+def test_frame_stats_of_matched_frames_read_the_supersampled_tier() -> None:
+    c = _counts()
+    c[:, 13:16] = ((0, 4, 0), (0, 8, 0))  # tier 3 (2x2 rays per pixel), green only
+    s = frame_stats(c, FrameInfo(1, "matched", "off", "panel", 1, True), 1.0, 1.0)
+    assert s.rays["primary_by_tier"] == {"1x1": 66, "2x2": 165, "4x4": 264, "ss2x2": 12}
+    assert s.rays["primary"] == 495 + 12 and s.rays["primary_by_eye"] == [49, 458]
+    adaptive = frame_stats(c, FrameInfo(1, "adaptive", "off", "panel", 1, True), 1.0, 1.0)
+    assert "ss2x2" not in adaptive.rays["primary_by_tier"]  # only matched mode has the tier
+
+
+def test_matched_settings_validate() -> None:
+    assert RenderSettings(mode="matched", quality=0.5).validate().sampled
+    bad = (
+        RenderSettings(mode="matched", quality=0.0),
+        RenderSettings(mode="matched", quality=math.inf),
+        RenderSettings(mode="matched", min_spacing=2),
+    )
+    for s in bad:
+        with pytest.raises(ValueError, match=r"quality|min_spacing"):
+            s.validate()

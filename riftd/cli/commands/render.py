@@ -122,7 +122,9 @@ def add_parser(sub: Subparsers) -> None:
         description="Render one stereo frame with the GLSL compute raycaster (headless EGL; llvmpipe works).",
     )
     add_render_options(p)
-    p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
+    p.add_argument(
+        "--mode", choices=("full", "adaptive", "foveated", "matched", "conventional"), default="full"
+    )
     p.add_argument(
         "--chroma",
         choices=("off", "rgb", "resample"),
@@ -164,11 +166,17 @@ def add_parser(sub: Subparsers) -> None:
         "--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing"
     )
     p.add_argument(
+        "--quality",
+        type=float,
+        metavar="Q",
+        help="matched: scale of the required samples per pixel (default the HMD config's matched_quality)",
+    )
+    p.add_argument(
         "--gaze",
         type=float,
         nargs=4,
         metavar=("LX", "LY", "RX", "RY"),
-        help="foveated: per-eye gaze tan-angles (y up); default the lens axes",
+        help="foveated, matched: per-eye gaze tan-angles (y up); default the lens axes",
     )
     p.add_argument(
         "--pose",
@@ -208,6 +216,7 @@ class RenderArgs:
     tiers: tuple[float, float] | None
     fovea: float | None
     falloff: float | None
+    quality: float | None
     gaze: tuple[tuple[float, float], tuple[float, float]] | None
     pose: tuple[float, float, float, float] | None
     aov: str | None
@@ -231,6 +240,7 @@ class RenderArgs:
             tiers=(ns.tiers[0], ns.tiers[1]) if ns.tiers else None,
             fovea=ns.fovea,
             falloff=ns.falloff,
+            quality=ns.quality,
             gaze=((g[0], g[1]), (g[2], g[3])) if g else None,
             pose=(ns.pose[0], ns.pose[1], ns.pose[2], ns.pose[3]) if ns.pose else None,
             aov=ns.aov,
@@ -252,6 +262,7 @@ def settings_from_args(args: RenderArgs) -> RenderSettings:
         tiers=args.tiers,
         fovea_deg=args.fovea,
         falloff_deg=args.falloff,
+        quality=args.quality,
         gaze=args.gaze,
         model=args.scene.model,
         spline=args.scene.spline,
@@ -317,7 +328,7 @@ def run(ns: argparse.Namespace) -> int:
         want = ".npy or .npz for an AOV" if len(names) == 1 else ".npz for several AOVs"
         raise UserError(f"--out must end in {want}, got {out}")
     if args.aov and args.mode == "conventional":
-        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive, foveated or matched")
     if not 1 <= args.frames <= MAX_FRAMES:
         raise UserError(f"--frames must be 1..{MAX_FRAMES}, got {args.frames}")
     if args.chroma is None:
