@@ -3,7 +3,7 @@ through the lens model (shaders/lens.glsl), on the current grid.
 
 Each 4x4 block's tier comes from the uploaded tier map (rings, or matched mode's render/matched.py); the trace pass runs one invocation per pixel
 (full) or per block (sampled modes, one lattice spacing per tier so invocations stay coherent), the
-reconstruction pass fills untraced lattice points bilinearly (coarse to fine), and a resolve pass
+reconstruction pass fills untraced lattice points bilinearly or by Catmull-Rom (coarse to fine), and a resolve pass
 tonemaps into the output and applies the FOV mask. With chroma resample the resolve reads R and B at
 their source points, and where a source point leaves the valid image it uses that channel's own ray,
 traced beforehand by a compact guard pass over the guard band's pixels (k_guard.glsl). At render scale
@@ -155,15 +155,37 @@ class DirectPipeline:
             return True  # full mode wrote the output itself
         if not s.sampled:
             return False
+        self.reconstruct(common)
+        return s.chroma != "resample"
+
+    def reconstruct(self, common: dict[str, UniformValue]) -> None:
+        """Fill the untraced pixels of a sampled frame from the HDR image's samples (alpha = the frame
+        tag in ``common``): bilinear, or Catmull-Rom (k_reconstruct_cubic.glsl) with ``reconstruct``
+        "cubic"; into the output, or (chroma resample) the reconstruction image."""
+        s, grid = self.settings, self.grid
+        vw, vh = self.grid_hmd.viewport_size
+        grid.hdr.bind_to_image(0, read=True, write=True)
+        fov = ("FOV_SDK", s.fov == "sdk")
+        if s.fov == "sdk":
+            grid.mask.bind_to_image(3, read=True, write=False)
+        cubic = s.reconstruct == "cubic"
+        if cubic:
+            for spacing in (4, 2):
+                fill = self.programs.compute("k_reconstruct_cubic.glsl", {**_flags(fov), "SPACING": spacing})
+                set_uniforms(fill, common)
+                fill.run(groups(vw // 4), groups(vh // 4), 2)
+                self.ctx.memory_barrier()
         resample = s.chroma == "resample"
-        rdef = _flags(("FOV_SDK", s.fov == "sdk"), ("RESAMPLE_OUT", resample), ("GRID_OUT", grid.scale > 1))
+        rdef = _flags(fov, ("RESAMPLE_OUT", resample), ("GRID_OUT", grid.scale > 1), ("CUBIC", cubic))
         recon = self.programs.compute("k_reconstruct.glsl", rdef)
         set_uniforms(recon, common)
         if resample:
             grid.reconstruction().bind_to_image(7, read=False, write=True)
+        else:
+            target = self.output.texture if grid.out is None else grid.out
+            target.bind_to_image(2, read=False, write=True)
         recon.run(groups(vw // 4), groups(vh // 4), 2)
         self.ctx.memory_barrier()
-        return not resample
 
     def _resolve(
         self,

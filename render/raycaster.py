@@ -211,6 +211,11 @@ class Raycaster:
         return self._pipeline.radii if isinstance(self._pipeline, DirectPipeline) else None
 
     @property
+    def direct(self) -> DirectPipeline | None:
+        """The direct passes in use (direct modes), else None."""
+        return self._pipeline if isinstance(self._pipeline, DirectPipeline) else None
+
+    @property
     def baseline(self) -> ConventionalPipeline | None:
         """The conventional pipeline in use (conventional mode), else None."""
         return self._pipeline if isinstance(self._pipeline, ConventionalPipeline) else None

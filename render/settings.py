@@ -27,6 +27,7 @@ BVH_AUTO_MIN_OBJECTS = 16
 DENSITY_RANGE = (0.1, 3.0)
 RENDER_SCALES = (1, 2)  # display pixels per grid pixel and axis (RenderSettings.scale)
 TEMPORALS = ("off", "accumulate")  # RenderSettings.temporal: render/temporal.py
+RECONSTRUCTS = ("bilinear", "cubic")  # RenderSettings.reconstruct: shaders/k_reconstruct.glsl
 SAMPLED_MODES = ("adaptive", "foveated", "matched")  # tier maps and reconstruction
 QUALITY_MAX = 1e4  # matched quality knob's upper bound (render/matched.py)
 
@@ -52,6 +53,8 @@ class RenderSettings:
     - fovea_deg / falloff_deg: foveated rings at fovea + falloff and fovea + 3 falloff around the gaze.
     - quality: matched mode's knob, a scale of the required samples per pixel (acuity density x pixel
       solid angle, render/matched.py); None = the HMD config's ``matched_quality``.
+    - reconstruct: how sampled modes fill untraced pixels: "bilinear" or "cubic" (Catmull-Rom over the
+      traced lattice, shaders/k_reconstruct.glsl).
     - gaze: per-eye gaze tan-angles ((lx, ly), (rx, ry)), y up; None = the lens axis. render() may override.
     - model: lens model ("sdk" | "power" | "panotools"), None = the HMD config's; spline / power_p /
       eye_relief_m likewise override the Hmd (None = keep).
@@ -92,6 +95,7 @@ class RenderSettings:
     bvh: str = "auto"
     temporal: str = "off"
     quality: float | None = None
+    reconstruct: str = "bilinear"
 
     def validate(self) -> RenderSettings:
         """This object, or ValueError naming the first field out of range."""
@@ -164,6 +168,10 @@ class RenderSettings:
             f"quality must be in (0, {QUALITY_MAX:g}], got {q!r}",
         )
         check(self.min_spacing == 1 or self.mode != "matched", "matched mode takes quality, not min_spacing")
+        check(
+            self.reconstruct in RECONSTRUCTS,
+            f"reconstruct must be one of {RECONSTRUCTS}, got {self.reconstruct!r}",
+        )
 
     @property
     def sampled(self) -> bool:

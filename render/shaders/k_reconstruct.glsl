@@ -7,7 +7,9 @@
 // A coarse block next to a finer one thus uses the finer block's samples on their shared edge (the
 // neighbour traced them): continuous across tier borders, no seams. Points outside the eye or masked drop
 // out and the weights are renormalised; a displayed pixel with no valid input is a hole (counted).
-// Reads only traced samples and writes elsewhere, so blocks never race. Without RESAMPLE_OUT the result is
+// Reads only traced samples and writes elsewhere, so blocks never race. CUBIC (RenderSettings.reconstruct):
+// steps 1-3 are k_reconstruct_cubic.glsl's two Catmull-Rom passes, which leave each filled pixel in the HDR
+// image with alpha = -frame tag; this pass only writes the result out. Without RESAMPLE_OUT the result is
 // tonemapped into the output; with it, it goes to an HDR image (alpha = tag) for the resample resolve.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
@@ -47,8 +49,11 @@ void main() {
     ivec2 b = ivec2(gl_GlobalInvocationID.xy);
     if (b.x < (u_viewport.x >> 2) && b.y < (u_viewport.y >> 2)) {
         ivec2 o = b * 4;
+#ifndef CUBIC
         vec4 c00 = sample_at(o, eye), c10 = sample_at(o + ivec2(4, 0), eye);
         vec4 c01 = sample_at(o + ivec2(0, 4), eye), c11 = sample_at(o + ivec2(4, 4), eye);
+#endif
+#ifndef CUBIC
         vec4 g[9];  // spacing-2 points (o + 2 (i, j)), i, j in 0..2
         for (int j = 0; j < 3; ++j) {
             for (int i = 0; i < 3; ++i) {
@@ -56,6 +61,7 @@ void main() {
                 g[j * 3 + i] = s.a > 0.0 ? s : blend(c00, c10, c01, c11, vec2(i, j) * 0.5);
             }
         }
+#endif
         for (int y = 0; y < 4; ++y) {
             for (int x = 0; x < 4; ++x) {
                 ivec2 q = o + ivec2(x, y);
@@ -70,9 +76,14 @@ void main() {
                 vec4 v = sample_at(q, eye);
                 if (v.a == 0.0) {
                     counters_add(eye, CTR_RECONSTRUCTED, 1u);
+#ifdef CUBIC
+                    vec4 h = imageLoad(u_hdr, ivec2(q.x + eye * u_viewport.x, q.y));
+                    v = h.a == -float(u_frame_tag) ? vec4(h.rgb, 1.0) : vec4(0.0);
+#else
                     int i = x >> 1, j = y >> 1;
                     v = blend(g[j * 3 + i], g[j * 3 + i + 1], g[(j + 1) * 3 + i], g[(j + 1) * 3 + i + 1],
                               vec2(x & 1, y & 1) * 0.5);
+#endif
                 }
                 ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
 #ifdef RESAMPLE_OUT

@@ -176,9 +176,17 @@ def test_resample_counts_include_the_guard_rays(hmd: Hmd) -> None:
         ({"mode": "adaptive", "model": "panotools"}, {}),
         ({"mode": "full", "chroma": "resample"}, {}),
         ({"mode": "adaptive", "chroma": "resample", "fov": "sdk"}, {}),
-        # matched: all four tiers (2x2 rays per pixel at the gaze), the SDK mask, three channels
+        # matched: all four tiers (2x2 rays per pixel at the gaze), the SDK mask, three channels, and the
+        # cubic reconstruction (which must count the same pixels and leave no holes at the mask's edge)
         (
-            {"mode": "matched", "chroma": "rgb", "fov": "sdk", "quality": 0.5, "gaze": ((0.1, -0.2),) * 2},
+            {
+                "mode": "matched",
+                "chroma": "rgb",
+                "fov": "sdk",
+                "quality": 0.5,
+                "gaze": ((0.1, -0.2),) * 2,
+                "reconstruct": "cubic",
+            },
             {"quality": 0.5, "gaze": ((0.1, -0.2),) * 2},
         ),
         ({"mode": "matched", "chroma": "resample", "quality": 0.2}, {"quality": 0.2}),

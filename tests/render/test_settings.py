@@ -91,7 +91,8 @@ def test_matched_settings_validate() -> None:
         RenderSettings(mode="matched", quality=0.0),
         RenderSettings(mode="matched", quality=math.inf),
         RenderSettings(mode="matched", min_spacing=2),
+        RenderSettings(mode="matched", reconstruct="nearest"),
     )
     for s in bad:
-        with pytest.raises(ValueError, match=r"quality|min_spacing"):
+        with pytest.raises(ValueError, match=r"quality|min_spacing|reconstruct"):
             s.validate()

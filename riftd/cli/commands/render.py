@@ -172,6 +172,12 @@ def add_parser(sub: Subparsers) -> None:
         help="matched: scale of the required samples per pixel (default the HMD config's matched_quality)",
     )
     p.add_argument(
+        "--reconstruct",
+        choices=("bilinear", "cubic"),
+        default="bilinear",
+        help="sampled modes: fill untraced pixels bilinearly or by Catmull-Rom over the traced lattice",
+    )
+    p.add_argument(
         "--gaze",
         type=float,
         nargs=4,
@@ -217,6 +223,7 @@ class RenderArgs:
     fovea: float | None
     falloff: float | None
     quality: float | None
+    reconstruct: str
     gaze: tuple[tuple[float, float], tuple[float, float]] | None
     pose: tuple[float, float, float, float] | None
     aov: str | None
@@ -241,6 +248,7 @@ class RenderArgs:
             fovea=ns.fovea,
             falloff=ns.falloff,
             quality=ns.quality,
+            reconstruct=ns.reconstruct,
             gaze=((g[0], g[1]), (g[2], g[3])) if g else None,
             pose=(ns.pose[0], ns.pose[1], ns.pose[2], ns.pose[3]) if ns.pose else None,
             aov=ns.aov,
@@ -263,6 +271,7 @@ def settings_from_args(args: RenderArgs) -> RenderSettings:
         fovea_deg=args.fovea,
         falloff_deg=args.falloff,
         quality=args.quality,
+        reconstruct=args.reconstruct,
         gaze=args.gaze,
         model=args.scene.model,
         spline=args.scene.spline,
