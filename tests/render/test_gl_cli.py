@@ -69,7 +69,11 @@ def test_bench_render_targets_and_report() -> None:
     from riftd.cli.bench import render as bench
     from riftd.cli.bench import render_report
 
-    rows = bench.configurations(True, {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0})
+    samp = {"adaptive_radii_deg": [30.0, 45.0], "falloff_deg": 8.0, "matched_quality": 1.0}
+    rows = bench.configurations(True, samp)
+    labels = [r["label"] for r in rows]
+    assert "matched q=1 resample" in labels and "matched q=1 resample cubic" in labels
+    assert "adaptive 30/45 resample cubic" in labels
     rounds = 5
     fake = []
     for i, r in enumerate(rows):
@@ -117,9 +121,14 @@ def test_bench_render_targets_and_report() -> None:
     assert t["adaptive_ray_ratio"] == pytest.approx(700_000 / 3_453_804) and t["adaptive_meets"]
     # every conventional point is beaten: lower FLIP and slowest direct round <= fastest conventional
     assert all(b["beaten_by"] for b in t["beaten"]["box"])
+    assert t["matched"]["matched q=1 resample"]["ray_ratio"] == pytest.approx(700_000 / 3_453_804)
     res["targets"] = t
     text = render_report.report(res)
     assert f"| {render_report.BASELINE} |" in text and "not met" in text and "[" in text
+    # each cubic row against its bilinear twin, by region
+    recon = text.split("## Reconstruction by region")[1].split("##")[0]
+    assert "| adaptive 30/45 resample | " in recon and "| matched q=1 resample | " in recon
+    assert "0.0500 -> 0.0500" in recon and "30.00 -> 30.00" in recon
 
 
 @pytest.mark.gl

@@ -3,7 +3,9 @@
 Configurations: conventional (the SDK pipeline) at several eye-buffer densities with clamp-to-edge taps,
 plus its `sdk` (clamp + the SDK's edge vignette) and `black` (0 outside the eye buffer) variants at density 1; direct
 full panel with chroma off / resample / rgb; direct inside the SDK FOV; adaptive at several ring radii and
-foveated at several falloffs (the sparse modes' ray budgets); direct with temporal accumulation (`taa`:
+foveated at several falloffs (the sparse modes' ray budgets); matched (rays per pixel from the lens and
+the eye's acuity) at three quality knobs; the governor's 2x2 / 4x4 lattices; each sparse configuration
+again with the cubic reconstruction (`cubic`); direct with temporal accumulation (`taa`:
 jittered rays, reprojected history) after --warmup still frames. Two references, both direct through the
 lens model: `box` = chroma rgb with N x N stratified sub-samples per pixel averaged (a box filter, which
 rewards blur), and `exact` = each channel's own ray through the pixel centre (point-sampled, no filter;
@@ -136,6 +138,21 @@ def configurations(quick: bool, samp: dict[str, Any]) -> list[dict[str, Any]]:
     falloffs = [f0] + ([] if quick else [4.0, 16.0])
     for f in falloffs:
         add("foveated", f"foveated falloff {f:g} resample", mode="foveated", falloff_deg=f, chroma="resample")
+    q0 = float(samp["matched_quality"])
+    for q in (q0,) if quick else (q0 / 4, q0, q0 * 4):
+        add("matched", f"matched q={q:g} resample", mode="matched", quality=q, chroma="resample")
+    for k in () if quick else (2, 4):
+        add("lattice", f"direct lattice {k}x{k} resample", mode="full", min_spacing=k, chroma="resample")
+    # the cubic reconstruction beside the default sparse configurations' bilinear ones (label + " cubic")
+    twins = {
+        f"adaptive {r1:g}/{r2:g} resample",
+        f"foveated falloff {f0:g} resample",
+        f"matched q={q0:g} resample",
+        "direct lattice 2x2 resample",
+        "direct lattice 4x4 resample",
+    }
+    for row in [r for r in rows if r["label"] in twins]:
+        add("cubic", row["label"] + " cubic", **row["settings"], reconstruct="cubic")
     add("shader_all", "direct panel off, all features compiled", mode="full", chroma="off", shader="all")
     for chroma, fov in (("resample", "panel"), ("off", "panel"), ("resample", "sdk")):
         where = "panel" if fov == "panel" else "sdk-fov"

@@ -44,6 +44,10 @@ MOTION_LABELS = (
     "direct panel off taa",
     "direct sdk-fov resample taa",
     "adaptive 30/45 resample",
+    "adaptive 30/45 resample cubic",
+    "matched q=1 resample",
+    "matched q=1 resample cubic",
+    "matched q=4 resample",
 )
 
 

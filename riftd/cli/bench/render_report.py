@@ -24,6 +24,9 @@ GROUP_COLOURS = {
     "foveated": "tab:purple",
     "shader_all": "tab:gray",
     "temporal": "tab:olive",
+    "matched": "tab:brown",
+    "lattice": "tab:pink",
+    "cubic": "black",  # the cubic reconstruction of a sparse configuration (its bilinear twin: label - " cubic")
 }
 PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared machine it is noisy)
 
@@ -176,6 +179,37 @@ def _region_table(res: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _recon_table(res: dict[str, Any]) -> list[str]:
+    """Cubic against bilinear reconstruction, per sparse configuration and region (box reference)."""
+    rows = {r["label"]: r for r in res["rows"]}
+    pairs = [
+        (rows[r["label"].removesuffix(" cubic")], r)
+        for r in res["rows"]
+        if r["group"] == "cubic" and r["label"].removesuffix(" cubic") in rows
+    ]
+    if not pairs:
+        return []
+    names = res["regions"][:-1]  # all and the eccentricity rings
+    lines = [
+        "",
+        "## Reconstruction by region: bilinear -> cubic (FLIP vs box, lower is better; PSNR vs box dB)",
+        "",
+        "| configuration | CPU cubic / bilinear | "
+        + " | ".join(f"FLIP {n}" for n in names)
+        + " | "
+        + " | ".join(f"PSNR {n}" for n in names)
+        + " |",
+        "|---|" + "---:|" * (1 + 2 * len(names)),
+    ]
+    for b, c in pairs:
+        eb, ec = b["errors"]["box"], c["errors"]["box"]
+        flips = [f"{eb[n]['flip']:.4f} -> {ec[n]['flip']:.4f}" for n in names]
+        psnrs = [f"{_num(eb[n]['psnr'], '.2f')} -> {_num(ec[n]['psnr'], '.2f')}" for n in names]
+        cpu = _ratio(paired_ratio(c, b, "cpu_ms_rounds"))
+        lines.append(f"| {b['label']} | {cpu} | " + " | ".join(flips + psnrs) + " |")
+    return lines
+
+
 def _target_lines(t: dict[str, Any]) -> list[str]:
     yes = {True: "met", False: "**not met**"}
     lines = ["", "## Targets (paired per-round ratios, median [min-max]; met only at the worse end)", ""]
@@ -202,6 +236,12 @@ def _target_lines(t: dict[str, Any]) -> list[str]:
             f"{TARGET_SPARSE_RAYS}), wall {_ratio(t[f'{group}_time_ratio'])}, FLIP "
             f"{t[f'{group}_flip_minus_direct']:+.4f} vs direct resample (target <= +{TARGET_SPARSE_FLIP}): "
             f"{yes[t[f'{group}_meets']]}."
+        )
+    for label, v in t.get("matched", {}).items():
+        lines.append(
+            f"- {label}: {v['ray_ratio']:.3f}x conventional primary rays, CPU {_ratio(v['cpu_ratio'])} of "
+            f"{t['baseline']}, FLIP {v['flip_box_minus_conventional']:+.4f} (box) / "
+            f"{v['flip_exact_minus_conventional']:+.4f} (exact) against it."
         )
     if "generated_vs_all_features" in t:
         lines.append(
@@ -241,6 +281,7 @@ def report(res: dict[str, Any]) -> str:
     lines = (
         _config_table(res)
         + _region_table(res)
+        + _recon_table(res)
         + _target_lines(res["targets"])
         + _pareto_lines(res["targets"])
     )
@@ -324,6 +365,18 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
         out["generated_vs_all_features"] = paired_ratio(
             rows["direct panel off"], rows["direct panel off, all features compiled"]
         )
+    out["matched"] = {
+        r["label"]: {
+            "ray_ratio": r["rays"]["primary"] / conv["rays"]["primary"],
+            "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
+            "flip_box_minus_conventional": r["errors"]["box"]["all"]["flip"]
+            - conv["errors"]["box"]["all"]["flip"],
+            "flip_exact_minus_conventional": r["errors"]["exact"]["all"]["flip"]
+            - conv["errors"]["exact"]["all"]["flip"],
+        }
+        for r in res["rows"]
+        if r["group"] == "matched" or (r["group"] == "cubic" and r["settings"]["mode"] == "matched")
+    }
     out["temporal"] = {
         r["label"]: {
             "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
