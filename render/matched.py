@@ -18,6 +18,8 @@ The block gets the sparsest tier that still delivers ``n`` (1/16, 1/4, 1 ray per
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -32,6 +34,7 @@ __all__ = [
     "acuity_density",
     "block_solid_angle",
     "matched_tier_map",
+    "ray_model",
     "rays_per_pixel",
     "required_spp",
     "tiers_for_spp",
@@ -115,3 +118,20 @@ def rays_per_pixel(hmd: Hmd, quality: float | None = None) -> float:
     """Mean rays per display pixel of the matched tier map (both eyes, lens axis, chroma off)."""
     per_block = [np.asarray(TIER_RAYS_PER_PX)[matched_tier_map(hmd, e, quality)] for e in (0, 1)]
     return float(np.mean(np.concatenate(per_block, axis=1)))
+
+
+def ray_model(sampling: Mapping[str, object]) -> Callable[[float, int], float]:
+    """The frame governor's cost model: rays per display pixel as a function of (quality scale, render
+    scale), on the bundled DK2 optics with this ``[sampling]`` table (its ``matched_quality`` scaled);
+    memoised."""
+    hmd = Hmd.load()
+    hmd = replace(hmd, config={**hmd.config, "sampling": dict(sampling)})
+    base = float(hmd.config["sampling"]["matched_quality"])
+    memo: dict[tuple[float, int], float] = {}
+
+    def rays(q: float, scale: int) -> float:
+        if (q, scale) not in memo:
+            memo[(q, scale)] = rays_per_pixel(hmd.at_scale(scale), base * q) / (scale * scale)
+        return memo[(q, scale)]
+
+    return rays

@@ -325,10 +325,9 @@ def count_rays(
         g = None if gaze is None else gaze[e]
         tiers = sample_tiers(hmd, e, mode, fov, radii_deg, fovea_deg, falloff_deg, g, quality)
         counts = np.bincount(tiers[tiers >= 0].astype(np.intp), minlength=len(names))
-        rays = 0
-        for name, c, sub in zip(names, counts, subs, strict=False):
-            by_tier[name] += int(c) * sub * per_ray
-            rays += int(c) * sub * per_ray
+        rays = [int(c) * sub * per_ray for c, sub in zip(counts, subs, strict=False)]
+        for name, n in zip(names, rays, strict=False):
+            by_tier[name] += n
         traced = int(counts.sum())
         extra = 0
         if chroma == "resample":  # the guard band's own R / B rays, counted in their block's tier
@@ -340,7 +339,7 @@ def count_rays(
                 extra += int(np.count_nonzero(own))
                 for t, name in enumerate(names):
                     by_tier[name] += int(np.count_nonzero(own & (block == t)))
-        by_eye.append(rays + extra)
+        by_eye.append(sum(rays) + extra)
         shown = int(fov_mask(hmd, e).sum()) if fov == "sdk" else tiers.size
         displayed += shown
         reconstructed += shown - traced
@@ -365,13 +364,15 @@ def count_rays(
 
 
 def ray_table(hmd: Hmd, density: float = 1.0) -> dict[str, dict[str, int]]:
-    """The ray table: {conventional, direct_panel, direct_sdk_fov, adaptive, foveated} -> primary, primary_rgb."""
+    """The ray table: {conventional, direct_panel, direct_sdk_fov, adaptive, foveated, matched} -> primary,
+    primary_rgb."""
     rows = {
         "conventional": ("conventional", "panel"),
         "direct_panel": ("full", "panel"),
         "direct_sdk_fov": ("full", "sdk"),
         "adaptive": ("adaptive", "panel"),
         "foveated": ("foveated", "panel"),
+        "matched": ("matched", "panel"),
     }
     out: dict[str, dict[str, int]] = {}
     for key, (mode, fov) in rows.items():

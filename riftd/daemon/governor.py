@@ -13,9 +13,8 @@ quality first (docs/realtime.md):
    half-resolution grid and upscaled (``RenderSettings.scale``), first at the same rays per display pixel
    (the per-pixel passes cost a quarter), then with its lattice coarsened again.
 
-Matched mode (render/matched.py) has no rings or lattices to drop: its rungs scale its quality knob (the
-required samples per pixel) by MATCHED_QUALITY_SCALES, each costed from the analytic ray count, then
-chroma, then the same scales on the half-resolution grid.
+Matched mode (render/matched.py) scales its quality knob instead of steps 1 and 2 (MATCHED_QUALITY_SCALES,
+each rung costed from the analytic ray count), then chroma, then the same scales at render scale 2.
 
 Temporal accumulation (``render.temporal``) runs only in full mode at one ray per pixel, scale 1, chroma
 off or resample: with it configured, rung 0 accumulates and the first step down is the same settings
@@ -90,8 +89,7 @@ class Rung:
     """One set of governed settings. ``rel_cost`` is an estimate of its frame time relative to the
     configured settings (ray fraction), used only to decide how far to jump; measurements decide the rest."""
 
-    tier_scale: float  # multiplies the configured ring radii (1 = as configured, 0 = all coarse); matched
-    # mode: the configured quality knob
+    tier_scale: float  # the configured ring radii's (1 = as configured, 0 = all coarse) or matched quality's
     density: float  # rays per panel pixel (direct) or eye-buffer density (conventional)
     chroma: str
     rel_cost: float
@@ -145,14 +143,14 @@ def build_ladder(
     ``limits``. ``temporal``: the configured settings accumulate (only where full mode can: see
     ``with_temporal``). ``matched_rays``: matched mode's analytic rays per display pixel (required there)."""
     floor = floor or Floor()
-    if mode == "matched":
-        if matched_rays is None:
-            raise ValueError("governor: matched mode needs its ray count (matched_rays)")
-        return _matched_ladder(chroma, floor, matched_rays)
     if chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown chroma {chroma!r}; expected one of {CHROMA_ORDER}")
     if floor.chroma not in CHROMA_ORDER:
         raise ValueError(f"governor: unknown floor chroma {floor.chroma!r}; expected one of {CHROMA_ORDER}")
+    if mode == "matched":
+        if matched_rays is None:
+            raise ValueError("governor: matched mode needs its ray count (matched_rays)")
+        return _matched_ladder(chroma, floor, matched_rays)
     if not (math.isfinite(density) and density > 0):
         raise ValueError(f"governor: density must be a positive number, got {density!r}")
     scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
@@ -195,22 +193,24 @@ def build_ladder(
             d = 1.0 / (k * grid) ** 2
             if floor.density - 1e-12 <= d <= densities[-1] + 1e-12:
                 rungs.append(Rung(last_scale, d, c, cost(last_scale, d, c, grid), scale=grid))
-    # a rung the estimate finds dearer than the one before is left out (at a sparse lattice,
-    # resample's resolve pass costs more than rgb's extra rays)
+    kept = _no_dearer(rungs)
+    return with_temporal(kept, mode) if temporal else kept
+
+
+def _no_dearer(rungs: list[Rung]) -> tuple[Rung, ...]:
+    """``rungs`` less each that the estimate finds dearer than the one before (at a
+    sparse lattice, resample's resolve pass costs more than rgb's extra rays)."""
     kept = [rungs[0]]
     for r in rungs[1:]:
         if r.rel_cost <= kept[-1].rel_cost:
             kept.append(r)
-    return with_temporal(tuple(kept), mode) if temporal else tuple(kept)
+    return tuple(kept)
 
 
 def _matched_ladder(chroma: str, floor: Floor, rays: MatchedRays) -> tuple[Rung, ...]:
     """Matched mode: the quality knob's scales (MATCHED_QUALITY_SCALES) down to the floor's rays per
     display pixel, then chroma, then the half-resolution grid at the same scales; each rung's cost from
     the analytic ray count (``rays``), mixed with the per-pixel passes as for the other direct modes."""
-    for c in (chroma, floor.chroma):
-        if c not in CHROMA_ORDER:
-            raise ValueError(f"governor: unknown chroma {c!r}; expected one of {CHROMA_ORDER}")
     base = rays(1.0, 1)
     if not (math.isfinite(base) and base > 0):
         raise ValueError(f"governor: matched mode's ray count must be positive, got {base!r}")
@@ -224,38 +224,14 @@ def _matched_ladder(chroma: str, floor: Floor, rays: MatchedRays) -> tuple[Rung,
         cost = (1.0 - PIXEL_PASS_SHARE) * ray_cost + PIXEL_PASS_SHARE * pixels
         return Rung(q, d, c, cost, scale=grid)
 
-    def scales(grid: int) -> list[float]:
-        out = [q for q in MATCHED_QUALITY_SCALES if rays(q, grid) >= floor.density - 1e-12]
-        return out or [MATCHED_QUALITY_SCALES[0]]
+    def scales(grid: int) -> list[float]:  # the first always, then those above the floor
+        return [q for q in MATCHED_QUALITY_SCALES if q == 1.0 or rays(q, grid) >= floor.density - 1e-12]
 
     rungs = [rung(q, chromas[0], 1) for q in scales(1)]
     rungs += [rung(rungs[-1].tier_scale, c, 1) for c in chromas[1:]]
     if floor.scale > 1:
         rungs += [rung(q, chromas[-1], floor.scale) for q in scales(floor.scale)]
-    kept = [rungs[0]]
-    for r in rungs[1:]:
-        if r.rel_cost <= kept[-1].rel_cost and r != kept[-1]:
-            kept.append(r)
-    return tuple(kept)
-
-
-def matched_ray_model(sampling: Mapping[str, object]) -> MatchedRays:
-    """Matched mode's analytic rays per display pixel (render/matched.py on the bundled DK2 optics with
-    this ``[sampling]`` table): a function of the quality scale and the render scale, memoised."""
-    from riftd.render.matched import rays_per_pixel
-    from riftd.render.optics import Hmd
-
-    hmd = Hmd.load()
-    hmd = replace(hmd, config={**hmd.config, "sampling": dict(sampling)})
-    base = _sampling_float(sampling, "matched_quality")
-    memo: dict[tuple[float, int], float] = {}
-
-    def rays(q: float, scale: int) -> float:
-        if (q, scale) not in memo:
-            memo[(q, scale)] = rays_per_pixel(hmd.at_scale(scale), base * q) / (scale * scale)
-        return memo[(q, scale)]
-
-    return rays
+    return _no_dearer(rungs)
 
 
 def with_temporal(ladder: tuple[Rung, ...], mode: str) -> tuple[Rung, ...]:
@@ -522,10 +498,9 @@ def _sampling_pair(sampling: Mapping[str, object], key: str) -> tuple[float, flo
     return (float(value[0]), float(value[1]))
 
 
-def _quality(settings: GovernedSettings, sampling: Mapping[str, object]) -> dict[str, float]:
+def _quality(settings: GovernedSettings, sampling: Mapping[str, object]) -> float:
     """Matched mode's configured knob: the settings' quality, else the HMD config's."""
-    q = settings.quality
-    return {"matched_quality": _sampling_float(sampling, "matched_quality") if q is None else float(q)}
+    return _sampling_float(sampling, "matched_quality") if settings.quality is None else settings.quality
 
 
 class RenderGovernor(Generic[SettingsT]):
@@ -546,17 +521,14 @@ class RenderGovernor(Generic[SettingsT]):
         """``prior_ms_per_cost``: the previous governor's ``ms_per_cost()``; picks the starting rung."""
         self.base = base
         self.sampling = sampling
-        matched = None
+        rays = None
         if base.mode == "matched":
-            matched = matched_ray_model({**sampling, **_quality(base, sampling)})
+            from riftd.render.matched import ray_model
+
+            rays = ray_model({**sampling, "matched_quality": _quality(base, sampling)})
+        temporal = base.temporal != "off"
         ladder = build_ladder(
-            base.mode,
-            base.chroma,
-            base.density,
-            floor,
-            limits=limits,
-            temporal=base.temporal != "off",
-            matched_rays=matched,
+            base.mode, base.chroma, base.density, floor, limits=limits, temporal=temporal, matched_rays=rays
         )
         start = 0
         if prior_ms_per_cost is not None and math.isfinite(prior_ms_per_cost) and prior_ms_per_cost > 0:
@@ -581,7 +553,7 @@ class RenderGovernor(Generic[SettingsT]):
             changes["fovea_deg"] = float(fovea) * r.tier_scale
             changes["falloff_deg"] = max(float(falloff) * r.tier_scale, 1e-3)  # must stay > 0
         if b.mode == "matched":
-            changes["quality"] = _quality(b, self.sampling)["matched_quality"] * r.tier_scale
+            changes["quality"] = _quality(b, self.sampling) * r.tier_scale
             changes["scale"] = r.scale
         elif b.mode in DIRECT_MODES:
             changes["min_spacing"] = min_spacing_for(r.density, r.scale)

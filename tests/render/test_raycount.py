@@ -30,6 +30,10 @@ def test_ray_table_figures(hmd: Hmd) -> None:
     # The configured defaults keep adaptive and foveated within a 0.35x-conventional ray budget.
     assert t["adaptive"]["primary"] <= 0.35 * conv
     assert t["foveated"]["primary"] <= 0.35 * conv
+    # matched at quality 1 (the acuity model as configured) fits the same budget
+    assert (
+        t["matched"]["primary"] <= 0.35 * conv and t["matched"]["primary_rgb"] == 3 * t["matched"]["primary"]
+    )
 
 
 def test_sdk_fov_pixels_per_eye(hmd: Hmd) -> None:

@@ -1,7 +1,8 @@
 """`riftd bench rays [--json] [--scene S]`: the ray-count table for one stereo frame, counted by the GPU.
 
 Rows: conventional at density 1.0 (2364 x 1461 = 3,453,804 eye-buffer rays), direct over the full panel
-(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated; each with chroma off,
+(2,073,600), direct inside the SDK FOV, adaptive with the default tiers, foveated, matched at the HMD
+config's quality; each with chroma off,
 rgb (one ray per channel) and resample (one green ray per pixel plus the guard band's own blue rays),
 plus the scene's shadow and reflection rays for each chroma (they follow the primaries). Every figure is
 read from the GPU's atomic counters and checked against render/raycount.py's analytic count (`match`).
@@ -31,6 +32,7 @@ ROWS = {
     "direct_sdk_fov": ("full", "sdk"),
     "adaptive": ("adaptive", "panel"),
     "foveated": ("foveated", "panel"),
+    "matched": ("matched", "panel"),
 }
 
 

@@ -160,6 +160,33 @@ def add_parser(sub: Subparsers) -> None:
         metavar="N",
         help="render N frames at the pose and write the last (with --temporal accumulate: N accumulated)",
     )
+    _add_sampling_options(p)
+    p.add_argument(
+        "--pose",
+        type=float,
+        nargs=4,
+        metavar=("W", "X", "Y", "Z"),
+        help="head orientation quaternion (default identity)",
+    )
+    p.add_argument(
+        "--aov",
+        metavar="NAMES",
+        help="write AOVs instead of the image: comma-separated from origin, raydir, depth, id, prim "
+        "(one name: .npy or .npz; several: .npz)",
+    )
+    p.add_argument(
+        "--aov-frame",
+        choices=("eye", "world"),
+        default="eye",
+        help="raydir in each eye's frame (default) or in world space (with origin: the traced rays)",
+    )
+    p.add_argument("--out", required=True, help="output file: .png for the image, .npy/.npz for AOVs")
+    p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
+    p.set_defaults(func=run)
+
+
+def _add_sampling_options(p: argparse.ArgumentParser) -> None:
+    """The sparse modes' options: rings, foveation, matched quality, gaze and reconstruction."""
     p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
     p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
     p.add_argument(
@@ -184,28 +211,6 @@ def add_parser(sub: Subparsers) -> None:
         metavar=("LX", "LY", "RX", "RY"),
         help="foveated, matched: per-eye gaze tan-angles (y up); default the lens axes",
     )
-    p.add_argument(
-        "--pose",
-        type=float,
-        nargs=4,
-        metavar=("W", "X", "Y", "Z"),
-        help="head orientation quaternion (default identity)",
-    )
-    p.add_argument(
-        "--aov",
-        metavar="NAMES",
-        help="write AOVs instead of the image: comma-separated from origin, raydir, depth, id, prim "
-        "(one name: .npy or .npz; several: .npz)",
-    )
-    p.add_argument(
-        "--aov-frame",
-        choices=("eye", "world"),
-        default="eye",
-        help="raydir in each eye's frame (default) or in world space (with origin: the traced rays)",
-    )
-    p.add_argument("--out", required=True, help="output file: .png for the image, .npy/.npz for AOVs")
-    p.add_argument("--stats", action="store_true", help="print the frame's ray counts and times as JSON")
-    p.set_defaults(func=run)
 
 
 @dataclass(frozen=True)
