@@ -1,15 +1,16 @@
 """The direct modes' per-frame dispatch (full / adaptive / foveated / matched): every display pixel's ray
 through the lens model (shaders/lens.glsl), on the current grid.
 
-Each 4x4 block's tier comes from the uploaded tier map (rings, or matched mode's render/matched.py); the trace pass runs one invocation per pixel
-(full) or per block (sampled modes, one lattice spacing per tier so invocations stay coherent), the
-reconstruction pass fills untraced lattice points bilinearly or by Catmull-Rom (coarse to fine), and a resolve pass
-tonemaps into the output and applies the FOV mask. With chroma resample the resolve reads R and B at
-their source points, and where a source point leaves the valid image it uses that channel's own ray,
-traced beforehand by a compact guard pass over the guard band's pixels (k_guard.glsl). At render scale
-2 all of it runs on a half-resolution grid and one fragment pass upscales it to the display. With
-temporal accumulation (full mode) the trace jitters its rays and k_accum.glsl blends them into the
-reprojected history before the resolve, which then reads the history (render/temporal.py).
+Each 4x4 block's tier comes from the uploaded tier map (rings, or matched mode's render/matched.py);
+the trace pass runs one invocation per pixel (full) or per block (sampled modes, one lattice spacing per
+tier so invocations stay coherent), the reconstruction pass fills untraced lattice points bilinearly or
+by Catmull-Rom (coarse to fine), and a resolve pass tonemaps into the output and applies the FOV mask.
+With chroma resample the resolve reads R and B at their source points, and where a source point leaves
+the valid image it uses that channel's own ray, traced beforehand by a compact guard pass over the guard
+band's pixels (k_guard.glsl). At render scale 2 all of it runs on a half-resolution grid and one
+fragment pass upscales it to the display. With temporal accumulation (full mode) the trace jitters its
+rays and k_accum.glsl blends them into the reprojected history before the resolve, which then reads the
+history (render/temporal.py).
 """
 
 from __future__ import annotations

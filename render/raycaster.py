@@ -5,8 +5,8 @@ One long-lived object per GL context: ``Raycaster(ctx, hmd, scene, settings)``, 
 image lands in ``output_texture`` (1920 x 1080 rgba8, texel (x, y) = display pixel (x, y), row 0 at the
 top, left eye in columns 0-959), which the presenter can sample directly; ``read_image()`` copies it out.
 
-The direct modes (full / adaptive / foveated / matched) run render/direct.py's passes on the current render
-scale's grid (render/grid.py); ``conventional`` is the SDK baseline in the same renderer
+The direct modes (full / adaptive / foveated / matched) run render/direct.py's passes on the current
+render scale's grid (render/grid.py); ``conventional`` is the SDK baseline in the same renderer
 (render/baseline.py). The scene's buffers live in render/gpu_scene.py, compiled programs in
 render/gl_resources.py. Ray counts come from GPU atomics (a shader storage buffer, summed per workgroup,
 render/frame_stats.py), GPU time from timer queries.
