@@ -1,7 +1,8 @@
 """Reconstruction of the sparse lattices on llvmpipe (shaders/k_reconstruct*.glsl): fields written into
 the HDR image at the traced points, the reconstruction passes run alone, the float result read back.
 Cubic (Catmull-Rom) is exact for a linear ramp and a bicubic polynomial wherever its 4 x 4 taps lie in
-the eye; bilinear only for the ramp; neither reads the other eye."""
+the eye; bilinear only for the ramp; neither reads the other eye. And matched frames on the same small
+panel: repeated bit for bit, counted as the analytic reference says."""
 
 from __future__ import annotations
 
@@ -106,3 +107,23 @@ def test_cubic_overshoot_is_clamped_at_zero(rc: Raycaster) -> None:
     field = np.repeat(step[..., None], 3, axis=-1).astype(np.float32)
     out = _reconstruct(rc, field, "cubic")
     assert out[..., :3].min() >= 0.0 and out[..., :3].max() > 1.0  # clamped below, overshoots above
+
+
+def test_matched_frames_repeat_exactly_and_count_what_the_reference_says(rc: Raycaster) -> None:
+    """Same settings, same frame (bit for bit), across a mode switch; the GPU's counts are the analytic ones."""
+    from riftd.render.raycount import count_rays
+
+    settings = RenderSettings(mode="matched", quality=0.02, reconstruct="cubic", gaze=((0.2, 0.0),) * 2)
+    rc.update_settings(settings)
+    first = rc.render()
+    img = rc.read_image()
+    rc.update_settings(RenderSettings(mode="adaptive"))
+    rc.render()
+    rc.update_settings(settings)
+    again = rc.render()
+    np.testing.assert_array_equal(rc.read_image(), img)
+    expected = count_rays(rc.hmd, "matched", quality=0.02, gaze=settings.gaze)
+    for stats in (first, again):
+        assert stats.rays["primary_by_tier"] == expected["primary_by_tier"]
+        assert stats.pixels_reconstructed == expected["pixels_reconstructed"] and stats.holes == 0
+    assert min(expected["primary_by_tier"].values()) > 0  # all four tiers on this small panel
