@@ -30,6 +30,10 @@ def test_ray_table_figures(hmd: Hmd) -> None:
     # The configured defaults keep adaptive and foveated within a 0.35x-conventional ray budget.
     assert t["adaptive"]["primary"] <= 0.35 * conv
     assert t["foveated"]["primary"] <= 0.35 * conv
+    # matched at quality 1 (the acuity model as configured) fits the same budget
+    assert (
+        t["matched"]["primary"] <= 0.35 * conv and t["matched"]["primary_rgb"] == 3 * t["matched"]["primary"]
+    )
 
 
 def test_sdk_fov_pixels_per_eye(hmd: Hmd) -> None:
@@ -176,6 +180,20 @@ def test_resample_counts_include_the_guard_rays(hmd: Hmd) -> None:
         ({"mode": "adaptive", "model": "panotools"}, {}),
         ({"mode": "full", "chroma": "resample"}, {}),
         ({"mode": "adaptive", "chroma": "resample", "fov": "sdk"}, {}),
+        # matched: all four tiers (2x2 rays per pixel at the gaze), the SDK mask, three channels, and the
+        # cubic reconstruction (which must count the same pixels and leave no holes at the mask's edge)
+        (
+            {
+                "mode": "matched",
+                "chroma": "rgb",
+                "fov": "sdk",
+                "quality": 0.5,
+                "gaze": ((0.1, -0.2),) * 2,
+                "reconstruct": "cubic",
+            },
+            {"quality": 0.5, "gaze": ((0.1, -0.2),) * 2},
+        ),
+        ({"mode": "matched", "chroma": "resample", "quality": 0.2}, {"quality": 0.2}),
     ],
 )
 def test_gpu_counts_equal_the_analytic_ones_at_ring_edges(

@@ -122,7 +122,9 @@ def add_parser(sub: Subparsers) -> None:
         description="Render one stereo frame with the GLSL compute raycaster (headless EGL; llvmpipe works).",
     )
     add_render_options(p)
-    p.add_argument("--mode", choices=("full", "adaptive", "foveated", "conventional"), default="full")
+    p.add_argument(
+        "--mode", choices=("full", "adaptive", "foveated", "matched", "conventional"), default="full"
+    )
     p.add_argument(
         "--chroma",
         choices=("off", "rgb", "resample"),
@@ -158,18 +160,7 @@ def add_parser(sub: Subparsers) -> None:
         metavar="N",
         help="render N frames at the pose and write the last (with --temporal accumulate: N accumulated)",
     )
-    p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
-    p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
-    p.add_argument(
-        "--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing"
-    )
-    p.add_argument(
-        "--gaze",
-        type=float,
-        nargs=4,
-        metavar=("LX", "LY", "RX", "RY"),
-        help="foveated: per-eye gaze tan-angles (y up); default the lens axes",
-    )
+    _add_sampling_options(p)
     p.add_argument(
         "--pose",
         type=float,
@@ -194,6 +185,34 @@ def add_parser(sub: Subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _add_sampling_options(p: argparse.ArgumentParser) -> None:
+    """The sparse modes' options: rings, foveation, matched quality, gaze and reconstruction."""
+    p.add_argument("--tiers", type=float, nargs=2, metavar=("R1", "R2"), help="adaptive ring radii (degrees)")
+    p.add_argument("--fovea", type=float, metavar="DEG", help="foveated: full-density radius (degrees)")
+    p.add_argument(
+        "--falloff", type=float, metavar="DEG", help="foveated: degrees per step of sample spacing"
+    )
+    p.add_argument(
+        "--quality",
+        type=float,
+        metavar="Q",
+        help="matched: scale of the required samples per pixel (default the HMD config's matched_quality)",
+    )
+    p.add_argument(
+        "--reconstruct",
+        choices=("bilinear", "cubic"),
+        default="bilinear",
+        help="sampled modes: fill untraced pixels bilinearly or by Catmull-Rom over the traced lattice",
+    )
+    p.add_argument(
+        "--gaze",
+        type=float,
+        nargs=4,
+        metavar=("LX", "LY", "RX", "RY"),
+        help="foveated, matched: per-eye gaze tan-angles (y up); default the lens axes",
+    )
+
+
 @dataclass(frozen=True)
 class RenderArgs:
     scene: SceneOptions
@@ -208,6 +227,8 @@ class RenderArgs:
     tiers: tuple[float, float] | None
     fovea: float | None
     falloff: float | None
+    quality: float | None
+    reconstruct: str
     gaze: tuple[tuple[float, float], tuple[float, float]] | None
     pose: tuple[float, float, float, float] | None
     aov: str | None
@@ -231,6 +252,8 @@ class RenderArgs:
             tiers=(ns.tiers[0], ns.tiers[1]) if ns.tiers else None,
             fovea=ns.fovea,
             falloff=ns.falloff,
+            quality=ns.quality,
+            reconstruct=ns.reconstruct,
             gaze=((g[0], g[1]), (g[2], g[3])) if g else None,
             pose=(ns.pose[0], ns.pose[1], ns.pose[2], ns.pose[3]) if ns.pose else None,
             aov=ns.aov,
@@ -252,6 +275,8 @@ def settings_from_args(args: RenderArgs) -> RenderSettings:
         tiers=args.tiers,
         fovea_deg=args.fovea,
         falloff_deg=args.falloff,
+        quality=args.quality,
+        reconstruct=args.reconstruct,
         gaze=args.gaze,
         model=args.scene.model,
         spline=args.scene.spline,
@@ -317,7 +342,7 @@ def run(ns: argparse.Namespace) -> int:
         want = ".npy or .npz for an AOV" if len(names) == 1 else ".npz for several AOVs"
         raise UserError(f"--out must end in {want}, got {out}")
     if args.aov and args.mode == "conventional":
-        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive or foveated")
+        raise UserError("AOVs are per display-pixel rays: use --mode full, adaptive, foveated or matched")
     if not 1 <= args.frames <= MAX_FRAMES:
         raise UserError(f"--frames must be 1..{MAX_FRAMES}, got {args.frames}")
     if args.chroma is None:
