@@ -107,6 +107,9 @@ class RaycasterLimits:
 
     density_range: tuple[float, float]  # conventional eye-buffer density, lowest and highest
     render_scales: tuple[int, ...]  # render scales of the direct modes
+    #: matched mode's analytic rays per display pixel from a ``[sampling]`` table (render/matched.py
+    #: ``ray_model``); None: a raycaster without matched mode
+    ray_model: Callable[[Mapping[str, object]], MatchedRays] | None = None
 
 
 @dataclass(frozen=True)
@@ -523,9 +526,9 @@ class RenderGovernor(Generic[SettingsT]):
         self.sampling = sampling
         rays = None
         if base.mode == "matched":
-            from riftd.render.matched import ray_model
-
-            rays = ray_model({**sampling, "matched_quality": _quality(base, sampling)})
+            if limits.ray_model is None:
+                raise ValueError("governor: this raycaster has no matched mode (no ray model)")
+            rays = limits.ray_model({**sampling, "matched_quality": _quality(base, sampling)})
         temporal = base.temporal != "off"
         ladder = build_ladder(
             base.mode, base.chroma, base.density, floor, limits=limits, temporal=temporal, matched_rays=rays

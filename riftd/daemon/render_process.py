@@ -91,9 +91,10 @@ def render_settings(config: Config) -> RenderSettings:
 
 def raycaster_limits() -> RaycasterLimits:
     """What the raycaster accepts, for the governor (which knows no GL)."""
+    from riftd.render.matched import ray_model
     from riftd.render.settings import DENSITY_RANGE, RENDER_SCALES
 
-    return RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES)
+    return RaycasterLimits(density_range=DENSITY_RANGE, render_scales=RENDER_SCALES, ray_model=ray_model)
 
 
 #: How long the check of a scene that ``config.set`` asks for may take before its process is killed:

@@ -315,7 +315,11 @@ def test_matched_governor_settings_trace_what_each_rung_says() -> None:
 
     hmd = Hmd.load()
     base = RenderSettings(mode="matched", chroma="off", quality=0.5)
-    rg = RenderGovernor(base, hmd.config["sampling"], 13.3, Floor(density=0.02, scale=1), limits=LIMITS)
+    with pytest.raises(ValueError, match="no matched mode"):  # limits without the ray model
+        RenderGovernor(base, hmd.config["sampling"], 13.3, Floor(density=0.02, scale=1), limits=LIMITS)
+    rg = RenderGovernor(
+        base, hmd.config["sampling"], 13.3, Floor(density=0.02, scale=1), limits=raycaster_limits()
+    )
     vw, vh = hmd.viewport_size
     qualities = []
     for level in range(len(rg.governor.ladder)):
