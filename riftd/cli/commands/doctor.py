@@ -295,6 +295,7 @@ def print_report(r: DoctorReport) -> None:
         print(
             f"  CPU      {p['cpus']} cores; render process nice +{p['render_nice']}, {p['render_sched']}, "
             f"LP_NUM_THREADS {p['lp_num_threads']}; reader and server threads {p['reader_thread']}"
+            "; the frame and output threads the same way at real-time priority 1, under them"
         )
     if r.fixes:
         print("To fix:")
