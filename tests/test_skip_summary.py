@@ -24,11 +24,16 @@ def test_skips_naming_one_package_are_one_group_with_the_install_command() -> No
     assert summary_line([]) is None
 
 
-def _without_carry() -> dict[str, str]:
-    """This process's environment less make test's carry variables (it may run under make test)."""
+def _pytest(path: Path, repo_root: Path, **carry: str) -> subprocess.CompletedProcess[str]:
+    """pytest with the plugin on ``path``; the environment less make test's carry variables (this may
+    run under make test), plus ``carry``."""
     import os
 
-    return {k: v for k, v in os.environ.items() if not k.startswith("RIFTD_SKIPS_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RIFTD_SKIPS_")} | carry
+    argv = [sys.executable, "-m", "pytest", "-p", "tests.support.skip_summary", "-p", "no:cacheprovider"]
+    return subprocess.run(
+        [*argv, str(path)], cwd=repo_root, capture_output=True, text=True, timeout=120, env=env
+    )
 
 
 def test_the_line_is_the_last_thing_pytest_prints(tmp_path: Path, repo_root: Path) -> None:
@@ -38,23 +43,7 @@ def test_the_line_is_the_last_thing_pytest_prints(tmp_path: Path, repo_root: Pat
         f"@pytest.mark.parametrize('i', range(2))\ndef test_x(i):\n    pytest.skip({XVFB!r})\n"
         "def test_y():\n    pass\n"
     )
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "-p",
-            "tests.support.skip_summary",
-            "-p",
-            "no:cacheprovider",
-            str(t),
-        ],
-        cwd=repo_root,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=_without_carry(),
-    )
+    res = _pytest(t, repo_root)
     lines = res.stdout.strip().splitlines()
     assert res.returncode == 0, res.stdout + res.stderr
     assert (
@@ -76,24 +65,7 @@ def test_two_runs_carry_their_skips_into_one_line(tmp_path: Path, repo_root: Pat
     carry = tmp_path / "skips.txt"
     outs = []
     for path, quiet in ((a, "1"), (b, "0")):
-        env = {**_without_carry(), "RIFTD_SKIPS_FILE": str(carry), "RIFTD_SKIPS_QUIET": quiet}
-        res = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "pytest",
-                "-p",
-                "tests.support.skip_summary",
-                "-p",
-                "no:cacheprovider",
-                str(path),
-            ],
-            cwd=repo_root,
-            capture_output=True,
-            text=True,
-            timeout=120,
-            env=env,
-        )
+        res = _pytest(path, repo_root, RIFTD_SKIPS_FILE=str(carry), RIFTD_SKIPS_QUIET=quiet)
         assert res.returncode == 0, res.stdout + res.stderr
         outs.append(res.stdout.strip().splitlines())
     assert not any(line.startswith("make test:") for line in outs[0])

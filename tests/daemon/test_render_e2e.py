@@ -42,54 +42,11 @@ def replay(
     return p
 
 
-#: The least scene whose secondary-ray counts depend on the pose: a mirror sphere (reflection rays where
-#: it covers the view) and a shadowing light (shadow rays where a surface faces it). The bundled gallery
-#: has the same features at several times the cost per frame on llvmpipe.
-MIRROR_SCENE = """
-name = "mirror"
-description = "a mirror sphere and a Lambert sphere on a checker floor, one shadowing light"
-viewer = [0.0, 1.6, 0.0]
-ambient = 0.08
-max_bounces = 1
-[background]
-zenith = [0.20, 0.35, 0.75]
-horizon = [0.85, 0.88, 0.92]
-ground = [0.35, 0.32, 0.28]
-[materials.floor]
-type = "lambert"
-color = [0.85, 0.85, 0.85]
-checker_color = [0.15, 0.15, 0.18]
-checker_scale = 0.5
-[materials.mirror]
-type = "phong"
-color = [0.9, 0.9, 0.95]
-specular = 0.8
-shininess = 200.0
-mirror = 0.9
-[[planes]]
-normal = [0.0, 1.0, 0.0]
-offset = 0.0
-material = "floor"
-[[spheres]]
-center = [0.3, 1.2, -2.5]
-radius = 0.8
-material = "mirror"
-[[spheres]]
-center = [-1.6, 0.6, -2.6]
-radius = 0.6
-material = "floor"
-[[lights]]
-type = "directional"
-direction = [-0.3, -1.0, -0.5]
-color = [1.0, 0.95, 0.85]
-intensity = 0.9
-shadows = true
-"""
-
-
-def test_same_capture_and_config_give_the_same_rays(config: Config, tmp_path: Path) -> None:
+def test_same_capture_and_config_give_the_same_rays(
+    config: Config, tmp_path: Path, mirror_scene_toml: str
+) -> None:
     scene = tmp_path / "mirror.toml"
-    scene.write_text(MIRROR_SCENE)
+    scene.write_text(mirror_scene_toml)
     a = replay(config, 3, out_dir=tmp_path / "a", settings={"render.scene": str(scene)})
     b = replay(config, 3, settings={"render.scene": str(scene)})
     fa, fb = a.recent_records(10), b.recent_records(10)

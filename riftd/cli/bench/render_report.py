@@ -329,6 +329,18 @@ def beaten_by(res: dict[str, Any], ref: str, cost: str = "wall_ms") -> list[dict
     return out
 
 
+def _against(r: dict[str, Any], conv: dict[str, Any]) -> dict[str, Any]:
+    """Row ``r`` against conventional clamp d=1: paired CPU ratio and FLIP difference on each reference."""
+    return {
+        "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
+        **{
+            f"flip_{ref}_minus_conventional": r["errors"][ref]["all"]["flip"]
+            - conv["errors"][ref]["all"]["flip"]
+            for ref in ("box", "exact")
+        },
+    }
+
+
 def targets(res: dict[str, Any]) -> dict[str, Any]:
     """The targets of a run (rows a ``--only`` run left out are skipped)."""
     from riftd.cli.bench.render_motion import motion_targets
@@ -366,28 +378,11 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
             rows["direct panel off"], rows["direct panel off, all features compiled"]
         )
     out["matched"] = {
-        r["label"]: {
-            "ray_ratio": r["rays"]["primary"] / conv["rays"]["primary"],
-            "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
-            "flip_box_minus_conventional": r["errors"]["box"]["all"]["flip"]
-            - conv["errors"]["box"]["all"]["flip"],
-            "flip_exact_minus_conventional": r["errors"]["exact"]["all"]["flip"]
-            - conv["errors"]["exact"]["all"]["flip"],
-        }
+        r["label"]: {"ray_ratio": r["rays"]["primary"] / conv["rays"]["primary"], **_against(r, conv)}
         for r in res["rows"]
         if r["group"] == "matched" or (r["group"] == "cubic" and r["settings"]["mode"] == "matched")
     }
-    out["temporal"] = {
-        r["label"]: {
-            "cpu_ratio": paired_ratio(r, conv, "cpu_ms_rounds"),
-            "flip_box_minus_conventional": r["errors"]["box"]["all"]["flip"]
-            - conv["errors"]["box"]["all"]["flip"],
-            "flip_exact_minus_conventional": r["errors"]["exact"]["all"]["flip"]
-            - conv["errors"]["exact"]["all"]["flip"],
-        }
-        for r in res["rows"]
-        if r["group"] == "temporal"
-    }
+    out["temporal"] = {r["label"]: _against(r, conv) for r in res["rows"] if r["group"] == "temporal"}
     out["beaten"] = {ref: beaten_by(res, ref) for ref in REFS}
     out["beaten_cpu"] = {ref: beaten_by(res, ref, "cpu_ms") for ref in REFS}
     if "motion" in res:
