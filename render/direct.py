@@ -8,8 +8,9 @@ by Catmull-Rom (coarse to fine), and a resolve pass tonemaps into the output and
 With chroma resample the resolve reads R and B at their source points, and where a source point leaves
 the valid image it uses that channel's own ray, traced beforehand by a compact guard pass over the guard
 band's pixels (k_guard.glsl). At render scale 2 all of it runs on a half-resolution grid and one
-fragment pass upscales it to the display. With temporal accumulation (full mode) the trace jitters its
-rays and k_accum.glsl blends them into the reprojected history before the resolve, which then reads the
+fragment pass upscales it to the display. With temporal accumulation the trace jitters its rays (full
+mode) or moves each cell's traced pixel (sampled modes, whose reconstruction then goes to an HDR image),
+and k_accum.glsl blends them into the reprojected history before the resolve, which then reads the
 history (render/temporal.py).
 """
 
@@ -99,14 +100,16 @@ class DirectPipeline:
         report = None
         if temporal is not None:
             common["u_jitter"] = temporal.current_jitter()
+            common["u_cell_offset"] = temporal.current_offset()
         if not self._trace(head, eyes, centres, common, aov, target):
             source = None
             if temporal is not None:
                 grid = self.grid
                 mask = grid.mask if self.settings.fov == "sdk" else None
                 cam = {**common, **self.scene.uniforms(head, eyes)}
+                sparse = (grid.reconstruction(), grid.tiers) if self.settings.sampled else None
                 report = temporal.accumulate(
-                    self.programs, self.grid_hmd, grid.hdr, grid.luts[0], mask, cam, (head, eyes)
+                    self.programs, self.grid_hmd, grid.hdr, grid.luts[0], mask, cam, (head, eyes), sparse
                 )
                 source = temporal.latest
             self._resolve(head, eyes, common, target, source)
@@ -142,8 +145,19 @@ class DirectPipeline:
             grid.upload_tiers(self.grid_hmd, self.radii, centres, _MIN_TIER[s.min_spacing])
             grid.tiers.bind_to_image(1, read=True, write=False)
         defines = self.defines()
-        jitter = self.temporal is not None and aov is None  # an AOV re-trace casts the pixel centres
-        defines.update(_flags(("AOV", aov is not None), ("AOV_WORLD", aov == "world"), ("JITTER", jitter)))
+        temporal = self.temporal is not None and aov is None  # an AOV re-trace casts the pixel centres
+        offset = temporal and s.sampled  # sampled modes move the traced pixel of each cell instead
+        defines.update(
+            _flags(
+                ("AOV", aov is not None),
+                ("AOV_WORLD", aov == "world"),
+                ("JITTER", temporal and not offset),
+                ("CELL_OFFSET", offset),
+            )
+        )
+        if offset:
+            assert self.temporal is not None
+            self.temporal.depth.bind_to_image(9, read=False, write=True)
 
         trace = self.programs.compute("k_trace.glsl", defines)
         set_uniforms(trace, {**common, **self.scene.uniforms(head, eyes)})
@@ -156,13 +170,14 @@ class DirectPipeline:
             return True  # full mode wrote the output itself
         if not s.sampled:
             return False
-        self.reconstruct(common)
-        return s.chroma != "resample"
+        self.reconstruct(common, offset)
+        return s.chroma != "resample" and not offset
 
-    def reconstruct(self, common: dict[str, UniformValue]) -> None:
+    def reconstruct(self, common: dict[str, UniformValue], offset: bool = False) -> None:
         """Fill the untraced pixels of a sampled frame from the HDR image's samples (alpha = the frame
         tag in ``common``): bilinear, or Catmull-Rom (k_reconstruct_cubic.glsl) with ``reconstruct``
-        "cubic"; into the output, or (chroma resample) the reconstruction image."""
+        "cubic"; into the output, or (chroma resample; ``offset``: temporal accumulation, lattices shifted
+        by ``common``'s u_cell_offset) the reconstruction image."""
         s, grid = self.settings, self.grid
         vw, vh = self.grid_hmd.viewport_size
         grid.hdr.bind_to_image(0, read=True, write=True)
@@ -176,8 +191,14 @@ class DirectPipeline:
                 set_uniforms(fill, common)
                 fill.run(groups(vw // 4), groups(vh // 4), 2)
                 self.ctx.memory_barrier()
-        resample = s.chroma == "resample"
-        rdef = _flags(fov, ("RESAMPLE_OUT", resample), ("GRID_OUT", grid.scale > 1), ("CUBIC", cubic))
+        resample = s.chroma == "resample" or offset
+        rdef = _flags(
+            fov,
+            ("RESAMPLE_OUT", resample),
+            ("GRID_OUT", grid.scale > 1),
+            ("CUBIC", cubic),
+            ("CELL_OFFSET", offset),
+        )
         recon = self.programs.compute("k_reconstruct.glsl", rdef)
         set_uniforms(recon, common)
         if resample:
@@ -185,7 +206,8 @@ class DirectPipeline:
         else:
             target = self.output.texture if grid.out is None else grid.out
             target.bind_to_image(2, read=False, write=True)
-        recon.run(groups(vw // 4), groups(vh // 4), 2)
+        extra = 1 if offset else 0  # the shifted blocks at the eye's top and left edge
+        recon.run(groups(vw // 4 + extra), groups(vh // 4 + extra), 2)
         self.ctx.memory_barrier()
 
     def _resolve(

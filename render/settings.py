@@ -67,9 +67,11 @@ class RenderSettings:
       dynamic resolution). Ray counts then refer to grid pixels. Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
-    - temporal: "off" | "accumulate" (direct full mode, chroma off or resample, scale 1, spp 1): each frame
-      traces one ray per pixel at a sub-pixel jitter (R2 sequence by frame index) and blends it into a
-      history reprojected by the pose change (render/temporal.py); a settings change resets the history.
+    - temporal: "off" | "accumulate" (chroma off or resample, scale 1, spp 1; see can_accumulate): full
+      mode traces one ray per pixel at a sub-pixel jitter (R2 sequence by frame index) and blends it into
+      a history reprojected by the pose change; the sampled modes move each cell's traced pixel by frame
+      index and fill the untraced ones from that history (render/temporal.py); a settings change resets
+      the history.
     - bvh: "auto" (a BVH for meshes and for >= BVH_AUTO_MIN_OBJECTS spheres + boxes), "on", or "off"
       (every ray tests every object; the benchmark's comparison).
     """
@@ -119,7 +121,8 @@ class RenderSettings:
         check(self.temporal in TEMPORALS, f"temporal must be one of {TEMPORALS}, got {self.temporal!r}")
         check(
             self.temporal == "off" or self.can_accumulate,
-            "temporal accumulate needs mode full, chroma off or resample, min_spacing 1, spp 1 and scale 1",
+            "temporal accumulate needs chroma off or resample, spp 1, scale 1, and either mode full with"
+            " min_spacing 1, or mode adaptive / foveated / matched with fov panel and reconstruct bilinear",
         )
         check(math.isfinite(self.ipd_m) and 0 <= self.ipd_m < 0.2, f"ipd_m out of range: {self.ipd_m!r}")
         if self.gaze is not None:
@@ -132,15 +135,14 @@ class RenderSettings:
 
     @property
     def can_accumulate(self) -> bool:
-        """Whether these settings, with ``temporal="accumulate"``, are valid: direct full mode, chroma off
-        or resample, one ray per pixel (min_spacing 1, spp 1), scale 1."""
-        return (
-            self.mode == "full"
-            and self.chroma != "rgb"
-            and not self.sampled
-            and self.spp == 1
-            and self.scale == 1
-        )
+        """Whether these settings, with ``temporal="accumulate"``, are valid: chroma off or resample, spp 1,
+        scale 1, and either direct full mode with one ray per pixel (min_spacing 1), or a sampled mode
+        (adaptive, foveated, matched) on the whole panel (fov panel: every cell traces one pixel at each
+        offset) with the bilinear reconstruction, whose gaps the history fills."""
+        common = self.chroma != "rgb" and self.spp == 1 and self.scale == 1
+        full = self.mode == "full" and not self.sampled
+        sparse = self.mode in SAMPLED_MODES and self.fov == "panel" and self.reconstruct == "bilinear"
+        return common and (full or sparse)
 
     def _validate_sampling(self, check: _Check) -> None:
         """The tier rings, the lattice spacing, sub-samples and render scale."""

@@ -9,6 +9,15 @@ Over still frames the pixel converges to the average over its box; in motion it 
 allows. The state (history valid, why it was last reset, frames since then) is what ``report()`` gives
 the frame record; it resets on a settings change (``Raycaster.update_settings``) and starts empty for a
 new scene (a new Raycaster). Deterministic: the jitter is a function of the frame index, not of time.
+
+The sampled modes (adaptive / foveated / matched, ``RenderSettings.can_accumulate``) accumulate too: no
+jitter, but the traced pixel of each k x k cell moves each frame to the next ``cell_offset`` (k = 4: all
+16 positions over 16 frames, k = 2: all 4 over every 4), so k^2 still frames trace every pixel once. The
+traced pixels blend into the reprojected history as above; an untraced pixel keeps its reprojected
+history (clamped to the range of this frame's reconstruction around it, at the cell's spacing) once the
+history holds a traced sample, else it takes the bilinear reconstruction (k_accum.glsl SPARSE). At a pose
+bitwise equal to the last one the history is read in place and not clamped (a still scene cannot ghost):
+after k^2 still frames the image is the full mode's.
 """
 
 from __future__ import annotations
@@ -40,6 +49,19 @@ def jitter(k: int) -> tuple[float, float]:
     x = (0.5 + k / _PLASTIC) % 1.0
     y = (0.5 + k / (_PLASTIC * _PLASTIC)) % 1.0
     return (x - 0.5, y - 0.5)
+
+
+def cell_offset(k: int) -> tuple[int, int]:
+    """The traced pixel of every 4 x 4 cell in sampled frame k (k >= 0) of an accumulation, (x, y) in
+    [0, 4)^2; a 2 x 2 cell traces (x % 2, y % 2), a 1 x 1 cell its pixel. The 2 x 2 Bayer order
+    (0, 0), (1, 1), (1, 0), (0, 1) (B. E. Bayer, "An optimum method for two-level rendition of
+    continuous-tone pictures", ICC 1973) in the fine digit, which varies fastest, and again in the coarse
+    one: frames 4j .. 4j + 3 cover every 2 x 2 cell, frames 0 .. 15 every 4 x 4 one, and the lattices stay
+    nested (the 4-spaced points are among the 2-spaced ones, which k_reconstruct.glsl needs)."""
+    order = ((0, 0), (1, 1), (1, 0), (0, 1))
+    fx, fy = order[k % 4]
+    cx, cy = order[(k // 4) % 4]
+    return (fx + 2 * cx, fy + 2 * cy)
 
 
 def inverse_radius_table(hmd: Hmd, n: int = INV_TABLE_N) -> tuple[NDArray[np.float32], float]:
@@ -95,6 +117,8 @@ class TemporalState:
         self.frames = 0  # frames since the reset (the jitter index)
         self.reset_reason = "start"
         self._prev: tuple[F64, F64] | None = None  # the last frame's head rotation and eye positions
+        # sampled modes: the traced pixels' (first-hit distance, -1 a miss; frame tag), k_trace CELL_OFFSET
+        self.depth = ctx.texture(size, 2, dtype="f4")
 
     def reset(self, reason: str) -> None:
         """Forget the history (the next frame starts afresh); ``reason`` goes into the report."""
@@ -104,6 +128,10 @@ class TemporalState:
 
     def current_jitter(self) -> tuple[float, float]:
         return jitter(self.frames)
+
+    def current_offset(self) -> tuple[int, int]:
+        """This frame's traced pixel in each 4 x 4 cell (sampled modes)."""
+        return cell_offset(self.frames)
 
     @property
     def latest(self) -> moderngl.Texture:
@@ -130,13 +158,25 @@ class TemporalState:
         mask: moderngl.Texture | None,
         uniforms: dict[str, UniformValue],
         pose: tuple[F64, F64],
+        sparse: tuple[moderngl.Texture, moderngl.Texture] | None = None,
     ) -> TemporalReport:
-        """k_accum.glsl over this frame's samples ``hdr`` (alpha: the hit distances); ``uniforms``: the lens and
-        camera uniforms of this frame; ``pose``: its head rotation [3, 3] and world eye positions [2, 3]."""
+        """k_accum.glsl over this frame's samples ``hdr`` (alpha: the hit distances; sampled modes: the frame
+        tag); ``uniforms``: the lens and camera uniforms of this frame; ``pose``: its head rotation [3, 3]
+        and world eye positions [2, 3]; ``sparse`` (sampled modes): the bilinear reconstruction and the
+        tier map."""
         inv = self._inverse_table(hmd)
-        prog = programs.compute("k_accum.glsl", {"FOV_SDK": None} if mask is not None else {})
+        defines: dict[str, object] = {"FOV_SDK": None} if mask is not None else {}
+        if sparse is not None:
+            defines["SPARSE"] = None
+        prog = programs.compute("k_accum.glsl", defines)
         valid = self._prev is not None
         prev_head, prev_eyes = self._prev if self._prev is not None else pose
+        still = valid and np.array_equal(prev_head, pose[0]) and np.array_equal(prev_eyes, pose[1])
+        if sparse is not None:
+            set_uniforms(prog, {"u_still": int(still), "u_cell_offset": self.current_offset()})
+            sparse[0].bind_to_image(7, read=True, write=False)
+            sparse[1].bind_to_image(1, read=True, write=False)
+            self.depth.bind_to_image(9, read=True, write=False)
         set_uniforms(
             prog,
             {
@@ -168,6 +208,6 @@ class TemporalState:
         return TemporalReport(valid, self.reset_reason, self.frames)
 
     def release(self) -> None:
-        for t in (*self.history, self.inv):
+        for t in (*self.history, self.depth, self.inv):
             if t is not None:
                 t.release()

@@ -10,8 +10,19 @@
 // a colour its neighbourhood no longer has (no ghosts); a point that was off the eye's viewport, not
 // displayed, or behind the previous eye starts afresh. Blend weight 1 / n for the n-th frame of a
 // pixel's history, n capped at u_max_frames (then an exponential average).
+// SPARSE (adaptive / foveated / matched): u_hdr holds only the pixels traced this frame (alpha = frame tag,
+// one per k x k cell at u_cell_offset), u_recon their bilinear reconstruction. A traced pixel blends as
+// above, n counting traced samples only (history alpha = 1 + n); an untraced one keeps its reprojected
+// history once it holds a traced sample (n >= 1), else takes the reconstruction. The clamp range is the
+// reconstruction at the pixel and its 8 neighbours k pixels away (the lattice's scale; the 1-pixel cross
+// of an interpolated image spans almost nothing); the depth, the nearest traced hit among the 4 lattice
+// points around the pixel. u_still (the pose bitwise equal to the last one): the history is read in place
+// and not clamped, so k^2 still frames give every pixel its own ray.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
+#ifdef SPARSE
+#define SAMPLED
+#endif
 #include "lens.glsl"
 #include "sampling.glsl"
 #include "camera.glsl"
@@ -30,6 +41,12 @@ uniform mat3 u_prev_head;        // the previous frame's head -> world rotation
 uniform vec3 u_prev_eye_pos[2];  // and its world eye positions
 uniform int u_history_valid;     // 0: first frame after a reset (nothing to reproject)
 uniform float u_max_frames;
+#ifdef SPARSE
+layout(rgba32f, binding = 7) uniform readonly image2D u_recon;  // alpha: tag, -1 a hole, 0 not displayed
+layout(rg32f, binding = 9) uniform readonly image2D u_depth;    // traced: (hit distance or -1, tag)
+uniform ivec2 u_cell_offset;  // this frame's traced pixel of each 4 x 4 cell (temporal.cell_offset)
+uniform int u_still;
+#endif
 
 bool in_eye(ivec2 q) {
     return q.x >= 0 && q.y >= 0 && q.x < u_viewport.x && q.y < u_viewport.y;
@@ -111,11 +128,86 @@ bool history_at(vec2 p, int eye, out vec3 col, out float frames) {
     return true;
 }
 
+// This frame's world direction of the pixel's green ray, cast to distance z (a miss: at infinity),
+// in the previous eye's frame.
+vec3 previous_dir(ivec2 fb, int eye, float z) {
+    vec3 dw = u_head * tan_to_dir(imageLoad(u_lut0, fb).xy);
+    vec3 v = z > 0.0 ? u_eye_pos[eye] + dw * z - u_prev_eye_pos[eye] : dw;
+    return transpose(u_prev_head) * v;
+}
+
+#ifdef SPARSE
+void main_sparse(ivec2 q, int eye, ivec2 fb) {
+    vec4 r = imageLoad(u_recon, fb);
+    if (r.a == 0.0) {  // not displayed
+        imageStore(u_hist_out, fb, vec4(0.0));
+        return;
+    }
+    vec4 me = imageLoad(u_hdr, fb);
+    bool traced = me.a == float(u_frame_tag);
+    int tier = block_tier(q, eye);
+    int k = tier == 3 ? 1 : 1 << tier;  // tier 3 traces every pixel
+    vec3 c = traced ? me.rgb : r.rgb;
+    vec3 lo = c, hi = c;
+    for (int j = -1; j <= 1; ++j) {
+        for (int i = -1; i <= 1; ++i) {
+            ivec2 n = q + k * ivec2(i, j);
+            if (!in_eye(n)) continue;
+            vec4 v = imageLoad(u_recon, ivec2(n.x + eye * u_viewport.x, n.y));
+            if (!(v.a > 0.0)) continue;
+            lo = min(lo, v.rgb);
+            hi = max(hi, v.rgb);
+        }
+    }
+    ivec2 base = q - ((q - (u_cell_offset & (k - 1))) & (k - 1));  // the traced lattice point at or above-left
+    float z = -1.0;
+    for (int m = 0; m < 4; ++m) {
+        ivec2 p = base + k * ivec2(m & 1, m >> 1);
+        if (!in_eye(p)) continue;
+        vec2 d = imageLoad(u_depth, ivec2(p.x + eye * u_viewport.x, p.y)).xy;
+        if (d.y == float(u_frame_tag) && d.x > 0.0 && (z <= 0.0 || d.x < z)) z = d.x;
+    }
+    vec3 outc = c;
+    float n = traced ? 1.0 : 0.0;
+    if (u_history_valid != 0) {
+        vec3 hist;
+        float hn;
+        bool ok;
+        vec2 p;
+        if (u_still != 0) {
+            vec4 h = imageLoad(u_hist_prev, fb);
+            ok = h.a > 0.0;
+            hist = h.rgb;
+            hn = h.a;
+        } else {
+            ok = previous_point(previous_dir(fb, eye, z), eye, p) && history_at(p, eye, hist, hn);
+            hist = clamp(hist, lo, hi);
+        }
+        hn -= 1.0;  // alpha: 1 + the traced samples
+        if (ok && traced) {
+            n = min(max(hn, 0.0) + 1.0, u_max_frames);
+            outc = mix(hist, c, 1.0 / n);
+        } else if (ok && hn >= 0.5) {
+            n = hn;
+            outc = hist;
+        }
+    }
+    if (!traced && n == 0.0 && r.a < 0.0) {  // a hole, and no history: the resolve counts it
+        imageStore(u_hist_out, fb, vec4(0.0));
+        return;
+    }
+    imageStore(u_hist_out, fb, vec4(outc, 1.0 + n));
+}
+#endif
+
 void main() {
     int eye = int(gl_GlobalInvocationID.z);
     ivec2 q = ivec2(gl_GlobalInvocationID.xy);
     if (!in_eye(q)) return;
     ivec2 fb = ivec2(q.x + eye * u_viewport.x, q.y);
+#ifdef SPARSE
+    main_sparse(q, eye, fb);
+#else
     vec4 me = imageLoad(u_hdr, fb);
     if (me.a < -1.5) {  // not displayed
         imageStore(u_hist_out, fb, vec4(0.0));
@@ -136,9 +228,7 @@ void main() {
     vec3 outc = c;
     float frames = 1.0;
     if (u_history_valid != 0) {
-        vec3 dw = u_head * tan_to_dir(imageLoad(u_lut0, fb).xy);
-        vec3 v = z > 0.0 ? u_eye_pos[eye] + dw * z - u_prev_eye_pos[eye] : dw;
-        vec3 dp = transpose(u_prev_head) * v;
+        vec3 dp = previous_dir(fb, eye, z);
         vec2 p;
         vec3 hist;
         float n;
@@ -148,4 +238,5 @@ void main() {
         }
     }
     imageStore(u_hist_out, fb, vec4(outc, frames));  // also the resolve's input (k_resolve.glsl HISTORY_IN)
+#endif
 }

@@ -10,7 +10,10 @@
 // Reads only traced samples and writes elsewhere, so blocks never race. CUBIC (RenderSettings.reconstruct):
 // steps 1-3 are k_reconstruct_cubic.glsl's two Catmull-Rom passes, which leave each filled pixel in the HDR
 // image with alpha = -frame tag; this pass only writes the result out. Without RESAMPLE_OUT the result is
-// tonemapped into the output; with it, it goes to an HDR image (alpha = tag) for the resample resolve.
+// tonemapped into the output; with it, it goes to an HDR image (alpha = tag) for the resample resolve or
+// the temporal accumulation. CELL_OFFSET (temporal accumulation): the lattices are shifted by
+// u_cell_offset (k_trace.glsl), so invocation b fills the shifted block at 4 (b - 1) + u_cell_offset, one
+// extra block per axis covering the eye's top and left edge; pixels outside the eye are skipped.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
 #define SAMPLED
@@ -20,6 +23,9 @@ layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 #include "tonemap.glsl"
 
 layout(rgba32f, binding = 0) uniform readonly image2D u_hdr;
+#ifdef CELL_OFFSET
+uniform ivec2 u_cell_offset;
+#endif
 #ifdef RESAMPLE_OUT
 layout(rgba32f, binding = 7) uniform writeonly image2D u_recon;
 #else
@@ -28,7 +34,7 @@ layout(rgba8, binding = 2) uniform writeonly image2D u_out;
 
 // (rgb, 1) for a sample traced this frame inside the eye viewport, else 0.
 vec4 sample_at(ivec2 q, int eye) {
-    if (q.x >= u_viewport.x || q.y >= u_viewport.y) return vec4(0.0);
+    if (q.x < 0 || q.y < 0 || q.x >= u_viewport.x || q.y >= u_viewport.y) return vec4(0.0);
     vec4 v = imageLoad(u_hdr, ivec2(q.x + eye * u_viewport.x, q.y));
     return (v.a == float(u_frame_tag)) ? vec4(v.rgb, 1.0) : vec4(0.0);
 }
@@ -47,8 +53,13 @@ void main() {
     counters_begin();
     int eye = int(gl_GlobalInvocationID.z);
     ivec2 b = ivec2(gl_GlobalInvocationID.xy);
+#ifdef CELL_OFFSET
+    if (b.x <= (u_viewport.x >> 2) && b.y <= (u_viewport.y >> 2)) {
+        ivec2 o = (b - 1) * 4 + u_cell_offset;
+#else
     if (b.x < (u_viewport.x >> 2) && b.y < (u_viewport.y >> 2)) {
         ivec2 o = b * 4;
+#endif
 #ifndef CUBIC
         vec4 c00 = sample_at(o, eye), c10 = sample_at(o + ivec2(4, 0), eye);
         vec4 c01 = sample_at(o + ivec2(0, 4), eye), c11 = sample_at(o + ivec2(4, 4), eye);
@@ -65,6 +76,9 @@ void main() {
         for (int y = 0; y < 4; ++y) {
             for (int x = 0; x < 4; ++x) {
                 ivec2 q = o + ivec2(x, y);
+#ifdef CELL_OFFSET
+                if (q.x < 0 || q.y < 0 || q.x >= u_viewport.x || q.y >= u_viewport.y) continue;
+#endif
                 if (!displayed(q, eye)) {
 #ifndef RESAMPLE_OUT
                     imageStore(u_out, ivec2(q.x + eye * u_viewport.x, q.y), vec4(0.0, 0.0, 0.0, MASKED_ALPHA));

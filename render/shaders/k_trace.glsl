@@ -7,7 +7,9 @@
 // directions / depth / ids / triangle indices; AOV_WORLD: directions in world space), HAS_* scene
 // features. JITTER (temporal accumulation, render/temporal.py): the one ray per pixel goes through
 // fb + 0.5 + u_jitter (lens.glsl evaluated there), and the HDR alpha holds the green ray's first-hit
-// distance (-1 on a miss; -2 at a pixel not displayed) for k_accum.glsl's reprojection. With one sample per pixel the tan-angles come from the
+// distance (-1 on a miss; -2 at a pixel not displayed) for k_accum.glsl's reprojection. CELL_OFFSET
+// (SAMPLED with temporal accumulation): each k x k cell traces pixel u_cell_offset % k instead of its
+// top-left one, and the green ray's first-hit distance goes to u_depth with the frame tag. With one sample per pixel the tan-angles come from the
 // per-pixel lens table (k_lens_lut.glsl, the same lens model); sub-samples evaluate lens.glsl directly.
 layout(local_size_x = 8, local_size_y = 8, local_size_z = 1) in;
 
@@ -35,6 +37,11 @@ layout(std430, binding = 14) buffer PrimBuf { int aov_prim[]; };        // [1080
 
 #ifndef SPP_N
 #define SPP_N 1
+#endif
+
+#ifdef CELL_OFFSET
+uniform ivec2 u_cell_offset;  // in [0, 4)^2 (render/temporal.py cell_offset)
+layout(rg32f, binding = 9) uniform writeonly image2D u_depth;
 #endif
 
 #ifdef JITTER
@@ -90,6 +97,9 @@ void trace_point(ivec2 q, int eye, int tier, int n) {
 #else
     imageStore(u_hdr, fb, vec4(col, float(u_frame_tag)));
 #endif
+#ifdef CELL_OFFSET
+    imageStore(u_depth, fb, vec4(hit_g.t < 0.5 * T_MAX ? hit_g.t : -1.0, float(u_frame_tag), 0.0, 0.0));
+#endif
     uint rays = uint(n * n);
 #ifdef CHROMA_RGB
     counters_add(eye, ctr_primary(tier, 0), rays);
@@ -136,9 +146,14 @@ void main() {
         int tier = block_tier(b * 4, eye);
         int k = tier == 3 ? 1 : 1 << tier;  // tier 3: every pixel, 2 x 2 sub-samples each
         int n = tier == 3 ? 2 : 1;
+#ifdef CELL_OFFSET
+        ivec2 o = b * 4 + (u_cell_offset & (k - 1));
+#else
+        ivec2 o = b * 4;
+#endif
         for (int y = 0; y < 4; y += k) {
             for (int x = 0; x < 4; x += k) {
-                ivec2 q = b * 4 + ivec2(x, y);
+                ivec2 q = o + ivec2(x, y);
                 if (displayed(q, eye)) trace_point(q, eye, tier, n);
             }
         }

@@ -54,7 +54,9 @@ def test_inverse_radius_table_maps_every_pixel_back_to_itself(hmd: Hmd) -> None:
 
 def test_temporal_needs_the_full_one_ray_per_pixel_mode() -> None:
     for bad in (
-        RenderSettings(mode="adaptive", chroma="resample", temporal="accumulate"),
+        RenderSettings(mode="adaptive", chroma="resample", fov="sdk", temporal="accumulate"),
+        RenderSettings(mode="foveated", reconstruct="cubic", temporal="accumulate"),
+        RenderSettings(mode="full", min_spacing=2, temporal="accumulate"),
         RenderSettings(mode="full", chroma="rgb", temporal="accumulate"),
         RenderSettings(mode="full", chroma="resample", scale=2, temporal="accumulate"),
         RenderSettings(mode="full", temporal="sometimes"),
