@@ -67,7 +67,7 @@ class RenderSettings:
       dynamic resolution). Ray counts then refer to grid pixels. Conventional mode ignores it.
     - spp: n for n x n stratified sub-samples per pixel (the bench reference; full mode only).
     - shader: "scene" (generated for the scene's features) or "all" (every analytic feature compiled in).
-    - temporal: "off" | "accumulate" (chroma off or resample, scale 1, spp 1; see can_accumulate): full
+    - temporal: "off" | "accumulate" (see can_accumulate and can_fill_gaps): full
       mode traces one ray per pixel at a sub-pixel jitter (R2 sequence by frame index) and blends it into
       a history reprojected by the pose change; the sampled modes move each cell's traced pixel by frame
       index and fill the untraced ones from that history (render/temporal.py); a settings change resets
@@ -120,7 +120,7 @@ class RenderSettings:
         check(self.bvh in BVH_CHOICES, f"bvh must be one of {BVH_CHOICES}, got {self.bvh!r}")
         check(self.temporal in TEMPORALS, f"temporal must be one of {TEMPORALS}, got {self.temporal!r}")
         check(
-            self.temporal == "off" or self.can_accumulate,
+            self.temporal == "off" or self.can_accumulate or self.can_fill_gaps,
             "temporal accumulate needs chroma off or resample, spp 1, scale 1, and either mode full with"
             " min_spacing 1, or mode adaptive / foveated / matched with fov panel and reconstruct bilinear",
         )
@@ -135,14 +135,26 @@ class RenderSettings:
 
     @property
     def can_accumulate(self) -> bool:
-        """Whether these settings, with ``temporal="accumulate"``, are valid: chroma off or resample, spp 1,
-        scale 1, and either direct full mode with one ray per pixel (min_spacing 1), or a sampled mode
-        (adaptive, foveated, matched) on the whole panel (fov panel: every cell traces one pixel at each
-        offset) with the bilinear reconstruction, whose gaps the history fills."""
-        common = self.chroma != "rgb" and self.spp == 1 and self.scale == 1
-        full = self.mode == "full" and not self.sampled
-        sparse = self.mode in SAMPLED_MODES and self.fov == "panel" and self.reconstruct == "bilinear"
-        return common and (full or sparse)
+        """Whether full-mode accumulation (jittered rays) is valid for these settings: direct full mode,
+        chroma off or resample, one ray per pixel (min_spacing 1, spp 1), scale 1. The daemon's
+        ``render.temporal`` applies only here (riftd/daemon/render_process.py)."""
+        return self.mode == "full" and not self.sampled and self._accumulable
+
+    @property
+    def can_fill_gaps(self) -> bool:
+        """Whether sampled-mode accumulation (the history fills the untraced pixels) is valid: adaptive,
+        foveated or matched on the whole panel (fov panel: every cell traces one pixel at each offset), the
+        bilinear reconstruction, chroma off or resample, spp 1, scale 1."""
+        return (
+            self.mode in SAMPLED_MODES
+            and self.fov == "panel"
+            and self.reconstruct == "bilinear"
+            and self._accumulable
+        )
+
+    @property
+    def _accumulable(self) -> bool:
+        return self.chroma != "rgb" and self.spp == 1 and self.scale == 1
 
     def _validate_sampling(self, check: _Check) -> None:
         """The tier rings, the lattice spacing, sub-samples and render scale."""

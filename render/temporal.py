@@ -10,7 +10,7 @@ allows. The state (history valid, why it was last reset, frames since then) is w
 the frame record; it resets on a settings change (``Raycaster.update_settings``) and starts empty for a
 new scene (a new Raycaster). Deterministic: the jitter is a function of the frame index, not of time.
 
-The sampled modes (adaptive / foveated / matched, ``RenderSettings.can_accumulate``) accumulate too: no
+The sampled modes (adaptive / foveated / matched, ``RenderSettings.can_fill_gaps``) accumulate too: no
 jitter, but the traced pixel of each k x k cell moves each frame to the next ``cell_offset`` (k = 4: all
 16 positions over 16 frames, k = 2: all 4 over every 4), so k^2 still frames trace every pixel once. The
 traced pixels blend into the reprojected history as above; an untraced pixel keeps its reprojected

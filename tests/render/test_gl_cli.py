@@ -74,6 +74,7 @@ def test_bench_render_targets_and_report() -> None:
     labels = [r["label"] for r in rows]
     assert "matched q=1 resample" in labels and "matched q=1 resample cubic" in labels
     assert "adaptive 30/45 resample cubic" in labels
+    assert "adaptive 30/45 resample taa" in labels and "foveated falloff 8 resample taa" in labels
     rounds = 5
     fake = []
     for i, r in enumerate(rows):
@@ -129,6 +130,10 @@ def test_bench_render_targets_and_report() -> None:
     recon = text.split("## Reconstruction by region")[1].split("##")[0]
     assert "| adaptive 30/45 resample | " in recon and "| matched q=1 resample | " in recon
     assert "0.0500 -> 0.0500" in recon and "30.00 -> 30.00" in recon
+    # each sparse row with temporal gap filling against its bilinear twin, by region
+    taa = text.split("## Reconstruction by region: bilinear -> taa")[1].split("##")[0]
+    assert "| adaptive 30/45 resample | " in taa and "| matched q=1 resample | " in taa
+    assert "matched q=1 resample taa" in t["temporal"]
 
 
 @pytest.mark.gl
@@ -170,10 +175,12 @@ def test_render_accumulates_frames_with_temporal(
                 "accumulate",
                 "--mode",
                 "adaptive",
+                "--fov",
+                "sdk",
             ]
         )
         == 2
     )
-    assert "temporal accumulate needs mode full" in capsys.readouterr().err
+    assert "temporal accumulate needs" in capsys.readouterr().err
     assert main(["render", "--scene", str(scene), "--out", str(tmp_path / "x.png"), "--frames", "0"]) == 2
     assert "--frames must be" in capsys.readouterr().err

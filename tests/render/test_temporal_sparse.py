@@ -35,7 +35,7 @@ def test_cell_offsets_cover_every_cell_and_stay_nested() -> None:
 def test_sampled_modes_accumulate_on_the_panel_with_the_bilinear_fill_only() -> None:
     for mode in ("adaptive", "foveated", "matched"):
         for chroma in ("off", "resample"):
-            assert RenderSettings(mode=mode, chroma=chroma, temporal="accumulate").validate().can_accumulate
+            assert RenderSettings(mode=mode, chroma=chroma, temporal="accumulate").validate().can_fill_gaps
     for bad in (
         RenderSettings(mode="adaptive", fov="sdk", temporal="accumulate"),
         RenderSettings(mode="foveated", reconstruct="cubic", temporal="accumulate"),

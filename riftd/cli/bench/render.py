@@ -5,8 +5,9 @@ plus its `sdk` (clamp + the SDK's edge vignette) and `black` (0 outside the eye 
 full panel with chroma off / resample / rgb; direct inside the SDK FOV; adaptive at several ring radii and
 foveated at several falloffs (the sparse modes' ray budgets); matched (rays per pixel from the lens and
 the eye's acuity) at three quality knobs; the governor's 2x2 / 4x4 lattices; each sparse configuration
-again with the cubic reconstruction (`cubic`); direct with temporal accumulation (`taa`:
-jittered rays, reprojected history) after --warmup still frames. Two references, both direct through the
+again with the cubic reconstruction (`cubic`) and with temporal gap filling (`sparse_taa`: each cell's
+traced pixel moves every frame, the reprojected history fills the rest); direct with temporal
+accumulation (`taa`: jittered rays, reprojected history); temporal rows after --warmup still frames. Two references, both direct through the
 lens model: `box` = chroma rgb with N x N stratified sub-samples per pixel averaged (a box filter, which
 rewards blur), and `exact` = each channel's own ray through the pixel centre (point-sampled, no filter;
 direct rgb scores 0 against it by construction). Errors are PSNR / SSIM / FLIP (10 pixels per degree)
@@ -153,6 +154,9 @@ def configurations(quick: bool, samp: dict[str, Any]) -> list[dict[str, Any]]:
     }
     for row in [r for r in rows if r["label"] in twins]:
         add("cubic", row["label"] + " cubic", **row["settings"], reconstruct="cubic")
+    # the same default sparse configurations with temporal gap filling (label + " taa"; fov panel only)
+    for row in [r for r in rows if r["label"] in twins and r["group"] != "lattice"]:
+        add("sparse_taa", row["label"] + " taa", **row["settings"], temporal="accumulate")
     add("shader_all", "direct panel off, all features compiled", mode="full", chroma="off", shader="all")
     for chroma, fov in (("resample", "panel"), ("off", "panel"), ("resample", "sdk")):
         where = "panel" if fov == "panel" else "sdk-fov"

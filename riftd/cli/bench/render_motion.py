@@ -45,8 +45,10 @@ MOTION_LABELS = (
     "direct sdk-fov resample taa",
     "adaptive 30/45 resample",
     "adaptive 30/45 resample cubic",
+    "adaptive 30/45 resample taa",
     "matched q=1 resample",
     "matched q=1 resample cubic",
+    "matched q=1 resample taa",
     "matched q=4 resample",
 )
 

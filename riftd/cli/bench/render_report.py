@@ -27,6 +27,7 @@ GROUP_COLOURS = {
     "matched": "tab:brown",
     "lattice": "tab:pink",
     "cubic": "black",  # the cubic reconstruction of a sparse configuration (its bilinear twin: label - " cubic")
+    "sparse_taa": "gold",  # a sparse configuration with temporal gap filling (its twin: label - " taa")
 }
 PLOT_COST = "cpu_ms"  # the Pareto plots' x axis (wall time is in the tables; on a shared machine it is noisy)
 
@@ -179,22 +180,24 @@ def _region_table(res: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _recon_table(res: dict[str, Any]) -> list[str]:
-    """Cubic against bilinear reconstruction, per sparse configuration and region (box reference)."""
+def _recon_table(res: dict[str, Any], group: str = "cubic", name: str = "cubic") -> list[str]:
+    """A sparse configuration's ``group`` variant (label + " " + ``name``: the cubic reconstruction, the
+    temporal gap filling) against its bilinear twin, per region (box reference)."""
     rows = {r["label"]: r for r in res["rows"]}
+    suffix = " " + name
     pairs = [
-        (rows[r["label"].removesuffix(" cubic")], r)
+        (rows[r["label"].removesuffix(suffix)], r)
         for r in res["rows"]
-        if r["group"] == "cubic" and r["label"].removesuffix(" cubic") in rows
+        if r["group"] == group and r["label"].removesuffix(suffix) in rows
     ]
     if not pairs:
         return []
     names = res["regions"][:-1]  # all and the eccentricity rings
     lines = [
         "",
-        "## Reconstruction by region: bilinear -> cubic (FLIP vs box, lower is better; PSNR vs box dB)",
+        f"## Reconstruction by region: bilinear -> {name} (FLIP vs box, lower is better; PSNR vs box dB)",
         "",
-        "| configuration | CPU cubic / bilinear | "
+        f"| configuration | CPU {name} / bilinear | "
         + " | ".join(f"FLIP {n}" for n in names)
         + " | "
         + " | ".join(f"PSNR {n}" for n in names)
@@ -282,6 +285,7 @@ def report(res: dict[str, Any]) -> str:
         _config_table(res)
         + _region_table(res)
         + _recon_table(res)
+        + _recon_table(res, "sparse_taa", "taa")
         + _target_lines(res["targets"])
         + _pareto_lines(res["targets"])
     )
@@ -386,7 +390,7 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
             - conv["errors"]["exact"]["all"]["flip"],
         }
         for r in res["rows"]
-        if r["group"] == "temporal"
+        if r["group"] in ("temporal", "sparse_taa")
     }
     out["beaten"] = {ref: beaten_by(res, ref) for ref in REFS}
     out["beaten_cpu"] = {ref: beaten_by(res, ref, "cpu_ms") for ref in REFS}

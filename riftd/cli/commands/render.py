@@ -151,7 +151,8 @@ def add_parser(sub: Subparsers) -> None:
         choices=("off", "accumulate"),
         default="off",
         help="accumulate: jittered rays blended over --frames frames (full mode, chroma off or resample, "
-        "scale 1; the config's render.temporal)",
+        "scale 1; the config's render.temporal), or in adaptive / foveated / matched with --fov panel the "
+        "traced pixels moved each frame and the history filling the gaps",
     )
     p.add_argument(
         "--frames",
