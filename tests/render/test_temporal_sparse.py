@@ -6,6 +6,8 @@ resolution per axis (``hmd.at_scale(2)``: a quarter of the rays)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import moderngl
 import numpy as np
 import pytest
@@ -70,13 +72,14 @@ def test_still_frames_trace_every_pixel_with_the_analytic_counts(
     gl_ctx: moderngl.Context, hmd: Hmd, scene: Scene
 ) -> None:
     hmd = hmd.at_scale(2)
-    expected = raycount.count_rays(hmd, "adaptive")
-    rc = Raycaster(gl_ctx, hmd, scene, SPARSE)
+    expected = raycount.count_rays(hmd, "adaptive", "resample")  # the guard band's rays too
+    rc = Raycaster(gl_ctx, hmd, scene, dataclasses.replace(SPARSE, chroma="resample"))
     first = None
     for k in range(16):  # every offset of the 4 x 4 and 2 x 2 cells
         stats = rc.render()
         assert stats.rays["primary"] == expected["primary"], k
         assert stats.rays["primary_by_tier"] == expected["primary_by_tier"], k
+        assert stats.rays["primary_by_channel"] == expected["primary_by_channel"], k
         assert stats.pixels_reconstructed == expected["pixels_reconstructed"], k
         assert stats.holes == 0
         assert stats.temporal == {
@@ -89,14 +92,17 @@ def test_still_frames_trace_every_pixel_with_the_analytic_counts(
     assert first is not None
     converged = rc.read_image().astype(np.float64)
     tiers = _pixel_tiers(rc)
-    full = _frame(gl_ctx, hmd, scene, RenderSettings(mode="full"))
-    assert np.array_equal(converged, full)  # every pixel has its own ray (the history read in place)
-    box = _frame(gl_ctx, hmd, scene, RenderSettings(mode="full", spp=2))
+    full = _frame(gl_ctx, hmd, scene, RenderSettings(mode="full", chroma="resample"))
+    # every pixel has its own ray (the history read in place): the full mode's image, but for the last
+    # bit of the resolve's R / B taps of the history (the blend's float rounding, a few pixels)
+    diff = np.abs(converged - full)
+    assert diff.max() <= 1 and np.count_nonzero(diff) < 1e-4 * diff.size
+    box = _frame(gl_ctx, hmd, scene, RenderSettings(mode="full", chroma="resample", spp=2))
     for t in (1, 2):  # the 2 x 2 and 4 x 4 regions: the point samples beat bilinear against the box
         m = tiers == t
         assert m.any()
         assert np.abs(converged - box)[m].mean() < 0.9 * np.abs(first - box)[m].mean(), t
-    rc.update_settings(SPARSE)  # the same settings keep the history
+    rc.update_settings(dataclasses.replace(SPARSE, chroma="resample"))  # the same: the history stays
     assert rc.render().temporal == {"history_valid": True, "reset_reason": "start", "frames_accumulated": 17}
     rc.update_settings(RenderSettings(mode="foveated", temporal="accumulate"))
     assert rc.render().temporal == {
