@@ -69,11 +69,12 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
         help="serve even if the socket's directory is writable by other users (they could replace the socket)",
     )
     p.add_argument("--fps", metavar="N|max", help="target frame rate (default 75, the DK2 panel's refresh)")
-    p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, conventional")
+    p.add_argument("--mode", help="sampling mode: full, adaptive, foveated, matched, conventional")
     p.add_argument("--chroma", help="chromatic aberration correction: resample, rgb, off")
     p.add_argument(
         "--temporal",
-        help="temporal accumulation in full mode at one ray per pixel: accumulate, off (render.temporal)",
+        help="temporal accumulation (full mode at one ray per pixel; the sampled modes fill their gaps from "
+        "the history): accumulate, off (render.temporal)",
     )
     p.add_argument("--scene", help="bundled scene name or scene TOML path")
     p.add_argument("--tracking", metavar="MODE", help="fusion mode: 6d or 9d")

@@ -16,10 +16,10 @@ quality first (docs/realtime.md):
 Matched mode (render/matched.py) scales its quality knob instead of steps 1 and 2 (MATCHED_QUALITY_SCALES,
 each rung costed from the analytic ray count), then chroma, then the same scales at render scale 2.
 
-Temporal accumulation (``render.temporal``) runs only in full mode at one ray per pixel, scale 1, chroma
-off or resample: with it configured, rung 0 accumulates and the first step down is the same settings
-without it; no other rung accumulates (the raycaster refuses it there), and a return to rung 0 starts a
-new history (reset reason "governor").
+Temporal accumulation (``render.temporal``) runs in full mode at one ray per pixel and, as gap filling,
+in the sampled modes (adaptive, foveated, matched on the whole panel), at scale 1, chroma off or
+resample: with it configured, rung 0 accumulates and the first step down is the same settings without
+it; no other rung accumulates, and a return to rung 0 starts a new history (reset reason "governor").
 
 It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``,
 ``render.floor_scale``) and says so (``at_floor``, one log line) when even the floor is over budget.
@@ -78,6 +78,9 @@ TEMPORAL_COST = 1.25
 TEMPORAL_CHROMAS = ("off", "resample")
 DIRECT_MODES = ("full", "adaptive", "foveated")
 SAMPLED_MODES = ("adaptive", "foveated")
+#: The modes whose history fills the untraced pixels (RenderSettings.can_fill_gaps); TEMPORAL_COST is
+#: full mode's figure, the sampled modes measured 1.29-1.50x (docs/performance.md).
+FILLING_MODES = ("adaptive", "foveated", "matched")
 #: Matched mode's rungs: scales of its quality knob (the required samples per pixel), configured first.
 MATCHED_QUALITY_SCALES = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
 #: matched_rays(quality_scale, render_scale) -> rays per display pixel (analytic, render/matched.py).
@@ -94,7 +97,7 @@ class Rung:
     chroma: str
     rel_cost: float
     scale: int = 1  # render scale (direct modes): display pixels per traced grid pixel and axis
-    temporal: bool = False  # accumulates (only full mode at one ray per pixel, scale 1; render.temporal)
+    temporal: bool = False  # accumulates (full mode at one ray per pixel or a sampled mode's rung 0, scale 1)
 
     def as_dict(self) -> dict[str, float | str | int]:
         return asdict(self)
@@ -143,7 +146,7 @@ def build_ladder(
 ) -> tuple[Rung, ...]:
     """Rungs from the configured settings (rung 0) to the floor, cheapest last; see the module docstring
     for the order. No rung is dearer (by its estimate) than the one before, and none is outside
-    ``limits``. ``temporal``: the configured settings accumulate (only where full mode can: see
+    ``limits``. ``temporal``: the configured settings accumulate (only where they can: see
     ``with_temporal``). ``matched_rays``: matched mode's analytic rays per display pixel (required there)."""
     floor = floor or Floor()
     if chroma not in CHROMA_ORDER:
@@ -153,7 +156,8 @@ def build_ladder(
     if mode == "matched":
         if matched_rays is None:
             raise ValueError("governor: matched mode needs its ray count (matched_rays)")
-        return _matched_ladder(chroma, floor, matched_rays)
+        ladder = _matched_ladder(chroma, floor, matched_rays)
+        return with_temporal(ladder, mode) if temporal else ladder
     if not (math.isfinite(density) and density > 0):
         raise ValueError(f"governor: density must be a positive number, got {density!r}")
     scales = [s for s in TIER_SCALES if s >= floor.tier_scale] if mode in SAMPLED_MODES else [1.0]
@@ -238,10 +242,12 @@ def _matched_ladder(chroma: str, floor: Floor, rays: MatchedRays) -> tuple[Rung,
 
 
 def with_temporal(ladder: tuple[Rung, ...], mode: str) -> tuple[Rung, ...]:
-    """``ladder`` with a temporal rung 0 where its rung 0 can accumulate (full mode, one ray per pixel,
-    scale 1, chroma off or resample), the others' costs relative to it; else ``ladder`` unchanged."""
+    """``ladder`` with a temporal rung 0 where its rung 0 can accumulate (full mode at one ray per pixel,
+    or a sampled mode's configured rings or knob: its gap filling; scale 1, chroma off or resample), the
+    others' costs relative to it; else ``ladder`` unchanged."""
     top = ladder[0]
-    if not (mode == "full" and top.density == 1.0 and top.scale == 1 and top.chroma in TEMPORAL_CHROMAS):
+    accumulates = (mode == "full" and top.density == 1.0) or (mode in FILLING_MODES and top.tier_scale == 1.0)
+    if not (accumulates and top.scale == 1 and top.chroma in TEMPORAL_CHROMAS):
         return ladder
     rest = tuple(replace(r, rel_cost=r.rel_cost / TEMPORAL_COST) for r in ladder)
     return (replace(top, temporal=True), *rest)

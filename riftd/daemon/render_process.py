@@ -61,8 +61,10 @@ Priority = dict[str, int | str]
 
 def render_settings(config: Config) -> RenderSettings:
     """RenderSettings from the [render] section (its values already checked by the config schema).
-    ``render.temporal`` applies where the settings can accumulate (``RenderSettings.can_accumulate``:
-    full mode, one ray per pixel, chroma off or resample); other modes render without it."""
+    ``render.temporal`` applies where the settings can accumulate: full mode's jittered accumulation
+    (``RenderSettings.can_accumulate``: one ray per pixel, chroma off or resample) and the sampled modes'
+    gap filling (``can_fill_gaps``: adaptive, foveated or matched on the whole panel, bilinear); other
+    settings render without it."""
     from riftd.render.settings import RenderSettings
 
     tiers = config["render.tiers"]
@@ -84,7 +86,7 @@ def render_settings(config: Config) -> RenderSettings:
         ipd_m=config["render.ipd_m"],
         gaze=gaze,
     )
-    if config["render.temporal"] != "off" and settings.can_accumulate:
+    if config["render.temporal"] != "off" and (settings.can_accumulate or settings.can_fill_gaps):
         settings = dataclasses.replace(settings, temporal=config["render.temporal"])
     return settings.validate()
 

@@ -252,13 +252,20 @@ def test_the_governor_is_pure_logic() -> None:
     assert out.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("chroma", ["off", "resample"])
-def test_temporal_is_kept_only_on_the_rungs_that_can_accumulate(chroma: str) -> None:
-    """Full mode, temporal on: rung 0 accumulates, the first step down is the same settings without it,
-    and no other rung asks for it (the raycaster's validate() refuses it off full mode at one ray per
-    pixel and scale 1, which would end the render process)."""
-    base = RenderSettings(mode="full", chroma=chroma, temporal="accumulate")
-    rg = RenderGovernor(base, {}, 13.3, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
+@pytest.mark.parametrize(
+    ("mode", "chroma"), [("full", "off"), ("full", "resample"), ("adaptive", "resample"), ("foveated", "off")]
+)
+def test_temporal_is_kept_only_on_the_rungs_that_can_accumulate(mode: str, chroma: str) -> None:
+    """Temporal on (full mode's accumulation, the sampled modes' gap filling): rung 0 accumulates, the
+    first step down is the same settings without it, and no other rung asks for it (the raycaster's
+    validate() refuses it at a coarser lattice or scale 2, which would end the render process)."""
+    base = RenderSettings(mode=mode, chroma=chroma, temporal="accumulate")
+    if mode == "adaptive":  # the rings as the governor writes them out at rung 0
+        base = replace(base, tiers=(30.0, 45.0))
+    elif mode == "foveated":
+        base = replace(base, fovea_deg=20.0, falloff_deg=8.0)
+    sampling = {"adaptive_radii_deg": [30.0, 45.0], "fovea_deg": 20.0, "falloff_deg": 8.0}
+    rg = RenderGovernor(base, sampling, 13.3, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
     ladder = rg.governor.ladder
     seen = []
     for level in range(len(ladder)):
@@ -273,19 +280,20 @@ def test_temporal_is_kept_only_on_the_rungs_that_can_accumulate(chroma: str) -> 
     costs = [r.rel_cost for r in ladder]
     assert costs == sorted(costs, reverse=True) and costs[1] < costs[0]
     # without temporal the ladder is the one below rung 0, costs relative to its own rung 0
-    plain = build_ladder("full", chroma, 1.0, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
+    plain = build_ladder(mode, chroma, 1.0, Floor(density=1 / 64, chroma="off", scale=2), limits=LIMITS)
     assert [replace(r, rel_cost=0.0) for r in ladder[1:]] == [replace(r, rel_cost=0.0) for r in plain]
     rg.governor.level = 0
-    assert describe(rg.state()["choice"]) == f"full, chroma {chroma}, temporal accumulation"
+    if mode == "full":
+        assert describe(rg.state()["choice"]) == f"full, chroma {chroma}, temporal accumulation"
 
 
-@pytest.mark.parametrize("mode", ["adaptive", "foveated", "conventional"])
-def test_temporal_never_reaches_a_mode_that_cannot_accumulate(mode: str) -> None:
-    ladder = build_ladder(mode, "resample", 1.0, Floor(), limits=LIMITS, temporal=True)
-    assert ladder == make_ladder(mode, "resample", 1.0, Floor())
+def test_temporal_never_reaches_settings_that_cannot_accumulate() -> None:
+    ladder = build_ladder("conventional", "resample", 1.0, Floor(), limits=LIMITS, temporal=True)
+    assert ladder == make_ladder("conventional", "resample", 1.0, Floor())
     assert not any(r.temporal for r in ladder)
-    # full mode with chroma rgb: one ray per channel, which accumulation does not take
-    assert not any(r.temporal for r in build_ladder("full", "rgb", 1.0, limits=LIMITS, temporal=True))
+    # chroma rgb: one ray per channel, which accumulation does not take, in any mode
+    for mode in ("full", "adaptive", "foveated"):
+        assert not any(r.temporal for r in build_ladder(mode, "rgb", 1.0, limits=LIMITS, temporal=True))
 
 
 def test_matched_ladder_steps_the_quality_knob_costed_by_its_rays() -> None:

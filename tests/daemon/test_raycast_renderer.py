@@ -106,8 +106,11 @@ def test_render_settings_take_the_hmd_values_where_the_config_says_hmd(config: C
 def test_render_temporal_applies_where_the_settings_can_accumulate(config: Config) -> None:
     config.set({"render": {"temporal": "accumulate", "mode": "full", "chroma": "resample"}})
     assert render_settings(config).temporal == "accumulate"
-    for other in ({"chroma": "rgb"}, {"mode": "adaptive"}, {"mode": "conventional"}):
-        config.set({"render": {"mode": "full", "chroma": "resample", **other}})
+    for mode in ("adaptive", "foveated", "matched"):  # the sampled modes' gap filling
+        config.set({"render": {"mode": mode, "chroma": "resample", "fov": "panel"}})
+        assert render_settings(config).temporal == "accumulate", mode
+    for other in ({"chroma": "rgb"}, {"mode": "adaptive", "fov": "sdk"}, {"mode": "conventional"}):
+        config.set({"render": {"mode": "full", "chroma": "resample", "fov": "panel", **other}})
         assert render_settings(config).temporal == "off"  # valid settings, without it
     config.set({"render": {"mode": "full", "chroma": "off", "temporal": "off"}})
     assert render_settings(config).temporal == "off"
@@ -128,7 +131,9 @@ def test_a_config_change_resets_the_history_and_says_so(gl_ctx: moderngl.Context
         assert _temporal(r, q) == (True, "start", 3)
         r.apply(_config(**on, gaze=[5.0, 0.0]))
         assert _temporal(r, q) == (False, "config", 1)
-        r.apply(_config(**{**on, "mode": "adaptive"}))  # a mode that cannot accumulate: none reported
+        r.apply(_config(**{**on, "mode": "adaptive"}))  # the sampled mode's gap filling: a new history
+        assert _temporal(r, q) == (False, "config", 1)
+        r.apply(_config(**{**on, "chroma": "rgb"}))  # settings that cannot accumulate: none reported
         assert _temporal(r, q) is None
         r.apply(_config(**on, gaze=[5.0, 0.0]))
         assert _temporal(r, q) == (False, "config", 1)
