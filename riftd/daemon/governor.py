@@ -16,10 +16,9 @@ quality first (docs/realtime.md):
 Matched mode (render/matched.py) scales its quality knob instead of steps 1 and 2 (MATCHED_QUALITY_SCALES,
 each rung costed from the analytic ray count), then chroma, then the same scales at render scale 2.
 
-Temporal accumulation (``render.temporal``) runs in full mode at one ray per pixel and, as gap filling,
-in the sampled modes (adaptive, foveated, matched on the whole panel), at scale 1, chroma off or
-resample: with it configured, rung 0 accumulates and the first step down is the same settings without
-it; no other rung accumulates, and a return to rung 0 starts a new history (reset reason "governor").
+Temporal accumulation (``render.temporal``; full mode, or the sampled modes' gap filling): rung 0
+accumulates, the first step down is the same settings without it, no other rung accumulates, and a
+return to rung 0 starts a new history (reset reason "governor").
 
 It never goes below a configured floor (``render.floor_density``, ``render.floor_chroma``,
 ``render.floor_scale``) and says so (``at_floor``, one log line) when even the floor is over budget.
@@ -31,9 +30,8 @@ rung it measured over budget in the last ``retry_frames`` frames; each failed tr
 wait (up to ``MAX_BACKOFF`` times). It climbs straight to the best rung the estimate says fits (each rung
 skipped is a shader variant not compiled), else probes one rung up now and then.
 
-A changed configuration (another mode, budget or floor) gets a new ladder, started at the rung that the
-last one's measured cost per unit of ``rel_cost`` says fits (``prior_ms_per_cost``): a mode switch then
-costs no frame at the new mode's full settings, which on a CPU renderer takes seconds.
+A changed configuration gets a new ladder, started at the rung that the last one's measured cost per
+unit of ``rel_cost`` says fits (``prior_ms_per_cost``): a mode switch costs no full-settings frame.
 
 Pure logic, no GL: the render adapter (riftd/daemon/render_process.py) feeds it measured frame times,
 applies its choice, and tells it what the raycaster accepts (``RaycasterLimits``).
@@ -78,8 +76,7 @@ TEMPORAL_COST = 1.25
 TEMPORAL_CHROMAS = ("off", "resample")
 DIRECT_MODES = ("full", "adaptive", "foveated")
 SAMPLED_MODES = ("adaptive", "foveated")
-#: The modes whose history fills the untraced pixels (RenderSettings.can_fill_gaps); TEMPORAL_COST is
-#: full mode's figure, the sampled modes measured 1.29-1.50x (docs/performance.md).
+#: Modes whose history fills their untraced pixels (RenderSettings.can_fill_gaps; 1.29-1.50x in CPU).
 FILLING_MODES = ("adaptive", "foveated", "matched")
 #: Matched mode's rungs: scales of its quality knob (the required samples per pixel), configured first.
 MATCHED_QUALITY_SCALES = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
@@ -110,8 +107,7 @@ class RaycasterLimits:
 
     density_range: tuple[float, float]  # conventional eye-buffer density, lowest and highest
     render_scales: tuple[int, ...]  # render scales of the direct modes
-    #: matched mode's analytic rays per display pixel from a ``[sampling]`` table (render/matched.py
-    #: ``ray_model``); None: a raycaster without matched mode
+    #: matched mode's rays per display pixel from a ``[sampling]`` table (render/matched.py ray_model)
     ray_model: Callable[[Mapping[str, object]], MatchedRays] | None = None
 
 
@@ -205,8 +201,7 @@ def build_ladder(
 
 
 def _no_dearer(rungs: list[Rung]) -> tuple[Rung, ...]:
-    """``rungs`` less each that the estimate finds dearer than the one before (at a
-    sparse lattice, resample's resolve pass costs more than rgb's extra rays)."""
+    """``rungs`` less each the estimate finds dearer than the one before (resample at a sparse lattice)."""
     kept = [rungs[0]]
     for r in rungs[1:]:
         if r.rel_cost <= kept[-1].rel_cost:
@@ -242,9 +237,8 @@ def _matched_ladder(chroma: str, floor: Floor, rays: MatchedRays) -> tuple[Rung,
 
 
 def with_temporal(ladder: tuple[Rung, ...], mode: str) -> tuple[Rung, ...]:
-    """``ladder`` with a temporal rung 0 where its rung 0 can accumulate (full mode at one ray per pixel,
-    or a sampled mode's configured rings or knob: its gap filling; scale 1, chroma off or resample), the
-    others' costs relative to it; else ``ladder`` unchanged."""
+    """``ladder`` with a temporal rung 0 where that can accumulate (full mode at one ray per pixel, or a
+    sampled mode's configured rung: gap filling), the others' costs relative to it; else unchanged."""
     top = ladder[0]
     accumulates = (mode == "full" and top.density == 1.0) or (mode in FILLING_MODES and top.tier_scale == 1.0)
     if not (accumulates and top.scale == 1 and top.chroma in TEMPORAL_CHROMAS):
