@@ -84,9 +84,8 @@ class FrameLoop:
     def run(self) -> None:
         s = self.state
         renderer: Renderer[Config] | None = None
-        if s.priorities is not None and s.realtime:
-            # it holds the interpreter while the reader and server wait for it (riftd/daemon/priority.py)
-            s.frames_priority = s.priorities.raise_current("frames", companion=True)
+        # it holds the interpreter while the reader and server wait for it (riftd/daemon/priority.py)
+        s.frames_priority = s.raise_priority("frames", companion=True)
         try:
             try:
                 if self._renderer_factory is not None and s.config["render.enabled"]:

@@ -126,12 +126,7 @@ class Reader:
 
     def run(self) -> None:
         s = self.state
-        if s.priorities is None:
-            s.reader_priority = "default priority (not requested)"
-        elif not s.realtime:  # reading as fast as possible never sleeps: past any RT budget
-            s.reader_priority = "default priority (not real time: speed 0)"
-        else:
-            s.reader_priority = s.priorities.raise_current("reader")  # ahead of the renderer
+        s.reader_priority = s.raise_priority("reader")  # ahead of the renderer
         try:
             if not self._open_live():
                 return

@@ -151,6 +151,15 @@ class PipelineState:
     def config(self) -> Config:
         return self.settings.config
 
+    def raise_priority(self, name: str, *, companion: bool = False) -> str:
+        """Ask for the calling pipeline thread's priority (riftd/daemon/priority.py), only in real time: a
+        replay at speed 0 runs as fast as it can and never sleeps, past any RT budget. What it got."""
+        if self.priorities is None:
+            return "default priority (not requested)"
+        if not self.realtime:
+            return "default priority (not real time: speed 0)"
+        return self.priorities.raise_current(name, companion=companion)
+
     def request_stop(self) -> None:
         """Ask every thread to finish (returns at once)."""
         self.stop.set()
